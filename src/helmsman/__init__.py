@@ -1,0 +1,15 @@
+"""helmsman: reinforcement learning for continuous actions."""
+
+from helmsman.distributions import LOG_STD_MAX, LOG_STD_MIN, DiagGaussian, SquashedGaussian
+from helmsman.errors import HelmsmanError
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "LOG_STD_MAX",
+    "LOG_STD_MIN",
+    "DiagGaussian",
+    "HelmsmanError",
+    "SquashedGaussian",
+    "__version__",
+]

@@ -1,0 +1,189 @@
+"""The ``helmsman`` command.
+
+::
+
+    helmsman train sac --env Pendulum-v1 --steps 10000 --seed 0 --run-dir runs/pendulum-sac
+    helmsman train --resume runs/pendulum-sac [--steps 20000]
+    helmsman evaluate runs/pendulum-sac --episodes 10 [--json]
+    helmsman demo
+
+Per-algorithm flags come from the algorithm's config dataclass (their docstrings are the
+``--help`` text). Defaults are the env's preset (``--preset auto``), then the flags you give.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import dataclass, field, make_dataclass, replace
+from typing import Annotated, Literal
+
+import tyro
+
+from helmsman.errors import HelmsmanError
+
+USAGE = """usage: helmsman COMMAND ...
+
+commands:
+  train ALGO [FLAGS]        train an agent (algorithms: {algos}); 'helmsman train sac --help'
+  train --resume RUN_DIR    continue a run from its last checkpoint
+  evaluate RUN_DIR          evaluate a trained policy; 'helmsman evaluate --help'
+  demo                      the seed article's demo, then recomputed by helmsman's distributions
+"""
+
+
+def _flag_value(argv: list[str], flag: str) -> str | None:
+    """The value of ``--flag V`` or ``--flag=V`` in ``argv`` (the last one wins), else None."""
+    value = None
+    for i, arg in enumerate(argv):
+        if arg == flag and i + 1 < len(argv):
+            value = argv[i + 1]
+        elif arg.startswith(flag + "="):
+            value = arg.split("=", 1)[1]
+    return value
+
+
+def _train(argv: list[str]) -> int:
+    from helmsman.algos import ALGORITHMS
+
+    if not argv or argv[0] in ("-h", "--help"):
+        print(USAGE.format(algos=", ".join(ALGORITHMS)))
+        return 0 if argv else 2
+    if argv[0] == "--resume" or argv[0].startswith("--resume="):
+        return _resume(argv)
+    name, rest = argv[0], argv[1:]
+    if name not in ALGORITHMS:
+        raise HelmsmanError(f"unknown algorithm {name!r}; choose one of {', '.join(ALGORITHMS)}.")
+    module = ALGORITHMS[name]
+
+    # The preset depends on the env, so both are read before the flags are parsed in full.
+    env = _flag_value(rest, "--env") or module.Config.env
+    preset = _flag_value(rest, "--preset") or "auto"
+    defaults = module.make_config(env, None if preset == "none" else preset)
+    preset_help = (
+        "Hyperparameter preset: 'auto' picks one by env id, 'none' keeps the plain defaults, "
+        f"or one of {', '.join(module.PRESETS)}. Flags you give override it."
+    )
+
+    # Built at run time: the config type and the preset list depend on the algorithm.
+    train_args = make_dataclass(
+        "TrainArgs",
+        [
+            ("config", Annotated[module.Config, tyro.conf.arg(name="")]),
+            ("preset", Annotated[str, tyro.conf.arg(help=preset_help)], field(default="auto")),
+        ],
+        frozen=True,
+    )
+    args = tyro.cli(train_args, args=rest, default=train_args(defaults, preset), prog=f"helmsman train {name}")
+    return _run_training(module, args.config, resume=False)
+
+
+def _resume(argv: list[str]) -> int:
+    from helmsman.algos import ALGORITHMS
+    from helmsman.runs import read_config
+
+    @dataclass(frozen=True)
+    class ResumeArgs:
+        resume: str
+        """Run folder to continue from its last checkpoint."""
+        steps: int | None = None
+        """New total of env steps (default: the run's own)."""
+        progress: bool = True
+        """Show a live progress bar."""
+
+    args = tyro.cli(ResumeArgs, args=argv, prog="helmsman train")
+    algo, _ = read_config(args.resume)
+    if algo not in ALGORITHMS:
+        raise HelmsmanError(f"{args.resume!r} is a run of unknown algorithm {algo!r}.")
+    module = ALGORITHMS[algo]
+    overrides: dict = {"progress": args.progress}
+    if args.steps is not None:
+        overrides["steps"] = args.steps
+    cfg = module.config_from_run(args.resume, **overrides)
+    return _run_training(module, cfg, resume=True)
+
+
+def _run_training(module, cfg, resume: bool) -> int:  # noqa: ANN001 - an algorithm module
+    if not cfg.run_dir:
+        cfg = replace(cfg, run_dir=module.default_run_dir(cfg))
+    result = module.train(cfg, resume=resume)
+    if result.interrupted:
+        print(
+            f"Stopped at step {result.step:,} of {cfg.steps:,}; checkpoint written to "
+            f"{result.run_dir}/checkpoints/last.pt.\nResume with: helmsman train --resume {result.run_dir}",
+            file=sys.stderr,
+        )
+        return 130
+    summary = f"Trained {cfg.env} for {result.step:,} steps; run folder {result.run_dir}"
+    if result.last_eval is not None:
+        e = result.last_eval
+        summary += f"; final evaluation {e['mean_return']:.1f} +- {e['std_return']:.1f} over {e['episodes']} episodes"
+    print(summary + ".")
+    return 0
+
+
+@dataclass(frozen=True)
+class EvaluateArgs:
+    run_dir: tyro.conf.Positional[str]
+    """Run folder (or a checkpoint file) to evaluate."""
+    episodes: int = 10
+    """Episodes to run."""
+    seed: int = 0
+    """Episode i starts from env.reset(seed=seed + i)."""
+    checkpoint: Literal["best", "last"] = "best"
+    """Which checkpoint of a run folder (best falls back to last when absent)."""
+    stochastic: bool = False
+    """Sample actions instead of taking the deterministic mode."""
+    json: bool = False
+    """Print one JSON object instead of a sentence."""
+
+
+def _evaluate(argv: list[str]) -> int:
+    from helmsman.api import load
+
+    args = tyro.cli(EvaluateArgs, args=argv, prog="helmsman evaluate")
+    run = load(args.run_dir, args.checkpoint)
+    result = run.evaluate(args.episodes, args.seed, deterministic=not args.stochastic)
+    result.update({"algo": run.algo, "env_id": run.env_id, "step": run.step})
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(
+            f"{run.algo.upper()} on {run.env_id} (step {run.step:,}): return {result['mean_return']:.2f} "
+            f"+- {result['std_return']:.2f} over {args.episodes} episodes"
+        )
+    return 0
+
+
+def _demo(argv: list[str]) -> int:
+    from helmsman.demo import run_demo
+
+    if argv:
+        raise HelmsmanError(f"'helmsman demo' takes no arguments, got {' '.join(argv)!r}.")
+    print(run_demo())
+    return 0
+
+
+COMMANDS = {"train": _train, "evaluate": _evaluate, "demo": _demo}
+
+
+def main(argv: list[str] | None = None) -> int:
+    from helmsman.algos import ALGORITHMS
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(USAGE.format(algos=", ".join(ALGORITHMS)))
+        return 0 if argv else 2
+    command, rest = argv[0], argv[1:]
+    if command not in COMMANDS:
+        print(f"error: unknown command {command!r}; choose one of {', '.join(COMMANDS)}.", file=sys.stderr)
+        return 2
+    try:
+        return COMMANDS[command](rest)
+    except HelmsmanError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,293 @@
+"""The run folder: config, metrics (CSV and TensorBoard), checkpoints, interruption, progress.
+
+A run folder holds::
+
+    config.json          algorithm, env id and the full config, as written at the start
+    metrics.csv          long format: step, wall_time, metric, value
+    tb/                  TensorBoard event files with the same metric names
+    checkpoints/last.pt  everything needed to continue exactly (networks, optimizers, buffer, RNGs)
+    checkpoints/best.pt  the policy at its best evaluation
+
+Checkpoints are written to a temporary file in the same folder, flushed to disk and renamed
+over the old one (``os.replace`` is atomic on POSIX and Windows), so a crash mid-write leaves the
+previous checkpoint intact.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import tempfile
+import time
+from dataclasses import asdict, is_dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from helmsman.errors import HelmsmanError
+
+CHECKPOINT_FORMAT = 1
+CSV_HEADER = ["step", "wall_time", "metric", "value"]
+
+
+class RunDir:
+    """Paths inside one run folder."""
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.path = Path(path)
+        self.config = self.path / "config.json"
+        self.metrics = self.path / "metrics.csv"
+        self.tb = self.path / "tb"
+        self.checkpoints = self.path / "checkpoints"
+        self.last = self.checkpoints / "last.pt"
+        self.best = self.checkpoints / "best.pt"
+
+    def create(self) -> RunDir:
+        self.checkpoints.mkdir(parents=True, exist_ok=True)
+        return self
+
+
+def write_config(run: RunDir, algo: str, config: Any) -> None:
+    payload = {"algo": algo, "config": asdict(config) if is_dataclass(config) else dict(config)}
+    _atomic_write_bytes(run.config, json.dumps(payload, indent=2).encode())
+
+
+def read_config(path: str | os.PathLike) -> tuple[str, dict]:
+    """``(algo, config dict)`` from a run folder's ``config.json``."""
+    run = RunDir(path)
+    if not run.path.is_dir():
+        raise HelmsmanError(f"run folder {str(run.path)!r} does not exist; pass the --run-dir of a training run.")
+    if not run.config.is_file():
+        raise HelmsmanError(f"{str(run.path)!r} has no config.json, so it is not a helmsman run folder.")
+    try:
+        payload = json.loads(run.config.read_text())
+        return payload["algo"], payload["config"]
+    except (json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise HelmsmanError(f"{run.config} is unreadable ({exc}); it may have been edited or truncated.") from None
+
+
+# -- checkpoints ------------------------------------------------------------------------------------
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def save_checkpoint(path: Path, payload: dict) -> None:
+    """Write ``payload`` atomically with ``torch.save``; adds the format version."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save({"format": CHECKPOINT_FORMAT, **payload}, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def load_checkpoint(path: str | os.PathLike, algo: str | None = None, env_id: str | None = None) -> dict:
+    """Load a checkpoint, with one-sentence errors for missing, corrupt or mismatched files.
+
+    Loaded with ``weights_only=True``: a checkpoint holds tensors and plain Python values only.
+    ``algo`` and ``env_id``, when given, must match what the checkpoint was trained on.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise HelmsmanError(f"checkpoint {str(path)!r} does not exist; train first or pass the right run folder.")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise HelmsmanError(
+            f"checkpoint {str(path)!r} is corrupt or truncated ({type(exc).__name__}); "
+            "use the other checkpoint in its folder or train again."
+        ) from None
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        raise HelmsmanError(f"{str(path)!r} is not a helmsman checkpoint of format {CHECKPOINT_FORMAT}.")
+    if algo is not None and payload.get("algo") != algo:
+        raise HelmsmanError(f"checkpoint {str(path)!r} is from algorithm {payload.get('algo')!r}, not {algo!r}.")
+    if env_id is not None and payload.get("env_id") != env_id:
+        raise HelmsmanError(f"checkpoint {str(path)!r} was trained on {payload.get('env_id')!r}, not {env_id!r}.")
+    return payload
+
+
+# -- metrics --------------------------------------------------------------------------------------
+class MetricsLogger:
+    """Appends scalars to ``metrics.csv`` and TensorBoard under the same namespaced names.
+
+    On resume, ``resume_from_step`` drops CSV rows logged after the checkpoint (the run
+    repeats those steps) and TensorBoard purges its events past that step likewise.
+    """
+
+    def __init__(self, run: RunDir, resume_from_step: int | None = None, tensorboard: bool = True) -> None:
+        self.run = run
+        if resume_from_step is not None and run.metrics.is_file():
+            with run.metrics.open(newline="") as f:
+                rows = [r for r in csv.reader(f)][1:]
+            kept = [r for r in rows if len(r) == 4 and int(r[0]) <= resume_from_step]
+            with run.metrics.open("w", newline="") as f:
+                writer = csv.writer(f)
+                writer.writerow(CSV_HEADER)
+                writer.writerows(kept)
+        else:
+            with run.metrics.open("w", newline="") as f:
+                csv.writer(f).writerow(CSV_HEADER)
+        self._file = run.metrics.open("a", newline="")
+        self._csv = csv.writer(self._file)
+        self._tb = None
+        if tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._tb = SummaryWriter(str(run.tb), purge_step=resume_from_step)
+
+    def log(self, step: int, metrics: dict[str, float]) -> None:
+        now = time.time()
+        for name, value in metrics.items():
+            value = float(value)
+            self._csv.writerow([step, f"{now:.3f}", name, repr(value)])
+            if self._tb is not None:
+                self._tb.add_scalar(name, value, step, walltime=now)
+        self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
+        if self._tb is not None:
+            self._tb.close()
+
+
+def read_metrics(run_dir: str | os.PathLike) -> dict[str, list[tuple[int, float]]]:
+    """``{metric: [(step, value), ...]}`` from a run folder's ``metrics.csv``."""
+    out: dict[str, list[tuple[int, float]]] = {}
+    with RunDir(run_dir).metrics.open(newline="") as f:
+        for row in csv.DictReader(f):
+            out.setdefault(row["metric"], []).append((int(row["step"]), float(row["value"])))
+    return out
+
+
+class Accumulator:
+    """Running sums of per-update metric tensors, kept on device (no ``.item()`` per update)."""
+
+    def __init__(self) -> None:
+        self.sums: dict[str, torch.Tensor] = {}
+        self.count = 0
+
+    def add(self, metrics: dict[str, torch.Tensor]) -> None:
+        for k, v in metrics.items():
+            v = v.detach()
+            self.sums[k] = self.sums[k] + v if k in self.sums else v.clone()
+        self.count += 1
+
+    def means(self) -> dict[str, float]:
+        """Means since the last call, then reset (one device sync for all metrics)."""
+        if not self.count:
+            return {}
+        keys = list(self.sums)
+        values = (torch.stack([self.sums[k].float() for k in keys]) / self.count).tolist()
+        self.sums, self.count = {}, 0
+        return dict(zip(keys, values))
+
+    def state_dict(self) -> dict:
+        return {"sums": {k: v.cpu() for k, v in self.sums.items()}, "count": self.count}
+
+    def load_state_dict(self, state: dict, device: torch.device) -> None:
+        self.sums = {k: v.to(device) for k, v in state["sums"].items()}
+        self.count = int(state["count"])
+
+
+# -- interruption ---------------------------------------------------------------------------------
+class StopOnSigint:
+    """Turns the first Ctrl-C into a request to stop at the next safe point.
+
+    The training loop polls ``requested`` between env steps, writes a checkpoint and returns. A
+    second Ctrl-C interrupts at once, as usual.
+    """
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._previous: Any = None
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        self.requested = True
+        signal.signal(signal.SIGINT, self._previous or signal.default_int_handler)
+
+    def __enter__(self) -> StopOnSigint:
+        try:
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+        except ValueError:  # not in the main thread (a Ray worker, say): leave signals alone
+            self._previous = None
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+
+
+# -- progress -------------------------------------------------------------------------------------
+class Progress:
+    """A live bar: env steps, steps/s, recent episode return, time left (rich)."""
+
+    def __init__(self, total: int, start: int, enabled: bool, description: str) -> None:
+        self.enabled = enabled
+        self._bar = None
+        if not enabled:
+            return
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
+        from rich.progress import Progress as RichProgress
+
+        self._bar = RichProgress(
+            TextColumn("[bold]{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("{task.fields[sps]:>6.0f} steps/s"),
+            TextColumn("return {task.fields[ret]}"),
+            TimeElapsedColumn(),
+            TextColumn("left"),
+            TimeRemainingColumn(),
+            refresh_per_second=4,
+        )
+        self._task = self._bar.add_task(description, total=total, completed=start, sps=0.0, ret="-")
+        self._bar.start()
+
+    def update(self, step: int, sps: float, recent_return: float | None) -> None:
+        if self._bar is not None:
+            ret = "-" if recent_return is None else f"{recent_return:9.1f}"
+            self._bar.update(self._task, completed=step, sps=sps, ret=ret)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.stop()
+
+
+def rng_state() -> dict:
+    """Torch RNG states (CPU and every CUDA device), for a checkpoint."""
+    state = {"torch": torch.get_rng_state()}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
