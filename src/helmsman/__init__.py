@@ -2,6 +2,7 @@
 
 from helmsman.distributions import LOG_STD_MAX, LOG_STD_MIN, DiagGaussian, SquashedGaussian
 from helmsman.errors import HelmsmanError
+from helmsman.api import Run, load, train
 
 __version__ = "0.1.0"
 
@@ -10,6 +11,9 @@ __all__ = [
     "LOG_STD_MIN",
     "DiagGaussian",
     "HelmsmanError",
+    "Run",
     "SquashedGaussian",
     "__version__",
+    "load",
+    "train",
 ]
