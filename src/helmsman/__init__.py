@@ -1,8 +1,8 @@
 """helmsman: reinforcement learning for continuous actions."""
 
+from helmsman.api import Run, load, train
 from helmsman.distributions import LOG_STD_MAX, LOG_STD_MIN, DiagGaussian, SquashedGaussian
 from helmsman.errors import HelmsmanError
-from helmsman.api import Run, load, train
 
 __version__ = "0.1.0"
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import json
 import sys
-from dataclasses import dataclass, field, make_dataclass, replace
+from dataclasses import dataclass, field, make_dataclass
 from typing import Annotated, Literal
 
 import tyro
@@ -104,8 +104,6 @@ def _resume(argv: list[str]) -> int:
 
 
 def _run_training(module, cfg, resume: bool) -> int:  # noqa: ANN001 - an algorithm module
-    if not cfg.run_dir:
-        cfg = replace(cfg, run_dir=module.default_run_dir(cfg))
     result = module.train(cfg, resume=resume)
     if result.interrupted:
         print(

@@ -103,7 +103,7 @@ class CriticEnsemble(nn.Module):
         dims = [obs_dim + action_dim, *hidden, 1]
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
-        for fan_in, fan_out in zip(dims[:-1], dims[1:]):
+        for fan_in, fan_out in zip(dims[:-1], dims[1:], strict=True):
             bound = 1.0 / math.sqrt(fan_in)
             self.weights.append(nn.Parameter(torch.empty(n, fan_in, fan_out).uniform_(-bound, bound)))
             self.biases.append(nn.Parameter(torch.empty(n, 1, fan_out).uniform_(-bound, bound)))
@@ -116,7 +116,7 @@ class CriticEnsemble(nn.Module):
         """
         x = torch.cat([obs, action], dim=-1)  # [B, D], the same input for every member
         last = len(self.weights) - 1
-        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
             if detach:
                 w, b = w.detach(), b.detach()
             # [B, D] @ [n, D, H] broadcasts to [n, B, H] on the first layer.

@@ -199,7 +199,7 @@ class Accumulator:
         keys = list(self.sums)
         values = (torch.stack([self.sums[k].float() for k in keys]) / self.count).tolist()
         self.sums, self.count = {}, 0
-        return dict(zip(keys, values))
+        return dict(zip(keys, values, strict=True))
 
     def state_dict(self) -> dict:
         return {"sums": {k: v.cpu() for k, v in self.sums.items()}, "count": self.count}

@@ -28,7 +28,14 @@ import torch
 from torch import nn
 
 from helmsman.buffers import Batch, ReplayBuffer
-from helmsman.envs import check_box_env, check_finite, evaluate_policy, make_env, restore_env, snapshot_env
+from helmsman.envs import (
+    check_box_env,
+    check_finite,
+    evaluate_policy,
+    make_env,
+    restore_env,
+    snapshot_env,
+)
 from helmsman.errors import HelmsmanError
 from helmsman.nets import CriticEnsemble, SquashedGaussianActor
 from helmsman.runs import (
@@ -315,8 +322,9 @@ def train(cfg: SACConfig, resume: bool = False, stop_at: int | None = None) -> T
     is written): it lets tests and schedulers split one run into several sessions.
     """
     _validate(cfg)
+    cfg = replace(cfg, run_dir=default_run_dir(cfg))
     device = resolve_device(cfg.device)
-    run = RunDir(default_run_dir(cfg))
+    run = RunDir(cfg.run_dir)
     if not resume and run.last.exists():
         raise HelmsmanError(
             f"{str(run.path)!r} already holds a run; resume it with 'helmsman train --resume {run.path}' "
@@ -334,7 +342,7 @@ def train(cfg: SACConfig, resume: bool = False, stop_at: int | None = None) -> T
         critic=make_adam(agent.critic.parameters(), cfg.critic_lr),
         alpha=make_adam([agent.log_alpha], cfg.alpha_lr) if cfg.alpha is None else None,
     )
-    buffer = ReplayBuffer(min(cfg.buffer_size, cfg.steps), obs_dim, action_dim, device)
+    buffer = ReplayBuffer(cfg.buffer_size, obs_dim, action_dim, device)
     acc = Accumulator()
     step, episodes, best_return = 0, 0, -math.inf
     ep_return, ep_length, recent_return = 0.0, 0, None
@@ -347,6 +355,7 @@ def train(cfg: SACConfig, resume: bool = False, stop_at: int | None = None) -> T
         buffer.load_state_dict(ckpt["buffer"])
         acc.load_state_dict(ckpt["accumulator"], device)
         set_rng_state(ckpt["rng"])
+        write_config(run, ALGO, cfg)  # a resume may have extended the run's steps
         loop = ckpt["loop"]
         step, episodes, best_return = loop["step"], loop["episodes"], loop["best_return"]
         ep_return, ep_length, recent_return = loop["ep_return"], loop["ep_length"], loop["recent_return"]
@@ -442,8 +451,8 @@ def train(cfg: SACConfig, resume: bool = False, stop_at: int | None = None) -> T
 
                 # LOG, EVALUATE, CHECKPOINT
                 if step % cfg.log_every == 0:
-                    logger.log(step, acc.means())
                     sps = (step - step_start) / max(time.perf_counter() - t_start, 1e-9)
+                    logger.log(step, {**acc.means(), "time/sps": sps})
                     progress.update(step, sps, recent_return)
                 if step % cfg.eval_every == 0 or step == cfg.steps:
                     last_eval = evaluate_now()
