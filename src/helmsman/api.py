@@ -87,11 +87,12 @@ def load(path: str | Path, checkpoint: Literal["best", "last"] = "best") -> Run:
         raise HelmsmanError(f"{str(path)!r} does not exist; pass a run folder (the --run-dir of a training run) or a checkpoint file.")
     if path.is_dir():
         run = RunDir(path)
-        read_config(path)  # a clear error when this is no run folder
+        algo, values = read_config(path)  # a clear error when this is no run folder
         file = run.best if checkpoint == "best" and run.best.exists() else run.last
+        ckpt = load_checkpoint(file, algo=algo, env_id=values.get("env"))
     else:
         file = path
-    ckpt = load_checkpoint(file)
+        ckpt = load_checkpoint(file)
     module = algorithm(ckpt.get("algo", "?"))
     policy = module.policy_from_checkpoint(ckpt, file)
     step = ckpt["step"] if "step" in ckpt else ckpt["loop"]["step"]

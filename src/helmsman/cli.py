@@ -181,6 +181,9 @@ def main(argv: list[str] | None = None) -> int:
     except HelmsmanError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:  # before a training loop took over Ctrl-C, or a second Ctrl-C
+        print("interrupted.", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

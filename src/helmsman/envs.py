@@ -29,7 +29,9 @@ def make_env(env_id: str, render_mode: str | None = None, **kwargs: Any) -> gym.
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # MuJoCo model deprecation chatter
-            return gym.make(env_id, render_mode=render_mode, **kwargs)
+            if render_mode is not None:  # not every env's constructor takes render_mode
+                kwargs["render_mode"] = render_mode
+            return gym.make(env_id, **kwargs)
     except gym.error.DependencyNotInstalled as exc:
         raise HelmsmanError(f"environment {env_id!r} needs a package that is not installed: {exc}") from None
 

@@ -153,7 +153,10 @@ class MetricsLogger:
         if tensorboard:
             from torch.utils.tensorboard import SummaryWriter
 
-            self._tb = SummaryWriter(str(run.tb), purge_step=resume_from_step)
+            # TensorBoard hides events with step >= purge_step; those at the checkpoint's own
+            # step were logged before it was written and are not logged again.
+            purge = None if resume_from_step is None else resume_from_step + 1
+            self._tb = SummaryWriter(str(run.tb), purge_step=purge)
 
     def log(self, step: int, metrics: dict[str, float]) -> None:
         now = time.time()
