@@ -1,4 +1,4 @@
-"""Replay storage, preallocated as torch tensors on the training device."""
+"""Transition storage, preallocated as torch tensors: a replay ring buffer and an on-policy rollout buffer."""
 
 from __future__ import annotations
 
@@ -90,3 +90,73 @@ class ReplayBuffer:
         self.pos, self.size = int(state["pos"]), int(state["size"])
         for name in self.FIELDS:
             getattr(self, name)[: self.size] = state[name].to(self.device)
+
+
+class RolloutBuffer:
+    """One on-policy rollout over ``[T, N]`` (``T`` steps of ``N`` parallel envs), preallocated.
+
+    Row ``t`` holds the transition taken from ``obs[t]``:
+
+    - ``obs: [T, N, obs_dim]``: the observation the policy saw (normalized, when observation
+      normalization is on, with the statistics of that moment, so the stored ``log_prob`` can be
+      recomputed exactly).
+    - ``sample: [T, N, A]``: the stored action sample in normalized units: the *unclipped*
+      Gaussian sample (the env got it clipped to the bounds) or, for the squashed policy, the
+      pre-tanh ``u`` (so the likelihood ratio needs no atanh).
+    - ``log_prob, reward, value, terminated, truncated: [T, N]``.
+    - ``final_value: [T, N]``: ``V`` of the true final observation where the episode ended at row
+      ``t`` (bootstrapped where ``truncated``), 0 elsewhere.
+    """
+
+    FIELDS = ("obs", "sample", "log_prob", "reward", "value", "terminated", "truncated", "final_value")
+
+    def __init__(self, n_steps: int, num_envs: int, obs_dim: int, action_dim: int,
+                 device: str | torch.device = "cpu") -> None:
+        if n_steps < 1 or num_envs < 1:
+            raise ValueError(f"n_steps and num_envs must be at least 1, got {n_steps} and {num_envs}.")
+        self.n_steps, self.num_envs = n_steps, num_envs
+        self.device = torch.device(device)
+        f32 = dict(dtype=torch.float32, device=self.device)
+        self.obs = torch.zeros(n_steps, num_envs, obs_dim, **f32)
+        self.sample = torch.zeros(n_steps, num_envs, action_dim, **f32)
+        for name in self.FIELDS[2:]:
+            setattr(self, name, torch.zeros(n_steps, num_envs, **f32))
+        self.pos = 0  # rows filled
+
+    def __len__(self) -> int:
+        return self.pos
+
+    @property
+    def full(self) -> bool:
+        return self.pos == self.n_steps
+
+    def add(self, obs: torch.Tensor, sample: torch.Tensor, log_prob: torch.Tensor, reward: torch.Tensor,
+            value: torch.Tensor, terminated: torch.Tensor, truncated: torch.Tensor,
+            final_value: torch.Tensor) -> None:
+        """Store one row: tensors ``[N, ...]`` (flags as 0/1)."""
+        if self.full:
+            raise ValueError("the rollout buffer is full; reset() it after the update.")
+        t = self.pos
+        for name, x in zip(self.FIELDS, (obs, sample, log_prob, reward, value, terminated, truncated,
+                                          final_value), strict=True):
+            getattr(self, name)[t] = torch.as_tensor(x, dtype=torch.float32, device=self.device)
+        self.pos += 1
+
+    def reset(self) -> None:
+        self.pos = 0
+
+    def rows(self) -> dict[str, torch.Tensor]:
+        """The filled rows, ``{field: [pos, N, ...]}`` (views, not copies)."""
+        return {name: getattr(self, name)[: self.pos] for name in self.FIELDS}
+
+    def state_dict(self) -> dict:
+        return {"n_steps": self.n_steps, "num_envs": self.num_envs, "pos": self.pos,
+                **{name: t.cpu().clone() for name, t in self.rows().items()}}
+
+    def load_state_dict(self, state: dict) -> None:
+        if (state["n_steps"], state["num_envs"]) != (self.n_steps, self.num_envs):
+            raise ValueError(f"rollout shape differs: saved [{state['n_steps']}, {state['num_envs']}], "
+                             f"this buffer [{self.n_steps}, {self.num_envs}].")
+        self.pos = int(state["pos"])
+        for name in self.FIELDS:
+            getattr(self, name)[: self.pos] = state[name].to(self.device)

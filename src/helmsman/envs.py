@@ -165,3 +165,47 @@ def evaluate_policy(policy: Policy, env: gym.Env, episodes: int, seed: int, dete
         "action_jerk": float(np.mean(jerks)),
         "sign_flip_rate": float(np.mean(flips)),
     }
+
+
+# -- vector envs ----------------------------------------------------------------------------------
+VectorMode = str  # "sync" or "async"
+
+
+def make_vec_env(env_id: str, num_envs: int, vector: VectorMode = "sync",
+                 envs: list[gym.Env] | None = None) -> gym.vector.VectorEnv:
+    """``num_envs`` copies of ``env_id`` behind Gymnasium's vector API, in ``SAME_STEP`` autoreset.
+
+    In ``SAME_STEP`` mode (Gymnasium >= 1.0) a sub-env that ends an episode is reset inside the
+    same ``step()``: the returned observation is the first of the new episode and the true final
+    observation is in ``infos["final_obs"][i]`` (where ``infos["_final_obs"][i]``). So every step
+    is a real transition (no dummy step after an autoreset, as in the default ``NEXT_STEP``
+    mode) and truncations can bootstrap from the true final observation.
+
+    ``envs`` (sync only) wraps existing envs, say ones restored by :func:`restore_vec_env`.
+    """
+    if vector not in ("sync", "async"):
+        raise HelmsmanError(f"unknown vector mode {vector!r}; use 'sync' or 'async'.")
+    if num_envs < 1:
+        raise HelmsmanError(f"num_envs must be at least 1, got {num_envs}.")
+    make_env(env_id).close()  # one-sentence errors for unknown ids, in this process
+    mode = gym.vector.AutoresetMode.SAME_STEP
+    if envs is not None:
+        return gym.vector.SyncVectorEnv([(lambda e=e: e) for e in envs], autoreset_mode=mode)
+    fns = [lambda: make_env(env_id) for _ in range(num_envs)]
+    if vector == "async":
+        return gym.vector.AsyncVectorEnv(fns, autoreset_mode=mode)
+    return gym.vector.SyncVectorEnv(fns, autoreset_mode=mode)
+
+
+def snapshot_vec_env(vec: gym.vector.VectorEnv) -> list[bytes] | None:
+    """:func:`snapshot_env` of every sub-env of a sync vector env; ``None`` for async ones
+    (their envs live in other processes) or when any sub-env cannot be snapshotted."""
+    if not isinstance(vec, gym.vector.SyncVectorEnv):
+        return None
+    blobs = [snapshot_env(e) for e in vec.envs]
+    return None if any(b is None for b in blobs) else blobs
+
+
+def restore_vec_env(env_id: str, blobs: list[bytes]) -> gym.vector.VectorEnv:
+    """Inverse of :func:`snapshot_vec_env`: a sync vector env of the restored sub-envs."""
+    return make_vec_env(env_id, len(blobs), "sync", envs=[restore_env(b) for b in blobs])

@@ -1,4 +1,5 @@
-"""Networks: ``mlp()``, the squashed-Gaussian actor and a critic ensemble run as one batched matmul.
+"""Networks: ``mlp()``, SAC's squashed-Gaussian actor, the on-policy Gaussian actor and a critic
+ensemble run as one batched matmul.
 
 Actors work in the *normalized* action space ``[-1, 1]^A``: the actor's distribution is a
 :class:`~helmsman.distributions.SquashedGaussian` on ``[-1, 1]``, critics and replay buffers see
@@ -11,12 +12,20 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
 
-from helmsman.distributions import LOG_STD_MAX, LOG_STD_MIN, Jacobian, SquashedGaussian
+from helmsman.distributions import (
+    LOG_STD_MAX,
+    LOG_STD_MIN,
+    DiagGaussian,
+    Jacobian,
+    SquashedGaussian,
+)
+from helmsman.normalize import ObsNormalizer
 
 
 def mlp(in_dim: int, hidden: Sequence[int], out_dim: int | None, activation: type[nn.Module] = nn.ReLU) -> nn.Sequential:
@@ -32,6 +41,29 @@ def mlp(in_dim: int, hidden: Sequence[int], out_dim: int | None, activation: typ
     if out_dim is not None:
         layers.append(nn.Linear(last, out_dim))
     return nn.Sequential(*layers)
+
+
+def make_adam(params: Any, lr: float, eps: float = 1e-8) -> torch.optim.Adam:
+    """Adam with the fused kernel where this torch and device offer it, else the foreach one."""
+    params = list(params)
+    try:
+        return torch.optim.Adam(params, lr=lr, eps=eps, fused=True)
+    except (RuntimeError, TypeError):
+        return torch.optim.Adam(params, lr=lr, eps=eps, foreach=True)
+
+
+def orthogonal_init(module: nn.Module, gain: float = math.sqrt(2.0), last_gain: float | None = None) -> nn.Module:
+    """Orthogonal weights and zero biases on every ``nn.Linear`` (the last one with ``last_gain``).
+
+    The initialization of the PPO implementations the field measures (Engstrom et al. 2020,
+    arXiv 2005.12729; Andrychowicz et al. 2021, arXiv 2006.05990).
+    """
+    linears = [m for m in module.modules() if isinstance(m, nn.Linear)]
+    for i, layer in enumerate(linears):
+        g = last_gain if (last_gain is not None and i == len(linears) - 1) else gain
+        nn.init.orthogonal_(layer.weight, g)
+        nn.init.zeros_(layer.bias)
+    return module
 
 
 class SquashedGaussianActor(nn.Module):
@@ -124,3 +156,94 @@ class CriticEnsemble(nn.Module):
             if i < last:
                 x = torch.relu(x)
         return x.squeeze(-1)
+
+
+class GaussianActor(nn.Module):
+    """The score-function family's policy, on the normalized action space ``[-1, 1]^A``.
+
+    - ``squash=False`` (default): a :class:`DiagGaussian`. The env gets the sample *clipped* to
+      ``[-1, 1]`` (then mapped onto its bounds); the rollout keeps the unclipped sample and its
+      log-probability, so the likelihood ratio is that of the distribution actually sampled.
+    - ``squash=True``: a :class:`SquashedGaussian` on ``[-1, 1]``; the rollout keeps the
+      pre-tanh ``u`` and scores it with ``log_prob_latent`` (exact ratio, no atanh).
+
+    The log-std is a state-independent parameter ``[A]`` (default) or, with
+    ``state_dependent_std``, a second head. Observation normalization (an
+    :class:`~helmsman.normalize.ObsNormalizer`, identity when disabled) is part of the module, so
+    :meth:`act` takes raw observations and a saved ``state_dict`` carries the statistics.
+    :meth:`dist` and :meth:`value`-style callers take *normalized* observations.
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        low: np.ndarray,
+        high: np.ndarray,
+        hidden: Sequence[int] = (64, 64),
+        squash: bool = False,
+        state_dependent_std: bool = False,
+        init_log_std: float = 0.0,
+        norm_obs: bool = False,
+    ) -> None:
+        super().__init__()
+        self.obs_norm = ObsNormalizer(obs_dim, norm_obs)
+        self.trunk = mlp(obs_dim, hidden, None, nn.Tanh)
+        self.mean_head = nn.Linear(hidden[-1], action_dim)
+        orthogonal_init(self.trunk)
+        orthogonal_init(self.mean_head, 0.01)  # near-zero initial means (CleanRL, SB3)
+        self.squash, self.state_dependent_std = squash, state_dependent_std
+        if state_dependent_std:
+            self.log_std_head = nn.Linear(hidden[-1], action_dim)
+            orthogonal_init(self.log_std_head, 0.01)
+            nn.init.constant_(self.log_std_head.bias, init_log_std)
+        else:
+            self.log_std = nn.Parameter(torch.full((action_dim,), float(init_log_std)))
+        low_t = torch.as_tensor(np.asarray(low, dtype=np.float64), dtype=torch.float32)
+        high_t = torch.as_tensor(np.asarray(high, dtype=np.float64), dtype=torch.float32)
+        self.register_buffer("action_loc", (high_t + low_t) / 2.0)
+        self.register_buffer("action_scale", (high_t - low_t) / 2.0)
+
+    def dist(self, obs: torch.Tensor) -> DiagGaussian | SquashedGaussian:
+        """The policy at normalized ``obs: [B, obs_dim]``, on ``[-1, 1]`` (batch ``[B, A]``)."""
+        h = self.trunk(obs)
+        mean = self.mean_head(h)
+        log_std = self.log_std_head(h) if self.state_dependent_std else self.log_std
+        if self.squash:
+            return SquashedGaussian(mean, log_std, -1.0, 1.0)
+        return DiagGaussian(mean, log_std)
+
+    def log_prob(self, dist: DiagGaussian | SquashedGaussian, sample: torch.Tensor) -> torch.Tensor:
+        """``log pi`` of a stored sample ``[B, A]`` (unclipped Gaussian sample or pre-tanh ``u``): ``[B]``."""
+        return dist.log_prob_latent(sample) if isinstance(dist, SquashedGaussian) else dist.log_prob(sample)
+
+    def sample(self, dist: DiagGaussian | SquashedGaussian) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(stored sample, log_prob)``: what the rollout buffer keeps."""
+        base = dist.base if isinstance(dist, SquashedGaussian) else dist
+        x = base.sample()
+        return x, self.log_prob(dist, x)
+
+    def to_unit(self, sample: torch.Tensor) -> torch.Tensor:
+        """The action on ``[-1, 1]`` a stored sample stands for: clipped, or squashed."""
+        return torch.tanh(sample) if self.squash else torch.clamp(sample, -1.0, 1.0)
+
+    def to_env(self, sample: torch.Tensor) -> torch.Tensor:
+        """The env action for a stored sample ``[..., A]``: inside the env's bounds."""
+        return self.action_loc + self.action_scale * self.to_unit(sample)
+
+    def base_dist(self, dist: DiagGaussian | SquashedGaussian) -> DiagGaussian:
+        """The Gaussian under ``dist``: its analytic KL and entropy are the policy's (tanh is a
+        bijection, so KL is unchanged by it)."""
+        return dist.base if isinstance(dist, SquashedGaussian) else dist
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        """One action (or a batch) in the environment's units, from *raw* observations."""
+        obs_t = torch.as_tensor(np.asarray(obs), dtype=torch.float32, device=self.action_loc.device)
+        single = obs_t.ndim == 1
+        if single:
+            obs_t = obs_t.unsqueeze(0)
+        dist = self.dist(self.obs_norm(obs_t))
+        x = self.base_dist(dist).mean if deterministic else self.base_dist(dist).sample()
+        out = self.to_env(x).cpu().numpy()
+        return out[0] if single else out

@@ -21,7 +21,7 @@ import os
 import signal
 import tempfile
 import time
-from dataclasses import asdict, is_dataclass
+from dataclasses import asdict, dataclass, field, is_dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -294,3 +294,57 @@ def set_rng_state(state: dict) -> None:
     torch.set_rng_state(state["torch"])
     if "cuda" in state and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def resolve_device(name: str) -> torch.device:
+    """``'auto'`` (CUDA when available), ``'cpu'``, ``'cuda'`` or ``'cuda:N'``, with clear errors."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        raise HelmsmanError(f"unknown device {name!r}; use 'auto', 'cpu', 'cuda' or 'cuda:N'.") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise HelmsmanError(f"device {name!r} was asked for but this torch sees no CUDA GPU; use --device cpu.")
+    return device
+
+
+# -- shared by every algorithm module -----------------------------------------------------------------
+@dataclass
+class TrainResult:
+    """What an algorithm's ``train()`` returns."""
+
+    run_dir: Path
+    policy: Any
+    step: int
+    interrupted: bool
+    last_eval: dict[str, Any] | None = field(default=None)
+
+
+def validate_config(label: str, checks: list[tuple[bool, str]]) -> None:
+    """Raise one clear :class:`HelmsmanError` for the first failed ``(ok, message)`` check."""
+    for ok, message in checks:
+        if not ok:
+            raise HelmsmanError(f"invalid {label} config: {message}.")
+
+
+def build_config(cls: type, algo: str, presets: dict[str, dict[str, Any]], preset: str | None,
+                 env: str, overrides: dict[str, Any]) -> Any:
+    """``cls(env=env, **preset values, **overrides)`` with clear errors for unknown names."""
+    label = algo.upper()
+    if preset is not None and preset not in presets:
+        raise HelmsmanError(f"unknown preset {preset!r} for {label}; choose one of {', '.join(presets)} or 'none'.")
+    values = {**(presets[preset] if preset else {}), **overrides}
+    unknown = set(values) - set(cls.__dataclass_fields__)
+    if unknown:
+        raise HelmsmanError(f"unknown {label} setting(s) {', '.join(sorted(unknown))}; see 'helmsman train {algo} --help'.")
+    return cls(env=env, **values)
+
+
+def config_from_values(cls: type, algo: str, run_dir: str | os.PathLike, overrides: dict[str, Any]) -> Any:
+    """The config a run folder was started with (JSON lists back to tuples), with ``overrides``."""
+    found, values = read_config(run_dir)
+    if found != algo:
+        raise HelmsmanError(f"{str(run_dir)!r} is a {found!r} run, not a {algo.upper()} one.")
+    values = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
+    return replace(cls(), **{**values, "run_dir": str(run_dir), **overrides})

@@ -1,5 +1,5 @@
 """One module per algorithm; they import the shared building blocks, never each other."""
 
-from helmsman.algos import sac
+from helmsman.algos import ppo, reinforce, sac, trpo
 
-ALGORITHMS = {"sac": sac}
+ALGORITHMS = {"sac": sac, "ppo": ppo, "trpo": trpo, "reinforce": reinforce}

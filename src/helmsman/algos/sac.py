@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -37,18 +37,22 @@ from helmsman.envs import (
     snapshot_env,
 )
 from helmsman.errors import HelmsmanError
-from helmsman.nets import CriticEnsemble, SquashedGaussianActor
+from helmsman.nets import CriticEnsemble, SquashedGaussianActor, make_adam
 from helmsman.runs import (
     Accumulator,
     MetricsLogger,
     Progress,
     RunDir,
     StopOnSigint,
+    TrainResult,
+    build_config,
+    config_from_values,
     load_checkpoint,
-    read_config,
+    resolve_device,
     rng_state,
     save_checkpoint,
     set_rng_state,
+    validate_config,
     write_config,
 )
 
@@ -145,13 +149,7 @@ def preset_for(env_id: str) -> str | None:
 def make_config(env: str, preset: str | None = "auto", **overrides: Any) -> SACConfig:
     """A config for ``env``: defaults, then the preset (``"auto"``: by env id), then overrides."""
     name = preset_for(env) if preset == "auto" else preset
-    if name is not None and name not in PRESETS:
-        raise HelmsmanError(f"unknown preset {name!r} for SAC; choose one of {', '.join(PRESETS)} or 'none'.")
-    values = {**(PRESETS[name] if name else {}), **overrides}
-    unknown = set(values) - set(SACConfig.__dataclass_fields__)
-    if unknown:
-        raise HelmsmanError(f"unknown SAC setting(s) {', '.join(sorted(unknown))}; see 'helmsman train sac --help'.")
-    return SACConfig(env=env, **values)
+    return build_config(SACConfig, ALGO, PRESETS, name, env, overrides)
 
 
 # -- the agent ------------------------------------------------------------------------------------
@@ -167,15 +165,6 @@ class SACAgent(nn.Module):
         self.critic_target.requires_grad_(False)
         init = cfg.init_alpha if cfg.alpha is None else cfg.alpha
         self.log_alpha = nn.Parameter(torch.tensor(math.log(init)), requires_grad=cfg.alpha is None)
-
-
-def make_adam(params: Any, lr: float) -> torch.optim.Adam:
-    """Adam with the fused kernel where this torch and device offer it, else the foreach one."""
-    params = list(params)
-    try:
-        return torch.optim.Adam(params, lr=lr, fused=True)
-    except (RuntimeError, TypeError):
-        return torch.optim.Adam(params, lr=lr, foreach=True)
 
 
 # -- losses ---------------------------------------------------------------------------------------
@@ -268,29 +257,6 @@ def update(agent: SACAgent, opt: Optimizers, batch: Batch, cfg: SACConfig, targe
 
 
 # -- training -------------------------------------------------------------------------------------
-@dataclass
-class TrainResult:
-    """What :func:`train` returns."""
-
-    run_dir: Path
-    policy: SquashedGaussianActor
-    step: int
-    interrupted: bool
-    last_eval: dict[str, Any] | None = field(default=None)
-
-
-def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        device = torch.device(name)
-    except RuntimeError:
-        raise HelmsmanError(f"unknown device {name!r}; use 'auto', 'cpu', 'cuda' or 'cuda:N'.") from None
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise HelmsmanError(f"device {name!r} was asked for but this torch sees no CUDA GPU; use --device cpu.")
-    return device
-
-
 def default_run_dir(cfg: SACConfig) -> str:
     return cfg.run_dir or f"runs/{cfg.env}-{ALGO}-s{cfg.seed}"
 
@@ -310,9 +276,7 @@ def _validate(cfg: SACConfig) -> None:
         (min(cfg.eval_every, cfg.log_every, cfg.checkpoint_every, cfg.eval_episodes) >= 1,
          "eval_every, eval_episodes, log_every and checkpoint_every must be at least 1"),
     ]
-    for ok, message in checks:
-        if not ok:
-            raise HelmsmanError(f"invalid SAC config: {message}.")
+    validate_config("SAC", checks)
 
 
 def train(cfg: SACConfig, resume: bool = False, stop_at: int | None = None) -> TrainResult:
@@ -485,8 +449,4 @@ def policy_from_checkpoint(ckpt: dict, source: str | Path = "checkpoint") -> Squ
 
 def config_from_run(run_dir: str | Path, **overrides: Any) -> SACConfig:
     """The config a run folder was started with, with ``overrides`` (say, more ``steps``)."""
-    algo, values = read_config(run_dir)
-    if algo != ALGO:
-        raise HelmsmanError(f"{str(run_dir)!r} is a {algo!r} run, not a SAC one.")
-    values = {**values, "hidden": tuple(values["hidden"]), "run_dir": str(run_dir), **overrides}
-    return replace(SACConfig(), **values)
+    return config_from_values(SACConfig, ALGO, run_dir, overrides)

@@ -1,0 +1,189 @@
+"""Proximal Policy Optimization with the clipped surrogate (Schulman et al. 2017, arXiv 1707.06347).
+
+The score-function gradient ``E[grad log pi(a|s) A(s, a)]``, taken for several epochs of
+minibatches on one rollout; the clipped ratio keeps the new policy near the one that collected it:
+
+    L = E[min(r A, clip(r, 1 - eps, 1 + eps) A)],   r = pi(a|s) / pi_old(a|s)
+
+The details that matter (Engstrom et al. 2020, arXiv 2005.12729; Huang et al. 2022, "The 37
+implementation details of PPO"):
+
+- GAE(lambda) advantages over ``[T, N]``, cut at terminations and truncations alike, bootstrapped
+  from ``V(true final obs)`` at truncations (:mod:`helmsman.returns`); advantages normalized per
+  minibatch.
+- The ratio is of the stored sample: the *unclipped* Gaussian sample (the env got it clipped), or
+  for ``--squash`` the pre-tanh ``u``, so the ratio is exact. On the first minibatch of an update
+  it is 1 up to float32 rounding, about 1e-6 (the same parameters score the same samples; the
+  collection pass and the minibatch pass differ only in matmul batch shapes).
+- Optional value clipping, an entropy bonus, global gradient-norm clipping, Adam with ``eps=1e-5``,
+  linear learning-rate annealing, and an optional early stop of the epochs once the approximate KL
+  ``E[(r - 1) - log r]`` (Schulman's k3 estimator) passes ``target_kl``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from helmsman import onpolicy
+from helmsman.nets import make_adam
+from helmsman.onpolicy import ActorCritic, OnPolicyConfig, RolloutBatch, policy_metrics
+from helmsman.runs import TrainResult, build_config, config_from_values
+
+ALGO = "ppo"
+
+
+@dataclass(frozen=True)
+class PPOConfig(OnPolicyConfig):
+    """PPO: every field is a flag of ``helmsman train ppo``."""
+
+    learning_rate: float = 3e-4
+    """Adam learning rate of policy and value network (one optimizer, as in CleanRL)."""
+    anneal_lr: bool = True
+    """Anneal the learning rate linearly to 0 over the run."""
+    n_epochs: int = 10
+    """Passes over each rollout."""
+    batch_size: int = 64
+    """Transitions per minibatch."""
+    clip_coef: float = 0.2
+    """Clip range eps of the probability ratio."""
+    clip_value: bool = False
+    """Clip the value update to +-clip_coef around the old value (PPO2 style)."""
+    ent_coef: float = 0.0
+    """Weight of the entropy bonus."""
+    vf_coef: float = 0.5
+    """Weight of the value loss."""
+    max_grad_norm: float = 0.5
+    """Global gradient-norm clip."""
+    norm_adv: bool = True
+    """Normalize advantages per minibatch."""
+    target_kl: float | None = None
+    """Stop the epochs early once the approximate KL exceeds this (unset: never)."""
+
+
+Config = PPOConfig
+
+# Only the values that differ from the defaults above.
+PRESETS: dict[str, dict[str, Any]] = {
+    # MuJoCo (RL Zoo / CleanRL): n_steps 2048, batch 64, 10 epochs, lr 3e-4 annealed, gamma 0.99,
+    # lambda 0.95, clip 0.2, observation and reward normalization.
+    "mujoco": dict(norm_obs=True, norm_reward=True),
+    # InvertedPendulum is solved quickly; shorter rollouts give ~5x more updates in 100k steps.
+    "invertedpendulum": dict(norm_obs=True, norm_reward=True, n_steps=512, eval_every=5_000),
+}
+
+
+def preset_for(env_id: str) -> str | None:
+    return onpolicy.preset_for(env_id, PRESETS)
+
+
+def make_config(env: str, preset: str | None = "auto", **overrides: Any) -> PPOConfig:
+    """A config for ``env``: defaults, then the preset (``"auto"``: by env id), then overrides."""
+    return build_config(PPOConfig, ALGO, PRESETS, preset_for(env) if preset == "auto" else preset, env, overrides)
+
+
+def checks(cfg: PPOConfig) -> list[tuple[bool, str]]:
+    return [
+        (cfg.learning_rate > 0, "learning_rate must be positive"),
+        (cfg.n_epochs >= 1, "n_epochs must be at least 1"),
+        (cfg.batch_size >= 1, "batch_size must be at least 1"),
+        (cfg.clip_coef > 0, "clip_coef must be positive"),
+        (cfg.max_grad_norm > 0, "max_grad_norm must be positive"),
+        (cfg.target_kl is None or cfg.target_kl > 0, "target_kl must be positive"),
+    ]
+
+
+# -- losses ---------------------------------------------------------------------------------------
+def ppo_loss(agent: ActorCritic, mb: RolloutBatch, cfg: PPOConfig) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """``-L_clip + vf_coef * L_V - ent_coef * H`` on one minibatch, with its metrics."""
+    dist = agent.actor.dist(mb.obs)
+    new_log_prob = agent.actor.log_prob(dist, mb.sample)  # [B]
+    log_ratio = new_log_prob - mb.log_prob
+    ratio = log_ratio.exp()
+    adv = mb.advantage
+    if cfg.norm_adv and adv.numel() > 1:
+        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    policy_loss = torch.maximum(-adv * ratio, -adv * ratio.clamp(1.0 - cfg.clip_coef, 1.0 + cfg.clip_coef)).mean()
+
+    value = agent.value(mb.obs)
+    if cfg.clip_value:
+        clipped = mb.value + (value - mb.value).clamp(-cfg.clip_coef, cfg.clip_coef)
+        value_loss = 0.5 * torch.maximum((value - mb.returns).square(), (clipped - mb.returns).square()).mean()
+    else:
+        value_loss = 0.5 * (value - mb.returns).square().mean()
+
+    # The Gaussian's entropy is analytic; the squashed one has none, so its entropy is estimated
+    # by -log pi of the stored samples (as SB3 does).
+    entropy = -new_log_prob.mean() if agent.actor.squash else agent.actor.base_dist(dist).entropy().mean()
+    loss = policy_loss + cfg.vf_coef * value_loss - cfg.ent_coef * entropy
+    with torch.no_grad():
+        info = {
+            "train/policy_loss": policy_loss.detach(),
+            "train/value_loss": value_loss.detach(),
+            "train/approx_kl": ((ratio - 1.0) - log_ratio).mean(),
+            "train/clip_fraction": ((ratio - 1.0).abs() > cfg.clip_coef).float().mean(),
+            "train/ratio_max_dev": (ratio - 1.0).abs().max(),
+            **policy_metrics(agent.actor, dist),
+        }
+    return loss, info
+
+
+# -- update ---------------------------------------------------------------------------------------
+def make_optimizers(agent: ActorCritic, cfg: PPOConfig) -> torch.optim.Adam:
+    return make_adam(agent.parameters(), cfg.learning_rate, eps=1e-5)
+
+
+def update(agent: ActorCritic, opt: torch.optim.Optimizer, rollout: RolloutBatch, cfg: PPOConfig,
+           progress_remaining: float) -> dict[str, torch.Tensor]:
+    """``n_epochs`` passes of minibatch steps on one rollout; returns the means of their metrics."""
+    lr = cfg.learning_rate * (progress_remaining if cfg.anneal_lr else 1.0)
+    for group in opt.param_groups:
+        group["lr"] = lr
+    sums: dict[str, torch.Tensor] = {}
+    n, epochs = 0, 0
+    for _ in range(cfg.n_epochs):
+        epochs += 1
+        for mb in rollout.minibatches(cfg.batch_size):
+            loss, info = ppo_loss(agent, mb, cfg)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            nn.utils.clip_grad_norm_(agent.parameters(), cfg.max_grad_norm)
+            opt.step()
+            for k, v in info.items():
+                sums[k] = sums[k] + v if k in sums else v
+            n += 1
+        # one host sync per epoch, only when the early stop is asked for
+        if cfg.target_kl is not None and float(info["train/approx_kl"]) > cfg.target_kl:
+            break
+    metrics = {k: v / n for k, v in sums.items()}
+    device = rollout.obs.device
+    metrics["train/epochs"] = torch.tensor(float(epochs), device=device)
+    metrics["train/learning_rate"] = torch.tensor(lr, device=device)
+    return metrics
+
+
+ALGORITHM = onpolicy.OnPolicyAlgorithm(ALGO, make_optimizers, update, checks=checks)
+
+
+# -- training and loading -------------------------------------------------------------------------
+def default_run_dir(cfg: PPOConfig) -> str:
+    return onpolicy.default_run_dir(cfg, ALGO)
+
+
+def train(cfg: PPOConfig, resume: bool = False, stop_at: int | None = None) -> TrainResult:
+    """Train PPO as ``cfg`` says (see :func:`helmsman.onpolicy.train`)."""
+    return onpolicy.train(cfg, ALGORITHM, resume, stop_at)
+
+
+def policy_from_checkpoint(ckpt: dict, source: str | Path = "checkpoint") -> Any:
+    """The policy stored in a loaded PPO checkpoint, observation normalization included."""
+    return onpolicy.policy_from_checkpoint(ckpt, PPOConfig, ALGO, source)
+
+
+def config_from_run(run_dir: str | Path, **overrides: Any) -> PPOConfig:
+    """The config a run folder was started with, with ``overrides`` (say, more ``steps``)."""
+    return config_from_values(PPOConfig, ALGO, run_dir, overrides)

@@ -1,0 +1,243 @@
+"""Trust Region Policy Optimization (Schulman et al. 2015, arXiv 1502.05477).
+
+Maximise the surrogate ``L(theta) = E[pi_theta(a|s) / pi_old(a|s) A]`` subject to
+``E[KL(pi_old || pi_theta)] <= max_kl``:
+
+1. ``g = grad L`` at ``theta_old``; the natural-gradient direction ``x = F^-1 g`` by
+   :func:`conjugate_gradient` on Fisher-vector products ``F v = grad (grad KL . v) + damping v``,
+   with the *analytic* Gaussian KL (:meth:`DiagGaussian.kl`; tanh is a bijection, so the squashed
+   policy's KL is that of its Gaussian).
+2. The step ``sqrt(2 max_kl / x^T F x) x`` reaches the KL bound under the quadratic model.
+3. :func:`line_search` backtracks from it and accepts the first step that improves the surrogate
+   *and* whose measured KL is within ``max_kl``; if none does, the old parameters are kept.
+4. The value function is fitted separately, by Adam on minibatches (as in sb3-contrib).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch.nn.utils import parameters_to_vector, vector_to_parameters
+
+from helmsman import onpolicy
+from helmsman.distributions import DiagGaussian
+from helmsman.nets import make_adam
+from helmsman.onpolicy import ActorCritic, OnPolicyConfig, RolloutBatch, policy_metrics
+from helmsman.runs import TrainResult, build_config, config_from_values
+
+ALGO = "trpo"
+
+
+@dataclass(frozen=True)
+class TRPOConfig(OnPolicyConfig):
+    """TRPO: every field is a flag of ``helmsman train trpo``."""
+
+    max_kl: float = 0.01
+    """Trust-region radius: the bound on the mean KL(old || new) of a policy step."""
+    cg_iters: int = 15
+    """Conjugate-gradient iterations for F^-1 g."""
+    cg_damping: float = 0.1
+    """Damping added to the Fisher-vector product (F + damping I)."""
+    backtrack_coef: float = 0.8
+    """Line-search shrink factor of the step."""
+    backtrack_iters: int = 10
+    """Line-search tries before keeping the old parameters."""
+    value_lr: float = 1e-3
+    """Adam learning rate of the value network."""
+    value_epochs: int = 10
+    """Passes over the rollout when fitting the value network."""
+    batch_size: int = 128
+    """Transitions per value minibatch."""
+    norm_adv: bool = True
+    """Normalize advantages over the rollout."""
+
+
+Config = TRPOConfig
+
+# sb3-contrib's defaults (lr 1e-3, n_steps 2048, batch 128, cg 15 steps, damping 0.1, line search
+# 0.8 x 10, 10 critic epochs, lambda 0.95, target KL 0.01), with RL Zoo's normalization on MuJoCo.
+PRESETS: dict[str, dict[str, Any]] = {
+    "mujoco": dict(norm_obs=True, norm_reward=True),
+    "invertedpendulum": dict(norm_obs=True, norm_reward=True, n_steps=1024, eval_every=5_000),
+}
+
+
+def preset_for(env_id: str) -> str | None:
+    return onpolicy.preset_for(env_id, PRESETS)
+
+
+def make_config(env: str, preset: str | None = "auto", **overrides: Any) -> TRPOConfig:
+    """A config for ``env``: defaults, then the preset (``"auto"``: by env id), then overrides."""
+    return build_config(TRPOConfig, ALGO, PRESETS, preset_for(env) if preset == "auto" else preset, env, overrides)
+
+
+def checks(cfg: TRPOConfig) -> list[tuple[bool, str]]:
+    return [
+        (cfg.max_kl > 0, "max_kl must be positive"),
+        (cfg.cg_iters >= 1, "cg_iters must be at least 1"),
+        (cfg.cg_damping >= 0, "cg_damping must be non-negative"),
+        (0 < cfg.backtrack_coef < 1, "backtrack_coef must lie in (0, 1)"),
+        (cfg.backtrack_iters >= 1, "backtrack_iters must be at least 1"),
+        (cfg.value_lr > 0, "value_lr must be positive"),
+        (cfg.value_epochs >= 1 and cfg.batch_size >= 1, "value_epochs and batch_size must be at least 1"),
+    ]
+
+
+# -- pure pieces ----------------------------------------------------------------------------------
+def conjugate_gradient(avp: Callable[[torch.Tensor], torch.Tensor], b: torch.Tensor, iters: int = 15,
+                       tol: float = 1e-10) -> torch.Tensor:
+    """Approximately solve ``A x = b`` for symmetric positive-definite ``A`` given only ``v -> A v``.
+
+    ``b: [P]``; returns ``x: [P]``. Exact in at most ``P`` iterations in exact arithmetic; stops
+    early once the squared residual falls below ``tol``.
+    """
+    x = torch.zeros_like(b)
+    r = b.clone()  # residual b - A x, with x = 0
+    p = r.clone()
+    rr = r.dot(r)
+    for _ in range(iters):
+        if rr <= tol:
+            break
+        ap = avp(p)
+        alpha = rr / p.dot(ap)
+        x += alpha * p
+        r -= alpha * ap
+        rr_new = r.dot(r)
+        p = r + (rr_new / rr) * p
+        rr = rr_new
+    return x
+
+
+def line_search(evaluate: Callable[[torch.Tensor], tuple[float, float]], old_params: torch.Tensor,
+                full_step: torch.Tensor, old_surrogate: float, max_kl: float, backtrack_coef: float = 0.8,
+                backtrack_iters: int = 10) -> tuple[torch.Tensor, bool, float]:
+    """Backtracking search along ``full_step`` from ``old_params``.
+
+    ``evaluate(params) -> (surrogate, kl)`` at candidate parameters. Tries ``old + c^k full_step``
+    for ``k = 0, 1, ...`` and accepts the first that improves the surrogate (``> old_surrogate``)
+    with ``kl <= max_kl``. Returns ``(params, accepted, step_fraction)``; with no acceptable step,
+    ``(old_params, False, 0.0)``.
+    """
+    fraction = 1.0
+    for _ in range(backtrack_iters):
+        candidate = old_params + fraction * full_step
+        surrogate, kl = evaluate(candidate)
+        if surrogate > old_surrogate and kl <= max_kl:
+            return candidate, True, fraction
+        fraction *= backtrack_coef
+    return old_params, False, 0.0
+
+
+# -- losses ---------------------------------------------------------------------------------------
+def surrogate(agent: ActorCritic, batch: RolloutBatch, advantage: torch.Tensor) -> torch.Tensor:
+    """``E[exp(log pi(a|s) - log pi_old(a|s)) A]`` (to maximise)."""
+    dist = agent.actor.dist(batch.obs)
+    return ((agent.actor.log_prob(dist, batch.sample) - batch.log_prob).exp() * advantage).mean()
+
+
+def mean_kl(agent: ActorCritic, batch: RolloutBatch, old_mean: torch.Tensor, old_log_std: torch.Tensor) -> torch.Tensor:
+    """Analytic ``E[KL(pi_old || pi)]`` of the Gaussians (under tanh, too)."""
+    new = agent.actor.base_dist(agent.actor.dist(batch.obs))
+    return DiagGaussian(old_mean, old_log_std).kl(new).mean()
+
+
+def value_loss(agent: ActorCritic, mb: RolloutBatch) -> torch.Tensor:
+    return 0.5 * (agent.value(mb.obs) - mb.returns).square().mean()
+
+
+# -- update ---------------------------------------------------------------------------------------
+def policy_step(agent: ActorCritic, batch: RolloutBatch, cfg: TRPOConfig) -> dict[str, torch.Tensor]:
+    """One trust-region step of the policy on ``batch``; returns its metrics."""
+    actor = agent.actor
+    params = [p for p in actor.parameters() if p.requires_grad]
+    adv = batch.advantage
+    if cfg.norm_adv and adv.numel() > 1:
+        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    with torch.no_grad():
+        old = actor.base_dist(actor.dist(batch.obs))
+        old_mean, old_log_std = old.mean.detach(), old.log_std.detach()
+
+    loss = surrogate(agent, batch, adv)
+    grad = parameters_to_vector(torch.autograd.grad(loss, params))
+
+    def fisher_vector(v: torch.Tensor) -> torch.Tensor:
+        kl = mean_kl(agent, batch, old_mean, old_log_std)
+        g_kl = parameters_to_vector(torch.autograd.grad(kl, params, create_graph=True))
+        return parameters_to_vector(torch.autograd.grad(g_kl.dot(v), params)) + cfg.cg_damping * v
+
+    direction = conjugate_gradient(fisher_vector, grad, cfg.cg_iters)
+    shs = direction.dot(fisher_vector(direction))
+    full_step = torch.sqrt(2.0 * cfg.max_kl / shs.clamp_min(1e-12)) * direction
+    old_params = parameters_to_vector(params).detach()
+
+    @torch.no_grad()
+    def evaluate(candidate: torch.Tensor) -> tuple[float, float]:
+        vector_to_parameters(candidate, params)
+        return float(surrogate(agent, batch, adv)), float(mean_kl(agent, batch, old_mean, old_log_std))
+
+    new_params, accepted, fraction = line_search(
+        evaluate, old_params, full_step, float(loss.detach()), cfg.max_kl, cfg.backtrack_coef, cfg.backtrack_iters
+    )
+    with torch.no_grad():
+        vector_to_parameters(new_params, params)
+        dist = actor.dist(batch.obs)
+        new_log_prob = actor.log_prob(dist, batch.sample)
+        log_ratio = new_log_prob - batch.log_prob
+        ratio = log_ratio.exp()
+        return {
+            "train/policy_loss": -surrogate(agent, batch, adv),
+            "train/kl": mean_kl(agent, batch, old_mean, old_log_std),
+            "train/approx_kl": ((ratio - 1.0) - log_ratio).mean(),
+            "train/clip_fraction": ((ratio - 1.0).abs() > 0.2).float().mean(),
+            "train/step_accepted": torch.tensor(float(accepted), device=batch.obs.device),
+            "train/step_fraction": torch.tensor(fraction, device=batch.obs.device),
+            **policy_metrics(actor, dist),
+        }
+
+
+def make_optimizers(agent: ActorCritic, cfg: TRPOConfig) -> torch.optim.Adam:
+    """Adam for the value network only: the policy moves by the trust-region step."""
+    return make_adam(agent.critic.parameters(), cfg.value_lr)
+
+
+def update(agent: ActorCritic, opt: torch.optim.Optimizer, rollout: RolloutBatch, cfg: TRPOConfig,
+           progress_remaining: float) -> dict[str, torch.Tensor]:
+    """The policy step, then ``value_epochs`` of minibatch Adam on the value network."""
+    info = policy_step(agent, rollout, cfg)
+    total, n = torch.zeros((), device=rollout.obs.device), 0
+    for _ in range(cfg.value_epochs):
+        for mb in rollout.minibatches(cfg.batch_size):
+            loss = value_loss(agent, mb)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            total, n = total + loss.detach(), n + 1
+    info["train/value_loss"] = total / n
+    return info
+
+
+ALGORITHM = onpolicy.OnPolicyAlgorithm(ALGO, make_optimizers, update, checks=checks)
+
+
+# -- training and loading -------------------------------------------------------------------------
+def default_run_dir(cfg: TRPOConfig) -> str:
+    return onpolicy.default_run_dir(cfg, ALGO)
+
+
+def train(cfg: TRPOConfig, resume: bool = False, stop_at: int | None = None) -> TrainResult:
+    """Train TRPO as ``cfg`` says (see :func:`helmsman.onpolicy.train`)."""
+    return onpolicy.train(cfg, ALGORITHM, resume, stop_at)
+
+
+def policy_from_checkpoint(ckpt: dict, source: str | Path = "checkpoint") -> Any:
+    """The policy stored in a loaded TRPO checkpoint, observation normalization included."""
+    return onpolicy.policy_from_checkpoint(ckpt, TRPOConfig, ALGO, source)
+
+
+def config_from_run(run_dir: str | Path, **overrides: Any) -> TRPOConfig:
+    """The config a run folder was started with, with ``overrides`` (say, more ``steps``)."""
+    return config_from_values(TRPOConfig, ALGO, run_dir, overrides)

@@ -1,0 +1,241 @@
+"""The shared on-policy pieces: rollout buffer, normalization, vector envs, the Gaussian policy,
+and the loop (resume, saved statistics, refused spaces), run through PPO at tiny sizes."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import helmsman
+from helmsman.algos import ppo, reinforce, trpo
+from helmsman.buffers import RolloutBuffer
+from helmsman.envs import make_vec_env, restore_vec_env, snapshot_vec_env
+from helmsman.errors import HelmsmanError
+from helmsman.nets import GaussianActor
+from helmsman.normalize import ObsNormalizer, RewardScaler
+from helmsman.runs import RunDir, load_checkpoint, read_metrics
+
+TINY = dict(num_envs=2, n_steps=64, hidden=(16, 16), batch_size=64, n_epochs=2, eval_every=256,
+            eval_episodes=1, log_every=128, progress=False, tensorboard=False)
+
+
+@pytest.fixture(autouse=True)
+def _in_tmp_dir(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes MUJOCO_LOG.TXT into the working directory
+
+
+def tiny_ppo(env: str, run_dir, **overrides):
+    return ppo.make_config(env, None, run_dir=str(run_dir), **{**TINY, **overrides})
+
+
+def capture_rollouts(monkeypatch, module):
+    """Record (actor state before the update, rollout) for every update of ``module``'s loop."""
+    seen = []
+    inner = module.ALGORITHM.update
+
+    def update(agent, opt, rollout, cfg, frac):
+        seen.append(({k: v.clone() for k, v in agent.actor.state_dict().items()}, rollout))
+        return inner(agent, opt, rollout, cfg, frac)
+
+    monkeypatch.setattr(module, "ALGORITHM", replace(module.ALGORITHM, update=update))
+    return seen
+
+
+# -- pieces ---------------------------------------------------------------------------------------
+def test_rollout_buffer_round_trip_and_shapes():
+    buf = RolloutBuffer(4, 2, 3, 1)
+    for t in range(3):
+        buf.add(torch.full((2, 3), t), torch.full((2, 1), t), torch.ones(2), torch.ones(2), torch.ones(2),
+                torch.tensor([0, 1]), torch.tensor([1, 0]), torch.full((2,), 5.0))
+    rows = buf.rows()
+    assert rows["obs"].shape == (3, 2, 3) and rows["sample"].shape == (3, 2, 1) and rows["final_value"].shape == (3, 2)
+    assert rows["terminated"][:, 1].tolist() == [1, 1, 1] and rows["truncated"][:, 0].tolist() == [1, 1, 1]
+    other = RolloutBuffer(4, 2, 3, 1)
+    other.load_state_dict(buf.state_dict())
+    assert other.pos == 3
+    for k, v in other.rows().items():
+        assert torch.equal(v, rows[k]), k
+
+
+def test_obs_normalizer_matches_numpy_statistics():
+    g = np.random.default_rng(0)
+    data = g.normal(3.0, 2.0, size=(300, 4))
+    norm = ObsNormalizer(4)
+    for chunk in np.split(data, 6):
+        norm.update(torch.as_tensor(chunk))
+    np.testing.assert_allclose(norm.mean.numpy(), data.mean(0), rtol=1e-6)
+    np.testing.assert_allclose(norm.var.numpy(), data.var(0), rtol=1e-6)
+    z = norm(torch.as_tensor(data[:5]))
+    np.testing.assert_allclose(z.numpy(), (data[:5] - data.mean(0)) / np.sqrt(data.var(0) + 1e-8), rtol=1e-4)
+    assert torch.equal(ObsNormalizer(4, enabled=False)(torch.ones(2, 4)), torch.ones(2, 4))
+
+
+def test_reward_scaler_divides_by_the_return_std_and_round_trips():
+    scaler = RewardScaler(2, 0.9)
+    for _ in range(50):
+        scaled = scaler.scale(np.array([1.0, 2.0]), np.array([False, False]))
+    returns_std = np.sqrt(scaler.var)
+    np.testing.assert_allclose(scaled, np.array([1.0, 2.0]) / np.sqrt(scaler.var + 1e-8))
+    assert returns_std > 1.0
+    other = RewardScaler(2, 0.9)
+    other.load_state_dict(scaler.state_dict())
+    assert np.array_equal(other.scale(np.ones(2), np.array([True, False])), scaler.scale(np.ones(2), np.array([True, False])))
+    assert scaler.ret[0] == 0.0 and scaler.ret[1] != 0.0
+
+
+def test_vector_env_gives_the_true_final_obs_and_no_dummy_step_after_a_reset():
+    vec = make_vec_env("Pendulum-v1", 2)  # 200-step episodes, cut by truncation
+    obs, _ = vec.reset(seed=0)
+    for _ in range(199):
+        obs, *_ = vec.step(np.zeros((2, 1), np.float32))
+    prev = obs
+    obs, reward, term, trunc, infos = vec.step(np.zeros((2, 1), np.float32))
+    assert trunc.all() and not term.any() and infos["_final_obs"].all()
+    final = np.stack(infos["final_obs"])
+    assert not np.allclose(final, obs)  # obs is the reset one; the final one came through infos
+    assert np.abs(final - prev).max() < 1.0  # the final obs continues the episode (small dt)
+    # the next step is a real transition of the new episode (NEXT_STEP mode would return reward 0)
+    obs2, reward2, term2, trunc2, _ = vec.step(np.zeros((2, 1), np.float32))
+    assert (reward2 != 0).all() and not (term2 | trunc2).any()
+    blobs = snapshot_vec_env(vec)
+    restored = restore_vec_env("Pendulum-v1", blobs)
+    a = np.full((2, 1), 0.5, np.float32)
+    np.testing.assert_array_equal(vec.step(a)[0], restored.step(a)[0])
+    vec.close()
+
+
+def test_gaussian_env_action_is_clipped_but_the_stored_sample_is_not():
+    torch.manual_seed(0)
+    low, high = np.array([-1.0, 0.0]), np.array([3.0, 0.5])
+    actor = GaussianActor(3, 2, low, high, (8,), init_log_std=1.0)
+    dist = actor.dist(torch.zeros(500, 3))
+    sample, log_prob = actor.sample(dist)
+    assert (sample.abs() > 1).any()  # wide policy: many samples fall outside [-1, 1]
+    env_action = actor.to_env(sample)
+    assert (env_action >= torch.tensor(low, dtype=torch.float32)).all()
+    assert (env_action <= torch.tensor(high, dtype=torch.float32)).all()
+    torch.testing.assert_close(env_action, actor.action_loc + actor.action_scale * sample.clamp(-1, 1))
+    torch.testing.assert_close(log_prob, dist.log_prob(sample))  # of the unclipped sample
+    assert not torch.allclose(log_prob, dist.log_prob(sample.clamp(-1, 1)))
+
+
+def test_stored_samples_in_a_run_are_unclipped_with_their_log_probs(monkeypatch, tmp_path):
+    seen = capture_rollouts(monkeypatch, ppo)
+    ppo.train(tiny_ppo("InvertedPendulum-v5", tmp_path / "r", steps=128, init_log_std=0.5))
+    state, rollout = seen[0]
+    assert (rollout.sample.abs() > 1).any()
+    actor = GaussianActor(4, 1, np.array([-3.0]), np.array([3.0]), (16, 16), init_log_std=0.5)
+    actor.load_state_dict(state)
+    with torch.no_grad():
+        torch.testing.assert_close(actor.log_prob(actor.dist(rollout.obs), rollout.sample), rollout.log_prob)
+
+
+def test_squashed_variant_stored_log_probs_equal_recomputed_ones(monkeypatch, tmp_path):
+    seen = capture_rollouts(monkeypatch, ppo)
+    cfg = tiny_ppo("Pendulum-v1", tmp_path / "r", steps=128, squash=True, norm_obs=True, init_log_std=1.0)
+    ppo.train(cfg)
+    state, rollout = seen[0]
+    actor = GaussianActor(3, 1, np.array([-2.0]), np.array([2.0]), (16, 16), squash=True, norm_obs=True)
+    actor.load_state_dict(state)
+    with torch.no_grad():
+        dist = actor.dist(rollout.obs)
+        torch.testing.assert_close(dist.log_prob_latent(rollout.sample), rollout.log_prob, rtol=0, atol=1e-5)
+    assert (rollout.sample.abs() > 1.5).any()  # pre-tanh u, not an action in [-1, 1]
+
+
+# -- runs -----------------------------------------------------------------------------------------
+@pytest.mark.parametrize("module", [ppo, trpo, reinforce])
+def test_a_discrete_env_is_refused(module, tmp_path):
+    cfg = module.make_config("CartPole-v1", None, run_dir=str(tmp_path / "r"), progress=False, tensorboard=False)
+    with pytest.raises(HelmsmanError, match="continuous Box action space"):
+        module.train(cfg)
+    assert not (tmp_path / "r").exists()
+
+
+def test_obs_norm_stats_are_saved_and_applied_by_the_loaded_policy(tmp_path):
+    run_dir = tmp_path / "r"
+    helmsman.train("ppo", "InvertedPendulum-v5", preset=None, run_dir=str(run_dir), steps=256,
+                   norm_obs=True, **{k: v for k, v in TINY.items() if k != "progress"})
+    ckpt = load_checkpoint(RunDir(run_dir).last)
+    stats = {k: ckpt["actor"][f"obs_norm.{k}"] for k in ("mean", "var", "count")}
+    assert stats["count"] > 256 and not torch.allclose(stats["mean"], torch.zeros(4, dtype=torch.float64))
+    run = helmsman.load(run_dir, "last")
+    for k, v in stats.items():
+        assert torch.equal(getattr(run.policy.obs_norm, k), v)
+    obs = np.array([0.1, -0.05, 0.3, -0.2])
+    with torch.no_grad():
+        z = (torch.as_tensor(obs) - stats["mean"]) / torch.sqrt(stats["var"] + 1e-8)
+        mean = run.policy.dist(z.clamp(-10, 10).float().unsqueeze(0)).mean[0]
+    np.testing.assert_allclose(run.act(obs), (3.0 * mean.clamp(-1, 1)).numpy(), rtol=1e-6)
+    run.policy.obs_norm.enabled = False
+    assert not np.allclose(run.act(obs), 3.0 * mean.clamp(-1, 1).numpy())
+
+
+def without_time(metrics: dict) -> dict:
+    return {k: v for k, v in metrics.items() if not k.startswith("time/")}
+
+
+@pytest.mark.parametrize("env", ["InvertedPendulum-v5", "Pendulum-v1"])
+def test_resume_equals_uninterrupted(env, tmp_path):
+    # 2 envs x 64 steps; the cut at 200 falls mid-rollout (row 36 of the second one)
+    extra = dict(steps=512, norm_obs=True, norm_reward=True)
+    a, b = tmp_path / "a", tmp_path / "b"
+    ppo.train(tiny_ppo(env, a, **extra))
+    first = ppo.train(tiny_ppo(env, b, **extra), stop_at=200)
+    assert first.interrupted and first.step == 200
+    ckpt = load_checkpoint(RunDir(b).last)
+    assert ckpt["buffer"]["pos"] == 36 and ckpt["envs"] is not None
+    second = ppo.train(ppo.config_from_run(b), resume=True)
+    assert second.step == 512 and not second.interrupted
+    ma, mb = without_time(read_metrics(a)), without_time(read_metrics(b))
+    assert {"train/approx_kl", "train/clip_fraction", "train/explained_variance", "eval/return"} <= set(ma)
+    assert ma == mb
+    la, lb = load_checkpoint(RunDir(a).last), load_checkpoint(RunDir(b).last)
+    for k, v in la["agent"].items():
+        assert torch.equal(v, lb["agent"][k]), k
+    assert json.loads(RunDir(b).config.read_text())["config"]["num_envs"] == 2
+
+
+def test_trpo_and_reinforce_train_and_load(tmp_path):
+    for name in ("trpo", "reinforce"):
+        run = helmsman.train(name, "Pendulum-v1", preset=None, run_dir=str(tmp_path / name), steps=128,
+                             num_envs=2, n_steps=32, hidden=(8,), batch_size=32, eval_every=128,
+                             eval_episodes=1, tensorboard=False)
+        metrics = run.metrics()
+        assert {"train/policy_loss", "train/value_loss", "train/entropy", "eval/return"} <= set(metrics)
+        loaded = helmsman.load(run.run_dir)
+        assert loaded.algo == name
+        obs = np.zeros(3)
+        np.testing.assert_array_equal(loaded.act(obs), run.act(obs))
+
+
+def test_async_vector_env_trains(tmp_path):
+    # 2 x 128 steps: both envs end their 200-step episode (final_obs through the worker processes)
+    run = ppo.train(tiny_ppo("Pendulum-v1", tmp_path / "r", steps=512, vector="async", n_epochs=1))
+    assert run.step == 512
+    assert len(read_metrics(run.run_dir)["rollout/ep_return"]) == 2
+    assert load_checkpoint(RunDir(tmp_path / "r").last)["envs"] is None  # not snapshotted: documented
+
+
+def test_vector_env_is_the_gymnasium_one():
+    vec = make_vec_env("Pendulum-v1", 3)
+    assert isinstance(vec, gym.vector.SyncVectorEnv) and vec.num_envs == 3
+    assert vec.metadata["autoreset_mode"] == gym.vector.AutoresetMode.SAME_STEP
+    vec.close()
+
+
+@pytest.mark.parametrize("env_id", ["HelmsmanTestNaNObs-v0", "HelmsmanTestInfReward-v0"])
+def test_non_finite_env_output_stops_with_a_checkpoint(env_id, tmp_path):
+    from conftest import BAD_STEP
+
+    cfg = tiny_ppo(env_id, tmp_path / "r", steps=512, num_envs=1, n_steps=32)
+    with pytest.raises(HelmsmanError, match="non-finite|reward at env step"):
+        ppo.train(cfg)
+    ckpt = load_checkpoint(RunDir(tmp_path / "r").last)
+    assert ckpt["loop"]["step"] == BAD_STEP - 1 and ckpt["envs"] is None
+    assert ckpt["buffer"]["pos"] == (BAD_STEP - 1) % 32
