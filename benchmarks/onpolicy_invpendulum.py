@@ -19,6 +19,12 @@ normalization frozen. Runs are interleaved (seed 0 of each library, then seed 1,
 ``--threads`` torch threads (default 1).
 
     python benchmarks/onpolicy_invpendulum.py --seeds 0-2 --steps 100000 --out benchmarks/out/onpolicy_invpendulum.json
+
+Other environments take ``--env`` (the settings are then helmsman's presets for that env, given to
+both libraries the same way), e.g. PPO on HalfCheetah-v5 with its ``mujoco`` preset:
+
+    python benchmarks/onpolicy_invpendulum.py --env HalfCheetah-v5 --libs helmsman-ppo,sb3-ppo \
+        --seeds 0 --steps 200000 --eval-every 20000 --threshold 1500 --out benchmarks/out/ppo_halfcheetah.json
 """
 
 from __future__ import annotations
@@ -123,6 +129,8 @@ RUNNERS = {
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", default=ENV)
+    parser.add_argument("--threshold", type=float, default=THRESHOLD, help="return whose first crossing is reported")
     parser.add_argument("--seeds", default="0-2")
     parser.add_argument("--steps", type=int, default=100_000)
     parser.add_argument("--eval-every", type=int, default=5_000)
@@ -131,6 +139,9 @@ def main() -> None:
                         help="torch CPU threads for every library (1 is fastest for 64x64 networks)")
     parser.add_argument("--out", default="benchmarks/out/onpolicy_invpendulum.json")
     args = parser.parse_args()
+    global ENV, PPO, TRPO, THRESHOLD
+    ENV, THRESHOLD = args.env, args.threshold
+    PPO, TRPO = ppo.make_config(ENV), trpo.make_config(ENV)
     import torch
 
     torch.set_num_threads(args.threads)
@@ -150,7 +161,7 @@ def main() -> None:
                   f"{r['first_step_at_threshold']}  wall {r['wall_s']:.0f}s  {r['sps']:.0f} steps/s", flush=True)
 
     print(f"\n| library | seeds | final eval return (mean +- std) | seeds reaching {THRESHOLD:.0f} "
-          "| first step >= 1000 (median, max) | wall s / run (median) | steps/s (median) |")
+          f"| first step >= {THRESHOLD:.0f} (median, max) | wall s / run (median) | steps/s (median) |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
     for lib in libs:
         rs = list(results[lib].values())

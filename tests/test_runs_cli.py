@@ -449,12 +449,19 @@ def test_cli_train_evaluate_resume(tmp_path):
     assert load_checkpoint(RunDir(run_dir).last)["loop"]["step"] == 400
 
 
-def test_cli_ctrl_c_checkpoints_and_resumes(tmp_path):
+CTRL_C_FLAGS = {
+    "sac": ["--learning-starts", "100", "--batch-size", "32"],
+    "ppo": ["--n-steps", "64", "--batch-size", "32", "--n-epochs", "2", "--num-envs", "2"],
+}
+
+
+@pytest.mark.parametrize("algo", sorted(CTRL_C_FLAGS))
+def test_cli_ctrl_c_checkpoints_and_resumes(tmp_path, algo):
     run_dir = tmp_path / "run"
-    cmd = [sys.executable, "-m", "helmsman.cli", "train", "sac", "--env", "Pendulum-v1", "--steps", "100000",
-           "--learning-starts", "100", "--eval-every", "100000", "--eval-episodes", "1", "--log-every", "100",
-           "--hidden", "32", "32", "--batch-size", "32", "--run-dir", str(run_dir), "--no-progress",
-           "--no-tensorboard"]
+    cmd = [sys.executable, "-m", "helmsman.cli", "train", algo, "--env", "Pendulum-v1", "--steps", "100000",
+           "--eval-every", "100000", "--eval-episodes", "1", "--log-every", "100",
+           "--hidden", "32", "32", "--run-dir", str(run_dir), "--no-progress",
+           "--no-tensorboard", *CTRL_C_FLAGS[algo]]
     proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     metrics = RunDir(run_dir).metrics
     deadline = time.monotonic() + 90
@@ -477,11 +484,11 @@ def test_cli_ctrl_c_checkpoints_and_resumes(tmp_path):
     assert 200 <= step < 100_000
     assert f"Stopped at step {step:,}" in err
 
-    done = run_cli("train", "--resume", str(run_dir), "--steps", str(step + 100), "--no-progress", cwd=tmp_path)
+    done = run_cli("train", "--resume", str(run_dir), "--steps", str(step + 128), "--no-progress", cwd=tmp_path)
     assert done.returncode == 0, done.stderr
-    assert f"for {step + 100:,} steps" in done.stdout
-    assert load_checkpoint(RunDir(run_dir).last)["loop"]["step"] == step + 100
-    assert read_metrics(run_dir)["eval/return"][-1][0] == step + 100
+    assert f"for {step + 128:,} steps" in done.stdout
+    assert load_checkpoint(RunDir(run_dir).last)["loop"]["step"] == step + 128
+    assert read_metrics(run_dir)["eval/return"][-1][0] == step + 128
 
 
 def test_load_refuses_a_checkpoint_from_another_env(tmp_path):
