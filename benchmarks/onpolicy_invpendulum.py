@@ -128,6 +128,7 @@ RUNNERS = {
 
 
 def main() -> None:
+    global ENV, PPO, TRPO, THRESHOLD
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default=ENV)
     parser.add_argument("--threshold", type=float, default=THRESHOLD, help="return whose first crossing is reported")
@@ -139,7 +140,6 @@ def main() -> None:
                         help="torch CPU threads for every library (1 is fastest for 64x64 networks)")
     parser.add_argument("--out", default="benchmarks/out/onpolicy_invpendulum.json")
     args = parser.parse_args()
-    global ENV, PPO, TRPO, THRESHOLD
     ENV, THRESHOLD = args.env, args.threshold
     PPO, TRPO = ppo.make_config(ENV), trpo.make_config(ENV)
     import torch

@@ -11,7 +11,7 @@ default target entropy ``-dim(A)``) mean the same thing on every environment, wh
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -66,6 +66,18 @@ def orthogonal_init(module: nn.Module, gain: float = math.sqrt(2.0), last_gain: 
     return module
 
 
+@torch.no_grad()
+def numpy_policy_call(
+    obs: np.ndarray, device: torch.device, fn: Callable[[torch.Tensor], torch.Tensor]
+) -> np.ndarray:
+    """``fn`` on raw observations ``[obs_dim]`` or ``[B, obs_dim]`` as float32 tensors on
+    ``device``; the result comes back as NumPy with the same batch shape (``[A]`` or ``[B, A]``)."""
+    obs_t = torch.as_tensor(np.asarray(obs), dtype=torch.float32, device=device)
+    single = obs_t.ndim == 1
+    out = fn(obs_t.unsqueeze(0) if single else obs_t).cpu().numpy()
+    return out[0] if single else out
+
+
 class SquashedGaussianActor(nn.Module):
     """State-dependent squashed Gaussian policy: a trunk and one head for mean and log-std.
 
@@ -108,17 +120,14 @@ class SquashedGaussianActor(nn.Module):
         """Map normalized actions ``[-1, 1]`` onto the environment's bounds."""
         return self.action_loc + self.action_scale * action_unit
 
-    @torch.no_grad()
     def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
         """One action (or a batch) in the environment's units, from raw observations."""
-        obs_t = torch.as_tensor(np.asarray(obs), dtype=torch.float32, device=self.action_loc.device)
-        single = obs_t.ndim == 1
-        if single:
-            obs_t = obs_t.unsqueeze(0)
-        dist = self.dist(obs_t)
-        action = dist.mode if deterministic else dist.sample()[0]
-        out = self.to_env(action).cpu().numpy()
-        return out[0] if single else out
+
+        def action(obs_t: torch.Tensor) -> torch.Tensor:
+            dist = self.dist(obs_t)
+            return self.to_env(dist.mode if deterministic else dist.sample()[0])
+
+        return numpy_policy_call(obs, self.action_loc.device, action)
 
 
 class CriticEnsemble(nn.Module):
@@ -236,14 +245,11 @@ class GaussianActor(nn.Module):
         bijection, so KL is unchanged by it)."""
         return dist.base if isinstance(dist, SquashedGaussian) else dist
 
-    @torch.no_grad()
     def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
         """One action (or a batch) in the environment's units, from *raw* observations."""
-        obs_t = torch.as_tensor(np.asarray(obs), dtype=torch.float32, device=self.action_loc.device)
-        single = obs_t.ndim == 1
-        if single:
-            obs_t = obs_t.unsqueeze(0)
-        dist = self.dist(self.obs_norm(obs_t))
-        x = self.base_dist(dist).mean if deterministic else self.base_dist(dist).sample()
-        out = self.to_env(x).cpu().numpy()
-        return out[0] if single else out
+
+        def action(obs_t: torch.Tensor) -> torch.Tensor:
+            base = self.base_dist(self.dist(self.obs_norm(obs_t)))
+            return self.to_env(base.mean if deterministic else base.sample())
+
+        return numpy_policy_call(obs, self.action_loc.device, action)
