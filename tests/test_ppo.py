@@ -67,7 +67,7 @@ def test_clipped_surrogate_and_value_clipping():
     # positive advantages, ratio below 1 - eps: min(r A, clip(r) A) = r A, unclipped
     torch.testing.assert_close(info["train/policy_loss"], -torch.tensor(np.exp(-1.0), dtype=torch.float32), rtol=1e-5, atol=1e-6)
     # the value may move at most clip_coef from old value (+10), so the clipped error (20 - 10.2) counts
-    assert float(info["train/value_loss"]) >= 0.5 * (20.0 - 10.0 - cfg.clip_coef) ** 2 - 1e-3
+    assert float(info["train/value_loss"]) >= (20.0 - 10.0 - cfg.clip_coef) ** 2 - 1e-3
 
 
 def test_target_kl_stops_the_epochs_early(tmp_path):

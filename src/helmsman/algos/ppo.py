@@ -56,7 +56,7 @@ class PPOConfig(OnPolicyConfig):
     ent_coef: float = 0.0
     """Weight of the entropy bonus."""
     vf_coef: float = 0.5
-    """Weight of the value loss."""
+    """Weight of the value loss, a plain mean squared error (SB3 / RL Zoo convention)."""
     max_grad_norm: float = 0.5
     """Global gradient-norm clip."""
     norm_adv: bool = True
@@ -112,9 +112,11 @@ def ppo_loss(agent: ActorCritic, mb: RolloutBatch, cfg: PPOConfig) -> tuple[torc
     value = agent.value(mb.obs)
     if cfg.clip_value:
         clipped = mb.value + (value - mb.value).clamp(-cfg.clip_coef, cfg.clip_coef)
-        value_loss = 0.5 * torch.maximum((value - mb.returns).square(), (clipped - mb.returns).square()).mean()
+        value_loss = torch.maximum((value - mb.returns).square(), (clipped - mb.returns).square()).mean()
     else:
-        value_loss = 0.5 * (value - mb.returns).square().mean()
+        # A plain MSE, no 1/2 (SB3's convention; CleanRL's 1/2 halves the value weight at equal
+        # vf_coef, which cost HalfCheetah-v5 half its return at 200k steps: benchmarks/RESULTS.md).
+        value_loss = (value - mb.returns).square().mean()
 
     # The Gaussian's entropy is analytic; the squashed one has none, so its entropy is estimated
     # by -log pi of the stored samples (as SB3 does).
