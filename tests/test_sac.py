@@ -352,3 +352,18 @@ def test_fixed_alpha_in_a_training_run(tmp_path):
     alphas = [v for _, v in read_metrics(tmp_path / "run")["train/alpha"]]
     assert len(alphas) == 4  # steps 100 (one update), 150, 200, 250
     assert all(v == pytest.approx(0.2, rel=1e-6) for v in alphas)
+
+
+def test_threads_setting_applies_during_the_run_and_is_restored(tmp_path, monkeypatch):
+    import torch
+
+    import helmsman
+
+    seen = []
+    real = torch.set_num_threads
+    monkeypatch.setattr(torch, "set_num_threads", lambda n: (seen.append(n), real(n))[1])
+    before = torch.get_num_threads()
+    helmsman.train("sac", "Pendulum-v1", steps=30, run_dir=str(tmp_path / "r"), learning_starts=10,
+                   hidden=(8,), batch_size=8, eval_every=30, eval_episodes=1, tensorboard=False, threads=1)
+    assert seen == [1, before]
+    assert torch.get_num_threads() == before

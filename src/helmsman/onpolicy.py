@@ -58,6 +58,7 @@ from helmsman.runs import (
     rng_state,
     save_checkpoint,
     set_rng_state,
+    torch_threads,
     validate_config,
     write_config,
 )
@@ -241,13 +242,10 @@ def train(cfg: OnPolicyConfig, algo: OnPolicyAlgorithm, resume: bool = False, st
         )
     eval_env = make_env(cfg.env)
     obs_dim, action_dim, low, high = check_box_env(eval_env, name)
-    threads_before = torch.get_num_threads()
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
     try:
-        return _train(cfg, algo, resume, stop_at, run, device, eval_env, obs_dim, action_dim, low, high)
+        with torch_threads(cfg.threads):
+            return _train(cfg, algo, resume, stop_at, run, device, eval_env, obs_dim, action_dim, low, high)
     finally:
-        torch.set_num_threads(threads_before)
         eval_env.close()
 
 

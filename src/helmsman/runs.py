@@ -21,6 +21,8 @@ import os
 import signal
 import tempfile
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, is_dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -348,3 +350,19 @@ def config_from_values(cls: type, algo: str, run_dir: str | os.PathLike, overrid
         raise HelmsmanError(f"{str(run_dir)!r} is a {found!r} run, not a {algo.upper()} one.")
     values = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
     return replace(cls(), **{**values, "run_dir": str(run_dir), **overrides})
+
+
+@contextmanager
+def torch_threads(n: int) -> Iterator[None]:
+    """Run the block with ``n`` torch CPU threads (0 leaves torch's setting), restoring it after.
+
+    On shared cores torch's OpenMP threads spin-wait against other processes; one thread then
+    runs small networks many times faster (see benchmarks/RESULTS.md).
+    """
+    before = torch.get_num_threads()
+    if n:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)

@@ -52,6 +52,7 @@ from helmsman.runs import (
     rng_state,
     save_checkpoint,
     set_rng_state,
+    torch_threads,
     validate_config,
     write_config,
 )
@@ -74,6 +75,8 @@ class SACConfig:
     """Run folder for config, metrics and checkpoints (default: runs/ENV-sac-sSEED)."""
     device: str = "auto"
     """'auto' (CUDA when available), 'cpu', 'cuda' or 'cuda:N'."""
+    threads: int = 0
+    """Torch CPU threads during the run (0: torch's default); 1 is fastest for small networks on shared cores."""
     learning_starts: int = 5_000
     """Env steps of uniformly random actions before the first update."""
     batch_size: int = 256
@@ -271,6 +274,7 @@ def _validate(cfg: SACConfig) -> None:
         (0.0 <= cfg.gamma <= 1.0, "gamma must lie in [0, 1]"),
         (len(cfg.hidden) >= 1 and min(cfg.hidden) >= 1, "hidden needs at least one positive width"),
         (cfg.n_critics >= 1, "n_critics must be at least 1"),
+        (cfg.threads >= 0, "threads must be 0 (torch's default) or more"),
         (cfg.alpha is None or cfg.alpha > 0, "a fixed alpha must be positive"),
         (cfg.init_alpha > 0, "init_alpha must be positive"),
         (min(cfg.eval_every, cfg.log_every, cfg.checkpoint_every, cfg.eval_episodes) >= 1,
@@ -285,6 +289,11 @@ def train(cfg: SACConfig, resume: bool = False, stop_at: int | None = None) -> T
     ``stop_at`` ends the session after that many env steps, as a Ctrl-C would (a checkpoint
     is written): it lets tests and schedulers split one run into several sessions.
     """
+    with torch_threads(cfg.threads):
+        return _train(cfg, resume, stop_at)
+
+
+def _train(cfg: SACConfig, resume: bool, stop_at: int | None) -> TrainResult:
     _validate(cfg)
     cfg = replace(cfg, run_dir=default_run_dir(cfg))
     device = resolve_device(cfg.device)
