@@ -66,6 +66,15 @@ def orthogonal_init(module: nn.Module, gain: float = math.sqrt(2.0), last_gain: 
     return module
 
 
+def register_action_bounds(module: nn.Module, low: np.ndarray, high: np.ndarray) -> None:
+    """Give ``module`` the float32 buffers ``action_loc = (high + low) / 2`` and ``action_scale =
+    (high - low) / 2``, which map ``[-1, 1]`` onto the env's bounds and travel with its ``state_dict``."""
+    low_t = torch.as_tensor(np.asarray(low, dtype=np.float64), dtype=torch.float32)
+    high_t = torch.as_tensor(np.asarray(high, dtype=np.float64), dtype=torch.float32)
+    module.register_buffer("action_loc", (high_t + low_t) / 2.0)
+    module.register_buffer("action_scale", (high_t - low_t) / 2.0)
+
+
 @torch.no_grad()
 def numpy_policy_call(
     obs: np.ndarray, device: torch.device, fn: Callable[[torch.Tensor], torch.Tensor]
@@ -102,10 +111,7 @@ class SquashedGaussianActor(nn.Module):
         self.action_dim = action_dim
         self.jacobian: Jacobian = jacobian
         self.log_std_min, self.log_std_max = log_std_min, log_std_max
-        low_t = torch.as_tensor(np.asarray(low, dtype=np.float64), dtype=torch.float32)
-        high_t = torch.as_tensor(np.asarray(high, dtype=np.float64), dtype=torch.float32)
-        self.register_buffer("action_loc", (high_t + low_t) / 2.0)
-        self.register_buffer("action_scale", (high_t - low_t) / 2.0)
+        register_action_bounds(self, low, high)
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         mean, log_std = self.head(self.trunk(obs)).chunk(2, dim=-1)
@@ -208,10 +214,7 @@ class GaussianActor(nn.Module):
             nn.init.constant_(self.log_std_head.bias, init_log_std)
         else:
             self.log_std = nn.Parameter(torch.full((action_dim,), float(init_log_std)))
-        low_t = torch.as_tensor(np.asarray(low, dtype=np.float64), dtype=torch.float32)
-        high_t = torch.as_tensor(np.asarray(high, dtype=np.float64), dtype=torch.float32)
-        self.register_buffer("action_loc", (high_t + low_t) / 2.0)
-        self.register_buffer("action_scale", (high_t - low_t) / 2.0)
+        register_action_bounds(self, low, high)
 
     def dist(self, obs: torch.Tensor) -> DiagGaussian | SquashedGaussian:
         """The policy at normalized ``obs: [B, obs_dim]``, on ``[-1, 1]`` (batch ``[B, A]``)."""
