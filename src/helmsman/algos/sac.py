@@ -394,7 +394,8 @@ def _train(cfg: SACConfig, resume: bool, stop_at: int | None) -> TrainResult:
                 else:
                     with torch.no_grad():
                         obs_t = torch.as_tensor(obs, dtype=torch.float32, device=device).unsqueeze(0)
-                        action_unit = agent.actor.dist(obs_t).sample()[0][0].cpu()
+                        dist = agent.actor.dist(obs_t)  # no log-prob: acting needs none
+                        action_unit = dist.squash(dist.base.sample())[0].cpu()
                 env_action = (loc + scale * action_unit.numpy().astype(np.float64)).astype(env.action_space.dtype)
                 next_obs, reward, terminated, truncated, _ = env.step(env_action)
                 problem = check_finite(step + 1, next_obs, float(reward))
