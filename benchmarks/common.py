@@ -3,6 +3,7 @@ timing (device sync, interleaved repetitions, medians) and Markdown tables."""
 
 from __future__ import annotations
 
+import ast
 import json
 import os
 import platform
@@ -44,6 +45,21 @@ def parse_seeds(text: str) -> list[int]:
         a, b = text.split("-")
         return list(range(int(a), int(b) + 1))
     return [int(s) for s in text.split(",")]
+
+
+def parse_overrides(pairs: list[str]) -> dict:
+    """``["utd_ratio=2", "critic_hidden=(256,256)"]`` -> ``{"utd_ratio": 2, "critic_hidden": (256, 256)}``
+    (values read as Python literals, else kept as strings)."""
+    out = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep:
+            raise SystemExit(f"override {pair!r} is not FIELD=VALUE; write it like utd_ratio=2.")
+        try:
+            out[key] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            out[key] = value
+    return out
 
 
 class SB3Policy:

@@ -1,0 +1,281 @@
+"""Sample efficiency at 100k env steps on MuJoCo: classic SAC, CrossQ and TQC, with sb3-contrib's
+CrossQ and TQC beside them at the same budget and settings (issue 8).
+
+A job is (library, algorithm, env, seed). Every job runs in chunks of ``--eval-every`` env steps
+in its own folder under ``--root``; after each chunk it is evaluated (10 deterministic episodes,
+resets seeded 1_000_000 + i, as every helmsman benchmark), checkpointed and its wall time
+recorded. ``run`` therefore picks up where it was stopped, even by a killed process:
+
+- helmsman resumes from its own ``last.pt``: the run is bit-identical to an uninterrupted one
+  (the env is snapshotted mid-episode; ``tests/test_crossq_tqc.py`` checks this);
+- sb3-contrib resumes from its saved model and replay buffer; after a *restart* of the process
+  (not between chunks) it begins a fresh episode and its RNG streams restart, so those runs
+  are equivalent, not identical, to uninterrupted ones.
+
+Wall time per job is the sum of its chunks (learning and evaluation); a chunk cut short by a
+kill is redone and counted once. Jobs run ``--jobs`` at a time, one process and one torch thread
+each, in the order of ``plan()``: each sb3-contrib job sits beside its helmsman twin so the two
+run at the same time on the same machine.
+
+    python benchmarks/sample_efficiency.py run --jobs 2
+    python benchmarks/sample_efficiency.py run --only crossq-HalfCheetah-v5 --jobs 2
+    python benchmarks/sample_efficiency.py report
+"""
+
+from __future__ import annotations
+
+import argparse
+import fnmatch
+import json
+import os
+import shutil
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+import torch
+from common import SB3Policy, machine
+
+from helmsman.api import algorithm
+from helmsman.envs import evaluate_policy, make_env
+from helmsman.offpolicy import EVAL_SEED_OFFSET
+from helmsman.runs import RunDir, read_metrics
+
+ENVS = ("HalfCheetah-v5", "Hopper-v5")
+ALGOS = ("sac", "crossq", "tqc")
+IN_SB3_CONTRIB = ("crossq", "tqc")
+GOALS = {"HalfCheetah-v5": 7_000.0, "Hopper-v5": 2_800.0}  # the issue's bar, as seed means
+ANCHORS = {"HalfCheetah-v5": 6_515.0, "Hopper-v5": 2_613.0}  # Tianshou SAC at 100k, MuJoCo v3
+
+
+@dataclass(frozen=True)
+class Job:
+    lib: str
+    algo: str
+    env: str
+    seed: int
+
+    @property
+    def name(self) -> str:
+        return f"{self.lib}-{self.algo}-{self.env}-s{self.seed}"
+
+
+def plan(seeds: int = 3) -> list[Job]:
+    """The queue: seed by seed, env by env; sb3-contrib runs seed 0 beside helmsman's twin."""
+    jobs = []
+    for seed in range(seeds):
+        for env in ENVS:
+            for algo in ("crossq", "sac", "tqc"):
+                jobs.append(Job("helmsman", algo, env, seed))
+                if seed == 0 and algo in IN_SB3_CONTRIB:
+                    jobs.append(Job("sb3", algo, env, seed))
+    return jobs
+
+
+def helmsman_config(job: Job, steps: int, eval_every: int, run_dir: Path):
+    """helmsman's own preset for the env (``mujoco``), with this benchmark's cadence. A 100k
+    buffer holds every transition of a 100k-step run, as the default 1M would."""
+    return algorithm(job.algo).make_config(
+        job.env, "auto", steps=steps, seed=job.seed, run_dir=str(run_dir), eval_every=eval_every,
+        eval_episodes=10, checkpoint_every=eval_every, buffer_size=steps, tensorboard=False, threads=1,
+        progress=False)
+
+
+# -- progress records -----------------------------------------------------------------------------
+def load_progress(folder: Path) -> dict:
+    path = folder / "progress.json"
+    return json.loads(path.read_text()) if path.is_file() else {"chunks": [], "done": False}
+
+
+def save_progress(folder: Path, progress: dict) -> None:
+    tmp = folder / "progress.json.tmp"
+    tmp.write_text(json.dumps(progress, indent=1))
+    os.replace(tmp, folder / "progress.json")
+
+
+def record_chunk(folder: Path, progress: dict, step: int, wall: float | None, eval_return: float | None) -> None:
+    progress["chunks"] = [c for c in progress["chunks"] if c["step"] < step]
+    progress["chunks"].append({"step": step, "wall_s": None if wall is None else round(wall, 2), "eval_return": eval_return,
+                               "at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                               "load": round(os.getloadavg()[0], 2)})
+    save_progress(folder, progress)
+
+
+# -- helmsman -------------------------------------------------------------------------------------
+def run_helmsman(job: Job, folder: Path, steps: int, eval_every: int) -> None:
+    module = algorithm(job.algo)
+    run_dir = folder / "run"
+    progress = load_progress(folder)
+    while True:
+        resume = RunDir(run_dir).last.is_file()
+        if resume:
+            cfg = module.config_from_run(run_dir)
+        else:
+            shutil.rmtree(run_dir, ignore_errors=True)  # a start killed before its first checkpoint
+            cfg = helmsman_config(job, steps, eval_every, run_dir)
+        done = max([c["step"] for c in progress["chunks"]], default=0)
+        if done >= steps:
+            break
+        t0 = time.perf_counter()
+        result = module.train(cfg, resume=resume, stop_at=(done // eval_every + 1) * eval_every)
+        evals = dict(read_metrics(run_dir).get("eval/return", []))
+        # A checkpoint written just before a kill, with no progress record: its wall time is unknown.
+        wall = time.perf_counter() - t0 if result.step > done else None
+        record_chunk(folder, progress, result.step, wall, evals.get(result.step))
+        if result.step >= steps:
+            break
+    progress["done"] = True
+    save_progress(folder, progress)
+
+
+# -- sb3-contrib ----------------------------------------------------------------------------------
+def sb3_model(job: Job, env, steps: int):  # noqa: ANN001
+    """sb3-contrib's algorithm with helmsman's settings for the same algorithm and env."""
+    from sb3_contrib import TQC, CrossQ
+
+    cfg = helmsman_config(job, steps, steps, Path("unused"))
+    common = dict(buffer_size=cfg.buffer_size, learning_starts=cfg.learning_starts, batch_size=cfg.batch_size,
+                  gamma=cfg.gamma, train_freq=1, gradient_steps=cfg.utd_ratio, ent_coef="auto",
+                  seed=job.seed, device="cpu", verbose=0)
+    if job.algo == "crossq":
+        kwargs = dict(net_arch=dict(pi=list(cfg.hidden), qf=list(cfg.critic_hidden)), n_critics=cfg.n_critics,
+                      batch_norm_momentum=cfg.renorm_momentum, renorm_warmup_steps=cfg.renorm_warmup_steps,
+                      optimizer_kwargs=dict(betas=(cfg.adam_beta1, 0.999)))
+        return CrossQ("MlpPolicy", env, learning_rate=cfg.critic_lr, policy_delay=cfg.policy_delay,
+                      policy_kwargs=kwargs, **common)
+    kwargs = dict(net_arch=dict(pi=list(cfg.hidden), qf=list(cfg.critic_hidden)), n_critics=cfg.n_critics,
+                  n_quantiles=cfg.n_quantiles)
+    return TQC("MlpPolicy", env, learning_rate=cfg.critic_lr, tau=cfg.tau,
+               top_quantiles_to_drop_per_net=cfg.top_quantiles_to_drop_per_net, policy_kwargs=kwargs, **common)
+
+
+def run_sb3(job: Job, folder: Path, steps: int, eval_every: int) -> None:
+    from sb3_contrib import TQC, CrossQ
+
+    torch.set_num_threads(1)
+    env, eval_env = make_env(job.env), make_env(job.env)
+    progress = load_progress(folder)
+    latest = folder / "sb3_latest"
+    if latest.is_file():
+        ckpt = folder / latest.read_text().strip()
+        model = {"crossq": CrossQ, "tqc": TQC}[job.algo].load(ckpt / "model.zip", env=env, device="cpu")
+        model.load_replay_buffer(ckpt / "buffer.pkl")
+    else:
+        model = sb3_model(job, env, steps)
+    while model.num_timesteps < steps:
+        t0 = time.perf_counter()
+        model.learn(total_timesteps=eval_every, reset_num_timesteps=False)
+        r = evaluate_policy(SB3Policy(model), eval_env, 10, job.seed + EVAL_SEED_OFFSET)["mean_return"]
+        wall = time.perf_counter() - t0
+        step = int(model.num_timesteps)
+        ckpt = folder / f"sb3_step{step}"
+        ckpt.mkdir(exist_ok=True)
+        model.save(ckpt / "model.zip")
+        model.save_replay_buffer(ckpt / "buffer.pkl")
+        (folder / "sb3_latest.tmp").write_text(ckpt.name)
+        os.replace(folder / "sb3_latest.tmp", latest)
+        for old in folder.glob("sb3_step*"):
+            if old != ckpt:
+                shutil.rmtree(old)
+        record_chunk(folder, progress, step, wall, float(r))
+    progress["done"] = True
+    save_progress(folder, progress)
+
+
+RUNNERS = {"helmsman": run_helmsman, "sb3": run_sb3}
+
+
+def run_job(job: Job, root: Path, steps: int, eval_every: int) -> str:
+    folder = root / job.name
+    folder.mkdir(parents=True, exist_ok=True)
+    if load_progress(folder)["done"]:
+        return f"{job.name}: done already"
+    t0 = time.perf_counter()
+    RUNNERS[job.lib](job, folder, steps, eval_every)
+    return f"{job.name}: finished ({time.perf_counter() - t0:.0f} s this session)"
+
+
+# -- the report -----------------------------------------------------------------------------------
+def total_wall(progress: dict) -> float:
+    """Seconds over the chunks (a chunk whose time a kill lost counts as the run's mean chunk)."""
+    known = [c["wall_s"] for c in progress["chunks"] if c["wall_s"] is not None]
+    return sum(known) / max(len(known), 1) * len(progress["chunks"])
+
+
+def summary(root: Path, jobs: list[Job], steps: int) -> str:
+    lines = [f"Deterministic evaluation return (10 episodes) at {steps:,} env steps; wall time per run "
+             "(learning + evaluations, one torch thread, two runs at a time on the 2 cores).", ""]
+    for env in ENVS:
+        lines += [f"**{env}** (goal: seed mean >= {GOALS[env]:,.0f}; Tianshou SAC anchor {ANCHORS[env]:,.0f})", "",
+                  "| library | algorithm | seeds done | return per seed | mean +- std | goal met | "
+                  "wall s per run (mean) | in progress |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+        for lib in ("helmsman", "sb3"):
+            for algo in ALGOS:
+                group = [j for j in jobs if j.lib == lib and j.algo == algo and j.env == env]
+                if not group:
+                    continue
+                finals, walls, partial = [], [], []
+                for j in group:
+                    p = load_progress(root / j.name)
+                    last = max(p["chunks"], key=lambda c: c["step"], default=None)
+                    if p["done"] and last is not None:
+                        finals.append((j.seed, last["eval_return"]))
+                        walls.append(total_wall(p))
+                    elif last is not None:
+                        partial.append(f"s{j.seed} at {last['step'] // 1000}k: {last['eval_return']:.0f}")
+                values = np.array([v for _, v in finals])
+                mean = f"{values.mean():.0f} +- {values.std():.0f}" if len(values) else "-"
+                met = ("yes" if values.mean() >= GOALS[env] else "no") if len(values) else "-"
+                label = "sb3-contrib" if lib == "sb3" else lib
+                lines.append(f"| {label} | {algo} | {len(finals)}/{len(group)} | "
+                             f"{', '.join(f's{s}: {v:.0f}' for s, v in finals) or '-'} | {mean} | {met} | "
+                             f"{np.mean(walls):.0f} | {'; '.join(partial) or '-'} |" if walls else
+                             f"| {label} | {algo} | 0/{len(group)} | - | - | - | - | {'; '.join(partial) or '-'} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def curves(root: Path, jobs: list[Job]) -> str:
+    lines = ["| run | eval return every 10k steps | wall s |", "| --- | --- | --- |"]
+    for j in jobs:
+        p = load_progress(root / j.name)
+        if p["chunks"]:
+            values = ", ".join(f"{c['eval_return']:.0f}" for c in sorted(p["chunks"], key=lambda c: c["step"]))
+            lines.append(f"| {j.name} | {values} | {total_wall(p):.0f} |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("command", choices=["run", "report", "list"])
+    parser.add_argument("--root", default="benchmarks/out/sample_efficiency")
+    parser.add_argument("--seeds", type=int, default=3, help="seeds per (algorithm, env) for helmsman")
+    parser.add_argument("--steps", type=int, default=100_000)
+    parser.add_argument("--eval-every", type=int, default=10_000)
+    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--only", default="*", help="shell pattern on job names, e.g. '*crossq-Hopper*'")
+    args = parser.parse_args()
+    root = Path(args.root)
+    jobs = [j for j in plan(args.seeds) if fnmatch.fnmatch(j.name, f"*{args.only}*")]
+    if args.command == "list":
+        for j in jobs:
+            p = load_progress(root / j.name)
+            print(j.name, "done" if p["done"] else f"at {max([c['step'] for c in p['chunks']], default=0)}")
+        return
+    if args.command == "report":
+        print(f"{machine()}\n\n{summary(root, jobs, args.steps)}\n{curves(root, jobs)}")
+        return
+    todo = [j for j in jobs if not load_progress(root / j.name)["done"]]
+    print(f"{len(todo)} of {len(jobs)} jobs to run, {args.jobs} at a time", flush=True)
+    with ProcessPoolExecutor(args.jobs) as pool:
+        for line in pool.map(run_job, todo, [root] * len(todo), [args.steps] * len(todo),
+                             [args.eval_every] * len(todo)):
+            print(line, flush=True)
+
+
+if __name__ == "__main__":
+    main()
