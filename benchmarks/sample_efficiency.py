@@ -15,7 +15,8 @@ recorded. ``run`` therefore picks up where it was stopped, even by a killed proc
 Wall time per job is the sum of its chunks (learning and evaluation); a chunk cut short by a
 kill is redone and counted once. Jobs run ``--jobs`` at a time, one process and one torch thread
 each, in the order of ``plan()``: each sb3-contrib job sits beside its helmsman twin so the two
-run at the same time on the same machine.
+run at the same time on the same machine. Each job gets a fresh interpreter, so a job
+started later runs the code as it is then.
 
     python benchmarks/sample_efficiency.py run --jobs 2
     python benchmarks/sample_efficiency.py run --only crossq-HalfCheetah-v5 --jobs 2
@@ -27,6 +28,7 @@ from __future__ import annotations
 import argparse
 import fnmatch
 import json
+import multiprocessing
 import os
 import shutil
 import time
@@ -271,7 +273,10 @@ def main() -> None:
         return
     todo = [j for j in jobs if not load_progress(root / j.name)["done"]]
     print(f"{len(todo)} of {len(jobs)} jobs to run, {args.jobs} at a time", flush=True)
-    with ProcessPoolExecutor(args.jobs) as pool:
+    # A fresh interpreter per job: a matrix that runs for hours (and sessions) picks up the code
+    # as it is when each job starts.
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(args.jobs, mp_context=context, max_tasks_per_child=1) as pool:
         for line in pool.map(run_job, todo, [root] * len(todo), [args.steps] * len(todo),
                              [args.eval_every] * len(todo)):
             print(line, flush=True)

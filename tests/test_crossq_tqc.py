@@ -276,6 +276,14 @@ def test_droq_presets():
     assert sac.make_config("Pendulum-v1").critic_dropout == 0.0  # the auto preset is unchanged
 
 
+def test_tqc_truncation_follows_the_paper_per_env_and_yields_to_the_user():
+    drops = {env: tqc.make_config(env).top_quantiles_to_drop_per_net
+             for env in ("HalfCheetah-v5", "Hopper-v5", "Walker2d-v5", "Pusher-v5", "Pendulum-v1")}
+    assert drops == {"HalfCheetah-v5": 0, "Hopper-v5": 5, "Walker2d-v5": 2, "Pusher-v5": 2, "Pendulum-v1": 2}
+    assert tqc.make_config("Hopper-v5", top_quantiles_to_drop_per_net=1).top_quantiles_to_drop_per_net == 1
+    assert tqc.make_config("Hopper-v5", None).top_quantiles_to_drop_per_net == 2  # no preset: the default
+
+
 # -- through the shared loop ----------------------------------------------------------------------
 CASES = {
     "crossq": ("crossq", None, dict(critic_hidden=(32, 32), renorm_warmup_steps=100, renorm_relax_steps=100)),

@@ -89,14 +89,21 @@ PRESETS: dict[str, dict[str, Any]] = {
         actor_lr=1e-3, critic_lr=1e-3, alpha_lr=1e-3, learning_starts=1_000, critic_hidden=(256, 256),
         eval_every=1_000, buffer_size=100_000, checkpoint_every=10_000,
     ),
-    # MuJoCo locomotion: the paper's settings, with RL Zoo's 10k warm-up.
+    # MuJoCo locomotion: the paper's settings, with RL Zoo's 10k warm-up (and the paper's
+    # truncation for the env, from PAPER_DROP_PER_NET).
     "mujoco": dict(learning_starts=10_000),
 }
+# The paper's atoms dropped per critic (Kuznetsov et al. 2020, table of hyperparameters): less
+# truncation where overestimation hurts less. Other MuJoCo envs keep the default, 2.
+PAPER_DROP_PER_NET = {"Hopper": 5, "HalfCheetah": 0, "Walker2d": 2, "Ant": 2, "Humanoid": 2, "Swimmer": 2}
 
 
 def make_config(env: str, preset: str | None = "auto", **overrides: Any) -> TQCConfig:
     """A config for ``env``: defaults, then the preset (``"auto"``: by env id), then overrides."""
     name = preset_for(env) if preset == "auto" else preset
+    if name == "mujoco" and "top_quantiles_to_drop_per_net" not in overrides:
+        family = env.split("-v")[0]
+        overrides["top_quantiles_to_drop_per_net"] = PAPER_DROP_PER_NET.get(family, TQCConfig.top_quantiles_to_drop_per_net)
     return build_config(TQCConfig, ALGO, PRESETS, name, env, overrides)
 
 
