@@ -21,6 +21,13 @@ started later runs the code as it is then.
     python benchmarks/sample_efficiency.py run --jobs 2
     python benchmarks/sample_efficiency.py run --only crossq-HalfCheetah-v5 --jobs 2
     python benchmarks/sample_efficiency.py report
+
+A matrix that outlives many commits can run from a fixed worktree, so edits in the main tree
+do not reach it until they are committed and checked out there (each chunk records the commit
+it ran)::
+
+    git worktree add ../bench HEAD
+    PYTHONPATH=../bench/src python ../bench/benchmarks/sample_efficiency.py run --root benchmarks/out/sample_efficiency
 """
 
 from __future__ import annotations
@@ -31,6 +38,7 @@ import json
 import multiprocessing
 import os
 import shutil
+import subprocess
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
@@ -46,6 +54,19 @@ from helmsman.envs import evaluate_policy, make_env
 from helmsman.offpolicy import EVAL_SEED_OFFSET
 from helmsman.runs import RunDir, read_metrics
 
+
+def code_commit() -> str:
+    """The commit of the helmsman source this process imported (a matrix may run from a worktree)."""
+    import helmsman
+
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(helmsman.__file__).parent,
+                              capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+CODE_COMMIT = code_commit()
 ENVS = ("HalfCheetah-v5", "Hopper-v5")
 ALGOS = ("sac", "crossq", "tqc")
 IN_SB3_CONTRIB = ("crossq", "tqc")
@@ -101,6 +122,7 @@ def save_progress(folder: Path, progress: dict) -> None:
 def record_chunk(folder: Path, progress: dict, step: int, wall: float | None, eval_return: float | None) -> None:
     progress["chunks"] = [c for c in progress["chunks"] if c["step"] < step]
     progress["chunks"].append({"step": step, "wall_s": None if wall is None else round(wall, 2), "eval_return": eval_return,
+                               "commit": CODE_COMMIT,
                                "at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
                                "load": round(os.getloadavg()[0], 2)})
     save_progress(folder, progress)
