@@ -81,6 +81,27 @@ class OffPolicyConfig(RunSettings):
     """Replay capacity in transitions."""
 
 
+@dataclass(frozen=True)
+class MaxEntropyConfig(OffPolicyConfig):
+    """The fields SAC, CrossQ and TQC share: a squashed-Gaussian actor, a critic ensemble and a
+    learned (or fixed) entropy temperature. An algorithm redeclares a field to change its default."""
+
+    actor_lr: float = 3e-4
+    """Adam learning rate of the actor."""
+    critic_lr: float = 3e-4
+    """Adam learning rate of the critics."""
+    alpha_lr: float = 3e-4
+    """Adam learning rate of log alpha."""
+    n_critics: int = 2
+    """Critics in the ensemble; the target takes their minimum."""
+    alpha: float | None = None
+    """A fixed entropy temperature; leave unset to learn it."""
+    init_alpha: float = 1.0
+    """Initial temperature when it is learned."""
+    target_entropy: float | None = None
+    """Entropy target of the learned temperature (default: -dim(A))."""
+
+
 def offpolicy_checks(cfg: OffPolicyConfig) -> list[tuple[bool, str]]:
     """The validity checks of the shared fields (an algorithm adds its own)."""
     return run_checks(cfg) + [
@@ -160,7 +181,7 @@ def max_entropy_actor_loss(
     return loss, log_prob.detach(), info
 
 
-def max_entropy_checks(cfg: Any) -> list[tuple[bool, str]]:
+def max_entropy_checks(cfg: MaxEntropyConfig) -> list[tuple[bool, str]]:
     """The validity checks of the fields SAC, CrossQ and TQC share (learning rates, critics,
     temperature), on top of :func:`offpolicy_checks`."""
     return offpolicy_checks(cfg) + [
@@ -171,7 +192,7 @@ def max_entropy_checks(cfg: Any) -> list[tuple[bool, str]]:
     ]
 
 
-def max_entropy_optimizers(agent: nn.Module, cfg: Any, betas: tuple[float, float] = (0.9, 0.999)) -> Optimizers:
+def max_entropy_optimizers(agent: nn.Module, cfg: MaxEntropyConfig, betas: tuple[float, float] = (0.9, 0.999)) -> Optimizers:
     """Adam for ``agent.actor``, ``agent.critic`` and (when alpha is learned) ``agent.log_alpha``,
     at ``cfg.actor_lr``, ``cfg.critic_lr`` and ``cfg.alpha_lr``."""
     return Optimizers(
@@ -181,7 +202,7 @@ def max_entropy_optimizers(agent: nn.Module, cfg: Any, betas: tuple[float, float
     )
 
 
-def target_entropy_for(cfg: Any, action_dim: int) -> float:
+def target_entropy_for(cfg: MaxEntropyConfig, action_dim: int) -> float:
     """``cfg.target_entropy``, or ``-dim(A)`` (on the normalized action space) when unset."""
     return -float(action_dim) if cfg.target_entropy is None else cfg.target_entropy
 

@@ -44,8 +44,8 @@ from helmsman.nets import (
     SquashedGaussianActor,
 )
 from helmsman.offpolicy import (
+    MaxEntropyConfig,
     OffPolicyAlgorithm,
-    OffPolicyConfig,
     Optimizers,
     max_entropy_actor_loss,
     max_entropy_checks,
@@ -65,7 +65,7 @@ ALGO = "crossq"
 
 
 @dataclass(frozen=True)
-class CrossQConfig(OffPolicyConfig):
+class CrossQConfig(MaxEntropyConfig):
     """CrossQ: every field is a flag of ``helmsman train crossq`` (``hidden`` is the actor's;
     ``tau`` is unused, there are no target networks)."""
 
@@ -79,16 +79,8 @@ class CrossQConfig(OffPolicyConfig):
     """Adam's beta1 for every optimizer (CrossQ: 0.5)."""
     critic_hidden: tuple[int, ...] = (512, 512)
     """Hidden widths of the critics (the paper: 2048 2048, ~9x slower per update on one CPU thread)."""
-    n_critics: int = 2
-    """Critics in the ensemble; the target takes their minimum."""
     policy_delay: int = 3
     """Critic steps per actor and temperature step."""
-    alpha: float | None = None
-    """A fixed entropy temperature; leave unset to learn it."""
-    init_alpha: float = 1.0
-    """Initial temperature when it is learned."""
-    target_entropy: float | None = None
-    """Entropy target of the learned temperature (default: -dim(A))."""
     renorm_momentum: float = 0.01
     """Step of the BatchRenorm running statistics towards each batch's."""
     renorm_warmup_steps: int = 100_000

@@ -39,8 +39,8 @@ from helmsman.buffers import Batch
 from helmsman.distributions import LOG_STD_MAX, LOG_STD_MIN
 from helmsman.nets import CriticEnsemble, SquashedGaussianActor
 from helmsman.offpolicy import (
+    MaxEntropyConfig,
     OffPolicyAlgorithm,
-    OffPolicyConfig,
     Optimizers,
     max_entropy_actor_loss,
     max_entropy_checks,
@@ -61,23 +61,10 @@ ALGO = "sac"
 
 
 @dataclass(frozen=True)
-class SACConfig(OffPolicyConfig):
-    """Soft Actor-Critic: every field is a flag of ``helmsman train sac``."""
+class SACConfig(MaxEntropyConfig):
+    """Soft Actor-Critic: every field is a flag of ``helmsman train sac`` (the learning rates,
+    critics and temperature are :class:`~helmsman.offpolicy.MaxEntropyConfig`'s)."""
 
-    actor_lr: float = 3e-4
-    """Adam learning rate of the actor."""
-    critic_lr: float = 3e-4
-    """Adam learning rate of the critics."""
-    alpha_lr: float = 3e-4
-    """Adam learning rate of log alpha."""
-    n_critics: int = 2
-    """Critics in the ensemble; the target takes their minimum."""
-    alpha: float | None = None
-    """A fixed entropy temperature; leave unset to learn it."""
-    init_alpha: float = 1.0
-    """Initial temperature when it is learned."""
-    target_entropy: float | None = None
-    """Entropy target of the learned temperature (default: -dim(A))."""
     jacobian: Literal["exact", "epsilon"] = "exact"
     """How log(1 - tanh(u)^2) is computed: the stable identity or the seed's +1e-6."""
     log_std_clamp: bool = True

@@ -32,8 +32,8 @@ from torch.nn import functional as F
 from helmsman.buffers import Batch
 from helmsman.nets import CriticEnsemble, SquashedGaussianActor
 from helmsman.offpolicy import (
+    MaxEntropyConfig,
     OffPolicyAlgorithm,
-    OffPolicyConfig,
     Optimizers,
     max_entropy_actor_loss,
     max_entropy_checks,
@@ -54,15 +54,9 @@ ALGO = "tqc"
 
 
 @dataclass(frozen=True)
-class TQCConfig(OffPolicyConfig):
+class TQCConfig(MaxEntropyConfig):
     """TQC: every field is a flag of ``helmsman train tqc`` (``hidden`` is the actor's)."""
 
-    actor_lr: float = 3e-4
-    """Adam learning rate of the actor."""
-    critic_lr: float = 3e-4
-    """Adam learning rate of the critics."""
-    alpha_lr: float = 3e-4
-    """Adam learning rate of log alpha."""
     n_critics: int = 5
     """Distributional critics in the ensemble."""
     n_quantiles: int = 25
@@ -71,12 +65,6 @@ class TQCConfig(OffPolicyConfig):
     """Target atoms dropped per critic: the largest d * n_critics of the pooled ones."""
     critic_hidden: tuple[int, ...] = (512, 512, 512)
     """Hidden widths of each critic (the paper's)."""
-    alpha: float | None = None
-    """A fixed entropy temperature; leave unset to learn it."""
-    init_alpha: float = 1.0
-    """Initial temperature when it is learned."""
-    target_entropy: float | None = None
-    """Entropy target of the learned temperature (default: -dim(A))."""
 
 
 Config = TQCConfig  # every algorithm module names its config class `Config`
