@@ -273,6 +273,7 @@ def test_droq_presets():
     assert droq.actor_lr == 3e-4  # a named preset replaces the env's ...
     both = sac.make_config("Pendulum-v1", "pendulum-droq")
     assert both.actor_lr == 1e-3 and both.utd_ratio == 20  # ... so this one holds both
+    assert both.learning_starts == 500 and sac.make_config("Pendulum-v1").learning_starts == 1_000
     assert sac.make_config("Pendulum-v1").critic_dropout == 0.0  # the auto preset is unchanged
 
 
