@@ -74,20 +74,31 @@ GOALS = {"HalfCheetah-v5": 7_000.0, "Hopper-v5": 2_800.0}  # the issue's bar, as
 ANCHORS = {"HalfCheetah-v5": 6_515.0, "Hopper-v5": 2_613.0}  # Tianshou SAC at 100k, MuJoCo v3
 
 
+# CrossQ's critic width (the paper's is 2048, ~9x slower per update than 512 on one thread):
+# what a narrower or wider critic buys on HalfCheetah, seed 0.
+VARIANTS = {"w256": {"critic_hidden": (256, 256)}, "w1024": {"critic_hidden": (1024, 1024)}}
+
+
 @dataclass(frozen=True)
 class Job:
     lib: str
     algo: str
     env: str
     seed: int
+    variant: str = ""  # a key of VARIANTS: config overrides on top of the preset
+
+    @property
+    def kind(self) -> str:
+        return f"{self.algo}-{self.variant}" if self.variant else self.algo
 
     @property
     def name(self) -> str:
-        return f"{self.lib}-{self.algo}-{self.env}-s{self.seed}"
+        return f"{self.lib}-{self.kind}-{self.env}-s{self.seed}"
 
 
 def plan(seeds: int = 3) -> list[Job]:
-    """The queue: seed by seed, env by env; sb3-contrib runs seed 0 beside helmsman's twin."""
+    """The queue: seed by seed, env by env; sb3-contrib runs seed 0 beside helmsman's twin; the
+    CrossQ width variants come after seed 0 (256, cheap) and at the end (1024)."""
     jobs = []
     for seed in range(seeds):
         for env in ENVS:
@@ -95,7 +106,9 @@ def plan(seeds: int = 3) -> list[Job]:
                 jobs.append(Job("helmsman", algo, env, seed))
                 if seed == 0 and algo in IN_SB3_CONTRIB:
                     jobs.append(Job("sb3", algo, env, seed))
-    return jobs
+        if seed == 0:
+            jobs.append(Job("helmsman", "crossq", ENVS[0], 0, "w256"))
+    return jobs + [Job("helmsman", "crossq", ENVS[0], 0, "w1024")]
 
 
 def helmsman_config(job: Job, steps: int, eval_every: int, run_dir: Path):
@@ -104,7 +117,7 @@ def helmsman_config(job: Job, steps: int, eval_every: int, run_dir: Path):
     return algorithm(job.algo).make_config(
         job.env, "auto", steps=steps, seed=job.seed, run_dir=str(run_dir), eval_every=eval_every,
         eval_episodes=10, checkpoint_every=eval_every, buffer_size=steps, tensorboard=False, threads=1,
-        progress=False)
+        progress=False, **VARIANTS.get(job.variant, {}))
 
 
 # -- progress records -----------------------------------------------------------------------------
@@ -237,9 +250,11 @@ def summary(root: Path, jobs: list[Job], steps: int) -> str:
                   "| library | algorithm | seeds done | return per seed | mean +- std | goal met | "
                   "wall s per run (mean) | in progress |",
                   "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+        order = ["", *VARIANTS]
+        kinds = list(dict.fromkeys(j.kind for j in sorted(jobs, key=lambda j: (ALGOS.index(j.algo), order.index(j.variant)))))
         for lib in ("helmsman", "sb3"):
-            for algo in ALGOS:
-                group = [j for j in jobs if j.lib == lib and j.algo == algo and j.env == env]
+            for kind in kinds:
+                group = [j for j in jobs if j.lib == lib and j.kind == kind and j.env == env]
                 if not group:
                     continue
                 finals, walls, partial = [], [], []
@@ -255,10 +270,10 @@ def summary(root: Path, jobs: list[Job], steps: int) -> str:
                 mean = f"{values.mean():.0f} +- {values.std():.0f}" if len(values) else "-"
                 met = ("yes" if values.mean() >= GOALS[env] else "no") if len(values) else "-"
                 label = "sb3-contrib" if lib == "sb3" else lib
-                lines.append(f"| {label} | {algo} | {len(finals)}/{len(group)} | "
+                lines.append(f"| {label} | {kind} | {len(finals)}/{len(group)} | "
                              f"{', '.join(f's{s}: {v:.0f}' for s, v in finals) or '-'} | {mean} | {met} | "
                              f"{np.mean(walls):.0f} | {'; '.join(partial) or '-'} |" if walls else
-                             f"| {label} | {algo} | 0/{len(group)} | - | - | - | - | {'; '.join(partial) or '-'} |")
+                             f"| {label} | {kind} | 0/{len(group)} | - | - | - | - | {'; '.join(partial) or '-'} |")
         lines.append("")
     return "\n".join(lines)
 
