@@ -267,6 +267,14 @@ def test_crossq_delays_the_actor_and_uses_beta1_one_half():
     assert moved == [True, False, False, True]
 
 
+def test_crossq_refuses_a_tau_it_would_ignore(tmp_path):
+    result = run_cli("train", "crossq", "--env", "Pendulum-v1", "--steps", "10", "--tau", "0.01",
+                     "--run-dir", str(tmp_path / "run"))
+    assert result.returncode != 0
+    assert "tau does nothing in CrossQ" in result.stderr and "leave --tau unset" in result.stderr
+    assert not (tmp_path / "run").exists()
+
+
 def test_droq_presets():
     droq = sac.make_config("Pendulum-v1", "droq")
     assert (droq.utd_ratio, droq.policy_delay, droq.critic_dropout, droq.critic_layer_norm) == (20, 20, 0.01, True)

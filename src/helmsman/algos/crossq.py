@@ -67,7 +67,7 @@ ALGO = "crossq"
 @dataclass(frozen=True)
 class CrossQConfig(MaxEntropyConfig):
     """CrossQ: every field is a flag of ``helmsman train crossq`` (``hidden`` is the actor's;
-    ``tau`` is unused, there are no target networks)."""
+    ``tau`` is refused: there are no target networks)."""
 
     actor_lr: float = 1e-3
     """Adam learning rate of the actor."""
@@ -208,6 +208,7 @@ def _validate(cfg: CrossQConfig) -> None:
         (0.0 < cfg.renorm_momentum <= 1.0, "renorm_momentum must lie in (0, 1]"),
         (cfg.renorm_warmup_steps >= 0, "renorm_warmup_steps must be 0 or more"),
         (cfg.renorm_relax_steps >= 0, "renorm_relax_steps must be 0 or more"),
+        (cfg.tau == MaxEntropyConfig.tau, "tau does nothing in CrossQ, which has no target networks; leave --tau unset"),
     ])
 
 
