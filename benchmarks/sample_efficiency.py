@@ -15,7 +15,8 @@ recorded. ``run`` therefore picks up where it was stopped, even by a killed proc
 Wall time per job is the sum of its chunks (learning and evaluation); a chunk cut short by a
 kill is redone and counted once. Jobs run ``--jobs`` at a time, one process and one torch thread
 each, in the order of ``plan()``: each sb3-contrib job sits beside its helmsman twin so the two
-run at the same time on the same machine. Each job gets a fresh interpreter, so a job
+run at the same time on the same machine. While a file ``HOLD`` lies in ``--root``, no new
+job starts (the running ones finish). Each job gets a fresh interpreter, so a job
 started later runs the code as it is then.
 
     python benchmarks/sample_efficiency.py run --jobs 2
@@ -227,6 +228,8 @@ RUNNERS = {"helmsman": run_helmsman, "sb3": run_sb3}
 
 def run_job(job: Job, root: Path, steps: int, eval_every: int) -> str:
     folder = root / job.name
+    if (root / "HOLD").exists():  # let the running jobs finish, start no new one
+        return f"{job.name}: held ({root / 'HOLD'} exists)"
     folder.mkdir(parents=True, exist_ok=True)
     if load_progress(folder)["done"]:
         return f"{job.name}: done already"
