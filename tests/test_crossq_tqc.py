@@ -280,8 +280,9 @@ def test_droq_presets():
     assert (droq.utd_ratio, droq.policy_delay, droq.critic_dropout, droq.critic_layer_norm) == (20, 20, 0.01, True)
     assert droq.actor_lr == 3e-4  # a named preset replaces the env's ...
     both = sac.make_config("Pendulum-v1", "pendulum-droq")
-    assert both.actor_lr == 1e-3 and both.utd_ratio == 20  # ... so this one holds both
-    assert both.learning_starts == 500 and sac.make_config("Pendulum-v1").learning_starts == 1_000
+    assert both.actor_lr == 1e-3 and both.critic_layer_norm  # ... so this one holds both
+    assert (both.utd_ratio, both.policy_delay, both.learning_starts) == (10, 10, 500)
+    assert sac.make_config("Pendulum-v1").learning_starts == 1_000
     assert sac.make_config("Pendulum-v1").critic_dropout == 0.0  # the auto preset is unchanged
 
 

@@ -94,10 +94,12 @@ PRESETS: dict[str, dict[str, Any]] = {
 # and, as in REDQ's loop it keeps, one actor step per env step; lr 3e-4 and 5,000 random steps
 # are SAC's defaults already.
 PRESETS["droq"] = dict(utd_ratio=20, policy_delay=20, critic_dropout=0.01, critic_layer_norm=True)
-# The Pendulum preset with DroQ on top (a named preset replaces the env's, so both are here),
-# learning from 500 env steps: with 1,000 random steps first, seed 2 of 5 was still at -216 at
-# 2,000 steps; from 500 it is at -180 (benchmarks/RESULTS.md, the Pendulum recipes).
-PRESETS["pendulum-droq"] = {**PRESETS["pendulum"], **PRESETS["droq"], "learning_starts": 500}
+# The Pendulum preset with DroQ's critics on top (a named preset replaces the env's, so both are
+# here), at 10 critic steps per env step from 500 env steps on: measured on 5 seeds, UTD 20 at
+# lr 1e-3 collapsed once (-610 at 5k), UTD 20 at lr 3e-4 was late once (-244 at 2k) and 1,000
+# random steps left one seed at -216 at 2k (benchmarks/RESULTS.md, the Pendulum recipes).
+PRESETS["pendulum-droq"] = {**PRESETS["pendulum"], **PRESETS["droq"], "learning_starts": 500,
+                            "utd_ratio": 10, "policy_delay": 10}
 
 
 def make_config(env: str, preset: str | None = "auto", **overrides: Any) -> SACConfig:
