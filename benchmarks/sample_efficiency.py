@@ -127,14 +127,24 @@ def load_progress(folder: Path) -> dict:
     return json.loads(path.read_text()) if path.is_file() else {"chunks": [], "done": False}
 
 
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write ``path`` whole or not at all (a kill mid-write leaves the old file)."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
 def save_progress(folder: Path, progress: dict) -> None:
-    tmp = folder / "progress.json.tmp"
-    tmp.write_text(json.dumps(progress, indent=1))
-    os.replace(tmp, folder / "progress.json")
+    atomic_write_text(folder / "progress.json", json.dumps(progress, indent=1))
+
+
+def steps_done(progress: dict) -> int:
+    """Env steps of the last recorded chunk (chunks are kept in step order)."""
+    return progress["chunks"][-1]["step"] if progress["chunks"] else 0
 
 
 def record_chunk(folder: Path, progress: dict, step: int, wall: float | None, eval_return: float | None) -> None:
-    progress["chunks"] = [c for c in progress["chunks"] if c["step"] < step]
+    progress["chunks"] = [c for c in progress["chunks"] if c["step"] < step]  # stays in step order
     progress["chunks"].append({"step": step, "wall_s": None if wall is None else round(wall, 2), "eval_return": eval_return,
                                "commit": CODE_COMMIT,
                                "at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
@@ -147,24 +157,19 @@ def run_helmsman(job: Job, folder: Path, steps: int, eval_every: int) -> None:
     module = algorithm(job.algo)
     run_dir = folder / "run"
     progress = load_progress(folder)
-    while True:
+    while (done := steps_done(progress)) < steps:
         resume = RunDir(run_dir).last.is_file()
         if resume:
             cfg = module.config_from_run(run_dir)
         else:
             shutil.rmtree(run_dir, ignore_errors=True)  # a start killed before its first checkpoint
             cfg = helmsman_config(job, steps, eval_every, run_dir)
-        done = max([c["step"] for c in progress["chunks"]], default=0)
-        if done >= steps:
-            break
         t0 = time.perf_counter()
         result = module.train(cfg, resume=resume, stop_at=(done // eval_every + 1) * eval_every)
         evals = dict(read_metrics(run_dir).get("eval/return", []))
         # A checkpoint written just before a kill, with no progress record: its wall time is unknown.
         wall = time.perf_counter() - t0 if result.step > done else None
         record_chunk(folder, progress, result.step, wall, evals.get(result.step))
-        if result.step >= steps:
-            break
     progress["done"] = True
     save_progress(folder, progress)
 
@@ -213,8 +218,7 @@ def run_sb3(job: Job, folder: Path, steps: int, eval_every: int) -> None:
         ckpt.mkdir(exist_ok=True)
         model.save(ckpt / "model.zip")
         model.save_replay_buffer(ckpt / "buffer.pkl")
-        (folder / "sb3_latest.tmp").write_text(ckpt.name)
-        os.replace(folder / "sb3_latest.tmp", latest)
+        atomic_write_text(latest, ckpt.name)
         for old in folder.glob("sb3_step*"):
             if old != ckpt:
                 shutil.rmtree(old)
@@ -263,7 +267,7 @@ def summary(root: Path, jobs: list[Job], steps: int) -> str:
                 finals, walls, partial = [], [], []
                 for j in group:
                     p = load_progress(root / j.name)
-                    last = max(p["chunks"], key=lambda c: c["step"], default=None)
+                    last = p["chunks"][-1] if p["chunks"] else None
                     if p["done"] and last is not None:
                         finals.append((j.seed, last["eval_return"]))
                         walls.append(total_wall(p))
@@ -273,10 +277,10 @@ def summary(root: Path, jobs: list[Job], steps: int) -> str:
                 mean = f"{values.mean():.0f} +- {values.std():.0f}" if len(values) else "-"
                 met = ("yes" if values.mean() >= GOALS[env] else "no") if len(values) else "-"
                 label = "sb3-contrib" if lib == "sb3" else lib
+                wall = f"{np.mean(walls):.0f}" if walls else "-"
                 lines.append(f"| {label} | {kind} | {len(finals)}/{len(group)} | "
                              f"{', '.join(f's{s}: {v:.0f}' for s, v in finals) or '-'} | {mean} | {met} | "
-                             f"{np.mean(walls):.0f} | {'; '.join(partial) or '-'} |" if walls else
-                             f"| {label} | {kind} | 0/{len(group)} | - | - | - | - | {'; '.join(partial) or '-'} |")
+                             f"{wall} | {'; '.join(partial) or '-'} |")
         lines.append("")
     return "\n".join(lines)
 
@@ -286,7 +290,7 @@ def curves(root: Path, jobs: list[Job]) -> str:
     for j in jobs:
         p = load_progress(root / j.name)
         if p["chunks"]:
-            values = ", ".join(f"{c['eval_return']:.0f}" for c in sorted(p["chunks"], key=lambda c: c["step"]))
+            values = ", ".join(f"{c['eval_return']:.0f}" for c in p["chunks"])
             lines.append(f"| {j.name} | {values} | {total_wall(p):.0f} |")
     return "\n".join(lines)
 
@@ -306,7 +310,7 @@ def main() -> None:
     if args.command == "list":
         for j in jobs:
             p = load_progress(root / j.name)
-            print(j.name, "done" if p["done"] else f"at {max([c['step'] for c in p['chunks']], default=0)}")
+            print(j.name, "done" if p["done"] else f"at {steps_done(p)}")
         return
     if args.command == "report":
         print(f"{machine()}\n\n{summary(root, jobs, args.steps)}\n{curves(root, jobs)}")
