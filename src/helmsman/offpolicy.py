@@ -48,8 +48,8 @@ from helmsman.runs import (
     TrainResult,
     broken_env_error,
     default_run_dir,
-    eval_metrics,
     load_checkpoint,
+    record_evaluation,
     refuse_overwrite,
     resolve_device,
     rng_state,
@@ -329,10 +329,7 @@ def _train(cfg: OffPolicyConfig, name: str, build: Builder, resume: bool, stop_a
         policy.eval()
         result = evaluate_policy(policy, eval_env, cfg.eval_episodes, cfg.seed + EVAL_SEED_OFFSET)
         policy.train()
-        logger.log(step, eval_metrics(result))
-        if result["mean_return"] > best_return:
-            best_return = result["mean_return"]
-            save_checkpoint(run.best, {**policy_payload(), "step": step, "eval_return": best_return})
+        best_return = record_evaluation(logger, step, result, best_return, run.best, policy_payload)
         return result
 
     end = cfg.steps if stop_at is None else min(cfg.steps, stop_at)

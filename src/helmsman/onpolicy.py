@@ -57,8 +57,8 @@ from helmsman.runs import (
     TrainResult,
     broken_env_error,
     default_run_dir,
-    eval_metrics,
     load_checkpoint,
+    record_evaluation,
     refuse_overwrite,
     resolve_device,
     rng_state,
@@ -286,12 +286,14 @@ def _train(cfg: OnPolicyConfig, algo: OnPolicyAlgorithm, resume: bool, stop_at: 
         obs = observe(raw)
     logger = MetricsLogger(run, resume_from_step=step if resume else None, tensorboard=cfg.tensorboard)
 
+    def policy_payload() -> dict[str, Any]:
+        return {"algo": name, "env_id": cfg.env, "config": asdict(cfg), "obs_dim": obs_dim,
+                "action_dim": action_dim, "actor": actor.state_dict()}
+
     def checkpoint(env_blobs: list[bytes] | None) -> None:
         marks["checkpoint"] = step
         save_checkpoint(run.last, {
-            "algo": name, "env_id": cfg.env, "config": asdict(cfg),
-            "obs_dim": obs_dim, "action_dim": action_dim,
-            "actor": actor.state_dict(), "agent": agent.state_dict(),
+            **policy_payload(), "agent": agent.state_dict(),
             "optimizers": opt.state_dict(), "buffer": buffer.state_dict(),
             "reward_scaler": scaler.state_dict(), "accumulator": acc.state_dict(),
             "rng": rng_state(), "envs": env_blobs,
@@ -308,13 +310,7 @@ def _train(cfg: OnPolicyConfig, algo: OnPolicyAlgorithm, resume: bool, stop_at: 
         agent.eval()
         result = evaluate_policy(actor, eval_env, cfg.eval_episodes, cfg.seed + EVAL_SEED_OFFSET)
         agent.train()
-        logger.log(step, eval_metrics(result))
-        if result["mean_return"] > best_return:
-            best_return = result["mean_return"]
-            save_checkpoint(run.best, {
-                "algo": name, "env_id": cfg.env, "config": asdict(cfg), "obs_dim": obs_dim,
-                "action_dim": action_dim, "actor": actor.state_dict(), "step": step, "eval_return": best_return,
-            })
+        best_return = record_evaluation(logger, step, result, best_return, run.best, policy_payload)
         return result
 
     def broken_env(problem: str) -> HelmsmanError:

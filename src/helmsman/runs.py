@@ -391,6 +391,18 @@ def eval_metrics(result: dict[str, Any]) -> dict[str, float]:
     return row
 
 
+def record_evaluation(logger: Any, step: int, result: dict[str, Any], best_return: float, best_path: Path,
+                      policy_payload: Any) -> float:
+    """Log an evaluation at ``step`` and keep ``best.pt`` (``policy_payload()`` plus the step and
+    return) when it beats ``best_return``; returns the best return so far. Both training loops
+    evaluate through this, so a run's best checkpoint means the same for every algorithm."""
+    logger.log(step, eval_metrics(result))
+    if result["mean_return"] > best_return:
+        best_return = result["mean_return"]
+        save_checkpoint(best_path, {**policy_payload(), "step": step, "eval_return": best_return})
+    return best_return
+
+
 @dataclass
 class TrainResult:
     """What an algorithm's ``train()`` returns."""
