@@ -70,25 +70,16 @@ def code_commit() -> str:
 CODE_COMMIT = code_commit()
 ENVS = ("HalfCheetah-v5", "Hopper-v5")
 ALGOS = ("sac", "crossq", "tqc")
+IN_SB3_CONTRIB = ("crossq", "tqc")
 GOALS = {"HalfCheetah-v5": 7_000.0, "Hopper-v5": 2_800.0}  # the issue's bar, as seed means
 ANCHORS = {"HalfCheetah-v5": 6_515.0, "Hopper-v5": 2_613.0}  # Tianshou SAC at 100k, MuJoCo v3
 
 
 # CrossQ's critic width (the paper's is 2048, ~9x slower per update than 512 on one thread):
-# what a narrower or wider critic buys on HalfCheetah, seed 0. TQC's `zoo`: RL Zoo's MuJoCo TQC
-# (sb3-contrib's defaults, the recipe behind the issue's 12,090 at 1M): two 256x256 critics
-# instead of the paper's five 3x512 (~7x cheaper per update here), 2 atoms dropped per critic
-# (Hopper: 5, from ZOO_DROP_PER_NET).
+# what a narrower or wider critic buys on HalfCheetah, seed 0. TQC's `paper`: the paper's five
+# 3x512 critics (preset `mujoco-paper`, ~7x slower per update than the default two 256x256).
 VARIANTS = {"w256": {"critic_hidden": (256, 256)}, "w1024": {"critic_hidden": (1024, 1024)},
-            "zoo": {"n_critics": 2, "critic_hidden": (256, 256)}}
-ZOO_DROP_PER_NET = {"Hopper-v5": 5}  # rl_zoo3 2.9.2 hyperparams/tqc.yml; the other envs keep 2
-
-
-def variant_overrides(job: Job) -> dict:
-    values = dict(VARIANTS.get(job.variant, {}))
-    if job.variant == "zoo":
-        values["top_quantiles_to_drop_per_net"] = ZOO_DROP_PER_NET.get(job.env, 2)
-    return values
+            "paper": {"preset": "mujoco-paper"}}
 
 
 @dataclass(frozen=True)
@@ -109,30 +100,29 @@ class Job:
 
 
 def plan(seeds: int = 3) -> list[Job]:
-    """The queue: seed by seed, env by env; sb3-contrib runs seed 0 beside helmsman's twin (for
-    TQC, the cheap `zoo` critics, run by both on seed 0); the CrossQ width variants come after
-    seed 0 (256, cheap) and at the end (1024)."""
+    """The queue: seed by seed, env by env; sb3-contrib runs seed 0 beside helmsman's twin; the
+    CrossQ width variants come after seed 0 (256, cheap) and at the end (1024), with TQC on the
+    paper's critics (seed 0, HalfCheetah)."""
     jobs = []
     for seed in range(seeds):
         for env in ENVS:
             for algo in ("crossq", "sac", "tqc"):
                 jobs.append(Job("helmsman", algo, env, seed))
-                if seed == 0 and algo == "crossq":
+                if seed == 0 and algo in IN_SB3_CONTRIB:
                     jobs.append(Job("sb3", algo, env, seed))
-                if seed == 0 and algo == "tqc":
-                    jobs += [Job("helmsman", algo, env, seed, "zoo"), Job("sb3", algo, env, seed, "zoo")]
         if seed == 0:
             jobs.append(Job("helmsman", "crossq", ENVS[0], 0, "w256"))
-    return jobs + [Job("helmsman", "crossq", ENVS[0], 0, "w1024")]
+    return jobs + [Job("helmsman", "tqc", ENVS[0], 0, "paper"), Job("helmsman", "crossq", ENVS[0], 0, "w1024")]
 
 
 def helmsman_config(job: Job, steps: int, eval_every: int, run_dir: Path):
     """helmsman's own preset for the env (``mujoco``), with this benchmark's cadence. A 100k
     buffer holds every transition of a 100k-step run, as the default 1M would."""
+    overrides = dict(VARIANTS.get(job.variant, {}))
     return algorithm(job.algo).make_config(
-        job.env, "auto", steps=steps, seed=job.seed, run_dir=str(run_dir), eval_every=eval_every,
+        job.env, overrides.pop("preset", "auto"), steps=steps, seed=job.seed, run_dir=str(run_dir), eval_every=eval_every,
         eval_episodes=10, checkpoint_every=eval_every, buffer_size=steps, tensorboard=False, threads=1,
-        progress=False, **variant_overrides(job))
+        progress=False, **overrides)
 
 
 # -- progress records -----------------------------------------------------------------------------

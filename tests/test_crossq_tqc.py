@@ -286,11 +286,17 @@ def test_droq_presets():
     assert sac.make_config("Pendulum-v1").critic_dropout == 0.0  # the auto preset is unchanged
 
 
-def test_tqc_truncation_follows_the_paper_per_env_and_yields_to_the_user():
-    drops = {env: tqc.make_config(env).top_quantiles_to_drop_per_net
-             for env in ("HalfCheetah-v5", "Hopper-v5", "Walker2d-v5", "Pusher-v5", "Pendulum-v1")}
-    assert drops == {"HalfCheetah-v5": 0, "Hopper-v5": 5, "Walker2d-v5": 2, "Pusher-v5": 2, "Pendulum-v1": 2}
+def test_tqc_presets_follow_rl_zoo_or_the_paper_per_env_and_yield_to_the_user():
+    envs = ("HalfCheetah-v5", "Hopper-v5", "Walker2d-v5", "Pusher-v5", "Pendulum-v1")
+    drops = {env: tqc.make_config(env).top_quantiles_to_drop_per_net for env in envs}
+    assert drops == {"HalfCheetah-v5": 2, "Hopper-v5": 5, "Walker2d-v5": 2, "Pusher-v5": 2, "Pendulum-v1": 2}
+    paper = {env: tqc.make_config(env, "mujoco-paper").top_quantiles_to_drop_per_net for env in envs[:3]}
+    assert paper == {"HalfCheetah-v5": 0, "Hopper-v5": 5, "Walker2d-v5": 2}
+    zoo, big = tqc.make_config("HalfCheetah-v5"), tqc.make_config("HalfCheetah-v5", "mujoco-paper")
+    assert (zoo.n_critics, zoo.critic_hidden, zoo.learning_starts) == (2, (256, 256), 10_000)  # sb3-contrib's
+    assert (big.n_critics, big.critic_hidden, big.learning_starts) == (5, (512, 512, 512), 10_000)
     assert tqc.make_config("Hopper-v5", top_quantiles_to_drop_per_net=1).top_quantiles_to_drop_per_net == 1
+    assert tqc.make_config("Hopper-v5", "mujoco-paper", top_quantiles_to_drop_per_net=1).top_quantiles_to_drop_per_net == 1
     assert tqc.make_config("Hopper-v5", None).top_quantiles_to_drop_per_net == 2  # no preset: the default
 
 

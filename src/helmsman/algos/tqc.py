@@ -57,41 +57,50 @@ ALGO = "tqc"
 class TQCConfig(MaxEntropyConfig):
     """TQC: every field is a flag of ``helmsman train tqc`` (``hidden`` is the actor's)."""
 
-    n_critics: int = 5
-    """Distributional critics in the ensemble."""
+    n_critics: int = 2
+    """Distributional critics in the ensemble; the target pools their atoms (no minimum)."""
     n_quantiles: int = 25
     """Quantiles each critic predicts."""
     top_quantiles_to_drop_per_net: int = 2
     """Target atoms dropped per critic: the largest d * n_critics of the pooled ones."""
-    critic_hidden: tuple[int, ...] = (512, 512, 512)
-    """Hidden widths of each critic (the paper's)."""
+    critic_hidden: tuple[int, ...] = (256, 256)
+    """Hidden widths of each critic (sb3-contrib's; the paper's are 512, 512, 512)."""
 
 
 Config = TQCConfig  # every algorithm module names its config class `Config`
 
-# Per-environment presets: only the values the field tunes differently from the defaults.
+# Per-environment presets: only the values the field tunes differently from the defaults. The
+# defaults are sb3-contrib's TQC (two 256x256 critics of 25 quantiles, 2 atoms dropped per
+# critic); the paper's five 3x512 critics cost about 7x more per update on a CPU (9.2 against
+# 68.8 updates/s for SAC on one thread, benchmarks/RESULTS.md) and are one preset away.
 PRESETS: dict[str, dict[str, Any]] = {
     # Pendulum is short-horizon and cheap: a higher learning rate and early updates pay off (as
-    # for SAC here), and two 256-wide critic layers are enough (and five times cheaper).
+    # for SAC here); five 256x256 critics are what benchmarks/RESULTS.md measured.
     "pendulum": dict(
-        actor_lr=1e-3, critic_lr=1e-3, alpha_lr=1e-3, learning_starts=1_000, critic_hidden=(256, 256),
+        actor_lr=1e-3, critic_lr=1e-3, alpha_lr=1e-3, learning_starts=1_000, n_critics=5,
         eval_every=1_000, buffer_size=100_000, checkpoint_every=10_000,
     ),
-    # MuJoCo locomotion: the paper's settings, with RL Zoo's 10k warm-up (and the paper's
-    # truncation for the env, from PAPER_DROP_PER_NET).
+    # MuJoCo locomotion: RL Zoo's TQC (the recipe of its 12,090 on HalfCheetah at 1M): the
+    # defaults, a 10k warm-up, and the env's truncation from ZOO_DROP_PER_NET.
     "mujoco": dict(learning_starts=10_000),
+    # The paper's (Kuznetsov et al. 2020): five critics of three 512 layers, the truncation of
+    # its table for the env (PAPER_DROP_PER_NET).
+    "mujoco-paper": dict(learning_starts=10_000, n_critics=5, critic_hidden=(512, 512, 512)),
 }
-# The paper's atoms dropped per critic (Kuznetsov et al. 2020, table of hyperparameters): less
-# truncation where overestimation hurts less. Other MuJoCo envs keep the default, 2.
+# Target atoms dropped per critic, by env family; an env not listed keeps the default, 2.
+# RL Zoo (rl_zoo3 2.9.2, hyperparams/tqc.yml) changes it for Hopper only; the paper's table has
+# less truncation where overestimation hurts less.
+ZOO_DROP_PER_NET = {"Hopper": 5}
 PAPER_DROP_PER_NET = {"Hopper": 5, "HalfCheetah": 0, "Walker2d": 2, "Ant": 2, "Humanoid": 2, "Swimmer": 2}
+DROP_PER_NET = {"mujoco": ZOO_DROP_PER_NET, "mujoco-paper": PAPER_DROP_PER_NET}
 
 
 def make_config(env: str, preset: str | None = "auto", **overrides: Any) -> TQCConfig:
     """A config for ``env``: defaults, then the preset (``"auto"``: by env id), then overrides."""
     name = preset_for(env) if preset == "auto" else preset
-    if name == "mujoco" and "top_quantiles_to_drop_per_net" not in overrides:
+    if name in DROP_PER_NET and "top_quantiles_to_drop_per_net" not in overrides:
         family = env.split("-v")[0]
-        overrides["top_quantiles_to_drop_per_net"] = PAPER_DROP_PER_NET.get(family, TQCConfig.top_quantiles_to_drop_per_net)
+        overrides["top_quantiles_to_drop_per_net"] = DROP_PER_NET[name].get(family, TQCConfig.top_quantiles_to_drop_per_net)
     return build_config(TQCConfig, ALGO, PRESETS, name, env, overrides)
 
 
