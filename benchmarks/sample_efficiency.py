@@ -1,5 +1,6 @@
-"""Sample efficiency at 100k env steps on MuJoCo: classic SAC, CrossQ and TQC, with sb3-contrib's
-CrossQ and TQC beside them at the same budget and settings (issue 8).
+"""Sample efficiency at 100k env steps on MuJoCo: classic SAC, CrossQ and TQC, with
+Stable-Baselines3's SAC and sb3-contrib's CrossQ and TQC beside them (seed 0) at the same budget
+and settings (issue 8).
 
 A job is (library, algorithm, env, seed). Every job runs in chunks of ``--eval-every`` env steps
 in its own folder under ``--root``; after each chunk it is evaluated (10 deterministic episodes,
@@ -8,7 +9,7 @@ recorded. ``run`` therefore picks up where it was stopped, even by a killed proc
 
 - helmsman resumes from its own ``last.pt``: the run is bit-identical to an uninterrupted one
   (the env is snapshotted mid-episode; ``tests/test_crossq_tqc.py`` checks this);
-- sb3-contrib resumes from its saved model and replay buffer; after a *restart* of the process
+- SB3 and sb3-contrib resume from their saved model and replay buffer; after a *restart* of the process
   (not between chunks) it begins a fresh episode and its RNG streams restart, so those runs
   are equivalent, not identical, to uninterrupted ones.
 
@@ -70,7 +71,7 @@ def code_commit() -> str:
 CODE_COMMIT = code_commit()
 ENVS = ("HalfCheetah-v5", "Hopper-v5")
 ALGOS = ("sac", "crossq", "tqc")
-IN_SB3_CONTRIB = ("crossq", "tqc")
+IN_SB3 = ("sac", "crossq", "tqc")  # SAC from Stable-Baselines3, the others from sb3-contrib
 GOALS = {"HalfCheetah-v5": 7_000.0, "Hopper-v5": 2_800.0}  # the issue's bar, as seed means
 ANCHORS = {"HalfCheetah-v5": 6_515.0, "Hopper-v5": 2_613.0}  # Tianshou SAC at 100k, MuJoCo v3
 
@@ -108,7 +109,7 @@ def plan(seeds: int = 3) -> list[Job]:
         for env in ENVS:
             for algo in ("crossq", "sac", "tqc"):
                 jobs.append(Job("helmsman", algo, env, seed))
-                if seed == 0 and algo in IN_SB3_CONTRIB:
+                if seed == 0 and algo in IN_SB3:
                     jobs.append(Job("sb3", algo, env, seed))
         if seed == 0:
             jobs.append(Job("helmsman", "crossq", ENVS[0], 0, "w256"))
@@ -180,8 +181,9 @@ def run_helmsman(job: Job, folder: Path, steps: int, eval_every: int) -> None:
 
 # -- sb3-contrib ----------------------------------------------------------------------------------
 def sb3_model(job: Job, env, steps: int):  # noqa: ANN001
-    """sb3-contrib's algorithm with helmsman's settings for the same algorithm and env."""
+    """SB3's or sb3-contrib's algorithm with helmsman's settings for the same algorithm and env."""
     from sb3_contrib import TQC, CrossQ
+    from stable_baselines3 import SAC
 
     cfg = helmsman_config(job, steps, steps, Path("unused"))
     common = dict(buffer_size=cfg.buffer_size, learning_starts=cfg.learning_starts, batch_size=cfg.batch_size,
@@ -193,6 +195,9 @@ def sb3_model(job: Job, env, steps: int):  # noqa: ANN001
                       optimizer_kwargs=dict(betas=(cfg.adam_beta1, 0.999)))
         return CrossQ("MlpPolicy", env, learning_rate=cfg.critic_lr, policy_delay=cfg.policy_delay,
                       policy_kwargs=kwargs, **common)
+    if job.algo == "sac":  # helmsman's SAC critics have the actor's widths
+        kwargs = dict(net_arch=dict(pi=list(cfg.hidden), qf=list(cfg.hidden)), n_critics=cfg.n_critics)
+        return SAC("MlpPolicy", env, learning_rate=cfg.critic_lr, tau=cfg.tau, policy_kwargs=kwargs, **common)
     kwargs = dict(net_arch=dict(pi=list(cfg.hidden), qf=list(cfg.critic_hidden)), n_critics=cfg.n_critics,
                   n_quantiles=cfg.n_quantiles)
     return TQC("MlpPolicy", env, learning_rate=cfg.critic_lr, tau=cfg.tau,
@@ -201,6 +206,7 @@ def sb3_model(job: Job, env, steps: int):  # noqa: ANN001
 
 def run_sb3(job: Job, folder: Path, steps: int, eval_every: int) -> None:
     from sb3_contrib import TQC, CrossQ
+    from stable_baselines3 import SAC
 
     torch.set_num_threads(1)
     env, eval_env = make_env(job.env), make_env(job.env)
@@ -208,7 +214,7 @@ def run_sb3(job: Job, folder: Path, steps: int, eval_every: int) -> None:
     latest = folder / "sb3_latest"
     if latest.is_file():
         ckpt = folder / latest.read_text().strip()
-        model = {"crossq": CrossQ, "tqc": TQC}[job.algo].load(ckpt / "model.zip", env=env, device="cpu")
+        model = {"sac": SAC, "crossq": CrossQ, "tqc": TQC}[job.algo].load(ckpt / "model.zip", env=env, device="cpu")
         model.load_replay_buffer(ckpt / "buffer.pkl")
     else:
         model = sb3_model(job, env, steps)
@@ -280,7 +286,7 @@ def summary(root: Path, jobs: list[Job], steps: int) -> str:
                 values = np.array([v for _, v in finals])
                 mean = f"{values.mean():.0f} +- {values.std():.0f}" if len(values) else "-"
                 met = ("yes" if values.mean() >= GOALS[env] else "no") if len(values) else "-"
-                label = "sb3-contrib" if lib == "sb3" else lib
+                label = ("SB3" if group[0].algo == "sac" else "sb3-contrib") if lib == "sb3" else lib
                 wall = f"{np.mean(walls):.0f}" if walls else "-"
                 lines.append(f"| {label} | {kind} | {len(finals)}/{len(group)} | "
                              f"{', '.join(f's{s}: {v:.0f}' for s, v in finals) or '-'} | {mean} | {met} | "
