@@ -180,11 +180,17 @@ def run_helmsman(job: Job, folder: Path, steps: int, eval_every: int) -> None:
 
 
 # -- sb3-contrib ----------------------------------------------------------------------------------
-def sb3_model(job: Job, env, steps: int):  # noqa: ANN001
-    """SB3's or sb3-contrib's algorithm with helmsman's settings for the same algorithm and env."""
+def sb3_class(algo: str) -> type:
+    """SB3's SAC or sb3-contrib's CrossQ / TQC (imported here: they are an optional extra)."""
     from sb3_contrib import TQC, CrossQ
     from stable_baselines3 import SAC
 
+    return {"sac": SAC, "crossq": CrossQ, "tqc": TQC}[algo]
+
+
+def sb3_model(job: Job, env, steps: int):  # noqa: ANN001
+    """SB3's or sb3-contrib's algorithm with helmsman's settings for the same algorithm and env."""
+    cls = sb3_class(job.algo)
     cfg = helmsman_config(job, steps, steps, Path("unused"))
     common = dict(buffer_size=cfg.buffer_size, learning_starts=cfg.learning_starts, batch_size=cfg.batch_size,
                   gamma=cfg.gamma, train_freq=1, gradient_steps=cfg.utd_ratio, ent_coef="auto",
@@ -193,28 +199,25 @@ def sb3_model(job: Job, env, steps: int):  # noqa: ANN001
         kwargs = dict(net_arch=dict(pi=list(cfg.hidden), qf=list(cfg.critic_hidden)), n_critics=cfg.n_critics,
                       batch_norm_momentum=cfg.renorm_momentum, renorm_warmup_steps=cfg.renorm_warmup_steps,
                       optimizer_kwargs=dict(betas=(cfg.adam_beta1, 0.999)))
-        return CrossQ("MlpPolicy", env, learning_rate=cfg.critic_lr, policy_delay=cfg.policy_delay,
-                      policy_kwargs=kwargs, **common)
+        return cls("MlpPolicy", env, learning_rate=cfg.critic_lr, policy_delay=cfg.policy_delay,
+                   policy_kwargs=kwargs, **common)
     if job.algo == "sac":  # helmsman's SAC critics have the actor's widths
         kwargs = dict(net_arch=dict(pi=list(cfg.hidden), qf=list(cfg.hidden)), n_critics=cfg.n_critics)
-        return SAC("MlpPolicy", env, learning_rate=cfg.critic_lr, tau=cfg.tau, policy_kwargs=kwargs, **common)
+        return cls("MlpPolicy", env, learning_rate=cfg.critic_lr, tau=cfg.tau, policy_kwargs=kwargs, **common)
     kwargs = dict(net_arch=dict(pi=list(cfg.hidden), qf=list(cfg.critic_hidden)), n_critics=cfg.n_critics,
                   n_quantiles=cfg.n_quantiles)
-    return TQC("MlpPolicy", env, learning_rate=cfg.critic_lr, tau=cfg.tau,
+    return cls("MlpPolicy", env, learning_rate=cfg.critic_lr, tau=cfg.tau,
                top_quantiles_to_drop_per_net=cfg.top_quantiles_to_drop_per_net, policy_kwargs=kwargs, **common)
 
 
 def run_sb3(job: Job, folder: Path, steps: int, eval_every: int) -> None:
-    from sb3_contrib import TQC, CrossQ
-    from stable_baselines3 import SAC
-
     torch.set_num_threads(1)
     env, eval_env = make_env(job.env), make_env(job.env)
     progress = load_progress(folder)
     latest = folder / "sb3_latest"
     if latest.is_file():
         ckpt = folder / latest.read_text().strip()
-        model = {"sac": SAC, "crossq": CrossQ, "tqc": TQC}[job.algo].load(ckpt / "model.zip", env=env, device="cpu")
+        model = sb3_class(job.algo).load(ckpt / "model.zip", env=env, device="cpu")
         model.load_replay_buffer(ckpt / "buffer.pkl")
     else:
         model = sb3_model(job, env, steps)
