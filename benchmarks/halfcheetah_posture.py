@@ -27,13 +27,9 @@ import helmsman
 
 def policy(folder: str, checkpoint: str) -> tuple[Callable[[np.ndarray], np.ndarray], int]:
     """The deterministic action function and the env step of a helmsman or an SB3 job's policy."""
-    latest = (
-        Path(folder) / "sb3_latest"
-    )  # sample_efficiency's sb3-ALGO-ENV-sN folder names its latest save
+    latest = Path(folder) / "sb3_latest"  # sample_efficiency's sb3-ALGO-ENV-sN folder names its latest save
     if latest.is_file():
-        model = sb3_class(Path(folder).name.split("-")[1]).load(
-            Path(folder) / latest.read_text().strip() / "model.zip", device="cpu"
-        )
+        model = sb3_class(Path(folder).name.split("-")[1]).load(Path(folder) / latest.read_text().strip() / "model.zip", device="cpu")
         return (lambda obs: model.predict(obs, deterministic=True)[0]), int(model.num_timesteps)
     run = helmsman.load(folder, checkpoint=checkpoint)
     return run.act, run.step
@@ -56,41 +52,20 @@ def posture(folder: str, episodes: int, checkpoint: str) -> list[str]:
         returns.append(total)
     env.close()
     cos = np.cos(pitch)
-    return [
-        folder,
-        str(step),
-        f"{np.mean(returns):.0f}",
-        f"{np.mean(cos):+.2f}",
-        f"{np.degrees(np.median(np.abs(pitch))):.0f}",
-        f"{np.mean(cos < 0):.2f}",
-        f"{np.mean(speed):.2f}",
-    ]
+    return [folder, str(step), f"{np.mean(returns):.0f}", f"{np.mean(cos):+.2f}",
+            f"{np.degrees(np.median(np.abs(pitch))):.0f}", f"{np.mean(cos < 0):.2f}", f"{np.mean(speed):.2f}"]
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument(
-        "runs", nargs="+", help="HalfCheetah-v5 run folders (helmsman) or sb3-* job folders"
-    )
+    parser.add_argument("runs", nargs="+", help="HalfCheetah-v5 run folders (helmsman) or sb3-* job folders")
     parser.add_argument("--episodes", type=int, default=3)
     parser.add_argument("--checkpoint", choices=("last", "best"), default="last")
     args = parser.parse_args()
     torch.set_num_threads(1)
     rows = [posture(r, args.episodes, args.checkpoint) for r in args.runs]
-    print(
-        markdown_table(
-            [
-                "run",
-                "step",
-                "return",
-                "mean cos(pitch)",
-                "median |pitch| deg",
-                "share of steps flipped",
-                "mean forward speed m/s",
-            ],
-            rows,
-        )
-    )
+    header = ["run", "step", "return", "mean cos(pitch)", "median |pitch| deg", "share of steps flipped", "mean forward speed m/s"]
+    print(markdown_table(header, rows))
 
 
 if __name__ == "__main__":
