@@ -20,16 +20,15 @@ import gymnasium as gym
 import numpy as np
 import torch
 from common import markdown_table
-from sample_efficiency import sb3_class
+from sample_efficiency import sb3_class, sb3_latest
 
 import helmsman
 
 
 def policy(folder: str, checkpoint: str) -> tuple[Callable[[np.ndarray], np.ndarray], int]:
     """The deterministic action function and the env step of a helmsman or an SB3 job's policy."""
-    latest = Path(folder) / "sb3_latest"  # sample_efficiency's sb3-ALGO-ENV-sN folder names its latest save
-    if latest.is_file():
-        model = sb3_class(Path(folder).name.split("-")[1]).load(Path(folder) / latest.read_text().strip() / "model.zip", device="cpu")
+    if (ckpt := sb3_latest(Path(folder))) is not None:  # sample_efficiency's sb3-ALGO-ENV-sN folder
+        model = sb3_class(Path(folder).name.split("-")[1]).load(ckpt / "model.zip", device="cpu")
         return (lambda obs: model.predict(obs, deterministic=True)[0]), int(model.num_timesteps)
     run = helmsman.load(folder, checkpoint=checkpoint)
     return run.act, run.step

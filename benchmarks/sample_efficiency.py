@@ -210,13 +210,18 @@ def sb3_model(job: Job, env, steps: int):  # noqa: ANN001
                top_quantiles_to_drop_per_net=cfg.top_quantiles_to_drop_per_net, policy_kwargs=kwargs, **common)
 
 
+def sb3_latest(folder: Path) -> Path | None:
+    """The newest saved chunk (``model.zip``, ``buffer.pkl``) of an SB3 job folder; None before the first."""
+    latest = folder / "sb3_latest"
+    return folder / latest.read_text().strip() if latest.is_file() else None
+
+
 def run_sb3(job: Job, folder: Path, steps: int, eval_every: int) -> None:
     torch.set_num_threads(1)
     env, eval_env = make_env(job.env), make_env(job.env)
     progress = load_progress(folder)
     latest = folder / "sb3_latest"
-    if latest.is_file():
-        ckpt = folder / latest.read_text().strip()
+    if (ckpt := sb3_latest(folder)) is not None:
         model = sb3_class(job.algo).load(ckpt / "model.zip", env=env, device="cpu")
         model.load_replay_buffer(ckpt / "buffer.pkl")
     else:
