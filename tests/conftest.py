@@ -117,9 +117,9 @@ SMALL = dict(
 
 def small_config(env: str, run_dir: str | os.PathLike, **overrides):
     """A tiny SAC config (no preset) for ``env`` writing into ``run_dir``."""
-    from helmsman.algos.sac import make_config
+    from helmsman.algos.sac import SPEC
 
-    return make_config(env, None, run_dir=str(run_dir), **{**SMALL, **overrides})
+    return SPEC.make_config(env, None, run_dir=str(run_dir), **{**SMALL, **overrides})
 
 
 # -- the CLI in a subprocess ----------------------------------------------------------------------

@@ -16,7 +16,9 @@ import helmsman
 from helmsman.algos import ALGORITHMS, crossq, sac, tqc
 from helmsman.buffers import Batch
 from helmsman.nets import BatchRenorm, CriticEnsemble, RenormSettings
-from helmsman.runs import RunDir, load_checkpoint, read_metrics
+from helmsman.checkpoints import load_checkpoint
+from helmsman.metrics import read_metrics
+from helmsman.runs import RunDir
 
 OBS_DIM, ACT_DIM = 3, 2
 LOW, HIGH = np.array([-1.0, 0.0]), np.array([3.0, 0.5])
@@ -237,17 +239,17 @@ def test_actor_loss_leaves_no_gradient_on_the_critics(algo):
     if algo == "crossq":
         agent, _ = crossq_agent()
         stats = copy.deepcopy(agent.critic.state_dict())
-        loss, _, _ = crossq.actor_loss(agent, obs, alpha)
+        loss, _ = crossq.actor_loss(agent, obs, alpha)
         for k, v in agent.critic.state_dict().items():  # eval mode: no statistics update either
             assert torch.equal(v, stats[k]), k
     elif algo == "tqc":
         agent, _ = tqc_agent()
-        loss, _, _ = tqc.actor_loss(agent, obs, alpha)
+        loss, _ = tqc.actor_loss(agent, obs, alpha)
     else:
-        cfg = sac.make_config("Pendulum-v1", "droq", hidden=(32, 32))
+        cfg = sac.SPEC.make_config("Pendulum-v1", "droq", hidden=(32, 32))
         agent = sac.SACAgent(OBS_DIM, ACT_DIM, LOW, HIGH, cfg)
         assert len(agent.critic.norm_weights) == 2 and agent.critic.dropout == 0.01
-        loss, _, _ = sac.actor_loss(agent, obs, alpha)
+        loss, _ = sac.actor_loss(agent, obs, alpha)
     loss.backward()
     assert all(p.grad is None for p in agent.critic.parameters())
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in agent.actor.parameters())
@@ -276,28 +278,28 @@ def test_crossq_refuses_a_tau_it_would_ignore(tmp_path):
 
 
 def test_droq_presets():
-    droq = sac.make_config("Pendulum-v1", "droq")
+    droq = sac.SPEC.make_config("Pendulum-v1", "droq")
     assert (droq.utd_ratio, droq.policy_delay, droq.critic_dropout, droq.critic_layer_norm) == (20, 20, 0.01, True)
     assert droq.actor_lr == 3e-4  # a named preset replaces the env's ...
-    both = sac.make_config("Pendulum-v1", "pendulum-droq")
+    both = sac.SPEC.make_config("Pendulum-v1", "pendulum-droq")
     assert both.actor_lr == 1e-3 and both.critic_layer_norm  # ... so this one holds both
     assert (both.utd_ratio, both.policy_delay, both.learning_starts) == (10, 10, 500)
-    assert sac.make_config("Pendulum-v1").learning_starts == 1_000
-    assert sac.make_config("Pendulum-v1").critic_dropout == 0.0  # the auto preset is unchanged
+    assert sac.SPEC.make_config("Pendulum-v1").learning_starts == 1_000
+    assert sac.SPEC.make_config("Pendulum-v1").critic_dropout == 0.0  # the auto preset is unchanged
 
 
 def test_tqc_presets_follow_rl_zoo_or_the_paper_per_env_and_yield_to_the_user():
     envs = ("HalfCheetah-v5", "Hopper-v5", "Walker2d-v5", "Pusher-v5", "Pendulum-v1")
-    drops = {env: tqc.make_config(env).top_quantiles_to_drop_per_net for env in envs}
+    drops = {env: tqc.SPEC.make_config(env).top_quantiles_to_drop_per_net for env in envs}
     assert drops == {"HalfCheetah-v5": 2, "Hopper-v5": 5, "Walker2d-v5": 2, "Pusher-v5": 2, "Pendulum-v1": 2}
-    paper = {env: tqc.make_config(env, "mujoco-paper").top_quantiles_to_drop_per_net for env in envs[:3]}
+    paper = {env: tqc.SPEC.make_config(env, "mujoco-paper").top_quantiles_to_drop_per_net for env in envs[:3]}
     assert paper == {"HalfCheetah-v5": 0, "Hopper-v5": 5, "Walker2d-v5": 2}
-    zoo, big = tqc.make_config("HalfCheetah-v5"), tqc.make_config("HalfCheetah-v5", "mujoco-paper")
+    zoo, big = tqc.SPEC.make_config("HalfCheetah-v5"), tqc.SPEC.make_config("HalfCheetah-v5", "mujoco-paper")
     assert (zoo.n_critics, zoo.critic_hidden, zoo.learning_starts) == (2, (256, 256), 10_000)  # sb3-contrib's
     assert (big.n_critics, big.critic_hidden, big.learning_starts) == (5, (512, 512, 512), 10_000)
-    assert tqc.make_config("Hopper-v5", top_quantiles_to_drop_per_net=1).top_quantiles_to_drop_per_net == 1
-    assert tqc.make_config("Hopper-v5", "mujoco-paper", top_quantiles_to_drop_per_net=1).top_quantiles_to_drop_per_net == 1
-    assert tqc.make_config("Hopper-v5", None).top_quantiles_to_drop_per_net == 2  # no preset: the default
+    assert tqc.SPEC.make_config("Hopper-v5", top_quantiles_to_drop_per_net=1).top_quantiles_to_drop_per_net == 1
+    assert tqc.SPEC.make_config("Hopper-v5", "mujoco-paper", top_quantiles_to_drop_per_net=1).top_quantiles_to_drop_per_net == 1
+    assert tqc.SPEC.make_config("Hopper-v5", None).top_quantiles_to_drop_per_net == 2  # no preset: the default
 
 
 # -- through the shared loop ----------------------------------------------------------------------

@@ -18,7 +18,9 @@ from helmsman.envs import make_vec_env, restore_vec_env, snapshot_vec_env
 from helmsman.errors import HelmsmanError
 from helmsman.nets import GaussianActor
 from helmsman.normalize import ObsNormalizer, RewardScaler
-from helmsman.runs import RunDir, load_checkpoint, read_metrics
+from helmsman.checkpoints import load_checkpoint
+from helmsman.metrics import read_metrics
+from helmsman.runs import RunDir
 
 TINY = dict(num_envs=2, n_steps=64, hidden=(16, 16), batch_size=64, n_epochs=2, eval_every=256,
             eval_episodes=1, log_every=128, progress=False, tensorboard=False)
@@ -30,7 +32,7 @@ def _in_tmp_dir(tmp_path, monkeypatch):
 
 
 def tiny_ppo(env: str, run_dir, **overrides):
-    return ppo.make_config(env, None, run_dir=str(run_dir), **{**TINY, **overrides})
+    return ppo.SPEC.make_config(env, None, run_dir=str(run_dir), **{**TINY, **overrides})
 
 
 def capture_rollouts(monkeypatch, module):
@@ -126,7 +128,7 @@ def test_gaussian_env_action_is_clipped_but_the_stored_sample_is_not():
 
 def test_stored_samples_in_a_run_are_unclipped_with_their_log_probs(monkeypatch, tmp_path):
     seen = capture_rollouts(monkeypatch, ppo)
-    ppo.train(tiny_ppo("InvertedPendulum-v5", tmp_path / "r", steps=128, init_log_std=0.5))
+    ppo.SPEC.train(tiny_ppo("InvertedPendulum-v5", tmp_path / "r", steps=128, init_log_std=0.5))
     state, rollout = seen[0]
     assert (rollout.sample.abs() > 1).any()
     actor = GaussianActor(4, 1, np.array([-3.0]), np.array([3.0]), (16, 16), init_log_std=0.5)
@@ -138,7 +140,7 @@ def test_stored_samples_in_a_run_are_unclipped_with_their_log_probs(monkeypatch,
 def test_squashed_variant_stored_log_probs_equal_recomputed_ones(monkeypatch, tmp_path):
     seen = capture_rollouts(monkeypatch, ppo)
     cfg = tiny_ppo("Pendulum-v1", tmp_path / "r", steps=128, squash=True, norm_obs=True, init_log_std=1.0)
-    ppo.train(cfg)
+    ppo.SPEC.train(cfg)
     state, rollout = seen[0]
     actor = GaussianActor(3, 1, np.array([-2.0]), np.array([2.0]), (16, 16), squash=True, norm_obs=True)
     actor.load_state_dict(state)
@@ -185,12 +187,12 @@ def test_resume_equals_uninterrupted(env, tmp_path):
     # 2 envs x 64 steps; the cut at 200 falls mid-rollout (row 36 of the second one)
     extra = dict(steps=512, norm_obs=True, norm_reward=True)
     a, b = tmp_path / "a", tmp_path / "b"
-    ppo.train(tiny_ppo(env, a, **extra))
-    first = ppo.train(tiny_ppo(env, b, **extra), stop_at=200)
+    ppo.SPEC.train(tiny_ppo(env, a, **extra))
+    first = ppo.SPEC.train(tiny_ppo(env, b, **extra), stop_at=200)
     assert first.interrupted and first.step == 200
     ckpt = load_checkpoint(RunDir(b).last)
     assert ckpt["buffer"]["pos"] == 36 and ckpt["envs"] is not None
-    second = ppo.train(ppo.config_from_run(b), resume=True)
+    second = ppo.SPEC.train(ppo.SPEC.config_from_run(b), resume=True)
     assert second.step == 512 and not second.interrupted
     ma, mb = without_time(read_metrics(a)), without_time(read_metrics(b))
     assert {"train/approx_kl", "train/clip_fraction", "train/explained_variance", "eval/return"} <= set(ma)
@@ -216,7 +218,7 @@ def test_trpo_and_reinforce_train_and_load(tmp_path):
 
 def test_async_vector_env_trains(tmp_path):
     # 2 x 128 steps: both envs end their 200-step episode (final_obs through the worker processes)
-    run = ppo.train(tiny_ppo("Pendulum-v1", tmp_path / "r", steps=512, vector="async", n_epochs=1))
+    run = ppo.SPEC.train(tiny_ppo("Pendulum-v1", tmp_path / "r", steps=512, vector="async", n_epochs=1))
     assert run.step == 512
     assert len(read_metrics(run.run_dir)["rollout/ep_return"]) == 2
     assert load_checkpoint(RunDir(tmp_path / "r").last)["envs"] is None  # not snapshotted: documented
@@ -235,7 +237,7 @@ def test_non_finite_env_output_stops_with_a_checkpoint(env_id, tmp_path):
 
     cfg = tiny_ppo(env_id, tmp_path / "r", steps=512, num_envs=1, n_steps=32)
     with pytest.raises(HelmsmanError, match="non-finite|reward at env step"):
-        ppo.train(cfg)
+        ppo.SPEC.train(cfg)
     ckpt = load_checkpoint(RunDir(tmp_path / "r").last)
     assert ckpt["loop"]["step"] == BAD_STEP - 1 and ckpt["envs"] is None
     assert ckpt["buffer"]["pos"] == (BAD_STEP - 1) % 32

@@ -11,9 +11,11 @@ import torch
 from conftest import run_cli
 
 import helmsman
+import helmsman.metrics
 from helmsman.algos import ppo
 from helmsman.onpolicy import ActorCritic, RolloutBatch
-from helmsman.runs import RunDir, load_checkpoint
+from helmsman.checkpoints import load_checkpoint
+from helmsman.runs import RunDir
 
 
 @pytest.fixture(autouse=True)
@@ -37,10 +39,10 @@ def record_losses(monkeypatch):
 @pytest.mark.parametrize("squash,norm_obs", [(False, False), (True, True)])
 def test_ratio_is_exactly_one_on_the_first_minibatch(monkeypatch, tmp_path, squash, norm_obs):
     calls = record_losses(monkeypatch)
-    cfg = ppo.make_config("InvertedPendulum-v5", None, run_dir=str(tmp_path / "r"), steps=128, num_envs=2,
+    cfg = ppo.SPEC.make_config("InvertedPendulum-v5", None, run_dir=str(tmp_path / "r"), steps=128, num_envs=2,
                           n_steps=64, batch_size=32, n_epochs=2, hidden=(16, 16), squash=squash,
                           norm_obs=norm_obs, eval_every=10**6, eval_episodes=1, progress=False, tensorboard=False)
-    ppo.train(cfg)
+    ppo.SPEC.train(cfg)
     assert len(calls) == 2 * 4  # 2 epochs of 128 / 32 minibatches
     first = calls[0]
     # Same parameters, same samples: 1 up to float32 rounding (a [N, D] matmul at collection, a
@@ -52,7 +54,7 @@ def test_ratio_is_exactly_one_on_the_first_minibatch(monkeypatch, tmp_path, squa
 
 
 def test_clipped_surrogate_and_value_clipping():
-    cfg = ppo.make_config("Pendulum-v1", None, hidden=(8,), clip_value=True, norm_adv=False)
+    cfg = ppo.SPEC.make_config("Pendulum-v1", None, hidden=(8,), clip_value=True, norm_adv=False)
     torch.manual_seed(0)
     agent = ActorCritic(3, 1, np.array([-2.0]), np.array([2.0]), cfg)
     obs = torch.randn(16, 3)
@@ -71,32 +73,33 @@ def test_clipped_surrogate_and_value_clipping():
 
 
 def test_target_kl_stops_the_epochs_early(tmp_path):
-    cfg = ppo.make_config("Pendulum-v1", None, run_dir=str(tmp_path / "r"), steps=64, num_envs=1, n_steps=64,
-                          batch_size=16, n_epochs=50, hidden=(8,), target_kl=1e-9, learning_rate=1e-2,
+    cfg = ppo.SPEC.make_config("Pendulum-v1", None, run_dir=str(tmp_path / "r"), steps=64, num_envs=1, n_steps=64,
+                          batch_size=16, n_epochs=50, hidden=(8,), target_kl=1e-9, lr=1e-2,
                           eval_every=10**6, eval_episodes=1, progress=False, tensorboard=False)
-    run = ppo.train(cfg)
-    epochs = helmsman.runs.read_metrics(run.run_dir)["train/epochs"]
+    run = ppo.SPEC.train(cfg)
+    epochs = helmsman.metrics.read_metrics(run.run_dir)["train/epochs"]
     assert epochs[-1][1] < 50
 
 
 def test_lr_anneals_linearly(tmp_path):
-    cfg = ppo.make_config("Pendulum-v1", None, run_dir=str(tmp_path / "r"), steps=256, num_envs=2, n_steps=32,
+    cfg = ppo.SPEC.make_config("Pendulum-v1", None, run_dir=str(tmp_path / "r"), steps=256, num_envs=2, n_steps=32,
                           hidden=(8,), n_epochs=1, log_every=1, eval_every=10**6, eval_episodes=1,
                           progress=False, tensorboard=False)
-    lrs = [v for _, v in helmsman.runs.read_metrics(ppo.train(cfg).run_dir)["train/learning_rate"]]
+    lrs = [v for _, v in helmsman.metrics.read_metrics(ppo.SPEC.train(cfg).run_dir)["train/learning_rate"]]
     np.testing.assert_allclose(lrs, [3e-4 * (1 - i / 4) for i in range(4)], rtol=1e-5)
 
 
 def test_presets():
-    assert ppo.make_config("HalfCheetah-v5").norm_obs  # mujoco preset
-    cheetah = ppo.make_config("HalfCheetah-v5")
-    assert (cheetah.n_steps, cheetah.batch_size, cheetah.n_epochs, cheetah.learning_rate) == (2048, 64, 10, 3e-4)
+    assert ppo.SPEC.make_config("HalfCheetah-v5").norm_obs  # mujoco preset
+    cheetah = ppo.SPEC.make_config("HalfCheetah-v5")
+    assert (cheetah.n_steps, cheetah.batch_size, cheetah.n_epochs, cheetah.lr) == (2048, 64, 10, 3e-4)
     assert (cheetah.gamma, cheetah.gae_lambda, cheetah.clip_coef) == (0.99, 0.95, 0.2)
-    assert ppo.preset_for("InvertedPendulum-v5") == "invertedpendulum"
+    assert ppo.SPEC.default_preset("InvertedPendulum-v5") == "invertedpendulum"
+    assert ppo.SPEC.make_config("Pendulum-v1", learning_rate=1e-3).lr == 1e-3  # the old name still reads
     with pytest.raises(helmsman.HelmsmanError, match="unknown PPO setting"):
-        ppo.make_config("Pendulum-v1", learning_rat=1.0)
+        ppo.SPEC.make_config("Pendulum-v1", learning_rat=1.0)
     with pytest.raises(helmsman.HelmsmanError, match="invalid PPO config"):
-        ppo.train(replace(ppo.make_config("Pendulum-v1"), clip_coef=0.0))
+        ppo.SPEC.train(replace(ppo.SPEC.make_config("Pendulum-v1"), clip_coef=0.0))
 
 
 def test_cli_train_and_evaluate_ppo(tmp_path):

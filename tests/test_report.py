@@ -9,11 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from helmsman.algos.sac import make_config
+from helmsman.algos.sac import SPEC as SAC
 from helmsman.cli import main
 from helmsman.errors import HelmsmanError
 from helmsman.report import bootstrap_ci, find_runs, group_runs, iqm, iqm_weights, load_run, report
-from helmsman.runs import MetricsLogger, RunDir, write_config
+from helmsman.metrics import MetricsLogger
+from helmsman.runs import RunDir, write_config
 
 
 # -- IQM ------------------------------------------------------------------------------------------
@@ -84,7 +85,7 @@ def test_bootstrap_resamples_within_strata_and_over_curves():
 # -- the report against the CSVs ------------------------------------------------------------------
 def fake_run(path: Path, seed: int, lr: float, evals: list[tuple[int, float]], steps: int = 300) -> Path:
     """A run folder as training writes it (config.json, metrics.csv), with the given evaluations."""
-    cfg = make_config("Pendulum-v1", None, steps=steps, seed=seed, run_dir=str(path),
+    cfg = SAC.make_config("Pendulum-v1", None, steps=steps, seed=seed, run_dir=str(path),
                       actor_lr=lr, critic_lr=lr, alpha_lr=lr)
     run = RunDir(path).create()
     write_config(run, "sac", cfg)

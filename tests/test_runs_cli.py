@@ -30,12 +30,14 @@ from conftest import (
 )
 
 import helmsman
-import helmsman.runs
+import helmsman.checkpoints
 from helmsman import load
 from helmsman import train as api_train
-from helmsman.algos.sac import config_from_run, make_config, train
+from helmsman.algos.sac import SPEC as SAC
 from helmsman.errors import HelmsmanError
-from helmsman.runs import RunDir, load_checkpoint, read_metrics, save_checkpoint, write_config
+from helmsman.checkpoints import load_checkpoint, save_checkpoint
+from helmsman.metrics import read_metrics
+from helmsman.runs import RunDir, write_config
 
 
 @pytest.fixture(autouse=True)
@@ -82,11 +84,11 @@ def resume_pair(env: str, root: Path, cut: int = 300, tensorboard: bool = False)
     if key not in _PAIRS:
         a, b = root / f"{env}-a", root / f"{env}-b{cut}"
         if not a.exists():
-            train(small_config(env, a, steps=600, tensorboard=tensorboard))
-        first = train(small_config(env, b, steps=600, tensorboard=tensorboard), stop_at=cut)
+            SAC.train(small_config(env, a, steps=600, tensorboard=tensorboard))
+        first = SAC.train(small_config(env, b, steps=600, tensorboard=tensorboard), stop_at=cut)
         assert first.step == cut and first.interrupted
         ckpt = load_checkpoint(RunDir(b).last)
-        second = train(config_from_run(b), resume=True)
+        second = SAC.train(SAC.config_from_run(b), resume=True)
         assert second.step == 600 and not second.interrupted
         _PAIRS[key] = (a, b, ckpt)
     return _PAIRS[key]
@@ -198,7 +200,7 @@ def test_checkpoint_write_is_atomic(pendulum_copy, monkeypatch):
         raise OSError("disk full (simulated)")
 
     monkeypatch.setattr(torch, "save", failing_save)
-    assert helmsman.runs.torch.save is failing_save
+    assert helmsman.checkpoints.torch.save is failing_save
     with pytest.raises(OSError, match="simulated"):
         save_checkpoint(run.last, {"algo": "sac"})
     assert run.last.read_bytes() == before
@@ -206,7 +208,7 @@ def test_checkpoint_write_is_atomic(pendulum_copy, monkeypatch):
 
     # and from inside a training session: the old files survive the failed write
     with pytest.raises(OSError, match="simulated"):
-        train(config_from_run(pendulum_copy, steps=500), resume=True)
+        SAC.train(SAC.config_from_run(pendulum_copy, steps=500), resume=True)
     monkeypatch.undo()
     assert run.last.read_bytes() == before and run.best.read_bytes() == before_best
     assert sorted(p.name for p in run.checkpoints.iterdir()) == ["best.pt", "last.pt"]
@@ -218,7 +220,7 @@ def test_training_into_an_existing_run_without_resume_raises(pendulum_copy):
     run = RunDir(pendulum_copy)
     before = {p.name: p.read_bytes() for p in [run.config, run.metrics, run.last]}
     with pytest.raises(HelmsmanError, match="already holds a run") as info:
-        train(small_config("Pendulum-v1", pendulum_copy, steps=300))
+        SAC.train(small_config("Pendulum-v1", pendulum_copy, steps=300))
     assert "--resume" in str(info.value)
     assert {p.name: p.read_bytes() for p in [run.config, run.metrics, run.last]} == before
     with pytest.raises(HelmsmanError, match="run_dir"):
@@ -227,7 +229,7 @@ def test_training_into_an_existing_run_without_resume_raises(pendulum_copy):
 
 def test_resume_extends_a_finished_run(pendulum_copy):
     old = read_metrics(pendulum_copy)
-    result = train(config_from_run(pendulum_copy, steps=500), resume=True)
+    result = SAC.train(SAC.config_from_run(pendulum_copy, steps=500), resume=True)
     assert result.step == 500 and not result.interrupted
     new = read_metrics(pendulum_copy)
     assert [s for s, _ in new["eval/return"]] == [300, 400, 500]
@@ -268,7 +270,7 @@ def test_bad_checkpoint_is_a_clear_error(pendulum_copy, kind):
     for word in CHECKPOINT_ERRORS[kind]:
         assert word in str(info.value)
     with pytest.raises(HelmsmanError) as info:
-        train(config_from_run(pendulum_copy, steps=500), resume=True)
+        SAC.train(SAC.config_from_run(pendulum_copy, steps=500), resume=True)
     for word in CHECKPOINT_ERRORS[kind]:
         assert word in str(info.value)
     if kind == "other-algo":
@@ -289,7 +291,7 @@ def test_checkpoint_from_another_env_is_refused_on_resume(pendulum_run, tmp_path
     write_config(run, "sac", small_config("HalfCheetah-v5", cheetah, steps=600))
     shutil.copy(RunDir(pendulum_run).last, run.last)
     with pytest.raises(HelmsmanError) as info:
-        train(config_from_run(cheetah), resume=True)
+        SAC.train(SAC.config_from_run(cheetah), resume=True)
     message = str(info.value)
     assert "Pendulum-v1" in message and "HalfCheetah-v5" in message
 
@@ -303,7 +305,7 @@ def test_checkpoint_from_another_env_is_refused_on_resume(pendulum_run, tmp_path
 ])
 def test_unsuitable_env_is_a_clear_error(env_id, words, tmp_path):
     with pytest.raises(HelmsmanError) as info:
-        train(small_config(env_id, tmp_path / "run", steps=300))
+        SAC.train(small_config(env_id, tmp_path / "run", steps=300))
     for word in words:
         assert word in str(info.value), (word, str(info.value))
     assert not (tmp_path / "run").exists()  # no half-made run folder left behind
@@ -316,16 +318,16 @@ def test_env_without_render_mode_argument_trains(tmp_path):
 
     gym.make(NO_RENDER_MODE_ID).close()  # Gymnasium itself is fine with it
     make_env(NO_RENDER_MODE_ID).close()
-    result = train(small_config(NO_RENDER_MODE_ID, tmp_path / "run", steps=50, learning_starts=20,
+    result = SAC.train(small_config(NO_RENDER_MODE_ID, tmp_path / "run", steps=50, learning_starts=20,
                                 batch_size=16, eval_every=50))
     assert result.step == 50
 
 
 def test_unknown_preset_and_setting():
     with pytest.raises(HelmsmanError, match="unknown preset 'foo'"):
-        make_config("Pendulum-v1", "foo")
+        SAC.make_config("Pendulum-v1", "foo")
     with pytest.raises(HelmsmanError, match="stpes"):
-        make_config("Pendulum-v1", None, stpes=3)
+        SAC.make_config("Pendulum-v1", None, stpes=3)
     with pytest.raises(HelmsmanError, match="unknown algorithm 'td4'"):
         api_train("td4", "Pendulum-v1", steps=10)
 
@@ -338,7 +340,7 @@ def test_non_finite_env_output_stops_with_a_checkpoint(env_id, what, tmp_path):
     run_dir = tmp_path / "run"
     cfg = small_config(env_id, run_dir, steps=200, learning_starts=20, batch_size=16, log_every=10)
     with pytest.raises(HelmsmanError) as info:
-        train(cfg)
+        SAC.train(cfg)
     message = str(info.value)
     assert what in message and f"step {BAD_STEP}" in message and env_id in message
     ckpt = load_checkpoint(RunDir(run_dir).last, algo="sac", env_id=env_id)

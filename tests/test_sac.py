@@ -15,24 +15,18 @@ import torch
 from torch import nn
 
 from helmsman.algos import sac
-from helmsman.algos.sac import (
-    Optimizers,
-    SACAgent,
-    actor_loss,
-    critic_loss,
-    make_config,
-    update,
-)
+from helmsman.algos.sac import SACAgent, actor_loss, critic_loss, update
+from helmsman.nets import Optimizers
 from helmsman.buffers import Batch
 from helmsman.nets import make_adam
-from helmsman.offpolicy import alpha_loss
+from helmsman.maxent import alpha_loss
 
 OBS_DIM, ACT_DIM = 3, 2
 LOW, HIGH = np.array([-1.0, 0.0]), np.array([3.0, 0.5])
 
 
 def make_agent(seed: int = 0, **overrides):
-    cfg = make_config("Pendulum-v1", None, hidden=(32, 32), batch_size=64, **overrides)
+    cfg = sac.SPEC.make_config("Pendulum-v1", None, hidden=(32, 32), batch_size=64, **overrides)
     torch.manual_seed(seed)
     agent = SACAgent(OBS_DIM, ACT_DIM, LOW, HIGH, cfg)
     opt = Optimizers(
@@ -70,7 +64,7 @@ def test_actor_loss_leaves_no_gradient_on_the_critics():
     agent, _, _ = make_agent()
     batch = random_batch()
     alpha = agent.log_alpha.detach().exp()
-    loss, log_prob, info = actor_loss(agent, batch.obs, alpha)
+    loss, info = actor_loss(agent, batch.obs, alpha)
     loss.backward()
     for p in agent.critic.parameters():
         assert p.grad is None or torch.count_nonzero(p.grad) == 0
@@ -80,9 +74,8 @@ def test_actor_loss_leaves_no_gradient_on_the_critics():
     assert all(g is not None for g in actor_grads)
     assert sum(float(g.abs().sum()) for g in actor_grads) > 0
     assert agent.log_alpha.grad is None
-    assert not log_prob.requires_grad
+    assert not info["train/entropy"].requires_grad
     assert set(info) >= {"train/entropy", "train/log_std_mean", "train/saturation"}
-    torch.testing.assert_close(info["train/entropy"], -log_prob.mean())
 
 
 def test_critic_loss_leaves_no_gradient_on_actor_target_or_alpha():
@@ -97,17 +90,17 @@ def test_critic_loss_leaves_no_gradient_on_actor_target_or_alpha():
 
 def test_alpha_loss_reaches_only_log_alpha_and_has_the_right_sign():
     agent, _, _ = make_agent()
-    _, log_prob, _ = actor_loss(agent, random_batch().obs, agent.log_alpha.detach().exp())
+    _, info = actor_loss(agent, random_batch().obs, agent.log_alpha.detach().exp())
     agent.zero_grad(set_to_none=True)
-    loss = alpha_loss(agent.log_alpha, log_prob, target_entropy=-2.0)
+    loss, _ = alpha_loss(agent.log_alpha, info["train/entropy"], target_entropy=-2.0)
     loss.backward()
     assert all(p.grad is None for p in agent.actor.parameters())
     assert all(p.grad is None for p in agent.critic.parameters())
-    torch.testing.assert_close(agent.log_alpha.grad, -(log_prob + -2.0).mean())
-    # entropy above target (-log pi > 2) => gradient pushes log alpha down (positive grad)
-    high_entropy = torch.full((8,), -5.0)
+    # d/d log_alpha of -E[log_alpha (log pi + target)] = H - target, H = -E[log pi]
+    torch.testing.assert_close(agent.log_alpha.grad, info["train/entropy"] - -2.0)
+    # entropy above target (H = 5 > -2) => gradient pushes log alpha down (positive grad)
     log_alpha = torch.tensor(0.0, requires_grad=True)
-    alpha_loss(log_alpha, high_entropy, -2.0).backward()
+    alpha_loss(log_alpha, torch.tensor(5.0), -2.0)[0].backward()
     assert log_alpha.grad > 0
 
 
@@ -141,9 +134,9 @@ def test_update_gradients_are_isolated(monkeypatch):
     real_actor_loss = sac.actor_loss
 
     def recording_actor_loss(*a, **k):
-        loss, log_prob, info = real_actor_loss(*a, **k)
-        seen["log_prob"] = log_prob
-        return loss, log_prob, info
+        loss, info = real_actor_loss(*a, **k)
+        seen["entropy"] = info["train/entropy"]
+        return loss, info
 
     monkeypatch.setattr(sac, "actor_loss", recording_actor_loss)
 
@@ -156,8 +149,8 @@ def test_update_gradients_are_isolated(monkeypatch):
     for before, after in zip(seen["critic_grads"], seen["critic_grads_at_actor_step"], strict=True):
         assert torch.equal(before, after)
     assert seen["log_alpha_at_actor_step"] is None
-    # log alpha's gradient is that of the alpha loss alone: -(log pi + target).mean()
-    expected = -(seen["log_prob"] + target_entropy).mean()
+    # log alpha's gradient is that of the alpha loss alone: -E[log pi + target] = H - target
+    expected = seen["entropy"] - target_entropy
     torch.testing.assert_close(seen["log_alpha_grad"], expected)
     # ... and the alpha loss added nothing to the actor's gradients
     for p, g in zip(agent.actor.parameters(), seen["actor_grads_at_alpha_step"], strict=True):
@@ -344,10 +337,9 @@ def test_optimizers_state_dict_round_trip():
 def test_fixed_alpha_in_a_training_run(tmp_path):
     from conftest import small_config
 
-    from helmsman.algos.sac import train
-    from helmsman.runs import read_metrics
+    from helmsman.metrics import read_metrics
 
-    train(small_config("Pendulum-v1", tmp_path / "run", steps=250, learning_starts=100,
+    sac.SPEC.train(small_config("Pendulum-v1", tmp_path / "run", steps=250, learning_starts=100,
                        log_every=50, eval_every=250, alpha=0.2))
     alphas = [v for _, v in read_metrics(tmp_path / "run")["train/alpha"]]
     assert len(alphas) == 4  # steps 100 (one update), 150, 200, 250

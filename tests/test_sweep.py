@@ -112,8 +112,8 @@ def test_sweep_runs_retries_skips_resumes_and_reports(local_ray, tmp_path, capsy
     # One trial was interrupted at step 100 by an earlier invocation: the sweep resumes it.
     space = Space.of("sac")
     first = next(t for t in plan(space, (0, 1), {"tau": ["0.005"]}, FIXED, 200, 1, 0) if t.key == GOOD[0])
-    cfg = space.module.make_config("Pendulum-v1", "auto", **first.overrides, run_dir=str(out / first.key))
-    assert space.module.train(cfg, stop_at=100).interrupted
+    cfg = space.spec.make_config("Pendulum-v1", "auto", **first.overrides, run_dir=str(out / first.key))
+    assert space.spec.train(cfg, stop_at=100).interrupted
 
     result = sweep("sac", "Pendulum-v1", seeds="0-1", grid={"tau": "0.005,0.01,2.0"}, overrides=FIXED,
                    steps=200, out=out, max_retries=1)

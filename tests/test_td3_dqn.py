@@ -12,8 +12,10 @@ from helmsman.algos import ALGORITHMS, dqn_grid, td3
 from helmsman.buffers import Batch
 from helmsman.errors import HelmsmanError
 from helmsman.nets import make_adam
-from helmsman.offpolicy import Optimizers
-from helmsman.runs import RunDir, load_checkpoint, read_metrics
+from helmsman.nets import Optimizers
+from helmsman.checkpoints import load_checkpoint
+from helmsman.metrics import read_metrics
+from helmsman.runs import RunDir
 
 OBS_DIM, ACT_DIM = 3, 2
 LOW, HIGH = np.array([-1.0, 0.0]), np.array([3.0, 0.5])

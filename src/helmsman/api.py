@@ -8,17 +8,13 @@ from typing import Any, Literal
 
 import numpy as np
 
-from helmsman.algos import ALGORITHMS
+from helmsman.algos import get as algorithm
+from helmsman.checkpoints import load_checkpoint
 from helmsman.envs import check_box_env, evaluate_policy, make_env
 from helmsman.errors import HelmsmanError
-from helmsman.runs import RunDir, load_checkpoint, read_config, read_metrics
-
-
-def algorithm(name: str) -> Any:
-    """The module of algorithm ``name``, with a clear error for an unknown one."""
-    if name not in ALGORITHMS:
-        raise HelmsmanError(f"unknown algorithm {name!r}; choose one of {', '.join(ALGORITHMS)}.")
-    return ALGORITHMS[name]
+from helmsman.metrics import read_metrics
+from helmsman.registry import AlgorithmSpec
+from helmsman.runs import RunDir, read_config
 
 
 @dataclass
@@ -31,6 +27,8 @@ class Run:
     policy: Any
     step: int
     interrupted: bool = False
+    spaces: dict[str, np.ndarray] | None = None
+    """``obs_low``, ``obs_high``, ``action_low``, ``action_high`` of the env it was trained on."""
 
     def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
         """Action(s) in the environment's units for raw observation(s)."""
@@ -56,8 +54,9 @@ def evaluate(policy: Any, env_id: str, algo: str, episodes: int, seed: int, dete
         env.close()
 
 
-def train(algo: str, env: str, steps: int | None = None, *, preset: str | None = "auto", resume: bool = False, **overrides: Any) -> Run:
-    """Train ``algo`` on ``env`` and return the :class:`Run`.
+def train(algo: str | AlgorithmSpec, env: str | None = None, steps: int | None = None, *, preset: str | None = "auto",
+          resume: bool = False, **overrides: Any) -> Run:
+    """Train ``algo`` (a name of :data:`helmsman.algos.ALGORITHMS`, or a spec) on ``env`` and return the :class:`Run`.
 
     ``overrides`` are config fields (``seed=1``, ``run_dir="runs/x"``, ``batch_size=512``...);
     unset ones come from the env's preset, then the defaults. Example::
@@ -65,7 +64,7 @@ def train(algo: str, env: str, steps: int | None = None, *, preset: str | None =
         run = helmsman.train("sac", "Pendulum-v1", steps=10_000)
         run.act(obs)  # deterministic action
     """
-    module = algorithm(algo)
+    spec = algo if isinstance(algo, AlgorithmSpec) else algorithm(algo)
     if steps is not None:
         overrides["steps"] = steps
     overrides.setdefault("progress", False)
@@ -73,11 +72,11 @@ def train(algo: str, env: str, steps: int | None = None, *, preset: str | None =
         run_dir = overrides.pop("run_dir", None)
         if not run_dir:
             raise HelmsmanError("resume=True needs the run_dir of the run to continue.")
-        cfg = module.config_from_run(run_dir, **overrides)
+        cfg = spec.config_from_run(run_dir, **overrides)
     else:
-        cfg = module.make_config(env, preset, **overrides)
-    result = module.train(cfg, resume=resume)
-    return Run(Path(result.run_dir), algo, cfg.env, result.policy, result.step, result.interrupted)
+        cfg = spec.make_config(env, preset, **overrides)
+    result = spec.train(cfg, resume=resume)
+    return Run(Path(result.run_dir), spec.name, cfg.env, result.policy, result.step, result.interrupted)
 
 
 def load(path: str | Path, checkpoint: Literal["best", "last"] = "best") -> Run:
@@ -93,10 +92,23 @@ def load(path: str | Path, checkpoint: Literal["best", "last"] = "best") -> Run:
     else:
         file = path
         ckpt = load_checkpoint(file)
-    module = algorithm(ckpt.get("algo", "?"))
-    policy = module.policy_from_checkpoint(ckpt, file)
+    policy = algorithm(ckpt.get("algo", "?")).policy_from_checkpoint(ckpt, file)
     step = ckpt["step"] if "step" in ckpt else ckpt["loop"]["step"]
-    return Run(file.parent.parent, ckpt["algo"], ckpt["env_id"], policy, int(step))
+    return Run(file.parent.parent, ckpt["algo"], ckpt["env_id"], policy, int(step), spaces=spaces_of(ckpt))
+
+
+def spaces_of(ckpt: dict) -> dict[str, np.ndarray]:
+    """The observation and action bounds a checkpoint was trained with; for older checkpoints,
+    which did not store the observation bounds, read from a new instance of their env."""
+    if "obs_low" in ckpt:
+        return {k: ckpt[k].double().numpy() for k in ("obs_low", "obs_high", "action_low", "action_high")}
+    env = make_env(ckpt["env_id"])
+    try:
+        obs, act = env.observation_space, env.action_space
+        return {"obs_low": obs.low.astype(np.float64), "obs_high": obs.high.astype(np.float64),
+                "action_low": act.low.astype(np.float64), "action_high": act.high.astype(np.float64)}
+    finally:
+        env.close()
 
 
 __all__ = ["Run", "evaluate", "load", "train"]

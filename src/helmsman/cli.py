@@ -20,11 +20,14 @@ from __future__ import annotations
 import json
 import sys
 from dataclasses import dataclass, field, make_dataclass
-from typing import Annotated, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import tyro
 
 from helmsman.errors import HelmsmanError
+
+if TYPE_CHECKING:
+    from helmsman.registry import AlgorithmSpec
 
 USAGE = """usage: helmsman COMMAND ...
 
@@ -52,39 +55,63 @@ def _flag_value(argv: list[str], flag: str) -> str | None:
     return value
 
 
-def _train(argv: list[str]) -> int:
+def _train_usage() -> str:
     from helmsman.algos import ALGORITHMS
 
+    width = max(map(len, ALGORITHMS))
+    lines = "\n".join(f"  {name:<{width}}  {spec.summary}" for name, spec in ALGORITHMS.items())
+    return ("usage: helmsman train ALGO [FLAGS]      train an agent; 'helmsman train ALGO --help' lists its flags\n"
+            "       helmsman train --resume RUN_DIR  continue a run from its last checkpoint\n\n"
+            f"algorithms:\n{lines}\n")
+
+
+def _renamed_flags(argv: list[str], renamed: dict[str, str]) -> list[str]:
+    """``argv`` with the flags of renamed fields under their new names (and a note on stderr)."""
+    flags = {f"--{old.replace('_', '-')}": f"--{new.replace('_', '-')}" for old, new in renamed.items()}
+    out = []
+    for arg in argv:
+        flag, sep, value = arg.partition("=")
+        if flag in flags:
+            print(f"note: {flag} is now {flags[flag]}.", file=sys.stderr)
+            arg = flags[flag] + sep + value
+        out.append(arg)
+    return out
+
+
+def _train(argv: list[str]) -> int:
+    from helmsman.algos import get
+
     if not argv or argv[0] in ("-h", "--help"):
-        print(USAGE.format(algos=", ".join(ALGORITHMS)))
+        print(_train_usage())
         return 0 if argv else 2
     if argv[0] == "--resume" or argv[0].startswith("--resume="):
         return _resume(argv)
-    name, rest = argv[0], argv[1:]
-    if name not in ALGORITHMS:
-        raise HelmsmanError(f"unknown algorithm {name!r}; choose one of {', '.join(ALGORITHMS)}.")
-    module = ALGORITHMS[name]
+    spec = get(argv[0])
+    rest = _renamed_flags(argv[1:], dict(spec.config.renamed))
+    for name in spec.config.retired:
+        if _flag_value(rest, f"--{name.replace('_', '-')}") is not None:
+            spec.make_config(preset=None, **{name: None})  # the one-sentence refusal
 
     # The preset depends on the env, so both are read before the flags are parsed in full.
-    env = _flag_value(rest, "--env") or module.Config.env
+    env = _flag_value(rest, "--env") or spec.config.env
     preset = _flag_value(rest, "--preset") or "auto"
-    defaults = module.make_config(env, None if preset == "none" else preset)
+    defaults = spec.make_config(env, preset)
     preset_help = (
         "Hyperparameter preset: 'auto' picks one by env id, 'none' keeps the plain defaults, "
-        f"or one of {', '.join(module.PRESETS)}. Flags you give override it."
+        f"or one of {', '.join(spec.presets)}. Flags you give override it."
     )
 
     # Built at run time: the config type and the preset list depend on the algorithm.
     train_args = make_dataclass(
         "TrainArgs",
         [
-            ("config", Annotated[module.Config, tyro.conf.arg(name="")]),
+            ("config", Annotated[spec.config, tyro.conf.arg(name="")]),
             ("preset", Annotated[str, tyro.conf.arg(help=preset_help)], field(default="auto")),
         ],
         frozen=True,
     )
-    args = tyro.cli(train_args, args=rest, default=train_args(defaults, preset), prog=f"helmsman train {name}")
-    return _run_training(module, args.config, resume=False)
+    args = tyro.cli(train_args, args=rest, default=train_args(defaults, preset), prog=f"helmsman train {spec.name}")
+    return _run_training(spec, args.config, resume=False)
 
 
 def _resume(argv: list[str]) -> int:
@@ -104,16 +131,15 @@ def _resume(argv: list[str]) -> int:
     algo, _ = read_config(args.resume)
     if algo not in ALGORITHMS:
         raise HelmsmanError(f"{args.resume!r} is a run of unknown algorithm {algo!r}.")
-    module = ALGORITHMS[algo]
+    spec = ALGORITHMS[algo]
     overrides: dict = {"progress": args.progress}
     if args.steps is not None:
         overrides["steps"] = args.steps
-    cfg = module.config_from_run(args.resume, **overrides)
-    return _run_training(module, cfg, resume=True)
+    return _run_training(spec, spec.config_from_run(args.resume, **overrides), resume=True)
 
 
-def _run_training(module, cfg, resume: bool) -> int:  # noqa: ANN001 - an algorithm module
-    result = module.train(cfg, resume=resume)
+def _run_training(spec: AlgorithmSpec, cfg: Any, resume: bool) -> int:
+    result = spec.train(cfg, resume=resume)
     if result.interrupted:
         print(
             f"Stopped at step {result.step:,} of {cfg.steps:,}; checkpoint written to "

@@ -34,7 +34,6 @@ import numpy as np
 import torch
 from torch import nn
 
-from helmsman.envs import make_env
 from helmsman.errors import HelmsmanError
 
 Format = Literal["onnx", "torchscript"]
@@ -219,19 +218,9 @@ def export_policy(
             f"the {run.algo.upper()} policy offers no deterministic_action(obs), "
             "so it cannot be exported."
         )
-    env = make_env(run.env_id)
-    try:
-        obs_space, action_space = env.observation_space, env.action_space
-    finally:
-        env.close()
-    if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
-        raise HelmsmanError(
-            f"{run.env_id}'s observation space is {obs_space}; export needs a flat Box."
-        )
-    if not isinstance(action_space, gym.spaces.Box) or len(action_space.shape) != 1:
-        raise HelmsmanError(
-            f"{run.env_id}'s action space is {action_space}; export needs a flat Box."
-        )
+    # The checkpoint carries the spaces the policy was trained on: no env is built.
+    obs_space = gym.spaces.Box(run.spaces["obs_low"].astype(np.float32), run.spaces["obs_high"].astype(np.float32))
+    action_space = gym.spaces.Box(run.spaces["action_low"].astype(np.float32), run.spaces["action_high"].astype(np.float32))
     low32, high32 = action_space.low.astype(np.float32), action_space.high.astype(np.float32)
     policy = policy.to("cpu").eval()
     module = DeployedPolicy(policy, low32, high32).eval()

@@ -55,6 +55,37 @@ def make_adam(params: Any, lr: float, eps: float = 1e-8, betas: tuple[float, flo
         return torch.optim.Adam(params, lr=lr, eps=eps, betas=betas, foreach=True)
 
 
+class Optimizers(dict):
+    """Named optimizers checkpointed together; ``None`` values are left out (a fixed alpha, say)."""
+
+    def __init__(self, **optimizers: torch.optim.Optimizer | None) -> None:
+        super().__init__({k: v for k, v in optimizers.items() if v is not None})
+
+    def state_dict(self) -> dict:
+        return {k: v.state_dict() for k, v in self.items()}
+
+    def load_state_dict(self, state: dict) -> None:
+        if len(self) == 1 and "param_groups" in state:  # older checkpoints of one bare optimizer (PPO, TRPO)
+            state = {next(iter(self)): state}
+        for k, v in self.items():
+            v.load_state_dict(state[k])
+
+
+def optimizer_step(opt: torch.optim.Optimizer, loss: torch.Tensor, params: Any = None, max_grad_norm: float | None = None) -> None:
+    """``zero_grad``, ``backward``, an optional global gradient-norm clip of ``params``, ``step``."""
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    if max_grad_norm is not None:
+        nn.utils.clip_grad_norm_(params, max_grad_norm)
+    opt.step()
+
+
+def polyak_(target: nn.Module, online: nn.Module, tau: float) -> None:
+    """``theta_targ <- theta_targ + tau * (theta - theta_targ)`` for every parameter, in place."""
+    with torch.no_grad():
+        torch._foreach_lerp_(list(target.parameters()), list(online.parameters()), tau)
+
+
 def orthogonal_init(module: nn.Module, gain: float = math.sqrt(2.0), last_gain: float | None = None) -> nn.Module:
     """Orthogonal weights and zero biases on every ``nn.Linear`` (the last one with ``last_gain``).
 

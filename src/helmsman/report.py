@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -95,6 +96,63 @@ def bootstrap_ci(values: Any, statistic: Callable[..., Any] = np.mean, *, strata
     if x.ndim == 1:
         return float(low[0]), float(high[0])
     return low.reshape(x.shape[1:]), high.reshape(x.shape[1:])
+
+
+# -- text -----------------------------------------------------------------------------------------
+def fmt(x: Any, digits: int = 3) -> str:
+    """A number for a table: ``digits`` significant digits, thousands separators for large
+    values, scientific notation for tiny ones; ``None`` shows as an em dash."""
+    if x is None:
+        return "\u2014"
+    if isinstance(x, str):
+        return x
+    if isinstance(x, (bool, np.bool_)):
+        return str(bool(x))
+    if isinstance(x, (int, np.integer)):
+        return f"{int(x):,}"
+    x = float(x)
+    if not math.isfinite(x):
+        return str(x)
+    if x != 0 and abs(x) < 10.0 ** -(digits - 1):
+        return f"{x:.{digits - 1}e}"
+    if abs(x) >= 10.0**digits:
+        return f"{x:,.0f}"
+    return f"{x:.{digits}g}"
+
+
+def markdown_table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
+    """A Markdown pipe table, padded so it also reads in a terminal.
+
+    Cells go through :func:`fmt`; a column whose cells are all numbers (or ``None``) is
+    right-aligned.
+    """
+    cells = [[fmt(c) for c in row] for row in rows]
+    for row in cells:
+        if len(row) != len(headers):
+            raise ValueError(f"a row has {len(row)} cells for {len(headers)} headers: {row}")
+    numeric = [
+        all(row[j] is None or isinstance(row[j], (int, float, np.number)) for row in rows)
+        and bool(rows)
+        for j in range(len(headers))
+    ]
+    widths = [max([len(h), *(len(row[j]) for row in cells)]) for j, h in enumerate(headers)]
+
+    def line(values: Sequence[str]) -> str:
+        padded = [
+            v.rjust(w) if num else v.ljust(w)
+            for v, w, num in zip(values, widths, numeric, strict=True)
+        ]
+        return "| " + " | ".join(padded) + " |"
+
+    rule = (
+        "|"
+        + "|".join(
+            ("-" * (w + 1) + ":") if num else ("-" * (w + 2))
+            for w, num in zip(widths, numeric, strict=True)
+        )
+        + "|"
+    )
+    return "\n".join([line(headers), rule, *(line(row) for row in cells)])
 
 
 # -- runs -------------------------------------------------------------------------------------------

@@ -14,9 +14,9 @@ A sweep folder holds one ordinary run folder per trial and a ``sweep.json``::
 
 Keys of ``--grid`` and ``--set`` are fields of the algorithm's config, checked before anything
 runs, and values are read as the field's type (``hidden=64x64`` or ``(64,64)``, ``alpha=none``,
-``norm_obs=true``). ``lr`` is an alias: it sets the config's ``lr`` or ``learning_rate`` field
-where there is one, else every float field ending in ``_lr`` (SAC: actor, critic and alpha;
-REINFORCE: policy and value; TRPO: value_lr, its only learning rate).
+``norm_obs=true``). ``lr`` sets the config's ``lr`` where it has one (PPO, DQN-grid), else every
+field ending in ``_lr`` (SAC: actor, critic and alpha; REINFORCE: actor and critic; TRPO: critic_lr,
+its only learning rate).
 
 Re-running the same command skips trials whose ``sweep.json`` status is complete (their run
 folder and ``checkpoints/last.pt`` still there, trained to the asked-for steps); any other trial
@@ -32,11 +32,11 @@ Ray already initialized in this process is used as it is and left running.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 import logging
 import os
-import tempfile
 import time
 import types
 import typing
@@ -163,24 +163,19 @@ class Space:
     """An algorithm's config fields, their types and what ``lr`` stands for."""
 
     algo: str
-    module: Any
+    spec: Any
     types: dict[str, Any]
     lr_targets: tuple[str, ...]
 
     @classmethod
     def of(cls, algo: str) -> Space:
-        from helmsman.api import algorithm
+        from helmsman.algos import get
 
-        module = algorithm(algo)
-        hints = typing.get_type_hints(module.Config)
-        names = list(module.Config.__dataclass_fields__)
-        if "lr" in names:
-            targets: tuple[str, ...] = ("lr",)
-        elif "learning_rate" in names:
-            targets = ("learning_rate",)
-        else:
-            targets = tuple(n for n in names if n.endswith("_lr") and hints[n] is float)
-        return cls(algo, module, {n: hints[n] for n in names}, targets)
+        spec = get(algo)
+        hints = typing.get_type_hints(spec.config)
+        names = [f.name for f in dataclasses.fields(spec.config)]
+        targets = ("lr",) if "lr" in names else tuple(n for n in names if n.endswith("_lr"))
+        return cls(algo, spec, {n: hints[n] for n in names}, targets)
 
     def resolve(self, key: str) -> tuple[str, ...]:
         """The config fields ``key`` sets, or a clear error for a reserved or unknown one."""
@@ -264,22 +259,24 @@ def run_trial(algo: str, env: str, preset: str | None, overrides: dict[str, Any]
     This is the Ray task's body. A run folder with ``checkpoints/last.pt`` is resumed; otherwise
     the leftovers of an attempt that died before its first checkpoint are cleared first.
     """
-    from helmsman.api import algorithm
-    from helmsman.runs import RunDir, read_metrics, torch_threads
+    from helmsman.algos import get
+    from helmsman.lifecycle import torch_threads
+    from helmsman.metrics import read_metrics
+    from helmsman.runs import RunDir
 
     start = time.perf_counter()
     run = RunDir(run_dir)
     resumed = run.last.exists()
     try:
-        module = algorithm(algo)
+        spec = get(algo)
         if resumed:
             keep = {k: overrides[k] for k in ("steps", "progress", "threads", "device") if k in overrides}
-            cfg = module.config_from_run(run_dir, **keep)
+            cfg = spec.config_from_run(run_dir, **keep)
         else:
             _clear_partial(run)
-            cfg = module.make_config(env, preset, **overrides, run_dir=run_dir)
+            cfg = spec.make_config(env, preset, **overrides, run_dir=run_dir)
         with torch_threads(threads):
-            result = module.train(cfg, resume=resumed)
+            result = spec.train(cfg, resume=resumed)
         if result.last_eval is not None:
             final = float(result.last_eval["mean_return"])
         else:  # a resumed run that had already finished evaluates nothing new
@@ -294,13 +291,14 @@ def run_trial(algo: str, env: str, preset: str | None, overrides: dict[str, Any]
 
 
 def _clear_partial(run: Any) -> None:
-    """Remove what a fresh start would not overwrite: TensorBoard events and a stale best.pt."""
+    """Remove the files of an attempt that died before its first checkpoint (a fresh run refuses a
+    folder that holds any): config, metrics, TensorBoard events and a stale best.pt."""
     import shutil
 
     if run.tb.is_dir():
         shutil.rmtree(run.tb)
-    if run.best.exists():
-        run.best.unlink()
+    for path in (run.config, run.metrics, run.best):
+        path.unlink(missing_ok=True)
 
 
 # -- the sweep --------------------------------------------------------------------------------------
@@ -347,7 +345,7 @@ def sweep(algo: str, env: str, *, seeds: Sequence[int] | str = "0-4",
     threads = int(trials[0].overrides.get("threads") or max(1, int(cpus_per_trial)))
 
     # Everything a user can get wrong fails here, before Ray starts: names, types, the env, the preset.
-    configs = {t.key: space.module.make_config(env, preset, **t.overrides, run_dir=str(out / t.key)) for t in trials}
+    configs = {t.key: space.spec.make_config(env, preset, **t.overrides, run_dir=str(out / t.key)) for t in trials}
     probe = make_env(env)
     try:
         check_box_env(probe, algo)
@@ -490,13 +488,11 @@ def _load_state(out: Path, spec: dict[str, Any]) -> dict[str, Any]:
 
 
 def _save_state(out: Path, state: dict[str, Any]) -> None:
-    """Write sweep.json atomically (a temporary file renamed over it)."""
-    out.mkdir(parents=True, exist_ok=True)
+    """Write sweep.json atomically."""
+    from helmsman.checkpoints import atomic_write
+
     state["updated"] = time.strftime("%Y-%m-%dT%H:%M:%S")
-    fd, tmp = tempfile.mkstemp(dir=out, prefix=f".{SWEEP_FILE}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(state, f, indent=2)
-    os.replace(tmp, out / SWEEP_FILE)
+    atomic_write(out / SWEEP_FILE, json.dumps(state, indent=2))
 
 
 def _jsonable(value: Any) -> Any:

@@ -1,6 +1,20 @@
-"""One module per algorithm; they import the shared building blocks, never each other."""
+"""One module per algorithm; they import the shared building blocks, never each other.
+
+:data:`ALGORITHMS` is the registry: one :class:`~helmsman.registry.AlgorithmSpec` per name.
+"""
 
 from helmsman.algos import crossq, dqn_grid, ppo, reinforce, sac, td3, tqc, trpo
+from helmsman.errors import HelmsmanError
+from helmsman.registry import AlgorithmSpec
 
-ALGORITHMS = {"sac": sac, "td3": td3, "ddpg": td3.ddpg, "dqn-grid": dqn_grid, "ppo": ppo, "trpo": trpo, "reinforce": reinforce,
-              "crossq": crossq, "tqc": tqc}
+ALGORITHMS: dict[str, AlgorithmSpec] = {
+    spec.name: spec
+    for spec in (sac.SPEC, td3.SPEC, td3.DDPG, crossq.SPEC, tqc.SPEC, dqn_grid.SPEC, ppo.SPEC, trpo.SPEC, reinforce.SPEC)
+}
+
+
+def get(name: str) -> AlgorithmSpec:
+    """The spec of algorithm ``name``, with a clear error for an unknown one."""
+    if name not in ALGORITHMS:
+        raise HelmsmanError(f"unknown algorithm {name!r}; choose one of {', '.join(ALGORITHMS)}.")
+    return ALGORITHMS[name]

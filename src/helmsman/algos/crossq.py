@@ -15,7 +15,7 @@ forward, so the normalization statistics are those of the mixture. The details t
   once, as the reference does, with one length here for both).
 - The critic loss concatenates ``[s; s']`` and ``[a; a']`` into one ``[2B]`` batch
   (:func:`joint_q`); the ``s'`` half's Q-values are detached for the target (there is no target
-  network, so ``tau`` is unused). The target takes the minimum of the ``n_critics`` critics
+  network). The target takes the minimum of the ``n_critics`` critics
   and subtracts ``alpha log pi(a'|s')``; it bootstraps through truncation, not termination.
 - Modes: ``a'`` and the acting actions come from the actor in eval mode (running statistics,
   not updated); the actor loss runs the actor in training mode (its statistics follow the
@@ -27,9 +27,7 @@ forward, so the normalization statistics are those of the mixture. The details t
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -37,37 +35,34 @@ import torch
 from torch import nn
 
 from helmsman.buffers import Batch
-from helmsman.nets import (
-    BatchRenorm,
-    CriticEnsemble,
-    RenormSettings,
-    SquashedGaussianActor,
-)
-from helmsman.offpolicy import (
+from helmsman.maxent import (
     MaxEntropyConfig,
-    OffPolicyAlgorithm,
-    Optimizers,
-    max_entropy_actor_loss,
-    max_entropy_checks,
+    log_alpha_parameter,
     max_entropy_optimizers,
-    optimizer_step,
-    preset_for,
     squashed_sample,
     target_entropy_for,
     temperature_step,
 )
-from helmsman.offpolicy import policy_from_checkpoint as load_policy
-from helmsman.offpolicy import train as train_off_policy
-from helmsman.runs import TrainResult, build_config, config_from_values, validate_config
-from helmsman.runs import default_run_dir as run_dir_for
-
-ALGO = "crossq"
+from helmsman.maxent import actor_loss as max_entropy_actor_loss
+from helmsman.nets import (
+    BatchRenorm,
+    CriticEnsemble,
+    Optimizers,
+    RenormSettings,
+    SquashedGaussianActor,
+    optimizer_step,
+)
+from helmsman.offpolicy import OffPolicyAlgorithm
+from helmsman.registry import AlgorithmSpec
 
 
 @dataclass(frozen=True)
 class CrossQConfig(MaxEntropyConfig):
     """CrossQ: every field is a flag of ``helmsman train crossq`` (``hidden`` is the actor's;
-    ``tau`` is refused: there are no target networks)."""
+    there is no ``tau``: there are no target networks)."""
+
+    label = "CrossQ"
+    retired = {"tau": "it has no target networks"}  # older runs stored the unused tau
 
     actor_lr: float = 1e-3
     """Adam learning rate of the actor."""
@@ -88,25 +83,26 @@ class CrossQConfig(MaxEntropyConfig):
     renorm_relax_steps: int = 40_000
     """Forwards over which r_max and d_max then grow linearly to 3 and 5 (0: at once)."""
 
-
-Config = CrossQConfig  # every algorithm module names its config class `Config`
+    def checks(self) -> list[tuple[bool, str]]:
+        return super().checks() + [
+            (self.batch_size >= 2, "batch_size must be at least 2 (BatchRenorm needs a batch variance)"),
+            (len(self.critic_hidden) >= 1 and min(self.critic_hidden) >= 1, "critic_hidden needs at least one positive width"),
+            (self.policy_delay >= 1, "policy_delay must be at least 1"),
+            (0.0 <= self.adam_beta1 < 1.0, "adam_beta1 must lie in [0, 1)"),
+            (0.0 < self.renorm_momentum <= 1.0, "renorm_momentum must lie in (0, 1]"),
+            (self.renorm_warmup_steps >= 0, "renorm_warmup_steps must be 0 or more"),
+            (self.renorm_relax_steps >= 0, "renorm_relax_steps must be 0 or more"),
+        ]
 
 # Per-environment presets: only the values the field tunes differently from the defaults.
 PRESETS: dict[str, dict[str, Any]] = {
     # Pendulum is short-horizon and cheap: early updates (lr 1e-3 is CrossQ's default already)
-    # and 256-wide critics, 2.5x cheaper per update than 512 and as good here on seed 0 (-146 from
-    # 3,000 env steps on, against -474 at 3,000 for 512).
+    # and 256-wide critics, cheaper per update than 512 and as good here (benchmarks/RESULTS.md).
     "pendulum": dict(learning_starts=1_000, critic_hidden=(256, 256), eval_every=1_000,
                      buffer_size=100_000, checkpoint_every=10_000),
     # MuJoCo locomotion: the paper's settings are the defaults (but for the critic width).
     "mujoco": dict(),
 }
-
-
-def make_config(env: str, preset: str | None = "auto", **overrides: Any) -> CrossQConfig:
-    """A config for ``env``: defaults, then the preset (``"auto"``: by env id), then overrides."""
-    name = preset_for(env) if preset == "auto" else preset
-    return build_config(CrossQConfig, ALGO, PRESETS, name, env, overrides)
 
 
 # -- the agent ------------------------------------------------------------------------------------
@@ -137,8 +133,7 @@ class CrossQAgent(nn.Module):
         self.actor = make_actor(obs_dim, action_dim, low, high, cfg)
         self.critic = CriticEnsemble(obs_dim, action_dim, cfg.critic_hidden, cfg.n_critics,
                                      batch_renorm=renorm_settings(cfg))
-        init = cfg.init_alpha if cfg.alpha is None else cfg.alpha
-        self.log_alpha = nn.Parameter(torch.tensor(math.log(init)), requires_grad=cfg.alpha is None)
+        self.log_alpha = log_alpha_parameter(cfg)
 
 
 # -- losses ---------------------------------------------------------------------------------------
@@ -165,7 +160,7 @@ def critic_loss(agent: CrossQAgent, batch: Batch, gamma: float, alpha: torch.Ten
     return loss, {"train/critic_loss": loss.detach(), "train/q_mean": q.detach().mean()}
 
 
-def actor_loss(agent: CrossQAgent, obs: torch.Tensor, alpha: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+def actor_loss(agent: CrossQAgent, obs: torch.Tensor, alpha: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """``E[alpha log pi(a|s) - min_i Q_i(s, a)]``: the actor in training mode, the critics in eval
     mode with detached parameters (no gradient, no statistics update on them)."""
     agent.actor.train()
@@ -185,33 +180,16 @@ def update(agent: CrossQAgent, opt: Optimizers, batch: Batch, cfg: CrossQConfig,
 
     if index % cfg.policy_delay == 0:
         # ACTOR (delayed)
-        loss_pi, log_prob, actor_info = actor_loss(agent, batch.obs, alpha)
+        loss_pi, actor_info = actor_loss(agent, batch.obs, alpha)
         optimizer_step(opt["actor"], loss_pi)
         info.update(actor_info)
-        # TEMPERATURE (delayed with the actor, whose log pi it reads)
-        temperature_step(agent.log_alpha, opt, log_prob, target_entropy, info)
+        # TEMPERATURE (delayed with the actor, whose entropy it reads)
+        temperature_step(agent.log_alpha, opt, actor_info["train/entropy"], target_entropy, info)
     info["train/alpha"] = alpha
     return info
 
 
 # -- training -------------------------------------------------------------------------------------
-def default_run_dir(cfg: CrossQConfig) -> str:
-    return run_dir_for(cfg, ALGO)
-
-
-def _validate(cfg: CrossQConfig) -> None:
-    validate_config("CrossQ", max_entropy_checks(cfg) + [
-        (cfg.batch_size >= 2, "batch_size must be at least 2 (BatchRenorm needs a batch variance)"),
-        (len(cfg.critic_hidden) >= 1 and min(cfg.critic_hidden) >= 1, "critic_hidden needs at least one positive width"),
-        (cfg.policy_delay >= 1, "policy_delay must be at least 1"),
-        (0.0 <= cfg.adam_beta1 < 1.0, "adam_beta1 must lie in [0, 1)"),
-        (0.0 < cfg.renorm_momentum <= 1.0, "renorm_momentum must lie in (0, 1]"),
-        (cfg.renorm_warmup_steps >= 0, "renorm_warmup_steps must be 0 or more"),
-        (cfg.renorm_relax_steps >= 0, "renorm_relax_steps must be 0 or more"),
-        (cfg.tau == MaxEntropyConfig.tau, "tau does nothing in CrossQ, which has no target networks; leave --tau unset"),
-    ])
-
-
 def build(cfg: CrossQConfig, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
           device: torch.device) -> OffPolicyAlgorithm:
     """The CrossQ agent, its optimizers and its acting and update steps, for the shared loop."""
@@ -224,28 +202,11 @@ def build(cfg: CrossQConfig, obs_dim: int, action_dim: int, low: np.ndarray, hig
         agent.actor.eval()  # one observation: the running statistics, as when evaluating
         return squashed_sample(agent.actor, obs)
 
-    return OffPolicyAlgorithm(
-        ALGO, agent, agent.actor, opt, explore,
-        lambda batch, index: update(agent, opt, batch, cfg, target_entropy, index),
-    )
+    return OffPolicyAlgorithm(agent, agent.actor, opt, explore,
+                              lambda batch, index: update(agent, opt, batch, cfg, target_entropy, index))
 
 
-def train(cfg: CrossQConfig, resume: bool = False, stop_at: int | None = None) -> TrainResult:
-    """Train CrossQ as ``cfg`` says, writing the run folder; ``resume`` continues from ``last.pt``.
-
-    ``stop_at`` ends the session after that many env steps, as a Ctrl-C would.
-    """
-    _validate(cfg)
-    return train_off_policy(cfg, ALGO, build, resume, stop_at)
-
-
-# -- loading --------------------------------------------------------------------------------------
-def policy_from_checkpoint(ckpt: dict, source: str | Path = "checkpoint") -> SquashedGaussianActor:
-    """The actor stored in a loaded CrossQ checkpoint (best or last), in eval mode; its
-    BatchRenorm running statistics come with it."""
-    return load_policy(ckpt, source, (ALGO,), CrossQConfig, make_actor)
-
-
-def config_from_run(run_dir: str | Path, **overrides: Any) -> CrossQConfig:
-    """The config a run folder was started with, with ``overrides`` (say, more ``steps``)."""
-    return config_from_values(CrossQConfig, ALGO, run_dir, overrides)
+SPEC = AlgorithmSpec(
+    name="crossq", summary="CrossQ: SAC without target networks, Batch Renormalization in actor and critics",
+    config=CrossQConfig, loop="off-policy", build=build, make_policy=make_actor, presets=PRESETS,
+)

@@ -17,7 +17,6 @@ buffer stays continuous); the index is recovered exactly from it.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -26,21 +25,18 @@ from torch import nn
 
 from helmsman.buffers import Batch
 from helmsman.errors import HelmsmanError
-from helmsman.nets import make_adam, mlp, numpy_policy_call, register_action_bounds
-from helmsman.offpolicy import (
-    OffPolicyAlgorithm,
-    OffPolicyConfig,
+from helmsman.nets import (
     Optimizers,
-    offpolicy_checks,
+    make_adam,
+    mlp,
+    numpy_policy_call,
+    optimizer_step,
     polyak_,
-    preset_for,
+    register_action_bounds,
 )
-from helmsman.offpolicy import policy_from_checkpoint as load_policy
-from helmsman.offpolicy import train as train_off_policy
-from helmsman.runs import TrainResult, build_config, config_from_values, validate_config
-from helmsman.runs import default_run_dir as run_dir_for
+from helmsman.offpolicy import OffPolicyAlgorithm, OffPolicyConfig, tau_check
+from helmsman.registry import AlgorithmSpec
 
-ALGO = "dqn-grid"
 # Arithmetic rate assumed by the refusal message's time estimate: what two cores of this class
 # reach on large float32 matrix products (benchmarks/RESULTS.md measures ~230 GFLOP/s at best).
 ASSUMED_FLOPS = 100e9
@@ -49,6 +45,11 @@ ASSUMED_FLOPS = 100e9
 @dataclass(frozen=True)
 class DQNGridConfig(OffPolicyConfig):
     """DQN over K bins per action dimension: every field is a flag of ``helmsman train dqn-grid``."""
+
+    label = "DQN-grid"
+
+    tau: float = 0.005
+    """Polyak step of the target network towards the online one (1 = hard copy)."""
 
     bins: int = 3
     """Values per action dimension (K), evenly spaced from low to high; K^m joint actions."""
@@ -65,8 +66,15 @@ class DQNGridConfig(OffPolicyConfig):
     double_q: bool = True
     """Double DQN: the online network picks the next action, the target network scores it."""
 
-
-Config = DQNGridConfig  # every algorithm module names its config class `Config`
+    def checks(self) -> list[tuple[bool, str]]:
+        return super().checks() + [
+            tau_check(self.tau),
+            (self.bins >= 2, "bins must be at least 2"),
+            (self.max_actions >= 1, "max_actions must be at least 1"),
+            (self.lr > 0, "lr must be positive"),
+            (0.0 <= self.epsilon_end <= 1.0 and 0.0 <= self.epsilon_start <= 1.0, "epsilons must lie in [0, 1]"),
+            (0.0 <= self.exploration_fraction <= 1.0, "exploration_fraction must lie in [0, 1]"),
+        ]
 
 PRESETS: dict[str, dict[str, Any]] = {
     # The same budget-friendly Pendulum settings as SAC's and TD3's presets.
@@ -74,12 +82,6 @@ PRESETS: dict[str, dict[str, Any]] = {
                      checkpoint_every=10_000),
     "mujoco": dict(learning_starts=10_000),
 }
-
-
-def make_config(env: str, preset: str | None = "auto", **overrides: Any) -> DQNGridConfig:
-    """A config for ``env``: defaults, then the preset (``"auto"``: by env id), then overrides."""
-    name = preset_for(env) if preset == "auto" else preset
-    return build_config(DQNGridConfig, ALGO, PRESETS, name, env, overrides)
 
 
 # -- the grid ---------------------------------------------------------------------------------------
@@ -203,16 +205,6 @@ def epsilon_at(step: int, cfg: DQNGridConfig) -> float:
 
 
 # -- training -------------------------------------------------------------------------------------
-def _validate(cfg: DQNGridConfig) -> None:
-    validate_config("DQN-grid", offpolicy_checks(cfg) + [
-        (cfg.bins >= 2, "bins must be at least 2"),
-        (cfg.max_actions >= 1, "max_actions must be at least 1"),
-        (cfg.lr > 0, "lr must be positive"),
-        (0.0 <= cfg.epsilon_end <= 1.0 and 0.0 <= cfg.epsilon_start <= 1.0, "epsilons must lie in [0, 1]"),
-        (0.0 <= cfg.exploration_fraction <= 1.0, "exploration_fraction must lie in [0, 1]"),
-    ])
-
-
 def build(cfg: DQNGridConfig, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
           device: torch.device) -> OffPolicyAlgorithm:
     check_grid(cfg.bins, action_dim, cfg.hidden[-1], cfg.batch_size, cfg.max_actions, cfg.env)
@@ -230,31 +222,14 @@ def build(cfg: DQNGridConfig, obs_dim: int, action_dim: int, low: np.ndarray, hi
 
     def step_fn(batch: Batch, index: int) -> dict[str, torch.Tensor]:
         loss, info = q_loss(agent, batch, cfg)
-        opt["q"].zero_grad(set_to_none=True)
-        loss.backward()
-        opt["q"].step()
+        optimizer_step(opt["q"], loss)
         polyak_(agent.target, agent.policy, cfg.tau)
         return info
 
-    return OffPolicyAlgorithm(ALGO, agent, agent.policy, opt, explore, step_fn, random_action)
+    return OffPolicyAlgorithm(agent, agent.policy, opt, explore, step_fn, random_action)
 
 
-def default_run_dir(cfg: DQNGridConfig) -> str:
-    return run_dir_for(cfg, ALGO)
-
-
-def train(cfg: DQNGridConfig, resume: bool = False, stop_at: int | None = None) -> TrainResult:
-    """Train DQN-grid as ``cfg`` says (after checking ``K^m``), writing the run folder."""
-    _validate(cfg)
-    return train_off_policy(cfg, ALGO, build, resume, stop_at)
-
-
-def policy_from_checkpoint(ckpt: dict, source: str | Path = "checkpoint") -> GridQPolicy:
-    """The Q policy stored in a loaded DQN-grid checkpoint (best or last), in eval mode."""
-    return load_policy(ckpt, source, (ALGO,), DQNGridConfig, make_policy)
-
-
-def config_from_run(run_dir: str | Path, **overrides: Any) -> DQNGridConfig:
-    """The config a run folder was started with, with ``overrides`` (say, more ``steps``)."""
-    return config_from_values(DQNGridConfig, ALGO, run_dir, overrides)
-
+SPEC = AlgorithmSpec(
+    name="dqn-grid", summary="Double DQN over a K-bin action grid: the baseline the seed argues against (refuses huge K^m)",
+    config=DQNGridConfig, loop="off-policy", build=build, make_policy=make_policy, presets=PRESETS,
+)

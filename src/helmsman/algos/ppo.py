@@ -23,26 +23,25 @@ implementation details of PPO"):
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import torch
-from torch import nn
 
 from helmsman import onpolicy
-from helmsman.nets import make_adam
+from helmsman.nets import Optimizers, make_adam, optimizer_step
 from helmsman.onpolicy import ActorCritic, OnPolicyConfig, RolloutBatch, policy_metrics
-from helmsman.runs import TrainResult, build_config, config_from_values
-
-ALGO = "ppo"
+from helmsman.registry import AlgorithmSpec
 
 
 @dataclass(frozen=True)
 class PPOConfig(OnPolicyConfig):
     """PPO: every field is a flag of ``helmsman train ppo``."""
 
-    learning_rate: float = 3e-4
-    """Adam learning rate of policy and value network (one optimizer, as in CleanRL)."""
+    label = "PPO"
+    renamed = {"learning_rate": "lr"}
+
+    lr: float = 3e-4
+    """Adam learning rate of policy and value network (one optimizer, as in CleanRL; was --learning-rate)."""
     anneal_lr: bool = True
     """Anneal the learning rate linearly to 0 over the run."""
     n_epochs: int = 10
@@ -64,8 +63,15 @@ class PPOConfig(OnPolicyConfig):
     target_kl: float | None = None
     """Stop the epochs early once the approximate KL exceeds this (unset: never)."""
 
-
-Config = PPOConfig
+    def checks(self) -> list[tuple[bool, str]]:
+        return super().checks() + [
+            (self.lr > 0, "lr must be positive"),
+            (self.n_epochs >= 1, "n_epochs must be at least 1"),
+            (self.batch_size >= 1, "batch_size must be at least 1"),
+            (self.clip_coef > 0, "clip_coef must be positive"),
+            (self.max_grad_norm > 0, "max_grad_norm must be positive"),
+            (self.target_kl is None or self.target_kl > 0, "target_kl must be positive"),
+        ]
 
 # Only the values that differ from the defaults above.
 PRESETS: dict[str, dict[str, Any]] = {
@@ -75,26 +81,6 @@ PRESETS: dict[str, dict[str, Any]] = {
     # InvertedPendulum is solved quickly; shorter rollouts give ~5x more updates in 100k steps.
     "invertedpendulum": dict(norm_obs=True, norm_reward=True, n_steps=512, eval_every=5_000),
 }
-
-
-def preset_for(env_id: str) -> str | None:
-    return onpolicy.preset_for(env_id, PRESETS)
-
-
-def make_config(env: str, preset: str | None = "auto", **overrides: Any) -> PPOConfig:
-    """A config for ``env``: defaults, then the preset (``"auto"``: by env id), then overrides."""
-    return build_config(PPOConfig, ALGO, PRESETS, preset_for(env) if preset == "auto" else preset, env, overrides)
-
-
-def checks(cfg: PPOConfig) -> list[tuple[bool, str]]:
-    return [
-        (cfg.learning_rate > 0, "learning_rate must be positive"),
-        (cfg.n_epochs >= 1, "n_epochs must be at least 1"),
-        (cfg.batch_size >= 1, "batch_size must be at least 1"),
-        (cfg.clip_coef > 0, "clip_coef must be positive"),
-        (cfg.max_grad_norm > 0, "max_grad_norm must be positive"),
-        (cfg.target_kl is None or cfg.target_kl > 0, "target_kl must be positive"),
-    ]
 
 
 # -- losses ---------------------------------------------------------------------------------------
@@ -135,15 +121,16 @@ def ppo_loss(agent: ActorCritic, mb: RolloutBatch, cfg: PPOConfig) -> tuple[torc
 
 
 # -- update ---------------------------------------------------------------------------------------
-def make_optimizers(agent: ActorCritic, cfg: PPOConfig) -> torch.optim.Adam:
-    return make_adam(agent.parameters(), cfg.learning_rate, eps=1e-5)
+def make_optimizers(agent: ActorCritic, cfg: PPOConfig) -> Optimizers:
+    """One Adam for policy and value network, as in CleanRL."""
+    return Optimizers(model=make_adam(agent.parameters(), cfg.lr, eps=1e-5))
 
 
-def update(agent: ActorCritic, opt: torch.optim.Optimizer, rollout: RolloutBatch, cfg: PPOConfig,
+def update(agent: ActorCritic, opt: Optimizers, rollout: RolloutBatch, cfg: PPOConfig,
            progress_remaining: float) -> dict[str, torch.Tensor]:
     """``n_epochs`` passes of minibatch steps on one rollout; returns the means of their metrics."""
-    lr = cfg.learning_rate * (progress_remaining if cfg.anneal_lr else 1.0)
-    for group in opt.param_groups:
+    lr = cfg.lr * (progress_remaining if cfg.anneal_lr else 1.0)
+    for group in opt["model"].param_groups:
         group["lr"] = lr
     sums: dict[str, torch.Tensor] = {}
     n, epochs = 0, 0
@@ -151,10 +138,7 @@ def update(agent: ActorCritic, opt: torch.optim.Optimizer, rollout: RolloutBatch
         epochs += 1
         for mb in rollout.minibatches(cfg.batch_size):
             loss, info = ppo_loss(agent, mb, cfg)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            nn.utils.clip_grad_norm_(agent.parameters(), cfg.max_grad_norm)
-            opt.step()
+            optimizer_step(opt["model"], loss, agent.parameters(), cfg.max_grad_norm)
             for k, v in info.items():
                 sums[k] = sums[k] + v if k in sums else v
             n += 1
@@ -168,24 +152,8 @@ def update(agent: ActorCritic, opt: torch.optim.Optimizer, rollout: RolloutBatch
     return metrics
 
 
-ALGORITHM = onpolicy.OnPolicyAlgorithm(ALGO, make_optimizers, update, checks=checks)
-
-
-# -- training and loading -------------------------------------------------------------------------
-def default_run_dir(cfg: PPOConfig) -> str:
-    return onpolicy.default_run_dir(cfg, ALGO)
-
-
-def train(cfg: PPOConfig, resume: bool = False, stop_at: int | None = None) -> TrainResult:
-    """Train PPO as ``cfg`` says (see :func:`helmsman.onpolicy.train`)."""
-    return onpolicy.train(cfg, ALGORITHM, resume, stop_at)
-
-
-def policy_from_checkpoint(ckpt: dict, source: str | Path = "checkpoint") -> Any:
-    """The policy stored in a loaded PPO checkpoint, observation normalization included."""
-    return onpolicy.policy_from_checkpoint(ckpt, PPOConfig, ALGO, source)
-
-
-def config_from_run(run_dir: str | Path, **overrides: Any) -> PPOConfig:
-    """The config a run folder was started with, with ``overrides`` (say, more ``steps``)."""
-    return config_from_values(PPOConfig, ALGO, run_dir, overrides)
+SPEC = AlgorithmSpec(
+    name="ppo", summary="PPO: clipped surrogate, GAE, parallel envs, observation and reward normalization",
+    config=PPOConfig, loop="on-policy", build=onpolicy.builder(make_optimizers, update),
+    make_policy=onpolicy.make_actor, presets=PRESETS,
+)

@@ -12,29 +12,28 @@ gradient unbiased and lowers its variance.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import torch
-from torch import nn
 
 from helmsman import onpolicy
-from helmsman.nets import make_adam
+from helmsman.nets import Optimizers, make_adam, optimizer_step
 from helmsman.onpolicy import ActorCritic, OnPolicyConfig, RolloutBatch, policy_metrics
+from helmsman.registry import AlgorithmSpec
 from helmsman.returns import discounted_returns
-from helmsman.runs import TrainResult, build_config, config_from_values
-
-ALGO = "reinforce"
 
 
 @dataclass(frozen=True)
 class REINFORCEConfig(OnPolicyConfig):
     """REINFORCE with a value baseline: every field is a flag of ``helmsman train reinforce``."""
 
-    policy_lr: float = 1e-3
-    """Adam learning rate of the policy."""
-    value_lr: float = 1e-3
-    """Adam learning rate of the value baseline."""
+    label = "REINFORCE"
+    renamed = {"policy_lr": "actor_lr", "value_lr": "critic_lr"}
+
+    actor_lr: float = 1e-3
+    """Adam learning rate of the policy (was --policy-lr)."""
+    critic_lr: float = 1e-3
+    """Adam learning rate of the value baseline (was --value-lr)."""
     value_epochs: int = 5
     """Passes over the rollout when fitting the baseline."""
     batch_size: int = 256
@@ -44,30 +43,17 @@ class REINFORCEConfig(OnPolicyConfig):
     max_grad_norm: float = 0.5
     """Global gradient-norm clip of the policy step."""
 
-
-Config = REINFORCEConfig
+    def checks(self) -> list[tuple[bool, str]]:
+        return super().checks() + [
+            (self.actor_lr > 0 and self.critic_lr > 0, "actor_lr and critic_lr must be positive"),
+            (self.value_epochs >= 1 and self.batch_size >= 1, "value_epochs and batch_size must be at least 1"),
+            (self.max_grad_norm > 0, "max_grad_norm must be positive"),
+        ]
 
 PRESETS: dict[str, dict[str, Any]] = {
     "mujoco": dict(norm_obs=True),
     "invertedpendulum": dict(norm_obs=True, n_steps=1024, eval_every=5_000),
 }
-
-
-def preset_for(env_id: str) -> str | None:
-    return onpolicy.preset_for(env_id, PRESETS)
-
-
-def make_config(env: str, preset: str | None = "auto", **overrides: Any) -> REINFORCEConfig:
-    """A config for ``env``: defaults, then the preset (``"auto"``: by env id), then overrides."""
-    return build_config(REINFORCEConfig, ALGO, PRESETS, preset_for(env) if preset == "auto" else preset, env, overrides)
-
-
-def checks(cfg: REINFORCEConfig) -> list[tuple[bool, str]]:
-    return [
-        (cfg.policy_lr > 0 and cfg.value_lr > 0, "policy_lr and value_lr must be positive"),
-        (cfg.value_epochs >= 1 and cfg.batch_size >= 1, "value_epochs and batch_size must be at least 1"),
-        (cfg.max_grad_norm > 0, "max_grad_norm must be positive"),
-    ]
 
 
 def mc_targets(rows: dict[str, torch.Tensor], next_values: torch.Tensor, cfg: REINFORCEConfig) -> tuple[torch.Tensor, torch.Tensor]:
@@ -88,26 +74,16 @@ def policy_loss(agent: ActorCritic, batch: RolloutBatch, advantage: torch.Tensor
     return loss, info
 
 
-def value_loss(agent: ActorCritic, mb: RolloutBatch) -> torch.Tensor:
-    return 0.5 * (agent.value(mb.obs) - mb.returns).square().mean()
+def value_loss(agent: ActorCritic, mb: RolloutBatch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """``1/2 E[(V(s) - G)^2]``: the baseline's regression on the returns."""
+    loss = 0.5 * (agent.value(mb.obs) - mb.returns).square().mean()
+    return loss, {"train/value_loss": loss.detach()}
 
 
 # -- update ---------------------------------------------------------------------------------------
-@dataclass
-class Optimizers:
-    policy: torch.optim.Optimizer
-    value: torch.optim.Optimizer
-
-    def state_dict(self) -> dict:
-        return {"policy": self.policy.state_dict(), "value": self.value.state_dict()}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.policy.load_state_dict(state["policy"])
-        self.value.load_state_dict(state["value"])
-
-
 def make_optimizers(agent: ActorCritic, cfg: REINFORCEConfig) -> Optimizers:
-    return Optimizers(make_adam(agent.actor.parameters(), cfg.policy_lr), make_adam(agent.critic.parameters(), cfg.value_lr))
+    return Optimizers(policy=make_adam(agent.actor.parameters(), cfg.actor_lr),
+                      value=make_adam(agent.critic.parameters(), cfg.critic_lr))
 
 
 def update(agent: ActorCritic, opt: Optimizers, rollout: RolloutBatch, cfg: REINFORCEConfig,
@@ -117,41 +93,13 @@ def update(agent: ActorCritic, opt: Optimizers, rollout: RolloutBatch, cfg: REIN
     if cfg.norm_adv and adv.numel() > 1:
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
     loss, info = policy_loss(agent, rollout, adv)
-    opt.policy.zero_grad(set_to_none=True)
-    loss.backward()
-    nn.utils.clip_grad_norm_(agent.actor.parameters(), cfg.max_grad_norm)
-    opt.policy.step()
-
-    total, n = torch.zeros((), device=rollout.obs.device), 0
-    for _ in range(cfg.value_epochs):
-        for mb in rollout.minibatches(cfg.batch_size):
-            v_loss = value_loss(agent, mb)
-            opt.value.zero_grad(set_to_none=True)
-            v_loss.backward()
-            opt.value.step()
-            total, n = total + v_loss.detach(), n + 1
-    info["train/value_loss"] = total / n
+    optimizer_step(opt["policy"], loss, agent.actor.parameters(), cfg.max_grad_norm)
+    info["train/value_loss"] = onpolicy.fit_value(agent, opt["value"], rollout, cfg.value_epochs, cfg.batch_size, value_loss)
     return info
 
 
-ALGORITHM = onpolicy.OnPolicyAlgorithm(ALGO, make_optimizers, update, targets=mc_targets, checks=checks)
-
-
-# -- training and loading -------------------------------------------------------------------------
-def default_run_dir(cfg: REINFORCEConfig) -> str:
-    return onpolicy.default_run_dir(cfg, ALGO)
-
-
-def train(cfg: REINFORCEConfig, resume: bool = False, stop_at: int | None = None) -> TrainResult:
-    """Train REINFORCE as ``cfg`` says (see :func:`helmsman.onpolicy.train`)."""
-    return onpolicy.train(cfg, ALGORITHM, resume, stop_at)
-
-
-def policy_from_checkpoint(ckpt: dict, source: str | Path = "checkpoint") -> Any:
-    """The policy stored in a loaded REINFORCE checkpoint, observation normalization included."""
-    return onpolicy.policy_from_checkpoint(ckpt, REINFORCEConfig, ALGO, source)
-
-
-def config_from_run(run_dir: str | Path, **overrides: Any) -> REINFORCEConfig:
-    """The config a run folder was started with, with ``overrides`` (say, more ``steps``)."""
-    return config_from_values(REINFORCEConfig, ALGO, run_dir, overrides)
+SPEC = AlgorithmSpec(
+    name="reinforce", summary="REINFORCE with a learned value baseline: the plain score-function gradient",
+    config=REINFORCEConfig, loop="on-policy", build=onpolicy.builder(make_optimizers, update, targets=mc_targets),
+    make_policy=onpolicy.make_actor, presets=PRESETS,
+)

@@ -14,21 +14,16 @@ the sample (the reparameterization trick). The details that matter:
 - The actor loss reads the critics with detached parameters: it never leaves a gradient on
   them, and the critic step is taken before the actor step, as in the paper's Algorithm 1.
 
-High update-to-data ratios, DroQ (Hiraoka et al. 2021, arXiv 2110.02034): ``critic_dropout``
-and ``critic_layer_norm`` give every critic (online and target) ``Linear -> Dropout ->
-LayerNorm -> ReLU`` hidden layers, dropout active in the target and the actor loss too, as in
-the paper; ``policy_delay`` steps the actor and the temperature once per that many critic
-steps. The ``droq`` preset is the paper's recipe: ``utd_ratio`` 20, dropout 0.01, LayerNorm,
-one actor step per env step (``policy_delay`` 20, as REDQ's and DroQ's Algorithm 1). A named
-preset replaces the env's own (``--preset droq`` on Pendulum loses the Pendulum values), so
-``pendulum-droq`` is the Pendulum preset with DroQ on top.
+DroQ (Hiraoka et al. 2021, arXiv 2110.02034) for high update-to-data ratios: ``critic_dropout``
+and ``critic_layer_norm`` give every critic ``Linear -> Dropout -> LayerNorm -> ReLU`` layers
+(dropout active in the target and the actor loss too), ``policy_delay`` steps the actor once per
+that many critic steps; the ``droq`` preset is the paper's recipe.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
@@ -37,33 +32,29 @@ from torch import nn
 
 from helmsman.buffers import Batch
 from helmsman.distributions import LOG_STD_MAX, LOG_STD_MIN
-from helmsman.nets import CriticEnsemble, SquashedGaussianActor
-from helmsman.offpolicy import (
+from helmsman.maxent import (
     MaxEntropyConfig,
-    OffPolicyAlgorithm,
-    Optimizers,
-    max_entropy_actor_loss,
-    max_entropy_checks,
+    log_alpha_parameter,
     max_entropy_optimizers,
-    optimizer_step,
-    polyak_,
-    preset_for,
     squashed_sample,
     target_entropy_for,
     temperature_step,
 )
-from helmsman.offpolicy import policy_from_checkpoint as load_policy
-from helmsman.offpolicy import train as train_off_policy
-from helmsman.runs import TrainResult, build_config, config_from_values, validate_config
-from helmsman.runs import default_run_dir as run_dir_for
-
-ALGO = "sac"
+from helmsman.maxent import actor_loss as max_entropy_actor_loss
+from helmsman.nets import CriticEnsemble, Optimizers, SquashedGaussianActor, optimizer_step, polyak_
+from helmsman.offpolicy import OffPolicyAlgorithm, tau_check
+from helmsman.registry import AlgorithmSpec
 
 
 @dataclass(frozen=True)
 class SACConfig(MaxEntropyConfig):
     """Soft Actor-Critic: every field is a flag of ``helmsman train sac`` (the learning rates,
-    critics and temperature are :class:`~helmsman.offpolicy.MaxEntropyConfig`'s)."""
+    critics and temperature are :class:`~helmsman.maxent.MaxEntropyConfig`'s)."""
+
+    label = "SAC"
+
+    tau: float = 0.005
+    """Polyak step of the target critics towards the online ones (1 = hard copy)."""
 
     jacobian: Literal["exact", "epsilon"] = "exact"
     """How log(1 - tanh(u)^2) is computed: the stable identity or the seed's +1e-6."""
@@ -76,8 +67,13 @@ class SACConfig(MaxEntropyConfig):
     policy_delay: int = 1
     """Critic steps per actor and temperature step (DroQ: one actor step per env step)."""
 
+    def checks(self) -> list[tuple[bool, str]]:
+        return super().checks() + [
+            tau_check(self.tau),
+            (0.0 <= self.critic_dropout < 1.0, "critic_dropout must lie in [0, 1)"),
+            (self.policy_delay >= 1, "policy_delay must be at least 1"),
+        ]
 
-Config = SACConfig  # every algorithm module names its config class `Config`
 
 # Per-environment presets: only the values the field tunes differently from the defaults.
 PRESETS: dict[str, dict[str, Any]] = {
@@ -91,21 +87,13 @@ PRESETS: dict[str, dict[str, Any]] = {
     "mujoco": dict(learning_starts=10_000),
 }
 # DroQ (Hiraoka et al. 2021): 20 critic steps per env step with dropout-0.01 LayerNorm critics
-# and, as in REDQ's loop it keeps, one actor step per env step; lr 3e-4 and 5,000 random steps
-# are SAC's defaults already.
+# and, as in REDQ's loop it keeps, one actor step per env step.
 PRESETS["droq"] = dict(utd_ratio=20, policy_delay=20, critic_dropout=0.01, critic_layer_norm=True)
 # The Pendulum preset with DroQ's critics on top (a named preset replaces the env's, so both are
-# here), at 10 critic steps per env step from 500 env steps on: measured on 5 seeds, UTD 20 at
-# lr 1e-3 collapsed once (-610 at 5k), UTD 20 at lr 3e-4 was late once (-244 at 2k) and 1,000
-# random steps left one seed at -216 at 2k (benchmarks/RESULTS.md, the Pendulum recipes).
+# here), at 10 critic steps per env step from 500 env steps on: the recipe that held on 5 of 5
+# seeds (benchmarks/RESULTS.md, the Pendulum recipes).
 PRESETS["pendulum-droq"] = {**PRESETS["pendulum"], **PRESETS["droq"], "learning_starts": 500,
                             "utd_ratio": 10, "policy_delay": 10}
-
-
-def make_config(env: str, preset: str | None = "auto", **overrides: Any) -> SACConfig:
-    """A config for ``env``: defaults, then the preset (``"auto"``: by env id), then overrides."""
-    name = preset_for(env) if preset == "auto" else preset
-    return build_config(SACConfig, ALGO, PRESETS, name, env, overrides)
 
 
 # -- the agent ------------------------------------------------------------------------------------
@@ -129,8 +117,7 @@ class SACAgent(nn.Module):
         self.critic_target = make_critic(obs_dim, action_dim, cfg)
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.requires_grad_(False)
-        init = cfg.init_alpha if cfg.alpha is None else cfg.alpha
-        self.log_alpha = nn.Parameter(torch.tensor(math.log(init)), requires_grad=cfg.alpha is None)
+        self.log_alpha = log_alpha_parameter(cfg)
 
 
 # -- losses ---------------------------------------------------------------------------------------
@@ -146,8 +133,8 @@ def critic_loss(agent: SACAgent, batch: Batch, gamma: float, alpha: torch.Tensor
     return loss, {"train/critic_loss": loss.detach(), "train/q_mean": q.detach().mean()}
 
 
-def actor_loss(agent: SACAgent, obs: torch.Tensor, alpha: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
-    """``E[alpha log pi(a|s) - min_i Q_i(s, a)]`` with ``a`` reparameterized; also returns ``log pi``."""
+def actor_loss(agent: SACAgent, obs: torch.Tensor, alpha: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """``E[alpha log pi(a|s) - min_i Q_i(s, a)]`` with ``a`` reparameterized."""
     return max_entropy_actor_loss(agent.actor, obs, alpha,
                                   lambda action: agent.critic(obs, action, detach=True).min(0).values)
 
@@ -166,11 +153,11 @@ def update(agent: SACAgent, opt: Optimizers, batch: Batch, cfg: SACConfig, targe
 
     if index % cfg.policy_delay == 0:
         # ACTOR
-        loss_pi, log_prob, actor_info = actor_loss(agent, batch.obs, alpha)
+        loss_pi, actor_info = actor_loss(agent, batch.obs, alpha)
         optimizer_step(opt["actor"], loss_pi)
         info.update(actor_info)
         # TEMPERATURE
-        temperature_step(agent.log_alpha, opt, log_prob, target_entropy, info)
+        temperature_step(agent.log_alpha, opt, actor_info["train/entropy"], target_entropy, info)
     info["train/alpha"] = alpha
 
     # TARGET: theta_targ <- theta_targ + tau * (theta - theta_targ)
@@ -179,17 +166,6 @@ def update(agent: SACAgent, opt: Optimizers, batch: Batch, cfg: SACConfig, targe
 
 
 # -- training -------------------------------------------------------------------------------------
-def default_run_dir(cfg: SACConfig) -> str:
-    return run_dir_for(cfg, ALGO)
-
-
-def _validate(cfg: SACConfig) -> None:
-    validate_config("SAC", max_entropy_checks(cfg) + [
-        (0.0 <= cfg.critic_dropout < 1.0, "critic_dropout must lie in [0, 1)"),
-        (cfg.policy_delay >= 1, "policy_delay must be at least 1"),
-    ])
-
-
 def build(cfg: SACConfig, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
           device: torch.device) -> OffPolicyAlgorithm:
     """The SAC agent, its optimizers and its acting and update steps, for the shared loop."""
@@ -200,28 +176,11 @@ def build(cfg: SACConfig, obs_dim: int, action_dim: int, low: np.ndarray, high: 
     def explore(obs: torch.Tensor, step: int) -> torch.Tensor:
         return squashed_sample(agent.actor, obs)
 
-    return OffPolicyAlgorithm(
-        ALGO, agent, agent.actor, opt, explore,
-        lambda batch, index: update(agent, opt, batch, cfg, target_entropy, index),
-    )
+    return OffPolicyAlgorithm(agent, agent.actor, opt, explore,
+                              lambda batch, index: update(agent, opt, batch, cfg, target_entropy, index))
 
 
-def train(cfg: SACConfig, resume: bool = False, stop_at: int | None = None) -> TrainResult:
-    """Train SAC as ``cfg`` says, writing the run folder; ``resume`` continues from ``last.pt``.
-
-    ``stop_at`` ends the session after that many env steps, as a Ctrl-C would (a checkpoint
-    is written): it lets tests and schedulers split one run into several sessions.
-    """
-    _validate(cfg)
-    return train_off_policy(cfg, ALGO, build, resume, stop_at)
-
-
-# -- loading --------------------------------------------------------------------------------------
-def policy_from_checkpoint(ckpt: dict, source: str | Path = "checkpoint") -> SquashedGaussianActor:
-    """The actor stored in a loaded SAC checkpoint (best or last), in eval mode."""
-    return load_policy(ckpt, source, (ALGO,), SACConfig, make_actor)
-
-
-def config_from_run(run_dir: str | Path, **overrides: Any) -> SACConfig:
-    """The config a run folder was started with, with ``overrides`` (say, more ``steps``)."""
-    return config_from_values(SACConfig, ALGO, run_dir, overrides)
+SPEC = AlgorithmSpec(
+    name="sac", summary="Soft Actor-Critic: squashed Gaussian, pathwise gradient, learned temperature (DroQ preset)",
+    config=SACConfig, loop="off-policy", build=build, make_policy=make_actor, presets=PRESETS,
+)

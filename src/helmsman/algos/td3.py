@@ -20,8 +20,6 @@ termination.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -29,27 +27,26 @@ import torch
 from torch import nn
 
 from helmsman.buffers import Batch
-from helmsman.nets import CriticEnsemble, DeterministicActor, make_adam
-from helmsman.offpolicy import (
-    OffPolicyAlgorithm,
-    OffPolicyConfig,
+from helmsman.nets import (
+    CriticEnsemble,
+    DeterministicActor,
     Optimizers,
-    offpolicy_checks,
+    make_adam,
+    optimizer_step,
     polyak_,
-    preset_for,
 )
-from helmsman.offpolicy import policy_from_checkpoint as load_policy
-from helmsman.offpolicy import train as train_off_policy
-from helmsman.runs import TrainResult, build_config, config_from_values, validate_config
-from helmsman.runs import default_run_dir as run_dir_for
-
-ALGO = "td3"
+from helmsman.offpolicy import OffPolicyAlgorithm, OffPolicyConfig, tau_check
+from helmsman.registry import AlgorithmSpec
 
 
 @dataclass(frozen=True)
 class TD3Config(OffPolicyConfig):
     """TD3: every field is a flag of ``helmsman train td3``."""
 
+    label = "TD3"
+
+    tau: float = 0.005
+    """Polyak step of the target networks towards the online ones (1 = hard copy)."""
     actor_lr: float = 3e-4
     """Adam learning rate of the actor."""
     critic_lr: float = 3e-4
@@ -65,10 +62,23 @@ class TD3Config(OffPolicyConfig):
     policy_delay: int = 2
     """Critic updates per actor and target update (DDPG: 1)."""
 
+    def checks(self) -> list[tuple[bool, str]]:
+        return super().checks() + [
+            tau_check(self.tau),
+            (self.n_critics >= 1, "n_critics must be at least 1"),
+            (min(self.actor_lr, self.critic_lr) > 0, "learning rates must be positive"),
+            (self.exploration_noise >= 0, "exploration_noise must be 0 or more"),
+            (self.target_noise >= 0, "target_noise must be 0 or more"),
+            (self.target_noise_clip >= 0, "target_noise_clip must be 0 or more"),
+            (self.policy_delay >= 1, "policy_delay must be at least 1"),
+        ]
+
 
 @dataclass(frozen=True)
 class DDPGConfig(TD3Config):
     """DDPG: TD3 with one critic, no target smoothing and no delay; flags of ``helmsman train ddpg``."""
+
+    label = "DDPG"
 
     n_critics: int = 1
     """Critics in the ensemble; the target takes their minimum (DDPG: 1)."""
@@ -76,9 +86,6 @@ class DDPGConfig(TD3Config):
     """Std of the target policy smoothing noise (DDPG: 0, no smoothing)."""
     policy_delay: int = 1
     """Critic updates per actor and target update (DDPG: 1)."""
-
-
-Config = TD3Config  # every algorithm module names its config class `Config`
 
 # Per-environment presets: only the values the field tunes differently from the defaults.
 PRESETS: dict[str, dict[str, Any]] = {
@@ -91,12 +98,6 @@ PRESETS: dict[str, dict[str, Any]] = {
     # MuJoCo locomotion: the paper's settings (batch 256, lr 3e-4), with RL Zoo's 10k warm-up.
     "mujoco": dict(learning_starts=10_000),
 }
-
-
-def make_config(env: str, preset: str | None = "auto", **overrides: Any) -> TD3Config:
-    """A config for ``env``: defaults, then the preset (``"auto"``: by env id), then overrides."""
-    name = preset_for(env) if preset == "auto" else preset
-    return build_config(TD3Config, ALGO, PRESETS, name, env, overrides)
 
 
 # -- the agent ------------------------------------------------------------------------------------
@@ -157,16 +158,12 @@ def update(agent: TD3Agent, opt: Optimizers, batch: Batch, cfg: TD3Config, index
     """One critic step; the actor and target steps too when ``index % policy_delay == 0``."""
     # CRITIC
     loss_q, info = critic_loss(agent, batch, cfg)
-    opt["critic"].zero_grad(set_to_none=True)
-    loss_q.backward()
-    opt["critic"].step()
+    optimizer_step(opt["critic"], loss_q)
 
     if index % cfg.policy_delay == 0:
         # ACTOR (delayed)
         loss_pi, actor_info = actor_loss(agent, batch.obs)
-        opt["actor"].zero_grad(set_to_none=True)
-        loss_pi.backward()
-        opt["actor"].step()
+        optimizer_step(opt["actor"], loss_pi)
         info.update(actor_info)
         # TARGETS (delayed): theta_targ <- theta_targ + tau * (theta - theta_targ)
         polyak_(agent.critic_target, agent.critic, cfg.tau)
@@ -175,81 +172,25 @@ def update(agent: TD3Agent, opt: Optimizers, batch: Batch, cfg: TD3Config, index
 
 
 # -- training -------------------------------------------------------------------------------------
-def _validate(cfg: TD3Config, label: str) -> None:
-    validate_config(label, offpolicy_checks(cfg) + [
-        (cfg.n_critics >= 1, "n_critics must be at least 1"),
-        (min(cfg.actor_lr, cfg.critic_lr) > 0, "learning rates must be positive"),
-        (cfg.exploration_noise >= 0, "exploration_noise must be 0 or more"),
-        (cfg.target_noise >= 0, "target_noise must be 0 or more"),
-        (cfg.target_noise_clip >= 0, "target_noise_clip must be 0 or more"),
-        (cfg.policy_delay >= 1, "policy_delay must be at least 1"),
-    ])
+def build(cfg: TD3Config, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
+          device: torch.device) -> OffPolicyAlgorithm:
+    """The TD3 (or DDPG) agent, its optimizers and its acting and update steps, for the shared loop."""
+    agent = TD3Agent(obs_dim, action_dim, low, high, cfg).to(device)
+    opt = Optimizers(actor=make_adam(agent.actor.parameters(), cfg.actor_lr),
+                     critic=make_adam(agent.critic.parameters(), cfg.critic_lr))
+
+    def explore(obs: torch.Tensor, step: int) -> torch.Tensor:
+        action = agent.actor(obs)[0]
+        return (action + cfg.exploration_noise * torch.randn_like(action)).clamp(-1.0, 1.0)
+
+    return OffPolicyAlgorithm(agent, agent.actor, opt, explore, lambda batch, index: update(agent, opt, batch, cfg, index))
 
 
-def _builder(name: str):  # noqa: ANN202 - the shared loop's Builder
-    def build(cfg: TD3Config, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
-              device: torch.device) -> OffPolicyAlgorithm:
-        agent = TD3Agent(obs_dim, action_dim, low, high, cfg).to(device)
-        opt = Optimizers(actor=make_adam(agent.actor.parameters(), cfg.actor_lr),
-                         critic=make_adam(agent.critic.parameters(), cfg.critic_lr))
-
-        def explore(obs: torch.Tensor, step: int) -> torch.Tensor:
-            action = agent.actor(obs)[0]
-            return (action + cfg.exploration_noise * torch.randn_like(action)).clamp(-1.0, 1.0)
-
-        return OffPolicyAlgorithm(name, agent, agent.actor, opt, explore,
-                                  lambda batch, index: update(agent, opt, batch, cfg, index))
-
-    return build
-
-
-build = _builder(ALGO)  # the TD3 agent, optimizers, acting and update steps, for the shared loop
-
-
-def default_run_dir(cfg: TD3Config) -> str:
-    return run_dir_for(cfg, ALGO)
-
-
-def train(cfg: TD3Config, resume: bool = False, stop_at: int | None = None) -> TrainResult:
-    """Train TD3 as ``cfg`` says, writing the run folder; ``resume`` continues from ``last.pt``.
-
-    ``stop_at`` ends the session after that many env steps, as a Ctrl-C would.
-    """
-    _validate(cfg, "TD3")
-    return train_off_policy(cfg, ALGO, build, resume, stop_at)
-
-
-# -- loading --------------------------------------------------------------------------------------
-def policy_from_checkpoint(ckpt: dict, source: str | Path = "checkpoint") -> DeterministicActor:
-    """The actor stored in a loaded TD3 or DDPG checkpoint (best or last), in eval mode."""
-    cls = DDPGConfig if ckpt.get("algo") == "ddpg" else TD3Config
-    return load_policy(ckpt, source, (ALGO, "ddpg"), cls, make_actor)
-
-
-def config_from_run(run_dir: str | Path, **overrides: Any) -> TD3Config:
-    """The config a run folder was started with, with ``overrides`` (say, more ``steps``)."""
-    return config_from_values(TD3Config, ALGO, run_dir, overrides)
-
-
-# -- DDPG: the same module protocol over DDPGConfig ------------------------------------------------------
-def _ddpg_make_config(env: str, preset: str | None = "auto", **overrides: Any) -> DDPGConfig:
-    name = preset_for(env) if preset == "auto" else preset
-    return build_config(DDPGConfig, "ddpg", PRESETS, name, env, overrides)
-
-
-def _ddpg_train(cfg: DDPGConfig, resume: bool = False, stop_at: int | None = None) -> TrainResult:
-    _validate(cfg, "DDPG")
-    return train_off_policy(cfg, "ddpg", _builder("ddpg"), resume, stop_at)
-
-
-ddpg = SimpleNamespace(
-    __doc__="DDPG (Lillicrap et al. 2015, arXiv 1509.02971): TD3 with its three changes switched off.",
-    ALGO="ddpg",
-    Config=DDPGConfig,
-    PRESETS=PRESETS,
-    make_config=_ddpg_make_config,
-    default_run_dir=lambda cfg: run_dir_for(cfg, "ddpg"),
-    train=_ddpg_train,
-    config_from_run=lambda run_dir, **overrides: config_from_values(DDPGConfig, "ddpg", run_dir, overrides),
-    policy_from_checkpoint=policy_from_checkpoint,
+SPEC = AlgorithmSpec(
+    name="td3", summary="TD3: deterministic policy, clipped double-Q, target smoothing, delayed updates",
+    config=TD3Config, loop="off-policy", build=build, make_policy=make_actor, presets=PRESETS,
+)
+DDPG = AlgorithmSpec(
+    name="ddpg", summary="DDPG (Lillicrap et al. 2015, arXiv 1509.02971): TD3 with its three changes off",
+    config=DDPGConfig, loop="off-policy", build=build, make_policy=make_actor, presets=PRESETS,
 )

@@ -19,9 +19,7 @@ target distribution instead of taking a minimum. The details that matter:
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -30,32 +28,28 @@ from torch import nn
 from torch.nn import functional as F
 
 from helmsman.buffers import Batch
-from helmsman.nets import CriticEnsemble, SquashedGaussianActor
-from helmsman.offpolicy import (
+from helmsman.maxent import (
     MaxEntropyConfig,
-    OffPolicyAlgorithm,
-    Optimizers,
-    max_entropy_actor_loss,
-    max_entropy_checks,
+    log_alpha_parameter,
     max_entropy_optimizers,
-    optimizer_step,
-    polyak_,
-    preset_for,
     squashed_sample,
     target_entropy_for,
     temperature_step,
 )
-from helmsman.offpolicy import policy_from_checkpoint as load_policy
-from helmsman.offpolicy import train as train_off_policy
-from helmsman.runs import TrainResult, build_config, config_from_values, validate_config
-from helmsman.runs import default_run_dir as run_dir_for
-
-ALGO = "tqc"
+from helmsman.maxent import actor_loss as max_entropy_actor_loss
+from helmsman.nets import CriticEnsemble, Optimizers, SquashedGaussianActor, optimizer_step, polyak_
+from helmsman.offpolicy import OffPolicyAlgorithm, tau_check
+from helmsman.registry import AlgorithmSpec
 
 
 @dataclass(frozen=True)
 class TQCConfig(MaxEntropyConfig):
     """TQC: every field is a flag of ``helmsman train tqc`` (``hidden`` is the actor's)."""
+
+    label = "TQC"
+
+    tau: float = 0.005
+    """Polyak step of the target critics towards the online ones (1 = hard copy)."""
 
     n_critics: int = 2
     """Distributional critics in the ensemble; the target pools their atoms (no minimum)."""
@@ -66,13 +60,18 @@ class TQCConfig(MaxEntropyConfig):
     critic_hidden: tuple[int, ...] = (256, 256)
     """Hidden widths of each critic (sb3-contrib's; the paper's are 512, 512, 512)."""
 
-
-Config = TQCConfig  # every algorithm module names its config class `Config`
+    def checks(self) -> list[tuple[bool, str]]:
+        return super().checks() + [
+            tau_check(self.tau),
+            (self.n_quantiles >= 1, "n_quantiles must be at least 1"),
+            (0 <= self.top_quantiles_to_drop_per_net < self.n_quantiles,
+             "top_quantiles_to_drop_per_net must lie in [0, n_quantiles)"),
+            (len(self.critic_hidden) >= 1 and min(self.critic_hidden) >= 1, "critic_hidden needs at least one positive width"),
+        ]
 
 # Per-environment presets: only the values the field tunes differently from the defaults. The
 # defaults are sb3-contrib's TQC (two 256x256 critics of 25 quantiles, 2 atoms dropped per
-# critic); the paper's five 3x512 critics cost about 7x more per update on a CPU (9.2 against
-# 68.8 updates/s for SAC on one thread, benchmarks/RESULTS.md) and are one preset away.
+# critic); the paper's five 3x512 critics, far dearer per update on a CPU, are one preset away.
 PRESETS: dict[str, dict[str, Any]] = {
     # Pendulum is short-horizon and cheap: a higher learning rate and early updates pay off (as
     # for SAC here); five 256x256 critics are what benchmarks/RESULTS.md measured.
@@ -87,21 +86,14 @@ PRESETS: dict[str, dict[str, Any]] = {
     # its table for the env (PAPER_DROP_PER_NET).
     "mujoco-paper": dict(learning_starts=10_000, n_critics=5, critic_hidden=(512, 512, 512)),
 }
-# Target atoms dropped per critic, by env family; an env not listed keeps the default, 2.
-# RL Zoo (rl_zoo3 2.9.2, hyperparams/tqc.yml) changes it for Hopper only; the paper's table has
-# less truncation where overestimation hurts less.
-ZOO_DROP_PER_NET = {"Hopper": 5}
-PAPER_DROP_PER_NET = {"Hopper": 5, "HalfCheetah": 0, "Walker2d": 2, "Ant": 2, "Humanoid": 2, "Swimmer": 2}
-DROP_PER_NET = {"mujoco": ZOO_DROP_PER_NET, "mujoco-paper": PAPER_DROP_PER_NET}
-
-
-def make_config(env: str, preset: str | None = "auto", **overrides: Any) -> TQCConfig:
-    """A config for ``env``: defaults, then the preset (``"auto"``: by env id), then overrides."""
-    name = preset_for(env) if preset == "auto" else preset
-    if name in DROP_PER_NET and "top_quantiles_to_drop_per_net" not in overrides:
-        family = env.split("-v")[0]
-        overrides["top_quantiles_to_drop_per_net"] = DROP_PER_NET[name].get(family, TQCConfig.top_quantiles_to_drop_per_net)
-    return build_config(TQCConfig, ALGO, PRESETS, name, env, overrides)
+# Target atoms dropped per critic, by env family, on top of a preset; an env not listed keeps
+# the default, 2. RL Zoo (rl_zoo3 2.9.2, hyperparams/tqc.yml) changes it for Hopper only; the
+# paper's table has less truncation where overestimation hurts less.
+ENV_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
+    "mujoco": {"Hopper": dict(top_quantiles_to_drop_per_net=5)},
+    "mujoco-paper": {family: dict(top_quantiles_to_drop_per_net=d) for family, d in
+                     {"Hopper": 5, "HalfCheetah": 0, "Walker2d": 2, "Ant": 2, "Humanoid": 2, "Swimmer": 2}.items()},
+}
 
 
 # -- the agent ------------------------------------------------------------------------------------
@@ -119,8 +111,7 @@ class TQCAgent(nn.Module):
         self.critic_target = CriticEnsemble(obs_dim, action_dim, cfg.critic_hidden, cfg.n_critics, cfg.n_quantiles)
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.requires_grad_(False)
-        init = cfg.init_alpha if cfg.alpha is None else cfg.alpha
-        self.log_alpha = nn.Parameter(torch.tensor(math.log(init)), requires_grad=cfg.alpha is None)
+        self.log_alpha = log_alpha_parameter(cfg)
 
 
 # -- losses ---------------------------------------------------------------------------------------
@@ -168,8 +159,8 @@ def critic_loss(agent: TQCAgent, batch: Batch, cfg: TQCConfig, alpha: torch.Tens
     return loss, {"train/critic_loss": loss.detach(), "train/q_mean": quantiles.detach().mean()}
 
 
-def actor_loss(agent: TQCAgent, obs: torch.Tensor, alpha: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
-    """``E[alpha log pi(a|s) - mean_{n,m} Z_nm(s, a)]`` with ``a`` reparameterized; also ``log pi``."""
+def actor_loss(agent: TQCAgent, obs: torch.Tensor, alpha: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """``E[alpha log pi(a|s) - mean_{n,m} Z_nm(s, a)]`` with ``a`` reparameterized."""
     # [n, B, M] -> [B]: the mean over all quantiles of all critics
     return max_entropy_actor_loss(agent.actor, obs, alpha,
                                   lambda action: agent.critic(obs, action, detach=True).mean(dim=(0, 2)))
@@ -184,12 +175,12 @@ def update(agent: TQCAgent, opt: Optimizers, batch: Batch, cfg: TQCConfig, targe
     optimizer_step(opt["critic"], loss_q)
 
     # ACTOR
-    loss_pi, log_prob, actor_info = actor_loss(agent, batch.obs, alpha)
+    loss_pi, actor_info = actor_loss(agent, batch.obs, alpha)
     optimizer_step(opt["actor"], loss_pi)
     info.update(actor_info)
 
     # TEMPERATURE
-    temperature_step(agent.log_alpha, opt, log_prob, target_entropy, info)
+    temperature_step(agent.log_alpha, opt, actor_info["train/entropy"], target_entropy, info)
     info["train/alpha"] = alpha
 
     # TARGET: theta_targ <- theta_targ + tau * (theta - theta_targ)
@@ -198,19 +189,6 @@ def update(agent: TQCAgent, opt: Optimizers, batch: Batch, cfg: TQCConfig, targe
 
 
 # -- training -------------------------------------------------------------------------------------
-def default_run_dir(cfg: TQCConfig) -> str:
-    return run_dir_for(cfg, ALGO)
-
-
-def _validate(cfg: TQCConfig) -> None:
-    validate_config("TQC", max_entropy_checks(cfg) + [
-        (cfg.n_quantiles >= 1, "n_quantiles must be at least 1"),
-        (0 <= cfg.top_quantiles_to_drop_per_net < cfg.n_quantiles,
-         "top_quantiles_to_drop_per_net must lie in [0, n_quantiles)"),
-        (len(cfg.critic_hidden) >= 1 and min(cfg.critic_hidden) >= 1, "critic_hidden needs at least one positive width"),
-    ])
-
-
 def build(cfg: TQCConfig, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
           device: torch.device) -> OffPolicyAlgorithm:
     """The TQC agent, its optimizers and its acting and update steps, for the shared loop."""
@@ -221,27 +199,12 @@ def build(cfg: TQCConfig, obs_dim: int, action_dim: int, low: np.ndarray, high: 
     def explore(obs: torch.Tensor, step: int) -> torch.Tensor:
         return squashed_sample(agent.actor, obs)
 
-    return OffPolicyAlgorithm(
-        ALGO, agent, agent.actor, opt, explore,
-        lambda batch, index: update(agent, opt, batch, cfg, target_entropy),
-    )
+    return OffPolicyAlgorithm(agent, agent.actor, opt, explore,
+                              lambda batch, index: update(agent, opt, batch, cfg, target_entropy))
 
 
-def train(cfg: TQCConfig, resume: bool = False, stop_at: int | None = None) -> TrainResult:
-    """Train TQC as ``cfg`` says, writing the run folder; ``resume`` continues from ``last.pt``.
-
-    ``stop_at`` ends the session after that many env steps, as a Ctrl-C would.
-    """
-    _validate(cfg)
-    return train_off_policy(cfg, ALGO, build, resume, stop_at)
-
-
-# -- loading --------------------------------------------------------------------------------------
-def policy_from_checkpoint(ckpt: dict, source: str | Path = "checkpoint") -> SquashedGaussianActor:
-    """The actor stored in a loaded TQC checkpoint (best or last), in eval mode."""
-    return load_policy(ckpt, source, (ALGO,), TQCConfig, make_actor)
-
-
-def config_from_run(run_dir: str | Path, **overrides: Any) -> TQCConfig:
-    """The config a run folder was started with, with ``overrides`` (say, more ``steps``)."""
-    return config_from_values(TQCConfig, ALGO, run_dir, overrides)
+SPEC = AlgorithmSpec(
+    name="tqc", summary="TQC: SAC's actor over truncated quantile critics (sb3-contrib's; --preset mujoco-paper)",
+    config=TQCConfig, loop="off-policy", build=build, make_policy=make_actor, presets=PRESETS,
+    env_presets=ENV_PRESETS,
+)

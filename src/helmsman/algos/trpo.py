@@ -17,7 +17,6 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import torch
@@ -25,16 +24,17 @@ from torch.nn.utils import parameters_to_vector, vector_to_parameters
 
 from helmsman import onpolicy
 from helmsman.distributions import DiagGaussian
-from helmsman.nets import make_adam
+from helmsman.nets import Optimizers, make_adam
 from helmsman.onpolicy import ActorCritic, OnPolicyConfig, RolloutBatch, policy_metrics
-from helmsman.runs import TrainResult, build_config, config_from_values
-
-ALGO = "trpo"
+from helmsman.registry import AlgorithmSpec
 
 
 @dataclass(frozen=True)
 class TRPOConfig(OnPolicyConfig):
     """TRPO: every field is a flag of ``helmsman train trpo``."""
+
+    label = "TRPO"
+    renamed = {"value_lr": "critic_lr"}
 
     max_kl: float = 0.01
     """Trust-region radius: the bound on the mean KL(old || new) of a policy step."""
@@ -46,8 +46,8 @@ class TRPOConfig(OnPolicyConfig):
     """Line-search shrink factor of the step."""
     backtrack_iters: int = 10
     """Line-search tries before keeping the old parameters."""
-    value_lr: float = 1e-3
-    """Adam learning rate of the value network."""
+    critic_lr: float = 1e-3
+    """Adam learning rate of the value network (was --value-lr)."""
     value_epochs: int = 10
     """Passes over the rollout when fitting the value network."""
     batch_size: int = 128
@@ -55,8 +55,16 @@ class TRPOConfig(OnPolicyConfig):
     norm_adv: bool = True
     """Normalize advantages over the rollout."""
 
-
-Config = TRPOConfig
+    def checks(self) -> list[tuple[bool, str]]:
+        return super().checks() + [
+            (self.max_kl > 0, "max_kl must be positive"),
+            (self.cg_iters >= 1, "cg_iters must be at least 1"),
+            (self.cg_damping >= 0, "cg_damping must be non-negative"),
+            (0 < self.backtrack_coef < 1, "backtrack_coef must lie in (0, 1)"),
+            (self.backtrack_iters >= 1, "backtrack_iters must be at least 1"),
+            (self.critic_lr > 0, "critic_lr must be positive"),
+            (self.value_epochs >= 1 and self.batch_size >= 1, "value_epochs and batch_size must be at least 1"),
+        ]
 
 # sb3-contrib's defaults (lr 1e-3, n_steps 2048, batch 128, cg 15 steps, damping 0.1, line search
 # 0.8 x 10, 10 critic epochs, lambda 0.95, target KL 0.01), with RL Zoo's normalization on MuJoCo.
@@ -64,27 +72,6 @@ PRESETS: dict[str, dict[str, Any]] = {
     "mujoco": dict(norm_obs=True, norm_reward=True),
     "invertedpendulum": dict(norm_obs=True, norm_reward=True, n_steps=1024, eval_every=5_000),
 }
-
-
-def preset_for(env_id: str) -> str | None:
-    return onpolicy.preset_for(env_id, PRESETS)
-
-
-def make_config(env: str, preset: str | None = "auto", **overrides: Any) -> TRPOConfig:
-    """A config for ``env``: defaults, then the preset (``"auto"``: by env id), then overrides."""
-    return build_config(TRPOConfig, ALGO, PRESETS, preset_for(env) if preset == "auto" else preset, env, overrides)
-
-
-def checks(cfg: TRPOConfig) -> list[tuple[bool, str]]:
-    return [
-        (cfg.max_kl > 0, "max_kl must be positive"),
-        (cfg.cg_iters >= 1, "cg_iters must be at least 1"),
-        (cfg.cg_damping >= 0, "cg_damping must be non-negative"),
-        (0 < cfg.backtrack_coef < 1, "backtrack_coef must lie in (0, 1)"),
-        (cfg.backtrack_iters >= 1, "backtrack_iters must be at least 1"),
-        (cfg.value_lr > 0, "value_lr must be positive"),
-        (cfg.value_epochs >= 1 and cfg.batch_size >= 1, "value_epochs and batch_size must be at least 1"),
-    ]
 
 
 # -- pure pieces ----------------------------------------------------------------------------------
@@ -145,8 +132,10 @@ def mean_kl(agent: ActorCritic, batch: RolloutBatch, old_mean: torch.Tensor, old
     return DiagGaussian(old_mean, old_log_std).kl(new).mean()
 
 
-def value_loss(agent: ActorCritic, mb: RolloutBatch) -> torch.Tensor:
-    return 0.5 * (agent.value(mb.obs) - mb.returns).square().mean()
+def value_loss(agent: ActorCritic, mb: RolloutBatch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """``1/2 E[(V(s) - G)^2]``."""
+    loss = 0.5 * (agent.value(mb.obs) - mb.returns).square().mean()
+    return loss, {"train/value_loss": loss.detach()}
 
 
 # -- update ---------------------------------------------------------------------------------------
@@ -199,45 +188,21 @@ def policy_step(agent: ActorCritic, batch: RolloutBatch, cfg: TRPOConfig) -> dic
         }
 
 
-def make_optimizers(agent: ActorCritic, cfg: TRPOConfig) -> torch.optim.Adam:
+def make_optimizers(agent: ActorCritic, cfg: TRPOConfig) -> Optimizers:
     """Adam for the value network only: the policy moves by the trust-region step."""
-    return make_adam(agent.critic.parameters(), cfg.value_lr)
+    return Optimizers(critic=make_adam(agent.critic.parameters(), cfg.critic_lr))
 
 
-def update(agent: ActorCritic, opt: torch.optim.Optimizer, rollout: RolloutBatch, cfg: TRPOConfig,
+def update(agent: ActorCritic, opt: Optimizers, rollout: RolloutBatch, cfg: TRPOConfig,
            progress_remaining: float) -> dict[str, torch.Tensor]:
     """The policy step, then ``value_epochs`` of minibatch Adam on the value network."""
     info = policy_step(agent, rollout, cfg)
-    total, n = torch.zeros((), device=rollout.obs.device), 0
-    for _ in range(cfg.value_epochs):
-        for mb in rollout.minibatches(cfg.batch_size):
-            loss = value_loss(agent, mb)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            total, n = total + loss.detach(), n + 1
-    info["train/value_loss"] = total / n
+    info["train/value_loss"] = onpolicy.fit_value(agent, opt["critic"], rollout, cfg.value_epochs, cfg.batch_size, value_loss)
     return info
 
 
-ALGORITHM = onpolicy.OnPolicyAlgorithm(ALGO, make_optimizers, update, checks=checks)
-
-
-# -- training and loading -------------------------------------------------------------------------
-def default_run_dir(cfg: TRPOConfig) -> str:
-    return onpolicy.default_run_dir(cfg, ALGO)
-
-
-def train(cfg: TRPOConfig, resume: bool = False, stop_at: int | None = None) -> TrainResult:
-    """Train TRPO as ``cfg`` says (see :func:`helmsman.onpolicy.train`)."""
-    return onpolicy.train(cfg, ALGORITHM, resume, stop_at)
-
-
-def policy_from_checkpoint(ckpt: dict, source: str | Path = "checkpoint") -> Any:
-    """The policy stored in a loaded TRPO checkpoint, observation normalization included."""
-    return onpolicy.policy_from_checkpoint(ckpt, TRPOConfig, ALGO, source)
-
-
-def config_from_run(run_dir: str | Path, **overrides: Any) -> TRPOConfig:
-    """The config a run folder was started with, with ``overrides`` (say, more ``steps``)."""
-    return config_from_values(TRPOConfig, ALGO, run_dir, overrides)
+SPEC = AlgorithmSpec(
+    name="trpo", summary="TRPO: natural-gradient step in a KL trust region (conjugate gradient, line search)",
+    config=TRPOConfig, loop="on-policy", build=onpolicy.builder(make_optimizers, update),
+    make_policy=onpolicy.make_actor, presets=PRESETS,
+)

@@ -23,65 +23,10 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
+from helmsman.report import fmt, markdown_table  # noqa: F401 - the studies' tables
+
 Section = tuple[str, str]
 """``(heading, Markdown body)`` of one report section."""
-
-
-# -- text -----------------------------------------------------------------------------------------
-def fmt(x: Any, digits: int = 3) -> str:
-    """A number for a table: ``digits`` significant digits, thousands separators for large
-    values, scientific notation for tiny ones; ``None`` shows as an em dash."""
-    if x is None:
-        return "\u2014"
-    if isinstance(x, str):
-        return x
-    if isinstance(x, (bool, np.bool_)):
-        return str(bool(x))
-    if isinstance(x, (int, np.integer)):
-        return f"{int(x):,}"
-    x = float(x)
-    if not math.isfinite(x):
-        return str(x)
-    if x != 0 and abs(x) < 10.0 ** -(digits - 1):
-        return f"{x:.{digits - 1}e}"
-    if abs(x) >= 10.0**digits:
-        return f"{x:,.0f}"
-    return f"{x:.{digits}g}"
-
-
-def markdown_table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
-    """A Markdown pipe table, padded so it also reads in a terminal.
-
-    Cells go through :func:`fmt`; a column whose cells are all numbers (or ``None``) is
-    right-aligned.
-    """
-    cells = [[fmt(c) for c in row] for row in rows]
-    for row in cells:
-        if len(row) != len(headers):
-            raise ValueError(f"a row has {len(row)} cells for {len(headers)} headers: {row}")
-    numeric = [
-        all(row[j] is None or isinstance(row[j], (int, float, np.number)) for row in rows)
-        and bool(rows)
-        for j in range(len(headers))
-    ]
-    widths = [max([len(h), *(len(row[j]) for row in cells)]) for j, h in enumerate(headers)]
-
-    def line(values: Sequence[str]) -> str:
-        padded = [
-            v.rjust(w) if num else v.ljust(w)
-            for v, w, num in zip(values, widths, numeric, strict=True)
-        ]
-        return "| " + " | ".join(padded) + " |"
-
-    rule = (
-        "|"
-        + "|".join(
-            ("-" * (w + 1) + ":") if num else ("-" * (w + 2))
-            for w, num in zip(widths, numeric, strict=True)
-        )
-        + "|"
-    )
-    return "\n".join([line(headers), rule, *(line(row) for row in cells)])
 
 
 def image(path: str | os.PathLike, alt: str) -> str:
@@ -228,7 +173,7 @@ class RunOutcome:
 
 def train_run(
     out: Path,
-    algo: str,
+    algo: Any,
     label: str,
     env: str,
     seed: int,
@@ -248,7 +193,8 @@ def train_run(
     stops the whole study.
     """
     import helmsman
-    from helmsman.runs import RunDir, read_metrics
+    from helmsman.metrics import read_metrics
+    from helmsman.runs import RunDir
 
     run_dir = out / "runs" / f"{label}-{env}-s{seed}"
     if run_dir.exists():

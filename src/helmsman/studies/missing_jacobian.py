@@ -24,19 +24,33 @@ reaches ``u`` (near 0 means the actor's gradient is saturated).
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
 
+from helmsman.algos import sac
 from helmsman.distributions import SquashedGaussian
 from helmsman.envs import make_env
 from helmsman.studies import _report
 
 NAME = "missing-jacobian"
 VARIANTS = ("exact", "none")
+
+
+@dataclasses.dataclass(frozen=True)
+class StudySACConfig(sac.SACConfig):
+    """SAC with a third, study-only Jacobian setting: ``"none"`` drops the tanh term (not a flag of
+    ``helmsman train sac``, whose config refuses it)."""
+
+    jacobian: Literal["exact", "epsilon", "none"] = "exact"
+    """How log(1 - tanh(u)^2) is computed: exact, the seed's +1e-6, or left out (this study)."""
+
+
+STUDY_SAC = dataclasses.replace(sac.SPEC, config=StudySACConfig)
 PANELS = [
     ("eval/return", "return"),
     ("train/u_abs_mean", "mean |u|"),
@@ -104,7 +118,7 @@ def run(out: Path, quick: bool = False, seed: int = 0) -> str:
     for env_id in envs:
         for variant in VARIANTS:
             for s in range(seed, seed + n_seeds[env_id]):
-                o = _report.train_run(out, "sac", variant, env_id, s, settings, jacobian=variant)
+                o = _report.train_run(out, STUDY_SAC, variant, env_id, s, settings, jacobian=variant)
                 outcomes.append(o)
                 if o.policy is not None:
                     probes[env_id, variant, s] = probe_policy(o.policy, env_id, 10_000 + s)

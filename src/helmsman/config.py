@@ -1,0 +1,185 @@
+"""Configs: the run fields every algorithm shares, their validation, and per-environment presets.
+
+A config is a frozen dataclass. Building one checks it, whichever way it is built (CLI flags, the
+Python API, a run folder's ``config.json``): every field's value against its annotation, then the
+class's :meth:`RunSettings.checks`. So a config that exists is a valid one.
+"""
+
+from __future__ import annotations
+
+import types
+import typing
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
+from functools import cache
+from typing import Any, ClassVar, Literal
+
+from helmsman.errors import HelmsmanError
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    """The run fields every algorithm's config shares; each config subclasses it and adds its own
+    (and may re-declare a field to give it another default)."""
+
+    label: ClassVar[str] = "run"
+    """The algorithm's name in messages."""
+    renamed: ClassVar[Mapping[str, str]] = {}
+    """Old field names still read (from older runs' config.json, the API and the CLI) -> new ones."""
+    retired: ClassVar[Mapping[str, str]] = {}
+    """Fields older runs stored that this config no longer has -> why; dropped when such a run is
+    read, refused when given."""
+
+    env: str = "Pendulum-v1"
+    """Gymnasium environment id; any env with a finite Box action space (MuJoCo ones too)."""
+    steps: int = 1_000_000
+    """Total environment steps."""
+    seed: int = 0
+    """Seed for networks, sampling and the environment."""
+    run_dir: str = ""
+    """Run folder for config, metrics and checkpoints (default: runs/ENV-ALGO-sSEED)."""
+    device: str = "auto"
+    """'auto' (CUDA when available), 'cpu', 'cuda' or 'cuda:N'."""
+    threads: int = 0
+    """Torch CPU threads during the run (0: torch's default); 1 is fastest for small networks on shared cores."""
+    eval_every: int = 10_000
+    """Env steps between deterministic evaluations (and at the end)."""
+    eval_episodes: int = 10
+    """Episodes per evaluation."""
+    log_every: int = 1_000
+    """Env steps between rows of averaged training metrics."""
+    checkpoint_every: int = 50_000
+    """Env steps between checkpoints (one is always written at the end and on Ctrl-C)."""
+    progress: bool = True
+    """Show a live progress bar."""
+    tensorboard: bool = True
+    """Write TensorBoard event files beside metrics.csv."""
+
+    def checks(self) -> list[tuple[bool, str]]:
+        """``(ok, message)`` value checks; a subclass extends its parent's list."""
+        return [
+            (self.steps >= 1, "steps must be at least 1"),
+            (self.seed >= 0, "seed must be 0 or more (Gymnasium seeds are non-negative)"),
+            (self.threads >= 0, "threads must be 0 (torch's default) or more"),
+            (min(self.eval_every, self.log_every, self.checkpoint_every, self.eval_episodes) >= 1,
+             "eval_every, eval_episodes, log_every and checkpoint_every must be at least 1"),
+        ]
+
+    def __post_init__(self) -> None:
+        hints = _hints(type(self))
+        for f in fields(self):
+            try:
+                value = _coerce(getattr(self, f.name), hints[f.name])
+            except _Mismatch:
+                raise HelmsmanError(
+                    f"invalid {self.label} config: {f.name} must be {_describe(hints[f.name])}, "
+                    f"got {getattr(self, f.name)!r}."
+                ) from None
+            object.__setattr__(self, f.name, value)  # JSON lists back to tuples, 1 -> 1.0
+        for ok, message in self.checks():
+            if not ok:
+                raise HelmsmanError(f"invalid {self.label} config: {message}.")
+
+
+# -- type checks ------------------------------------------------------------------------------------
+class _Mismatch(Exception):
+    pass
+
+
+@cache
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _coerce(value: Any, tp: Any) -> Any:
+    """``value`` as a ``tp`` (a field's annotation): lists become tuples, ints floats and integral
+    floats ints; anything else that is not a ``tp`` raises :class:`_Mismatch`."""
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        for arg in (a for a in args if a is not type(None)):
+            try:
+                return _coerce(value, arg)
+            except _Mismatch:
+                pass
+        raise _Mismatch
+    if origin is Literal:
+        if any(value == choice and type(value) is type(choice) for choice in args):
+            return value
+        raise _Mismatch
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise _Mismatch
+        return tuple(_coerce(v, args[0]) for v in value)
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        raise _Mismatch
+    if tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        if isinstance(value, float) and value.is_integer():
+            return int(value)
+        raise _Mismatch
+    if tp is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        raise _Mismatch
+    if tp is str:
+        if isinstance(value, str):
+            return value
+        raise _Mismatch
+    return value
+
+
+def _describe(tp: Any) -> str:
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_describe(a) for a in args if a is not type(None)) + " or None"
+    if origin is Literal:
+        return "one of " + ", ".join(repr(a) for a in args)
+    if origin is tuple:
+        return f"a list of {_describe(args[0]).removeprefix('an ').removeprefix('a ')}s such as (64, 64)"
+    return {bool: "true or false", int: "an integer", float: "a number", str: "a string"}.get(tp, str(tp))
+
+
+# -- presets ----------------------------------------------------------------------------------------
+def env_family(env_id: str) -> str:
+    """``"HalfCheetah"`` for ``"HalfCheetah-v5"`` (a namespace prefix dropped too)."""
+    return env_id.rsplit("/", 1)[-1].split("-v")[0]
+
+
+def default_preset(env_id: str, presets: Mapping[str, Any]) -> str | None:
+    """The preset an env id gets by default: its own (``InvertedPendulum-v5`` -> ``invertedpendulum``,
+    ``Pendulum-v1`` -> ``pendulum``) where the algorithm has one, else ``mujoco`` for MuJoCo envs."""
+    own = env_family(env_id).lower()
+    if own in presets:
+        return own
+    try:
+        import gymnasium as gym
+
+        entry = str(gym.spec(env_id).entry_point)
+    except Exception:
+        return None
+    return "mujoco" if "mujoco" in entry and "mujoco" in presets else None
+
+
+def config_values(cls: type[RunSettings], values: Mapping[str, Any], source: str, stored: bool = False) -> dict[str, Any]:
+    """``values`` with renamed fields under their new names and unknown ones refused (``source``
+    says where they came from, for the message); retired ones are dropped from ``stored`` values
+    (an older run's) and refused from given ones."""
+    out: dict[str, Any] = {}
+    for key, value in values.items():
+        if key in cls.retired:
+            if stored:
+                continue
+            raise HelmsmanError(f"{key} does nothing in {cls.label}: {cls.retired[key]}; leave --{key.replace('_', '-')} unset.")
+        name = cls.renamed.get(key, key)
+        if name in out:
+            raise HelmsmanError(f"{source} sets {name!r} twice (once as {key!r}); give it once.")
+        out[name] = value
+    unknown = set(out) - {f.name for f in fields(cls)}
+    if unknown:
+        raise HelmsmanError(f"unknown {cls.label} setting(s) {', '.join(sorted(unknown))} in {source}.")
+    return out

@@ -1,0 +1,348 @@
+"""One run lifecycle for every training loop: what a run does besides collecting and updating.
+
+A :class:`Session` owns the run folder and its config, the device, torch threads and the seed,
+the evaluation env, the metrics logger, the progress bar, Ctrl-C and SIGTERM, the shared part of
+every checkpoint (networks, optimizers, metric sums, RNG states, counters) and its resume, the
+evaluation that keeps ``best.pt``, the NaN checks, and the log/evaluate/checkpoint schedule. A
+loop (:mod:`helmsman.offpolicy`, :mod:`helmsman.onpolicy`) adds only its own state (buffer, envs)::
+
+    with Session(cfg, name, resume, stop_at) as session:
+        obs_dim, action_dim, low, high = session.open_env()
+        algo = build(...); session.attach(algo.agent, algo.optimizers, algo.policy)
+        ckpt = session.restore()            # None for a fresh run
+        session.begin()
+        while session.running():
+            ... collect, update ...
+            session.periodic(snapshot)      # log, evaluate, checkpoint when due
+        session.finish(snapshot)            # the last checkpoint
+    return session.result()
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import time
+from collections.abc import Callable, Iterator
+from contextlib import ExitStack, contextmanager
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from helmsman.checkpoints import load_checkpoint, save_checkpoint
+from helmsman.envs import check_box_env, evaluate_policy, make_env
+from helmsman.errors import HelmsmanError
+from helmsman.metrics import Accumulator, MetricsLogger, eval_metrics, non_finite
+from helmsman.runs import EVAL_SEED_OFFSET, RunDir, default_run_dir, refuse_overwrite, write_config
+
+Snapshot = Callable[[], tuple[dict[str, Any], dict[str, Any]]]
+"""``() -> (checkpoint entries, loop entries)``: a loop's own part of a checkpoint."""
+
+
+@dataclass
+class TrainResult:
+    """What a training run returns."""
+
+    run_dir: Path
+    policy: Any
+    step: int
+    interrupted: bool
+    last_eval: dict[str, Any] | None = field(default=None)
+
+
+class Session:
+    """The lifecycle of one training session of a run (see the module docstring)."""
+
+    def __init__(self, cfg: Any, name: str, resume: bool = False, stop_at: int | None = None) -> None:
+        self.name, self.label = name, cfg.label
+        self.cfg = replace(cfg, run_dir=default_run_dir(cfg.run_dir, cfg.env, name, cfg.seed))
+        self.resuming = resume
+        self.run = RunDir(self.cfg.run_dir)
+        self.end = cfg.steps if stop_at is None else min(cfg.steps, stop_at)
+        self.step, self.episodes, self.best_return, self.recent_return = 0, 0, -math.inf, None
+        self.marks = {"log": 0, "eval": 0, "checkpoint": 0}  # the step each was last done at
+        self.acc = Accumulator()
+        self.last_eval: dict[str, Any] | None = None
+        self.interrupted = False
+        self._stack = ExitStack()
+        self._logger: MetricsLogger | None = None
+        self._progress: Progress | None = None
+        self._signals: StopOnSignal | None = None
+
+    # -- setup ----------------------------------------------------------------------------------
+    def __enter__(self) -> Session:
+        self.device = resolve_device(self.cfg.device)
+        if not self.resuming:
+            refuse_overwrite(self.run)
+        self._stack.enter_context(torch_threads(self.cfg.threads))
+        torch.manual_seed(self.cfg.seed)
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self._stack.close()
+
+    def open_env(self) -> tuple[int, int, np.ndarray, np.ndarray]:
+        """Make (and check) the evaluation env; returns ``(obs_dim, action_dim, low, high)``."""
+        self.eval_env = make_env(self.cfg.env)
+        self._stack.callback(self.eval_env.close)
+        obs_dim, action_dim, low, high = check_box_env(self.eval_env, self.name)
+        space = self.eval_env.observation_space
+        self.spaces = {
+            "action_low": torch.as_tensor(low), "action_high": torch.as_tensor(high),
+            "obs_low": torch.as_tensor(space.low.astype(np.float64)), "obs_high": torch.as_tensor(space.high.astype(np.float64)),
+        }
+        self.dims = (obs_dim, action_dim)
+        return obs_dim, action_dim, low, high
+
+    def on_exit(self, close: Callable[[], Any]) -> None:
+        """Call ``close`` when the session ends (envs, files)."""
+        self._stack.callback(close)
+
+    def attach(self, agent: nn.Module, optimizers: Any, policy: nn.Module) -> None:
+        """The networks (all checkpointed), their optimizers and the policy that is evaluated and saved."""
+        self.agent, self.optimizers, self.policy = agent, optimizers, policy
+
+    def restore(self) -> dict | None:
+        """On resume, load ``last.pt`` into the attached parts and the counters and return it (for
+        the loop's own entries); ``None`` for a fresh run."""
+        if not self.resuming:
+            return None
+        ckpt = load_checkpoint(self.run.last, algo=self.name, env_id=self.cfg.env)
+        self.agent.load_state_dict(ckpt["agent"])
+        self.optimizers.load_state_dict(ckpt["optimizers"])
+        self.acc.load_state_dict(ckpt["accumulator"], self.device)
+        set_rng_state(ckpt["rng"])
+        loop = ckpt["loop"]
+        self.step, self.episodes = loop["step"], loop["episodes"]
+        self.best_return, self.recent_return = loop["best_return"], loop["recent_return"]
+        # Older off-policy checkpoints kept no marks: each was last done at or before this step.
+        self.marks = dict(loop.get("marks", {k: self.step for k in self.marks}))
+        return ckpt
+
+    def begin(self) -> None:
+        """Write the config (a resume may have extended the steps), open the logger and the progress
+        bar, and take over Ctrl-C and SIGTERM."""
+        self.run.create()
+        write_config(self.run, self.name, self.cfg)
+        self._logger = MetricsLogger(self.run, self.step if self.resuming else None, self.cfg.tensorboard)
+        self._stack.callback(self._logger.close)
+        self._progress = Progress(self.cfg.steps, self.step, self.cfg.progress, f"{self.label} {self.cfg.env}")
+        self._stack.callback(self._progress.close)
+        self._signals = self._stack.enter_context(StopOnSignal())
+        self._t_start, self._step_start = time.perf_counter(), self.step
+
+    # -- the loop's calls -----------------------------------------------------------------------
+    def running(self) -> bool:
+        """Whether to take another step: not at the session's end, no stop requested."""
+        if self._signals is not None and self._signals.requested:
+            self.interrupted = True
+            return False
+        return self.step < self.end
+
+    def episode_done(self, ep_return: float, ep_length: int) -> None:
+        self.episodes += 1
+        self.recent_return = float(ep_return)
+        self._logger.log(self.step, {"rollout/ep_return": ep_return, "rollout/ep_length": ep_length})
+
+    def periodic(self, snapshot: Snapshot) -> None:
+        """Log, evaluate and checkpoint when due (and log and evaluate at the run's last step)."""
+        final = self.step >= self.cfg.steps
+        log, evaluate = self._due("log") or final, self._due("eval") or final
+        save = self._due("checkpoint") and self.step < self.end
+        if not (log or evaluate or save):
+            return
+        self._check_parameters()
+        if log:
+            self.marks["log"] = self.step
+            means = self.acc.means()
+            bad = non_finite(means)
+            if bad:
+                raise self._diverged(f"its {', '.join(bad)} became NaN or inf")
+            sps = (self.step - self._step_start) / max(time.perf_counter() - self._t_start, 1e-9)
+            self._logger.log(self.step, {**means, "time/sps": sps})
+            self._progress.update(self.step, sps, self.recent_return)
+        if evaluate:
+            self.evaluate()
+        if save:
+            self.checkpoint(*snapshot())
+
+    def evaluate(self) -> dict[str, Any]:
+        """A deterministic evaluation, logged; ``best.pt`` keeps the policy when it beats the best."""
+        self.marks["eval"] = self.step
+        self.policy.eval()
+        result = evaluate_policy(self.policy, self.eval_env, self.cfg.eval_episodes, self.cfg.seed + EVAL_SEED_OFFSET)
+        self.policy.train()
+        self._logger.log(self.step, eval_metrics(result))
+        if result["mean_return"] > self.best_return:
+            self.best_return = result["mean_return"]
+            save_checkpoint(self.run.best, {**self.policy_payload(), "step": self.step, "eval_return": self.best_return})
+        self.last_eval = result
+        return result
+
+    def checkpoint(self, entries: dict[str, Any], loop: dict[str, Any]) -> None:
+        """Write ``last.pt``: the shared state, the loop's ``entries`` and its ``loop`` counters."""
+        self.marks["checkpoint"] = self.step
+        save_checkpoint(self.run.last, {
+            **self.policy_payload(), "agent": self.agent.state_dict(), "optimizers": self.optimizers.state_dict(),
+            "accumulator": self.acc.state_dict(), "rng": rng_state(), **entries,
+            "loop": {"step": self.step, "episodes": self.episodes, "best_return": self.best_return,
+                     "recent_return": self.recent_return, "marks": dict(self.marks), **loop},
+        })
+
+    def broken_env(self, problem: str, snapshot: Snapshot) -> HelmsmanError:
+        """Checkpoint the last good state (``snapshot`` without the broken env) and say what broke."""
+        self.checkpoint(*snapshot())
+        return HelmsmanError(
+            f"{problem} in {self.cfg.env}; stopped after writing a checkpoint of the last good "
+            f"state to {self.run.last} (fix the environment, then resume)."
+        )
+
+    def finish(self, snapshot: Snapshot) -> None:
+        """The checkpoint at the end of the session (the run's end, ``stop_at`` or a stop request)."""
+        self.checkpoint(*snapshot())
+
+    def result(self) -> TrainResult:
+        return TrainResult(self.run.path, self.policy.eval(), self.step,
+                           self.interrupted or self.step < self.cfg.steps, self.last_eval)
+
+    def policy_payload(self) -> dict[str, Any]:
+        """What a checkpoint needs to rebuild the policy without an env: config, sizes, bounds, weights."""
+        obs_dim, action_dim = self.dims
+        return {"algo": self.name, "env_id": self.cfg.env, "config": asdict(self.cfg), "obs_dim": obs_dim,
+                "action_dim": action_dim, **self.spaces, "actor": self.policy.state_dict()}
+
+    # -- internals ------------------------------------------------------------------------------
+    def _due(self, what: str) -> bool:
+        every = {"log": self.cfg.log_every, "eval": self.cfg.eval_every, "checkpoint": self.cfg.checkpoint_every}[what]
+        return self.step // every > self.marks[what] // every
+
+    def _check_parameters(self) -> None:
+        if not all(torch.isfinite(p).all() for p in self.agent.parameters()):
+            raise self._diverged("its parameters became NaN or inf")
+
+    def _diverged(self, what: str) -> HelmsmanError:
+        kept = (f"the last checkpoint ({self.run.last}) is intact" if self.run.last.exists()
+                else "no checkpoint was written yet")
+        return HelmsmanError(
+            f"{self.label} diverged by env step {self.step:,} on {self.cfg.env}: {what}; {kept}. "
+            "Lower the learning rates (or scale the rewards), then train again."
+        )
+
+
+# -- interruption ---------------------------------------------------------------------------------
+class StopOnSignal:
+    """Turns the first Ctrl-C (SIGINT) or SIGTERM into a request to stop at the next safe point.
+
+    The loop polls ``requested`` between steps, writes a checkpoint and returns. A second signal
+    acts at once, as usual. SIGTERM is what schedulers, ``timeout``, Docker and Ray send.
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._previous: dict[int, Any] = {}
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        self.requested = True
+        self._restore()
+
+    def _restore(self) -> None:
+        for sig, previous in self._previous.items():
+            if sig == signal.SIGINT and previous in (None, signal.SIG_DFL):
+                previous = signal.default_int_handler  # a second Ctrl-C raises KeyboardInterrupt
+            signal.signal(sig, signal.SIG_DFL if previous is None else previous)
+
+    def __enter__(self) -> StopOnSignal:
+        try:
+            for sig in self.SIGNALS:
+                self._previous[sig] = signal.signal(sig, self._handle)
+        except ValueError:  # not in the main thread (a Ray worker, say): leave signals alone
+            self._previous = {}
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self._restore()
+
+
+# -- progress -------------------------------------------------------------------------------------
+class Progress:
+    """A live bar: env steps, steps/s, recent episode return, time left (rich)."""
+
+    def __init__(self, total: int, start: int, enabled: bool, description: str) -> None:
+        self._bar = None
+        if not enabled:
+            return
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
+        from rich.progress import Progress as RichProgress
+
+        self._bar = RichProgress(
+            TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+            TextColumn("{task.fields[sps]:>6.0f} steps/s"), TextColumn("return {task.fields[ret]}"),
+            TimeElapsedColumn(), TextColumn("left"), TimeRemainingColumn(), refresh_per_second=4,
+        )
+        self._task = self._bar.add_task(description, total=total, completed=start, sps=0.0, ret="-")
+        self._bar.start()
+
+    def update(self, step: int, sps: float, recent_return: float | None) -> None:
+        if self._bar is not None:
+            ret = "-" if recent_return is None else f"{recent_return:9.1f}"
+            self._bar.update(self._task, completed=step, sps=sps, ret=ret)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.stop()
+
+
+# -- devices, threads, RNGs -----------------------------------------------------------------------
+def rng_state() -> dict:
+    """Torch RNG states (CPU and every CUDA device), for a checkpoint."""
+    state = {"torch": torch.get_rng_state()}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def resolve_device(name: str) -> torch.device:
+    """``'auto'`` (CUDA when available), ``'cpu'``, ``'cuda'`` or ``'cuda:N'``, with clear errors."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        raise HelmsmanError(f"unknown device {name!r}; use 'auto', 'cpu', 'cuda' or 'cuda:N'.") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise HelmsmanError(f"device {name!r} was asked for but this torch sees no CUDA GPU; use --device cpu.")
+    return device
+
+
+@contextmanager
+def torch_threads(n: int) -> Iterator[None]:
+    """Run the block with ``n`` torch CPU threads (0 leaves torch's setting), restoring it after.
+
+    On shared cores torch's OpenMP threads spin-wait against other processes; one thread then
+    runs small networks many times faster (see benchmarks/RESULTS.md).
+    """
+    before = torch.get_num_threads()
+    if n:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)

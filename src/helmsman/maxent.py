@@ -1,0 +1,118 @@
+"""The maximum-entropy family (SAC, CrossQ, TQC): their shared config fields and losses.
+
+All three train a squashed-Gaussian actor by the pathwise gradient of
+``E[alpha log pi(a|s) - Q(s, a)]`` and learn the temperature ``alpha`` on ``log alpha`` towards a
+target entropy (Haarnoja et al. 2018, arXiv 1812.05905); they differ in their critics.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from helmsman.nets import Optimizers, make_adam, optimizer_step
+from helmsman.offpolicy import OffPolicyConfig
+
+
+@dataclass(frozen=True)
+class MaxEntropyConfig(OffPolicyConfig):
+    """The fields SAC, CrossQ and TQC share: a squashed-Gaussian actor, a critic ensemble and a
+    learned (or fixed) entropy temperature. An algorithm redeclares a field to change its default."""
+
+    actor_lr: float = 3e-4
+    """Adam learning rate of the actor."""
+    critic_lr: float = 3e-4
+    """Adam learning rate of the critics."""
+    alpha_lr: float = 3e-4
+    """Adam learning rate of log alpha."""
+    n_critics: int = 2
+    """Critics in the ensemble; the target takes their minimum."""
+    alpha: float | None = None
+    """A fixed entropy temperature; leave unset to learn it."""
+    init_alpha: float = 1.0
+    """Initial temperature when it is learned."""
+    target_entropy: float | None = None
+    """Entropy target of the learned temperature (default: -dim(A))."""
+
+    def checks(self) -> list[tuple[bool, str]]:
+        return super().checks() + [
+            (min(self.actor_lr, self.critic_lr, self.alpha_lr) > 0, "learning rates must be positive"),
+            (self.n_critics >= 1, "n_critics must be at least 1"),
+            (self.alpha is None or self.alpha > 0, "a fixed alpha must be positive"),
+            (self.init_alpha > 0, "init_alpha must be positive"),
+        ]
+
+
+def log_alpha_parameter(cfg: MaxEntropyConfig) -> nn.Parameter:
+    """``log alpha`` at the initial (or fixed) temperature; trainable only when alpha is learned."""
+    init = cfg.init_alpha if cfg.alpha is None else cfg.alpha
+    return nn.Parameter(torch.tensor(math.log(init)), requires_grad=cfg.alpha is None)
+
+
+def max_entropy_optimizers(agent: nn.Module, cfg: MaxEntropyConfig, betas: tuple[float, float] = (0.9, 0.999)) -> Optimizers:
+    """Adam for ``agent.actor``, ``agent.critic`` and (when alpha is learned) ``agent.log_alpha``,
+    at ``cfg.actor_lr``, ``cfg.critic_lr`` and ``cfg.alpha_lr``."""
+    return Optimizers(
+        actor=make_adam(agent.actor.parameters(), cfg.actor_lr, betas=betas),
+        critic=make_adam(agent.critic.parameters(), cfg.critic_lr, betas=betas),
+        alpha=make_adam([agent.log_alpha], cfg.alpha_lr, betas=betas) if cfg.alpha is None else None,
+    )
+
+
+def target_entropy_for(cfg: MaxEntropyConfig, action_dim: int) -> float:
+    """``cfg.target_entropy``, or ``-dim(A)`` (on the normalized action space) when unset."""
+    return -float(action_dim) if cfg.target_entropy is None else cfg.target_entropy
+
+
+def squashed_sample(actor: nn.Module, obs: torch.Tensor) -> torch.Tensor:
+    """One exploratory action ``[A]`` on ``[-1, 1]`` from a squashed-Gaussian actor at ``obs: [1, obs_dim]``
+    (no log-prob: acting needs none)."""
+    dist = actor.dist(obs)
+    return dist.squash(dist.base.sample())[0]
+
+
+# -- losses ---------------------------------------------------------------------------------------
+def actor_loss(
+    actor: nn.Module, obs: torch.Tensor, alpha: torch.Tensor, q_value: Callable[[torch.Tensor], torch.Tensor]
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """``E[alpha log pi(a|s) - Q(s, a)]`` with ``a`` reparameterized from the squashed-Gaussian
+    ``actor``; returns the loss and its metrics, ``train/entropy = -E[log pi]`` among them (the
+    temperature loss reads it).
+
+    ``q_value(action: [B, A]) -> [B]`` is the algorithm's estimate at ``obs`` (the ensemble's
+    minimum for SAC and CrossQ, the mean of every quantile for TQC); it must read the critics'
+    parameters detached, so the actor loss leaves no gradient on them.
+    """
+    dist = actor.dist(obs)
+    u, action, log_prob = dist.rsample_latent()  # log pi of the very u drawn: no atanh
+    loss = (alpha * log_prob - q_value(action)).mean()
+    with torch.no_grad():
+        info = {
+            "train/actor_loss": loss.detach(),
+            "train/entropy": -log_prob.mean(),
+            "train/log_std_mean": dist.base.log_std.mean(),
+            "train/u_abs_mean": u.abs().mean(),
+            # share of action components within 1% of the range from a bound ([-1, 1] units)
+            "train/saturation": (action.abs() > 0.98).float().mean(),
+        }
+    return loss, info
+
+
+def alpha_loss(log_alpha: torch.Tensor, entropy: torch.Tensor, target_entropy: float) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """``-log alpha * E[log pi + target] = log alpha * (H - target)``: raises alpha while the
+    entropy ``H`` (detached) is below target."""
+    loss = log_alpha * (entropy.detach() - target_entropy)
+    return loss, {"train/alpha_loss": loss.detach()}
+
+
+def temperature_step(log_alpha: torch.Tensor, opt: Optimizers, entropy: torch.Tensor, target_entropy: float,
+                     info: dict[str, torch.Tensor]) -> None:
+    """Step a learned temperature (``opt["alpha"]``, absent when alpha is fixed), adding its metrics."""
+    if "alpha" in opt:
+        loss, alpha_info = alpha_loss(log_alpha, entropy, target_entropy)
+        optimizer_step(opt["alpha"], loss)
+        info.update(alpha_info)
