@@ -37,14 +37,20 @@ def tiny_ppo(env: str, run_dir, **overrides):
 
 def capture_rollouts(monkeypatch, module):
     """Record (actor state before the update, rollout) for every update of ``module``'s loop."""
-    seen = []
-    inner = module.ALGORITHM.update
+    seen, spec = [], module.SPEC
 
-    def update(agent, opt, rollout, cfg, frac):
-        seen.append(({k: v.clone() for k, v in agent.actor.state_dict().items()}, rollout))
-        return inner(agent, opt, rollout, cfg, frac)
+    def build(*args):
+        algo = spec.build(*args)
+        inner = algo.update
 
-    monkeypatch.setattr(module, "ALGORITHM", replace(module.ALGORITHM, update=update))
+        def update(agent, opt, rollout, cfg, frac):
+            seen.append(({k: v.clone() for k, v in agent.actor.state_dict().items()}, rollout))
+            return inner(agent, opt, rollout, cfg, frac)
+
+        algo.update = update
+        return algo
+
+    monkeypatch.setattr(module, "SPEC", replace(spec, build=build))
     return seen
 
 
@@ -153,9 +159,9 @@ def test_squashed_variant_stored_log_probs_equal_recomputed_ones(monkeypatch, tm
 # -- runs -----------------------------------------------------------------------------------------
 @pytest.mark.parametrize("module", [ppo, trpo, reinforce])
 def test_a_discrete_env_is_refused(module, tmp_path):
-    cfg = module.make_config("CartPole-v1", None, run_dir=str(tmp_path / "r"), progress=False, tensorboard=False)
+    cfg = module.SPEC.make_config("CartPole-v1", None, run_dir=str(tmp_path / "r"), progress=False, tensorboard=False)
     with pytest.raises(HelmsmanError, match="continuous Box action space"):
-        module.train(cfg)
+        module.SPEC.train(cfg)
     assert not (tmp_path / "r").exists()
 
 

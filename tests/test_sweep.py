@@ -54,8 +54,10 @@ def test_seeds_and_values_are_read_as_written():
 
 def test_lr_is_an_alias_for_each_algorithms_learning_rates():
     assert Space.of("sac").lr_targets == ("actor_lr", "critic_lr", "alpha_lr")
-    assert Space.of("ppo").lr_targets == ("learning_rate",)  # not anneal_lr, a bool
-    assert Space.of("reinforce").lr_targets == ("policy_lr", "value_lr")
+    assert Space.of("ppo").lr_targets == ("lr",)  # not anneal_lr, a bool
+    assert Space.of("reinforce").lr_targets == ("actor_lr", "critic_lr")
+    assert Space.of("trpo").lr_targets == ("critic_lr",)
+    assert Space.of("ppo").resolve("learning_rate") == ("lr",)  # the old name still reads
     (trial,) = plan(Space.of("sac"), (3,), {"lr": ["1e-3"]}, {"hidden": "16x16"}, 100, 2, 0)
     assert trial.key == "lr=0.001/seed-3"
     o = trial.overrides
@@ -96,10 +98,11 @@ def local_ray():
 
 FIXED = {"hidden": "16x16", "learning_starts": "100", "batch_size": "32", "eval_every": "100",
          "eval_episodes": "1", "lr": "1e-3", "tensorboard": "false"}
-CLI_ARGS = ["--env", "Pendulum-v1", "--seeds", "0-1", "--grid", "tau=0.005,0.01,2.0", "--steps", "200",
+CLI_ARGS = ["--env", "Pendulum-v1", "--seeds", "0-1", "--grid", "buffer_size=1000,2000,1000000000000", "--steps", "200",
             "--max-retries", "1", *[a for k, v in FIXED.items() for a in ("--set", f"{k}={v}")]]
-GOOD = [f"tau={tau}/seed-{seed}" for tau in ("0.005", "0.01") for seed in (0, 1)]
-BAD = ["tau=2.0/seed-0", "tau=2.0/seed-1"]
+GOOD = [f"buffer_size={size}/seed-{seed}" for size in ("1000", "2000") for seed in (0, 1)]
+# A valid config that fails when it runs: its replay buffer cannot be allocated.
+BAD = ["buffer_size=1000000000000/seed-0", "buffer_size=1000000000000/seed-1"]
 
 
 def eval_rows(run_dir: Path) -> list[tuple[int, float]]:
@@ -111,11 +114,11 @@ def test_sweep_runs_retries_skips_resumes_and_reports(local_ray, tmp_path, capsy
     out = tmp_path / "sweep"
     # One trial was interrupted at step 100 by an earlier invocation: the sweep resumes it.
     space = Space.of("sac")
-    first = next(t for t in plan(space, (0, 1), {"tau": ["0.005"]}, FIXED, 200, 1, 0) if t.key == GOOD[0])
+    first = next(t for t in plan(space, (0, 1), {"buffer_size": ["1000"]}, FIXED, 200, 1, 0) if t.key == GOOD[0])
     cfg = space.spec.make_config("Pendulum-v1", "auto", **first.overrides, run_dir=str(out / first.key))
     assert space.spec.train(cfg, stop_at=100).interrupted
 
-    result = sweep("sac", "Pendulum-v1", seeds="0-1", grid={"tau": "0.005,0.01,2.0"}, overrides=FIXED,
+    result = sweep("sac", "Pendulum-v1", seeds="0-1", grid={"buffer_size": "1000,2000,1000000000000"}, overrides=FIXED,
                    steps=200, out=out, max_retries=1)
     trials = result.trials
     assert sorted(result.failed) == BAD
@@ -128,14 +131,14 @@ def test_sweep_runs_retries_skips_resumes_and_reports(local_ray, tmp_path, capsy
         assert t["final_return"] == pytest.approx(eval_rows(run)[-1][1])
         config = json.loads((run / "config.json").read_text())["config"]
         assert (config["actor_lr"], config["alpha_lr"], config["hidden"], config["threads"]) == (1e-3, 1e-3, [16, 16], 1)
-        assert config["tau"] == float(key.split("=")[1].split("/")[0])
+        assert config["buffer_size"] == int(key.split("=")[1].split("/")[0])
     assert trials[GOOD[0]]["resumed"] and not trials[GOOD[1]]["resumed"]
-    for key in BAD:  # rejected by SAC's own validation at train time, retried once, left failed
+    for key in BAD:  # failed at train time, retried once, left failed
         t = trials[key]
-        assert t["status"] == "failed" and t["attempts"] == 2 and "tau must lie in (0, 1]" in t["error"]
+        assert t["status"] == "failed" and t["attempts"] == 2 and "allocate" in t["error"]
         assert not (out / key / "config.json").exists()
     saved = json.loads((out / "sweep.json").read_text())
-    assert (saved["algo"], saved["env"], saved["seeds"], saved["grid"]) == ("sac", "Pendulum-v1", [0, 1], {"tau": [0.005, 0.01, 2.0]})
+    assert (saved["algo"], saved["env"], saved["seeds"], saved["grid"]) == ("sac", "Pendulum-v1", [0, 1], {"buffer_size": [1000, 2000, 1000000000000]})
     assert saved["trials"] == json.loads(json.dumps(trials))
 
     # The same command again: complete trials are skipped (nothing rewritten), failed ones retried.
@@ -156,18 +159,18 @@ def test_sweep_runs_retries_skips_resumes_and_reports(local_ray, tmp_path, capsy
     helmsman_start, helmsman.sweep._start_ray = helmsman.sweep._start_ray, no_ray
     try:
         t0 = time.perf_counter()
-        again = sweep("sac", "Pendulum-v1", seeds="0-1", grid={"tau": "0.005,0.01"}, overrides=FIXED,
+        again = sweep("sac", "Pendulum-v1", seeds="0-1", grid={"buffer_size": "1000,2000"}, overrides=FIXED,
                       steps=200, out=out)
         assert sorted(again.skipped) == sorted(GOOD) and not again.ran and time.perf_counter() - t0 < 10
     finally:
         helmsman.sweep._start_ray = helmsman_start
     # The same folder with another fixed setting is another sweep: refused before anything runs.
     with pytest.raises(HelmsmanError, match="holds a run of another config.*hidden"):
-        sweep("sac", "Pendulum-v1", seeds="0-1", grid={"tau": "0.005"}, overrides={**FIXED, "hidden": "8x8"},
+        sweep("sac", "Pendulum-v1", seeds="0-1", grid={"buffer_size": "1000"}, overrides={**FIXED, "hidden": "8x8"},
               steps=200, out=out)
 
     # A larger --steps extends every run from its last checkpoint.
-    longer = sweep("sac", "Pendulum-v1", seeds="0-1", grid={"tau": "0.005,0.01"}, overrides=FIXED,
+    longer = sweep("sac", "Pendulum-v1", seeds="0-1", grid={"buffer_size": "1000,2000"}, overrides=FIXED,
                    steps=300, out=out)
     assert sorted(longer.ran) == sorted(GOOD) and not longer.failed
     for key in GOOD:
@@ -176,7 +179,7 @@ def test_sweep_runs_retries_skips_resumes_and_reports(local_ray, tmp_path, capsy
 
     # The report of the sweep folder: two settings of two seeds, numbers from the CSVs.
     rep = report([out], out / "report")
-    assert [(s["label"], s["n"]) for s in rep.settings] == [("tau=0.005", 2), ("tau=0.01", 2)]
+    assert [(s["label"], s["n"]) for s in rep.settings] == [("buffer_size=1000", 2), ("buffer_size=2000", 2)]
     for s in rep.settings:
         finals = [eval_rows(out / f"{s['label']}/seed-{seed}")[-1][1] for seed in (0, 1)]
         assert s["mean"] == pytest.approx(np.mean(finals)) and s["iqm"] == pytest.approx(np.mean(finals))

@@ -181,6 +181,7 @@ class Space:
         """The config fields ``key`` sets, or a clear error for a reserved or unknown one."""
         if key in RESERVED:
             raise HelmsmanError(f"{key!r} cannot be swept with --grid or --set; use {RESERVED[key]}.")
+        key = self.spec.config.renamed.get(key, key)
         if key in self.types:
             return (key,)
         if key == "lr" and self.lr_targets:
