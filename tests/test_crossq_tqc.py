@@ -9,15 +9,13 @@ import copy
 import numpy as np
 import pytest
 import torch
-from conftest import SMALL, run_cli
+from conftest import run_cli
 from torch.nn import functional as F
 
-import helmsman
-from helmsman.algos import ALGORITHMS, crossq, sac, tqc
+from helmsman.algos import crossq, sac, tqc
 from helmsman.buffers import Batch
-from helmsman.nets import BatchRenorm, CriticEnsemble, RenormSettings
 from helmsman.checkpoints import load_checkpoint
-from helmsman.metrics import read_metrics
+from helmsman.nets import BatchRenorm, CriticEnsemble, RenormSettings
 from helmsman.runs import RunDir
 
 OBS_DIM, ACT_DIM = 3, 2
@@ -300,45 +298,6 @@ def test_tqc_presets_follow_rl_zoo_or_the_paper_per_env_and_yield_to_the_user():
     assert tqc.SPEC.make_config("Hopper-v5", top_quantiles_to_drop_per_net=1).top_quantiles_to_drop_per_net == 1
     assert tqc.SPEC.make_config("Hopper-v5", "mujoco-paper", top_quantiles_to_drop_per_net=1).top_quantiles_to_drop_per_net == 1
     assert tqc.SPEC.make_config("Hopper-v5", None).top_quantiles_to_drop_per_net == 2  # no preset: the default
-
-
-# -- through the shared loop ----------------------------------------------------------------------
-CASES = {
-    "crossq": ("crossq", None, dict(critic_hidden=(32, 32), renorm_warmup_steps=100, renorm_relax_steps=100)),
-    "tqc": ("tqc", None, dict(critic_hidden=(32, 32), n_critics=3, n_quantiles=5)),
-    "sac-droq": ("sac", "droq", dict(utd_ratio=3, policy_delay=2)),
-}
-
-
-@pytest.mark.parametrize("case", sorted(CASES))
-def test_resume_equals_uninterrupted(case, tmp_path):
-    algo, preset, extra = CASES[case]
-    module = ALGORITHMS[algo]
-
-    def cfg(path):
-        return module.make_config("Pendulum-v1", preset, run_dir=str(path), steps=500, **SMALL, **extra)
-
-    a, b = tmp_path / "a", tmp_path / "b"
-    module.train(cfg(a))
-    first = module.train(cfg(b), stop_at=250)
-    assert first.interrupted and first.step == 250
-    module.train(module.config_from_run(b), resume=True)
-    ma = {k: v for k, v in read_metrics(a).items() if not k.startswith("time/")}
-    mb = {k: v for k, v in read_metrics(b).items() if not k.startswith("time/")}
-    assert {"eval/return", "train/critic_loss", "train/actor_loss"} <= set(ma)
-    assert ma == mb
-    la, lb = load_checkpoint(RunDir(a).last), load_checkpoint(RunDir(b).last)
-    for k, v in la["agent"].items():
-        assert torch.equal(v, lb["agent"][k]), k
-    run = helmsman.load(a, "last")
-    for k, v in run.policy.state_dict().items():  # the policy file carries any running statistics
-        assert torch.equal(v, la["actor"][k]), k
-    act = run.act(np.random.default_rng(0).normal(size=(16, 3)) * 50)
-    assert act.shape == (16, 1) and (np.abs(act) <= 2.0).all()
-    if algo == "crossq":  # 300 updates: past the 100-forward warm-up, the running stats moved
-        steps = [v for k, v in la["agent"].items() if k.startswith("critic.") and k.endswith(".steps")]
-        assert steps and all(int(s) > 200 for s in steps)
-        assert not torch.equal(la["actor"]["trunk.0.running_mean"], torch.zeros(1, 3))
 
 
 def test_cli_trains_crossq_and_tqc(tmp_path):

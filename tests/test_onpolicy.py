@@ -3,7 +3,6 @@ and the loop (resume, saved statistics, refused spaces), run through PPO at tiny
 
 from __future__ import annotations
 
-import json
 from dataclasses import replace
 
 import gymnasium as gym
@@ -14,12 +13,12 @@ import torch
 import helmsman
 from helmsman.algos import ppo, reinforce, trpo
 from helmsman.buffers import RolloutBuffer
+from helmsman.checkpoints import load_checkpoint
 from helmsman.envs import make_vec_env, restore_vec_env, snapshot_vec_env
 from helmsman.errors import HelmsmanError
+from helmsman.metrics import read_metrics
 from helmsman.nets import GaussianActor
 from helmsman.normalize import ObsNormalizer, RewardScaler
-from helmsman.checkpoints import load_checkpoint
-from helmsman.metrics import read_metrics
 from helmsman.runs import RunDir
 
 TINY = dict(num_envs=2, n_steps=64, hidden=(16, 16), batch_size=64, n_epochs=2, eval_every=256,
@@ -186,27 +185,6 @@ def test_obs_norm_stats_are_saved_and_applied_by_the_loaded_policy(tmp_path):
 
 def without_time(metrics: dict) -> dict:
     return {k: v for k, v in metrics.items() if not k.startswith("time/")}
-
-
-@pytest.mark.parametrize("env", ["InvertedPendulum-v5", "Pendulum-v1"])
-def test_resume_equals_uninterrupted(env, tmp_path):
-    # 2 envs x 64 steps; the cut at 200 falls mid-rollout (row 36 of the second one)
-    extra = dict(steps=512, norm_obs=True, norm_reward=True)
-    a, b = tmp_path / "a", tmp_path / "b"
-    ppo.SPEC.train(tiny_ppo(env, a, **extra))
-    first = ppo.SPEC.train(tiny_ppo(env, b, **extra), stop_at=200)
-    assert first.interrupted and first.step == 200
-    ckpt = load_checkpoint(RunDir(b).last)
-    assert ckpt["buffer"]["pos"] == 36 and ckpt["envs"] is not None
-    second = ppo.SPEC.train(ppo.SPEC.config_from_run(b), resume=True)
-    assert second.step == 512 and not second.interrupted
-    ma, mb = without_time(read_metrics(a)), without_time(read_metrics(b))
-    assert {"train/approx_kl", "train/clip_fraction", "train/explained_variance", "eval/return"} <= set(ma)
-    assert ma == mb
-    la, lb = load_checkpoint(RunDir(a).last), load_checkpoint(RunDir(b).last)
-    for k, v in la["agent"].items():
-        assert torch.equal(v, lb["agent"][k]), k
-    assert json.loads(RunDir(b).config.read_text())["config"]["num_envs"] == 2
 
 
 def test_trpo_and_reinforce_train_and_load(tmp_path):

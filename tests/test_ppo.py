@@ -13,8 +13,8 @@ from conftest import run_cli
 import helmsman
 import helmsman.metrics
 from helmsman.algos import ppo
-from helmsman.onpolicy import ActorCritic, RolloutBatch
 from helmsman.checkpoints import load_checkpoint
+from helmsman.onpolicy import ActorCritic, RolloutBatch
 from helmsman.runs import RunDir
 
 

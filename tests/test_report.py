@@ -12,8 +12,8 @@ import pytest
 from helmsman.algos.sac import SPEC as SAC
 from helmsman.cli import main
 from helmsman.errors import HelmsmanError
-from helmsman.report import bootstrap_ci, find_runs, group_runs, iqm, iqm_weights, load_run, report
 from helmsman.metrics import MetricsLogger
+from helmsman.report import bootstrap_ci, find_runs, group_runs, iqm, iqm_weights, load_run, report
 from helmsman.runs import RunDir, write_config
 
 

@@ -34,8 +34,8 @@ import helmsman.checkpoints
 from helmsman import load
 from helmsman import train as api_train
 from helmsman.algos.sac import SPEC as SAC
-from helmsman.errors import HelmsmanError
 from helmsman.checkpoints import load_checkpoint, save_checkpoint
+from helmsman.errors import HelmsmanError
 from helmsman.metrics import read_metrics
 from helmsman.runs import RunDir, write_config
 

@@ -16,10 +16,9 @@ from torch import nn
 
 from helmsman.algos import sac
 from helmsman.algos.sac import SACAgent, actor_loss, critic_loss, update
-from helmsman.nets import Optimizers
 from helmsman.buffers import Batch
-from helmsman.nets import make_adam
 from helmsman.maxent import alpha_loss
+from helmsman.nets import Optimizers, make_adam
 
 OBS_DIM, ACT_DIM = 3, 2
 LOW, HIGH = np.array([-1.0, 0.0]), np.array([3.0, 0.5])

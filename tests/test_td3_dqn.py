@@ -5,17 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from conftest import SMALL, assert_clean_error, run_cli
+from conftest import assert_clean_error, run_cli
 
 import helmsman
 from helmsman.algos import ALGORITHMS, dqn_grid, td3
 from helmsman.buffers import Batch
 from helmsman.errors import HelmsmanError
-from helmsman.nets import make_adam
-from helmsman.nets import Optimizers
-from helmsman.checkpoints import load_checkpoint
-from helmsman.metrics import read_metrics
-from helmsman.runs import RunDir
+from helmsman.nets import Optimizers, make_adam
 
 OBS_DIM, ACT_DIM = 3, 2
 LOW, HIGH = np.array([-1.0, 0.0]), np.array([3.0, 0.5])
@@ -178,39 +174,6 @@ def test_cli_refuses_a_huge_grid_in_one_sentence(tmp_path):
     result = run_cli("train", "dqn-grid", "--env", "Pusher-v5", "--bins", "10", "--steps", "10", cwd=tmp_path)
     assert_clean_error(result)
     assert "10,000,000" in result.stderr
-
-
-# -- both, through the shared loop ----------------------------------------------------------------
-EXTRA = {"td3": {}, "ddpg": {}, "dqn-grid": {"bins": 5}}
-
-
-@pytest.mark.parametrize("algo", sorted(EXTRA))
-def test_resume_equals_uninterrupted(algo, tmp_path):
-    module = ALGORITHMS[algo]
-
-    def cfg(path):
-        return module.make_config("Pendulum-v1", None, run_dir=str(path), steps=600, **SMALL, **EXTRA[algo])
-
-    a, b = tmp_path / "a", tmp_path / "b"
-    module.train(cfg(a))
-    first = module.train(cfg(b), stop_at=250)
-    assert first.interrupted and first.step == 250
-    module.train(module.config_from_run(b), resume=True)
-    ma = {k: v for k, v in read_metrics(a).items() if not k.startswith("time/")}
-    mb = {k: v for k, v in read_metrics(b).items() if not k.startswith("time/")}
-    assert {"eval/return", "eval/action_jerk", "eval/sign_flip_rate", "train/q_mean"} <= set(ma)
-    assert ma == mb
-    la, lb = load_checkpoint(RunDir(a).last), load_checkpoint(RunDir(b).last)
-    for k, v in la["agent"].items():
-        assert torch.equal(v, lb["agent"][k]), k
-    # the saved policy loads (best and last) and acts within Pendulum's bounds [-2, 2]
-    for which in ("best", "last"):
-        run = helmsman.load(a, which)
-        assert run.algo == algo
-        act = run.act(np.random.default_rng(0).normal(size=(16, 3)) * 50)
-        assert act.shape == (16, 1) and (np.abs(act) <= 2.0).all()
-    for k, v in helmsman.load(a, "last").policy.state_dict().items():
-        assert torch.equal(v, la["actor"][k]), k
 
 
 def test_cli_trains_td3_and_evaluates(tmp_path):

@@ -269,9 +269,16 @@ def group_runs(runs: Sequence[RunData]) -> list[Setting]:
         fields = {k: config.get(k) for k in differ if not (collapse and k in lrs)}
         if collapse:
             fields = {"lr": config.get(lrs[0]), **fields}
-        label = " ".join(f"{k}={format_value(v)}" for k, v in fields.items()) or f"{config['algo']} {config.get('env')}"
+        label = " ".join(f"{k}={format_value(v)}" for k, v in fields.items()) or f"{algo_label(config['algo'])} {config.get('env')}"
         settings.append(Setting(label, fields, config, sorted(members, key=lambda r: (r.config.get("seed", 0), str(r.path)))))
     return sorted(settings, key=lambda s: s.label)
+
+
+def algo_label(name: Any) -> str:
+    """How the registry names algorithm ``name`` in text (``CrossQ``, ``DQN-grid``)."""
+    from helmsman.algos import ALGORITHMS
+
+    return ALGORITHMS[name].config.label if name in ALGORITHMS else str(name).upper()
 
 
 def _setting_config(run: RunData) -> dict[str, Any]:
@@ -342,7 +349,7 @@ def report(paths: Sequence[str | os.PathLike], out: str | os.PathLike, x: Litera
 
     shared = {k: settings[0].config.get(k) for k in ("algo", "env")
               if len({s.config.get(k) for s in settings}) == 1}
-    parts = ([str(shared["algo"]).upper()] if "algo" in shared else []) + ([str(shared["env"])] if "env" in shared else [])
+    parts = ([algo_label(shared["algo"])] if "algo" in shared else []) + ([str(shared["env"])] if "env" in shared else [])
     title = " on ".join(parts) or "runs"
     png = out / "learning_curves.png"
     notes += _plot(settings, png, x, metric, title)

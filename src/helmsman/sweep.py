@@ -4,30 +4,13 @@
 
     helmsman sweep sac --env Hopper-v5 --seeds 0-9 --grid lr=3e-4,1e-3 --steps 100000
 
-A sweep folder holds one ordinary run folder per trial and a ``sweep.json``::
-
-    DIR/sweep.json                 the sweep (algo, env, seeds, grid, fixed settings) and per trial
-                                   its status: pending, running, complete, failed or interrupted,
-                                   attempts, the last error message, final return, wall time
-    DIR/<setting>/seed-<n>/        a run folder (see :mod:`helmsman.runs`); ``<setting>`` is
-                                   ``key=value`` pairs joined by ``__`` (``base`` without a grid)
-
-Keys of ``--grid`` and ``--set`` are fields of the algorithm's config, checked before anything
-runs, and values are read as the field's type (``hidden=64x64`` or ``(64,64)``, ``alpha=none``,
-``norm_obs=true``). ``lr`` sets the config's ``lr`` where it has one (PPO, DQN-grid), else every
-field ending in ``_lr`` (SAC: actor, critic and alpha; REINFORCE: actor and critic; TRPO: critic_lr,
-its only learning rate).
-
-Re-running the same command skips trials whose ``sweep.json`` status is complete (their run
-folder and ``checkpoints/last.pt`` still there, trained to the asked-for steps); any other trial
-with a ``last.pt`` resumes from it (a larger ``--steps`` so extends every run), the rest start
-afresh. A trial that raises is retried up to ``max_retries`` times in this invocation, then
-left failed with its message; the other trials go on.
-
-Trials run with ``progress=False``, torch threads set to their CPUs and, without GPUs, on the
-CPU. Without ``address`` a local Ray is started for the sweep and shut down after; with one, the
-sweep joins that cluster as it is (the sweep folder must then be on storage every node sees). A
-Ray already initialized in this process is used as it is and left running.
+A sweep folder holds ``sweep.json`` (the sweep and each trial's status, attempts, last error,
+final return) and one ordinary run folder per trial, ``DIR/<setting>/seed-<n>/``. Keys of
+``--grid`` and ``--set`` are config fields, values read as the field's type (``hidden=64x64``,
+``alpha=none``); ``lr`` sets ``lr`` where a config has it, else every ``*_lr`` field. Every config
+is built (and so checked) before Ray starts. Re-running the same command skips complete trials,
+resumes those with a ``last.pt`` (a larger ``--steps`` extends them) and retries failed ones up
+to ``max_retries`` times. Trials run without a progress bar, with torch threads set to their CPUs.
 """
 
 from __future__ import annotations

@@ -2,27 +2,16 @@
 arXiv 1902.05605).
 
 Naive BatchNorm in SAC fails because the critic sees ``(s, a)`` from the replay buffer and
-``(s', a' ~ pi)`` from the policy, two different distributions, normalized apart. CrossQ
-removes the target networks and puts both halves through the critic in *one* training-mode
-forward, so the normalization statistics are those of the mixture. The details that matter:
+``(s', a' ~ pi)`` from the policy, normalized apart. CrossQ drops the target networks and puts
+both halves through the critic in *one* training-mode forward (:func:`joint_q`), so the
+statistics are those of the mixture; the ``s'`` half is detached for the target. The details:
 
-- :class:`~helmsman.nets.BatchRenorm` (Ioffe 2017, arXiv 1702.03275) before every linear layer
-  of the critics (their :class:`~helmsman.nets.CriticEnsemble`, one batched matmul per layer)
-  and of the actor (SAC's :class:`~helmsman.nets.SquashedGaussianActor` with a renormalized
-  trunk), as the reference implementation does. It is BatchNorm for ``renorm_warmup_steps``
-  training forwards (100k, the reference's), then ``r_max`` and ``d_max`` grow linearly to 3
-  and 5 over ``renorm_relax_steps`` (40k: the BRN paper relaxes them gradually rather than at
-  once, as the reference does, with one length here for both).
-- The critic loss concatenates ``[s; s']`` and ``[a; a']`` into one ``[2B]`` batch
-  (:func:`joint_q`); the ``s'`` half's Q-values are detached for the target (there is no target
-  network). The target takes the minimum of the ``n_critics`` critics
-  and subtracts ``alpha log pi(a'|s')``; it bootstraps through truncation, not termination.
-- Modes: ``a'`` and the acting actions come from the actor in eval mode (running statistics,
-  not updated); the actor loss runs the actor in training mode (its statistics follow the
-  replay states) and the critics in eval mode, with their parameters detached, so it leaves
-  no gradient on them. Evaluation runs the actor in eval mode.
-- The actor and the temperature step once per ``policy_delay`` (3) critic steps; Adam with
-  ``beta1 = 0.5`` and lr 1e-3 everywhere; wide critics (``critic_hidden``; the paper: 2048 x 2048).
+- :class:`~helmsman.nets.BatchRenorm` (arXiv 1702.03275) before every linear layer of the critics
+  and the actor, as the reference does: plain BatchNorm for ``renorm_warmup_steps`` forwards,
+  then ``r_max``/``d_max`` grow linearly to 3 and 5 over ``renorm_relax_steps``.
+- Modes: ``a'`` and acting use the actor in eval mode; the actor loss runs the actor in training
+  mode and the critics in eval mode with detached parameters (no gradient on them).
+- The actor and temperature step once per ``policy_delay`` (3) critic steps; Adam ``beta1 = 0.5``.
 """
 
 from __future__ import annotations
@@ -73,7 +62,7 @@ class CrossQConfig(MaxEntropyConfig):
     adam_beta1: float = 0.5
     """Adam's beta1 for every optimizer (CrossQ: 0.5)."""
     critic_hidden: tuple[int, ...] = (512, 512)
-    """Hidden widths of the critics (the paper: 2048 2048, ~9x slower per update on one CPU thread)."""
+    """Hidden widths of the critics (the paper: 2048 2048, far dearer per update on a CPU)."""
     policy_delay: int = 3
     """Critic steps per actor and temperature step."""
     renorm_momentum: float = 0.01

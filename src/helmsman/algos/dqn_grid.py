@@ -38,7 +38,7 @@ from helmsman.offpolicy import OffPolicyAlgorithm, OffPolicyConfig, tau_check
 from helmsman.registry import AlgorithmSpec
 
 # Arithmetic rate assumed by the refusal message's time estimate: what two cores of this class
-# reach on large float32 matrix products (benchmarks/RESULTS.md measures ~230 GFLOP/s at best).
+# reach on large float32 matrix products (benchmarks/RESULTS.md measures what they reach at best).
 ASSUMED_FLOPS = 100e9
 
 

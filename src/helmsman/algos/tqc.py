@@ -133,7 +133,7 @@ def quantile_huber_loss(quantiles: torch.Tensor, target: torch.Tensor, kappa: fl
         weight = torch.where(atoms < pred, 1.0 - tau, tau)
     huber = F.huber_loss(pred.expand(pairs), atoms.expand(pairs), reduction="none", delta=kappa)
     # The weighted mean as one dot product: on CPU this loss is memory-bound, and this form
-    # (with the fused Huber kernel) is about 4x faster than the elementwise formula.
+    # (with the fused Huber kernel) is several times faster than the elementwise formula.
     return torch.dot(weight.reshape(-1), huber.reshape(-1)) / (huber.numel() * kappa)
 
 
