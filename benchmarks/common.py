@@ -1,21 +1,30 @@
-"""Shared pieces of the benchmark scripts: machine description, seeds, SB3 policy adapter,
-timing (device sync, interleaved repetitions, medians) and Markdown tables."""
+"""Shared pieces of the benchmark scripts: machine description, SB3 policy adapter, timing
+(device sync, interleaved repetitions, medians), JSON records and threshold summaries.
+
+Seeds, tables, atomic writes, ``key=value`` settings and process pools come from helmsman itself
+(``helmsman.sweep``, ``helmsman.report``, ``helmsman.checkpoints``).
+"""
 
 from __future__ import annotations
 
-import ast
+import dataclasses
 import json
 import os
 import platform
 import statistics
 import subprocess
+import sys
 import time
 from collections.abc import Callable, Sequence
 from datetime import date
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
+
+from helmsman.checkpoints import atomic_write
+from helmsman.errors import HelmsmanError
 
 
 def machine() -> str:
@@ -39,29 +48,6 @@ def git_rev() -> str:
         return "?"
 
 
-def parse_seeds(text: str) -> list[int]:
-    """``"0-4"`` -> [0, 1, 2, 3, 4]; ``"0,3"`` -> [0, 3]."""
-    if "-" in text:
-        a, b = text.split("-")
-        return list(range(int(a), int(b) + 1))
-    return [int(s) for s in text.split(",")]
-
-
-def parse_overrides(pairs: list[str]) -> dict:
-    """``["utd_ratio=2", "critic_hidden=(256,256)"]`` -> ``{"utd_ratio": 2, "critic_hidden": (256, 256)}``
-    (values read as Python literals, else kept as strings)."""
-    out = {}
-    for pair in pairs:
-        key, sep, value = pair.partition("=")
-        if not sep:
-            raise SystemExit(f"override {pair!r} is not FIELD=VALUE; write it like utd_ratio=2.")
-        try:
-            out[key] = ast.literal_eval(value)
-        except (ValueError, SyntaxError):
-            out[key] = value
-    return out
-
-
 class SB3Policy:
     """Stable-Baselines3 model seen through helmsman's ``act(obs, deterministic)`` protocol;
     with ``vec_normalize`` (a ``VecNormalize``), raw observations get its frozen statistics."""
@@ -76,10 +62,25 @@ class SB3Policy:
         return action
 
 
-def write_json(path: str, payload: dict) -> None:
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
+def write_json(path: str | os.PathLike, payload: dict) -> None:
+    """``payload`` with the date, machine and commit, written atomically as indented JSON."""
     payload = {"date": date.today().isoformat(), "machine": machine(), "commit": git_rev(), **payload}
-    Path(path).write_text(json.dumps(payload, indent=2))
+    atomic_write(path, json.dumps(payload, indent=2, default=str))
+
+
+def args_record(args: Any) -> dict[str, Any]:
+    """A script's arguments (a tyro dataclass) for its JSON record."""
+    return dataclasses.asdict(args)
+
+
+def run_main(main: Callable[[], None]) -> None:
+    """Run a script's ``main``; a helmsman error (bad seeds, an unknown setting...) ends it with
+    its one-sentence message instead of a traceback."""
+    try:
+        main()
+    except HelmsmanError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        raise SystemExit(1) from None
 
 
 # -- timing ----------------------------------------------------------------------------------------
@@ -116,12 +117,22 @@ def median(values: Sequence[float]) -> float:
     return statistics.median(values)
 
 
-# -- output ----------------------------------------------------------------------------------------
-def markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
-    """A GitHub Markdown table of strings."""
-    lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
-    lines += ["| " + " | ".join(row) + " |" for row in rows]
-    return "\n".join(lines)
+# -- learning curves -------------------------------------------------------------------------------
+def sweep_curves(result: Any, metric: str = "eval/return") -> dict[int, dict[str, Any]]:
+    """Per seed of a one-setting :func:`helmsman.sweep.sweep`: the metric's curve read from the
+    trial's run folder, the trial's wall time (its last session's, when it was resumed) and folder."""
+    from helmsman.metrics import read_metrics
+
+    if result.failed:
+        first = result.trials[result.failed[0]]
+        raise HelmsmanError(f"{len(result.failed)} trial(s) did not complete ({result.failed[0]}: "
+                            f"{first['status']}, {first['error']}); see {result.out}/sweep.json.")
+    out = {}
+    for entry in result.trials.values():
+        run_dir = result.out / entry["run_dir"]
+        out[entry["seed"]] = {"curve": read_metrics(run_dir)[metric], "wall_s": entry["wall_s"],
+                              "run_dir": str(run_dir)}
+    return out
 
 
 def first_reaching(curve: list[tuple[int, float]], threshold: float) -> int | None:

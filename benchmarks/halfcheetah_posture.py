@@ -1,28 +1,41 @@
 """How a trained HalfCheetah runs: upright, nose-down, or flipped on its back.
 
-HalfCheetah's return is mostly forward speed, and a run can settle in a gait that is a local
-optimum: the body pitched far forward or flipped over, at a fraction of an upright gait's speed.
-A return alone does not say which; this reads the root's pitch (``qpos[2]``) along the
-policy's deterministic episodes (resets seeded 1_000_000 + i).
-It reads helmsman run folders and the SB3 / sb3-contrib job folders of
-``sample_efficiency.py`` (``sb3-ALGO-ENV-sN``, their latest saved model).
+A return alone does not say which gait a run settled in; this reads the root's pitch
+(``qpos[2]``) along the policy's deterministic episodes (resets seeded 1,000,000 + i), for
+helmsman run folders and the SB3 / sb3-contrib job folders of ``benchmarks.sample_efficiency``
+(``sb3-ALGO-ENV-sN``, their latest saved model).
 
-    python benchmarks/halfcheetah_posture.py benchmarks/out/sample_efficiency/helmsman-crossq-HalfCheetah-v5-s*/run
+    python -m benchmarks.halfcheetah_posture benchmarks/out/sample_efficiency/helmsman-crossq-HalfCheetah-v5-s*/run
 """
 
 from __future__ import annotations
 
-import argparse
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import gymnasium as gym
 import numpy as np
-import torch
-from common import markdown_table
-from sample_efficiency import sb3_class, sb3_latest
+import tyro
 
 import helmsman
+from benchmarks.common import run_main
+from benchmarks.sample_efficiency import sb3_class, sb3_latest
+from helmsman.errors import HelmsmanError
+from helmsman.lifecycle import torch_threads
+from helmsman.report import markdown_table
+from helmsman.runs import EVAL_SEED_OFFSET
+
+
+@dataclass(frozen=True)
+class Args:
+    runs: tyro.conf.Positional[tuple[str, ...]]
+    """HalfCheetah-v5 run folders (helmsman) or sb3-* job folders."""
+    episodes: int = 3
+    """Deterministic episodes per policy."""
+    checkpoint: Literal["last", "best"] = "last"
+    """Which checkpoint of a helmsman run folder."""
 
 
 def policy(folder: str, checkpoint: str) -> tuple[Callable[[np.ndarray], np.ndarray], int]:
@@ -39,7 +52,7 @@ def posture(folder: str, episodes: int, checkpoint: str) -> list[str]:
     env = gym.make("HalfCheetah-v5")
     returns, pitch, speed = [], [], []
     for i in range(episodes):
-        obs, _ = env.reset(seed=1_000_000 + i)
+        obs, _ = env.reset(seed=EVAL_SEED_OFFSET + i)
         total, done = 0.0, False
         while not done:
             obs, reward, terminated, truncated, _ = env.step(act(obs))
@@ -56,16 +69,14 @@ def posture(folder: str, episodes: int, checkpoint: str) -> list[str]:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("runs", nargs="+", help="HalfCheetah-v5 run folders (helmsman) or sb3-* job folders")
-    parser.add_argument("--episodes", type=int, default=3)
-    parser.add_argument("--checkpoint", choices=("last", "best"), default="last")
-    args = parser.parse_args()
-    torch.set_num_threads(1)
-    rows = [posture(r, args.episodes, args.checkpoint) for r in args.runs]
-    header = ["run", "step", "return", "mean cos(pitch)", "median |pitch| deg", "share of steps flipped", "mean forward speed m/s"]
+    args = tyro.cli(Args, description=__doc__, prog="python -m benchmarks.halfcheetah_posture")
+    if not args.runs:
+        raise HelmsmanError("name at least one run folder or sb3-* job folder.")
+    with torch_threads(1):
+        rows = [posture(r, args.episodes, args.checkpoint) for r in args.runs]
+    header = ["run", "step", "return", "mean cos(pitch)", "median abs(pitch) deg", "share of steps flipped", "mean forward speed m/s"]
     print(markdown_table(header, rows))
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

@@ -1,73 +1,82 @@
-"""Pendulum-v1 sample-efficiency check of one recipe: does the evaluation return stay >= -200 at
-every evaluation from 2,000 env steps on, for every seed? (issue 8)
+"""Pendulum-v1 check of one recipe (issue 8): does the evaluation return stay >= -200 at every
+evaluation from 2,000 env steps on, for every seed?
 
-A recipe is an algorithm and a preset (``sac --preset pendulum-droq``, ``crossq``, ``tqc``...).
-Evaluation every 1,000 steps, 10 deterministic episodes seeded 1,000,000 + i. Seeds run one
-process each (``--jobs`` at a time, one torch thread each).
+A recipe is an algorithm, a preset and ``--set`` overrides. The seeds run as a helmsman sweep
+(Ray trials, ``--jobs`` at a time, one torch thread each) whose run folders stay in
+``--sweep-dir``: the same command again resumes it or, when complete, only reports.
 
-    python benchmarks/pendulum_recipes.py --algo sac --preset pendulum-droq --seeds 0-4 --steps 5000 --jobs 2
+    python -m benchmarks.pendulum_recipes --algo sac --preset pendulum-droq --seeds 0-4 --steps 5000 --jobs 2
 """
 
 from __future__ import annotations
 
-import argparse
-import shutil
-import tempfile
-import time
-from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
 
 import numpy as np
-from common import parse_overrides, parse_seeds, write_json
+import tyro
 
-import helmsman
+from benchmarks.common import args_record, run_main, sweep_curves, write_json
+from helmsman.report import format_value, markdown_table
+from helmsman.sweep import Space, parse_assignment, sweep
 
+ENV = "Pendulum-v1"
 THRESHOLD, FROM_STEP = -200.0, 2_000
+# Every seed's evaluation: every 1,000 env steps, 10 deterministic episodes seeded 1,000,000 + i.
+EVALUATION = {"eval_every": 1_000, "eval_episodes": 10, "tensorboard": False}
 
 
-def run(algo: str, preset: str, seed: int, steps: int, overrides: dict) -> dict:
-    run_dir = tempfile.mkdtemp(prefix=f"helmsman-{algo}-")
-    t0 = time.perf_counter()
-    result = helmsman.train(algo, "Pendulum-v1", steps=steps, seed=seed, run_dir=run_dir, preset=preset,
-                            eval_every=1_000, eval_episodes=10, tensorboard=False, threads=1, **overrides)
-    wall = time.perf_counter() - t0
-    curve = result.metrics()["eval/return"]
-    shutil.rmtree(run_dir)
-    return {"curve": curve, "wall_s": wall}
+@dataclass(frozen=True)
+class Args:
+    algo: str = "sac"
+    """Algorithm of the recipe (sac, crossq, tqc, ...)."""
+    preset: str = "auto"
+    """Preset of the recipe ('auto': Pendulum's, 'none': the plain defaults)."""
+    seeds: str = "0-4"
+    """Seeds: a range (0-4), a list (0,3) or both (0-2,7)."""
+    steps: int = 5_000
+    """Env steps per seed."""
+    jobs: int = 2
+    """Seeds trained at a time, one process and one torch thread each."""
+    set: tuple[str, ...] = ()
+    """FIELD=VALUE config overrides on top of the preset, read as the field's type: --set utd_ratio=2 learning_starts=500."""
+    out: str = ""
+    """JSON path (default: benchmarks/out/pendulum-ALGO-PRESET[-FIELDVALUE...].json)."""
+    sweep_dir: str = ""
+    """Sweep folder holding the run folders (default: the JSON path without .json)."""
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--algo", default="sac")
-    parser.add_argument("--preset", default="auto")
-    parser.add_argument("--seeds", default="0-4")
-    parser.add_argument("--steps", type=int, default=5_000)
-    parser.add_argument("--jobs", type=int, default=2)
-    parser.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
-                        help="config overrides on top of the preset, e.g. --set utd_ratio=2 learning_starts=500")
-    parser.add_argument("--out", default="")
-    args = parser.parse_args()
-    seeds = parse_seeds(args.seeds)
-    overrides = parse_overrides(args.set)
-    with ProcessPoolExecutor(args.jobs) as pool:
-        futures = [pool.submit(run, args.algo, args.preset, s, args.steps, overrides) for s in seeds]
-        results = {s: f.result() for s, f in zip(seeds, futures, strict=True)}
-    extra = "".join(f" {k}={v}" for k, v in overrides.items())
-    print(f"\n{args.algo} --preset {args.preset}{extra}, Pendulum-v1, {args.steps:,} steps\n")
-    print("| seed | eval return at 1k, 2k, ... | min from 2k on | holds >= -200 from 2k | wall s |")
-    print("| --- | --- | --- | --- | --- |")
-    holds = []
+    args = tyro.cli(Args, description=__doc__, prog="python -m benchmarks.pendulum_recipes")
+    space = Space.of(args.algo)
+    texts = dict(parse_assignment(text, "--set") for text in args.set)
+    # Each key's value as its config field's type (an unknown key or a bad value fails here).
+    typed = {key: next(iter(space.expand({key: text}).values())) for key, text in texts.items()}
+    tag = "".join(f"-{k}{format_value(v)}" for k, v in typed.items())
+    out = args.out or f"benchmarks/out/pendulum-{args.algo}-{args.preset}{tag}.json"
+    sweep_dir = args.sweep_dir or out.removesuffix(".json")
+
+    result = sweep(args.algo, ENV, seeds=args.seeds, overrides={**EVALUATION, **texts}, steps=args.steps,
+                   preset=args.preset, out=sweep_dir, num_cpus=args.jobs)
+    results = dict(sorted(sweep_curves(result).items()))
+
+    extra = "".join(f" {k}={format_value(v)}" for k, v in typed.items())
+    print(f"\n{args.algo} --preset {args.preset}{extra}, {ENV}, {args.steps:,} steps\n")
+    rows, holds = [], []
     for seed, r in results.items():
         later = [v for s, v in r["curve"] if s >= FROM_STEP]
-        r["min_from_2k"] = min(later)
-        holds.append(r["min_from_2k"] >= THRESHOLD)
-        print(f"| {seed} | {', '.join(f'{v:.0f}' for _, v in r['curve'])} | {r['min_from_2k']:.1f} | "
-              f"{'yes' if holds[-1] else 'no'} | {r['wall_s']:.0f} |")
+        r["min_from_2k"] = min(later) if later else None  # None: the run ended before 2k
+        holds.append(r["min_from_2k"] is not None and r["min_from_2k"] >= THRESHOLD)
+        rows.append([seed, ", ".join(f"{v:.0f}" for _, v in r["curve"]),
+                     "-" if r["min_from_2k"] is None else f"{r['min_from_2k']:.1f}",
+                     "yes" if holds[-1] else "no", f"{r['wall_s']:.0f}"])
+    print(markdown_table(["seed", "eval return at 1k, 2k, ...", "min from 2k on", "holds >= -200 from 2k",
+                          "wall s"], rows))
     finals = np.array([r["curve"][-1][1] for r in results.values()])
     print(f"\nseeds holding: {sum(holds)}/{len(holds)}; final {finals.mean():.1f} +- {finals.std():.1f}")
-    tag = "".join(f"-{k}{v}" for k, v in overrides.items())
-    out = args.out or f"benchmarks/out/pendulum-{args.algo}-{args.preset}{tag}.json"
-    write_json(out, {"benchmark": "pendulum_recipes", "args": vars(args), "results": results})
+    write_json(out, {"benchmark": "pendulum_recipes", "args": args_record(args), "sweep_dir": str(result.out),
+                     "results": results})
+    print(f"wrote {out}; run folders in {result.out}")
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

@@ -1,40 +1,17 @@
-"""Sample efficiency at 100k env steps on MuJoCo: classic SAC, CrossQ and TQC, with
-Stable-Baselines3's SAC and sb3-contrib's CrossQ and TQC beside them (seed 0) at the same budget
-and settings (issue 8).
+"""Sample efficiency at 100k env steps on MuJoCo (issue 8): classic SAC, CrossQ and TQC, with
+Stable-Baselines3's SAC and sb3-contrib's CrossQ and TQC beside them (seed 0), same settings.
 
-A job is (library, algorithm, env, seed). Every job runs in chunks of ``--eval-every`` env steps
-in its own folder under ``--root``; after each chunk it is evaluated (10 deterministic episodes,
-resets seeded 1_000_000 + i, as every helmsman benchmark), checkpointed and its wall time
-recorded. ``run`` therefore picks up where it was stopped, even by a killed process:
+A job is (library, algorithm, env, seed), run in resumable chunks of ``--eval-every`` env steps
+in its own folder under ``--root`` (see :func:`run_job`); ``report`` prints the tables, ``list``
+each job's state. A file ``HOLD`` in ``--root`` keeps new jobs from starting.
 
-- helmsman resumes from its own ``last.pt``: the run is bit-identical to an uninterrupted one
-  (the env is snapshotted mid-episode; ``tests/test_crossq_tqc.py`` checks this);
-- SB3 and sb3-contrib resume from their saved model and replay buffer; after a *restart* of the process
-  (not between chunks) it begins a fresh episode and its RNG streams restart, so those runs
-  are equivalent, not identical, to uninterrupted ones.
-
-Wall time per job is the sum of its chunks (learning and evaluation); a chunk cut short by a
-kill is redone and counted once. Jobs run ``--jobs`` at a time, one process and one torch thread
-each, in the order of ``plan()``: each sb3-contrib job sits beside its helmsman twin so the two
-run at the same time on the same machine. While a file ``HOLD`` lies in ``--root``, no new
-job starts (the running ones finish). Each job gets a fresh interpreter, so a job
-started later runs the code as it is then.
-
-    python benchmarks/sample_efficiency.py run --jobs 2
-    python benchmarks/sample_efficiency.py run --only crossq-HalfCheetah-v5 --jobs 2
-    python benchmarks/sample_efficiency.py report
-
-A matrix that outlives many commits can run from a fixed worktree, so edits in the main tree
-do not reach it until they are committed and checked out there (each chunk records the commit
-it ran)::
-
-    git worktree add ../bench HEAD
-    PYTHONPATH=../bench/src python ../bench/benchmarks/sample_efficiency.py run --root benchmarks/out/sample_efficiency
+    python -m benchmarks.sample_efficiency run --jobs 2
+    python -m benchmarks.sample_efficiency run --only crossq-HalfCheetah-v5 --jobs 2
+    python -m benchmarks.sample_efficiency report
 """
 
 from __future__ import annotations
 
-import argparse
 import fnmatch
 import json
 import multiprocessing
@@ -48,13 +25,16 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
-import torch
-from common import SB3Policy, machine
+import tyro
 
-from helmsman.api import algorithm
+from benchmarks.common import SB3Policy, machine, run_main
+from helmsman.algos import get
+from helmsman.checkpoints import atomic_write
 from helmsman.envs import evaluate_policy, make_env
-from helmsman.offpolicy import EVAL_SEED_OFFSET
-from helmsman.runs import RunDir, read_metrics
+from helmsman.lifecycle import torch_threads
+from helmsman.metrics import read_metrics
+from helmsman.report import markdown_table
+from helmsman.runs import EVAL_SEED_OFFSET, RunDir
 
 
 def code_commit() -> str:
@@ -120,7 +100,7 @@ def helmsman_config(job: Job, steps: int, eval_every: int, run_dir: Path):
     """helmsman's own preset for the env (``mujoco``), with this benchmark's cadence. A 100k
     buffer holds every transition of a 100k-step run, as the default 1M would."""
     overrides = dict(VARIANTS.get(job.variant, {}))
-    return algorithm(job.algo).make_config(
+    return get(job.algo).make_config(
         job.env, overrides.pop("preset", "auto"), steps=steps, seed=job.seed, run_dir=str(run_dir), eval_every=eval_every,
         eval_episodes=10, checkpoint_every=eval_every, buffer_size=steps, tensorboard=False, threads=1,
         progress=False, **overrides)
@@ -132,15 +112,8 @@ def load_progress(folder: Path) -> dict:
     return json.loads(path.read_text()) if path.is_file() else {"chunks": [], "done": False}
 
 
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write ``path`` whole or not at all (a kill mid-write leaves the old file)."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def save_progress(folder: Path, progress: dict) -> None:
-    atomic_write_text(folder / "progress.json", json.dumps(progress, indent=1))
+    atomic_write(folder / "progress.json", json.dumps(progress, indent=1))  # a kill mid-write leaves the old file
 
 
 def steps_done(progress: dict) -> int:
@@ -159,18 +132,20 @@ def record_chunk(folder: Path, progress: dict, step: int, wall: float | None, ev
 
 # -- helmsman -------------------------------------------------------------------------------------
 def run_helmsman(job: Job, folder: Path, steps: int, eval_every: int) -> None:
-    module = algorithm(job.algo)
+    """Resumes from its own ``last.pt``: the run is bit-identical to an uninterrupted one (the env
+    is snapshotted mid-episode; ``tests/test_crossq_tqc.py`` checks this)."""
+    spec = get(job.algo)
     run_dir = folder / "run"
     progress = load_progress(folder)
     while (done := steps_done(progress)) < steps:
         resume = RunDir(run_dir).last.is_file()
         if resume:
-            cfg = module.config_from_run(run_dir)
+            cfg = spec.config_from_run(run_dir)
         else:
             shutil.rmtree(run_dir, ignore_errors=True)  # a start killed before its first checkpoint
             cfg = helmsman_config(job, steps, eval_every, run_dir)
         t0 = time.perf_counter()
-        result = module.train(cfg, resume=resume, stop_at=(done // eval_every + 1) * eval_every)
+        result = spec.train(cfg, resume=resume, stop_at=(done // eval_every + 1) * eval_every)
         evals = dict(read_metrics(run_dir).get("eval/return", []))
         # A checkpoint written just before a kill, with no progress record: its wall time is unknown.
         wall = time.perf_counter() - t0 if result.step > done else None
@@ -217,7 +192,14 @@ def sb3_latest(folder: Path) -> Path | None:
 
 
 def run_sb3(job: Job, folder: Path, steps: int, eval_every: int) -> None:
-    torch.set_num_threads(1)
+    """Resumes from its saved model and replay buffer; after a *restart* of the process (not
+    between chunks) it begins a fresh episode and its RNG streams restart, so such a run is
+    equivalent, not identical, to an uninterrupted one."""
+    with torch_threads(1):
+        _run_sb3(job, folder, steps, eval_every)
+
+
+def _run_sb3(job: Job, folder: Path, steps: int, eval_every: int) -> None:
     env, eval_env = make_env(job.env), make_env(job.env)
     progress = load_progress(folder)
     latest = folder / "sb3_latest"
@@ -236,7 +218,7 @@ def run_sb3(job: Job, folder: Path, steps: int, eval_every: int) -> None:
         ckpt.mkdir(exist_ok=True)
         model.save(ckpt / "model.zip")
         model.save_replay_buffer(ckpt / "buffer.pkl")
-        atomic_write_text(latest, ckpt.name)
+        atomic_write(latest, ckpt.name)
         for old in folder.glob("sb3_step*"):
             if old != ckpt:
                 shutil.rmtree(old)
@@ -249,6 +231,10 @@ RUNNERS = {"helmsman": run_helmsman, "sb3": run_sb3}
 
 
 def run_job(job: Job, root: Path, steps: int, eval_every: int) -> str:
+    """Run (or resume) one job in ``root / job.name``, even after a killed process: after each chunk
+    of ``eval_every`` env steps it is evaluated (10 deterministic episodes, resets seeded
+    1,000,000 + i), checkpointed and its wall time (learning and evaluation) recorded in
+    ``progress.json``; a chunk cut short by a kill is redone and counted once."""
     folder = root / job.name
     if (root / "HOLD").exists():  # let the running jobs finish, start no new one
         return f"{job.name}: held ({root / 'HOLD'} exists)"
@@ -271,10 +257,8 @@ def summary(root: Path, jobs: list[Job], steps: int) -> str:
     lines = [f"Deterministic evaluation return (10 episodes) at {steps:,} env steps; wall time per run "
              "(learning + evaluations, one torch thread, two runs at a time on the 2 cores).", ""]
     for env in ENVS:
-        lines += [f"**{env}** (goal: seed mean >= {GOALS[env]:,.0f}; Tianshou SAC anchor {ANCHORS[env]:,.0f})", "",
-                  "| library | algorithm | seeds done | return per seed | mean +- std | goal met | "
-                  "wall s per run (mean) | in progress |",
-                  "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+        lines += [f"**{env}** (goal: seed mean >= {GOALS[env]:,.0f}; Tianshou SAC anchor {ANCHORS[env]:,.0f})", ""]
+        rows = []
         order = ["", *VARIANTS]
         kinds = list(dict.fromkeys(j.kind for j in sorted(jobs, key=lambda j: (ALGOS.index(j.algo), order.index(j.variant)))))
         for lib in ("helmsman", "sb3"):
@@ -296,47 +280,81 @@ def summary(root: Path, jobs: list[Job], steps: int) -> str:
                 met = ("yes" if values.mean() >= GOALS[env] else "no") if len(values) else "-"
                 label = ("SB3" if group[0].algo == "sac" else "sb3-contrib") if lib == "sb3" else lib
                 wall = f"{np.mean(walls):.0f}" if walls else "-"
-                lines.append(f"| {label} | {kind} | {len(finals)}/{len(group)} | "
-                             f"{', '.join(f's{s}: {v:.0f}' for s, v in finals) or '-'} | {mean} | {met} | "
-                             f"{wall} | {'; '.join(partial) or '-'} |")
-        lines.append("")
+                rows.append([label, kind, f"{len(finals)}/{len(group)}",
+                             ", ".join(f"s{s}: {v:.0f}" for s, v in finals) or "-", mean, met, wall,
+                             "; ".join(partial) or "-"])
+        lines += [markdown_table(["library", "algorithm", "seeds done", "return per seed", "mean +- std", "goal met",
+                                  "wall s per run (mean)", "in progress"], rows), ""]
     return "\n".join(lines)
 
 
-def curves(root: Path, jobs: list[Job]) -> str:
-    lines = ["| run | eval return every 10k steps | wall s |", "| --- | --- | --- |"]
+def curves(root: Path, jobs: list[Job], eval_every: int) -> str:
+    rows = []
     for j in jobs:
         p = load_progress(root / j.name)
         if p["chunks"]:
             values = ", ".join(f"{c['eval_return']:.0f}" for c in p["chunks"])
-            lines.append(f"| {j.name} | {values} | {total_wall(p):.0f} |")
-    return "\n".join(lines)
+            rows.append([j.name, values, f"{total_wall(p):.0f}"])
+    return markdown_table(["run", f"eval return every {eval_every:,} steps", "wall s"], rows)
+
+
+@dataclass(frozen=True)
+class Matrix:
+    root: str = "benchmarks/out/sample_efficiency"
+    """Folder of the job folders."""
+    seeds: int = 3
+    """Seeds per (algorithm, env) for helmsman."""
+    steps: int = 100_000
+    """Env steps per job."""
+    eval_every: int = 10_000
+    """Env steps per chunk; each chunk ends with an evaluation and a checkpoint."""
+    only: str = "*"
+    """Shell pattern on job names, e.g. '*crossq-Hopper*'."""
+
+    def jobs_matching(self) -> list[Job]:
+        return [j for j in plan(self.seeds) if fnmatch.fnmatch(j.name, f"*{self.only}*")]
+
+
+@dataclass(frozen=True)
+class RunArgs(Matrix):
+    """Run (or resume) the jobs not done yet, in the order of plan()."""
+
+    jobs: int = 2
+    """Jobs at a time, one process and one torch thread each."""
+
+
+@dataclass(frozen=True)
+class ReportArgs(Matrix):
+    """Print the summary tables and every job's curve."""
+
+
+@dataclass(frozen=True)
+class ListArgs(Matrix):
+    """Print each job and how far it got."""
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("command", choices=["run", "report", "list"])
-    parser.add_argument("--root", default="benchmarks/out/sample_efficiency")
-    parser.add_argument("--seeds", type=int, default=3, help="seeds per (algorithm, env) for helmsman")
-    parser.add_argument("--steps", type=int, default=100_000)
-    parser.add_argument("--eval-every", type=int, default=10_000)
-    parser.add_argument("--jobs", type=int, default=2)
-    parser.add_argument("--only", default="*", help="shell pattern on job names, e.g. '*crossq-Hopper*'")
-    args = parser.parse_args()
+    args = tyro.extras.subcommand_cli_from_dict(
+        {"run": RunArgs, "report": ReportArgs, "list": ListArgs}, description=__doc__,
+        prog="python -m benchmarks.sample_efficiency")
     root = Path(args.root)
-    jobs = [j for j in plan(args.seeds) if fnmatch.fnmatch(j.name, f"*{args.only}*")]
-    if args.command == "list":
+    jobs = args.jobs_matching()
+    if isinstance(args, ListArgs):
         for j in jobs:
             p = load_progress(root / j.name)
             print(j.name, "done" if p["done"] else f"at {steps_done(p)}")
         return
-    if args.command == "report":
-        print(f"{machine()}\n\n{summary(root, jobs, args.steps)}\n{curves(root, jobs)}")
+    if isinstance(args, ReportArgs):
+        print(f"{machine()}\n\n{summary(root, jobs, args.steps)}\n{curves(root, jobs, args.eval_every)}")
         return
     todo = [j for j in jobs if not load_progress(root / j.name)["done"]]
     print(f"{len(todo)} of {len(jobs)} jobs to run, {args.jobs} at a time", flush=True)
+    # Its own pool, not helmsman.sweep: SB3 jobs mix in, and every job runs in resumable chunks.
     # A fresh interpreter per job: a matrix that runs for hours (and sessions) picks up the code
-    # as it is when each job starts.
+    # as it is when each job starts. To keep edits of the main tree from reaching it, run it from
+    # a fixed worktree (each chunk records the commit it ran):
+    #   git worktree add ../bench HEAD && cd ../bench
+    #   PYTHONPATH=src python -m benchmarks.sample_efficiency run --root /path/to/main/benchmarks/out/sample_efficiency
     context = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(args.jobs, mp_context=context, max_tasks_per_child=1) as pool:
         for line in pool.map(run_job, todo, [root] * len(todo), [args.steps] * len(todo),
@@ -345,4 +363,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

@@ -1,66 +1,52 @@
 """Speed of helmsman beside Stable-Baselines3 on HalfCheetah-v5 shapes, in one run (issue 7).
 
-Measurements (``--only`` picks some; all by default):
+Measurements (``--only`` picks some; each ``measure_*`` function says what it times): SAC and TD3
+updates/s from a filled buffer (``updates``, ``td3``), env steps/s of whole SAC and PPO runs
+(``e2e``, ``ppo``), the update's matrix products alone (``floor``), and ``SquashedGaussian``
+beside ``torch.distributions`` (``dist``). Each pair runs interleaved ``--reps`` times; the table
+shows medians and the ratio helmsman / other (above 1: helmsman is faster).
 
-- ``updates``: SAC gradient updates/s, replay buffer pre-filled, updates only, at batch 256 and
-  1024. Obs 17, action 6, a 256x256 actor and two 256x256 critics, Adam 3e-4, learned
-  temperature. Each library samples its own buffer inside the timed loop.
-- ``e2e``: SAC env steps/s of whole training runs on HalfCheetah-v5 (random actions for
-  ``--e2e-learning-starts`` steps, then one update per step). Timed for both: construction, the
-  run and one final deterministic episode (helmsman's run always ends on an evaluation; SB3's
-  policy gets the same one, through the same ``evaluate_policy``). helmsman's end-of-run
-  checkpoint is included; the JSON also keeps helmsman's loop-only rate (its ``time/sps``).
-  Repetition i runs seed i; one short untimed run of each library comes first.
-- ``ppo``: PPO env steps/s of whole runs, timed as ``e2e``, at equal n_steps, batch, epochs and
-  env count; 64x64 tanh networks and helmsman's PPO defaults for both (annealed lr 3e-4, clip
-  0.2, GAE 0.95, grad-norm 0.5); observation and reward normalization on for both (SB3:
-  ``VecNormalize``) or, with ``--no-ppo-norm``, off for both. SB3 steps a ``DummyVecEnv``.
-- ``td3``: TD3 updates/s as ``updates``, batch 256; both move the actor and the targets every
-  second update (policy_delay 2).
-- ``floor``: the matrix products of one update alone (``sac_products``, ``td3_products``), each
-  a ``mm``/``bmm`` on preallocated contiguous operands, timed in a tight loop with the same
-  threads; the update rows show each library's update time as a multiple of it. Also the aten
-  operators one update dispatches, counted (not timed): the per-operation overhead's size.
-- ``dist``: ``SquashedGaussian(...).rsample()`` (action and log-prob) against
-  ``torch.distributions`` (Normal + TanhTransform + AffineTransform, rsample + log_prob,
-  argument validation off: its fastest path), batch 256 x 6, calls/s: forward without autograd
-  (as in the Bellman target) and forward + backward to mean and log-std (as in the actor loss).
-
-Each pair runs interleaved (helmsman, other, helmsman, other, ...) ``--reps`` times; the table
-shows medians and the ratio helmsman / other (above 1: helmsman is faster). ``--threads`` sets
-torch's CPU threads for both libraries. ``--device cuda`` runs updates, td3, floor and dist on
-the GPU (e2e and ppo stay on the CPU). ``--threads-sweep`` times only helmsman's SAC update at
-batch 256 under each thread count, to choose the count by measurement.
-
-    python benchmarks/speed.py --out benchmarks/out/speed.json
-    python benchmarks/speed.py --threads-sweep 1,2
+    python -m benchmarks.speed --out benchmarks/out/speed.json
+    python -m benchmarks.speed --threads-sweep 1,2
 """
 
 from __future__ import annotations
 
-import argparse
 import itertools
 import shutil
+import sys
 import tempfile
 import time
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import partial
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
-from common import SB3Policy, interleave, markdown_table, median, per_second, write_json
+import tyro
 from torch import nn
 from torch.distributions import AffineTransform, Normal, TanhTransform, TransformedDistribution
 
 import helmsman
-from helmsman.algos import ppo, sac, td3
+from benchmarks.common import (
+    SB3Policy,
+    args_record,
+    interleave,
+    median,
+    per_second,
+    run_main,
+    write_json,
+)
+from helmsman.algos import get
 from helmsman.buffers import ReplayBuffer
 from helmsman.distributions import LOG_STD_MAX, LOG_STD_MIN, SquashedGaussian
 from helmsman.envs import evaluate_policy, make_env
-from helmsman.offpolicy import EVAL_SEED_OFFSET
+from helmsman.errors import HelmsmanError
+from helmsman.lifecycle import torch_threads
+from helmsman.report import markdown_table
+from helmsman.runs import EVAL_SEED_OFFSET
 
 ENV = "HalfCheetah-v5"
 OBS, ACT = 17, 6  # HalfCheetah-v5's observation and action sizes
@@ -71,7 +57,6 @@ BUFFER = 100_000  # replay capacity of the updates-only measurements
 FILL = 20_000  # transitions stored before timing
 WARMUP = 20  # untimed updates after building
 MEASUREMENTS = ("updates", "e2e", "ppo", "td3", "floor", "dist")
-ON_DEVICE = ("updates", "td3", "floor", "dist")  # what --device cuda moves to the GPU
 
 
 def scaled(count: int, batch: int, least: int = 10) -> int:
@@ -92,14 +77,14 @@ def random_transitions(n: int, seed: int = 0) -> dict[str, np.ndarray]:
 
 
 class HelmsmanUpdates:
-    """helmsman's SAC or TD3 (``sac.build`` / ``td3.build``) updating from a filled buffer."""
+    """helmsman's SAC or TD3 (the spec's ``build``, as its training loop) updating from a filled buffer."""
 
     def __init__(self, algo: str, batch: int, data: dict[str, np.ndarray],
                  device: torch.device) -> None:
-        module = {"sac": sac, "td3": td3}[algo]
-        cfg = module.make_config(ENV, batch_size=batch, hidden=HIDDEN)
+        spec = get(algo)
+        cfg = spec.make_config(ENV, batch_size=batch, hidden=HIDDEN)
         torch.manual_seed(0)
-        self.algo = module.build(cfg, OBS, ACT, LOW, HIGH, device)
+        self.algo = spec.build(cfg, OBS, ACT, LOW, HIGH, device)
         self.buffer = ReplayBuffer(BUFFER, OBS, ACT, device)
         for i in range(len(data["obs"])):
             self.buffer.add(data["obs"][i], data["action"][i], data["reward"][i],
@@ -186,9 +171,9 @@ def sb3_sac_run(steps: int, learning_starts: int, seed: int) -> float:
     return per_second(run, steps)
 
 
-def sb3_ppo_run(steps: int, cfg: ppo.PPOConfig) -> float:
-    """Env steps/s of building SB3's PPO with ``cfg``'s settings, ``learn``-ing ``steps`` and one
-    evaluation episode."""
+def sb3_ppo_run(steps: int, cfg: Any) -> float:
+    """Env steps/s of building SB3's PPO with the settings of ``cfg`` (a helmsman PPO config),
+    ``learn``-ing ``steps`` and one evaluation episode."""
     from stable_baselines3 import PPO
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
@@ -202,7 +187,7 @@ def sb3_ppo_run(steps: int, cfg: ppo.PPOConfig) -> float:
         policy_kwargs = dict(net_arch=dict(pi=list(cfg.hidden), vf=list(cfg.hidden)),
                              activation_fn=nn.Tanh, log_std_init=cfg.init_log_std)
         model = PPO(
-            "MlpPolicy", env, learning_rate=lambda f: cfg.learning_rate * f, n_steps=cfg.n_steps,
+            "MlpPolicy", env, learning_rate=lambda f: cfg.lr * f, n_steps=cfg.n_steps,
             batch_size=cfg.batch_size, n_epochs=cfg.n_epochs, gamma=cfg.gamma,
             gae_lambda=cfg.gae_lambda, clip_range=cfg.clip_coef, ent_coef=cfg.ent_coef,
             vf_coef=cfg.vf_coef, max_grad_norm=cfg.max_grad_norm, policy_kwargs=policy_kwargs,
@@ -422,9 +407,13 @@ class Results:
         return markdown_table(header, rows)
 
 
-def measure_floor(batches: Sequence[int], args: argparse.Namespace, device: torch.device,
+def measure_floor(batches: Sequence[int], args: Args, device: torch.device,
                   results: Results) -> None:
-    """SAC's floor at each batch and TD3's at 256; aten-op counts of both libraries at 256."""
+    """``floor``: the matrix products of one update alone (:func:`sac_products` at each batch,
+    :func:`td3_products` at 256), each a ``mm``/``bmm`` on preallocated contiguous operands, timed
+    in a tight loop with the same threads; the update rows show each library's update time as a
+    multiple of it. Also the aten operators one update of each library dispatches at batch 256,
+    counted (not timed): the size of the per-operation overhead."""
     plans = [  # (algo, batch, floor = the fewest products, helmsman's, SB3's, updates covered)
         *(("sac", b, sac_products(b), sac_products(b),
            sac_products(b, critic_weight_grads_in_actor_step=True), 1) for b in batches),
@@ -464,8 +453,13 @@ def measure_floor(batches: Sequence[int], args: argparse.Namespace, device: torc
         results.floor[key] = entry
 
 
-def measure_updates(algo: str, batches: Sequence[int], args: argparse.Namespace,
+def measure_updates(algo: str, batches: Sequence[int], args: Args,
                     device: torch.device, results: Results) -> None:
+    """``updates`` (SAC, at each batch) and ``td3`` (batch 256): gradient updates/s from a replay
+    buffer pre-filled with the same made-up transitions, updates only, each library sampling its
+    own buffer inside the timed loop. Obs 17, action 6, a 256x256 actor and two 256x256 critics,
+    Adam 3e-4; SAC with a learned temperature, TD3 moving the actor and the targets every second
+    update (policy_delay 2)."""
     data = random_transitions(FILL)
     for batch in batches:
         n = scaled(args.updates, batch)
@@ -478,7 +472,12 @@ def measure_updates(algo: str, batches: Sequence[int], args: argparse.Namespace,
                     floor=f"{algo.upper()} batch {batch}", updates_per_timing=n)
 
 
-def measure_dist(args: argparse.Namespace, device: torch.device, results: Results) -> None:
+def measure_dist(args: Args, device: torch.device, results: Results) -> None:
+    """``dist``: ``SquashedGaussian(...).rsample()`` (action and log-prob) beside the same
+    distribution from ``torch.distributions`` (Normal + TanhTransform + AffineTransform, rsample
+    + log_prob, argument validation off: its fastest path), batch 256 x 6, calls/s: forward
+    without autograd (as in the Bellman target) and forward + backward to mean and log-std (as
+    in the actor loss)."""
     for backward_pass in (False, True):
         passes = "fwd+bwd" if backward_pass else "fwd"
         key = f"SquashedGaussian rsample calls/s, 256 x {ACT}, {passes}"
@@ -486,7 +485,13 @@ def measure_dist(args: argparse.Namespace, device: torch.device, results: Result
         results.add(key, "calls/s", interleave(runners, args.reps, key))
 
 
-def measure_e2e(args: argparse.Namespace, results: Results) -> None:
+def measure_e2e(args: Args, results: Results) -> None:
+    """``e2e``: SAC env steps/s of whole training runs on HalfCheetah-v5 (random actions for
+    ``--e2e-learning-starts`` steps, then one update per step), timed for both from construction
+    through the run to one final deterministic episode (helmsman's run ends on an evaluation and
+    a checkpoint; SB3's policy gets the same episode through the same ``evaluate_policy``). The
+    JSON also keeps helmsman's loop-only rate (its ``time/sps``). Repetition i runs seed i; one
+    short untimed run of each library comes first. Always on the CPU."""
     steps, starts = args.e2e_steps, args.e2e_learning_starts
     key = f"SAC e2e env steps/s ({steps:,} steps, {starts:,} random)"
     seeds, sb3_seeds = itertools.count(), itertools.count()  # repetition i runs seed i
@@ -504,12 +509,17 @@ def measure_e2e(args: argparse.Namespace, results: Results) -> None:
     results.add(key, "steps/s", interleave(runners, args.reps, key), helmsman_loop_only_sps=loop)
 
 
-def measure_ppo(args: argparse.Namespace, results: Results) -> None:
+def measure_ppo(args: Args, results: Results) -> None:
+    """``ppo``: PPO env steps/s of whole runs, timed as ``e2e``, at equal n_steps, batch, epochs
+    and env count; 64x64 tanh networks and helmsman's PPO defaults for both (annealed lr 3e-4,
+    clip 0.2, GAE 0.95, grad-norm 0.5); observation and reward normalization on for both (SB3:
+    ``VecNormalize``) or, with ``--no-ppo-norm``, off for both. SB3 steps a ``DummyVecEnv``.
+    Always on the CPU."""
     rollout = args.ppo_n_steps * args.ppo_envs
     steps = -(-args.ppo_steps // rollout) * rollout  # whole rollouts, as SB3 runs them
     fields = dict(n_steps=args.ppo_n_steps, batch_size=args.ppo_batch, n_epochs=args.ppo_epochs,
                   num_envs=args.ppo_envs, norm_obs=args.ppo_norm, norm_reward=args.ppo_norm)
-    cfg = ppo.make_config(ENV, **fields)  # what helmsman.train builds too, given to SB3
+    cfg = get("ppo").make_config(ENV, **fields)  # what helmsman.train builds too, given to SB3
     norm = "on" if cfg.norm_obs else "off"
     key = (f"PPO env steps/s ({steps:,} steps, {cfg.num_envs} env, n_steps {cfg.n_steps}, "
            f"batch {cfg.batch_size}, {cfg.n_epochs} epochs, normalization {norm})")
@@ -523,22 +533,18 @@ def measure_ppo(args: argparse.Namespace, results: Results) -> None:
     runners = {"helmsman": run_helmsman, "SB3": lambda: sb3_ppo_run(steps, cfg)}
     small = dict(fields, n_steps=64, n_epochs=1)  # untimed warm-up runs, as in measure_e2e
     helmsman_run("ppo", 64 * cfg.num_envs, **small)
-    sb3_ppo_run(64 * cfg.num_envs, ppo.make_config(ENV, **small))
+    sb3_ppo_run(64 * cfg.num_envs, get("ppo").make_config(ENV, **small))
     results.add(key, "steps/s", interleave(runners, args.reps, key), helmsman_loop_only_sps=loop)
 
 
-def threads_sweep(threads: Sequence[int], args: argparse.Namespace, device: torch.device) -> dict:
+def threads_sweep(threads: Sequence[int], args: Args, device: torch.device) -> dict:
     """helmsman's SAC update at batch 256 under each thread count, interleaved."""
     h = HelmsmanUpdates("sac", 256, random_transitions(FILL), device)
-    before = torch.get_num_threads()
 
     def at(t: int) -> Callable[[], float]:
         def rate() -> float:
-            torch.set_num_threads(t)
-            try:
+            with torch_threads(t):
                 return h.rate(args.updates)
-            finally:
-                torch.set_num_threads(before)
 
         return rate
 
@@ -549,47 +555,73 @@ def threads_sweep(threads: Sequence[int], args: argparse.Namespace, device: torc
     return {name: {"raw": v, "median": median(v)} for name, v in values.items()}
 
 
-def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--only", default=",".join(MEASUREMENTS),
-                        help=f"comma-separated measurements among {','.join(MEASUREMENTS)}")
-    parser.add_argument("--reps", type=int, default=5, help="interleaved repetitions of each")
-    parser.add_argument("--threads", type=int, default=0,
-                        help="torch CPU threads for both libraries (0: torch's default)")
-    parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"),
-                        help=f"device of {', '.join(ON_DEVICE)} (the others run on the CPU)")
-    parser.add_argument("--threads-sweep", nargs="?", const="1,2", default=None, metavar="LIST",
-                        help="only time helmsman's SAC update (batch 256) at these thread counts")
-    parser.add_argument("--batches", default="256,1024", help="SAC batch sizes (updates, floor)")
-    parser.add_argument("--updates", type=int, default=300,
-                        help="updates per timing at batch 256 (bigger batches: fewer)")
-    parser.add_argument("--e2e-steps", type=int, default=3_000)
-    parser.add_argument("--e2e-learning-starts", type=int, default=1_000)
-    parser.add_argument("--ppo-steps", type=int, default=8_192, help="rounded up to whole rollouts")
-    parser.add_argument("--ppo-n-steps", type=int, default=2_048, help="steps per env per rollout")
-    parser.add_argument("--ppo-batch", type=int, default=64)
-    parser.add_argument("--ppo-epochs", type=int, default=10)
-    parser.add_argument("--ppo-envs", type=int, default=1)
-    parser.add_argument("--ppo-norm", action=argparse.BooleanOptionalAction, default=True,
-                        help="observation and reward normalization, for both libraries")
-    parser.add_argument("--floor-iters", type=int, default=200,
-                        help="passes over the products per timing at batch 256")
-    parser.add_argument("--dist-calls", type=int, default=2_000, help="calls per timing")
-    parser.add_argument("--out", default=None, help="JSON path (default benchmarks/out/speed.json; "
-                        "benchmarks/out/speed_threads.json for a sweep)")
-    args = parser.parse_args(argv)
-    args.only = [m.strip() for m in args.only.split(",") if m.strip()]
-    unknown = sorted(set(args.only) - set(MEASUREMENTS))
+@dataclass(frozen=True)
+class Args:
+    only: str = ",".join(MEASUREMENTS)
+    """Comma-separated measurements among updates, e2e, ppo, td3, floor, dist."""
+    reps: int = 5
+    """Interleaved repetitions of each."""
+    threads: int = 0
+    """Torch CPU threads for both libraries (0: torch's default)."""
+    device: Literal["cpu", "cuda"] = "cpu"
+    """Device of updates, td3, floor and dist (e2e and ppo always run on the CPU)."""
+    threads_sweep: str = ""
+    """Only time helmsman's SAC update (batch 256) at these thread counts (a bare --threads-sweep: 1,2)."""
+    batches: str = "256,1024"
+    """SAC batch sizes (updates, floor)."""
+    updates: int = 300
+    """Updates per timing at batch 256 (bigger batches: proportionally fewer)."""
+    e2e_steps: int = 3_000
+    """Env steps of each timed SAC run."""
+    e2e_learning_starts: int = 1_000
+    """Random steps before the first update of each SAC run."""
+    ppo_steps: int = 8_192
+    """Env steps of each timed PPO run, rounded up to whole rollouts."""
+    ppo_n_steps: int = 2_048
+    """Steps per env per rollout."""
+    ppo_batch: int = 64
+    """PPO minibatch size."""
+    ppo_epochs: int = 10
+    """PPO epochs per rollout."""
+    ppo_envs: int = 1
+    """PPO envs."""
+    ppo_norm: bool = True
+    """Observation and reward normalization, for both libraries."""
+    floor_iters: int = 200
+    """Passes over the products per timing at batch 256."""
+    dist_calls: int = 2_000
+    """Calls per timing."""
+    out: str = ""
+    """JSON path (default: benchmarks/out/speed.json; benchmarks/out/speed_threads.json for a sweep)."""
+
+    @property
+    def measurements(self) -> list[str]:
+        return [m.strip() for m in self.only.split(",") if m.strip()]
+
+    @property
+    def batch_sizes(self) -> list[int]:
+        return [int(b) for b in self.batches.split(",")]
+
+    @property
+    def out_path(self) -> str:
+        return self.out or f"benchmarks/out/{'speed_threads' if self.threads_sweep else 'speed'}.json"
+
+    def record(self) -> dict[str, Any]:
+        """The arguments for the JSON, lists and the output path resolved."""
+        return {**args_record(self), "only": self.measurements, "batches": self.batch_sizes, "out": self.out_path}
+
+
+def parse_args(argv: Sequence[str] | None = None) -> Args:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    for i, arg in enumerate(argv):  # a bare --threads-sweep means 1,2
+        if arg == "--threads-sweep" and (i + 1 == len(argv) or argv[i + 1].startswith("-")):
+            argv.insert(i + 1, "1,2")
+    args = tyro.cli(Args, args=argv, description=__doc__, prog="python -m benchmarks.speed")
+    unknown = sorted(set(args.measurements) - set(MEASUREMENTS))
     if unknown:
-        parser.error(f"unknown measurement {', '.join(unknown)}; choose among "
-                     f"{', '.join(MEASUREMENTS)}.")
+        raise HelmsmanError(f"unknown measurement {', '.join(unknown)}; choose among {', '.join(MEASUREMENTS)}.")
     if args.device == "cuda" and not torch.cuda.is_available():
-        parser.error("--device cuda needs a CUDA build of torch and a GPU; use --device cpu.")
-    args.batches = [int(b) for b in args.batches.split(",")]
-    if args.out is None:
-        name = "speed_threads" if args.threads_sweep else "speed"
-        args.out = f"benchmarks/out/{name}.json"
+        raise HelmsmanError("--device cuda needs a CUDA build of torch and a GPU; use --device cpu.")
     return args
 
 
@@ -603,32 +635,33 @@ def main(argv: Sequence[str] | None = None) -> None:
 
     if args.threads_sweep:
         sweep = threads_sweep([int(t) for t in args.threads_sweep.split(",")], args, device)
-        write_json(args.out, {"benchmark": "speed_threads", "args": vars(args), "sweep": sweep})
-        print(f"\nwrote {args.out}")
+        write_json(args.out_path, {"benchmark": "speed_threads", "args": args.record(), "sweep": sweep})
+        print(f"\nwrote {args.out_path}")
         return
 
     results = Results()
-    if "floor" in args.only:  # first: the update rows are shown as multiples of it
-        measure_floor(args.batches, args, device, results)
-    if "updates" in args.only:
-        measure_updates("sac", args.batches, args, device, results)
-    if "td3" in args.only:
+    only = args.measurements
+    if "floor" in only:  # first: the update rows are shown as multiples of it
+        measure_floor(args.batch_sizes, args, device, results)
+    if "updates" in only:
+        measure_updates("sac", args.batch_sizes, args, device, results)
+    if "td3" in only:
         measure_updates("td3", [256], args, device, results)
-    if "dist" in args.only:
+    if "dist" in only:
         measure_dist(args, device, results)
-    if "e2e" in args.only:
+    if "e2e" in only:
         measure_e2e(args, results)
-    if "ppo" in args.only:
+    if "ppo" in only:
         measure_ppo(args, results)
 
     if results.floor:
         print("\n" + results.floor_table())
     if results.rows:
         print("\n" + results.table())
-    write_json(args.out, {"benchmark": "speed", "args": vars(args), "device": str(device),
-                          "rows": results.rows, "floor": results.floor})
-    print(f"\nwrote {args.out}")
+    write_json(args.out_path, {"benchmark": "speed", "args": args.record(), "device": str(device),
+                               "rows": results.rows, "floor": results.floor})
+    print(f"\nwrote {args.out_path}")
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

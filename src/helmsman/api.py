@@ -55,11 +55,13 @@ def evaluate(policy: Any, env_id: str, algo: str, episodes: int, seed: int, dete
 
 
 def train(algo: str | AlgorithmSpec, env: str | None = None, steps: int | None = None, *, preset: str | None = "auto",
-          resume: bool = False, **overrides: Any) -> Run:
+          resume: bool = False, env_snapshot: bool = True, **overrides: Any) -> Run:
     """Train ``algo`` (a name of :data:`helmsman.algos.ALGORITHMS`, or a spec) on ``env`` and return the :class:`Run`.
 
     ``overrides`` are config fields (``seed=1``, ``run_dir="runs/x"``, ``batch_size=512``...);
-    unset ones come from the env's preset, then the defaults. Example::
+    unset ones come from the env's preset, then the defaults. ``resume=True`` continues the run in
+    ``run_dir``; ``env_snapshot=False`` then starts fresh episodes instead of unpickling the env
+    snapshot of its ``last.pt``. Example::
 
         run = helmsman.train("sac", "Pendulum-v1", steps=10_000)
         run.act(obs)  # deterministic action
@@ -75,7 +77,7 @@ def train(algo: str | AlgorithmSpec, env: str | None = None, steps: int | None =
         cfg = spec.config_from_run(run_dir, **overrides)
     else:
         cfg = spec.make_config(env, preset, **overrides)
-    result = spec.train(cfg, resume=resume)
+    result = spec.train(cfg, resume=resume, env_snapshot=env_snapshot)
     return Run(Path(result.run_dir), spec.name, cfg.env, result.policy, result.step, result.interrupted)
 
 
@@ -94,7 +96,9 @@ def load(path: str | Path, checkpoint: Literal["best", "last"] = "best") -> Run:
         ckpt = load_checkpoint(file)
     policy = algorithm(ckpt.get("algo", "?")).policy_from_checkpoint(ckpt, file)
     step = ckpt["step"] if "step" in ckpt else ckpt["loop"]["step"]
-    return Run(file.parent.parent, ckpt["algo"], ckpt["env_id"], policy, int(step), spaces=spaces_of(ckpt))
+    # a checkpoint inside a run folder belongs to that folder; a loose one to the folder it is in
+    run_dir = file.parent.parent if file.parent.name == "checkpoints" else file.parent
+    return Run(run_dir, ckpt["algo"], ckpt["env_id"], policy, int(step), spaces=spaces_of(ckpt))
 
 
 def spaces_of(ckpt: dict) -> dict[str, np.ndarray]:

@@ -126,6 +126,9 @@ def _resume(argv: list[str]) -> int:
         """New total of env steps (default: the run's own)."""
         progress: bool = True
         """Show a live progress bar."""
+        env_snapshot: bool = True
+        """Restore the envs mid-episode from last.pt (a pickle: --no-env-snapshot for a run you do
+        not trust starts fresh episodes instead)."""
 
     args = tyro.cli(ResumeArgs, args=argv, prog="helmsman train")
     algo, _ = read_config(args.resume)
@@ -135,11 +138,12 @@ def _resume(argv: list[str]) -> int:
     overrides: dict = {"progress": args.progress}
     if args.steps is not None:
         overrides["steps"] = args.steps
-    return _run_training(spec, spec.config_from_run(args.resume, **overrides), resume=True)
+    return _run_training(spec, spec.config_from_run(args.resume, **overrides), resume=True,
+                         env_snapshot=args.env_snapshot)
 
 
-def _run_training(spec: AlgorithmSpec, cfg: Any, resume: bool) -> int:
-    result = spec.train(cfg, resume=resume)
+def _run_training(spec: AlgorithmSpec, cfg: Any, resume: bool, env_snapshot: bool = True) -> int:
+    result = spec.train(cfg, resume=resume, env_snapshot=env_snapshot)
     if result.interrupted:
         print(
             f"Stopped at step {result.step:,} of {cfg.steps:,}; checkpoint written to "
@@ -273,6 +277,9 @@ class SweepArgs:
     """GPUs Ray reserves per trial (0: trials run on the CPU)."""
     max_retries: int = 1
     """Retries of a failed trial before it is left failed."""
+    trust_snapshots: bool = False
+    """Resume unfinished trials mid-episode from the env snapshots (pickles) in their last.pt;
+    without it they resume with fresh episodes and no pickle is loaded."""
 
 
 def _sweep(argv: list[str]) -> int:
@@ -289,7 +296,7 @@ def _sweep(argv: list[str]) -> int:
     result = sweep(args.algo, args.env, seeds=args.seeds, grid=grid, overrides=fixed, steps=args.steps,
                    preset=None if args.preset == "none" else args.preset, out=args.out, address=args.address,
                    cpus_per_trial=args.cpus_per_trial, gpus_per_trial=args.gpus_per_trial,
-                   max_retries=args.max_retries)
+                   max_retries=args.max_retries, trust_snapshots=args.trust_snapshots)
     done = len(result.trials) - len(result.failed)
     print(f"{done} of {len(result.trials)} trials complete in {result.out}; "
           f"report with: helmsman report {result.out} --out {result.out}/report")
@@ -332,6 +339,25 @@ def _study(argv: list[str]) -> int:
     return studies.main(argv)
 
 
+def os_error_message(exc: OSError) -> str:
+    """One sentence for an operating-system error: what failed, on which path, and what to do."""
+    import errno
+
+    where = f" on {exc.filename!r}" if exc.filename else ""
+    fixes = {
+        errno.EACCES: "check the permissions of that path or choose another folder",
+        errno.EPERM: "check the permissions of that path or choose another folder",
+        errno.EROFS: "the file system is read-only; choose a folder on a writable one",
+        errno.ENOTDIR: "a part of that path is a file, not a folder; choose another path",
+        errno.EISDIR: "that path is a folder; give a file name",
+        errno.ENOSPC: "the disk is full; free some space and try again",
+        errno.EFBIG: "the file-size limit was reached (ulimit -f); raise it and try again",
+        errno.ENOENT: "that path does not exist; check it",
+    }
+    fix = fixes.get(exc.errno, "check that path and try again")
+    return f"{exc.strerror or type(exc).__name__}{where}; {fix}."
+
+
 COMMANDS = {
     "train": _train, "evaluate": _evaluate, "study": _study, "export": _export, "enjoy": _enjoy,
     "sweep": _sweep, "report": _report, "demo": _demo,
@@ -353,6 +379,9 @@ def main(argv: list[str] | None = None) -> int:
         return COMMANDS[command](rest)
     except HelmsmanError as exc:
         print(f"error: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:  # a folder that is a file, read-only, a full disk: the path and the fix
+        print(f"error: {os_error_message(exc)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:  # before a training loop took over Ctrl-C, or a second Ctrl-C
         print("interrupted.", file=sys.stderr)

@@ -65,6 +65,14 @@ class RunSettings:
              "eval_every, eval_episodes, log_every and checkpoint_every must be at least 1"),
         ]
 
+    def warnings(self) -> list[str]:
+        """Settings that are valid but probably not what was meant (printed when a run starts)."""
+        return []
+
+    def extension_notes(self, old_steps: int, step: int) -> list[str]:
+        """What changes when a run stopped at ``step`` of ``old_steps`` is resumed to ``self.steps``."""
+        return []
+
     def __post_init__(self) -> None:
         hints = _hints(type(self))
         for f in fields(self):

@@ -102,9 +102,11 @@ class DiagGaussian:
 
         ``sum_i log(s_o / s_i) + (s_i^2 + (m_i - m_o)^2) / (2 s_o^2) - 1/2`` (TRPO's constraint).
         """
-        var_ratio = torch.exp(2.0 * (self.log_std - other.log_std))
+        # 1/2 (v - 1 - log v) with v = s_i^2 / s_o^2, as expm1(d) - d (d = log v): never negative,
+        # where the plain sum cancels to -3e-8 in float32 for nearly equal Gaussians.
+        d = 2.0 * (self.log_std - other.log_std)
         t = ((self.mean - other.mean) / other.std).square()
-        return (other.log_std - self.log_std + 0.5 * (var_ratio + t) - 0.5).sum(-1)
+        return (0.5 * (torch.expm1(d) - d).clamp_min(0.0) + 0.5 * t).sum(-1)
 
     def score(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Analytic score ``(d log p / d mean, d log p / d log_std)`` at ``x``, each ``[..., A]``.

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 import signal
+import sys
 import time
 from collections.abc import Callable, Iterator
 from contextlib import ExitStack, contextmanager
@@ -37,7 +38,15 @@ from helmsman.checkpoints import load_checkpoint, save_checkpoint
 from helmsman.envs import check_box_env, evaluate_policy, make_env
 from helmsman.errors import HelmsmanError
 from helmsman.metrics import Accumulator, MetricsLogger, eval_metrics, non_finite
-from helmsman.runs import EVAL_SEED_OFFSET, RunDir, default_run_dir, refuse_overwrite, write_config
+from helmsman.runs import (
+    EVAL_SEED_OFFSET,
+    RunDir,
+    RunLock,
+    default_run_dir,
+    refuse_overwrite,
+    remove_orphans,
+    write_config,
+)
 
 Snapshot = Callable[[], tuple[dict[str, Any], dict[str, Any]]]
 """``() -> (checkpoint entries, loop entries)``: a loop's own part of a checkpoint."""
@@ -57,10 +66,13 @@ class TrainResult:
 class Session:
     """The lifecycle of one training session of a run (see the module docstring)."""
 
-    def __init__(self, cfg: Any, name: str, resume: bool = False, stop_at: int | None = None) -> None:
+    def __init__(self, cfg: Any, name: str, resume: bool = False, stop_at: int | None = None,
+                 env_snapshot: bool = True) -> None:
         self.name, self.label = name, cfg.label
         self.cfg = replace(cfg, run_dir=default_run_dir(cfg.run_dir, cfg.env, name, cfg.seed))
         self.resuming = resume
+        self.env_snapshot = env_snapshot
+        """Whether a resume may unpickle the env snapshot of ``last.pt`` (else: fresh episodes)."""
         self.run = RunDir(self.cfg.run_dir)
         self.end = cfg.steps if stop_at is None else min(cfg.steps, stop_at)
         self.step, self.episodes, self.best_return, self.recent_return = 0, 0, -math.inf, None
@@ -72,14 +84,27 @@ class Session:
         self._logger: MetricsLogger | None = None
         self._progress: Progress | None = None
         self._signals: StopOnSignal | None = None
+        self._begun = False
 
     # -- setup ----------------------------------------------------------------------------------
     def __enter__(self) -> Session:
-        self.device = resolve_device(self.cfg.device)
-        if not self.resuming:
-            refuse_overwrite(self.run)
-        self._stack.enter_context(torch_threads(self.cfg.threads))
-        torch.manual_seed(self.cfg.seed)
+        try:
+            self.device = resolve_device(self.cfg.device)
+            if self.resuming and not self.run.path.is_dir():
+                raise HelmsmanError(f"run folder {str(self.run.path)!r} does not exist; pass the --run-dir of a training run.")
+            lock = RunLock(self.run).acquire()
+            # a session that fails before it starts leaves no half-made folder behind
+            self._stack.callback(lambda: lock.release(remove_if_empty=not self._begun))
+            if not self.resuming:
+                refuse_overwrite(self.run)
+            remove_orphans(self.run)
+            for warning in self.cfg.warnings():
+                print(f"warning: {warning}", file=sys.stderr)
+            self._stack.enter_context(torch_threads(self.cfg.threads))
+            torch.manual_seed(self.cfg.seed)
+        except BaseException:
+            self._stack.close()
+            raise
         return self
 
     def __exit__(self, *exc: Any) -> None:
@@ -121,11 +146,14 @@ class Session:
         self.best_return, self.recent_return = loop["best_return"], loop["recent_return"]
         # Older off-policy checkpoints kept no marks: each was last done at or before this step.
         self.marks = dict(loop.get("marks", {k: self.step for k in self.marks}))
+        for note in self.cfg.extension_notes(int(ckpt["config"].get("steps", self.cfg.steps)), self.step):
+            print(f"note: {note}", file=sys.stderr)
         return ckpt
 
     def begin(self) -> None:
         """Write the config (a resume may have extended the steps), open the logger and the progress
         bar, and take over Ctrl-C and SIGTERM."""
+        self._begun = True
         self.run.create()
         write_config(self.run, self.name, self.cfg)
         self._logger = MetricsLogger(self.run, self.step if self.resuming else None, self.cfg.tensorboard)
@@ -179,14 +207,14 @@ class Session:
         self._logger.log(self.step, eval_metrics(result))
         if result["mean_return"] > self.best_return:
             self.best_return = result["mean_return"]
-            save_checkpoint(self.run.best, {**self.policy_payload(), "step": self.step, "eval_return": self.best_return})
+            self._save(self.run.best, {**self.policy_payload(), "step": self.step, "eval_return": self.best_return})
         self.last_eval = result
         return result
 
     def checkpoint(self, entries: dict[str, Any], loop: dict[str, Any]) -> None:
         """Write ``last.pt``: the shared state, the loop's ``entries`` and its ``loop`` counters."""
         self.marks["checkpoint"] = self.step
-        save_checkpoint(self.run.last, {
+        self._save(self.run.last, {
             **self.policy_payload(), "agent": self.agent.state_dict(), "optimizers": self.optimizers.state_dict(),
             "accumulator": self.acc.state_dict(), "rng": rng_state(), **entries,
             "loop": {"step": self.step, "episodes": self.episodes, "best_return": self.best_return,
@@ -216,6 +244,17 @@ class Session:
                 "action_dim": action_dim, **self.spaces, "actor": self.policy.state_dict()}
 
     # -- internals ------------------------------------------------------------------------------
+    def _save(self, path: Path, payload: dict[str, Any]) -> None:
+        existed = path.exists()
+        try:
+            save_checkpoint(path, payload)
+        except OSError as exc:
+            kept = "the previous one is intact" if existed else "no earlier one exists"
+            raise HelmsmanError(
+                f"could not write the checkpoint {path} ({exc.strerror or type(exc).__name__}); {kept}. "
+                f"Free disk space or raise the file-size limit, then resume with 'helmsman train --resume {self.run.path}'."
+            ) from None
+
     def _due(self, what: str) -> bool:
         every = {"log": self.cfg.log_every, "eval": self.cfg.eval_every, "checkpoint": self.cfg.checkpoint_every}[what]
         return self.step // every > self.marks[what] // every

@@ -102,11 +102,22 @@ def orthogonal_init(module: nn.Module, gain: float = math.sqrt(2.0), last_gain: 
 
 def register_action_bounds(module: nn.Module, low: np.ndarray, high: np.ndarray) -> None:
     """Give ``module`` the float32 buffers ``action_loc = (high + low) / 2`` and ``action_scale =
-    (high - low) / 2``, which map ``[-1, 1]`` onto the env's bounds and travel with its ``state_dict``."""
+    (high - low) / 2``, which map ``[-1, 1]`` onto the env's bounds and travel with its ``state_dict``,
+    and the bounds themselves (not saved: a checkpoint stores them beside the weights)."""
     low_t = torch.as_tensor(np.asarray(low, dtype=np.float64), dtype=torch.float32)
     high_t = torch.as_tensor(np.asarray(high, dtype=np.float64), dtype=torch.float32)
     module.register_buffer("action_loc", (high_t + low_t) / 2.0)
     module.register_buffer("action_scale", (high_t - low_t) / 2.0)
+    module.register_buffer("action_low", low_t, persistent=False)
+    module.register_buffer("action_high", high_t, persistent=False)
+
+
+def to_bounds(module: nn.Module, action_unit: torch.Tensor) -> torch.Tensor:
+    """``c + s * a`` for actions ``a`` on ``[-1, 1]``, clamped to the env's float32 bounds: in
+    float32 a saturated ``a`` can land one ulp outside asymmetric bounds. Min/max, not clamp with
+    tensor bounds, so it exports to ONNX as Min and Max."""
+    action = module.action_loc + module.action_scale * action_unit
+    return torch.maximum(torch.minimum(action, module.action_high), module.action_low)
 
 
 @torch.no_grad()
@@ -158,7 +169,7 @@ class SquashedGaussianActor(nn.Module):
 
     def to_env(self, action_unit: torch.Tensor) -> torch.Tensor:
         """Map normalized actions ``[-1, 1]`` onto the environment's bounds."""
-        return self.action_loc + self.action_scale * action_unit
+        return to_bounds(self, action_unit)
 
     def deterministic_action(self, obs: torch.Tensor) -> torch.Tensor:
         """The deterministic policy ``c + s * tanh(mu(obs))`` in env units: ``[B, obs_dim] -> [B, A]``.
@@ -194,7 +205,7 @@ class DeterministicActor(nn.Module):
 
     def to_env(self, action_unit: torch.Tensor) -> torch.Tensor:
         """Map normalized actions ``[-1, 1]`` onto the environment's bounds."""
-        return self.action_loc + self.action_scale * action_unit
+        return to_bounds(self, action_unit)
 
     def deterministic_action(self, obs: torch.Tensor) -> torch.Tensor:
         """``c + s * tanh(mu(obs))`` in env units: ``[B, obs_dim] -> [B, A]`` (traces for export)."""
@@ -434,7 +445,7 @@ class GaussianActor(nn.Module):
 
     def to_env(self, sample: torch.Tensor) -> torch.Tensor:
         """The env action for a stored sample ``[..., A]``: inside the env's bounds."""
-        return self.action_loc + self.action_scale * self.to_unit(sample)
+        return to_bounds(self, self.to_unit(sample))
 
     def base_dist(self, dist: DiagGaussian | SquashedGaussian) -> DiagGaussian:
         """The Gaussian under ``dist``: its analytic KL and entropy are the policy's (tanh is a

@@ -51,6 +51,15 @@ class OffPolicyConfig(RunSettings):
         ]
 
 
+    def warnings(self) -> list[str]:
+        found = super().warnings()
+        if self.learning_starts >= self.steps:
+            found.append(f"learning_starts ({self.learning_starts:,}) >= steps ({self.steps:,}): no update will happen.")
+        if self.batch_size > self.buffer_size:
+            found.append(f"batch_size ({self.batch_size:,}) > buffer_size ({self.buffer_size:,}): every batch repeats transitions.")
+        return found
+
+
 def tau_check(tau: float) -> tuple[bool, str]:
     """The check of a target-network ``tau`` (the algorithms with target networks declare one)."""
     return 0.0 < tau <= 1.0, "tau must lie in (0, 1]"
@@ -76,9 +85,10 @@ class OffPolicyAlgorithm:
     random_action: Callable[[], torch.Tensor] | None = None
 
 
-def train(cfg: OffPolicyConfig, spec: Any, resume: bool = False, stop_at: int | None = None) -> TrainResult:
+def train(cfg: OffPolicyConfig, spec: Any, resume: bool = False, stop_at: int | None = None,
+          env_snapshot: bool = True) -> TrainResult:
     """Train ``spec``'s algorithm as ``cfg`` says (see :meth:`AlgorithmSpec.train`)."""
-    with Session(cfg, spec.name, resume, stop_at) as session:
+    with Session(cfg, spec.name, resume, stop_at, env_snapshot) as session:
         cfg, device = session.cfg, session.device
         obs_dim, action_dim, low, high = session.open_env()
         env = make_env(cfg.env)
@@ -95,10 +105,10 @@ def train(cfg: OffPolicyConfig, spec: Any, resume: bool = False, stop_at: int | 
         else:
             buffer.load_state_dict(ckpt["buffer"])
             ep_return, ep_length = ckpt["loop"]["ep_return"], ckpt["loop"]["ep_length"]
-            if ckpt["env"] is not None:
+            if ckpt["env"] is not None and session.env_snapshot:
                 env = restore_env(ckpt["env"])
                 obs = ckpt["loop"]["obs"].numpy()
-            else:  # the env could not be snapshotted: start a fresh episode (not bit-exact)
+            else:  # no snapshot (or not trusted): start a fresh episode (not bit-exact)
                 obs, _ = env.reset(seed=cfg.seed + session.step)
                 ep_return, ep_length = 0.0, 0
         session.begin()

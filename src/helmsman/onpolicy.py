@@ -162,10 +162,11 @@ def builder(make_optimizers: Callable[[ActorCritic, Any], Any], update: Callable
 
 
 # -- training -------------------------------------------------------------------------------------
-def train(cfg: OnPolicyConfig, spec: Any, resume: bool = False, stop_at: int | None = None) -> TrainResult:
+def train(cfg: OnPolicyConfig, spec: Any, resume: bool = False, stop_at: int | None = None,
+          env_snapshot: bool = True) -> TrainResult:
     """Train ``spec``'s algorithm as ``cfg`` says (see :meth:`AlgorithmSpec.train`); a session that
     stops mid-rollout checkpoints the partly filled rollout."""
-    with Session(cfg, spec.name, resume, stop_at) as session:
+    with Session(cfg, spec.name, resume, stop_at, env_snapshot) as session:
         cfg, device = session.cfg, session.device
         N, T = cfg.num_envs, cfg.n_steps
         obs_dim, action_dim, low, high = session.open_env()
@@ -191,11 +192,11 @@ def train(cfg: OnPolicyConfig, spec: Any, resume: bool = False, stop_at: int | N
             buffer.load_state_dict(ckpt["buffer"])
             scaler.load_state_dict(ckpt["reward_scaler"])
             loop = ckpt["loop"]
-            if ckpt["envs"] is not None and cfg.vector == "sync":
+            if ckpt["envs"] is not None and cfg.vector == "sync" and session.env_snapshot:
                 vec = restore_vec_env(cfg.env, ckpt["envs"])
                 ep_return, ep_length = loop["ep_return"].numpy().copy(), loop["ep_length"].numpy().copy()
                 obs = loop["obs"].to(device)
-            else:  # not snapshotted (async, or an env that does not pickle): fresh episodes, not bit-exact
+            else:  # not snapshotted (async, an env that does not pickle) or not trusted: fresh episodes
                 vec = make_vec_env(cfg.env, N, cfg.vector)
                 if buffer.pos:  # the last stored row is cut here: rows that had not ended bootstrap from V(obs)
                     last = buffer.pos - 1

@@ -82,11 +82,13 @@ class AlgorithmSpec:
         return replace(stored, run_dir=str(run_dir), **config_values(self.config, overrides, "the settings given"))
 
     # -- training and loading -------------------------------------------------------------------
-    def train(self, cfg: Any, resume: bool = False, stop_at: int | None = None) -> Any:
+    def train(self, cfg: Any, resume: bool = False, stop_at: int | None = None, env_snapshot: bool = True) -> Any:
         """Train as ``cfg`` says, writing the run folder; ``resume`` continues from ``last.pt``.
 
         ``stop_at`` ends the session after that many env steps, as a Ctrl-C would (a checkpoint
         is written): it lets tests and schedulers split one run into several sessions.
+        ``env_snapshot=False`` resumes without unpickling the env snapshot in ``last.pt`` (fresh
+        episodes: not bit-exact, but no code from the file runs).
         """
         if not isinstance(cfg, self.config):
             raise HelmsmanError(f"{self.config.label} trains on a {self.config.__name__}, not a {type(cfg).__name__}.")
@@ -94,7 +96,7 @@ class AlgorithmSpec:
             from helmsman.offpolicy import train
         else:
             from helmsman.onpolicy import train
-        return train(cfg, self, resume, stop_at)
+        return train(cfg, self, resume, stop_at, env_snapshot)
 
     def policy_from_checkpoint(self, ckpt: dict, source: str | Path = "checkpoint") -> nn.Module:
         """The policy stored in a loaded checkpoint (best or last), in eval mode; no env is made:

@@ -197,7 +197,8 @@ def find_runs(paths: Sequence[str | os.PathLike]) -> list[Path]:
 
 
 def load_run(path: Path, metric: str, x: Literal["steps", "wall_time"]) -> RunData | None:
-    """The run's ``metric`` rows from ``metrics.csv`` (None when it logged none)."""
+    """The run's ``metric`` rows from ``metrics.csv`` (None when it logged none); a
+    :class:`HelmsmanError` naming the file when a row is malformed."""
     from helmsman.runs import RunDir, read_config
 
     algo, config = read_config(path)
@@ -209,12 +210,14 @@ def load_run(path: Path, metric: str, x: Literal["steps", "wall_time"]) -> RunDa
     mine = [r for r in rows if r["metric"] == metric]
     if not mine:
         return None
-    steps = np.array([int(r["step"]) for r in mine])
-    y = np.array([float(r["value"]) for r in mine])
-    if x == "steps":
-        xs = steps.astype(float)
-    else:
-        xs = np.array([float(r["wall_time"]) for r in mine]) - min(float(r["wall_time"]) for r in rows)
+    try:
+        steps = np.array([int(r["step"]) for r in mine])
+        y = np.array([float(r["value"]) for r in mine])
+        times = np.array([float(r["wall_time"]) for r in mine])
+        start = min(float(r["wall_time"]) for r in rows)
+    except (TypeError, ValueError):
+        raise HelmsmanError(f"{file} has a malformed row (cut by a crash, or edited)") from None
+    xs = steps.astype(float) if x == "steps" else times - start
     return RunData(path, algo, config, steps, xs, y)
 
 
@@ -333,7 +336,11 @@ def report(paths: Sequence[str | os.PathLike], out: str | os.PathLike, x: Litera
     notes: list[str] = []
     runs = []
     for path in find_runs(paths):
-        run = load_run(path, metric, x)
+        try:
+            run = load_run(path, metric, x)
+        except HelmsmanError as exc:  # one damaged run does not sink the report
+            notes.append(f"{exc}; left out.")
+            continue
         if run is None:
             notes.append(f"{path} has no {metric} rows; left out.")
         else:

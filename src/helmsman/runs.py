@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from dataclasses import asdict, is_dataclass
 from pathlib import Path
 from typing import Any
@@ -34,6 +35,7 @@ class RunDir:
         self.checkpoints = self.path / "checkpoints"
         self.last = self.checkpoints / "last.pt"
         self.best = self.checkpoints / "best.pt"
+        self.lock = self.path / ".lock"
 
     def create(self) -> RunDir:
         self.checkpoints.mkdir(parents=True, exist_ok=True)
@@ -86,3 +88,63 @@ def refuse_overwrite(run: RunDir) -> None:
             f"{str(run.path)!r} already holds run files ({names}) but no checkpoint to resume from; "
             "choose another --run-dir, or delete that folder to start it afresh."
         )
+
+
+class RunLock:
+    """An OS-level lock on a run folder for the whole of a session: a second process that opens the
+    same folder (to train, or to resume) is refused in one sentence naming the holder's pid.
+
+    The lock is ``fcntl.flock`` on ``RUN/.lock``, so the OS releases it when the holder dies
+    (kill -9 included); a stale ``.lock`` file holds no lock. Where ``fcntl`` does not exist
+    (Windows), no lock is taken.
+    """
+
+    def __init__(self, run: RunDir) -> None:
+        self.run = run
+        self._fd: int | None = None
+        self.created = False
+
+    def acquire(self) -> RunLock:
+        path = self.run.path
+        if path.exists() and not path.is_dir():
+            raise HelmsmanError(f"--run-dir {str(path)!r} is a file, not a folder; choose another --run-dir.")
+        self.created = not path.exists()
+        path.mkdir(parents=True, exist_ok=True)
+        try:
+            import fcntl
+        except ImportError:  # pragma: no cover - Windows
+            return self
+        fd = os.open(self.run.lock, os.O_RDWR | os.O_CREAT, 0o666)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            holder = os.read(fd, 32).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
+            raise HelmsmanError(
+                f"run folder {str(path)!r} is in use by another helmsman process (pid {holder}); "
+                "wait for it to finish (or stop it), or choose another --run-dir."
+            ) from None
+        os.ftruncate(fd, 0)
+        os.write(fd, str(os.getpid()).encode())
+        self._fd = fd
+        return self
+
+    def release(self, remove_if_empty: bool = False) -> None:
+        """Release the lock; ``remove_if_empty`` also removes a folder this lock created and
+        nothing else wrote to (a run that failed before it started leaves no half-made folder)."""
+        # The .lock file stays: unlinking it would let two processes lock two different files.
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+        if remove_if_empty and self.created and self.run.path.is_dir():
+            leftovers = [p for p in self.run.path.rglob("*") if p.is_file() and p != self.run.lock]
+            if not leftovers:
+                shutil.rmtree(self.run.path, ignore_errors=True)
+
+
+def remove_orphans(run: RunDir) -> None:
+    """Remove the temporary files of atomic writes that a killed process left behind."""
+    for folder in (run.path, run.checkpoints):
+        if folder.is_dir():
+            for tmp in folder.glob(".*.tmp"):
+                tmp.unlink(missing_ok=True)

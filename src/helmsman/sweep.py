@@ -237,7 +237,7 @@ def plan(space: Space, seeds: Sequence[int], grid: Mapping[str, Sequence[Any]], 
 
 
 def run_trial(algo: str, env: str, preset: str | None, overrides: dict[str, Any], run_dir: str,
-              threads: int) -> dict[str, Any]:
+              threads: int, trust_snapshots: bool = False) -> dict[str, Any]:
     """Train (or resume) one trial in this process; never raises, returns its status.
 
     This is the Ray task's body. A run folder with ``checkpoints/last.pt`` is resumed; otherwise
@@ -260,7 +260,7 @@ def run_trial(algo: str, env: str, preset: str | None, overrides: dict[str, Any]
             _clear_partial(run)
             cfg = spec.make_config(env, preset, **overrides, run_dir=run_dir)
         with torch_threads(threads):
-            result = spec.train(cfg, resume=resumed)
+            result = spec.train(cfg, resume=resumed, env_snapshot=trust_snapshots)
         if result.last_eval is not None:
             final = float(result.last_eval["mean_return"])
         else:  # a resumed run that had already finished evaluates nothing new
@@ -304,13 +304,14 @@ def sweep(algo: str, env: str, *, seeds: Sequence[int] | str = "0-4",
           grid: Mapping[str, Sequence[Any] | str] | None = None, overrides: Mapping[str, Any] | None = None,
           steps: int | None = None, preset: str | None = "auto", out: str | os.PathLike | None = None,
           address: str | None = None, cpus_per_trial: float = 1.0, gpus_per_trial: float = 0.0,
-          max_retries: int = 1, num_cpus: int | None = None,
+          max_retries: int = 1, num_cpus: int | None = None, trust_snapshots: bool = False,
           echo: Callable[[str], None] = print) -> SweepResult:
     """Run every (grid point, seed) trial of ``algo`` on ``env`` as a Ray task.
 
     ``grid`` maps a setting to its values (a string is split on commas: ``"3e-4,1e-3"``);
     ``overrides`` are fixed settings for every trial. ``num_cpus`` sizes a local Ray (default:
-    every core). Example::
+    every core). A resumed trial starts fresh episodes unless ``trust_snapshots``: the env
+    snapshot in its ``last.pt`` is a pickle, unpickled only when asked for. Example::
 
         helmsman.sweep.sweep("sac", "Pendulum-v1", seeds="0-4", grid={"lr": [3e-4, 1e-3]},
                              steps=20_000, out="sweeps/pendulum")
@@ -370,7 +371,7 @@ def sweep(algo: str, env: str, *, seeds: Sequence[int] | str = "0-4",
 
         def submit(t: Trial) -> Any:
             statuses[t.key].update(status="running", attempts=statuses[t.key]["attempts"] + 1)
-            return task.remote(algo, env, preset, t.overrides, str(out / t.key), threads)
+            return task.remote(algo, env, preset, t.overrides, str(out / t.key), threads, trust_snapshots)
 
         echo(f"Sweep {algo} on {env}: {len(todo)} trials, {cpus_per_trial:g} CPU(s) each, into {out}")
         pending = {submit(t): (t, 0) for t in todo}

@@ -33,6 +33,7 @@ from helmsman.nets import (
     optimizer_step,
     polyak_,
     register_action_bounds,
+    to_bounds,
 )
 from helmsman.offpolicy import OffPolicyAlgorithm, OffPolicyConfig, tau_check
 from helmsman.registry import AlgorithmSpec
@@ -146,7 +147,7 @@ class GridQPolicy(nn.Module):
         return (digits * self.place).sum(-1)
 
     def to_env(self, action_unit: torch.Tensor) -> torch.Tensor:
-        return self.action_loc + self.action_scale * action_unit
+        return to_bounds(self, action_unit)
 
     def greedy(self, obs: torch.Tensor) -> torch.Tensor:
         """The argmax grid action on ``[-1, 1]``: ``[B, m]``."""

@@ -63,6 +63,14 @@ class PPOConfig(OnPolicyConfig):
     target_kl: float | None = None
     """Stop the epochs early once the approximate KL exceeds this (unset: never)."""
 
+    def extension_notes(self, old_steps: int, step: int) -> list[str]:
+        if not self.anneal_lr or old_steps == self.steps:
+            return []
+        before, after = self.lr * max(0.0, 1 - step / old_steps), self.lr * (1 - step / self.steps)
+        return [f"the learning rate anneals to 0 over the run's total steps, so a new total of {self.steps:,} "
+                f"(was {old_steps:,}) moves it at step {step:,} from {before:.3g} to {after:.3g}; "
+                "a run trained with --no-anneal-lr keeps a constant rate."]
+
     def checks(self) -> list[tuple[bool, str]]:
         return super().checks() + [
             (self.lr > 0, "lr must be positive"),
