@@ -33,9 +33,9 @@ class RunSettings:
     env: str = "Pendulum-v1"
     """Gymnasium environment id; any env with a finite Box action space (MuJoCo ones too)."""
     steps: int = 1_000_000
-    """Total environment steps."""
+    """Total environment steps (summed over parallel envs)."""
     seed: int = 0
-    """Seed for networks, sampling and the environment."""
+    """Seed for networks, sampling and the environment (parallel env i: seed + i)."""
     run_dir: str = ""
     """Run folder for config, metrics and checkpoints (default: runs/ENV-ALGO-sSEED)."""
     device: str = "auto"
@@ -43,7 +43,7 @@ class RunSettings:
     threads: int = 0
     """Torch CPU threads during the run (0: torch's default); 1 is fastest for small networks on shared cores."""
     eval_every: int = 10_000
-    """Env steps between deterministic evaluations (and at the end)."""
+    """Env steps between deterministic evaluations (and at the end; on-policy: at a rollout's end)."""
     eval_episodes: int = 10
     """Episodes per evaluation."""
     log_every: int = 1_000

@@ -34,12 +34,6 @@ class OnPolicyConfig(RunSettings):
 
     env: str = "InvertedPendulum-v5"
     """Gymnasium environment id; any env with a finite Box action space (MuJoCo ones too)."""
-    steps: int = 1_000_000
-    """Total environment steps (summed over the parallel envs)."""
-    seed: int = 0
-    """Seed for networks, sampling and the environments (env i is seeded seed + i)."""
-    eval_every: int = 10_000
-    """Env steps between deterministic evaluations (at the next rollout end, and at the end)."""
     log_every: int = 2_048
     """Env steps between rows of training metrics (written at rollout ends)."""
     num_envs: int = 1
@@ -255,17 +249,8 @@ def train(cfg: OnPolicyConfig, spec: Any, resume: bool = False, stop_at: int | N
                 continue
 
             # ADVANTAGE
-            rows = buffer.rows()
             with torch.no_grad():
-                following = torch.cat([rows["value"][1:], agent.value(obs).unsqueeze(0)])  # V(s_{t+1}) in-episode
-                ended_rows = torch.maximum(rows["terminated"], rows["truncated"]).bool()
-                next_values = torch.where(ended_rows, rows["final_value"], following)
-                advantages, returns = algo.targets(rows, next_values, cfg)
-                flat = RolloutBatch(
-                    rows["obs"].reshape(-1, obs_dim), rows["sample"].reshape(-1, action_dim),
-                    rows["log_prob"].reshape(-1), rows["value"].reshape(-1),
-                    advantages.reshape(-1), returns.reshape(-1),
-                )
+                flat = rollout_batch(buffer.rows(), agent.value(obs), algo.targets, cfg)
 
             # UPDATE
             rollout_start = session.step - buffer.pos * N
@@ -276,6 +261,21 @@ def train(cfg: OnPolicyConfig, spec: Any, resume: bool = False, stop_at: int | N
             session.periodic(snapshot)
         session.finish(snapshot)
     return session.result()
+
+
+def rollout_batch(rows: dict[str, torch.Tensor], last_value: torch.Tensor, targets: Targets,
+                  cfg: OnPolicyConfig) -> RolloutBatch:
+    """The flat ``[T * N]`` batch of a rollout's ``[T, N]`` rows with its advantages and returns.
+
+    ``V(s_{t+1})`` is the next row's value inside an episode, ``last_value: [N]`` after the last
+    row, and the stored ``final_value`` (``V(true final obs)`` at a truncation, 0 at a
+    termination) where an episode ended.
+    """
+    following = torch.cat([rows["value"][1:], last_value.unsqueeze(0)])
+    ended = torch.maximum(rows["terminated"], rows["truncated"]).bool()
+    advantages, returns = targets(rows, torch.where(ended, rows["final_value"], following), cfg)
+    flat = [rows[k].flatten(0, 1) for k in ("obs", "sample", "log_prob", "value")]
+    return RolloutBatch(*flat, advantages.reshape(-1), returns.reshape(-1))
 
 
 def fit_value(agent: ActorCritic, opt: torch.optim.Optimizer, rollout: RolloutBatch, epochs: int, batch_size: int,
