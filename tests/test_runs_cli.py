@@ -206,8 +206,8 @@ def test_checkpoint_write_is_atomic(pendulum_copy, monkeypatch):
     assert run.last.read_bytes() == before
     assert sorted(p.name for p in run.checkpoints.iterdir()) == ["best.pt", "last.pt"]
 
-    # and from inside a training session: the old files survive the failed write
-    with pytest.raises(OSError, match="simulated"):
+    # and from inside a training session: the old files survive the failed write, said in one sentence
+    with pytest.raises(HelmsmanError, match="could not write the checkpoint .*simulated.*previous one is intact"):
         SAC.train(SAC.config_from_run(pendulum_copy, steps=500), resume=True)
     monkeypatch.undo()
     assert run.last.read_bytes() == before and run.best.read_bytes() == before_best

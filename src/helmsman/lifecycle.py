@@ -251,7 +251,7 @@ class Session:
         except OSError as exc:
             kept = "the previous one is intact" if existed else "no earlier one exists"
             raise HelmsmanError(
-                f"could not write the checkpoint {path} ({exc.strerror or type(exc).__name__}); {kept}. "
+                f"could not write the checkpoint {path} ({exc.strerror or exc or type(exc).__name__}); {kept}. "
                 f"Free disk space or raise the file-size limit, then resume with 'helmsman train --resume {self.run.path}'."
             ) from None
 
