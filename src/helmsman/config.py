@@ -41,7 +41,7 @@ class RunSettings:
     device: str = "auto"
     """'auto' (CUDA when available), 'cpu', 'cuda' or 'cuda:N'."""
     threads: int = 0
-    """Torch CPU threads during the run (0: torch's default); 1 is fastest for small networks on shared cores."""
+    """Torch CPU threads (0: chosen from the cores other processes leave free, again at every log row)."""
     eval_every: int = 10_000
     """Env steps between deterministic evaluations (and at the end; on-policy: at a rollout's end)."""
     eval_episodes: int = 10

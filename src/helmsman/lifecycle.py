@@ -21,6 +21,7 @@ loop (:mod:`helmsman.offpolicy`, :mod:`helmsman.onpolicy`) adds only its own sta
 from __future__ import annotations
 
 import math
+import os
 import signal
 import sys
 import time
@@ -100,7 +101,8 @@ class Session:
             remove_orphans(self.run)
             for warning in self.cfg.warnings():
                 print(f"warning: {warning}", file=sys.stderr)
-            self._stack.enter_context(torch_threads(self.cfg.threads))
+            self.threads = ThreadChoice(self.cfg)
+            self._stack.enter_context(torch_threads(self.threads.start()))
             torch.manual_seed(self.cfg.seed)
         except BaseException:
             self._stack.close()
@@ -191,7 +193,7 @@ class Session:
             if bad:
                 raise self._diverged(f"its {', '.join(bad)} became NaN or inf")
             sps = (self.step - self._step_start) / max(time.perf_counter() - self._t_start, 1e-9)
-            self._logger.log(self.step, {**means, "time/sps": sps})
+            self._logger.log(self.step, {**means, "time/sps": sps, "time/threads": self.threads.adjust()})
             self._progress.update(self.step, sps, self.recent_return)
         if evaluate:
             self.evaluate()
@@ -369,6 +371,79 @@ def resolve_device(name: str) -> torch.device:
     if device.type == "cuda" and not torch.cuda.is_available():
         raise HelmsmanError(f"device {name!r} was asked for but this torch sees no CUDA GPU; use --device cpu.")
     return device
+
+
+class ThreadChoice:
+    """The torch CPU thread count of a run: ``cfg.threads`` when set, else chosen, and chosen again
+    at every log row, from the cores that other processes leave free.
+
+    torch's OpenMP threads spin-wait: on cores that another process is using, a second thread
+    makes a run several times slower than one (benchmarks/RESULTS.md, "Thread count"), while on
+    idle cores it helps. So the choice is the affinity's cores minus what the rest of the machine
+    used since the last choice (``/proc/stat`` less this process's own CPU time), at least one;
+    networks too small to split (width x batch under :data:`SMALL_WORK`) always get one. With
+    ``OMP_NUM_THREADS`` set, torch's own count is kept.
+    """
+
+    SMALL_WORK = 128 * 256
+
+    def __init__(self, cfg: Any) -> None:
+        widths = [w for name in ("hidden", "critic_hidden") for w in getattr(cfg, name, ())]
+        work = max(widths, default=0) * getattr(cfg, "batch_size", 1)
+        self.cores = _cores()
+        self.fixed = cfg.threads or (torch.get_num_threads() if "OMP_NUM_THREADS" in os.environ else 0)
+        if not self.fixed and (work < self.SMALL_WORK or self.cores == 1):
+            self.fixed = 1
+        self.current = self.fixed or 1
+        self._mark: tuple[float, float, float] | None = None
+
+    def start(self) -> int:
+        """The count to start with (a short look at the machine when it is chosen)."""
+        if not self.fixed:
+            self._mark = _busy_mark()
+            time.sleep(0.2)
+            self.current = self._choose()
+        return self.current
+
+    def adjust(self) -> int:
+        """Choose again from what the machine did since the last choice; returns the count in use."""
+        if not self.fixed:
+            count = self._choose()
+            if count != self.current:
+                torch.set_num_threads(count)
+                self.current = count
+        return self.current
+
+    def _choose(self) -> int:
+        mark = _busy_mark()
+        if self._mark is None or mark[0] <= self._mark[0]:
+            self._mark = mark
+            return self.current
+        wall, busy, own = (b - a for a, b in zip(self._mark, mark, strict=True))
+        self._mark = mark
+        others = max(0.0, busy - own) / wall  # cores the rest of the machine kept busy
+        return int(min(self.cores, max(1.0, math.floor(self.cores - others + 0.25))))
+
+
+def _cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+def _busy_mark() -> tuple[float, float, float]:
+    """``(wall seconds, CPU-seconds the machine was busy, CPU-seconds of this process)`` now."""
+    busy = 0.0
+    try:
+        with open("/proc/stat") as f:
+            fields = [float(x) for x in f.readline().split()[1:]]
+        ticks = os.sysconf("SC_CLK_TCK")
+        idle = fields[3] + (fields[4] if len(fields) > 4 else 0.0)  # idle + iowait
+        busy = (sum(fields[:8]) - idle) / ticks
+    except (OSError, ValueError, IndexError):
+        pass  # no /proc: every choice keeps the last one
+    return time.monotonic(), busy, time.process_time()
 
 
 @contextmanager
