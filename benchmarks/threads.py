@@ -32,9 +32,11 @@ class Args:
     """Repetitions of every (job, threads, load) cell; the median is reported."""
     loads: tuple[str, ...] = ("idle", "loaded")
     """Machine states to time in."""
+    runs: tuple[str, ...] = ()
+    """Names of the runs to time (default: all of JOBS), e.g. 'sac Pendulum 3k'."""
 
 
-JOBS = {  # name -> helmsman train arguments
+ALL_JOBS = {  # name -> helmsman train arguments
     "td3 Pendulum 3k": ["td3", "--env", "Pendulum-v1", "--steps", "3000"],
     "sac Pendulum 3k": ["sac", "--env", "Pendulum-v1", "--steps", "3000"],
     "crossq Pendulum 2k": ["crossq", "--env", "Pendulum-v1", "--steps", "2000"],
@@ -60,6 +62,7 @@ def time_run(job: list[str], threads: int, folder: Path) -> float:
 
 
 def main(args: Args) -> None:
+    jobs = {k: v for k, v in ALL_JOBS.items() if not args.runs or k in args.runs}
     results: dict[str, dict[str, list[float]]] = {}
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
@@ -68,7 +71,7 @@ def main(args: Args) -> None:
             try:
                 if other is not None:
                     time.sleep(8.0)  # past its imports and into its updates
-                for name, job in JOBS.items():
+                for name, job in jobs.items():
                     for threads in args.threads:
                         key = f"{load}|{name}|{threads}"
                         results[key] = {"seconds": [time_run(job, threads, folder) for _ in range(args.reps)]}
@@ -79,7 +82,7 @@ def main(args: Args) -> None:
                     other.wait()
     rows = []
     for load in args.loads:
-        for name in JOBS:
+        for name in jobs:
             cells = {t: sorted(results[f"{load}|{name}|{t}"]["seconds"])[args.reps // 2] for t in args.threads}
             rows.append([load, name, *(f"{cells[t]:.1f}" for t in args.threads),
                          f"{cells[0] / min(cells[t] for t in args.threads if t):.2f}" if 0 in cells else "-"])

@@ -54,6 +54,22 @@ def capture_rollouts(monkeypatch, module):
 
 
 # -- pieces ---------------------------------------------------------------------------------------
+def test_a_cut_rollout_changes_only_the_rows_that_had_not_ended():
+    from helmsman.onpolicy import cut_rollout
+
+    buf = RolloutBuffer(4, 3, 2, 1)
+    for terminated, truncated in (([0, 0, 0], [0, 0, 0]), ([0, 1, 0], [1, 0, 0])):
+        buf.add(torch.zeros(3, 2), torch.zeros(3, 1), torch.zeros(3), torch.zeros(3), torch.zeros(3),
+                torch.tensor(terminated), torch.tensor(truncated), torch.tensor([7.0, 0.0, 0.0]))
+    cut_rollout(buf, torch.tensor([-1.0, -2.0, -3.0]))
+    rows = buf.rows()
+    # env 0 was a time-limit truncation: it keeps V(true final obs) = 7; env 1 terminated: no
+    # bootstrap; env 2 was running: now a truncation bootstrapped from V(its last obs) = -3
+    assert rows["final_value"][1].tolist() == [7.0, 0.0, -3.0]
+    assert rows["truncated"][1].tolist() == [1, 0, 1] and rows["terminated"][1].tolist() == [0, 1, 0]
+    assert rows["final_value"][0].tolist() == [7.0, 0.0, 0.0]  # earlier rows untouched
+
+
 def test_rollout_buffer_round_trip_and_shapes():
     buf = RolloutBuffer(4, 2, 3, 1)
     for t in range(3):

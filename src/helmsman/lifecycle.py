@@ -422,7 +422,8 @@ class ThreadChoice:
         wall, busy, own = (b - a for a, b in zip(self._mark, mark, strict=True))
         self._mark = mark
         others = max(0.0, busy - own) / wall  # cores the rest of the machine kept busy
-        return int(min(self.cores, max(1.0, math.floor(self.cores - others + 0.25))))
+        # a neighbour that keeps more than half a core busy takes that core
+        return int(min(self.cores, max(1.0, math.floor(self.cores - others + 0.5))))
 
 
 def _cores() -> int:
@@ -440,7 +441,7 @@ def _busy_mark() -> tuple[float, float, float]:
             fields = [float(x) for x in f.readline().split()[1:]]
         ticks = os.sysconf("SC_CLK_TCK")
         idle = fields[3] + (fields[4] if len(fields) > 4 else 0.0)  # idle + iowait
-        busy = (sum(fields[:8]) - idle) / ticks
+        busy = (sum(fields[:7]) - idle) / ticks  # user .. softirq; not steal (the hypervisor's)
     except (OSError, ValueError, IndexError):
         pass  # no /proc: every choice keeps the last one
     return time.monotonic(), busy, time.process_time()

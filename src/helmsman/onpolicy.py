@@ -192,12 +192,8 @@ def train(cfg: OnPolicyConfig, spec: Any, resume: bool = False, stop_at: int | N
                 obs = loop["obs"].to(device)
             else:  # not snapshotted (async, an env that does not pickle) or not trusted: fresh episodes
                 vec = make_vec_env(cfg.env, N, cfg.vector)
-                if buffer.pos:  # the last stored row is cut here: rows that had not ended bootstrap from V(obs)
-                    last = buffer.pos - 1
-                    running = (buffer.terminated[last] + buffer.truncated[last]) == 0
-                    with torch.no_grad():
-                        buffer.final_value[last] = torch.where(running, agent.value(loop["obs"].to(device)), buffer.final_value[last])
-                    buffer.truncated[last] = torch.where(running, torch.ones_like(buffer.truncated[last]), buffer.truncated[last])
+                with torch.no_grad():
+                    cut_rollout(buffer, agent.value(loop["obs"].to(device)))
                 raw, _ = vec.reset(seed=cfg.seed + session.step)
                 obs = observe(raw)
                 scaler.ret[:] = 0.0
@@ -261,6 +257,19 @@ def train(cfg: OnPolicyConfig, spec: Any, resume: bool = False, stop_at: int | N
             session.periodic(snapshot)
         session.finish(snapshot)
     return session.result()
+
+
+def cut_rollout(buffer: RolloutBuffer, value: torch.Tensor) -> None:
+    """End a partly filled rollout where a resume without env snapshots cuts its episodes: in the
+    last stored row, the envs whose episode was still running become truncations that bootstrap
+    from ``value: [N]`` (V of the observation they had reached); those that had already ended keep
+    their own flags and final value (a time limit's V(true final obs), say)."""
+    if not buffer.pos:
+        return
+    last = buffer.pos - 1
+    running = (buffer.terminated[last] + buffer.truncated[last]) == 0
+    buffer.final_value[last] = torch.where(running, value, buffer.final_value[last])
+    buffer.truncated[last] = torch.where(running, torch.ones_like(buffer.truncated[last]), buffer.truncated[last])
 
 
 def rollout_batch(rows: dict[str, torch.Tensor], last_value: torch.Tensor, targets: Targets,
