@@ -72,10 +72,13 @@ def main(args: Args) -> None:
                 if other is not None:
                     time.sleep(8.0)  # past its imports and into its updates
                 for name, job in jobs.items():
-                    for threads in args.threads:
-                        key = f"{load}|{name}|{threads}"
-                        results[key] = {"seconds": [time_run(job, threads, folder) for _ in range(args.reps)]}
-                        print(key, results[key], flush=True)
+                    # repetition-major: every thread count once per round, so a drift of the
+                    # machine's speed over the minutes spreads over all of them alike
+                    for _ in range(args.reps):
+                        for threads in args.threads:
+                            key = f"{load}|{name}|{threads}"
+                            results.setdefault(key, {"seconds": []})["seconds"].append(time_run(job, threads, folder))
+                            print(key, results[key], flush=True)
             finally:
                 if other is not None:
                     other.kill()

@@ -3,10 +3,12 @@
 from helmsman.api import Run, load, train
 from helmsman.distributions import LOG_STD_MAX, LOG_STD_MIN, DiagGaussian, SquashedGaussian
 from helmsman.errors import HelmsmanError
+from helmsman.lifecycle import Callback
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "Callback",
     "LOG_STD_MAX",
     "LOG_STD_MIN",
     "DiagGaussian",

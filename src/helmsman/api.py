@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+import gymnasium as gym
 import numpy as np
 
 from helmsman.algos import get as algorithm
 from helmsman.checkpoints import load_checkpoint
-from helmsman.envs import check_box_env, evaluate_policy, make_env
+from helmsman.envs import EnvRef, check_box_env, evaluate_policy, factory_path
 from helmsman.errors import HelmsmanError
 from helmsman.metrics import read_metrics
 from helmsman.registry import AlgorithmSpec
@@ -29,6 +31,10 @@ class Run:
     interrupted: bool = False
     spaces: dict[str, np.ndarray] | None = None
     """``obs_low``, ``obs_high``, ``action_low``, ``action_high`` of the env it was trained on."""
+    env: EnvRef | None = None
+    """How to rebuild that env (its id, kwargs, factory or spec)."""
+    stopped_by: str | None = None
+    """The callback hook that stopped training early, if one did."""
 
     def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
         """Action(s) in the environment's units for raw observation(s)."""
@@ -36,17 +42,17 @@ class Run:
 
     def evaluate(self, episodes: int = 10, seed: int = 0, deterministic: bool = True) -> dict[str, Any]:
         """Mean and std of the return over ``episodes`` fresh episodes (seeds ``seed + i``)."""
-        return evaluate(self.policy, self.env_id, self.algo, episodes, seed, deterministic)
+        return evaluate(self.policy, self.env or self.env_id, self.algo, episodes, seed, deterministic)
 
     def metrics(self) -> dict[str, list[tuple[int, float]]]:
         """``{metric: [(step, value), ...]}`` read from the run's ``metrics.csv``."""
         return read_metrics(self.run_dir)
 
 
-def evaluate(policy: Any, env_id: str, algo: str, episodes: int, seed: int, deterministic: bool = True) -> dict[str, Any]:
+def evaluate(policy: Any, env_id: str | EnvRef, algo: str, episodes: int, seed: int, deterministic: bool = True) -> dict[str, Any]:
     if episodes < 1:
         raise HelmsmanError(f"episodes must be at least 1, got {episodes}.")
-    env = make_env(env_id)
+    env = (env_id if isinstance(env_id, EnvRef) else EnvRef(env_id)).make()
     check_box_env(env, algo)
     try:
         return evaluate_policy(policy, env, episodes, seed, deterministic)
@@ -54,19 +60,28 @@ def evaluate(policy: Any, env_id: str, algo: str, episodes: int, seed: int, dete
         env.close()
 
 
-def train(algo: str | AlgorithmSpec, env: str | None = None, steps: int | None = None, *, preset: str | None = "auto",
-          resume: bool = False, env_snapshot: bool = True, **overrides: Any) -> Run:
+def train(algo: str | AlgorithmSpec, env: str | gym.Env | Callable[[], gym.Env] | None = None, steps: int | None = None,
+          *, preset: str | None = "auto", resume: bool = False, env_snapshot: bool = True,
+          callbacks: Sequence[Any] = (), **overrides: Any) -> Run:
     """Train ``algo`` (a name of :data:`helmsman.algos.ALGORITHMS`, or a spec) on ``env`` and return the :class:`Run`.
+
+    ``env`` is a Gymnasium id (``"package.module:EnvId"`` imports the module first), an env
+    instance (wrapped or not: it is rebuilt from its ``spec``, so evaluate, export and resume work
+    on the run), or a module-level function that returns one (stored by its import path).
 
     ``overrides`` are config fields (``seed=1``, ``run_dir="runs/x"``, ``batch_size=512``...);
     unset ones come from the env's preset, then the defaults. ``resume=True`` continues the run in
     ``run_dir``; ``env_snapshot=False`` then starts fresh episodes instead of unpickling the env
-    snapshot of its ``last.pt``. Example::
+    snapshot of its ``last.pt``. ``callbacks`` hook into the run (:class:`helmsman.Callback`: every
+    metrics row, evaluation and checkpoint; a hook returning True stops the run). Example::
 
         run = helmsman.train("sac", "Pendulum-v1", steps=10_000)
         run.act(obs)  # deterministic action
     """
     spec = algo if isinstance(algo, AlgorithmSpec) else algorithm(algo)
+    if env is not None and not isinstance(env, str):
+        env, found = env_settings(env)
+        overrides.update(found)
     if steps is not None:
         overrides["steps"] = steps
     overrides.setdefault("progress", False)
@@ -77,8 +92,38 @@ def train(algo: str | AlgorithmSpec, env: str | None = None, steps: int | None =
         cfg = spec.config_from_run(run_dir, **overrides)
     else:
         cfg = spec.make_config(env, preset, **overrides)
-    result = spec.train(cfg, resume=resume, env_snapshot=env_snapshot)
-    return Run(Path(result.run_dir), spec.name, cfg.env, result.policy, result.step, result.interrupted)
+    origin = None if resume else {"preset": spec.preset_name(cfg.env, preset)}
+    result = spec.train(cfg, resume=resume, env_snapshot=env_snapshot, callbacks=callbacks, origin=origin)
+    return Run(Path(result.run_dir), spec.name, cfg.env, result.policy, result.step, result.interrupted,
+               env=EnvRef.of(cfg), stopped_by=result.stopped_by)
+
+
+def env_settings(env: gym.Env | Callable[[], gym.Env]) -> tuple[str, dict[str, str]]:
+    """``(name, config fields)`` that rebuild an env instance or a factory in any later command."""
+    if isinstance(env, gym.Env):
+        spec = env.spec
+        if spec is None:
+            raise HelmsmanError(
+                f"the env instance {env} has no Gymnasium spec, so no later command could rebuild it; register "
+                "it with gymnasium.register, or pass a module-level function that returns it."
+            )
+        try:
+            text = spec.to_json()
+        except Exception as exc:  # kwargs or wrapper arguments that are not JSON
+            raise HelmsmanError(
+                f"the env instance {spec.id} cannot be stored to be rebuilt ({exc}); pass a module-level "
+                "function that returns it instead."
+            ) from None
+        return spec.id, {"env_spec": text}
+    if callable(env):
+        path = factory_path(env)
+        probe = env()
+        try:
+            name = probe.spec.id if probe.spec is not None else type(probe.unwrapped).__name__
+        finally:
+            probe.close()
+        return name, {"env_factory": path}
+    raise HelmsmanError(f"env must be a Gymnasium id, an env instance or a function returning one, not {type(env).__name__}.")
 
 
 def load(path: str | Path, checkpoint: Literal["best", "last"] = "best") -> Run:
@@ -95,10 +140,11 @@ def load(path: str | Path, checkpoint: Literal["best", "last"] = "best") -> Run:
         file = path
         ckpt = load_checkpoint(file)
     policy = algorithm(ckpt.get("algo", "?")).policy_from_checkpoint(ckpt, file)
+    ref = EnvRef.of(ckpt["config"])
     step = ckpt["step"] if "step" in ckpt else ckpt["loop"]["step"]
     # a checkpoint inside a run folder belongs to that folder; a loose one to the folder it is in
     run_dir = file.parent.parent if file.parent.name == "checkpoints" else file.parent
-    return Run(run_dir, ckpt["algo"], ckpt["env_id"], policy, int(step), spaces=spaces_of(ckpt))
+    return Run(run_dir, ckpt["algo"], ckpt["env_id"], policy, int(step), spaces=spaces_of(ckpt), env=ref)
 
 
 def spaces_of(ckpt: dict) -> dict[str, np.ndarray]:
@@ -106,7 +152,7 @@ def spaces_of(ckpt: dict) -> dict[str, np.ndarray]:
     which did not store the observation bounds, read from a new instance of their env."""
     if "obs_low" in ckpt:
         return {k: ckpt[k].double().numpy() for k in ("obs_low", "obs_high", "action_low", "action_high")}
-    env = make_env(ckpt["env_id"])
+    env = EnvRef.of(ckpt["config"]).make()
     try:
         obs, act = env.observation_space, env.action_space
         return {"obs_low": obs.low.astype(np.float64), "obs_high": obs.high.astype(np.float64),

@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import sys
 from dataclasses import dataclass, field, make_dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import tyro
@@ -41,6 +42,7 @@ commands:
   report DIR [DIR ...]      curves, IQM and bootstrap CIs over run folders; 'helmsman report --help'
   study NAME --out DIR      measure one of the seed's claims; 'helmsman study --help' lists them
   demo                      the seed article's demo, then recomputed by helmsman's distributions
+  --version                 the installed helmsman's version
 """
 
 
@@ -87,15 +89,17 @@ def _train(argv: list[str]) -> int:
     if argv[0] == "--resume" or argv[0].startswith("--resume="):
         return _resume(argv)
     spec = get(argv[0])
-    rest = _renamed_flags(argv[1:], dict(spec.config.renamed))
+    rest, file_values, origin = _config_file(argv[1:], spec)
+    rest = _renamed_flags(rest, dict(spec.config.renamed))
     for name in spec.config.retired:
         if _flag_value(rest, f"--{name.replace('_', '-')}") is not None:
             spec.make_config(preset=None, **{name: None})  # the one-sentence refusal
 
     # The preset depends on the env, so both are read before the flags are parsed in full.
-    env = _flag_value(rest, "--env") or spec.config.env
-    preset = _flag_value(rest, "--preset") or "auto"
-    defaults = spec.make_config(env, preset)
+    env = _flag_value(rest, "--env") or file_values.pop("env", None) or spec.config.env
+    preset = _flag_value(rest, "--preset") or file_values.pop("preset", None) or "auto"
+    defaults = spec.make_config(env, preset, **file_values)
+    origin["preset"] = spec.preset_name(env, preset)
     preset_help = (
         "Hyperparameter preset: 'auto' picks one by env id, 'none' keeps the plain defaults, "
         f"or one of {', '.join(spec.presets)}. Flags you give override it."
@@ -111,7 +115,62 @@ def _train(argv: list[str]) -> int:
         frozen=True,
     )
     args = tyro.cli(train_args, args=rest, default=train_args(defaults, preset), prog=f"helmsman train {spec.name}")
-    return _run_training(spec, args.config, resume=False)
+    return _run_training(spec, args.config, resume=False, origin=origin)
+
+
+def _config_file(argv: list[str], spec: AlgorithmSpec) -> tuple[list[str], dict[str, Any], dict[str, Any]]:
+    """``argv`` without ``--config FILE``, the file's settings (TOML, JSON, or YAML with PyYAML) and
+    the origin to record: the file's path and text. Flags given beside it override it."""
+    path = _flag_value(argv, "--config")
+    if path is None:
+        return argv, {}, {}
+    rest, skip = [], False
+    for i, arg in enumerate(argv):
+        if skip:
+            skip = False
+        elif arg == "--config":
+            skip = i + 1 < len(argv)
+        elif not arg.startswith("--config="):
+            rest.append(arg)
+    values = read_config_file(path)
+    algo = values.pop("algo", spec.name)
+    if algo != spec.name:
+        raise HelmsmanError(f"the config file {path!r} is for {algo!r}, not {spec.name!r}; run 'helmsman train {algo}'.")
+    values = {k.replace("-", "_"): tuple(v) if isinstance(v, list) else v for k, v in values.items()}
+    return rest, values, {"config_file": {"path": str(path), "content": Path(path).read_text()}}
+
+
+def read_config_file(path: str) -> dict[str, Any]:
+    """A config file's settings: a flat table of config fields (``preset`` and ``algo`` allowed)."""
+    file = Path(path)
+    if not file.is_file():
+        raise HelmsmanError(f"config file {path!r} does not exist.")
+    text = file.read_text()
+    try:
+        if file.suffix == ".toml":
+            try:
+                import tomllib
+            except ImportError:  # Python 3.10
+                import tomli as tomllib
+
+            values = tomllib.loads(text)
+        elif file.suffix == ".json":
+            values = json.loads(text)
+        elif file.suffix in (".yaml", ".yml"):
+            try:
+                import yaml
+            except ImportError:
+                raise HelmsmanError(f"reading {path!r} needs PyYAML (pip install pyyaml); or write it as TOML.") from None
+            values = yaml.safe_load(text)
+        else:
+            raise HelmsmanError(f"config file {path!r} must end in .toml, .json, .yaml or .yml.")
+    except HelmsmanError:
+        raise
+    except Exception as exc:  # a syntax error of any of the three formats
+        raise HelmsmanError(f"config file {path!r} cannot be read ({exc}).") from None
+    if not isinstance(values, dict) or any(isinstance(v, dict) for v in values.values()):
+        raise HelmsmanError(f"config file {path!r} must be a flat table of settings (key = value lines).")
+    return values
 
 
 def _resume(argv: list[str]) -> int:
@@ -142,8 +201,9 @@ def _resume(argv: list[str]) -> int:
                          env_snapshot=args.env_snapshot)
 
 
-def _run_training(spec: AlgorithmSpec, cfg: Any, resume: bool, env_snapshot: bool = True) -> int:
-    result = spec.train(cfg, resume=resume, env_snapshot=env_snapshot)
+def _run_training(spec: AlgorithmSpec, cfg: Any, resume: bool, env_snapshot: bool = True,
+                  origin: dict[str, Any] | None = None) -> int:
+    result = spec.train(cfg, resume=resume, env_snapshot=env_snapshot, origin=origin)
     if result.interrupted:
         print(
             f"Stopped at step {result.step:,} of {cfg.steps:,}; checkpoint written to "
@@ -371,6 +431,11 @@ def main(argv: list[str] | None = None) -> int:
     if not argv or argv[0] in ("-h", "--help"):
         print(USAGE.format(algos=", ".join(ALGORITHMS)))
         return 0 if argv else 2
+    if argv[0] in ("-V", "--version"):
+        from helmsman import __version__
+
+        print(f"helmsman {__version__}")
+        return 0
     command, rest = argv[0], argv[1:]
     if command not in COMMANDS:
         print(f"error: unknown command {command!r}; choose one of {', '.join(COMMANDS)}.", file=sys.stderr)

@@ -31,7 +31,13 @@ class RunSettings:
     read, refused when given."""
 
     env: str = "Pendulum-v1"
-    """Gymnasium environment id; any env with a finite Box action space (MuJoCo ones too)."""
+    """Gymnasium environment id with a finite Box action space; package.module:EnvId imports the module that registers it."""
+    env_kwargs: tuple[str, ...] = ()
+    """Keyword arguments of the env as key=value (values read as Python literals): --env-kwargs gravity=9.8."""
+    env_factory: str = ""
+    """package.module:function returning the env, called instead of gym.make (env then only names it)."""
+    env_spec: str = ""
+    """A Gymnasium EnvSpec as JSON (set by helmsman.train for an env instance, wrappers included)."""
     steps: int = 1_000_000
     """Total environment steps (summed over parallel envs)."""
     seed: int = 0

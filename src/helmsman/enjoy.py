@@ -18,7 +18,7 @@ from typing import Any, Literal
 import gymnasium as gym
 import numpy as np
 
-from helmsman.envs import make_env
+from helmsman.envs import EnvRef
 from helmsman.errors import HelmsmanError
 
 INSTALL_VIDEO = "pip install 'helmsman[video]'"
@@ -101,7 +101,7 @@ def enjoy(
         # Before any env exists: the backend is chosen when the first MuJoCo renderer is made.
         os.environ.setdefault("MUJOCO_GL", "egl")
     run = load(run_dir, checkpoint)
-    env = make_env(run.env_id, render_mode="rgb_array" if video is not None else None)
+    env = (run.env or EnvRef(run.env_id)).make(render_mode="rgb_array" if video is not None else None)
     if video is not None:
         fps = float(fps if fps is not None else env.metadata.get("render_fps") or 30)
     writer, frames = None, 0

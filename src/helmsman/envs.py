@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import ast
 import difflib
+import importlib
 import io
 import pickle
 import warnings
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import gymnasium as gym
@@ -20,20 +24,109 @@ class Policy(Protocol):
     def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray: ...
 
 
+@dataclass(frozen=True)
+class EnvRef:
+    """What a run needs to rebuild its env, stored in its config: a Gymnasium id (``module:EnvId``
+    imports ``module`` first, as ``gym.make`` does, so a package can register its envs) with
+    ``kwargs`` (``"key=value"`` texts, values read as Python literals), or a factory's import path
+    (``"package.module:function"``, called with no arguments), or a serialized ``EnvSpec`` (an env
+    instance given in Python, wrappers included)."""
+
+    id: str
+    kwargs: tuple[str, ...] = ()
+    factory: str = ""
+    spec: str = ""
+
+    @classmethod
+    def of(cls, cfg: Any) -> EnvRef:
+        """The env of a config (or of a config's dict, as a checkpoint stores it)."""
+        get = cfg.get if isinstance(cfg, Mapping) else (lambda k, d: getattr(cfg, k, d))
+        return cls(get("env", ""), tuple(get("env_kwargs", ())), get("env_factory", ""), get("env_spec", ""))
+
+    def keyword_arguments(self) -> dict[str, Any]:
+        return parse_env_kwargs(self.kwargs)
+
+    def make(self, render_mode: str | None = None) -> gym.Env:
+        kwargs: dict[str, Any] = {} if render_mode is None else {"render_mode": render_mode}
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # MuJoCo model deprecation chatter
+            if self.factory:
+                factory = _import(self.factory, "env factory")
+                try:
+                    return factory(**kwargs, **self.keyword_arguments())
+                except TypeError as exc:
+                    raise HelmsmanError(
+                        f"the env factory {self.factory!r} refused its arguments {sorted(kwargs) + list(self.kwargs)} "
+                        f"({exc}); let it take them (render_mode for videos, --env-kwargs)."
+                    ) from None
+            if self.spec:
+                return gym.make(gym.envs.registration.EnvSpec.from_json(self.spec), **kwargs)
+        return make_env(self.id, render_mode, **self.keyword_arguments())
+
+
+def parse_env_kwargs(entries: tuple[str, ...] | list[str]) -> dict[str, Any]:
+    """``("gravity=9.8", "mode='hard'", "cheat=True")`` as keyword arguments (Python literals,
+    else the text itself), with one-sentence errors."""
+    out: dict[str, Any] = {}
+    for entry in entries:
+        key, sep, text = entry.partition("=")
+        key = key.strip()
+        if not sep or not key.isidentifier():
+            raise HelmsmanError(f"cannot read env kwarg {entry!r}; write it as key=value, e.g. --env-kwargs gravity=9.8.")
+        try:
+            out[key] = ast.literal_eval(text.strip())
+        except (ValueError, SyntaxError):
+            out[key] = text.strip()
+    return out
+
+
+def _import(path: str, what: str) -> Callable[..., Any]:
+    module, _, name = path.partition(":")
+    try:
+        obj: Any = importlib.import_module(module)
+        for part in name.split(".") if name else ():
+            obj = getattr(obj, part)
+    except (ImportError, AttributeError) as exc:
+        raise HelmsmanError(f"cannot import the {what} {path!r} ({exc}); put its module on PYTHONPATH or install it.") from None
+    return obj
+
+
+def factory_path(factory: Callable[..., Any]) -> str:
+    """The ``module:qualname`` of a module-level function, so a run can call it again; a clear
+    error for lambdas and local functions, which no later command could find."""
+    module, name = getattr(factory, "__module__", None), getattr(factory, "__qualname__", "")
+    if not module or not name or "<" in name or module == "__main__":
+        raise HelmsmanError(
+            f"the env factory {factory!r} cannot be found again by evaluate, export or resume (a lambda, a "
+            "local function or a script's __main__); define it at the top level of an importable module."
+        )
+    return f"{module}:{name}"
+
+
 def make_env(env_id: str, render_mode: str | None = None, **kwargs: Any) -> gym.Env:
-    """``gym.make(env_id)`` with one-sentence errors for unknown ids and missing extras."""
-    if env_id not in gym.registry:
-        close = difflib.get_close_matches(env_id, list(gym.registry), n=3, cutoff=0.6)
+    """``gym.make(env_id)`` with one-sentence errors for unknown ids and missing extras;
+    ``env_id`` may be ``module:EnvId``, which imports ``module`` (that registers it) first."""
+    name = env_id
+    if ":" in env_id:
+        module, _, name = env_id.partition(":")
+        _import(module, "module of env")
+    if name not in gym.registry:
+        close = difflib.get_close_matches(name, list(gym.registry), n=3, cutoff=0.6)
         hint = f" Did you mean {', '.join(repr(c) for c in close)}?" if close else ""
-        raise HelmsmanError(f"unknown environment id {env_id!r}: it is not registered with Gymnasium.{hint}")
+        raise HelmsmanError(
+            f"unknown environment id {name!r}: it is not registered with Gymnasium.{hint} For an env of your "
+            "own, pass --env package.module:EnvId (the module registers it when imported)."
+        )
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # MuJoCo model deprecation chatter
             if render_mode is not None:  # not every env's constructor takes render_mode
                 kwargs["render_mode"] = render_mode
-            return gym.make(env_id, **kwargs)
+            return gym.make(name, **kwargs)
     except gym.error.DependencyNotInstalled as exc:
         raise HelmsmanError(f"environment {env_id!r} needs a package that is not installed: {exc}") from None
+    except TypeError as exc:  # an env kwarg its constructor does not take
+        raise HelmsmanError(f"environment {env_id!r} refused its arguments ({exc}); check --env-kwargs.") from None
 
 
 def check_box_env(env: gym.Env, algo: str) -> tuple[int, int, np.ndarray, np.ndarray]:
@@ -234,7 +327,7 @@ def evaluate_policy(policy: Policy, env: gym.Env, episodes: int, seed: int, dete
 VectorMode = str  # "sync" or "async"
 
 
-def make_vec_env(env_id: str, num_envs: int, vector: VectorMode = "sync",
+def make_vec_env(env_id: str | EnvRef, num_envs: int, vector: VectorMode = "sync",
                  envs: list[gym.Env] | None = None) -> gym.vector.VectorEnv:
     """``num_envs`` copies of ``env_id`` behind Gymnasium's vector API, in ``SAME_STEP`` autoreset.
 
@@ -250,11 +343,12 @@ def make_vec_env(env_id: str, num_envs: int, vector: VectorMode = "sync",
         raise HelmsmanError(f"unknown vector mode {vector!r}; use 'sync' or 'async'.")
     if num_envs < 1:
         raise HelmsmanError(f"num_envs must be at least 1, got {num_envs}.")
-    make_env(env_id).close()  # one-sentence errors for unknown ids, in this process
+    ref = env_id if isinstance(env_id, EnvRef) else EnvRef(env_id)
+    ref.make().close()  # one-sentence errors for unknown ids, in this process
     mode = gym.vector.AutoresetMode.SAME_STEP
     if envs is not None:
         return gym.vector.SyncVectorEnv([(lambda e=e: e) for e in envs], autoreset_mode=mode)
-    fns = [lambda: make_env(env_id) for _ in range(num_envs)]
+    fns = [ref.make for _ in range(num_envs)]
     if vector == "async":
         return gym.vector.AsyncVectorEnv(fns, autoreset_mode=mode)
     return gym.vector.SyncVectorEnv(fns, autoreset_mode=mode)
@@ -269,6 +363,6 @@ def snapshot_vec_env(vec: gym.vector.VectorEnv) -> list[bytes] | None:
     return None if any(b is None for b in blobs) else blobs
 
 
-def restore_vec_env(env_id: str, blobs: list[bytes]) -> gym.vector.VectorEnv:
+def restore_vec_env(env_id: str | EnvRef, blobs: list[bytes]) -> gym.vector.VectorEnv:
     """Inverse of :func:`snapshot_vec_env`: a sync vector env of the restored sub-envs."""
     return make_vec_env(env_id, len(blobs), "sync", envs=[restore_env(b) for b in blobs])

@@ -25,18 +25,18 @@ import os
 import signal
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import ExitStack, contextmanager
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import torch
 from torch import nn
 
 from helmsman.checkpoints import load_checkpoint, save_checkpoint
-from helmsman.envs import check_box_env, evaluate_policy, make_env
+from helmsman.envs import EnvRef, check_box_env, evaluate_policy
 from helmsman.errors import HelmsmanError
 from helmsman.metrics import Accumulator, MetricsLogger, eval_metrics, non_finite
 from helmsman.runs import (
@@ -44,6 +44,7 @@ from helmsman.runs import (
     RunDir,
     RunLock,
     default_run_dir,
+    read_origin,
     refuse_overwrite,
     remove_orphans,
     write_config,
@@ -51,6 +52,25 @@ from helmsman.runs import (
 
 Snapshot = Callable[[], tuple[dict[str, Any], dict[str, Any]]]
 """``() -> (checkpoint entries, loop entries)``: a loop's own part of a checkpoint."""
+
+
+class Callback(Protocol):
+    """Hooks into a training run (``helmsman.train(..., callbacks=[...])``); every method is
+    optional. A hook that returns ``True`` stops the run at the next safe point, as a Ctrl-C does:
+    a checkpoint is written, the result says ``interrupted`` and the run can be resumed.
+
+    - ``on_log(step, metrics)``: every row of metrics as it is logged (``train/*`` every
+      ``log_every`` steps, ``rollout/*`` per episode, ``eval/*`` per evaluation), the same names
+      and values as ``metrics.csv``: the place for custom metrics, trackers and early stopping;
+    - ``on_evaluation(step, result)``: each evaluation's full result (returns, smoothness);
+    - ``on_checkpoint(step, path)``: after ``last.pt`` was written.
+    """
+
+    def on_log(self, step: int, metrics: dict[str, float]) -> bool | None: ...
+
+    def on_evaluation(self, step: int, result: dict[str, Any]) -> bool | None: ...
+
+    def on_checkpoint(self, step: int, path: Path) -> bool | None: ...
 
 
 @dataclass
@@ -62,13 +82,15 @@ class TrainResult:
     step: int
     interrupted: bool
     last_eval: dict[str, Any] | None = field(default=None)
+    stopped_by: str | None = None
+    """The callback hook that stopped the run early (``"EarlyStop.on_evaluation"``), if one did."""
 
 
 class Session:
     """The lifecycle of one training session of a run (see the module docstring)."""
 
     def __init__(self, cfg: Any, name: str, resume: bool = False, stop_at: int | None = None,
-                 env_snapshot: bool = True) -> None:
+                 env_snapshot: bool = True, callbacks: Sequence[Any] = (), origin: dict[str, Any] | None = None) -> None:
         self.name, self.label = name, cfg.label
         self.cfg = replace(cfg, run_dir=default_run_dir(cfg.run_dir, cfg.env, name, cfg.seed))
         self.resuming = resume
@@ -86,6 +108,11 @@ class Session:
         self._progress: Progress | None = None
         self._signals: StopOnSignal | None = None
         self._begun = False
+        self.callbacks = list(callbacks)
+        self.origin = origin
+        """Where the config came from (preset, config file), for ``config.json``."""
+        self.stopped_by: str | None = None
+        """The callback that stopped the run, if one did."""
 
     # -- setup ----------------------------------------------------------------------------------
     def __enter__(self) -> Session:
@@ -114,7 +141,7 @@ class Session:
 
     def open_env(self) -> tuple[int, int, np.ndarray, np.ndarray]:
         """Make (and check) the evaluation env; returns ``(obs_dim, action_dim, low, high)``."""
-        self.eval_env = make_env(self.cfg.env)
+        self.eval_env = EnvRef.of(self.cfg).make()
         self._stack.callback(self.eval_env.close)
         obs_dim, action_dim, low, high = check_box_env(self.eval_env, self.name)
         space = self.eval_env.observation_space
@@ -157,18 +184,21 @@ class Session:
         bar, and take over Ctrl-C and SIGTERM."""
         self._begun = True
         self.run.create()
-        write_config(self.run, self.name, self.cfg)
+        if self.origin is None and self.resuming:  # a resume keeps what the run was started from
+            self.origin = read_origin(self.run)
+        write_config(self.run, self.name, self.cfg, self.origin)
         self._logger = MetricsLogger(self.run, self.step if self.resuming else None, self.cfg.tensorboard)
         self._stack.callback(self._logger.close)
         self._progress = Progress(self.cfg.steps, self.step, self.cfg.progress, f"{self.label} {self.cfg.env}")
         self._stack.callback(self._progress.close)
         self._signals = self._stack.enter_context(StopOnSignal())
         self._t_start, self._step_start = time.perf_counter(), self.step
+        self._shown = self._t_start
 
     # -- the loop's calls -----------------------------------------------------------------------
     def running(self) -> bool:
         """Whether to take another step: not at the session's end, no stop requested."""
-        if self._signals is not None and self._signals.requested:
+        if self.stopped_by is not None or (self._signals is not None and self._signals.requested):
             self.interrupted = True
             return False
         return self.step < self.end
@@ -176,7 +206,7 @@ class Session:
     def episode_done(self, ep_return: float, ep_length: int) -> None:
         self.episodes += 1
         self.recent_return = float(ep_return)
-        self._logger.log(self.step, {"rollout/ep_return": ep_return, "rollout/ep_length": ep_length})
+        self._log({"rollout/ep_return": ep_return, "rollout/ep_length": ep_length})
 
     def periodic(self, snapshot: Snapshot) -> None:
         """Log, evaluate and checkpoint when due (and log and evaluate at the run's last step)."""
@@ -184,6 +214,10 @@ class Session:
         log, evaluate = self._due("log") or final, self._due("eval") or final
         save = self._due("checkpoint") and self.step < self.end
         if not (log or evaluate or save):
+            now = time.perf_counter()
+            if now - self._shown > 0.5:  # the bar moves between log rows too
+                self._shown = now
+                self._progress.update(self.step, self._sps(), self.recent_return)
             return
         self._check_parameters()
         if log:
@@ -192,8 +226,8 @@ class Session:
             bad = non_finite(means)
             if bad:
                 raise self._diverged(f"its {', '.join(bad)} became NaN or inf")
-            sps = (self.step - self._step_start) / max(time.perf_counter() - self._t_start, 1e-9)
-            self._logger.log(self.step, {**means, "time/sps": sps, "time/threads": self.threads.adjust()})
+            sps = self._sps()
+            self._log({**means, "time/sps": sps, "time/threads": self.threads.adjust()})
             self._progress.update(self.step, sps, self.recent_return)
         if evaluate:
             self.evaluate()
@@ -206,11 +240,12 @@ class Session:
         self.policy.eval()
         result = evaluate_policy(self.policy, self.eval_env, self.cfg.eval_episodes, self.cfg.seed + EVAL_SEED_OFFSET)
         self.policy.train()
-        self._logger.log(self.step, eval_metrics(result))
+        self._log(eval_metrics(result))
         if result["mean_return"] > self.best_return:
             self.best_return = result["mean_return"]
             self._save(self.run.best, {**self.policy_payload(), "step": self.step, "eval_return": self.best_return})
         self.last_eval = result
+        self._hook("on_evaluation", self.step, result)
         return result
 
     def checkpoint(self, entries: dict[str, Any], loop: dict[str, Any]) -> None:
@@ -222,6 +257,7 @@ class Session:
             "loop": {"step": self.step, "episodes": self.episodes, "best_return": self.best_return,
                      "recent_return": self.recent_return, "marks": dict(self.marks), **loop},
         })
+        self._hook("on_checkpoint", self.step, self.run.last)
 
     def broken_env(self, problem: str, snapshot: Snapshot) -> HelmsmanError:
         """Checkpoint the last good state (``snapshot`` without the broken env) and say what broke."""
@@ -237,7 +273,7 @@ class Session:
 
     def result(self) -> TrainResult:
         return TrainResult(self.run.path, self.policy.eval(), self.step,
-                           self.interrupted or self.step < self.cfg.steps, self.last_eval)
+                           self.interrupted or self.step < self.cfg.steps, self.last_eval, self.stopped_by)
 
     def policy_payload(self) -> dict[str, Any]:
         """What a checkpoint needs to rebuild the policy without an env: config, sizes, bounds, weights."""
@@ -246,6 +282,19 @@ class Session:
                 "action_dim": action_dim, **self.spaces, "actor": self.policy.state_dict()}
 
     # -- internals ------------------------------------------------------------------------------
+    def _log(self, metrics: dict[str, float]) -> None:
+        self._logger.log(self.step, metrics)
+        self._hook("on_log", self.step, {k: float(v) for k, v in metrics.items()})
+
+    def _hook(self, name: str, *args: Any) -> None:
+        for callback in self.callbacks:
+            hook = getattr(callback, name, None)
+            if hook is not None and hook(*args) is True and self.stopped_by is None:
+                self.stopped_by = f"{type(callback).__name__}.{name}"
+
+    def _sps(self) -> float:
+        return (self.step - self._step_start) / max(time.perf_counter() - self._t_start, 1e-9)
+
     def _save(self, path: Path, payload: dict[str, Any]) -> None:
         existed = path.exists()
         try:

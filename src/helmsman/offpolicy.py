@@ -19,7 +19,7 @@ from torch import nn
 
 from helmsman.buffers import Batch, ReplayBuffer
 from helmsman.config import RunSettings
-from helmsman.envs import check_finite, make_env, restore_env, snapshot_env
+from helmsman.envs import EnvRef, check_finite, restore_env, snapshot_env
 from helmsman.lifecycle import Session, TrainResult
 
 
@@ -86,12 +86,13 @@ class OffPolicyAlgorithm:
 
 
 def train(cfg: OffPolicyConfig, spec: Any, resume: bool = False, stop_at: int | None = None,
-          env_snapshot: bool = True) -> TrainResult:
-    """Train ``spec``'s algorithm as ``cfg`` says (see :meth:`AlgorithmSpec.train`)."""
-    with Session(cfg, spec.name, resume, stop_at, env_snapshot) as session:
+          **session: Any) -> TrainResult:
+    """Train ``spec``'s algorithm as ``cfg`` says (see :meth:`AlgorithmSpec.train`); ``session``
+    holds :class:`~helmsman.lifecycle.Session`'s options."""
+    with Session(cfg, spec.name, resume, stop_at, **session) as session:
         cfg, device = session.cfg, session.device
         obs_dim, action_dim, low, high = session.open_env()
-        env = make_env(cfg.env)
+        env = EnvRef.of(cfg).make()
         session.on_exit(lambda: env.close())
         algo = spec.build(cfg, obs_dim, action_dim, low, high, device)
         session.attach(algo.agent, algo.optimizers, algo.policy)

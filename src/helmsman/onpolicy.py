@@ -21,7 +21,7 @@ from torch import nn
 
 from helmsman.buffers import RolloutBuffer
 from helmsman.config import RunSettings
-from helmsman.envs import check_finite, make_vec_env, restore_vec_env, snapshot_vec_env
+from helmsman.envs import EnvRef, check_finite, make_vec_env, restore_vec_env, snapshot_vec_env
 from helmsman.lifecycle import Session, TrainResult
 from helmsman.nets import GaussianActor, mlp, optimizer_step, orthogonal_init
 from helmsman.normalize import RewardScaler
@@ -33,7 +33,7 @@ class OnPolicyConfig(RunSettings):
     """Settings every on-policy algorithm shares (each algorithm's config adds its own)."""
 
     env: str = "InvertedPendulum-v5"
-    """Gymnasium environment id; any env with a finite Box action space (MuJoCo ones too)."""
+    """Gymnasium environment id with a finite Box action space; package.module:EnvId imports the module that registers it."""
     log_every: int = 2_048
     """Env steps between rows of training metrics (written at rollout ends)."""
     num_envs: int = 1
@@ -157,10 +157,10 @@ def builder(make_optimizers: Callable[[ActorCritic, Any], Any], update: Callable
 
 # -- training -------------------------------------------------------------------------------------
 def train(cfg: OnPolicyConfig, spec: Any, resume: bool = False, stop_at: int | None = None,
-          env_snapshot: bool = True) -> TrainResult:
+          **session: Any) -> TrainResult:
     """Train ``spec``'s algorithm as ``cfg`` says (see :meth:`AlgorithmSpec.train`); a session that
     stops mid-rollout checkpoints the partly filled rollout."""
-    with Session(cfg, spec.name, resume, stop_at, env_snapshot) as session:
+    with Session(cfg, spec.name, resume, stop_at, **session) as session:
         cfg, device = session.cfg, session.device
         N, T = cfg.num_envs, cfg.n_steps
         obs_dim, action_dim, low, high = session.open_env()
@@ -179,7 +179,7 @@ def train(cfg: OnPolicyConfig, spec: Any, resume: bool = False, stop_at: int | N
 
         ckpt = session.restore()
         if ckpt is None:
-            vec = make_vec_env(cfg.env, N, cfg.vector)
+            vec = make_vec_env(EnvRef.of(cfg), N, cfg.vector)
             raw, _ = vec.reset(seed=cfg.seed)
             obs = observe(raw)
         else:
@@ -187,11 +187,11 @@ def train(cfg: OnPolicyConfig, spec: Any, resume: bool = False, stop_at: int | N
             scaler.load_state_dict(ckpt["reward_scaler"])
             loop = ckpt["loop"]
             if ckpt["envs"] is not None and cfg.vector == "sync" and session.env_snapshot:
-                vec = restore_vec_env(cfg.env, ckpt["envs"])
+                vec = restore_vec_env(EnvRef.of(cfg), ckpt["envs"])
                 ep_return, ep_length = loop["ep_return"].numpy().copy(), loop["ep_length"].numpy().copy()
                 obs = loop["obs"].to(device)
             else:  # not snapshotted (async, an env that does not pickle) or not trusted: fresh episodes
-                vec = make_vec_env(cfg.env, N, cfg.vector)
+                vec = make_vec_env(EnvRef.of(cfg), N, cfg.vector)
                 with torch.no_grad():
                     cut_rollout(buffer, agent.value(loop["obs"].to(device)))
                 raw, _ = vec.reset(seed=cfg.seed + session.step)

@@ -8,7 +8,7 @@ specs is :data:`helmsman.algos.ALGORITHMS`; the CLI, the Python API, sweeps and 
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
@@ -51,11 +51,15 @@ class AlgorithmSpec:
     def default_preset(self, env: str) -> str | None:
         return default_preset(env, self.presets)
 
+    def preset_name(self, env: str, preset: str | None = "auto") -> str | None:
+        """The preset ``preset`` stands for on ``env`` (``"auto"``: the env's own; ``None``: none)."""
+        return self.default_preset(env) if preset == "auto" else (None if preset in (None, "none") else preset)
+
     def make_config(self, env: str | None = None, preset: str | None = "auto", **overrides: Any) -> Any:
         """A config for ``env``: the defaults, then the preset (``"auto"``: by env id; ``None`` or
         ``"none"``: no preset), then its per-env values, then ``overrides``."""
         env = env or self.config.env
-        name = self.default_preset(env) if preset == "auto" else (None if preset in (None, "none") else preset)
+        name = self.preset_name(env, preset)
         if name is not None and name not in self.presets:
             choices = ", ".join([*self.presets, "none"])
             raise HelmsmanError(f"unknown preset {name!r} for {self.config.label}; choose one of {choices}.")
@@ -82,13 +86,16 @@ class AlgorithmSpec:
         return replace(stored, run_dir=str(run_dir), **config_values(self.config, overrides, "the settings given"))
 
     # -- training and loading -------------------------------------------------------------------
-    def train(self, cfg: Any, resume: bool = False, stop_at: int | None = None, env_snapshot: bool = True) -> Any:
+    def train(self, cfg: Any, resume: bool = False, stop_at: int | None = None, env_snapshot: bool = True,
+              callbacks: Sequence[Any] = (), origin: dict[str, Any] | None = None) -> Any:
         """Train as ``cfg`` says, writing the run folder; ``resume`` continues from ``last.pt``.
 
         ``stop_at`` ends the session after that many env steps, as a Ctrl-C would (a checkpoint
         is written): it lets tests and schedulers split one run into several sessions.
         ``env_snapshot=False`` resumes without unpickling the env snapshot in ``last.pt`` (fresh
-        episodes: not bit-exact, but no code from the file runs).
+        episodes: not bit-exact, but no code from the file runs). ``callbacks`` are
+        :class:`~helmsman.lifecycle.Callback` hooks; ``origin`` (the preset, a config file) is
+        recorded in ``config.json`` beside the config.
         """
         if not isinstance(cfg, self.config):
             raise HelmsmanError(f"{self.config.label} trains on a {self.config.__name__}, not a {type(cfg).__name__}.")
@@ -96,7 +103,7 @@ class AlgorithmSpec:
             from helmsman.offpolicy import train
         else:
             from helmsman.onpolicy import train
-        return train(cfg, self, resume, stop_at, env_snapshot)
+        return train(cfg, self, resume, stop_at, env_snapshot=env_snapshot, callbacks=callbacks, origin=origin)
 
     def policy_from_checkpoint(self, ckpt: dict, source: str | Path = "checkpoint") -> nn.Module:
         """The policy stored in a loaded checkpoint (best or last), in eval mode; no env is made:

@@ -46,9 +46,21 @@ class RunDir:
         return [p for p in (self.config, self.metrics, self.tb, self.last, self.best) if p.exists()]
 
 
-def write_config(run: RunDir, algo: str, config: Any) -> None:
+def write_config(run: RunDir, algo: str, config: Any, origin: dict[str, Any] | None = None) -> None:
+    """``config.json``: the algorithm, every setting and, when given, where they came from
+    (``origin``: the preset and the config file's path and content)."""
     payload = {"algo": algo, "config": asdict(config) if is_dataclass(config) else dict(config)}
+    if origin:
+        payload["origin"] = origin
     atomic_write(run.config, json.dumps(payload, indent=2))
+
+
+def read_origin(run: RunDir) -> dict[str, Any] | None:
+    """The ``origin`` a run's ``config.json`` recorded, if any."""
+    try:
+        return json.loads(run.config.read_text()).get("origin")
+    except (OSError, ValueError, AttributeError):
+        return None
 
 
 def read_config(path: str | os.PathLike) -> tuple[str, dict]:

@@ -316,7 +316,7 @@ def sweep(algo: str, env: str, *, seeds: Sequence[int] | str = "0-4",
         helmsman.sweep.sweep("sac", "Pendulum-v1", seeds="0-4", grid={"lr": [3e-4, 1e-3]},
                              steps=20_000, out="sweeps/pendulum")
     """
-    from helmsman.envs import check_box_env, make_env
+    from helmsman.envs import EnvRef, check_box_env
 
     seeds = parse_seeds(seeds) if isinstance(seeds, str) else tuple(int(s) for s in seeds)
     grid = {k: split_values(v) if isinstance(v, str) else list(v) for k, v in (grid or {}).items()}
@@ -331,7 +331,7 @@ def sweep(algo: str, env: str, *, seeds: Sequence[int] | str = "0-4",
 
     # Everything a user can get wrong fails here, before Ray starts: names, types, the env, the preset.
     configs = {t.key: space.spec.make_config(env, preset, **t.overrides, run_dir=str(out / t.key)) for t in trials}
-    probe = make_env(env)
+    probe = EnvRef.of(next(iter(configs.values()))).make()
     try:
         check_box_env(probe, algo)
     finally:
