@@ -1,0 +1,61 @@
+"""Gradient updates per second of one algorithm's update at a critic width, by torch thread count.
+
+Random transitions of HalfCheetah's shapes (17-d observations, 6-d actions) in a replay buffer;
+batch 256. Beside a busy core, run it while another process keeps one core busy.
+
+    python -m benchmarks.update_rate --algo crossq --width 512 --threads 1 2
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import tyro
+
+from benchmarks.common import run_main
+from helmsman.algos import get
+from helmsman.buffers import ReplayBuffer
+
+
+@dataclass(frozen=True)
+class Args:
+    algo: str = "sac"
+    """Algorithm whose update is timed (sac, td3, crossq, tqc)."""
+    width: int = 256
+    """Hidden width of the critics (and of SAC's and TD3's actor)."""
+    threads: tuple[int, ...] = (1, 2)
+    """Torch thread counts to time."""
+    updates: int = 60
+    """Updates timed per thread count (after 5 untimed ones)."""
+
+
+def rate(algo: str, width: int, threads: int, updates: int) -> float:
+    torch.set_num_threads(threads)
+    spec = get(algo)
+    extra = {"critic_hidden": (width, width)} if algo in ("crossq", "tqc") else {"hidden": (width, width)}
+    cfg = spec.make_config("HalfCheetah-v5", None, **extra)
+    built = spec.build(cfg, 17, 6, -np.ones(6), np.ones(6), torch.device("cpu"))
+    buffer = ReplayBuffer(10_000, 17, 6, torch.device("cpu"))
+    rng = np.random.default_rng(0)
+    for _ in range(2_000):
+        buffer.add(rng.normal(size=17), torch.as_tensor(rng.uniform(-1, 1, 6), dtype=torch.float32), 1.0,
+                   rng.normal(size=17), False, False)
+    for i in range(5):
+        built.update(buffer.sample(256), i)
+    t0 = time.perf_counter()
+    for i in range(updates):
+        built.update(buffer.sample(256), i)
+    return updates / (time.perf_counter() - t0)
+
+
+def main(args: Args) -> None:
+    for threads in args.threads:
+        print(f"{args.algo} width {args.width}, {threads} thread(s): "
+              f"{rate(args.algo, args.width, threads, args.updates):.1f} updates/s", flush=True)
+
+
+if __name__ == "__main__":
+    run_main(lambda: main(tyro.cli(Args)))
