@@ -193,3 +193,28 @@ def test_tensorboard_events_hold_the_csv_eval_returns(pendulum_run):
         rows = [(int(r["step"]), float(r["value"])) for r in csv.DictReader(f) if r["metric"] == "eval/return"]
     assert len(rows) >= 2 and [s for s, _ in tb] == [s for s, _ in rows]
     np.testing.assert_allclose([v for _, v in tb], [v for _, v in rows], rtol=1e-6)  # TB stores float32
+
+
+def test_a_report_of_mixed_runs_labels_each_by_algorithm_env_and_what_differs(tmp_path):
+    """Runs of several algorithms on two envs: labels stay short (no field of another algorithm)
+    and every env gets its own panel."""
+    from helmsman.algos import ALGORITHMS
+
+    rng = np.random.default_rng(0)
+    runs = []
+    for algo, env, extra in (("sac", "Pendulum-v1", {}), ("td3", "Pendulum-v1", {}), ("td3", "Pendulum-v1", {"tau": 0.01}),
+                             ("ppo", "InvertedPendulum-v5", {}), ("ppo", "InvertedPendulum-v5", {"lr": 1e-3})):
+        cfg = ALGORITHMS[algo].make_config(env, None, steps=300, run_dir="", **extra)
+        for seed in (0, 1):
+            run = RunDir(tmp_path / f"{algo}-{env}-{len(runs)}-s{seed}").create()
+            write_config(run, algo, cfg)
+            logger = MetricsLogger(run, tensorboard=False)
+            for step in (100, 200, 300):
+                logger.log(step, {"eval/return": float(rng.normal(-300 if env == "Pendulum-v1" else 500, 50))})
+            logger.close()
+        runs.append(algo)
+    result = report([tmp_path], tmp_path / "report")
+    labels = sorted(s["label"] for s in result.settings)
+    assert labels == ["PPO InvertedPendulum-v5 lr=0.0003", "PPO InvertedPendulum-v5 lr=0.001", "SAC Pendulum-v1",
+                      "TD3 Pendulum-v1 tau=0.005", "TD3 Pendulum-v1 tau=0.01"], labels
+    assert (tmp_path / "report" / "learning_curves.png").stat().st_size > 0

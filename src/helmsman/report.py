@@ -256,25 +256,35 @@ class Setting:
 
 
 def group_runs(runs: Sequence[RunData]) -> list[Setting]:
-    """Settings (runs with equal configs up to bookkeeping), labelled by the fields that differ."""
+    """Settings (runs with equal configs up to bookkeeping), labelled by what tells them apart: the
+    algorithm and the env where the runs span several, then the fields that differ between the
+    settings of the same algorithm on the same env (not every field of every algorithm)."""
     groups: dict[str, list[RunData]] = {}
     for run in runs:
         key = json.dumps(_setting_config(run), sort_keys=True, default=str)
         groups.setdefault(key, []).append(run)
     configs = [_setting_config(g[0]) for g in groups.values()]
-    names = list(dict.fromkeys(k for c in configs for k in c))
-    differ = [k for k in names if len({json.dumps(c.get(k), default=str) for c in configs}) > 1]
-    # One alias for several learning rates that move together (as `helmsman sweep --grid lr=` sets them).
-    lrs = [k for k in differ if k.endswith("_lr")]
-    collapse = len(lrs) > 1 and all(len({c.get(k) for k in lrs}) == 1 for c in configs)
+    algos, envs = {c["algo"] for c in configs}, {str(c.get("env")) for c in configs}
     settings = []
     for config, members in zip(configs, groups.values(), strict=True):
-        fields = {k: config.get(k) for k in differ if not (collapse and k in lrs)}
-        if collapse:
-            fields = {"lr": config.get(lrs[0]), **fields}
-        label = " ".join(f"{k}={format_value(v)}" for k, v in fields.items()) or f"{algo_label(config['algo'])} {config.get('env')}"
+        peers = [c for c in configs if c["algo"] == config["algo"] and c.get("env") == config.get("env")]
+        fields = _differing(peers, config)
+        prefix = ([algo_label(config["algo"])] if len(algos) > 1 else []) + ([str(config.get("env"))] if len(envs) > 1 else [])
+        label = " ".join(prefix + [f"{k}={format_value(v)}" for k, v in fields.items()])
+        label = label or f"{algo_label(config['algo'])} {config.get('env')}"
         settings.append(Setting(label, fields, config, sorted(members, key=lambda r: (r.config.get("seed", 0), str(r.path)))))
     return sorted(settings, key=lambda s: s.label)
+
+
+def _differing(peers: Sequence[dict[str, Any]], config: dict[str, Any]) -> dict[str, Any]:
+    """``config``'s values of the fields that differ among ``peers`` (one algorithm, one env); the
+    learning rates that move together (as ``helmsman sweep --grid lr=`` sets them) as one ``lr``."""
+    names = [k for k in dict.fromkeys(k for c in peers for k in c) if k not in ("algo", "env")]
+    differ = [k for k in names if len({json.dumps(c.get(k), default=str) for c in peers}) > 1]
+    lrs = [k for k in differ if k.endswith("_lr")]
+    collapse = len(lrs) > 1 and all(len({c.get(k) for k in lrs}) == 1 for c in peers)
+    fields = {k: config.get(k) for k in differ if not (collapse and k in lrs)}
+    return {"lr": config.get(lrs[0]), **fields} if collapse else fields
 
 
 def algo_label(name: Any) -> str:
@@ -383,24 +393,29 @@ def _plot(settings: Sequence[Setting], png: Path, x: str, metric: str, title: st
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(7.5, 4.5), layout="constrained")
+    envs = list(dict.fromkeys(str(st.config.get("env")) for st in settings))  # one panel per env
+    fig = Figure(figsize=(7.5 if len(envs) == 1 else 5.0 * min(len(envs), 3), 4.5 * -(-len(envs) // 3)),
+                 layout="constrained")
     FigureCanvasAgg(fig)
-    ax = fig.add_subplot()
     notes = []
-    for s in settings:
-        curve = s.curve()
-        if curve is None:
-            notes.append(f"{s.label}: its runs share no {x} range, so it has no curve.")
-            continue
-        grid, mean, low, high = curve
-        (line,) = ax.plot(grid, mean, label=f"{s.label} (n={len(s.runs)})", marker="o" if grid.size < 3 else None)
-        ax.fill_between(grid, low, high, color=line.get_color(), alpha=0.2, linewidth=0)
-    ax.set_xlabel("environment steps" if x == "steps" else "wall time (s since each run's first logged row)")
-    ax.set_ylabel(f"{metric} (mean, 95% bootstrap CI)")
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    if ax.lines:
-        ax.legend(fontsize="small")
+    for i, env in enumerate(envs):
+        ax = fig.add_subplot(-(-len(envs) // 3), min(len(envs), 3), i + 1)
+        for st in (st for st in settings if str(st.config.get("env")) == env):
+            curve = st.curve()
+            if curve is None:
+                notes.append(f"{st.label}: its runs share no {x} range, so it has no curve.")
+                continue
+            grid, mean, low, high = curve
+            (line,) = ax.plot(grid, mean, label=f"{st.label} (n={len(st.runs)})", marker="o" if grid.size < 3 else None)
+            ax.fill_between(grid, low, high, color=line.get_color(), alpha=0.2, linewidth=0)
+        ax.set_xlabel("environment steps" if x == "steps" else "wall time (s since each run's first logged row)")
+        ax.set_ylabel(f"{metric} (mean, 95% bootstrap CI)")
+        ax.set_title(title if len(envs) == 1 else env)
+        ax.grid(alpha=0.3)
+        if ax.lines:
+            ax.legend(fontsize="small")
+    if len(envs) > 1:
+        fig.suptitle(title)
     fig.savefig(png, dpi=120)
     return notes
 
