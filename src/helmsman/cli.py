@@ -233,6 +233,8 @@ class EvaluateArgs:
     """Sample actions instead of taking the deterministic mode."""
     json: bool = False
     """Print one JSON object instead of a sentence."""
+    action_filter: str | None = None
+    """Evaluate with this deployment filter instead of the run's (lowpass:ALPHA, ratelimit:MAX_DELTA, 'none')."""
 
 
 def _evaluate(argv: list[str]) -> int:
@@ -240,6 +242,9 @@ def _evaluate(argv: list[str]) -> int:
 
     args = tyro.cli(EvaluateArgs, args=argv, prog="helmsman evaluate")
     run = load(args.run_dir, args.checkpoint)
+    from helmsman.filters import with_filter
+
+    run.env = with_filter(run.env, args.action_filter)
     result = run.evaluate(args.episodes, args.seed, deterministic=not args.stochastic)
     result.update({"algo": run.algo, "env_id": run.env_id, "step": run.step})
     if args.json:
@@ -300,13 +305,15 @@ class EnjoyArgs:
     """Which checkpoint of a run folder (best falls back to last when absent)."""
     fps: float | None = None
     """Frames per second of the video (default: the env's render_fps, real time for MuJoCo)."""
+    action_filter: str | None = None
+    """Watch with this deployment filter instead of the run's (lowpass:ALPHA, ratelimit:MAX_DELTA, 'none')."""
 
 
 def _enjoy(argv: list[str]) -> int:
     from helmsman.enjoy import describe, enjoy
 
     args = tyro.cli(EnjoyArgs, args=argv, prog="helmsman enjoy")
-    result = enjoy(args.run_dir, args.episodes, args.video, args.seed, args.checkpoint, args.fps)
+    result = enjoy(args.run_dir, args.episodes, args.video, args.seed, args.checkpoint, args.fps, args.action_filter)
     print(describe(result))
     return 0
 

@@ -38,6 +38,8 @@ class RunSettings:
     """package.module:function returning the env, called instead of gym.make (env then only names it)."""
     env_spec: str = ""
     """A Gymnasium EnvSpec as JSON (set by helmsman.train for an env instance, wrappers included)."""
+    action_filter: str = ""
+    """lowpass:ALPHA or ratelimit:MAX_DELTA ([-1, 1] scale) between the policy and the env, in training, evaluation and enjoy."""
     steps: int = 1_000_000
     """Total environment steps (summed over parallel envs)."""
     seed: int = 0
@@ -66,6 +68,8 @@ class RunSettings:
         return [
             (self.steps >= 1, "steps must be at least 1"),
             (self.seed >= 0, "seed must be 0 or more (Gymnasium seeds are non-negative)"),
+            (not self.action_filter or _valid_filter(self.action_filter),
+             "action_filter must be lowpass:ALPHA with ALPHA in (0, 1] or ratelimit:MAX_DELTA with MAX_DELTA > 0"),
             (self.threads >= 0, "threads must be 0 (torch's default) or more"),
             (min(self.eval_every, self.log_every, self.checkpoint_every, self.eval_episodes) >= 1,
              "eval_every, eval_episodes, log_every and checkpoint_every must be at least 1"),
@@ -93,6 +97,16 @@ class RunSettings:
         for ok, message in self.checks():
             if not ok:
                 raise HelmsmanError(f"invalid {self.label} config: {message}.")
+
+
+def _valid_filter(text: str) -> bool:
+    from helmsman.filters import parse_filter
+
+    try:
+        parse_filter(text)
+    except HelmsmanError:
+        return False
+    return True
 
 
 # -- type checks ------------------------------------------------------------------------------------

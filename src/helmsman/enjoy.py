@@ -84,6 +84,7 @@ def enjoy(
     seed: int = 0,
     checkpoint: Literal["best", "last"] = "best",
     fps: float | None = None,
+    action_filter: str | None = None,
 ) -> EnjoyResult:
     """Run ``episodes`` deterministic episodes (episode ``i`` from ``reset(seed=seed + i)``).
 
@@ -101,7 +102,9 @@ def enjoy(
         # Before any env exists: the backend is chosen when the first MuJoCo renderer is made.
         os.environ.setdefault("MUJOCO_GL", "egl")
     run = load(run_dir, checkpoint)
-    env = (run.env or EnvRef(run.env_id)).make(render_mode="rgb_array" if video is not None else None)
+    from helmsman.filters import with_filter
+
+    env = with_filter(run.env or EnvRef(run.env_id), action_filter).make(render_mode="rgb_array" if video is not None else None)
     if video is not None:
         fps = float(fps if fps is not None else env.metadata.get("render_fps") or 30)
     writer, frames = None, 0

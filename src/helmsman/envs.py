@@ -36,17 +36,28 @@ class EnvRef:
     kwargs: tuple[str, ...] = ()
     factory: str = ""
     spec: str = ""
+    action_filter: str = ""
+    """A deployment filter (:mod:`helmsman.filters`) wrapped around the env, when set."""
 
     @classmethod
     def of(cls, cfg: Any) -> EnvRef:
         """The env of a config (or of a config's dict, as a checkpoint stores it)."""
         get = cfg.get if isinstance(cfg, Mapping) else (lambda k, d: getattr(cfg, k, d))
-        return cls(get("env", ""), tuple(get("env_kwargs", ())), get("env_factory", ""), get("env_spec", ""))
+        return cls(get("env", ""), tuple(get("env_kwargs", ())), get("env_factory", ""), get("env_spec", ""),
+                   get("action_filter", ""))
 
     def keyword_arguments(self) -> dict[str, Any]:
         return parse_env_kwargs(self.kwargs)
 
     def make(self, render_mode: str | None = None) -> gym.Env:
+        env = self._make(render_mode)
+        if self.action_filter:
+            from helmsman.filters import ActionFilter
+
+            env = ActionFilter(env, self.action_filter)
+        return env
+
+    def _make(self, render_mode: str | None) -> gym.Env:
         kwargs: dict[str, Any] = {} if render_mode is None else {"render_mode": render_mode}
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # MuJoCo model deprecation chatter
@@ -304,8 +315,9 @@ def evaluate_policy(policy: Policy, env: gym.Env, episodes: int, seed: int, dete
         done, ep_return, actions = False, 0.0, []
         while not done:
             action = policy.act(obs, deterministic=deterministic)
-            actions.append(action)
             obs, reward, terminated, truncated, _ = env.step(action)
+            applied = getattr(env, "applied_action", None)  # what a deployment filter passed on
+            actions.append(action if applied is None else applied)
             ep_return += float(reward)
             done = terminated or truncated
         returns.append(ep_return)
