@@ -63,6 +63,7 @@ def _train_usage() -> str:
     width = max(map(len, ALGORITHMS))
     lines = "\n".join(f"  {name:<{width}}  {spec.summary}" for name, spec in ALGORITHMS.items())
     return ("usage: helmsman train ALGO [FLAGS]      train an agent; 'helmsman train ALGO --help' lists its flags\n"
+            "       helmsman train ALGO --config FILE [FLAGS]  settings from a TOML/JSON/YAML file; flags override it\n"
             "       helmsman train --resume RUN_DIR  continue a run from its last checkpoint\n\n"
             f"algorithms:\n{lines}\n")
 
