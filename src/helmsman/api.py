@@ -52,7 +52,7 @@ class Run:
 def evaluate(policy: Any, env_id: str | EnvRef, algo: str, episodes: int, seed: int, deterministic: bool = True) -> dict[str, Any]:
     if episodes < 1:
         raise HelmsmanError(f"episodes must be at least 1, got {episodes}.")
-    env = (env_id if isinstance(env_id, EnvRef) else EnvRef(env_id)).make()
+    env = EnvRef.of(env_id).make()
     check_box_env(env, algo)
     try:
         return evaluate_policy(policy, env, episodes, seed, deterministic)

@@ -104,7 +104,7 @@ def enjoy(
     run = load(run_dir, checkpoint)
     from helmsman.filters import with_filter
 
-    env = with_filter(run.env or EnvRef(run.env_id), action_filter).make(render_mode="rgb_array" if video is not None else None)
+    env = with_filter(EnvRef.of(run.env or run.env_id), action_filter).make(render_mode="rgb_array" if video is not None else None)
     if video is not None:
         fps = float(fps if fps is not None else env.metadata.get("render_fps") or 30)
     writer, frames = None, 0

@@ -41,7 +41,12 @@ class EnvRef:
 
     @classmethod
     def of(cls, cfg: Any) -> EnvRef:
-        """The env of a config (or of a config's dict, as a checkpoint stores it)."""
+        """The env of a config (or of a config's dict, as a checkpoint stores it); an env id or an
+        :class:`EnvRef` stands for itself."""
+        if isinstance(cfg, EnvRef):
+            return cfg
+        if isinstance(cfg, str):
+            return cls(cfg)
         get = cfg.get if isinstance(cfg, Mapping) else (lambda k, d: getattr(cfg, k, d))
         return cls(get("env", ""), tuple(get("env_kwargs", ())), get("env_factory", ""), get("env_spec", ""),
                    get("action_filter", ""))
@@ -355,7 +360,7 @@ def make_vec_env(env_id: str | EnvRef, num_envs: int, vector: VectorMode = "sync
         raise HelmsmanError(f"unknown vector mode {vector!r}; use 'sync' or 'async'.")
     if num_envs < 1:
         raise HelmsmanError(f"num_envs must be at least 1, got {num_envs}.")
-    ref = env_id if isinstance(env_id, EnvRef) else EnvRef(env_id)
+    ref = EnvRef.of(env_id)
     ref.make().close()  # one-sentence errors for unknown ids, in this process
     mode = gym.vector.AutoresetMode.SAME_STEP
     if envs is not None:

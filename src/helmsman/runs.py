@@ -85,9 +85,8 @@ def default_run_dir(run_dir: str, env: str, algo: str, seed: int) -> str:
 
 
 def refuse_overwrite(run: RunDir) -> None:
-    """A fresh run never writes over a folder that holds a run's files: say how to resume instead."""
-    if run.path.exists() and not run.path.is_dir():
-        raise HelmsmanError(f"--run-dir {str(run.path)!r} is a file, not a folder; choose another --run-dir.")
+    """A fresh run never writes over a folder that holds a run's files: say how to resume instead
+    (a ``--run-dir`` that is a file was refused by :meth:`RunLock.acquire`, which comes first)."""
     found = run.run_files()
     if run.last in found:
         raise HelmsmanError(
