@@ -286,11 +286,11 @@ def test_discretization_counts_match_dqn_grid_refusal():
                 assert dqn_grid.check_grid(k, m, 256, 256, dz.MAX_ACTIONS, "env") == k**m
 
 
-@pytest.mark.slow  # about 25 s: ten short runs and two SB3 peers on Pendulum
+@pytest.mark.slow  # about 15 s: ten short runs and two SB3 peers on Pendulum, two at a time
 def test_smoothness_quick_run(tmp_path, monkeypatch):
     from helmsman.studies import smoothness as sm
 
-    table = STUDIES["smoothness"].run(tmp_path, quick=True)
+    table = STUDIES["smoothness"].run(tmp_path, quick=True, jobs=2)  # two worker processes
     rows = {line.split("|")[2].strip(): line for line in table.splitlines() if line.startswith("| Pendulum-v1")}
     assert {v.label for v in sm.VARIANTS} <= set(rows)
     # the filtered policy is the plain one evaluated behind the filter: no run of its own

@@ -14,6 +14,7 @@ its numbers are not measurements.
 from __future__ import annotations
 
 import importlib
+import inspect
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
@@ -65,6 +66,8 @@ class StudyArgs:
     """Base seed of the study."""
     envs: tuple[str, ...] = ()
     """Envs to run, for the studies that take a choice (smoothness); default: the study's own."""
+    jobs: int = 1
+    """Trainings at a time, one torch thread each, for the studies that run them in parallel (smoothness)."""
 
 
 def main(argv: list[str]) -> int:
@@ -86,11 +89,15 @@ def main(argv: list[str]) -> int:
     out.mkdir(parents=True, exist_ok=True)
     extra = {}
     if args.envs:
-        import inspect
-
         if "envs" not in inspect.signature(module.run).parameters:
             raise HelmsmanError(f"the {args.name} study runs its own envs; drop --envs.")
         extra["envs"] = args.envs
+    if args.jobs != 1:
+        if args.jobs < 1:
+            raise HelmsmanError(f"--jobs must be 1 or more, got {args.jobs}.")
+        if "jobs" not in inspect.signature(module.run).parameters:
+            raise HelmsmanError(f"the {args.name} study trains one run at a time; drop --jobs.")
+        extra["jobs"] = args.jobs
     table = module.run(out, quick=args.quick, seed=args.seed, **extra)
     print(table)
     print(f"\nReport written to {out / 'report.md'}.")

@@ -137,37 +137,104 @@ def sb3_peer(algo: str, env_id: str, seed: int, base: dict[str, Any], quick: boo
     return eval_metrics(evaluate_policy(Policy(), EnvRef(env_id).make(), episodes, seed + EVAL_SEED_OFFSET))
 
 
-def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = ()) -> str:
-    """Train every variant on every env and seed, write ``out/report.md``, return the main table."""
+@dataclass(frozen=True)
+class Task:
+    """One training of the study: a helmsman variant, or an SB3 peer where ``peer`` is set."""
+
+    env: str
+    seed: int
+    label: str
+    algo: str
+    overrides: dict[str, Any] = field(default_factory=dict)
+    peer: bool = False
+
+    @property
+    def name(self) -> str:
+        return f"{slug(self.label)}-{self.env}-s{self.seed}"
+
+
+def plan(envs: tuple[str, ...], seeds: list[int]) -> list[Task]:
+    """Every training of the study, env by env and seed by seed (filtered variants train nothing)."""
+    tasks = []
+    for env_id in envs:
+        for s in seeds:
+            tasks += [Task(env_id, s, v.label, v.algo, v.overrides) for v in VARIANTS if not v.deploy_filter]
+            tasks += [Task(env_id, s, label, algo, peer=True) for label, algo in PEERS]
+    return tasks
+
+
+def result_path(out: Path, task: Task) -> Path:
+    return out / "results" / f"{task.name}.json"
+
+
+def perform(out: Path, task: Task, quick: bool) -> dict[str, float | None] | None:
+    """Train ``task``, store its final ``eval/*`` metrics in ``out/results`` and return them
+    (None for a peer whose library is not installed). A module-level function, so that
+    :func:`run` can hand it to worker processes."""
+    base = dict(settings(task.algo, task.env, quick), threads=1)
+    if task.peer:
+        base.pop("threads")
+        final = sb3_peer(task.algo, task.env, task.seed, base, quick)
+        if final is None:
+            return None
+    else:
+        o = train_run(out, task.algo, slug(task.label), task.env, task.seed, base, **task.overrides)
+        final = {k: o.last(k) for k in METRICS} if o.error is None else {k: None for k in METRICS}
+        if o.error is not None:
+            final["error"] = o.error
+    path = result_path(out, task)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(final, indent=1))
+    return final
+
+
+def stored(out: Path, task: Task, quick: bool) -> dict[str, float | None] | None:
+    """The result of a training an earlier (cut) session of the study completed, else None."""
+    path = result_path(out, task)
+    if path.exists():
+        return json.loads(path.read_text())
+    if not task.peer:  # a run folder from before results were stored
+        return finished(out / "runs" / task.name, settings(task.algo, task.env, quick)["steps"])
+    return None
+
+
+def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (), jobs: int = 1) -> str:
+    """Train every variant on every env and seed (``jobs`` trainings at a time, one torch thread
+    each), write ``out/report.md``, return the main table."""
     t0 = time.perf_counter()
     out, envs = Path(out), tuple(envs) or (("Pendulum-v1",) if quick else ENVS)
     seeds = [seed] if quick else [seed + i for i in range(SEEDS)]
+    tasks = plan(envs, seeds)
+    results = [stored(out, t, quick) for t in tasks]
+    pending = [i for i, r in enumerate(results) if r is None]
+    if jobs <= 1:
+        for i in pending:
+            t = tasks[i]
+            log(f"{NAME}: {t.label} on {t.env}, seed {t.seed}")
+            results[i] = perform(out, t, quick)
+    elif pending:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = [(i, pool.submit(perform, out, tasks[i], quick)) for i in pending]
+            for i, future in futures:
+                results[i] = future.result()
+                log(f"{NAME}: {tasks[i].label} on {tasks[i].env}, seed {tasks[i].seed} done")
+
     finals: dict[tuple[str, str], list[dict[str, float | None]]] = {}
     for env_id in envs:
         for s in seeds:
-            for v in VARIANTS:
+            for v in VARIANTS + tuple(Variant(label, algo) for label, algo in PEERS):
                 if v.deploy_filter:
-                    plain = next(p for p in VARIANTS if p.algo == v.algo and not p.overrides and not p.deploy_filter)
-                    run_dir = out / "runs" / f"{slug(plain.label)}-{env_id}-s{s}"
+                    run_dir = out / "runs" / Task(env_id, s, v.algo.upper(), v.algo).name
                     if (run_dir / "checkpoints").exists():
-                        episodes = 1 if quick else 10
                         finals.setdefault((env_id, v.label), []).append(
-                            evaluate_filtered(run_dir, v.deploy_filter, episodes, s))
+                            evaluate_filtered(run_dir, v.deploy_filter, 1 if quick else 10, s))
                     continue
-                base = settings(v.algo, env_id, quick)
-                done = finished(out / "runs" / f"{slug(v.label)}-{env_id}-s{s}", base["steps"])
-                if done is not None:  # a run an earlier (cut) session of the study completed
-                    finals.setdefault((env_id, v.label), []).append(done)
-                    continue
-                log(f"{NAME}: {v.label} on {env_id}, seed {s}")
-                o = train_run(out, v.algo, slug(v.label), env_id, s, base, **v.overrides)
-                finals.setdefault((env_id, v.label), []).append(
-                    {k: o.last(k) for k in METRICS} if o.error is None else {k: None for k in METRICS})
-            for label, algo in PEERS:
-                log(f"{NAME}: {label} on {env_id}, seed {s}")
-                peer = sb3_peer(algo, env_id, s, settings(algo, env_id, quick), quick)
-                if peer is not None:
-                    finals.setdefault((env_id, label), []).append(peer)
+                found = next(r for t, r in zip(tasks, results, strict=True) if (t.env, t.seed, t.label) == (env_id, s, v.label))
+                if found is not None:
+                    finals.setdefault((env_id, v.label), []).append(found)
 
     table = results_table(finals, envs)
     scatter = plot_tradeoff(finals, envs, out / "return-vs-jerk.png")
