@@ -303,9 +303,9 @@ def test_smoothness_quick_run(tmp_path, monkeypatch):
         raise AssertionError("a finished run was trained again")
 
     monkeypatch.setattr(sm, "train_run", no_training)
+    monkeypatch.setattr(sm, "sb3_peer", no_training)
     again = STUDIES["smoothness"].run(tmp_path, quick=True)
-    assert [line for line in again.splitlines() if "SB3" not in line] == [
-        line for line in table.splitlines() if "SB3" not in line]
+    assert again == table  # the SB3 peers' results are stored too
 
 
 def test_envs_are_refused_by_a_study_that_runs_its_own(tmp_path):
