@@ -4,6 +4,7 @@ preset for HalfCheetah-v5, as ``benchmarks.sample_efficiency`` gives both librar
 replay buffers filled with the same random transitions, batch 256, interleaved repetitions.
 
     python -m benchmarks.peer_updates --algo crossq --threads 1
+    python -m benchmarks.peer_updates --algo crossq --threads 1 --compile
     python -m benchmarks.peer_updates --algo sac --threads 2
 """
 
@@ -21,7 +22,7 @@ from benchmarks.common import interleave, machine, median, run_main
 from benchmarks.sample_efficiency import Job, helmsman_config, sb3_model
 from helmsman.buffers import ReplayBuffer
 from helmsman.envs import make_env
-from helmsman.nets import autocast
+from helmsman.nets import autocast, compile_update
 
 ENV = "HalfCheetah-v5"
 
@@ -36,6 +37,9 @@ class Args:
     """Updates per timing."""
     reps: int = 3
     """Interleaved repetitions; medians are printed."""
+    compile: bool = False
+    """Also time helmsman bf16 with ``--compile`` (torch.compile of the whole update; one compiled
+    agent per process, since dynamo's cache is keyed on the update's code)."""
 
 
 def transitions(n: int = 5_000, seed: int = 0) -> list[tuple]:
@@ -44,10 +48,11 @@ def transitions(n: int = 5_000, seed: int = 0) -> list[tuple]:
              rng.normal(size=17).astype(np.float32)) for _ in range(n)]
 
 
-def helmsman_runner(algo: str, precision: str, data: list[tuple], updates: int):
+def helmsman_runner(algo: str, precision: str, data: list[tuple], updates: int, compiled: bool = False):
     cfg = helmsman_config(Job("helmsman", algo, ENV, 0), 100_000, 10_000, Path("unused"))
     torch.manual_seed(0)
     built = get_spec(algo).build(cfg, 17, 6, -np.ones(6), np.ones(6), torch.device("cpu"))
+    update = compile_update(built.update, torch.device("cpu")) if compiled else built.update
     buffer = ReplayBuffer(len(data), 17, 6)
     for obs, action, reward, next_obs in data:
         buffer.add(obs, action, reward, next_obs, False, False)
@@ -56,7 +61,7 @@ def helmsman_runner(algo: str, precision: str, data: list[tuple], updates: int):
     def run(n: int) -> None:
         with autocast(precision, torch.device("cpu")):
             for _ in range(n):
-                built.update(buffer.sample(cfg.batch_size), state["index"])
+                update(buffer.sample(cfg.batch_size), state["index"])
                 state["index"] += 1
 
     run(5)
@@ -98,11 +103,13 @@ def main() -> None:
     runners = {"helmsman float32": helmsman_runner(args.algo, "float32", data, args.updates),
                "helmsman bf16": helmsman_runner(args.algo, "bf16", data, args.updates),
                peer: sb3_runner(args.algo, data, args.updates)}
+    if args.compile:
+        runners["helmsman bf16 compile"] = helmsman_runner(args.algo, "bf16", data, args.updates, compiled=True)
     values = interleave(runners, args.reps, args.algo)
     rates = {k: median(v) for k, v in values.items()}
     print(f"\n{machine()}; {args.algo} on {ENV} shapes, batch 256, {args.threads} thread(s)")
     for name, rate in rates.items():
-        print(f"{name:18s} {rate:7.1f} updates/s  {1e3 / rate:6.2f} ms/update  {rate / rates[peer]:.2f}x {peer}")
+        print(f"{name:22s} {rate:7.1f} updates/s  {1e3 / rate:6.2f} ms/update  {rate / rates[peer]:.2f}x {peer}")
 
 
 if __name__ == "__main__":

@@ -158,6 +158,42 @@ def autocast(precision: str, device: torch.device) -> Any:
     return torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16")
 
 
+def compile_update(update: Callable[..., Any], device: torch.device) -> Callable[..., Any]:
+    """``torch.compile`` of a whole update as the loop calls it (``--compile``): the losses, their
+    backward and the optimizers' steps, compiled by inductor at the first calls (graphs break at
+    ``zero_grad`` and ``backward``; the pieces between are fused). On CPU inductor builds C++ kernels,
+    so it needs a C++ compiler; a failure to compile is one sentence, not inductor's traceback.
+    benchmarks/RESULTS.md ("torch.compile") says where it pays: CrossQ's many batch-norm
+    elementwise ops fuse, SAC's small update gets slower."""
+    import shutil
+
+    from helmsman.errors import HelmsmanError
+
+    if device.type == "cpu" and not any(shutil.which(c) for c in ("g++", "c++", "clang++")):
+        raise HelmsmanError("--compile needs a C++ compiler on CPU (torch's inductor builds its kernels with one): "
+                            "install g++, or drop --compile.")
+    import logging
+
+    # the optimizers' step() opens a profiler range that dynamo drops; it says so once, to no end
+    logging.getLogger("torch._dynamo.variables.ctx_manager").addFilter(
+        lambda record: not str(record.msg).startswith("Profiler record function"))
+    compiled = torch.compile(update)
+    first = [True]
+
+    def call(*args: Any) -> Any:
+        if not first[0]:
+            return compiled(*args)
+        try:
+            out = compiled(*args)
+        except torch._dynamo.exc.BackendCompilerFailed as exc:
+            raise HelmsmanError(f"torch.compile could not compile this update ({type(exc.inner_exception).__name__}: "
+                                f"{str(exc.inner_exception).splitlines()[0][:200]}); drop --compile.") from exc
+        first[0] = False
+        return out
+
+    return call
+
+
 def add_obs_norm(actor: nn.Module, obs_dim: int, enabled: bool) -> None:
     """Give an off-policy actor its ``obs_norm``: an :class:`ObsNormalizer` whose statistics the
     training loop updates (``--norm-obs``), or the identity. The actor's raw-observation entry

@@ -38,7 +38,7 @@ from helmsman.envs import (
 )
 from helmsman.errors import HelmsmanError
 from helmsman.lifecycle import Session, TrainResult
-from helmsman.nets import PRECISIONS, autocast, resolve_precision
+from helmsman.nets import PRECISIONS, autocast, compile_update, resolve_precision
 from helmsman.noise import GsdeNoise, NoiseBank, NoiseProcess, NoiseSettings, WhiteNoise, noise_seed
 from helmsman.normalize import ObsNormalizer
 
@@ -64,6 +64,10 @@ class OffPolicyConfig(RunSettings):
     """Matrix products of the updates: float32, bf16 (bfloat16 autocast; float32 weights, optimizer
     state, losses, targets and log-probabilities) or auto (bf16 from 512-wide layers on hardware
     with bfloat16 units)."""
+    compile: bool = False
+    """torch.compile each update (losses, backward, optimizer steps; inductor, a C++ compiler on CPU;
+    about 30 s of compiling at the first updates). Pays where many elementwise ops fuse (CrossQ's
+    batch renorm), not on small SAC/TD3 updates."""
     norm_obs: bool = False
     """Normalize observations by their running mean and std (updated from every observation
     collected; the networks see normalized ones; the saved and exported policy normalizes raw
@@ -184,6 +188,7 @@ def train(cfg: OffPolicyConfig, spec: Any, resume: bool = False, stop_at: int | 
         norm = obs_normalizer(cfg, spec.name, algo.policy)
         widths = [w for name in ("hidden", "critic_hidden") for w in getattr(cfg, name, ())]
         precision = resolve_precision(cfg.precision, device, widths)
+        update = compile_update(algo.update, device) if cfg.compile else algo.update
         probe = session.eval_env  # the env's goal layout and time limit (HER, noise): the same env
         buffer = make_buffer(cfg, probe, obs_dim, action_dim, device)
         noise = NoiseBank([exploration_noise(cfg, action_dim, probe, i) for i in range(N)])
@@ -259,7 +264,7 @@ def train(cfg: OffPolicyConfig, spec: Any, resume: bool = False, stop_at: int | 
                 if norm is not None:  # raw in the buffer, normalized with today's statistics
                     batch = batch._replace(obs=norm(batch.obs), next_obs=norm(batch.next_obs))
                 with autocast(precision, device):
-                    session.acc.add(algo.update(batch, index))
+                    session.acc.add(update(batch, index))
 
             session.periodic(snapshot)
         session.finish(snapshot)
