@@ -298,6 +298,13 @@ def test_smoothness_quick_run(tmp_path, monkeypatch):
     assert all(rows[label].split("|")[5].strip() == "" for label in ("TD3", "SAC", "PPO"))  # no change vs itself
     assert rows["SAC + CAPS"].split("|")[5].strip().endswith("%")
     assert (tmp_path / "report.md").exists() and (tmp_path / "return-vs-jerk.png").exists()
+    grid = (tmp_path / "report.md").read_text().split("## CAPS weights")[1]
+    for algo, weights in sm.CAPS_GRID.items():  # plain (0), --caps (1) and the grid's weights, per algorithm
+        found = {line.split("|")[2].strip() for line in grid.splitlines() if line.startswith(f"| {algo.upper()} ")}
+        assert found == {f"{w:g}" for w in (0.0, 1.0, *weights)}, (algo, found)
+    # one best weight per algorithm (the plain one always qualifies)
+    rows = [line for line in grid.splitlines() if line.startswith("| ")]
+    assert sum(line.split("|")[-2].strip() == "best" for line in rows) == len(sm.CAPS_GRID)
     # a rerun (as after a cut) reads the finished runs instead of training them again
     def no_training(*args, **kwargs):
         raise AssertionError("a finished run was trained again")

@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from helmsman.caps import DEFAULT_SIGMA
 from helmsman.studies._report import (
     command_line,
     figure,
@@ -71,6 +72,15 @@ VARIANTS = (
     Variant("PPO + Beta", "ppo", {"dist": "beta"}), Variant(f"PPO + {FILTER}", "ppo", deploy_filter=FILTER),
 )
 PEERS = (("SB3 SAC + gSDE", "sac"), ("SB3 PPO + gSDE", "ppo"))
+# CAPS's weights (lambda_T = lambda_S = w) beside --caps's default of 1, on the grid env: the
+# actor losses differ in scale (TD3's and SAC's are Q-values, PPO's a normalized advantage), so
+# each algorithm gets its own range.
+CAPS_GRID_ENV = "Pendulum-v1"
+CAPS_GRID = {"td3": (10.0, 100.0), "sac": (10.0, 100.0), "ppo": (0.1, 10.0)}
+
+
+def caps_variant(algo: str, weight: float) -> Variant:
+    return Variant(f"{algo.upper()} + CAPS x{weight:g}", algo, {"caps_temporal": weight, "caps_spatial": weight})
 
 
 def settings(algo: str, env: str, quick: bool) -> dict[str, Any]:
@@ -160,6 +170,9 @@ def plan(envs: tuple[str, ...], seeds: list[int]) -> list[Task]:
         for s in seeds:
             tasks += [Task(env_id, s, v.label, v.algo, v.overrides) for v in VARIANTS if not v.deploy_filter]
             tasks += [Task(env_id, s, label, algo, peer=True) for label, algo in PEERS]
+    if CAPS_GRID_ENV in envs:  # after the main table's runs
+        tasks += [Task(CAPS_GRID_ENV, s, v.label, v.algo, v.overrides) for s in seeds
+                  for algo, weights in CAPS_GRID.items() for v in (caps_variant(algo, w) for w in weights)]
     return tasks
 
 
@@ -236,6 +249,10 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
                 if found is not None:
                     finals.setdefault((env_id, v.label), []).append(found)
 
+    grid: dict[tuple[str, float], list[dict[str, float | None]]] = {}
+    for t, r in zip(tasks, results, strict=True):
+        if "CAPS x" in t.label and r is not None:
+            grid.setdefault((t.algo, t.overrides["caps_temporal"]), []).append(r)
     table = results_table(finals, envs)
     scatter = plot_tradeoff(finals, envs, out / "return-vs-jerk.png")
     sections = [
@@ -244,6 +261,11 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
          "of the plain return's magnitude; 'smoother at <= 5% loss' needs a lower mean jerk and a return "
          f"no more than 5% below plain.\n\n{table}\n\n{image(scatter, 'return against jerk')}"),
     ]
+    if grid:
+        sections.append(("CAPS weights", f"{CAPS_GRID_ENV}, lambda_T = lambda_S = w, sigma {DEFAULT_SIGMA:g}; "
+                         "w = 0 is the plain recipe and w = 1 is `--caps`, from the table above. 'best' is the "
+                         "weight with the lowest mean jerk among those within 5% of the plain return.\n\n"
+                         + caps_grid_table(finals, grid)))
     write_report(out, "Study: smooth control", sections, measured=__doc__ or "",
                  command=command_line(NAME, out, quick, seed) + "".join(f" --envs {e}" for e in envs if envs != ENVS),
                  seconds=time.perf_counter() - t0)
@@ -263,6 +285,26 @@ def finished(run_dir: Path, steps: int) -> dict[str, float] | None:
     if not evals or evals[-1][0] < steps:
         return None
     return {k: metrics[k][-1][1] if metrics.get(k) else None for k in METRICS}
+
+
+def caps_grid_table(finals: dict, grid: dict) -> str:
+    """Return and jerk by CAPS weight per algorithm (0: plain, 1: the --caps default)."""
+    rows = []
+    for algo in CAPS_GRID:
+        runs = {0.0: finals.get((CAPS_GRID_ENV, algo.upper())), 1.0: finals.get((CAPS_GRID_ENV, f"{algo.upper()} + CAPS"))}
+        runs.update({w: r for (a, w), r in grid.items() if a == algo})
+        plain = _mean([r["eval/return"] for r in runs[0.0]]) if runs[0.0] else None
+        means = {w: (_mean([r["eval/return"] for r in rs]), _mean([r["eval/action_jerk"] for r in rs]))
+                 for w, rs in runs.items() if rs}
+        ok = {w: j for w, (ret, j) in means.items()
+              if None not in (ret, j, plain) and ret >= plain - 0.05 * abs(plain)}
+        best = min(ok, key=ok.get) if ok else None
+        for w in sorted(means):
+            rows.append([algo.upper(), f"{w:g}", len(runs[w]), mean_std([r["eval/return"] for r in runs[w]]),
+                         mean_std([r["eval/action_jerk"] for r in runs[w]]),
+                         mean_std([r["eval/high_freq_power"] for r in runs[w]]), "best" if w == best else ""])
+    return markdown_table(["algo", "w", "seeds", "final eval return", "mean |a_t - a_t-1|",
+                           "power above Nyquist/4", ""], rows)
 
 
 def slug(label: str) -> str:
