@@ -2,10 +2,14 @@
 and precision (float32, or bf16 autocast as ``--precision bf16`` runs it; interleaved repetitions).
 
 Random transitions of HalfCheetah's shapes (17-d observations, 6-d actions) in a replay buffer;
-batch 256. Beside a busy core, run it while another process keeps one core busy.
+batch 256 unless ``--batch`` says otherwise (several batch sizes print updates/s and transitions
+learned from per second, batch x updates/s, the regime question of FastTD3-style recipes: many
+envs, large batches, fewer updates per transition). Beside a busy core, run it while another
+process keeps one core busy.
 
     python -m benchmarks.update_rate --algo crossq --width 512 --threads 1 2
     python -m benchmarks.update_rate --algo crossq --width 512 1024 --threads 1 --precision float32 bf16 --reps 3
+    python -m benchmarks.update_rate --algo td3 --width 256 --threads 1 --batch 256 1024 4096 --reps 3
 """
 
 from __future__ import annotations
@@ -37,9 +41,11 @@ class Args:
     """Precisions to time: float32, bf16."""
     reps: int = 1
     """Repetitions, interleaved over the precisions; the median is printed."""
+    batch: tuple[int, ...] = (256,)
+    """Batch sizes to time."""
 
 
-def rate(algo: str, width: int, threads: int, updates: int, precision: str = "float32") -> float:
+def rate(algo: str, width: int, threads: int, updates: int, precision: str = "float32", batch: int = 256) -> float:
     torch.set_num_threads(threads)
     spec = get(algo)
     extra = {"critic_hidden": (width, width)} if algo in ("crossq", "tqc") else {"hidden": (width, width)}
@@ -53,16 +59,24 @@ def rate(algo: str, width: int, threads: int, updates: int, precision: str = "fl
     device = torch.device("cpu")
     with autocast(precision, device):
         for i in range(5):
-            built.update(buffer.sample(256), i)
+            built.update(buffer.sample(batch), i)
         t0 = time.perf_counter()
         for i in range(updates):
-            built.update(buffer.sample(256), i)
+            built.update(buffer.sample(batch), i)
         return updates / (time.perf_counter() - t0)
 
 
 def main(args: Args) -> None:
     for width in args.width:
         for threads in args.threads:
+            if len(args.batch) > 1:
+                runners = {f"batch {b}": (lambda b=b, w=width, t=threads: rate(args.algo, w, t, args.updates, args.precision[0], b))
+                           for b in args.batch}
+                values = interleave(runners, args.reps, f"{args.algo} width {width}, {threads} thread(s)")
+                for (name, v), b in zip(values.items(), args.batch, strict=True):
+                    print(f"{args.algo} width {width}, {threads} thread(s), {args.precision[0]}, {name}: "
+                          f"{median(v):.1f} updates/s, {b * median(v):,.0f} sampled transitions/s", flush=True)
+                continue
             runners = {p: (lambda p=p, w=width, t=threads: rate(args.algo, w, t, args.updates, p)) for p in args.precision}
             values = interleave(runners, args.reps, f"{args.algo} width {width}, {threads} thread(s)")
             rates = {p: median(v) for p, v in values.items()}
