@@ -23,12 +23,11 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 import tyro
 
 from benchmarks.common import interleave, median, run_main
-from helmsman.algos import get
+from benchmarks.update_rate import fresh_update
 from helmsman.buffers import ReplayBuffer
 from helmsman.errors import HelmsmanError
 from helmsman.nets import autocast
@@ -70,15 +69,7 @@ def make_update(algo: str, width: int, mode: str) -> tuple[Callable, ReplayBuffe
     """The update of a fresh agent (seed 0) in ``mode``, its buffer, and the seconds its first
     five calls took (compilation included)."""
     torch.manual_seed(0)
-    spec = get(algo)
-    extra = {"critic_hidden": (width, width)} if algo in ("crossq", "tqc") else {"hidden": (width, width)}
-    cfg = spec.make_config("HalfCheetah-v5", None, **extra)
-    built = spec.build(cfg, 17, 6, -np.ones(6), np.ones(6), torch.device("cpu"))
-    buffer = ReplayBuffer(10_000, 17, 6, torch.device("cpu"))
-    rng = np.random.default_rng(0)
-    for _ in range(2_000):
-        buffer.add(rng.normal(size=17), torch.as_tensor(rng.uniform(-1, 1, 6), dtype=torch.float32), 1.0,
-                   rng.normal(size=17), False, False)
+    built, buffer = fresh_update(algo, width)
     update = built.update if mode == "eager" else torch.compile(built.update)
     t0 = time.perf_counter()
     for i in range(5):

@@ -25,6 +25,7 @@ from benchmarks.common import interleave, median, run_main
 from helmsman.algos import get
 from helmsman.buffers import ReplayBuffer
 from helmsman.nets import autocast
+from helmsman.offpolicy import OffPolicyAlgorithm
 
 
 @dataclass(frozen=True)
@@ -45,8 +46,9 @@ class Args:
     """Batch sizes to time."""
 
 
-def rate(algo: str, width: int, threads: int, updates: int, precision: str = "float32", batch: int = 256) -> float:
-    torch.set_num_threads(threads)
+def fresh_update(algo: str, width: int) -> tuple[OffPolicyAlgorithm, ReplayBuffer]:
+    """``algo`` built for HalfCheetah's shapes at ``width`` (the env's preset otherwise), on CPU,
+    and a buffer of 2,000 random transitions."""
     spec = get(algo)
     extra = {"critic_hidden": (width, width)} if algo in ("crossq", "tqc") else {"hidden": (width, width)}
     cfg = spec.make_config("HalfCheetah-v5", None, **extra)
@@ -56,6 +58,12 @@ def rate(algo: str, width: int, threads: int, updates: int, precision: str = "fl
     for _ in range(2_000):
         buffer.add(rng.normal(size=17), torch.as_tensor(rng.uniform(-1, 1, 6), dtype=torch.float32), 1.0,
                    rng.normal(size=17), False, False)
+    return built, buffer
+
+
+def rate(algo: str, width: int, threads: int, updates: int, precision: str = "float32", batch: int = 256) -> float:
+    torch.set_num_threads(threads)
+    built, buffer = fresh_update(algo, width)
     device = torch.device("cpu")
     with autocast(precision, device):
         for i in range(5):
