@@ -58,3 +58,28 @@ def test_compile_without_a_cpp_compiler_is_one_sentence(monkeypatch):
     monkeypatch.setattr(shutil, "which", lambda name: None)
     with pytest.raises(HelmsmanError, match="--compile needs a C\\+\\+ compiler on CPU.*drop --compile"):
         compile_update(lambda batch, index: {}, CPU)
+
+
+@pytest.mark.slow  # three short runs that compile (inductor's cache makes the second and third quick)
+@pytest.mark.skipif(not shutil.which("g++") and not shutil.which("c++"), reason="inductor needs a C++ compiler")
+def test_a_compiled_run_is_stored_and_resumes_exactly(tmp_path):
+    from conftest import SMALL
+
+    from helmsman.checkpoints import load_checkpoint
+    from helmsman.metrics import read_metrics
+    from helmsman.runs import RunDir
+
+    spec = ALGORITHMS["crossq"]
+    cfg = lambda d: spec.make_config("Pendulum-v1", None, run_dir=str(d), **{  # noqa: E731
+        **SMALL, "steps": 400, "critic_hidden": (32, 32), "compile": True})
+    a, b = tmp_path / "a", tmp_path / "b"
+    spec.train(cfg(a))
+    spec.train(cfg(b), stop_at=300)
+    resumed = spec.config_from_run(b)
+    assert resumed.compile  # stored in config.json, so the resume compiles too
+    spec.train(resumed, resume=True)
+    ma, mb = ({k: v for k, v in read_metrics(p).items() if not k.startswith("time/")} for p in (a, b))
+    assert ma == mb
+    la, lb = load_checkpoint(RunDir(a).last), load_checkpoint(RunDir(b).last)
+    for key, value in la["agent"].items():
+        assert torch.equal(value, lb["agent"][key]), key
