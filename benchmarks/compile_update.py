@@ -2,8 +2,11 @@
 algorithm's update, eager against compiled (inductor, with and without its C++ wrapper, and with
 compiled autograd so that the backward joins the graph), interleaved repetitions, one process.
 
-The compiled function is the algorithm's whole ``update`` as the training loop calls it: losses,
-``backward``, the optimizers' steps and the Polyak update together. Each mode has its own agent
+The compiled function is the algorithm's whole update as the training loop calls it: losses,
+gradients, the optimizers' steps and the Polyak update together; ``compile`` is what
+``--compile`` runs (SAC's traceable update: torch.func gradients and Adam on the optimizers' own
+state, one graph), the other compiled modes take the eager update, whose graphs break at every
+``zero_grad`` and ``backward``. Each mode has its own agent
 built from the same seed, in a process of its own (dynamo keys its cache on the code, so two
 modes in one process would share, and overflow, one cache), and every mode is fed the same
 batches. Repetitions alternate the modes' processes. Random transitions of
@@ -30,9 +33,9 @@ from benchmarks.common import interleave, median, run_main
 from benchmarks.update_rate import fresh_update
 from helmsman.buffers import ReplayBuffer
 from helmsman.errors import HelmsmanError
-from helmsman.nets import autocast
+from helmsman.nets import autocast, compile_update
 
-MODES = ("eager", "compile", "compile-cpp", "compile-ca")
+MODES = ("eager", "compile", "compile-breaks", "compile-cpp", "compile-ca")
 
 
 @dataclass(frozen=True)
@@ -42,7 +45,9 @@ class Args:
     width: int = 256
     """Hidden width of the critics (and of SAC's and TD3's actor)."""
     modes: tuple[str, ...] = MODES
-    """eager; compile (inductor); compile-cpp (inductor's C++ wrapper); compile-ca (compiled autograd)."""
+    """eager; compile (what --compile runs: the algorithm's traceable update where it offers one,
+    else its update); of the eager update with its graph breaks: compile-breaks (inductor),
+    compile-cpp (inductor's C++ wrapper), compile-ca (compiled autograd)."""
     threads: int = 1
     updates: int = 200
     """Updates timed per repetition and mode."""
@@ -70,7 +75,12 @@ def make_update(algo: str, width: int, mode: str) -> tuple[Callable, ReplayBuffe
     five calls took (compilation included)."""
     torch.manual_seed(0)
     built, buffer = fresh_update(algo, width)
-    update = built.update if mode == "eager" else torch.compile(built.update)
+    if mode == "eager":
+        update = built.update
+    elif mode == "compile":
+        update = compile_update(built.traceable_update or built.update, torch.device("cpu"))
+    else:
+        update = torch.compile(built.update)
     t0 = time.perf_counter()
     for i in range(5):
         update(buffer.sample(256), i)

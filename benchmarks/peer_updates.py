@@ -38,8 +38,8 @@ class Args:
     reps: int = 3
     """Interleaved repetitions; medians are printed."""
     compile: bool = False
-    """Also time helmsman bf16 with ``--compile`` (torch.compile of the whole update; one compiled
-    agent per process, since dynamo's cache is keyed on the update's code)."""
+    """Also time helmsman float32 and bf16 with ``--compile`` (what the flag compiles: the
+    algorithm's traceable update where it has one)."""
 
 
 def transitions(n: int = 5_000, seed: int = 0) -> list[tuple]:
@@ -52,7 +52,7 @@ def helmsman_runner(algo: str, precision: str, data: list[tuple], updates: int, 
     cfg = helmsman_config(Job("helmsman", algo, ENV, 0), 100_000, 10_000, Path("unused"))
     torch.manual_seed(0)
     built = get_spec(algo).build(cfg, 17, 6, -np.ones(6), np.ones(6), torch.device("cpu"))
-    update = compile_update(built.update, torch.device("cpu")) if compiled else built.update
+    update = compile_update(built.traceable_update or built.update, torch.device("cpu")) if compiled else built.update
     buffer = ReplayBuffer(len(data), 17, 6)
     for obs, action, reward, next_obs in data:
         buffer.add(obs, action, reward, next_obs, False, False)
@@ -104,6 +104,7 @@ def main() -> None:
                "helmsman bf16": helmsman_runner(args.algo, "bf16", data, args.updates),
                peer: sb3_runner(args.algo, data, args.updates)}
     if args.compile:
+        runners["helmsman f32 compile"] = helmsman_runner(args.algo, "float32", data, args.updates, compiled=True)
         runners["helmsman bf16 compile"] = helmsman_runner(args.algo, "bf16", data, args.updates, compiled=True)
     values = interleave(runners, args.reps, args.algo)
     rates = {k: median(v) for k, v in values.items()}

@@ -81,6 +81,78 @@ def optimizer_step(opt: torch.optim.Optimizer, loss: torch.Tensor, params: Any =
     opt.step()
 
 
+class Differentiable(nn.Module):
+    """A loss written against ``module`` (it reads the module as usual), whose gradients with
+    respect to some of its parameters :meth:`grads` computes as a pure function of them
+    (:func:`torch.func.functional_call` swaps them in for the call; :func:`torch.func.grad_and_value`
+    differentiates). Unlike ``backward`` it leaves ``.grad`` alone and dynamo traces it, so a
+    compiled update built on it is one graph. Build it once, outside the compiled step (a module
+    made while dynamo traces breaks its graph)."""
+
+    def __init__(self, module: nn.Module, loss: Callable[..., tuple[torch.Tensor, dict[str, torch.Tensor]]]) -> None:
+        super().__init__()
+        self.module, self.loss = module, loss
+
+    def forward(self, *args: Any) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        return self.loss(*args)
+
+    def grads(self, params: dict[str, torch.Tensor], *args: Any) -> tuple[list[torch.Tensor], tuple]:
+        """Gradients of ``loss(*args)`` for ``params`` (names in ``module``), in that order, and
+        ``loss``'s own ``(value, info)``."""
+        from torch.func import functional_call, grad_and_value
+
+        def pure(values: dict[str, torch.Tensor]) -> tuple:
+            return functional_call(self, {f"module.{k}": v for k, v in values.items()}, args, strict=False)
+
+        grads, out = grad_and_value(pure, has_aux=True)({k: v.detach() for k, v in params.items()})
+        return [grads[k] for k in params], out
+
+
+class AdamStep:
+    """Adam's step on ``opt``'s own state tensors (``step``, ``exp_avg``, ``exp_avg_sq``, created
+    as torch creates them where the optimizer has not stepped yet), from gradients given in the
+    order of its parameters: the arithmetic of ``torch.optim.Adam`` (no weight decay, no amsgrad)
+    as ``_foreach`` ops that dynamo traces. The state stays the optimizer's, so checkpoints and an
+    eager ``opt.step()`` continue from it. Its lists are taken at the first step (after a resume
+    has loaded the optimizer)."""
+
+    def __init__(self, opt: torch.optim.Optimizer) -> None:
+        self.opt = opt
+        self.lists: tuple | None = None
+
+    def params(self) -> list[torch.Tensor]:
+        return [p for group in self.opt.param_groups for p in group["params"]]
+
+    def _state(self) -> tuple:
+        params = self.params()
+        for p in params:
+            state = self.opt.state[p]
+            if not state:
+                state["step"] = torch.zeros((), dtype=torch.float32, device=p.device)
+                state["exp_avg"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+                state["exp_avg_sq"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+        states = [self.opt.state[p] for p in params]
+        return params, [s["step"] for s in states], [s["exp_avg"] for s in states], [s["exp_avg_sq"] for s in states]
+
+    def __call__(self, grads: list[torch.Tensor]) -> None:
+        if self.lists is None:
+            self.lists = self._state()
+        params, steps, exp_avg, exp_avg_sq = self.lists
+        group = self.opt.param_groups[0]
+        (beta1, beta2), lr, eps = group["betas"], group["lr"], group["eps"]
+        with torch.no_grad():
+            torch._foreach_add_(steps, 1.0)
+            step = steps[0]
+            torch._foreach_lerp_(exp_avg, grads, 1.0 - beta1)
+            torch._foreach_mul_(exp_avg_sq, beta2)
+            torch._foreach_addcmul_(exp_avg_sq, grads, grads, value=1.0 - beta2)
+            denom = torch._foreach_div(torch._foreach_sqrt(exp_avg_sq), torch.sqrt(1.0 - beta2**step))
+            torch._foreach_add_(denom, eps)
+            direction = torch._foreach_div(exp_avg, denom)
+            torch._foreach_mul_(direction, -lr / (1.0 - beta1**step))
+            torch._foreach_add_(params, direction)
+
+
 def polyak_(target: nn.Module, online: nn.Module, tau: float) -> None:
     """``theta_targ <- theta_targ + tau * (theta - theta_targ)`` for every parameter, in place."""
     with torch.no_grad():

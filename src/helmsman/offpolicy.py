@@ -130,6 +130,10 @@ class OffPolicyAlgorithm:
     explore: Callable[[torch.Tensor, int, NoiseBank], torch.Tensor]
     update: Callable[[Batch, int], dict[str, torch.Tensor]]
     random_action: Callable[[], torch.Tensor] | None = None
+    traceable_update: Callable[[Batch, int], dict[str, torch.Tensor]] | None = None
+    """The same update written so that dynamo traces it whole (gradients by ``torch.func``, Adam
+    on the optimizers' own state: :class:`~helmsman.nets.Differentiable`, :class:`~helmsman.nets.AdamStep`);
+    ``--compile`` compiles it instead of ``update`` where an algorithm offers it."""
 
 
 def make_buffer(cfg: OffPolicyConfig, env: Any, obs_dim: int, action_dim: int, device: Any) -> ReplayBuffer:
@@ -188,7 +192,7 @@ def train(cfg: OffPolicyConfig, spec: Any, resume: bool = False, stop_at: int | 
         norm = obs_normalizer(cfg, spec.name, algo.policy)
         widths = [w for name in ("hidden", "critic_hidden") for w in getattr(cfg, name, ())]
         precision = resolve_precision(cfg.precision, device, widths)
-        update = compile_update(algo.update, device) if cfg.compile else algo.update
+        update = compile_update(algo.traceable_update or algo.update, device) if cfg.compile else algo.update
         probe = session.eval_env  # the env's goal layout and time limit (HER, noise): the same env
         buffer = make_buffer(cfg, probe, obs_dim, action_dim, device)
         noise = NoiseBank([exploration_noise(cfg, action_dim, probe, i) for i in range(N)])
