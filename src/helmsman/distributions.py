@@ -400,14 +400,20 @@ class _BetaSample(Function):
     reparameterization gradient ``dx/dc = -(dF/dc)(x) / f(x)`` (F the CDF; Figurnov et al. 2018,
     arXiv 1805.08498): what ``torch.distributions.Beta.rsample`` computes, with a generator."""
 
+    # forward and setup_context apart (and the whole draw an output, not differentiable): the form
+    # torch.func transforms accept, so that --compile's traceable updates differentiate through it
     @staticmethod
-    def forward(ctx, concentration: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+    def forward(concentration: torch.Tensor, generator: torch.Generator | None) -> tuple[torch.Tensor, torch.Tensor]:
         xy = torch._sample_dirichlet(concentration, generator)  # [..., 2]: (x, 1 - x)
-        ctx.save_for_backward(xy, concentration)
-        return xy[..., 0]
+        return xy[..., 0], xy
 
     @staticmethod
-    def backward(ctx, grad_x: torch.Tensor) -> tuple[torch.Tensor, None]:
+    def setup_context(ctx, inputs: tuple, output: tuple) -> None:
+        ctx.save_for_backward(output[1], inputs[0])
+        ctx.mark_non_differentiable(output[1])
+
+    @staticmethod
+    def backward(ctx, grad_x: torch.Tensor, _: torch.Tensor) -> tuple[torch.Tensor, None]:
         xy, concentration = ctx.saved_tensors
         total = concentration.sum(-1, keepdim=True).expand_as(concentration)
         grad = torch._dirichlet_grad(xy, concentration, total)
@@ -632,7 +638,7 @@ class Beta:
         """
         shape = torch.Size(sample_shape) + self.alpha.shape
         concentration = torch.stack([self.alpha.expand(shape), self.beta.expand(shape)], -1)
-        x = _open_unit(_BetaSample.apply(concentration, generator))
+        x = _open_unit(_BetaSample.apply(concentration, generator)[0])
         return x, self.to_action(x), self.log_prob_latent(x)
 
     def rsample(

@@ -14,9 +14,10 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from helmsman.buffers import Batch
 from helmsman.caps import CapsSettings
 from helmsman.distributions import Beta
-from helmsman.nets import Optimizers, make_adam, optimizer_step
+from helmsman.nets import AdamStep, Differentiable, Optimizers, make_adam, optimizer_step
 from helmsman.noise import NoiseBank, NoiseSettings
 from helmsman.offpolicy import OffPolicyConfig
 
@@ -146,3 +147,45 @@ def temperature_step(log_alpha: torch.Tensor, opt: Optimizers, entropy: torch.Te
         loss, alpha_info = alpha_loss(log_alpha, entropy, target_entropy)
         optimizer_step(opt["alpha"], loss)
         info.update(alpha_info)
+
+
+Loss = Callable[..., tuple[torch.Tensor, dict[str, torch.Tensor]]]
+
+
+def traceable_update(agent: nn.Module, opt: Optimizers, cfg: MaxEntropyConfig, target_entropy: float,
+                     critic_loss: Loss, actor_loss: Loss, after: Callable[[], None] | None = None,
+                     policy_delay: int = 1) -> Callable:
+    """The update of SAC, CrossQ and TQC written for ``--compile``: ``critic_loss(batch, alpha)``
+    and ``actor_loss(obs, next_obs, alpha)`` (CAPS included) as the eager update computes them, their
+    gradients by ``torch.func`` (:class:`~helmsman.nets.Differentiable`) and Adam on the optimizers'
+    own state (:class:`~helmsman.nets.AdamStep`), then ``after()`` (a Polyak update, say). Dynamo
+    traces it as one graph instead of breaking at every ``zero_grad`` and ``backward``. The actor
+    and the temperature step when ``index % policy_delay == 0``. Returns ``step(batch, index)``."""
+    critic_params = dict(agent.critic.named_parameters())
+    actor_params = {k: v for k, v in agent.actor.named_parameters() if v.requires_grad}
+    steps = {k: AdamStep(o) for k, o in opt.items()}
+    for name, params in (("critic", critic_params), ("actor", actor_params)):
+        # gradients come in the dict's order; Adam takes them in its parameters' order
+        assert [id(p) for p in params.values()] == [id(p) for p in steps[name].params()], name
+    critic = Differentiable(agent.critic, critic_loss)
+    actor = Differentiable(agent.actor, actor_loss)
+    temperature = Differentiable(agent, lambda entropy: alpha_loss(agent.log_alpha, entropy, target_entropy))
+
+    def step(batch: Batch, index: int) -> dict[str, torch.Tensor]:
+        alpha = agent.log_alpha.detach().exp()
+        grads, (_, info) = critic.grads(critic_params, batch, alpha)
+        steps["critic"](grads)
+        if index % policy_delay == 0:
+            grads, (_, actor_info) = actor.grads(actor_params, batch.obs, batch.next_obs, alpha)
+            steps["actor"](grads)
+            info.update(actor_info)
+            if "alpha" in steps:
+                grads, (_, alpha_info) = temperature.grads({"log_alpha": agent.log_alpha}, actor_info["train/entropy"])
+                steps["alpha"](grads)
+                info.update(alpha_info)
+        info["train/alpha"] = alpha
+        if after is not None:
+            after()
+        return info
+
+    return step

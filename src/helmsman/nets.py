@@ -101,10 +101,13 @@ class Differentiable(nn.Module):
         ``loss``'s own ``(value, info)``."""
         from torch.func import functional_call, grad_and_value
 
-        def pure(values: dict[str, torch.Tensor]) -> tuple:
-            return functional_call(self, {f"module.{k}": v for k, v in values.items()}, args, strict=False)
+        def pure(values: dict[str, torch.Tensor], buffers: dict[str, torch.Tensor]) -> tuple:
+            return functional_call(self, {**{f"module.{k}": v for k, v in values.items()}, **buffers}, args, strict=False)
 
-        grads, out = grad_and_value(pure, has_aux=True)({k: v.detach() for k, v in params.items()})
+        # The buffers go in as inputs: a loss may update running statistics in place (batch
+        # renormalization), which a grad transform refuses on tensors it only captured.
+        buffers = {f"module.{k}": b for k, b in self.module.named_buffers()}
+        grads, out = grad_and_value(pure, has_aux=True)({k: v.detach() for k, v in params.items()}, buffers)
         return [grads[k] for k in params], out
 
 

@@ -34,6 +34,7 @@ from helmsman.maxent import (
     squashed_sample,
     target_entropy_for,
     temperature_step,
+    traceable_update,
 )
 from helmsman.maxent import actor_loss as max_entropy_actor_loss
 from helmsman.nets import (
@@ -205,7 +206,14 @@ def build(cfg: CrossQConfig, obs_dim: int, action_dim: int, low: np.ndarray, hig
         return squashed_sample(agent.actor, obs, noise)
 
     return OffPolicyAlgorithm(agent, agent.actor, opt, explore,
-                              lambda batch, index: update(agent, opt, batch, cfg, target_entropy, index))
+                              lambda batch, index: update(agent, opt, batch, cfg, target_entropy, index),
+                              traceable_update=traceable_update(
+                                  agent, opt, cfg, target_entropy,
+                                  lambda batch, alpha: critic_loss(agent, batch, cfg.gamma, alpha),
+                                  lambda obs, next_obs, alpha: with_caps(
+                                      actor_loss(agent, obs, alpha), lambda o: caps_action(agent, o),
+                                      obs, next_obs, cfg, agent.actor.obs_norm),
+                                  policy_delay=cfg.policy_delay))
 
 
 SPEC = AlgorithmSpec(

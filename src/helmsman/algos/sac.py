@@ -38,7 +38,6 @@ from helmsman.caps import with_caps
 from helmsman.distributions import LOG_STD_MAX, LOG_STD_MIN
 from helmsman.maxent import (
     MaxEntropyConfig,
-    alpha_loss,
     beta_sample,
     deterministic_unit,
     log_alpha_parameter,
@@ -46,13 +45,12 @@ from helmsman.maxent import (
     squashed_sample,
     target_entropy_for,
     temperature_step,
+    traceable_update,
 )
 from helmsman.maxent import actor_loss as max_entropy_actor_loss
 from helmsman.nets import (
-    AdamStep,
     BetaActor,
     CriticEnsemble,
-    Differentiable,
     Optimizers,
     SquashedGaussianActor,
     optimizer_step,
@@ -215,42 +213,6 @@ def update(agent: SACAgent, opt: Optimizers, batch: Batch, cfg: SACConfig, targe
     return info
 
 
-def traceable_update(agent: SACAgent, opt: Optimizers, cfg: SACConfig, target_entropy: float):
-    """:func:`update`'s step written for ``--compile``: the same losses, their gradients by
-    ``torch.func`` (:func:`~helmsman.nets.grads_of`) and Adam on the optimizers' own state
-    (:class:`~helmsman.nets.AdamStep`), so that dynamo traces the whole step as one graph instead
-    of breaking at every ``zero_grad`` and ``backward``."""
-    critic_params = dict(agent.critic.named_parameters())
-    actor_params = {k: v for k, v in agent.actor.named_parameters() if v.requires_grad}
-    steps = {k: AdamStep(o) for k, o in opt.items()}
-    for name, params in (("critic", critic_params), ("actor", actor_params)):
-        # grads come in the order of the dict; Adam takes them in its parameters' order
-        assert [id(p) for p in params.values()] == [id(p) for p in steps[name].params()], name
-    critic = Differentiable(agent.critic, lambda batch, alpha: critic_loss(agent, batch, cfg.gamma, alpha))
-    actor = Differentiable(agent.actor, lambda obs, next_obs, alpha: with_caps(
-        actor_loss(agent, obs, alpha), lambda o: deterministic_unit(agent.actor, o), obs, next_obs, cfg,
-        agent.actor.obs_norm))
-    temperature = Differentiable(agent, lambda entropy: alpha_loss(agent.log_alpha, entropy, target_entropy))
-
-    def step(batch: Batch, index: int) -> dict[str, torch.Tensor]:
-        alpha = agent.log_alpha.detach().exp()
-        grads, (_, info) = critic.grads(critic_params, batch, alpha)
-        steps["critic"](grads)
-        if index % cfg.policy_delay == 0:
-            grads, (_, actor_info) = actor.grads(actor_params, batch.obs, batch.next_obs, alpha)
-            steps["actor"](grads)
-            info.update(actor_info)
-            if "alpha" in steps:
-                grads, (_, alpha_info) = temperature.grads({"log_alpha": agent.log_alpha}, actor_info["train/entropy"])
-                steps["alpha"](grads)
-                info.update(alpha_info)
-        info["train/alpha"] = alpha
-        polyak_(agent.critic_target, agent.critic, cfg.tau)
-        return info
-
-    return step
-
-
 # -- training -------------------------------------------------------------------------------------
 def build(cfg: SACConfig, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
           device: torch.device) -> OffPolicyAlgorithm:
@@ -266,7 +228,14 @@ def build(cfg: SACConfig, obs_dim: int, action_dim: int, low: np.ndarray, high: 
 
     return OffPolicyAlgorithm(agent, agent.actor, opt, explore,
                               lambda batch, index: update(agent, opt, batch, cfg, target_entropy, index),
-                              traceable_update=traceable_update(agent, opt, cfg, target_entropy))
+                              traceable_update=traceable_update(
+                                  agent, opt, cfg, target_entropy,
+                                  lambda batch, alpha: critic_loss(agent, batch, cfg.gamma, alpha),
+                                  lambda obs, next_obs, alpha: with_caps(
+                                      actor_loss(agent, obs, alpha), lambda o: deterministic_unit(agent.actor, o),
+                                      obs, next_obs, cfg, agent.actor.obs_norm),
+                                  after=lambda: polyak_(agent.critic_target, agent.critic, cfg.tau),
+                                  policy_delay=cfg.policy_delay))
 
 
 SPEC = AlgorithmSpec(

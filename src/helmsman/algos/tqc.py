@@ -37,6 +37,7 @@ from helmsman.maxent import (
     squashed_sample,
     target_entropy_for,
     temperature_step,
+    traceable_update,
 )
 from helmsman.maxent import actor_loss as max_entropy_actor_loss
 from helmsman.nets import CriticEnsemble, Optimizers, SquashedGaussianActor, optimizer_step, polyak_
@@ -204,7 +205,14 @@ def build(cfg: TQCConfig, obs_dim: int, action_dim: int, low: np.ndarray, high: 
         return squashed_sample(agent.actor, obs, noise)
 
     return OffPolicyAlgorithm(agent, agent.actor, opt, explore,
-                              lambda batch, index: update(agent, opt, batch, cfg, target_entropy))
+                              lambda batch, index: update(agent, opt, batch, cfg, target_entropy),
+                              traceable_update=traceable_update(
+                                  agent, opt, cfg, target_entropy,
+                                  lambda batch, alpha: critic_loss(agent, batch, cfg, alpha),
+                                  lambda obs, next_obs, alpha: with_caps(
+                                      actor_loss(agent, obs, alpha), lambda o: deterministic_unit(agent.actor, o),
+                                      obs, next_obs, cfg, agent.actor.obs_norm),
+                                  after=lambda: polyak_(agent.critic_target, agent.critic, cfg.tau)))
 
 
 SPEC = AlgorithmSpec(

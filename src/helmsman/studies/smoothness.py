@@ -72,11 +72,11 @@ VARIANTS = (
     Variant("PPO + Beta", "ppo", {"dist": "beta"}), Variant(f"PPO + {FILTER}", "ppo", deploy_filter=FILTER),
 )
 PEERS = (("SB3 SAC + gSDE", "sac"), ("SB3 PPO + gSDE", "ppo"))
-# CAPS's weights (lambda_T = lambda_S = w) beside --caps's default of 1, on the grid env: the
-# actor losses differ in scale (TD3's and SAC's are Q-values, PPO's a normalized advantage), so
-# each algorithm gets its own range.
+# CAPS's weights (lambda_T = lambda_S = w) beside --caps's default of 1, on the grid env, for the
+# off-policy actors, whose losses are Q-values (PPO's, a normalized advantage, is on another scale,
+# and PPO does not solve Pendulum in this budget, so a grid there would measure little).
 CAPS_GRID_ENV = "Pendulum-v1"
-CAPS_GRID = {"td3": (10.0, 100.0), "sac": (10.0, 100.0), "ppo": (0.1, 10.0)}
+CAPS_GRID = {"td3": (10.0, 100.0), "sac": (10.0, 100.0)}
 
 
 def caps_variant(algo: str, weight: float) -> Variant:
