@@ -234,12 +234,11 @@ def autocast(precision: str, device: torch.device) -> Any:
 
 
 def compile_update(update: Callable[..., Any], device: torch.device) -> Callable[..., Any]:
-    """``torch.compile`` of a whole update as the loop calls it (``--compile``): the losses, their
-    backward and the optimizers' steps, compiled by inductor at the first calls (graphs break at
-    ``zero_grad`` and ``backward``; the pieces between are fused). On CPU inductor builds C++ kernels,
-    so it needs a C++ compiler; a failure to compile is one sentence, not inductor's traceback.
-    benchmarks/RESULTS.md ("torch.compile") says where it pays: CrossQ's many batch-norm
-    elementwise ops fuse, SAC's small update gets slower."""
+    """``torch.compile`` of a whole update as the loop calls it (``--compile``): an algorithm's
+    traceable update (one graph: :class:`Differentiable`, :class:`AdamStep`) or its eager one
+    (whose graphs break at ``zero_grad`` and ``backward``), compiled by inductor at the first calls.
+    On CPU inductor builds C++ kernels, so it needs a C++ compiler; a failure to compile is one
+    sentence, not inductor's traceback. benchmarks/RESULTS.md ("torch.compile") has the figures."""
     import shutil
 
     from helmsman.errors import HelmsmanError

@@ -65,9 +65,9 @@ class OffPolicyConfig(RunSettings):
     state, losses, targets and log-probabilities) or auto (bf16 from 512-wide layers on hardware
     with bfloat16 units)."""
     compile: bool = False
-    """torch.compile each update (losses, backward, optimizer steps; inductor, a C++ compiler on CPU;
-    about 30 s of compiling at the first updates). Pays where many elementwise ops fuse (CrossQ's
-    batch renorm), not on small SAC/TD3 updates."""
+    """torch.compile each update (inductor; a C++ compiler on CPU; 15-65 s of compiling at the first
+    updates). SAC, CrossQ and TQC compile one traceable graph (1.4-1.75x eager; with --precision bf16,
+    3-4x SB3's update); the others their eager update, whose graphs break at backward."""
     norm_obs: bool = False
     """Normalize observations by their running mean and std (updated from every observation
     collected; the networks see normalized ones; the saved and exported policy normalizes raw
