@@ -107,3 +107,19 @@ def test_a_compiled_run_is_stored_and_resumes_exactly(tmp_path):
     la, lb = load_checkpoint(RunDir(a).last), load_checkpoint(RunDir(b).last)
     for key, value in la["agent"].items():
         assert torch.equal(value, lb["agent"][key]), key
+
+
+def test_each_compiled_update_gets_a_code_object_of_its_own():
+    """Dynamo keeps at most recompile_limit graphs per code object; every run builds its update
+    from the same source, so without a fresh code object the fifth run in one process would run
+    eager (measured: SAC's fifth compile_update in a process compiled nothing)."""
+    from helmsman.nets import fresh_code
+
+    def make(k):
+        return lambda x: x + k
+
+    a, b = make(1), make(2)
+    fa, fb = fresh_code(a), fresh_code(b)
+    assert a.__code__ is b.__code__ and fa.__code__ is not fb.__code__ and fa.__code__ is not a.__code__
+    assert fa(1) == 2 and fb(1) == 3  # the same function, closures kept
+    assert fresh_code(max) is max  # a builtin (no code object) is returned as it is

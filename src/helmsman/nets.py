@@ -92,6 +92,8 @@ class Differentiable(nn.Module):
     def __init__(self, module: nn.Module, loss: Callable[..., tuple[torch.Tensor, dict[str, torch.Tensor]]]) -> None:
         super().__init__()
         self.module, self.loss = module, loss
+        # taken once (load_state_dict fills buffers in place): named_buffers() in a compiled step breaks its graph
+        self.__dict__["buffers"] = {f"module.{k}": b for k, b in module.named_buffers()}
 
     def forward(self, *args: Any) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         return self.loss(*args)
@@ -106,8 +108,7 @@ class Differentiable(nn.Module):
 
         # The buffers go in as inputs: a loss may update running statistics in place (batch
         # renormalization), which a grad transform refuses on tensors it only captured.
-        buffers = {f"module.{k}": b for k, b in self.module.named_buffers()}
-        grads, out = grad_and_value(pure, has_aux=True)({k: v.detach() for k, v in params.items()}, buffers)
+        grads, out = grad_and_value(pure, has_aux=True)({k: v.detach() for k, v in params.items()}, self.buffers)
         return [grads[k] for k in params], out
 
 
@@ -233,6 +234,31 @@ def autocast(precision: str, device: torch.device) -> Any:
     return torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16")
 
 
+def set_training(module: nn.Module, training: bool) -> None:
+    """``module.train(training)`` over a list of its modules taken once: the same modes, in a form
+    dynamo traces inside a compiled update (``train()`` walks ``named_modules``, where dynamo
+    breaks the graph once a module's buffers have changed in it)."""
+    modules = module.__dict__.get("_all_modules")
+    if modules is None:
+        modules = module.__dict__["_all_modules"] = list(module.modules())
+    for m in modules:
+        m.training = training
+
+
+def fresh_code(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """``fn`` with a code object of its own. Dynamo keeps its compiled graphs per code object, at
+    most 8 (``recompile_limit``), and every run builds its update from the same source around new
+    modules: without a fresh code object the fifth run in one process (chunked benchmarks,
+    notebooks, in-process sweeps) would silently run eager."""
+    import types
+
+    if not isinstance(fn, types.FunctionType):
+        return fn
+    copy = types.FunctionType(fn.__code__.replace(), fn.__globals__, fn.__name__, fn.__defaults__, fn.__closure__)
+    copy.__kwdefaults__, copy.__qualname__ = fn.__kwdefaults__, fn.__qualname__
+    return copy
+
+
 def compile_update(update: Callable[..., Any], device: torch.device) -> Callable[..., Any]:
     """``torch.compile`` of a whole update as the loop calls it (``--compile``): an algorithm's
     traceable update (one graph: :class:`Differentiable`, :class:`AdamStep`) or its eager one
@@ -251,7 +277,12 @@ def compile_update(update: Callable[..., Any], device: torch.device) -> Callable
     # the optimizers' step() opens a profiler range that dynamo drops; it says so once, to no end
     logging.getLogger("torch._dynamo.variables.ctx_manager").addFilter(
         lambda record: not str(record.msg).startswith("Profiler record function"))
-    compiled = torch.compile(update)
+    # Where a graph breaks (CrossQ's modes, the eager updates' backward), dynamo resumes in frames
+    # of shared code (torch's own), which every run compiles again: give them room for more runs
+    # in one process than the default 8 before they fall back to eager.
+    torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
+    torch._dynamo.config.accumulated_recompile_limit = max(torch._dynamo.config.accumulated_recompile_limit, 1024)
+    compiled = torch.compile(fresh_code(update))
     first = [True]
 
     def call(*args: Any) -> Any:

@@ -44,6 +44,7 @@ from helmsman.nets import (
     RenormSettings,
     SquashedGaussianActor,
     optimizer_step,
+    set_training,
 )
 from helmsman.noise import NoiseBank
 from helmsman.offpolicy import OffPolicyAlgorithm
@@ -136,7 +137,7 @@ def joint_q(critic: CriticEnsemble, obs: torch.Tensor, action: torch.Tensor, nex
     """``Q(s, a)`` and the detached ``Q(s', a')``, each ``[n, B]``, from ONE training-mode forward
     of the ``[2B]`` batch ``[s; s'], [a; a']``: both halves are normalized with the mixture's
     statistics (the point of CrossQ), and the running statistics move once, towards them."""
-    critic.train()
+    set_training(critic, True)
     q_all = critic(torch.cat([obs, next_obs]), torch.cat([action, next_action]))  # [n, 2B]
     q, next_q = q_all.split(obs.shape[0], dim=1)
     return q, next_q.detach()
@@ -145,7 +146,7 @@ def joint_q(critic: CriticEnsemble, obs: torch.Tensor, action: torch.Tensor, nex
 def critic_loss(agent: CrossQAgent, batch: Batch, gamma: float, alpha: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Soft Bellman error summed over the ensemble, ``1/2 sum_i E[(Q_i - y)^2]``, no target network."""
     with torch.no_grad():
-        agent.actor.eval()  # a' from the running statistics, which this does not update
+        set_training(agent.actor, False)  # a' from the running statistics, which this does not update
         next_action, next_log_prob = agent.actor.dist(batch.next_obs).rsample()
     q, next_q = joint_q(agent.critic, batch.obs, batch.action, batch.next_obs, next_action)
     # Truncated transitions bootstrap: only `terminated` zeroes the continuation.
@@ -157,8 +158,8 @@ def critic_loss(agent: CrossQAgent, batch: Batch, gamma: float, alpha: torch.Ten
 def actor_loss(agent: CrossQAgent, obs: torch.Tensor, alpha: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """``E[alpha log pi(a|s) - min_i Q_i(s, a)]``: the actor in training mode, the critics in eval
     mode with detached parameters (no gradient, no statistics update on them)."""
-    agent.actor.train()
-    agent.critic.eval()
+    set_training(agent.actor, True)
+    set_training(agent.critic, False)
     return max_entropy_actor_loss(agent.actor, obs, alpha,
                                   lambda action: agent.critic(obs, action, detach=True).min(0).values)
 
@@ -167,7 +168,7 @@ def caps_action(agent: CrossQAgent, obs: torch.Tensor) -> torch.Tensor:
     """The deterministic action CAPS regularizes, from the actor in eval mode: the running
     statistics are those of the policy that acts and is evaluated, and these extra forwards must
     not move them (nor advance the renorm schedule). The actor loss's graph is built already."""
-    agent.actor.eval()
+    set_training(agent.actor, False)
     return deterministic_unit(agent.actor, obs)
 
 
