@@ -60,7 +60,8 @@ ANCHORS = {"HalfCheetah-v5": 6_515.0, "Hopper-v5": 2_613.0}  # Tianshou SAC at 1
 # what a narrower or wider critic buys on HalfCheetah, seed 0. TQC's `paper`: the paper's five
 # 3x512 critics (preset `mujoco-paper`, ~7x slower per update than the default two 256x256).
 VARIANTS = {"w256": {"critic_hidden": (256, 256)}, "w1024": {"critic_hidden": (1024, 1024)},
-            "paper": {"preset": "mujoco-paper"}, "bf16": {"precision": "bf16"}}
+            "paper": {"preset": "mujoco-paper"}, "bf16": {"precision": "bf16"},
+            "bf16c": {"precision": "bf16", "compile": True}}
 
 
 @dataclass(frozen=True)

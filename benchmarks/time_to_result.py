@@ -1,7 +1,8 @@
 """Time to a result (issue 17): the wall clock from the start of a run until its deterministic
 evaluation first reaches the env's threshold, and its return at fixed wall-clock budgets.
 
-helmsman's fastest recipe (CrossQ, its ``mujoco`` preset with bf16 products) on 3 seeds, helmsman
+helmsman's fastest recipe (CrossQ, its ``mujoco`` preset with bf16 products and ``--compile``) on
+3 seeds (and the recipe without ``--compile``, measured before it, at the end of the plan), helmsman
 SAC, and Stable-Baselines3 SAC and sb3-contrib CrossQ with the same settings on seed 0, on
 HalfCheetah-v5, Hopper-v5, Walker2d-v5 and Ant-v5. Each job runs in resumable chunks of
 ``--eval-every`` env steps (the sample-efficiency harness's runners: ``benchmarks.sample_efficiency``)
@@ -32,7 +33,8 @@ from helmsman.report import markdown_table
 
 THRESHOLDS = {"HalfCheetah-v5": 7_000.0, "Hopper-v5": 2_800.0, "Walker2d-v5": 3_000.0, "Ant-v5": 3_000.0}
 BUDGETS_MIN = (10, 20, 40)
-FASTEST = ("crossq", "bf16")  # helmsman's fastest recipe: (algorithm, sample_efficiency variant)
+FASTEST = ("crossq", "bf16c")  # helmsman's fastest recipe: (algorithm, sample_efficiency variant)
+EARLIER = ("crossq", "bf16")  # the fastest recipe before --compile, kept in the tables beside it
 
 
 def plan(seeds: int = 3) -> list[Job]:
@@ -44,6 +46,8 @@ def plan(seeds: int = 3) -> list[Job]:
         jobs += [Job("helmsman", *FASTEST[:1], env, 0, FASTEST[1]), Job("sb3", "crossq", env, 0),
                  Job("helmsman", "sac", env, 0), Job("sb3", "sac", env, 0)]
         jobs += [Job("helmsman", *FASTEST[:1], env, s, FASTEST[1]) for s in range(1, seeds)]
+    for env in THRESHOLDS:
+        jobs += [Job("helmsman", *EARLIER[:1], env, s, EARLIER[1]) for s in range(seeds)]
     return jobs
 
 
