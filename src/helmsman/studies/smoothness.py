@@ -345,6 +345,8 @@ def plot_tradeoff(finals: dict, envs: tuple[str, ...], path: Path) -> Path:
             if env == env_id and ret is not None and jerk is not None:
                 ax.scatter(jerk, ret, s=18)
                 ax.annotate(label, (jerk, ret), fontsize=6)
-        ax.set(title=env_id, xlabel="mean |a_t - a_t-1| ([-1, 1] scale)", ylabel="final eval return")
+        # jerk spans decades (a filtered or CAPS policy against a bang-bang one): a log axis
+        ax.set_xscale("log")
+        ax.set(title=env_id, xlabel="mean |a_t - a_t-1| ([-1, 1] scale, log)", ylabel="final eval return")
         ax.grid(True, alpha=0.3)
     return save_figure(fig, path)
