@@ -74,11 +74,12 @@ def make_update(algo: str, width: int, mode: str) -> tuple[Callable, ReplayBuffe
     """The update of a fresh agent (seed 0) in ``mode``, its buffer, and the seconds its first
     five calls took (compilation included)."""
     torch.manual_seed(0)
-    built, buffer = fresh_update(algo, width)
+    built, buffer, cfg = fresh_update(algo, width)
     if mode == "eager":
         update = built.update
     elif mode == "compile":
-        update = compile_update(built.traceable_update or built.update, torch.device("cpu"))
+        update = compile_update(built.traceable_update or built.update, torch.device("cpu"),
+                                getattr(cfg, "policy_delay", 1))
     else:
         update = torch.compile(built.update)
     t0 = time.perf_counter()

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -46,9 +47,9 @@ class Args:
     """Batch sizes to time."""
 
 
-def fresh_update(algo: str, width: int) -> tuple[OffPolicyAlgorithm, ReplayBuffer]:
+def fresh_update(algo: str, width: int) -> tuple[OffPolicyAlgorithm, ReplayBuffer, Any]:
     """``algo`` built for HalfCheetah's shapes at ``width`` (the env's preset otherwise), on CPU,
-    and a buffer of 2,000 random transitions."""
+    a buffer of 2,000 random transitions, and the config."""
     spec = get(algo)
     extra = {"critic_hidden": (width, width)} if algo in ("crossq", "tqc") else {"hidden": (width, width)}
     cfg = spec.make_config("HalfCheetah-v5", None, **extra)
@@ -58,12 +59,12 @@ def fresh_update(algo: str, width: int) -> tuple[OffPolicyAlgorithm, ReplayBuffe
     for _ in range(2_000):
         buffer.add(rng.normal(size=17), torch.as_tensor(rng.uniform(-1, 1, 6), dtype=torch.float32), 1.0,
                    rng.normal(size=17), False, False)
-    return built, buffer
+    return built, buffer, cfg
 
 
 def rate(algo: str, width: int, threads: int, updates: int, precision: str = "float32", batch: int = 256) -> float:
     torch.set_num_threads(threads)
-    built, buffer = fresh_update(algo, width)
+    built, buffer, _ = fresh_update(algo, width)
     device = torch.device("cpu")
     with autocast(precision, device):
         for i in range(5):

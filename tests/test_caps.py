@@ -17,8 +17,6 @@ from helmsman.algos import ALGORITHMS, crossq, ppo
 from helmsman.buffers import Batch
 from helmsman.caps import (
     DEFAULT_SIGMA,
-    DEFAULT_SPATIAL,
-    DEFAULT_TEMPORAL,
     CapsSettings,
     caps_loss,
     caps_sigma,
@@ -131,8 +129,10 @@ def test_caps_is_off_by_default_and_caps_turns_on_the_defaults_for_the_weights_n
     cfg = spec.make_config("Pendulum-v1", None)
     assert isinstance(cfg, CapsSettings) and cfg.caps_weights() == (0.0, 0.0) and not cfg.caps_active
     assert cfg.caps_sigma == DEFAULT_SIGMA
-    assert spec.make_config("Pendulum-v1", None, caps=True).caps_weights() == (DEFAULT_TEMPORAL, DEFAULT_SPATIAL)
-    assert spec.make_config("Pendulum-v1", None, caps=True, caps_temporal=0.0).caps_weights() == (0.0, DEFAULT_SPATIAL)
+    w = spec.config.caps_default  # 10 for the Q-value actor losses (the smoothness study's grid), 1 for PPO
+    assert w == (1.0 if name == "ppo" else 10.0)
+    assert spec.make_config("Pendulum-v1", None, caps=True).caps_weights() == (w, w)
+    assert spec.make_config("Pendulum-v1", None, caps=True, caps_temporal=0.0).caps_weights() == (0.0, w)
     cfg = spec.make_config("Pendulum-v1", None, caps_spatial=3.0)
     assert cfg.caps_weights() == (0.0, 3.0) and cfg.caps_active
     with pytest.raises(HelmsmanError, match="caps_temporal and caps_spatial must be 0 or more"):
@@ -284,4 +284,5 @@ def test_a_run_with_caps_logs_both_terms(name, tmp_path):
         values = [v for _, v in metrics[key]]
         assert values and all(math.isfinite(v) and v >= 0 for v in values), key
     stored = spec.config_from_run(tmp_path / "r")  # config.json keeps the flags as given
-    assert (stored.caps, stored.caps_temporal, stored.caps_weights()) == (True, None, (DEFAULT_TEMPORAL, DEFAULT_SPATIAL))
+    w = spec.config.caps_default
+    assert (stored.caps, stored.caps_temporal, stored.caps_weights()) == (True, None, (w, w))

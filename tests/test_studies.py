@@ -10,6 +10,7 @@ import pytest
 import torch
 from conftest import NAN_OBS_ID
 
+from helmsman.algos import ALGORITHMS
 from helmsman.errors import HelmsmanError
 from helmsman.studies import STUDIES, _report, main, study
 from helmsman.studies import entropy_collapse as ec
@@ -299,9 +300,10 @@ def test_smoothness_quick_run(tmp_path, monkeypatch):
     assert rows["SAC + CAPS"].split("|")[5].strip().endswith("%")
     assert (tmp_path / "report.md").exists() and (tmp_path / "return-vs-jerk.png").exists()
     grid = (tmp_path / "report.md").read_text().split("## CAPS weights")[1]
-    for algo, weights in sm.CAPS_GRID.items():  # plain (0), --caps (1) and the grid's weights, per algorithm
+    for algo, weights in sm.CAPS_GRID.items():  # plain (0), --caps's default and the grid's weights, per algorithm
         found = {line.split("|")[2].strip() for line in grid.splitlines() if line.startswith(f"| {algo.upper()} ")}
-        assert found == {f"{w:g}" for w in (0.0, 1.0, *weights)}, (algo, found)
+        default = ALGORITHMS[algo].config.caps_default  # the '+ CAPS' runs
+        assert found == {f"{w:g}" for w in (0.0, default, *weights)}, (algo, found)
     # one best weight per algorithm (the plain one always qualifies)
     rows = [line for line in grid.splitlines() if line.startswith("| ")]
     assert sum(line.split("|")[-2].strip() == "best" for line in rows) == len(sm.CAPS_GRID)

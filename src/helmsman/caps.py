@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 from torch import nn
@@ -24,10 +25,12 @@ from torch import nn
 from helmsman.config import RunSettings
 from helmsman.normalize import EPS, ObsNormalizer
 
-# The weights --caps turns on. Provisional: a unit weight on each distance (the gradient of a
-# Euclidean distance has unit norm, so lambda = 1 trades a unit of actor loss per sample against
-# a unit of action distance) and a perturbation of 0.05 observation units; the smoothness study
-# is to replace them with the values it measures best.
+# The weight --caps gives each term where an algorithm's config does not say otherwise
+# (``CapsSettings.caps_default``): a unit weight on each distance (the gradient of a Euclidean
+# distance has unit norm, so lambda = 1 trades a unit of actor loss per sample against a unit of
+# action distance). The off-policy actors, whose losses are Q-values, take the smoothness study's
+# best weight on Pendulum instead (benchmarks/RESULTS.md, "CAPS weights"). The perturbation is
+# 0.05 observation units.
 DEFAULT_TEMPORAL = 1.0
 DEFAULT_SPATIAL = 1.0
 DEFAULT_SIGMA = 0.05
@@ -37,18 +40,21 @@ DEFAULT_SIGMA = 0.05
 class CapsSettings(RunSettings):
     """The CAPS fields of the algorithms that take them (SAC, TD3/DDPG, CrossQ, TQC, PPO); off by default."""
 
+    caps_default: ClassVar[float] = DEFAULT_TEMPORAL
+    """The weight --caps gives each term (an algorithm's config may set its own)."""
+
     caps: bool = False
-    """CAPS smoothness regularization with its default weights (lambda_T = lambda_S = 1), for the weights not given."""
+    """CAPS smoothness regularization with the algorithm's default weights (lambda_T = lambda_S = 10 for TD3/DDPG, SAC, CrossQ, TQC; 1 for PPO), for the weights not given."""
     caps_temporal: float | None = None
-    """CAPS lambda_T: weight of ||pi(s_t) - pi(s_t+1)|| ([-1, 1] actions) in the actor loss (unset: 0, or 1 with --caps)."""
+    """CAPS lambda_T: weight of ||pi(s_t) - pi(s_t+1)|| ([-1, 1] actions) in the actor loss (unset: 0, or the default with --caps)."""
     caps_spatial: float | None = None
-    """CAPS lambda_S: weight of ||pi(s) - pi(s + N(0, caps_sigma^2))|| in the actor loss (unset: 0, or 1 with --caps)."""
+    """CAPS lambda_S: weight of ||pi(s) - pi(s + N(0, caps_sigma^2))|| in the actor loss (unset: 0, or the default with --caps)."""
     caps_sigma: float = DEFAULT_SIGMA
     """Std of CAPS's spatial perturbation of the observation, in the env's observation units."""
 
     def caps_weights(self) -> tuple[float, float]:
         """``(lambda_T, lambda_S)``: the given ones, else the defaults under ``caps``, else 0."""
-        default_t, default_s = (DEFAULT_TEMPORAL, DEFAULT_SPATIAL) if self.caps else (0.0, 0.0)
+        default_t = default_s = self.caps_default if self.caps else 0.0
         return (default_t if self.caps_temporal is None else self.caps_temporal,
                 default_s if self.caps_spatial is None else self.caps_spatial)
 

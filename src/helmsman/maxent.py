@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 from torch import nn
@@ -28,6 +29,9 @@ class MaxEntropyConfig(CapsSettings, NoiseSettings, OffPolicyConfig):
     learned (or fixed) entropy temperature, CAPS (:mod:`helmsman.caps`) on the actor and the
     exploration noise of collection (:mod:`helmsman.noise`). An
     algorithm redeclares a field to change its default."""
+
+    caps_default: ClassVar[float] = 10.0
+    """--caps's weight: the smoothness study's best on Pendulum for a Q-value actor loss (RESULTS.md, "CAPS weights")."""
 
     actor_lr: float = 3e-4
     """Adam learning rate of the actor."""

@@ -259,7 +259,7 @@ def fresh_code(fn: Callable[..., Any]) -> Callable[..., Any]:
     return copy
 
 
-def compile_update(update: Callable[..., Any], device: torch.device) -> Callable[..., Any]:
+def compile_update(update: Callable[..., Any], device: torch.device, period: int = 1) -> Callable[..., Any]:
     """``torch.compile`` of a whole update as the loop calls it (``--compile``): an algorithm's
     traceable update (one graph: :class:`Differentiable`, :class:`AdamStep`) or its eager one
     (whose graphs break at ``zero_grad`` and ``backward``), compiled by inductor at the first calls.
@@ -282,14 +282,18 @@ def compile_update(update: Callable[..., Any], device: torch.device) -> Callable
     # in one process than the default 8 before they fall back to eager.
     torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
     torch._dynamo.config.accumulated_recompile_limit = max(torch._dynamo.config.accumulated_recompile_limit, 1024)
-    compiled = torch.compile(fresh_code(update))
+    # Static shapes: a batch never changes size, and a symbolic one broke torch.func's randn in
+    # the graph (seen when CrossQ resumed in the process of an earlier run). ``index`` goes in
+    # modulo ``period`` (the policy delay; the updates read it no other way), so its values make
+    # at most ``period`` graphs instead of one per update.
+    compiled = torch.compile(fresh_code(update), dynamic=False)
     first = [True]
 
-    def call(*args: Any) -> Any:
+    def call(batch: Any, index: int) -> Any:
         if not first[0]:
-            return compiled(*args)
+            return compiled(batch, index % period)
         try:
-            out = compiled(*args)
+            out = compiled(batch, index % period)
         except torch._dynamo.exc.BackendCompilerFailed as exc:
             raise HelmsmanError(f"torch.compile could not compile this update ({type(exc.inner_exception).__name__}: "
                                 f"{str(exc.inner_exception).splitlines()[0][:200]}); drop --compile.") from exc

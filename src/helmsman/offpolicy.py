@@ -120,8 +120,9 @@ class OffPolicyAlgorithm:
     ``random_action() -> [A]`` give actions on ``[-1, 1]``; ``noise.sample(like)`` is the env's
     unit-variance exploration draws ``n_t``, a row per env (:mod:`helmsman.noise`; the loop resets each at its episode
     start and checkpoints it), for an algorithm to scale. ``update(batch, index)`` takes one
-    gradient step (``index`` counts updates from 0, for delayed updates) and returns its metrics
-    as 0-d tensors.
+    gradient step (``index`` counts updates from 0, for delayed updates: an update reads it only
+    modulo its config's ``policy_delay``, which lets ``--compile`` pass that alone) and returns its
+    metrics as 0-d tensors.
     """
 
     agent: nn.Module
@@ -192,7 +193,8 @@ def train(cfg: OffPolicyConfig, spec: Any, resume: bool = False, stop_at: int | 
         norm = obs_normalizer(cfg, spec.name, algo.policy)
         widths = [w for name in ("hidden", "critic_hidden") for w in getattr(cfg, name, ())]
         precision = resolve_precision(cfg.precision, device, widths)
-        update = compile_update(algo.traceable_update or algo.update, device) if cfg.compile else algo.update
+        update = (compile_update(algo.traceable_update or algo.update, device, getattr(cfg, "policy_delay", 1))
+                  if cfg.compile else algo.update)
         probe = session.eval_env  # the env's goal layout and time limit (HER, noise): the same env
         buffer = make_buffer(cfg, probe, obs_dim, action_dim, device)
         noise = NoiseBank([exploration_noise(cfg, action_dim, probe, i) for i in range(N)])

@@ -22,7 +22,7 @@ on the delayed actor steps.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -46,6 +46,9 @@ from helmsman.registry import AlgorithmSpec
 @dataclass(frozen=True)
 class TD3Config(CapsSettings, NoiseSettings, OffPolicyConfig):
     """TD3: every field is a flag of ``helmsman train td3``."""
+
+    caps_default: ClassVar[float] = 10.0
+    """--caps's weight: the smoothness study's best on Pendulum for a Q-value actor loss (RESULTS.md, "CAPS weights")."""
 
     label = "TD3"
 

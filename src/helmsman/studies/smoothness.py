@@ -72,11 +72,12 @@ VARIANTS = (
     Variant("PPO + Beta", "ppo", {"dist": "beta"}), Variant(f"PPO + {FILTER}", "ppo", deploy_filter=FILTER),
 )
 PEERS = (("SB3 SAC + gSDE", "sac"), ("SB3 PPO + gSDE", "ppo"))
-# CAPS's weights (lambda_T = lambda_S = w) beside --caps's default of 1, on the grid env, for the
-# off-policy actors, whose losses are Q-values (PPO's, a normalized advantage, is on another scale,
-# and PPO does not solve Pendulum in this budget, so a grid there would measure little).
+# CAPS's weights (lambda_T = lambda_S = w) beside --caps's default (the "+ CAPS" rows: w = 10 for
+# these two since this grid chose it), on the grid env, for the off-policy actors, whose losses are
+# Q-values (PPO's, a normalized advantage, is on another scale, and PPO does not solve Pendulum in
+# this budget, so a grid there would measure little).
 CAPS_GRID_ENV = "Pendulum-v1"
-CAPS_GRID = {"td3": (10.0, 100.0), "sac": (10.0, 100.0)}
+CAPS_GRID = {"td3": (1.0, 100.0), "sac": (1.0, 100.0)}
 
 
 def caps_variant(algo: str, weight: float) -> Variant:
@@ -263,7 +264,7 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
     ]
     if grid:
         sections.append(("CAPS weights", f"{CAPS_GRID_ENV}, lambda_T = lambda_S = w, sigma {DEFAULT_SIGMA:g}; "
-                         "w = 0 is the plain recipe and w = 1 is `--caps`, from the table above. 'best' is the "
+                         "w = 0 is the plain recipe and the algorithm's `--caps` default is the table's '+ CAPS' row. 'best' is the "
                          "weight with the lowest mean jerk among those within 5% of the plain return.\n\n"
                          + caps_grid_table(finals, grid)))
     write_report(out, "Study: smooth control", sections, measured=__doc__ or "",
@@ -288,10 +289,14 @@ def finished(run_dir: Path, steps: int) -> dict[str, float] | None:
 
 
 def caps_grid_table(finals: dict, grid: dict) -> str:
-    """Return and jerk by CAPS weight per algorithm (0: plain, 1: the --caps default)."""
+    """Return and jerk by CAPS weight per algorithm (0: plain; the --caps default: its '+ CAPS' runs)."""
+    from helmsman.algos import get
+
     rows = []
     for algo in CAPS_GRID:
-        runs = {0.0: finals.get((CAPS_GRID_ENV, algo.upper())), 1.0: finals.get((CAPS_GRID_ENV, f"{algo.upper()} + CAPS"))}
+        default = get(algo).config.caps_default
+        runs = {0.0: finals.get((CAPS_GRID_ENV, algo.upper())),
+                default: finals.get((CAPS_GRID_ENV, f"{algo.upper()} + CAPS"))}
         runs.update({w: r for (a, w), r in grid.items() if a == algo})
         plain = _mean([r["eval/return"] for r in runs[0.0]]) if runs[0.0] else None
         means = {w: (_mean([r["eval/return"] for r in rs]), _mean([r["eval/action_jerk"] for r in rs]))
