@@ -34,6 +34,9 @@ from helmsman.normalize import EPS, ObsNormalizer
 DEFAULT_TEMPORAL = 1.0
 DEFAULT_SPATIAL = 1.0
 DEFAULT_SIGMA = 0.05
+Q_ACTOR_WEIGHT = 10.0
+"""--caps's weight for an actor whose loss is a Q-value (TD3/DDPG, SAC, CrossQ, TQC): the
+smoothness study's best on Pendulum (benchmarks/RESULTS.md, "CAPS weights")."""
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,7 @@ import torch
 from torch import nn
 
 from helmsman.buffers import Batch
-from helmsman.caps import CapsSettings
+from helmsman.caps import Q_ACTOR_WEIGHT, CapsSettings
 from helmsman.distributions import Beta
 from helmsman.nets import AdamStep, Differentiable, Optimizers, make_adam, optimizer_step
 from helmsman.noise import NoiseBank, NoiseSettings
@@ -30,8 +30,7 @@ class MaxEntropyConfig(CapsSettings, NoiseSettings, OffPolicyConfig):
     exploration noise of collection (:mod:`helmsman.noise`). An
     algorithm redeclares a field to change its default."""
 
-    caps_default: ClassVar[float] = 10.0
-    """--caps's weight: the smoothness study's best on Pendulum for a Q-value actor loss (RESULTS.md, "CAPS weights")."""
+    caps_default: ClassVar[float] = Q_ACTOR_WEIGHT
 
     actor_lr: float = 3e-4
     """Adam learning rate of the actor."""

@@ -275,8 +275,7 @@ def compile_update(update: Callable[..., Any], device: torch.device, period: int
     import logging
 
     # the optimizers' step() opens a profiler range that dynamo drops; it says so once, to no end
-    logging.getLogger("torch._dynamo.variables.ctx_manager").addFilter(
-        lambda record: not str(record.msg).startswith("Profiler record function"))
+    logging.getLogger("torch._dynamo.variables.ctx_manager").addFilter(_quiet_profiler_notice)
     # Where a graph breaks (CrossQ's modes, the eager updates' backward), dynamo resumes in frames
     # of shared code (torch's own), which every run compiles again: give them room for more runs
     # in one process than the default 8 before they fall back to eager.
@@ -287,20 +286,20 @@ def compile_update(update: Callable[..., Any], device: torch.device, period: int
     # modulo ``period`` (the policy delay; the updates read it no other way), so its values make
     # at most ``period`` graphs instead of one per update.
     compiled = torch.compile(fresh_code(update), dynamic=False)
-    first = [True]
 
     def call(batch: Any, index: int) -> Any:
-        if not first[0]:
+        try:  # compiling happens at the first call of each index value, not only the first call
             return compiled(batch, index % period)
-        try:
-            out = compiled(batch, index % period)
         except torch._dynamo.exc.BackendCompilerFailed as exc:
             raise HelmsmanError(f"torch.compile could not compile this update ({type(exc.inner_exception).__name__}: "
                                 f"{str(exc.inner_exception).splitlines()[0][:200]}); drop --compile.") from exc
-        first[0] = False
-        return out
 
     return call
+
+
+def _quiet_profiler_notice(record: Any) -> bool:
+    """A logging filter (one function, so adding it at every compile adds it once)."""
+    return not str(record.msg).startswith("Profiler record function")
 
 
 def add_obs_norm(actor: nn.Module, obs_dim: int, enabled: bool) -> None:

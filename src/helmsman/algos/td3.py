@@ -29,7 +29,7 @@ import torch
 from torch import nn
 
 from helmsman.buffers import Batch
-from helmsman.caps import CapsSettings, with_caps
+from helmsman.caps import Q_ACTOR_WEIGHT, CapsSettings, with_caps
 from helmsman.nets import (
     CriticEnsemble,
     DeterministicActor,
@@ -47,8 +47,7 @@ from helmsman.registry import AlgorithmSpec
 class TD3Config(CapsSettings, NoiseSettings, OffPolicyConfig):
     """TD3: every field is a flag of ``helmsman train td3``."""
 
-    caps_default: ClassVar[float] = 10.0
-    """--caps's weight: the smoothness study's best on Pendulum for a Q-value actor loss (RESULTS.md, "CAPS weights")."""
+    caps_default: ClassVar[float] = Q_ACTOR_WEIGHT
 
     label = "TD3"
 

@@ -185,14 +185,13 @@ def perform(out: Path, task: Task, quick: bool) -> dict[str, float | None] | Non
     """Train ``task``, store its final ``eval/*`` metrics in ``out/results`` and return them
     (None for a peer whose library is not installed). A module-level function, so that
     :func:`run` can hand it to worker processes."""
-    base = dict(settings(task.algo, task.env, quick), threads=1)
+    base = settings(task.algo, task.env, quick)
     if task.peer:
-        base.pop("threads")
         final = sb3_peer(task.algo, task.env, task.seed, base, quick)
         if final is None:
             return None
     else:
-        o = train_run(out, task.algo, slug(task.label), task.env, task.seed, base, **task.overrides)
+        o = train_run(out, task.algo, slug(task.label), task.env, task.seed, dict(base, threads=1), **task.overrides)
         final = {k: o.last(k) for k in METRICS} if o.error is None else {k: None for k in METRICS}
         if o.error is not None:
             final["error"] = o.error
@@ -288,6 +287,11 @@ def finished(run_dir: Path, steps: int) -> dict[str, float] | None:
     return {k: metrics[k][-1][1] if metrics.get(k) else None for k in METRICS}
 
 
+def within_band(ret: float, plain: float) -> bool:
+    """The claim under test: a return no more than 5% (of its magnitude) below the plain recipe's."""
+    return ret >= plain - 0.05 * abs(plain)
+
+
 def caps_grid_table(finals: dict, grid: dict) -> str:
     """Return and jerk by CAPS weight per algorithm (0: plain; the --caps default: its '+ CAPS' runs)."""
     from helmsman.algos import get
@@ -301,8 +305,7 @@ def caps_grid_table(finals: dict, grid: dict) -> str:
         plain = _mean([r["eval/return"] for r in runs[0.0]]) if runs[0.0] else None
         means = {w: (_mean([r["eval/return"] for r in rs]), _mean([r["eval/action_jerk"] for r in rs]))
                  for w, rs in runs.items() if rs}
-        ok = {w: j for w, (ret, j) in means.items()
-              if None not in (ret, j, plain) and ret >= plain - 0.05 * abs(plain)}
+        ok = {w: j for w, (ret, j) in means.items() if None not in (ret, j, plain) and within_band(ret, plain)}
         best = min(ok, key=ok.get) if ok else None
         for w in sorted(means):
             rows.append([algo.upper(), f"{w:g}", len(runs[w]), mean_std([r["eval/return"] for r in runs[w]]),
@@ -335,7 +338,7 @@ def results_table(finals: dict, envs: tuple[str, ...]) -> str:
             change, verdict = "", ""
             if None not in (ret, base_ret, jerk, base_jerk) and label != algo.upper():
                 change = f"{100 * (ret - base_ret) / max(abs(base_ret), 1e-9):+.1f}%"
-                verdict = "yes" if jerk < base_jerk and ret >= base_ret - 0.05 * abs(base_ret) else "no"
+                verdict = "yes" if jerk < base_jerk and within_band(ret, base_ret) else "no"
             rows.append([env_id, label, len(runs), mean_std([r["eval/return"] for r in runs]), change,
                          *(mean_std([r[k] for r in runs]) for k in METRICS[1:]), verdict])
     return markdown_table(["env", "policy", "seeds", "final eval return", "vs plain", "mean |a_t - a_t-1|",
