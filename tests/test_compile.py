@@ -70,7 +70,8 @@ def same(a, a_infos, b, b_infos, tol: float, skip: tuple[str, ...] = ()) -> None
 
 @pytest.mark.parametrize("name, settings", [
     ("sac", {}), ("sac", {"caps": True, "policy_delay": 2}), ("sac", {"alpha": 0.2}), ("sac", {"gsde": True}),
-    ("sac", {"dist": "beta"}), ("tqc", {}), ("crossq", {"caps": True})])
+    ("sac", {"dist": "beta"}), ("tqc", {}), ("crossq", {"caps": True}), ("td3", {}), ("td3", {"caps": True}),
+    ("ddpg", {})])
 def test_the_traceable_update_is_the_eager_update(name, settings):
     """What --compile compiles (torch.func gradients, Adam on the optimizers' own state), run
     eagerly: the same losses and weights as the update with backward and torch's Adam."""

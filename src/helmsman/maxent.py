@@ -18,7 +18,7 @@ from torch import nn
 from helmsman.buffers import Batch
 from helmsman.caps import Q_ACTOR_WEIGHT, CapsSettings
 from helmsman.distributions import Beta
-from helmsman.nets import AdamStep, Differentiable, Optimizers, make_adam, optimizer_step
+from helmsman.nets import GradientStep, Optimizers, make_adam, optimizer_step
 from helmsman.noise import NoiseBank, NoiseSettings
 from helmsman.offpolicy import OffPolicyConfig
 
@@ -159,33 +159,25 @@ def traceable_update(agent: nn.Module, opt: Optimizers, cfg: MaxEntropyConfig, t
                      critic_loss: Loss, actor_loss: Loss, after: Callable[[], None] | None = None,
                      policy_delay: int = 1) -> Callable:
     """The update of SAC, CrossQ and TQC written for ``--compile``: ``critic_loss(batch, alpha)``
-    and ``actor_loss(obs, next_obs, alpha)`` (CAPS included) as the eager update computes them, their
-    gradients by ``torch.func`` (:class:`~helmsman.nets.Differentiable`) and Adam on the optimizers'
-    own state (:class:`~helmsman.nets.AdamStep`), then ``after()`` (a Polyak update, say). Dynamo
+    and ``actor_loss(obs, next_obs, alpha)`` (CAPS included) as the eager update computes them, each
+    stepped by a :class:`~helmsman.nets.GradientStep` (``torch.func`` gradients, Adam on the
+    optimizers' own state), then ``after()`` (a Polyak update, say). Dynamo
     traces it as one graph instead of breaking at every ``zero_grad`` and ``backward``. The actor
     and the temperature step when ``index % policy_delay == 0``. Returns ``step(batch, index)``."""
-    critic_params = dict(agent.critic.named_parameters())
-    actor_params = {k: v for k, v in agent.actor.named_parameters() if v.requires_grad}
-    steps = {k: AdamStep(o) for k, o in opt.items()}
-    for name, params in (("critic", critic_params), ("actor", actor_params)):
-        # gradients come in the dict's order; Adam takes them in its parameters' order
-        assert [id(p) for p in params.values()] == [id(p) for p in steps[name].params()], name
-    critic = Differentiable(agent.critic, critic_loss)
-    actor = Differentiable(agent.actor, actor_loss)
-    temperature = Differentiable(agent, lambda entropy: alpha_loss(agent.log_alpha, entropy, target_entropy))
+    critic = GradientStep(agent.critic, dict(agent.critic.named_parameters()), critic_loss, opt["critic"])
+    actor = GradientStep(agent.actor, {k: v for k, v in agent.actor.named_parameters() if v.requires_grad},
+                         actor_loss, opt["actor"])
+    temperature = (GradientStep(agent, {"log_alpha": agent.log_alpha},
+                                lambda entropy: alpha_loss(agent.log_alpha, entropy, target_entropy), opt["alpha"])
+                   if "alpha" in opt else None)
 
     def step(batch: Batch, index: int) -> dict[str, torch.Tensor]:
         alpha = agent.log_alpha.detach().exp()
-        grads, (_, info) = critic.grads(critic_params, batch, alpha)
-        steps["critic"](grads)
+        info = critic(batch, alpha)
         if index % policy_delay == 0:
-            grads, (_, actor_info) = actor.grads(actor_params, batch.obs, batch.next_obs, alpha)
-            steps["actor"](grads)
-            info.update(actor_info)
-            if "alpha" in steps:
-                grads, (_, alpha_info) = temperature.grads({"log_alpha": agent.log_alpha}, actor_info["train/entropy"])
-                steps["alpha"](grads)
-                info.update(alpha_info)
+            info.update(actor(batch.obs, batch.next_obs, alpha))
+            if temperature is not None:
+                info.update(temperature(info["train/entropy"]))
         info["train/alpha"] = alpha
         if after is not None:
             after()

@@ -157,6 +157,26 @@ class AdamStep:
             torch._foreach_add_(params, direction)
 
 
+class GradientStep:
+    """One Adam step of ``params`` (named as in ``module``; all of the optimizer's parameters, in
+    its order) on ``loss(*args)``, the form every traceable update (``--compile``) is made of: the
+    gradients by :class:`Differentiable`, the step by :class:`AdamStep`. Calling it steps and
+    returns the loss's info."""
+
+    def __init__(self, module: nn.Module, params: dict[str, torch.Tensor],
+                 loss: Callable[..., tuple[torch.Tensor, dict[str, torch.Tensor]]], opt: torch.optim.Optimizer) -> None:
+        self.adam = AdamStep(opt)
+        # gradients come in the dict's order; Adam takes them in its parameters' order
+        if [id(p) for p in params.values()] != [id(p) for p in self.adam.params()]:
+            raise ValueError("GradientStep: params must be the optimizer's parameters, in its order")
+        self.params, self.loss = params, Differentiable(module, loss)
+
+    def __call__(self, *args: Any) -> dict[str, torch.Tensor]:
+        grads, (_, info) = self.loss.grads(self.params, *args)
+        self.adam(grads)
+        return info
+
+
 def polyak_(target: nn.Module, online: nn.Module, tau: float) -> None:
     """``theta_targ <- theta_targ + tau * (theta - theta_targ)`` for every parameter, in place."""
     with torch.no_grad():

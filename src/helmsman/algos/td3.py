@@ -33,6 +33,7 @@ from helmsman.caps import Q_ACTOR_WEIGHT, CapsSettings, with_caps
 from helmsman.nets import (
     CriticEnsemble,
     DeterministicActor,
+    GradientStep,
     Optimizers,
     make_adam,
     optimizer_step,
@@ -178,6 +179,26 @@ def update(agent: TD3Agent, opt: Optimizers, batch: Batch, cfg: TD3Config, index
     return info
 
 
+def traceable_update(agent: TD3Agent, opt: Optimizers, cfg: TD3Config):  # noqa: ANN201
+    """:func:`update` written for ``--compile``: the same losses, each stepped by a
+    :class:`~helmsman.nets.GradientStep` (``torch.func`` gradients, Adam on the optimizers' own
+    state), so dynamo traces it as one graph instead of breaking at every ``backward``."""
+    critic = GradientStep(agent.critic, dict(agent.critic.named_parameters()),
+                          lambda batch: critic_loss(agent, batch, cfg), opt["critic"])
+    actor = GradientStep(agent.actor, dict(agent.actor.named_parameters()), lambda obs, next_obs: with_caps(
+        actor_loss(agent, obs), agent.actor, obs, next_obs, cfg, agent.actor.obs_norm), opt["actor"])
+
+    def step(batch: Batch, index: int) -> dict[str, torch.Tensor]:
+        info = critic(batch)
+        if index % cfg.policy_delay == 0:
+            info.update(actor(batch.obs, batch.next_obs))
+            polyak_(agent.critic_target, agent.critic, cfg.tau)
+            polyak_(agent.actor_target, agent.actor, cfg.tau)
+        return info
+
+    return step
+
+
 # -- training -------------------------------------------------------------------------------------
 def build(cfg: TD3Config, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
           device: torch.device) -> OffPolicyAlgorithm:
@@ -190,7 +211,8 @@ def build(cfg: TD3Config, obs_dim: int, action_dim: int, low: np.ndarray, high: 
         action = agent.actor(obs)  # [N, A], a row per env
         return (action + cfg.exploration_noise * noise.sample(action)).clamp(-1.0, 1.0)
 
-    return OffPolicyAlgorithm(agent, agent.actor, opt, explore, lambda batch, index: update(agent, opt, batch, cfg, index))
+    return OffPolicyAlgorithm(agent, agent.actor, opt, explore, lambda batch, index: update(agent, opt, batch, cfg, index),
+                              traceable_update=traceable_update(agent, opt, cfg))
 
 
 SPEC = AlgorithmSpec(
