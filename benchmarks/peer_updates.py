@@ -1,11 +1,12 @@
 """Gradient updates per second beside the peer: helmsman's update (float32 and bf16) and
-Stable-Baselines3's SAC or sb3-contrib's CrossQ with the same settings (helmsman's ``mujoco``
+Stable-Baselines3's SAC or TD3 or sb3-contrib's CrossQ with the same settings (helmsman's ``mujoco``
 preset for HalfCheetah-v5, as ``benchmarks.sample_efficiency`` gives both libraries), from
 replay buffers filled with the same random transitions, batch 256, interleaved repetitions.
 
     python -m benchmarks.peer_updates --algo crossq --threads 1
     python -m benchmarks.peer_updates --algo crossq --threads 1 --compile
     python -m benchmarks.peer_updates --algo sac --threads 2
+    python -m benchmarks.peer_updates --algo td3 --threads 1 --compile
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ ENV = "HalfCheetah-v5"
 @dataclass(frozen=True)
 class Args:
     algo: str = "crossq"
-    """sac (beside SB3) or crossq (beside sb3-contrib)."""
+    """sac or td3 (beside SB3), or crossq (beside sb3-contrib)."""
     threads: int = 1
     """Torch threads for both libraries."""
     updates: int = 40

@@ -162,11 +162,11 @@ def run_helmsman(job: Job, folder: Path, steps: int, eval_every: int, wall_budge
 
 # -- sb3-contrib ----------------------------------------------------------------------------------
 def sb3_class(algo: str) -> type:
-    """SB3's SAC or sb3-contrib's CrossQ / TQC (imported here: they are an optional extra)."""
+    """SB3's SAC or TD3, or sb3-contrib's CrossQ / TQC (imported here: they are an optional extra)."""
     from sb3_contrib import TQC, CrossQ
-    from stable_baselines3 import SAC
+    from stable_baselines3 import SAC, TD3
 
-    return {"sac": SAC, "crossq": CrossQ, "tqc": TQC}[algo]
+    return {"sac": SAC, "td3": TD3, "crossq": CrossQ, "tqc": TQC}[algo]
 
 
 def sb3_model(job: Job, env, steps: int):  # noqa: ANN001
@@ -174,8 +174,18 @@ def sb3_model(job: Job, env, steps: int):  # noqa: ANN001
     cls = sb3_class(job.algo)
     cfg = helmsman_config(job, steps, steps, Path("unused"))
     common = dict(buffer_size=cfg.buffer_size, learning_starts=cfg.learning_starts, batch_size=cfg.batch_size,
-                  gamma=cfg.gamma, train_freq=1, gradient_steps=int(cfg.utd_ratio), ent_coef="auto",
-                  seed=job.seed, device="cpu", verbose=0)
+                  gamma=cfg.gamma, train_freq=1, gradient_steps=int(cfg.utd_ratio), seed=job.seed, device="cpu",
+                  verbose=0)
+    if job.algo == "td3":
+        from stable_baselines3.common.noise import NormalActionNoise
+
+        action_dim = env.action_space.shape[0]
+        noise = NormalActionNoise(np.zeros(action_dim), cfg.exploration_noise * np.ones(action_dim))
+        return cls("MlpPolicy", env, learning_rate=cfg.critic_lr, tau=cfg.tau, policy_delay=cfg.policy_delay,
+                   target_policy_noise=cfg.target_noise, target_noise_clip=cfg.target_noise_clip, action_noise=noise,
+                   policy_kwargs=dict(net_arch=dict(pi=list(cfg.hidden), qf=list(cfg.hidden)), n_critics=cfg.n_critics),
+                   **common)
+    common["ent_coef"] = "auto"
     if job.algo == "crossq":
         kwargs = dict(net_arch=dict(pi=list(cfg.hidden), qf=list(cfg.critic_hidden)), n_critics=cfg.n_critics,
                       batch_norm_momentum=cfg.renorm_momentum, renorm_warmup_steps=cfg.renorm_warmup_steps,
