@@ -167,8 +167,12 @@ def traceable_update(agent: nn.Module, opt: Optimizers, cfg: MaxEntropyConfig, t
     critic = GradientStep(agent.critic, dict(agent.critic.named_parameters()), critic_loss, opt["critic"])
     actor = GradientStep(agent.actor, {k: v for k, v in agent.actor.named_parameters() if v.requires_grad},
                          actor_loss, opt["actor"])
-    temperature = (GradientStep(agent, {"log_alpha": agent.log_alpha},
-                                lambda entropy: alpha_loss(agent.log_alpha, entropy, target_entropy), opt["alpha"])
+    # log alpha alone in a module of its own: functional_call over the whole agent would walk
+    # modules whose train/eval flags the step has just set (CrossQ), where dynamo breaks the graph
+    holder = nn.Module()
+    holder.log_alpha = agent.log_alpha
+    temperature = (GradientStep(holder, {"log_alpha": agent.log_alpha},
+                                lambda entropy: alpha_loss(holder.log_alpha, entropy, target_entropy), opt["alpha"])
                    if "alpha" in opt else None)
 
     def step(batch: Batch, index: int) -> dict[str, torch.Tensor]:
