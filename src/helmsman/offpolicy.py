@@ -66,8 +66,8 @@ class OffPolicyConfig(RunSettings):
     with bfloat16 units)."""
     compile: bool = False
     """torch.compile each update (inductor; a C++ compiler on CPU; 15-65 s of compiling at the first
-    updates). SAC, TD3/DDPG, CrossQ and TQC compile one traceable update (1.4-1.75x eager; with
-    --precision bf16, 3-4x SB3's update); DQN-grid its eager one, whose graphs break at backward."""
+    updates). SAC, TD3/DDPG, CrossQ and TQC compile one traceable update (1.25-1.75x eager; with
+    --precision bf16, 2.4-4x the SB3 update); DQN-grid its eager one, whose graphs break at backward."""
     norm_obs: bool = False
     """Normalize observations by their running mean and std (updated from every observation
     collected; the networks see normalized ones; the saved and exported policy normalizes raw
