@@ -33,7 +33,8 @@ from benchmarks.common import interleave, median, run_main
 from benchmarks.update_rate import fresh_update
 from helmsman.buffers import ReplayBuffer
 from helmsman.errors import HelmsmanError
-from helmsman.nets import autocast, compile_update
+from helmsman.nets import autocast
+from helmsman.offpolicy import compiled_update
 
 MODES = ("eager", "compile", "compile-breaks", "compile-cpp", "compile-ca")
 
@@ -78,8 +79,7 @@ def make_update(algo: str, width: int, mode: str) -> tuple[Callable, ReplayBuffe
     if mode == "eager":
         update = built.update
     elif mode == "compile":
-        update = compile_update(built.traceable_update or built.update, torch.device("cpu"),
-                                getattr(cfg, "policy_delay", 1))
+        update = compiled_update(built, cfg, torch.device("cpu"))
     else:
         update = torch.compile(built.update)
     t0 = time.perf_counter()

@@ -23,7 +23,8 @@ from benchmarks.common import interleave, machine, median, run_main
 from benchmarks.sample_efficiency import Job, helmsman_config, sb3_model
 from helmsman.buffers import ReplayBuffer
 from helmsman.envs import make_env
-from helmsman.nets import autocast, compile_update
+from helmsman.nets import autocast
+from helmsman.offpolicy import compiled_update
 
 ENV = "HalfCheetah-v5"
 
@@ -53,8 +54,7 @@ def helmsman_runner(algo: str, precision: str, data: list[tuple], updates: int, 
     cfg = helmsman_config(Job("helmsman", algo, ENV, 0), 100_000, 10_000, Path("unused"))
     torch.manual_seed(0)
     built = get_spec(algo).build(cfg, 17, 6, -np.ones(6), np.ones(6), torch.device("cpu"))
-    update = compile_update(built.traceable_update or built.update, torch.device("cpu"),
-                            getattr(cfg, "policy_delay", 1)) if compiled else built.update
+    update = compiled_update(built, cfg, torch.device("cpu")) if compiled else built.update
     buffer = ReplayBuffer(len(data), 17, 6)
     for obs, action, reward, next_obs in data:
         buffer.add(obs, action, reward, next_obs, False, False)

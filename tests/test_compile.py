@@ -13,6 +13,7 @@ from helmsman.algos import ALGORITHMS
 from helmsman.buffers import Batch
 from helmsman.errors import HelmsmanError
 from helmsman.nets import compile_update
+from helmsman.offpolicy import compiled_update
 
 CPU = torch.device("cpu")
 
@@ -33,8 +34,7 @@ def trained(name: str, how: str, **settings) -> tuple[torch.nn.Module, list[dict
     torch.manual_seed(0)
     algo = spec.build(cfg, 3, 1, np.array([-2.0]), np.array([2.0]), CPU)
     update = {"eager": algo.update, "traceable": algo.traceable_update,
-              "compiled": compile_update(algo.traceable_update or algo.update, CPU, getattr(cfg, "policy_delay", 1))
-              if how == "compiled" else None}[how]
+              "compiled": compiled_update(algo, cfg, CPU) if how == "compiled" else None}[how]
     torch.manual_seed(1)  # the same eps draws in both
     infos = [update(batch, i) for i, batch in enumerate(batches(4))]
     return algo.agent, infos

@@ -281,7 +281,7 @@ def fresh_code(fn: Callable[..., Any]) -> Callable[..., Any]:
 
 def compile_update(update: Callable[..., Any], device: torch.device, period: int = 1) -> Callable[..., Any]:
     """``torch.compile`` of a whole update as the loop calls it (``--compile``): an algorithm's
-    traceable update (one graph: :class:`Differentiable`, :class:`AdamStep`) or its eager one
+    traceable update (one graph, made of :class:`GradientStep`) or its eager one
     (whose graphs break at ``zero_grad`` and ``backward``), compiled by inductor at the first calls.
     On CPU inductor builds C++ kernels, so it needs a C++ compiler; a failure to compile is one
     sentence, not inductor's traceback. benchmarks/RESULTS.md ("torch.compile") has the figures."""
@@ -296,7 +296,7 @@ def compile_update(update: Callable[..., Any], device: torch.device, period: int
 
     # the optimizers' step() opens a profiler range that dynamo drops; it says so once, to no end
     logging.getLogger("torch._dynamo.variables.ctx_manager").addFilter(_quiet_profiler_notice)
-    # Where a graph breaks (CrossQ's modes, the eager updates' backward), dynamo resumes in frames
+    # Where a graph breaks (an eager update's backward: DQN-grid's), dynamo resumes in frames
     # of shared code (torch's own), which every run compiles again: give them room for more runs
     # in one process than the default 8 before they fall back to eager.
     torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)

@@ -67,7 +67,7 @@ class OffPolicyConfig(RunSettings):
     compile: bool = False
     """torch.compile each update (inductor; a C++ compiler on CPU; 15-65 s of compiling at the first
     updates). SAC, TD3/DDPG, CrossQ and TQC compile one traceable update (1.25-1.75x eager; with
-    --precision bf16, 2.4-4x the SB3 update); DQN-grid its eager one, whose graphs break at backward."""
+    --precision bf16, 2.4-4x the peers' update); DQN-grid its eager one, whose graphs break at backward."""
     norm_obs: bool = False
     """Normalize observations by their running mean and std (updated from every observation
     collected; the networks see normalized ones; the saved and exported policy normalizes raw
@@ -137,6 +137,12 @@ class OffPolicyAlgorithm:
     ``--compile`` compiles it instead of ``update`` where an algorithm offers it."""
 
 
+def compiled_update(algo: OffPolicyAlgorithm, cfg: OffPolicyConfig, device: torch.device) -> Callable[[Batch, int], Any]:
+    """What ``--compile`` runs: the algorithm's traceable update where it has one, else its eager
+    one, compiled with the update index taken modulo the config's policy delay (1 without one)."""
+    return compile_update(algo.traceable_update or algo.update, device, getattr(cfg, "policy_delay", 1))
+
+
 def make_buffer(cfg: OffPolicyConfig, env: Any, obs_dim: int, action_dim: int, device: Any) -> ReplayBuffer:
     """The run's replay buffer: with ``cfg.her``, a :class:`HerReplayBuffer` over the goals of
     ``env``'s Dict observation (one sentence when the env is not goal-conditioned)."""
@@ -193,8 +199,7 @@ def train(cfg: OffPolicyConfig, spec: Any, resume: bool = False, stop_at: int | 
         norm = obs_normalizer(cfg, spec.name, algo.policy)
         widths = [w for name in ("hidden", "critic_hidden") for w in getattr(cfg, name, ())]
         precision = resolve_precision(cfg.precision, device, widths)
-        update = (compile_update(algo.traceable_update or algo.update, device, getattr(cfg, "policy_delay", 1))
-                  if cfg.compile else algo.update)
+        update = compiled_update(algo, cfg, device) if cfg.compile else algo.update
         probe = session.eval_env  # the env's goal layout and time limit (HER, noise): the same env
         buffer = make_buffer(cfg, probe, obs_dim, action_dim, device)
         noise = NoiseBank([exploration_noise(cfg, action_dim, probe, i) for i in range(N)])
