@@ -291,7 +291,8 @@ def summary(root: Path, jobs: list[Job], steps: int) -> str:
                 finals, walls, partial = [], [], []
                 for j in group:
                     p = load_progress(root / j.name)
-                    last = p["chunks"][-1] if p["chunks"] else None
+                    evaluated = [c for c in p["chunks"] if c["eval_return"] is not None]
+                    last = evaluated[-1] if evaluated else None  # a chunk a kill cut short has no evaluation
                     if p["done"] and last is not None:
                         finals.append((j.seed, last["eval_return"]))
                         walls.append(total_wall(p))
@@ -315,7 +316,7 @@ def curves(root: Path, jobs: list[Job], eval_every: int) -> str:
     for j in jobs:
         p = load_progress(root / j.name)
         if p["chunks"]:
-            values = ", ".join(f"{c['eval_return']:.0f}" for c in p["chunks"])
+            values = ", ".join(f"{c['eval_return']:.0f}" for c in p["chunks"] if c["eval_return"] is not None)
             rows.append([j.name, values, f"{total_wall(p):.0f}"])
     return markdown_table(["run", f"eval return every {eval_every:,} steps", "wall s"], rows)
 

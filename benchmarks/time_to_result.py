@@ -52,14 +52,16 @@ def plan(seeds: int = 3) -> list[Job]:
 
 
 def timeline(progress: dict) -> list[tuple[float, int, float]]:
-    """``(cumulative wall s, env step, eval return)`` after each chunk (a chunk whose time a kill
-    lost counts as the mean of the known ones)."""
+    """``(cumulative wall s, env step, eval return)`` after each evaluated chunk (a chunk whose time
+    a kill lost counts as the mean of the known ones; a chunk a kill cut short before its
+    evaluation adds its time but no point)."""
     known = [c["wall_s"] for c in progress["chunks"] if c["wall_s"] is not None]
     fill = sum(known) / max(len(known), 1)
     out, wall = [], 0.0
     for c in progress["chunks"]:
         wall += c["wall_s"] if c["wall_s"] is not None else fill
-        out.append((wall, c["step"], c["eval_return"]))
+        if c["eval_return"] is not None:
+            out.append((wall, c["step"], c["eval_return"]))
     return out
 
 
