@@ -32,20 +32,33 @@ class Args:
     """Folder of the job folder (a resumable sample-efficiency job)."""
 
 
+class _CaptureLogProb:
+    """``actor`` as the library's actor loss sees it, keeping the per-sample log pi it draws."""
+
+    def __init__(self, actor, store: dict[str, torch.Tensor]) -> None:  # noqa: ANN001
+        self.actor, self.store = actor, store
+
+    def dist(self, obs: torch.Tensor):  # noqa: ANN201
+        dist = self.actor.dist(obs)
+        draw = dist.rsample_latent
+
+        def rsample_latent():  # noqa: ANN202
+            latent, action, log_prob = draw()
+            self.store["last"] = log_prob.detach()
+            return latent, action, log_prob
+
+        dist.rsample_latent = rsample_latent
+        return dist
+
+
 def patch_old_rounding() -> None:
-    """SAC's actor loss and temperature step, with 668c283's form of the temperature loss."""
+    """SAC's temperature step with 668c283's form of the loss; the actor loss stays the library's
+    (``maxent.actor_loss``), run on an actor that keeps the per-sample log pi it draws."""
     log_probs: dict[str, torch.Tensor] = {}
+    library_actor_loss = sac.max_entropy_actor_loss
 
     def actor_loss(actor, obs, alpha, q_value):  # noqa: ANN001, ANN202
-        dist = actor.dist(obs)
-        latent, action, log_prob = dist.rsample_latent()
-        loss = (alpha * log_prob - q_value(action)).mean()
-        log_probs["last"] = log_prob.detach()
-        with torch.no_grad():
-            info = {"train/actor_loss": loss.detach(), "train/entropy": -log_prob.mean(),
-                    "train/saturation": (action.abs() > 0.98).float().mean(),
-                    "train/log_std_mean": dist.base.log_std.mean(), "train/u_abs_mean": latent.abs().mean()}
-        return loss, info
+        return library_actor_loss(_CaptureLogProb(actor, log_probs), obs, alpha, q_value)
 
     def temperature_step(log_alpha, opt, entropy, target_entropy, info):  # noqa: ANN001, ANN202, ARG001
         if "alpha" in opt:
