@@ -13,13 +13,18 @@ import pytest
 import torch
 
 import helmsman
-from helmsman.algos import ALGORITHMS, crossq, ppo
+from helmsman.algos import ALGORITHMS, crossq, ppo, sac, td3, tqc
 from helmsman.buffers import Batch
 from helmsman.caps import (
     DEFAULT_SIGMA,
+    DEFAULT_TEMPORAL,
+    Q_ACTOR_WEIGHT,
+    Q_SLOPE,
     CapsSettings,
     caps_loss,
     caps_sigma,
+    q_and_slope,
+    with_caps,
 )
 from helmsman.cli import main
 from helmsman.errors import HelmsmanError
@@ -129,8 +134,8 @@ def test_caps_is_off_by_default_and_caps_turns_on_the_defaults_for_the_weights_n
     cfg = spec.make_config("Pendulum-v1", None)
     assert isinstance(cfg, CapsSettings) and cfg.caps_weights() == (0.0, 0.0) and not cfg.caps_active
     assert cfg.caps_sigma == DEFAULT_SIGMA
-    w = spec.config.caps_default  # 10 for the Q-value actor losses (the smoothness study's grid), 1 for PPO
-    assert w == (1.0 if name == "ppo" else 10.0)
+    w = spec.config.caps_default  # the smoothness study's grid's for the Q-value actor losses (relative), 1 for PPO
+    assert w == (DEFAULT_TEMPORAL if name == "ppo" else Q_ACTOR_WEIGHT)
     assert spec.make_config("Pendulum-v1", None, caps=True).caps_weights() == (w, w)
     assert spec.make_config("Pendulum-v1", None, caps=True, caps_temporal=0.0).caps_weights() == (0.0, w)
     cfg = spec.make_config("Pendulum-v1", None, caps_spatial=3.0)
@@ -210,6 +215,74 @@ def test_the_caps_gradient_reaches_the_actor_and_never_the_critics(name):
     assert shaping and all(p.grad is not None and p.grad.abs().sum() > 0 for p in shaping)
 
 
+def test_q_and_slope_is_q_with_its_gradient_and_the_mean_slope_norm_against_float64():
+    g = torch.Generator().manual_seed(3)
+    w = torch.randn(ACT_DIM, 5, generator=g, dtype=torch.float64)
+    q_value = lambda a: (torch.tanh(a @ w) ** 2).sum(-1) - 7.0 * a[:, 0]  # noqa: E731
+    for dtype in (torch.float32, torch.float64):
+        action = (torch.rand(9, ACT_DIM, generator=g, dtype=torch.float64) * 2 - 1).requires_grad_(True)
+        reference, = torch.autograd.grad(q_value(action).sum(), action)
+        a = action.detach().to(dtype).requires_grad_(True)
+        q, slope = q_and_slope(lambda x, dtype=dtype: q_value(x.double()).to(dtype), a)
+        assert q.dtype == dtype and not slope.requires_grad
+        assert torch.allclose(q.double(), q_value(action).detach(), rtol=1e-6)
+        assert float(slope) == pytest.approx(float(reference.norm(dim=-1).mean()), rel=1e-5)
+        grad, = torch.autograd.grad(q.sum(), a)  # q keeps its own gradient, as q_value(a) has it
+        assert torch.allclose(grad.double(), reference, rtol=1e-5, atol=1e-6)
+
+
+def actor_loss_with_caps(name: str, algo, cfg, batch: Batch):
+    """The algorithm's actor loss (temperature 0: the Q term alone) with CAPS, as its update adds it."""
+    agent = algo.agent
+    torch.manual_seed(11)  # the same rsample and spatial perturbation on every call
+    if name in ("td3", "ddpg"):
+        loss_info, policy = td3.actor_loss(agent, batch.obs, True), agent.actor
+    else:
+        module = {"sac": sac, "crossq": crossq, "tqc": tqc}[name]
+        loss_info = module.actor_loss(agent, batch.obs, torch.tensor(0.0), True)
+        policy = (lambda o: crossq.caps_action(agent, o)) if name == "crossq" else (
+            lambda o: deterministic_unit(agent.actor, o))
+    return with_caps(loss_info, policy, batch.obs, batch.next_obs, cfg, agent.actor.obs_norm)
+
+
+@pytest.mark.parametrize("name", OFF_POLICY)
+def test_a_q_valued_actors_caps_weight_is_relative_to_the_slope_of_q_so_rescaling_rewards_rescales_its_gradient(name):
+    """Q -> k Q + c (what rewards k r + (1 - gamma) c give) multiplies the Q term's gradient by k;
+    with CAPS's terms scaled by E||dQ/da|| the whole actor gradient scales by k, the offset c
+    changes nothing, and the same lambda keeps the same balance on every reward scale."""
+    algo, cfg = build(name, caps_temporal=0.7, caps_spatial=1.3)
+    assert cfg.caps_relative
+    batch = random_batch()
+    params = [p for p in algo.agent.actor.parameters() if p.requires_grad]
+    state = copy.deepcopy(algo.agent.state_dict())  # CrossQ's actor forward moves its renorm statistics
+    grads, slopes = [], []
+    for k, c in ((1.0, 0.0), (3.0, 100.0)):
+        algo.agent.load_state_dict(state)
+        hook = algo.agent.critic.register_forward_hook(lambda m, args, out, k=k, c=c: out * k + c)
+        loss, info = actor_loss_with_caps(name, algo, cfg, batch)
+        hook.remove()
+        assert info["train/caps_temporal"] > 0 and info["train/caps_spatial"] > 0
+        grads.append(torch.autograd.grad(loss, params))
+        slopes.append(float(info[Q_SLOPE]))
+    assert slopes[1] == pytest.approx(3.0 * slopes[0], rel=1e-4) and slopes[0] > 0
+    for g1, g3 in zip(*grads, strict=True):
+        assert torch.allclose(g3, 3.0 * g1, rtol=1e-4, atol=1e-6)
+    # with the weights as they are (no slope scale), the same change would tilt the balance
+    raw = replace(cfg, caps_temporal=0.7 * slopes[0], caps_spatial=1.3 * slopes[0])
+    object.__setattr__(raw, "caps_relative", False)
+    algo.agent.load_state_dict(state)
+    hook = algo.agent.critic.register_forward_hook(lambda m, args, out: out * 3.0 + 100.0)
+    loss, _ = actor_loss_with_caps(name, algo, raw, batch)
+    hook.remove()
+    tilted = torch.autograd.grad(loss, params)
+    assert not all(torch.allclose(t, 3.0 * g1, rtol=1e-3, atol=1e-5) for t, g1 in zip(tilted, grads[0], strict=True))
+
+
+def test_ppos_caps_weights_are_absolute():
+    assert not ppo.SPEC.config.caps_relative
+    assert all(ALGORITHMS[n].config.caps_relative for n in OFF_POLICY)
+
+
 @pytest.mark.parametrize("name", OFF_POLICY)
 def test_an_update_costs_one_extra_actor_forward_with_caps_and_none_without(name):
     counts = {}
@@ -219,6 +292,7 @@ def test_an_update_costs_one_extra_actor_forward_with_caps_and_none_without(name
         algo.agent.actor.register_forward_hook(lambda m, args, out, sizes=sizes: sizes.append(args[0].shape[0]))
         info = algo.update(random_batch(), 0)
         assert ("train/caps_temporal" in info) == caps and ("train/caps_spatial" in info) == caps
+        assert (Q_SLOPE in info) == caps and (not caps or float(info[Q_SLOPE]) > 0)
         counts[caps] = sizes
     assert counts[True][: len(counts[False])] == counts[False]
     assert counts[True][len(counts[False]):] == [3 * 64]  # [obs; next_obs; obs + noise] in one forward

@@ -4,13 +4,23 @@ Two terms on the deterministic action ``pi(s)``, added to the actor's loss:
 
     L_T = E ||pi(s_t) - pi(s_{t+1})||_2      (temporal: consecutive states, consecutive actions)
     L_S = E ||pi(s) - pi(s~)||_2,  s~ ~ N(s, sigma^2 I)   (spatial: nearby states, nearby actions)
-    loss_actor += lambda_T L_T + lambda_S L_S
+    loss_actor += c (lambda_T L_T + lambda_S L_S)
 
 ``pi`` is the deterministic action on the normalized ``[-1, 1]`` scale (``tanh(mu)`` for a squashed
 actor, the clipped mean for a Gaussian one), as the paper applies it to the mean of a stochastic
-policy; on that scale a lambda means the same on every env. ``sigma`` is in the env's observation
-units. At an episode's end ``s_{t+1}`` is the true final observation, still the next state of
-that trajectory.
+policy. ``sigma`` is in the env's observation units. At an episode's end ``s_{t+1}`` is the true
+final observation, still the next state of that trajectory.
+
+The scale ``c`` makes a lambda mean the same on every env:
+
+- For an actor whose loss is a Q-value (TD3/DDPG, SAC, CrossQ, TQC), ``c = E ||dQ/da||``, the
+  batch's mean slope of the actor loss's Q estimate in the ``[-1, 1]`` action, detached. The Q
+  term pulls each action with ``||dQ/da||`` per sample and a distance with 1, so lambda is the
+  smoothness pull relative to the Q term's mean pull: ``lambda = 1`` weighs them alike on any
+  reward scale, and a constant offset in Q (an alive bonus) does not count. A fixed lambda does
+  not transfer: Q's slope in the action is 7x smaller on a trained Reacher than on Pendulum, and the
+  weight that smoothed Pendulum froze Reacher's policy (benchmarks/RESULTS.md, "CAPS weights").
+- For PPO ``c = 1``: its loss is a normalized advantage, already on one scale on every env.
 """
 
 from __future__ import annotations
@@ -29,14 +39,18 @@ from helmsman.normalize import EPS, ObsNormalizer
 # (``CapsSettings.caps_default``): a unit weight on each distance (the gradient of a Euclidean
 # distance has unit norm, so lambda = 1 trades a unit of actor loss per sample against a unit of
 # action distance). The off-policy actors, whose losses are Q-values, take the smoothness study's
-# best weight on Pendulum instead (benchmarks/RESULTS.md, "CAPS weights"). The perturbation is
-# 0.05 observation units.
+# best weight relative to Q's slope on Pendulum instead (benchmarks/RESULTS.md, "CAPS weights").
+# The perturbation is 0.05 observation units.
 DEFAULT_TEMPORAL = 1.0
 DEFAULT_SPATIAL = 1.0
 DEFAULT_SIGMA = 0.05
-Q_ACTOR_WEIGHT = 10.0
-"""--caps's weight for an actor whose loss is a Q-value (TD3/DDPG, SAC, CrossQ, TQC): the
-smoothness study's best on Pendulum (benchmarks/RESULTS.md, "CAPS weights")."""
+Q_ACTOR_WEIGHT = 1.0
+"""--caps's weight for an actor whose loss is a Q-value (TD3/DDPG, SAC, CrossQ, TQC), relative to
+the batch's mean ``||dQ/da||``: the smoothness study's best on Pendulum (benchmarks/RESULTS.md,
+"CAPS weights")."""
+Q_SLOPE = "train/caps_q_slope"
+"""The metric an actor loss reports under CAPS for a Q-valued actor: ``E ||dQ/da||`` on the
+``[-1, 1]`` action scale, the scale ``c`` of its CAPS terms."""
 
 
 @dataclass(frozen=True)
@@ -45,13 +59,16 @@ class CapsSettings(RunSettings):
 
     caps_default: ClassVar[float] = DEFAULT_TEMPORAL
     """The weight --caps gives each term (an algorithm's config may set its own)."""
+    caps_relative: ClassVar[bool] = False
+    """Whether the weights are relative to the actor loss's ``E ||dQ/da||`` (:data:`Q_SLOPE`), as
+    for every actor whose loss is a Q-value; else they weigh the distances as they are (PPO)."""
 
     caps: bool = False
-    """CAPS smoothness regularization with the algorithm's default weights (lambda_T = lambda_S = 10 for TD3/DDPG, SAC, CrossQ, TQC; 1 for PPO), for the weights not given."""
+    """CAPS smoothness regularization with the algorithm's default weights (lambda_T = lambda_S = 1, relative to E||dQ/da|| for TD3/DDPG, SAC, CrossQ, TQC; 1 for PPO), for the weights not given."""
     caps_temporal: float | None = None
-    """CAPS lambda_T: weight of ||pi(s_t) - pi(s_t+1)|| ([-1, 1] actions) in the actor loss (unset: 0, or the default with --caps)."""
+    """CAPS lambda_T: weight of ||pi(s_t) - pi(s_t+1)|| ([-1, 1] actions) in the actor loss, times E||dQ/da|| for a Q-valued actor (unset: 0, or the default with --caps)."""
     caps_spatial: float | None = None
-    """CAPS lambda_S: weight of ||pi(s) - pi(s + N(0, caps_sigma^2))|| in the actor loss (unset: 0, or the default with --caps)."""
+    """CAPS lambda_S: weight of ||pi(s) - pi(s + N(0, caps_sigma^2))|| in the actor loss, times E||dQ/da|| for a Q-valued actor (unset: 0, or the default with --caps)."""
     caps_sigma: float = DEFAULT_SIGMA
     """Std of CAPS's spatial perturbation of the observation, in the env's observation units."""
 
@@ -80,15 +97,17 @@ def caps_loss(
     cfg: CapsSettings,
     sigma: float | torch.Tensor | None = None,
     generator: torch.Generator | None = None,
+    scale: float | torch.Tensor = 1.0,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """``lambda_T L_T + lambda_S L_S`` (a 0-d tensor to add to the actor loss) and its metrics,
-    ``train/caps_temporal`` and ``train/caps_spatial``: the mean distances, unweighted.
+    """``scale (lambda_T L_T + lambda_S L_S)`` (a 0-d tensor to add to the actor loss) and its
+    metrics, ``train/caps_temporal`` and ``train/caps_spatial``: the mean distances, unweighted.
 
     ``policy(obs: [B', obs_dim]) -> [B', A]`` is the deterministic action on ``[-1, 1]``, with
     gradient; ``obs, next_obs: [B, obs_dim]`` as the policy takes them. ``sigma`` overrides
     ``cfg.caps_sigma`` (a float or a per-dimension ``[obs_dim]`` std, for a policy that sees
-    normalized observations); ``generator`` draws the perturbation (default: torch's global RNG).
-    A term whose weight is 0 is not computed; with both 0 the policy is not called at all.
+    normalized observations); ``generator`` draws the perturbation (default: torch's global RNG);
+    ``scale`` (a detached 0-d tensor or a float) multiplies both weights. A term whose weight is 0
+    is not computed; with both 0 the policy is not called at all.
     The needed inputs go through the policy as one ``[k B]`` forward.
     """
     lambda_t, lambda_s = cfg.caps_weights()
@@ -107,9 +126,22 @@ def caps_loss(
         if weight > 0:
             # The norm's gradient at a zero distance is 0 (no NaN), so identical states are harmless.
             distance = torch.linalg.vector_norm(action - others.pop(0), dim=-1).mean()
-            loss = loss + weight * distance
+            loss = loss + (weight * scale) * distance
             info[f"train/caps_{name}"] = distance.detach()
     return loss, info
+
+
+def q_and_slope(q_value: Callable[[torch.Tensor], torch.Tensor], action: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(Q(a), E ||dQ/da||)`` from one forward of ``q_value(action: [B, A]) -> [B]``: ``Q`` with
+    its gradient, as ``q_value(action)`` gives it, and the mean norm of its slope in ``action``,
+    detached, the scale of a Q-valued actor's CAPS terms (:data:`Q_SLOPE`). A vector-Jacobian
+    product, so it nests in the ``torch.func`` gradients of a compiled update."""
+    from torch.func import vjp
+
+    q, pullback = vjp(q_value, action)
+    (slope,) = pullback(torch.ones_like(q))
+    return q, torch.linalg.vector_norm(slope.detach(), dim=-1).mean()
 
 
 def caps_sigma(cfg: CapsSettings, obs_norm: nn.Module | None = None) -> float | torch.Tensor:
@@ -131,9 +163,14 @@ def with_caps(
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """An actor's ``(loss, info)`` with the CAPS term added and its metrics merged in; returned
     unchanged when CAPS is off. (``info``'s own loss entries stay those without CAPS.) ``obs_norm``
-    is the actor's observation normalizer, when ``obs`` went through it (see :func:`caps_sigma`)."""
+    is the actor's observation normalizer, when ``obs`` went through it (see :func:`caps_sigma`).
+    Under ``cfg.caps_relative`` the weights scale by ``info``'s :data:`Q_SLOPE`, which the actor
+    loss reports when asked (its ``q_slope`` argument, from :func:`q_and_slope`)."""
     if not cfg.caps_active:
         return loss_info
     loss, info = loss_info
-    extra, extra_info = caps_loss(policy, obs, next_obs, cfg, caps_sigma(cfg, obs_norm))
+    if cfg.caps_relative and Q_SLOPE not in info:
+        raise ValueError(f"with_caps: a Q-valued actor's loss must report {Q_SLOPE!r} (q_and_slope) under CAPS")
+    scale = info[Q_SLOPE] if cfg.caps_relative else 1.0
+    extra, extra_info = caps_loss(policy, obs, next_obs, cfg, caps_sigma(cfg, obs_norm), scale=scale)
     return loss + extra, {**info, **extra_info}

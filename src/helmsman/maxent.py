@@ -16,7 +16,7 @@ import torch
 from torch import nn
 
 from helmsman.buffers import Batch
-from helmsman.caps import Q_ACTOR_WEIGHT, CapsSettings
+from helmsman.caps import Q_ACTOR_WEIGHT, Q_SLOPE, CapsSettings, q_and_slope
 from helmsman.distributions import Beta
 from helmsman.nets import GradientStep, Optimizers, make_adam, optimizer_step
 from helmsman.noise import NoiseBank, NoiseSettings
@@ -31,6 +31,7 @@ class MaxEntropyConfig(CapsSettings, NoiseSettings, OffPolicyConfig):
     algorithm redeclares a field to change its default."""
 
     caps_default: ClassVar[float] = Q_ACTOR_WEIGHT
+    caps_relative: ClassVar[bool] = True
 
     actor_lr: float = 3e-4
     """Adam learning rate of the actor."""
@@ -105,7 +106,8 @@ def beta_sample(actor: nn.Module, obs: torch.Tensor, noise: NoiseBank) -> torch.
 
 # -- losses ---------------------------------------------------------------------------------------
 def actor_loss(
-    actor: nn.Module, obs: torch.Tensor, alpha: torch.Tensor, q_value: Callable[[torch.Tensor], torch.Tensor]
+    actor: nn.Module, obs: torch.Tensor, alpha: torch.Tensor, q_value: Callable[[torch.Tensor], torch.Tensor],
+    q_slope: bool = False,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """``E[alpha log pi(a|s) - Q(s, a)]`` with ``a`` reparameterized from the squashed-Gaussian
     ``actor`` (or, through the implicit reparameterization gradient, from a Beta actor); returns
@@ -115,11 +117,14 @@ def actor_loss(
 
     ``q_value(action: [B, A]) -> [B]`` is the algorithm's estimate at ``obs`` (the ensemble's
     minimum for SAC and CrossQ, the mean of every quantile for TQC); it must read the critics'
-    parameters detached, so the actor loss leaves no gradient on them.
+    parameters detached, so the actor loss leaves no gradient on them. With ``q_slope`` the
+    metrics also hold ``E ||dQ/da||`` at the drawn actions (``train/caps_q_slope``, the scale of
+    CAPS's terms, :func:`helmsman.caps.q_and_slope`); the loss is the same.
     """
     dist = actor.dist(obs)
     latent, action, log_prob = dist.rsample_latent()  # log pi of the very u (or x) drawn: no atanh
-    loss = (alpha * log_prob - q_value(action)).mean()
+    q, slope = q_and_slope(q_value, action) if q_slope else (q_value(action), None)
+    loss = (alpha * log_prob - q).mean()
     with torch.no_grad():
         info = {
             "train/actor_loss": loss.detach(),
@@ -133,6 +138,8 @@ def actor_loss(
         else:
             info["train/log_std_mean"] = dist.base.log_std.mean()
             info["train/u_abs_mean"] = latent.abs().mean()
+    if slope is not None:
+        info[Q_SLOPE] = slope
     return loss, info
 
 

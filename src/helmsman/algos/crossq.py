@@ -155,13 +155,14 @@ def critic_loss(agent: CrossQAgent, batch: Batch, gamma: float, alpha: torch.Ten
     return loss, {"train/critic_loss": loss.detach(), "train/q_mean": q.detach().mean()}
 
 
-def actor_loss(agent: CrossQAgent, obs: torch.Tensor, alpha: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+def actor_loss(agent: CrossQAgent, obs: torch.Tensor, alpha: torch.Tensor,
+               q_slope: bool = False) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """``E[alpha log pi(a|s) - min_i Q_i(s, a)]``: the actor in training mode, the critics in eval
     mode with detached parameters (no gradient, no statistics update on them)."""
     set_training(agent.actor, True)
     set_training(agent.critic, False)
     return max_entropy_actor_loss(agent.actor, obs, alpha,
-                                  lambda action: agent.critic(obs, action, detach=True).min(0).values)
+                                  lambda action: agent.critic(obs, action, detach=True).min(0).values, q_slope)
 
 
 def caps_action(agent: CrossQAgent, obs: torch.Tensor) -> torch.Tensor:
@@ -183,7 +184,7 @@ def update(agent: CrossQAgent, opt: Optimizers, batch: Batch, cfg: CrossQConfig,
 
     if index % cfg.policy_delay == 0:
         # ACTOR (delayed; with CAPS's smoothness terms when they are on)
-        loss_pi, actor_info = with_caps(actor_loss(agent, batch.obs, alpha), lambda o: caps_action(agent, o),
+        loss_pi, actor_info = with_caps(actor_loss(agent, batch.obs, alpha, cfg.caps_active), lambda o: caps_action(agent, o),
                                         batch.obs, batch.next_obs, cfg, agent.actor.obs_norm)
         optimizer_step(opt["actor"], loss_pi)
         info.update(actor_info)
@@ -212,7 +213,7 @@ def build(cfg: CrossQConfig, obs_dim: int, action_dim: int, low: np.ndarray, hig
                                   agent, opt, cfg, target_entropy,
                                   lambda batch, alpha: critic_loss(agent, batch, cfg.gamma, alpha),
                                   lambda obs, next_obs, alpha: with_caps(
-                                      actor_loss(agent, obs, alpha), lambda o: caps_action(agent, o),
+                                      actor_loss(agent, obs, alpha, cfg.caps_active), lambda o: caps_action(agent, o),
                                       obs, next_obs, cfg, agent.actor.obs_norm),
                                   policy_delay=cfg.policy_delay))
 

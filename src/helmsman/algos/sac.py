@@ -180,10 +180,11 @@ def critic_loss(agent: SACAgent, batch: Batch, gamma: float, alpha: torch.Tensor
     return loss, {"train/critic_loss": loss.detach(), "train/q_mean": q.detach().mean()}
 
 
-def actor_loss(agent: SACAgent, obs: torch.Tensor, alpha: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+def actor_loss(agent: SACAgent, obs: torch.Tensor, alpha: torch.Tensor,
+               q_slope: bool = False) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """``E[alpha log pi(a|s) - min_i Q_i(s, a)]`` with ``a`` reparameterized."""
     return max_entropy_actor_loss(agent.actor, obs, alpha,
-                                  lambda action: agent.critic(obs, action, detach=True).min(0).values)
+                                  lambda action: agent.critic(obs, action, detach=True).min(0).values, q_slope)
 
 
 def update(agent: SACAgent, opt: Optimizers, batch: Batch, cfg: SACConfig, target_entropy: float,
@@ -200,7 +201,7 @@ def update(agent: SACAgent, opt: Optimizers, batch: Batch, cfg: SACConfig, targe
 
     if index % cfg.policy_delay == 0:
         # ACTOR (with CAPS's smoothness terms when they are on)
-        loss_pi, actor_info = with_caps(actor_loss(agent, batch.obs, alpha), lambda o: deterministic_unit(agent.actor, o),
+        loss_pi, actor_info = with_caps(actor_loss(agent, batch.obs, alpha, cfg.caps_active), lambda o: deterministic_unit(agent.actor, o),
                                         batch.obs, batch.next_obs, cfg, agent.actor.obs_norm)
         optimizer_step(opt["actor"], loss_pi)
         info.update(actor_info)
@@ -232,7 +233,7 @@ def build(cfg: SACConfig, obs_dim: int, action_dim: int, low: np.ndarray, high: 
                                   agent, opt, cfg, target_entropy,
                                   lambda batch, alpha: critic_loss(agent, batch, cfg.gamma, alpha),
                                   lambda obs, next_obs, alpha: with_caps(
-                                      actor_loss(agent, obs, alpha), lambda o: deterministic_unit(agent.actor, o),
+                                      actor_loss(agent, obs, alpha, cfg.caps_active), lambda o: deterministic_unit(agent.actor, o),
                                       obs, next_obs, cfg, agent.actor.obs_norm),
                                   after=lambda: polyak_(agent.critic_target, agent.critic, cfg.tau),
                                   policy_delay=cfg.policy_delay))

@@ -29,7 +29,7 @@ import torch
 from torch import nn
 
 from helmsman.buffers import Batch
-from helmsman.caps import Q_ACTOR_WEIGHT, CapsSettings, with_caps
+from helmsman.caps import Q_ACTOR_WEIGHT, Q_SLOPE, CapsSettings, q_and_slope, with_caps
 from helmsman.nets import (
     CriticEnsemble,
     DeterministicActor,
@@ -49,6 +49,7 @@ class TD3Config(CapsSettings, NoiseSettings, OffPolicyConfig):
     """TD3: every field is a flag of ``helmsman train td3``."""
 
     caps_default: ClassVar[float] = Q_ACTOR_WEIGHT
+    caps_relative: ClassVar[bool] = True
 
     label = "TD3"
 
@@ -147,10 +148,14 @@ def critic_loss(agent: TD3Agent, batch: Batch, cfg: TD3Config) -> tuple[torch.Te
     return loss, {"train/critic_loss": loss.detach(), "train/q_mean": q.detach().mean()}
 
 
-def actor_loss(agent: TD3Agent, obs: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """``-E[Q_1(s, mu(s))]``; the critic's parameters are detached, so only the actor gets gradient."""
+def actor_loss(agent: TD3Agent, obs: torch.Tensor, q_slope: bool = False) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """``-E[Q_1(s, mu(s))]``; the critic's parameters are detached, so only the actor gets gradient.
+    With ``q_slope`` the metrics also hold ``E ||dQ_1/da||`` (``train/caps_q_slope``, the scale of
+    CAPS's terms, :func:`helmsman.caps.q_and_slope`); the loss is the same."""
     action = agent.actor(obs)
-    loss = -agent.critic(obs, action, detach=True, members=1)[0].mean()
+    q_value = lambda a: agent.critic(obs, a, detach=True, members=1)[0]  # noqa: E731
+    q, slope = q_and_slope(q_value, action) if q_slope else (q_value(action), None)
+    loss = -q.mean()
     with torch.no_grad():
         info = {
             "train/actor_loss": loss.detach(),
@@ -158,6 +163,8 @@ def actor_loss(agent: TD3Agent, obs: torch.Tensor) -> tuple[torch.Tensor, dict[s
             # share of action components within 1% of the range from a bound ([-1, 1] units)
             "train/saturation": (action.abs() > 0.98).float().mean(),
         }
+    if slope is not None:
+        info[Q_SLOPE] = slope
     return loss, info
 
 
@@ -169,7 +176,7 @@ def update(agent: TD3Agent, opt: Optimizers, batch: Batch, cfg: TD3Config, index
 
     if index % cfg.policy_delay == 0:
         # ACTOR (delayed, and CAPS's smoothness terms with it when they are on)
-        loss_pi, actor_info = with_caps(actor_loss(agent, batch.obs), agent.actor, batch.obs, batch.next_obs, cfg,
+        loss_pi, actor_info = with_caps(actor_loss(agent, batch.obs, cfg.caps_active), agent.actor, batch.obs, batch.next_obs, cfg,
                                         agent.actor.obs_norm)
         optimizer_step(opt["actor"], loss_pi)
         info.update(actor_info)
@@ -186,7 +193,7 @@ def traceable_update(agent: TD3Agent, opt: Optimizers, cfg: TD3Config):  # noqa:
     critic = GradientStep(agent.critic, dict(agent.critic.named_parameters()),
                           lambda batch: critic_loss(agent, batch, cfg), opt["critic"])
     actor = GradientStep(agent.actor, dict(agent.actor.named_parameters()), lambda obs, next_obs: with_caps(
-        actor_loss(agent, obs), agent.actor, obs, next_obs, cfg, agent.actor.obs_norm), opt["actor"])
+        actor_loss(agent, obs, cfg.caps_active), agent.actor, obs, next_obs, cfg, agent.actor.obs_norm), opt["actor"])
 
     def step(batch: Batch, index: int) -> dict[str, torch.Tensor]:
         info = critic(batch)

@@ -163,11 +163,12 @@ def critic_loss(agent: TQCAgent, batch: Batch, cfg: TQCConfig, alpha: torch.Tens
     return loss, {"train/critic_loss": loss.detach(), "train/q_mean": quantiles.detach().mean()}
 
 
-def actor_loss(agent: TQCAgent, obs: torch.Tensor, alpha: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+def actor_loss(agent: TQCAgent, obs: torch.Tensor, alpha: torch.Tensor,
+               q_slope: bool = False) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """``E[alpha log pi(a|s) - mean_{n,m} Z_nm(s, a)]`` with ``a`` reparameterized."""
     # [n, B, M] -> [B]: the mean over all quantiles of all critics
     return max_entropy_actor_loss(agent.actor, obs, alpha,
-                                  lambda action: agent.critic(obs, action, detach=True).mean(dim=(0, 2)))
+                                  lambda action: agent.critic(obs, action, detach=True).mean(dim=(0, 2)), q_slope)
 
 
 def update(agent: TQCAgent, opt: Optimizers, batch: Batch, cfg: TQCConfig, target_entropy: float) -> dict[str, torch.Tensor]:
@@ -179,7 +180,7 @@ def update(agent: TQCAgent, opt: Optimizers, batch: Batch, cfg: TQCConfig, targe
     optimizer_step(opt["critic"], loss_q)
 
     # ACTOR (with CAPS's smoothness terms when they are on)
-    loss_pi, actor_info = with_caps(actor_loss(agent, batch.obs, alpha), lambda o: deterministic_unit(agent.actor, o),
+    loss_pi, actor_info = with_caps(actor_loss(agent, batch.obs, alpha, cfg.caps_active), lambda o: deterministic_unit(agent.actor, o),
                                     batch.obs, batch.next_obs, cfg, agent.actor.obs_norm)
     optimizer_step(opt["actor"], loss_pi)
     info.update(actor_info)
@@ -210,7 +211,7 @@ def build(cfg: TQCConfig, obs_dim: int, action_dim: int, low: np.ndarray, high: 
                                   agent, opt, cfg, target_entropy,
                                   lambda batch, alpha: critic_loss(agent, batch, cfg, alpha),
                                   lambda obs, next_obs, alpha: with_caps(
-                                      actor_loss(agent, obs, alpha), lambda o: deterministic_unit(agent.actor, o),
+                                      actor_loss(agent, obs, alpha, cfg.caps_active), lambda o: deterministic_unit(agent.actor, o),
                                       obs, next_obs, cfg, agent.actor.obs_norm),
                                   after=lambda: polyak_(agent.critic_target, agent.critic, cfg.tau)))
 

@@ -72,12 +72,12 @@ VARIANTS = (
     Variant("PPO + Beta", "ppo", {"dist": "beta"}), Variant(f"PPO + {FILTER}", "ppo", deploy_filter=FILTER),
 )
 PEERS = (("SB3 SAC + gSDE", "sac"), ("SB3 PPO + gSDE", "ppo"))
-# CAPS's weights (lambda_T = lambda_S = w) beside --caps's default (the "+ CAPS" rows: w = 10 for
-# these two since this grid chose it), on the grid env, for the off-policy actors, whose losses are
-# Q-values (PPO's, a normalized advantage, is on another scale, and PPO does not solve Pendulum in
-# this budget, so a grid there would measure little).
+# CAPS's weights (lambda_T = lambda_S = w, relative to E||dQ/da|| for these Q-value actors, see
+# helmsman.caps) on the grid env, beside --caps's default (the "+ CAPS" rows, which the grid does
+# not train twice). PPO's loss, a normalized advantage, is on another scale, and PPO does not solve
+# Pendulum in this budget, so a grid there would measure little.
 CAPS_GRID_ENV = "Pendulum-v1"
-CAPS_GRID = {"td3": (1.0, 100.0), "sac": (1.0, 100.0)}
+CAPS_GRID = {"td3": (0.3, 1.0, 3.0, 10.0), "sac": (0.3, 1.0, 3.0, 10.0)}
 
 
 def caps_variant(algo: str, weight: float) -> Variant:
@@ -166,6 +166,8 @@ class Task:
 
 def plan(envs: tuple[str, ...], seeds: list[int]) -> list[Task]:
     """Every training of the study, env by env and seed by seed (filtered variants train nothing)."""
+    from helmsman.algos import get
+
     tasks = []
     for env_id in envs:
         for s in seeds:
@@ -173,7 +175,8 @@ def plan(envs: tuple[str, ...], seeds: list[int]) -> list[Task]:
             tasks += [Task(env_id, s, label, algo, peer=True) for label, algo in PEERS]
     if CAPS_GRID_ENV in envs:  # after the main table's runs
         tasks += [Task(CAPS_GRID_ENV, s, v.label, v.algo, v.overrides) for s in seeds
-                  for algo, weights in CAPS_GRID.items() for v in (caps_variant(algo, w) for w in weights)]
+                  for algo, weights in CAPS_GRID.items()
+                  for v in (caps_variant(algo, w) for w in weights if w != get(algo).config.caps_default)]
     return tasks
 
 
