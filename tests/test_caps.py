@@ -18,7 +18,8 @@ from helmsman.buffers import Batch
 from helmsman.caps import (
     DEFAULT_SIGMA,
     DEFAULT_TEMPORAL,
-    Q_ACTOR_WEIGHT,
+    DETERMINISTIC_ACTOR_WEIGHT,
+    MAX_ENTROPY_ACTOR_WEIGHT,
     Q_SLOPE,
     CapsSettings,
     caps_loss,
@@ -135,7 +136,8 @@ def test_caps_is_off_by_default_and_caps_turns_on_the_defaults_for_the_weights_n
     assert isinstance(cfg, CapsSettings) and cfg.caps_weights() == (0.0, 0.0) and not cfg.caps_active
     assert cfg.caps_sigma == DEFAULT_SIGMA
     w = spec.config.caps_default  # the smoothness study's grid's for the Q-value actor losses (relative), 1 for PPO
-    assert w == (DEFAULT_TEMPORAL if name == "ppo" else Q_ACTOR_WEIGHT)
+    assert w == {"ppo": DEFAULT_TEMPORAL, "td3": DETERMINISTIC_ACTOR_WEIGHT, "ddpg": DETERMINISTIC_ACTOR_WEIGHT}.get(
+        name, MAX_ENTROPY_ACTOR_WEIGHT)
     assert spec.make_config("Pendulum-v1", None, caps=True).caps_weights() == (w, w)
     assert spec.make_config("Pendulum-v1", None, caps=True, caps_temporal=0.0).caps_weights() == (0.0, w)
     cfg = spec.make_config("Pendulum-v1", None, caps_spatial=3.0)

@@ -16,7 +16,7 @@ import torch
 from torch import nn
 
 from helmsman.buffers import Batch
-from helmsman.caps import Q_ACTOR_WEIGHT, Q_SLOPE, CapsSettings, q_and_slope
+from helmsman.caps import MAX_ENTROPY_ACTOR_WEIGHT, Q_SLOPE, CapsSettings, q_and_slope
 from helmsman.distributions import Beta
 from helmsman.nets import GradientStep, Optimizers, make_adam, optimizer_step
 from helmsman.noise import NoiseBank, NoiseSettings
@@ -30,7 +30,7 @@ class MaxEntropyConfig(CapsSettings, NoiseSettings, OffPolicyConfig):
     exploration noise of collection (:mod:`helmsman.noise`). An
     algorithm redeclares a field to change its default."""
 
-    caps_default: ClassVar[float] = Q_ACTOR_WEIGHT
+    caps_default: ClassVar[float] = MAX_ENTROPY_ACTOR_WEIGHT
     caps_relative: ClassVar[bool] = True
 
     actor_lr: float = 3e-4

@@ -29,7 +29,7 @@ import torch
 from torch import nn
 
 from helmsman.buffers import Batch
-from helmsman.caps import Q_ACTOR_WEIGHT, Q_SLOPE, CapsSettings, q_and_slope, with_caps
+from helmsman.caps import DETERMINISTIC_ACTOR_WEIGHT, Q_SLOPE, CapsSettings, q_and_slope, with_caps
 from helmsman.nets import (
     CriticEnsemble,
     DeterministicActor,
@@ -48,7 +48,7 @@ from helmsman.registry import AlgorithmSpec
 class TD3Config(CapsSettings, NoiseSettings, OffPolicyConfig):
     """TD3: every field is a flag of ``helmsman train td3``."""
 
-    caps_default: ClassVar[float] = Q_ACTOR_WEIGHT
+    caps_default: ClassVar[float] = DETERMINISTIC_ACTOR_WEIGHT
     caps_relative: ClassVar[bool] = True
 
     label = "TD3"
