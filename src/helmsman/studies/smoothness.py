@@ -265,7 +265,7 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
          f"no more than 5% below plain.\n\n{table}\n\n{image(scatter, 'return against jerk')}"),
     ]
     if grid:
-        sections.append(("CAPS weights", f"{CAPS_GRID_ENV}, lambda_T = lambda_S = w, sigma {DEFAULT_SIGMA:g}; "
+        sections.append(("CAPS weights", f"{CAPS_GRID_ENV}, lambda_T = lambda_S = w relative to E||dQ/da|| (helmsman.caps), sigma {DEFAULT_SIGMA:g}; "
                          "w = 0 is the plain recipe and the algorithm's `--caps` default is the table's '+ CAPS' row. 'best' is the "
                          "weight with the lowest mean jerk among those within 5% of the plain return.\n\n"
                          + caps_grid_table(finals, grid)))
