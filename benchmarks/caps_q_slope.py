@@ -9,22 +9,23 @@ against this slope, so its ratio between envs is what a fixed weight gets wrong 
 
 from __future__ import annotations
 
-import dataclasses
 import sys
 from pathlib import Path
 
 import torch
 
-from helmsman.algos.td3 import TD3Agent, TD3Config
+from helmsman.algos import get
 from helmsman.caps import q_and_slope
+from helmsman.checkpoints import load_checkpoint
 from helmsman.runs import RunDir
 
 
 def measure(run_dir: Path, states: int = 4096) -> dict[str, float]:
-    ckpt = torch.load(RunDir(run_dir).last, weights_only=False)
-    fields = {f.name for f in dataclasses.fields(TD3Config)}
-    cfg = TD3Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in ckpt["config"].items() if k in fields})
-    agent = TD3Agent(ckpt["obs_dim"], ckpt["action_dim"], ckpt["action_low"], ckpt["action_high"], cfg)
+    spec = get("td3")
+    ckpt = load_checkpoint(RunDir(run_dir).last, algo=spec.name)
+    algo = spec.build(spec.config_from_run(run_dir), ckpt["obs_dim"], ckpt["action_dim"], ckpt["action_low"],
+                      ckpt["action_high"], torch.device("cpu"))
+    agent = algo.agent
     agent.load_state_dict(ckpt["agent"])
     buffer = ckpt["buffer"]
     obs = torch.as_tensor(buffer["obs"][: int(buffer["size"])], dtype=torch.float32)

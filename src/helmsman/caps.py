@@ -147,6 +147,16 @@ def q_and_slope(q_value: Callable[[torch.Tensor], torch.Tensor], action: torch.T
     return q, torch.linalg.vector_norm(slope.detach(), dim=-1).mean()
 
 
+def actor_q(q_value: Callable[[torch.Tensor], torch.Tensor], action: torch.Tensor, q_slope: bool
+            ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """``q_value(action)`` for an actor loss, and its metrics: with ``q_slope``,
+    ``{Q_SLOPE: E ||dQ/da||}`` from the same forward (:func:`q_and_slope`), else none."""
+    if not q_slope:
+        return q_value(action), {}
+    q, slope = q_and_slope(q_value, action)
+    return q, {Q_SLOPE: slope}
+
+
 def caps_sigma(cfg: CapsSettings, obs_norm: nn.Module | None = None) -> float | torch.Tensor:
     """``caps_sigma`` (raw observation units, for every algorithm) on the observations a policy
     sees: behind an enabled :class:`~helmsman.normalize.ObsNormalizer` the same raw perturbation

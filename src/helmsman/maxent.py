@@ -16,7 +16,7 @@ import torch
 from torch import nn
 
 from helmsman.buffers import Batch
-from helmsman.caps import MAX_ENTROPY_ACTOR_WEIGHT, Q_SLOPE, CapsSettings, q_and_slope
+from helmsman.caps import MAX_ENTROPY_ACTOR_WEIGHT, CapsSettings, actor_q
 from helmsman.distributions import Beta
 from helmsman.nets import GradientStep, Optimizers, make_adam, optimizer_step
 from helmsman.noise import NoiseBank, NoiseSettings
@@ -123,23 +123,21 @@ def actor_loss(
     """
     dist = actor.dist(obs)
     latent, action, log_prob = dist.rsample_latent()  # log pi of the very u (or x) drawn: no atanh
-    q, slope = q_and_slope(q_value, action) if q_slope else (q_value(action), None)
+    q, info = actor_q(q_value, action, q_slope)
     loss = (alpha * log_prob - q).mean()
     with torch.no_grad():
-        info = {
+        info.update({
             "train/actor_loss": loss.detach(),
             "train/entropy": -log_prob.mean(),
             # share of action components within 1% of the range from a bound ([-1, 1] units)
             "train/saturation": (action.abs() > 0.98).float().mean(),
-        }
+        })
         if isinstance(dist, Beta):
             info["train/log_std_mean"] = dist.log_std.mean()
             info["train/concentration_max"] = torch.maximum(dist.alpha, dist.beta).max()
         else:
             info["train/log_std_mean"] = dist.base.log_std.mean()
             info["train/u_abs_mean"] = latent.abs().mean()
-    if slope is not None:
-        info[Q_SLOPE] = slope
     return loss, info
 
 

@@ -29,7 +29,7 @@ import torch
 from torch import nn
 
 from helmsman.buffers import Batch
-from helmsman.caps import DETERMINISTIC_ACTOR_WEIGHT, Q_SLOPE, CapsSettings, q_and_slope, with_caps
+from helmsman.caps import DETERMINISTIC_ACTOR_WEIGHT, CapsSettings, actor_q, with_caps
 from helmsman.nets import (
     CriticEnsemble,
     DeterministicActor,
@@ -154,17 +154,15 @@ def actor_loss(agent: TD3Agent, obs: torch.Tensor, q_slope: bool = False) -> tup
     CAPS's terms, :func:`helmsman.caps.q_and_slope`); the loss is the same."""
     action = agent.actor(obs)
     q_value = lambda a: agent.critic(obs, a, detach=True, members=1)[0]  # noqa: E731
-    q, slope = q_and_slope(q_value, action) if q_slope else (q_value(action), None)
+    q, info = actor_q(q_value, action, q_slope)
     loss = -q.mean()
     with torch.no_grad():
-        info = {
+        info.update({
             "train/actor_loss": loss.detach(),
             "train/action_abs_mean": action.abs().mean(),
             # share of action components within 1% of the range from a bound ([-1, 1] units)
             "train/saturation": (action.abs() > 0.98).float().mean(),
-        }
-    if slope is not None:
-        info[Q_SLOPE] = slope
+        })
     return loss, info
 
 
