@@ -4,6 +4,7 @@ study's ``--quick`` run end to end."""
 from __future__ import annotations
 
 import math
+import shutil
 from pathlib import Path
 
 import pytest
@@ -311,10 +312,21 @@ def test_smoothness_quick_run(tmp_path, monkeypatch):
     def no_training(*args, **kwargs):
         raise AssertionError("a finished run was trained again")
 
+    real_train_run = sm.train_run
     monkeypatch.setattr(sm, "train_run", no_training)
     monkeypatch.setattr(sm, "sb3_peer", no_training)
     again = STUDIES["smoothness"].run(tmp_path, quick=True)
     assert again == table  # the SB3 peers' results are stored too
+    # the filter rows' results are stored: the results folder alone (no runs) gives the same table
+    shutil.rmtree(tmp_path / "runs")
+    assert STUDIES["smoothness"].run(tmp_path, quick=True) == table
+    # a filter row with neither its result nor its plain run's checkpoint trains that plain run, and only it
+    (tmp_path / "results" / f"TD3-{sm.slug(sm.FILTER)}-Pendulum-v1-s0.json").unlink()
+    trained = []
+    monkeypatch.setattr(sm, "train_run", lambda out, algo, label, *a, **kw: trained.append(label) or real_train_run(out, algo, label, *a, **kw))
+    STUDIES["smoothness"].run(tmp_path, quick=True)
+    assert trained == ["TD3"]
+    assert (tmp_path / "results" / f"TD3-{sm.slug(sm.FILTER)}-Pendulum-v1-s0.json").exists()
 
 
 def test_envs_are_refused_by_a_study_that_runs_its_own(tmp_path):

@@ -204,10 +204,23 @@ def perform(out: Path, task: Task, quick: bool) -> dict[str, float | None] | Non
     return final
 
 
+def filtered_tasks(env_id: str, seed: int) -> list[tuple[Task, str]]:
+    """Each deployment-filter row of ``env_id`` and ``seed``: its result's name (a Task that trains
+    nothing) and the plain run whose policy it evaluates."""
+    return [(Task(env_id, seed, v.label, v.algo), Task(env_id, seed, v.algo.upper(), v.algo).name)
+            for v in VARIANTS if v.deploy_filter]
+
+
 def stored(out: Path, task: Task, quick: bool) -> dict[str, float | None] | None:
-    """The result of a training an earlier (cut) session of the study completed, else None."""
+    """The result of a training an earlier (cut) session of the study completed, else None.
+
+    A plain run whose policy a deployment-filter row has yet to evaluate counts as finished only
+    while its checkpoint is there (a results folder carried without its runs trains it again)."""
     path = result_path(out, task)
     if path.exists():
+        if any(plain == task.name and not result_path(out, f).exists()
+               and not (out / "runs" / plain / "checkpoints").exists() for f, plain in filtered_tasks(task.env, task.seed)):
+            return None
         return json.loads(path.read_text())
     if not task.peer:  # a run folder from before results were stored
         return finished(out / "runs" / task.name, settings(task.algo, task.env, quick)["steps"])
@@ -222,7 +235,8 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
     seeds = [seed] if quick else [seed + i for i in range(SEEDS)]
     tasks = plan(envs, seeds)
     results = [stored(out, t, quick) for t in tasks]
-    pending = [i for i, r in enumerate(results) if r is None]
+    # new results first; plain runs trained again only for a filter row's checkpoint go last
+    pending = sorted((i for i, r in enumerate(results) if r is None), key=lambda i: result_path(out, tasks[i]).exists())
     if jobs <= 1:
         for i in pending:
             t = tasks[i]
@@ -241,12 +255,16 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
     finals: dict[tuple[str, str], list[dict[str, float | None]]] = {}
     for env_id in envs:
         for s in seeds:
+            filtered = {f.label: (f, plain) for f, plain in filtered_tasks(env_id, s)}
             for v in VARIANTS + tuple(Variant(label, algo) for label, algo in PEERS):
                 if v.deploy_filter:
-                    run_dir = out / "runs" / Task(env_id, s, v.algo.upper(), v.algo).name
-                    if (run_dir / "checkpoints").exists():
-                        finals.setdefault((env_id, v.label), []).append(
-                            evaluate_filtered(run_dir, v.deploy_filter, 1 if quick else 10, s))
+                    task, plain = filtered[v.label]
+                    path, run_dir = result_path(out, task), out / "runs" / plain
+                    if not path.exists() and (run_dir / "checkpoints").exists():
+                        path.parent.mkdir(parents=True, exist_ok=True)
+                        path.write_text(json.dumps(evaluate_filtered(run_dir, v.deploy_filter, 1 if quick else 10, s), indent=1))
+                    if path.exists():
+                        finals.setdefault((env_id, v.label), []).append(json.loads(path.read_text()))
                     continue
                 found = next(r for t, r in zip(tasks, results, strict=True) if (t.env, t.seed, t.label) == (env_id, s, v.label))
                 if found is not None:
