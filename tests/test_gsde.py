@@ -56,6 +56,21 @@ def test_one_matrix_gives_a_smooth_action_map_and_the_std_learns():
     assert a.log_std.grad is not None and float(a.log_std.grad.abs().sum()) > 0
 
 
+@pytest.mark.parametrize("init_log_std", [0.0, -1.0])
+def test_the_initial_action_std_is_exp_init_log_std_times_the_features_rms(init_log_std):
+    """Each noise std starts at exp(init_log_std) / sqrt(H), so a state's action std is
+    exp(init_log_std) rms(z(s)): the plain policy's std for unit-scale features, however wide the
+    trunk (at exp(init_log_std) itself it would grow as sqrt(H))."""
+    for width in (16, 256):
+        torch.manual_seed(0)
+        a = GaussianActor(3, 2, LOW, HIGH, (width, width), gsde=True, init_log_std=init_log_std)
+        obs = 3 * torch.randn(64, 3)
+        with torch.no_grad():
+            z = a.trunk(obs).double()
+            expected = np.exp(init_log_std) * torch.sqrt(z.square().mean(-1) + GSDE_EPS / np.exp(2 * init_log_std))
+            torch.testing.assert_close(a.dist(obs).std.double(), expected.unsqueeze(-1).expand(-1, 2), rtol=1e-5, atol=1e-7)
+
+
 def test_gsde_settings_are_checked():
     ppo = ALGORITHMS["ppo"]
     with pytest.raises(HelmsmanError, match="drop state_dependent_std"):

@@ -649,7 +649,11 @@ class GaussianActor(nn.Module):
         orthogonal_init(self.mean_head, 0.01)  # near-zero initial means (CleanRL, SB3)
         self.squash, self.state_dependent_std, self.gsde = squash, state_dependent_std, gsde
         if gsde:  # one log-std per (feature, action) pair: gSDE's noise matrix has these stds
-            self.log_std = nn.Parameter(torch.full((hidden[-1], action_dim), float(init_log_std)))
+            # sigma_a(s) = ||z(s) * sigma_a||: starting every sigma at exp(init_log_std) / sqrt(H)
+            # makes it exp(init_log_std) * rms(z), the plain policy's std for unit-scale features. At
+            # exp(init_log_std) itself (SB3's PPO) it is sqrt(H) rms(z) times that: 2.5 on Reacher at
+            # init_log_std 0, most samples then clipped at the bounds (benchmarks/RESULTS.md).
+            self.log_std = nn.Parameter(torch.full((hidden[-1], action_dim), float(init_log_std) - 0.5 * math.log(hidden[-1])))
         elif state_dependent_std:
             self.log_std_head = nn.Linear(hidden[-1], action_dim)
             orthogonal_init(self.log_std_head, 0.01)

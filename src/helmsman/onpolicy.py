@@ -58,7 +58,7 @@ class OnPolicyConfig(RunSettings):
     state_dependent_std: bool = False
     """Log-std from a network head instead of a state-independent parameter (Gaussian only; the Beta's concentrations are always state-dependent)."""
     init_log_std: float = 0.0
-    """Initial log-std of the policy, on the normalized action scale [-1, 1] (Gaussian only; the Beta starts at alpha = beta = 1 + log 2, std 0.48)."""
+    """Initial log-std of the policy, on the normalized action scale [-1, 1] (Gaussian only; the Beta starts at alpha = beta = 1 + log 2, std 0.48). With gsde, the log-std of the action for features of unit root-mean-square: each of the noise matrix's H stds starts at exp(init_log_std) / sqrt(H)."""
     gsde: bool = False
     """Generalized state-dependent exploration (Raffin et al. 2022; Gaussian only): noise z(s) @ theta with the trunk's features z and a noise matrix theta held for gsde_sample_freq steps."""
     gsde_sample_freq: int = -1
