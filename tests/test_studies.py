@@ -326,6 +326,11 @@ def test_smoothness_quick_run(tmp_path, monkeypatch):
     monkeypatch.setattr(sm, "train_run", lambda out, algo, label, *a, **kw: trained.append(label) or real_train_run(out, algo, label, *a, **kw))
     STUDIES["smoothness"].run(tmp_path, quick=True)
     assert trained == ["TD3"]
+    # training a plain run again drops the filter result that measured the policy it replaces
+    sac_filter = tmp_path / "results" / f"SAC-{sm.slug(sm.FILTER)}-Pendulum-v1-s0.json"
+    assert sac_filter.exists()
+    sm.perform(tmp_path, sm.Task("Pendulum-v1", 0, "SAC", "sac"), quick=True)
+    assert not sac_filter.exists()
     assert (tmp_path / "results" / f"TD3-{sm.slug(sm.FILTER)}-Pendulum-v1-s0.json").exists()
 
 

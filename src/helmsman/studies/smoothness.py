@@ -194,6 +194,9 @@ def perform(out: Path, task: Task, quick: bool) -> dict[str, float | None] | Non
         if final is None:
             return None
     else:
+        for f, plain in filtered_tasks(task.env, task.seed):  # a filter row measured the policy this replaces
+            if plain == task.name:
+                result_path(out, f).unlink(missing_ok=True)
         o = train_run(out, task.algo, slug(task.label), task.env, task.seed, dict(base, threads=1), **task.overrides)
         final = {k: o.last(k) for k in METRICS} if o.error is None else {k: None for k in METRICS}
         if o.error is not None:
