@@ -3,6 +3,7 @@ study's ``--quick`` run end to end."""
 
 from __future__ import annotations
 
+import json
 import math
 import shutil
 from pathlib import Path
@@ -13,6 +14,7 @@ from conftest import NAN_OBS_ID
 
 from helmsman.algos import ALGORITHMS
 from helmsman.errors import HelmsmanError
+from helmsman.metrics import read_metrics
 from helmsman.studies import STUDIES, _report, main, study
 from helmsman.studies import entropy_collapse as ec
 from helmsman.studies import gradient_variance as gv
@@ -299,6 +301,10 @@ def test_smoothness_quick_run(tmp_path, monkeypatch):
     assert not any("lowpass" in p.name for p in (tmp_path / "runs").iterdir())
     assert all(rows[label].split("|")[5].strip() == "" for label in ("TD3", "SAC", "PPO"))  # no change vs itself
     assert rows["SAC + CAPS"].split("|")[5].strip().endswith("%")
+    # each training's result keeps its second-half means beside its final evaluation
+    stored = json.loads((tmp_path / "results" / "TD3-Pendulum-v1-s0.json").read_text())
+    history = [v for _, v in read_metrics(tmp_path / "runs" / "TD3-Pendulum-v1-s0")["eval/action_jerk"]]
+    assert stored["late/action_jerk"] == pytest.approx(history[-1]) and "jerk, 2nd-half evals" in table
     assert (tmp_path / "report.md").exists() and (tmp_path / "return-vs-jerk.png").exists()
     grid = (tmp_path / "report.md").read_text().split("## CAPS weights")[1]
     for algo, weights in sm.CAPS_GRID.items():  # plain (0), --caps's default and the grid's weights, per algorithm
@@ -337,3 +343,15 @@ def test_smoothness_quick_run(tmp_path, monkeypatch):
 def test_envs_are_refused_by_a_study_that_runs_its_own(tmp_path):
     with pytest.raises(HelmsmanError, match="runs its own envs; drop --envs"):
         main(["missing-jacobian", "--out", str(tmp_path), "--quick", "--envs", "Hopper-v5"])
+
+
+def test_smoothness_late_metrics_average_the_second_half_of_a_finished_run(tmp_path):
+    from helmsman.studies import smoothness as sm
+
+    rows = ["step,time,metric,value"]
+    for step, ret, jerk in ((100, -900.0, 0.9), (200, -300.0, 1.2), (300, -200.0, 0.1), (400, -150.0, 0.2)):
+        rows += [f"{step},0,eval/return,{ret}", f"{step},0,eval/action_jerk,{jerk}"]
+    (tmp_path / "metrics.csv").write_text("\n".join(rows) + "\n")
+    late = sm.late_metrics(tmp_path, 400)
+    assert late == pytest.approx({"late/return": -175.0, "late/action_jerk": 0.15})  # steps 300 and 400
+    assert sm.late_metrics(tmp_path, 500) is None  # not finished

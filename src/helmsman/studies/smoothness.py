@@ -51,6 +51,10 @@ STEPS = {
     "HalfCheetah-v5": (100_000, 1_000_000), "Hopper-v5": (100_000, 1_000_000),
 }
 METRICS = ("eval/return", "eval/action_jerk", "eval/sign_flip_rate", "eval/high_freq_power")
+# Means over the evaluations of the second half of training: a policy can flip between bang-bang and
+# smooth from one evaluation to the next (TD3 on Pendulum, benchmarks/RESULTS.md), which the final
+# evaluation alone, over 3 seeds, samples like a coin.
+LATE = {"late/return": "eval/return", "late/action_jerk": "eval/action_jerk"}
 
 
 @dataclass(frozen=True)
@@ -201,6 +205,8 @@ def perform(out: Path, task: Task, quick: bool) -> dict[str, float | None] | Non
         final = {k: o.last(k) for k in METRICS} if o.error is None else {k: None for k in METRICS}
         if o.error is not None:
             final["error"] = o.error
+        else:
+            final.update(late_metrics(out / "runs" / task.name, base["steps"]) or {})
     path = result_path(out, task)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(final, indent=1))
@@ -238,6 +244,12 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
     seeds = [seed] if quick else [seed + i for i in range(SEEDS)]
     tasks = plan(envs, seeds)
     results = [stored(out, t, quick) for t in tasks]
+    for t, r in zip(tasks, results, strict=True):  # results stored before LATE: from their run folders, where kept
+        if r is not None and not t.peer and "late/action_jerk" not in r and "error" not in r:
+            late = late_metrics(out / "runs" / t.name, settings(t.algo, t.env, quick)["steps"])
+            if late is not None and r["eval/return"] == finished(out / "runs" / t.name, settings(t.algo, t.env, quick)["steps"])["eval/return"]:
+                r.update(late)
+                result_path(out, t).write_text(json.dumps(r, indent=1))
     # new results first; plain runs trained again only for a filter row's checkpoint go last
     pending = sorted((i for i, r in enumerate(results) if r is None), key=lambda i: result_path(out, tasks[i]).exists())
     if jobs <= 1:
@@ -283,7 +295,9 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
         ("Return against smoothness", f"Seeds {seeds}; final deterministic evaluation, mean +- std over seeds. "
          "'vs plain' is the change of the seed-mean return against the same algorithm's plain recipe, as a share "
          "of the plain return's magnitude; 'smoother at <= 5% loss' needs a lower mean jerk and a return "
-         f"no more than 5% below plain.\n\n{table}\n\n{image(scatter, 'return against jerk')}"),
+         "no more than 5% below plain. The last two columns are each run's mean over the evaluations of its "
+         "second half of training, then mean +- std over seeds (where a run folder kept them): a policy can "
+         f"flip between bang-bang and smooth from one evaluation to the next.\n\n{table}\n\n{image(scatter, 'return against jerk')}"),
     ]
     if grid:
         sections.append(("CAPS weights", f"{CAPS_GRID_ENV}, lambda_T = lambda_S = w relative to E||dQ/da|| (helmsman.caps), sigma {DEFAULT_SIGMA:g}; "
@@ -309,6 +323,24 @@ def finished(run_dir: Path, steps: int) -> dict[str, float] | None:
     if not evals or evals[-1][0] < steps:
         return None
     return {k: metrics[k][-1][1] if metrics.get(k) else None for k in METRICS}
+
+
+def late_metrics(run_dir: Path, steps: int) -> dict[str, float] | None:
+    """:data:`LATE`: each metric's mean over the evaluations after ``steps / 2`` of a run that
+    reached ``steps``, else None."""
+    from helmsman.metrics import read_metrics
+
+    try:
+        metrics = read_metrics(run_dir)
+    except OSError:
+        return None
+    out = {}
+    for name, key in LATE.items():
+        evals = metrics.get(key, [])
+        if not evals or evals[-1][0] < steps:
+            return None
+        out[name] = float(np.mean([v for step, v in evals if step > steps / 2]))
+    return out
 
 
 def within_band(ret: float, plain: float) -> bool:
@@ -364,9 +396,11 @@ def results_table(finals: dict, envs: tuple[str, ...]) -> str:
                 change = f"{100 * (ret - base_ret) / max(abs(base_ret), 1e-9):+.1f}%"
                 verdict = "yes" if jerk < base_jerk and within_band(ret, base_ret) else "no"
             rows.append([env_id, label, len(runs), mean_std([r["eval/return"] for r in runs]), change,
-                         *(mean_std([r[k] for r in runs]) for k in METRICS[1:]), verdict])
+                         *(mean_std([r[k] for r in runs]) for k in METRICS[1:]), verdict,
+                         *(mean_std([r.get(k) for r in runs]) for k in LATE)])
     return markdown_table(["env", "policy", "seeds", "final eval return", "vs plain", "mean |a_t - a_t-1|",
-                           "sign-flip rate", "power above Nyquist/4", "smoother at <= 5% loss"], rows)
+                           "sign-flip rate", "power above Nyquist/4", "smoother at <= 5% loss",
+                           "return, 2nd-half evals", "jerk, 2nd-half evals"], rows)
 
 
 def plot_tradeoff(finals: dict, envs: tuple[str, ...], path: Path) -> Path:
