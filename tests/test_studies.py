@@ -332,12 +332,23 @@ def test_smoothness_quick_run(tmp_path, monkeypatch):
     monkeypatch.setattr(sm, "train_run", lambda out, algo, label, *a, **kw: trained.append(label) or real_train_run(out, algo, label, *a, **kw))
     STUDIES["smoothness"].run(tmp_path, quick=True)
     assert trained == ["TD3"]
+    assert (tmp_path / "results" / f"TD3-{sm.slug(sm.FILTER)}-Pendulum-v1-s0.json").exists()
     # training a plain run again drops the filter result that measured the policy it replaces
     sac_filter = tmp_path / "results" / f"SAC-{sm.slug(sm.FILTER)}-Pendulum-v1-s0.json"
     assert sac_filter.exists()
     sm.perform(tmp_path, sm.Task("Pendulum-v1", 0, "SAC", "sac"), quick=True)
     assert not sac_filter.exists()
-    assert (tmp_path / "results" / f"TD3-{sm.slug(sm.FILTER)}-Pendulum-v1-s0.json").exists()
+    # --report-only trains nothing: a missing result leaves its row out
+    (tmp_path / "results" / "SAC-CAPS-Pendulum-v1-s0.json").unlink()
+    monkeypatch.setattr(sm, "train_run", no_training)
+    partial = STUDIES["smoothness"].run(tmp_path, quick=True, report_only=True)
+    labels = {line.split("|")[2].strip() for line in partial.splitlines() if line.startswith("| Pendulum-v1")}
+    assert "SAC + CAPS" not in labels and "SAC" in labels and f"SAC + {sm.FILTER}" in labels
+
+
+def test_report_only_is_refused_by_a_study_that_stores_no_runs(tmp_path):
+    with pytest.raises(HelmsmanError, match="stores no runs to report on; drop --report-only"):
+        main(["missing-jacobian", "--out", str(tmp_path), "--quick", "--report-only"])
 
 
 def test_envs_are_refused_by_a_study_that_runs_its_own(tmp_path):

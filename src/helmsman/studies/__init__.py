@@ -68,6 +68,8 @@ class StudyArgs:
     """Envs to run, for the studies that take a choice (smoothness); default: the study's own."""
     jobs: int = 1
     """Trainings at a time, one torch thread each, for the studies that run them in parallel (smoothness)."""
+    report_only: tyro.conf.FlagCreatePairsOff[bool] = False
+    """Train nothing: write the report from the runs already stored, for the studies that store each (smoothness)."""
 
 
 def main(argv: list[str]) -> int:
@@ -98,6 +100,10 @@ def main(argv: list[str]) -> int:
         if "jobs" not in inspect.signature(module.run).parameters:
             raise HelmsmanError(f"the {args.name} study trains one run at a time; drop --jobs.")
         extra["jobs"] = args.jobs
+    if args.report_only:
+        if "report_only" not in inspect.signature(module.run).parameters:
+            raise HelmsmanError(f"the {args.name} study stores no runs to report on; drop --report-only.")
+        extra["report_only"] = True
     table = module.run(out, quick=args.quick, seed=args.seed, **extra)
     print(table)
     print(f"\nReport written to {out / 'report.md'}.")

@@ -236,9 +236,11 @@ def stored(out: Path, task: Task, quick: bool) -> dict[str, float | None] | None
     return None
 
 
-def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (), jobs: int = 1) -> str:
+def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (), jobs: int = 1,
+        report_only: bool = False) -> str:
     """Train every variant on every env and seed (``jobs`` trainings at a time, one torch thread
-    each), write ``out/report.md``, return the main table."""
+    each), write ``out/report.md``, return the main table. With ``report_only``, train nothing:
+    the report of the runs stored so far (a long study's progress)."""
     t0 = time.perf_counter()
     out, envs = Path(out), tuple(envs) or (("Pendulum-v1",) if quick else ENVS)
     seeds = [seed] if quick else [seed + i for i in range(SEEDS)]
@@ -251,7 +253,11 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
                 r.update(late)
                 result_path(out, t).write_text(json.dumps(r, indent=1))
     # new results first; plain runs trained again only for a filter row's checkpoint go last
-    pending = sorted((i for i, r in enumerate(results) if r is None), key=lambda i: result_path(out, tasks[i]).exists())
+    pending = [] if report_only else sorted(
+        (i for i, r in enumerate(results) if r is None), key=lambda i: result_path(out, tasks[i]).exists())
+    if report_only:  # a result stored but awaiting its run again (for a filter row) still counts
+        results = [r if r is not None or not result_path(out, t).exists() else json.loads(result_path(out, t).read_text())
+                   for t, r in zip(tasks, results, strict=True)]
     if jobs <= 1:
         for i in pending:
             t = tasks[i]
