@@ -13,8 +13,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-os.environ.setdefault("MKL_CBWR", "AUTO,STRICT")  # as helmsman sets it, before any test's first MKL call
-
 import gymnasium as gym
 import numpy as np
 import pytest
