@@ -108,3 +108,17 @@ def test_trpo_keeps_the_policy_when_the_advantages_are_zero():
     assert info["train/step_accepted"] == 0.0
     for k, v in agent.actor.state_dict().items():
         assert torch.equal(v, before[k]), k
+
+
+def test_assign_copies_the_vector_into_each_parameter_s_own_storage():
+    """The policy step writes its parameters in place: each keeps its own aligned storage (a view
+    into the flat vector, as vector_to_parameters makes, sits at an unaligned offset, and MKL's
+    products then differ in the last bit from a resumed run's, whose parameters were loaded)."""
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(3, 5), torch.nn.Tanh(), torch.nn.Linear(5, 2))
+    params = list(net.parameters())
+    before = [p.data_ptr() for p in params]
+    vector = torch.randn(sum(p.numel() for p in params))
+    trpo.assign_(params, vector)
+    assert [p.data_ptr() for p in params] == before and all(p.data_ptr() % 64 == 0 for p in params)
+    assert torch.equal(parameters_to_vector(params), vector)

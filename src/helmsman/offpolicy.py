@@ -243,7 +243,7 @@ def train(cfg: OffPolicyConfig, spec: Any, resume: bool = False, stop_at: int | 
                 action_unit = torch.stack([random_action() for _ in range(N)])  # [N, A]
             else:
                 with torch.no_grad():
-                    obs_t = torch.as_tensor(obs, dtype=torch.float32, device=device)
+                    obs_t = torch.tensor(obs, dtype=torch.float32, device=device)  # a copy: see onpolicy's observe
                     action_unit = algo.explore(obs_t if norm is None else norm(obs_t), session.step, noise).cpu()
             env_action = np.clip(loc + scale * action_unit.numpy().astype(np.float64), low, high)
             next_obs, reward, terminated, truncated, infos = vec.step(env_action.astype(vec.single_action_space.dtype))

@@ -194,7 +194,10 @@ def train(cfg: OnPolicyConfig, spec: Any, resume: bool = False, stop_at: int | N
         ep_return, ep_length = np.zeros(N), np.zeros(N, dtype=np.int64)
 
         def observe(raw: np.ndarray, update_stats: bool = True) -> torch.Tensor:
-            raw_t = torch.as_tensor(np.asarray(raw), dtype=torch.float32, device=device)
+            # a copy in torch's own (64-byte aligned) memory, never a view of numpy's: MKL's products
+            # may differ in the last bit with their operands' alignment, and a resumed session's
+            # observation comes from the checkpoint, so a view would make the resume inexact
+            raw_t = torch.tensor(np.asarray(raw), dtype=torch.float32, device=device)
             if update_stats:
                 actor.obs_norm.update(raw_t)
             return actor.obs_norm(raw_t)

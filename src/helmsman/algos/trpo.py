@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import torch
-from torch.nn.utils import parameters_to_vector, vector_to_parameters
+from torch.nn.utils import parameters_to_vector
 
 from helmsman import onpolicy
 from helmsman.distributions import Beta, DiagGaussian
@@ -140,6 +140,16 @@ def value_loss(agent: ActorCritic, mb: RolloutBatch) -> tuple[torch.Tensor, dict
 
 
 # -- update ---------------------------------------------------------------------------------------
+@torch.no_grad()
+def assign_(params: list[torch.Tensor], vector: torch.Tensor) -> None:
+    """Copy a flat ``vector`` into ``params`` in place. torch's ``vector_to_parameters`` instead
+    makes each parameter a view into the vector, at an offset that leaves it unaligned; MKL's
+    products then differ in the last bit from those of the same values in their own (aligned)
+    storage, which a resumed run's loaded parameters have, so the resume was inexact."""
+    offset = 0
+    for p in params:
+        p.copy_(vector[offset:offset + p.numel()].view_as(p))
+        offset += p.numel()
 def policy_step(agent: ActorCritic, batch: RolloutBatch, cfg: TRPOConfig) -> dict[str, torch.Tensor]:
     """One trust-region step of the policy on ``batch``; returns its metrics."""
     actor = agent.actor
@@ -165,14 +175,14 @@ def policy_step(agent: ActorCritic, batch: RolloutBatch, cfg: TRPOConfig) -> dic
 
     @torch.no_grad()
     def evaluate(candidate: torch.Tensor) -> tuple[float, float]:
-        vector_to_parameters(candidate, params)
+        assign_(params, candidate)
         return float(surrogate(agent, batch, adv)), float(mean_kl(agent, batch, old))
 
     new_params, accepted, fraction = line_search(
         evaluate, old_params, full_step, float(loss.detach()), cfg.max_kl, cfg.backtrack_coef, cfg.backtrack_iters
     )
     with torch.no_grad():
-        vector_to_parameters(new_params, params)
+        assign_(params, new_params)
         dist = actor.dist(batch.obs)
         new_log_prob = actor.log_prob(dist, batch.sample)
         log_ratio = new_log_prob - batch.log_prob
