@@ -363,6 +363,7 @@ def test_smoothness_late_metrics_average_the_second_half_of_a_finished_run(tmp_p
     for step, ret, jerk in ((100, -900.0, 0.9), (200, -300.0, 1.2), (300, -200.0, 0.1), (400, -150.0, 0.2)):
         rows += [f"{step},0,eval/return,{ret}", f"{step},0,eval/action_jerk,{jerk}"]
     (tmp_path / "metrics.csv").write_text("\n".join(rows) + "\n")
-    late = sm.late_metrics(tmp_path, 400)
+    late = sm.late_metrics(tmp_path, 400, -150.0)
     assert late == pytest.approx({"late/return": -175.0, "late/action_jerk": 0.15})  # steps 300 and 400
-    assert sm.late_metrics(tmp_path, 500) is None  # not finished
+    assert sm.late_metrics(tmp_path, 500, -150.0) is None  # not finished
+    assert sm.late_metrics(tmp_path, 400, -151.0) is None  # another run's result (a stale folder)

@@ -146,10 +146,10 @@ def assign_(params: list[torch.Tensor], vector: torch.Tensor) -> None:
     makes each parameter a view into the vector, at an offset that leaves it unaligned; MKL's
     products then differ in the last bit from those of the same values in their own (aligned)
     storage, which a resumed run's loaded parameters have, so the resume was inexact."""
-    offset = 0
-    for p in params:
-        p.copy_(vector[offset:offset + p.numel()].view_as(p))
-        offset += p.numel()
+    for p, chunk in zip(params, vector.split([p.numel() for p in params]), strict=True):
+        p.copy_(chunk.view_as(p))
+
+
 def policy_step(agent: ActorCritic, batch: RolloutBatch, cfg: TRPOConfig) -> dict[str, torch.Tensor]:
     """One trust-region step of the policy on ``batch``; returns its metrics."""
     actor = agent.actor

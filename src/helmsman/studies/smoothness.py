@@ -198,15 +198,14 @@ def perform(out: Path, task: Task, quick: bool) -> dict[str, float | None] | Non
         if final is None:
             return None
     else:
-        for f, plain in filtered_tasks(task.env, task.seed):  # a filter row measured the policy this replaces
-            if plain == task.name:
-                result_path(out, f).unlink(missing_ok=True)
+        for f in filters_of(task):  # a filter row measured the policy this replaces
+            result_path(out, f).unlink(missing_ok=True)
         o = train_run(out, task.algo, slug(task.label), task.env, task.seed, dict(base, threads=1), **task.overrides)
         final = {k: o.last(k) for k in METRICS} if o.error is None else {k: None for k in METRICS}
         if o.error is not None:
             final["error"] = o.error
         else:
-            final.update(late_metrics(out / "runs" / task.name, base["steps"]) or {})
+            final.update(late_metrics(out / "runs" / task.name, base["steps"], final["eval/return"]) or {})
     path = result_path(out, task)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(final, indent=1))
@@ -220,16 +219,22 @@ def filtered_tasks(env_id: str, seed: int) -> list[tuple[Task, str]]:
             for v in VARIANTS if v.deploy_filter]
 
 
-def stored(out: Path, task: Task, quick: bool) -> dict[str, float | None] | None:
-    """The result of a training an earlier (cut) session of the study completed, else None.
+def filters_of(task: Task) -> list[Task]:
+    """The deployment-filter rows that evaluate ``task``'s policy (none unless it is a plain run)."""
+    return [f for f, plain in filtered_tasks(task.env, task.seed) if plain == task.name]
 
-    A plain run whose policy a deployment-filter row has yet to evaluate counts as finished only
-    while its checkpoint is there (a results folder carried without its runs trains it again)."""
+
+def awaits_checkpoint(out: Path, task: Task) -> bool:
+    """Whether ``task``'s run is to be trained again although its result is stored: a filter row
+    has yet to evaluate its policy and its checkpoint is gone (a results folder carried without
+    its runs)."""
+    return any(not result_path(out, f).exists() for f in filters_of(task)) and not (out / "runs" / task.name / "checkpoints").exists()
+
+
+def stored(out: Path, task: Task, quick: bool) -> dict[str, float | None] | None:
+    """The result of a training an earlier (cut) session of the study completed, else None."""
     path = result_path(out, task)
     if path.exists():
-        if any(plain == task.name and not result_path(out, f).exists()
-               and not (out / "runs" / plain / "checkpoints").exists() for f, plain in filtered_tasks(task.env, task.seed)):
-            return None
         return json.loads(path.read_text())
     if not task.peer:  # a run folder from before results were stored
         return finished(out / "runs" / task.name, settings(task.algo, task.env, quick)["steps"])
@@ -248,16 +253,13 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
     results = [stored(out, t, quick) for t in tasks]
     for t, r in zip(tasks, results, strict=True):  # results stored before LATE: from their run folders, where kept
         if r is not None and not t.peer and "late/action_jerk" not in r and "error" not in r:
-            late = late_metrics(out / "runs" / t.name, settings(t.algo, t.env, quick)["steps"])
-            if late is not None and r["eval/return"] == finished(out / "runs" / t.name, settings(t.algo, t.env, quick)["steps"])["eval/return"]:
+            late = late_metrics(out / "runs" / t.name, settings(t.algo, t.env, quick)["steps"], r["eval/return"])
+            if late is not None:
                 r.update(late)
                 result_path(out, t).write_text(json.dumps(r, indent=1))
     # new results first; plain runs trained again only for a filter row's checkpoint go last
     pending = [] if report_only else sorted(
-        (i for i, r in enumerate(results) if r is None), key=lambda i: result_path(out, tasks[i]).exists())
-    if report_only:  # a result stored but awaiting its run again (for a filter row) still counts
-        results = [r if r is not None or not result_path(out, t).exists() else json.loads(result_path(out, t).read_text())
-                   for t, r in zip(tasks, results, strict=True)]
+        (i for i, r in enumerate(results) if r is None or awaits_checkpoint(out, tasks[i])), key=lambda i: results[i] is not None)
     if jobs <= 1:
         for i in pending:
             t = tasks[i]
@@ -331,9 +333,10 @@ def finished(run_dir: Path, steps: int) -> dict[str, float] | None:
     return {k: metrics[k][-1][1] if metrics.get(k) else None for k in METRICS}
 
 
-def late_metrics(run_dir: Path, steps: int) -> dict[str, float] | None:
-    """:data:`LATE`: each metric's mean over the evaluations after ``steps / 2`` of a run that
-    reached ``steps``, else None."""
+def late_metrics(run_dir: Path, steps: int, final_return: float | None) -> dict[str, float] | None:
+    """:data:`LATE`: each metric's mean over the evaluations after ``steps / 2`` of the run in
+    ``run_dir``, if it reached ``steps`` and its final return is ``final_return`` (the result's
+    own run, not a stale folder), else None."""
     from helmsman.metrics import read_metrics
 
     try:
@@ -346,7 +349,7 @@ def late_metrics(run_dir: Path, steps: int) -> dict[str, float] | None:
         if not evals or evals[-1][0] < steps:
             return None
         out[name] = float(np.mean([v for step, v in evals if step > steps / 2]))
-    return out
+    return out if metrics["eval/return"][-1][1] == final_return else None
 
 
 def within_band(ret: float, plain: float) -> bool:
