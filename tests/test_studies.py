@@ -367,3 +367,32 @@ def test_smoothness_late_metrics_average_the_second_half_of_a_finished_run(tmp_p
     assert late == pytest.approx({"late/return": -175.0, "late/action_jerk": 0.15})  # steps 300 and 400
     assert sm.late_metrics(tmp_path, 500, -150.0) is None  # not finished
     assert sm.late_metrics(tmp_path, 400, -151.0) is None  # another run's result (a stale folder)
+
+
+def test_smoothness_compares_a_row_with_plain_on_the_same_seeds():
+    from helmsman.studies import smoothness as sm
+
+    def result(ret, jerk, late_ret=None, late_jerk=None):
+        return {"eval/return": ret, "eval/action_jerk": jerk, "eval/sign_flip_rate": 0.0,
+                "eval/high_freq_power": 0.0, "late/return": late_ret, "late/action_jerk": late_jerk}
+
+    # plain's seed 2 is a failure; the CAPS row lacks seed 2, so it is compared on seeds 0 and 1
+    plain = {0: result(-100.0, 1.0, -110.0, 1.0), 1: result(-120.0, 1.0, -130.0, 1.0), 2: result(-1000.0, 0.1, -900.0, 0.1)}
+    caps = {0: result(-105.0, 0.5, -150.0, 0.4), 1: result(-120.0, 0.5, -150.0, 0.4)}
+    change = sm.against_plain(caps, plain, "eval/return", "eval/action_jerk")
+    assert change[0] == pytest.approx(100 * (-112.5 + 110.0) / 110.0) and change[1] == 0.5 and change[2] and change[3]
+    late = sm.against_plain(caps, plain, *sm.LATE)
+    assert late[0] == pytest.approx(100 * (-150.0 + 120.0) / 120.0) and not late[2] and not late[3]  # 25% below
+    assert sm.against_plain(caps, {2: plain[2]}, "eval/return", "eval/action_jerk") is None  # no seed shared
+    rows = {line.split("|")[2].strip(): [c.strip() for c in line.split("|")[1:-1]]
+            for line in sm.results_table({("E", "TD3"): plain, ("E", "TD3 + CAPS"): caps}, ("E",)).splitlines()
+            if line.startswith("| E")}
+    assert rows["TD3 + CAPS"][4] == "-2.3%" and rows["TD3 + CAPS"][8] == "yes"
+    assert rows["TD3 + CAPS"][11] == "-25.0%" and rows["TD3 + CAPS"][12] == "no"
+    assert rows["TD3"][4] == "" and rows["TD3"][12] == ""
+    # a seed whose run folder kept no second-half means drops out of that comparison only, and says so
+    caps[1]["late/return"] = None
+    row = next(line for line in sm.results_table({("E", "TD3"): plain, ("E", "TD3 + CAPS"): caps}, ("E",)).splitlines()
+               if line.startswith("| E ") and "CAPS" in line)
+    cells = [c.strip() for c in row.split("|")[1:-1]]
+    assert cells[4] == "-2.3%" and cells[11] == f"{100 * (-150.0 + 110.0) / 110.0:+.1f}% (1 of 2 seeds)"

@@ -275,7 +275,7 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
                 results[i] = future.result()
                 log(f"{NAME}: {tasks[i].label} on {tasks[i].env}, seed {tasks[i].seed} done")
 
-    finals: dict[tuple[str, str], list[dict[str, float | None]]] = {}
+    finals: dict[tuple[str, str], dict[int, dict[str, float | None]]] = {}  # by seed
     for env_id in envs:
         for s in seeds:
             filtered = {f.label: (f, plain) for f, plain in filtered_tasks(env_id, s)}
@@ -287,24 +287,25 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
                         path.parent.mkdir(parents=True, exist_ok=True)
                         path.write_text(json.dumps(evaluate_filtered(run_dir, v.deploy_filter, 1 if quick else 10, s), indent=1))
                     if path.exists():
-                        finals.setdefault((env_id, v.label), []).append(json.loads(path.read_text()))
+                        finals.setdefault((env_id, v.label), {})[s] = json.loads(path.read_text())
                     continue
                 found = next(r for t, r in zip(tasks, results, strict=True) if (t.env, t.seed, t.label) == (env_id, s, v.label))
                 if found is not None:
-                    finals.setdefault((env_id, v.label), []).append(found)
+                    finals.setdefault((env_id, v.label), {})[s] = found
 
-    grid: dict[tuple[str, float], list[dict[str, float | None]]] = {}
+    grid: dict[tuple[str, float], dict[int, dict[str, float | None]]] = {}
     for t, r in zip(tasks, results, strict=True):
         if "CAPS x" in t.label and r is not None:
-            grid.setdefault((t.algo, t.overrides["caps_temporal"]), []).append(r)
+            grid.setdefault((t.algo, t.overrides["caps_temporal"]), {})[t.seed] = r
     table = results_table(finals, envs)
     scatter = plot_tradeoff(finals, envs, out / "return-vs-jerk.png")
     sections = [
         ("Return against smoothness", f"Seeds {seeds}; final deterministic evaluation, mean +- std over seeds. "
-         "'vs plain' is the change of the seed-mean return against the same algorithm's plain recipe, as a share "
+         "'vs plain' is the change of the seed-mean return against the same algorithm's plain recipe on the same "
+         "seeds (a row with fewer seeds is compared with plain's runs of those seeds), as a share "
          "of the plain return's magnitude; 'smoother at <= 5% loss' needs a lower mean jerk and a return "
-         "no more than 5% below plain. The last two columns are each run's mean over the evaluations of its "
-         "second half of training, then mean +- std over seeds (where a run folder kept them): a policy can "
+         "no more than 5% below plain, on those seeds. The last three columns do the same with each run's mean "
+         "over the evaluations of its second half of training (where a run folder kept them): a policy can "
          f"flip between bang-bang and smooth from one evaluation to the next.\n\n{table}\n\n{image(scatter, 'return against jerk')}"),
     ]
     if grid:
@@ -358,7 +359,8 @@ def within_band(ret: float, plain: float) -> bool:
 
 
 def caps_grid_table(finals: dict, grid: dict) -> str:
-    """Return and jerk by CAPS weight per algorithm (0: plain; the --caps default: its '+ CAPS' runs)."""
+    """Return and jerk by CAPS weight per algorithm (0: plain; the --caps default: its '+ CAPS' runs),
+    each weight's return against plain's on the same seeds."""
     from helmsman.algos import get
 
     rows = []
@@ -367,17 +369,35 @@ def caps_grid_table(finals: dict, grid: dict) -> str:
         runs = {0.0: finals.get((CAPS_GRID_ENV, algo.upper())),
                 default: finals.get((CAPS_GRID_ENV, f"{algo.upper()} + CAPS"))}
         runs.update({w: r for (a, w), r in grid.items() if a == algo})
-        plain = _mean([r["eval/return"] for r in runs[0.0]]) if runs[0.0] else None
-        means = {w: (_mean([r["eval/return"] for r in rs]), _mean([r["eval/action_jerk"] for r in rs]))
-                 for w, rs in runs.items() if rs}
-        ok = {w: j for w, (ret, j) in means.items() if None not in (ret, j, plain) and within_band(ret, plain)}
+        runs = {w: rs for w, rs in runs.items() if rs}
+        plain = runs.get(0.0, {})
+        change = {w: against_plain(rs, plain, "eval/return", "eval/action_jerk") for w, rs in runs.items()}
+        ok = {w: c[1] for w, c in change.items() if c is not None and c[3]}  # plain itself always qualifies
         best = min(ok, key=ok.get) if ok else None
-        for w in sorted(means):
-            rows.append([algo.upper(), f"{w:g}", len(runs[w]), mean_std([r["eval/return"] for r in runs[w]]),
-                         mean_std([r["eval/action_jerk"] for r in runs[w]]),
-                         mean_std([r["eval/high_freq_power"] for r in runs[w]]), "best" if w == best else ""])
-    return markdown_table(["algo", "w", "seeds", "final eval return", "mean |a_t - a_t-1|",
-                           "power above Nyquist/4", ""], rows)
+        for w in sorted(runs):
+            rs = list(runs[w].values())
+            rows.append([algo.upper(), f"{w:g}", len(rs), mean_std([r["eval/return"] for r in rs]),
+                         f"{change[w][0]:+.1f}%" if change[w] is not None and w else "",
+                         mean_std([r["eval/action_jerk"] for r in rs]), mean_std([r.get("late/action_jerk") for r in rs]),
+                         mean_std([r["eval/high_freq_power"] for r in rs]), "best" if w == best else ""])
+    return markdown_table(["algo", "w", "seeds", "final eval return", "vs plain", "mean |a_t - a_t-1|",
+                           "jerk, 2nd-half evals", "power above Nyquist/4", ""], rows)
+
+
+def against_plain(runs: dict[int, dict], plain: dict[int, dict], ret_key: str,
+                  jerk_key: str) -> tuple[float, float, bool, bool, int] | None:
+    """``runs`` against the plain recipe's runs of the same seeds: the return's change as a share of
+    plain's magnitude (percent), the mean jerk (of ``runs`` on those seeds), whether it is smoother
+    within the 5% band, whether it is within the band, and the number of seeds compared: those
+    where both have both values. None where there is none."""
+    seeds = sorted(s for s in set(runs) & set(plain)
+                   if None not in (runs[s].get(ret_key), runs[s].get(jerk_key), plain[s].get(ret_key), plain[s].get(jerk_key)))
+    if not seeds:
+        return None
+    ret, jerk = (float(np.mean([runs[s][k] for s in seeds])) for k in (ret_key, jerk_key))
+    base_ret, base_jerk = (float(np.mean([plain[s][k] for s in seeds])) for k in (ret_key, jerk_key))
+    band = within_band(ret, base_ret)
+    return 100 * (ret - base_ret) / max(abs(base_ret), 1e-9), jerk, jerk < base_jerk and band, band, len(seeds)
 
 
 def slug(label: str) -> str:
@@ -390,32 +410,34 @@ def _mean(values: list[float | None]) -> float | None:
 
 
 def results_table(finals: dict, envs: tuple[str, ...]) -> str:
+    """The main table: each row's runs by seed, compared with its algorithm's plain runs of the same
+    seeds, on the final evaluation and on the second-half means."""
     rows = []
     for env_id in envs:
-        for (env, label), runs in finals.items():
+        for (env, label), by_seed in finals.items():
             if env != env_id:
                 continue
             algo = label.split(" ")[1] if label.startswith("SB3") else label.split(" ")[0]
-            plain = finals.get((env_id, algo.upper()))
-            ret, jerk = _mean([r["eval/return"] for r in runs]), _mean([r["eval/action_jerk"] for r in runs])
-            base_ret = _mean([r["eval/return"] for r in plain]) if plain else None
-            base_jerk = _mean([r["eval/action_jerk"] for r in plain]) if plain else None
-            change, verdict = "", ""
-            if None not in (ret, base_ret, jerk, base_jerk) and label != algo.upper():
-                change = f"{100 * (ret - base_ret) / max(abs(base_ret), 1e-9):+.1f}%"
-                verdict = "yes" if jerk < base_jerk and within_band(ret, base_ret) else "no"
-            rows.append([env_id, label, len(runs), mean_std([r["eval/return"] for r in runs]), change,
-                         *(mean_std([r[k] for r in runs]) for k in METRICS[1:]), verdict,
-                         *(mean_std([r.get(k) for r in runs]) for k in LATE)])
+            plain, runs = finals.get((env_id, algo.upper()), {}), list(by_seed.values())
+            cells = []
+            for keys in (("eval/return", "eval/action_jerk"), tuple(LATE)):
+                c = against_plain(by_seed, plain, *keys) if label != algo.upper() else None
+                few = f" ({c[4]} of {len(runs)} seeds)" if c is not None and c[4] < len(runs) else ""
+                cells.append(("", "") if c is None else (f"{c[0]:+.1f}%{few}", "yes" if c[2] else "no"))
+            rows.append([env_id, label, len(runs), mean_std([r["eval/return"] for r in runs]), cells[0][0],
+                         *(mean_std([r[k] for r in runs]) for k in METRICS[1:]), cells[0][1],
+                         *(mean_std([r.get(k) for r in runs]) for k in LATE), cells[1][0], cells[1][1]])
     return markdown_table(["env", "policy", "seeds", "final eval return", "vs plain", "mean |a_t - a_t-1|",
                            "sign-flip rate", "power above Nyquist/4", "smoother at <= 5% loss",
-                           "return, 2nd-half evals", "jerk, 2nd-half evals"], rows)
+                           "return, 2nd-half evals", "jerk, 2nd-half evals", "vs plain, 2nd half",
+                           "smoother, 2nd half"], rows)
 
 
 def plot_tradeoff(finals: dict, envs: tuple[str, ...], path: Path) -> Path:
     fig, axes = figure(1, len(envs), panel=(4.2, 3.4))
     for ax, env_id in zip(axes[0], envs, strict=True):
-        for (env, label), runs in finals.items():
+        for (env, label), by_seed in finals.items():
+            runs = list(by_seed.values())
             ret, jerk = _mean([r["eval/return"] for r in runs]), _mean([r["eval/action_jerk"] for r in runs])
             if env == env_id and ret is not None and jerk is not None:
                 ax.scatter(jerk, ret, s=18)
