@@ -305,6 +305,11 @@ def test_smoothness_quick_run(tmp_path, monkeypatch):
     stored = json.loads((tmp_path / "results" / "TD3-Pendulum-v1-s0.json").read_text())
     history = [v for _, v in read_metrics(tmp_path / "runs" / "TD3-Pendulum-v1-s0")["eval/action_jerk"]]
     assert stored["late/action_jerk"] == pytest.approx(history[-1]) and "jerk, 2nd-half evals" in table
+    # and the code it came from, which the report counts per env
+    from helmsman.studies._report import code_version
+
+    assert stored["code"] == code_version() and code_version()
+    assert f"Pendulum-v1: {code_version()} (" in table
     assert (tmp_path / "report.md").exists() and (tmp_path / "return-vs-jerk.png").exists()
     grid = (tmp_path / "report.md").read_text().split("## CAPS weights")[1]
     for algo, weights in sm.CAPS_GRID.items():  # plain (0), --caps's default and the grid's weights, per algorithm

@@ -51,6 +51,24 @@ def machine_info() -> str:
     )
 
 
+def code_version() -> str:
+    """The helmsman code a result comes from: its git commit (short, ``+changes`` when its source
+    differs from the commit) where the package lies in a git checkout, else the package version."""
+    import subprocess
+
+    import helmsman
+
+    src = Path(helmsman.__file__).resolve().parent
+    try:
+        rev = subprocess.run(["git", "-C", str(src), "rev-parse", "--short", "HEAD"],
+                             capture_output=True, text=True, timeout=10, check=True).stdout.strip()
+        changed = subprocess.run(["git", "-C", str(src), "status", "--porcelain", "--", "."],
+                                 capture_output=True, text=True, timeout=10, check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return helmsman.__version__
+    return rev + ("+changes" if changed else "")
+
+
 def write_report(
     out: str | os.PathLike,
     title: str,

@@ -30,6 +30,7 @@ import numpy as np
 
 from helmsman.caps import DEFAULT_SIGMA
 from helmsman.studies._report import (
+    code_version,
     command_line,
     figure,
     image,
@@ -206,6 +207,7 @@ def perform(out: Path, task: Task, quick: bool) -> dict[str, float | None] | Non
             final["error"] = o.error
         else:
             final.update(late_metrics(out / "runs" / task.name, base["steps"], final["eval/return"]) or {})
+    final["code"] = code_version()  # a table that mixes code versions mixes draws, not only seeds
     path = result_path(out, task)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(final, indent=1))
@@ -285,7 +287,8 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
                     path, run_dir = result_path(out, task), out / "runs" / plain
                     if not path.exists() and (run_dir / "checkpoints").exists():
                         path.parent.mkdir(parents=True, exist_ok=True)
-                        path.write_text(json.dumps(evaluate_filtered(run_dir, v.deploy_filter, 1 if quick else 10, s), indent=1))
+                        path.write_text(json.dumps(dict(evaluate_filtered(run_dir, v.deploy_filter, 1 if quick else 10, s),
+                                                        code=code_version()), indent=1))
                     if path.exists():
                         finals.setdefault((env_id, v.label), {})[s] = json.loads(path.read_text())
                     continue
@@ -297,7 +300,7 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
     for t, r in zip(tasks, results, strict=True):
         if "CAPS x" in t.label and r is not None:
             grid.setdefault((t.algo, t.overrides["caps_temporal"]), {})[t.seed] = r
-    table = results_table(finals, envs)
+    table = results_table(finals, envs) + "\n\n" + versions_line(finals, envs)
     scatter = plot_tradeoff(finals, envs, out / "return-vs-jerk.png")
     sections = [
         ("Return against smoothness", f"Seeds {seeds}; final deterministic evaluation, mean +- std over seeds. "
@@ -431,6 +434,19 @@ def results_table(finals: dict, envs: tuple[str, ...]) -> str:
                            "sign-flip rate", "power above Nyquist/4", "smoother at <= 5% loss",
                            "return, 2nd-half evals", "jerk, 2nd-half evals", "vs plain, 2nd half",
                            "smoother, 2nd half"], rows)
+
+
+def versions_line(finals: dict, envs: tuple[str, ...]) -> str:
+    """Which helmsman code the table's results come from, per env, with their counts."""
+    parts = []
+    for env_id in envs:
+        counts: dict[str, int] = {}
+        for (env, _), by_seed in finals.items():
+            for r in by_seed.values() if env == env_id else ():
+                counts[r.get("code", "unrecorded")] = counts.get(r.get("code", "unrecorded"), 0) + 1
+        if counts:
+            parts.append(f"{env_id}: " + ", ".join(f"{v} ({n})" for v, n in sorted(counts.items())))
+    return "Code of the results (commit, results): " + "; ".join(parts) + "."
 
 
 def plot_tradeoff(finals: dict, envs: tuple[str, ...], path: Path) -> Path:
