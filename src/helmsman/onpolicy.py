@@ -61,8 +61,8 @@ class OnPolicyConfig(RunSettings):
     """Initial log-std of the policy, on the normalized action scale [-1, 1] (Gaussian only; the Beta starts at alpha = beta = 1 + log 2, std 0.48). With gsde, the log-std of the action for features of unit root-mean-square: each of the noise matrix's H stds starts at exp(init_log_std) / sqrt(H)."""
     gsde: bool = False
     """Generalized state-dependent exploration (Raffin et al. 2022; Gaussian only): noise z(s) @ theta with the trunk's features z and a noise matrix theta held for gsde_sample_freq steps."""
-    gsde_sample_freq: int = -1
-    """gSDE: env steps between fresh noise matrices (-1: one per rollout)."""
+    gsde_sample_freq: int = 4
+    """gSDE: env steps between fresh noise matrices (-1: one per rollout, SB3's default for PPO). 4 as in the RL Zoo's gSDE recipes: with one matrix per rollout PPO + gSDE ended 73% below plain PPO on Reacher-v5, with 4 within 2% (benchmarks/RESULTS.md)."""
     norm_obs: bool = False
     """Running observation normalization (saved in checkpoints, applied by the loaded policy)."""
     norm_reward: bool = False

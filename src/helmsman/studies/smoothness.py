@@ -9,7 +9,7 @@ above a quarter of Nyquist, each a mean over seeds.
 For TD3, SAC and PPO on each env (each algorithm's own preset for the env, the same budget per
 algorithm family): the plain recipe; with CAPS (``--caps``: temporal and spatial terms at their
 default weights); with pink exploration noise (TD3, SAC: ``--noise pink``); with gSDE (SAC, PPO:
-``--gsde``, a fresh noise matrix per episode or rollout); with a Beta policy
+``--gsde``, a fresh noise matrix per episode for SAC, every 4 steps for PPO); with a Beta policy
 (PPO: ``--dist beta``); and the plain policy deployed behind a first-order low-pass filter
 (``lowpass:0.5``, evaluated without retraining). Beside them, where Stable-Baselines3 is installed,
 SB3's SAC and PPO with ``use_sde=True`` (gSDE) and the plain recipe's settings. The claim tested:
