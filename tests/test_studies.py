@@ -392,12 +392,14 @@ def test_smoothness_compares_a_row_with_plain_on_the_same_seeds():
     rows = {line.split("|")[2].strip(): [c.strip() for c in line.split("|")[1:-1]]
             for line in sm.results_table({("E", "TD3"): plain, ("E", "TD3 + CAPS"): caps}, ("E",)).splitlines()
             if line.startswith("| E")}
-    assert rows["TD3 + CAPS"][4] == "-2.3%" and rows["TD3 + CAPS"][8] == "yes"
-    assert rows["TD3 + CAPS"][11] == "-25.0%" and rows["TD3 + CAPS"][12] == "no"
+    # +- the standard error of the difference of the two seed means (Welch): sqrt(112.5 / 2 + 200 / 2) of 110
+    assert change[5] == pytest.approx(100 * 12.5 / 110.0)
+    assert rows["TD3 + CAPS"][4] == "-2.3% \u00b1 11.4" and rows["TD3 + CAPS"][8] == "yes"
+    assert rows["TD3 + CAPS"][11] == "-25.0% \u00b1 8.3" and rows["TD3 + CAPS"][12] == "no"
     assert rows["TD3"][4] == "" and rows["TD3"][12] == ""
     # a seed whose run folder kept no second-half means drops out of that comparison only, and says so
     caps[1]["late/return"] = None
     row = next(line for line in sm.results_table({("E", "TD3"): plain, ("E", "TD3 + CAPS"): caps}, ("E",)).splitlines()
                if line.startswith("| E ") and "CAPS" in line)
     cells = [c.strip() for c in row.split("|")[1:-1]]
-    assert cells[4] == "-2.3%" and cells[11] == f"{100 * (-150.0 + 110.0) / 110.0:+.1f}% (1 of 2 seeds)"
+    assert cells[4] == "-2.3% \u00b1 11.4" and cells[11] == f"{100 * (-150.0 + 110.0) / 110.0:+.1f}% (1 of 2 seeds)"  # no SE of 1

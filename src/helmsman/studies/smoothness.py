@@ -306,7 +306,8 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
         ("Return against smoothness", f"Seeds {seeds}; final deterministic evaluation, mean +- std over seeds. "
          "'vs plain' is the change of the seed-mean return against the same algorithm's plain recipe on the same "
          "seeds (a row with fewer seeds is compared with plain's runs of those seeds), as a share "
-         "of the plain return's magnitude; 'smoother at <= 5% loss' needs a lower mean jerk and a return "
+         "of the plain return's magnitude, +- the standard error of that difference of seed means; "
+         "'smoother at <= 5% loss' needs a lower mean jerk and a return "
          "no more than 5% below plain, on those seeds. The last three columns do the same with each run's mean "
          "over the evaluations of its second half of training (where a run folder kept them): a policy can "
          f"flip between bang-bang and smooth from one evaluation to the next.\n\n{table}\n\n{image(scatter, 'return against jerk')}"),
@@ -388,19 +389,22 @@ def caps_grid_table(finals: dict, grid: dict) -> str:
 
 
 def against_plain(runs: dict[int, dict], plain: dict[int, dict], ret_key: str,
-                  jerk_key: str) -> tuple[float, float, bool, bool, int] | None:
+                  jerk_key: str) -> tuple[float, float, bool, bool, int, float | None] | None:
     """``runs`` against the plain recipe's runs of the same seeds: the return's change as a share of
     plain's magnitude (percent), the mean jerk (of ``runs`` on those seeds), whether it is smoother
-    within the 5% band, whether it is within the band, and the number of seeds compared: those
-    where both have both values. None where there is none."""
+    within the 5% band, whether it is within the band, the number of seeds compared (those where
+    both have both values) and the standard error of the change (percent: the two seed means'
+    difference, Welch; None below 2 seeds). None where no seed is compared."""
     seeds = sorted(s for s in set(runs) & set(plain)
                    if None not in (runs[s].get(ret_key), runs[s].get(jerk_key), plain[s].get(ret_key), plain[s].get(jerk_key)))
     if not seeds:
         return None
     ret, jerk = (float(np.mean([runs[s][k] for s in seeds])) for k in (ret_key, jerk_key))
     base_ret, base_jerk = (float(np.mean([plain[s][k] for s in seeds])) for k in (ret_key, jerk_key))
-    band = within_band(ret, base_ret)
-    return 100 * (ret - base_ret) / max(abs(base_ret), 1e-9), jerk, jerk < base_jerk and band, band, len(seeds)
+    band, scale = within_band(ret, base_ret), 100 / max(abs(base_ret), 1e-9)
+    se = None if len(seeds) < 2 else scale * float(np.sqrt(
+        (np.var([runs[s][ret_key] for s in seeds], ddof=1) + np.var([plain[s][ret_key] for s in seeds], ddof=1)) / len(seeds)))
+    return scale * (ret - base_ret), jerk, jerk < base_jerk and band, band, len(seeds), se
 
 
 def slug(label: str) -> str:
@@ -426,7 +430,8 @@ def results_table(finals: dict, envs: tuple[str, ...]) -> str:
             for keys in (("eval/return", "eval/action_jerk"), tuple(LATE)):
                 c = against_plain(by_seed, plain, *keys) if label != algo.upper() else None
                 few = f" ({c[4]} of {len(runs)} seeds)" if c is not None and c[4] < len(runs) else ""
-                cells.append(("", "") if c is None else (f"{c[0]:+.1f}%{few}", "yes" if c[2] else "no"))
+                se = f" \u00b1 {c[5]:.1f}" if c is not None and c[5] is not None else ""
+                cells.append(("", "") if c is None else (f"{c[0]:+.1f}%{se}{few}", "yes" if c[2] else "no"))
             rows.append([env_id, label, len(runs), mean_std([r["eval/return"] for r in runs]), cells[0][0],
                          *(mean_std([r[k] for r in runs]) for k in METRICS[1:]), cells[0][1],
                          *(mean_std([r.get(k) for r in runs]) for k in LATE), cells[1][0], cells[1][1]])
