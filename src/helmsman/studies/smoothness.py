@@ -315,7 +315,8 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
     if grid:
         sections.append(("CAPS weights", f"{CAPS_GRID_ENV}, lambda_T = lambda_S = w relative to E||dQ/da|| (helmsman.caps), sigma {DEFAULT_SIGMA:g}; "
                          "w = 0 is the plain recipe and the algorithm's `--caps` default is the table's '+ CAPS' row. 'best' is the "
-                         "weight with the lowest mean jerk among those within 5% of the plain return.\n\n"
+                         "weight with the lowest second-half jerk among those whose second-half return is within 5% of plain's "
+                         "on the same seeds (every seed with its second-half means).\n\n"
                          + caps_grid_table(finals, grid)))
     write_report(out, "Study: smooth control", sections, measured=__doc__ or "",
                  command=command_line(NAME, out, quick, seed) + "".join(f" --envs {e}" for e in envs if envs != ENVS),
@@ -364,7 +365,8 @@ def within_band(ret: float, plain: float) -> bool:
 
 def caps_grid_table(finals: dict, grid: dict) -> str:
     """Return and jerk by CAPS weight per algorithm (0: plain; the --caps default: its '+ CAPS' runs),
-    each weight's return against plain's on the same seeds."""
+    each weight's return against plain's on the same seeds, at the final evaluation and over the
+    second half of training; 'best' by the second half."""
     from helmsman.algos import get
 
     rows = []
@@ -375,17 +377,22 @@ def caps_grid_table(finals: dict, grid: dict) -> str:
         runs.update({w: r for (a, w), r in grid.items() if a == algo})
         runs = {w: rs for w, rs in runs.items() if rs}
         plain = runs.get(0.0, {})
-        change = {w: against_plain(rs, plain, "eval/return", "eval/action_jerk") for w, rs in runs.items()}
-        ok = {w: c[1] for w, c in change.items() if c is not None and c[3]}  # plain itself always qualifies
+        final = {w: against_plain(rs, plain, "eval/return", "eval/action_jerk") for w, rs in runs.items()}
+        late = {w: against_plain(rs, plain, *LATE) for w, rs in runs.items()}
+        # the second half: TD3's final evaluation samples its bang-bang flips like a coin (see LATE)
+        ok = {w: c[1] for w, c in late.items() if c is not None and c[3] and c[4] == len(runs[w])}  # plain qualifies
         best = min(ok, key=ok.get) if ok else None
         for w in sorted(runs):
             rs = list(runs[w].values())
             rows.append([algo.upper(), f"{w:g}", len(rs), mean_std([r["eval/return"] for r in rs]),
-                         f"{change[w][0]:+.1f}%" if change[w] is not None and w else "",
-                         mean_std([r["eval/action_jerk"] for r in rs]), mean_std([r.get("late/action_jerk") for r in rs]),
+                         f"{final[w][0]:+.1f}%" if final[w] is not None and w else "",
+                         mean_std([r["eval/action_jerk"] for r in rs]), mean_std([r.get("late/return") for r in rs]),
+                         f"{late[w][0]:+.1f}%" if late[w] is not None and w else "",
+                         mean_std([r.get("late/action_jerk") for r in rs]),
                          mean_std([r["eval/high_freq_power"] for r in rs]), "best" if w == best else ""])
     return markdown_table(["algo", "w", "seeds", "final eval return", "vs plain", "mean |a_t - a_t-1|",
-                           "jerk, 2nd-half evals", "power above Nyquist/4", ""], rows)
+                           "return, 2nd-half evals", "vs plain, 2nd half", "jerk, 2nd-half evals",
+                           "power above Nyquist/4", ""], rows)
 
 
 def against_plain(runs: dict[int, dict], plain: dict[int, dict], ret_key: str,
