@@ -385,15 +385,15 @@ def test_smoothness_compares_a_row_with_plain_on_the_same_seeds():
     plain = {0: result(-100.0, 1.0, -110.0, 1.0), 1: result(-120.0, 1.0, -130.0, 1.0), 2: result(-1000.0, 0.1, -900.0, 0.1)}
     caps = {0: result(-105.0, 0.5, -150.0, 0.4), 1: result(-120.0, 0.5, -150.0, 0.4)}
     change = sm.against_plain(caps, plain, "eval/return", "eval/action_jerk")
-    assert change[0] == pytest.approx(100 * (-112.5 + 110.0) / 110.0) and change[1] == 0.5 and change[2] and change[3]
+    assert change.change == pytest.approx(100 * (-112.5 + 110.0) / 110.0) and change.jerk == 0.5 and change.smoother and change.in_band
     late = sm.against_plain(caps, plain, *sm.LATE)
-    assert late[0] == pytest.approx(100 * (-150.0 + 120.0) / 120.0) and not late[2] and not late[3]  # 25% below
+    assert late.change == pytest.approx(100 * (-150.0 + 120.0) / 120.0) and not late.smoother and not late.in_band  # 25% below
     assert sm.against_plain(caps, {2: plain[2]}, "eval/return", "eval/action_jerk") is None  # no seed shared
     rows = {line.split("|")[2].strip(): [c.strip() for c in line.split("|")[1:-1]]
             for line in sm.results_table({("E", "TD3"): plain, ("E", "TD3 + CAPS"): caps}, ("E",)).splitlines()
             if line.startswith("| E")}
     # +- the standard error of the difference of the two seed means (Welch): sqrt(112.5 / 2 + 200 / 2) of 110
-    assert change[5] == pytest.approx(100 * 12.5 / 110.0)
+    assert change.se == pytest.approx(100 * 12.5 / 110.0) and change.seeds == 2
     assert rows["TD3 + CAPS"][4] == "-2.3% \u00b1 11.4" and rows["TD3 + CAPS"][8] == "yes"
     assert rows["TD3 + CAPS"][11] == "-25.0% \u00b1 8.3" and rows["TD3 + CAPS"][12] == "no"
     assert rows["TD3"][4] == "" and rows["TD3"][12] == ""

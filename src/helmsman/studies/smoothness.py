@@ -24,7 +24,7 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -380,14 +380,14 @@ def caps_grid_table(finals: dict, grid: dict) -> str:
         final = {w: against_plain(rs, plain, "eval/return", "eval/action_jerk") for w, rs in runs.items()}
         late = {w: against_plain(rs, plain, *LATE) for w, rs in runs.items()}
         # the second half: TD3's final evaluation samples its bang-bang flips like a coin (see LATE)
-        ok = {w: c[1] for w, c in late.items() if c is not None and c[3] and c[4] == len(runs[w])}  # plain qualifies
+        ok = {w: c.jerk for w, c in late.items() if c is not None and c.in_band and c.seeds == len(runs[w])}  # plain qualifies
         best = min(ok, key=ok.get) if ok else None
         for w in sorted(runs):
             rs = list(runs[w].values())
             rows.append([algo.upper(), f"{w:g}", len(rs), mean_std([r["eval/return"] for r in rs]),
-                         f"{final[w][0]:+.1f}%" if final[w] is not None and w else "",
+                         f"{final[w].change:+.1f}%" if final[w] is not None and w else "",
                          mean_std([r["eval/action_jerk"] for r in rs]), mean_std([r.get("late/return") for r in rs]),
-                         f"{late[w][0]:+.1f}%" if late[w] is not None and w else "",
+                         f"{late[w].change:+.1f}%" if late[w] is not None and w else "",
                          mean_std([r.get("late/action_jerk") for r in rs]),
                          mean_std([r["eval/high_freq_power"] for r in rs]), "best" if w == best else ""])
     return markdown_table(["algo", "w", "seeds", "final eval return", "vs plain", "mean |a_t - a_t-1|",
@@ -395,13 +395,25 @@ def caps_grid_table(finals: dict, grid: dict) -> str:
                            "power above Nyquist/4", ""], rows)
 
 
-def against_plain(runs: dict[int, dict], plain: dict[int, dict], ret_key: str,
-                  jerk_key: str) -> tuple[float, float, bool, bool, int, float | None] | None:
-    """``runs`` against the plain recipe's runs of the same seeds: the return's change as a share of
-    plain's magnitude (percent), the mean jerk (of ``runs`` on those seeds), whether it is smoother
-    within the 5% band, whether it is within the band, the number of seeds compared (those where
-    both have both values) and the standard error of the change (percent: the two seed means'
-    difference, Welch; None below 2 seeds). None where no seed is compared."""
+class Comparison(NamedTuple):
+    """A row's runs against the plain recipe's runs of the same seeds."""
+
+    change: float
+    """The seed-mean return's change, percent of plain's magnitude."""
+    jerk: float
+    """The row's mean jerk on those seeds."""
+    smoother: bool
+    """Lower jerk, return within the 5% band: the claim under test."""
+    in_band: bool
+    seeds: int
+    """Seeds compared: those where both have both values."""
+    se: float | None
+    """Standard error of ``change`` (the two seed means' difference, Welch), None below 2 seeds."""
+
+
+def against_plain(runs: dict[int, dict], plain: dict[int, dict], ret_key: str, jerk_key: str) -> Comparison | None:
+    """``runs`` (by seed) against ``plain``'s runs of the same seeds on ``ret_key`` and ``jerk_key``;
+    None where no seed is compared."""
     seeds = sorted(s for s in set(runs) & set(plain)
                    if None not in (runs[s].get(ret_key), runs[s].get(jerk_key), plain[s].get(ret_key), plain[s].get(jerk_key)))
     if not seeds:
@@ -411,7 +423,7 @@ def against_plain(runs: dict[int, dict], plain: dict[int, dict], ret_key: str,
     band, scale = within_band(ret, base_ret), 100 / max(abs(base_ret), 1e-9)
     se = None if len(seeds) < 2 else scale * float(np.sqrt(
         (np.var([runs[s][ret_key] for s in seeds], ddof=1) + np.var([plain[s][ret_key] for s in seeds], ddof=1)) / len(seeds)))
-    return scale * (ret - base_ret), jerk, jerk < base_jerk and band, band, len(seeds), se
+    return Comparison(scale * (ret - base_ret), jerk, jerk < base_jerk and band, band, len(seeds), se)
 
 
 def slug(label: str) -> str:
@@ -436,9 +448,12 @@ def results_table(finals: dict, envs: tuple[str, ...]) -> str:
             cells = []
             for keys in (("eval/return", "eval/action_jerk"), tuple(LATE)):
                 c = against_plain(by_seed, plain, *keys) if label != algo.upper() else None
-                few = f" ({c[4]} of {len(runs)} seeds)" if c is not None and c[4] < len(runs) else ""
-                se = f" \u00b1 {c[5]:.1f}" if c is not None and c[5] is not None else ""
-                cells.append(("", "") if c is None else (f"{c[0]:+.1f}%{se}{few}", "yes" if c[2] else "no"))
+                if c is None:
+                    cells.append(("", ""))
+                    continue
+                few = f" ({c.seeds} of {len(runs)} seeds)" if c.seeds < len(runs) else ""
+                se = f" \u00b1 {c.se:.1f}" if c.se is not None else ""
+                cells.append((f"{c.change:+.1f}%{se}{few}", "yes" if c.smoother else "no"))
             rows.append([env_id, label, len(runs), mean_std([r["eval/return"] for r in runs]), cells[0][0],
                          *(mean_std([r[k] for r in runs]) for k in METRICS[1:]), cells[0][1],
                          *(mean_std([r.get(k) for r in runs]) for k in LATE), cells[1][0], cells[1][1]])
