@@ -1,13 +1,14 @@
 """PPO + gSDE against plain PPO by how often the noise matrix is drawn again (``--gsde-sample-freq``).
 
-The smoothness study's PPO + gSDE row draws one noise matrix per rollout (the default, -1), and on
-Reacher-v5 it is 64% below plain PPO even after the init fix (benchmarks/RESULTS.md, "PPO's gSDE
-noise at initialization"). With one matrix per rollout the exploration of a whole rollout is one
-linear function of the features; the RL Zoo's gSDE recipes draw it every few steps instead. This
-trains PPO + gSDE at each frequency with the study's budget and settings (``smoothness.perform``,
-one torch thread per training, ``--jobs`` at a time) and sets it beside the study's stored plain
-PPO and PPO + gSDE (-1) results of the same seeds. Rerunning the command trains only what is
-missing.
+The smoothness study's PPO + gSDE rows drew one noise matrix per rollout (-1, SB3's PPO default and
+helmsman's until ea94eb3), and on Reacher-v5 they were 64% below plain PPO even after the init fix
+(benchmarks/RESULTS.md, "PPO's gSDE noise at initialization"). With one matrix per rollout the
+exploration of a whole rollout is one linear function of the features; the RL Zoo's gSDE recipes
+draw it every few steps instead (4, now the default). This trains PPO + gSDE at each frequency with
+the study's budget and settings (``smoothness.perform``, one torch thread per training, ``--jobs``
+at a time) and sets it beside the study's stored plain PPO results and its per-rollout PPO + gSDE
+results (kept in ``results-ppo-gsde-per-rollout/``) of the same seeds. Rerunning the command trains
+only what is missing.
 
     python -m benchmarks.gsde_sample_freq --env Reacher-v5 --seeds 0 1 --freqs 4 16 --jobs 2
 """
@@ -25,6 +26,7 @@ import numpy as np
 from helmsman.studies import smoothness as sm
 
 STUDY_RESULTS = Path("benchmarks/studies/smoothness/results")
+PER_ROLLOUT = Path("benchmarks/studies/smoothness/results-ppo-gsde-per-rollout")
 
 
 def task(env: str, seed: int, freq: int) -> sm.Task:
@@ -51,7 +53,7 @@ def main(argv: list[str] | None = None) -> None:
         return json.loads(path.read_text()) if path.exists() else None
 
     rows = {"plain PPO": [stored(STUDY_RESULTS / f"PPO-{args.env}-s{s}.json") for s in args.seeds],
-            "gSDE, freq -1 (study)": [stored(STUDY_RESULTS / f"PPO-gSDE-{args.env}-s{s}.json") for s in args.seeds]}
+            "gSDE, freq -1 (study)": [stored(PER_ROLLOUT / f"PPO-gSDE-{args.env}-s{s}.json") for s in args.seeds]}
     rows.update({f"gSDE, freq {f}": [stored(sm.result_path(args.out, task(args.env, s, f))) for s in args.seeds]
                  for f in args.freqs})
     plain = [r["eval/return"] for r in rows["plain PPO"] if r]

@@ -418,11 +418,11 @@ def against_plain(runs: dict[int, dict], plain: dict[int, dict], ret_key: str, j
                    if None not in (runs[s].get(ret_key), runs[s].get(jerk_key), plain[s].get(ret_key), plain[s].get(jerk_key)))
     if not seeds:
         return None
-    ret, jerk = (float(np.mean([runs[s][k] for s in seeds])) for k in (ret_key, jerk_key))
-    base_ret, base_jerk = (float(np.mean([plain[s][k] for s in seeds])) for k in (ret_key, jerk_key))
+    rets, base_rets = (np.array([r[s][ret_key] for s in seeds]) for r in (runs, plain))
+    ret, base_ret = float(rets.mean()), float(base_rets.mean())
+    jerk, base_jerk = (float(np.mean([r[s][jerk_key] for s in seeds])) for r in (runs, plain))
     band, scale = within_band(ret, base_ret), 100 / max(abs(base_ret), 1e-9)
-    se = None if len(seeds) < 2 else scale * float(np.sqrt(
-        (np.var([runs[s][ret_key] for s in seeds], ddof=1) + np.var([plain[s][ret_key] for s in seeds], ddof=1)) / len(seeds)))
+    se = None if len(seeds) < 2 else scale * float(np.sqrt((rets.var(ddof=1) + base_rets.var(ddof=1)) / len(seeds)))
     return Comparison(scale * (ret - base_ret), jerk, jerk < base_jerk and band, band, len(seeds), se)
 
 
@@ -465,12 +465,12 @@ def results_table(finals: dict, envs: tuple[str, ...]) -> str:
 
 def versions_line(finals: dict, envs: tuple[str, ...]) -> str:
     """Which helmsman code the table's results come from, per env, with their counts."""
+    from collections import Counter
+
     parts = []
     for env_id in envs:
-        counts: dict[str, int] = {}
-        for (env, _), by_seed in finals.items():
-            for r in by_seed.values() if env == env_id else ():
-                counts[r.get("code", "unrecorded")] = counts.get(r.get("code", "unrecorded"), 0) + 1
+        counts = Counter(r.get("code", "unrecorded") for (env, _), by_seed in finals.items() if env == env_id
+                         for r in by_seed.values())
         if counts:
             parts.append(f"{env_id}: " + ", ".join(f"{v} ({n})" for v, n in sorted(counts.items())))
     return "Code of the results (commit, results): " + "; ".join(parts) + "."
