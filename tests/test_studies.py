@@ -343,6 +343,15 @@ def test_smoothness_quick_run(tmp_path, monkeypatch):
     assert sac_filter.exists()
     sm.perform(tmp_path, sm.Task("Pendulum-v1", 0, "SAC", "sac"), quick=True)
     assert not sac_filter.exists()
+    # --report-only beside a study still training: a plain run without its final checkpoint yet
+    # (its checkpoints folder made) leaves its filter row out instead of failing to load it
+    (tmp_path / "results" / f"PPO-{sm.slug(sm.FILTER)}-Pendulum-v1-s0.json").unlink()
+    shutil.rmtree(tmp_path / "runs" / "PPO-Pendulum-v1-s0", ignore_errors=True)
+    (tmp_path / "runs" / "PPO-Pendulum-v1-s0" / "checkpoints").mkdir(parents=True)
+    monkeypatch.setattr(sm, "train_run", no_training)
+    labels = {line.split("|")[2].strip() for line in STUDIES["smoothness"].run(tmp_path, quick=True, report_only=True).splitlines()
+              if line.startswith("| Pendulum-v1")}
+    assert f"PPO + {sm.FILTER}" not in labels and "PPO" in labels
     # --report-only trains nothing: a missing result leaves its row out
     (tmp_path / "results" / "SAC-CAPS-Pendulum-v1-s0.json").unlink()
     monkeypatch.setattr(sm, "train_run", no_training)

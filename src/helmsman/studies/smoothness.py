@@ -226,11 +226,19 @@ def filters_of(task: Task) -> list[Task]:
     return [f for f, plain in filtered_tasks(task.env, task.seed) if plain == task.name]
 
 
+def final_checkpoint(out: Path, name: str) -> bool:
+    """Whether the run ``name`` has its final checkpoint (a run still training has none yet, though
+    its checkpoints folder may exist)."""
+    from helmsman.runs import RunDir
+
+    return RunDir(out / "runs" / name).last.exists()
+
+
 def awaits_checkpoint(out: Path, task: Task) -> bool:
     """Whether ``task``'s run is to be trained again although its result is stored: a filter row
     has yet to evaluate its policy and its checkpoint is gone (a results folder carried without
     its runs)."""
-    return any(not result_path(out, f).exists() for f in filters_of(task)) and not (out / "runs" / task.name / "checkpoints").exists()
+    return any(not result_path(out, f).exists() for f in filters_of(task)) and not final_checkpoint(out, task.name)
 
 
 def stored(out: Path, task: Task, quick: bool) -> dict[str, float | None] | None:
@@ -285,7 +293,7 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
                 if v.deploy_filter:
                     task, plain = filtered[v.label]
                     path, run_dir = result_path(out, task), out / "runs" / plain
-                    if not path.exists() and (run_dir / "checkpoints").exists():
+                    if not path.exists() and final_checkpoint(out, plain):
                         path.parent.mkdir(parents=True, exist_ok=True)
                         path.write_text(json.dumps(dict(evaluate_filtered(run_dir, v.deploy_filter, 1 if quick else 10, s),
                                                         code=code_version()), indent=1))
