@@ -310,6 +310,8 @@ def test_smoothness_quick_run(tmp_path, monkeypatch):
 
     assert stored["code"] == code_version() and code_version()
     assert f"Pendulum-v1: {code_version()} (" in table
+    n_trainings = len(sm.plan(("Pendulum-v1",), [0]))
+    assert f"Trainings stored: Pendulum-v1: {n_trainings} of {n_trainings}." in table
     assert (tmp_path / "report.md").exists() and (tmp_path / "return-vs-jerk.png").exists()
     grid = (tmp_path / "report.md").read_text().split("## CAPS weights")[1]
     for algo, weights in sm.CAPS_GRID.items():  # plain (0), --caps's default and the grid's weights, per algorithm
@@ -358,6 +360,7 @@ def test_smoothness_quick_run(tmp_path, monkeypatch):
     partial = STUDIES["smoothness"].run(tmp_path, quick=True, report_only=True)
     labels = {line.split("|")[2].strip() for line in partial.splitlines() if line.startswith("| Pendulum-v1")}
     assert "SAC + CAPS" not in labels and "SAC" in labels and f"SAC + {sm.FILTER}" in labels
+    assert f"Pendulum-v1: {n_trainings - 1} of {n_trainings} (seed 0 {n_trainings - 1}/{n_trainings})." in partial
 
 
 def test_report_only_is_refused_by_a_study_that_stores_no_runs(tmp_path):

@@ -308,7 +308,7 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
     for t, r in zip(tasks, results, strict=True):
         if "CAPS x" in t.label and r is not None:
             grid.setdefault((t.algo, t.overrides["caps_temporal"]), {})[t.seed] = r
-    table = results_table(finals, envs) + "\n\n" + versions_line(finals, envs)
+    table = results_table(finals, envs) + "\n\n" + versions_line(finals, envs) + "\n\n" + progress_line(tasks, results, envs)
     scatter = plot_tradeoff(finals, envs, out / "return-vs-jerk.png")
     sections = [
         ("Return against smoothness", f"Seeds {seeds}; final deterministic evaluation, mean +- std over seeds. "
@@ -482,6 +482,22 @@ def versions_line(finals: dict, envs: tuple[str, ...]) -> str:
         if counts:
             parts.append(f"{env_id}: " + ", ".join(f"{v} ({n})" for v, n in sorted(counts.items())))
     return "Code of the results (commit, results): " + "; ".join(parts) + "."
+
+
+def progress_line(tasks: list[Task], results: list, envs: tuple[str, ...]) -> str:
+    """How many of each env's trainings (peers included, filter rows excluded: they train nothing)
+    have a stored result, by seed: a long study's report says what it still lacks."""
+    parts = []
+    for env_id in envs:
+        by_seed = {}
+        for t, r in zip(tasks, results, strict=True):
+            if t.env == env_id:
+                done, total = by_seed.get(t.seed, (0, 0))
+                by_seed[t.seed] = (done + (r is not None), total + 1)
+        done, total = (sum(x[i] for x in by_seed.values()) for i in (0, 1))
+        seeds = ", ".join(f"seed {s} {d}/{n}" for s, (d, n) in sorted(by_seed.items()))
+        parts.append(f"{env_id}: {done} of {total}" + ("" if done == total else f" ({seeds})"))
+    return "Trainings stored: " + "; ".join(parts) + "."
 
 
 def plot_tradeoff(finals: dict, envs: tuple[str, ...], path: Path) -> Path:
