@@ -314,13 +314,14 @@ def test_smoothness_quick_run(tmp_path, monkeypatch):
     assert f"Trainings stored: Pendulum-v1: {n_trainings} of {n_trainings}." in table
     assert (tmp_path / "report.md").exists() and (tmp_path / "return-vs-jerk.png").exists()
     grid = (tmp_path / "report.md").read_text().split("## CAPS weights")[1]
-    for algo, weights in sm.CAPS_GRID.items():  # plain (0), --caps's default and the grid's weights, per algorithm
-        found = {line.split("|")[2].strip() for line in grid.splitlines() if line.startswith(f"| {algo.upper()} ")}
+    for algo, weights in sm.CAPS_GRIDS["Pendulum-v1"].items():  # plain (0), --caps's default and the grid's weights, per algorithm
+        found = {line.split("|")[3].strip() for line in grid.splitlines()
+                 if [c.strip() for c in line.split("|")[1:3]] == ["Pendulum-v1", algo.upper()]}
         default = ALGORITHMS[algo].config.caps_default  # the '+ CAPS' runs
         assert found == {f"{w:g}" for w in (0.0, default, *weights)}, (algo, found)
     # one best weight per algorithm (the plain one always qualifies)
     rows = [line for line in grid.splitlines() if line.startswith("| ")]
-    assert sum(line.split("|")[-2].strip() == "best" for line in rows) == len(sm.CAPS_GRID)
+    assert sum(line.split("|")[-2].strip() == "best" for line in rows) == len(sm.CAPS_GRIDS["Pendulum-v1"])
     # a rerun (as after a cut) reads the finished runs instead of training them again
     def no_training(*args, **kwargs):
         raise AssertionError("a finished run was trained again")

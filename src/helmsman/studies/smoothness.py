@@ -78,11 +78,15 @@ VARIANTS = (
 )
 PEERS = (("SB3 SAC + gSDE", "sac"), ("SB3 PPO + gSDE", "ppo"))
 # CAPS's weights (lambda_T = lambda_S = w, relative to E||dQ/da|| for these Q-value actors, see
-# helmsman.caps) on the grid env, beside --caps's default (the "+ CAPS" rows, which the grid does
-# not train twice). PPO's loss, a normalized advantage, is on another scale, and PPO does not solve
-# Pendulum in this budget, so a grid there would measure little.
-CAPS_GRID_ENV = "Pendulum-v1"
-CAPS_GRID = {"td3": (0.3, 1.0, 3.0, 10.0), "sac": (0.3, 1.0, 3.0, 10.0)}
+# helmsman.caps) per env, beside --caps's default (the "+ CAPS" rows, which a grid does not train
+# twice). PPO's loss, a normalized advantage, is on another scale, and PPO does not solve Pendulum in
+# this budget, so a grid there would measure little. HalfCheetah's gait is a fast alternation, which
+# SAC's default weight (1) kept it from learning at all on seed 0 (benchmarks/RESULTS.md): its grid
+# looks below the default.
+CAPS_GRIDS = {
+    "Pendulum-v1": {"td3": (0.3, 1.0, 3.0, 10.0), "sac": (0.3, 1.0, 3.0, 10.0)},
+    "HalfCheetah-v5": {"sac": (0.1, 0.3)},
+}
 
 
 def caps_variant(algo: str, weight: float) -> Variant:
@@ -178,9 +182,9 @@ def plan(envs: tuple[str, ...], seeds: list[int]) -> list[Task]:
         for s in seeds:
             tasks += [Task(env_id, s, v.label, v.algo, v.overrides) for v in VARIANTS if not v.deploy_filter]
             tasks += [Task(env_id, s, label, algo, peer=True) for label, algo in PEERS]
-    if CAPS_GRID_ENV in envs:  # after the main table's runs
-        tasks += [Task(CAPS_GRID_ENV, s, v.label, v.algo, v.overrides) for s in seeds
-                  for algo, weights in CAPS_GRID.items()
+    for env_id in envs:  # after the main table's runs
+        tasks += [Task(env_id, s, v.label, v.algo, v.overrides) for s in seeds
+                  for algo, weights in CAPS_GRIDS.get(env_id, {}).items()
                   for v in (caps_variant(algo, w) for w in weights if w != get(algo).config.caps_default)]
     return tasks
 
@@ -304,10 +308,10 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
                 if found is not None:
                     finals.setdefault((env_id, v.label), {})[s] = found
 
-    grid: dict[tuple[str, float], dict[int, dict[str, float | None]]] = {}
+    grid: dict[tuple[str, str, float], dict[int, dict[str, float | None]]] = {}  # (env, algo, w) -> by seed
     for t, r in zip(tasks, results, strict=True):
         if "CAPS x" in t.label and r is not None:
-            grid.setdefault((t.algo, t.overrides["caps_temporal"]), {})[t.seed] = r
+            grid.setdefault((t.env, t.algo, t.overrides["caps_temporal"]), {})[t.seed] = r
     table = results_table(finals, envs) + "\n\n" + versions_line(finals, envs) + "\n\n" + progress_line(tasks, results, envs)
     scatter = plot_tradeoff(finals, envs, out / "return-vs-jerk.png")
     sections = [
@@ -321,7 +325,7 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
          f"flip between bang-bang and smooth from one evaluation to the next.\n\n{table}\n\n{image(scatter, 'return against jerk')}"),
     ]
     if grid:
-        sections.append(("CAPS weights", f"{CAPS_GRID_ENV}, lambda_T = lambda_S = w relative to E||dQ/da|| (helmsman.caps), sigma {DEFAULT_SIGMA:g}; "
+        sections.append(("CAPS weights", f"lambda_T = lambda_S = w relative to E||dQ/da|| (helmsman.caps), sigma {DEFAULT_SIGMA:g}; "
                          "w = 0 is the plain recipe and the algorithm's `--caps` default is the table's '+ CAPS' row. 'best' is the "
                          "weight with the lowest second-half jerk among those whose second-half return is within 5% of plain's "
                          "on the same seeds (every seed with its second-half means).\n\n"
@@ -372,17 +376,16 @@ def within_band(ret: float, plain: float) -> bool:
 
 
 def caps_grid_table(finals: dict, grid: dict) -> str:
-    """Return and jerk by CAPS weight per algorithm (0: plain; the --caps default: its '+ CAPS' runs),
-    each weight's return against plain's on the same seeds, at the final evaluation and over the
-    second half of training; 'best' by the second half."""
+    """Return and jerk by CAPS weight per env and algorithm (0: plain; the --caps default: its
+    '+ CAPS' runs), each weight's return against plain's on the same seeds, at the final evaluation
+    and over the second half of training; 'best' by the second half."""
     from helmsman.algos import get
 
     rows = []
-    for algo in CAPS_GRID:
+    for env_id, algo in dict.fromkeys((e, a) for e, a, _ in grid):
         default = get(algo).config.caps_default
-        runs = {0.0: finals.get((CAPS_GRID_ENV, algo.upper())),
-                default: finals.get((CAPS_GRID_ENV, f"{algo.upper()} + CAPS"))}
-        runs.update({w: r for (a, w), r in grid.items() if a == algo})
+        runs = {0.0: finals.get((env_id, algo.upper())), default: finals.get((env_id, f"{algo.upper()} + CAPS"))}
+        runs.update({w: r for (e, a, w), r in grid.items() if (e, a) == (env_id, algo)})
         runs = {w: rs for w, rs in runs.items() if rs}
         plain = runs.get(0.0, {})
         final = {w: against_plain(rs, plain, "eval/return", "eval/action_jerk") for w, rs in runs.items()}
@@ -392,13 +395,13 @@ def caps_grid_table(finals: dict, grid: dict) -> str:
         best = min(ok, key=ok.get) if ok else None
         for w in sorted(runs):
             rs = list(runs[w].values())
-            rows.append([algo.upper(), f"{w:g}", len(rs), mean_std([r["eval/return"] for r in rs]),
+            rows.append([env_id, algo.upper(), f"{w:g}", len(rs), mean_std([r["eval/return"] for r in rs]),
                          f"{final[w].change:+.1f}%" if final[w] is not None and w else "",
                          mean_std([r["eval/action_jerk"] for r in rs]), mean_std([r.get("late/return") for r in rs]),
                          f"{late[w].change:+.1f}%" if late[w] is not None and w else "",
                          mean_std([r.get("late/action_jerk") for r in rs]),
                          mean_std([r["eval/high_freq_power"] for r in rs]), "best" if w == best else ""])
-    return markdown_table(["algo", "w", "seeds", "final eval return", "vs plain", "mean |a_t - a_t-1|",
+    return markdown_table(["env", "algo", "w", "seeds", "final eval return", "vs plain", "mean |a_t - a_t-1|",
                            "return, 2nd-half evals", "vs plain, 2nd half", "jerk, 2nd-half evals",
                            "power above Nyquist/4", ""], rows)
 
