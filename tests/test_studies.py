@@ -387,6 +387,41 @@ def test_smoothness_late_metrics_average_the_second_half_of_a_finished_run(tmp_p
     assert sm.late_metrics(tmp_path, 400, -151.0) is None  # another run's result (a stale folder)
 
 
+def test_smoothness_results_follow_their_caps_weights_when_a_default_moves(tmp_path, monkeypatch):
+    from helmsman.studies import smoothness as sm
+
+    results, envs = tmp_path / "results", ("Pendulum-v1",)
+    results.mkdir()
+
+    def put(name, value, **extra):
+        (results / f"{name}.json").write_text(json.dumps({"eval/return": value, **extra}))
+
+    sac_default = ALGORITHMS["sac"].config.caps_default
+    put("SAC-CAPS-Pendulum-v1-s0", -1.0, caps_weights=[sac_default] * 2)  # '+ CAPS' at the default of its time
+    (tmp_path / "runs" / "SAC-CAPS-Pendulum-v1-s0").mkdir(parents=True)
+    new = next(w for w in sm.CAPS_GRIDS["Pendulum-v1"]["sac"] if w != sac_default)
+    old_name, new_name = (f"SAC-CAPSx{sm.slug(f'{w:g}')}-Pendulum-v1-s0" for w in (sac_default, new))
+    put(new_name, -3.0)  # a grid weight: explicit, needs no record
+    assert sm.rehome(tmp_path, sm.plan(envs, [0]), envs, [0]) == []  # nothing moves at today's defaults
+    assert json.loads((results / "SAC-CAPS-Pendulum-v1-s0.json").read_text())["eval/return"] == -1.0
+    put("TD3-CAPS-Pendulum-v1-s0", -5.0, caps_weights=[0.5, 0.5])  # a weight no task trains now
+
+    monkeypatch.setattr(ALGORITHMS["sac"].config, "caps_default", new)  # the default moves to a grid weight
+    tasks = sm.plan(envs, [0])
+    assert new_name not in {t.name for t in tasks} and old_name in {t.name for t in tasks}
+    moves = sm.rehome(tmp_path, tasks, envs, [0])
+    read = {p.stem: json.loads(p.read_text()) for p in results.glob("*.json")}
+    assert read[old_name] == {"eval/return": -1.0, "caps_weights": [sac_default] * 2}
+    assert read["SAC-CAPS-Pendulum-v1-s0"] == {"eval/return": -3.0, "caps_weights": [new] * 2}
+    assert (tmp_path / "runs" / old_name).is_dir() and new_name not in read
+    assert "TD3-CAPS-Pendulum-v1-s0" not in read  # trained anew, its result kept aside
+    assert json.loads((results / "superseded" / "TD3-CAPS-Pendulum-v1-s0-caps0.5-0.5.json").read_text())["eval/return"] == -5.0
+    assert len(moves) == 3 and sm.rehome(tmp_path, tasks, envs, [0]) == []  # settled
+    # a training records the weights its name meant
+    assert sm.Task("Pendulum-v1", 0, "SAC + CAPS", "sac", {"caps": True}).caps_weights == [new] * 2
+    assert sm.Task("Pendulum-v1", 0, "SAC", "sac", {"noise": "pink"}).caps_weights == [0.0, 0.0]
+
+
 def test_smoothness_compares_a_row_with_plain_on_the_same_seeds():
     from helmsman.studies import smoothness as sm
 

@@ -169,6 +169,21 @@ class Task:
     peer: bool = False
 
     @property
+    def caps_weights(self) -> list[float] | None:
+        """The CAPS weights ``[lambda_T, lambda_S]`` this training runs with, resolved through the
+        algorithm's config (so a ``--caps`` default that moves changes them); None for a peer."""
+        from helmsman.algos import get
+
+        return None if self.peer else list(get(self.algo).config(**self.overrides).caps_weights())
+
+    def same_training(self, other: Task) -> bool:
+        """Whether ``other`` trains what this does: env, seed, algorithm, the non-CAPS overrides and
+        the effective CAPS weights ('SAC + CAPS' at a default of 0.3 is 'SAC + CAPS x0.3')."""
+        rest = [{k: v for k, v in t.overrides.items() if not k.startswith("caps")} for t in (self, other)]
+        return ((self.env, self.seed, self.algo, self.peer) == (other.env, other.seed, other.algo, other.peer)
+                and rest[0] == rest[1] and self.caps_weights == other.caps_weights)
+
+    @property
     def name(self) -> str:
         return f"{slug(self.label)}-{self.env}-s{self.seed}"
 
@@ -182,11 +197,14 @@ def plan(envs: tuple[str, ...], seeds: list[int]) -> list[Task]:
         for s in seeds:
             tasks += [Task(env_id, s, v.label, v.algo, v.overrides) for v in VARIANTS if not v.deploy_filter]
             tasks += [Task(env_id, s, label, algo, peer=True) for label, algo in PEERS]
-    for env_id in envs:  # after the main table's runs
-        tasks += [Task(env_id, s, v.label, v.algo, v.overrides) for s in seeds
-                  for algo, weights in CAPS_GRIDS.get(env_id, {}).items()
-                  for v in (caps_variant(algo, w) for w in weights if w != get(algo).config.caps_default)]
-    return tasks
+    return tasks + [t for t in grid_tasks(envs, seeds) if t.caps_weights != [get(t.algo).config.caps_default] * 2]
+
+
+def grid_tasks(envs: tuple[str, ...], seeds: list[int]) -> list[Task]:
+    """Every weight of :data:`CAPS_GRIDS` as a task, the ``--caps`` default's too (which
+    :func:`plan` leaves to the '+ CAPS' row)."""
+    return [Task(env_id, s, v.label, v.algo, v.overrides) for env_id in envs for s in seeds
+            for algo, weights in CAPS_GRIDS.get(env_id, {}).items() for v in (caps_variant(algo, w) for w in weights)]
 
 
 def result_path(out: Path, task: Task) -> Path:
@@ -212,6 +230,8 @@ def perform(out: Path, task: Task, quick: bool) -> dict[str, float | None] | Non
         else:
             final.update(late_metrics(out / "runs" / task.name, base["steps"], final["eval/return"]) or {})
     final["code"] = code_version()  # a table that mixes code versions mixes draws, not only seeds
+    if not task.peer:
+        final["caps_weights"] = task.caps_weights  # what the name meant when it trained (see rehome)
     path = result_path(out, task)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(final, indent=1))
@@ -245,6 +265,47 @@ def awaits_checkpoint(out: Path, task: Task) -> bool:
     return any(not result_path(out, f).exists() for f in filters_of(task)) and not final_checkpoint(out, task.name)
 
 
+def rehome(out: Path, tasks: list[Task], envs: tuple[str, ...], seeds: list[int]) -> list[str]:
+    """After a ``--caps`` default moved: move each stored result (and its run folder) whose recorded
+    CAPS weights are no longer what its task trains to the task of ``tasks`` that trains them
+    (where that has none stored), else aside into ``results/superseded/``, so that it is trained
+    anew and nothing measured is lost; then give a grid weight that became the default (and so
+    left the plan) to the '+ CAPS' row. Returns a line per move."""
+    moves = []
+
+    def move(task: Task, home: Task | None, weights: list[float]) -> None:
+        path = result_path(out, task)
+        if home is None:
+            target = out / "results" / "superseded" / f"{task.name}-caps{weights[0]:g}-{weights[1]:g}.json"
+            target.parent.mkdir(parents=True, exist_ok=True)
+            path.replace(target)
+            moves.append(f"{task.name} was trained at CAPS weights {weights}, now {task.caps_weights}: set aside in {target}")
+            return
+        result_path(out, home).write_text(json.dumps(dict(json.loads(path.read_text()), caps_weights=weights), indent=1))
+        path.unlink()
+        run_dir, new_dir = out / "runs" / task.name, out / "runs" / home.name
+        if run_dir.exists() and not new_dir.exists():
+            run_dir.replace(new_dir)
+        moves.append(f"{task.name} was trained at CAPS weights {weights}: now {home.name}")
+
+    def home_of(was: Task) -> Task | None:
+        return next((t for t in tasks if t.same_training(was) and not result_path(out, t).exists()), None)
+
+    for task in tasks:
+        path = result_path(out, task)
+        weights = json.loads(path.read_text()).get("caps_weights") if path.exists() else None
+        if weights is not None and weights != task.caps_weights:
+            move(task, home_of(Task(task.env, task.seed, task.label, task.algo,
+                                    {"caps_temporal": weights[0], "caps_spatial": weights[1]})), weights)
+    names = {t.name for t in tasks}
+    for task in grid_tasks(envs, seeds):
+        if task.name not in names and result_path(out, task).exists():
+            home = home_of(task)
+            if home is not None:
+                move(task, home, task.caps_weights)
+    return moves
+
+
 def stored(out: Path, task: Task, quick: bool) -> dict[str, float | None] | None:
     """The result of a training an earlier (cut) session of the study completed, else None."""
     path = result_path(out, task)
@@ -264,6 +325,8 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
     out, envs = Path(out), tuple(envs) or (("Pendulum-v1",) if quick else ENVS)
     seeds = [seed] if quick else [seed + i for i in range(SEEDS)]
     tasks = plan(envs, seeds)
+    for line in rehome(out, tasks, envs, seeds):
+        log(f"{NAME}: {line}")
     results = [stored(out, t, quick) for t in tasks]
     for t, r in zip(tasks, results, strict=True):  # results stored before LATE: from their run folders, where kept
         if r is not None and not t.peer and "late/action_jerk" not in r and "error" not in r:
