@@ -39,18 +39,22 @@ from helmsman.normalize import EPS, ObsNormalizer
 # (``CapsSettings.caps_default``): a unit weight on each distance (the gradient of a Euclidean
 # distance has unit norm, so lambda = 1 trades a unit of actor loss per sample against a unit of
 # action distance). The off-policy actors, whose losses are Q-values, take the smoothness study's
-# best weights relative to Q's slope instead (benchmarks/RESULTS.md, "CAPS weights relative to
-# Q's slope"). The perturbation is 0.05 observation units.
+# weight relative to Q's slope instead (benchmarks/RESULTS.md, "CAPS weights relative to Q's
+# slope" and the smoothness study's CAPS grids). The perturbation is 0.05 observation units.
 DEFAULT_TEMPORAL = 1.0
 DEFAULT_SPATIAL = 1.0
 DEFAULT_SIGMA = 0.05
 DETERMINISTIC_ACTOR_WEIGHT = 0.3
-"""--caps's weight for TD3/DDPG's deterministic actor, relative to E||dQ/da||: the smoothness
-study's best on Pendulum (jerk 7x lower at no loss of return), also within 1% of the plain return
-on Reacher."""
-MAX_ENTROPY_ACTOR_WEIGHT = 1.0
+"""--caps's weight for TD3/DDPG's deterministic actor, relative to E||dQ/da||: the mildest weight
+of the smoothness study's grid that removes Pendulum's bang-bang chatter (second-half jerk 0.458 ->
+0.065, at -9.5% +- 9.3 of the return; no weight is within 5% there), +10% and smoother on Reacher,
+-4.5% with 40% less jerk on HalfCheetah (seed 0) (benchmarks/RESULTS.md)."""
+MAX_ENTROPY_ACTOR_WEIGHT = 0.3
 """--caps's weight for the squashed-Gaussian actors of SAC, CrossQ and TQC, relative to
-E||dQ/da||: the smoothness study's best for SAC on Pendulum (jerk halved at 3.6% less return)."""
+E||dQ/da||: within 1% of plain SAC's return and smoother on Pendulum (3 seeds) and Reacher (seed 0),
+-9.4% with 16% less jerk on HalfCheetah (seed 0). The earlier default, 1, smoothed Pendulum most
+(-3.3%) but kept HalfCheetah from learning its gait at all: its deterministic mean was held still
+(return -381 against 5,501) while the sampled actions still ran (benchmarks/RESULTS.md)."""
 Q_SLOPE = "train/caps_q_slope"
 """The metric an actor loss reports under CAPS for a Q-valued actor: ``E ||dQ/da||`` on the
 ``[-1, 1]`` action scale, the scale ``c`` of its CAPS terms."""
@@ -67,7 +71,7 @@ class CapsSettings(RunSettings):
     for every actor whose loss is a Q-value; else they weigh the distances as they are (PPO)."""
 
     caps: bool = False
-    """CAPS smoothness regularization with the algorithm's default weights (lambda_T = lambda_S = 0.3 for TD3/DDPG and 1 for SAC, CrossQ, TQC, relative to E||dQ/da||; 1 for PPO), for the weights not given."""
+    """CAPS smoothness regularization with the algorithm's default weights (lambda_T = lambda_S = 0.3 for TD3/DDPG, SAC, CrossQ and TQC, relative to E||dQ/da||; 1 for PPO), for the weights not given."""
     caps_temporal: float | None = None
     """CAPS lambda_T: weight of ||pi(s_t) - pi(s_t+1)|| ([-1, 1] actions) in the actor loss, times E||dQ/da|| for a Q-valued actor (unset: 0, or the default with --caps)."""
     caps_spatial: float | None = None

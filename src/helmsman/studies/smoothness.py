@@ -81,11 +81,12 @@ PEERS = (("SB3 SAC + gSDE", "sac"), ("SB3 PPO + gSDE", "ppo"))
 # helmsman.caps) per env, beside --caps's default (the "+ CAPS" rows, which a grid does not train
 # twice). PPO's loss, a normalized advantage, is on another scale, and PPO does not solve Pendulum in
 # this budget, so a grid there would measure little. HalfCheetah's gait is a fast alternation, which
-# SAC's default weight (1) kept it from learning at all on seed 0 (benchmarks/RESULTS.md): its grid
-# looks below the default.
+# SAC's earlier default weight (1) kept from being learnt at all on seed 0 (benchmarks/RESULTS.md):
+# its grid looks below the default and keeps that weight, as Reacher's does.
 CAPS_GRIDS = {
     "Pendulum-v1": {"td3": (0.3, 1.0, 3.0, 10.0), "sac": (0.3, 1.0, 3.0, 10.0)},
-    "HalfCheetah-v5": {"sac": (0.1, 0.3)},
+    "Reacher-v5": {"sac": (1.0,)},
+    "HalfCheetah-v5": {"sac": (0.1, 0.3, 1.0)},
 }
 
 
