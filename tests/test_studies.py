@@ -405,6 +405,7 @@ def test_smoothness_results_follow_their_caps_weights_when_a_default_moves(tmp_p
     assert sm.rehome(tmp_path, sm.plan(envs, [0]), envs, [0]) == []  # nothing moves at today's defaults
     assert json.loads((results / "SAC-CAPS-Pendulum-v1-s0.json").read_text())["eval/return"] == -1.0
     put("TD3-CAPS-Pendulum-v1-s0", -5.0, caps_weights=[0.5, 0.5])  # a weight no task trains now
+    (tmp_path / "runs" / "TD3-CAPS-Pendulum-v1-s0").mkdir()
 
     monkeypatch.setattr(ALGORITHMS["sac"].config, "caps_default", new)  # the default moves to a grid weight
     tasks = sm.plan(envs, [0])
@@ -416,6 +417,8 @@ def test_smoothness_results_follow_their_caps_weights_when_a_default_moves(tmp_p
     assert (tmp_path / "runs" / old_name).is_dir() and new_name not in read
     assert "TD3-CAPS-Pendulum-v1-s0" not in read  # trained anew, its result kept aside
     assert json.loads((results / "superseded" / "TD3-CAPS-Pendulum-v1-s0-caps0.5-0.5.json").read_text())["eval/return"] == -5.0
+    assert (tmp_path / "runs" / "superseded" / "TD3-CAPS-Pendulum-v1-s0-caps0.5-0.5").is_dir()  # its run, aside too
+    assert not (tmp_path / "runs" / "TD3-CAPS-Pendulum-v1-s0").exists()  # so that it trains in a fresh folder
     assert len(moves) == 3 and sm.rehome(tmp_path, tasks, envs, [0]) == []  # settled
     # a training records the weights its name meant
     assert sm.Task("Pendulum-v1", 0, "SAC + CAPS", "sac", {"caps": True}).caps_weights == [new] * 2

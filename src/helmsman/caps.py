@@ -51,10 +51,11 @@ of the smoothness study's grid that removes Pendulum's bang-bang chatter (second
 -4.5% with 40% less jerk on HalfCheetah (seed 0) (benchmarks/RESULTS.md)."""
 MAX_ENTROPY_ACTOR_WEIGHT = 0.3
 """--caps's weight for the squashed-Gaussian actors of SAC, CrossQ and TQC, relative to
-E||dQ/da||: within 1% of plain SAC's return and smoother on Pendulum (3 seeds), -9.4% with 16% less
-jerk on HalfCheetah (seed 0), -1.4% and smoother on Reacher (3 seeds; 1 lost 8.8%). The earlier default, 1, smoothed Pendulum most
-(-3.3%) but kept HalfCheetah from learning its gait at all: its deterministic mean was held still
-(return -381 against 5,501) while the sampled actions still ran (benchmarks/RESULTS.md)."""
+E||dQ/da||: within 1% of plain SAC's return and smoother on Pendulum (3 seeds), -1.4% and smoother
+on Reacher (3 seeds; 1 lost 8.8%), -9.4% with 16% less jerk on HalfCheetah (seed 0). The earlier
+default, 1, smoothed Pendulum most (-3.3%) but kept HalfCheetah from learning its gait at all: its
+deterministic mean was held still (return -381 against 5,501) while the sampled actions still ran
+(benchmarks/RESULTS.md)."""
 Q_SLOPE = "train/caps_q_slope"
 """The metric an actor loss reports under CAPS for a Q-valued actor: ``E ||dQ/da||`` on the
 ``[-1, 1]`` action scale, the scale ``c`` of its CAPS terms."""

@@ -275,19 +275,21 @@ def rehome(out: Path, tasks: list[Task], envs: tuple[str, ...], seeds: list[int]
     moves = []
 
     def move(task: Task, home: Task | None, weights: list[float]) -> None:
-        path = result_path(out, task)
-        if home is None:
-            target = out / "results" / "superseded" / f"{task.name}-caps{weights[0]:g}-{weights[1]:g}.json"
+        path, run_dir = result_path(out, task), out / "runs" / task.name
+        if home is None:  # the run folder goes aside too: the task trains anew in a fresh one
+            aside = f"superseded/{task.name}-caps{weights[0]:g}-{weights[1]:g}"
+            target, new_dir = out / "results" / f"{aside}.json", out / "runs" / aside
             target.parent.mkdir(parents=True, exist_ok=True)
             path.replace(target)
             moves.append(f"{task.name} was trained at CAPS weights {weights}, now {task.caps_weights}: set aside in {target}")
-            return
-        result_path(out, home).write_text(json.dumps(dict(json.loads(path.read_text()), caps_weights=weights), indent=1))
-        path.unlink()
-        run_dir, new_dir = out / "runs" / task.name, out / "runs" / home.name
+        else:
+            result_path(out, home).write_text(json.dumps(dict(json.loads(path.read_text()), caps_weights=weights), indent=1))
+            path.unlink()
+            new_dir = out / "runs" / home.name
+            moves.append(f"{task.name} was trained at CAPS weights {weights}: now {home.name}")
         if run_dir.exists() and not new_dir.exists():
+            new_dir.parent.mkdir(parents=True, exist_ok=True)
             run_dir.replace(new_dir)
-        moves.append(f"{task.name} was trained at CAPS weights {weights}: now {home.name}")
 
     def home_of(was: Task) -> Task | None:
         return next((t for t in tasks if t.same_training(was) and not result_path(out, t).exists()), None)
