@@ -309,6 +309,7 @@ def test_smoothness_quick_run(tmp_path, monkeypatch):
     from helmsman.studies._report import code_version
 
     assert stored["code"] == code_version() and code_version()
+    assert stored["seconds"] > 0  # what the estimate of the training left goes by
     assert f"Pendulum-v1: {code_version()} (" in table
     n_trainings = len(sm.plan(("Pendulum-v1",), [0]))
     assert f"Trainings stored: Pendulum-v1: {n_trainings} of {n_trainings}." in table
@@ -362,6 +363,7 @@ def test_smoothness_quick_run(tmp_path, monkeypatch):
     labels = {line.split("|")[2].strip() for line in partial.splitlines() if line.startswith("| Pendulum-v1")}
     assert "SAC + CAPS" not in labels and "SAC" in labels and f"SAC + {sm.FILTER}" in labels
     assert f"Pendulum-v1: {n_trainings - 1} of {n_trainings} (seed 0 {n_trainings - 1}/{n_trainings})." in partial
+    assert "Training left: 1 training, about " in partial and "no stored run" not in partial  # SAC's other runs go by
 
 
 def test_report_only_is_refused_by_a_study_that_stores_no_runs(tmp_path):
@@ -423,6 +425,73 @@ def test_smoothness_results_follow_their_caps_weights_when_a_default_moves(tmp_p
     # a training records the weights its name meant
     assert sm.Task("Pendulum-v1", 0, "SAC + CAPS", "sac", {"caps": True}).caps_weights == [new] * 2
     assert sm.Task("Pendulum-v1", 0, "SAC", "sac", {"noise": "pink"}).caps_weights == [0.0, 0.0]
+
+
+def test_smoothness_estimates_the_training_left_from_the_stored_runs(tmp_path):
+    from helmsman.studies import smoothness as sm
+
+    tasks = sm.plan(("Pendulum-v1", "Hopper-v5"), [0, 1])
+    seconds = {t.label: 60.0 * (i + 1) for i, t in enumerate(tasks) if (t.env, t.seed) == ("Pendulum-v1", 0)}
+    results = [{"seconds": seconds[t.label]} if (t.env, t.seed) == ("Pendulum-v1", 0) else None for t in tasks]
+    # a result from before results kept their time: the span of its run folder's metrics.csv
+    first = next(i for i, t in enumerate(tasks) if t.name == "TD3-Pendulum-v1-s0")
+    (tmp_path / "runs" / "TD3-Pendulum-v1-s0").mkdir(parents=True)
+    (tmp_path / "runs" / "TD3-Pendulum-v1-s0" / "metrics.csv").write_text(
+        "step,wall_time,metric,value\n1000,100.0,a,1\n2000,190.0,a,2\n3000,700.0,eval/return,3\n")
+    results[first] = {}
+    assert sm.run_seconds(tmp_path, tasks[first], results[first]) == 600.0
+    seconds["TD3"] = 600.0
+    pendulum_seed1 = [i for i, t in enumerate(tasks) if (t.env, t.seed) == ("Pendulum-v1", 1)]
+    line = sm.time_left_line(tmp_path, tasks, results, 2, pendulum_seed1)
+    assert line == (f"Training left: {len(pendulum_seed1)} trainings, about {sum(seconds.values()) / 2 / 3600:.1f} h at 2 jobs "
+                    "(from the times of the stored runs of the same env and recipe, else algorithm, else of another env at the same budget).")
+    # Hopper's trainings have no run of their env or budget (Pendulum's are shorter) to go by
+    everything = sm.time_left_line(tmp_path, tasks, results, 1)
+    n_hopper = sum(t.env == "Hopper-v5" for t in tasks)
+    assert everything.endswith(f", for {len(pendulum_seed1)} of them); {n_hopper} with no stored run of their algorithm at their budget to go by.")
+    assert f"Training left: {len(pendulum_seed1) + n_hopper} trainings, about {sum(seconds.values()) / 3600:.1f} h at 1 job " in everything
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads process states from /proc")
+def test_smoothness_workers_exit_when_the_study_process_is_killed(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    # the study's pool, in a process of its own that the test kills as a user would (kill -9)
+    script = (
+        "import multiprocessing, os, sys, time\n"
+        "from concurrent.futures import ProcessPoolExecutor\n"
+        "from helmsman.studies.smoothness import follow_parent\n"
+        "if __name__ == '__main__':\n"
+        "    pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context('spawn'),\n"
+        "                               initializer=follow_parent, initargs=(os.getpid(),))\n"
+        "    print(pool.submit(os.getpid).result(), flush=True)\n"
+        "    pool.submit(time.sleep, 120)\n"
+        "    time.sleep(120)\n")
+    (tmp_path / "study.py").write_text(script)
+    parent = subprocess.Popen([sys.executable, str(tmp_path / "study.py")], stdout=subprocess.PIPE, text=True)
+    worker = int(parent.stdout.readline())
+
+    def alive(pid: int) -> bool:
+        try:
+            return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+        except OSError:
+            return False
+
+    assert alive(worker)
+    parent.send_signal(signal.SIGKILL)
+    parent.wait()
+    deadline = time.monotonic() + 20
+    while alive(worker) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    try:
+        assert not alive(worker), "a worker trained on after the study's process was killed"
+    finally:
+        if alive(worker):
+            os.kill(worker, signal.SIGKILL)
 
 
 def test_smoothness_compares_a_row_with_plain_on_the_same_seeds():

@@ -21,6 +21,7 @@ Rerunning the same command after a cut reads the runs that finished and trains t
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -216,7 +217,7 @@ def perform(out: Path, task: Task, quick: bool) -> dict[str, float | None] | Non
     """Train ``task``, store its final ``eval/*`` metrics in ``out/results`` and return them
     (None for a peer whose library is not installed). A module-level function, so that
     :func:`run` can hand it to worker processes."""
-    base = settings(task.algo, task.env, quick)
+    base, t0 = settings(task.algo, task.env, quick), time.perf_counter()
     if task.peer:
         final = sb3_peer(task.algo, task.env, task.seed, base, quick)
         if final is None:
@@ -231,6 +232,7 @@ def perform(out: Path, task: Task, quick: bool) -> dict[str, float | None] | Non
         else:
             final.update(late_metrics(out / "runs" / task.name, base["steps"], final["eval/return"]) or {})
     final["code"] = code_version()  # a table that mixes code versions mixes draws, not only seeds
+    final["seconds"] = round(time.perf_counter() - t0, 1)  # what time_left_line estimates from
     if not task.peer:
         final["caps_weights"] = task.caps_weights  # what the name meant when it trained (see rehome)
     path = result_path(out, task)
@@ -340,6 +342,8 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
     # new results first; plain runs trained again only for a filter row's checkpoint go last
     pending = [] if report_only else sorted(
         (i for i, r in enumerate(results) if r is None or awaits_checkpoint(out, tasks[i])), key=lambda i: results[i] is not None)
+    if pending:
+        log(f"{NAME}: {time_left_line(out, tasks, results, max(jobs, 1), pending)}")
     if jobs <= 1:
         for i in pending:
             t = tasks[i]
@@ -349,7 +353,8 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
 
-        with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"),
+                                 initializer=follow_parent, initargs=(os.getpid(),)) as pool:
             futures = [(i, pool.submit(perform, out, tasks[i], quick)) for i in pending]
             for i, future in futures:
                 results[i] = future.result()
@@ -379,6 +384,8 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
         if "CAPS x" in t.label and r is not None:
             grid.setdefault((t.env, t.algo, t.overrides["caps_temporal"]), {})[t.seed] = r
     table = results_table(finals, envs) + "\n\n" + versions_line(finals, envs) + "\n\n" + progress_line(tasks, results, envs)
+    if any(r is None for r in results):
+        table += " " + time_left_line(out, tasks, results, max(jobs, 1))
     scatter = plot_tradeoff(finals, envs, out / "return-vs-jerk.png")
     sections = [
         ("Return against smoothness", f"Seeds {seeds}; final deterministic evaluation, mean +- std over seeds. "
@@ -567,6 +574,69 @@ def progress_line(tasks: list[Task], results: list, envs: tuple[str, ...]) -> st
         seeds = ", ".join(f"seed {s} {d}/{n}" for s, (d, n) in sorted(by_seed.items()))
         parts.append(f"{env_id}: {done} of {total}" + ("" if done == total else f" ({seeds})"))
     return "Trainings stored: " + "; ".join(parts) + "."
+
+
+def run_seconds(out: Path, task: Task, result: dict | None) -> float | None:
+    """How long ``task``'s stored training took: as its result recorded it, else (a result from
+    before results kept it) the span of its run folder's ``metrics.csv``; None where neither says."""
+    if result is None:
+        return None
+    if result.get("seconds") is not None:
+        return float(result["seconds"])
+    try:
+        with open(out / "runs" / task.name / "metrics.csv", "rb") as f:
+            lines = f.read().splitlines()
+        return float(lines[-1].split(b",")[1]) - float(lines[1].split(b",")[1])
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def time_left_line(out: Path, tasks: list[Task], results: list, jobs: int, pending: list[int] | None = None) -> str:
+    """An estimate of the training still to run (``pending``: the indices of ``tasks`` to train,
+    by default those without a result) at ``jobs`` trainings at a time: each task takes the median
+    time of the stored trainings of its env and recipe (its other seeds), else of its env and
+    algorithm, else of its recipe and then its algorithm on envs with the same step budget (another
+    simulator's step costs differently). Times measured under another load differ, hence "about"."""
+    pending = [i for i, r in enumerate(results) if r is None] if pending is None else pending
+
+    def keys(t: Task) -> tuple[tuple, ...]:  # the most alike first
+        steps = STEPS.get(t.env, (100_000, 1_000_000))[t.algo == "ppo"]
+        return (t.env, t.label), (t.env, t.algo, t.peer), (t.label, t.peer, steps), (t.algo, t.peer, steps)
+
+    times: dict[tuple, list[float]] = {}
+    for t, r in zip(tasks, results, strict=True):
+        seconds = run_seconds(out, t, r)
+        if seconds is not None and seconds > 0:
+            for key in keys(t):
+                times.setdefault(key, []).append(seconds)
+    known, unknown = [], 0
+    for i in pending:
+        t = tasks[i]
+        found = next((times[k] for k in keys(t) if k in times), None)
+        if found:
+            known.append(float(np.median(found)))
+        else:
+            unknown += 1
+    text = f"Training left: {len(pending)} training{'s' * (len(pending) != 1)}"
+    if known:
+        text += (f", about {sum(known) / jobs / 3600:.1f} h at {jobs} job{'s' * (jobs != 1)} (from the times of the stored "
+                 f"runs of the same env and recipe, else algorithm, else of another env at the same budget{f', for {len(known)} of them' if unknown else ''})")
+    if unknown:
+        text += f"; {unknown} with no stored run of their algorithm at their budget to go by"
+    return text + "."
+
+
+def follow_parent(parent: int) -> None:
+    """A worker process's initializer: exit once the study's process ``parent`` is gone (killed,
+    say), so that no orphaned worker trains on, into a run folder a rerun of the study would use."""
+    import threading
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="follow-parent", daemon=True).start()
 
 
 def plot_tradeoff(finals: dict, envs: tuple[str, ...], path: Path) -> Path:
