@@ -453,26 +453,40 @@ def test_smoothness_estimates_the_training_left_from_the_stored_runs(tmp_path):
 
 
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads process states from /proc")
-def test_smoothness_workers_exit_when_the_study_process_is_killed(tmp_path):
+def frozen_ppid_follow_parent(parent: int) -> None:
+    """follow_parent as on Windows, where a child's getppid keeps a dead parent's id."""
+    import os
+
+    from helmsman.studies.smoothness import follow_parent
+
+    os.getppid = lambda: parent
+    follow_parent(parent)
+
+
+@pytest.mark.parametrize("initializer", ["follow_parent", "frozen_ppid_follow_parent"])
+def test_smoothness_workers_exit_when_the_study_process_is_killed(tmp_path, initializer):
     import os
     import signal
     import subprocess
     import sys
     import time
 
-    # the study's pool, in a process of its own that the test kills as a user would (kill -9)
+    # the study's pool, in a process of its own that the test kills as a user would (kill -9);
+    # with getppid frozen, only multiprocessing's parent sentinel can tell the worker
+    source = "helmsman.studies.smoothness" if initializer == "follow_parent" else "test_studies"
     script = (
         "import multiprocessing, os, sys, time\n"
         "from concurrent.futures import ProcessPoolExecutor\n"
-        "from helmsman.studies.smoothness import follow_parent\n"
+        f"from {source} import {initializer} as initializer\n"
         "if __name__ == '__main__':\n"
         "    pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context('spawn'),\n"
-        "                               initializer=follow_parent, initargs=(os.getpid(),))\n"
+        "                               initializer=initializer, initargs=(os.getpid(),))\n"
         "    print(pool.submit(os.getpid).result(), flush=True)\n"
         "    pool.submit(time.sleep, 120)\n"
         "    time.sleep(120)\n")
     (tmp_path / "study.py").write_text(script)
-    parent = subprocess.Popen([sys.executable, str(tmp_path / "study.py")], stdout=subprocess.PIPE, text=True)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")]))
+    parent = subprocess.Popen([sys.executable, str(tmp_path / "study.py")], stdout=subprocess.PIPE, text=True, env=env)
     worker = int(parent.stdout.readline())
 
     def alive(pid: int) -> bool:

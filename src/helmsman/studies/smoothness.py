@@ -628,12 +628,21 @@ def time_left_line(out: Path, tasks: list[Task], results: list, jobs: int, pendi
 
 def follow_parent(parent: int) -> None:
     """A worker process's initializer: exit once the study's process ``parent`` is gone (killed,
-    say), so that no orphaned worker trains on, into a run folder a rerun of the study would use."""
+    say), so that no orphaned worker trains on, into a run folder a rerun of the study would use.
+    It watches the sentinel that multiprocessing gives a child of its parent (a pipe on POSIX, a
+    process handle on Windows, where a dead parent's id stays the child's ``getppid``) and, for a
+    pipe a forked sibling could hold open, the parent's id as well."""
+    import multiprocessing
     import threading
+
+    process = multiprocessing.parent_process()
 
     def watch() -> None:
         while os.getppid() == parent:
-            time.sleep(1.0)
+            if process is None:
+                time.sleep(1.0)
+            elif not (process.join(1.0) or process.is_alive()):
+                break
         os._exit(1)
 
     threading.Thread(target=watch, name="follow-parent", daemon=True).start()
