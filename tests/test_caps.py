@@ -16,8 +16,8 @@ import helmsman
 from helmsman.algos import ALGORITHMS, crossq, ppo, sac, td3, tqc
 from helmsman.buffers import Batch
 from helmsman.caps import (
+    ADVANTAGE_ACTOR_WEIGHT,
     DEFAULT_SIGMA,
-    DEFAULT_TEMPORAL,
     DETERMINISTIC_ACTOR_WEIGHT,
     MAX_ENTROPY_ACTOR_WEIGHT,
     Q_SLOPE,
@@ -135,8 +135,8 @@ def test_caps_is_off_by_default_and_caps_turns_on_the_defaults_for_the_weights_n
     cfg = spec.make_config("Pendulum-v1", None)
     assert isinstance(cfg, CapsSettings) and cfg.caps_weights() == (0.0, 0.0) and not cfg.caps_active
     assert cfg.caps_sigma == DEFAULT_SIGMA
-    w = spec.config.caps_default  # the smoothness study's grid's for the Q-value actor losses (relative), 1 for PPO
-    assert w == {"ppo": DEFAULT_TEMPORAL, "td3": DETERMINISTIC_ACTOR_WEIGHT, "ddpg": DETERMINISTIC_ACTOR_WEIGHT}.get(
+    w = spec.config.caps_default  # the smoothness study's grids': relative for the Q-value actor losses, absolute for PPO
+    assert w == {"ppo": ADVANTAGE_ACTOR_WEIGHT, "td3": DETERMINISTIC_ACTOR_WEIGHT, "ddpg": DETERMINISTIC_ACTOR_WEIGHT}.get(
         name, MAX_ENTROPY_ACTOR_WEIGHT)
     assert spec.make_config("Pendulum-v1", None, caps=True).caps_weights() == (w, w)
     assert spec.make_config("Pendulum-v1", None, caps=True, caps_temporal=0.0).caps_weights() == (0.0, w)

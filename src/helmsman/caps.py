@@ -56,6 +56,14 @@ on Reacher (3 seeds; 1 lost 8.8%), -9.4% with 16% less jerk on HalfCheetah (seed
 default, 1, smoothed Pendulum most (-3.3%) but kept HalfCheetah from learning its gait at all: its
 deterministic mean was held still (return -381 against 5,501) while the sampled actions still ran
 (benchmarks/RESULTS.md)."""
+ADVANTAGE_ACTOR_WEIGHT = 0.1
+"""--caps's weight for PPO, whose actor loss is a normalized advantage (absolute, not relative to a
+slope): on HalfCheetah (seed 0) 0.1 halved the jerk while PPO learnt its gait, where 0.3 and the
+earlier default, 1, held the mean action still from the first updates (return about -140 against
+plain PPO's 1,787; jerk 5e-6). 1 did so on Pendulum too (-30.6%, 3 seeds) and was within 5% on
+Reacher (benchmarks/RESULTS.md). The Q-value actors' distance pull is weighed against ``E
+||dQ/da||``; PPO's per-sample policy gradient on the mean is mostly noise that averages out, while
+the distance's pull is consistent, so an absolute weight of 1 dominates it."""
 Q_SLOPE = "train/caps_q_slope"
 """The metric an actor loss reports under CAPS for a Q-valued actor: ``E ||dQ/da||`` on the
 ``[-1, 1]`` action scale, the scale ``c`` of its CAPS terms."""
@@ -72,7 +80,7 @@ class CapsSettings(RunSettings):
     for every actor whose loss is a Q-value; else they weigh the distances as they are (PPO)."""
 
     caps: bool = False
-    """CAPS smoothness regularization with the algorithm's default weights (lambda_T = lambda_S = 0.3 for TD3/DDPG, SAC, CrossQ and TQC, relative to E||dQ/da||; 1 for PPO), for the weights not given."""
+    """CAPS smoothness regularization with the algorithm's default weights (lambda_T = lambda_S = 0.3 for TD3/DDPG, SAC, CrossQ and TQC, relative to E||dQ/da||; 0.1 for PPO), for the weights not given."""
     caps_temporal: float | None = None
     """CAPS lambda_T: weight of ||pi(s_t) - pi(s_t+1)|| ([-1, 1] actions) in the actor loss, times E||dQ/da|| for a Q-valued actor (unset: 0, or the default with --caps)."""
     caps_spatial: float | None = None

@@ -25,12 +25,12 @@ implementation details of PPO"):
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 
 from helmsman import onpolicy
-from helmsman.caps import CapsSettings, with_caps
+from helmsman.caps import ADVANTAGE_ACTOR_WEIGHT, CapsSettings, with_caps
 from helmsman.distributions import SquashedGaussian
 from helmsman.nets import Optimizers, make_adam, optimizer_step
 from helmsman.onpolicy import ActorCritic, OnPolicyConfig, RolloutBatch, policy_metrics
@@ -43,6 +43,7 @@ class PPOConfig(CapsSettings, OnPolicyConfig):
 
     label = "PPO"
     renamed = {"learning_rate": "lr"}
+    caps_default: ClassVar[float] = ADVANTAGE_ACTOR_WEIGHT
 
     lr: float = 3e-4
     """Adam learning rate of policy and value network (one optimizer, as in CleanRL; was --learning-rate)."""

@@ -82,12 +82,13 @@ PEERS = (("SB3 SAC + gSDE", "sac"), ("SB3 PPO + gSDE", "ppo"))
 # helmsman.caps) per env, beside --caps's default (the "+ CAPS" rows, which a grid does not train
 # twice). HalfCheetah's gait is a fast alternation, which SAC's earlier default weight (1) kept from
 # being learnt at all on seed 0 (benchmarks/RESULTS.md): its grid looks below the default and keeps
-# that weight, as Reacher's does. PPO's weights are absolute (its loss is a normalized advantage);
-# PPO does not solve Pendulum in this budget, where w = 1 still collapsed it to one constant action,
-# as it did on HalfCheetah's seed 0, so PPO's grid is HalfCheetah's, below 1.
+# that weight, as Reacher's does. PPO's weights are absolute (its loss is a normalized advantage).
+# Its earlier default, 1, collapsed it to one constant action on Pendulum (which PPO does not solve
+# in this budget) and on HalfCheetah's seed 0: HalfCheetah's PPO grid looks below 1, and the other
+# envs keep the runs at 1 beside the default's.
 CAPS_GRIDS = {
-    "Pendulum-v1": {"td3": (0.3, 1.0, 3.0, 10.0), "sac": (0.3, 1.0, 3.0, 10.0)},
-    "Reacher-v5": {"sac": (1.0,)},
+    "Pendulum-v1": {"td3": (0.3, 1.0, 3.0, 10.0), "sac": (0.3, 1.0, 3.0, 10.0), "ppo": (1.0,)},
+    "Reacher-v5": {"sac": (1.0,), "ppo": (1.0,)},
     "HalfCheetah-v5": {"sac": (0.1, 0.3, 1.0), "ppo": (0.1, 0.3, 1.0)},
 }
 
