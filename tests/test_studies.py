@@ -452,7 +452,6 @@ def test_smoothness_estimates_the_training_left_from_the_stored_runs(tmp_path):
     assert f"Training left: {len(pendulum_seed1) + n_hopper} trainings, about {sum(seconds.values()) / 3600:.1f} h at 1 job " in everything
 
 
-@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads process states from /proc")
 def frozen_ppid_follow_parent(parent: int) -> None:
     """follow_parent as on Windows, where a child's getppid keeps a dead parent's id."""
     import os
@@ -463,6 +462,7 @@ def frozen_ppid_follow_parent(parent: int) -> None:
     follow_parent(parent)
 
 
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads process states from /proc")
 @pytest.mark.parametrize("initializer", ["follow_parent", "frozen_ppid_follow_parent"])
 def test_smoothness_workers_exit_when_the_study_process_is_killed(tmp_path, initializer):
     import os

@@ -58,10 +58,11 @@ deterministic mean was held still (return -381 against 5,501) while the sampled 
 (benchmarks/RESULTS.md)."""
 ADVANTAGE_ACTOR_WEIGHT = 0.1
 """--caps's weight for PPO, whose actor loss is a normalized advantage (absolute, not relative to a
-slope): on HalfCheetah (seed 0) 0.1 halved the jerk while PPO learnt its gait, where 0.3 and the
-earlier default, 1, held the mean action still from the first updates (return about -140 against
-plain PPO's 1,787; jerk 5e-6). 1 did so on Pendulum too (-30.6%, 3 seeds) and was within 5% on
-Reacher (benchmarks/RESULTS.md). The Q-value actors' distance pull is weighed against ``E
+slope): on HalfCheetah (seed 0) 0.1 cut the jerk by 38% while PPO learnt its gait (5,186 against
+plain PPO's 1,787), where 0.3 and the earlier default, 1, held the mean action still from the
+first updates (return about -150; jerk 3e-4 and 5e-6). 1 did so on Pendulum too (-33.4%, 3 seeds),
+where 0.1 is -8.6% with 29% less jerk. On Reacher (seeds 0-1) both lose about 9%, 1 smoothing more
+(benchmarks/RESULTS.md). The Q-value actors' distance pull is weighed against ``E
 ||dQ/da||``; PPO's per-sample policy gradient on the mean is mostly noise that averages out, while
 the distance's pull is consistent, so an absolute weight of 1 dominates it."""
 Q_SLOPE = "train/caps_q_slope"

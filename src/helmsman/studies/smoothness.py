@@ -602,7 +602,7 @@ def time_left_line(out: Path, tasks: list[Task], results: list, jobs: int, pendi
     pending = [i for i, r in enumerate(results) if r is None] if pending is None else pending
 
     def keys(t: Task) -> tuple[tuple, ...]:  # the most alike first
-        steps = STEPS.get(t.env, (100_000, 1_000_000))[t.algo == "ppo"]
+        steps = settings(t.algo, t.env, False)["steps"]
         return (t.env, t.label), (t.env, t.algo, t.peer), (t.label, t.peer, steps), (t.algo, t.peer, steps)
 
     times: dict[tuple, list[float]] = {}
@@ -643,7 +643,9 @@ def follow_parent(parent: int) -> None:
         while os.getppid() == parent:
             if process is None:
                 time.sleep(1.0)
-            elif not (process.join(1.0) or process.is_alive()):
+                continue
+            process.join(1.0)  # returns at once when the parent's sentinel closes
+            if not process.is_alive():
                 break
         os._exit(1)
 
