@@ -211,6 +211,65 @@ def test_a_rerun_replaces_the_study_s_run(tmp_path):
     assert second.metrics["eval/return"] == first.metrics["eval/return"]
 
 
+class StopAtCheckpoint:
+    """Stops a run at its first checkpoint, as a study killed there would leave it."""
+
+    def on_checkpoint(self, step, path):
+        return True
+
+
+def wall_times(run_dir: Path, upto: int) -> list[str]:
+    return [line.split(",")[1] for line in (run_dir / "metrics.csv").read_text().splitlines()[1:]
+            if int(line.split(",")[0]) <= upto]
+
+
+@pytest.mark.parametrize("algo", ["sac", "ppo"])
+def test_a_cut_study_run_resumes_exactly_where_it_was_cut(tmp_path, algo):
+    import helmsman
+    from helmsman.studies import smoothness
+
+    quick = smoothness.settings(algo, "Pendulum-v1", quick=True)
+    steps = quick["steps"]
+    settings = {**quick, "threads": 1, "eval_every": steps // 2}
+    whole = _report.train_run(tmp_path / "whole", algo, "cut", "Pendulum-v1", 0, {**settings, "checkpoint_every": steps})
+    settings["checkpoint_every"] = steps // 2  # the study's: a checkpoint at every evaluation
+    run_dir = tmp_path / "cut" / "runs" / "cut-Pendulum-v1-s0"
+    cut = helmsman.train(algo, "Pendulum-v1", seed=0, run_dir=str(run_dir), callbacks=[StopAtCheckpoint()], **settings)
+    assert cut.interrupted and cut.step < steps
+    assert _report.cut_run(run_dir, algo, "Pendulum-v1", 0, settings)
+    assert not _report.cut_run(run_dir, algo, "Pendulum-v1", 1, settings)  # another seed is another training
+    before = wall_times(run_dir, cut.step)
+    resumed = _report.train_run(tmp_path / "cut", algo, "cut", "Pendulum-v1", 0, settings, resume_cut=True)
+    assert resumed.error is None
+    assert wall_times(run_dir, cut.step) == before  # continued, not trained again
+    # the same evaluations as the run that was never cut (nor checkpointed on the way)
+    assert resumed.metrics["eval/return"] == whole.metrics["eval/return"]
+    assert resumed.metrics["eval/action_jerk"] == whole.metrics["eval/action_jerk"]
+    assert not _report.cut_run(run_dir, algo, "Pendulum-v1", 0, settings)  # finished: nothing to resume
+
+
+def test_a_cut_run_of_other_settings_is_trained_afresh_and_a_busy_one_refused(tmp_path):
+    import helmsman
+    from helmsman.runs import RunDir, RunLock
+
+    settings = {**_report.sac_settings(quick=True), "checkpoint_every": 300}
+    run_dir = tmp_path / "runs" / "other-Pendulum-v1-s0"
+    helmsman.train("sac", "Pendulum-v1", seed=0, run_dir=str(run_dir), callbacks=[StopAtCheckpoint()], **settings)
+    before = wall_times(run_dir, 300)
+    other = {**settings, "batch_size": 32}
+    assert not _report.cut_run(run_dir, "sac", "Pendulum-v1", 0, other)
+    o = _report.train_run(tmp_path, "sac", "other", "Pendulum-v1", 0, other, resume_cut=True)
+    assert o.error is None and o.metrics["eval/return"][-1][0] == 600
+    assert wall_times(run_dir, 300) != before
+    lock = RunLock(RunDir(run_dir)).acquire()
+    try:
+        with pytest.raises(HelmsmanError, match="in use by another helmsman process"):
+            _report.train_run(tmp_path, "sac", "other", "Pendulum-v1", 0, other, resume_cut=True)
+        assert (run_dir / "metrics.csv").exists()  # and nothing of it removed
+    finally:
+        lock.release()
+
+
 def test_an_invalid_setting_is_the_study_s_bug(tmp_path):
     with pytest.raises(HelmsmanError, match="batch_size"):
         _report.train_run(

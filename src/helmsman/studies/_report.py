@@ -8,6 +8,8 @@ that imported helmsman (a notebook keeps its own), and no figure lingers in pypl
 
 from __future__ import annotations
 
+import csv
+import json
 import math
 import os
 import platform
@@ -196,6 +198,7 @@ def train_run(
     env: str,
     seed: int,
     settings: dict[str, Any],
+    resume_cut: bool = False,
     **overrides: Any,
 ) -> RunOutcome:
     """Train ``algo`` through :func:`helmsman.train` into ``out/runs/LABEL-ENV-sSEED``; never
@@ -207,22 +210,31 @@ def train_run(
     exception raised once training has started is recorded in :attr:`RunOutcome.error` with the
     metrics logged until then. One raised before the run wrote its config (an invalid setting)
     is the study's own bug and propagates. A previous run in the same folder is replaced: the
-    folder belongs to the study, and a rerun should measure afresh rather than refuse. Ctrl-C
-    stops the whole study.
+    folder belongs to the study, and a rerun should measure afresh rather than refuse. With
+    ``resume_cut``, a run of exactly this training that a killed study left short of its steps
+    (see :func:`cut_run`) is resumed from its ``last.pt`` instead, which continues it exactly;
+    :attr:`RunOutcome.seconds` then adds the time its earlier sessions trained. A folder that
+    another process is training in is refused, not replaced. Ctrl-C stops the whole study.
     """
     import helmsman
     from helmsman.metrics import read_metrics
-    from helmsman.runs import RunDir
+    from helmsman.runs import RunDir, RunLock
 
     run_dir = out / "runs" / f"{label}-{env}-s{seed}"
-    if run_dir.exists():
+    values = {**settings, **overrides}
+    RunLock(RunDir(run_dir)).acquire().release(remove_if_empty=True)  # refused while another process trains there
+    resumed = resume_cut and cut_run(run_dir, algo, env, seed, values)
+    if not resumed and run_dir.exists():
         shutil.rmtree(run_dir)
-    t0 = time.perf_counter()
+    t0, cut_at = time.perf_counter(), time.time()
     policy, error = None, None
     try:
-        run = helmsman.train(
-            algo, env, seed=seed, run_dir=str(run_dir), **{**settings, **overrides}
-        )
+        if not resumed:
+            run = helmsman.train(algo, env, seed=seed, run_dir=str(run_dir), **values)
+        else:
+            log(f"  {label} {env} seed {seed}: resuming the run a cut left in {run_dir}")
+            bookkeeping = {k: values[k] for k in RESUME_SETTINGS if k in values}
+            run = helmsman.train(algo, resume=True, run_dir=str(run_dir), **bookkeeping)
         if run.interrupted:
             raise KeyboardInterrupt
         policy = run.policy
@@ -235,8 +247,57 @@ def train_run(
     except OSError:  # the run died before it wrote any metric
         metrics = {}
     seconds = time.perf_counter() - t0
+    if resumed:  # the earlier sessions' rows are those logged before this one began
+        walls = [w for w in _row_walls(run_dir) if w < cut_at]
+        seconds += max(walls) - min(walls) if walls else 0.0
     log(f"  {label} {env} seed {seed}: {seconds:.0f} s" + (f", stopped: {error}" if error else ""))
     return RunOutcome(label, env, seed, run_dir, metrics, policy, error, seconds)
+
+
+# What a resumed study run may set besides its stored config: bookkeeping, not the training.
+RESUME_SETTINGS = ("threads", "progress", "tensorboard", "device")
+
+
+def cut_run(run_dir: Path, algo: Any, env: str, seed: int, values: dict[str, Any]) -> bool:
+    """Whether ``run_dir`` holds a run that a killed study left
+    short of its steps and that trains exactly what ``values`` say (its ``config.json`` equal, but
+    for :data:`RESUME_SETTINGS`, to the config this call would make), with a ``last.pt`` to resume
+    from. A finished run is not 'cut': the study stores its result or trains afresh."""
+    from dataclasses import asdict
+
+    from helmsman.algos import get
+    from helmsman.checkpoints import load_checkpoint
+    from helmsman.errors import HelmsmanError
+    from helmsman.runs import RunDir, read_config
+
+    run = RunDir(run_dir)
+    if not (run.config.is_file() and run.last.is_file()):
+        return False
+    spec = get(algo) if isinstance(algo, str) else algo
+    try:
+        name, stored = read_config(run_dir)
+        wanted = json.loads(json.dumps(asdict(spec.make_config(env, "auto", seed=seed, run_dir=str(run_dir), **values))))
+        step = int(load_checkpoint(run.last, spec.name)["loop"]["step"])
+    except (HelmsmanError, OSError, ValueError, TypeError, KeyError):
+        return False
+    same = name == spec.name and {k: v for k, v in stored.items() if k not in RESUME_SETTINGS} == {
+        k: v for k, v in wanted.items() if k not in RESUME_SETTINGS}
+    return same and 0 < step < wanted["steps"]
+
+
+def _row_walls(run_dir: Path) -> list[float]:
+    """The wall times of the rows of ``run_dir``'s ``metrics.csv``."""
+    walls = []
+    try:
+        with open(run_dir / "metrics.csv", newline="") as f:
+            for row in list(csv.reader(f))[1:]:
+                try:
+                    walls.append(float(row[1]))
+                except (IndexError, ValueError):
+                    continue
+    except OSError:
+        pass
+    return walls
 
 
 def mean_std(values: Sequence[float | None]) -> str:

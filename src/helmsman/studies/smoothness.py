@@ -15,7 +15,9 @@ default weights); with pink exploration noise (TD3, SAC: ``--noise pink``); with
 SB3's SAC and PPO with ``use_sde=True`` (gSDE) and the plain recipe's settings. The claim tested:
 smoothness at no more than 5% loss of return (``return >= plain - 0.05 |plain|``).
 
-Rerunning the same command after a cut reads the runs that finished and trains the rest.
+Rerunning the same command after a cut reads the runs that finished, resumes each run the cut left
+short from the checkpoint of its last evaluation (exactly, as ``helmsman train --resume`` does),
+and trains the rest.
 """
 
 from __future__ import annotations
@@ -107,7 +109,8 @@ def settings(algo: str, env: str, quick: bool) -> dict[str, Any]:
         return dict(common, hidden=(16, 16), eval_every=small["steps"], eval_episodes=1, log_every=100,
                     checkpoint_every=small["steps"], **small)
     steps = STEPS.get(env, (100_000, 1_000_000))[on_policy]
-    return dict(common, steps=steps, eval_every=max(steps // 10, 1), eval_episodes=10, checkpoint_every=steps)
+    # a checkpoint at every evaluation: a study cut mid-run resumes the run from there (train_run)
+    return dict(common, steps=steps, eval_every=max(steps // 10, 1), eval_episodes=10, checkpoint_every=max(steps // 10, 1))
 
 
 def evaluate_filtered(run_dir: Path, deploy_filter: str, episodes: int, seed: int) -> dict[str, float]:
@@ -227,14 +230,16 @@ def perform(out: Path, task: Task, quick: bool) -> dict[str, float | None] | Non
     else:
         for f in filters_of(task):  # a filter row measured the policy this replaces
             result_path(out, f).unlink(missing_ok=True)
-        o = train_run(out, task.algo, slug(task.label), task.env, task.seed, dict(base, threads=1), **task.overrides)
+        o = train_run(out, task.algo, slug(task.label), task.env, task.seed, dict(base, threads=1), resume_cut=True,
+                      **task.overrides)
         final = {k: o.last(k) for k in METRICS} if o.error is None else {k: None for k in METRICS}
         if o.error is not None:
             final["error"] = o.error
         else:
             final.update(late_metrics(out / "runs" / task.name, base["steps"], final["eval/return"]) or {})
     final["code"] = code_version()  # a table that mixes code versions mixes draws, not only seeds
-    final["seconds"] = round(time.perf_counter() - t0, 1)  # what time_left_line estimates from
+    # what time_left_line estimates from (a resumed run's: its sessions' together)
+    final["seconds"] = round(time.perf_counter() - t0 if task.peer else o.seconds, 1)
     if not task.peer:
         final["caps_weights"] = task.caps_weights  # what the name meant when it trained (see rehome)
     path = result_path(out, task)
@@ -255,19 +260,20 @@ def filters_of(task: Task) -> list[Task]:
     return [f for f, plain in filtered_tasks(task.env, task.seed) if plain == task.name]
 
 
-def final_checkpoint(out: Path, name: str) -> bool:
-    """Whether the run ``name`` has its final checkpoint (a run still training has none yet, though
-    its checkpoints folder may exist)."""
+def final_checkpoint(out: Path, name: str, steps: int) -> bool:
+    """Whether the run ``name`` has its final checkpoint: a ``last.pt`` and its evaluation at
+    ``steps`` (a run still training, or cut, has an earlier one)."""
     from helmsman.runs import RunDir
 
-    return RunDir(out / "runs" / name).last.exists()
+    return RunDir(out / "runs" / name).last.exists() and finished(out / "runs" / name, steps) is not None
 
 
-def awaits_checkpoint(out: Path, task: Task) -> bool:
+def awaits_checkpoint(out: Path, task: Task, quick: bool = False) -> bool:
     """Whether ``task``'s run is to be trained again although its result is stored: a filter row
     has yet to evaluate its policy and its checkpoint is gone (a results folder carried without
     its runs)."""
-    return any(not result_path(out, f).exists() for f in filters_of(task)) and not final_checkpoint(out, task.name)
+    steps = settings(task.algo, task.env, quick)["steps"]
+    return any(not result_path(out, f).exists() for f in filters_of(task)) and not final_checkpoint(out, task.name, steps)
 
 
 def rehome(out: Path, tasks: list[Task], envs: tuple[str, ...], seeds: list[int]) -> list[str]:
@@ -343,7 +349,7 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
                 result_path(out, t).write_text(json.dumps(r, indent=1))
     # new results first; plain runs trained again only for a filter row's checkpoint go last
     pending = [] if report_only else sorted(
-        (i for i, r in enumerate(results) if r is None or awaits_checkpoint(out, tasks[i])), key=lambda i: results[i] is not None)
+        (i for i, r in enumerate(results) if r is None or awaits_checkpoint(out, tasks[i], quick)), key=lambda i: results[i] is not None)
     if pending:
         log(f"{NAME}: {time_left_line(out, tasks, results, max(jobs, 1), pending)}")
     if jobs <= 1:
@@ -370,7 +376,7 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
                 if v.deploy_filter:
                     task, plain = filtered[v.label]
                     path, run_dir = result_path(out, task), out / "runs" / plain
-                    if not path.exists() and final_checkpoint(out, plain):
+                    if not path.exists() and final_checkpoint(out, plain, settings(v.algo, env_id, quick)["steps"]):
                         path.parent.mkdir(parents=True, exist_ok=True)
                         path.write_text(json.dumps(dict(evaluate_filtered(run_dir, v.deploy_filter, 1 if quick else 10, s),
                                                         code=code_version()), indent=1))
@@ -413,7 +419,7 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
 
 def finished(run_dir: Path, steps: int) -> dict[str, float] | None:
     """The final ``eval/*`` metrics of a run that reached ``steps``, else None (a study cut short
-    resumes by rerunning its command: finished runs are read, the others trained anew)."""
+    resumes by rerunning its command: finished runs are read, cut ones resumed, the others trained)."""
     from helmsman.metrics import read_metrics
 
     try:
