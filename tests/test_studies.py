@@ -370,6 +370,10 @@ def test_smoothness_quick_run(tmp_path, monkeypatch):
     assert stored["code"] == code_version() and code_version()
     assert stored["seconds"] > 0  # what the estimate of the training left goes by
     assert f"Pendulum-v1: {code_version()} (" in table
+    # and the CPU it ran on: another CPU's kernels round differently, so it is another draw
+    from helmsman.studies._report import cpu_model
+
+    assert stored["cpu"] == cpu_model() and f"CPUs of the results: Pendulum-v1: {cpu_model()} (" in table
     n_trainings = len(sm.plan(("Pendulum-v1",), [0]))
     assert f"Trainings stored: Pendulum-v1: {n_trainings} of {n_trainings}." in table
     assert (tmp_path / "report.md").exists() and (tmp_path / "return-vs-jerk.png").exists()

@@ -41,13 +41,26 @@ def command_line(study: str, out: str | os.PathLike, quick: bool, seed: int) -> 
     return f"helmsman study {study} --out {out}" + (" --quick" if quick else "") + f" --seed {seed}"
 
 
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``'s on Linux, where ``platform.processor()`` is empty),
+    else what :mod:`platform` says: float results differ in their last bits between CPUs (MKL and
+    oneDNN pick other kernels), so a training's trajectory depends on where it ran."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown CPU"
+
+
 def machine_info() -> str:
     """One line on where a report was produced: CPU, cores, OS, Python and torch versions."""
     import torch
 
-    cpu = platform.processor() or platform.machine() or "unknown CPU"
     return (
-        f"{cpu}, {os.cpu_count()} logical cores, {platform.system()} {platform.release()}, "
+        f"{cpu_model()}, {os.cpu_count()} logical cores, {platform.system()} {platform.release()}, "
         f"Python {platform.python_version()}, torch {torch.__version__} "
         f"({torch.get_num_threads()} intra-op threads)"
     )

@@ -35,6 +35,7 @@ from helmsman.caps import DEFAULT_SIGMA
 from helmsman.studies._report import (
     code_version,
     command_line,
+    cpu_model,
     figure,
     image,
     log,
@@ -238,6 +239,7 @@ def perform(out: Path, task: Task, quick: bool) -> dict[str, float | None] | Non
         else:
             final.update(late_metrics(out / "runs" / task.name, base["steps"], final["eval/return"]) or {})
     final["code"] = code_version()  # a table that mixes code versions mixes draws, not only seeds
+    final["cpu"] = cpu_model()  # so does one that mixes CPUs (and their timings differ)
     # what time_left_line estimates from (a resumed run's: its sessions' together)
     final["seconds"] = round(time.perf_counter() - t0 if task.peer else o.seconds, 1)
     if not task.peer:
@@ -379,7 +381,7 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
                     if not path.exists() and final_checkpoint(out, plain, settings(v.algo, env_id, quick)["steps"]):
                         path.parent.mkdir(parents=True, exist_ok=True)
                         path.write_text(json.dumps(dict(evaluate_filtered(run_dir, v.deploy_filter, 1 if quick else 10, s),
-                                                        code=code_version()), indent=1))
+                                                        code=code_version(), cpu=cpu_model()), indent=1))
                     if path.exists():
                         finals.setdefault((env_id, v.label), {})[s] = json.loads(path.read_text())
                     continue
@@ -556,16 +558,19 @@ def results_table(finals: dict, envs: tuple[str, ...]) -> str:
 
 
 def versions_line(finals: dict, envs: tuple[str, ...]) -> str:
-    """Which helmsman code the table's results come from, per env, with their counts."""
+    """Which helmsman code, and which CPUs, the table's results come from, per env, with their counts."""
     from collections import Counter
 
-    parts = []
-    for env_id in envs:
-        counts = Counter(r.get("code", "unrecorded") for (env, _), by_seed in finals.items() if env == env_id
-                         for r in by_seed.values())
-        if counts:
-            parts.append(f"{env_id}: " + ", ".join(f"{v} ({n})" for v, n in sorted(counts.items())))
-    return "Code of the results (commit, results): " + "; ".join(parts) + "."
+    lines = []
+    for key, title in (("code", "Code of the results (commit, results)"), ("cpu", "CPUs of the results")):
+        parts = []
+        for env_id in envs:
+            counts = Counter(r.get(key, "unrecorded") for (env, _), by_seed in finals.items() if env == env_id
+                             for r in by_seed.values())
+            if counts:
+                parts.append(f"{env_id}: " + ", ".join(f"{v} ({n})" for v, n in sorted(counts.items())))
+        lines.append(f"{title}: " + "; ".join(parts) + ".")
+    return " ".join(lines)
 
 
 def progress_line(tasks: list[Task], results: list, envs: tuple[str, ...]) -> str:
