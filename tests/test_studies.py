@@ -434,9 +434,56 @@ def test_report_only_is_refused_by_a_study_that_stores_no_runs(tmp_path):
         main(["missing-jacobian", "--out", str(tmp_path), "--quick", "--report-only"])
 
 
+@pytest.mark.parametrize("hours, match", [("1", "stores no runs to resume after a stop; drop --hours"),
+                                          ("0", "--hours must be more than 0, got 0")])
+def test_hours_are_refused_where_nothing_resumes_and_when_not_positive(tmp_path, hours, match):
+    name = "missing-jacobian" if hours == "1" else "smoothness"
+    with pytest.raises(HelmsmanError, match=match):
+        main([name, "--out", str(tmp_path), "--quick", "--hours", hours])
+
+
 def test_envs_are_refused_by_a_study_that_runs_its_own(tmp_path):
     with pytest.raises(HelmsmanError, match="runs its own envs; drop --envs"):
         main(["missing-jacobian", "--out", str(tmp_path), "--quick", "--envs", "Hopper-v5"])
+
+
+def test_a_run_stopped_at_its_deadline_checkpoints_and_resumes_exactly(tmp_path):
+    import time
+
+    settings = {**_report.sac_settings(quick=True), "log_every": 50}
+    whole = _report.train_run(tmp_path / "whole", "sac", "late", "Pendulum-v1", 0, settings)
+    cut = _report.train_run(tmp_path, "sac", "late", "Pendulum-v1", 0, settings, deadline=time.time())
+    assert cut.cut and cut.error is None and cut.policy is None
+    assert _report.cut_run(cut.run_dir, "sac", "Pendulum-v1", 0, settings)  # a checkpoint short of its steps
+    resumed = _report.train_run(tmp_path, "sac", "late", "Pendulum-v1", 0, settings, resume_cut=True,
+                                deadline=time.time() + 3600)
+    assert not resumed.cut and resumed.policy is not None
+    assert resumed.metrics["eval/return"] == whole.metrics["eval/return"]
+
+
+def test_smoothness_hours_keep_what_cannot_resume_from_running_past_the_deadline(tmp_path, monkeypatch):
+    from helmsman.studies import smoothness as sm
+
+    envs, started = ("Pendulum-v1",), []
+    tasks = sm.plan(envs, [0])
+    peers = [i for i, t in enumerate(tasks) if t.peer]
+    guess = {peers[0]: 2000.0, peers[1]: 3000.0}  # 1.5 x 2000 s fits in an hour, 1.5 x 3000 s does not
+    monkeypatch.setattr(sm, "estimates", lambda out, tasks, results: [guess.get(i, 600.0) for i in range(len(tasks))])
+
+    def perform(out, task, quick, deadline=None):
+        started.append(task.name)
+        assert deadline is not None and deadline > 3000 + __import__("time").time()
+        return None  # as a training cut at its deadline returns
+
+    monkeypatch.setattr(sm, "perform", perform)
+    sm.run(tmp_path, quick=True, envs=envs, hours=1.0)
+    assert tasks[peers[0]].name in started and tasks[peers[1]].name not in started
+    assert len(started) == len(tasks) - 1  # every helmsman training starts: a cut one resumes
+    started.clear()
+    sm.run(tmp_path, quick=True, envs=envs, hours=1e-9)  # past its deadline at once: nothing starts
+    assert started == []
+    with pytest.raises(HelmsmanError, match="--hours must be more than 0"):
+        sm.run(tmp_path, quick=True, envs=envs, hours=0.0)
 
 
 def test_smoothness_late_metrics_average_the_second_half_of_a_finished_run(tmp_path):

@@ -70,6 +70,10 @@ class StudyArgs:
     """Trainings at a time, one torch thread each, for the studies that run them in parallel (smoothness)."""
     report_only: tyro.conf.FlagCreatePairsOff[bool] = False
     """Train nothing: write the report from the runs already stored, for the studies that store each (smoothness)."""
+    hours: float | None = None
+    """Stop by this many hours from the start, for the studies that store each run (smoothness): the
+    trainings in flight checkpoint and stop then (the same command resumes them), and one that cannot
+    resume (an SB3 peer) starts only where its estimated time fits."""
 
 
 def main(argv: list[str]) -> int:
@@ -104,6 +108,12 @@ def main(argv: list[str]) -> int:
         if "report_only" not in inspect.signature(module.run).parameters:
             raise HelmsmanError(f"the {args.name} study stores no runs to report on; drop --report-only.")
         extra["report_only"] = True
+    if args.hours is not None:
+        if "hours" not in inspect.signature(module.run).parameters:
+            raise HelmsmanError(f"the {args.name} study stores no runs to resume after a stop; drop --hours.")
+        if not args.hours > 0:
+            raise HelmsmanError(f"--hours must be more than 0, got {args.hours:g}.")
+        extra["hours"] = args.hours
     table = module.run(out, quick=args.quick, seed=args.seed, **extra)
     print(table)
     print(f"\nReport written to {out / 'report.md'}.")

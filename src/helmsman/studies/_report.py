@@ -185,6 +185,8 @@ class RunOutcome:
     error: str | None
     """Why the run stopped before its last step (the exception's message), else ``None``."""
     seconds: float
+    cut: bool = False
+    """Stopped at :func:`train_run`'s ``deadline``, with a checkpoint to resume from."""
 
     def curve(self, key: str) -> tuple[np.ndarray, np.ndarray]:
         """``(steps, values)`` of one logged metric, empty arrays when it was never logged."""
@@ -212,6 +214,7 @@ def train_run(
     seed: int,
     settings: dict[str, Any],
     resume_cut: bool = False,
+    deadline: float | None = None,
     **overrides: Any,
 ) -> RunOutcome:
     """Train ``algo`` through :func:`helmsman.train` into ``out/runs/LABEL-ENV-sSEED``; never
@@ -227,7 +230,9 @@ def train_run(
     ``resume_cut``, a run of exactly this training that a killed study left short of its steps
     (see :func:`cut_run`) is resumed from its ``last.pt`` instead, which continues it exactly;
     :attr:`RunOutcome.seconds` then adds the time its earlier sessions trained. A folder that
-    another process is training in is refused, not replaced. Ctrl-C stops the whole study.
+    another process is training in is refused, not replaced. At ``deadline`` (a ``time.time()``)
+    the run stops as a Ctrl-C would, with a checkpoint, and the outcome says :attr:`RunOutcome.cut`
+    (train it again with ``resume_cut`` to go on). Ctrl-C stops the whole study.
     """
     import helmsman
     from helmsman.metrics import read_metrics
@@ -240,17 +245,20 @@ def train_run(
     if not resumed and run_dir.exists():
         shutil.rmtree(run_dir)
     t0, cut_at = time.perf_counter(), time.time()
-    policy, error = None, None
+    policy, error, cut = None, None, False
+    callbacks = [] if deadline is None else [Deadline(deadline)]
     try:
         if not resumed:
-            run = helmsman.train(algo, env, seed=seed, run_dir=str(run_dir), **values)
+            run = helmsman.train(algo, env, seed=seed, run_dir=str(run_dir), callbacks=callbacks, **values)
         else:
             log(f"  {label} {env} seed {seed}: resuming the run a cut left in {run_dir}")
             bookkeeping = {k: values[k] for k in RESUME_SETTINGS if k in values}
-            run = helmsman.train(algo, resume=True, run_dir=str(run_dir), **bookkeeping)
-        if run.interrupted:
+            run = helmsman.train(algo, resume=True, run_dir=str(run_dir), callbacks=callbacks, **bookkeeping)
+        by_deadline = run.interrupted and (run.stopped_by or "").startswith(f"{Deadline.__name__}.")
+        if run.interrupted and not by_deadline:
             raise KeyboardInterrupt
-        policy = run.policy
+        cut = by_deadline and run.step < values.get("steps", math.inf)  # else it stopped at its end anyway
+        policy = None if cut else run.policy
     except Exception as exc:  # a broken variant is a finding, not a crash of the study
         if not RunDir(run_dir).config.exists():
             raise
@@ -263,8 +271,20 @@ def train_run(
     if resumed:  # the earlier sessions' rows are those logged before this one began
         walls = [w for w in _row_walls(run_dir) if w < cut_at]
         seconds += max(walls) - min(walls) if walls else 0.0
-    log(f"  {label} {env} seed {seed}: {seconds:.0f} s" + (f", stopped: {error}" if error else ""))
-    return RunOutcome(label, env, seed, run_dir, metrics, policy, error, seconds)
+    log(f"  {label} {env} seed {seed}: {seconds:.0f} s" + (f", stopped: {error}" if error else "")
+        + (f", cut at the deadline at step {run.step} (the same command resumes it)" if cut else ""))
+    return RunOutcome(label, env, seed, run_dir, metrics, policy, error, seconds, cut)
+
+
+class Deadline:
+    """A :class:`helmsman.Callback` that stops a run, with a checkpoint, once ``time.time()``
+    passes ``deadline``."""
+
+    def __init__(self, deadline: float) -> None:
+        self.deadline = deadline
+
+    def on_log(self, step: int, metrics: dict[str, float]) -> bool:
+        return time.time() >= self.deadline
 
 
 # What a resumed study run may set besides its stored config: bookkeeping, not the training.

@@ -32,6 +32,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from helmsman.caps import DEFAULT_SIGMA
+from helmsman.errors import HelmsmanError
 from helmsman.studies._report import (
     code_version,
     command_line,
@@ -60,6 +61,9 @@ METRICS = ("eval/return", "eval/action_jerk", "eval/sign_flip_rate", "eval/high_
 # smooth from one evaluation to the next (TD3 on Pendulum, benchmarks/RESULTS.md), which the final
 # evaluation alone, over 3 seeds, samples like a coin.
 LATE = {"late/return": "eval/return", "late/action_jerk": "eval/action_jerk"}
+# With --hours, an SB3 peer (which cannot resume: it starts again after a cut) starts only where this
+# many times its estimated training time still ends before the deadline.
+PEER_MARGIN = 1.5
 
 
 @dataclass(frozen=True)
@@ -219,10 +223,11 @@ def result_path(out: Path, task: Task) -> Path:
     return out / "results" / f"{task.name}.json"
 
 
-def perform(out: Path, task: Task, quick: bool) -> dict[str, float | None] | None:
+def perform(out: Path, task: Task, quick: bool, deadline: float | None = None) -> dict[str, float | None] | None:
     """Train ``task``, store its final ``eval/*`` metrics in ``out/results`` and return them
-    (None for a peer whose library is not installed). A module-level function, so that
-    :func:`run` can hand it to worker processes."""
+    (None for a peer whose library is not installed, and for a run stopped at ``deadline``, a
+    ``time.time()``: it checkpointed, and the next call resumes it). A module-level function, so
+    that :func:`run` can hand it to worker processes."""
     base, t0 = settings(task.algo, task.env, quick), time.perf_counter()
     if task.peer:
         final = sb3_peer(task.algo, task.env, task.seed, base, quick)
@@ -232,7 +237,9 @@ def perform(out: Path, task: Task, quick: bool) -> dict[str, float | None] | Non
         for f in filters_of(task):  # a filter row measured the policy this replaces
             result_path(out, f).unlink(missing_ok=True)
         o = train_run(out, task.algo, slug(task.label), task.env, task.seed, dict(base, threads=1), resume_cut=True,
-                      **task.overrides)
+                      deadline=deadline, **task.overrides)
+        if o.cut:
+            return None
         final = {k: o.last(k) for k in METRICS} if o.error is None else {k: None for k in METRICS}
         if o.error is not None:
             final["error"] = o.error
@@ -332,11 +339,17 @@ def stored(out: Path, task: Task, quick: bool) -> dict[str, float | None] | None
 
 
 def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (), jobs: int = 1,
-        report_only: bool = False) -> str:
+        report_only: bool = False, hours: float | None = None) -> str:
     """Train every variant on every env and seed (``jobs`` trainings at a time, one torch thread
     each), write ``out/report.md``, return the main table. With ``report_only``, train nothing:
-    the report of the runs stored so far (a long study's progress)."""
+    the report of the runs stored so far (a long study's progress). With ``hours``, stop by then:
+    the trainings in flight checkpoint and stop at that time (rerunning resumes them), none starts
+    after it, and one that cannot resume (an SB3 peer) starts only where its estimate (see
+    :func:`estimates`) times :data:`PEER_MARGIN` ends before it."""
     t0 = time.perf_counter()
+    if hours is not None and not hours > 0:
+        raise HelmsmanError(f"--hours must be more than 0, got {hours}.")
+    deadline = None if hours is None else time.time() + hours * 3600
     out, envs = Path(out), tuple(envs) or (("Pendulum-v1",) if quick else ENVS)
     seeds = [seed] if quick else [seed + i for i in range(SEEDS)]
     tasks = plan(envs, seeds)
@@ -350,25 +363,51 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
                 r.update(late)
                 result_path(out, t).write_text(json.dumps(r, indent=1))
     # new results first; plain runs trained again only for a filter row's checkpoint go last
-    pending = [] if report_only else sorted(
+    queue = [] if report_only else sorted(
         (i for i, r in enumerate(results) if r is None or awaits_checkpoint(out, tasks[i], quick)), key=lambda i: results[i] is not None)
-    if pending:
-        log(f"{NAME}: {time_left_line(out, tasks, results, max(jobs, 1), pending)}")
+    if queue:
+        log(f"{NAME}: {time_left_line(out, tasks, results, max(jobs, 1), queue)}")
+    guesses = estimates(out, tasks, results)
+
+    def take() -> int | None:
+        """The next task of the queue that may start now (see ``hours``), taken off it."""
+        now = time.time()
+        if deadline is not None and now >= deadline:
+            return None
+        i = next((i for i in queue if deadline is None or not tasks[i].peer
+                  or (guesses[i] is not None and now + PEER_MARGIN * guesses[i] <= deadline)), None)
+        if i is not None:
+            queue.remove(i)
+        return i
+
+    def record(i: int, new: dict | None) -> None:
+        t = tasks[i]
+        if new is not None:  # a cut one keeps what it had (a stored result whose checkpoint it was retraining)
+            results[i] = new
+        log(f"{NAME}: {t.label} on {t.env}, seed {t.seed} " + ("done" if new is not None else "stopped, to resume"))
+
     if jobs <= 1:
-        for i in pending:
-            t = tasks[i]
-            log(f"{NAME}: {t.label} on {t.env}, seed {t.seed}")
-            results[i] = perform(out, t, quick)
-    elif pending:
+        while (i := take()) is not None:
+            log(f"{NAME}: {tasks[i].label} on {tasks[i].env}, seed {tasks[i].seed}")
+            record(i, perform(out, tasks[i], quick, deadline))
+    elif queue:
         import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
+        from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
         with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"),
                                  initializer=follow_parent, initargs=(os.getpid(),)) as pool:
-            futures = [(i, pool.submit(perform, out, tasks[i], quick)) for i in pending]
-            for i, future in futures:
-                results[i] = future.result()
-                log(f"{NAME}: {tasks[i].label} on {tasks[i].env}, seed {tasks[i].seed} done")
+            running: dict = {}
+            while True:
+                while len(running) < jobs and (i := take()) is not None:
+                    log(f"{NAME}: {tasks[i].label} on {tasks[i].env}, seed {tasks[i].seed}")
+                    running[pool.submit(perform, out, tasks[i], quick, deadline)] = i
+                if not running:
+                    break
+                finished_now, _ = wait(running, return_when=FIRST_COMPLETED)
+                for future in finished_now:
+                    record(running.pop(future), future.result())
+    if queue and not report_only:
+        log(f"{NAME}: --hours {hours:g} left {len(queue)} training{'s' * (len(queue) != 1)} unstarted (the same command trains them)")
 
     finals: dict[tuple[str, str], dict[int, dict[str, float | None]]] = {}  # by seed
     for env_id in envs:
@@ -604,32 +643,36 @@ def run_seconds(out: Path, task: Task, result: dict | None) -> float | None:
         return None
 
 
-def time_left_line(out: Path, tasks: list[Task], results: list, jobs: int, pending: list[int] | None = None) -> str:
-    """An estimate of the training still to run (``pending``: the indices of ``tasks`` to train,
-    by default those without a result) at ``jobs`` trainings at a time: each task takes the median
-    time of the stored trainings of its env and recipe (its other seeds), else of its env and
-    algorithm, else of its recipe and then its algorithm on envs with the same step budget (another
-    simulator's step costs differently). Times measured under another load differ, hence "about"."""
-    pending = [i for i, r in enumerate(results) if r is None] if pending is None else pending
+def estimates(out: Path, tasks: list[Task], results: list) -> list[float | None]:
+    """How long each of ``tasks`` is expected to train, in seconds: the median time of the stored
+    trainings of its env and recipe (its other seeds), else of its env and algorithm, else of its
+    recipe and then its algorithm on envs with the same step budget (another simulator's step costs
+    differently); an SB3 peer with none of those takes helmsman's same algorithm on the same env
+    (SB3's updates were about 1.3x slower, benchmarks/RESULTS.md "Speed"). None where nothing
+    stored is alike. Times measured under another load, or on another CPU, differ."""
 
     def keys(t: Task) -> tuple[tuple, ...]:  # the most alike first
         steps = settings(t.algo, t.env, False)["steps"]
-        return (t.env, t.label), (t.env, t.algo, t.peer), (t.label, t.peer, steps), (t.algo, t.peer, steps)
+        own = (t.env, t.label), (t.env, t.algo, t.peer), (t.label, t.peer, steps), (t.algo, t.peer, steps)
+        return own + ((t.env, t.algo, False),) if t.peer else own
 
     times: dict[tuple, list[float]] = {}
     for t, r in zip(tasks, results, strict=True):
         seconds = run_seconds(out, t, r)
         if seconds is not None and seconds > 0:
-            for key in keys(t):
+            for key in keys(t)[:4]:
                 times.setdefault(key, []).append(seconds)
-    known, unknown = [], 0
-    for i in pending:
-        t = tasks[i]
-        found = next((times[k] for k in keys(t) if k in times), None)
-        if found:
-            known.append(float(np.median(found)))
-        else:
-            unknown += 1
+    return [next((float(np.median(times[k])) for k in keys(t) if k in times), None) for t in tasks]
+
+
+def time_left_line(out: Path, tasks: list[Task], results: list, jobs: int, pending: list[int] | None = None) -> str:
+    """An estimate of the training still to run (``pending``: the indices of ``tasks`` to train,
+    by default those without a result) at ``jobs`` trainings at a time, from :func:`estimates`
+    (hence "about")."""
+    pending = [i for i, r in enumerate(results) if r is None] if pending is None else pending
+    guesses = estimates(out, tasks, results)
+    known = [guesses[i] for i in pending if guesses[i] is not None]
+    unknown = len(pending) - len(known)
     text = f"Training left: {len(pending)} training{'s' * (len(pending) != 1)}"
     if known:
         text += (f", about {sum(known) / jobs / 3600:.1f} h at {jobs} job{'s' * (jobs != 1)} (from the times of the stored "
