@@ -384,7 +384,8 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
         t = tasks[i]
         if new is not None:  # a cut one keeps what it had (a stored result whose checkpoint it was retraining)
             results[i] = new
-        log(f"{NAME}: {t.label} on {t.env}, seed {t.seed} " + ("done" if new is not None else "stopped, to resume"))
+        why = "skipped: Stable-Baselines3 is not installed" if t.peer else "stopped at the deadline, to resume"
+        log(f"{NAME}: {t.label} on {t.env}, seed {t.seed} " + ("done" if new is not None else why))
 
     if jobs <= 1:
         while (i := take()) is not None:
