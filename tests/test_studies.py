@@ -224,7 +224,7 @@ def wall_times(run_dir: Path, upto: int) -> list[str]:
 
 
 @pytest.mark.parametrize("algo", ["sac", "ppo"])
-def test_a_cut_study_run_resumes_exactly_where_it_was_cut(tmp_path, algo):
+def test_a_cut_study_run_resumes_exactly_where_it_was_cut(tmp_path, monkeypatch, algo):
     import helmsman
     from helmsman.studies import smoothness
 
@@ -238,6 +238,8 @@ def test_a_cut_study_run_resumes_exactly_where_it_was_cut(tmp_path, algo):
     assert cut.interrupted and cut.step < steps
     assert _report.cut_run(run_dir, algo, "Pendulum-v1", 0, settings)
     assert not _report.cut_run(run_dir, algo, "Pendulum-v1", 1, settings)  # another seed is another training
+    monkeypatch.chdir(tmp_path)  # the same folder named relative to the working directory is the same run
+    assert _report.cut_run(Path("cut/runs/cut-Pendulum-v1-s0"), algo, "Pendulum-v1", 0, settings)
     before = wall_times(run_dir, cut.step)
     resumed = _report.train_run(tmp_path / "cut", algo, "cut", "Pendulum-v1", 0, settings, resume_cut=True)
     assert resumed.error is None

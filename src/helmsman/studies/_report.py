@@ -313,8 +313,9 @@ def cut_run(run_dir: Path, algo: Any, env: str, seed: int, values: dict[str, Any
         step = int(load_checkpoint(run.last, spec.name)["loop"]["step"])
     except (HelmsmanError, OSError, ValueError, TypeError, KeyError):
         return False
-    same = name == spec.name and {k: v for k, v in stored.items() if k not in RESUME_SETTINGS} == {
-        k: v for k, v in wanted.items() if k not in RESUME_SETTINGS}
+    ignored = {*RESUME_SETTINGS, "run_dir"}  # where it runs, not what: --out may be given another way
+    same = name == spec.name and {k: v for k, v in stored.items() if k not in ignored} == {
+        k: v for k, v in wanted.items() if k not in ignored}
     return same and 0 < step < wanted["steps"]
 
 
