@@ -562,6 +562,14 @@ def test_smoothness_estimates_the_training_left_from_the_stored_runs(tmp_path):
     n_hopper = sum(t.env == "Hopper-v5" for t in tasks)
     assert everything.endswith(f", for {len(pendulum_seed1)} of them); {n_hopper} with no stored run of their algorithm at their budget to go by.")
     assert f"Training left: {len(pendulum_seed1) + n_hopper} trainings, about {sum(seconds.values()) / 3600:.1f} h at 1 job " in everything
+    # a study of HalfCheetah alone goes by the stored Hopper runs (the same budget); its peers by helmsman's
+    hopper_sac = sm.Task("Hopper-v5", 0, "SAC", "sac")
+    (tmp_path / "results").mkdir()
+    sm.result_path(tmp_path, hopper_sac).write_text(json.dumps({"seconds": 1234.0}))
+    cheetah = sm.plan(("HalfCheetah-v5",), [0])
+    guesses = dict(zip((t.label for t in cheetah), sm.estimates(tmp_path, cheetah, [None] * len(cheetah)), strict=True))
+    assert guesses["SAC"] == guesses["SAC + CAPS"] == guesses["SB3 SAC + gSDE"] == 1234.0
+    assert guesses["TD3"] is None and guesses["SB3 PPO + gSDE"] is None  # nothing of theirs stored at that budget
 
 
 def frozen_ppid_follow_parent(parent: int) -> None:

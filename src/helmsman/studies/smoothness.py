@@ -648,17 +648,19 @@ def estimates(out: Path, tasks: list[Task], results: list) -> list[float | None]
     """How long each of ``tasks`` is expected to train, in seconds: the median time of the stored
     trainings of its env and recipe (its other seeds), else of its env and algorithm, else of its
     recipe and then its algorithm on envs with the same step budget (another simulator's step costs
-    differently); an SB3 peer with none of those takes helmsman's same algorithm on the same env
-    (SB3's updates were about 1.3x slower, benchmarks/RESULTS.md "Speed"). None where nothing
-    stored is alike. Times measured under another load, or on another CPU, differ."""
+    differently); an SB3 peer with none of those takes helmsman's same algorithm on the same env,
+    else at the same budget (SB3's updates were about 1.3x slower, benchmarks/RESULTS.md "Speed"). The stored runs of the
+    study's other envs count too (a study of one env goes by another's at the same budget). None
+    where nothing stored is alike. Times measured under another load, or on another CPU, differ."""
 
     def keys(t: Task) -> tuple[tuple, ...]:  # the most alike first
         steps = settings(t.algo, t.env, False)["steps"]
         own = (t.env, t.label), (t.env, t.algo, t.peer), (t.label, t.peer, steps), (t.algo, t.peer, steps)
-        return own + ((t.env, t.algo, False),) if t.peer else own
+        return own + ((t.env, t.algo, False), (t.algo, False, steps)) if t.peer else own
 
     times: dict[tuple, list[float]] = {}
-    for t, r in zip(tasks, results, strict=True):
+    others = plan(tuple(e for e in ENVS if e not in {t.env for t in tasks}), sorted({t.seed for t in tasks}))
+    for t, r in [*zip(tasks, results, strict=True), *((o, stored(out, o, False)) for o in others)]:
         seconds = run_seconds(out, t, r)
         if seconds is not None and seconds > 0:
             for key in keys(t)[:4]:
