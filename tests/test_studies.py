@@ -470,6 +470,13 @@ def test_smoothness_hours_keep_what_cannot_resume_from_running_past_the_deadline
     tasks = sm.plan(envs, [0])
     peers = [i for i, t in enumerate(tasks) if t.peer]
     guess = {peers[0]: 2000.0, peers[1]: 3000.0}  # 1.5 x 2000 s fits in an hour, 1.5 x 3000 s does not
+    long, cut = (next(i for i, t in enumerate(tasks) if t.name == name) for name in ("TD3-Pendulum-v1-s0", "SAC-Pendulum-v1-s0"))
+    guess[long] = guess[cut] = 5000.0  # does not fit: but the cut run has only a fifth of that left
+    steps = sm.settings("sac", "Pendulum-v1", quick=True)["steps"]
+    (tmp_path / "runs" / tasks[cut].name).mkdir(parents=True)
+    (tmp_path / "runs" / tasks[cut].name / "metrics.csv").write_text(
+        f"step,wall_time,metric,value\n{steps // 2},1.0,eval/return,-1\n{steps * 4 // 5},2.0,eval/return,-1\n")
+    assert sm.done_share(tmp_path, tasks[cut], quick=True) == pytest.approx(0.8)
     monkeypatch.setattr(sm, "estimates", lambda out, tasks, results: [guess.get(i, 600.0) for i in range(len(tasks))])
 
     def perform(out, task, quick, deadline=None):
@@ -480,7 +487,8 @@ def test_smoothness_hours_keep_what_cannot_resume_from_running_past_the_deadline
     monkeypatch.setattr(sm, "perform", perform)
     sm.run(tmp_path, quick=True, envs=envs, hours=1.0)
     assert tasks[peers[0]].name in started and tasks[peers[1]].name not in started
-    assert len(started) == len(tasks) - 1  # every helmsman training starts: a cut one resumes
+    assert tasks[cut].name in started and tasks[long].name not in started
+    assert len(started) == len(tasks) - 2  # the rest fit
     started.clear()
     sm.run(tmp_path, quick=True, envs=envs, hours=1e-9)  # past its deadline at once: nothing starts
     assert started == []

@@ -71,9 +71,9 @@ class StudyArgs:
     report_only: tyro.conf.FlagCreatePairsOff[bool] = False
     """Train nothing: write the report from the runs already stored, for the studies that store each (smoothness)."""
     hours: float | None = None
-    """Stop by this many hours from the start, for the studies that store each run (smoothness): the
-    trainings in flight checkpoint and stop then (the same command resumes them), and one that cannot
-    resume (an SB3 peer) starts only where its estimated time fits."""
+    """Stop by this many hours from the start, for the studies that store each run (smoothness): a
+    training starts only where its estimated time fits (an SB3 peer, which cannot resume, with a margin),
+    and those in flight then checkpoint and stop (the same command resumes them)."""
 
 
 def main(argv: list[str]) -> int:

@@ -61,8 +61,8 @@ METRICS = ("eval/return", "eval/action_jerk", "eval/sign_flip_rate", "eval/high_
 # smooth from one evaluation to the next (TD3 on Pendulum, benchmarks/RESULTS.md), which the final
 # evaluation alone, over 3 seeds, samples like a coin.
 LATE = {"late/return": "eval/return", "late/action_jerk": "eval/action_jerk"}
-# With --hours, an SB3 peer (which cannot resume: it starts again after a cut) starts only where this
-# many times its estimated training time still ends before the deadline.
+# With --hours, a training starts only where its estimated time left ends before the deadline; an SB3
+# peer (which cannot resume: it starts again after a cut) only where this many times that does.
 PEER_MARGIN = 1.5
 
 
@@ -343,9 +343,11 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
     """Train every variant on every env and seed (``jobs`` trainings at a time, one torch thread
     each), write ``out/report.md``, return the main table. With ``report_only``, train nothing:
     the report of the runs stored so far (a long study's progress). With ``hours``, stop by then:
-    the trainings in flight checkpoint and stop at that time (rerunning resumes them), none starts
-    after it, and one that cannot resume (an SB3 peer) starts only where its estimate (see
-    :func:`estimates`) times :data:`PEER_MARGIN` ends before it."""
+    a training starts only where its estimate (:func:`estimates`, less the share a cut run has
+    done; one with none to go by starts, as it can resume) ends before the deadline, an SB3 peer
+    only where :data:`PEER_MARGIN` times it does (it cannot resume, and has no estimate of its own
+    until one ran); the trainings still in flight at the deadline checkpoint and stop (rerunning
+    resumes them)."""
     t0 = time.perf_counter()
     if hours is not None and not hours > 0:
         raise HelmsmanError(f"--hours must be more than 0, got {hours}.")
@@ -369,13 +371,18 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
         log(f"{NAME}: {time_left_line(out, tasks, results, max(jobs, 1), queue)}")
     guesses = estimates(out, tasks, results)
 
+    def fits(i: int, left: float) -> bool:
+        t, guess = tasks[i], guesses[i]
+        if guess is None:
+            return not t.peer
+        return (PEER_MARGIN if t.peer else 1.0) * guess * (1.0 - done_share(out, t, quick)) <= left
+
     def take() -> int | None:
         """The next task of the queue that may start now (see ``hours``), taken off it."""
         now = time.time()
         if deadline is not None and now >= deadline:
             return None
-        i = next((i for i in queue if deadline is None or not tasks[i].peer
-                  or (guesses[i] is not None and now + PEER_MARGIN * guesses[i] <= deadline)), None)
+        i = next((i for i in queue if deadline is None or fits(i, deadline - now)), None)
         if i is not None:
             queue.remove(i)
         return i
@@ -642,6 +649,20 @@ def run_seconds(out: Path, task: Task, result: dict | None) -> float | None:
         return float(lines[-1].split(b",")[1]) - float(lines[1].split(b",")[1])
     except (OSError, IndexError, ValueError):
         return None
+
+
+def done_share(out: Path, task: Task, quick: bool) -> float:
+    """The share of its steps that ``task``'s run folder has evaluated, where a cut left one (the
+    study checkpoints at every evaluation, so it resumes from there); 0 for a peer, or no folder."""
+    from helmsman.metrics import read_metrics
+
+    if task.peer:
+        return 0.0
+    try:
+        evals = read_metrics(out / "runs" / task.name).get("eval/return", [])
+    except OSError:
+        return 0.0
+    return min(evals[-1][0] / settings(task.algo, task.env, quick)["steps"], 1.0) if evals else 0.0
 
 
 def estimates(out: Path, tasks: list[Task], results: list) -> list[float | None]:
