@@ -269,7 +269,7 @@ def train_run(
         metrics = {}
     seconds = time.perf_counter() - t0
     if resumed:  # the earlier sessions' rows are those logged before this one began
-        walls = [w for w in _row_walls(run_dir) if w < cut_at]
+        walls = [w for w in row_walls(run_dir) if w < cut_at]
         seconds += max(walls) - min(walls) if walls else 0.0
     log(f"  {label} {env} seed {seed}: {seconds:.0f} s" + (f", stopped: {error}" if error else "")
         + (f", cut at the deadline at step {run.step} (the same command resumes it)" if cut else ""))
@@ -319,7 +319,7 @@ def cut_run(run_dir: Path, algo: Any, env: str, seed: int, values: dict[str, Any
     return same and 0 < step < wanted["steps"]
 
 
-def _row_walls(run_dir: Path) -> list[float]:
+def row_walls(run_dir: Path) -> list[float]:
     """The wall times of the rows of ``run_dir``'s ``metrics.csv``."""
     walls = []
     try:

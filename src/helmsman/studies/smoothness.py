@@ -42,6 +42,7 @@ from helmsman.studies._report import (
     log,
     markdown_table,
     mean_std,
+    row_walls,
     save_figure,
     train_run,
     write_report,
@@ -643,12 +644,8 @@ def run_seconds(out: Path, task: Task, result: dict | None) -> float | None:
         return None
     if result.get("seconds") is not None:
         return float(result["seconds"])
-    try:
-        with open(out / "runs" / task.name / "metrics.csv", "rb") as f:
-            lines = f.read().splitlines()
-        return float(lines[-1].split(b",")[1]) - float(lines[1].split(b",")[1])
-    except (OSError, IndexError, ValueError):
-        return None
+    walls = row_walls(out / "runs" / task.name)
+    return walls[-1] - walls[0] if walls else None
 
 
 def done_share(out: Path, task: Task, quick: bool) -> float:
