@@ -87,6 +87,25 @@ def test_rollout_buffer_round_trip_and_shapes():
         assert torch.equal(v, rows[k]), k
 
 
+def test_rollout_buffer_numpy_writes_equal_torch_ones():
+    """On CPU a row is written through numpy views of the tensors; the values (float64 rewards
+    rounded to float32, bool flags, tensors) equal those of torch's own writes."""
+    g = np.random.default_rng(2)
+    fast, slow = RolloutBuffer(3, 2, 3, 2), RolloutBuffer(3, 2, 3, 2)
+    slow._views = None  # torch's path, as on CUDA
+    for _ in range(3):
+        row = (torch.randn(2, 3), torch.randn(2, 2), torch.randn(2), g.normal(size=2) * 1e3, torch.randn(2),
+               g.random(2) < 0.5, g.random(2) < 0.5, torch.randn(2), torch.randn(2, 3))
+        fast.add(*row)
+        slow.add(*row)
+    for k, v in fast.rows().items():
+        assert v.dtype == torch.float32 and torch.equal(v, slow.rows()[k]), k
+    fast.load_state_dict(slow.state_dict())  # loads into the same tensors: later writes still land
+    fast.reset()
+    fast.add(*(np.zeros(x.shape) if isinstance(x, torch.Tensor) else x for x in row))
+    assert fast.rows()["obs"].abs().sum() == 0.0 and fast.pos == 1
+
+
 def test_obs_normalizer_matches_numpy_statistics():
     g = np.random.default_rng(0)
     data = g.normal(3.0, 2.0, size=(300, 4))
@@ -98,6 +117,60 @@ def test_obs_normalizer_matches_numpy_statistics():
     z = norm(torch.as_tensor(data[:5]))
     np.testing.assert_allclose(z.numpy(), (data[:5] - data.mean(0)) / np.sqrt(data.var(0) + 1e-8), rtol=1e-4)
     assert torch.equal(ObsNormalizer(4, enabled=False)(torch.ones(2, 4)), torch.ones(2, 4))
+
+
+def test_the_one_observation_fast_paths_give_the_bits_of_the_torch_ones():
+    """The loop's numpy paths (one observation folded in, the normalized float32 copy, one env's
+    reward scale) against the batch formulas in torch and numpy, bit for bit: observations of
+    mixed scales, clipped ones among them."""
+    g = np.random.default_rng(1)
+    fast, batch = ObsNormalizer(5), ObsNormalizer(5)
+    for t in range(200):
+        raw = (g.normal(0.0, 1.0, size=(1, 5)) * np.array([1e-3, 1.0, 30.0, 1e4, 1.0]) + t % 7).astype(np.float32)
+        fast.update(raw)
+        batch._update_batch(torch.as_tensor(raw))
+        for name in ("mean", "var", "count"):
+            assert torch.equal(getattr(fast, name), getattr(batch, name)), (t, name)
+        outlier = raw * np.float32(1e3)  # beyond the clip at 10 std for some entries
+        for x in (raw, outlier):
+            assert torch.equal(fast.normalized(x, torch.device("cpu")), fast(torch.as_tensor(x)))
+    assert (fast(torch.as_tensor(outlier)).abs() == 10.0).any()
+    off = ObsNormalizer(5, enabled=False)
+    assert torch.equal(off.normalized(raw.astype(np.float64), torch.device("cpu")), torch.as_tensor(raw))
+    fast.load_state_dict(batch.state_dict())  # copied into the same tensors: the numpy views stay true
+    fast.update(raw)
+    batch._update_batch(torch.as_tensor(raw))
+    assert torch.equal(fast.mean, batch.mean) and torch.equal(fast.var, batch.var)
+    one, ref = RewardScaler(1, 0.99), RewardScaler(1, 0.99)
+    ref_mean, ref_var, ref_count = 0.0, 1.0, 1e-8
+    for r in g.normal(0.0, 5.0, size=100):
+        done = np.array([g.random() < 0.05])
+        ret = ref.ret * 0.99 + r  # the general formula, with numpy's mean and var of the batch
+        bm, bv = float(ret.mean()), float(ret.var())
+        delta, total = bm - ref_mean, ref_count + 1
+        ref_mean += delta * 1 / total
+        ref_var = (ref_var * ref_count + bv * 1 + delta**2 * ref_count * 1 / total) / total
+        ref_count = total
+        ref.ret = np.where(done, 0.0, ret)
+        assert np.array_equal(one.scale(np.array([r]), done), np.clip(np.array([r]) / np.sqrt(ref_var + 1e-8), -10, 10))
+        assert one.var == ref_var and one.mean == ref_mean
+
+
+def test_mlp_forward_calls_the_layers_functions_with_the_same_bits_and_gradients():
+    from helmsman.nets import mlp
+    torch.manual_seed(0)
+    net = mlp(6, (32, 16), 3, torch.nn.Tanh)
+    net.append(torch.nn.Softplus())  # a layer it has no function for is called as a module
+    x = torch.randn(7, 6, requires_grad=True)
+    reference = x
+    for layer in net:  # nn.Sequential's own forward: one module call per layer
+        reference = layer(reference)
+    out = net(x)
+    assert torch.equal(out, reference)
+    (g_fast,) = torch.autograd.grad(out.square().sum(), net[0].weight)
+    (g_ref,) = torch.autograd.grad(reference.square().sum(), net[0].weight)
+    assert torch.equal(g_fast, g_ref)
+    assert torch.equal(net[:2](x), torch.tanh(net[0](x)))  # slicing still gives a working stack
 
 
 def test_reward_scaler_divides_by_the_return_std_and_round_trips():

@@ -219,6 +219,7 @@ class RolloutBuffer:
             setattr(self, name, torch.zeros(n_steps, num_envs, **f32))
         self.next_obs = torch.zeros(n_steps, num_envs, obs_dim, **f32)
         self.pos = 0  # rows filled
+        self._views = [getattr(self, name).numpy() for name in self.FIELDS] if self.device.type == "cpu" else None
 
     def __len__(self) -> int:
         return self.pos
@@ -230,13 +231,16 @@ class RolloutBuffer:
     def add(self, obs: torch.Tensor, sample: torch.Tensor, log_prob: torch.Tensor, reward: torch.Tensor,
             value: torch.Tensor, terminated: torch.Tensor, truncated: torch.Tensor,
             final_value: torch.Tensor, next_obs: torch.Tensor) -> None:
-        """Store one row: tensors ``[N, ...]`` (flags as 0/1)."""
+        """Store one row: tensors or arrays ``[N, ...]`` (flags as 0/1 or bools)."""
         if self.full:
             raise ValueError("the rollout buffer is full; reset() it after the update.")
-        t = self.pos
-        for name, x in zip(self.FIELDS, (obs, sample, log_prob, reward, value, terminated, truncated,
-                                          final_value, next_obs), strict=True):
-            getattr(self, name)[t] = torch.as_tensor(x, dtype=torch.float32, device=self.device)
+        t, row = self.pos, (obs, sample, log_prob, reward, value, terminated, truncated, final_value, next_obs)
+        if self._views is not None:  # CPU: numpy writes into the tensors' memory, a torch call less per field
+            for view, x in zip(self._views, row, strict=True):
+                view[t] = x.detach().numpy() if isinstance(x, torch.Tensor) else x
+        else:
+            for name, x in zip(self.FIELDS, row, strict=True):
+                getattr(self, name)[t] = torch.as_tensor(x, dtype=torch.float32, device=self.device)
         self.pos += 1
 
     def reset(self) -> None:

@@ -32,7 +32,29 @@ from helmsman.distributions import (
 from helmsman.normalize import ObsNormalizer
 
 
-def mlp(in_dim: int, hidden: Sequence[int], out_dim: int | None, activation: type[nn.Module] = nn.ReLU) -> nn.Sequential:
+class MLP(nn.Sequential):
+    """An ``nn.Sequential`` whose forward applies its ``Linear``, ``Tanh`` and ``ReLU`` layers as the
+    functions they call (``F.linear``, ``torch.tanh``, ``torch.relu``), so the same kernels give the
+    same numbers (and gradients) without a module call per layer: at a batch of one observation,
+    the on-policy loop's case at every env step, those calls cost more than the arithmetic (about
+    40% of a 64-64 network's forward). Other layers are called as modules; the ``state_dict`` and
+    indexing are a Sequential's."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        for layer in self:
+            kind = type(layer)
+            if kind is nn.Linear:
+                x = F.linear(x, layer.weight, layer.bias)
+            elif kind is nn.Tanh:
+                x = torch.tanh(x)
+            elif kind is nn.ReLU:
+                x = torch.relu(x)
+            else:
+                x = layer(x)
+        return x
+
+
+def mlp(in_dim: int, hidden: Sequence[int], out_dim: int | None, activation: type[nn.Module] = nn.ReLU) -> MLP:
     """``Linear -> activation`` for each hidden width, then a final ``Linear`` to ``out_dim``.
 
     With ``out_dim=None`` the stack ends on the last hidden activation (a feature trunk).
@@ -44,7 +66,7 @@ def mlp(in_dim: int, hidden: Sequence[int], out_dim: int | None, activation: typ
         last = width
     if out_dim is not None:
         layers.append(nn.Linear(last, out_dim))
-    return nn.Sequential(*layers)
+    return MLP(*layers)
 
 
 def make_adam(params: Any, lr: float, eps: float = 1e-8, betas: tuple[float, float] = (0.9, 0.999)) -> torch.optim.Adam:

@@ -32,17 +32,61 @@ class ObsNormalizer(nn.Module):
         self.register_buffer("var", torch.ones(obs_dim, dtype=torch.float64))
         self.register_buffer("count", torch.tensor(EPS, dtype=torch.float64))
 
-    @torch.no_grad()
-    def update(self, obs: torch.Tensor) -> None:
+    def update(self, obs: torch.Tensor | np.ndarray) -> None:
         """Fold a batch ``[B, obs_dim]`` of raw observations into the statistics."""
         if not self.enabled:
             return
+        views = self._cpu_views()
+        one = (obs.numel() if isinstance(obs, torch.Tensor) else np.size(obs)) == self.mean.shape[0]
+        if views is not None and one:
+            # One observation on CPU (the on-policy loop's every step with one env): in numpy on the
+            # buffers' memory, several times faster than a dozen torch calls on [obs_dim] vectors,
+            # and the arithmetic below in the same order (the batch mean of one row is the row, its
+            # variance 0), so the same bits.
+            mean, var, count = views
+            x = (obs.detach().numpy() if isinstance(obs, torch.Tensor) else np.asarray(obs)).astype(np.float64).reshape(-1)
+            delta, total = x - mean, count + 1
+            mean += delta / total
+            var[:] = (var * count + np.square(delta) * count / total) / total
+            count[...] = total
+            return
+        self._update_batch(torch.as_tensor(obs, device=self.mean.device))
+
+    @torch.no_grad()
+    def _update_batch(self, obs: torch.Tensor) -> None:
         x = obs.to(torch.float64).reshape(-1, self.mean.shape[0])
         batch_mean, batch_var, n = x.mean(0), x.var(0, unbiased=False), x.shape[0]
         delta, total = batch_mean - self.mean, self.count + n
         self.mean += delta * n / total
         self.var.copy_((self.var * self.count + batch_var * n + delta.square() * self.count * n / total) / total)
         self.count.copy_(total)
+
+    def _cpu_views(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """numpy views of the statistics (``mean``, ``var``, ``count``) where they live on CPU, else
+        None; kept while the buffers stay the same tensors (``load_state_dict`` copies into them,
+        ``.to(device)`` replaces them)."""
+        key = (self._buffers["mean"], self._buffers["var"], self._buffers["count"])
+        if key[0].device.type != "cpu":
+            return None
+        cached = self.__dict__.get("_views")
+        if cached is None or cached[0][0] is not key[0] or cached[0][1] is not key[1] or cached[0][2] is not key[2]:
+            cached = self.__dict__["_views"] = (key, tuple(t.numpy() for t in key))
+        return cached[1]
+
+    def normalized(self, raw: np.ndarray, device: torch.device) -> torch.Tensor:
+        """``forward(raw as float32)`` of raw numpy observations, on ``device`` in torch's own
+        memory (see :func:`helmsman.onpolicy.train`'s ``observe``). On CPU it is computed in numpy:
+        the same elementwise float64 operations (min and max for the clamp), so the same bits,
+        without a torch call per operation."""
+        views = self._cpu_views()
+        if views is None:
+            return self(torch.tensor(np.asarray(raw), dtype=torch.float32, device=device))
+        x = np.asarray(raw, dtype=np.float32)
+        if self.enabled:
+            mean, var, _ = views
+            z = (x.astype(np.float64) - mean) / np.sqrt(var + EPS)
+            x = np.minimum(np.maximum(z, -self.clip), self.clip).astype(np.float32)
+        return torch.from_numpy(x).to(device).clone() if device.type == "cpu" else torch.from_numpy(x).to(device)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         if not self.enabled:
@@ -69,7 +113,10 @@ class RewardScaler:
         if not self.enabled:
             return reward
         self.ret = self.ret * self.gamma + reward
-        batch_mean, batch_var, n = float(self.ret.mean()), float(self.ret.var()), self.ret.size
+        n = self.ret.size
+        # one env: its return is the batch's mean, with variance 0 (numpy's mean and var of one
+        # value give the same, at several times the cost per env step)
+        batch_mean, batch_var = (float(self.ret[0]), 0.0) if n == 1 else (float(self.ret.mean()), float(self.ret.var()))
         delta, total = batch_mean - self.mean, self.count + n
         self.mean += delta * n / total
         self.var = (self.var * self.count + batch_var * n + delta**2 * self.count * n / total) / total

@@ -194,13 +194,14 @@ def train(cfg: OnPolicyConfig, spec: Any, resume: bool = False, stop_at: int | N
         ep_return, ep_length = np.zeros(N), np.zeros(N, dtype=np.int64)
 
         def observe(raw: np.ndarray, update_stats: bool = True) -> torch.Tensor:
-            # a copy in torch's own (64-byte aligned) memory, never a view of numpy's: MKL's products
-            # may differ in the last bit with their operands' alignment, and a resumed session's
-            # observation comes from the checkpoint, so a view would make the resume inexact
-            raw_t = torch.tensor(np.asarray(raw), dtype=torch.float32, device=device)
+            # the normalized obs is a copy in torch's own (64-byte aligned) memory, never a view of
+            # numpy's: MKL's products may differ in the last bit with their operands' alignment,
+            # and a resumed session's observation comes from the checkpoint, so a view would make
+            # the resume inexact. The statistics see the float32 values the policy does.
+            raw32 = np.asarray(raw, dtype=np.float32)
             if update_stats:
-                actor.obs_norm.update(raw_t)
-            return actor.obs_norm(raw_t)
+                actor.obs_norm.update(raw32)
+            return actor.obs_norm.normalized(raw32, device)
 
         ckpt = session.restore()
         if ckpt is None:
@@ -271,8 +272,7 @@ def train(cfg: OnPolicyConfig, spec: Any, resume: bool = False, stop_at: int | N
                     final_value[ended_t] = agent.value(final_obs)
                 true_next = next_obs.clone()
                 true_next[ended_t] = final_obs
-            buffer.add(obs, sample, log_prob, torch.as_tensor(scaler.scale(reward, done)), value,
-                       torch.as_tensor(terminated), torch.as_tensor(truncated), final_value, true_next)
+            buffer.add(obs, sample, log_prob, scaler.scale(reward, done), value, terminated, truncated, final_value, true_next)
             session.step += N
             ep_return += reward
             ep_length += 1
