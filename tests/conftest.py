@@ -19,6 +19,30 @@ import pytest
 
 TESTS_DIR = Path(__file__).resolve().parent
 
+# -- parallel workers (pytest-xdist, pyproject's addopts) -----------------------------------------
+# The files whose tests start a local Ray: they share a worker, so that two Ray heads never start
+# at once on the same machine.
+RAY_MODULES = {"test_sweep", "test_tune"}
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # A worker shares the cores with the others: one OpenMP thread each (spin-waiting threads on a
+    # busy core make torch many times slower), for the CLI subprocesses the tests start too.
+    import torch
+
+    torch.set_num_threads(1)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+def pytest_collection_modifyitems(config, items):
+    """Group the tests by module for ``--dist loadgroup``: a module's fixtures are made once, on
+    one worker (the Ray modules share theirs, see :data:`RAY_MODULES`). The Ray group, the longest,
+    goes first, so that it does not run alone at the end."""
+    def module(item) -> str:
+        return Path(str(item.fspath)).stem
+
+    items.sort(key=lambda item: module(item) not in RAY_MODULES)  # stable: the rest keep their order
+    for item in items:
+        item.add_marker(pytest.mark.xdist_group("ray" if module(item) in RAY_MODULES else module(item)))
+
 INF_BOUNDS_ID = "HelmsmanTestInfBounds-v0"
 NAN_BOUNDS_ID = "HelmsmanTestNaNBounds-v0"
 NAN_OBS_ID = "HelmsmanTestNaNObs-v0"
