@@ -12,8 +12,11 @@ default weights); with pink exploration noise (TD3, SAC: ``--noise pink``); with
 ``--gsde``, a fresh noise matrix per episode for SAC, every 4 steps for PPO); with a Beta policy
 (PPO: ``--dist beta``); and the plain policy deployed behind a first-order low-pass filter
 (``lowpass:0.5``, evaluated without retraining). Beside them, where Stable-Baselines3 is installed,
-SB3's SAC and PPO with ``use_sde=True`` (gSDE) and the plain recipe's settings. The claim tested:
-smoothness at no more than 5% loss of return (``return >= plain - 0.05 |plain|``).
+SB3's SAC and PPO with ``use_sde=True`` (gSDE) and the plain recipe's settings. SB3's SAC draws
+its noise matrix at every env step (its rollout collection resets the noise at each call, once per
+step at ``train_freq=1``), helmsman's once per episode: SB3's row is gSDE at another draw frequency
+(``--gsde-sample-freq 1`` is SB3's; benchmarks/RESULTS.md measures it on HalfCheetah). The claim
+tested: smoothness at no more than 5% loss of return (``return >= plain - 0.05 |plain|``).
 
 Rerunning the same command after a cut reads the runs that finished, resumes each run the cut left
 short from the checkpoint of its last evaluation (exactly, as ``helmsman train --resume`` does),
