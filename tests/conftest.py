@@ -36,12 +36,10 @@ def pytest_collection_modifyitems(config, items):
     """Group the tests by module for ``--dist loadgroup``: a module's fixtures are made once, on
     one worker (the Ray modules share theirs, see :data:`RAY_MODULES`). The Ray group, the longest,
     goes first, so that it does not run alone at the end."""
-    def module(item) -> str:
-        return Path(str(item.fspath)).stem
-
-    items.sort(key=lambda item: module(item) not in RAY_MODULES)  # stable: the rest keep their order
+    groups = {item: "ray" if item.path.stem in RAY_MODULES else item.path.stem for item in items}
+    items.sort(key=lambda item: groups[item] != "ray")  # stable: the rest keep their order
     for item in items:
-        item.add_marker(pytest.mark.xdist_group("ray" if module(item) in RAY_MODULES else module(item)))
+        item.add_marker(pytest.mark.xdist_group(groups[item]))
 
 INF_BOUNDS_ID = "HelmsmanTestInfBounds-v0"
 NAN_BOUNDS_ID = "HelmsmanTestNaNBounds-v0"
