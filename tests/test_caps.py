@@ -146,6 +146,13 @@ def test_caps_is_off_by_default_and_caps_turns_on_the_defaults_for_the_weights_n
         spec.make_config("Pendulum-v1", None, caps_temporal=-1.0)
     with pytest.raises(HelmsmanError, match="caps_sigma must be positive"):
         spec.make_config("Pendulum-v1", None, caps_sigma=0.0)
+    # a spread for a spatial term of weight 0 does nothing: a warning, not silence
+    unused = [w for w in spec.make_config("Pendulum-v1", None, caps_sigma=0.2).warnings() if "caps_sigma" in w]
+    assert len(unused) == 1 and "--caps" in unused[0]
+    assert any("caps_sigma" in w for w in spec.make_config("Pendulum-v1", None, caps=True, caps_spatial=0.0,
+                                                            caps_sigma=0.2).warnings())
+    assert not any("caps_sigma" in w for w in spec.make_config("Pendulum-v1", None, caps=True, caps_sigma=0.2).warnings())
+    assert not any("caps_sigma" in w for w in spec.make_config("Pendulum-v1", None, caps_temporal=1.0).warnings())
 
 
 def test_the_caps_flags_are_in_help_of_every_algorithm_that_takes_them(capsys):

@@ -81,6 +81,18 @@ def test_gsde_settings_are_checked():
         ppo.make_config("Pendulum-v1", None, gsde=True, dist="beta")
 
 
+
+@pytest.mark.parametrize("name", ["ppo", "trpo", "reinforce", "sac"])
+def test_a_sample_freq_without_gsde_is_a_warning(name):
+    spec = ALGORITHMS[name]
+    default = spec.make_config("Pendulum-v1", None).gsde_sample_freq
+    other = 8 if default != 8 else 2
+    said = [w for w in spec.make_config("Pendulum-v1", None, gsde_sample_freq=other).warnings() if "gsde_sample_freq" in w]
+    assert len(said) == 1 and "--gsde" in said[0]
+    assert not any("gsde_sample_freq" in w for w in spec.make_config("Pendulum-v1", None, gsde=True, gsde_sample_freq=other).warnings())
+    assert not any("gsde_sample_freq" in w for w in spec.make_config("Pendulum-v1", None).warnings())
+
+
 @pytest.mark.parametrize("freq, fresh", [(-1, 1), (4, 64 // 4)])
 def test_the_noise_matrix_is_held_for_gsde_sample_freq_steps(freq, fresh, tmp_path, monkeypatch):
     """A rollout of 64 steps per env draws one matrix per rollout (-1) or one every 4 steps."""

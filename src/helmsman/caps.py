@@ -106,6 +106,13 @@ class CapsSettings(RunSettings):
             (self.caps_sigma > 0, "caps_sigma must be positive (a std in observation units)"),
         ]
 
+    def warnings(self) -> list[str]:
+        found = super().warnings()
+        if self.caps_sigma != DEFAULT_SIGMA and self.caps_weights()[1] == 0:
+            found.append("caps_sigma is the spread of CAPS's spatial term, whose weight is 0 here, so it does "
+                         "nothing; add --caps or --caps-spatial W.")
+        return found
+
 
 def caps_loss(
     policy: Callable[[torch.Tensor], torch.Tensor],

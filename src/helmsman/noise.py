@@ -208,6 +208,15 @@ class OrnsteinUhlenbeckNoise:
         self.x = state["x"].clone()
 
 
+def gsde_warnings(cfg: Any) -> list[str]:
+    """The warning of a config (SAC's, the on-policy algorithms') whose ``gsde_sample_freq`` is
+    set away from its default while ``gsde`` is off."""
+    default = type(cfg).__dataclass_fields__["gsde_sample_freq"].default
+    if not cfg.gsde and cfg.gsde_sample_freq != default:
+        return ["gsde_sample_freq is how often gSDE draws its noise matrix; without --gsde it does nothing."]
+    return []
+
+
 class GsdeNoise:
     """gSDE's exploration noise for one env (Raffin et al. 2022, arXiv 2005.05719): ``z(s) @ theta``,
     ``z`` the actor's features at the state and ``theta ~ N(0, sigma^2)`` an ``[H, A]`` matrix of

@@ -31,6 +31,7 @@ from helmsman.nets import (
     optimizer_step,
     orthogonal_init,
 )
+from helmsman.noise import gsde_warnings
 from helmsman.normalize import RewardScaler
 from helmsman.returns import gae
 
@@ -67,6 +68,9 @@ class OnPolicyConfig(RunSettings):
     """Running observation normalization (saved in checkpoints, applied by the loaded policy)."""
     norm_reward: bool = False
     """Scale rewards by the running std of the discounted return (learner only; logs stay raw)."""
+
+    def warnings(self) -> list[str]:
+        return super().warnings() + gsde_warnings(self)
 
     def checks(self) -> list[tuple[bool, str]]:
         gaussian_only = [name for name, given in (("squash", self.squash), ("state_dependent_std", self.state_dependent_std),

@@ -56,7 +56,7 @@ from helmsman.nets import (
     optimizer_step,
     polyak_,
 )
-from helmsman.noise import NoiseBank
+from helmsman.noise import NoiseBank, gsde_warnings
 from helmsman.offpolicy import OffPolicyAlgorithm, tau_check
 from helmsman.registry import AlgorithmSpec
 
@@ -87,6 +87,9 @@ class SACConfig(MaxEntropyConfig):
     """Generalized state-dependent exploration (Raffin et al. 2022): explore with z(s) @ theta, the actor's features times a noise matrix held for gsde_sample_freq steps; the policy is the Gaussian of that noise (std from a [features, A] parameter)."""
     gsde_sample_freq: int = -1
     """gSDE: env steps between fresh noise matrices (-1: one per episode)."""
+
+    def warnings(self) -> list[str]:
+        return super().warnings() + gsde_warnings(self)
 
     def checks(self) -> list[tuple[bool, str]]:
         return super().checks() + [
