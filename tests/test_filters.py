@@ -81,4 +81,11 @@ def test_a_filter_applies_in_training_evaluation_and_enjoy_and_smooths_the_actio
     assert main(["evaluate", str(run.run_dir), "--episodes", "2", "--json", "--action-filter", "none"]) == 0
     plain = json.loads(capsys.readouterr().out)
     assert np.isfinite(plain["action_jerk"]) and plain["episodes"] == 2
+    # the sentence names the smoothness the JSON holds, the filtered jerk within the rate limit
+    assert main(["evaluate", str(run.run_dir), "--episodes", "2"]) == 0
+    said = capsys.readouterr().out.strip().splitlines()
+    assert len(said) == 2 and said[0].startswith("TD3 on Pendulum-v1") and "over 2 episodes" in said[0]
+    jerk = float(said[1].split("mean |a_t - a_t-1| ")[1].split()[0])
+    assert jerk == pytest.approx(filtered["action_jerk"], rel=1e-2) and jerk <= 0.05 + 1e-6
+    assert "sign flips at" in said[1] and "above a quarter of Nyquist" in said[1]
     assert main(["enjoy", str(run.run_dir), "--action-filter", "lowpass:0.5"]) == 0

@@ -321,6 +321,10 @@ def _evaluate(argv: list[str]) -> int:
             f"+- {result['std_return']:.2f} over {args.episodes} episodes"
             + (f", success rate {result['success_rate']:.2f}" if "success_rate" in result else "")
         )
+        if "action_jerk" in result:
+            print(f"smoothness: mean |a_t - a_t-1| {result['action_jerk']:.3g} on the [-1, 1] scale, sign flips at "
+                  f"{result['sign_flip_rate']:.1%} of steps, {result['high_freq_power']:.1%} of the action's "
+                  "spectral power above a quarter of Nyquist")
     return 0
 
 
