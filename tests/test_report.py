@@ -83,16 +83,18 @@ def test_bootstrap_resamples_within_strata_and_over_curves():
 
 
 # -- the report against the CSVs ------------------------------------------------------------------
-def fake_run(path: Path, seed: int, lr: float, evals: list[tuple[int, float]], steps: int = 300) -> Path:
-    """A run folder as training writes it (config.json, metrics.csv), with the given evaluations."""
+def fake_run(path: Path, seed: int, lr: float, evals: list[tuple[int, float]], steps: int = 300,
+             jerks: list[float] | None = None) -> Path:
+    """A run folder as training writes it (config.json, metrics.csv), with the given evaluations
+    (and ``eval/action_jerk`` at each, where ``jerks`` are given)."""
     cfg = SAC.make_config("Pendulum-v1", None, steps=steps, seed=seed, run_dir=str(path),
                       actor_lr=lr, critic_lr=lr, alpha_lr=lr)
     run = RunDir(path).create()
     write_config(run, "sac", cfg)
     logger = MetricsLogger(run, tensorboard=False)
-    for step, value in evals:
+    for i, (step, value) in enumerate(evals):
         logger.log(step - 50, {"rollout/ep_return": value - 1.0})
-        logger.log(step, {"eval/return": value, "eval/return_std": 0.0})
+        logger.log(step, {"eval/return": value, "eval/return_std": 0.0, **({"eval/action_jerk": jerks[i]} if jerks else {})})
     logger.close()
     return path
 
@@ -172,6 +174,27 @@ def test_wall_time_axis_and_the_cli(fake_sweep, tmp_path, capsys):
     assert "| setting | runs |" in printed and "lr=0.0003" in printed
     runs = [load_run(p, "eval/return", "wall_time") for p in find_runs([fake_sweep])]
     assert all(r.x[0] >= 0 and np.all(np.diff(r.x) >= 0) for r in runs)
+
+
+def test_the_table_gives_the_mean_jerk_at_the_final_evaluation_where_every_run_logged_it(tmp_path):
+    root = tmp_path / "runs"
+    fake_run(root / "a0", 0, 1e-3, [(100, -300.0), (200, -200.0)], jerks=[0.5, 0.25])
+    fake_run(root / "a1", 1, 1e-3, [(100, -320.0), (200, -210.0)], jerks=[0.4, 0.75])
+    fake_run(root / "b0", 0, 3e-4, [(100, -400.0), (200, -350.0)], jerks=[0.1, 0.02])
+    result = report([root], tmp_path / "out")
+    by_lr = {s["fields"]["lr"]: s for s in result.settings}
+    assert by_lr[1e-3]["action_jerk"] == pytest.approx(0.5) and by_lr[3e-4]["action_jerk"] == pytest.approx(0.02)
+    assert sorted(r["action_jerk"] for r in by_lr[1e-3]["runs"]) == [0.25, 0.75]  # the last evaluation's, not the mean
+    header, _, *rows = result.table.splitlines()
+    assert header.endswith("| mean eval/action_jerk |") and all(row.count("|") == header.count("|") for row in rows)
+    assert any(row.endswith("| 0.02 |") for row in rows) and any(row.endswith("| 0.5 |") for row in rows)
+    # one run without it: the setting has no mean jerk, and the table no such column
+    fake_run(root / "b1", 1, 3e-4, [(100, -390.0), (200, -340.0)])
+    again = report([root], tmp_path / "again")
+    assert {s["fields"]["lr"]: s["action_jerk"] for s in again.settings}[3e-4] is None
+    assert "action_jerk" not in again.table
+    # a report of the jerk itself has no second jerk column
+    assert report([root / "a0"], tmp_path / "jerk", metric="eval/action_jerk").table.count("action_jerk") == 1
 
 
 def test_report_errors_are_one_sentence(tmp_path, capsys):

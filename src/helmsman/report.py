@@ -16,7 +16,9 @@ arXiv 2108.13264):
   earlier is kept, at its last evaluation, and named in the report.
 - Per setting: mean, median and IQM of the final returns, and 95% percentile-bootstrap intervals
   of the IQM and of the mean (10,000 resamples of the runs with replacement, stratified by env,
-  which within one setting is a single stratum; RNG seed 0, so a report is reproducible).
+  which within one setting is a single stratum; RNG seed 0, so a report is reproducible). Where
+  every run logged ``eval/action_jerk`` at its final evaluation, the table adds its mean: the
+  smoothness of the evaluated actions (mean |a_t - a_{t-1}| on the [-1, 1] scale) at that return.
 - The IQM is the mean of the middle 50% of the empirical distribution, the runs at its edges
   weighted by the fraction of their 1/n probability mass inside [0.25, 0.75] (with 10 runs the
   3rd and 8th weigh half as much as the 4th to 7th). For n divisible by 4 this is the 25% trimmed
@@ -51,6 +53,8 @@ TABLE_REPS = 10_000
 CURVE_REPS = 2_000
 CURVE_POINTS = 200
 SEED = 0
+JERK = "eval/action_jerk"
+"""The smoothness column of the table (mean |a_t - a_t-1| on the [-1, 1] scale, at the final value's evaluation)."""
 
 
 # -- statistics -------------------------------------------------------------------------------------
@@ -166,6 +170,8 @@ class RunData:
     steps: np.ndarray
     x: np.ndarray
     y: np.ndarray
+    jerk: float | None = None
+    """``eval/action_jerk`` at the final value's step (None where the run did not log it there)."""
 
     @property
     def final_step(self) -> int:
@@ -218,7 +224,14 @@ def load_run(path: Path, metric: str, x: Literal["steps", "wall_time"]) -> RunDa
     except (TypeError, ValueError):
         raise HelmsmanError(f"{file} has a malformed row (cut by a crash, or edited)") from None
     xs = steps.astype(float) if x == "steps" else times - start
-    return RunData(path, algo, config, steps, xs, y)
+    jerk = None
+    if metric != JERK:
+        at_end = [r["value"] for r in rows if r["metric"] == JERK and r["step"] == mine[-1]["step"]]
+        try:
+            jerk = float(at_end[-1]) if at_end else None
+        except ValueError:
+            raise HelmsmanError(f"{file} has a malformed row (cut by a crash, or edited)") from None
+    return RunData(path, algo, config, steps, xs, y, jerk)
 
 
 @dataclass
@@ -232,14 +245,16 @@ class Setting:
 
     def summary(self) -> dict[str, Any]:
         finals = np.array([r.final for r in self.runs])
+        jerks = [r.jerk for r in self.runs]
         strata = [r.config.get("env") for r in self.runs]
         return {
             "label": self.label, "fields": self.fields, "n": len(finals),
             "mean": float(finals.mean()), "median": float(np.median(finals)), "iqm": float(iqm(finals)),
             "iqm_ci": list(bootstrap_ci(finals, iqm, strata=strata)),
             "mean_ci": list(bootstrap_ci(finals, np.mean, strata=strata)),
+            "action_jerk": None if None in jerks else float(np.mean(jerks)),
             "runs": [{"run_dir": str(r.path), "seed": r.config.get("seed"), "final_step": r.final_step,
-                      "final": r.final, "complete": r.complete} for r in self.runs],
+                      "final": r.final, "complete": r.complete, "action_jerk": r.jerk} for r in self.runs],
         }
 
     def curve(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
@@ -325,15 +340,18 @@ class Report:
 
 
 def make_table(summaries: Sequence[dict[str, Any]], metric: str) -> str:
-    """The Markdown table of per-setting final-value statistics."""
+    """The Markdown table of per-setting final-value statistics, with the mean ``eval/action_jerk``
+    at the same evaluation where every setting's runs logged it."""
+    jerk = all(s.get("action_jerk") is not None for s in summaries)
     lines = [
-        f"| setting | runs | mean {metric} | median | IQM | IQM 95% CI | mean 95% CI |",
-        "|---|---:|---:|---:|---:|---:|---:|",
+        f"| setting | runs | mean {metric} | median | IQM | IQM 95% CI | mean 95% CI |" + (f" mean {JERK} |" if jerk else ""),
+        "|---|---:|---:|---:|---:|---:|---:|" + ("---:|" if jerk else ""),
     ]
     for s in summaries:
         lines.append(
             f"| {s['label']} | {s['n']} | {_num(s['mean'])} | {_num(s['median'])} | {_num(s['iqm'])} "
             f"| [{_num(s['iqm_ci'][0])}, {_num(s['iqm_ci'][1])}] | [{_num(s['mean_ci'][0])}, {_num(s['mean_ci'][1])}] |"
+            + (f" {s['action_jerk']:.3g} |" if jerk else "")
         )
     return "\n".join(lines)
 
