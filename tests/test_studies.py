@@ -547,6 +547,75 @@ def test_smoothness_results_follow_their_caps_weights_when_a_default_moves(tmp_p
     assert sm.Task("Pendulum-v1", 0, "SAC", "sac", {"noise": "pink"}).caps_weights == [0.0, 0.0]
 
 
+def test_smoothness_peer_results_of_an_older_recipe_are_set_aside_and_trained_again(tmp_path, monkeypatch):
+    from helmsman.studies import smoothness as sm
+
+    envs = ("Pendulum-v1",)
+    tasks = sm.plan(envs, [0])
+    sac, ppo = (next(t for t in tasks if t.peer and t.algo == algo) for algo in ("sac", "ppo"))
+    results = tmp_path / "results"
+    results.mkdir()
+    sm.result_path(tmp_path, sac).write_text(json.dumps({"eval/return": -170.0}))  # no recipe recorded: version 1
+    sm.result_path(tmp_path, ppo).write_text(json.dumps({"eval/return": -1500.0}))
+    moves = sm.old_peers_aside(tmp_path, tasks)
+    assert sm.PEER_RECIPES == {"sac": 1, "ppo": 2} and len(moves) == 1 and ppo.name in moves[0]
+    assert sm.result_path(tmp_path, sac).exists() and not sm.result_path(tmp_path, ppo).exists()
+    kept = results / "superseded" / f"{ppo.name}-recipe1.json"
+    assert json.loads(kept.read_text())["eval/return"] == -1500.0  # kept, not deleted
+    assert sm.old_peers_aside(tmp_path, tasks) == []  # settled
+    # a peer trained now records its recipe, so it stays
+    monkeypatch.setattr(sm, "sb3_peer", lambda *a: {k: 0.0 for k in sm.METRICS})
+    assert sm.perform(tmp_path, ppo, quick=True)["peer_recipe"] == 2
+    assert sm.old_peers_aside(tmp_path, tasks) == []
+
+
+def test_smoothness_ppo_peer_trains_with_helmsmans_normalization_schedule_and_gsde_settings(monkeypatch):
+    """SB3's PPO gets what helmsman's plain PPO preset trains with (VecNormalize of observations
+    and rewards, the annealed learning rate) and helmsman's gSDE draw frequency and initial noise
+    std; its evaluation sees the observations normalized by the statistics it trained with."""
+    pytest.importorskip("stable_baselines3")
+    import numpy as np
+    import stable_baselines3
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from helmsman.studies import smoothness as sm
+
+    made, seen = {}, []
+
+    class SpyPPO:
+        def __init__(self, policy, env, **kwargs):
+            made.update(kwargs, env=env)
+
+        def learn(self, total_timesteps):
+            made["steps"] = total_timesteps
+            env = made["env"]
+            env.reset()
+            for _ in range(30):
+                env.step(np.stack([env.action_space.sample() for _ in range(env.num_envs)]))
+            env.obs_rms.mean[:], env.obs_rms.var[:] = 1e3, 1.0  # statistics that push every input to the clip
+
+        def predict(self, obs, deterministic=True):
+            seen.append(obs)
+            return np.zeros(made["env"].action_space.shape, np.float32), None
+
+    monkeypatch.setattr(stable_baselines3, "PPO", SpyPPO)
+    base = sm.settings("ppo", "Reacher-v5", quick=True)
+    cfg = ALGORITHMS["ppo"].make_config("Reacher-v5", seed=0, **base)
+    assert cfg.norm_obs and cfg.norm_reward and cfg.anneal_lr  # what the MuJoCo preset trains with
+    final = sm.sb3_peer("ppo", "Reacher-v5", 0, base, quick=True)
+    env = made["env"]
+    assert isinstance(env, VecNormalize) and env.norm_obs and env.norm_reward and env.gamma == cfg.gamma
+    assert env.num_envs == cfg.num_envs and not env.training  # evaluation does not move the statistics
+    assert made["learning_rate"](1.0) == pytest.approx(cfg.lr) and made["learning_rate"](0.25) == pytest.approx(cfg.lr / 4)
+    assert made["use_sde"] and made["sde_sample_freq"] == cfg.gsde_sample_freq == 4
+    assert made["policy_kwargs"]["log_std_init"] == pytest.approx(cfg.init_log_std - 0.5 * math.log(cfg.hidden[-1]))
+    assert (made["n_steps"], made["batch_size"], made["n_epochs"], made["clip_range"], made["steps"]) == (
+        cfg.n_steps, cfg.batch_size, cfg.n_epochs, cfg.clip_coef, cfg.steps)
+    # the policy saw the observations normalized by those statistics, not the raw ones
+    assert seen and all(np.all(o == -env.clip_obs) for o in seen)
+    assert np.isfinite(final["eval/return"]) and "eval/action_jerk" in final
+
+
 def test_smoothness_estimates_the_training_left_from_the_stored_runs(tmp_path):
     from helmsman.studies import smoothness as sm
 

@@ -12,7 +12,10 @@ default weights); with pink exploration noise (TD3, SAC: ``--noise pink``); with
 ``--gsde``, a fresh noise matrix per episode for SAC, every 4 steps for PPO); with a Beta policy
 (PPO: ``--dist beta``); and the plain policy deployed behind a first-order low-pass filter
 (``lowpass:0.5``, evaluated without retraining). Beside them, where Stable-Baselines3 is installed,
-SB3's SAC and PPO with ``use_sde=True`` (gSDE) and the plain recipe's settings. SB3's SAC draws
+SB3's SAC and PPO with ``use_sde=True`` (gSDE) and the plain recipe's settings (for PPO also
+its observation and reward normalization, as ``VecNormalize``, its annealed learning rate, and
+helmsman's gSDE draw every 4 steps and initial noise std, ``log_std_init = init_log_std - ln
+sqrt(H)``; :data:`PEER_RECIPES`). SB3's SAC draws
 its noise matrix at every env step (its rollout collection resets the noise at each call, once per
 step at ``train_freq=1``), helmsman's once per episode: SB3's row is gSDE at another draw frequency
 (``--gsde-sample-freq 1`` is SB3's; benchmarks/RESULTS.md measures it on HalfCheetah). The claim
@@ -89,6 +92,14 @@ VARIANTS = (
     Variant("PPO + Beta", "ppo", {"dist": "beta"}), Variant(f"PPO + {FILTER}", "ppo", deploy_filter=FILTER),
 )
 PEERS = (("SB3 SAC + gSDE", "sac"), ("SB3 PPO + gSDE", "ppo"))
+# The version of each peer's settings; a stored peer result of another version is set aside and
+# trained again (its result keeps the version as "peer_recipe"; none recorded is version 1). PPO 2:
+# version 1 gave SB3's PPO only the plain recipe's optimizer and rollout settings, without the
+# observation and reward normalization and the annealed learning rate that helmsman's MuJoCo
+# preset trains with, and at SB3's own gSDE defaults (a fresh matrix per rollout, each noise std
+# at exp(0): about 8 times the plain policy's action std, benchmarks/RESULTS.md), so the peer row
+# measured another recipe. Version 2 gives it all of helmsman's.
+PEER_RECIPES = {"sac": 1, "ppo": 2}
 # CAPS's weights (lambda_T = lambda_S = w, relative to E||dQ/da|| for these Q-value actors, see
 # helmsman.caps) per env, beside --caps's default (the "+ CAPS" rows, which a grid does not train
 # twice). HalfCheetah's gait is a fast alternation, which SAC's earlier default weight (1) kept from
@@ -153,21 +164,36 @@ def sb3_peer(algo: str, env_id: str, seed: int, base: dict[str, Any], quick: boo
     from helmsman.runs import EVAL_SEED_OFFSET
 
     cfg = get(algo).make_config(env_id, seed=seed, **base)
-    env = EnvRef(env_id).make()
     torch.set_num_threads(1)
     if algo == "sac":
-        model = SAC("MlpPolicy", env, learning_rate=cfg.actor_lr, buffer_size=cfg.buffer_size, batch_size=cfg.batch_size,
+        model = SAC("MlpPolicy", EnvRef(env_id).make(), learning_rate=cfg.actor_lr, buffer_size=cfg.buffer_size, batch_size=cfg.batch_size,
                     learning_starts=cfg.learning_starts, gamma=cfg.gamma, tau=cfg.tau, use_sde=True, seed=seed,
                     policy_kwargs=dict(net_arch=list(cfg.hidden)), device="cpu", verbose=0)
+        normalize = None
     else:
-        model = PPO("MlpPolicy", env, learning_rate=cfg.lr, n_steps=cfg.n_steps, batch_size=cfg.batch_size,
+        from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+        env = DummyVecEnv([EnvRef(env_id).make for _ in range(cfg.num_envs)])
+        if cfg.norm_obs or cfg.norm_reward:
+            env = VecNormalize(env, norm_obs=cfg.norm_obs, norm_reward=cfg.norm_reward, gamma=cfg.gamma)
+        normalize = env if isinstance(env, VecNormalize) else None
+        lr = (lambda remaining: cfg.lr * remaining) if cfg.anneal_lr else cfg.lr  # SB3's progress: 1 -> 0
+        # helmsman's gSDE starts each of the H x A noise stds at exp(init_log_std) / sqrt(H)
+        log_std_init = cfg.init_log_std - 0.5 * np.log(cfg.hidden[-1])
+        model = PPO("MlpPolicy", env, learning_rate=lr, n_steps=cfg.n_steps, batch_size=cfg.batch_size,
                     gamma=cfg.gamma, gae_lambda=cfg.gae_lambda, clip_range=cfg.clip_coef, n_epochs=cfg.n_epochs,
-                    use_sde=True, seed=seed, policy_kwargs=dict(net_arch=list(cfg.hidden)), device="cpu", verbose=0)
+                    ent_coef=cfg.ent_coef, vf_coef=cfg.vf_coef, max_grad_norm=cfg.max_grad_norm,
+                    normalize_advantage=cfg.norm_adv, target_kl=cfg.target_kl, use_sde=True,
+                    sde_sample_freq=cfg.gsde_sample_freq, seed=seed, device="cpu", verbose=0,
+                    policy_kwargs=dict(net_arch=list(cfg.hidden), log_std_init=float(log_std_init)))
     model.learn(total_timesteps=cfg.steps)
+    if normalize is not None:
+        normalize.training = False  # evaluation reads the statistics; it does not move them
 
     class Policy:
         def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
-            return model.predict(obs, deterministic=deterministic)[0]
+            seen = obs if normalize is None else normalize.normalize_obs(obs)
+            return model.predict(seen, deterministic=deterministic)[0]
 
     episodes = 1 if quick else 10
     return eval_metrics(evaluate_policy(Policy(), EnvRef(env_id).make(), episodes, seed + EVAL_SEED_OFFSET))
@@ -253,7 +279,9 @@ def perform(out: Path, task: Task, quick: bool, deadline: float | None = None) -
     final["cpu"] = cpu_model()  # so does one that mixes CPUs (and their timings differ)
     # what time_left_line estimates from (a resumed run's: its sessions' together)
     final["seconds"] = round(time.perf_counter() - t0 if task.peer else o.seconds, 1)
-    if not task.peer:
+    if task.peer:
+        final["peer_recipe"] = PEER_RECIPES[task.algo]  # how the peer was set up (see old_peers_aside)
+    else:
         final["caps_weights"] = task.caps_weights  # what the name meant when it trained (see rehome)
     path = result_path(out, task)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -332,6 +360,24 @@ def rehome(out: Path, tasks: list[Task], envs: tuple[str, ...], seeds: list[int]
     return moves
 
 
+def old_peers_aside(out: Path, tasks: list[Task]) -> list[str]:
+    """Move each stored peer result of another :data:`PEER_RECIPES` version than its algorithm's
+    aside into ``results/superseded/`` (kept, not deleted), so that the peer trains again at the
+    current settings. Returns a line per move."""
+    moves = []
+    for task in tasks:
+        path = result_path(out, task)
+        if not task.peer or not path.exists():
+            continue
+        was = json.loads(path.read_text()).get("peer_recipe", 1)
+        if was != PEER_RECIPES[task.algo]:
+            target = out / "results" / "superseded" / f"{task.name}-recipe{was}.json"
+            target.parent.mkdir(parents=True, exist_ok=True)
+            path.replace(target)
+            moves.append(f"{task.name} was trained at peer recipe {was}, now {PEER_RECIPES[task.algo]}: set aside in {target}")
+    return moves
+
+
 def stored(out: Path, task: Task, quick: bool) -> dict[str, float | None] | None:
     """The result of a training an earlier (cut) session of the study completed, else None."""
     path = result_path(out, task)
@@ -359,7 +405,7 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
     out, envs = Path(out), tuple(envs) or (("Pendulum-v1",) if quick else ENVS)
     seeds = [seed] if quick else [seed + i for i in range(SEEDS)]
     tasks = plan(envs, seeds)
-    for line in rehome(out, tasks, envs, seeds):
+    for line in rehome(out, tasks, envs, seeds) + old_peers_aside(out, tasks):
         log(f"{NAME}: {line}")
     results = [stored(out, t, quick) for t in tasks]
     for t, r in zip(tasks, results, strict=True):  # results stored before LATE: from their run folders, where kept
