@@ -496,6 +496,30 @@ def test_smoothness_hours_keep_what_cannot_resume_from_running_past_the_deadline
         sm.run(tmp_path, quick=True, envs=envs, hours=0.0)
 
 
+@pytest.mark.parametrize("took, all_start", [(100.0, True), (1000.0, False)])
+def test_smoothness_hours_scale_the_estimates_by_how_fast_this_machine_trains(tmp_path, monkeypatch, took, all_start):
+    from helmsman.studies import smoothness as sm
+
+    envs, started = ("Pendulum-v1",), []
+    tasks = sm.plan(envs, [0])
+    first = next(i for i, t in enumerate(tasks) if t.name == "SAC-Pendulum-v1-s0")
+    # 1000 s fits in an hour, 5000 s does not; the peers have nothing to go by and wait
+    guess = {i: (1000.0 if i == first else 5000.0) for i, t in enumerate(tasks) if not t.peer}
+    monkeypatch.setattr(sm, "estimates", lambda out, tasks, results: [guess.get(i) for i in range(len(tasks))])
+
+    def perform(out, task, quick, deadline=None):
+        started.append(task.name)
+        return {**{k: -1.0 for k in sm.METRICS}, "seconds": took}  # 1000 s were guessed for the first
+
+    monkeypatch.setattr(sm, "perform", perform)
+    sm.run(tmp_path, quick=True, envs=envs, hours=1.0)
+    assert started[0] == tasks[first].name
+    # at a tenth of the stored times, 5000 s become 500 s: every helmsman training fits; at the stored times none
+    assert sorted(started) == sorted(t.name for t in tasks if not t.peer) if all_start else started == [tasks[first].name]
+    assert sm.pace([1000.0, None, 400.0], {0: 100.0, 2: 100.0}) == pytest.approx((0.1 + 0.25) / 2)
+    assert sm.pace([1000.0], {}) == 1.0
+
+
 def test_smoothness_late_metrics_average_the_second_half_of_a_finished_run(tmp_path):
     from helmsman.studies import smoothness as sm
 

@@ -420,12 +420,15 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
     if queue:
         log(f"{NAME}: {time_left_line(out, tasks, results, max(jobs, 1), queue)}")
     guesses = estimates(out, tasks, results)
+    took: dict[int, float] = {}  # the seconds of the helmsman trainings this call ran from their start
 
     def fits(i: int, left: float) -> bool:
         t, guess = tasks[i], guesses[i]
         if guess is None:
             return not t.peer
-        return (PEER_MARGIN if t.peer else 1.0) * guess * (1.0 - done_share(out, t, quick)) <= left
+        return (PEER_MARGIN if t.peer else 1.0) * guess * pace(guesses, took) * (1.0 - done_share(out, t, quick)) <= left
+
+    fresh: set[int] = set()  # the trainings this call started from step 0
 
     def take() -> int | None:
         """The next task of the queue that may start now (see ``hours``), taken off it."""
@@ -435,12 +438,21 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
         i = next((i for i in queue if deadline is None or fits(i, deadline - now)), None)
         if i is not None:
             queue.remove(i)
+            if not tasks[i].peer and done_share(out, tasks[i], quick) == 0.0:
+                fresh.add(i)
         return i
 
     def record(i: int, new: dict | None) -> None:
         t = tasks[i]
         if new is not None:  # a cut one keeps what it had (a stored result whose checkpoint it was retraining)
             results[i] = new
+            if i in fresh and new.get("seconds") and guesses[i]:
+                was = pace(guesses, took)
+                took[i] = float(new["seconds"])
+                if deadline is not None and pace(guesses, took) != was:
+                    log(f"{NAME}: this machine trains in {pace(guesses, took):.2f}x the stored runs' times "
+                        f"(the median over the {len(took)} training{'s' * (len(took) != 1)} this call ran); "
+                        "--hours scales the estimates by that")
         why = "skipped: Stable-Baselines3 is not installed" if t.peer else "stopped at the deadline, to resume"
         log(f"{NAME}: {t.label} on {t.env}, seed {t.seed} " + ("done" if new is not None else why))
 
@@ -733,6 +745,17 @@ def estimates(out: Path, tasks: list[Task], results: list) -> list[float | None]
             for key in keys(t)[:4]:
                 times.setdefault(key, []).append(seconds)
     return [next((float(np.median(times[k])) for k in keys(t) if k in times), None) for t in tasks]
+
+
+def pace(guesses: list[float | None], took: dict[int, float]) -> float:
+    """How much faster or slower than :func:`estimates` said this machine trains: the median of
+    ``took[i] / guesses[i]`` over the helmsman trainings that ran here from their start (``took``:
+    their seconds, by task index), 1 where none has. The stored times come from other machines,
+    loads and code versions (PPO on HalfCheetah: 3,001 s for seed 0 in an earlier session, 859 s
+    for seed 1 on the next session's machine), which would keep ``--hours`` from starting
+    trainings that fit, or start ones that do not."""
+    ratios = [took[i] / guesses[i] for i in took if guesses[i]]
+    return float(np.median(ratios)) if ratios else 1.0
 
 
 def time_left_line(out: Path, tasks: list[Task], results: list, jobs: int, pending: list[int] | None = None) -> str:
