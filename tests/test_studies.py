@@ -503,8 +503,8 @@ def test_smoothness_hours_scale_the_estimates_by_how_fast_this_machine_trains(tm
     envs, started = ("Pendulum-v1",), []
     tasks = sm.plan(envs, [0])
     first = next(i for i, t in enumerate(tasks) if t.name == "SAC-Pendulum-v1-s0")
-    # 1000 s fits in an hour, 5000 s does not; the peers have nothing to go by and wait
-    guess = {i: (1000.0 if i == first else 5000.0) for i, t in enumerate(tasks) if not t.peer}
+    # 1000 s fits in an hour, 5000 s does not; a peer's 1.5 x 3000 s neither, scaled or not (it cannot stop at the deadline)
+    guess = {i: (1000.0 if i == first else 3000.0 if t.peer else 5000.0) for i, t in enumerate(tasks)}
     monkeypatch.setattr(sm, "estimates", lambda out, tasks, results: [guess.get(i) for i in range(len(tasks))])
 
     def perform(out, task, quick, deadline=None):

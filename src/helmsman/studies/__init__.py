@@ -73,7 +73,7 @@ class StudyArgs:
     hours: float | None = None
     """Stop by this many hours from the start, for the studies that store each run (smoothness): a
     training starts only where its estimated time fits (an SB3 peer, which cannot resume, with a margin;
-    the estimates, from the stored runs, scaled to this machine's pace once one of its trainings finished),
+    the estimates, from the stored runs, scaled to this machine's pace once one of its trainings finished, a peer's never down),
     and those in flight then checkpoint and stop (the same command resumes them)."""
 
 

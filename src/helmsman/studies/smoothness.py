@@ -426,7 +426,9 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
         t, guess = tasks[i], guesses[i]
         if guess is None:
             return not t.peer
-        return (PEER_MARGIN if t.peer else 1.0) * guess * pace(guesses, took) * (1.0 - done_share(out, t, quick)) <= left
+        if t.peer:  # SB3's pace is not helmsman's, and a peer cannot stop at the deadline: no scaling down
+            return PEER_MARGIN * guess * max(pace(guesses, took), 1.0) <= left
+        return guess * pace(guesses, took) * (1.0 - done_share(out, t, quick)) <= left
 
     fresh: set[int] = set()  # the trainings this call started from step 0
 
