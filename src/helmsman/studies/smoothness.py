@@ -451,8 +451,8 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
             if i in fresh and new.get("seconds") and guesses[i]:
                 was = pace(guesses, took)
                 took[i] = float(new["seconds"])
-                if deadline is not None and pace(guesses, took) != was:
-                    log(f"{NAME}: this machine trains in {pace(guesses, took):.2f}x the stored runs' times "
+                if deadline is not None and (now := pace(guesses, took)) != was:
+                    log(f"{NAME}: this machine trains in {now:.2f}x the stored runs' times "
                         f"(the median over the {len(took)} training{'s' * (len(took) != 1)} this call ran); "
                         "--hours scales the estimates by that")
         why = "skipped: Stable-Baselines3 is not installed" if t.peer else "stopped at the deadline, to resume"
