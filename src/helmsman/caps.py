@@ -47,24 +47,27 @@ DEFAULT_SIGMA = 0.05
 DETERMINISTIC_ACTOR_WEIGHT = 0.3
 """--caps's weight for TD3/DDPG's deterministic actor, relative to E||dQ/da||: the mildest weight
 of the smoothness study's grid that removes Pendulum's bang-bang chatter (second-half jerk 0.458 ->
-0.065, at -9.5% +- 9.3 of the return; no weight is within 5% there), +10% and smoother on Reacher,
--4.5% with 40% less jerk on HalfCheetah (seed 0) (benchmarks/RESULTS.md)."""
+0.065, at -9.5% +- 9.3 of the return; no weight is within 5% there), +10% and smoother on Reacher;
+on the locomotion envs it smooths at a cost: HalfCheetah -23% +- 7 with 42% less jerk, Hopper -31%
++- 37 with 63% less (3 seeds each; benchmarks/RESULTS.md)."""
 MAX_ENTROPY_ACTOR_WEIGHT = 0.3
-"""--caps's weight for the squashed-Gaussian actors of SAC, CrossQ and TQC, relative to
-E||dQ/da||: within 1% of plain SAC's return and smoother on Pendulum (3 seeds), -1.4% and smoother
-on Reacher (3 seeds; 1 lost 8.8%), -9.4% with 16% less jerk on HalfCheetah (seed 0). The earlier
-default, 1, smoothed Pendulum most (-3.3%) but kept HalfCheetah from learning its gait at all: its
-deterministic mean was held still (return -381 against 5,501) while the sampled actions still ran
-(benchmarks/RESULTS.md)."""
+"""--caps's weight for the squashed-Gaussian actors of SAC, CrossQ and TQC, relative to E||dQ/da||:
+-1.1% and smoother on Pendulum, -1.4% and smoother on Reacher (1 lost 8.8%), -9.5% +- 54 with 56%
+less jerk on Hopper, and -5.5% +- 6.6 with 23% less jerk on HalfCheetah, where 0.1 lost more
+(-10.2%) and smoothed less. The earlier default, 1, is Pendulum's best (the least jerk within 5%:
+-3.3% over the second half) but kept HalfCheetah from learning its gait (56 +- 555 against 5,279;
+its deterministic mean stood still, jerk under 1e-3, for the first 40k steps of seeds 1-2 and at
+times after). All 3 seeds (benchmarks/RESULTS.md)."""
 ADVANTAGE_ACTOR_WEIGHT = 0.1
 """--caps's weight for PPO, whose actor loss is a normalized advantage (absolute, not relative to a
-slope): on HalfCheetah (seed 0) 0.1 cut the jerk by 38% while PPO learnt its gait (5,186 against
-plain PPO's 1,787), where 0.3 and the earlier default, 1, held the mean action still from the
-first updates (return about -150; jerk 3e-4 and 5e-6). 1 did so on Pendulum too (-33.4%, 3 seeds),
-where 0.1 is -8.6% with 29% less jerk. On Reacher (seeds 0-1) both lose about 9%, 1 smoothing more
-(benchmarks/RESULTS.md). The Q-value actors' distance pull is weighed against ``E
-||dQ/da||``; PPO's per-sample policy gradient on the mean is mostly noise that averages out, while
-the distance's pull is consistent, so an absolute weight of 1 dominates it."""
+slope): on HalfCheetah 0.1 cut the jerk by 34% while PPO learnt its gait (5,016 +- 249 against
+plain PPO's 1,900), where 0.3 and the earlier default, 1, held the mean action still from the
+first evaluation on every seed (return -147 and -130; jerk 3e-4 and 2e-5). 1 cost Pendulum 33.4%,
+where 0.1 is -8.6% with 29% less jerk; on Reacher 0.1 is -4.5% and 1 -6.7%; on Hopper 0.1 is -30%
++- 20 with 81% less jerk; all 3 seeds (benchmarks/RESULTS.md). The Q-value actors' distance pull
+is weighed against ``E ||dQ/da||``; PPO's per-sample policy gradient on the mean is mostly noise
+that averages out, while the distance's pull is consistent, so an absolute weight of 1 dominates
+it."""
 Q_SLOPE = "train/caps_q_slope"
 """The metric an actor loss reports under CAPS for a Q-valued actor: ``E ||dQ/da||`` on the
 ``[-1, 1]`` action scale, the scale ``c`` of its CAPS terms."""
