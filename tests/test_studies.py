@@ -376,8 +376,16 @@ def test_smoothness_quick_run(tmp_path, monkeypatch):
     from helmsman.studies._report import cpu_model
 
     assert stored["cpu"] == cpu_model() and f"CPUs of the results: Pendulum-v1: {cpu_model()} (" in table
-    n_trainings = len(sm.plan(("Pendulum-v1",), [0]))
-    assert f"Trainings stored: Pendulum-v1: {n_trainings} of {n_trainings}." in table
+    # the SB3 peers train only where Stable-Baselines3 is installed (the 'bench' extra, not 'dev');
+    # without it the report counts them as missing and says how to get them
+    n_trainings, peers = len(sm.plan(("Pendulum-v1",), [0])), len(sm.PEERS)
+    if sm.sb3_installed():
+        assert f"Trainings stored: Pendulum-v1: {n_trainings} of {n_trainings}." in table
+    else:
+        assert f"Trainings stored: Pendulum-v1: {n_trainings - peers} of {n_trainings} " in table
+        assert f"The {peers} SB3 peer trainings need Stable-Baselines3, which is not installed" in table
+        assert not any(line.startswith("| Pendulum-v1 | SB3") for line in table.splitlines())
+        assert "Training left" not in table  # nothing this machine can train is left
     assert (tmp_path / "report.md").exists() and (tmp_path / "return-vs-jerk.png").exists()
     grid = (tmp_path / "report.md").read_text().split("## CAPS weights")[1]
     for algo, weights in sm.CAPS_GRIDS["Pendulum-v1"].items():  # plain (0), --caps's default and the grid's weights, per algorithm
@@ -394,9 +402,10 @@ def test_smoothness_quick_run(tmp_path, monkeypatch):
 
     real_train_run = sm.train_run
     monkeypatch.setattr(sm, "train_run", no_training)
-    monkeypatch.setattr(sm, "sb3_peer", no_training)
+    # the SB3 peers' results are stored too (without SB3 a rerun asks for them again, and gets none)
+    monkeypatch.setattr(sm, "sb3_peer", no_training if sm.sb3_installed() else lambda *a, **kw: None)
     again = STUDIES["smoothness"].run(tmp_path, quick=True)
-    assert again == table  # the SB3 peers' results are stored too
+    assert again == table
     # the filter rows' results are stored: the results folder alone (no runs) gives the same table
     shutil.rmtree(tmp_path / "runs")
     assert STUDIES["smoothness"].run(tmp_path, quick=True) == table
@@ -427,7 +436,8 @@ def test_smoothness_quick_run(tmp_path, monkeypatch):
     partial = STUDIES["smoothness"].run(tmp_path, quick=True, report_only=True)
     labels = {line.split("|")[2].strip() for line in partial.splitlines() if line.startswith("| Pendulum-v1")}
     assert "SAC + CAPS" not in labels and "SAC" in labels and f"SAC + {sm.FILTER}" in labels
-    assert f"Pendulum-v1: {n_trainings - 1} of {n_trainings} (seed 0 {n_trainings - 1}/{n_trainings})." in partial
+    stored = n_trainings - 1 - (0 if sm.sb3_installed() else peers)
+    assert f"Pendulum-v1: {stored} of {n_trainings} (seed 0 {stored}/{n_trainings})." in partial
     assert "Training left: 1 training, about " in partial and "no stored run" not in partial  # SAC's other runs go by
 
 

@@ -505,8 +505,10 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
         if "CAPS x" in t.label and r is not None:
             grid.setdefault((t.env, t.algo, t.overrides["caps_temporal"]), {})[t.seed] = r
     table = results_table(finals, envs) + "\n\n" + versions_line(finals, envs) + "\n\n" + progress_line(tasks, results, envs)
-    if any(r is None for r in results):
-        table += " " + time_left_line(out, tasks, results, max(jobs, 1))
+    # what this machine can still train: a peer without SB3 here is named by progress_line instead
+    pending = [i for i, r in enumerate(results) if r is None and (not tasks[i].peer or sb3_installed())]
+    if pending:
+        table += " " + time_left_line(out, tasks, results, max(jobs, 1), pending)
     scatter = plot_tradeoff(finals, envs, out / "return-vs-jerk.png")
     sections = [
         ("Return against smoothness", f"Seeds {seeds}; final deterministic evaluation, mean +- std over seeds. "
@@ -697,7 +699,19 @@ def progress_line(tasks: list[Task], results: list, envs: tuple[str, ...]) -> st
         done, total = (sum(x[i] for x in by_seed.values()) for i in (0, 1))
         seeds = ", ".join(f"seed {s} {d}/{n}" for s, (d, n) in sorted(by_seed.items()))
         parts.append(f"{env_id}: {done} of {total}" + ("" if done == total else f" ({seeds})"))
-    return "Trainings stored: " + "; ".join(parts) + "."
+    line = "Trainings stored: " + "; ".join(parts) + "."
+    missing = sum(t.peer and r is None for t, r in zip(tasks, results, strict=True))
+    if missing and not sb3_installed():
+        line += (f" The {missing} SB3 peer training{'s' * (missing != 1)} need Stable-Baselines3, which is not "
+                 'installed: pip install -e ".[bench]" and run the same command again.')
+    return line
+
+
+def sb3_installed() -> bool:
+    """Whether Stable-Baselines3, which the peer rows train, can be imported here."""
+    import importlib.util
+
+    return importlib.util.find_spec("stable_baselines3") is not None
 
 
 def run_seconds(out: Path, task: Task, result: dict | None) -> float | None:
