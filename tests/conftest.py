@@ -41,6 +41,7 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         item.add_marker(pytest.mark.xdist_group(groups[item]))
 
+
 INF_BOUNDS_ID = "HelmsmanTestInfBounds-v0"
 NAN_BOUNDS_ID = "HelmsmanTestNaNBounds-v0"
 NAN_OBS_ID = "HelmsmanTestNaNObs-v0"
@@ -78,8 +79,13 @@ class NonFiniteEnv(gym.Env):
     Steps are counted over the env's lifetime (across resets), from 1.
     """
 
-    def __init__(self, where: str = "observation", value: float = float("nan"), at: int = BAD_STEP,
-                 render_mode: str | None = None) -> None:
+    def __init__(
+        self,
+        where: str = "observation",
+        value: float = float("nan"),
+        at: int = BAD_STEP,
+        render_mode: str | None = None,
+    ) -> None:
         self.render_mode = render_mode
         self.where, self.value, self.at = where, value, at
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (3,), np.float32)
@@ -106,7 +112,8 @@ class NonFiniteEnv(gym.Env):
 
 
 class NoRenderModeEnv(NonFiniteEnv):
-    """A well-behaved env whose constructor takes no ``render_mode`` (plain ``gym.make`` is fine)."""
+    """A well-behaved env whose constructor takes no ``render_mode`` (plain ``gym.make`` is
+    fine)."""
 
     def __init__(self) -> None:
         super().__init__(at=-1)
@@ -132,8 +139,15 @@ register_test_envs()
 
 # -- tiny configs -------------------------------------------------------------------------------
 SMALL = dict(
-    learning_starts=200, eval_every=300, eval_episodes=1, log_every=100, hidden=(32, 32),
-    batch_size=64, progress=False, tensorboard=False, seed=0,
+    learning_starts=200,
+    eval_every=300,
+    eval_episodes=1,
+    log_every=100,
+    hidden=(32, 32),
+    batch_size=64,
+    progress=False,
+    tensorboard=False,
+    seed=0,
 )
 
 
@@ -151,8 +165,9 @@ PRELOAD = (
 )
 
 
-def run_cli(*args: str, cwd: str | os.PathLike | None = None, test_envs: bool = False,
-            timeout: float = 120) -> subprocess.CompletedProcess:
+def run_cli(
+    *args: str, cwd: str | os.PathLike | None = None, test_envs: bool = False, timeout: float = 120
+) -> subprocess.CompletedProcess:
     """``python -m helmsman.cli ARGS`` (after registering the test envs when asked)."""
     if test_envs:
         cmd = [sys.executable, "-c", PRELOAD.format(tests=str(TESTS_DIR)), *args]
@@ -161,7 +176,9 @@ def run_cli(*args: str, cwd: str | os.PathLike | None = None, test_envs: bool = 
     return subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=timeout)
 
 
-def assert_clean_error(proc: subprocess.CompletedProcess, *words: str, code: int | None = None) -> None:
+def assert_clean_error(
+    proc: subprocess.CompletedProcess, *words: str, code: int | None = None
+) -> None:
     """A non-zero exit with ``words`` on stderr and no traceback."""
     assert proc.returncode != 0, proc
     if code is not None:
@@ -171,15 +188,22 @@ def assert_clean_error(proc: subprocess.CompletedProcess, *words: str, code: int
         assert word.lower() in proc.stderr.lower(), (word, proc.stderr)
 
 
-# -- one small trained Pendulum run, shared (copy it before changing anything) ----------------------
+# -- one small trained Pendulum run, shared (copy it before changing anything)
+# ----------------------
 @pytest.fixture(scope="session")
 def pendulum_trained(tmp_path_factory):
     """``helmsman.train`` of 400 Pendulum steps with TensorBoard on: the returned Run."""
     from helmsman import train
 
     run_dir = tmp_path_factory.mktemp("shared") / "pendulum"
-    return train("sac", "Pendulum-v1", steps=400, preset=None, run_dir=str(run_dir),
-                 **{**SMALL, "tensorboard": True})
+    return train(
+        "sac",
+        "Pendulum-v1",
+        steps=400,
+        preset=None,
+        run_dir=str(run_dir),
+        **{**SMALL, "tensorboard": True},
+    )
 
 
 @pytest.fixture(scope="session")

@@ -11,10 +11,14 @@ import numpy as np
 class Drive(gym.Env):
     """Drive a 1-D cart to ``target`` with a bounded, asymmetric throttle."""
 
-    def __init__(self, target: float = 0.0, gain: float = 0.5, render_mode: str | None = None) -> None:
+    def __init__(
+        self, target: float = 0.0, gain: float = 0.5, render_mode: str | None = None
+    ) -> None:
         self.target, self.gain, self.render_mode = float(target), float(gain), render_mode
         self.observation_space = gym.spaces.Box(-10.0, 10.0, (2,), np.float32)
-        self.action_space = gym.spaces.Box(np.array([-1.0], np.float32), np.array([2.0], np.float32))
+        self.action_space = gym.spaces.Box(
+            np.array([-1.0], np.float32), np.array([2.0], np.float32)
+        )
         self.x = 0.0
 
     def reset(self, *, seed=None, options=None):
@@ -23,7 +27,9 @@ class Drive(gym.Env):
         return self._obs(), {}
 
     def step(self, action):
-        self.x = float(np.clip(self.x + self.gain * float(np.asarray(action).reshape(-1)[0]), -10.0, 10.0))
+        self.x = float(
+            np.clip(self.x + self.gain * float(np.asarray(action).reshape(-1)[0]), -10.0, 10.0)
+        )
         return self._obs(), -abs(self.x - self.target), False, False, {}
 
     def _obs(self) -> np.ndarray:
@@ -47,7 +53,9 @@ class Reach(gym.Env):
     def __init__(self, tolerance: float = 0.1, render_mode: str | None = None) -> None:
         self.tolerance, self.render_mode = float(tolerance), render_mode
         box = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
-        self.observation_space = gym.spaces.Dict({"observation": box, "achieved_goal": box, "desired_goal": box})
+        self.observation_space = gym.spaces.Dict(
+            {"observation": box, "achieved_goal": box, "desired_goal": box}
+        )
         self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
         self.x, self.goal = np.zeros(2), np.zeros(2)
 
@@ -62,13 +70,19 @@ class Reach(gym.Env):
         return self._obs(), {}
 
     def step(self, action):
-        self.x = np.clip(self.x + 0.15 * np.clip(np.asarray(action, np.float64), -1.0, 1.0), -1.0, 1.0)
+        self.x = np.clip(
+            self.x + 0.15 * np.clip(np.asarray(action, np.float64), -1.0, 1.0), -1.0, 1.0
+        )
         reward = float(self.compute_reward(self.x, self.goal, {}))
         return self._obs(), reward, False, False, {"is_success": float(reward == 0.0)}
 
     def _obs(self) -> dict[str, np.ndarray]:
         x = self.x.astype(np.float32)
-        return {"observation": x, "achieved_goal": x.copy(), "desired_goal": self.goal.astype(np.float32)}
+        return {
+            "observation": x,
+            "achieved_goal": x.copy(),
+            "desired_goal": self.goal.astype(np.float32),
+        }
 
 
 if "HelmsmanReach-v0" not in gym.registry:

@@ -25,17 +25,30 @@ from helmsman.registry import AlgorithmSpec
 from helmsman.runs import RunDir
 
 OFF_POLICY = dict(SMALL, steps=500)
-ON_POLICY = dict(num_envs=2, n_steps=64, hidden=(16, 16), batch_size=64, eval_every=256, eval_episodes=1,
-                 log_every=128, progress=False, tensorboard=False, steps=512)
+ON_POLICY = dict(
+    num_envs=2,
+    n_steps=64,
+    hidden=(16, 16),
+    batch_size=64,
+    eval_every=256,
+    eval_episodes=1,
+    log_every=128,
+    progress=False,
+    tensorboard=False,
+    steps=512,
+)
 # What makes each one small, and the paths worth running (DroQ's critics for SAC, a short warm-up
 # of CrossQ's Batch Renormalization, a 5-bin grid).
 EXTRA = {
     "sac": dict(utd_ratio=2, policy_delay=2, critic_dropout=0.01, critic_layer_norm=True),
-    "td3": {}, "ddpg": {},
+    "td3": {},
+    "ddpg": {},
     "crossq": dict(critic_hidden=(32, 32), renorm_warmup_steps=100, renorm_relax_steps=100),
     "tqc": dict(critic_hidden=(32, 32), n_critics=3, n_quantiles=5),
     "dqn-grid": dict(bins=5),
-    "ppo": dict(n_epochs=2, norm_obs=True, norm_reward=True), "trpo": dict(norm_obs=True), "reinforce": {},
+    "ppo": dict(n_epochs=2, norm_obs=True, norm_reward=True),
+    "trpo": dict(norm_obs=True),
+    "reinforce": {},
 }
 # Cases of the resume test beyond one per algorithm, as "ALGO+VARIANT": CAPS draws its spatial
 # noise from the RNG the checkpoint restores, on SAC's delayed actor steps and PPO's minibatches;
@@ -43,8 +56,13 @@ EXTRA = {
 # 50 steps into an episode (exploring from 200).
 # The Beta policy (Chou et al. 2017) changes what is sampled and stored (PPO) and is trained through
 # its implicit reparameterization (SAC).
-VARIANTS = {"caps": dict(caps=True), "pink": dict(noise="pink"), "ou": dict(noise="ou"), "beta": dict(dist="beta"),
-            "gsde": dict(gsde=True, gsde_sample_freq=8)}
+VARIANTS = {
+    "caps": dict(caps=True),
+    "pink": dict(noise="pink"),
+    "ou": dict(noise="ou"),
+    "beta": dict(dist="beta"),
+    "gsde": dict(gsde=True, gsde_sample_freq=8),
+}
 # Off-policy sessions are cut between log rows with updates under way (the metric sums are mid-way);
 # on-policy ones mid-rollout (2 envs x 64 steps: the cut at 200 is row 36 of the second rollout).
 CUT = {"off-policy": 250, "on-policy": 200}
@@ -53,7 +71,9 @@ CUT = {"off-policy": 250, "on-policy": 200}
 def config(spec: AlgorithmSpec, run_dir, extra: dict | None = None, **overrides):
     base = OFF_POLICY if spec.loop == "off-policy" else ON_POLICY
     extra = EXTRA[spec.name] if extra is None else extra
-    return spec.make_config("Pendulum-v1", None, run_dir=str(run_dir), **{**base, **extra, **overrides})
+    return spec.make_config(
+        "Pendulum-v1", None, run_dir=str(run_dir), **{**base, **extra, **overrides}
+    )
 
 
 def without_time(metrics: dict) -> dict:
@@ -78,7 +98,20 @@ def _in_tmp_dir(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # MuJoCo writes MUJOCO_LOG.TXT into the working directory
 
 
-@pytest.mark.parametrize("case", [*EXTRA, "sac+caps", "ppo+caps", "td3+pink", "sac+ou", "ppo+beta", "sac+beta", "ppo+gsde", "sac+gsde"])
+@pytest.mark.parametrize(
+    "case",
+    [
+        *EXTRA,
+        "sac+caps",
+        "ppo+caps",
+        "td3+pink",
+        "sac+ou",
+        "ppo+beta",
+        "sac+beta",
+        "ppo+gsde",
+        "sac+gsde",
+    ],
+)
 def test_train_resume_load_evaluate_export(case, tmp_path, monkeypatch):
     name, _, variant = case.partition("+")
     spec, variant = ALGORITHMS[name], VARIANTS.get(variant, {})
@@ -91,10 +124,14 @@ def test_train_resume_load_evaluate_export(case, tmp_path, monkeypatch):
     first = spec.train(config(spec, b, **variant), stop_at=CUT[spec.loop])
     assert first.interrupted and first.step == CUT[spec.loop]
     ckpt = load_checkpoint(RunDir(b).last)
-    assert ckpt["loop"]["step"] == CUT[spec.loop] and (ckpt.get("env") or ckpt.get("envs")) is not None
+    assert (
+        ckpt["loop"]["step"] == CUT[spec.loop] and (ckpt.get("env") or ckpt.get("envs")) is not None
+    )
     if "noise" in variant:
         assert ckpt["noise"]["kind"] == variant["noise"]
-        assert variant["noise"] != "pink" or ckpt["noise"]["position"] == 50  # mid-episode, mid-sequence
+        assert (
+            variant["noise"] != "pink" or ckpt["noise"]["position"] == 50
+        )  # mid-episode, mid-sequence
     second = spec.train(spec.config_from_run(b), resume=True)
     assert second.step == full.step and not second.interrupted
     ma, mb = without_time(read_metrics(a)), without_time(read_metrics(b))
@@ -140,7 +177,10 @@ def test_cli_evaluate_prints_the_same_as_the_api(tmp_path, capsys):
 @pytest.mark.parametrize("name", list(EXTRA))
 def test_a_config_is_checked_when_it_is_built(name):
     spec = ALGORITHMS[name]
-    with pytest.raises(HelmsmanError, match=f"invalid {spec.config.label} config: steps must be an integer, got '100'"):
+    with pytest.raises(
+        HelmsmanError,
+        match=f"invalid {spec.config.label} config: steps must be an integer, got '100'",
+    ):
         spec.make_config("Pendulum-v1", steps="100")
     with pytest.raises(HelmsmanError, match="steps must be an integer, got 150.5"):
         spec.make_config("Pendulum-v1", steps=150.5)
@@ -150,7 +190,9 @@ def test_a_config_is_checked_when_it_is_built(name):
         spec.make_config("Pendulum-v1", seed=-1)
     with pytest.raises(HelmsmanError, match=f"unknown {spec.config.label} setting"):
         spec.make_config("Pendulum-v1", stpes=3)
-    cfg = spec.make_config("Pendulum-v1", steps=1e4, hidden=[8, 8])  # integral floats and lists are read
+    cfg = spec.make_config(
+        "Pendulum-v1", steps=1e4, hidden=[8, 8]
+    )  # integral floats and lists are read
     assert cfg.steps == 10_000 and isinstance(cfg.steps, int) and cfg.hidden == (8, 8)
 
 
@@ -172,17 +214,24 @@ def test_old_names_of_learning_rates_still_read(tmp_path):
 def test_crossq_runs_that_stored_tau_still_read_but_tau_is_refused(tmp_path):
     spec = ALGORITHMS["crossq"]
     run = RunDir(tmp_path / "old").create()
-    run.config.write_text(json.dumps({"algo": "crossq", "config": {"env": "Pendulum-v1", "tau": 0.005}}))
+    run.config.write_text(
+        json.dumps({"algo": "crossq", "config": {"env": "Pendulum-v1", "tau": 0.005}})
+    )
     assert spec.config_from_run(run.path).env == "Pendulum-v1"
-    with pytest.raises(HelmsmanError, match="tau does nothing in CrossQ: it has no target networks"):
+    with pytest.raises(
+        HelmsmanError, match="tau does nothing in CrossQ: it has no target networks"
+    ):
         spec.make_config("Pendulum-v1", tau=0.01)
 
 
 def test_a_damaged_config_json_is_named_on_resume(tmp_path):
     spec = ALGORITHMS["sac"]
     run = RunDir(tmp_path / "r").create()
-    for bad, words in (({"steps": "lots"}, "steps must be an integer"), ({"hidden": 64}, "hidden must be a list"),
-                       ({"colour": 1}, "unknown SAC setting(s) colour")):
+    for bad, words in (
+        ({"steps": "lots"}, "steps must be an integer"),
+        ({"hidden": 64}, "hidden must be a list"),
+        ({"colour": 1}, "unknown SAC setting(s) colour"),
+    ):
         run.config.write_text(json.dumps({"algo": "sac", "config": bad}))
         with pytest.raises(HelmsmanError, match="config.json") as info:
             spec.config_from_run(run.path)

@@ -1,4 +1,5 @@
-"""Tests for :mod:`helmsman.returns`: GAE and Monte-Carlo returns keep terminated and truncated apart."""
+"""Tests for :mod:`helmsman.returns`: GAE and Monte-Carlo returns keep terminated and truncated
+apart."""
 
 from __future__ import annotations
 
@@ -19,7 +20,8 @@ TRUNCATED = torch.tensor([[0.0], [0.0], [0.0], [1.0]])
 
 def test_gae_hand_computed_with_a_termination_and_a_truncation():
     adv, ret = gae(REWARDS, VALUES, NEXT_VALUES, TERMINATED, TRUNCATED, gamma=0.9, gae_lambda=0.5)
-    # deltas: 1 + .9*1 - .5 = 1.4 | 2 - 1 = 1.0 (no bootstrap) | 3 + .9*2 - 1.5 = 3.3 | 4 + .9*3 - 2 = 4.7
+    # deltas: 1 + .9*1 - .5 = 1.4 | 2 - 1 = 1.0 (no bootstrap) | 3 + .9*2 - 1.5 = 3.3 | 4 + .9*3 - 2
+    # = 4.7
     # A3 = 4.7 (truncation bootstraps from V(final obs), then the recursion is cut)
     # A2 = 3.3 + .45 * 4.7 = 5.415;  A1 = 1.0 (cut at the termination);  A0 = 1.4 + .45 * 1.0 = 1.85
     expected = torch.tensor([[1.85], [1.0], [5.415], [4.7]])
@@ -38,7 +40,10 @@ def test_rollout_end_bootstraps_from_the_next_value():
     r, v = torch.ones(2, 1), torch.zeros(2, 1)
     nv = torch.tensor([[0.0], [10.0]])  # the episode runs on after the rollout: V(next obs) = 10
     zeros = torch.zeros(2, 1)
-    assert discounted_returns(r, nv, zeros, zeros, 0.5)[:, 0].tolist() == [1 + 0.5 * (1 + 5.0), 1 + 5.0]
+    assert discounted_returns(r, nv, zeros, zeros, 0.5)[:, 0].tolist() == [
+        1 + 0.5 * (1 + 5.0),
+        1 + 5.0,
+    ]
     adv, _ = gae(r, v, nv, zeros, zeros, 0.5, 1.0)
     assert adv[:, 0].tolist() == [4.0, 6.0]
 
@@ -54,7 +59,9 @@ def test_gae_with_lambda_one_equals_monte_carlo_returns(seed):
     inside = (terminated + truncated)[:-1] == 0
     next_values[:-1] = torch.where(inside, values[1:], next_values[:-1])
     _, ret = gae(rewards, values, next_values, terminated, truncated, 0.97, 1.0)
-    torch.testing.assert_close(ret, discounted_returns(rewards, next_values, terminated, truncated, 0.97))
+    torch.testing.assert_close(
+        ret, discounted_returns(rewards, next_values, terminated, truncated, 0.97)
+    )
 
 
 def test_gae_independent_per_env_column():

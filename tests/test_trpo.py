@@ -33,7 +33,9 @@ def test_line_search_keeps_old_params_when_no_step_improves():
         tried.append(p.clone())
         return -1.0, 0.0
 
-    params, accepted, frac = trpo.line_search(evaluate, old, step, 0.0, max_kl=0.01, backtrack_iters=5)
+    params, accepted, frac = trpo.line_search(
+        evaluate, old, step, 0.0, max_kl=0.01, backtrack_iters=5
+    )
     assert not accepted and frac == 0.0 and torch.equal(params, old)
     assert len(tried) == 5
 
@@ -44,13 +46,23 @@ def test_line_search_rejects_improving_steps_outside_the_kl_bound():
     def evaluate(p):  # improvement grows with the step, KL = step^2
         return float(p), float(p) ** 2
 
-    params, accepted, frac = trpo.line_search(evaluate, old, step, 0.0, max_kl=0.25, backtrack_coef=0.5)
+    params, accepted, frac = trpo.line_search(
+        evaluate, old, step, 0.0, max_kl=0.25, backtrack_coef=0.5
+    )
     assert accepted and frac == 0.5 and torch.equal(params, torch.tensor([0.5]))
 
 
-def random_setup(seed: int, state_dependent_std: bool = False, squash: bool = False, dist: str = "gaussian"):
-    cfg = trpo.SPEC.make_config("Pendulum-v1", None, hidden=(16, 16), state_dependent_std=state_dependent_std, squash=squash,
-                                dist=dist)
+def random_setup(
+    seed: int, state_dependent_std: bool = False, squash: bool = False, dist: str = "gaussian"
+):
+    cfg = trpo.SPEC.make_config(
+        "Pendulum-v1",
+        None,
+        hidden=(16, 16),
+        state_dependent_std=state_dependent_std,
+        squash=squash,
+        dist=dist,
+    )
     torch.manual_seed(seed)
     agent = ActorCritic(OBS_DIM, ACT_DIM, LOW, HIGH, cfg)
     g = torch.Generator().manual_seed(seed)
@@ -58,13 +70,22 @@ def random_setup(seed: int, state_dependent_std: bool = False, squash: bool = Fa
     with torch.no_grad():
         dist = agent.actor.dist(obs)
         sample, log_prob = agent.actor.sample(dist)
-    adv = torch.randn(256, generator=g) + sample[:, 0]  # correlated with the action: a real gradient
+    adv = (
+        torch.randn(256, generator=g) + sample[:, 0]
+    )  # correlated with the action: a real gradient
     batch = RolloutBatch(obs, sample, log_prob, torch.zeros(256), adv, torch.zeros(256))
     return agent, batch, cfg
 
 
-@pytest.mark.parametrize("seed,sds,squash,dist", [(0, False, False, "gaussian"), (1, True, False, "gaussian"),
-                                                  (2, False, True, "gaussian"), (3, False, False, "beta")])
+@pytest.mark.parametrize(
+    "seed,sds,squash,dist",
+    [
+        (0, False, False, "gaussian"),
+        (1, True, False, "gaussian"),
+        (2, False, True, "gaussian"),
+        (3, False, False, "beta"),
+    ],
+)
 def test_trpo_step_never_exceeds_max_kl(seed, sds, squash, dist):
     agent, batch, cfg = random_setup(seed, sds, squash, dist)
     before = parameters_to_vector(agent.actor.parameters()).clone()

@@ -18,8 +18,8 @@ All three hold only their parameters: nothing is cached between calls, so the sa
 sampled, scored and differentiated in any order. Every method works on any batch shape, in
 float32 and float64, on CPU and CUDA; the dtype and device follow ``mean``.
 
-Shapes: ``mean, log_std, alpha, beta: [..., A]``; ``log_prob`` and ``entropy`` sum over the last (action)
-dimension and return ``[...]``.
+Shapes: ``mean, log_std, alpha, beta: [..., A]``; ``log_prob`` and ``entropy`` sum over the last
+(action) dimension and return ``[...]``.
 """
 
 from __future__ import annotations
@@ -67,7 +67,9 @@ class DiagGaussian:
         log_std_max: float = LOG_STD_MAX,
     ) -> None:
         if log_std_min > log_std_max:
-            raise ValueError(f"log_std_min ({log_std_min}) must not exceed log_std_max ({log_std_max}).")
+            raise ValueError(
+                f"log_std_min ({log_std_min}) must not exceed log_std_max ({log_std_max})."
+            )
         self.mean = mean
         self.log_std = torch.clamp(log_std, log_std_min, log_std_max).expand_as(mean)
         self.std = torch.exp(self.log_std)
@@ -77,16 +79,23 @@ class DiagGaussian:
         """The most likely value, ``mean``: ``[..., A]``."""
         return self.mean
 
-    def rsample(self, sample_shape: SampleShape = (), generator: torch.Generator | None = None) -> torch.Tensor:
-        """Reparameterized sample ``mean + std * eps``, ``eps ~ N(0, I)``: ``[*sample_shape, ..., A]``.
+    def rsample(
+        self, sample_shape: SampleShape = (), generator: torch.Generator | None = None
+    ) -> torch.Tensor:
+        """Reparameterized sample ``mean + std * eps``, ``eps ~ N(0, I)``: ``[*sample_shape, ...,
+        A]``.
 
         Gradients flow to ``mean`` and ``log_std`` (the pathwise estimator).
         """
         shape = torch.Size(sample_shape) + self.mean.shape
-        eps = torch.randn(shape, dtype=self.mean.dtype, device=self.mean.device, generator=generator)
+        eps = torch.randn(
+            shape, dtype=self.mean.dtype, device=self.mean.device, generator=generator
+        )
         return self.mean + self.std * eps
 
-    def sample(self, sample_shape: SampleShape = (), generator: torch.Generator | None = None) -> torch.Tensor:
+    def sample(
+        self, sample_shape: SampleShape = (), generator: torch.Generator | None = None
+    ) -> torch.Tensor:
         """Like :meth:`rsample` but detached from the graph."""
         with torch.no_grad():
             return self.rsample(sample_shape, generator)
@@ -138,10 +147,12 @@ class SquashedGaussian:
     ``jacobian`` picks how ``log(1 - tanh(u)^2)`` is computed:
 
     - ``"exact"`` (default): ``2 (log 2 - u - softplus(-2u))`` (computed in ``|u|``), an
-      identity that stays exact for any ``|u|`` (in float32 ``1 - tanh(u)^2`` rounds to 0 from ``|u| ~ 9`` on).
+      identity that stays exact for any ``|u|`` (in float32 ``1 - tanh(u)^2`` rounds to 0 from ``|u|
+      ~ 9`` on).
     - ``"epsilon"``: the seed's ``log(1 - tanh(u)^2 + 1e-6)``. It is biased upward: by
-      ``+3.7e-5`` at ``|u| = 2.5``, ``+5.5e-3`` at ``|u| = 5``, ``+4.8`` at ``|u| = 10``, and without bound beyond, where it
-      floors at ``log(1e-6) = -13.8`` while the true value falls like ``2 log 2 - 2|u|``.
+      ``+3.7e-5`` at ``|u| = 2.5``, ``+5.5e-3`` at ``|u| = 5``, ``+4.8`` at ``|u| = 10``, and
+      without bound beyond, where it floors at ``log(1e-6) = -13.8`` while the true value falls like
+      ``2 log 2 - 2|u|``.
     - ``"none"``: drops the tanh term (keeps ``log s``). This is *wrong* on purpose, for the
       missing-Jacobian study only.
     """
@@ -159,7 +170,11 @@ class SquashedGaussian:
         if jacobian not in ("exact", "epsilon", "none"):
             raise ValueError(f"jacobian must be 'exact', 'epsilon' or 'none', not {jacobian!r}.")
         self.base = DiagGaussian(mean, log_std, log_std_min, log_std_max)
-        if not isinstance(low, torch.Tensor) and not isinstance(high, torch.Tensor) and not high > low:
+        if (
+            not isinstance(low, torch.Tensor)
+            and not isinstance(high, torch.Tensor)
+            and not high > low
+        ):
             raise ValueError(f"high ({high}) must be strictly greater than low ({low}).")
         # Tensor bounds are not checked here: a check would cost a device sync on every call
         # in the training loop. helmsman.envs validates an environment's bounds once.
@@ -172,8 +187,12 @@ class SquashedGaussian:
         # Python-float bounds of [-1, 1] (what every actor uses): the affine map is the identity
         # and log s = 0, so squash and the log-det skip those operations (fewer kernels per
         # update; the values are the same, since tanh already lies in [-1, 1]).
-        self._unit = not isinstance(low, torch.Tensor) and not isinstance(high, torch.Tensor) \
-            and float(low) == -1.0 and float(high) == 1.0
+        self._unit = (
+            not isinstance(low, torch.Tensor)
+            and not isinstance(high, torch.Tensor)
+            and float(low) == -1.0
+            and float(high) == 1.0
+        )
 
     # -- the transform ---------------------------------------------------------------------
     def squash(self, u: torch.Tensor) -> torch.Tensor:
@@ -198,7 +217,8 @@ class SquashedGaussian:
         return torch.atanh(y)
 
     def log_abs_det_jacobian(self, u: torch.Tensor) -> torch.Tensor:
-        """Per-dimension ``log |da/du| = log s + log(1 - tanh(u)^2)``: ``[..., A]`` (see class doc)."""
+        """Per-dimension ``log |da/du| = log s + log(1 - tanh(u)^2)``: ``[..., A]`` (see class
+        doc)."""
         if self.jacobian == "exact":
             # 2 (log 2 - u - softplus(-2u)), written in |u| so that no softplus threshold
             # (torch switches to the linear branch at 20) drops a term for u < -10.
@@ -216,7 +236,8 @@ class SquashedGaussian:
         return self.base.log_prob(u) - self.log_abs_det_jacobian(u).sum(-1)
 
     def log_prob(self, action: torch.Tensor) -> torch.Tensor:
-        """``log pi(action)`` for an action from outside (replay buffer, dataset, rollout): ``[...]``.
+        """``log pi(action)`` for an action from outside (replay buffer, dataset, rollout):
+        ``[...]``.
 
         Inverts with :meth:`unsquash`. For actions drawn here, prefer the log-probability that
         :meth:`rsample` returns: it is scored on the very ``u`` that was drawn, with no
@@ -247,9 +268,13 @@ class SquashedGaussian:
         """
         base = self.base
         shape = torch.Size(sample_shape) + base.mean.shape
-        eps = torch.randn(shape, dtype=base.mean.dtype, device=base.mean.device, generator=generator)
+        eps = torch.randn(
+            shape, dtype=base.mean.dtype, device=base.mean.device, generator=generator
+        )
         u = base.mean + base.std * eps
-        log_prob = (-0.5 * eps.square() - base.log_std - 0.5 * _LOG_2PI - self.log_abs_det_jacobian(u)).sum(-1)
+        log_prob = (
+            -0.5 * eps.square() - base.log_std - 0.5 * _LOG_2PI - self.log_abs_det_jacobian(u)
+        ).sum(-1)
         return u, self.squash(u), log_prob
 
     def sample(
@@ -269,7 +294,8 @@ class SquashedGaussian:
         return self.squash(self.base.mean)
 
     def entropy(self, n_samples: int = 1, generator: torch.Generator | None = None) -> torch.Tensor:
-        """Monte-Carlo entropy ``-E[log pi(a)]`` from ``n_samples`` reparameterized draws: ``[...]``.
+        """Monte-Carlo entropy ``-E[log pi(a)]`` from ``n_samples`` reparameterized draws:
+        ``[...]``.
 
         There is no closed form. The estimate is unbiased and differentiable; its standard
         error falls as ``1 / sqrt(n_samples)``.
@@ -284,16 +310,20 @@ class SquashedGaussian:
 # are differences of lgamma and digamma values that grow like x log x, and their leading terms are
 # cancelled by hand below instead of in rounded arithmetic.
 _STIRLING_FROM = 10.0
-# lgamma(x) = (x - 1/2) log x - x + log(2 pi) / 2 + delta(x), delta(x) = sum_n B_2n / (2n (2n-1) x^(2n-1))
+# lgamma(x) = (x - 1/2) log x - x + log(2 pi) / 2 + delta(x), delta(x) = sum_n B_2n / (2n (2n-1)
+# x^(2n-1))
 _LGAMMA_CORRECTION = (1 / 12, -1 / 360, 1 / 1260, -1 / 1680, 1 / 1188, -691 / 360360, 1 / 156)
 # digamma(x) = log x - 1/(2x) - sum_n B_2n / (2n x^2n)
 _DIGAMMA_CORRECTION = (1 / 12, -1 / 120, 1 / 252, -1 / 240, 1 / 132, -691 / 32760, 1 / 12)
 
 
-def _select(mask: torch.Tensor, if_true: Callable[[], torch.Tensor], if_false: Callable[[], torch.Tensor]) -> torch.Tensor:
+def _select(
+    mask: torch.Tensor, if_true: Callable[[], torch.Tensor], if_false: Callable[[], torch.Tensor]
+) -> torch.Tensor:
     """``torch.where(mask, if_true(), if_false())``, computing on CPU only the sides some element
     takes (the same values and gradients; a policy's concentrations mostly sit in one branch, and
-    each side is dozens of small kernels). On an accelerator both are computed: asking ``mask.any()``
+    each side is dozens of small kernels). On an accelerator both are computed: asking
+    ``mask.any()``
     would wait for the device."""
     if mask.device.type == "cpu":
         if not bool(mask.any()):
@@ -323,13 +353,14 @@ def lbeta(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """``log B(a, b) = lgamma(a) + lgamma(b) - lgamma(a + b)`` for ``a, b > 0``, elementwise.
 
     The plain sum cancels: at ``a = b = 1000`` in float32 it subtracts lgamma values near 1.3e4
-    and keeps an error of about 1e-3 (a likelihood ratio off by 0.1% for the same policy). Past 10 the
-    Stirling forms are subtracted analytically instead (R's ``lbeta``, after TOMS 708): with
-    ``p = min(a, b)``, ``q = max(a, b)``,
+    and keeps an error of about 1e-3 (a likelihood ratio off by 0.1% for the same policy). Past 10
+    the Stirling forms are subtracted analytically instead (R's ``lbeta``, after TOMS 708): with ``p
+    = min(a, b)``, ``q = max(a, b)``,
 
     - ``p >= 10``: ``-log(q)/2 + log(2 pi)/2 + delta(p) + delta(q) - delta(p+q)
       + (p - 1/2) log(p/(p+q)) + q log1p(-p/(p+q))``,
-    - ``p < 10 <= q``: ``lgamma(p) + delta(q) - delta(p+q) + p - p log(p+q) + (q - 1/2) log1p(-p/(p+q))``,
+    - ``p < 10 <= q``: ``lgamma(p) + delta(q) - delta(p+q) + p - p log(p+q) + (q - 1/2)
+      log1p(-p/(p+q))``,
     - else the plain sum, whose terms stay below lgamma(20) = 39.
 
     Every branch is computed on arguments clamped into its own range, so the branches not
@@ -341,7 +372,13 @@ def lbeta(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
     def both_large() -> torch.Tensor:
         corr = _lgamma_correction(p) + _lgamma_correction(q) - _lgamma_correction(s)
-        return -0.5 * torch.log(q) + _HALF_LOG_2PI + corr + (p - 0.5) * torch.log(ps) + q * torch.log1p(-ps)
+        return (
+            -0.5 * torch.log(q)
+            + _HALF_LOG_2PI
+            + corr
+            + (p - 0.5) * torch.log(ps)
+            + q * torch.log1p(-ps)
+        )
 
     def one_large() -> torch.Tensor:
         p_small = p.clamp_max(_STIRLING_FROM)
@@ -352,19 +389,28 @@ def lbeta(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         p_small, q_small = p.clamp_max(_STIRLING_FROM), q.clamp_max(_STIRLING_FROM)
         return torch.lgamma(p_small) + torch.lgamma(q_small) - torch.lgamma(p_small + q_small)
 
-    return _select(p >= _STIRLING_FROM, both_large, lambda: _select(q >= _STIRLING_FROM, one_large, both_small))
+    return _select(
+        p >= _STIRLING_FROM, both_large, lambda: _select(q >= _STIRLING_FROM, one_large, both_small)
+    )
 
 
 def _digamma_gap(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """``digamma(x) - digamma(x + y)`` for ``x, y > 0``, elementwise, without the cancellation of
-    two large digamma values: from ``x >= 10`` on it is ``log1p(-y / (x + y)) - 1/(2x) + 1/(2(x + y))``
-    plus the difference of the series' tails (``y`` itself, not ``(x + y) - x``, which in float32
-    keeps only the bits of ``y`` that survive the rounding of ``x + y``)."""
+    two large digamma values: from ``x >= 10`` on it is
+    ``log1p(-y / (x + y)) - 1/(2x) + 1/(2(x + y))`` plus the difference of the series' tails (``y``
+    itself, not ``(x + y) - x``, which in float32 keeps only the bits of ``y`` that survive the
+    rounding of ``x + y``)."""
+
     def large() -> torch.Tensor:
         xl = x.clamp_min(_STIRLING_FROM)
         sl = xl + y
-        return (torch.log1p(-y / sl) - 0.5 / xl + 0.5 / sl
-                - _series(xl, _DIGAMMA_CORRECTION) / (xl * xl) + _series(sl, _DIGAMMA_CORRECTION) / (sl * sl))
+        return (
+            torch.log1p(-y / sl)
+            - 0.5 / xl
+            + 0.5 / sl
+            - _series(xl, _DIGAMMA_CORRECTION) / (xl * xl)
+            + _series(sl, _DIGAMMA_CORRECTION) / (sl * sl)
+        )
 
     return _select(x >= _STIRLING_FROM, large, lambda: torch.digamma(x) - torch.digamma(x + y))
 
@@ -381,8 +427,11 @@ def _lgamma_bregman(c: torch.Tensor, dc: torch.Tensor) -> torch.Tensor:
     """
     shift = torch.ceil(_STIRLING_FROM - torch.minimum(c, c + dc)).clamp_min(0.0).detach()
     out = torch.zeros_like(c + dc)
-    # concentrations > 0 need at most 10 shifts; on CPU only as many as the largest (no device to wait for)
-    shifts = int(shift.max()) if shift.device.type == "cpu" and shift.numel() else int(_STIRLING_FROM)
+    # concentrations > 0 need at most 10 shifts; on CPU only as many as the largest (no device to
+    # wait for)
+    shifts = (
+        int(shift.max()) if shift.device.type == "cpu" and shift.numel() else int(_STIRLING_FROM)
+    )
     for k in range(shifts):
         u = dc / (c + k)
         out = out + torch.where(k < shift, u - torch.log1p(u), torch.zeros_like(u))
@@ -403,7 +452,9 @@ class _BetaSample(Function):
     # forward and setup_context apart (and the whole draw an output, not differentiable): the form
     # torch.func transforms accept, so that --compile's traceable updates differentiate through it
     @staticmethod
-    def forward(concentration: torch.Tensor, generator: torch.Generator | None) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        concentration: torch.Tensor, generator: torch.Generator | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         xy = torch._sample_dirichlet(concentration, generator)  # [..., 2]: (x, 1 - x)
         return xy[..., 0], xy
 
@@ -417,7 +468,8 @@ class _BetaSample(Function):
         xy, concentration = ctx.saved_tensors
         total = concentration.sum(-1, keepdim=True).expand_as(concentration)
         grad = torch._dirichlet_grad(xy, concentration, total)
-        # torch.distributions.dirichlet's backward with the upstream gradient (grad_x, 0): only x is returned
+        # torch.distributions.dirichlet's backward with the upstream gradient (grad_x, 0): only x is
+        # returned
         upstream = torch.stack([grad_x, torch.zeros_like(grad_x)], -1)
         return grad * (upstream - (xy * upstream).sum(-1, keepdim=True)), None
 
@@ -456,13 +508,14 @@ class Beta:
     Exactly at a bound (``x = 0`` or ``1``) :meth:`log_prob_latent` is the exact limit: finite where
     the concentration on that side is 1 (``xlogy(alpha - 1, x)`` is 0 there), ``-inf`` where it is
     above 1 (the density is 0), never NaN; gradients there are not finite. Draws never reach a
-    bound: :meth:`rsample` clamps ``x`` to ``[tiny, 1 - eps/2]`` of its dtype (a move of at most 6e-8
-    in float32, in an event of probability about ``alpha * 6e-8`` per draw at the upper bound), so
-    the log-probability of every stored draw is finite.
+    bound: :meth:`rsample` clamps ``x`` to ``[tiny, 1 - eps/2]`` of its dtype (a move of at most
+    6e-8 in float32, in an event of probability about ``alpha * 6e-8`` per draw at the upper bound),
+    so the log-probability of every stored draw is finite.
 
     Numerics: ``log B``, the log-density, the entropy and the KL are differences of lgamma and
-    digamma values that grow like ``c log c``; past ``c = 10`` they are evaluated through the Stirling
-    series with the leading terms cancelled analytically (:func:`lbeta`, :meth:`log_prob_latent`,
+    digamma values that grow like ``c log c``; past ``c = 10`` they are evaluated through the
+    Stirling series with the leading terms cancelled analytically (:func:`lbeta`,
+    :meth:`log_prob_latent`,
     :meth:`entropy`, :meth:`kl`). Measured in float32 against a 40-digit mpmath reference at
     concentrations up to 3000: log-density within 1e-5, entropy 5e-6, KL 2e-5, where
     ``torch.distributions.Beta``'s plain formulas are 2e-3 to 5e-3 off (and its KL goes negative).
@@ -475,7 +528,11 @@ class Beta:
         low: float | torch.Tensor = -1.0,
         high: float | torch.Tensor = 1.0,
     ) -> None:
-        if not isinstance(low, torch.Tensor) and not isinstance(high, torch.Tensor) and not high > low:
+        if (
+            not isinstance(low, torch.Tensor)
+            and not isinstance(high, torch.Tensor)
+            and not high > low
+        ):
             raise ValueError(f"high ({high}) must be strictly greater than low ({low}).")
         self.alpha, self.beta = torch.broadcast_tensors(alpha, beta)
         # Tensor bounds are not checked (a device sync per call), as in SquashedGaussian.
@@ -493,7 +550,12 @@ class Beta:
     ) -> Beta:
         """``Beta(1 + softplus(raw_alpha), 1 + softplus(raw_beta))`` on ``[low, high]`` (Chou et al.
         2017): concentrations of at least 1 for any network output, a unimodal density."""
-        return cls(1.0 + torch.nn.functional.softplus(raw_alpha), 1.0 + torch.nn.functional.softplus(raw_beta), low, high)
+        return cls(
+            1.0 + torch.nn.functional.softplus(raw_alpha),
+            1.0 + torch.nn.functional.softplus(raw_beta),
+            low,
+            high,
+        )
 
     # -- the map -----------------------------------------------------------------------------
     def to_action(self, x: torch.Tensor) -> torch.Tensor:
@@ -502,18 +564,21 @@ class Beta:
         return torch.minimum(torch.maximum(self.low + self.width * x, self.low), self.high)
 
     def to_latent(self, action: torch.Tensor) -> torch.Tensor:
-        """``(action - low) / (high - low)``, clamped to ``[0, 1]``: the inverse of :meth:`to_action`."""
+        """``(action - low) / (high - low)``, clamped to ``[0, 1]``: the inverse of
+        :meth:`to_action`."""
         return ((action - self.low) / self.width).clamp(0.0, 1.0)
 
     def _from_centered(self, c: torch.Tensor) -> torch.Tensor:
-        """The action ``(high + low)/2 + (high - low)/2 * c`` for ``c`` in ``[-1, 1]``, inside the bounds."""
+        """The action ``(high + low)/2 + (high - low)/2 * c`` for ``c`` in ``[-1, 1]``, inside the
+        bounds."""
         action = (self.high + self.low) / 2.0 + self.width / 2.0 * c
         return torch.minimum(torch.maximum(action, self.low), self.high)
 
     # -- moments -----------------------------------------------------------------------------
     @property
     def mean(self) -> torch.Tensor:
-        """``E[a] = low + (high - low) alpha / (alpha + beta)``: ``[..., A]``. Always inside the open
+        """``E[a] = low + (high - low) alpha / (alpha + beta)``: ``[..., A]``. Always inside the
+        open
         interval, smooth in the parameters: the deterministic action of the on-policy Beta actor.
         Computed as ``c + s (alpha - beta) / (alpha + beta)``, exact at the centre."""
         a, b = self.alpha, self.beta
@@ -526,26 +591,33 @@ class Beta:
         that has no single mode). It reaches a bound as a concentration falls to 1."""
         a, b = self.alpha, self.beta
         denominator = a + b - 2.0
-        c = torch.where(denominator > 0, (a - b) / denominator.clamp_min(torch.finfo(a.dtype).tiny), torch.zeros_like(a))
+        c = torch.where(
+            denominator > 0,
+            (a - b) / denominator.clamp_min(torch.finfo(a.dtype).tiny),
+            torch.zeros_like(a),
+        )
         return self._from_centered(c.clamp(-1.0, 1.0))
 
     @property
     def variance(self) -> torch.Tensor:
-        """``Var[a] = (high - low)^2 alpha beta / ((alpha + beta)^2 (alpha + beta + 1))``: ``[..., A]``."""
+        """``Var[a] = (high - low)^2 alpha beta / ((alpha + beta)^2 (alpha + beta + 1))``: ``[...,
+        A]``."""
         a, b = self.alpha, self.beta
         s = a + b
         return self.width.square() * (a / s) * (b / s) / (s + 1.0)
 
     @property
     def log_std(self) -> torch.Tensor:
-        """``log sqrt(Var[a])``: ``[..., A]``, on the same scale as :class:`DiagGaussian`'s ``log_std``."""
+        """``log sqrt(Var[a])``: ``[..., A]``, on the same scale as :class:`DiagGaussian`'s
+        ``log_std``."""
         a, b = self.alpha, self.beta
         s = a + b
         return torch.log(self.width) + 0.5 * (torch.log(a / s) + torch.log(b / s) - torch.log1p(s))
 
     # -- densities ---------------------------------------------------------------------------
     def log_prob_latent(self, x: torch.Tensor) -> torch.Tensor:
-        """``log pi`` of the action ``to_action(x)``, evaluated at ``x: [..., A]`` in ``[0, 1]``: ``[...]``.
+        """``log pi`` of the action ``to_action(x)``, evaluated at ``x: [..., A]`` in ``[0, 1]``:
+        ``[...]``.
 
         ``xlogy(alpha - 1, x) + xlog1py(beta - 1, -x) - log B(alpha, beta) - log(high - low)``.
         Where both concentrations are 10 or more the first three terms are large and cancel
@@ -564,8 +636,13 @@ class Beta:
             m = al / sl
             xl = torch.where(large, x, m)
             corr = _lgamma_correction(al) + _lgamma_correction(bl) - _lgamma_correction(sl)
-            return ((al - 1.0) * _log_ratio(xl, m, xl - m) + (bl - 1.0) * _log_ratio(1.0 - xl, 1.0 - m, m - xl)
-                    + 0.5 * (3.0 * torch.log(sl) - torch.log(al) - torch.log(bl)) - _HALF_LOG_2PI - corr)
+            return (
+                (al - 1.0) * _log_ratio(xl, m, xl - m)
+                + (bl - 1.0) * _log_ratio(1.0 - xl, 1.0 - m, m - xl)
+                + 0.5 * (3.0 * torch.log(sl) - torch.log(al) - torch.log(bl))
+                - _HALF_LOG_2PI
+                - corr
+            )
 
         def direct() -> torch.Tensor:
             xs = torch.where(large, torch.full_like(x, 0.5), x)
@@ -583,11 +660,12 @@ class Beta:
         return self.log_prob_latent(self.to_latent(action))
 
     def entropy(self) -> torch.Tensor:
-        """Analytic differential entropy of the action, ``sum_i [H(x_i) + log(high_i - low_i)]``: ``[...]``.
+        """Analytic differential entropy of the action, ``sum_i [H(x_i) + log(high_i - low_i)]``:
+        ``[...]``.
 
-        ``H(x) = log B(a, b) - (a - 1) (psi(a) - psi(s)) - (b - 1) (psi(b) - psi(s))``, ``s = a + b``.
-        Where both are 10 or more it is the expansion with the large terms cancelled,
-        ``log(2 pi e a b / s^3) / 2 - 1/(2a) - 1/(2b) + 1/s + corr - (a - 1) (d'(a) - d'(s))
+        ``H(x) = log B(a, b) - (a - 1) (psi(a) - psi(s)) - (b - 1) (psi(b) - psi(s))``, ``s = a +
+        b``. Where both are 10 or more it is the expansion with the large terms cancelled, ``log(2
+        pi e a b / s^3) / 2 - 1/(2a) - 1/(2b) + 1/s + corr - (a - 1) (d'(a) - d'(s))
         - (b - 1) (d'(b) - d'(s))`` (``d, d'``: the Stirling tails of lgamma and digamma), a
         Gaussian's entropy plus small terms, as it should be.
         """
@@ -600,30 +678,43 @@ class Beta:
             al, bl = a.clamp_min(_STIRLING_FROM), b.clamp_min(_STIRLING_FROM)
             sl = al + bl
             corr = _lgamma_correction(al) + _lgamma_correction(bl) - _lgamma_correction(sl)
-            return (0.5 * (torch.log(al / sl) + torch.log(bl / sl) - torch.log(sl)) + _HALF_LOG_2PI + 0.5
-                    - 0.5 / al - 0.5 / bl + 1.0 / sl + corr
-                    - (al - 1.0) * (tail(al) - tail(sl)) - (bl - 1.0) * (tail(bl) - tail(sl)))
+            return (
+                0.5 * (torch.log(al / sl) + torch.log(bl / sl) - torch.log(sl))
+                + _HALF_LOG_2PI
+                + 0.5
+                - 0.5 / al
+                - 0.5 / bl
+                + 1.0 / sl
+                + corr
+                - (al - 1.0) * (tail(al) - tail(sl))
+                - (bl - 1.0) * (tail(bl) - tail(sl))
+            )
 
         def direct() -> torch.Tensor:
             return lbeta(a, b) - (a - 1.0) * _digamma_gap(a, b) - (b - 1.0) * _digamma_gap(b, a)
 
-        return (_select(torch.minimum(a, b) >= _STIRLING_FROM, expanded, direct) + torch.log(self.width)).sum(-1)
+        return (
+            _select(torch.minimum(a, b) >= _STIRLING_FROM, expanded, direct) + torch.log(self.width)
+        ).sum(-1)
 
     def kl(self, other: Beta) -> torch.Tensor:
-        """Analytic ``KL(self || other)`` summed over the action dimension: ``[...]`` (TRPO's constraint).
+        """Analytic ``KL(self || other)`` summed over the action dimension: ``[...]`` (TRPO's
+        constraint).
 
-        ``log B(a2, b2) - log B(a1, b1) + (a1 - a2) (psi(a1) - psi(s1)) + (b1 - b2) (psi(b1) - psi(s1))``,
-        the same for the actions as for ``x`` (the bounds of ``other`` are taken to be the same).
-        That sum subtracts ``log B`` values of up to several hundred (float32: 3e-4 off at
-        concentrations near 1000, and negative for nearby policies). It is computed instead as
-        the Bregman divergence of ``log B``, ``D(a2, a1) + D(b2, b1) - D(s2, s1)`` with ``D`` that of
-        lgamma (:func:`_lgamma_bregman`): each ``D`` is a sum of non-negative terms of the size of
-        the result, so the error is about ``eps (|a2 - a1| + |b2 - b1|)`` plus ``eps`` times the
+        ``log B(a2, b2) - log B(a1, b1) + (a1 - a2) (psi(a1) - psi(s1)) + (b1 - b2) (psi(b1) -
+        psi(s1))``, the same for the actions as for ``x`` (the bounds of ``other`` are taken to be
+        the same). That sum subtracts ``log B`` values of up to several hundred (float32: 3e-4 off
+        at concentrations near 1000, and negative for nearby policies). It is computed instead as
+        the Bregman divergence of ``log B``, ``D(a2, a1) + D(b2, b1) - D(s2, s1)`` with ``D`` that
+        of lgamma (:func:`_lgamma_bregman`): each ``D`` is a sum of non-negative terms of the size
+        of the result, so the error is about ``eps (|a2 - a1| + |b2 - b1|)`` plus ``eps`` times the
         KL, and it is 0 exactly for equal parameters.
         """
         a1, b1, a2, b2 = self.alpha, self.beta, other.alpha, other.beta
         da, db = a2 - a1, b2 - b1  # exact for nearby values (Sterbenz)
-        return (_lgamma_bregman(a1, da) + _lgamma_bregman(b1, db) - _lgamma_bregman(a1 + b1, da + db)).sum(-1)
+        return (
+            _lgamma_bregman(a1, da) + _lgamma_bregman(b1, db) - _lgamma_bregman(a1 + b1, da + db)
+        ).sum(-1)
 
     # -- sampling ----------------------------------------------------------------------------
     def rsample_latent(
@@ -644,11 +735,14 @@ class Beta:
     def rsample(
         self, sample_shape: SampleShape = (), generator: torch.Generator | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Reparameterized ``(action, log_prob)``, as :meth:`SquashedGaussian.rsample` returns them."""
+        """Reparameterized ``(action, log_prob)``, as :meth:`SquashedGaussian.rsample` returns
+        them."""
         _, action, log_prob = self.rsample_latent(sample_shape, generator)
         return action, log_prob
 
-    def sample_latent(self, sample_shape: SampleShape = (), generator: torch.Generator | None = None) -> torch.Tensor:
+    def sample_latent(
+        self, sample_shape: SampleShape = (), generator: torch.Generator | None = None
+    ) -> torch.Tensor:
         """A detached draw of ``x`` in ``(0, 1)``: ``[*S, ..., A]`` (what a rollout stores)."""
         with torch.no_grad():
             shape = torch.Size(sample_shape) + self.alpha.shape

@@ -35,7 +35,8 @@ def gae(
     ``A_t = delta_t + gamma lambda (1 - done_t) A_{t+1}`` with ``done = terminated or truncated``.
 
     Args:
-        rewards, values, next_values, terminated, truncated: ``[T, N]`` (flags as 0/1 floats or bools).
+        rewards, values, next_values, terminated, truncated: ``[T, N]`` (flags as 0/1 floats or
+        bools).
 
     Returns:
         ``(advantages, returns)``, each ``[T, N]``; ``returns = advantages + values`` (the value
@@ -76,7 +77,9 @@ def discounted_returns(
     for t in range(rewards.shape[0] - 1, -1, -1):
         # inside an episode continue with G_{t+1}; at a truncation with V(final obs); at a
         # termination with nothing
-        continuation = not_done[t] * following + truncated[t] * (1.0 - terminated[t]) * next_values[t]
+        continuation = (
+            not_done[t] * following + truncated[t] * (1.0 - terminated[t]) * next_values[t]
+        )
         returns[t] = rewards[t] + gamma * continuation
         following = returns[t]
     return returns
