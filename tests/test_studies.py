@@ -18,6 +18,7 @@ from helmsman.metrics import read_metrics
 from helmsman.studies import STUDIES, _report, main, study
 from helmsman.studies import entropy_collapse as ec
 from helmsman.studies import gradient_variance as gv
+from helmsman.studies._store import ResultStore
 
 
 def setup(family: str, dim: int, seed: int = 0):
@@ -363,7 +364,9 @@ def test_smoothness_quick_run(tmp_path, monkeypatch):
     assert all(rows[label].split("|")[5].strip() == "" for label in ("TD3", "SAC", "PPO"))  # no change vs itself
     assert rows["SAC + CAPS"].split("|")[5].strip().endswith("%")
     # each training's result keeps its second-half means beside its final evaluation
-    stored = json.loads((tmp_path / "results" / "TD3-Pendulum-v1-s0.json").read_text())
+    # all in one results file, none in the per-training files of the old layout
+    assert (tmp_path / "results.json").is_file() and not (tmp_path / "results").exists()
+    stored = ResultStore(tmp_path).get("TD3-Pendulum-v1-s0")
     history = [v for _, v in read_metrics(tmp_path / "runs" / "TD3-Pendulum-v1-s0")["eval/action_jerk"]]
     assert stored["late/action_jerk"] == pytest.approx(history[-1]) and "jerk, 2nd-half evals" in table
     # and the code it came from, which the report counts per env
@@ -406,24 +409,35 @@ def test_smoothness_quick_run(tmp_path, monkeypatch):
     monkeypatch.setattr(sm, "sb3_peer", no_training if sm.sb3_installed() else lambda *a, **kw: None)
     again = STUDIES["smoothness"].run(tmp_path, quick=True)
     assert again == table
-    # the filter rows' results are stored: the results folder alone (no runs) gives the same table
+    # a study folder of the old layout (a JSON file per training in results/) is read, and moved
+    # into the one file
+    store = ResultStore(tmp_path)
+    (tmp_path / "results" / "superseded").mkdir(parents=True)
+    for name in store:
+        (tmp_path / "results" / f"{name}.json").write_text(json.dumps(store.get(name), indent=1))
+    (tmp_path / "results" / "superseded" / "old-recipe1.json").write_text('{"eval/return": -1.0}')
+    (tmp_path / "results.json").unlink()
+    assert STUDIES["smoothness"].run(tmp_path, quick=True) == table
+    assert not (tmp_path / "results").exists() and ResultStore(tmp_path).get(name) == store.get(name)
+    assert ResultStore(tmp_path).superseded("old-recipe1") == {"eval/return": -1.0}
+    # the filter rows' results are stored: the results file alone (no runs) gives the same table
     shutil.rmtree(tmp_path / "runs")
     assert STUDIES["smoothness"].run(tmp_path, quick=True) == table
     # a filter row with neither its result nor its plain run's checkpoint trains that plain run, and only it
-    (tmp_path / "results" / f"TD3-{sm.slug(sm.FILTER)}-Pendulum-v1-s0.json").unlink()
+    ResultStore(tmp_path).pop(f"TD3-{sm.slug(sm.FILTER)}-Pendulum-v1-s0")
     trained = []
     monkeypatch.setattr(sm, "train_run", lambda out, algo, label, *a, **kw: trained.append(label) or real_train_run(out, algo, label, *a, **kw))
     STUDIES["smoothness"].run(tmp_path, quick=True)
     assert trained == ["TD3"]
-    assert (tmp_path / "results" / f"TD3-{sm.slug(sm.FILTER)}-Pendulum-v1-s0.json").exists()
-    # training a plain run again drops the filter result that measured the policy it replaces
-    sac_filter = tmp_path / "results" / f"SAC-{sm.slug(sm.FILTER)}-Pendulum-v1-s0.json"
-    assert sac_filter.exists()
-    sm.perform(tmp_path, sm.Task("Pendulum-v1", 0, "SAC", "sac"), quick=True)
-    assert not sac_filter.exists()
+    assert f"TD3-{sm.slug(sm.FILTER)}-Pendulum-v1-s0" in ResultStore(tmp_path)
+    # storing a plain run trained again drops the filter result that measured the policy it replaces
+    sac_filter, sac = f"SAC-{sm.slug(sm.FILTER)}-Pendulum-v1-s0", sm.Task("Pendulum-v1", 0, "SAC", "sac")
+    assert sac_filter in ResultStore(tmp_path)
+    sm.store_result(ResultStore(tmp_path), sac, sm.perform(tmp_path, sac, quick=True))
+    assert sac_filter not in ResultStore(tmp_path)
     # --report-only beside a study still training: a plain run without its final checkpoint yet
     # (its checkpoints folder made) leaves its filter row out instead of failing to load it
-    (tmp_path / "results" / f"PPO-{sm.slug(sm.FILTER)}-Pendulum-v1-s0.json").unlink()
+    ResultStore(tmp_path).pop(f"PPO-{sm.slug(sm.FILTER)}-Pendulum-v1-s0")
     shutil.rmtree(tmp_path / "runs" / "PPO-Pendulum-v1-s0", ignore_errors=True)
     (tmp_path / "runs" / "PPO-Pendulum-v1-s0" / "checkpoints").mkdir(parents=True)
     monkeypatch.setattr(sm, "train_run", no_training)
@@ -431,7 +445,7 @@ def test_smoothness_quick_run(tmp_path, monkeypatch):
               if line.startswith("| Pendulum-v1")}
     assert f"PPO + {sm.FILTER}" not in labels and "PPO" in labels
     # --report-only trains nothing: a missing result leaves its row out
-    (tmp_path / "results" / "SAC-CAPS-Pendulum-v1-s0.json").unlink()
+    ResultStore(tmp_path).pop("SAC-CAPS-Pendulum-v1-s0")
     monkeypatch.setattr(sm, "train_run", no_training)
     partial = STUDIES["smoothness"].run(tmp_path, quick=True, report_only=True)
     labels = {line.split("|")[2].strip() for line in partial.splitlines() if line.startswith("| Pendulum-v1")}
@@ -546,11 +560,10 @@ def test_smoothness_late_metrics_average_the_second_half_of_a_finished_run(tmp_p
 def test_smoothness_results_follow_their_caps_weights_when_a_default_moves(tmp_path, monkeypatch):
     from helmsman.studies import smoothness as sm
 
-    results, envs = tmp_path / "results", ("Pendulum-v1",)
-    results.mkdir()
+    store, envs = ResultStore(tmp_path), ("Pendulum-v1",)
 
     def put(name, value, **extra):
-        (results / f"{name}.json").write_text(json.dumps({"eval/return": value, **extra}))
+        store.put(name, {"eval/return": value, **extra})
 
     sac_default = ALGORITHMS["sac"].config.caps_default
     put("SAC-CAPS-Pendulum-v1-s0", -1.0, caps_weights=[sac_default] * 2)  # '+ CAPS' at the default of its time
@@ -558,24 +571,24 @@ def test_smoothness_results_follow_their_caps_weights_when_a_default_moves(tmp_p
     new = next(w for w in sm.CAPS_GRIDS["Pendulum-v1"]["sac"] if w != sac_default)
     old_name, new_name = (f"SAC-CAPSx{sm.slug(f'{w:g}')}-Pendulum-v1-s0" for w in (sac_default, new))
     put(new_name, -3.0)  # a grid weight: explicit, needs no record
-    assert sm.rehome(tmp_path, sm.plan(envs, [0]), envs, [0]) == []  # nothing moves at today's defaults
-    assert json.loads((results / "SAC-CAPS-Pendulum-v1-s0.json").read_text())["eval/return"] == -1.0
+    assert sm.rehome(store, sm.plan(envs, [0]), envs, [0]) == []  # nothing moves at today's defaults
+    assert store.get("SAC-CAPS-Pendulum-v1-s0")["eval/return"] == -1.0
     put("TD3-CAPS-Pendulum-v1-s0", -5.0, caps_weights=[0.5, 0.5])  # a weight no task trains now
     (tmp_path / "runs" / "TD3-CAPS-Pendulum-v1-s0").mkdir()
 
     monkeypatch.setattr(ALGORITHMS["sac"].config, "caps_default", new)  # the default moves to a grid weight
     tasks = sm.plan(envs, [0])
     assert new_name not in {t.name for t in tasks} and old_name in {t.name for t in tasks}
-    moves = sm.rehome(tmp_path, tasks, envs, [0])
-    read = {p.stem: json.loads(p.read_text()) for p in results.glob("*.json")}
+    moves = sm.rehome(store, tasks, envs, [0])
+    read = ResultStore(tmp_path).sections["trainings"]  # as written to the file
     assert read[old_name] == {"eval/return": -1.0, "caps_weights": [sac_default] * 2}
     assert read["SAC-CAPS-Pendulum-v1-s0"] == {"eval/return": -3.0, "caps_weights": [new] * 2}
     assert (tmp_path / "runs" / old_name).is_dir() and new_name not in read
     assert "TD3-CAPS-Pendulum-v1-s0" not in read  # trained anew, its result kept aside
-    assert json.loads((results / "superseded" / "TD3-CAPS-Pendulum-v1-s0-caps0.5-0.5.json").read_text())["eval/return"] == -5.0
+    assert ResultStore(tmp_path).superseded("TD3-CAPS-Pendulum-v1-s0-caps0.5-0.5")["eval/return"] == -5.0
     assert (tmp_path / "runs" / "superseded" / "TD3-CAPS-Pendulum-v1-s0-caps0.5-0.5").is_dir()  # its run, aside too
     assert not (tmp_path / "runs" / "TD3-CAPS-Pendulum-v1-s0").exists()  # so that it trains in a fresh folder
-    assert len(moves) == 3 and sm.rehome(tmp_path, tasks, envs, [0]) == []  # settled
+    assert len(moves) == 3 and sm.rehome(store, tasks, envs, [0]) == []  # settled
     # a training records the weights its name meant
     assert sm.Task("Pendulum-v1", 0, "SAC + CAPS", "sac", {"caps": True}).caps_weights == [new] * 2
     assert sm.Task("Pendulum-v1", 0, "SAC", "sac", {"noise": "pink"}).caps_weights == [0.0, 0.0]
@@ -587,20 +600,21 @@ def test_smoothness_peer_results_of_an_older_recipe_are_set_aside_and_trained_ag
     envs = ("Pendulum-v1",)
     tasks = sm.plan(envs, [0])
     sac, ppo = (next(t for t in tasks if t.peer and t.algo == algo) for algo in ("sac", "ppo"))
-    results = tmp_path / "results"
-    results.mkdir()
-    sm.result_path(tmp_path, sac).write_text(json.dumps({"eval/return": -170.0}))  # no recipe recorded: version 1
-    sm.result_path(tmp_path, ppo).write_text(json.dumps({"eval/return": -1500.0}))
-    moves = sm.old_peers_aside(tmp_path, tasks)
+    store = ResultStore(tmp_path)
+    store.put(sac.name, {"eval/return": -170.0})  # no recipe recorded: version 1
+    store.put(ppo.name, {"eval/return": -1500.0})
+    moves = sm.old_peers_aside(store, tasks)
     assert sm.PEER_RECIPES == {"sac": 1, "ppo": 2} and len(moves) == 1 and ppo.name in moves[0]
-    assert sm.result_path(tmp_path, sac).exists() and not sm.result_path(tmp_path, ppo).exists()
-    kept = results / "superseded" / f"{ppo.name}-recipe1.json"
-    assert json.loads(kept.read_text())["eval/return"] == -1500.0  # kept, not deleted
-    assert sm.old_peers_aside(tmp_path, tasks) == []  # settled
+    assert sac.name in ResultStore(tmp_path) and ppo.name not in ResultStore(tmp_path)
+    kept = ResultStore(tmp_path).superseded(f"{ppo.name}-recipe1")
+    assert kept["eval/return"] == -1500.0  # kept, not deleted
+    assert sm.old_peers_aside(store, tasks) == []  # settled
     # a peer trained now records its recipe, so it stays
     monkeypatch.setattr(sm, "sb3_peer", lambda *a: {k: 0.0 for k in sm.METRICS})
-    assert sm.perform(tmp_path, ppo, quick=True)["peer_recipe"] == 2
-    assert sm.old_peers_aside(tmp_path, tasks) == []
+    result = sm.perform(tmp_path, ppo, quick=True)
+    assert result["peer_recipe"] == 2
+    sm.store_result(store, ppo, result)
+    assert sm.old_peers_aside(store, tasks) == []
 
 
 def test_smoothness_ppo_peer_trains_with_helmsmans_normalization_schedule_and_gsde_settings(monkeypatch):
@@ -665,20 +679,20 @@ def test_smoothness_estimates_the_training_left_from_the_stored_runs(tmp_path):
     assert sm.run_seconds(tmp_path, tasks[first], results[first]) == 600.0
     seconds["TD3"] = 600.0
     pendulum_seed1 = [i for i, t in enumerate(tasks) if (t.env, t.seed) == ("Pendulum-v1", 1)]
-    line = sm.time_left_line(tmp_path, tasks, results, 2, pendulum_seed1)
+    store = ResultStore(tmp_path)
+    line = sm.time_left_line(store, tasks, results, 2, pendulum_seed1)
     assert line == (f"Training left: {len(pendulum_seed1)} trainings, about {sum(seconds.values()) / 2 / 3600:.1f} h at 2 jobs "
                     "(from the times of the stored runs of the same env and recipe, else algorithm, else of another env at the same budget).")
     # Hopper's trainings have no run of their env or budget (Pendulum's are shorter) to go by
-    everything = sm.time_left_line(tmp_path, tasks, results, 1)
+    everything = sm.time_left_line(store, tasks, results, 1)
     n_hopper = sum(t.env == "Hopper-v5" for t in tasks)
     assert everything.endswith(f", for {len(pendulum_seed1)} of them); {n_hopper} with no stored run of their algorithm at their budget to go by.")
     assert f"Training left: {len(pendulum_seed1) + n_hopper} trainings, about {sum(seconds.values()) / 3600:.1f} h at 1 job " in everything
     # a study of HalfCheetah alone goes by the stored Hopper runs (the same budget); its peers by helmsman's
     hopper_sac = sm.Task("Hopper-v5", 0, "SAC", "sac")
-    (tmp_path / "results").mkdir()
-    sm.result_path(tmp_path, hopper_sac).write_text(json.dumps({"seconds": 1234.0}))
+    store.put(hopper_sac.name, {"seconds": 1234.0})
     cheetah = sm.plan(("HalfCheetah-v5",), [0])
-    guesses = dict(zip((t.label for t in cheetah), sm.estimates(tmp_path, cheetah, [None] * len(cheetah)), strict=True))
+    guesses = dict(zip((t.label for t in cheetah), sm.estimates(store, cheetah, [None] * len(cheetah)), strict=True))
     assert guesses["SAC"] == guesses["SAC + CAPS"] == guesses["SB3 SAC + gSDE"] == 1234.0
     assert guesses["TD3"] is None and guesses["SB3 PPO + gSDE"] is None  # nothing of theirs stored at that budget
 
@@ -768,3 +782,30 @@ def test_smoothness_compares_a_row_with_plain_on_the_same_seeds():
                if line.startswith("| E ") and "CAPS" in line)
     cells = [c.strip() for c in row.split("|")[1:-1]]
     assert cells[4] == "-2.3% \u00b1 11.4" and cells[11] == f"{100 * (-150.0 + 110.0) / 110.0:+.1f}% (1 of 2 seeds)"  # no SE of 1
+
+
+def test_a_study_s_results_file_is_written_whole_and_moves_the_old_layout_in(tmp_path, monkeypatch):
+    import os
+
+    (tmp_path / "results" / "superseded").mkdir(parents=True)
+    (tmp_path / "results" / "a-s0.json").write_text(json.dumps({"eval/return": -1.5}))
+    (tmp_path / "results" / "superseded" / "a-s0-recipe1.json").write_text(json.dumps({"eval/return": -2.0}))
+    (tmp_path / "results" / "notes.txt").write_text("mine")  # not a result: left where it is
+    store = ResultStore(tmp_path)
+    assert store.get("a-s0") == {"eval/return": -1.5} and store.superseded("a-s0-recipe1") == {"eval/return": -2.0}
+    assert [p.name for p in store.migrated] == ["a-s0.json", "a-s0-recipe1.json"]
+    assert sorted(p.name for p in (tmp_path / "results").iterdir()) == ["notes.txt"]
+    assert json.loads((tmp_path / "results.json").read_text())["trainings"] == {"a-s0": {"eval/return": -1.5}}
+    store.put("b-s0", {"eval/return": 3.0, "caps_weights": [0.3, 0.3]})
+    lines = (tmp_path / "results.json").read_text().splitlines()
+    assert '  "b-s0": {"eval/return": 3.0, "caps_weights": [0.3, 0.3]}' in lines  # one result a line
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["results", "results.json"]  # no temporary left
+    # a write that fails midway leaves the previous file whole
+    before = (tmp_path / "results.json").read_text()
+    monkeypatch.setattr(os, "replace", lambda *a: (_ for _ in ()).throw(OSError("cut")))
+    with pytest.raises(OSError, match="cut"):
+        store.put("c-s0", {"eval/return": 0.0})
+    assert (tmp_path / "results.json").read_text() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["results", "results.json"]
+    monkeypatch.undo()
+    assert ResultStore(tmp_path).pop("a-s0") == {"eval/return": -1.5} and "a-s0" not in ResultStore(tmp_path)
