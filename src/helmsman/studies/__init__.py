@@ -67,14 +67,17 @@ class StudyArgs:
     envs: tuple[str, ...] = ()
     """Envs to run, for the studies that take a choice (smoothness); default: the study's own."""
     jobs: int = 1
-    """Trainings at a time, one torch thread each, for the studies that run them in parallel (smoothness)."""
+    """Trainings at a time, one torch thread each, for the studies that run them in parallel
+    (smoothness)."""
     report_only: tyro.conf.FlagCreatePairsOff[bool] = False
-    """Train nothing: write the report from the runs already stored, for the studies that store each (smoothness)."""
+    """Train nothing: write the report from the results already stored, for the studies that store
+    each (smoothness: its results.json)."""
     hours: float | None = None
     """Stop by this many hours from the start, for the studies that store each run (smoothness): a
-    training starts only where its estimated time fits (an SB3 peer, which cannot resume, with a margin;
-    the estimates, from the stored runs, scaled to this machine's pace once one of its trainings finished, a peer's never down),
-    and those in flight then checkpoint and stop (the same command resumes them)."""
+    training starts only where its estimated time fits (an SB3 peer, which cannot resume, with a
+    margin; the estimates, from the stored runs, scaled to this machine's pace once one of its
+    trainings finished, a peer's never down), and those in flight then checkpoint and stop (the
+    same command resumes them)."""
 
 
 def main(argv: list[str]) -> int:
@@ -107,11 +110,13 @@ def main(argv: list[str]) -> int:
         extra["jobs"] = args.jobs
     if args.report_only:
         if "report_only" not in inspect.signature(module.run).parameters:
-            raise HelmsmanError(f"the {args.name} study stores no runs to report on; drop --report-only.")
+            raise HelmsmanError(
+                f"the {args.name} study stores no runs to report on; drop --report-only.")
         extra["report_only"] = True
     if args.hours is not None:
         if "hours" not in inspect.signature(module.run).parameters:
-            raise HelmsmanError(f"the {args.name} study stores no runs to resume after a stop; drop --hours.")
+            raise HelmsmanError(
+                f"the {args.name} study stores no runs to resume after a stop; drop --hours.")
         if not args.hours > 0:
             raise HelmsmanError(f"--hours must be more than 0, got {args.hours:g}.")
         extra["hours"] = args.hours

@@ -17,7 +17,7 @@ import shutil
 import sys
 import time
 from collections.abc import Collection, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -75,10 +75,11 @@ def code_version() -> str:
 
     src = Path(helmsman.__file__).resolve().parent
     try:
-        rev = subprocess.run(["git", "-C", str(src), "rev-parse", "--short", "HEAD"],
-                             capture_output=True, text=True, timeout=10, check=True).stdout.strip()
-        changed = subprocess.run(["git", "-C", str(src), "status", "--porcelain", "--", "."],
-                                 capture_output=True, text=True, timeout=10, check=True).stdout.strip()
+        def git(*args: str) -> str:
+            return subprocess.run(["git", "-C", str(src), *args], capture_output=True, text=True,
+                                  timeout=10, check=True).stdout.strip()
+
+        rev, changed = git("rev-parse", "--short", "HEAD"), git("status", "--porcelain", "--", ".")
     except (OSError, subprocess.SubprocessError):
         return helmsman.__version__
     return rev + ("+changes" if changed else "")
@@ -113,6 +114,34 @@ def write_report(
     return path
 
 
+@dataclass(frozen=True)
+class StudyRun:
+    """One call of a study: its name, folder, flags and start, which its report states."""
+
+    name: str
+    out: Path
+    quick: bool
+    seed: int
+    started: float = field(default_factory=time.perf_counter)
+
+    def write(self, title: str, sections: Sequence[Section], measured: str,
+              command: str | None = None) -> Path:
+        """:func:`write_report` with the command that reproduces this call (``command``, where
+        the study takes more flags) and the time since it started."""
+        command = command or command_line(self.name, self.out, self.quick, self.seed)
+        return write_report(self.out, title, sections, measured=measured, command=command,
+                            seconds=time.perf_counter() - self.started)
+
+
+def settings_section(settings: dict[str, Any], preset: str) -> Section:
+    """The report section listing a training study's overrides of ``preset`` (say "each env's
+    own preset")."""
+    rows = [[k, str(v)] for k, v in settings.items()]
+    return ("Settings", f"Overrides of {preset} (learning rates and the rest come from it; every "
+            "run's full config is in runs/*/config.json):\n\n"
+            + markdown_table(["setting", "value"], rows))
+
+
 def log(message: str) -> None:
     """A progress line on stderr (stdout carries the study's table)."""
     print(message, file=sys.stderr, flush=True)
@@ -136,40 +165,21 @@ def save_figure(fig: Figure, path: str | os.PathLike, dpi: int = 110) -> Path:
     return path
 
 
-# -- training runs shared by the training studies -------------------------------------------------------
+# -- training runs shared by the training studies ------------------------------------------------
 def sac_settings(quick: bool) -> dict[str, Any]:
     """SAC overrides common to the training studies, sized for a shared 2-core CPU.
 
     Quick mode is a smoke test (a few seconds per run), not a measurement. Full mode uses
     64x64 networks and one torch thread (on shared cores one thread runs small networks
-    fastest, see benchmarks/RESULTS.md) so that a run of 10k Pendulum steps takes about a minute.
+    fastest, see benchmarks/RESULTS.md), so that a run of 10k Pendulum steps stays short.
     """
     common = dict(progress=False, tensorboard=False, threads=1)
-    if quick:
-        return dict(
-            common,
-            steps=600,
-            learning_starts=200,
-            hidden=(32, 32),
-            batch_size=64,
-            eval_every=300,
-            eval_episodes=1,
-            log_every=100,
-            buffer_size=600,
-            checkpoint_every=600,
-        )
-    return dict(
-        common,
-        steps=10_000,
-        learning_starts=1_000,
-        hidden=(64, 64),
-        batch_size=256,
-        eval_every=1_000,
-        eval_episodes=5,
-        log_every=500,
-        buffer_size=10_000,
-        checkpoint_every=10_000,
-    )
+    sizes = {  # quick, full
+        "steps": (600, 10_000), "learning_starts": (200, 1_000), "hidden": ((32, 32), (64, 64)),
+        "batch_size": (64, 256), "eval_every": (300, 1_000), "eval_episodes": (1, 5),
+        "log_every": (100, 500), "buffer_size": (600, 10_000), "checkpoint_every": (600, 10_000),
+    }
+    return dict(common, **{k: v[0 if quick else 1] for k, v in sizes.items()})
 
 
 @dataclass
@@ -200,23 +210,20 @@ class RunOutcome:
         pairs = self.metrics.get(key)
         return pairs[-1][1] if pairs else None
 
+    def best(self, key: str = "eval/return") -> float | None:
+        """The metric's highest logged value, or ``None``."""
+        pairs = self.metrics.get(key)
+        return max(v for _, v in pairs) if pairs else None
+
     def first_non_finite(self, keys: Sequence[str]) -> int | None:
         """The first step at which any of ``keys`` was logged as NaN or inf, or ``None``."""
         steps = [s for k in keys for s, v in self.metrics.get(k, []) if not math.isfinite(v)]
         return min(steps) if steps else None
 
 
-def train_run(
-    out: Path,
-    algo: Any,
-    label: str,
-    env: str,
-    seed: int,
-    settings: dict[str, Any],
-    resume_cut: bool = False,
-    deadline: float | None = None,
-    **overrides: Any,
-) -> RunOutcome:
+def train_run(out: Path, algo: Any, label: str, env: str, seed: int, settings: dict[str, Any],
+              resume_cut: bool = False, deadline: float | None = None,
+              **overrides: Any) -> RunOutcome:
     """Train ``algo`` through :func:`helmsman.train` into ``out/runs/LABEL-ENV-sSEED``; never
     raises for a run that breaks.
 
@@ -234,30 +241,23 @@ def train_run(
     the run stops as a Ctrl-C would, with a checkpoint, and the outcome says :attr:`RunOutcome.cut`
     (train it again with ``resume_cut`` to go on). Ctrl-C stops the whole study.
     """
-    import helmsman
     from helmsman.metrics import read_metrics
     from helmsman.runs import RunDir, RunLock
 
     run_dir = out / "runs" / f"{label}-{env}-s{seed}"
     values = {**settings, **overrides}
-    RunLock(RunDir(run_dir)).acquire().release(remove_if_empty=True)  # refused while another process trains there
+    # refused while another process trains there
+    RunLock(RunDir(run_dir)).acquire().release(remove_if_empty=True)
     resumed = resume_cut and cut_run(run_dir, algo, env, seed, values)
     if not resumed and run_dir.exists():
         shutil.rmtree(run_dir)
     t0, cut_at = time.perf_counter(), time.time()
-    policy, error, cut = None, None, False
-    callbacks = [] if deadline is None else [Deadline(deadline)]
+    if resumed:
+        log(f"  {label} {env} seed {seed}: resuming the run a cut left in {run_dir}")
+    policy, error, cut_step = None, None, None
     try:
-        if not resumed:
-            run = helmsman.train(algo, env, seed=seed, run_dir=str(run_dir), callbacks=callbacks, **values)
-        else:
-            log(f"  {label} {env} seed {seed}: resuming the run a cut left in {run_dir}")
-            bookkeeping = {k: values[k] for k in RESUME_SETTINGS if k in values}
-            run = helmsman.train(algo, resume=True, run_dir=str(run_dir), callbacks=callbacks, **bookkeeping)
-        by_deadline = run.interrupted and (run.stopped_by or "").startswith(f"{Deadline.__name__}.")
-        if run.interrupted and not by_deadline:
-            raise KeyboardInterrupt
-        cut = by_deadline and run.step < values.get("steps", math.inf)  # else it stopped at its end anyway
+        run, cut = _train(algo, env, seed, run_dir, values, resumed, deadline)
+        cut_step = run.step if cut else None
         policy = None if cut else run.policy
     except Exception as exc:  # a broken variant is a finding, not a crash of the study
         if not RunDir(run_dir).config.exists():
@@ -272,8 +272,32 @@ def train_run(
         walls = [w for w in row_walls(run_dir) if w < cut_at]
         seconds += max(walls) - min(walls) if walls else 0.0
     log(f"  {label} {env} seed {seed}: {seconds:.0f} s" + (f", stopped: {error}" if error else "")
-        + (f", cut at the deadline at step {run.step} (the same command resumes it)" if cut else ""))
-    return RunOutcome(label, env, seed, run_dir, metrics, policy, error, seconds, cut)
+        + (f", cut at the deadline at step {cut_step} (the same command resumes it)"
+           if cut_step is not None else ""))
+    return RunOutcome(label, env, seed, run_dir, metrics, policy, error, seconds,
+                      cut_step is not None)
+
+
+def _train(algo: Any, env: str, seed: int, run_dir: Path, values: dict[str, Any], resumed: bool,
+           deadline: float | None) -> tuple[Any, bool]:
+    """One :func:`helmsman.train` call of :func:`train_run`: a fresh run, or the resumption of a
+    cut one. Returns the run and whether it stopped at ``deadline`` short of its steps; a Ctrl-C
+    raises :class:`KeyboardInterrupt` (it stops the whole study)."""
+    import helmsman
+
+    callbacks = [] if deadline is None else [Deadline(deadline)]
+    if not resumed:
+        run = helmsman.train(algo, env, seed=seed, run_dir=str(run_dir), callbacks=callbacks,
+                             **values)
+    else:
+        bookkeeping = {k: values[k] for k in RESUME_SETTINGS if k in values}
+        run = helmsman.train(algo, resume=True, run_dir=str(run_dir), callbacks=callbacks,
+                             **bookkeeping)
+    by_deadline = run.interrupted and (run.stopped_by or "").startswith(f"{Deadline.__name__}.")
+    if run.interrupted and not by_deadline:
+        raise KeyboardInterrupt
+    # a run that reached its end as the deadline passed stopped at its end anyway
+    return run, by_deadline and run.step < values.get("steps", math.inf)
 
 
 class Deadline:
@@ -309,11 +333,13 @@ def cut_run(run_dir: Path, algo: Any, env: str, seed: int, values: dict[str, Any
     spec = get(algo) if isinstance(algo, str) else algo
     try:
         name, stored = read_config(run_dir)
-        wanted = json.loads(json.dumps(asdict(spec.make_config(env, "auto", seed=seed, run_dir=str(run_dir), **values))))
+        cfg = spec.make_config(env, "auto", seed=seed, run_dir=str(run_dir), **values)
+        wanted = json.loads(json.dumps(asdict(cfg)))
         step = int(load_checkpoint(run.last, spec.name)["loop"]["step"])
     except (HelmsmanError, OSError, ValueError, TypeError, KeyError):
         return False
-    ignored = {*RESUME_SETTINGS, "run_dir"}  # where it runs, not what: --out may be given another way
+    # where it runs, not what: --out may be given another way
+    ignored = {*RESUME_SETTINGS, "run_dir"}
     same = name == spec.name and {k: v for k, v in stored.items() if k not in ignored} == {
         k: v for k, v in wanted.items() if k not in ignored}
     return same and 0 < step < wanted["steps"]

@@ -1,4 +1,4 @@
-"""Discretization: continuous policies (SAC, TD3) against DQN over an action grid, K bins per dimension.
+"""Discretization: continuous policies (SAC, TD3) against DQN over a grid of K bins per dimension.
 
 The seed argues that discretizing actions fails twice: the joint action count ``K^m`` explodes
 with the action dimension ``m``, and a coarse grid (``K = 3``: hard left, centre, hard right)
@@ -18,14 +18,13 @@ drives the plant with bang-bang chatter. This study measures both.
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from helmsman.studies._report import (
-    command_line,
+    StudyRun,
     figure,
     image,
     log,
@@ -34,7 +33,6 @@ from helmsman.studies._report import (
     plot_runs,
     save_figure,
     train_run,
-    write_report,
 )
 
 NAME = "discretization"
@@ -57,7 +55,8 @@ def settings(quick: bool) -> dict[str, Any]:
     common = dict(progress=False, tensorboard=False, eval_episodes=10)
     if quick:
         return dict(common, steps=400, learning_starts=100, hidden=(16, 16), batch_size=32,
-                    eval_every=200, eval_episodes=1, log_every=100, buffer_size=400, checkpoint_every=400)
+                    eval_every=200, eval_episodes=1, log_every=100, buffer_size=400,
+                    checkpoint_every=400)
     return dict(common, steps=15_000, learning_starts=1_000, hidden=(256, 256), batch_size=256,
                 eval_every=1_500, log_every=500, buffer_size=100_000, checkpoint_every=15_000)
 
@@ -81,11 +80,13 @@ def count_table() -> str:
             verdict = "trains" if n <= MAX_ACTIONS else "refused"
             row.append(f"{n:,} ({head / 2**20:,.1f} MiB, {verdict})")
         rows.append(row)
-    return markdown_table(["env", "action dims m", *(f"K = {k}: K^m (Q head, dqn-grid)" for k in GRID_BINS)], rows)
+    headers = ["env", "action dims m", *(f"K = {k}: K^m (Q head, dqn-grid)" for k in GRID_BINS)]
+    return markdown_table(headers, rows)
 
 
 def trace(policy: Any, env_id: str, seed: int) -> np.ndarray:
-    """The deterministic actions ``[T, A]`` (env units) of one evaluation episode seeded ``seed``."""
+    """The deterministic actions ``[T, A]`` (env units) of one evaluation episode seeded
+    ``seed``."""
     from helmsman.envs import make_env
 
     env = make_env(env_id)
@@ -103,9 +104,8 @@ def trace(policy: Any, env_id: str, seed: int) -> np.ndarray:
 def run(out: Path, quick: bool = False, seed: int = 0) -> str:
     """Train every variant on both envs, write ``out/report.md`` with tables and plots, return the
     main table."""
-    t0 = time.perf_counter()
-    out = Path(out)
-    base = settings(quick)
+    study = StudyRun(NAME, Path(out), quick, seed)
+    out, base = study.out, settings(quick)
     lr = 1e-3  # the Pendulum presets' rate for all three algorithms; it serves Reacher too
     outcomes, traces = [], {}
     for env_id in ENVS:
@@ -117,7 +117,31 @@ def run(out: Path, quick: bool = False, seed: int = 0) -> str:
             outcomes.append(o)
             if o.policy is not None:
                 traces[(env_id, label)] = trace(o.policy, env_id, 1_000_000 + seed)
+    table = results_table(outcomes)
+    # Learning curves and smoothness over training, one figure per env.
+    panels = [("eval/return", "return"), ("eval/action_jerk", "|a_t - a_t-1|"),
+              ("eval/high_freq_power", "power share")]
+    figures = [image(plot_runs([o for o in outcomes if o.env == env_id], panels,
+                               out / f"curves-{env_id}.png",
+                               title=f"{env_id}: evaluation during training"), f"{env_id} curves")
+               for env_id in ENVS]
+    trace_png = plot_traces(traces, out / "action-traces.png")
+    sections = [
+        ("The joint action count K^m", count_table()),
+        ("Training at an equal budget", f"{base['steps']:,} env steps per run, seed {seed}, "
+         f"networks {'x'.join(map(str, base['hidden']))}, batch {base['batch_size']}, learning "
+         f"rate {lr:g}, {base['learning_starts']:,} random steps. Smoothness from the final "
+         f"evaluation (mean over its episodes).\n\n{table}\n\n" + "\n".join(figures)),
+        ("Action traces", "One deterministic evaluation episode per policy (reset seed "
+         f"{1_000_000 + seed}).\n\n{image(trace_png, 'action traces')}"),
+        ("Summary per policy", _summary(outcomes)),
+    ]
+    study.write("Study: discretized against continuous actions", sections, measured=__doc__ or "")
+    return table
 
+
+def results_table(outcomes: list) -> str:
+    """Each run's final evaluation: return, smoothness, its joint action count and wall time."""
     rows = []
     for o in outcomes:
         bins = dict(VARIANTS[[v[0] for v in VARIANTS].index(o.label)][2]).get("bins")
@@ -127,20 +151,13 @@ def run(out: Path, quick: bool = False, seed: int = 0) -> str:
             o.last("eval/return"), o.last("eval/action_jerk"), o.last("eval/sign_flip_rate"),
             o.last("eval/high_freq_power"), round(o.seconds),
         ])
-    table = markdown_table(
+    return markdown_table(
         ["env", "policy", "actions", "final eval return", "mean |a_t - a_t-1|", "sign-flip rate",
          "power above Nyquist/4", "wall s"], rows)
 
-    # Learning curves and smoothness over training, one figure per env.
-    figures = []
-    for env_id in ENVS:
-        mine = [o for o in outcomes if o.env == env_id]
-        path = plot_runs(mine, [("eval/return", "return"), ("eval/action_jerk", "|a_t - a_t-1|"),
-                                ("eval/high_freq_power", "power share")],
-                         out / f"curves-{env_id}.png", title=f"{env_id}: evaluation during training")
-        figures.append(image(path, f"{env_id} curves"))
 
-    # Action traces side by side: one row per env, one column per variant.
+def plot_traces(traces: dict[tuple[str, str], np.ndarray], path: Path) -> Path:
+    """Action traces side by side: one row per env, one column per variant."""
     fig, axes = figure(len(ENVS), len(VARIANTS), panel=(3.2, 2.2))
     for r, env_id in enumerate(ENVS):
         for c, (label, _, _) in enumerate(VARIANTS):
@@ -153,22 +170,7 @@ def run(out: Path, quick: bool = False, seed: int = 0) -> str:
             ax.set_xlabel("step")
             ax.grid(True, alpha=0.3)
     axes[0, 0].set_ylabel("action (env units)")
-    trace_png = save_figure(fig, out / "action-traces.png")
-
-    measured = __doc__ or ""
-    sections = [
-        ("The joint action count K^m", count_table()),
-        ("Training at an equal budget", f"{base['steps']:,} env steps per run, seed {seed}, networks "
-         f"{'x'.join(map(str, base['hidden']))}, batch {base['batch_size']}, learning rate {lr:g}, "
-         f"{base['learning_starts']:,} random steps. Smoothness from the final evaluation "
-         f"(mean over its episodes).\n\n{table}\n\n" + "\n".join(figures)),
-        ("Action traces", "One deterministic evaluation episode per policy (reset seed "
-         f"{1_000_000 + seed}).\n\n{image(trace_png, 'action traces')}"),
-        ("Summary per policy", _summary(outcomes)),
-    ]
-    write_report(out, "Study: discretized against continuous actions", sections, measured=measured,
-                 command=command_line(NAME, out, quick, seed), seconds=time.perf_counter() - t0)
-    return table
+    return save_figure(fig, path)
 
 
 def _summary(outcomes: list) -> str:
@@ -178,4 +180,5 @@ def _summary(outcomes: list) -> str:
         mine = [o for o in outcomes if o.label == label]
         rows.append([label, *(mean_std([o.last(k) for o in mine]) for k in
                               ("eval/action_jerk", "eval/sign_flip_rate", "eval/high_freq_power"))])
-    return markdown_table(["policy", "mean |a_t - a_t-1| over envs", "sign-flip rate", "power above Nyquist/4"], rows)
+    return markdown_table(["policy", "mean |a_t - a_t-1| over envs", "sign-flip rate",
+                           "power above Nyquist/4"], rows)

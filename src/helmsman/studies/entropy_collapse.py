@@ -18,7 +18,6 @@ step it broke at and why.
 from __future__ import annotations
 
 import math
-import time
 from pathlib import Path
 
 from helmsman.studies import _report
@@ -106,90 +105,55 @@ def first_difference(a: _report.RunOutcome, b: _report.RunOutcome) -> int | None
 
 def run(out: Path, quick: bool = False, seed: int = 0) -> str:
     """Train every (variant, seed), write ``out/report.md`` and plots, return the table."""
-    out = Path(out)
-    t0 = time.perf_counter()
+    study = _report.StudyRun(NAME, Path(out), quick, seed)
     env_id = "Pendulum-v1"
     n_seeds = 1 if quick else 3
     settings = _report.sac_settings(quick)
     outcomes = [
-        _report.train_run(out, "sac", label, env_id, s, settings, **overrides)
+        _report.train_run(study.out, "sac", label, env_id, s, settings, **overrides)
         for label, overrides in VARIANTS.items()
         for s in range(seed, seed + n_seeds)
     ]
-
-    headers = [
-        "variant",
-        "seeds",
-        "final log std",
-        "lowest log std",
-        "final entropy",
-        "final alpha",
-        "final return",
-        "best return",
-        "broke",
-        "differs from clamped",
+    table = final_table(outcomes)
+    curves = _report.plot_runs(
+        outcomes, PANELS, study.out / "curves.png", ncols=2,
+        title=f"SAC on {env_id}: log-std clamp and temperature",
+        dashed=[label for label in VARIANTS if label.startswith("no-clamp")], logy=["train/alpha"],
+    )
+    broken = [f"- {o.label} seed {o.seed}: {_broke(o)}" for o in outcomes if _broke(o)]
+    sections = [
+        ("Final values", table + "\n\nMean \u00b1 std over seeds (NaN/inf values left out, with "
+         "the count of those kept). Log std, entropy, alpha: the last logged training window; "
+         "lowest log std: the lowest window mean over training; return: the last evaluation "
+         "and the best one. The clamp's floor -20 is a standard deviation of 2e-9 on [-1, 1]. "
+         "'differs from clamped': per seed, the first logged step at which the unclamped run's "
+         "metrics differ from those of the clamped run with the same seed and alpha ('never': "
+         "the clamp did not act in that run)."),
+        ("Training curves", _report.image(curves, "training curves")),
+        ("Runs that broke", "\n".join(broken) or "None."),
+        _report.settings_section(settings, "Pendulum's preset"),
     ]
+    study.write("Entropy collapse: the log-std clamp", sections, measured=__doc__ or "")
+    return table
+
+
+def final_table(outcomes: list[_report.RunOutcome]) -> str:
+    """The final values per variant, mean +- std over seeds, with the runs that broke and where
+    each unclamped run first differs from its clamped twin."""
     rows = []
     for label in VARIANTS:
         sel = [o for o in outcomes if o.label == label]
         log_std = [o.curve("train/log_std_mean")[1] for o in sel]
-        best = [
-            max(v for _, v in o.metrics["eval/return"]) if o.metrics.get("eval/return") else None
-            for o in sel
-        ]
-        rows.append(
-            [
-                label,
-                len(sel),
-                _report.mean_std([o.last("train/log_std_mean") for o in sel]),
-                _report.mean_std([float(v.min()) if len(v) else None for v in log_std]),
-                _report.mean_std([o.last("train/entropy") for o in sel]),
-                _report.mean_std([o.last("train/alpha") for o in sel]),
-                _report.mean_std([o.last("eval/return") for o in sel]),
-                _report.mean_std(best),
-                sum(_broke(o) is not None for o in sel),
-                _twin_summary(label, sel, outcomes),
-            ]
-        )
-    table = _report.markdown_table(headers, rows)
-    curves = _report.plot_runs(
-        outcomes,
-        PANELS,
-        out / "curves.png",
-        ncols=2,
-        title=f"SAC on {env_id}: log-std clamp and temperature",
-        dashed=[label for label in VARIANTS if label.startswith("no-clamp")],
-        logy=["train/alpha"],
-    )
-    broken = [f"- {o.label} seed {o.seed}: {_broke(o)}" for o in outcomes if _broke(o)]
-    sections = [
-        (
-            "Final values",
-            table + "\n\nMean \u00b1 std over seeds (NaN/inf values left out, with the "
-            "count of those kept). Log std, entropy, alpha: the last logged training window; "
-            "lowest log std: the lowest window mean over training; return: the last evaluation "
-            "and the best one. The clamp's floor -20 is a standard deviation of 2e-9 on [-1, 1]. "
-            "'differs from clamped': per seed, the first logged step at which the unclamped run's "
-            "metrics differ from those of the clamped run with the same seed and alpha ('never': "
-            "the clamp did not act in that run).",
-        ),
-        ("Training curves", _report.image(curves, "training curves")),
-        ("Runs that broke", "\n".join(broken) or "None."),
-        (
-            "Settings",
-            "Overrides of Pendulum's preset (learning rates and the rest come from it; "
-            "every run's full config is in runs/*/config.json):\n\n"
-            + _report.markdown_table(
-                ["setting", "value"], [[k, str(v)] for k, v in settings.items()]
-            ),
-        ),
-    ]
-    _report.write_report(
-        out,
-        "Entropy collapse: the log-std clamp",
-        sections,
-        measured=__doc__ or "",
-        command=_report.command_line(NAME, out, quick, seed),
-        seconds=time.perf_counter() - t0,
-    )
-    return table
+        rows.append([
+            label, len(sel),
+            _report.mean_std([o.last("train/log_std_mean") for o in sel]),
+            _report.mean_std([float(v.min()) if len(v) else None for v in log_std]),
+            *(_report.mean_std([o.last(k) for o in sel])
+              for k in ("train/entropy", "train/alpha", "eval/return")),
+            _report.mean_std([o.best("eval/return") for o in sel]),
+            sum(_broke(o) is not None for o in sel),
+            _twin_summary(label, sel, outcomes),
+        ])
+    headers = ["variant", "seeds", "final log std", "lowest log std", "final entropy",
+               "final alpha", "final return", "best return", "broke", "differs from clamped"]
+    return _report.markdown_table(headers, rows)

@@ -32,7 +32,6 @@ errors. Score and pathwise estimates share the same draws.
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -366,8 +365,8 @@ def findings(rows: list[Row]) -> str:
 
 def run(out: Path, quick: bool = False, seed: int = 0) -> str:
     """Measure, write ``out/report.md`` with two PNG plots, and return the variance table."""
-    out = Path(out)
-    t0 = time.perf_counter()
+    study = _report.StudyRun(NAME, Path(out), quick, seed)
+    out = study.out
     dims = (1, 6, 17)  # 17: Humanoid's action dimension
     batches = (1, 16, 256) if quick else (1, 4, 16, 64, 256)
     reps = 300 if quick else 10_000
@@ -394,14 +393,8 @@ def run(out: Path, quick: bool = False, seed: int = 0) -> str:
         ),
         ("Bias check: |mean - closed form| (its sampling scale sqrt(var / R))", bias_table(rows)),
     ]
-    _report.write_report(
-        out,
-        "Gradient variance: score function versus pathwise",
-        sections,
-        measured=__doc__ or "",
-        command=_report.command_line(NAME, out, quick, seed),
-        seconds=time.perf_counter() - t0,
-    )
+    study.write("Gradient variance: score function versus pathwise", sections,
+                measured=__doc__ or "")
     return table
 
 

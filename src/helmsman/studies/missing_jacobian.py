@@ -25,7 +25,6 @@ reaches ``u`` (near 0 means the actor's gradient is saturated).
 from __future__ import annotations
 
 import dataclasses
-import time
 from pathlib import Path
 from typing import Any, Literal
 
@@ -106,8 +105,7 @@ def probe_policy(
 
 def run(out: Path, quick: bool = False, seed: int = 0) -> str:
     """Train every (env, variant, seed), write ``out/report.md`` and plots, return the table."""
-    out = Path(out)
-    t0 = time.perf_counter()
+    study = _report.StudyRun(NAME, Path(out), quick, seed)
     envs = ("Pendulum-v1",) if quick else ("Pendulum-v1", "InvertedPendulum-v5")
     n_seeds = {"Pendulum-v1": 1 if quick else 3, "InvertedPendulum-v5": 2}
     # The settings override each env's preset (so InvertedPendulum's MuJoCo preset does not
@@ -118,88 +116,52 @@ def run(out: Path, quick: bool = False, seed: int = 0) -> str:
     for env_id in envs:
         for variant in VARIANTS:
             for s in range(seed, seed + n_seeds[env_id]):
-                o = _report.train_run(out, STUDY_SAC, variant, env_id, s, settings, jacobian=variant)
+                o = _report.train_run(study.out, STUDY_SAC, variant, env_id, s, settings,
+                                      jacobian=variant)
                 outcomes.append(o)
                 if o.policy is not None:
                     probes[env_id, variant, s] = probe_policy(o.policy, env_id, 10_000 + s)
-
-    headers = [
-        "env",
-        "jacobian",
-        "seeds",
-        "final return",
-        "best return",
-        "mean |u|",
-        "saturation",
-        "entropy (scored)",
-        "entropy (exact)",
-        "mean da/du",
-        "failed",
+    table = final_table(outcomes, probes, envs)
+    figures = [
+        _report.plot_runs([o for o in outcomes if o.env == env_id], PANELS,
+                          study.out / f"curves-{env_id}.png",
+                          title=f"SAC on {env_id}: exact Jacobian vs none", logy=["train/alpha"])
+        for env_id in envs
     ]
-    rows, figures = [], []
+    failures = [f"- {o.label} {o.env} seed {o.seed}: {o.error}" for o in outcomes if o.error]
+    sections = [
+        ("Final values", table + "\n\nMean \u00b1 std over seeds. Return: the last evaluation and "
+         "the best one; |u| and saturation: the last logged training window (replay states); "
+         "entropies and da/du: the final policy probed after training (see above). Entropy in "
+         "nats on the normalized action space [-1, 1]^A, where the target entropy is -A."),
+        ("Training curves", "\n\n".join(_report.image(f, f.stem) for f in figures)),
+        ("Runs that failed", "\n".join(failures) or "None."),
+        _report.settings_section(settings, "each env's own preset"),
+    ]
+    study.write("Missing Jacobian: SAC with and without the tanh correction", sections,
+                measured=__doc__ or "")
+    return table
+
+
+def final_table(outcomes: list[_report.RunOutcome], probes: dict[tuple[str, str, int], dict],
+                envs: tuple[str, ...]) -> str:
+    """The final values per env and variant, mean +- std over seeds: returns, the last training
+    window's ``|u|`` and saturation, and the probe of the final policy."""
+    rows = []
     for env_id in envs:
         for variant in VARIANTS:
             sel = [o for o in outcomes if o.env == env_id and o.label == variant]
-            best = [
-                max(v for _, v in o.metrics["eval/return"])
-                if o.metrics.get("eval/return")
-                else None
-                for o in sel
-            ]
             probe = [probes.get((o.env, o.label, o.seed), {}) for o in sel]
-            rows.append(
-                [
-                    env_id,
-                    variant,
-                    len(sel),
-                    _report.mean_std([o.last("eval/return") for o in sel]),
-                    _report.mean_std(best),
-                    _report.mean_std([o.last("train/u_abs_mean") for o in sel]),
-                    _report.mean_std([o.last("train/saturation") for o in sel]),
-                    _report.mean_std([p.get("entropy_scored") for p in probe]),
-                    _report.mean_std([p.get("entropy_exact") for p in probe]),
-                    _report.mean_std([p.get("dadu") for p in probe]),
-                    sum(o.error is not None for o in sel),
-                ]
-            )
-        env_runs = [o for o in outcomes if o.env == env_id]
-        figures.append(
-            _report.plot_runs(
-                env_runs,
-                PANELS,
-                out / f"curves-{env_id}.png",
-                title=f"SAC on {env_id}: exact Jacobian vs none",
-                logy=["train/alpha"],
-            )
-        )
-    table = _report.markdown_table(headers, rows)
-
-    failures = [f"- {o.label} {o.env} seed {o.seed}: {o.error}" for o in outcomes if o.error]
-    sections = [
-        (
-            "Final values",
-            table + "\n\nMean \u00b1 std over seeds. Return: the last evaluation and "
-            "the best one; |u| and saturation: the last logged training window (replay states); "
-            "entropies and da/du: the final policy probed after training (see above). Entropy in "
-            "nats on the normalized action space [-1, 1]^A, where the target entropy is -A.",
-        ),
-        ("Training curves", "\n\n".join(_report.image(f, f.stem) for f in figures)),
-        ("Runs that failed", "\n".join(failures) or "None."),
-        (
-            "Settings",
-            "Overrides of each env's own preset (learning rates and the rest come from "
-            "it; every run's full config is in runs/*/config.json):\n\n"
-            + _report.markdown_table(
-                ["setting", "value"], [[k, str(v)] for k, v in settings.items()]
-            ),
-        ),
-    ]
-    _report.write_report(
-        out,
-        "Missing Jacobian: SAC with and without the tanh correction",
-        sections,
-        measured=__doc__ or "",
-        command=_report.command_line(NAME, out, quick, seed),
-        seconds=time.perf_counter() - t0,
-    )
-    return table
+            rows.append([
+                env_id, variant, len(sel),
+                _report.mean_std([o.last("eval/return") for o in sel]),
+                _report.mean_std([o.best("eval/return") for o in sel]),
+                *(_report.mean_std([o.last(k) for o in sel])
+                  for k in ("train/u_abs_mean", "train/saturation")),
+                *(_report.mean_std([p.get(k) for p in probe])
+                  for k in ("entropy_scored", "entropy_exact", "dadu")),
+                sum(o.error is not None for o in sel),
+            ])
+    headers = ["env", "jacobian", "seeds", "final return", "best return", "mean |u|", "saturation",
+               "entropy (scored)", "entropy (exact)", "mean da/du", "failed"]
+    return _report.markdown_table(headers, rows)
