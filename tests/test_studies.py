@@ -220,8 +220,11 @@ class StopAtCheckpoint:
 
 
 def wall_times(run_dir: Path, upto: int) -> list[str]:
-    return [line.split(",")[1] for line in (run_dir / "metrics.csv").read_text().splitlines()[1:]
-            if int(line.split(",")[0]) <= upto]
+    return [
+        line.split(",")[1]
+        for line in (run_dir / "metrics.csv").read_text().splitlines()[1:]
+        if int(line.split(",")[0]) <= upto
+    ]
 
 
 @pytest.mark.parametrize("algo", ["sac", "ppo"])
@@ -232,23 +235,40 @@ def test_a_cut_study_run_resumes_exactly_where_it_was_cut(tmp_path, monkeypatch,
     quick = smoothness.settings(algo, "Pendulum-v1", quick=True)
     steps = quick["steps"]
     settings = {**quick, "threads": 1, "eval_every": steps // 2}
-    whole = _report.train_run(tmp_path / "whole", algo, "cut", "Pendulum-v1", 0, {**settings, "checkpoint_every": steps})
+    whole = _report.train_run(
+        tmp_path / "whole", algo, "cut", "Pendulum-v1", 0, {**settings, "checkpoint_every": steps}
+    )
     settings["checkpoint_every"] = steps // 2  # the study's: a checkpoint at every evaluation
     run_dir = tmp_path / "cut" / "runs" / "cut-Pendulum-v1-s0"
-    cut = helmsman.train(algo, "Pendulum-v1", seed=0, run_dir=str(run_dir), callbacks=[StopAtCheckpoint()], **settings)
+    cut = helmsman.train(
+        algo,
+        "Pendulum-v1",
+        seed=0,
+        run_dir=str(run_dir),
+        callbacks=[StopAtCheckpoint()],
+        **settings,
+    )
     assert cut.interrupted and cut.step < steps
     assert _report.cut_run(run_dir, algo, "Pendulum-v1", 0, settings)
-    assert not _report.cut_run(run_dir, algo, "Pendulum-v1", 1, settings)  # another seed is another training
-    monkeypatch.chdir(tmp_path)  # the same folder named relative to the working directory is the same run
+    assert not _report.cut_run(
+        run_dir, algo, "Pendulum-v1", 1, settings
+    )  # another seed is another training
+    monkeypatch.chdir(
+        tmp_path
+    )  # the same folder named relative to the working directory is the same run
     assert _report.cut_run(Path("cut/runs/cut-Pendulum-v1-s0"), algo, "Pendulum-v1", 0, settings)
     before = wall_times(run_dir, cut.step)
-    resumed = _report.train_run(tmp_path / "cut", algo, "cut", "Pendulum-v1", 0, settings, resume_cut=True)
+    resumed = _report.train_run(
+        tmp_path / "cut", algo, "cut", "Pendulum-v1", 0, settings, resume_cut=True
+    )
     assert resumed.error is None
     assert wall_times(run_dir, cut.step) == before  # continued, not trained again
     # the same evaluations as the run that was never cut (nor checkpointed on the way)
     assert resumed.metrics["eval/return"] == whole.metrics["eval/return"]
     assert resumed.metrics["eval/action_jerk"] == whole.metrics["eval/action_jerk"]
-    assert not _report.cut_run(run_dir, algo, "Pendulum-v1", 0, settings)  # finished: nothing to resume
+    assert not _report.cut_run(
+        run_dir, algo, "Pendulum-v1", 0, settings
+    )  # finished: nothing to resume
 
 
 def test_a_cut_run_of_other_settings_is_trained_afresh_and_a_busy_one_refused(tmp_path):
@@ -257,7 +277,14 @@ def test_a_cut_run_of_other_settings_is_trained_afresh_and_a_busy_one_refused(tm
 
     settings = {**_report.sac_settings(quick=True), "checkpoint_every": 300}
     run_dir = tmp_path / "runs" / "other-Pendulum-v1-s0"
-    helmsman.train("sac", "Pendulum-v1", seed=0, run_dir=str(run_dir), callbacks=[StopAtCheckpoint()], **settings)
+    helmsman.train(
+        "sac",
+        "Pendulum-v1",
+        seed=0,
+        run_dir=str(run_dir),
+        callbacks=[StopAtCheckpoint()],
+        **settings,
+    )
     before = wall_times(run_dir, 300)
     other = {**settings, "batch_size": 32}
     assert not _report.cut_run(run_dir, "sac", "Pendulum-v1", 0, other)
@@ -335,7 +362,8 @@ def test_discretization_quick_run(tmp_path):
     pusher = next(line for line in report.splitlines() if line.startswith("| Pusher"))
     assert "2,187" in pusher and "19,487,171" in pusher and "refused" in pusher
     assert {"action-traces.png", "curves-Pendulum-v1.png", "curves-Reacher-v5.png"} <= {
-        p.name for p in tmp_path.glob("*.png")}
+        p.name for p in tmp_path.glob("*.png")
+    }
 
 
 def test_discretization_counts_match_dqn_grid_refusal():
@@ -357,18 +385,28 @@ def test_smoothness_quick_run(tmp_path, monkeypatch):
     from helmsman.studies import smoothness as sm
 
     table = STUDIES["smoothness"].run(tmp_path, quick=True, jobs=2)  # two worker processes
-    rows = {line.split("|")[2].strip(): line for line in table.splitlines() if line.startswith("| Pendulum-v1")}
+    rows = {
+        line.split("|")[2].strip(): line
+        for line in table.splitlines()
+        if line.startswith("| Pendulum-v1")
+    }
     assert {v.label for v in sm.VARIANTS} <= set(rows)
     # the filtered policy is the plain one evaluated behind the filter: no run of its own
     assert not any("lowpass" in p.name for p in (tmp_path / "runs").iterdir())
-    assert all(rows[label].split("|")[5].strip() == "" for label in ("TD3", "SAC", "PPO"))  # no change vs itself
+    assert all(
+        rows[label].split("|")[5].strip() == "" for label in ("TD3", "SAC", "PPO")
+    )  # no change vs itself
     assert rows["SAC + CAPS"].split("|")[5].strip().endswith("%")
     # each training's result keeps its second-half means beside its final evaluation
     # all in one results file, none in the per-training files of the old layout
     assert (tmp_path / "results.json").is_file() and not (tmp_path / "results").exists()
     stored = ResultStore(tmp_path).get("TD3-Pendulum-v1-s0")
-    history = [v for _, v in read_metrics(tmp_path / "runs" / "TD3-Pendulum-v1-s0")["eval/action_jerk"]]
-    assert stored["late/action_jerk"] == pytest.approx(history[-1]) and "jerk, 2nd-half evals" in table
+    history = [
+        v for _, v in read_metrics(tmp_path / "runs" / "TD3-Pendulum-v1-s0")["eval/action_jerk"]
+    ]
+    assert (
+        stored["late/action_jerk"] == pytest.approx(history[-1]) and "jerk, 2nd-half evals" in table
+    )
     # and the code it came from, which the report counts per env
     from helmsman.studies._report import code_version
 
@@ -378,7 +416,10 @@ def test_smoothness_quick_run(tmp_path, monkeypatch):
     # and the CPU it ran on: another CPU's kernels round differently, so it is another draw
     from helmsman.studies._report import cpu_model
 
-    assert stored["cpu"] == cpu_model() and f"CPUs of the results: Pendulum-v1: {cpu_model()} (" in table
+    assert (
+        stored["cpu"] == cpu_model()
+        and f"CPUs of the results: Pendulum-v1: {cpu_model()} (" in table
+    )
     # the SB3 peers train only where Stable-Baselines3 is installed (the 'bench' extra, not 'dev');
     # without it the report counts them as missing and says how to get them
     n_trainings, peers = len(sm.plan(("Pendulum-v1",), [0])), len(sm.PEERS)
@@ -386,19 +427,30 @@ def test_smoothness_quick_run(tmp_path, monkeypatch):
         assert f"Trainings stored: Pendulum-v1: {n_trainings} of {n_trainings}." in table
     else:
         assert f"Trainings stored: Pendulum-v1: {n_trainings - peers} of {n_trainings} " in table
-        assert f"The {peers} SB3 peer trainings need Stable-Baselines3, which is not installed" in table
+        assert (
+            f"The {peers} SB3 peer trainings need Stable-Baselines3, which is not installed"
+            in table
+        )
         assert not any(line.startswith("| Pendulum-v1 | SB3") for line in table.splitlines())
         assert "Training left" not in table  # nothing this machine can train is left
     assert (tmp_path / "report.md").exists() and (tmp_path / "return-vs-jerk.png").exists()
     grid = (tmp_path / "report.md").read_text().split("## CAPS weights")[1]
-    for algo, weights in sm.CAPS_GRIDS["Pendulum-v1"].items():  # plain (0), --caps's default and the grid's weights, per algorithm
-        found = {line.split("|")[3].strip() for line in grid.splitlines()
-                 if [c.strip() for c in line.split("|")[1:3]] == ["Pendulum-v1", algo.upper()]}
+    for algo, weights in sm.CAPS_GRIDS[
+        "Pendulum-v1"
+    ].items():  # plain (0), --caps's default and the grid's weights, per algorithm
+        found = {
+            line.split("|")[3].strip()
+            for line in grid.splitlines()
+            if [c.strip() for c in line.split("|")[1:3]] == ["Pendulum-v1", algo.upper()]
+        }
         default = ALGORITHMS[algo].config.caps_default  # the '+ CAPS' runs
         assert found == {f"{w:g}" for w in (0.0, default, *weights)}, (algo, found)
     # one best weight per algorithm (the plain one always qualifies)
     rows = [line for line in grid.splitlines() if line.startswith("| ")]
-    assert sum(line.split("|")[-2].strip() == "best" for line in rows) == len(sm.CAPS_GRIDS["Pendulum-v1"])
+    assert sum(line.split("|")[-2].strip() == "best" for line in rows) == len(
+        sm.CAPS_GRIDS["Pendulum-v1"]
+    )
+
     # a rerun (as after a cut) reads the finished runs instead of training them again
     def no_training(*args, **kwargs):
         raise AssertionError("a finished run was trained again")
@@ -406,7 +458,9 @@ def test_smoothness_quick_run(tmp_path, monkeypatch):
     real_train_run = sm.train_run
     monkeypatch.setattr(sm, "train_run", no_training)
     # the SB3 peers' results are stored too (without SB3 a rerun asks for them again, and gets none)
-    monkeypatch.setattr(sm, "sb3_peer", no_training if sm.sb3_installed() else lambda *a, **kw: None)
+    monkeypatch.setattr(
+        sm, "sb3_peer", no_training if sm.sb3_installed() else lambda *a, **kw: None
+    )
     again = STUDIES["smoothness"].run(tmp_path, quick=True)
     assert again == table
     # a study folder of the old layout (a JSON file per training in results/) is read, and moved
@@ -418,20 +472,32 @@ def test_smoothness_quick_run(tmp_path, monkeypatch):
     (tmp_path / "results" / "superseded" / "old-recipe1.json").write_text('{"eval/return": -1.0}')
     (tmp_path / "results.json").unlink()
     assert STUDIES["smoothness"].run(tmp_path, quick=True) == table
-    assert not (tmp_path / "results").exists() and ResultStore(tmp_path).get(name) == store.get(name)
+    assert not (tmp_path / "results").exists() and ResultStore(tmp_path).get(name) == store.get(
+        name
+    )
     assert ResultStore(tmp_path).superseded("old-recipe1") == {"eval/return": -1.0}
     # the filter rows' results are stored: the results file alone (no runs) gives the same table
     shutil.rmtree(tmp_path / "runs")
     assert STUDIES["smoothness"].run(tmp_path, quick=True) == table
-    # a filter row with neither its result nor its plain run's checkpoint trains that plain run, and only it
+    # a filter row with neither its result nor its plain run's checkpoint trains that plain run,
+    # and only it
     ResultStore(tmp_path).pop(f"TD3-{sm.slug(sm.FILTER)}-Pendulum-v1-s0")
     trained = []
-    monkeypatch.setattr(sm, "train_run", lambda out, algo, label, *a, **kw: trained.append(label) or real_train_run(out, algo, label, *a, **kw))
+    monkeypatch.setattr(
+        sm,
+        "train_run",
+        lambda out, algo, label, *a, **kw: (
+            trained.append(label) or real_train_run(out, algo, label, *a, **kw)
+        ),
+    )
     STUDIES["smoothness"].run(tmp_path, quick=True)
     assert trained == ["TD3"]
     assert f"TD3-{sm.slug(sm.FILTER)}-Pendulum-v1-s0" in ResultStore(tmp_path)
     # storing a plain run trained again drops the filter result that measured the policy it replaces
-    sac_filter, sac = f"SAC-{sm.slug(sm.FILTER)}-Pendulum-v1-s0", sm.Task("Pendulum-v1", 0, "SAC", "sac")
+    sac_filter, sac = (
+        f"SAC-{sm.slug(sm.FILTER)}-Pendulum-v1-s0",
+        sm.Task("Pendulum-v1", 0, "SAC", "sac"),
+    )
     assert sac_filter in ResultStore(tmp_path)
     sm.store_result(ResultStore(tmp_path), sac, sm.perform(tmp_path, sac, quick=True))
     assert sac_filter not in ResultStore(tmp_path)
@@ -441,18 +507,27 @@ def test_smoothness_quick_run(tmp_path, monkeypatch):
     shutil.rmtree(tmp_path / "runs" / "PPO-Pendulum-v1-s0", ignore_errors=True)
     (tmp_path / "runs" / "PPO-Pendulum-v1-s0" / "checkpoints").mkdir(parents=True)
     monkeypatch.setattr(sm, "train_run", no_training)
-    labels = {line.split("|")[2].strip() for line in STUDIES["smoothness"].run(tmp_path, quick=True, report_only=True).splitlines()
-              if line.startswith("| Pendulum-v1")}
+    labels = {
+        line.split("|")[2].strip()
+        for line in STUDIES["smoothness"].run(tmp_path, quick=True, report_only=True).splitlines()
+        if line.startswith("| Pendulum-v1")
+    }
     assert f"PPO + {sm.FILTER}" not in labels and "PPO" in labels
     # --report-only trains nothing: a missing result leaves its row out
     ResultStore(tmp_path).pop("SAC-CAPS-Pendulum-v1-s0")
     monkeypatch.setattr(sm, "train_run", no_training)
     partial = STUDIES["smoothness"].run(tmp_path, quick=True, report_only=True)
-    labels = {line.split("|")[2].strip() for line in partial.splitlines() if line.startswith("| Pendulum-v1")}
+    labels = {
+        line.split("|")[2].strip()
+        for line in partial.splitlines()
+        if line.startswith("| Pendulum-v1")
+    }
     assert "SAC + CAPS" not in labels and "SAC" in labels and f"SAC + {sm.FILTER}" in labels
     stored = n_trainings - 1 - (0 if sm.sb3_installed() else peers)
     assert f"Pendulum-v1: {stored} of {n_trainings} (seed 0 {stored}/{n_trainings})." in partial
-    assert "Training left: 1 training, about " in partial and "no stored run" not in partial  # SAC's other runs go by
+    assert (
+        "Training left: 1 training, about " in partial and "no stored run" not in partial
+    )  # SAC's other runs go by
 
 
 def test_report_only_is_refused_by_a_study_that_stores_no_runs(tmp_path):
@@ -460,8 +535,13 @@ def test_report_only_is_refused_by_a_study_that_stores_no_runs(tmp_path):
         main(["missing-jacobian", "--out", str(tmp_path), "--quick", "--report-only"])
 
 
-@pytest.mark.parametrize("hours, match", [("1", "stores no runs to resume after a stop; drop --hours"),
-                                          ("0", "--hours must be more than 0, got 0")])
+@pytest.mark.parametrize(
+    "hours, match",
+    [
+        ("1", "stores no runs to resume after a stop; drop --hours"),
+        ("0", "--hours must be more than 0, got 0"),
+    ],
+)
 def test_hours_are_refused_where_nothing_resumes_and_when_not_positive(tmp_path, hours, match):
     name = "missing-jacobian" if hours == "1" else "smoothness"
     with pytest.raises(HelmsmanError, match=match):
@@ -478,30 +558,56 @@ def test_a_run_stopped_at_its_deadline_checkpoints_and_resumes_exactly(tmp_path)
 
     settings = {**_report.sac_settings(quick=True), "log_every": 50}
     whole = _report.train_run(tmp_path / "whole", "sac", "late", "Pendulum-v1", 0, settings)
-    cut = _report.train_run(tmp_path, "sac", "late", "Pendulum-v1", 0, settings, deadline=time.time())
+    cut = _report.train_run(
+        tmp_path, "sac", "late", "Pendulum-v1", 0, settings, deadline=time.time()
+    )
     assert cut.cut and cut.error is None and cut.policy is None
-    assert _report.cut_run(cut.run_dir, "sac", "Pendulum-v1", 0, settings)  # a checkpoint short of its steps
-    resumed = _report.train_run(tmp_path, "sac", "late", "Pendulum-v1", 0, settings, resume_cut=True,
-                                deadline=time.time() + 3600)
+    assert _report.cut_run(
+        cut.run_dir, "sac", "Pendulum-v1", 0, settings
+    )  # a checkpoint short of its steps
+    resumed = _report.train_run(
+        tmp_path,
+        "sac",
+        "late",
+        "Pendulum-v1",
+        0,
+        settings,
+        resume_cut=True,
+        deadline=time.time() + 3600,
+    )
     assert not resumed.cut and resumed.policy is not None
     assert resumed.metrics["eval/return"] == whole.metrics["eval/return"]
 
 
-def test_smoothness_hours_keep_what_cannot_resume_from_running_past_the_deadline(tmp_path, monkeypatch):
+def test_smoothness_hours_keep_what_cannot_resume_from_running_past_the_deadline(
+    tmp_path, monkeypatch
+):
     from helmsman.studies import smoothness as sm
 
     envs, started = ("Pendulum-v1",), []
     tasks = sm.plan(envs, [0])
     peers = [i for i, t in enumerate(tasks) if t.peer]
-    guess = {peers[0]: 2000.0, peers[1]: 3000.0}  # 1.5 x 2000 s fits in an hour, 1.5 x 3000 s does not
-    long, cut = (next(i for i, t in enumerate(tasks) if t.name == name) for name in ("TD3-Pendulum-v1-s0", "SAC-Pendulum-v1-s0"))
+    guess = {
+        peers[0]: 2000.0,
+        peers[1]: 3000.0,
+    }  # 1.5 x 2000 s fits in an hour, 1.5 x 3000 s does not
+    long, cut = (
+        next(i for i, t in enumerate(tasks) if t.name == name)
+        for name in ("TD3-Pendulum-v1-s0", "SAC-Pendulum-v1-s0")
+    )
     guess[long] = guess[cut] = 5000.0  # does not fit: but the cut run has only a fifth of that left
     steps = sm.settings("sac", "Pendulum-v1", quick=True)["steps"]
     (tmp_path / "runs" / tasks[cut].name).mkdir(parents=True)
     (tmp_path / "runs" / tasks[cut].name / "metrics.csv").write_text(
-        f"step,wall_time,metric,value\n{steps // 2},1.0,eval/return,-1\n{steps * 4 // 5},2.0,eval/return,-1\n")
+        f"step,wall_time,metric,value\n{steps // 2},1.0,eval/return,-1\n"
+        f"{steps * 4 // 5},2.0,eval/return,-1\n"
+    )
     assert sm.done_share(tmp_path, tasks[cut], quick=True) == pytest.approx(0.8)
-    monkeypatch.setattr(sm, "estimates", lambda out, tasks, results: [guess.get(i, 600.0) for i in range(len(tasks))])
+    monkeypatch.setattr(
+        sm,
+        "estimates",
+        lambda out, tasks, results: [guess.get(i, 600.0) for i in range(len(tasks))],
+    )
 
     def perform(out, task, quick, deadline=None):
         started.append(task.name)
@@ -521,25 +627,40 @@ def test_smoothness_hours_keep_what_cannot_resume_from_running_past_the_deadline
 
 
 @pytest.mark.parametrize("took, all_start", [(100.0, True), (1000.0, False)])
-def test_smoothness_hours_scale_the_estimates_by_how_fast_this_machine_trains(tmp_path, monkeypatch, took, all_start):
+def test_smoothness_hours_scale_the_estimates_by_how_fast_this_machine_trains(
+    tmp_path, monkeypatch, took, all_start
+):
     from helmsman.studies import smoothness as sm
 
     envs, started = ("Pendulum-v1",), []
     tasks = sm.plan(envs, [0])
     first = next(i for i, t in enumerate(tasks) if t.name == "SAC-Pendulum-v1-s0")
-    # 1000 s fits in an hour, 5000 s does not; a peer's 1.5 x 3000 s neither, scaled or not (it cannot stop at the deadline)
-    guess = {i: (1000.0 if i == first else 3000.0 if t.peer else 5000.0) for i, t in enumerate(tasks)}
-    monkeypatch.setattr(sm, "estimates", lambda out, tasks, results: [guess.get(i) for i in range(len(tasks))])
+    # 1000 s fits in an hour, 5000 s does not; a peer's 1.5 x 3000 s neither, scaled or not (it
+    # cannot stop at the deadline)
+    guess = {
+        i: (1000.0 if i == first else 3000.0 if t.peer else 5000.0) for i, t in enumerate(tasks)
+    }
+    monkeypatch.setattr(
+        sm, "estimates", lambda out, tasks, results: [guess.get(i) for i in range(len(tasks))]
+    )
 
     def perform(out, task, quick, deadline=None):
         started.append(task.name)
-        return {**{k: -1.0 for k in sm.METRICS}, "seconds": took}  # 1000 s were guessed for the first
+        return {
+            **{k: -1.0 for k in sm.METRICS},
+            "seconds": took,
+        }  # 1000 s were guessed for the first
 
     monkeypatch.setattr(sm, "perform", perform)
     sm.run(tmp_path, quick=True, envs=envs, hours=1.0)
     assert started[0] == tasks[first].name
-    # at a tenth of the stored times, 5000 s become 500 s: every helmsman training fits; at the stored times none
-    assert sorted(started) == sorted(t.name for t in tasks if not t.peer) if all_start else started == [tasks[first].name]
+    # at a tenth of the stored times, 5000 s become 500 s: every helmsman training fits; at the
+    # stored times none
+    assert (
+        sorted(started) == sorted(t.name for t in tasks if not t.peer)
+        if all_start
+        else started == [tasks[first].name]
+    )
     assert sm.pace([1000.0, None, 400.0], {0: 100.0, 2: 100.0}) == pytest.approx((0.1 + 0.25) / 2)
     assert sm.pace([1000.0], {}) == 1.0
 
@@ -548,11 +669,18 @@ def test_smoothness_late_metrics_average_the_second_half_of_a_finished_run(tmp_p
     from helmsman.studies import smoothness as sm
 
     rows = ["step,time,metric,value"]
-    for step, ret, jerk in ((100, -900.0, 0.9), (200, -300.0, 1.2), (300, -200.0, 0.1), (400, -150.0, 0.2)):
+    for step, ret, jerk in (
+        (100, -900.0, 0.9),
+        (200, -300.0, 1.2),
+        (300, -200.0, 0.1),
+        (400, -150.0, 0.2),
+    ):
         rows += [f"{step},0,eval/return,{ret}", f"{step},0,eval/action_jerk,{jerk}"]
     (tmp_path / "metrics.csv").write_text("\n".join(rows) + "\n")
     late = sm.late_metrics(tmp_path, 400, -150.0)
-    assert late == pytest.approx({"late/return": -175.0, "late/action_jerk": 0.15})  # steps 300 and 400
+    assert late == pytest.approx(
+        {"late/return": -175.0, "late/action_jerk": 0.15}
+    )  # steps 300 and 400
     assert sm.late_metrics(tmp_path, 500, -150.0) is None  # not finished
     assert sm.late_metrics(tmp_path, 400, -151.0) is None  # another run's result (a stale folder)
 
@@ -566,17 +694,25 @@ def test_smoothness_results_follow_their_caps_weights_when_a_default_moves(tmp_p
         store.put(name, {"eval/return": value, **extra})
 
     sac_default = ALGORITHMS["sac"].config.caps_default
-    put("SAC-CAPS-Pendulum-v1-s0", -1.0, caps_weights=[sac_default] * 2)  # '+ CAPS' at the default of its time
+    put(
+        "SAC-CAPS-Pendulum-v1-s0", -1.0, caps_weights=[sac_default] * 2
+    )  # '+ CAPS' at the default of its time
     (tmp_path / "runs" / "SAC-CAPS-Pendulum-v1-s0").mkdir(parents=True)
     new = next(w for w in sm.CAPS_GRIDS["Pendulum-v1"]["sac"] if w != sac_default)
-    old_name, new_name = (f"SAC-CAPSx{sm.slug(f'{w:g}')}-Pendulum-v1-s0" for w in (sac_default, new))
+    old_name, new_name = (
+        f"SAC-CAPSx{sm.slug(f'{w:g}')}-Pendulum-v1-s0" for w in (sac_default, new)
+    )
     put(new_name, -3.0)  # a grid weight: explicit, needs no record
-    assert sm.rehome(store, sm.plan(envs, [0]), envs, [0]) == []  # nothing moves at today's defaults
+    assert (
+        sm.rehome(store, sm.plan(envs, [0]), envs, [0]) == []
+    )  # nothing moves at today's defaults
     assert store.get("SAC-CAPS-Pendulum-v1-s0")["eval/return"] == -1.0
     put("TD3-CAPS-Pendulum-v1-s0", -5.0, caps_weights=[0.5, 0.5])  # a weight no task trains now
     (tmp_path / "runs" / "TD3-CAPS-Pendulum-v1-s0").mkdir()
 
-    monkeypatch.setattr(ALGORITHMS["sac"].config, "caps_default", new)  # the default moves to a grid weight
+    monkeypatch.setattr(
+        ALGORITHMS["sac"].config, "caps_default", new
+    )  # the default moves to a grid weight
     tasks = sm.plan(envs, [0])
     assert new_name not in {t.name for t in tasks} and old_name in {t.name for t in tasks}
     moves = sm.rehome(store, tasks, envs, [0])
@@ -585,16 +721,25 @@ def test_smoothness_results_follow_their_caps_weights_when_a_default_moves(tmp_p
     assert read["SAC-CAPS-Pendulum-v1-s0"] == {"eval/return": -3.0, "caps_weights": [new] * 2}
     assert (tmp_path / "runs" / old_name).is_dir() and new_name not in read
     assert "TD3-CAPS-Pendulum-v1-s0" not in read  # trained anew, its result kept aside
-    assert ResultStore(tmp_path).superseded("TD3-CAPS-Pendulum-v1-s0-caps0.5-0.5")["eval/return"] == -5.0
-    assert (tmp_path / "runs" / "superseded" / "TD3-CAPS-Pendulum-v1-s0-caps0.5-0.5").is_dir()  # its run, aside too
-    assert not (tmp_path / "runs" / "TD3-CAPS-Pendulum-v1-s0").exists()  # so that it trains in a fresh folder
+    assert (
+        ResultStore(tmp_path).superseded("TD3-CAPS-Pendulum-v1-s0-caps0.5-0.5")["eval/return"]
+        == -5.0
+    )
+    assert (
+        tmp_path / "runs" / "superseded" / "TD3-CAPS-Pendulum-v1-s0-caps0.5-0.5"
+    ).is_dir()  # its run, aside too
+    assert not (
+        tmp_path / "runs" / "TD3-CAPS-Pendulum-v1-s0"
+    ).exists()  # so that it trains in a fresh folder
     assert len(moves) == 3 and sm.rehome(store, tasks, envs, [0]) == []  # settled
     # a training records the weights its name meant
     assert sm.Task("Pendulum-v1", 0, "SAC + CAPS", "sac", {"caps": True}).caps_weights == [new] * 2
     assert sm.Task("Pendulum-v1", 0, "SAC", "sac", {"noise": "pink"}).caps_weights == [0.0, 0.0]
 
 
-def test_smoothness_peer_results_of_an_older_recipe_are_set_aside_and_trained_again(tmp_path, monkeypatch):
+def test_smoothness_peer_results_of_an_older_recipe_are_set_aside_and_trained_again(
+    tmp_path, monkeypatch
+):
     from helmsman.studies import smoothness as sm
 
     envs = ("Pendulum-v1",)
@@ -617,7 +762,9 @@ def test_smoothness_peer_results_of_an_older_recipe_are_set_aside_and_trained_ag
     assert sm.old_peers_aside(store, tasks) == []
 
 
-def test_smoothness_ppo_peer_trains_with_helmsmans_normalization_schedule_and_gsde_settings(monkeypatch):
+def test_smoothness_ppo_peer_trains_with_helmsmans_normalization_schedule_and_gsde_settings(
+    monkeypatch,
+):
     """SB3's PPO gets what helmsman's plain PPO preset trains with (VecNormalize of observations
     and rewards, the annealed learning rate) and helmsman's gSDE draw frequency and initial noise
     std; its evaluation sees the observations normalized by the statistics it trained with."""
@@ -640,7 +787,10 @@ def test_smoothness_ppo_peer_trains_with_helmsmans_normalization_schedule_and_gs
             env.reset()
             for _ in range(30):
                 env.step(np.stack([env.action_space.sample() for _ in range(env.num_envs)]))
-            env.obs_rms.mean[:], env.obs_rms.var[:] = 1e3, 1.0  # statistics that push every input to the clip
+            env.obs_rms.mean[:], env.obs_rms.var[:] = (
+                1e3,
+                1.0,
+            )  # statistics that push every input to the clip
 
         def predict(self, obs, deterministic=True):
             seen.append(obs)
@@ -652,13 +802,29 @@ def test_smoothness_ppo_peer_trains_with_helmsmans_normalization_schedule_and_gs
     assert cfg.norm_obs and cfg.norm_reward and cfg.anneal_lr  # what the MuJoCo preset trains with
     final = sm.sb3_peer("ppo", "Reacher-v5", 0, base, quick=True)
     env = made["env"]
-    assert isinstance(env, VecNormalize) and env.norm_obs and env.norm_reward and env.gamma == cfg.gamma
-    assert env.num_envs == cfg.num_envs and not env.training  # evaluation does not move the statistics
-    assert made["learning_rate"](1.0) == pytest.approx(cfg.lr) and made["learning_rate"](0.25) == pytest.approx(cfg.lr / 4)
+    assert (
+        isinstance(env, VecNormalize)
+        and env.norm_obs
+        and env.norm_reward
+        and env.gamma == cfg.gamma
+    )
+    assert (
+        env.num_envs == cfg.num_envs and not env.training
+    )  # evaluation does not move the statistics
+    assert made["learning_rate"](1.0) == pytest.approx(cfg.lr) and made["learning_rate"](
+        0.25
+    ) == pytest.approx(cfg.lr / 4)
     assert made["use_sde"] and made["sde_sample_freq"] == cfg.gsde_sample_freq == 4
-    assert made["policy_kwargs"]["log_std_init"] == pytest.approx(cfg.init_log_std - 0.5 * math.log(cfg.hidden[-1]))
-    assert (made["n_steps"], made["batch_size"], made["n_epochs"], made["clip_range"], made["steps"]) == (
-        cfg.n_steps, cfg.batch_size, cfg.n_epochs, cfg.clip_coef, cfg.steps)
+    assert made["policy_kwargs"]["log_std_init"] == pytest.approx(
+        cfg.init_log_std - 0.5 * math.log(cfg.hidden[-1])
+    )
+    assert (
+        made["n_steps"],
+        made["batch_size"],
+        made["n_epochs"],
+        made["clip_range"],
+        made["steps"],
+    ) == (cfg.n_steps, cfg.batch_size, cfg.n_epochs, cfg.clip_coef, cfg.steps)
     # the policy saw the observations normalized by those statistics, not the raw ones
     assert seen and all(np.all(o == -env.clip_obs) for o in seen)
     assert np.isfinite(final["eval/return"]) and "eval/action_jerk" in final
@@ -668,33 +834,60 @@ def test_smoothness_estimates_the_training_left_from_the_stored_runs(tmp_path):
     from helmsman.studies import smoothness as sm
 
     tasks = sm.plan(("Pendulum-v1", "Hopper-v5"), [0, 1])
-    seconds = {t.label: 60.0 * (i + 1) for i, t in enumerate(tasks) if (t.env, t.seed) == ("Pendulum-v1", 0)}
-    results = [{"seconds": seconds[t.label]} if (t.env, t.seed) == ("Pendulum-v1", 0) else None for t in tasks]
+    seconds = {
+        t.label: 60.0 * (i + 1)
+        for i, t in enumerate(tasks)
+        if (t.env, t.seed) == ("Pendulum-v1", 0)
+    }
+    results = [
+        {"seconds": seconds[t.label]} if (t.env, t.seed) == ("Pendulum-v1", 0) else None
+        for t in tasks
+    ]
     # a result from before results kept their time: the span of its run folder's metrics.csv
     first = next(i for i, t in enumerate(tasks) if t.name == "TD3-Pendulum-v1-s0")
     (tmp_path / "runs" / "TD3-Pendulum-v1-s0").mkdir(parents=True)
     (tmp_path / "runs" / "TD3-Pendulum-v1-s0" / "metrics.csv").write_text(
-        "step,wall_time,metric,value\n1000,100.0,a,1\n2000,190.0,a,2\n3000,700.0,eval/return,3\n")
+        "step,wall_time,metric,value\n1000,100.0,a,1\n2000,190.0,a,2\n3000,700.0,eval/return,3\n"
+    )
     results[first] = {}
     assert sm.run_seconds(tmp_path, tasks[first], results[first]) == 600.0
     seconds["TD3"] = 600.0
     pendulum_seed1 = [i for i, t in enumerate(tasks) if (t.env, t.seed) == ("Pendulum-v1", 1)]
     store = ResultStore(tmp_path)
     line = sm.time_left_line(store, tasks, results, 2, pendulum_seed1)
-    assert line == (f"Training left: {len(pendulum_seed1)} trainings, about {sum(seconds.values()) / 2 / 3600:.1f} h at 2 jobs "
-                    "(from the times of the stored runs of the same env and recipe, else algorithm, else of another env at the same budget).")
+    assert line == (
+        f"Training left: {len(pendulum_seed1)} trainings, "
+        f"about {sum(seconds.values()) / 2 / 3600:.1f} h at 2 jobs "
+        "(from the times of the stored runs of the same env and recipe, else algorithm, "
+        "else of another env at the same budget)."
+    )
     # Hopper's trainings have no run of their env or budget (Pendulum's are shorter) to go by
     everything = sm.time_left_line(store, tasks, results, 1)
     n_hopper = sum(t.env == "Hopper-v5" for t in tasks)
-    assert everything.endswith(f", for {len(pendulum_seed1)} of them); {n_hopper} with no stored run of their algorithm at their budget to go by.")
-    assert f"Training left: {len(pendulum_seed1) + n_hopper} trainings, about {sum(seconds.values()) / 3600:.1f} h at 1 job " in everything
-    # a study of HalfCheetah alone goes by the stored Hopper runs (the same budget); its peers by helmsman's
+    assert everything.endswith(
+        f", for {len(pendulum_seed1)} of them); {n_hopper} with no stored run of their algorithm "
+        "at their budget to go by."
+    )
+    assert (
+        f"Training left: {len(pendulum_seed1) + n_hopper} trainings, "
+        f"about {sum(seconds.values()) / 3600:.1f} h at 1 job " in everything
+    )
+    # a study of HalfCheetah alone goes by the stored Hopper runs (the same budget); its peers by
+    # helmsman's
     hopper_sac = sm.Task("Hopper-v5", 0, "SAC", "sac")
     store.put(hopper_sac.name, {"seconds": 1234.0})
     cheetah = sm.plan(("HalfCheetah-v5",), [0])
-    guesses = dict(zip((t.label for t in cheetah), sm.estimates(store, cheetah, [None] * len(cheetah)), strict=True))
+    guesses = dict(
+        zip(
+            (t.label for t in cheetah),
+            sm.estimates(store, cheetah, [None] * len(cheetah)),
+            strict=True,
+        )
+    )
     assert guesses["SAC"] == guesses["SAC + CAPS"] == guesses["SB3 SAC + gSDE"] == 1234.0
-    assert guesses["TD3"] is None and guesses["SB3 PPO + gSDE"] is None  # nothing of theirs stored at that budget
+    assert (
+        guesses["TD3"] is None and guesses["SB3 PPO + gSDE"] is None
+    )  # nothing of theirs stored at that budget
 
 
 def frozen_ppid_follow_parent(parent: int) -> None:
@@ -728,10 +921,16 @@ def test_smoothness_workers_exit_when_the_study_process_is_killed(tmp_path, init
         "                               initializer=initializer, initargs=(os.getpid(),))\n"
         "    print(pool.submit(os.getpid).result(), flush=True)\n"
         "    pool.submit(time.sleep, 120)\n"
-        "    time.sleep(120)\n")
+        "    time.sleep(120)\n"
+    )
     (tmp_path / "study.py").write_text(script)
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")]))
-    parent = subprocess.Popen([sys.executable, str(tmp_path / "study.py")], stdout=subprocess.PIPE, text=True, env=env)
+    env = dict(
+        os.environ,
+        PYTHONPATH=os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")]),
+    )
+    parent = subprocess.Popen(
+        [sys.executable, str(tmp_path / "study.py")], stdout=subprocess.PIPE, text=True, env=env
+    )
     worker = int(parent.stdout.readline())
 
     def alive(pid: int) -> bool:
@@ -757,31 +956,66 @@ def test_smoothness_compares_a_row_with_plain_on_the_same_seeds():
     from helmsman.studies import smoothness as sm
 
     def result(ret, jerk, late_ret=None, late_jerk=None):
-        return {"eval/return": ret, "eval/action_jerk": jerk, "eval/sign_flip_rate": 0.0,
-                "eval/high_freq_power": 0.0, "late/return": late_ret, "late/action_jerk": late_jerk}
+        return {
+            "eval/return": ret,
+            "eval/action_jerk": jerk,
+            "eval/sign_flip_rate": 0.0,
+            "eval/high_freq_power": 0.0,
+            "late/return": late_ret,
+            "late/action_jerk": late_jerk,
+        }
 
     # plain's seed 2 is a failure; the CAPS row lacks seed 2, so it is compared on seeds 0 and 1
-    plain = {0: result(-100.0, 1.0, -110.0, 1.0), 1: result(-120.0, 1.0, -130.0, 1.0), 2: result(-1000.0, 0.1, -900.0, 0.1)}
+    plain = {
+        0: result(-100.0, 1.0, -110.0, 1.0),
+        1: result(-120.0, 1.0, -130.0, 1.0),
+        2: result(-1000.0, 0.1, -900.0, 0.1),
+    }
     caps = {0: result(-105.0, 0.5, -150.0, 0.4), 1: result(-120.0, 0.5, -150.0, 0.4)}
     change = sm.against_plain(caps, plain, "eval/return", "eval/action_jerk")
-    assert change.change == pytest.approx(100 * (-112.5 + 110.0) / 110.0) and change.jerk == 0.5 and change.smoother and change.in_band
+    assert (
+        change.change == pytest.approx(100 * (-112.5 + 110.0) / 110.0)
+        and change.jerk == 0.5
+        and change.smoother
+        and change.in_band
+    )
     late = sm.against_plain(caps, plain, *sm.LATE)
-    assert late.change == pytest.approx(100 * (-150.0 + 120.0) / 120.0) and not late.smoother and not late.in_band  # 25% below
-    assert sm.against_plain(caps, {2: plain[2]}, "eval/return", "eval/action_jerk") is None  # no seed shared
-    rows = {line.split("|")[2].strip(): [c.strip() for c in line.split("|")[1:-1]]
-            for line in sm.results_table({("E", "TD3"): plain, ("E", "TD3 + CAPS"): caps}, ("E",)).splitlines()
-            if line.startswith("| E")}
-    # +- the standard error of the difference of the two seed means (Welch): sqrt(112.5 / 2 + 200 / 2) of 110
+    assert (
+        late.change == pytest.approx(100 * (-150.0 + 120.0) / 120.0)
+        and not late.smoother
+        and not late.in_band
+    )  # 25% below
+    assert (
+        sm.against_plain(caps, {2: plain[2]}, "eval/return", "eval/action_jerk") is None
+    )  # no seed shared
+    rows = {
+        line.split("|")[2].strip(): [c.strip() for c in line.split("|")[1:-1]]
+        for line in sm.results_table(
+            {("E", "TD3"): plain, ("E", "TD3 + CAPS"): caps}, ("E",)
+        ).splitlines()
+        if line.startswith("| E")
+    }
+    # +- the standard error of the difference of the two seed means (Welch):
+    # sqrt(112.5 / 2 + 200 / 2) of 110
     assert change.se == pytest.approx(100 * 12.5 / 110.0) and change.seeds == 2
     assert rows["TD3 + CAPS"][4] == "-2.3% \u00b1 11.4" and rows["TD3 + CAPS"][8] == "yes"
     assert rows["TD3 + CAPS"][11] == "-25.0% \u00b1 8.3" and rows["TD3 + CAPS"][12] == "no"
     assert rows["TD3"][4] == "" and rows["TD3"][12] == ""
-    # a seed whose run folder kept no second-half means drops out of that comparison only, and says so
+    # a seed whose run folder kept no second-half means drops out of that comparison only, and
+    # says so
     caps[1]["late/return"] = None
-    row = next(line for line in sm.results_table({("E", "TD3"): plain, ("E", "TD3 + CAPS"): caps}, ("E",)).splitlines()
-               if line.startswith("| E ") and "CAPS" in line)
+    row = next(
+        line
+        for line in sm.results_table(
+            {("E", "TD3"): plain, ("E", "TD3 + CAPS"): caps}, ("E",)
+        ).splitlines()
+        if line.startswith("| E ") and "CAPS" in line
+    )
     cells = [c.strip() for c in row.split("|")[1:-1]]
-    assert cells[4] == "-2.3% \u00b1 11.4" and cells[11] == f"{100 * (-150.0 + 110.0) / 110.0:+.1f}% (1 of 2 seeds)"  # no SE of 1
+    assert (
+        cells[4] == "-2.3% \u00b1 11.4"
+        and cells[11] == f"{100 * (-150.0 + 110.0) / 110.0:+.1f}% (1 of 2 seeds)"
+    )  # no SE of 1
 
 
 def test_a_study_s_results_file_is_written_whole_and_moves_the_old_layout_in(tmp_path, monkeypatch):
@@ -789,17 +1023,28 @@ def test_a_study_s_results_file_is_written_whole_and_moves_the_old_layout_in(tmp
 
     (tmp_path / "results" / "superseded").mkdir(parents=True)
     (tmp_path / "results" / "a-s0.json").write_text(json.dumps({"eval/return": -1.5}))
-    (tmp_path / "results" / "superseded" / "a-s0-recipe1.json").write_text(json.dumps({"eval/return": -2.0}))
+    (tmp_path / "results" / "superseded" / "a-s0-recipe1.json").write_text(
+        json.dumps({"eval/return": -2.0})
+    )
     (tmp_path / "results" / "notes.txt").write_text("mine")  # not a result: left where it is
     store = ResultStore(tmp_path)
-    assert store.get("a-s0") == {"eval/return": -1.5} and store.superseded("a-s0-recipe1") == {"eval/return": -2.0}
+    assert store.get("a-s0") == {"eval/return": -1.5} and store.superseded("a-s0-recipe1") == {
+        "eval/return": -2.0
+    }
     assert [p.name for p in store.migrated] == ["a-s0.json", "a-s0-recipe1.json"]
     assert sorted(p.name for p in (tmp_path / "results").iterdir()) == ["notes.txt"]
-    assert json.loads((tmp_path / "results.json").read_text())["trainings"] == {"a-s0": {"eval/return": -1.5}}
+    assert json.loads((tmp_path / "results.json").read_text())["trainings"] == {
+        "a-s0": {"eval/return": -1.5}
+    }
     store.put("b-s0", {"eval/return": 3.0, "caps_weights": [0.3, 0.3]})
     lines = (tmp_path / "results.json").read_text().splitlines()
-    assert '  "b-s0": {"eval/return": 3.0, "caps_weights": [0.3, 0.3]}' in lines  # one result a line
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["results", "results.json"]  # no temporary left
+    assert (
+        '  "b-s0": {"eval/return": 3.0, "caps_weights": [0.3, 0.3]}' in lines
+    )  # one result a line
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "results",
+        "results.json",
+    ]  # no temporary left
     # a write that fails midway leaves the previous file whole
     before = (tmp_path / "results.json").read_text()
     monkeypatch.setattr(os, "replace", lambda *a: (_ for _ in ()).throw(OSError("cut")))
@@ -808,4 +1053,6 @@ def test_a_study_s_results_file_is_written_whole_and_moves_the_old_layout_in(tmp
     assert (tmp_path / "results.json").read_text() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["results", "results.json"]
     monkeypatch.undo()
-    assert ResultStore(tmp_path).pop("a-s0") == {"eval/return": -1.5} and "a-s0" not in ResultStore(tmp_path)
+    assert ResultStore(tmp_path).pop("a-s0") == {"eval/return": -1.5} and "a-s0" not in ResultStore(
+        tmp_path
+    )
