@@ -23,8 +23,9 @@ import tyro
 
 from benchmarks.common import SB3Policy, args_record, run_main, write_json
 from helmsman.algos import get
-from helmsman.envs import EnvRef, dict_layout, evaluate_policy
+from helmsman.envs import EnvRef, dict_layout
 from helmsman.errors import HelmsmanError
+from helmsman.evaluation import evaluate_policy
 from helmsman.lifecycle import torch_threads
 from helmsman.metrics import read_metrics
 from helmsman.report import markdown_table

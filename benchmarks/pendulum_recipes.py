@@ -16,8 +16,9 @@ import numpy as np
 import tyro
 
 from benchmarks.common import args_record, run_main, sweep_curves, write_json
+from helmsman.parsing import parse_assignment
 from helmsman.report import format_value, markdown_table
-from helmsman.sweep import Space, parse_assignment, sweep
+from helmsman.sweep import Space, sweep
 
 ENV = "Pendulum-v1"
 THRESHOLD, FROM_STEP = -200.0, 2_000

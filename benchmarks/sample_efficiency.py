@@ -30,7 +30,8 @@ import tyro
 from benchmarks.common import SB3Policy, machine, run_main
 from helmsman.algos import get
 from helmsman.checkpoints import atomic_write
-from helmsman.envs import evaluate_policy, make_env
+from helmsman.envs import make_env
+from helmsman.evaluation import evaluate_policy
 from helmsman.lifecycle import torch_threads
 from helmsman.metrics import read_metrics
 from helmsman.report import markdown_table

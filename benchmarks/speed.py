@@ -42,8 +42,9 @@ from benchmarks.common import (
 from helmsman.algos import get
 from helmsman.buffers import ReplayBuffer
 from helmsman.distributions import LOG_STD_MAX, LOG_STD_MIN, SquashedGaussian
-from helmsman.envs import evaluate_policy, make_env
+from helmsman.envs import make_env
 from helmsman.errors import HelmsmanError
+from helmsman.evaluation import evaluate_policy
 from helmsman.lifecycle import torch_threads
 from helmsman.report import markdown_table
 from helmsman.runs import EVAL_SEED_OFFSET

@@ -15,8 +15,8 @@ from torch import nn
 
 import helmsman
 from helmsman.cli import main
-from helmsman.envs import evaluate_policy
 from helmsman.errors import HelmsmanError
+from helmsman.evaluation import evaluate_policy
 from helmsman.export import (
     DeployedPolicy,
     default_path,

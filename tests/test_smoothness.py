@@ -1,4 +1,4 @@
-"""Action smoothness measures (``helmsman.envs.action_smoothness``) on hand-made sequences.
+"""Action smoothness measures (``helmsman.evaluation.action_smoothness``) on hand-made sequences.
 
 Every expected value is computed by hand from the definitions: jerk and flips in the normalized
 units ``[-1, 1]``, and the high-frequency share as a share of variance (Parseval).
@@ -9,12 +9,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from helmsman.envs import (
+from helmsman.envs import make_env
+from helmsman.evaluation import (
     HIGH_FREQ_CUTOFF,
     action_smoothness,
     evaluate_policy,
     high_freq_power,
-    make_env,
 )
 
 UNIT = (np.array([-1.0]), np.array([1.0]))

@@ -15,9 +15,10 @@ import pytest
 import helmsman.sweep
 from helmsman.cli import main
 from helmsman.errors import HelmsmanError
+from helmsman.parsing import parse_seeds, parse_value, split_values
 from helmsman.report import report
 from helmsman.runs import RunDir
-from helmsman.sweep import Space, parse_seeds, parse_value, plan, split_values, sweep
+from helmsman.sweep import Space, plan, sweep
 
 
 @pytest.fixture(autouse=True)

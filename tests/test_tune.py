@@ -296,7 +296,7 @@ def test_a_tune_runs_trial_folders_stops_weak_ones_and_writes_best_toml(tmp_path
 
 
 def test_the_default_concurrency_leaves_a_core_to_a_neighbour_past_half_a_core():
-    from helmsman.lifecycle import _free_between, free_cores
+    from helmsman.threads import _free_between, free_cores
 
     # (wall s, machine busy CPU-s, own CPU-s): others' load is (busy - own) / wall cores
     assert _free_between(4, (0.0, 0.0, 0.0), (1.0, 0.4, 0.0)) == 4

@@ -12,8 +12,9 @@ import numpy as np
 
 from helmsman.algos import get as algorithm
 from helmsman.checkpoints import load_checkpoint
-from helmsman.envs import EnvRef, check_box_env, evaluate_policy, factory_path
+from helmsman.envs import EnvRef, check_box_env, factory_path
 from helmsman.errors import HelmsmanError
+from helmsman.evaluation import evaluate_policy
 from helmsman.metrics import read_metrics
 from helmsman.registry import AlgorithmSpec
 from helmsman.runs import RunDir, read_config

@@ -32,6 +32,7 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import tyro
 
+from helmsman.config import read_config_file
 from helmsman.errors import HelmsmanError
 
 if TYPE_CHECKING:
@@ -201,39 +202,6 @@ def _config_file(argv: list[str], spec: AlgorithmSpec) -> tuple[list[str], dict[
         raise HelmsmanError(f"the config file {path!r} is for {algo!r}, not {spec.name!r}; run 'helmsman train {algo}'.")
     values = {k.replace("-", "_"): tuple(v) if isinstance(v, list) else v for k, v in values.items()}
     return rest, values, {"config_file": {"path": str(path), "content": Path(path).read_text()}}
-
-
-def read_config_file(path: str) -> dict[str, Any]:
-    """A config file's settings: a flat table of config fields (``preset`` and ``algo`` allowed)."""
-    file = Path(path)
-    if not file.is_file():
-        raise HelmsmanError(f"config file {path!r} does not exist.")
-    text = file.read_text()
-    try:
-        if file.suffix == ".toml":
-            try:
-                import tomllib
-            except ImportError:  # Python 3.10
-                import tomli as tomllib
-
-            values = tomllib.loads(text)
-        elif file.suffix == ".json":
-            values = json.loads(text)
-        elif file.suffix in (".yaml", ".yml"):
-            try:
-                import yaml
-            except ImportError:
-                raise HelmsmanError(f"reading {path!r} needs PyYAML (pip install pyyaml); or write it as TOML.") from None
-            values = yaml.safe_load(text)
-        else:
-            raise HelmsmanError(f"config file {path!r} must end in .toml, .json, .yaml or .yml.")
-    except HelmsmanError:
-        raise
-    except Exception as exc:  # a syntax error of any of the three formats
-        raise HelmsmanError(f"config file {path!r} cannot be read ({exc}).") from None
-    if not isinstance(values, dict) or any(isinstance(v, dict) for v in values.values()):
-        raise HelmsmanError(f"config file {path!r} must be a flat table of settings (key = value lines).")
-    return values
 
 
 def _resume(argv: list[str]) -> int:
@@ -424,7 +392,8 @@ class SweepArgs:
 
 
 def _sweep(argv: list[str]) -> int:
-    from helmsman.sweep import parse_assignment, split_values, sweep
+    from helmsman.parsing import parse_assignment, split_values
+    from helmsman.sweep import sweep
 
     args = tyro.cli(SweepArgs, args=argv, prog="helmsman sweep")
     grid: dict[str, list[str]] = {}
@@ -490,7 +459,7 @@ class TuneArgs:
 
 
 def _tune(argv: list[str]) -> int:
-    from helmsman.sweep import parse_assignment
+    from helmsman.parsing import parse_assignment
     from helmsman.tune import DEFAULT_SPACES, tune
 
     description = ("Tune an algorithm's settings with Ray Tune: Optuna's TPE proposes each trial, ASHA stops "

@@ -1,4 +1,4 @@
-"""Configs: the run fields every algorithm shares, their validation, and per-environment presets.
+"""Configs: the run fields every algorithm shares, their validation, presets and config files.
 
 A config is a frozen dataclass. Building one checks it, whichever way it is built (CLI flags, the
 Python API, a run folder's ``config.json``): every field's value against its annotation, then the
@@ -7,11 +7,13 @@ class's :meth:`RunSettings.checks`. So a config that exists is a valid one.
 
 from __future__ import annotations
 
+import json
 import types
 import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from functools import cache
+from pathlib import Path
 from typing import Any, ClassVar, Literal
 
 from helmsman.errors import HelmsmanError
@@ -239,3 +241,36 @@ def config_values(cls: type[RunSettings], values: Mapping[str, Any], source: str
     if unknown:
         raise HelmsmanError(f"unknown {cls.label} setting(s) {', '.join(sorted(unknown))} in {source}.")
     return out
+
+
+def read_config_file(path: str) -> dict[str, Any]:
+    """A config file's settings: a flat table of config fields (``preset`` and ``algo`` allowed)."""
+    file = Path(path)
+    if not file.is_file():
+        raise HelmsmanError(f"config file {path!r} does not exist.")
+    text = file.read_text()
+    try:
+        if file.suffix == ".toml":
+            try:
+                import tomllib
+            except ImportError:  # Python 3.10
+                import tomli as tomllib
+
+            values = tomllib.loads(text)
+        elif file.suffix == ".json":
+            values = json.loads(text)
+        elif file.suffix in (".yaml", ".yml"):
+            try:
+                import yaml
+            except ImportError:
+                raise HelmsmanError(f"reading {path!r} needs PyYAML (pip install pyyaml); or write it as TOML.") from None
+            values = yaml.safe_load(text)
+        else:
+            raise HelmsmanError(f"config file {path!r} must end in .toml, .json, .yaml or .yml.")
+    except HelmsmanError:
+        raise
+    except Exception as exc:  # a syntax error of any of the three formats
+        raise HelmsmanError(f"config file {path!r} cannot be read ({exc}).") from None
+    if not isinstance(values, dict) or any(isinstance(v, dict) for v in values.values()):
+        raise HelmsmanError(f"config file {path!r} must be a flat table of settings (key = value lines).")
+    return values

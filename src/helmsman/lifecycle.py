@@ -22,12 +22,11 @@ adds only its own state (buffer, envs)::
 from __future__ import annotations
 
 import math
-import os
 import signal
 import sys
 import time
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import ExitStack, contextmanager
+from collections.abc import Callable, Sequence
+from contextlib import ExitStack
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Protocol
@@ -37,8 +36,9 @@ import torch
 from torch import nn
 
 from helmsman.checkpoints import load_checkpoint, save_checkpoint
-from helmsman.envs import EnvRef, check_box_env, evaluate_policy
+from helmsman.envs import EnvRef, check_box_env
 from helmsman.errors import HelmsmanError
+from helmsman.evaluation import evaluate_policy
 from helmsman.metrics import Accumulator, MetricsLogger, eval_metrics, non_finite
 from helmsman.runs import (
     EVAL_SEED_OFFSET,
@@ -50,6 +50,7 @@ from helmsman.runs import (
     remove_orphans,
     write_config,
 )
+from helmsman.threads import ThreadChoice, torch_threads
 from helmsman.trackers import Outcome, make_trackers
 
 Snapshot = Callable[[], tuple[dict[str, Any], dict[str, Any]]]
@@ -426,7 +427,7 @@ def _short(value: float | None) -> str:
     return f"{value:.1f}" if abs(value) < 1000 else f"{value:.0f}"
 
 
-# -- devices, threads, RNGs -----------------------------------------------------------------------
+# -- devices and RNGs -------------------------------------------------------------------------
 def rng_state() -> dict:
     """Torch RNG states (CPU and every CUDA device), for a checkpoint."""
     state = {"torch": torch.get_rng_state()}
@@ -452,108 +453,3 @@ def resolve_device(name: str) -> torch.device:
     if device.type == "cuda" and not torch.cuda.is_available():
         raise HelmsmanError(f"device {name!r} was asked for but this torch sees no CUDA GPU; use --device cpu.")
     return device
-
-
-class ThreadChoice:
-    """The torch CPU thread count of a run: ``cfg.threads`` when set, else chosen, and chosen again
-    at every log row, from the cores that other processes leave free.
-
-    torch's OpenMP threads spin-wait: on cores that another process is using, a second thread
-    makes a run several times slower than one (benchmarks/RESULTS.md, "Thread count"), while on
-    idle cores it helps. So the choice is the affinity's cores minus what the rest of the machine
-    used since the last choice (``/proc/stat`` less this process's own CPU time), at least one;
-    networks too small to split (width x batch under :data:`SMALL_WORK`) always get one. With
-    ``OMP_NUM_THREADS`` set, torch's own count is kept.
-    """
-
-    SMALL_WORK = 128 * 256
-
-    def __init__(self, cfg: Any) -> None:
-        widths = [w for name in ("hidden", "critic_hidden") for w in getattr(cfg, name, ())]
-        work = max(widths, default=0) * getattr(cfg, "batch_size", 1)
-        self.cores = _cores()
-        self.fixed = cfg.threads or (torch.get_num_threads() if "OMP_NUM_THREADS" in os.environ else 0)
-        if not self.fixed and (work < self.SMALL_WORK or self.cores == 1):
-            self.fixed = 1
-        self.current = self.fixed or 1
-        self._mark: tuple[float, float, float] | None = None
-
-    def start(self) -> int:
-        """The count to start with (a short look at the machine when it is chosen)."""
-        if not self.fixed:
-            self._mark = _busy_mark()
-            time.sleep(0.2)
-            self.current = self._choose()
-        return self.current
-
-    def adjust(self) -> int:
-        """Choose again from what the machine did since the last choice; returns the count in use."""
-        if not self.fixed:
-            count = self._choose()
-            if count != self.current:
-                torch.set_num_threads(count)
-                self.current = count
-        return self.current
-
-    def _choose(self) -> int:
-        mark = _busy_mark()
-        if self._mark is None or mark[0] <= self._mark[0]:
-            self._mark = mark
-            return self.current
-        count = _free_between(self.cores, self._mark, mark)
-        self._mark = mark
-        return count
-
-
-def free_cores(window: float = 0.2) -> int:
-    """The cores of this process's affinity that the rest of the machine left free over the next
-    ``window`` seconds (at least 1), by the rule the thread choice uses."""
-    start = _busy_mark()
-    time.sleep(window)
-    return _free_between(_cores(), start, _busy_mark())
-
-
-def _free_between(cores: int, start: tuple[float, float, float], end: tuple[float, float, float]) -> int:
-    wall, busy, own = (b - a for a, b in zip(start, end, strict=True))
-    if wall <= 0:
-        return cores
-    others = max(0.0, busy - own) / wall  # cores the rest of the machine kept busy
-    # a neighbour that keeps more than half a core busy takes that core
-    return int(min(cores, max(1.0, math.floor(cores - others + 0.5))))
-
-
-def _cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
-
-
-def _busy_mark() -> tuple[float, float, float]:
-    """``(wall seconds, CPU-seconds the machine was busy, CPU-seconds of this process)`` now."""
-    busy = 0.0
-    try:
-        with open("/proc/stat") as f:
-            fields = [float(x) for x in f.readline().split()[1:]]
-        ticks = os.sysconf("SC_CLK_TCK")
-        idle = fields[3] + (fields[4] if len(fields) > 4 else 0.0)  # idle + iowait
-        busy = (sum(fields[:7]) - idle) / ticks  # user .. softirq; not steal (the hypervisor's)
-    except (OSError, ValueError, IndexError):
-        pass  # no /proc: every choice keeps the last one
-    return time.monotonic(), busy, time.process_time()
-
-
-@contextmanager
-def torch_threads(n: int) -> Iterator[None]:
-    """Run the block with ``n`` torch CPU threads (0 leaves torch's setting), restoring it after.
-
-    On shared cores torch's OpenMP threads spin-wait against other processes; one thread then
-    runs small networks many times faster (see benchmarks/RESULTS.md).
-    """
-    before = torch.get_num_threads()
-    if n:
-        torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)

@@ -86,7 +86,7 @@ def read_metrics(run_dir: str | os.PathLike) -> dict[str, list[tuple[int, float]
 
 
 def eval_metrics(result: dict[str, Any]) -> dict[str, float]:
-    """The ``eval/*`` row of an :func:`~helmsman.envs.evaluate_policy` result: return, its spread,
+    """The ``eval/*`` row of an :func:`~helmsman.evaluation.evaluate_policy` result: return, its spread,
     episode length and every smoothness metric of the evaluated actions."""
     row = {"eval/return": result["mean_return"], "eval/return_std": result["std_return"],
            "eval/ep_length": result["mean_length"]}

@@ -36,18 +36,10 @@ from typing import Any, Literal
 
 from helmsman.config import _describe as describe_type
 from helmsman.errors import HelmsmanError
+from helmsman.parsing import coerce, parse_assignment, parse_value, split_values
 from helmsman.report import format_value, markdown_table
-from helmsman.sweep import (
-    RESERVED,
-    Space,
-    check_env,
-    coerce,
-    parse_assignment,
-    parse_value,
-    run_trial,
-    split_values,
-    start_ray,
-)
+from helmsman.sweep import RESERVED, Space, check_env, run_trial, start_ray
+from helmsman.threads import free_cores
 
 try:  # the recorder is a Ray Tune callback; without Ray, tune() says what to install before using it
     from ray.tune import Callback as _TuneCallback
@@ -593,12 +585,6 @@ def _run_config() -> Any:
     return ray.train.RunConfig
 
 
-def free_cores() -> int:
-    from helmsman.lifecycle import free_cores as measure
-
-    return measure()
-
-
 def prepare(out: Path, settings: dict[str, Any], force: bool) -> tuple[dict[str, Any], Literal["new", "restore", "finished"]]:
     """The state to start from and how: a new tune, a restore of an interrupted one, or a finished
     one. ``force`` first deletes what an earlier tune wrote in ``out`` (and nothing else)."""
@@ -713,7 +699,7 @@ def write_best(path: Path, spec: Any, cfg: Any, state: dict[str, Any], best: dic
 
 def read_preset(path: Path, spec: Any) -> Any:
     """The config that ``helmsman train ALGO --config PATH`` starts from (no flags given)."""
-    from helmsman.cli import read_config_file
+    from helmsman.config import read_config_file
 
     values = read_config_file(str(path))
     values.pop("algo", None)

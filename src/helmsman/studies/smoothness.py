@@ -136,7 +136,8 @@ def settings(algo: str, env: str, quick: bool) -> dict[str, Any]:
 def evaluate_filtered(run_dir: Path, deploy_filter: str, episodes: int, seed: int) -> dict[str, float]:
     """The final policy of ``run_dir`` evaluated behind ``deploy_filter``, as ``eval/*`` metrics."""
     import helmsman
-    from helmsman.envs import EnvRef, evaluate_policy
+    from helmsman.envs import EnvRef
+    from helmsman.evaluation import evaluate_policy
     from helmsman.metrics import eval_metrics
     from helmsman.runs import EVAL_SEED_OFFSET
 
@@ -159,7 +160,8 @@ def sb3_peer(algo: str, env_id: str, seed: int, base: dict[str, Any], quick: boo
     import torch
 
     from helmsman.algos import get
-    from helmsman.envs import EnvRef, evaluate_policy
+    from helmsman.envs import EnvRef
+    from helmsman.evaluation import evaluate_policy
     from helmsman.metrics import eval_metrics
     from helmsman.runs import EVAL_SEED_OFFSET
 
