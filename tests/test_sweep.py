@@ -26,7 +26,7 @@ def _in_tmp_dir(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
 
 
-# -- parsing and validation (no Ray) ----------------------------------------------------------------
+# -- parsing and validation (no Ray) ---------------------------------------------------------------
 def test_seeds_and_values_are_read_as_written():
     assert parse_seeds("0-9") == tuple(range(10))
     assert parse_seeds("0,3,5-6") == (0, 3, 5, 6)
@@ -88,7 +88,7 @@ def test_a_missing_ray_names_the_extra(monkeypatch):
         helmsman.sweep.start_ray(None, 2, 1.0, 0.0)
 
 
-# -- a tiny sweep on a local Ray --------------------------------------------------------------------
+# -- a tiny sweep on a local Ray -------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def local_ray():
     ray = pytest.importorskip("ray")

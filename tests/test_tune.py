@@ -39,7 +39,7 @@ def _in_tmp_dir(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
 
 
-# -- the search space (no Ray) ----------------------------------------------------------------------
+# -- the search space (no Ray) ---------------------------------------------------------------------
 def test_space_entries_are_read_as_the_settings_types():
     sac = tune_space("sac")
     assert parse_dimension("lr=loguniform:1e-5:1e-2", sac) == ("lr", Uniform(1e-5, 1e-2, log=True))
@@ -159,7 +159,7 @@ def eval_rows(run_dir: Path) -> list[tuple[int, float]]:
         return [(int(r["step"]), float(r["value"])) for r in csv.DictReader(f) if r["metric"] == "eval/return"]
 
 
-# -- best.toml and the tune folder (no Ray) ---------------------------------------------------------
+# -- best.toml and the tune folder (no Ray) --------------------------------------------------------
 def train_values(path: Path, algo: str):
     """The config 'helmsman train ALGO --config PATH' starts from, through the CLI's own loader."""
     spec = ALGORITHMS[algo]
@@ -208,7 +208,7 @@ def test_the_tune_folder_is_refused_replaced_or_kept(tmp_path):
         prepare(tmp_path, settings, force=False)
 
 
-# -- a small tune on a local Ray Tune ---------------------------------------------------------------
+# -- a small tune on a local Ray Tune --------------------------------------------------------------
 FIXED = ["hidden=16x16", "learning_starts=50", "eval_every=100", "eval_episodes=1", "tensorboard=false"]
 TUNE = ["tune", "sac", "--env", "Pendulum-v1", "--trials", "4", "--steps", "400", "--concurrent", "2",
         "--reduction-factor", "2", "--grace-period", "100", "--no-default-space",

@@ -47,7 +47,8 @@ commands:
   export RUN_DIR            export the policy to ONNX or TorchScript; 'helmsman export --help'
   enjoy RUN_DIR             watch the policy: returns per episode, or an MP4 with --video
   sweep ALGO --env ENV      seeds x a grid of settings as Ray trials; 'helmsman sweep --help'
-  tune ALGO --env ENV       search settings with Ray Tune (Optuna TPE, ASHA); 'helmsman tune ALGO --help'
+  tune ALGO --env ENV       search settings with Ray Tune (Optuna TPE, ASHA); \
+'helmsman tune ALGO --help'
   report DIR [DIR ...]      curves, IQM and bootstrap CIs over run folders; 'helmsman report --help'
   study NAME --out DIR      measure one of the seed's claims; 'helmsman study --help' lists them
   demo                      the seed article's demo, then recomputed by helmsman's distributions
@@ -71,15 +72,18 @@ def _train_usage() -> str:
 
     width = max(map(len, ALGORITHMS))
     lines = "\n".join(f"  {name:<{width}}  {spec.summary}" for name, spec in ALGORITHMS.items())
-    return ("usage: helmsman train ALGO [FLAGS]      train an agent; 'helmsman train ALGO --help' lists its flags\n"
-            "       helmsman train ALGO --config FILE [FLAGS]  settings from a TOML/JSON/YAML file; flags override it\n"
+    return ("usage: helmsman train ALGO [FLAGS]      train an agent; "
+            "'helmsman train ALGO --help' lists its flags\n"
+            "       helmsman train ALGO --config FILE [FLAGS]  settings from a TOML/JSON/YAML "
+            "file; flags override it\n"
             "       helmsman train --resume RUN_DIR  continue a run from its last checkpoint\n\n"
             f"algorithms:\n{lines}\n")
 
 
 def _renamed_flags(argv: list[str], renamed: dict[str, str]) -> list[str]:
     """``argv`` with the flags of renamed fields under their new names (and a note on stderr)."""
-    flags = {f"--{old.replace('_', '-')}": f"--{new.replace('_', '-')}" for old, new in renamed.items()}
+    flags = {f"--{old.replace('_', '-')}": f"--{new.replace('_', '-')}"
+             for old, new in renamed.items()}
     out = []
     for arg in argv:
         flag, sep, value = arg.partition("=")
@@ -112,7 +116,8 @@ def _train(argv: list[str]) -> int:
     origin["preset"] = spec.preset_name(env, preset)
     train_args, default = _train_flags(spec, defaults, preset)
     args = tyro.cli(train_args, args=rest, default=default, prog=f"helmsman train {spec.name}")
-    values = {k: v for section in (args.run, args.logging, args.algorithm) for k, v in asdict(section).items()}
+    values = {k: v for section in (args.run, args.logging, args.algorithm)
+              for k, v in asdict(section).items()}
     cfg = replace(defaults, **{k: v for k, v in values.items() if k not in ("config", "preset")})
     return _run_training(spec, cfg, resume=False, origin=origin)
 
@@ -127,7 +132,8 @@ def _train_flags(spec: AlgorithmSpec, defaults: Any, preset: str) -> tuple[type,
     shared = {f.name for f in fields(RunSettings)}
     names: dict[str, list[str]] = {"run": [], "logging": [], "algorithm": []}
     for f in fields(spec.config):
-        names["run" if f.name in run_fields else "logging" if f.name in shared else "algorithm"].append(f.name)
+        section = "run" if f.name in run_fields else "logging" if f.name in shared else "algorithm"
+        names[section].append(f.name)
     hints, docs = typing.get_type_hints(spec.config), _field_docs(spec.config)
 
     def flag(name: str) -> tuple[str, Any]:
@@ -138,29 +144,34 @@ def _train_flags(spec: AlgorithmSpec, defaults: Any, preset: str) -> tuple[type,
         if own is None:
             return name, Annotated[hints[name], tyro.conf.arg(help=doc)]
         text = doc[:own.start()] + doc[own.end():]
-        return name, Annotated[hints[name], tyro.conf.arg(help=text, help_behavior_hint=own.group(1))]
+        arg = tyro.conf.arg(help=text, help_behavior_hint=own.group(1))
+        return name, Annotated[hints[name], arg]
 
     preset_help = (
         "Hyperparameter preset: 'auto' picks one by env id, 'none' keeps the plain defaults, "
         f"or one of {', '.join(spec.presets)}. Flags you give override it."
     )
     sources = [  # read before the flags are parsed (see _train); here for --help
-        ("config", Annotated[str, tyro.conf.arg(metavar="FILE", help="Settings from a TOML, JSON or YAML file; flags override it.")]),
+        ("config", Annotated[str, tyro.conf.arg(
+            metavar="FILE", help="Settings from a TOML, JSON or YAML file; flags override it.")]),
         ("preset", Annotated[str, tyro.conf.arg(help=preset_help)]),
     ]
     sections = {
-        "run": ("The env, the budget, the run folder and the hardware (continue a run: helmsman train --resume RUN_DIR).", sources),
+        "run": ("The env, the budget, the run folder and the hardware "
+                "(continue a run: helmsman train --resume RUN_DIR).", sources),
         "logging": ("Evaluation, metrics, checkpoints and trackers.", []),
         "algorithm": (spec.summary, []),
     }
-    classes = {key: make_dataclass(f"{key.title()}Flags", [*extra, *map(flag, names[key])], frozen=True)
+    classes = {key: make_dataclass(f"{key.title()}Flags", [*extra, *map(flag, names[key])],
+                                   frozen=True)
                for key, (_, extra) in sections.items()}
     train_args = make_dataclass("TrainArgs", [
         (key, Annotated[classes[key], tyro.conf.OmitArgPrefixes, tyro.conf.arg(help=text)])
         for key, (text, _) in sections.items()
     ], frozen=True)
     values = {"config": "", "preset": preset, **asdict(defaults)}
-    default = train_args(**{key: cls(**{f.name: values[f.name] for f in fields(cls)}) for key, cls in classes.items()})
+    default = train_args(**{key: cls(**{f.name: values[f.name] for f in fields(cls)})
+                            for key, cls in classes.items()})
     return train_args, default
 
 
@@ -174,15 +185,32 @@ def _field_docs(cls: type) -> dict[str, str]:
         try:
             body = ast.parse(textwrap.dedent(inspect.getsource(klass))).body[0].body
         except (OSError, TypeError, SyntaxError, IndexError, AttributeError):
-            continue  # no source (a frozen app, a class built at run time): tyro shows no help either
+            # no source (a frozen app, a class built at run time): tyro shows no help either
+            continue
         for node, after in zip(body, body[1:], strict=False):
-            if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name) and isinstance(after, ast.Expr)
-                    and isinstance(after.value, ast.Constant) and isinstance(after.value.value, str)):
+            if _is_field_doc(node, after):
                 docs[node.target.id] = " ".join(after.value.value.split())
     return docs
 
 
-def _config_file(argv: list[str], spec: AlgorithmSpec) -> tuple[list[str], dict[str, Any], dict[str, Any]]:
+def _is_field_doc(node: ast.stmt, after: ast.stmt) -> bool:
+    """Whether ``after`` is the docstring of the annotated field ``node``."""
+    return (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
+            and isinstance(after, ast.Expr) and isinstance(after.value, ast.Constant)
+            and isinstance(after.value.value, str))
+
+
+def _joined_docs(cls: type) -> type:
+    """``cls`` (a dataclass of flags) with each field's docstring as its ``--help`` text on one
+    line: tyro keeps a docstring's line breaks, which here only wrap the source."""
+    hints = typing.get_type_hints(cls, include_extras=True)
+    for name, doc in _field_docs(cls).items():
+        cls.__annotations__[name] = Annotated[hints[name], tyro.conf.arg(help=doc)]
+    return cls
+
+
+def _config_file(argv: list[str],
+                 spec: AlgorithmSpec) -> tuple[list[str], dict[str, Any], dict[str, Any]]:
     """``argv`` without ``--config FILE``, the file's settings (TOML, JSON, or YAML with PyYAML) and
     the origin to record: the file's path and text. Flags given beside it override it."""
     path = _flag_value(argv, "--config")
@@ -199,27 +227,36 @@ def _config_file(argv: list[str], spec: AlgorithmSpec) -> tuple[list[str], dict[
     values = read_config_file(path)
     algo = values.pop("algo", spec.name)
     if algo != spec.name:
-        raise HelmsmanError(f"the config file {path!r} is for {algo!r}, not {spec.name!r}; run 'helmsman train {algo}'.")
-    values = {k.replace("-", "_"): tuple(v) if isinstance(v, list) else v for k, v in values.items()}
+        raise HelmsmanError(f"the config file {path!r} is for {algo!r}, not {spec.name!r}; "
+                            f"run 'helmsman train {algo}'.")
+    values = {k.replace("-", "_"): tuple(v) if isinstance(v, list) else v
+              for k, v in values.items()}
     return rest, values, {"config_file": {"path": str(path), "content": Path(path).read_text()}}
+
+
+OWN = "(default: the run's own)"
+"""The ``--help`` default of a resume flag that keeps the run's own value."""
 
 
 def _resume(argv: list[str]) -> int:
     from helmsman.algos import ALGORITHMS
     from helmsman.runs import read_config
 
+    @_joined_docs
     @dataclass(frozen=True)
     class ResumeArgs:
         resume: str
         """Run folder to continue from its last checkpoint."""
-        steps: Annotated[int | None, tyro.conf.arg(metavar="INT", help_behavior_hint="(default: the run's own)")] = None
+        steps: Annotated[int | None, tyro.conf.arg(metavar="INT", help_behavior_hint=OWN)] = None
         """New total of env steps."""
         progress: bool = True
         """Show a live progress bar."""
-        track: Annotated[str | None, tyro.conf.arg(metavar="STR", help_behavior_hint="(default: the run's own)")] = None
-        """Trackers from here on (wandb, mlflow, wandb,mlflow; '' for none); a tracker the run had logs on into its own run."""
+        track: Annotated[str | None, tyro.conf.arg(metavar="STR", help_behavior_hint=OWN)] = None
+        """Trackers from here on (wandb, mlflow, wandb,mlflow; '' for none); a tracker the run
+        had logs on into its own run."""
         env_snapshot: bool = True
-        """Restore the envs mid-episode from last.pt (a pickle: --no-env-snapshot for a run you do not trust starts fresh episodes instead)."""
+        """Restore the envs mid-episode from last.pt (a pickle: --no-env-snapshot for a run you
+        do not trust starts fresh episodes instead)."""
 
     args = tyro.cli(ResumeArgs, args=argv, prog="helmsman train")
     algo, _ = read_config(args.resume)
@@ -241,18 +278,21 @@ def _run_training(spec: AlgorithmSpec, cfg: Any, resume: bool, env_snapshot: boo
     if result.interrupted:
         print(
             f"Stopped at step {result.step:,} of {cfg.steps:,}; checkpoint written to "
-            f"{result.run_dir}/checkpoints/last.pt.\nResume with: helmsman train --resume {result.run_dir}",
+            f"{result.run_dir}/checkpoints/last.pt.\n"
+            f"Resume with: helmsman train --resume {result.run_dir}",
             file=sys.stderr,
         )
         return 130
     summary = f"Trained {cfg.env} for {result.step:,} steps; run folder {result.run_dir}"
     if result.last_eval is not None:
         e = result.last_eval
-        summary += f"; final evaluation {e['mean_return']:.1f} +- {e['std_return']:.1f} over {e['episodes']} episodes"
+        summary += (f"; final evaluation {e['mean_return']:.1f} +- {e['std_return']:.1f} "
+                    f"over {e['episodes']} episodes")
     print(summary + ".")
     return 0
 
 
+@_joined_docs
 @dataclass(frozen=True)
 class EvaluateArgs:
     run_dir: tyro.conf.Positional[str]
@@ -268,7 +308,8 @@ class EvaluateArgs:
     json: bool = False
     """Print one JSON object instead of a sentence."""
     action_filter: str | None = None
-    """Evaluate with this deployment filter instead of the run's (lowpass:ALPHA, ratelimit:MAX_DELTA, 'none')."""
+    """Evaluate with this deployment filter instead of the run's (lowpass:ALPHA,
+    ratelimit:MAX_DELTA, 'none')."""
 
 
 def _evaluate(argv: list[str]) -> int:
@@ -285,14 +326,16 @@ def _evaluate(argv: list[str]) -> int:
         print(json.dumps(result))
     else:
         print(
-            f"{run.algo.upper()} on {run.env_id} (step {run.step:,}): return {result['mean_return']:.2f} "
+            f"{run.algo.upper()} on {run.env_id} (step {run.step:,}): "
+            f"return {result['mean_return']:.2f} "
             f"+- {result['std_return']:.2f} over {args.episodes} episodes"
             + (f", success rate {result['success_rate']:.2f}" if "success_rate" in result else "")
         )
         if "action_jerk" in result:
-            print(f"smoothness: mean |a_t - a_t-1| {result['action_jerk']:.3g} on the [-1, 1] scale, sign flips at "
-                  f"{result['sign_flip_rate']:.1%} of steps, {result['high_freq_power']:.1%} of the action's "
-                  "spectral power above a quarter of Nyquist")
+            print(f"smoothness: mean |a_t - a_t-1| {result['action_jerk']:.3g} on the [-1, 1] "
+                  f"scale, sign flips at {result['sign_flip_rate']:.1%} of steps, "
+                  f"{result['high_freq_power']:.1%} of the action's spectral power above a "
+                  "quarter of Nyquist")
     return 0
 
 
@@ -305,6 +348,7 @@ def _demo(argv: list[str]) -> int:
     return 0
 
 
+@_joined_docs
 @dataclass(frozen=True)
 class ExportArgs:
     run_dir: tyro.conf.Positional[str]
@@ -312,11 +356,13 @@ class ExportArgs:
     format: Literal["onnx", "torchscript"] = "onnx"
     """onnx (onnxruntime, TensorRT, ...) or torchscript (LibTorch)."""
     out: str | None = None
-    """Output file (default: RUN_DIR/export/policy.onnx or .pt); the contract NAME.json goes beside it."""
+    """Output file (default: RUN_DIR/export/policy.onnx or .pt); the contract NAME.json goes
+    beside it."""
     checkpoint: Literal["best", "last"] = "best"
     """Which checkpoint of a run folder (best falls back to last when absent)."""
     action_filter: str | None = None
-    """Put this deployment filter in the graph (lowpass:ALPHA, ratelimit:MAX_DELTA; inputs obs, prev_action, episode_start) or 'none' for the bare policy (default: the run's own)."""
+    """Put this deployment filter in the graph (lowpass:ALPHA, ratelimit:MAX_DELTA; inputs obs,
+    prev_action, episode_start) or 'none' for the bare policy (default: the run's own)."""
 
 
 def _export(argv: list[str]) -> int:
@@ -333,6 +379,7 @@ def _export(argv: list[str]) -> int:
     return 0
 
 
+@_joined_docs
 @dataclass(frozen=True)
 class EnjoyArgs:
     run_dir: tyro.conf.Positional[str]
@@ -340,7 +387,8 @@ class EnjoyArgs:
     episodes: int = 1
     """Episodes to run."""
     video: str | None = None
-    """Write the episodes' frames to this MP4 file (MuJoCo renders with MUJOCO_GL=egl unless set)."""
+    """Write the episodes' frames to this MP4 file (MuJoCo renders with MUJOCO_GL=egl unless
+    set)."""
     seed: int = 0
     """Episode i starts from env.reset(seed=seed + i)."""
     checkpoint: Literal["best", "last"] = "best"
@@ -348,18 +396,21 @@ class EnjoyArgs:
     fps: float | None = None
     """Frames per second of the video (default: the env's render_fps, real time for MuJoCo)."""
     action_filter: str | None = None
-    """Watch with this deployment filter instead of the run's (lowpass:ALPHA, ratelimit:MAX_DELTA, 'none')."""
+    """Watch with this deployment filter instead of the run's (lowpass:ALPHA,
+    ratelimit:MAX_DELTA, 'none')."""
 
 
 def _enjoy(argv: list[str]) -> int:
     from helmsman.enjoy import describe, enjoy
 
     args = tyro.cli(EnjoyArgs, args=argv, prog="helmsman enjoy")
-    result = enjoy(args.run_dir, args.episodes, args.video, args.seed, args.checkpoint, args.fps, args.action_filter)
+    result = enjoy(args.run_dir, args.episodes, args.video, args.seed, args.checkpoint, args.fps,
+                   args.action_filter)
     print(describe(result))
     return 0
 
 
+@_joined_docs
 @dataclass(frozen=True)
 class SweepArgs:
     algo: tyro.conf.Positional[str]
@@ -369,9 +420,11 @@ class SweepArgs:
     seeds: str = "0-4"
     """Seeds of every setting: a range (0-9), a list (0,3,5) or both (0-4,10)."""
     grid: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()
-    """KEY=V1,V2,... config values to sweep (repeat for a product of several); lr sets every learning rate."""
+    """KEY=V1,V2,... config values to sweep (repeat for a product of several); lr sets every
+    learning rate."""
     set: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()
-    """KEY=VALUE config value of every trial (repeatable), read as the field's type: hidden=64x64."""
+    """KEY=VALUE config value of every trial (repeatable), read as the field's type:
+    hidden=64x64."""
     steps: int | None = None
     """Env steps of every trial (default: the preset's, then the config's)."""
     preset: str = "auto"
@@ -393,7 +446,7 @@ class SweepArgs:
 
 def _sweep(argv: list[str]) -> int:
     from helmsman.parsing import parse_assignment, split_values
-    from helmsman.sweep import sweep
+    from helmsman.sweep import SweepSettings, sweep
 
     args = tyro.cli(SweepArgs, args=argv, prog="helmsman sweep")
     grid: dict[str, list[str]] = {}
@@ -403,21 +456,26 @@ def _sweep(argv: list[str]) -> int:
             raise HelmsmanError(f"--grid {key} is given twice; list all its values in one --grid.")
         grid[key] = split_values(values)
     fixed = dict(parse_assignment(text, "--set") for text in args.set)
-    result = sweep(args.algo, args.env, seeds=args.seeds, grid=grid, overrides=fixed, steps=args.steps,
-                   preset=None if args.preset == "none" else args.preset, out=args.out, address=args.address,
-                   cpus_per_trial=args.cpus_per_trial, gpus_per_trial=args.gpus_per_trial,
-                   max_retries=args.max_retries, trust_snapshots=args.trust_snapshots)
+    settings = SweepSettings(
+        seeds=args.seeds, grid=grid, overrides=fixed, steps=args.steps,
+        preset=None if args.preset == "none" else args.preset, out=args.out, address=args.address,
+        cpus_per_trial=args.cpus_per_trial, gpus_per_trial=args.gpus_per_trial,
+        max_retries=args.max_retries, trust_snapshots=args.trust_snapshots,
+    )
+    result = sweep(args.algo, args.env, settings)
     done = len(result.trials) - len(result.failed)
     print(f"{done} of {len(result.trials)} trials complete in {result.out}; "
           f"report with: helmsman report {result.out} --out {result.out}/report")
     if result.failed:
-        print(f"error: {len(result.failed)} trial(s) did not complete ({', '.join(result.failed[:3])}"
-              f"{', ...' if len(result.failed) > 3 else ''}); their errors are in {result.out}/sweep.json.",
-              file=sys.stderr)
+        more = ", ..." if len(result.failed) > 3 else ""
+        print(f"error: {len(result.failed)} trial(s) did not complete "
+              f"({', '.join(result.failed[:3])}{more}); their errors are in "
+              f"{result.out}/sweep.json.", file=sys.stderr)
         return 1
     return 0
 
 
+@_joined_docs
 @dataclass(frozen=True)
 class TuneArgs:
     algo: tyro.conf.Positional[str]
@@ -427,13 +485,17 @@ class TuneArgs:
     trials: int = 20
     """Trials to run, each proposed by TPE from the results so far."""
     space: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()
-    """KEY=uniform:LOW:HIGH, loguniform:LOW:HIGH, int:LOW:HIGH, logint:LOW:HIGH or choice:A,B,... searched on top of the default space (replacing the entries it overlaps); lr sets every learning rate."""
+    """KEY=uniform:LOW:HIGH, loguniform:LOW:HIGH, int:LOW:HIGH, logint:LOW:HIGH or
+    choice:A,B,... searched on top of the default space (replacing the entries it overlaps); lr
+    sets every learning rate."""
     default_space: bool = True
     """Start from the algorithm's default space (--no-default-space: search only --space)."""
     set: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()
-    """KEY=VALUE config value of every trial, read as the field's type (hidden=64x64); a fixed key leaves the default space."""
+    """KEY=VALUE config value of every trial, read as the field's type (hidden=64x64); a fixed
+    key leaves the default space."""
     metric: str = "eval/return"
-    """Metric of metrics.csv that trials report after each checkpoint, that TPE optimizes and ASHA compares."""
+    """Metric of metrics.csv that trials report after each checkpoint, that TPE optimizes and
+    ASHA compares."""
     mode: Literal["max", "min"] = "max"
     """Whether a higher or a lower --metric is better."""
     steps: int | None = None
@@ -441,17 +503,21 @@ class TuneArgs:
     seed: int = 0
     """Seed of every trial's training and of the TPE sampler."""
     concurrent: int | None = None
-    """Trials at once, one CPU and one torch thread each (default: the cores other processes leave free; with --address, what the cluster holds)."""
+    """Trials at once, one CPU and one torch thread each (default: the cores other processes
+    leave free; with --address, what the cluster holds)."""
     grace_period: int | None = None
-    """Env steps before ASHA may stop a trial (default: steps / reduction_factor^2, at least eval_every)."""
+    """Env steps before ASHA may stop a trial (default: steps / reduction_factor^2, at least
+    eval_every)."""
     reduction_factor: float = 3.0
     """ASHA keeps the top 1/reduction_factor of the trials at each rung."""
     preset: str = "auto"
     """Hyperparameter preset of every trial, as in 'helmsman train' ('none': plain defaults)."""
     out: str | None = None
-    """Tune folder (default: tunes/ENV-ALGO); the same command again resumes an interrupted tune and reruns nothing of a finished one."""
+    """Tune folder (default: tunes/ENV-ALGO); the same command again resumes an interrupted
+    tune and reruns nothing of a finished one."""
     force: bool = False
-    """Replace a tune with other settings in --out (deletes its trial folders, tune.json, best.toml, ray/)."""
+    """Replace a tune with other settings in --out (deletes its trial folders, tune.json,
+    best.toml, ray/)."""
     address: str | None = None
     """Join this Ray cluster (e.g. auto or ray://head:10001) instead of starting a local Ray."""
     gpus_per_trial: float = 0.0
@@ -460,10 +526,11 @@ class TuneArgs:
 
 def _tune(argv: list[str]) -> int:
     from helmsman.parsing import parse_assignment
-    from helmsman.tune import DEFAULT_SPACES, tune
+    from helmsman.tune import DEFAULT_SPACES, TuneSettings, tune
 
-    description = ("Tune an algorithm's settings with Ray Tune: Optuna's TPE proposes each trial, ASHA stops "
-                   "weak ones early; every trial is a run folder OUT/trial-NNNN, OUT/best.toml the best "
+    description = ("Tune an algorithm's settings with Ray Tune: Optuna's TPE proposes each "
+                   "trial, ASHA stops weak ones early; every trial is a run folder "
+                   "OUT/trial-NNNN, OUT/best.toml the best "
                    "trial's settings for 'helmsman train ALGO --config OUT/best.toml'.")
     algo = argv[0] if argv and not argv[0].startswith("-") else None
     if algo in DEFAULT_SPACES:
@@ -479,20 +546,27 @@ def _tune(argv: list[str]) -> int:
             raise HelmsmanError(f"--space {key} is given twice; give it once.")
         space[key] = value
     fixed = dict(parse_assignment(text, "--set") for text in args.set)
-    result = tune(args.algo, args.env, trials=args.trials, space=space, overrides=fixed,
-                  default_space=args.default_space, metric=args.metric, mode=args.mode, steps=args.steps,
-                  seed=args.seed, concurrent=args.concurrent, grace_period=args.grace_period,
-                  reduction_factor=args.reduction_factor, preset=None if args.preset == "none" else args.preset,
-                  out=args.out, address=args.address, gpus_per_trial=args.gpus_per_trial, force=args.force)
+    settings = TuneSettings(
+        trials=args.trials, space=space, overrides=fixed, default_space=args.default_space,
+        metric=args.metric, mode=args.mode, steps=args.steps, seed=args.seed,
+        concurrent=args.concurrent, grace_period=args.grace_period,
+        reduction_factor=args.reduction_factor,
+        preset=None if args.preset == "none" else args.preset, out=args.out, address=args.address,
+        gpus_per_trial=args.gpus_per_trial, force=args.force,
+    )
+    result = tune(args.algo, args.env, settings)
     if not result.finished:
-        print(f"Interrupted; run the same command again to resume the tune in {result.out}.", file=sys.stderr)
+        print(f"Interrupted; run the same command again to resume the tune in {result.out}.",
+              file=sys.stderr)
         return 130
     if result.best is None:
-        print(f"error: no trial completed; their errors are in {result.out}/tune.json.", file=sys.stderr)
+        print(f"error: no trial completed; their errors are in {result.out}/tune.json.",
+              file=sys.stderr)
         return 1
     return 0
 
 
+@_joined_docs
 @dataclass(frozen=True)
 class ReportArgs:
     paths: tyro.conf.Positional[tuple[str, ...]]
@@ -563,7 +637,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     command, rest = argv[0], argv[1:]
     if command not in COMMANDS:
-        print(f"error: unknown command {command!r}; choose one of {', '.join(COMMANDS)}.", file=sys.stderr)
+        print(f"error: unknown command {command!r}; choose one of {', '.join(COMMANDS)}.",
+              file=sys.stderr)
         return 2
     try:
         return COMMANDS[command](rest)

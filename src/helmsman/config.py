@@ -132,7 +132,7 @@ def _valid_filter(text: str) -> bool:
     return True
 
 
-# -- type checks ------------------------------------------------------------------------------------
+# -- type checks -----------------------------------------------------------------------------------
 class _Mismatch(Exception):
     pass
 
@@ -195,7 +195,7 @@ def _describe(tp: Any) -> str:
     return {bool: "true or false", int: "an integer", float: "a number", str: "a string"}.get(tp, str(tp))
 
 
-# -- presets ----------------------------------------------------------------------------------------
+# -- presets ---------------------------------------------------------------------------------------
 def env_family(env_id: str) -> str:
     """``"HalfCheetah"`` for ``"HalfCheetah-v5"`` (a namespace prefix dropped too)."""
     return env_id.rsplit("/", 1)[-1].split("-v")[0]

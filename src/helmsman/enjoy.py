@@ -92,6 +92,7 @@ def enjoy(
     which for MuJoCo envs is real time).
     """
     from helmsman.api import load
+    from helmsman.filters import with_filter
 
     if episodes < 1:
         raise HelmsmanError(f"episodes must be at least 1, got {episodes}.")
@@ -102,48 +103,67 @@ def enjoy(
         # Before any env exists: the backend is chosen when the first MuJoCo renderer is made.
         os.environ.setdefault("MUJOCO_GL", "egl")
     run = load(run_dir, checkpoint)
-    from helmsman.filters import with_filter
-
-    env = with_filter(EnvRef.of(run.env or run.env_id), action_filter).make(render_mode="rgb_array" if video is not None else None)
+    ref = with_filter(EnvRef.of(run.env or run.env_id), action_filter)
+    env = ref.make(render_mode="rgb_array" if video is not None else None)
     if video is not None:
         fps = float(fps if fps is not None else env.metadata.get("render_fps") or 30)
-    writer, frames = None, 0
+    recorder = _Video(imageio, Path(video), fps, env, run.env_id) if video is not None else None
     returns: list[float] = []
     lengths: list[int] = []
-
-    def record() -> None:
-        nonlocal writer, frames
-        frame = _render(env, run.env_id)
-        if writer is None:  # only once a frame exists: a failed render leaves no empty file
-            Path(video).parent.mkdir(parents=True, exist_ok=True)
-            # libx264 + yuv420p plays everywhere; imageio pads frames to a multiple of 16 pixels.
-            writer = imageio.get_writer(str(video), fps=fps, codec="libx264", pixelformat="yuv420p")
-        writer.append_data(frame)
-        frames += 1
-
     try:
         for i in range(episodes):
-            obs, _ = env.reset(seed=seed + i)
-            if video is not None:
-                record()
-            done, ep_return, length = False, 0.0, 0
-            while not done:
-                obs, reward, terminated, truncated, _ = env.step(run.act(obs, deterministic=True))
-                ep_return += float(reward)
-                length += 1
-                done = terminated or truncated
-                if video is not None:
-                    record()
+            ep_return, length = _episode(env, run, seed + i, recorder)
             returns.append(ep_return)
             lengths.append(length)
     finally:
-        if writer is not None:
-            writer.close()
+        if recorder is not None:
+            recorder.close()
         env.close()
     return EnjoyResult(
         algo=run.algo, env_id=run.env_id, step=run.step, returns=returns, lengths=lengths,
-        video=Path(video) if video is not None else None, frames=frames, fps=fps or 0.0,
+        video=Path(video) if video is not None else None,
+        frames=recorder.frames if recorder is not None else 0, fps=fps or 0.0,
     )
+
+
+class _Video:
+    """The MP4 being written: a frame of ``env`` at each :meth:`record`."""
+
+    def __init__(self, imageio: Any, path: Path, fps: float, env: gym.Env, env_id: str) -> None:
+        self.imageio, self.path, self.fps, self.env, self.env_id = imageio, path, fps, env, env_id
+        self.writer: Any = None
+        self.frames = 0
+
+    def record(self) -> None:
+        frame = _render(self.env, self.env_id)
+        if self.writer is None:  # only once a frame exists: a failed render leaves no empty file
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            # libx264 + yuv420p plays everywhere; imageio pads frames to a multiple of 16 pixels.
+            self.writer = self.imageio.get_writer(str(self.path), fps=self.fps, codec="libx264",
+                                                  pixelformat="yuv420p")
+        self.writer.append_data(frame)
+        self.frames += 1
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+
+
+def _episode(env: gym.Env, run: Any, seed: int, video: _Video | None) -> tuple[float, int]:
+    """One deterministic episode from ``reset(seed=seed)``: ``(return, length)``, every frame to
+    ``video`` (one after the reset and one after each step)."""
+    obs, _ = env.reset(seed=seed)
+    if video is not None:
+        video.record()
+    done, ep_return, length = False, 0.0, 0
+    while not done:
+        obs, reward, terminated, truncated, _ = env.step(run.act(obs, deterministic=True))
+        ep_return += float(reward)
+        length += 1
+        done = terminated or truncated
+        if video is not None:
+            video.record()
+    return ep_return, length
 
 
 def describe(result: EnjoyResult) -> str:

@@ -36,8 +36,7 @@ def high_freq_power(unit: np.ndarray, cutoff: float = HIGH_FREQ_CUTOFF) -> float
     A constant sequence, or one shorter than 2 steps, has no power and gives 0.
 
     No window is applied: a slow component whose period does not divide ``T`` leaks a little
-    power into other bins. For a sine of period 100 steps the share above the default cutoff
-    is at most 2.1% over 1.5 periods, 0.7% over 4.5 and 0.3% over 10.5 (0 over whole periods).
+    power into other bins, less the more periods the episode holds, none over whole periods.
     """
     if not 0.0 <= cutoff <= 1.0:
         raise ValueError(f"cutoff is a fraction of the Nyquist frequency in [0, 1], got {cutoff}.")
@@ -92,7 +91,8 @@ def action_smoothness(
     }
 
 
-def evaluate_policy(policy: Policy, env: gym.Env, episodes: int, seed: int, deterministic: bool = True) -> dict[str, Any]:
+def evaluate_policy(policy: Policy, env: gym.Env, episodes: int, seed: int,
+                    deterministic: bool = True) -> dict[str, Any]:
     """Run ``episodes`` full episodes; episode ``i`` starts from ``env.reset(seed=seed + i)``.
 
     Seeding every episode makes an evaluation depend only on the policy, never on what the

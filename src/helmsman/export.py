@@ -368,37 +368,96 @@ def export_policy(
         _require_onnx()
     run = load(run_dir, checkpoint)
     spec = _resolve_filter(action_filter, run.env.action_filter if run.env is not None else "")
-    policy = run.policy
-    if not hasattr(policy, "deterministic_action"):
-        raise HelmsmanError(
-            f"the {run.algo.upper()} policy offers no deterministic_action(obs), "
-            "so it cannot be exported."
-        )
-    # The checkpoint carries the spaces the policy was trained on: no env is built.
-    obs_space = gym.spaces.Box(run.spaces["obs_low"].astype(np.float32), run.spaces["obs_high"].astype(np.float32))
-    action_space = gym.spaces.Box(run.spaces["action_low"].astype(np.float32), run.spaces["action_high"].astype(np.float32))
-    low32, high32 = action_space.low.astype(np.float32), action_space.high.astype(np.float32)
-    policy = policy.to("cpu").eval()
-    module: nn.Module = DeployedPolicy(policy, low32, high32).eval()
-    if spec:
-        module = FilteredPolicy(module, *parse_filter(spec)).eval()
+    graph = _Graph.of(run, spec)
+    path = _target(out, run.run_dir, fmt)
+    inputs, references = _check_rows(graph, batch, seed)
+    _write(graph.module, inputs, path, fmt, run.algo)
 
-    path = Path(out) if out is not None else default_path(run.run_dir, fmt)
+    # CHECK: the file as the robot side will load it, against the Python policy (and filter).
+    exported = load_exported(path, fmt, all_outputs=True)(*inputs)
+    max_abs_diff = max(float(np.abs(e.astype(np.float64) - r).max())
+                       for e, r in zip(exported, references, strict=True))
+    in_bounds = all(bool(((e >= graph.low) & (e <= graph.high)).all()) for e in exported)
+    result = ExportResult(
+        path=path, sidecar=sidecar_path(path), format=fmt, algo=run.algo, env_id=run.env_id,
+        step=run.step, batch=batch, max_abs_diff=max_abs_diff, in_bounds=in_bounds,
+        action_filter=spec,
+    )
+    contract = _contract(result, graph, checkpoint)
+    result.sidecar.write_text(json.dumps(contract, indent=2) + "\n")
+    return result
+
+
+@dataclass(frozen=True)
+class _Graph:
+    """What goes into the exported file: the module, the policy in it, the spaces it was trained
+    on (float32) and the filter ``spec`` (``""``: none)."""
+
+    module: nn.Module
+    policy: nn.Module
+    obs_space: gym.spaces.Box
+    action_space: gym.spaces.Box
+    spec: str
+
+    @property
+    def low(self) -> np.ndarray:
+        return self.action_space.low.astype(np.float32)
+
+    @property
+    def high(self) -> np.ndarray:
+        return self.action_space.high.astype(np.float32)
+
+    @classmethod
+    def of(cls, run: Any, spec: str) -> _Graph:
+        """The graph of a loaded run; the checkpoint carries its spaces, so no env is built."""
+        policy = run.policy
+        if not hasattr(policy, "deterministic_action"):
+            raise HelmsmanError(
+                f"the {run.algo.upper()} policy offers no deterministic_action(obs), "
+                "so it cannot be exported."
+            )
+        box = {k: run.spaces[k].astype(np.float32)
+               for k in ("obs_low", "obs_high", "action_low", "action_high")}
+        obs_space = gym.spaces.Box(box["obs_low"], box["obs_high"])
+        action_space = gym.spaces.Box(box["action_low"], box["action_high"])
+        policy = policy.to("cpu").eval()
+        low, high = action_space.low.astype(np.float32), action_space.high.astype(np.float32)
+        module: nn.Module = DeployedPolicy(policy, low, high).eval()
+        if spec:
+            module = FilteredPolicy(module, *parse_filter(spec)).eval()
+        return cls(module, policy, obs_space, action_space, spec)
+
+
+def _target(out: str | Path | None, run_dir: Path, fmt: Format) -> Path:
+    """The file to write (its folder made); a clear error for a folder."""
+    path = Path(out) if out is not None else default_path(run_dir, fmt)
     if path.is_dir():
         raise HelmsmanError(
             f"--out {str(path)!r} is a folder; give a file name such as "
             f"{path / ('policy' + SUFFIX[fmt])}."
         )
     path.parent.mkdir(parents=True, exist_ok=True)
-    obs = sample_observations(obs_space, policy, batch, seed)
-    with torch.no_grad():
-        reference = policy.deterministic_action(torch.from_numpy(obs)).numpy()  # what evaluate acts on
-    inputs: tuple[np.ndarray, ...] = (obs,)
-    references = [reference]
-    if spec:
-        prev_action, episode_start = sample_filter_inputs(action_space, np.clip(reference, low32, high32), seed)
-        inputs = (obs, prev_action, episode_start)
-        references = [filtered_reference(spec, action_space, reference, prev_action, episode_start), reference]
+    return path
+
+
+def _check_rows(graph: _Graph, batch: int, seed: int) -> tuple[tuple[np.ndarray, ...], list]:
+    """The check's inputs (``obs``; with a filter also ``prev_action, episode_start``) and what
+    each output of the graph should be on them: the Python policy (and ``ActionFilter``)."""
+    obs = sample_observations(graph.obs_space, graph.policy, batch, seed)
+    with torch.no_grad():  # what evaluate acts on
+        reference = graph.policy.deterministic_action(torch.from_numpy(obs)).numpy()
+    if not graph.spec:
+        return (obs,), [reference]
+    clipped = np.clip(reference, graph.low, graph.high)
+    prev_action, episode_start = sample_filter_inputs(graph.action_space, clipped, seed)
+    filtered = filtered_reference(graph.spec, graph.action_space, reference, prev_action,
+                                  episode_start)
+    return (obs, prev_action, episode_start), [filtered, reference]
+
+
+def _write(module: nn.Module, inputs: tuple[np.ndarray, ...], path: Path, fmt: Format,
+           algo: str) -> None:
+    """Export ``module`` to ``path``; an exporter's failure as one sentence."""
     # Not a batch of 1: torch.export specializes sizes 0 and 1, which would fix the batch axis.
     example = tuple(torch.from_numpy(x[:4]) for x in inputs)
     try:
@@ -406,56 +465,60 @@ def export_policy(
     except Exception as exc:  # an exporter's failure names an operator or a traced value
         first_line = (str(exc).splitlines() or [""])[0]
         raise HelmsmanError(
-            f"{fmt} export of the {run.algo.upper()} policy failed "
+            f"{fmt} export of the {algo.upper()} policy failed "
             f"({type(exc).__name__}: {first_line}); try the other --format."
         ) from None
 
-    # CHECK: the file as the robot side will load it, against the Python policy (and filter).
-    exported = load_exported(path, fmt, all_outputs=True)(*inputs)
-    max_abs_diff = max(float(np.abs(e.astype(np.float64) - r).max()) for e, r in zip(exported, references, strict=True))
-    in_bounds = all(bool(((e >= low32) & (e <= high32)).all()) for e in exported)
 
-    result = ExportResult(
-        path=path, sidecar=sidecar_path(path), format=fmt, algo=run.algo, env_id=run.env_id,
-        step=run.step, batch=batch, max_abs_diff=max_abs_diff, in_bounds=in_bounds, action_filter=spec,
-    )
-    obs_dim, action_dim = int(obs_space.shape[0]), int(action_space.shape[0])
-    input_specs = [_tensor(INPUT_NAME, ["batch", obs_dim], "raw observations, as the environment returns them")]
-    output_specs = [_tensor(OUTPUT_NAME, ["batch", action_dim],
-                            "deterministic actions in the environment's units, inside [low, high]"
-                            + (f", after the action filter {spec}" if spec else ""))]
+def _io_specs(spec: str, obs_dim: int, action_dim: int) -> tuple[list[dict], list[dict]]:
+    """The contract's inputs and outputs: names, shapes and meanings."""
+    inputs = [_tensor(INPUT_NAME, ["batch", obs_dim],
+                      "raw observations, as the environment returns them")]
+    outputs = [_tensor(OUTPUT_NAME, ["batch", action_dim],
+                       "deterministic actions in the environment's units, inside [low, high]"
+                       + (f", after the action filter {spec}" if spec else ""))]
     if spec:
-        input_specs += [
+        inputs += [
             _tensor(PREV_NAME, ["batch", action_dim],
                     f"the {OUTPUT_NAME} output of the step before, in the environment's units"),
-            _tensor(START_NAME, ["batch", 1], "1.0 on an episode's first step (no filtering), else 0.0"),
+            _tensor(START_NAME, ["batch", 1],
+                    "1.0 on an episode's first step (no filtering), else 0.0"),
         ]
-        output_specs.append(_tensor(RAW_NAME, ["batch", action_dim],
-                                    "the policy's deterministic actions before the filter, inside [low, high]"))
-    contract: dict[str, Any] = {
-        "format": fmt,
-        "file": path.name,
-        "algo": run.algo,
-        "env_id": run.env_id,
-        "step": run.step,
+        outputs.append(_tensor(RAW_NAME, ["batch", action_dim],
+                               "the policy's deterministic actions before the filter, "
+                               "inside [low, high]"))
+    return inputs, outputs
+
+
+def _contract(result: ExportResult, graph: _Graph, checkpoint: str) -> dict[str, Any]:
+    """The sidecar ``NAME.json``: what the file takes and returns, and what its check found."""
+    obs_dim, action_dim = int(graph.obs_space.shape[0]), int(graph.action_space.shape[0])
+    spec = graph.spec
+    input_specs, output_specs = _io_specs(spec, obs_dim, action_dim)
+    norm = getattr(graph.policy, "obs_norm", None)
+    against = "ActionFilter on the Python policy's actions" if spec else "the Python policy"
+    return {
+        "format": result.format,
+        "file": result.path.name,
+        "algo": result.algo,
+        "env_id": result.env_id,
+        "step": result.step,
         "checkpoint": checkpoint,
         "obs_dim": obs_dim,
         "action_dim": action_dim,
-        "low": low32.astype(np.float64).tolist(),
-        "high": high32.astype(np.float64).tolist(),
+        "low": graph.low.astype(np.float64).tolist(),
+        "high": graph.high.astype(np.float64).tolist(),
         "input": input_specs[0],
         "output": output_specs[0],
         "inputs": input_specs,
         "outputs": output_specs,
         "action_filter": _filter_contract(spec) if spec else None,
-        "obs_normalization": bool(getattr(getattr(policy, "obs_norm", None), "enabled", False)),
+        "obs_normalization": bool(getattr(norm, "enabled", False)),
         "torch_version": torch.__version__,
-        **({"opset": ONNX_OPSET} if fmt == "onnx" else {}),
-        "check": {"batch": batch, "max_abs_diff": max_abs_diff, "in_bounds": in_bounds,
-                  "against": "ActionFilter on the Python policy's actions" if spec else "the Python policy"},
+        **({"opset": ONNX_OPSET} if result.format == "onnx" else {}),
+        "check": {"batch": result.batch, "max_abs_diff": result.max_abs_diff,
+                  "in_bounds": result.in_bounds, "against": against},
     }
-    result.sidecar.write_text(json.dumps(contract, indent=2) + "\n")
-    return result
 
 
 def describe(result: ExportResult) -> str:

@@ -23,7 +23,9 @@ def parse_seeds(text: str) -> tuple[int, ...]:
             lo, _, hi = part.strip().partition("-")
             seeds.extend(range(int(lo), int(hi) + 1) if hi else [int(lo)])
     except ValueError:
-        raise HelmsmanError(f"cannot read seeds {text!r}; write a range like 0-9 or a list like 0,3,5.") from None
+        raise HelmsmanError(
+            f"cannot read seeds {text!r}; write a range like 0-9 or a list like 0,3,5."
+        ) from None
     if not seeds or min(seeds) < 0 or len(set(seeds)) != len(seeds):
         raise HelmsmanError(f"seeds {text!r} must name distinct non-negative seeds, like 0-9.")
     return tuple(seeds)
@@ -58,10 +60,15 @@ def parse_value(text: str, tp: Any, key: str) -> Any:
         return _parse(text.strip(), tp)
     except ValueError:
         args = typing.get_args(tp)
-        choices = f" (one of {', '.join(map(str, args))})" if typing.get_origin(tp) is Literal else ""
-        raise HelmsmanError(f"cannot read {text!r} as {_type_name(tp)} for setting {key!r}{choices}.") from None
+        literal = typing.get_origin(tp) is Literal
+        choices = f" (one of {', '.join(map(str, args))})" if literal else ""
+        raise HelmsmanError(
+            f"cannot read {text!r} as {_type_name(tp)} for setting {key!r}{choices}."
+        ) from None
     except TypeError:
-        raise HelmsmanError(f"setting {key!r} has type {_type_name(tp)}, which a sweep cannot set from text.") from None
+        raise HelmsmanError(
+            f"setting {key!r} has type {_type_name(tp)}, which a sweep cannot set from text."
+        ) from None
 
 
 def _parse(text: str, tp: Any) -> Any:

@@ -57,7 +57,7 @@ JERK = "eval/action_jerk"
 """The smoothness column of the table (mean |a_t - a_t-1| on the [-1, 1] scale, at the final value's evaluation)."""
 
 
-# -- statistics -------------------------------------------------------------------------------------
+# -- statistics ------------------------------------------------------------------------------------
 def iqm_weights(n: int) -> np.ndarray:
     """Weights of the sorted values in the IQM: each value's share of [0.25, 0.75], over 0.5."""
     edges = np.arange(n + 1) / n
@@ -159,7 +159,7 @@ def markdown_table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str
     return "\n".join([line(headers), rule, *(line(row) for row in cells)])
 
 
-# -- runs -------------------------------------------------------------------------------------------
+# -- runs ------------------------------------------------------------------------------------------
 @dataclass
 class RunData:
     """One run folder's metric series and final value."""
@@ -328,7 +328,7 @@ def _num(v: float) -> str:
     return f"{v:,.1f}" if abs(v) >= 10 else f"{v:.3g}"
 
 
-# -- the report -------------------------------------------------------------------------------------
+# -- the report ------------------------------------------------------------------------------------
 @dataclass
 class Report:
     """A written report: its table (Markdown), per-setting numbers and files."""

@@ -41,7 +41,7 @@ RESERVED = {
 BOOKKEEPING = {"run_dir", "progress", "threads", "device", "steps"}
 
 
-# -- the trials -------------------------------------------------------------------------------------
+# -- the trials ------------------------------------------------------------------------------
 @dataclass
 class Space:
     """An algorithm's config fields, their types and what ``lr`` stands for; ``reserved`` are the
@@ -55,7 +55,8 @@ class Space:
     flags: str = "swept with --grid or --set"
 
     @classmethod
-    def of(cls, algo: str, reserved: Mapping[str, str] = RESERVED, flags: str = "swept with --grid or --set") -> Space:
+    def of(cls, algo: str, reserved: Mapping[str, str] = RESERVED,
+           flags: str = "swept with --grid or --set") -> Space:
         from helmsman.algos import get
 
         spec = get(algo)
@@ -76,7 +77,8 @@ class Space:
         valid = sorted(set(self.types) - set(self.reserved))
         alias = f" and lr (sets {', '.join(self.lr_targets)})" if self.lr_targets else ""
         raise HelmsmanError(
-            f"unknown {self.algo.upper()} setting {key!r}; valid ones are {', '.join(valid)}{alias}."
+            f"unknown {self.algo.upper()} setting {key!r}; valid ones are "
+            f"{', '.join(valid)}{alias}."
         )
 
     def expand(self, values: Mapping[str, Any]) -> dict[str, Any]:
@@ -85,7 +87,9 @@ class Space:
         for key, value in values.items():
             for name in self.resolve(key):
                 if name in out:
-                    raise HelmsmanError(f"{name!r} is set twice (through {key!r} and another key); give it once.")
+                    raise HelmsmanError(
+                        f"{name!r} is set twice (through {key!r} and another key); give it once."
+                    )
                 out[name] = coerce(value, self.types[name], key)
         return out
 
@@ -108,15 +112,18 @@ def setting_tag(values: Mapping[str, Any]) -> str:
     return "".join(ch if ch.isalnum() or ch in "=._+-" else "-" for ch in tag)
 
 
-def plan(space: Space, seeds: Sequence[int], grid: Mapping[str, Sequence[Any]], fixed: Mapping[str, Any],
-         steps: int | None, cpus_per_trial: float, gpus_per_trial: float) -> list[Trial]:
+def plan(space: Space, seeds: Sequence[int], grid: Mapping[str, Sequence[Any]],
+         fixed: Mapping[str, Any], steps: int | None, cpus_per_trial: float,
+         gpus_per_trial: float) -> list[Trial]:
     """Every (setting, seed) trial with the config overrides it trains with."""
-    targets = {key: space.resolve(key) for key in grid}  # unknown keys fail before any value is read
+    # unknown keys fail before any value is read
+    targets = {key: space.resolve(key) for key in grid}
     fixed_fields = space.expand(fixed)
     for key, names in targets.items():
         clash = set(names) & set(fixed_fields)
         if clash:
-            raise HelmsmanError(f"{', '.join(sorted(clash))} is both swept (--grid {key}) and fixed (--set); give it once.")
+            raise HelmsmanError(f"{', '.join(sorted(clash))} is both swept (--grid {key}) and "
+                                "fixed (--set); give it once.")
         if not grid[key]:
             raise HelmsmanError(f"--grid {key} has no values.")
     base = dict(fixed_fields)
@@ -128,10 +135,13 @@ def plan(space: Space, seeds: Sequence[int], grid: Mapping[str, Sequence[Any]], 
         base["steps"] = steps
     trials, tags = [], set()
     for combo in itertools.product(*grid.values()):
-        values = {k: coerce(v, space.types[targets[k][0]], k) for k, v in zip(grid, combo, strict=True)}
+        values = {k: coerce(v, space.types[targets[k][0]], k)
+                  for k, v in zip(grid, combo, strict=True)}
         tag = setting_tag(values)
         if tag in tags:
-            raise HelmsmanError(f"two grid points share the folder name {tag!r}; give distinct values.")
+            raise HelmsmanError(
+                f"two grid points share the folder name {tag!r}; give distinct values."
+            )
         tags.add(tag)
         swept = space.expand(values)
         for seed in seeds:
@@ -141,7 +151,8 @@ def plan(space: Space, seeds: Sequence[int], grid: Mapping[str, Sequence[Any]], 
 
 
 def run_trial(algo: str, env: str, preset: str | None, overrides: dict[str, Any], run_dir: str,
-              threads: int, trust_snapshots: bool = False, callbacks: Sequence[Any] = ()) -> dict[str, Any]:
+              threads: int, trust_snapshots: bool = False,
+              callbacks: Sequence[Any] = ()) -> dict[str, Any]:
     """Train (or resume) one trial in this process; never raises, returns its status.
 
     This is the body of a sweep's Ray task and of a tune's trial (``callbacks`` report to Ray
@@ -159,13 +170,15 @@ def run_trial(algo: str, env: str, preset: str | None, overrides: dict[str, Any]
     try:
         spec = get(algo)
         if resumed:
-            keep = {k: overrides[k] for k in ("steps", "progress", "threads", "device") if k in overrides}
+            keep = {k: overrides[k] for k in ("steps", "progress", "threads", "device")
+                    if k in overrides}
             cfg = spec.config_from_run(run_dir, **keep)
         else:
             _clear_partial(run)
             cfg = spec.make_config(env, preset, **overrides, run_dir=run_dir)
         with torch_threads(threads):
-            result = spec.train(cfg, resume=resumed, env_snapshot=trust_snapshots, callbacks=callbacks)
+            result = spec.train(cfg, resume=resumed, env_snapshot=trust_snapshots,
+                                callbacks=callbacks)
         if result.last_eval is not None:
             final = float(result.last_eval["mean_return"])
         else:  # a resumed run that had already finished evaluates nothing new
@@ -201,7 +214,38 @@ def _clear_partial(run: Any) -> None:
         path.unlink(missing_ok=True)
 
 
-# -- the sweep --------------------------------------------------------------------------------------
+# -- the sweep -------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class SweepSettings:
+    """What a sweep trains and where, beside the algorithm and the env: ``helmsman sweep``'s
+    flags."""
+
+    seeds: Sequence[int] | str = "0-4"
+    """Seeds of every setting: a range (``"0-9"``), a list (``"0,3,5"``) or both, or ints."""
+    grid: Mapping[str, Sequence[Any] | str] | None = None
+    """Setting -> its values (a string is split on commas: ``"3e-4,1e-3"``); their product."""
+    overrides: Mapping[str, Any] | None = None
+    """Fixed settings of every trial (text is read as the field's type)."""
+    steps: int | None = None
+    """Env steps of every trial (default: the preset's, then the config's)."""
+    preset: str | None = "auto"
+    """Hyperparameter preset of every trial, as in ``helmsman train`` (None: plain defaults)."""
+    out: str | os.PathLike | None = None
+    """Sweep folder (default: ``sweeps/ENV-ALGO``)."""
+    address: str | None = None
+    """A Ray cluster to join instead of starting a local Ray."""
+    cpus_per_trial: float = 1.0
+    """CPUs Ray reserves per trial (also its torch threads)."""
+    gpus_per_trial: float = 0.0
+    """GPUs Ray reserves per trial (0: trials run on the CPU)."""
+    max_retries: int = 1
+    """Retries of a failed trial before it is left failed."""
+    num_cpus: int | None = None
+    """CPUs of a local Ray (default: every core)."""
+    trust_snapshots: bool = False
+    """Resume unfinished trials mid-episode from the env snapshots (pickles) in their last.pt."""
+
+
 @dataclass
 class SweepResult:
     """What :func:`sweep` did: the folder, every trial's status, and which ran now."""
@@ -216,48 +260,93 @@ class SweepResult:
         return [k for k, t in self.trials.items() if t["status"] != "complete"]
 
 
-def sweep(algo: str, env: str, *, seeds: Sequence[int] | str = "0-4",
-          grid: Mapping[str, Sequence[Any] | str] | None = None, overrides: Mapping[str, Any] | None = None,
-          steps: int | None = None, preset: str | None = "auto", out: str | os.PathLike | None = None,
-          address: str | None = None, cpus_per_trial: float = 1.0, gpus_per_trial: float = 0.0,
-          max_retries: int = 1, num_cpus: int | None = None, trust_snapshots: bool = False,
-          echo: Callable[[str], None] = print) -> SweepResult:
+@dataclass
+class _Sweep:
+    """A sweep checked and ready to run: its trials, their configs and its ``sweep.json`` state."""
+
+    algo: str
+    env: str
+    settings: SweepSettings
+    out: Path
+    trials: list[Trial]
+    configs: dict[str, Any]
+    threads: int
+    record: dict[str, Any]
+    """What makes it this sweep (``sweep.json`` keeps it)."""
+    state: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def statuses(self) -> dict[str, dict[str, Any]]:
+        return self.state["trials"]
+
+    def save(self) -> None:
+        _save_state(self.out, self.state)
+
+
+def sweep(algo: str, env: str, settings: SweepSettings | None = None, *,
+          echo: Callable[[str], None] = print, **fields: Any) -> SweepResult:
     """Run every (grid point, seed) trial of ``algo`` on ``env`` as a Ray task.
 
-    ``grid`` maps a setting to its values (a string is split on commas: ``"3e-4,1e-3"``);
-    ``overrides`` are fixed settings for every trial. ``num_cpus`` sizes a local Ray (default:
-    every core). A resumed trial starts fresh episodes unless ``trust_snapshots``: the env
-    snapshot in its ``last.pt`` is a pickle, unpickled only when asked for. Example::
+    ``settings`` (or its fields given by name, ``seeds="0-4"``) say which trials and where. A
+    resumed trial starts fresh episodes unless ``trust_snapshots``: the env snapshot in its
+    ``last.pt`` is a pickle, unpickled only when asked for. Example::
 
         helmsman.sweep.sweep("sac", "Pendulum-v1", seeds="0-4", grid={"lr": [3e-4, 1e-3]},
                              steps=20_000, out="sweeps/pendulum")
     """
-    seeds = parse_seeds(seeds) if isinstance(seeds, str) else tuple(int(s) for s in seeds)
-    grid = {k: split_values(v) if isinstance(v, str) else list(v) for k, v in (grid or {}).items()}
-    overrides = dict(overrides or {})
-    if cpus_per_trial <= 0 or gpus_per_trial < 0 or max_retries < 0:
-        raise HelmsmanError("cpus_per_trial must be positive, gpus_per_trial and max_retries at least 0.")
+    settings = dataclasses.replace(settings or SweepSettings(), **fields)
+    job = _prepare(algo, env, settings)
+    todo, skipped = _mark_trials(job)
+    result = SweepResult(job.out, {t.key: job.statuses[t.key] for t in job.trials},
+                         [t.key for t in todo], skipped)
+    if skipped:
+        echo(f"{len(skipped)} of {len(job.trials)} trials already complete in {job.out}; "
+             "skipping them.")
+    if todo:
+        _run_on_ray(job, todo, echo)
+    return result
+
+
+def _prepare(algo: str, env: str, s: SweepSettings) -> _Sweep:
+    """Everything a user can get wrong fails here, before Ray starts: names, types, the env, the
+    preset, a folder that holds another sweep."""
+    seeds = parse_seeds(s.seeds) if isinstance(s.seeds, str) else tuple(int(x) for x in s.seeds)
+    grid = {k: split_values(v) if isinstance(v, str) else list(v)
+            for k, v in (s.grid or {}).items()}
+    overrides = dict(s.overrides or {})
+    if s.cpus_per_trial <= 0 or s.gpus_per_trial < 0 or s.max_retries < 0:
+        raise HelmsmanError(
+            "cpus_per_trial must be positive, gpus_per_trial and max_retries at least 0."
+        )
     space = Space.of(algo)
-    grid = {k: [coerce(v, space.types[space.resolve(k)[0]], k) for v in vals] for k, vals in grid.items()}
-    trials = plan(space, seeds, grid, overrides, steps, cpus_per_trial, gpus_per_trial)
-    out = Path(out or f"sweeps/{env}-{algo}").resolve()
-    threads = int(trials[0].overrides.get("threads") or max(1, int(cpus_per_trial)))
-
-    # Everything a user can get wrong fails here, before Ray starts: names, types, the env, the preset.
-    configs = {t.key: space.spec.make_config(env, preset, **t.overrides, run_dir=str(out / t.key)) for t in trials}
-    check_env(next(iter(configs.values())), algo)
-
-    spec = {
-        "algo": algo, "env": env, "preset": preset, "steps": next(iter(configs.values())).steps,
-        "seeds": list(seeds), "grid": _jsonable(grid), "set": _jsonable(space.expand(overrides)),
-        "cpus_per_trial": cpus_per_trial, "gpus_per_trial": gpus_per_trial, "max_retries": max_retries,
+    grid = {k: [coerce(v, space.types[space.resolve(k)[0]], k) for v in vals]
+            for k, vals in grid.items()}
+    trials = plan(space, seeds, grid, overrides, s.steps, s.cpus_per_trial, s.gpus_per_trial)
+    out = Path(s.out or f"sweeps/{env}-{algo}").resolve()
+    threads = int(trials[0].overrides.get("threads") or max(1, int(s.cpus_per_trial)))
+    configs = {t.key: space.spec.make_config(env, s.preset, **t.overrides, run_dir=str(out / t.key))
+               for t in trials}
+    first = next(iter(configs.values()))
+    check_env(first, algo)
+    record = {
+        "algo": algo, "env": env, "preset": s.preset, "steps": first.steps, "seeds": list(seeds),
+        "grid": _jsonable(grid), "set": _jsonable(space.expand(overrides)),
+        "cpus_per_trial": s.cpus_per_trial, "gpus_per_trial": s.gpus_per_trial,
+        "max_retries": s.max_retries,
     }
-    state = _load_state(out, spec)
-    statuses: dict[str, dict[str, Any]] = state["trials"]
+    job = _Sweep(algo, env, s, out, trials, configs, threads, record)
+    job.state = _load_state(out, record)
+    return job
+
+
+def _mark_trials(job: _Sweep) -> tuple[list[Trial], list[str]]:
+    """``(trials to run, keys of complete ones)``; every trial's entry in ``sweep.json`` is made
+    (or kept) and the file written."""
     todo, skipped = [], []
-    for t in trials:
-        previous = statuses.get(t.key, {})
-        complete = _check_folder(out / t.key, configs[t.key], previous.get("status") == "complete")
+    for t in job.trials:
+        previous = job.statuses.get(t.key, {})
+        marked = previous.get("status") == "complete"
+        complete = _check_folder(job.out / t.key, job.configs[t.key], marked)
         entry = {"setting": t.tag, "values": _jsonable(t.values), "seed": t.seed, "run_dir": t.key,
                  "status": "pending", "attempts": 0, "error": None, "final_return": None,
                  "step": None, "wall_s": None, "resumed": False, **previous}
@@ -266,53 +355,65 @@ def sweep(algo: str, env: str, *, seeds: Sequence[int] | str = "0-4",
         else:
             entry["status"] = "pending"
             todo.append(t)
-        statuses[t.key] = entry
-    state.update(spec)
-    _save_state(out, state)
-    result = SweepResult(out, {t.key: statuses[t.key] for t in trials}, [t.key for t in todo], skipped)
-    if skipped:
-        echo(f"{len(skipped)} of {len(trials)} trials already complete in {out}; skipping them.")
-    if not todo:
-        return result
+        job.statuses[t.key] = entry
+    job.state.update(job.record)
+    job.save()
+    return todo, skipped
 
-    ray, started = start_ray(address, num_cpus, cpus_per_trial, gpus_per_trial)
+
+def _run_on_ray(job: _Sweep, todo: list[Trial], echo: Callable[[str], None]) -> None:
+    """Run ``todo`` as Ray tasks, retrying failed ones; ``sweep.json`` follows every change."""
+    s = job.settings
+    ray, started = start_ray(s.address, s.num_cpus, s.cpus_per_trial, s.gpus_per_trial)
     try:
-        task = ray.remote(run_trial).options(num_cpus=cpus_per_trial, num_gpus=gpus_per_trial, max_retries=0)
+        task = ray.remote(run_trial).options(num_cpus=s.cpus_per_trial,
+                                             num_gpus=s.gpus_per_trial, max_retries=0)
 
         def submit(t: Trial) -> Any:
-            statuses[t.key].update(status="running", attempts=statuses[t.key]["attempts"] + 1)
-            return task.remote(algo, env, preset, t.overrides, str(out / t.key), threads, trust_snapshots)
+            entry = job.statuses[t.key]
+            entry.update(status="running", attempts=entry["attempts"] + 1)
+            return task.remote(job.algo, job.env, s.preset, t.overrides, str(job.out / t.key),
+                               job.threads, s.trust_snapshots)
 
-        echo(f"Sweep {algo} on {env}: {len(todo)} trials, {cpus_per_trial:g} CPU(s) each, into {out}")
+        echo(f"Sweep {job.algo} on {job.env}: {len(todo)} trials, {s.cpus_per_trial:g} CPU(s) "
+             f"each, into {job.out}")
         pending = {submit(t): (t, 0) for t in todo}
-        _save_state(out, state)
-        done_count = 0
-        while pending:
-            [ref], _ = ray.wait(list(pending), num_returns=1)
-            t, tries = pending.pop(ref)
-            try:
-                outcome = ray.get(ref)
-            except Exception as exc:  # the worker died (out of memory, a crash): not the trial's own error
-                outcome = {"status": "failed", "error": f"{type(exc).__name__}: {(str(exc).splitlines() or [''])[0]}"}
-            statuses[t.key].update(outcome)
-            if outcome["status"] == "failed" and tries < max_retries:
-                echo(f"  {t.key}: failed ({outcome['error']}); retrying ({tries + 1} of {max_retries})")
-                pending[submit(t)] = (t, tries + 1)
-            else:
-                done_count += 1
-                echo(f"  [{done_count}/{len(todo)}] {t.key}: {_describe(statuses[t.key])}")
-            _save_state(out, state)
+        job.save()
+        _collect(ray, job, pending, submit, echo)
     except KeyboardInterrupt:
-        for entry in statuses.values():
+        for entry in job.statuses.values():
             if entry["status"] == "running":
                 entry["status"] = "interrupted"
-        _save_state(out, state)
-        echo(f"Interrupted; run the same command again to resume the unfinished trials in {out}.")
+        job.save()
+        echo("Interrupted; run the same command again to resume the unfinished trials in "
+             f"{job.out}.")
         raise
     finally:
         if started:
             ray.shutdown()
-    return result
+
+
+def _collect(ray: Any, job: _Sweep, pending: dict[Any, tuple[Trial, int]],
+             submit: Callable[[Trial], Any], echo: Callable[[str], None]) -> None:
+    """Wait for each task in turn, record its outcome and resubmit a failed one while it has
+    retries left."""
+    retries, total, done = job.settings.max_retries, len(pending), 0
+    while pending:
+        [ref], _ = ray.wait(list(pending), num_returns=1)
+        t, tries = pending.pop(ref)
+        try:
+            outcome = ray.get(ref)
+        except Exception as exc:  # the worker died (out of memory, a crash): not the trial's error
+            first_line = (str(exc).splitlines() or [""])[0]
+            outcome = {"status": "failed", "error": f"{type(exc).__name__}: {first_line}"}
+        job.statuses[t.key].update(outcome)
+        if outcome["status"] == "failed" and tries < retries:
+            echo(f"  {t.key}: failed ({outcome['error']}); retrying ({tries + 1} of {retries})")
+            pending[submit(t)] = (t, tries + 1)
+        else:
+            done += 1
+            echo(f"  [{done}/{total}] {t.key}: {_describe(job.statuses[t.key])}")
+        job.save()
 
 
 def _describe(entry: dict[str, Any]) -> str:
@@ -321,13 +422,16 @@ def _describe(entry: dict[str, Any]) -> str:
     return f"{entry['status']}: {entry['error']}"
 
 
-def start_ray(address: str | None, num_cpus: int | None, cpus: float, gpus: float) -> tuple[Any, bool]:
+def start_ray(address: str | None, num_cpus: int | None, cpus: float,
+              gpus: float) -> tuple[Any, bool]:
     """``(ray, started)``: a local Ray sized ``num_cpus`` (default all cores), or the cluster at
     ``address``; one already initialized in this process is used as it is."""
     try:
         import ray
     except ImportError:
-        raise HelmsmanError("helmsman sweep needs Ray; install it with pip install 'helmsman[distributed]'.") from None
+        raise HelmsmanError(
+            "helmsman sweep needs Ray; install it with pip install 'helmsman[distributed]'."
+        ) from None
     if ray.is_initialized():
         return ray, False
     quiet = dict(include_dashboard=False, logging_level=logging.ERROR, log_to_driver=False)
@@ -340,7 +444,8 @@ def start_ray(address: str | None, num_cpus: int | None, cpus: float, gpus: floa
         ray.shutdown()
         raise HelmsmanError(
             f"a trial asks for {cpus:g} CPU(s) and {gpus:g} GPU(s) but this machine's Ray has "
-            f"{have.get('CPU', 0):g} and {have.get('GPU', 0):g}; lower --cpus-per-trial/--gpus-per-trial."
+            f"{have.get('CPU', 0):g} and {have.get('GPU', 0):g}; "
+            "lower --cpus-per-trial/--gpus-per-trial."
         )
     return ray, True
 
@@ -358,10 +463,12 @@ def _check_folder(path: Path, cfg: Any, marked_complete: bool) -> bool:
                     if k not in BOOKKEEPING and stored.get(k) != wanted.get(k))
     if differ:
         shown = ", ".join(f"{k} {stored.get(k)!r} (now {wanted.get(k)!r})" for k in differ[:4])
-        raise HelmsmanError(f"{str(path)!r} holds a run of another config ({shown}); choose another --out.")
+        raise HelmsmanError(
+            f"{str(path)!r} holds a run of another config ({shown}); choose another --out."
+        )
     if stored.get("steps", 0) > cfg.steps:
-        raise HelmsmanError(f"{str(path)!r} was trained for {stored['steps']:,} steps, more than --steps {cfg.steps:,}; "
-                            "choose another --out.")
+        raise HelmsmanError(f"{str(path)!r} was trained for {stored['steps']:,} steps, more than "
+                            f"--steps {cfg.steps:,}; choose another --out.")
     return marked_complete and stored.get("steps") == cfg.steps and run.last.exists()
 
 
@@ -373,11 +480,14 @@ def _load_state(out: Path, spec: dict[str, Any]) -> dict[str, Any]:
     try:
         state = json.loads(file.read_text())
     except json.JSONDecodeError as exc:
-        raise HelmsmanError(f"{file} is unreadable ({exc}); delete it to start the sweep afresh.") from None
+        raise HelmsmanError(
+            f"{file} is unreadable ({exc}); delete it to start the sweep afresh."
+        ) from None
     for key in ("algo", "env"):  # the rest is checked against each run folder's own config
         if state.get(key) != spec[key]:
             raise HelmsmanError(
-                f"{str(out)!r} holds another sweep ({key} {state.get(key)!r}, not {spec[key]!r}); choose another --out."
+                f"{str(out)!r} holds another sweep ({key} {state.get(key)!r}, not "
+                f"{spec[key]!r}); choose another --out."
             )
     state.setdefault("trials", {})
     return state
@@ -395,5 +505,5 @@ def _jsonable(value: Any) -> Any:
     return json.loads(json.dumps(value, default=str))
 
 
-__all__ = ["Space", "SweepResult", "check_env", "plan", "run_trial", "start_ray",
+__all__ = ["Space", "SweepResult", "SweepSettings", "check_env", "plan", "run_trial", "start_ray",
            "sweep"]

@@ -40,7 +40,8 @@ class ThreadChoice:
         widths = [w for name in ("hidden", "critic_hidden") for w in getattr(cfg, name, ())]
         work = max(widths, default=0) * getattr(cfg, "batch_size", 1)
         self.cores = _cores()
-        self.fixed = cfg.threads or (torch.get_num_threads() if "OMP_NUM_THREADS" in os.environ else 0)
+        omp = torch.get_num_threads() if "OMP_NUM_THREADS" in os.environ else 0
+        self.fixed = cfg.threads or omp
         if not self.fixed and (work < self.SMALL_WORK or self.cores == 1):
             self.fixed = 1
         self.current = self.fixed or 1
@@ -55,7 +56,8 @@ class ThreadChoice:
         return self.current
 
     def adjust(self) -> int:
-        """Choose again from what the machine did since the last choice; returns the count in use."""
+        """Choose again from what the machine did since the last choice; returns the count in
+        use."""
         if not self.fixed:
             count = self._choose()
             if count != self.current:

@@ -109,7 +109,7 @@ def _paths(run: RunDir) -> dict[str, str]:
     return {key: str(path.resolve()) for key, path in (("checkpoint", run.last), ("policy", run.best)) if path.exists()}
 
 
-# -- Weights & Biases -------------------------------------------------------------------------------
+# -- Weights & Biases ------------------------------------------------------------------------------
 def _wandb_key() -> bool:
     """Whether W&B would find credentials: an API key in the environment or in ``~/.netrc``."""
     if os.environ.get("WANDB_API_KEY") or os.environ.get("WANDB_IDENTITY_TOKEN_FILE"):
@@ -165,7 +165,7 @@ class WandbTracker(Tracker):
         self.run.finish(exit_code=1 if outcome == "failed" else 0)
 
 
-# -- MLflow -----------------------------------------------------------------------------------------
+# -- MLflow ----------------------------------------------------------------------------------------
 class MlflowTracker(Tracker):
     """MLflow: every config field a param (and the whole config an artifact), each metrics row one
     ``log_batch`` at its env step, the paths as tags and the policy file an artifact of a finished run."""

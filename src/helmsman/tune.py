@@ -8,17 +8,18 @@ TPE: Bergstra et al. 2011 (Optuna's ``TPESampler``, seeded); ASHA: Li et al. 202
 Each trial is an ordinary run folder, ``DIR/trial-0001`` ..., trained with the same ``--seed``
 for ``--steps``. Trials checkpoint at every evaluation (``checkpoint_every = eval_every``) and
 report ``--metric`` to Ray Tune just after each checkpoint, so ASHA only ever stops a trial at a
-step its ``last.pt`` holds: ``helmsman train --resume DIR/trial-0003`` continues it. ``DIR/tune.json``
-holds every trial's settings, reports and status, ``DIR/best.toml`` the best complete trial's
-algorithm settings and env (``helmsman train ALGO --config DIR/best.toml``), ``DIR/ray`` Ray Tune's
-own state. The same command again redoes nothing: a finished tune prints its table again, an
-interrupted one resumes (Ray Tune's restore: finished trials are kept, unfinished ones continue
-from their ``last.pt``); other settings in the same folder are refused unless ``--force``, which
-deletes what the earlier tune wrote there.
+step its ``last.pt`` holds: ``helmsman train --resume DIR/trial-0003`` continues it.
+``DIR/tune.json`` holds every trial's settings, reports and status, ``DIR/best.toml`` the best
+complete trial's algorithm settings and env (``helmsman train ALGO --config DIR/best.toml``),
+``DIR/ray`` Ray Tune's own state. The same command again redoes nothing: a finished tune prints
+its table again, an interrupted one resumes (Ray Tune's restore: finished trials are kept,
+unfinished ones continue from their ``last.pt``); other settings in the same folder are refused
+unless ``--force``, which deletes what the earlier tune wrote there.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -41,7 +42,8 @@ from helmsman.report import format_value, markdown_table
 from helmsman.sweep import RESERVED, Space, check_env, run_trial, start_ray
 from helmsman.threads import free_cores
 
-try:  # the recorder is a Ray Tune callback; without Ray, tune() says what to install before using it
+# The recorder is a Ray Tune callback; without Ray, tune() says what to install before using it.
+try:
     from ray.tune import Callback as _TuneCallback
 except ImportError:  # pragma: no cover - exercised only without the extra
     _TuneCallback = object
@@ -54,12 +56,14 @@ TUNE_RESERVED = {
     "checkpoint_every": "trials checkpoint at every evaluation; set eval_every instead",
 }
 """Config fields a tune sets itself -> what to do instead."""
-SETTINGS = ("algo", "env", "preset", "steps", "seed", "num_trials", "metric", "mode", "space", "set",
-            "grace_period", "reduction_factor")
+ENDED = ("complete", "stopped", "failed")
+"""The statuses of a trial that has ended."""
+SETTINGS = ("algo", "env", "preset", "steps", "seed", "num_trials", "metric", "mode", "space",
+            "set", "grace_period", "reduction_factor")
 """What makes two invocations the same tune (concurrency, the cluster and GPUs may change)."""
 
 
-# -- the search space -------------------------------------------------------------------------------
+# -- the search space ------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Uniform:
     """A float drawn uniformly from ``[low, high]``; ``log``: uniformly in log space."""
@@ -93,7 +97,8 @@ class IntRange:
         return (self.low, self.high)
 
     def to_tune(self, tune: Any) -> Any:
-        return (tune.lograndint if self.log else tune.randint)(self.low, self.high + 1)  # Tune's upper bound is exclusive
+        draw = tune.lograndint if self.log else tune.randint
+        return draw(self.low, self.high + 1)  # Tune's upper bound is exclusive
 
 
 @dataclass(frozen=True)
@@ -118,7 +123,8 @@ KINDS = "uniform:LOW:HIGH, loguniform:LOW:HIGH, int:LOW:HIGH, logint:LOW:HIGH or
 
 _LR = Uniform(1e-4, 3e-3, log=True)
 _OFF_POLICY: dict[str, Dimension] = {
-    "lr": _LR, "batch_size": Choice((64, 128, 256, 512)), "gamma": Choice((0.95, 0.98, 0.99, 0.995)),
+    "lr": _LR, "batch_size": Choice((64, 128, 256, 512)),
+    "gamma": Choice((0.95, 0.98, 0.99, 0.995)),
     "tau": Uniform(1e-3, 5e-2, log=True), "hidden": Choice(((64, 64), (256, 256), (400, 300))),
 }
 _ON_POLICY: dict[str, Dimension] = {
@@ -131,18 +137,21 @@ DEFAULT_SPACES: dict[str, dict[str, Dimension]] = {
     "ddpg": {**_OFF_POLICY, "exploration_noise": Uniform(0.05, 0.3)},
     # CrossQ has no target networks (no tau); its critics are wider than its actor.
     "crossq": {k: v for k, v in _OFF_POLICY.items() if k != "tau"}
-    | {"critic_hidden": Choice(((256, 256), (512, 512), (1024, 1024))), "policy_delay": Choice((1, 3))},
+    | {"critic_hidden": Choice(((256, 256), (512, 512), (1024, 1024))),
+       "policy_delay": Choice((1, 3))},
     "tqc": {**_OFF_POLICY, "critic_hidden": Choice(((256, 256), (512, 512), (512, 512, 512))),
             "top_quantiles_to_drop_per_net": IntRange(0, 5)},
     "dqn-grid": {**_OFF_POLICY, "exploration_fraction": Uniform(0.05, 0.5)},
-    "ppo": {"lr": Uniform(1e-5, 3e-3, log=True), **_ON_POLICY, "batch_size": Choice((32, 64, 128, 256)),
+    "ppo": {"lr": Uniform(1e-5, 3e-3, log=True), **_ON_POLICY,
+            "batch_size": Choice((32, 64, 128, 256)),
             "n_epochs": Choice((5, 10, 20)), "clip_coef": Choice((0.1, 0.2, 0.3)),
             "ent_coef": Uniform(1e-8, 1e-2, log=True)},
     "trpo": {"critic_lr": _LR, **_ON_POLICY, "max_kl": Uniform(1e-3, 5e-2, log=True)},
     # REINFORCE bootstraps nothing: gae_lambda does not act on it.
     "reinforce": {"lr": _LR, **{k: v for k, v in _ON_POLICY.items() if k != "gae_lambda"}},
 }
-"""Each algorithm's default search space (``lr`` sets every learning rate of a config, as in a sweep)."""
+"""Each algorithm's default search space (``lr`` sets every learning rate of a config, as in a
+sweep)."""
 
 
 def tune_space(algo: str) -> Space:
@@ -155,7 +164,8 @@ def parse_dimension(text: str, space: Space) -> tuple[str, Dimension]:
     ``(KEY, Dimension)``, checked against the setting's type; one clear sentence if it is wrong."""
     key, spec = parse_assignment(text, "--space")
     if key == "eval_every":
-        raise HelmsmanError("eval_every cannot be tuned (trials report at every evaluation); fix it with --set eval_every=N.")
+        raise HelmsmanError("eval_every cannot be tuned (trials report at every evaluation); "
+                            "fix it with --set eval_every=N.")
     names = space.resolve(key)
     tp = _scalar(space.types[names[0]])
     kind, _, rest = spec.partition(":")
@@ -166,7 +176,9 @@ def parse_dimension(text: str, space: Space) -> tuple[str, Dimension]:
             raise HelmsmanError(usage)
         typed = tuple(parse_value(v, space.types[names[0]], key) for v in values)
         if len(set(typed)) != len(typed):
-            raise HelmsmanError(f"--space {key} lists a value twice ({spec}); give each choice once.")
+            raise HelmsmanError(
+                f"--space {key} lists a value twice ({spec}); give each choice once."
+            )
         return key, Choice(typed)
     if kind not in ("uniform", "loguniform", "int", "logint"):
         raise HelmsmanError(usage)
@@ -175,7 +187,8 @@ def parse_dimension(text: str, space: Space) -> tuple[str, Dimension]:
         raise HelmsmanError(usage)
     integer = kind in ("int", "logint")
     if tp is not (int if integer else float):
-        fits = {int: "int:LOW:HIGH, logint:LOW:HIGH or choice:A,B,...", float: "uniform:LOW:HIGH or loguniform:LOW:HIGH"}
+        fits = {int: "int:LOW:HIGH, logint:LOW:HIGH or choice:A,B,...",
+                float: "uniform:LOW:HIGH or loguniform:LOW:HIGH"}
         raise HelmsmanError(f"--space {key} takes {describe_type(tp)}, which {kind} cannot draw; "
                             f"use {fits.get(tp, 'choice:A,B,...')}.")
     low, high = (parse_value(b, int if integer else float, key) for b in bounds)
@@ -194,7 +207,8 @@ def _scalar(tp: Any) -> Any:
     return args[0] if optional else tp
 
 
-def search_space(space: Space, given: Mapping[str, Dimension], fixed: Mapping[str, Any], use_default: bool = True) -> dict[str, Dimension]:
+def search_space(space: Space, given: Mapping[str, Dimension], fixed: Mapping[str, Any],
+                 use_default: bool = True) -> dict[str, Dimension]:
     """The default space of ``space.algo`` (unless ``use_default``) with ``given`` on top; a default
     entry that sets a field that ``given`` or ``fixed`` sets is dropped (theirs win)."""
     fixed_fields = {name for key in fixed for name in space.resolve(key)}
@@ -202,20 +216,23 @@ def search_space(space: Space, given: Mapping[str, Dimension], fixed: Mapping[st
     for key in given:
         for name in space.resolve(key):
             if name in fixed_fields:
-                raise HelmsmanError(f"{name!r} is both searched (--space {key}) and fixed (--set); give it once.")
+                raise HelmsmanError(f"{name!r} is both searched (--space {key}) and fixed "
+                                    "(--set); give it once.")
             if name in given_fields:
-                raise HelmsmanError(f"{name!r} is searched twice (--space {given_fields[name]} and --space {key}); give it once.")
+                raise HelmsmanError(f"{name!r} is searched twice (--space {given_fields[name]} "
+                                    f"and --space {key}); give it once.")
             given_fields[name] = key
     taken = fixed_fields | set(given_fields)
     out = {k: d for k, d in (DEFAULT_SPACES.get(space.algo, {}) if use_default else {}).items()
            if not set(space.resolve(k)) & taken}
     out.update(given)
     if not out:
-        raise HelmsmanError(f"nothing to tune: {space.algo} has no default space left; give --space KEY={KINDS}.")
+        raise HelmsmanError(f"nothing to tune: {space.algo} has no default space left; "
+                            f"give --space KEY={KINDS}.")
     return out
 
 
-# -- reporting from a trial -------------------------------------------------------------------------
+# -- reporting from a trial ------------------------------------------------------------------------
 class TuneReport:
     """The helmsman callback of a trial: after each checkpoint it reports the latest value of
     ``metric`` (when one was logged since the last report) with the env step, through ``report``
@@ -279,7 +296,8 @@ def _trial(params: dict[str, Any], job: dict[str, Any]) -> None:
         logged = read_metrics(run_dir) if (run_dir / "metrics.csv").is_file() else {}
         if not logged.get(metric):
             names = ", ".join(sorted(logged)[:12]) or "none"
-            raise HelmsmanError(f"the metric {metric!r} was never logged; choose --metric among the run's ({names}).")
+            raise HelmsmanError(f"the metric {metric!r} was never logged; choose --metric among "
+                                f"the run's ({names}).")
         step, value = logged[metric][-1]
         report({metric: value, "env_step": step})
 
@@ -290,21 +308,23 @@ def _trial_name(trial: Any) -> str:
     return f"trial-{int(head):04d}" if head.isdigit() else f"trial-{trial.trial_id}"
 
 
-# -- the record of a tune ---------------------------------------------------------------------------
+# -- the record of a tune --------------------------------------------------------------------------
 class Recorder(_TuneCallback):
     """Ray Tune driver callback: keeps ``tune.json`` current, one entry per trial (its parameters,
     each report as ``[env_step, value, n]`` with ``n`` its place among all the tune's reports in
     the order the scheduler saw them, its status) and prints a line as each trial ends."""
 
-    def __init__(self, out: str, metric: str, mode: str, steps: int, trials: int, space: dict[str, str],
-                 algo: str) -> None:
+    def __init__(self, out: str, metric: str, mode: str, steps: int, trials: int,
+                 space: dict[str, str], algo: str) -> None:
         self.out, self.metric, self.mode, self.steps, self.trials = out, metric, mode, steps, trials
         self.space, self.algo = space, algo
 
-    def _update(self, trial: Any, change: Callable[[dict[str, Any], dict[str, Any]], None]) -> dict[str, Any]:
+    def _update(self, trial: Any,
+                change: Callable[[dict[str, Any], dict[str, Any]], None]) -> dict[str, Any]:
         state = load_state(Path(self.out))
         name = _trial_name(trial)
-        entry = state["trials"].setdefault(name, new_entry(name, _decode(self.algo, trial.config, self.space)))
+        params = _decode(self.algo, trial.config, self.space)
+        entry = state["trials"].setdefault(name, new_entry(name, params))
         change(state, entry)
         save_state(Path(self.out), state)
         return entry
@@ -312,15 +332,18 @@ class Recorder(_TuneCallback):
     def on_trial_start(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
         self._update(trial, lambda state, e: e.update(status="running", error=None))
 
-    def on_trial_result(self, iteration: int, trials: list, trial: Any, result: dict, **info: Any) -> None:
+    def on_trial_result(self, iteration: int, trials: list, trial: Any, result: dict,
+                        **info: Any) -> None:
         def change(state: dict[str, Any], e: dict[str, Any]) -> None:
             if self.metric not in result or "env_step" not in result:
                 return
             state["reports"] = state.get("reports", 0) + 1
             step, value = int(result["env_step"]), float(result[self.metric])
             e["reports"].append([step, value, state["reports"]])
-            better = e["best"] is None or (value > e["best"] if self.mode == "max" else value < e["best"])
-            e.update(step=step, last=value, **({"best": value, "best_step": step} if better else {}))
+            higher = self.mode == "max"
+            better = e["best"] is None or (value > e["best"] if higher else value < e["best"])
+            e.update(step=step, last=value,
+                     **({"best": value, "best_step": step} if better else {}))
 
         self._update(trial, change)
 
@@ -345,13 +368,14 @@ class Recorder(_TuneCallback):
         self._announce(entry)
 
     def _announce(self, e: dict[str, Any]) -> None:
-        done = sum(t["status"] in ("complete", "stopped", "failed") for t in load_state(Path(self.out))["trials"].values())
+        entries = load_state(Path(self.out))["trials"].values()
+        done = sum(t["status"] in ENDED for t in entries)
         print(f"  [{done}/{self.trials}] {e['run_dir']}: {describe(e, self.metric)}", flush=True)
 
 
 def new_entry(name: str, params: dict[str, Any]) -> dict[str, Any]:
-    return {"run_dir": name, "params": params, "status": "pending", "step": None, "last": None, "best": None,
-            "best_step": None, "error": None, "reports": []}
+    return {"run_dir": name, "params": params, "status": "pending", "step": None, "last": None,
+            "best": None, "best_step": None, "error": None, "reports": []}
 
 
 def _decode(algo: str, config: Mapping[str, Any], space: Mapping[str, str]) -> dict[str, Any]:
@@ -379,7 +403,9 @@ def load_state(out: Path) -> dict[str, Any]:
     try:
         return json.loads(file.read_text())
     except json.JSONDecodeError as exc:
-        raise HelmsmanError(f"{file} is unreadable ({exc}); pass --force to start the tune afresh.") from None
+        raise HelmsmanError(
+            f"{file} is unreadable ({exc}); pass --force to start the tune afresh."
+        ) from None
 
 
 def save_state(out: Path, state: dict[str, Any]) -> None:
@@ -390,10 +416,11 @@ def save_state(out: Path, state: dict[str, Any]) -> None:
     atomic_write(out / TUNE_FILE, json.dumps(state, indent=2))
 
 
-# -- the tune ---------------------------------------------------------------------------------------
+# -- the tune --------------------------------------------------------------------------------------
 @dataclass
 class TuneResult:
-    """What :func:`tune` did: the folder, every trial's entry, the best one and whether all ended."""
+    """What :func:`tune` did: the folder, every trial's entry, the best one and whether all
+    ended."""
 
     out: Path
     trials: dict[str, dict[str, Any]]
@@ -424,88 +451,143 @@ class TunePlan:
         return self.settings["steps"]
 
 
-def plan_tune(algo: str, env: str, *, trials: int = 20, space: Mapping[str, Dimension | str] | None = None,
-              overrides: Mapping[str, Any] | None = None, default_space: bool = True, metric: str = "eval/return",
-              mode: str = "max", steps: int | None = None, seed: int = 0, grace_period: int | None = None,
-              reduction_factor: float = 3.0, preset: str | None = "auto", gpus_per_trial: float = 0.0) -> TunePlan:
-    """Everything a user can get wrong fails here, before Ray starts: names, types, the values at the
-    ends of each range and every choice, the env, the schedule."""
-    if trials < 1 or reduction_factor <= 1 or gpus_per_trial < 0:
-        raise HelmsmanError("trials must be at least 1, reduction_factor above 1 and gpus_per_trial at least 0.")
-    if mode not in ("max", "min"):
-        raise HelmsmanError(f"mode must be 'max' or 'min', not {mode!r}.")
+@dataclass(frozen=True)
+class TuneSettings:
+    """What a tune searches, for how long, where and on what, beside the algorithm and the env
+    (``helmsman tune``'s flags)."""
+
+    trials: int = 20
+    """Trials to run, each proposed by TPE from the results so far."""
+    space: Mapping[str, Dimension | str] | None = None
+    """Setting -> a :class:`Dimension` or its text (``"loguniform:1e-5:1e-2"``), on top of the
+    default space (replacing the entries it overlaps)."""
+    overrides: Mapping[str, Any] | None = None
+    """Fixed settings of every trial; a fixed key leaves the default space."""
+    default_space: bool = True
+    """Start from the algorithm's default space (False: search only ``space``)."""
+    metric: str = "eval/return"
+    """Metric that trials report after each checkpoint, that TPE optimizes and ASHA compares."""
+    mode: Literal["max", "min"] = "max"
+    """Whether a higher or a lower ``metric`` is better."""
+    steps: int | None = None
+    """Env steps of every trial (default: the preset's, then the config's)."""
+    seed: int = 0
+    """Seed of every trial's training and of the TPE sampler."""
+    concurrent: int | None = None
+    """Trials at once (default: the cores other processes leave free; with ``address``, what the
+    cluster holds)."""
+    grace_period: int | None = None
+    """Env steps before ASHA may stop a trial (default: steps / reduction_factor^2, at least
+    eval_every)."""
+    reduction_factor: float = 3.0
+    """ASHA keeps the top 1/reduction_factor of the trials at each rung."""
+    preset: str | None = "auto"
+    """Hyperparameter preset of every trial, as in ``helmsman train`` (None: plain defaults)."""
+    out: str | os.PathLike | None = None
+    """Tune folder (default: ``tunes/ENV-ALGO``)."""
+    address: str | None = None
+    """A Ray cluster to join instead of starting a local Ray."""
+    gpus_per_trial: float = 0.0
+    """GPUs Ray reserves per trial (0: trials run on the CPU)."""
+    force: bool = False
+    """Replace a tune with other settings in ``out`` (deletes what that tune wrote there)."""
+
+
+def plan_tune(algo: str, env: str, settings: TuneSettings | None = None, **fields: Any) -> TunePlan:
+    """Everything a user can get wrong fails here, before Ray starts: names, types, the values at
+    the ends of each range and every choice, the env, the schedule. ``settings`` (or its fields
+    given by name) as for :func:`tune`."""
+    s = dataclasses.replace(settings or TuneSettings(), **fields)
+    if s.trials < 1 or s.reduction_factor <= 1 or s.gpus_per_trial < 0:
+        raise HelmsmanError(
+            "trials must be at least 1, reduction_factor above 1 and gpus_per_trial at least 0."
+        )
+    if s.mode not in ("max", "min"):
+        raise HelmsmanError(f"mode must be 'max' or 'min', not {s.mode!r}.")
     known = tune_space(algo)
-    given = {k: parse_dimension(f"{k}={d}", known)[1] if isinstance(d, str) else d for k, d in (space or {}).items()}
-    fixed = known.expand(dict(overrides or {}))
-    dims = search_space(known, given, dict(overrides or {}), default_space)
-    spec = known.spec
-    base: dict[str, Any] = {**fixed, "threads": 1, "seed": seed, "progress": False}
-    if "device" not in base and not gpus_per_trial:
+    given = {k: parse_dimension(f"{k}={d}", known)[1] if isinstance(d, str) else d
+             for k, d in (s.space or {}).items()}
+    overrides = dict(s.overrides or {})
+    fixed = known.expand(overrides)
+    dims = search_space(known, given, overrides, s.default_space)
+    base: dict[str, Any] = {**fixed, "threads": 1, "seed": s.seed, "progress": False}
+    if "device" not in base and not s.gpus_per_trial:
         base["device"] = "cpu"
-    if steps is not None:
-        base["steps"] = steps
-    first = spec.make_config(env, preset, **base)
+    if s.steps is not None:
+        base["steps"] = s.steps
+    first = known.spec.make_config(env, s.preset, **base)
     # A trial reports just after a checkpoint, so ASHA stops it at a step its last.pt holds.
     base.update(steps=first.steps, checkpoint_every=first.eval_every)
+    _check_corners(known, dims, env, s.preset, base)
+    check_env(first, algo)
+    grace = s.grace_period
+    if grace is None:
+        grace = max(first.eval_every, math.ceil(first.steps / s.reduction_factor**2))
+    if not 1 <= grace <= first.steps:
+        raise HelmsmanError(
+            f"--grace-period must lie between 1 and --steps ({first.steps:,}), got {grace:,}."
+        )
+    notes = []
+    if first.eval_every >= first.steps and s.metric.startswith("eval/"):
+        notes.append(f"trials evaluate only at their end (eval_every {first.eval_every:,} >= steps "
+                     f"{first.steps:,}), so ASHA cannot stop any early; lower it with "
+                     "--set eval_every=N.")
+    record = {
+        "algo": algo, "env": env, "preset": s.preset, "steps": first.steps, "seed": s.seed,
+        "num_trials": s.trials, "metric": s.metric, "mode": s.mode,
+        "space": {k: d.text() for k, d in dims.items()},
+        "set": json.loads(json.dumps(fixed, default=str)), "grace_period": grace,
+        "reduction_factor": s.reduction_factor,
+    }
+    return TunePlan(algo, env, s.preset, known.spec, dims, base, record, notes)
+
+
+def _check_corners(known: Space, dims: Mapping[str, Dimension], env: str, preset: str | None,
+                   base: Mapping[str, Any]) -> None:
+    """Build the config at both ends of every range and at every choice: a clear error for a
+    space that reaches an invalid config."""
     for key, dim in dims.items():
         for value in dim.corners():
             try:
-                spec.make_config(env, preset, **{**base, **known.expand({key: value})})
+                known.spec.make_config(env, preset, **{**base, **known.expand({key: value})})
             except HelmsmanError as exc:
-                raise HelmsmanError(f"--space {key}={dim.text()} reaches a config that is not valid at "
-                                    f"{format_value(value)}: {exc}") from None
-    check_env(first, algo)
-    grace = grace_period if grace_period is not None else max(first.eval_every, math.ceil(first.steps / reduction_factor**2))
-    if not 1 <= grace <= first.steps:
-        raise HelmsmanError(f"--grace-period must lie between 1 and --steps ({first.steps:,}), got {grace:,}.")
-    notes = []
-    if first.eval_every >= first.steps and metric.startswith("eval/"):
-        notes.append(f"trials evaluate only at their end (eval_every {first.eval_every:,} >= steps {first.steps:,}), "
-                     "so ASHA cannot stop any early; lower it with --set eval_every=N.")
-    settings = {
-        "algo": algo, "env": env, "preset": preset, "steps": first.steps, "seed": seed, "num_trials": trials,
-        "metric": metric, "mode": mode, "space": {k: d.text() for k, d in dims.items()},
-        "set": json.loads(json.dumps(fixed, default=str)), "grace_period": grace, "reduction_factor": reduction_factor,
-    }
-    return TunePlan(algo, env, preset, spec, dims, base, settings, notes)
+                raise HelmsmanError(f"--space {key}={dim.text()} reaches a config that is not "
+                                    f"valid at {format_value(value)}: {exc}") from None
 
 
-def tune(algo: str, env: str, *, trials: int = 20, space: Mapping[str, Dimension | str] | None = None,
-         overrides: Mapping[str, Any] | None = None, default_space: bool = True, metric: str = "eval/return",
-         mode: Literal["max", "min"] = "max", steps: int | None = None, seed: int = 0, concurrent: int | None = None,
-         grace_period: int | None = None, reduction_factor: float = 3.0, preset: str | None = "auto",
-         out: str | os.PathLike | None = None, address: str | None = None, gpus_per_trial: float = 0.0,
-         force: bool = False, echo: Callable[[str], None] = print) -> TuneResult:
+def tune(algo: str, env: str, settings: TuneSettings | None = None, *,
+         echo: Callable[[str], None] = print, **fields: Any) -> TuneResult:
     """Tune ``algo`` on ``env``: ``trials`` trials proposed by TPE (seeded by ``seed``) over the
     default space with ``space`` on top (``{"lr": "loguniform:1e-5:1e-2"}`` or a
     :class:`Dimension`), ``overrides`` fixed, weak trials stopped by ASHA on ``metric``; at most
-    ``concurrent`` at once (default: the cores other processes leave free). Example::
+    ``concurrent`` at once (default: the cores other processes leave free). ``settings`` is a
+    :class:`TuneSettings`, or give its fields by name. Example::
 
         helmsman.tune.tune("sac", "Pendulum-v1", trials=20, steps=10_000, out="tunes/pendulum")
     """
+    s = dataclasses.replace(settings or TuneSettings(), **fields)
     _require()
-    if concurrent is not None and concurrent < 1:
-        raise HelmsmanError(f"concurrent must be at least 1, got {concurrent}.")
-    plan = plan_tune(algo, env, trials=trials, space=space, overrides=overrides, default_space=default_space,
-                     metric=metric, mode=mode, steps=steps, seed=seed, grace_period=grace_period,
-                     reduction_factor=reduction_factor, preset=preset, gpus_per_trial=gpus_per_trial)
-    out = Path(out or f"tunes/{env.replace('/', '-').replace(':', '-')}-{algo}").resolve()
-    state, how = prepare(out, plan.settings, force)
+    if s.concurrent is not None and s.concurrent < 1:
+        raise HelmsmanError(f"concurrent must be at least 1, got {s.concurrent}.")
+    plan = plan_tune(algo, env, s)
+    out = Path(s.out or f"tunes/{env.replace('/', '-').replace(':', '-')}-{algo}").resolve()
+    state, how = prepare(out, plan.settings, s.force)
     for note in plan.notes:
         echo(f"note: {note}")
     if how == "finished":
         echo(f"{out} holds this tune, finished; nothing to run again.")
         return _finish(out, plan.spec, state, ran=False, echo=echo)
     if how == "restore":
-        ended = sum(t["status"] in ("complete", "stopped", "failed") for t in state["trials"].values())
-        echo(f"Resuming the tune in {out}: {ended} of {trials} trials ended.")
-    _fit(plan, out, how == "restore", concurrent or (None if address else free_cores()), address, gpus_per_trial, echo)
+        ended = sum(t["status"] in ENDED for t in state["trials"].values())
+        echo(f"Resuming the tune in {out}: {ended} of {s.trials} trials ended.")
+    concurrent = s.concurrent or (None if s.address else free_cores())
+    _fit(plan, out, how == "restore", concurrent, s.address, s.gpus_per_trial, echo)
     state = load_state(out)
     for entry in state["trials"].values():
         if entry["status"] in ("running", "pending"):
             entry["status"] = "interrupted"
-    ended = [t for t in state["trials"].values() if t["status"] in ("complete", "stopped", "failed")]
-    state["finished"] = len(ended) >= trials
+    ended = [t for t in state["trials"].values() if t["status"] in ENDED]
+    state["finished"] = len(ended) >= s.trials
     save_state(out, state)
     return _finish(out, plan.spec, state, ran=True, echo=echo, notes=plan.notes)
 
@@ -514,55 +596,81 @@ def _fit(plan: TunePlan, out: Path, restore: bool, concurrent: int | None, addre
          gpus_per_trial: float, echo: Callable[[str], None]) -> None:
     """Run (or restore and go on with) the Ray Tune experiment in ``out/ray``, on a local Ray of
     ``concurrent`` CPUs unless ``address`` names a cluster."""
-    s = plan.settings
-    job = {"algo": plan.algo, "env": plan.env, "preset": plan.preset, "base": plan.base, "metric": s["metric"],
-           "out": str(out)}
-    os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")  # no progress tables: the recorder prints a line per trial
-    os.environ.setdefault("TUNE_DISABLE_AUTO_CALLBACK_LOGGERS", "1")  # tune.json and the run folders are the record
-    os.environ.setdefault("RAY_CHDIR_TO_TRIAL_DIR", "0")  # trials keep the driver's working directory
+    job = {"algo": plan.algo, "env": plan.env, "preset": plan.preset, "base": plan.base,
+           "metric": plan.settings["metric"], "out": str(out)}
+    # no progress tables: the recorder prints a line per trial
+    os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")
+    # tune.json and the run folders are the record
+    os.environ.setdefault("TUNE_DISABLE_AUTO_CALLBACK_LOGGERS", "1")
+    # trials keep the driver's working directory
+    os.environ.setdefault("RAY_CHDIR_TO_TRIAL_DIR", "0")
     ray, started = start_ray(address, concurrent, 1.0, gpus_per_trial)
     try:
         import optuna
         from ray import tune as ray_tune
-        from ray.tune.schedulers import ASHAScheduler
-        from ray.tune.search.optuna import OptunaSearch
 
         optuna.logging.set_verbosity(optuna.logging.WARNING)
-        trainable = ray_tune.with_resources(ray_tune.with_parameters(_trial, job=job), {"cpu": 1, "gpu": gpus_per_trial})
+        trainable = ray_tune.with_resources(ray_tune.with_parameters(_trial, job=job),
+                                            {"cpu": 1, "gpu": gpus_per_trial})
         if restore:
             tuner = ray_tune.Tuner.restore(str(out / RAY_DIR), trainable, resume_unfinished=True)
         else:
-            where = f"{concurrent} at once" if concurrent else "as many at once as the cluster holds"
-            echo(f"Tune {plan.algo} on {plan.env}: {s['num_trials']} trials of {plan.steps:,} steps, {where}, TPE over "
-                 f"{', '.join(f'{k}={d.text()}' for k, d in plan.dims.items())}; ASHA on {s['metric']} ({s['mode']}) "
-                 f"from step {s['grace_period']:,}, reduction factor {s['reduction_factor']:g}; into {out}")
-            tuner = ray_tune.Tuner(
-                trainable,
-                param_space={k: d.to_tune(ray_tune) for k, d in plan.dims.items()},
-                tune_config=ray_tune.TuneConfig(
-                    metric=s["metric"], mode=s["mode"], num_samples=s["num_trials"], max_concurrent_trials=concurrent,
-                    search_alg=OptunaSearch(sampler=optuna.samplers.TPESampler(seed=s["seed"])),
-                    # stop_last_trials=False: a trial past the last rung runs to its end, never cut there
-                    scheduler=ASHAScheduler(time_attr="env_step", max_t=plan.steps, grace_period=s["grace_period"],
-                                            reduction_factor=s["reduction_factor"], stop_last_trials=False),
-                    trial_name_creator=_trial_name, trial_dirname_creator=_trial_name,
-                ),
-                run_config=_run_config()(name=RAY_DIR, storage_path=str(out), verbose=0, callbacks=[
-                    Recorder(str(out), s["metric"], s["mode"], plan.steps, s["num_trials"], s["space"], plan.algo)]),
-            )
-        quiet = logging.getLogger("ray.tune")  # a failed trial's traceback: the recorder prints its sentence
-        level = quiet.level
-        quiet.setLevel(logging.CRITICAL)
-        try:
-            with warnings.catch_warnings():
-                # a restored trial counts Ray's iterations from 1 again; Optuna's pruner data is all it costs
-                warnings.filterwarnings("ignore", message="The reported value is ignored", category=UserWarning)
-                tuner.fit()
-        finally:
-            quiet.setLevel(level)
+            tuner = _new_tuner(plan, out, trainable, concurrent, echo)
+        _quiet_fit(tuner)
     finally:
         if started:
             ray.shutdown()
+
+
+def _new_tuner(plan: TunePlan, out: Path, trainable: Any, concurrent: int | None,
+               echo: Callable[[str], None]) -> Any:
+    """A fresh Ray Tune experiment: TPE over ``plan.dims``, ASHA on the metric, the recorder."""
+    import optuna
+    from ray import tune as ray_tune
+    from ray.tune.schedulers import ASHAScheduler
+    from ray.tune.search.optuna import OptunaSearch
+
+    s = plan.settings
+    where = f"{concurrent} at once" if concurrent else "as many at once as the cluster holds"
+    space = ", ".join(f"{k}={d.text()}" for k, d in plan.dims.items())
+    echo(f"Tune {plan.algo} on {plan.env}: {s['num_trials']} trials of {plan.steps:,} steps, "
+         f"{where}, TPE over {space}; ASHA on {s['metric']} ({s['mode']}) from step "
+         f"{s['grace_period']:,}, reduction factor {s['reduction_factor']:g}; into {out}")
+    recorder = Recorder(str(out), s["metric"], s["mode"], plan.steps, s["num_trials"], s["space"],
+                        plan.algo)
+    return ray_tune.Tuner(
+        trainable,
+        param_space={k: d.to_tune(ray_tune) for k, d in plan.dims.items()},
+        tune_config=ray_tune.TuneConfig(
+            metric=s["metric"], mode=s["mode"], num_samples=s["num_trials"],
+            max_concurrent_trials=concurrent,
+            search_alg=OptunaSearch(sampler=optuna.samplers.TPESampler(seed=s["seed"])),
+            # stop_last_trials=False: a trial past the last rung runs to its end, never cut there
+            scheduler=ASHAScheduler(time_attr="env_step", max_t=plan.steps,
+                                    grace_period=s["grace_period"],
+                                    reduction_factor=s["reduction_factor"], stop_last_trials=False),
+            trial_name_creator=_trial_name, trial_dirname_creator=_trial_name,
+        ),
+        run_config=_run_config()(name=RAY_DIR, storage_path=str(out), verbose=0,
+                                 callbacks=[recorder]),
+    )
+
+
+def _quiet_fit(tuner: Any) -> None:
+    """``tuner.fit()`` without Ray Tune's tracebacks of failed trials (the recorder prints their
+    sentence) and without Optuna's warning about a restored trial's iteration count."""
+    quiet = logging.getLogger("ray.tune")
+    level = quiet.level
+    quiet.setLevel(logging.CRITICAL)
+    try:
+        with warnings.catch_warnings():
+            # a restored trial counts Ray's iterations from 1 again; Optuna's pruner data is all
+            # it costs
+            warnings.filterwarnings("ignore", message="The reported value is ignored",
+                                    category=UserWarning)
+            tuner.fit()
+    finally:
+        quiet.setLevel(level)
 
 
 def _require() -> None:
@@ -585,28 +693,40 @@ def _run_config() -> Any:
     return ray.train.RunConfig
 
 
-def prepare(out: Path, settings: dict[str, Any], force: bool) -> tuple[dict[str, Any], Literal["new", "restore", "finished"]]:
+How = Literal["new", "restore", "finished"]
+
+
+def _written_by_tune(path: Path) -> bool:
+    """Whether ``path`` (in a tune folder) is something a tune wrote there."""
+    if path.name in (TUNE_FILE, BEST_FILE):
+        return True
+    trial = re.fullmatch(r"trial-\w+", path.name) is not None
+    return path.is_dir() and (path.name == RAY_DIR or trial)
+
+
+def prepare(out: Path, settings: dict[str, Any], force: bool) -> tuple[dict[str, Any], How]:
     """The state to start from and how: a new tune, a restore of an interrupted one, or a finished
     one. ``force`` first deletes what an earlier tune wrote in ``out`` (and nothing else)."""
     file = out / TUNE_FILE
     if force and out.is_dir():
         for path in out.iterdir():
-            if path.name in (TUNE_FILE, BEST_FILE) or (path.is_dir() and (path.name == RAY_DIR or re.fullmatch(r"trial-\w+", path.name))):
+            if _written_by_tune(path):
                 shutil.rmtree(path) if path.is_dir() else path.unlink()
     if file.is_file():
         state = load_state(out)
         differ = [k for k in SETTINGS if state.get(k) != settings[k]]
         if differ:
             shown = ", ".join(f"{k} {state.get(k)!r} (now {settings[k]!r})" for k in differ[:3])
-            raise HelmsmanError(f"{str(out)!r} holds a tune with other settings ({shown}); choose another --out, "
-                                "or pass --force to replace it.")
+            raise HelmsmanError(f"{str(out)!r} holds a tune with other settings ({shown}); "
+                                "choose another --out, or pass --force to replace it.")
         if state.get("finished"):
             return state, "finished"
         from ray import tune as ray_tune
 
         if not ray_tune.Tuner.can_restore(str(out / RAY_DIR)):
-            raise HelmsmanError(f"the interrupted tune in {str(out)!r} cannot be resumed (its Ray Tune state in "
-                                f"{out / RAY_DIR} is missing); pass --force to start it afresh.")
+            raise HelmsmanError(f"the interrupted tune in {str(out)!r} cannot be resumed (its Ray "
+                                f"Tune state in {out / RAY_DIR} is missing); pass --force to start "
+                                "it afresh.")
         return state, "restore"
     if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not force)):
         raise HelmsmanError(f"{str(out)!r} exists and holds no tune; choose another --out.")
@@ -641,18 +761,21 @@ def _finish(out: Path, spec: Any, state: dict[str, Any], ran: bool, echo: Callab
     metric = state["metric"]
     rows = [[e["run_dir"], e["status"], e["step"], e["last"], e["best"],
              " ".join(f"{k}={_short(v)}" for k, v in e["params"].items())] for e in order[:5]]
-    table = markdown_table(["trial", "status", "step", f"final {metric}", f"best {metric}", "settings"], rows) if rows else ""
+    header = ["trial", "status", "step", f"final {metric}", f"best {metric}", "settings"]
+    table = markdown_table(header, rows) if rows else ""
     if table:
         echo(table)
-    counts = {s: sum(e["status"] == s for e in order) for s in ("complete", "stopped", "failed", "interrupted")}
-    echo(", ".join(f"{n} {s}" for s, n in counts.items() if n) + f" of {state['num_trials']} trials in {out}.")
+    counts = {s: sum(e["status"] == s for e in order) for s in (*ENDED, "interrupted")}
+    echo(", ".join(f"{n} {s}" for s, n in counts.items() if n)
+         + f" of {state['num_trials']} trials in {out}.")
     if best is not None:
         cfg = spec.config_from_run(out / best["run_dir"])
         file = write_best(out / BEST_FILE, spec, cfg, state, best)
         so_far = "" if state.get("finished") else " so far"
-        echo(f"Best{so_far}: {best['run_dir']} ({metric} {best['last']:.4g}); its settings are in {file}: "
-             f"helmsman train {spec.name} --config {file}")
-    return TuneResult(out, state["trials"], state["best"], bool(state.get("finished")), table, ran, notes or [])
+        echo(f"Best{so_far}: {best['run_dir']} ({metric} {best['last']:.4g}); its settings are in "
+             f"{file}: helmsman train {spec.name} --config {file}")
+    return TuneResult(out, state["trials"], state["best"], bool(state.get("finished")), table, ran,
+                      notes or [])
 
 
 def _short(value: Any) -> str:
@@ -662,11 +785,12 @@ def _short(value: Any) -> str:
     return format_value(tuple(value) if isinstance(value, list) else value)
 
 
-# -- best.toml ----------------------------------------------------------------------------------------
+# -- best.toml -------------------------------------------------------------------------------------
 ENV_FIELDS = ("env", "env_kwargs", "env_factory", "env_spec", "action_filter")
 
 
-def write_best(path: Path, spec: Any, cfg: Any, state: dict[str, Any], best: dict[str, Any]) -> Path:
+def write_best(path: Path, spec: Any, cfg: Any, state: dict[str, Any],
+               best: dict[str, Any]) -> Path:
     """Write ``cfg``'s env and algorithm fields as a preset file that ``helmsman train --config``
     reads, then read it back through that loader and check it gives the same values."""
     from helmsman.checkpoints import atomic_write
@@ -677,7 +801,8 @@ def write_best(path: Path, spec: Any, cfg: Any, state: dict[str, Any], best: dic
     values = asdict(cfg)
     chosen = {k: values[k] for k in ENV_FIELDS if k == "env" or values[k] != getattr(plain, k)}
     chosen.update({k: v for k, v in values.items() if k not in run_fields})
-    lines = [f"# helmsman tune {spec.name} on {cfg.env}: the best of {len(state['trials'])} trials, {best['run_dir']} "
+    lines = [f"# helmsman tune {spec.name} on {cfg.env}: the best of {len(state['trials'])} "
+             f"trials, {best['run_dir']} "
              f"({state['metric']} {best['last']:.6g} at step {best['step']:,}).",
              f"# helmsman train {spec.name} --config {path}", f'algo = "{spec.name}"']
     if state["preset"] != "auto":
@@ -685,7 +810,8 @@ def write_best(path: Path, spec: Any, cfg: Any, state: dict[str, Any], best: dic
     for key, value in chosen.items():
         if value is None:
             if getattr(plain, key) is not None:
-                raise HelmsmanError(f"{key} = None cannot be written to TOML over its preset value; set it by hand.")
+                raise HelmsmanError(f"{key} = None cannot be written to TOML over its preset "
+                                    "value; set it by hand.")
             lines.append(f"# {key} = none (its default)")
         else:
             lines.append(f"{key} = {_toml(value)}")
@@ -693,7 +819,9 @@ def write_best(path: Path, spec: Any, cfg: Any, state: dict[str, Any], best: dic
     again = read_preset(path, spec)
     wrong = [k for k in chosen if getattr(again, k) != getattr(cfg, k)]
     if wrong:  # pragma: no cover - a bug in _toml, not a user error
-        raise HelmsmanError(f"{path} does not read back as the best trial's config ({', '.join(wrong)}).")
+        raise HelmsmanError(
+            f"{path} does not read back as the best trial's config ({', '.join(wrong)})."
+        )
     return path
 
 
@@ -703,7 +831,8 @@ def read_preset(path: Path, spec: Any) -> Any:
 
     values = read_config_file(str(path))
     values.pop("algo", None)
-    values = {k.replace("-", "_"): tuple(v) if isinstance(v, list) else v for k, v in values.items()}
+    values = {k.replace("-", "_"): tuple(v) if isinstance(v, list) else v
+              for k, v in values.items()}
     return spec.make_config(values.pop("env", None), values.pop("preset", "auto"), **values)
 
 
@@ -713,7 +842,9 @@ def _toml(value: Any) -> str:
     if isinstance(value, int):
         return str(value)
     if isinstance(value, float):
-        return repr(value) if math.isfinite(value) else ("nan" if math.isnan(value) else ("inf" if value > 0 else "-inf"))
+        if math.isfinite(value):
+            return repr(value)
+        return "nan" if math.isnan(value) else ("inf" if value > 0 else "-inf")
     if isinstance(value, str):
         return json.dumps(value)  # JSON's escapes are TOML basic-string escapes
     if isinstance(value, (list, tuple)):
@@ -721,5 +852,6 @@ def _toml(value: Any) -> str:
     raise HelmsmanError(f"cannot write {value!r} to TOML.")
 
 
-__all__ = ["DEFAULT_SPACES", "Choice", "Dimension", "IntRange", "TunePlan", "TuneReport", "TuneResult", "Uniform",
-           "parse_dimension", "plan_tune", "search_space", "tune", "tune_space", "write_best"]
+__all__ = ["DEFAULT_SPACES", "Choice", "Dimension", "IntRange", "TunePlan", "TuneReport",
+           "TuneResult", "TuneSettings", "Uniform", "parse_dimension", "plan_tune", "search_space",
+           "tune", "tune_space", "write_best"]
