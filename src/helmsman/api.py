@@ -41,16 +41,19 @@ class Run:
         """Action(s) in the environment's units for raw observation(s)."""
         return self.policy.act(obs, deterministic=deterministic)
 
-    def evaluate(self, episodes: int = 10, seed: int = 0, deterministic: bool = True) -> dict[str, Any]:
+    def evaluate(self, episodes: int = 10, seed: int = 0,
+                 deterministic: bool = True) -> dict[str, Any]:
         """Mean and std of the return over ``episodes`` fresh episodes (seeds ``seed + i``)."""
-        return evaluate(self.policy, self.env or self.env_id, self.algo, episodes, seed, deterministic)
+        return evaluate(self.policy, self.env or self.env_id, self.algo, episodes, seed,
+                        deterministic)
 
     def metrics(self) -> dict[str, list[tuple[int, float]]]:
         """``{metric: [(step, value), ...]}`` read from the run's ``metrics.csv``."""
         return read_metrics(self.run_dir)
 
 
-def evaluate(policy: Any, env_id: str | EnvRef, algo: str, episodes: int, seed: int, deterministic: bool = True) -> dict[str, Any]:
+def evaluate(policy: Any, env_id: str | EnvRef, algo: str, episodes: int, seed: int,
+             deterministic: bool = True) -> dict[str, Any]:
     if episodes < 1:
         raise HelmsmanError(f"episodes must be at least 1, got {episodes}.")
     env = EnvRef.of(env_id).make()
@@ -61,10 +64,11 @@ def evaluate(policy: Any, env_id: str | EnvRef, algo: str, episodes: int, seed: 
         env.close()
 
 
-def train(algo: str | AlgorithmSpec, env: str | gym.Env | Callable[[], gym.Env] | None = None, steps: int | None = None,
-          *, preset: str | None = "auto", resume: bool = False, env_snapshot: bool = True,
-          callbacks: Sequence[Any] = (), **overrides: Any) -> Run:
-    """Train ``algo`` (a name of :data:`helmsman.algos.ALGORITHMS`, or a spec) on ``env`` and return the :class:`Run`.
+def train(algo: str | AlgorithmSpec, env: str | gym.Env | Callable[[], gym.Env] | None = None,
+          steps: int | None = None, *, preset: str | None = "auto", resume: bool = False,
+          env_snapshot: bool = True, callbacks: Sequence[Any] = (), **overrides: Any) -> Run:
+    """Train ``algo`` (a name of :data:`helmsman.algos.ALGORITHMS`, or a spec) on ``env`` and
+    return the :class:`Run`.
 
     ``env`` is a Gymnasium id (``"package.module:EnvId"`` imports the module first), an env
     instance (wrapped or not: it is rebuilt from its ``spec``, so evaluate, export and resume work
@@ -94,9 +98,10 @@ def train(algo: str | AlgorithmSpec, env: str | gym.Env | Callable[[], gym.Env] 
     else:
         cfg = spec.make_config(env, preset, **overrides)
     origin = None if resume else {"preset": spec.preset_name(cfg.env, preset)}
-    result = spec.train(cfg, resume=resume, env_snapshot=env_snapshot, callbacks=callbacks, origin=origin)
-    return Run(Path(result.run_dir), spec.name, cfg.env, result.policy, result.step, result.interrupted,
-               env=EnvRef.of(cfg), stopped_by=result.stopped_by)
+    result = spec.train(cfg, resume=resume, env_snapshot=env_snapshot, callbacks=callbacks,
+                        origin=origin)
+    return Run(Path(result.run_dir), spec.name, cfg.env, result.policy, result.step,
+               result.interrupted, env=EnvRef.of(cfg), stopped_by=result.stopped_by)
 
 
 def env_settings(env: gym.Env | Callable[[], gym.Env]) -> tuple[str, dict[str, str]]:
@@ -105,15 +110,16 @@ def env_settings(env: gym.Env | Callable[[], gym.Env]) -> tuple[str, dict[str, s
         spec = env.spec
         if spec is None:
             raise HelmsmanError(
-                f"the env instance {env} has no Gymnasium spec, so no later command could rebuild it; register "
-                "it with gymnasium.register, or pass a module-level function that returns it."
+                f"the env instance {env} has no Gymnasium spec, so no later command could "
+                "rebuild it; register it with gymnasium.register, or pass a module-level "
+                "function that returns it."
             )
         try:
             text = spec.to_json()
         except Exception as exc:  # kwargs or wrapper arguments that are not JSON
             raise HelmsmanError(
-                f"the env instance {spec.id} cannot be stored to be rebuilt ({exc}); pass a module-level "
-                "function that returns it instead."
+                f"the env instance {spec.id} cannot be stored to be rebuilt ({exc}); pass a "
+                "module-level function that returns it instead."
             ) from None
         return spec.id, {"env_spec": text}
     if callable(env):
@@ -124,14 +130,16 @@ def env_settings(env: gym.Env | Callable[[], gym.Env]) -> tuple[str, dict[str, s
         finally:
             probe.close()
         return name, {"env_factory": path}
-    raise HelmsmanError(f"env must be a Gymnasium id, an env instance or a function returning one, not {type(env).__name__}.")
+    raise HelmsmanError("env must be a Gymnasium id, an env instance or a function returning "
+                        f"one, not {type(env).__name__}.")
 
 
 def load(path: str | Path, checkpoint: Literal["best", "last"] = "best") -> Run:
     """Load a run folder (its best checkpoint by default, else the last) or a checkpoint file."""
     path = Path(path)
     if not path.exists():
-        raise HelmsmanError(f"{str(path)!r} does not exist; pass a run folder (the --run-dir of a training run) or a checkpoint file.")
+        raise HelmsmanError(f"{str(path)!r} does not exist; pass a run folder (the --run-dir of "
+                            "a training run) or a checkpoint file.")
     if path.is_dir():
         run = RunDir(path)
         algo, values = read_config(path)  # a clear error when this is no run folder
@@ -145,19 +153,22 @@ def load(path: str | Path, checkpoint: Literal["best", "last"] = "best") -> Run:
     step = ckpt["step"] if "step" in ckpt else ckpt["loop"]["step"]
     # a checkpoint inside a run folder belongs to that folder; a loose one to the folder it is in
     run_dir = file.parent.parent if file.parent.name == "checkpoints" else file.parent
-    return Run(run_dir, ckpt["algo"], ckpt["env_id"], policy, int(step), spaces=spaces_of(ckpt), env=ref)
+    return Run(run_dir, ckpt["algo"], ckpt["env_id"], policy, int(step), spaces=spaces_of(ckpt),
+               env=ref)
 
 
 def spaces_of(ckpt: dict) -> dict[str, np.ndarray]:
     """The observation and action bounds a checkpoint was trained with; for older checkpoints,
     which did not store the observation bounds, read from a new instance of their env."""
     if "obs_low" in ckpt:
-        return {k: ckpt[k].double().numpy() for k in ("obs_low", "obs_high", "action_low", "action_high")}
+        return {k: ckpt[k].double().numpy()
+                for k in ("obs_low", "obs_high", "action_low", "action_high")}
     env = EnvRef.of(ckpt["config"]).make()
     try:
         obs, act = env.observation_space, env.action_space
         return {"obs_low": obs.low.astype(np.float64), "obs_high": obs.high.astype(np.float64),
-                "action_low": act.low.astype(np.float64), "action_high": act.high.astype(np.float64)}
+                "action_low": act.low.astype(np.float64),
+                "action_high": act.high.astype(np.float64)}
     finally:
         env.close()
 

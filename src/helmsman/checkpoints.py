@@ -30,7 +30,8 @@ def atomic_write(path: str | os.PathLike, data: bytes | str) -> None:
             f.write(data.encode() if isinstance(data, str) else data)
             f.flush()
             os.fsync(f.fileno())
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; a plain open() would honour the umask
+        # mkstemp makes 0600; a plain open() would honour the umask
+        os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -51,24 +52,30 @@ def save_checkpoint(path: Path, payload: dict) -> None:
     atomic_write(path, buffer.getvalue())
 
 
-def load_checkpoint(path: str | os.PathLike, algo: str | None = None, env_id: str | None = None) -> dict:
+def load_checkpoint(path: str | os.PathLike, algo: str | None = None,
+                    env_id: str | None = None) -> dict:
     """Load a checkpoint, with one-sentence errors for missing, corrupt or mismatched files.
 
     ``algo`` and ``env_id``, when given, must match what the checkpoint was trained on.
     """
     path = Path(path)
     if not path.is_file():
-        raise HelmsmanError(f"checkpoint {str(path)!r} does not exist; train first or pass the right run folder.")
+        raise HelmsmanError(f"checkpoint {str(path)!r} does not exist; train first or pass the "
+                            "right run folder.")
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
         raise HelmsmanError(f"checkpoint {str(path)!r} {_unreadable(path, exc)}") from None
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
-        raise HelmsmanError(f"{str(path)!r} is not a helmsman checkpoint of format {CHECKPOINT_FORMAT}.")
+        raise HelmsmanError(
+            f"{str(path)!r} is not a helmsman checkpoint of format {CHECKPOINT_FORMAT}."
+        )
     if algo is not None and payload.get("algo") != algo:
-        raise HelmsmanError(f"checkpoint {str(path)!r} is from algorithm {payload.get('algo')!r}, not {algo!r}.")
+        raise HelmsmanError(f"checkpoint {str(path)!r} is from algorithm "
+                            f"{payload.get('algo')!r}, not {algo!r}.")
     if env_id is not None and payload.get("env_id") != env_id:
-        raise HelmsmanError(f"checkpoint {str(path)!r} was trained on {payload.get('env_id')!r}, not {env_id!r}.")
+        raise HelmsmanError(f"checkpoint {str(path)!r} was trained on "
+                            f"{payload.get('env_id')!r}, not {env_id!r}.")
     return payload
 
 
@@ -78,11 +85,11 @@ def _unreadable(path: Path, exc: Exception) -> str:
         with zipfile.ZipFile(path) as z:
             names = z.namelist()
         if "policy.pth" in names or "data" in names:
-            return ("is a Stable-Baselines3 model (.zip), not a helmsman checkpoint; load it with SB3's "
-                    "Model.load, or train with helmsman.")
+            return ("is a Stable-Baselines3 model (.zip), not a helmsman checkpoint; load it with "
+                    "SB3's Model.load, or train with helmsman.")
     if path.name == "best.pt":
         advice = "train again, or load the run's last.pt with checkpoint='last' (--checkpoint last)"
     else:
-        advice = ("train again (a fresh --run-dir); best.pt in its folder still holds the best policy for "
-                  "evaluate and export, but it cannot resume a run")
+        advice = ("train again (a fresh --run-dir); best.pt in its folder still holds the best "
+                  "policy for evaluate and export, but it cannot resume a run")
     return f"is corrupt or truncated ({type(exc).__name__}); {advice}."

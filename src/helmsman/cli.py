@@ -203,7 +203,7 @@ def _is_field_doc(node: ast.stmt, after: ast.stmt) -> bool:
 def _joined_docs(cls: type) -> type:
     """``cls`` (a dataclass of flags) with each field's docstring as its ``--help`` text on one
     line: tyro keeps a docstring's line breaks, which here only wrap the source."""
-    hints = typing.get_type_hints(cls, include_extras=True)
+    hints = typing.get_type_hints(cls, globalns=globals(), include_extras=True)
     for name, doc in _field_docs(cls).items():
         cls.__annotations__[name] = Annotated[hints[name], tyro.conf.arg(help=doc)]
     return cls

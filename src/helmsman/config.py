@@ -24,15 +24,20 @@ class RunFields:
     """What a run trains on, for how long, where and on what: the "run" flags of ``--help``."""
 
     env: str = "Pendulum-v1"
-    """Gymnasium environment id with a finite Box action space; package.module:EnvId imports the module that registers it."""
+    """Gymnasium environment id with a finite Box action space; package.module:EnvId imports the
+    module that registers it."""
     env_kwargs: tuple[str, ...] = ()
-    """Keyword arguments of the env as key=value (values read as Python literals): --env-kwargs gravity=9.8."""
+    """Keyword arguments of the env as key=value (values read as Python literals): --env-kwargs
+    gravity=9.8."""
     env_factory: str = ""
-    """package.module:function returning the env, called instead of gym.make (env then only names it)."""
+    """package.module:function returning the env, called instead of gym.make (env then only
+    names it)."""
     env_spec: str = ""
-    """A Gymnasium EnvSpec as JSON (set by helmsman.train for an env instance, wrappers included)."""
+    """A Gymnasium EnvSpec as JSON (set by helmsman.train for an env instance, wrappers
+    included)."""
     action_filter: str = ""
-    """lowpass:ALPHA or ratelimit:MAX_DELTA ([-1, 1] scale) between the policy and the env, in training, evaluation and enjoy."""
+    """lowpass:ALPHA or ratelimit:MAX_DELTA ([-1, 1] scale) between the policy and the env, in
+    training, evaluation and enjoy."""
     steps: int = 1_000_000
     """Total environment steps (summed over parallel envs)."""
     seed: int = 0
@@ -42,7 +47,8 @@ class RunFields:
     device: str = "auto"
     """'auto' (CUDA when available), 'cpu', 'cuda' or 'cuda:N'."""
     threads: int = 0
-    """Torch CPU threads (0: chosen from the cores other processes leave free, again at every log row)."""
+    """Torch CPU threads (0: chosen from the cores other processes leave free, again at every log
+    row)."""
     num_envs: int = 1
     """Parallel environments (Gymnasium vector API), each a transition per step."""
     vector: Literal["sync", "async"] = "sync"
@@ -58,13 +64,15 @@ class RunSettings(RunFields):
     label: ClassVar[str] = "run"
     """The algorithm's name in messages."""
     renamed: ClassVar[Mapping[str, str]] = {}
-    """Old field names still read (from older runs' config.json, the API and the CLI) -> new ones."""
+    """Old field names still read (from older runs' config.json, the API and the CLI) -> new
+    ones."""
     retired: ClassVar[Mapping[str, str]] = {}
     """Fields older runs stored that this config no longer has -> why; dropped when such a run is
     read, refused when given."""
 
     eval_every: int = 10_000
-    """Env steps between deterministic evaluations (and at the end; on-policy: at a rollout's end)."""
+    """Env steps between deterministic evaluations (and at the end; on-policy: at a rollout's
+    end)."""
     eval_episodes: int = 10
     """Episodes per evaluation."""
     log_every: int = 1_000
@@ -76,7 +84,8 @@ class RunSettings(RunFields):
     tensorboard: bool = True
     """Write TensorBoard event files beside metrics.csv."""
     track: str = ""
-    """Also log every metrics row to wandb, mlflow or both (wandb,mlflow); offline into the run folder unless configured (WANDB_MODE, MLFLOW_TRACKING_URI)."""
+    """Also log every metrics row to wandb, mlflow or both (wandb,mlflow); offline into the run
+    folder unless configured (WANDB_MODE, MLFLOW_TRACKING_URI)."""
 
     def checks(self) -> list[tuple[bool, str]]:
         """``(ok, message)`` value checks; a subclass extends its parent's list."""
@@ -84,12 +93,14 @@ class RunSettings(RunFields):
             (self.steps >= 1, "steps must be at least 1"),
             (self.seed >= 0, "seed must be 0 or more (Gymnasium seeds are non-negative)"),
             (not self.action_filter or _valid_filter(self.action_filter),
-             "action_filter must be lowpass:ALPHA with ALPHA in (0, 1] or ratelimit:MAX_DELTA with MAX_DELTA > 0"),
+             "action_filter must be lowpass:ALPHA with ALPHA in (0, 1] or ratelimit:MAX_DELTA "
+             "with MAX_DELTA > 0"),
             (self.threads >= 0, "threads must be 0 (torch's default) or more"),
             (self.num_envs >= 1, "num_envs must be at least 1"),
             (min(self.eval_every, self.log_every, self.checkpoint_every, self.eval_episodes) >= 1,
              "eval_every, eval_episodes, log_every and checkpoint_every must be at least 1"),
-            (_valid_track(self.track), f"track must be wandb, mlflow or both as wandb,mlflow, not {self.track!r}"),
+            (_valid_track(self.track),
+             f"track must be wandb, mlflow or both as wandb,mlflow, not {self.track!r}"),
         ]
 
     def warnings(self) -> list[str]:
@@ -97,7 +108,8 @@ class RunSettings(RunFields):
         return []
 
     def extension_notes(self, old_steps: int, step: int) -> list[str]:
-        """What changes when a run stopped at ``step`` of ``old_steps`` is resumed to ``self.steps``."""
+        """What changes when a run stopped at ``step`` of ``old_steps`` is resumed to
+        ``self.steps``."""
         return []
 
     def __post_init__(self) -> None:
@@ -191,8 +203,10 @@ def _describe(tp: Any) -> str:
     if origin is Literal:
         return "one of " + ", ".join(repr(a) for a in args)
     if origin is tuple:
-        return f"a list of {_describe(args[0]).removeprefix('an ').removeprefix('a ')}s such as (64, 64)"
-    return {bool: "true or false", int: "an integer", float: "a number", str: "a string"}.get(tp, str(tp))
+        inner = _describe(args[0]).removeprefix("an ").removeprefix("a ")
+        return f"a list of {inner}s such as (64, 64)"
+    names = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}
+    return names.get(tp, str(tp))
 
 
 # -- presets ---------------------------------------------------------------------------------------
@@ -202,9 +216,10 @@ def env_family(env_id: str) -> str:
 
 
 def default_preset(env_id: str, presets: Mapping[str, Any]) -> str | None:
-    """The preset an env id gets by default: its own (``InvertedPendulum-v5`` -> ``invertedpendulum``,
-    ``Pendulum-v1`` -> ``pendulum``) where the algorithm has one, else ``fetch`` for
-    Gymnasium-Robotics' Fetch tasks and ``mujoco`` for the other MuJoCo envs of Gymnasium."""
+    """The preset an env id gets by default: its own (``InvertedPendulum-v5`` ->
+    ``invertedpendulum``, ``Pendulum-v1`` -> ``pendulum``) where the algorithm has one, else
+    ``fetch`` for Gymnasium-Robotics' Fetch tasks and ``mujoco`` for the other MuJoCo envs of
+    Gymnasium."""
     own = env_family(env_id).lower()
     if own in presets:
         return own
@@ -223,7 +238,8 @@ def default_preset(env_id: str, presets: Mapping[str, Any]) -> str | None:
     return "mujoco" if "mujoco" in entry and "mujoco" in presets else None
 
 
-def config_values(cls: type[RunSettings], values: Mapping[str, Any], source: str, stored: bool = False) -> dict[str, Any]:
+def config_values(cls: type[RunSettings], values: Mapping[str, Any], source: str,
+                  stored: bool = False) -> dict[str, Any]:
     """``values`` with renamed fields under their new names and unknown ones refused (``source``
     says where they came from, for the message); retired ones are dropped from ``stored`` values
     (an older run's) and refused from given ones."""
@@ -232,14 +248,19 @@ def config_values(cls: type[RunSettings], values: Mapping[str, Any], source: str
         if key in cls.retired:
             if stored:
                 continue
-            raise HelmsmanError(f"{key} does nothing in {cls.label}: {cls.retired[key]}; leave --{key.replace('_', '-')} unset.")
+            flag = "--" + key.replace("_", "-")
+            raise HelmsmanError(
+                f"{key} does nothing in {cls.label}: {cls.retired[key]}; leave {flag} unset."
+            )
         name = cls.renamed.get(key, key)
         if name in out:
             raise HelmsmanError(f"{source} sets {name!r} twice (once as {key!r}); give it once.")
         out[name] = value
     unknown = set(out) - {f.name for f in fields(cls)}
     if unknown:
-        raise HelmsmanError(f"unknown {cls.label} setting(s) {', '.join(sorted(unknown))} in {source}.")
+        raise HelmsmanError(
+            f"unknown {cls.label} setting(s) {', '.join(sorted(unknown))} in {source}."
+        )
     return out
 
 
@@ -263,7 +284,8 @@ def read_config_file(path: str) -> dict[str, Any]:
             try:
                 import yaml
             except ImportError:
-                raise HelmsmanError(f"reading {path!r} needs PyYAML (pip install pyyaml); or write it as TOML.") from None
+                raise HelmsmanError(f"reading {path!r} needs PyYAML (pip install pyyaml); or "
+                                    "write it as TOML.") from None
             values = yaml.safe_load(text)
         else:
             raise HelmsmanError(f"config file {path!r} must end in .toml, .json, .yaml or .yml.")
@@ -272,5 +294,7 @@ def read_config_file(path: str) -> dict[str, Any]:
     except Exception as exc:  # a syntax error of any of the three formats
         raise HelmsmanError(f"config file {path!r} cannot be read ({exc}).") from None
     if not isinstance(values, dict) or any(isinstance(v, dict) for v in values.values()):
-        raise HelmsmanError(f"config file {path!r} must be a flat table of settings (key = value lines).")
+        raise HelmsmanError(
+            f"config file {path!r} must be a flat table of settings (key = value lines)."
+        )
     return values

@@ -85,11 +85,13 @@ def run_demo() -> str:
     lines = seed_output_lines()
     check = cross_check()
     lines += [
-        "Verification passed: Continuous policy correctly enforces bounds and Jacobian corrections.",
+        "Verification passed: Continuous policy correctly enforces bounds and Jacobian "
+        "corrections.",
         "",
         "Recomputed by helmsman.distributions.SquashedGaussian (float64):",
         f"Stochastic Action:   [{check['action_0']:.4f}, {check['action_1']:.4f}]",
-        f"Corrected Log Prob:  {check['log_prob_epsilon']:.4f}  (jacobian='epsilon', the seed's delta = 1e-6)",
+        f"Corrected Log Prob:  {check['log_prob_epsilon']:.4f}  "
+        "(jacobian='epsilon', the seed's delta = 1e-6)",
         f"                     {check['log_prob_exact']:.4f}  (jacobian='exact')",
         f"Deterministic Mode:  [{check['det_0']:.4f}, {check['det_1']:.4f}]",
         f"Largest difference from the reference: {check['max_abs_diff_vs_reference']:.1e}",
@@ -99,12 +101,14 @@ def run_demo() -> str:
     lines += [
         "Worked example (mu = 2.0, sigma = 0.5, a_max = 1.0, u = 2.5):",
         f"  log p(u) = {w['log_p_u']:.6f}   p(u) = {w['p_u']:.6f}",
-        f"  d log p / d mu = {w['score_mu']:.4f}   d log p / d log sigma = {w['score_log_std']:.4f}",
+        f"  d log p / d mu = {w['score_mu']:.4f}   "
+        f"d log p / d log sigma = {w['score_log_std']:.4f}",
         f"  tanh(u) = {w['tanh_u']:.6f}   1 - tanh^2(u) = {w['one_minus_tanh2']:.6f}",
-        f"  seed (delta = 1e-6): log|J| = {w['log_det_epsilon']:.6f}   log pi = {w['log_pi_epsilon']:.6f}"
-        f"   pi = {w['pi_epsilon']:.4f}",
-        "  (the seed prints log pi = 2.901308, the difference of its rounded terms; unrounded it is 2.9013074)",
-        f"  exact:               log|J| = {w['log_det_exact']:.6f}   log pi = {w['log_pi_exact']:.6f}"
-        f"   pi = {w['pi_exact']:.4f}",
+        f"  seed (delta = 1e-6): log|J| = {w['log_det_epsilon']:.6f}   "
+        f"log pi = {w['log_pi_epsilon']:.6f}   pi = {w['pi_epsilon']:.4f}",
+        "  (the seed prints log pi = 2.901308, the difference of its rounded terms; "
+        "unrounded it is 2.9013074)",
+        f"  exact:               log|J| = {w['log_det_exact']:.6f}   "
+        f"log pi = {w['log_pi_exact']:.6f}   pi = {w['pi_exact']:.4f}",
     ]
     return "\n".join(lines)

@@ -47,7 +47,8 @@ from helmsman.filters import ActionFilter, filter_step, parse_filter
 Format = Literal["onnx", "torchscript"]
 SUFFIX: dict[str, str] = {"onnx": ".onnx", "torchscript": ".pt"}
 INPUT_NAME, OUTPUT_NAME = "obs", "action"
-PREV_NAME, START_NAME, RAW_NAME = "prev_action", "episode_start", "raw_action"  # of a filtered graph
+# the extra names of a filtered graph
+PREV_NAME, START_NAME, RAW_NAME = "prev_action", "episode_start", "raw_action"
 ONNX_OPSET = 20
 TOLERANCE = 1e-5  # max |exported - Python| the check accepts (float32 kernels differ by ~1e-7)
 EXTREME = 1e6  # magnitude of the "very large" observations on unbounded dimensions
@@ -71,11 +72,12 @@ class DeployedPolicy(nn.Module):
 
 
 class FilteredPolicy(nn.Module):
-    """``forward(obs: [B, obs_dim], prev_action: [B, A], episode_start: [B, 1]) -> (action, raw_action)``,
-    both ``[B, A]`` in env units: ``raw_action`` is :class:`DeployedPolicy`'s, ``action`` that action
-    through the filter ``kind:value`` (:func:`~helmsman.filters.filter_step` on the ``[-1, 1]`` scale
-    of the bounds) after ``prev_action``, clamped to the bounds; where ``episode_start > 0.5`` it is
-    ``raw_action`` itself, as an :class:`~helmsman.filters.ActionFilter` passes an episode's first action."""
+    """``forward(obs: [B, obs_dim], prev_action: [B, A], episode_start: [B, 1])
+    -> (action, raw_action)``, both ``[B, A]`` in env units: ``raw_action`` is
+    :class:`DeployedPolicy`'s, ``action`` that action through the filter ``kind:value``
+    (:func:`~helmsman.filters.filter_step` on the ``[-1, 1]`` scale of the bounds) after
+    ``prev_action``, clamped to the bounds; where ``episode_start > 0.5`` it is ``raw_action``
+    itself, as an :class:`~helmsman.filters.ActionFilter` passes an episode's first action."""
 
     def __init__(self, deployed: DeployedPolicy, kind: str, value: float) -> None:
         super().__init__()
@@ -161,10 +163,12 @@ def sample_filter_inputs(
     rng = np.random.default_rng(seed + 1)
     low, high = space.low.astype(np.float64), space.high.astype(np.float64)
     n = raw_action.shape[0]
-    kind = rng.permutation(np.arange(n) % 4)[:, None]  # [n, 1]: 0 uniform, 1 bounds, 2 near, 3 start
+    # [n, 1]: 0 uniform, 1 bounds, 2 near, 3 start
+    kind = rng.permutation(np.arange(n) % 4)[:, None]
     uniform = rng.uniform(low, high, raw_action.shape)
     bounds = np.where(rng.random(raw_action.shape) < 0.5, low, high)
-    near = np.clip(raw_action + 0.01 * (high - low) / 2.0 * rng.uniform(-1, 1, raw_action.shape), low, high)
+    jitter = 0.01 * (high - low) / 2.0 * rng.uniform(-1, 1, raw_action.shape)
+    near = np.clip(raw_action + jitter, low, high)
     prev = np.select([kind == 1, kind == 2], [bounds, near], uniform)
     return prev.astype(np.float32), (kind == 3).astype(np.float32)
 
@@ -176,12 +180,14 @@ class _ActionSink(gym.Env):
         self.action_space = space
         self.observation_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
 
-    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+    def reset(self, *, seed: int | None = None,
+              options: dict | None = None) -> tuple[np.ndarray, dict]:
         return np.zeros(1, np.float32), {}
 
 
 def filtered_reference(
-    spec: str, space: gym.spaces.Box, raw_action: np.ndarray, prev_action: np.ndarray, episode_start: np.ndarray
+    spec: str, space: gym.spaces.Box, raw_action: np.ndarray, prev_action: np.ndarray,
+    episode_start: np.ndarray,
 ) -> np.ndarray:
     """What :class:`ActionFilter` ``spec`` hands the env, row by row: ``raw_action`` after
     ``prev_action`` (a fresh episode that first applied ``prev_action``, which passes unfiltered),
@@ -223,17 +229,22 @@ def _require_onnx() -> None:
 
 
 def _names(module: nn.Module) -> tuple[list[str], list[str]]:
-    """The graph's input and output names: a :class:`FilteredPolicy`'s three and two, else one each."""
+    """The graph's input and output names: a :class:`FilteredPolicy`'s three and two, else one
+    each."""
     if isinstance(module, FilteredPolicy):
         return [INPUT_NAME, PREV_NAME, START_NAME], [OUTPUT_NAME, RAW_NAME]
     return [INPUT_NAME], [OUTPUT_NAME]
 
 
-def _as_tuple(example: torch.Tensor | tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, ...]:
+Example = torch.Tensor | tuple[torch.Tensor, ...]
+"""An exporter's example inputs: one tensor or a tuple, all ``[B, ...]``."""
+
+
+def _as_tuple(example: Example) -> tuple[torch.Tensor, ...]:
     return example if isinstance(example, tuple) else (example,)
 
 
-def export_onnx(module: nn.Module, example: torch.Tensor | tuple[torch.Tensor, ...], path: Path) -> None:
+def export_onnx(module: nn.Module, example: Example, path: Path) -> None:
     """``module`` as one self-contained ONNX file with a dynamic batch axis named ``batch``
     (``example``: its inputs, one tensor or a tuple, all ``[B, ...]``)."""
     inputs, outputs = _names(module)
@@ -253,7 +264,7 @@ def export_onnx(module: nn.Module, example: torch.Tensor | tuple[torch.Tensor, .
         )
 
 
-def export_torchscript(module: nn.Module, example: torch.Tensor | tuple[torch.Tensor, ...], path: Path) -> None:
+def export_torchscript(module: nn.Module, example: Example, path: Path) -> None:
     """Trace ``module`` on ``example`` and save it (the trace reads the batch size at run time)."""
     with _quiet():
         traced = torch.jit.trace(module, _as_tuple(example))
@@ -322,20 +333,22 @@ def _tensor(name: str, shape: list[Any], meaning: str) -> dict[str, Any]:
 
 def _filter_contract(spec: str) -> dict[str, Any]:
     kind, value = parse_filter(spec)
+    parameter = "ALPHA" if kind == "lowpass" else "MAX_DELTA"
     return {
         "spec": spec,
         "kind": kind,
         "value": value,
-        "scale": "u = (a - (high + low) / 2) / ((high - low) / 2): the [-1, 1] scale of the bounds; "
-        "the output is (high + low) / 2 + (high - low) / 2 * y_t, clamped to [low, high]",
-        "equation": FILTER_EQUATIONS[kind] + f" with {'ALPHA' if kind == 'lowpass' else 'MAX_DELTA'} = {value}",
-        "every_step": f"feed {PREV_NAME} = this graph's own {OUTPUT_NAME} output of the step before and "
-        f"{START_NAME} = 0",
+        "scale": "u = (a - (high + low) / 2) / ((high - low) / 2): the [-1, 1] scale of the "
+        "bounds; the output is (high + low) / 2 + (high - low) / 2 * y_t, clamped to [low, high]",
+        "equation": FILTER_EQUATIONS[kind] + f" with {parameter} = {value}",
+        "every_step": f"feed {PREV_NAME} = this graph's own {OUTPUT_NAME} output of the step "
+        f"before and {START_NAME} = 0",
         "episode_start": f"on an episode's first step feed {START_NAME} = 1: {OUTPUT_NAME} is then "
-        f"{RAW_NAME}, unfiltered (the filter starts each episode from its first action, as helmsman's "
-        f"ActionFilter does), and {PREV_NAME} is ignored (feed any finite value, e.g. (high + low) / 2)",
-        "matches": "helmsman's ActionFilter (--action-filter on train, evaluate, enjoy) up to float32 "
-        "rounding: the graph computes in float32, the wrapper in float64",
+        f"{RAW_NAME}, unfiltered (the filter starts each episode from its first action, as "
+        f"helmsman's ActionFilter does), and {PREV_NAME} is ignored (feed any finite value, e.g. "
+        "(high + low) / 2)",
+        "matches": "helmsman's ActionFilter (--action-filter on train, evaluate, enjoy) up to "
+        "float32 rounding: the graph computes in float32, the wrapper in float64",
     }
 
 
@@ -535,9 +548,9 @@ def describe(result: ExportResult) -> str:
     rows = "observations"
     if result.action_filter:
         lines.append(
-            f"Inputs {INPUT_NAME}, {PREV_NAME} (its own {OUTPUT_NAME} of the step before) and {START_NAME} "
-            f"(1 on an episode's first step, which passes unfiltered); outputs {OUTPUT_NAME} (filtered) "
-            f"and {RAW_NAME}."
+            f"Inputs {INPUT_NAME}, {PREV_NAME} (its own {OUTPUT_NAME} of the step before) and "
+            f"{START_NAME} (1 on an episode's first step, which passes unfiltered); outputs "
+            f"{OUTPUT_NAME} (filtered) and {RAW_NAME}."
         )
         rows = f"({INPUT_NAME}, {PREV_NAME}, {START_NAME}) rows against ActionFilter"
     lines.append(

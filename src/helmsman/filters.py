@@ -30,7 +30,8 @@ def parse_filter(text: str) -> tuple[str, float]:
     except ValueError:
         number = float("nan")
     if not sep or kind not in KINDS or not np.isfinite(number):
-        raise HelmsmanError(f"cannot read the action filter {text!r}; write lowpass:ALPHA or ratelimit:MAX_DELTA.")
+        raise HelmsmanError(f"cannot read the action filter {text!r}; write lowpass:ALPHA or "
+                            "ratelimit:MAX_DELTA.")
     if kind == "lowpass" and not 0.0 < number <= 1.0:
         raise HelmsmanError(f"a low-pass ALPHA must lie in (0, 1] (1: no filtering), got {number}.")
     if kind == "ratelimit" and number <= 0.0:
@@ -38,14 +39,15 @@ def parse_filter(text: str) -> tuple[str, float]:
     return kind, number
 
 
-def filter_step(kind: str, value: float, action: torch.Tensor, previous: torch.Tensor) -> torch.Tensor:
+def filter_step(kind: str, value: float, action: torch.Tensor,
+                previous: torch.Tensor) -> torch.Tensor:
     """One filter step on the ``[-1, 1]`` scale: ``action`` (this step's, unfiltered) and
     ``previous`` (the filter's output one step earlier), both ``[..., A]``, to the filtered action.
 
-    ``lowpass``: ``alpha a + (1 - alpha) y_prev``; ``ratelimit``: ``y_prev + clip(a - y_prev, -d, d)``.
-    No clip to ``[-1, 1]``: both stay inside it when their inputs do, and the callers clip to the
-    bounds in env units. A pure function of tensors, so ``torch.export`` and ``torch.jit.trace`` can
-    put it in a graph.
+    ``lowpass``: ``alpha a + (1 - alpha) y_prev``; ``ratelimit``:
+    ``y_prev + clip(a - y_prev, -d, d)``. No clip to ``[-1, 1]``: both stay inside it when their
+    inputs do, and the callers clip to the bounds in env units. A pure function of tensors, so
+    ``torch.export`` and ``torch.jit.trace`` can put it in a graph.
     """
     if kind == "lowpass":
         return value * action + (1.0 - value) * previous

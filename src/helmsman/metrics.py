@@ -36,12 +36,14 @@ class MetricsLogger:
     rewrite loses nothing; TensorBoard purges its events past that step likewise.
     """
 
-    def __init__(self, run: Any, resume_from_step: int | None = None, tensorboard: bool = True) -> None:
+    def __init__(self, run: Any, resume_from_step: int | None = None,
+                 tensorboard: bool = True) -> None:
         self.run = run
         kept: list[list[str]] = []
         if resume_from_step is not None and run.metrics.is_file():
             with run.metrics.open(newline="") as f:
-                kept = [r for r in list(csv.reader(f))[1:] if _valid_row(r) and int(r[0]) <= resume_from_step]
+                kept = [r for r in list(csv.reader(f))[1:]
+                        if _valid_row(r) and int(r[0]) <= resume_from_step]
         text = io.StringIO()
         writer = csv.writer(text)
         writer.writerow(CSV_HEADER)
@@ -74,7 +76,8 @@ class MetricsLogger:
 
 
 def read_metrics(run_dir: str | os.PathLike) -> dict[str, list[tuple[int, float]]]:
-    """``{metric: [(step, value), ...]}`` from a run folder's ``metrics.csv`` (malformed rows skipped)."""
+    """``{metric: [(step, value), ...]}`` from a run folder's ``metrics.csv`` (malformed rows
+    skipped)."""
     from helmsman.runs import RunDir
 
     out: dict[str, list[tuple[int, float]]] = {}
@@ -86,8 +89,8 @@ def read_metrics(run_dir: str | os.PathLike) -> dict[str, list[tuple[int, float]
 
 
 def eval_metrics(result: dict[str, Any]) -> dict[str, float]:
-    """The ``eval/*`` row of an :func:`~helmsman.evaluation.evaluate_policy` result: return, its spread,
-    episode length and every smoothness metric of the evaluated actions."""
+    """The ``eval/*`` row of an :func:`~helmsman.evaluation.evaluate_policy` result: return, its
+    spread, episode length and every smoothness metric of the evaluated actions."""
     row = {"eval/return": result["mean_return"], "eval/return_std": result["std_return"],
            "eval/ep_length": result["mean_length"]}
     for key in ("action_jerk", "sign_flip_rate", "high_freq_power", "success_rate"):
@@ -133,4 +136,7 @@ class Accumulator:
     def load_state_dict(self, state: dict, device: torch.device) -> None:
         self.sums = {k: v.to(device) for k, v in state["sums"].items()}
         counts = state.get("counts", state.get("count", 0))  # older checkpoints kept one count
-        self.counts = dict(counts) if isinstance(counts, dict) else {k: int(counts) for k in self.sums}
+        if isinstance(counts, dict):
+            self.counts = dict(counts)
+        else:
+            self.counts = {k: int(counts) for k in self.sums}

@@ -52,19 +52,27 @@ class AlgorithmSpec:
         return default_preset(env, self.presets)
 
     def preset_name(self, env: str, preset: str | None = "auto") -> str | None:
-        """The preset ``preset`` stands for on ``env`` (``"auto"``: the env's own; ``None``: none)."""
-        return self.default_preset(env) if preset == "auto" else (None if preset in (None, "none") else preset)
+        """The preset ``preset`` stands for on ``env`` (``"auto"``: the env's own; ``None``:
+        none)."""
+        if preset == "auto":
+            return self.default_preset(env)
+        return None if preset in (None, "none") else preset
 
-    def make_config(self, env: str | None = None, preset: str | None = "auto", **overrides: Any) -> Any:
+    def make_config(self, env: str | None = None, preset: str | None = "auto",
+                    **overrides: Any) -> Any:
         """A config for ``env``: the defaults, then the preset (``"auto"``: by env id; ``None`` or
         ``"none"``: no preset), then its per-env values, then ``overrides``."""
         env = env or self.config.env
         name = self.preset_name(env, preset)
         if name is not None and name not in self.presets:
             choices = ", ".join([*self.presets, "none"])
-            raise HelmsmanError(f"unknown preset {name!r} for {self.config.label}; choose one of {choices}.")
-        given = config_values(self.config, overrides, f"the settings given (see 'helmsman train {self.name} --help')")
-        values = {**self.presets.get(name, {}), **self.env_presets.get(name, {}).get(env_family(env), {}), **given}
+            raise HelmsmanError(
+                f"unknown preset {name!r} for {self.config.label}; choose one of {choices}."
+            )
+        source = f"the settings given (see 'helmsman train {self.name} --help')"
+        given = config_values(self.config, overrides, source)
+        per_env = self.env_presets.get(name, {}).get(env_family(env), {})
+        values = {**self.presets.get(name, {}), **per_env, **given}
         return self.config(**{**values, "env": env})
 
     def config_from_values(self, values: Mapping[str, Any], source: str = "a checkpoint") -> Any:
@@ -77,17 +85,23 @@ class AlgorithmSpec:
 
         found, values = read_config(run_dir)
         if found != self.name:
-            raise HelmsmanError(f"{str(run_dir)!r} is a {found!r} run, not a {self.config.label} one.")
+            raise HelmsmanError(
+                f"{str(run_dir)!r} is a {found!r} run, not a {self.config.label} one."
+            )
         source = str(RunDir(run_dir).config)
         try:
             stored = self.config_from_values(values, source)
         except HelmsmanError as exc:
-            raise HelmsmanError(f"{exc} ({source} was edited or is damaged; fix it or train afresh)") from None
-        return replace(stored, run_dir=str(run_dir), **config_values(self.config, overrides, "the settings given"))
+            raise HelmsmanError(
+                f"{exc} ({source} was edited or is damaged; fix it or train afresh)"
+            ) from None
+        given = config_values(self.config, overrides, "the settings given")
+        return replace(stored, run_dir=str(run_dir), **given)
 
     # -- training and loading -------------------------------------------------------------------
-    def train(self, cfg: Any, resume: bool = False, stop_at: int | None = None, env_snapshot: bool = True,
-              callbacks: Sequence[Any] = (), origin: dict[str, Any] | None = None) -> Any:
+    def train(self, cfg: Any, resume: bool = False, stop_at: int | None = None,
+              env_snapshot: bool = True, callbacks: Sequence[Any] = (),
+              origin: dict[str, Any] | None = None) -> Any:
         """Train as ``cfg`` says, writing the run folder; ``resume`` continues from ``last.pt``.
 
         ``stop_at`` ends the session after that many env steps, as a Ctrl-C would (a checkpoint
@@ -98,25 +112,29 @@ class AlgorithmSpec:
         recorded in ``config.json`` beside the config.
         """
         if not isinstance(cfg, self.config):
-            raise HelmsmanError(f"{self.config.label} trains on a {self.config.__name__}, not a {type(cfg).__name__}.")
+            raise HelmsmanError(f"{self.config.label} trains on a {self.config.__name__}, not a "
+                                f"{type(cfg).__name__}.")
         if self.loop == "off-policy":
             from helmsman.offpolicy import train
         else:
             from helmsman.onpolicy import train
-        return train(cfg, self, resume, stop_at, env_snapshot=env_snapshot, callbacks=callbacks, origin=origin)
+        return train(cfg, self, resume, stop_at, env_snapshot=env_snapshot, callbacks=callbacks,
+                     origin=origin)
 
     def policy_from_checkpoint(self, ckpt: dict, source: str | Path = "checkpoint") -> nn.Module:
         """The policy stored in a loaded checkpoint (best or last), in eval mode; no env is made:
         the checkpoint carries the sizes and the action bounds."""
         if ckpt.get("algo") != self.name:
-            raise HelmsmanError(f"{str(source)!r} is a {ckpt.get('algo')!r} checkpoint, not a {self.config.label} one.")
+            raise HelmsmanError(f"{str(source)!r} is a {ckpt.get('algo')!r} checkpoint, not a "
+                                f"{self.config.label} one.")
         cfg = self.config_from_values(ckpt["config"], str(source))
         low, high = action_bounds(ckpt)
         policy = self.make_policy(ckpt["obs_dim"], ckpt["action_dim"], low, high, cfg)
         try:
             policy.load_state_dict(ckpt["actor"])
         except RuntimeError as exc:
-            raise HelmsmanError(f"checkpoint {str(source)!r} does not fit a {self.config.label} policy for {cfg.env}: {exc}") from None
+            raise HelmsmanError(f"checkpoint {str(source)!r} does not fit a {self.config.label} "
+                                f"policy for {cfg.env}: {exc}") from None
         return policy.eval()
 
 

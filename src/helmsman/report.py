@@ -47,14 +47,16 @@ import numpy as np
 
 from helmsman.errors import HelmsmanError
 
-BOOKKEEPING = ("seed", "run_dir", "progress", "threads", "device", "tensorboard", "log_every", "checkpoint_every")
+BOOKKEEPING = ("seed", "run_dir", "progress", "threads", "device", "tensorboard", "log_every",
+               "checkpoint_every")
 CONFIDENCE = 0.95
 TABLE_REPS = 10_000
 CURVE_REPS = 2_000
 CURVE_POINTS = 200
 SEED = 0
 JERK = "eval/action_jerk"
-"""The smoothness column of the table (mean |a_t - a_t-1| on the [-1, 1] scale, at the final value's evaluation)."""
+"""The smoothness column of the table (mean |a_t - a_t-1| on the [-1, 1] scale, at the final
+value's evaluation)."""
 
 
 # -- statistics ------------------------------------------------------------------------------------
@@ -66,15 +68,17 @@ def iqm_weights(n: int) -> np.ndarray:
 
 
 def iqm(values: Any, axis: int = -1) -> Any:
-    """Interquartile mean along ``axis``, the edge values fractionally weighted (see module docstring)."""
+    """Interquartile mean along ``axis``, the edge values fractionally weighted (see module
+    docstring)."""
     x = np.moveaxis(np.sort(np.asarray(values, dtype=float), axis=axis), axis, -1)
     if x.shape[-1] == 0:
         raise ValueError("the IQM of no values is undefined")
     return x @ iqm_weights(x.shape[-1])
 
 
-def bootstrap_ci(values: Any, statistic: Callable[..., Any] = np.mean, *, strata: Sequence[Any] | None = None,
-                 reps: int = TABLE_REPS, confidence: float = CONFIDENCE, seed: int = SEED) -> tuple[Any, Any]:
+def bootstrap_ci(values: Any, statistic: Callable[..., Any] = np.mean, *,
+                 strata: Sequence[Any] | None = None, reps: int = TABLE_REPS,
+                 confidence: float = CONFIDENCE, seed: int = SEED) -> tuple[Any, Any]:
     """Percentile-bootstrap interval of ``statistic(values, axis=0)`` over the runs (axis 0).
 
     ``values``: ``[n]`` or ``[n, ...]`` (a curve: ``[n, points]``); ``statistic(samples, axis)``
@@ -85,7 +89,10 @@ def bootstrap_ci(values: Any, statistic: Callable[..., Any] = np.mean, *, strata
     x = np.asarray(values, dtype=float)
     n = x.shape[0]
     rng = np.random.default_rng(seed)
-    labels = np.zeros(n, dtype=int) if strata is None else np.unique(np.asarray(strata), return_inverse=True)[1]
+    if strata is None:
+        labels = np.zeros(n, dtype=int)
+    else:
+        labels = np.unique(np.asarray(strata), return_inverse=True)[1]
     idx = np.empty((reps, n), dtype=int)  # resampled run indices: [reps, n]
     for label in np.unique(labels):
         members = np.flatnonzero(labels == label)
@@ -194,11 +201,15 @@ def find_runs(paths: Sequence[str | os.PathLike]) -> list[Path]:
     for p in map(Path, paths):
         if not p.exists():
             raise HelmsmanError(f"{str(p)!r} does not exist; pass run folders or a sweep folder.")
-        hits = [p] if (p / "config.json").is_file() else sorted(c.parent for c in p.rglob("config.json"))
+        if (p / "config.json").is_file():
+            hits = [p]
+        else:
+            hits = sorted(c.parent for c in p.rglob("config.json"))
         for run in hits:
             found.setdefault(run.resolve(), None)
     if not found:
-        raise HelmsmanError(f"no run folders (folders with a config.json) under {', '.join(map(str, paths))}.")
+        raise HelmsmanError("no run folders (folders with a config.json) under "
+                            f"{', '.join(map(str, paths))}.")
     return list(found)
 
 
@@ -249,12 +260,14 @@ class Setting:
         strata = [r.config.get("env") for r in self.runs]
         return {
             "label": self.label, "fields": self.fields, "n": len(finals),
-            "mean": float(finals.mean()), "median": float(np.median(finals)), "iqm": float(iqm(finals)),
+            "mean": float(finals.mean()), "median": float(np.median(finals)),
+            "iqm": float(iqm(finals)),
             "iqm_ci": list(bootstrap_ci(finals, iqm, strata=strata)),
             "mean_ci": list(bootstrap_ci(finals, np.mean, strata=strata)),
             "action_jerk": None if None in jerks else float(np.mean(jerks)),
-            "runs": [{"run_dir": str(r.path), "seed": r.config.get("seed"), "final_step": r.final_step,
-                      "final": r.final, "complete": r.complete, "action_jerk": r.jerk} for r in self.runs],
+            "runs": [{"run_dir": str(r.path), "seed": r.config.get("seed"),
+                      "final_step": r.final_step, "final": r.final, "complete": r.complete,
+                      "action_jerk": r.jerk} for r in self.runs],
         }
 
     def curve(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
@@ -282,12 +295,15 @@ def group_runs(runs: Sequence[RunData]) -> list[Setting]:
     algos, envs = {c["algo"] for c in configs}, {str(c.get("env")) for c in configs}
     settings = []
     for config, members in zip(configs, groups.values(), strict=True):
-        peers = [c for c in configs if c["algo"] == config["algo"] and c.get("env") == config.get("env")]
+        peers = [c for c in configs
+                 if c["algo"] == config["algo"] and c.get("env") == config.get("env")]
         fields = _differing(peers, config)
-        prefix = ([algo_label(config["algo"])] if len(algos) > 1 else []) + ([str(config.get("env"))] if len(envs) > 1 else [])
+        prefix = (([algo_label(config["algo"])] if len(algos) > 1 else [])
+                  + ([str(config.get("env"))] if len(envs) > 1 else []))
         label = " ".join(prefix + [f"{k}={format_value(v)}" for k, v in fields.items()])
         label = label or f"{algo_label(config['algo'])} {config.get('env')}"
-        settings.append(Setting(label, fields, config, sorted(members, key=lambda r: (r.config.get("seed", 0), str(r.path)))))
+        ordered = sorted(members, key=lambda r: (r.config.get("seed", 0), str(r.path)))
+        settings.append(Setting(label, fields, config, ordered))
     return sorted(settings, key=lambda s: s.label)
 
 
@@ -344,39 +360,27 @@ def make_table(summaries: Sequence[dict[str, Any]], metric: str) -> str:
     at the same evaluation where every setting's runs logged it."""
     jerk = all(s.get("action_jerk") is not None for s in summaries)
     lines = [
-        f"| setting | runs | mean {metric} | median | IQM | IQM 95% CI | mean 95% CI |" + (f" mean {JERK} |" if jerk else ""),
+        f"| setting | runs | mean {metric} | median | IQM | IQM 95% CI | mean 95% CI |"
+        + (f" mean {JERK} |" if jerk else ""),
         "|---|---:|---:|---:|---:|---:|---:|" + ("---:|" if jerk else ""),
     ]
     for s in summaries:
         lines.append(
-            f"| {s['label']} | {s['n']} | {_num(s['mean'])} | {_num(s['median'])} | {_num(s['iqm'])} "
-            f"| [{_num(s['iqm_ci'][0])}, {_num(s['iqm_ci'][1])}] | [{_num(s['mean_ci'][0])}, {_num(s['mean_ci'][1])}] |"
+            f"| {s['label']} | {s['n']} | {_num(s['mean'])} | {_num(s['median'])} "
+            f"| {_num(s['iqm'])} | [{_num(s['iqm_ci'][0])}, {_num(s['iqm_ci'][1])}] "
+            f"| [{_num(s['mean_ci'][0])}, {_num(s['mean_ci'][1])}] |"
             + (f" {s['action_jerk']:.3g} |" if jerk else "")
         )
     return "\n".join(lines)
 
 
-def report(paths: Sequence[str | os.PathLike], out: str | os.PathLike, x: Literal["steps", "wall_time"] = "steps",
-           metric: str = "eval/return") -> Report:
-    """Write ``learning_curves.png``, ``report.md`` and ``report.json`` for the runs under ``paths``."""
+def report(paths: Sequence[str | os.PathLike], out: str | os.PathLike,
+           x: Literal["steps", "wall_time"] = "steps", metric: str = "eval/return") -> Report:
+    """Write ``learning_curves.png``, ``report.md`` and ``report.json`` for the runs under
+    ``paths``."""
     if x not in ("steps", "wall_time"):
         raise HelmsmanError(f"unknown x axis {x!r}; use steps or wall_time.")
-    notes: list[str] = []
-    runs = []
-    for path in find_runs(paths):
-        try:
-            run = load_run(path, metric, x)
-        except HelmsmanError as exc:  # one damaged run does not sink the report
-            notes.append(f"{exc}; left out.")
-            continue
-        if run is None:
-            notes.append(f"{path} has no {metric} rows; left out.")
-        else:
-            runs.append(run)
-    if not runs:
-        raise HelmsmanError(f"none of the run folders under {', '.join(map(str, paths))} logged {metric!r}.")
-    notes += [f"{r.path} stopped at step {r.final_step:,} of {int(r.config.get('steps', 0)):,}; its final value is "
-              "its last one." for r in runs if not r.complete]
+    runs, notes = _load_runs(paths, metric, x)
     settings = group_runs(runs)
     summaries = [s.summary() for s in settings]
     out = Path(out)
@@ -384,14 +388,16 @@ def report(paths: Sequence[str | os.PathLike], out: str | os.PathLike, x: Litera
 
     shared = {k: settings[0].config.get(k) for k in ("algo", "env")
               if len({s.config.get(k) for s in settings}) == 1}
-    parts = ([algo_label(shared["algo"])] if "algo" in shared else []) + ([str(shared["env"])] if "env" in shared else [])
+    parts = (([algo_label(shared["algo"])] if "algo" in shared else [])
+             + ([str(shared["env"])] if "env" in shared else []))
     title = " on ".join(parts) or "runs"
     png = out / "learning_curves.png"
     notes += _plot(settings, png, x, metric, title)
 
     table = make_table(summaries, metric)
-    md = [f"# Report: {title}", "", f"Final {metric} per setting (the last value each run logged).", "", table, "",
-          f"![learning curves]({png.name})", "", "## How these are computed", "", _method_text(), ""]
+    md = [f"# Report: {title}", "", f"Final {metric} per setting (the last value each run logged).",
+          "", table, "", f"![learning curves]({png.name})", "", "## How these are computed", "",
+          _method_text(), ""]
     if notes:
         md += ["## Notes", "", *[f"- {n}" for n in notes], ""]
     (out / "report.md").write_text("\n".join(md))
@@ -406,27 +412,53 @@ def report(paths: Sequence[str | os.PathLike], out: str | os.PathLike, x: Litera
     return Report(table, summaries, [png, out / "report.md", out / "report.json"], notes)
 
 
+def _load_runs(paths: Sequence[str | os.PathLike], metric: str,
+               x: Literal["steps", "wall_time"]) -> tuple[list[RunData], list[str]]:
+    """The runs under ``paths`` that logged ``metric``, and notes on those left out or cut short."""
+    notes: list[str] = []
+    runs = []
+    for path in find_runs(paths):
+        try:
+            run = load_run(path, metric, x)
+        except HelmsmanError as exc:  # one damaged run does not sink the report
+            notes.append(f"{exc}; left out.")
+            continue
+        if run is None:
+            notes.append(f"{path} has no {metric} rows; left out.")
+        else:
+            runs.append(run)
+    if not runs:
+        raise HelmsmanError(
+            f"none of the run folders under {', '.join(map(str, paths))} logged {metric!r}."
+        )
+    notes += [f"{r.path} stopped at step {r.final_step:,} of {int(r.config.get('steps', 0)):,}; "
+              "its final value is its last one." for r in runs if not r.complete]
+    return runs, notes
+
+
 def _plot(settings: Sequence[Setting], png: Path, x: str, metric: str, title: str) -> list[str]:
     """Mean curves with bootstrap bands into ``png`` (Agg canvas: no display, no global backend)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     envs = list(dict.fromkeys(str(st.config.get("env")) for st in settings))  # one panel per env
-    fig = Figure(figsize=(7.5 if len(envs) == 1 else 5.0 * min(len(envs), 3), 4.5 * -(-len(envs) // 3)),
-                 layout="constrained")
+    rows, cols = -(-len(envs) // 3), min(len(envs), 3)
+    fig = Figure(figsize=(7.5 if len(envs) == 1 else 5.0 * cols, 4.5 * rows), layout="constrained")
     FigureCanvasAgg(fig)
     notes = []
     for i, env in enumerate(envs):
-        ax = fig.add_subplot(-(-len(envs) // 3), min(len(envs), 3), i + 1)
+        ax = fig.add_subplot(rows, cols, i + 1)
         for st in (st for st in settings if str(st.config.get("env")) == env):
             curve = st.curve()
             if curve is None:
                 notes.append(f"{st.label}: its runs share no {x} range, so it has no curve.")
                 continue
             grid, mean, low, high = curve
-            (line,) = ax.plot(grid, mean, label=f"{st.label} (n={len(st.runs)})", marker="o" if grid.size < 3 else None)
+            (line,) = ax.plot(grid, mean, label=f"{st.label} (n={len(st.runs)})",
+                              marker="o" if grid.size < 3 else None)
             ax.fill_between(grid, low, high, color=line.get_color(), alpha=0.2, linewidth=0)
-        ax.set_xlabel("environment steps" if x == "steps" else "wall time (s since each run's first logged row)")
+        wall = "wall time (s since each run's first logged row)"
+        ax.set_xlabel("environment steps" if x == "steps" else wall)
         ax.set_ylabel(f"{metric} (mean, 95% bootstrap CI)")
         ax.set_title(title if len(envs) == 1 else env)
         ax.grid(alpha=0.3)
@@ -443,5 +475,5 @@ def _method_text() -> str:
     return (__doc__ or "").split("arXiv 2108.13264):", 1)[-1].strip()
 
 
-__all__ = ["BOOKKEEPING", "Report", "bootstrap_ci", "find_runs", "format_value", "group_runs", "iqm",
-           "iqm_weights", "report"]
+__all__ = ["BOOKKEEPING", "Report", "bootstrap_ci", "find_runs", "format_value", "group_runs",
+           "iqm", "iqm_weights", "report"]

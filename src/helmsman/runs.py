@@ -1,4 +1,4 @@
-"""The run folder: its paths, its ``config.json``, and the rule that a fresh run never overwrites one.
+"""The run folder: its paths, its ``config.json``, and the rule that no fresh run overwrites it.
 
 A run folder holds::
 
@@ -7,7 +7,8 @@ A run folder holds::
     tb/                  TensorBoard event files with the same metric names
     checkpoints/last.pt  everything needed to continue exactly (networks, optimizers, buffer, RNGs)
     checkpoints/best.pt  the policy at its best evaluation
-    trackers.json        the W&B and MLflow run ids of a run logged with --track (see :mod:`helmsman.trackers`)
+    trackers.json        the W&B and MLflow run ids of a run logged with --track
+                         (see :mod:`helmsman.trackers`)
 """
 
 from __future__ import annotations
@@ -69,16 +70,22 @@ def read_config(path: str | os.PathLike) -> tuple[str, dict]:
     """``(algo, config dict)`` from a run folder's ``config.json``."""
     run = RunDir(path)
     if not run.path.is_dir():
-        raise HelmsmanError(f"run folder {str(run.path)!r} does not exist; pass the --run-dir of a training run.")
+        raise HelmsmanError(f"run folder {str(run.path)!r} does not exist; pass the --run-dir "
+                            "of a training run.")
     if not run.config.is_file():
-        raise HelmsmanError(f"{str(run.path)!r} has no config.json, so it is not a helmsman run folder.")
+        raise HelmsmanError(
+            f"{str(run.path)!r} has no config.json, so it is not a helmsman run folder."
+        )
     try:
         payload = json.loads(run.config.read_text())
         algo, config = payload["algo"], payload["config"]
     except (json.JSONDecodeError, KeyError, TypeError, UnicodeDecodeError) as exc:
-        raise HelmsmanError(f"{run.config} is unreadable ({exc}); it may have been edited or truncated.") from None
+        raise HelmsmanError(
+            f"{run.config} is unreadable ({exc}); it may have been edited or truncated."
+        ) from None
     if not isinstance(algo, str) or not isinstance(config, dict):
-        raise HelmsmanError(f"{run.config} does not hold an algorithm name and a config object; it may have been edited.")
+        raise HelmsmanError(f"{run.config} does not hold an algorithm name and a config object; "
+                            "it may have been edited.")
     return algo, config
 
 
@@ -92,14 +99,14 @@ def refuse_overwrite(run: RunDir) -> None:
     found = run.run_files()
     if run.last in found:
         raise HelmsmanError(
-            f"{str(run.path)!r} already holds a run; resume it with 'helmsman train --resume {run.path}' "
-            "or choose another --run-dir."
+            f"{str(run.path)!r} already holds a run; resume it with "
+            f"'helmsman train --resume {run.path}' or choose another --run-dir."
         )
     if found:
         names = ", ".join(p.relative_to(run.path).as_posix() for p in found)
         raise HelmsmanError(
-            f"{str(run.path)!r} already holds run files ({names}) but no checkpoint to resume from; "
-            "choose another --run-dir, or delete that folder to start it afresh."
+            f"{str(run.path)!r} already holds run files ({names}) but no checkpoint to resume "
+            "from; choose another --run-dir, or delete that folder to start it afresh."
         )
 
 
@@ -120,7 +127,9 @@ class RunLock:
     def acquire(self) -> RunLock:
         path = self.run.path
         if path.exists() and not path.is_dir():
-            raise HelmsmanError(f"--run-dir {str(path)!r} is a file, not a folder; choose another --run-dir.")
+            raise HelmsmanError(
+                f"--run-dir {str(path)!r} is a file, not a folder; choose another --run-dir."
+            )
         self.created = not path.exists()
         path.mkdir(parents=True, exist_ok=True)
         try:

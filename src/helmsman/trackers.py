@@ -1,4 +1,4 @@
-"""Experiment trackers: a run's metrics also in Weights & Biases or MLflow (``--track wandb,mlflow``).
+"""Experiment trackers: a run's metrics also in Weights & Biases or MLflow (``--track``).
 
 A tracker is a :class:`~helmsman.lifecycle.Callback` that gets every row exactly as ``metrics.csv``
 does, at its env step; :class:`~helmsman.lifecycle.Session` starts it with the run's full config
@@ -34,7 +34,8 @@ Outcome = Literal["finished", "interrupted", "failed"]
 
 
 def tracker_names(track: str) -> list[str]:
-    """The trackers a ``track`` setting names: ``"wandb,mlflow"`` -> ``["wandb", "mlflow"]``, ``""`` -> none."""
+    """The trackers a ``track`` setting names: ``"wandb,mlflow"`` -> ``["wandb", "mlflow"]``,
+    ``""`` -> none."""
     return list(dict.fromkeys(name.strip() for name in track.split(",") if name.strip()))
 
 
@@ -46,7 +47,8 @@ def make_trackers(track: str) -> list[Tracker]:
 
 
 class Tracker:
-    """One experiment tracker: started with the run, given every metrics row, closed with the outcome."""
+    """One experiment tracker: started with the run, given every metrics row, closed with the
+    outcome."""
 
     name: ClassVar[str]
     title: ClassVar[str]
@@ -89,7 +91,9 @@ def _require(module: str, extra: str, title: str) -> Any:
     try:
         return importlib.import_module(module)
     except ImportError:
-        raise HelmsmanError(f"--track {extra} needs {title}: install it with pip install -e \".[{extra}]\".") from None
+        raise HelmsmanError(
+            f"--track {extra} needs {title}: install it with pip install -e \".[{extra}]\"."
+        ) from None
 
 
 def _stored(run: RunDir) -> dict[str, Any]:
@@ -106,7 +110,8 @@ def _store(run: RunDir, name: str, entry: dict[str, Any]) -> None:
 
 def _paths(run: RunDir) -> dict[str, str]:
     """The checkpoint that resumes the run and the policy file, where they exist."""
-    return {key: str(path.resolve()) for key, path in (("checkpoint", run.last), ("policy", run.best)) if path.exists()}
+    files = (("checkpoint", run.last), ("policy", run.best))
+    return {key: str(path.resolve()) for key, path in files if path.exists()}
 
 
 # -- Weights & Biases ------------------------------------------------------------------------------
@@ -140,11 +145,14 @@ class WandbTracker(Tracker):
             self.run = self.wandb.init(
                 project=project, name=run.path.name, id=run_id, resume="allow" if run_id else None,
                 dir=str(run.path.resolve()), mode="offline" if offline else None,
-                config={"algo": algo, **config}, allow_val_change=True,  # a resume may extend the steps
+                # allow_val_change: a resume may extend the steps
+                config={"algo": algo, **config}, allow_val_change=True,
             )
         except Exception as exc:
-            raise HelmsmanError(f"could not start the W&B run ({exc}); set WANDB_MODE=offline to log into "
-                                "the run folder, or train without --track wandb.") from None
+            raise HelmsmanError(
+                f"could not start the W&B run ({exc}); set WANDB_MODE=offline to log into the "
+                "run folder, or train without --track wandb."
+            ) from None
         # Several rows can share an env step (a train row and an evaluation; on-policy episodes
         # that end together): each is its own W&B step, plotted against env_step.
         self.run.define_metric("env_step")
@@ -152,8 +160,8 @@ class WandbTracker(Tracker):
         _store(run, self.name, {"id": self.run.id, "project": project})
         self._active = True
         if offline:
-            print(f"note: W&B logs offline into {run.path / 'wandb'} (no API key found); upload it with "
-                  f"'wandb sync {run.path / 'wandb'}/offline-run-*'.", file=sys.stderr)
+            print(f"note: W&B logs offline into {run.path / 'wandb'} (no API key found); upload "
+                  f"it with 'wandb sync {run.path / 'wandb'}/offline-run-*'.", file=sys.stderr)
 
     def log(self, step: int, metrics: dict[str, float]) -> None:
         self.run.log({**metrics, "env_step": step})
@@ -168,10 +176,12 @@ class WandbTracker(Tracker):
 # -- MLflow ----------------------------------------------------------------------------------------
 class MlflowTracker(Tracker):
     """MLflow: every config field a param (and the whole config an artifact), each metrics row one
-    ``log_batch`` at its env step, the paths as tags and the policy file an artifact of a finished run."""
+    ``log_batch`` at its env step, the paths as tags and the policy file an artifact of a
+    finished run."""
 
     name, title = "mlflow", "MLflow"
-    STATUS: ClassVar[dict[str, str]] = {"finished": "FINISHED", "interrupted": "KILLED", "failed": "FAILED"}
+    STATUS: ClassVar[dict[str, str]] = {"finished": "FINISHED", "interrupted": "KILLED",
+                                        "failed": "FAILED"}
 
     def __init__(self) -> None:
         _require("mlflow", "mlflow", "MLflow (mlflow or mlflow-skinny)")
@@ -179,34 +189,44 @@ class MlflowTracker(Tracker):
         from mlflow.tracking import MlflowClient
         from mlflow.utils.validation import MAX_PARAM_VAL_LENGTH
 
-        self.client_class, self.metric, self.param, self.max_param = MlflowClient, Metric, Param, MAX_PARAM_VAL_LENGTH
+        self.client_class, self.metric, self.param = MlflowClient, Metric, Param
+        self.max_param = MAX_PARAM_VAL_LENGTH
 
     def start(self, run: RunDir, algo: str, config: dict[str, Any], resuming: bool) -> None:
         self.folder = run
-        uri = os.environ.get("MLFLOW_TRACKING_URI") or None  # None: the file store in the run folder
+        # None: the file store in the run folder
+        uri = os.environ.get("MLFLOW_TRACKING_URI") or None
         if uri is None:
             # MLflow 3 keeps its file store only on request; a database would need SQLAlchemy,
             # which mlflow-skinny does not bring.
             os.environ.setdefault("MLFLOW_ALLOW_FILE_STORE", "true")
         try:
-            self.client = self.client_class(tracking_uri=uri or (run.path.resolve() / "mlruns").as_uri())
+            local = (run.path.resolve() / "mlruns").as_uri()
+            self.client = self.client_class(tracking_uri=uri or local)
             stored = _stored(run).get(self.name, {}) if resuming else {}
-            self.run_id = self._reopen(stored.get("run_id")) if stored.get("tracking_uri") == uri else None
+            same = stored.get("tracking_uri") == uri
+            self.run_id = self._reopen(stored.get("run_id")) if same else None
             if self.run_id is None:
                 self.run_id = self._create(run, algo)
-            done = self.client.get_run(self.run_id).data.params  # MLflow params cannot change
-            params = [self.param(k, self._param(v)) for k, v in {"algo": algo, **config}.items() if k not in done]
-            for i in range(0, len(params), 100):  # MLflow's limit per batch
-                self.client.log_batch(self.run_id, params=params[i:i + 100])
-            # not config.json: 'helmsman report DIR' takes a folder holding one for a run folder
-            self.client.log_dict(self.run_id, {"algo": algo, "config": config}, "helmsman_config.json")
+            self._log_params(algo, config)
         except HelmsmanError:
             raise
         except Exception as exc:
-            raise HelmsmanError(f"could not start the MLflow run ({exc}); check MLFLOW_TRACKING_URI, or train "
-                                "without --track mlflow.") from None
+            raise HelmsmanError(f"could not start the MLflow run ({exc}); check "
+                                "MLFLOW_TRACKING_URI, or train without --track mlflow.") from None
         _store(run, self.name, {"run_id": self.run_id, "tracking_uri": uri})
         self._active = True
+
+    def _log_params(self, algo: str, config: dict[str, Any]) -> None:
+        """Every config field not logged yet as a param (MLflow params cannot change), and the
+        whole config as an artifact."""
+        done = self.client.get_run(self.run_id).data.params
+        params = [self.param(k, self._param(v)) for k, v in {"algo": algo, **config}.items()
+                  if k not in done]
+        for i in range(0, len(params), 100):  # MLflow's limit per batch
+            self.client.log_batch(self.run_id, params=params[i:i + 100])
+        # not config.json: 'helmsman report DIR' takes a folder holding one for a run folder
+        self.client.log_dict(self.run_id, {"algo": algo, "config": config}, "helmsman_config.json")
 
     def _reopen(self, run_id: str | None) -> str | None:
         if run_id is None:
@@ -236,7 +256,8 @@ class MlflowTracker(Tracker):
 
     def log(self, step: int, metrics: dict[str, float]) -> None:
         now = int(time.time() * 1000)
-        self.client.log_batch(self.run_id, metrics=[self.metric(k, v, now, step) for k, v in metrics.items()])
+        rows = [self.metric(k, v, now, step) for k, v in metrics.items()]
+        self.client.log_batch(self.run_id, metrics=rows)
 
     def end(self, outcome: Outcome) -> None:
         for key, path in _paths(self.folder).items():
