@@ -1,4 +1,4 @@
-"""Callbacks: hooks into a run that see every metrics row, evaluation and checkpoint, and may stop it."""
+"""Callbacks: hooks that see every metrics row, evaluation and checkpoint, and may stop a run."""
 
 from __future__ import annotations
 
@@ -8,8 +8,18 @@ import helmsman
 from helmsman.checkpoints import load_checkpoint
 from helmsman.runs import RunDir
 
-SMALL = dict(preset=None, learning_starts=50, hidden=(16, 16), batch_size=32, eval_every=100, eval_episodes=1,
-             log_every=50, checkpoint_every=100, tensorboard=False, threads=1)
+SMALL = dict(
+    preset=None,
+    learning_starts=50,
+    hidden=(16, 16),
+    batch_size=32,
+    eval_every=100,
+    eval_episodes=1,
+    log_every=50,
+    checkpoint_every=100,
+    tensorboard=False,
+    threads=1,
+)
 
 
 class Recorder:
@@ -42,7 +52,9 @@ class StopAfterEvaluations:
 
 def test_a_callback_sees_every_row_of_metrics_csv_and_every_evaluation(tmp_path):
     recorder = Recorder()
-    run = helmsman.train("td3", "Pendulum-v1", steps=300, run_dir=str(tmp_path / "r"), callbacks=[recorder], **SMALL)
+    run = helmsman.train(
+        "td3", "Pendulum-v1", steps=300, run_dir=str(tmp_path / "r"), callbacks=[recorder], **SMALL
+    )
     with RunDir(run.run_dir).metrics.open(newline="") as f:
         rows = [(int(r["step"]), r["metric"], float(r["value"])) for r in csv.DictReader(f)]
     assert recorder.rows == rows

@@ -43,9 +43,31 @@ def test_flags_override_the_file_and_both_are_recorded(tmp_path, capsys):
 
 def test_the_preset_is_recorded_without_a_file(tmp_path):
     run = RunDir(tmp_path / "r")
-    assert main(["train", "td3", "--env", "Pendulum-v1", "--steps", "60", "--learning-starts", "50", "--hidden", "8",
-                 "--eval-every", "60", "--eval-episodes", "1", "--no-progress", "--no-tensorboard",
-                 "--run-dir", str(run.path)]) == 0
+    assert (
+        main(
+            [
+                "train",
+                "td3",
+                "--env",
+                "Pendulum-v1",
+                "--steps",
+                "60",
+                "--learning-starts",
+                "50",
+                "--hidden",
+                "8",
+                "--eval-every",
+                "60",
+                "--eval-episodes",
+                "1",
+                "--no-progress",
+                "--no-tensorboard",
+                "--run-dir",
+                str(run.path),
+            ]
+        )
+        == 0
+    )
     assert json.loads(run.config.read_text())["origin"] == {"preset": "pendulum"}
 
 

@@ -79,7 +79,8 @@ def _in_tmp_dir(tmp_path, monkeypatch):
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory) -> dict[str, Path]:
-    """Tiny SAC, PPO and Beta-policy PPO runs (PPO with observation normalization) on the asymmetric env."""
+    """Tiny SAC, PPO and Beta-policy PPO runs (PPO with observation normalization) on the
+    asymmetric env."""
     root = tmp_path_factory.mktemp("export")
     common = dict(preset=None, progress=False, tensorboard=False, eval_episodes=1, threads=1)
     sac = helmsman.train(
@@ -120,11 +121,25 @@ def runs(tmp_path_factory) -> dict[str, Path]:
 
 @pytest.fixture(scope="module")
 def pendulum(tmp_path_factory) -> Path:
-    """A tiny TD3 run on Pendulum-v1 trained with --action-filter ratelimit:0.05 (stored in its config)."""
+    """A tiny TD3 run on Pendulum-v1 trained with --action-filter ratelimit:0.05 (stored in its
+    config)."""
     root = tmp_path_factory.mktemp("export-filter")
-    run = helmsman.train("td3", "Pendulum-v1", steps=200, run_dir=str(root / "td3"), action_filter="ratelimit:0.05",
-                         preset=None, learning_starts=50, hidden=(16, 16), batch_size=32, eval_every=200,
-                         eval_episodes=1, tensorboard=False, threads=1, progress=False)
+    run = helmsman.train(
+        "td3",
+        "Pendulum-v1",
+        steps=200,
+        run_dir=str(root / "td3"),
+        action_filter="ratelimit:0.05",
+        preset=None,
+        learning_starts=50,
+        hidden=(16, 16),
+        batch_size=32,
+        eval_every=200,
+        eval_episodes=1,
+        tensorboard=False,
+        threads=1,
+        progress=False,
+    )
     return Path(run.run_dir)
 
 
@@ -174,7 +189,9 @@ def test_export_matches_python_policy(runs, algo, fmt, tmp_path):
         assert on_bound.mean() > 0.5
     else:  # the normalizer is baked in: it clips huge observations to +-10 standard deviations
         assert policy.obs_norm.enabled and abs(float(policy.obs_norm.mean[2]) - 20.0) < 10.0
-    if algo == "ppo-beta":  # the Beta's mean lies strictly inside the bounds, even on extreme inputs
+    if (
+        algo == "ppo-beta"
+    ):  # the Beta's mean lies strictly inside the bounds, even on extreme inputs
         assert type(policy).__name__ == "BetaActor"
         assert ((exported > LOW) & (exported < HIGH)).all()
     for batch in (1, 37):  # the batch axis is dynamic
@@ -264,7 +281,8 @@ def test_cli_missing_run_dir_is_one_line(tmp_path):
 
 
 def filtered_runner(path: Path, fmt: str):
-    """A filtered export as a deployment would load it: (obs, prev_action, episode_start) -> (action, raw_action)."""
+    """A filtered export as a deployment would load it: (obs, prev_action, episode_start) ->
+    (action, raw_action)."""
     if fmt == "onnx":
         import onnxruntime as ort
 
@@ -283,7 +301,8 @@ def filtered_runner(path: Path, fmt: str):
 
 
 @pytest.mark.parametrize(
-    ("fmt", "spec"), [("onnx", "ratelimit:0.1"), ("torchscript", "ratelimit:0.1"), ("torchscript", "lowpass:0.3")]
+    ("fmt", "spec"),
+    [("onnx", "ratelimit:0.1"), ("torchscript", "ratelimit:0.1"), ("torchscript", "lowpass:0.3")],
 )
 def test_filtered_export_matches_a_float64_filter_on_asymmetric_bounds(runs, fmt, spec, tmp_path):
     out = tmp_path / f"filtered.{fmt}"
@@ -295,7 +314,9 @@ def test_filtered_export_matches_a_float64_filter_on_asymmetric_bounds(runs, fmt
     assert [t["name"] for t in contract["outputs"]] == ["action", "raw_action"]
 
     policy = helmsman.load(runs["sac"], "last").policy
-    obs = sample_observations(AsymmetricEnv().observation_space, policy, 256, seed=1)  # not the export's batch
+    obs = sample_observations(
+        AsymmetricEnv().observation_space, policy, 256, seed=1
+    )  # not the export's batch
     with torch.no_grad():
         raw = policy.deterministic_action(torch.from_numpy(obs)).numpy()
     prev, start = sample_filter_inputs(gym.spaces.Box(LOW, HIGH), raw, seed=1)
@@ -314,10 +335,14 @@ def test_filtered_export_matches_a_float64_filter_on_asymmetric_bounds(runs, fmt
     np.testing.assert_allclose(raw_action, raw, rtol=0, atol=TOL)
     np.testing.assert_allclose(action, want, rtol=0, atol=TOL)
     assert ((action >= LOW) & (action <= HIGH)).all()
-    np.testing.assert_array_equal(action[start[:, 0] > 0.5], raw_action[start[:, 0] > 0.5])  # a start passes as is
+    np.testing.assert_array_equal(
+        action[start[:, 0] > 0.5], raw_action[start[:, 0] > 0.5]
+    )  # a start passes as is
     moved = np.abs((action - prev) / scale)[start[:, 0] < 0.5]
     if kind == "ratelimit":
-        assert moved.max() <= value + 1e-5 and np.isclose(moved, value, atol=1e-5).mean() > 0.3  # the limit binds
+        assert (
+            moved.max() <= value + 1e-5 and np.isclose(moved, value, atol=1e-5).mean() > 0.3
+        )  # the limit binds
     else:
         assert np.abs(action - raw)[start[:, 0] < 0.5].max() > 0.1  # the low-pass holds back
     for batch in (1, 37):  # the batch axis is dynamic on all three inputs
@@ -338,7 +363,9 @@ class ActionLog(gym.Wrapper):
 
 
 @pytest.mark.parametrize("spec", [None, "lowpass:0.3"])  # None: the run's own ratelimit:0.05
-def test_an_onnx_filter_fed_its_own_output_rolls_an_episode_like_the_action_filter(pendulum, spec, tmp_path):
+def test_an_onnx_filter_fed_its_own_output_rolls_an_episode_like_the_action_filter(
+    pendulum, spec, tmp_path
+):
     out = tmp_path / "policy.onnx"
     result = export_policy(pendulum, "onnx", out=out, action_filter=spec)
     used = spec or "ratelimit:0.05"
@@ -368,9 +395,13 @@ def test_an_onnx_filter_fed_its_own_output_rolls_an_episode_like_the_action_filt
     assert got.shape == want.shape == (200, 1)
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-5)  # step by step
     assert abs(total - evaluated["mean_return"]) < 1e-3
-    assert got[0] == raws[0] and np.abs(got - raws).max() > 0.05  # the first step passes; then the filter acts
+    assert (
+        got[0] == raws[0] and np.abs(got - raws).max() > 0.05
+    )  # the first step passes; then the filter acts
     if used.startswith("ratelimit"):
-        assert np.abs(np.diff(got[:, 0])).max() <= 0.05 * 2.0 + 1e-5  # MAX_DELTA times Pendulum's half-range
+        assert (
+            np.abs(np.diff(got[:, 0])).max() <= 0.05 * 2.0 + 1e-5
+        )  # MAX_DELTA times Pendulum's half-range
 
 
 def test_export_action_filter_none_exports_the_bare_policy(pendulum, tmp_path):
@@ -381,8 +412,9 @@ def test_export_action_filter_none_exports_the_bare_policy(pendulum, tmp_path):
     assert [t["name"] for t in contract["inputs"]] == ["obs"]
     obs = np.zeros((3, 3), np.float32)
     with torch.no_grad():
+        policy = helmsman.load(pendulum).policy
         np.testing.assert_allclose(load_exported(out, "torchscript")(obs),
-                                   helmsman.load(pendulum).policy.deterministic_action(torch.from_numpy(obs)).numpy(),
+                                   policy.deterministic_action(torch.from_numpy(obs)).numpy(),
                                    rtol=0, atol=TOL)
 
 

@@ -1,4 +1,4 @@
-"""Reports: the IQM and bootstrap by hand, report numbers against the runs' own CSVs, TensorBoard."""
+"""Reports: the IQM and bootstrap by hand, report numbers against the runs' CSVs, TensorBoard."""
 
 from __future__ import annotations
 
@@ -94,7 +94,14 @@ def fake_run(path: Path, seed: int, lr: float, evals: list[tuple[int, float]], s
     logger = MetricsLogger(run, tensorboard=False)
     for i, (step, value) in enumerate(evals):
         logger.log(step - 50, {"rollout/ep_return": value - 1.0})
-        logger.log(step, {"eval/return": value, "eval/return_std": 0.0, **({"eval/action_jerk": jerks[i]} if jerks else {})})
+        logger.log(
+            step,
+            {
+                "eval/return": value,
+                "eval/return_std": 0.0,
+                **({"eval/action_jerk": jerks[i]} if jerks else {}),
+            },
+        )
     logger.close()
     return path
 
@@ -106,7 +113,12 @@ def fake_sweep(tmp_path) -> Path:
     for lr in (1e-3, 3e-4):
         for seed in range(5):
             values = rng.normal(-500 if lr == 3e-4 else -200, 80, size=3)
-            fake_run(root / f"lr={lr!r}" / f"seed-{seed}", seed, lr, list(zip([100, 200, 300], values, strict=True)))
+            fake_run(
+                root / f"lr={lr!r}" / f"seed-{seed}",
+                seed,
+                lr,
+                list(zip([100, 200, 300], values, strict=True)),
+            )
     # One run of lr=1e-3 stopped at step 200: kept at its last evaluation, and named.
     fake_run(root / "lr=0.001" / "seed-5", 5, 1e-3, [(100, -300.0), (200, -250.0)])
     return root
@@ -127,7 +139,10 @@ def test_report_numbers_match_a_recomputation_from_metrics_csv(fake_sweep, tmp_p
     result = report([fake_sweep], tmp_path / "out")
     finals = csv_finals(fake_sweep)
     by_label = {s["label"]: s for s in result.settings}
-    assert set(by_label) == {"lr=0.001", "lr=0.0003"}  # three learning rates moving together: one alias
+    assert set(by_label) == {
+        "lr=0.001",
+        "lr=0.0003",
+    }  # three learning rates moving together: one alias
     for lr, values in finals.items():
         s = by_label[f"lr={lr!r}"]
         x = np.array(values)
@@ -169,7 +184,9 @@ def test_curves_are_interpolated_only_where_every_run_has_data(fake_sweep):
 
 
 def test_wall_time_axis_and_the_cli(fake_sweep, tmp_path, capsys):
-    assert main(["report", str(fake_sweep), "--out", str(tmp_path / "wall"), "--x", "wall_time"]) == 0
+    assert (
+        main(["report", str(fake_sweep), "--out", str(tmp_path / "wall"), "--x", "wall_time"]) == 0
+    )
     printed = capsys.readouterr().out
     assert "| setting | runs |" in printed and "lr=0.0003" in printed
     runs = [load_run(p, "eval/return", "wall_time") for p in find_runs([fake_sweep])]
@@ -183,18 +200,32 @@ def test_the_table_gives_the_mean_jerk_at_the_final_evaluation_where_every_run_l
     fake_run(root / "b0", 0, 3e-4, [(100, -400.0), (200, -350.0)], jerks=[0.1, 0.02])
     result = report([root], tmp_path / "out")
     by_lr = {s["fields"]["lr"]: s for s in result.settings}
-    assert by_lr[1e-3]["action_jerk"] == pytest.approx(0.5) and by_lr[3e-4]["action_jerk"] == pytest.approx(0.02)
-    assert sorted(r["action_jerk"] for r in by_lr[1e-3]["runs"]) == [0.25, 0.75]  # the last evaluation's, not the mean
+    assert by_lr[1e-3]["action_jerk"] == pytest.approx(0.5) and by_lr[3e-4][
+        "action_jerk"
+    ] == pytest.approx(0.02)
+    assert sorted(r["action_jerk"] for r in by_lr[1e-3]["runs"]) == [
+        0.25,
+        0.75,
+    ]  # the last evaluation's, not the mean
     header, _, *rows = result.table.splitlines()
-    assert header.endswith("| mean eval/action_jerk |") and all(row.count("|") == header.count("|") for row in rows)
-    assert any(row.endswith("| 0.02 |") for row in rows) and any(row.endswith("| 0.5 |") for row in rows)
+    assert header.endswith("| mean eval/action_jerk |") and all(
+        row.count("|") == header.count("|") for row in rows
+    )
+    assert any(row.endswith("| 0.02 |") for row in rows) and any(
+        row.endswith("| 0.5 |") for row in rows
+    )
     # one run without it: the setting has no mean jerk, and the table no such column
     fake_run(root / "b1", 1, 3e-4, [(100, -390.0), (200, -340.0)])
     again = report([root], tmp_path / "again")
     assert {s["fields"]["lr"]: s["action_jerk"] for s in again.settings}[3e-4] is None
     assert "action_jerk" not in again.table
     # a report of the jerk itself has no second jerk column
-    assert report([root / "a0"], tmp_path / "jerk", metric="eval/action_jerk").table.count("action_jerk") == 1
+    assert (
+        report([root / "a0"], tmp_path / "jerk", metric="eval/action_jerk").table.count(
+            "action_jerk"
+        )
+        == 1
+    )
 
 
 def test_report_errors_are_one_sentence(tmp_path, capsys):
@@ -213,9 +244,15 @@ def test_tensorboard_events_hold_the_csv_eval_returns(pendulum_run):
     acc.Reload()
     tb = [(e.step, e.value) for e in acc.Scalars("eval/return")]
     with RunDir(pendulum_run).metrics.open(newline="") as f:
-        rows = [(int(r["step"]), float(r["value"])) for r in csv.DictReader(f) if r["metric"] == "eval/return"]
+        rows = [
+            (int(r["step"]), float(r["value"]))
+            for r in csv.DictReader(f)
+            if r["metric"] == "eval/return"
+        ]
     assert len(rows) >= 2 and [s for s, _ in tb] == [s for s, _ in rows]
-    np.testing.assert_allclose([v for _, v in tb], [v for _, v in rows], rtol=1e-6)  # TB stores float32
+    np.testing.assert_allclose(
+        [v for _, v in tb], [v for _, v in rows], rtol=1e-6
+    )  # TB stores float32
 
 
 def test_a_report_of_mixed_runs_labels_each_by_algorithm_env_and_what_differs(tmp_path):
@@ -225,19 +262,32 @@ def test_a_report_of_mixed_runs_labels_each_by_algorithm_env_and_what_differs(tm
 
     rng = np.random.default_rng(0)
     runs = []
-    for algo, env, extra in (("sac", "Pendulum-v1", {}), ("td3", "Pendulum-v1", {}), ("td3", "Pendulum-v1", {"tau": 0.01}),
-                             ("ppo", "InvertedPendulum-v5", {}), ("ppo", "InvertedPendulum-v5", {"lr": 1e-3})):
+    for algo, env, extra in (
+        ("sac", "Pendulum-v1", {}),
+        ("td3", "Pendulum-v1", {}),
+        ("td3", "Pendulum-v1", {"tau": 0.01}),
+        ("ppo", "InvertedPendulum-v5", {}),
+        ("ppo", "InvertedPendulum-v5", {"lr": 1e-3}),
+    ):
         cfg = ALGORITHMS[algo].make_config(env, None, steps=300, run_dir="", **extra)
         for seed in (0, 1):
             run = RunDir(tmp_path / f"{algo}-{env}-{len(runs)}-s{seed}").create()
             write_config(run, algo, cfg)
             logger = MetricsLogger(run, tensorboard=False)
             for step in (100, 200, 300):
-                logger.log(step, {"eval/return": float(rng.normal(-300 if env == "Pendulum-v1" else 500, 50))})
+                logger.log(
+                    step,
+                    {"eval/return": float(rng.normal(-300 if env == "Pendulum-v1" else 500, 50))},
+                )
             logger.close()
         runs.append(algo)
     result = report([tmp_path], tmp_path / "report")
     labels = sorted(s["label"] for s in result.settings)
-    assert labels == ["PPO InvertedPendulum-v5 lr=0.0003", "PPO InvertedPendulum-v5 lr=0.001", "SAC Pendulum-v1",
-                      "TD3 Pendulum-v1 tau=0.005", "TD3 Pendulum-v1 tau=0.01"], labels
+    assert labels == [
+        "PPO InvertedPendulum-v5 lr=0.0003",
+        "PPO InvertedPendulum-v5 lr=0.001",
+        "SAC Pendulum-v1",
+        "TD3 Pendulum-v1 tau=0.005",
+        "TD3 Pendulum-v1 tau=0.01",
+    ], labels
     assert (tmp_path / "report" / "learning_curves.png").stat().st_size > 0

@@ -70,15 +70,18 @@ def assert_tb_matches_csv(run_dir: Path) -> None:
     assert set(tb) == set(csv)
     for tag, rows in csv.items():
         assert [s for s, _ in tb[tag]] == [s for s, _ in rows], tag
-        np.testing.assert_allclose([v for _, v in tb[tag]], [v for _, v in rows], rtol=1e-6, atol=1e-6,
-                                   err_msg=tag)
+        np.testing.assert_allclose(
+            [v for _, v in tb[tag]], [v for _, v in rows], rtol=1e-6, atol=1e-6, err_msg=tag
+        )
 
 
 # -- resume equals an uninterrupted run -----------------------------------------------------------
 _PAIRS: dict[tuple[str, int], tuple[Path, Path, dict]] = {}
 
 
-def resume_pair(env: str, root: Path, cut: int = 300, tensorboard: bool = False) -> tuple[Path, Path, dict]:
+def resume_pair(
+    env: str, root: Path, cut: int = 300, tensorboard: bool = False
+) -> tuple[Path, Path, dict]:
     """Run A: 600 steps straight. Run B: ``cut`` steps, then a resumed session to 600."""
     key = (env, cut)
     if key not in _PAIRS:
@@ -107,7 +110,9 @@ def pairs_root(tmp_path_factory) -> Path:
 def test_resume_equals_uninterrupted(env, cut, pairs_root):
     a, b, ckpt = resume_pair(env, pairs_root, cut, tensorboard=env == "Pendulum-v1")
     assert ckpt["loop"]["step"] == cut
-    assert ckpt["envs"] is not None and len(ckpt["envs"]) == 1  # the env itself was snapshotted mid-episode
+    assert (
+        ckpt["envs"] is not None and len(ckpt["envs"]) == 1
+    )  # the env itself was snapshotted mid-episode
     # Pendulum episodes are 200 steps, HalfCheetah ones 1000: the cut falls inside an episode
     assert ckpt["loop"]["ep_length"] == cut % {"Pendulum-v1": 200, "HalfCheetah-v5": 1000}[env] > 0
     if cut % 100:
@@ -158,8 +163,9 @@ def test_tensorboard_events_match_the_csv(pendulum_run):
     tb = tb_scalars(pendulum_run)
     csv = read_metrics(pendulum_run)
     assert [s for s, _ in tb["eval/return"]] == [s for s, _ in csv["eval/return"]]
-    np.testing.assert_allclose([v for _, v in tb["eval/return"]], [v for _, v in csv["eval/return"]],
-                               rtol=1e-6)
+    np.testing.assert_allclose(
+        [v for _, v in tb["eval/return"]], [v for _, v in csv["eval/return"]], rtol=1e-6
+    )
     assert_tb_matches_csv(pendulum_run)
 
 
@@ -206,8 +212,11 @@ def test_checkpoint_write_is_atomic(pendulum_copy, monkeypatch):
     assert run.last.read_bytes() == before
     assert sorted(p.name for p in run.checkpoints.iterdir()) == ["best.pt", "last.pt"]
 
-    # and from inside a training session: the old files survive the failed write, said in one sentence
-    with pytest.raises(HelmsmanError, match="could not write the checkpoint .*simulated.*previous one is intact"):
+    # and from inside a training session: the old files survive the failed write, said in one
+    # sentence
+    with pytest.raises(
+        HelmsmanError, match="could not write the checkpoint .*simulated.*previous one is intact"
+    ):
         SAC.train(SAC.config_from_run(pendulum_copy, steps=500), resume=True)
     monkeypatch.undo()
     assert run.last.read_bytes() == before and run.best.read_bytes() == before_best
@@ -318,8 +327,16 @@ def test_env_without_render_mode_argument_trains(tmp_path):
 
     gym.make(NO_RENDER_MODE_ID).close()  # Gymnasium itself is fine with it
     make_env(NO_RENDER_MODE_ID).close()
-    result = SAC.train(small_config(NO_RENDER_MODE_ID, tmp_path / "run", steps=50, learning_starts=20,
-                                batch_size=16, eval_every=50))
+    result = SAC.train(
+        small_config(
+            NO_RENDER_MODE_ID,
+            tmp_path / "run",
+            steps=50,
+            learning_starts=20,
+            batch_size=16,
+            eval_every=50,
+        )
+    )
     assert result.step == 50
 
 
@@ -347,38 +364,96 @@ def test_non_finite_env_output_stops_with_a_checkpoint(env_id, what, tmp_path):
     assert ckpt["loop"]["step"] == BAD_STEP - 1
     assert torch.isfinite(ckpt["loop"]["obs"]).all()
     assert ckpt["buffer"]["size"] == BAD_STEP - 1
-    assert torch.isfinite(ckpt["buffer"]["next_obs"]).all() and torch.isfinite(ckpt["buffer"]["reward"]).all()
+    assert (
+        torch.isfinite(ckpt["buffer"]["next_obs"]).all()
+        and torch.isfinite(ckpt["buffer"]["reward"]).all()
+    )
     assert load(run_dir, "last").step == BAD_STEP - 1
     assert max(s for rows in read_metrics(run_dir).values() for s, _ in rows) <= BAD_STEP - 1
 
 
 # -- the CLI --------------------------------------------------------------------------------------
-TRAIN_FLAGS = ["--steps", "300", "--learning-starts", "100", "--eval-every", "300", "--eval-episodes", "1",
-               "--hidden", "32", "32", "--batch-size", "32", "--no-progress"]
+TRAIN_FLAGS = [
+    "--steps",
+    "300",
+    "--learning-starts",
+    "100",
+    "--eval-every",
+    "300",
+    "--eval-episodes",
+    "1",
+    "--hidden",
+    "32",
+    "32",
+    "--batch-size",
+    "32",
+    "--no-progress",
+]
 
 
 @pytest.fixture(scope="module")
-def cli_errors(pendulum_run, tmp_path_factory) -> dict[str, tuple[subprocess.CompletedProcess, Path]]:
+def cli_errors(
+    pendulum_run, tmp_path_factory
+) -> dict[str, tuple[subprocess.CompletedProcess, Path]]:
     """Every bad-input CLI call, run a few at a time (they are independent)."""
     root = tmp_path_factory.mktemp("cli-errors")
     for kind in CHECKPOINT_ERRORS:
         shutil.copytree(pendulum_run, root / kind)
         write_checkpoint_variant(root / kind, kind)
     cases = {
-        "discrete": (["train", "sac", "--env", "CartPole-v1", "--run-dir", "r1", *TRAIN_FLAGS], False),
-        "unknown-env": (["train", "sac", "--env", "Pendulm-v1", "--run-dir", "r2", *TRAIN_FLAGS], False),
+        "discrete": (
+            ["train", "sac", "--env", "CartPole-v1", "--run-dir", "r1", *TRAIN_FLAGS],
+            False,
+        ),
+        "unknown-env": (
+            ["train", "sac", "--env", "Pendulm-v1", "--run-dir", "r2", *TRAIN_FLAGS],
+            False,
+        ),
         "unknown-flag": (["train", "sac", "--env", "Pendulum-v1", "--stpes", "3"], False),
         "unknown-preset": (["train", "sac", "--env", "Pendulum-v1", "--preset", "foo"], False),
-        "inf-bounds": (["train", "sac", "--env", INF_BOUNDS_ID, "--run-dir", "r3", *TRAIN_FLAGS], True),
-        "nan-bounds": (["train", "sac", "--env", NAN_BOUNDS_ID, "--run-dir", "r4", *TRAIN_FLAGS], True),
-        "nan-obs": (["train", "sac", "--env", NAN_OBS_ID, "--run-dir", "nan-obs", "--steps", "200",
-                     "--learning-starts", "20", "--batch-size", "16", "--hidden", "32", "32",
-                     "--no-progress", "--no-tensorboard"], True),
+        "inf-bounds": (
+            ["train", "sac", "--env", INF_BOUNDS_ID, "--run-dir", "r3", *TRAIN_FLAGS],
+            True,
+        ),
+        "nan-bounds": (
+            ["train", "sac", "--env", NAN_BOUNDS_ID, "--run-dir", "r4", *TRAIN_FLAGS],
+            True,
+        ),
+        "nan-obs": (
+            [
+                "train",
+                "sac",
+                "--env",
+                NAN_OBS_ID,
+                "--run-dir",
+                "nan-obs",
+                "--steps",
+                "200",
+                "--learning-starts",
+                "20",
+                "--batch-size",
+                "16",
+                "--hidden",
+                "32",
+                "32",
+                "--no-progress",
+                "--no-tensorboard",
+            ],
+            True,
+        ),
         "no-folder": (["evaluate", str(root / "nowhere"), "--episodes", "1"], False),
         "resume-missing": (["train", "--resume", str(root / "missing"), "--no-progress"], False),
-        **{f"evaluate-{kind}": (["evaluate", str(root / kind), "--checkpoint", "last", "--episodes", "1"], False)
-           for kind in CHECKPOINT_ERRORS},
-        "resume-truncated": (["train", "--resume", str(root / "truncated"), "--steps", "500", "--no-progress"], False),
+        **{
+            f"evaluate-{kind}": (
+                ["evaluate", str(root / kind), "--checkpoint", "last", "--episodes", "1"],
+                False,
+            )
+            for kind in CHECKPOINT_ERRORS
+        },
+        "resume-truncated": (
+            ["train", "--resume", str(root / "truncated"), "--steps", "500", "--no-progress"],
+            False,
+        ),
     }
     def call(item):
         name, (args, test_envs) = item
@@ -422,12 +497,26 @@ def test_cli_bad_input_is_one_clean_message(cli_errors, name):
 
 def test_cli_train_evaluate_resume(tmp_path):
     run_dir = tmp_path / "run"
-    proc = run_cli("train", "sac", "--env", "Pendulum-v1", *TRAIN_FLAGS, "--run-dir", str(run_dir), cwd=tmp_path)
+    proc = run_cli(
+        "train",
+        "sac",
+        "--env",
+        "Pendulum-v1",
+        *TRAIN_FLAGS,
+        "--run-dir",
+        str(run_dir),
+        cwd=tmp_path,
+    )
     assert proc.returncode == 0, proc.stderr
     assert "Traceback" not in proc.stderr
     assert load_checkpoint(RunDir(run_dir).last)["loop"]["step"] == 300
     cfg = json.loads(RunDir(run_dir).config.read_text())["config"]
-    assert (cfg["steps"], cfg["batch_size"], cfg["hidden"], cfg["learning_starts"]) == (300, 32, [32, 32], 100)
+    assert (cfg["steps"], cfg["batch_size"], cfg["hidden"], cfg["learning_starts"]) == (
+        300,
+        32,
+        [32, 32],
+        100,
+    )
     assert cfg["actor_lr"] == 1e-3  # the pendulum preset, under the flags
 
     proc = run_cli("evaluate", str(run_dir), "--episodes", "2", "--json", cwd=tmp_path)
@@ -441,7 +530,9 @@ def test_cli_train_evaluate_resume(tmp_path):
     assert result["algo"] == "sac" and result["env_id"] == "Pendulum-v1"
 
     before = read_metrics(run_dir)
-    proc = run_cli("train", "--resume", str(run_dir), "--steps", "400", "--no-progress", cwd=tmp_path)
+    proc = run_cli(
+        "train", "--resume", str(run_dir), "--steps", "400", "--no-progress", cwd=tmp_path
+    )
     assert proc.returncode == 0, proc.stderr
     after = read_metrics(run_dir)
     assert any(s == 400 for s, _ in after["eval/return"])
@@ -460,11 +551,34 @@ CTRL_C_FLAGS = {
 @pytest.mark.parametrize("algo", sorted(CTRL_C_FLAGS))
 def test_cli_ctrl_c_checkpoints_and_resumes(tmp_path, algo):
     run_dir = tmp_path / "run"
-    cmd = [sys.executable, "-m", "helmsman.cli", "train", algo, "--env", "Pendulum-v1", "--steps", "100000",
-           "--eval-every", "100000", "--eval-episodes", "1", "--log-every", "100",
-           "--hidden", "32", "32", "--run-dir", str(run_dir), "--no-progress",
-           "--no-tensorboard", *CTRL_C_FLAGS[algo]]
-    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    cmd = [
+        sys.executable,
+        "-m",
+        "helmsman.cli",
+        "train",
+        algo,
+        "--env",
+        "Pendulum-v1",
+        "--steps",
+        "100000",
+        "--eval-every",
+        "100000",
+        "--eval-episodes",
+        "1",
+        "--log-every",
+        "100",
+        "--hidden",
+        "32",
+        "32",
+        "--run-dir",
+        str(run_dir),
+        "--no-progress",
+        "--no-tensorboard",
+        *CTRL_C_FLAGS[algo],
+    ]
+    proc = subprocess.Popen(
+        cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
     metrics = RunDir(run_dir).metrics
     deadline = time.monotonic() + 90
     try:
@@ -486,7 +600,9 @@ def test_cli_ctrl_c_checkpoints_and_resumes(tmp_path, algo):
     assert 200 <= step < 100_000
     assert f"Stopped at step {step:,}" in err
 
-    done = run_cli("train", "--resume", str(run_dir), "--steps", str(step + 128), "--no-progress", cwd=tmp_path)
+    done = run_cli(
+        "train", "--resume", str(run_dir), "--steps", str(step + 128), "--no-progress", cwd=tmp_path
+    )
     assert done.returncode == 0, done.stderr
     assert f"for {step + 128:,} steps" in done.stdout
     assert load_checkpoint(RunDir(run_dir).last)["loop"]["step"] == step + 128

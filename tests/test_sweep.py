@@ -63,12 +63,21 @@ def test_lr_is_an_alias_for_each_algorithms_learning_rates():
     assert trial.key == "lr=0.001/seed-3"
     o = trial.overrides
     assert (o["actor_lr"], o["critic_lr"], o["alpha_lr"]) == (1e-3, 1e-3, 1e-3)
-    assert (o["hidden"], o["seed"], o["steps"], o["threads"], o["device"], o["progress"]) == ((16, 16), 3, 100, 2, "cpu", False)
+    assert (o["hidden"], o["seed"], o["steps"], o["threads"], o["device"], o["progress"]) == (
+        (16, 16),
+        3,
+        100,
+        2,
+        "cpu",
+        False,
+    )
 
 
 def test_unknown_reserved_and_clashing_keys_fail_before_anything_runs(capsys):
     space = Space.of("sac")
-    with pytest.raises(HelmsmanError, match="unknown SAC setting 'btach_size'; valid ones are .*batch_size"):
+    with pytest.raises(
+        HelmsmanError, match="unknown SAC setting 'btach_size'; valid ones are .*batch_size"
+    ):
         plan(space, (0,), {"btach_size": ["1"]}, {}, None, 1, 0)
     with pytest.raises(HelmsmanError, match="use --seeds"):
         plan(space, (0,), {"seed": ["1"]}, {}, None, 1, 0)
@@ -99,8 +108,19 @@ def local_ray():
 
 FIXED = {"hidden": "16x16", "learning_starts": "100", "batch_size": "32", "eval_every": "100",
          "eval_episodes": "1", "lr": "1e-3", "tensorboard": "false"}
-CLI_ARGS = ["--env", "Pendulum-v1", "--seeds", "0-1", "--grid", "buffer_size=1000,2000,1000000000000", "--steps", "200",
-            "--max-retries", "1", *[a for k, v in FIXED.items() for a in ("--set", f"{k}={v}")]]
+CLI_ARGS = [
+    "--env",
+    "Pendulum-v1",
+    "--seeds",
+    "0-1",
+    "--grid",
+    "buffer_size=1000,2000,1000000000000",
+    "--steps",
+    "200",
+    "--max-retries",
+    "1",
+    *[a for k, v in FIXED.items() for a in ("--set", f"{k}={v}")],
+]
 GOOD = [f"buffer_size={size}/seed-{seed}" for size in ("1000", "2000") for seed in (0, 1)]
 # A valid config that fails when it runs: its replay buffer cannot be allocated.
 BAD = ["buffer_size=1000000000000/seed-0", "buffer_size=1000000000000/seed-1"]
@@ -108,19 +128,37 @@ BAD = ["buffer_size=1000000000000/seed-0", "buffer_size=1000000000000/seed-1"]
 
 def eval_rows(run_dir: Path) -> list[tuple[int, float]]:
     with (run_dir / "metrics.csv").open(newline="") as f:
-        return [(int(r["step"]), float(r["value"])) for r in csv.DictReader(f) if r["metric"] == "eval/return"]
+        return [
+            (int(r["step"]), float(r["value"]))
+            for r in csv.DictReader(f)
+            if r["metric"] == "eval/return"
+        ]
 
 
 def test_sweep_runs_retries_skips_resumes_and_reports(local_ray, tmp_path, capsys):
     out = tmp_path / "sweep"
     # One trial was interrupted at step 100 by an earlier invocation: the sweep resumes it.
     space = Space.of("sac")
-    first = next(t for t in plan(space, (0, 1), {"buffer_size": ["1000"]}, FIXED, 200, 1, 0) if t.key == GOOD[0])
-    cfg = space.spec.make_config("Pendulum-v1", "auto", **first.overrides, run_dir=str(out / first.key))
+    first = next(
+        t
+        for t in plan(space, (0, 1), {"buffer_size": ["1000"]}, FIXED, 200, 1, 0)
+        if t.key == GOOD[0]
+    )
+    cfg = space.spec.make_config(
+        "Pendulum-v1", "auto", **first.overrides, run_dir=str(out / first.key)
+    )
     assert space.spec.train(cfg, stop_at=100).interrupted
 
-    result = sweep("sac", "Pendulum-v1", seeds="0-1", grid={"buffer_size": "1000,2000,1000000000000"}, overrides=FIXED,
-                   steps=200, out=out, max_retries=1)
+    result = sweep(
+        "sac",
+        "Pendulum-v1",
+        seeds="0-1",
+        grid={"buffer_size": "1000,2000,1000000000000"},
+        overrides=FIXED,
+        steps=200,
+        out=out,
+        max_retries=1,
+    )
     trials = result.trials
     assert sorted(result.failed) == BAD
     for key in GOOD:
@@ -131,7 +169,12 @@ def test_sweep_runs_retries_skips_resumes_and_reports(local_ray, tmp_path, capsy
         assert [s for s, _ in eval_rows(run)] == [100, 200]  # the resumed one repeats nothing
         assert t["final_return"] == pytest.approx(eval_rows(run)[-1][1])
         config = json.loads((run / "config.json").read_text())["config"]
-        assert (config["actor_lr"], config["alpha_lr"], config["hidden"], config["threads"]) == (1e-3, 1e-3, [16, 16], 1)
+        assert (config["actor_lr"], config["alpha_lr"], config["hidden"], config["threads"]) == (
+            1e-3,
+            1e-3,
+            [16, 16],
+            1,
+        )
         assert config["buffer_size"] == int(key.split("=")[1].split("/")[0])
     assert trials[GOOD[0]]["resumed"] and not trials[GOOD[1]]["resumed"]
     for key in BAD:  # failed at train time, retried once, left failed
@@ -139,7 +182,12 @@ def test_sweep_runs_retries_skips_resumes_and_reports(local_ray, tmp_path, capsy
         assert t["status"] == "failed" and t["attempts"] == 2 and "allocate" in t["error"]
         assert not (out / key / "config.json").exists()
     saved = json.loads((out / "sweep.json").read_text())
-    assert (saved["algo"], saved["env"], saved["seeds"], saved["grid"]) == ("sac", "Pendulum-v1", [0, 1], {"buffer_size": [1000, 2000, 1000000000000]})
+    assert (saved["algo"], saved["env"], saved["seeds"], saved["grid"]) == (
+        "sac",
+        "Pendulum-v1",
+        [0, 1],
+        {"buffer_size": [1000, 2000, 1000000000000]},
+    )
     assert saved["trials"] == json.loads(json.dumps(trials))
 
     # The same command again: complete trials are skipped (nothing rewritten), failed ones retried.
@@ -147,7 +195,10 @@ def test_sweep_runs_retries_skips_resumes_and_reports(local_ray, tmp_path, capsy
     capsys.readouterr()
     assert main(["sweep", "sac", *CLI_ARGS, "--out", str(out)]) == 1
     printed = capsys.readouterr()
-    assert "4 of 6 trials already complete" in printed.out and "2 trial(s) did not complete" in printed.err
+    assert (
+        "4 of 6 trials already complete" in printed.out
+        and "2 trial(s) did not complete" in printed.err
+    )
     saved = json.loads((out / "sweep.json").read_text())["trials"]
     assert {k: RunDir(out / k).last.stat().st_mtime_ns for k in GOOD} == mtimes
     assert [saved[k]["attempts"] for k in GOOD] == [1, 1, 1, 1]
@@ -160,19 +211,44 @@ def test_sweep_runs_retries_skips_resumes_and_reports(local_ray, tmp_path, capsy
     helmsman_start, helmsman.sweep.start_ray = helmsman.sweep.start_ray, no_ray
     try:
         t0 = time.perf_counter()
-        again = sweep("sac", "Pendulum-v1", seeds="0-1", grid={"buffer_size": "1000,2000"}, overrides=FIXED,
-                      steps=200, out=out)
-        assert sorted(again.skipped) == sorted(GOOD) and not again.ran and time.perf_counter() - t0 < 10
+        again = sweep(
+            "sac",
+            "Pendulum-v1",
+            seeds="0-1",
+            grid={"buffer_size": "1000,2000"},
+            overrides=FIXED,
+            steps=200,
+            out=out,
+        )
+        assert (
+            sorted(again.skipped) == sorted(GOOD)
+            and not again.ran
+            and time.perf_counter() - t0 < 10
+        )
     finally:
         helmsman.sweep.start_ray = helmsman_start
     # The same folder with another fixed setting is another sweep: refused before anything runs.
     with pytest.raises(HelmsmanError, match="holds a run of another config.*hidden"):
-        sweep("sac", "Pendulum-v1", seeds="0-1", grid={"buffer_size": "1000"}, overrides={**FIXED, "hidden": "8x8"},
-              steps=200, out=out)
+        sweep(
+            "sac",
+            "Pendulum-v1",
+            seeds="0-1",
+            grid={"buffer_size": "1000"},
+            overrides={**FIXED, "hidden": "8x8"},
+            steps=200,
+            out=out,
+        )
 
     # A larger --steps extends every run from its last checkpoint.
-    longer = sweep("sac", "Pendulum-v1", seeds="0-1", grid={"buffer_size": "1000,2000"}, overrides=FIXED,
-                   steps=300, out=out)
+    longer = sweep(
+        "sac",
+        "Pendulum-v1",
+        seeds="0-1",
+        grid={"buffer_size": "1000,2000"},
+        overrides=FIXED,
+        steps=300,
+        out=out,
+    )
     assert sorted(longer.ran) == sorted(GOOD) and not longer.failed
     for key in GOOD:
         assert longer.trials[key]["resumed"] and longer.trials[key]["attempts"] == 2
@@ -180,8 +256,13 @@ def test_sweep_runs_retries_skips_resumes_and_reports(local_ray, tmp_path, capsy
 
     # The report of the sweep folder: two settings of two seeds, numbers from the CSVs.
     rep = report([out], out / "report")
-    assert [(s["label"], s["n"]) for s in rep.settings] == [("buffer_size=1000", 2), ("buffer_size=2000", 2)]
+    assert [(s["label"], s["n"]) for s in rep.settings] == [
+        ("buffer_size=1000", 2),
+        ("buffer_size=2000", 2),
+    ]
     for s in rep.settings:
         finals = [eval_rows(out / f"{s['label']}/seed-{seed}")[-1][1] for seed in (0, 1)]
-        assert s["mean"] == pytest.approx(np.mean(finals)) and s["iqm"] == pytest.approx(np.mean(finals))
+        assert s["mean"] == pytest.approx(np.mean(finals)) and s["iqm"] == pytest.approx(
+            np.mean(finals)
+        )
     assert (out / "report" / "learning_curves.png").stat().st_size > 0

@@ -20,17 +20,53 @@ from helmsman.runs import RunDir
 pytest.importorskip("mlflow")
 pytest.importorskip("wandb")
 
-FLAGS = ["--preset", "none", "--learning-starts", "50", "--hidden", "16", "16", "--batch-size", "32",
-         "--eval-every", "100", "--eval-episodes", "1", "--log-every", "50", "--checkpoint-every", "100",
-         "--no-tensorboard", "--no-progress", "--threads", "1"]
-SMALL = dict(preset=None, learning_starts=50, hidden=(16, 16), batch_size=32, eval_every=100, eval_episodes=1,
-             log_every=50, checkpoint_every=100, tensorboard=False, threads=1)
+FLAGS = [
+    "--preset",
+    "none",
+    "--learning-starts",
+    "50",
+    "--hidden",
+    "16",
+    "16",
+    "--batch-size",
+    "32",
+    "--eval-every",
+    "100",
+    "--eval-episodes",
+    "1",
+    "--log-every",
+    "50",
+    "--checkpoint-every",
+    "100",
+    "--no-tensorboard",
+    "--no-progress",
+    "--threads",
+    "1",
+]
+SMALL = dict(
+    preset=None,
+    learning_starts=50,
+    hidden=(16, 16),
+    batch_size=32,
+    eval_every=100,
+    eval_episodes=1,
+    log_every=50,
+    checkpoint_every=100,
+    tensorboard=False,
+    threads=1,
+)
 
 
 @pytest.fixture(autouse=True)
 def _offline(monkeypatch, tmp_path):
     """Nothing reaches a network or a tracker store outside tmp_path."""
-    for name in ("MLFLOW_TRACKING_URI", "MLFLOW_EXPERIMENT_NAME", "WANDB_API_KEY", "WANDB_PROJECT", "WANDB_BASE_URL"):
+    for name in (
+        "MLFLOW_TRACKING_URI",
+        "MLFLOW_EXPERIMENT_NAME",
+        "WANDB_API_KEY",
+        "WANDB_PROJECT",
+        "WANDB_BASE_URL",
+    ):
         monkeypatch.delenv(name, raising=False)
     monkeypatch.setenv("WANDB_MODE", "offline")
     monkeypatch.setenv("WANDB_SILENT", "true")
@@ -56,7 +92,11 @@ def mlflow_run(run_dir: Path):
 
 
 def mlflow_rows(client, run) -> list[tuple[int, str, float]]:
-    return [(m.step, key, m.value) for key in run.data.metrics for m in client.get_metric_history(run.info.run_id, key)]
+    return [
+        (m.step, key, m.value)
+        for key in run.data.metrics
+        for m in client.get_metric_history(run.info.run_id, key)
+    ]
 
 
 def wandb_records(path: Path) -> list:
@@ -110,22 +150,46 @@ def wandb_run(run_dir: Path) -> tuple[list[dict], dict, dict, list[str]]:
 
 def test_mlflow_holds_every_row_of_metrics_csv_at_its_step(tmp_path, capsys):
     run_dir = tmp_path / "r"
-    assert main(["train", "td3", "--env", "Pendulum-v1", "--steps", "300", "--run-dir", str(run_dir),
-                 "--track", "mlflow", *FLAGS]) == 0
+    assert (
+        main(
+            [
+                "train",
+                "td3",
+                "--env",
+                "Pendulum-v1",
+                "--steps",
+                "300",
+                "--run-dir",
+                str(run_dir),
+                "--track",
+                "mlflow",
+                *FLAGS,
+            ]
+        )
+        == 0
+    )
     rows = csv_rows(run_dir)
-    assert {name for _, name, _ in rows} >= {"train/critic_loss", "rollout/ep_return", "eval/return"}
+    assert {name for _, name, _ in rows} >= {
+        "train/critic_loss",
+        "rollout/ep_return",
+        "eval/return",
+    }
     client, run = mlflow_run(run_dir)
     assert sorted(mlflow_rows(client, run)) == sorted(rows)
     assert run.info.status == "FINISHED" and run.info.run_name == "r"
     assert run.data.params["steps"] == "300" and run.data.params["hidden"] == "[16, 16]"
     assert run.data.params["algo"] == "td3" and run.data.params["track"] == "mlflow"
-    assert run.data.tags["helmsman.checkpoint"] == str((run_dir / "checkpoints" / "last.pt").resolve())
+    assert run.data.tags["helmsman.checkpoint"] == str(
+        (run_dir / "checkpoints" / "last.pt").resolve()
+    )
     artifacts = {a.path for a in client.list_artifacts(run.info.run_id, "checkpoints")}
     assert artifacts == {"checkpoints/best.pt"}
 
 
 def test_wandb_offline_holds_every_row_of_metrics_csv_and_its_last_values(tmp_path):
-    run = helmsman.train("td3", "Pendulum-v1", steps=300, run_dir=str(tmp_path / "r"), track="wandb", **SMALL)
+    run = helmsman.train(
+        "td3", "Pendulum-v1", steps=300, run_dir=str(tmp_path / "r"), track="wandb", **SMALL
+    )
     history, summary, config, ids = wandb_run(run.run_dir)
     logged = [(row["env_step"], k, v) for row in history for k, v in row.items()
               if not k.startswith("_") and k != "env_step"]
@@ -147,14 +211,23 @@ class StopAtFirstEvaluation:
 
 def test_a_resumed_run_logs_on_into_the_same_tracker_runs(tmp_path):
     run_dir = tmp_path / "r"
-    first = helmsman.train("sac", "Pendulum-v1", steps=300, run_dir=str(run_dir), track="mlflow,wandb",
-                           callbacks=[StopAtFirstEvaluation()], **SMALL)
+    first = helmsman.train(
+        "sac",
+        "Pendulum-v1",
+        steps=300,
+        run_dir=str(run_dir),
+        track="mlflow,wandb",
+        callbacks=[StopAtFirstEvaluation()],
+        **SMALL,
+    )
     assert first.interrupted and first.step == 100
     client, run = mlflow_run(run_dir)
     assert run.info.status == "KILLED"  # stopped, resumable
     run_id = run.info.run_id
 
-    resumed = helmsman.train("sac", resume=True, run_dir=str(run_dir))  # config.json keeps the tracking
+    resumed = helmsman.train(
+        "sac", resume=True, run_dir=str(run_dir)
+    )  # config.json keeps the tracking
     assert resumed.step == 300 and not resumed.interrupted
     client, run = mlflow_run(run_dir)
     assert run.info.run_id == run_id and run.info.status == "FINISHED"
@@ -184,21 +257,58 @@ def test_a_run_that_raises_ends_its_tracker_runs_as_failed(tmp_path):
 
 def test_a_bad_track_value_is_one_sentence(tmp_path, capsys):
     run_dir = tmp_path / "r"
-    assert main(["train", "td3", "--steps", "300", "--run-dir", str(run_dir), "--track", "wandb,neptune", *FLAGS]) == 1
+    assert (
+        main(
+            [
+                "train",
+                "td3",
+                "--steps",
+                "300",
+                "--run-dir",
+                str(run_dir),
+                "--track",
+                "wandb,neptune",
+                *FLAGS,
+            ]
+        )
+        == 1
+    )
     err = capsys.readouterr().err
-    assert err.strip() == ("error: invalid TD3 config: track must be wandb, mlflow or both as wandb,mlflow, "
-                           "not 'wandb,neptune'.")
+    assert err.strip() == (
+        "error: invalid TD3 config: track must be wandb, mlflow or both as wandb,mlflow, "
+        "not 'wandb,neptune'."
+    )
     assert not run_dir.exists()
     with pytest.raises(helmsman.HelmsmanError, match="track must be"):
         helmsman.train("td3", "Pendulum-v1", steps=10, track="tensorboard")
 
 
-def test_a_missing_tracker_package_is_one_sentence_before_any_file_is_written(tmp_path, capsys, monkeypatch):
+def test_a_missing_tracker_package_is_one_sentence_before_any_file_is_written(
+    tmp_path, capsys, monkeypatch
+):
     monkeypatch.setitem(sys.modules, "mlflow", None)  # import mlflow raises ImportError
     run_dir = tmp_path / "r"
-    assert main(["train", "td3", "--steps", "300", "--run-dir", str(run_dir), "--track", "mlflow", *FLAGS]) == 1
+    assert (
+        main(
+            [
+                "train",
+                "td3",
+                "--steps",
+                "300",
+                "--run-dir",
+                str(run_dir),
+                "--track",
+                "mlflow",
+                *FLAGS,
+            ]
+        )
+        == 1
+    )
     err = capsys.readouterr().err
-    assert err.strip() == 'error: --track mlflow needs MLflow (mlflow or mlflow-skinny): install it with pip install -e ".[mlflow]".'
+    assert err.strip() == (
+        "error: --track mlflow needs MLflow (mlflow or mlflow-skinny): install it with "
+        'pip install -e ".[mlflow]".'
+    )
     assert not run_dir.exists()
 
 
@@ -213,9 +323,18 @@ class FakeWandb:
         raise RuntimeError("stop here")
 
 
-@pytest.mark.parametrize("env, mode", [({}, "offline"), ({"WANDB_API_KEY": "k" * 40}, None),
-                                       ({"WANDB_MODE": "online"}, None), ({"NETRC": "netrc"}, None)])
-def test_wandb_runs_offline_unless_it_has_a_key_or_wandb_mode_says(tmp_path, monkeypatch, env, mode):
+@pytest.mark.parametrize(
+    "env, mode",
+    [
+        ({}, "offline"),
+        ({"WANDB_API_KEY": "k" * 40}, None),
+        ({"WANDB_MODE": "online"}, None),
+        ({"NETRC": "netrc"}, None),
+    ],
+)
+def test_wandb_runs_offline_unless_it_has_a_key_or_wandb_mode_says(
+    tmp_path, monkeypatch, env, mode
+):
     monkeypatch.delenv("WANDB_MODE")
     (tmp_path / "netrc").write_text("machine api.wandb.ai login user password " + "k" * 40 + "\n")
     for key, value in env.items():
@@ -224,9 +343,14 @@ def test_wandb_runs_offline_unless_it_has_a_key_or_wandb_mode_says(tmp_path, mon
     tracker.wandb = FakeWandb()
     run = RunDir(tmp_path / "r")
     run.path.mkdir()
-    with pytest.raises(helmsman.HelmsmanError, match="could not start the W&B run .stop here.; set WANDB_MODE=offline"):
+    with pytest.raises(
+        helmsman.HelmsmanError,
+        match="could not start the W&B run .stop here.; set WANDB_MODE=offline",
+    ):
         tracker.start(run, "sac", {"steps": 1}, resuming=False)
-    assert tracker.wandb.kwargs["mode"] == mode and tracker.wandb.kwargs["dir"] == str(run.path.resolve())
+    assert tracker.wandb.kwargs["mode"] == mode and tracker.wandb.kwargs["dir"] == str(
+        run.path.resolve()
+    )
 
 
 def test_track_names_are_split_and_deduplicated():

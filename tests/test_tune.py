@@ -45,36 +45,61 @@ def test_space_entries_are_read_as_the_settings_types():
     assert parse_dimension("lr=loguniform:1e-5:1e-2", sac) == ("lr", Uniform(1e-5, 1e-2, log=True))
     assert parse_dimension("gamma=uniform:0.9:0.999", sac) == ("gamma", Uniform(0.9, 0.999))
     assert parse_dimension("batch_size=choice:64,256", sac) == ("batch_size", Choice((64, 256)))
-    assert parse_dimension("hidden=choice:64x64,(256,256)", sac) == ("hidden", Choice(((64, 64), (256, 256))))
-    assert parse_dimension("jacobian=choice:exact,epsilon", sac) == ("jacobian", Choice(("exact", "epsilon")))
-    assert parse_dimension("alpha=uniform:0.05:0.5", sac) == ("alpha", Uniform(0.05, 0.5))  # float | None
-    assert parse_dimension("n_quantiles=int:5:50", tune_space("tqc")) == ("n_quantiles", IntRange(5, 50))
-    assert parse_dimension("n_steps=logint:64:4096", tune_space("ppo")) == ("n_steps", IntRange(64, 4096, log=True))
+    assert parse_dimension("hidden=choice:64x64,(256,256)", sac) == (
+        "hidden",
+        Choice(((64, 64), (256, 256))),
+    )
+    assert parse_dimension("jacobian=choice:exact,epsilon", sac) == (
+        "jacobian",
+        Choice(("exact", "epsilon")),
+    )
+    assert parse_dimension("alpha=uniform:0.05:0.5", sac) == (
+        "alpha",
+        Uniform(0.05, 0.5),
+    )  # float | None
+    assert parse_dimension("n_quantiles=int:5:50", tune_space("tqc")) == (
+        "n_quantiles",
+        IntRange(5, 50),
+    )
+    assert parse_dimension("n_steps=logint:64:4096", tune_space("ppo")) == (
+        "n_steps",
+        IntRange(64, 4096, log=True),
+    )
     # the text of each entry reads back as the same entry
     for algo, dims in DEFAULT_SPACES.items():
         for key, dim in dims.items():
             assert parse_dimension(f"{key}={dim.text()}", tune_space(algo)) == (key, dim)
 
 
-@pytest.mark.parametrize("text,words", [
-    ("lr", "write it as key=value"),
-    ("lr=normal:0:1", "cannot read --space 'lr=normal:0:1'; write lr=uniform:LOW:HIGH"),
-    ("lr=uniform:1e-3", "write lr=uniform:LOW:HIGH"),
-    ("lr=loguniform:0:1e-2", "a log scale needs LOW above 0"),
-    ("lr=uniform:1e-2:1e-3", "LOW must be below HIGH"),
-    ("lr=uniform:a:1", "cannot read 'a' as float for setting 'lr'"),
-    ("batch_size=uniform:32:256", "batch_size takes an integer, which uniform cannot draw; use int:LOW:HIGH"),
-    ("gamma=int:0:1", "gamma takes a number, which int cannot draw; use uniform:LOW:HIGH"),
-    ("hidden=uniform:16:64", "hidden takes a list of integers such as (64, 64), which uniform cannot draw; use choice"),
-    ("batch_size=choice:64,abc", "cannot read 'abc' as int for setting 'batch_size'"),
-    ("batch_size=choice:64,64", "lists a value twice"),
-    ("batch_size=choice:", "write batch_size=uniform"),
-    ("btach_size=choice:1,2", "unknown SAC setting 'btach_size'; valid ones are"),
-    ("seed=int:0:9", "'seed' cannot be set with --space or --set; use --seed"),
-    ("threads=choice:1,2", "each trial runs one torch thread"),
-    ("checkpoint_every=choice:100,200", "trials checkpoint at every evaluation"),
-    ("eval_every=choice:100,200", "fix it with --set eval_every=N"),
-])
+@pytest.mark.parametrize(
+    "text,words",
+    [
+        ("lr", "write it as key=value"),
+        ("lr=normal:0:1", "cannot read --space 'lr=normal:0:1'; write lr=uniform:LOW:HIGH"),
+        ("lr=uniform:1e-3", "write lr=uniform:LOW:HIGH"),
+        ("lr=loguniform:0:1e-2", "a log scale needs LOW above 0"),
+        ("lr=uniform:1e-2:1e-3", "LOW must be below HIGH"),
+        ("lr=uniform:a:1", "cannot read 'a' as float for setting 'lr'"),
+        (
+            "batch_size=uniform:32:256",
+            "batch_size takes an integer, which uniform cannot draw; use int:LOW:HIGH",
+        ),
+        ("gamma=int:0:1", "gamma takes a number, which int cannot draw; use uniform:LOW:HIGH"),
+        (
+            "hidden=uniform:16:64",
+            "hidden takes a list of integers such as (64, 64), which uniform cannot draw; "
+            "use choice",
+        ),
+        ("batch_size=choice:64,abc", "cannot read 'abc' as int for setting 'batch_size'"),
+        ("batch_size=choice:64,64", "lists a value twice"),
+        ("batch_size=choice:", "write batch_size=uniform"),
+        ("btach_size=choice:1,2", "unknown SAC setting 'btach_size'; valid ones are"),
+        ("seed=int:0:9", "'seed' cannot be set with --space or --set; use --seed"),
+        ("threads=choice:1,2", "each trial runs one torch thread"),
+        ("checkpoint_every=choice:100,200", "trials checkpoint at every evaluation"),
+        ("eval_every=choice:100,200", "fix it with --set eval_every=N"),
+    ],
+)
 def test_a_bad_space_entry_is_one_sentence(text, words, capsys):
     with pytest.raises(HelmsmanError, match="^.*$") as caught:
         parse_dimension(text, tune_space("sac"))
@@ -91,7 +116,12 @@ def test_given_and_fixed_keys_replace_the_default_entries_they_overlap():
     default = search_space(sac, {}, {})
     assert list(default) == ["lr", "batch_size", "gamma", "tau", "hidden"]
     mine = search_space(sac, {"actor_lr": Uniform(1e-4, 1e-3, log=True)}, {"hidden": "16x16"})
-    assert list(mine) == ["batch_size", "gamma", "tau", "actor_lr"]  # lr sets actor_lr too; hidden is fixed
+    assert list(mine) == [
+        "batch_size",
+        "gamma",
+        "tau",
+        "actor_lr",
+    ]  # lr sets actor_lr too; hidden is fixed
     assert list(search_space(sac, {"tau": Uniform(0.01, 0.02)}, {}, use_default=False)) == ["tau"]
     with pytest.raises(HelmsmanError, match="'batch_size' is both searched .* and fixed"):
         search_space(sac, {"batch_size": Choice((32, 64))}, {"batch_size": 32})
@@ -117,7 +147,9 @@ def test_every_algorithm_has_a_default_space_of_valid_configs():
             if isinstance(dim, Choice):
                 sampled = dim.to_tune(pytest.importorskip("ray.tune")).categories
                 assert all(isinstance(v, (int, float, str)) for v in sampled)
-                assert [known.expand({key: v})[known.resolve(key)[0]] for v in sampled] == list(dim.values)
+                assert [known.expand({key: v})[known.resolve(key)[0]] for v in sampled] == list(
+                    dim.values
+                )
 
 
 def test_a_missing_ray_or_optuna_names_the_extra(monkeypatch, capsys):
@@ -130,8 +162,18 @@ def test_a_missing_ray_or_optuna_names_the_extra(monkeypatch, capsys):
 
 
 # -- a trial's reports and ASHA's stop, without Ray ------------------------------------------------
-SMALL = dict(hidden=(16, 16), learning_starts=50, batch_size=32, eval_every=100, checkpoint_every=100,
-             eval_episodes=1, tensorboard=False, progress=False, threads=1, device="cpu")
+SMALL = dict(
+    hidden=(16, 16),
+    learning_starts=50,
+    batch_size=32,
+    eval_every=100,
+    checkpoint_every=100,
+    eval_episodes=1,
+    tensorboard=False,
+    progress=False,
+    threads=1,
+    device="cpu",
+)
 
 
 def test_a_stopped_trial_reported_only_checkpointed_steps_and_resumes(tmp_path):
@@ -148,15 +190,23 @@ def test_a_stopped_trial_reported_only_checkpointed_steps_and_resumes(tmp_path):
     assert result.interrupted and result.stopped_by == "TuneReport.on_checkpoint"
     assert [c["env_step"] for c in calls] == [100, 200]  # no report after the stop
     logged = [(s, v) for s, v in eval_rows(tmp_path / "t")]
-    assert [(c["env_step"], c["eval/return"]) for c in calls] == logged  # what the run logged, at its steps
-    assert load_checkpoint(RunDir(tmp_path / "t").last)["loop"]["step"] == 200  # the checkpoint holds the step of the stopping report
+    assert [
+        (c["env_step"], c["eval/return"]) for c in calls
+    ] == logged  # what the run logged, at its steps
+    assert (
+        load_checkpoint(RunDir(tmp_path / "t").last)["loop"]["step"] == 200
+    )  # the checkpoint holds the step of the stopping report
     assert main(["train", "--resume", str(tmp_path / "t"), "--no-progress"]) == 0
     assert [s for s, _ in eval_rows(tmp_path / "t")] == [100, 200, 300, 400]
 
 
 def eval_rows(run_dir: Path) -> list[tuple[int, float]]:
     with (Path(run_dir) / "metrics.csv").open(newline="") as f:
-        return [(int(r["step"]), float(r["value"])) for r in csv.DictReader(f) if r["metric"] == "eval/return"]
+        return [
+            (int(r["step"]), float(r["value"]))
+            for r in csv.DictReader(f)
+            if r["metric"] == "eval/return"
+        ]
 
 
 # -- best.toml and the tune folder (no Ray) --------------------------------------------------------
@@ -168,52 +218,120 @@ def train_values(path: Path, algo: str):
     return spec.make_config(values.pop("env", None), values.pop("preset", "auto"), **values)
 
 
-@pytest.mark.parametrize("algo,settings", [
-    ("sac", dict(alpha=None, hidden=(64, 32), actor_lr=1.2345678912345e-4, jacobian="epsilon", critic_layer_norm=True)),
-    ("sac", dict(alpha=0.2, target_entropy=-3.0)),
-    ("tqc", dict(critic_hidden=(512, 512, 512), top_quantiles_to_drop_per_net=0)),
-    ("ppo", dict(target_kl=0.02, squash=True, env_kwargs=("g=9.0",))),
-])
+@pytest.mark.parametrize(
+    "algo,settings",
+    [
+        (
+            "sac",
+            dict(
+                alpha=None,
+                hidden=(64, 32),
+                actor_lr=1.2345678912345e-4,
+                jacobian="epsilon",
+                critic_layer_norm=True,
+            ),
+        ),
+        ("sac", dict(alpha=0.2, target_entropy=-3.0)),
+        ("tqc", dict(critic_hidden=(512, 512, 512), top_quantiles_to_drop_per_net=0)),
+        ("ppo", dict(target_kl=0.02, squash=True, env_kwargs=("g=9.0",))),
+    ],
+)
 def test_best_toml_reads_back_as_the_best_trials_config(algo, settings, tmp_path):
     spec = ALGORITHMS[algo]
     cfg = spec.make_config("Pendulum-v1", "auto", steps=123, seed=7, eval_every=50, **settings)
     state = {"trials": {"trial-0001": {}}, "metric": "eval/return", "preset": "auto"}
-    file = write_best(tmp_path / "best.toml", spec, cfg, state, {"run_dir": "trial-0001", "last": -150.0, "step": 123})
+    file = write_best(
+        tmp_path / "best.toml",
+        spec,
+        cfg,
+        state,
+        {"run_dir": "trial-0001", "last": -150.0, "step": 123},
+    )
     again = train_values(file, algo)
     run_fields = {f.name for f in fields(RunSettings)}
     for name, value in asdict(cfg).items():
         if name not in run_fields or name in ("env", "env_kwargs"):
             assert getattr(again, name) == value, name
-    keys = [line.split(" = ")[0] for line in file.read_text().splitlines() if not line.startswith("#")]
-    assert keys[:2] == ["algo", "env"] and not {"steps", "seed", "eval_every", "run_dir", "threads"} & set(keys)
+    keys = [
+        line.split(" = ")[0] for line in file.read_text().splitlines() if not line.startswith("#")
+    ]
+    assert keys[:2] == ["algo", "env"] and not {
+        "steps",
+        "seed",
+        "eval_every",
+        "run_dir",
+        "threads",
+    } & set(keys)
 
 
 def test_the_tune_folder_is_refused_replaced_or_kept(tmp_path):
     out = tmp_path / "t"
-    settings = {"algo": "sac", "env": "Pendulum-v1", "preset": "auto", "steps": 400, "seed": 0, "num_trials": 4,
-                "metric": "eval/return", "mode": "max", "space": {"lr": "loguniform:0.0001:0.01"}, "set": {},
-                "grace_period": 100, "reduction_factor": 2.0}
+    settings = {
+        "algo": "sac",
+        "env": "Pendulum-v1",
+        "preset": "auto",
+        "steps": 400,
+        "seed": 0,
+        "num_trials": 4,
+        "metric": "eval/return",
+        "mode": "max",
+        "space": {"lr": "loguniform:0.0001:0.01"},
+        "set": {},
+        "grace_period": 100,
+        "reduction_factor": 2.0,
+    }
     state, how = prepare(out, settings, force=False)
     assert how == "new" and json.loads((out / "tune.json").read_text())["num_trials"] == 4
     (out / "trial-0001").mkdir()
     (out / "notes.txt").write_text("mine")
-    with pytest.raises(HelmsmanError, match=r"holds a tune with other settings \(num_trials 4 \(now 8\)\).*--force"):
+    with pytest.raises(
+        HelmsmanError, match=r"holds a tune with other settings \(num_trials 4 \(now 8\)\).*--force"
+    ):
         prepare(out, {**settings, "num_trials": 8}, force=False)
     state["finished"] = True
     helmsman.tune.save_state(out, state)
     assert prepare(out, settings, force=False)[1] == "finished"
-    assert prepare(out, {**settings, "num_trials": 8}, force=True)[1] == "new"  # the earlier tune is gone...
-    assert sorted(p.name for p in out.iterdir()) == ["notes.txt", "tune.json"]  # ...and nothing else
+    assert (
+        prepare(out, {**settings, "num_trials": 8}, force=True)[1] == "new"
+    )  # the earlier tune is gone...
+    assert sorted(p.name for p in out.iterdir()) == [
+        "notes.txt",
+        "tune.json",
+    ]  # ...and nothing else
     with pytest.raises(HelmsmanError, match="exists and holds no tune"):
         prepare(tmp_path, settings, force=False)
 
 
 # -- a small tune on a local Ray Tune --------------------------------------------------------------
-FIXED = ["hidden=16x16", "learning_starts=50", "eval_every=100", "eval_episodes=1", "tensorboard=false"]
-TUNE = ["tune", "sac", "--env", "Pendulum-v1", "--trials", "4", "--steps", "400", "--concurrent", "2",
-        "--reduction-factor", "2", "--grace-period", "100", "--no-default-space",
-        "--space", "lr=loguniform:1e-4:1e-2", "--space", "batch_size=choice:16,32",
-        *[a for s in FIXED for a in ("--set", s)]]
+FIXED = [
+    "hidden=16x16",
+    "learning_starts=50",
+    "eval_every=100",
+    "eval_episodes=1",
+    "tensorboard=false",
+]
+TUNE = [
+    "tune",
+    "sac",
+    "--env",
+    "Pendulum-v1",
+    "--trials",
+    "4",
+    "--steps",
+    "400",
+    "--concurrent",
+    "2",
+    "--reduction-factor",
+    "2",
+    "--grace-period",
+    "100",
+    "--no-default-space",
+    "--space",
+    "lr=loguniform:1e-4:1e-2",
+    "--space",
+    "batch_size=choice:16,32",
+    *[a for s in FIXED for a in ("--set", s)],
+]
 
 
 def asha_stops(trials: dict, grace: int, rf: float, max_t: int) -> set[str]:
@@ -222,7 +340,9 @@ def asha_stops(trials: dict, grace: int, rf: float, max_t: int) -> set[str]:
     value is below the (1 - 1/rf) quantile of the values recorded there before it."""
     n_rungs = int(np.log(max_t / grace) / np.log(rf) + 1)
     rungs = {grace * rf**k: {} for k in range(n_rungs)}
-    reports = sorted((n, name, step, value) for name, t in trials.items() for step, value, n in t["reports"])
+    reports = sorted(
+        (n, name, step, value) for name, t in trials.items() for step, value, n in t["reports"]
+    )
     stopped = set()
     for _, name, step, value in reports:
         for milestone in sorted(rungs, reverse=True):
@@ -231,7 +351,11 @@ def asha_stops(trials: dict, grace: int, rf: float, max_t: int) -> set[str]:
                 break
             if step < milestone:
                 continue
-            if recorded and value < np.percentile(list(recorded.values()), (1 - 1 / rf) * 100) and step < max_t:
+            if (
+                recorded
+                and value < np.percentile(list(recorded.values()), (1 - 1 / rf) * 100)
+                and step < max_t
+            ):
                 stopped.add(name)
             recorded[name] = value
             break
@@ -239,7 +363,9 @@ def asha_stops(trials: dict, grace: int, rf: float, max_t: int) -> set[str]:
 
 
 @pytest.mark.slow  # a local Ray and two waves of trials: 20-45 s on two shared cores
-def test_a_tune_runs_trial_folders_stops_weak_ones_and_writes_best_toml(tmp_path, monkeypatch, capsys):
+def test_a_tune_runs_trial_folders_stops_weak_ones_and_writes_best_toml(
+    tmp_path, monkeypatch, capsys
+):
     pytest.importorskip("ray.tune")
     pytest.importorskip("optuna")
     out = tmp_path / "tune"
@@ -247,7 +373,10 @@ def test_a_tune_runs_trial_folders_stops_weak_ones_and_writes_best_toml(tmp_path
     printed = capsys.readouterr().out
     state = json.loads((out / "tune.json").read_text())
     trials = state["trials"]
-    assert sorted(trials) == ["trial-0001", "trial-0002", "trial-0003", "trial-0004"] and state["finished"]
+    assert (
+        sorted(trials) == ["trial-0001", "trial-0002", "trial-0003", "trial-0004"]
+        and state["finished"]
+    )
 
     for name, t in trials.items():
         run = out / name
@@ -255,10 +384,22 @@ def test_a_tune_runs_trial_folders_stops_weak_ones_and_writes_best_toml(tmp_path
         assert (run / "metrics.csv").is_file() and RunDir(run).last.exists()
         lr, batch = t["params"]["lr"], t["params"]["batch_size"]
         assert 1e-4 <= lr <= 1e-2 and batch in (16, 32)
-        assert (config["actor_lr"], config["critic_lr"], config["alpha_lr"], config["batch_size"]) == (lr, lr, lr, batch)
-        assert (config["hidden"], config["threads"], config["checkpoint_every"], config["seed"]) == ([16, 16], 1, 100, 0)
+        assert (
+            config["actor_lr"],
+            config["critic_lr"],
+            config["alpha_lr"],
+            config["batch_size"],
+        ) == (lr, lr, lr, batch)
+        assert (
+            config["hidden"],
+            config["threads"],
+            config["checkpoint_every"],
+            config["seed"],
+        ) == ([16, 16], 1, 100, 0)
         # every report is a value the run logged, and the run's last.pt is at its last report
-        assert [(s, v) for s, v, _ in t["reports"]] == [r for r in eval_rows(run) if r[0] <= t["step"]]
+        assert [(s, v) for s, v, _ in t["reports"]] == [
+            r for r in eval_rows(run) if r[0] <= t["step"]
+        ]
         assert load_checkpoint(RunDir(run).last)["loop"]["step"] == t["step"]
         assert t["status"] == ("complete" if t["step"] == 400 else "stopped")
         assert t["best"] == max(v for _, v, _ in t["reports"]) and t["last"] == t["reports"][-1][1]
@@ -289,7 +430,11 @@ def test_a_tune_runs_trial_folders_stops_weak_ones_and_writes_best_toml(tmp_path
     # other settings in the same folder: refused in one sentence
     assert main([*TUNE, "--seed", "1", "--out", str(out)]) == 1
     err = capsys.readouterr().err
-    assert "holds a tune with other settings (seed 0 (now 1))" in err and "--force" in err and err.count("\n") == 1
+    assert (
+        "holds a tune with other settings (seed 0 (now 1))" in err
+        and "--force" in err
+        and err.count("\n") == 1
+    )
     # each trial is an ordinary run folder
     assert main(["evaluate", str(out / state["best"]), "--episodes", "1", "--json"]) == 0
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["episodes"] == 1
@@ -302,19 +447,40 @@ def test_the_default_concurrency_leaves_a_core_to_a_neighbour_past_half_a_core()
     assert _free_between(4, (0.0, 0.0, 0.0), (1.0, 0.4, 0.0)) == 4
     assert _free_between(4, (0.0, 0.0, 0.0), (1.0, 1.7, 0.1)) == 2  # 1.6 cores busy elsewhere
     assert _free_between(2, (0.0, 0.0, 0.0), (1.0, 5.0, 0.0)) == 1  # never below one
-    assert _free_between(2, (0.0, 0.0, 0.0), (0.0, 1.0, 0.0)) == 2  # no time passed: nothing measured
+    assert (
+        _free_between(2, (0.0, 0.0, 0.0), (0.0, 1.0, 0.0)) == 2
+    )  # no time passed: nothing measured
     assert 1 <= free_cores(0.05) <= len(__import__("os").sched_getaffinity(0))
 
 
 def test_a_plan_checkpoints_at_every_evaluation_and_checks_each_range_at_its_ends():
-    plan = plan_tune("sac", "Pendulum-v1", steps=9000, overrides={"eval_every": "500", "hidden": "16x16"})
+    plan = plan_tune(
+        "sac", "Pendulum-v1", steps=9000, overrides={"eval_every": "500", "hidden": "16x16"}
+    )
     base = plan.base
-    assert (base["checkpoint_every"], base["eval_every"], base["threads"], base["seed"], base["device"]) == (500, 500, 1, 0, "cpu")
+    assert (
+        base["checkpoint_every"],
+        base["eval_every"],
+        base["threads"],
+        base["seed"],
+        base["device"],
+    ) == (500, 500, 1, 0, "cpu")
     assert list(plan.dims) == ["lr", "batch_size", "gamma", "tau"]  # hidden is fixed
     assert plan.settings["grace_period"] == 1000 and not plan.notes  # 9000 / 3^2
-    assert plan_tune("sac", "Pendulum-v1", steps=900, overrides={"eval_every": 500}).settings["grace_period"] == 500
-    assert "ASHA cannot stop any early" in plan_tune("sac", "Pendulum-v1", steps=900, overrides={"eval_every": 900}).notes[0]
-    with pytest.raises(HelmsmanError, match=r"--space tau=uniform:0:0.5 reaches a config that is not valid at 0.0: .*tau"):
+    assert (
+        plan_tune("sac", "Pendulum-v1", steps=900, overrides={"eval_every": 500}).settings[
+            "grace_period"
+        ]
+        == 500
+    )
+    assert (
+        "ASHA cannot stop any early"
+        in plan_tune("sac", "Pendulum-v1", steps=900, overrides={"eval_every": 900}).notes[0]
+    )
+    with pytest.raises(
+        HelmsmanError,
+        match=r"--space tau=uniform:0:0.5 reaches a config that is not valid at 0.0: .*tau",
+    ):
         plan_tune("sac", "Pendulum-v1", steps=900, space={"tau": "uniform:0:0.5"})
     with pytest.raises(HelmsmanError, match="--grace-period must lie between 1 and --steps"):
         plan_tune("sac", "Pendulum-v1", steps=900, grace_period=1000)
