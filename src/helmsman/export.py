@@ -47,7 +47,8 @@ from helmsman.filters import ActionFilter, filter_step, parse_filter
 Format = Literal["onnx", "torchscript"]
 SUFFIX: dict[str, str] = {"onnx": ".onnx", "torchscript": ".pt"}
 INPUT_NAME, OUTPUT_NAME = "obs", "action"
-PREV_NAME, START_NAME, RAW_NAME = "prev_action", "episode_start", "raw_action"  # of a filtered graph
+# the extra names of a filtered graph
+PREV_NAME, START_NAME, RAW_NAME = "prev_action", "episode_start", "raw_action"
 ONNX_OPSET = 20
 TOLERANCE = 1e-5  # max |exported - Python| the check accepts (float32 kernels differ by ~1e-7)
 EXTREME = 1e6  # magnitude of the "very large" observations on unbounded dimensions
@@ -71,11 +72,12 @@ class DeployedPolicy(nn.Module):
 
 
 class FilteredPolicy(nn.Module):
-    """``forward(obs: [B, obs_dim], prev_action: [B, A], episode_start: [B, 1]) -> (action, raw_action)``,
-    both ``[B, A]`` in env units: ``raw_action`` is :class:`DeployedPolicy`'s, ``action`` that action
-    through the filter ``kind:value`` (:func:`~helmsman.filters.filter_step` on the ``[-1, 1]`` scale
-    of the bounds) after ``prev_action``, clamped to the bounds; where ``episode_start > 0.5`` it is
-    ``raw_action`` itself, as an :class:`~helmsman.filters.ActionFilter` passes an episode's first action."""
+    """``forward(obs: [B, obs_dim], prev_action: [B, A], episode_start: [B, 1])
+    -> (action, raw_action)``, both ``[B, A]`` in env units: ``raw_action`` is
+    :class:`DeployedPolicy`'s, ``action`` that action through the filter ``kind:value``
+    (:func:`~helmsman.filters.filter_step` on the ``[-1, 1]`` scale of the bounds) after
+    ``prev_action``, clamped to the bounds; where ``episode_start > 0.5`` it is ``raw_action``
+    itself, as an :class:`~helmsman.filters.ActionFilter` passes an episode's first action."""
 
     def __init__(self, deployed: DeployedPolicy, kind: str, value: float) -> None:
         super().__init__()
@@ -161,10 +163,12 @@ def sample_filter_inputs(
     rng = np.random.default_rng(seed + 1)
     low, high = space.low.astype(np.float64), space.high.astype(np.float64)
     n = raw_action.shape[0]
-    kind = rng.permutation(np.arange(n) % 4)[:, None]  # [n, 1]: 0 uniform, 1 bounds, 2 near, 3 start
+    # [n, 1]: 0 uniform, 1 bounds, 2 near, 3 start
+    kind = rng.permutation(np.arange(n) % 4)[:, None]
     uniform = rng.uniform(low, high, raw_action.shape)
     bounds = np.where(rng.random(raw_action.shape) < 0.5, low, high)
-    near = np.clip(raw_action + 0.01 * (high - low) / 2.0 * rng.uniform(-1, 1, raw_action.shape), low, high)
+    jitter = 0.01 * (high - low) / 2.0 * rng.uniform(-1, 1, raw_action.shape)
+    near = np.clip(raw_action + jitter, low, high)
     prev = np.select([kind == 1, kind == 2], [bounds, near], uniform)
     return prev.astype(np.float32), (kind == 3).astype(np.float32)
 
@@ -176,12 +180,14 @@ class _ActionSink(gym.Env):
         self.action_space = space
         self.observation_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
 
-    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+    def reset(self, *, seed: int | None = None,
+              options: dict | None = None) -> tuple[np.ndarray, dict]:
         return np.zeros(1, np.float32), {}
 
 
 def filtered_reference(
-    spec: str, space: gym.spaces.Box, raw_action: np.ndarray, prev_action: np.ndarray, episode_start: np.ndarray
+    spec: str, space: gym.spaces.Box, raw_action: np.ndarray, prev_action: np.ndarray,
+    episode_start: np.ndarray,
 ) -> np.ndarray:
     """What :class:`ActionFilter` ``spec`` hands the env, row by row: ``raw_action`` after
     ``prev_action`` (a fresh episode that first applied ``prev_action``, which passes unfiltered),
@@ -223,17 +229,22 @@ def _require_onnx() -> None:
 
 
 def _names(module: nn.Module) -> tuple[list[str], list[str]]:
-    """The graph's input and output names: a :class:`FilteredPolicy`'s three and two, else one each."""
+    """The graph's input and output names: a :class:`FilteredPolicy`'s three and two, else one
+    each."""
     if isinstance(module, FilteredPolicy):
         return [INPUT_NAME, PREV_NAME, START_NAME], [OUTPUT_NAME, RAW_NAME]
     return [INPUT_NAME], [OUTPUT_NAME]
 
 
-def _as_tuple(example: torch.Tensor | tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, ...]:
+Example = torch.Tensor | tuple[torch.Tensor, ...]
+"""An exporter's example inputs: one tensor or a tuple, all ``[B, ...]``."""
+
+
+def _as_tuple(example: Example) -> tuple[torch.Tensor, ...]:
     return example if isinstance(example, tuple) else (example,)
 
 
-def export_onnx(module: nn.Module, example: torch.Tensor | tuple[torch.Tensor, ...], path: Path) -> None:
+def export_onnx(module: nn.Module, example: Example, path: Path) -> None:
     """``module`` as one self-contained ONNX file with a dynamic batch axis named ``batch``
     (``example``: its inputs, one tensor or a tuple, all ``[B, ...]``)."""
     inputs, outputs = _names(module)
@@ -253,7 +264,7 @@ def export_onnx(module: nn.Module, example: torch.Tensor | tuple[torch.Tensor, .
         )
 
 
-def export_torchscript(module: nn.Module, example: torch.Tensor | tuple[torch.Tensor, ...], path: Path) -> None:
+def export_torchscript(module: nn.Module, example: Example, path: Path) -> None:
     """Trace ``module`` on ``example`` and save it (the trace reads the batch size at run time)."""
     with _quiet():
         traced = torch.jit.trace(module, _as_tuple(example))
@@ -322,20 +333,22 @@ def _tensor(name: str, shape: list[Any], meaning: str) -> dict[str, Any]:
 
 def _filter_contract(spec: str) -> dict[str, Any]:
     kind, value = parse_filter(spec)
+    parameter = "ALPHA" if kind == "lowpass" else "MAX_DELTA"
     return {
         "spec": spec,
         "kind": kind,
         "value": value,
-        "scale": "u = (a - (high + low) / 2) / ((high - low) / 2): the [-1, 1] scale of the bounds; "
-        "the output is (high + low) / 2 + (high - low) / 2 * y_t, clamped to [low, high]",
-        "equation": FILTER_EQUATIONS[kind] + f" with {'ALPHA' if kind == 'lowpass' else 'MAX_DELTA'} = {value}",
-        "every_step": f"feed {PREV_NAME} = this graph's own {OUTPUT_NAME} output of the step before and "
-        f"{START_NAME} = 0",
+        "scale": "u = (a - (high + low) / 2) / ((high - low) / 2): the [-1, 1] scale of the "
+        "bounds; the output is (high + low) / 2 + (high - low) / 2 * y_t, clamped to [low, high]",
+        "equation": FILTER_EQUATIONS[kind] + f" with {parameter} = {value}",
+        "every_step": f"feed {PREV_NAME} = this graph's own {OUTPUT_NAME} output of the step "
+        f"before and {START_NAME} = 0",
         "episode_start": f"on an episode's first step feed {START_NAME} = 1: {OUTPUT_NAME} is then "
-        f"{RAW_NAME}, unfiltered (the filter starts each episode from its first action, as helmsman's "
-        f"ActionFilter does), and {PREV_NAME} is ignored (feed any finite value, e.g. (high + low) / 2)",
-        "matches": "helmsman's ActionFilter (--action-filter on train, evaluate, enjoy) up to float32 "
-        "rounding: the graph computes in float32, the wrapper in float64",
+        f"{RAW_NAME}, unfiltered (the filter starts each episode from its first action, as "
+        f"helmsman's ActionFilter does), and {PREV_NAME} is ignored (feed any finite value, e.g. "
+        "(high + low) / 2)",
+        "matches": "helmsman's ActionFilter (--action-filter on train, evaluate, enjoy) up to "
+        "float32 rounding: the graph computes in float32, the wrapper in float64",
     }
 
 
@@ -368,37 +381,96 @@ def export_policy(
         _require_onnx()
     run = load(run_dir, checkpoint)
     spec = _resolve_filter(action_filter, run.env.action_filter if run.env is not None else "")
-    policy = run.policy
-    if not hasattr(policy, "deterministic_action"):
-        raise HelmsmanError(
-            f"the {run.algo.upper()} policy offers no deterministic_action(obs), "
-            "so it cannot be exported."
-        )
-    # The checkpoint carries the spaces the policy was trained on: no env is built.
-    obs_space = gym.spaces.Box(run.spaces["obs_low"].astype(np.float32), run.spaces["obs_high"].astype(np.float32))
-    action_space = gym.spaces.Box(run.spaces["action_low"].astype(np.float32), run.spaces["action_high"].astype(np.float32))
-    low32, high32 = action_space.low.astype(np.float32), action_space.high.astype(np.float32)
-    policy = policy.to("cpu").eval()
-    module: nn.Module = DeployedPolicy(policy, low32, high32).eval()
-    if spec:
-        module = FilteredPolicy(module, *parse_filter(spec)).eval()
+    graph = _Graph.of(run, spec)
+    path = _target(out, run.run_dir, fmt)
+    inputs, references = _check_rows(graph, batch, seed)
+    _write(graph.module, inputs, path, fmt, run.algo)
 
-    path = Path(out) if out is not None else default_path(run.run_dir, fmt)
+    # CHECK: the file as the robot side will load it, against the Python policy (and filter).
+    exported = load_exported(path, fmt, all_outputs=True)(*inputs)
+    max_abs_diff = max(float(np.abs(e.astype(np.float64) - r).max())
+                       for e, r in zip(exported, references, strict=True))
+    in_bounds = all(bool(((e >= graph.low) & (e <= graph.high)).all()) for e in exported)
+    result = ExportResult(
+        path=path, sidecar=sidecar_path(path), format=fmt, algo=run.algo, env_id=run.env_id,
+        step=run.step, batch=batch, max_abs_diff=max_abs_diff, in_bounds=in_bounds,
+        action_filter=spec,
+    )
+    contract = _contract(result, graph, checkpoint)
+    result.sidecar.write_text(json.dumps(contract, indent=2) + "\n")
+    return result
+
+
+@dataclass(frozen=True)
+class _Graph:
+    """What goes into the exported file: the module, the policy in it, the spaces it was trained
+    on (float32) and the filter ``spec`` (``""``: none)."""
+
+    module: nn.Module
+    policy: nn.Module
+    obs_space: gym.spaces.Box
+    action_space: gym.spaces.Box
+    spec: str
+
+    @property
+    def low(self) -> np.ndarray:
+        return self.action_space.low.astype(np.float32)
+
+    @property
+    def high(self) -> np.ndarray:
+        return self.action_space.high.astype(np.float32)
+
+    @classmethod
+    def of(cls, run: Any, spec: str) -> _Graph:
+        """The graph of a loaded run; the checkpoint carries its spaces, so no env is built."""
+        policy = run.policy
+        if not hasattr(policy, "deterministic_action"):
+            raise HelmsmanError(
+                f"the {run.algo.upper()} policy offers no deterministic_action(obs), "
+                "so it cannot be exported."
+            )
+        box = {k: run.spaces[k].astype(np.float32)
+               for k in ("obs_low", "obs_high", "action_low", "action_high")}
+        obs_space = gym.spaces.Box(box["obs_low"], box["obs_high"])
+        action_space = gym.spaces.Box(box["action_low"], box["action_high"])
+        policy = policy.to("cpu").eval()
+        low, high = action_space.low.astype(np.float32), action_space.high.astype(np.float32)
+        module: nn.Module = DeployedPolicy(policy, low, high).eval()
+        if spec:
+            module = FilteredPolicy(module, *parse_filter(spec)).eval()
+        return cls(module, policy, obs_space, action_space, spec)
+
+
+def _target(out: str | Path | None, run_dir: Path, fmt: Format) -> Path:
+    """The file to write (its folder made); a clear error for a folder."""
+    path = Path(out) if out is not None else default_path(run_dir, fmt)
     if path.is_dir():
         raise HelmsmanError(
             f"--out {str(path)!r} is a folder; give a file name such as "
             f"{path / ('policy' + SUFFIX[fmt])}."
         )
     path.parent.mkdir(parents=True, exist_ok=True)
-    obs = sample_observations(obs_space, policy, batch, seed)
-    with torch.no_grad():
-        reference = policy.deterministic_action(torch.from_numpy(obs)).numpy()  # what evaluate acts on
-    inputs: tuple[np.ndarray, ...] = (obs,)
-    references = [reference]
-    if spec:
-        prev_action, episode_start = sample_filter_inputs(action_space, np.clip(reference, low32, high32), seed)
-        inputs = (obs, prev_action, episode_start)
-        references = [filtered_reference(spec, action_space, reference, prev_action, episode_start), reference]
+    return path
+
+
+def _check_rows(graph: _Graph, batch: int, seed: int) -> tuple[tuple[np.ndarray, ...], list]:
+    """The check's inputs (``obs``; with a filter also ``prev_action, episode_start``) and what
+    each output of the graph should be on them: the Python policy (and ``ActionFilter``)."""
+    obs = sample_observations(graph.obs_space, graph.policy, batch, seed)
+    with torch.no_grad():  # what evaluate acts on
+        reference = graph.policy.deterministic_action(torch.from_numpy(obs)).numpy()
+    if not graph.spec:
+        return (obs,), [reference]
+    clipped = np.clip(reference, graph.low, graph.high)
+    prev_action, episode_start = sample_filter_inputs(graph.action_space, clipped, seed)
+    filtered = filtered_reference(graph.spec, graph.action_space, reference, prev_action,
+                                  episode_start)
+    return (obs, prev_action, episode_start), [filtered, reference]
+
+
+def _write(module: nn.Module, inputs: tuple[np.ndarray, ...], path: Path, fmt: Format,
+           algo: str) -> None:
+    """Export ``module`` to ``path``; an exporter's failure as one sentence."""
     # Not a batch of 1: torch.export specializes sizes 0 and 1, which would fix the batch axis.
     example = tuple(torch.from_numpy(x[:4]) for x in inputs)
     try:
@@ -406,56 +478,60 @@ def export_policy(
     except Exception as exc:  # an exporter's failure names an operator or a traced value
         first_line = (str(exc).splitlines() or [""])[0]
         raise HelmsmanError(
-            f"{fmt} export of the {run.algo.upper()} policy failed "
+            f"{fmt} export of the {algo.upper()} policy failed "
             f"({type(exc).__name__}: {first_line}); try the other --format."
         ) from None
 
-    # CHECK: the file as the robot side will load it, against the Python policy (and filter).
-    exported = load_exported(path, fmt, all_outputs=True)(*inputs)
-    max_abs_diff = max(float(np.abs(e.astype(np.float64) - r).max()) for e, r in zip(exported, references, strict=True))
-    in_bounds = all(bool(((e >= low32) & (e <= high32)).all()) for e in exported)
 
-    result = ExportResult(
-        path=path, sidecar=sidecar_path(path), format=fmt, algo=run.algo, env_id=run.env_id,
-        step=run.step, batch=batch, max_abs_diff=max_abs_diff, in_bounds=in_bounds, action_filter=spec,
-    )
-    obs_dim, action_dim = int(obs_space.shape[0]), int(action_space.shape[0])
-    input_specs = [_tensor(INPUT_NAME, ["batch", obs_dim], "raw observations, as the environment returns them")]
-    output_specs = [_tensor(OUTPUT_NAME, ["batch", action_dim],
-                            "deterministic actions in the environment's units, inside [low, high]"
-                            + (f", after the action filter {spec}" if spec else ""))]
+def _io_specs(spec: str, obs_dim: int, action_dim: int) -> tuple[list[dict], list[dict]]:
+    """The contract's inputs and outputs: names, shapes and meanings."""
+    inputs = [_tensor(INPUT_NAME, ["batch", obs_dim],
+                      "raw observations, as the environment returns them")]
+    outputs = [_tensor(OUTPUT_NAME, ["batch", action_dim],
+                       "deterministic actions in the environment's units, inside [low, high]"
+                       + (f", after the action filter {spec}" if spec else ""))]
     if spec:
-        input_specs += [
+        inputs += [
             _tensor(PREV_NAME, ["batch", action_dim],
                     f"the {OUTPUT_NAME} output of the step before, in the environment's units"),
-            _tensor(START_NAME, ["batch", 1], "1.0 on an episode's first step (no filtering), else 0.0"),
+            _tensor(START_NAME, ["batch", 1],
+                    "1.0 on an episode's first step (no filtering), else 0.0"),
         ]
-        output_specs.append(_tensor(RAW_NAME, ["batch", action_dim],
-                                    "the policy's deterministic actions before the filter, inside [low, high]"))
-    contract: dict[str, Any] = {
-        "format": fmt,
-        "file": path.name,
-        "algo": run.algo,
-        "env_id": run.env_id,
-        "step": run.step,
+        outputs.append(_tensor(RAW_NAME, ["batch", action_dim],
+                               "the policy's deterministic actions before the filter, "
+                               "inside [low, high]"))
+    return inputs, outputs
+
+
+def _contract(result: ExportResult, graph: _Graph, checkpoint: str) -> dict[str, Any]:
+    """The sidecar ``NAME.json``: what the file takes and returns, and what its check found."""
+    obs_dim, action_dim = int(graph.obs_space.shape[0]), int(graph.action_space.shape[0])
+    spec = graph.spec
+    input_specs, output_specs = _io_specs(spec, obs_dim, action_dim)
+    norm = getattr(graph.policy, "obs_norm", None)
+    against = "ActionFilter on the Python policy's actions" if spec else "the Python policy"
+    return {
+        "format": result.format,
+        "file": result.path.name,
+        "algo": result.algo,
+        "env_id": result.env_id,
+        "step": result.step,
         "checkpoint": checkpoint,
         "obs_dim": obs_dim,
         "action_dim": action_dim,
-        "low": low32.astype(np.float64).tolist(),
-        "high": high32.astype(np.float64).tolist(),
+        "low": graph.low.astype(np.float64).tolist(),
+        "high": graph.high.astype(np.float64).tolist(),
         "input": input_specs[0],
         "output": output_specs[0],
         "inputs": input_specs,
         "outputs": output_specs,
         "action_filter": _filter_contract(spec) if spec else None,
-        "obs_normalization": bool(getattr(getattr(policy, "obs_norm", None), "enabled", False)),
+        "obs_normalization": bool(getattr(norm, "enabled", False)),
         "torch_version": torch.__version__,
-        **({"opset": ONNX_OPSET} if fmt == "onnx" else {}),
-        "check": {"batch": batch, "max_abs_diff": max_abs_diff, "in_bounds": in_bounds,
-                  "against": "ActionFilter on the Python policy's actions" if spec else "the Python policy"},
+        **({"opset": ONNX_OPSET} if result.format == "onnx" else {}),
+        "check": {"batch": result.batch, "max_abs_diff": result.max_abs_diff,
+                  "in_bounds": result.in_bounds, "against": against},
     }
-    result.sidecar.write_text(json.dumps(contract, indent=2) + "\n")
-    return result
 
 
 def describe(result: ExportResult) -> str:
@@ -472,9 +548,9 @@ def describe(result: ExportResult) -> str:
     rows = "observations"
     if result.action_filter:
         lines.append(
-            f"Inputs {INPUT_NAME}, {PREV_NAME} (its own {OUTPUT_NAME} of the step before) and {START_NAME} "
-            f"(1 on an episode's first step, which passes unfiltered); outputs {OUTPUT_NAME} (filtered) "
-            f"and {RAW_NAME}."
+            f"Inputs {INPUT_NAME}, {PREV_NAME} (its own {OUTPUT_NAME} of the step before) and "
+            f"{START_NAME} (1 on an episode's first step, which passes unfiltered); outputs "
+            f"{OUTPUT_NAME} (filtered) and {RAW_NAME}."
         )
         rows = f"({INPUT_NAME}, {PREV_NAME}, {START_NAME}) rows against ActionFilter"
     lines.append(
