@@ -43,7 +43,9 @@ def machine() -> str:
 
 def git_rev() -> str:
     try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+        return subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+        ).stdout.strip()
     except OSError:
         return "?"
 
@@ -64,7 +66,12 @@ class SB3Policy:
 
 def write_json(path: str | os.PathLike, payload: dict) -> None:
     """``payload`` with the date, machine and commit, written atomically as indented JSON."""
-    payload = {"date": date.today().isoformat(), "machine": machine(), "commit": git_rev(), **payload}
+    payload = {
+        "date": date.today().isoformat(),
+        "machine": machine(),
+        "commit": git_rev(),
+        **payload,
+    }
     atomic_write(path, json.dumps(payload, indent=2, default=str))
 
 
@@ -100,8 +107,9 @@ def per_second(fn: Callable[[], object], count: int, device: torch.device | str 
     return count / (time.perf_counter() - t0)
 
 
-def interleave(runners: dict[str, Callable[[], float]], reps: int,
-               label: str = "") -> dict[str, list[float]]:
+def interleave(
+    runners: dict[str, Callable[[], float]], reps: int, label: str = ""
+) -> dict[str, list[float]]:
     """Call every runner once per repetition, in turn (A, B, A, B, ...), so that a change in the
     machine's load hits both alike; returns ``{name: [value per repetition]}``."""
     values: dict[str, list[float]] = {name: [] for name in runners}
@@ -120,18 +128,24 @@ def median(values: Sequence[float]) -> float:
 # -- learning curves -------------------------------------------------------------------------------
 def sweep_curves(result: Any, metric: str = "eval/return") -> dict[int, dict[str, Any]]:
     """Per seed of a one-setting :func:`helmsman.sweep.sweep`: the metric's curve read from the
-    trial's run folder, the trial's wall time (its last session's, when it was resumed) and folder."""
+    trial's run folder, the trial's wall time (its last session's, when it was resumed) and
+    folder."""
     from helmsman.metrics import read_metrics
 
     if result.failed:
         first = result.trials[result.failed[0]]
-        raise HelmsmanError(f"{len(result.failed)} trial(s) did not complete ({result.failed[0]}: "
-                            f"{first['status']}, {first['error']}); see {result.out}/sweep.json.")
+        raise HelmsmanError(
+            f"{len(result.failed)} trial(s) did not complete ({result.failed[0]}: "
+            f"{first['status']}, {first['error']}); see {result.out}/sweep.json."
+        )
     out = {}
     for entry in result.trials.values():
         run_dir = result.out / entry["run_dir"]
-        out[entry["seed"]] = {"curve": read_metrics(run_dir)[metric], "wall_s": entry["wall_s"],
-                              "run_dir": str(run_dir)}
+        out[entry["seed"]] = {
+            "curve": read_metrics(run_dir)[metric],
+            "wall_s": entry["wall_s"],
+            "run_dir": str(run_dir),
+        }
     return out
 
 
@@ -141,8 +155,11 @@ def first_reaching(curve: list[tuple[int, float]], threshold: float) -> int | No
 
 
 def first_reach_summary(runs: list[dict]) -> str:
-    """``"median, max"`` of the runs' ``first_step_at_threshold``, or how many seeds never got there."""
-    reached = [r["first_step_at_threshold"] for r in runs if r["first_step_at_threshold"] is not None]
+    """``"median, max"`` of the runs' ``first_step_at_threshold``, or how many seeds never got
+    there."""
+    reached = [
+        r["first_step_at_threshold"] for r in runs if r["first_step_at_threshold"] is not None
+    ]
     if len(reached) < len(runs):
         return f"{len(runs) - len(reached)} seed(s) never"
     return f"{int(np.median(reached))}, {max(reached)}"

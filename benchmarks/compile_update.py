@@ -13,7 +13,8 @@ batches. Repetitions alternate the modes' processes. Random transitions of
 HalfCheetah's shapes (17-d observations, 6-d actions); batch 256. Compile time is printed apart.
 
     python -m benchmarks.compile_update --algo sac --width 256 --reps 3
-    python -m benchmarks.compile_update --algo crossq --width 512 --modes eager compile --precision bf16 --reps 3
+    python -m benchmarks.compile_update --algo crossq --width 512 --modes eager compile \
+        --precision bf16 --reps 3
 """
 
 from __future__ import annotations
@@ -91,7 +92,8 @@ def make_update(algo: str, width: int, mode: str) -> tuple[Callable, ReplayBuffe
 def worker(algo: str, width: int, mode: str, threads: int, updates: int, precision: str) -> None:
     """One mode in this process: compile (unless eager), time ``updates`` updates, print JSON."""
     torch.set_num_threads(threads)
-    with compile_settings(mode), autocast(precision, torch.device("cpu")):  # read when it compiles, and (compiled autograd) at every backward
+    # read when it compiles, and (compiled autograd) at every backward
+    with compile_settings(mode), autocast(precision, torch.device("cpu")):
         update, buffer, seconds = make_update(algo, width, mode)
         torch.manual_seed(1)
         batches = [buffer.sample(256) for _ in range(updates)]
@@ -109,24 +111,53 @@ def main(args: Args) -> None:
     first: dict[str, float] = {}
 
     def rate(mode: str) -> float:
-        cmd = [sys.executable, "-m", "benchmarks.compile_update", "--worker", mode, "--algo", args.algo,
-               "--width", str(args.width), "--threads", str(args.threads), "--updates", str(args.updates), "--precision", args.precision]
+        cmd = [
+            sys.executable,
+            "-m",
+            "benchmarks.compile_update",
+            "--worker",
+            mode,
+            "--algo",
+            args.algo,
+            "--width",
+            str(args.width),
+            "--threads",
+            str(args.threads),
+            "--updates",
+            str(args.updates),
+            "--precision",
+            args.precision,
+        ]
         done = subprocess.run(cmd, capture_output=True, text=True, check=False)
         if done.returncode != 0:
-            raise HelmsmanError(f"the {mode} worker failed: {done.stderr.strip().splitlines()[-1:]}")
+            raise HelmsmanError(
+                f"the {mode} worker failed: {done.stderr.strip().splitlines()[-1:]}"
+            )
         result = json.loads(done.stdout.strip().splitlines()[-1])
         first.setdefault(mode, result["first"])
         return result["rate"]
 
-    values = interleave({m: (lambda m=m: rate(m)) for m in args.modes}, args.reps,
-                        f"{args.algo} width {args.width} {args.precision}")
+    values = interleave(
+        {m: (lambda m=m: rate(m)) for m in args.modes},
+        args.reps,
+        f"{args.algo} width {args.width} {args.precision}",
+    )
     base = median(values["eager"]) if "eager" in values else None
     for mode, v in values.items():
         ratio = f" ({median(v) / base:.2f}x eager)" if base else ""
-        print(f"{args.algo} width {args.width}, {args.precision}, {args.threads} thread(s), {mode}: {median(v):.1f} updates/s{ratio}; "
-              f"first 5 updates {first[mode]:.1f} s (compilation, first run)")
+        print(
+            f"{args.algo} width {args.width}, {args.precision}, {args.threads} thread(s), {mode}: "
+            f"{median(v):.1f} updates/s{ratio}; "
+            f"first 5 updates {first[mode]:.1f} s (compilation, first run)"
+        )
 
 
 if __name__ == "__main__":
     cli = tyro.cli(Args)
-    run_main(lambda: worker(cli.algo, cli.width, cli.worker, cli.threads, cli.updates, cli.precision) if cli.worker else main(cli))
+    run_main(
+        lambda: (
+            worker(cli.algo, cli.width, cli.worker, cli.threads, cli.updates, cli.precision)
+            if cli.worker
+            else main(cli)
+        )
+    )

@@ -15,7 +15,8 @@ this project's 2-core CPU cannot pay (an update's cost there grows linearly with
 RESULTS.md, "Large batches on CPU") but may where a GPU makes large batches nearly free.
 
     python -m benchmarks.gpu --steps 20000 --algos sac crossq --precision float32 bf16
-    python -m benchmarks.gpu --steps 20000 --algos sac --precision bf16 --compile False True --recipes default many-envs
+    python -m benchmarks.gpu --steps 20000 --algos sac --precision bf16 --compile False True \
+        --recipes default many-envs
 """
 
 from __future__ import annotations
@@ -66,20 +67,45 @@ class Args:
 def main() -> None:
     args = tyro.cli(Args, description=__doc__, prog="python -m benchmarks.gpu")
     if args.device.startswith("cuda") and not torch.cuda.is_available():
-        raise HelmsmanError("this machine has no CUDA GPU that torch can see; run it where one is, or pass --device cpu.")
+        raise HelmsmanError(
+            "this machine has no CUDA GPU that torch can see; run it where one is, or pass "
+            "--device cpu."
+        )
     print(machine(), flush=True)
     out, rows, results = Path(args.out), [], {}
     unknown = sorted(set(args.recipes) - set(RECIPES))
     if unknown:
         raise HelmsmanError(f"unknown recipe(s) {unknown}; pick from {list(RECIPES)}.")
-    runs = [(a, p, c, r) for a in args.algos for p in args.precision for c in args.compile for r in args.recipes]
+    runs = [
+        (a, p, c, r)
+        for a in args.algos
+        for p in args.precision
+        for c in args.compile
+        for r in args.recipes
+    ]
     for algo, precision, compiled, recipe in runs:
-        name = f"{algo}-{precision}" + ("-compile" if compiled else "") + ("" if recipe == "default" else f"-{recipe}")
+        name = (
+            f"{algo}-{precision}"
+            + ("-compile" if compiled else "")
+            + ("" if recipe == "default" else f"-{recipe}")
+        )
         spec = get(algo)
-        cfg = spec.make_config(args.env, steps=args.steps, seed=args.seed, device=args.device, precision=precision,
-                               learning_starts=args.learning_starts, eval_every=args.eval_every, eval_episodes=5,
-                               log_every=1_000, run_dir=str(out / name), tensorboard=False, progress=False,
-                               compile=compiled, **RECIPES[recipe])
+        cfg = spec.make_config(
+            args.env,
+            steps=args.steps,
+            seed=args.seed,
+            device=args.device,
+            precision=precision,
+            learning_starts=args.learning_starts,
+            eval_every=args.eval_every,
+            eval_episodes=5,
+            log_every=1_000,
+            run_dir=str(out / name),
+            tensorboard=False,
+            progress=False,
+            compile=compiled,
+            **RECIPES[recipe],
+        )
         t0 = time.perf_counter()
         spec.train(cfg)
         wall = time.perf_counter() - t0
@@ -87,12 +113,39 @@ def main() -> None:
         sps = [v for s, v in metrics["time/sps"] if s > args.learning_starts + cfg.log_every]
         curve = metrics["eval/return"]
         results[name] = {"sps_updating": float(np.median(sps)), "wall_s": wall, "curve": curve}
-        rows.append([algo, precision, "yes" if compiled else "no", recipe, f"{np.median(sps):.0f}", f"{wall:.0f}",
-                     ", ".join(f"{v:.0f}" for _, v in curve)])
-        print(f"{name}: {np.median(sps):.0f} env steps/s while updating, {wall:.0f} s, returns {curve}", flush=True)
-        write_json(out / "gpu.json", {"benchmark": "gpu", "args": args_record(args), "results": results})
-    print(markdown_table(["algorithm", "precision", "compile", "recipe", "env steps/s (updating, median)", "wall s",
-                          f"eval return every {args.eval_every:,} steps"], rows))
+        rows.append(
+            [
+                algo,
+                precision,
+                "yes" if compiled else "no",
+                recipe,
+                f"{np.median(sps):.0f}",
+                f"{wall:.0f}",
+                ", ".join(f"{v:.0f}" for _, v in curve),
+            ]
+        )
+        print(
+            f"{name}: {np.median(sps):.0f} env steps/s while updating, {wall:.0f} s, returns "
+            f"{curve}",
+            flush=True,
+        )
+        write_json(
+            out / "gpu.json", {"benchmark": "gpu", "args": args_record(args), "results": results}
+        )
+    print(
+        markdown_table(
+            [
+                "algorithm",
+                "precision",
+                "compile",
+                "recipe",
+                "env steps/s (updating, median)",
+                "wall s",
+                f"eval return every {args.eval_every:,} steps",
+            ],
+            rows,
+        )
+    )
 
 
 if __name__ == "__main__":

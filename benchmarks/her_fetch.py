@@ -63,9 +63,18 @@ def run_helmsman(args: Args, seed: int, run_dir: Path) -> dict:
     import helmsman
 
     t0 = time.perf_counter()
-    helmsman.train("sac", args.env, steps=args.steps, seed=seed, run_dir=str(run_dir), eval_every=args.eval_every,
-                   eval_episodes=args.eval_episodes, threads=args.threads, tensorboard=False,
-                   resume=(run_dir / "config.json").exists())
+    helmsman.train(
+        "sac",
+        args.env,
+        steps=args.steps,
+        seed=seed,
+        run_dir=str(run_dir),
+        eval_every=args.eval_every,
+        eval_episodes=args.eval_episodes,
+        threads=args.threads,
+        tensorboard=False,
+        resume=(run_dir / "config.json").exists(),
+    )
     return {"curve": read_metrics(run_dir)["eval/success_rate"], "wall_s": time.perf_counter() - t0}
 
 
@@ -78,9 +87,12 @@ def run_sb3(args: Args, seed: int) -> dict:
         raise HelmsmanError(f"{args.env} has no HER preset in helmsman; use a Fetch task.")
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
-    # SB3 reads the Dict observations itself; VecNormalize is RL Zoo's `normalize` (observations only)
+    # SB3 reads the Dict observations itself; VecNormalize is RL Zoo's `normalize` (observations
+    # only)
     raw = DummyVecEnv([lambda: EnvRef(args.env)._make(None)])
-    vec = VecNormalize(raw, norm_obs=True, norm_reward=False, clip_obs=10.0) if cfg.norm_obs else raw
+    vec = (
+        VecNormalize(raw, norm_obs=True, norm_reward=False, clip_obs=10.0) if cfg.norm_obs else raw
+    )
     eval_env = EnvRef(args.env).make()  # evaluated as helmsman evaluates: on the flat vector
     layout = dict_layout(eval_env).layout
     curve: list[tuple[int, float]] = []
@@ -95,17 +107,34 @@ def run_sb3(args: Args, seed: int) -> dict:
     class Eval(BaseCallback):
         def _on_step(self) -> bool:
             if self.num_timesteps % args.eval_every == 0:
-                r = evaluate_policy(FlatView(self.model), eval_env, args.eval_episodes, seed + EVAL_SEED_OFFSET)
+                r = evaluate_policy(
+                    FlatView(self.model), eval_env, args.eval_episodes, seed + EVAL_SEED_OFFSET
+                )
                 curve.append((self.num_timesteps, r["success_rate"]))
             return True
 
     with torch_threads(args.threads):
-        model = SAC("MultiInputPolicy", vec, learning_rate=cfg.actor_lr, buffer_size=cfg.buffer_size,
-                    learning_starts=cfg.learning_starts, batch_size=cfg.batch_size, tau=cfg.tau, gamma=cfg.gamma,
-                    train_freq=1, gradient_steps=int(cfg.utd_ratio), ent_coef="auto", seed=seed, device="cpu",
-                    replay_buffer_class=HerReplayBuffer,
-                    replay_buffer_kwargs=dict(n_sampled_goal=cfg.her_k, goal_selection_strategy=cfg.her_strategy),
-                    policy_kwargs=dict(net_arch=list(cfg.hidden), n_critics=cfg.n_critics), verbose=0)
+        model = SAC(
+            "MultiInputPolicy",
+            vec,
+            learning_rate=cfg.actor_lr,
+            buffer_size=cfg.buffer_size,
+            learning_starts=cfg.learning_starts,
+            batch_size=cfg.batch_size,
+            tau=cfg.tau,
+            gamma=cfg.gamma,
+            train_freq=1,
+            gradient_steps=int(cfg.utd_ratio),
+            ent_coef="auto",
+            seed=seed,
+            device="cpu",
+            replay_buffer_class=HerReplayBuffer,
+            replay_buffer_kwargs=dict(
+                n_sampled_goal=cfg.her_k, goal_selection_strategy=cfg.her_strategy
+            ),
+            policy_kwargs=dict(net_arch=list(cfg.hidden), n_critics=cfg.n_critics),
+            verbose=0,
+        )
         t0 = time.perf_counter()
         model.learn(total_timesteps=args.steps, callback=Eval())
     return {"curve": curve, "wall_s": time.perf_counter() - t0}
@@ -119,7 +148,8 @@ def main() -> None:
     out = Path(args.out or f"benchmarks/out/her-{args.env}.json")
     previous = json.loads(out.read_text()) if out.exists() and not args.force else {}
     settings = {k: v for k, v in args_record(args).items() if k not in ("seeds", "libs", "force")}
-    same = {k: previous.get("args", {}).get(k) for k in settings} == settings  # else the old runs are not comparable
+    # else the old runs are not comparable
+    same = {k: previous.get("args", {}).get(k) for k in settings} == settings
     results: dict[str, dict[str, dict]] = previous.get("results", {}) if same else {}
     for seed in parse_seeds(args.seeds):
         for lib in libs:
@@ -127,10 +157,18 @@ def main() -> None:
                 continue
             run_dir = out.with_suffix("") / f"helmsman-seed{seed}"
             r = run_helmsman(args, seed, run_dir) if lib == "helmsman" else run_sb3(args, seed)
-            r["first_step_at_threshold"] = next((s for s, v in r["curve"] if v >= args.threshold), None)
+            r["first_step_at_threshold"] = next(
+                (s for s, v in r["curve"] if v >= args.threshold), None
+            )
             results.setdefault(lib, {})[str(seed)] = r
-            print(f"{lib:9s} seed {seed}: success {[v for _, v in r['curve']]}  wall {r['wall_s']:.0f}s", flush=True)
-            write_json(out, {"benchmark": "her_fetch", "args": args_record(args), "results": results})
+            print(
+                f"{lib:9s} seed {seed}: success {[v for _, v in r['curve']]}  wall "
+                f"{r['wall_s']:.0f}s",
+                flush=True,
+            )
+            write_json(
+                out, {"benchmark": "her_fetch", "args": args_record(args), "results": results}
+            )
 
     rows = []
     for lib in libs:
@@ -140,11 +178,28 @@ def main() -> None:
         finals = np.array([r["curve"][-1][1] for r in runs])
         reached = [r["first_step_at_threshold"] for r in runs]
         first = ", ".join("never" if s is None else f"{s:,}" for s in reached)
-        rows.append([lib, len(runs), f"{finals.mean():.2f} +- {finals.std():.2f}", first,
-                     f"{np.median([r['wall_s'] for r in runs]):.0f}"])
+        rows.append(
+            [
+                lib,
+                len(runs),
+                f"{finals.mean():.2f} +- {finals.std():.2f}",
+                first,
+                f"{np.median([r['wall_s'] for r in runs]):.0f}",
+            ]
+        )
     print(f"\nSAC + HER on {args.env}, {args.steps:,} steps\n")
-    print(markdown_table(["library", "seeds", "final success rate (mean +- std)",
-                          f"first step with success >= {args.threshold} (per seed)", "wall s / run (median)"], rows))
+    print(
+        markdown_table(
+            [
+                "library",
+                "seeds",
+                "final success rate (mean +- std)",
+                f"first step with success >= {args.threshold} (per seed)",
+                "wall s / run (median)",
+            ],
+            rows,
+        )
+    )
 
 
 if __name__ == "__main__":

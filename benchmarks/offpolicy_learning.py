@@ -5,7 +5,8 @@ seeds run as a helmsman sweep (run folders in ``--sweep-dir``); runs are interle
 seed 0, SB3 seed 0, helmsman seed 1, ...), or all side by side with ``--parallel``.
 
     python -m benchmarks.offpolicy_learning --algo td3 --env Pendulum-v1 --seeds 0-2 --steps 15000
-    python -m benchmarks.offpolicy_learning --algo td3 --env HalfCheetah-v5 --seeds 0 --steps 100000 \
+    python -m benchmarks.offpolicy_learning --algo td3 --env HalfCheetah-v5 --seeds 0 --steps \
+        100000 \
         --eval-every 10000 --eval-episodes 5 --parallel
 """
 
@@ -73,14 +74,26 @@ class Args:
 
 def run_helmsman(args: Args, seeds: Sequence[int], threads: int, sweep_dir: str) -> dict[int, dict]:
     """helmsman's runs of ``seeds`` as one sweep (a local Ray, one trial per seed, all at once)."""
-    result = sweep(args.algo, args.env, seeds=seeds, steps=args.steps, out=sweep_dir,
-                   overrides={"eval_every": args.eval_every, "eval_episodes": args.eval_episodes,
-                              "tensorboard": False},
-                   cpus_per_trial=threads, num_cpus=threads * len(seeds))
+    result = sweep(
+        args.algo,
+        args.env,
+        seeds=seeds,
+        steps=args.steps,
+        out=sweep_dir,
+        overrides={
+            "eval_every": args.eval_every,
+            "eval_episodes": args.eval_episodes,
+            "tensorboard": False,
+        },
+        cpus_per_trial=threads,
+        num_cpus=threads * len(seeds),
+    )
     return sweep_curves(result)
 
 
-def run_sb3(algo: str, env_id: str, seed: int, steps: int, eval_every: int, episodes: int, threads: int) -> dict:
+def run_sb3(
+    algo: str, env_id: str, seed: int, steps: int, eval_every: int, episodes: int, threads: int
+) -> dict:
     from stable_baselines3 import SAC, TD3
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.noise import NormalActionNoise
@@ -92,24 +105,46 @@ def run_sb3(algo: str, env_id: str, seed: int, steps: int, eval_every: int, epis
     class Eval(BaseCallback):
         def _on_step(self) -> bool:
             if self.num_timesteps % eval_every == 0:
-                r = evaluate_policy(SB3Policy(self.model), eval_env, episodes, seed + EVAL_SEED_OFFSET)
+                r = evaluate_policy(
+                    SB3Policy(self.model), eval_env, episodes, seed + EVAL_SEED_OFFSET
+                )
                 curve.append((self.num_timesteps, r["mean_return"]))
             return True
 
     with torch_threads(threads):
         env = make_env(env_id)
-        common = dict(buffer_size=cfg.buffer_size, learning_starts=cfg.learning_starts, batch_size=cfg.batch_size,
-                      tau=cfg.tau, gamma=cfg.gamma, train_freq=1, gradient_steps=int(cfg.utd_ratio), seed=seed,
-                      device="cpu", policy_kwargs=dict(net_arch=list(cfg.hidden)), verbose=0)
+        common = dict(
+            buffer_size=cfg.buffer_size,
+            learning_starts=cfg.learning_starts,
+            batch_size=cfg.batch_size,
+            tau=cfg.tau,
+            gamma=cfg.gamma,
+            train_freq=1,
+            gradient_steps=int(cfg.utd_ratio),
+            seed=seed,
+            device="cpu",
+            policy_kwargs=dict(net_arch=list(cfg.hidden)),
+            verbose=0,
+        )
         if algo == "sac":
             model = SAC("MlpPolicy", env, learning_rate=cfg.actor_lr, ent_coef="auto", **common)
         else:
             # SB3 scales its noise to the action space; helmsman adds it on [-1, 1]: the same for
             # symmetric unit bounds (HalfCheetah), scaled by the half-range here to match elsewhere.
             half = (env.action_space.high - env.action_space.low) / 2.0
-            noise = NormalActionNoise(np.zeros(env.action_space.shape), cfg.exploration_noise * half)
-            model = TD3("MlpPolicy", env, learning_rate=cfg.actor_lr, action_noise=noise, policy_delay=cfg.policy_delay,
-                        target_policy_noise=cfg.target_noise, target_noise_clip=cfg.target_noise_clip, **common)
+            noise = NormalActionNoise(
+                np.zeros(env.action_space.shape), cfg.exploration_noise * half
+            )
+            model = TD3(
+                "MlpPolicy",
+                env,
+                learning_rate=cfg.actor_lr,
+                action_noise=noise,
+                policy_delay=cfg.policy_delay,
+                target_policy_noise=cfg.target_noise,
+                target_noise_clip=cfg.target_noise_clip,
+                **common,
+            )
         t0 = time.perf_counter()
         model.learn(total_timesteps=steps, callback=Eval())
     return {"curve": curve, "wall_s": time.perf_counter() - t0}
@@ -122,8 +157,11 @@ def main() -> None:
         raise HelmsmanError(f"unknown --libs {', '.join(unknown)}; choose from {', '.join(LIBS)}.")
     seeds = parse_seeds(args.seeds)
     threads = 1 if args.parallel and not args.threads else args.threads
-    trial_threads = threads or torch.get_num_threads()  # a sweep trial's CPUs: torch's default for 0
-    sweep_dir = args.sweep_dir or (args.out or f"benchmarks/out/{args.algo}-{args.env}.json").removesuffix(".json")
+    # a sweep trial's CPUs: torch's default for 0
+    trial_threads = threads or torch.get_num_threads()
+    sweep_dir = args.sweep_dir or (
+        args.out or f"benchmarks/out/{args.algo}-{args.env}.json"
+    ).removesuffix(".json")
     sb3_call = (args.algo, args.env)
     sb3_rest = (args.steps, args.eval_every, args.eval_episodes, threads)
     results: dict[str, dict[int, dict]] = {lib: {} for lib in libs}
@@ -133,11 +171,15 @@ def main() -> None:
             r["final"] = r["curve"][-1][1]
             r["first_step_at_threshold"] = first_reaching(r["curve"], args.threshold)
             results[lib][seed] = r
-            print(f"{lib:9s} seed {seed}: final {r['final']:8.1f}  first >= {args.threshold:.0f} at "
-                  f"{r['first_step_at_threshold']}  wall {r['wall_s']:.0f}s", flush=True)
+            print(
+                f"{lib:9s} seed {seed}: final {r['final']:8.1f}  first >= {args.threshold:.0f} at "
+                f"{r['first_step_at_threshold']}  wall {r['wall_s']:.0f}s",
+                flush=True,
+            )
 
     if args.parallel:
-        # SB3's runs are not helmsman trainings, so they get their own pool, started before the sweep.
+        # SB3's runs are not helmsman trainings, so they get their own pool, started before the
+        # sweep.
         with ProcessPoolExecutor(max(1, len(seeds) * ("sb3" in libs))) as pool:
             futures: dict[int, Future] = {}
             if "sb3" in libs:
@@ -146,7 +188,8 @@ def main() -> None:
                 done("helmsman", run_helmsman(args, seeds, trial_threads, sweep_dir))
             done("sb3", {s: f.result() for s, f in futures.items()})
     else:
-        for seed in seeds:  # interleaved; each helmsman seed is a one-trial sweep (its own local Ray)
+        # interleaved; each helmsman seed is a one-trial sweep (its own local Ray)
+        for seed in seeds:
             for lib in libs:
                 if lib == "helmsman":
                     done(lib, run_helmsman(args, [seed], trial_threads, sweep_dir))
@@ -158,15 +201,42 @@ def main() -> None:
     for lib in libs:
         rs = list(results[lib].values())
         finals = np.array([r["final"] for r in rs])
-        rows.append([lib, len(rs), f"{finals.mean():.1f} +- {finals.std():.1f}", f"{finals.min():.1f}",
-                     f"{(finals >= args.threshold).sum()}/{len(rs)}", first_reach_summary(rs),
-                     f"{np.median([r['wall_s'] for r in rs]):.0f}"])
+        rows.append(
+            [
+                lib,
+                len(rs),
+                f"{finals.mean():.1f} +- {finals.std():.1f}",
+                f"{finals.min():.1f}",
+                f"{(finals >= args.threshold).sum()}/{len(rs)}",
+                first_reach_summary(rs),
+                f"{np.median([r['wall_s'] for r in rs]):.0f}",
+            ]
+        )
     t = f"{args.threshold:.0f}"
-    print(markdown_table(["library", "seeds", "final eval return (mean +- std)", "min final", f"seeds >= {t}",
-                          f"first step >= {t} (median, max)", "wall s / run (median)"], rows))
+    print(
+        markdown_table(
+            [
+                "library",
+                "seeds",
+                "final eval return (mean +- std)",
+                "min final",
+                f"seeds >= {t}",
+                f"first step >= {t} (median, max)",
+                "wall s / run (median)",
+            ],
+            rows,
+        )
+    )
     out = args.out or f"benchmarks/out/{args.algo}-{args.env}.json"
-    write_json(out, {"benchmark": "offpolicy_learning", "args": args_record(args), "sweep_dir": sweep_dir,
-                     "results": results})
+    write_json(
+        out,
+        {
+            "benchmark": "offpolicy_learning",
+            "args": args_record(args),
+            "sweep_dir": sweep_dir,
+            "results": results,
+        },
+    )
 
 
 if __name__ == "__main__":

@@ -3,9 +3,11 @@ Stable-Baselines3 PPO and sb3-contrib TRPO with identical settings (helmsman's p
 env), plus helmsman REINFORCE's curve. Runs are interleaved (seed 0 of each library, then seed
 1, ...), one process, ``--threads`` torch threads.
 
-    python -m benchmarks.onpolicy_invpendulum --seeds 0-2 --steps 100000 --out benchmarks/out/onpolicy_invpendulum.json
+    python -m benchmarks.onpolicy_invpendulum --seeds 0-2 --steps 100000 --out \
+        benchmarks/out/onpolicy_invpendulum.json
     python -m benchmarks.onpolicy_invpendulum --env HalfCheetah-v5 --libs helmsman-ppo,sb3-ppo \
-        --seeds 0 --steps 200000 --eval-every 20000 --threshold 1500 --out benchmarks/out/ppo_halfcheetah.json
+        --seeds 0 --steps 200000 --eval-every 20000 --threshold 1500 \
+        --out benchmarks/out/ppo_halfcheetah.json
 """
 
 from __future__ import annotations
@@ -36,14 +38,24 @@ from helmsman.report import markdown_table
 from helmsman.runs import EVAL_SEED_OFFSET
 from helmsman.sweep import parse_seeds
 
-EVAL_EPISODES = 10  # every evaluation: deterministic episodes seeded 1,000,000 + i, obs statistics frozen
+# every evaluation: deterministic episodes seeded 1,000,000 + i, obs statistics frozen
+EVAL_EPISODES = 10
 
 
 def run_helmsman(algo: str, env_id: str, seed: int, steps: int, eval_every: int) -> dict:
     run_dir = tempfile.mkdtemp(prefix=f"helmsman-{algo}-")
     t0 = time.perf_counter()
-    run = helmsman.train(algo, env_id, steps=steps, seed=seed, run_dir=run_dir, eval_every=eval_every,
-                         eval_episodes=EVAL_EPISODES, tensorboard=False, device="cpu")
+    run = helmsman.train(
+        algo,
+        env_id,
+        steps=steps,
+        seed=seed,
+        run_dir=run_dir,
+        eval_every=eval_every,
+        eval_episodes=EVAL_EPISODES,
+        tensorboard=False,
+        device="cpu",
+    )
     wall = time.perf_counter() - t0
     curve = [(s, v) for s, v in run.metrics()["eval/return"]]
     shutil.rmtree(run_dir)
@@ -63,10 +75,14 @@ def run_sb3(algo: str, env_id: str, seed: int, steps: int, eval_every: int) -> d
 
     eval_env = make_env(env_id)
     curve: list[tuple[int, float]] = []
-    env = VecNormalize(DummyVecEnv([lambda: make_env(env_id)]), norm_obs=True, norm_reward=True, gamma=0.99)
+    env = VecNormalize(
+        DummyVecEnv([lambda: make_env(env_id)]), norm_obs=True, norm_reward=True, gamma=0.99
+    )
 
     def evaluate(model) -> float:  # noqa: ANN001
-        return evaluate_policy(SB3Policy(model, env), eval_env, EVAL_EPISODES, seed + EVAL_SEED_OFFSET)["mean_return"]
+        return evaluate_policy(
+            SB3Policy(model, env), eval_env, EVAL_EPISODES, seed + EVAL_SEED_OFFSET
+        )["mean_return"]
 
     class Eval(BaseCallback):
         def _on_step(self) -> bool:
@@ -74,25 +90,51 @@ def run_sb3(algo: str, env_id: str, seed: int, steps: int, eval_every: int) -> d
                 curve.append((self.num_timesteps, evaluate(self.model)))
             return True
 
-    policy_kwargs = dict(net_arch=dict(pi=[64, 64], vf=[64, 64]), activation_fn=torch.nn.Tanh, log_std_init=0.0)
+    policy_kwargs = dict(
+        net_arch=dict(pi=[64, 64], vf=[64, 64]), activation_fn=torch.nn.Tanh, log_std_init=0.0
+    )
     if algo == "ppo":
         cfg = get("ppo").make_config(env_id)
         model = SB3PPO(
-            "MlpPolicy", env, learning_rate=lambda f: cfg.lr * f, n_steps=cfg.n_steps,
-            batch_size=cfg.batch_size, n_epochs=cfg.n_epochs, gamma=cfg.gamma, gae_lambda=cfg.gae_lambda,
-            clip_range=cfg.clip_coef, ent_coef=cfg.ent_coef, vf_coef=cfg.vf_coef,
-            max_grad_norm=cfg.max_grad_norm, policy_kwargs=policy_kwargs, seed=seed, device="cpu", verbose=0,
+            "MlpPolicy",
+            env,
+            learning_rate=lambda f: cfg.lr * f,
+            n_steps=cfg.n_steps,
+            batch_size=cfg.batch_size,
+            n_epochs=cfg.n_epochs,
+            gamma=cfg.gamma,
+            gae_lambda=cfg.gae_lambda,
+            clip_range=cfg.clip_coef,
+            ent_coef=cfg.ent_coef,
+            vf_coef=cfg.vf_coef,
+            max_grad_norm=cfg.max_grad_norm,
+            policy_kwargs=policy_kwargs,
+            seed=seed,
+            device="cpu",
+            verbose=0,
         )
     else:
         from sb3_contrib import TRPO as SB3TRPO
 
         cfg = get("trpo").make_config(env_id)
         model = SB3TRPO(
-            "MlpPolicy", env, learning_rate=cfg.critic_lr, n_steps=cfg.n_steps, batch_size=cfg.batch_size,
-            gamma=cfg.gamma, gae_lambda=cfg.gae_lambda, cg_max_steps=cfg.cg_iters, cg_damping=cfg.cg_damping,
-            line_search_shrinking_factor=cfg.backtrack_coef, line_search_max_iter=cfg.backtrack_iters,
-            n_critic_updates=cfg.value_epochs, target_kl=cfg.max_kl, policy_kwargs=policy_kwargs,
-            seed=seed, device="cpu", verbose=0,
+            "MlpPolicy",
+            env,
+            learning_rate=cfg.critic_lr,
+            n_steps=cfg.n_steps,
+            batch_size=cfg.batch_size,
+            gamma=cfg.gamma,
+            gae_lambda=cfg.gae_lambda,
+            cg_max_steps=cfg.cg_iters,
+            cg_damping=cfg.cg_damping,
+            line_search_shrinking_factor=cfg.backtrack_coef,
+            line_search_max_iter=cfg.backtrack_iters,
+            n_critic_updates=cfg.value_epochs,
+            target_kl=cfg.max_kl,
+            policy_kwargs=policy_kwargs,
+            seed=seed,
+            device="cpu",
+            verbose=0,
         )
     t0 = time.perf_counter()
     model.learn(total_timesteps=steps, callback=Eval())
@@ -124,7 +166,8 @@ class Args:
     eval_every: int = 5_000
     """Env steps between evaluations (10 deterministic episodes, resets seeded 1,000,000 + i)."""
     libs: str = ",".join(RUNNERS)
-    """Comma-separated runs among helmsman-ppo, sb3-ppo, helmsman-trpo, sb3contrib-trpo, helmsman-reinforce."""
+    """Comma-separated runs among helmsman-ppo, sb3-ppo, helmsman-trpo, sb3contrib-trpo,
+    helmsman-reinforce."""
     threads: int = 1
     """Torch CPU threads for every library (1 is fastest for 64x64 networks)."""
     out: str = "benchmarks/out/onpolicy_invpendulum.json"
@@ -135,7 +178,9 @@ def main() -> None:
     args = tyro.cli(Args, description=__doc__, prog="python -m benchmarks.onpolicy_invpendulum")
     libs = args.libs.split(",")
     if unknown := sorted(set(libs) - set(RUNNERS)):
-        raise HelmsmanError(f"unknown --libs {', '.join(unknown)}; choose from {', '.join(RUNNERS)}.")
+        raise HelmsmanError(
+            f"unknown --libs {', '.join(unknown)}; choose from {', '.join(RUNNERS)}."
+        )
     for lib in libs:  # a bad env or a broken algorithm fails before the first run
         get(RUNNERS[lib][1]).make_config(args.env)
     results: dict[str, dict[int, dict]] = {lib: {} for lib in libs}
@@ -147,22 +192,50 @@ def main() -> None:
                 r["final"] = r["curve"][-1][1]
                 r["first_step_at_threshold"] = first_reaching(r["curve"], args.threshold)
                 results[lib][seed] = r
-                print(f"{lib:19s} seed {seed}: final {r['final']:7.1f}  first >= {args.threshold:.0f} at "
-                      f"{r['first_step_at_threshold']}  wall {r['wall_s']:.0f}s  {r['sps']:.0f} steps/s", flush=True)
+                print(
+                    f"{lib:19s} seed {seed}: final {r['final']:7.1f}  first >= "
+                    f"{args.threshold:.0f} at "
+                    f"{r['first_step_at_threshold']}  wall {r['wall_s']:.0f}s  {r['sps']:.0f} "
+                    "steps/s",
+                    flush=True,
+                )
 
     rows = []
     for lib in libs:
         rs = list(results[lib].values())
         finals = np.array([r["final"] for r in rs])
         n_reached = sum(r["first_step_at_threshold"] is not None for r in rs)
-        rows.append([lib, len(rs), f"{finals.mean():.1f} +- {finals.std():.1f}", f"{n_reached}/{len(rs)}",
-                     first_reach_summary(rs), f"{np.median([r['wall_s'] for r in rs]):.0f}",
-                     f"{np.median([r['sps'] for r in rs]):.0f}"])
+        rows.append(
+            [
+                lib,
+                len(rs),
+                f"{finals.mean():.1f} +- {finals.std():.1f}",
+                f"{n_reached}/{len(rs)}",
+                first_reach_summary(rs),
+                f"{np.median([r['wall_s'] for r in rs]):.0f}",
+                f"{np.median([r['sps'] for r in rs]):.0f}",
+            ]
+        )
     t = f"{args.threshold:.0f}"
-    print("\n" + markdown_table(["library", "seeds", "final eval return (mean +- std)", f"seeds reaching {t}",
-                                 f"first step >= {t} (median, max)", "wall s / run (median)", "steps/s (median)"],
-                                rows))
-    write_json(args.out, {"benchmark": "onpolicy_invpendulum", "args": args_record(args), "results": results})
+    print(
+        "\n"
+        + markdown_table(
+            [
+                "library",
+                "seeds",
+                "final eval return (mean +- std)",
+                f"seeds reaching {t}",
+                f"first step >= {t} (median, max)",
+                "wall s / run (median)",
+                "steps/s (median)",
+            ],
+            rows,
+        )
+    )
+    write_json(
+        args.out,
+        {"benchmark": "onpolicy_invpendulum", "args": args_record(args), "results": results},
+    )
 
 
 if __name__ == "__main__":

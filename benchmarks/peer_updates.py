@@ -46,11 +46,20 @@ class Args:
 
 def transitions(n: int = 5_000, seed: int = 0) -> list[tuple]:
     rng = np.random.default_rng(seed)
-    return [(rng.normal(size=17).astype(np.float32), rng.uniform(-1, 1, 6).astype(np.float32), float(rng.normal()),
-             rng.normal(size=17).astype(np.float32)) for _ in range(n)]
+    return [
+        (
+            rng.normal(size=17).astype(np.float32),
+            rng.uniform(-1, 1, 6).astype(np.float32),
+            float(rng.normal()),
+            rng.normal(size=17).astype(np.float32),
+        )
+        for _ in range(n)
+    ]
 
 
-def helmsman_runner(algo: str, precision: str, data: list[tuple], updates: int, compiled: bool = False):
+def helmsman_runner(
+    algo: str, precision: str, data: list[tuple], updates: int, compiled: bool = False
+):
     cfg = helmsman_config(Job("helmsman", algo, ENV, 0), 100_000, 10_000, Path("unused"))
     torch.manual_seed(0)
     built = get_spec(algo).build(cfg, 17, 6, -np.ones(6), np.ones(6), torch.device("cpu"))
@@ -102,17 +111,26 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     data = transitions()
     peer = "sb3-contrib" if args.algo == "crossq" else "SB3"
-    runners = {"helmsman float32": helmsman_runner(args.algo, "float32", data, args.updates),
-               "helmsman bf16": helmsman_runner(args.algo, "bf16", data, args.updates),
-               peer: sb3_runner(args.algo, data, args.updates)}
+    runners = {
+        "helmsman float32": helmsman_runner(args.algo, "float32", data, args.updates),
+        "helmsman bf16": helmsman_runner(args.algo, "bf16", data, args.updates),
+        peer: sb3_runner(args.algo, data, args.updates),
+    }
     if args.compile:
-        runners["helmsman f32 compile"] = helmsman_runner(args.algo, "float32", data, args.updates, compiled=True)
-        runners["helmsman bf16 compile"] = helmsman_runner(args.algo, "bf16", data, args.updates, compiled=True)
+        runners["helmsman f32 compile"] = helmsman_runner(
+            args.algo, "float32", data, args.updates, compiled=True
+        )
+        runners["helmsman bf16 compile"] = helmsman_runner(
+            args.algo, "bf16", data, args.updates, compiled=True
+        )
     values = interleave(runners, args.reps, args.algo)
     rates = {k: median(v) for k, v in values.items()}
     print(f"\n{machine()}; {args.algo} on {ENV} shapes, batch 256, {args.threads} thread(s)")
     for name, rate in rates.items():
-        print(f"{name:22s} {rate:7.1f} updates/s  {1e3 / rate:6.2f} ms/update  {rate / rates[peer]:.2f}x {peer}")
+        print(
+            f"{name:22s} {rate:7.1f} updates/s  {1e3 / rate:6.2f} ms/update  "
+            f"{rate / rates[peer]:.2f}x {peer}"
+        )
 
 
 if __name__ == "__main__":

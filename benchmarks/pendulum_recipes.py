@@ -5,7 +5,8 @@ A recipe is an algorithm, a preset and ``--set`` overrides. The seeds run as a h
 (Ray trials, ``--jobs`` at a time, one torch thread each) whose run folders stay in
 ``--sweep-dir``: the same command again resumes it or, when complete, only reports.
 
-    python -m benchmarks.pendulum_recipes --algo sac --preset pendulum-droq --seeds 0-4 --steps 5000 --jobs 2
+    python -m benchmarks.pendulum_recipes --algo sac --preset pendulum-droq --seeds 0-4 --steps \
+        5000 --jobs 2
 """
 
 from __future__ import annotations
@@ -39,7 +40,8 @@ class Args:
     jobs: int = 2
     """Seeds trained at a time, one process and one torch thread each."""
     set: tuple[str, ...] = ()
-    """FIELD=VALUE config overrides on top of the preset, read as the field's type: --set utd_ratio=2 learning_starts=500."""
+    """FIELD=VALUE config overrides on top of the preset, read as the field's type: --set
+    utd_ratio=2 learning_starts=500."""
     out: str = ""
     """JSON path (default: benchmarks/out/pendulum-ALGO-PRESET[-FIELDVALUE...].json)."""
     sweep_dir: str = ""
@@ -56,8 +58,16 @@ def main() -> None:
     out = args.out or f"benchmarks/out/pendulum-{args.algo}-{args.preset}{tag}.json"
     sweep_dir = args.sweep_dir or out.removesuffix(".json")
 
-    result = sweep(args.algo, ENV, seeds=args.seeds, overrides={**EVALUATION, **texts}, steps=args.steps,
-                   preset=args.preset, out=sweep_dir, num_cpus=args.jobs)
+    result = sweep(
+        args.algo,
+        ENV,
+        seeds=args.seeds,
+        overrides={**EVALUATION, **texts},
+        steps=args.steps,
+        preset=args.preset,
+        out=sweep_dir,
+        num_cpus=args.jobs,
+    )
     results = dict(sorted(sweep_curves(result).items()))
 
     extra = "".join(f" {k}={format_value(v)}" for k, v in typed.items())
@@ -67,15 +77,41 @@ def main() -> None:
         later = [v for s, v in r["curve"] if s >= FROM_STEP]
         r["min_from_2k"] = min(later) if later else None  # None: the run ended before 2k
         holds.append(r["min_from_2k"] is not None and r["min_from_2k"] >= THRESHOLD)
-        rows.append([seed, ", ".join(f"{v:.0f}" for _, v in r["curve"]),
-                     "-" if r["min_from_2k"] is None else f"{r['min_from_2k']:.1f}",
-                     "yes" if holds[-1] else "no", f"{r['wall_s']:.0f}"])
-    print(markdown_table(["seed", "eval return at 1k, 2k, ...", "min from 2k on", "holds >= -200 from 2k",
-                          "wall s"], rows))
+        rows.append(
+            [
+                seed,
+                ", ".join(f"{v:.0f}" for _, v in r["curve"]),
+                "-" if r["min_from_2k"] is None else f"{r['min_from_2k']:.1f}",
+                "yes" if holds[-1] else "no",
+                f"{r['wall_s']:.0f}",
+            ]
+        )
+    print(
+        markdown_table(
+            [
+                "seed",
+                "eval return at 1k, 2k, ...",
+                "min from 2k on",
+                "holds >= -200 from 2k",
+                "wall s",
+            ],
+            rows,
+        )
+    )
     finals = np.array([r["curve"][-1][1] for r in results.values()])
-    print(f"\nseeds holding: {sum(holds)}/{len(holds)}; final {finals.mean():.1f} +- {finals.std():.1f}")
-    write_json(out, {"benchmark": "pendulum_recipes", "args": args_record(args), "sweep_dir": str(result.out),
-                     "results": results})
+    print(
+        f"\nseeds holding: {sum(holds)}/{len(holds)}; final {finals.mean():.1f} +- "
+        f"{finals.std():.1f}"
+    )
+    write_json(
+        out,
+        {
+            "benchmark": "pendulum_recipes",
+            "args": args_record(args),
+            "sweep_dir": str(result.out),
+            "results": results,
+        },
+    )
     print(f"wrote {out}; run folders in {result.out}")
 
 

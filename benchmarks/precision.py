@@ -1,11 +1,13 @@
-"""Does bfloat16 change what is learned? The same runs at --precision float32 and bf16, side by side.
+"""Does bfloat16 change what is learned? The same runs at --precision float32 and bf16, side by
+side.
 
 For each seed: one run per precision (interleaved), its evaluation curve and wall time; then, on a
 batch from the float32 run's replay buffer, the bf16 Q-values of its final critic against float32
 and float64 (``q_rel_err``: max |Q_bf16 - Q_f64| / mean |Q_f64|).
 
     python -m benchmarks.precision --algo sac --env Pendulum-v1 --seeds 0-2 --steps 10000
-    python -m benchmarks.precision --algo crossq --env HalfCheetah-v5 --seeds 0 --steps 100000 --eval-every 10000
+    python -m benchmarks.precision --algo crossq --env HalfCheetah-v5 --seeds 0 --steps 100000 \
+        --eval-every 10000
 """
 
 from __future__ import annotations
@@ -65,8 +67,11 @@ def q_error(run_dir: Path, spec, cfg) -> dict[str, float]:  # noqa: ANN001
             q16 = critic(batch.obs, batch.action)
         q64 = critic.double()(batch.obs.double(), batch.action.double())
     scale = q64.abs().mean().item()
-    return {"q_rel_err_bf16": (q16 - q64).abs().max().item() / scale,
-            "q_rel_err_float32": (q32 - q64).abs().max().item() / scale, "q_mean": q64.mean().item()}
+    return {
+        "q_rel_err_bf16": (q16 - q64).abs().max().item() / scale,
+        "q_rel_err_float32": (q32 - q64).abs().max().item() / scale,
+        "q_mean": q64.mean().item(),
+    }
 
 
 def main() -> None:
@@ -77,25 +82,58 @@ def main() -> None:
     for seed in parse_seeds(args.seeds):
         for precision in ("float32", "bf16"):
             run_dir = out.with_suffix("") / f"{precision}-seed{seed}"
-            cfg = spec.make_config(args.env, seed=seed, steps=args.steps, eval_every=args.eval_every,
-                                   threads=args.threads, precision=precision, run_dir=str(run_dir),
-                                   tensorboard=False, progress=False)
+            cfg = spec.make_config(
+                args.env,
+                seed=seed,
+                steps=args.steps,
+                eval_every=args.eval_every,
+                threads=args.threads,
+                precision=precision,
+                run_dir=str(run_dir),
+                tensorboard=False,
+                progress=False,
+            )
             t0 = time.perf_counter()
             spec.train(cfg, resume=(run_dir / "config.json").exists())
             curve = read_metrics(run_dir)["eval/return"]
-            results.setdefault(precision, {})[str(seed)] = {"curve": curve, "wall_s": time.perf_counter() - t0}
-            print(f"{precision:8s} seed {seed}: final {curve[-1][1]:.1f}  wall {time.perf_counter() - t0:.0f}s", flush=True)
-        results["float32"][str(seed)].update(q_error(out.with_suffix("") / f"float32-seed{seed}", spec, cfg))
+            results.setdefault(precision, {})[str(seed)] = {
+                "curve": curve,
+                "wall_s": time.perf_counter() - t0,
+            }
+            print(
+                f"{precision:8s} seed {seed}: final {curve[-1][1]:.1f}  wall "
+                f"{time.perf_counter() - t0:.0f}s",
+                flush=True,
+            )
+        results["float32"][str(seed)].update(
+            q_error(out.with_suffix("") / f"float32-seed{seed}", spec, cfg)
+        )
         write_json(out, {"benchmark": "precision", "args": args_record(args), "results": results})
     rows = []
     for precision, runs in results.items():
         finals = np.array([r["curve"][-1][1] for r in runs.values()])
         errs = [r["q_rel_err_bf16"] for r in runs.values() if "q_rel_err_bf16" in r]
-        rows.append([precision, len(runs), f"{finals.mean():.1f} +- {finals.std():.1f}",
-                     f"{np.median([r['wall_s'] for r in runs.values()]):.0f}",
-                     f"{max(errs):.2e}" if errs else ""])
-    print(markdown_table(["precision", "seeds", "final eval return", "wall s / run (median)",
-                          "bf16 Q max rel. error (float32 critic)"], rows))
+        rows.append(
+            [
+                precision,
+                len(runs),
+                f"{finals.mean():.1f} +- {finals.std():.1f}",
+                f"{np.median([r['wall_s'] for r in runs.values()]):.0f}",
+                f"{max(errs):.2e}" if errs else "",
+            ]
+        )
+    print(
+        markdown_table(
+            [
+                "precision",
+                "seeds",
+                "final eval return",
+                "wall s / run (median)",
+                "bf16 Q max rel. error (float32 critic)",
+            ],
+            rows,
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -78,18 +78,26 @@ def random_transitions(n: int, seed: int = 0) -> dict[str, np.ndarray]:
 
 
 class HelmsmanUpdates:
-    """helmsman's SAC or TD3 (the spec's ``build``, as its training loop) updating from a filled buffer."""
+    """helmsman's SAC or TD3 (the spec's ``build``, as its training loop) updating from a filled
+    buffer."""
 
-    def __init__(self, algo: str, batch: int, data: dict[str, np.ndarray],
-                 device: torch.device) -> None:
+    def __init__(
+        self, algo: str, batch: int, data: dict[str, np.ndarray], device: torch.device
+    ) -> None:
         spec = get(algo)
         cfg = spec.make_config(ENV, batch_size=batch, hidden=HIDDEN)
         torch.manual_seed(0)
         self.algo = spec.build(cfg, OBS, ACT, LOW, HIGH, device)
         self.buffer = ReplayBuffer(BUFFER, OBS, ACT, device)
         for i in range(len(data["obs"])):
-            self.buffer.add(data["obs"][i], data["action"][i], data["reward"][i],
-                            data["next_obs"][i], False, False)
+            self.buffer.add(
+                data["obs"][i],
+                data["action"][i],
+                data["reward"][i],
+                data["next_obs"][i],
+                False,
+                False,
+            )
         self.batch, self.device, self.index = batch, device, 0
         self.run(WARMUP)
 
@@ -106,19 +114,35 @@ class HelmsmanUpdates:
 class SB3Updates:
     """Stable-Baselines3's SAC or TD3 ``train(gradient_steps=n)`` from a filled buffer."""
 
-    def __init__(self, algo: str, batch: int, data: dict[str, np.ndarray],
-                 device: torch.device) -> None:
+    def __init__(
+        self, algo: str, batch: int, data: dict[str, np.ndarray], device: torch.device
+    ) -> None:
         from stable_baselines3 import SAC, TD3
 
         cls = {"sac": SAC, "td3": TD3}[algo]
-        self.model = cls("MlpPolicy", ENV, learning_rate=LR, batch_size=batch, buffer_size=BUFFER,
-                         learning_starts=0, seed=0, device=str(device),
-                         policy_kwargs=dict(net_arch=list(HIDDEN)), verbose=0)
+        self.model = cls(
+            "MlpPolicy",
+            ENV,
+            learning_rate=LR,
+            batch_size=batch,
+            buffer_size=BUFFER,
+            learning_starts=0,
+            seed=0,
+            device=str(device),
+            policy_kwargs=dict(net_arch=list(HIDDEN)),
+            verbose=0,
+        )
         rb = self.model.replay_buffer
         for i in range(len(data["obs"])):
             one = slice(i, i + 1)
-            rb.add(data["obs"][one], data["next_obs"][one], data["action"][one],
-                   data["reward"][one], np.zeros(1), [{}])
+            rb.add(
+                data["obs"][one],
+                data["next_obs"][one],
+                data["action"][one],
+                data["reward"][one],
+                np.zeros(1),
+                [{}],
+            )
         self.model._setup_learn(total_timesteps=1)
         self.batch, self.device = batch, device
         self.run(WARMUP)
@@ -140,9 +164,18 @@ def helmsman_run(algo: str, steps: int, **fields: Any) -> tuple[float, float]:
     run_dir = tempfile.mkdtemp(prefix=f"helmsman-speed-{algo}-")
     try:
         t0 = time.perf_counter()
-        run = helmsman.train(algo, ENV, steps=steps, run_dir=run_dir, eval_every=10 * steps,
-                             eval_episodes=1, tensorboard=False, progress=False, device="cpu",
-                             **fields)
+        run = helmsman.train(
+            algo,
+            ENV,
+            steps=steps,
+            run_dir=run_dir,
+            eval_every=10 * steps,
+            eval_episodes=1,
+            tensorboard=False,
+            progress=False,
+            device="cpu",
+            **fields,
+        )
         wall = time.perf_counter() - t0
         logged = run.metrics().get("time/sps")  # absent when the run is shorter than log_every
         loop_sps = logged[-1][1] if logged else float("nan")
@@ -163,9 +196,18 @@ def sb3_sac_run(steps: int, learning_starts: int, seed: int) -> float:
     from stable_baselines3 import SAC
 
     def run() -> None:
-        model = SAC("MlpPolicy", ENV, learning_rate=LR, learning_starts=learning_starts,
-                    batch_size=256, buffer_size=1_000_000, seed=seed, device="cpu",
-                    policy_kwargs=dict(net_arch=list(HIDDEN)), verbose=0)
+        model = SAC(
+            "MlpPolicy",
+            ENV,
+            learning_rate=LR,
+            learning_starts=learning_starts,
+            batch_size=256,
+            buffer_size=1_000_000,
+            seed=seed,
+            device="cpu",
+            policy_kwargs=dict(net_arch=list(HIDDEN)),
+            verbose=0,
+        )
         model.learn(total_timesteps=steps)
         sb3_final_eval(model, seed)
 
@@ -183,16 +225,31 @@ def sb3_ppo_run(steps: int, cfg: Any) -> float:
         env = make_vec_env(ENV, n_envs=cfg.num_envs, seed=cfg.seed, vec_env_cls=DummyVecEnv)
         norm = None
         if cfg.norm_obs or cfg.norm_reward:
-            env = norm = VecNormalize(env, norm_obs=cfg.norm_obs, norm_reward=cfg.norm_reward,
-                                      gamma=cfg.gamma)
-        policy_kwargs = dict(net_arch=dict(pi=list(cfg.hidden), vf=list(cfg.hidden)),
-                             activation_fn=nn.Tanh, log_std_init=cfg.init_log_std)
+            env = norm = VecNormalize(
+                env, norm_obs=cfg.norm_obs, norm_reward=cfg.norm_reward, gamma=cfg.gamma
+            )
+        policy_kwargs = dict(
+            net_arch=dict(pi=list(cfg.hidden), vf=list(cfg.hidden)),
+            activation_fn=nn.Tanh,
+            log_std_init=cfg.init_log_std,
+        )
         model = PPO(
-            "MlpPolicy", env, learning_rate=lambda f: cfg.lr * f, n_steps=cfg.n_steps,
-            batch_size=cfg.batch_size, n_epochs=cfg.n_epochs, gamma=cfg.gamma,
-            gae_lambda=cfg.gae_lambda, clip_range=cfg.clip_coef, ent_coef=cfg.ent_coef,
-            vf_coef=cfg.vf_coef, max_grad_norm=cfg.max_grad_norm, policy_kwargs=policy_kwargs,
-            seed=cfg.seed, device="cpu", verbose=0,
+            "MlpPolicy",
+            env,
+            learning_rate=lambda f: cfg.lr * f,
+            n_steps=cfg.n_steps,
+            batch_size=cfg.batch_size,
+            n_epochs=cfg.n_epochs,
+            gamma=cfg.gamma,
+            gae_lambda=cfg.gae_lambda,
+            clip_range=cfg.clip_coef,
+            ent_coef=cfg.ent_coef,
+            vf_coef=cfg.vf_coef,
+            max_grad_norm=cfg.max_grad_norm,
+            policy_kwargs=policy_kwargs,
+            seed=cfg.seed,
+            device="cpu",
+            verbose=0,
         )
         model.learn(total_timesteps=steps)
         sb3_final_eval(model, cfg.seed, norm)
@@ -220,8 +277,9 @@ def forward(dims: Sequence[int], batch: int, n: int = 1) -> list[MatMul]:
     return [MatMul(n, batch, d_in, d_out) for d_in, d_out in zip(dims[:-1], dims[1:], strict=True)]
 
 
-def backward(dims: Sequence[int], batch: int, n: int = 1, weights: bool = True,
-             inputs_from: int = 1) -> list[MatMul]:
+def backward(
+    dims: Sequence[int], batch: int, n: int = 1, weights: bool = True, inputs_from: int = 1
+) -> list[MatMul]:
     """The backward pass: ``x^T @ g`` per layer for the weight gradients (when ``weights``) and
     ``g @ W^T`` for the input gradient of each layer from ``inputs_from`` on. Layer 0's input
     needs one (``inputs_from=0``) only when the gradient must reach what fed the network."""
@@ -230,8 +288,9 @@ def backward(dims: Sequence[int], batch: int, n: int = 1, weights: bool = True,
     return grads + [MatMul(n, batch, d_out, d_in) for d_in, d_out in layers[inputs_from:]]
 
 
-def sac_products(batch: int, n_critics: int = 2,
-                 critic_weight_grads_in_actor_step: bool = False) -> list[MatMul]:
+def sac_products(
+    batch: int, n_critics: int = 2, critic_weight_grads_in_actor_step: bool = False
+) -> list[MatMul]:
     """The matrix products of one SAC update, in the order of helmsman's ``sac.update``.
 
     With ``critic_weight_grads_in_actor_step`` the actor loss's backward also takes the critics'
@@ -252,8 +311,13 @@ def sac_products(batch: int, n_critics: int = 2,
     ]
 
 
-def td3_products(batch: int, actor_step_members: int = 1, n_critics: int = 2, policy_delay: int = 2,
-                 critic_weight_grads_in_actor_step: bool = False) -> list[MatMul]:
+def td3_products(
+    batch: int,
+    actor_step_members: int = 1,
+    n_critics: int = 2,
+    policy_delay: int = 2,
+    critic_weight_grads_in_actor_step: bool = False,
+) -> list[MatMul]:
     """The products of ``policy_delay`` TD3 updates: that many critic steps and one actor step.
 
     The actor loss needs ``Q_1`` alone (``actor_step_members=1``), and helmsman's evaluates just
@@ -271,8 +335,13 @@ def td3_products(batch: int, actor_step_members: int = 1, n_critics: int = 2, po
     actor_step = [
         *forward(actor, batch),  # mu(obs)
         *forward(critic, batch, actor_step_members),  # Q_1(obs, mu(obs))
-        *backward(critic, batch, actor_step_members, weights=critic_weight_grads_in_actor_step,
-                  inputs_from=0),
+        *backward(
+            critic,
+            batch,
+            actor_step_members,
+            weights=critic_weight_grads_in_actor_step,
+            inputs_from=0,
+        ),
         *backward(actor, batch, weights=True, inputs_from=1),
     ]
     return critic_step * policy_delay + actor_step
@@ -283,8 +352,9 @@ def gflop(products: Sequence[MatMul], updates: int = 1) -> float:
     return sum(p.flops for p in products) / updates / 1e9
 
 
-def floor_rate(products: Sequence[MatMul], iters: int, device: torch.device,
-               batched: bool = True) -> float:
+def floor_rate(
+    products: Sequence[MatMul], iters: int, device: torch.device, batched: bool = True
+) -> float:
     """Passes per second over ``products``, each into a preallocated output from operands made
     once: one ``bmm`` per ensemble product (``batched``, as helmsman's critics) or one ``mm`` per
     member (as SB3's separate critics)."""
@@ -326,8 +396,9 @@ def count_ops(fn: Callable[[], object]) -> tuple[int, int]:
 
 
 # -- 6: distributions ----------------------------------------------------------------------------
-def dist_runners(batch: int, calls: int, backward_pass: bool,
-                 device: torch.device) -> dict[str, Callable[[], float]]:
+def dist_runners(
+    batch: int, calls: int, backward_pass: bool, device: torch.device
+) -> dict[str, Callable[[], float]]:
     """Timers (calls/s) of helmsman's ``SquashedGaussian.rsample`` and of the same
     distribution built from ``torch.distributions``, on the same ``mean`` and ``log_std``."""
     gen = torch.Generator(device=device).manual_seed(0)
@@ -378,8 +449,15 @@ class Results:
     def add(self, key: str, unit: str, values: dict[str, list[float]], **extra: Any) -> None:
         """``values``: ``{"helmsman": [...], other library: [...]}``, higher is faster."""
         (_, h), (other, o) = values.items()
-        self.rows[key] = {"unit": unit, "other": other, "raw": values, "helmsman": median(h),
-                          "other_median": median(o), "ratio": median(h) / median(o), **extra}
+        self.rows[key] = {
+            "unit": unit,
+            "other": other,
+            "raw": values,
+            "helmsman": median(h),
+            "other_median": median(o),
+            "ratio": median(h) / median(o),
+            **extra,
+        }
 
     def table(self) -> str:
         rows = []
@@ -388,45 +466,90 @@ class Results:
             multiples = ["", ""]
             if floor is not None:  # update time / floor time = floor rate / update rate
                 multiples = [f"{floor['rate'] / r[k]:.2f}x" for k in ("helmsman", "other_median")]
-            rows.append([key, f"{r['helmsman']:.4g} {r['unit']}",
-                         f"{r['other_median']:.4g} ({r['other']})", f"{r['ratio']:.2f}x",
-                         *multiples])
-        header = ["measurement", "helmsman", "SB3 or reference", "helmsman / other",
-                  "helmsman / floor", "SB3 / floor"]
+            rows.append(
+                [
+                    key,
+                    f"{r['helmsman']:.4g} {r['unit']}",
+                    f"{r['other_median']:.4g} ({r['other']})",
+                    f"{r['ratio']:.2f}x",
+                    *multiples,
+                ]
+            )
+        header = [
+            "measurement",
+            "helmsman",
+            "SB3 or reference",
+            "helmsman / other",
+            "helmsman / floor",
+            "SB3 / floor",
+        ]
         return markdown_table(header, rows)
 
     def floor_table(self) -> str:
-        rows = [[key, f"{f['member_products']:g}", f"{f['gflop']:.4f}",
-                 f"{f['gflop_helmsman']:.4f} / {f['gflop_sb3']:.4f}",
-                 f"{f['ms_bmm']:.3f} / {f['ms_mm']:.3f}", f"{1e3 / f['rate']:.3f}",
-                 f"{f['gflop'] * f['rate']:.1f}",
-                 *(f"{f[k]:g}" if k in f else "" for k in ("helmsman_ops", "sb3_ops"))]
-                for key, f in self.floor.items()]
-        header = ["floor", "matmuls / update", "GFLOP / update", "GFLOP computed, helmsman / SB3",
-                  "ms, ensemble as bmm / as mm", "floor ms / update", "floor GFLOP/s",
-                  "helmsman ops / update", "SB3 ops / update"]
+        rows = [
+            [
+                key,
+                f"{f['member_products']:g}",
+                f"{f['gflop']:.4f}",
+                f"{f['gflop_helmsman']:.4f} / {f['gflop_sb3']:.4f}",
+                f"{f['ms_bmm']:.3f} / {f['ms_mm']:.3f}",
+                f"{1e3 / f['rate']:.3f}",
+                f"{f['gflop'] * f['rate']:.1f}",
+                *(f"{f[k]:g}" if k in f else "" for k in ("helmsman_ops", "sb3_ops")),
+            ]
+            for key, f in self.floor.items()
+        ]
+        header = [
+            "floor",
+            "matmuls / update",
+            "GFLOP / update",
+            "GFLOP computed, helmsman / SB3",
+            "ms, ensemble as bmm / as mm",
+            "floor ms / update",
+            "floor GFLOP/s",
+            "helmsman ops / update",
+            "SB3 ops / update",
+        ]
         return markdown_table(header, rows)
 
 
-def measure_floor(batches: Sequence[int], args: Args, device: torch.device,
-                  results: Results) -> None:
+def measure_floor(
+    batches: Sequence[int], args: Args, device: torch.device, results: Results
+) -> None:
     """``floor``: the matrix products of one update alone (:func:`sac_products` at each batch,
     :func:`td3_products` at 256), each a ``mm``/``bmm`` on preallocated contiguous operands, timed
     in a tight loop with the same threads; the update rows show each library's update time as a
     multiple of it. Also the aten operators one update of each library dispatches at batch 256,
     counted (not timed): the size of the per-operation overhead."""
     plans = [  # (algo, batch, floor = the fewest products, helmsman's, SB3's, updates covered)
-        *(("sac", b, sac_products(b), sac_products(b),
-           sac_products(b, critic_weight_grads_in_actor_step=True), 1) for b in batches),
-        ("td3", 256, td3_products(256), td3_products(256),
-         td3_products(256, critic_weight_grads_in_actor_step=True), 2),
+        *(
+            (
+                "sac",
+                b,
+                sac_products(b),
+                sac_products(b),
+                sac_products(b, critic_weight_grads_in_actor_step=True),
+                1,
+            )
+            for b in batches
+        ),
+        (
+            "td3",
+            256,
+            td3_products(256),
+            td3_products(256),
+            td3_products(256, critic_weight_grads_in_actor_step=True),
+            2,
+        ),
     ]
     data = random_transitions(2_000)
     for algo, batch, products, helmsman_products, sb3_products, updates in plans:
         key = f"{algo.upper()} batch {batch}"
         iters = scaled(args.floor_iters, batch)
-        timers = {"bmm passes/s": partial(floor_rate, products, iters, device, True),
-                  "mm passes/s": partial(floor_rate, products, iters, device, False)}
+        timers = {
+            "bmm passes/s": partial(floor_rate, products, iters, device, True),
+            "mm passes/s": partial(floor_rate, products, iters, device, False),
+        }
         passes = interleave(timers, args.reps, key)
         best = max(median(v) for v in passes.values())  # the faster way to run the ensemble
 
@@ -448,14 +571,17 @@ def measure_floor(batches: Sequence[int], args: Args, device: torch.device,
                 entry[f"{lib}_ops"] = ops / updates
                 entry[f"gflop_{lib}_counted"] = flops / updates / 1e9
                 if abs(entry[f"gflop_{lib}_counted"] / entry[f"gflop_{lib}"] - 1) > 1e-3:
-                    print(f"  note: {lib}'s {algo.upper()} update computes "
-                          f"{entry[f'gflop_{lib}_counted']:.4f} GFLOP, not the "
-                          f"{entry[f'gflop_{lib}']:.4f} derived here: its structure has changed")
+                    print(
+                        f"  note: {lib}'s {algo.upper()} update computes "
+                        f"{entry[f'gflop_{lib}_counted']:.4f} GFLOP, not the "
+                        f"{entry[f'gflop_{lib}']:.4f} derived here: its structure has changed"
+                    )
         results.floor[key] = entry
 
 
-def measure_updates(algo: str, batches: Sequence[int], args: Args,
-                    device: torch.device, results: Results) -> None:
+def measure_updates(
+    algo: str, batches: Sequence[int], args: Args, device: torch.device, results: Results
+) -> None:
     """``updates`` (SAC, at each batch) and ``td3`` (batch 256): gradient updates/s from a replay
     buffer pre-filled with the same made-up transitions, updates only, each library sampling its
     own buffer inside the timed loop. Obs 17, action 6, a 256x256 actor and two 256x256 critics,
@@ -469,8 +595,13 @@ def measure_updates(algo: str, batches: Sequence[int], args: Args,
         key = f"{algo.upper()} updates/s, batch {batch}"
         print(f"{key}: {n} updates per timing", flush=True)
         runners = {"helmsman": lambda h=h, n=n: h.rate(n), "SB3": lambda s=s, n=n: s.rate(n)}
-        results.add(key, "updates/s", interleave(runners, args.reps, key),
-                    floor=f"{algo.upper()} batch {batch}", updates_per_timing=n)
+        results.add(
+            key,
+            "updates/s",
+            interleave(runners, args.reps, key),
+            floor=f"{algo.upper()} batch {batch}",
+            updates_per_timing=n,
+        )
 
 
 def measure_dist(args: Args, device: torch.device, results: Results) -> None:
@@ -518,12 +649,20 @@ def measure_ppo(args: Args, results: Results) -> None:
     Always on the CPU."""
     rollout = args.ppo_n_steps * args.ppo_envs
     steps = -(-args.ppo_steps // rollout) * rollout  # whole rollouts, as SB3 runs them
-    fields = dict(n_steps=args.ppo_n_steps, batch_size=args.ppo_batch, n_epochs=args.ppo_epochs,
-                  num_envs=args.ppo_envs, norm_obs=args.ppo_norm, norm_reward=args.ppo_norm)
+    fields = dict(
+        n_steps=args.ppo_n_steps,
+        batch_size=args.ppo_batch,
+        n_epochs=args.ppo_epochs,
+        num_envs=args.ppo_envs,
+        norm_obs=args.ppo_norm,
+        norm_reward=args.ppo_norm,
+    )
     cfg = get("ppo").make_config(ENV, **fields)  # what helmsman.train builds too, given to SB3
     norm = "on" if cfg.norm_obs else "off"
-    key = (f"PPO env steps/s ({steps:,} steps, {cfg.num_envs} env, n_steps {cfg.n_steps}, "
-           f"batch {cfg.batch_size}, {cfg.n_epochs} epochs, normalization {norm})")
+    key = (
+        f"PPO env steps/s ({steps:,} steps, {cfg.num_envs} env, n_steps {cfg.n_steps}, "
+        f"batch {cfg.batch_size}, {cfg.n_epochs} epochs, normalization {norm})"
+    )
     loop: list[float] = []
 
     def run_helmsman() -> float:
@@ -567,7 +706,8 @@ class Args:
     device: Literal["cpu", "cuda"] = "cpu"
     """Device of updates, td3, floor and dist (e2e and ppo always run on the CPU)."""
     threads_sweep: str = ""
-    """Only time helmsman's SAC update (batch 256) at these thread counts (a bare --threads-sweep: 1,2)."""
+    """Only time helmsman's SAC update (batch 256) at these thread counts (a bare --threads-sweep:
+    1,2)."""
     batches: str = "256,1024"
     """SAC batch sizes (updates, floor)."""
     updates: int = 300
@@ -593,7 +733,8 @@ class Args:
     dist_calls: int = 2_000
     """Calls per timing."""
     out: str = ""
-    """JSON path (default: benchmarks/out/speed.json; benchmarks/out/speed_threads.json for a sweep)."""
+    """JSON path (default: benchmarks/out/speed.json; benchmarks/out/speed_threads.json for a
+    sweep)."""
 
     @property
     def measurements(self) -> list[str]:
@@ -605,11 +746,18 @@ class Args:
 
     @property
     def out_path(self) -> str:
-        return self.out or f"benchmarks/out/{'speed_threads' if self.threads_sweep else 'speed'}.json"
+        return (
+            self.out or f"benchmarks/out/{'speed_threads' if self.threads_sweep else 'speed'}.json"
+        )
 
     def record(self) -> dict[str, Any]:
         """The arguments for the JSON, lists and the output path resolved."""
-        return {**args_record(self), "only": self.measurements, "batches": self.batch_sizes, "out": self.out_path}
+        return {
+            **args_record(self),
+            "only": self.measurements,
+            "batches": self.batch_sizes,
+            "out": self.out_path,
+        }
 
 
 def parse_args(argv: Sequence[str] | None = None) -> Args:
@@ -620,9 +768,13 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
     args = tyro.cli(Args, args=argv, description=__doc__, prog="python -m benchmarks.speed")
     unknown = sorted(set(args.measurements) - set(MEASUREMENTS))
     if unknown:
-        raise HelmsmanError(f"unknown measurement {', '.join(unknown)}; choose among {', '.join(MEASUREMENTS)}.")
+        raise HelmsmanError(
+            f"unknown measurement {', '.join(unknown)}; choose among {', '.join(MEASUREMENTS)}."
+        )
     if args.device == "cuda" and not torch.cuda.is_available():
-        raise HelmsmanError("--device cuda needs a CUDA build of torch and a GPU; use --device cpu.")
+        raise HelmsmanError(
+            "--device cuda needs a CUDA build of torch and a GPU; use --device cpu."
+        )
     return args
 
 
@@ -636,7 +788,9 @@ def main(argv: Sequence[str] | None = None) -> None:
 
     if args.threads_sweep:
         sweep = threads_sweep([int(t) for t in args.threads_sweep.split(",")], args, device)
-        write_json(args.out_path, {"benchmark": "speed_threads", "args": args.record(), "sweep": sweep})
+        write_json(
+            args.out_path, {"benchmark": "speed_threads", "args": args.record(), "sweep": sweep}
+        )
         print(f"\nwrote {args.out_path}")
         return
 
@@ -659,8 +813,16 @@ def main(argv: Sequence[str] | None = None) -> None:
         print("\n" + results.floor_table())
     if results.rows:
         print("\n" + results.table())
-    write_json(args.out_path, {"benchmark": "speed", "args": args.record(), "device": str(device),
-                               "rows": results.rows, "floor": results.floor})
+    write_json(
+        args.out_path,
+        {
+            "benchmark": "speed",
+            "args": args.record(),
+            "device": str(device),
+            "rows": results.rows,
+            "floor": results.floor,
+        },
+    )
     print(f"\nwrote {args.out_path}")
 
 

@@ -40,24 +40,67 @@ ALL_JOBS = {  # name -> helmsman train arguments
     "td3 Pendulum 3k": ["td3", "--env", "Pendulum-v1", "--steps", "3000"],
     "sac Pendulum 3k": ["sac", "--env", "Pendulum-v1", "--steps", "3000"],
     "crossq Pendulum 2k": ["crossq", "--env", "Pendulum-v1", "--steps", "2000"],
-    "ppo HalfCheetah 8k": ["ppo", "--env", "HalfCheetah-v5", "--steps", "8192", "--eval-every", "8192",
-                           "--eval-episodes", "2"],
+    "ppo HalfCheetah 8k": [
+        "ppo",
+        "--env",
+        "HalfCheetah-v5",
+        "--steps",
+        "8192",
+        "--eval-every",
+        "8192",
+        "--eval-episodes",
+        "2",
+    ],
 }
 
 
 def neighbour(folder: Path) -> subprocess.Popen:
     """A one-thread SAC training on HalfCheetah that keeps one core busy until it is stopped."""
     return subprocess.Popen(
-        [sys.executable, "-m", "helmsman.cli", "train", "sac", "--env", "HalfCheetah-v5", "--steps", "10000000",
-         "--learning-starts", "100", "--threads", "1", "--no-progress", "--no-tensorboard",
-         "--run-dir", str(folder / "neighbour")], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        [
+            sys.executable,
+            "-m",
+            "helmsman.cli",
+            "train",
+            "sac",
+            "--env",
+            "HalfCheetah-v5",
+            "--steps",
+            "10000000",
+            "--learning-starts",
+            "100",
+            "--threads",
+            "1",
+            "--no-progress",
+            "--no-tensorboard",
+            "--run-dir",
+            str(folder / "neighbour"),
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
 
 
 def time_run(job: list[str], threads: int, folder: Path) -> float:
     run_dir = Path(tempfile.mkdtemp(dir=folder))
     t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "helmsman.cli", "train", *job, "--threads", str(threads), "--no-progress",
-                    "--no-tensorboard", "--run-dir", str(run_dir / "run")], check=True, capture_output=True)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "helmsman.cli",
+            "train",
+            *job,
+            "--threads",
+            str(threads),
+            "--no-progress",
+            "--no-tensorboard",
+            "--run-dir",
+            str(run_dir / "run"),
+        ],
+        check=True,
+        capture_output=True,
+    )
     return time.perf_counter() - t0
 
 
@@ -77,7 +120,9 @@ def main(args: Args) -> None:
                     for _ in range(args.reps):
                         for threads in args.threads:
                             key = f"{load}|{name}|{threads}"
-                            results.setdefault(key, {"seconds": []})["seconds"].append(time_run(job, threads, folder))
+                            results.setdefault(key, {"seconds": []})["seconds"].append(
+                                time_run(job, threads, folder)
+                            )
                             print(key, results[key], flush=True)
             finally:
                 if other is not None:
@@ -86,11 +131,26 @@ def main(args: Args) -> None:
     rows = []
     for load in args.loads:
         for name in jobs:
-            cells = {t: sorted(results[f"{load}|{name}|{t}"]["seconds"])[args.reps // 2] for t in args.threads}
-            rows.append([load, name, *(f"{cells[t]:.1f}" for t in args.threads),
-                         f"{cells[0] / min(cells[t] for t in args.threads if t):.2f}" if 0 in cells else "-"])
-    headers = ["machine", "run", *(("auto" if t == 0 else f"{t} thread(s)") + " s" for t in args.threads),
-               "auto / best fixed"]
+            cells = {
+                t: sorted(results[f"{load}|{name}|{t}"]["seconds"])[args.reps // 2]
+                for t in args.threads
+            }
+            rows.append(
+                [
+                    load,
+                    name,
+                    *(f"{cells[t]:.1f}" for t in args.threads),
+                    f"{cells[0] / min(cells[t] for t in args.threads if t):.2f}"
+                    if 0 in cells
+                    else "-",
+                ]
+            )
+    headers = [
+        "machine",
+        "run",
+        *(("auto" if t == 0 else f"{t} thread(s)") + " s" for t in args.threads),
+        "auto / best fixed",
+    ]
     table = markdown_table(headers, rows)
     print(table)
     write_json(args.out, {"args": args_record(args), "results": results, "table": table})

@@ -5,14 +5,16 @@ helmsman's fastest recipe (CrossQ, its ``mujoco`` preset with bf16 products and 
 3 seeds (and the recipe without ``--compile``, measured before it, at the end of the plan), helmsman
 SAC, and Stable-Baselines3 SAC and sb3-contrib CrossQ with the same settings on seed 0, on
 HalfCheetah-v5, Hopper-v5, Walker2d-v5 and Ant-v5. Each job runs in resumable chunks of
-``--eval-every`` env steps (the sample-efficiency harness's runners: ``benchmarks.sample_efficiency``)
-until its wall time (learning and evaluations, one torch thread, two jobs at a time) passes
-``--budget-min``; jobs run in pairs, helmsman beside its peer, so both see the same load.
+``--eval-every`` env steps (the sample-efficiency harness's runners:
+``benchmarks.sample_efficiency``) until its wall time (learning and evaluations, one torch thread,
+two jobs at a time) passes ``--budget-min``; jobs run in pairs, helmsman beside its peer, so both
+see the same load.
 
     python -m benchmarks.time_to_result run --jobs 2 --only HalfCheetah
     python -m benchmarks.time_to_result report          # tables, and return-vs-wall-time plots
 
-A job that ended at a smaller ``--budget-min`` goes on from its checkpoint when rerun with a larger one.
+A job that ended at a smaller ``--budget-min`` goes on from its checkpoint when rerun with a larger
+one.
 """
 
 from __future__ import annotations
@@ -31,7 +33,12 @@ from benchmarks.common import machine, run_main
 from benchmarks.sample_efficiency import Job, load_progress, out_of_time, run_job
 from helmsman.report import markdown_table
 
-THRESHOLDS = {"HalfCheetah-v5": 7_000.0, "Hopper-v5": 2_800.0, "Walker2d-v5": 3_000.0, "Ant-v5": 3_000.0}
+THRESHOLDS = {
+    "HalfCheetah-v5": 7_000.0,
+    "Hopper-v5": 2_800.0,
+    "Walker2d-v5": 3_000.0,
+    "Ant-v5": 3_000.0,
+}
 BUDGETS_MIN = (10, 20, 40)
 FASTEST = ("crossq", "bf16c")  # helmsman's fastest recipe: (algorithm, sample_efficiency variant)
 EARLIER = ("crossq", "bf16")  # the fastest recipe before --compile, kept in the tables beside it
@@ -43,8 +50,12 @@ def plan(seeds: int = 3) -> list[Job]:
     run side by side."""
     jobs = []
     for env in THRESHOLDS:
-        jobs += [Job("helmsman", *FASTEST[:1], env, 0, FASTEST[1]), Job("sb3", "crossq", env, 0),
-                 Job("helmsman", "sac", env, 0), Job("sb3", "sac", env, 0)]
+        jobs += [
+            Job("helmsman", *FASTEST[:1], env, 0, FASTEST[1]),
+            Job("sb3", "crossq", env, 0),
+            Job("helmsman", "sac", env, 0),
+            Job("sb3", "sac", env, 0),
+        ]
         jobs += [Job("helmsman", *FASTEST[:1], env, s, FASTEST[1]) for s in range(1, seeds)]
     for env in THRESHOLDS:
         jobs += [Job("helmsman", *EARLIER[:1], env, s, EARLIER[1]) for s in range(seeds)]
@@ -69,7 +80,9 @@ def first_at(points: list[tuple[float, int, float]], threshold: float) -> float 
     return next((w for w, _, r in points if r >= threshold), None)
 
 
-def at_budget(points: list[tuple[float, int, float]], seconds: float, complete: bool) -> float | None:
+def at_budget(
+    points: list[tuple[float, int, float]], seconds: float, complete: bool
+) -> float | None:
     """The last evaluation within ``seconds`` of wall time; None before the first one, or when the
     job has not run that long (unless it is ``complete``: it ran all its env steps sooner)."""
     if not points or (points[-1][0] < seconds and not complete):
@@ -79,7 +92,13 @@ def at_budget(points: list[tuple[float, int, float]], seconds: float, complete: 
 
 
 def label(job: Job) -> str:
-    lib = "sb3-contrib" if job.lib == "sb3" and job.algo == "crossq" else "SB3" if job.lib == "sb3" else "helmsman"
+    lib = (
+        "sb3-contrib"
+        if job.lib == "sb3" and job.algo == "crossq"
+        else "SB3"
+        if job.lib == "sb3"
+        else "helmsman"
+    )
     return f"{lib} {job.kind}"
 
 
@@ -95,20 +114,49 @@ def report(root: Path, jobs: list[Job], out: Path | None, steps: int) -> str:
             first = first_at(points, threshold)
             complete = progress["done"] and points[-1][1] >= steps
             budgets = [at_budget(points, 60 * m, complete) for m in BUDGETS_MIN]
-            rows.append([label(job), job.seed, "-" if first is None else f"{first / 60:.1f}",
-                         *("-" if b is None else f"{b:.0f}" for b in budgets),
-                         f"{points[-1][1]:,}", f"{points[-1][0] / 60:.1f}"])
+            rows.append(
+                [
+                    label(job),
+                    job.seed,
+                    "-" if first is None else f"{first / 60:.1f}",
+                    *("-" if b is None else f"{b:.0f}" for b in budgets),
+                    f"{points[-1][1]:,}",
+                    f"{points[-1][0] / 60:.1f}",
+                ]
+            )
             series.append((label(job), job.seed, points))
         if not rows:
             continue
         lines += [f"**{env}** (threshold {threshold:,.0f})", ""]
-        lines.append(markdown_table(["run", "seed", f"min to >= {threshold:,.0f}",
-                                     *(f"return at {m} min" for m in BUDGETS_MIN), "env steps done", "wall min done"], rows))
-        fastest = [first_at(p, threshold) for name, _, p in series if name == label(Job("helmsman", FASTEST[0], env, 0, FASTEST[1]))]
+        lines.append(
+            markdown_table(
+                [
+                    "run",
+                    "seed",
+                    f"min to >= {threshold:,.0f}",
+                    *(f"return at {m} min" for m in BUDGETS_MIN),
+                    "env steps done",
+                    "wall min done",
+                ],
+                rows,
+            )
+        )
+        fastest = [
+            first_at(p, threshold)
+            for name, _, p in series
+            if name == label(Job("helmsman", FASTEST[0], env, 0, FASTEST[1]))
+        ]
         if fastest:
             reached = [f for f in fastest if f is not None]
-            mean = f"{np.mean(reached) / 60:.1f} min" if len(reached) == len(fastest) else f"{len(fastest) - len(reached)} seed(s) not yet"
-            lines.append(f"\nhelmsman {FASTEST[0]}-{FASTEST[1]}, {len(fastest)} seed(s): mean time to the threshold {mean}.")
+            mean = (
+                f"{np.mean(reached) / 60:.1f} min"
+                if len(reached) == len(fastest)
+                else f"{len(fastest) - len(reached)} seed(s) not yet"
+            )
+            lines.append(
+                f"\nhelmsman {FASTEST[0]}-{FASTEST[1]}, {len(fastest)} seed(s): mean time to the "
+                f"threshold {mean}."
+            )
         lines.append("")
         if out is not None:
             plot(env, threshold, series, out / f"time_to_result-{env}.png")
@@ -124,7 +172,12 @@ def plot(env: str, threshold: float, series: list, path: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(7, 4))
     for name, seed, points in series:
-        ax.plot([w / 60 for w, _, _ in points], [r for _, _, r in points], marker=".", label=f"{name} s{seed}")
+        ax.plot(
+            [w / 60 for w, _, _ in points],
+            [r for _, _, r in points],
+            marker=".",
+            label=f"{name} s{seed}",
+        )
     ax.axhline(threshold, color="grey", ls="--", lw=0.8)
     for m in BUDGETS_MIN:
         ax.axvline(m, color="grey", ls=":", lw=0.6)
@@ -165,8 +218,11 @@ class ReportArgs(Matrix):
 
 
 def main() -> None:
-    args = tyro.extras.subcommand_cli_from_dict({"run": RunArgs, "report": ReportArgs}, description=__doc__,
-                                                prog="python -m benchmarks.time_to_result")
+    args = tyro.extras.subcommand_cli_from_dict(
+        {"run": RunArgs, "report": ReportArgs},
+        description=__doc__,
+        prog="python -m benchmarks.time_to_result",
+    )
     root, jobs = Path(args.root), args.jobs_matching()
     if isinstance(args, ReportArgs):
         out = Path(args.out)
@@ -174,14 +230,24 @@ def main() -> None:
         (out / "report.md").write_text(text + "\n")
         print(text)
         return
-    todo = [j for j in jobs if not load_progress(root / j.name)["done"] or not out_of_time(
-        load_progress(root / j.name), 60.0 * args.budget_min)]
+    todo = [
+        j
+        for j in jobs
+        if not load_progress(root / j.name)["done"]
+        or not out_of_time(load_progress(root / j.name), 60.0 * args.budget_min)
+    ]
     print(f"{len(todo)} of {len(jobs)} jobs to run, {args.jobs} at a time", flush=True)
     context = multiprocessing.get_context("spawn")
     n = len(todo)
     with ProcessPoolExecutor(args.jobs, mp_context=context, max_tasks_per_child=1) as pool:
-        for line in pool.map(run_job, todo, [root] * n, [args.steps] * n, [args.eval_every] * n,
-                             [60.0 * args.budget_min] * n):
+        for line in pool.map(
+            run_job,
+            todo,
+            [root] * n,
+            [args.steps] * n,
+            [args.eval_every] * n,
+            [60.0 * args.budget_min] * n,
+        ):
             print(line, flush=True)
 
 

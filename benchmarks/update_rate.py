@@ -8,8 +8,10 @@ envs, large batches, fewer updates per transition). Beside a busy core, run it w
 process keeps one core busy.
 
     python -m benchmarks.update_rate --algo crossq --width 512 --threads 1 2
-    python -m benchmarks.update_rate --algo crossq --width 512 1024 --threads 1 --precision float32 bf16 --reps 3
-    python -m benchmarks.update_rate --algo td3 --width 256 --threads 1 --batch 256 1024 4096 --reps 3
+    python -m benchmarks.update_rate --algo crossq --width 512 1024 --threads 1 --precision \
+        float32 bf16 --reps 3
+    python -m benchmarks.update_rate --algo td3 --width 256 --threads 1 --batch 256 1024 4096 \
+        --reps 3
 """
 
 from __future__ import annotations
@@ -51,18 +53,30 @@ def fresh_update(algo: str, width: int) -> tuple[OffPolicyAlgorithm, ReplayBuffe
     """``algo`` built for HalfCheetah's shapes at ``width`` (the env's preset otherwise), on CPU,
     a buffer of 2,000 random transitions, and the config."""
     spec = get(algo)
-    extra = {"critic_hidden": (width, width)} if algo in ("crossq", "tqc") else {"hidden": (width, width)}
+    extra = (
+        {"critic_hidden": (width, width)}
+        if algo in ("crossq", "tqc")
+        else {"hidden": (width, width)}
+    )
     cfg = spec.make_config("HalfCheetah-v5", None, **extra)
     built = spec.build(cfg, 17, 6, -np.ones(6), np.ones(6), torch.device("cpu"))
     buffer = ReplayBuffer(10_000, 17, 6, torch.device("cpu"))
     rng = np.random.default_rng(0)
     for _ in range(2_000):
-        buffer.add(rng.normal(size=17), torch.as_tensor(rng.uniform(-1, 1, 6), dtype=torch.float32), 1.0,
-                   rng.normal(size=17), False, False)
+        buffer.add(
+            rng.normal(size=17),
+            torch.as_tensor(rng.uniform(-1, 1, 6), dtype=torch.float32),
+            1.0,
+            rng.normal(size=17),
+            False,
+            False,
+        )
     return built, buffer, cfg
 
 
-def rate(algo: str, width: int, threads: int, updates: int, precision: str = "float32", batch: int = 256) -> float:
+def rate(
+    algo: str, width: int, threads: int, updates: int, precision: str = "float32", batch: int = 256
+) -> float:
     torch.set_num_threads(threads)
     built, buffer, _ = fresh_update(algo, width)
     device = torch.device("cpu")
@@ -79,19 +93,44 @@ def main(args: Args) -> None:
     for width in args.width:
         for threads in args.threads:
             if len(args.batch) > 1:
-                runners = {f"batch {b}": (lambda b=b, w=width, t=threads: rate(args.algo, w, t, args.updates, args.precision[0], b))
-                           for b in args.batch}
-                values = interleave(runners, args.reps, f"{args.algo} width {width}, {threads} thread(s)")
+                runners = {
+                    f"batch {b}": (
+                        lambda b=b, w=width, t=threads: rate(
+                            args.algo, w, t, args.updates, args.precision[0], b
+                        )
+                    )
+                    for b in args.batch
+                }
+                values = interleave(
+                    runners, args.reps, f"{args.algo} width {width}, {threads} thread(s)"
+                )
                 for (name, v), b in zip(values.items(), args.batch, strict=True):
-                    print(f"{args.algo} width {width}, {threads} thread(s), {args.precision[0]}, {name}: "
-                          f"{median(v):.1f} updates/s, {b * median(v):,.0f} sampled transitions/s", flush=True)
+                    print(
+                        f"{args.algo} width {width}, {threads} thread(s), {args.precision[0]}, "
+                        f"{name}: "
+                        f"{median(v):.1f} updates/s, {b * median(v):,.0f} sampled transitions/s",
+                        flush=True,
+                    )
                 continue
-            runners = {p: (lambda p=p, w=width, t=threads: rate(args.algo, w, t, args.updates, p)) for p in args.precision}
-            values = interleave(runners, args.reps, f"{args.algo} width {width}, {threads} thread(s)")
+            runners = {
+                p: (lambda p=p, w=width, t=threads: rate(args.algo, w, t, args.updates, p))
+                for p in args.precision
+            }
+            values = interleave(
+                runners, args.reps, f"{args.algo} width {width}, {threads} thread(s)"
+            )
             rates = {p: median(v) for p, v in values.items()}
-            ratio = f"  (bf16 / float32: {rates['bf16'] / rates['float32']:.2f}x)" if {"bf16", "float32"} <= set(rates) else ""
-            print(f"{args.algo} width {width}, {threads} thread(s): "
-                  + ", ".join(f"{p} {r:.1f} updates/s" for p, r in rates.items()) + ratio, flush=True)
+            ratio = (
+                f"  (bf16 / float32: {rates['bf16'] / rates['float32']:.2f}x)"
+                if {"bf16", "float32"} <= set(rates)
+                else ""
+            )
+            print(
+                f"{args.algo} width {width}, {threads} thread(s): "
+                + ", ".join(f"{p} {r:.1f} updates/s" for p, r in rates.items())
+                + ratio,
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

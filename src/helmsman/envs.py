@@ -43,8 +43,13 @@ class EnvRef:
         if isinstance(cfg, str):
             return cls(cfg)
         get = cfg.get if isinstance(cfg, Mapping) else (lambda k, d: getattr(cfg, k, d))
-        return cls(get("env", ""), tuple(get("env_kwargs", ())), get("env_factory", ""), get("env_spec", ""),
-                   get("action_filter", ""))
+        return cls(
+            get("env", ""),
+            tuple(get("env_kwargs", ())),
+            get("env_factory", ""),
+            get("env_spec", ""),
+            get("action_filter", ""),
+        )
 
     def keyword_arguments(self) -> dict[str, Any]:
         return parse_env_kwargs(self.kwargs)
@@ -72,7 +77,8 @@ class EnvRef:
                     return factory(**kwargs, **self.keyword_arguments())
                 except TypeError as exc:
                     raise HelmsmanError(
-                        f"the env factory {self.factory!r} refused its arguments {sorted(kwargs) + list(self.kwargs)} "
+                        f"the env factory {self.factory!r} refused its arguments "
+                        f"{sorted(kwargs) + list(self.kwargs)} "
                         f"({exc}); let it take them (render_mode for videos, --env-kwargs)."
                     ) from None
             if self.spec:
@@ -88,7 +94,10 @@ def parse_env_kwargs(entries: tuple[str, ...] | list[str]) -> dict[str, Any]:
         key, sep, text = entry.partition("=")
         key = key.strip()
         if not sep or not key.isidentifier():
-            raise HelmsmanError(f"cannot read env kwarg {entry!r}; write it as key=value, e.g. --env-kwargs gravity=9.8.")
+            raise HelmsmanError(
+                f"cannot read env kwarg {entry!r}; write it as key=value, e.g. --env-kwargs "
+                "gravity=9.8."
+            )
         try:
             out[key] = ast.literal_eval(text.strip())
         except (ValueError, SyntaxError):
@@ -103,7 +112,10 @@ def _import(path: str, what: str) -> Callable[..., Any]:
         for part in name.split(".") if name else ():
             obj = getattr(obj, part)
     except (ImportError, AttributeError) as exc:
-        raise HelmsmanError(f"cannot import the {what} {path!r} ({exc}); put its module on PYTHONPATH or install it.") from None
+        raise HelmsmanError(
+            f"cannot import the {what} {path!r} ({exc}); put its module on PYTHONPATH or install "
+            "it."
+        ) from None
     return obj
 
 
@@ -113,8 +125,10 @@ def factory_path(factory: Callable[..., Any]) -> str:
     module, name = getattr(factory, "__module__", None), getattr(factory, "__qualname__", "")
     if not module or not name or "<" in name or module == "__main__":
         raise HelmsmanError(
-            f"the env factory {factory!r} cannot be found again by evaluate, export or resume (a lambda, a "
-            "local function or a script's __main__); define it at the top level of an importable module."
+            f"the env factory {factory!r} cannot be found again by evaluate, export or resume (a "
+            "lambda, a "
+            "local function or a script's __main__); define it at the top level of an importable "
+            "module."
         )
     return f"{module}:{name}"
 
@@ -137,7 +151,8 @@ def make_env(env_id: str, render_mode: str | None = None, **kwargs: Any) -> gym.
         close = difflib.get_close_matches(name, list(gym.registry), n=3, cutoff=0.6)
         hint = f" Did you mean {', '.join(repr(c) for c in close)}?" if close else ""
         raise HelmsmanError(
-            f"unknown environment id {name!r}: it is not registered with Gymnasium.{hint} For an env of your "
+            f"unknown environment id {name!r}: it is not registered with Gymnasium.{hint} For an "
+            "env of your "
             "own, pass --env package.module:EnvId (the module registers it when imported)."
         )
     try:
@@ -147,14 +162,19 @@ def make_env(env_id: str, render_mode: str | None = None, **kwargs: Any) -> gym.
                 kwargs["render_mode"] = render_mode
             return gym.make(name, **kwargs)
     except gym.error.DependencyNotInstalled as exc:
-        raise HelmsmanError(f"environment {env_id!r} needs a package that is not installed: {exc}") from None
+        raise HelmsmanError(
+            f"environment {env_id!r} needs a package that is not installed: {exc}"
+        ) from None
     except TypeError as exc:  # an env kwarg its constructor does not take
-        raise HelmsmanError(f"environment {env_id!r} refused its arguments ({exc}); check --env-kwargs.") from None
+        raise HelmsmanError(
+            f"environment {env_id!r} refused its arguments ({exc}); check --env-kwargs."
+        ) from None
 
 
 # -- Dict observations (goal-conditioned envs) -----------------------------------------------------
 GOAL_KEYS = ("observation", "achieved_goal", "desired_goal")
-"""The keys of a goal-conditioned env (Gymnasium-Robotics' ``GoalEnv``), laid out first, in this order."""
+"""The keys of a goal-conditioned env (Gymnasium-Robotics' ``GoalEnv``), laid out first, in this
+order."""
 
 
 class FlatDictObservation(gym.ObservationWrapper):
@@ -170,13 +190,16 @@ class FlatDictObservation(gym.ObservationWrapper):
     def __init__(self, env: gym.Env) -> None:
         super().__init__(env)
         spaces = env.observation_space.spaces
-        keys = [k for k in GOAL_KEYS if k in spaces] + sorted(k for k in spaces if k not in GOAL_KEYS)
+        keys = [k for k in GOAL_KEYS if k in spaces] + sorted(
+            k for k in spaces if k not in GOAL_KEYS
+        )
         lows, highs, self.layout, start = [], [], {}, 0
         for key in keys:
             sub = spaces[key]
             if not isinstance(sub, gym.spaces.Box):
                 raise HelmsmanError(
-                    f"the observation key {key!r} is a {type(sub).__name__}; helmsman reads Dict observations made "
+                    f"the observation key {key!r} is a {type(sub).__name__}; helmsman reads Dict "
+                    "observations made "
                     "of Box entries only, so wrap the env to turn it into a Box."
                 )
             size = int(np.prod(sub.shape))
@@ -184,18 +207,26 @@ class FlatDictObservation(gym.ObservationWrapper):
             lows.append(np.broadcast_to(sub.low, sub.shape).ravel())
             highs.append(np.broadcast_to(sub.high, sub.shape).ravel())
             start += size
-        self.observation_space = gym.spaces.Box(np.concatenate(lows).astype(np.float32),
-                                                np.concatenate(highs).astype(np.float32), dtype=np.float32)
+        self.observation_space = gym.spaces.Box(
+            np.concatenate(lows).astype(np.float32),
+            np.concatenate(highs).astype(np.float32),
+            dtype=np.float32,
+        )
 
     def observation(self, observation: dict[str, np.ndarray]) -> np.ndarray:
-        return np.concatenate([np.asarray(observation[k], dtype=np.float32).ravel() for k in self.layout])
+        return np.concatenate(
+            [np.asarray(observation[k], dtype=np.float32).ravel() for k in self.layout]
+        )
 
     @property
     def is_goal_env(self) -> bool:
         return {"achieved_goal", "desired_goal"} <= set(self.layout) and callable(
-            getattr(self.env.unwrapped, "compute_reward", None))
+            getattr(self.env.unwrapped, "compute_reward", None)
+        )
 
-    def compute_reward(self, achieved_goal: np.ndarray, desired_goal: np.ndarray, info: Any) -> np.ndarray:
+    def compute_reward(
+        self, achieved_goal: np.ndarray, desired_goal: np.ndarray, info: Any
+    ) -> np.ndarray:
         return self.env.unwrapped.compute_reward(achieved_goal, desired_goal, info)
 
 
@@ -220,7 +251,9 @@ def route_mujoco_warnings() -> None:
             return
     mujoco = sys.modules["mujoco"]
     if mujoco.get_mju_user_warning() is None:
-        mujoco.set_mju_user_warning(lambda message: warnings.warn(f"MuJoCo: {message}", RuntimeWarning, stacklevel=2))
+        mujoco.set_mju_user_warning(
+            lambda message: warnings.warn(f"MuJoCo: {message}", RuntimeWarning, stacklevel=2)
+        )
 
 
 def register_known_providers() -> None:
@@ -260,7 +293,9 @@ def patch_gymnasium_robotics() -> None:
 
     proxy = types.ModuleType("mujoco")
     proxy.__getattr__ = lambda name: getattr(mujoco, name)  # PEP 562: everything else is MuJoCo's
-    proxy.mjtJoint = types.SimpleNamespace(**{k: int(v) for k, v in mujoco.mjtJoint.__members__.items()})
+    proxy.mjtJoint = types.SimpleNamespace(
+        **{k: int(v) for k, v in mujoco.mjtJoint.__members__.items()}
+    )
     proxy._helmsman_patch = True
     mujoco_utils.mujoco = proxy
 
@@ -280,12 +315,19 @@ def check_box_env(env: gym.Env, algo: str) -> tuple[int, int, np.ndarray, np.nda
         )
     low, high = space.low.astype(np.float64).ravel(), space.high.astype(np.float64).ravel()
     if len(space.shape) != 1:
-        raise HelmsmanError(f"{env_id}'s action space has shape {space.shape}; helmsman needs a flat vector of actions.")
+        raise HelmsmanError(
+            f"{env_id}'s action space has shape {space.shape}; helmsman needs a flat vector of "
+            "actions."
+        )
     if np.isnan(low).any() or np.isnan(high).any():
-        raise HelmsmanError(f"{env_id}'s action bounds contain NaN ({space}); give the Box finite low and high values.")
+        raise HelmsmanError(
+            f"{env_id}'s action bounds contain NaN ({space}); give the Box finite low and high "
+            "values."
+        )
     if not (np.isfinite(low).all() and np.isfinite(high).all()):
         raise HelmsmanError(
-            f"{env_id}'s action bounds are infinite ({space}); a squashed policy needs finite bounds, "
+            f"{env_id}'s action bounds are infinite ({space}); a squashed policy needs finite "
+            "bounds, "
             "so wrap the env in gymnasium.wrappers.ClipAction or RescaleAction with finite limits."
         )
     if not (high > low).all():
@@ -330,8 +372,11 @@ def snapshot_env(env: gym.Env) -> bytes | None:
         extra["mujoco"] = state
         # The copy is rebuilt from constructor arguments, so the env's own plain attributes
         # (a Fetch env's goal) are carried beside its physics.
-        extra["attrs"] = {k: np.copy(v) if isinstance(v, np.ndarray) else v for k, v in vars(base).items()
-                          if isinstance(v, (np.ndarray, bool, int, float, str))}
+        extra["attrs"] = {
+            k: np.copy(v) if isinstance(v, np.ndarray) else v
+            for k, v in vars(base).items()
+            if isinstance(v, (np.ndarray, bool, int, float, str))
+        }
     try:
         buf = io.BytesIO()
         pickle.dump((env, extra), buf)
@@ -353,7 +398,9 @@ def restore_env(blob: bytes) -> gym.Env:
 
         for key, value in extra.get("attrs", {}).items():
             setattr(base, key, value)
-        mujoco.mj_setState(base.model, base.data, extra["mujoco"], mujoco.mjtState.mjSTATE_INTEGRATION)
+        mujoco.mj_setState(
+            base.model, base.data, extra["mujoco"], mujoco.mjtState.mjSTATE_INTEGRATION
+        )
         mujoco.mj_forward(base.model, base.data)
     return env
 
@@ -362,8 +409,12 @@ def restore_env(blob: bytes) -> gym.Env:
 VectorMode = str  # "sync" or "async"
 
 
-def make_vec_env(env_id: str | EnvRef, num_envs: int, vector: VectorMode = "sync",
-                 envs: list[gym.Env] | None = None) -> gym.vector.VectorEnv:
+def make_vec_env(
+    env_id: str | EnvRef,
+    num_envs: int,
+    vector: VectorMode = "sync",
+    envs: list[gym.Env] | None = None,
+) -> gym.vector.VectorEnv:
     """``num_envs`` copies of ``env_id`` behind Gymnasium's vector API, in ``SAME_STEP`` autoreset.
 
     In ``SAME_STEP`` mode (Gymnasium >= 1.0) a sub-env that ends an episode is reset inside the

@@ -9,7 +9,17 @@ from helmsman.registry import AlgorithmSpec
 
 ALGORITHMS: dict[str, AlgorithmSpec] = {
     spec.name: spec
-    for spec in (sac.SPEC, td3.SPEC, td3.DDPG, crossq.SPEC, tqc.SPEC, dqn_grid.SPEC, ppo.SPEC, trpo.SPEC, reinforce.SPEC)
+    for spec in (
+        sac.SPEC,
+        td3.SPEC,
+        td3.DDPG,
+        crossq.SPEC,
+        tqc.SPEC,
+        dqn_grid.SPEC,
+        ppo.SPEC,
+        trpo.SPEC,
+        reinforce.SPEC,
+    )
 }
 
 
