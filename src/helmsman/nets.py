@@ -1,6 +1,8 @@
-"""Networks: ``mlp()``, SAC's squashed-Gaussian actor, TD3's deterministic actor, the on-policy
-Gaussian and Beta actors, a critic ensemble run as one batched matmul (with DroQ's dropout and LayerNorm,
-CrossQ's Batch Renormalization and quantile outputs as options) and ``BatchRenorm`` itself.
+"""Networks: the factory every actor and critic is built by (:class:`NetSpec`: an observation
+encoder, a trunk, the head of its class), SAC's squashed-Gaussian actor, TD3's deterministic actor,
+the on-policy Gaussian and Beta actors, a critic ensemble run as one batched matmul (with DroQ's
+dropout and LayerNorm, CrossQ's Batch Renormalization and quantile outputs as options) and
+``BatchRenorm`` itself.
 
 Actors work in the *normalized* action space ``[-1, 1]^A``: the actor's distribution is a
 :class:`~helmsman.distributions.SquashedGaussian` on ``[-1, 1]``, critics and replay buffers see
@@ -12,8 +14,9 @@ default target entropy ``-dim(A)``) mean the same thing on every environment, wh
 from __future__ import annotations
 
 import math
+from collections import OrderedDict
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -54,19 +57,14 @@ class MLP(nn.Sequential):
         return x
 
 
-def mlp(in_dim: int, hidden: Sequence[int], out_dim: int | None, activation: type[nn.Module] = nn.ReLU) -> MLP:
-    """``Linear -> activation`` for each hidden width, then a final ``Linear`` to ``out_dim``.
+def mlp(in_dim: int, hidden: Sequence[int], out_dim: int | None,
+        activation: type[nn.Module] = nn.ReLU) -> MLP:
+    """``Linear -> activation`` for each hidden width, then a final ``Linear`` to ``out_dim``: the
+    body :class:`NetSpec` builds with these widths and nothing else.
 
     With ``out_dim=None`` the stack ends on the last hidden activation (a feature trunk).
     """
-    layers: list[nn.Module] = []
-    last = in_dim
-    for width in hidden:
-        layers += [nn.Linear(last, width), activation()]
-        last = width
-    if out_dim is not None:
-        layers.append(nn.Linear(last, out_dim))
-    return MLP(*layers)
+    return NetSpec(tuple(hidden), activation).body(in_dim, out_dim)
 
 
 def make_adam(params: Any, lr: float, eps: float = 1e-8, betas: tuple[float, float] = (0.9, 0.999)) -> torch.optim.Adam:
@@ -371,106 +369,7 @@ GSDE_EPS = 1e-6
 zero still has a finite log-probability."""
 
 
-class SquashedGaussianActor(nn.Module):
-    """State-dependent squashed Gaussian policy: a trunk and one head for mean and log-std.
-
-    ``forward(obs: [B, obs_dim]) -> (mean, log_std)``, each ``[B, A]``; the log-std is clamped
-    by the distribution to ``[log_std_min, log_std_max]``.
-    """
-
-    def __init__(
-        self,
-        obs_dim: int,
-        action_dim: int,
-        low: np.ndarray,
-        high: np.ndarray,
-        hidden: Sequence[int] = (256, 256),
-        jacobian: Jacobian = "exact",
-        log_std_min: float = LOG_STD_MIN,
-        log_std_max: float = LOG_STD_MAX,
-        norm_obs: bool = False,
-        gsde: bool = False,
-    ) -> None:
-        super().__init__()
-        self.trunk = mlp(obs_dim, hidden, None)
-        self.gsde = gsde
-        # With gSDE the head gives the mean alone; the stds are a [H, A] parameter over the
-        # trunk's features (SB3's SAC starts them at log-std -3).
-        self.head = nn.Linear(hidden[-1], action_dim if gsde else 2 * action_dim)
-        if gsde:
-            self.log_std = nn.Parameter(torch.full((hidden[-1], action_dim), GSDE_INIT_LOG_STD))
-        self.action_dim = action_dim
-        self.jacobian: Jacobian = jacobian
-        self.log_std_min, self.log_std_max = log_std_min, log_std_max
-        register_action_bounds(self, low, high)
-        add_obs_norm(self, obs_dim, norm_obs)
-
-    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        h = self.trunk(obs)
-        if self.gsde:  # the Gaussian of gSDE's noise z @ theta: variance z^2 @ sigma^2 (features detached)
-            variance = h.detach().float().square() @ self.log_std.exp().square()
-            return self.head(h).float(), 0.5 * torch.log(variance + GSDE_EPS)
-        mean, log_std = self.head(h).float().chunk(2, dim=-1)  # float32 under bf16 autocast
-        return mean, log_std
-
-    def dist(self, obs: torch.Tensor) -> SquashedGaussian:
-        """The policy at ``obs`` on the normalized action space ``[-1, 1]``."""
-        mean, log_std = self(obs)
-        return SquashedGaussian(mean, log_std, -1.0, 1.0, self.jacobian, self.log_std_min, self.log_std_max)
-
-    def to_env(self, action_unit: torch.Tensor) -> torch.Tensor:
-        """Map normalized actions ``[-1, 1]`` onto the environment's bounds."""
-        return to_bounds(self, action_unit)
-
-    def deterministic_action(self, obs: torch.Tensor) -> torch.Tensor:
-        """The deterministic policy ``c + s * tanh(mu(obs))`` in env units: ``[B, obs_dim] -> [B, A]``.
-
-        Pure tensor code (no NumPy, no branches on values), so it traces for export. ``obs`` is
-        raw: the observation normalizer, when the actor has one, is applied here.
-        """
-        mean, _ = self(self.obs_norm(obs))
-        return self.to_env(torch.tanh(mean))
-
-    def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
-        """One action (or a batch) in the environment's units, from raw observations."""
-
-        def action(obs_t: torch.Tensor) -> torch.Tensor:
-            if deterministic:
-                return self.deterministic_action(obs_t)
-            return self.to_env(self.dist(self.obs_norm(obs_t)).sample()[0])
-
-        return numpy_policy_call(obs, self.action_loc.device, action)
-
-
-class DeterministicActor(nn.Module):
-    """TD3's and DDPG's policy ``a = tanh(mu(obs))`` on ``[-1, 1]^A``: ``forward(obs: [B, obs_dim]) -> [B, A]``."""
-
-    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
-                 hidden: Sequence[int] = (256, 256), norm_obs: bool = False) -> None:
-        super().__init__()
-        self.net = mlp(obs_dim, hidden, action_dim)
-        self.action_dim = action_dim
-        register_action_bounds(self, low, high)
-        add_obs_norm(self, obs_dim, norm_obs)
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return torch.tanh(self.net(obs).float())  # float32 under bf16 autocast
-
-    def to_env(self, action_unit: torch.Tensor) -> torch.Tensor:
-        """Map normalized actions ``[-1, 1]`` onto the environment's bounds."""
-        return to_bounds(self, action_unit)
-
-    def deterministic_action(self, obs: torch.Tensor) -> torch.Tensor:
-        """``c + s * tanh(mu(obs))`` in env units: ``[B, obs_dim] -> [B, A]`` (traces for export);
-        ``obs`` is raw (the normalizer, when the actor has one, is applied here)."""
-        return self.to_env(self(self.obs_norm(obs)))
-
-    def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
-        """One action (or a batch) in the environment's units. The policy is deterministic: the
-        flag is accepted for the common interface, and exploration noise belongs to training."""
-        return numpy_policy_call(obs, self.action_loc.device, self.deterministic_action)
-
-
+# -- the network factory --------------------------------------------------------------------------
 @dataclass(frozen=True)
 class RenormSettings:
     """How a :class:`BatchRenorm` layer normalizes, and when it moves from BatchNorm to BRN."""
@@ -546,6 +445,236 @@ class BatchRenorm(nn.Module):
         return torch.addcmul(bias + weight * d, centered, weight * r * inv_std)
 
 
+EncoderFactory = Callable[[int], nn.Module]
+"""What builds an observation encoder: called with ``obs_dim``, it returns a module ``[B, obs_dim]
+-> [B, out_dim]`` with an int attribute ``out_dim`` (an ``nn.Module`` subclass taking ``obs_dim``
+is one). Each network calls it once, so the actor, the critics and their targets each own an
+encoder, initialised and trained as a part of that network."""
+
+HEAD_GAIN = 0.01
+"""Orthogonal gain of a policy's output layer where the spec asks for orthogonal weights: near-zero
+initial means (CleanRL, SB3)."""
+VALUE_GAIN = 1.0
+"""Orthogonal gain of a value or Q network's output layer (CleanRL, SB3)."""
+
+_FUNCTIONAL: dict[type[nn.Module], Callable[[torch.Tensor], torch.Tensor]] = {nn.ReLU: torch.relu, nn.Tanh: torch.tanh}
+
+
+@dataclass(frozen=True)
+class NetSpec:
+    """One network as the factory builds it: an observation encoder, a trunk of hidden layers, then
+    the head its class adds (a Gaussian's mean, the critics' Q-values). Every actor and critic is
+    built from one, so an option added here reaches every algorithm at once; each algorithm's
+    ``make_actor`` and ``make_critic`` read their config's fields (``hidden``, ``critic_hidden``,
+    ``critic_layer_norm``, the renorm settings, ...) into it.
+
+    ``encoder=None`` takes flat observation vectors as they come (normalized upstream where
+    ``norm_obs``) and adds no module, so those networks have the layers, the ``state_dict`` keys
+    and the random draws of the networks before encoders. A given encoder comes first in the
+    network, named ``encoder``, and the layers after it keep their indices.
+    """
+
+    hidden: tuple[int, ...] = (256, 256)
+    """Widths of the hidden layers."""
+    activation: type[nn.Module] = nn.ReLU
+    """Nonlinearity of the hidden layers (the on-policy networks': nn.Tanh)."""
+    layer_norm: bool = False
+    """LayerNorm after every hidden linear layer (DroQ's critics)."""
+    dropout: float = 0.0
+    """Dropout rate on every hidden layer, before the LayerNorm (DroQ's critics: 0.01)."""
+    batch_renorm: RenormSettings | None = None
+    """A :class:`BatchRenorm` with these settings before every linear layer, the head's too (CrossQ)."""
+    orthogonal: bool = False
+    """Orthogonal weights (gain sqrt 2; the output layer's is its class's) and zero biases, drawn
+    after PyTorch's own initialization of the layers, as the on-policy implementations do (Engstrom
+    et al. 2020). The encoder keeps its own initialization."""
+    norm_obs: bool = False
+    """The actor holds a running observation normalizer (``obs_norm``) for raw observations."""
+    encoder: EncoderFactory | None = None
+    """The observation encoder (None: flat vectors as they come)."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "hidden", tuple(int(w) for w in self.hidden))
+        if any(w < 1 for w in self.hidden) or not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"NetSpec: widths must be positive and dropout in [0, 1), got {self}")
+
+    def make_encoder(self, obs_dim: int) -> nn.Module | None:
+        """The encoder for ``obs_dim`` observations, checked to say its ``out_dim``; None for flat ones."""
+        if self.encoder is None:
+            return None
+        encoder = self.encoder(obs_dim)
+        if not isinstance(encoder, nn.Module) or not isinstance(getattr(encoder, "out_dim", None), int):
+            raise TypeError(f"the encoder factory {self.encoder!r} must return an nn.Module with an int out_dim")
+        return encoder
+
+    def body(self, obs_dim: int, out_dim: int | None = None) -> MLP:
+        """The encoder, then ``Linear -> [Dropout] -> [LayerNorm] -> activation`` per hidden width
+        (with a BatchRenorm before every Linear), then a ``Linear`` to ``out_dim``; with ``None``
+        it ends on the features (a trunk under heads of its own). Its ``out_dim`` attribute is the
+        width of what it returns."""
+        encoder = self.make_encoder(obs_dim)
+        last = obs_dim if encoder is None else encoder.out_dim
+        layers: list[nn.Module] = []
+        for width in self.hidden:
+            layers += [*self._renorm(last), nn.Linear(last, width)]
+            layers += [nn.Dropout(self.dropout)] if self.dropout > 0.0 else []
+            layers += [nn.LayerNorm(width)] if self.layer_norm else []
+            layers.append(self.activation())
+            last = width
+        layers += self._renorm(last)
+        if out_dim is not None:
+            layers.append(nn.Linear(last, out_dim))
+        named = OrderedDict([] if encoder is None else [("encoder", encoder)])
+        named.update((str(i), layer) for i, layer in enumerate(layers))
+        net = MLP(named)
+        net.out_dim = last if out_dim is None else out_dim
+        return net
+
+    def _renorm(self, features: int) -> list[nn.Module]:
+        return [] if self.batch_renorm is None else [BatchRenorm(features, settings=self.batch_renorm)]
+
+    def init_(self, module: nn.Module, gain: float = math.sqrt(2.0), last_gain: float | None = None) -> nn.Module:
+        """:func:`orthogonal_init` of ``module``'s own linear layers (not its encoder's) where the
+        spec asks for orthogonal weights; ``module`` unchanged otherwise."""
+        if self.orthogonal:
+            own = [m for name, m in module.named_children() if name != "encoder"] if isinstance(module, MLP) else [module]
+            orthogonal_init(nn.ModuleList(own), gain, last_gain)
+        return module
+
+
+def as_spec(net: NetSpec | Sequence[int], default: NetSpec) -> NetSpec:
+    """``net`` itself, or for bare widths the class's ``default`` spec with those widths."""
+    return net if isinstance(net, NetSpec) else replace(default, hidden=tuple(net))
+
+
+ON_POLICY_NET = NetSpec(hidden=(64, 64), activation=nn.Tanh, orthogonal=True)
+"""The score-function family's networks: tanh layers, orthogonal weights (policy and value)."""
+
+
+@dataclass(frozen=True)
+class SquashedGaussianHead:
+    """The head of :class:`SquashedGaussianActor`: how its distribution is shaped."""
+
+    jacobian: Jacobian = "exact"
+    """How ``log(1 - tanh(u)^2)`` is computed (:class:`~helmsman.distributions.SquashedGaussian`)."""
+    log_std_min: float = LOG_STD_MIN
+    """Lower clamp of the log-std."""
+    log_std_max: float = LOG_STD_MAX
+    """Upper clamp of the log-std."""
+    gsde: bool = False
+    """gSDE: the head gives the mean alone; the stds are a ``[H, A]`` parameter over the features."""
+
+
+@dataclass(frozen=True)
+class GaussianHead:
+    """The head of :class:`GaussianActor`: how its distribution is shaped."""
+
+    squash: bool = False
+    """A :class:`SquashedGaussian` instead of a Gaussian clipped to the bounds."""
+    state_dependent_std: bool = False
+    """The log-std from a second head instead of a state-independent parameter."""
+    init_log_std: float = 0.0
+    """Initial log-std (with gSDE, of the action for features of unit root-mean-square)."""
+    gsde: bool = False
+    """gSDE: one log-std per (feature, action) pair, the noise matrix's."""
+
+
+class SquashedGaussianActor(nn.Module):
+    """State-dependent squashed Gaussian policy: a trunk and one head for mean and log-std.
+
+    ``forward(obs: [B, obs_dim]) -> (mean, log_std)``, each ``[B, A]``; the log-std is clamped
+    by the distribution to ``[log_std_min, log_std_max]``. ``net`` (or bare widths) builds the
+    trunk, ReLU layers by default; ``head`` shapes the distribution.
+    """
+
+    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
+                 net: NetSpec | Sequence[int] = NetSpec(),
+                 head: SquashedGaussianHead = SquashedGaussianHead()) -> None:
+        super().__init__()
+        net = as_spec(net, NetSpec())
+        self.trunk = net.body(obs_dim)
+        self.gsde = head.gsde
+        # With gSDE the head gives the mean alone; the stds are a [H, A] parameter over the
+        # trunk's features (SB3's SAC starts them at log-std -3).
+        self.head = nn.Linear(self.trunk.out_dim, action_dim if head.gsde else 2 * action_dim)
+        if head.gsde:
+            self.log_std = nn.Parameter(torch.full((self.trunk.out_dim, action_dim), GSDE_INIT_LOG_STD))
+        self.action_dim = action_dim
+        self.jacobian: Jacobian = head.jacobian
+        self.log_std_min, self.log_std_max = head.log_std_min, head.log_std_max
+        register_action_bounds(self, low, high)
+        add_obs_norm(self, obs_dim, net.norm_obs)
+        net.init_(self.trunk)
+        net.init_(self.head, HEAD_GAIN)
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        h = self.trunk(obs)
+        if self.gsde:  # the Gaussian of gSDE's noise z @ theta: variance z^2 @ sigma^2 (features detached)
+            variance = h.detach().float().square() @ self.log_std.exp().square()
+            return self.head(h).float(), 0.5 * torch.log(variance + GSDE_EPS)
+        mean, log_std = self.head(h).float().chunk(2, dim=-1)  # float32 under bf16 autocast
+        return mean, log_std
+
+    def dist(self, obs: torch.Tensor) -> SquashedGaussian:
+        """The policy at ``obs`` on the normalized action space ``[-1, 1]``."""
+        mean, log_std = self(obs)
+        return SquashedGaussian(mean, log_std, -1.0, 1.0, self.jacobian, self.log_std_min, self.log_std_max)
+
+    def to_env(self, action_unit: torch.Tensor) -> torch.Tensor:
+        """Map normalized actions ``[-1, 1]`` onto the environment's bounds."""
+        return to_bounds(self, action_unit)
+
+    def deterministic_action(self, obs: torch.Tensor) -> torch.Tensor:
+        """The deterministic policy ``c + s * tanh(mu(obs))`` in env units: ``[B, obs_dim] -> [B, A]``.
+
+        Pure tensor code (no NumPy, no branches on values), so it traces for export. ``obs`` is
+        raw: the observation normalizer, when the actor has one, is applied here.
+        """
+        mean, _ = self(self.obs_norm(obs))
+        return self.to_env(torch.tanh(mean))
+
+    def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        """One action (or a batch) in the environment's units, from raw observations."""
+
+        def action(obs_t: torch.Tensor) -> torch.Tensor:
+            if deterministic:
+                return self.deterministic_action(obs_t)
+            return self.to_env(self.dist(self.obs_norm(obs_t)).sample()[0])
+
+        return numpy_policy_call(obs, self.action_loc.device, action)
+
+
+class DeterministicActor(nn.Module):
+    """TD3's and DDPG's policy ``a = tanh(mu(obs))`` on ``[-1, 1]^A``: ``forward(obs: [B, obs_dim]) -> [B, A]``;
+    ``mu`` is the body ``net`` builds (ReLU layers by default) with a linear output layer."""
+
+    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
+                 net: NetSpec | Sequence[int] = NetSpec()) -> None:
+        super().__init__()
+        net = as_spec(net, NetSpec())
+        self.net = net.init_(net.body(obs_dim, action_dim), last_gain=HEAD_GAIN)
+        self.action_dim = action_dim
+        register_action_bounds(self, low, high)
+        add_obs_norm(self, obs_dim, net.norm_obs)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.net(obs).float())  # float32 under bf16 autocast
+
+    def to_env(self, action_unit: torch.Tensor) -> torch.Tensor:
+        """Map normalized actions ``[-1, 1]`` onto the environment's bounds."""
+        return to_bounds(self, action_unit)
+
+    def deterministic_action(self, obs: torch.Tensor) -> torch.Tensor:
+        """``c + s * tanh(mu(obs))`` in env units: ``[B, obs_dim] -> [B, A]`` (traces for export);
+        ``obs`` is raw (the normalizer, when the actor has one, is applied here)."""
+        return self.to_env(self(self.obs_norm(obs)))
+
+    def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        """One action (or a batch) in the environment's units. The policy is deterministic: the
+        flag is accepted for the common interface, and exploration noise belongs to training."""
+        return numpy_policy_call(obs, self.action_loc.device, self.deterministic_action)
+
+
 class CriticEnsemble(nn.Module):
     """``n`` independent Q networks evaluated together: ``forward(obs, action) -> [n, B]``
     (``[n, B, out_dim]`` when ``out_dim > 1``, a distributional critic's quantiles).
@@ -553,9 +682,11 @@ class CriticEnsemble(nn.Module):
     The members' weights are stacked (``[n, in, out]`` per layer) so a forward pass is one
     batched matmul per layer instead of ``n`` modules called in turn. Each member is
     initialised like an ``nn.Linear`` stack (uniform in ``+-1/sqrt(fan_in)``), independently.
+    An encoder in ``net`` is one module shared by the members (the features of ``obs``, which
+    every member reads beside the action).
 
-    Options, all off by default (the parameters, their order and the outputs are then those of
-    the plain ensemble):
+    Options of ``net``, all off by default (the parameters, their order and the outputs are then
+    those of the plain ensemble):
 
     - ``dropout`` and ``layer_norm``: DroQ's Q-function (Hiraoka et al. 2021, arXiv 2110.02034,
       Fig. 1), ``Linear -> Dropout -> LayerNorm -> ReLU`` on every hidden layer, with each
@@ -565,23 +696,18 @@ class CriticEnsemble(nn.Module):
       :class:`BatchRenorm` before every linear layer (on the input, then after each hidden
       ReLU), per member. Training mode normalizes with the batch's statistics and updates the
       running ones; eval mode uses the running ones.
+    - ``orthogonal``: each member's weights orthogonal, as ``nn.Linear`` layers' would be.
     """
 
-    def __init__(
-        self,
-        obs_dim: int,
-        action_dim: int,
-        hidden: Sequence[int] = (256, 256),
-        n: int = 2,
-        out_dim: int = 1,
-        layer_norm: bool = False,
-        dropout: float = 0.0,
-        batch_renorm: RenormSettings | None = None,
-    ) -> None:
+    def __init__(self, obs_dim: int, action_dim: int, net: NetSpec | Sequence[int] = NetSpec(),
+                 n: int = 2, out_dim: int = 1) -> None:
         super().__init__()
+        net = as_spec(net, NetSpec())
         self.n, self.out_dim = n, out_dim
-        self.dropout = dropout
-        dims = [obs_dim + action_dim, *hidden, out_dim]
+        self.dropout = net.dropout
+        self.encoder = net.make_encoder(obs_dim)  # None for flat observations: no module
+        features = obs_dim if self.encoder is None else self.encoder.out_dim
+        dims = [features + action_dim, *net.hidden, out_dim]
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
         for fan_in, fan_out in zip(dims[:-1], dims[1:], strict=True):
@@ -589,11 +715,25 @@ class CriticEnsemble(nn.Module):
             self.weights.append(nn.Parameter(torch.empty(n, fan_in, fan_out).uniform_(-bound, bound)))
             self.biases.append(nn.Parameter(torch.empty(n, 1, fan_out).uniform_(-bound, bound)))
         # Created after the linear layers (and empty when off): the plain layout is unchanged.
+        hidden, layer_norm = net.hidden, net.layer_norm
         self.norm_weights = nn.ParameterList([nn.Parameter(torch.ones(n, 1, h)) for h in hidden] if layer_norm else [])
         self.norm_biases = nn.ParameterList([nn.Parameter(torch.zeros(n, 1, h)) for h in hidden] if layer_norm else [])
         self.renorms = nn.ModuleList(
-            [BatchRenorm(width, n, batch_renorm) for width in dims[:-1]] if batch_renorm is not None else []
+            [BatchRenorm(width, n, net.batch_renorm) for width in dims[:-1]] if net.batch_renorm is not None else []
         )
+        self.activation = _FUNCTIONAL.get(net.activation) or net.activation()
+        if net.orthogonal:
+            self._orthogonal_()
+
+    @torch.no_grad()
+    def _orthogonal_(self) -> None:
+        """Each member's ``[in, out]`` weights as an orthogonal ``nn.Linear`` weight ``[out, in]``
+        (gain sqrt 2, the output layer's :data:`VALUE_GAIN`), zero biases."""
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            for member in w:
+                nn.init.orthogonal_(member.T, VALUE_GAIN if i == last else math.sqrt(2.0))
+            b.zero_()
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor, detach: bool = False,
                 members: int | None = None) -> torch.Tensor:
@@ -601,12 +741,15 @@ class CriticEnsemble(nn.Module):
         ``action: [B, A]`` (normalized).
 
         With ``detach=True`` the parameters enter the graph detached: gradients reach the
-        action (SAC's and TD3's actor losses need them) but never the critic's weights.
+        action (SAC's and TD3's actor losses need them) but never the critic's weights (nor its
+        encoder's, whose features are detached).
         ``members=k`` evaluates only the first ``k`` members (TD3's actor reads ``Q_1`` alone:
         the other members' products would be wasted); not with batch renormalization.
         """
         if members is not None and self.renorms:
             raise ValueError("members= is not supported with batch renormalization")
+        if self.encoder is not None:
+            obs = self.encoder(obs).detach() if detach else self.encoder(obs)
         x = torch.cat([obs, action], dim=-1)  # [B, D], the same input for every member
         last = len(self.weights) - 1
         for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
@@ -628,7 +771,7 @@ class CriticEnsemble(nn.Module):
                     if detach:
                         g, s = g.detach(), s.detach()
                     x = torch.addcmul(s, F.layer_norm(x, x.shape[-1:]), g)
-                x = torch.relu(x)
+                x = self.activation(x)
         x = x.float()  # float32 under bf16 autocast: targets and losses are float32
         return x.squeeze(-1) if self.out_dim == 1 else x
 
@@ -644,44 +787,36 @@ class GaussianActor(nn.Module):
       pre-tanh ``u`` and scores it with ``log_prob_latent`` (exact ratio, no atanh).
 
     The log-std is a state-independent parameter ``[A]`` (default) or, with
-    ``state_dependent_std``, a second head. Observation normalization (an
+    ``state_dependent_std``, a second head (both are :class:`GaussianHead` fields; ``net``, by
+    default :data:`ON_POLICY_NET`, builds the trunk). Observation normalization (an
     :class:`~helmsman.normalize.ObsNormalizer`, identity when disabled) is part of the module, so
     :meth:`act` takes raw observations and a saved ``state_dict`` carries the statistics.
     :meth:`dist` and :meth:`value`-style callers take *normalized* observations.
     """
 
-    def __init__(
-        self,
-        obs_dim: int,
-        action_dim: int,
-        low: np.ndarray,
-        high: np.ndarray,
-        hidden: Sequence[int] = (64, 64),
-        squash: bool = False,
-        state_dependent_std: bool = False,
-        init_log_std: float = 0.0,
-        norm_obs: bool = False,
-        gsde: bool = False,
-    ) -> None:
+    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
+                 net: NetSpec | Sequence[int] = ON_POLICY_NET, head: GaussianHead = GaussianHead()) -> None:
         super().__init__()
-        self.obs_norm = ObsNormalizer(obs_dim, norm_obs)
-        self.trunk = mlp(obs_dim, hidden, None, nn.Tanh)
-        self.mean_head = nn.Linear(hidden[-1], action_dim)
-        orthogonal_init(self.trunk)
-        orthogonal_init(self.mean_head, 0.01)  # near-zero initial means (CleanRL, SB3)
-        self.squash, self.state_dependent_std, self.gsde = squash, state_dependent_std, gsde
-        if gsde:  # one log-std per (feature, action) pair: gSDE's noise matrix has these stds
+        net = as_spec(net, ON_POLICY_NET)
+        self.obs_norm = ObsNormalizer(obs_dim, net.norm_obs)
+        self.trunk = net.body(obs_dim)
+        width = self.trunk.out_dim
+        self.mean_head = nn.Linear(width, action_dim)
+        net.init_(self.trunk)
+        net.init_(self.mean_head, HEAD_GAIN)
+        self.squash, self.state_dependent_std, self.gsde = head.squash, head.state_dependent_std, head.gsde
+        if head.gsde:  # one log-std per (feature, action) pair: gSDE's noise matrix has these stds
             # sigma_a(s) = ||z(s) * sigma_a||: starting every sigma at exp(init_log_std) / sqrt(H)
             # makes it exp(init_log_std) * rms(z), the plain policy's std for unit-scale features. At
             # exp(init_log_std) itself (SB3's PPO) it is sqrt(H) rms(z) times that: 2.5 on Reacher at
             # init_log_std 0, most samples then clipped at the bounds (benchmarks/RESULTS.md).
-            self.log_std = nn.Parameter(torch.full((hidden[-1], action_dim), float(init_log_std) - 0.5 * math.log(hidden[-1])))
-        elif state_dependent_std:
-            self.log_std_head = nn.Linear(hidden[-1], action_dim)
-            orthogonal_init(self.log_std_head, 0.01)
-            nn.init.constant_(self.log_std_head.bias, init_log_std)
+            self.log_std = nn.Parameter(torch.full((width, action_dim), float(head.init_log_std) - 0.5 * math.log(width)))
+        elif head.state_dependent_std:
+            self.log_std_head = nn.Linear(width, action_dim)
+            net.init_(self.log_std_head, HEAD_GAIN)
+            nn.init.constant_(self.log_std_head.bias, head.init_log_std)
         else:
-            self.log_std = nn.Parameter(torch.full((action_dim,), float(init_log_std)))
+            self.log_std = nn.Parameter(torch.full((action_dim,), float(head.init_log_std)))
         register_action_bounds(self, low, high)
 
     def dist(self, obs: torch.Tensor) -> DiagGaussian | SquashedGaussian:
@@ -770,21 +905,20 @@ class BetaActor(nn.Module):
     ``(alpha - 1) / (alpha + beta - 2)`` is 0/0 where both concentrations reach 1). The
     :class:`GaussianActor` interface otherwise: :meth:`act` takes raw observations, :meth:`dist`
     normalized ones, and the observation statistics travel in the ``state_dict``. SAC's Beta actor
-    is the same module with a ReLU trunk in PyTorch's default initialization (``activation=nn.ReLU,
-    orthogonal=False``, as its squashed-Gaussian actor) and no observation normalization.
+    is the same module built from SAC's spec: a ReLU trunk in PyTorch's default initialization
+    (``NetSpec()``, as its squashed-Gaussian actor).
     """
 
     def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
-                 hidden: Sequence[int] = (64, 64), norm_obs: bool = False,
-                 activation: type[nn.Module] = nn.Tanh, orthogonal: bool = True) -> None:
+                 net: NetSpec | Sequence[int] = ON_POLICY_NET) -> None:
         super().__init__()
-        self.obs_norm = ObsNormalizer(obs_dim, norm_obs)
-        self.trunk = mlp(obs_dim, hidden, None, activation)
-        self.head = nn.Linear(hidden[-1], 2 * action_dim)
+        net = as_spec(net, ON_POLICY_NET)
+        self.obs_norm = ObsNormalizer(obs_dim, net.norm_obs)
+        self.trunk = net.body(obs_dim)
+        self.head = nn.Linear(self.trunk.out_dim, 2 * action_dim)
         self.action_dim = action_dim
-        if orthogonal:
-            orthogonal_init(self.trunk)
-            orthogonal_init(self.head, 0.01)
+        net.init_(self.trunk)
+        net.init_(self.head, HEAD_GAIN)
         register_action_bounds(self, low, high)
 
     def dist(self, obs: torch.Tensor) -> Beta:

@@ -12,7 +12,7 @@ uninterrupted one (an async one cannot be snapshotted and starts fresh episodes)
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Literal, NamedTuple
 
 import numpy as np
@@ -24,12 +24,15 @@ from helmsman.config import RunSettings
 from helmsman.envs import EnvRef, check_finite, make_vec_env, restore_vec_env, snapshot_vec_env
 from helmsman.lifecycle import Session, TrainResult
 from helmsman.nets import (
+    ON_POLICY_NET,
+    VALUE_GAIN,
     BetaActor,
+    EncoderFactory,
     GaussianActor,
+    GaussianHead,
+    NetSpec,
     OnPolicyActor,
-    mlp,
     optimizer_step,
-    orthogonal_init,
 )
 from helmsman.noise import gsde_warnings
 from helmsman.normalize import RewardScaler
@@ -93,23 +96,33 @@ class OnPolicyConfig(RunSettings):
 # -- the agent ------------------------------------------------------------------------------------
 class ActorCritic(nn.Module):
     """The policy (:class:`GaussianActor` or :class:`BetaActor`, holding the observation statistics) and a separate
-    value network ``V(obs: [B, obs_dim]) -> [B]`` on normalized observations."""
+    value network ``V(obs: [B, obs_dim]) -> [B]`` on normalized observations, both from :func:`network_spec`;
+    ``encoder`` builds each one's observation encoder (None: flat observations)."""
 
-    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: OnPolicyConfig) -> None:
+    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: OnPolicyConfig,
+                 encoder: EncoderFactory | None = None) -> None:
         super().__init__()
-        self.actor = make_actor(obs_dim, action_dim, low, high, cfg)
-        self.critic = orthogonal_init(mlp(obs_dim, cfg.hidden, 1, nn.Tanh), last_gain=1.0)
+        self.actor = make_actor(obs_dim, action_dim, low, high, cfg, encoder)
+        net = network_spec(cfg, encoder)
+        self.critic = net.init_(net.body(obs_dim, 1), last_gain=VALUE_GAIN)
 
     def value(self, obs: torch.Tensor) -> torch.Tensor:
         return self.critic(obs).squeeze(-1)
 
 
-def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: OnPolicyConfig) -> OnPolicyActor:
+def network_spec(cfg: OnPolicyConfig, encoder: EncoderFactory | None = None) -> NetSpec:
+    """The policy's and the value network's spec: ``hidden`` tanh layers, orthogonal weights."""
+    return replace(ON_POLICY_NET, hidden=cfg.hidden, norm_obs=cfg.norm_obs, encoder=encoder)
+
+
+def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: OnPolicyConfig,
+               encoder: EncoderFactory | None = None) -> OnPolicyActor:
     """The policy ``cfg.dist`` names, on ``[-1, 1]^A`` (also what a checkpoint's weights load into)."""
+    net = network_spec(cfg, encoder)
     if cfg.dist == "beta":
-        return BetaActor(obs_dim, action_dim, low, high, cfg.hidden, cfg.norm_obs)
-    return GaussianActor(obs_dim, action_dim, low, high, cfg.hidden, cfg.squash, cfg.state_dependent_std,
-                         cfg.init_log_std, cfg.norm_obs, cfg.gsde)
+        return BetaActor(obs_dim, action_dim, low, high, net)
+    head = GaussianHead(cfg.squash, cfg.state_dependent_std, cfg.init_log_std, cfg.gsde)
+    return GaussianActor(obs_dim, action_dim, low, high, net, head)
 
 
 class RolloutBatch(NamedTuple):

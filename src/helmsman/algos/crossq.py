@@ -38,8 +38,9 @@ from helmsman.maxent import (
 )
 from helmsman.maxent import actor_loss as max_entropy_actor_loss
 from helmsman.nets import (
-    BatchRenorm,
     CriticEnsemble,
+    EncoderFactory,
+    NetSpec,
     Optimizers,
     RenormSettings,
     SquashedGaussianActor,
@@ -106,28 +107,29 @@ def renorm_settings(cfg: CrossQConfig) -> RenormSettings:
                           relax_steps=cfg.renorm_relax_steps)
 
 
-def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: CrossQConfig) -> SquashedGaussianActor:
-    """SAC's actor with a :class:`BatchRenorm` before each linear layer of its trunk and its head."""
-    actor = SquashedGaussianActor(obs_dim, action_dim, low, high, cfg.hidden, norm_obs=cfg.norm_obs)
-    settings = renorm_settings(cfg)
-    layers: list[nn.Module] = []
-    for layer in actor.trunk:
-        if isinstance(layer, nn.Linear):
-            layers.append(BatchRenorm(layer.in_features, settings=settings))
-        layers.append(layer)
-    layers.append(BatchRenorm(cfg.hidden[-1], settings=settings))  # the head's input
-    actor.trunk = nn.Sequential(*layers)
-    return actor
+def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: CrossQConfig,
+               encoder: EncoderFactory | None = None) -> SquashedGaussianActor:
+    """SAC's actor with a :class:`~helmsman.nets.BatchRenorm` before each linear layer of its
+    trunk and its head."""
+    net = NetSpec(cfg.hidden, batch_renorm=renorm_settings(cfg), norm_obs=cfg.norm_obs, encoder=encoder)
+    return SquashedGaussianActor(obs_dim, action_dim, low, high, net)
+
+
+def make_critic(obs_dim: int, action_dim: int, cfg: CrossQConfig, encoder: EncoderFactory | None = None) -> CriticEnsemble:
+    """``n_critics`` Q networks of ``critic_hidden`` widths, batch-renormalized."""
+    return CriticEnsemble(obs_dim, action_dim, NetSpec(cfg.critic_hidden, batch_renorm=renorm_settings(cfg), encoder=encoder),
+                          cfg.n_critics)
 
 
 class CrossQAgent(nn.Module):
-    """Actor, critic ensemble and log alpha; no target networks."""
+    """Actor, critic ensemble and log alpha; no target networks. ``encoder`` builds each
+    network's observation encoder (None: flat observations)."""
 
-    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: CrossQConfig) -> None:
+    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: CrossQConfig,
+                 encoder: EncoderFactory | None = None) -> None:
         super().__init__()
-        self.actor = make_actor(obs_dim, action_dim, low, high, cfg)
-        self.critic = CriticEnsemble(obs_dim, action_dim, cfg.critic_hidden, cfg.n_critics,
-                                     batch_renorm=renorm_settings(cfg))
+        self.actor = make_actor(obs_dim, action_dim, low, high, cfg, encoder)
+        self.critic = make_critic(obs_dim, action_dim, cfg, encoder)
         self.log_alpha = log_alpha_parameter(cfg)
 
 

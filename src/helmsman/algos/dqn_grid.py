@@ -26,9 +26,10 @@ from torch import nn
 from helmsman.buffers import Batch
 from helmsman.errors import HelmsmanError
 from helmsman.nets import (
+    EncoderFactory,
+    NetSpec,
     Optimizers,
     make_adam,
-    mlp,
     numpy_policy_call,
     optimizer_step,
     polyak_,
@@ -129,10 +130,10 @@ class GridQPolicy(nn.Module):
     """
 
     def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
-                 hidden: tuple[int, ...], bins: int) -> None:
+                 net: NetSpec, bins: int) -> None:
         super().__init__()
         self.bins, self.action_dim = bins, action_dim
-        self.q = mlp(obs_dim, hidden, bins**action_dim)
+        self.q = net.body(obs_dim, bins**action_dim)
         values = torch.linspace(-1.0, 1.0, bins)
         mesh = torch.meshgrid(*([values] * action_dim), indexing="ij")
         self.register_buffer("grid", torch.stack([m.reshape(-1) for m in mesh], dim=-1))  # [K^m, m]
@@ -172,15 +173,20 @@ class GridQPolicy(nn.Module):
         return numpy_policy_call(obs, self.action_loc.device, action)
 
 
-def make_policy(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: DQNGridConfig) -> GridQPolicy:
-    return GridQPolicy(obs_dim, action_dim, low, high, cfg.hidden, cfg.bins)
+def make_policy(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: DQNGridConfig,
+                encoder: EncoderFactory | None = None) -> GridQPolicy:
+    """The Q network over ``hidden`` ReLU layers (what a checkpoint's weights load into)."""
+    return GridQPolicy(obs_dim, action_dim, low, high, NetSpec(cfg.hidden, encoder=encoder), cfg.bins)
 
 
 class DQNAgent(nn.Module):
-    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: DQNGridConfig) -> None:
+    """The Q network and its target; ``encoder`` builds their observation encoders (None: flat observations)."""
+
+    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: DQNGridConfig,
+                 encoder: EncoderFactory | None = None) -> None:
         super().__init__()
-        self.policy = make_policy(obs_dim, action_dim, low, high, cfg)
-        self.target = make_policy(obs_dim, action_dim, low, high, cfg)
+        self.policy = make_policy(obs_dim, action_dim, low, high, cfg, encoder)
+        self.target = make_policy(obs_dim, action_dim, low, high, cfg, encoder)
         self.target.load_state_dict(self.policy.state_dict())
         self.target.requires_grad_(False)
 

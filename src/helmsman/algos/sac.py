@@ -51,8 +51,11 @@ from helmsman.maxent import actor_loss as max_entropy_actor_loss
 from helmsman.nets import (
     BetaActor,
     CriticEnsemble,
+    EncoderFactory,
+    NetSpec,
     Optimizers,
     SquashedGaussianActor,
+    SquashedGaussianHead,
     optimizer_step,
     polyak_,
 )
@@ -133,28 +136,33 @@ PRESETS["pendulum-droq"] = {**PRESETS["pendulum"], **PRESETS["droq"], "learning_
 
 
 # -- the agent ------------------------------------------------------------------------------------
-def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
-               cfg: SACConfig) -> SquashedGaussianActor | BetaActor:
+def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: SACConfig,
+               encoder: EncoderFactory | None = None) -> SquashedGaussianActor | BetaActor:
+    """The policy ``cfg.dist`` names over ``hidden`` ReLU layers (what a checkpoint's weights load into)."""
+    net = NetSpec(cfg.hidden, norm_obs=cfg.norm_obs, encoder=encoder)
     if cfg.dist == "beta":
-        return BetaActor(obs_dim, action_dim, low, high, cfg.hidden, cfg.norm_obs, activation=nn.ReLU, orthogonal=False)
+        return BetaActor(obs_dim, action_dim, low, high, net)
     bounds = (LOG_STD_MIN, LOG_STD_MAX) if cfg.log_std_clamp else (-math.inf, math.inf)
-    return SquashedGaussianActor(obs_dim, action_dim, low, high, cfg.hidden, cfg.jacobian, *bounds, cfg.norm_obs,
-                                 cfg.gsde)
+    return SquashedGaussianActor(obs_dim, action_dim, low, high, net,
+                                 SquashedGaussianHead(cfg.jacobian, *bounds, gsde=cfg.gsde))
 
 
-def make_critic(obs_dim: int, action_dim: int, cfg: SACConfig) -> CriticEnsemble:
-    return CriticEnsemble(obs_dim, action_dim, cfg.hidden, cfg.n_critics,
-                          layer_norm=cfg.critic_layer_norm, dropout=cfg.critic_dropout)
+def make_critic(obs_dim: int, action_dim: int, cfg: SACConfig, encoder: EncoderFactory | None = None) -> CriticEnsemble:
+    """``n_critics`` Q networks of ``hidden`` widths, DroQ's dropout and LayerNorm where set."""
+    net = NetSpec(cfg.hidden, layer_norm=cfg.critic_layer_norm, dropout=cfg.critic_dropout, encoder=encoder)
+    return CriticEnsemble(obs_dim, action_dim, net, cfg.n_critics)
 
 
 class SACAgent(nn.Module):
-    """Actor, critic ensemble, its Polyak-averaged target, and log alpha."""
+    """Actor, critic ensemble, its Polyak-averaged target, and log alpha; ``encoder`` builds
+    each network's observation encoder (None: flat observations)."""
 
-    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: SACConfig) -> None:
+    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: SACConfig,
+                 encoder: EncoderFactory | None = None) -> None:
         super().__init__()
-        self.actor = make_actor(obs_dim, action_dim, low, high, cfg)
-        self.critic = make_critic(obs_dim, action_dim, cfg)
-        self.critic_target = make_critic(obs_dim, action_dim, cfg)
+        self.actor = make_actor(obs_dim, action_dim, low, high, cfg, encoder)
+        self.critic = make_critic(obs_dim, action_dim, cfg, encoder)
+        self.critic_target = make_critic(obs_dim, action_dim, cfg, encoder)
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.requires_grad_(False)
         self.log_alpha = log_alpha_parameter(cfg)

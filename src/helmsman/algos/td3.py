@@ -33,7 +33,9 @@ from helmsman.caps import DETERMINISTIC_ACTOR_WEIGHT, CapsSettings, actor_q, wit
 from helmsman.nets import (
     CriticEnsemble,
     DeterministicActor,
+    EncoderFactory,
     GradientStep,
+    NetSpec,
     Optimizers,
     make_adam,
     optimizer_step,
@@ -109,19 +111,28 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 
 # -- the agent ------------------------------------------------------------------------------------
-def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: TD3Config) -> DeterministicActor:
-    return DeterministicActor(obs_dim, action_dim, low, high, cfg.hidden, cfg.norm_obs)
+def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: TD3Config,
+               encoder: EncoderFactory | None = None) -> DeterministicActor:
+    """``tanh(mu(s))`` over ``hidden`` ReLU layers (what a checkpoint's weights load into)."""
+    return DeterministicActor(obs_dim, action_dim, low, high, NetSpec(cfg.hidden, norm_obs=cfg.norm_obs, encoder=encoder))
+
+
+def make_critic(obs_dim: int, action_dim: int, cfg: TD3Config, encoder: EncoderFactory | None = None) -> CriticEnsemble:
+    """``n_critics`` Q networks of ``hidden`` widths."""
+    return CriticEnsemble(obs_dim, action_dim, NetSpec(cfg.hidden, encoder=encoder), cfg.n_critics)
 
 
 class TD3Agent(nn.Module):
-    """Actor and critic ensemble with their Polyak-averaged targets."""
+    """Actor and critic ensemble with their Polyak-averaged targets; ``encoder`` builds each
+    network's observation encoder (None: flat observations)."""
 
-    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: TD3Config) -> None:
+    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: TD3Config,
+                 encoder: EncoderFactory | None = None) -> None:
         super().__init__()
-        self.actor = make_actor(obs_dim, action_dim, low, high, cfg)
-        self.actor_target = make_actor(obs_dim, action_dim, low, high, cfg)
-        self.critic = CriticEnsemble(obs_dim, action_dim, cfg.hidden, cfg.n_critics)
-        self.critic_target = CriticEnsemble(obs_dim, action_dim, cfg.hidden, cfg.n_critics)
+        self.actor = make_actor(obs_dim, action_dim, low, high, cfg, encoder)
+        self.actor_target = make_actor(obs_dim, action_dim, low, high, cfg, encoder)
+        self.critic = make_critic(obs_dim, action_dim, cfg, encoder)
+        self.critic_target = make_critic(obs_dim, action_dim, cfg, encoder)
         for target, online in ((self.actor_target, self.actor), (self.critic_target, self.critic)):
             target.load_state_dict(online.state_dict())
             target.requires_grad_(False)

@@ -40,7 +40,15 @@ from helmsman.maxent import (
     traceable_update,
 )
 from helmsman.maxent import actor_loss as max_entropy_actor_loss
-from helmsman.nets import CriticEnsemble, Optimizers, SquashedGaussianActor, optimizer_step, polyak_
+from helmsman.nets import (
+    CriticEnsemble,
+    EncoderFactory,
+    NetSpec,
+    Optimizers,
+    SquashedGaussianActor,
+    optimizer_step,
+    polyak_,
+)
 from helmsman.noise import NoiseBank
 from helmsman.offpolicy import OffPolicyAlgorithm, tau_check
 from helmsman.registry import AlgorithmSpec
@@ -101,18 +109,27 @@ ENV_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
 
 
 # -- the agent ------------------------------------------------------------------------------------
-def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: TQCConfig) -> SquashedGaussianActor:
-    return SquashedGaussianActor(obs_dim, action_dim, low, high, cfg.hidden, norm_obs=cfg.norm_obs)
+def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: TQCConfig,
+               encoder: EncoderFactory | None = None) -> SquashedGaussianActor:
+    """SAC's squashed Gaussian over ``hidden`` ReLU layers (what a checkpoint's weights load into)."""
+    return SquashedGaussianActor(obs_dim, action_dim, low, high, NetSpec(cfg.hidden, norm_obs=cfg.norm_obs, encoder=encoder))
+
+
+def make_critic(obs_dim: int, action_dim: int, cfg: TQCConfig, encoder: EncoderFactory | None = None) -> CriticEnsemble:
+    """``n_critics`` distributional critics of ``critic_hidden`` widths, ``n_quantiles`` outputs each."""
+    return CriticEnsemble(obs_dim, action_dim, NetSpec(cfg.critic_hidden, encoder=encoder), cfg.n_critics, cfg.n_quantiles)
 
 
 class TQCAgent(nn.Module):
-    """Actor, distributional critic ensemble, its Polyak-averaged target, and log alpha."""
+    """Actor, distributional critic ensemble, its Polyak-averaged target, and log alpha;
+    ``encoder`` builds each network's observation encoder (None: flat observations)."""
 
-    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: TQCConfig) -> None:
+    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: TQCConfig,
+                 encoder: EncoderFactory | None = None) -> None:
         super().__init__()
-        self.actor = make_actor(obs_dim, action_dim, low, high, cfg)
-        self.critic = CriticEnsemble(obs_dim, action_dim, cfg.critic_hidden, cfg.n_critics, cfg.n_quantiles)
-        self.critic_target = CriticEnsemble(obs_dim, action_dim, cfg.critic_hidden, cfg.n_critics, cfg.n_quantiles)
+        self.actor = make_actor(obs_dim, action_dim, low, high, cfg, encoder)
+        self.critic = make_critic(obs_dim, action_dim, cfg, encoder)
+        self.critic_target = make_critic(obs_dim, action_dim, cfg, encoder)
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.requires_grad_(False)
         self.log_alpha = log_alpha_parameter(cfg)
