@@ -15,7 +15,7 @@ from torch.nn import functional as F
 from helmsman.algos import crossq, sac, tqc
 from helmsman.buffers import Batch
 from helmsman.checkpoints import load_checkpoint
-from helmsman.nets import BatchRenorm, CriticEnsemble, RenormSettings
+from helmsman.nets import BatchRenorm, CriticEnsemble, NetSpec, RenormSettings
 from helmsman.runs import RunDir
 
 OBS_DIM, ACT_DIM = 3, 2
@@ -73,14 +73,14 @@ def test_critic_with_the_options_off_is_bit_identical_to_before():
     assert list(critic.state_dict()) == ["weights.0", "weights.1", "weights.2", "biases.0", "biases.1", "biases.2"]
     # the options add their parameters after the plain ones, drawn from no RNG
     torch.manual_seed(0)
-    ln = CriticEnsemble(3, 2, (8, 8), 2, layer_norm=True, dropout=0.1, batch_renorm=RenormSettings())
+    ln = CriticEnsemble(3, 2, NetSpec((8, 8), layer_norm=True, dropout=0.1, batch_renorm=RenormSettings()), 2)
     for k, v in critic.state_dict().items():
         assert torch.equal(ln.state_dict()[k], v), k
 
 
 def test_layer_norm_and_dropout_follow_droq_order_per_member():
     torch.manual_seed(0)
-    critic = CriticEnsemble(OBS_DIM, ACT_DIM, (16, 16), 3, layer_norm=True, dropout=0.5)
+    critic = CriticEnsemble(OBS_DIM, ACT_DIM, NetSpec((16, 16), layer_norm=True, dropout=0.5), 3)
     with torch.no_grad():
         for g, s in zip(critic.norm_weights, critic.norm_biases, strict=True):
             g.uniform_(0.5, 1.5)

@@ -38,7 +38,7 @@ def reference_q(critic: CriticEnsemble, obs: torch.Tensor, action: torch.Tensor)
 @pytest.mark.parametrize("hidden,n", [((32, 32), 2), ((16,), 1), ((8, 8, 8), 5)])
 def test_critic_ensemble_equals_per_member_loop(hidden, n):
     torch.manual_seed(0)
-    critic = CriticEnsemble(obs_dim=4, action_dim=3, hidden=hidden, n=n)
+    critic = CriticEnsemble(obs_dim=4, action_dim=3, net=hidden, n=n)
     obs, action = torch.randn(17, 4), torch.rand(17, 3) * 2 - 1
     q = critic(obs, action)
     assert q.shape == (n, 17)
@@ -49,7 +49,7 @@ def test_critic_ensemble_equals_per_member_loop(hidden, n):
 
 def test_critic_members_are_initialised_independently():
     torch.manual_seed(0)
-    critic = CriticEnsemble(obs_dim=3, action_dim=1, hidden=(32, 32), n=3)
+    critic = CriticEnsemble(obs_dim=3, action_dim=1, net=(32, 32), n=3)
     for w, b in zip(critic.weights, critic.biases, strict=True):
         for i in range(3):
             for j in range(i + 1, 3):
@@ -64,7 +64,7 @@ def test_critic_members_are_initialised_independently():
 
 def test_critic_detach_blocks_parameter_grads_but_not_action_grads():
     torch.manual_seed(0)
-    critic = CriticEnsemble(obs_dim=3, action_dim=2, hidden=(32, 32), n=2)
+    critic = CriticEnsemble(obs_dim=3, action_dim=2, net=(32, 32), n=2)
     obs = torch.randn(10, 3)
     action = (torch.rand(10, 2) * 2 - 1).requires_grad_(True)
     critic(obs, action, detach=True).min(0).values.sum().backward()
@@ -80,7 +80,7 @@ def test_critic_detach_blocks_parameter_grads_but_not_action_grads():
 # -- SquashedGaussianActor.act --------------------------------------------------------------------
 def make_actor(seed: int = 0) -> SquashedGaussianActor:
     torch.manual_seed(seed)
-    return SquashedGaussianActor(obs_dim=3, action_dim=2, low=LOW, high=HIGH, hidden=(32, 32))
+    return SquashedGaussianActor(obs_dim=3, action_dim=2, low=LOW, high=HIGH, net=(32, 32))
 
 
 def set_head(actor: SquashedGaussianActor, mean: float, log_std: float) -> None:

@@ -18,7 +18,7 @@ from helmsman.checkpoints import load_checkpoint
 from helmsman.envs import make_vec_env, restore_vec_env, snapshot_vec_env
 from helmsman.errors import HelmsmanError
 from helmsman.metrics import read_metrics
-from helmsman.nets import BetaActor, GaussianActor
+from helmsman.nets import ON_POLICY_NET, BetaActor, GaussianActor, GaussianHead
 from helmsman.normalize import ObsNormalizer, RewardScaler
 from helmsman.runs import RunDir
 
@@ -210,7 +210,7 @@ def test_vector_env_gives_the_true_final_obs_and_no_dummy_step_after_a_reset():
 def test_gaussian_env_action_is_clipped_but_the_stored_sample_is_not():
     torch.manual_seed(0)
     low, high = np.array([-1.0, 0.0]), np.array([3.0, 0.5])
-    actor = GaussianActor(3, 2, low, high, (8,), init_log_std=1.0)
+    actor = GaussianActor(3, 2, low, high, (8,), GaussianHead(init_log_std=1.0))
     dist = actor.dist(torch.zeros(500, 3))
     sample, log_prob = actor.sample(dist)
     assert (sample.abs() > 1).any()  # wide policy: many samples fall outside [-1, 1]
@@ -227,7 +227,7 @@ def test_stored_samples_in_a_run_are_unclipped_with_their_log_probs(monkeypatch,
     ppo.SPEC.train(tiny_ppo("InvertedPendulum-v5", tmp_path / "r", steps=128, init_log_std=0.5))
     state, rollout = seen[0]
     assert (rollout.sample.abs() > 1).any()
-    actor = GaussianActor(4, 1, np.array([-3.0]), np.array([3.0]), (16, 16), init_log_std=0.5)
+    actor = GaussianActor(4, 1, np.array([-3.0]), np.array([3.0]), (16, 16), GaussianHead(init_log_std=0.5))
     actor.load_state_dict(state)
     with torch.no_grad():
         torch.testing.assert_close(actor.log_prob(actor.dist(rollout.obs), rollout.sample), rollout.log_prob)
@@ -238,7 +238,8 @@ def test_squashed_variant_stored_log_probs_equal_recomputed_ones(monkeypatch, tm
     cfg = tiny_ppo("Pendulum-v1", tmp_path / "r", steps=128, squash=True, norm_obs=True, init_log_std=1.0)
     ppo.SPEC.train(cfg)
     state, rollout = seen[0]
-    actor = GaussianActor(3, 1, np.array([-2.0]), np.array([2.0]), (16, 16), squash=True, norm_obs=True)
+    actor = GaussianActor(3, 1, np.array([-2.0]), np.array([2.0]), replace(ON_POLICY_NET, hidden=(16, 16), norm_obs=True),
+                          GaussianHead(squash=True))
     actor.load_state_dict(state)
     with torch.no_grad():
         dist = actor.dist(rollout.obs)
@@ -274,7 +275,7 @@ def test_beta_variant_stored_log_probs_equal_recomputed_ones(monkeypatch, tmp_pa
     seen = capture_rollouts(monkeypatch, ppo)
     ppo.SPEC.train(tiny_ppo("Pendulum-v1", tmp_path / "r", steps=128, dist="beta", norm_obs=True))
     state, rollout = seen[0]
-    actor = BetaActor(3, 1, np.array([-2.0]), np.array([2.0]), (16, 16), norm_obs=True)
+    actor = BetaActor(3, 1, np.array([-2.0]), np.array([2.0]), replace(ON_POLICY_NET, hidden=(16, 16), norm_obs=True))
     actor.load_state_dict(state)
     with torch.no_grad():
         torch.testing.assert_close(actor.log_prob(actor.dist(rollout.obs), rollout.sample), rollout.log_prob, rtol=0, atol=1e-5)

@@ -190,10 +190,10 @@ def test_cli_trains_td3_and_evaluates(tmp_path):
 
 @pytest.mark.parametrize("layer_norm", [False, True])
 def test_critic_subset_forward_equals_the_first_members(layer_norm):
-    from helmsman.nets import CriticEnsemble
+    from helmsman.nets import CriticEnsemble, NetSpec
 
     torch.manual_seed(0)
-    critic = CriticEnsemble(OBS_DIM, ACT_DIM, (32, 32), n=3, layer_norm=layer_norm)
+    critic = CriticEnsemble(OBS_DIM, ACT_DIM, NetSpec((32, 32), layer_norm=layer_norm), n=3)
     obs, action = torch.randn(20, OBS_DIM), torch.rand(20, ACT_DIM) * 2 - 1
     full = critic(obs, action)
     for k in (1, 2):

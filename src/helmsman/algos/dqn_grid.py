@@ -16,6 +16,7 @@ buffer stays continuous); the index is recovered exactly from it.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -29,6 +30,7 @@ from helmsman.nets import (
     EncoderFactory,
     NetSpec,
     Optimizers,
+    as_spec,
     make_adam,
     numpy_policy_call,
     optimizer_step,
@@ -130,10 +132,10 @@ class GridQPolicy(nn.Module):
     """
 
     def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
-                 net: NetSpec, bins: int) -> None:
+                 net: NetSpec | Sequence[int], bins: int) -> None:
         super().__init__()
         self.bins, self.action_dim = bins, action_dim
-        self.q = net.body(obs_dim, bins**action_dim)
+        self.q = as_spec(net, NetSpec()).body(obs_dim, bins**action_dim)
         values = torch.linspace(-1.0, 1.0, bins)
         mesh = torch.meshgrid(*([values] * action_dim), indexing="ij")
         self.register_buffer("grid", torch.stack([m.reshape(-1) for m in mesh], dim=-1))  # [K^m, m]
