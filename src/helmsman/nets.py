@@ -36,12 +36,12 @@ from helmsman.normalize import ObsNormalizer
 
 
 class MLP(nn.Sequential):
-    """An ``nn.Sequential`` whose forward applies its ``Linear``, ``Tanh`` and ``ReLU`` layers as the
-    functions they call (``F.linear``, ``torch.tanh``, ``torch.relu``), so the same kernels give the
-    same numbers (and gradients) without a module call per layer: at a batch of one observation,
-    the on-policy loop's case at every env step, those calls cost more than the arithmetic (about
-    40% of a 64-64 network's forward). Other layers are called as modules; the ``state_dict`` and
-    indexing are a Sequential's."""
+    """An ``nn.Sequential`` whose forward applies its ``Linear``, ``Tanh`` and ``ReLU`` layers as
+    the functions they call (``F.linear``, ``torch.tanh``, ``torch.relu``), so the same kernels give
+    the same numbers (and gradients) without a module call per layer: at a batch of one
+    observation, the on-policy loop's case at every env step, those calls cost more than the
+    arithmetic (about 40% of a 64-64 network's forward). Other layers are called as modules; the
+    ``state_dict`` and indexing are a Sequential's."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         for layer in self:
@@ -203,7 +203,8 @@ def polyak_(target: nn.Module, online: nn.Module, tau: float) -> None:
         torch._foreach_lerp_(list(target.parameters()), list(online.parameters()), tau)
 
 
-def orthogonal_init(module: nn.Module, gain: float = math.sqrt(2.0), last_gain: float | None = None) -> nn.Module:
+def orthogonal_init(module: nn.Module, gain: float = math.sqrt(2.0),
+                    last_gain: float | None = None) -> nn.Module:
     """Orthogonal weights and zero biases on every ``nn.Linear`` (the last one with ``last_gain``).
 
     The initialization of the PPO implementations the field measures (Engstrom et al. 2020,
@@ -219,8 +220,9 @@ def orthogonal_init(module: nn.Module, gain: float = math.sqrt(2.0), last_gain: 
 
 def register_action_bounds(module: nn.Module, low: np.ndarray, high: np.ndarray) -> None:
     """Give ``module`` the float32 buffers ``action_loc = (high + low) / 2`` and ``action_scale =
-    (high - low) / 2``, which map ``[-1, 1]`` onto the env's bounds and travel with its ``state_dict``,
-    and the bounds themselves (not saved: a checkpoint stores them beside the weights)."""
+    (high - low) / 2``, which map ``[-1, 1]`` onto the env's bounds and travel with its
+    ``state_dict``, and the bounds themselves (not saved: a checkpoint stores them beside the
+    weights)."""
     low_t = torch.as_tensor(np.asarray(low, dtype=np.float64), dtype=torch.float32)
     high_t = torch.as_tensor(np.asarray(high, dtype=np.float64), dtype=torch.float32)
     module.register_buffer("action_loc", (high_t + low_t) / 2.0)
@@ -402,7 +404,8 @@ class BatchRenorm(nn.Module):
     ``state_dict`` carries them. Variances are the biased batch ones, in both modes.
     """
 
-    def __init__(self, features: int, members: int | None = None, settings: RenormSettings = RenormSettings()) -> None:
+    def __init__(self, features: int, members: int | None = None,
+                 settings: RenormSettings = RenormSettings()) -> None:
         super().__init__()
         shape = (1, features) if members is None else (members, 1, features)
         self.settings = settings
@@ -423,7 +426,9 @@ class BatchRenorm(nn.Module):
         """Normalize ``x: [..., B, F]`` over ``B``; ``detach`` detaches the affine parameters."""
         eps = self.settings.eps
         x = x.float()  # statistics in float32 (a bf16-autocast product feeds it bfloat16)
-        weight, bias = (self.weight.detach(), self.bias.detach()) if detach else (self.weight, self.bias)
+        weight, bias = self.weight, self.bias
+        if detach:
+            weight, bias = weight.detach(), bias.detach()
         if not self.training:
             scale = weight * torch.rsqrt(self.running_var + eps)
             return torch.addcmul(bias - self.running_mean * scale, x, scale)
@@ -436,7 +441,8 @@ class BatchRenorm(nn.Module):
             r_max, d_max = self.limits()
             running_std = (self.running_var + eps).sqrt()
             r = torch.minimum(torch.maximum((var + eps).sqrt() / running_std, 1.0 / r_max), r_max)
-            d = torch.minimum(torch.maximum((mean - self.running_mean) / running_std, -d_max), d_max)
+            d = (mean - self.running_mean) / running_std
+            d = torch.minimum(torch.maximum(d, -d_max), d_max)
             # After r and d are read: they correct towards the statistics before this batch.
             self.running_mean.lerp_(mean.expand_as(self.running_mean), self.settings.momentum)
             self.running_var.lerp_(var.expand_as(self.running_var), self.settings.momentum)
@@ -457,7 +463,8 @@ initial means (CleanRL, SB3)."""
 VALUE_GAIN = 1.0
 """Orthogonal gain of a value or Q network's output layer (CleanRL, SB3)."""
 
-_FUNCTIONAL: dict[type[nn.Module], Callable[[torch.Tensor], torch.Tensor]] = {nn.ReLU: torch.relu, nn.Tanh: torch.tanh}
+_FUNCTIONAL: dict[type[nn.Module], Callable[[torch.Tensor], torch.Tensor]] = {
+    nn.ReLU: torch.relu, nn.Tanh: torch.tanh}
 
 
 @dataclass(frozen=True)
@@ -483,7 +490,8 @@ class NetSpec:
     dropout: float = 0.0
     """Dropout rate on every hidden layer, before the LayerNorm (DroQ's critics: 0.01)."""
     batch_renorm: RenormSettings | None = None
-    """A :class:`BatchRenorm` with these settings before every linear layer, the head's too (CrossQ)."""
+    """A :class:`BatchRenorm` with these settings before every linear layer, the head's too
+    (CrossQ)."""
     orthogonal: bool = False
     """Orthogonal weights (gain sqrt 2; the output layer's is its class's) and zero biases, drawn
     after PyTorch's own initialization of the layers, as the on-policy implementations do (Engstrom
@@ -499,12 +507,15 @@ class NetSpec:
             raise ValueError(f"NetSpec: widths must be positive and dropout in [0, 1), got {self}")
 
     def make_encoder(self, obs_dim: int) -> nn.Module | None:
-        """The encoder for ``obs_dim`` observations, checked to say its ``out_dim``; None for flat ones."""
+        """The encoder for ``obs_dim`` observations, checked to say its ``out_dim``; None for flat
+        ones."""
         if self.encoder is None:
             return None
         encoder = self.encoder(obs_dim)
-        if not isinstance(encoder, nn.Module) or not isinstance(getattr(encoder, "out_dim", None), int):
-            raise TypeError(f"the encoder factory {self.encoder!r} must return an nn.Module with an int out_dim")
+        width = getattr(encoder, "out_dim", None)
+        if not (isinstance(encoder, nn.Module) and isinstance(width, int)):
+            raise TypeError(f"the encoder factory {self.encoder!r} must return an nn.Module with "
+                            "an int out_dim")
         return encoder
 
     def body(self, obs_dim: int, out_dim: int | None = None) -> MLP:
@@ -531,13 +542,18 @@ class NetSpec:
         return net
 
     def _renorm(self, features: int) -> list[nn.Module]:
-        return [] if self.batch_renorm is None else [BatchRenorm(features, settings=self.batch_renorm)]
+        if self.batch_renorm is None:
+            return []
+        return [BatchRenorm(features, settings=self.batch_renorm)]
 
-    def init_(self, module: nn.Module, gain: float = math.sqrt(2.0), last_gain: float | None = None) -> nn.Module:
+    def init_(self, module: nn.Module, gain: float = math.sqrt(2.0),
+              last_gain: float | None = None) -> nn.Module:
         """:func:`orthogonal_init` of ``module``'s own linear layers (not its encoder's) where the
         spec asks for orthogonal weights; ``module`` unchanged otherwise."""
         if self.orthogonal:
-            own = [m for name, m in module.named_children() if name != "encoder"] if isinstance(module, MLP) else [module]
+            own = [module]
+            if isinstance(module, MLP):
+                own = [m for name, m in module.named_children() if name != "encoder"]
             orthogonal_init(nn.ModuleList(own), gain, last_gain)
         return module
 
@@ -556,13 +572,15 @@ class SquashedGaussianHead:
     """The head of :class:`SquashedGaussianActor`: how its distribution is shaped."""
 
     jacobian: Jacobian = "exact"
-    """How ``log(1 - tanh(u)^2)`` is computed (:class:`~helmsman.distributions.SquashedGaussian`)."""
+    """How ``log(1 - tanh(u)^2)`` is computed (see
+    :class:`~helmsman.distributions.SquashedGaussian`)."""
     log_std_min: float = LOG_STD_MIN
     """Lower clamp of the log-std."""
     log_std_max: float = LOG_STD_MAX
     """Upper clamp of the log-std."""
     gsde: bool = False
-    """gSDE: the head gives the mean alone; the stds are a ``[H, A]`` parameter over the features."""
+    """gSDE: the head gives the mean alone; the stds are a ``[H, A]`` parameter over the
+    features."""
 
 
 @dataclass(frozen=True)
@@ -598,7 +616,8 @@ class SquashedGaussianActor(nn.Module):
         # trunk's features (SB3's SAC starts them at log-std -3).
         self.head = nn.Linear(self.trunk.out_dim, action_dim if head.gsde else 2 * action_dim)
         if head.gsde:
-            self.log_std = nn.Parameter(torch.full((self.trunk.out_dim, action_dim), GSDE_INIT_LOG_STD))
+            features = self.trunk.out_dim
+            self.log_std = nn.Parameter(torch.full((features, action_dim), GSDE_INIT_LOG_STD))
         self.action_dim = action_dim
         self.jacobian: Jacobian = head.jacobian
         self.log_std_min, self.log_std_max = head.log_std_min, head.log_std_max
@@ -609,7 +628,7 @@ class SquashedGaussianActor(nn.Module):
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         h = self.trunk(obs)
-        if self.gsde:  # the Gaussian of gSDE's noise z @ theta: variance z^2 @ sigma^2 (features detached)
+        if self.gsde:  # the Gaussian of gSDE's noise z @ theta: variance z^2 @ sigma^2 (z detached)
             variance = h.detach().float().square() @ self.log_std.exp().square()
             return self.head(h).float(), 0.5 * torch.log(variance + GSDE_EPS)
         mean, log_std = self.head(h).float().chunk(2, dim=-1)  # float32 under bf16 autocast
@@ -618,14 +637,16 @@ class SquashedGaussianActor(nn.Module):
     def dist(self, obs: torch.Tensor) -> SquashedGaussian:
         """The policy at ``obs`` on the normalized action space ``[-1, 1]``."""
         mean, log_std = self(obs)
-        return SquashedGaussian(mean, log_std, -1.0, 1.0, self.jacobian, self.log_std_min, self.log_std_max)
+        return SquashedGaussian(mean, log_std, -1.0, 1.0, self.jacobian, self.log_std_min,
+                                self.log_std_max)
 
     def to_env(self, action_unit: torch.Tensor) -> torch.Tensor:
         """Map normalized actions ``[-1, 1]`` onto the environment's bounds."""
         return to_bounds(self, action_unit)
 
     def deterministic_action(self, obs: torch.Tensor) -> torch.Tensor:
-        """The deterministic policy ``c + s * tanh(mu(obs))`` in env units: ``[B, obs_dim] -> [B, A]``.
+        """The deterministic policy ``c + s * tanh(mu(obs))`` in env units, ``[B, obs_dim] ->
+        [B, A]``.
 
         Pure tensor code (no NumPy, no branches on values), so it traces for export. ``obs`` is
         raw: the observation normalizer, when the actor has one, is applied here.
@@ -645,8 +666,9 @@ class SquashedGaussianActor(nn.Module):
 
 
 class DeterministicActor(nn.Module):
-    """TD3's and DDPG's policy ``a = tanh(mu(obs))`` on ``[-1, 1]^A``: ``forward(obs: [B, obs_dim]) -> [B, A]``;
-    ``mu`` is the body ``net`` builds (ReLU layers by default) with a linear output layer."""
+    """TD3's and DDPG's policy ``a = tanh(mu(obs))`` on ``[-1, 1]^A``, ``forward(obs: [B, obs_dim])
+    -> [B, A]``; ``mu`` is the body ``net`` builds (ReLU layers by default) with a linear output
+    layer."""
 
     def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
                  net: NetSpec | Sequence[int] = NetSpec()) -> None:
@@ -712,15 +734,15 @@ class CriticEnsemble(nn.Module):
         self.biases = nn.ParameterList()
         for fan_in, fan_out in zip(dims[:-1], dims[1:], strict=True):
             bound = 1.0 / math.sqrt(fan_in)
-            self.weights.append(nn.Parameter(torch.empty(n, fan_in, fan_out).uniform_(-bound, bound)))
-            self.biases.append(nn.Parameter(torch.empty(n, 1, fan_out).uniform_(-bound, bound)))
+            weight, bias = torch.empty(n, fan_in, fan_out), torch.empty(n, 1, fan_out)
+            self.weights.append(nn.Parameter(weight.uniform_(-bound, bound)))
+            self.biases.append(nn.Parameter(bias.uniform_(-bound, bound)))
         # Created after the linear layers (and empty when off): the plain layout is unchanged.
-        hidden, layer_norm = net.hidden, net.layer_norm
-        self.norm_weights = nn.ParameterList([nn.Parameter(torch.ones(n, 1, h)) for h in hidden] if layer_norm else [])
-        self.norm_biases = nn.ParameterList([nn.Parameter(torch.zeros(n, 1, h)) for h in hidden] if layer_norm else [])
-        self.renorms = nn.ModuleList(
-            [BatchRenorm(width, n, net.batch_renorm) for width in dims[:-1]] if net.batch_renorm is not None else []
-        )
+        normed = net.hidden if net.layer_norm else ()
+        self.norm_weights = nn.ParameterList([nn.Parameter(torch.ones(n, 1, h)) for h in normed])
+        self.norm_biases = nn.ParameterList([nn.Parameter(torch.zeros(n, 1, h)) for h in normed])
+        renormed = dims[:-1] if net.batch_renorm is not None else []
+        self.renorms = nn.ModuleList([BatchRenorm(d, n, net.batch_renorm) for d in renormed])
         self.activation = _FUNCTIONAL.get(net.activation) or net.activation()
         if net.orthogonal:
             self._orthogonal_()
@@ -795,7 +817,8 @@ class GaussianActor(nn.Module):
     """
 
     def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
-                 net: NetSpec | Sequence[int] = ON_POLICY_NET, head: GaussianHead = GaussianHead()) -> None:
+                 net: NetSpec | Sequence[int] = ON_POLICY_NET,
+                 head: GaussianHead = GaussianHead()) -> None:
         super().__init__()
         net = as_spec(net, ON_POLICY_NET)
         self.obs_norm = ObsNormalizer(obs_dim, net.norm_obs)
@@ -804,13 +827,15 @@ class GaussianActor(nn.Module):
         self.mean_head = nn.Linear(width, action_dim)
         net.init_(self.trunk)
         net.init_(self.mean_head, HEAD_GAIN)
-        self.squash, self.state_dependent_std, self.gsde = head.squash, head.state_dependent_std, head.gsde
+        self.squash, self.state_dependent_std = head.squash, head.state_dependent_std
+        self.gsde = head.gsde
         if head.gsde:  # one log-std per (feature, action) pair: gSDE's noise matrix has these stds
             # sigma_a(s) = ||z(s) * sigma_a||: starting every sigma at exp(init_log_std) / sqrt(H)
-            # makes it exp(init_log_std) * rms(z), the plain policy's std for unit-scale features. At
-            # exp(init_log_std) itself (SB3's PPO) it is sqrt(H) rms(z) times that: 2.5 on Reacher at
-            # init_log_std 0, most samples then clipped at the bounds (benchmarks/RESULTS.md).
-            self.log_std = nn.Parameter(torch.full((width, action_dim), float(head.init_log_std) - 0.5 * math.log(width)))
+            # makes it exp(init_log_std) * rms(z), the plain policy's std for unit-scale features.
+            # At exp(init_log_std) itself (SB3's PPO) it is sqrt(H) rms(z) times that, most samples
+            # then clipped at the bounds (benchmarks/RESULTS.md).
+            start = float(head.init_log_std) - 0.5 * math.log(width)
+            self.log_std = nn.Parameter(torch.full((width, action_dim), start))
         elif head.state_dependent_std:
             self.log_std_head = nn.Linear(width, action_dim)
             net.init_(self.log_std_head, HEAD_GAIN)
@@ -839,21 +864,25 @@ class GaussianActor(nn.Module):
         return DiagGaussian(mean, log_std)
 
     def gsde_matrix(self, n: int) -> torch.Tensor:
-        """``n`` fresh gSDE noise matrices ``theta ~ N(0, sigma^2)``, ``[n, H, A]`` (torch's generator)."""
+        """``n`` fresh gSDE noise matrices ``theta ~ N(0, sigma^2)``, ``[n, H, A]`` (torch's
+        generator)."""
         std = self.log_std.detach().exp()
         return std * torch.randn((n, *std.shape), device=std.device, dtype=std.dtype)
 
     def gsde_sample(self, obs: torch.Tensor, dist: DiagGaussian | SquashedGaussian,
                     theta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(stored sample, log_prob)`` with gSDE: env ``i``'s sample is ``mu(s_i) + z(s_i) @ theta_i``
-        (``obs: [N, obs_dim]`` normalized, ``theta: [N, H, A]``), scored by ``dist``."""
+        """``(stored sample, log_prob)`` with gSDE: env ``i``'s sample is ``mu(s_i) + z(s_i) @
+        theta_i`` (``obs: [N, obs_dim]`` normalized, ``theta: [N, H, A]``), scored by ``dist``."""
         z = self.trunk(obs).detach()  # [N, H]
         x = self.base_dist(dist).mean + torch.bmm(z.unsqueeze(1), theta).squeeze(1)
         return x, self.log_prob(dist, x)
 
     def log_prob(self, dist: DiagGaussian | SquashedGaussian, sample: torch.Tensor) -> torch.Tensor:
-        """``log pi`` of a stored sample ``[B, A]`` (unclipped Gaussian sample or pre-tanh ``u``): ``[B]``."""
-        return dist.log_prob_latent(sample) if isinstance(dist, SquashedGaussian) else dist.log_prob(sample)
+        """``log pi`` of a stored sample ``[B, A]`` (unclipped Gaussian sample or pre-tanh ``u``):
+        ``[B]``."""
+        if isinstance(dist, SquashedGaussian):
+            return dist.log_prob_latent(sample)
+        return dist.log_prob(sample)
 
     def sample(self, dist: DiagGaussian | SquashedGaussian) -> tuple[torch.Tensor, torch.Tensor]:
         """``(stored sample, log_prob)``: what the rollout buffer keeps."""
@@ -876,7 +905,8 @@ class GaussianActor(nn.Module):
 
     def deterministic_action(self, obs: torch.Tensor) -> torch.Tensor:
         """The deterministic policy in env units from *raw* ``obs: [B, obs_dim]``: normalization,
-        the Gaussian's mean, then clip or tanh onto the bounds. Pure tensor code: it traces for export."""
+        the Gaussian's mean, then clip or tanh onto the bounds. Pure tensor code: it traces for
+        export."""
         return self.to_env(self.base_dist(self.dist(self.obs_norm(obs))).mean)
 
     def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
@@ -923,11 +953,13 @@ class BetaActor(nn.Module):
 
     def dist(self, obs: torch.Tensor) -> Beta:
         """The policy at normalized ``obs: [B, obs_dim]``, on ``[-1, 1]`` (batch ``[B, A]``)."""
-        raw_alpha, raw_beta = self.head(self.trunk(obs)).float().chunk(2, dim=-1)  # float32 under bf16 autocast
+        raw = self.head(self.trunk(obs)).float()  # float32 under bf16 autocast
+        raw_alpha, raw_beta = raw.chunk(2, dim=-1)
         return Beta.unimodal(raw_alpha, raw_beta, -1.0, 1.0)
 
     def log_prob(self, dist: Beta, sample: torch.Tensor) -> torch.Tensor:
-        """``log pi`` of a stored latent ``x: [B, A]`` in ``(0, 1)``: ``[B]`` (with the affine ``log 2`` per dimension)."""
+        """``log pi`` of a stored latent ``x: [B, A]`` in ``(0, 1)``: ``[B]`` (with the affine
+        ``log 2`` per dimension)."""
         return dist.log_prob_latent(sample)
 
     def sample(self, dist: Beta) -> tuple[torch.Tensor, torch.Tensor]:
@@ -949,7 +981,8 @@ class BetaActor(nn.Module):
 
     def deterministic_action(self, obs: torch.Tensor) -> torch.Tensor:
         """The mean action in env units from *raw* ``obs: [B, obs_dim]``: normalization, the
-        concentrations, ``(alpha - beta) / (alpha + beta)``, then the bounds. Pure tensor code: it traces for export."""
+        concentrations, ``(alpha - beta) / (alpha + beta)``, then the bounds. Pure tensor code: it
+        traces for export."""
         return to_bounds(self, self.dist(self.obs_norm(obs)).mean)
 
     def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
@@ -964,5 +997,5 @@ class BetaActor(nn.Module):
 
 
 OnPolicyActor = GaussianActor | BetaActor
-"""What :mod:`helmsman.onpolicy` trains: ``dist``, ``sample``, ``log_prob``, ``to_env``, ``base_dist``,
-``deterministic_action``, ``act`` and an ``obs_norm``."""
+"""What :mod:`helmsman.onpolicy` trains: ``dist``, ``sample``, ``log_prob``, ``to_env``,
+``base_dist``, ``deterministic_action``, ``act`` and an ``obs_norm``."""

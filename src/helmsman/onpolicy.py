@@ -95,12 +95,13 @@ class OnPolicyConfig(RunSettings):
 
 # -- the agent ------------------------------------------------------------------------------------
 class ActorCritic(nn.Module):
-    """The policy (:class:`GaussianActor` or :class:`BetaActor`, holding the observation statistics) and a separate
-    value network ``V(obs: [B, obs_dim]) -> [B]`` on normalized observations, both from :func:`network_spec`;
-    ``encoder`` builds each one's observation encoder (None: flat observations)."""
+    """The policy (:class:`GaussianActor` or :class:`BetaActor`, holding the observation
+    statistics) and a separate value network ``V(obs: [B, obs_dim]) -> [B]`` on normalized
+    observations, both from :func:`network_spec`; ``encoder`` builds each one's observation encoder
+    (None: flat observations)."""
 
-    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: OnPolicyConfig,
-                 encoder: EncoderFactory | None = None) -> None:
+    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
+                 cfg: OnPolicyConfig, encoder: EncoderFactory | None = None) -> None:
         super().__init__()
         self.actor = make_actor(obs_dim, action_dim, low, high, cfg, encoder)
         net = network_spec(cfg, encoder)
@@ -115,9 +116,10 @@ def network_spec(cfg: OnPolicyConfig, encoder: EncoderFactory | None = None) -> 
     return replace(ON_POLICY_NET, hidden=cfg.hidden, norm_obs=cfg.norm_obs, encoder=encoder)
 
 
-def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: OnPolicyConfig,
-               encoder: EncoderFactory | None = None) -> OnPolicyActor:
-    """The policy ``cfg.dist`` names, on ``[-1, 1]^A`` (also what a checkpoint's weights load into)."""
+def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
+               cfg: OnPolicyConfig, encoder: EncoderFactory | None = None) -> OnPolicyActor:
+    """The policy ``cfg.dist`` names, on ``[-1, 1]^A`` (also what a checkpoint's weights load
+    into)."""
     net = network_spec(cfg, encoder)
     if cfg.dist == "beta":
         return BetaActor(obs_dim, action_dim, low, high, net)

@@ -111,22 +111,24 @@ def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
                encoder: EncoderFactory | None = None) -> SquashedGaussianActor:
     """SAC's actor with a :class:`~helmsman.nets.BatchRenorm` before each linear layer of its
     trunk and its head."""
-    net = NetSpec(cfg.hidden, batch_renorm=renorm_settings(cfg), norm_obs=cfg.norm_obs, encoder=encoder)
+    net = NetSpec(cfg.hidden, batch_renorm=renorm_settings(cfg), norm_obs=cfg.norm_obs,
+                  encoder=encoder)
     return SquashedGaussianActor(obs_dim, action_dim, low, high, net)
 
 
-def make_critic(obs_dim: int, action_dim: int, cfg: CrossQConfig, encoder: EncoderFactory | None = None) -> CriticEnsemble:
+def make_critic(obs_dim: int, action_dim: int, cfg: CrossQConfig,
+                encoder: EncoderFactory | None = None) -> CriticEnsemble:
     """``n_critics`` Q networks of ``critic_hidden`` widths, batch-renormalized."""
-    return CriticEnsemble(obs_dim, action_dim, NetSpec(cfg.critic_hidden, batch_renorm=renorm_settings(cfg), encoder=encoder),
-                          cfg.n_critics)
+    net = NetSpec(cfg.critic_hidden, batch_renorm=renorm_settings(cfg), encoder=encoder)
+    return CriticEnsemble(obs_dim, action_dim, net, cfg.n_critics)
 
 
 class CrossQAgent(nn.Module):
     """Actor, critic ensemble and log alpha; no target networks. ``encoder`` builds each
     network's observation encoder (None: flat observations)."""
 
-    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: CrossQConfig,
-                 encoder: EncoderFactory | None = None) -> None:
+    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
+                 cfg: CrossQConfig, encoder: EncoderFactory | None = None) -> None:
         super().__init__()
         self.actor = make_actor(obs_dim, action_dim, low, high, cfg, encoder)
         self.critic = make_critic(obs_dim, action_dim, cfg, encoder)

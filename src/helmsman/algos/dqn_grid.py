@@ -139,15 +139,18 @@ class GridQPolicy(nn.Module):
         values = torch.linspace(-1.0, 1.0, bins)
         mesh = torch.meshgrid(*([values] * action_dim), indexing="ij")
         self.register_buffer("grid", torch.stack([m.reshape(-1) for m in mesh], dim=-1))  # [K^m, m]
-        self.register_buffer("place", bins ** torch.arange(action_dim - 1, -1, -1))  # [m] digit weights
+        digit_weights = bins ** torch.arange(action_dim - 1, -1, -1)  # [m]
+        self.register_buffer("place", digit_weights)
         register_action_bounds(self, low, high)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.q(obs).float()  # float32 under bf16 autocast
 
     def index_of(self, action_unit: torch.Tensor) -> torch.Tensor:
-        """The joint index ``[B]`` of grid actions ``[B, m]`` on ``[-1, 1]`` (rounding to the nearest bin)."""
-        digits = torch.round((action_unit + 1.0) * 0.5 * (self.bins - 1)).long().clamp(0, self.bins - 1)
+        """The joint index ``[B]`` of grid actions ``[B, m]`` on ``[-1, 1]`` (rounding to the
+        nearest bin)."""
+        digits = torch.round((action_unit + 1.0) * 0.5 * (self.bins - 1)).long()
+        digits = digits.clamp(0, self.bins - 1)
         return (digits * self.place).sum(-1)
 
     def to_env(self, action_unit: torch.Tensor) -> torch.Tensor:
@@ -175,17 +178,19 @@ class GridQPolicy(nn.Module):
         return numpy_policy_call(obs, self.action_loc.device, action)
 
 
-def make_policy(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: DQNGridConfig,
-                encoder: EncoderFactory | None = None) -> GridQPolicy:
+def make_policy(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
+                cfg: DQNGridConfig, encoder: EncoderFactory | None = None) -> GridQPolicy:
     """The Q network over ``hidden`` ReLU layers (what a checkpoint's weights load into)."""
-    return GridQPolicy(obs_dim, action_dim, low, high, NetSpec(cfg.hidden, encoder=encoder), cfg.bins)
+    net = NetSpec(cfg.hidden, encoder=encoder)
+    return GridQPolicy(obs_dim, action_dim, low, high, net, cfg.bins)
 
 
 class DQNAgent(nn.Module):
-    """The Q network and its target; ``encoder`` builds their observation encoders (None: flat observations)."""
+    """The Q network and its target; ``encoder`` builds their observation encoders (None: flat
+    observations)."""
 
-    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: DQNGridConfig,
-                 encoder: EncoderFactory | None = None) -> None:
+    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
+                 cfg: DQNGridConfig, encoder: EncoderFactory | None = None) -> None:
         super().__init__()
         self.policy = make_policy(obs_dim, action_dim, low, high, cfg, encoder)
         self.target = make_policy(obs_dim, action_dim, low, high, cfg, encoder)

@@ -138,7 +138,8 @@ PRESETS["pendulum-droq"] = {**PRESETS["pendulum"], **PRESETS["droq"], "learning_
 # -- the agent ------------------------------------------------------------------------------------
 def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: SACConfig,
                encoder: EncoderFactory | None = None) -> SquashedGaussianActor | BetaActor:
-    """The policy ``cfg.dist`` names over ``hidden`` ReLU layers (what a checkpoint's weights load into)."""
+    """The policy ``cfg.dist`` names over ``hidden`` ReLU layers (what a checkpoint's weights
+    load into)."""
     net = NetSpec(cfg.hidden, norm_obs=cfg.norm_obs, encoder=encoder)
     if cfg.dist == "beta":
         return BetaActor(obs_dim, action_dim, low, high, net)
@@ -147,9 +148,11 @@ def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
                                  SquashedGaussianHead(cfg.jacobian, *bounds, gsde=cfg.gsde))
 
 
-def make_critic(obs_dim: int, action_dim: int, cfg: SACConfig, encoder: EncoderFactory | None = None) -> CriticEnsemble:
+def make_critic(obs_dim: int, action_dim: int, cfg: SACConfig,
+                encoder: EncoderFactory | None = None) -> CriticEnsemble:
     """``n_critics`` Q networks of ``hidden`` widths, DroQ's dropout and LayerNorm where set."""
-    net = NetSpec(cfg.hidden, layer_norm=cfg.critic_layer_norm, dropout=cfg.critic_dropout, encoder=encoder)
+    net = NetSpec(cfg.hidden, layer_norm=cfg.critic_layer_norm, dropout=cfg.critic_dropout,
+                  encoder=encoder)
     return CriticEnsemble(obs_dim, action_dim, net, cfg.n_critics)
 
 
@@ -157,8 +160,8 @@ class SACAgent(nn.Module):
     """Actor, critic ensemble, its Polyak-averaged target, and log alpha; ``encoder`` builds
     each network's observation encoder (None: flat observations)."""
 
-    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: SACConfig,
-                 encoder: EncoderFactory | None = None) -> None:
+    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
+                 cfg: SACConfig, encoder: EncoderFactory | None = None) -> None:
         super().__init__()
         self.actor = make_actor(obs_dim, action_dim, low, high, cfg, encoder)
         self.critic = make_critic(obs_dim, action_dim, cfg, encoder)

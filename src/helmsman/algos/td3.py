@@ -114,10 +114,12 @@ PRESETS: dict[str, dict[str, Any]] = {
 def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: TD3Config,
                encoder: EncoderFactory | None = None) -> DeterministicActor:
     """``tanh(mu(s))`` over ``hidden`` ReLU layers (what a checkpoint's weights load into)."""
-    return DeterministicActor(obs_dim, action_dim, low, high, NetSpec(cfg.hidden, norm_obs=cfg.norm_obs, encoder=encoder))
+    net = NetSpec(cfg.hidden, norm_obs=cfg.norm_obs, encoder=encoder)
+    return DeterministicActor(obs_dim, action_dim, low, high, net)
 
 
-def make_critic(obs_dim: int, action_dim: int, cfg: TD3Config, encoder: EncoderFactory | None = None) -> CriticEnsemble:
+def make_critic(obs_dim: int, action_dim: int, cfg: TD3Config,
+                encoder: EncoderFactory | None = None) -> CriticEnsemble:
     """``n_critics`` Q networks of ``hidden`` widths."""
     return CriticEnsemble(obs_dim, action_dim, NetSpec(cfg.hidden, encoder=encoder), cfg.n_critics)
 
@@ -126,8 +128,8 @@ class TD3Agent(nn.Module):
     """Actor and critic ensemble with their Polyak-averaged targets; ``encoder`` builds each
     network's observation encoder (None: flat observations)."""
 
-    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: TD3Config,
-                 encoder: EncoderFactory | None = None) -> None:
+    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
+                 cfg: TD3Config, encoder: EncoderFactory | None = None) -> None:
         super().__init__()
         self.actor = make_actor(obs_dim, action_dim, low, high, cfg, encoder)
         self.actor_target = make_actor(obs_dim, action_dim, low, high, cfg, encoder)

@@ -111,21 +111,26 @@ ENV_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
 # -- the agent ------------------------------------------------------------------------------------
 def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: TQCConfig,
                encoder: EncoderFactory | None = None) -> SquashedGaussianActor:
-    """SAC's squashed Gaussian over ``hidden`` ReLU layers (what a checkpoint's weights load into)."""
-    return SquashedGaussianActor(obs_dim, action_dim, low, high, NetSpec(cfg.hidden, norm_obs=cfg.norm_obs, encoder=encoder))
+    """SAC's squashed Gaussian over ``hidden`` ReLU layers (what a checkpoint's weights load
+    into)."""
+    net = NetSpec(cfg.hidden, norm_obs=cfg.norm_obs, encoder=encoder)
+    return SquashedGaussianActor(obs_dim, action_dim, low, high, net)
 
 
-def make_critic(obs_dim: int, action_dim: int, cfg: TQCConfig, encoder: EncoderFactory | None = None) -> CriticEnsemble:
-    """``n_critics`` distributional critics of ``critic_hidden`` widths, ``n_quantiles`` outputs each."""
-    return CriticEnsemble(obs_dim, action_dim, NetSpec(cfg.critic_hidden, encoder=encoder), cfg.n_critics, cfg.n_quantiles)
+def make_critic(obs_dim: int, action_dim: int, cfg: TQCConfig,
+                encoder: EncoderFactory | None = None) -> CriticEnsemble:
+    """``n_critics`` distributional critics of ``critic_hidden`` widths, ``n_quantiles`` outputs
+    each."""
+    net = NetSpec(cfg.critic_hidden, encoder=encoder)
+    return CriticEnsemble(obs_dim, action_dim, net, cfg.n_critics, cfg.n_quantiles)
 
 
 class TQCAgent(nn.Module):
     """Actor, distributional critic ensemble, its Polyak-averaged target, and log alpha;
     ``encoder`` builds each network's observation encoder (None: flat observations)."""
 
-    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: TQCConfig,
-                 encoder: EncoderFactory | None = None) -> None:
+    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
+                 cfg: TQCConfig, encoder: EncoderFactory | None = None) -> None:
         super().__init__()
         self.actor = make_actor(obs_dim, action_dim, low, high, cfg, encoder)
         self.critic = make_critic(obs_dim, action_dim, cfg, encoder)
