@@ -73,7 +73,8 @@ def test_critic_with_the_options_off_is_bit_identical_to_before():
     assert list(critic.state_dict()) == ["weights.0", "weights.1", "weights.2", "biases.0", "biases.1", "biases.2"]
     # the options add their parameters after the plain ones, drawn from no RNG
     torch.manual_seed(0)
-    ln = CriticEnsemble(3, 2, NetSpec((8, 8), layer_norm=True, dropout=0.1, batch_renorm=RenormSettings()), 2)
+    options = NetSpec((8, 8), layer_norm=True, dropout=0.1, batch_renorm=RenormSettings())
+    ln = CriticEnsemble(3, 2, options, 2)
     for k, v in critic.state_dict().items():
         assert torch.equal(ln.state_dict()[k], v), k
 

@@ -18,7 +18,8 @@ LOW, HIGH = np.array([-1.0, -2.0]), np.array([1.0, 3.0])
 
 def actor(**kwargs) -> GaussianActor:
     torch.manual_seed(0)
-    a = GaussianActor(3, 2, LOW, HIGH, (16, 16), GaussianHead(gsde=True, init_log_std=-0.5, **kwargs))
+    head = GaussianHead(gsde=True, init_log_std=-0.5, **kwargs)
+    a = GaussianActor(3, 2, LOW, HIGH, (16, 16), head)
     with torch.no_grad():
         a.log_std.add_(0.3 * torch.randn_like(a.log_std))  # stds that differ per feature and action
     return a
@@ -63,7 +64,8 @@ def test_the_initial_action_std_is_exp_init_log_std_times_the_features_rms(init_
     trunk (at exp(init_log_std) itself it would grow as sqrt(H))."""
     for width in (16, 256):
         torch.manual_seed(0)
-        a = GaussianActor(3, 2, LOW, HIGH, (width, width), GaussianHead(gsde=True, init_log_std=init_log_std))
+        head = GaussianHead(gsde=True, init_log_std=init_log_std)
+        a = GaussianActor(3, 2, LOW, HIGH, (width, width), head)
         obs = 3 * torch.randn(64, 3)
         with torch.no_grad():
             z = a.trunk(obs).double()

@@ -33,7 +33,8 @@ LOW, HIGH = np.array([-1.0, 0.0]), np.array([2.0, 0.5])
 
 
 class UserEncoder(nn.Module):
-    """A user's encoder: a linear map to 6 features and a tanh, with the ``out_dim`` the factory reads."""
+    """A user's encoder: a linear map to 6 features and a tanh, with the ``out_dim`` the factory
+    reads."""
 
     def __init__(self, obs_dim: int) -> None:
         super().__init__()
@@ -49,13 +50,15 @@ def test_flat_networks_keep_their_state_dict_keys():
     torch.manual_seed(0)
     agent = sac.SACAgent(OBS, ACT, LOW, HIGH, sac.SACConfig(hidden=(8, 8), norm_obs=True))
     assert list(agent.actor.state_dict()) == [
-        "action_loc", "action_scale", "trunk.0.weight", "trunk.0.bias", "trunk.2.weight", "trunk.2.bias",
-        "head.weight", "head.bias", "obs_norm.mean", "obs_norm.var", "obs_norm.count"]
-    assert list(agent.critic.state_dict()) == [f"{k}.{i}" for k in ("weights", "biases") for i in range(3)]
+        "action_loc", "action_scale", "trunk.0.weight", "trunk.0.bias", "trunk.2.weight",
+        "trunk.2.bias", "head.weight", "head.bias", "obs_norm.mean", "obs_norm.var",
+        "obs_norm.count"]
+    critic_keys = [f"{k}.{i}" for k in ("weights", "biases") for i in range(3)]
+    assert list(agent.critic.state_dict()) == critic_keys
     cq = crossq.make_actor(OBS, ACT, LOW, HIGH, crossq.CrossQConfig(hidden=(8,)))
     assert [type(m) for m in cq.trunk] == [BatchRenorm, nn.Linear, nn.ReLU, BatchRenorm]
     value = onpolicy.ActorCritic(OBS, ACT, LOW, HIGH, ppo.PPOConfig(hidden=(8, 8))).critic
-    assert list(value.state_dict()) == ["0.weight", "0.bias", "2.weight", "2.bias", "4.weight", "4.bias"]
+    assert list(value.state_dict()) == [f"{i}.{p}" for i in (0, 2, 4) for p in ("weight", "bias")]
 
 
 def test_mlp_is_the_plain_body_of_a_spec():
@@ -63,14 +66,16 @@ def test_mlp_is_the_plain_body_of_a_spec():
     a = mlp(4, (8, 3), 2, nn.Tanh)
     torch.manual_seed(0)
     b = NetSpec((8, 3), nn.Tanh).body(4, 2)
-    assert [type(m) for m in a] == [nn.Linear, nn.Tanh, nn.Linear, nn.Tanh, nn.Linear] and a.out_dim == 2
+    assert [type(m) for m in a] == [nn.Linear, nn.Tanh, nn.Linear, nn.Tanh, nn.Linear]
+    assert a.out_dim == 2
     for (k, v), (k2, v2) in zip(a.state_dict().items(), b.state_dict().items(), strict=True):
         assert k == k2 and torch.equal(v, v2)
 
 
 def test_the_body_places_dropout_layer_norm_and_renorm_as_the_critics_do():
     net = NetSpec((8,), layer_norm=True, dropout=0.1, batch_renorm=RenormSettings()).body(4, 3)
-    assert [type(m) for m in net] == [BatchRenorm, nn.Linear, nn.Dropout, nn.LayerNorm, nn.ReLU, BatchRenorm, nn.Linear]
+    assert [type(m) for m in net] == [
+        BatchRenorm, nn.Linear, nn.Dropout, nn.LayerNorm, nn.ReLU, BatchRenorm, nn.Linear]
 
 
 def test_bare_widths_stand_for_the_class_default_spec():
@@ -87,7 +92,7 @@ def test_orthogonal_critic_members_have_orthogonal_weights():
     torch.manual_seed(0)
     critic = CriticEnsemble(OBS, ACT, NetSpec((16, 16), orthogonal=True), n=3)
     for w, b in zip(critic.weights[:-1], critic.biases[:-1], strict=True):
-        for member in w:  # [in, out], as an nn.Linear weight [out, in] with orthonormal rows or columns
+        for member in w:  # [in, out]: an nn.Linear weight [out, in] of orthogonal rows or columns
             m = member.T
             gram = m.T @ m if m.shape[0] >= m.shape[1] else m @ m.T
             torch.testing.assert_close(gram, 2.0 * torch.eye(gram.shape[0]), rtol=1e-5, atol=1e-5)
@@ -104,18 +109,24 @@ def test_specs_refuse_what_they_cannot_build():
 
 
 # -- a user's encoder, for every family -----------------------------------------------------------
-FAMILIES = {
-    "sac": lambda enc: sac.SACAgent(OBS, ACT, LOW, HIGH, sac.SACConfig(hidden=(16, 16), norm_obs=True), enc),
-    "sac-beta": lambda enc: sac.SACAgent(OBS, ACT, LOW, HIGH, sac.SACConfig(hidden=(16,), dist="beta"), enc),
-    "sac-gsde": lambda enc: sac.SACAgent(OBS, ACT, LOW, HIGH, sac.SACConfig(hidden=(16,), gsde=True), enc),
-    "td3": lambda enc: td3.TD3Agent(OBS, ACT, LOW, HIGH, td3.TD3Config(hidden=(16, 16)), enc),
-    "crossq": lambda enc: crossq.CrossQAgent(OBS, ACT, LOW, HIGH, crossq.CrossQConfig(hidden=(16,), critic_hidden=(16,)), enc),
-    "tqc": lambda enc: tqc.TQCAgent(OBS, ACT, LOW, HIGH, tqc.TQCConfig(hidden=(16,), critic_hidden=(16,), n_quantiles=5), enc),
-    "ppo": lambda enc: onpolicy.ActorCritic(OBS, ACT, LOW, HIGH, ppo.PPOConfig(hidden=(16,), norm_obs=True), enc),
-    "ppo-beta": lambda enc: onpolicy.ActorCritic(OBS, ACT, LOW, HIGH, ppo.PPOConfig(hidden=(16,), dist="beta"), enc),
-    "ppo-gsde": lambda enc: onpolicy.ActorCritic(OBS, ACT, LOW, HIGH, ppo.PPOConfig(hidden=(16,), gsde=True), enc),
-    "dqn-grid": lambda enc: dqn_grid.DQNAgent(OBS, ACT, LOW, HIGH, dqn_grid.DQNGridConfig(hidden=(16,), bins=3), enc),
+FAMILIES = {  # the agent class and its config
+    "sac": (sac.SACAgent, sac.SACConfig(hidden=(16, 16), norm_obs=True)),
+    "sac-beta": (sac.SACAgent, sac.SACConfig(hidden=(16,), dist="beta")),
+    "sac-gsde": (sac.SACAgent, sac.SACConfig(hidden=(16,), gsde=True)),
+    "td3": (td3.TD3Agent, td3.TD3Config(hidden=(16, 16))),
+    "crossq": (crossq.CrossQAgent, crossq.CrossQConfig(hidden=(16,), critic_hidden=(16,))),
+    "tqc": (tqc.TQCAgent, tqc.TQCConfig(hidden=(16,), critic_hidden=(16,), n_quantiles=5)),
+    "ppo": (onpolicy.ActorCritic, ppo.PPOConfig(hidden=(16,), norm_obs=True)),
+    "ppo-beta": (onpolicy.ActorCritic, ppo.PPOConfig(hidden=(16,), dist="beta")),
+    "ppo-gsde": (onpolicy.ActorCritic, ppo.PPOConfig(hidden=(16,), gsde=True)),
+    "dqn-grid": (dqn_grid.DQNAgent, dqn_grid.DQNGridConfig(hidden=(16,), bins=3)),
 }
+
+
+def agent_of(family: str) -> nn.Module:
+    """The family's agent with a :class:`UserEncoder` in every network."""
+    agent_class, cfg = FAMILIES[family]
+    return agent_class(OBS, ACT, LOW, HIGH, cfg, UserEncoder)
 
 
 def loss_of(agent: nn.Module, obs: torch.Tensor) -> torch.Tensor:
@@ -147,10 +158,10 @@ def outputs(agent: nn.Module, obs: torch.Tensor) -> list[torch.Tensor]:
 @pytest.mark.parametrize("family", sorted(FAMILIES))
 def test_a_user_encoder_plugs_into_every_algorithm(family):
     torch.manual_seed(0)
-    agent = FAMILIES[family](UserEncoder)
+    agent = agent_of(family)
     encoders = [m for m in agent.modules() if isinstance(m, UserEncoder)]
     networks = [m for name, m in agent.named_children() if name != "log_alpha"]
-    assert len(encoders) == len(networks) and len({id(e) for e in encoders}) == len(encoders)  # one each
+    assert len(encoders) == len(networks) == len({id(e) for e in encoders})  # one each
     obs = torch.randn(8, OBS)
 
     trained = [p for p in agent.parameters() if p.requires_grad]
@@ -168,7 +179,7 @@ def test_a_user_encoder_plugs_into_every_algorithm(family):
     torch.save(agent.state_dict(), buf)
     assert any(k.endswith(".encoder.proj.weight") for k in agent.state_dict())
     torch.manual_seed(1)
-    loaded = FAMILIES[family](UserEncoder)
+    loaded = agent_of(family)
     buf.seek(0)
     loaded.load_state_dict(torch.load(buf, weights_only=True))
     for a, b in zip(outputs(agent, obs), outputs(loaded, obs), strict=True):
@@ -187,7 +198,8 @@ def test_a_policy_with_an_encoder_loads_into_make_policy_and_acts():
     torch.manual_seed(0)
     cfg = sac.SACConfig(hidden=(8,))
     actor = sac.make_actor(OBS, ACT, LOW, HIGH, cfg, UserEncoder)
-    assert isinstance(actor, SquashedGaussianActor) and list(actor.state_dict())[2] == "trunk.encoder.proj.weight"
+    assert isinstance(actor, SquashedGaussianActor)
+    assert list(actor.state_dict())[2] == "trunk.encoder.proj.weight"
     policy = sac.SPEC.make_policy(OBS, ACT, LOW, HIGH, cfg, encoder=UserEncoder)
     policy.load_state_dict(actor.state_dict())
     action = policy.act(np.zeros(OBS, dtype=np.float32))

@@ -227,7 +227,8 @@ def test_stored_samples_in_a_run_are_unclipped_with_their_log_probs(monkeypatch,
     ppo.SPEC.train(tiny_ppo("InvertedPendulum-v5", tmp_path / "r", steps=128, init_log_std=0.5))
     state, rollout = seen[0]
     assert (rollout.sample.abs() > 1).any()
-    actor = GaussianActor(4, 1, np.array([-3.0]), np.array([3.0]), (16, 16), GaussianHead(init_log_std=0.5))
+    actor = GaussianActor(4, 1, np.array([-3.0]), np.array([3.0]), (16, 16),
+                          GaussianHead(init_log_std=0.5))
     actor.load_state_dict(state)
     with torch.no_grad():
         torch.testing.assert_close(actor.log_prob(actor.dist(rollout.obs), rollout.sample), rollout.log_prob)
@@ -238,8 +239,8 @@ def test_squashed_variant_stored_log_probs_equal_recomputed_ones(monkeypatch, tm
     cfg = tiny_ppo("Pendulum-v1", tmp_path / "r", steps=128, squash=True, norm_obs=True, init_log_std=1.0)
     ppo.SPEC.train(cfg)
     state, rollout = seen[0]
-    actor = GaussianActor(3, 1, np.array([-2.0]), np.array([2.0]), replace(ON_POLICY_NET, hidden=(16, 16), norm_obs=True),
-                          GaussianHead(squash=True))
+    net = replace(ON_POLICY_NET, hidden=(16, 16), norm_obs=True)
+    actor = GaussianActor(3, 1, np.array([-2.0]), np.array([2.0]), net, GaussianHead(squash=True))
     actor.load_state_dict(state)
     with torch.no_grad():
         dist = actor.dist(rollout.obs)
@@ -275,7 +276,8 @@ def test_beta_variant_stored_log_probs_equal_recomputed_ones(monkeypatch, tmp_pa
     seen = capture_rollouts(monkeypatch, ppo)
     ppo.SPEC.train(tiny_ppo("Pendulum-v1", tmp_path / "r", steps=128, dist="beta", norm_obs=True))
     state, rollout = seen[0]
-    actor = BetaActor(3, 1, np.array([-2.0]), np.array([2.0]), replace(ON_POLICY_NET, hidden=(16, 16), norm_obs=True))
+    net = replace(ON_POLICY_NET, hidden=(16, 16), norm_obs=True)
+    actor = BetaActor(3, 1, np.array([-2.0]), np.array([2.0]), net)
     actor.load_state_dict(state)
     with torch.no_grad():
         torch.testing.assert_close(actor.log_prob(actor.dist(rollout.obs), rollout.sample), rollout.log_prob, rtol=0, atol=1e-5)
