@@ -61,13 +61,13 @@ def test_flat_networks_keep_their_state_dict_keys():
     assert list(value.state_dict()) == [f"{i}.{p}" for i in (0, 2, 4) for p in ("weight", "bias")]
 
 
-def test_mlp_is_the_plain_body_of_a_spec():
+def test_the_plain_body_of_a_spec_is_the_mlp_of_before():
     torch.manual_seed(0)
     a = mlp(4, (8, 3), 2, nn.Tanh)
     torch.manual_seed(0)
     b = NetSpec((8, 3), nn.Tanh).body(4, 2)
     assert [type(m) for m in a] == [nn.Linear, nn.Tanh, nn.Linear, nn.Tanh, nn.Linear]
-    assert a.out_dim == 2
+    assert b.out_dim == 2
     for (k, v), (k2, v2) in zip(a.state_dict().items(), b.state_dict().items(), strict=True):
         assert k == k2 and torch.equal(v, v2)
 

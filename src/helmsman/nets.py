@@ -14,9 +14,8 @@ default target entropy ``-dim(A)``) mean the same thing on every environment, wh
 from __future__ import annotations
 
 import math
-from collections import OrderedDict
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -57,14 +56,19 @@ class MLP(nn.Sequential):
         return x
 
 
-def mlp(in_dim: int, hidden: Sequence[int], out_dim: int | None,
-        activation: type[nn.Module] = nn.ReLU) -> MLP:
-    """``Linear -> activation`` for each hidden width, then a final ``Linear`` to ``out_dim``: the
-    body :class:`NetSpec` builds with these widths and nothing else.
+def mlp(in_dim: int, hidden: Sequence[int], out_dim: int | None, activation: type[nn.Module] = nn.ReLU) -> MLP:
+    """``Linear -> activation`` for each hidden width, then a final ``Linear`` to ``out_dim``.
 
     With ``out_dim=None`` the stack ends on the last hidden activation (a feature trunk).
     """
-    return NetSpec(tuple(hidden), activation).body(in_dim, out_dim)
+    layers: list[nn.Module] = []
+    last = in_dim
+    for width in hidden:
+        layers += [nn.Linear(last, width), activation()]
+        last = width
+    if out_dim is not None:
+        layers.append(nn.Linear(last, out_dim))
+    return MLP(*layers)
 
 
 def make_adam(params: Any, lr: float, eps: float = 1e-8, betas: tuple[float, float] = (0.9, 0.999)) -> torch.optim.Adam:
@@ -203,8 +207,7 @@ def polyak_(target: nn.Module, online: nn.Module, tau: float) -> None:
         torch._foreach_lerp_(list(target.parameters()), list(online.parameters()), tau)
 
 
-def orthogonal_init(module: nn.Module, gain: float = math.sqrt(2.0),
-                    last_gain: float | None = None) -> nn.Module:
+def orthogonal_init(module: nn.Module, gain: float = math.sqrt(2.0), last_gain: float | None = None) -> nn.Module:
     """Orthogonal weights and zero biases on every ``nn.Linear`` (the last one with ``last_gain``).
 
     The initialization of the PPO implementations the field measures (Engstrom et al. 2020,
@@ -535,11 +538,17 @@ class NetSpec:
         layers += self._renorm(last)
         if out_dim is not None:
             layers.append(nn.Linear(last, out_dim))
-        named = OrderedDict([] if encoder is None else [("encoder", encoder)])
-        named.update((str(i), layer) for i, layer in enumerate(layers))
-        net = MLP(named)
+        net = MLP()
+        if encoder is not None:
+            net.add_module("encoder", encoder)
+        for i, layer in enumerate(layers):
+            net.add_module(str(i), layer)
         net.out_dim = last if out_dim is None else out_dim
         return net
+
+    def replace(self, **changes: object) -> NetSpec:
+        """This spec with ``changes`` to its fields (``dataclasses.replace``)."""
+        return type(self)(**{**vars(self), **changes})
 
     def _renorm(self, features: int) -> list[nn.Module]:
         if self.batch_renorm is None:
@@ -560,7 +569,7 @@ class NetSpec:
 
 def as_spec(net: NetSpec | Sequence[int], default: NetSpec) -> NetSpec:
     """``net`` itself, or for bare widths the class's ``default`` spec with those widths."""
-    return net if isinstance(net, NetSpec) else replace(default, hidden=tuple(net))
+    return net if isinstance(net, NetSpec) else default.replace(hidden=tuple(net))
 
 
 ON_POLICY_NET = NetSpec(hidden=(64, 64), activation=nn.Tanh, orthogonal=True)

@@ -12,7 +12,7 @@ uninterrupted one (an async one cannot be snapshotted and starts fresh episodes)
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any, Literal, NamedTuple
 
 import numpy as np
@@ -113,7 +113,7 @@ class ActorCritic(nn.Module):
 
 def network_spec(cfg: OnPolicyConfig, encoder: EncoderFactory | None = None) -> NetSpec:
     """The policy's and the value network's spec: ``hidden`` tanh layers, orthogonal weights."""
-    return replace(ON_POLICY_NET, hidden=cfg.hidden, norm_obs=cfg.norm_obs, encoder=encoder)
+    return ON_POLICY_NET.replace(hidden=cfg.hidden, norm_obs=cfg.norm_obs, encoder=encoder)
 
 
 def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
