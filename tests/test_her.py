@@ -15,7 +15,7 @@ from conftest import assert_clean_error, run_cli
 
 import helmsman
 from helmsman.algos import ALGORITHMS
-from helmsman.buffers import HerReplayBuffer, ReplayBuffer
+from helmsman.buffers import HerReplayBuffer, HerSpec, ReplayBuffer
 from helmsman.checkpoints import load_checkpoint
 from helmsman.cli import main
 from helmsman.envs import EnvRef, FlatDictObservation, dict_layout
@@ -64,7 +64,7 @@ def episodes_buffer(capacity: int, lengths: list[int], k: int = 4, strategy: str
         assert len(infos) == len(achieved)
         return -(np.linalg.norm(achieved - desired, axis=-1) > 0.5).astype(np.float32)
 
-    buf = HerReplayBuffer(capacity, 5, 1, slice(1, 3), slice(3, 5), reward, k, strategy)
+    buf = HerReplayBuffer(capacity, 5, 1, HerSpec(slice(1, 3), slice(3, 5), reward, k, strategy))
     for e, length in enumerate([*lengths, running]):
         for t in range(length):
             obs = np.array([t, e, t, 99, 99], np.float32)

@@ -13,7 +13,7 @@ from conftest import assert_clean_error, run_cli
 
 import helmsman
 from helmsman.algos import ppo, reinforce, trpo
-from helmsman.buffers import RolloutBuffer
+from helmsman.buffers import RolloutBuffer, RolloutRow
 from helmsman.checkpoints import load_checkpoint
 from helmsman.envs import make_vec_env, restore_vec_env, snapshot_vec_env
 from helmsman.errors import HelmsmanError
@@ -60,8 +60,9 @@ def test_a_cut_rollout_changes_only_the_rows_that_had_not_ended():
 
     buf = RolloutBuffer(4, 3, 2, 1)
     for terminated, truncated in (([0, 0, 0], [0, 0, 0]), ([0, 1, 0], [1, 0, 0])):
-        buf.add(torch.zeros(3, 2), torch.zeros(3, 1), torch.zeros(3), torch.zeros(3), torch.zeros(3),
-                torch.tensor(terminated), torch.tensor(truncated), torch.tensor([7.0, 0.0, 0.0]), torch.zeros(3, 2))
+        buf.add(RolloutRow(torch.zeros(3, 2), torch.zeros(3, 1), torch.zeros(3), torch.zeros(3), torch.zeros(3),
+                           torch.tensor(terminated), torch.tensor(truncated), torch.tensor([7.0, 0.0, 0.0]),
+                           torch.zeros(3, 2)))
     cut_rollout(buf, torch.tensor([-1.0, -2.0, -3.0]))
     rows = buf.rows()
     # env 0 was a time-limit truncation: it keeps V(true final obs) = 7; env 1 terminated: no
@@ -74,8 +75,8 @@ def test_a_cut_rollout_changes_only_the_rows_that_had_not_ended():
 def test_rollout_buffer_round_trip_and_shapes():
     buf = RolloutBuffer(4, 2, 3, 1)
     for t in range(3):
-        buf.add(torch.full((2, 3), t), torch.full((2, 1), t), torch.ones(2), torch.ones(2), torch.ones(2),
-                torch.tensor([0, 1]), torch.tensor([1, 0]), torch.full((2,), 5.0), torch.full((2, 3), t + 1))
+        buf.add(RolloutRow(torch.full((2, 3), t), torch.full((2, 1), t), torch.ones(2), torch.ones(2), torch.ones(2),
+                           torch.tensor([0, 1]), torch.tensor([1, 0]), torch.full((2,), 5.0), torch.full((2, 3), t + 1)))
     rows = buf.rows()
     assert rows["obs"].shape == (3, 2, 3) and rows["sample"].shape == (3, 2, 1) and rows["final_value"].shape == (3, 2)
     assert rows["next_obs"].shape == (3, 2, 3) and rows["next_obs"][:, 0, 0].tolist() == [1, 2, 3]
@@ -96,13 +97,13 @@ def test_rollout_buffer_numpy_writes_equal_torch_ones():
     for _ in range(3):
         row = (torch.randn(2, 3), torch.randn(2, 2), torch.randn(2), g.normal(size=2) * 1e3, torch.randn(2),
                g.random(2) < 0.5, g.random(2) < 0.5, torch.randn(2), torch.randn(2, 3))
-        fast.add(*row)
-        slow.add(*row)
+        fast.add(RolloutRow(*row))
+        slow.add(RolloutRow(*row))
     for k, v in fast.rows().items():
         assert v.dtype == torch.float32 and torch.equal(v, slow.rows()[k]), k
     fast.load_state_dict(slow.state_dict())  # loads into the same tensors: later writes still land
     fast.reset()
-    fast.add(*(np.zeros(x.shape) if isinstance(x, torch.Tensor) else x for x in row))
+    fast.add(RolloutRow(*(np.zeros(x.shape) if isinstance(x, torch.Tensor) else x for x in row)))
     assert fast.rows()["obs"].abs().sum() == 0.0 and fast.pos == 1
 
 

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -92,6 +94,33 @@ class ReplayBuffer:
             getattr(self, name)[: self.size] = state[name].to(self.device)
 
 
+HER_STRATEGIES = ("future", "final", "episode")
+"""Where HER's relabelled goals come from (see :class:`HerReplayBuffer`)."""
+
+
+@dataclass(frozen=True)
+class HerSpec:
+    """What Hindsight Experience Replay relabels with: where the goals sit in a flat observation,
+    how the env rewards one, and how many relabelled goals per real one come from where."""
+
+    achieved: slice
+    """The achieved goal's entries in an observation."""
+    desired: slice
+    """The desired goal's entries in an observation."""
+    compute_reward: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+    """The env's ``compute_reward(achieved_goal: [R, G], desired_goal: [R, G], infos: [R]) -> [R]``."""
+    k: int = 4
+    """Relabelled goals per real one: a sampled transition is relabelled with probability k/(k+1)."""
+    strategy: str = "future"
+    """One of :data:`HER_STRATEGIES`."""
+
+    def __post_init__(self) -> None:
+        if self.strategy not in HER_STRATEGIES:
+            raise ValueError(f"unknown HER strategy {self.strategy!r}; use one of {', '.join(HER_STRATEGIES)}.")
+        if self.k < 0:
+            raise ValueError(f"HER's k must be 0 or more, got {self.k}.")
+
+
 class HerReplayBuffer(ReplayBuffer):
     """A replay buffer that relabels goals as it samples: Hindsight Experience Replay
     (Andrychowicz et al. 2017, arXiv 1707.01495), with online sampling as Stable-Baselines3 does.
@@ -116,18 +145,13 @@ class HerReplayBuffer(ReplayBuffer):
     """
 
     FIELDS = ReplayBuffer.FIELDS + ("t", "episode_start", "episode_end")
-    STRATEGIES = ("future", "final", "episode")
+    STRATEGIES = HER_STRATEGIES
 
-    def __init__(self, capacity: int, obs_dim: int, action_dim: int, achieved: slice, desired: slice,
-                 compute_reward: Any, k: int = 4, strategy: str = "future",
+    def __init__(self, capacity: int, obs_dim: int, action_dim: int, her: HerSpec,
                  device: str | torch.device = "cpu") -> None:
         super().__init__(capacity, obs_dim, action_dim, device)
-        if strategy not in self.STRATEGIES:
-            raise ValueError(f"unknown HER strategy {strategy!r}; use one of {', '.join(self.STRATEGIES)}.")
-        if k < 0:
-            raise ValueError(f"HER's k must be 0 or more, got {k}.")
-        self.achieved, self.desired = achieved, desired
-        self.compute_reward, self.k, self.strategy = compute_reward, k, strategy
+        self.achieved, self.desired = her.achieved, her.desired
+        self.compute_reward, self.k, self.strategy = her.compute_reward, her.k, her.strategy
         for name in ("t", "episode_start", "episode_end"):
             setattr(self, name, torch.zeros(capacity, dtype=torch.long, device=self.device))
         self.added = 0  # transitions ever added: the absolute count of the next one
@@ -183,6 +207,20 @@ class HerReplayBuffer(ReplayBuffer):
         self.added, self.current_start = int(state["added"]), int(state["current_start"])
 
 
+class RolloutRow(NamedTuple):
+    """One row of a rollout: a step of the ``N`` envs (see :class:`RolloutBuffer` for each field)."""
+
+    obs: torch.Tensor | np.ndarray  # [N, obs_dim]
+    sample: torch.Tensor | np.ndarray  # [N, A]
+    log_prob: torch.Tensor | np.ndarray  # [N]
+    reward: torch.Tensor | np.ndarray  # [N]
+    value: torch.Tensor | np.ndarray  # [N]
+    terminated: torch.Tensor | np.ndarray  # [N]
+    truncated: torch.Tensor | np.ndarray  # [N]
+    final_value: torch.Tensor | np.ndarray  # [N]
+    next_obs: torch.Tensor | np.ndarray  # [N, obs_dim]
+
+
 class RolloutBuffer:
     """One on-policy rollout over ``[T, N]`` (``T`` steps of ``N`` parallel envs), preallocated.
 
@@ -204,7 +242,7 @@ class RolloutBuffer:
       the next episode's first (CAPS's temporal term reads it).
     """
 
-    FIELDS = ("obs", "sample", "log_prob", "reward", "value", "terminated", "truncated", "final_value", "next_obs")
+    FIELDS = RolloutRow._fields
 
     def __init__(self, n_steps: int, num_envs: int, obs_dim: int, action_dim: int,
                  device: str | torch.device = "cpu") -> None:
@@ -228,13 +266,11 @@ class RolloutBuffer:
     def full(self) -> bool:
         return self.pos == self.n_steps
 
-    def add(self, obs: torch.Tensor, sample: torch.Tensor, log_prob: torch.Tensor, reward: torch.Tensor,
-            value: torch.Tensor, terminated: torch.Tensor, truncated: torch.Tensor,
-            final_value: torch.Tensor, next_obs: torch.Tensor) -> None:
+    def add(self, row: RolloutRow) -> None:
         """Store one row: tensors or arrays ``[N, ...]`` (flags as 0/1 or bools)."""
         if self.full:
             raise ValueError("the rollout buffer is full; reset() it after the update.")
-        t, row = self.pos, (obs, sample, log_prob, reward, value, terminated, truncated, final_value, next_obs)
+        t = self.pos
         if self._views is not None:  # CPU: numpy writes into the tensors' memory, a torch call less per field
             for view, x in zip(self._views, row, strict=True):
                 view[t] = x.detach().numpy() if isinstance(x, torch.Tensor) else x

@@ -1,16 +1,23 @@
-"""Exploration noise processes: white, colored (pink) and Ornstein-Uhlenbeck, one ``[A]`` draw per step.
+"""Exploration noise: white, colored (pink), Ornstein-Uhlenbeck and gSDE, one process per env.
 
 Off-policy exploration scales a unit-variance draw ``n_t``: TD3/DDPG act ``clip(mu(s) + sigma n_t)``,
 SAC, CrossQ and TQC ``tanh(mu(s) + sigma(s) n_t)``. White noise draws ``n_t`` i.i.d.; temporally
 correlated noise explores further within an episode. Pink noise (``1/f``) is the default
 recommendation of Eberhard et al., "Pink Noise Is All You Need" (ICLR 2023): between white (too
-little drift) and Ornstein-Uhlenbeck/red (too much). One process serves one env; the loop calls
-:meth:`reset` at each episode start and checkpoints :meth:`state_dict`, so resume is exact.
+little drift) and Ornstein-Uhlenbeck/red (too much). gSDE (Raffin et al. 2022) makes the noise a
+function of the state, through a matrix held over several steps (:class:`GsdeNoise` off-policy,
+:class:`GsdeMatrices` on-policy).
+
+Noise attaches in one place each: :func:`noise_bank` makes a run's processes from its config,
+one per env; the collector (:class:`~helmsman.collector.Collector`) calls :meth:`NoiseBank.reset`
+at each env's episode start and checkpoints :meth:`NoiseBank.state_dict`, so resume is exact; the
+algorithm's ``explore`` scales the draws.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -256,6 +263,46 @@ class GsdeNoise:
         _check_kind(state, self.kind)
         self.generator.set_state(state["generator"])
         self.theta, self.age = state["theta"].clone(), int(state["age"])
+
+
+def noise_bank(cfg: Any, action_dim: int, time_limit: int | None) -> NoiseBank:
+    """The exploration noise of a run's ``cfg.num_envs`` envs, env ``i``'s seeded for ``i``: gSDE's
+    matrices with ``cfg.gsde``, else ``cfg.noise`` for an algorithm with :class:`NoiseSettings` (a
+    pink sequence as long as the env's ``time_limit``), else white. The collector resets each at
+    its env's episode start and checkpoints the bank; the algorithm's ``explore`` scales it."""
+    def process(index: int) -> NoiseProcess:
+        if getattr(cfg, "gsde", False):
+            return GsdeNoise(cfg.gsde_sample_freq, noise_seed(cfg.seed, index))
+        if not isinstance(cfg, NoiseSettings):
+            return WhiteNoise()
+        return cfg.make_noise(action_dim, time_limit, index)
+
+    return NoiseBank([process(i) for i in range(cfg.num_envs)])
+
+
+class GsdeMatrices:
+    """On-policy gSDE's noise matrices ``theta: [N, H, A]``, one per env, drawn by ``draw(n)``
+    (the actor's :meth:`~helmsman.nets.GaussianActor.gsde_matrix`, from torch's generator) every
+    ``freq`` steps of the envs, or with ``freq = -1`` once per rollout, at its first row. The
+    checkpoint holds them in its loop entries (``gsde_theta``), so a resumed rollout goes on with
+    the matrices it had."""
+
+    def __init__(self, freq: int, draw: Callable[[int], torch.Tensor]) -> None:
+        self.freq, self.draw = freq, draw
+        self.theta: torch.Tensor | None = None
+
+    def matrices(self, num_envs: int, env_steps: int, row: int) -> torch.Tensor:
+        """The matrices of the step ``env_steps`` (steps of each env so far) at row ``row`` of the rollout."""
+        fresh = row == 0 if self.freq < 0 else env_steps % self.freq == 0
+        if fresh or self.theta is None:
+            self.theta = self.draw(num_envs)
+        return self.theta
+
+    def state(self) -> torch.Tensor | None:
+        return None if self.theta is None else self.theta.cpu()
+
+    def load(self, theta: torch.Tensor | None, device: torch.device) -> None:
+        self.theta = None if theta is None else theta.to(device)
 
 
 class NoiseBank:

@@ -26,20 +26,14 @@ import numpy as np
 import torch
 from torch import nn
 
-from helmsman.buffers import Batch, HerReplayBuffer, ReplayBuffer
+from helmsman.buffers import Batch, HerReplayBuffer, HerSpec, ReplayBuffer
+from helmsman.collector import Collector, RawObservations
 from helmsman.config import RunSettings
-from helmsman.envs import (
-    EnvRef,
-    check_finite,
-    dict_layout,
-    make_vec_env,
-    restore_vec_env,
-    snapshot_vec_env,
-)
+from helmsman.envs import dict_layout
 from helmsman.errors import HelmsmanError
 from helmsman.lifecycle import Session, TrainResult
 from helmsman.nets import PRECISIONS, autocast, compile_update, resolve_precision
-from helmsman.noise import GsdeNoise, NoiseBank, NoiseProcess, NoiseSettings, WhiteNoise, noise_seed
+from helmsman.noise import NoiseBank, noise_bank
 from helmsman.normalize import ObsNormalizer
 
 
@@ -151,15 +145,18 @@ def make_buffer(cfg: OffPolicyConfig, env: Any, obs_dim: int, action_dim: int, d
     layout = dict_layout(env)
     if layout is None or not layout.is_goal_env:
         raise HelmsmanError(
-            f"--her needs a goal-conditioned env (a Dict observation with achieved_goal and desired_goal, and "
-            f"compute_reward), but {cfg.env or 'this env'} has {env.observation_space}; drop --her or use a goal env."
+            f"--her needs a goal-conditioned env (a Dict observation with achieved_goal and "
+            f"desired_goal, and compute_reward), but {cfg.env or 'this env'} has "
+            f"{env.observation_space}; drop --her or use a goal env."
         )
-    return HerReplayBuffer(cfg.buffer_size, obs_dim, action_dim, layout.layout["achieved_goal"],
-                           layout.layout["desired_goal"], layout.compute_reward, cfg.her_k, cfg.her_strategy, device)
+    her = HerSpec(layout.layout["achieved_goal"], layout.layout["desired_goal"], layout.compute_reward,
+                  cfg.her_k, cfg.her_strategy)
+    return HerReplayBuffer(cfg.buffer_size, obs_dim, action_dim, her, device)
 
 
 def obs_normalizer(cfg: OffPolicyConfig, name: str, policy: nn.Module) -> ObsNormalizer | None:
-    """The policy's observation normalizer when ``cfg.norm_obs`` (the loop updates and applies it)."""
+    """The policy's observation normalizer when ``cfg.norm_obs`` (the collector updates it, the
+    loop applies it: :class:`~helmsman.collector.RawObservations`)."""
     if not cfg.norm_obs:
         return None
     norm = getattr(policy, "obs_norm", None)
@@ -168,14 +165,29 @@ def obs_normalizer(cfg: OffPolicyConfig, name: str, policy: nn.Module) -> ObsNor
     return norm
 
 
-def exploration_noise(cfg: OffPolicyConfig, action_dim: int, env: Any, index: int = 0) -> NoiseProcess:
-    """Env ``index``'s exploration noise: ``cfg.noise`` for an algorithm with :class:`NoiseSettings`
-    (a pink sequence as long as ``env``'s time limit), else white."""
-    if getattr(cfg, "gsde", False):
-        return GsdeNoise(cfg.gsde_sample_freq, noise_seed(cfg.seed, index))
-    if not isinstance(cfg, NoiseSettings):
-        return WhiteNoise()
-    return cfg.make_noise(action_dim, getattr(env.spec, "max_episode_steps", None), index)
+@dataclass(frozen=True)
+class Explorer:
+    """How the loop acts: ``learning_starts`` env steps of the algorithm's random actions (uniform
+    on ``[-1, 1]^A`` without one), then its ``explore`` with the exploration noise; actions on
+    ``[-1, 1]^A``, a row per env, and ``c + s * a`` (clipped to the bounds) for the env."""
+
+    algo: OffPolicyAlgorithm
+    view: RawObservations
+    noise: NoiseBank
+    learning_starts: int
+    low: np.ndarray
+    high: np.ndarray
+
+    def __call__(self, obs: np.ndarray, step: int) -> tuple[torch.Tensor, np.ndarray]:
+        """``(action: [N, A] on [-1, 1], env action: [N, A])`` at ``obs: [N, obs_dim]`` (raw)."""
+        if step < self.learning_starts:
+            random_action = self.algo.random_action or (lambda: torch.rand(len(self.low)) * 2.0 - 1.0)
+            action = torch.stack([random_action() for _ in range(len(obs))])
+        else:
+            with torch.no_grad():
+                action = self.algo.explore(self.view.policy_input(obs), step, self.noise).cpu()
+        loc, scale = (self.high + self.low) / 2.0, (self.high - self.low) / 2.0
+        return action, np.clip(loc + scale * action.numpy().astype(np.float64), self.low, self.high)
 
 
 def updates_due(step: int, cfg: OffPolicyConfig) -> int:
@@ -195,88 +207,35 @@ def train(cfg: OffPolicyConfig, spec: Any, resume: bool = False, stop_at: int | 
         obs_dim, action_dim, low, high = session.open_env()
         algo = spec.build(cfg, obs_dim, action_dim, low, high, device)
         session.attach(algo.agent, algo.optimizers, algo.policy)
-        random_action = algo.random_action or (lambda: torch.rand(action_dim) * 2.0 - 1.0)
-        norm = obs_normalizer(cfg, spec.name, algo.policy)
         widths = [w for name in ("hidden", "critic_hidden") for w in getattr(cfg, name, ())]
         precision = resolve_precision(cfg.precision, device, widths)
         update = compiled_update(algo, cfg, device) if cfg.compile else algo.update
         probe = session.eval_env  # the env's goal layout and time limit (HER, noise): the same env
         buffer = make_buffer(cfg, probe, obs_dim, action_dim, device)
-        noise = NoiseBank([exploration_noise(cfg, action_dim, probe, i) for i in range(N)])
-        ep_return, ep_length = np.zeros(N), np.zeros(N, dtype=np.int64)
+        noise = noise_bank(cfg, action_dim, getattr(probe.spec, "max_episode_steps", None))
+        view = RawObservations(obs_normalizer(cfg, spec.name, algo.policy), device)
+        envs = Collector(session, view, noise, lambda: ({"buffer": buffer.state_dict()}, {}))
+        explore = Explorer(algo, view, noise, cfg.learning_starts, low, high)
 
         ckpt = session.restore()
-        vec = None
-        if ckpt is None:
-            obs = None
-        else:
+        if ckpt is not None:
             buffer.load_state_dict(ckpt["buffer"])
-            noise.load_state_dict(ckpt.get("noise"))
-            ep_return = np.asarray(ckpt["loop"]["ep_return"], dtype=np.float64).reshape(N)
-            ep_length = np.asarray(ckpt["loop"]["ep_length"], dtype=np.int64).reshape(N)
-            blobs = ckpt["envs"] if "envs" in ckpt else None if ckpt.get("env") is None else [ckpt["env"]]
-            if blobs is not None and cfg.vector == "sync" and session.env_snapshot:
-                vec = restore_vec_env(EnvRef.of(cfg), blobs)
-                obs = ckpt["loop"]["obs"].numpy().reshape(N, obs_dim)
-            else:  # no snapshot (async, or not trusted): fresh episodes (not bit-exact)
-                obs, ep_return, ep_length = None, np.zeros(N), np.zeros(N, dtype=np.int64)
-                noise.reset()
-        if vec is None:
-            vec = make_vec_env(EnvRef.of(cfg), N, cfg.vector)
-        session.on_exit(vec.close)
-        if obs is None:
-            obs, _ = vec.reset(seed=cfg.seed if ckpt is None else cfg.seed + session.step)
-            if norm is not None:
-                norm.update(torch.as_tensor(obs, device=device))
+        envs.start(ckpt)
         session.begin()
-
-        def snapshot(keep_env: bool = True) -> tuple[dict, dict]:
-            return ({"buffer": buffer.state_dict(), "envs": snapshot_vec_env(vec) if keep_env else None,
-                     "noise": noise.state_dict()},
-                    {"ep_return": torch.as_tensor(ep_return), "ep_length": torch.as_tensor(ep_length),
-                     "obs": torch.as_tensor(np.asarray(obs))})
-
-        loc, scale = (high + low) / 2.0, (high - low) / 2.0
         while session.running():
             # COLLECT: a transition per env
-            if session.step < cfg.learning_starts:
-                action_unit = torch.stack([random_action() for _ in range(N)])  # [N, A]
-            else:
-                with torch.no_grad():
-                    obs_t = torch.tensor(obs, dtype=torch.float32, device=device)  # a copy: see onpolicy's observe
-                    action_unit = algo.explore(obs_t if norm is None else norm(obs_t), session.step, noise).cpu()
-            env_action = np.clip(loc + scale * action_unit.numpy().astype(np.float64), low, high)
-            next_obs, reward, terminated, truncated, infos = vec.step(env_action.astype(vec.single_action_space.dtype))
-            ended = np.logical_or(terminated, truncated)
-            final_obs = [infos["final_obs"][i] if ended[i] else next_obs[i] for i in range(N)]
+            action, env_action = explore(envs.obs, session.step)
+            step = envs.step(env_action)
             for i in range(N):
-                problem = check_finite(session.step + i + 1, final_obs[i], float(reward[i]))
-                if problem is not None:  # the last good state; the broken env is not kept
-                    raise session.broken_env(problem, lambda: snapshot(keep_env=False))
-            for i in range(N):
-                buffer.add(obs[i], action_unit[i], reward[i], final_obs[i], terminated[i], truncated[i])
-            if norm is not None:  # every observation collected: final ones and the next episodes' first
-                norm.update(torch.as_tensor(np.stack(final_obs), device=device))
-                if ended.any():
-                    norm.update(torch.as_tensor(next_obs[ended], device=device))
-            before = session.step
-            session.step += N
-            ep_return += reward
-            ep_length += 1
-            for i in np.flatnonzero(ended):
-                session.episode_done(float(ep_return[i]), int(ep_length[i]))
-                ep_return[i], ep_length[i] = 0.0, 0
-                noise.reset(int(i))
-            obs = next_obs
+                buffer.add(step.obs[i], action[i], step.reward[i], step.next_obs[i], step.terminated[i],
+                           step.truncated[i])
 
             # UPDATE: utd_ratio per transition, counted over all envs
-            for index in range(updates_due(before, cfg), updates_due(session.step, cfg)):
-                batch = buffer.sample(cfg.batch_size)
-                if norm is not None:  # raw in the buffer, normalized with today's statistics
-                    batch = batch._replace(obs=norm(batch.obs), next_obs=norm(batch.next_obs))
+            for index in range(updates_due(session.step - N, cfg), updates_due(session.step, cfg)):
+                batch = view.batch(buffer.sample(cfg.batch_size))  # raw in the buffer, normalized here
                 with autocast(precision, device):
                     session.acc.add(update(batch, index))
 
-            session.periodic(snapshot)
-        session.finish(snapshot)
+            session.periodic(envs.snapshot)
+        session.finish(envs.snapshot)
     return session.result()

@@ -19,9 +19,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from helmsman.buffers import RolloutBuffer
+from helmsman.buffers import RolloutBuffer, RolloutRow
+from helmsman.collector import Collector, NormalizedObservations, Transitions
 from helmsman.config import RunSettings
-from helmsman.envs import EnvRef, check_finite, make_vec_env, restore_vec_env, snapshot_vec_env
 from helmsman.lifecycle import Session, TrainResult
 from helmsman.nets import (
     BetaActor,
@@ -31,7 +31,7 @@ from helmsman.nets import (
     optimizer_step,
     orthogonal_init,
 )
-from helmsman.noise import gsde_warnings
+from helmsman.noise import GsdeMatrices, gsde_warnings
 from helmsman.normalize import RewardScaler
 from helmsman.returns import gae
 
@@ -187,110 +187,44 @@ def train(cfg: OnPolicyConfig, spec: Any, resume: bool = False, stop_at: int | N
     """Train ``spec``'s algorithm as ``cfg`` says (see :meth:`AlgorithmSpec.train`); a session that
     stops mid-rollout checkpoints the partly filled rollout."""
     with Session(cfg, spec.name, resume, stop_at, **session) as session:
-        cfg, device = session.cfg, session.device
-        N, T = cfg.num_envs, cfg.n_steps
+        cfg, device, N = session.cfg, session.device, session.cfg.num_envs
         obs_dim, action_dim, low, high = session.open_env()
         algo = spec.build(cfg, obs_dim, action_dim, low, high, device)
         agent, actor = algo.agent, algo.agent.actor
         session.attach(agent, algo.optimizers, actor)
-        buffer = RolloutBuffer(T, N, obs_dim, action_dim, device)
+        buffer = RolloutBuffer(cfg.n_steps, N, obs_dim, action_dim, device)
         scaler = RewardScaler(N, cfg.gamma, cfg.norm_reward)
-        ep_return, ep_length = np.zeros(N), np.zeros(N, dtype=np.int64)
-
-        def observe(raw: np.ndarray, update_stats: bool = True) -> torch.Tensor:
-            # the normalized obs is a copy in torch's own (64-byte aligned) memory, never a view of
-            # numpy's: MKL's products may differ in the last bit with their operands' alignment,
-            # and a resumed session's observation comes from the checkpoint, so a view would make
-            # the resume inexact. The statistics see the float32 values the policy does.
-            raw32 = np.asarray(raw, dtype=np.float32)
-            if update_stats:
-                actor.obs_norm.update(raw32)
-            return actor.obs_norm.normalized(raw32, device)
+        gsde = GsdeMatrices(cfg.gsde_sample_freq, actor.gsde_matrix) if cfg.gsde else None
+        envs = Collector(session, NormalizedObservations(actor.obs_norm, device), state=lambda: (
+            {"buffer": buffer.state_dict(), "reward_scaler": scaler.state_dict()},
+            {"gsde_theta": None if gsde is None else gsde.state()}))
 
         ckpt = session.restore()
-        if ckpt is None:
-            vec = make_vec_env(EnvRef.of(cfg), N, cfg.vector)
-            raw, _ = vec.reset(seed=cfg.seed)
-            obs = observe(raw)
-        else:
+        if ckpt is not None:
             buffer.load_state_dict(ckpt["buffer"])
             scaler.load_state_dict(ckpt["reward_scaler"])
-            loop = ckpt["loop"]
-            if ckpt["envs"] is not None and cfg.vector == "sync" and session.env_snapshot:
-                vec = restore_vec_env(EnvRef.of(cfg), ckpt["envs"])
-                ep_return, ep_length = loop["ep_return"].numpy().copy(), loop["ep_length"].numpy().copy()
-                obs = loop["obs"].to(device)
-            else:  # not snapshotted (async, an env that does not pickle) or not trusted: fresh episodes
-                vec = make_vec_env(EnvRef.of(cfg), N, cfg.vector)
-                with torch.no_grad():
-                    cut_rollout(buffer, agent.value(loop["obs"].to(device)))
-                raw, _ = vec.reset(seed=cfg.seed + session.step)
-                obs = observe(raw)
-                scaler.ret[:] = 0.0
-        session.on_exit(vec.close)
+            if gsde is not None:  # gSDE's noise matrices [N, H, A]
+                gsde.load(ckpt["loop"].get("gsde_theta"), device)
+        envs.start(ckpt, on_fresh=lambda obs: cut_episodes(agent, buffer, scaler, obs))
         session.begin()
-
-        theta = ckpt["loop"].get("gsde_theta") if ckpt is not None else None  # gSDE's noise matrices [N, H, A]
-        theta = None if theta is None else theta.to(device)
-
-        def snapshot(keep_envs: bool = True) -> tuple[dict, dict]:
-            envs = snapshot_vec_env(vec) if keep_envs else None
-            return ({"buffer": buffer.state_dict(), "reward_scaler": scaler.state_dict(), "envs": envs},
-                    {"ep_return": torch.as_tensor(ep_return), "ep_length": torch.as_tensor(ep_length), "obs": obs.cpu(),
-                     "gsde_theta": None if theta is None else theta.cpu()})
-
-        action_dtype = vec.single_action_space.dtype
         while session.running():
             # COLLECT one step of every env
             with torch.no_grad():
-                dist = actor.dist(obs)
-                if cfg.gsde:
-                    fresh = buffer.pos == 0 if cfg.gsde_sample_freq < 0 else (session.step // N) % cfg.gsde_sample_freq == 0
-                    if fresh or theta is None:
-                        theta = actor.gsde_matrix(N)
-                    sample, log_prob = actor.gsde_sample(obs, dist, theta)
-                else:
-                    sample, log_prob = actor.sample(dist)
-                value = agent.value(obs)
-                env_action = actor.to_env(sample).cpu().numpy().astype(action_dtype)
-            raw_next, reward, terminated, truncated, infos = vec.step(env_action)
-            for i in range(N):
-                problem = check_finite(session.step + i + 1, raw_next[i], float(reward[i]))
-                if problem is not None:  # the last good state; the broken envs are not kept
-                    raise session.broken_env(problem, lambda: snapshot(keep_envs=False))
-            done = np.logical_or(terminated, truncated)
-            next_obs = observe(raw_next)
-            final_value = torch.zeros(N, device=device)
-            true_next = next_obs  # s_{t+1} of each env's own trajectory
-            if done.any():
-                # SAME_STEP autoreset: raw_next[i] already starts the next episode; the true
-                # final observation (for the truncation bootstrap) is in infos["final_obs"].
-                ended = np.flatnonzero(infos["_final_obs"])
-                final_raw = np.stack([infos["final_obs"][i] for i in ended])
-                for i, row in zip(ended, final_raw, strict=True):
-                    problem = check_finite(session.step + i + 1, row, 0.0)
-                    if problem is not None:
-                        raise session.broken_env(problem, lambda: snapshot(keep_envs=False))
-                ended_t, final_obs = torch.as_tensor(ended, device=device), observe(final_raw, False)
-                with torch.no_grad():
-                    final_value[ended_t] = agent.value(final_obs)
-                true_next = next_obs.clone()
-                true_next[ended_t] = final_obs
-            buffer.add(obs, sample, log_prob, scaler.scale(reward, done), value, terminated, truncated, final_value, true_next)
-            session.step += N
-            ep_return += reward
-            ep_length += 1
-            for i in np.flatnonzero(done):
-                session.episode_done(ep_return[i], ep_length[i])
-                ep_return[i], ep_length[i] = 0.0, 0
-            obs = next_obs
+                theta = None if gsde is None else gsde.matrices(N, session.step // N, buffer.pos)
+                sample, log_prob = explore(actor, envs.obs, theta)
+                value = agent.value(envs.obs)
+                env_action = actor.to_env(sample).cpu().numpy()
+            step = envs.step(env_action)
+            reward = scaler.scale(step.reward, np.logical_or(step.terminated, step.truncated))
+            buffer.add(RolloutRow(step.obs, sample, log_prob, reward, value, step.terminated,
+                                  step.truncated, final_values(agent, step), step.next_obs))
             if not (buffer.full or session.step >= cfg.steps):
                 session.show()  # the bar moves within a rollout too
                 continue
 
             # ADVANTAGE
             with torch.no_grad():
-                flat = rollout_batch(buffer.rows(), agent.value(obs), algo.targets, cfg)
+                flat = rollout_batch(buffer.rows(), agent.value(envs.obs), algo.targets, cfg)
 
             # UPDATE
             rollout_start = session.step - buffer.pos * N
@@ -298,9 +232,38 @@ def train(cfg: OnPolicyConfig, spec: Any, resume: bool = False, stop_at: int | N
             info["train/explained_variance"] = explained_variance(flat.value, flat.returns)
             session.acc.add(info)
             buffer.reset()
-            session.periodic(snapshot)
-        session.finish(snapshot)
+            session.periodic(envs.snapshot)
+        session.finish(envs.snapshot)
     return session.result()
+
+
+def explore(actor: OnPolicyActor, obs: torch.Tensor,
+            theta: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(stored sample, log_prob)`` of the policy at ``obs: [N, obs_dim]`` (normalized): drawn from
+    it, or with gSDE's noise matrices ``theta: [N, H, A]`` ``mu(s) + z(s) @ theta``."""
+    dist = actor.dist(obs)
+    return actor.sample(dist) if theta is None else actor.gsde_sample(obs, dist, theta)
+
+
+@torch.no_grad()
+def final_values(agent: ActorCritic, step: Transitions) -> torch.Tensor:
+    """``[N]``: ``V(true final obs)`` where an episode ended at ``step`` (a truncation bootstraps
+    from it; :func:`rollout_batch` drops it at a termination), 0 elsewhere."""
+    final_value = torch.zeros(len(step.reward), device=step.obs.device)
+    if len(step.ended):
+        ended = torch.as_tensor(step.ended, device=step.obs.device)
+        final_value[ended] = agent.value(step.next_obs[ended])
+    return final_value
+
+
+def cut_episodes(agent: ActorCritic, buffer: RolloutBuffer, scaler: RewardScaler,
+                 obs: torch.Tensor) -> None:
+    """A resume into fresh episodes (the envs were not snapshotted, or not trusted): the rollout's
+    running episodes end where they had reached ``obs: [N, obs_dim]`` (:func:`cut_rollout`), and
+    the reward scaler's discounted returns start again."""
+    with torch.no_grad():
+        cut_rollout(buffer, agent.value(obs))
+    scaler.ret[:] = 0.0
 
 
 def cut_rollout(buffer: RolloutBuffer, value: torch.Tensor) -> None:
