@@ -1,4 +1,4 @@
-"""Transition storage, preallocated as torch tensors: a replay ring buffer and an on-policy rollout buffer."""
+"""Transition storage, preallocated as torch tensors: replay ring buffers (HER too) and rollouts."""
 
 from __future__ import annotations
 
@@ -32,7 +32,8 @@ class ReplayBuffer:
 
     FIELDS = ("obs", "action", "reward", "next_obs", "terminated", "truncated")
 
-    def __init__(self, capacity: int, obs_dim: int, action_dim: int, device: str | torch.device = "cpu") -> None:
+    def __init__(self, capacity: int, obs_dim: int, action_dim: int,
+                 device: str | torch.device = "cpu") -> None:
         if capacity < 1:
             raise ValueError(f"capacity must be at least 1, got {capacity}.")
         self.capacity = capacity
@@ -88,7 +89,8 @@ class ReplayBuffer:
 
     def load_state_dict(self, state: dict) -> None:
         if state["capacity"] != self.capacity:
-            raise ValueError(f"buffer capacity differs: saved {state['capacity']}, this buffer {self.capacity}.")
+            raise ValueError(f"buffer capacity differs: saved {state['capacity']}, "
+                             f"this buffer {self.capacity}.")
         self.pos, self.size = int(state["pos"]), int(state["size"])
         for name in self.FIELDS:
             getattr(self, name)[: self.size] = state[name].to(self.device)
@@ -108,15 +110,18 @@ class HerSpec:
     desired: slice
     """The desired goal's entries in an observation."""
     compute_reward: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
-    """The env's ``compute_reward(achieved_goal: [R, G], desired_goal: [R, G], infos: [R]) -> [R]``."""
+    """The env's ``compute_reward(achieved_goal: [R, G], desired_goal: [R, G], infos: [R])``,
+    ``[R]`` rewards."""
     k: int = 4
-    """Relabelled goals per real one: a sampled transition is relabelled with probability k/(k+1)."""
+    """Relabelled goals per real one: a sampled transition is relabelled with probability
+    k/(k+1)."""
     strategy: str = "future"
     """One of :data:`HER_STRATEGIES`."""
 
     def __post_init__(self) -> None:
         if self.strategy not in HER_STRATEGIES:
-            raise ValueError(f"unknown HER strategy {self.strategy!r}; use one of {', '.join(HER_STRATEGIES)}.")
+            raise ValueError(f"unknown HER strategy {self.strategy!r}; "
+                             f"use one of {', '.join(HER_STRATEGIES)}.")
         if self.k < 0:
             raise ValueError(f"HER's k must be 0 or more, got {self.k}.")
 
@@ -157,8 +162,8 @@ class HerReplayBuffer(ReplayBuffer):
         self.added = 0  # transitions ever added: the absolute count of the next one
         self.current_start = 0  # the absolute count where the running episode began
 
-    def add(self, obs: np.ndarray, action: np.ndarray | torch.Tensor, reward: float, next_obs: np.ndarray,
-            terminated: bool, truncated: bool) -> None:
+    def add(self, obs: np.ndarray, action: np.ndarray | torch.Tensor, reward: float,
+            next_obs: np.ndarray, terminated: bool, truncated: bool) -> None:
         i, t = self.pos, self.added
         super().add(obs, action, reward, next_obs, terminated, truncated)
         self.t[i], self.episode_start[i], self.episode_end[i] = t, self.current_start, -1
@@ -195,7 +200,8 @@ class HerReplayBuffer(ReplayBuffer):
         obs[rows, self.desired] = goal
         next_obs[rows, self.desired] = goal
         achieved = next_obs[rows, self.achieved].cpu().numpy()
-        new = self.compute_reward(achieved, goal.cpu().numpy(), np.array([{} for _ in range(len(rows))]))
+        infos = np.array([{} for _ in range(len(rows))])
+        new = self.compute_reward(achieved, goal.cpu().numpy(), infos)
         reward[rows] = torch.as_tensor(np.asarray(new, dtype=np.float32).reshape(-1), device=dev)
         return batch
 
@@ -208,7 +214,7 @@ class HerReplayBuffer(ReplayBuffer):
 
 
 class RolloutRow(NamedTuple):
-    """One row of a rollout: a step of the ``N`` envs (see :class:`RolloutBuffer` for each field)."""
+    """One row of a rollout: a step of the ``N`` envs (:class:`RolloutBuffer` says each field)."""
 
     obs: torch.Tensor | np.ndarray  # [N, obs_dim]
     sample: torch.Tensor | np.ndarray  # [N, A]
@@ -247,7 +253,8 @@ class RolloutBuffer:
     def __init__(self, n_steps: int, num_envs: int, obs_dim: int, action_dim: int,
                  device: str | torch.device = "cpu") -> None:
         if n_steps < 1 or num_envs < 1:
-            raise ValueError(f"n_steps and num_envs must be at least 1, got {n_steps} and {num_envs}.")
+            raise ValueError(f"n_steps and num_envs must be at least 1, "
+                             f"got {n_steps} and {num_envs}.")
         self.n_steps, self.num_envs = n_steps, num_envs
         self.device = torch.device(device)
         f32 = dict(dtype=torch.float32, device=self.device)
@@ -257,7 +264,8 @@ class RolloutBuffer:
             setattr(self, name, torch.zeros(n_steps, num_envs, **f32))
         self.next_obs = torch.zeros(n_steps, num_envs, obs_dim, **f32)
         self.pos = 0  # rows filled
-        self._views = [getattr(self, name).numpy() for name in self.FIELDS] if self.device.type == "cpu" else None
+        on_cpu = self.device.type == "cpu"
+        self._views = [getattr(self, name).numpy() for name in self.FIELDS] if on_cpu else None
 
     def __len__(self) -> int:
         return self.pos
@@ -271,7 +279,7 @@ class RolloutBuffer:
         if self.full:
             raise ValueError("the rollout buffer is full; reset() it after the update.")
         t = self.pos
-        if self._views is not None:  # CPU: numpy writes into the tensors' memory, a torch call less per field
+        if self._views is not None:  # CPU: numpy writes into the tensors' memory, a torch call less
             for view, x in zip(self._views, row, strict=True):
                 view[t] = x.detach().numpy() if isinstance(x, torch.Tensor) else x
         else:
@@ -292,10 +300,12 @@ class RolloutBuffer:
 
     def load_state_dict(self, state: dict) -> None:
         if (state["n_steps"], state["num_envs"]) != (self.n_steps, self.num_envs):
-            raise ValueError(f"rollout shape differs: saved [{state['n_steps']}, {state['num_envs']}], "
+            saved = f"[{state['n_steps']}, {state['num_envs']}]"
+            raise ValueError(f"rollout shape differs: saved {saved}, "
                              f"this buffer [{self.n_steps}, {self.num_envs}].")
         self.pos = int(state["pos"])
         for name in self.FIELDS:
-            # Checkpoints from before CAPS have no next_obs; their runs have CAPS off, which never reads it.
+            # Checkpoints from before CAPS have no next_obs; their runs have CAPS off, which never
+            # reads it.
             if name in state:
                 getattr(self, name)[: self.pos] = state[name].to(self.device)

@@ -60,7 +60,8 @@ class Observations(Protocol):
         """The view of the first observations of fresh episodes ``[N, obs_dim]``."""
         ...
 
-    def next(self, raw_next: np.ndarray, final: list[np.ndarray], ended: np.ndarray) -> tuple[Any, Any]:
+    def next(self, raw_next: np.ndarray, final: list[np.ndarray],
+             ended: np.ndarray) -> tuple[Any, Any]:
         """``(next, true_next)`` after a step: ``raw_next`` (which starts the next episode where
         ``ended: [N] bool``) as the policy acts on it next, and each env's true next observation
         (``final[i]``: the final one of an ended episode, else ``raw_next[i]``)."""
@@ -78,7 +79,8 @@ class Observations(Protocol):
 class RawObservations:
     """The off-policy view: raw observations (the env's dtype) in the replay buffer, normalized
     (``--norm-obs``) when the networks read them, with the statistics of that moment. The
-    statistics fold every observation collected: each true next one and the first of each episode."""
+    statistics fold every observation collected: each true next one and the first of each
+    episode."""
 
     def __init__(self, norm: ObsNormalizer | None, device: torch.device) -> None:
         self.norm, self.device = norm, device
@@ -88,9 +90,10 @@ class RawObservations:
             self.norm.update(torch.as_tensor(raw, device=self.device))
         return raw
 
-    def next(self, raw_next: np.ndarray, final: list[np.ndarray], ended: np.ndarray) -> tuple[Any, Any]:
+    def next(self, raw_next: np.ndarray, final: list[np.ndarray],
+             ended: np.ndarray) -> tuple[Any, Any]:
         true_next = np.stack(final)
-        if self.norm is not None:  # the true final observations first, then the next episodes' first
+        if self.norm is not None:  # the true next observations, then the next episodes' first
             self.norm.update(torch.as_tensor(true_next, device=self.device))
             if ended.any():
                 self.norm.update(torch.as_tensor(raw_next[ended], device=self.device))
@@ -140,7 +143,8 @@ class NormalizedObservations:
     def first(self, raw: np.ndarray) -> torch.Tensor:
         return self._observe(raw)
 
-    def next(self, raw_next: np.ndarray, final: list[np.ndarray], ended: np.ndarray) -> tuple[Any, Any]:
+    def next(self, raw_next: np.ndarray, final: list[np.ndarray],
+             ended: np.ndarray) -> tuple[Any, Any]:
         next_obs = self._observe(raw_next)
         if not ended.any():
             return next_obs, next_obs
@@ -163,6 +167,11 @@ def saved_envs(ckpt: dict[str, Any]) -> list[bytes] | None:
     if "envs" in ckpt:
         return ckpt["envs"]
     return None if ckpt.get("env") is None else [ckpt["env"]]
+
+
+def _per_env(saved: Any, dtype: torch.dtype, n: int) -> np.ndarray:
+    """A checkpoint's per-env counter ``[n]``, a numpy copy (one env's checkpoints held one)."""
+    return torch.as_tensor(saved, dtype=dtype).reshape(n).numpy().copy()
 
 
 class Collector:
@@ -197,9 +206,8 @@ class Collector:
             self.vec = restore_vec_env(EnvRef.of(cfg), blobs)
             session.on_exit(self.vec.close)
             loop = ckpt["loop"]
-            # (checkpoints of one env held numbers)
-            self.ep_return = torch.as_tensor(loop["ep_return"], dtype=torch.float64).reshape(n).numpy().copy()
-            self.ep_length = torch.as_tensor(loop["ep_length"], dtype=torch.int64).reshape(n).numpy().copy()
+            self.ep_return = _per_env(loop["ep_return"], torch.float64, n)
+            self.ep_length = _per_env(loop["ep_length"], torch.int64, n)
             self.obs = self.view.load(loop["obs"])
             return
         self.vec = make_vec_env(EnvRef.of(cfg), n, cfg.vector)
@@ -221,7 +229,8 @@ class Collector:
         final = [infos["final_obs"][i] if ended[i] else raw_next[i] for i in range(self.num_envs)]
         self._check(final, reward, raw_next, ended)
         next_obs, true_next = self.view.next(raw_next, final, ended)
-        done = Transitions(self.obs, reward, terminated, truncated, true_next, np.flatnonzero(ended))
+        done = Transitions(self.obs, reward, terminated, truncated, true_next,
+                           np.flatnonzero(ended))
         self.obs = next_obs
         self._count(done)
         return done
@@ -233,8 +242,9 @@ class Collector:
         entries = {**entries, "envs": snapshot_vec_env(self.vec) if keep_envs else None}
         if self.noise is not None:
             entries["noise"] = self.noise.state_dict()
-        return entries, {"ep_return": torch.as_tensor(self.ep_return), "ep_length": torch.as_tensor(self.ep_length),
-                         "obs": self.view.save(self.obs), **loop}
+        counters = {"ep_return": torch.as_tensor(self.ep_return),
+                    "ep_length": torch.as_tensor(self.ep_length)}
+        return entries, {**counters, "obs": self.view.save(self.obs), **loop}
 
     def _check(self, final: list[np.ndarray], reward: np.ndarray, raw_next: np.ndarray,
                ended: np.ndarray) -> None:

@@ -1,9 +1,10 @@
 """Running observation normalization and return-based reward scaling (as in SB3's VecNormalize).
 
 - :class:`ObsNormalizer` is a module: its statistics are buffers, so they travel in the policy's
-  ``state_dict`` (checkpoints) and a loaded policy normalizes raw observations by itself. The
-  training loop calls :meth:`ObsNormalizer.update` on every batch of observations it receives;
-  evaluation and deployment only apply it.
+  ``state_dict`` (checkpoints) and a loaded policy normalizes raw observations by itself. In
+  training, the collector's view of the observations (:mod:`helmsman.collector`) calls
+  :meth:`ObsNormalizer.update` on the observations it collects and applies the statistics where
+  the loop's networks read them; evaluation and deployment only apply them.
 - :class:`RewardScaler` divides rewards by the running standard deviation of the discounted
   return (not of the reward: Engstrom et al. 2020, arXiv 2005.12729, "reward scaling"). It only
   shapes what the learner sees; logged and evaluated returns are always the env's own.
@@ -44,7 +45,8 @@ class ObsNormalizer(nn.Module):
             # and the arithmetic below in the same order (the batch mean of one row is the row, its
             # variance 0), so the same bits.
             mean, var, count = views
-            x = (obs.detach().numpy() if isinstance(obs, torch.Tensor) else np.asarray(obs)).astype(np.float64).reshape(-1)
+            x = obs.detach().numpy() if isinstance(obs, torch.Tensor) else np.asarray(obs)
+            x = x.astype(np.float64).reshape(-1)
             delta, total = x - mean, count + 1
             mean += delta / total
             var[:] = (var * count + np.square(delta) * count / total) / total
@@ -58,7 +60,8 @@ class ObsNormalizer(nn.Module):
         batch_mean, batch_var, n = x.mean(0), x.var(0, unbiased=False), x.shape[0]
         delta, total = batch_mean - self.mean, self.count + n
         self.mean += delta * n / total
-        self.var.copy_((self.var * self.count + batch_var * n + delta.square() * self.count * n / total) / total)
+        spread = self.var * self.count + batch_var * n + delta.square() * self.count * n / total
+        self.var.copy_(spread / total)
         self.count.copy_(total)
 
     def _cpu_views(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
@@ -69,15 +72,16 @@ class ObsNormalizer(nn.Module):
         if key[0].device.type != "cpu":
             return None
         cached = self.__dict__.get("_views")
-        if cached is None or cached[0][0] is not key[0] or cached[0][1] is not key[1] or cached[0][2] is not key[2]:
+        if (cached is None or cached[0][0] is not key[0] or cached[0][1] is not key[1]
+                or cached[0][2] is not key[2]):
             cached = self.__dict__["_views"] = (key, tuple(t.numpy() for t in key))
         return cached[1]
 
     def normalized(self, raw: np.ndarray, device: torch.device) -> torch.Tensor:
         """``forward(raw as float32)`` of raw numpy observations, on ``device`` in torch's own
-        memory (see :func:`helmsman.onpolicy.train`'s ``observe``). On CPU it is computed in numpy:
-        the same elementwise float64 operations (min and max for the clamp), so the same bits,
-        without a torch call per operation."""
+        memory (see :class:`helmsman.collector.NormalizedObservations`). On CPU it is computed in
+        numpy: the same elementwise float64 operations (min and max for the clamp), so the same
+        bits, without a torch call per operation."""
         views = self._cpu_views()
         if views is None:
             return self(torch.tensor(np.asarray(raw), dtype=torch.float32, device=device))
@@ -86,7 +90,8 @@ class ObsNormalizer(nn.Module):
             mean, var, _ = views
             z = (x.astype(np.float64) - mean) / np.sqrt(var + EPS)
             x = np.minimum(np.maximum(z, -self.clip), self.clip).astype(np.float32)
-        return torch.from_numpy(x).to(device).clone() if device.type == "cpu" else torch.from_numpy(x).to(device)
+        moved = torch.from_numpy(x).to(device)
+        return moved.clone() if device.type == "cpu" else moved
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         if not self.enabled:
@@ -103,7 +108,8 @@ class RewardScaler:
     episode ended. Disabled, it returns the rewards unchanged.
     """
 
-    def __init__(self, num_envs: int, gamma: float, enabled: bool = True, clip: float = 10.0) -> None:
+    def __init__(self, num_envs: int, gamma: float, enabled: bool = True,
+                 clip: float = 10.0) -> None:
         self.enabled, self.gamma, self.clip = enabled, gamma, clip
         self.ret = np.zeros(num_envs, dtype=np.float64)
         self.mean, self.var, self.count = 0.0, 1.0, EPS
@@ -116,17 +122,23 @@ class RewardScaler:
         n = self.ret.size
         # one env: its return is the batch's mean, with variance 0 (numpy's mean and var of one
         # value give the same, at several times the cost per env step)
-        batch_mean, batch_var = (float(self.ret[0]), 0.0) if n == 1 else (float(self.ret.mean()), float(self.ret.var()))
+        if n == 1:
+            batch_mean, batch_var = float(self.ret[0]), 0.0
+        else:
+            batch_mean, batch_var = float(self.ret.mean()), float(self.ret.var())
         delta, total = batch_mean - self.mean, self.count + n
         self.mean += delta * n / total
-        self.var = (self.var * self.count + batch_var * n + delta**2 * self.count * n / total) / total
+        self.var = ((self.var * self.count + batch_var * n + delta**2 * self.count * n / total)
+                    / total)
         self.count = total
         self.ret[np.asarray(done, dtype=bool)] = 0.0
         return np.clip(reward / np.sqrt(self.var + EPS), -self.clip, self.clip)
 
     def state_dict(self) -> dict:
-        return {"ret": torch.as_tensor(self.ret), "mean": self.mean, "var": self.var, "count": self.count}
+        return {"ret": torch.as_tensor(self.ret), "mean": self.mean, "var": self.var,
+                "count": self.count}
 
     def load_state_dict(self, state: dict) -> None:
         self.ret = state["ret"].numpy().astype(np.float64).copy()
-        self.mean, self.var, self.count = float(state["mean"]), float(state["var"]), float(state["count"])
+        self.mean, self.var = float(state["mean"]), float(state["var"])
+        self.count = float(state["count"])

@@ -1,18 +1,20 @@
 """The off-policy loop of SAC, TD3/DDPG, CrossQ, TQC and DQN-grid: act, store, sample, update.
 
-``num_envs`` envs (Gymnasium's vector API, ``SAME_STEP`` autoreset, so the true final observation
-of an episode is stored), a transition per env per step into a :class:`~helmsman.buffers.ReplayBuffer`
-that keeps ``terminated`` and ``truncated`` apart. Actions are stored on ``[-1, 1]^A``; the env gets
-``c + s * a``. ``learning_starts`` transitions of random actions, then ``utd_ratio`` updates per
-transition (:func:`updates_due`: fractions spread evenly, e.g. 0.25 with 16 envs is 4 updates a step).
-The run's lifecycle (folder, checkpoints, evaluation, resume) is :class:`~helmsman.lifecycle.Session`'s;
-sync envs are snapshotted mid-episode, so a resumed run equals an uninterrupted one.
+``num_envs`` envs stepped by the :class:`~helmsman.collector.Collector` (true final observations,
+finite checks, episode sums, env snapshots and their resume), a transition per env per step into
+a :class:`~helmsman.buffers.ReplayBuffer` that keeps ``terminated`` and ``truncated`` apart.
+Actions are stored on ``[-1, 1]^A``; the env gets ``c + s * a`` (:class:`Explorer`).
+``learning_starts`` transitions of random actions, then ``utd_ratio`` updates per transition
+(:func:`updates_due`: fractions spread evenly, e.g. 0.25 with 16 envs is 4 updates a step). The
+run's lifecycle (folder, checkpoints, evaluation, resume) is :class:`~helmsman.lifecycle.Session`'s.
 
-Goal-conditioned envs (a ``Dict`` observation, flattened by :class:`~helmsman.envs.FlatDictObservation`)
-can relabel goals with ``--her`` (:class:`~helmsman.buffers.HerReplayBuffer`); ``--norm-obs``
-keeps raw observations in the buffer and normalizes each sampled batch with the running statistics.
-The exploration noise (``--noise white|pink|ou``, :mod:`helmsman.noise`) is the loop's, one process
-per env: reset at each episode start, in the checkpoint.
+The options that cut across the algorithms attach here once: ``--her`` relabels goals of
+goal-conditioned envs in the buffer (:func:`make_buffer`,
+:class:`~helmsman.buffers.HerReplayBuffer`); ``--norm-obs`` keeps raw observations in the buffer
+and normalizes each sampled batch with the running statistics
+(:class:`~helmsman.collector.RawObservations`); the exploration noise (``--noise white|pink|ou``,
+gSDE: :func:`~helmsman.noise.noise_bank`) is one process per env, reset by the collector at each
+episode start and checkpointed with the envs.
 """
 
 from __future__ import annotations
@@ -181,13 +183,18 @@ class Explorer:
     def __call__(self, obs: np.ndarray, step: int) -> tuple[torch.Tensor, np.ndarray]:
         """``(action: [N, A] on [-1, 1], env action: [N, A])`` at ``obs: [N, obs_dim]`` (raw)."""
         if step < self.learning_starts:
-            random_action = self.algo.random_action or (lambda: torch.rand(len(self.low)) * 2.0 - 1.0)
-            action = torch.stack([random_action() for _ in range(len(obs))])
+            action = torch.stack([self.random_action() for _ in range(len(obs))])
         else:
             with torch.no_grad():
                 action = self.algo.explore(self.view.policy_input(obs), step, self.noise).cpu()
         loc, scale = (self.high + self.low) / 2.0, (self.high - self.low) / 2.0
         return action, np.clip(loc + scale * action.numpy().astype(np.float64), self.low, self.high)
+
+    def random_action(self) -> torch.Tensor:
+        """``[A]``: the algorithm's random action, else uniform on ``[-1, 1]^A``."""
+        if self.algo.random_action is not None:
+            return self.algo.random_action()
+        return torch.rand(len(self.low)) * 2.0 - 1.0
 
 
 def updates_due(step: int, cfg: OffPolicyConfig) -> int:
@@ -227,12 +234,12 @@ def train(cfg: OffPolicyConfig, spec: Any, resume: bool = False, stop_at: int | 
             action, env_action = explore(envs.obs, session.step)
             step = envs.step(env_action)
             for i in range(N):
-                buffer.add(step.obs[i], action[i], step.reward[i], step.next_obs[i], step.terminated[i],
-                           step.truncated[i])
+                buffer.add(step.obs[i], action[i], step.reward[i], step.next_obs[i],
+                           step.terminated[i], step.truncated[i])
 
             # UPDATE: utd_ratio per transition, counted over all envs
             for index in range(updates_due(session.step - N, cfg), updates_due(session.step, cfg)):
-                batch = view.batch(buffer.sample(cfg.batch_size))  # raw in the buffer, normalized here
+                batch = view.batch(buffer.sample(cfg.batch_size))  # raw obs, normalized here
                 with autocast(precision, device):
                     session.acc.add(update(batch, index))
 

@@ -1,10 +1,12 @@
 """The on-policy loop of REINFORCE, PPO and TRPO: collect ``[T, N]``, estimate, update.
 
-``N`` parallel envs through Gymnasium's vector API in ``SAME_STEP`` autoreset mode
-(:func:`helmsman.envs.make_vec_env`): the true final observation of an episode is read from
-``infos["final_obs"]``, so a truncation bootstraps from ``V(final obs)`` and a termination from
+``N`` parallel envs stepped by the :class:`~helmsman.collector.Collector` (Gymnasium's vector API
+in ``SAME_STEP`` autoreset mode): each row of the rollout keeps the true final observation of an
+episode that ended, so a truncation bootstraps from ``V(final obs)`` and a termination from
 nothing. The policy samples on ``[-1, 1]``; the env gets the sample clipped (or squashed, or for
-the Beta policy mapped from ``[0, 1]``) and mapped onto its bounds, the buffer keeps the sample itself. The run's lifecycle is
+the Beta policy mapped from ``[0, 1]``) and mapped onto its bounds, the buffer keeps the sample
+itself; observations are normalized as they are collected
+(:class:`~helmsman.collector.NormalizedObservations`). The run's lifecycle is
 :class:`~helmsman.lifecycle.Session`'s; with a sync vector env on CPU a resumed run equals an
 uninterrupted one (an async one cannot be snapshotted and starts fresh episodes).
 """
@@ -192,21 +194,16 @@ def train(cfg: OnPolicyConfig, spec: Any, resume: bool = False, stop_at: int | N
         algo = spec.build(cfg, obs_dim, action_dim, low, high, device)
         agent, actor = algo.agent, algo.agent.actor
         session.attach(agent, algo.optimizers, actor)
-        buffer = RolloutBuffer(cfg.n_steps, N, obs_dim, action_dim, device)
-        scaler = RewardScaler(N, cfg.gamma, cfg.norm_reward)
-        gsde = GsdeMatrices(cfg.gsde_sample_freq, actor.gsde_matrix) if cfg.gsde else None
-        envs = Collector(session, NormalizedObservations(actor.obs_norm, device), state=lambda: (
-            {"buffer": buffer.state_dict(), "reward_scaler": scaler.state_dict()},
-            {"gsde_theta": None if gsde is None else gsde.state()}))
+        rollout = Rollout.of(agent, cfg, obs_dim, action_dim, device)
+        view = NormalizedObservations(actor.obs_norm, device)
+        envs = Collector(session, view, state=rollout.state)
 
         ckpt = session.restore()
         if ckpt is not None:
-            buffer.load_state_dict(ckpt["buffer"])
-            scaler.load_state_dict(ckpt["reward_scaler"])
-            if gsde is not None:  # gSDE's noise matrices [N, H, A]
-                gsde.load(ckpt["loop"].get("gsde_theta"), device)
-        envs.start(ckpt, on_fresh=lambda obs: cut_episodes(agent, buffer, scaler, obs))
+            rollout.load(ckpt)
+        envs.start(ckpt, on_fresh=rollout.cut)
         session.begin()
+        buffer, gsde = rollout.buffer, rollout.gsde
         while session.running():
             # COLLECT one step of every env
             with torch.no_grad():
@@ -214,10 +211,7 @@ def train(cfg: OnPolicyConfig, spec: Any, resume: bool = False, stop_at: int | N
                 sample, log_prob = explore(actor, envs.obs, theta)
                 value = agent.value(envs.obs)
                 env_action = actor.to_env(sample).cpu().numpy()
-            step = envs.step(env_action)
-            reward = scaler.scale(step.reward, np.logical_or(step.terminated, step.truncated))
-            buffer.add(RolloutRow(step.obs, sample, log_prob, reward, value, step.terminated,
-                                  step.truncated, final_values(agent, step), step.next_obs))
+            rollout.add(envs.step(env_action), sample, log_prob, value)
             if not (buffer.full or session.step >= cfg.steps):
                 session.show()  # the bar moves within a rollout too
                 continue
@@ -245,6 +239,51 @@ def explore(actor: OnPolicyActor, obs: torch.Tensor,
     return actor.sample(dist) if theta is None else actor.gsde_sample(obs, dist, theta)
 
 
+@dataclass
+class Rollout:
+    """What the on-policy loop fills from the collector: the rollout ``[T, N]``, the reward scaler
+    (``--norm-reward``) and gSDE's noise matrices, with their part of a checkpoint."""
+
+    agent: ActorCritic
+    buffer: RolloutBuffer
+    scaler: RewardScaler
+    gsde: GsdeMatrices | None
+
+    @classmethod
+    def of(cls, agent: ActorCritic, cfg: OnPolicyConfig, obs_dim: int, action_dim: int,
+           device: torch.device) -> Rollout:
+        gsde = GsdeMatrices(cfg.gsde_sample_freq, agent.actor.gsde_matrix) if cfg.gsde else None
+        return cls(agent, RolloutBuffer(cfg.n_steps, cfg.num_envs, obs_dim, action_dim, device),
+                   RewardScaler(cfg.num_envs, cfg.gamma, cfg.norm_reward), gsde)
+
+    def add(self, step: Transitions, sample: torch.Tensor, log_prob: torch.Tensor,
+            value: torch.Tensor) -> None:
+        """The row of ``step``, taken with ``sample``, ``log_prob`` and ``value`` (``[N, ...]``):
+        the rewards scaled, ``V(true final obs)`` where an episode ended (:func:`final_values`)."""
+        reward = self.scaler.scale(step.reward, np.logical_or(step.terminated, step.truncated))
+        self.buffer.add(RolloutRow(step.obs, sample, log_prob, reward, value, step.terminated,
+                                   step.truncated, final_values(self.agent, step), step.next_obs))
+
+    def state(self) -> tuple[dict[str, Any], dict[str, Any]]:
+        """``(checkpoint entries, loop entries)``: the rollout so far, scaler, gSDE's matrices."""
+        entries = {"buffer": self.buffer.state_dict(), "reward_scaler": self.scaler.state_dict()}
+        return entries, {"gsde_theta": None if self.gsde is None else self.gsde.state()}
+
+    def load(self, ckpt: dict[str, Any]) -> None:
+        self.buffer.load_state_dict(ckpt["buffer"])
+        self.scaler.load_state_dict(ckpt["reward_scaler"])
+        if self.gsde is not None:
+            self.gsde.load(ckpt["loop"].get("gsde_theta"), self.buffer.device)
+
+    def cut(self, obs: torch.Tensor) -> None:
+        """A resume into fresh episodes (the envs were not snapshotted, or not trusted): the
+        rollout's running episodes end where they had reached ``obs: [N, obs_dim]``
+        (:func:`cut_rollout`), and the reward scaler's discounted returns start again."""
+        with torch.no_grad():
+            cut_rollout(self.buffer, self.agent.value(obs))
+        self.scaler.ret[:] = 0.0
+
+
 @torch.no_grad()
 def final_values(agent: ActorCritic, step: Transitions) -> torch.Tensor:
     """``[N]``: ``V(true final obs)`` where an episode ended at ``step`` (a truncation bootstraps
@@ -254,16 +293,6 @@ def final_values(agent: ActorCritic, step: Transitions) -> torch.Tensor:
         ended = torch.as_tensor(step.ended, device=step.obs.device)
         final_value[ended] = agent.value(step.next_obs[ended])
     return final_value
-
-
-def cut_episodes(agent: ActorCritic, buffer: RolloutBuffer, scaler: RewardScaler,
-                 obs: torch.Tensor) -> None:
-    """A resume into fresh episodes (the envs were not snapshotted, or not trusted): the rollout's
-    running episodes end where they had reached ``obs: [N, obs_dim]`` (:func:`cut_rollout`), and
-    the reward scaler's discounted returns start again."""
-    with torch.no_grad():
-        cut_rollout(buffer, agent.value(obs))
-    scaler.ret[:] = 0.0
 
 
 def cut_rollout(buffer: RolloutBuffer, value: torch.Tensor) -> None:
@@ -276,7 +305,8 @@ def cut_rollout(buffer: RolloutBuffer, value: torch.Tensor) -> None:
     last = buffer.pos - 1
     running = (buffer.terminated[last] + buffer.truncated[last]) == 0
     buffer.final_value[last] = torch.where(running, value, buffer.final_value[last])
-    buffer.truncated[last] = torch.where(running, torch.ones_like(buffer.truncated[last]), buffer.truncated[last])
+    truncated = buffer.truncated[last]
+    buffer.truncated[last] = torch.where(running, torch.ones_like(truncated), truncated)
 
 
 def rollout_batch(rows: dict[str, torch.Tensor], last_value: torch.Tensor, targets: Targets,
@@ -291,11 +321,16 @@ def rollout_batch(rows: dict[str, torch.Tensor], last_value: torch.Tensor, targe
     ended = torch.maximum(rows["terminated"], rows["truncated"]).bool()
     advantages, returns = targets(rows, torch.where(ended, rows["final_value"], following), cfg)
     flat = [rows[k].flatten(0, 1) for k in ("obs", "sample", "log_prob", "value")]
-    return RolloutBatch(*flat, advantages.reshape(-1), returns.reshape(-1), rows["next_obs"].flatten(0, 1))
+    return RolloutBatch(*flat, advantages.reshape(-1), returns.reshape(-1),
+                        rows["next_obs"].flatten(0, 1))
 
 
-def fit_value(agent: ActorCritic, opt: torch.optim.Optimizer, rollout: RolloutBatch, epochs: int, batch_size: int,
-              loss_fn: Callable[[ActorCritic, RolloutBatch], tuple[torch.Tensor, dict[str, torch.Tensor]]]) -> torch.Tensor:
+ValueLoss = Callable[[ActorCritic, RolloutBatch], tuple[torch.Tensor, dict[str, torch.Tensor]]]
+"""``(agent, minibatch) -> (loss, metrics)`` of a value network."""
+
+
+def fit_value(agent: ActorCritic, opt: torch.optim.Optimizer, rollout: RolloutBatch, epochs: int,
+              batch_size: int, loss_fn: ValueLoss) -> torch.Tensor:
     """``epochs`` passes of minibatch steps of ``opt`` on ``loss_fn``; returns the mean loss."""
     total, n = torch.zeros((), device=rollout.obs.device), 0
     for _ in range(epochs):
