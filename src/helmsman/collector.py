@@ -242,8 +242,7 @@ class Collector:
         entries = {**entries, "envs": snapshot_vec_env(self.vec) if keep_envs else None}
         if self.noise is not None:
             entries["noise"] = self.noise.state_dict()
-        counters = {"ep_return": torch.as_tensor(self.ep_return),
-                    "ep_length": torch.as_tensor(self.ep_length)}
+        counters = {"ep_return": torch.tensor(self.ep_return), "ep_length": torch.tensor(self.ep_length)}
         return entries, {**counters, "obs": self.view.save(self.obs), **loop}
 
     def _check(self, final: list[np.ndarray], reward: np.ndarray, raw_next: np.ndarray,
