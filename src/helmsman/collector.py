@@ -60,11 +60,12 @@ class Observations(Protocol):
         """The view of the first observations of fresh episodes ``[N, obs_dim]``."""
         ...
 
-    def next(self, raw_next: np.ndarray, final: list[np.ndarray],
-             ended: np.ndarray) -> tuple[Any, Any]:
-        """``(next, true_next)`` after a step: ``raw_next`` (which starts the next episode where
-        ``ended: [N] bool``) as the policy acts on it next, and each env's true next observation
-        (``final[i]``: the final one of an ended episode, else ``raw_next[i]``)."""
+    def next(self, raw_next: np.ndarray, ended: np.ndarray,
+             final: list[np.ndarray]) -> tuple[Any, Any]:
+        """``(next, true_next)`` after a step: ``raw_next: [N, obs_dim]`` (which starts the next
+        episode in the envs ``ended``, indices) as the policy acts on it next, and each env's true
+        next observation: ``raw_next[i]``, or in the ended envs their episode's final one
+        (``final``, one per ended env)."""
         ...
 
     def save(self, obs: Any) -> torch.Tensor:
@@ -90,12 +91,17 @@ class RawObservations:
             self.norm.update(torch.as_tensor(raw, device=self.device))
         return raw
 
-    def next(self, raw_next: np.ndarray, final: list[np.ndarray],
-             ended: np.ndarray) -> tuple[Any, Any]:
-        true_next = np.stack(final)
+    def next(self, raw_next: np.ndarray, ended: np.ndarray,
+             final: list[np.ndarray]) -> tuple[Any, Any]:
+        true_next = raw_next
+        if len(ended):  # stacked as they came (a final obs may have the env's own dtype)
+            rows = list(raw_next)
+            for i, obs in zip(ended, final, strict=True):
+                rows[i] = obs
+            true_next = np.stack(rows)
         if self.norm is not None:  # the true next observations, then the next episodes' first
             self.norm.update(torch.as_tensor(true_next, device=self.device))
-            if ended.any():
+            if len(ended):
                 self.norm.update(torch.as_tensor(raw_next[ended], device=self.device))
         return raw_next, true_next
 
@@ -143,15 +149,14 @@ class NormalizedObservations:
     def first(self, raw: np.ndarray) -> torch.Tensor:
         return self._observe(raw)
 
-    def next(self, raw_next: np.ndarray, final: list[np.ndarray],
-             ended: np.ndarray) -> tuple[Any, Any]:
+    def next(self, raw_next: np.ndarray, ended: np.ndarray,
+             final: list[np.ndarray]) -> tuple[Any, Any]:
         next_obs = self._observe(raw_next)
-        if not ended.any():
+        if not len(ended):
             return next_obs, next_obs
-        rows = np.flatnonzero(ended)
-        final_obs = self._observe(np.stack([final[i] for i in rows]), fold=False)
         true_next = next_obs.clone()
-        true_next[torch.as_tensor(rows, device=self.device)] = final_obs
+        final_obs = self._observe(np.stack(final), fold=False)
+        true_next[torch.as_tensor(ended, device=self.device)] = final_obs
         return next_obs, true_next
 
     def save(self, obs: torch.Tensor) -> torch.Tensor:
@@ -225,12 +230,11 @@ class Collector:
         the env steps and the episodes that ended; the envs are then at the next observations."""
         raw_next, reward, terminated, truncated, infos = self.vec.step(
             env_action.astype(self.vec.single_action_space.dtype))
-        ended = np.logical_or(terminated, truncated)
-        final = [infos["final_obs"][i] if ended[i] else raw_next[i] for i in range(self.num_envs)]
-        self._check(final, reward, raw_next, ended)
-        next_obs, true_next = self.view.next(raw_next, final, ended)
-        done = Transitions(self.obs, reward, terminated, truncated, true_next,
-                           np.flatnonzero(ended))
+        ended = np.flatnonzero(np.logical_or(terminated, truncated))
+        final = [infos["final_obs"][i] for i in ended]  # SAME_STEP: raw_next starts a new episode
+        self._check(raw_next, reward, ended, final)
+        next_obs, true_next = self.view.next(raw_next, ended, final)
+        done = Transitions(self.obs, reward, terminated, truncated, true_next, ended)
         self.obs = next_obs
         self._count(done)
         return done
@@ -242,18 +246,19 @@ class Collector:
         entries = {**entries, "envs": snapshot_vec_env(self.vec) if keep_envs else None}
         if self.noise is not None:
             entries["noise"] = self.noise.state_dict()
-        counters = {"ep_return": torch.tensor(self.ep_return), "ep_length": torch.tensor(self.ep_length)}
+        counters = {"ep_return": torch.tensor(self.ep_return),
+                    "ep_length": torch.tensor(self.ep_length)}
         return entries, {**counters, "obs": self.view.save(self.obs), **loop}
 
-    def _check(self, final: list[np.ndarray], reward: np.ndarray, raw_next: np.ndarray,
-               ended: np.ndarray) -> None:
-        """Each env's true next observation and reward, and the first observation of each new
+    def _check(self, raw_next: np.ndarray, reward: np.ndarray, ended: np.ndarray,
+               final: list[np.ndarray]) -> None:
+        """Each env's true next observation and reward, then the first observation of each new
         episode, must be finite (env ``i``'s transition is env step ``step + i + 1``)."""
-        step = self.session.step
-        rows = [(i, final[i], float(reward[i])) for i in range(self.num_envs)]
-        rows += [(i, raw_next[i], 0.0) for i in np.flatnonzero(ended)]
+        step, finals = self.session.step, dict(zip(ended.tolist(), final, strict=True))
+        rows = [(i, finals.get(i, raw_next[i]), float(reward[i])) for i in range(self.num_envs)]
+        rows += [(i, raw_next[i], 0.0) for i in finals]
         for i, obs, r in rows:
-            problem = check_finite(step + int(i) + 1, obs, r)
+            problem = check_finite(step + i + 1, obs, r)
             if problem is not None:  # the last good state; the broken envs are not kept
                 raise self.session.broken_env(problem, lambda: self.snapshot(keep_envs=False))
 

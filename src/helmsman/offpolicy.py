@@ -167,7 +167,7 @@ def obs_normalizer(cfg: OffPolicyConfig, name: str, policy: nn.Module) -> ObsNor
     return norm
 
 
-@dataclass(frozen=True)
+@dataclass
 class Explorer:
     """How the loop acts: ``learning_starts`` env steps of the algorithm's random actions (uniform
     on ``[-1, 1]^A`` without one), then its ``explore`` with the exploration noise; actions on
@@ -180,6 +180,9 @@ class Explorer:
     low: np.ndarray
     high: np.ndarray
 
+    def __post_init__(self) -> None:
+        self.loc, self.scale = (self.high + self.low) / 2.0, (self.high - self.low) / 2.0
+
     def __call__(self, obs: np.ndarray, step: int) -> tuple[torch.Tensor, np.ndarray]:
         """``(action: [N, A] on [-1, 1], env action: [N, A])`` at ``obs: [N, obs_dim]`` (raw)."""
         if step < self.learning_starts:
@@ -187,8 +190,8 @@ class Explorer:
         else:
             with torch.no_grad():
                 action = self.algo.explore(self.view.policy_input(obs), step, self.noise).cpu()
-        loc, scale = (self.high + self.low) / 2.0, (self.high - self.low) / 2.0
-        return action, np.clip(loc + scale * action.numpy().astype(np.float64), self.low, self.high)
+        env_action = self.loc + self.scale * action.numpy().astype(np.float64)
+        return action, np.clip(env_action, self.low, self.high)
 
     def random_action(self) -> torch.Tensor:
         """``[A]``: the algorithm's random action, else uniform on ``[-1, 1]^A``."""

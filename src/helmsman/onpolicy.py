@@ -284,14 +284,14 @@ class Rollout:
         self.scaler.ret[:] = 0.0
 
 
-@torch.no_grad()
 def final_values(agent: ActorCritic, step: Transitions) -> torch.Tensor:
     """``[N]``: ``V(true final obs)`` where an episode ended at ``step`` (a truncation bootstraps
     from it; :func:`rollout_batch` drops it at a termination), 0 elsewhere."""
     final_value = torch.zeros(len(step.reward), device=step.obs.device)
     if len(step.ended):
         ended = torch.as_tensor(step.ended, device=step.obs.device)
-        final_value[ended] = agent.value(step.next_obs[ended])
+        with torch.no_grad():
+            final_value[ended] = agent.value(step.next_obs[ended])
     return final_value
 
 
