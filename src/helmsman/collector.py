@@ -31,6 +31,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any, NamedTuple, Protocol
 
+import gymnasium as gym
 import numpy as np
 import torch
 
@@ -192,7 +193,7 @@ class Collector:
         self.session, self.view, self.noise, self.state = session, view, noise, state
         self.num_envs = n = session.cfg.num_envs
         self.ep_return, self.ep_length = np.zeros(n), np.zeros(n, dtype=np.int64)
-        self.vec: Any = None
+        self.vec: gym.vector.VectorEnv | None = None
         self.obs: Any = None
         """The observations the envs are at, in the view's form: what the policy acts on next."""
 
