@@ -1,8 +1,10 @@
-"""Transition storage, preallocated as torch tensors: a replay ring buffer and an on-policy rollout buffer."""
+"""Transition storage, preallocated as torch tensors: replay ring buffers (HER too) and rollouts."""
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -30,7 +32,8 @@ class ReplayBuffer:
 
     FIELDS = ("obs", "action", "reward", "next_obs", "terminated", "truncated")
 
-    def __init__(self, capacity: int, obs_dim: int, action_dim: int, device: str | torch.device = "cpu") -> None:
+    def __init__(self, capacity: int, obs_dim: int, action_dim: int,
+                 device: str | torch.device = "cpu") -> None:
         if capacity < 1:
             raise ValueError(f"capacity must be at least 1, got {capacity}.")
         self.capacity = capacity
@@ -86,10 +89,41 @@ class ReplayBuffer:
 
     def load_state_dict(self, state: dict) -> None:
         if state["capacity"] != self.capacity:
-            raise ValueError(f"buffer capacity differs: saved {state['capacity']}, this buffer {self.capacity}.")
+            raise ValueError(f"buffer capacity differs: saved {state['capacity']}, "
+                             f"this buffer {self.capacity}.")
         self.pos, self.size = int(state["pos"]), int(state["size"])
         for name in self.FIELDS:
             getattr(self, name)[: self.size] = state[name].to(self.device)
+
+
+HER_STRATEGIES = ("future", "final", "episode")
+"""Where HER's relabelled goals come from (see :class:`HerReplayBuffer`)."""
+
+
+@dataclass(frozen=True)
+class HerSpec:
+    """What Hindsight Experience Replay relabels with: where the goals sit in a flat observation,
+    how the env rewards one, and how many relabelled goals per real one come from where."""
+
+    achieved: slice
+    """The achieved goal's entries in an observation."""
+    desired: slice
+    """The desired goal's entries in an observation."""
+    compute_reward: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+    """The env's ``compute_reward(achieved_goal: [R, G], desired_goal: [R, G], infos: [R])``,
+    ``[R]`` rewards."""
+    k: int = 4
+    """Relabelled goals per real one: a sampled transition is relabelled with probability
+    k/(k+1)."""
+    strategy: str = "future"
+    """One of :data:`HER_STRATEGIES`."""
+
+    def __post_init__(self) -> None:
+        if self.strategy not in HER_STRATEGIES:
+            raise ValueError(f"unknown HER strategy {self.strategy!r}; "
+                             f"use one of {', '.join(HER_STRATEGIES)}.")
+        if self.k < 0:
+            raise ValueError(f"HER's k must be 0 or more, got {self.k}.")
 
 
 class HerReplayBuffer(ReplayBuffer):
@@ -116,25 +150,20 @@ class HerReplayBuffer(ReplayBuffer):
     """
 
     FIELDS = ReplayBuffer.FIELDS + ("t", "episode_start", "episode_end")
-    STRATEGIES = ("future", "final", "episode")
+    STRATEGIES = HER_STRATEGIES
 
-    def __init__(self, capacity: int, obs_dim: int, action_dim: int, achieved: slice, desired: slice,
-                 compute_reward: Any, k: int = 4, strategy: str = "future",
+    def __init__(self, capacity: int, obs_dim: int, action_dim: int, her: HerSpec,
                  device: str | torch.device = "cpu") -> None:
         super().__init__(capacity, obs_dim, action_dim, device)
-        if strategy not in self.STRATEGIES:
-            raise ValueError(f"unknown HER strategy {strategy!r}; use one of {', '.join(self.STRATEGIES)}.")
-        if k < 0:
-            raise ValueError(f"HER's k must be 0 or more, got {k}.")
-        self.achieved, self.desired = achieved, desired
-        self.compute_reward, self.k, self.strategy = compute_reward, k, strategy
+        self.achieved, self.desired = her.achieved, her.desired
+        self.compute_reward, self.k, self.strategy = her.compute_reward, her.k, her.strategy
         for name in ("t", "episode_start", "episode_end"):
             setattr(self, name, torch.zeros(capacity, dtype=torch.long, device=self.device))
         self.added = 0  # transitions ever added: the absolute count of the next one
         self.current_start = 0  # the absolute count where the running episode began
 
-    def add(self, obs: np.ndarray, action: np.ndarray | torch.Tensor, reward: float, next_obs: np.ndarray,
-            terminated: bool, truncated: bool) -> None:
+    def add(self, obs: np.ndarray, action: np.ndarray | torch.Tensor, reward: float,
+            next_obs: np.ndarray, terminated: bool, truncated: bool) -> None:
         i, t = self.pos, self.added
         super().add(obs, action, reward, next_obs, terminated, truncated)
         self.t[i], self.episode_start[i], self.episode_end[i] = t, self.current_start, -1
@@ -171,7 +200,8 @@ class HerReplayBuffer(ReplayBuffer):
         obs[rows, self.desired] = goal
         next_obs[rows, self.desired] = goal
         achieved = next_obs[rows, self.achieved].cpu().numpy()
-        new = self.compute_reward(achieved, goal.cpu().numpy(), np.array([{} for _ in range(len(rows))]))
+        infos = np.array([{} for _ in range(len(rows))])
+        new = self.compute_reward(achieved, goal.cpu().numpy(), infos)
         reward[rows] = torch.as_tensor(np.asarray(new, dtype=np.float32).reshape(-1), device=dev)
         return batch
 
@@ -181,6 +211,20 @@ class HerReplayBuffer(ReplayBuffer):
     def load_state_dict(self, state: dict) -> None:
         super().load_state_dict(state)
         self.added, self.current_start = int(state["added"]), int(state["current_start"])
+
+
+class RolloutRow(NamedTuple):
+    """One row of a rollout: a step of the ``N`` envs (:class:`RolloutBuffer` says each field)."""
+
+    obs: torch.Tensor | np.ndarray  # [N, obs_dim]
+    sample: torch.Tensor | np.ndarray  # [N, A]
+    log_prob: torch.Tensor | np.ndarray  # [N]
+    reward: torch.Tensor | np.ndarray  # [N]
+    value: torch.Tensor | np.ndarray  # [N]
+    terminated: torch.Tensor | np.ndarray  # [N]
+    truncated: torch.Tensor | np.ndarray  # [N]
+    final_value: torch.Tensor | np.ndarray  # [N]
+    next_obs: torch.Tensor | np.ndarray  # [N, obs_dim]
 
 
 class RolloutBuffer:
@@ -204,12 +248,13 @@ class RolloutBuffer:
       the next episode's first (CAPS's temporal term reads it).
     """
 
-    FIELDS = ("obs", "sample", "log_prob", "reward", "value", "terminated", "truncated", "final_value", "next_obs")
+    FIELDS = RolloutRow._fields
 
     def __init__(self, n_steps: int, num_envs: int, obs_dim: int, action_dim: int,
                  device: str | torch.device = "cpu") -> None:
         if n_steps < 1 or num_envs < 1:
-            raise ValueError(f"n_steps and num_envs must be at least 1, got {n_steps} and {num_envs}.")
+            raise ValueError(f"n_steps and num_envs must be at least 1, "
+                             f"got {n_steps} and {num_envs}.")
         self.n_steps, self.num_envs = n_steps, num_envs
         self.device = torch.device(device)
         f32 = dict(dtype=torch.float32, device=self.device)
@@ -219,7 +264,8 @@ class RolloutBuffer:
             setattr(self, name, torch.zeros(n_steps, num_envs, **f32))
         self.next_obs = torch.zeros(n_steps, num_envs, obs_dim, **f32)
         self.pos = 0  # rows filled
-        self._views = [getattr(self, name).numpy() for name in self.FIELDS] if self.device.type == "cpu" else None
+        on_cpu = self.device.type == "cpu"
+        self._views = [getattr(self, name).numpy() for name in self.FIELDS] if on_cpu else None
 
     def __len__(self) -> int:
         return self.pos
@@ -228,14 +274,12 @@ class RolloutBuffer:
     def full(self) -> bool:
         return self.pos == self.n_steps
 
-    def add(self, obs: torch.Tensor, sample: torch.Tensor, log_prob: torch.Tensor, reward: torch.Tensor,
-            value: torch.Tensor, terminated: torch.Tensor, truncated: torch.Tensor,
-            final_value: torch.Tensor, next_obs: torch.Tensor) -> None:
+    def add(self, row: RolloutRow) -> None:
         """Store one row: tensors or arrays ``[N, ...]`` (flags as 0/1 or bools)."""
         if self.full:
             raise ValueError("the rollout buffer is full; reset() it after the update.")
-        t, row = self.pos, (obs, sample, log_prob, reward, value, terminated, truncated, final_value, next_obs)
-        if self._views is not None:  # CPU: numpy writes into the tensors' memory, a torch call less per field
+        t = self.pos
+        if self._views is not None:  # CPU: numpy writes into the tensors' memory, a torch call less
             for view, x in zip(self._views, row, strict=True):
                 view[t] = x.detach().numpy() if isinstance(x, torch.Tensor) else x
         else:
@@ -256,10 +300,12 @@ class RolloutBuffer:
 
     def load_state_dict(self, state: dict) -> None:
         if (state["n_steps"], state["num_envs"]) != (self.n_steps, self.num_envs):
-            raise ValueError(f"rollout shape differs: saved [{state['n_steps']}, {state['num_envs']}], "
+            saved = f"[{state['n_steps']}, {state['num_envs']}]"
+            raise ValueError(f"rollout shape differs: saved {saved}, "
                              f"this buffer [{self.n_steps}, {self.num_envs}].")
         self.pos = int(state["pos"])
         for name in self.FIELDS:
-            # Checkpoints from before CAPS have no next_obs; their runs have CAPS off, which never reads it.
+            # Checkpoints from before CAPS have no next_obs; their runs have CAPS off, which never
+            # reads it.
             if name in state:
                 getattr(self, name)[: self.pos] = state[name].to(self.device)
