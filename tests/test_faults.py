@@ -37,9 +37,33 @@ from helmsman.sweep import run_trial
 
 SAC = ALGORITHMS["sac"]
 # A CLI run small enough to start in a few seconds, with a checkpoint every 100 steps.
-CLI_RUN = ["--env", "Pendulum-v1", "--preset", "none", "--learning-starts", "100", "--hidden", "16", "16",
-           "--batch-size", "32", "--buffer-size", "2000", "--eval-every", "200", "--eval-episodes", "1",
-           "--log-every", "50", "--checkpoint-every", "100", "--no-progress", "--no-tensorboard", "--threads", "1"]
+CLI_RUN = [
+    "--env",
+    "Pendulum-v1",
+    "--preset",
+    "none",
+    "--learning-starts",
+    "100",
+    "--hidden",
+    "16",
+    "16",
+    "--batch-size",
+    "32",
+    "--buffer-size",
+    "2000",
+    "--eval-every",
+    "200",
+    "--eval-episodes",
+    "1",
+    "--log-every",
+    "50",
+    "--checkpoint-every",
+    "100",
+    "--no-progress",
+    "--no-tensorboard",
+    "--threads",
+    "1",
+]
 
 
 @pytest.fixture(autouse=True)
@@ -48,8 +72,13 @@ def _in_tmp_dir(tmp_path, monkeypatch):
 
 
 def cli_process(*args: str, preexec=None) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "helmsman.cli", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, preexec_fn=preexec)
+    return subprocess.Popen(
+        [sys.executable, "-m", "helmsman.cli", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=preexec,
+    )
 
 
 def wait_for(predicate, timeout: float = 60.0) -> None:
@@ -63,18 +92,25 @@ def wait_for(predicate, timeout: float = 60.0) -> None:
 def metric_rows(run_dir: Path) -> list[tuple[str, str, str]]:
     """``(step, metric, value)`` rows without wall times and speeds: what must match exactly."""
     with RunDir(run_dir).metrics.open(newline="") as f:
-        return [(r["step"], r["metric"], r["value"]) for r in csv.DictReader(f) if not r["metric"].startswith("time/")]
+        return [
+            (r["step"], r["metric"], r["value"])
+            for r in csv.DictReader(f)
+            if not r["metric"].startswith("time/")
+        ]
 
 
-# -- one process per run folder ---------------------------------------------------------------------
+# -- one process per run folder
+# ---------------------------------------------------------------------
 def test_a_second_process_on_a_run_folder_is_refused_and_sigterm_checkpoints(tmp_path):
     run = RunDir(tmp_path / "run")
     first = cli_process("train", "sac", *CLI_RUN, "--steps", "100000", "--run-dir", str(run.path))
     try:
         wait_for(lambda: run.last.exists())  # a checkpoint: the first process is well under way
         assert run.lock.read_text() == str(first.pid)
-        for second in (run_cli("train", "td3", *CLI_RUN, "--steps", "300", "--run-dir", str(run.path)),
-                       run_cli("train", "--resume", str(run.path), "--no-progress")):
+        for second in (
+            run_cli("train", "td3", *CLI_RUN, "--steps", "300", "--run-dir", str(run.path)),
+            run_cli("train", "--resume", str(run.path), "--no-progress"),
+        ):
             assert_clean_error(second, "in use by another helmsman process", f"pid {first.pid}")
         first.send_signal(signal.SIGTERM)  # what schedulers, timeout, Docker and Ray send
         out, err = first.communicate(timeout=60)
@@ -86,13 +122,22 @@ def test_a_second_process_on_a_run_folder_is_refused_and_sigterm_checkpoints(tmp
     steps = [int(s) for s, _, _ in metric_rows(run.path)]
     assert ckpt["loop"]["step"] >= max(steps)  # the final checkpoint covers every logged row
     # the lock went with the process: the run resumes
-    resumed = run_cli("train", "--resume", str(run.path), "--steps", str(ckpt["loop"]["step"] + 50), "--no-progress")
+    resumed = run_cli(
+        "train",
+        "--resume",
+        str(run.path),
+        "--steps",
+        str(ckpt["loop"]["step"] + 50),
+        "--no-progress",
+    )
     assert resumed.returncode == 0, resumed.stderr
 
 
 def test_kill_9_at_random_moments_then_resume_equals_an_uninterrupted_run(tmp_path):
     steps = 600
-    straight = run_cli("train", "sac", *CLI_RUN, "--steps", str(steps), "--run-dir", str(tmp_path / "a"))
+    straight = run_cli(
+        "train", "sac", *CLI_RUN, "--steps", str(steps), "--run-dir", str(tmp_path / "a")
+    )
     assert straight.returncode == 0, straight.stderr
     b = RunDir(tmp_path / "b")
     rng = np.random.default_rng(0)
@@ -111,7 +156,8 @@ def test_kill_9_at_random_moments_then_resume_equals_an_uninterrupted_run(tmp_pa
     assert not list(b.checkpoints.glob(".*.tmp"))  # orphans of killed writes are cleared on resume
 
 
-# -- write limits: nothing is lost ------------------------------------------------------------------
+# -- write limits: nothing is lost
+# ------------------------------------------------------------------
 def file_size_limit(n_bytes: int):
     def preexec() -> None:
         resource.setrlimit(resource.RLIMIT_FSIZE, (n_bytes, n_bytes))
@@ -127,23 +173,42 @@ def test_a_file_size_limit_during_a_checkpoint_or_the_metrics_rewrite_loses_noth
     # A limit above metrics.csv but below a checkpoint: the resume fails at its first checkpoint.
     limit = (len(metrics) + len(last)) // 2
     assert len(metrics) * 2 < limit < len(last)
-    proc = cli_process("train", "--resume", str(run.path), "--steps", "400", "--no-progress",
-                       preexec=file_size_limit(limit))
+    proc = cli_process(
+        "train",
+        "--resume",
+        str(run.path),
+        "--steps",
+        "400",
+        "--no-progress",
+        preexec=file_size_limit(limit),
+    )
     _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 1 and "Traceback" not in err and "could not write the checkpoint" in err, err
+    assert (
+        proc.returncode == 1 and "Traceback" not in err and "could not write the checkpoint" in err
+    ), err
     assert "previous one is intact" in err
     assert run.last.read_bytes() == last  # the previous checkpoint, untouched
     assert not list(run.checkpoints.glob(".*.tmp"))
     # A limit below metrics.csv: the rewrite on resume fails and the file is kept whole (with the
     # rows the failed session logged past the checkpoint, which the next resume drops).
     metrics = run.metrics.read_bytes()
-    proc = cli_process("train", "--resume", str(run.path), "--steps", "400", "--no-progress",
-                       preexec=file_size_limit(len(metrics) // 2))
+    proc = cli_process(
+        "train",
+        "--resume",
+        str(run.path),
+        "--steps",
+        "400",
+        "--no-progress",
+        preexec=file_size_limit(len(metrics) // 2),
+    )
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 1 and "Traceback" not in err and "file-size limit" in err, err
     assert run.metrics.read_bytes() == metrics
     # and with no limit the run goes on from the intact checkpoint
-    assert run_cli("train", "--resume", str(run.path), "--steps", "400", "--no-progress").returncode == 0
+    assert (
+        run_cli("train", "--resume", str(run.path), "--steps", "400", "--no-progress").returncode
+        == 0
+    )
     assert load_checkpoint(run.last)["loop"]["step"] == 400
     evals = [int(s) for s, m, _ in metric_rows(run.path) if m == "eval/return"]
     assert evals == [200, 400]  # nothing logged twice, nothing lost
@@ -160,20 +225,27 @@ def test_a_row_cut_mid_number_is_dropped_on_resume_and_skipped_by_readers(pendul
     assert all(len(r) == 4 for r in rows) and ["3"] not in rows
 
 
-# -- folders and files that are not what they should be ---------------------------------------------
+# -- folders and files that are not what they should be
+# ---------------------------------------------
 def test_run_dir_naming_a_file_is_refused_before_anything_is_written(tmp_path):
     (tmp_path / "taken").write_text("mine")
-    result = run_cli("train", "sac", *CLI_RUN, "--steps", "10", "--run-dir", str(tmp_path / "taken"))
+    result = run_cli(
+        "train", "sac", *CLI_RUN, "--steps", "10", "--run-dir", str(tmp_path / "taken")
+    )
     assert_clean_error(result, "is a file, not a folder")
     assert (tmp_path / "taken").read_text() == "mine"
-    result = run_cli("train", "sac", *CLI_RUN, "--steps", "10", "--run-dir", str(tmp_path / "taken" / "run"))
+    result = run_cli(
+        "train", "sac", *CLI_RUN, "--steps", "10", "--run-dir", str(tmp_path / "taken" / "run")
+    )
     assert_clean_error(result, "taken")
 
 
 def test_a_folder_with_run_files_but_no_checkpoint_is_refused(tmp_path):
     run = RunDir(tmp_path / "run").create()
     run.metrics.write_text("step,wall_time,metric,value\n1,0,eval/return,5\n")
-    with pytest.raises(HelmsmanError, match="already holds run files .*metrics.csv.* no checkpoint"):
+    with pytest.raises(
+        HelmsmanError, match="already holds run files .*metrics.csv.* no checkpoint"
+    ):
         SAC.train(small_config("Pendulum-v1", run.path, steps=50))
     assert run.metrics.read_text().count("\n") == 2
 
@@ -184,13 +256,22 @@ def test_a_failed_start_leaves_no_half_made_folder(tmp_path):
     with pytest.raises(HelmsmanError, match="infinite"):
         SAC.train(small_config(INF_BOUNDS_ID, tmp_path / "run", steps=50))
     assert not (tmp_path / "run").exists()
-    assert_clean_error(run_cli("train", "sac", "--env", "Pendulum-v1", "--seed", "-1", "--run-dir", str(tmp_path / "s")),
-                       "seed must be 0 or more")
+    assert_clean_error(
+        run_cli(
+            "train", "sac", "--env", "Pendulum-v1", "--seed", "-1", "--run-dir", str(tmp_path / "s")
+        ),
+        "seed must be 0 or more",
+    )
     assert not (tmp_path / "s").exists()
 
 
-@pytest.mark.parametrize("error", [PermissionError(13, "Permission denied", "/data/runs/x"),
-                                   OSError(28, "No space left on device", "/data/runs/x/metrics.csv")])
+@pytest.mark.parametrize(
+    "error",
+    [
+        PermissionError(13, "Permission denied", "/data/runs/x"),
+        OSError(28, "No space left on device", "/data/runs/x/metrics.csv"),
+    ],
+)
 def test_os_errors_are_one_sentence_naming_the_path(error, monkeypatch, capsys):
     def refuse(*args, **kwargs):
         raise error
@@ -206,8 +287,10 @@ def test_os_errors_are_one_sentence_naming_the_path(error, monkeypatch, capsys):
 def test_a_read_only_folder_is_one_sentence(tmp_path):
     folder = tmp_path / "ro"
     folder.mkdir(mode=0o500)
-    assert_clean_error(run_cli("train", "sac", *CLI_RUN, "--steps", "10", "--run-dir", str(folder / "run")),
-                       "permission")
+    assert_clean_error(
+        run_cli("train", "sac", *CLI_RUN, "--steps", "10", "--run-dir", str(folder / "run")),
+        "permission",
+    )
 
 
 def test_a_corrupt_last_checkpoint_gives_advice_that_works(pendulum_copy):
@@ -246,10 +329,15 @@ class HugeRewardEnv(gym.Env):
 def test_an_infinite_loss_with_finite_parameters_is_reported(tmp_path):
     gym.register("HelmsmanTestHugeReward-v0", entry_point=HugeRewardEnv, max_episode_steps=50)
     with pytest.raises(HelmsmanError, match="diverged by env step .*no checkpoint was written yet"):
-        SAC.train(small_config("HelmsmanTestHugeReward-v0", tmp_path / "run", steps=400, checkpoint_every=1000))
+        SAC.train(
+            small_config(
+                "HelmsmanTestHugeReward-v0", tmp_path / "run", steps=400, checkpoint_every=1000
+            )
+        )
 
 
-# -- pickles are unpickled only on a resume that asks for them ---------------------------------------
+# -- pickles are unpickled only on a resume that asks for them
+# ---------------------------------------
 class Poison:
     def __init__(self, marker: Path) -> None:
         self.marker = marker
@@ -269,13 +357,27 @@ def test_a_poisoned_env_snapshot_runs_on_no_command_that_did_not_ask(pendulum_co
     marker = tmp_path / "ran"
     poison(pendulum_copy, marker)
     assert main(["evaluate", str(pendulum_copy), "--checkpoint", "last", "--episodes", "1"]) == 0
-    assert main(["export", str(pendulum_copy), "--format", "torchscript", "--checkpoint", "last",
-                 "--out", str(tmp_path / "p.pt")]) == 0
+    assert (
+        main(
+            [
+                "export",
+                str(pendulum_copy),
+                "--format",
+                "torchscript",
+                "--checkpoint",
+                "last",
+                "--out",
+                str(tmp_path / "p.pt"),
+            ]
+        )
+        == 0
+    )
     report([pendulum_copy], tmp_path / "report")
     SAC.train(SAC.config_from_run(pendulum_copy, steps=450), resume=True, env_snapshot=False)
     poison(pendulum_copy, marker)
     overrides = {**SMALL, "steps": 500}
-    outcome = run_trial("sac", "Pendulum-v1", None, overrides, str(pendulum_copy), 1)  # a sweep re-run
+    # a sweep re-run
+    outcome = run_trial("sac", "Pendulum-v1", None, overrides, str(pendulum_copy), 1)
     assert outcome["status"] == "complete" and outcome["resumed"], outcome
     assert not marker.exists()
     # the one command that asks for it: a trusted resume
@@ -305,9 +407,13 @@ def test_kl_of_nearly_equal_gaussians_is_never_negative():
     torch.manual_seed(0)
     mean = torch.randn(10_000, 3)
     log_std = torch.randn(10_000, 3) * 0.5
-    kl = DiagGaussian(mean, log_std).kl(DiagGaussian(mean + 1e-4 * torch.randn_like(mean), log_std + 1e-6))
+    kl = DiagGaussian(mean, log_std).kl(
+        DiagGaussian(mean + 1e-4 * torch.randn_like(mean), log_std + 1e-6)
+    )
     assert (kl >= 0).all()
-    ref = DiagGaussian(mean.double(), log_std.double()).kl(DiagGaussian(mean.double() + 0.3, log_std.double() - 0.2))
+    ref = DiagGaussian(mean.double(), log_std.double()).kl(
+        DiagGaussian(mean.double() + 0.3, log_std.double() - 0.2)
+    )
     got = DiagGaussian(mean, log_std).kl(DiagGaussian(mean + 0.3, log_std - 0.2))
     torch.testing.assert_close(got.double(), ref, rtol=1e-5, atol=1e-6)
 
@@ -351,13 +457,31 @@ def test_a_report_skips_a_run_with_a_malformed_row_and_says_which(pendulum_run, 
 
 
 def test_warnings_and_notes_for_settings_that_do_not_mean_what_they_say(tmp_path, capsys):
-    SAC.train(small_config("Pendulum-v1", tmp_path / "r", steps=150, learning_starts=200, batch_size=64,
-                           buffer_size=32))
+    SAC.train(
+        small_config(
+            "Pendulum-v1",
+            tmp_path / "r",
+            steps=150,
+            learning_starts=200,
+            batch_size=64,
+            buffer_size=32,
+        )
+    )
     err = capsys.readouterr().err
     assert "no update will happen" in err and "every batch repeats transitions" in err
     ppo = ALGORITHMS["ppo"]
-    cfg = ppo.make_config("Pendulum-v1", None, run_dir=str(tmp_path / "p"), steps=128, n_steps=64, hidden=(8,),
-                          eval_every=128, eval_episodes=1, progress=False, tensorboard=False)
+    cfg = ppo.make_config(
+        "Pendulum-v1",
+        None,
+        run_dir=str(tmp_path / "p"),
+        steps=128,
+        n_steps=64,
+        hidden=(8,),
+        eval_every=128,
+        eval_episodes=1,
+        progress=False,
+        tensorboard=False,
+    )
     ppo.train(cfg)
     ppo.train(ppo.config_from_run(tmp_path / "p", steps=256), resume=True)
     assert "learning rate anneals" in capsys.readouterr().err

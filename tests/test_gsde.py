@@ -34,10 +34,16 @@ def test_the_policy_is_the_gaussian_of_the_noise_it_draws():
         torch.testing.assert_close(dist.std.square(), variance + GSDE_EPS, rtol=1e-5, atol=1e-7)
         # many noise matrices at the same states: mean mu(s), variance sigma_a(s)^2
         draws = torch.stack([a.gsde_sample(obs, dist, a.gsde_matrix(5))[0] for _ in range(4000)])
-        torch.testing.assert_close(draws.mean(0), dist.mean, atol=4 * float(dist.std.max()) / 60, rtol=0)
+        torch.testing.assert_close(
+            draws.mean(0), dist.mean, atol=4 * float(dist.std.max()) / 60, rtol=0
+        )
         torch.testing.assert_close(draws.var(0), dist.std.square(), rtol=0.1, atol=1e-6)
         x, log_prob = a.gsde_sample(obs, dist, a.gsde_matrix(5))
-        reference = torch.distributions.Normal(dist.mean.double(), dist.std.double()).log_prob(x.double()).sum(-1)
+        reference = (
+            torch.distributions.Normal(dist.mean.double(), dist.std.double())
+            .log_prob(x.double())
+            .sum(-1)
+        )
         torch.testing.assert_close(log_prob.double(), reference, rtol=1e-5, atol=1e-5)
 
 
@@ -69,8 +75,12 @@ def test_the_initial_action_std_is_exp_init_log_std_times_the_features_rms(init_
         obs = 3 * torch.randn(64, 3)
         with torch.no_grad():
             z = a.trunk(obs).double()
-            expected = np.exp(init_log_std) * torch.sqrt(z.square().mean(-1) + GSDE_EPS / np.exp(2 * init_log_std))
-            torch.testing.assert_close(a.dist(obs).std.double(), expected.unsqueeze(-1).expand(-1, 2), rtol=1e-5, atol=1e-7)
+            expected = np.exp(init_log_std) * torch.sqrt(
+                z.square().mean(-1) + GSDE_EPS / np.exp(2 * init_log_std)
+            )
+            torch.testing.assert_close(
+                a.dist(obs).std.double(), expected.unsqueeze(-1).expand(-1, 2), rtol=1e-5, atol=1e-7
+            )
 
 
 def test_gsde_settings_are_checked():
@@ -83,16 +93,24 @@ def test_gsde_settings_are_checked():
         ppo.make_config("Pendulum-v1", None, gsde=True, dist="beta")
 
 
-
 @pytest.mark.parametrize("name", ["ppo", "trpo", "reinforce", "sac"])
 def test_a_sample_freq_without_gsde_is_a_warning(name):
     spec = ALGORITHMS[name]
     default = spec.make_config("Pendulum-v1", None).gsde_sample_freq
     other = 8 if default != 8 else 2
-    said = [w for w in spec.make_config("Pendulum-v1", None, gsde_sample_freq=other).warnings() if "gsde_sample_freq" in w]
+    said = [
+        w
+        for w in spec.make_config("Pendulum-v1", None, gsde_sample_freq=other).warnings()
+        if "gsde_sample_freq" in w
+    ]
     assert len(said) == 1 and "--gsde" in said[0]
-    assert not any("gsde_sample_freq" in w for w in spec.make_config("Pendulum-v1", None, gsde=True, gsde_sample_freq=other).warnings())
-    assert not any("gsde_sample_freq" in w for w in spec.make_config("Pendulum-v1", None).warnings())
+    assert not any(
+        "gsde_sample_freq" in w
+        for w in spec.make_config("Pendulum-v1", None, gsde=True, gsde_sample_freq=other).warnings()
+    )
+    assert not any(
+        "gsde_sample_freq" in w for w in spec.make_config("Pendulum-v1", None).warnings()
+    )
 
 
 @pytest.mark.parametrize("freq, fresh", [(-1, 1), (4, 64 // 4)])
@@ -100,18 +118,34 @@ def test_the_noise_matrix_is_held_for_gsde_sample_freq_steps(freq, fresh, tmp_pa
     """A rollout of 64 steps per env draws one matrix per rollout (-1) or one every 4 steps."""
     calls = []
     original = GaussianActor.gsde_matrix
-    monkeypatch.setattr(GaussianActor, "gsde_matrix", lambda self, n: calls.append(n) or original(self, n))
+    monkeypatch.setattr(
+        GaussianActor, "gsde_matrix", lambda self, n: calls.append(n) or original(self, n)
+    )
     spec = ALGORITHMS["trpo"]
-    cfg = spec.make_config("Pendulum-v1", None, run_dir=str(tmp_path / "r"), steps=128, num_envs=2, n_steps=64,
-                           hidden=(16, 16), gsde=True, gsde_sample_freq=freq, eval_every=128, eval_episodes=1,
-                           log_every=128, progress=False, tensorboard=False)
+    cfg = spec.make_config(
+        "Pendulum-v1",
+        None,
+        run_dir=str(tmp_path / "r"),
+        steps=128,
+        num_envs=2,
+        n_steps=64,
+        hidden=(16, 16),
+        gsde=True,
+        gsde_sample_freq=freq,
+        eval_every=128,
+        eval_episodes=1,
+        log_every=128,
+        progress=False,
+        tensorboard=False,
+    )
     spec.train(cfg)
     assert calls == [2] * fresh
     theta = load_checkpoint(RunDir(tmp_path / "r").last)["loop"]["gsde_theta"]
     assert theta.shape == (2, 16, 1)
 
 
-# -- SAC --------------------------------------------------------------------------------------------
+# -- SAC
+# --------------------------------------------------------------------------------------------
 def sac_agent(**overrides):
     spec = ALGORITHMS["sac"]
     cfg = spec.make_config("Pendulum-v1", None, gsde=True, hidden=(16, 16), **overrides)
@@ -126,11 +160,14 @@ def test_sac_explores_with_the_matrix_it_holds_and_its_policy_is_that_noise_s_ga
     actor, obs = algo.agent.actor, torch.randn(1, 3)
     bank = NoiseBank([GsdeNoise(3, seed=5)])
     with torch.no_grad():
-        actions = torch.cat([algo.explore(obs, 0, bank) for _ in range(7)])  # the same state 7 times
+        # the same state 7 times
+        actions = torch.cat([algo.explore(obs, 0, bank) for _ in range(7)])
         dist = actor.dist(obs)
         z = actor.trunk(obs)
         variance = z.square() @ actor.log_std.exp().square()
-        torch.testing.assert_close(dist.base.std.square(), variance + GSDE_EPS, rtol=1e-5, atol=1e-8)
+        torch.testing.assert_close(
+            dist.base.std.square(), variance + GSDE_EPS, rtol=1e-5, atol=1e-8
+        )
     # one matrix for steps 1-3, a fresh one for 4-6, another for 7: equal actions within a window
     assert torch.equal(actions[0], actions[1]) and torch.equal(actions[1], actions[2])
     assert not torch.equal(actions[2], actions[3]) and torch.equal(actions[3], actions[5])
@@ -144,7 +181,9 @@ def test_sac_explores_with_the_matrix_it_holds_and_its_policy_is_that_noise_s_ga
 
 
 def test_sac_gsde_settings_are_checked():
-    with pytest.raises(HelmsmanError, match="gsde is the exploration noise of the squashed Gaussian"):
+    with pytest.raises(
+        HelmsmanError, match="gsde is the exploration noise of the squashed Gaussian"
+    ):
         sac_agent(noise="pink")
     with pytest.raises(HelmsmanError, match="gsde_sample_freq must be -1 or at least 1"):
         sac_agent(gsde_sample_freq=0)

@@ -24,8 +24,17 @@ from helmsman.metrics import read_metrics
 from helmsman.runs import RunDir
 
 REACH = "HelmsmanReach-v0"
-TINY = dict(learning_starts=100, hidden=(32, 32), batch_size=64, eval_every=250, eval_episodes=5,
-            log_every=125, progress=False, tensorboard=False, threads=1)
+TINY = dict(
+    learning_starts=100,
+    hidden=(32, 32),
+    batch_size=64,
+    eval_every=250,
+    eval_episodes=5,
+    log_every=125,
+    progress=False,
+    tensorboard=False,
+    threads=1,
+)
 
 
 def test_a_dict_observation_is_one_vector_goals_first():
@@ -35,18 +44,31 @@ def test_a_dict_observation_is_one_vector_goals_first():
     assert env.observation_space.shape == (6,) and layout.is_goal_env
     obs, _ = env.reset(seed=3)
     base = env.unwrapped
-    np.testing.assert_array_equal(obs, np.concatenate([base.x, base.x, base.goal]).astype(np.float32))
+    np.testing.assert_array_equal(
+        obs, np.concatenate([base.x, base.x, base.goal]).astype(np.float32)
+    )
     # the other keys follow, sorted, and each is flattened
-    space = gym.spaces.Dict({"z": gym.spaces.Box(0, 1, (2, 2)), "observation": gym.spaces.Box(-1, 1, (3,)),
-                             "a": gym.spaces.Box(-5, 5, (1,))})
+    space = gym.spaces.Dict(
+        {
+            "z": gym.spaces.Box(0, 1, (2, 2)),
+            "observation": gym.spaces.Box(-1, 1, (3,)),
+            "a": gym.spaces.Box(-5, 5, (1,)),
+        }
+    )
     wrapped = FlatDictObservation(_Static(space))
-    assert list(wrapped.layout) == ["observation", "a", "z"] and wrapped.observation_space.shape == (8,)
+    assert list(wrapped.layout) == [
+        "observation",
+        "a",
+        "z",
+    ] and wrapped.observation_space.shape == (8,)
     assert wrapped.observation_space.low.tolist() == [-1, -1, -1, -5, 0, 0, 0, 0]
     assert not wrapped.is_goal_env
 
 
 def test_a_dict_entry_that_is_not_a_box_is_named():
-    space = gym.spaces.Dict({"observation": gym.spaces.Box(-1, 1, (3,)), "mode": gym.spaces.Discrete(3)})
+    space = gym.spaces.Dict(
+        {"observation": gym.spaces.Box(-1, 1, (3,)), "mode": gym.spaces.Discrete(3)}
+    )
     with pytest.raises(HelmsmanError, match="'mode' is a Discrete"):
         FlatDictObservation(_Static(space))
 
@@ -57,9 +79,12 @@ class _Static(gym.Env):
 
 
 # -- the buffer ----------------------------------------------------------------------------------
-def episodes_buffer(capacity: int, lengths: list[int], k: int = 4, strategy: str = "future",
-                    running: int = 0) -> HerReplayBuffer:
-    """Episodes whose achieved goal after step t of episode e is (e, t + 1); desired goal (99, 99)."""
+def episodes_buffer(
+    capacity: int, lengths: list[int], k: int = 4, strategy: str = "future", running: int = 0
+) -> HerReplayBuffer:
+    """Episodes whose achieved goal after step t of episode e is (e, t + 1); desired goal (99,
+    99)."""
+
     def reward(achieved, desired, infos):
         assert len(infos) == len(achieved)
         return -(np.linalg.norm(achieved - desired, axis=-1) > 0.5).astype(np.float32)
@@ -90,7 +115,9 @@ def test_relabelled_goals_come_from_the_same_episode(strategy, capacity):
     assert torch.equal(obs[:, 3:], nxt[:, 3:])  # the same goal in obs and next_obs
     episode, step, goal_episode, goal_step = obs[:, 1], obs[:, 2], obs[:, 3], obs[:, 4]
     assert torch.equal(goal_episode, episode)
-    for e, t, g in zip(episode.long().tolist(), step.long().tolist(), goal_step.long().tolist(), strict=True):
+    for e, t, g in zip(
+        episode.long().tolist(), step.long().tolist(), goal_step.long().tolist(), strict=True
+    ):
         assert (e, g - 1) in stored  # the goal's transition is still in the buffer
         if strategy == "future":
             assert t + 1 <= g <= all_lengths[e]
@@ -109,18 +136,31 @@ def test_her_k0_samples_what_a_plain_buffer_samples_and_a_state_dict_round_trips
     her = episodes_buffer(50, [5, 9, 3], k=0)
     plain = ReplayBuffer(50, 5, 1)
     for i in range(her.size):
-        plain.add(her.obs[i].numpy(), her.action[i], float(her.reward[i]), her.next_obs[i].numpy(),
-                  bool(her.terminated[i]), bool(her.truncated[i]))
-    a, b = her.sample(64, torch.Generator().manual_seed(1)), plain.sample(64, torch.Generator().manual_seed(1))
+        plain.add(
+            her.obs[i].numpy(),
+            her.action[i],
+            float(her.reward[i]),
+            her.next_obs[i].numpy(),
+            bool(her.terminated[i]),
+            bool(her.truncated[i]),
+        )
+    a, b = (
+        her.sample(64, torch.Generator().manual_seed(1)),
+        plain.sample(64, torch.Generator().manual_seed(1)),
+    )
     for x, y in zip(a, b, strict=True):
         assert torch.equal(x, y)
     full = episodes_buffer(23, [5, 9, 3, 7], running=2)
     copy = episodes_buffer(23, [], running=0)
     copy.load_state_dict(full.state_dict())
-    x, y = full.sample(256, torch.Generator().manual_seed(2)), copy.sample(256, torch.Generator().manual_seed(2))
+    x, y = (
+        full.sample(256, torch.Generator().manual_seed(2)),
+        copy.sample(256, torch.Generator().manual_seed(2)),
+    )
     for p, q in zip(x, y, strict=True):
         assert torch.equal(p, q)
-    copy.add(np.zeros(5), [0.0], 0.0, np.zeros(5), False, True)  # the running episode goes on after a load
+    # the running episode goes on after a load
+    copy.add(np.zeros(5), [0.0], 0.0, np.zeros(5), False, True)
     assert int(copy.episode_end[(copy.added - 1) % 23]) == copy.added - 1
     assert int(copy.episode_start[(copy.added - 1) % 23]) == full.current_start
 
@@ -130,8 +170,19 @@ def test_her_learns_a_sparse_goal_task_that_sac_alone_does_not_yet(tmp_path):
     """The same 2,500 steps and seed; with HER the success rate rises, without it stays lower."""
     runs = {}
     for her in (True, False):
-        result = helmsman.train("sac", REACH, steps=2500, seed=0, run_dir=str(tmp_path / f"her-{her}"),
-                                preset=None, her=her, gamma=0.95, actor_lr=1e-3, critic_lr=1e-3, **TINY)
+        result = helmsman.train(
+            "sac",
+            REACH,
+            steps=2500,
+            seed=0,
+            run_dir=str(tmp_path / f"her-{her}"),
+            preset=None,
+            her=her,
+            gamma=0.95,
+            actor_lr=1e-3,
+            critic_lr=1e-3,
+            **TINY,
+        )
         runs[her] = read_metrics(result.run_dir)["eval/success_rate"]
     with_her, without = runs[True], runs[False]
     assert len(with_her) == 10 and all(0.0 <= v <= 1.0 for _, v in with_her)
@@ -143,8 +194,9 @@ def test_a_run_with_her_resumes_exactly(tmp_path):
     spec = ALGORITHMS["sac"]
 
     def cfg(run_dir):
-        return spec.make_config(REACH, None, run_dir=str(run_dir), steps=500, her=True, her_k=2, norm_obs=True,
-                                **TINY)
+        return spec.make_config(
+            REACH, None, run_dir=str(run_dir), steps=500, her=True, her_k=2, norm_obs=True, **TINY
+        )
 
     a, b = tmp_path / "a", tmp_path / "b"
     spec.train(cfg(a))
@@ -166,15 +218,26 @@ def test_a_run_with_her_resumes_exactly(tmp_path):
 def test_normalized_observations_travel_with_the_policy(tmp_path):
     """--norm-obs: the statistics count every observation collected (resets included), the loaded
     policy applies them to raw observations, and the export carries them."""
-    result = helmsman.train("td3", "Pendulum-v1", steps=300, seed=0, run_dir=str(tmp_path / "n"), preset=None,
-                            norm_obs=True, **TINY)
+    result = helmsman.train(
+        "td3",
+        "Pendulum-v1",
+        steps=300,
+        seed=0,
+        run_dir=str(tmp_path / "n"),
+        preset=None,
+        norm_obs=True,
+        **TINY,
+    )
     run = helmsman.load(result.run_dir, "last")
     norm = run.policy.obs_norm
-    assert math.isclose(float(norm.count), 300 + 300 // 200 + 1, rel_tol=1e-6)  # steps + resets (200-step episodes)
+    # steps + resets (200-step episodes)
+    assert math.isclose(float(norm.count), 300 + 300 // 200 + 1, rel_tol=1e-6)
     assert 0.0 < float(norm.var.min()) and float(norm.mean.abs().max()) > 0.0
     obs = np.array([[0.3, -0.9, 4.0]], np.float32)
     with torch.no_grad():
-        z = ((torch.as_tensor(obs, dtype=torch.float64) - norm.mean) / torch.sqrt(norm.var + 1e-8)).float()
+        z = (
+            (torch.as_tensor(obs, dtype=torch.float64) - norm.mean) / torch.sqrt(norm.var + 1e-8)
+        ).float()
         expected = run.policy.to_env(run.policy(z)).numpy()
     np.testing.assert_allclose(run.act(obs), expected, rtol=1e-6, atol=1e-6)
     from helmsman.export import export_policy
@@ -182,25 +245,48 @@ def test_normalized_observations_travel_with_the_policy(tmp_path):
     exported = export_policy(result.run_dir, "torchscript", tmp_path / "p.pt", "last")
     assert exported.ok and exported.max_abs_diff <= 1e-5
     with pytest.raises(HelmsmanError, match="dqn-grid does not normalize observations"):
-        helmsman.train("dqn-grid", "Pendulum-v1", steps=50, run_dir=str(tmp_path / "d"), preset=None, norm_obs=True,
-                       **TINY)
+        helmsman.train(
+            "dqn-grid",
+            "Pendulum-v1",
+            steps=50,
+            run_dir=str(tmp_path / "d"),
+            preset=None,
+            norm_obs=True,
+            **TINY,
+        )
 
 
 def test_her_on_an_env_without_goals_is_one_sentence(tmp_path):
-    proc = run_cli("train", "sac", "--env", "Pendulum-v1", "--her", "--steps", "200", "--run-dir", str(tmp_path / "p"),
-                   "--no-progress", cwd=tmp_path)
+    proc = run_cli(
+        "train",
+        "sac",
+        "--env",
+        "Pendulum-v1",
+        "--her",
+        "--steps",
+        "200",
+        "--run-dir",
+        str(tmp_path / "p"),
+        "--no-progress",
+        cwd=tmp_path,
+    )
     assert_clean_error(proc, "--her needs a goal-conditioned env", "drop --her")
-    assert [line for line in proc.stderr.splitlines() if line.startswith("error:")] == proc.stderr.splitlines()[-1:]
+    assert [
+        line for line in proc.stderr.splitlines() if line.startswith("error:")
+    ] == proc.stderr.splitlines()[-1:]
     with pytest.raises(HelmsmanError, match="her_strategy must be one of future, final, episode"):
         ALGORITHMS["td3"].make_config(REACH, None, her=True, her_strategy="later")
 
 
 def test_evaluate_reports_the_success_rate_of_a_goal_env(tmp_path, capsys):
-    result = helmsman.train("td3", REACH, steps=300, seed=1, run_dir=str(tmp_path / "t"), preset=None, her=True, **TINY)
+    result = helmsman.train(
+        "td3", REACH, steps=300, seed=1, run_dir=str(tmp_path / "t"), preset=None, her=True, **TINY
+    )
     run = helmsman.load(result.run_dir)
     evaluation = run.evaluate(episodes=4, seed=0)
-    assert 0.0 <= evaluation["success_rate"] <= 1.0 and math.isclose(evaluation["success_rate"] * 4,
-                                                                     round(evaluation["success_rate"] * 4))
+    assert 0.0 <= evaluation["success_rate"] <= 1.0 and math.isclose(
+        evaluation["success_rate"] * 4, round(evaluation["success_rate"] * 4)
+    )
     assert run.act(np.zeros(6, np.float32)).shape == (2,)
     capsys.readouterr()
     assert main(["evaluate", str(result.run_dir), "--episodes", "4", "--json"]) == 0
@@ -210,8 +296,18 @@ def test_evaluate_reports_the_success_rate_of_a_goal_env(tmp_path, capsys):
 @pytest.mark.slow
 def test_sac_with_her_reaches_on_fetch_reach(tmp_path):
     pytest.importorskip("gymnasium_robotics")
-    result = helmsman.train("sac", "FetchReach-v4", steps=4000, seed=0, run_dir=str(tmp_path / "fetch"),
-                            eval_every=2000, eval_episodes=10, progress=False, tensorboard=False, threads=1)
+    result = helmsman.train(
+        "sac",
+        "FetchReach-v4",
+        steps=4000,
+        seed=0,
+        run_dir=str(tmp_path / "fetch"),
+        eval_every=2000,
+        eval_episodes=10,
+        progress=False,
+        tensorboard=False,
+        threads=1,
+    )
     config = json.loads(RunDir(result.run_dir).config.read_text())
     assert config["origin"]["preset"] == "fetch" and config["config"]["her"] is True
     success = read_metrics(result.run_dir)["eval/success_rate"]

@@ -52,11 +52,13 @@ def _in_tmp_dir(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
 
 
-# -- colored noise ------------------------------------------------------------------------------------
+# -- colored noise
+# ------------------------------------------------------------------------------------
 @pytest.mark.parametrize("beta", [0.0, 1.0, 2.0])
 @pytest.mark.parametrize("length", [1000, 201])
 def test_colored_noise_has_a_power_law_spectrum_of_slope_minus_beta(beta, length):
-    y = colored_sequence(length, 2000, beta, torch.Generator().manual_seed(1)).numpy()  # 2000 sequences
+    # 2000 sequences
+    y = colored_sequence(length, 2000, beta, torch.Generator().manual_seed(1)).numpy()
     power = (np.abs(np.fft.rfft(y, axis=0)) ** 2).mean(1)  # mean periodogram, NumPy's FFT
     f = np.fft.rfftfreq(length)
     inner = slice(1, len(f) - 1)  # neither DC nor Nyquist
@@ -99,7 +101,8 @@ def test_a_pink_process_consumes_one_sequence_per_episode_and_draws_the_next_whe
     assert torch.equal(draws(b, 10), expected[10:20])
 
 
-# -- Ornstein-Uhlenbeck -------------------------------------------------------------------------------
+# -- Ornstein-Uhlenbeck
+# -------------------------------------------------------------------------------
 def test_ou_noise_is_stationary_with_unit_variance_and_autocorrelation_decay_to_the_lag():
     ou = OrnsteinUhlenbeckNoise(4000, seed=5)
     x = draws(ou, 301, torch.zeros(4000)).double().numpy()  # [301, 4000] independent dims
@@ -119,7 +122,8 @@ def test_ou_reset_starts_an_independent_stationary_draw():
     assert after.var() == pytest.approx(1.0, abs=0.08)
 
 
-# -- white ------------------------------------------------------------------------------------------
+# -- white
+# ------------------------------------------------------------------------------------------
 def test_white_noise_is_the_global_generators_randn_like():
     torch.manual_seed(7)
     got = draws(WhiteNoise(), 5)
@@ -137,10 +141,18 @@ def test_white_noise_reproduces_the_exploration_draws_of_td3_and_sac_before_nois
         got = td3.explore(obs, 0, NoiseBank([WhiteNoise()]))[0]  # [N = 1, A]
         torch.manual_seed(8)
         mu = td3.agent.actor(obs)[0]
-        assert torch.equal(got, (mu + cfg.exploration_noise * torch.randn_like(mu)).clamp(-1.0, 1.0))
+        assert torch.equal(
+            got, (mu + cfg.exploration_noise * torch.randn_like(mu)).clamp(-1.0, 1.0)
+        )
 
-        sac = ALGORITHMS["sac"].build(ALGORITHMS["sac"].make_config("Pendulum-v1", None), 3, 2,
-                                      np.array([-1.0, 0.0]), np.array([1.0, 3.0]), torch.device("cpu"))
+        sac = ALGORITHMS["sac"].build(
+            ALGORITHMS["sac"].make_config("Pendulum-v1", None),
+            3,
+            2,
+            np.array([-1.0, 0.0]),
+            np.array([1.0, 3.0]),
+            torch.device("cpu"),
+        )
         torch.manual_seed(9)
         got = squashed_sample(sac.agent.actor, obs, NoiseBank([WhiteNoise()]))[0]
         torch.manual_seed(9)
@@ -149,8 +161,14 @@ def test_white_noise_reproduces_the_exploration_draws_of_td3_and_sac_before_nois
 
 
 def test_sac_explores_with_mu_plus_sigma_times_the_noise_draw():
-    sac = ALGORITHMS["sac"].build(ALGORITHMS["sac"].make_config("Pendulum-v1", None), 3, 2,
-                                  np.array([-1.0, -1.0]), np.array([1.0, 1.0]), torch.device("cpu"))
+    sac = ALGORITHMS["sac"].build(
+        ALGORITHMS["sac"].make_config("Pendulum-v1", None),
+        3,
+        2,
+        np.array([-1.0, -1.0]),
+        np.array([1.0, 1.0]),
+        torch.device("cpu"),
+    )
     obs = torch.randn(1, 3)
     with torch.no_grad():
         got = draws(ColoredNoise(2, 10, seed=1), 4, torch.zeros(2))
@@ -160,13 +178,17 @@ def test_sac_explores_with_mu_plus_sigma_times_the_noise_draw():
     assert torch.allclose(actions, torch.tanh(mean + log_std.exp() * got), atol=1e-6)
 
 
-# -- seeding and checkpoints ------------------------------------------------------------------------
+# -- seeding and checkpoints
+# ------------------------------------------------------------------------
 def test_noise_is_reproducible_from_the_seed_and_apart_per_env():
     cfg = ALGORITHMS["td3"].make_config("Pendulum-v1", None, noise="pink", seed=3)
     same = [draws(cfg.make_noise(3, 200), 20) for _ in range(2)]
     assert torch.equal(*same)
     other_env = draws(cfg.make_noise(3, 200, index=1), 20)
-    other_seed = draws(ALGORITHMS["td3"].make_config("Pendulum-v1", None, noise="pink", seed=4).make_noise(3, 200), 20)
+    other_seed = draws(
+        ALGORITHMS["td3"].make_config("Pendulum-v1", None, noise="pink", seed=4).make_noise(3, 200),
+        20,
+    )
     assert not torch.allclose(same[0], other_env) and not torch.allclose(same[0], other_seed)
     assert len({noise_seed(0, 0), noise_seed(0, 1), noise_seed(1, 0)}) == 3
 
@@ -174,7 +196,11 @@ def test_noise_is_reproducible_from_the_seed_and_apart_per_env():
 @pytest.mark.parametrize("kind", ["pink", "ou"])
 def test_a_state_dict_round_trip_continues_the_same_sequence(kind):
     def make(seed):
-        return ColoredNoise(3, 10, seed=seed) if kind == "pink" else OrnsteinUhlenbeckNoise(3, seed=seed)
+        return (
+            ColoredNoise(3, 10, seed=seed)
+            if kind == "pink"
+            else OrnsteinUhlenbeckNoise(3, seed=seed)
+        )
 
     a = make(10)
     draws(a, 7)
@@ -187,7 +213,10 @@ def test_a_state_dict_round_trip_continues_the_same_sequence(kind):
 
 
 def test_a_state_of_another_kind_is_refused_in_one_sentence():
-    with pytest.raises(HelmsmanError, match="exploration noise is 'pink', not 'ou'; resume with the run's own --noise"):
+    with pytest.raises(
+        HelmsmanError,
+        match="exploration noise is 'pink', not 'ou'; resume with the run's own --noise",
+    ):
         OrnsteinUhlenbeckNoise(1).load_state_dict(ColoredNoise(1, 5).state_dict())
 
 
@@ -198,7 +227,9 @@ def test_a_pink_sequence_is_the_time_limit_long_unless_noise_chunk_says():
     assert cfg().make_noise(2, 200).length == 200
     assert cfg().make_noise(2, None).length == DEFAULT_CHUNK
     assert cfg(noise_chunk=64).make_noise(2, 200).length == 64
-    assert isinstance(ALGORITHMS["sac"].make_config("Pendulum-v1", None).make_noise(2, 200), WhiteNoise)
+    assert isinstance(
+        ALGORITHMS["sac"].make_config("Pendulum-v1", None).make_noise(2, 200), WhiteNoise
+    )
     assert isinstance(cfg(noise="ou").make_noise(2, 200), OrnsteinUhlenbeckNoise)
 
 
@@ -212,18 +243,56 @@ def test_the_noise_settings_are_checked(name):
         spec.make_config("Pendulum-v1", None, noise_chunk=-1)
     with pytest.raises(HelmsmanError, match="noise_beta must be a finite number"):
         spec.make_config("Pendulum-v1", None, noise_beta=float("nan"))
-    assert any("noise_beta" in w for w in spec.make_config("Pendulum-v1", None, noise_beta=2.0).warnings())
+    assert any(
+        "noise_beta" in w for w in spec.make_config("Pendulum-v1", None, noise_beta=2.0).warnings()
+    )
     assert not spec.make_config("Pendulum-v1", None, noise="pink", noise_beta=2.0).warnings()
 
 
-# -- the loop -----------------------------------------------------------------------------------------
+# -- the loop
+# -----------------------------------------------------------------------------------------
 @pytest.mark.parametrize("name", ["td3", "sac"])
-def test_a_run_with_pink_noise_logs_finishes_and_resets_the_sequence_each_episode(name, tmp_path, capsys):
+def test_a_run_with_pink_noise_logs_finishes_and_resets_the_sequence_each_episode(
+    name, tmp_path, capsys
+):
     run = tmp_path / name
-    flags = ["--learning-starts", "50", "--eval-every", "300", "--eval-episodes", "1", "--log-every", "100",
-             "--hidden", "32", "32", "--batch-size", "64", "--no-progress", "--no-tensorboard"]
-    assert main(["train", name, "--env", "Pendulum-v1", "--preset", "none", "--steps", "300", "--noise", "pink",
-                 "--run-dir", str(run), *flags]) == 0
+    flags = [
+        "--learning-starts",
+        "50",
+        "--eval-every",
+        "300",
+        "--eval-episodes",
+        "1",
+        "--log-every",
+        "100",
+        "--hidden",
+        "32",
+        "32",
+        "--batch-size",
+        "64",
+        "--no-progress",
+        "--no-tensorboard",
+    ]
+    assert (
+        main(
+            [
+                "train",
+                name,
+                "--env",
+                "Pendulum-v1",
+                "--preset",
+                "none",
+                "--steps",
+                "300",
+                "--noise",
+                "pink",
+                "--run-dir",
+                str(run),
+                *flags,
+            ]
+        )
+        == 0
+    )
     metrics = read_metrics(run)
     assert {"rollout/ep_return", "eval/return", "train/critic_loss"} <= set(metrics)
     assert json.loads(RunDir(run).config.read_text())["config"]["noise"] == "pink"
@@ -235,7 +304,8 @@ def test_a_run_with_pink_noise_logs_finishes_and_resets_the_sequence_each_episod
 
 
 def test_a_bad_noise_is_one_sentence_on_the_command_line():
-    proc = run_cli("train", "td3", "--env", "Pendulum-v1", "--steps", "10", "--noise", "bad", "--no-progress")
+    proc = run_cli(
+        "train", "td3", "--env", "Pendulum-v1", "--steps", "10", "--noise", "bad", "--no-progress"
+    )
     assert_clean_error(proc, "noise must be one of white, pink, ou, not 'bad'")
     assert proc.stderr.strip().count("\n") == 0, proc.stderr
-

@@ -16,7 +16,9 @@ from helmsman.runs import RunDir
 
 
 def config(name, run_dir, **overrides):
-    return ALGORITHMS[name].make_config("Pendulum-v1", None, run_dir=str(run_dir), **{**SMALL, **overrides})
+    return ALGORITHMS[name].make_config(
+        "Pendulum-v1", None, run_dir=str(run_dir), **{**SMALL, **overrides}
+    )
 
 
 def test_updates_are_owed_per_transition_and_fractions_spread_evenly():
@@ -24,15 +26,23 @@ def test_updates_are_owed_per_transition_and_fractions_spread_evenly():
     assert updates_due(99, cfg) == 0 and updates_due(100, cfg) == 0 and updates_due(103, cfg) == 1
     assert [updates_due(100 + 4 * k + 3, cfg) for k in range(4)] == [1, 2, 3, 4]
     whole = config("sac", "unused", learning_starts=100, utd_ratio=2)
-    assert updates_due(100, whole) == 2 and updates_due(109, whole) == 20  # as one env did before: utd per step
+    # as one env did before: utd per step
+    assert updates_due(100, whole) == 2 and updates_due(109, whole) == 20
     assert updates_due(5, config("sac", "unused", learning_starts=0, utd_ratio=1)) == 5
     with pytest.raises(HelmsmanError, match="utd_ratio must be positive"):
         config("sac", "unused", utd_ratio=0)
 
 
-@pytest.mark.parametrize("name, extra", [("td3", {"noise": "pink"}), ("sac", {"utd_ratio": 0.5}),
-                                         ("crossq", {"critic_hidden": (32, 32)}), ("dqn-grid", {"bins": 3}),
-                                         ("sac", {"gsde": True, "gsde_sample_freq": 16})])
+@pytest.mark.parametrize(
+    "name, extra",
+    [
+        ("td3", {"noise": "pink"}),
+        ("sac", {"utd_ratio": 0.5}),
+        ("crossq", {"critic_hidden": (32, 32)}),
+        ("dqn-grid", {"bins": 3}),
+        ("sac", {"gsde": True, "gsde_sample_freq": 16}),
+    ],
+)
 def test_parallel_envs_train_and_resume_exactly(name, extra, tmp_path):
     spec = ALGORITHMS[name]
     a, b = tmp_path / "a", tmp_path / "b"
@@ -48,7 +58,9 @@ def test_parallel_envs_train_and_resume_exactly(name, extra, tmp_path):
     ma, mb = ({k: v for k, v in m.items() if not k.startswith("time/")} for m in (ma, mb))
     assert ma == mb
     # Pendulum's 200-step episodes end together in the 3 envs: 3 episodes, all at 600 transitions
-    assert [s for s, _ in ma["rollout/ep_length"]] == [600] * 3 and {v for _, v in ma["rollout/ep_length"]} == {200}
+    assert [s for s, _ in ma["rollout/ep_length"]] == [600] * 3 and {
+        v for _, v in ma["rollout/ep_length"]
+    } == {200}
     assert len({v for _, v in ma["rollout/ep_return"]}) == 3  # three different episodes
     la, lb = load_checkpoint(RunDir(a).last), load_checkpoint(RunDir(b).last)
     for key, value in la["agent"].items():
@@ -63,13 +75,21 @@ def test_the_envs_differ_and_updates_follow_the_ratio(tmp_path):
     assert len({tuple(o.tolist()) for o in first_obs}) == 4
     assert buffer["size"] == 400
     # 200 transitions after the warm-up at 1/4 update each: 50 updates of SAC's critic
-    assert int(load_checkpoint(RunDir(tmp_path / "r").last)["optimizers"]["critic"]["state"][0]["step"]) == 50
+    assert (
+        int(
+            load_checkpoint(RunDir(tmp_path / "r").last)["optimizers"]["critic"]["state"][0]["step"]
+        )
+        == 50
+    )
 
 
 def test_async_envs_train(tmp_path):
-    result = ALGORITHMS["td3"].train(config("td3", tmp_path / "x", steps=300, num_envs=2, vector="async"))
+    result = ALGORITHMS["td3"].train(
+        config("td3", tmp_path / "x", steps=300, num_envs=2, vector="async")
+    )
     assert result.step == 300 and np.isfinite(read_metrics(result.run_dir)["eval/return"][-1][1])
-    assert load_checkpoint(RunDir(tmp_path / "x").last)["envs"] is None  # async envs cannot be snapshotted
+    # async envs cannot be snapshotted
+    assert load_checkpoint(RunDir(tmp_path / "x").last)["envs"] is None
 
 
 def test_her_with_parallel_envs_is_refused():
@@ -90,8 +110,14 @@ def test_a_checkpoint_of_the_one_env_loop_still_resumes_exactly(tmp_path):
     ckpt["env"] = ckpt.pop("envs")[0]
     ckpt.pop("noise")
     loop = ckpt["loop"]
-    loop["obs"], loop["ep_return"], loop["ep_length"] = loop["obs"][0], float(loop["ep_return"][0]), int(loop["ep_length"][0])
+    loop["obs"], loop["ep_return"], loop["ep_length"] = (
+        loop["obs"][0],
+        float(loop["ep_return"][0]),
+        int(loop["ep_length"][0]),
+    )
     save_checkpoint(RunDir(b).last, {k: v for k, v in ckpt.items() if k != "format"})
     spec.train(spec.config_from_run(b), resume=True)
     ma, mb = (read_metrics(p) for p in (a, b))
-    assert {k: v for k, v in ma.items() if not k.startswith("time/")} == {k: v for k, v in mb.items() if not k.startswith("time/")}
+    assert {k: v for k, v in ma.items() if not k.startswith("time/")} == {
+        k: v for k, v in mb.items() if not k.startswith("time/")
+    }

@@ -14,7 +14,7 @@ adds only its own state (buffer, envs)::
         session.begin()
         while session.running():
             ... collect, update ...
-            session.periodic(snapshot)      # log, evaluate, checkpoint when due (else session.show())
+            session.periodic(snapshot)      # log, evaluate, checkpoint when due (else show)
         session.finish(snapshot)            # the last checkpoint
     return session.result()
 """
@@ -92,8 +92,16 @@ class TrainResult:
 class Session:
     """The lifecycle of one training session of a run (see the module docstring)."""
 
-    def __init__(self, cfg: Any, name: str, resume: bool = False, stop_at: int | None = None,
-                 env_snapshot: bool = True, callbacks: Sequence[Any] = (), origin: dict[str, Any] | None = None) -> None:
+    def __init__(
+        self,
+        cfg: Any,
+        name: str,
+        resume: bool = False,
+        stop_at: int | None = None,
+        env_snapshot: bool = True,
+        callbacks: Sequence[Any] = (),
+        origin: dict[str, Any] | None = None,
+    ) -> None:
         self.name, self.label = name, cfg.label
         self.cfg = replace(cfg, run_dir=default_run_dir(cfg.run_dir, cfg.env, name, cfg.seed))
         self.resuming = resume
@@ -122,9 +130,13 @@ class Session:
     def __enter__(self) -> Session:
         try:
             self.device = resolve_device(self.cfg.device)
-            self._trackers = make_trackers(self.cfg.track)  # a missing package: refused before any file is written
+            # a missing package: refused before any file is written
+            self._trackers = make_trackers(self.cfg.track)
             if self.resuming and not self.run.path.is_dir():
-                raise HelmsmanError(f"run folder {str(self.run.path)!r} does not exist; pass the --run-dir of a training run.")
+                raise HelmsmanError(
+                    f"run folder {str(self.run.path)!r} does not exist; pass the --run-dir of a "
+                    "training run."
+                )
             lock = RunLock(self.run).acquire()
             # a session that fails before it starts leaves no half-made folder behind
             self._stack.callback(lambda: lock.release(remove_if_empty=not self._begun))
@@ -151,8 +163,10 @@ class Session:
         obs_dim, action_dim, low, high = check_box_env(self.eval_env, self.name)
         space = self.eval_env.observation_space
         self.spaces = {
-            "action_low": torch.as_tensor(low), "action_high": torch.as_tensor(high),
-            "obs_low": torch.as_tensor(space.low.astype(np.float64)), "obs_high": torch.as_tensor(space.high.astype(np.float64)),
+            "action_low": torch.as_tensor(low),
+            "action_high": torch.as_tensor(high),
+            "obs_low": torch.as_tensor(space.low.astype(np.float64)),
+            "obs_high": torch.as_tensor(space.high.astype(np.float64)),
         }
         self.dims = (obs_dim, action_dim)
         return obs_dim, action_dim, low, high
@@ -162,7 +176,8 @@ class Session:
         self._stack.callback(close)
 
     def attach(self, agent: nn.Module, optimizers: Any, policy: nn.Module) -> None:
-        """The networks (all checkpointed), their optimizers and the policy that is evaluated and saved."""
+        """The networks (all checkpointed), their optimizers and the policy that is evaluated and
+        saved."""
         self.agent, self.optimizers, self.policy = agent, optimizers, policy
 
     def restore(self) -> dict | None:
@@ -180,7 +195,9 @@ class Session:
         self.best_return, self.recent_return = loop["best_return"], loop["recent_return"]
         # Older off-policy checkpoints kept no marks: each was last done at or before this step.
         self.marks = dict(loop.get("marks", {k: self.step for k in self.marks}))
-        for note in self.cfg.extension_notes(int(ckpt["config"].get("steps", self.cfg.steps)), self.step):
+        for note in self.cfg.extension_notes(
+            int(ckpt["config"].get("steps", self.cfg.steps)), self.step
+        ):
             print(f"note: {note}", file=sys.stderr)
         return ckpt
 
@@ -196,9 +213,13 @@ class Session:
         if self.origin is None and self.resuming:  # a resume keeps what the run was started from
             self.origin = read_origin(self.run)
         write_config(self.run, self.name, self.cfg, self.origin)
-        self._logger = MetricsLogger(self.run, self.step if self.resuming else None, self.cfg.tensorboard)
+        self._logger = MetricsLogger(
+            self.run, self.step if self.resuming else None, self.cfg.tensorboard
+        )
         self._stack.callback(self._logger.close)
-        self._progress = Progress(self.cfg.steps, self.step, self.cfg.progress, f"{self.label} {self.cfg.env}")
+        self._progress = Progress(
+            self.cfg.steps, self.step, self.cfg.progress, f"{self.label} {self.cfg.env}"
+        )
         self._stack.callback(self._progress.close)
         self._signals = self._stack.enter_context(StopOnSignal())
         self._t_start, self._step_start = time.perf_counter(), self.step
@@ -250,15 +271,21 @@ class Session:
             self._progress.update(self.step, self._sps(), self.recent_return, evaluated)
 
     def evaluate(self) -> dict[str, Any]:
-        """A deterministic evaluation, logged; ``best.pt`` keeps the policy when it beats the best."""
+        """A deterministic evaluation, logged; ``best.pt`` keeps the policy when it beats the
+        best."""
         self.marks["eval"] = self.step
         self.policy.eval()
-        result = evaluate_policy(self.policy, self.eval_env, self.cfg.eval_episodes, self.cfg.seed + EVAL_SEED_OFFSET)
+        result = evaluate_policy(
+            self.policy, self.eval_env, self.cfg.eval_episodes, self.cfg.seed + EVAL_SEED_OFFSET
+        )
         self.policy.train()
         self._log(eval_metrics(result))
         if result["mean_return"] > self.best_return:
             self.best_return = result["mean_return"]
-            self._save(self.run.best, {**self.policy_payload(), "step": self.step, "eval_return": self.best_return})
+            self._save(
+                self.run.best,
+                {**self.policy_payload(), "step": self.step, "eval_return": self.best_return},
+            )
         self.last_eval = result
         self._hook("on_evaluation", self.step, result)
         return result
@@ -266,16 +293,30 @@ class Session:
     def checkpoint(self, entries: dict[str, Any], loop: dict[str, Any]) -> None:
         """Write ``last.pt``: the shared state, the loop's ``entries`` and its ``loop`` counters."""
         self.marks["checkpoint"] = self.step
-        self._save(self.run.last, {
-            **self.policy_payload(), "agent": self.agent.state_dict(), "optimizers": self.optimizers.state_dict(),
-            "accumulator": self.acc.state_dict(), "rng": rng_state(), **entries,
-            "loop": {"step": self.step, "episodes": self.episodes, "best_return": self.best_return,
-                     "recent_return": self.recent_return, "marks": dict(self.marks), **loop},
-        })
+        self._save(
+            self.run.last,
+            {
+                **self.policy_payload(),
+                "agent": self.agent.state_dict(),
+                "optimizers": self.optimizers.state_dict(),
+                "accumulator": self.acc.state_dict(),
+                "rng": rng_state(),
+                **entries,
+                "loop": {
+                    "step": self.step,
+                    "episodes": self.episodes,
+                    "best_return": self.best_return,
+                    "recent_return": self.recent_return,
+                    "marks": dict(self.marks),
+                    **loop,
+                },
+            },
+        )
         self._hook("on_checkpoint", self.step, self.run.last)
 
     def broken_env(self, problem: str, snapshot: Snapshot) -> HelmsmanError:
-        """Checkpoint the last good state (``snapshot`` without the broken env) and say what broke."""
+        """Checkpoint the last good state (``snapshot`` without the broken env) and say what
+        broke."""
         self.checkpoint(*snapshot())
         return HelmsmanError(
             f"{problem} in {self.cfg.env}; stopped after writing a checkpoint of the last good "
@@ -283,18 +324,33 @@ class Session:
         )
 
     def finish(self, snapshot: Snapshot) -> None:
-        """The checkpoint at the end of the session (the run's end, ``stop_at`` or a stop request)."""
+        """The checkpoint at the end of the session (the run's end, ``stop_at`` or a stop
+        request)."""
         self.checkpoint(*snapshot())
 
     def result(self) -> TrainResult:
-        return TrainResult(self.run.path, self.policy.eval(), self.step,
-                           self.interrupted or self.step < self.cfg.steps, self.last_eval, self.stopped_by)
+        return TrainResult(
+            self.run.path,
+            self.policy.eval(),
+            self.step,
+            self.interrupted or self.step < self.cfg.steps,
+            self.last_eval,
+            self.stopped_by,
+        )
 
     def policy_payload(self) -> dict[str, Any]:
-        """What a checkpoint needs to rebuild the policy without an env: config, sizes, bounds, weights."""
+        """What a checkpoint needs to rebuild the policy without an env: config, sizes, bounds,
+        weights."""
         obs_dim, action_dim = self.dims
-        return {"algo": self.name, "env_id": self.cfg.env, "config": asdict(self.cfg), "obs_dim": obs_dim,
-                "action_dim": action_dim, **self.spaces, "actor": self.policy.state_dict()}
+        return {
+            "algo": self.name,
+            "env_id": self.cfg.env,
+            "config": asdict(self.cfg),
+            "obs_dim": obs_dim,
+            "action_dim": action_dim,
+            **self.spaces,
+            "actor": self.policy.state_dict(),
+        }
 
     # -- internals ------------------------------------------------------------------------------
     def _log(self, metrics: dict[str, float]) -> None:
@@ -322,12 +378,18 @@ class Session:
         except OSError as exc:
             kept = "the previous one is intact" if existed else "no earlier one exists"
             raise HelmsmanError(
-                f"could not write the checkpoint {path} ({exc.strerror or exc or type(exc).__name__}); {kept}. "
-                f"Free disk space or raise the file-size limit, then resume with 'helmsman train --resume {self.run.path}'."
+                f"could not write the checkpoint {path} "
+                f"({exc.strerror or exc or type(exc).__name__}); {kept}. "
+                "Free disk space or raise the file-size limit, then resume with 'helmsman train "
+                f"--resume {self.run.path}'."
             ) from None
 
     def _due(self, what: str) -> bool:
-        every = {"log": self.cfg.log_every, "eval": self.cfg.eval_every, "checkpoint": self.cfg.checkpoint_every}[what]
+        every = {
+            "log": self.cfg.log_every,
+            "eval": self.cfg.eval_every,
+            "checkpoint": self.cfg.checkpoint_every,
+        }[what]
         return self.step // every > self.marks[what] // every
 
     def _check_parameters(self) -> None:
@@ -335,8 +397,11 @@ class Session:
             raise self._diverged("its parameters became NaN or inf")
 
     def _diverged(self, what: str) -> HelmsmanError:
-        kept = (f"the last checkpoint ({self.run.last}) is intact" if self.run.last.exists()
-                else "no checkpoint was written yet")
+        kept = (
+            f"the last checkpoint ({self.run.last}) is intact"
+            if self.run.last.exists()
+            else "no checkpoint was written yet"
+        )
         return HelmsmanError(
             f"{self.label} diverged by env step {self.step:,} on {self.cfg.env}: {what}; {kept}. "
             "Lower the learning rates (or scale the rewards), then train again."
@@ -388,7 +453,9 @@ class Progress:
     INTERVAL = 0.2
     """Seconds between the bar's moves between log rows (it redraws four times a second)."""
 
-    def __init__(self, total: int, start: int, enabled: bool, description: str, console: Any = None) -> None:
+    def __init__(
+        self, total: int, start: int, enabled: bool, description: str, console: Any = None
+    ) -> None:
         self._bar = None
         self.total = total
         if not enabled:
@@ -398,22 +465,41 @@ class Progress:
         from rich.table import Column
 
         self._bar = RichProgress(
-            TextColumn("[bold]{task.description}", table_column=Column(no_wrap=True, overflow="ellipsis", max_width=20)),
+            TextColumn(
+                "[bold]{task.description}",
+                table_column=Column(no_wrap=True, overflow="ellipsis", max_width=20),
+            ),
             BarColumn(bar_width=None),  # the one column that shrinks to fit
-            TextColumn("{task.fields[status]}", table_column=Column(no_wrap=True, min_width=40, justify="right")),
+            TextColumn(
+                "{task.fields[status]}",
+                table_column=Column(no_wrap=True, min_width=40, justify="right"),
+            ),
             TimeRemainingColumn(compact=True, elapsed_when_finished=True),
-            refresh_per_second=4, console=console,
+            refresh_per_second=4,
+            console=console,
         )
-        self._task = self._bar.add_task(description, total=total, completed=start, status=self._status(start, 0.0, None, None))
+        self._task = self._bar.add_task(
+            description, total=total, completed=start, status=self._status(start, 0.0, None, None)
+        )
         self._bar.start()
 
-    def update(self, step: int, sps: float, recent_return: float | None, eval_return: float | None = None) -> None:
+    def update(
+        self, step: int, sps: float, recent_return: float | None, eval_return: float | None = None
+    ) -> None:
         if self._bar is not None:
-            self._bar.update(self._task, completed=step, status=self._status(step, sps, recent_return, eval_return))
+            self._bar.update(
+                self._task,
+                completed=step,
+                status=self._status(step, sps, recent_return, eval_return),
+            )
 
-    def _status(self, step: int, sps: float, recent_return: float | None, eval_return: float | None) -> str:
-        return (f"{step:,}/{self.total:,} {sps:,.0f}/s ret {_short(recent_return)} "
-                f"eval {_short(eval_return)}")
+    def _status(
+        self, step: int, sps: float, recent_return: float | None, eval_return: float | None
+    ) -> str:
+        return (
+            f"{step:,}/{self.total:,} {sps:,.0f}/s ret {_short(recent_return)} "
+            f"eval {_short(eval_return)}"
+        )
 
     def close(self) -> None:
         if self._bar is not None:
@@ -443,13 +529,18 @@ def set_rng_state(state: dict) -> None:
 
 
 def resolve_device(name: str) -> torch.device:
-    """``'auto'`` (CUDA when available), ``'cpu'``, ``'cuda'`` or ``'cuda:N'``, with clear errors."""
+    """``'auto'`` (CUDA when available), ``'cpu'``, ``'cuda'`` or ``'cuda:N'``, with clear
+    errors."""
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     try:
         device = torch.device(name)
     except RuntimeError:
-        raise HelmsmanError(f"unknown device {name!r}; use 'auto', 'cpu', 'cuda' or 'cuda:N'.") from None
+        raise HelmsmanError(
+            f"unknown device {name!r}; use 'auto', 'cpu', 'cuda' or 'cuda:N'."
+        ) from None
     if device.type == "cuda" and not torch.cuda.is_available():
-        raise HelmsmanError(f"device {name!r} was asked for but this torch sees no CUDA GPU; use --device cpu.")
+        raise HelmsmanError(
+            f"device {name!r} was asked for but this torch sees no CUDA GPU; use --device cpu."
+        )
     return device
