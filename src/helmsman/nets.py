@@ -39,7 +39,7 @@ class MLP(nn.Sequential):
     the functions they call (``F.linear``, ``torch.tanh``, ``torch.relu``), so the same kernels give
     the same numbers (and gradients) without a module call per layer: at a batch of one
     observation, the on-policy loop's case at every env step, those calls cost more than the
-    arithmetic (about 40% of a 64-64 network's forward). Other layers are called as modules; the
+    arithmetic (benchmarks/RESULTS.md measures it). Other layers are called as modules; the
     ``state_dict`` and indexing are a Sequential's."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

@@ -68,7 +68,7 @@ class OnPolicyConfig(RunSettings):
     gsde: bool = False
     """Generalized state-dependent exploration (Raffin et al. 2022; Gaussian only): noise z(s) @ theta with the trunk's features z and a noise matrix theta held for gsde_sample_freq steps."""
     gsde_sample_freq: int = 4
-    """gSDE: env steps between fresh noise matrices (-1: one per rollout, SB3's default for PPO). 4 as in the RL Zoo's gSDE recipes: with one matrix per rollout PPO + gSDE ended 73% below plain PPO on Reacher-v5, with 4 within 2% (benchmarks/RESULTS.md)."""
+    """gSDE: env steps between fresh noise matrices (-1: one per rollout, SB3's default for PPO). 4 as in the RL Zoo's gSDE recipes, which learnt where one matrix per rollout fell far below plain PPO (benchmarks/RESULTS.md, gSDE on Reacher-v5)."""
     norm_obs: bool = False
     """Running observation normalization (saved in checkpoints, applied by the loaded policy)."""
     norm_reward: bool = False
