@@ -33,8 +33,8 @@ from benchmarks.common import interleave, median, run_main
 from benchmarks.update_rate import fresh_update
 from helmsman.buffers import ReplayBuffer
 from helmsman.errors import HelmsmanError
-from helmsman.nets import autocast
 from helmsman.offpolicy import compiled_update
+from helmsman.precision import autocast
 
 MODES = ("eager", "compile", "compile-breaks", "compile-cpp", "compile-ca")
 

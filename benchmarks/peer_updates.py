@@ -23,8 +23,8 @@ from benchmarks.common import interleave, machine, median, run_main
 from benchmarks.sample_efficiency import Job, helmsman_config, sb3_model
 from helmsman.buffers import ReplayBuffer
 from helmsman.envs import make_env
-from helmsman.nets import autocast
 from helmsman.offpolicy import compiled_update
+from helmsman.precision import autocast
 
 ENV = "HalfCheetah-v5"
 

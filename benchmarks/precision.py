@@ -23,7 +23,7 @@ from helmsman.algos import get
 from helmsman.buffers import ReplayBuffer
 from helmsman.checkpoints import load_checkpoint
 from helmsman.metrics import read_metrics
-from helmsman.nets import autocast
+from helmsman.precision import autocast
 from helmsman.report import markdown_table
 from helmsman.runs import RunDir
 from helmsman.sweep import parse_seeds

@@ -25,8 +25,8 @@ import tyro
 from benchmarks.common import interleave, median, run_main
 from helmsman.algos import get
 from helmsman.buffers import ReplayBuffer
-from helmsman.nets import autocast
 from helmsman.offpolicy import OffPolicyAlgorithm
+from helmsman.precision import autocast
 
 
 @dataclass(frozen=True)

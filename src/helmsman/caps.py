@@ -18,16 +18,22 @@ The scale ``c`` makes a lambda mean the same on every env:
   term pulls each action with ``||dQ/da||`` per sample and a distance with 1, so lambda is the
   smoothness pull relative to the Q term's mean pull: ``lambda = 1`` weighs them alike on any
   reward scale, and a constant offset in Q (an alive bonus) does not count. A fixed lambda does
-  not transfer: Q's slope in the action is 7x smaller on a trained Reacher than on Pendulum, and the
-  weight that smoothed Pendulum froze Reacher's policy (benchmarks/RESULTS.md, "CAPS weights").
+  not transfer: Q's slope in the action differs several-fold between envs, and a weight that
+  smooths one env can freeze another's policy (benchmarks/RESULTS.md, "CAPS weights").
 - For PPO ``c = 1``: its loss is a normalized advantage, already on one scale on every env.
+
+Where it attaches: no off-policy algorithm mentions CAPS. The shared update machinery
+(:mod:`helmsman.update`) attaches a :class:`Caps` once, at build, from the config and the action
+the actor deploys, and adds its terms where every Q-valued actor loss is formed
+(:func:`helmsman.update.q_actor_loss`), measuring ``E ||dQ/da||`` there; PPO adds them to its own
+loss with :func:`with_caps`.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import ClassVar, NamedTuple
 
 import torch
 from torch import nn
@@ -38,39 +44,28 @@ from helmsman.normalize import EPS, ObsNormalizer
 # The weight --caps gives each term where an algorithm's config does not say otherwise
 # (``CapsSettings.caps_default``): a unit weight on each distance (the gradient of a Euclidean
 # distance has unit norm, so lambda = 1 trades a unit of actor loss per sample against a unit of
-# action distance). The off-policy actors, whose losses are Q-values, take the smoothness study's
-# weight relative to Q's slope instead (benchmarks/RESULTS.md, "CAPS weights relative to Q's
-# slope" and the smoothness study's CAPS grids). The perturbation is 0.05 observation units.
+# action distance). The perturbation is 0.05 observation units.
 DEFAULT_TEMPORAL = 1.0
 DEFAULT_SPATIAL = 1.0
 DEFAULT_SIGMA = 0.05
 DETERMINISTIC_ACTOR_WEIGHT = 0.3
 """--caps's weight for TD3/DDPG's deterministic actor, relative to E||dQ/da||: the mildest weight
-of the smoothness study's grid that removes Pendulum's bang-bang chatter (second-half jerk 0.458 ->
-0.065, at -9.5% +- 9.3 of the return; no weight is within 5% there), +10% and smoother on Reacher;
-on the locomotion envs it smooths at a cost: HalfCheetah -23% +- 7 with 42% less jerk, Hopper -31%
-+- 37 with 63% less (3 seeds each; benchmarks/RESULTS.md)."""
+of the smoothness study's grid that removes Pendulum's bang-bang chatter; on the locomotion envs
+it smooths at a cost in return (benchmarks/RESULTS.md, "CAPS weights relative to Q's slope" and
+the smoothness study)."""
 MAX_ENTROPY_ACTOR_WEIGHT = 0.3
-"""--caps's weight for the squashed-Gaussian actors of SAC, CrossQ and TQC, relative to E||dQ/da||:
--1.1% and smoother on Pendulum, -1.4% and smoother on Reacher (1 lost 8.8%), -9.5% +- 54 with 56%
-less jerk on Hopper, and -5.5% +- 6.6 with 23% less jerk on HalfCheetah, where 0.1 lost more
-(-10.2%) and smoothed less. The earlier default, 1, is Pendulum's best (the least jerk within 5%:
--3.3% over the second half) but kept HalfCheetah from learning its gait (56 +- 555 against 5,279;
-its deterministic mean stood still, jerk under 1e-3, for the first 40k steps of seeds 1-2 and at
-times after). All 3 seeds (benchmarks/RESULTS.md)."""
+"""--caps's weight for the squashed-Gaussian actors of SAC, CrossQ and TQC, relative to
+E||dQ/da||: the weight of the smoothness study's grid that smoothed every env within a few percent
+of the return; the earlier default, 1, kept HalfCheetah from learning its gait
+(benchmarks/RESULTS.md, the smoothness study's CAPS grids)."""
 ADVANTAGE_ACTOR_WEIGHT = 0.1
 """--caps's weight for PPO, whose actor loss is a normalized advantage (absolute, not relative to a
-slope): on HalfCheetah 0.1 cut the jerk by 34% while PPO learnt its gait (5,016 +- 249 against
-plain PPO's 1,900), where 0.3 and the earlier default, 1, held the mean action still from the
-first evaluation on every seed (return -147 and -130; jerk 3e-4 and 2e-5). 1 cost Pendulum 33.4%,
-where 0.1 is -8.6% with 29% less jerk; on Reacher 0.1 is -4.5% and 1 -6.7%; on Hopper 0.1 is -30%
-+- 20 with 81% less jerk; all 3 seeds (benchmarks/RESULTS.md). The Q-value actors' distance pull
-is weighed against ``E ||dQ/da||``; PPO's per-sample policy gradient on the mean is mostly noise
-that averages out, while the distance's pull is consistent, so an absolute weight of 1 dominates
-it."""
+slope): PPO's per-sample policy gradient on the mean is mostly noise that averages out, while the
+distance's pull is consistent, so a larger absolute weight dominates it and holds the mean action
+still (benchmarks/RESULTS.md, the smoothness study's PPO grid)."""
 Q_SLOPE = "train/caps_q_slope"
-"""The metric an actor loss reports under CAPS for a Q-valued actor: ``E ||dQ/da||`` on the
-``[-1, 1]`` action scale, the scale ``c`` of its CAPS terms."""
+"""The metric a Q-valued actor's loss reports under CAPS: ``E ||dQ/da||`` on the ``[-1, 1]``
+action scale, the scale ``c`` of its CAPS terms."""
 
 
 @dataclass(frozen=True)
@@ -117,6 +112,22 @@ class CapsSettings(RunSettings):
         return found
 
 
+class CapsTerms(NamedTuple):
+    """CAPS's term of an actor loss and its distances (a distance is ``None`` where its weight is
+    0, and so not computed)."""
+
+    loss: torch.Tensor
+    """``scale (lambda_T L_T + lambda_S L_S)``, a 0-d tensor to add to the actor loss."""
+    temporal: torch.Tensor | None
+    """``L_T``, the mean distance of consecutive actions, unweighted and detached."""
+    spatial: torch.Tensor | None
+    """``L_S``, the mean distance of actions at perturbed states, unweighted and detached."""
+
+    def metrics(self) -> dict[str, torch.Tensor]:
+        found = (("train/caps_temporal", self.temporal), ("train/caps_spatial", self.spatial))
+        return {name: value for name, value in found if value is not None}
+
+
 def caps_loss(
     policy: Callable[[torch.Tensor], torch.Tensor],
     obs: torch.Tensor,
@@ -125,9 +136,8 @@ def caps_loss(
     sigma: float | torch.Tensor | None = None,
     generator: torch.Generator | None = None,
     scale: float | torch.Tensor = 1.0,
-) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """``scale (lambda_T L_T + lambda_S L_S)`` (a 0-d tensor to add to the actor loss) and its
-    metrics, ``train/caps_temporal`` and ``train/caps_spatial``: the mean distances, unweighted.
+) -> CapsTerms:
+    """``scale (lambda_T L_T + lambda_S L_S)`` and the mean distances, unweighted.
 
     ``policy(obs: [B', obs_dim]) -> [B', A]`` is the deterministic action on ``[-1, 1]``, with
     gradient; ``obs, next_obs: [B, obs_dim]`` as the policy takes them. ``sigma`` overrides
@@ -139,7 +149,7 @@ def caps_loss(
     """
     lambda_t, lambda_s = cfg.caps_weights()
     if lambda_t <= 0 and lambda_s <= 0:
-        return torch.zeros((), device=obs.device), {}
+        return CapsTerms(torch.zeros((), device=obs.device), None, None)
     inputs = [obs]
     if lambda_t > 0:
         inputs.append(next_obs)
@@ -148,14 +158,14 @@ def caps_loss(
         inputs.append(obs + noise * (cfg.caps_sigma if sigma is None else sigma))
     action, *others = policy(torch.cat(inputs)).split(obs.shape[0])
     loss = torch.zeros((), device=obs.device)
-    info: dict[str, torch.Tensor] = {}
+    distances: dict[str, torch.Tensor] = {}
     for name, weight in (("temporal", lambda_t), ("spatial", lambda_s)):
         if weight > 0:
             # The norm's gradient at a zero distance is 0 (no NaN), so identical states are harmless.
             distance = torch.linalg.vector_norm(action - others.pop(0), dim=-1).mean()
             loss = loss + (weight * scale) * distance
-            info[f"train/caps_{name}"] = distance.detach()
-    return loss, info
+            distances[name] = distance.detach()
+    return CapsTerms(loss, distances.get("temporal"), distances.get("spatial"))
 
 
 def q_and_slope(q_value: Callable[[torch.Tensor], torch.Tensor], action: torch.Tensor
@@ -171,16 +181,6 @@ def q_and_slope(q_value: Callable[[torch.Tensor], torch.Tensor], action: torch.T
     return q, torch.linalg.vector_norm(slope.detach(), dim=-1).mean()
 
 
-def actor_q(q_value: Callable[[torch.Tensor], torch.Tensor], action: torch.Tensor, q_slope: bool
-            ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """``q_value(action)`` for an actor loss, and its metrics: with ``q_slope``,
-    ``{Q_SLOPE: E ||dQ/da||}`` from the same forward (:func:`q_and_slope`), else none."""
-    if not q_slope:
-        return q_value(action), {}
-    q, slope = q_and_slope(q_value, action)
-    return q, {Q_SLOPE: slope}
-
-
 def caps_sigma(cfg: CapsSettings, obs_norm: nn.Module | None = None) -> float | torch.Tensor:
     """``caps_sigma`` (raw observation units, for every algorithm) on the observations a policy
     sees: behind an enabled :class:`~helmsman.normalize.ObsNormalizer` the same raw perturbation
@@ -188,6 +188,38 @@ def caps_sigma(cfg: CapsSettings, obs_norm: nn.Module | None = None) -> float | 
     if not isinstance(obs_norm, ObsNormalizer) or not obs_norm.enabled:
         return cfg.caps_sigma
     return (cfg.caps_sigma / torch.sqrt(obs_norm.var + EPS)).to(torch.float32)
+
+
+@dataclass(frozen=True)
+class Caps:
+    """CAPS attached to one actor: its settings, the deterministic action it regularizes
+    (``policy(obs: [B, obs_dim]) -> [B, A]`` on ``[-1, 1]``, with gradient) and the actor's
+    observation normalizer (for :func:`caps_sigma`). Made once, by :meth:`attach`, where an
+    algorithm's update is built; the actor loss then calls :meth:`terms`."""
+
+    settings: CapsSettings
+    policy: Callable[[torch.Tensor], torch.Tensor]
+    obs_norm: nn.Module | None = None
+
+    @classmethod
+    def attach(cls, cfg: object, policy: Callable[[torch.Tensor], torch.Tensor],
+               obs_norm: nn.Module | None = None) -> Caps | None:
+        """CAPS for ``cfg``'s weights, or ``None`` where they are 0 (or the config has no CAPS
+        fields): then it costs nothing, not even the slope of Q."""
+        if not isinstance(cfg, CapsSettings) or not cfg.caps_active:
+            return None
+        return cls(cfg, policy, obs_norm)
+
+    @property
+    def relative(self) -> bool:
+        """Whether the weights scale by ``E ||dQ/da||`` (a Q-valued actor's loss measures it)."""
+        return self.settings.caps_relative
+
+    def terms(self, obs: torch.Tensor, next_obs: torch.Tensor,
+              scale: float | torch.Tensor = 1.0) -> CapsTerms:
+        """:func:`caps_loss` of the attached policy at ``obs`` and ``next_obs`` (as it sees them)."""
+        sigma = caps_sigma(self.settings, self.obs_norm)
+        return caps_loss(self.policy, obs, next_obs, self.settings, sigma, scale=scale)
 
 
 def with_caps(
@@ -198,16 +230,14 @@ def with_caps(
     cfg: CapsSettings,
     obs_norm: nn.Module | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """An actor's ``(loss, info)`` with the CAPS term added and its metrics merged in; returned
-    unchanged when CAPS is off. (``info``'s own loss entries stay those without CAPS.) ``obs_norm``
-    is the actor's observation normalizer, when ``obs`` went through it (see :func:`caps_sigma`).
-    Under ``cfg.caps_relative`` the weights scale by ``info``'s :data:`Q_SLOPE`, which the actor
-    loss reports when asked (its ``q_slope`` argument, from :func:`q_and_slope`)."""
-    if not cfg.caps_active:
+    """A loss that is not a Q-value (PPO's) as ``(loss, info)``, with CAPS's term added at its
+    absolute weights and its metrics merged in; returned unchanged when CAPS is off. ``obs_norm``
+    is the actor's observation normalizer, when ``obs`` went through it (see :func:`caps_sigma`)."""
+    caps = Caps.attach(cfg, policy, obs_norm)
+    if caps is None:
         return loss_info
+    if caps.relative:
+        raise ValueError("with_caps: a Q-valued actor's CAPS is added by helmsman.update.q_actor_loss")
     loss, info = loss_info
-    if cfg.caps_relative and Q_SLOPE not in info:
-        raise ValueError(f"with_caps: a Q-valued actor's loss must report {Q_SLOPE!r} (q_and_slope) under CAPS")
-    scale = info[Q_SLOPE] if cfg.caps_relative else 1.0
-    extra, extra_info = caps_loss(policy, obs, next_obs, cfg, caps_sigma(cfg, obs_norm), scale=scale)
-    return loss + extra, {**info, **extra_info}
+    terms = caps.terms(obs, next_obs)
+    return loss + terms.loss, {**info, **terms.metrics()}

@@ -1,8 +1,10 @@
-"""The maximum-entropy family (SAC, CrossQ, TQC): their shared config fields and losses.
+"""The maximum-entropy family (SAC, CrossQ, TQC): their shared config fields, losses and update.
 
 All three train a squashed-Gaussian actor (SAC also a Beta one) by the pathwise gradient of
 ``E[alpha log pi(a|s) - Q(s, a)]`` and learn the temperature ``alpha`` on ``log alpha`` towards a
-target entropy (Haarnoja et al. 2018, arXiv 1812.05905); they differ in their critics.
+target entropy (Haarnoja et al. 2018, arXiv 1812.05905); they differ in their critics, and so
+state their update as :class:`MaxEntropyUpdate` with their own critic loss, Q estimate, delay
+and target update.
 """
 
 from __future__ import annotations
@@ -10,17 +12,26 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import ClassVar, NamedTuple
 
 import torch
 from torch import nn
 
 from helmsman.buffers import Batch
-from helmsman.caps import MAX_ENTROPY_ACTOR_WEIGHT, CapsSettings, actor_q
+from helmsman.caps import MAX_ENTROPY_ACTOR_WEIGHT, CapsSettings
 from helmsman.distributions import Beta
-from helmsman.nets import GradientStep, Optimizers, make_adam, optimizer_step
 from helmsman.noise import NoiseBank, NoiseSettings
 from helmsman.offpolicy import OffPolicyConfig
+from helmsman.optim import Optimizers, make_adam
+from helmsman.update import (
+    CriticLoss,
+    Metrics,
+    QObjective,
+    Steps,
+    Temperature,
+    UpdateDefinition,
+    metrics,
+)
 
 
 @dataclass(frozen=True)
@@ -48,6 +59,11 @@ class MaxEntropyConfig(CapsSettings, NoiseSettings, OffPolicyConfig):
     target_entropy: float | None = None
     """Entropy target of the learned temperature (default: -dim(A))."""
 
+    @property
+    def learns_alpha(self) -> bool:
+        """Whether the temperature is learned (no fixed ``alpha`` given)."""
+        return self.alpha is None
+
     def checks(self) -> list[tuple[bool, str]]:
         return super().checks() + [
             (min(self.actor_lr, self.critic_lr, self.alpha_lr) > 0, "learning rates must be positive"),
@@ -59,17 +75,18 @@ class MaxEntropyConfig(CapsSettings, NoiseSettings, OffPolicyConfig):
 
 def log_alpha_parameter(cfg: MaxEntropyConfig) -> nn.Parameter:
     """``log alpha`` at the initial (or fixed) temperature; trainable only when alpha is learned."""
-    init = cfg.init_alpha if cfg.alpha is None else cfg.alpha
-    return nn.Parameter(torch.tensor(math.log(init)), requires_grad=cfg.alpha is None)
+    init = cfg.init_alpha if cfg.learns_alpha else cfg.alpha
+    return nn.Parameter(torch.tensor(math.log(init)), requires_grad=cfg.learns_alpha)
 
 
-def max_entropy_optimizers(agent: nn.Module, cfg: MaxEntropyConfig, betas: tuple[float, float] = (0.9, 0.999)) -> Optimizers:
+def max_entropy_optimizers(agent: nn.Module, cfg: MaxEntropyConfig,
+                           betas: tuple[float, float] = (0.9, 0.999)) -> Optimizers:
     """Adam for ``agent.actor``, ``agent.critic`` and (when alpha is learned) ``agent.log_alpha``,
     at ``cfg.actor_lr``, ``cfg.critic_lr`` and ``cfg.alpha_lr``."""
     return Optimizers(
         actor=make_adam(agent.actor.parameters(), cfg.actor_lr, betas=betas),
         critic=make_adam(agent.critic.parameters(), cfg.critic_lr, betas=betas),
-        alpha=make_adam([agent.log_alpha], cfg.alpha_lr, betas=betas) if cfg.alpha is None else None,
+        alpha=make_adam([agent.log_alpha], cfg.alpha_lr, betas=betas) if cfg.learns_alpha else None,
     )
 
 
@@ -105,91 +122,112 @@ def beta_sample(actor: nn.Module, obs: torch.Tensor, noise: NoiseBank) -> torch.
 
 
 # -- losses ---------------------------------------------------------------------------------------
-def actor_loss(
-    actor: nn.Module, obs: torch.Tensor, alpha: torch.Tensor, q_value: Callable[[torch.Tensor], torch.Tensor],
-    q_slope: bool = False,
-) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+class MaxEntropyStats(NamedTuple):
+    """What the actor objective measures of the policy at the batch's states (detached)."""
+
+    entropy: torch.Tensor
+    """``-E[log pi(a|s)]`` of the drawn actions: the temperature loss reads it."""
+    saturation: torch.Tensor
+    """Share of action components within 1% of the range from a bound (``[-1, 1]`` units)."""
+    log_std_mean: torch.Tensor
+    """The Gaussian's mean log-std, or the log of the Beta action's standard deviation."""
+    u_abs_mean: torch.Tensor | None = None
+    """The Gaussian's mean ``|u|`` before tanh (``None`` for a Beta actor)."""
+    concentration_max: torch.Tensor | None = None
+    """The Beta's largest concentration (``None`` for a Gaussian actor)."""
+
+    def metrics(self) -> Metrics:
+        found = {"train/entropy": self.entropy, "train/saturation": self.saturation,
+                 "train/log_std_mean": self.log_std_mean}
+        if self.concentration_max is not None:
+            found["train/concentration_max"] = self.concentration_max
+        if self.u_abs_mean is not None:
+            found["train/u_abs_mean"] = self.u_abs_mean
+        return found
+
+
+def actor_objective(actor: nn.Module, obs: torch.Tensor, alpha: torch.Tensor,
+                    q_value: Callable[[torch.Tensor], torch.Tensor]) -> QObjective:
     """``E[alpha log pi(a|s) - Q(s, a)]`` with ``a`` reparameterized from the squashed-Gaussian
-    ``actor`` (or, through the implicit reparameterization gradient, from a Beta actor); returns
-    the loss and its metrics, ``train/entropy = -E[log pi]`` among them (the temperature loss reads
-    it). ``train/log_std_mean`` is the Gaussian's log-std, or the log of the Beta action's standard
-    deviation.
+    ``actor`` (or, through the implicit reparameterization gradient, from a Beta actor), as the
+    parts :func:`helmsman.update.q_actor_loss` forms the loss from: the actions, ``q_value``,
+    the policy's statistics (:class:`MaxEntropyStats`), ``log pi`` and ``alpha``.
 
     ``q_value(action: [B, A]) -> [B]`` is the algorithm's estimate at ``obs`` (the ensemble's
     minimum for SAC and CrossQ, the mean of every quantile for TQC); it must read the critics'
-    parameters detached, so the actor loss leaves no gradient on them. With ``q_slope`` the
-    metrics also hold ``E ||dQ/da||`` at the drawn actions (``train/caps_q_slope``, the scale of
-    CAPS's terms, :func:`helmsman.caps.q_and_slope`); the loss is the same.
+    parameters detached, so the actor loss leaves no gradient on them.
     """
     dist = actor.dist(obs)
     latent, action, log_prob = dist.rsample_latent()  # log pi of the very u (or x) drawn: no atanh
-    q, info = actor_q(q_value, action, q_slope)
-    loss = (alpha * log_prob - q).mean()
     with torch.no_grad():
-        info.update({
-            "train/actor_loss": loss.detach(),
-            "train/entropy": -log_prob.mean(),
-            # share of action components within 1% of the range from a bound ([-1, 1] units)
-            "train/saturation": (action.abs() > 0.98).float().mean(),
-        })
+        entropy, saturation = -log_prob.mean(), (action.abs() > 0.98).float().mean()
         if isinstance(dist, Beta):
-            info["train/log_std_mean"] = dist.log_std.mean()
-            info["train/concentration_max"] = torch.maximum(dist.alpha, dist.beta).max()
+            stats = MaxEntropyStats(entropy, saturation, dist.log_std.mean(),
+                                    concentration_max=torch.maximum(dist.alpha, dist.beta).max())
         else:
-            info["train/log_std_mean"] = dist.base.log_std.mean()
-            info["train/u_abs_mean"] = latent.abs().mean()
-    return loss, info
+            stats = MaxEntropyStats(entropy, saturation, dist.base.log_std.mean(),
+                                    u_abs_mean=latent.abs().mean())
+    return QObjective(action, q_value, stats, log_prob, alpha)
 
 
-def alpha_loss(log_alpha: torch.Tensor, entropy: torch.Tensor, target_entropy: float) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+class TemperatureLoss(NamedTuple):
+    """The temperature's loss."""
+
+    loss: torch.Tensor
+
+    def metrics(self) -> Metrics:
+        return {"train/alpha_loss": self.loss}
+
+
+def alpha_loss(log_alpha: torch.Tensor, entropy: torch.Tensor, target_entropy: float) -> TemperatureLoss:
     """``-log alpha * E[log pi + target] = log alpha * (H - target)``: raises alpha while the
     entropy ``H`` (detached) is below target."""
-    loss = log_alpha * (entropy.detach() - target_entropy)
-    return loss, {"train/alpha_loss": loss.detach()}
+    return TemperatureLoss(log_alpha * (entropy.detach() - target_entropy))
 
 
-def temperature_step(log_alpha: torch.Tensor, opt: Optimizers, entropy: torch.Tensor, target_entropy: float,
-                     info: dict[str, torch.Tensor]) -> None:
-    """Step a learned temperature (``opt["alpha"]``, absent when alpha is fixed), adding its metrics."""
-    if "alpha" in opt:
-        loss, alpha_info = alpha_loss(log_alpha, entropy, target_entropy)
-        optimizer_step(opt["alpha"], loss)
-        info.update(alpha_info)
+def temperature_loss(temperature: Temperature, entropy: torch.Tensor,
+                     target_entropy: float) -> TemperatureLoss:
+    """:func:`alpha_loss` of the ``log alpha`` that ``temperature`` holds (the step's module)."""
+    return alpha_loss(temperature.log_alpha, entropy, target_entropy)
 
 
-Loss = Callable[..., tuple[torch.Tensor, dict[str, torch.Tensor]]]
+# -- the update -----------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class MaxEntropyUpdate:
+    """The update of SAC, CrossQ and TQC, stated once: a critic step on ``critic_loss(batch,
+    alpha)``; then, every ``policy_delay`` updates, an actor step on ``actor_objective(obs,
+    alpha)`` (:meth:`Steps.actor` forms its loss) and, where the temperature is learned, a
+    temperature step on the entropy the actor step measured; then ``target_update()`` (a Polyak
+    update, say). ``alpha`` is read once, before the critic step, and logged as ``train/alpha``."""
 
+    critic_loss: Callable[[Batch, torch.Tensor], CriticLoss]
+    actor_objective: Callable[[torch.Tensor, torch.Tensor], QObjective]
+    temperature: Temperature
+    target_entropy: float
+    learns_alpha: bool
+    policy_delay: int = 1
+    target_update: Callable[[], None] | None = None
 
-def traceable_update(agent: nn.Module, opt: Optimizers, cfg: MaxEntropyConfig, target_entropy: float,
-                     critic_loss: Loss, actor_loss: Loss, after: Callable[[], None] | None = None,
-                     policy_delay: int = 1) -> Callable:
-    """The update of SAC, CrossQ and TQC written for ``--compile``: ``critic_loss(batch, alpha)``
-    and ``actor_loss(obs, next_obs, alpha)`` (CAPS included) as the eager update computes them, each
-    stepped by a :class:`~helmsman.nets.GradientStep` (``torch.func`` gradients, Adam on the
-    optimizers' own state), then ``after()`` (a Polyak update, say). Dynamo
-    traces it as one graph instead of breaking at every ``zero_grad`` and ``backward``. The actor
-    and the temperature step when ``index % policy_delay == 0``. Returns ``step(batch, index)``."""
-    critic = GradientStep(agent.critic, dict(agent.critic.named_parameters()), critic_loss, opt["critic"])
-    actor = GradientStep(agent.actor, {k: v for k, v in agent.actor.named_parameters() if v.requires_grad},
-                         actor_loss, opt["actor"])
-    # log alpha alone in a module of its own: functional_call over the whole agent would walk
-    # modules whose train/eval flags the step has just set (CrossQ), where dynamo breaks the graph
-    holder = nn.Module()
-    holder.log_alpha = agent.log_alpha
-    temperature = (GradientStep(holder, {"log_alpha": agent.log_alpha},
-                                lambda entropy: alpha_loss(holder.log_alpha, entropy, target_entropy), opt["alpha"])
-                   if "alpha" in opt else None)
+    def __call__(self, steps: Steps, batch: Batch, index: int) -> Metrics:
+        alpha = self.temperature.log_alpha.detach().exp()
+        # CRITIC
+        critic = steps("critic", self.critic_loss, batch, alpha)
+        actor = temperature = None
+        if index % self.policy_delay == 0:
+            # ACTOR (CAPS joins where the shared machinery forms the loss)
+            actor = steps.actor(self.actor_objective, batch, batch.obs, alpha)
+            # TEMPERATURE (delayed with the actor, whose entropy it reads)
+            if self.learns_alpha:
+                temperature = steps("alpha", temperature_loss, self.temperature,
+                                    actor.stats.entropy, self.target_entropy)
+        # TARGET
+        if self.target_update is not None:
+            self.target_update()
+        return metrics(critic, actor, temperature, alpha=alpha)
 
-    def step(batch: Batch, index: int) -> dict[str, torch.Tensor]:
-        alpha = agent.log_alpha.detach().exp()
-        info = critic(batch, alpha)
-        if index % policy_delay == 0:
-            info.update(actor(batch.obs, batch.next_obs, alpha))
-            if temperature is not None:
-                info.update(temperature(info["train/entropy"]))
-        info["train/alpha"] = alpha
-        if after is not None:
-            after()
-        return info
-
-    return step
+    def definition(self, agent: nn.Module,
+                   policy: Callable[[torch.Tensor], torch.Tensor]) -> UpdateDefinition:
+        """This update of ``agent`` (its ``critic``, ``actor`` and ``log_alpha``), ``policy``
+        being the deterministic action CAPS regularizes."""
+        modules = {"critic": agent.critic, "actor": agent.actor, "alpha": self.temperature}
+        return UpdateDefinition(self, modules, policy, agent.actor.obs_norm)

@@ -27,6 +27,7 @@ import torch
 from torch import nn
 
 from helmsman.buffers import Batch, HerReplayBuffer, ReplayBuffer
+from helmsman.compile import compile_update
 from helmsman.config import RunSettings
 from helmsman.envs import (
     EnvRef,
@@ -38,9 +39,10 @@ from helmsman.envs import (
 )
 from helmsman.errors import HelmsmanError
 from helmsman.lifecycle import Session, TrainResult
-from helmsman.nets import PRECISIONS, autocast, compile_update, resolve_precision
 from helmsman.noise import GsdeNoise, NoiseBank, NoiseProcess, NoiseSettings, WhiteNoise, noise_seed
 from helmsman.normalize import ObsNormalizer
+from helmsman.precision import PRECISIONS, autocast, resolve_precision
+from helmsman.update import Metrics, UpdateDefinition
 
 
 @dataclass(frozen=True)
@@ -65,9 +67,9 @@ class OffPolicyConfig(RunSettings):
     state, losses, targets and log-probabilities) or auto (bf16 from 512-wide layers on hardware
     with bfloat16 units)."""
     compile: bool = False
-    """torch.compile each update (inductor; a C++ compiler on CPU; 15-65 s of compiling at the first
-    updates). SAC, TD3/DDPG, CrossQ and TQC compile one traceable update (1.25-1.75x eager; with
-    --precision bf16, 2.4-4x the peers' update); DQN-grid its eager one, whose graphs break at backward."""
+    """torch.compile each update (inductor; a C++ compiler on CPU; some seconds of compiling at the
+    first updates): the algorithm's one update definition with functional gradient steps, traced
+    as one graph (benchmarks/RESULTS.md, "torch.compile", has the speed-ups)."""
     norm_obs: bool = False
     """Normalize observations by their running mean and std (updated from every observation
     collected; the networks see normalized ones; the saved and exported policy normalizes raw
@@ -116,31 +118,42 @@ class OffPolicyAlgorithm:
 
     ``agent`` holds every network (its ``state_dict`` is checkpointed); ``policy`` is the module
     evaluated, saved as the run's policy and returned (it offers ``act`` and
-    ``deterministic_action``). ``explore(obs [N, obs_dim], step, noise) -> [N, A]`` (a row per env) and
-    ``random_action() -> [A]`` give actions on ``[-1, 1]``; ``noise.sample(like)`` is the env's
-    unit-variance exploration draws ``n_t``, a row per env (:mod:`helmsman.noise`; the loop resets each at its episode
-    start and checkpoints it), for an algorithm to scale. ``update(batch, index)`` takes one
-    gradient step (``index`` counts updates from 0, for delayed updates: an update reads it only
-    modulo its config's ``policy_delay``, which lets ``--compile`` pass that alone) and returns its
-    metrics as 0-d tensors.
+    ``deterministic_action``). ``explore(obs [N, obs_dim], step, noise) -> [N, A]`` (a row per
+    env) and ``random_action() -> [A]`` give actions on ``[-1, 1]``; ``noise.sample(like)`` is
+    the env's unit-variance exploration draws ``n_t``, a row per env (:mod:`helmsman.noise`; the
+    loop resets each at its episode start and checkpoints it), for an algorithm to scale.
+    ``update(batch, index)`` takes one gradient step (``index`` counts updates from 0, for
+    delayed updates: an update reads it only modulo its config's ``policy_delay``, which lets
+    ``--compile`` pass that alone) and returns its metrics as 0-d tensors.
     """
 
     agent: nn.Module
     policy: nn.Module
     optimizers: Any
     explore: Callable[[torch.Tensor, int, NoiseBank], torch.Tensor]
-    update: Callable[[Batch, int], dict[str, torch.Tensor]]
+    update: Callable[[Batch, int], Metrics]
     random_action: Callable[[], torch.Tensor] | None = None
-    traceable_update: Callable[[Batch, int], dict[str, torch.Tensor]] | None = None
-    """The same update written so that dynamo traces it whole (gradients by ``torch.func``, Adam
-    on the optimizers' own state: :class:`~helmsman.nets.Differentiable`, :class:`~helmsman.nets.AdamStep`);
-    ``--compile`` compiles it instead of ``update`` where an algorithm offers it."""
+    traceable_update: Callable[[Batch, int], Metrics] | None = None
+    """The same update with functional gradient steps (``torch.func`` gradients, Adam on the
+    optimizers' own state: :class:`~helmsman.update.FunctionalSteps`), which dynamo traces
+    whole; ``--compile`` compiles it instead of ``update`` where an algorithm offers it."""
+
+    @classmethod
+    def from_definition(cls, agent: nn.Module, policy: nn.Module, optimizers: Any,
+                        explore: Callable[[torch.Tensor, int, NoiseBank], torch.Tensor],
+                        definition: UpdateDefinition, cfg: OffPolicyConfig,
+                        random_action: Callable[[], torch.Tensor] | None = None) -> OffPolicyAlgorithm:
+        """The algorithm whose eager and traceable updates are both made from ``definition``."""
+        return cls(agent, policy, optimizers, explore, definition.update(optimizers, cfg),
+                   random_action, definition.update(optimizers, cfg, functional=True))
 
 
-def compiled_update(algo: OffPolicyAlgorithm, cfg: OffPolicyConfig, device: torch.device) -> Callable[[Batch, int], Any]:
+def compiled_update(algo: OffPolicyAlgorithm, cfg: OffPolicyConfig,
+                    device: torch.device) -> Callable[[Batch, int], Any]:
     """What ``--compile`` runs: the algorithm's traceable update where it has one, else its eager
     one, compiled with the update index taken modulo the config's policy delay (1 without one)."""
-    return compile_update(algo.traceable_update or algo.update, device, getattr(cfg, "policy_delay", 1))
+    update = algo.traceable_update or algo.update
+    return compile_update(update, device, getattr(cfg, "policy_delay", 1))
 
 
 def make_buffer(cfg: OffPolicyConfig, env: Any, obs_dim: int, action_dim: int, device: Any) -> ReplayBuffer:

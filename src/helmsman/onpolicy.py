@@ -28,11 +28,11 @@ from helmsman.nets import (
     GaussianActor,
     OnPolicyActor,
     mlp,
-    optimizer_step,
     orthogonal_init,
 )
 from helmsman.noise import gsde_warnings
 from helmsman.normalize import RewardScaler
+from helmsman.optim import optimizer_step
 from helmsman.returns import gae
 
 

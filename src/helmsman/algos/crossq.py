@@ -25,30 +25,22 @@ import torch
 from torch import nn
 
 from helmsman.buffers import Batch
-from helmsman.caps import with_caps
+from helmsman.compile import set_training
 from helmsman.maxent import (
     MaxEntropyConfig,
+    MaxEntropyUpdate,
     deterministic_unit,
     log_alpha_parameter,
     max_entropy_optimizers,
     squashed_sample,
     target_entropy_for,
-    temperature_step,
-    traceable_update,
 )
-from helmsman.maxent import actor_loss as max_entropy_actor_loss
-from helmsman.nets import (
-    BatchRenorm,
-    CriticEnsemble,
-    Optimizers,
-    RenormSettings,
-    SquashedGaussianActor,
-    optimizer_step,
-    set_training,
-)
+from helmsman.maxent import actor_objective as max_entropy_objective
+from helmsman.nets import BatchRenorm, CriticEnsemble, RenormSettings, SquashedGaussianActor
 from helmsman.noise import NoiseBank
 from helmsman.offpolicy import OffPolicyAlgorithm
 from helmsman.registry import AlgorithmSpec
+from helmsman.update import CriticLoss, QObjective, Temperature, UpdateDefinition
 
 
 @dataclass(frozen=True)
@@ -143,7 +135,7 @@ def joint_q(critic: CriticEnsemble, obs: torch.Tensor, action: torch.Tensor, nex
     return q, next_q.detach()
 
 
-def critic_loss(agent: CrossQAgent, batch: Batch, gamma: float, alpha: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+def critic_loss(agent: CrossQAgent, batch: Batch, gamma: float, alpha: torch.Tensor) -> CriticLoss:
     """Soft Bellman error summed over the ensemble, ``1/2 sum_i E[(Q_i - y)^2]``, no target network."""
     with torch.no_grad():
         set_training(agent.actor, False)  # a' from the running statistics, which this does not update
@@ -152,17 +144,16 @@ def critic_loss(agent: CrossQAgent, batch: Batch, gamma: float, alpha: torch.Ten
     # Truncated transitions bootstrap: only `terminated` zeroes the continuation.
     target = batch.reward + gamma * (1.0 - batch.terminated) * (next_q.min(0).values - alpha * next_log_prob)
     loss = 0.5 * (q - target).square().mean(1).sum()
-    return loss, {"train/critic_loss": loss.detach(), "train/q_mean": q.detach().mean()}
+    return CriticLoss(loss, q.detach().mean())
 
 
-def actor_loss(agent: CrossQAgent, obs: torch.Tensor, alpha: torch.Tensor,
-               q_slope: bool = False) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+def actor_objective(agent: CrossQAgent, obs: torch.Tensor, alpha: torch.Tensor) -> QObjective:
     """``E[alpha log pi(a|s) - min_i Q_i(s, a)]``: the actor in training mode, the critics in eval
     mode with detached parameters (no gradient, no statistics update on them)."""
     set_training(agent.actor, True)
     set_training(agent.critic, False)
-    return max_entropy_actor_loss(agent.actor, obs, alpha,
-                                  lambda action: agent.critic(obs, action, detach=True).min(0).values, q_slope)
+    return max_entropy_objective(agent.actor, obs, alpha,
+                                 lambda action: agent.critic(obs, action, detach=True).min(0).values)
 
 
 def caps_action(agent: CrossQAgent, obs: torch.Tensor) -> torch.Tensor:
@@ -173,49 +164,31 @@ def caps_action(agent: CrossQAgent, obs: torch.Tensor) -> torch.Tensor:
     return deterministic_unit(agent.actor, obs)
 
 
-def update(agent: CrossQAgent, opt: Optimizers, batch: Batch, cfg: CrossQConfig, target_entropy: float,
-           index: int) -> dict[str, torch.Tensor]:
-    """One critic step; the actor and temperature steps too when ``index % policy_delay == 0``."""
-    alpha = agent.log_alpha.detach().exp()
-
-    # CRITIC
-    loss_q, info = critic_loss(agent, batch, cfg.gamma, alpha)
-    optimizer_step(opt["critic"], loss_q)
-
-    if index % cfg.policy_delay == 0:
-        # ACTOR (delayed; with CAPS's smoothness terms when they are on)
-        loss_pi, actor_info = with_caps(actor_loss(agent, batch.obs, alpha, cfg.caps_active), lambda o: caps_action(agent, o),
-                                        batch.obs, batch.next_obs, cfg, agent.actor.obs_norm)
-        optimizer_step(opt["actor"], loss_pi)
-        info.update(actor_info)
-        # TEMPERATURE (delayed with the actor, whose entropy it reads)
-        temperature_step(agent.log_alpha, opt, actor_info["train/entropy"], target_entropy, info)
-    info["train/alpha"] = alpha
-    return info
+# -- the update -----------------------------------------------------------------------------------
+def definition(agent: CrossQAgent, cfg: CrossQConfig, target_entropy: float) -> UpdateDefinition:
+    """CrossQ's update: the maximum-entropy one, the actor and temperature steps once every
+    ``policy_delay`` critic steps, and no target networks to update. CAPS reads the actor in
+    eval mode (:func:`caps_action`)."""
+    return MaxEntropyUpdate(
+        critic_loss=lambda batch, alpha: critic_loss(agent, batch, cfg.gamma, alpha),
+        actor_objective=lambda obs, alpha: actor_objective(agent, obs, alpha),
+        temperature=Temperature(agent.log_alpha), target_entropy=target_entropy,
+        learns_alpha=cfg.learns_alpha, policy_delay=cfg.policy_delay,
+    ).definition(agent, policy=lambda obs: caps_action(agent, obs))
 
 
-# -- training -------------------------------------------------------------------------------------
 def build(cfg: CrossQConfig, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
           device: torch.device) -> OffPolicyAlgorithm:
     """The CrossQ agent, its optimizers and its acting and update steps, for the shared loop."""
     agent = CrossQAgent(obs_dim, action_dim, low, high, cfg).to(device)
-    betas = (cfg.adam_beta1, 0.999)
-    opt = max_entropy_optimizers(agent, cfg, betas=betas)
-    target_entropy = target_entropy_for(cfg, action_dim)
+    opt = max_entropy_optimizers(agent, cfg, betas=(cfg.adam_beta1, 0.999))
 
     def explore(obs: torch.Tensor, step: int, noise: NoiseBank) -> torch.Tensor:
         agent.actor.eval()  # one observation: the running statistics, as when evaluating
         return squashed_sample(agent.actor, obs, noise)
 
-    return OffPolicyAlgorithm(agent, agent.actor, opt, explore,
-                              lambda batch, index: update(agent, opt, batch, cfg, target_entropy, index),
-                              traceable_update=traceable_update(
-                                  agent, opt, cfg, target_entropy,
-                                  lambda batch, alpha: critic_loss(agent, batch, cfg.gamma, alpha),
-                                  lambda obs, next_obs, alpha: with_caps(
-                                      actor_loss(agent, obs, alpha, cfg.caps_active), lambda o: caps_action(agent, o),
-                                      obs, next_obs, cfg, agent.actor.obs_norm),
-                                  policy_delay=cfg.policy_delay))
+    update = definition(agent, cfg, target_entropy_for(cfg, action_dim))
+    return OffPolicyAlgorithm.from_definition(agent, agent.actor, opt, explore, update, cfg)
 
 
 SPEC = AlgorithmSpec(

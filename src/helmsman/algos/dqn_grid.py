@@ -17,7 +17,8 @@ buffer stays continuous); the index is recovered exactly from it.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from functools import partial
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -25,19 +26,12 @@ from torch import nn
 
 from helmsman.buffers import Batch
 from helmsman.errors import HelmsmanError
-from helmsman.nets import (
-    Optimizers,
-    make_adam,
-    mlp,
-    numpy_policy_call,
-    optimizer_step,
-    polyak_,
-    register_action_bounds,
-    to_bounds,
-)
+from helmsman.nets import mlp, numpy_policy_call, register_action_bounds, to_bounds
 from helmsman.noise import NoiseBank
 from helmsman.offpolicy import OffPolicyAlgorithm, OffPolicyConfig, tau_check
+from helmsman.optim import Optimizers, make_adam, polyak_
 from helmsman.registry import AlgorithmSpec
+from helmsman.update import Metrics, Steps, UpdateDefinition, metrics
 
 # Arithmetic rate assumed by the refusal message's time estimate: what two cores of this class
 # reach on large float32 matrix products (benchmarks/RESULTS.md measures what they reach at best).
@@ -186,7 +180,17 @@ class DQNAgent(nn.Module):
 
 
 # -- loss -----------------------------------------------------------------------------------------
-def q_loss(agent: DQNAgent, batch: Batch, cfg: DQNGridConfig) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+class QLoss(NamedTuple):
+    """The Q network's Huber loss and the mean of its estimates."""
+
+    loss: torch.Tensor
+    q_mean: torch.Tensor
+
+    def metrics(self) -> Metrics:
+        return {"train/q_loss": self.loss, "train/q_mean": self.q_mean}
+
+
+def q_loss(agent: DQNAgent, batch: Batch, cfg: DQNGridConfig) -> QLoss:
     """Huber loss between ``Q(s, a)`` and the (Double) DQN target."""
     with torch.no_grad():
         next_q_target = agent.target(batch.next_obs)  # [B, K^m]
@@ -196,7 +200,7 @@ def q_loss(agent: DQNAgent, batch: Batch, cfg: DQNGridConfig) -> tuple[torch.Ten
         target = batch.reward + cfg.gamma * (1.0 - batch.terminated) * next_q
     q = agent.policy(batch.obs).gather(1, agent.policy.index_of(batch.action).unsqueeze(1)).squeeze(1)
     loss = nn.functional.smooth_l1_loss(q, target)
-    return loss, {"train/q_loss": loss.detach(), "train/q_mean": q.detach().mean()}
+    return QLoss(loss, q.detach().mean())
 
 
 def epsilon_at(step: int, cfg: DQNGridConfig) -> float:
@@ -204,6 +208,14 @@ def epsilon_at(step: int, cfg: DQNGridConfig) -> float:
     span = max(1.0, cfg.exploration_fraction * cfg.steps)
     frac = min(1.0, max(0.0, step - cfg.learning_starts) / span)
     return cfg.epsilon_start + frac * (cfg.epsilon_end - cfg.epsilon_start)
+
+
+# -- the update -----------------------------------------------------------------------------------
+def update(agent: DQNAgent, cfg: DQNGridConfig, steps: Steps, batch: Batch, index: int) -> Metrics:
+    """One step of the Q network, then the Polyak step of its target."""
+    q = steps("q", q_loss, agent, batch, cfg)
+    polyak_(agent.target, agent.policy, cfg.tau)
+    return metrics(q)
 
 
 # -- training -------------------------------------------------------------------------------------
@@ -222,13 +234,9 @@ def build(cfg: DQNGridConfig, obs_dim: int, action_dim: int, low: np.ndarray, hi
         greedy = agent.policy.greedy(obs)  # [N, A]
         return torch.stack([random_action() if e else g for e, g in zip(explore_env, greedy, strict=True)])
 
-    def step_fn(batch: Batch, index: int) -> dict[str, torch.Tensor]:
-        loss, info = q_loss(agent, batch, cfg)
-        optimizer_step(opt["q"], loss)
-        polyak_(agent.target, agent.policy, cfg.tau)
-        return info
-
-    return OffPolicyAlgorithm(agent, agent.policy, opt, explore, step_fn, random_action)
+    definition = UpdateDefinition(partial(update, agent, cfg), {"q": agent.policy})
+    return OffPolicyAlgorithm.from_definition(agent, agent.policy, opt, explore, definition, cfg,
+                                              random_action)
 
 
 SPEC = AlgorithmSpec(

@@ -32,8 +32,8 @@ import torch
 from helmsman import onpolicy
 from helmsman.caps import ADVANTAGE_ACTOR_WEIGHT, CapsSettings, with_caps
 from helmsman.distributions import SquashedGaussian
-from helmsman.nets import Optimizers, make_adam, optimizer_step
 from helmsman.onpolicy import ActorCritic, OnPolicyConfig, RolloutBatch, policy_metrics
+from helmsman.optim import Optimizers, make_adam, optimizer_step
 from helmsman.registry import AlgorithmSpec
 
 

@@ -17,8 +17,8 @@ from typing import Any
 import torch
 
 from helmsman import onpolicy
-from helmsman.nets import Optimizers, make_adam, optimizer_step
 from helmsman.onpolicy import ActorCritic, OnPolicyConfig, RolloutBatch, policy_metrics
+from helmsman.optim import Optimizers, make_adam, optimizer_step
 from helmsman.registry import AlgorithmSpec
 from helmsman.returns import discounted_returns
 

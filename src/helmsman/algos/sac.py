@@ -34,31 +34,24 @@ import torch
 from torch import nn
 
 from helmsman.buffers import Batch
-from helmsman.caps import with_caps
 from helmsman.distributions import LOG_STD_MAX, LOG_STD_MIN
 from helmsman.maxent import (
     MaxEntropyConfig,
+    MaxEntropyUpdate,
     beta_sample,
     deterministic_unit,
     log_alpha_parameter,
     max_entropy_optimizers,
     squashed_sample,
     target_entropy_for,
-    temperature_step,
-    traceable_update,
 )
-from helmsman.maxent import actor_loss as max_entropy_actor_loss
-from helmsman.nets import (
-    BetaActor,
-    CriticEnsemble,
-    Optimizers,
-    SquashedGaussianActor,
-    optimizer_step,
-    polyak_,
-)
+from helmsman.maxent import actor_objective as max_entropy_objective
+from helmsman.nets import BetaActor, CriticEnsemble, SquashedGaussianActor
 from helmsman.noise import NoiseBank, gsde_warnings
 from helmsman.offpolicy import OffPolicyAlgorithm, tau_check
+from helmsman.optim import polyak_
 from helmsman.registry import AlgorithmSpec
+from helmsman.update import CriticLoss, QObjective, Temperature, UpdateDefinition
 
 
 @dataclass(frozen=True)
@@ -171,7 +164,7 @@ def gsde_sample(actor: SquashedGaussianActor, obs: torch.Tensor, noise: NoiseBan
 
 
 # -- losses ---------------------------------------------------------------------------------------
-def critic_loss(agent: SACAgent, batch: Batch, gamma: float, alpha: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+def critic_loss(agent: SACAgent, batch: Batch, gamma: float, alpha: torch.Tensor) -> CriticLoss:
     """Soft Bellman error summed over the ensemble, ``1/2 sum_i E[(Q_i - y)^2]``."""
     with torch.no_grad():
         next_action, next_log_prob = agent.actor.dist(batch.next_obs).rsample()
@@ -180,66 +173,41 @@ def critic_loss(agent: SACAgent, batch: Batch, gamma: float, alpha: torch.Tensor
         target = batch.reward + gamma * (1.0 - batch.terminated) * (next_q - alpha * next_log_prob)
     q = agent.critic(batch.obs, batch.action)  # [n, B]
     loss = 0.5 * (q - target).square().mean(1).sum()
-    return loss, {"train/critic_loss": loss.detach(), "train/q_mean": q.detach().mean()}
+    return CriticLoss(loss, q.detach().mean())
 
 
-def actor_loss(agent: SACAgent, obs: torch.Tensor, alpha: torch.Tensor,
-               q_slope: bool = False) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+def actor_objective(agent: SACAgent, obs: torch.Tensor, alpha: torch.Tensor) -> QObjective:
     """``E[alpha log pi(a|s) - min_i Q_i(s, a)]`` with ``a`` reparameterized."""
-    return max_entropy_actor_loss(agent.actor, obs, alpha,
-                                  lambda action: agent.critic(obs, action, detach=True).min(0).values, q_slope)
+    return max_entropy_objective(agent.actor, obs, alpha,
+                                 lambda action: agent.critic(obs, action, detach=True).min(0).values)
 
 
-def update(agent: SACAgent, opt: Optimizers, batch: Batch, cfg: SACConfig, target_entropy: float,
-           index: int = 0) -> dict[str, torch.Tensor]:
-    """One SAC gradient step on ``batch``; returns its metrics as 0-d tensors (no host sync).
-
-    The actor and the temperature step when ``index % policy_delay == 0`` (every time by default).
-    """
-    alpha = agent.log_alpha.detach().exp()
-
-    # CRITIC
-    loss_q, info = critic_loss(agent, batch, cfg.gamma, alpha)
-    optimizer_step(opt["critic"], loss_q)
-
-    if index % cfg.policy_delay == 0:
-        # ACTOR (with CAPS's smoothness terms when they are on)
-        loss_pi, actor_info = with_caps(actor_loss(agent, batch.obs, alpha, cfg.caps_active), lambda o: deterministic_unit(agent.actor, o),
-                                        batch.obs, batch.next_obs, cfg, agent.actor.obs_norm)
-        optimizer_step(opt["actor"], loss_pi)
-        info.update(actor_info)
-        # TEMPERATURE
-        temperature_step(agent.log_alpha, opt, actor_info["train/entropy"], target_entropy, info)
-    info["train/alpha"] = alpha
-
-    # TARGET: theta_targ <- theta_targ + tau * (theta - theta_targ)
-    polyak_(agent.critic_target, agent.critic, cfg.tau)
-    return info
+# -- the update -----------------------------------------------------------------------------------
+def definition(agent: SACAgent, cfg: SACConfig, target_entropy: float) -> UpdateDefinition:
+    """SAC's update: the maximum-entropy one (a critic step, then every ``policy_delay`` updates
+    an actor and a temperature step), then the Polyak step of the target critics,
+    ``theta_targ <- theta_targ + tau * (theta - theta_targ)``."""
+    return MaxEntropyUpdate(
+        critic_loss=lambda batch, alpha: critic_loss(agent, batch, cfg.gamma, alpha),
+        actor_objective=lambda obs, alpha: actor_objective(agent, obs, alpha),
+        temperature=Temperature(agent.log_alpha), target_entropy=target_entropy,
+        learns_alpha=cfg.learns_alpha, policy_delay=cfg.policy_delay,
+        target_update=lambda: polyak_(agent.critic_target, agent.critic, cfg.tau),
+    ).definition(agent, policy=lambda obs: deterministic_unit(agent.actor, obs))
 
 
-# -- training -------------------------------------------------------------------------------------
 def build(cfg: SACConfig, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
           device: torch.device) -> OffPolicyAlgorithm:
     """The SAC agent, its optimizers and its acting and update steps, for the shared loop."""
     agent = SACAgent(obs_dim, action_dim, low, high, cfg).to(device)
     opt = max_entropy_optimizers(agent, cfg)
-    target_entropy = target_entropy_for(cfg, action_dim)
-
     sample = beta_sample if cfg.dist == "beta" else gsde_sample if cfg.gsde else squashed_sample
 
     def explore(obs: torch.Tensor, step: int, noise: NoiseBank) -> torch.Tensor:
         return sample(agent.actor, obs, noise)
 
-    return OffPolicyAlgorithm(agent, agent.actor, opt, explore,
-                              lambda batch, index: update(agent, opt, batch, cfg, target_entropy, index),
-                              traceable_update=traceable_update(
-                                  agent, opt, cfg, target_entropy,
-                                  lambda batch, alpha: critic_loss(agent, batch, cfg.gamma, alpha),
-                                  lambda obs, next_obs, alpha: with_caps(
-                                      actor_loss(agent, obs, alpha, cfg.caps_active), lambda o: deterministic_unit(agent.actor, o),
-                                      obs, next_obs, cfg, agent.actor.obs_norm),
-                                  after=lambda: polyak_(agent.critic_target, agent.critic, cfg.tau),
-                                  policy_delay=cfg.policy_delay))
+    update = definition(agent, cfg, target_entropy_for(cfg, action_dim))
+    return OffPolicyAlgorithm.from_definition(agent, agent.actor, opt, explore, update, cfg)
 
 
 SPEC = AlgorithmSpec(

@@ -22,26 +22,28 @@ on the delayed actor steps.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from functools import partial
+from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
 import torch
 from torch import nn
 
 from helmsman.buffers import Batch
-from helmsman.caps import DETERMINISTIC_ACTOR_WEIGHT, CapsSettings, actor_q, with_caps
-from helmsman.nets import (
-    CriticEnsemble,
-    DeterministicActor,
-    GradientStep,
-    Optimizers,
-    make_adam,
-    optimizer_step,
-    polyak_,
-)
+from helmsman.caps import DETERMINISTIC_ACTOR_WEIGHT, CapsSettings
+from helmsman.nets import CriticEnsemble, DeterministicActor
 from helmsman.noise import NoiseBank, NoiseSettings
 from helmsman.offpolicy import OffPolicyAlgorithm, OffPolicyConfig, tau_check
+from helmsman.optim import Optimizers, make_adam, polyak_
 from helmsman.registry import AlgorithmSpec
+from helmsman.update import (
+    CriticLoss,
+    Metrics,
+    QObjective,
+    Steps,
+    UpdateDefinition,
+    metrics,
+)
 
 
 @dataclass(frozen=True)
@@ -137,7 +139,7 @@ def target_action(agent: TD3Agent, next_obs: torch.Tensor, cfg: TD3Config) -> to
     return action
 
 
-def critic_loss(agent: TD3Agent, batch: Batch, cfg: TD3Config) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+def critic_loss(agent: TD3Agent, batch: Batch, cfg: TD3Config) -> CriticLoss:
     """Bellman error summed over the ensemble, ``sum_i E[(Q_i - y)^2]``, against the min target."""
     with torch.no_grad():
         next_q = agent.critic_target(batch.next_obs, target_action(agent, batch.next_obs, cfg)).min(0).values
@@ -145,63 +147,48 @@ def critic_loss(agent: TD3Agent, batch: Batch, cfg: TD3Config) -> tuple[torch.Te
         target = batch.reward + cfg.gamma * (1.0 - batch.terminated) * next_q  # [B]
     q = agent.critic(batch.obs, batch.action)  # [n, B]
     loss = (q - target).square().mean(1).sum()
-    return loss, {"train/critic_loss": loss.detach(), "train/q_mean": q.detach().mean()}
+    return CriticLoss(loss, q.detach().mean())
 
 
-def actor_loss(agent: TD3Agent, obs: torch.Tensor, q_slope: bool = False) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """``-E[Q_1(s, mu(s))]``; the critic's parameters are detached, so only the actor gets gradient.
-    With ``q_slope`` the metrics also hold ``E ||dQ_1/da||`` (``train/caps_q_slope``, the scale of
-    CAPS's terms, :func:`helmsman.caps.q_and_slope`); the loss is the same."""
+class DeterministicStats(NamedTuple):
+    """What the actor objective measures of the deterministic actions (detached)."""
+
+    action_abs_mean: torch.Tensor
+    saturation: torch.Tensor
+    """Share of action components within 1% of the range from a bound ([-1, 1] units)."""
+
+    def metrics(self) -> Metrics:
+        return {"train/action_abs_mean": self.action_abs_mean, "train/saturation": self.saturation}
+
+
+def actor_objective(agent: TD3Agent, obs: torch.Tensor) -> QObjective:
+    """``-E[Q_1(s, mu(s))]`` (formed by :func:`helmsman.update.q_actor_loss`); the critic's
+    parameters are detached, so only the actor gets gradient."""
     action = agent.actor(obs)
-    q_value = lambda a: agent.critic(obs, a, detach=True, members=1)[0]  # noqa: E731
-    q, info = actor_q(q_value, action, q_slope)
-    loss = -q.mean()
     with torch.no_grad():
-        info.update({
-            "train/actor_loss": loss.detach(),
-            "train/action_abs_mean": action.abs().mean(),
-            # share of action components within 1% of the range from a bound ([-1, 1] units)
-            "train/saturation": (action.abs() > 0.98).float().mean(),
-        })
-    return loss, info
+        stats = DeterministicStats(action.abs().mean(), (action.abs() > 0.98).float().mean())
+    return QObjective(action, lambda a: agent.critic(obs, a, detach=True, members=1)[0], stats)
 
 
-def update(agent: TD3Agent, opt: Optimizers, batch: Batch, cfg: TD3Config, index: int) -> dict[str, torch.Tensor]:
+# -- the update -----------------------------------------------------------------------------------
+def update(agent: TD3Agent, cfg: TD3Config, steps: Steps, batch: Batch, index: int) -> Metrics:
     """One critic step; the actor and target steps too when ``index % policy_delay == 0``."""
     # CRITIC
-    loss_q, info = critic_loss(agent, batch, cfg)
-    optimizer_step(opt["critic"], loss_q)
-
-    if index % cfg.policy_delay == 0:
-        # ACTOR (delayed, and CAPS's smoothness terms with it when they are on)
-        loss_pi, actor_info = with_caps(actor_loss(agent, batch.obs, cfg.caps_active), agent.actor, batch.obs, batch.next_obs, cfg,
-                                        agent.actor.obs_norm)
-        optimizer_step(opt["actor"], loss_pi)
-        info.update(actor_info)
-        # TARGETS (delayed): theta_targ <- theta_targ + tau * (theta - theta_targ)
-        polyak_(agent.critic_target, agent.critic, cfg.tau)
-        polyak_(agent.actor_target, agent.actor, cfg.tau)
-    return info
+    critic = steps("critic", critic_loss, agent, batch, cfg)
+    if index % cfg.policy_delay != 0:
+        return metrics(critic)
+    # ACTOR (delayed; CAPS joins where the shared machinery forms the loss)
+    actor = steps.actor(actor_objective, batch, agent, batch.obs)
+    # TARGETS (delayed): theta_targ <- theta_targ + tau * (theta - theta_targ)
+    polyak_(agent.critic_target, agent.critic, cfg.tau)
+    polyak_(agent.actor_target, agent.actor, cfg.tau)
+    return metrics(critic, actor)
 
 
-def traceable_update(agent: TD3Agent, opt: Optimizers, cfg: TD3Config):  # noqa: ANN201
-    """:func:`update` written for ``--compile``: the same losses, each stepped by a
-    :class:`~helmsman.nets.GradientStep` (``torch.func`` gradients, Adam on the optimizers' own
-    state), so dynamo traces it as one graph instead of breaking at every ``backward``."""
-    critic = GradientStep(agent.critic, dict(agent.critic.named_parameters()),
-                          lambda batch: critic_loss(agent, batch, cfg), opt["critic"])
-    actor = GradientStep(agent.actor, dict(agent.actor.named_parameters()), lambda obs, next_obs: with_caps(
-        actor_loss(agent, obs, cfg.caps_active), agent.actor, obs, next_obs, cfg, agent.actor.obs_norm), opt["actor"])
-
-    def step(batch: Batch, index: int) -> dict[str, torch.Tensor]:
-        info = critic(batch)
-        if index % cfg.policy_delay == 0:
-            info.update(actor(batch.obs, batch.next_obs))
-            polyak_(agent.critic_target, agent.critic, cfg.tau)
-            polyak_(agent.actor_target, agent.actor, cfg.tau)
-        return info
-
-    return step
+def definition(agent: TD3Agent, cfg: TD3Config) -> UpdateDefinition:
+    """TD3's (or DDPG's) update of ``agent``: :func:`update`; CAPS regularizes ``mu(s)``."""
+    return UpdateDefinition(partial(update, agent, cfg), {"critic": agent.critic, "actor": agent.actor},
+                            agent.actor, agent.actor.obs_norm)
 
 
 # -- training -------------------------------------------------------------------------------------
@@ -216,8 +203,7 @@ def build(cfg: TD3Config, obs_dim: int, action_dim: int, low: np.ndarray, high: 
         action = agent.actor(obs)  # [N, A], a row per env
         return (action + cfg.exploration_noise * noise.sample(action)).clamp(-1.0, 1.0)
 
-    return OffPolicyAlgorithm(agent, agent.actor, opt, explore, lambda batch, index: update(agent, opt, batch, cfg, index),
-                              traceable_update=traceable_update(agent, opt, cfg))
+    return OffPolicyAlgorithm.from_definition(agent, agent.actor, opt, explore, definition(agent, cfg), cfg)
 
 
 SPEC = AlgorithmSpec(

@@ -28,22 +28,22 @@ from torch import nn
 from torch.nn import functional as F
 
 from helmsman.buffers import Batch
-from helmsman.caps import with_caps
 from helmsman.maxent import (
     MaxEntropyConfig,
+    MaxEntropyUpdate,
     deterministic_unit,
     log_alpha_parameter,
     max_entropy_optimizers,
     squashed_sample,
     target_entropy_for,
-    temperature_step,
-    traceable_update,
 )
-from helmsman.maxent import actor_loss as max_entropy_actor_loss
-from helmsman.nets import CriticEnsemble, Optimizers, SquashedGaussianActor, optimizer_step, polyak_
+from helmsman.maxent import actor_objective as max_entropy_objective
+from helmsman.nets import CriticEnsemble, SquashedGaussianActor
 from helmsman.noise import NoiseBank
 from helmsman.offpolicy import OffPolicyAlgorithm, tau_check
+from helmsman.optim import polyak_
 from helmsman.registry import AlgorithmSpec
+from helmsman.update import CriticLoss, QObjective, Temperature, UpdateDefinition
 
 
 @dataclass(frozen=True)
@@ -149,7 +149,7 @@ def truncated_atoms(quantiles: torch.Tensor, drop: int) -> torch.Tensor:
     return pooled.sort(dim=1).values[:, : n * m - drop]
 
 
-def critic_loss(agent: TQCAgent, batch: Batch, cfg: TQCConfig, alpha: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+def critic_loss(agent: TQCAgent, batch: Batch, cfg: TQCConfig, alpha: torch.Tensor) -> CriticLoss:
     """Quantile Huber loss of every critic against the truncated, entropy-corrected target atoms."""
     with torch.no_grad():
         next_action, next_log_prob = agent.actor.dist(batch.next_obs).rsample()
@@ -160,60 +160,40 @@ def critic_loss(agent: TQCAgent, batch: Batch, cfg: TQCConfig, alpha: torch.Tens
         target = batch.reward.unsqueeze(1) + continuation * (atoms - alpha * next_log_prob.unsqueeze(1))
     quantiles = agent.critic(batch.obs, batch.action)  # [n, B, M]
     loss = quantile_huber_loss(quantiles, target)
-    return loss, {"train/critic_loss": loss.detach(), "train/q_mean": quantiles.detach().mean()}
+    return CriticLoss(loss, quantiles.detach().mean())
 
 
-def actor_loss(agent: TQCAgent, obs: torch.Tensor, alpha: torch.Tensor,
-               q_slope: bool = False) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+def actor_objective(agent: TQCAgent, obs: torch.Tensor, alpha: torch.Tensor) -> QObjective:
     """``E[alpha log pi(a|s) - mean_{n,m} Z_nm(s, a)]`` with ``a`` reparameterized."""
     # [n, B, M] -> [B]: the mean over all quantiles of all critics
-    return max_entropy_actor_loss(agent.actor, obs, alpha,
-                                  lambda action: agent.critic(obs, action, detach=True).mean(dim=(0, 2)), q_slope)
+    return max_entropy_objective(agent.actor, obs, alpha,
+                                 lambda action: agent.critic(obs, action, detach=True).mean(dim=(0, 2)))
 
 
-def update(agent: TQCAgent, opt: Optimizers, batch: Batch, cfg: TQCConfig, target_entropy: float) -> dict[str, torch.Tensor]:
-    """One TQC gradient step on ``batch``; returns its metrics as 0-d tensors (no host sync)."""
-    alpha = agent.log_alpha.detach().exp()
-
-    # CRITIC
-    loss_q, info = critic_loss(agent, batch, cfg, alpha)
-    optimizer_step(opt["critic"], loss_q)
-
-    # ACTOR (with CAPS's smoothness terms when they are on)
-    loss_pi, actor_info = with_caps(actor_loss(agent, batch.obs, alpha, cfg.caps_active), lambda o: deterministic_unit(agent.actor, o),
-                                    batch.obs, batch.next_obs, cfg, agent.actor.obs_norm)
-    optimizer_step(opt["actor"], loss_pi)
-    info.update(actor_info)
-
-    # TEMPERATURE
-    temperature_step(agent.log_alpha, opt, actor_info["train/entropy"], target_entropy, info)
-    info["train/alpha"] = alpha
-
-    # TARGET: theta_targ <- theta_targ + tau * (theta - theta_targ)
-    polyak_(agent.critic_target, agent.critic, cfg.tau)
-    return info
+# -- the update -----------------------------------------------------------------------------------
+def definition(agent: TQCAgent, cfg: TQCConfig, target_entropy: float) -> UpdateDefinition:
+    """TQC's update: the maximum-entropy one with an actor and a temperature step at every
+    update, then the Polyak step of the target critics."""
+    return MaxEntropyUpdate(
+        critic_loss=lambda batch, alpha: critic_loss(agent, batch, cfg, alpha),
+        actor_objective=lambda obs, alpha: actor_objective(agent, obs, alpha),
+        temperature=Temperature(agent.log_alpha), target_entropy=target_entropy,
+        learns_alpha=cfg.learns_alpha,
+        target_update=lambda: polyak_(agent.critic_target, agent.critic, cfg.tau),
+    ).definition(agent, policy=lambda obs: deterministic_unit(agent.actor, obs))
 
 
-# -- training -------------------------------------------------------------------------------------
 def build(cfg: TQCConfig, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
           device: torch.device) -> OffPolicyAlgorithm:
     """The TQC agent, its optimizers and its acting and update steps, for the shared loop."""
     agent = TQCAgent(obs_dim, action_dim, low, high, cfg).to(device)
     opt = max_entropy_optimizers(agent, cfg)
-    target_entropy = target_entropy_for(cfg, action_dim)
 
     def explore(obs: torch.Tensor, step: int, noise: NoiseBank) -> torch.Tensor:
         return squashed_sample(agent.actor, obs, noise)
 
-    return OffPolicyAlgorithm(agent, agent.actor, opt, explore,
-                              lambda batch, index: update(agent, opt, batch, cfg, target_entropy),
-                              traceable_update=traceable_update(
-                                  agent, opt, cfg, target_entropy,
-                                  lambda batch, alpha: critic_loss(agent, batch, cfg, alpha),
-                                  lambda obs, next_obs, alpha: with_caps(
-                                      actor_loss(agent, obs, alpha, cfg.caps_active), lambda o: deterministic_unit(agent.actor, o),
-                                      obs, next_obs, cfg, agent.actor.obs_norm),
-                                  after=lambda: polyak_(agent.critic_target, agent.critic, cfg.tau)))
+    update = definition(agent, cfg, target_entropy_for(cfg, action_dim))
+    return OffPolicyAlgorithm.from_definition(agent, agent.actor, opt, explore, update, cfg)
 
 
 SPEC = AlgorithmSpec(

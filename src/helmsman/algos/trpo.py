@@ -24,8 +24,8 @@ from torch.nn.utils import parameters_to_vector
 
 from helmsman import onpolicy
 from helmsman.distributions import Beta, DiagGaussian
-from helmsman.nets import Optimizers, make_adam
 from helmsman.onpolicy import ActorCritic, OnPolicyConfig, RolloutBatch, policy_metrics
+from helmsman.optim import Optimizers, make_adam
 from helmsman.registry import AlgorithmSpec
 
 
