@@ -21,11 +21,11 @@ from helmsman.caps import (
     DETERMINISTIC_ACTOR_WEIGHT,
     MAX_ENTROPY_ACTOR_WEIGHT,
     Q_SLOPE,
+    Caps,
     CapsSettings,
     caps_loss,
     caps_sigma,
     q_and_slope,
-    with_caps,
 )
 from helmsman.cli import main
 from helmsman.errors import HelmsmanError
@@ -33,6 +33,7 @@ from helmsman.maxent import deterministic_unit
 from helmsman.metrics import read_metrics
 from helmsman.nets import to_bounds
 from helmsman.onpolicy import ActorCritic
+from helmsman.update import q_actor_loss
 
 OBS_DIM, ACT_DIM = 3, 2
 LOW, HIGH = np.array([-1.0, 0.0]), np.array([3.0, 0.5])
@@ -59,6 +60,12 @@ def linear_tanh(seed: int = 0):
     return (lambda o: torch.tanh(o @ w.T + b)), w.numpy().astype(np.float64), b.numpy().astype(np.float64)
 
 
+def caps_terms(*args, **kwargs):
+    """:func:`caps_loss`'s term and its metrics."""
+    terms = caps_loss(*args, **kwargs)
+    return terms.loss, terms.metrics()
+
+
 def random_batch(b: int = 64, seed: int = 0) -> Batch:
     g = torch.Generator().manual_seed(seed)
     return Batch(obs=torch.randn(b, OBS_DIM, generator=g), action=torch.rand(b, ACT_DIM, generator=g) * 2 - 1,
@@ -77,7 +84,7 @@ def build(name: str, **overrides):
 def test_the_temporal_term_is_the_mean_euclidean_distance_between_the_deterministic_actions():
     policy, w, b = linear_tanh()
     batch = random_batch()
-    loss, info = caps_loss(policy, batch.obs, batch.next_obs, CapsSettings(caps_temporal=2.5))
+    loss, info = caps_terms(policy, batch.obs, batch.next_obs, CapsSettings(caps_temporal=2.5))
     o, o2 = batch.obs.numpy().astype(np.float64), batch.next_obs.numpy().astype(np.float64)
     by_hand = np.sqrt(((np.tanh(o @ w.T + b) - np.tanh(o2 @ w.T + b)) ** 2).sum(1)).mean()
     assert set(info) == {"train/caps_temporal"}
@@ -89,7 +96,7 @@ def test_the_spatial_term_perturbs_the_observation_by_sigma_in_its_units():
     policy, w, b = linear_tanh(1)
     obs = random_batch().obs
     cfg = CapsSettings(caps_spatial=0.5, caps_sigma=0.3)
-    loss, info = caps_loss(policy, obs, obs, cfg, generator=torch.Generator().manual_seed(7))
+    loss, info = caps_terms(policy, obs, obs, cfg, generator=torch.Generator().manual_seed(7))
     noise = torch.randn(obs.shape, generator=torch.Generator().manual_seed(7)).numpy().astype(np.float64)
     o = obs.numpy().astype(np.float64)
     by_hand = np.sqrt(((np.tanh(o @ w.T + b) - np.tanh((o + 0.3 * noise) @ w.T + b)) ** 2).sum(1)).mean()
@@ -98,7 +105,7 @@ def test_the_spatial_term_perturbs_the_observation_by_sigma_in_its_units():
     assert float(loss) == pytest.approx(0.5 * by_hand, rel=1e-5)
     # a per-dimension sigma (a policy on normalized observations) overrides cfg.caps_sigma
     sigma = torch.tensor([0.0, 0.0, 0.0])
-    _, info = caps_loss(policy, obs, obs, cfg, sigma=sigma, generator=torch.Generator().manual_seed(7))
+    _, info = caps_terms(policy, obs, obs, cfg, sigma=sigma, generator=torch.Generator().manual_seed(7))
     assert float(info["train/caps_spatial"]) == 0.0
 
 
@@ -111,7 +118,7 @@ def test_with_both_weights_zero_the_policy_is_never_called():
 
     batch = random_batch(32)
     rng = torch.get_rng_state()
-    loss, info = caps_loss(policy, batch.obs, batch.next_obs, CapsSettings())
+    loss, info = caps_terms(policy, batch.obs, batch.next_obs, CapsSettings())
     assert calls == [] and info == {} and float(loss) == 0.0
     assert torch.equal(torch.get_rng_state(), rng)  # nor is noise drawn
     caps_loss(policy, batch.obs, batch.next_obs, CapsSettings(caps_temporal=1.0))
@@ -123,7 +130,7 @@ def test_with_both_weights_zero_the_policy_is_never_called():
 def test_identical_states_give_a_zero_gradient_not_nan():
     obs = torch.randn(8, OBS_DIM)
     layer = torch.nn.Linear(OBS_DIM, ACT_DIM)
-    loss, _ = caps_loss(lambda o: torch.tanh(layer(o)), obs, obs.clone(), CapsSettings(caps_temporal=1.0))
+    loss, _ = caps_terms(lambda o: torch.tanh(layer(o)), obs, obs.clone(), CapsSettings(caps_temporal=1.0))
     loss.backward()
     assert float(loss.detach()) == 0.0 and all(torch.equal(p.grad, torch.zeros_like(p)) for p in layer.parameters())
 
@@ -215,7 +222,7 @@ def test_the_caps_gradient_reaches_the_actor_and_never_the_critics(name):
         agent = algo.agent
         policy = {"td3": agent.actor, "crossq": lambda o: crossq.caps_action(agent, o)}.get(
             name, lambda o: deterministic_unit(agent.actor, o))
-    loss, info = caps_loss(policy, batch.obs, batch.next_obs, cfg)
+    loss, info = caps_terms(policy, batch.obs, batch.next_obs, cfg)
     assert set(info) == {"train/caps_temporal", "train/caps_spatial"}
     loss.backward()
     assert all(p.grad is None for p in agent.critic.parameters())
@@ -241,17 +248,18 @@ def test_q_and_slope_is_q_with_its_gradient_and_the_mean_slope_norm_against_floa
 
 
 def actor_loss_with_caps(name: str, algo, cfg, batch: Batch):
-    """The algorithm's actor loss (temperature 0: the Q term alone) with CAPS, as its update adds it."""
+    """The algorithm's actor loss (temperature 0: the Q term alone) with CAPS, as its update forms it."""
     agent = algo.agent
     torch.manual_seed(11)  # the same rsample and spatial perturbation on every call
     if name in ("td3", "ddpg"):
-        loss_info, policy = td3.actor_loss(agent, batch.obs, True), agent.actor
+        made, policy = td3.actor_objective(agent, batch.obs), agent.actor
     else:
         module = {"sac": sac, "crossq": crossq, "tqc": tqc}[name]
-        loss_info = module.actor_loss(agent, batch.obs, torch.tensor(0.0), True)
+        made = module.actor_objective(agent, batch.obs, torch.tensor(0.0))
         policy = (lambda o: crossq.caps_action(agent, o)) if name == "crossq" else (
             lambda o: deterministic_unit(agent.actor, o))
-    return with_caps(loss_info, policy, batch.obs, batch.next_obs, cfg, agent.actor.obs_norm)
+    result = q_actor_loss(made, Caps.attach(cfg, policy, agent.actor.obs_norm), batch.obs, batch.next_obs)
+    return result.loss, result.metrics()
 
 
 @pytest.mark.parametrize("name", OFF_POLICY)

@@ -11,8 +11,8 @@ import torch
 
 from helmsman.algos import ALGORITHMS
 from helmsman.buffers import Batch
+from helmsman.compile import compile_update
 from helmsman.errors import HelmsmanError
-from helmsman.nets import compile_update
 from helmsman.offpolicy import compiled_update
 
 CPU = torch.device("cpu")
@@ -115,7 +115,7 @@ def test_each_compiled_update_gets_a_code_object_of_its_own():
     """Dynamo keeps at most recompile_limit graphs per code object; every run builds its update
     from the same source, so without a fresh code object the fifth run in one process would run
     eager (measured: SAC's fifth compile_update in a process compiled nothing)."""
-    from helmsman.nets import fresh_code
+    from helmsman.compile import fresh_code
 
     def make(k):
         return lambda x: x + k

@@ -17,6 +17,7 @@ from helmsman.buffers import Batch
 from helmsman.checkpoints import load_checkpoint
 from helmsman.nets import BatchRenorm, CriticEnsemble, RenormSettings
 from helmsman.runs import RunDir
+from helmsman.update import q_actor_loss
 
 OBS_DIM, ACT_DIM = 3, 2
 LOW, HIGH = np.array([-1.0, 0.0]), np.array([3.0, 0.5])
@@ -237,17 +238,17 @@ def test_actor_loss_leaves_no_gradient_on_the_critics(algo):
     if algo == "crossq":
         agent, _ = crossq_agent()
         stats = copy.deepcopy(agent.critic.state_dict())
-        loss, _ = crossq.actor_loss(agent, obs, alpha)
+        loss = q_actor_loss(crossq.actor_objective(agent, obs, alpha)).loss
         for k, v in agent.critic.state_dict().items():  # eval mode: no statistics update either
             assert torch.equal(v, stats[k]), k
     elif algo == "tqc":
         agent, _ = tqc_agent()
-        loss, _ = tqc.actor_loss(agent, obs, alpha)
+        loss = q_actor_loss(tqc.actor_objective(agent, obs, alpha)).loss
     else:
         cfg = sac.SPEC.make_config("Pendulum-v1", "droq", hidden=(32, 32))
         agent = sac.SACAgent(OBS_DIM, ACT_DIM, LOW, HIGH, cfg)
         assert len(agent.critic.norm_weights) == 2 and agent.critic.dropout == 0.01
-        loss, _ = sac.actor_loss(agent, obs, alpha)
+        loss = q_actor_loss(sac.actor_objective(agent, obs, alpha)).loss
     loss.backward()
     assert all(p.grad is None for p in agent.critic.parameters())
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in agent.actor.parameters())

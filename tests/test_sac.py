@@ -14,12 +14,14 @@ import pytest
 import torch
 from torch import nn
 
+from helmsman import maxent
 from helmsman.algos import sac
-from helmsman.algos.sac import SACAgent, actor_loss, critic_loss, update
+from helmsman.algos.sac import SACAgent, critic_loss
 from helmsman.buffers import Batch
 from helmsman.maxent import alpha_loss
-from helmsman.nets import Optimizers, make_adam
 from helmsman.noise import NoiseBank, WhiteNoise
+from helmsman.optim import Optimizers, make_adam
+from helmsman.update import q_actor_loss
 
 OBS_DIM, ACT_DIM = 3, 2
 LOW, HIGH = np.array([-1.0, 0.0]), np.array([3.0, 0.5])
@@ -35,6 +37,17 @@ def make_agent(seed: int = 0, **overrides):
         alpha=make_adam([agent.log_alpha], cfg.alpha_lr) if cfg.alpha is None else None,
     )
     return agent, opt, cfg
+
+
+def actor_loss(agent: SACAgent, obs: torch.Tensor, alpha: torch.Tensor):
+    """SAC's actor loss as its update forms it (CAPS off), and its metrics."""
+    result = q_actor_loss(sac.actor_objective(agent, obs, alpha))
+    return result.loss, result.metrics()
+
+
+def update(agent: SACAgent, opt: Optimizers, batch: Batch, cfg, target_entropy: float, index: int = 0):  # noqa: ANN001
+    """One eager SAC update, made from its one definition."""
+    return sac.definition(agent, cfg, target_entropy).update(opt, cfg)(batch, index)
 
 
 def random_batch(b: int = 64, seed: int = 0, terminated=None, truncated=None) -> Batch:
@@ -93,7 +106,7 @@ def test_alpha_loss_reaches_only_log_alpha_and_has_the_right_sign():
     agent, _, _ = make_agent()
     _, info = actor_loss(agent, random_batch().obs, agent.log_alpha.detach().exp())
     agent.zero_grad(set_to_none=True)
-    loss, _ = alpha_loss(agent.log_alpha, info["train/entropy"], target_entropy=-2.0)
+    loss = alpha_loss(agent.log_alpha, info["train/entropy"], target_entropy=-2.0).loss
     loss.backward()
     assert all(p.grad is None for p in agent.actor.parameters())
     assert all(p.grad is None for p in agent.critic.parameters())
@@ -132,14 +145,14 @@ def test_update_gradients_are_isolated(monkeypatch):
     monkeypatch.setattr(opt["actor"], "step", on_actor_step)
     monkeypatch.setattr(opt["alpha"], "step", on_alpha_step)
 
-    real_actor_loss = sac.actor_loss
+    real_actor_objective = sac.actor_objective
 
-    def recording_actor_loss(*a, **k):
-        loss, info = real_actor_loss(*a, **k)
-        seen["entropy"] = info["train/entropy"]
-        return loss, info
+    def recording_actor_objective(*a, **k):
+        made = real_actor_objective(*a, **k)
+        seen["entropy"] = made.stats.entropy
+        return made
 
-    monkeypatch.setattr(sac, "actor_loss", recording_actor_loss)
+    monkeypatch.setattr(sac, "actor_objective", recording_actor_objective)
 
     update(agent, opt, random_batch(), cfg, target_entropy)
 
@@ -373,8 +386,9 @@ def test_beta_actor_climbs_a_known_q_through_the_implicit_reparameterization():
     opt = make_adam(agent.actor.parameters(), 1e-2)
     obs = torch.randn(256, OBS_DIM, generator=torch.Generator().manual_seed(1))
     for _ in range(300):
-        loss, info = sac.max_entropy_actor_loss(agent.actor, obs, torch.tensor(0.01),
-                                                lambda a: -(a - target).square().sum(-1))
+        result = q_actor_loss(maxent.actor_objective(agent.actor, obs, torch.tensor(0.01),
+                                                     lambda a: -(a - target).square().sum(-1)))
+        loss, info = result.loss, result.metrics()
         opt.zero_grad()
         loss.backward()
         opt.step()

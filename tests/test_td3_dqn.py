@@ -11,7 +11,8 @@ import helmsman
 from helmsman.algos import ALGORITHMS, dqn_grid, td3
 from helmsman.buffers import Batch
 from helmsman.errors import HelmsmanError
-from helmsman.nets import Optimizers, make_adam
+from helmsman.optim import Optimizers, make_adam
+from helmsman.update import q_actor_loss
 
 OBS_DIM, ACT_DIM = 3, 2
 LOW, HIGH = np.array([-1.0, 0.0]), np.array([3.0, 0.5])
@@ -64,12 +65,12 @@ def test_target_action_is_smoothed_clipped_and_bounded():
 def test_critic_target_by_hand():
     agent, _, cfg = td3_agent(td3.DDPGConfig, gamma=0.9)  # no noise: the target is deterministic
     batch = random_batch()
-    _, info = td3.critic_loss(agent, batch, cfg)
+    result = td3.critic_loss(agent, batch, cfg)
     with torch.no_grad():
         next_q = agent.critic_target(batch.next_obs, agent.actor_target(batch.next_obs))[0]
         y = batch.reward + 0.9 * (1 - batch.terminated) * next_q  # truncation still bootstraps
         q = agent.critic(batch.obs, batch.action)[0]
-    torch.testing.assert_close(info["train/critic_loss"], ((q - y) ** 2).mean())
+    torch.testing.assert_close(result.metrics()["train/critic_loss"], ((q - y) ** 2).mean())
 
 
 def test_twin_target_takes_the_minimum():
@@ -86,7 +87,7 @@ def test_twin_target_takes_the_minimum():
 
 def test_actor_loss_leaves_no_gradient_on_the_critic():
     agent, _, _ = td3_agent()
-    loss, _ = td3.actor_loss(agent, random_batch().obs)
+    loss = q_actor_loss(td3.actor_objective(agent, random_batch().obs)).loss
     loss.backward()
     assert all(p.grad is None for p in agent.critic.parameters())
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in agent.actor.parameters())
@@ -99,7 +100,7 @@ def test_actor_and_targets_move_every_policy_delay_updates(cls, delay):
     moved = []
     for index in range(4):
         before = [flat(agent.actor), flat(agent.actor_target), flat(agent.critic_target), flat(agent.critic)]
-        info = td3.update(agent, opt, random_batch(seed=index), cfg, index)
+        info = td3.definition(agent, cfg).update(opt, cfg)(random_batch(seed=index), index)
         after = [flat(agent.actor), flat(agent.actor_target), flat(agent.critic_target), flat(agent.critic)]
         changed = [not torch.equal(b, a) for b, a in zip(before, after, strict=True)]
         assert changed[3]  # the critic learns at every update

@@ -39,8 +39,10 @@ def trained(name: str, how: str, **settings) -> tuple[torch.nn.Module, list[dict
     """``UPDATES`` updates from the same start and random draws: ``eager`` (the algorithm's
     update), ``functional`` (its traceable update, run eagerly) or ``compiled`` (--compile's)."""
     spec = ALGORITHMS[name]
-    widths = {"critic_hidden": (32, 32)} if "critic_hidden" in spec.config.__dataclass_fields__ else {}
-    cfg = spec.make_config("Pendulum-v1", None, hidden=(32, 32), batch_size=32, **widths, **settings)
+    fields = spec.config.__dataclass_fields__
+    widths = {"critic_hidden": (32, 32)} if "critic_hidden" in fields else {}
+    cfg = spec.make_config("Pendulum-v1", None, hidden=(32, 32), batch_size=32, **widths,
+                           **settings)
     torch.manual_seed(0)
     algo = spec.build(cfg, 3, 1, np.array([-2.0]), np.array([2.0]), CPU)
     update = {"eager": lambda: algo.update, "functional": lambda: algo.traceable_update,
@@ -72,7 +74,8 @@ def test_every_off_policy_algorithm_offers_the_traceable_update():
 def test_the_functional_steps_give_the_eager_update(name):
     eager, eager_infos = trained(name, "eager")
     functional, functional_infos = trained(name, "functional")
-    assert_same(eager, eager_infos, functional, functional_infos, tol=1e-5 if name != "crossq" else 1e-4)
+    tol = 1e-5 if name != "crossq" else 1e-4
+    assert_same(eager, eager_infos, functional, functional_infos, tol=tol)
 
 
 @pytest.mark.parametrize("name, settings", [
@@ -81,18 +84,21 @@ def test_the_functional_steps_give_the_eager_update(name):
 def test_the_functional_steps_give_the_eager_update_with_the_options(name, settings):
     eager, eager_infos = trained(name, "eager", **settings)
     functional, functional_infos = trained(name, "functional", **settings)
-    assert_same(eager, eager_infos, functional, functional_infos, tol=1e-5 if name != "crossq" else 1e-4)
+    tol = 1e-5 if name != "crossq" else 1e-4
+    assert_same(eager, eager_infos, functional, functional_infos, tol=tol)
     if settings.get("caps"):
         assert "train/caps_temporal" in eager_infos[0] and "train/caps_q_slope" in eager_infos[0]
 
 
 @pytest.mark.slow  # inductor compiles each: 15-60 s on 2 cores
-@pytest.mark.skipif(not shutil.which("g++") and not shutil.which("c++"), reason="inductor needs a C++ compiler")
+@pytest.mark.skipif(not shutil.which("g++") and not shutil.which("c++"),
+                    reason="inductor needs a C++ compiler")
 @pytest.mark.parametrize("name", ["td3", "dqn-grid"])
 def test_the_compiled_update_gives_the_eager_update(name):
     import torch._inductor.config as inductor_config
 
     eager, eager_infos = trained(name, "eager")
-    with inductor_config.patch(fallback_random=True):  # eager's random streams (inductor has its own)
+    # eager's random streams (inductor has its own)
+    with inductor_config.patch(fallback_random=True):
         compiled, compiled_infos = trained(name, "compiled")
     assert_same(eager, eager_infos, compiled, compiled_infos, tol=1e-4)

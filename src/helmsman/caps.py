@@ -1,4 +1,5 @@
-"""CAPS: smoothness regularization of a policy's actions (Mysore et al., ICRA 2021, arXiv 2012.06644).
+"""CAPS: smoothness regularization of a policy's actions (Mysore et al., ICRA 2021,
+arXiv 2012.06644), its settings, and the :class:`Caps` an update attaches once.
 
 Two terms on the deterministic action ``pi(s)``, added to the actor's loss:
 
@@ -70,7 +71,8 @@ action scale, the scale ``c`` of its CAPS terms."""
 
 @dataclass(frozen=True)
 class CapsSettings(RunSettings):
-    """The CAPS fields of the algorithms that take them (SAC, TD3/DDPG, CrossQ, TQC, PPO); off by default."""
+    """The CAPS fields of the algorithms that take them (SAC, TD3/DDPG, CrossQ, TQC, PPO); off by
+    default."""
 
     caps_default: ClassVar[float] = DEFAULT_TEMPORAL
     """The weight --caps gives each term (an algorithm's config may set its own)."""
@@ -107,7 +109,8 @@ class CapsSettings(RunSettings):
     def warnings(self) -> list[str]:
         found = super().warnings()
         if self.caps_sigma != DEFAULT_SIGMA and self.caps_weights()[1] == 0:
-            found.append("caps_sigma is the spread of CAPS's spatial term, whose weight is 0 here, so it does "
+            found.append("caps_sigma is the spread of CAPS's spatial term, whose weight is 0 here, "
+                         "so it does "
                          "nothing; add --caps or --caps-spatial W.")
         return found
 
@@ -161,7 +164,7 @@ def caps_loss(
     distances: dict[str, torch.Tensor] = {}
     for name, weight in (("temporal", lambda_t), ("spatial", lambda_s)):
         if weight > 0:
-            # The norm's gradient at a zero distance is 0 (no NaN), so identical states are harmless.
+            # The norm's gradient at a zero distance is 0 (no NaN): identical states are harmless.
             distance = torch.linalg.vector_norm(action - others.pop(0), dim=-1).mean()
             loss = loss + (weight * scale) * distance
             distances[name] = distance.detach()
@@ -217,7 +220,8 @@ class Caps:
 
     def terms(self, obs: torch.Tensor, next_obs: torch.Tensor,
               scale: float | torch.Tensor = 1.0) -> CapsTerms:
-        """:func:`caps_loss` of the attached policy at ``obs`` and ``next_obs`` (as it sees them)."""
+        """:func:`caps_loss` of the attached policy at ``obs`` and ``next_obs`` (as it sees
+        them)."""
         sigma = caps_sigma(self.settings, self.obs_norm)
         return caps_loss(self.policy, obs, next_obs, self.settings, sigma, scale=scale)
 
@@ -237,7 +241,8 @@ def with_caps(
     if caps is None:
         return loss_info
     if caps.relative:
-        raise ValueError("with_caps: a Q-valued actor's CAPS is added by helmsman.update.q_actor_loss")
+        raise ValueError("with_caps: a Q-valued actor's CAPS is added by "
+                         "helmsman.update.q_actor_loss")
     loss, info = loss_info
     terms = caps.terms(obs, next_obs)
     return loss + terms.loss, {**info, **terms.metrics()}

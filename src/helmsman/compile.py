@@ -77,8 +77,9 @@ def compile_update(update: Callable[..., Any], device: torch.device,
             return compiled(batch, index % period)
         except torch._dynamo.exc.BackendCompilerFailed as exc:
             inner = exc.inner_exception
-            raise HelmsmanError(f"torch.compile could not compile this update ({type(inner).__name__}: "
-                                f"{str(inner).splitlines()[0][:200]}); drop --compile.") from exc
+            raise HelmsmanError(f"torch.compile could not compile this update "
+                                f"({type(inner).__name__}: {str(inner).splitlines()[0][:200]}); "
+                                f"drop --compile.") from exc
 
     return call
 

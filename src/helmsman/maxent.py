@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 from typing import ClassVar, NamedTuple
 
 import torch
@@ -66,7 +67,8 @@ class MaxEntropyConfig(CapsSettings, NoiseSettings, OffPolicyConfig):
 
     def checks(self) -> list[tuple[bool, str]]:
         return super().checks() + [
-            (min(self.actor_lr, self.critic_lr, self.alpha_lr) > 0, "learning rates must be positive"),
+            (min(self.actor_lr, self.critic_lr, self.alpha_lr) > 0,
+             "learning rates must be positive"),
             (self.n_critics >= 1, "n_critics must be at least 1"),
             (self.alpha is None or self.alpha > 0, "a fixed alpha must be positive"),
             (self.init_alpha > 0, "init_alpha must be positive"),
@@ -96,10 +98,10 @@ def target_entropy_for(cfg: MaxEntropyConfig, action_dim: int) -> float:
 
 
 def squashed_sample(actor: nn.Module, obs: torch.Tensor, noise: NoiseBank) -> torch.Tensor:
-    """Exploratory actions ``[N, A]`` on ``[-1, 1]`` from a squashed-Gaussian actor at ``obs: [N, obs_dim]``
-    (a row per env): ``tanh(mu + sigma * n_t)`` with ``n_t`` each env's exploration draw (white: the
-    ``eps`` of ``sample()``, the same numbers; the update's ``rsample`` stays white). No log-prob:
-    acting needs none."""
+    """Exploratory actions ``[N, A]`` on ``[-1, 1]`` from a squashed-Gaussian actor at
+    ``obs: [N, obs_dim]`` (a row per env): ``tanh(mu + sigma * n_t)`` with ``n_t`` each env's
+    exploration draw (white: the ``eps`` of ``sample()``, the same numbers; the update's
+    ``rsample`` stays white). No log-prob: acting needs none."""
     dist = actor.dist(obs)
     mean, std = dist.base.mean, dist.base.std  # [N, A]
     return dist.squash(mean + std * noise.sample(mean))
@@ -114,8 +116,9 @@ def deterministic_unit(actor: nn.Module, obs: torch.Tensor) -> torch.Tensor:
 
 
 def beta_sample(actor: nn.Module, obs: torch.Tensor, noise: NoiseBank) -> torch.Tensor:
-    """Exploratory actions ``[N, A]`` on ``[-1, 1]`` from a Beta actor at ``obs: [N, obs_dim]``, strictly
-    inside the bounds (no log-prob: acting needs none). A Beta draw has no Gaussian ``eps`` to color,
+    """Exploratory actions ``[N, A]`` on ``[-1, 1]`` from a Beta actor at ``obs: [N, obs_dim]``,
+    strictly inside the bounds (no log-prob: acting needs none). A Beta draw has no Gaussian
+    ``eps`` to color,
     so only white ``noise`` is accepted (the config refuses the others)."""
     dist = actor.dist(obs)
     return dist.to_action(dist.sample_latent())
@@ -179,7 +182,8 @@ class TemperatureLoss(NamedTuple):
         return {"train/alpha_loss": self.loss}
 
 
-def alpha_loss(log_alpha: torch.Tensor, entropy: torch.Tensor, target_entropy: float) -> TemperatureLoss:
+def alpha_loss(log_alpha: torch.Tensor, entropy: torch.Tensor,
+               target_entropy: float) -> TemperatureLoss:
     """``-log alpha * E[log pi + target] = log alpha * (H - target)``: raises alpha while the
     entropy ``H`` (detached) is below target."""
     return TemperatureLoss(log_alpha * (entropy.detach() - target_entropy))
@@ -195,13 +199,14 @@ def temperature_loss(temperature: Temperature, entropy: torch.Tensor,
 @dataclass(frozen=True)
 class MaxEntropyUpdate:
     """The update of SAC, CrossQ and TQC, stated once: a critic step on ``critic_loss(batch,
-    alpha)``; then, every ``policy_delay`` updates, an actor step on ``actor_objective(obs,
-    alpha)`` (:meth:`Steps.actor` forms its loss) and, where the temperature is learned, a
+    alpha)``; then, every ``policy_delay`` updates, an actor step on ``actor_objective(agent,
+    obs, alpha)`` (:meth:`Steps.actor` forms its loss) and, where the temperature is learned, a
     temperature step on the entropy the actor step measured; then ``target_update()`` (a Polyak
     update, say). ``alpha`` is read once, before the critic step, and logged as ``train/alpha``."""
 
+    agent: nn.Module
     critic_loss: Callable[[Batch, torch.Tensor], CriticLoss]
-    actor_objective: Callable[[torch.Tensor, torch.Tensor], QObjective]
+    actor_objective: Callable[[nn.Module, torch.Tensor, torch.Tensor], QObjective]
     temperature: Temperature
     target_entropy: float
     learns_alpha: bool
@@ -215,7 +220,7 @@ class MaxEntropyUpdate:
         actor = temperature = None
         if index % self.policy_delay == 0:
             # ACTOR (CAPS joins where the shared machinery forms the loss)
-            actor = steps.actor(self.actor_objective, batch, batch.obs, alpha)
+            actor = steps.actor(self.actor_objective, batch, self.agent, batch.obs, alpha)
             # TEMPERATURE (delayed with the actor, whose entropy it reads)
             if self.learns_alpha:
                 temperature = steps("alpha", temperature_loss, self.temperature,
@@ -225,9 +230,19 @@ class MaxEntropyUpdate:
             self.target_update()
         return metrics(critic, actor, temperature, alpha=alpha)
 
-    def definition(self, agent: nn.Module,
-                   policy: Callable[[torch.Tensor], torch.Tensor]) -> UpdateDefinition:
-        """This update of ``agent`` (its ``critic``, ``actor`` and ``log_alpha``), ``policy``
-        being the deterministic action CAPS regularizes."""
-        modules = {"critic": agent.critic, "actor": agent.actor, "alpha": self.temperature}
-        return UpdateDefinition(self, modules, policy, agent.actor.obs_norm)
+
+def definition(agent: nn.Module, cfg: MaxEntropyConfig, target_entropy: float,
+               critic_loss: Callable[[Batch, torch.Tensor], CriticLoss],
+               actor_objective: Callable[[nn.Module, torch.Tensor, torch.Tensor], QObjective],
+               target_update: Callable[[], None] | None = None,
+               policy: Callable[[torch.Tensor], torch.Tensor] | None = None) -> UpdateDefinition:
+    """The :class:`MaxEntropyUpdate` of ``agent`` (its ``critic``, ``actor`` and ``log_alpha``)
+    with ``cfg``'s temperature and ``policy_delay`` (1 where it has none); ``policy`` is the
+    deterministic action CAPS regularizes (default: :func:`deterministic_unit`)."""
+    temperature = Temperature(agent.log_alpha)
+    update = MaxEntropyUpdate(agent, critic_loss, actor_objective, temperature, target_entropy,
+                              cfg.learns_alpha, getattr(cfg, "policy_delay", 1), target_update)
+    modules = {"critic": agent.critic, "actor": agent.actor, "alpha": temperature}
+    if policy is None:
+        policy = partial(deterministic_unit, agent.actor)
+    return UpdateDefinition(update, modules, policy, agent.actor.obs_norm)

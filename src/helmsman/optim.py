@@ -71,9 +71,9 @@ class Differentiable(nn.Module):
     """Losses written against ``module`` (they read the module as usual), whose gradients with
     respect to some of its parameters :meth:`grads` computes as a pure function of them
     (:func:`torch.func.functional_call` swaps them in for the call;
-    :func:`torch.func.grad_and_value` differentiates). Unlike ``backward`` it leaves ``.grad`` alone and dynamo traces it, so a
-    compiled update built on it is one graph. Build it once, outside the compiled step (a module
-    made while dynamo traces breaks its graph)."""
+    :func:`torch.func.grad_and_value` differentiates). Unlike ``backward`` it leaves ``.grad``
+    alone and dynamo traces it, so a compiled update built on it is one graph. Build it once,
+    outside the compiled step (a module made while dynamo traces breaks its graph)."""
 
     def __init__(self, module: nn.Module) -> None:
         super().__init__()

@@ -24,23 +24,15 @@ import numpy as np
 import torch
 from torch import nn
 
+from helmsman import maxent
 from helmsman.buffers import Batch
 from helmsman.compile import set_training
-from helmsman.maxent import (
-    MaxEntropyConfig,
-    MaxEntropyUpdate,
-    deterministic_unit,
-    log_alpha_parameter,
-    max_entropy_optimizers,
-    squashed_sample,
-    target_entropy_for,
-)
-from helmsman.maxent import actor_objective as max_entropy_objective
+from helmsman.maxent import MaxEntropyConfig, log_alpha_parameter
 from helmsman.nets import BatchRenorm, CriticEnsemble, RenormSettings, SquashedGaussianActor
 from helmsman.noise import NoiseBank
 from helmsman.offpolicy import OffPolicyAlgorithm
 from helmsman.registry import AlgorithmSpec
-from helmsman.update import CriticLoss, QObjective, Temperature, UpdateDefinition
+from helmsman.update import CriticLoss, QObjective, UpdateDefinition
 
 
 @dataclass(frozen=True)
@@ -152,8 +144,8 @@ def actor_objective(agent: CrossQAgent, obs: torch.Tensor, alpha: torch.Tensor) 
     mode with detached parameters (no gradient, no statistics update on them)."""
     set_training(agent.actor, True)
     set_training(agent.critic, False)
-    return max_entropy_objective(agent.actor, obs, alpha,
-                                 lambda action: agent.critic(obs, action, detach=True).min(0).values)
+    q_value = lambda action: agent.critic(obs, action, detach=True).min(0).values  # noqa: E731
+    return maxent.actor_objective(agent.actor, obs, alpha, q_value)
 
 
 def caps_action(agent: CrossQAgent, obs: torch.Tensor) -> torch.Tensor:
@@ -161,7 +153,7 @@ def caps_action(agent: CrossQAgent, obs: torch.Tensor) -> torch.Tensor:
     statistics are those of the policy that acts and is evaluated, and these extra forwards must
     not move them (nor advance the renorm schedule). The actor loss's graph is built already."""
     set_training(agent.actor, False)
-    return deterministic_unit(agent.actor, obs)
+    return maxent.deterministic_unit(agent.actor, obs)
 
 
 # -- the update -----------------------------------------------------------------------------------
@@ -169,25 +161,22 @@ def definition(agent: CrossQAgent, cfg: CrossQConfig, target_entropy: float) -> 
     """CrossQ's update: the maximum-entropy one, the actor and temperature steps once every
     ``policy_delay`` critic steps, and no target networks to update. CAPS reads the actor in
     eval mode (:func:`caps_action`)."""
-    return MaxEntropyUpdate(
-        critic_loss=lambda batch, alpha: critic_loss(agent, batch, cfg.gamma, alpha),
-        actor_objective=lambda obs, alpha: actor_objective(agent, obs, alpha),
-        temperature=Temperature(agent.log_alpha), target_entropy=target_entropy,
-        learns_alpha=cfg.learns_alpha, policy_delay=cfg.policy_delay,
-    ).definition(agent, policy=lambda obs: caps_action(agent, obs))
+    return maxent.definition(agent, cfg, target_entropy,
+                             lambda batch, alpha: critic_loss(agent, batch, cfg.gamma, alpha),
+                             actor_objective, policy=lambda obs: caps_action(agent, obs))
 
 
 def build(cfg: CrossQConfig, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
           device: torch.device) -> OffPolicyAlgorithm:
     """The CrossQ agent, its optimizers and its acting and update steps, for the shared loop."""
     agent = CrossQAgent(obs_dim, action_dim, low, high, cfg).to(device)
-    opt = max_entropy_optimizers(agent, cfg, betas=(cfg.adam_beta1, 0.999))
+    opt = maxent.max_entropy_optimizers(agent, cfg, betas=(cfg.adam_beta1, 0.999))
 
     def explore(obs: torch.Tensor, step: int, noise: NoiseBank) -> torch.Tensor:
         agent.actor.eval()  # one observation: the running statistics, as when evaluating
-        return squashed_sample(agent.actor, obs, noise)
+        return maxent.squashed_sample(agent.actor, obs, noise)
 
-    update = definition(agent, cfg, target_entropy_for(cfg, action_dim))
+    update = definition(agent, cfg, maxent.target_entropy_for(cfg, action_dim))
     return OffPolicyAlgorithm.from_definition(agent, agent.actor, opt, explore, update, cfg)
 
 

@@ -33,25 +33,16 @@ import numpy as np
 import torch
 from torch import nn
 
+from helmsman import maxent
 from helmsman.buffers import Batch
 from helmsman.distributions import LOG_STD_MAX, LOG_STD_MIN
-from helmsman.maxent import (
-    MaxEntropyConfig,
-    MaxEntropyUpdate,
-    beta_sample,
-    deterministic_unit,
-    log_alpha_parameter,
-    max_entropy_optimizers,
-    squashed_sample,
-    target_entropy_for,
-)
-from helmsman.maxent import actor_objective as max_entropy_objective
+from helmsman.maxent import MaxEntropyConfig, log_alpha_parameter
 from helmsman.nets import BetaActor, CriticEnsemble, SquashedGaussianActor
 from helmsman.noise import NoiseBank, gsde_warnings
 from helmsman.offpolicy import OffPolicyAlgorithm, tau_check
 from helmsman.optim import polyak_
 from helmsman.registry import AlgorithmSpec
-from helmsman.update import CriticLoss, QObjective, Temperature, UpdateDefinition
+from helmsman.update import CriticLoss, QObjective, UpdateDefinition
 
 
 @dataclass(frozen=True)
@@ -65,7 +56,7 @@ class SACConfig(MaxEntropyConfig):
     """Polyak step of the target critics towards the online ones (1 = hard copy)."""
 
     dist: Literal["gaussian", "beta"] = "gaussian"
-    """Actor distribution: 'gaussian' (tanh-squashed) or 'beta' (Chou et al. 2017: a Beta on the bounds, alpha, beta = 1 + softplus(network), trained through the implicit reparameterization gradient; deterministic action = its mean; about 2x slower per update on CPU)."""
+    """Actor distribution: 'gaussian' (tanh-squashed) or 'beta' (Chou et al. 2017: a Beta on the bounds, alpha, beta = 1 + softplus(network), trained through the implicit reparameterization gradient; deterministic action = its mean; dearer per update than the Gaussian: benchmarks/RESULTS.md)."""
     jacobian: Literal["exact", "epsilon"] = "exact"
     """How log(1 - tanh(u)^2) is computed: the stable identity or the seed's +1e-6 (Gaussian only)."""
     log_std_clamp: bool = True
@@ -178,8 +169,8 @@ def critic_loss(agent: SACAgent, batch: Batch, gamma: float, alpha: torch.Tensor
 
 def actor_objective(agent: SACAgent, obs: torch.Tensor, alpha: torch.Tensor) -> QObjective:
     """``E[alpha log pi(a|s) - min_i Q_i(s, a)]`` with ``a`` reparameterized."""
-    return max_entropy_objective(agent.actor, obs, alpha,
-                                 lambda action: agent.critic(obs, action, detach=True).min(0).values)
+    q_value = lambda action: agent.critic(obs, action, detach=True).min(0).values  # noqa: E731
+    return maxent.actor_objective(agent.actor, obs, alpha, q_value)
 
 
 # -- the update -----------------------------------------------------------------------------------
@@ -187,26 +178,24 @@ def definition(agent: SACAgent, cfg: SACConfig, target_entropy: float) -> Update
     """SAC's update: the maximum-entropy one (a critic step, then every ``policy_delay`` updates
     an actor and a temperature step), then the Polyak step of the target critics,
     ``theta_targ <- theta_targ + tau * (theta - theta_targ)``."""
-    return MaxEntropyUpdate(
-        critic_loss=lambda batch, alpha: critic_loss(agent, batch, cfg.gamma, alpha),
-        actor_objective=lambda obs, alpha: actor_objective(agent, obs, alpha),
-        temperature=Temperature(agent.log_alpha), target_entropy=target_entropy,
-        learns_alpha=cfg.learns_alpha, policy_delay=cfg.policy_delay,
-        target_update=lambda: polyak_(agent.critic_target, agent.critic, cfg.tau),
-    ).definition(agent, policy=lambda obs: deterministic_unit(agent.actor, obs))
+    return maxent.definition(agent, cfg, target_entropy,
+                             lambda batch, alpha: critic_loss(agent, batch, cfg.gamma, alpha),
+                             actor_objective,
+                             lambda: polyak_(agent.critic_target, agent.critic, cfg.tau))
 
 
 def build(cfg: SACConfig, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
           device: torch.device) -> OffPolicyAlgorithm:
     """The SAC agent, its optimizers and its acting and update steps, for the shared loop."""
     agent = SACAgent(obs_dim, action_dim, low, high, cfg).to(device)
-    opt = max_entropy_optimizers(agent, cfg)
-    sample = beta_sample if cfg.dist == "beta" else gsde_sample if cfg.gsde else squashed_sample
+    sample = (maxent.beta_sample if cfg.dist == "beta" else gsde_sample if cfg.gsde
+              else maxent.squashed_sample)
 
     def explore(obs: torch.Tensor, step: int, noise: NoiseBank) -> torch.Tensor:
         return sample(agent.actor, obs, noise)
 
-    update = definition(agent, cfg, target_entropy_for(cfg, action_dim))
+    update = definition(agent, cfg, maxent.target_entropy_for(cfg, action_dim))
+    opt = maxent.max_entropy_optimizers(agent, cfg)
     return OffPolicyAlgorithm.from_definition(agent, agent.actor, opt, explore, update, cfg)
 
 

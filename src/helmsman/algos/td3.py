@@ -187,14 +187,15 @@ def update(agent: TD3Agent, cfg: TD3Config, steps: Steps, batch: Batch, index: i
 
 def definition(agent: TD3Agent, cfg: TD3Config) -> UpdateDefinition:
     """TD3's (or DDPG's) update of ``agent``: :func:`update`; CAPS regularizes ``mu(s)``."""
-    return UpdateDefinition(partial(update, agent, cfg), {"critic": agent.critic, "actor": agent.actor},
-                            agent.actor, agent.actor.obs_norm)
+    modules = {"critic": agent.critic, "actor": agent.actor}
+    return UpdateDefinition(partial(update, agent, cfg), modules, agent.actor, agent.actor.obs_norm)
 
 
 # -- training -------------------------------------------------------------------------------------
 def build(cfg: TD3Config, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
           device: torch.device) -> OffPolicyAlgorithm:
-    """The TD3 (or DDPG) agent, its optimizers and its acting and update steps, for the shared loop."""
+    """The TD3 (or DDPG) agent, its optimizers and its acting and update steps, for the shared
+    loop."""
     agent = TD3Agent(obs_dim, action_dim, low, high, cfg).to(device)
     opt = Optimizers(actor=make_adam(agent.actor.parameters(), cfg.actor_lr),
                      critic=make_adam(agent.critic.parameters(), cfg.critic_lr))
@@ -203,7 +204,8 @@ def build(cfg: TD3Config, obs_dim: int, action_dim: int, low: np.ndarray, high: 
         action = agent.actor(obs)  # [N, A], a row per env
         return (action + cfg.exploration_noise * noise.sample(action)).clamp(-1.0, 1.0)
 
-    return OffPolicyAlgorithm.from_definition(agent, agent.actor, opt, explore, definition(agent, cfg), cfg)
+    update = definition(agent, cfg)
+    return OffPolicyAlgorithm.from_definition(agent, agent.actor, opt, explore, update, cfg)
 
 
 SPEC = AlgorithmSpec(

@@ -27,23 +27,14 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from helmsman import maxent
 from helmsman.buffers import Batch
-from helmsman.maxent import (
-    MaxEntropyConfig,
-    MaxEntropyUpdate,
-    deterministic_unit,
-    log_alpha_parameter,
-    max_entropy_optimizers,
-    squashed_sample,
-    target_entropy_for,
-)
-from helmsman.maxent import actor_objective as max_entropy_objective
+from helmsman.maxent import MaxEntropyConfig, log_alpha_parameter
 from helmsman.nets import CriticEnsemble, SquashedGaussianActor
-from helmsman.noise import NoiseBank
 from helmsman.offpolicy import OffPolicyAlgorithm, tau_check
 from helmsman.optim import polyak_
 from helmsman.registry import AlgorithmSpec
-from helmsman.update import CriticLoss, QObjective, Temperature, UpdateDefinition
+from helmsman.update import CriticLoss, QObjective, UpdateDefinition
 
 
 @dataclass(frozen=True)
@@ -166,34 +157,28 @@ def critic_loss(agent: TQCAgent, batch: Batch, cfg: TQCConfig, alpha: torch.Tens
 def actor_objective(agent: TQCAgent, obs: torch.Tensor, alpha: torch.Tensor) -> QObjective:
     """``E[alpha log pi(a|s) - mean_{n,m} Z_nm(s, a)]`` with ``a`` reparameterized."""
     # [n, B, M] -> [B]: the mean over all quantiles of all critics
-    return max_entropy_objective(agent.actor, obs, alpha,
-                                 lambda action: agent.critic(obs, action, detach=True).mean(dim=(0, 2)))
+    q_value = lambda action: agent.critic(obs, action, detach=True).mean(dim=(0, 2))  # noqa: E731
+    return maxent.actor_objective(agent.actor, obs, alpha, q_value)
 
 
 # -- the update -----------------------------------------------------------------------------------
 def definition(agent: TQCAgent, cfg: TQCConfig, target_entropy: float) -> UpdateDefinition:
     """TQC's update: the maximum-entropy one with an actor and a temperature step at every
     update, then the Polyak step of the target critics."""
-    return MaxEntropyUpdate(
-        critic_loss=lambda batch, alpha: critic_loss(agent, batch, cfg, alpha),
-        actor_objective=lambda obs, alpha: actor_objective(agent, obs, alpha),
-        temperature=Temperature(agent.log_alpha), target_entropy=target_entropy,
-        learns_alpha=cfg.learns_alpha,
-        target_update=lambda: polyak_(agent.critic_target, agent.critic, cfg.tau),
-    ).definition(agent, policy=lambda obs: deterministic_unit(agent.actor, obs))
+    return maxent.definition(agent, cfg, target_entropy,
+                             lambda batch, alpha: critic_loss(agent, batch, cfg, alpha),
+                             actor_objective,
+                             lambda: polyak_(agent.critic_target, agent.critic, cfg.tau))
 
 
 def build(cfg: TQCConfig, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
           device: torch.device) -> OffPolicyAlgorithm:
     """The TQC agent, its optimizers and its acting and update steps, for the shared loop."""
     agent = TQCAgent(obs_dim, action_dim, low, high, cfg).to(device)
-    opt = max_entropy_optimizers(agent, cfg)
-
-    def explore(obs: torch.Tensor, step: int, noise: NoiseBank) -> torch.Tensor:
-        return squashed_sample(agent.actor, obs, noise)
-
-    update = definition(agent, cfg, target_entropy_for(cfg, action_dim))
-    return OffPolicyAlgorithm.from_definition(agent, agent.actor, opt, explore, update, cfg)
+    explore = lambda obs, step, noise: maxent.squashed_sample(agent.actor, obs, noise)  # noqa: E731
+    return OffPolicyAlgorithm.from_definition(
+        agent, agent.actor, maxent.max_entropy_optimizers(agent, cfg), explore,
+        definition(agent, cfg, maxent.target_entropy_for(cfg, action_dim)), cfg)
 
 
 SPEC = AlgorithmSpec(
