@@ -142,7 +142,8 @@ class OffPolicyAlgorithm:
     def from_definition(cls, agent: nn.Module, policy: nn.Module, optimizers: Any,
                         explore: Callable[[torch.Tensor, int, NoiseBank], torch.Tensor],
                         definition: UpdateDefinition, cfg: OffPolicyConfig,
-                        random_action: Callable[[], torch.Tensor] | None = None) -> OffPolicyAlgorithm:
+                        random_action: Callable[[], torch.Tensor] | None = None,
+                        ) -> OffPolicyAlgorithm:
         """The algorithm whose eager and traceable updates are both made from ``definition``."""
         return cls(agent, policy, optimizers, explore, definition.update(optimizers, cfg),
                    random_action, definition.update(optimizers, cfg, functional=True))
