@@ -128,13 +128,16 @@ def joint_q(critic: CriticEnsemble, obs: torch.Tensor, action: torch.Tensor, nex
 
 
 def critic_loss(agent: CrossQAgent, batch: Batch, gamma: float, alpha: torch.Tensor) -> CriticLoss:
-    """Soft Bellman error summed over the ensemble, ``1/2 sum_i E[(Q_i - y)^2]``, no target network."""
+    """Soft Bellman error summed over the ensemble, ``1/2 sum_i E[(Q_i - y)^2]``, no target
+    network."""
     with torch.no_grad():
-        set_training(agent.actor, False)  # a' from the running statistics, which this does not update
+        # a' from the running statistics, which this does not update
+        set_training(agent.actor, False)
         next_action, next_log_prob = agent.actor.dist(batch.next_obs).rsample()
     q, next_q = joint_q(agent.critic, batch.obs, batch.action, batch.next_obs, next_action)
     # Truncated transitions bootstrap: only `terminated` zeroes the continuation.
-    target = batch.reward + gamma * (1.0 - batch.terminated) * (next_q.min(0).values - alpha * next_log_prob)
+    soft_next_q = next_q.min(0).values - alpha * next_log_prob
+    target = batch.reward + gamma * (1.0 - batch.terminated) * soft_next_q
     loss = 0.5 * (q - target).square().mean(1).sum()
     return CriticLoss(loss, q.detach().mean())
 

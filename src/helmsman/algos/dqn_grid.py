@@ -198,7 +198,8 @@ def q_loss(agent: DQNAgent, batch: Batch, cfg: DQNGridConfig) -> QLoss:
         next_q = next_q_target.gather(1, chooser.argmax(1, keepdim=True)).squeeze(1)
         # Truncated transitions bootstrap: only `terminated` zeroes the continuation.
         target = batch.reward + cfg.gamma * (1.0 - batch.terminated) * next_q
-    q = agent.policy(batch.obs).gather(1, agent.policy.index_of(batch.action).unsqueeze(1)).squeeze(1)
+    taken = agent.policy.index_of(batch.action).unsqueeze(1)  # [B, 1]
+    q = agent.policy(batch.obs).gather(1, taken).squeeze(1)
     loss = nn.functional.smooth_l1_loss(q, target)
     return QLoss(loss, q.detach().mean())
 
@@ -229,10 +230,12 @@ def build(cfg: DQNGridConfig, obs_dim: int, action_dim: int, low: np.ndarray, hi
     def random_action() -> torch.Tensor:
         return grid[torch.randint(len(grid), ())].cpu()
 
-    def explore(obs: torch.Tensor, step: int, noise: NoiseBank) -> torch.Tensor:  # epsilon-greedy: no noise
+    # epsilon-greedy: no noise
+    def explore(obs: torch.Tensor, step: int, noise: NoiseBank) -> torch.Tensor:
         explore_env = torch.rand(len(obs)) < epsilon_at(step, cfg)  # [N]: which envs act at random
         greedy = agent.policy.greedy(obs)  # [N, A]
-        return torch.stack([random_action() if e else g for e, g in zip(explore_env, greedy, strict=True)])
+        rows = zip(explore_env, greedy, strict=True)
+        return torch.stack([random_action() if e else g for e, g in rows])
 
     definition = UpdateDefinition(partial(update, agent, cfg), {"q": agent.policy})
     return OffPolicyAlgorithm.from_definition(agent, agent.policy, opt, explore, definition, cfg,

@@ -134,7 +134,8 @@ def target_action(agent: TD3Agent, next_obs: torch.Tensor, cfg: TD3Config) -> to
     """``clip(mu'(s') + clip(eps, -c, c), -1, 1)``, ``eps ~ N(0, target_noise^2)``: ``[B, A]``."""
     action = agent.actor_target(next_obs)
     if cfg.target_noise > 0:
-        noise = (torch.randn_like(action) * cfg.target_noise).clamp(-cfg.target_noise_clip, cfg.target_noise_clip)
+        clip = cfg.target_noise_clip
+        noise = (torch.randn_like(action) * cfg.target_noise).clamp(-clip, clip)
         action = (action + noise).clamp(-1.0, 1.0)
     return action
 
@@ -142,7 +143,8 @@ def target_action(agent: TD3Agent, next_obs: torch.Tensor, cfg: TD3Config) -> to
 def critic_loss(agent: TD3Agent, batch: Batch, cfg: TD3Config) -> CriticLoss:
     """Bellman error summed over the ensemble, ``sum_i E[(Q_i - y)^2]``, against the min target."""
     with torch.no_grad():
-        next_q = agent.critic_target(batch.next_obs, target_action(agent, batch.next_obs, cfg)).min(0).values
+        next_action = target_action(agent, batch.next_obs, cfg)
+        next_q = agent.critic_target(batch.next_obs, next_action).min(0).values
         # Truncated transitions bootstrap: only `terminated` zeroes the continuation.
         target = batch.reward + cfg.gamma * (1.0 - batch.terminated) * next_q  # [B]
     q = agent.critic(batch.obs, batch.action)  # [n, B]

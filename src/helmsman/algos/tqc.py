@@ -110,7 +110,8 @@ class TQCAgent(nn.Module):
 
 
 # -- losses ---------------------------------------------------------------------------------------
-def quantile_huber_loss(quantiles: torch.Tensor, target: torch.Tensor, kappa: float = 1.0) -> torch.Tensor:
+def quantile_huber_loss(quantiles: torch.Tensor, target: torch.Tensor,
+                        kappa: float = 1.0) -> torch.Tensor:
     """``mean |tau_m - 1{u < 0}| L_kappa(u) / kappa`` over all pairs, ``u = target_k - quantile_m``.
 
     ``quantiles: [..., B, M]`` at ``tau_m = (2m - 1) / (2M)`` (``[n, B, M]`` for an ensemble),
@@ -119,7 +120,8 @@ def quantile_huber_loss(quantiles: torch.Tensor, target: torch.Tensor, kappa: fl
     the batch, the ``M`` quantiles and the ``K`` atoms.
     """
     m = quantiles.shape[-1]
-    tau = ((torch.arange(m, dtype=quantiles.dtype, device=quantiles.device) + 0.5) / m).unsqueeze(-1)  # [M, 1]
+    fractions = torch.arange(m, dtype=quantiles.dtype, device=quantiles.device)
+    tau = ((fractions + 0.5) / m).unsqueeze(-1)  # [M, 1]
     pred, atoms = quantiles.unsqueeze(-1), target.unsqueeze(-2)  # [..., B, M, 1], [B, 1, K]
     pairs = torch.broadcast_shapes(pred.shape, atoms.shape)  # [..., B, M, K]: the update's largest
     with torch.no_grad():
@@ -148,7 +150,8 @@ def critic_loss(agent: TQCAgent, batch: Batch, cfg: TQCConfig, alpha: torch.Tens
                                 cfg.top_quantiles_to_drop_per_net * cfg.n_critics)  # [B, K]
         # Truncated transitions bootstrap: only `terminated` zeroes the continuation.
         continuation = (cfg.gamma * (1.0 - batch.terminated)).unsqueeze(1)
-        target = batch.reward.unsqueeze(1) + continuation * (atoms - alpha * next_log_prob.unsqueeze(1))
+        soft_atoms = atoms - alpha * next_log_prob.unsqueeze(1)
+        target = batch.reward.unsqueeze(1) + continuation * soft_atoms
     quantiles = agent.critic(batch.obs, batch.action)  # [n, B, M]
     loss = quantile_huber_loss(quantiles, target)
     return CriticLoss(loss, quantiles.detach().mean())
