@@ -30,13 +30,18 @@ from torch import nn
 
 from helmsman.buffers import Batch, HerReplayBuffer, HerSpec, ReplayBuffer
 from helmsman.collector import Collector, RawObservations
+from helmsman.compile import compile_update
 from helmsman.config import RunSettings
 from helmsman.envs import dict_layout
 from helmsman.errors import HelmsmanError
 from helmsman.lifecycle import Session, TrainResult
-from helmsman.nets import PRECISIONS, autocast, compile_update, resolve_precision
-from helmsman.noise import NoiseBank, noise_bank
+from helmsman.noise import (
+    NoiseBank,
+    noise_bank,
+)
 from helmsman.normalize import ObsNormalizer
+from helmsman.precision import PRECISIONS, autocast, resolve_precision
+from helmsman.update import Metrics, UpdateDefinition
 
 
 @dataclass(frozen=True)
@@ -61,9 +66,9 @@ class OffPolicyConfig(RunSettings):
     state, losses, targets and log-probabilities) or auto (bf16 from 512-wide layers on hardware
     with bfloat16 units)."""
     compile: bool = False
-    """torch.compile each update (inductor; a C++ compiler on CPU; 15-65 s of compiling at the first
-    updates). SAC, TD3/DDPG, CrossQ and TQC compile one traceable update (1.25-1.75x eager; with
-    --precision bf16, 2.4-4x the peers' update); DQN-grid its eager one, whose graphs break at backward."""
+    """torch.compile each update (inductor; a C++ compiler on CPU; some seconds of compiling at the
+    first updates): the algorithm's one update definition with functional gradient steps, traced
+    as one graph (benchmarks/RESULTS.md, "torch.compile", has the speed-ups)."""
     norm_obs: bool = False
     """Normalize observations by their running mean and std (updated from every observation
     collected; the networks see normalized ones; the saved and exported policy normalizes raw
@@ -80,24 +85,35 @@ class OffPolicyConfig(RunSettings):
         return super().checks() + [
             (self.batch_size >= 1, "batch_size must be at least 1"),
             (self.utd_ratio > 0, "utd_ratio must be positive"),
-            (not (self.her and self.num_envs > 1), "her works with one env; drop --num-envs or --her"),
+            (
+                not (self.her and self.num_envs > 1),
+                "her works with one env; drop --num-envs or --her",
+            ),
             (self.buffer_size >= 1, "buffer_size must be at least 1"),
             (self.learning_starts >= 0, "learning_starts must be 0 or more"),
             (0.0 <= self.gamma <= 1.0, "gamma must lie in [0, 1]"),
-            (len(self.hidden) >= 1 and min(self.hidden) >= 1, "hidden needs at least one positive width"),
+            (
+                len(self.hidden) >= 1 and min(self.hidden) >= 1,
+                "hidden needs at least one positive width",
+            ),
             (self.precision in PRECISIONS, f"precision must be one of {', '.join(PRECISIONS)}"),
             (self.her_k >= 0, "her_k must be 0 or more"),
-            (self.her_strategy in HerReplayBuffer.STRATEGIES,
-             f"her_strategy must be one of {', '.join(HerReplayBuffer.STRATEGIES)}"),
+            (
+                self.her_strategy in HerReplayBuffer.STRATEGIES,
+                f"her_strategy must be one of {', '.join(HerReplayBuffer.STRATEGIES)}",
+            ),
         ]
-
 
     def warnings(self) -> list[str]:
         found = super().warnings()
         if self.learning_starts >= self.steps:
-            found.append(f"learning_starts ({self.learning_starts:,}) >= steps ({self.steps:,}): no update will happen.")
+            found.append(
+                f"learning_starts ({self.learning_starts:,}) >= steps ({self.steps:,}): no update will happen."
+            )
         if self.batch_size > self.buffer_size:
-            found.append(f"batch_size ({self.batch_size:,}) > buffer_size ({self.buffer_size:,}): every batch repeats transitions.")
+            found.append(
+                f"batch_size ({self.batch_size:,}) > buffer_size ({self.buffer_size:,}): every batch repeats transitions."
+            )
         return found
 
 
@@ -112,34 +128,61 @@ class OffPolicyAlgorithm:
 
     ``agent`` holds every network (its ``state_dict`` is checkpointed); ``policy`` is the module
     evaluated, saved as the run's policy and returned (it offers ``act`` and
-    ``deterministic_action``). ``explore(obs [N, obs_dim], step, noise) -> [N, A]`` (a row per env) and
-    ``random_action() -> [A]`` give actions on ``[-1, 1]``; ``noise.sample(like)`` is the env's
-    unit-variance exploration draws ``n_t``, a row per env (:mod:`helmsman.noise`; the loop resets each at its episode
-    start and checkpoints it), for an algorithm to scale. ``update(batch, index)`` takes one
-    gradient step (``index`` counts updates from 0, for delayed updates: an update reads it only
-    modulo its config's ``policy_delay``, which lets ``--compile`` pass that alone) and returns its
-    metrics as 0-d tensors.
+    ``deterministic_action``). ``explore(obs [N, obs_dim], step, noise) -> [N, A]`` (a row per
+    env) and ``random_action() -> [A]`` give actions on ``[-1, 1]``; ``noise.sample(like)`` is
+    the env's unit-variance exploration draws ``n_t``, a row per env (:mod:`helmsman.noise`; the
+    loop resets each at its episode start and checkpoints it), for an algorithm to scale.
+    ``update(batch, index)`` takes one gradient step (``index`` counts updates from 0, for
+    delayed updates: an update reads it only modulo its config's ``policy_delay``, which lets
+    ``--compile`` pass that alone) and returns its metrics as 0-d tensors.
     """
 
     agent: nn.Module
     policy: nn.Module
     optimizers: Any
     explore: Callable[[torch.Tensor, int, NoiseBank], torch.Tensor]
-    update: Callable[[Batch, int], dict[str, torch.Tensor]]
+    update: Callable[[Batch, int], Metrics]
     random_action: Callable[[], torch.Tensor] | None = None
-    traceable_update: Callable[[Batch, int], dict[str, torch.Tensor]] | None = None
-    """The same update written so that dynamo traces it whole (gradients by ``torch.func``, Adam
-    on the optimizers' own state: :class:`~helmsman.nets.Differentiable`, :class:`~helmsman.nets.AdamStep`);
-    ``--compile`` compiles it instead of ``update`` where an algorithm offers it."""
+    traceable_update: Callable[[Batch, int], Metrics] | None = None
+    """The same update with functional gradient steps (``torch.func`` gradients, Adam on the
+    optimizers' own state: :class:`~helmsman.update.FunctionalSteps`), which dynamo traces
+    whole; ``--compile`` compiles it instead of ``update`` where an algorithm offers it."""
+
+    @classmethod
+    def from_definition(
+        cls,
+        agent: nn.Module,
+        policy: nn.Module,
+        optimizers: Any,
+        explore: Callable[[torch.Tensor, int, NoiseBank], torch.Tensor],
+        definition: UpdateDefinition,
+        cfg: OffPolicyConfig,
+        random_action: Callable[[], torch.Tensor] | None = None,
+    ) -> OffPolicyAlgorithm:
+        """The algorithm whose eager and traceable updates are both made from ``definition``."""
+        return cls(
+            agent,
+            policy,
+            optimizers,
+            explore,
+            definition.update(optimizers, cfg),
+            random_action,
+            definition.update(optimizers, cfg, functional=True),
+        )
 
 
-def compiled_update(algo: OffPolicyAlgorithm, cfg: OffPolicyConfig, device: torch.device) -> Callable[[Batch, int], Any]:
+def compiled_update(
+    algo: OffPolicyAlgorithm, cfg: OffPolicyConfig, device: torch.device
+) -> Callable[[Batch, int], Any]:
     """What ``--compile`` runs: the algorithm's traceable update where it has one, else its eager
     one, compiled with the update index taken modulo the config's policy delay (1 without one)."""
-    return compile_update(algo.traceable_update or algo.update, device, getattr(cfg, "policy_delay", 1))
+    update = algo.traceable_update or algo.update
+    return compile_update(update, device, getattr(cfg, "policy_delay", 1))
 
 
-def make_buffer(cfg: OffPolicyConfig, env: Any, obs_dim: int, action_dim: int, device: Any) -> ReplayBuffer:
+def make_buffer(
+    cfg: OffPolicyConfig, env: Any, obs_dim: int, action_dim: int, device: Any
+) -> ReplayBuffer:
     """The run's replay buffer: with ``cfg.her``, a :class:`HerReplayBuffer` over the goals of
     ``env``'s Dict observation (one sentence when the env is not goal-conditioned)."""
     if not cfg.her:
@@ -151,8 +194,13 @@ def make_buffer(cfg: OffPolicyConfig, env: Any, obs_dim: int, action_dim: int, d
             f"desired_goal, and compute_reward), but {cfg.env or 'this env'} has "
             f"{env.observation_space}; drop --her or use a goal env."
         )
-    her = HerSpec(layout.layout["achieved_goal"], layout.layout["desired_goal"], layout.compute_reward,
-                  cfg.her_k, cfg.her_strategy)
+    her = HerSpec(
+        layout.layout["achieved_goal"],
+        layout.layout["desired_goal"],
+        layout.compute_reward,
+        cfg.her_k,
+        cfg.her_strategy,
+    )
     return HerReplayBuffer(cfg.buffer_size, obs_dim, action_dim, her, device)
 
 
@@ -208,8 +256,13 @@ def updates_due(step: int, cfg: OffPolicyConfig) -> int:
     return math.floor((step - max(cfg.learning_starts, 1) + 1) * cfg.utd_ratio + 1e-9)
 
 
-def train(cfg: OffPolicyConfig, spec: Any, resume: bool = False, stop_at: int | None = None,
-          **session: Any) -> TrainResult:
+def train(
+    cfg: OffPolicyConfig,
+    spec: Any,
+    resume: bool = False,
+    stop_at: int | None = None,
+    **session: Any,
+) -> TrainResult:
     """Train ``spec``'s algorithm as ``cfg`` says (see :meth:`AlgorithmSpec.train`); ``session``
     holds :class:`~helmsman.lifecycle.Session`'s options."""
     with Session(cfg, spec.name, resume, stop_at, **session) as session:
@@ -237,8 +290,14 @@ def train(cfg: OffPolicyConfig, spec: Any, resume: bool = False, stop_at: int | 
             action, env_action = explore(envs.obs, session.step)
             step = envs.step(env_action)
             for i in range(N):
-                buffer.add(step.obs[i], action[i], step.reward[i], step.next_obs[i],
-                           step.terminated[i], step.truncated[i])
+                buffer.add(
+                    step.obs[i],
+                    action[i],
+                    step.reward[i],
+                    step.next_obs[i],
+                    step.terminated[i],
+                    step.truncated[i],
+                )
 
             # UPDATE: utd_ratio per transition, counted over all envs
             for index in range(updates_due(session.step - N, cfg), updates_due(session.step, cfg)):

@@ -34,10 +34,10 @@ from helmsman.nets import (
     GaussianHead,
     NetSpec,
     OnPolicyActor,
-    optimizer_step,
 )
 from helmsman.noise import GsdeMatrices, gsde_warnings
 from helmsman.normalize import RewardScaler
+from helmsman.optim import optimizer_step
 from helmsman.returns import gae
 
 
@@ -78,20 +78,38 @@ class OnPolicyConfig(RunSettings):
         return super().warnings() + gsde_warnings(self)
 
     def checks(self) -> list[tuple[bool, str]]:
-        gaussian_only = [name for name, given in (("squash", self.squash), ("state_dependent_std", self.state_dependent_std),
-                                                  ("init_log_std", self.init_log_std != 0.0), ("gsde", self.gsde)) if given]
+        gaussian_only = [
+            name
+            for name, given in (
+                ("squash", self.squash),
+                ("state_dependent_std", self.state_dependent_std),
+                ("init_log_std", self.init_log_std != 0.0),
+                ("gsde", self.gsde),
+            )
+            if given
+        ]
         return super().checks() + [
-            (not (self.gsde and self.state_dependent_std),
-             "gsde makes the std state-dependent through the features already; drop state_dependent_std"),
-            (self.gsde_sample_freq == -1 or self.gsde_sample_freq >= 1, "gsde_sample_freq must be -1 or at least 1"),
+            (
+                not (self.gsde and self.state_dependent_std),
+                "gsde makes the std state-dependent through the features already; drop state_dependent_std",
+            ),
+            (
+                self.gsde_sample_freq == -1 or self.gsde_sample_freq >= 1,
+                "gsde_sample_freq must be -1 or at least 1",
+            ),
             (self.n_steps >= 1, "n_steps must be at least 1"),
             (0.0 <= self.gamma <= 1.0, "gamma must lie in [0, 1]"),
             (0.0 <= self.gae_lambda <= 1.0, "gae_lambda must lie in [0, 1]"),
-            (len(self.hidden) >= 1 and min(self.hidden) >= 1, "hidden needs at least one positive width"),
-            (self.dist == "gaussian" or not gaussian_only,
-             f"{' and '.join(gaussian_only)} shape{'s' if len(gaussian_only) == 1 else ''} the Gaussian policy only, and "
-             "dist='beta' is bounded already with its concentrations from the network; leave "
-             f"{'it' if len(gaussian_only) == 1 else 'them'} unset or use dist='gaussian'"),
+            (
+                len(self.hidden) >= 1 and min(self.hidden) >= 1,
+                "hidden needs at least one positive width",
+            ),
+            (
+                self.dist == "gaussian" or not gaussian_only,
+                f"{' and '.join(gaussian_only)} shape{'s' if len(gaussian_only) == 1 else ''} the Gaussian policy only, and "
+                "dist='beta' is bounded already with its concentrations from the network; leave "
+                f"{'it' if len(gaussian_only) == 1 else 'them'} unset or use dist='gaussian'",
+            ),
         ]
 
 
@@ -102,8 +120,15 @@ class ActorCritic(nn.Module):
     observations, both from :func:`network_spec`; ``encoder`` builds each one's observation encoder
     (None: flat observations)."""
 
-    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
-                 cfg: OnPolicyConfig, encoder: EncoderFactory | None = None) -> None:
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        low: np.ndarray,
+        high: np.ndarray,
+        cfg: OnPolicyConfig,
+        encoder: EncoderFactory | None = None,
+    ) -> None:
         super().__init__()
         self.actor = make_actor(obs_dim, action_dim, low, high, cfg, encoder)
         net = network_spec(cfg, encoder)
@@ -118,8 +143,14 @@ def network_spec(cfg: OnPolicyConfig, encoder: EncoderFactory | None = None) -> 
     return ON_POLICY_NET.replace(hidden=cfg.hidden, norm_obs=cfg.norm_obs, encoder=encoder)
 
 
-def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
-               cfg: OnPolicyConfig, encoder: EncoderFactory | None = None) -> OnPolicyActor:
+def make_actor(
+    obs_dim: int,
+    action_dim: int,
+    low: np.ndarray,
+    high: np.ndarray,
+    cfg: OnPolicyConfig,
+    encoder: EncoderFactory | None = None,
+) -> OnPolicyActor:
     """The policy ``cfg.dist`` names, on ``[-1, 1]^A`` (also what a checkpoint's weights load
     into)."""
     net = network_spec(cfg, encoder)
@@ -138,7 +169,9 @@ class RolloutBatch(NamedTuple):
     value: torch.Tensor  # [B], V_old(obs)
     advantage: torch.Tensor  # [B]
     returns: torch.Tensor  # [B], value targets
-    next_obs: torch.Tensor | None = None  # [B, obs_dim], the next obs (true final at an episode's end), normalized as obs
+    next_obs: torch.Tensor | None = (
+        None  # [B, obs_dim], the next obs (true final at an episode's end), normalized as obs
+    )
 
     def index(self, idx: torch.Tensor) -> RolloutBatch:
         return RolloutBatch(*(None if x is None else x[idx] for x in self))
@@ -152,22 +185,39 @@ class RolloutBatch(NamedTuple):
 def explained_variance(prediction: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """``1 - Var[target - prediction] / Var[target]`` (1: perfect, 0: no better than a constant)."""
     var = target.var(unbiased=False)
-    return torch.where(var > 0, 1.0 - (target - prediction).var(unbiased=False) / var, torch.zeros_like(var))
+    return torch.where(
+        var > 0, 1.0 - (target - prediction).var(unbiased=False) / var, torch.zeros_like(var)
+    )
 
 
 def policy_metrics(actor: OnPolicyActor, dist: Any) -> dict[str, torch.Tensor]:
     """``train/entropy`` (analytic: of the Gaussian under the policy, or of the Beta's action) and
     ``train/log_std_mean`` (the Gaussian's log-std; the log of the Beta action's standard deviation)."""
     base = actor.base_dist(dist)
-    return {"train/entropy": base.entropy().mean().detach(), "train/log_std_mean": base.log_std.mean().detach()}
+    return {
+        "train/entropy": base.entropy().mean().detach(),
+        "train/log_std_mean": base.log_std.mean().detach(),
+    }
 
 
-Targets = Callable[[dict[str, torch.Tensor], torch.Tensor, OnPolicyConfig], tuple[torch.Tensor, torch.Tensor]]
+Targets = Callable[
+    [dict[str, torch.Tensor], torch.Tensor, OnPolicyConfig], tuple[torch.Tensor, torch.Tensor]
+]
 
 
-def gae_targets(rows: dict[str, torch.Tensor], next_values: torch.Tensor, cfg: OnPolicyConfig) -> tuple[torch.Tensor, torch.Tensor]:
+def gae_targets(
+    rows: dict[str, torch.Tensor], next_values: torch.Tensor, cfg: OnPolicyConfig
+) -> tuple[torch.Tensor, torch.Tensor]:
     """``(advantages, returns)`` ``[T, N]`` by :func:`helmsman.returns.gae`."""
-    return gae(rows["reward"], rows["value"], next_values, rows["terminated"], rows["truncated"], cfg.gamma, cfg.gae_lambda)
+    return gae(
+        rows["reward"],
+        rows["value"],
+        next_values,
+        rows["terminated"],
+        rows["truncated"],
+        cfg.gamma,
+        cfg.gae_lambda,
+    )
 
 
 @dataclass
@@ -186,12 +236,21 @@ class OnPolicyAlgorithm:
         return self.agent.actor
 
 
-def builder(make_optimizers: Callable[[ActorCritic, Any], Any], update: Callable[..., dict[str, torch.Tensor]],
-            targets: Targets = gae_targets) -> Callable[..., OnPolicyAlgorithm]:
+def builder(
+    make_optimizers: Callable[[ActorCritic, Any], Any],
+    update: Callable[..., dict[str, torch.Tensor]],
+    targets: Targets = gae_targets,
+) -> Callable[..., OnPolicyAlgorithm]:
     """The ``build`` of an on-policy algorithm: an :class:`ActorCritic`, ``make_optimizers(agent, cfg)``."""
 
-    def build(cfg: OnPolicyConfig, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
-              device: torch.device) -> OnPolicyAlgorithm:
+    def build(
+        cfg: OnPolicyConfig,
+        obs_dim: int,
+        action_dim: int,
+        low: np.ndarray,
+        high: np.ndarray,
+        device: torch.device,
+    ) -> OnPolicyAlgorithm:
         agent = ActorCritic(obs_dim, action_dim, low, high, cfg).to(device)
         return OnPolicyAlgorithm(agent, make_optimizers(agent, cfg), update, targets)
 
@@ -199,8 +258,9 @@ def builder(make_optimizers: Callable[[ActorCritic, Any], Any], update: Callable
 
 
 # -- training -------------------------------------------------------------------------------------
-def train(cfg: OnPolicyConfig, spec: Any, resume: bool = False, stop_at: int | None = None,
-          **session: Any) -> TrainResult:
+def train(
+    cfg: OnPolicyConfig, spec: Any, resume: bool = False, stop_at: int | None = None, **session: Any
+) -> TrainResult:
     """Train ``spec``'s algorithm as ``cfg`` says (see :meth:`AlgorithmSpec.train`); a session that
     stops mid-rollout checkpoints the partly filled rollout."""
     with Session(cfg, spec.name, resume, stop_at, **session) as session:
@@ -246,8 +306,9 @@ def train(cfg: OnPolicyConfig, spec: Any, resume: bool = False, stop_at: int | N
     return session.result()
 
 
-def explore(actor: OnPolicyActor, obs: torch.Tensor,
-            theta: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+def explore(
+    actor: OnPolicyActor, obs: torch.Tensor, theta: torch.Tensor | None
+) -> tuple[torch.Tensor, torch.Tensor]:
     """``(stored sample, log_prob)`` of the policy at ``obs: [N, obs_dim]`` (normalized): drawn from
     it, or with gSDE's noise matrices ``theta: [N, H, A]`` ``mu(s) + z(s) @ theta``."""
     dist = actor.dist(obs)
@@ -265,19 +326,41 @@ class Rollout:
     gsde: GsdeMatrices | None
 
     @classmethod
-    def of(cls, agent: ActorCritic, cfg: OnPolicyConfig, obs_dim: int, action_dim: int,
-           device: torch.device) -> Rollout:
+    def of(
+        cls,
+        agent: ActorCritic,
+        cfg: OnPolicyConfig,
+        obs_dim: int,
+        action_dim: int,
+        device: torch.device,
+    ) -> Rollout:
         gsde = GsdeMatrices(cfg.gsde_sample_freq, agent.actor.gsde_matrix) if cfg.gsde else None
-        return cls(agent, RolloutBuffer(cfg.n_steps, cfg.num_envs, obs_dim, action_dim, device),
-                   RewardScaler(cfg.num_envs, cfg.gamma, cfg.norm_reward), gsde)
+        return cls(
+            agent,
+            RolloutBuffer(cfg.n_steps, cfg.num_envs, obs_dim, action_dim, device),
+            RewardScaler(cfg.num_envs, cfg.gamma, cfg.norm_reward),
+            gsde,
+        )
 
-    def add(self, step: Transitions, sample: torch.Tensor, log_prob: torch.Tensor,
-            value: torch.Tensor) -> None:
+    def add(
+        self, step: Transitions, sample: torch.Tensor, log_prob: torch.Tensor, value: torch.Tensor
+    ) -> None:
         """The row of ``step``, taken with ``sample``, ``log_prob`` and ``value`` (``[N, ...]``):
         the rewards scaled, ``V(true final obs)`` where an episode ended (:func:`final_values`)."""
         reward = self.scaler.scale(step.reward, np.logical_or(step.terminated, step.truncated))
-        self.buffer.add(RolloutRow(step.obs, sample, log_prob, reward, value, step.terminated,
-                                   step.truncated, final_values(self.agent, step), step.next_obs))
+        self.buffer.add(
+            RolloutRow(
+                step.obs,
+                sample,
+                log_prob,
+                reward,
+                value,
+                step.terminated,
+                step.truncated,
+                final_values(self.agent, step),
+                step.next_obs,
+            )
+        )
 
     def state(self) -> tuple[dict[str, Any], dict[str, Any]]:
         """``(checkpoint entries, loop entries)``: the rollout so far, scaler, gSDE's matrices."""
@@ -324,8 +407,9 @@ def cut_rollout(buffer: RolloutBuffer, value: torch.Tensor) -> None:
     buffer.truncated[last] = torch.where(running, torch.ones_like(truncated), truncated)
 
 
-def rollout_batch(rows: dict[str, torch.Tensor], last_value: torch.Tensor, targets: Targets,
-                  cfg: OnPolicyConfig) -> RolloutBatch:
+def rollout_batch(
+    rows: dict[str, torch.Tensor], last_value: torch.Tensor, targets: Targets, cfg: OnPolicyConfig
+) -> RolloutBatch:
     """The flat ``[T * N]`` batch of a rollout's ``[T, N]`` rows with its advantages and returns.
 
     ``V(s_{t+1})`` is the next row's value inside an episode, ``last_value: [N]`` after the last
@@ -336,16 +420,23 @@ def rollout_batch(rows: dict[str, torch.Tensor], last_value: torch.Tensor, targe
     ended = torch.maximum(rows["terminated"], rows["truncated"]).bool()
     advantages, returns = targets(rows, torch.where(ended, rows["final_value"], following), cfg)
     flat = [rows[k].flatten(0, 1) for k in ("obs", "sample", "log_prob", "value")]
-    return RolloutBatch(*flat, advantages.reshape(-1), returns.reshape(-1),
-                        rows["next_obs"].flatten(0, 1))
+    return RolloutBatch(
+        *flat, advantages.reshape(-1), returns.reshape(-1), rows["next_obs"].flatten(0, 1)
+    )
 
 
 ValueLoss = Callable[[ActorCritic, RolloutBatch], tuple[torch.Tensor, dict[str, torch.Tensor]]]
 """``(agent, minibatch) -> (loss, metrics)`` of a value network."""
 
 
-def fit_value(agent: ActorCritic, opt: torch.optim.Optimizer, rollout: RolloutBatch, epochs: int,
-              batch_size: int, loss_fn: ValueLoss) -> torch.Tensor:
+def fit_value(
+    agent: ActorCritic,
+    opt: torch.optim.Optimizer,
+    rollout: RolloutBatch,
+    epochs: int,
+    batch_size: int,
+    loss_fn: ValueLoss,
+) -> torch.Tensor:
     """``epochs`` passes of minibatch steps of ``opt`` on ``loss_fn``; returns the mean loss."""
     total, n = torch.zeros((), device=rollout.obs.device), 0
     for _ in range(epochs):

@@ -24,32 +24,24 @@ import numpy as np
 import torch
 from torch import nn
 
+from helmsman import maxent
 from helmsman.buffers import Batch
-from helmsman.caps import with_caps
+from helmsman.compile import set_training
 from helmsman.maxent import (
     MaxEntropyConfig,
-    deterministic_unit,
     log_alpha_parameter,
-    max_entropy_optimizers,
-    squashed_sample,
-    target_entropy_for,
-    temperature_step,
-    traceable_update,
 )
-from helmsman.maxent import actor_loss as max_entropy_actor_loss
 from helmsman.nets import (
     CriticEnsemble,
     EncoderFactory,
     NetSpec,
-    Optimizers,
     RenormSettings,
     SquashedGaussianActor,
-    optimizer_step,
-    set_training,
 )
 from helmsman.noise import NoiseBank
 from helmsman.offpolicy import OffPolicyAlgorithm
 from helmsman.registry import AlgorithmSpec
+from helmsman.update import CriticLoss, QObjective, UpdateDefinition
 
 
 @dataclass(frozen=True)
@@ -81,8 +73,14 @@ class CrossQConfig(MaxEntropyConfig):
 
     def checks(self) -> list[tuple[bool, str]]:
         return super().checks() + [
-            (self.batch_size >= 2, "batch_size must be at least 2 (BatchRenorm needs a batch variance)"),
-            (len(self.critic_hidden) >= 1 and min(self.critic_hidden) >= 1, "critic_hidden needs at least one positive width"),
+            (
+                self.batch_size >= 2,
+                "batch_size must be at least 2 (BatchRenorm needs a batch variance)",
+            ),
+            (
+                len(self.critic_hidden) >= 1 and min(self.critic_hidden) >= 1,
+                "critic_hidden needs at least one positive width",
+            ),
             (self.policy_delay >= 1, "policy_delay must be at least 1"),
             (0.0 <= self.adam_beta1 < 1.0, "adam_beta1 must lie in [0, 1)"),
             (0.0 < self.renorm_momentum <= 1.0, "renorm_momentum must lie in (0, 1]"),
@@ -90,12 +88,18 @@ class CrossQConfig(MaxEntropyConfig):
             (self.renorm_relax_steps >= 0, "renorm_relax_steps must be 0 or more"),
         ]
 
+
 # Per-environment presets: only the values the field tunes differently from the defaults.
 PRESETS: dict[str, dict[str, Any]] = {
     # Pendulum is short-horizon and cheap: early updates (lr 1e-3 is CrossQ's default already)
     # and 256-wide critics, cheaper per update than 512 and as good here (benchmarks/RESULTS.md).
-    "pendulum": dict(learning_starts=1_000, critic_hidden=(256, 256), eval_every=1_000,
-                     buffer_size=100_000, checkpoint_every=10_000),
+    "pendulum": dict(
+        learning_starts=1_000,
+        critic_hidden=(256, 256),
+        eval_every=1_000,
+        buffer_size=100_000,
+        checkpoint_every=10_000,
+    ),
     # MuJoCo locomotion: the paper's settings are the defaults (but for the critic width).
     "mujoco": dict(),
 }
@@ -103,21 +107,32 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 # -- the agent ------------------------------------------------------------------------------------
 def renorm_settings(cfg: CrossQConfig) -> RenormSettings:
-    return RenormSettings(momentum=cfg.renorm_momentum, warmup_steps=cfg.renorm_warmup_steps,
-                          relax_steps=cfg.renorm_relax_steps)
+    return RenormSettings(
+        momentum=cfg.renorm_momentum,
+        warmup_steps=cfg.renorm_warmup_steps,
+        relax_steps=cfg.renorm_relax_steps,
+    )
 
 
-def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: CrossQConfig,
-               encoder: EncoderFactory | None = None) -> SquashedGaussianActor:
+def make_actor(
+    obs_dim: int,
+    action_dim: int,
+    low: np.ndarray,
+    high: np.ndarray,
+    cfg: CrossQConfig,
+    encoder: EncoderFactory | None = None,
+) -> SquashedGaussianActor:
     """SAC's actor with a :class:`~helmsman.nets.BatchRenorm` before each linear layer of its
     trunk and its head."""
-    net = NetSpec(cfg.hidden, batch_renorm=renorm_settings(cfg), norm_obs=cfg.norm_obs,
-                  encoder=encoder)
+    net = NetSpec(
+        cfg.hidden, batch_renorm=renorm_settings(cfg), norm_obs=cfg.norm_obs, encoder=encoder
+    )
     return SquashedGaussianActor(obs_dim, action_dim, low, high, net)
 
 
-def make_critic(obs_dim: int, action_dim: int, cfg: CrossQConfig,
-                encoder: EncoderFactory | None = None) -> CriticEnsemble:
+def make_critic(
+    obs_dim: int, action_dim: int, cfg: CrossQConfig, encoder: EncoderFactory | None = None
+) -> CriticEnsemble:
     """``n_critics`` Q networks of ``critic_hidden`` widths, batch-renormalized."""
     net = NetSpec(cfg.critic_hidden, batch_renorm=renorm_settings(cfg), encoder=encoder)
     return CriticEnsemble(obs_dim, action_dim, net, cfg.n_critics)
@@ -127,8 +142,15 @@ class CrossQAgent(nn.Module):
     """Actor, critic ensemble and log alpha; no target networks. ``encoder`` builds each
     network's observation encoder (None: flat observations)."""
 
-    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
-                 cfg: CrossQConfig, encoder: EncoderFactory | None = None) -> None:
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        low: np.ndarray,
+        high: np.ndarray,
+        cfg: CrossQConfig,
+        encoder: EncoderFactory | None = None,
+    ) -> None:
         super().__init__()
         self.actor = make_actor(obs_dim, action_dim, low, high, cfg, encoder)
         self.critic = make_critic(obs_dim, action_dim, cfg, encoder)
@@ -136,8 +158,13 @@ class CrossQAgent(nn.Module):
 
 
 # -- losses ---------------------------------------------------------------------------------------
-def joint_q(critic: CriticEnsemble, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor,
-            next_action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def joint_q(
+    critic: CriticEnsemble,
+    obs: torch.Tensor,
+    action: torch.Tensor,
+    next_obs: torch.Tensor,
+    next_action: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """``Q(s, a)`` and the detached ``Q(s', a')``, each ``[n, B]``, from ONE training-mode forward
     of the ``[2B]`` batch ``[s; s'], [a; a']``: both halves are normalized with the mixture's
     statistics (the point of CrossQ), and the running statistics move once, towards them."""
@@ -147,26 +174,28 @@ def joint_q(critic: CriticEnsemble, obs: torch.Tensor, action: torch.Tensor, nex
     return q, next_q.detach()
 
 
-def critic_loss(agent: CrossQAgent, batch: Batch, gamma: float, alpha: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """Soft Bellman error summed over the ensemble, ``1/2 sum_i E[(Q_i - y)^2]``, no target network."""
+def critic_loss(agent: CrossQAgent, batch: Batch, gamma: float, alpha: torch.Tensor) -> CriticLoss:
+    """Soft Bellman error summed over the ensemble, ``1/2 sum_i E[(Q_i - y)^2]``, no target
+    network."""
     with torch.no_grad():
-        set_training(agent.actor, False)  # a' from the running statistics, which this does not update
+        # a' from the running statistics, which this does not update
+        set_training(agent.actor, False)
         next_action, next_log_prob = agent.actor.dist(batch.next_obs).rsample()
     q, next_q = joint_q(agent.critic, batch.obs, batch.action, batch.next_obs, next_action)
     # Truncated transitions bootstrap: only `terminated` zeroes the continuation.
-    target = batch.reward + gamma * (1.0 - batch.terminated) * (next_q.min(0).values - alpha * next_log_prob)
+    soft_next_q = next_q.min(0).values - alpha * next_log_prob
+    target = batch.reward + gamma * (1.0 - batch.terminated) * soft_next_q
     loss = 0.5 * (q - target).square().mean(1).sum()
-    return loss, {"train/critic_loss": loss.detach(), "train/q_mean": q.detach().mean()}
+    return CriticLoss(loss, q.detach().mean())
 
 
-def actor_loss(agent: CrossQAgent, obs: torch.Tensor, alpha: torch.Tensor,
-               q_slope: bool = False) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+def actor_objective(agent: CrossQAgent, obs: torch.Tensor, alpha: torch.Tensor) -> QObjective:
     """``E[alpha log pi(a|s) - min_i Q_i(s, a)]``: the actor in training mode, the critics in eval
     mode with detached parameters (no gradient, no statistics update on them)."""
     set_training(agent.actor, True)
     set_training(agent.critic, False)
-    return max_entropy_actor_loss(agent.actor, obs, alpha,
-                                  lambda action: agent.critic(obs, action, detach=True).min(0).values, q_slope)
+    q_value = lambda action: agent.critic(obs, action, detach=True).min(0).values  # noqa: E731
+    return maxent.actor_objective(agent.actor, obs, alpha, q_value)
 
 
 def caps_action(agent: CrossQAgent, obs: torch.Tensor) -> torch.Tensor:
@@ -174,55 +203,50 @@ def caps_action(agent: CrossQAgent, obs: torch.Tensor) -> torch.Tensor:
     statistics are those of the policy that acts and is evaluated, and these extra forwards must
     not move them (nor advance the renorm schedule). The actor loss's graph is built already."""
     set_training(agent.actor, False)
-    return deterministic_unit(agent.actor, obs)
+    return maxent.deterministic_unit(agent.actor, obs)
 
 
-def update(agent: CrossQAgent, opt: Optimizers, batch: Batch, cfg: CrossQConfig, target_entropy: float,
-           index: int) -> dict[str, torch.Tensor]:
-    """One critic step; the actor and temperature steps too when ``index % policy_delay == 0``."""
-    alpha = agent.log_alpha.detach().exp()
-
-    # CRITIC
-    loss_q, info = critic_loss(agent, batch, cfg.gamma, alpha)
-    optimizer_step(opt["critic"], loss_q)
-
-    if index % cfg.policy_delay == 0:
-        # ACTOR (delayed; with CAPS's smoothness terms when they are on)
-        loss_pi, actor_info = with_caps(actor_loss(agent, batch.obs, alpha, cfg.caps_active), lambda o: caps_action(agent, o),
-                                        batch.obs, batch.next_obs, cfg, agent.actor.obs_norm)
-        optimizer_step(opt["actor"], loss_pi)
-        info.update(actor_info)
-        # TEMPERATURE (delayed with the actor, whose entropy it reads)
-        temperature_step(agent.log_alpha, opt, actor_info["train/entropy"], target_entropy, info)
-    info["train/alpha"] = alpha
-    return info
+# -- the update -----------------------------------------------------------------------------------
+def definition(agent: CrossQAgent, cfg: CrossQConfig, target_entropy: float) -> UpdateDefinition:
+    """CrossQ's update: the maximum-entropy one, the actor and temperature steps once every
+    ``policy_delay`` critic steps, and no target networks to update. CAPS reads the actor in
+    eval mode (:func:`caps_action`)."""
+    return maxent.definition(
+        agent,
+        cfg,
+        target_entropy,
+        lambda batch, alpha: critic_loss(agent, batch, cfg.gamma, alpha),
+        actor_objective,
+        policy=lambda obs: caps_action(agent, obs),
+    )
 
 
-# -- training -------------------------------------------------------------------------------------
-def build(cfg: CrossQConfig, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
-          device: torch.device) -> OffPolicyAlgorithm:
+def build(
+    cfg: CrossQConfig,
+    obs_dim: int,
+    action_dim: int,
+    low: np.ndarray,
+    high: np.ndarray,
+    device: torch.device,
+) -> OffPolicyAlgorithm:
     """The CrossQ agent, its optimizers and its acting and update steps, for the shared loop."""
     agent = CrossQAgent(obs_dim, action_dim, low, high, cfg).to(device)
-    betas = (cfg.adam_beta1, 0.999)
-    opt = max_entropy_optimizers(agent, cfg, betas=betas)
-    target_entropy = target_entropy_for(cfg, action_dim)
+    opt = maxent.max_entropy_optimizers(agent, cfg, betas=(cfg.adam_beta1, 0.999))
 
     def explore(obs: torch.Tensor, step: int, noise: NoiseBank) -> torch.Tensor:
         agent.actor.eval()  # one observation: the running statistics, as when evaluating
-        return squashed_sample(agent.actor, obs, noise)
+        return maxent.squashed_sample(agent.actor, obs, noise)
 
-    return OffPolicyAlgorithm(agent, agent.actor, opt, explore,
-                              lambda batch, index: update(agent, opt, batch, cfg, target_entropy, index),
-                              traceable_update=traceable_update(
-                                  agent, opt, cfg, target_entropy,
-                                  lambda batch, alpha: critic_loss(agent, batch, cfg.gamma, alpha),
-                                  lambda obs, next_obs, alpha: with_caps(
-                                      actor_loss(agent, obs, alpha, cfg.caps_active), lambda o: caps_action(agent, o),
-                                      obs, next_obs, cfg, agent.actor.obs_norm),
-                                  policy_delay=cfg.policy_delay))
+    update = definition(agent, cfg, maxent.target_entropy_for(cfg, action_dim))
+    return OffPolicyAlgorithm.from_definition(agent, agent.actor, opt, explore, update, cfg)
 
 
 SPEC = AlgorithmSpec(
-    name="crossq", summary="CrossQ: SAC without target networks, Batch Renormalization in actor and critics",
-    config=CrossQConfig, loop="off-policy", build=build, make_policy=make_actor, presets=PRESETS,
+    name="crossq",
+    summary="CrossQ: SAC without target networks, Batch Renormalization in actor and critics",
+    config=CrossQConfig,
+    loop="off-policy",
+    build=build,
+    make_policy=make_actor,
+    presets=PRESETS,
 )

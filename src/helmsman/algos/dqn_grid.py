@@ -18,7 +18,8 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from functools import partial
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -29,18 +30,16 @@ from helmsman.errors import HelmsmanError
 from helmsman.nets import (
     EncoderFactory,
     NetSpec,
-    Optimizers,
     as_spec,
-    make_adam,
     numpy_policy_call,
-    optimizer_step,
-    polyak_,
     register_action_bounds,
     to_bounds,
 )
 from helmsman.noise import NoiseBank
 from helmsman.offpolicy import OffPolicyAlgorithm, OffPolicyConfig, tau_check
+from helmsman.optim import Optimizers, make_adam, polyak_
 from helmsman.registry import AlgorithmSpec
+from helmsman.update import Metrics, Steps, UpdateDefinition, metrics
 
 # Arithmetic rate assumed by the refusal message's time estimate: what two cores of this class
 # reach on large float32 matrix products (benchmarks/RESULTS.md measures what they reach at best).
@@ -77,14 +76,23 @@ class DQNGridConfig(OffPolicyConfig):
             (self.bins >= 2, "bins must be at least 2"),
             (self.max_actions >= 1, "max_actions must be at least 1"),
             (self.lr > 0, "lr must be positive"),
-            (0.0 <= self.epsilon_end <= 1.0 and 0.0 <= self.epsilon_start <= 1.0, "epsilons must lie in [0, 1]"),
+            (
+                0.0 <= self.epsilon_end <= 1.0 and 0.0 <= self.epsilon_start <= 1.0,
+                "epsilons must lie in [0, 1]",
+            ),
             (0.0 <= self.exploration_fraction <= 1.0, "exploration_fraction must lie in [0, 1]"),
         ]
 
+
 PRESETS: dict[str, dict[str, Any]] = {
     # The same budget-friendly Pendulum settings as SAC's and TD3's presets.
-    "pendulum": dict(lr=1e-3, learning_starts=1_000, eval_every=1_000, buffer_size=100_000,
-                     checkpoint_every=10_000),
+    "pendulum": dict(
+        lr=1e-3,
+        learning_starts=1_000,
+        eval_every=1_000,
+        buffer_size=100_000,
+        checkpoint_every=10_000,
+    ),
     "mujoco": dict(learning_starts=10_000),
 }
 
@@ -101,7 +109,9 @@ def _duration(seconds: float) -> str:
     return f"{seconds * 1e3:,.2f} ms"
 
 
-def check_grid(bins: int, action_dim: int, hidden_last: int, batch_size: int, max_actions: int, env_id: str) -> int:
+def check_grid(
+    bins: int, action_dim: int, hidden_last: int, batch_size: int, max_actions: int, env_id: str
+) -> int:
     """The joint action count ``K^m``, or a :class:`HelmsmanError` when it exceeds ``max_actions``.
 
     The message gives what the grid would cost: the Q head's weights, the Q-values of one argmax,
@@ -131,8 +141,15 @@ class GridQPolicy(nn.Module):
     dimension varies fastest), so action ``j`` has per-dimension indices ``j``'s base-K digits.
     """
 
-    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
-                 net: NetSpec | Sequence[int], bins: int) -> None:
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        low: np.ndarray,
+        high: np.ndarray,
+        net: NetSpec | Sequence[int],
+        bins: int,
+    ) -> None:
         super().__init__()
         self.bins, self.action_dim = bins, action_dim
         self.q = as_spec(net, NetSpec()).body(obs_dim, bins**action_dim)
@@ -178,8 +195,14 @@ class GridQPolicy(nn.Module):
         return numpy_policy_call(obs, self.action_loc.device, action)
 
 
-def make_policy(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
-                cfg: DQNGridConfig, encoder: EncoderFactory | None = None) -> GridQPolicy:
+def make_policy(
+    obs_dim: int,
+    action_dim: int,
+    low: np.ndarray,
+    high: np.ndarray,
+    cfg: DQNGridConfig,
+    encoder: EncoderFactory | None = None,
+) -> GridQPolicy:
     """The Q network over ``hidden`` ReLU layers (what a checkpoint's weights load into)."""
     net = NetSpec(cfg.hidden, encoder=encoder)
     return GridQPolicy(obs_dim, action_dim, low, high, net, cfg.bins)
@@ -189,8 +212,15 @@ class DQNAgent(nn.Module):
     """The Q network and its target; ``encoder`` builds their observation encoders (None: flat
     observations)."""
 
-    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
-                 cfg: DQNGridConfig, encoder: EncoderFactory | None = None) -> None:
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        low: np.ndarray,
+        high: np.ndarray,
+        cfg: DQNGridConfig,
+        encoder: EncoderFactory | None = None,
+    ) -> None:
         super().__init__()
         self.policy = make_policy(obs_dim, action_dim, low, high, cfg, encoder)
         self.target = make_policy(obs_dim, action_dim, low, high, cfg, encoder)
@@ -199,7 +229,17 @@ class DQNAgent(nn.Module):
 
 
 # -- loss -----------------------------------------------------------------------------------------
-def q_loss(agent: DQNAgent, batch: Batch, cfg: DQNGridConfig) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+class QLoss(NamedTuple):
+    """The Q network's Huber loss and the mean of its estimates."""
+
+    loss: torch.Tensor
+    q_mean: torch.Tensor
+
+    def metrics(self) -> Metrics:
+        return {"train/q_loss": self.loss, "train/q_mean": self.q_mean}
+
+
+def q_loss(agent: DQNAgent, batch: Batch, cfg: DQNGridConfig) -> QLoss:
     """Huber loss between ``Q(s, a)`` and the (Double) DQN target."""
     with torch.no_grad():
         next_q_target = agent.target(batch.next_obs)  # [B, K^m]
@@ -207,9 +247,10 @@ def q_loss(agent: DQNAgent, batch: Batch, cfg: DQNGridConfig) -> tuple[torch.Ten
         next_q = next_q_target.gather(1, chooser.argmax(1, keepdim=True)).squeeze(1)
         # Truncated transitions bootstrap: only `terminated` zeroes the continuation.
         target = batch.reward + cfg.gamma * (1.0 - batch.terminated) * next_q
-    q = agent.policy(batch.obs).gather(1, agent.policy.index_of(batch.action).unsqueeze(1)).squeeze(1)
+    taken = agent.policy.index_of(batch.action).unsqueeze(1)  # [B, 1]
+    q = agent.policy(batch.obs).gather(1, taken).squeeze(1)
     loss = nn.functional.smooth_l1_loss(q, target)
-    return loss, {"train/q_loss": loss.detach(), "train/q_mean": q.detach().mean()}
+    return QLoss(loss, q.detach().mean())
 
 
 def epsilon_at(step: int, cfg: DQNGridConfig) -> float:
@@ -219,9 +260,23 @@ def epsilon_at(step: int, cfg: DQNGridConfig) -> float:
     return cfg.epsilon_start + frac * (cfg.epsilon_end - cfg.epsilon_start)
 
 
+# -- the update -----------------------------------------------------------------------------------
+def update(agent: DQNAgent, cfg: DQNGridConfig, steps: Steps, batch: Batch, index: int) -> Metrics:
+    """One step of the Q network, then the Polyak step of its target."""
+    q = steps("q", q_loss, agent, batch, cfg)
+    polyak_(agent.target, agent.policy, cfg.tau)
+    return metrics(q)
+
+
 # -- training -------------------------------------------------------------------------------------
-def build(cfg: DQNGridConfig, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
-          device: torch.device) -> OffPolicyAlgorithm:
+def build(
+    cfg: DQNGridConfig,
+    obs_dim: int,
+    action_dim: int,
+    low: np.ndarray,
+    high: np.ndarray,
+    device: torch.device,
+) -> OffPolicyAlgorithm:
     check_grid(cfg.bins, action_dim, cfg.hidden[-1], cfg.batch_size, cfg.max_actions, cfg.env)
     agent = DQNAgent(obs_dim, action_dim, low, high, cfg).to(device)
     opt = Optimizers(q=make_adam(agent.policy.parameters(), cfg.lr))
@@ -230,21 +285,25 @@ def build(cfg: DQNGridConfig, obs_dim: int, action_dim: int, low: np.ndarray, hi
     def random_action() -> torch.Tensor:
         return grid[torch.randint(len(grid), ())].cpu()
 
-    def explore(obs: torch.Tensor, step: int, noise: NoiseBank) -> torch.Tensor:  # epsilon-greedy: no noise
+    # epsilon-greedy: no noise
+    def explore(obs: torch.Tensor, step: int, noise: NoiseBank) -> torch.Tensor:
         explore_env = torch.rand(len(obs)) < epsilon_at(step, cfg)  # [N]: which envs act at random
         greedy = agent.policy.greedy(obs)  # [N, A]
-        return torch.stack([random_action() if e else g for e, g in zip(explore_env, greedy, strict=True)])
+        rows = zip(explore_env, greedy, strict=True)
+        return torch.stack([random_action() if e else g for e, g in rows])
 
-    def step_fn(batch: Batch, index: int) -> dict[str, torch.Tensor]:
-        loss, info = q_loss(agent, batch, cfg)
-        optimizer_step(opt["q"], loss)
-        polyak_(agent.target, agent.policy, cfg.tau)
-        return info
-
-    return OffPolicyAlgorithm(agent, agent.policy, opt, explore, step_fn, random_action)
+    definition = UpdateDefinition(partial(update, agent, cfg), {"q": agent.policy})
+    return OffPolicyAlgorithm.from_definition(
+        agent, agent.policy, opt, explore, definition, cfg, random_action
+    )
 
 
 SPEC = AlgorithmSpec(
-    name="dqn-grid", summary="Double DQN over a K-bin action grid: the baseline the seed argues against (refuses huge K^m)",
-    config=DQNGridConfig, loop="off-policy", build=build, make_policy=make_policy, presets=PRESETS,
+    name="dqn-grid",
+    summary="Double DQN over a K-bin action grid: the baseline the seed argues against (refuses huge K^m)",
+    config=DQNGridConfig,
+    loop="off-policy",
+    build=build,
+    make_policy=make_policy,
+    presets=PRESETS,
 )

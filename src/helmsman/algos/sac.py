@@ -33,35 +33,26 @@ import numpy as np
 import torch
 from torch import nn
 
+from helmsman import maxent
 from helmsman.buffers import Batch
-from helmsman.caps import with_caps
 from helmsman.distributions import LOG_STD_MAX, LOG_STD_MIN
 from helmsman.maxent import (
     MaxEntropyConfig,
-    beta_sample,
-    deterministic_unit,
     log_alpha_parameter,
-    max_entropy_optimizers,
-    squashed_sample,
-    target_entropy_for,
-    temperature_step,
-    traceable_update,
 )
-from helmsman.maxent import actor_loss as max_entropy_actor_loss
 from helmsman.nets import (
     BetaActor,
     CriticEnsemble,
     EncoderFactory,
     NetSpec,
-    Optimizers,
     SquashedGaussianActor,
     SquashedGaussianHead,
-    optimizer_step,
-    polyak_,
 )
 from helmsman.noise import NoiseBank, gsde_warnings
 from helmsman.offpolicy import OffPolicyAlgorithm, tau_check
+from helmsman.optim import polyak_
 from helmsman.registry import AlgorithmSpec
+from helmsman.update import CriticLoss, QObjective, UpdateDefinition
 
 
 @dataclass(frozen=True)
@@ -75,7 +66,7 @@ class SACConfig(MaxEntropyConfig):
     """Polyak step of the target critics towards the online ones (1 = hard copy)."""
 
     dist: Literal["gaussian", "beta"] = "gaussian"
-    """Actor distribution: 'gaussian' (tanh-squashed) or 'beta' (Chou et al. 2017: a Beta on the bounds, alpha, beta = 1 + softplus(network), trained through the implicit reparameterization gradient; deterministic action = its mean; about 2x slower per update on CPU)."""
+    """Actor distribution: 'gaussian' (tanh-squashed) or 'beta' (Chou et al. 2017: a Beta on the bounds, alpha, beta = 1 + softplus(network), trained through the implicit reparameterization gradient; deterministic action = its mean; dearer per update than the Gaussian: benchmarks/RESULTS.md)."""
     jacobian: Literal["exact", "epsilon"] = "exact"
     """How log(1 - tanh(u)^2) is computed: the stable identity or the seed's +1e-6 (Gaussian only)."""
     log_std_clamp: bool = True
@@ -99,14 +90,23 @@ class SACConfig(MaxEntropyConfig):
             tau_check(self.tau),
             (0.0 <= self.critic_dropout < 1.0, "critic_dropout must lie in [0, 1)"),
             (self.policy_delay >= 1, "policy_delay must be at least 1"),
-            (self.dist == "gaussian" or (self.jacobian == "exact" and self.log_std_clamp),
-             "jacobian and log_std_clamp shape the squashed Gaussian only, and dist='beta' has no tanh and no "
-             "log-std; leave them unset or use dist='gaussian'"),
-            (not self.gsde or (self.dist == "gaussian" and self.noise == "white"),
-             "gsde is the exploration noise of the squashed Gaussian; leave noise white and dist gaussian"),
-            (self.gsde_sample_freq == -1 or self.gsde_sample_freq >= 1, "gsde_sample_freq must be -1 or at least 1"),
-            (self.dist == "gaussian" or self.noise == "white",
-             "colored exploration noise shapes the Gaussian's eps, and dist='beta' draws no eps; use noise='white'"),
+            (
+                self.dist == "gaussian" or (self.jacobian == "exact" and self.log_std_clamp),
+                "jacobian and log_std_clamp shape the squashed Gaussian only, and dist='beta' has no tanh and no "
+                "log-std; leave them unset or use dist='gaussian'",
+            ),
+            (
+                not self.gsde or (self.dist == "gaussian" and self.noise == "white"),
+                "gsde is the exploration noise of the squashed Gaussian; leave noise white and dist gaussian",
+            ),
+            (
+                self.gsde_sample_freq == -1 or self.gsde_sample_freq >= 1,
+                "gsde_sample_freq must be -1 or at least 1",
+            ),
+            (
+                self.dist == "gaussian" or self.noise == "white",
+                "colored exploration noise shapes the Gaussian's eps, and dist='beta' draws no eps; use noise='white'",
+            ),
         ]
 
 
@@ -115,44 +115,78 @@ PRESETS: dict[str, dict[str, Any]] = {
     # Pendulum is short-horizon and cheap: a higher learning rate and early updates pay off
     # (RL Zoo uses lr 1e-3 for SAC here).
     "pendulum": dict(
-        actor_lr=1e-3, critic_lr=1e-3, alpha_lr=1e-3, learning_starts=1_000,
-        eval_every=1_000, buffer_size=100_000, checkpoint_every=10_000,
+        actor_lr=1e-3,
+        critic_lr=1e-3,
+        alpha_lr=1e-3,
+        learning_starts=1_000,
+        eval_every=1_000,
+        buffer_size=100_000,
+        checkpoint_every=10_000,
     ),
     # MuJoCo locomotion (RL Zoo / CleanRL): the defaults, with a longer random warm-up.
     "mujoco": dict(learning_starts=10_000),
 }
 # Gymnasium-Robotics' Fetch tasks with HER and normalized observations, as RL Zoo tunes SAC for
 # FetchReach (gamma 0.95, lr 1e-3, 1,000 warm-up steps, 64x64 networks, VecNormalize).
-PRESETS["fetch"] = dict(her=True, norm_obs=True, gamma=0.95, actor_lr=1e-3, critic_lr=1e-3, alpha_lr=1e-3,
-                        learning_starts=1_000, hidden=(64, 64), eval_every=2_000, eval_episodes=20)
+PRESETS["fetch"] = dict(
+    her=True,
+    norm_obs=True,
+    gamma=0.95,
+    actor_lr=1e-3,
+    critic_lr=1e-3,
+    alpha_lr=1e-3,
+    learning_starts=1_000,
+    hidden=(64, 64),
+    eval_every=2_000,
+    eval_episodes=20,
+)
 # DroQ (Hiraoka et al. 2021): 20 critic steps per env step with dropout-0.01 LayerNorm critics
 # and, as in REDQ's loop it keeps, one actor step per env step.
 PRESETS["droq"] = dict(utd_ratio=20, policy_delay=20, critic_dropout=0.01, critic_layer_norm=True)
 # The Pendulum preset with DroQ's critics on top (a named preset replaces the env's, so both are
 # here), at 10 critic steps per env step from 500 env steps on: the recipe that held on 5 of 5
 # seeds (benchmarks/RESULTS.md, the Pendulum recipes).
-PRESETS["pendulum-droq"] = {**PRESETS["pendulum"], **PRESETS["droq"], "learning_starts": 500,
-                            "utd_ratio": 10, "policy_delay": 10}
+PRESETS["pendulum-droq"] = {
+    **PRESETS["pendulum"],
+    **PRESETS["droq"],
+    "learning_starts": 500,
+    "utd_ratio": 10,
+    "policy_delay": 10,
+}
 
 
 # -- the agent ------------------------------------------------------------------------------------
-def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: SACConfig,
-               encoder: EncoderFactory | None = None) -> SquashedGaussianActor | BetaActor:
+def make_actor(
+    obs_dim: int,
+    action_dim: int,
+    low: np.ndarray,
+    high: np.ndarray,
+    cfg: SACConfig,
+    encoder: EncoderFactory | None = None,
+) -> SquashedGaussianActor | BetaActor:
     """The policy ``cfg.dist`` names over ``hidden`` ReLU layers (what a checkpoint's weights
     load into)."""
     net = NetSpec(cfg.hidden, norm_obs=cfg.norm_obs, encoder=encoder)
     if cfg.dist == "beta":
         return BetaActor(obs_dim, action_dim, low, high, net)
     bounds = (LOG_STD_MIN, LOG_STD_MAX) if cfg.log_std_clamp else (-math.inf, math.inf)
-    return SquashedGaussianActor(obs_dim, action_dim, low, high, net,
-                                 SquashedGaussianHead(cfg.jacobian, *bounds, gsde=cfg.gsde))
+    return SquashedGaussianActor(
+        obs_dim,
+        action_dim,
+        low,
+        high,
+        net,
+        SquashedGaussianHead(cfg.jacobian, *bounds, gsde=cfg.gsde),
+    )
 
 
-def make_critic(obs_dim: int, action_dim: int, cfg: SACConfig,
-                encoder: EncoderFactory | None = None) -> CriticEnsemble:
+def make_critic(
+    obs_dim: int, action_dim: int, cfg: SACConfig, encoder: EncoderFactory | None = None
+) -> CriticEnsemble:
     """``n_critics`` Q networks of ``hidden`` widths, DroQ's dropout and LayerNorm where set."""
-    net = NetSpec(cfg.hidden, layer_norm=cfg.critic_layer_norm, dropout=cfg.critic_dropout,
-                  encoder=encoder)
+    net = NetSpec(
+        cfg.hidden, layer_norm=cfg.critic_layer_norm, dropout=cfg.critic_dropout, encoder=encoder
+    )
     return CriticEnsemble(obs_dim, action_dim, net, cfg.n_critics)
 
 
@@ -160,8 +194,15 @@ class SACAgent(nn.Module):
     """Actor, critic ensemble, its Polyak-averaged target, and log alpha; ``encoder`` builds
     each network's observation encoder (None: flat observations)."""
 
-    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
-                 cfg: SACConfig, encoder: EncoderFactory | None = None) -> None:
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        low: np.ndarray,
+        high: np.ndarray,
+        cfg: SACConfig,
+        encoder: EncoderFactory | None = None,
+    ) -> None:
         super().__init__()
         self.actor = make_actor(obs_dim, action_dim, low, high, cfg, encoder)
         self.critic = make_critic(obs_dim, action_dim, cfg, encoder)
@@ -182,7 +223,7 @@ def gsde_sample(actor: SquashedGaussianActor, obs: torch.Tensor, noise: NoiseBan
 
 
 # -- losses ---------------------------------------------------------------------------------------
-def critic_loss(agent: SACAgent, batch: Batch, gamma: float, alpha: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+def critic_loss(agent: SACAgent, batch: Batch, gamma: float, alpha: torch.Tensor) -> CriticLoss:
     """Soft Bellman error summed over the ensemble, ``1/2 sum_i E[(Q_i - y)^2]``."""
     with torch.no_grad():
         next_action, next_log_prob = agent.actor.dist(batch.next_obs).rsample()
@@ -191,69 +232,62 @@ def critic_loss(agent: SACAgent, batch: Batch, gamma: float, alpha: torch.Tensor
         target = batch.reward + gamma * (1.0 - batch.terminated) * (next_q - alpha * next_log_prob)
     q = agent.critic(batch.obs, batch.action)  # [n, B]
     loss = 0.5 * (q - target).square().mean(1).sum()
-    return loss, {"train/critic_loss": loss.detach(), "train/q_mean": q.detach().mean()}
+    return CriticLoss(loss, q.detach().mean())
 
 
-def actor_loss(agent: SACAgent, obs: torch.Tensor, alpha: torch.Tensor,
-               q_slope: bool = False) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+def actor_objective(agent: SACAgent, obs: torch.Tensor, alpha: torch.Tensor) -> QObjective:
     """``E[alpha log pi(a|s) - min_i Q_i(s, a)]`` with ``a`` reparameterized."""
-    return max_entropy_actor_loss(agent.actor, obs, alpha,
-                                  lambda action: agent.critic(obs, action, detach=True).min(0).values, q_slope)
+    q_value = lambda action: agent.critic(obs, action, detach=True).min(0).values  # noqa: E731
+    return maxent.actor_objective(agent.actor, obs, alpha, q_value)
 
 
-def update(agent: SACAgent, opt: Optimizers, batch: Batch, cfg: SACConfig, target_entropy: float,
-           index: int = 0) -> dict[str, torch.Tensor]:
-    """One SAC gradient step on ``batch``; returns its metrics as 0-d tensors (no host sync).
-
-    The actor and the temperature step when ``index % policy_delay == 0`` (every time by default).
-    """
-    alpha = agent.log_alpha.detach().exp()
-
-    # CRITIC
-    loss_q, info = critic_loss(agent, batch, cfg.gamma, alpha)
-    optimizer_step(opt["critic"], loss_q)
-
-    if index % cfg.policy_delay == 0:
-        # ACTOR (with CAPS's smoothness terms when they are on)
-        loss_pi, actor_info = with_caps(actor_loss(agent, batch.obs, alpha, cfg.caps_active), lambda o: deterministic_unit(agent.actor, o),
-                                        batch.obs, batch.next_obs, cfg, agent.actor.obs_norm)
-        optimizer_step(opt["actor"], loss_pi)
-        info.update(actor_info)
-        # TEMPERATURE
-        temperature_step(agent.log_alpha, opt, actor_info["train/entropy"], target_entropy, info)
-    info["train/alpha"] = alpha
-
-    # TARGET: theta_targ <- theta_targ + tau * (theta - theta_targ)
-    polyak_(agent.critic_target, agent.critic, cfg.tau)
-    return info
+# -- the update -----------------------------------------------------------------------------------
+def definition(agent: SACAgent, cfg: SACConfig, target_entropy: float) -> UpdateDefinition:
+    """SAC's update: the maximum-entropy one (a critic step, then every ``policy_delay`` updates
+    an actor and a temperature step), then the Polyak step of the target critics,
+    ``theta_targ <- theta_targ + tau * (theta - theta_targ)``."""
+    return maxent.definition(
+        agent,
+        cfg,
+        target_entropy,
+        lambda batch, alpha: critic_loss(agent, batch, cfg.gamma, alpha),
+        actor_objective,
+        lambda: polyak_(agent.critic_target, agent.critic, cfg.tau),
+    )
 
 
-# -- training -------------------------------------------------------------------------------------
-def build(cfg: SACConfig, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
-          device: torch.device) -> OffPolicyAlgorithm:
+def build(
+    cfg: SACConfig,
+    obs_dim: int,
+    action_dim: int,
+    low: np.ndarray,
+    high: np.ndarray,
+    device: torch.device,
+) -> OffPolicyAlgorithm:
     """The SAC agent, its optimizers and its acting and update steps, for the shared loop."""
     agent = SACAgent(obs_dim, action_dim, low, high, cfg).to(device)
-    opt = max_entropy_optimizers(agent, cfg)
-    target_entropy = target_entropy_for(cfg, action_dim)
-
-    sample = beta_sample if cfg.dist == "beta" else gsde_sample if cfg.gsde else squashed_sample
+    sample = (
+        maxent.beta_sample
+        if cfg.dist == "beta"
+        else gsde_sample
+        if cfg.gsde
+        else maxent.squashed_sample
+    )
 
     def explore(obs: torch.Tensor, step: int, noise: NoiseBank) -> torch.Tensor:
         return sample(agent.actor, obs, noise)
 
-    return OffPolicyAlgorithm(agent, agent.actor, opt, explore,
-                              lambda batch, index: update(agent, opt, batch, cfg, target_entropy, index),
-                              traceable_update=traceable_update(
-                                  agent, opt, cfg, target_entropy,
-                                  lambda batch, alpha: critic_loss(agent, batch, cfg.gamma, alpha),
-                                  lambda obs, next_obs, alpha: with_caps(
-                                      actor_loss(agent, obs, alpha, cfg.caps_active), lambda o: deterministic_unit(agent.actor, o),
-                                      obs, next_obs, cfg, agent.actor.obs_norm),
-                                  after=lambda: polyak_(agent.critic_target, agent.critic, cfg.tau),
-                                  policy_delay=cfg.policy_delay))
+    update = definition(agent, cfg, maxent.target_entropy_for(cfg, action_dim))
+    opt = maxent.max_entropy_optimizers(agent, cfg)
+    return OffPolicyAlgorithm.from_definition(agent, agent.actor, opt, explore, update, cfg)
 
 
 SPEC = AlgorithmSpec(
-    name="sac", summary="Soft Actor-Critic: squashed Gaussian, pathwise gradient, learned temperature (DroQ preset)",
-    config=SACConfig, loop="off-policy", build=build, make_policy=make_actor, presets=PRESETS,
+    name="sac",
+    summary="Soft Actor-Critic: squashed Gaussian, pathwise gradient, learned temperature (DroQ preset)",
+    config=SACConfig,
+    loop="off-policy",
+    build=build,
+    make_policy=make_actor,
+    presets=PRESETS,
 )

@@ -22,28 +22,28 @@ on the delayed actor steps.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from functools import partial
+from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
 import torch
 from torch import nn
 
 from helmsman.buffers import Batch
-from helmsman.caps import DETERMINISTIC_ACTOR_WEIGHT, CapsSettings, actor_q, with_caps
-from helmsman.nets import (
-    CriticEnsemble,
-    DeterministicActor,
-    EncoderFactory,
-    GradientStep,
-    NetSpec,
-    Optimizers,
-    make_adam,
-    optimizer_step,
-    polyak_,
-)
+from helmsman.caps import DETERMINISTIC_ACTOR_WEIGHT, CapsSettings
+from helmsman.nets import CriticEnsemble, DeterministicActor, EncoderFactory, NetSpec
 from helmsman.noise import NoiseBank, NoiseSettings
 from helmsman.offpolicy import OffPolicyAlgorithm, OffPolicyConfig, tau_check
+from helmsman.optim import Optimizers, make_adam, polyak_
 from helmsman.registry import AlgorithmSpec
+from helmsman.update import (
+    CriticLoss,
+    Metrics,
+    QObjective,
+    Steps,
+    UpdateDefinition,
+    metrics,
+)
 
 
 @dataclass(frozen=True)
@@ -97,13 +97,18 @@ class DDPGConfig(TD3Config):
     policy_delay: int = 1
     """Critic updates per actor and target update (DDPG: 1)."""
 
+
 # Per-environment presets: only the values the field tunes differently from the defaults.
 PRESETS: dict[str, dict[str, Any]] = {
     # Pendulum is short-horizon and cheap: a higher learning rate and early updates pay off
     # (RL Zoo's TD3 uses lr 1e-3 here).
     "pendulum": dict(
-        actor_lr=1e-3, critic_lr=1e-3, learning_starts=1_000,
-        eval_every=1_000, buffer_size=100_000, checkpoint_every=10_000,
+        actor_lr=1e-3,
+        critic_lr=1e-3,
+        learning_starts=1_000,
+        eval_every=1_000,
+        buffer_size=100_000,
+        checkpoint_every=10_000,
     ),
     # MuJoCo locomotion: the paper's settings (batch 256, lr 3e-4), with RL Zoo's 10k warm-up.
     "mujoco": dict(learning_starts=10_000),
@@ -111,15 +116,22 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 
 # -- the agent ------------------------------------------------------------------------------------
-def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: TD3Config,
-               encoder: EncoderFactory | None = None) -> DeterministicActor:
+def make_actor(
+    obs_dim: int,
+    action_dim: int,
+    low: np.ndarray,
+    high: np.ndarray,
+    cfg: TD3Config,
+    encoder: EncoderFactory | None = None,
+) -> DeterministicActor:
     """``tanh(mu(s))`` over ``hidden`` ReLU layers (what a checkpoint's weights load into)."""
     net = NetSpec(cfg.hidden, norm_obs=cfg.norm_obs, encoder=encoder)
     return DeterministicActor(obs_dim, action_dim, low, high, net)
 
 
-def make_critic(obs_dim: int, action_dim: int, cfg: TD3Config,
-                encoder: EncoderFactory | None = None) -> CriticEnsemble:
+def make_critic(
+    obs_dim: int, action_dim: int, cfg: TD3Config, encoder: EncoderFactory | None = None
+) -> CriticEnsemble:
     """``n_critics`` Q networks of ``hidden`` widths."""
     return CriticEnsemble(obs_dim, action_dim, NetSpec(cfg.hidden, encoder=encoder), cfg.n_critics)
 
@@ -128,8 +140,15 @@ class TD3Agent(nn.Module):
     """Actor and critic ensemble with their Polyak-averaged targets; ``encoder`` builds each
     network's observation encoder (None: flat observations)."""
 
-    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
-                 cfg: TD3Config, encoder: EncoderFactory | None = None) -> None:
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        low: np.ndarray,
+        high: np.ndarray,
+        cfg: TD3Config,
+        encoder: EncoderFactory | None = None,
+    ) -> None:
         super().__init__()
         self.actor = make_actor(obs_dim, action_dim, low, high, cfg, encoder)
         self.actor_target = make_actor(obs_dim, action_dim, low, high, cfg, encoder)
@@ -145,99 +164,105 @@ def target_action(agent: TD3Agent, next_obs: torch.Tensor, cfg: TD3Config) -> to
     """``clip(mu'(s') + clip(eps, -c, c), -1, 1)``, ``eps ~ N(0, target_noise^2)``: ``[B, A]``."""
     action = agent.actor_target(next_obs)
     if cfg.target_noise > 0:
-        noise = (torch.randn_like(action) * cfg.target_noise).clamp(-cfg.target_noise_clip, cfg.target_noise_clip)
+        clip = cfg.target_noise_clip
+        noise = (torch.randn_like(action) * cfg.target_noise).clamp(-clip, clip)
         action = (action + noise).clamp(-1.0, 1.0)
     return action
 
 
-def critic_loss(agent: TD3Agent, batch: Batch, cfg: TD3Config) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+def critic_loss(agent: TD3Agent, batch: Batch, cfg: TD3Config) -> CriticLoss:
     """Bellman error summed over the ensemble, ``sum_i E[(Q_i - y)^2]``, against the min target."""
     with torch.no_grad():
-        next_q = agent.critic_target(batch.next_obs, target_action(agent, batch.next_obs, cfg)).min(0).values
+        next_action = target_action(agent, batch.next_obs, cfg)
+        next_q = agent.critic_target(batch.next_obs, next_action).min(0).values
         # Truncated transitions bootstrap: only `terminated` zeroes the continuation.
         target = batch.reward + cfg.gamma * (1.0 - batch.terminated) * next_q  # [B]
     q = agent.critic(batch.obs, batch.action)  # [n, B]
     loss = (q - target).square().mean(1).sum()
-    return loss, {"train/critic_loss": loss.detach(), "train/q_mean": q.detach().mean()}
+    return CriticLoss(loss, q.detach().mean())
 
 
-def actor_loss(agent: TD3Agent, obs: torch.Tensor, q_slope: bool = False) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """``-E[Q_1(s, mu(s))]``; the critic's parameters are detached, so only the actor gets gradient.
-    With ``q_slope`` the metrics also hold ``E ||dQ_1/da||`` (``train/caps_q_slope``, the scale of
-    CAPS's terms, :func:`helmsman.caps.q_and_slope`); the loss is the same."""
+class DeterministicStats(NamedTuple):
+    """What the actor objective measures of the deterministic actions (detached)."""
+
+    action_abs_mean: torch.Tensor
+    saturation: torch.Tensor
+    """Share of action components within 1% of the range from a bound ([-1, 1] units)."""
+
+    def metrics(self) -> Metrics:
+        return {"train/action_abs_mean": self.action_abs_mean, "train/saturation": self.saturation}
+
+
+def actor_objective(agent: TD3Agent, obs: torch.Tensor) -> QObjective:
+    """``-E[Q_1(s, mu(s))]`` (formed by :func:`helmsman.update.q_actor_loss`); the critic's
+    parameters are detached, so only the actor gets gradient."""
     action = agent.actor(obs)
-    q_value = lambda a: agent.critic(obs, a, detach=True, members=1)[0]  # noqa: E731
-    q, info = actor_q(q_value, action, q_slope)
-    loss = -q.mean()
     with torch.no_grad():
-        info.update({
-            "train/actor_loss": loss.detach(),
-            "train/action_abs_mean": action.abs().mean(),
-            # share of action components within 1% of the range from a bound ([-1, 1] units)
-            "train/saturation": (action.abs() > 0.98).float().mean(),
-        })
-    return loss, info
+        stats = DeterministicStats(action.abs().mean(), (action.abs() > 0.98).float().mean())
+    return QObjective(action, lambda a: agent.critic(obs, a, detach=True, members=1)[0], stats)
 
 
-def update(agent: TD3Agent, opt: Optimizers, batch: Batch, cfg: TD3Config, index: int) -> dict[str, torch.Tensor]:
+# -- the update -----------------------------------------------------------------------------------
+def update(agent: TD3Agent, cfg: TD3Config, steps: Steps, batch: Batch, index: int) -> Metrics:
     """One critic step; the actor and target steps too when ``index % policy_delay == 0``."""
     # CRITIC
-    loss_q, info = critic_loss(agent, batch, cfg)
-    optimizer_step(opt["critic"], loss_q)
-
-    if index % cfg.policy_delay == 0:
-        # ACTOR (delayed, and CAPS's smoothness terms with it when they are on)
-        loss_pi, actor_info = with_caps(actor_loss(agent, batch.obs, cfg.caps_active), agent.actor, batch.obs, batch.next_obs, cfg,
-                                        agent.actor.obs_norm)
-        optimizer_step(opt["actor"], loss_pi)
-        info.update(actor_info)
-        # TARGETS (delayed): theta_targ <- theta_targ + tau * (theta - theta_targ)
-        polyak_(agent.critic_target, agent.critic, cfg.tau)
-        polyak_(agent.actor_target, agent.actor, cfg.tau)
-    return info
+    critic = steps("critic", critic_loss, agent, batch, cfg)
+    if index % cfg.policy_delay != 0:
+        return metrics(critic)
+    # ACTOR (delayed; CAPS joins where the shared machinery forms the loss)
+    actor = steps.actor(actor_objective, batch, agent, batch.obs)
+    # TARGETS (delayed): theta_targ <- theta_targ + tau * (theta - theta_targ)
+    polyak_(agent.critic_target, agent.critic, cfg.tau)
+    polyak_(agent.actor_target, agent.actor, cfg.tau)
+    return metrics(critic, actor)
 
 
-def traceable_update(agent: TD3Agent, opt: Optimizers, cfg: TD3Config):  # noqa: ANN201
-    """:func:`update` written for ``--compile``: the same losses, each stepped by a
-    :class:`~helmsman.nets.GradientStep` (``torch.func`` gradients, Adam on the optimizers' own
-    state), so dynamo traces it as one graph instead of breaking at every ``backward``."""
-    critic = GradientStep(agent.critic, dict(agent.critic.named_parameters()),
-                          lambda batch: critic_loss(agent, batch, cfg), opt["critic"])
-    actor = GradientStep(agent.actor, dict(agent.actor.named_parameters()), lambda obs, next_obs: with_caps(
-        actor_loss(agent, obs, cfg.caps_active), agent.actor, obs, next_obs, cfg, agent.actor.obs_norm), opt["actor"])
-
-    def step(batch: Batch, index: int) -> dict[str, torch.Tensor]:
-        info = critic(batch)
-        if index % cfg.policy_delay == 0:
-            info.update(actor(batch.obs, batch.next_obs))
-            polyak_(agent.critic_target, agent.critic, cfg.tau)
-            polyak_(agent.actor_target, agent.actor, cfg.tau)
-        return info
-
-    return step
+def definition(agent: TD3Agent, cfg: TD3Config) -> UpdateDefinition:
+    """TD3's (or DDPG's) update of ``agent``: :func:`update`; CAPS regularizes ``mu(s)``."""
+    modules = {"critic": agent.critic, "actor": agent.actor}
+    return UpdateDefinition(partial(update, agent, cfg), modules, agent.actor, agent.actor.obs_norm)
 
 
 # -- training -------------------------------------------------------------------------------------
-def build(cfg: TD3Config, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
-          device: torch.device) -> OffPolicyAlgorithm:
-    """The TD3 (or DDPG) agent, its optimizers and its acting and update steps, for the shared loop."""
+def build(
+    cfg: TD3Config,
+    obs_dim: int,
+    action_dim: int,
+    low: np.ndarray,
+    high: np.ndarray,
+    device: torch.device,
+) -> OffPolicyAlgorithm:
+    """The TD3 (or DDPG) agent, its optimizers and its acting and update steps, for the shared
+    loop."""
     agent = TD3Agent(obs_dim, action_dim, low, high, cfg).to(device)
-    opt = Optimizers(actor=make_adam(agent.actor.parameters(), cfg.actor_lr),
-                     critic=make_adam(agent.critic.parameters(), cfg.critic_lr))
+    opt = Optimizers(
+        actor=make_adam(agent.actor.parameters(), cfg.actor_lr),
+        critic=make_adam(agent.critic.parameters(), cfg.critic_lr),
+    )
 
     def explore(obs: torch.Tensor, step: int, noise: NoiseBank) -> torch.Tensor:
         action = agent.actor(obs)  # [N, A], a row per env
         return (action + cfg.exploration_noise * noise.sample(action)).clamp(-1.0, 1.0)
 
-    return OffPolicyAlgorithm(agent, agent.actor, opt, explore, lambda batch, index: update(agent, opt, batch, cfg, index),
-                              traceable_update=traceable_update(agent, opt, cfg))
+    update = definition(agent, cfg)
+    return OffPolicyAlgorithm.from_definition(agent, agent.actor, opt, explore, update, cfg)
 
 
 SPEC = AlgorithmSpec(
-    name="td3", summary="TD3: deterministic policy, clipped double-Q, target smoothing, delayed updates",
-    config=TD3Config, loop="off-policy", build=build, make_policy=make_actor, presets=PRESETS,
+    name="td3",
+    summary="TD3: deterministic policy, clipped double-Q, target smoothing, delayed updates",
+    config=TD3Config,
+    loop="off-policy",
+    build=build,
+    make_policy=make_actor,
+    presets=PRESETS,
 )
 DDPG = AlgorithmSpec(
-    name="ddpg", summary="DDPG (Lillicrap et al. 2015, arXiv 1509.02971): TD3 with its three changes off",
-    config=DDPGConfig, loop="off-policy", build=build, make_policy=make_actor, presets=PRESETS,
+    name="ddpg",
+    summary="DDPG (Lillicrap et al. 2015, arXiv 1509.02971): TD3 with its three changes off",
+    config=DDPGConfig,
+    loop="off-policy",
+    build=build,
+    make_policy=make_actor,
+    presets=PRESETS,
 )

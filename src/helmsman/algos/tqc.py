@@ -27,31 +27,17 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from helmsman import maxent
 from helmsman.buffers import Batch
-from helmsman.caps import with_caps
 from helmsman.maxent import (
     MaxEntropyConfig,
-    deterministic_unit,
     log_alpha_parameter,
-    max_entropy_optimizers,
-    squashed_sample,
-    target_entropy_for,
-    temperature_step,
-    traceable_update,
 )
-from helmsman.maxent import actor_loss as max_entropy_actor_loss
-from helmsman.nets import (
-    CriticEnsemble,
-    EncoderFactory,
-    NetSpec,
-    Optimizers,
-    SquashedGaussianActor,
-    optimizer_step,
-    polyak_,
-)
-from helmsman.noise import NoiseBank
+from helmsman.nets import CriticEnsemble, EncoderFactory, NetSpec, SquashedGaussianActor
 from helmsman.offpolicy import OffPolicyAlgorithm, tau_check
+from helmsman.optim import polyak_
 from helmsman.registry import AlgorithmSpec
+from helmsman.update import CriticLoss, QObjective, UpdateDefinition
 
 
 @dataclass(frozen=True)
@@ -76,10 +62,16 @@ class TQCConfig(MaxEntropyConfig):
         return super().checks() + [
             tau_check(self.tau),
             (self.n_quantiles >= 1, "n_quantiles must be at least 1"),
-            (0 <= self.top_quantiles_to_drop_per_net < self.n_quantiles,
-             "top_quantiles_to_drop_per_net must lie in [0, n_quantiles)"),
-            (len(self.critic_hidden) >= 1 and min(self.critic_hidden) >= 1, "critic_hidden needs at least one positive width"),
+            (
+                0 <= self.top_quantiles_to_drop_per_net < self.n_quantiles,
+                "top_quantiles_to_drop_per_net must lie in [0, n_quantiles)",
+            ),
+            (
+                len(self.critic_hidden) >= 1 and min(self.critic_hidden) >= 1,
+                "critic_hidden needs at least one positive width",
+            ),
         ]
+
 
 # Per-environment presets: only the values the field tunes differently from the defaults. The
 # defaults are sb3-contrib's TQC (two 256x256 critics of 25 quantiles, 2 atoms dropped per
@@ -88,8 +80,14 @@ PRESETS: dict[str, dict[str, Any]] = {
     # Pendulum is short-horizon and cheap: a higher learning rate and early updates pay off (as
     # for SAC here); five 256x256 critics are what benchmarks/RESULTS.md measured.
     "pendulum": dict(
-        actor_lr=1e-3, critic_lr=1e-3, alpha_lr=1e-3, learning_starts=1_000, n_critics=5,
-        eval_every=1_000, buffer_size=100_000, checkpoint_every=10_000,
+        actor_lr=1e-3,
+        critic_lr=1e-3,
+        alpha_lr=1e-3,
+        learning_starts=1_000,
+        n_critics=5,
+        eval_every=1_000,
+        buffer_size=100_000,
+        checkpoint_every=10_000,
     ),
     # MuJoCo locomotion: RL Zoo's TQC (the recipe of its 12,090 on HalfCheetah at 1M): the
     # defaults, a 10k warm-up, and the env's truncation from ZOO_DROP_PER_NET.
@@ -103,22 +101,38 @@ PRESETS: dict[str, dict[str, Any]] = {
 # paper's table has less truncation where overestimation hurts less.
 ENV_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "mujoco": {"Hopper": dict(top_quantiles_to_drop_per_net=5)},
-    "mujoco-paper": {family: dict(top_quantiles_to_drop_per_net=d) for family, d in
-                     {"Hopper": 5, "HalfCheetah": 0, "Walker2d": 2, "Ant": 2, "Humanoid": 2, "Swimmer": 2}.items()},
+    "mujoco-paper": {
+        family: dict(top_quantiles_to_drop_per_net=d)
+        for family, d in {
+            "Hopper": 5,
+            "HalfCheetah": 0,
+            "Walker2d": 2,
+            "Ant": 2,
+            "Humanoid": 2,
+            "Swimmer": 2,
+        }.items()
+    },
 }
 
 
 # -- the agent ------------------------------------------------------------------------------------
-def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: TQCConfig,
-               encoder: EncoderFactory | None = None) -> SquashedGaussianActor:
+def make_actor(
+    obs_dim: int,
+    action_dim: int,
+    low: np.ndarray,
+    high: np.ndarray,
+    cfg: TQCConfig,
+    encoder: EncoderFactory | None = None,
+) -> SquashedGaussianActor:
     """SAC's squashed Gaussian over ``hidden`` ReLU layers (what a checkpoint's weights load
     into)."""
     net = NetSpec(cfg.hidden, norm_obs=cfg.norm_obs, encoder=encoder)
     return SquashedGaussianActor(obs_dim, action_dim, low, high, net)
 
 
-def make_critic(obs_dim: int, action_dim: int, cfg: TQCConfig,
-                encoder: EncoderFactory | None = None) -> CriticEnsemble:
+def make_critic(
+    obs_dim: int, action_dim: int, cfg: TQCConfig, encoder: EncoderFactory | None = None
+) -> CriticEnsemble:
     """``n_critics`` distributional critics of ``critic_hidden`` widths, ``n_quantiles`` outputs
     each."""
     net = NetSpec(cfg.critic_hidden, encoder=encoder)
@@ -129,8 +143,15 @@ class TQCAgent(nn.Module):
     """Actor, distributional critic ensemble, its Polyak-averaged target, and log alpha;
     ``encoder`` builds each network's observation encoder (None: flat observations)."""
 
-    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
-                 cfg: TQCConfig, encoder: EncoderFactory | None = None) -> None:
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        low: np.ndarray,
+        high: np.ndarray,
+        cfg: TQCConfig,
+        encoder: EncoderFactory | None = None,
+    ) -> None:
         super().__init__()
         self.actor = make_actor(obs_dim, action_dim, low, high, cfg, encoder)
         self.critic = make_critic(obs_dim, action_dim, cfg, encoder)
@@ -141,7 +162,9 @@ class TQCAgent(nn.Module):
 
 
 # -- losses ---------------------------------------------------------------------------------------
-def quantile_huber_loss(quantiles: torch.Tensor, target: torch.Tensor, kappa: float = 1.0) -> torch.Tensor:
+def quantile_huber_loss(
+    quantiles: torch.Tensor, target: torch.Tensor, kappa: float = 1.0
+) -> torch.Tensor:
     """``mean |tau_m - 1{u < 0}| L_kappa(u) / kappa`` over all pairs, ``u = target_k - quantile_m``.
 
     ``quantiles: [..., B, M]`` at ``tau_m = (2m - 1) / (2M)`` (``[n, B, M]`` for an ensemble),
@@ -150,7 +173,8 @@ def quantile_huber_loss(quantiles: torch.Tensor, target: torch.Tensor, kappa: fl
     the batch, the ``M`` quantiles and the ``K`` atoms.
     """
     m = quantiles.shape[-1]
-    tau = ((torch.arange(m, dtype=quantiles.dtype, device=quantiles.device) + 0.5) / m).unsqueeze(-1)  # [M, 1]
+    fractions = torch.arange(m, dtype=quantiles.dtype, device=quantiles.device)
+    tau = ((fractions + 0.5) / m).unsqueeze(-1)  # [M, 1]
     pred, atoms = quantiles.unsqueeze(-1), target.unsqueeze(-2)  # [..., B, M, 1], [B, 1, K]
     pairs = torch.broadcast_shapes(pred.shape, atoms.shape)  # [..., B, M, K]: the update's largest
     with torch.no_grad():
@@ -171,75 +195,72 @@ def truncated_atoms(quantiles: torch.Tensor, drop: int) -> torch.Tensor:
     return pooled.sort(dim=1).values[:, : n * m - drop]
 
 
-def critic_loss(agent: TQCAgent, batch: Batch, cfg: TQCConfig, alpha: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+def critic_loss(agent: TQCAgent, batch: Batch, cfg: TQCConfig, alpha: torch.Tensor) -> CriticLoss:
     """Quantile Huber loss of every critic against the truncated, entropy-corrected target atoms."""
     with torch.no_grad():
         next_action, next_log_prob = agent.actor.dist(batch.next_obs).rsample()
-        atoms = truncated_atoms(agent.critic_target(batch.next_obs, next_action),
-                                cfg.top_quantiles_to_drop_per_net * cfg.n_critics)  # [B, K]
+        atoms = truncated_atoms(
+            agent.critic_target(batch.next_obs, next_action),
+            cfg.top_quantiles_to_drop_per_net * cfg.n_critics,
+        )  # [B, K]
         # Truncated transitions bootstrap: only `terminated` zeroes the continuation.
         continuation = (cfg.gamma * (1.0 - batch.terminated)).unsqueeze(1)
-        target = batch.reward.unsqueeze(1) + continuation * (atoms - alpha * next_log_prob.unsqueeze(1))
+        soft_atoms = atoms - alpha * next_log_prob.unsqueeze(1)
+        target = batch.reward.unsqueeze(1) + continuation * soft_atoms
     quantiles = agent.critic(batch.obs, batch.action)  # [n, B, M]
     loss = quantile_huber_loss(quantiles, target)
-    return loss, {"train/critic_loss": loss.detach(), "train/q_mean": quantiles.detach().mean()}
+    return CriticLoss(loss, quantiles.detach().mean())
 
 
-def actor_loss(agent: TQCAgent, obs: torch.Tensor, alpha: torch.Tensor,
-               q_slope: bool = False) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+def actor_objective(agent: TQCAgent, obs: torch.Tensor, alpha: torch.Tensor) -> QObjective:
     """``E[alpha log pi(a|s) - mean_{n,m} Z_nm(s, a)]`` with ``a`` reparameterized."""
     # [n, B, M] -> [B]: the mean over all quantiles of all critics
-    return max_entropy_actor_loss(agent.actor, obs, alpha,
-                                  lambda action: agent.critic(obs, action, detach=True).mean(dim=(0, 2)), q_slope)
+    q_value = lambda action: agent.critic(obs, action, detach=True).mean(dim=(0, 2))  # noqa: E731
+    return maxent.actor_objective(agent.actor, obs, alpha, q_value)
 
 
-def update(agent: TQCAgent, opt: Optimizers, batch: Batch, cfg: TQCConfig, target_entropy: float) -> dict[str, torch.Tensor]:
-    """One TQC gradient step on ``batch``; returns its metrics as 0-d tensors (no host sync)."""
-    alpha = agent.log_alpha.detach().exp()
-
-    # CRITIC
-    loss_q, info = critic_loss(agent, batch, cfg, alpha)
-    optimizer_step(opt["critic"], loss_q)
-
-    # ACTOR (with CAPS's smoothness terms when they are on)
-    loss_pi, actor_info = with_caps(actor_loss(agent, batch.obs, alpha, cfg.caps_active), lambda o: deterministic_unit(agent.actor, o),
-                                    batch.obs, batch.next_obs, cfg, agent.actor.obs_norm)
-    optimizer_step(opt["actor"], loss_pi)
-    info.update(actor_info)
-
-    # TEMPERATURE
-    temperature_step(agent.log_alpha, opt, actor_info["train/entropy"], target_entropy, info)
-    info["train/alpha"] = alpha
-
-    # TARGET: theta_targ <- theta_targ + tau * (theta - theta_targ)
-    polyak_(agent.critic_target, agent.critic, cfg.tau)
-    return info
+# -- the update -----------------------------------------------------------------------------------
+def definition(agent: TQCAgent, cfg: TQCConfig, target_entropy: float) -> UpdateDefinition:
+    """TQC's update: the maximum-entropy one with an actor and a temperature step at every
+    update, then the Polyak step of the target critics."""
+    return maxent.definition(
+        agent,
+        cfg,
+        target_entropy,
+        lambda batch, alpha: critic_loss(agent, batch, cfg, alpha),
+        actor_objective,
+        lambda: polyak_(agent.critic_target, agent.critic, cfg.tau),
+    )
 
 
-# -- training -------------------------------------------------------------------------------------
-def build(cfg: TQCConfig, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
-          device: torch.device) -> OffPolicyAlgorithm:
+def build(
+    cfg: TQCConfig,
+    obs_dim: int,
+    action_dim: int,
+    low: np.ndarray,
+    high: np.ndarray,
+    device: torch.device,
+) -> OffPolicyAlgorithm:
     """The TQC agent, its optimizers and its acting and update steps, for the shared loop."""
     agent = TQCAgent(obs_dim, action_dim, low, high, cfg).to(device)
-    opt = max_entropy_optimizers(agent, cfg)
-    target_entropy = target_entropy_for(cfg, action_dim)
-
-    def explore(obs: torch.Tensor, step: int, noise: NoiseBank) -> torch.Tensor:
-        return squashed_sample(agent.actor, obs, noise)
-
-    return OffPolicyAlgorithm(agent, agent.actor, opt, explore,
-                              lambda batch, index: update(agent, opt, batch, cfg, target_entropy),
-                              traceable_update=traceable_update(
-                                  agent, opt, cfg, target_entropy,
-                                  lambda batch, alpha: critic_loss(agent, batch, cfg, alpha),
-                                  lambda obs, next_obs, alpha: with_caps(
-                                      actor_loss(agent, obs, alpha, cfg.caps_active), lambda o: deterministic_unit(agent.actor, o),
-                                      obs, next_obs, cfg, agent.actor.obs_norm),
-                                  after=lambda: polyak_(agent.critic_target, agent.critic, cfg.tau)))
+    explore = lambda obs, step, noise: maxent.squashed_sample(agent.actor, obs, noise)  # noqa: E731
+    return OffPolicyAlgorithm.from_definition(
+        agent,
+        agent.actor,
+        maxent.max_entropy_optimizers(agent, cfg),
+        explore,
+        definition(agent, cfg, maxent.target_entropy_for(cfg, action_dim)),
+        cfg,
+    )
 
 
 SPEC = AlgorithmSpec(
-    name="tqc", summary="TQC: SAC's actor over truncated quantile critics (sb3-contrib's; --preset mujoco-paper)",
-    config=TQCConfig, loop="off-policy", build=build, make_policy=make_actor, presets=PRESETS,
+    name="tqc",
+    summary="TQC: SAC's actor over truncated quantile critics (sb3-contrib's; --preset mujoco-paper)",
+    config=TQCConfig,
+    loop="off-policy",
+    build=build,
+    make_policy=make_actor,
+    presets=PRESETS,
     env_presets=ENV_PRESETS,
 )
