@@ -20,33 +20,53 @@ CPU = torch.device("cpu")
 
 def batches(n: int) -> list[Batch]:
     g = torch.Generator().manual_seed(3)
-    return [Batch(torch.randn(32, 3, generator=g), torch.rand(32, 1, generator=g) * 2 - 1,
-                  torch.randn(32, generator=g), torch.randn(32, 3, generator=g), torch.zeros(32), torch.zeros(32))
-            for _ in range(n)]
+    return [
+        Batch(
+            torch.randn(32, 3, generator=g),
+            torch.rand(32, 1, generator=g) * 2 - 1,
+            torch.randn(32, generator=g),
+            torch.randn(32, 3, generator=g),
+            torch.zeros(32),
+            torch.zeros(32),
+        )
+        for _ in range(n)
+    ]
 
 
 def trained(name: str, how: str, **settings) -> tuple[torch.nn.Module, list[dict]]:
     """Four updates from the same start and eps draws: ``eager`` (the update), ``traceable`` (the
     update --compile compiles, run eagerly) or ``compiled`` (what --compile runs)."""
     spec = ALGORITHMS[name]
-    cfg = spec.make_config("Pendulum-v1", None, hidden=(32, 32), batch_size=32, **(
-        {"critic_hidden": (32, 32)} if name in ("crossq", "tqc") else {}), **settings)
+    cfg = spec.make_config(
+        "Pendulum-v1",
+        None,
+        hidden=(32, 32),
+        batch_size=32,
+        **({"critic_hidden": (32, 32)} if name in ("crossq", "tqc") else {}),
+        **settings,
+    )
     torch.manual_seed(0)
     algo = spec.build(cfg, 3, 1, np.array([-2.0]), np.array([2.0]), CPU)
-    update = {"eager": algo.update, "traceable": algo.traceable_update,
-              "compiled": compiled_update(algo, cfg, CPU) if how == "compiled" else None}[how]
+    update = {
+        "eager": algo.update,
+        "traceable": algo.traceable_update,
+        "compiled": compiled_update(algo, cfg, CPU) if how == "compiled" else None,
+    }[how]
     torch.manual_seed(1)  # the same eps draws in both
     infos = [update(batch, i) for i, batch in enumerate(batches(4))]
     return algo.agent, infos
 
 
 @pytest.mark.slow  # about 30 s of inductor compiling on 2 cores
-@pytest.mark.skipif(not shutil.which("g++") and not shutil.which("c++"), reason="inductor needs a C++ compiler")
+@pytest.mark.skipif(
+    not shutil.which("g++") and not shutil.which("c++"), reason="inductor needs a C++ compiler"
+)
 def test_a_compiled_crossq_update_matches_eager():
     import torch._inductor.config as inductor_config
 
     eager, eager_infos = trained("crossq", "eager")
-    with inductor_config.patch(fallback_random=True):  # eager's random streams (inductor has its own)
+    # eager's random streams (inductor has its own)
+    with inductor_config.patch(fallback_random=True):
         comp, comp_infos = trained("crossq", "compiled")
     same(eager, eager_infos, comp, comp_infos, tol=1e-3, skip=PRE_NORM_BIASES)
     assert all(torch.isfinite(v).all() for info in comp_infos for v in info.values())
@@ -68,26 +88,49 @@ def same(a, a_infos, b, b_infos, tol: float, skip: tuple[str, ...] = ()) -> None
             assert torch.allclose(p, q, rtol=tol, atol=tol), name
 
 
-@pytest.mark.parametrize("name, settings", [
-    ("sac", {}), ("sac", {"caps": True, "policy_delay": 2}), ("sac", {"alpha": 0.2}), ("sac", {"gsde": True}),
-    ("sac", {"dist": "beta"}), ("tqc", {}), ("crossq", {"caps": True}), ("td3", {}), ("td3", {"caps": True}),
-    ("ddpg", {})])
+@pytest.mark.parametrize(
+    "name, settings",
+    [
+        ("sac", {}),
+        ("sac", {"caps": True, "policy_delay": 2}),
+        ("sac", {"alpha": 0.2}),
+        ("sac", {"gsde": True}),
+        ("sac", {"dist": "beta"}),
+        ("tqc", {}),
+        ("crossq", {"caps": True}),
+        ("td3", {}),
+        ("td3", {"caps": True}),
+        ("ddpg", {}),
+    ],
+)
 def test_the_traceable_update_is_the_eager_update(name, settings):
     """What --compile compiles (torch.func gradients, Adam on the optimizers' own state), run
     eagerly: the same losses and weights as the update with backward and torch's Adam."""
     eager, eager_infos = trained(name, "eager", **settings)
     traced, traced_infos = trained(name, "traceable", **settings)
-    same(eager, eager_infos, traced, traced_infos, tol=1e-5 if name != "crossq" else 1e-4, skip=PRE_NORM_BIASES)
+    same(
+        eager,
+        eager_infos,
+        traced,
+        traced_infos,
+        tol=1e-5 if name != "crossq" else 1e-4,
+        skip=PRE_NORM_BIASES,
+    )
 
 
 def test_compile_without_a_cpp_compiler_is_one_sentence(monkeypatch):
     monkeypatch.setattr(shutil, "which", lambda name: None)
-    with pytest.raises(HelmsmanError, match="--compile needs a C\\+\\+ compiler on CPU.*drop --compile"):
+    with pytest.raises(
+        HelmsmanError, match="--compile needs a C\\+\\+ compiler on CPU.*drop --compile"
+    ):
         compile_update(lambda batch, index: {}, CPU)
 
 
-@pytest.mark.slow  # three short runs that compile (inductor's cache makes the second and third quick)
-@pytest.mark.skipif(not shutil.which("g++") and not shutil.which("c++"), reason="inductor needs a C++ compiler")
+# three short runs that compile (inductor's cache makes the second and third quick)
+@pytest.mark.slow
+@pytest.mark.skipif(
+    not shutil.which("g++") and not shutil.which("c++"), reason="inductor needs a C++ compiler"
+)
 def test_a_compiled_run_is_stored_and_resumes_exactly(tmp_path):
     from conftest import SMALL
 
@@ -96,15 +139,19 @@ def test_a_compiled_run_is_stored_and_resumes_exactly(tmp_path):
     from helmsman.runs import RunDir
 
     spec = ALGORITHMS["crossq"]
-    cfg = lambda d: spec.make_config("Pendulum-v1", None, run_dir=str(d), **{  # noqa: E731
-        **SMALL, "steps": 400, "critic_hidden": (32, 32), "compile": True})
+    def cfg(d):
+        settings = {**SMALL, "steps": 400, "critic_hidden": (32, 32), "compile": True}
+        return spec.make_config("Pendulum-v1", None, run_dir=str(d), **settings)
+
     a, b = tmp_path / "a", tmp_path / "b"
     spec.train(cfg(a))
     spec.train(cfg(b), stop_at=300)
     resumed = spec.config_from_run(b)
     assert resumed.compile  # stored in config.json, so the resume compiles too
     spec.train(resumed, resume=True)
-    ma, mb = ({k: v for k, v in read_metrics(p).items() if not k.startswith("time/")} for p in (a, b))
+    ma, mb = (
+        {k: v for k, v in read_metrics(p).items() if not k.startswith("time/")} for p in (a, b)
+    )
     assert ma == mb
     la, lb = load_checkpoint(RunDir(a).last), load_checkpoint(RunDir(b).last)
     for key, value in la["agent"].items():
@@ -122,6 +169,10 @@ def test_each_compiled_update_gets_a_code_object_of_its_own():
 
     a, b = make(1), make(2)
     fa, fb = fresh_code(a), fresh_code(b)
-    assert a.__code__ is b.__code__ and fa.__code__ is not fb.__code__ and fa.__code__ is not a.__code__
+    assert (
+        a.__code__ is b.__code__
+        and fa.__code__ is not fb.__code__
+        and fa.__code__ is not a.__code__
+    )
     assert fa(1) == 2 and fb(1) == 3  # the same function, closures kept
     assert fresh_code(max) is max  # a builtin (no code object) is returned as it is

@@ -47,7 +47,9 @@ def crossq_agent(**overrides) -> tuple[crossq.CrossQAgent, crossq.CrossQConfig]:
 
 
 def tqc_agent(**overrides) -> tuple[tqc.TQCAgent, tqc.TQCConfig]:
-    cfg = tqc.TQCConfig(hidden=(32, 32), critic_hidden=(32, 32), n_critics=3, n_quantiles=5, **overrides)
+    cfg = tqc.TQCConfig(
+        hidden=(32, 32), critic_hidden=(32, 32), n_critics=3, n_quantiles=5, **overrides
+    )
     torch.manual_seed(0)
     return tqc.TQCAgent(OBS_DIM, ACT_DIM, LOW, HIGH, cfg), cfg
 
@@ -71,7 +73,14 @@ def test_critic_with_the_options_off_is_bit_identical_to_before():
     torch.manual_seed(0)
     critic = CriticEnsemble(3, 2, (8, 8), 2)
     assert torch.equal(critic(*fixed_inputs()), torch.tensor(PLAIN_Q, dtype=torch.float32))
-    assert list(critic.state_dict()) == ["weights.0", "weights.1", "weights.2", "biases.0", "biases.1", "biases.2"]
+    assert list(critic.state_dict()) == [
+        "weights.0",
+        "weights.1",
+        "weights.2",
+        "biases.0",
+        "biases.1",
+        "biases.2",
+    ]
     # the options add their parameters after the plain ones, drawn from no RNG
     torch.manual_seed(0)
     options = NetSpec((8, 8), layer_norm=True, dropout=0.1, batch_renorm=RenormSettings())
@@ -95,7 +104,11 @@ def test_layer_norm_and_dropout_follow_droq_order_per_member():
         for k in range(3):
             x = x @ critic.weights[k][i] + critic.biases[k][i]
             if k < 2:
-                x = torch.relu(F.layer_norm(x, (16,), critic.norm_weights[k][i, 0], critic.norm_biases[k][i, 0]))
+                x = torch.relu(
+                    F.layer_norm(
+                        x, (16,), critic.norm_weights[k][i, 0], critic.norm_biases[k][i, 0]
+                    )
+                )
         out.append(x[:, 0])
     torch.testing.assert_close(critic(obs, action), torch.stack(out))
     critic.train()  # dropout on, with a mask of its own per member
@@ -115,7 +128,9 @@ def test_batch_renorm_is_batch_norm_in_warmup_and_running_stats_after():
     layer = BatchRenorm(4, members=2, settings=settings)
     x = torch.randn(2, 64, 4) * 3 + 1
     for _ in range(3):  # warm-up: plain BatchNorm per member (biased variance)
-        expected = torch.stack([F.batch_norm(x[i], None, None, training=True, eps=1e-3) for i in range(2)])
+        expected = torch.stack(
+            [F.batch_norm(x[i], None, None, training=True, eps=1e-3) for i in range(2)]
+        )
         torch.testing.assert_close(layer(x), expected)
     assert int(layer.steps) == 3
     torch.testing.assert_close(layer.running_mean, x.mean(1, keepdim=True) * (1 - 0.5**3))
@@ -128,14 +143,21 @@ def test_batch_renorm_is_batch_norm_in_warmup_and_running_stats_after():
 
 def test_renorm_limits_relax_linearly_after_the_warmup():
     layer = BatchRenorm(2, settings=RenormSettings(warmup_steps=10, relax_steps=20))
-    for steps, (r, d) in {0: (1.0, 0.0), 10: (1.0, 0.0), 20: (2.0, 2.5), 30: (3.0, 5.0), 99: (3.0, 5.0)}.items():
+    for steps, (r, d) in {
+        0: (1.0, 0.0),
+        10: (1.0, 0.0),
+        20: (2.0, 2.5),
+        30: (3.0, 5.0),
+        99: (3.0, 5.0),
+    }.items():
         layer.steps.fill_(steps)
         assert [float(v) for v in layer.limits()] == [r, d], steps
 
 
 # -- TQC ------------------------------------------------------------------------------------------
 def test_quantile_huber_loss_by_hand():
-    # 2 quantiles (tau = 1/4, 3/4) at 0 and 1 against 3 target atoms -1.5, 0.5, 3; u = atom - quantile.
+    # 2 quantiles (tau = 1/4, 3/4) at 0 and 1 against 3 target atoms -1.5, 0.5, 3; u = atom -
+    # quantile.
     # quantile 0, tau 1/4: u = -1.5 -> huber 1.0 (|u| > 1: |u| - 1/2), weight 3/4 -> 0.75
     #                      u =  0.5 -> huber 0.125,                  weight 1/4 -> 0.03125
     #                      u =  3.0 -> huber 2.5,                    weight 1/4 -> 0.625
@@ -179,7 +201,9 @@ def test_tqc_target_is_truncated_pooled_atoms_minus_alpha_log_pi(monkeypatch):
     batch = random_batch()
     alpha = torch.tensor(0.3)
     seen = {}
-    monkeypatch.setattr(tqc, "quantile_huber_loss", lambda q, target: seen.setdefault("target", target).sum())
+    monkeypatch.setattr(
+        tqc, "quantile_huber_loss", lambda q, target: seen.setdefault("target", target).sum()
+    )
     torch.manual_seed(3)
     tqc.critic_loss(agent, batch, cfg, alpha)
     torch.manual_seed(3)
@@ -187,7 +211,9 @@ def test_tqc_target_is_truncated_pooled_atoms_minus_alpha_log_pi(monkeypatch):
         next_action, log_prob = agent.actor.dist(batch.next_obs).rsample()
         pooled = agent.critic_target(batch.next_obs, next_action).permute(1, 0, 2).reshape(64, 15)
         atoms = pooled.sort(1).values[:, : 15 - 2 * 3]
-        y = batch.reward[:, None] + 0.9 * (1 - batch.terminated[:, None]) * (atoms - alpha * log_prob[:, None])
+        y = batch.reward[:, None] + 0.9 * (1 - batch.terminated[:, None]) * (
+            atoms - alpha * log_prob[:, None]
+        )
     torch.testing.assert_close(seen["target"], y)
 
 
@@ -199,7 +225,9 @@ def test_crossq_joint_forward_shares_the_batch_statistics():
     alpha = torch.tensor(0.2)
 
     def loss_from(q, next_q, log_prob):
-        y = batch.reward + cfg.gamma * (1 - batch.terminated) * (next_q.min(0).values - alpha * log_prob)
+        y = batch.reward + cfg.gamma * (1 - batch.terminated) * (
+            next_q.min(0).values - alpha * log_prob
+        )
         return 0.5 * (q - y).square().mean(1).sum()
 
     torch.manual_seed(7)
@@ -211,7 +239,9 @@ def test_crossq_joint_forward_shares_the_batch_statistics():
             return a.actor.eval().dist(batch.next_obs).rsample()
 
     act, log_prob = next_action(manual)
-    q_all = manual.critic.train()(torch.cat([batch.obs, batch.next_obs]), torch.cat([batch.action, act]))
+    q_all = manual.critic.train()(
+        torch.cat([batch.obs, batch.next_obs]), torch.cat([batch.action, act])
+    )
     manual_loss = loss_from(q_all[:, :64], q_all[:, 64:].detach(), log_prob)
     torch.testing.assert_close(loss, manual_loss, rtol=0, atol=0)
     for (k, v), w in zip(joint.state_dict().items(), manual.state_dict().values(), strict=True):
@@ -219,18 +249,26 @@ def test_crossq_joint_forward_shares_the_batch_statistics():
 
     act, log_prob = next_action(apart)
     apart.critic.train()
-    apart_loss = loss_from(apart.critic(batch.obs, batch.action), apart.critic(batch.next_obs, act).detach(), log_prob)
-    assert (apart_loss - loss).abs() > 1e-3 * loss.abs()  # normalized apart, the loss is another one
+    apart_loss = loss_from(
+        apart.critic(batch.obs, batch.action), apart.critic(batch.next_obs, act).detach(), log_prob
+    )
+    # normalized apart, the loss is another one
+    assert (apart_loss - loss).abs() > 1e-3 * loss.abs()
 
 
 def test_crossq_has_no_target_networks_and_checkpoints_its_statistics():
     agent, _ = crossq_agent()
-    names = [n for n, _ in agent.named_modules()] + [n for n, _ in agent.named_parameters()] + list(agent.state_dict())
+    names = (
+        [n for n, _ in agent.named_modules()]
+        + [n for n, _ in agent.named_parameters()]
+        + list(agent.state_dict())
+    )
     assert not [n for n in names if "target" in n.lower() or "targ" in n.lower()]
     keys = agent.state_dict()
     assert any(k.startswith("critic.renorms.") and k.endswith("running_var") for k in keys)
     assert any(k.startswith("actor.trunk.") and k.endswith("running_mean") for k in keys)
-    assert sum(isinstance(m, BatchRenorm) for m in agent.actor.modules()) == 3  # input, hidden, head
+    # input, hidden, head
+    assert sum(isinstance(m, BatchRenorm) for m in agent.actor.modules()) == 3
 
 
 @pytest.mark.parametrize("algo", ["crossq", "tqc", "sac-droq"])
@@ -270,8 +308,18 @@ def test_crossq_delays_the_actor_and_uses_beta1_one_half():
 
 
 def test_crossq_refuses_a_tau_it_would_ignore(tmp_path):
-    result = run_cli("train", "crossq", "--env", "Pendulum-v1", "--steps", "10", "--tau", "0.01",
-                     "--run-dir", str(tmp_path / "run"))
+    result = run_cli(
+        "train",
+        "crossq",
+        "--env",
+        "Pendulum-v1",
+        "--steps",
+        "10",
+        "--tau",
+        "0.01",
+        "--run-dir",
+        str(tmp_path / "run"),
+    )
     assert result.returncode != 0
     assert "tau does nothing in CrossQ" in result.stderr and "leave --tau unset" in result.stderr
     assert not (tmp_path / "run").exists()
@@ -279,7 +327,12 @@ def test_crossq_refuses_a_tau_it_would_ignore(tmp_path):
 
 def test_droq_presets():
     droq = sac.SPEC.make_config("Pendulum-v1", "droq")
-    assert (droq.utd_ratio, droq.policy_delay, droq.critic_dropout, droq.critic_layer_norm) == (20, 20, 0.01, True)
+    assert (droq.utd_ratio, droq.policy_delay, droq.critic_dropout, droq.critic_layer_norm) == (
+        20,
+        20,
+        0.01,
+        True,
+    )
     assert droq.actor_lr == 3e-4  # a named preset replaces the env's ...
     both = sac.SPEC.make_config("Pendulum-v1", "pendulum-droq")
     assert both.actor_lr == 1e-3 and both.critic_layer_norm  # ... so this one holds both
@@ -291,24 +344,71 @@ def test_droq_presets():
 def test_tqc_presets_follow_rl_zoo_or_the_paper_per_env_and_yield_to_the_user():
     envs = ("HalfCheetah-v5", "Hopper-v5", "Walker2d-v5", "Pusher-v5", "Pendulum-v1")
     drops = {env: tqc.SPEC.make_config(env).top_quantiles_to_drop_per_net for env in envs}
-    assert drops == {"HalfCheetah-v5": 2, "Hopper-v5": 5, "Walker2d-v5": 2, "Pusher-v5": 2, "Pendulum-v1": 2}
-    paper = {env: tqc.SPEC.make_config(env, "mujoco-paper").top_quantiles_to_drop_per_net for env in envs[:3]}
+    assert drops == {
+        "HalfCheetah-v5": 2,
+        "Hopper-v5": 5,
+        "Walker2d-v5": 2,
+        "Pusher-v5": 2,
+        "Pendulum-v1": 2,
+    }
+    paper = {
+        env: tqc.SPEC.make_config(env, "mujoco-paper").top_quantiles_to_drop_per_net
+        for env in envs[:3]
+    }
     assert paper == {"HalfCheetah-v5": 0, "Hopper-v5": 5, "Walker2d-v5": 2}
-    zoo, big = tqc.SPEC.make_config("HalfCheetah-v5"), tqc.SPEC.make_config("HalfCheetah-v5", "mujoco-paper")
-    assert (zoo.n_critics, zoo.critic_hidden, zoo.learning_starts) == (2, (256, 256), 10_000)  # sb3-contrib's
+    zoo, big = (
+        tqc.SPEC.make_config("HalfCheetah-v5"),
+        tqc.SPEC.make_config("HalfCheetah-v5", "mujoco-paper"),
+    )
+    # sb3-contrib's
+    assert (zoo.n_critics, zoo.critic_hidden, zoo.learning_starts) == (2, (256, 256), 10_000)
     assert (big.n_critics, big.critic_hidden, big.learning_starts) == (5, (512, 512, 512), 10_000)
-    assert tqc.SPEC.make_config("Hopper-v5", top_quantiles_to_drop_per_net=1).top_quantiles_to_drop_per_net == 1
-    assert tqc.SPEC.make_config("Hopper-v5", "mujoco-paper", top_quantiles_to_drop_per_net=1).top_quantiles_to_drop_per_net == 1
-    assert tqc.SPEC.make_config("Hopper-v5", None).top_quantiles_to_drop_per_net == 2  # no preset: the default
+    assert (
+        tqc.SPEC.make_config(
+            "Hopper-v5", top_quantiles_to_drop_per_net=1
+        ).top_quantiles_to_drop_per_net
+        == 1
+    )
+    assert (
+        tqc.SPEC.make_config(
+            "Hopper-v5", "mujoco-paper", top_quantiles_to_drop_per_net=1
+        ).top_quantiles_to_drop_per_net
+        == 1
+    )
+    # no preset: the default
+    assert tqc.SPEC.make_config("Hopper-v5", None).top_quantiles_to_drop_per_net == 2
 
 
 def test_cli_trains_crossq_and_tqc(tmp_path):
     for algo in ("crossq", "tqc"):
         run_dir = tmp_path / algo
-        result = run_cli("train", algo, "--env", "Pendulum-v1", "--steps", "200", "--learning-starts", "100",
-                         "--hidden", "16", "16", "--critic-hidden", "16", "16", "--eval-every", "200",
-                         "--eval-episodes", "1", "--batch-size", "32", "--run-dir", str(run_dir),
-                         "--no-progress", "--no-tensorboard", cwd=tmp_path)
+        result = run_cli(
+            "train",
+            algo,
+            "--env",
+            "Pendulum-v1",
+            "--steps",
+            "200",
+            "--learning-starts",
+            "100",
+            "--hidden",
+            "16",
+            "16",
+            "--critic-hidden",
+            "16",
+            "16",
+            "--eval-every",
+            "200",
+            "--eval-episodes",
+            "1",
+            "--batch-size",
+            "32",
+            "--run-dir",
+            str(run_dir),
+            "--no-progress",
+            "--no-tensorboard",
+            cwd=tmp_path,
+        )
         assert result.returncode == 0, result.stderr
         assert "final evaluation" in result.stdout
         assert load_checkpoint(RunDir(run_dir).last)["algo"] == algo

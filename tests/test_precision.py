@@ -1,4 +1,5 @@
-"""--precision bf16|auto: bfloat16 products with float32 masters, outputs, losses and optimizer state."""
+"""--precision bf16|auto: bfloat16 products with float32 masters, outputs, losses and optimizer
+state."""
 
 from __future__ import annotations
 
@@ -22,7 +23,9 @@ def test_auto_is_bf16_only_for_wide_layers_on_hardware_with_bf16_units():
     assert resolve_precision("float32", CPU, [2048]) == "float32"
     assert resolve_precision("bf16", CPU, [64]) == "bf16"
     assert resolve_precision("auto", CPU, [256, 256]) == "float32"
-    assert resolve_precision("auto", CPU, [256, 1024]) == ("bf16" if has_bf16_units(CPU) else "float32")
+    assert resolve_precision("auto", CPU, [256, 1024]) == (
+        "bf16" if has_bf16_units(CPU) else "float32"
+    )
 
 
 def test_bf16_q_values_stay_close_to_float32_on_the_same_batch():
@@ -35,9 +38,13 @@ def test_bf16_q_values_stay_close_to_float32_on_the_same_batch():
     q32 = critic(obs, action)
     with autocast("bf16", CPU):
         q16 = critic(obs, action)
-    assert q16.dtype == torch.float32 and q32.dtype == torch.float32  # outputs are float32 either way
+    # outputs are float32 either way
+    assert q16.dtype == torch.float32 and q32.dtype == torch.float32
     scale = reference.abs().mean()
-    err16, err32 = ((q16 - reference).abs().max() / scale).item(), ((q32 - reference).abs().max() / scale).item()
+    err16, err32 = (
+        ((q16 - reference).abs().max() / scale).item(),
+        ((q32 - reference).abs().max() / scale).item(),
+    )
     assert err32 < 1e-5 and 1e-5 < err16 < 5e-2  # bf16 really ran, and stays within a few percent
 
 
@@ -54,8 +61,14 @@ def test_a_bf16_update_keeps_float32_weights_and_optimizer_state(name):
     spec = ALGORITHMS[name]
     cfg = spec.make_config("Pendulum-v1", None, hidden=(64, 64), batch_size=32, precision="bf16")
     algo = spec.build(cfg, 3, 1, np.array([-2.0]), np.array([2.0]), CPU)
-    batch = Batch(torch.randn(32, 3), torch.rand(32, 1) * 2 - 1, torch.randn(32), torch.randn(32, 3),
-                  torch.zeros(32), torch.zeros(32))
+    batch = Batch(
+        torch.randn(32, 3),
+        torch.rand(32, 1) * 2 - 1,
+        torch.randn(32),
+        torch.randn(32, 3),
+        torch.zeros(32),
+        torch.zeros(32),
+    )
     for index in range(3):
         with autocast("bf16", CPU):
             info = algo.update(batch, index)
@@ -63,12 +76,26 @@ def test_a_bf16_update_keeps_float32_weights_and_optimizer_state(name):
     assert all(p.dtype == torch.float32 for p in algo.agent.parameters())
     for opt in algo.optimizers.values():
         for state in opt.state.values():
-            assert all(t.dtype == torch.float32 for t in state.values() if torch.is_tensor(t) and t.ndim > 0)
+            assert all(
+                t.dtype == torch.float32
+                for t in state.values()
+                if torch.is_tensor(t) and t.ndim > 0
+            )
 
 
 def test_a_bf16_run_trains_and_a_bad_precision_is_one_sentence(tmp_path):
-    result = ALGORITHMS["sac"].train(ALGORITHMS["sac"].make_config(
-        "Pendulum-v1", None, run_dir=str(tmp_path / "bf16"), steps=400, precision="bf16", **SMALL))
-    assert result.step == 400 and np.isfinite(read_metrics(result.run_dir)["train/critic_loss"][-1][1])
+    result = ALGORITHMS["sac"].train(
+        ALGORITHMS["sac"].make_config(
+            "Pendulum-v1",
+            None,
+            run_dir=str(tmp_path / "bf16"),
+            steps=400,
+            precision="bf16",
+            **SMALL,
+        )
+    )
+    assert result.step == 400 and np.isfinite(
+        read_metrics(result.run_dir)["train/critic_loss"][-1][1]
+    )
     with pytest.raises(HelmsmanError, match="precision must be one of float32, bf16, auto"):
         ALGORITHMS["td3"].make_config("Pendulum-v1", None, precision="fp16")

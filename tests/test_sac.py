@@ -45,7 +45,9 @@ def actor_loss(agent: SACAgent, obs: torch.Tensor, alpha: torch.Tensor):
     return result.loss, result.metrics()
 
 
-def update(agent: SACAgent, opt: Optimizers, batch: Batch, cfg, target_entropy: float, index: int = 0):  # noqa: ANN001
+def update(
+    agent: SACAgent, opt: Optimizers, batch: Batch, cfg, target_entropy: float, index: int = 0
+):  # noqa: ANN001
     """One eager SAC update, made from its one definition."""
     return sac.definition(agent, cfg, target_entropy).update(opt, cfg)(batch, index)
 
@@ -183,7 +185,8 @@ def test_target_critics_never_get_gradients_over_many_updates():
     assert all(p.requires_grad for p in agent.critic.parameters())
 
 
-# -- the Bellman target -----------------------------------------------------------------------------
+# -- the Bellman target
+# -----------------------------------------------------------------------------
 class QRecorder(nn.Module):
     """Wraps the online critic and keeps its output's gradient, to read the target back."""
 
@@ -215,7 +218,9 @@ def targets_from_loss(agent: SACAgent, batch: Batch, gamma: float, alpha: torch.
     y = (q - q.grad * b).detach()  # one row per member, all the same
     torch.testing.assert_close(y[0], y[-1], rtol=1e-5, atol=1e-5)
     q_d = q.detach()
-    torch.testing.assert_close(loss.detach(), 0.5 * (q_d - y[0]).square().mean(1).sum(), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(
+        loss.detach(), 0.5 * (q_d - y[0]).square().mean(1).sum(), rtol=1e-5, atol=1e-5
+    )
     return y[0]
 
 
@@ -260,8 +265,12 @@ def test_bellman_target_uses_the_target_critics_min_and_alpha():
     torch.manual_seed(3)
     with torch.no_grad():
         a2, lp2 = agent.actor.dist(batch.next_obs).rsample()
-        online = batch.reward + gamma * (agent.critic(batch.next_obs, a2).min(0).values - alpha * lp2)
-        mean = batch.reward + gamma * (agent.critic_target(batch.next_obs, a2).mean(0) - alpha * lp2)
+        online = batch.reward + gamma * (
+            agent.critic(batch.next_obs, a2).min(0).values - alpha * lp2
+        )
+        mean = batch.reward + gamma * (
+            agent.critic_target(batch.next_obs, a2).mean(0) - alpha * lp2
+        )
     assert (y - online).abs().max() > 1e-2
     assert (y - mean).abs().max() > 1e-2
 
@@ -292,7 +301,8 @@ def test_gamma_zero_target_is_the_reward():
     torch.testing.assert_close(y, batch.reward, rtol=0, atol=2e-5)
 
 
-# -- Polyak averaging and the temperature -----------------------------------------------------------
+# -- Polyak averaging and the temperature
+# -----------------------------------------------------------
 @pytest.mark.parametrize("tau", [0.3, 0.005, 1.0])
 def test_polyak_update_of_the_target(tau):
     agent, opt, cfg = make_agent(tau=tau)
@@ -301,7 +311,8 @@ def test_polyak_update_of_the_target(tau):
     old_online = [p.detach().clone() for p in agent.critic.parameters()]
     update(agent, opt, random_batch(), cfg, -2.0)
     new_online = [p.detach().clone() for p in agent.critic.parameters()]
-    assert any(not torch.equal(a, b) for a, b in zip(old_online, new_online, strict=True))  # the critic moved
+    # the critic moved
+    assert any(not torch.equal(a, b) for a, b in zip(old_online, new_online, strict=True))
     for tgt, old, new in zip(agent.critic_target.parameters(), old_target, new_online, strict=True):
         torch.testing.assert_close(tgt.detach(), (1 - tau) * old + tau * new, rtol=1e-6, atol=1e-6)
 
@@ -353,8 +364,17 @@ def test_fixed_alpha_in_a_training_run(tmp_path):
 
     from helmsman.metrics import read_metrics
 
-    sac.SPEC.train(small_config("Pendulum-v1", tmp_path / "run", steps=250, learning_starts=100,
-                       log_every=50, eval_every=250, alpha=0.2))
+    sac.SPEC.train(
+        small_config(
+            "Pendulum-v1",
+            tmp_path / "run",
+            steps=250,
+            learning_starts=100,
+            log_every=50,
+            eval_every=250,
+            alpha=0.2,
+        )
+    )
     alphas = [v for _, v in read_metrics(tmp_path / "run")["train/alpha"]]
     assert len(alphas) == 4  # steps 100 (one update), 150, 200, 250
     assert all(v == pytest.approx(0.2, rel=1e-6) for v in alphas)
@@ -369,8 +389,19 @@ def test_threads_setting_applies_during_the_run_and_is_restored(tmp_path, monkey
     real = torch.set_num_threads
     monkeypatch.setattr(torch, "set_num_threads", lambda n: (seen.append(n), real(n))[1])
     before = torch.get_num_threads()
-    helmsman.train("sac", "Pendulum-v1", steps=30, run_dir=str(tmp_path / "r"), learning_starts=10,
-                   hidden=(8,), batch_size=8, eval_every=30, eval_episodes=1, tensorboard=False, threads=1)
+    helmsman.train(
+        "sac",
+        "Pendulum-v1",
+        steps=30,
+        run_dir=str(tmp_path / "r"),
+        learning_starts=10,
+        hidden=(8,),
+        batch_size=8,
+        eval_every=30,
+        eval_episodes=1,
+        tensorboard=False,
+        threads=1,
+    )
     assert seen == [1, before]
     assert torch.get_num_threads() == before
 
@@ -386,8 +417,11 @@ def test_beta_actor_climbs_a_known_q_through_the_implicit_reparameterization():
     opt = make_adam(agent.actor.parameters(), 1e-2)
     obs = torch.randn(256, OBS_DIM, generator=torch.Generator().manual_seed(1))
     for _ in range(300):
-        result = q_actor_loss(maxent.actor_objective(agent.actor, obs, torch.tensor(0.01),
-                                                     lambda a: -(a - target).square().sum(-1)))
+        result = q_actor_loss(
+            maxent.actor_objective(
+                agent.actor, obs, torch.tensor(0.01), lambda a: -(a - target).square().sum(-1)
+            )
+        )
         loss, info = result.loss, result.metrics()
         opt.zero_grad()
         loss.backward()
@@ -395,18 +429,22 @@ def test_beta_actor_climbs_a_known_q_through_the_implicit_reparameterization():
     with torch.no_grad():
         mean = agent.actor.dist(obs).mean
     torch.testing.assert_close(mean.mean(0), target, rtol=0, atol=0.02)
-    assert float(info["train/concentration_max"]) > 5.0 and float(info["train/log_std_mean"]) < -1.0  # it sharpened
+    # it sharpened
+    assert float(info["train/concentration_max"]) > 5.0 and float(info["train/log_std_mean"]) < -1.0
 
 
 def test_beta_exploration_stays_inside_the_bounds_and_the_policy_deploys_its_mean():
     agent, _, cfg = make_agent(dist="beta")
     algo = sac.build(cfg, OBS_DIM, ACT_DIM, LOW, HIGH, torch.device("cpu"))
-    actions = algo.explore(torch.randn(300, OBS_DIM), 0, NoiseBank([WhiteNoise()]))  # 300 envs' rows
+    # 300 envs' rows
+    actions = algo.explore(torch.randn(300, OBS_DIM), 0, NoiseBank([WhiteNoise()]))
     assert ((actions > -1) & (actions < 1)).all() and actions.std(0).min() > 0.2
     obs = np.random.default_rng(0).normal(size=(5, OBS_DIM)).astype(np.float32)
     with torch.no_grad():
         dist = agent.actor.dist(torch.from_numpy(obs))
-        expected = agent.actor.action_loc + agent.actor.action_scale * (dist.alpha - dist.beta) / (dist.alpha + dist.beta)
+        expected = agent.actor.action_loc + agent.actor.action_scale * (dist.alpha - dist.beta) / (
+            dist.alpha + dist.beta
+        )
     np.testing.assert_allclose(agent.actor.act(obs), expected.numpy(), rtol=1e-6)
 
 
@@ -414,5 +452,8 @@ def test_beta_refuses_the_squashed_gaussian_settings():
     from helmsman.errors import HelmsmanError
 
     for setting in (dict(jacobian="epsilon"), dict(log_std_clamp=False)):
-        with pytest.raises(HelmsmanError, match="invalid SAC config: jacobian and log_std_clamp shape the squashed Gaussian only"):
+        with pytest.raises(
+            HelmsmanError,
+            match="invalid SAC config: jacobian and log_std_clamp shape the squashed Gaussian only",
+        ):
             sac.SPEC.make_config("Pendulum-v1", dist="beta", **setting)

@@ -39,8 +39,10 @@ def td3_agent(cls=td3.TD3Config, **overrides):
     cfg = cls(hidden=(32, 32), **overrides)
     torch.manual_seed(0)
     agent = td3.TD3Agent(OBS_DIM, ACT_DIM, LOW, HIGH, cfg)
-    opt = Optimizers(actor=make_adam(agent.actor.parameters(), cfg.actor_lr),
-                     critic=make_adam(agent.critic.parameters(), cfg.critic_lr))
+    opt = Optimizers(
+        actor=make_adam(agent.actor.parameters(), cfg.actor_lr),
+        critic=make_adam(agent.critic.parameters(), cfg.critic_lr),
+    )
     return agent, opt, cfg
 
 
@@ -99,9 +101,19 @@ def test_actor_and_targets_move_every_policy_delay_updates(cls, delay):
     assert cfg.policy_delay == delay
     moved = []
     for index in range(4):
-        before = [flat(agent.actor), flat(agent.actor_target), flat(agent.critic_target), flat(agent.critic)]
+        before = [
+            flat(agent.actor),
+            flat(agent.actor_target),
+            flat(agent.critic_target),
+            flat(agent.critic),
+        ]
         info = td3.definition(agent, cfg).update(opt, cfg)(random_batch(seed=index), index)
-        after = [flat(agent.actor), flat(agent.actor_target), flat(agent.critic_target), flat(agent.critic)]
+        after = [
+            flat(agent.actor),
+            flat(agent.actor_target),
+            flat(agent.critic_target),
+            flat(agent.critic),
+        ]
         changed = [not torch.equal(b, a) for b, a in zip(before, after, strict=True)]
         assert changed[3]  # the critic learns at every update
         assert changed[0] == changed[1] == changed[2] == ("train/actor_loss" in info)
@@ -145,7 +157,10 @@ def test_q_loss_uses_the_stored_action_and_double_q_target():
     loss, _ = dqn_grid.q_loss(agent, b, cfg)
     with torch.no_grad():
         pick = agent.policy(b.next_obs).argmax(1)
-        y = b.reward + 0.5 * (1 - b.terminated) * agent.target(b.next_obs)[torch.arange(len(pick)), pick]
+        y = (
+            b.reward
+            + 0.5 * (1 - b.terminated) * agent.target(b.next_obs)[torch.arange(len(pick)), pick]
+        )
         q = agent.policy(b.obs)[torch.arange(len(idx)), idx]
     torch.testing.assert_close(loss, torch.nn.functional.smooth_l1_loss(q, y))
 
@@ -172,16 +187,37 @@ def test_k_to_the_m_refusal_names_the_count_and_the_cost(tmp_path):
 
 
 def test_cli_refuses_a_huge_grid_in_one_sentence(tmp_path):
-    result = run_cli("train", "dqn-grid", "--env", "Pusher-v5", "--bins", "10", "--steps", "10", cwd=tmp_path)
+    result = run_cli(
+        "train", "dqn-grid", "--env", "Pusher-v5", "--bins", "10", "--steps", "10", cwd=tmp_path
+    )
     assert_clean_error(result)
     assert "10,000,000" in result.stderr
 
 
 def test_cli_trains_td3_and_evaluates(tmp_path):
     run_dir = tmp_path / "td3"
-    result = run_cli("train", "td3", "--env", "Pendulum-v1", "--steps", "300", "--learning-starts", "100",
-                     "--hidden", "16", "16", "--eval-every", "300", "--eval-episodes", "1",
-                     "--run-dir", str(run_dir), "--no-progress", "--no-tensorboard", cwd=tmp_path)
+    result = run_cli(
+        "train",
+        "td3",
+        "--env",
+        "Pendulum-v1",
+        "--steps",
+        "300",
+        "--learning-starts",
+        "100",
+        "--hidden",
+        "16",
+        "16",
+        "--eval-every",
+        "300",
+        "--eval-episodes",
+        "1",
+        "--run-dir",
+        str(run_dir),
+        "--no-progress",
+        "--no-tensorboard",
+        cwd=tmp_path,
+    )
     assert result.returncode == 0, result.stderr
     assert "final evaluation" in result.stdout
     out = run_cli("evaluate", str(run_dir), "--episodes", "1", "--json", cwd=tmp_path)

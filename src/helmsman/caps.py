@@ -81,19 +81,25 @@ class CapsSettings(RunSettings):
     for every actor whose loss is a Q-value; else they weigh the distances as they are (PPO)."""
 
     caps: bool = False
-    """CAPS smoothness regularization with the algorithm's default weights (lambda_T = lambda_S = 0.3 for TD3/DDPG, SAC, CrossQ and TQC, relative to E||dQ/da||; 0.1 for PPO), for the weights not given."""
+    """CAPS smoothness regularization with the algorithm's default weights (lambda_T = lambda_S =
+    0.3 for TD3/DDPG, SAC, CrossQ and TQC, relative to E||dQ/da||; 0.1 for PPO), for the weights not
+    given."""
     caps_temporal: float | None = None
-    """CAPS lambda_T: weight of ||pi(s_t) - pi(s_t+1)|| ([-1, 1] actions) in the actor loss, times E||dQ/da|| for a Q-valued actor (unset: 0, or the default with --caps)."""
+    """CAPS lambda_T: weight of ||pi(s_t) - pi(s_t+1)|| ([-1, 1] actions) in the actor loss, times
+    E||dQ/da|| for a Q-valued actor (unset: 0, or the default with --caps)."""
     caps_spatial: float | None = None
-    """CAPS lambda_S: weight of ||pi(s) - pi(s + N(0, caps_sigma^2))|| in the actor loss, times E||dQ/da|| for a Q-valued actor (unset: 0, or the default with --caps)."""
+    """CAPS lambda_S: weight of ||pi(s) - pi(s + N(0, caps_sigma^2))|| in the actor loss, times
+    E||dQ/da|| for a Q-valued actor (unset: 0, or the default with --caps)."""
     caps_sigma: float = DEFAULT_SIGMA
     """Std of CAPS's spatial perturbation of the observation, in the env's observation units."""
 
     def caps_weights(self) -> tuple[float, float]:
         """``(lambda_T, lambda_S)``: the given ones, else the defaults under ``caps``, else 0."""
         default_t = default_s = self.caps_default if self.caps else 0.0
-        return (default_t if self.caps_temporal is None else self.caps_temporal,
-                default_s if self.caps_spatial is None else self.caps_spatial)
+        return (
+            default_t if self.caps_temporal is None else self.caps_temporal,
+            default_s if self.caps_spatial is None else self.caps_spatial,
+        )
 
     @property
     def caps_active(self) -> bool:
@@ -109,9 +115,11 @@ class CapsSettings(RunSettings):
     def warnings(self) -> list[str]:
         found = super().warnings()
         if self.caps_sigma != DEFAULT_SIGMA and self.caps_weights()[1] == 0:
-            found.append("caps_sigma is the spread of CAPS's spatial term, whose weight is 0 here, "
-                         "so it does "
-                         "nothing; add --caps or --caps-spatial W.")
+            found.append(
+                "caps_sigma is the spread of CAPS's spatial term, whose weight is 0 here, "
+                "so it does "
+                "nothing; add --caps or --caps-spatial W."
+            )
         return found
 
 
@@ -171,8 +179,9 @@ def caps_loss(
     return CapsTerms(loss, distances.get("temporal"), distances.get("spatial"))
 
 
-def q_and_slope(q_value: Callable[[torch.Tensor], torch.Tensor], action: torch.Tensor
-                ) -> tuple[torch.Tensor, torch.Tensor]:
+def q_and_slope(
+    q_value: Callable[[torch.Tensor], torch.Tensor], action: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """``(Q(a), E ||dQ/da||)`` from one forward of ``q_value(action: [B, A]) -> [B]``: ``Q`` with
     its gradient, as ``q_value(action)`` gives it, and the mean norm of its slope in ``action``,
     detached, the scale of a Q-valued actor's CAPS terms (:data:`Q_SLOPE`). A vector-Jacobian
@@ -205,8 +214,12 @@ class Caps:
     obs_norm: nn.Module | None = None
 
     @classmethod
-    def attach(cls, cfg: object, policy: Callable[[torch.Tensor], torch.Tensor],
-               obs_norm: nn.Module | None = None) -> Caps | None:
+    def attach(
+        cls,
+        cfg: object,
+        policy: Callable[[torch.Tensor], torch.Tensor],
+        obs_norm: nn.Module | None = None,
+    ) -> Caps | None:
         """CAPS for ``cfg``'s weights, or ``None`` where they are 0 (or the config has no CAPS
         fields): then it costs nothing, not even the slope of Q."""
         if not isinstance(cfg, CapsSettings) or not cfg.caps_active:
@@ -218,8 +231,9 @@ class Caps:
         """Whether the weights scale by ``E ||dQ/da||`` (a Q-valued actor's loss measures it)."""
         return self.settings.caps_relative
 
-    def terms(self, obs: torch.Tensor, next_obs: torch.Tensor,
-              scale: float | torch.Tensor = 1.0) -> CapsTerms:
+    def terms(
+        self, obs: torch.Tensor, next_obs: torch.Tensor, scale: float | torch.Tensor = 1.0
+    ) -> CapsTerms:
         """:func:`caps_loss` of the attached policy at ``obs`` and ``next_obs`` (as it sees
         them)."""
         sigma = caps_sigma(self.settings, self.obs_norm)
@@ -241,8 +255,9 @@ def with_caps(
     if caps is None:
         return loss_info
     if caps.relative:
-        raise ValueError("with_caps: a Q-valued actor's CAPS is added by "
-                         "helmsman.update.q_actor_loss")
+        raise ValueError(
+            "with_caps: a Q-valued actor's CAPS is added by helmsman.update.q_actor_loss"
+        )
     loss, info = loss_info
     terms = caps.terms(obs, next_obs)
     return loss + terms.loss, {**info, **terms.metrics()}

@@ -55,7 +55,9 @@ class MLP(nn.Sequential):
         return x
 
 
-def mlp(in_dim: int, hidden: Sequence[int], out_dim: int | None, activation: type[nn.Module] = nn.ReLU) -> MLP:
+def mlp(
+    in_dim: int, hidden: Sequence[int], out_dim: int | None, activation: type[nn.Module] = nn.ReLU
+) -> MLP:
     """``Linear -> activation`` for each hidden width, then a final ``Linear`` to ``out_dim``.
 
     With ``out_dim=None`` the stack ends on the last hidden activation (a feature trunk).
@@ -70,7 +72,9 @@ def mlp(in_dim: int, hidden: Sequence[int], out_dim: int | None, activation: typ
     return MLP(*layers)
 
 
-def orthogonal_init(module: nn.Module, gain: float = math.sqrt(2.0), last_gain: float | None = None) -> nn.Module:
+def orthogonal_init(
+    module: nn.Module, gain: float = math.sqrt(2.0), last_gain: float | None = None
+) -> nn.Module:
     """Orthogonal weights and zero biases on every ``nn.Linear`` (the last one with ``last_gain``).
 
     The initialization of the PPO implementations the field measures (Engstrom et al. 2020,
@@ -165,8 +169,9 @@ class BatchRenorm(nn.Module):
     ``state_dict`` carries them. Variances are the biased batch ones, in both modes.
     """
 
-    def __init__(self, features: int, members: int | None = None,
-                 settings: RenormSettings = RenormSettings()) -> None:
+    def __init__(
+        self, features: int, members: int | None = None, settings: RenormSettings = RenormSettings()
+    ) -> None:
         super().__init__()
         shape = (1, features) if members is None else (members, 1, features)
         self.settings = settings
@@ -225,7 +230,9 @@ VALUE_GAIN = 1.0
 """Orthogonal gain of a value or Q network's output layer (CleanRL, SB3)."""
 
 _FUNCTIONAL: dict[type[nn.Module], Callable[[torch.Tensor], torch.Tensor]] = {
-    nn.ReLU: torch.relu, nn.Tanh: torch.tanh}
+    nn.ReLU: torch.relu,
+    nn.Tanh: torch.tanh,
+}
 
 
 @dataclass(frozen=True)
@@ -275,8 +282,9 @@ class NetSpec:
         encoder = self.encoder(obs_dim)
         width = getattr(encoder, "out_dim", None)
         if not (isinstance(encoder, nn.Module) and isinstance(width, int)):
-            raise TypeError(f"the encoder factory {self.encoder!r} must return an nn.Module with "
-                            "an int out_dim")
+            raise TypeError(
+                f"the encoder factory {self.encoder!r} must return an nn.Module with an int out_dim"
+            )
         return encoder
 
     def body(self, obs_dim: int, out_dim: int | None = None) -> MLP:
@@ -313,8 +321,9 @@ class NetSpec:
             return []
         return [BatchRenorm(features, settings=self.batch_renorm)]
 
-    def init_(self, module: nn.Module, gain: float = math.sqrt(2.0),
-              last_gain: float | None = None) -> nn.Module:
+    def init_(
+        self, module: nn.Module, gain: float = math.sqrt(2.0), last_gain: float | None = None
+    ) -> nn.Module:
         """:func:`orthogonal_init` of ``module``'s own linear layers (not its encoder's) where the
         spec asks for orthogonal weights; ``module`` unchanged otherwise."""
         if self.orthogonal:
@@ -372,9 +381,15 @@ class SquashedGaussianActor(nn.Module):
     trunk, ReLU layers by default; ``head`` shapes the distribution.
     """
 
-    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
-                 net: NetSpec | Sequence[int] = NetSpec(),
-                 head: SquashedGaussianHead = SquashedGaussianHead()) -> None:
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        low: np.ndarray,
+        high: np.ndarray,
+        net: NetSpec | Sequence[int] = NetSpec(),
+        head: SquashedGaussianHead = SquashedGaussianHead(),
+    ) -> None:
         super().__init__()
         net = as_spec(net, NetSpec())
         self.trunk = net.body(obs_dim)
@@ -404,8 +419,9 @@ class SquashedGaussianActor(nn.Module):
     def dist(self, obs: torch.Tensor) -> SquashedGaussian:
         """The policy at ``obs`` on the normalized action space ``[-1, 1]``."""
         mean, log_std = self(obs)
-        return SquashedGaussian(mean, log_std, -1.0, 1.0, self.jacobian, self.log_std_min,
-                                self.log_std_max)
+        return SquashedGaussian(
+            mean, log_std, -1.0, 1.0, self.jacobian, self.log_std_min, self.log_std_max
+        )
 
     def to_env(self, action_unit: torch.Tensor) -> torch.Tensor:
         """Map normalized actions ``[-1, 1]`` onto the environment's bounds."""
@@ -437,8 +453,14 @@ class DeterministicActor(nn.Module):
     -> [B, A]``; ``mu`` is the body ``net`` builds (ReLU layers by default) with a linear output
     layer."""
 
-    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
-                 net: NetSpec | Sequence[int] = NetSpec()) -> None:
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        low: np.ndarray,
+        high: np.ndarray,
+        net: NetSpec | Sequence[int] = NetSpec(),
+    ) -> None:
         super().__init__()
         net = as_spec(net, NetSpec())
         self.net = net.init_(net.body(obs_dim, action_dim), last_gain=HEAD_GAIN)
@@ -488,8 +510,14 @@ class CriticEnsemble(nn.Module):
     - ``orthogonal``: each member's weights orthogonal, as ``nn.Linear`` layers' would be.
     """
 
-    def __init__(self, obs_dim: int, action_dim: int, net: NetSpec | Sequence[int] = NetSpec(),
-                 n: int = 2, out_dim: int = 1) -> None:
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        net: NetSpec | Sequence[int] = NetSpec(),
+        n: int = 2,
+        out_dim: int = 1,
+    ) -> None:
         super().__init__()
         net = as_spec(net, NetSpec())
         self.n, self.out_dim = n, out_dim
@@ -524,8 +552,13 @@ class CriticEnsemble(nn.Module):
                 nn.init.orthogonal_(member.T, VALUE_GAIN if i == last else math.sqrt(2.0))
             b.zero_()
 
-    def forward(self, obs: torch.Tensor, action: torch.Tensor, detach: bool = False,
-                members: int | None = None) -> torch.Tensor:
+    def forward(
+        self,
+        obs: torch.Tensor,
+        action: torch.Tensor,
+        detach: bool = False,
+        members: int | None = None,
+    ) -> torch.Tensor:
         """Q-values ``[n, B]`` (or ``[n, B, out_dim]``) for ``obs: [B, obs_dim]`` and
         ``action: [B, A]`` (normalized).
 
@@ -583,9 +616,15 @@ class GaussianActor(nn.Module):
     :meth:`dist` and :meth:`value`-style callers take *normalized* observations.
     """
 
-    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
-                 net: NetSpec | Sequence[int] = ON_POLICY_NET,
-                 head: GaussianHead = GaussianHead()) -> None:
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        low: np.ndarray,
+        high: np.ndarray,
+        net: NetSpec | Sequence[int] = ON_POLICY_NET,
+        head: GaussianHead = GaussianHead(),
+    ) -> None:
         super().__init__()
         net = as_spec(net, ON_POLICY_NET)
         self.obs_norm = ObsNormalizer(obs_dim, net.norm_obs)
@@ -636,8 +675,9 @@ class GaussianActor(nn.Module):
         std = self.log_std.detach().exp()
         return std * torch.randn((n, *std.shape), device=std.device, dtype=std.dtype)
 
-    def gsde_sample(self, obs: torch.Tensor, dist: DiagGaussian | SquashedGaussian,
-                    theta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def gsde_sample(
+        self, obs: torch.Tensor, dist: DiagGaussian | SquashedGaussian, theta: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """``(stored sample, log_prob)`` with gSDE: env ``i``'s sample is ``mu(s_i) + z(s_i) @
         theta_i`` (``obs: [N, obs_dim]`` normalized, ``theta: [N, H, A]``), scored by ``dist``."""
         z = self.trunk(obs).detach()  # [N, H]
@@ -706,8 +746,14 @@ class BetaActor(nn.Module):
     (``NetSpec()``, as its squashed-Gaussian actor).
     """
 
-    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
-                 net: NetSpec | Sequence[int] = ON_POLICY_NET) -> None:
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        low: np.ndarray,
+        high: np.ndarray,
+        net: NetSpec | Sequence[int] = ON_POLICY_NET,
+    ) -> None:
         super().__init__()
         net = as_spec(net, ON_POLICY_NET)
         self.obs_norm = ObsNormalizer(obs_dim, net.norm_obs)

@@ -77,9 +77,11 @@ class OffPolicyConfig(RunSettings):
     """Hindsight Experience Replay: relabel sampled goals (goal-conditioned envs: a Dict observation
     with achieved_goal/desired_goal and the env's compute_reward)."""
     her_k: int = 4
-    """HER: relabelled goals per real one (a sampled transition is relabelled with probability k/(k+1))."""
+    """HER: relabelled goals per real one (a sampled transition is relabelled with probability
+    k/(k+1))."""
     her_strategy: str = "future"
-    """HER: where relabelled goals come from: future (a later step of the episode), final or episode."""
+    """HER: where relabelled goals come from: future (a later step of the episode), final or
+    episode."""
 
     def checks(self) -> list[tuple[bool, str]]:
         return super().checks() + [
@@ -108,11 +110,13 @@ class OffPolicyConfig(RunSettings):
         found = super().warnings()
         if self.learning_starts >= self.steps:
             found.append(
-                f"learning_starts ({self.learning_starts:,}) >= steps ({self.steps:,}): no update will happen."
+                f"learning_starts ({self.learning_starts:,}) >= steps ({self.steps:,}): no update "
+                "will happen."
             )
         if self.batch_size > self.buffer_size:
             found.append(
-                f"batch_size ({self.batch_size:,}) > buffer_size ({self.buffer_size:,}): every batch repeats transitions."
+                f"batch_size ({self.batch_size:,}) > buffer_size ({self.buffer_size:,}): every "
+                "batch repeats transitions."
             )
         return found
 

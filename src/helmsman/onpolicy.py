@@ -46,7 +46,8 @@ class OnPolicyConfig(RunSettings):
     """Settings every on-policy algorithm shares (each algorithm's config adds its own)."""
 
     env: str = "InvertedPendulum-v5"
-    """Gymnasium environment id with a finite Box action space; package.module:EnvId imports the module that registers it."""
+    """Gymnasium environment id with a finite Box action space; package.module:EnvId imports the
+    module that registers it."""
     log_every: int = 2_048
     """Env steps between rows of training metrics (written at rollout ends)."""
     n_steps: int = 2048
@@ -58,17 +59,27 @@ class OnPolicyConfig(RunSettings):
     hidden: tuple[int, ...] = (64, 64)
     """Hidden layer widths (tanh) of the policy and of the value network."""
     dist: Literal["gaussian", "beta"] = "gaussian"
-    """Policy distribution: 'gaussian' (clipped to the bounds, or tanh-squashed with --squash) or 'beta' (Chou et al. 2017: a Beta on the bounds, alpha, beta = 1 + softplus(network) so unimodal; no clipping; deterministic action = its mean)."""
+    """Policy distribution: 'gaussian' (clipped to the bounds, or tanh-squashed with --squash) or
+    'beta' (Chou et al. 2017: a Beta on the bounds, alpha, beta = 1 + softplus(network) so unimodal;
+    no clipping; deterministic action = its mean)."""
     squash: bool = False
-    """Tanh-squashed Gaussian policy (stores the pre-tanh sample) instead of a clipped Gaussian (Gaussian only)."""
+    """Tanh-squashed Gaussian policy (stores the pre-tanh sample) instead of a clipped Gaussian
+    (Gaussian only)."""
     state_dependent_std: bool = False
-    """Log-std from a network head instead of a state-independent parameter (Gaussian only; the Beta's concentrations are always state-dependent)."""
+    """Log-std from a network head instead of a state-independent parameter (Gaussian only; the
+    Beta's concentrations are always state-dependent)."""
     init_log_std: float = 0.0
-    """Initial log-std of the policy, on the normalized action scale [-1, 1] (Gaussian only; the Beta starts at alpha = beta = 1 + log 2, std 0.48). With gsde, the log-std of the action for features of unit root-mean-square: each of the noise matrix's H stds starts at exp(init_log_std) / sqrt(H)."""
+    """Initial log-std of the policy, on the normalized action scale [-1, 1] (Gaussian only; the
+    Beta starts at alpha = beta = 1 + log 2, std 0.48). With gsde, the log-std of the action for
+    features of unit root-mean-square: each of the noise matrix's H stds starts at exp(init_log_std)
+    / sqrt(H)."""
     gsde: bool = False
-    """Generalized state-dependent exploration (Raffin et al. 2022; Gaussian only): noise z(s) @ theta with the trunk's features z and a noise matrix theta held for gsde_sample_freq steps."""
+    """Generalized state-dependent exploration (Raffin et al. 2022; Gaussian only): noise z(s) @
+    theta with the trunk's features z and a noise matrix theta held for gsde_sample_freq steps."""
     gsde_sample_freq: int = 4
-    """gSDE: env steps between fresh noise matrices (-1: one per rollout, SB3's default for PPO). 4 as in the RL Zoo's gSDE recipes, which learnt where one matrix per rollout fell far below plain PPO (benchmarks/RESULTS.md, gSDE on Reacher-v5)."""
+    """gSDE: env steps between fresh noise matrices (-1: one per rollout, SB3's default for PPO). 4
+    as in the RL Zoo's gSDE recipes, which learnt where one matrix per rollout fell far below plain
+    PPO (benchmarks/RESULTS.md, gSDE on Reacher-v5)."""
     norm_obs: bool = False
     """Running observation normalization (saved in checkpoints, applied by the loaded policy)."""
     norm_reward: bool = False
@@ -91,7 +102,8 @@ class OnPolicyConfig(RunSettings):
         return super().checks() + [
             (
                 not (self.gsde and self.state_dependent_std),
-                "gsde makes the std state-dependent through the features already; drop state_dependent_std",
+                "gsde makes the std state-dependent through the features already; drop "
+                "state_dependent_std",
             ),
             (
                 self.gsde_sample_freq == -1 or self.gsde_sample_freq >= 1,
@@ -106,7 +118,8 @@ class OnPolicyConfig(RunSettings):
             ),
             (
                 self.dist == "gaussian" or not gaussian_only,
-                f"{' and '.join(gaussian_only)} shape{'s' if len(gaussian_only) == 1 else ''} the Gaussian policy only, and "
+                f"{' and '.join(gaussian_only)} shape{'s' if len(gaussian_only) == 1 else ''} the "
+                "Gaussian policy only, and "
                 "dist='beta' is bounded already with its concentrations from the network; leave "
                 f"{'it' if len(gaussian_only) == 1 else 'them'} unset or use dist='gaussian'",
             ),
@@ -192,7 +205,8 @@ def explained_variance(prediction: torch.Tensor, target: torch.Tensor) -> torch.
 
 def policy_metrics(actor: OnPolicyActor, dist: Any) -> dict[str, torch.Tensor]:
     """``train/entropy`` (analytic: of the Gaussian under the policy, or of the Beta's action) and
-    ``train/log_std_mean`` (the Gaussian's log-std; the log of the Beta action's standard deviation)."""
+    ``train/log_std_mean`` (the Gaussian's log-std; the log of the Beta action's standard
+    deviation)."""
     base = actor.base_dist(dist)
     return {
         "train/entropy": base.entropy().mean().detach(),
@@ -241,7 +255,8 @@ def builder(
     update: Callable[..., dict[str, torch.Tensor]],
     targets: Targets = gae_targets,
 ) -> Callable[..., OnPolicyAlgorithm]:
-    """The ``build`` of an on-policy algorithm: an :class:`ActorCritic`, ``make_optimizers(agent, cfg)``."""
+    """The ``build`` of an on-policy algorithm: an :class:`ActorCritic`, ``make_optimizers(agent,
+    cfg)``."""
 
     def build(
         cfg: OnPolicyConfig,

@@ -48,7 +48,8 @@ ASSUMED_FLOPS = 100e9
 
 @dataclass(frozen=True)
 class DQNGridConfig(OffPolicyConfig):
-    """DQN over K bins per action dimension: every field is a flag of ``helmsman train dqn-grid``."""
+    """DQN over K bins per action dimension: every field is a flag of ``helmsman train
+    dqn-grid``."""
 
     label = "DQN-grid"
 
@@ -97,7 +98,8 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
-# -- the grid ---------------------------------------------------------------------------------------
+# -- the grid
+# ---------------------------------------------------------------------------------------
 def _gib(n_bytes: float) -> str:
     return f"{n_bytes / 2**30:,.1f} GiB" if n_bytes >= 2**30 else f"{n_bytes / 2**20:,.1f} MiB"
 
@@ -300,7 +302,10 @@ def build(
 
 SPEC = AlgorithmSpec(
     name="dqn-grid",
-    summary="Double DQN over a K-bin action grid: the baseline the seed argues against (refuses huge K^m)",
+    summary=(
+        "Double DQN over a K-bin action grid: the baseline the seed argues against "
+        "(refuses huge K^m)"
+    ),
     config=DQNGridConfig,
     loop="off-policy",
     build=build,

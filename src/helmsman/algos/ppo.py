@@ -12,14 +12,16 @@ implementation details of PPO"):
   from ``V(true final obs)`` at truncations (:mod:`helmsman.returns`); advantages normalized per
   minibatch.
 - The ratio is of the stored sample: the *unclipped* Gaussian sample (the env got it clipped), for
-  ``--squash`` the pre-tanh ``u``, for ``--dist beta`` the Beta's ``x`` in ``(0, 1)``, so the ratio is exact. On the first minibatch of an update
-  it is 1 up to float32 rounding, about 1e-6 (the same parameters score the same samples; the
-  collection pass and the minibatch pass differ only in matmul batch shapes).
+  ``--squash`` the pre-tanh ``u``, for ``--dist beta`` the Beta's ``x`` in ``(0, 1)``, so the ratio
+  is exact. On the first minibatch of an update it is 1 up to float32 rounding, about 1e-6 (the same
+  parameters score the same samples; the collection pass and the minibatch pass differ only in
+  matmul batch shapes).
 - Optional value clipping, an entropy bonus, global gradient-norm clipping, Adam with ``eps=1e-5``,
   linear learning-rate annealing, and an optional early stop of the epochs once the approximate KL
   ``E[(r - 1) - log r]`` (Schulman's k3 estimator) passes ``target_kl``.
 - Optional CAPS (:mod:`helmsman.caps`) on the policy's mean action, per minibatch; its
-  ``caps_sigma`` is in raw observation units also under ``norm_obs`` (:func:`helmsman.caps.caps_sigma`).
+  ``caps_sigma`` is in raw observation units also under ``norm_obs``
+  (:func:`helmsman.caps.caps_sigma`).
 """
 
 from __future__ import annotations
@@ -46,7 +48,8 @@ class PPOConfig(CapsSettings, OnPolicyConfig):
     caps_default: ClassVar[float] = ADVANTAGE_ACTOR_WEIGHT
 
     lr: float = 3e-4
-    """Adam learning rate of policy and value network (one optimizer, as in CleanRL; was --learning-rate)."""
+    """Adam learning rate of policy and value network (one optimizer, as in CleanRL; was
+    --learning-rate)."""
     anneal_lr: bool = True
     """Anneal the learning rate linearly to 0 over the run."""
     n_epochs: int = 10
@@ -72,9 +75,12 @@ class PPOConfig(CapsSettings, OnPolicyConfig):
         if not self.anneal_lr or old_steps == self.steps:
             return []
         before, after = self.lr * max(0.0, 1 - step / old_steps), self.lr * (1 - step / self.steps)
-        return [f"the learning rate anneals to 0 over the run's total steps, so a new total of {self.steps:,} "
-                f"(was {old_steps:,}) moves it at step {step:,} from {before:.3g} to {after:.3g}; "
-                "a run trained with --no-anneal-lr keeps a constant rate."]
+        return [
+            "the learning rate anneals to 0 over the run's total steps, so a new total of "
+            f"{self.steps:,} "
+            f"(was {old_steps:,}) moves it at step {step:,} from {before:.3g} to {after:.3g}; "
+            "a run trained with --no-anneal-lr keeps a constant rate."
+        ]
 
     def checks(self) -> list[tuple[bool, str]]:
         return super().checks() + [
@@ -85,6 +91,7 @@ class PPOConfig(CapsSettings, OnPolicyConfig):
             (self.max_grad_norm > 0, "max_grad_norm must be positive"),
             (self.target_kl is None or self.target_kl > 0, "target_kl must be positive"),
         ]
+
 
 # Only the values that differ from the defaults above.
 PRESETS: dict[str, dict[str, Any]] = {
@@ -97,7 +104,9 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 
 # -- losses ---------------------------------------------------------------------------------------
-def ppo_loss(agent: ActorCritic, mb: RolloutBatch, cfg: PPOConfig) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+def ppo_loss(
+    agent: ActorCritic, mb: RolloutBatch, cfg: PPOConfig
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """``-L_clip + vf_coef * L_V - ent_coef * H`` on one minibatch, with its metrics."""
     dist = agent.actor.dist(mb.obs)
     new_log_prob = agent.actor.log_prob(dist, mb.sample)  # [B]
@@ -106,12 +115,16 @@ def ppo_loss(agent: ActorCritic, mb: RolloutBatch, cfg: PPOConfig) -> tuple[torc
     adv = mb.advantage
     if cfg.norm_adv and adv.numel() > 1:
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-    policy_loss = torch.maximum(-adv * ratio, -adv * ratio.clamp(1.0 - cfg.clip_coef, 1.0 + cfg.clip_coef)).mean()
+    policy_loss = torch.maximum(
+        -adv * ratio, -adv * ratio.clamp(1.0 - cfg.clip_coef, 1.0 + cfg.clip_coef)
+    ).mean()
 
     value = agent.value(mb.obs)
     if cfg.clip_value:
         clipped = mb.value + (value - mb.value).clamp(-cfg.clip_coef, cfg.clip_coef)
-        value_loss = torch.maximum((value - mb.returns).square(), (clipped - mb.returns).square()).mean()
+        value_loss = torch.maximum(
+            (value - mb.returns).square(), (clipped - mb.returns).square()
+        ).mean()
     else:
         # A plain MSE, no 1/2 (SB3's convention; CleanRL's 1/2 halves the value weight at equal
         # vf_coef, which cost HalfCheetah-v5 half its return at 200k steps: benchmarks/RESULTS.md).
@@ -119,7 +132,11 @@ def ppo_loss(agent: ActorCritic, mb: RolloutBatch, cfg: PPOConfig) -> tuple[torc
 
     # The Gaussian's and the Beta's entropies are analytic; the squashed Gaussian has none, so its
     # entropy is estimated by -log pi of the stored samples (as SB3 does).
-    entropy = -new_log_prob.mean() if isinstance(dist, SquashedGaussian) else agent.actor.base_dist(dist).entropy().mean()
+    entropy = (
+        -new_log_prob.mean()
+        if isinstance(dist, SquashedGaussian)
+        else agent.actor.base_dist(dist).entropy().mean()
+    )
     loss = policy_loss + cfg.vf_coef * value_loss - cfg.ent_coef * entropy
     with torch.no_grad():
         info = {
@@ -130,11 +147,19 @@ def ppo_loss(agent: ActorCritic, mb: RolloutBatch, cfg: PPOConfig) -> tuple[torc
             "train/ratio_max_dev": (ratio - 1.0).abs().max(),
             **policy_metrics(agent.actor, dist),
         }
-    return with_caps((loss, info), lambda o: mean_action(agent, o), mb.obs, mb.next_obs, cfg, agent.actor.obs_norm)
+    return with_caps(
+        (loss, info),
+        lambda o: mean_action(agent, o),
+        mb.obs,
+        mb.next_obs,
+        cfg,
+        agent.actor.obs_norm,
+    )
 
 
 def mean_action(agent: ActorCritic, obs: torch.Tensor) -> torch.Tensor:
-    """The deterministic action on ``[-1, 1]`` (the mean, clipped or squashed) at normalized ``obs``:
+    """The deterministic action on ``[-1, 1]`` (the mean, clipped or squashed) at normalized
+    ``obs``:
     what CAPS regularizes, as the paper does for a stochastic policy."""
     actor = agent.actor
     return actor.to_unit(actor.base_dist(actor.dist(obs)).mean)
@@ -146,8 +171,13 @@ def make_optimizers(agent: ActorCritic, cfg: PPOConfig) -> Optimizers:
     return Optimizers(model=make_adam(agent.parameters(), cfg.lr, eps=1e-5))
 
 
-def update(agent: ActorCritic, opt: Optimizers, rollout: RolloutBatch, cfg: PPOConfig,
-           progress_remaining: float) -> dict[str, torch.Tensor]:
+def update(
+    agent: ActorCritic,
+    opt: Optimizers,
+    rollout: RolloutBatch,
+    cfg: PPOConfig,
+    progress_remaining: float,
+) -> dict[str, torch.Tensor]:
     """``n_epochs`` passes of minibatch steps on one rollout; returns the means of their metrics."""
     lr = cfg.lr * (progress_remaining if cfg.anneal_lr else 1.0)
     for group in opt["model"].param_groups:
@@ -173,7 +203,11 @@ def update(agent: ActorCritic, opt: Optimizers, rollout: RolloutBatch, cfg: PPOC
 
 
 SPEC = AlgorithmSpec(
-    name="ppo", summary="PPO: clipped surrogate, GAE, parallel envs, observation and reward normalization",
-    config=PPOConfig, loop="on-policy", build=onpolicy.builder(make_optimizers, update),
-    make_policy=onpolicy.make_actor, presets=PRESETS,
+    name="ppo",
+    summary="PPO: clipped surrogate, GAE, parallel envs, observation and reward normalization",
+    config=PPOConfig,
+    loop="on-policy",
+    build=onpolicy.builder(make_optimizers, update),
+    make_policy=onpolicy.make_actor,
+    presets=PRESETS,
 )

@@ -66,11 +66,16 @@ class SACConfig(MaxEntropyConfig):
     """Polyak step of the target critics towards the online ones (1 = hard copy)."""
 
     dist: Literal["gaussian", "beta"] = "gaussian"
-    """Actor distribution: 'gaussian' (tanh-squashed) or 'beta' (Chou et al. 2017: a Beta on the bounds, alpha, beta = 1 + softplus(network), trained through the implicit reparameterization gradient; deterministic action = its mean; dearer per update than the Gaussian: benchmarks/RESULTS.md)."""
+    """Actor distribution: 'gaussian' (tanh-squashed) or 'beta' (Chou et al. 2017: a Beta on the
+    bounds, alpha, beta = 1 + softplus(network), trained through the implicit reparameterization
+    gradient; deterministic action = its mean; dearer per update than the Gaussian:
+    benchmarks/RESULTS.md)."""
     jacobian: Literal["exact", "epsilon"] = "exact"
-    """How log(1 - tanh(u)^2) is computed: the stable identity or the seed's +1e-6 (Gaussian only)."""
+    """How log(1 - tanh(u)^2) is computed: the stable identity or the seed's +1e-6 (Gaussian
+    only)."""
     log_std_clamp: bool = True
-    """Clamp the actor's log-std to [-20, 2] (off only to study what the clamp prevents; Gaussian only)."""
+    """Clamp the actor's log-std to [-20, 2] (off only to study what the clamp prevents; Gaussian
+    only)."""
     critic_layer_norm: bool = False
     """LayerNorm after every hidden linear layer of the critics (DroQ)."""
     critic_dropout: float = 0.0
@@ -78,7 +83,9 @@ class SACConfig(MaxEntropyConfig):
     policy_delay: int = 1
     """Critic steps per actor and temperature step (DroQ: one actor step per env step)."""
     gsde: bool = False
-    """Generalized state-dependent exploration (Raffin et al. 2022): explore with z(s) @ theta, the actor's features times a noise matrix held for gsde_sample_freq steps; the policy is the Gaussian of that noise (std from a [features, A] parameter)."""
+    """Generalized state-dependent exploration (Raffin et al. 2022): explore with z(s) @ theta, the
+    actor's features times a noise matrix held for gsde_sample_freq steps; the policy is the
+    Gaussian of that noise (std from a [features, A] parameter)."""
     gsde_sample_freq: int = -1
     """gSDE: env steps between fresh noise matrices (-1: one per episode)."""
 
@@ -92,12 +99,14 @@ class SACConfig(MaxEntropyConfig):
             (self.policy_delay >= 1, "policy_delay must be at least 1"),
             (
                 self.dist == "gaussian" or (self.jacobian == "exact" and self.log_std_clamp),
-                "jacobian and log_std_clamp shape the squashed Gaussian only, and dist='beta' has no tanh and no "
+                "jacobian and log_std_clamp shape the squashed Gaussian only, and dist='beta' has "
+                "no tanh and no "
                 "log-std; leave them unset or use dist='gaussian'",
             ),
             (
                 not self.gsde or (self.dist == "gaussian" and self.noise == "white"),
-                "gsde is the exploration noise of the squashed Gaussian; leave noise white and dist gaussian",
+                "gsde is the exploration noise of the squashed Gaussian; leave noise white and "
+                "dist gaussian",
             ),
             (
                 self.gsde_sample_freq == -1 or self.gsde_sample_freq >= 1,
@@ -105,7 +114,8 @@ class SACConfig(MaxEntropyConfig):
             ),
             (
                 self.dist == "gaussian" or self.noise == "white",
-                "colored exploration noise shapes the Gaussian's eps, and dist='beta' draws no eps; use noise='white'",
+                "colored exploration noise shapes the Gaussian's eps, and dist='beta' draws no "
+                "eps; use noise='white'",
             ),
         ]
 
@@ -284,7 +294,10 @@ def build(
 
 SPEC = AlgorithmSpec(
     name="sac",
-    summary="Soft Actor-Critic: squashed Gaussian, pathwise gradient, learned temperature (DroQ preset)",
+    summary=(
+        "Soft Actor-Critic: squashed Gaussian, pathwise gradient, learned temperature "
+        "(DroQ preset)"
+    ),
     config=SACConfig,
     loop="off-policy",
     build=build,

@@ -86,7 +86,8 @@ class TD3Config(CapsSettings, NoiseSettings, OffPolicyConfig):
 
 @dataclass(frozen=True)
 class DDPGConfig(TD3Config):
-    """DDPG: TD3 with one critic, no target smoothing and no delay; flags of ``helmsman train ddpg``."""
+    """DDPG: TD3 with one critic, no target smoothing and no delay; flags of ``helmsman train
+    ddpg``."""
 
     label = "DDPG"
 

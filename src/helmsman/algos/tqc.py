@@ -256,7 +256,10 @@ def build(
 
 SPEC = AlgorithmSpec(
     name="tqc",
-    summary="TQC: SAC's actor over truncated quantile critics (sb3-contrib's; --preset mujoco-paper)",
+    summary=(
+        "TQC: SAC's actor over truncated quantile critics "
+        "(sb3-contrib's; --preset mujoco-paper)"
+    ),
     config=TQCConfig,
     loop="off-policy",
     build=build,

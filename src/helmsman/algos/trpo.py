@@ -5,8 +5,9 @@ Maximise the surrogate ``L(theta) = E[pi_theta(a|s) / pi_old(a|s) A]`` subject t
 
 1. ``g = grad L`` at ``theta_old``; the natural-gradient direction ``x = F^-1 g`` by
    :func:`conjugate_gradient` on Fisher-vector products ``F v = grad (grad KL . v) + damping v``,
-   with the *analytic* KL of the policy's distribution (:meth:`DiagGaussian.kl`; tanh is a bijection,
-   so the squashed policy's KL is that of its Gaussian; :meth:`Beta.kl` for ``--dist beta``).
+   with the *analytic* KL of the policy's distribution (:meth:`DiagGaussian.kl`; tanh is a
+   bijection, so the squashed policy's KL is that of its Gaussian; :meth:`Beta.kl` for ``--dist
+   beta``).
 2. The step ``sqrt(2 max_kl / x^T F x) x`` reaches the KL bound under the quadratic model.
 3. :func:`line_search` backtracks from it and accepts the first step that improves the surrogate
    *and* whose measured KL is within ``max_kl``; if none does, the old parameters are kept.
@@ -63,8 +64,12 @@ class TRPOConfig(OnPolicyConfig):
             (0 < self.backtrack_coef < 1, "backtrack_coef must lie in (0, 1)"),
             (self.backtrack_iters >= 1, "backtrack_iters must be at least 1"),
             (self.critic_lr > 0, "critic_lr must be positive"),
-            (self.value_epochs >= 1 and self.batch_size >= 1, "value_epochs and batch_size must be at least 1"),
+            (
+                self.value_epochs >= 1 and self.batch_size >= 1,
+                "value_epochs and batch_size must be at least 1",
+            ),
         ]
+
 
 # sb3-contrib's defaults (lr 1e-3, n_steps 2048, batch 128, cg 15 steps, damping 0.1, line search
 # 0.8 x 10, 10 critic epochs, lambda 0.95, target KL 0.01), with RL Zoo's normalization on MuJoCo.
@@ -75,9 +80,14 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 
 # -- pure pieces ----------------------------------------------------------------------------------
-def conjugate_gradient(avp: Callable[[torch.Tensor], torch.Tensor], b: torch.Tensor, iters: int = 15,
-                       tol: float = 1e-10) -> torch.Tensor:
-    """Approximately solve ``A x = b`` for symmetric positive-definite ``A`` given only ``v -> A v``.
+def conjugate_gradient(
+    avp: Callable[[torch.Tensor], torch.Tensor],
+    b: torch.Tensor,
+    iters: int = 15,
+    tol: float = 1e-10,
+) -> torch.Tensor:
+    """Approximately solve ``A x = b`` for symmetric positive-definite ``A`` given only ``v -> A
+    v``.
 
     ``b: [P]``; returns ``x: [P]``. Exact in at most ``P`` iterations in exact arithmetic; stops
     early once the squared residual falls below ``tol``.
@@ -99,9 +109,15 @@ def conjugate_gradient(avp: Callable[[torch.Tensor], torch.Tensor], b: torch.Ten
     return x
 
 
-def line_search(evaluate: Callable[[torch.Tensor], tuple[float, float]], old_params: torch.Tensor,
-                full_step: torch.Tensor, old_surrogate: float, max_kl: float, backtrack_coef: float = 0.8,
-                backtrack_iters: int = 10) -> tuple[torch.Tensor, bool, float]:
+def line_search(
+    evaluate: Callable[[torch.Tensor], tuple[float, float]],
+    old_params: torch.Tensor,
+    full_step: torch.Tensor,
+    old_surrogate: float,
+    max_kl: float,
+    backtrack_coef: float = 0.8,
+    backtrack_iters: int = 10,
+) -> tuple[torch.Tensor, bool, float]:
     """Backtracking search along ``full_step`` from ``old_params``.
 
     ``evaluate(params) -> (surrogate, kl)`` at candidate parameters. Tries ``old + c^k full_step``
@@ -133,7 +149,9 @@ def mean_kl(agent: ActorCritic, batch: RolloutBatch, old: DiagGaussian | Beta) -
     return old.kl(new).mean()
 
 
-def value_loss(agent: ActorCritic, mb: RolloutBatch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+def value_loss(
+    agent: ActorCritic, mb: RolloutBatch
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """``1/2 E[(V(s) - G)^2]``."""
     loss = 0.5 * (agent.value(mb.obs) - mb.returns).square().mean()
     return loss, {"train/value_loss": loss.detach()}
@@ -150,7 +168,9 @@ def assign_(params: list[torch.Tensor], vector: torch.Tensor) -> None:
         p.copy_(chunk.view_as(p))
 
 
-def policy_step(agent: ActorCritic, batch: RolloutBatch, cfg: TRPOConfig) -> dict[str, torch.Tensor]:
+def policy_step(
+    agent: ActorCritic, batch: RolloutBatch, cfg: TRPOConfig
+) -> dict[str, torch.Tensor]:
     """One trust-region step of the policy on ``batch``; returns its metrics."""
     actor = agent.actor
     params = [p for p in actor.parameters() if p.requires_grad]
@@ -179,7 +199,13 @@ def policy_step(agent: ActorCritic, batch: RolloutBatch, cfg: TRPOConfig) -> dic
         return float(surrogate(agent, batch, adv)), float(mean_kl(agent, batch, old))
 
     new_params, accepted, fraction = line_search(
-        evaluate, old_params, full_step, float(loss.detach()), cfg.max_kl, cfg.backtrack_coef, cfg.backtrack_iters
+        evaluate,
+        old_params,
+        full_step,
+        float(loss.detach()),
+        cfg.max_kl,
+        cfg.backtrack_coef,
+        cfg.backtrack_iters,
     )
     with torch.no_grad():
         assign_(params, new_params)
@@ -203,16 +229,27 @@ def make_optimizers(agent: ActorCritic, cfg: TRPOConfig) -> Optimizers:
     return Optimizers(critic=make_adam(agent.critic.parameters(), cfg.critic_lr))
 
 
-def update(agent: ActorCritic, opt: Optimizers, rollout: RolloutBatch, cfg: TRPOConfig,
-           progress_remaining: float) -> dict[str, torch.Tensor]:
+def update(
+    agent: ActorCritic,
+    opt: Optimizers,
+    rollout: RolloutBatch,
+    cfg: TRPOConfig,
+    progress_remaining: float,
+) -> dict[str, torch.Tensor]:
     """The policy step, then ``value_epochs`` of minibatch Adam on the value network."""
     info = policy_step(agent, rollout, cfg)
-    info["train/value_loss"] = onpolicy.fit_value(agent, opt["critic"], rollout, cfg.value_epochs, cfg.batch_size, value_loss)
+    info["train/value_loss"] = onpolicy.fit_value(
+        agent, opt["critic"], rollout, cfg.value_epochs, cfg.batch_size, value_loss
+    )
     return info
 
 
 SPEC = AlgorithmSpec(
-    name="trpo", summary="TRPO: natural-gradient step in a KL trust region (conjugate gradient, line search)",
-    config=TRPOConfig, loop="on-policy", build=onpolicy.builder(make_optimizers, update),
-    make_policy=onpolicy.make_actor, presets=PRESETS,
+    name="trpo",
+    summary="TRPO: natural-gradient step in a KL trust region (conjugate gradient, line search)",
+    config=TRPOConfig,
+    loop="on-policy",
+    build=onpolicy.builder(make_optimizers, update),
+    make_policy=onpolicy.make_actor,
+    presets=PRESETS,
 )
