@@ -20,15 +20,21 @@ def commands(text: str) -> dict[str, str]:
     """``{"main": ..., "tests": ...}`` from the Quick start section of the README ``text``."""
     section = re.search(r"^## Quick start\n(.*?)(?=^## |\Z)", text, re.S | re.M)
     if section is None:
-        raise ValueError("README.md has no '## Quick start' section; CI reads its two commands from there.")
+        raise ValueError(
+            "README.md has no '## Quick start' section; CI reads its two commands from there."
+        )
     blocks = re.findall(r"^```bash\n(.*?)^```", section.group(1), re.S | re.M)
     if len(blocks) < 2:
-        raise ValueError("README.md's Quick start needs two ```bash blocks (install and run; install and test).")
+        raise ValueError(
+            "README.md's Quick start needs two ```bash blocks (install and run; install and test)."
+        )
     found = {}
     for kind, block in zip(KINDS, blocks, strict=False):
         lines = [line for line in block.splitlines() if line.strip()]
         if len(lines) != 1:
-            raise ValueError(f"README.md's Quick start {kind} block must be one command line, not {len(lines)}.")
+            raise ValueError(
+                f"README.md's Quick start {kind} block must be one command line, not {len(lines)}."
+            )
         found[kind] = lines[0].strip()
     return found
 
