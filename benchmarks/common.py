@@ -2,7 +2,7 @@
 (device sync, interleaved repetitions, medians), JSON records and threshold summaries.
 
 Seeds, tables, atomic writes, ``key=value`` settings and process pools come from helmsman itself
-(``helmsman.sweep``, ``helmsman.report``, ``helmsman.checkpoints``).
+(``helmsman.tools.sweep``, ``helmsman.tools.report``, ``helmsman.training.checkpoints``).
 """
 
 from __future__ import annotations
@@ -23,8 +23,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from helmsman.checkpoints import atomic_write
 from helmsman.errors import HelmsmanError
+from helmsman.training.checkpoints import atomic_write
 
 
 def machine() -> str:
@@ -127,10 +127,10 @@ def median(values: Sequence[float]) -> float:
 
 # -- learning curves -------------------------------------------------------------------------------
 def sweep_curves(result: Any, metric: str = "eval/return") -> dict[int, dict[str, Any]]:
-    """Per seed of a one-setting :func:`helmsman.sweep.sweep`: the metric's curve read from the
-    trial's run folder, the trial's wall time (its last session's, when it was resumed) and
+    """Per seed of a one-setting :func:`helmsman.tools.sweep.sweep`: the metric's curve read from
+    the trial's run folder, the trial's wall time (its last session's, when it was resumed) and
     folder."""
-    from helmsman.metrics import read_metrics
+    from helmsman.training.metrics import read_metrics
 
     if result.failed:
         first = result.trials[result.failed[0]]

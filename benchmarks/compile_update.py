@@ -32,10 +32,10 @@ import tyro
 
 from benchmarks.common import interleave, median, run_main
 from benchmarks.update_rate import fresh_update
-from helmsman.buffers import ReplayBuffer
+from helmsman.core.buffers import ReplayBuffer
 from helmsman.errors import HelmsmanError
-from helmsman.offpolicy import compiled_update
-from helmsman.precision import autocast
+from helmsman.training.offpolicy import compiled_update
+from helmsman.training.precision import autocast
 
 MODES = ("eager", "compile", "compile-breaks", "compile-cpp", "compile-ca")
 

@@ -32,8 +32,8 @@ import tyro
 from benchmarks.common import args_record, machine, run_main, write_json
 from helmsman.algos import get
 from helmsman.errors import HelmsmanError
-from helmsman.metrics import read_metrics
-from helmsman.report import markdown_table
+from helmsman.tools.report import markdown_table
+from helmsman.training.metrics import read_metrics
 
 RECIPES = {"default": {}, "many-envs": {"num_envs": 16, "batch_size": 2048, "utd_ratio": 0.125}}
 

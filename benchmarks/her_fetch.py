@@ -23,14 +23,14 @@ import tyro
 
 from benchmarks.common import SB3Policy, args_record, run_main, write_json
 from helmsman.algos import get
-from helmsman.envs import EnvRef, dict_layout
 from helmsman.errors import HelmsmanError
-from helmsman.evaluation import evaluate_policy
-from helmsman.lifecycle import torch_threads
-from helmsman.metrics import read_metrics
-from helmsman.report import markdown_table
-from helmsman.runs import EVAL_SEED_OFFSET
-from helmsman.sweep import parse_seeds
+from helmsman.tools.report import markdown_table
+from helmsman.tools.sweep import parse_seeds
+from helmsman.training.envs import EnvRef, dict_layout
+from helmsman.training.evaluation import evaluate_policy
+from helmsman.training.lifecycle import torch_threads
+from helmsman.training.metrics import read_metrics
+from helmsman.training.runs import EVAL_SEED_OFFSET
 
 LIBS = ("helmsman", "sb3")
 

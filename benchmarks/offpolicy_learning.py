@@ -32,13 +32,13 @@ from benchmarks.common import (
     write_json,
 )
 from helmsman.algos import get
-from helmsman.envs import make_env
 from helmsman.errors import HelmsmanError
-from helmsman.evaluation import evaluate_policy
-from helmsman.lifecycle import torch_threads
-from helmsman.report import markdown_table
-from helmsman.runs import EVAL_SEED_OFFSET
-from helmsman.sweep import parse_seeds, sweep
+from helmsman.tools.report import markdown_table
+from helmsman.tools.sweep import parse_seeds, sweep
+from helmsman.training.envs import make_env
+from helmsman.training.evaluation import evaluate_policy
+from helmsman.training.lifecycle import torch_threads
+from helmsman.training.runs import EVAL_SEED_OFFSET
 
 LIBS = ("helmsman", "sb3")
 

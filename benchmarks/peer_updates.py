@@ -21,10 +21,10 @@ import tyro
 
 from benchmarks.common import interleave, machine, median, run_main
 from benchmarks.sample_efficiency import Job, helmsman_config, sb3_model
-from helmsman.buffers import ReplayBuffer
-from helmsman.envs import make_env
-from helmsman.offpolicy import compiled_update
-from helmsman.precision import autocast
+from helmsman.core.buffers import ReplayBuffer
+from helmsman.training.envs import make_env
+from helmsman.training.offpolicy import compiled_update
+from helmsman.training.precision import autocast
 
 ENV = "HalfCheetah-v5"
 

@@ -17,9 +17,9 @@ import numpy as np
 import tyro
 
 from benchmarks.common import args_record, run_main, sweep_curves, write_json
-from helmsman.parsing import parse_assignment
-from helmsman.report import format_value, markdown_table
-from helmsman.sweep import Space, sweep
+from helmsman.tools.parsing import parse_assignment
+from helmsman.tools.report import format_value, markdown_table
+from helmsman.tools.sweep import Space, sweep
 
 ENV = "Pendulum-v1"
 THRESHOLD, FROM_STEP = -200.0, 2_000

@@ -22,13 +22,13 @@ import tyro
 
 from benchmarks.common import args_record, run_main, write_json
 from helmsman.algos import get
-from helmsman.buffers import ReplayBuffer
-from helmsman.checkpoints import load_checkpoint
-from helmsman.metrics import read_metrics
-from helmsman.precision import autocast
-from helmsman.report import markdown_table
-from helmsman.runs import RunDir
-from helmsman.sweep import parse_seeds
+from helmsman.core.buffers import ReplayBuffer
+from helmsman.tools.report import markdown_table
+from helmsman.tools.sweep import parse_seeds
+from helmsman.training.checkpoints import load_checkpoint
+from helmsman.training.metrics import read_metrics
+from helmsman.training.precision import autocast
+from helmsman.training.runs import RunDir
 
 
 @dataclass(frozen=True)

@@ -29,13 +29,13 @@ import tyro
 
 from benchmarks.common import SB3Policy, machine, run_main
 from helmsman.algos import get
-from helmsman.checkpoints import atomic_write
-from helmsman.envs import make_env
-from helmsman.evaluation import evaluate_policy
-from helmsman.lifecycle import torch_threads
-from helmsman.metrics import read_metrics
-from helmsman.report import markdown_table
-from helmsman.runs import EVAL_SEED_OFFSET, RunDir
+from helmsman.tools.report import markdown_table
+from helmsman.training.checkpoints import atomic_write
+from helmsman.training.envs import make_env
+from helmsman.training.evaluation import evaluate_policy
+from helmsman.training.lifecycle import torch_threads
+from helmsman.training.metrics import read_metrics
+from helmsman.training.runs import EVAL_SEED_OFFSET, RunDir
 
 
 def code_commit() -> str:
@@ -517,7 +517,8 @@ def main() -> None:
         return
     todo = [j for j in jobs if not load_progress(root / j.name)["done"]]
     print(f"{len(todo)} of {len(jobs)} jobs to run, {args.jobs} at a time", flush=True)
-    # Its own pool, not helmsman.sweep: SB3 jobs mix in, and every job runs in resumable chunks.
+    # Its own pool, not helmsman.tools.sweep: SB3 jobs mix in, and every job runs in resumable
+    # chunks.
     # A fresh interpreter per job: a matrix that runs for hours (and sessions) picks up the code
     # as it is when each job starts. To keep edits of the main tree from reaching it, run it from
     # a fixed worktree (each chunk records the commit it ran):

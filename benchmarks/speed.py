@@ -40,14 +40,14 @@ from benchmarks.common import (
     write_json,
 )
 from helmsman.algos import get
-from helmsman.buffers import ReplayBuffer
-from helmsman.distributions import LOG_STD_MAX, LOG_STD_MIN, SquashedGaussian
-from helmsman.envs import make_env
+from helmsman.core.buffers import ReplayBuffer
+from helmsman.core.distributions import LOG_STD_MAX, LOG_STD_MIN, SquashedGaussian
 from helmsman.errors import HelmsmanError
-from helmsman.evaluation import evaluate_policy
-from helmsman.lifecycle import torch_threads
-from helmsman.report import markdown_table
-from helmsman.runs import EVAL_SEED_OFFSET
+from helmsman.tools.report import markdown_table
+from helmsman.training.envs import make_env
+from helmsman.training.evaluation import evaluate_policy
+from helmsman.training.lifecycle import torch_threads
+from helmsman.training.runs import EVAL_SEED_OFFSET
 
 ENV = "HalfCheetah-v5"
 OBS, ACT = 17, 6  # HalfCheetah-v5's observation and action sizes

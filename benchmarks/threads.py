@@ -19,7 +19,7 @@ from pathlib import Path
 import tyro
 
 from benchmarks.common import args_record, run_main, write_json
-from helmsman.report import markdown_table
+from helmsman.tools.report import markdown_table
 
 
 @dataclass(frozen=True)
@@ -60,7 +60,7 @@ def neighbour(folder: Path) -> subprocess.Popen:
         [
             sys.executable,
             "-m",
-            "helmsman.cli",
+            "helmsman.tools.cli",
             "train",
             "sac",
             "--env",
@@ -88,7 +88,7 @@ def time_run(job: list[str], threads: int, folder: Path) -> float:
         [
             sys.executable,
             "-m",
-            "helmsman.cli",
+            "helmsman.tools.cli",
             "train",
             *job,
             "--threads",

@@ -31,7 +31,7 @@ import tyro
 from benchmarks import sample_efficiency
 from benchmarks.common import machine, run_main
 from benchmarks.sample_efficiency import Job, load_progress, out_of_time, run_job
-from helmsman.report import markdown_table
+from helmsman.tools.report import markdown_table
 
 THRESHOLDS = {
     "HalfCheetah-v5": 7_000.0,

@@ -26,9 +26,9 @@ import tyro
 
 from benchmarks.common import interleave, median, run_main
 from helmsman.algos import get
-from helmsman.buffers import ReplayBuffer
-from helmsman.offpolicy import OffPolicyAlgorithm
-from helmsman.precision import autocast
+from helmsman.core.buffers import ReplayBuffer
+from helmsman.training.offpolicy import OffPolicyAlgorithm
+from helmsman.training.precision import autocast
 
 
 @dataclass(frozen=True)

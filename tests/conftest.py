@@ -1,7 +1,7 @@
 """Shared test helpers: small custom Gymnasium envs, tiny SAC configs, a CLI runner.
 
 The custom envs are registered when this module is imported. The CLI subprocess tests that need
-them import this module first (``cli(..., test_envs=True)``), so the real ``helmsman.cli``
+them import this module first (``cli(..., test_envs=True)``), so the real ``helmsman.tools.cli``
 entry point sees them too.
 """
 
@@ -161,18 +161,19 @@ def small_config(env: str, run_dir: str | os.PathLike, **overrides):
 # -- the CLI in a subprocess ----------------------------------------------------------------------
 PRELOAD = (
     "import runpy, sys; sys.path.insert(0, {tests!r}); import conftest; "
-    "sys.argv = ['helmsman', *sys.argv[1:]]; runpy.run_module('helmsman.cli', run_name='__main__')"
+    "sys.argv = ['helmsman', *sys.argv[1:]]; runpy.run_module('helmsman.tools.cli', "
+    "run_name='__main__')"
 )
 
 
 def run_cli(
     *args: str, cwd: str | os.PathLike | None = None, test_envs: bool = False, timeout: float = 120
 ) -> subprocess.CompletedProcess:
-    """``python -m helmsman.cli ARGS`` (after registering the test envs when asked)."""
+    """``python -m helmsman.tools.cli ARGS`` (after registering the test envs when asked)."""
     if test_envs:
         cmd = [sys.executable, "-c", PRELOAD.format(tests=str(TESTS_DIR)), *args]
     else:
-        cmd = [sys.executable, "-m", "helmsman.cli", *args]
+        cmd = [sys.executable, "-m", "helmsman.tools.cli", *args]
     return subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=timeout)
 
 

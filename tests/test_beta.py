@@ -1,4 +1,4 @@
-"""Tests for :class:`helmsman.distributions.Beta`, the bounded policy of Chou et al. (2017).
+"""Tests for :class:`helmsman.core.distributions.Beta`, the bounded policy of Chou et al. (2017).
 
 References are independent of the code under test: scipy.stats.beta and scipy.special (float64),
 a 40-digit mpmath evaluation of the closed forms, torch.distributions.Beta, Monte-Carlo estimates
@@ -16,7 +16,7 @@ import pytest
 import torch
 from scipy import special, stats
 
-from helmsman.distributions import Beta, lbeta
+from helmsman.core.distributions import Beta, lbeta
 
 F64 = torch.float64
 F32 = torch.float32

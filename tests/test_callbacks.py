@@ -5,8 +5,8 @@ from __future__ import annotations
 import csv
 
 import helmsman
-from helmsman.checkpoints import load_checkpoint
-from helmsman.runs import RunDir
+from helmsman.training.checkpoints import load_checkpoint
+from helmsman.training.runs import RunDir
 
 SMALL = dict(
     preset=None,

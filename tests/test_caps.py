@@ -1,4 +1,4 @@
-"""CAPS (:mod:`helmsman.caps`): the two distances against hand computations, what turning it on
+"""CAPS (:mod:`helmsman.training.caps`): the two distances against hand computations, what turning it on
 and off costs, where its gradient goes, and its wiring into SAC, TD3/DDPG, CrossQ, TQC and PPO."""
 
 from __future__ import annotations
@@ -14,8 +14,12 @@ import torch
 
 import helmsman
 from helmsman.algos import ALGORITHMS, crossq, ppo, sac, td3, tqc
-from helmsman.buffers import Batch
-from helmsman.caps import (
+from helmsman.algos.maxent import deterministic_unit
+from helmsman.core.buffers import Batch
+from helmsman.core.nets import to_bounds
+from helmsman.errors import HelmsmanError
+from helmsman.tools.cli import main
+from helmsman.training.caps import (
     ADVANTAGE_ACTOR_WEIGHT,
     DEFAULT_SIGMA,
     DETERMINISTIC_ACTOR_WEIGHT,
@@ -27,13 +31,9 @@ from helmsman.caps import (
     caps_sigma,
     q_and_slope,
 )
-from helmsman.cli import main
-from helmsman.errors import HelmsmanError
-from helmsman.maxent import deterministic_unit
-from helmsman.metrics import read_metrics
-from helmsman.nets import to_bounds
-from helmsman.onpolicy import ActorCritic
-from helmsman.update import q_actor_loss
+from helmsman.training.metrics import read_metrics
+from helmsman.training.onpolicy import ActorCritic
+from helmsman.training.update import q_actor_loss
 
 OBS_DIM, ACT_DIM = 3, 2
 LOW, HIGH = np.array([-1.0, 0.0]), np.array([3.0, 0.5])

@@ -12,10 +12,11 @@ from rich.cells import cell_len
 from rich.console import Console
 
 import helmsman
-from helmsman import cli, lifecycle
 from helmsman.algos import ALGORITHMS
-from helmsman.config import RunFields, RunSettings
-from helmsman.lifecycle import Progress
+from helmsman.tools import cli
+from helmsman.training import lifecycle
+from helmsman.training.config import RunFields, RunSettings
+from helmsman.training.lifecycle import Progress
 
 
 def help_sections(algo: str, capsys, monkeypatch) -> dict[str, str]:

@@ -10,17 +10,17 @@ import pytest
 import torch
 from conftest import BAD_STEP, NAN_OBS_ID
 
-from helmsman.collector import Collector, NormalizedObservations, RawObservations
-from helmsman.envs import make_vec_env
+from helmsman.core.normalize import ObsNormalizer
 from helmsman.errors import HelmsmanError
-from helmsman.noise import NoiseBank, OrnsteinUhlenbeckNoise
-from helmsman.normalize import ObsNormalizer
+from helmsman.training.collector import Collector, NormalizedObservations, RawObservations
+from helmsman.training.envs import make_vec_env
+from helmsman.training.noise import NoiseBank, OrnsteinUhlenbeckNoise
 
 CPU = torch.device("cpu")
 
 
 class FakeSession:
-    """What the collector reads and calls of a :class:`~helmsman.lifecycle.Session`."""
+    """What the collector reads and calls of a :class:`~helmsman.training.lifecycle.Session`."""
 
     def __init__(self, env: str, num_envs: int = 2, step: int = 0,
                  env_snapshot: bool = True) -> None:

@@ -10,10 +10,10 @@ import pytest
 import torch
 
 from helmsman.algos import ALGORITHMS
-from helmsman.buffers import Batch
-from helmsman.compile import compile_update
+from helmsman.core.buffers import Batch
 from helmsman.errors import HelmsmanError
-from helmsman.offpolicy import compiled_update
+from helmsman.training.compile import compile_update
+from helmsman.training.offpolicy import compiled_update
 
 CPU = torch.device("cpu")
 
@@ -134,9 +134,9 @@ def test_compile_without_a_cpp_compiler_is_one_sentence(monkeypatch):
 def test_a_compiled_run_is_stored_and_resumes_exactly(tmp_path):
     from conftest import SMALL
 
-    from helmsman.checkpoints import load_checkpoint
-    from helmsman.metrics import read_metrics
-    from helmsman.runs import RunDir
+    from helmsman.training.checkpoints import load_checkpoint
+    from helmsman.training.metrics import read_metrics
+    from helmsman.training.runs import RunDir
 
     spec = ALGORITHMS["crossq"]
     def cfg(d):
@@ -162,7 +162,7 @@ def test_each_compiled_update_gets_a_code_object_of_its_own():
     """Dynamo keeps at most recompile_limit graphs per code object; every run builds its update
     from the same source, so without a fresh code object the fifth run in one process would run
     eager (measured: SAC's fifth compile_update in a process compiled nothing)."""
-    from helmsman.compile import fresh_code
+    from helmsman.training.compile import fresh_code
 
     def make(k):
         return lambda x: x + k

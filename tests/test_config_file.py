@@ -7,8 +7,8 @@ import json
 
 import pytest
 
-from helmsman.cli import main
-from helmsman.runs import RunDir
+from helmsman.tools.cli import main
+from helmsman.training.runs import RunDir
 
 TOML = """# a user's settings for Pendulum
 preset = "none"

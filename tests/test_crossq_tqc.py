@@ -13,11 +13,11 @@ from conftest import run_cli
 from torch.nn import functional as F
 
 from helmsman.algos import crossq, sac, tqc
-from helmsman.buffers import Batch
-from helmsman.checkpoints import load_checkpoint
-from helmsman.nets import BatchRenorm, CriticEnsemble, NetSpec, RenormSettings
-from helmsman.runs import RunDir
-from helmsman.update import q_actor_loss
+from helmsman.core.buffers import Batch
+from helmsman.core.nets import BatchRenorm, CriticEnsemble, NetSpec, RenormSettings
+from helmsman.training.checkpoints import load_checkpoint
+from helmsman.training.runs import RunDir
+from helmsman.training.update import q_actor_loss
 
 OBS_DIM, ACT_DIM = 3, 2
 LOW, HIGH = np.array([-1.0, 0.0]), np.array([3.0, 0.5])

@@ -15,9 +15,9 @@ import pytest
 from conftest import TESTS_DIR, assert_clean_error
 
 import helmsman
-from helmsman.checkpoints import load_checkpoint
 from helmsman.errors import HelmsmanError
-from helmsman.runs import RunDir
+from helmsman.training.checkpoints import load_checkpoint
+from helmsman.training.runs import RunDir
 
 TINY = [
     "--preset",
@@ -58,7 +58,7 @@ def cli(*args: str, tmp_path: Path) -> subprocess.CompletedProcess:
         "PYTHONPATH": os.pathsep.join([str(TESTS_DIR), os.environ.get("PYTHONPATH", "")]),
     }
     return subprocess.run(
-        [sys.executable, "-m", "helmsman.cli", *args],
+        [sys.executable, "-m", "helmsman.tools.cli", *args],
         capture_output=True,
         text=True,
         cwd=tmp_path,

@@ -1,4 +1,4 @@
-"""Tests for :mod:`helmsman.distributions`: DiagGaussian and SquashedGaussian.
+"""Tests for :mod:`helmsman.core.distributions`: DiagGaussian and SquashedGaussian.
 
 Every check here compares against something independent of the code under test: autograd,
 Monte-Carlo estimates with a standard-error tolerance, scipy quadrature, scipy.stats, or a
@@ -17,7 +17,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import integrate, stats
 
-from helmsman.distributions import (
+from helmsman.core.distributions import (
     JACOBIAN_EPSILON,
     LOG_STD_MAX,
     LOG_STD_MIN,

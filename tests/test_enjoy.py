@@ -1,4 +1,4 @@
-"""Watching a policy (:mod:`helmsman.enjoy`): returns per episode, and an MP4 read back."""
+"""Watching a policy (:mod:`helmsman.tools.enjoy`): returns per episode, and an MP4 read back."""
 
 from __future__ import annotations
 
@@ -11,9 +11,9 @@ import gymnasium as gym
 import pytest
 
 import helmsman
-from helmsman.cli import main
-from helmsman.enjoy import _render, enjoy
 from helmsman.errors import HelmsmanError
+from helmsman.tools.cli import main
+from helmsman.tools.enjoy import _render, enjoy
 
 # Headless MuJoCo renders through EGL only; it must be chosen before the first renderer exists.
 os.environ.setdefault("MUJOCO_GL", "egl")

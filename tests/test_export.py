@@ -1,4 +1,5 @@
-"""Policy export (:mod:`helmsman.export`): ONNX and TorchScript files against the Python policy."""
+"""Policy export (:mod:`helmsman.tools.export`): ONNX and TorchScript files against the Python
+policy."""
 
 from __future__ import annotations
 
@@ -14,10 +15,10 @@ from conftest import assert_clean_error, run_cli
 from torch import nn
 
 import helmsman
-from helmsman.cli import main
+from helmsman.core.filters import ActionFilter, parse_filter
 from helmsman.errors import HelmsmanError
-from helmsman.evaluation import evaluate_policy
-from helmsman.export import (
+from helmsman.tools.cli import main
+from helmsman.tools.export import (
     DeployedPolicy,
     default_path,
     export_onnx,
@@ -28,7 +29,7 @@ from helmsman.export import (
     sample_observations,
     sidecar_path,
 )
-from helmsman.filters import ActionFilter, parse_filter
+from helmsman.training.evaluation import evaluate_policy
 
 ASYM_ID = "HelmsmanTestAsymmetric-v0"
 LOW = np.array([-1.0, 0.5], np.float32)  # asymmetric about 0, and different per dimension
@@ -144,7 +145,7 @@ def pendulum(tmp_path_factory) -> Path:
 
 
 def independent_runner(path: Path, fmt: str):
-    """The exported file as a deployment would load it (not through helmsman.export)."""
+    """The exported file as a deployment would load it (not through helmsman.tools.export)."""
     if fmt == "onnx":
         import onnxruntime as ort
 
@@ -413,9 +414,12 @@ def test_export_action_filter_none_exports_the_bare_policy(pendulum, tmp_path):
     obs = np.zeros((3, 3), np.float32)
     with torch.no_grad():
         policy = helmsman.load(pendulum).policy
-        np.testing.assert_allclose(load_exported(out, "torchscript")(obs),
-                                   policy.deterministic_action(torch.from_numpy(obs)).numpy(),
-                                   rtol=0, atol=TOL)
+        np.testing.assert_allclose(
+            load_exported(out, "torchscript")(obs),
+            policy.deterministic_action(torch.from_numpy(obs)).numpy(),
+            rtol=0,
+            atol=TOL,
+        )
 
 
 def test_cli_export_action_filter(pendulum, tmp_path, capsys):

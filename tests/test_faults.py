@@ -25,15 +25,15 @@ from conftest import SMALL, assert_clean_error, run_cli, small_config
 
 import helmsman
 from helmsman.algos import ALGORITHMS
-from helmsman.checkpoints import load_checkpoint, save_checkpoint
-from helmsman.cli import main
-from helmsman.distributions import DiagGaussian
+from helmsman.core.distributions import DiagGaussian
+from helmsman.core.nets import SquashedGaussianActor
 from helmsman.errors import HelmsmanError
-from helmsman.metrics import read_metrics
-from helmsman.nets import SquashedGaussianActor
-from helmsman.report import report
-from helmsman.runs import RunDir
-from helmsman.sweep import run_trial
+from helmsman.tools.cli import main
+from helmsman.tools.report import report
+from helmsman.tools.sweep import run_trial
+from helmsman.training.checkpoints import load_checkpoint, save_checkpoint
+from helmsman.training.metrics import read_metrics
+from helmsman.training.runs import RunDir
 
 SAC = ALGORITHMS["sac"]
 # A CLI run small enough to start in a few seconds, with a checkpoint every 100 steps.
@@ -73,7 +73,7 @@ def _in_tmp_dir(tmp_path, monkeypatch):
 
 def cli_process(*args: str, preexec=None) -> subprocess.Popen:
     return subprocess.Popen(
-        [sys.executable, "-m", "helmsman.cli", *args],
+        [sys.executable, "-m", "helmsman.tools.cli", *args],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -276,7 +276,7 @@ def test_os_errors_are_one_sentence_naming_the_path(error, monkeypatch, capsys):
     def refuse(*args, **kwargs):
         raise error
 
-    monkeypatch.setattr("helmsman.lifecycle.RunLock.acquire", refuse)
+    monkeypatch.setattr("helmsman.training.lifecycle.RunLock.acquire", refuse)
     assert main(["train", "sac", "--env", "Pendulum-v1", "--steps", "10", "--no-progress"]) == 1
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and error.filename in err and error.strerror in err

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 import helmsman
-from helmsman.cli import main
+from helmsman.core.filters import ActionFilter, parse_filter
 from helmsman.errors import HelmsmanError
-from helmsman.filters import ActionFilter, parse_filter
-from helmsman.runs import RunDir
+from helmsman.tools.cli import main
+from helmsman.training.runs import RunDir
 
 
 class Recorder(gym.Env):

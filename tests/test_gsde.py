@@ -8,10 +8,10 @@ import pytest
 import torch
 
 from helmsman.algos import ALGORITHMS
-from helmsman.checkpoints import load_checkpoint
+from helmsman.core.nets import GSDE_EPS, GaussianActor, GaussianHead
 from helmsman.errors import HelmsmanError
-from helmsman.nets import GSDE_EPS, GaussianActor, GaussianHead
-from helmsman.runs import RunDir
+from helmsman.training.checkpoints import load_checkpoint
+from helmsman.training.runs import RunDir
 
 LOW, HIGH = np.array([-1.0, -2.0]), np.array([1.0, 3.0])
 
@@ -154,7 +154,7 @@ def sac_agent(**overrides):
 
 
 def test_sac_explores_with_the_matrix_it_holds_and_its_policy_is_that_noise_s_gaussian():
-    from helmsman.noise import GsdeNoise, NoiseBank
+    from helmsman.training.noise import GsdeNoise, NoiseBank
 
     algo, _ = sac_agent(gsde_sample_freq=3)
     actor, obs = algo.agent.actor, torch.randn(1, 3)

@@ -15,13 +15,13 @@ from conftest import assert_clean_error, run_cli
 
 import helmsman
 from helmsman.algos import ALGORITHMS
-from helmsman.buffers import HerReplayBuffer, HerSpec, ReplayBuffer
-from helmsman.checkpoints import load_checkpoint
-from helmsman.cli import main
-from helmsman.envs import EnvRef, FlatDictObservation, dict_layout
+from helmsman.core.buffers import HerReplayBuffer, HerSpec, ReplayBuffer
 from helmsman.errors import HelmsmanError
-from helmsman.metrics import read_metrics
-from helmsman.runs import RunDir
+from helmsman.tools.cli import main
+from helmsman.training.checkpoints import load_checkpoint
+from helmsman.training.envs import EnvRef, FlatDictObservation, dict_layout
+from helmsman.training.metrics import read_metrics
+from helmsman.training.runs import RunDir
 
 REACH = "HelmsmanReach-v0"
 TINY = dict(
@@ -240,7 +240,7 @@ def test_normalized_observations_travel_with_the_policy(tmp_path):
         ).float()
         expected = run.policy.to_env(run.policy(z)).numpy()
     np.testing.assert_allclose(run.act(obs), expected, rtol=1e-6, atol=1e-6)
-    from helmsman.export import export_policy
+    from helmsman.tools.export import export_policy
 
     exported = export_policy(result.run_dir, "torchscript", tmp_path / "p.pt", "last")
     assert exported.ok and exported.max_abs_diff <= 1e-5

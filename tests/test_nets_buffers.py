@@ -1,4 +1,4 @@
-"""Tests for :mod:`helmsman.nets` and :mod:`helmsman.buffers`.
+"""Tests for :mod:`helmsman.core.nets` and :mod:`helmsman.core.buffers`.
 
 The critic ensemble is checked against a plain per-member loop over its own weights; the
 actor's env mapping against asymmetric bounds; the replay buffer against a list model.
@@ -12,8 +12,8 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from helmsman.buffers import ReplayBuffer
-from helmsman.nets import CriticEnsemble, SquashedGaussianActor
+from helmsman.core.buffers import ReplayBuffer
+from helmsman.core.nets import CriticEnsemble, SquashedGaussianActor
 
 LOW = np.array([-1.0, 0.0])
 HIGH = np.array([3.0, 0.5])

@@ -1,4 +1,4 @@
-"""Tests for the network factory (:class:`helmsman.nets.NetSpec`) and its encoder slot.
+"""Tests for the network factory (:class:`helmsman.core.nets.NetSpec`) and its encoder slot.
 
 A flat network keeps the layers and ``state_dict`` keys it had before the factory (old checkpoints
 load into it); a user's own ``nn.Module`` encoder plugs into every algorithm family's builders,
@@ -15,9 +15,8 @@ import pytest
 import torch
 from torch import nn
 
-from helmsman import onpolicy
 from helmsman.algos import crossq, dqn_grid, ppo, sac, td3, tqc
-from helmsman.nets import (
+from helmsman.core.nets import (
     ON_POLICY_NET,
     BatchRenorm,
     CriticEnsemble,
@@ -27,6 +26,7 @@ from helmsman.nets import (
     SquashedGaussianActor,
     mlp,
 )
+from helmsman.training import onpolicy
 
 OBS, ACT = 5, 2
 LOW, HIGH = np.array([-1.0, 0.0]), np.array([2.0, 0.5])

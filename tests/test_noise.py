@@ -1,6 +1,6 @@
-"""Exploration noise (:mod:`helmsman.noise`): the statistics of each process against independent
-computations, seeding, checkpoint round trips and episode resets, and its wiring into TD3/DDPG and
-the max-entropy family (white is exactly the draws made before)."""
+"""Exploration noise (:mod:`helmsman.training.noise`): the statistics of each process against
+independent computations, seeding, checkpoint round trips and episode resets, and its wiring into
+TD3/DDPG and the max-entropy family (white is exactly the draws made before)."""
 
 from __future__ import annotations
 
@@ -13,12 +13,12 @@ import torch
 from conftest import assert_clean_error, run_cli
 
 from helmsman.algos import ALGORITHMS
-from helmsman.checkpoints import load_checkpoint
-from helmsman.cli import main
+from helmsman.algos.maxent import squashed_sample
 from helmsman.errors import HelmsmanError
-from helmsman.maxent import squashed_sample
-from helmsman.metrics import read_metrics
-from helmsman.noise import (
+from helmsman.tools.cli import main
+from helmsman.training.checkpoints import load_checkpoint
+from helmsman.training.metrics import read_metrics
+from helmsman.training.noise import (
     DEFAULT_CHUNK,
     OU_DT,
     OU_THETA,
@@ -29,7 +29,7 @@ from helmsman.noise import (
     colored_sequence,
     noise_seed,
 )
-from helmsman.runs import RunDir
+from helmsman.training.runs import RunDir
 
 LIKE = torch.zeros(3)
 

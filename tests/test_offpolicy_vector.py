@@ -8,11 +8,11 @@ import torch
 from conftest import SMALL
 
 from helmsman.algos import ALGORITHMS
-from helmsman.checkpoints import load_checkpoint
 from helmsman.errors import HelmsmanError
-from helmsman.metrics import read_metrics
-from helmsman.offpolicy import updates_due
-from helmsman.runs import RunDir
+from helmsman.training.checkpoints import load_checkpoint
+from helmsman.training.metrics import read_metrics
+from helmsman.training.offpolicy import updates_due
+from helmsman.training.runs import RunDir
 
 
 def config(name, run_dir, **overrides):
@@ -100,7 +100,7 @@ def test_her_with_parallel_envs_is_refused():
 def test_a_checkpoint_of_the_one_env_loop_still_resumes_exactly(tmp_path):
     """Checkpoints written before --num-envs held one "env" snapshot, scalar episode counters and
     an [obs_dim] observation; they resume into the same run."""
-    from helmsman.checkpoints import save_checkpoint
+    from helmsman.training.checkpoints import save_checkpoint
 
     spec = ALGORITHMS["sac"]
     a, b = tmp_path / "a", tmp_path / "b"

@@ -13,14 +13,14 @@ from conftest import assert_clean_error, run_cli
 
 import helmsman
 from helmsman.algos import ppo, reinforce, trpo
-from helmsman.buffers import RolloutBuffer, RolloutRow
-from helmsman.checkpoints import load_checkpoint
-from helmsman.envs import make_vec_env, restore_vec_env, snapshot_vec_env
+from helmsman.core.buffers import RolloutBuffer, RolloutRow
+from helmsman.core.nets import ON_POLICY_NET, BetaActor, GaussianActor, GaussianHead
+from helmsman.core.normalize import ObsNormalizer, RewardScaler
 from helmsman.errors import HelmsmanError
-from helmsman.metrics import read_metrics
-from helmsman.nets import ON_POLICY_NET, BetaActor, GaussianActor, GaussianHead
-from helmsman.normalize import ObsNormalizer, RewardScaler
-from helmsman.runs import RunDir
+from helmsman.training.checkpoints import load_checkpoint
+from helmsman.training.envs import make_vec_env, restore_vec_env, snapshot_vec_env
+from helmsman.training.metrics import read_metrics
+from helmsman.training.runs import RunDir
 
 TINY = dict(
     num_envs=2,
@@ -66,7 +66,7 @@ def capture_rollouts(monkeypatch, module):
 
 # -- pieces ---------------------------------------------------------------------------------------
 def test_a_cut_rollout_changes_only_the_rows_that_had_not_ended():
-    from helmsman.onpolicy import cut_rollout
+    from helmsman.training.onpolicy import cut_rollout
 
     buf = RolloutBuffer(4, 3, 2, 1)
     for terminated, truncated in (([0, 0, 0], [0, 0, 0]), ([0, 1, 0], [1, 0, 0])):
@@ -220,7 +220,7 @@ def test_the_one_observation_fast_paths_give_the_bits_of_the_torch_ones():
 
 
 def test_mlp_forward_calls_the_layers_functions_with_the_same_bits_and_gradients():
-    from helmsman.nets import mlp
+    from helmsman.core.nets import mlp
 
     torch.manual_seed(0)
     net = mlp(6, (32, 16), 3, torch.nn.Tanh)

@@ -12,11 +12,11 @@ import torch
 from conftest import run_cli
 
 import helmsman
-import helmsman.metrics
+import helmsman.training.metrics
 from helmsman.algos import ppo
-from helmsman.checkpoints import load_checkpoint
-from helmsman.onpolicy import ActorCritic, RolloutBatch
-from helmsman.runs import RunDir
+from helmsman.training.checkpoints import load_checkpoint
+from helmsman.training.onpolicy import ActorCritic, RolloutBatch
+from helmsman.training.runs import RunDir
 
 
 @pytest.fixture(autouse=True)
@@ -118,7 +118,7 @@ def test_target_kl_stops_the_epochs_early(tmp_path):
         tensorboard=False,
     )
     run = ppo.SPEC.train(cfg)
-    epochs = helmsman.metrics.read_metrics(run.run_dir)["train/epochs"]
+    epochs = helmsman.training.metrics.read_metrics(run.run_dir)["train/epochs"]
     assert epochs[-1][1] < 50
 
 
@@ -140,7 +140,7 @@ def test_lr_anneals_linearly(tmp_path):
     )
     lrs = [
         v
-        for _, v in helmsman.metrics.read_metrics(ppo.SPEC.train(cfg).run_dir)[
+        for _, v in helmsman.training.metrics.read_metrics(ppo.SPEC.train(cfg).run_dir)[
             "train/learning_rate"
         ]
     ]

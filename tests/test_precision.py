@@ -9,11 +9,11 @@ import torch
 from conftest import SMALL
 
 from helmsman.algos import ALGORITHMS
-from helmsman.buffers import Batch
+from helmsman.core.buffers import Batch
+from helmsman.core.nets import CriticEnsemble, SquashedGaussianActor
 from helmsman.errors import HelmsmanError
-from helmsman.metrics import read_metrics
-from helmsman.nets import CriticEnsemble, SquashedGaussianActor
-from helmsman.precision import autocast, has_bf16_units, resolve_precision
+from helmsman.training.metrics import read_metrics
+from helmsman.training.precision import autocast, has_bf16_units, resolve_precision
 
 CPU = torch.device("cpu")
 OBS_DIM, ACT_DIM = 17, 6

@@ -14,15 +14,15 @@ import torch
 from conftest import SMALL
 
 import helmsman
-import helmsman.envs
+import helmsman.training.envs
 from helmsman.algos import ALGORITHMS
-from helmsman.checkpoints import load_checkpoint
-from helmsman.cli import main
 from helmsman.errors import HelmsmanError
-from helmsman.export import export_policy
-from helmsman.metrics import read_metrics
-from helmsman.registry import AlgorithmSpec
-from helmsman.runs import RunDir
+from helmsman.tools.cli import main
+from helmsman.tools.export import export_policy
+from helmsman.training.checkpoints import load_checkpoint
+from helmsman.training.metrics import read_metrics
+from helmsman.training.registry import AlgorithmSpec
+from helmsman.training.runs import RunDir
 
 OFF_POLICY = dict(SMALL, steps=500)
 ON_POLICY = dict(
@@ -150,7 +150,7 @@ def test_train_resume_load_evaluate_export(case, tmp_path, monkeypatch):
         raise AssertionError("loading or exporting a policy made an env")
 
     with monkeypatch.context() as m:
-        m.setattr(helmsman.envs.gym, "make", no_env)
+        m.setattr(helmsman.training.envs.gym, "make", no_env)
         run = helmsman.load(a, "last")
         for k, v in run.policy.state_dict().items():  # the policy carries any running statistics
             assert torch.equal(v, la["actor"][k]), k

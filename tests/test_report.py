@@ -10,11 +10,19 @@ import numpy as np
 import pytest
 
 from helmsman.algos.sac import SPEC as SAC
-from helmsman.cli import main
 from helmsman.errors import HelmsmanError
-from helmsman.metrics import MetricsLogger
-from helmsman.report import bootstrap_ci, find_runs, group_runs, iqm, iqm_weights, load_run, report
-from helmsman.runs import RunDir, write_config
+from helmsman.tools.cli import main
+from helmsman.tools.report import (
+    bootstrap_ci,
+    find_runs,
+    group_runs,
+    iqm,
+    iqm_weights,
+    load_run,
+    report,
+)
+from helmsman.training.metrics import MetricsLogger
+from helmsman.training.runs import RunDir, write_config
 
 
 # -- IQM ------------------------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""Tests for :mod:`helmsman.returns`: GAE and Monte-Carlo returns keep terminated and truncated
+"""Tests for :mod:`helmsman.core.returns`: GAE and Monte-Carlo returns keep terminated and truncated
 apart."""
 
 from __future__ import annotations
@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from helmsman.returns import discounted_returns, gae
+from helmsman.core.returns import discounted_returns, gae
 
 # One env, four steps: an episode that terminates at t=1, then one truncated at t=3.
 #   next_values[t] = V(s_{t+1}): V(s1) = 1.0 at t=0; ignored at the termination (t=1, set to 99);

@@ -30,14 +30,14 @@ from conftest import (
 )
 
 import helmsman
-import helmsman.checkpoints
+import helmsman.training.checkpoints
 from helmsman import load
 from helmsman import train as api_train
 from helmsman.algos.sac import SPEC as SAC
-from helmsman.checkpoints import load_checkpoint, save_checkpoint
 from helmsman.errors import HelmsmanError
-from helmsman.metrics import read_metrics
-from helmsman.runs import RunDir, write_config
+from helmsman.training.checkpoints import load_checkpoint, save_checkpoint
+from helmsman.training.metrics import read_metrics
+from helmsman.training.runs import RunDir, write_config
 
 
 @pytest.fixture(autouse=True)
@@ -206,7 +206,7 @@ def test_checkpoint_write_is_atomic(pendulum_copy, monkeypatch):
         raise OSError("disk full (simulated)")
 
     monkeypatch.setattr(torch, "save", failing_save)
-    assert helmsman.checkpoints.torch.save is failing_save
+    assert helmsman.training.checkpoints.torch.save is failing_save
     with pytest.raises(OSError, match="simulated"):
         save_checkpoint(run.last, {"algo": "sac"})
     assert run.last.read_bytes() == before
@@ -323,7 +323,7 @@ def test_unsuitable_env_is_a_clear_error(env_id, words, tmp_path):
 def test_env_without_render_mode_argument_trains(tmp_path):
     import gymnasium as gym
 
-    from helmsman.envs import make_env
+    from helmsman.training.envs import make_env
 
     gym.make(NO_RENDER_MODE_ID).close()  # Gymnasium itself is fine with it
     make_env(NO_RENDER_MODE_ID).close()
@@ -554,7 +554,7 @@ def test_cli_ctrl_c_checkpoints_and_resumes(tmp_path, algo):
     cmd = [
         sys.executable,
         "-m",
-        "helmsman.cli",
+        "helmsman.tools.cli",
         "train",
         algo,
         "--env",

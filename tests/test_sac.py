@@ -14,14 +14,13 @@ import pytest
 import torch
 from torch import nn
 
-from helmsman import maxent
-from helmsman.algos import sac
+from helmsman.algos import maxent, sac
+from helmsman.algos.maxent import alpha_loss
 from helmsman.algos.sac import SACAgent, critic_loss
-from helmsman.buffers import Batch
-from helmsman.maxent import alpha_loss
-from helmsman.noise import NoiseBank, WhiteNoise
-from helmsman.optim import Optimizers, make_adam
-from helmsman.update import q_actor_loss
+from helmsman.core.buffers import Batch
+from helmsman.core.optim import Optimizers, make_adam
+from helmsman.training.noise import NoiseBank, WhiteNoise
+from helmsman.training.update import q_actor_loss
 
 OBS_DIM, ACT_DIM = 3, 2
 LOW, HIGH = np.array([-1.0, 0.0]), np.array([3.0, 0.5])
@@ -362,7 +361,7 @@ def test_optimizers_state_dict_round_trip():
 def test_fixed_alpha_in_a_training_run(tmp_path):
     from conftest import small_config
 
-    from helmsman.metrics import read_metrics
+    from helmsman.training.metrics import read_metrics
 
     sac.SPEC.train(
         small_config(

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from helmsman.demo import cross_check, seed_output_lines, worked_example
-from helmsman.distributions import DiagGaussian, SquashedGaussian
-from helmsman.reference import SEED_STATE, ReferencePolicy, run_seed_demo
+from helmsman.core.distributions import DiagGaussian, SquashedGaussian
+from helmsman.core.reference import SEED_STATE, ReferencePolicy, run_seed_demo
+from helmsman.tools.demo import cross_check, seed_output_lines, worked_example
 
 F64 = torch.float64
 
@@ -148,7 +148,7 @@ def test_reference_matches_distributions_independently():
 
 def _run_cli(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "helmsman.cli", *args],
+        [sys.executable, "-m", "helmsman.tools.cli", *args],
         capture_output=True,
         text=True,
         timeout=120,

@@ -1,4 +1,5 @@
-"""Action smoothness measures (``helmsman.evaluation.action_smoothness``) on hand-made sequences.
+"""Action smoothness measures (``helmsman.training.evaluation.action_smoothness``) on hand-made
+sequences.
 
 Every expected value is computed by hand from the definitions: jerk and flips in the normalized
 units ``[-1, 1]``, and the high-frequency share as a share of variance (Parseval).
@@ -9,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from helmsman.envs import make_env
-from helmsman.evaluation import (
+from helmsman.training.envs import make_env
+from helmsman.training.evaluation import (
     HIGH_FREQ_CUTOFF,
     action_smoothness,
     evaluate_policy,

@@ -14,11 +14,11 @@ from conftest import NAN_OBS_ID
 
 from helmsman.algos import ALGORITHMS
 from helmsman.errors import HelmsmanError
-from helmsman.metrics import read_metrics
 from helmsman.studies import STUDIES, _report, main, study
 from helmsman.studies import entropy_collapse as ec
 from helmsman.studies import gradient_variance as gv
 from helmsman.studies._store import ResultStore
+from helmsman.training.metrics import read_metrics
 
 
 def setup(family: str, dim: int, seed: int = 0):
@@ -273,7 +273,7 @@ def test_a_cut_study_run_resumes_exactly_where_it_was_cut(tmp_path, monkeypatch,
 
 def test_a_cut_run_of_other_settings_is_trained_afresh_and_a_busy_one_refused(tmp_path):
     import helmsman
-    from helmsman.runs import RunDir, RunLock
+    from helmsman.training.runs import RunDir, RunLock
 
     settings = {**_report.sac_settings(quick=True), "checkpoint_every": 300}
     run_dir = tmp_path / "runs" / "other-Pendulum-v1-s0"

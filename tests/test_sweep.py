@@ -12,13 +12,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import helmsman.sweep
-from helmsman.cli import main
+import helmsman.tools.sweep
 from helmsman.errors import HelmsmanError
-from helmsman.parsing import parse_seeds, parse_value, split_values
-from helmsman.report import report
-from helmsman.runs import RunDir
-from helmsman.sweep import Space, plan, sweep
+from helmsman.tools.cli import main
+from helmsman.tools.parsing import parse_seeds, parse_value, split_values
+from helmsman.tools.report import report
+from helmsman.tools.sweep import Space, plan, sweep
+from helmsman.training.runs import RunDir
 
 
 @pytest.fixture(autouse=True)
@@ -94,7 +94,7 @@ def test_unknown_reserved_and_clashing_keys_fail_before_anything_runs(capsys):
 def test_a_missing_ray_names_the_extra(monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` now raises ImportError
     with pytest.raises(HelmsmanError, match=r"pip install 'helmsman\[distributed\]'"):
-        helmsman.sweep.start_ray(None, 2, 1.0, 0.0)
+        helmsman.tools.sweep.start_ray(None, 2, 1.0, 0.0)
 
 
 # -- a tiny sweep on a local Ray -------------------------------------------------------------------
@@ -208,7 +208,7 @@ def test_sweep_runs_retries_skips_resumes_and_reports(local_ray, tmp_path, capsy
     def no_ray(*args):
         raise AssertionError("a sweep with nothing to run started Ray")
 
-    helmsman_start, helmsman.sweep.start_ray = helmsman.sweep.start_ray, no_ray
+    helmsman_start, helmsman.tools.sweep.start_ray = helmsman.tools.sweep.start_ray, no_ray
     try:
         t0 = time.perf_counter()
         again = sweep(
@@ -226,7 +226,7 @@ def test_sweep_runs_retries_skips_resumes_and_reports(local_ray, tmp_path, capsy
             and time.perf_counter() - t0 < 10
         )
     finally:
-        helmsman.sweep.start_ray = helmsman_start
+        helmsman.tools.sweep.start_ray = helmsman_start
     # The same folder with another fixed setting is another sweep: refused before anything runs.
     with pytest.raises(HelmsmanError, match="holds a run of another config.*hidden"):
         sweep(

@@ -9,10 +9,10 @@ from conftest import assert_clean_error, run_cli
 
 import helmsman
 from helmsman.algos import ALGORITHMS, dqn_grid, td3
-from helmsman.buffers import Batch
+from helmsman.core.buffers import Batch
+from helmsman.core.optim import Optimizers, make_adam
 from helmsman.errors import HelmsmanError
-from helmsman.optim import Optimizers, make_adam
-from helmsman.update import q_actor_loss
+from helmsman.training.update import q_actor_loss
 
 OBS_DIM, ACT_DIM = 3, 2
 LOW, HIGH = np.array([-1.0, 0.0]), np.array([3.0, 0.5])
@@ -227,7 +227,7 @@ def test_cli_trains_td3_and_evaluates(tmp_path):
 
 @pytest.mark.parametrize("layer_norm", [False, True])
 def test_critic_subset_forward_equals_the_first_members(layer_norm):
-    from helmsman.nets import CriticEnsemble, NetSpec
+    from helmsman.core.nets import CriticEnsemble, NetSpec
 
     torch.manual_seed(0)
     critic = CriticEnsemble(OBS_DIM, ACT_DIM, NetSpec((32, 32), layer_norm=layer_norm), n=3)

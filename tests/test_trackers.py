@@ -13,9 +13,9 @@ from pathlib import Path
 import pytest
 
 import helmsman
-from helmsman import trackers
-from helmsman.cli import main
-from helmsman.runs import RunDir
+from helmsman.tools.cli import main
+from helmsman.training import trackers
+from helmsman.training.runs import RunDir
 
 pytest.importorskip("mlflow")
 pytest.importorskip("wandb")

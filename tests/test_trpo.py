@@ -8,8 +8,8 @@ import torch
 from torch.nn.utils import parameters_to_vector
 
 from helmsman.algos import trpo
-from helmsman.distributions import DiagGaussian
-from helmsman.onpolicy import ActorCritic, RolloutBatch
+from helmsman.core.distributions import DiagGaussian
+from helmsman.training.onpolicy import ActorCritic, RolloutBatch
 
 OBS_DIM, ACT_DIM = 4, 2
 LOW, HIGH = -np.ones(ACT_DIM), np.ones(ACT_DIM)

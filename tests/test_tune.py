@@ -12,14 +12,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import helmsman.tune
+import helmsman.tools.tune
 from helmsman.algos import ALGORITHMS
-from helmsman.checkpoints import load_checkpoint
-from helmsman.cli import _config_file, main
-from helmsman.config import RunSettings
 from helmsman.errors import HelmsmanError
-from helmsman.runs import RunDir
-from helmsman.tune import (
+from helmsman.tools.cli import _config_file, main
+from helmsman.tools.tune import (
     DEFAULT_SPACES,
     Choice,
     IntRange,
@@ -32,6 +29,9 @@ from helmsman.tune import (
     tune_space,
     write_best,
 )
+from helmsman.training.checkpoints import load_checkpoint
+from helmsman.training.config import RunSettings
+from helmsman.training.runs import RunDir
 
 
 @pytest.fixture(autouse=True)
@@ -289,7 +289,7 @@ def test_the_tune_folder_is_refused_replaced_or_kept(tmp_path):
     ):
         prepare(out, {**settings, "num_trials": 8}, force=False)
     state["finished"] = True
-    helmsman.tune.save_state(out, state)
+    helmsman.tools.tune.save_state(out, state)
     assert prepare(out, settings, force=False)[1] == "finished"
     assert (
         prepare(out, {**settings, "num_trials": 8}, force=True)[1] == "new"
@@ -422,7 +422,7 @@ def test_a_tune_runs_trial_folders_stops_weak_ones_and_writes_best_toml(
     def no_ray(*args):
         raise AssertionError("a finished tune started Ray again")
 
-    monkeypatch.setattr(helmsman.tune, "start_ray", no_ray)
+    monkeypatch.setattr(helmsman.tools.tune, "start_ray", no_ray)
     mtimes = {n: RunDir(out / n).last.stat().st_mtime_ns for n in trials}
     assert main([*TUNE, "--out", str(out)]) == 0
     assert "nothing to run again" in capsys.readouterr().out
@@ -441,7 +441,7 @@ def test_a_tune_runs_trial_folders_stops_weak_ones_and_writes_best_toml(
 
 
 def test_the_default_concurrency_leaves_a_core_to_a_neighbour_past_half_a_core():
-    from helmsman.threads import _free_between, free_cores
+    from helmsman.training.threads import _free_between, free_cores
 
     # (wall s, machine busy CPU-s, own CPU-s): others' load is (busy - own) / wall cores
     assert _free_between(4, (0.0, 0.0, 0.0), (1.0, 0.4, 0.0)) == 4

@@ -15,8 +15,8 @@ import pytest
 import torch
 
 from helmsman.algos import ALGORITHMS
-from helmsman.buffers import Batch
-from helmsman.offpolicy import compiled_update
+from helmsman.core.buffers import Batch
+from helmsman.training.offpolicy import compiled_update
 
 CPU = torch.device("cpu")
 OFF_POLICY = [name for name, spec in ALGORITHMS.items() if spec.loop == "off-policy"]

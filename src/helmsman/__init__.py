@@ -1,9 +1,9 @@
 """helmsman: reinforcement learning for continuous actions."""
 
 from helmsman.api import Run, load, train
-from helmsman.distributions import LOG_STD_MAX, LOG_STD_MIN, DiagGaussian, SquashedGaussian
+from helmsman.core.distributions import LOG_STD_MAX, LOG_STD_MIN, DiagGaussian, SquashedGaussian
 from helmsman.errors import HelmsmanError
-from helmsman.lifecycle import Callback
+from helmsman.training.lifecycle import Callback
 
 __version__ = "0.1.0"
 

@@ -11,13 +11,13 @@ import gymnasium as gym
 import numpy as np
 
 from helmsman.algos import get as algorithm
-from helmsman.checkpoints import load_checkpoint
-from helmsman.envs import EnvRef, check_box_env, factory_path
 from helmsman.errors import HelmsmanError
-from helmsman.evaluation import evaluate_policy
-from helmsman.metrics import read_metrics
-from helmsman.registry import AlgorithmSpec
-from helmsman.runs import RunDir, read_config
+from helmsman.training.checkpoints import load_checkpoint
+from helmsman.training.envs import EnvRef, check_box_env, factory_path
+from helmsman.training.evaluation import evaluate_policy
+from helmsman.training.metrics import read_metrics
+from helmsman.training.registry import AlgorithmSpec
+from helmsman.training.runs import RunDir, read_config
 
 
 @dataclass

@@ -1,11 +1,11 @@
 """One module per algorithm; they import the shared building blocks, never each other.
 
-:data:`ALGORITHMS` is the registry: one :class:`~helmsman.registry.AlgorithmSpec` per name.
+:data:`ALGORITHMS` is the registry: one :class:`~helmsman.training.registry.AlgorithmSpec` per name.
 """
 
 from helmsman.algos import crossq, dqn_grid, ppo, reinforce, sac, td3, tqc, trpo
 from helmsman.errors import HelmsmanError
-from helmsman.registry import AlgorithmSpec
+from helmsman.training.registry import AlgorithmSpec
 
 ALGORITHMS: dict[str, AlgorithmSpec] = {
     spec.name: spec

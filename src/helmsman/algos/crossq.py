@@ -6,13 +6,14 @@ Naive BatchNorm in SAC fails because the critic sees ``(s, a)`` from the replay 
 both halves through the critic in *one* training-mode forward (:func:`joint_q`), so the
 statistics are those of the mixture; the ``s'`` half is detached for the target. The details:
 
-- :class:`~helmsman.nets.BatchRenorm` (arXiv 1702.03275) before every linear layer of the critics
+- :class:`~helmsman.core.nets.BatchRenorm` (arXiv 1702.03275) before every linear layer of the
+  critics
   and the actor, as the reference does: plain BatchNorm for ``renorm_warmup_steps`` forwards,
   then ``r_max``/``d_max`` grow linearly to 3 and 5 over ``renorm_relax_steps``.
 - Modes: ``a'`` and acting use the actor in eval mode; the actor loss runs the actor in training
   mode and the critics in eval mode with detached parameters (no gradient on them).
 - The actor and temperature step once per ``policy_delay`` (3) critic steps; Adam ``beta1 = 0.5``.
-- CAPS (:mod:`helmsman.caps`), when on, reads the actor in eval mode (:func:`caps_action`).
+- CAPS (:mod:`helmsman.training.caps`), when on, reads the actor in eval mode (:func:`caps_action`).
 """
 
 from __future__ import annotations
@@ -24,24 +25,24 @@ import numpy as np
 import torch
 from torch import nn
 
-from helmsman import maxent
-from helmsman.buffers import Batch
-from helmsman.compile import set_training
-from helmsman.maxent import (
+from helmsman.algos import maxent
+from helmsman.algos.maxent import (
     MaxEntropyConfig,
     log_alpha_parameter,
 )
-from helmsman.nets import (
+from helmsman.core.buffers import Batch
+from helmsman.core.nets import (
     CriticEnsemble,
     EncoderFactory,
     NetSpec,
     RenormSettings,
     SquashedGaussianActor,
 )
-from helmsman.noise import NoiseBank
-from helmsman.offpolicy import OffPolicyAlgorithm
-from helmsman.registry import AlgorithmSpec
-from helmsman.update import CriticLoss, QObjective, UpdateDefinition
+from helmsman.training.compile import set_training
+from helmsman.training.noise import NoiseBank
+from helmsman.training.offpolicy import OffPolicyAlgorithm
+from helmsman.training.registry import AlgorithmSpec
+from helmsman.training.update import CriticLoss, QObjective, UpdateDefinition
 
 
 @dataclass(frozen=True)
@@ -122,7 +123,7 @@ def make_actor(
     cfg: CrossQConfig,
     encoder: EncoderFactory | None = None,
 ) -> SquashedGaussianActor:
-    """SAC's actor with a :class:`~helmsman.nets.BatchRenorm` before each linear layer of its
+    """SAC's actor with a :class:`~helmsman.core.nets.BatchRenorm` before each linear layer of its
     trunk and its head."""
     net = NetSpec(
         cfg.hidden, batch_renorm=renorm_settings(cfg), norm_obs=cfg.norm_obs, encoder=encoder

@@ -25,9 +25,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from helmsman.buffers import Batch
-from helmsman.errors import HelmsmanError
-from helmsman.nets import (
+from helmsman.core.buffers import Batch
+from helmsman.core.nets import (
     EncoderFactory,
     NetSpec,
     as_spec,
@@ -35,11 +34,12 @@ from helmsman.nets import (
     register_action_bounds,
     to_bounds,
 )
-from helmsman.noise import NoiseBank
-from helmsman.offpolicy import OffPolicyAlgorithm, OffPolicyConfig, tau_check
-from helmsman.optim import Optimizers, make_adam, polyak_
-from helmsman.registry import AlgorithmSpec
-from helmsman.update import Metrics, Steps, UpdateDefinition, metrics
+from helmsman.core.optim import Optimizers, make_adam, polyak_
+from helmsman.errors import HelmsmanError
+from helmsman.training.noise import NoiseBank
+from helmsman.training.offpolicy import OffPolicyAlgorithm, OffPolicyConfig, tau_check
+from helmsman.training.registry import AlgorithmSpec
+from helmsman.training.update import Metrics, Steps, UpdateDefinition, metrics
 
 # Arithmetic rate assumed by the refusal message's time estimate: what two cores of this class
 # reach on large float32 matrix products (benchmarks/RESULTS.md measures what they reach at best).

@@ -9,8 +9,8 @@ The details that matter (Engstrom et al. 2020, arXiv 2005.12729; Huang et al. 20
 implementation details of PPO"):
 
 - GAE(lambda) advantages over ``[T, N]``, cut at terminations and truncations alike, bootstrapped
-  from ``V(true final obs)`` at truncations (:mod:`helmsman.returns`); advantages normalized per
-  minibatch.
+  from ``V(true final obs)`` at truncations (:mod:`helmsman.core.returns`); advantages
+  normalized per minibatch.
 - The ratio is of the stored sample: the *unclipped* Gaussian sample (the env got it clipped), for
   ``--squash`` the pre-tanh ``u``, for ``--dist beta`` the Beta's ``x`` in ``(0, 1)``, so the ratio
   is exact. On the first minibatch of an update it is 1 up to float32 rounding, about 1e-6 (the same
@@ -19,9 +19,9 @@ implementation details of PPO"):
 - Optional value clipping, an entropy bonus, global gradient-norm clipping, Adam with ``eps=1e-5``,
   linear learning-rate annealing, and an optional early stop of the epochs once the approximate KL
   ``E[(r - 1) - log r]`` (Schulman's k3 estimator) passes ``target_kl``.
-- Optional CAPS (:mod:`helmsman.caps`) on the policy's mean action, per minibatch; its
+- Optional CAPS (:mod:`helmsman.training.caps`) on the policy's mean action, per minibatch; its
   ``caps_sigma`` is in raw observation units also under ``norm_obs``
-  (:func:`helmsman.caps.caps_sigma`).
+  (:func:`helmsman.training.caps.caps_sigma`).
 """
 
 from __future__ import annotations
@@ -31,12 +31,12 @@ from typing import Any, ClassVar
 
 import torch
 
-from helmsman import onpolicy
-from helmsman.caps import ADVANTAGE_ACTOR_WEIGHT, CapsSettings, with_caps
-from helmsman.distributions import SquashedGaussian
-from helmsman.onpolicy import ActorCritic, OnPolicyConfig, RolloutBatch, policy_metrics
-from helmsman.optim import Optimizers, make_adam, optimizer_step
-from helmsman.registry import AlgorithmSpec
+from helmsman.core.distributions import SquashedGaussian
+from helmsman.core.optim import Optimizers, make_adam, optimizer_step
+from helmsman.training import onpolicy
+from helmsman.training.caps import ADVANTAGE_ACTOR_WEIGHT, CapsSettings, with_caps
+from helmsman.training.onpolicy import ActorCritic, OnPolicyConfig, RolloutBatch, policy_metrics
+from helmsman.training.registry import AlgorithmSpec
 
 
 @dataclass(frozen=True)

@@ -3,7 +3,7 @@ algorithms for connectionist reinforcement learning", Machine Learning 8).
 
 The plain score-function estimator ``grad J = E[grad log pi(a_t|s_t) (G_t - b(s_t))]``: one
 gradient step per rollout, no ratio, no clipping. ``G_t`` is the discounted Monte-Carlo return
-(:func:`helmsman.returns.discounted_returns`): it stops at terminations and bootstraps from the
+(:func:`helmsman.core.returns.discounted_returns`): it stops at terminations and bootstraps from the
 value of the true final observation at truncations and at the end of a rollout that cut an
 episode. The baseline ``b = V`` is learned by regression on ``G_t``; subtracting it leaves the
 gradient unbiased and lowers its variance.
@@ -16,11 +16,11 @@ from typing import Any
 
 import torch
 
-from helmsman import onpolicy
-from helmsman.onpolicy import ActorCritic, OnPolicyConfig, RolloutBatch, policy_metrics
-from helmsman.optim import Optimizers, make_adam, optimizer_step
-from helmsman.registry import AlgorithmSpec
-from helmsman.returns import discounted_returns
+from helmsman.core.optim import Optimizers, make_adam, optimizer_step
+from helmsman.core.returns import discounted_returns
+from helmsman.training import onpolicy
+from helmsman.training.onpolicy import ActorCritic, OnPolicyConfig, RolloutBatch, policy_metrics
+from helmsman.training.registry import AlgorithmSpec
 
 
 @dataclass(frozen=True)

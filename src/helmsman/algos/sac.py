@@ -4,7 +4,7 @@ The pathwise policy gradient: the actor draws ``u = mu + sigma * eps``, squashes
 and is trained to maximise ``min_i Q_i(s, a) - alpha log pi(a|s)`` by backpropagating through
 the sample (the reparameterization trick). The details that matter:
 
-- Twin critics as one :class:`~helmsman.nets.CriticEnsemble` (one batched matmul); the Bellman
+- Twin critics as one :class:`~helmsman.core.nets.CriticEnsemble` (one batched matmul); the Bellman
   target takes the minimum over the Polyak-averaged target critics (clipped double-Q, Fujimoto
   et al. 2018), and bootstraps through time-limit truncation but not through termination.
 - ``log pi`` carries the exact change-of-variables term (:class:`SquashedGaussian`,
@@ -33,14 +33,14 @@ import numpy as np
 import torch
 from torch import nn
 
-from helmsman import maxent
-from helmsman.buffers import Batch
-from helmsman.distributions import LOG_STD_MAX, LOG_STD_MIN
-from helmsman.maxent import (
+from helmsman.algos import maxent
+from helmsman.algos.maxent import (
     MaxEntropyConfig,
     log_alpha_parameter,
 )
-from helmsman.nets import (
+from helmsman.core.buffers import Batch
+from helmsman.core.distributions import LOG_STD_MAX, LOG_STD_MIN
+from helmsman.core.nets import (
     BetaActor,
     CriticEnsemble,
     EncoderFactory,
@@ -48,17 +48,17 @@ from helmsman.nets import (
     SquashedGaussianActor,
     SquashedGaussianHead,
 )
-from helmsman.noise import NoiseBank, gsde_warnings
-from helmsman.offpolicy import OffPolicyAlgorithm, tau_check
-from helmsman.optim import polyak_
-from helmsman.registry import AlgorithmSpec
-from helmsman.update import CriticLoss, QObjective, UpdateDefinition
+from helmsman.core.optim import polyak_
+from helmsman.training.noise import NoiseBank, gsde_warnings
+from helmsman.training.offpolicy import OffPolicyAlgorithm, tau_check
+from helmsman.training.registry import AlgorithmSpec
+from helmsman.training.update import CriticLoss, QObjective, UpdateDefinition
 
 
 @dataclass(frozen=True)
 class SACConfig(MaxEntropyConfig):
     """Soft Actor-Critic: every field is a flag of ``helmsman train sac`` (the learning rates,
-    critics and temperature are :class:`~helmsman.maxent.MaxEntropyConfig`'s)."""
+    critics and temperature are :class:`~helmsman.algos.maxent.MaxEntropyConfig`'s)."""
 
     label = "SAC"
 
@@ -224,9 +224,10 @@ class SACAgent(nn.Module):
 
 def gsde_sample(actor: SquashedGaussianActor, obs: torch.Tensor, noise: NoiseBank) -> torch.Tensor:
     """Exploratory actions ``[N, A]`` with gSDE: ``tanh(mu(s) + z(s) @ theta)``, each env's matrix
-    held by its :class:`~helmsman.noise.GsdeNoise`. The updates sample the policy's Gaussian (of
-    variance ``z^2 @ sigma^2``) with fresh ``eps`` per transition: the same distribution at every
-    state, with lower-variance gradients than SB3's one matrix shared across a batch."""
+    held by its :class:`~helmsman.training.noise.GsdeNoise`. The updates sample the policy's
+    Gaussian (of variance ``z^2 @ sigma^2``) with fresh ``eps`` per transition: the same
+    distribution at every state, with lower-variance gradients than SB3's one matrix shared across a
+    batch."""
     dist = actor.dist(obs)
     z = actor.trunk(obs)  # [N, H]
     return dist.squash(dist.base.mean + noise.gsde(z, actor.log_std.exp()))
@@ -295,8 +296,7 @@ def build(
 SPEC = AlgorithmSpec(
     name="sac",
     summary=(
-        "Soft Actor-Critic: squashed Gaussian, pathwise gradient, learned temperature "
-        "(DroQ preset)"
+        "Soft Actor-Critic: squashed Gaussian, pathwise gradient, learned temperature (DroQ preset)"
     ),
     config=SACConfig,
     loop="off-policy",

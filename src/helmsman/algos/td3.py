@@ -6,17 +6,17 @@ when acting), trained by the deterministic policy gradient ``grad_a Q(s, a) grad
 each a config field so DDPG is the same code with them off:
 
 - clipped double-Q: the target takes the minimum of ``n_critics = 2`` target critics, held as one
-  :class:`~helmsman.nets.CriticEnsemble` (the one SAC uses); DDPG has one critic;
+  :class:`~helmsman.core.nets.CriticEnsemble` (the one SAC uses); DDPG has one critic;
 - target policy smoothing: the target action is ``clip(mu'(s') + clip(N(0, target_noise),
   -target_noise_clip, target_noise_clip), -1, 1)``; DDPG uses ``mu'(s')`` itself;
 - delayed updates: actor and target networks move once every ``policy_delay`` critic updates.
 
 Exploration adds ``exploration_noise * n_t`` (on the ``[-1, 1]`` scale) to ``mu(s)``, clipped to
 the bounds; ``n_t`` is white ``N(0, 1)`` by default, pink or Ornstein-Uhlenbeck with ``--noise``
-(:mod:`helmsman.noise`). The actor loss is ``-Q_1(s, mu(s))`` with the critics' parameters
+(:mod:`helmsman.training.noise`). The actor loss is ``-Q_1(s, mu(s))`` with the critics' parameters
 detached, so it leaves no gradient on them. Bellman targets bootstrap through time-limit
-truncation, not through termination. CAPS (:mod:`helmsman.caps`), when on, joins the actor loss
-on the delayed actor steps.
+truncation, not through termination. CAPS (:mod:`helmsman.training.caps`), when on, joins the actor
+loss on the delayed actor steps.
 """
 
 from __future__ import annotations
@@ -29,14 +29,14 @@ import numpy as np
 import torch
 from torch import nn
 
-from helmsman.buffers import Batch
-from helmsman.caps import DETERMINISTIC_ACTOR_WEIGHT, CapsSettings
-from helmsman.nets import CriticEnsemble, DeterministicActor, EncoderFactory, NetSpec
-from helmsman.noise import NoiseBank, NoiseSettings
-from helmsman.offpolicy import OffPolicyAlgorithm, OffPolicyConfig, tau_check
-from helmsman.optim import Optimizers, make_adam, polyak_
-from helmsman.registry import AlgorithmSpec
-from helmsman.update import (
+from helmsman.core.buffers import Batch
+from helmsman.core.nets import CriticEnsemble, DeterministicActor, EncoderFactory, NetSpec
+from helmsman.core.optim import Optimizers, make_adam, polyak_
+from helmsman.training.caps import DETERMINISTIC_ACTOR_WEIGHT, CapsSettings
+from helmsman.training.noise import NoiseBank, NoiseSettings
+from helmsman.training.offpolicy import OffPolicyAlgorithm, OffPolicyConfig, tau_check
+from helmsman.training.registry import AlgorithmSpec
+from helmsman.training.update import (
     CriticLoss,
     Metrics,
     QObjective,
@@ -195,7 +195,7 @@ class DeterministicStats(NamedTuple):
 
 
 def actor_objective(agent: TD3Agent, obs: torch.Tensor) -> QObjective:
-    """``-E[Q_1(s, mu(s))]`` (formed by :func:`helmsman.update.q_actor_loss`); the critic's
+    """``-E[Q_1(s, mu(s))]`` (formed by :func:`helmsman.training.update.q_actor_loss`); the critic's
     parameters are detached, so only the actor gets gradient."""
     action = agent.actor(obs)
     with torch.no_grad():

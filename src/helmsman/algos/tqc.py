@@ -5,7 +5,7 @@ each predicting ``n_quantiles`` quantiles of the return at the fractions ``tau_m
 (2M)`` (QR-DQN's, Dabney et al. 2018). Overestimation is controlled by truncating the pooled
 target distribution instead of taking a minimum. The details that matter:
 
-- The critics are one :class:`~helmsman.nets.CriticEnsemble` with ``out_dim = n_quantiles``
+- The critics are one :class:`~helmsman.core.nets.CriticEnsemble` with ``out_dim = n_quantiles``
   (one batched matmul per layer, ``[n, B, M]``) and its Polyak-averaged target.
 - The target (:func:`truncated_atoms`) pools the ``n * M`` target atoms at ``(s', a')``, sorts
   them, drops the largest ``top_quantiles_to_drop_per_net * n_critics``, and subtracts
@@ -27,17 +27,17 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from helmsman import maxent
-from helmsman.buffers import Batch
-from helmsman.maxent import (
+from helmsman.algos import maxent
+from helmsman.algos.maxent import (
     MaxEntropyConfig,
     log_alpha_parameter,
 )
-from helmsman.nets import CriticEnsemble, EncoderFactory, NetSpec, SquashedGaussianActor
-from helmsman.offpolicy import OffPolicyAlgorithm, tau_check
-from helmsman.optim import polyak_
-from helmsman.registry import AlgorithmSpec
-from helmsman.update import CriticLoss, QObjective, UpdateDefinition
+from helmsman.core.buffers import Batch
+from helmsman.core.nets import CriticEnsemble, EncoderFactory, NetSpec, SquashedGaussianActor
+from helmsman.core.optim import polyak_
+from helmsman.training.offpolicy import OffPolicyAlgorithm, tau_check
+from helmsman.training.registry import AlgorithmSpec
+from helmsman.training.update import CriticLoss, QObjective, UpdateDefinition
 
 
 @dataclass(frozen=True)

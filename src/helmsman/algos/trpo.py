@@ -23,11 +23,11 @@ from typing import Any
 import torch
 from torch.nn.utils import parameters_to_vector
 
-from helmsman import onpolicy
-from helmsman.distributions import Beta, DiagGaussian
-from helmsman.onpolicy import ActorCritic, OnPolicyConfig, RolloutBatch, policy_metrics
-from helmsman.optim import Optimizers, make_adam
-from helmsman.registry import AlgorithmSpec
+from helmsman.core.distributions import Beta, DiagGaussian
+from helmsman.core.optim import Optimizers, make_adam
+from helmsman.training import onpolicy
+from helmsman.training.onpolicy import ActorCritic, OnPolicyConfig, RolloutBatch, policy_metrics
+from helmsman.training.registry import AlgorithmSpec
 
 
 @dataclass(frozen=True)

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
-from helmsman.report import fmt, markdown_table  # noqa: F401 - the studies' tables
+from helmsman.tools.report import fmt, markdown_table  # noqa: F401 - the studies' tables
 
 Section = tuple[str, str]
 """``(heading, Markdown body)`` of one report section."""
@@ -241,8 +241,8 @@ def train_run(out: Path, algo: Any, label: str, env: str, seed: int, settings: d
     the run stops as a Ctrl-C would, with a checkpoint, and the outcome says :attr:`RunOutcome.cut`
     (train it again with ``resume_cut`` to go on). Ctrl-C stops the whole study.
     """
-    from helmsman.metrics import read_metrics
-    from helmsman.runs import RunDir, RunLock
+    from helmsman.training.metrics import read_metrics
+    from helmsman.training.runs import RunDir, RunLock
 
     run_dir = out / "runs" / f"{label}-{env}-s{seed}"
     values = {**settings, **overrides}
@@ -323,9 +323,9 @@ def cut_run(run_dir: Path, algo: Any, env: str, seed: int, values: dict[str, Any
     from dataclasses import asdict
 
     from helmsman.algos import get
-    from helmsman.checkpoints import load_checkpoint
     from helmsman.errors import HelmsmanError
-    from helmsman.runs import RunDir, read_config
+    from helmsman.training.checkpoints import load_checkpoint
+    from helmsman.training.runs import RunDir, read_config
 
     run = RunDir(run_dir)
     if not (run.config.is_file() and run.last.is_file()):

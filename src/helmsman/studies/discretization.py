@@ -87,7 +87,7 @@ def count_table() -> str:
 def trace(policy: Any, env_id: str, seed: int) -> np.ndarray:
     """The deterministic actions ``[T, A]`` (env units) of one evaluation episode seeded
     ``seed``."""
-    from helmsman.envs import make_env
+    from helmsman.training.envs import make_env
 
     env = make_env(env_id)
     obs, _ = env.reset(seed=seed)

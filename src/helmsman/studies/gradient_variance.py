@@ -38,7 +38,7 @@ from pathlib import Path
 
 import torch
 
-from helmsman.distributions import DiagGaussian
+from helmsman.core.distributions import DiagGaussian
 from helmsman.studies import _report
 
 NAME = "gradient-variance"

@@ -32,9 +32,9 @@ import numpy as np
 import torch
 
 from helmsman.algos import sac
-from helmsman.distributions import SquashedGaussian
-from helmsman.envs import make_env
+from helmsman.core.distributions import SquashedGaussian
 from helmsman.studies import _report
+from helmsman.training.envs import make_env
 
 NAME = "missing-jacobian"
 VARIANTS = ("exact", "none")

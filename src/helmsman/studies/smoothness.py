@@ -38,7 +38,6 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from helmsman.caps import DEFAULT_SIGMA
 from helmsman.errors import HelmsmanError
 from helmsman.studies._report import (
     code_version,
@@ -55,6 +54,7 @@ from helmsman.studies._report import (
     write_report,
 )
 from helmsman.studies._store import ResultStore
+from helmsman.training.caps import DEFAULT_SIGMA
 
 NAME = "smoothness"
 ENVS = ("Pendulum-v1", "Reacher-v5", "HalfCheetah-v5", "Hopper-v5")
@@ -62,8 +62,10 @@ SEEDS = 3
 FILTER = "lowpass:0.5"
 # Env steps per run: off-policy (TD3, SAC) and on-policy (PPO) budgets per env.
 STEPS = {
-    "Pendulum-v1": (15_000, 200_000), "Reacher-v5": (50_000, 500_000),
-    "HalfCheetah-v5": (100_000, 1_000_000), "Hopper-v5": (100_000, 1_000_000),
+    "Pendulum-v1": (15_000, 200_000),
+    "Reacher-v5": (50_000, 500_000),
+    "HalfCheetah-v5": (100_000, 1_000_000),
+    "Hopper-v5": (100_000, 1_000_000),
 }
 METRICS = ("eval/return", "eval/action_jerk", "eval/sign_flip_rate", "eval/high_freq_power")
 # Means over the evaluations of the second half of training: a policy can flip between bang-bang and
@@ -85,15 +87,19 @@ class Variant:
 
 
 VARIANTS = (
-    Variant("TD3", "td3"), Variant("TD3 + CAPS", "td3", {"caps": True}),
+    Variant("TD3", "td3"),
+    Variant("TD3 + CAPS", "td3", {"caps": True}),
     Variant("TD3 + pink noise", "td3", {"noise": "pink"}),
     Variant(f"TD3 + {FILTER}", "td3", deploy_filter=FILTER),
-    Variant("SAC", "sac"), Variant("SAC + CAPS", "sac", {"caps": True}),
+    Variant("SAC", "sac"),
+    Variant("SAC + CAPS", "sac", {"caps": True}),
     Variant("SAC + pink noise", "sac", {"noise": "pink"}),
     Variant("SAC + gSDE", "sac", {"gsde": True}),
     Variant(f"SAC + {FILTER}", "sac", deploy_filter=FILTER),
-    Variant("PPO", "ppo"), Variant("PPO + CAPS", "ppo", {"caps": True}),
-    Variant("PPO + gSDE", "ppo", {"gsde": True}), Variant("PPO + Beta", "ppo", {"dist": "beta"}),
+    Variant("PPO", "ppo"),
+    Variant("PPO + CAPS", "ppo", {"caps": True}),
+    Variant("PPO + gSDE", "ppo", {"gsde": True}),
+    Variant("PPO + Beta", "ppo", {"dist": "beta"}),
     Variant(f"PPO + {FILTER}", "ppo", deploy_filter=FILTER),
 )
 PEERS = (("SB3 SAC + gSDE", "sac"), ("SB3 PPO + gSDE", "ppo"))
@@ -107,7 +113,8 @@ PEERS = (("SB3 SAC + gSDE", "sac"), ("SB3 PPO + gSDE", "ppo"))
 # helmsman's.
 PEER_RECIPES = {"sac": 1, "ppo": 2}
 # CAPS's weights (lambda_T = lambda_S = w, relative to E||dQ/da|| for these Q-value actors, see
-# helmsman.caps) per env, beside --caps's default (the "+ CAPS" rows, which a grid does not train
+# helmsman.training.caps) per env, beside --caps's default (the "+ CAPS" rows, which a grid does not
+# train
 # twice). HalfCheetah's gait is a fast alternation, which SAC's earlier default weight (1) kept from
 # being learnt at all on seed 0 (benchmarks/RESULTS.md): its grid looks below the default and keeps
 # that weight, as Reacher's does. PPO's weights are absolute (its loss is a normalized advantage).
@@ -133,10 +140,20 @@ def settings(algo: str, env: str, quick: bool) -> dict[str, Any]:
     common = dict(progress=False, tensorboard=False)
     on_policy = algo == "ppo"
     if quick:
-        small = dict(steps=512, n_steps=64, num_envs=2, batch_size=64) if on_policy else dict(
-            steps=400, learning_starts=100, batch_size=32, buffer_size=400)
-        return dict(common, hidden=(16, 16), eval_every=small["steps"], eval_episodes=1,
-                    log_every=100, checkpoint_every=small["steps"], **small)
+        small = (
+            dict(steps=512, n_steps=64, num_envs=2, batch_size=64)
+            if on_policy
+            else dict(steps=400, learning_starts=100, batch_size=32, buffer_size=400)
+        )
+        return dict(
+            common,
+            hidden=(16, 16),
+            eval_every=small["steps"],
+            eval_episodes=1,
+            log_every=100,
+            checkpoint_every=small["steps"],
+            **small,
+        )
     steps = STEPS.get(env, (100_000, 1_000_000))[on_policy]
     # a checkpoint at every evaluation: a study cut mid-run resumes the run from there (train_run)
     every = max(steps // 10, 1)
@@ -146,10 +163,10 @@ def settings(algo: str, env: str, quick: bool) -> dict[str, Any]:
 def evaluate_filtered(run_dir: Path, deploy_filter: str, episodes: int, seed: int) -> dict:
     """The final policy of ``run_dir`` evaluated behind ``deploy_filter``, as ``eval/*`` metrics."""
     import helmsman
-    from helmsman.envs import EnvRef
-    from helmsman.evaluation import evaluate_policy
-    from helmsman.metrics import eval_metrics
-    from helmsman.runs import EVAL_SEED_OFFSET
+    from helmsman.training.envs import EnvRef
+    from helmsman.training.evaluation import evaluate_policy
+    from helmsman.training.metrics import eval_metrics
+    from helmsman.training.runs import EVAL_SEED_OFFSET
 
     run = helmsman.load(run_dir, "last")
     ref = EnvRef.of(json.loads((run_dir / "config.json").read_text())["config"])
@@ -161,8 +178,9 @@ def evaluate_filtered(run_dir: Path, deploy_filter: str, episodes: int, seed: in
 
 
 # -- the Stable-Baselines3 peers ------------------------------------------------------------------
-def sb3_peer(algo: str, env_id: str, seed: int, base: dict[str, Any],
-             quick: bool) -> dict[str, float] | None:
+def sb3_peer(
+    algo: str, env_id: str, seed: int, base: dict[str, Any], quick: bool
+) -> dict[str, float] | None:
     """SB3's ``algo`` with ``use_sde=True`` and helmsman's plain settings; its final evaluation as
     ``eval/*`` metrics, or None where SB3 is not installed."""
     if not sb3_installed():
@@ -170,10 +188,10 @@ def sb3_peer(algo: str, env_id: str, seed: int, base: dict[str, Any],
     import torch
 
     from helmsman.algos import get
-    from helmsman.envs import EnvRef
-    from helmsman.evaluation import evaluate_policy
-    from helmsman.metrics import eval_metrics
-    from helmsman.runs import EVAL_SEED_OFFSET
+    from helmsman.training.envs import EnvRef
+    from helmsman.training.evaluation import evaluate_policy
+    from helmsman.training.metrics import eval_metrics
+    from helmsman.training.runs import EVAL_SEED_OFFSET
 
     cfg = get(algo).make_config(env_id, seed=seed, **base)
     torch.set_num_threads(1)
@@ -183,20 +201,32 @@ def sb3_peer(algo: str, env_id: str, seed: int, base: dict[str, Any],
         normalize.training = False  # evaluation reads the statistics; it does not move them
     episodes = 1 if quick else 10
     policy = SB3Policy(model, normalize)
-    return eval_metrics(evaluate_policy(policy, EnvRef(env_id).make(), episodes,
-                                        seed + EVAL_SEED_OFFSET))
+    return eval_metrics(
+        evaluate_policy(policy, EnvRef(env_id).make(), episodes, seed + EVAL_SEED_OFFSET)
+    )
 
 
 def sb3_sac(cfg: Any, env_id: str, seed: int) -> tuple[Any, None]:
     """SB3's SAC with gSDE at ``cfg``'s plain settings (no observation normalization)."""
     from stable_baselines3 import SAC
 
-    from helmsman.envs import EnvRef
+    from helmsman.training.envs import EnvRef
 
-    model = SAC("MlpPolicy", EnvRef(env_id).make(), learning_rate=cfg.actor_lr,
-                buffer_size=cfg.buffer_size, batch_size=cfg.batch_size,
-                learning_starts=cfg.learning_starts, gamma=cfg.gamma, tau=cfg.tau, use_sde=True,
-                seed=seed, policy_kwargs=dict(net_arch=list(cfg.hidden)), device="cpu", verbose=0)
+    model = SAC(
+        "MlpPolicy",
+        EnvRef(env_id).make(),
+        learning_rate=cfg.actor_lr,
+        buffer_size=cfg.buffer_size,
+        batch_size=cfg.batch_size,
+        learning_starts=cfg.learning_starts,
+        gamma=cfg.gamma,
+        tau=cfg.tau,
+        use_sde=True,
+        seed=seed,
+        policy_kwargs=dict(net_arch=list(cfg.hidden)),
+        device="cpu",
+        verbose=0,
+    )
     return model, None
 
 
@@ -207,24 +237,38 @@ def sb3_ppo(cfg: Any, env_id: str, seed: int) -> tuple[Any, Any]:
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
-    from helmsman.envs import EnvRef
+    from helmsman.training.envs import EnvRef
 
     env = DummyVecEnv([EnvRef(env_id).make for _ in range(cfg.num_envs)])
     if cfg.norm_obs or cfg.norm_reward:
-        env = VecNormalize(env, norm_obs=cfg.norm_obs, norm_reward=cfg.norm_reward,
-                           gamma=cfg.gamma)
+        env = VecNormalize(env, norm_obs=cfg.norm_obs, norm_reward=cfg.norm_reward, gamma=cfg.gamma)
     normalize = env if isinstance(env, VecNormalize) else None
     # SB3's progress runs 1 -> 0
     lr = (lambda remaining: cfg.lr * remaining) if cfg.anneal_lr else cfg.lr
     # helmsman's gSDE starts each of the H x A noise stds at exp(init_log_std) / sqrt(H)
     log_std_init = cfg.init_log_std - 0.5 * np.log(cfg.hidden[-1])
-    model = PPO("MlpPolicy", env, learning_rate=lr, n_steps=cfg.n_steps, batch_size=cfg.batch_size,
-                gamma=cfg.gamma, gae_lambda=cfg.gae_lambda, clip_range=cfg.clip_coef,
-                n_epochs=cfg.n_epochs, ent_coef=cfg.ent_coef, vf_coef=cfg.vf_coef,
-                max_grad_norm=cfg.max_grad_norm, normalize_advantage=cfg.norm_adv,
-                target_kl=cfg.target_kl, use_sde=True, sde_sample_freq=cfg.gsde_sample_freq,
-                seed=seed, device="cpu", verbose=0,
-                policy_kwargs=dict(net_arch=list(cfg.hidden), log_std_init=float(log_std_init)))
+    model = PPO(
+        "MlpPolicy",
+        env,
+        learning_rate=lr,
+        n_steps=cfg.n_steps,
+        batch_size=cfg.batch_size,
+        gamma=cfg.gamma,
+        gae_lambda=cfg.gae_lambda,
+        clip_range=cfg.clip_coef,
+        n_epochs=cfg.n_epochs,
+        ent_coef=cfg.ent_coef,
+        vf_coef=cfg.vf_coef,
+        max_grad_norm=cfg.max_grad_norm,
+        normalize_advantage=cfg.norm_adv,
+        target_kl=cfg.target_kl,
+        use_sde=True,
+        sde_sample_freq=cfg.gsde_sample_freq,
+        seed=seed,
+        device="cpu",
+        verbose=0,
+        policy_kwargs=dict(net_arch=list(cfg.hidden), log_std_init=float(log_std_init)),
+    )
     return model, normalize
 
 
@@ -270,10 +314,16 @@ class Task:
     def same_training(self, other: Task) -> bool:
         """Whether ``other`` trains what this does: env, seed, algorithm, the non-CAPS overrides and
         the effective CAPS weights ('SAC + CAPS' at a default of 0.3 is 'SAC + CAPS x0.3')."""
-        rest = [{k: v for k, v in t.overrides.items() if not k.startswith("caps")}
-                for t in (self, other)]
+        rest = [
+            {k: v for k, v in t.overrides.items() if not k.startswith("caps")}
+            for t in (self, other)
+        ]
         same = (self.env, self.seed, self.algo, self.peer) == (
-            other.env, other.seed, other.algo, other.peer)
+            other.env,
+            other.seed,
+            other.algo,
+            other.peer,
+        )
         return same and rest[0] == rest[1] and self.caps_weights == other.caps_weights
 
     @property
@@ -289,27 +339,40 @@ def plan(envs: tuple[str, ...], seeds: list[int]) -> list[Task]:
     tasks = []
     for env_id in envs:
         for s in seeds:
-            tasks += [Task(env_id, s, v.label, v.algo, v.overrides)
-                      for v in VARIANTS if not v.deploy_filter]
+            tasks += [
+                Task(env_id, s, v.label, v.algo, v.overrides)
+                for v in VARIANTS
+                if not v.deploy_filter
+            ]
             tasks += [Task(env_id, s, label, algo, peer=True) for label, algo in PEERS]
-    grid = [t for t in grid_tasks(envs, seeds)
-            if t.caps_weights != [get(t.algo).config.caps_default] * 2]
+    grid = [
+        t
+        for t in grid_tasks(envs, seeds)
+        if t.caps_weights != [get(t.algo).config.caps_default] * 2
+    ]
     return tasks + grid
 
 
 def grid_tasks(envs: tuple[str, ...], seeds: list[int]) -> list[Task]:
     """Every weight of :data:`CAPS_GRIDS` as a task, the ``--caps`` default's too (which
     :func:`plan` leaves to the '+ CAPS' row)."""
-    return [Task(env_id, s, v.label, v.algo, v.overrides) for env_id in envs for s in seeds
-            for algo, weights in CAPS_GRIDS.get(env_id, {}).items()
-            for v in (caps_variant(algo, w) for w in weights)]
+    return [
+        Task(env_id, s, v.label, v.algo, v.overrides)
+        for env_id in envs
+        for s in seeds
+        for algo, weights in CAPS_GRIDS.get(env_id, {}).items()
+        for v in (caps_variant(algo, w) for w in weights)
+    ]
 
 
 def filtered_tasks(env_id: str, seed: int) -> list[tuple[Task, str]]:
     """Each deployment-filter row of ``env_id`` and ``seed``: its result's name (a Task that trains
     nothing) and the plain run whose policy it evaluates."""
-    return [(Task(env_id, seed, v.label, v.algo), Task(env_id, seed, v.algo.upper(), v.algo).name)
-            for v in VARIANTS if v.deploy_filter]
+    return [
+        (Task(env_id, seed, v.label, v.algo), Task(env_id, seed, v.algo.upper(), v.algo).name)
+        for v in VARIANTS
+        if v.deploy_filter
+    ]
 
 
 def filters_of(task: Task) -> list[Task]:
@@ -319,8 +382,9 @@ def filters_of(task: Task) -> list[Task]:
 
 
 # -- one training ---------------------------------------------------------------------------------
-def perform(out: Path, task: Task, quick: bool,
-            deadline: float | None = None) -> dict[str, Any] | None:
+def perform(
+    out: Path, task: Task, quick: bool, deadline: float | None = None
+) -> dict[str, Any] | None:
     """Train ``task`` (its run folder in ``out/runs``) and return its result: the final ``eval/*``
     metrics, the second-half means and what it came from; None for a peer whose library is not
     installed, and for a run stopped at ``deadline``, a ``time.time()`` (it checkpointed, and the
@@ -333,8 +397,17 @@ def perform(out: Path, task: Task, quick: bool,
             return None
         seconds = time.perf_counter() - t0
     else:
-        o = train_run(out, task.algo, slug(task.label), task.env, task.seed, dict(base, threads=1),
-                      resume_cut=True, deadline=deadline, **task.overrides)
+        o = train_run(
+            out,
+            task.algo,
+            slug(task.label),
+            task.env,
+            task.seed,
+            dict(base, threads=1),
+            resume_cut=True,
+            deadline=deadline,
+            **task.overrides,
+        )
         if o.cut:
             return None
         final = {k: o.last(k) for k in METRICS} if o.error is None else {k: None for k in METRICS}
@@ -366,7 +439,7 @@ def finished(run_dir: Path, steps: int) -> dict[str, float] | None:
     """The final ``eval/*`` metrics of a run that reached ``steps``, else None (a study cut short
     resumes by rerunning its command: finished runs are read, cut ones resumed, the others
     trained)."""
-    from helmsman.metrics import read_metrics
+    from helmsman.training.metrics import read_metrics
 
     try:
         metrics = read_metrics(run_dir)
@@ -382,7 +455,7 @@ def late_metrics(run_dir: Path, steps: int, final_return: float | None) -> dict[
     """:data:`LATE`: each metric's mean over the evaluations after ``steps / 2`` of the run in
     ``run_dir``, if it reached ``steps`` and its final return is ``final_return`` (the result's
     own run, not a stale folder), else None."""
-    from helmsman.metrics import read_metrics
+    from helmsman.training.metrics import read_metrics
 
     try:
         metrics = read_metrics(run_dir)
@@ -401,7 +474,7 @@ def late_metrics(run_dir: Path, steps: int, final_return: float | None) -> dict[
 def final_checkpoint(out: Path, name: str, steps: int) -> bool:
     """Whether the run ``name`` has its final checkpoint: a ``last.pt`` and its evaluation at
     ``steps`` (a run still training, or cut, has an earlier one)."""
-    from helmsman.runs import RunDir
+    from helmsman.training.runs import RunDir
 
     run_dir = out / "runs" / name
     return RunDir(run_dir).last.exists() and finished(run_dir, steps) is not None
@@ -412,12 +485,14 @@ def awaits_checkpoint(store: ResultStore, task: Task, quick: bool = False) -> bo
     has yet to evaluate its policy and its checkpoint is gone (a results file carried without
     its runs)."""
     steps = settings(task.algo, task.env, quick)["steps"]
-    return (any(f.name not in store for f in filters_of(task))
-            and not final_checkpoint(store.out, task.name, steps))
+    return any(f.name not in store for f in filters_of(task)) and not final_checkpoint(
+        store.out, task.name, steps
+    )
 
 
-def rehome(store: ResultStore, tasks: list[Task], envs: tuple[str, ...],
-           seeds: list[int]) -> list[str]:
+def rehome(
+    store: ResultStore, tasks: list[Task], envs: tuple[str, ...], seeds: list[int]
+) -> list[str]:
     """After a ``--caps`` default moved: move each stored result (and its run folder) whose recorded
     CAPS weights are no longer what its task trains to the task of ``tasks`` that trains them
     (where that has none stored), else aside into the file's ``superseded`` section, so that it is
@@ -431,8 +506,13 @@ def rehome(store: ResultStore, tasks: list[Task], envs: tuple[str, ...],
     for task in tasks:
         weights = (store.get(task.name) or {}).get("caps_weights")
         if weights is not None and weights != task.caps_weights:
-            was = Task(task.env, task.seed, task.label, task.algo,
-                       {"caps_temporal": weights[0], "caps_spatial": weights[1]})
+            was = Task(
+                task.env,
+                task.seed,
+                task.label,
+                task.algo,
+                {"caps_temporal": weights[0], "caps_spatial": weights[1]},
+            )
             moves.append(move_result(store, task, home_of(was), weights))
     names = {t.name for t in tasks}
     for task in grid_tasks(envs, seeds):
@@ -450,14 +530,20 @@ def move_result(store: ResultStore, task: Task, home: Task | None, weights: list
     if home is None:
         aside = f"{task.name}-caps{weights[0]:g}-{weights[1]:g}"
         store.set_aside(task.name, aside)
-        new_dir, line = runs / "superseded" / aside, (
-            f"{task.name} was trained at CAPS weights {weights}, now {task.caps_weights}: "
-            f"set aside as superseded/{aside} in {store.path}")
+        new_dir, line = (
+            runs / "superseded" / aside,
+            (
+                f"{task.name} was trained at CAPS weights {weights}, now {task.caps_weights}: "
+                f"set aside as superseded/{aside} in {store.path}"
+            ),
+        )
     else:
         store.put(home.name, dict(store.get(task.name) or {}, caps_weights=weights))
         store.pop(task.name)
-        new_dir, line = runs / home.name, (
-            f"{task.name} was trained at CAPS weights {weights}: now {home.name}")
+        new_dir, line = (
+            runs / home.name,
+            (f"{task.name} was trained at CAPS weights {weights}: now {home.name}"),
+        )
     if (runs / task.name).exists() and not new_dir.exists():
         new_dir.parent.mkdir(parents=True, exist_ok=True)
         (runs / task.name).replace(new_dir)
@@ -477,8 +563,10 @@ def old_peers_aside(store: ResultStore, tasks: list[Task]) -> list[str]:
         if was != PEER_RECIPES[task.algo]:
             store.set_aside(task.name, f"{task.name}-recipe{was}")
             now, aside = PEER_RECIPES[task.algo], f"{task.name}-recipe{was}"
-            moves.append(f"{task.name} was trained at peer recipe {was}, now {now}: set aside as "
-                         f"superseded/{aside}")
+            moves.append(
+                f"{task.name} was trained at peer recipe {was}, now {now}: set aside as "
+                f"superseded/{aside}"
+            )
     return moves
 
 
@@ -493,8 +581,9 @@ def stored(store: ResultStore, task: Task, quick: bool) -> dict[str, Any] | None
     return None
 
 
-def read_stored(store: ResultStore, tasks: list[Task], envs: tuple[str, ...], seeds: list[int],
-                quick: bool) -> list[dict[str, Any] | None]:
+def read_stored(
+    store: ResultStore, tasks: list[Task], envs: tuple[str, ...], seeds: list[int], quick: bool
+) -> list[dict[str, Any] | None]:
     """Each task's stored result, after settling the results that changed meaning
     (:func:`rehome`, :func:`old_peers_aside`); a result stored before :data:`LATE` gets its
     second-half means from its run folder, where kept."""
@@ -528,7 +617,7 @@ def done_share(out: Path, task: Task, quick: bool) -> float:
     """The share of its steps that ``task``'s run folder has evaluated, where a cut left one (the
     study checkpoints at every evaluation, so it resumes from there); 0 for a peer, or no
     folder."""
-    from helmsman.metrics import read_metrics
+    from helmsman.training.metrics import read_metrics
 
     if task.peer:
         return 0.0
@@ -542,8 +631,12 @@ def done_share(out: Path, task: Task, quick: bool) -> float:
 def estimate_keys(t: Task) -> tuple[tuple, ...]:
     """What :func:`estimates` goes by for ``t``, the most alike first."""
     steps = settings(t.algo, t.env, False)["steps"]
-    own = ((t.env, t.label), (t.env, t.algo, t.peer), (t.label, t.peer, steps),
-           (t.algo, t.peer, steps))
+    own = (
+        (t.env, t.label),
+        (t.env, t.algo, t.peer),
+        (t.label, t.peer, steps),
+        (t.algo, t.peer, steps),
+    )
     return own + ((t.env, t.algo, False), (t.algo, False, steps)) if t.peer else own
 
 
@@ -557,16 +650,19 @@ def estimates(store: ResultStore, tasks: list[Task], results: list) -> list[floa
     another's at the same budget). None where nothing stored is alike. Times measured under another
     load, or on another CPU, differ."""
     times: dict[tuple, list[float]] = {}
-    others = plan(tuple(e for e in ENVS if e not in {t.env for t in tasks}),
-                  sorted({t.seed for t in tasks}))
+    others = plan(
+        tuple(e for e in ENVS if e not in {t.env for t in tasks}), sorted({t.seed for t in tasks})
+    )
     pairs = [*zip(tasks, results, strict=True), *((o, stored(store, o, False)) for o in others)]
     for t, r in pairs:
         seconds = run_seconds(store.out, t, r)
         if seconds is not None and seconds > 0:
             for key in estimate_keys(t)[:4]:
                 times.setdefault(key, []).append(seconds)
-    return [next((float(np.median(times[k])) for k in estimate_keys(t) if k in times), None)
-            for t in tasks]
+    return [
+        next((float(np.median(times[k])) for k in estimate_keys(t) if k in times), None)
+        for t in tasks
+    ]
 
 
 def pace(guesses: list[float | None], took: dict[int, float]) -> float:
@@ -579,8 +675,13 @@ def pace(guesses: list[float | None], took: dict[int, float]) -> float:
     return float(np.median(ratios)) if ratios else 1.0
 
 
-def time_left_line(store: ResultStore, tasks: list[Task], results: list, jobs: int,
-                   pending: list[int] | None = None) -> str:
+def time_left_line(
+    store: ResultStore,
+    tasks: list[Task],
+    results: list,
+    jobs: int,
+    pending: list[int] | None = None,
+) -> str:
     """An estimate of the training still to run (``pending``: the indices of ``tasks`` to train,
     by default those without a result) at ``jobs`` trainings at a time, from :func:`estimates`
     (hence "about")."""
@@ -591,9 +692,11 @@ def time_left_line(store: ResultStore, tasks: list[Task], results: list, jobs: i
     text = f"Training left: {len(pending)} training{'s' * (len(pending) != 1)}"
     if known:
         some = f", for {len(known)} of them" if unknown else ""
-        text += (f", about {sum(known) / jobs / 3600:.1f} h at {jobs} job{'s' * (jobs != 1)} "
-                 "(from the times of the stored runs of the same env and recipe, else algorithm, "
-                 f"else of another env at the same budget{some})")
+        text += (
+            f", about {sum(known) / jobs / 3600:.1f} h at {jobs} job{'s' * (jobs != 1)} "
+            "(from the times of the stored runs of the same env and recipe, else algorithm, "
+            f"else of another env at the same budget{some})"
+        )
     if unknown:
         text += f"; {unknown} with no stored run of their algorithm at their budget to go by"
     return text + "."
@@ -628,14 +731,25 @@ class Queue:
     """The trainings of one call of :func:`run` still to start, taken in order where they fit
     before the deadline (``--hours``), their results stored as they come back."""
 
-    def __init__(self, store: ResultStore, tasks: list[Task], results: list, quick: bool,
-                 deadline: float | None) -> None:
+    def __init__(
+        self,
+        store: ResultStore,
+        tasks: list[Task],
+        results: list,
+        quick: bool,
+        deadline: float | None,
+    ) -> None:
         self.store, self.tasks, self.results, self.quick = store, tasks, results, quick
         self.deadline = deadline
         # new results first; plain runs trained again only for a filter row's checkpoint go last
-        self.pending = sorted((i for i, r in enumerate(results)
-                               if r is None or awaits_checkpoint(store, tasks[i], quick)),
-                              key=lambda i: results[i] is not None)
+        self.pending = sorted(
+            (
+                i
+                for i, r in enumerate(results)
+                if r is None or awaits_checkpoint(store, tasks[i], quick)
+            ),
+            key=lambda i: results[i] is not None,
+        )
         self.guesses: list[float | None] = []
         self.took: dict[int, float] = {}  # the seconds of the trainings this call ran from step 0
         self.fresh: set[int] = set()  # the trainings this call started from step 0
@@ -676,11 +790,16 @@ class Queue:
                 self.took[i] = float(new["seconds"])
                 if self.deadline is not None and (now := pace(self.guesses, self.took)) != was:
                     n = len(self.took)
-                    log(f"{NAME}: this machine trains in {now:.2f}x the stored runs' times (the "
+                    log(
+                        f"{NAME}: this machine trains in {now:.2f}x the stored runs' times (the "
                         f"median over the {n} training{'s' * (n != 1)} this call ran); "
-                        "--hours scales the estimates by that")
-        why = ("skipped: Stable-Baselines3 is not installed" if t.peer
-               else "stopped at the deadline, to resume")
+                        "--hours scales the estimates by that"
+                    )
+        why = (
+            "skipped: Stable-Baselines3 is not installed"
+            if t.peer
+            else "stopped at the deadline, to resume"
+        )
         log(f"{NAME}: {t.label} on {t.env}, seed {t.seed} " + ("done" if new is not None else why))
 
     def train(self, jobs: int) -> None:
@@ -697,8 +816,12 @@ class Queue:
             import multiprocessing
             from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
-            with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"),
-                                     initializer=follow_parent, initargs=(os.getpid(),)) as pool:
+            with ProcessPoolExecutor(
+                jobs,
+                mp_context=multiprocessing.get_context("spawn"),
+                initializer=follow_parent,
+                initargs=(os.getpid(),),
+            ) as pool:
                 running: dict = {}
                 while True:
                     while len(running) < jobs and (i := self.take()) is not None:
@@ -710,13 +833,22 @@ class Queue:
                         self.record(running.pop(future), future.result())
         if self.pending:
             n = len(self.pending)
-            log(f"{NAME}: --hours left {n} training{'s' * (n != 1)} unstarted (the same command "
-                "trains them)")
+            log(
+                f"{NAME}: --hours left {n} training{'s' * (n != 1)} unstarted (the same command "
+                "trains them)"
+            )
 
 
 # -- the study ------------------------------------------------------------------------------------
-def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (), jobs: int = 1,
-        report_only: bool = False, hours: float | None = None) -> str:
+def run(
+    out: Path,
+    quick: bool = False,
+    seed: int = 0,
+    envs: tuple[str, ...] = (),
+    jobs: int = 1,
+    report_only: bool = False,
+    hours: float | None = None,
+) -> str:
     """Train every variant on every env and seed (``jobs`` trainings at a time, one torch thread
     each), store each result in ``out/results.json``, write ``out/report.md`` from it, return the
     main table. With ``report_only``, train nothing: the report of the results stored so far (a
@@ -733,30 +865,51 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
     seeds = [seed] if quick else [seed + i for i in range(SEEDS)]
     store = ResultStore(out)
     if store.migrated:
-        log(f"{NAME}: moved {len(store.migrated)} result files of {out / 'results'} into "
-            f"{store.path}")
+        log(
+            f"{NAME}: moved {len(store.migrated)} result files of {out / 'results'} into "
+            f"{store.path}"
+        )
     tasks = plan(envs, seeds)
     results = read_stored(store, tasks, envs, seeds, quick)
     if not report_only:
         Queue(store, tasks, results, quick, deadline).train(max(jobs, 1))
     finals = collect_finals(store, tasks, results, envs, seeds, quick)
-    table = "\n\n".join([results_table(finals, envs), versions_line(finals, envs),
-                         progress_line(tasks, results, envs)])
+    table = "\n\n".join(
+        [
+            results_table(finals, envs),
+            versions_line(finals, envs),
+            progress_line(tasks, results, envs),
+        ]
+    )
     # what this machine can still train: a peer without SB3 here is named by progress_line instead
-    pending = [i for i, r in enumerate(results)
-               if r is None and (not tasks[i].peer or sb3_installed())]
+    pending = [
+        i for i, r in enumerate(results) if r is None and (not tasks[i].peer or sb3_installed())
+    ]
     if pending:
         table += " " + time_left_line(store, tasks, results, max(jobs, 1), pending)
     sections = report_sections(table, finals, caps_grid(tasks, results), envs, seeds, out)
     command = command_line(NAME, out, quick, seed) + "".join(
-        f" --envs {e}" for e in envs if envs != ENVS)
-    write_report(out, "Study: smooth control", sections, measured=__doc__ or "", command=command,
-                 seconds=time.perf_counter() - t0)
+        f" --envs {e}" for e in envs if envs != ENVS
+    )
+    write_report(
+        out,
+        "Study: smooth control",
+        sections,
+        measured=__doc__ or "",
+        command=command,
+        seconds=time.perf_counter() - t0,
+    )
     return table
 
 
-def collect_finals(store: ResultStore, tasks: list[Task], results: list, envs: tuple[str, ...],
-                   seeds: list[int], quick: bool) -> Finals:
+def collect_finals(
+    store: ResultStore,
+    tasks: list[Task],
+    results: list,
+    envs: tuple[str, ...],
+    seeds: list[int],
+    quick: bool,
+) -> Finals:
     """The results of every row of the main table by env and seed: the trainings' and the
     filter rows', which are evaluated here (and stored) where their plain run has its final
     checkpoint and no filter result is stored yet."""
@@ -775,14 +928,16 @@ def collect_finals(store: ResultStore, tasks: list[Task], results: list, envs: t
     return finals
 
 
-def filter_result(store: ResultStore, task: Task, plain: str, variant: Variant,
-                  quick: bool) -> dict[str, Any] | None:
+def filter_result(
+    store: ResultStore, task: Task, plain: str, variant: Variant, quick: bool
+) -> dict[str, Any] | None:
     """The stored result of the filter row ``task``, evaluated now from the final checkpoint of
     its ``plain`` run where none is stored; None where neither is there."""
     steps = settings(variant.algo, task.env, quick)["steps"]
     if task.name not in store and final_checkpoint(store.out, plain, steps):
-        metrics = evaluate_filtered(store.out / "runs" / plain, variant.deploy_filter,
-                                    1 if quick else 10, task.seed)
+        metrics = evaluate_filtered(
+            store.out / "runs" / plain, variant.deploy_filter, 1 if quick else 10, task.seed
+        )
         store.put(task.name, dict(metrics, code=code_version(), cpu=cpu_model()))
     return store.get(task.name)
 
@@ -796,28 +951,41 @@ def caps_grid(tasks: list[Task], results: list) -> dict[tuple[str, str, float], 
     return grid
 
 
-def report_sections(table: str, finals: Finals, grid: dict, envs: tuple[str, ...],
-                    seeds: list[int], out: Path) -> list[tuple[str, str]]:
+def report_sections(
+    table: str, finals: Finals, grid: dict, envs: tuple[str, ...], seeds: list[int], out: Path
+) -> list[tuple[str, str]]:
     """The report's sections: the main table and its scatter plot, then the CAPS grid's table."""
     scatter = plot_tradeoff(finals, envs, out / "return-vs-jerk.png")
     sections = [
-        ("Return against smoothness", f"Seeds {seeds}; final deterministic evaluation, mean +- std "
-         "over seeds. 'vs plain' is the change of the seed-mean return against the same "
-         "algorithm's plain recipe on the same seeds (a row with fewer seeds is compared with "
-         "plain's runs of those seeds), as a share of the plain return's magnitude, +- the "
-         "standard error of that difference of seed means; 'smoother at <= 5% loss' needs a lower "
-         "mean jerk and a return no more than 5% below plain, on those seeds. The last three "
-         "columns do the same with each run's mean over the evaluations of its second half of "
-         "training (where a run folder kept them): a policy can flip between bang-bang and smooth "
-         f"from one evaluation to the next.\n\n{table}\n\n{image(scatter, 'return against jerk')}"),
+        (
+            "Return against smoothness",
+            f"Seeds {seeds}; final deterministic evaluation, mean +- std "
+            "over seeds. 'vs plain' is the change of the seed-mean return against the same "
+            "algorithm's plain recipe on the same seeds (a row with fewer seeds is compared with "
+            "plain's runs of those seeds), as a share of the plain return's magnitude, +- the "
+            "standard error of that difference of seed means; 'smoother at <= 5% loss' needs a "
+            "lower "
+            "mean jerk and a return no more than 5% below plain, on those seeds. The last three "
+            "columns do the same with each run's mean over the evaluations of its second half of "
+            "training (where a run folder kept them): a policy can flip between bang-bang and "
+            "smooth "
+            "from one evaluation to the "
+            f"next.\n\n{table}\n\n{image(scatter, 'return against jerk')}",
+        ),
     ]
     if grid:
-        sections.append(("CAPS weights", "lambda_T = lambda_S = w relative to E||dQ/da|| "
-                         f"(helmsman.caps), sigma {DEFAULT_SIGMA:g}; w = 0 is the plain recipe and "
-                         "the algorithm's `--caps` default is the table's '+ CAPS' row. 'best' is "
-                         "the weight with the lowest second-half jerk among those whose "
-                         "second-half return is within 5% of plain's on the same seeds (every seed "
-                         "with its second-half means).\n\n" + caps_grid_table(finals, grid)))
+        sections.append(
+            (
+                "CAPS weights",
+                "lambda_T = lambda_S = w relative to E||dQ/da|| "
+                f"(helmsman.training.caps), sigma {DEFAULT_SIGMA:g}; w = 0 is the plain "
+                "recipe and "
+                "the algorithm's `--caps` default is the table's '+ CAPS' row. 'best' is "
+                "the weight with the lowest second-half jerk among those whose "
+                "second-half return is within 5% of plain's on the same seeds (every seed "
+                "with its second-half means).\n\n" + caps_grid_table(finals, grid),
+            )
+        )
     return sections
 
 
@@ -844,21 +1012,28 @@ class Comparison(NamedTuple):
     """Standard error of ``change`` (the two seed means' difference, Welch), None below 2 seeds."""
 
 
-def against_plain(runs: dict[int, dict], plain: dict[int, dict], ret_key: str,
-                  jerk_key: str) -> Comparison | None:
+def against_plain(
+    runs: dict[int, dict], plain: dict[int, dict], ret_key: str, jerk_key: str
+) -> Comparison | None:
     """``runs`` (by seed) against ``plain``'s runs of the same seeds on ``ret_key`` and
     ``jerk_key``; None where no seed is compared."""
     keys = (ret_key, jerk_key)
-    seeds = sorted(s for s in set(runs) & set(plain)
-                   if None not in [r[s].get(k) for r in (runs, plain) for k in keys])
+    seeds = sorted(
+        s
+        for s in set(runs) & set(plain)
+        if None not in [r[s].get(k) for r in (runs, plain) for k in keys]
+    )
     if not seeds:
         return None
     rets, base_rets = (np.array([r[s][ret_key] for s in seeds]) for r in (runs, plain))
     ret, base_ret = float(rets.mean()), float(base_rets.mean())
     jerk, base_jerk = (float(np.mean([r[s][jerk_key] for s in seeds])) for r in (runs, plain))
     band, scale = within_band(ret, base_ret), 100 / max(abs(base_ret), 1e-9)
-    se = None if len(seeds) < 2 else scale * float(
-        np.sqrt((rets.var(ddof=1) + base_rets.var(ddof=1)) / len(seeds)))
+    se = (
+        None
+        if len(seeds) < 2
+        else scale * float(np.sqrt((rets.var(ddof=1) + base_rets.var(ddof=1)) / len(seeds)))
+    )
     smoother = jerk < base_jerk and band
     return Comparison(scale * (ret - base_ret), jerk, smoother, band, len(seeds), se)
 
@@ -898,15 +1073,38 @@ def results_table(finals: Finals, envs: tuple[str, ...]) -> str:
             algo = label.split(" ")[1] if label.startswith("SB3") else label.split(" ")[0]
             plain, runs = finals.get((env_id, algo.upper()), {}), list(by_seed.values())
             cells = [("", "")] * 2 if label == algo.upper() else change_cells(by_seed, plain)
-            rows.append([env_id, label, len(runs), mean_std([r["eval/return"] for r in runs]),
-                         cells[0][0], *(mean_std([r[k] for r in runs]) for k in METRICS[1:]),
-                         cells[0][1], *(mean_std([r.get(k) for r in runs]) for k in LATE),
-                         cells[1][0], cells[1][1]])
-    return markdown_table(["env", "policy", "seeds", "final eval return", "vs plain",
-                           "mean |a_t - a_t-1|", "sign-flip rate", "power above Nyquist/4",
-                           "smoother at <= 5% loss", "return, 2nd-half evals",
-                           "jerk, 2nd-half evals", "vs plain, 2nd half", "smoother, 2nd half"],
-                          rows)
+            rows.append(
+                [
+                    env_id,
+                    label,
+                    len(runs),
+                    mean_std([r["eval/return"] for r in runs]),
+                    cells[0][0],
+                    *(mean_std([r[k] for r in runs]) for k in METRICS[1:]),
+                    cells[0][1],
+                    *(mean_std([r.get(k) for r in runs]) for k in LATE),
+                    cells[1][0],
+                    cells[1][1],
+                ]
+            )
+    return markdown_table(
+        [
+            "env",
+            "policy",
+            "seeds",
+            "final eval return",
+            "vs plain",
+            "mean |a_t - a_t-1|",
+            "sign-flip rate",
+            "power above Nyquist/4",
+            "smoother at <= 5% loss",
+            "return, 2nd-half evals",
+            "jerk, 2nd-half evals",
+            "vs plain, 2nd half",
+            "smoother, 2nd half",
+        ],
+        rows,
+    )
 
 
 def caps_grid_table(finals: Finals, grid: dict) -> str:
@@ -916,9 +1114,23 @@ def caps_grid_table(finals: Finals, grid: dict) -> str:
     rows = []
     for env_id, algo in dict.fromkeys((e, a) for e, a, _ in grid):
         rows += caps_grid_rows(finals, grid, env_id, algo)
-    return markdown_table(["env", "algo", "w", "seeds", "final eval return", "vs plain",
-                           "mean |a_t - a_t-1|", "return, 2nd-half evals", "vs plain, 2nd half",
-                           "jerk, 2nd-half evals", "power above Nyquist/4", ""], rows)
+    return markdown_table(
+        [
+            "env",
+            "algo",
+            "w",
+            "seeds",
+            "final eval return",
+            "vs plain",
+            "mean |a_t - a_t-1|",
+            "return, 2nd-half evals",
+            "vs plain, 2nd half",
+            "jerk, 2nd-half evals",
+            "power above Nyquist/4",
+            "",
+        ],
+        rows,
+    )
 
 
 def caps_grid_rows(finals: Finals, grid: dict, env_id: str, algo: str) -> list[list]:
@@ -930,13 +1142,17 @@ def caps_grid_rows(finals: Finals, grid: dict, env_id: str, algo: str) -> list[l
     runs.update({w: r for (e, a, w), r in grid.items() if (e, a) == (env_id, algo)})
     runs = {w: rs for w, rs in runs.items() if rs}
     plain = runs.get(0.0, {})
-    final = {w: against_plain(rs, plain, "eval/return", "eval/action_jerk")
-             for w, rs in runs.items()}
+    final = {
+        w: against_plain(rs, plain, "eval/return", "eval/action_jerk") for w, rs in runs.items()
+    }
     late = {w: against_plain(rs, plain, *LATE) for w, rs in runs.items()}
     # the second half: TD3's final evaluation samples its bang-bang flips like a coin (see LATE);
     # plain qualifies
-    ok = {w: c.jerk for w, c in late.items()
-          if c is not None and c.in_band and c.seeds == len(runs[w])}
+    ok = {
+        w: c.jerk
+        for w, c in late.items()
+        if c is not None and c.in_band and c.seeds == len(runs[w])
+    }
     best = min(ok, key=ok.get) if ok else None
 
     def change(c: Comparison | None, w: float) -> str:
@@ -945,12 +1161,22 @@ def caps_grid_rows(finals: Finals, grid: dict, env_id: str, algo: str) -> list[l
     rows = []
     for w in sorted(runs):
         rs = list(runs[w].values())
-        rows.append([env_id, name, f"{w:g}", len(rs), mean_std([r["eval/return"] for r in rs]),
-                     change(final[w], w), mean_std([r["eval/action_jerk"] for r in rs]),
-                     mean_std([r.get("late/return") for r in rs]), change(late[w], w),
-                     mean_std([r.get("late/action_jerk") for r in rs]),
-                     mean_std([r["eval/high_freq_power"] for r in rs]),
-                     "best" if w == best else ""])
+        rows.append(
+            [
+                env_id,
+                name,
+                f"{w:g}",
+                len(rs),
+                mean_std([r["eval/return"] for r in rs]),
+                change(final[w], w),
+                mean_std([r["eval/action_jerk"] for r in rs]),
+                mean_std([r.get("late/return") for r in rs]),
+                change(late[w], w),
+                mean_std([r.get("late/action_jerk") for r in rs]),
+                mean_std([r["eval/high_freq_power"] for r in rs]),
+                "best" if w == best else "",
+            ]
+        )
     return rows
 
 
@@ -960,12 +1186,18 @@ def versions_line(finals: Finals, envs: tuple[str, ...]) -> str:
     from collections import Counter
 
     lines = []
-    for key, title in (("code", "Code of the results (commit, results)"),
-                       ("cpu", "CPUs of the results")):
+    for key, title in (
+        ("code", "Code of the results (commit, results)"),
+        ("cpu", "CPUs of the results"),
+    ):
         parts = []
         for env_id in envs:
-            counts = Counter(r.get(key, "unrecorded") for (env, _), by_seed in finals.items()
-                             if env == env_id for r in by_seed.values())
+            counts = Counter(
+                r.get(key, "unrecorded")
+                for (env, _), by_seed in finals.items()
+                if env == env_id
+                for r in by_seed.values()
+            )
             if counts:
                 listed = ", ".join(f"{v} ({n})" for v, n in sorted(counts.items()))
                 parts.append(f"{env_id}: {listed}")
@@ -989,9 +1221,11 @@ def progress_line(tasks: list[Task], results: list, envs: tuple[str, ...]) -> st
     line = "Trainings stored: " + "; ".join(parts) + "."
     missing = sum(t.peer and r is None for t, r in zip(tasks, results, strict=True))
     if missing and not sb3_installed():
-        line += (f" The {missing} SB3 peer training{'s' * (missing != 1)} need "
-                 'Stable-Baselines3, which is not installed: pip install -e ".[bench]" and run the '
-                 "same command again.")
+        line += (
+            f" The {missing} SB3 peer training{'s' * (missing != 1)} need "
+            'Stable-Baselines3, which is not installed: pip install -e ".[bench]" and run the '
+            "same command again."
+        )
     return line
 
 
@@ -1007,7 +1241,10 @@ def plot_tradeoff(finals: Finals, envs: tuple[str, ...], path: Path) -> Path:
                 ax.annotate(label, (jerk, ret), fontsize=6)
         # jerk spans decades (a filtered or CAPS policy against a bang-bang one): a log axis
         ax.set_xscale("log")
-        ax.set(title=env_id, xlabel="mean |a_t - a_t-1| ([-1, 1] scale, log)",
-               ylabel="final eval return")
+        ax.set(
+            title=env_id,
+            xlabel="mean |a_t - a_t-1| ([-1, 1] scale, log)",
+            ylabel="final eval return",
+        )
         ax.grid(True, alpha=0.3)
     return save_figure(fig, path)

@@ -216,7 +216,7 @@ def find_runs(paths: Sequence[str | os.PathLike]) -> list[Path]:
 def load_run(path: Path, metric: str, x: Literal["steps", "wall_time"]) -> RunData | None:
     """The run's ``metric`` rows from ``metrics.csv`` (None when it logged none); a
     :class:`HelmsmanError` naming the file when a row is malformed."""
-    from helmsman.runs import RunDir, read_config
+    from helmsman.training.runs import RunDir, read_config
 
     algo, config = read_config(path)
     file = RunDir(path).metrics

@@ -32,11 +32,11 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import tyro
 
-from helmsman.config import read_config_file
 from helmsman.errors import HelmsmanError
+from helmsman.training.config import read_config_file
 
 if TYPE_CHECKING:
-    from helmsman.registry import AlgorithmSpec
+    from helmsman.training.registry import AlgorithmSpec
 
 USAGE = """usage: helmsman COMMAND ...
 
@@ -126,7 +126,7 @@ def _train_flags(spec: AlgorithmSpec, defaults: Any, preset: str) -> tuple[type,
     """The flags of ``helmsman train ALGO`` (a dataclass for tyro, and its default) in three
     ``--help`` sections by the class that declares each field: run (:class:`RunFields`), logging
     (the rest of :class:`RunSettings`) and the algorithm's own (its config's other fields)."""
-    from helmsman.config import RunFields, RunSettings
+    from helmsman.training.config import RunFields, RunSettings
 
     run_fields = {f.name for f in fields(RunFields)}
     shared = {f.name for f in fields(RunSettings)}
@@ -240,7 +240,7 @@ OWN = "(default: the run's own)"
 
 def _resume(argv: list[str]) -> int:
     from helmsman.algos import ALGORITHMS
-    from helmsman.runs import read_config
+    from helmsman.training.runs import read_config
 
     @_joined_docs
     @dataclass(frozen=True)
@@ -317,7 +317,7 @@ def _evaluate(argv: list[str]) -> int:
 
     args = tyro.cli(EvaluateArgs, args=argv, prog="helmsman evaluate")
     run = load(args.run_dir, args.checkpoint)
-    from helmsman.filters import with_filter
+    from helmsman.core.filters import with_filter
 
     run.env = with_filter(run.env, args.action_filter)
     result = run.evaluate(args.episodes, args.seed, deterministic=not args.stochastic)
@@ -340,7 +340,7 @@ def _evaluate(argv: list[str]) -> int:
 
 
 def _demo(argv: list[str]) -> int:
-    from helmsman.demo import run_demo
+    from helmsman.tools.demo import run_demo
 
     if argv:
         raise HelmsmanError(f"'helmsman demo' takes no arguments, got {' '.join(argv)!r}.")
@@ -366,7 +366,7 @@ class ExportArgs:
 
 
 def _export(argv: list[str]) -> int:
-    from helmsman.export import describe, export_policy
+    from helmsman.tools.export import describe, export_policy
 
     args = tyro.cli(ExportArgs, args=argv, prog="helmsman export")
     result = export_policy(args.run_dir, args.format, args.out, args.checkpoint,
@@ -401,7 +401,7 @@ class EnjoyArgs:
 
 
 def _enjoy(argv: list[str]) -> int:
-    from helmsman.enjoy import describe, enjoy
+    from helmsman.tools.enjoy import describe, enjoy
 
     args = tyro.cli(EnjoyArgs, args=argv, prog="helmsman enjoy")
     result = enjoy(args.run_dir, args.episodes, args.video, args.seed, args.checkpoint, args.fps,
@@ -445,8 +445,8 @@ class SweepArgs:
 
 
 def _sweep(argv: list[str]) -> int:
-    from helmsman.parsing import parse_assignment, split_values
-    from helmsman.sweep import SweepSettings, sweep
+    from helmsman.tools.parsing import parse_assignment, split_values
+    from helmsman.tools.sweep import SweepSettings, sweep
 
     args = tyro.cli(SweepArgs, args=argv, prog="helmsman sweep")
     grid: dict[str, list[str]] = {}
@@ -525,8 +525,8 @@ class TuneArgs:
 
 
 def _tune(argv: list[str]) -> int:
-    from helmsman.parsing import parse_assignment
-    from helmsman.tune import DEFAULT_SPACES, TuneSettings, tune
+    from helmsman.tools.parsing import parse_assignment
+    from helmsman.tools.tune import DEFAULT_SPACES, TuneSettings, tune
 
     description = ("Tune an algorithm's settings with Ray Tune: Optuna's TPE proposes each "
                    "trial, ASHA stops weak ones early; every trial is a run folder "
@@ -580,7 +580,7 @@ class ReportArgs:
 
 
 def _report(argv: list[str]) -> int:
-    from helmsman.report import report
+    from helmsman.tools.report import report
 
     args = tyro.cli(ReportArgs, args=argv, prog="helmsman report")
     result = report(args.paths, args.out, args.x, args.metric)

@@ -129,13 +129,13 @@ class RunSettings(RunFields):
 
 
 def _valid_track(text: str) -> bool:
-    from helmsman.trackers import TRACKERS, tracker_names
+    from helmsman.training.trackers import TRACKERS, tracker_names
 
     return all(name in TRACKERS for name in tracker_names(text))
 
 
 def _valid_filter(text: str) -> bool:
-    from helmsman.filters import parse_filter
+    from helmsman.core.filters import parse_filter
 
     try:
         parse_filter(text)
@@ -225,7 +225,7 @@ def default_preset(env_id: str, presets: Mapping[str, Any]) -> str | None:
         return own
     import gymnasium as gym
 
-    from helmsman.envs import register_known_providers
+    from helmsman.training.envs import register_known_providers
 
     if env_id.split(":")[-1] not in gym.registry:
         register_known_providers()

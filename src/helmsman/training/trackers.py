@@ -1,14 +1,14 @@
 """Experiment trackers: a run's metrics also in Weights & Biases or MLflow (``--track``).
 
-A tracker is a :class:`~helmsman.lifecycle.Callback` that gets every row exactly as ``metrics.csv``
-does, at its env step; :class:`~helmsman.lifecycle.Session` starts it with the run's full config
-and closes it when the session ends, finished, interrupted or failed. Neither needs an account or
-a server: W&B runs offline into ``RUN/wandb`` (``wandb sync`` uploads it later) when
-``WANDB_MODE`` is unset and no API key is found, and MLflow writes a file store in ``RUN/mlruns``
-unless ``MLFLOW_TRACKING_URI`` is set. The tracker runs' ids are kept in ``RUN/trackers.json``, so
-``--resume`` goes on logging into the same W&B and MLflow runs. Steps that a resume repeats (those
-after the last checkpoint of a run that crashed) are logged to the trackers again, beside the
-first ones; ``metrics.csv`` keeps only the repeat.
+A tracker is a :class:`~helmsman.training.lifecycle.Callback` that gets every row exactly as
+``metrics.csv`` does, at its env step; :class:`~helmsman.training.lifecycle.Session` starts it with
+the run's full config and closes it when the session ends, finished, interrupted or failed. Neither
+needs an account or a server: W&B runs offline into ``RUN/wandb`` (``wandb sync`` uploads it later)
+when ``WANDB_MODE`` is unset and no API key is found, and MLflow writes a file store in
+``RUN/mlruns`` unless ``MLFLOW_TRACKING_URI`` is set. The tracker runs' ids are kept in
+``RUN/trackers.json``, so ``--resume`` goes on logging into the same W&B and MLflow runs. Steps that
+a resume repeats (those after the last checkpoint of a run that crashed) are logged to the trackers
+again, beside the first ones; ``metrics.csv`` keeps only the repeat.
 """
 
 from __future__ import annotations
@@ -22,9 +22,9 @@ import time
 from typing import Any, ClassVar, Literal
 from urllib.parse import urlsplit
 
-from helmsman.checkpoints import atomic_write
 from helmsman.errors import HelmsmanError
-from helmsman.runs import RunDir
+from helmsman.training.checkpoints import atomic_write
+from helmsman.training.runs import RunDir
 
 TRACKERS = ("wandb", "mlflow")
 """The names ``track`` accepts."""
@@ -83,8 +83,11 @@ class Tracker:
             call(*args)
         except Exception as exc:  # the tracker's own errors (network, server): never the run's end
             self._active = False
-            print(f"warning: {what} to {self.title} failed ({exc}); training goes on without it "
-                  "(metrics.csv has every row).", file=sys.stderr)
+            print(
+                f"warning: {what} to {self.title} failed ({exc}); training goes on without it "
+                "(metrics.csv has every row).",
+                file=sys.stderr,
+            )
 
 
 def _require(module: str, extra: str, title: str) -> Any:
@@ -92,7 +95,7 @@ def _require(module: str, extra: str, title: str) -> Any:
         return importlib.import_module(module)
     except ImportError:
         raise HelmsmanError(
-            f"--track {extra} needs {title}: install it with pip install -e \".[{extra}]\"."
+            f'--track {extra} needs {title}: install it with pip install -e ".[{extra}]".'
         ) from None
 
 
@@ -143,10 +146,15 @@ class WandbTracker(Tracker):
         offline = "WANDB_MODE" not in os.environ and not _wandb_key()  # else WANDB_MODE decides
         try:
             self.run = self.wandb.init(
-                project=project, name=run.path.name, id=run_id, resume="allow" if run_id else None,
-                dir=str(run.path.resolve()), mode="offline" if offline else None,
+                project=project,
+                name=run.path.name,
+                id=run_id,
+                resume="allow" if run_id else None,
+                dir=str(run.path.resolve()),
+                mode="offline" if offline else None,
                 # allow_val_change: a resume may extend the steps
-                config={"algo": algo, **config}, allow_val_change=True,
+                config={"algo": algo, **config},
+                allow_val_change=True,
             )
         except Exception as exc:
             raise HelmsmanError(
@@ -160,8 +168,11 @@ class WandbTracker(Tracker):
         _store(run, self.name, {"id": self.run.id, "project": project})
         self._active = True
         if offline:
-            print(f"note: W&B logs offline into {run.path / 'wandb'} (no API key found); upload "
-                  f"it with 'wandb sync {run.path / 'wandb'}/offline-run-*'.", file=sys.stderr)
+            print(
+                f"note: W&B logs offline into {run.path / 'wandb'} (no API key found); upload "
+                f"it with 'wandb sync {run.path / 'wandb'}/offline-run-*'.",
+                file=sys.stderr,
+            )
 
     def log(self, step: int, metrics: dict[str, float]) -> None:
         self.run.log({**metrics, "env_step": step})
@@ -180,8 +191,11 @@ class MlflowTracker(Tracker):
     finished run."""
 
     name, title = "mlflow", "MLflow"
-    STATUS: ClassVar[dict[str, str]] = {"finished": "FINISHED", "interrupted": "KILLED",
-                                        "failed": "FAILED"}
+    STATUS: ClassVar[dict[str, str]] = {
+        "finished": "FINISHED",
+        "interrupted": "KILLED",
+        "failed": "FAILED",
+    }
 
     def __init__(self) -> None:
         _require("mlflow", "mlflow", "MLflow (mlflow or mlflow-skinny)")
@@ -212,8 +226,10 @@ class MlflowTracker(Tracker):
         except HelmsmanError:
             raise
         except Exception as exc:
-            raise HelmsmanError(f"could not start the MLflow run ({exc}); check "
-                                "MLFLOW_TRACKING_URI, or train without --track mlflow.") from None
+            raise HelmsmanError(
+                f"could not start the MLflow run ({exc}); check "
+                "MLFLOW_TRACKING_URI, or train without --track mlflow."
+            ) from None
         _store(run, self.name, {"run_id": self.run_id, "tracking_uri": uri})
         self._active = True
 
@@ -221,10 +237,13 @@ class MlflowTracker(Tracker):
         """Every config field not logged yet as a param (MLflow params cannot change), and the
         whole config as an artifact."""
         done = self.client.get_run(self.run_id).data.params
-        params = [self.param(k, self._param(v)) for k, v in {"algo": algo, **config}.items()
-                  if k not in done]
+        params = [
+            self.param(k, self._param(v))
+            for k, v in {"algo": algo, **config}.items()
+            if k not in done
+        ]
         for i in range(0, len(params), 100):  # MLflow's limit per batch
-            self.client.log_batch(self.run_id, params=params[i:i + 100])
+            self.client.log_batch(self.run_id, params=params[i : i + 100])
         # not config.json: 'helmsman report DIR' takes a folder holding one for a run folder
         self.client.log_dict(self.run_id, {"algo": algo, "config": config}, "helmsman_config.json")
 

@@ -35,12 +35,12 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Literal
 
-from helmsman.config import _describe as describe_type
 from helmsman.errors import HelmsmanError
-from helmsman.parsing import coerce, parse_assignment, parse_value, split_values
-from helmsman.report import format_value, markdown_table
-from helmsman.sweep import RESERVED, Space, check_env, run_trial, start_ray
-from helmsman.threads import free_cores
+from helmsman.tools.parsing import coerce, parse_assignment, parse_value, split_values
+from helmsman.tools.report import format_value, markdown_table
+from helmsman.tools.sweep import RESERVED, Space, check_env, run_trial, start_ray
+from helmsman.training.config import _describe as describe_type
+from helmsman.training.threads import free_cores
 
 # The recorder is a Ray Tune callback; without Ray, tune() says what to install before using it.
 try:
@@ -51,15 +51,28 @@ except ImportError:  # pragma: no cover - exercised only without the extra
 TUNE_FILE, BEST_FILE, RAY_DIR = "tune.json", "best.toml", "ray"
 INSTALL = 'helmsman tune needs Ray Tune and Optuna; install them with pip install -e ".[tune]".'
 TUNE_RESERVED = {
-    **RESERVED, "seed": "use --seed",
+    **RESERVED,
+    "seed": "use --seed",
     "threads": "each trial runs one torch thread (--concurrent sets how many trials run at once)",
     "checkpoint_every": "trials checkpoint at every evaluation; set eval_every instead",
 }
 """Config fields a tune sets itself -> what to do instead."""
 ENDED = ("complete", "stopped", "failed")
 """The statuses of a trial that has ended."""
-SETTINGS = ("algo", "env", "preset", "steps", "seed", "num_trials", "metric", "mode", "space",
-            "set", "grace_period", "reduction_factor")
+SETTINGS = (
+    "algo",
+    "env",
+    "preset",
+    "steps",
+    "seed",
+    "num_trials",
+    "metric",
+    "mode",
+    "space",
+    "set",
+    "grace_period",
+    "reduction_factor",
+)
 """What makes two invocations the same tune (concurrency, the cluster and GPUs may change)."""
 
 
@@ -123,12 +136,15 @@ KINDS = "uniform:LOW:HIGH, loguniform:LOW:HIGH, int:LOW:HIGH, logint:LOW:HIGH or
 
 _LR = Uniform(1e-4, 3e-3, log=True)
 _OFF_POLICY: dict[str, Dimension] = {
-    "lr": _LR, "batch_size": Choice((64, 128, 256, 512)),
+    "lr": _LR,
+    "batch_size": Choice((64, 128, 256, 512)),
     "gamma": Choice((0.95, 0.98, 0.99, 0.995)),
-    "tau": Uniform(1e-3, 5e-2, log=True), "hidden": Choice(((64, 64), (256, 256), (400, 300))),
+    "tau": Uniform(1e-3, 5e-2, log=True),
+    "hidden": Choice(((64, 64), (256, 256), (400, 300))),
 }
 _ON_POLICY: dict[str, Dimension] = {
-    "n_steps": Choice((256, 512, 1024, 2048)), "gamma": Choice((0.95, 0.98, 0.99, 0.995, 0.999)),
+    "n_steps": Choice((256, 512, 1024, 2048)),
+    "gamma": Choice((0.95, 0.98, 0.99, 0.995, 0.999)),
     "gae_lambda": Choice((0.9, 0.95, 0.98, 0.99)),
 }
 DEFAULT_SPACES: dict[str, dict[str, Dimension]] = {
@@ -137,15 +153,24 @@ DEFAULT_SPACES: dict[str, dict[str, Dimension]] = {
     "ddpg": {**_OFF_POLICY, "exploration_noise": Uniform(0.05, 0.3)},
     # CrossQ has no target networks (no tau); its critics are wider than its actor.
     "crossq": {k: v for k, v in _OFF_POLICY.items() if k != "tau"}
-    | {"critic_hidden": Choice(((256, 256), (512, 512), (1024, 1024))),
-       "policy_delay": Choice((1, 3))},
-    "tqc": {**_OFF_POLICY, "critic_hidden": Choice(((256, 256), (512, 512), (512, 512, 512))),
-            "top_quantiles_to_drop_per_net": IntRange(0, 5)},
+    | {
+        "critic_hidden": Choice(((256, 256), (512, 512), (1024, 1024))),
+        "policy_delay": Choice((1, 3)),
+    },
+    "tqc": {
+        **_OFF_POLICY,
+        "critic_hidden": Choice(((256, 256), (512, 512), (512, 512, 512))),
+        "top_quantiles_to_drop_per_net": IntRange(0, 5),
+    },
     "dqn-grid": {**_OFF_POLICY, "exploration_fraction": Uniform(0.05, 0.5)},
-    "ppo": {"lr": Uniform(1e-5, 3e-3, log=True), **_ON_POLICY,
-            "batch_size": Choice((32, 64, 128, 256)),
-            "n_epochs": Choice((5, 10, 20)), "clip_coef": Choice((0.1, 0.2, 0.3)),
-            "ent_coef": Uniform(1e-8, 1e-2, log=True)},
+    "ppo": {
+        "lr": Uniform(1e-5, 3e-3, log=True),
+        **_ON_POLICY,
+        "batch_size": Choice((32, 64, 128, 256)),
+        "n_epochs": Choice((5, 10, 20)),
+        "clip_coef": Choice((0.1, 0.2, 0.3)),
+        "ent_coef": Uniform(1e-8, 1e-2, log=True),
+    },
     "trpo": {"critic_lr": _LR, **_ON_POLICY, "max_kl": Uniform(1e-3, 5e-2, log=True)},
     # REINFORCE bootstraps nothing: gae_lambda does not act on it.
     "reinforce": {"lr": _LR, **{k: v for k, v in _ON_POLICY.items() if k != "gae_lambda"}},
@@ -164,8 +189,10 @@ def parse_dimension(text: str, space: Space) -> tuple[str, Dimension]:
     ``(KEY, Dimension)``, checked against the setting's type; one clear sentence if it is wrong."""
     key, spec = parse_assignment(text, "--space")
     if key == "eval_every":
-        raise HelmsmanError("eval_every cannot be tuned (trials report at every evaluation); "
-                            "fix it with --set eval_every=N.")
+        raise HelmsmanError(
+            "eval_every cannot be tuned (trials report at every evaluation); "
+            "fix it with --set eval_every=N."
+        )
     names = space.resolve(key)
     tp = _scalar(space.types[names[0]])
     kind, _, rest = spec.partition(":")
@@ -187,10 +214,14 @@ def parse_dimension(text: str, space: Space) -> tuple[str, Dimension]:
         raise HelmsmanError(usage)
     integer = kind in ("int", "logint")
     if tp is not (int if integer else float):
-        fits = {int: "int:LOW:HIGH, logint:LOW:HIGH or choice:A,B,...",
-                float: "uniform:LOW:HIGH or loguniform:LOW:HIGH"}
-        raise HelmsmanError(f"--space {key} takes {describe_type(tp)}, which {kind} cannot draw; "
-                            f"use {fits.get(tp, 'choice:A,B,...')}.")
+        fits = {
+            int: "int:LOW:HIGH, logint:LOW:HIGH or choice:A,B,...",
+            float: "uniform:LOW:HIGH or loguniform:LOW:HIGH",
+        }
+        raise HelmsmanError(
+            f"--space {key} takes {describe_type(tp)}, which {kind} cannot draw; "
+            f"use {fits.get(tp, 'choice:A,B,...')}."
+        )
     low, high = (parse_value(b, int if integer else float, key) for b in bounds)
     if not low < high:
         raise HelmsmanError(f"--space {key}={spec}: LOW must be below HIGH.")
@@ -207,8 +238,9 @@ def _scalar(tp: Any) -> Any:
     return args[0] if optional else tp
 
 
-def search_space(space: Space, given: Mapping[str, Dimension], fixed: Mapping[str, Any],
-                 use_default: bool = True) -> dict[str, Dimension]:
+def search_space(
+    space: Space, given: Mapping[str, Dimension], fixed: Mapping[str, Any], use_default: bool = True
+) -> dict[str, Dimension]:
     """The default space of ``space.algo`` (unless ``use_default``) with ``given`` on top; a default
     entry that sets a field that ``given`` or ``fixed`` sets is dropped (theirs win)."""
     fixed_fields = {name for key in fixed for name in space.resolve(key)}
@@ -216,19 +248,26 @@ def search_space(space: Space, given: Mapping[str, Dimension], fixed: Mapping[st
     for key in given:
         for name in space.resolve(key):
             if name in fixed_fields:
-                raise HelmsmanError(f"{name!r} is both searched (--space {key}) and fixed "
-                                    "(--set); give it once.")
+                raise HelmsmanError(
+                    f"{name!r} is both searched (--space {key}) and fixed (--set); give it once."
+                )
             if name in given_fields:
-                raise HelmsmanError(f"{name!r} is searched twice (--space {given_fields[name]} "
-                                    f"and --space {key}); give it once.")
+                raise HelmsmanError(
+                    f"{name!r} is searched twice (--space {given_fields[name]} "
+                    f"and --space {key}); give it once."
+                )
             given_fields[name] = key
     taken = fixed_fields | set(given_fields)
-    out = {k: d for k, d in (DEFAULT_SPACES.get(space.algo, {}) if use_default else {}).items()
-           if not set(space.resolve(k)) & taken}
+    out = {
+        k: d
+        for k, d in (DEFAULT_SPACES.get(space.algo, {}) if use_default else {}).items()
+        if not set(space.resolve(k)) & taken
+    }
     out.update(given)
     if not out:
-        raise HelmsmanError(f"nothing to tune: {space.algo} has no default space left; "
-                            f"give --space KEY={KINDS}.")
+        raise HelmsmanError(
+            f"nothing to tune: {space.algo} has no default space left; give --space KEY={KINDS}."
+        )
     return out
 
 
@@ -280,15 +319,23 @@ def _trial(params: dict[str, Any], job: dict[str, Any]) -> None:
     """One trial, in a Ray Tune worker: train (or resume) the run folder named after the trial."""
     from ray import tune
 
-    from helmsman.metrics import read_metrics
+    from helmsman.training.metrics import read_metrics
 
     report = _ray_report()
     run_dir = Path(job["out"]) / tune.get_context().get_trial_name()
     metric = job["metric"]
     overrides = {**job["base"], **tune_space(job["algo"]).expand(params)}
     reporter = TuneReport(metric, report)
-    outcome = run_trial(job["algo"], job["env"], job["preset"], overrides, str(run_dir), threads=1,
-                        trust_snapshots=False, callbacks=[reporter])
+    outcome = run_trial(
+        job["algo"],
+        job["env"],
+        job["preset"],
+        overrides,
+        str(run_dir),
+        threads=1,
+        trust_snapshots=False,
+        callbacks=[reporter],
+    )
     if outcome["status"] == "failed":  # the recorder keeps this sentence in tune.json
         raise HelmsmanError(outcome["error"])
     if not reporter.reports:
@@ -296,8 +343,10 @@ def _trial(params: dict[str, Any], job: dict[str, Any]) -> None:
         logged = read_metrics(run_dir) if (run_dir / "metrics.csv").is_file() else {}
         if not logged.get(metric):
             names = ", ".join(sorted(logged)[:12]) or "none"
-            raise HelmsmanError(f"the metric {metric!r} was never logged; choose --metric among "
-                                f"the run's ({names}).")
+            raise HelmsmanError(
+                f"the metric {metric!r} was never logged; choose --metric among "
+                f"the run's ({names})."
+            )
         step, value = logged[metric][-1]
         report({metric: value, "env_step": step})
 
@@ -314,13 +363,22 @@ class Recorder(_TuneCallback):
     each report as ``[env_step, value, n]`` with ``n`` its place among all the tune's reports in
     the order the scheduler saw them, its status) and prints a line as each trial ends."""
 
-    def __init__(self, out: str, metric: str, mode: str, steps: int, trials: int,
-                 space: dict[str, str], algo: str) -> None:
+    def __init__(
+        self,
+        out: str,
+        metric: str,
+        mode: str,
+        steps: int,
+        trials: int,
+        space: dict[str, str],
+        algo: str,
+    ) -> None:
         self.out, self.metric, self.mode, self.steps, self.trials = out, metric, mode, steps, trials
         self.space, self.algo = space, algo
 
-    def _update(self, trial: Any,
-                change: Callable[[dict[str, Any], dict[str, Any]], None]) -> dict[str, Any]:
+    def _update(
+        self, trial: Any, change: Callable[[dict[str, Any], dict[str, Any]], None]
+    ) -> dict[str, Any]:
         state = load_state(Path(self.out))
         name = _trial_name(trial)
         params = _decode(self.algo, trial.config, self.space)
@@ -332,8 +390,9 @@ class Recorder(_TuneCallback):
     def on_trial_start(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
         self._update(trial, lambda state, e: e.update(status="running", error=None))
 
-    def on_trial_result(self, iteration: int, trials: list, trial: Any, result: dict,
-                        **info: Any) -> None:
+    def on_trial_result(
+        self, iteration: int, trials: list, trial: Any, result: dict, **info: Any
+    ) -> None:
         def change(state: dict[str, Any], e: dict[str, Any]) -> None:
             if self.metric not in result or "env_step" not in result:
                 return
@@ -342,8 +401,9 @@ class Recorder(_TuneCallback):
             e["reports"].append([step, value, state["reports"]])
             higher = self.mode == "max"
             better = e["best"] is None or (value > e["best"] if higher else value < e["best"])
-            e.update(step=step, last=value,
-                     **({"best": value, "best_step": step} if better else {}))
+            e.update(
+                step=step, last=value, **({"best": value, "best_step": step} if better else {})
+            )
 
         self._update(trial, change)
 
@@ -374,8 +434,17 @@ class Recorder(_TuneCallback):
 
 
 def new_entry(name: str, params: dict[str, Any]) -> dict[str, Any]:
-    return {"run_dir": name, "params": params, "status": "pending", "step": None, "last": None,
-            "best": None, "best_step": None, "error": None, "reports": []}
+    return {
+        "run_dir": name,
+        "params": params,
+        "status": "pending",
+        "step": None,
+        "last": None,
+        "best": None,
+        "best_step": None,
+        "error": None,
+        "reports": [],
+    }
 
 
 def _decode(algo: str, config: Mapping[str, Any], space: Mapping[str, str]) -> dict[str, Any]:
@@ -410,7 +479,7 @@ def load_state(out: Path) -> dict[str, Any]:
 
 def save_state(out: Path, state: dict[str, Any]) -> None:
     """Write tune.json atomically."""
-    from helmsman.checkpoints import atomic_write
+    from helmsman.training.checkpoints import atomic_write
 
     state["updated"] = time.strftime("%Y-%m-%dT%H:%M:%S")
     atomic_write(out / TUNE_FILE, json.dumps(state, indent=2))
@@ -505,8 +574,10 @@ def plan_tune(algo: str, env: str, settings: TuneSettings | None = None, **field
     if s.mode not in ("max", "min"):
         raise HelmsmanError(f"mode must be 'max' or 'min', not {s.mode!r}.")
     known = tune_space(algo)
-    given = {k: parse_dimension(f"{k}={d}", known)[1] if isinstance(d, str) else d
-             for k, d in (s.space or {}).items()}
+    given = {
+        k: parse_dimension(f"{k}={d}", known)[1] if isinstance(d, str) else d
+        for k, d in (s.space or {}).items()
+    }
     overrides = dict(s.overrides or {})
     fixed = known.expand(overrides)
     dims = search_space(known, given, overrides, s.default_space)
@@ -529,21 +600,35 @@ def plan_tune(algo: str, env: str, settings: TuneSettings | None = None, **field
         )
     notes = []
     if first.eval_every >= first.steps and s.metric.startswith("eval/"):
-        notes.append(f"trials evaluate only at their end (eval_every {first.eval_every:,} >= steps "
-                     f"{first.steps:,}), so ASHA cannot stop any early; lower it with "
-                     "--set eval_every=N.")
+        notes.append(
+            f"trials evaluate only at their end (eval_every {first.eval_every:,} >= steps "
+            f"{first.steps:,}), so ASHA cannot stop any early; lower it with "
+            "--set eval_every=N."
+        )
     record = {
-        "algo": algo, "env": env, "preset": s.preset, "steps": first.steps, "seed": s.seed,
-        "num_trials": s.trials, "metric": s.metric, "mode": s.mode,
+        "algo": algo,
+        "env": env,
+        "preset": s.preset,
+        "steps": first.steps,
+        "seed": s.seed,
+        "num_trials": s.trials,
+        "metric": s.metric,
+        "mode": s.mode,
         "space": {k: d.text() for k, d in dims.items()},
-        "set": json.loads(json.dumps(fixed, default=str)), "grace_period": grace,
+        "set": json.loads(json.dumps(fixed, default=str)),
+        "grace_period": grace,
         "reduction_factor": s.reduction_factor,
     }
     return TunePlan(algo, env, s.preset, known.spec, dims, base, record, notes)
 
 
-def _check_corners(known: Space, dims: Mapping[str, Dimension], env: str, preset: str | None,
-                   base: Mapping[str, Any]) -> None:
+def _check_corners(
+    known: Space,
+    dims: Mapping[str, Dimension],
+    env: str,
+    preset: str | None,
+    base: Mapping[str, Any],
+) -> None:
     """Build the config at both ends of every range and at every choice: a clear error for a
     space that reaches an invalid config."""
     for key, dim in dims.items():
@@ -551,19 +636,28 @@ def _check_corners(known: Space, dims: Mapping[str, Dimension], env: str, preset
             try:
                 known.spec.make_config(env, preset, **{**base, **known.expand({key: value})})
             except HelmsmanError as exc:
-                raise HelmsmanError(f"--space {key}={dim.text()} reaches a config that is not "
-                                    f"valid at {format_value(value)}: {exc}") from None
+                raise HelmsmanError(
+                    f"--space {key}={dim.text()} reaches a config that is not "
+                    f"valid at {format_value(value)}: {exc}"
+                ) from None
 
 
-def tune(algo: str, env: str, settings: TuneSettings | None = None, *,
-         echo: Callable[[str], None] = print, **fields: Any) -> TuneResult:
+def tune(
+    algo: str,
+    env: str,
+    settings: TuneSettings | None = None,
+    *,
+    echo: Callable[[str], None] = print,
+    **fields: Any,
+) -> TuneResult:
     """Tune ``algo`` on ``env``: ``trials`` trials proposed by TPE (seeded by ``seed``) over the
     default space with ``space`` on top (``{"lr": "loguniform:1e-5:1e-2"}`` or a
     :class:`Dimension`), ``overrides`` fixed, weak trials stopped by ASHA on ``metric``; at most
     ``concurrent`` at once (default: the cores other processes leave free). ``settings`` is a
     :class:`TuneSettings`, or give its fields by name. Example::
 
-        helmsman.tune.tune("sac", "Pendulum-v1", trials=20, steps=10_000, out="tunes/pendulum")
+        helmsman.tools.tune.tune("sac", "Pendulum-v1", trials=20, steps=10_000,
+        out="tunes/pendulum")
     """
     s = dataclasses.replace(settings or TuneSettings(), **fields)
     _require()
@@ -592,12 +686,25 @@ def tune(algo: str, env: str, settings: TuneSettings | None = None, *,
     return _finish(out, plan.spec, state, ran=True, echo=echo, notes=plan.notes)
 
 
-def _fit(plan: TunePlan, out: Path, restore: bool, concurrent: int | None, address: str | None,
-         gpus_per_trial: float, echo: Callable[[str], None]) -> None:
+def _fit(
+    plan: TunePlan,
+    out: Path,
+    restore: bool,
+    concurrent: int | None,
+    address: str | None,
+    gpus_per_trial: float,
+    echo: Callable[[str], None],
+) -> None:
     """Run (or restore and go on with) the Ray Tune experiment in ``out/ray``, on a local Ray of
     ``concurrent`` CPUs unless ``address`` names a cluster."""
-    job = {"algo": plan.algo, "env": plan.env, "preset": plan.preset, "base": plan.base,
-           "metric": plan.settings["metric"], "out": str(out)}
+    job = {
+        "algo": plan.algo,
+        "env": plan.env,
+        "preset": plan.preset,
+        "base": plan.base,
+        "metric": plan.settings["metric"],
+        "out": str(out),
+    }
     # no progress tables: the recorder prints a line per trial
     os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")
     # tune.json and the run folders are the record
@@ -610,8 +717,9 @@ def _fit(plan: TunePlan, out: Path, restore: bool, concurrent: int | None, addre
         from ray import tune as ray_tune
 
         optuna.logging.set_verbosity(optuna.logging.WARNING)
-        trainable = ray_tune.with_resources(ray_tune.with_parameters(_trial, job=job),
-                                            {"cpu": 1, "gpu": gpus_per_trial})
+        trainable = ray_tune.with_resources(
+            ray_tune.with_parameters(_trial, job=job), {"cpu": 1, "gpu": gpus_per_trial}
+        )
         if restore:
             tuner = ray_tune.Tuner.restore(str(out / RAY_DIR), trainable, resume_unfinished=True)
         else:
@@ -622,8 +730,9 @@ def _fit(plan: TunePlan, out: Path, restore: bool, concurrent: int | None, addre
             ray.shutdown()
 
 
-def _new_tuner(plan: TunePlan, out: Path, trainable: Any, concurrent: int | None,
-               echo: Callable[[str], None]) -> Any:
+def _new_tuner(
+    plan: TunePlan, out: Path, trainable: Any, concurrent: int | None, echo: Callable[[str], None]
+) -> Any:
     """A fresh Ray Tune experiment: TPE over ``plan.dims``, ASHA on the metric, the recorder."""
     import optuna
     from ray import tune as ray_tune
@@ -633,26 +742,37 @@ def _new_tuner(plan: TunePlan, out: Path, trainable: Any, concurrent: int | None
     s = plan.settings
     where = f"{concurrent} at once" if concurrent else "as many at once as the cluster holds"
     space = ", ".join(f"{k}={d.text()}" for k, d in plan.dims.items())
-    echo(f"Tune {plan.algo} on {plan.env}: {s['num_trials']} trials of {plan.steps:,} steps, "
-         f"{where}, TPE over {space}; ASHA on {s['metric']} ({s['mode']}) from step "
-         f"{s['grace_period']:,}, reduction factor {s['reduction_factor']:g}; into {out}")
-    recorder = Recorder(str(out), s["metric"], s["mode"], plan.steps, s["num_trials"], s["space"],
-                        plan.algo)
+    echo(
+        f"Tune {plan.algo} on {plan.env}: {s['num_trials']} trials of {plan.steps:,} steps, "
+        f"{where}, TPE over {space}; ASHA on {s['metric']} ({s['mode']}) from step "
+        f"{s['grace_period']:,}, reduction factor {s['reduction_factor']:g}; into {out}"
+    )
+    recorder = Recorder(
+        str(out), s["metric"], s["mode"], plan.steps, s["num_trials"], s["space"], plan.algo
+    )
     return ray_tune.Tuner(
         trainable,
         param_space={k: d.to_tune(ray_tune) for k, d in plan.dims.items()},
         tune_config=ray_tune.TuneConfig(
-            metric=s["metric"], mode=s["mode"], num_samples=s["num_trials"],
+            metric=s["metric"],
+            mode=s["mode"],
+            num_samples=s["num_trials"],
             max_concurrent_trials=concurrent,
             search_alg=OptunaSearch(sampler=optuna.samplers.TPESampler(seed=s["seed"])),
             # stop_last_trials=False: a trial past the last rung runs to its end, never cut there
-            scheduler=ASHAScheduler(time_attr="env_step", max_t=plan.steps,
-                                    grace_period=s["grace_period"],
-                                    reduction_factor=s["reduction_factor"], stop_last_trials=False),
-            trial_name_creator=_trial_name, trial_dirname_creator=_trial_name,
+            scheduler=ASHAScheduler(
+                time_attr="env_step",
+                max_t=plan.steps,
+                grace_period=s["grace_period"],
+                reduction_factor=s["reduction_factor"],
+                stop_last_trials=False,
+            ),
+            trial_name_creator=_trial_name,
+            trial_dirname_creator=_trial_name,
         ),
-        run_config=_run_config()(name=RAY_DIR, storage_path=str(out), verbose=0,
-                                 callbacks=[recorder]),
+        run_config=_run_config()(
+            name=RAY_DIR, storage_path=str(out), verbose=0, callbacks=[recorder]
+        ),
     )
 
 
@@ -666,8 +786,9 @@ def _quiet_fit(tuner: Any) -> None:
         with warnings.catch_warnings():
             # a restored trial counts Ray's iterations from 1 again; Optuna's pruner data is all
             # it costs
-            warnings.filterwarnings("ignore", message="The reported value is ignored",
-                                    category=UserWarning)
+            warnings.filterwarnings(
+                "ignore", message="The reported value is ignored", category=UserWarning
+            )
             tuner.fit()
     finally:
         quiet.setLevel(level)
@@ -717,16 +838,20 @@ def prepare(out: Path, settings: dict[str, Any], force: bool) -> tuple[dict[str,
         differ = [k for k in SETTINGS if state.get(k) != settings[k]]
         if differ:
             shown = ", ".join(f"{k} {state.get(k)!r} (now {settings[k]!r})" for k in differ[:3])
-            raise HelmsmanError(f"{str(out)!r} holds a tune with other settings ({shown}); "
-                                "choose another --out, or pass --force to replace it.")
+            raise HelmsmanError(
+                f"{str(out)!r} holds a tune with other settings ({shown}); "
+                "choose another --out, or pass --force to replace it."
+            )
         if state.get("finished"):
             return state, "finished"
         from ray import tune as ray_tune
 
         if not ray_tune.Tuner.can_restore(str(out / RAY_DIR)):
-            raise HelmsmanError(f"the interrupted tune in {str(out)!r} cannot be resumed (its Ray "
-                                f"Tune state in {out / RAY_DIR} is missing); pass --force to start "
-                                "it afresh.")
+            raise HelmsmanError(
+                f"the interrupted tune in {str(out)!r} cannot be resumed (its Ray "
+                f"Tune state in {out / RAY_DIR} is missing); pass --force to start "
+                "it afresh."
+            )
         return state, "restore"
     if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not force)):
         raise HelmsmanError(f"{str(out)!r} exists and holds no tune; choose another --out.")
@@ -751,31 +876,51 @@ def ranked(state: dict[str, Any]) -> list[dict[str, Any]]:
     return sorted(state["trials"].values(), key=key)
 
 
-def _finish(out: Path, spec: Any, state: dict[str, Any], ran: bool, echo: Callable[[str], None],
-            notes: list[str] | None = None) -> TuneResult:
+def _finish(
+    out: Path,
+    spec: Any,
+    state: dict[str, Any],
+    ran: bool,
+    echo: Callable[[str], None],
+    notes: list[str] | None = None,
+) -> TuneResult:
     """Pick the best complete trial, write best.toml, print the table of the top trials."""
     order = ranked(state)
     best = order[0] if order and order[0]["status"] == "complete" else None
     state["best"] = best["run_dir"] if best else None
     save_state(out, state)
     metric = state["metric"]
-    rows = [[e["run_dir"], e["status"], e["step"], e["last"], e["best"],
-             " ".join(f"{k}={_short(v)}" for k, v in e["params"].items())] for e in order[:5]]
+    rows = [
+        [
+            e["run_dir"],
+            e["status"],
+            e["step"],
+            e["last"],
+            e["best"],
+            " ".join(f"{k}={_short(v)}" for k, v in e["params"].items()),
+        ]
+        for e in order[:5]
+    ]
     header = ["trial", "status", "step", f"final {metric}", f"best {metric}", "settings"]
     table = markdown_table(header, rows) if rows else ""
     if table:
         echo(table)
     counts = {s: sum(e["status"] == s for e in order) for s in (*ENDED, "interrupted")}
-    echo(", ".join(f"{n} {s}" for s, n in counts.items() if n)
-         + f" of {state['num_trials']} trials in {out}.")
+    echo(
+        ", ".join(f"{n} {s}" for s, n in counts.items() if n)
+        + f" of {state['num_trials']} trials in {out}."
+    )
     if best is not None:
         cfg = spec.config_from_run(out / best["run_dir"])
         file = write_best(out / BEST_FILE, spec, cfg, state, best)
         so_far = "" if state.get("finished") else " so far"
-        echo(f"Best{so_far}: {best['run_dir']} ({metric} {best['last']:.4g}); its settings are in "
-             f"{file}: helmsman train {spec.name} --config {file}")
-    return TuneResult(out, state["trials"], state["best"], bool(state.get("finished")), table, ran,
-                      notes or [])
+        echo(
+            f"Best{so_far}: {best['run_dir']} ({metric} {best['last']:.4g}); its settings are in "
+            f"{file}: helmsman train {spec.name} --config {file}"
+        )
+    return TuneResult(
+        out, state["trials"], state["best"], bool(state.get("finished")), table, ran, notes or []
+    )
 
 
 def _short(value: Any) -> str:
@@ -789,29 +934,34 @@ def _short(value: Any) -> str:
 ENV_FIELDS = ("env", "env_kwargs", "env_factory", "env_spec", "action_filter")
 
 
-def write_best(path: Path, spec: Any, cfg: Any, state: dict[str, Any],
-               best: dict[str, Any]) -> Path:
+def write_best(
+    path: Path, spec: Any, cfg: Any, state: dict[str, Any], best: dict[str, Any]
+) -> Path:
     """Write ``cfg``'s env and algorithm fields as a preset file that ``helmsman train --config``
     reads, then read it back through that loader and check it gives the same values."""
-    from helmsman.checkpoints import atomic_write
-    from helmsman.config import RunSettings
+    from helmsman.training.checkpoints import atomic_write
+    from helmsman.training.config import RunSettings
 
     run_fields = {f.name for f in fields(RunSettings)}
     plain = spec.make_config(cfg.env, "auto")
     values = asdict(cfg)
     chosen = {k: values[k] for k in ENV_FIELDS if k == "env" or values[k] != getattr(plain, k)}
     chosen.update({k: v for k, v in values.items() if k not in run_fields})
-    lines = [f"# helmsman tune {spec.name} on {cfg.env}: the best of {len(state['trials'])} "
-             f"trials, {best['run_dir']} "
-             f"({state['metric']} {best['last']:.6g} at step {best['step']:,}).",
-             f"# helmsman train {spec.name} --config {path}", f'algo = "{spec.name}"']
+    lines = [
+        f"# helmsman tune {spec.name} on {cfg.env}: the best of {len(state['trials'])} "
+        f"trials, {best['run_dir']} "
+        f"({state['metric']} {best['last']:.6g} at step {best['step']:,}).",
+        f"# helmsman train {spec.name} --config {path}",
+        f'algo = "{spec.name}"',
+    ]
     if state["preset"] != "auto":
         lines.append(f"preset = {_toml(state['preset'] or 'none')}")
     for key, value in chosen.items():
         if value is None:
             if getattr(plain, key) is not None:
-                raise HelmsmanError(f"{key} = None cannot be written to TOML over its preset "
-                                    "value; set it by hand.")
+                raise HelmsmanError(
+                    f"{key} = None cannot be written to TOML over its preset value; set it by hand."
+                )
             lines.append(f"# {key} = none (its default)")
         else:
             lines.append(f"{key} = {_toml(value)}")
@@ -827,12 +977,13 @@ def write_best(path: Path, spec: Any, cfg: Any, state: dict[str, Any],
 
 def read_preset(path: Path, spec: Any) -> Any:
     """The config that ``helmsman train ALGO --config PATH`` starts from (no flags given)."""
-    from helmsman.config import read_config_file
+    from helmsman.training.config import read_config_file
 
     values = read_config_file(str(path))
     values.pop("algo", None)
-    values = {k.replace("-", "_"): tuple(v) if isinstance(v, list) else v
-              for k, v in values.items()}
+    values = {
+        k.replace("-", "_"): tuple(v) if isinstance(v, list) else v for k, v in values.items()
+    }
     return spec.make_config(values.pop("env", None), values.pop("preset", "auto"), **values)
 
 
@@ -852,6 +1003,20 @@ def _toml(value: Any) -> str:
     raise HelmsmanError(f"cannot write {value!r} to TOML.")
 
 
-__all__ = ["DEFAULT_SPACES", "Choice", "Dimension", "IntRange", "TunePlan", "TuneReport",
-           "TuneResult", "TuneSettings", "Uniform", "parse_dimension", "plan_tune", "search_space",
-           "tune", "tune_space", "write_best"]
+__all__ = [
+    "DEFAULT_SPACES",
+    "Choice",
+    "Dimension",
+    "IntRange",
+    "TunePlan",
+    "TuneReport",
+    "TuneResult",
+    "TuneSettings",
+    "Uniform",
+    "parse_dimension",
+    "plan_tune",
+    "search_space",
+    "tune",
+    "tune_space",
+    "write_best",
+]

@@ -177,7 +177,7 @@ class SquashedGaussian:
         ):
             raise ValueError(f"high ({high}) must be strictly greater than low ({low}).")
         # Tensor bounds are not checked here: a check would cost a device sync on every call
-        # in the training loop. helmsman.envs validates an environment's bounds once.
+        # in the training loop. helmsman.training.envs validates an environment's bounds once.
         low_t = torch.as_tensor(low, dtype=mean.dtype, device=mean.device)
         high_t = torch.as_tensor(high, dtype=mean.dtype, device=mean.device)
         self.low, self.high = low_t, high_t
@@ -578,9 +578,8 @@ class Beta:
     @property
     def mean(self) -> torch.Tensor:
         """``E[a] = low + (high - low) alpha / (alpha + beta)``: ``[..., A]``. Always inside the
-        open
-        interval, smooth in the parameters: the deterministic action of the on-policy Beta actor.
-        Computed as ``c + s (alpha - beta) / (alpha + beta)``, exact at the centre."""
+        open interval, smooth in the parameters: the deterministic action of the on-policy Beta
+        actor. Computed as ``c + s (alpha - beta) / (alpha + beta)``, exact at the centre."""
         a, b = self.alpha, self.beta
         return self._from_centered((a - b) / (a + b))
 

@@ -18,13 +18,13 @@ from typing import ClassVar, NamedTuple
 import torch
 from torch import nn
 
-from helmsman.buffers import Batch
-from helmsman.caps import MAX_ENTROPY_ACTOR_WEIGHT, CapsSettings
-from helmsman.distributions import Beta
-from helmsman.noise import NoiseBank, NoiseSettings
-from helmsman.offpolicy import OffPolicyConfig
-from helmsman.optim import Optimizers, make_adam
-from helmsman.update import (
+from helmsman.core.buffers import Batch
+from helmsman.core.distributions import Beta
+from helmsman.core.optim import Optimizers, make_adam
+from helmsman.training.caps import MAX_ENTROPY_ACTOR_WEIGHT, CapsSettings
+from helmsman.training.noise import NoiseBank, NoiseSettings
+from helmsman.training.offpolicy import OffPolicyConfig
+from helmsman.training.update import (
     CriticLoss,
     Metrics,
     QObjective,
@@ -38,8 +38,8 @@ from helmsman.update import (
 @dataclass(frozen=True)
 class MaxEntropyConfig(CapsSettings, NoiseSettings, OffPolicyConfig):
     """The fields SAC, CrossQ and TQC share: a squashed-Gaussian actor, a critic ensemble, a
-    learned (or fixed) entropy temperature, CAPS (:mod:`helmsman.caps`) on the actor and the
-    exploration noise of collection (:mod:`helmsman.noise`). An
+    learned (or fixed) entropy temperature, CAPS (:mod:`helmsman.training.caps`) on the actor and
+    the exploration noise of collection (:mod:`helmsman.training.noise`). An
     algorithm redeclares a field to change its default."""
 
     caps_default: ClassVar[float] = MAX_ENTROPY_ACTOR_WEIGHT
@@ -67,8 +67,10 @@ class MaxEntropyConfig(CapsSettings, NoiseSettings, OffPolicyConfig):
 
     def checks(self) -> list[tuple[bool, str]]:
         return super().checks() + [
-            (min(self.actor_lr, self.critic_lr, self.alpha_lr) > 0,
-             "learning rates must be positive"),
+            (
+                min(self.actor_lr, self.critic_lr, self.alpha_lr) > 0,
+                "learning rates must be positive",
+            ),
             (self.n_critics >= 1, "n_critics must be at least 1"),
             (self.alpha is None or self.alpha > 0, "a fixed alpha must be positive"),
             (self.init_alpha > 0, "init_alpha must be positive"),
@@ -81,8 +83,9 @@ def log_alpha_parameter(cfg: MaxEntropyConfig) -> nn.Parameter:
     return nn.Parameter(torch.tensor(math.log(init)), requires_grad=cfg.learns_alpha)
 
 
-def max_entropy_optimizers(agent: nn.Module, cfg: MaxEntropyConfig,
-                           betas: tuple[float, float] = (0.9, 0.999)) -> Optimizers:
+def max_entropy_optimizers(
+    agent: nn.Module, cfg: MaxEntropyConfig, betas: tuple[float, float] = (0.9, 0.999)
+) -> Optimizers:
     """Adam for ``agent.actor``, ``agent.critic`` and (when alpha is learned) ``agent.log_alpha``,
     at ``cfg.actor_lr``, ``cfg.critic_lr`` and ``cfg.alpha_lr``."""
     return Optimizers(
@@ -140,8 +143,11 @@ class MaxEntropyStats(NamedTuple):
     """The Beta's largest concentration (``None`` for a Gaussian actor)."""
 
     def metrics(self) -> Metrics:
-        found = {"train/entropy": self.entropy, "train/saturation": self.saturation,
-                 "train/log_std_mean": self.log_std_mean}
+        found = {
+            "train/entropy": self.entropy,
+            "train/saturation": self.saturation,
+            "train/log_std_mean": self.log_std_mean,
+        }
         if self.concentration_max is not None:
             found["train/concentration_max"] = self.concentration_max
         if self.u_abs_mean is not None:
@@ -149,12 +155,16 @@ class MaxEntropyStats(NamedTuple):
         return found
 
 
-def actor_objective(actor: nn.Module, obs: torch.Tensor, alpha: torch.Tensor,
-                    q_value: Callable[[torch.Tensor], torch.Tensor]) -> QObjective:
+def actor_objective(
+    actor: nn.Module,
+    obs: torch.Tensor,
+    alpha: torch.Tensor,
+    q_value: Callable[[torch.Tensor], torch.Tensor],
+) -> QObjective:
     """``E[alpha log pi(a|s) - Q(s, a)]`` with ``a`` reparameterized from the squashed-Gaussian
     ``actor`` (or, through the implicit reparameterization gradient, from a Beta actor), as the
-    parts :func:`helmsman.update.q_actor_loss` forms the loss from: the actions, ``q_value``,
-    the policy's statistics (:class:`MaxEntropyStats`), ``log pi`` and ``alpha``.
+    parts :func:`helmsman.training.update.q_actor_loss` forms the loss from: the actions,
+    ``q_value``, the policy's statistics (:class:`MaxEntropyStats`), ``log pi`` and ``alpha``.
 
     ``q_value(action: [B, A]) -> [B]`` is the algorithm's estimate at ``obs`` (the ensemble's
     minimum for SAC and CrossQ, the mean of every quantile for TQC); it must read the critics'
@@ -165,11 +175,16 @@ def actor_objective(actor: nn.Module, obs: torch.Tensor, alpha: torch.Tensor,
     with torch.no_grad():
         entropy, saturation = -log_prob.mean(), (action.abs() > 0.98).float().mean()
         if isinstance(dist, Beta):
-            stats = MaxEntropyStats(entropy, saturation, dist.log_std.mean(),
-                                    concentration_max=torch.maximum(dist.alpha, dist.beta).max())
+            stats = MaxEntropyStats(
+                entropy,
+                saturation,
+                dist.log_std.mean(),
+                concentration_max=torch.maximum(dist.alpha, dist.beta).max(),
+            )
         else:
-            stats = MaxEntropyStats(entropy, saturation, dist.base.log_std.mean(),
-                                    u_abs_mean=latent.abs().mean())
+            stats = MaxEntropyStats(
+                entropy, saturation, dist.base.log_std.mean(), u_abs_mean=latent.abs().mean()
+            )
     return QObjective(action, q_value, stats, log_prob, alpha)
 
 
@@ -182,15 +197,17 @@ class TemperatureLoss(NamedTuple):
         return {"train/alpha_loss": self.loss}
 
 
-def alpha_loss(log_alpha: torch.Tensor, entropy: torch.Tensor,
-               target_entropy: float) -> TemperatureLoss:
+def alpha_loss(
+    log_alpha: torch.Tensor, entropy: torch.Tensor, target_entropy: float
+) -> TemperatureLoss:
     """``-log alpha * E[log pi + target] = log alpha * (H - target)``: raises alpha while the
     entropy ``H`` (detached) is below target."""
     return TemperatureLoss(log_alpha * (entropy.detach() - target_entropy))
 
 
-def temperature_loss(temperature: Temperature, entropy: torch.Tensor,
-                     target_entropy: float) -> TemperatureLoss:
+def temperature_loss(
+    temperature: Temperature, entropy: torch.Tensor, target_entropy: float
+) -> TemperatureLoss:
     """:func:`alpha_loss` of the ``log alpha`` that ``temperature`` holds (the step's module)."""
     return alpha_loss(temperature.log_alpha, entropy, target_entropy)
 
@@ -223,25 +240,42 @@ class MaxEntropyUpdate:
             actor = steps.actor(self.actor_objective, batch, self.agent, batch.obs, alpha)
             # TEMPERATURE (delayed with the actor, whose entropy it reads)
             if self.learns_alpha:
-                temperature = steps("alpha", temperature_loss, self.temperature,
-                                    actor.stats.entropy, self.target_entropy)
+                temperature = steps(
+                    "alpha",
+                    temperature_loss,
+                    self.temperature,
+                    actor.stats.entropy,
+                    self.target_entropy,
+                )
         # TARGET
         if self.target_update is not None:
             self.target_update()
         return metrics(critic, actor, temperature, alpha=alpha)
 
 
-def definition(agent: nn.Module, cfg: MaxEntropyConfig, target_entropy: float,
-               critic_loss: Callable[[Batch, torch.Tensor], CriticLoss],
-               actor_objective: Callable[[nn.Module, torch.Tensor, torch.Tensor], QObjective],
-               target_update: Callable[[], None] | None = None,
-               policy: Callable[[torch.Tensor], torch.Tensor] | None = None) -> UpdateDefinition:
+def definition(
+    agent: nn.Module,
+    cfg: MaxEntropyConfig,
+    target_entropy: float,
+    critic_loss: Callable[[Batch, torch.Tensor], CriticLoss],
+    actor_objective: Callable[[nn.Module, torch.Tensor, torch.Tensor], QObjective],
+    target_update: Callable[[], None] | None = None,
+    policy: Callable[[torch.Tensor], torch.Tensor] | None = None,
+) -> UpdateDefinition:
     """The :class:`MaxEntropyUpdate` of ``agent`` (its ``critic``, ``actor`` and ``log_alpha``)
     with ``cfg``'s temperature and ``policy_delay`` (1 where it has none); ``policy`` is the
     deterministic action CAPS regularizes (default: :func:`deterministic_unit`)."""
     temperature = Temperature(agent.log_alpha)
-    update = MaxEntropyUpdate(agent, critic_loss, actor_objective, temperature, target_entropy,
-                              cfg.learns_alpha, getattr(cfg, "policy_delay", 1), target_update)
+    update = MaxEntropyUpdate(
+        agent,
+        critic_loss,
+        actor_objective,
+        temperature,
+        target_entropy,
+        cfg.learns_alpha,
+        getattr(cfg, "policy_delay", 1),
+        target_update,
+    )
     modules = {"critic": agent.critic, "actor": agent.actor, "alpha": temperature}
     if policy is None:
         policy = partial(deterministic_unit, agent.actor)

@@ -1,14 +1,14 @@
 """The on-policy loop of REINFORCE, PPO and TRPO: collect ``[T, N]``, estimate, update.
 
-``N`` parallel envs stepped by the :class:`~helmsman.collector.Collector` (Gymnasium's vector API
-in ``SAME_STEP`` autoreset mode): each row of the rollout keeps the true final observation of an
-episode that ended, so a truncation bootstraps from ``V(final obs)`` and a termination from
-nothing. The policy samples on ``[-1, 1]``; the env gets the sample clipped (or squashed, or for
-the Beta policy mapped from ``[0, 1]``) and mapped onto its bounds, the buffer keeps the sample
-itself; observations are normalized as they are collected
-(:class:`~helmsman.collector.NormalizedObservations`). The run's lifecycle is
-:class:`~helmsman.lifecycle.Session`'s; with a sync vector env on CPU a resumed run equals an
-uninterrupted one (an async one cannot be snapshotted and starts fresh episodes).
+``N`` parallel envs stepped by the :class:`~helmsman.training.collector.Collector` (Gymnasium's
+vector API in ``SAME_STEP`` autoreset mode): each row of the rollout keeps the true final
+observation of an episode that ended, so a truncation bootstraps from ``V(final obs)`` and a
+termination from nothing. The policy samples on ``[-1, 1]``; the env gets the sample clipped (or
+squashed, or for the Beta policy mapped from ``[0, 1]``) and mapped onto its bounds, the buffer
+keeps the sample itself; observations are normalized as they are collected
+(:class:`~helmsman.training.collector.NormalizedObservations`). The run's lifecycle is
+:class:`~helmsman.training.lifecycle.Session`'s; with a sync vector env on CPU a resumed run equals
+an uninterrupted one (an async one cannot be snapshotted and starts fresh episodes).
 """
 
 from __future__ import annotations
@@ -21,11 +21,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from helmsman.buffers import RolloutBuffer, RolloutRow
-from helmsman.collector import Collector, NormalizedObservations, Transitions
-from helmsman.config import RunSettings
-from helmsman.lifecycle import Session, TrainResult
-from helmsman.nets import (
+from helmsman.core.buffers import RolloutBuffer, RolloutRow
+from helmsman.core.nets import (
     ON_POLICY_NET,
     VALUE_GAIN,
     BetaActor,
@@ -35,10 +32,13 @@ from helmsman.nets import (
     NetSpec,
     OnPolicyActor,
 )
-from helmsman.noise import GsdeMatrices, gsde_warnings
-from helmsman.normalize import RewardScaler
-from helmsman.optim import optimizer_step
-from helmsman.returns import gae
+from helmsman.core.normalize import RewardScaler
+from helmsman.core.optim import optimizer_step
+from helmsman.core.returns import gae
+from helmsman.training.collector import Collector, NormalizedObservations, Transitions
+from helmsman.training.config import RunSettings
+from helmsman.training.lifecycle import Session, TrainResult
+from helmsman.training.noise import GsdeMatrices, gsde_warnings
 
 
 @dataclass(frozen=True)
@@ -222,7 +222,7 @@ Targets = Callable[
 def gae_targets(
     rows: dict[str, torch.Tensor], next_values: torch.Tensor, cfg: OnPolicyConfig
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(advantages, returns)`` ``[T, N]`` by :func:`helmsman.returns.gae`."""
+    """``(advantages, returns)`` ``[T, N]`` by :func:`helmsman.core.returns.gae`."""
     return gae(
         rows["reward"],
         rows["value"],

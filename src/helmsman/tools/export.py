@@ -17,12 +17,13 @@ default and supported exporter since torch 2.9; the TorchScript-based one is dep
 TorchScript files come from ``torch.jit.trace``, itself deprecated in recent torch releases but
 what LibTorch (C++) loads; its deprecation warnings are silenced here.
 
-With a deployment filter (:mod:`helmsman.filters`; by default the run's own ``--action-filter``)
-the graph is :class:`FilteredPolicy`: it also takes ``prev_action: [B, A]`` (its own ``action``
-output of the step before, env units) and ``episode_start: [B, 1]`` (1.0 on an episode's first
-step, where the filter passes the action unfiltered as :class:`~helmsman.filters.ActionFilter`
-does, and ignores ``prev_action``), and returns the filtered ``action`` and the policy's unfiltered
-``raw_action``. Its check compares both with the Python policy driven through ``ActionFilter``.
+With a deployment filter (:mod:`helmsman.core.filters`; by default the run's own
+``--action-filter``) the graph is :class:`FilteredPolicy`: it also takes ``prev_action: [B, A]``
+(its own ``action`` output of the step before, env units) and ``episode_start: [B, 1]`` (1.0 on an
+episode's first step, where the filter passes the action unfiltered as
+:class:`~helmsman.core.filters.ActionFilter` does, and ignores ``prev_action``), and returns the
+filtered ``action`` and the policy's unfiltered ``raw_action``. Its check compares both with the
+Python policy driven through ``ActionFilter``.
 """
 
 from __future__ import annotations
@@ -41,8 +42,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from helmsman.core.filters import ActionFilter, filter_step, parse_filter
 from helmsman.errors import HelmsmanError
-from helmsman.filters import ActionFilter, filter_step, parse_filter
 
 Format = Literal["onnx", "torchscript"]
 SUFFIX: dict[str, str] = {"onnx": ".onnx", "torchscript": ".pt"}
@@ -75,9 +76,9 @@ class FilteredPolicy(nn.Module):
     """``forward(obs: [B, obs_dim], prev_action: [B, A], episode_start: [B, 1])
     -> (action, raw_action)``, both ``[B, A]`` in env units: ``raw_action`` is
     :class:`DeployedPolicy`'s, ``action`` that action through the filter ``kind:value``
-    (:func:`~helmsman.filters.filter_step` on the ``[-1, 1]`` scale of the bounds) after
+    (:func:`~helmsman.core.filters.filter_step` on the ``[-1, 1]`` scale of the bounds) after
     ``prev_action``, clamped to the bounds; where ``episode_start > 0.5`` it is ``raw_action``
-    itself, as an :class:`~helmsman.filters.ActionFilter` passes an episode's first action."""
+    itself, as an :class:`~helmsman.core.filters.ActionFilter` passes an episode's first action."""
 
     def __init__(self, deployed: DeployedPolicy, kind: str, value: float) -> None:
         super().__init__()
@@ -180,13 +181,17 @@ class _ActionSink(gym.Env):
         self.action_space = space
         self.observation_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
 
-    def reset(self, *, seed: int | None = None,
-              options: dict | None = None) -> tuple[np.ndarray, dict]:
+    def reset(
+        self, *, seed: int | None = None, options: dict | None = None
+    ) -> tuple[np.ndarray, dict]:
         return np.zeros(1, np.float32), {}
 
 
 def filtered_reference(
-    spec: str, space: gym.spaces.Box, raw_action: np.ndarray, prev_action: np.ndarray,
+    spec: str,
+    space: gym.spaces.Box,
+    raw_action: np.ndarray,
+    prev_action: np.ndarray,
     episode_start: np.ndarray,
 ) -> np.ndarray:
     """What :class:`ActionFilter` ``spec`` hands the env, row by row: ``raw_action`` after
@@ -367,7 +372,7 @@ def export_policy(
     compares it with the Python policy on ``batch`` observations from :func:`sample_observations`.
     ``action_filter`` (``lowpass:ALPHA``, ``ratelimit:MAX_DELTA``; ``"none"``: the bare policy;
     ``None``: the run's own ``--action-filter``, if any) puts a deployment filter in the graph
-    (:class:`FilteredPolicy`), checked against :class:`~helmsman.filters.ActionFilter` on
+    (:class:`FilteredPolicy`), checked against :class:`~helmsman.core.filters.ActionFilter` on
     ``(obs, prev_action, episode_start)`` rows from :func:`sample_filter_inputs`.
     """
     from helmsman.api import load
@@ -388,12 +393,21 @@ def export_policy(
 
     # CHECK: the file as the robot side will load it, against the Python policy (and filter).
     exported = load_exported(path, fmt, all_outputs=True)(*inputs)
-    max_abs_diff = max(float(np.abs(e.astype(np.float64) - r).max())
-                       for e, r in zip(exported, references, strict=True))
+    max_abs_diff = max(
+        float(np.abs(e.astype(np.float64) - r).max())
+        for e, r in zip(exported, references, strict=True)
+    )
     in_bounds = all(bool(((e >= graph.low) & (e <= graph.high)).all()) for e in exported)
     result = ExportResult(
-        path=path, sidecar=sidecar_path(path), format=fmt, algo=run.algo, env_id=run.env_id,
-        step=run.step, batch=batch, max_abs_diff=max_abs_diff, in_bounds=in_bounds,
+        path=path,
+        sidecar=sidecar_path(path),
+        format=fmt,
+        algo=run.algo,
+        env_id=run.env_id,
+        step=run.step,
+        batch=batch,
+        max_abs_diff=max_abs_diff,
+        in_bounds=in_bounds,
         action_filter=spec,
     )
     contract = _contract(result, graph, checkpoint)
@@ -429,8 +443,10 @@ class _Graph:
                 f"the {run.algo.upper()} policy offers no deterministic_action(obs), "
                 "so it cannot be exported."
             )
-        box = {k: run.spaces[k].astype(np.float32)
-               for k in ("obs_low", "obs_high", "action_low", "action_high")}
+        box = {
+            k: run.spaces[k].astype(np.float32)
+            for k in ("obs_low", "obs_high", "action_low", "action_high")
+        }
         obs_space = gym.spaces.Box(box["obs_low"], box["obs_high"])
         action_space = gym.spaces.Box(box["action_low"], box["action_high"])
         policy = policy.to("cpu").eval()
@@ -463,13 +479,15 @@ def _check_rows(graph: _Graph, batch: int, seed: int) -> tuple[tuple[np.ndarray,
         return (obs,), [reference]
     clipped = np.clip(reference, graph.low, graph.high)
     prev_action, episode_start = sample_filter_inputs(graph.action_space, clipped, seed)
-    filtered = filtered_reference(graph.spec, graph.action_space, reference, prev_action,
-                                  episode_start)
+    filtered = filtered_reference(
+        graph.spec, graph.action_space, reference, prev_action, episode_start
+    )
     return (obs, prev_action, episode_start), [filtered, reference]
 
 
-def _write(module: nn.Module, inputs: tuple[np.ndarray, ...], path: Path, fmt: Format,
-           algo: str) -> None:
+def _write(
+    module: nn.Module, inputs: tuple[np.ndarray, ...], path: Path, fmt: Format, algo: str
+) -> None:
     """Export ``module`` to ``path``; an exporter's failure as one sentence."""
     # Not a batch of 1: torch.export specializes sizes 0 and 1, which would fix the batch axis.
     example = tuple(torch.from_numpy(x[:4]) for x in inputs)
@@ -485,21 +503,35 @@ def _write(module: nn.Module, inputs: tuple[np.ndarray, ...], path: Path, fmt: F
 
 def _io_specs(spec: str, obs_dim: int, action_dim: int) -> tuple[list[dict], list[dict]]:
     """The contract's inputs and outputs: names, shapes and meanings."""
-    inputs = [_tensor(INPUT_NAME, ["batch", obs_dim],
-                      "raw observations, as the environment returns them")]
-    outputs = [_tensor(OUTPUT_NAME, ["batch", action_dim],
-                       "deterministic actions in the environment's units, inside [low, high]"
-                       + (f", after the action filter {spec}" if spec else ""))]
+    inputs = [
+        _tensor(INPUT_NAME, ["batch", obs_dim], "raw observations, as the environment returns them")
+    ]
+    outputs = [
+        _tensor(
+            OUTPUT_NAME,
+            ["batch", action_dim],
+            "deterministic actions in the environment's units, inside [low, high]"
+            + (f", after the action filter {spec}" if spec else ""),
+        )
+    ]
     if spec:
         inputs += [
-            _tensor(PREV_NAME, ["batch", action_dim],
-                    f"the {OUTPUT_NAME} output of the step before, in the environment's units"),
-            _tensor(START_NAME, ["batch", 1],
-                    "1.0 on an episode's first step (no filtering), else 0.0"),
+            _tensor(
+                PREV_NAME,
+                ["batch", action_dim],
+                f"the {OUTPUT_NAME} output of the step before, in the environment's units",
+            ),
+            _tensor(
+                START_NAME, ["batch", 1], "1.0 on an episode's first step (no filtering), else 0.0"
+            ),
         ]
-        outputs.append(_tensor(RAW_NAME, ["batch", action_dim],
-                               "the policy's deterministic actions before the filter, "
-                               "inside [low, high]"))
+        outputs.append(
+            _tensor(
+                RAW_NAME,
+                ["batch", action_dim],
+                "the policy's deterministic actions before the filter, inside [low, high]",
+            )
+        )
     return inputs, outputs
 
 
@@ -529,8 +561,12 @@ def _contract(result: ExportResult, graph: _Graph, checkpoint: str) -> dict[str,
         "obs_normalization": bool(getattr(norm, "enabled", False)),
         "torch_version": torch.__version__,
         **({"opset": ONNX_OPSET} if result.format == "onnx" else {}),
-        "check": {"batch": result.batch, "max_abs_diff": result.max_abs_diff,
-                  "in_bounds": result.in_bounds, "against": against},
+        "check": {
+            "batch": result.batch,
+            "max_abs_diff": result.max_abs_diff,
+            "in_bounds": result.in_bounds,
+            "against": against,
+        },
     }
 
 

@@ -30,8 +30,9 @@ def parse_filter(text: str) -> tuple[str, float]:
     except ValueError:
         number = float("nan")
     if not sep or kind not in KINDS or not np.isfinite(number):
-        raise HelmsmanError(f"cannot read the action filter {text!r}; write lowpass:ALPHA or "
-                            "ratelimit:MAX_DELTA.")
+        raise HelmsmanError(
+            f"cannot read the action filter {text!r}; write lowpass:ALPHA or ratelimit:MAX_DELTA."
+        )
     if kind == "lowpass" and not 0.0 < number <= 1.0:
         raise HelmsmanError(f"a low-pass ALPHA must lie in (0, 1] (1: no filtering), got {number}.")
     if kind == "ratelimit" and number <= 0.0:
@@ -39,8 +40,9 @@ def parse_filter(text: str) -> tuple[str, float]:
     return kind, number
 
 
-def filter_step(kind: str, value: float, action: torch.Tensor,
-                previous: torch.Tensor) -> torch.Tensor:
+def filter_step(
+    kind: str, value: float, action: torch.Tensor, previous: torch.Tensor
+) -> torch.Tensor:
     """One filter step on the ``[-1, 1]`` scale: ``action`` (this step's, unfiltered) and
     ``previous`` (the filter's output one step earlier), both ``[..., A]``, to the filtered action.
 
@@ -85,8 +87,8 @@ class ActionFilter(gym.ActionWrapper):
 
 
 def with_filter(env: Any, action_filter: str | None) -> Any:
-    """``env`` (an :class:`~helmsman.envs.EnvRef`) with ``action_filter`` in place of its own
-    (``None``: keep it; ``"none"``: remove it), for evaluate and enjoy."""
+    """``env`` (an :class:`~helmsman.training.envs.EnvRef`) with ``action_filter`` in place of its
+    own (``None``: keep it; ``"none"``: remove it), for evaluate and enjoy."""
     import dataclasses
 
     if action_filter is None or env is None:

@@ -24,10 +24,10 @@ The scale ``c`` makes a lambda mean the same on every env:
 - For PPO ``c = 1``: its loss is a normalized advantage, already on one scale on every env.
 
 Where it attaches: no off-policy algorithm mentions CAPS. The shared update machinery
-(:mod:`helmsman.update`) attaches a :class:`Caps` once, at build, from the config and the action
-the actor deploys, and adds its terms where every Q-valued actor loss is formed
-(:func:`helmsman.update.q_actor_loss`), measuring ``E ||dQ/da||`` there; PPO adds them to its own
-loss with :func:`with_caps`.
+(:mod:`helmsman.training.update`) attaches a :class:`Caps` once, at build, from the config and the
+action the actor deploys, and adds its terms where every Q-valued actor loss is formed
+(:func:`helmsman.training.update.q_actor_loss`), measuring ``E ||dQ/da||`` there; PPO adds them to
+its own loss with :func:`with_caps`.
 """
 
 from __future__ import annotations
@@ -39,8 +39,8 @@ from typing import ClassVar, NamedTuple
 import torch
 from torch import nn
 
-from helmsman.config import RunSettings
-from helmsman.normalize import EPS, ObsNormalizer
+from helmsman.core.normalize import EPS, ObsNormalizer
+from helmsman.training.config import RunSettings
 
 # The weight --caps gives each term where an algorithm's config does not say otherwise
 # (``CapsSettings.caps_default``): a unit weight on each distance (the gradient of a Euclidean
@@ -195,8 +195,8 @@ def q_and_slope(
 
 def caps_sigma(cfg: CapsSettings, obs_norm: nn.Module | None = None) -> float | torch.Tensor:
     """``caps_sigma`` (raw observation units, for every algorithm) on the observations a policy
-    sees: behind an enabled :class:`~helmsman.normalize.ObsNormalizer` the same raw perturbation
-    is ``sigma / std`` per dimension (the normalizer's clip is ignored)."""
+    sees: behind an enabled :class:`~helmsman.core.normalize.ObsNormalizer` the same raw
+    perturbation is ``sigma / std`` per dimension (the normalizer's clip is ignored)."""
     if not isinstance(obs_norm, ObsNormalizer) or not obs_norm.enabled:
         return cfg.caps_sigma
     return (cfg.caps_sigma / torch.sqrt(obs_norm.var + EPS)).to(torch.float32)
@@ -256,7 +256,7 @@ def with_caps(
         return loss_info
     if caps.relative:
         raise ValueError(
-            "with_caps: a Q-valued actor's CAPS is added by helmsman.update.q_actor_loss"
+            "with_caps: a Q-valued actor's CAPS is added by helmsman.training.update.q_actor_loss"
         )
     loss, info = loss_info
     terms = caps.terms(obs, next_obs)

@@ -2,7 +2,7 @@
 
 - :class:`ObsNormalizer` is a module: its statistics are buffers, so they travel in the policy's
   ``state_dict`` (checkpoints) and a loaded policy normalizes raw observations by itself. In
-  training, the collector's view of the observations (:mod:`helmsman.collector`) calls
+  training, the collector's view of the observations (:mod:`helmsman.training.collector`) calls
   :meth:`ObsNormalizer.update` on the observations it collects and applies the statistics where
   the loop's networks read them; evaluation and deployment only apply them.
 - :class:`RewardScaler` divides rewards by the running standard deviation of the discounted
@@ -72,16 +72,20 @@ class ObsNormalizer(nn.Module):
         if key[0].device.type != "cpu":
             return None
         cached = self.__dict__.get("_views")
-        if (cached is None or cached[0][0] is not key[0] or cached[0][1] is not key[1]
-                or cached[0][2] is not key[2]):
+        if (
+            cached is None
+            or cached[0][0] is not key[0]
+            or cached[0][1] is not key[1]
+            or cached[0][2] is not key[2]
+        ):
             cached = self.__dict__["_views"] = (key, tuple(t.numpy() for t in key))
         return cached[1]
 
     def normalized(self, raw: np.ndarray, device: torch.device) -> torch.Tensor:
         """``forward(raw as float32)`` of raw numpy observations, on ``device`` in torch's own
-        memory (see :class:`helmsman.collector.NormalizedObservations`). On CPU it is computed in
-        numpy: the same elementwise float64 operations (min and max for the clamp), so the same
-        bits, without a torch call per operation."""
+        memory (see :class:`helmsman.training.collector.NormalizedObservations`). On CPU it is
+        computed in numpy: the same elementwise float64 operations (min and max for the clamp), so
+        the same bits, without a torch call per operation."""
         views = self._cpu_views()
         if views is None:
             return self(torch.tensor(np.asarray(raw), dtype=torch.float32, device=device))
@@ -108,8 +112,9 @@ class RewardScaler:
     episode ended. Disabled, it returns the rewards unchanged.
     """
 
-    def __init__(self, num_envs: int, gamma: float, enabled: bool = True,
-                 clip: float = 10.0) -> None:
+    def __init__(
+        self, num_envs: int, gamma: float, enabled: bool = True, clip: float = 10.0
+    ) -> None:
         self.enabled, self.gamma, self.clip = enabled, gamma, clip
         self.ret = np.zeros(num_envs, dtype=np.float64)
         self.mean, self.var, self.count = 0.0, 1.0, EPS
@@ -128,15 +133,20 @@ class RewardScaler:
             batch_mean, batch_var = float(self.ret.mean()), float(self.ret.var())
         delta, total = batch_mean - self.mean, self.count + n
         self.mean += delta * n / total
-        self.var = ((self.var * self.count + batch_var * n + delta**2 * self.count * n / total)
-                    / total)
+        self.var = (
+            self.var * self.count + batch_var * n + delta**2 * self.count * n / total
+        ) / total
         self.count = total
         self.ret[np.asarray(done, dtype=bool)] = 0.0
         return np.clip(reward / np.sqrt(self.var + EPS), -self.clip, self.clip)
 
     def state_dict(self) -> dict:
-        return {"ret": torch.as_tensor(self.ret), "mean": self.mean, "var": self.var,
-                "count": self.count}
+        return {
+            "ret": torch.as_tensor(self.ret),
+            "mean": self.mean,
+            "var": self.var,
+            "count": self.count,
+        }
 
     def load_state_dict(self, state: dict) -> None:
         self.ret = state["ret"].numpy().astype(np.float64).copy()

@@ -32,8 +32,9 @@ class ReplayBuffer:
 
     FIELDS = ("obs", "action", "reward", "next_obs", "terminated", "truncated")
 
-    def __init__(self, capacity: int, obs_dim: int, action_dim: int,
-                 device: str | torch.device = "cpu") -> None:
+    def __init__(
+        self, capacity: int, obs_dim: int, action_dim: int, device: str | torch.device = "cpu"
+    ) -> None:
         if capacity < 1:
             raise ValueError(f"capacity must be at least 1, got {capacity}.")
         self.capacity = capacity
@@ -89,8 +90,9 @@ class ReplayBuffer:
 
     def load_state_dict(self, state: dict) -> None:
         if state["capacity"] != self.capacity:
-            raise ValueError(f"buffer capacity differs: saved {state['capacity']}, "
-                             f"this buffer {self.capacity}.")
+            raise ValueError(
+                f"buffer capacity differs: saved {state['capacity']}, this buffer {self.capacity}."
+            )
         self.pos, self.size = int(state["pos"]), int(state["size"])
         for name in self.FIELDS:
             getattr(self, name)[: self.size] = state[name].to(self.device)
@@ -120,8 +122,9 @@ class HerSpec:
 
     def __post_init__(self) -> None:
         if self.strategy not in HER_STRATEGIES:
-            raise ValueError(f"unknown HER strategy {self.strategy!r}; "
-                             f"use one of {', '.join(HER_STRATEGIES)}.")
+            raise ValueError(
+                f"unknown HER strategy {self.strategy!r}; use one of {', '.join(HER_STRATEGIES)}."
+            )
         if self.k < 0:
             raise ValueError(f"HER's k must be 0 or more, got {self.k}.")
 
@@ -130,11 +133,11 @@ class HerReplayBuffer(ReplayBuffer):
     """A replay buffer that relabels goals as it samples: Hindsight Experience Replay
     (Andrychowicz et al. 2017, arXiv 1707.01495), with online sampling as Stable-Baselines3 does.
 
-    Observations are the flat vectors of :class:`~helmsman.envs.FlatDictObservation`; ``achieved``
-    and ``desired`` are the slices of the achieved and desired goal in them. A sampled transition
-    is relabelled with probability ``k / (k + 1)`` (``k`` relabelled goals per real one): its
-    desired goal, in ``obs`` and ``next_obs`` alike, becomes a goal achieved in the same episode,
-    and its reward is recomputed by the env's ``compute_reward(achieved_goal, desired_goal,
+    Observations are the flat vectors of :class:`~helmsman.training.envs.FlatDictObservation`;
+    ``achieved`` and ``desired`` are the slices of the achieved and desired goal in them. A sampled
+    transition is relabelled with probability ``k / (k + 1)`` (``k`` relabelled goals per real one):
+    its desired goal, in ``obs`` and ``next_obs`` alike, becomes a goal achieved in the same
+    episode, and its reward is recomputed by the env's ``compute_reward(achieved_goal, desired_goal,
     infos)`` (vectorized over the batch, as Gymnasium-Robotics' envs are; ``infos`` is an array of
     empty dicts, since infos are not stored). Strategies:
 
@@ -152,8 +155,14 @@ class HerReplayBuffer(ReplayBuffer):
     FIELDS = ReplayBuffer.FIELDS + ("t", "episode_start", "episode_end")
     STRATEGIES = HER_STRATEGIES
 
-    def __init__(self, capacity: int, obs_dim: int, action_dim: int, her: HerSpec,
-                 device: str | torch.device = "cpu") -> None:
+    def __init__(
+        self,
+        capacity: int,
+        obs_dim: int,
+        action_dim: int,
+        her: HerSpec,
+        device: str | torch.device = "cpu",
+    ) -> None:
         super().__init__(capacity, obs_dim, action_dim, device)
         self.achieved, self.desired = her.achieved, her.desired
         self.compute_reward, self.k, self.strategy = her.compute_reward, her.k, her.strategy
@@ -162,8 +171,15 @@ class HerReplayBuffer(ReplayBuffer):
         self.added = 0  # transitions ever added: the absolute count of the next one
         self.current_start = 0  # the absolute count where the running episode began
 
-    def add(self, obs: np.ndarray, action: np.ndarray | torch.Tensor, reward: float,
-            next_obs: np.ndarray, terminated: bool, truncated: bool) -> None:
+    def add(
+        self,
+        obs: np.ndarray,
+        action: np.ndarray | torch.Tensor,
+        reward: float,
+        next_obs: np.ndarray,
+        terminated: bool,
+        truncated: bool,
+    ) -> None:
         i, t = self.pos, self.added
         super().add(obs, action, reward, next_obs, terminated, truncated)
         self.t[i], self.episode_start[i], self.episode_end[i] = t, self.current_start, -1
@@ -250,11 +266,18 @@ class RolloutBuffer:
 
     FIELDS = RolloutRow._fields
 
-    def __init__(self, n_steps: int, num_envs: int, obs_dim: int, action_dim: int,
-                 device: str | torch.device = "cpu") -> None:
+    def __init__(
+        self,
+        n_steps: int,
+        num_envs: int,
+        obs_dim: int,
+        action_dim: int,
+        device: str | torch.device = "cpu",
+    ) -> None:
         if n_steps < 1 or num_envs < 1:
-            raise ValueError(f"n_steps and num_envs must be at least 1, "
-                             f"got {n_steps} and {num_envs}.")
+            raise ValueError(
+                f"n_steps and num_envs must be at least 1, got {n_steps} and {num_envs}."
+            )
         self.n_steps, self.num_envs = n_steps, num_envs
         self.device = torch.device(device)
         f32 = dict(dtype=torch.float32, device=self.device)
@@ -295,14 +318,20 @@ class RolloutBuffer:
         return {name: getattr(self, name)[: self.pos] for name in self.FIELDS}
 
     def state_dict(self) -> dict:
-        return {"n_steps": self.n_steps, "num_envs": self.num_envs, "pos": self.pos,
-                **{name: t.cpu().clone() for name, t in self.rows().items()}}
+        return {
+            "n_steps": self.n_steps,
+            "num_envs": self.num_envs,
+            "pos": self.pos,
+            **{name: t.cpu().clone() for name, t in self.rows().items()},
+        }
 
     def load_state_dict(self, state: dict) -> None:
         if (state["n_steps"], state["num_envs"]) != (self.n_steps, self.num_envs):
             saved = f"[{state['n_steps']}, {state['num_envs']}]"
-            raise ValueError(f"rollout shape differs: saved {saved}, "
-                             f"this buffer [{self.n_steps}, {self.num_envs}].")
+            raise ValueError(
+                f"rollout shape differs: saved {saved}, "
+                f"this buffer [{self.n_steps}, {self.num_envs}]."
+            )
         self.pos = int(state["pos"])
         for name in self.FIELDS:
             # Checkpoints from before CAPS have no next_obs; their runs have CAPS off, which never

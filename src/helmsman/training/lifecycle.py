@@ -1,10 +1,11 @@
 """One run lifecycle for every training loop: what a run does besides collecting and updating.
 
 A :class:`Session` owns the run folder and its config, the device, torch threads and the seed,
-the evaluation env, the metrics logger and the trackers (:mod:`helmsman.trackers`), the progress
-bar, Ctrl-C and SIGTERM, the shared part of every checkpoint (networks, optimizers, metric sums,
-RNG states, counters) and its resume, the evaluation that keeps ``best.pt``, the NaN checks, and
-the log/evaluate/checkpoint schedule. A loop (:mod:`helmsman.offpolicy`, :mod:`helmsman.onpolicy`)
+the evaluation env, the metrics logger and the trackers (:mod:`helmsman.training.trackers`), the
+progress bar, Ctrl-C and SIGTERM, the shared part of every checkpoint (networks, optimizers, metric
+sums, RNG states, counters) and its resume, the evaluation that keeps ``best.pt``, the NaN checks,
+and the log/evaluate/checkpoint schedule. A loop (:mod:`helmsman.training.offpolicy`,
+:mod:`helmsman.training.onpolicy`)
 adds only its own state (buffer, envs)::
 
     with Session(cfg, name, resume, stop_at) as session:
@@ -35,12 +36,12 @@ import numpy as np
 import torch
 from torch import nn
 
-from helmsman.checkpoints import load_checkpoint, save_checkpoint
-from helmsman.envs import EnvRef, check_box_env
 from helmsman.errors import HelmsmanError
-from helmsman.evaluation import evaluate_policy
-from helmsman.metrics import Accumulator, MetricsLogger, eval_metrics, non_finite
-from helmsman.runs import (
+from helmsman.training.checkpoints import load_checkpoint, save_checkpoint
+from helmsman.training.envs import EnvRef, check_box_env
+from helmsman.training.evaluation import evaluate_policy
+from helmsman.training.metrics import Accumulator, MetricsLogger, eval_metrics, non_finite
+from helmsman.training.runs import (
     EVAL_SEED_OFFSET,
     RunDir,
     RunLock,
@@ -50,8 +51,8 @@ from helmsman.runs import (
     remove_orphans,
     write_config,
 )
-from helmsman.threads import ThreadChoice, torch_threads
-from helmsman.trackers import Outcome, make_trackers
+from helmsman.training.threads import ThreadChoice, torch_threads
+from helmsman.training.trackers import Outcome, make_trackers
 
 Snapshot = Callable[[], tuple[dict[str, Any], dict[str, Any]]]
 """``() -> (checkpoint entries, loop entries)``: a loop's own part of a checkpoint."""

@@ -1,8 +1,8 @@
 """``helmsman demo``: the seed article's demo, reproduced and then cross-checked.
 
 The first block is the seed's expected output, printed from the float64 NumPy reference
-(:mod:`helmsman.reference`). The second recomputes the same quantities with
-:class:`helmsman.distributions.SquashedGaussian` from the reference's mean, log-std and latent
+(:mod:`helmsman.core.reference`). The second recomputes the same quantities with
+:class:`helmsman.core.distributions.SquashedGaussian` from the reference's mean, log-std and latent
 sample, with the seed's epsilon Jacobian and with the exact one. The third is the seed's worked
 example (mu = 2, sigma = 0.5, a_max = 1, u = 2.5) through the public API.
 """
@@ -13,8 +13,8 @@ import math
 
 import torch
 
-from helmsman.distributions import DiagGaussian, SquashedGaussian
-from helmsman.reference import run_seed_demo
+from helmsman.core.distributions import DiagGaussian, SquashedGaussian
+from helmsman.core.reference import run_seed_demo
 
 
 def seed_output_lines() -> list[str]:
@@ -88,7 +88,7 @@ def run_demo() -> str:
         "Verification passed: Continuous policy correctly enforces bounds and Jacobian "
         "corrections.",
         "",
-        "Recomputed by helmsman.distributions.SquashedGaussian (float64):",
+        "Recomputed by helmsman.core.distributions.SquashedGaussian (float64):",
         f"Stochastic Action:   [{check['action_0']:.4f}, {check['action_1']:.4f}]",
         f"Corrected Log Prob:  {check['log_prob_epsilon']:.4f}  "
         "(jacobian='epsilon', the seed's delta = 1e-6)",

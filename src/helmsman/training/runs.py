@@ -3,12 +3,12 @@
 A run folder holds::
 
     config.json          algorithm, env id and the full config, as written at the start
-    metrics.csv          long format: step, wall_time, metric, value (see :mod:`helmsman.metrics`)
+    metrics.csv          long format: step, wall_time, metric, value (helmsman.training.metrics)
     tb/                  TensorBoard event files with the same metric names
     checkpoints/last.pt  everything needed to continue exactly (networks, optimizers, buffer, RNGs)
     checkpoints/best.pt  the policy at its best evaluation
     trackers.json        the W&B and MLflow run ids of a run logged with --track
-                         (see :mod:`helmsman.trackers`)
+                         (see :mod:`helmsman.training.trackers`)
 """
 
 from __future__ import annotations
@@ -20,8 +20,8 @@ from dataclasses import asdict, is_dataclass
 from pathlib import Path
 from typing import Any
 
-from helmsman.checkpoints import atomic_write
 from helmsman.errors import HelmsmanError
+from helmsman.training.checkpoints import atomic_write
 
 EVAL_SEED_OFFSET = 1_000_000  # evaluation episodes never share seeds with training ones
 
@@ -70,8 +70,9 @@ def read_config(path: str | os.PathLike) -> tuple[str, dict]:
     """``(algo, config dict)`` from a run folder's ``config.json``."""
     run = RunDir(path)
     if not run.path.is_dir():
-        raise HelmsmanError(f"run folder {str(run.path)!r} does not exist; pass the --run-dir "
-                            "of a training run.")
+        raise HelmsmanError(
+            f"run folder {str(run.path)!r} does not exist; pass the --run-dir of a training run."
+        )
     if not run.config.is_file():
         raise HelmsmanError(
             f"{str(run.path)!r} has no config.json, so it is not a helmsman run folder."
@@ -84,8 +85,10 @@ def read_config(path: str | os.PathLike) -> tuple[str, dict]:
             f"{run.config} is unreadable ({exc}); it may have been edited or truncated."
         ) from None
     if not isinstance(algo, str) or not isinstance(config, dict):
-        raise HelmsmanError(f"{run.config} does not hold an algorithm name and a config object; "
-                            "it may have been edited.")
+        raise HelmsmanError(
+            f"{run.config} does not hold an algorithm name and a config object; "
+            "it may have been edited."
+        )
     return algo, config
 
 

@@ -3,11 +3,12 @@
 It rebuilds the seed's network and random stream exactly (``np.random.seed(seed)``, then the
 trunk, mean-head and log-std-head weights drawn in that order, then one ``randn`` for the
 sample), so that :func:`run_seed_demo` reproduces the seed's printed output digit for digit.
-:mod:`helmsman.demo` recomputes the same numbers with
-:class:`helmsman.distributions.SquashedGaussian` so the two implementations vouch for each other.
+:mod:`helmsman.tools.demo` recomputes the same numbers with
+:class:`helmsman.core.distributions.SquashedGaussian` so the two implementations vouch for each
+other.
 
 This module is a conformance target, not a building block: training code uses
-:mod:`helmsman.distributions` and :mod:`helmsman.nets`.
+:mod:`helmsman.core.distributions` and :mod:`helmsman.core.nets`.
 """
 
 from __future__ import annotations
@@ -37,8 +38,9 @@ class ReferenceSample:
 class ReferencePolicy:
     """The seed's ``SquashedGaussianPolicy``: one ReLU layer of 32 units, two linear heads."""
 
-    def __init__(self, state_dim: int = 3, action_dim: int = 2, action_scale: float = 2.0,
-                 seed: int = 42):
+    def __init__(
+        self, state_dim: int = 3, action_dim: int = 2, action_scale: float = 2.0, seed: int = 42
+    ):
         # The seed seeds NumPy's global stream and draws from it; a RandomState seeded the same
         # way yields the same numbers without touching global state.
         self.rng = np.random.RandomState(seed)

@@ -9,13 +9,13 @@ it (compiling is a switch over the same definition, as LeanRL does with CleanRL'
 
 - eager (:class:`EagerSteps`): ``backward`` and ``torch.optim.Adam``, the default update;
 - functional (:class:`FunctionalSteps`): ``torch.func`` gradients and Adam on the optimizers' own
-  state (:class:`~helmsman.optim.GradientStep`), which dynamo traces as one graph; ``--compile``
-  compiles it (:mod:`helmsman.compile`). It makes no host sync and updates every state tensor in
-  place, the form a CUDA graph capture replays.
+  state (:class:`~helmsman.core.optim.GradientStep`), which dynamo traces as one graph;
+  ``--compile`` compiles it (:mod:`helmsman.training.compile`). It makes no host sync and updates
+  every state tensor in place, the form a CUDA graph capture replays.
 
 Cross-cutting options attach here, not in the algorithms: a Q-valued actor's loss is formed by
 :func:`q_actor_loss` from what the algorithm's actor objective gives (the action and its Q), and
-CAPS (:class:`~helmsman.caps.Caps`, attached once from the config) joins it there.
+CAPS (:class:`~helmsman.training.caps.Caps`, attached once from the config) joins it there.
 """
 
 from __future__ import annotations
@@ -27,9 +27,9 @@ from typing import Any, NamedTuple
 import torch
 from torch import nn
 
-from helmsman.buffers import Batch
-from helmsman.caps import Q_SLOPE, Caps, CapsTerms, q_and_slope
-from helmsman.optim import GradientStep, Optimizers, Result, eager_step
+from helmsman.core.buffers import Batch
+from helmsman.core.optim import GradientStep, Optimizers, Result, eager_step
+from helmsman.training.caps import Q_SLOPE, Caps, CapsTerms, q_and_slope
 
 Metrics = dict[str, torch.Tensor]
 """An update's metrics: namespaced names (``train/critic_loss``) to 0-d tensors (no host sync)."""
@@ -83,13 +83,17 @@ class ActorLoss(NamedTuple):
         return found
 
 
-def q_actor_loss(made: QObjective, caps: Caps | None = None, obs: torch.Tensor | None = None,
-                 next_obs: torch.Tensor | None = None) -> ActorLoss:
+def q_actor_loss(
+    made: QObjective,
+    caps: Caps | None = None,
+    obs: torch.Tensor | None = None,
+    next_obs: torch.Tensor | None = None,
+) -> ActorLoss:
     """The loss of a Q-valued actor from its objective: ``E[alpha log pi - Q(s, a)]`` (or
     ``-E[Q(s, a)]``) and, with
     ``caps`` attached, CAPS's term at ``obs`` and ``next_obs``, its weights scaled by
     ``E ||dQ/da||`` where they are relative (measured from the same Q forward,
-    :func:`~helmsman.caps.q_and_slope`). Every off-policy actor's loss is formed here."""
+    :func:`~helmsman.training.caps.q_and_slope`). Every off-policy actor's loss is formed here."""
     slope = None
     if caps is not None and caps.relative:
         q, slope = q_and_slope(made.q_value, made.action)
@@ -99,12 +103,22 @@ def q_actor_loss(made: QObjective, caps: Caps | None = None, obs: torch.Tensor |
     if caps is None:
         return ActorLoss(loss, loss.detach(), made.stats)
     terms = caps.terms(obs, next_obs, 1.0 if slope is None else slope)
-    return ActorLoss(loss + terms.loss, loss.detach(), made.stats, slope, terms._replace(
-        loss=terms.loss.detach()))
+    return ActorLoss(
+        loss + terms.loss,
+        loss.detach(),
+        made.stats,
+        slope,
+        terms._replace(loss=terms.loss.detach()),
+    )
 
 
-def _formed_actor_loss(caps: Caps | None, objective: Callable[..., QObjective], obs: torch.Tensor,
-                       next_obs: torch.Tensor, *args: Any) -> ActorLoss:
+def _formed_actor_loss(
+    caps: Caps | None,
+    objective: Callable[..., QObjective],
+    obs: torch.Tensor,
+    next_obs: torch.Tensor,
+    *args: Any,
+) -> ActorLoss:
     return q_actor_loss(objective(*args), caps, obs, next_obs)
 
 
@@ -135,8 +149,9 @@ class Steps:
     def actor(self, objective: Callable[..., QObjective], batch: Batch, *args: Any) -> ActorLoss:
         """A step of the ``actor`` optimizer on :func:`q_actor_loss` of ``objective(*args)``,
         with CAPS at ``batch.obs`` and ``batch.next_obs`` when it is attached."""
-        return self("actor", _formed_actor_loss, self.caps, objective, batch.obs, batch.next_obs,
-                    *args)
+        return self(
+            "actor", _formed_actor_loss, self.caps, objective, batch.obs, batch.next_obs, *args
+        )
 
 
 class EagerSteps(Steps):
@@ -152,10 +167,12 @@ class EagerSteps(Steps):
 
 class FunctionalSteps(Steps):
     """``torch.func`` gradients of each optimizer's module and Adam on its state: one
-    :class:`~helmsman.optim.GradientStep` per optimizer, made once, outside any compiled code."""
+    :class:`~helmsman.core.optim.GradientStep` per optimizer, made once, outside any compiled
+    code."""
 
-    def __init__(self, optimizers: Optimizers, modules: Mapping[str, nn.Module],
-                 caps: Caps | None) -> None:
+    def __init__(
+        self, optimizers: Optimizers, modules: Mapping[str, nn.Module], caps: Caps | None
+    ) -> None:
         super().__init__(caps)
         self.steps = {name: GradientStep(modules[name], opt) for name, opt in optimizers.items()}
 
@@ -191,13 +208,17 @@ class UpdateDefinition:
     def caps(self, cfg: object) -> Caps | None:
         return None if self.policy is None else Caps.attach(cfg, self.policy, self.obs_norm)
 
-    def update(self, optimizers: Optimizers, cfg: object,
-               functional: bool = False) -> Callable[[Batch, int], Metrics]:
+    def update(
+        self, optimizers: Optimizers, cfg: object, functional: bool = False
+    ) -> Callable[[Batch, int], Metrics]:
         """``update(batch, index) -> metrics`` with eager steps, or with functional ones (what
         ``--compile`` compiles)."""
         caps = self.caps(cfg)
-        steps = (FunctionalSteps(optimizers, self.modules, caps) if functional
-                 else EagerSteps(optimizers, caps))
+        steps = (
+            FunctionalSteps(optimizers, self.modules, caps)
+            if functional
+            else EagerSteps(optimizers, caps)
+        )
         definition = self.step
 
         def update(batch: Batch, index: int) -> Metrics:

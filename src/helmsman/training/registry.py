@@ -17,8 +17,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from helmsman.config import RunSettings, config_values, default_preset, env_family
 from helmsman.errors import HelmsmanError
+from helmsman.training.config import RunSettings, config_values, default_preset, env_family
 
 Builder = Callable[[Any, int, int, np.ndarray, np.ndarray, torch.device], Any]
 """``(cfg, obs_dim, action_dim, low, high, device) ->`` what the algorithm's loop trains."""
@@ -37,7 +37,8 @@ class AlgorithmSpec:
     config: type[RunSettings]
     """The frozen config dataclass; its fields are the flags of ``helmsman train NAME``."""
     loop: Literal["off-policy", "on-policy"]
-    """Which training loop runs it (:mod:`helmsman.offpolicy` or :mod:`helmsman.onpolicy`)."""
+    """Which training loop runs it (:mod:`helmsman.training.offpolicy` or
+    :mod:`helmsman.training.onpolicy`)."""
     build: Builder
     """Builds the agent, optimizers and update step that the loop drives."""
     make_policy: PolicyMaker
@@ -58,8 +59,9 @@ class AlgorithmSpec:
             return self.default_preset(env)
         return None if preset in (None, "none") else preset
 
-    def make_config(self, env: str | None = None, preset: str | None = "auto",
-                    **overrides: Any) -> Any:
+    def make_config(
+        self, env: str | None = None, preset: str | None = "auto", **overrides: Any
+    ) -> Any:
         """A config for ``env``: the defaults, then the preset (``"auto"``: by env id; ``None`` or
         ``"none"``: no preset), then its per-env values, then ``overrides``."""
         env = env or self.config.env
@@ -81,7 +83,7 @@ class AlgorithmSpec:
 
     def config_from_run(self, run_dir: str | Path, **overrides: Any) -> Any:
         """The config a run folder was started with, with ``overrides`` (say, more ``steps``)."""
-        from helmsman.runs import RunDir, read_config
+        from helmsman.training.runs import RunDir, read_config
 
         found, values = read_config(run_dir)
         if found != self.name:
@@ -99,42 +101,61 @@ class AlgorithmSpec:
         return replace(stored, run_dir=str(run_dir), **given)
 
     # -- training and loading -------------------------------------------------------------------
-    def train(self, cfg: Any, resume: bool = False, stop_at: int | None = None,
-              env_snapshot: bool = True, callbacks: Sequence[Any] = (),
-              origin: dict[str, Any] | None = None) -> Any:
+    def train(
+        self,
+        cfg: Any,
+        resume: bool = False,
+        stop_at: int | None = None,
+        env_snapshot: bool = True,
+        callbacks: Sequence[Any] = (),
+        origin: dict[str, Any] | None = None,
+    ) -> Any:
         """Train as ``cfg`` says, writing the run folder; ``resume`` continues from ``last.pt``.
 
         ``stop_at`` ends the session after that many env steps, as a Ctrl-C would (a checkpoint
         is written): it lets tests and schedulers split one run into several sessions.
         ``env_snapshot=False`` resumes without unpickling the env snapshot in ``last.pt`` (fresh
         episodes: not bit-exact, but no code from the file runs). ``callbacks`` are
-        :class:`~helmsman.lifecycle.Callback` hooks; ``origin`` (the preset, a config file) is
-        recorded in ``config.json`` beside the config.
+        :class:`~helmsman.training.lifecycle.Callback` hooks; ``origin`` (the preset, a config file)
+        is recorded in ``config.json`` beside the config.
         """
         if not isinstance(cfg, self.config):
-            raise HelmsmanError(f"{self.config.label} trains on a {self.config.__name__}, not a "
-                                f"{type(cfg).__name__}.")
+            raise HelmsmanError(
+                f"{self.config.label} trains on a {self.config.__name__}, not a "
+                f"{type(cfg).__name__}."
+            )
         if self.loop == "off-policy":
-            from helmsman.offpolicy import train
+            from helmsman.training.offpolicy import train
         else:
-            from helmsman.onpolicy import train
-        return train(cfg, self, resume, stop_at, env_snapshot=env_snapshot, callbacks=callbacks,
-                     origin=origin)
+            from helmsman.training.onpolicy import train
+        return train(
+            cfg,
+            self,
+            resume,
+            stop_at,
+            env_snapshot=env_snapshot,
+            callbacks=callbacks,
+            origin=origin,
+        )
 
     def policy_from_checkpoint(self, ckpt: dict, source: str | Path = "checkpoint") -> nn.Module:
         """The policy stored in a loaded checkpoint (best or last), in eval mode; no env is made:
         the checkpoint carries the sizes and the action bounds."""
         if ckpt.get("algo") != self.name:
-            raise HelmsmanError(f"{str(source)!r} is a {ckpt.get('algo')!r} checkpoint, not a "
-                                f"{self.config.label} one.")
+            raise HelmsmanError(
+                f"{str(source)!r} is a {ckpt.get('algo')!r} checkpoint, not a "
+                f"{self.config.label} one."
+            )
         cfg = self.config_from_values(ckpt["config"], str(source))
         low, high = action_bounds(ckpt)
         policy = self.make_policy(ckpt["obs_dim"], ckpt["action_dim"], low, high, cfg)
         try:
             policy.load_state_dict(ckpt["actor"])
         except RuntimeError as exc:
-            raise HelmsmanError(f"checkpoint {str(source)!r} does not fit a {self.config.label} "
-                                f"policy for {cfg.env}: {exc}") from None
+            raise HelmsmanError(
+                f"checkpoint {str(source)!r} does not fit a {self.config.label} "
+                f"policy for {cfg.env}: {exc}"
+            ) from None
         return policy.eval()
 
 

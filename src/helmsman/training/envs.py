@@ -32,7 +32,7 @@ class EnvRef:
     factory: str = ""
     spec: str = ""
     action_filter: str = ""
-    """A deployment filter (:mod:`helmsman.filters`) wrapped around the env, when set."""
+    """A deployment filter (:mod:`helmsman.core.filters`) wrapped around the env, when set."""
 
     @classmethod
     def of(cls, cfg: Any) -> EnvRef:
@@ -59,7 +59,7 @@ class EnvRef:
         if isinstance(env.observation_space, gym.spaces.Dict):
             env = FlatDictObservation(env)
         if self.action_filter:
-            from helmsman.filters import ActionFilter
+            from helmsman.core.filters import ActionFilter
 
             env = ActionFilter(env, self.action_filter)
         return env
@@ -385,12 +385,30 @@ def snapshot_env(env: gym.Env) -> bytes | None:
         return None
 
 
+# Where helmsman's modules lived before they were grouped into packages (issue 41): an env
+# snapshot pickled then names its wrappers by the old paths, and still restores.
+FORMER_MODULES = {
+    "helmsman.envs": "helmsman.training.envs",
+    "helmsman.filters": "helmsman.core.filters",
+    "helmsman.normalize": "helmsman.core.normalize",
+    "helmsman.noise": "helmsman.training.noise",
+}
+
+
+class _Unpickler(pickle.Unpickler):
+    """``pickle.Unpickler`` that reads a class pickled under a former module path from its
+    module of today (:data:`FORMER_MODULES`)."""
+
+    def find_class(self, module: str, name: str) -> Any:
+        return super().find_class(FORMER_MODULES.get(module, module), name)
+
+
 def restore_env(blob: bytes) -> gym.Env:
     """Inverse of :func:`snapshot_env`. Only restore snapshots you wrote yourself (pickle)."""
     route_mujoco_warnings()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the copy compiles its MuJoCo model again
-        env, extra = pickle.loads(blob)
+        env, extra = _Unpickler(io.BytesIO(blob)).load()
     base = env.unwrapped
     base.np_random.bit_generator.state = extra["np_random"]
     if "mujoco" in extra:

@@ -9,9 +9,9 @@ al. 2022) makes the noise a function of the state, through a matrix held over se
 (:class:`GsdeNoise` off-policy, :class:`GsdeMatrices` on-policy).
 
 Noise attaches in one place each: :func:`noise_bank` makes a run's processes from its config,
-one per env; the collector (:class:`~helmsman.collector.Collector`) calls :meth:`NoiseBank.reset`
-at each env's episode start and checkpoints :meth:`NoiseBank.state_dict`, so resume is exact; the
-algorithm's ``explore`` scales the draws.
+one per env; the collector (:class:`~helmsman.training.collector.Collector`) calls
+:meth:`NoiseBank.reset` at each env's episode start and checkpoints :meth:`NoiseBank.state_dict`, so
+resume is exact; the algorithm's ``explore`` scales the draws.
 """
 
 from __future__ import annotations
@@ -24,8 +24,8 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-from helmsman.config import RunSettings
 from helmsman.errors import HelmsmanError
+from helmsman.training.config import RunSettings
 
 KINDS = ("white", "pink", "ou")
 DEFAULT_CHUNK = 1000
@@ -60,8 +60,10 @@ class NoiseSettings(RunSettings):
     def warnings(self) -> list[str]:
         found = super().warnings()
         if self.noise != "pink" and (self.noise_beta != 1.0 or self.noise_chunk):
-            found.append(f"noise_beta and noise_chunk shape --noise pink only; "
-                         f"with --noise {self.noise} they do nothing.")
+            found.append(
+                f"noise_beta and noise_chunk shape --noise pink only; "
+                f"with --noise {self.noise} they do nothing."
+            )
         return found
 
     def make_noise(self, action_dim: int, time_limit: int | None, index: int = 0) -> NoiseProcess:
@@ -103,8 +105,10 @@ def noise_seed(seed: int, index: int = 0) -> int:
 
 def _check_kind(state: dict[str, Any], kind: str) -> None:
     if state.get("kind") != kind:
-        raise HelmsmanError(f"the checkpoint's exploration noise is {state.get('kind')!r}, "
-                            f"not {kind!r}; resume with the run's own --noise.")
+        raise HelmsmanError(
+            f"the checkpoint's exploration noise is {state.get('kind')!r}, "
+            f"not {kind!r}; resume with the run's own --noise."
+        )
 
 
 class WhiteNoise:
@@ -128,20 +132,19 @@ class WhiteNoise:
         _check_kind(state, self.kind)
 
 
-def colored_sequence(length: int, dims: int, beta: float,
-                     generator: torch.Generator) -> torch.Tensor:
+def colored_sequence(
+    length: int, dims: int, beta: float, generator: torch.Generator
+) -> torch.Tensor:
     """``dims`` independent Gaussian sequences with power spectrum ``∝ 1/f^beta``:
     ``[length, dims]``, float64, stationary with variance exactly 1 at every step (Timmer & Koenig
     1995).
 
-    Each frequency ``f_k = k / length`` of the real FFT gets ``s_k (a_k + i b_k)`` with
-    ``a, b ~ N(0, 1)`` and amplitude ``s_k = f_k^(-beta/2)``; the DC term takes the lowest
-    frequency's amplitude (``f_0 = 1 / length``). DC and (even length) Nyquist terms are real with
-    ``sqrt(2) s_k a_k``, which makes ``beta = 0`` exactly i.i.d. white noise. The inverse FFT
-    ``y_t = (X_0 + 2 sum_k Re(X_k e^{2 pi i k t / length}) + X_N (-1)^t) / length`` has variance
-    ``sum_k w_k s_k^2 / length^2`` (``w = 2`` for DC and Nyquist, 4 otherwise), which divides it
-    out.
-    """
+    Each frequency ``f_k = k / length`` of the real FFT gets ``s_k (a_k + i b_k)`` with ``a, b ~
+    N(0, 1)`` and amplitude ``s_k = f_k^(-beta/2)``; the DC term takes the lowest frequency's
+    amplitude (``f_0 = 1 / length``). DC and (even length) Nyquist terms are real with ``sqrt(2) s_k
+    a_k``, which makes ``beta = 0`` exactly i.i.d. white noise. The inverse FFT ``y_t = (X_0 + 2
+    sum_k Re(X_k e^{2 pi i k t / length}) + X_N (-1)^t) / length`` has variance ``sum_k w_k s_k^2 /
+    length^2`` (``w = 2`` for DC and Nyquist, 4 otherwise), which divides it out. """
     f = torch.fft.rfftfreq(length, dtype=torch.float64)  # [K]
     f[0] = 1.0 / length
     amplitude = f.pow(-beta / 2.0)
@@ -174,8 +177,9 @@ class ColoredNoise:
 
     def sample(self, like: torch.Tensor) -> torch.Tensor:
         if self.position >= len(self.sequence):
-            self.sequence = colored_sequence(self.length, self.action_dim, self.beta,
-                                             self.generator)
+            self.sequence = colored_sequence(
+                self.length, self.action_dim, self.beta, self.generator
+            )
             self.position = 0
         row = self.sequence[self.position]
         self.position += 1
@@ -185,8 +189,12 @@ class ColoredNoise:
         self.position = len(self.sequence)
 
     def state_dict(self) -> dict[str, Any]:
-        return {"kind": self.kind, "generator": self.generator.get_state(),
-                "sequence": self.sequence.clone(), "position": self.position}
+        return {
+            "kind": self.kind,
+            "generator": self.generator.get_state(),
+            "sequence": self.sequence.clone(),
+            "position": self.position,
+        }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         _check_kind(state, self.kind)
@@ -205,8 +213,9 @@ class OrnsteinUhlenbeckNoise:
 
     kind = "ou"
 
-    def __init__(self, action_dim: int, seed: int = 0, theta: float = OU_THETA,
-                 dt: float = OU_DT) -> None:
+    def __init__(
+        self, action_dim: int, seed: int = 0, theta: float = OU_THETA, dt: float = OU_DT
+    ) -> None:
         self.action_dim = action_dim
         self.decay = 1.0 - theta * dt
         self.generator = torch.Generator().manual_seed(seed)
@@ -234,8 +243,10 @@ def gsde_warnings(cfg: Any) -> list[str]:
     set away from its default while ``gsde`` is off."""
     default = type(cfg).__dataclass_fields__["gsde_sample_freq"].default
     if not cfg.gsde and cfg.gsde_sample_freq != default:
-        return ["gsde_sample_freq is how often gSDE draws its noise matrix; "
-                "without --gsde it does nothing."]
+        return [
+            "gsde_sample_freq is how often gSDE draws its noise matrix; "
+            "without --gsde it does nothing."
+        ]
     return []
 
 
@@ -264,16 +275,22 @@ class GsdeNoise:
         return z @ self.theta
 
     def sample(self, like: torch.Tensor) -> torch.Tensor:
-        raise HelmsmanError("gSDE's noise depends on the state's features; "
-                            "the algorithm draws it with NoiseBank.gsde.")
+        raise HelmsmanError(
+            "gSDE's noise depends on the state's features; "
+            "the algorithm draws it with NoiseBank.gsde."
+        )
 
     def reset(self) -> None:
         if self.freq < 0:
             self.theta = torch.zeros(0)
 
     def state_dict(self) -> dict[str, Any]:
-        return {"kind": self.kind, "generator": self.generator.get_state(),
-                "theta": self.theta.cpu().clone(), "age": self.age}
+        return {
+            "kind": self.kind,
+            "generator": self.generator.get_state(),
+            "theta": self.theta.cpu().clone(),
+            "age": self.age,
+        }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         _check_kind(state, self.kind)
@@ -286,6 +303,7 @@ def noise_bank(cfg: Any, action_dim: int, time_limit: int | None) -> NoiseBank:
     matrices with ``cfg.gsde``, else ``cfg.noise`` for an algorithm with :class:`NoiseSettings` (a
     pink sequence as long as the env's ``time_limit``), else white. The collector resets each at
     its env's episode start and checkpoints the bank; the algorithm's ``explore`` scales it."""
+
     def process(index: int) -> NoiseProcess:
         if getattr(cfg, "gsde", False):
             return GsdeNoise(cfg.gsde_sample_freq, noise_seed(cfg.seed, index))
@@ -298,8 +316,8 @@ def noise_bank(cfg: Any, action_dim: int, time_limit: int | None) -> NoiseBank:
 
 class GsdeMatrices:
     """On-policy gSDE's noise matrices ``theta: [N, H, A]``, one per env, drawn by ``draw(n)``
-    (the actor's :meth:`~helmsman.nets.GaussianActor.gsde_matrix`, from torch's generator) every
-    ``freq`` steps of the envs, or with ``freq = -1`` once per rollout, at its first row. The
+    (the actor's :meth:`~helmsman.core.nets.GaussianActor.gsde_matrix`, from torch's generator)
+    every ``freq`` steps of the envs, or with ``freq = -1`` once per rollout, at its first row. The
     checkpoint holds them in its loop entries (``gsde_theta``), so a resumed rollout goes on with
     the matrices it had."""
 
@@ -356,8 +374,10 @@ class NoiseBank:
         """``None``: a checkpoint from before noise processes, whose only noise was white."""
         states = [{"kind": "white"}] if state is None else state.get("processes", [state])
         if len(states) != len(self.processes):
-            raise HelmsmanError(f"the checkpoint holds the noise of {len(states)} env(s), "
-                                f"this run has {len(self.processes)}; "
-                                f"resume with the run's own --num-envs.")
+            raise HelmsmanError(
+                f"the checkpoint holds the noise of {len(states)} env(s), "
+                f"this run has {len(self.processes)}; "
+                f"resume with the run's own --num-envs."
+            )
         for p, s in zip(self.processes, states, strict=True):
             p.load_state_dict(s)

@@ -18,8 +18,8 @@ from typing import Any, Literal
 import gymnasium as gym
 import numpy as np
 
-from helmsman.envs import EnvRef
 from helmsman.errors import HelmsmanError
+from helmsman.training.envs import EnvRef
 
 INSTALL_VIDEO = "pip install 'helmsman[video]'"
 
@@ -92,7 +92,7 @@ def enjoy(
     which for MuJoCo envs is real time).
     """
     from helmsman.api import load
-    from helmsman.filters import with_filter
+    from helmsman.core.filters import with_filter
 
     if episodes < 1:
         raise HelmsmanError(f"episodes must be at least 1, got {episodes}.")

@@ -12,7 +12,7 @@ from typing import Any
 
 import torch
 
-from helmsman.checkpoints import atomic_write
+from helmsman.training.checkpoints import atomic_write
 
 CSV_HEADER = ["step", "wall_time", "metric", "value"]
 
@@ -36,14 +36,18 @@ class MetricsLogger:
     rewrite loses nothing; TensorBoard purges its events past that step likewise.
     """
 
-    def __init__(self, run: Any, resume_from_step: int | None = None,
-                 tensorboard: bool = True) -> None:
+    def __init__(
+        self, run: Any, resume_from_step: int | None = None, tensorboard: bool = True
+    ) -> None:
         self.run = run
         kept: list[list[str]] = []
         if resume_from_step is not None and run.metrics.is_file():
             with run.metrics.open(newline="") as f:
-                kept = [r for r in list(csv.reader(f))[1:]
-                        if _valid_row(r) and int(r[0]) <= resume_from_step]
+                kept = [
+                    r
+                    for r in list(csv.reader(f))[1:]
+                    if _valid_row(r) and int(r[0]) <= resume_from_step
+                ]
         text = io.StringIO()
         writer = csv.writer(text)
         writer.writerow(CSV_HEADER)
@@ -78,7 +82,7 @@ class MetricsLogger:
 def read_metrics(run_dir: str | os.PathLike) -> dict[str, list[tuple[int, float]]]:
     """``{metric: [(step, value), ...]}`` from a run folder's ``metrics.csv`` (malformed rows
     skipped)."""
-    from helmsman.runs import RunDir
+    from helmsman.training.runs import RunDir
 
     out: dict[str, list[tuple[int, float]]] = {}
     with RunDir(run_dir).metrics.open(newline="") as f:
@@ -89,10 +93,13 @@ def read_metrics(run_dir: str | os.PathLike) -> dict[str, list[tuple[int, float]
 
 
 def eval_metrics(result: dict[str, Any]) -> dict[str, float]:
-    """The ``eval/*`` row of an :func:`~helmsman.evaluation.evaluate_policy` result: return, its
-    spread, episode length and every smoothness metric of the evaluated actions."""
-    row = {"eval/return": result["mean_return"], "eval/return_std": result["std_return"],
-           "eval/ep_length": result["mean_length"]}
+    """The ``eval/*`` row of an :func:`~helmsman.training.evaluation.evaluate_policy` result:
+    return, its spread, episode length and every smoothness metric of the evaluated actions."""
+    row = {
+        "eval/return": result["mean_return"],
+        "eval/return_std": result["std_return"],
+        "eval/ep_length": result["mean_length"],
+    }
     for key in ("action_jerk", "sign_flip_rate", "high_freq_power", "success_rate"):
         if key in result:
             row[f"eval/{key}"] = result[key]

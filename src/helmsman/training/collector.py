@@ -1,8 +1,8 @@
 """The env collector of both training loops: ``N`` envs stepped together, and their bookkeeping.
 
 A :class:`Collector` holds ``N`` copies of the run's env behind Gymnasium's vector API in
-``SAME_STEP`` autoreset mode (:func:`~helmsman.envs.make_vec_env`) and does, for the off-policy
-and the on-policy loop alike, what a loop needs besides acting and learning:
+``SAME_STEP`` autoreset mode (:func:`~helmsman.training.envs.make_vec_env`) and does, for the
+off-policy and the on-policy loop alike, what a loop needs besides acting and learning:
 
 - the true final observation of each episode: in ``SAME_STEP`` mode an env that ends an episode
   is reset inside the same ``step()``, so the returned observation already starts the next
@@ -10,9 +10,9 @@ and the on-policy loop alike, what a loop needs besides acting and learning:
   is the state it led to, so a truncation can bootstrap from it and a termination does not;
 - the finite checks: a NaN or inf in an observation or a reward stops the run with one sentence,
   after checkpointing the last good state without the broken envs
-  (:meth:`~helmsman.lifecycle.Session.broken_env`);
+  (:meth:`~helmsman.training.lifecycle.Session.broken_env`);
 - the episode sums (``rollout/ep_return``, ``rollout/ep_length``) and, per env, the reset of the
-  exploration noise (:class:`~helmsman.noise.NoiseBank`) at each episode start;
+  exploration noise (:class:`~helmsman.training.noise.NoiseBank`) at each episode start;
 - the observations the policy acts on and the running statistics of ``--norm-obs``, in the form
   the loop stores them (:class:`RawObservations`, :class:`NormalizedObservations`);
 - the envs' part of every checkpoint (``envs``: the sync envs' snapshots mid-episode; ``noise``;
@@ -35,11 +35,17 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from helmsman.buffers import Batch
-from helmsman.envs import EnvRef, check_finite, make_vec_env, restore_vec_env, snapshot_vec_env
-from helmsman.lifecycle import Session, Snapshot
-from helmsman.noise import NoiseBank
-from helmsman.normalize import ObsNormalizer
+from helmsman.core.buffers import Batch
+from helmsman.core.normalize import ObsNormalizer
+from helmsman.training.envs import (
+    EnvRef,
+    check_finite,
+    make_vec_env,
+    restore_vec_env,
+    snapshot_vec_env,
+)
+from helmsman.training.lifecycle import Session, Snapshot
+from helmsman.training.noise import NoiseBank
 
 
 class Transitions(NamedTuple):
@@ -61,8 +67,9 @@ class Observations(Protocol):
         """The view of the first observations of fresh episodes ``[N, obs_dim]``."""
         ...
 
-    def next(self, raw_next: np.ndarray, ended: np.ndarray,
-             final: list[np.ndarray]) -> tuple[Any, Any]:
+    def next(
+        self, raw_next: np.ndarray, ended: np.ndarray, final: list[np.ndarray]
+    ) -> tuple[Any, Any]:
         """``(next, true_next)`` after a step: ``raw_next: [N, obs_dim]`` (which starts the next
         episode in the envs ``ended``, indices) as the policy acts on it next, and each env's true
         next observation: ``raw_next[i]``, or in the ended envs their episode's final one
@@ -92,8 +99,9 @@ class RawObservations:
             self.norm.update(torch.as_tensor(raw, device=self.device))
         return raw
 
-    def next(self, raw_next: np.ndarray, ended: np.ndarray,
-             final: list[np.ndarray]) -> tuple[Any, Any]:
+    def next(
+        self, raw_next: np.ndarray, ended: np.ndarray, final: list[np.ndarray]
+    ) -> tuple[Any, Any]:
         true_next = raw_next
         if len(ended):  # stacked as they came (a final obs may have the env's own dtype)
             rows = list(raw_next)
@@ -130,7 +138,7 @@ class NormalizedObservations:
     """The on-policy view: observations normalized as they are collected, with the statistics of
     that moment, as float32 tensors on the device; the rollout stores them so, and so the stored
     log-probabilities are recomputed from them exactly. The statistics (the policy's own
-    :class:`~helmsman.normalize.ObsNormalizer`, the identity without ``--norm-obs``) fold every
+    :class:`~helmsman.core.normalize.ObsNormalizer`, the identity without ``--norm-obs``) fold every
     observation the policy acts on: the first of each episode included, the true final ones
     not (they are only bootstrapped from)."""
 
@@ -150,8 +158,9 @@ class NormalizedObservations:
     def first(self, raw: np.ndarray) -> torch.Tensor:
         return self._observe(raw)
 
-    def next(self, raw_next: np.ndarray, ended: np.ndarray,
-             final: list[np.ndarray]) -> tuple[Any, Any]:
+    def next(
+        self, raw_next: np.ndarray, ended: np.ndarray, final: list[np.ndarray]
+    ) -> tuple[Any, Any]:
         next_obs = self._observe(raw_next)
         if not len(ended):
             return next_obs, next_obs
@@ -188,8 +197,13 @@ class Collector:
     with one, is reset at each env's episode start and checkpointed as ``noise``.
     """
 
-    def __init__(self, session: Session, view: Observations, noise: NoiseBank | None = None,
-                 state: Snapshot = lambda: ({}, {})) -> None:
+    def __init__(
+        self,
+        session: Session,
+        view: Observations,
+        noise: NoiseBank | None = None,
+        state: Snapshot = lambda: ({}, {}),
+    ) -> None:
         self.session, self.view, self.noise, self.state = session, view, noise, state
         self.num_envs = n = session.cfg.num_envs
         self.ep_return, self.ep_length = np.zeros(n), np.zeros(n, dtype=np.int64)
@@ -197,8 +211,9 @@ class Collector:
         self.obs: Any = None
         """The observations the envs are at, in the view's form: what the policy acts on next."""
 
-    def start(self, ckpt: dict[str, Any] | None,
-              on_fresh: Callable[[Any], None] | None = None) -> None:
+    def start(
+        self, ckpt: dict[str, Any] | None, on_fresh: Callable[[Any], None] | None = None
+    ) -> None:
         """Open the envs for a fresh run (seeded ``seed``) or for the resume from ``ckpt``: the
         saved envs and episodes where the checkpoint holds them, the envs are sync and the
         session trusts the snapshots, else fresh episodes seeded ``seed + step`` (not bit-exact),
@@ -230,7 +245,8 @@ class Collector:
         """Step every env with ``env_action: [N, A]`` (env units), check what came back, count
         the env steps and the episodes that ended; the envs are then at the next observations."""
         raw_next, reward, terminated, truncated, infos = self.vec.step(
-            env_action.astype(self.vec.single_action_space.dtype))
+            env_action.astype(self.vec.single_action_space.dtype)
+        )
         ended = np.flatnonzero(np.logical_or(terminated, truncated))
         final = [infos["final_obs"][i] for i in ended]  # SAME_STEP: raw_next starts a new episode
         self._check(raw_next, reward, ended, final)
@@ -247,12 +263,15 @@ class Collector:
         entries = {**entries, "envs": snapshot_vec_env(self.vec) if keep_envs else None}
         if self.noise is not None:
             entries["noise"] = self.noise.state_dict()
-        counters = {"ep_return": torch.tensor(self.ep_return),
-                    "ep_length": torch.tensor(self.ep_length)}
+        counters = {
+            "ep_return": torch.tensor(self.ep_return),
+            "ep_length": torch.tensor(self.ep_length),
+        }
         return entries, {**counters, "obs": self.view.save(self.obs), **loop}
 
-    def _check(self, raw_next: np.ndarray, reward: np.ndarray, ended: np.ndarray,
-               final: list[np.ndarray]) -> None:
+    def _check(
+        self, raw_next: np.ndarray, reward: np.ndarray, ended: np.ndarray, final: list[np.ndarray]
+    ) -> None:
         """Each env's true next observation and reward, then the first observation of each new
         episode, must be finite (env ``i``'s transition is env step ``step + i + 1``)."""
         step, finals = self.session.step, dict(zip(ended.tolist(), final, strict=True))

@@ -3,8 +3,8 @@ the code-object and recompile-limit care dynamo needs when one process builds ma
 train/eval switch in a form dynamo traces.
 
 An algorithm does not write a second update for this: its one update definition
-(:mod:`helmsman.update`) run with functional steps is what is compiled; the same definition with
-eager steps is the default update.
+(:mod:`helmsman.training.update`) run with functional steps is what is compiled; the same definition
+with eager steps is the default update.
 """
 
 from __future__ import annotations
@@ -36,17 +36,19 @@ def fresh_code(fn: Callable[..., Any]) -> Callable[..., Any]:
 
     if not isinstance(fn, types.FunctionType):
         return fn
-    copy = types.FunctionType(fn.__code__.replace(), fn.__globals__, fn.__name__, fn.__defaults__,
-                              fn.__closure__)
+    copy = types.FunctionType(
+        fn.__code__.replace(), fn.__globals__, fn.__name__, fn.__defaults__, fn.__closure__
+    )
     copy.__kwdefaults__, copy.__qualname__ = fn.__kwdefaults__, fn.__qualname__
     return copy
 
 
-def compile_update(update: Callable[..., Any], device: torch.device,
-                   period: int = 1) -> Callable[..., Any]:
+def compile_update(
+    update: Callable[..., Any], device: torch.device, period: int = 1
+) -> Callable[..., Any]:
     """``torch.compile`` of a whole update as the loop calls it (``--compile``): an algorithm's
     update definition run with functional steps (one graph, made of
-    :class:`~helmsman.optim.GradientStep`), compiled by inductor at the first calls.
+    :class:`~helmsman.core.optim.GradientStep`), compiled by inductor at the first calls.
     On CPU inductor builds C++ kernels, so it needs a C++ compiler; a failure to compile is one
     sentence, not inductor's traceback. benchmarks/RESULTS.md ("torch.compile") has the figures."""
     import shutil
@@ -54,8 +56,10 @@ def compile_update(update: Callable[..., Any], device: torch.device,
     from helmsman.errors import HelmsmanError
 
     if device.type == "cpu" and not any(shutil.which(c) for c in ("g++", "c++", "clang++")):
-        raise HelmsmanError("--compile needs a C++ compiler on CPU (torch's inductor builds its "
-                            "kernels with one): install g++, or drop --compile.")
+        raise HelmsmanError(
+            "--compile needs a C++ compiler on CPU (torch's inductor builds its "
+            "kernels with one): install g++, or drop --compile."
+        )
     import logging
 
     # the optimizers' step() opens a profiler range that dynamo drops; it says so once, to no end
@@ -77,9 +81,11 @@ def compile_update(update: Callable[..., Any], device: torch.device,
             return compiled(batch, index % period)
         except torch._dynamo.exc.BackendCompilerFailed as exc:
             inner = exc.inner_exception
-            raise HelmsmanError(f"torch.compile could not compile this update "
-                                f"({type(inner).__name__}: {str(inner).splitlines()[0][:200]}); "
-                                f"drop --compile.") from exc
+            raise HelmsmanError(
+                f"torch.compile could not compile this update "
+                f"({type(inner).__name__}: {str(inner).splitlines()[0][:200]}); "
+                f"drop --compile."
+            ) from exc
 
     return call
 
@@ -87,4 +93,3 @@ def compile_update(update: Callable[..., Any], device: torch.device,
 def _quiet_profiler_notice(record: Any) -> bool:
     """A logging filter (one function, so adding it at every compile adds it once)."""
     return not str(record.msg).startswith("Profiler record function")
-

@@ -1,20 +1,21 @@
 """The off-policy loop of SAC, TD3/DDPG, CrossQ, TQC and DQN-grid: act, store, sample, update.
 
-``num_envs`` envs stepped by the :class:`~helmsman.collector.Collector` (true final observations,
-finite checks, episode sums, env snapshots and their resume), a transition per env per step into
-a :class:`~helmsman.buffers.ReplayBuffer` that keeps ``terminated`` and ``truncated`` apart.
-Actions are stored on ``[-1, 1]^A``; the env gets ``c + s * a`` (:class:`Explorer`).
+``num_envs`` envs stepped by the :class:`~helmsman.training.collector.Collector` (true final
+observations, finite checks, episode sums, env snapshots and their resume), a transition per env per
+step into a :class:`~helmsman.core.buffers.ReplayBuffer` that keeps ``terminated`` and ``truncated``
+apart. Actions are stored on ``[-1, 1]^A``; the env gets ``c + s * a`` (:class:`Explorer`).
 ``learning_starts`` transitions of random actions, then ``utd_ratio`` updates per transition
 (:func:`updates_due`: fractions spread evenly, e.g. 0.25 with 16 envs is 4 updates a step). The
-run's lifecycle (folder, checkpoints, evaluation, resume) is :class:`~helmsman.lifecycle.Session`'s.
+run's lifecycle (folder, checkpoints, evaluation, resume) is
+:class:`~helmsman.training.lifecycle.Session`'s.
 
 The options that cut across the algorithms attach here once: ``--her`` relabels goals of
 goal-conditioned envs in the buffer (:func:`make_buffer`,
-:class:`~helmsman.buffers.HerReplayBuffer`); ``--norm-obs`` keeps raw observations in the buffer
-and normalizes each sampled batch with the running statistics
-(:class:`~helmsman.collector.RawObservations`); the exploration noise (``--noise white|pink|ou``,
-gSDE: :func:`~helmsman.noise.noise_bank`) is one process per env, reset by the collector at each
-episode start and checkpointed with the envs.
+:class:`~helmsman.core.buffers.HerReplayBuffer`); ``--norm-obs`` keeps raw observations in the
+buffer and normalizes each sampled batch with the running statistics
+(:class:`~helmsman.training.collector.RawObservations`); the exploration noise (``--noise
+white|pink|ou``, gSDE: :func:`~helmsman.training.noise.noise_bank`) is one process per env, reset by
+the collector at each episode start and checkpointed with the envs.
 """
 
 from __future__ import annotations
@@ -28,20 +29,20 @@ import numpy as np
 import torch
 from torch import nn
 
-from helmsman.buffers import Batch, HerReplayBuffer, HerSpec, ReplayBuffer
-from helmsman.collector import Collector, RawObservations
-from helmsman.compile import compile_update
-from helmsman.config import RunSettings
-from helmsman.envs import dict_layout
+from helmsman.core.buffers import Batch, HerReplayBuffer, HerSpec, ReplayBuffer
+from helmsman.core.normalize import ObsNormalizer
 from helmsman.errors import HelmsmanError
-from helmsman.lifecycle import Session, TrainResult
-from helmsman.noise import (
+from helmsman.training.collector import Collector, RawObservations
+from helmsman.training.compile import compile_update
+from helmsman.training.config import RunSettings
+from helmsman.training.envs import dict_layout
+from helmsman.training.lifecycle import Session, TrainResult
+from helmsman.training.noise import (
     NoiseBank,
     noise_bank,
 )
-from helmsman.normalize import ObsNormalizer
-from helmsman.precision import PRECISIONS, autocast, resolve_precision
-from helmsman.update import Metrics, UpdateDefinition
+from helmsman.training.precision import PRECISIONS, autocast, resolve_precision
+from helmsman.training.update import Metrics, UpdateDefinition
 
 
 @dataclass(frozen=True)
@@ -134,11 +135,12 @@ class OffPolicyAlgorithm:
     evaluated, saved as the run's policy and returned (it offers ``act`` and
     ``deterministic_action``). ``explore(obs [N, obs_dim], step, noise) -> [N, A]`` (a row per
     env) and ``random_action() -> [A]`` give actions on ``[-1, 1]``; ``noise.sample(like)`` is
-    the env's unit-variance exploration draws ``n_t``, a row per env (:mod:`helmsman.noise`; the
-    loop resets each at its episode start and checkpoints it), for an algorithm to scale.
-    ``update(batch, index)`` takes one gradient step (``index`` counts updates from 0, for
-    delayed updates: an update reads it only modulo its config's ``policy_delay``, which lets
-    ``--compile`` pass that alone) and returns its metrics as 0-d tensors.
+    the env's unit-variance exploration draws ``n_t``, a row per env
+    (:mod:`helmsman.training.noise`; the loop resets each at its episode start and checkpoints it),
+    for an algorithm to scale. ``update(batch, index)`` takes one gradient step (``index`` counts
+    updates from 0, for delayed updates: an update reads it only modulo its config's
+    ``policy_delay``, which lets ``--compile`` pass that alone) and returns its metrics as 0-d
+    tensors.
     """
 
     agent: nn.Module
@@ -149,7 +151,7 @@ class OffPolicyAlgorithm:
     random_action: Callable[[], torch.Tensor] | None = None
     traceable_update: Callable[[Batch, int], Metrics] | None = None
     """The same update with functional gradient steps (``torch.func`` gradients, Adam on the
-    optimizers' own state: :class:`~helmsman.update.FunctionalSteps`), which dynamo traces
+    optimizers' own state: :class:`~helmsman.training.update.FunctionalSteps`), which dynamo traces
     whole; ``--compile`` compiles it instead of ``update`` where an algorithm offers it."""
 
     @classmethod
@@ -210,7 +212,7 @@ def make_buffer(
 
 def obs_normalizer(cfg: OffPolicyConfig, name: str, policy: nn.Module) -> ObsNormalizer | None:
     """The policy's observation normalizer when ``cfg.norm_obs`` (the collector updates it, the
-    loop applies it: :class:`~helmsman.collector.RawObservations`)."""
+    loop applies it: :class:`~helmsman.training.collector.RawObservations`)."""
     if not cfg.norm_obs:
         return None
     norm = getattr(policy, "obs_norm", None)
@@ -268,7 +270,7 @@ def train(
     **session: Any,
 ) -> TrainResult:
     """Train ``spec``'s algorithm as ``cfg`` says (see :meth:`AlgorithmSpec.train`); ``session``
-    holds :class:`~helmsman.lifecycle.Session`'s options."""
+    holds :class:`~helmsman.training.lifecycle.Session`'s options."""
     with Session(cfg, spec.name, resume, stop_at, **session) as session:
         cfg, device, N = session.cfg, session.device, session.cfg.num_envs
         obs_dim, action_dim, low, high = session.open_env()

@@ -5,8 +5,8 @@ dropout and LayerNorm, CrossQ's Batch Renormalization and quantile outputs as op
 ``BatchRenorm`` itself.
 
 Actors work in the *normalized* action space ``[-1, 1]^A``: the actor's distribution is a
-:class:`~helmsman.distributions.SquashedGaussian` on ``[-1, 1]``, critics and replay buffers see
-normalized actions, and only :meth:`SquashedGaussianActor.act` maps onto the environment's own
+:class:`~helmsman.core.distributions.SquashedGaussian` on ``[-1, 1]``, critics and replay buffers
+see normalized actions, and only :meth:`SquashedGaussianActor.act` maps onto the environment's own
 bounds ``c + s * a`` (asymmetric ones included). Working on ``[-1, 1]`` makes entropy (and so SAC's
 default target entropy ``-dim(A)``) mean the same thing on every environment, whatever its units.
 """
@@ -22,7 +22,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from helmsman.distributions import (
+from helmsman.core.distributions import (
     LOG_STD_MAX,
     LOG_STD_MIN,
     Beta,
@@ -30,7 +30,7 @@ from helmsman.distributions import (
     Jacobian,
     SquashedGaussian,
 )
-from helmsman.normalize import ObsNormalizer
+from helmsman.core.normalize import ObsNormalizer
 
 
 class MLP(nn.Sequential):
@@ -349,7 +349,7 @@ class SquashedGaussianHead:
 
     jacobian: Jacobian = "exact"
     """How ``log(1 - tanh(u)^2)`` is computed (see
-    :class:`~helmsman.distributions.SquashedGaussian`)."""
+    :class:`~helmsman.core.distributions.SquashedGaussian`)."""
     log_std_min: float = LOG_STD_MIN
     """Lower clamp of the log-std."""
     log_std_max: float = LOG_STD_MAX
@@ -611,7 +611,8 @@ class GaussianActor(nn.Module):
     The log-std is a state-independent parameter ``[A]`` (default) or, with
     ``state_dependent_std``, a second head (both are :class:`GaussianHead` fields; ``net``, by
     default :data:`ON_POLICY_NET`, builds the trunk). Observation normalization (an
-    :class:`~helmsman.normalize.ObsNormalizer`, identity when disabled) is part of the module, so
+    :class:`~helmsman.core.normalize.ObsNormalizer`, identity when disabled) is part of the module,
+    so
     :meth:`act` takes raw observations and a saved ``state_dict`` carries the statistics.
     :meth:`dist` and :meth:`value`-style callers take *normalized* observations.
     """
@@ -729,8 +730,8 @@ class GaussianActor(nn.Module):
 
 class BetaActor(nn.Module):
     """The score-function family's Beta policy (Chou et al. 2017), on the normalized action space
-    ``[-1, 1]^A``: a :class:`~helmsman.distributions.Beta` per dimension with ``alpha, beta = 1 +
-    softplus(head(trunk(obs)))``, unimodal and finite at the bounds.
+    ``[-1, 1]^A``: a :class:`~helmsman.core.distributions.Beta` per dimension with ``alpha, beta = 1
+    + softplus(head(trunk(obs)))``, unimodal and finite at the bounds.
 
     Both concentrations come from one state-dependent head ``[B, 2A]``, initialised near zero
     (orthogonal, gain 0.01), so the initial policy is ``Beta(1 + log 2, 1 + log 2)`` in every state:
@@ -810,5 +811,5 @@ class BetaActor(nn.Module):
 
 
 OnPolicyActor = GaussianActor | BetaActor
-"""What :mod:`helmsman.onpolicy` trains: ``dist``, ``sample``, ``log_prob``, ``to_env``,
+"""What :mod:`helmsman.training.onpolicy` trains: ``dist``, ``sample``, ``log_prob``, ``to_env``,
 ``base_dist``, ``deterministic_action``, ``act`` and an ``obs_norm``."""

@@ -28,8 +28,8 @@ from pathlib import Path
 from typing import Any
 
 from helmsman.errors import HelmsmanError
-from helmsman.parsing import coerce, parse_seeds, split_values
-from helmsman.report import format_value
+from helmsman.tools.parsing import coerce, parse_seeds, split_values
+from helmsman.tools.report import format_value
 
 SWEEP_FILE = "sweep.json"
 RESERVED = {
@@ -160,9 +160,9 @@ def run_trial(algo: str, env: str, preset: str | None, overrides: dict[str, Any]
     attempt that died before its first checkpoint are cleared first.
     """
     from helmsman.algos import get
-    from helmsman.metrics import read_metrics
-    from helmsman.runs import RunDir
-    from helmsman.threads import torch_threads
+    from helmsman.training.metrics import read_metrics
+    from helmsman.training.runs import RunDir
+    from helmsman.training.threads import torch_threads
 
     start = time.perf_counter()
     run = RunDir(run_dir)
@@ -194,7 +194,7 @@ def run_trial(algo: str, env: str, preset: str | None, overrides: dict[str, Any]
 
 def check_env(cfg: Any, algo: str) -> None:
     """Make ``cfg``'s env once and check that ``algo`` can train on it (a clear error if not)."""
-    from helmsman.envs import EnvRef, check_box_env
+    from helmsman.training.envs import EnvRef, check_box_env
 
     probe = EnvRef.of(cfg).make()
     try:
@@ -291,7 +291,7 @@ def sweep(algo: str, env: str, settings: SweepSettings | None = None, *,
     resumed trial starts fresh episodes unless ``trust_snapshots``: the env snapshot in its
     ``last.pt`` is a pickle, unpickled only when asked for. Example::
 
-        helmsman.sweep.sweep("sac", "Pendulum-v1", seeds="0-4", grid={"lr": [3e-4, 1e-3]},
+        helmsman.tools.sweep.sweep("sac", "Pendulum-v1", seeds="0-4", grid={"lr": [3e-4, 1e-3]},
                              steps=20_000, out="sweeps/pendulum")
     """
     settings = dataclasses.replace(settings or SweepSettings(), **fields)
@@ -452,7 +452,7 @@ def start_ray(address: str | None, num_cpus: int | None, cpus: float,
 
 def _check_folder(path: Path, cfg: Any, marked_complete: bool) -> bool:
     """Whether the trial at ``path`` is complete; a clear error when it holds another config."""
-    from helmsman.runs import RunDir, read_config
+    from helmsman.training.runs import RunDir, read_config
 
     run = RunDir(path)
     if not run.config.is_file():
@@ -495,7 +495,7 @@ def _load_state(out: Path, spec: dict[str, Any]) -> dict[str, Any]:
 
 def _save_state(out: Path, state: dict[str, Any]) -> None:
     """Write sweep.json atomically."""
-    from helmsman.checkpoints import atomic_write
+    from helmsman.training.checkpoints import atomic_write
 
     state["updated"] = time.strftime("%Y-%m-%dT%H:%M:%S")
     atomic_write(out / SWEEP_FILE, json.dumps(state, indent=2))
