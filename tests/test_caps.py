@@ -1,5 +1,6 @@
-"""CAPS (:mod:`helmsman.training.caps`): the two distances against hand computations, what turning it on
-and off costs, where its gradient goes, and its wiring into SAC, TD3/DDPG, CrossQ, TQC and PPO."""
+"""CAPS (:mod:`helmsman.training.caps`): the two distances against hand computations, what turning
+it on and off costs, where its gradient goes, and its wiring into SAC, TD3/DDPG, CrossQ, TQC and
+PPO."""
 
 from __future__ import annotations
 
