@@ -59,3 +59,10 @@ def test_an_env_snapshot_pickled_under_the_former_module_paths_restores():
     assert isinstance(restored, ActionFilter)
     action = np.array([-0.5], dtype=np.float32)
     assert np.array_equal(restored.step(action)[0], env.step(action)[0])
+
+
+def test_the_documented_distributions_module_still_imports_by_its_former_name():
+    from helmsman.core import distributions
+    from helmsman.distributions import SquashedGaussian
+
+    assert SquashedGaussian is distributions.SquashedGaussian

@@ -1,0 +1,1 @@
+"""The tools around runs: the ``helmsman`` command, sweeps, tuning, reports, export and enjoy."""
