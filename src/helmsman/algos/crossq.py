@@ -94,13 +94,8 @@ class CrossQConfig(MaxEntropyConfig):
 PRESETS: dict[str, dict[str, Any]] = {
     # Pendulum is short-horizon and cheap: early updates (lr 1e-3 is CrossQ's default already)
     # and 256-wide critics, cheaper per update than 512 and as good here (benchmarks/RESULTS.md).
-    "pendulum": dict(
-        learning_starts=1_000,
-        critic_hidden=(256, 256),
-        eval_every=1_000,
-        buffer_size=100_000,
-        checkpoint_every=10_000,
-    ),
+    "pendulum": dict(learning_starts=1_000, critic_hidden=(256, 256), eval_every=1_000,
+                     buffer_size=100_000, checkpoint_every=10_000),
     # MuJoCo locomotion: the paper's settings are the defaults (but for the critic width).
     "mujoco": dict(),
 }
@@ -115,14 +110,8 @@ def renorm_settings(cfg: CrossQConfig) -> RenormSettings:
     )
 
 
-def make_actor(
-    obs_dim: int,
-    action_dim: int,
-    low: np.ndarray,
-    high: np.ndarray,
-    cfg: CrossQConfig,
-    encoder: EncoderFactory | None = None,
-) -> SquashedGaussianActor:
+def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: CrossQConfig,
+               encoder: EncoderFactory | None = None) -> SquashedGaussianActor:
     """SAC's actor with a :class:`~helmsman.core.nets.BatchRenorm` before each linear layer of its
     trunk and its head."""
     net = NetSpec(
@@ -143,15 +132,8 @@ class CrossQAgent(nn.Module):
     """Actor, critic ensemble and log alpha; no target networks. ``encoder`` builds each
     network's observation encoder (None: flat observations)."""
 
-    def __init__(
-        self,
-        obs_dim: int,
-        action_dim: int,
-        low: np.ndarray,
-        high: np.ndarray,
-        cfg: CrossQConfig,
-        encoder: EncoderFactory | None = None,
-    ) -> None:
+    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
+                 cfg: CrossQConfig, encoder: EncoderFactory | None = None) -> None:
         super().__init__()
         self.actor = make_actor(obs_dim, action_dim, low, high, cfg, encoder)
         self.critic = make_critic(obs_dim, action_dim, cfg, encoder)
@@ -159,13 +141,8 @@ class CrossQAgent(nn.Module):
 
 
 # -- losses ---------------------------------------------------------------------------------------
-def joint_q(
-    critic: CriticEnsemble,
-    obs: torch.Tensor,
-    action: torch.Tensor,
-    next_obs: torch.Tensor,
-    next_action: torch.Tensor,
-) -> tuple[torch.Tensor, torch.Tensor]:
+def joint_q(critic: CriticEnsemble, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor,
+            next_action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """``Q(s, a)`` and the detached ``Q(s', a')``, each ``[n, B]``, from ONE training-mode forward
     of the ``[2B]`` batch ``[s; s'], [a; a']``: both halves are normalized with the mixture's
     statistics (the point of CrossQ), and the running statistics move once, towards them."""
@@ -222,14 +199,8 @@ def definition(agent: CrossQAgent, cfg: CrossQConfig, target_entropy: float) -> 
     )
 
 
-def build(
-    cfg: CrossQConfig,
-    obs_dim: int,
-    action_dim: int,
-    low: np.ndarray,
-    high: np.ndarray,
-    device: torch.device,
-) -> OffPolicyAlgorithm:
+def build(cfg: CrossQConfig, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
+          device: torch.device) -> OffPolicyAlgorithm:
     """The CrossQ agent, its optimizers and its acting and update steps, for the shared loop."""
     agent = CrossQAgent(obs_dim, action_dim, low, high, cfg).to(device)
     opt = maxent.max_entropy_optimizers(agent, cfg, betas=(cfg.adam_beta1, 0.999))

@@ -87,13 +87,8 @@ class DQNGridConfig(OffPolicyConfig):
 
 PRESETS: dict[str, dict[str, Any]] = {
     # The same budget-friendly Pendulum settings as SAC's and TD3's presets.
-    "pendulum": dict(
-        lr=1e-3,
-        learning_starts=1_000,
-        eval_every=1_000,
-        buffer_size=100_000,
-        checkpoint_every=10_000,
-    ),
+    "pendulum": dict(lr=1e-3, learning_starts=1_000, eval_every=1_000, buffer_size=100_000,
+                     checkpoint_every=10_000),
     "mujoco": dict(learning_starts=10_000),
 }
 
@@ -143,15 +138,8 @@ class GridQPolicy(nn.Module):
     dimension varies fastest), so action ``j`` has per-dimension indices ``j``'s base-K digits.
     """
 
-    def __init__(
-        self,
-        obs_dim: int,
-        action_dim: int,
-        low: np.ndarray,
-        high: np.ndarray,
-        net: NetSpec | Sequence[int],
-        bins: int,
-    ) -> None:
+    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
+                 net: NetSpec | Sequence[int], bins: int) -> None:
         super().__init__()
         self.bins, self.action_dim = bins, action_dim
         self.q = as_spec(net, NetSpec()).body(obs_dim, bins**action_dim)
@@ -197,14 +185,8 @@ class GridQPolicy(nn.Module):
         return numpy_policy_call(obs, self.action_loc.device, action)
 
 
-def make_policy(
-    obs_dim: int,
-    action_dim: int,
-    low: np.ndarray,
-    high: np.ndarray,
-    cfg: DQNGridConfig,
-    encoder: EncoderFactory | None = None,
-) -> GridQPolicy:
+def make_policy(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
+                cfg: DQNGridConfig, encoder: EncoderFactory | None = None) -> GridQPolicy:
     """The Q network over ``hidden`` ReLU layers (what a checkpoint's weights load into)."""
     net = NetSpec(cfg.hidden, encoder=encoder)
     return GridQPolicy(obs_dim, action_dim, low, high, net, cfg.bins)
@@ -214,15 +196,8 @@ class DQNAgent(nn.Module):
     """The Q network and its target; ``encoder`` builds their observation encoders (None: flat
     observations)."""
 
-    def __init__(
-        self,
-        obs_dim: int,
-        action_dim: int,
-        low: np.ndarray,
-        high: np.ndarray,
-        cfg: DQNGridConfig,
-        encoder: EncoderFactory | None = None,
-    ) -> None:
+    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
+                 cfg: DQNGridConfig, encoder: EncoderFactory | None = None) -> None:
         super().__init__()
         self.policy = make_policy(obs_dim, action_dim, low, high, cfg, encoder)
         self.target = make_policy(obs_dim, action_dim, low, high, cfg, encoder)
@@ -271,14 +246,8 @@ def update(agent: DQNAgent, cfg: DQNGridConfig, steps: Steps, batch: Batch, inde
 
 
 # -- training -------------------------------------------------------------------------------------
-def build(
-    cfg: DQNGridConfig,
-    obs_dim: int,
-    action_dim: int,
-    low: np.ndarray,
-    high: np.ndarray,
-    device: torch.device,
-) -> OffPolicyAlgorithm:
+def build(cfg: DQNGridConfig, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
+          device: torch.device) -> OffPolicyAlgorithm:
     check_grid(cfg.bins, action_dim, cfg.hidden[-1], cfg.batch_size, cfg.max_actions, cfg.env)
     agent = DQNAgent(obs_dim, action_dim, low, high, cfg).to(device)
     opt = Optimizers(q=make_adam(agent.policy.parameters(), cfg.lr))

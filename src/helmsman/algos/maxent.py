@@ -155,12 +155,8 @@ class MaxEntropyStats(NamedTuple):
         return found
 
 
-def actor_objective(
-    actor: nn.Module,
-    obs: torch.Tensor,
-    alpha: torch.Tensor,
-    q_value: Callable[[torch.Tensor], torch.Tensor],
-) -> QObjective:
+def actor_objective(actor: nn.Module, obs: torch.Tensor, alpha: torch.Tensor,
+                    q_value: Callable[[torch.Tensor], torch.Tensor]) -> QObjective:
     """``E[alpha log pi(a|s) - Q(s, a)]`` with ``a`` reparameterized from the squashed-Gaussian
     ``actor`` (or, through the implicit reparameterization gradient, from a Beta actor), as the
     parts :func:`helmsman.training.update.q_actor_loss` forms the loss from: the actions,
@@ -175,12 +171,8 @@ def actor_objective(
     with torch.no_grad():
         entropy, saturation = -log_prob.mean(), (action.abs() > 0.98).float().mean()
         if isinstance(dist, Beta):
-            stats = MaxEntropyStats(
-                entropy,
-                saturation,
-                dist.log_std.mean(),
-                concentration_max=torch.maximum(dist.alpha, dist.beta).max(),
-            )
+            stats = MaxEntropyStats(entropy, saturation, dist.log_std.mean(),
+                                    concentration_max=torch.maximum(dist.alpha, dist.beta).max())
         else:
             stats = MaxEntropyStats(
                 entropy, saturation, dist.base.log_std.mean(), u_abs_mean=latent.abs().mean()
@@ -240,13 +232,8 @@ class MaxEntropyUpdate:
             actor = steps.actor(self.actor_objective, batch, self.agent, batch.obs, alpha)
             # TEMPERATURE (delayed with the actor, whose entropy it reads)
             if self.learns_alpha:
-                temperature = steps(
-                    "alpha",
-                    temperature_loss,
-                    self.temperature,
-                    actor.stats.entropy,
-                    self.target_entropy,
-                )
+                temperature = steps("alpha", temperature_loss, self.temperature,
+                                    actor.stats.entropy, self.target_entropy)
         # TARGET
         if self.target_update is not None:
             self.target_update()
@@ -266,16 +253,8 @@ def definition(
     with ``cfg``'s temperature and ``policy_delay`` (1 where it has none); ``policy`` is the
     deterministic action CAPS regularizes (default: :func:`deterministic_unit`)."""
     temperature = Temperature(agent.log_alpha)
-    update = MaxEntropyUpdate(
-        agent,
-        critic_loss,
-        actor_objective,
-        temperature,
-        target_entropy,
-        cfg.learns_alpha,
-        getattr(cfg, "policy_delay", 1),
-        target_update,
-    )
+    update = MaxEntropyUpdate(agent, critic_loss, actor_objective, temperature, target_entropy,
+                              cfg.learns_alpha, getattr(cfg, "policy_delay", 1), target_update)
     modules = {"critic": agent.critic, "actor": agent.actor, "alpha": temperature}
     if policy is None:
         policy = partial(deterministic_unit, agent.actor)

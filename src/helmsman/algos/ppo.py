@@ -171,13 +171,8 @@ def make_optimizers(agent: ActorCritic, cfg: PPOConfig) -> Optimizers:
     return Optimizers(model=make_adam(agent.parameters(), cfg.lr, eps=1e-5))
 
 
-def update(
-    agent: ActorCritic,
-    opt: Optimizers,
-    rollout: RolloutBatch,
-    cfg: PPOConfig,
-    progress_remaining: float,
-) -> dict[str, torch.Tensor]:
+def update(agent: ActorCritic, opt: Optimizers, rollout: RolloutBatch, cfg: PPOConfig,
+           progress_remaining: float) -> dict[str, torch.Tensor]:
     """``n_epochs`` passes of minibatch steps on one rollout; returns the means of their metrics."""
     lr = cfg.lr * (progress_remaining if cfg.anneal_lr else 1.0)
     for group in opt["model"].param_groups:

@@ -104,13 +104,8 @@ def make_optimizers(agent: ActorCritic, cfg: REINFORCEConfig) -> Optimizers:
     )
 
 
-def update(
-    agent: ActorCritic,
-    opt: Optimizers,
-    rollout: RolloutBatch,
-    cfg: REINFORCEConfig,
-    progress_remaining: float,
-) -> dict[str, torch.Tensor]:
+def update(agent: ActorCritic, opt: Optimizers, rollout: RolloutBatch, cfg: REINFORCEConfig,
+           progress_remaining: float) -> dict[str, torch.Tensor]:
     """One policy-gradient step on the whole rollout, then the baseline fit."""
     adv = rollout.advantage
     if cfg.norm_adv and adv.numel() > 1:

@@ -124,32 +124,16 @@ class SACConfig(MaxEntropyConfig):
 PRESETS: dict[str, dict[str, Any]] = {
     # Pendulum is short-horizon and cheap: a higher learning rate and early updates pay off
     # (RL Zoo uses lr 1e-3 for SAC here).
-    "pendulum": dict(
-        actor_lr=1e-3,
-        critic_lr=1e-3,
-        alpha_lr=1e-3,
-        learning_starts=1_000,
-        eval_every=1_000,
-        buffer_size=100_000,
-        checkpoint_every=10_000,
-    ),
+    "pendulum": dict(actor_lr=1e-3, critic_lr=1e-3, alpha_lr=1e-3, learning_starts=1_000,
+                     eval_every=1_000, buffer_size=100_000, checkpoint_every=10_000),
     # MuJoCo locomotion (RL Zoo / CleanRL): the defaults, with a longer random warm-up.
     "mujoco": dict(learning_starts=10_000),
 }
 # Gymnasium-Robotics' Fetch tasks with HER and normalized observations, as RL Zoo tunes SAC for
 # FetchReach (gamma 0.95, lr 1e-3, 1,000 warm-up steps, 64x64 networks, VecNormalize).
-PRESETS["fetch"] = dict(
-    her=True,
-    norm_obs=True,
-    gamma=0.95,
-    actor_lr=1e-3,
-    critic_lr=1e-3,
-    alpha_lr=1e-3,
-    learning_starts=1_000,
-    hidden=(64, 64),
-    eval_every=2_000,
-    eval_episodes=20,
-)
+PRESETS["fetch"] = dict(her=True, norm_obs=True, gamma=0.95, actor_lr=1e-3, critic_lr=1e-3,
+                        alpha_lr=1e-3, learning_starts=1_000, hidden=(64, 64), eval_every=2_000,
+                        eval_episodes=20)
 # DroQ (Hiraoka et al. 2021): 20 critic steps per env step with dropout-0.01 LayerNorm critics
 # and, as in REDQ's loop it keeps, one actor step per env step.
 PRESETS["droq"] = dict(utd_ratio=20, policy_delay=20, critic_dropout=0.01, critic_layer_norm=True)
@@ -166,14 +150,8 @@ PRESETS["pendulum-droq"] = {
 
 
 # -- the agent ------------------------------------------------------------------------------------
-def make_actor(
-    obs_dim: int,
-    action_dim: int,
-    low: np.ndarray,
-    high: np.ndarray,
-    cfg: SACConfig,
-    encoder: EncoderFactory | None = None,
-) -> SquashedGaussianActor | BetaActor:
+def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: SACConfig,
+               encoder: EncoderFactory | None = None) -> SquashedGaussianActor | BetaActor:
     """The policy ``cfg.dist`` names over ``hidden`` ReLU layers (what a checkpoint's weights
     load into)."""
     net = NetSpec(cfg.hidden, norm_obs=cfg.norm_obs, encoder=encoder)
@@ -204,15 +182,8 @@ class SACAgent(nn.Module):
     """Actor, critic ensemble, its Polyak-averaged target, and log alpha; ``encoder`` builds
     each network's observation encoder (None: flat observations)."""
 
-    def __init__(
-        self,
-        obs_dim: int,
-        action_dim: int,
-        low: np.ndarray,
-        high: np.ndarray,
-        cfg: SACConfig,
-        encoder: EncoderFactory | None = None,
-    ) -> None:
+    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
+                 cfg: SACConfig, encoder: EncoderFactory | None = None) -> None:
         super().__init__()
         self.actor = make_actor(obs_dim, action_dim, low, high, cfg, encoder)
         self.critic = make_critic(obs_dim, action_dim, cfg, encoder)
@@ -267,14 +238,8 @@ def definition(agent: SACAgent, cfg: SACConfig, target_entropy: float) -> Update
     )
 
 
-def build(
-    cfg: SACConfig,
-    obs_dim: int,
-    action_dim: int,
-    low: np.ndarray,
-    high: np.ndarray,
-    device: torch.device,
-) -> OffPolicyAlgorithm:
+def build(cfg: SACConfig, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
+          device: torch.device) -> OffPolicyAlgorithm:
     """The SAC agent, its optimizers and its acting and update steps, for the shared loop."""
     agent = SACAgent(obs_dim, action_dim, low, high, cfg).to(device)
     sample = (

@@ -103,28 +103,16 @@ class DDPGConfig(TD3Config):
 PRESETS: dict[str, dict[str, Any]] = {
     # Pendulum is short-horizon and cheap: a higher learning rate and early updates pay off
     # (RL Zoo's TD3 uses lr 1e-3 here).
-    "pendulum": dict(
-        actor_lr=1e-3,
-        critic_lr=1e-3,
-        learning_starts=1_000,
-        eval_every=1_000,
-        buffer_size=100_000,
-        checkpoint_every=10_000,
-    ),
+    "pendulum": dict(actor_lr=1e-3, critic_lr=1e-3, learning_starts=1_000, eval_every=1_000,
+                     buffer_size=100_000, checkpoint_every=10_000),
     # MuJoCo locomotion: the paper's settings (batch 256, lr 3e-4), with RL Zoo's 10k warm-up.
     "mujoco": dict(learning_starts=10_000),
 }
 
 
 # -- the agent ------------------------------------------------------------------------------------
-def make_actor(
-    obs_dim: int,
-    action_dim: int,
-    low: np.ndarray,
-    high: np.ndarray,
-    cfg: TD3Config,
-    encoder: EncoderFactory | None = None,
-) -> DeterministicActor:
+def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: TD3Config,
+               encoder: EncoderFactory | None = None) -> DeterministicActor:
     """``tanh(mu(s))`` over ``hidden`` ReLU layers (what a checkpoint's weights load into)."""
     net = NetSpec(cfg.hidden, norm_obs=cfg.norm_obs, encoder=encoder)
     return DeterministicActor(obs_dim, action_dim, low, high, net)
@@ -141,15 +129,8 @@ class TD3Agent(nn.Module):
     """Actor and critic ensemble with their Polyak-averaged targets; ``encoder`` builds each
     network's observation encoder (None: flat observations)."""
 
-    def __init__(
-        self,
-        obs_dim: int,
-        action_dim: int,
-        low: np.ndarray,
-        high: np.ndarray,
-        cfg: TD3Config,
-        encoder: EncoderFactory | None = None,
-    ) -> None:
+    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
+                 cfg: TD3Config, encoder: EncoderFactory | None = None) -> None:
         super().__init__()
         self.actor = make_actor(obs_dim, action_dim, low, high, cfg, encoder)
         self.actor_target = make_actor(obs_dim, action_dim, low, high, cfg, encoder)
@@ -225,21 +206,13 @@ def definition(agent: TD3Agent, cfg: TD3Config) -> UpdateDefinition:
 
 
 # -- training -------------------------------------------------------------------------------------
-def build(
-    cfg: TD3Config,
-    obs_dim: int,
-    action_dim: int,
-    low: np.ndarray,
-    high: np.ndarray,
-    device: torch.device,
-) -> OffPolicyAlgorithm:
+def build(cfg: TD3Config, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
+          device: torch.device) -> OffPolicyAlgorithm:
     """The TD3 (or DDPG) agent, its optimizers and its acting and update steps, for the shared
     loop."""
     agent = TD3Agent(obs_dim, action_dim, low, high, cfg).to(device)
-    opt = Optimizers(
-        actor=make_adam(agent.actor.parameters(), cfg.actor_lr),
-        critic=make_adam(agent.critic.parameters(), cfg.critic_lr),
-    )
+    opt = Optimizers(actor=make_adam(agent.actor.parameters(), cfg.actor_lr),
+                     critic=make_adam(agent.critic.parameters(), cfg.critic_lr))
 
     def explore(obs: torch.Tensor, step: int, noise: NoiseBank) -> torch.Tensor:
         action = agent.actor(obs)  # [N, A], a row per env

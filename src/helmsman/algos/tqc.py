@@ -79,16 +79,8 @@ class TQCConfig(MaxEntropyConfig):
 PRESETS: dict[str, dict[str, Any]] = {
     # Pendulum is short-horizon and cheap: a higher learning rate and early updates pay off (as
     # for SAC here); five 256x256 critics are what benchmarks/RESULTS.md measured.
-    "pendulum": dict(
-        actor_lr=1e-3,
-        critic_lr=1e-3,
-        alpha_lr=1e-3,
-        learning_starts=1_000,
-        n_critics=5,
-        eval_every=1_000,
-        buffer_size=100_000,
-        checkpoint_every=10_000,
-    ),
+    "pendulum": dict(actor_lr=1e-3, critic_lr=1e-3, alpha_lr=1e-3, learning_starts=1_000,
+                     n_critics=5, eval_every=1_000, buffer_size=100_000, checkpoint_every=10_000),
     # MuJoCo locomotion: RL Zoo's TQC (the recipe of its 12,090 on HalfCheetah at 1M): the
     # defaults, a 10k warm-up, and the env's truncation from ZOO_DROP_PER_NET.
     "mujoco": dict(learning_starts=10_000),
@@ -116,14 +108,8 @@ ENV_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
 
 
 # -- the agent ------------------------------------------------------------------------------------
-def make_actor(
-    obs_dim: int,
-    action_dim: int,
-    low: np.ndarray,
-    high: np.ndarray,
-    cfg: TQCConfig,
-    encoder: EncoderFactory | None = None,
-) -> SquashedGaussianActor:
+def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: TQCConfig,
+               encoder: EncoderFactory | None = None) -> SquashedGaussianActor:
     """SAC's squashed Gaussian over ``hidden`` ReLU layers (what a checkpoint's weights load
     into)."""
     net = NetSpec(cfg.hidden, norm_obs=cfg.norm_obs, encoder=encoder)
@@ -143,15 +129,8 @@ class TQCAgent(nn.Module):
     """Actor, distributional critic ensemble, its Polyak-averaged target, and log alpha;
     ``encoder`` builds each network's observation encoder (None: flat observations)."""
 
-    def __init__(
-        self,
-        obs_dim: int,
-        action_dim: int,
-        low: np.ndarray,
-        high: np.ndarray,
-        cfg: TQCConfig,
-        encoder: EncoderFactory | None = None,
-    ) -> None:
+    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
+                 cfg: TQCConfig, encoder: EncoderFactory | None = None) -> None:
         super().__init__()
         self.actor = make_actor(obs_dim, action_dim, low, high, cfg, encoder)
         self.critic = make_critic(obs_dim, action_dim, cfg, encoder)
@@ -233,14 +212,8 @@ def definition(agent: TQCAgent, cfg: TQCConfig, target_entropy: float) -> Update
     )
 
 
-def build(
-    cfg: TQCConfig,
-    obs_dim: int,
-    action_dim: int,
-    low: np.ndarray,
-    high: np.ndarray,
-    device: torch.device,
-) -> OffPolicyAlgorithm:
+def build(cfg: TQCConfig, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
+          device: torch.device) -> OffPolicyAlgorithm:
     """The TQC agent, its optimizers and its acting and update steps, for the shared loop."""
     agent = TQCAgent(obs_dim, action_dim, low, high, cfg).to(device)
     explore = lambda obs, step, noise: maxent.squashed_sample(agent.actor, obs, noise)  # noqa: E731

@@ -80,12 +80,8 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 
 # -- pure pieces ----------------------------------------------------------------------------------
-def conjugate_gradient(
-    avp: Callable[[torch.Tensor], torch.Tensor],
-    b: torch.Tensor,
-    iters: int = 15,
-    tol: float = 1e-10,
-) -> torch.Tensor:
+def conjugate_gradient(avp: Callable[[torch.Tensor], torch.Tensor], b: torch.Tensor,
+                       iters: int = 15, tol: float = 1e-10) -> torch.Tensor:
     """Approximately solve ``A x = b`` for symmetric positive-definite ``A`` given only ``v -> A
     v``.
 
@@ -229,13 +225,8 @@ def make_optimizers(agent: ActorCritic, cfg: TRPOConfig) -> Optimizers:
     return Optimizers(critic=make_adam(agent.critic.parameters(), cfg.critic_lr))
 
 
-def update(
-    agent: ActorCritic,
-    opt: Optimizers,
-    rollout: RolloutBatch,
-    cfg: TRPOConfig,
-    progress_remaining: float,
-) -> dict[str, torch.Tensor]:
+def update(agent: ActorCritic, opt: Optimizers, rollout: RolloutBatch, cfg: TRPOConfig,
+           progress_remaining: float) -> dict[str, torch.Tensor]:
     """The policy step, then ``value_epochs`` of minibatch Adam on the value network."""
     info = policy_step(agent, rollout, cfg)
     info["train/value_loss"] = onpolicy.fit_value(

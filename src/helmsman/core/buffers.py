@@ -52,15 +52,8 @@ class ReplayBuffer:
     def __len__(self) -> int:
         return self.size
 
-    def add(
-        self,
-        obs: np.ndarray,
-        action: np.ndarray | torch.Tensor,
-        reward: float,
-        next_obs: np.ndarray,
-        terminated: bool,
-        truncated: bool,
-    ) -> None:
+    def add(self, obs: np.ndarray, action: np.ndarray | torch.Tensor, reward: float,
+            next_obs: np.ndarray, terminated: bool, truncated: bool) -> None:
         """Store one transition (overwriting the oldest once full)."""
         i = self.pos
         self.obs[i] = torch.as_tensor(obs, dtype=torch.float32)
@@ -155,14 +148,8 @@ class HerReplayBuffer(ReplayBuffer):
     FIELDS = ReplayBuffer.FIELDS + ("t", "episode_start", "episode_end")
     STRATEGIES = HER_STRATEGIES
 
-    def __init__(
-        self,
-        capacity: int,
-        obs_dim: int,
-        action_dim: int,
-        her: HerSpec,
-        device: str | torch.device = "cpu",
-    ) -> None:
+    def __init__(self, capacity: int, obs_dim: int, action_dim: int, her: HerSpec,
+                 device: str | torch.device = "cpu") -> None:
         super().__init__(capacity, obs_dim, action_dim, device)
         self.achieved, self.desired = her.achieved, her.desired
         self.compute_reward, self.k, self.strategy = her.compute_reward, her.k, her.strategy
@@ -171,15 +158,8 @@ class HerReplayBuffer(ReplayBuffer):
         self.added = 0  # transitions ever added: the absolute count of the next one
         self.current_start = 0  # the absolute count where the running episode began
 
-    def add(
-        self,
-        obs: np.ndarray,
-        action: np.ndarray | torch.Tensor,
-        reward: float,
-        next_obs: np.ndarray,
-        terminated: bool,
-        truncated: bool,
-    ) -> None:
+    def add(self, obs: np.ndarray, action: np.ndarray | torch.Tensor, reward: float,
+            next_obs: np.ndarray, terminated: bool, truncated: bool) -> None:
         i, t = self.pos, self.added
         super().add(obs, action, reward, next_obs, terminated, truncated)
         self.t[i], self.episode_start[i], self.episode_end[i] = t, self.current_start, -1
@@ -266,14 +246,8 @@ class RolloutBuffer:
 
     FIELDS = RolloutRow._fields
 
-    def __init__(
-        self,
-        n_steps: int,
-        num_envs: int,
-        obs_dim: int,
-        action_dim: int,
-        device: str | torch.device = "cpu",
-    ) -> None:
+    def __init__(self, n_steps: int, num_envs: int, obs_dim: int, action_dim: int,
+                 device: str | torch.device = "cpu") -> None:
         if n_steps < 1 or num_envs < 1:
             raise ValueError(
                 f"n_steps and num_envs must be at least 1, got {n_steps} and {num_envs}."

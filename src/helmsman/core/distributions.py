@@ -59,13 +59,8 @@ class DiagGaussian:
             ``[A]`` parameter, say).
     """
 
-    def __init__(
-        self,
-        mean: torch.Tensor,
-        log_std: torch.Tensor,
-        log_std_min: float = LOG_STD_MIN,
-        log_std_max: float = LOG_STD_MAX,
-    ) -> None:
+    def __init__(self, mean: torch.Tensor, log_std: torch.Tensor, log_std_min: float = LOG_STD_MIN,
+                 log_std_max: float = LOG_STD_MAX) -> None:
         if log_std_min > log_std_max:
             raise ValueError(
                 f"log_std_min ({log_std_min}) must not exceed log_std_max ({log_std_max})."
@@ -157,16 +152,9 @@ class SquashedGaussian:
       missing-Jacobian study only.
     """
 
-    def __init__(
-        self,
-        mean: torch.Tensor,
-        log_std: torch.Tensor,
-        low: float | torch.Tensor = -1.0,
-        high: float | torch.Tensor = 1.0,
-        jacobian: Jacobian = "exact",
-        log_std_min: float = LOG_STD_MIN,
-        log_std_max: float = LOG_STD_MAX,
-    ) -> None:
+    def __init__(self, mean: torch.Tensor, log_std: torch.Tensor, low: float | torch.Tensor = -1.0,
+                 high: float | torch.Tensor = 1.0, jacobian: Jacobian = "exact",
+                 log_std_min: float = LOG_STD_MIN, log_std_max: float = LOG_STD_MAX) -> None:
         if jacobian not in ("exact", "epsilon", "none"):
             raise ValueError(f"jacobian must be 'exact', 'epsilon' or 'none', not {jacobian!r}.")
         self.base = DiagGaussian(mean, log_std, log_std_min, log_std_max)
@@ -521,13 +509,8 @@ class Beta:
     ``torch.distributions.Beta``'s plain formulas are 2e-3 to 5e-3 off (and its KL goes negative).
     """
 
-    def __init__(
-        self,
-        alpha: torch.Tensor,
-        beta: torch.Tensor,
-        low: float | torch.Tensor = -1.0,
-        high: float | torch.Tensor = 1.0,
-    ) -> None:
+    def __init__(self, alpha: torch.Tensor, beta: torch.Tensor, low: float | torch.Tensor = -1.0,
+                 high: float | torch.Tensor = 1.0) -> None:
         if (
             not isinstance(low, torch.Tensor)
             and not isinstance(high, torch.Tensor)
@@ -541,13 +524,8 @@ class Beta:
         self.width = self.high - self.low
 
     @classmethod
-    def unimodal(
-        cls,
-        raw_alpha: torch.Tensor,
-        raw_beta: torch.Tensor,
-        low: float | torch.Tensor = -1.0,
-        high: float | torch.Tensor = 1.0,
-    ) -> Beta:
+    def unimodal(cls, raw_alpha: torch.Tensor, raw_beta: torch.Tensor,
+                 low: float | torch.Tensor = -1.0, high: float | torch.Tensor = 1.0) -> Beta:
         """``Beta(1 + softplus(raw_alpha), 1 + softplus(raw_beta))`` on ``[low, high]`` (Chou et al.
         2017): concentrations of at least 1 for any network output, a unimodal density."""
         return cls(
@@ -590,11 +568,8 @@ class Beta:
         that has no single mode). It reaches a bound as a concentration falls to 1."""
         a, b = self.alpha, self.beta
         denominator = a + b - 2.0
-        c = torch.where(
-            denominator > 0,
-            (a - b) / denominator.clamp_min(torch.finfo(a.dtype).tiny),
-            torch.zeros_like(a),
-        )
+        c = torch.where(denominator > 0, (a - b) / denominator.clamp_min(torch.finfo(a.dtype).tiny),
+                        torch.zeros_like(a))
         return self._from_centered(c.clamp(-1.0, 1.0))
 
     @property

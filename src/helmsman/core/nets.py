@@ -381,15 +381,9 @@ class SquashedGaussianActor(nn.Module):
     trunk, ReLU layers by default; ``head`` shapes the distribution.
     """
 
-    def __init__(
-        self,
-        obs_dim: int,
-        action_dim: int,
-        low: np.ndarray,
-        high: np.ndarray,
-        net: NetSpec | Sequence[int] = NetSpec(),
-        head: SquashedGaussianHead = SquashedGaussianHead(),
-    ) -> None:
+    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
+                 net: NetSpec | Sequence[int] = NetSpec(),
+                 head: SquashedGaussianHead = SquashedGaussianHead()) -> None:
         super().__init__()
         net = as_spec(net, NetSpec())
         self.trunk = net.body(obs_dim)
@@ -453,14 +447,8 @@ class DeterministicActor(nn.Module):
     -> [B, A]``; ``mu`` is the body ``net`` builds (ReLU layers by default) with a linear output
     layer."""
 
-    def __init__(
-        self,
-        obs_dim: int,
-        action_dim: int,
-        low: np.ndarray,
-        high: np.ndarray,
-        net: NetSpec | Sequence[int] = NetSpec(),
-    ) -> None:
+    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
+                 net: NetSpec | Sequence[int] = NetSpec()) -> None:
         super().__init__()
         net = as_spec(net, NetSpec())
         self.net = net.init_(net.body(obs_dim, action_dim), last_gain=HEAD_GAIN)
@@ -510,14 +498,8 @@ class CriticEnsemble(nn.Module):
     - ``orthogonal``: each member's weights orthogonal, as ``nn.Linear`` layers' would be.
     """
 
-    def __init__(
-        self,
-        obs_dim: int,
-        action_dim: int,
-        net: NetSpec | Sequence[int] = NetSpec(),
-        n: int = 2,
-        out_dim: int = 1,
-    ) -> None:
+    def __init__(self, obs_dim: int, action_dim: int, net: NetSpec | Sequence[int] = NetSpec(),
+                 n: int = 2, out_dim: int = 1) -> None:
         super().__init__()
         net = as_spec(net, NetSpec())
         self.n, self.out_dim = n, out_dim
@@ -552,13 +534,8 @@ class CriticEnsemble(nn.Module):
                 nn.init.orthogonal_(member.T, VALUE_GAIN if i == last else math.sqrt(2.0))
             b.zero_()
 
-    def forward(
-        self,
-        obs: torch.Tensor,
-        action: torch.Tensor,
-        detach: bool = False,
-        members: int | None = None,
-    ) -> torch.Tensor:
+    def forward(self, obs: torch.Tensor, action: torch.Tensor, detach: bool = False,
+                members: int | None = None) -> torch.Tensor:
         """Q-values ``[n, B]`` (or ``[n, B, out_dim]``) for ``obs: [B, obs_dim]`` and
         ``action: [B, A]`` (normalized).
 
@@ -747,14 +724,8 @@ class BetaActor(nn.Module):
     (``NetSpec()``, as its squashed-Gaussian actor).
     """
 
-    def __init__(
-        self,
-        obs_dim: int,
-        action_dim: int,
-        low: np.ndarray,
-        high: np.ndarray,
-        net: NetSpec | Sequence[int] = ON_POLICY_NET,
-    ) -> None:
+    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
+                 net: NetSpec | Sequence[int] = ON_POLICY_NET) -> None:
         super().__init__()
         net = as_spec(net, ON_POLICY_NET)
         self.obs_norm = ObsNormalizer(obs_dim, net.norm_obs)

@@ -53,13 +53,8 @@ def gae(
     return advantages, advantages + values
 
 
-def discounted_returns(
-    rewards: torch.Tensor,
-    next_values: torch.Tensor,
-    terminated: torch.Tensor,
-    truncated: torch.Tensor,
-    gamma: float,
-) -> torch.Tensor:
+def discounted_returns(rewards: torch.Tensor, next_values: torch.Tensor, terminated: torch.Tensor,
+                       truncated: torch.Tensor, gamma: float) -> torch.Tensor:
     """Monte-Carlo returns ``G_t = r_t + gamma G_{t+1}`` inside each episode: ``[T, N]``.
 
     Where the sum cannot be completed it bootstraps: at a truncation from ``next_values[t]``

@@ -26,13 +26,8 @@ from helmsman.errors import HelmsmanError
 
 # Study modules of this package; the CLI name is the module name with dashes.
 # Registering a new study is adding its module name here.
-_MODULES = (
-    "gradient_variance",
-    "missing_jacobian",
-    "entropy_collapse",
-    "discretization",
-    "smoothness",
-)
+_MODULES = ("gradient_variance", "missing_jacobian", "entropy_collapse", "discretization",
+            "smoothness")
 
 STUDIES: dict[str, ModuleType] = {
     name.replace("_", "-"): importlib.import_module(f"{__name__}.{name}") for name in _MODULES

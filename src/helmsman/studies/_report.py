@@ -85,15 +85,8 @@ def code_version() -> str:
     return rev + ("+changes" if changed else "")
 
 
-def write_report(
-    out: str | os.PathLike,
-    title: str,
-    sections: Sequence[Section],
-    *,
-    measured: str,
-    command: str,
-    seconds: float | None = None,
-) -> Path:
+def write_report(out: str | os.PathLike, title: str, sections: Sequence[Section], *, measured: str,
+                 command: str, seconds: float | None = None) -> Path:
     """Write ``out/report.md``: the title, what was measured, how it was produced, the sections.
 
     ``measured`` is a paragraph (a study passes its module docstring); each section is a
@@ -372,15 +365,9 @@ def mean_std(values: Sequence[float | None]) -> str:
     return text + (f" ({len(good)} of {len(values)})" if len(good) < len(values) else "")
 
 
-def plot_runs(
-    outcomes: Sequence[RunOutcome],
-    panels: Sequence[tuple[str, str]],
-    path: str | os.PathLike,
-    title: str = "",
-    ncols: int = 3,
-    dashed: Collection[str] = (),
-    logy: Collection[str] = (),
-) -> Path:
+def plot_runs(outcomes: Sequence[RunOutcome], panels: Sequence[tuple[str, str]],
+              path: str | os.PathLike, title: str = "", ncols: int = 3,
+              dashed: Collection[str] = (), logy: Collection[str] = ()) -> Path:
     """Training curves: one panel per ``(metric, axis label)``, one line per run, a colour per
     label (seeds of a label share it), a cross where a run stopped early.
 
@@ -397,15 +384,9 @@ def plot_runs(
             steps, values = o.curve(key)
             if not len(steps):
                 continue
-            ax.plot(
-                steps,
-                values,
-                color=colours[o.label],
-                lw=1.0,
-                alpha=0.8,
-                ls="--" if o.label in dashed else "-",
-                label=None if o.label in named else o.label,
-            )
+            ax.plot(steps, values, color=colours[o.label], lw=1.0, alpha=0.8,
+                    ls="--" if o.label in dashed else "-",
+                    label=None if o.label in named else o.label)
             named.add(o.label)
             if o.error is not None:
                 ax.plot(steps[-1:], values[-1:], "x", color=colours[o.label], ms=7)

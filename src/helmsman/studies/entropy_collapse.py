@@ -30,13 +30,8 @@ VARIANTS: dict[str, dict] = {
     f"clamp-a{SMALL_ALPHA:g}": dict(log_std_clamp=True, alpha=SMALL_ALPHA),
     f"no-clamp-a{SMALL_ALPHA:g}": dict(log_std_clamp=False, alpha=SMALL_ALPHA),
 }
-WATCHED = (
-    "train/log_std_mean",
-    "train/entropy",
-    "train/actor_loss",
-    "train/critic_loss",
-    "eval/return",
-)
+WATCHED = ("train/log_std_mean", "train/entropy", "train/actor_loss", "train/critic_loss",
+           "eval/return")
 PANELS = [
     ("train/log_std_mean", "mean log std"),
     ("train/entropy", "entropy"),

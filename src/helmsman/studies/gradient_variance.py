@@ -139,14 +139,8 @@ def policy_params(dim: int, generator: torch.Generator) -> tuple[torch.Tensor, t
 
 
 # -- the estimators -------------------------------------------------------------------------------
-def draw_estimates(
-    objective: Objective,
-    mean: torch.Tensor,
-    log_std: torch.Tensor,
-    batch: int,
-    reps: int,
-    generator: torch.Generator,
-) -> dict[str, torch.Tensor]:
+def draw_estimates(objective: Objective, mean: torch.Tensor, log_std: torch.Tensor, batch: int,
+                   reps: int, generator: torch.Generator) -> dict[str, torch.Tensor]:
     """``reps`` independent estimates of ``d/d(mean, log_std) E[Q]`` from ``batch`` actions each.
 
     Returns ``{estimator: [reps, 2A]}`` (float64); ``score-loo`` is absent for ``batch = 1``.
@@ -218,13 +212,8 @@ class Row:
     stats: dict[str, Stats]
 
 
-def measure(
-    families: dict[str, Callable[[int, torch.Generator], Objective]],
-    dims: tuple[int, ...],
-    batches: tuple[int, ...],
-    reps: int,
-    seed: int,
-) -> list[Row]:
+def measure(families: dict[str, Callable[[int, torch.Generator], Objective]], dims: tuple[int, ...],
+            batches: tuple[int, ...], reps: int, seed: int) -> list[Row]:
     """Every estimator's :class:`Stats` for every (objective family, action dim, batch size).
 
     The objective and policy of a (family, dim) pair depend only on ``seed`` and the pair; each
@@ -320,13 +309,8 @@ def plot_ratio(rows: list[Row], batch: int, path: Path) -> Path:
             (r for r in rows if r.family == family and r.batch == batch), key=lambda r: r.dim
         )
         for name in ("score", "score-loo", "score-oracle"):
-            ax.loglog(
-                [r.dim for r in sel],
-                [_ratio(r, name) for r in sel],
-                marker="o",
-                ms=3,
-                label=f"{name} / pathwise",
-            )
+            ax.loglog([r.dim for r in sel], [_ratio(r, name) for r in sel], marker="o", ms=3,
+                      label=f"{name} / pathwise")
         ax.axhline(1.0, color="k", lw=0.8, ls="--")
         ax.set_xticks([r.dim for r in sel], [str(r.dim) for r in sel])
         ax.minorticks_off()

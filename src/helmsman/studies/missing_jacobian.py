@@ -85,15 +85,8 @@ def probe_policy(
             np.asarray(obs_list), dtype=torch.float32, device=policy.action_loc.device
         )
         scored = policy.dist(obs_t)  # the run's own log pi, Jacobian term as it was trained
-        exact = SquashedGaussian(
-            scored.base.mean,
-            scored.base.log_std,
-            -1.0,
-            1.0,
-            "exact",
-            policy.log_std_min,
-            policy.log_std_max,
-        )
+        exact = SquashedGaussian(scored.base.mean, scored.base.log_std, -1.0, 1.0, "exact",
+                                 policy.log_std_min, policy.log_std_max)
         u = scored.base.rsample((n_samples,), gen)  # [n_samples, n_states, A]
         return {
             "entropy_exact": float(-exact.log_prob_latent(u).mean()),

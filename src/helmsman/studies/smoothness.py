@@ -397,17 +397,8 @@ def perform(
             return None
         seconds = time.perf_counter() - t0
     else:
-        o = train_run(
-            out,
-            task.algo,
-            slug(task.label),
-            task.env,
-            task.seed,
-            dict(base, threads=1),
-            resume_cut=True,
-            deadline=deadline,
-            **task.overrides,
-        )
+        o = train_run(out, task.algo, slug(task.label), task.env, task.seed, dict(base, threads=1),
+                      resume_cut=True, deadline=deadline, **task.overrides)
         if o.cut:
             return None
         final = {k: o.last(k) for k in METRICS} if o.error is None else {k: None for k in METRICS}
@@ -506,13 +497,8 @@ def rehome(
     for task in tasks:
         weights = (store.get(task.name) or {}).get("caps_weights")
         if weights is not None and weights != task.caps_weights:
-            was = Task(
-                task.env,
-                task.seed,
-                task.label,
-                task.algo,
-                {"caps_temporal": weights[0], "caps_spatial": weights[1]},
-            )
+            was = Task(task.env, task.seed, task.label, task.algo,
+                       {"caps_temporal": weights[0], "caps_spatial": weights[1]})
             moves.append(move_result(store, task, home_of(was), weights))
     names = {t.name for t in tasks}
     for task in grid_tasks(envs, seeds):
@@ -631,12 +617,8 @@ def done_share(out: Path, task: Task, quick: bool) -> float:
 def estimate_keys(t: Task) -> tuple[tuple, ...]:
     """What :func:`estimates` goes by for ``t``, the most alike first."""
     steps = settings(t.algo, t.env, False)["steps"]
-    own = (
-        (t.env, t.label),
-        (t.env, t.algo, t.peer),
-        (t.label, t.peer, steps),
-        (t.algo, t.peer, steps),
-    )
+    own = ((t.env, t.label), (t.env, t.algo, t.peer), (t.label, t.peer, steps),
+           (t.algo, t.peer, steps))
     return own + ((t.env, t.algo, False), (t.algo, False, steps)) if t.peer else own
 
 
@@ -675,13 +657,8 @@ def pace(guesses: list[float | None], took: dict[int, float]) -> float:
     return float(np.median(ratios)) if ratios else 1.0
 
 
-def time_left_line(
-    store: ResultStore,
-    tasks: list[Task],
-    results: list,
-    jobs: int,
-    pending: list[int] | None = None,
-) -> str:
+def time_left_line(store: ResultStore, tasks: list[Task], results: list, jobs: int,
+                   pending: list[int] | None = None) -> str:
     """An estimate of the training still to run (``pending``: the indices of ``tasks`` to train,
     by default those without a result) at ``jobs`` trainings at a time, from :func:`estimates`
     (hence "about")."""
@@ -731,14 +708,8 @@ class Queue:
     """The trainings of one call of :func:`run` still to start, taken in order where they fit
     before the deadline (``--hours``), their results stored as they come back."""
 
-    def __init__(
-        self,
-        store: ResultStore,
-        tasks: list[Task],
-        results: list,
-        quick: bool,
-        deadline: float | None,
-    ) -> None:
+    def __init__(self, store: ResultStore, tasks: list[Task], results: list, quick: bool,
+                 deadline: float | None) -> None:
         self.store, self.tasks, self.results, self.quick = store, tasks, results, quick
         self.deadline = deadline
         # new results first; plain runs trained again only for a filter row's checkpoint go last
@@ -840,15 +811,8 @@ class Queue:
 
 
 # -- the study ------------------------------------------------------------------------------------
-def run(
-    out: Path,
-    quick: bool = False,
-    seed: int = 0,
-    envs: tuple[str, ...] = (),
-    jobs: int = 1,
-    report_only: bool = False,
-    hours: float | None = None,
-) -> str:
+def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (), jobs: int = 1,
+        report_only: bool = False, hours: float | None = None) -> str:
     """Train every variant on every env and seed (``jobs`` trainings at a time, one torch thread
     each), store each result in ``out/results.json``, write ``out/report.md`` from it, return the
     main table. With ``report_only``, train nothing: the report of the results stored so far (a
@@ -891,25 +855,13 @@ def run(
     command = command_line(NAME, out, quick, seed) + "".join(
         f" --envs {e}" for e in envs if envs != ENVS
     )
-    write_report(
-        out,
-        "Study: smooth control",
-        sections,
-        measured=__doc__ or "",
-        command=command,
-        seconds=time.perf_counter() - t0,
-    )
+    write_report(out, "Study: smooth control", sections, measured=__doc__ or "", command=command,
+                 seconds=time.perf_counter() - t0)
     return table
 
 
-def collect_finals(
-    store: ResultStore,
-    tasks: list[Task],
-    results: list,
-    envs: tuple[str, ...],
-    seeds: list[int],
-    quick: bool,
-) -> Finals:
+def collect_finals(store: ResultStore, tasks: list[Task], results: list, envs: tuple[str, ...],
+                   seeds: list[int], quick: bool) -> Finals:
     """The results of every row of the main table by env and seed: the trainings' and the
     filter rows', which are evaluated here (and stored) where their plain run has its final
     checkpoint and no filter result is stored yet."""
@@ -1241,10 +1193,7 @@ def plot_tradeoff(finals: Finals, envs: tuple[str, ...], path: Path) -> Path:
                 ax.annotate(label, (jerk, ret), fontsize=6)
         # jerk spans decades (a filtered or CAPS policy against a bang-bang one): a log axis
         ax.set_xscale("log")
-        ax.set(
-            title=env_id,
-            xlabel="mean |a_t - a_t-1| ([-1, 1] scale, log)",
-            ylabel="final eval return",
-        )
+        ax.set(title=env_id, xlabel="mean |a_t - a_t-1| ([-1, 1] scale, log)",
+               ylabel="final eval return")
         ax.grid(True, alpha=0.3)
     return save_figure(fig, path)

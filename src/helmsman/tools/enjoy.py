@@ -77,15 +77,9 @@ def _imageio() -> Any:
     return imageio
 
 
-def enjoy(
-    run_dir: str | Path,
-    episodes: int = 1,
-    video: str | Path | None = None,
-    seed: int = 0,
-    checkpoint: Literal["best", "last"] = "best",
-    fps: float | None = None,
-    action_filter: str | None = None,
-) -> EnjoyResult:
+def enjoy(run_dir: str | Path, episodes: int = 1, video: str | Path | None = None, seed: int = 0,
+          checkpoint: Literal["best", "last"] = "best", fps: float | None = None,
+          action_filter: str | None = None) -> EnjoyResult:
     """Run ``episodes`` deterministic episodes (episode ``i`` from ``reset(seed=seed + i)``).
 
     With ``video``, every frame goes to that MP4 at ``fps`` (default: the env's ``render_fps``,

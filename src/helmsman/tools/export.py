@@ -187,13 +187,8 @@ class _ActionSink(gym.Env):
         return np.zeros(1, np.float32), {}
 
 
-def filtered_reference(
-    spec: str,
-    space: gym.spaces.Box,
-    raw_action: np.ndarray,
-    prev_action: np.ndarray,
-    episode_start: np.ndarray,
-) -> np.ndarray:
+def filtered_reference(spec: str, space: gym.spaces.Box, raw_action: np.ndarray,
+                       prev_action: np.ndarray, episode_start: np.ndarray) -> np.ndarray:
     """What :class:`ActionFilter` ``spec`` hands the env, row by row: ``raw_action`` after
     ``prev_action`` (a fresh episode that first applied ``prev_action``, which passes unfiltered),
     or ``raw_action`` as an episode's first action where ``episode_start``. ``[n, A]`` float32."""
@@ -357,15 +352,9 @@ def _filter_contract(spec: str) -> dict[str, Any]:
     }
 
 
-def export_policy(
-    run_dir: str | Path,
-    fmt: Format = "onnx",
-    out: str | Path | None = None,
-    checkpoint: Literal["best", "last"] = "best",
-    batch: int = 256,
-    seed: int = 0,
-    action_filter: str | None = None,
-) -> ExportResult:
+def export_policy(run_dir: str | Path, fmt: Format = "onnx", out: str | Path | None = None,
+                  checkpoint: Literal["best", "last"] = "best", batch: int = 256, seed: int = 0,
+                  action_filter: str | None = None) -> ExportResult:
     """Export the deterministic policy of a run folder (or checkpoint file), then check the file.
 
     Writes ``out`` (default :func:`default_path`) and its JSON sidecar, loads the file back and
@@ -398,18 +387,9 @@ def export_policy(
         for e, r in zip(exported, references, strict=True)
     )
     in_bounds = all(bool(((e >= graph.low) & (e <= graph.high)).all()) for e in exported)
-    result = ExportResult(
-        path=path,
-        sidecar=sidecar_path(path),
-        format=fmt,
-        algo=run.algo,
-        env_id=run.env_id,
-        step=run.step,
-        batch=batch,
-        max_abs_diff=max_abs_diff,
-        in_bounds=in_bounds,
-        action_filter=spec,
-    )
+    result = ExportResult(path=path, sidecar=sidecar_path(path), format=fmt, algo=run.algo,
+                          env_id=run.env_id, step=run.step, batch=batch, max_abs_diff=max_abs_diff,
+                          in_bounds=in_bounds, action_filter=spec)
     contract = _contract(result, graph, checkpoint)
     result.sidecar.write_text(json.dumps(contract, indent=2) + "\n")
     return result
@@ -516,21 +496,15 @@ def _io_specs(spec: str, obs_dim: int, action_dim: int) -> tuple[list[dict], lis
     ]
     if spec:
         inputs += [
-            _tensor(
-                PREV_NAME,
-                ["batch", action_dim],
-                f"the {OUTPUT_NAME} output of the step before, in the environment's units",
-            ),
+            _tensor(PREV_NAME, ["batch", action_dim],
+                    f"the {OUTPUT_NAME} output of the step before, in the environment's units"),
             _tensor(
                 START_NAME, ["batch", 1], "1.0 on an episode's first step (no filtering), else 0.0"
             ),
         ]
         outputs.append(
-            _tensor(
-                RAW_NAME,
-                ["batch", action_dim],
-                "the policy's deterministic actions before the filter, inside [low, high]",
-            )
+            _tensor(RAW_NAME, ["batch", action_dim],
+                    "the policy's deterministic actions before the filter, inside [low, high]")
         )
     return inputs, outputs
 

@@ -59,20 +59,8 @@ TUNE_RESERVED = {
 """Config fields a tune sets itself -> what to do instead."""
 ENDED = ("complete", "stopped", "failed")
 """The statuses of a trial that has ended."""
-SETTINGS = (
-    "algo",
-    "env",
-    "preset",
-    "steps",
-    "seed",
-    "num_trials",
-    "metric",
-    "mode",
-    "space",
-    "set",
-    "grace_period",
-    "reduction_factor",
-)
+SETTINGS = ("algo", "env", "preset", "steps", "seed", "num_trials", "metric", "mode", "space",
+            "set", "grace_period", "reduction_factor")
 """What makes two invocations the same tune (concurrency, the cluster and GPUs may change)."""
 
 
@@ -326,16 +314,8 @@ def _trial(params: dict[str, Any], job: dict[str, Any]) -> None:
     metric = job["metric"]
     overrides = {**job["base"], **tune_space(job["algo"]).expand(params)}
     reporter = TuneReport(metric, report)
-    outcome = run_trial(
-        job["algo"],
-        job["env"],
-        job["preset"],
-        overrides,
-        str(run_dir),
-        threads=1,
-        trust_snapshots=False,
-        callbacks=[reporter],
-    )
+    outcome = run_trial(job["algo"], job["env"], job["preset"], overrides, str(run_dir), threads=1,
+                        trust_snapshots=False, callbacks=[reporter])
     if outcome["status"] == "failed":  # the recorder keeps this sentence in tune.json
         raise HelmsmanError(outcome["error"])
     if not reporter.reports:
@@ -363,16 +343,8 @@ class Recorder(_TuneCallback):
     each report as ``[env_step, value, n]`` with ``n`` its place among all the tune's reports in
     the order the scheduler saw them, its status) and prints a line as each trial ends."""
 
-    def __init__(
-        self,
-        out: str,
-        metric: str,
-        mode: str,
-        steps: int,
-        trials: int,
-        space: dict[str, str],
-        algo: str,
-    ) -> None:
+    def __init__(self, out: str, metric: str, mode: str, steps: int, trials: int,
+                 space: dict[str, str], algo: str) -> None:
         self.out, self.metric, self.mode, self.steps, self.trials = out, metric, mode, steps, trials
         self.space, self.algo = space, algo
 
@@ -622,13 +594,8 @@ def plan_tune(algo: str, env: str, settings: TuneSettings | None = None, **field
     return TunePlan(algo, env, s.preset, known.spec, dims, base, record, notes)
 
 
-def _check_corners(
-    known: Space,
-    dims: Mapping[str, Dimension],
-    env: str,
-    preset: str | None,
-    base: Mapping[str, Any],
-) -> None:
+def _check_corners(known: Space, dims: Mapping[str, Dimension], env: str, preset: str | None,
+                   base: Mapping[str, Any]) -> None:
     """Build the config at both ends of every range and at every choice: a clear error for a
     space that reaches an invalid config."""
     for key, dim in dims.items():
@@ -642,14 +609,8 @@ def _check_corners(
                 ) from None
 
 
-def tune(
-    algo: str,
-    env: str,
-    settings: TuneSettings | None = None,
-    *,
-    echo: Callable[[str], None] = print,
-    **fields: Any,
-) -> TuneResult:
+def tune(algo: str, env: str, settings: TuneSettings | None = None, *,
+         echo: Callable[[str], None] = print, **fields: Any) -> TuneResult:
     """Tune ``algo`` on ``env``: ``trials`` trials proposed by TPE (seeded by ``seed``) over the
     default space with ``space`` on top (``{"lr": "loguniform:1e-5:1e-2"}`` or a
     :class:`Dimension`), ``overrides`` fixed, weak trials stopped by ASHA on ``metric``; at most
@@ -686,15 +647,8 @@ def tune(
     return _finish(out, plan.spec, state, ran=True, echo=echo, notes=plan.notes)
 
 
-def _fit(
-    plan: TunePlan,
-    out: Path,
-    restore: bool,
-    concurrent: int | None,
-    address: str | None,
-    gpus_per_trial: float,
-    echo: Callable[[str], None],
-) -> None:
+def _fit(plan: TunePlan, out: Path, restore: bool, concurrent: int | None, address: str | None,
+         gpus_per_trial: float, echo: Callable[[str], None]) -> None:
     """Run (or restore and go on with) the Ray Tune experiment in ``out/ray``, on a local Ray of
     ``concurrent`` CPUs unless ``address`` names a cluster."""
     job = {
@@ -760,13 +714,9 @@ def _new_tuner(
             max_concurrent_trials=concurrent,
             search_alg=OptunaSearch(sampler=optuna.samplers.TPESampler(seed=s["seed"])),
             # stop_last_trials=False: a trial past the last rung runs to its end, never cut there
-            scheduler=ASHAScheduler(
-                time_attr="env_step",
-                max_t=plan.steps,
-                grace_period=s["grace_period"],
-                reduction_factor=s["reduction_factor"],
-                stop_last_trials=False,
-            ),
+            scheduler=ASHAScheduler(time_attr="env_step", max_t=plan.steps,
+                                    grace_period=s["grace_period"],
+                                    reduction_factor=s["reduction_factor"], stop_last_trials=False),
             trial_name_creator=_trial_name,
             trial_dirname_creator=_trial_name,
         ),
@@ -876,14 +826,8 @@ def ranked(state: dict[str, Any]) -> list[dict[str, Any]]:
     return sorted(state["trials"].values(), key=key)
 
 
-def _finish(
-    out: Path,
-    spec: Any,
-    state: dict[str, Any],
-    ran: bool,
-    echo: Callable[[str], None],
-    notes: list[str] | None = None,
-) -> TuneResult:
+def _finish(out: Path, spec: Any, state: dict[str, Any], ran: bool, echo: Callable[[str], None],
+            notes: list[str] | None = None) -> TuneResult:
     """Pick the best complete trial, write best.toml, print the table of the top trials."""
     order = ranked(state)
     best = order[0] if order and order[0]["status"] == "complete" else None

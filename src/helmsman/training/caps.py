@@ -214,12 +214,8 @@ class Caps:
     obs_norm: nn.Module | None = None
 
     @classmethod
-    def attach(
-        cls,
-        cfg: object,
-        policy: Callable[[torch.Tensor], torch.Tensor],
-        obs_norm: nn.Module | None = None,
-    ) -> Caps | None:
+    def attach(cls, cfg: object, policy: Callable[[torch.Tensor], torch.Tensor],
+               obs_norm: nn.Module | None = None) -> Caps | None:
         """CAPS for ``cfg``'s weights, or ``None`` where they are 0 (or the config has no CAPS
         fields): then it costs nothing, not even the slope of Q."""
         if not isinstance(cfg, CapsSettings) or not cfg.caps_active:

@@ -207,11 +207,9 @@ class FlatDictObservation(gym.ObservationWrapper):
             lows.append(np.broadcast_to(sub.low, sub.shape).ravel())
             highs.append(np.broadcast_to(sub.high, sub.shape).ravel())
             start += size
-        self.observation_space = gym.spaces.Box(
-            np.concatenate(lows).astype(np.float32),
-            np.concatenate(highs).astype(np.float32),
-            dtype=np.float32,
-        )
+        self.observation_space = gym.spaces.Box(np.concatenate(lows).astype(np.float32),
+                                                np.concatenate(highs).astype(np.float32),
+                                                dtype=np.float32)
 
     def observation(self, observation: dict[str, np.ndarray]) -> np.ndarray:
         return np.concatenate(
@@ -427,12 +425,8 @@ def restore_env(blob: bytes) -> gym.Env:
 VectorMode = str  # "sync" or "async"
 
 
-def make_vec_env(
-    env_id: str | EnvRef,
-    num_envs: int,
-    vector: VectorMode = "sync",
-    envs: list[gym.Env] | None = None,
-) -> gym.vector.VectorEnv:
+def make_vec_env(env_id: str | EnvRef, num_envs: int, vector: VectorMode = "sync",
+                 envs: list[gym.Env] | None = None) -> gym.vector.VectorEnv:
     """``num_envs`` copies of ``env_id`` behind Gymnasium's vector API, in ``SAME_STEP`` autoreset.
 
     In ``SAME_STEP`` mode (Gymnasium >= 1.0) a sub-env that ends an episode is reset inside the

@@ -93,16 +93,9 @@ class TrainResult:
 class Session:
     """The lifecycle of one training session of a run (see the module docstring)."""
 
-    def __init__(
-        self,
-        cfg: Any,
-        name: str,
-        resume: bool = False,
-        stop_at: int | None = None,
-        env_snapshot: bool = True,
-        callbacks: Sequence[Any] = (),
-        origin: dict[str, Any] | None = None,
-    ) -> None:
+    def __init__(self, cfg: Any, name: str, resume: bool = False, stop_at: int | None = None,
+                 env_snapshot: bool = True, callbacks: Sequence[Any] = (),
+                 origin: dict[str, Any] | None = None) -> None:
         self.name, self.label = name, cfg.label
         self.cfg = replace(cfg, run_dir=default_run_dir(cfg.run_dir, cfg.env, name, cfg.seed))
         self.resuming = resume
@@ -466,15 +459,11 @@ class Progress:
         from rich.table import Column
 
         self._bar = RichProgress(
-            TextColumn(
-                "[bold]{task.description}",
-                table_column=Column(no_wrap=True, overflow="ellipsis", max_width=20),
-            ),
+            TextColumn("[bold]{task.description}",
+                       table_column=Column(no_wrap=True, overflow="ellipsis", max_width=20)),
             BarColumn(bar_width=None),  # the one column that shrinks to fit
-            TextColumn(
-                "{task.fields[status]}",
-                table_column=Column(no_wrap=True, min_width=40, justify="right"),
-            ),
+            TextColumn("{task.fields[status]}",
+                       table_column=Column(no_wrap=True, min_width=40, justify="right")),
             TimeRemainingColumn(compact=True, elapsed_when_finished=True),
             refresh_per_second=4,
             console=console,
@@ -488,11 +477,8 @@ class Progress:
         self, step: int, sps: float, recent_return: float | None, eval_return: float | None = None
     ) -> None:
         if self._bar is not None:
-            self._bar.update(
-                self._task,
-                completed=step,
-                status=self._status(step, sps, recent_return, eval_return),
-            )
+            self._bar.update(self._task, completed=step,
+                             status=self._status(step, sps, recent_return, eval_return))
 
     def _status(
         self, step: int, sps: float, recent_return: float | None, eval_return: float | None

@@ -200,13 +200,8 @@ def make_buffer(
             f"desired_goal, and compute_reward), but {cfg.env or 'this env'} has "
             f"{env.observation_space}; drop --her or use a goal env."
         )
-    her = HerSpec(
-        layout.layout["achieved_goal"],
-        layout.layout["desired_goal"],
-        layout.compute_reward,
-        cfg.her_k,
-        cfg.her_strategy,
-    )
+    her = HerSpec(layout.layout["achieved_goal"], layout.layout["desired_goal"],
+                  layout.compute_reward, cfg.her_k, cfg.her_strategy)
     return HerReplayBuffer(cfg.buffer_size, obs_dim, action_dim, her, device)
 
 
@@ -262,13 +257,8 @@ def updates_due(step: int, cfg: OffPolicyConfig) -> int:
     return math.floor((step - max(cfg.learning_starts, 1) + 1) * cfg.utd_ratio + 1e-9)
 
 
-def train(
-    cfg: OffPolicyConfig,
-    spec: Any,
-    resume: bool = False,
-    stop_at: int | None = None,
-    **session: Any,
-) -> TrainResult:
+def train(cfg: OffPolicyConfig, spec: Any, resume: bool = False, stop_at: int | None = None,
+          **session: Any) -> TrainResult:
     """Train ``spec``'s algorithm as ``cfg`` says (see :meth:`AlgorithmSpec.train`); ``session``
     holds :class:`~helmsman.training.lifecycle.Session`'s options."""
     with Session(cfg, spec.name, resume, stop_at, **session) as session:
@@ -296,14 +286,8 @@ def train(
             action, env_action = explore(envs.obs, session.step)
             step = envs.step(env_action)
             for i in range(N):
-                buffer.add(
-                    step.obs[i],
-                    action[i],
-                    step.reward[i],
-                    step.next_obs[i],
-                    step.terminated[i],
-                    step.truncated[i],
-                )
+                buffer.add(step.obs[i], action[i], step.reward[i], step.next_obs[i],
+                           step.terminated[i], step.truncated[i])
 
             # UPDATE: utd_ratio per transition, counted over all envs
             for index in range(updates_due(session.step - N, cfg), updates_due(session.step, cfg)):

@@ -133,15 +133,8 @@ class ActorCritic(nn.Module):
     observations, both from :func:`network_spec`; ``encoder`` builds each one's observation encoder
     (None: flat observations)."""
 
-    def __init__(
-        self,
-        obs_dim: int,
-        action_dim: int,
-        low: np.ndarray,
-        high: np.ndarray,
-        cfg: OnPolicyConfig,
-        encoder: EncoderFactory | None = None,
-    ) -> None:
+    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
+                 cfg: OnPolicyConfig, encoder: EncoderFactory | None = None) -> None:
         super().__init__()
         self.actor = make_actor(obs_dim, action_dim, low, high, cfg, encoder)
         net = network_spec(cfg, encoder)
@@ -156,14 +149,8 @@ def network_spec(cfg: OnPolicyConfig, encoder: EncoderFactory | None = None) -> 
     return ON_POLICY_NET.replace(hidden=cfg.hidden, norm_obs=cfg.norm_obs, encoder=encoder)
 
 
-def make_actor(
-    obs_dim: int,
-    action_dim: int,
-    low: np.ndarray,
-    high: np.ndarray,
-    cfg: OnPolicyConfig,
-    encoder: EncoderFactory | None = None,
-) -> OnPolicyActor:
+def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
+               cfg: OnPolicyConfig, encoder: EncoderFactory | None = None) -> OnPolicyActor:
     """The policy ``cfg.dist`` names, on ``[-1, 1]^A`` (also what a checkpoint's weights load
     into)."""
     net = network_spec(cfg, encoder)
@@ -258,14 +245,8 @@ def builder(
     """The ``build`` of an on-policy algorithm: an :class:`ActorCritic`, ``make_optimizers(agent,
     cfg)``."""
 
-    def build(
-        cfg: OnPolicyConfig,
-        obs_dim: int,
-        action_dim: int,
-        low: np.ndarray,
-        high: np.ndarray,
-        device: torch.device,
-    ) -> OnPolicyAlgorithm:
+    def build(cfg: OnPolicyConfig, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
+              device: torch.device) -> OnPolicyAlgorithm:
         agent = ActorCritic(obs_dim, action_dim, low, high, cfg).to(device)
         return OnPolicyAlgorithm(agent, make_optimizers(agent, cfg), update, targets)
 
@@ -341,14 +322,8 @@ class Rollout:
     gsde: GsdeMatrices | None
 
     @classmethod
-    def of(
-        cls,
-        agent: ActorCritic,
-        cfg: OnPolicyConfig,
-        obs_dim: int,
-        action_dim: int,
-        device: torch.device,
-    ) -> Rollout:
+    def of(cls, agent: ActorCritic, cfg: OnPolicyConfig, obs_dim: int, action_dim: int,
+           device: torch.device) -> Rollout:
         gsde = GsdeMatrices(cfg.gsde_sample_freq, agent.actor.gsde_matrix) if cfg.gsde else None
         return cls(
             agent,
@@ -364,17 +339,8 @@ class Rollout:
         the rewards scaled, ``V(true final obs)`` where an episode ended (:func:`final_values`)."""
         reward = self.scaler.scale(step.reward, np.logical_or(step.terminated, step.truncated))
         self.buffer.add(
-            RolloutRow(
-                step.obs,
-                sample,
-                log_prob,
-                reward,
-                value,
-                step.terminated,
-                step.truncated,
-                final_values(self.agent, step),
-                step.next_obs,
-            )
+            RolloutRow(step.obs, sample, log_prob, reward, value, step.terminated, step.truncated,
+                       final_values(self.agent, step), step.next_obs)
         )
 
     def state(self) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -444,14 +410,8 @@ ValueLoss = Callable[[ActorCritic, RolloutBatch], tuple[torch.Tensor, dict[str, 
 """``(agent, minibatch) -> (loss, metrics)`` of a value network."""
 
 
-def fit_value(
-    agent: ActorCritic,
-    opt: torch.optim.Optimizer,
-    rollout: RolloutBatch,
-    epochs: int,
-    batch_size: int,
-    loss_fn: ValueLoss,
-) -> torch.Tensor:
+def fit_value(agent: ActorCritic, opt: torch.optim.Optimizer, rollout: RolloutBatch, epochs: int,
+              batch_size: int, loss_fn: ValueLoss) -> torch.Tensor:
     """``epochs`` passes of minibatch steps of ``opt`` on ``loss_fn``; returns the mean loss."""
     total, n = torch.zeros((), device=rollout.obs.device), 0
     for _ in range(epochs):

@@ -101,15 +101,9 @@ class AlgorithmSpec:
         return replace(stored, run_dir=str(run_dir), **given)
 
     # -- training and loading -------------------------------------------------------------------
-    def train(
-        self,
-        cfg: Any,
-        resume: bool = False,
-        stop_at: int | None = None,
-        env_snapshot: bool = True,
-        callbacks: Sequence[Any] = (),
-        origin: dict[str, Any] | None = None,
-    ) -> Any:
+    def train(self, cfg: Any, resume: bool = False, stop_at: int | None = None,
+              env_snapshot: bool = True, callbacks: Sequence[Any] = (),
+              origin: dict[str, Any] | None = None) -> Any:
         """Train as ``cfg`` says, writing the run folder; ``resume`` continues from ``last.pt``.
 
         ``stop_at`` ends the session after that many env steps, as a Ctrl-C would (a checkpoint

@@ -83,12 +83,8 @@ class ActorLoss(NamedTuple):
         return found
 
 
-def q_actor_loss(
-    made: QObjective,
-    caps: Caps | None = None,
-    obs: torch.Tensor | None = None,
-    next_obs: torch.Tensor | None = None,
-) -> ActorLoss:
+def q_actor_loss(made: QObjective, caps: Caps | None = None, obs: torch.Tensor | None = None,
+                 next_obs: torch.Tensor | None = None) -> ActorLoss:
     """The loss of a Q-valued actor from its objective: ``E[alpha log pi - Q(s, a)]`` (or
     ``-E[Q(s, a)]``) and, with
     ``caps`` attached, CAPS's term at ``obs`` and ``next_obs``, its weights scaled by
@@ -112,13 +108,8 @@ def q_actor_loss(
     )
 
 
-def _formed_actor_loss(
-    caps: Caps | None,
-    objective: Callable[..., QObjective],
-    obs: torch.Tensor,
-    next_obs: torch.Tensor,
-    *args: Any,
-) -> ActorLoss:
+def _formed_actor_loss(caps: Caps | None, objective: Callable[..., QObjective], obs: torch.Tensor,
+                       next_obs: torch.Tensor, *args: Any) -> ActorLoss:
     return q_actor_loss(objective(*args), caps, obs, next_obs)
 
 
