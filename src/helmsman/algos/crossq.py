@@ -189,14 +189,10 @@ def definition(agent: CrossQAgent, cfg: CrossQConfig, target_entropy: float) -> 
     """CrossQ's update: the maximum-entropy one, the actor and temperature steps once every
     ``policy_delay`` critic steps, and no target networks to update. CAPS reads the actor in
     eval mode (:func:`caps_action`)."""
-    return maxent.definition(
-        agent,
-        cfg,
-        target_entropy,
-        lambda batch, alpha: critic_loss(agent, batch, cfg.gamma, alpha),
-        actor_objective,
-        policy=lambda obs: caps_action(agent, obs),
-    )
+    return maxent.definition(agent, cfg, target_entropy,
+                             lambda batch, alpha: critic_loss(agent, batch, cfg.gamma, alpha),
+                             actor_objective,
+                             policy=lambda obs: caps_action(agent, obs))
 
 
 def build(cfg: CrossQConfig, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,

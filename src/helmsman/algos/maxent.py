@@ -77,6 +77,21 @@ class MaxEntropyConfig(CapsSettings, NoiseSettings, OffPolicyConfig):
         ]
 
 
+class TargetCriticAgent(nn.Module):
+    """An actor, a critic ensemble, its Polyak-averaged target (a frozen copy that only
+    :func:`~helmsman.core.optim.polyak_` moves) and ``log alpha``: the agent of SAC and TQC, whose
+    critics differ. The networks are made by the caller, in this order, so their initial draws
+    come in that order too."""
+
+    def __init__(self, actor: nn.Module, critic: nn.Module, critic_target: nn.Module,
+                 log_alpha: nn.Parameter) -> None:
+        super().__init__()
+        self.actor, self.critic, self.critic_target = actor, critic, critic_target
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        self.critic_target.requires_grad_(False)
+        self.log_alpha = log_alpha
+
+
 def log_alpha_parameter(cfg: MaxEntropyConfig) -> nn.Parameter:
     """``log alpha`` at the initial (or fixed) temperature; trainable only when alpha is learned."""
     init = cfg.init_alpha if cfg.learns_alpha else cfg.alpha

@@ -31,7 +31,6 @@ from typing import Any, Literal
 
 import numpy as np
 import torch
-from torch import nn
 
 from helmsman.algos import maxent
 from helmsman.algos.maxent import (
@@ -178,19 +177,15 @@ def make_critic(
     return CriticEnsemble(obs_dim, action_dim, net, cfg.n_critics)
 
 
-class SACAgent(nn.Module):
+class SACAgent(maxent.TargetCriticAgent):
     """Actor, critic ensemble, its Polyak-averaged target, and log alpha; ``encoder`` builds
     each network's observation encoder (None: flat observations)."""
 
     def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
                  cfg: SACConfig, encoder: EncoderFactory | None = None) -> None:
-        super().__init__()
-        self.actor = make_actor(obs_dim, action_dim, low, high, cfg, encoder)
-        self.critic = make_critic(obs_dim, action_dim, cfg, encoder)
-        self.critic_target = make_critic(obs_dim, action_dim, cfg, encoder)
-        self.critic_target.load_state_dict(self.critic.state_dict())
-        self.critic_target.requires_grad_(False)
-        self.log_alpha = log_alpha_parameter(cfg)
+        super().__init__(make_actor(obs_dim, action_dim, low, high, cfg, encoder),
+                         make_critic(obs_dim, action_dim, cfg, encoder),
+                         make_critic(obs_dim, action_dim, cfg, encoder), log_alpha_parameter(cfg))
 
 
 def gsde_sample(actor: SquashedGaussianActor, obs: torch.Tensor, noise: NoiseBank) -> torch.Tensor:
@@ -228,14 +223,10 @@ def definition(agent: SACAgent, cfg: SACConfig, target_entropy: float) -> Update
     """SAC's update: the maximum-entropy one (a critic step, then every ``policy_delay`` updates
     an actor and a temperature step), then the Polyak step of the target critics,
     ``theta_targ <- theta_targ + tau * (theta - theta_targ)``."""
-    return maxent.definition(
-        agent,
-        cfg,
-        target_entropy,
-        lambda batch, alpha: critic_loss(agent, batch, cfg.gamma, alpha),
-        actor_objective,
-        lambda: polyak_(agent.critic_target, agent.critic, cfg.tau),
-    )
+    return maxent.definition(agent, cfg, target_entropy,
+                             lambda batch, alpha: critic_loss(agent, batch, cfg.gamma, alpha),
+                             actor_objective,
+                             lambda: polyak_(agent.critic_target, agent.critic, cfg.tau))
 
 
 def build(cfg: SACConfig, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,

@@ -24,7 +24,6 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch import nn
 from torch.nn import functional as F
 
 from helmsman.algos import maxent
@@ -125,19 +124,15 @@ def make_critic(
     return CriticEnsemble(obs_dim, action_dim, net, cfg.n_critics, cfg.n_quantiles)
 
 
-class TQCAgent(nn.Module):
+class TQCAgent(maxent.TargetCriticAgent):
     """Actor, distributional critic ensemble, its Polyak-averaged target, and log alpha;
     ``encoder`` builds each network's observation encoder (None: flat observations)."""
 
     def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
                  cfg: TQCConfig, encoder: EncoderFactory | None = None) -> None:
-        super().__init__()
-        self.actor = make_actor(obs_dim, action_dim, low, high, cfg, encoder)
-        self.critic = make_critic(obs_dim, action_dim, cfg, encoder)
-        self.critic_target = make_critic(obs_dim, action_dim, cfg, encoder)
-        self.critic_target.load_state_dict(self.critic.state_dict())
-        self.critic_target.requires_grad_(False)
-        self.log_alpha = log_alpha_parameter(cfg)
+        super().__init__(make_actor(obs_dim, action_dim, low, high, cfg, encoder),
+                         make_critic(obs_dim, action_dim, cfg, encoder),
+                         make_critic(obs_dim, action_dim, cfg, encoder), log_alpha_parameter(cfg))
 
 
 # -- losses ---------------------------------------------------------------------------------------
@@ -202,14 +197,10 @@ def actor_objective(agent: TQCAgent, obs: torch.Tensor, alpha: torch.Tensor) -> 
 def definition(agent: TQCAgent, cfg: TQCConfig, target_entropy: float) -> UpdateDefinition:
     """TQC's update: the maximum-entropy one with an actor and a temperature step at every
     update, then the Polyak step of the target critics."""
-    return maxent.definition(
-        agent,
-        cfg,
-        target_entropy,
-        lambda batch, alpha: critic_loss(agent, batch, cfg, alpha),
-        actor_objective,
-        lambda: polyak_(agent.critic_target, agent.critic, cfg.tau),
-    )
+    return maxent.definition(agent, cfg, target_entropy,
+                             lambda batch, alpha: critic_loss(agent, batch, cfg, alpha),
+                             actor_objective,
+                             lambda: polyak_(agent.critic_target, agent.critic, cfg.tau))
 
 
 def build(cfg: TQCConfig, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
