@@ -103,11 +103,8 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 # -- the agent ------------------------------------------------------------------------------------
 def renorm_settings(cfg: CrossQConfig) -> RenormSettings:
-    return RenormSettings(
-        momentum=cfg.renorm_momentum,
-        warmup_steps=cfg.renorm_warmup_steps,
-        relax_steps=cfg.renorm_relax_steps,
-    )
+    return RenormSettings(momentum=cfg.renorm_momentum, warmup_steps=cfg.renorm_warmup_steps,
+                          relax_steps=cfg.renorm_relax_steps)
 
 
 def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: CrossQConfig,

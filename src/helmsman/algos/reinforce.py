@@ -98,10 +98,8 @@ def value_loss(
 
 # -- update ---------------------------------------------------------------------------------------
 def make_optimizers(agent: ActorCritic, cfg: REINFORCEConfig) -> Optimizers:
-    return Optimizers(
-        policy=make_adam(agent.actor.parameters(), cfg.actor_lr),
-        value=make_adam(agent.critic.parameters(), cfg.critic_lr),
-    )
+    return Optimizers(policy=make_adam(agent.actor.parameters(), cfg.actor_lr),
+                      value=make_adam(agent.critic.parameters(), cfg.critic_lr))
 
 
 def update(agent: ActorCritic, opt: Optimizers, rollout: RolloutBatch, cfg: REINFORCEConfig,

@@ -157,14 +157,8 @@ def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
     if cfg.dist == "beta":
         return BetaActor(obs_dim, action_dim, low, high, net)
     bounds = (LOG_STD_MIN, LOG_STD_MAX) if cfg.log_std_clamp else (-math.inf, math.inf)
-    return SquashedGaussianActor(
-        obs_dim,
-        action_dim,
-        low,
-        high,
-        net,
-        SquashedGaussianHead(cfg.jacobian, *bounds, gsde=cfg.gsde),
-    )
+    return SquashedGaussianActor(obs_dim, action_dim, low, high, net,
+                                 SquashedGaussianHead(cfg.jacobian, *bounds, gsde=cfg.gsde))
 
 
 def make_critic(

@@ -528,12 +528,8 @@ class Beta:
                  low: float | torch.Tensor = -1.0, high: float | torch.Tensor = 1.0) -> Beta:
         """``Beta(1 + softplus(raw_alpha), 1 + softplus(raw_beta))`` on ``[low, high]`` (Chou et al.
         2017): concentrations of at least 1 for any network output, a unimodal density."""
-        return cls(
-            1.0 + torch.nn.functional.softplus(raw_alpha),
-            1.0 + torch.nn.functional.softplus(raw_beta),
-            low,
-            high,
-        )
+        return cls(1.0 + torch.nn.functional.softplus(raw_alpha),
+                   1.0 + torch.nn.functional.softplus(raw_beta), low, high)
 
     # -- the map -----------------------------------------------------------------------------
     def to_action(self, x: torch.Tensor) -> torch.Tensor:

@@ -67,15 +67,9 @@ class ReferencePolicy:
         gaussian = -0.5 * np.sum(((u - mu) / std) ** 2 + 2.0 * log_std + np.log(2.0 * np.pi))
         a_unit = np.tanh(u)
         log_det = np.sum(np.log(self.action_scale) + np.log(1.0 - a_unit**2 + EPSILON))
-        return ReferenceSample(
-            mu=mu,
-            log_std=log_std,
-            u=u,
-            action=a_unit * self.action_scale,
-            gaussian_log_prob=float(gaussian),
-            log_det_jacobian=float(log_det),
-            log_prob=float(gaussian - log_det),
-        )
+        return ReferenceSample(mu=mu, log_std=log_std, u=u, action=a_unit * self.action_scale,
+                               gaussian_log_prob=float(gaussian), log_det_jacobian=float(log_det),
+                               log_prob=float(gaussian - log_det))
 
 
 SEED_STATE = np.array([1.0, -0.5, 0.2])

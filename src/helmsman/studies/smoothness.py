@@ -145,15 +145,8 @@ def settings(algo: str, env: str, quick: bool) -> dict[str, Any]:
             if on_policy
             else dict(steps=400, learning_starts=100, batch_size=32, buffer_size=400)
         )
-        return dict(
-            common,
-            hidden=(16, 16),
-            eval_every=small["steps"],
-            eval_episodes=1,
-            log_every=100,
-            checkpoint_every=small["steps"],
-            **small,
-        )
+        return dict(common, hidden=(16, 16), eval_every=small["steps"], eval_episodes=1,
+                    log_every=100, checkpoint_every=small["steps"], **small)
     steps = STEPS.get(env, (100_000, 1_000_000))[on_policy]
     # a checkpoint at every evaluation: a study cut mid-run resumes the run from there (train_run)
     every = max(steps // 10, 1)

@@ -43,13 +43,8 @@ class EnvRef:
         if isinstance(cfg, str):
             return cls(cfg)
         get = cfg.get if isinstance(cfg, Mapping) else (lambda k, d: getattr(cfg, k, d))
-        return cls(
-            get("env", ""),
-            tuple(get("env_kwargs", ())),
-            get("env_factory", ""),
-            get("env_spec", ""),
-            get("action_filter", ""),
-        )
+        return cls(get("env", ""), tuple(get("env_kwargs", ())), get("env_factory", ""),
+                   get("env_spec", ""), get("action_filter", ""))
 
     def keyword_arguments(self) -> dict[str, Any]:
         return parse_env_kwargs(self.kwargs)

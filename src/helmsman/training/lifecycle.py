@@ -323,14 +323,9 @@ class Session:
         self.checkpoint(*snapshot())
 
     def result(self) -> TrainResult:
-        return TrainResult(
-            self.run.path,
-            self.policy.eval(),
-            self.step,
-            self.interrupted or self.step < self.cfg.steps,
-            self.last_eval,
-            self.stopped_by,
-        )
+        return TrainResult(self.run.path, self.policy.eval(), self.step,
+                           self.interrupted or self.step < self.cfg.steps, self.last_eval,
+                           self.stopped_by)
 
     def policy_payload(self) -> dict[str, Any]:
         """What a checkpoint needs to rebuild the policy without an env: config, sizes, bounds,

@@ -166,15 +166,8 @@ class OffPolicyAlgorithm:
         random_action: Callable[[], torch.Tensor] | None = None,
     ) -> OffPolicyAlgorithm:
         """The algorithm whose eager and traceable updates are both made from ``definition``."""
-        return cls(
-            agent,
-            policy,
-            optimizers,
-            explore,
-            definition.update(optimizers, cfg),
-            random_action,
-            definition.update(optimizers, cfg, functional=True),
-        )
+        return cls(agent, policy, optimizers, explore, definition.update(optimizers, cfg),
+                   random_action, definition.update(optimizers, cfg, functional=True))
 
 
 def compiled_update(

@@ -325,12 +325,8 @@ class Rollout:
     def of(cls, agent: ActorCritic, cfg: OnPolicyConfig, obs_dim: int, action_dim: int,
            device: torch.device) -> Rollout:
         gsde = GsdeMatrices(cfg.gsde_sample_freq, agent.actor.gsde_matrix) if cfg.gsde else None
-        return cls(
-            agent,
-            RolloutBuffer(cfg.n_steps, cfg.num_envs, obs_dim, action_dim, device),
-            RewardScaler(cfg.num_envs, cfg.gamma, cfg.norm_reward),
-            gsde,
-        )
+        return cls(agent, RolloutBuffer(cfg.n_steps, cfg.num_envs, obs_dim, action_dim, device),
+                   RewardScaler(cfg.num_envs, cfg.gamma, cfg.norm_reward), gsde)
 
     def add(
         self, step: Transitions, sample: torch.Tensor, log_prob: torch.Tensor, value: torch.Tensor

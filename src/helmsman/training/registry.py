@@ -122,15 +122,8 @@ class AlgorithmSpec:
             from helmsman.training.offpolicy import train
         else:
             from helmsman.training.onpolicy import train
-        return train(
-            cfg,
-            self,
-            resume,
-            stop_at,
-            env_snapshot=env_snapshot,
-            callbacks=callbacks,
-            origin=origin,
-        )
+        return train(cfg, self, resume, stop_at, env_snapshot=env_snapshot, callbacks=callbacks,
+                     origin=origin)
 
     def policy_from_checkpoint(self, ckpt: dict, source: str | Path = "checkpoint") -> nn.Module:
         """The policy stored in a loaded checkpoint (best or last), in eval mode; no env is made:

@@ -99,13 +99,8 @@ def q_actor_loss(made: QObjective, caps: Caps | None = None, obs: torch.Tensor |
     if caps is None:
         return ActorLoss(loss, loss.detach(), made.stats)
     terms = caps.terms(obs, next_obs, 1.0 if slope is None else slope)
-    return ActorLoss(
-        loss + terms.loss,
-        loss.detach(),
-        made.stats,
-        slope,
-        terms._replace(loss=terms.loss.detach()),
-    )
+    return ActorLoss(loss + terms.loss, loss.detach(), made.stats, slope,
+                     terms._replace(loss=terms.loss.detach()))
 
 
 def _formed_actor_loss(caps: Caps | None, objective: Callable[..., QObjective], obs: torch.Tensor,
