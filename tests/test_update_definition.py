@@ -1,9 +1,9 @@
 """Each off-policy algorithm states its update once: the eager update and the traceable one that
 --compile compiles are made from the same definition, and give the same weights and metrics.
 
-Every registered off-policy algorithm is checked with the functional steps run eagerly (the
-update --compile traces, without inductor: fast); compiling it with inductor takes 15-60 s per
-algorithm on 2 cores, so the compiled check runs for two of them, marked slow.
+Every registered off-policy algorithm is checked twice: with the functional steps run eagerly (the
+update --compile traces, without inductor: fast, also with the options), and compiled by inductor
+(marked slow: it compiles each algorithm's update once).
 """
 
 from __future__ import annotations
@@ -90,10 +90,10 @@ def test_the_functional_steps_give_the_eager_update_with_the_options(name, setti
         assert "train/caps_temporal" in eager_infos[0] and "train/caps_q_slope" in eager_infos[0]
 
 
-@pytest.mark.slow  # inductor compiles each: 15-60 s on 2 cores
+@pytest.mark.slow  # inductor compiles each algorithm's update
 @pytest.mark.skipif(not shutil.which("g++") and not shutil.which("c++"),
                     reason="inductor needs a C++ compiler")
-@pytest.mark.parametrize("name", ["td3", "dqn-grid"])
+@pytest.mark.parametrize("name", OFF_POLICY)
 def test_the_compiled_update_gives_the_eager_update(name):
     import torch._inductor.config as inductor_config
 
