@@ -63,18 +63,10 @@ def run_helmsman(args: Args, seed: int, run_dir: Path) -> dict:
     import helmsman
 
     t0 = time.perf_counter()
-    helmsman.train(
-        "sac",
-        args.env,
-        steps=args.steps,
-        seed=seed,
-        run_dir=str(run_dir),
-        eval_every=args.eval_every,
-        eval_episodes=args.eval_episodes,
-        threads=args.threads,
-        tensorboard=False,
-        resume=(run_dir / "config.json").exists(),
-    )
+    helmsman.train("sac", args.env, steps=args.steps, seed=seed, run_dir=str(run_dir),
+                   eval_every=args.eval_every, eval_episodes=args.eval_episodes,
+                   threads=args.threads, tensorboard=False,
+                   resume=(run_dir / "config.json").exists())
     return {"curve": read_metrics(run_dir)["eval/success_rate"], "wall_s": time.perf_counter() - t0}
 
 

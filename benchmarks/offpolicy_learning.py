@@ -113,19 +113,10 @@ def run_sb3(
 
     with torch_threads(threads):
         env = make_env(env_id)
-        common = dict(
-            buffer_size=cfg.buffer_size,
-            learning_starts=cfg.learning_starts,
-            batch_size=cfg.batch_size,
-            tau=cfg.tau,
-            gamma=cfg.gamma,
-            train_freq=1,
-            gradient_steps=int(cfg.utd_ratio),
-            seed=seed,
-            device="cpu",
-            policy_kwargs=dict(net_arch=list(cfg.hidden)),
-            verbose=0,
-        )
+        common = dict(buffer_size=cfg.buffer_size, learning_starts=cfg.learning_starts,
+                      batch_size=cfg.batch_size, tau=cfg.tau, gamma=cfg.gamma, train_freq=1,
+                      gradient_steps=int(cfg.utd_ratio), seed=seed, device="cpu",
+                      policy_kwargs=dict(net_arch=list(cfg.hidden)), verbose=0)
         if algo == "sac":
             model = SAC("MlpPolicy", env, learning_rate=cfg.actor_lr, ent_coef="auto", **common)
         else:
@@ -135,16 +126,9 @@ def run_sb3(
             noise = NormalActionNoise(
                 np.zeros(env.action_space.shape), cfg.exploration_noise * half
             )
-            model = TD3(
-                "MlpPolicy",
-                env,
-                learning_rate=cfg.actor_lr,
-                action_noise=noise,
-                policy_delay=cfg.policy_delay,
-                target_policy_noise=cfg.target_noise,
-                target_noise_clip=cfg.target_noise_clip,
-                **common,
-            )
+            model = TD3("MlpPolicy", env, learning_rate=cfg.actor_lr, action_noise=noise,
+                        policy_delay=cfg.policy_delay, target_policy_noise=cfg.target_noise,
+                        target_noise_clip=cfg.target_noise_clip, **common)
         t0 = time.perf_counter()
         model.learn(total_timesteps=steps, callback=Eval())
     return {"curve": curve, "wall_s": time.perf_counter() - t0}

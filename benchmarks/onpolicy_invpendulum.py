@@ -45,17 +45,9 @@ EVAL_EPISODES = 10
 def run_helmsman(algo: str, env_id: str, seed: int, steps: int, eval_every: int) -> dict:
     run_dir = tempfile.mkdtemp(prefix=f"helmsman-{algo}-")
     t0 = time.perf_counter()
-    run = helmsman.train(
-        algo,
-        env_id,
-        steps=steps,
-        seed=seed,
-        run_dir=run_dir,
-        eval_every=eval_every,
-        eval_episodes=EVAL_EPISODES,
-        tensorboard=False,
-        device="cpu",
-    )
+    run = helmsman.train(algo, env_id, steps=steps, seed=seed, run_dir=run_dir,
+                         eval_every=eval_every, eval_episodes=EVAL_EPISODES, tensorboard=False,
+                         device="cpu")
     wall = time.perf_counter() - t0
     curve = [(s, v) for s, v in run.metrics()["eval/return"]]
     shutil.rmtree(run_dir)
@@ -232,10 +224,8 @@ def main() -> None:
             rows,
         )
     )
-    write_json(
-        args.out,
-        {"benchmark": "onpolicy_invpendulum", "args": args_record(args), "results": results},
-    )
+    write_json(args.out,
+               {"benchmark": "onpolicy_invpendulum", "args": args_record(args), "results": results})
 
 
 if __name__ == "__main__":

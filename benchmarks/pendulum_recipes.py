@@ -58,16 +58,8 @@ def main() -> None:
     out = args.out or f"benchmarks/out/pendulum-{args.algo}-{args.preset}{tag}.json"
     sweep_dir = args.sweep_dir or out.removesuffix(".json")
 
-    result = sweep(
-        args.algo,
-        ENV,
-        seeds=args.seeds,
-        overrides={**EVALUATION, **texts},
-        steps=args.steps,
-        preset=args.preset,
-        out=sweep_dir,
-        num_cpus=args.jobs,
-    )
+    result = sweep(args.algo, ENV, seeds=args.seeds, overrides={**EVALUATION, **texts},
+                   steps=args.steps, preset=args.preset, out=sweep_dir, num_cpus=args.jobs)
     results = dict(sorted(sweep_curves(result).items()))
 
     extra = "".join(f" {k}={format_value(v)}" for k, v in typed.items())

@@ -82,17 +82,10 @@ def main() -> None:
     for seed in parse_seeds(args.seeds):
         for precision in ("float32", "bf16"):
             run_dir = out.with_suffix("") / f"{precision}-seed{seed}"
-            cfg = spec.make_config(
-                args.env,
-                seed=seed,
-                steps=args.steps,
-                eval_every=args.eval_every,
-                threads=args.threads,
-                precision=precision,
-                run_dir=str(run_dir),
-                tensorboard=False,
-                progress=False,
-            )
+            cfg = spec.make_config(args.env, seed=seed, steps=args.steps,
+                                   eval_every=args.eval_every, threads=args.threads,
+                                   precision=precision, run_dir=str(run_dir), tensorboard=False,
+                                   progress=False)
             t0 = time.perf_counter()
             spec.train(cfg, resume=(run_dir / "config.json").exists())
             curve = read_metrics(run_dir)["eval/return"]

@@ -44,13 +44,9 @@ def code_commit() -> str:
     import helmsman
 
     try:
-        return subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"],
-            cwd=Path(helmsman.__file__).parent,
-            capture_output=True,
-            text=True,
-            check=True,
-        ).stdout.strip()
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"],
+                              cwd=Path(helmsman.__file__).parent, capture_output=True, text=True,
+                              check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
 
@@ -211,17 +207,9 @@ def sb3_model(job: Job, env, steps: int):  # noqa: ANN001
     """SB3's or sb3-contrib's algorithm with helmsman's settings for the same algorithm and env."""
     cls = sb3_class(job.algo)
     cfg = helmsman_config(job, steps, steps, Path("unused"))
-    common = dict(
-        buffer_size=cfg.buffer_size,
-        learning_starts=cfg.learning_starts,
-        batch_size=cfg.batch_size,
-        gamma=cfg.gamma,
-        train_freq=1,
-        gradient_steps=int(cfg.utd_ratio),
-        seed=job.seed,
-        device="cpu",
-        verbose=0,
-    )
+    common = dict(buffer_size=cfg.buffer_size, learning_starts=cfg.learning_starts,
+                  batch_size=cfg.batch_size, gamma=cfg.gamma, train_freq=1,
+                  gradient_steps=int(cfg.utd_ratio), seed=job.seed, device="cpu", verbose=0)
     if job.algo == "td3":
         from stable_baselines3.common.noise import NormalActionNoise
 
@@ -243,47 +231,23 @@ def sb3_model(job: Job, env, steps: int):  # noqa: ANN001
         )
     common["ent_coef"] = "auto"
     if job.algo == "crossq":
-        kwargs = dict(
-            net_arch=dict(pi=list(cfg.hidden), qf=list(cfg.critic_hidden)),
-            n_critics=cfg.n_critics,
-            batch_norm_momentum=cfg.renorm_momentum,
-            renorm_warmup_steps=cfg.renorm_warmup_steps,
-            optimizer_kwargs=dict(betas=(cfg.adam_beta1, 0.999)),
-        )
-        return cls(
-            "MlpPolicy",
-            env,
-            learning_rate=cfg.critic_lr,
-            policy_delay=cfg.policy_delay,
-            policy_kwargs=kwargs,
-            **common,
-        )
+        kwargs = dict(net_arch=dict(pi=list(cfg.hidden), qf=list(cfg.critic_hidden)),
+                      n_critics=cfg.n_critics, batch_norm_momentum=cfg.renorm_momentum,
+                      renorm_warmup_steps=cfg.renorm_warmup_steps,
+                      optimizer_kwargs=dict(betas=(cfg.adam_beta1, 0.999)))
+        return cls("MlpPolicy", env, learning_rate=cfg.critic_lr, policy_delay=cfg.policy_delay,
+                   policy_kwargs=kwargs, **common)
     if job.algo == "sac":  # helmsman's SAC critics have the actor's widths
         kwargs = dict(
             net_arch=dict(pi=list(cfg.hidden), qf=list(cfg.hidden)), n_critics=cfg.n_critics
         )
-        return cls(
-            "MlpPolicy",
-            env,
-            learning_rate=cfg.critic_lr,
-            tau=cfg.tau,
-            policy_kwargs=kwargs,
-            **common,
-        )
-    kwargs = dict(
-        net_arch=dict(pi=list(cfg.hidden), qf=list(cfg.critic_hidden)),
-        n_critics=cfg.n_critics,
-        n_quantiles=cfg.n_quantiles,
-    )
-    return cls(
-        "MlpPolicy",
-        env,
-        learning_rate=cfg.critic_lr,
-        tau=cfg.tau,
-        top_quantiles_to_drop_per_net=cfg.top_quantiles_to_drop_per_net,
-        policy_kwargs=kwargs,
-        **common,
-    )
+        return cls("MlpPolicy", env, learning_rate=cfg.critic_lr, tau=cfg.tau, policy_kwargs=kwargs,
+                   **common)
+    kwargs = dict(net_arch=dict(pi=list(cfg.hidden), qf=list(cfg.critic_hidden)),
+                  n_critics=cfg.n_critics, n_quantiles=cfg.n_quantiles)
+    return cls("MlpPolicy", env, learning_rate=cfg.critic_lr, tau=cfg.tau,
+               top_quantiles_to_drop_per_net=cfg.top_quantiles_to_drop_per_net,
+               policy_kwargs=kwargs, **common)
 
 
 def sb3_latest(folder: Path) -> Path | None:

@@ -90,14 +90,8 @@ class HelmsmanUpdates:
         self.algo = spec.build(cfg, OBS, ACT, LOW, HIGH, device)
         self.buffer = ReplayBuffer(BUFFER, OBS, ACT, device)
         for i in range(len(data["obs"])):
-            self.buffer.add(
-                data["obs"][i],
-                data["action"][i],
-                data["reward"][i],
-                data["next_obs"][i],
-                False,
-                False,
-            )
+            self.buffer.add(data["obs"][i], data["action"][i], data["reward"][i],
+                            data["next_obs"][i], False, False)
         self.batch, self.device, self.index = batch, device, 0
         self.run(WARMUP)
 
@@ -120,29 +114,14 @@ class SB3Updates:
         from stable_baselines3 import SAC, TD3
 
         cls = {"sac": SAC, "td3": TD3}[algo]
-        self.model = cls(
-            "MlpPolicy",
-            ENV,
-            learning_rate=LR,
-            batch_size=batch,
-            buffer_size=BUFFER,
-            learning_starts=0,
-            seed=0,
-            device=str(device),
-            policy_kwargs=dict(net_arch=list(HIDDEN)),
-            verbose=0,
-        )
+        self.model = cls("MlpPolicy", ENV, learning_rate=LR, batch_size=batch, buffer_size=BUFFER,
+                         learning_starts=0, seed=0, device=str(device),
+                         policy_kwargs=dict(net_arch=list(HIDDEN)), verbose=0)
         rb = self.model.replay_buffer
         for i in range(len(data["obs"])):
             one = slice(i, i + 1)
-            rb.add(
-                data["obs"][one],
-                data["next_obs"][one],
-                data["action"][one],
-                data["reward"][one],
-                np.zeros(1),
-                [{}],
-            )
+            rb.add(data["obs"][one], data["next_obs"][one], data["action"][one],
+                   data["reward"][one], np.zeros(1), [{}])
         self.model._setup_learn(total_timesteps=1)
         self.batch, self.device = batch, device
         self.run(WARMUP)
@@ -164,18 +143,9 @@ def helmsman_run(algo: str, steps: int, **fields: Any) -> tuple[float, float]:
     run_dir = tempfile.mkdtemp(prefix=f"helmsman-speed-{algo}-")
     try:
         t0 = time.perf_counter()
-        run = helmsman.train(
-            algo,
-            ENV,
-            steps=steps,
-            run_dir=run_dir,
-            eval_every=10 * steps,
-            eval_episodes=1,
-            tensorboard=False,
-            progress=False,
-            device="cpu",
-            **fields,
-        )
+        run = helmsman.train(algo, ENV, steps=steps, run_dir=run_dir, eval_every=10 * steps,
+                             eval_episodes=1, tensorboard=False, progress=False, device="cpu",
+                             **fields)
         wall = time.perf_counter() - t0
         logged = run.metrics().get("time/sps")  # absent when the run is shorter than log_every
         loop_sps = logged[-1][1] if logged else float("nan")
@@ -196,18 +166,9 @@ def sb3_sac_run(steps: int, learning_starts: int, seed: int) -> float:
     from stable_baselines3 import SAC
 
     def run() -> None:
-        model = SAC(
-            "MlpPolicy",
-            ENV,
-            learning_rate=LR,
-            learning_starts=learning_starts,
-            batch_size=256,
-            buffer_size=1_000_000,
-            seed=seed,
-            device="cpu",
-            policy_kwargs=dict(net_arch=list(HIDDEN)),
-            verbose=0,
-        )
+        model = SAC("MlpPolicy", ENV, learning_rate=LR, learning_starts=learning_starts,
+                    batch_size=256, buffer_size=1_000_000, seed=seed, device="cpu",
+                    policy_kwargs=dict(net_arch=list(HIDDEN)), verbose=0)
         model.learn(total_timesteps=steps)
         sb3_final_eval(model, seed)
 
@@ -228,11 +189,8 @@ def sb3_ppo_run(steps: int, cfg: Any) -> float:
             env = norm = VecNormalize(
                 env, norm_obs=cfg.norm_obs, norm_reward=cfg.norm_reward, gamma=cfg.gamma
             )
-        policy_kwargs = dict(
-            net_arch=dict(pi=list(cfg.hidden), vf=list(cfg.hidden)),
-            activation_fn=nn.Tanh,
-            log_std_init=cfg.init_log_std,
-        )
+        policy_kwargs = dict(net_arch=dict(pi=list(cfg.hidden), vf=list(cfg.hidden)),
+                             activation_fn=nn.Tanh, log_std_init=cfg.init_log_std)
         model = PPO(
             "MlpPolicy",
             env,
@@ -311,13 +269,8 @@ def sac_products(
     ]
 
 
-def td3_products(
-    batch: int,
-    actor_step_members: int = 1,
-    n_critics: int = 2,
-    policy_delay: int = 2,
-    critic_weight_grads_in_actor_step: bool = False,
-) -> list[MatMul]:
+def td3_products(batch: int, actor_step_members: int = 1, n_critics: int = 2, policy_delay: int = 2,
+                 critic_weight_grads_in_actor_step: bool = False) -> list[MatMul]:
     """The products of ``policy_delay`` TD3 updates: that many critic steps and one actor step.
 
     The actor loss needs ``Q_1`` alone (``actor_step_members=1``), and helmsman's evaluates just
@@ -595,13 +548,8 @@ def measure_updates(
         key = f"{algo.upper()} updates/s, batch {batch}"
         print(f"{key}: {n} updates per timing", flush=True)
         runners = {"helmsman": lambda h=h, n=n: h.rate(n), "SB3": lambda s=s, n=n: s.rate(n)}
-        results.add(
-            key,
-            "updates/s",
-            interleave(runners, args.reps, key),
-            floor=f"{algo.upper()} batch {batch}",
-            updates_per_timing=n,
-        )
+        results.add(key, "updates/s", interleave(runners, args.reps, key),
+                    floor=f"{algo.upper()} batch {batch}", updates_per_timing=n)
 
 
 def measure_dist(args: Args, device: torch.device, results: Results) -> None:
@@ -649,14 +597,8 @@ def measure_ppo(args: Args, results: Results) -> None:
     Always on the CPU."""
     rollout = args.ppo_n_steps * args.ppo_envs
     steps = -(-args.ppo_steps // rollout) * rollout  # whole rollouts, as SB3 runs them
-    fields = dict(
-        n_steps=args.ppo_n_steps,
-        batch_size=args.ppo_batch,
-        n_epochs=args.ppo_epochs,
-        num_envs=args.ppo_envs,
-        norm_obs=args.ppo_norm,
-        norm_reward=args.ppo_norm,
-    )
+    fields = dict(n_steps=args.ppo_n_steps, batch_size=args.ppo_batch, n_epochs=args.ppo_epochs,
+                  num_envs=args.ppo_envs, norm_obs=args.ppo_norm, norm_reward=args.ppo_norm)
     cfg = get("ppo").make_config(ENV, **fields)  # what helmsman.train builds too, given to SB3
     norm = "on" if cfg.norm_obs else "off"
     key = (

@@ -172,12 +172,8 @@ def plot(env: str, threshold: float, series: list, path: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(7, 4))
     for name, seed, points in series:
-        ax.plot(
-            [w / 60 for w, _, _ in points],
-            [r for _, _, r in points],
-            marker=".",
-            label=f"{name} s{seed}",
-        )
+        ax.plot([w / 60 for w, _, _ in points], [r for _, _, r in points], marker=".",
+                label=f"{name} s{seed}")
     ax.axhline(threshold, color="grey", ls="--", lw=0.8)
     for m in BUDGETS_MIN:
         ax.axvline(m, color="grey", ls=":", lw=0.6)
@@ -218,11 +214,9 @@ class ReportArgs(Matrix):
 
 
 def main() -> None:
-    args = tyro.extras.subcommand_cli_from_dict(
-        {"run": RunArgs, "report": ReportArgs},
-        description=__doc__,
-        prog="python -m benchmarks.time_to_result",
-    )
+    args = tyro.extras.subcommand_cli_from_dict({"run": RunArgs, "report": ReportArgs},
+                                                description=__doc__,
+                                                prog="python -m benchmarks.time_to_result")
     root, jobs = Path(args.root), args.jobs_matching()
     if isinstance(args, ReportArgs):
         out = Path(args.out)

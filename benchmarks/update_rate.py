@@ -63,14 +63,8 @@ def fresh_update(algo: str, width: int) -> tuple[OffPolicyAlgorithm, ReplayBuffe
     buffer = ReplayBuffer(10_000, 17, 6, torch.device("cpu"))
     rng = np.random.default_rng(0)
     for _ in range(2_000):
-        buffer.add(
-            rng.normal(size=17),
-            torch.as_tensor(rng.uniform(-1, 1, 6), dtype=torch.float32),
-            1.0,
-            rng.normal(size=17),
-            False,
-            False,
-        )
+        buffer.add(rng.normal(size=17), torch.as_tensor(rng.uniform(-1, 1, 6), dtype=torch.float32),
+                   1.0, rng.normal(size=17), False, False)
     return built, buffer, cfg
 
 

@@ -79,13 +79,8 @@ class NonFiniteEnv(gym.Env):
     Steps are counted over the env's lifetime (across resets), from 1.
     """
 
-    def __init__(
-        self,
-        where: str = "observation",
-        value: float = float("nan"),
-        at: int = BAD_STEP,
-        render_mode: str | None = None,
-    ) -> None:
+    def __init__(self, where: str = "observation", value: float = float("nan"), at: int = BAD_STEP,
+                 render_mode: str | None = None) -> None:
         self.render_mode = render_mode
         self.where, self.value, self.at = where, value, at
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (3,), np.float32)
@@ -138,17 +133,8 @@ register_test_envs()
 
 
 # -- tiny configs -------------------------------------------------------------------------------
-SMALL = dict(
-    learning_starts=200,
-    eval_every=300,
-    eval_episodes=1,
-    log_every=100,
-    hidden=(32, 32),
-    batch_size=64,
-    progress=False,
-    tensorboard=False,
-    seed=0,
-)
+SMALL = dict(learning_starts=200, eval_every=300, eval_episodes=1, log_every=100, hidden=(32, 32),
+             batch_size=64, progress=False, tensorboard=False, seed=0)
 
 
 def small_config(env: str, run_dir: str | os.PathLike, **overrides):
@@ -197,14 +183,8 @@ def pendulum_trained(tmp_path_factory):
     from helmsman import train
 
     run_dir = tmp_path_factory.mktemp("shared") / "pendulum"
-    return train(
-        "sac",
-        "Pendulum-v1",
-        steps=400,
-        preset=None,
-        run_dir=str(run_dir),
-        **{**SMALL, "tensorboard": True},
-    )
+    return train("sac", "Pendulum-v1", steps=400, preset=None, run_dir=str(run_dir),
+                 **{**SMALL, "tensorboard": True})
 
 
 @pytest.fixture(scope="session")

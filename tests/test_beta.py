@@ -141,11 +141,8 @@ def test_float32_log_prob_and_entropy_stay_exact_at_large_concentrations(lo, hi)
     # The plain lgamma formulas lose 1e-3 in float32 at concentrations in the thousands (shown on
     # torch.distributions.Beta); the Stirling forms keep the float64 answer to about 1e-5.
     a, b = concentrations(100, lo, hi, 3)
-    x = np.clip(
-        stats.beta.rvs(a, b, random_state=4).astype(np.float32).astype(np.float64),
-        1e-30,
-        1 - 2**-24,
-    )
+    x = np.clip(stats.beta.rvs(a, b, random_state=4).astype(np.float32).astype(np.float64), 1e-30,
+                1 - 2**-24)
     ref_lp = np.array([mp_logpdf(*t) for t in zip(a, b, x, strict=True)])
     ref_h = np.array([mp_entropy(*t) for t in zip(a, b, strict=True)])
     for dtype, tol in ((F64, 1e-12), (F32, 2e-5)):

@@ -8,18 +8,8 @@ import helmsman
 from helmsman.training.checkpoints import load_checkpoint
 from helmsman.training.runs import RunDir
 
-SMALL = dict(
-    preset=None,
-    learning_starts=50,
-    hidden=(16, 16),
-    batch_size=32,
-    eval_every=100,
-    eval_episodes=1,
-    log_every=50,
-    checkpoint_every=100,
-    tensorboard=False,
-    threads=1,
-)
+SMALL = dict(preset=None, learning_starts=50, hidden=(16, 16), batch_size=32, eval_every=100,
+             eval_episodes=1, log_every=50, checkpoint_every=100, tensorboard=False, threads=1)
 
 
 class Recorder:

@@ -89,14 +89,10 @@ def caps_terms(*args, **kwargs):
 
 def random_batch(b: int = 64, seed: int = 0) -> Batch:
     g = torch.Generator().manual_seed(seed)
-    return Batch(
-        obs=torch.randn(b, OBS_DIM, generator=g),
-        action=torch.rand(b, ACT_DIM, generator=g) * 2 - 1,
-        reward=torch.randn(b, generator=g),
-        next_obs=torch.randn(b, OBS_DIM, generator=g),
-        terminated=torch.zeros(b),
-        truncated=torch.zeros(b),
-    )
+    return Batch(obs=torch.randn(b, OBS_DIM, generator=g),
+                 action=torch.rand(b, ACT_DIM, generator=g) * 2 - 1,
+                 reward=torch.randn(b, generator=g), next_obs=torch.randn(b, OBS_DIM, generator=g),
+                 terminated=torch.zeros(b), truncated=torch.zeros(b))
 
 
 def build(name: str, **overrides):
@@ -286,11 +282,8 @@ def test_ppo_sigma_is_in_raw_observation_units_also_under_observation_normalizat
     # the off-policy actors' normalizer (--norm-obs) is read the same way; without one, sigma is raw
     algo, off = build("td3", caps=True, caps_sigma=0.2, norm_obs=True)
     algo.policy.obs_norm.update(torch.tensor([1.0, 10.0, 100.0]) * torch.randn(500, OBS_DIM))
-    assert torch.allclose(
-        caps_sigma(off, algo.policy.obs_norm),
-        0.2 / torch.sqrt(algo.policy.obs_norm.var.float()),
-        rtol=1e-4,
-    )
+    assert torch.allclose(caps_sigma(off, algo.policy.obs_norm),
+                          0.2 / torch.sqrt(algo.policy.obs_norm.var.float()), rtol=1e-4)
     assert caps_sigma(off, build("td3", caps=True)[0].policy.obs_norm) == off.caps_sigma
 
 
@@ -464,19 +457,9 @@ def test_ppo_rollout_next_obs_is_the_next_row_inside_an_episode_and_the_true_fin
         return algo
 
     monkeypatch.setattr(ppo, "SPEC", replace(spec, build=build_recording))
-    cfg = ppo.SPEC.make_config(
-        "Pendulum-v1",
-        None,
-        num_envs=1,
-        n_steps=256,
-        steps=256,
-        hidden=(16, 16),
-        eval_every=256,
-        eval_episodes=1,
-        progress=False,
-        tensorboard=False,
-        caps=True,
-    )
+    cfg = ppo.SPEC.make_config("Pendulum-v1", None, num_envs=1, n_steps=256, steps=256,
+                               hidden=(16, 16), eval_every=256, eval_episodes=1, progress=False,
+                               tensorboard=False, caps=True)
     ppo.SPEC.train(cfg)
     (rollout,) = seen
     obs, next_obs = rollout.obs, rollout.next_obs
@@ -498,15 +481,8 @@ def test_ppo_rollout_next_obs_is_the_next_row_inside_an_episode_and_the_true_fin
 @pytest.mark.parametrize("name", (*WITH_CAPS,))
 def test_a_run_with_caps_logs_both_terms(name, tmp_path):
     spec = ALGORITHMS[name]
-    helmsman.train(
-        name,
-        "Pendulum-v1",
-        run_dir=str(tmp_path / "r"),
-        progress=False,
-        tensorboard=False,
-        caps=True,
-        **{**SMALL[spec.loop], **EXTRA.get(name, {})},
-    )
+    helmsman.train(name, "Pendulum-v1", run_dir=str(tmp_path / "r"), progress=False,
+                   tensorboard=False, caps=True, **{**SMALL[spec.loop], **EXTRA.get(name, {})})
     metrics = read_metrics(tmp_path / "r")
     for key in ("train/caps_temporal", "train/caps_spatial"):
         values = [v for _, v in metrics[key]]

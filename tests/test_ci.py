@@ -22,13 +22,8 @@ def readme_commands():
 
 
 def test_ci_runs_the_readmes_two_commands():
-    printed = subprocess.run(
-        ["bash", str(ROOT / ".ci" / "run"), "--print"],
-        capture_output=True,
-        text=True,
-        check=True,
-        timeout=60,
-    ).stdout.splitlines()
+    printed = subprocess.run(["bash", str(ROOT / ".ci" / "run"), "--print"], capture_output=True,
+                             text=True, check=True, timeout=60).stdout.splitlines()
     quick_start = (
         (ROOT / "README.md").read_text().split("## Quick start", 1)[1].split("\n## ", 1)[0]
     )

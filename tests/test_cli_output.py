@@ -166,15 +166,8 @@ class Spy(Progress):
         ),
         (
             "ppo",
-            dict(
-                num_envs=2,
-                n_steps=32,
-                hidden=(16, 16),
-                batch_size=32,
-                n_epochs=1,
-                log_every=64,
-                eval_every=128,
-            ),
+            dict(num_envs=2, n_steps=32, hidden=(16, 16), batch_size=32, n_epochs=1, log_every=64,
+                 eval_every=128),
             64,
         ),
     ],
@@ -182,18 +175,8 @@ class Spy(Progress):
 def test_the_progress_bar_moves_between_log_rows(tmp_path, monkeypatch, algo, settings, first_log):
     monkeypatch.setattr(lifecycle, "Progress", Spy)
     Spy.shown = []
-    helmsman.train(
-        algo,
-        "Pendulum-v1",
-        steps=128,
-        run_dir=str(tmp_path / "r"),
-        preset=None,
-        eval_episodes=1,
-        tensorboard=False,
-        threads=1,
-        progress=True,
-        **settings,
-    )
+    helmsman.train(algo, "Pendulum-v1", steps=128, run_dir=str(tmp_path / "r"), preset=None,
+                   eval_episodes=1, tensorboard=False, threads=1, progress=True, **settings)
     step = 2 if algo == "ppo" else 1  # env steps per loop iteration
     assert set(range(step, first_log, step)) <= set(
         Spy.shown

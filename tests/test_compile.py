@@ -21,14 +21,9 @@ CPU = torch.device("cpu")
 def batches(n: int) -> list[Batch]:
     g = torch.Generator().manual_seed(3)
     return [
-        Batch(
-            torch.randn(32, 3, generator=g),
-            torch.rand(32, 1, generator=g) * 2 - 1,
-            torch.randn(32, generator=g),
-            torch.randn(32, 3, generator=g),
-            torch.zeros(32),
-            torch.zeros(32),
-        )
+        Batch(torch.randn(32, 3, generator=g), torch.rand(32, 1, generator=g) * 2 - 1,
+              torch.randn(32, generator=g), torch.randn(32, 3, generator=g), torch.zeros(32),
+              torch.zeros(32))
         for _ in range(n)
     ]
 
@@ -37,14 +32,9 @@ def trained(name: str, how: str, **settings) -> tuple[torch.nn.Module, list[dict
     """Four updates from the same start and eps draws: ``eager`` (the update), ``traceable`` (the
     update --compile compiles, run eagerly) or ``compiled`` (what --compile runs)."""
     spec = ALGORITHMS[name]
-    cfg = spec.make_config(
-        "Pendulum-v1",
-        None,
-        hidden=(32, 32),
-        batch_size=32,
-        **({"critic_hidden": (32, 32)} if name in ("crossq", "tqc") else {}),
-        **settings,
-    )
+    cfg = spec.make_config("Pendulum-v1", None, hidden=(32, 32), batch_size=32,
+                           **({"critic_hidden": (32, 32)} if name in ("crossq", "tqc") else {}),
+                           **settings)
     torch.manual_seed(0)
     algo = spec.build(cfg, 3, 1, np.array([-2.0]), np.array([2.0]), CPU)
     update = {
@@ -108,14 +98,8 @@ def test_the_traceable_update_is_the_eager_update(name, settings):
     eagerly: the same losses and weights as the update with backward and torch's Adam."""
     eager, eager_infos = trained(name, "eager", **settings)
     traced, traced_infos = trained(name, "traceable", **settings)
-    same(
-        eager,
-        eager_infos,
-        traced,
-        traced_infos,
-        tol=1e-5 if name != "crossq" else 1e-4,
-        skip=PRE_NORM_BIASES,
-    )
+    same(eager, eager_infos, traced, traced_infos, tol=1e-5 if name != "crossq" else 1e-4,
+         skip=PRE_NORM_BIASES)
 
 
 def test_compile_without_a_cpp_compiler_is_one_sentence(monkeypatch):

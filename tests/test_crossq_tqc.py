@@ -308,18 +308,8 @@ def test_crossq_delays_the_actor_and_uses_beta1_one_half():
 
 
 def test_crossq_refuses_a_tau_it_would_ignore(tmp_path):
-    result = run_cli(
-        "train",
-        "crossq",
-        "--env",
-        "Pendulum-v1",
-        "--steps",
-        "10",
-        "--tau",
-        "0.01",
-        "--run-dir",
-        str(tmp_path / "run"),
-    )
+    result = run_cli("train", "crossq", "--env", "Pendulum-v1", "--steps", "10", "--tau", "0.01",
+                     "--run-dir", str(tmp_path / "run"))
     assert result.returncode != 0
     assert "tau does nothing in CrossQ" in result.stderr and "leave --tau unset" in result.stderr
     assert not (tmp_path / "run").exists()

@@ -38,16 +38,8 @@ TINY = [
     "--threads",
     "1",
 ]
-SMALL = dict(
-    preset=None,
-    learning_starts=50,
-    hidden=(16, 16),
-    batch_size=32,
-    eval_every=100,
-    eval_episodes=2,
-    tensorboard=False,
-    threads=1,
-)
+SMALL = dict(preset=None, learning_starts=50, hidden=(16, 16), batch_size=32, eval_every=100,
+             eval_episodes=2, tensorboard=False, threads=1)
 
 
 def cli(*args: str, tmp_path: Path) -> subprocess.CompletedProcess:
@@ -57,33 +49,15 @@ def cli(*args: str, tmp_path: Path) -> subprocess.CompletedProcess:
         **os.environ,
         "PYTHONPATH": os.pathsep.join([str(TESTS_DIR), os.environ.get("PYTHONPATH", "")]),
     }
-    return subprocess.run(
-        [sys.executable, "-m", "helmsman.tools.cli", *args],
-        capture_output=True,
-        text=True,
-        cwd=tmp_path,
-        env=env,
-        timeout=180,
-    )
+    return subprocess.run([sys.executable, "-m", "helmsman.tools.cli", *args], capture_output=True,
+                          text=True, cwd=tmp_path, env=env, timeout=180)
 
 
 def test_an_env_of_the_users_package_works_in_every_command(tmp_path):
     run = tmp_path / "drive"
-    trained = cli(
-        "train",
-        "sac",
-        "--env",
-        "custom_envs:HelmsmanDrive-v0",
-        "--env-kwargs",
-        "target=0.5",
-        "gain=0.25",
-        "--steps",
-        "200",
-        "--run-dir",
-        str(run),
-        *TINY,
-        tmp_path=tmp_path,
-    )
+    trained = cli("train", "sac", "--env", "custom_envs:HelmsmanDrive-v0", "--env-kwargs",
+                  "target=0.5", "gain=0.25", "--steps", "200", "--run-dir", str(run), *TINY,
+                  tmp_path=tmp_path)
     assert trained.returncode == 0, trained.stderr
     config = json.loads(RunDir(run).config.read_text())["config"]
     assert (config["env"], config["env_kwargs"]) == (
@@ -118,31 +92,11 @@ def test_an_unregistered_id_names_the_module_form(tmp_path):
         "train", "sac", "--env", "no_such_pkg:Drive-v0", "--steps", "10", *TINY, tmp_path=tmp_path
     )
     assert_clean_error(result, "cannot import", "no_such_pkg", "PYTHONPATH")
-    result = cli(
-        "train",
-        "sac",
-        "--env",
-        "custom_envs:HelmsmanDrive-v0",
-        "--env-kwargs",
-        "speed=3",
-        "--steps",
-        "10",
-        *TINY,
-        tmp_path=tmp_path,
-    )
+    result = cli("train", "sac", "--env", "custom_envs:HelmsmanDrive-v0", "--env-kwargs", "speed=3",
+                 "--steps", "10", *TINY, tmp_path=tmp_path)
     assert_clean_error(result, "refused its arguments", "--env-kwargs")
-    result = cli(
-        "train",
-        "sac",
-        "--env",
-        "custom_envs:HelmsmanDrive-v0",
-        "--env-kwargs",
-        "3",
-        "--steps",
-        "10",
-        *TINY,
-        tmp_path=tmp_path,
-    )
+    result = cli("train", "sac", "--env", "custom_envs:HelmsmanDrive-v0", "--env-kwargs", "3",
+                 "--steps", "10", *TINY, tmp_path=tmp_path)
     assert_clean_error(result, "key=value")
 
 

@@ -371,12 +371,8 @@ class TestSquashedGaussianReference:
         assert torch.all(b[:2] > 4.5)
         assert torch.all(b[2:] > 80.0)
         # The epsilon mode floors near log(1e-6) once tanh(u) rounds to 1 in float32.
-        torch.testing.assert_close(
-            eps.log_abs_det_jacobian(u[2:]),
-            torch.full((2, 1), math.log(1e-6)),
-            rtol=1e-4,
-            atol=1e-4,
-        )
+        torch.testing.assert_close(eps.log_abs_det_jacobian(u[2:]),
+                                   torch.full((2, 1), math.log(1e-6)), rtol=1e-4, atol=1e-4)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -594,12 +590,8 @@ class TestSquashedGaussian:
         torch.testing.assert_close(shared.log_prob(a1), first, rtol=0.0, atol=0.0)
         # log_prob of an action is the same whether or not rsample was called before.
         a2, lp2 = shared.rsample(generator=gen(24))
-        torch.testing.assert_close(
-            SquashedGaussian(mean, log_std, low, high).log_prob(a2.detach()),
-            shared.log_prob(a2.detach()),
-            rtol=0.0,
-            atol=0.0,
-        )
+        torch.testing.assert_close(SquashedGaussian(mean, log_std, low, high).log_prob(a2.detach()),
+                                   shared.log_prob(a2.detach()), rtol=0.0, atol=0.0)
         # sample and rsample draw the same numbers from the same generator state.
         sa, sl = shared.sample(generator=gen(24))
         torch.testing.assert_close(sa, a2.detach(), rtol=0.0, atol=0.0)

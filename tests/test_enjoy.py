@@ -28,20 +28,9 @@ def _in_tmp_dir(tmp_path, monkeypatch):
 def pendulum_run(tmp_path_factory) -> Path:
     """An (almost untrained) PPO policy on InvertedPendulum-v5: its episodes last ~20 steps."""
     run_dir = tmp_path_factory.mktemp("enjoy") / "ppo"
-    helmsman.train(
-        "ppo",
-        "InvertedPendulum-v5",
-        steps=64,
-        preset=None,
-        n_steps=64,
-        hidden=(8,),
-        run_dir=str(run_dir),
-        progress=False,
-        tensorboard=False,
-        eval_every=64,
-        eval_episodes=1,
-        threads=1,
-    )
+    helmsman.train("ppo", "InvertedPendulum-v5", steps=64, preset=None, n_steps=64, hidden=(8,),
+                   run_dir=str(run_dir), progress=False, tensorboard=False, eval_every=64,
+                   eval_episodes=1, threads=1)
     return run_dir
 
 

@@ -46,10 +46,8 @@ class AsymmetricEnv(gym.Env):
 
     def __init__(self, render_mode: str | None = None) -> None:
         self.render_mode = render_mode
-        self.observation_space = gym.spaces.Box(
-            np.array([-1, -1, -np.inf, -np.inf], np.float32),
-            np.array([1, 1, np.inf, np.inf], np.float32),
-        )
+        self.observation_space = gym.spaces.Box(np.array([-1, -1, -np.inf, -np.inf], np.float32),
+                                                np.array([1, 1, np.inf, np.inf], np.float32))
         self.action_space = gym.spaces.Box(LOW, HIGH)
         self.state = np.zeros(2)
 
@@ -84,39 +82,12 @@ def runs(tmp_path_factory) -> dict[str, Path]:
     asymmetric env."""
     root = tmp_path_factory.mktemp("export")
     common = dict(preset=None, progress=False, tensorboard=False, eval_episodes=1, threads=1)
-    sac = helmsman.train(
-        "sac",
-        ASYM_ID,
-        steps=300,
-        learning_starts=100,
-        hidden=(32, 32),
-        eval_every=300,
-        run_dir=str(root / "sac"),
-        **common,
-    )
-    ppo = helmsman.train(
-        "ppo",
-        ASYM_ID,
-        steps=256,
-        n_steps=64,
-        hidden=(32, 32),
-        norm_obs=True,
-        eval_every=256,
-        run_dir=str(root / "ppo"),
-        **common,
-    )
-    ppo_beta = helmsman.train(
-        "ppo",
-        ASYM_ID,
-        steps=256,
-        n_steps=64,
-        hidden=(32, 32),
-        norm_obs=True,
-        dist="beta",
-        eval_every=256,
-        run_dir=str(root / "ppo-beta"),
-        **common,
-    )
+    sac = helmsman.train("sac", ASYM_ID, steps=300, learning_starts=100, hidden=(32, 32),
+                         eval_every=300, run_dir=str(root / "sac"), **common)
+    ppo = helmsman.train("ppo", ASYM_ID, steps=256, n_steps=64, hidden=(32, 32), norm_obs=True,
+                         eval_every=256, run_dir=str(root / "ppo"), **common)
+    ppo_beta = helmsman.train("ppo", ASYM_ID, steps=256, n_steps=64, hidden=(32, 32), norm_obs=True,
+                              dist="beta", eval_every=256, run_dir=str(root / "ppo-beta"), **common)
     return {"sac": Path(sac.run_dir), "ppo": Path(ppo.run_dir), "ppo-beta": Path(ppo_beta.run_dir)}
 
 
@@ -125,22 +96,10 @@ def pendulum(tmp_path_factory) -> Path:
     """A tiny TD3 run on Pendulum-v1 trained with --action-filter ratelimit:0.05 (stored in its
     config)."""
     root = tmp_path_factory.mktemp("export-filter")
-    run = helmsman.train(
-        "td3",
-        "Pendulum-v1",
-        steps=200,
-        run_dir=str(root / "td3"),
-        action_filter="ratelimit:0.05",
-        preset=None,
-        learning_starts=50,
-        hidden=(16, 16),
-        batch_size=32,
-        eval_every=200,
-        eval_episodes=1,
-        tensorboard=False,
-        threads=1,
-        progress=False,
-    )
+    run = helmsman.train("td3", "Pendulum-v1", steps=200, run_dir=str(root / "td3"),
+                         action_filter="ratelimit:0.05", preset=None, learning_starts=50,
+                         hidden=(16, 16), batch_size=32, eval_every=200, eval_episodes=1,
+                         tensorboard=False, threads=1, progress=False)
     return Path(run.run_dir)
 
 
@@ -414,12 +373,9 @@ def test_export_action_filter_none_exports_the_bare_policy(pendulum, tmp_path):
     obs = np.zeros((3, 3), np.float32)
     with torch.no_grad():
         policy = helmsman.load(pendulum).policy
-        np.testing.assert_allclose(
-            load_exported(out, "torchscript")(obs),
-            policy.deterministic_action(torch.from_numpy(obs)).numpy(),
-            rtol=0,
-            atol=TOL,
-        )
+        np.testing.assert_allclose(load_exported(out, "torchscript")(obs),
+                                   policy.deterministic_action(torch.from_numpy(obs)).numpy(),
+                                   rtol=0, atol=TOL)
 
 
 def test_cli_export_action_filter(pendulum, tmp_path, capsys):

@@ -72,13 +72,9 @@ def _in_tmp_dir(tmp_path, monkeypatch):
 
 
 def cli_process(*args: str, preexec=None) -> subprocess.Popen:
-    return subprocess.Popen(
-        [sys.executable, "-m", "helmsman.tools.cli", *args],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        preexec_fn=preexec,
-    )
+    return subprocess.Popen([sys.executable, "-m", "helmsman.tools.cli", *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=preexec)
 
 
 def wait_for(predicate, timeout: float = 60.0) -> None:
@@ -122,14 +118,8 @@ def test_a_second_process_on_a_run_folder_is_refused_and_sigterm_checkpoints(tmp
     steps = [int(s) for s, _, _ in metric_rows(run.path)]
     assert ckpt["loop"]["step"] >= max(steps)  # the final checkpoint covers every logged row
     # the lock went with the process: the run resumes
-    resumed = run_cli(
-        "train",
-        "--resume",
-        str(run.path),
-        "--steps",
-        str(ckpt["loop"]["step"] + 50),
-        "--no-progress",
-    )
+    resumed = run_cli("train", "--resume", str(run.path), "--steps", str(ckpt["loop"]["step"] + 50),
+                      "--no-progress")
     assert resumed.returncode == 0, resumed.stderr
 
 
@@ -173,15 +163,8 @@ def test_a_file_size_limit_during_a_checkpoint_or_the_metrics_rewrite_loses_noth
     # A limit above metrics.csv but below a checkpoint: the resume fails at its first checkpoint.
     limit = (len(metrics) + len(last)) // 2
     assert len(metrics) * 2 < limit < len(last)
-    proc = cli_process(
-        "train",
-        "--resume",
-        str(run.path),
-        "--steps",
-        "400",
-        "--no-progress",
-        preexec=file_size_limit(limit),
-    )
+    proc = cli_process("train", "--resume", str(run.path), "--steps", "400", "--no-progress",
+                       preexec=file_size_limit(limit))
     _, err = proc.communicate(timeout=120)
     assert (
         proc.returncode == 1 and "Traceback" not in err and "could not write the checkpoint" in err
@@ -192,15 +175,8 @@ def test_a_file_size_limit_during_a_checkpoint_or_the_metrics_rewrite_loses_noth
     # A limit below metrics.csv: the rewrite on resume fails and the file is kept whole (with the
     # rows the failed session logged past the checkpoint, which the next resume drops).
     metrics = run.metrics.read_bytes()
-    proc = cli_process(
-        "train",
-        "--resume",
-        str(run.path),
-        "--steps",
-        "400",
-        "--no-progress",
-        preexec=file_size_limit(len(metrics) // 2),
-    )
+    proc = cli_process("train", "--resume", str(run.path), "--steps", "400", "--no-progress",
+                       preexec=file_size_limit(len(metrics) // 2))
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 1 and "Traceback" not in err and "file-size limit" in err, err
     assert run.metrics.read_bytes() == metrics
@@ -458,30 +434,15 @@ def test_a_report_skips_a_run_with_a_malformed_row_and_says_which(pendulum_run, 
 
 def test_warnings_and_notes_for_settings_that_do_not_mean_what_they_say(tmp_path, capsys):
     SAC.train(
-        small_config(
-            "Pendulum-v1",
-            tmp_path / "r",
-            steps=150,
-            learning_starts=200,
-            batch_size=64,
-            buffer_size=32,
-        )
+        small_config("Pendulum-v1", tmp_path / "r", steps=150, learning_starts=200, batch_size=64,
+                     buffer_size=32)
     )
     err = capsys.readouterr().err
     assert "no update will happen" in err and "every batch repeats transitions" in err
     ppo = ALGORITHMS["ppo"]
-    cfg = ppo.make_config(
-        "Pendulum-v1",
-        None,
-        run_dir=str(tmp_path / "p"),
-        steps=128,
-        n_steps=64,
-        hidden=(8,),
-        eval_every=128,
-        eval_episodes=1,
-        progress=False,
-        tensorboard=False,
-    )
+    cfg = ppo.make_config("Pendulum-v1", None, run_dir=str(tmp_path / "p"), steps=128, n_steps=64,
+                          hidden=(8,), eval_every=128, eval_episodes=1, progress=False,
+                          tensorboard=False)
     ppo.train(cfg)
     ppo.train(ppo.config_from_run(tmp_path / "p", steps=256), resume=True)
     assert "learning rate anneals" in capsys.readouterr().err

@@ -80,24 +80,10 @@ def test_a_bad_filter_is_one_sentence(text):
 def test_a_filter_applies_in_training_evaluation_and_enjoy_and_smooths_the_actions(
     tmp_path, capsys
 ):
-    small = dict(
-        preset=None,
-        learning_starts=50,
-        hidden=(16, 16),
-        batch_size=32,
-        eval_every=200,
-        eval_episodes=2,
-        tensorboard=False,
-        threads=1,
-    )
-    run = helmsman.train(
-        "td3",
-        "Pendulum-v1",
-        steps=200,
-        run_dir=str(tmp_path / "r"),
-        action_filter="ratelimit:0.05",
-        **small,
-    )
+    small = dict(preset=None, learning_starts=50, hidden=(16, 16), batch_size=32, eval_every=200,
+                 eval_episodes=2, tensorboard=False, threads=1)
+    run = helmsman.train("td3", "Pendulum-v1", steps=200, run_dir=str(tmp_path / "r"),
+                         action_filter="ratelimit:0.05", **small)
     assert (
         json.loads(RunDir(run.run_dir).config.read_text())["config"]["action_filter"]
         == "ratelimit:0.05"

@@ -122,22 +122,10 @@ def test_the_noise_matrix_is_held_for_gsde_sample_freq_steps(freq, fresh, tmp_pa
         GaussianActor, "gsde_matrix", lambda self, n: calls.append(n) or original(self, n)
     )
     spec = ALGORITHMS["trpo"]
-    cfg = spec.make_config(
-        "Pendulum-v1",
-        None,
-        run_dir=str(tmp_path / "r"),
-        steps=128,
-        num_envs=2,
-        n_steps=64,
-        hidden=(16, 16),
-        gsde=True,
-        gsde_sample_freq=freq,
-        eval_every=128,
-        eval_episodes=1,
-        log_every=128,
-        progress=False,
-        tensorboard=False,
-    )
+    cfg = spec.make_config("Pendulum-v1", None, run_dir=str(tmp_path / "r"), steps=128, num_envs=2,
+                           n_steps=64, hidden=(16, 16), gsde=True, gsde_sample_freq=freq,
+                           eval_every=128, eval_episodes=1, log_every=128, progress=False,
+                           tensorboard=False)
     spec.train(cfg)
     assert calls == [2] * fresh
     theta = load_checkpoint(RunDir(tmp_path / "r").last)["loop"]["gsde_theta"]

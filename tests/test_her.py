@@ -24,17 +24,8 @@ from helmsman.training.metrics import read_metrics
 from helmsman.training.runs import RunDir
 
 REACH = "HelmsmanReach-v0"
-TINY = dict(
-    learning_starts=100,
-    hidden=(32, 32),
-    batch_size=64,
-    eval_every=250,
-    eval_episodes=5,
-    log_every=125,
-    progress=False,
-    tensorboard=False,
-    threads=1,
-)
+TINY = dict(learning_starts=100, hidden=(32, 32), batch_size=64, eval_every=250, eval_episodes=5,
+            log_every=125, progress=False, tensorboard=False, threads=1)
 
 
 def test_a_dict_observation_is_one_vector_goals_first():
@@ -136,14 +127,8 @@ def test_her_k0_samples_what_a_plain_buffer_samples_and_a_state_dict_round_trips
     her = episodes_buffer(50, [5, 9, 3], k=0)
     plain = ReplayBuffer(50, 5, 1)
     for i in range(her.size):
-        plain.add(
-            her.obs[i].numpy(),
-            her.action[i],
-            float(her.reward[i]),
-            her.next_obs[i].numpy(),
-            bool(her.terminated[i]),
-            bool(her.truncated[i]),
-        )
+        plain.add(her.obs[i].numpy(), her.action[i], float(her.reward[i]), her.next_obs[i].numpy(),
+                  bool(her.terminated[i]), bool(her.truncated[i]))
     a, b = (
         her.sample(64, torch.Generator().manual_seed(1)),
         plain.sample(64, torch.Generator().manual_seed(1)),
@@ -170,19 +155,9 @@ def test_her_learns_a_sparse_goal_task_that_sac_alone_does_not_yet(tmp_path):
     """The same 2,500 steps and seed; with HER the success rate rises, without it stays lower."""
     runs = {}
     for her in (True, False):
-        result = helmsman.train(
-            "sac",
-            REACH,
-            steps=2500,
-            seed=0,
-            run_dir=str(tmp_path / f"her-{her}"),
-            preset=None,
-            her=her,
-            gamma=0.95,
-            actor_lr=1e-3,
-            critic_lr=1e-3,
-            **TINY,
-        )
+        result = helmsman.train("sac", REACH, steps=2500, seed=0,
+                                run_dir=str(tmp_path / f"her-{her}"), preset=None, her=her,
+                                gamma=0.95, actor_lr=1e-3, critic_lr=1e-3, **TINY)
         runs[her] = read_metrics(result.run_dir)["eval/success_rate"]
     with_her, without = runs[True], runs[False]
     assert len(with_her) == 10 and all(0.0 <= v <= 1.0 for _, v in with_her)
@@ -218,16 +193,8 @@ def test_a_run_with_her_resumes_exactly(tmp_path):
 def test_normalized_observations_travel_with_the_policy(tmp_path):
     """--norm-obs: the statistics count every observation collected (resets included), the loaded
     policy applies them to raw observations, and the export carries them."""
-    result = helmsman.train(
-        "td3",
-        "Pendulum-v1",
-        steps=300,
-        seed=0,
-        run_dir=str(tmp_path / "n"),
-        preset=None,
-        norm_obs=True,
-        **TINY,
-    )
+    result = helmsman.train("td3", "Pendulum-v1", steps=300, seed=0, run_dir=str(tmp_path / "n"),
+                            preset=None, norm_obs=True, **TINY)
     run = helmsman.load(result.run_dir, "last")
     norm = run.policy.obs_norm
     # steps + resets (200-step episodes)
@@ -245,31 +212,13 @@ def test_normalized_observations_travel_with_the_policy(tmp_path):
     exported = export_policy(result.run_dir, "torchscript", tmp_path / "p.pt", "last")
     assert exported.ok and exported.max_abs_diff <= 1e-5
     with pytest.raises(HelmsmanError, match="dqn-grid does not normalize observations"):
-        helmsman.train(
-            "dqn-grid",
-            "Pendulum-v1",
-            steps=50,
-            run_dir=str(tmp_path / "d"),
-            preset=None,
-            norm_obs=True,
-            **TINY,
-        )
+        helmsman.train("dqn-grid", "Pendulum-v1", steps=50, run_dir=str(tmp_path / "d"),
+                       preset=None, norm_obs=True, **TINY)
 
 
 def test_her_on_an_env_without_goals_is_one_sentence(tmp_path):
-    proc = run_cli(
-        "train",
-        "sac",
-        "--env",
-        "Pendulum-v1",
-        "--her",
-        "--steps",
-        "200",
-        "--run-dir",
-        str(tmp_path / "p"),
-        "--no-progress",
-        cwd=tmp_path,
-    )
+    proc = run_cli("train", "sac", "--env", "Pendulum-v1", "--her", "--steps", "200", "--run-dir",
+                   str(tmp_path / "p"), "--no-progress", cwd=tmp_path)
     assert_clean_error(proc, "--her needs a goal-conditioned env", "drop --her")
     assert [
         line for line in proc.stderr.splitlines() if line.startswith("error:")
@@ -296,18 +245,9 @@ def test_evaluate_reports_the_success_rate_of_a_goal_env(tmp_path, capsys):
 @pytest.mark.slow
 def test_sac_with_her_reaches_on_fetch_reach(tmp_path):
     pytest.importorskip("gymnasium_robotics")
-    result = helmsman.train(
-        "sac",
-        "FetchReach-v4",
-        steps=4000,
-        seed=0,
-        run_dir=str(tmp_path / "fetch"),
-        eval_every=2000,
-        eval_episodes=10,
-        progress=False,
-        tensorboard=False,
-        threads=1,
-    )
+    result = helmsman.train("sac", "FetchReach-v4", steps=4000, seed=0,
+                            run_dir=str(tmp_path / "fetch"), eval_every=2000, eval_episodes=10,
+                            progress=False, tensorboard=False, threads=1)
     config = json.loads(RunDir(result.run_dir).config.read_text())
     assert config["origin"]["preset"] == "fetch" and config["config"]["her"] is True
     success = read_metrics(result.run_dir)["eval/success_rate"]

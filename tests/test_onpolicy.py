@@ -22,18 +22,8 @@ from helmsman.training.envs import make_vec_env, restore_vec_env, snapshot_vec_e
 from helmsman.training.metrics import read_metrics
 from helmsman.training.runs import RunDir
 
-TINY = dict(
-    num_envs=2,
-    n_steps=64,
-    hidden=(16, 16),
-    batch_size=64,
-    n_epochs=2,
-    eval_every=256,
-    eval_episodes=1,
-    log_every=128,
-    progress=False,
-    tensorboard=False,
-)
+TINY = dict(num_envs=2, n_steps=64, hidden=(16, 16), batch_size=64, n_epochs=2, eval_every=256,
+            eval_episodes=1, log_every=128, progress=False, tensorboard=False)
 
 
 @pytest.fixture(autouse=True)
@@ -71,17 +61,9 @@ def test_a_cut_rollout_changes_only_the_rows_that_had_not_ended():
     buf = RolloutBuffer(4, 3, 2, 1)
     for terminated, truncated in (([0, 0, 0], [0, 0, 0]), ([0, 1, 0], [1, 0, 0])):
         buf.add(
-            RolloutRow(
-                torch.zeros(3, 2),
-                torch.zeros(3, 1),
-                torch.zeros(3),
-                torch.zeros(3),
-                torch.zeros(3),
-                torch.tensor(terminated),
-                torch.tensor(truncated),
-                torch.tensor([7.0, 0.0, 0.0]),
-                torch.zeros(3, 2),
-            )
+            RolloutRow(torch.zeros(3, 2), torch.zeros(3, 1), torch.zeros(3), torch.zeros(3),
+                       torch.zeros(3), torch.tensor(terminated), torch.tensor(truncated),
+                       torch.tensor([7.0, 0.0, 0.0]), torch.zeros(3, 2))
         )
     cut_rollout(buf, torch.tensor([-1.0, -2.0, -3.0]))
     rows = buf.rows()
@@ -100,17 +82,9 @@ def test_rollout_buffer_round_trip_and_shapes():
     buf = RolloutBuffer(4, 2, 3, 1)
     for t in range(3):
         buf.add(
-            RolloutRow(
-                torch.full((2, 3), t),
-                torch.full((2, 1), t),
-                torch.ones(2),
-                torch.ones(2),
-                torch.ones(2),
-                torch.tensor([0, 1]),
-                torch.tensor([1, 0]),
-                torch.full((2,), 5.0),
-                torch.full((2, 3), t + 1),
-            )
+            RolloutRow(torch.full((2, 3), t), torch.full((2, 1), t), torch.ones(2), torch.ones(2),
+                       torch.ones(2), torch.tensor([0, 1]), torch.tensor([1, 0]),
+                       torch.full((2,), 5.0), torch.full((2, 3), t + 1))
         )
     rows = buf.rows()
     assert (
@@ -212,10 +186,8 @@ def test_the_one_observation_fast_paths_give_the_bits_of_the_torch_ones():
         ref_var = (ref_var * ref_count + bv * 1 + delta**2 * ref_count * 1 / total) / total
         ref_count = total
         ref.ret = np.where(done, 0.0, ret)
-        assert np.array_equal(
-            one.scale(np.array([r]), done),
-            np.clip(np.array([r]) / np.sqrt(ref_var + 1e-8), -10, 10),
-        )
+        assert np.array_equal(one.scale(np.array([r]), done),
+                              np.clip(np.array([r]) / np.sqrt(ref_var + 1e-8), -10, 10))
         assert one.var == ref_var and one.mean == ref_mean
 
 
@@ -246,10 +218,8 @@ def test_reward_scaler_divides_by_the_return_std_and_round_trips():
     assert returns_std > 1.0
     other = RewardScaler(2, 0.9)
     other.load_state_dict(scaler.state_dict())
-    assert np.array_equal(
-        other.scale(np.ones(2), np.array([True, False])),
-        scaler.scale(np.ones(2), np.array([True, False])),
-    )
+    assert np.array_equal(other.scale(np.ones(2), np.array([True, False])),
+                          scaler.scale(np.ones(2), np.array([True, False])))
     assert scaler.ret[0] == 0.0 and scaler.ret[1] != 0.0
 
 
@@ -366,12 +336,8 @@ def test_beta_variant_stored_log_probs_equal_recomputed_ones(monkeypatch, tmp_pa
     actor = BetaActor(3, 1, np.array([-2.0]), np.array([2.0]), net)
     actor.load_state_dict(state)
     with torch.no_grad():
-        torch.testing.assert_close(
-            actor.log_prob(actor.dist(rollout.obs), rollout.sample),
-            rollout.log_prob,
-            rtol=0,
-            atol=1e-5,
-        )
+        torch.testing.assert_close(actor.log_prob(actor.dist(rollout.obs), rollout.sample),
+                                   rollout.log_prob, rtol=0, atol=1e-5)
     # the latent x, not an action on [-1, 1]
     assert ((rollout.sample > 0) & (rollout.sample < 1)).all()
     assert rollout.sample.min() < 0.1 and rollout.sample.max() > 0.9
@@ -392,17 +358,8 @@ def test_the_beta_policy_refuses_the_gaussian_only_settings(setting):
 
 
 def test_cli_refuses_beta_with_squash_in_one_sentence(tmp_path):
-    proc = run_cli(
-        "train",
-        "ppo",
-        "--env",
-        "Pendulum-v1",
-        "--dist",
-        "beta",
-        "--squash",
-        "--run-dir",
-        str(tmp_path / "r"),
-    )
+    proc = run_cli("train", "ppo", "--env", "Pendulum-v1", "--dist", "beta", "--squash",
+                   "--run-dir", str(tmp_path / "r"))
     assert_clean_error(proc, "squash shapes the Gaussian policy only", "dist='beta'", code=1)
     assert len(proc.stderr.strip().splitlines()) == 1 and not (tmp_path / "r").exists()
     assert "--dist {gaussian,beta}" in run_cli("train", "trpo", "--help").stdout
@@ -421,15 +378,8 @@ def test_a_discrete_env_is_refused(module, tmp_path):
 
 def test_obs_norm_stats_are_saved_and_applied_by_the_loaded_policy(tmp_path):
     run_dir = tmp_path / "r"
-    helmsman.train(
-        "ppo",
-        "InvertedPendulum-v5",
-        preset=None,
-        run_dir=str(run_dir),
-        steps=256,
-        norm_obs=True,
-        **{k: v for k, v in TINY.items() if k != "progress"},
-    )
+    helmsman.train("ppo", "InvertedPendulum-v5", preset=None, run_dir=str(run_dir), steps=256,
+                   norm_obs=True, **{k: v for k, v in TINY.items() if k != "progress"})
     ckpt = load_checkpoint(RunDir(run_dir).last)
     stats = {k: ckpt["actor"][f"obs_norm.{k}"] for k in ("mean", "var", "count")}
     assert stats["count"] > 256 and not torch.allclose(
@@ -454,21 +404,9 @@ def without_time(metrics: dict) -> dict:
 @pytest.mark.parametrize("dist", ["gaussian", "beta"])
 def test_trpo_and_reinforce_train_and_load(tmp_path, dist):
     for name in ("trpo", "reinforce"):
-        run = helmsman.train(
-            name,
-            "Pendulum-v1",
-            preset=None,
-            run_dir=str(tmp_path / name),
-            steps=128,
-            num_envs=2,
-            n_steps=32,
-            hidden=(8,),
-            batch_size=32,
-            eval_every=128,
-            eval_episodes=1,
-            tensorboard=False,
-            dist=dist,
-        )
+        run = helmsman.train(name, "Pendulum-v1", preset=None, run_dir=str(tmp_path / name),
+                             steps=128, num_envs=2, n_steps=32, hidden=(8,), batch_size=32,
+                             eval_every=128, eval_episodes=1, tensorboard=False, dist=dist)
         metrics = run.metrics()
         assert {"train/policy_loss", "train/value_loss", "train/entropy", "eval/return"} <= set(
             metrics

@@ -43,24 +43,10 @@ def record_losses(monkeypatch):
 )
 def test_ratio_is_exactly_one_on_the_first_minibatch(monkeypatch, tmp_path, dist, squash, norm_obs):
     calls = record_losses(monkeypatch)
-    cfg = ppo.SPEC.make_config(
-        "InvertedPendulum-v5",
-        None,
-        run_dir=str(tmp_path / "r"),
-        steps=128,
-        num_envs=2,
-        n_steps=64,
-        batch_size=32,
-        n_epochs=2,
-        hidden=(16, 16),
-        squash=squash,
-        dist=dist,
-        norm_obs=norm_obs,
-        eval_every=10**6,
-        eval_episodes=1,
-        progress=False,
-        tensorboard=False,
-    )
+    cfg = ppo.SPEC.make_config("InvertedPendulum-v5", None, run_dir=str(tmp_path / "r"), steps=128,
+                               num_envs=2, n_steps=64, batch_size=32, n_epochs=2, hidden=(16, 16),
+                               squash=squash, dist=dist, norm_obs=norm_obs, eval_every=10**6,
+                               eval_episodes=1, progress=False, tensorboard=False)
     ppo.SPEC.train(cfg)
     assert len(calls) == 2 * 4  # 2 epochs of 128 / 32 minibatches
     first = calls[0]
@@ -88,56 +74,28 @@ def test_clipped_surrogate_and_value_clipping():
     loss, info = ppo.ppo_loss(agent, batch, cfg)
     assert float(info["train/clip_fraction"]) == 1.0
     # positive advantages, ratio below 1 - eps: min(r A, clip(r) A) = r A, unclipped
-    torch.testing.assert_close(
-        info["train/policy_loss"],
-        -torch.tensor(np.exp(-1.0), dtype=torch.float32),
-        rtol=1e-5,
-        atol=1e-6,
-    )
+    torch.testing.assert_close(info["train/policy_loss"],
+                               -torch.tensor(np.exp(-1.0), dtype=torch.float32), rtol=1e-5,
+                               atol=1e-6)
     # the value may move at most clip_coef from old value (+10), so the clipped error (20 - 10.2)
     # counts
     assert float(info["train/value_loss"]) >= (20.0 - 10.0 - cfg.clip_coef) ** 2 - 1e-3
 
 
 def test_target_kl_stops_the_epochs_early(tmp_path):
-    cfg = ppo.SPEC.make_config(
-        "Pendulum-v1",
-        None,
-        run_dir=str(tmp_path / "r"),
-        steps=64,
-        num_envs=1,
-        n_steps=64,
-        batch_size=16,
-        n_epochs=50,
-        hidden=(8,),
-        target_kl=1e-9,
-        lr=1e-2,
-        eval_every=10**6,
-        eval_episodes=1,
-        progress=False,
-        tensorboard=False,
-    )
+    cfg = ppo.SPEC.make_config("Pendulum-v1", None, run_dir=str(tmp_path / "r"), steps=64,
+                               num_envs=1, n_steps=64, batch_size=16, n_epochs=50, hidden=(8,),
+                               target_kl=1e-9, lr=1e-2, eval_every=10**6, eval_episodes=1,
+                               progress=False, tensorboard=False)
     run = ppo.SPEC.train(cfg)
     epochs = helmsman.training.metrics.read_metrics(run.run_dir)["train/epochs"]
     assert epochs[-1][1] < 50
 
 
 def test_lr_anneals_linearly(tmp_path):
-    cfg = ppo.SPEC.make_config(
-        "Pendulum-v1",
-        None,
-        run_dir=str(tmp_path / "r"),
-        steps=256,
-        num_envs=2,
-        n_steps=32,
-        hidden=(8,),
-        n_epochs=1,
-        log_every=1,
-        eval_every=10**6,
-        eval_episodes=1,
-        progress=False,
-        tensorboard=False,
-    )
+    cfg = ppo.SPEC.make_config("Pendulum-v1", None, run_dir=str(tmp_path / "r"), steps=256,
+                               num_envs=2, n_steps=32, hidden=(8,), n_epochs=1, log_every=1,
+                               eval_every=10**6, eval_episodes=1, progress=False, tensorboard=False)
     lrs = [
         v
         for _, v in helmsman.training.metrics.read_metrics(ppo.SPEC.train(cfg).run_dir)[
@@ -169,34 +127,10 @@ def test_presets():
 
 def test_cli_train_and_evaluate_ppo(tmp_path):
     run_dir = tmp_path / "run"
-    proc = run_cli(
-        "train",
-        "ppo",
-        "--env",
-        "InvertedPendulum-v5",
-        "--num-envs",
-        "2",
-        "--n-steps",
-        "32",
-        "--steps",
-        "128",
-        "--batch-size",
-        "32",
-        "--n-epochs",
-        "1",
-        "--hidden",
-        "8",
-        "8",
-        "--eval-every",
-        "128",
-        "--eval-episodes",
-        "1",
-        "--run-dir",
-        str(run_dir),
-        "--no-progress",
-        "--no-tensorboard",
-        cwd=tmp_path,
-    )
+    proc = run_cli("train", "ppo", "--env", "InvertedPendulum-v5", "--num-envs", "2", "--n-steps",
+                   "32", "--steps", "128", "--batch-size", "32", "--n-epochs", "1", "--hidden", "8",
+                   "8", "--eval-every", "128", "--eval-episodes", "1", "--run-dir", str(run_dir),
+                   "--no-progress", "--no-tensorboard", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     assert "Trained InvertedPendulum-v5 for 128 steps" in proc.stdout
     cfg = json.loads(RunDir(run_dir).config.read_text())["config"]
@@ -223,18 +157,9 @@ def test_ppo_learns_inverted_pendulum(tmp_path):
     # The InvertedPendulum preset, 32x32 networks, 10,240 steps: about 20 s on 2 busy cores with one
     # torch thread. Measured over seeds 0-2 the final evaluation is 187, 173 and 164; the initial
     # (zero-mean) policy scores about 22.
-    run = helmsman.train(
-        "ppo",
-        "InvertedPendulum-v5",
-        steps=10_240,
-        seed=0,
-        run_dir=str(tmp_path / "r"),
-        hidden=(32, 32),
-        eval_every=5_120,
-        eval_episodes=5,
-        tensorboard=False,
-        threads=1,
-    )
+    run = helmsman.train("ppo", "InvertedPendulum-v5", steps=10_240, seed=0,
+                         run_dir=str(tmp_path / "r"), hidden=(32, 32), eval_every=5_120,
+                         eval_episodes=5, tensorboard=False, threads=1)
     curve = run.metrics()["eval/return"]
     assert curve[-1][1] > 100, curve
     loaded = helmsman.load(run.run_dir)
@@ -247,19 +172,9 @@ def test_ppo_with_a_beta_policy_learns_inverted_pendulum(tmp_path):
     # about 4x the Gaussian's per minibatch on CPU). Measured over seeds 0-2 the evaluations at
     # 5,120 and 10,240 steps are (116, 260), (111, 397) and (393, 549); the initial policy scores
     # about 25 deterministically and 4 sampled.
-    run = helmsman.train(
-        "ppo",
-        "InvertedPendulum-v5",
-        steps=10_240,
-        seed=0,
-        run_dir=str(tmp_path / "r"),
-        dist="beta",
-        hidden=(32, 32),
-        eval_every=5_120,
-        eval_episodes=5,
-        tensorboard=False,
-        threads=1,
-    )
+    run = helmsman.train("ppo", "InvertedPendulum-v5", steps=10_240, seed=0,
+                         run_dir=str(tmp_path / "r"), dist="beta", hidden=(32, 32),
+                         eval_every=5_120, eval_episodes=5, tensorboard=False, threads=1)
     curve = run.metrics()["eval/return"]
     assert curve[-1][1] > 150, curve
     assert (

@@ -61,14 +61,8 @@ def test_a_bf16_update_keeps_float32_weights_and_optimizer_state(name):
     spec = ALGORITHMS[name]
     cfg = spec.make_config("Pendulum-v1", None, hidden=(64, 64), batch_size=32, precision="bf16")
     algo = spec.build(cfg, 3, 1, np.array([-2.0]), np.array([2.0]), CPU)
-    batch = Batch(
-        torch.randn(32, 3),
-        torch.rand(32, 1) * 2 - 1,
-        torch.randn(32),
-        torch.randn(32, 3),
-        torch.zeros(32),
-        torch.zeros(32),
-    )
+    batch = Batch(torch.randn(32, 3), torch.rand(32, 1) * 2 - 1, torch.randn(32),
+                  torch.randn(32, 3), torch.zeros(32), torch.zeros(32))
     for index in range(3):
         with autocast("bf16", CPU):
             info = algo.update(batch, index)

@@ -25,18 +25,8 @@ from helmsman.training.registry import AlgorithmSpec
 from helmsman.training.runs import RunDir
 
 OFF_POLICY = dict(SMALL, steps=500)
-ON_POLICY = dict(
-    num_envs=2,
-    n_steps=64,
-    hidden=(16, 16),
-    batch_size=64,
-    eval_every=256,
-    eval_episodes=1,
-    log_every=128,
-    progress=False,
-    tensorboard=False,
-    steps=512,
-)
+ON_POLICY = dict(num_envs=2, n_steps=64, hidden=(16, 16), batch_size=64, eval_every=256,
+                 eval_episodes=1, log_every=128, progress=False, tensorboard=False, steps=512)
 # What makes each one small, and the paths worth running (DroQ's critics for SAC, a short warm-up
 # of CrossQ's Batch Renormalization, a 5-bin grid).
 EXTRA = {

@@ -121,12 +121,8 @@ def fake_sweep(tmp_path) -> Path:
     for lr in (1e-3, 3e-4):
         for seed in range(5):
             values = rng.normal(-500 if lr == 3e-4 else -200, 80, size=3)
-            fake_run(
-                root / f"lr={lr!r}" / f"seed-{seed}",
-                seed,
-                lr,
-                list(zip([100, 200, 300], values, strict=True)),
-            )
+            fake_run(root / f"lr={lr!r}" / f"seed-{seed}", seed, lr,
+                     list(zip([100, 200, 300], values, strict=True)))
     # One run of lr=1e-3 stopped at step 200: kept at its last evaluation, and named.
     fake_run(root / "lr=0.001" / "seed-5", 5, 1e-3, [(100, -300.0), (200, -250.0)])
     return root

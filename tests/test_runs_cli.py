@@ -328,14 +328,8 @@ def test_env_without_render_mode_argument_trains(tmp_path):
     gym.make(NO_RENDER_MODE_ID).close()  # Gymnasium itself is fine with it
     make_env(NO_RENDER_MODE_ID).close()
     result = SAC.train(
-        small_config(
-            NO_RENDER_MODE_ID,
-            tmp_path / "run",
-            steps=50,
-            learning_starts=20,
-            batch_size=16,
-            eval_every=50,
-        )
+        small_config(NO_RENDER_MODE_ID, tmp_path / "run", steps=50, learning_starts=20,
+                     batch_size=16, eval_every=50)
     )
     assert result.step == 50
 
@@ -497,16 +491,8 @@ def test_cli_bad_input_is_one_clean_message(cli_errors, name):
 
 def test_cli_train_evaluate_resume(tmp_path):
     run_dir = tmp_path / "run"
-    proc = run_cli(
-        "train",
-        "sac",
-        "--env",
-        "Pendulum-v1",
-        *TRAIN_FLAGS,
-        "--run-dir",
-        str(run_dir),
-        cwd=tmp_path,
-    )
+    proc = run_cli("train", "sac", "--env", "Pendulum-v1", *TRAIN_FLAGS, "--run-dir", str(run_dir),
+                   cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     assert "Traceback" not in proc.stderr
     assert load_checkpoint(RunDir(run_dir).last)["loop"]["step"] == 300

@@ -55,14 +55,10 @@ def random_batch(b: int = 64, seed: int = 0, terminated=None, truncated=None) ->
     g = torch.Generator().manual_seed(seed)
     term = (torch.rand(b, generator=g) < 0.2).float() if terminated is None else terminated
     trunc = (torch.rand(b, generator=g) < 0.2).float() if truncated is None else truncated
-    return Batch(
-        obs=torch.randn(b, OBS_DIM, generator=g),
-        action=torch.rand(b, ACT_DIM, generator=g) * 2 - 1,
-        reward=torch.randn(b, generator=g),
-        next_obs=torch.randn(b, OBS_DIM, generator=g),
-        terminated=term,
-        truncated=trunc,
-    )
+    return Batch(obs=torch.randn(b, OBS_DIM, generator=g),
+                 action=torch.rand(b, ACT_DIM, generator=g) * 2 - 1,
+                 reward=torch.randn(b, generator=g), next_obs=torch.randn(b, OBS_DIM, generator=g),
+                 terminated=term, truncated=trunc)
 
 
 def perturb_target(agent: SACAgent, scale: float = 0.3, seed: int = 5) -> None:
@@ -364,15 +360,8 @@ def test_fixed_alpha_in_a_training_run(tmp_path):
     from helmsman.training.metrics import read_metrics
 
     sac.SPEC.train(
-        small_config(
-            "Pendulum-v1",
-            tmp_path / "run",
-            steps=250,
-            learning_starts=100,
-            log_every=50,
-            eval_every=250,
-            alpha=0.2,
-        )
+        small_config("Pendulum-v1", tmp_path / "run", steps=250, learning_starts=100, log_every=50,
+                     eval_every=250, alpha=0.2)
     )
     alphas = [v for _, v in read_metrics(tmp_path / "run")["train/alpha"]]
     assert len(alphas) == 4  # steps 100 (one update), 150, 200, 250
@@ -388,19 +377,9 @@ def test_threads_setting_applies_during_the_run_and_is_restored(tmp_path, monkey
     real = torch.set_num_threads
     monkeypatch.setattr(torch, "set_num_threads", lambda n: (seen.append(n), real(n))[1])
     before = torch.get_num_threads()
-    helmsman.train(
-        "sac",
-        "Pendulum-v1",
-        steps=30,
-        run_dir=str(tmp_path / "r"),
-        learning_starts=10,
-        hidden=(8,),
-        batch_size=8,
-        eval_every=30,
-        eval_episodes=1,
-        tensorboard=False,
-        threads=1,
-    )
+    helmsman.train("sac", "Pendulum-v1", steps=30, run_dir=str(tmp_path / "r"), learning_starts=10,
+                   hidden=(8,), batch_size=8, eval_every=30, eval_episodes=1, tensorboard=False,
+                   threads=1)
     assert seen == [1, before]
     assert torch.get_num_threads() == before
 

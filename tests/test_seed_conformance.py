@@ -147,12 +147,8 @@ def test_reference_matches_distributions_independently():
 
 
 def _run_cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "helmsman.tools.cli", *args],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    return subprocess.run([sys.executable, "-m", "helmsman.tools.cli", *args], capture_output=True,
+                          text=True, timeout=120)
 
 
 def test_cli_demo():

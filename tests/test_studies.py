@@ -164,16 +164,9 @@ def test_write_report_says_how_it_was_made(tmp_path):
 
 
 def test_run_outcome_reports_non_finite_steps():
-    o = _report.RunOutcome(
-        "x",
-        "Pendulum-v1",
-        0,
-        Path("."),
-        {"a": [(1, 0.0), (2, float("-inf"))], "b": [(3, float("nan"))]},
-        None,
-        None,
-        0.0,
-    )
+    o = _report.RunOutcome("x", "Pendulum-v1", 0, Path("."),
+                           {"a": [(1, 0.0), (2, float("-inf"))], "b": [(3, float("nan"))]}, None,
+                           None, 0.0)
     assert o.first_non_finite(["a", "b"]) == 2 and o.first_non_finite(["b"]) == 3
     assert (
         o.first_non_finite(["c"]) is None and o.last("a") == float("-inf") and o.last("c") is None
@@ -240,14 +233,8 @@ def test_a_cut_study_run_resumes_exactly_where_it_was_cut(tmp_path, monkeypatch,
     )
     settings["checkpoint_every"] = steps // 2  # the study's: a checkpoint at every evaluation
     run_dir = tmp_path / "cut" / "runs" / "cut-Pendulum-v1-s0"
-    cut = helmsman.train(
-        algo,
-        "Pendulum-v1",
-        seed=0,
-        run_dir=str(run_dir),
-        callbacks=[StopAtCheckpoint()],
-        **settings,
-    )
+    cut = helmsman.train(algo, "Pendulum-v1", seed=0, run_dir=str(run_dir),
+                         callbacks=[StopAtCheckpoint()], **settings)
     assert cut.interrupted and cut.step < steps
     assert _report.cut_run(run_dir, algo, "Pendulum-v1", 0, settings)
     assert not _report.cut_run(
@@ -277,14 +264,8 @@ def test_a_cut_run_of_other_settings_is_trained_afresh_and_a_busy_one_refused(tm
 
     settings = {**_report.sac_settings(quick=True), "checkpoint_every": 300}
     run_dir = tmp_path / "runs" / "other-Pendulum-v1-s0"
-    helmsman.train(
-        "sac",
-        "Pendulum-v1",
-        seed=0,
-        run_dir=str(run_dir),
-        callbacks=[StopAtCheckpoint()],
-        **settings,
-    )
+    helmsman.train("sac", "Pendulum-v1", seed=0, run_dir=str(run_dir),
+                   callbacks=[StopAtCheckpoint()], **settings)
     before = wall_times(run_dir, 300)
     other = {**settings, "batch_size": 32}
     assert not _report.cut_run(run_dir, "sac", "Pendulum-v1", 0, other)
@@ -302,14 +283,8 @@ def test_a_cut_run_of_other_settings_is_trained_afresh_and_a_busy_one_refused(tm
 
 def test_an_invalid_setting_is_the_study_s_bug(tmp_path):
     with pytest.raises(HelmsmanError, match="batch_size"):
-        _report.train_run(
-            tmp_path,
-            "sac",
-            "bad",
-            "Pendulum-v1",
-            0,
-            {**_report.sac_settings(True), "batch_size": 0},
-        )
+        _report.train_run(tmp_path, "sac", "bad", "Pendulum-v1", 0,
+                          {**_report.sac_settings(True), "batch_size": 0})
 
 
 # -- the command and the quick runs --------------------------------------------------------------
@@ -565,16 +540,8 @@ def test_a_run_stopped_at_its_deadline_checkpoints_and_resumes_exactly(tmp_path)
     assert _report.cut_run(
         cut.run_dir, "sac", "Pendulum-v1", 0, settings
     )  # a checkpoint short of its steps
-    resumed = _report.train_run(
-        tmp_path,
-        "sac",
-        "late",
-        "Pendulum-v1",
-        0,
-        settings,
-        resume_cut=True,
-        deadline=time.time() + 3600,
-    )
+    resumed = _report.train_run(tmp_path, "sac", "late", "Pendulum-v1", 0, settings,
+                                resume_cut=True, deadline=time.time() + 3600)
     assert not resumed.cut and resumed.policy is not None
     assert resumed.metrics["eval/return"] == whole.metrics["eval/return"]
 
@@ -878,11 +845,8 @@ def test_smoothness_estimates_the_training_left_from_the_stored_runs(tmp_path):
     store.put(hopper_sac.name, {"seconds": 1234.0})
     cheetah = sm.plan(("HalfCheetah-v5",), [0])
     guesses = dict(
-        zip(
-            (t.label for t in cheetah),
-            sm.estimates(store, cheetah, [None] * len(cheetah)),
-            strict=True,
-        )
+        zip((t.label for t in cheetah), sm.estimates(store, cheetah, [None] * len(cheetah)),
+            strict=True)
     )
     assert guesses["SAC"] == guesses["SAC + CAPS"] == guesses["SB3 SAC + gSDE"] == 1234.0
     assert (

@@ -149,16 +149,9 @@ def test_sweep_runs_retries_skips_resumes_and_reports(local_ray, tmp_path, capsy
     )
     assert space.spec.train(cfg, stop_at=100).interrupted
 
-    result = sweep(
-        "sac",
-        "Pendulum-v1",
-        seeds="0-1",
-        grid={"buffer_size": "1000,2000,1000000000000"},
-        overrides=FIXED,
-        steps=200,
-        out=out,
-        max_retries=1,
-    )
+    result = sweep("sac", "Pendulum-v1", seeds="0-1",
+                   grid={"buffer_size": "1000,2000,1000000000000"}, overrides=FIXED, steps=200,
+                   out=out, max_retries=1)
     trials = result.trials
     assert sorted(result.failed) == BAD
     for key in GOOD:
@@ -211,15 +204,8 @@ def test_sweep_runs_retries_skips_resumes_and_reports(local_ray, tmp_path, capsy
     helmsman_start, helmsman.tools.sweep.start_ray = helmsman.tools.sweep.start_ray, no_ray
     try:
         t0 = time.perf_counter()
-        again = sweep(
-            "sac",
-            "Pendulum-v1",
-            seeds="0-1",
-            grid={"buffer_size": "1000,2000"},
-            overrides=FIXED,
-            steps=200,
-            out=out,
-        )
+        again = sweep("sac", "Pendulum-v1", seeds="0-1", grid={"buffer_size": "1000,2000"},
+                      overrides=FIXED, steps=200, out=out)
         assert (
             sorted(again.skipped) == sorted(GOOD)
             and not again.ran
@@ -229,26 +215,12 @@ def test_sweep_runs_retries_skips_resumes_and_reports(local_ray, tmp_path, capsy
         helmsman.tools.sweep.start_ray = helmsman_start
     # The same folder with another fixed setting is another sweep: refused before anything runs.
     with pytest.raises(HelmsmanError, match="holds a run of another config.*hidden"):
-        sweep(
-            "sac",
-            "Pendulum-v1",
-            seeds="0-1",
-            grid={"buffer_size": "1000"},
-            overrides={**FIXED, "hidden": "8x8"},
-            steps=200,
-            out=out,
-        )
+        sweep("sac", "Pendulum-v1", seeds="0-1", grid={"buffer_size": "1000"},
+              overrides={**FIXED, "hidden": "8x8"}, steps=200, out=out)
 
     # A larger --steps extends every run from its last checkpoint.
-    longer = sweep(
-        "sac",
-        "Pendulum-v1",
-        seeds="0-1",
-        grid={"buffer_size": "1000,2000"},
-        overrides=FIXED,
-        steps=300,
-        out=out,
-    )
+    longer = sweep("sac", "Pendulum-v1", seeds="0-1", grid={"buffer_size": "1000,2000"},
+                   overrides=FIXED, steps=300, out=out)
     assert sorted(longer.ran) == sorted(GOOD) and not longer.failed
     for key in GOOD:
         assert longer.trials[key]["resumed"] and longer.trials[key]["attempts"] == 2

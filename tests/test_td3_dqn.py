@@ -39,10 +39,8 @@ def td3_agent(cls=td3.TD3Config, **overrides):
     cfg = cls(hidden=(32, 32), **overrides)
     torch.manual_seed(0)
     agent = td3.TD3Agent(OBS_DIM, ACT_DIM, LOW, HIGH, cfg)
-    opt = Optimizers(
-        actor=make_adam(agent.actor.parameters(), cfg.actor_lr),
-        critic=make_adam(agent.critic.parameters(), cfg.critic_lr),
-    )
+    opt = Optimizers(actor=make_adam(agent.actor.parameters(), cfg.actor_lr),
+                     critic=make_adam(agent.critic.parameters(), cfg.critic_lr))
     return agent, opt, cfg
 
 
@@ -196,28 +194,9 @@ def test_cli_refuses_a_huge_grid_in_one_sentence(tmp_path):
 
 def test_cli_trains_td3_and_evaluates(tmp_path):
     run_dir = tmp_path / "td3"
-    result = run_cli(
-        "train",
-        "td3",
-        "--env",
-        "Pendulum-v1",
-        "--steps",
-        "300",
-        "--learning-starts",
-        "100",
-        "--hidden",
-        "16",
-        "16",
-        "--eval-every",
-        "300",
-        "--eval-episodes",
-        "1",
-        "--run-dir",
-        str(run_dir),
-        "--no-progress",
-        "--no-tensorboard",
-        cwd=tmp_path,
-    )
+    result = run_cli("train", "td3", "--env", "Pendulum-v1", "--steps", "300", "--learning-starts",
+                     "100", "--hidden", "16", "16", "--eval-every", "300", "--eval-episodes", "1",
+                     "--run-dir", str(run_dir), "--no-progress", "--no-tensorboard", cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     assert "final evaluation" in result.stdout
     out = run_cli("evaluate", str(run_dir), "--episodes", "1", "--json", cwd=tmp_path)

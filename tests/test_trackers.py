@@ -43,18 +43,8 @@ FLAGS = [
     "--threads",
     "1",
 ]
-SMALL = dict(
-    preset=None,
-    learning_starts=50,
-    hidden=(16, 16),
-    batch_size=32,
-    eval_every=100,
-    eval_episodes=1,
-    log_every=50,
-    checkpoint_every=100,
-    tensorboard=False,
-    threads=1,
-)
+SMALL = dict(preset=None, learning_starts=50, hidden=(16, 16), batch_size=32, eval_every=100,
+             eval_episodes=1, log_every=50, checkpoint_every=100, tensorboard=False, threads=1)
 
 
 @pytest.fixture(autouse=True)
@@ -211,15 +201,8 @@ class StopAtFirstEvaluation:
 
 def test_a_resumed_run_logs_on_into_the_same_tracker_runs(tmp_path):
     run_dir = tmp_path / "r"
-    first = helmsman.train(
-        "sac",
-        "Pendulum-v1",
-        steps=300,
-        run_dir=str(run_dir),
-        track="mlflow,wandb",
-        callbacks=[StopAtFirstEvaluation()],
-        **SMALL,
-    )
+    first = helmsman.train("sac", "Pendulum-v1", steps=300, run_dir=str(run_dir),
+                           track="mlflow,wandb", callbacks=[StopAtFirstEvaluation()], **SMALL)
     assert first.interrupted and first.step == 100
     client, run = mlflow_run(run_dir)
     assert run.info.status == "KILLED"  # stopped, resumable

@@ -55,14 +55,8 @@ def test_line_search_rejects_improving_steps_outside_the_kl_bound():
 def random_setup(
     seed: int, state_dependent_std: bool = False, squash: bool = False, dist: str = "gaussian"
 ):
-    cfg = trpo.SPEC.make_config(
-        "Pendulum-v1",
-        None,
-        hidden=(16, 16),
-        state_dependent_std=state_dependent_std,
-        squash=squash,
-        dist=dist,
-    )
+    cfg = trpo.SPEC.make_config("Pendulum-v1", None, hidden=(16, 16),
+                                state_dependent_std=state_dependent_std, squash=squash, dist=dist)
     torch.manual_seed(seed)
     agent = ActorCritic(OBS_DIM, ACT_DIM, LOW, HIGH, cfg)
     g = torch.Generator().manual_seed(seed)

@@ -162,18 +162,9 @@ def test_a_missing_ray_or_optuna_names_the_extra(monkeypatch, capsys):
 
 
 # -- a trial's reports and ASHA's stop, without Ray ------------------------------------------------
-SMALL = dict(
-    hidden=(16, 16),
-    learning_starts=50,
-    batch_size=32,
-    eval_every=100,
-    checkpoint_every=100,
-    eval_episodes=1,
-    tensorboard=False,
-    progress=False,
-    threads=1,
-    device="cpu",
-)
+SMALL = dict(hidden=(16, 16), learning_starts=50, batch_size=32, eval_every=100,
+             checkpoint_every=100, eval_episodes=1, tensorboard=False, progress=False, threads=1,
+             device="cpu")
 
 
 def test_a_stopped_trial_reported_only_checkpointed_steps_and_resumes(tmp_path):
@@ -223,13 +214,8 @@ def train_values(path: Path, algo: str):
     [
         (
             "sac",
-            dict(
-                alpha=None,
-                hidden=(64, 32),
-                actor_lr=1.2345678912345e-4,
-                jacobian="epsilon",
-                critic_layer_norm=True,
-            ),
+            dict(alpha=None, hidden=(64, 32), actor_lr=1.2345678912345e-4, jacobian="epsilon",
+                 critic_layer_norm=True),
         ),
         ("sac", dict(alpha=0.2, target_entropy=-3.0)),
         ("tqc", dict(critic_hidden=(512, 512, 512), top_quantiles_to_drop_per_net=0)),
@@ -240,13 +226,8 @@ def test_best_toml_reads_back_as_the_best_trials_config(algo, settings, tmp_path
     spec = ALGORITHMS[algo]
     cfg = spec.make_config("Pendulum-v1", "auto", steps=123, seed=7, eval_every=50, **settings)
     state = {"trials": {"trial-0001": {}}, "metric": "eval/return", "preset": "auto"}
-    file = write_best(
-        tmp_path / "best.toml",
-        spec,
-        cfg,
-        state,
-        {"run_dir": "trial-0001", "last": -150.0, "step": 123},
-    )
+    file = write_best(tmp_path / "best.toml", spec, cfg, state,
+                      {"run_dir": "trial-0001", "last": -150.0, "step": 123})
     again = train_values(file, algo)
     run_fields = {f.name for f in fields(RunSettings)}
     for name, value in asdict(cfg).items():
