@@ -20,6 +20,7 @@ import numpy as np
 
 from helmsman.errors import HelmsmanError
 from helmsman.training.envs import EnvRef
+from helmsman.training.evaluation import clamp_to_space
 
 INSTALL_VIDEO = "pip install 'helmsman[video]'"
 
@@ -151,7 +152,8 @@ def _episode(env: gym.Env, run: Any, seed: int, video: _Video | None) -> tuple[f
         video.record()
     done, ep_return, length = False, 0.0, 0
     while not done:
-        obs, reward, terminated, truncated, _ = env.step(run.act(obs, deterministic=True))
+        action = clamp_to_space(run.act(obs, deterministic=True), env.action_space)
+        obs, reward, terminated, truncated, _ = env.step(action)
         ep_return += float(reward)
         length += 1
         done = terminated or truncated

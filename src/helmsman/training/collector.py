@@ -44,6 +44,7 @@ from helmsman.training.envs import (
     restore_vec_env,
     snapshot_vec_env,
 )
+from helmsman.training.evaluation import clamp_to_space
 from helmsman.training.lifecycle import Session, Snapshot
 from helmsman.training.noise import NoiseBank
 
@@ -242,10 +243,13 @@ class Collector:
         self.obs = self.view.first(raw)
 
     def step(self, env_action: np.ndarray) -> Transitions:
-        """Step every env with ``env_action: [N, A]`` (env units), check what came back, count
-        the env steps and the episodes that ended; the envs are then at the next observations."""
+        """Step every env with ``env_action: [N, A]`` (env units; clamped to the env's bounds in
+        its own dtype: :func:`~helmsman.training.evaluation.clamp_to_space`), check what came back,
+        count the env steps and the episodes that ended; the envs are then at the next
+        observations."""
+        space = self.vec.single_action_space  # the env's own dtype and bounds
         raw_next, reward, terminated, truncated, infos = self.vec.step(
-            env_action.astype(self.vec.single_action_space.dtype)
+            clamp_to_space(env_action, space)
         )
         ended = np.flatnonzero(np.logical_or(terminated, truncated))
         final = [infos["final_obs"][i] for i in ended]  # SAME_STEP: raw_next starts a new episode

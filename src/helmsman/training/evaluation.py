@@ -19,6 +19,16 @@ class Policy(Protocol):
     def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray: ...
 
 
+def clamp_to_space(action: Any, space: gym.spaces.Box) -> np.ndarray:
+    """``action`` (one ``[A]`` or a batch ``[N, A]``) in the env's own dtype, clamped to the env's
+    own bounds, as every helmsman path hands actions to an env. Policies compute in float32, so
+    their bounds are the float32 roundings of the env's: a float64 Box of ``[-0.3, 0.7]`` has
+    float32 bounds one ulp outside it (``-0.30000001192``). Clamping in the env's dtype with its
+    own bounds makes every action one the env's ``Box.contains`` accepts; for a float32 Box it
+    changes nothing, since the policies already clamp to those very bounds."""
+    return np.clip(np.asarray(action).astype(space.dtype), space.low, space.high)
+
+
 HIGH_FREQ_CUTOFF: float = 0.25
 """Default cutoff of ``high_freq_power``, as a fraction of the Nyquist frequency (0.5 cycles/step):
 power above ``0.125`` cycles/step, i.e. in oscillations shorter than 8 steps, counts as chatter."""
@@ -112,7 +122,7 @@ def evaluate_policy(policy: Policy, env: gym.Env, episodes: int, seed: int,
         obs, _ = env.reset(seed=seed + i)
         done, ep_return, actions = False, 0.0, []
         while not done:
-            action = policy.act(obs, deterministic=deterministic)
+            action = clamp_to_space(policy.act(obs, deterministic=deterministic), env.action_space)
             obs, reward, terminated, truncated, info = env.step(action)
             applied = getattr(env, "applied_action", None)  # what a deployment filter passed on
             actions.append(action if applied is None else applied)
@@ -136,4 +146,11 @@ def evaluate_policy(policy: Policy, env: gym.Env, episodes: int, seed: int,
     }
 
 
-__all__ = ["HIGH_FREQ_CUTOFF", "Policy", "action_smoothness", "evaluate_policy", "high_freq_power"]
+__all__ = [
+    "HIGH_FREQ_CUTOFF",
+    "Policy",
+    "action_smoothness",
+    "clamp_to_space",
+    "evaluate_policy",
+    "high_freq_power",
+]
