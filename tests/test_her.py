@@ -312,3 +312,64 @@ def test_sac_with_her_reaches_on_fetch_reach(tmp_path):
     assert config["origin"]["preset"] == "fetch" and config["config"]["her"] is True
     success = read_metrics(result.run_dir)["eval/success_rate"]
     assert success[-1][1] >= 0.9, success
+
+
+# -- issue 42, item 6: a resume that starts fresh episodes closes the cut one -------------------
+class MarkedEpisodes(gym.Env):
+    """A goal env whose achieved goal is ``(m, t / 20)``: ``m`` drawn at each reset marks the
+    episode, so a relabelled goal names the episode it came from; the desired goal is (5, 5)."""
+
+    def __init__(self) -> None:
+        box = gym.spaces.Box(-10.0, 10.0, (2,), np.float32)
+        self.observation_space = gym.spaces.Dict(
+            {"observation": box, "achieved_goal": box, "desired_goal": box}
+        )
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+        self.marker, self.t = 0.0, 0
+
+    def compute_reward(self, achieved_goal, desired_goal, info):
+        distance = np.linalg.norm(np.asarray(achieved_goal) - np.asarray(desired_goal), axis=-1)
+        return -(distance > 0.01).astype(np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.marker, self.t = float(self.np_random.uniform(-1.0, 1.0)), 0
+        return self._obs(), {}
+
+    def step(self, action):
+        self.t += 1
+        return self._obs(), -1.0, False, False, {}
+
+    def _obs(self) -> dict[str, np.ndarray]:
+        goal = np.array([self.marker, self.t / 20], np.float32)
+        return {"observation": goal, "achieved_goal": goal.copy(),
+                "desired_goal": np.full(2, 5.0, np.float32)}
+
+
+MARKED = "HelmsmanTestMarkedEpisodes-v0"
+gym.register(MARKED, entry_point=MarkedEpisodes, max_episode_steps=20)
+
+
+@pytest.mark.parametrize("strategy", HerReplayBuffer.STRATEGIES)
+def test_a_resume_with_fresh_episodes_closes_the_cut_episode(tmp_path, strategy):
+    spec = ALGORITHMS["sac"]
+    cfg = spec.make_config(MARKED, None, run_dir=str(tmp_path), steps=300, her=True, her_k=4,
+                           her_strategy=strategy, buffer_size=1000, **{**TINY, "eval_every": 300})
+    assert spec.train(cfg, stop_at=130).interrupted  # mid-episode: 120..129 are cut
+    spec.train(spec.config_from_run(tmp_path), resume=True, env_snapshot=False)
+    saved = load_checkpoint(RunDir(tmp_path).last)["buffer"]
+    env = FlatDictObservation(MarkedEpisodes())
+    layout = env.layout
+    her = HerSpec(layout["achieved_goal"], layout["desired_goal"], env.compute_reward, 4, strategy)
+    buf = HerReplayBuffer(1000, 6, 1, her)
+    buf.load_state_dict(saved)
+    assert buf.added == 300
+    assert (buf.episode_end[120:130] == 129).all() and (buf.episode_start[130:150] == 130).all()
+    batch = buf.sample(20_000, torch.Generator().manual_seed(0))
+    achieved, desired = batch.obs[:, layout["achieved_goal"]], batch.obs[:, layout["desired_goal"]]
+    relabelled = (desired != 5.0).any(1)
+    assert relabelled.float().mean() > 0.7
+    # every relabelled goal names the transition's own episode
+    assert torch.equal(desired[relabelled, 0], achieved[relabelled, 0])
+    cut_marker = buf.obs[125, layout["achieved_goal"]][0]
+    assert (achieved[relabelled, 0] == cut_marker).any()  # the cut episode's are drawn too

@@ -72,6 +72,10 @@ class ReplayBuffer:
         idx = torch.randint(0, self.size, (batch_size,), device=self.device, generator=generator)
         return Batch(*(getattr(self, name)[idx] for name in self.FIELDS))
 
+    def cut_episode(self) -> None:
+        """The running episode ends here without a last step (a resume that starts fresh
+        episodes): a plain buffer keeps no episodes, so nothing changes."""
+
     def state_dict(self) -> dict:
         """The filled part of the buffer (CPU tensors) and its ring position."""
         return {
@@ -139,7 +143,8 @@ class HerReplayBuffer(ReplayBuffer):
     - ``final``: the goal achieved after the episode's last step;
     - ``episode``: the goal achieved after a uniformly drawn step of the whole episode.
 
-    An episode still running counts up to its newest transition. ``terminated`` is kept as stored.
+    An episode still running counts up to its newest transition; one cut by a resume that starts
+    fresh episodes is closed there (:meth:`cut_episode`). ``terminated`` is kept as stored.
     Episodes are kept as absolute transition counts (``t``: the transition's, ``episode_start``,
     ``episode_end``: -1 while it runs), so when the ring has overwritten the start of an episode,
     only its transitions still stored are drawn from.
@@ -165,9 +170,22 @@ class HerReplayBuffer(ReplayBuffer):
         self.t[i], self.episode_start[i], self.episode_end[i] = t, self.current_start, -1
         self.added += 1
         if terminated or truncated:
-            first = max(self.current_start, self.added - self.size)  # the part still stored
-            self.episode_end[torch.arange(first, t + 1, device=self.device) % self.capacity] = t
-            self.current_start = self.added
+            self._close(t)
+
+    def _close(self, last: int) -> None:
+        """End the running episode at the absolute transition ``last``; the next one starts."""
+        first = max(self.current_start, self.added - self.size)  # the part still stored
+        self.episode_end[torch.arange(first, last + 1, device=self.device) % self.capacity] = last
+        self.current_start = self.added
+
+    def cut_episode(self) -> None:
+        """Close the running episode at the newest transition: a resume that starts fresh
+        episodes (``--no-env-snapshot``, async envs) cut it, and the next transitions belong to
+        another episode, whose goals must not relabel this one's. Its transitions keep their flags
+        (the newest is neither terminated nor truncated, and it bootstraps from its true next
+        observation, as it did)."""
+        if self.current_start < self.added:
+            self._close(self.added - 1)
 
     def sample(self, batch_size: int, generator: torch.Generator | None = None) -> Batch:
         if self.size == 0:

@@ -272,7 +272,7 @@ def train(cfg: OffPolicyConfig, spec: Any, resume: bool = False, stop_at: int | 
         ckpt = session.restore()
         if ckpt is not None:
             buffer.load_state_dict(ckpt["buffer"])
-        envs.start(ckpt)
+        envs.start(ckpt, on_fresh=lambda _obs: buffer.cut_episode())  # HER's episodes close
         session.begin()
         while session.running():
             # COLLECT: a transition per env
