@@ -3,12 +3,15 @@ state-dependent Gaussian and log-probability, noise matrices held for gsde_sampl
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
 
 from helmsman.algos import ALGORITHMS
-from helmsman.core.nets import GSDE_EPS, GaussianActor, GaussianHead
+from helmsman.core.distributions import LOG_STD_MAX, SquashedGaussian
+from helmsman.core.nets import GSDE_EPS, GaussianActor, GaussianHead, gsde_log_std
 from helmsman.errors import HelmsmanError
 from helmsman.training.checkpoints import load_checkpoint
 from helmsman.training.runs import RunDir
@@ -187,3 +190,39 @@ def test_sac_gsde_settings_are_checked():
         sac_agent(noise="pink")
     with pytest.raises(HelmsmanError, match="gsde_sample_freq must be -1 or at least 1"):
         sac_agent(gsde_sample_freq=0)
+
+
+# -- issue 42, item 8: the noise is drawn from the distribution that scores it -------------------
+def test_a_wide_noise_is_drawn_with_the_std_its_log_probability_uses():
+    torch.manual_seed(0)
+    a = GaussianActor(3, 2, LOW, HIGH, (16, 16), GaussianHead(gsde=True, init_log_std=3.0))
+    obs = 3.0 * torch.randn(6, 3)
+    with torch.no_grad():
+        dist = a.dist(obs)
+        true_std = gsde_log_std(a.trunk(obs), a.log_std).exp()
+        assert (true_std > 1.5 * math.exp(LOG_STD_MAX)).any()  # the clamp is at work
+        assert torch.allclose(dist.std, true_std.clamp(max=math.exp(LOG_STD_MAX)))
+        draws = torch.stack([a.gsde_sample(obs, dist, a.gsde_matrix(6))[0] for _ in range(4000)])
+    torch.testing.assert_close(draws.std(0), dist.std, rtol=0.06, atol=0)
+
+
+def test_sac_explores_with_the_std_its_log_probability_uses(monkeypatch):
+    from helmsman.algos.sac import gsde_sample
+    from helmsman.training.noise import GsdeNoise, NoiseBank
+
+    algo, _ = sac_agent()
+    actor = algo.agent.actor
+    with torch.no_grad():
+        actor.log_std.fill_(3.0)
+    monkeypatch.setattr(SquashedGaussian, "squash", lambda self, u: u)  # the pre-tanh sample
+    obs = torch.randn(4, 3)
+    with torch.no_grad():
+        dist = actor.dist(obs)
+        true_std = gsde_log_std(actor.trunk(obs), actor.log_std).exp()
+        assert (true_std > 1.15 * math.exp(LOG_STD_MAX)).all()
+        draws = []
+        for seed in range(3000):
+            bank = NoiseBank([GsdeNoise(-1, seed=seed) for _ in range(4)])
+            draws.append(gsde_sample(actor, obs, bank))
+        draws = torch.stack(draws)
+    torch.testing.assert_close(draws.std(0), dist.base.std, rtol=0.06, atol=0)

@@ -46,6 +46,7 @@ from helmsman.core.nets import (
     NetSpec,
     SquashedGaussianActor,
     SquashedGaussianHead,
+    gsde_rescaled,
 )
 from helmsman.core.optim import polyak_
 from helmsman.training.noise import NoiseBank, gsde_warnings
@@ -187,10 +188,12 @@ def gsde_sample(actor: SquashedGaussianActor, obs: torch.Tensor, noise: NoiseBan
     held by its :class:`~helmsman.training.noise.GsdeNoise`. The updates sample the policy's
     Gaussian (of variance ``z^2 @ sigma^2``) with fresh ``eps`` per transition: the same
     distribution at every state, with lower-variance gradients than SB3's one matrix shared across a
-    batch."""
+    batch. Where that Gaussian clamps its std, the noise is rescaled to it
+    (:func:`~helmsman.core.nets.gsde_rescaled`): the explored actions are its samples."""
     dist = actor.dist(obs)
     z = actor.trunk(obs)  # [N, H]
-    return dist.squash(dist.base.mean + noise.gsde(z, actor.log_std.exp()))
+    drawn = gsde_rescaled(noise.gsde(z, actor.log_std.exp()), z, actor.log_std, dist.base.log_std)
+    return dist.squash(dist.base.mean + drawn)
 
 
 # -- losses ---------------------------------------------------------------------------------------

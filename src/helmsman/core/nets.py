@@ -136,6 +136,25 @@ GSDE_EPS = 1e-6
 zero still has a finite log-probability."""
 
 
+def gsde_log_std(z: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
+    """gSDE's state-dependent log-std ``0.5 log(z^2 @ sigma^2 + eps)`` before any clamp:
+    ``z: [B, H]`` the features (detached), ``log_std: [H, A]`` the noise matrix's; ``[B, A]``."""
+    return 0.5 * torch.log(z.detach().float().square() @ log_std.exp().square() + GSDE_EPS)
+
+
+def gsde_rescaled(noise: torch.Tensor, z: torch.Tensor, log_std: torch.Tensor,
+                  scored: torch.Tensor) -> torch.Tensor:
+    """gSDE's noise ``z @ theta: [B, A]`` rescaled to the std its log-probability uses.
+
+    The noise has the std ``sigma_a(s)`` of :func:`gsde_log_std`; the policy's distribution
+    clamps that log-std (to ``[log_std_min, log_std_max]``), so above the clamp the drawn noise
+    would be wider than the Gaussian that scores it. Scaling it per state and action by
+    ``exp(scored - log sigma_a(s))`` (``scored``: the clamped log-std, ``[B, A]``) makes the sample
+    one of the scored distribution; inside the clamp the factor is ``exp(0) = 1`` exactly, so
+    nothing changes there."""
+    return noise * torch.exp(scored - gsde_log_std(z, log_std))
+
+
 # -- the network factory --------------------------------------------------------------------------
 @dataclass(frozen=True)
 class RenormSettings:
@@ -405,8 +424,7 @@ class SquashedGaussianActor(nn.Module):
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         h = self.trunk(obs)
         if self.gsde:  # the Gaussian of gSDE's noise z @ theta: variance z^2 @ sigma^2 (z detached)
-            variance = h.detach().float().square() @ self.log_std.exp().square()
-            return self.head(h).float(), 0.5 * torch.log(variance + GSDE_EPS)
+            return self.head(h).float(), gsde_log_std(h, self.log_std)
         mean, log_std = self.head(h).float().chunk(2, dim=-1)  # float32 under bf16 autocast
         return mean, log_std
 
@@ -639,8 +657,7 @@ class GaussianActor(nn.Module):
         h = self.trunk(obs)
         mean = self.mean_head(h)
         if self.gsde:
-            variance = h.detach().square() @ self.log_std.exp().square()  # [B, A]
-            log_std = 0.5 * torch.log(variance + GSDE_EPS)
+            log_std = gsde_log_std(h, self.log_std)  # [B, A]
         else:
             log_std = self.log_std_head(h) if self.state_dependent_std else self.log_std
         if self.squash:
@@ -657,9 +674,13 @@ class GaussianActor(nn.Module):
         self, obs: torch.Tensor, dist: DiagGaussian | SquashedGaussian, theta: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """``(stored sample, log_prob)`` with gSDE: env ``i``'s sample is ``mu(s_i) + z(s_i) @
-        theta_i`` (``obs: [N, obs_dim]`` normalized, ``theta: [N, H, A]``), scored by ``dist``."""
+        theta_i`` (``obs: [N, obs_dim]`` normalized, ``theta: [N, H, A]``), scored by ``dist``; the
+        noise rescaled where ``dist`` clamps its std (:func:`gsde_rescaled`), so the sample is
+        drawn from the distribution that scores it."""
         z = self.trunk(obs).detach()  # [N, H]
-        x = self.base_dist(dist).mean + torch.bmm(z.unsqueeze(1), theta).squeeze(1)
+        base = self.base_dist(dist)
+        noise = torch.bmm(z.unsqueeze(1), theta).squeeze(1)
+        x = base.mean + gsde_rescaled(noise, z, self.log_std, base.log_std)
         return x, self.log_prob(dist, x)
 
     def log_prob(self, dist: DiagGaussian | SquashedGaussian, sample: torch.Tensor) -> torch.Tensor:
