@@ -1,5 +1,6 @@
 """The user's own task: an env from their package on the CLI (``module:EnvId``, ``--env-kwargs``),
-an env instance (wrapped) or a factory from Python; every later command rebuilds it from the run."""
+an env instance (wrapped) or a factory from Python; every later command rebuilds it from the run
+(once the user trusts the code the run names: tests/test_trust.py)."""
 
 from __future__ import annotations
 
@@ -90,17 +91,21 @@ def test_an_env_of_the_users_package_works_in_every_command(tmp_path):
         "custom_envs:HelmsmanDrive-v0",
         ["target=0.5", "gain=0.25"],
     )
-    evaluated = cli("evaluate", str(run), "--episodes", "2", "--json", tmp_path=tmp_path)
+    evaluated = cli(
+        "evaluate", str(run), "--episodes", "2", "--json", "--env", "custom_envs:HelmsmanDrive-v0",
+        tmp_path=tmp_path,
+    )
     assert evaluated.returncode == 0, evaluated.stderr
     assert json.loads(evaluated.stdout)["mean_length"] == 30
     exported = cli("export", str(run), "--format", "torchscript", tmp_path=tmp_path)
     assert exported.returncode == 0, exported.stderr
     resumed = cli(
-        "train", "--resume", str(run), "--steps", "300", "--no-progress", tmp_path=tmp_path
+        "train", "--resume", str(run), "--steps", "300", "--no-progress", "--trust-env-code",
+        tmp_path=tmp_path,
     )
     assert resumed.returncode == 0, resumed.stderr
     assert load_checkpoint(RunDir(run).last)["loop"]["step"] == 300
-    enjoyed = cli("enjoy", str(run), tmp_path=tmp_path)
+    enjoyed = cli("enjoy", str(run), "--trust-env-code", tmp_path=tmp_path)
     assert enjoyed.returncode == 0, enjoyed.stderr
     # the env kwargs reached the env: observations carry the target
     sys.path.insert(0, str(TESTS_DIR))
@@ -167,7 +172,9 @@ def test_a_factory_is_stored_by_its_import_path(tmp_path):
     )
     config = json.loads(RunDir(run.run_dir).config.read_text())["config"]
     assert config["env_factory"] == "custom_envs:make_drive" and config["env"] == "Drive"
-    assert helmsman.load(run.run_dir).evaluate(episodes=1)["mean_length"] == 30
+    assert run.evaluate(episodes=1)["mean_length"] == 30  # trained here: the caller named it
+    loaded = helmsman.load(run.run_dir, trust_env_code=True)
+    assert loaded.evaluate(episodes=1)["mean_length"] == 30
     with pytest.raises(HelmsmanError, match="lambda, a local function"):
         helmsman.train(
             "sac", lambda: custom_envs.make_drive(), steps=10, run_dir=str(tmp_path / "l"), **SMALL

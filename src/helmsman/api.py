@@ -13,7 +13,7 @@ import numpy as np
 from helmsman.algos import get as algorithm
 from helmsman.errors import HelmsmanError
 from helmsman.training.checkpoints import load_checkpoint
-from helmsman.training.envs import EnvRef, check_box_env, factory_path
+from helmsman.training.envs import EnvRef, Trust, check_box_env, factory_path, require_trusted
 from helmsman.training.evaluation import evaluate_policy
 from helmsman.training.metrics import read_metrics
 from helmsman.training.registry import AlgorithmSpec
@@ -36,16 +36,29 @@ class Run:
     """How to rebuild that env (its id, kwargs, factory or spec)."""
     stopped_by: str | None = None
     """The callback hook that stopped training early, if one did."""
+    trust_env_code: Trust = False
+    """Whether the env code its config names may run (:data:`helmsman.training.envs.Trust`):
+    ``True`` for a run trained in this process (its env was given by the caller)."""
 
     def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
         """Action(s) in the environment's units for raw observation(s)."""
         return self.policy.act(obs, deterministic=deterministic)
 
-    def evaluate(self, episodes: int = 10, seed: int = 0,
-                 deterministic: bool = True) -> dict[str, Any]:
-        """Mean and std of the return over ``episodes`` fresh episodes (seeds ``seed + i``)."""
+    def evaluate(self, episodes: int = 10, seed: int = 0, deterministic: bool = True, *,
+                 trust_env_code: Trust = False) -> dict[str, Any]:
+        """Mean and std of the return over ``episodes`` fresh episodes (seeds ``seed + i``).
+
+        A loaded run's env factory, ``module:`` or env spec entry point is imported only with
+        ``trust_env_code=True`` (here or at :func:`load`): a run folder is not trusted code."""
+        self.check_env(trust_env_code)
         return evaluate(self.policy, self.env or self.env_id, self.algo, episodes, seed,
                         deterministic)
+
+    def check_env(self, trust_env_code: Trust = False) -> None:
+        """Refuse in one sentence to build an env whose code this run's config names, unless the
+        run or the call trusts it (:func:`helmsman.training.envs.require_trusted`)."""
+        trust = trust_env_code or self.trust_env_code
+        require_trusted(self.env or EnvRef(self.env_id), str(self.run_dir), trust)
 
     def metrics(self) -> dict[str, list[tuple[int, float]]]:
         """``{metric: [(step, value), ...]}`` read from the run's ``metrics.csv``."""
@@ -66,7 +79,8 @@ def evaluate(policy: Any, env_id: str | EnvRef, algo: str, episodes: int, seed: 
 
 def train(algo: str | AlgorithmSpec, env: str | gym.Env | Callable[[], gym.Env] | None = None,
           steps: int | None = None, *, preset: str | None = "auto", resume: bool = False,
-          env_snapshot: bool = True, callbacks: Sequence[Any] = (), **overrides: Any) -> Run:
+          env_snapshot: bool = True, callbacks: Sequence[Any] = (), trust_env_code: Trust = False,
+          **overrides: Any) -> Run:
     """Train ``algo`` (a name of :data:`helmsman.algos.ALGORITHMS`, or a spec) on ``env`` and
     return the :class:`Run`.
 
@@ -77,7 +91,9 @@ def train(algo: str | AlgorithmSpec, env: str | gym.Env | Callable[[], gym.Env] 
     ``overrides`` are config fields (``seed=1``, ``run_dir="runs/x"``, ``batch_size=512``...);
     unset ones come from the env's preset, then the defaults. ``resume=True`` continues the run in
     ``run_dir``; ``env_snapshot=False`` then starts fresh episodes instead of unpickling the env
-    snapshot of its ``last.pt``. ``callbacks`` hook into the run (:class:`helmsman.Callback`: every
+    snapshot of its ``last.pt``; a resumed run whose config names env code (a factory, a
+    ``module:``, an env spec's entry point) needs ``trust_env_code=True``, since a run folder is not
+    trusted code. ``callbacks`` hook into the run (:class:`helmsman.Callback`: every
     metrics row, evaluation and checkpoint; a hook returning True stops the run). Example::
 
         run = helmsman.train("sac", "Pendulum-v1", steps=10_000)
@@ -95,13 +111,15 @@ def train(algo: str | AlgorithmSpec, env: str | gym.Env | Callable[[], gym.Env] 
         if not run_dir:
             raise HelmsmanError("resume=True needs the run_dir of the run to continue.")
         cfg = spec.config_from_run(run_dir, **overrides)
+        require_trusted(EnvRef.of(cfg), str(RunDir(run_dir).config), trust_env_code)
     else:
         cfg = spec.make_config(env, preset, **overrides)
     origin = None if resume else {"preset": spec.preset_name(cfg.env, preset)}
     result = spec.train(cfg, resume=resume, env_snapshot=env_snapshot, callbacks=callbacks,
                         origin=origin)
     return Run(Path(result.run_dir), spec.name, cfg.env, result.policy, result.step,
-               result.interrupted, env=EnvRef.of(cfg), stopped_by=result.stopped_by)
+               result.interrupted, env=EnvRef.of(cfg), stopped_by=result.stopped_by,
+               trust_env_code=True)
 
 
 def env_settings(env: gym.Env | Callable[[], gym.Env]) -> tuple[str, dict[str, str]]:
@@ -134,8 +152,14 @@ def env_settings(env: gym.Env | Callable[[], gym.Env]) -> tuple[str, dict[str, s
                         f"one, not {type(env).__name__}.")
 
 
-def load(path: str | Path, checkpoint: Literal["best", "last"] = "best") -> Run:
-    """Load a run folder (its best checkpoint by default, else the last) or a checkpoint file."""
+def load(path: str | Path, checkpoint: Literal["best", "last"] = "best", *,
+         trust_env_code: Trust = False) -> Run:
+    """Load a run folder (its best checkpoint by default, else the last) or a checkpoint file.
+
+    No env is built and nothing the run names is imported: the checkpoint carries the policy's
+    sizes and spaces. ``trust_env_code=True`` lets :meth:`Run.evaluate` import and call the env
+    code its config names (a factory, a ``module:``, an env spec's entry point); a string trusts
+    only that env id (the ``--env`` given again)."""
     path = Path(path)
     if not path.exists():
         raise HelmsmanError(f"{str(path)!r} does not exist; pass a run folder (the --run-dir of "
@@ -154,23 +178,19 @@ def load(path: str | Path, checkpoint: Literal["best", "last"] = "best") -> Run:
     # a checkpoint inside a run folder belongs to that folder; a loose one to the folder it is in
     run_dir = file.parent.parent if file.parent.name == "checkpoints" else file.parent
     return Run(run_dir, ckpt["algo"], ckpt["env_id"], policy, int(step), spaces=spaces_of(ckpt),
-               env=ref)
+               env=ref, trust_env_code=trust_env_code)
 
 
-def spaces_of(ckpt: dict) -> dict[str, np.ndarray]:
-    """The observation and action bounds a checkpoint was trained with; for older checkpoints,
-    which did not store the observation bounds, read from a new instance of their env."""
-    if "obs_low" in ckpt:
-        return {k: ckpt[k].double().numpy()
-                for k in ("obs_low", "obs_high", "action_low", "action_high")}
-    env = EnvRef.of(ckpt["config"]).make()
-    try:
-        obs, act = env.observation_space, env.action_space
-        return {"obs_low": obs.low.astype(np.float64), "obs_high": obs.high.astype(np.float64),
-                "action_low": act.low.astype(np.float64),
-                "action_high": act.high.astype(np.float64)}
-    finally:
-        env.close()
+SPACE_KEYS = ("obs_low", "obs_high", "action_low", "action_high")
+
+
+def spaces_of(ckpt: dict) -> dict[str, np.ndarray] | None:
+    """The observation and action bounds a checkpoint was trained with; ``None`` for older
+    checkpoints, which did not store them all (no env is built to read them: that would run
+    whatever the checkpoint's config names)."""
+    if not all(k in ckpt for k in SPACE_KEYS):
+        return None
+    return {k: ckpt[k].double().numpy() for k in SPACE_KEYS}
 
 
 __all__ = ["Run", "evaluate", "load", "train"]

@@ -240,7 +240,8 @@ OWN = "(default: the run's own)"
 
 def _resume(argv: list[str]) -> int:
     from helmsman.algos import ALGORITHMS
-    from helmsman.training.runs import read_config
+    from helmsman.training.envs import EnvRef, require_trusted
+    from helmsman.training.runs import RunDir, read_config
 
     @_joined_docs
     @dataclass(frozen=True)
@@ -257,6 +258,11 @@ def _resume(argv: list[str]) -> int:
         env_snapshot: bool = True
         """Restore the envs mid-episode from last.pt (a pickle: --no-env-snapshot for a run you
         do not trust starts fresh episodes instead)."""
+        trust_env_code: bool = False
+        """Import and call the env code the run's config names (an env factory, a module:EnvId's
+        module, an env spec's entry point): a run folder from elsewhere can name any code."""
+        env: str | None = None
+        """The run's module:EnvId given again, which trusts that module (and only it)."""
 
     args = tyro.cli(ResumeArgs, args=argv, prog="helmsman train")
     algo, _ = read_config(args.resume)
@@ -268,8 +274,15 @@ def _resume(argv: list[str]) -> int:
         overrides["steps"] = args.steps
     if args.track is not None:
         overrides["track"] = args.track
-    return _run_training(spec, spec.config_from_run(args.resume, **overrides), resume=True,
-                         env_snapshot=args.env_snapshot)
+    cfg = spec.config_from_run(args.resume, **overrides)
+    require_trusted(EnvRef.of(cfg), str(RunDir(args.resume).config), _trust(args))
+    return _run_training(spec, cfg, resume=True, env_snapshot=args.env_snapshot)
+
+
+def _trust(args: Any) -> bool | str:
+    """What a command's --trust-env-code and --env say of the env code a run folder names
+    (:data:`helmsman.training.envs.Trust`)."""
+    return True if args.trust_env_code else (args.env or False)
 
 
 def _run_training(spec: AlgorithmSpec, cfg: Any, resume: bool, env_snapshot: bool = True,
@@ -310,13 +323,18 @@ class EvaluateArgs:
     action_filter: str | None = None
     """Evaluate with this deployment filter instead of the run's (lowpass:ALPHA,
     ratelimit:MAX_DELTA, 'none')."""
+    trust_env_code: bool = False
+    """Import and call the env code the run's config names (an env factory, a module:EnvId's
+    module, an env spec's entry point): a run folder from elsewhere can name any code."""
+    env: str | None = None
+    """The run's module:EnvId given again, which trusts that module (and only it)."""
 
 
 def _evaluate(argv: list[str]) -> int:
     from helmsman.api import load
 
     args = tyro.cli(EvaluateArgs, args=argv, prog="helmsman evaluate")
-    run = load(args.run_dir, args.checkpoint)
+    run = load(args.run_dir, args.checkpoint, trust_env_code=_trust(args))
     from helmsman.core.filters import with_filter
 
     run.env = with_filter(run.env, args.action_filter)
@@ -398,6 +416,11 @@ class EnjoyArgs:
     action_filter: str | None = None
     """Watch with this deployment filter instead of the run's (lowpass:ALPHA,
     ratelimit:MAX_DELTA, 'none')."""
+    trust_env_code: bool = False
+    """Import and call the env code the run's config names (an env factory, a module:EnvId's
+    module, an env spec's entry point): a run folder from elsewhere can name any code."""
+    env: str | None = None
+    """The run's module:EnvId given again, which trusts that module (and only it)."""
 
 
 def _enjoy(argv: list[str]) -> int:
@@ -405,7 +428,7 @@ def _enjoy(argv: list[str]) -> int:
 
     args = tyro.cli(EnjoyArgs, args=argv, prog="helmsman enjoy")
     result = enjoy(args.run_dir, args.episodes, args.video, args.seed, args.checkpoint, args.fps,
-                   args.action_filter)
+                   args.action_filter, _trust(args))
     print(describe(result))
     return 0
 

@@ -19,7 +19,7 @@ import gymnasium as gym
 import numpy as np
 
 from helmsman.errors import HelmsmanError
-from helmsman.training.envs import EnvRef
+from helmsman.training.envs import EnvRef, Trust
 
 INSTALL_VIDEO = "pip install 'helmsman[video]'"
 
@@ -79,11 +79,13 @@ def _imageio() -> Any:
 
 def enjoy(run_dir: str | Path, episodes: int = 1, video: str | Path | None = None, seed: int = 0,
           checkpoint: Literal["best", "last"] = "best", fps: float | None = None,
-          action_filter: str | None = None) -> EnjoyResult:
+          action_filter: str | None = None, trust_env_code: Trust = False) -> EnjoyResult:
     """Run ``episodes`` deterministic episodes (episode ``i`` from ``reset(seed=seed + i)``).
 
     With ``video``, every frame goes to that MP4 at ``fps`` (default: the env's ``render_fps``,
-    which for MuJoCo envs is real time).
+    which for MuJoCo envs is real time). The env code the run's config names (a factory, a
+    ``module:``, an env spec's entry point) runs only with ``trust_env_code``
+    (:data:`~helmsman.training.envs.Trust`).
     """
     from helmsman.api import load
     from helmsman.core.filters import with_filter
@@ -96,7 +98,8 @@ def enjoy(run_dir: str | Path, episodes: int = 1, video: str | Path | None = Non
     if video is not None:
         # Before any env exists: the backend is chosen when the first MuJoCo renderer is made.
         os.environ.setdefault("MUJOCO_GL", "egl")
-    run = load(run_dir, checkpoint)
+    run = load(run_dir, checkpoint, trust_env_code=trust_env_code)
+    run.check_env()
     ref = with_filter(EnvRef.of(run.env or run.env_id), action_filter)
     env = ref.make(render_mode="rgb_array" if video is not None else None)
     if video is not None:

@@ -423,6 +423,13 @@ class _Graph:
                 f"the {run.algo.upper()} policy offers no deterministic_action(obs), "
                 "so it cannot be exported."
             )
+        if run.spaces is None:
+            raise HelmsmanError(
+                f"the checkpoint of {str(run.run_dir)!r} does not store the observation bounds "
+                "(an older helmsman wrote it) and export builds no env to read them; resume the "
+                "run for more steps (helmsman train --resume RUN --steps MORE) and export "
+                "--checkpoint last."
+            )
         box = {
             k: run.spaces[k].astype(np.float32)
             for k in ("obs_low", "obs_high", "action_low", "action_high")

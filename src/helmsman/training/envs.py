@@ -6,6 +6,7 @@ import ast
 import difflib
 import importlib
 import io
+import json
 import pickle
 import sys
 import warnings
@@ -79,6 +80,72 @@ class EnvRef:
             if self.spec:
                 return gym.make(gym.envs.registration.EnvSpec.from_json(self.spec), **kwargs)
         return make_env(self.id, render_mode, **self.keyword_arguments())
+
+
+# -- trust: no code named by a run folder runs unasked ---------------------------------------------
+Trust = bool | str
+"""Whether the env code a run folder names may be imported and run: ``True`` (``--trust-env-code``,
+``trust_env_code=True``), ``False``, or the env id the user gives again (``--env``), which trusts
+the run's ``module:EnvId`` when it is that very id."""
+
+
+def env_code(ref: EnvRef) -> str | None:
+    """What of ``ref`` would import and run code that no installed registration vouches for (its
+    factory, the module of a ``module:EnvId``, an env spec's entry points), described for a
+    message; ``None`` for a Gymnasium id registered by an installed package (with literal
+    kwargs), which imports nothing the run names."""
+    if ref.factory:
+        return f"the env factory {ref.factory!r}"
+    if ref.spec:
+        return _spec_code(ref.spec)
+    if ":" in ref.id:
+        return f"the module {ref.id.partition(':')[0]!r} of the env {ref.id!r}"
+    return None
+
+
+def _spec_code(text: str) -> str | None:
+    """The entry point of a serialized ``EnvSpec`` that is not the one its id is registered with,
+    or one of its wrappers' that is not Gymnasium's own; ``None`` when all are."""
+    try:
+        data = json.loads(text)
+        env_id, entry = data["id"], data["entry_point"]
+        wrappers = [w["entry_point"] for w in data.get("additional_wrappers") or ()]
+    except (ValueError, KeyError, TypeError):
+        return "an env spec that cannot be read"
+    if not isinstance(env_id, str) or env_id not in gym.registry:
+        register_known_providers()
+    registered = gym.registry.get(env_id) if isinstance(env_id, str) else None
+    if registered is None or registered.entry_point != entry or not isinstance(entry, str):
+        return f"the entry point {entry!r} of its env spec"
+    for point in wrappers:
+        if not isinstance(point, str) or not point.startswith("gymnasium.wrappers."):
+            return f"the wrapper entry point {point!r} of its env spec"
+    return None
+
+
+def require_trusted(ref: EnvRef, source: str, trust: Trust) -> None:
+    """Refuse, in one sentence naming it and the opt-in, to make an env whose code ``source`` (a
+    run folder's ``config.json`` or checkpoint) names, unless ``trust`` says the user vouches for
+    it (:data:`Trust`). Run folders are input that may come from anyone."""
+    if isinstance(trust, str) and trust:
+        if trust != ref.id:
+            raise HelmsmanError(
+                f"--env {trust!r} is not the env of {source} ({ref.id!r}); give that env id "
+                "again to trust its module, or leave --env out."
+            )
+        if not (ref.factory or ref.spec):
+            return
+    elif trust is True:
+        return
+    code = env_code(ref)
+    if code is None:
+        return
+    by_id = ":" in ref.id and not (ref.factory or ref.spec)
+    again = f" or give --env {ref.id} again" if by_id else ""
+    raise HelmsmanError(
+        f"{source} names {code}, code that helmsman does not import or run unasked from a run "
+        f"folder; if you trust it, pass --trust-env-code (Python: trust_env_code=True){again}."
+    )
 
 
 def parse_env_kwargs(entries: tuple[str, ...] | list[str]) -> dict[str, Any]:
