@@ -174,3 +174,13 @@ def test_a_registered_id_and_gymnasium_wrappers_need_no_trust(run, capsys):
     poison(run, {"env_spec": spec})
     assert main(["evaluate", str(run), "--episodes", "1"]) == 0
     assert main(["train", "--resume", str(run), "--steps", "400", "--no-progress"]) == 0
+
+
+def test_a_rerun_sweep_resumes_a_trial_only_with_the_env_of_its_command(run, marker):
+    from helmsman.tools.sweep import run_trial
+
+    poison(run, kinds(marker)["factory"])
+    outcome = run_trial("sac", "Pendulum-v1", None, {"steps": 400, "progress": False}, str(run),
+                        threads=1)
+    assert outcome["status"] == "failed" and "'os:system'" in outcome["error"]
+    assert not marker.exists()

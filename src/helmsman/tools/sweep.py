@@ -160,6 +160,7 @@ def run_trial(algo: str, env: str, preset: str | None, overrides: dict[str, Any]
     attempt that died before its first checkpoint are cleared first.
     """
     from helmsman.algos import get
+    from helmsman.training.envs import EnvRef, require_trusted
     from helmsman.training.metrics import read_metrics
     from helmsman.training.runs import RunDir
     from helmsman.training.threads import torch_threads
@@ -173,6 +174,8 @@ def run_trial(algo: str, env: str, preset: str | None, overrides: dict[str, Any]
             keep = {k: overrides[k] for k in ("steps", "progress", "threads", "device")
                     if k in overrides}
             cfg = spec.config_from_run(run_dir, **keep)
+            # the trial folder's env code runs only when it is the env this command names
+            require_trusted(EnvRef.of(cfg), str(run.config), env)
         else:
             _clear_partial(run)
             cfg = spec.make_config(env, preset, **overrides, run_dir=run_dir)
