@@ -109,9 +109,11 @@ def _train(argv: list[str]) -> int:
         if _flag_value(rest, f"--{name.replace('_', '-')}") is not None:
             spec.make_config(preset=None, **{name: None})  # the one-sentence refusal
 
-    # The preset depends on the env, so both are read before the flags are parsed in full.
-    env = _flag_value(rest, "--env") or file_values.pop("env", None) or spec.config.env
-    preset = _flag_value(rest, "--preset") or file_values.pop("preset", None) or "auto"
+    # The preset depends on the env, so both are read before the flags are parsed in full; a
+    # flag wins over the file (both are taken out of the file's values either way).
+    file_env, file_preset = file_values.pop("env", None), file_values.pop("preset", None)
+    env = _flag_value(rest, "--env") or file_env or spec.config.env
+    preset = _flag_value(rest, "--preset") or file_preset or "auto"
     defaults = spec.make_config(env, preset, **file_values)
     origin["preset"] = spec.preset_name(env, preset)
     train_args, default = _train_flags(spec, defaults, preset)

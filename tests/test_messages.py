@@ -1,0 +1,33 @@
+"""Issue 42's messages: a config file beside the same flag, Ctrl-C while imports run, a resume
+horizon below the step reached, the advice after a first checkpoint that failed to write, the
+Python API's bad names and shapes, and env code that fails: one sentence each, nothing lost."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from conftest import assert_clean_error, run_cli
+
+from helmsman.tools.cli import main
+from helmsman.training.runs import RunDir
+
+TINY = ["--learning-starts", "50", "--hidden", "8", "--batch-size", "16", "--eval-every", "100",
+        "--eval-episodes", "1", "--log-every", "50", "--checkpoint-every", "100",
+        "--no-progress", "--no-tensorboard", "--threads", "1"]
+
+
+@pytest.fixture(autouse=True)
+def _in_tmp_dir(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+
+
+# -- item 9: a config file's env and preset give way to the flags --------------------------------
+def test_flags_win_over_the_env_and_preset_of_a_config_file(tmp_path):
+    file = tmp_path / "best.toml"
+    file.write_text('algo = "sac"\nenv = "Pendulum-v1"\npreset = "none"\nsteps = 100\n')
+    run = RunDir(tmp_path / "r")
+    assert main(["train", "sac", "--config", str(file), "--env", "MountainCarContinuous-v0",
+                 "--preset", "none", *TINY, "--run-dir", str(run.path)]) == 0
+    config = json.loads(run.config.read_text())["config"]
+    assert (config["env"], config["steps"]) == ("MountainCarContinuous-v0", 100)
