@@ -62,8 +62,7 @@ def test_an_env_snapshot_pickled_under_the_former_module_paths_restores():
 
 
 def test_the_documented_distributions_module_still_imports_by_its_former_name():
-    from helmsman.distributions import SquashedGaussian
-
     from helmsman.core import distributions
+    from helmsman.distributions import SquashedGaussian
 
     assert SquashedGaussian is distributions.SquashedGaussian

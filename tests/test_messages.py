@@ -7,7 +7,6 @@ from __future__ import annotations
 import json
 
 import pytest
-from conftest import assert_clean_error, run_cli
 
 from helmsman.tools.cli import main
 from helmsman.training.runs import RunDir
@@ -31,3 +30,28 @@ def test_flags_win_over_the_env_and_preset_of_a_config_file(tmp_path):
                  "--preset", "none", *TINY, "--run-dir", str(run.path)]) == 0
     config = json.loads(run.config.read_text())["config"]
     assert (config["env"], config["steps"]) == ("MountainCarContinuous-v0", 100)
+
+
+# -- item 13: Ctrl-C while the command's imports run ----------------------------------------------
+# The console script's two lines, with a Ctrl-C as torch starts to load.
+CTRL_C_IN_IMPORTS = """
+import sys
+
+class CtrlC:
+    def find_spec(self, name, path=None, target=None):
+        if name == "torch":
+            raise KeyboardInterrupt
+
+sys.meta_path.insert(0, CtrlC())
+from helmsman.tools.cli import main
+sys.exit(main(["train", "sac", "--env", "Pendulum-v1", "--steps", "10"]))
+"""
+
+
+def test_ctrl_c_while_imports_run_is_one_line():
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-c", CTRL_C_IN_IMPORTS], capture_output=True,
+                          text=True, timeout=120)
+    assert (proc.returncode, proc.stderr) == (130, "interrupted.\n"), proc.stderr

@@ -3,21 +3,50 @@
 The package's layers, each importing only those before it: ``core`` (primitives), ``training``
 (session, collector, loops, update machinery), ``algos`` (one file per algorithm), ``tools`` (CLI
 and the tools around runs) and ``studies`` (the seed article's claims, measured).
+
+The names below are imported on first use (PEP 562): ``import helmsman`` and the ``helmsman``
+command start without torch, so that a Ctrl-C while torch loads is the command's one line, not
+an import's traceback.
 """
 
-import sys
+from importlib import import_module
+from typing import TYPE_CHECKING, Any
 
-from helmsman.api import Run, load, train
-from helmsman.core import distributions
-from helmsman.core.distributions import LOG_STD_MAX, LOG_STD_MIN, DiagGaussian, SquashedGaussian
 from helmsman.errors import HelmsmanError
-from helmsman.training.lifecycle import Callback
+
+if TYPE_CHECKING:
+    from helmsman.api import Run, load, train
+    from helmsman.core import distributions
+    from helmsman.core.distributions import (
+        LOG_STD_MAX,
+        LOG_STD_MIN,
+        DiagGaussian,
+        SquashedGaussian,
+    )
+    from helmsman.training.lifecycle import Callback
 
 __version__ = "0.1.0"
 
-# The policy distributions were documented as ``helmsman.distributions`` before the layout by
-# layer (issue 41); that import keeps working.
-sys.modules.setdefault("helmsman.distributions", distributions)
+_LAZY = {
+    "Run": "helmsman.api", "load": "helmsman.api", "train": "helmsman.api",
+    "LOG_STD_MAX": "helmsman.core.distributions", "LOG_STD_MIN": "helmsman.core.distributions",
+    "DiagGaussian": "helmsman.core.distributions",
+    "SquashedGaussian": "helmsman.core.distributions",
+    "Callback": "helmsman.training.lifecycle",
+}
+
+
+def __getattr__(name: str) -> Any:
+    # ``helmsman.distributions`` was the policy distributions' documented name before the layout
+    # by layer (issue 41): helmsman/distributions.py makes it the same module.
+    if name == "distributions":
+        return import_module("helmsman.core.distributions")
+    if name not in _LAZY:
+        raise AttributeError(f"module 'helmsman' has no attribute {name!r}")
+    value = getattr(import_module(_LAZY[name]), name)
+    globals()[name] = value
+    return value
+
 
 __all__ = [
     "Callback",

@@ -626,10 +626,25 @@ COMMANDS = {
 
 
 def main(argv: list[str] | None = None) -> int:
-    from helmsman.algos import ALGORITHMS
-
     argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        return _command(argv)
+    except HelmsmanError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:  # a folder that is a file, read-only, a full disk: the path and the fix
+        print(f"error: {os_error_message(exc)}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:  # while torch loads, before a training loop took over Ctrl-C, or a
+        print("interrupted.", file=sys.stderr)  # second Ctrl-C
+        return 130
+
+
+def _command(argv: list[str]) -> int:
+    """Run the command ``argv`` names (the usage, the version, or one of :data:`COMMANDS`)."""
     if not argv or argv[0] in ("-h", "--help"):
+        from helmsman.algos import ALGORITHMS
+
         print(USAGE.format(algos=", ".join(ALGORITHMS)))
         return 0 if argv else 2
     if argv[0] in ("-V", "--version"):
@@ -642,17 +657,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: unknown command {command!r}; choose one of {', '.join(COMMANDS)}.",
               file=sys.stderr)
         return 2
-    try:
-        return COMMANDS[command](rest)
-    except HelmsmanError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
-    except OSError as exc:  # a folder that is a file, read-only, a full disk: the path and the fix
-        print(f"error: {os_error_message(exc)}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:  # before a training loop took over Ctrl-C, or a second Ctrl-C
-        print("interrupted.", file=sys.stderr)
-        return 130
+    return COMMANDS[command](rest)
 
 
 if __name__ == "__main__":
