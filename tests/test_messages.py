@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 
 import pytest
+from conftest import assert_clean_error, run_cli
 
 from helmsman.tools.cli import main
 from helmsman.training.runs import RunDir
@@ -55,3 +56,15 @@ def test_ctrl_c_while_imports_run_is_one_line():
     proc = subprocess.run([sys.executable, "-c", CTRL_C_IN_IMPORTS], capture_output=True,
                           text=True, timeout=120)
     assert (proc.returncode, proc.stderr) == (130, "interrupted.\n"), proc.stderr
+
+
+# -- item 14: a resume horizon below the step reached ---------------------------------------------
+def test_a_resume_below_the_step_reached_is_refused_and_config_json_kept(tmp_path):
+    run = RunDir(tmp_path / "r")
+    assert main(["train", "sac", "--env", "Pendulum-v1", "--preset", "none", "--steps", "200",
+                 *TINY, "--run-dir", str(run.path)]) == 0
+    config, last = run.config.read_bytes(), run.last.read_bytes()
+    proc = run_cli("train", "--resume", str(run.path), "--steps", "100", "--no-progress")
+    assert_clean_error(proc, "already reached step 200", "--steps 200 or more", code=1)
+    assert len(proc.stderr.strip().splitlines()) == 1
+    assert (run.config.read_bytes(), run.last.read_bytes()) == (config, last)

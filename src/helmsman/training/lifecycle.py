@@ -180,6 +180,7 @@ class Session:
         if not self.resuming:
             return None
         ckpt = load_checkpoint(self.run.last, algo=self.name, env_id=self.cfg.env)
+        self._check_horizon(ckpt)
         self.agent.load_state_dict(ckpt["agent"])
         self.optimizers.load_state_dict(ckpt["optimizers"])
         self.acc.load_state_dict(ckpt["accumulator"], self.device)
@@ -194,6 +195,17 @@ class Session:
         ):
             print(f"note: {note}", file=sys.stderr)
         return ckpt
+
+    def _check_horizon(self, ckpt: dict) -> None:
+        """Refuse a resume whose ``steps`` ends before the step the run reached (before
+        ``config.json`` is rewritten)."""
+        reached, own = ckpt["loop"]["step"], ckpt["config"].get("steps")
+        if self.cfg.steps < reached:
+            keep = f" (or leave it out to keep {own:,})" if isinstance(own, int) else ""
+            raise HelmsmanError(
+                f"{self.run.path} already reached step {reached:,}, past steps={self.cfg.steps:,}; "
+                f"give --steps {reached:,} or more{keep}."
+            )
 
     def begin(self) -> None:
         """Start the trackers, write the config (a resume may have extended the steps), open the
