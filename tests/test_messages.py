@@ -68,3 +68,25 @@ def test_a_resume_below_the_step_reached_is_refused_and_config_json_kept(tmp_pat
     assert_clean_error(proc, "already reached step 200", "--steps 200 or more", code=1)
     assert len(proc.stderr.strip().splitlines()) == 1
     assert (run.config.read_bytes(), run.last.read_bytes()) == (config, last)
+
+
+# -- item 11: the first checkpoint fails to write -------------------------------------------------
+def test_a_first_checkpoint_that_fails_to_write_leaves_a_folder_the_same_command_restarts(
+        tmp_path):
+    import resource
+    import subprocess
+    import sys
+
+    def limit() -> None:  # ulimit -f 16: config.json and metrics.csv fit, a checkpoint does not
+        resource.setrlimit(resource.RLIMIT_FSIZE, (16 * 1024, 16 * 1024))
+
+    run = RunDir(tmp_path / "r")
+    command = [sys.executable, "-m", "helmsman.tools.cli", "train", "sac", "--env", "Pendulum-v1",
+               "--preset", "none", "--steps", "200", "--buffer-size", "5000", *TINY,
+               "--run-dir", str(run.path)]
+    proc = subprocess.run(command, capture_output=True, text=True, timeout=120, preexec_fn=limit)
+    assert_clean_error(proc, "could not write the checkpoint", "before the run's first checkpoint",
+                       "run the same command again", code=1)
+    assert not run.path.exists()  # the folder it made is gone, as a failed start's is
+    proc = subprocess.run(command, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and run.last.is_file(), proc.stderr

@@ -114,6 +114,8 @@ class Session:
         self._signals: StopOnSignal | None = None
         self._trackers: list[Any] = []
         self._begun = False
+        self._cleared = False
+        """Whether a fresh session that failed before its first checkpoint removed its files."""
         self.callbacks = list(callbacks)
         self.origin = origin
         """Where the config came from (preset, config file), for ``config.json``."""
@@ -133,7 +135,9 @@ class Session:
                 )
             lock = RunLock(self.run).acquire()
             # a session that fails before it starts leaves no half-made folder behind
-            self._stack.callback(lambda: lock.release(remove_if_empty=not self._begun))
+            self._stack.callback(lambda: lock.release(remove_if_empty=self._removable()))
+            # ... nor does one that fails before its first checkpoint (see _clear_failed_start)
+            self._stack.push(self._clear_failed_start)
             if not self.resuming:
                 refuse_overwrite(self.run)
             remove_orphans(self.run)
@@ -354,6 +358,29 @@ class Session:
         }
 
     # -- internals ------------------------------------------------------------------------------
+    def _fresh_without_checkpoint(self) -> bool:
+        """Whether this is a fresh session that has not written ``last.pt`` (nothing to resume)."""
+        return not self.resuming and not self.run.last.exists()
+
+    def _removable(self) -> bool:
+        """Whether the lock may remove the run folder it created (when nothing else is in it)."""
+        return not self._begun or self._cleared
+
+    def _clear_failed_start(self, kind: type[BaseException] | None, *_: Any) -> bool:
+        """A fresh session that raised before its first checkpoint leaves nothing to resume: its
+        files (config, metrics, TensorBoard events, a best.pt) go, as a failed sweep seed's do,
+        so that the same command can start again. (Runs after the logger closed, before the lock
+        is released; returns False: the error goes on.)"""
+        if kind is None or not self._begun or not self._fresh_without_checkpoint():
+            return False
+        import shutil
+
+        shutil.rmtree(self.run.tb, ignore_errors=True)
+        for path in (self.run.config, self.run.metrics, self.run.best, self.run.trackers):
+            path.unlink(missing_ok=True)
+        self._cleared = True
+        return False
+
     def _log(self, metrics: dict[str, float]) -> None:
         self._logger.log(self.step, metrics)
         self._hook("on_log", self.step, {k: float(v) for k, v in metrics.items()})
@@ -377,12 +404,16 @@ class Session:
         try:
             save_checkpoint(path, payload)
         except OSError as exc:
+            why = f"could not write the checkpoint {path} ({exc.strerror or exc})"
+            fix = "Free disk space or raise the file-size limit (ulimit -f), then"
+            if self._fresh_without_checkpoint():  # nothing to resume: the files go (see above)
+                raise HelmsmanError(
+                    f"{why} before the run's first checkpoint, so nothing of it is kept; {fix} "
+                    "run the same command again to start it afresh."
+                ) from None
             kept = "the previous one is intact" if existed else "no earlier one exists"
             raise HelmsmanError(
-                f"could not write the checkpoint {path} "
-                f"({exc.strerror or exc or type(exc).__name__}); {kept}. "
-                "Free disk space or raise the file-size limit, then resume with 'helmsman train "
-                f"--resume {self.run.path}'."
+                f"{why}; {kept}. {fix} resume with 'helmsman train --resume {self.run.path}'."
             ) from None
 
     def _due(self, what: str) -> bool:
