@@ -90,3 +90,35 @@ def test_a_first_checkpoint_that_fails_to_write_leaves_a_folder_the_same_command
     assert not run.path.exists()  # the folder it made is gone, as a failed start's is
     proc = subprocess.run(command, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0 and run.last.is_file(), proc.stderr
+
+
+# -- item 15: the Python API's bad names and shapes, an env kwarg without a value ----------------
+def test_load_refuses_an_unknown_checkpoint_name(pendulum_run):
+    import helmsman
+    from helmsman.errors import HelmsmanError
+
+    with pytest.raises(HelmsmanError, match="unknown checkpoint 'middle'; choose 'best' or 'last'"):
+        helmsman.load(pendulum_run, "middle")
+
+
+def test_act_with_the_wrong_observation_shape_names_the_expected_one(pendulum_trained,
+                                                                     pendulum_run):
+    import numpy as np
+
+    import helmsman
+    from helmsman.errors import HelmsmanError
+
+    for run in (pendulum_trained, helmsman.load(pendulum_run)):  # trained here, and loaded
+        assert run.act(np.zeros(3)).shape == (1,) and run.act(np.zeros((4, 3))).shape == (4, 1)
+        with pytest.raises(HelmsmanError, match=r"shape \(3,\) .* \(B, 3\) .* got shape \(2,\)"):
+            run.act(np.zeros(2))
+    with pytest.raises(HelmsmanError, match=r"got shape \(1, 1, 3\)"):
+        helmsman.load(pendulum_run).act(np.zeros((1, 1, 3)))
+
+
+def test_an_env_kwarg_without_a_value_is_refused_with_the_fix(tmp_path, capsys):
+    assert main(["train", "sac", "--env", "Pendulum-v1", "--env-kwargs", "g=", "--steps", "10",
+                 "--run-dir", str(tmp_path / "r")]) == 1
+    err = capsys.readouterr().err
+    assert "--env-kwargs 'g=' gives 'g' no value; write g=VALUE" in err, err
+    assert not (tmp_path / "r").exists()

@@ -38,8 +38,28 @@ class Run:
     """The callback hook that stopped training early, if one did."""
 
     def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
-        """Action(s) in the environment's units for raw observation(s)."""
-        return self.policy.act(obs, deterministic=deterministic)
+        """Action(s) in the environment's units for raw observation(s): ``[obs_dim]`` or a batch
+        ``[B, obs_dim]`` (another shape is refused in one sentence that names the expected one)."""
+        obs = np.asarray(obs)
+        if self.spaces is not None:  # the checkpoint's bounds: the env's own observation size
+            self._refuse_shape(obs, int(np.asarray(self.spaces["obs_low"]).shape[0]))
+        try:
+            return self.policy.act(obs, deterministic=deterministic)
+        except RuntimeError:  # torch's shape error: say the size the first layer takes
+            from torch import nn
+
+            modules = getattr(self.policy, "modules", list)()
+            first = next((m for m in modules if isinstance(m, nn.Linear)), None)
+            if first is not None:
+                self._refuse_shape(obs, int(first.in_features))
+            raise
+
+    def _refuse_shape(self, obs: np.ndarray, dim: int) -> None:
+        if obs.ndim not in (1, 2) or obs.shape[-1] != dim:
+            raise HelmsmanError(
+                f"Run.act takes an observation of shape ({dim},) or a batch of shape (B, {dim}) "
+                f"for {self.env_id}, got shape {obs.shape}."
+            )
 
     def evaluate(self, episodes: int = 10, seed: int = 0,
                  deterministic: bool = True) -> dict[str, Any]:
@@ -137,6 +157,8 @@ def env_settings(env: gym.Env | Callable[[], gym.Env]) -> tuple[str, dict[str, s
 def load(path: str | Path, checkpoint: Literal["best", "last"] = "best") -> Run:
     """Load a run folder (its best checkpoint by default, else the last) or a checkpoint file."""
     path = Path(path)
+    if checkpoint not in ("best", "last"):
+        raise HelmsmanError(f"unknown checkpoint {checkpoint!r}; choose 'best' or 'last'.")
     if not path.exists():
         raise HelmsmanError(f"{str(path)!r} does not exist; pass a run folder (the --run-dir of "
                             "a training run) or a checkpoint file.")

@@ -121,7 +121,19 @@ def _train(argv: list[str]) -> int:
     values = {k: v for section in (args.run, args.logging, args.algorithm)
               for k, v in asdict(section).items()}
     cfg = replace(defaults, **{k: v for k, v in values.items() if k not in ("config", "preset")})
+    _check_env_kwargs(cfg.env_kwargs)
     return _run_training(spec, cfg, resume=False, origin=origin)
+
+
+def _check_env_kwargs(entries: tuple[str, ...]) -> None:
+    """Refuse an ``--env-kwargs KEY=`` with nothing after the ``=`` (it would pass ``''``)."""
+    for entry in entries:
+        key, sep, value = entry.partition("=")
+        if sep and not value.strip():
+            raise HelmsmanError(
+                f"--env-kwargs {entry!r} gives {key.strip()!r} no value; write "
+                f"{key.strip()}=VALUE (or {key.strip()}=\"''\" for an empty string)."
+            )
 
 
 def _train_flags(spec: AlgorithmSpec, defaults: Any, preset: str) -> tuple[type, Any]:
