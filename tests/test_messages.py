@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import json
 
+import gymnasium as gym
+import numpy as np
 import pytest
 from conftest import assert_clean_error, run_cli
 
@@ -122,3 +124,88 @@ def test_an_env_kwarg_without_a_value_is_refused_with_the_fix(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "--env-kwargs 'g=' gives 'g' no value; write g=VALUE" in err, err
     assert not (tmp_path / "r").exists()
+
+
+# -- item 10: env code that fails -----------------------------------------------------------------
+class StepFails(gym.Env):
+    """A Pendulum-sized env whose ``step`` raises at its ``at``-th call."""
+
+    observation_space = gym.spaces.Box(-1.0, 1.0, (3,), np.float32)
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def __init__(self, at: int = 30) -> None:
+        self.at, self.count = at, 0
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return np.zeros(3, np.float32), {}
+
+    def step(self, action):
+        self.count += 1
+        if self.count == self.at:
+            raise ValueError("the sensor is lost")
+        return np.zeros(3, np.float32), 0.0, False, False, {}
+
+
+STEP_FAILS = "HelmsmanTestStepFails-v0"
+if STEP_FAILS not in gym.registry:
+    gym.register(STEP_FAILS, entry_point=StepFails, max_episode_steps=50)
+
+
+def error_of(argv: list[str], capsys) -> str:
+    """The one line ``helmsman ARGV`` prints on stderr, with its exit status 1."""
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and err.startswith("error: "), err
+    return err
+
+
+def test_an_env_module_that_raises_on_import_is_one_sentence(tmp_path, monkeypatch, capsys):
+    (tmp_path / "broken_env_module42.py").write_text("raise RuntimeError('no licence server')\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    run = tmp_path / "r"
+    err = error_of(["train", "sac", "--env", "broken_env_module42:Thing-v0", *TINY,
+                    "--run-dir", str(run)], capsys)
+    assert "'broken_env_module42'" in err and "RuntimeError: no licence server" in err, err
+    assert not run.exists()
+    err = error_of(["tune", "sac", "--env", "broken_env_module42:Thing-v0", "--trials", "2",
+                    "--steps", "100", "--out", str(tmp_path / "tune")], capsys)
+    assert "'broken_env_module42'" in err and "RuntimeError: no licence server" in err, err
+    assert not (tmp_path / "tune").exists()
+
+
+def test_an_env_factory_that_returns_no_env_is_one_sentence(tmp_path, monkeypatch, capsys):
+    (tmp_path / "factory_module42.py").write_text("def make(**kwargs):\n    return 42\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    run = tmp_path / "r"
+    err = error_of(["train", "sac", "--env", "Thing", "--env-factory", "factory_module42:make",
+                    *TINY, "--run-dir", str(run)], capsys)
+    assert "'factory_module42:make' returned int, not a Gymnasium env" in err, err
+    assert not run.exists()
+
+
+def test_an_env_whose_step_raises_is_one_sentence_and_leaves_no_half_made_folder(tmp_path,
+                                                                                  capsys):
+    run = RunDir(tmp_path / "r")
+    argv = ["train", "sac", "--env", STEP_FAILS, "--preset", "none", "--steps", "200", *TINY,
+            "--run-dir", str(run.path)]
+    err = error_of(argv, capsys)
+    assert f"{STEP_FAILS}'s step raised ValueError: the sensor is lost" in err, err
+    assert "run the same command again" in err and not run.path.exists()
+    # a folder the user made stays, emptied of the run's files, so the same command starts again
+    run.path.mkdir()
+    assert "run the same command again" in error_of(argv, capsys)
+    assert run.path.is_dir() and not run.run_files()
+
+
+def test_a_broken_env_snapshot_on_a_plain_resume_is_one_sentence(pendulum_copy, capsys):
+    from helmsman.training.checkpoints import load_checkpoint, save_checkpoint
+
+    run = RunDir(pendulum_copy)
+    ckpt = load_checkpoint(run.last)
+    ckpt["envs"] = [b"not a pickle"]
+    save_checkpoint(run.last, {k: v for k, v in ckpt.items() if k != "format"})
+    config, last = run.config.read_bytes(), run.last.read_bytes()
+    err = error_of(["train", "--resume", str(run.path), "--steps", "450", "--no-progress"], capsys)
+    assert "env snapshot" in err and "--no-env-snapshot" in err, err
+    assert (run.config.read_bytes(), run.last.read_bytes()) == (config, last)

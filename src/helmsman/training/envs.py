@@ -69,13 +69,19 @@ class EnvRef:
             if self.factory:
                 factory = _import(self.factory, "env factory")
                 try:
-                    return factory(**kwargs, **self.keyword_arguments())
+                    env = factory(**kwargs, **self.keyword_arguments())
                 except TypeError as exc:
                     raise HelmsmanError(
                         f"the env factory {self.factory!r} refused its arguments "
                         f"{sorted(kwargs) + list(self.kwargs)} "
                         f"({exc}); let it take them (render_mode for videos, --env-kwargs)."
                     ) from None
+                if not isinstance(env, gym.Env):  # issue 42
+                    raise HelmsmanError(
+                        f"the env factory {self.factory!r} returned {type(env).__name__}, not a "
+                        "Gymnasium env; make it return one (gymnasium.make(...) or an Env)."
+                    )
+                return env
             if self.spec:
                 return gym.make(gym.envs.registration.EnvSpec.from_json(self.spec), **kwargs)
         return make_env(self.id, render_mode, **self.keyword_arguments())
@@ -110,6 +116,10 @@ def _import(path: str, what: str) -> Callable[..., Any]:
         raise HelmsmanError(
             f"cannot import the {what} {path!r} ({exc}); put its module on PYTHONPATH or install "
             "it."
+        ) from None
+    except Exception as exc:  # the module's own code failed on import (issue 42)
+        raise HelmsmanError(
+            f"importing the {what} {path!r} raised {type(exc).__name__}: {exc}; fix that module."
         ) from None
     return obj
 

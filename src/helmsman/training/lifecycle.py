@@ -32,6 +32,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Protocol
 
+import gymnasium as gym
 import numpy as np
 import torch
 from torch import nn
@@ -153,6 +154,23 @@ class Session:
 
     def __exit__(self, *exc: Any) -> None:
         self._stack.__exit__(*exc)  # the trackers learn whether the session raised
+        problem = env_failure(exc[1])
+        if problem is not None:  # the env's own code failed: one sentence, the files settled
+            raise HelmsmanError(self._env_failure_message(*problem)) from None
+
+    def _env_failure_message(self, where: str, exc: BaseException) -> str:
+        error = f"{type(exc).__name__}: {_first_line(exc)}"
+        if where == "snapshot":
+            return (
+                f"the env snapshot in {self.run.last} cannot be restored ({error}); resume with "
+                f"'helmsman train --resume {self.run.path} --no-env-snapshot' to start fresh "
+                "episodes."
+            )
+        if self._cleared or not self.run.last.exists():
+            fix = "run the same command again"
+        else:
+            fix = f"resume with 'helmsman train --resume {self.run.path}'"
+        return f"the env {self.cfg.env}'s {where} raised {error}; fix the environment, then {fix}."
 
     def open_env(self) -> tuple[int, int, np.ndarray, np.ndarray]:
         """Make (and check) the evaluation env; returns ``(obs_dim, action_dim, low, high)``."""
@@ -438,6 +456,33 @@ class Session:
             f"{self.label} diverged by env step {self.step:,} on {self.cfg.env}: {what}; {kept}. "
             "Lower the learning rates (or scale the rewards), then train again."
         )
+
+
+# -- env failures ---------------------------------------------------------------------------------
+def env_failure(exc: BaseException | None) -> tuple[str, BaseException] | None:
+    """``(where, exc)`` when ``exc`` was raised by the env's own code: ``"snapshot"`` while an env
+    snapshot was unpickled, ``"step"`` or ``"reset"`` inside an env's method of that name (the
+    innermost, the user's env under Gymnasium's wrappers); ``None`` for any other exception (a
+    :class:`HelmsmanError` already says what to do, and helmsman's own errors keep their
+    traceback)."""
+    from helmsman.training.envs import restore_env
+
+    if not isinstance(exc, Exception) or isinstance(exc, HelmsmanError):
+        return None
+    where, tb = None, exc.__traceback__
+    while tb is not None:
+        code, owner = tb.tb_frame.f_code, tb.tb_frame.f_locals.get("self")
+        if code is restore_env.__code__:
+            return "snapshot", exc
+        if code.co_name in ("step", "reset") and isinstance(owner, gym.Env):
+            where = code.co_name
+        tb = tb.tb_next
+    return None if where is None else (where, exc)
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else "(no message)"
 
 
 # -- interruption ---------------------------------------------------------------------------------
