@@ -394,7 +394,7 @@ class Session:
         import shutil
 
         shutil.rmtree(self.run.tb, ignore_errors=True)
-        for path in (self.run.config, self.run.metrics, self.run.best, self.run.trackers):
+        for path in (self.run.config, self.run.metrics, self.run.best):  # trackers' runs stay
             path.unlink(missing_ok=True)
         self._cleared = True
         return False
