@@ -109,9 +109,11 @@ def _train(argv: list[str]) -> int:
         if _flag_value(rest, f"--{name.replace('_', '-')}") is not None:
             spec.make_config(preset=None, **{name: None})  # the one-sentence refusal
 
-    # The preset depends on the env, so both are read before the flags are parsed in full.
-    env = _flag_value(rest, "--env") or file_values.pop("env", None) or spec.config.env
-    preset = _flag_value(rest, "--preset") or file_values.pop("preset", None) or "auto"
+    # The preset depends on the env, so both are read before the flags are parsed in full; a
+    # flag wins over the file (both are taken out of the file's values either way).
+    file_env, file_preset = file_values.pop("env", None), file_values.pop("preset", None)
+    env = _flag_value(rest, "--env") or file_env or spec.config.env
+    preset = _flag_value(rest, "--preset") or file_preset or "auto"
     defaults = spec.make_config(env, preset, **file_values)
     origin["preset"] = spec.preset_name(env, preset)
     train_args, default = _train_flags(spec, defaults, preset)
@@ -119,7 +121,19 @@ def _train(argv: list[str]) -> int:
     values = {k: v for section in (args.run, args.logging, args.algorithm)
               for k, v in asdict(section).items()}
     cfg = replace(defaults, **{k: v for k, v in values.items() if k not in ("config", "preset")})
+    _check_env_kwargs(cfg.env_kwargs)
     return _run_training(spec, cfg, resume=False, origin=origin)
+
+
+def _check_env_kwargs(entries: tuple[str, ...]) -> None:
+    """Refuse an ``--env-kwargs KEY=`` with nothing after the ``=`` (it would pass ``''``)."""
+    for entry in entries:
+        key, sep, value = entry.partition("=")
+        if sep and not value.strip():
+            raise HelmsmanError(
+                f"--env-kwargs {entry!r} gives {key.strip()!r} no value; write "
+                f"{key.strip()}=VALUE (or {key.strip()}=\"''\" for an empty string)."
+            )
 
 
 def _train_flags(spec: AlgorithmSpec, defaults: Any, preset: str) -> tuple[type, Any]:
@@ -647,10 +661,25 @@ COMMANDS = {
 
 
 def main(argv: list[str] | None = None) -> int:
-    from helmsman.algos import ALGORITHMS
-
     argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        return _command(argv)
+    except HelmsmanError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:  # a folder that is a file, read-only, a full disk: the path and the fix
+        print(f"error: {os_error_message(exc)}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:  # while torch loads, before a training loop took over Ctrl-C, or a
+        print("interrupted.", file=sys.stderr)  # second Ctrl-C
+        return 130
+
+
+def _command(argv: list[str]) -> int:
+    """Run the command ``argv`` names (the usage, the version, or one of :data:`COMMANDS`)."""
     if not argv or argv[0] in ("-h", "--help"):
+        from helmsman.algos import ALGORITHMS
+
         print(USAGE.format(algos=", ".join(ALGORITHMS)))
         return 0 if argv else 2
     if argv[0] in ("-V", "--version"):
@@ -663,17 +692,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: unknown command {command!r}; choose one of {', '.join(COMMANDS)}.",
               file=sys.stderr)
         return 2
-    try:
-        return COMMANDS[command](rest)
-    except HelmsmanError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
-    except OSError as exc:  # a folder that is a file, read-only, a full disk: the path and the fix
-        print(f"error: {os_error_message(exc)}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:  # before a training loop took over Ctrl-C, or a second Ctrl-C
-        print("interrupted.", file=sys.stderr)
-        return 130
+    return COMMANDS[command](rest)
 
 
 if __name__ == "__main__":

@@ -32,6 +32,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Protocol
 
+import gymnasium as gym
 import numpy as np
 import torch
 from torch import nn
@@ -114,6 +115,8 @@ class Session:
         self._signals: StopOnSignal | None = None
         self._trackers: list[Any] = []
         self._begun = False
+        self._cleared = False
+        """Whether a fresh session that failed before its first checkpoint removed its files."""
         self.callbacks = list(callbacks)
         self.origin = origin
         """Where the config came from (preset, config file), for ``config.json``."""
@@ -133,7 +136,9 @@ class Session:
                 )
             lock = RunLock(self.run).acquire()
             # a session that fails before it starts leaves no half-made folder behind
-            self._stack.callback(lambda: lock.release(remove_if_empty=not self._begun))
+            self._stack.callback(lambda: lock.release(remove_if_empty=self._removable()))
+            # ... nor does one that fails before its first checkpoint (see _clear_failed_start)
+            self._stack.push(self._clear_failed_start)
             if not self.resuming:
                 refuse_overwrite(self.run)
             remove_orphans(self.run)
@@ -149,6 +154,23 @@ class Session:
 
     def __exit__(self, *exc: Any) -> None:
         self._stack.__exit__(*exc)  # the trackers learn whether the session raised
+        problem = env_failure(exc[1])
+        if problem is not None:  # the env's own code failed: one sentence, the files settled
+            raise HelmsmanError(self._env_failure_message(*problem)) from None
+
+    def _env_failure_message(self, where: str, exc: BaseException) -> str:
+        error = f"{type(exc).__name__}: {_first_line(exc)}"
+        if where == "snapshot":
+            return (
+                f"the env snapshot in {self.run.last} cannot be restored ({error}); resume with "
+                f"'helmsman train --resume {self.run.path} --no-env-snapshot' to start fresh "
+                "episodes."
+            )
+        if self._cleared or not self.run.last.exists():
+            fix = "run the same command again"
+        else:
+            fix = f"resume with 'helmsman train --resume {self.run.path}'"
+        return f"the env {self.cfg.env}'s {where} raised {error}; fix the environment, then {fix}."
 
     def open_env(self) -> tuple[int, int, np.ndarray, np.ndarray]:
         """Make (and check) the evaluation env; returns ``(obs_dim, action_dim, low, high)``."""
@@ -180,6 +202,7 @@ class Session:
         if not self.resuming:
             return None
         ckpt = load_checkpoint(self.run.last, algo=self.name, env_id=self.cfg.env)
+        self._check_horizon(ckpt)
         self.agent.load_state_dict(ckpt["agent"])
         self.optimizers.load_state_dict(ckpt["optimizers"])
         self.acc.load_state_dict(ckpt["accumulator"], self.device)
@@ -194,6 +217,17 @@ class Session:
         ):
             print(f"note: {note}", file=sys.stderr)
         return ckpt
+
+    def _check_horizon(self, ckpt: dict) -> None:
+        """Refuse a resume whose ``steps`` ends before the step the run reached (before
+        ``config.json`` is rewritten)."""
+        reached, own = ckpt["loop"]["step"], ckpt["config"].get("steps")
+        if self.cfg.steps < reached:
+            keep = f" (or leave it out to keep {own:,})" if isinstance(own, int) else ""
+            raise HelmsmanError(
+                f"{self.run.path} already reached step {reached:,}, past steps={self.cfg.steps:,}; "
+                f"give --steps {reached:,} or more{keep}."
+            )
 
     def begin(self) -> None:
         """Start the trackers, write the config (a resume may have extended the steps), open the
@@ -342,6 +376,29 @@ class Session:
         }
 
     # -- internals ------------------------------------------------------------------------------
+    def _fresh_without_checkpoint(self) -> bool:
+        """Whether this is a fresh session that has not written ``last.pt`` (nothing to resume)."""
+        return not self.resuming and not self.run.last.exists()
+
+    def _removable(self) -> bool:
+        """Whether the lock may remove the run folder it created (when nothing else is in it)."""
+        return not self._begun or self._cleared
+
+    def _clear_failed_start(self, kind: type[BaseException] | None, *_: Any) -> bool:
+        """A fresh session that raised before its first checkpoint leaves nothing to resume: its
+        files (config, metrics, TensorBoard events, a best.pt) go, as a failed sweep seed's do,
+        so that the same command can start again. (Runs after the logger closed, before the lock
+        is released; returns False: the error goes on.)"""
+        if kind is None or not self._begun or not self._fresh_without_checkpoint():
+            return False
+        import shutil
+
+        shutil.rmtree(self.run.tb, ignore_errors=True)
+        for path in (self.run.config, self.run.metrics, self.run.best):  # trackers' runs stay
+            path.unlink(missing_ok=True)
+        self._cleared = True
+        return False
+
     def _log(self, metrics: dict[str, float]) -> None:
         self._logger.log(self.step, metrics)
         self._hook("on_log", self.step, {k: float(v) for k, v in metrics.items()})
@@ -365,12 +422,16 @@ class Session:
         try:
             save_checkpoint(path, payload)
         except OSError as exc:
+            why = f"could not write the checkpoint {path} ({exc.strerror or exc})"
+            fix = "Free disk space or raise the file-size limit (ulimit -f), then"
+            if self._fresh_without_checkpoint():  # nothing to resume: the files go (see above)
+                raise HelmsmanError(
+                    f"{why} before the run's first checkpoint, so nothing of it is kept; {fix} "
+                    "run the same command again to start it afresh."
+                ) from None
             kept = "the previous one is intact" if existed else "no earlier one exists"
             raise HelmsmanError(
-                f"could not write the checkpoint {path} "
-                f"({exc.strerror or exc or type(exc).__name__}); {kept}. "
-                "Free disk space or raise the file-size limit, then resume with 'helmsman train "
-                f"--resume {self.run.path}'."
+                f"{why}; {kept}. {fix} resume with 'helmsman train --resume {self.run.path}'."
             ) from None
 
     def _due(self, what: str) -> bool:
@@ -395,6 +456,33 @@ class Session:
             f"{self.label} diverged by env step {self.step:,} on {self.cfg.env}: {what}; {kept}. "
             "Lower the learning rates (or scale the rewards), then train again."
         )
+
+
+# -- env failures ---------------------------------------------------------------------------------
+def env_failure(exc: BaseException | None) -> tuple[str, BaseException] | None:
+    """``(where, exc)`` when ``exc`` was raised by the env's own code: ``"snapshot"`` while an env
+    snapshot was unpickled, ``"step"`` or ``"reset"`` inside an env's method of that name (the
+    innermost, the user's env under Gymnasium's wrappers); ``None`` for any other exception (a
+    :class:`HelmsmanError` already says what to do, and helmsman's own errors keep their
+    traceback)."""
+    from helmsman.training.envs import restore_env
+
+    if not isinstance(exc, Exception) or isinstance(exc, HelmsmanError):
+        return None
+    where, tb = None, exc.__traceback__
+    while tb is not None:
+        code, owner = tb.tb_frame.f_code, tb.tb_frame.f_locals.get("self")
+        if code is restore_env.__code__:
+            return "snapshot", exc
+        if code.co_name in ("step", "reset") and isinstance(owner, gym.Env):
+            where = code.co_name
+        tb = tb.tb_next
+    return None if where is None else (where, exc)
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else "(no message)"
 
 
 # -- interruption ---------------------------------------------------------------------------------
