@@ -389,3 +389,27 @@ def test_cli_export_action_filter(pendulum, tmp_path, capsys):
     assert main([*argv, "--action-filter", "lowpass:2"]) == 1
     err = capsys.readouterr().err
     assert "ALPHA must lie in (0, 1]" in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_path_that_cannot_be_written_is_named(runs, tmp_path, monkeypatch, capsys):
+    """Issue 42, item 12: the advice names the path and its fix, not the other --format."""
+    from helmsman.tools import export as export_module
+
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")
+    out = blocker / "policy.pt"  # its folder would have to be made inside a file
+    assert main(["export", str(runs["sac"]), "--format", "torchscript", "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert f"cannot make the folder {str(blocker)!r} for the export" in err
+    assert "give --out a file in a folder you can write" in err and "--format" not in err
+    assert blocker.read_text() == "not a folder"
+
+    def unwritable(module, example, path):
+        raise RuntimeError("the exporter could not save") from PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(export_module, "export_torchscript", unwritable)
+    target = tmp_path / "ro" / "policy.pt"
+    assert main(["export", str(runs["sac"]), "--format", "torchscript", "--out", str(target)]) == 1
+    err = capsys.readouterr().err
+    assert f"cannot write the export to {str(target)!r} (Permission denied)" in err
+    assert "try the other --format" not in err

@@ -452,7 +452,13 @@ def _target(out: str | Path | None, run_dir: Path, fmt: Format) -> Path:
             f"--out {str(path)!r} is a folder; give a file name such as "
             f"{path / ('policy' + SUFFIX[fmt])}."
         )
-    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise HelmsmanError(
+            f"cannot make the folder {str(path.parent)!r} for the export ({exc.strerror}); "
+            "give --out a file in a folder you can write."
+        ) from None
     return path
 
 
@@ -481,11 +487,27 @@ def _write(
     try:
         (export_onnx if fmt == "onnx" else export_torchscript)(module, example, path)
     except Exception as exc:  # an exporter's failure names an operator or a traced value
+        written = _os_error(exc)
+        if written is not None:  # the path, not the format: the other format fails there too
+            raise HelmsmanError(
+                f"cannot write the export to {str(path)!r} ({written.strerror or written}); "
+                "give --out a file in a folder you can write."
+            ) from None
         first_line = (str(exc).splitlines() or [""])[0]
         raise HelmsmanError(
             f"{fmt} export of the {algo.upper()} policy failed "
             f"({type(exc).__name__}: {first_line}); try the other --format."
         ) from None
+
+
+def _os_error(exc: BaseException) -> OSError | None:
+    """The ``OSError`` behind an exporter's failure (itself, or what it was raised from)."""
+    seen = 0
+    while exc is not None and seen < 10:
+        if isinstance(exc, OSError):
+            return exc
+        exc, seen = exc.__cause__ or exc.__context__, seen + 1
+    return None
 
 
 def _io_specs(spec: str, obs_dim: int, action_dim: int) -> tuple[list[dict], list[dict]]:
