@@ -522,6 +522,10 @@ class TuneArgs:
     """Join this Ray cluster (e.g. auto or ray://head:10001) instead of starting a local Ray."""
     gpus_per_trial: float = 0.0
     """GPUs Ray reserves per trial (0: trials run on the CPU)."""
+    trust_snapshots: bool = False
+    """Trust the pickles in --out: resume an interrupted tune from Ray Tune's own state (OUT/ray)
+    and its trials mid-episode from the env snapshots in their last.pt; without it an interrupted
+    tune is not resumed and no pickle is loaded."""
 
 
 def _tune(argv: list[str]) -> int:
@@ -552,7 +556,7 @@ def _tune(argv: list[str]) -> int:
         concurrent=args.concurrent, grace_period=args.grace_period,
         reduction_factor=args.reduction_factor,
         preset=None if args.preset == "none" else args.preset, out=args.out, address=args.address,
-        gpus_per_trial=args.gpus_per_trial, force=args.force,
+        gpus_per_trial=args.gpus_per_trial, force=args.force, trust_snapshots=args.trust_snapshots,
     )
     result = tune(args.algo, args.env, settings)
     if not result.finished:

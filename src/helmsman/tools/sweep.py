@@ -11,6 +11,8 @@ final return) and one ordinary run folder per trial, ``DIR/<setting>/seed-<n>/``
 is built (and so checked) before Ray starts. Re-running the same command skips complete trials,
 resumes those with a ``last.pt`` (a larger ``--steps`` extends them) and retries failed ones up
 to ``max_retries`` times. Trials run without a progress bar, with torch threads set to their CPUs.
+One driver at a time holds a sweep folder (its ``.lock``, as a run folder's); SIGTERM stops a
+sweep as Ctrl-C does.
 """
 
 from __future__ import annotations
@@ -20,9 +22,12 @@ import itertools
 import json
 import logging
 import os
+import signal
+import threading
 import time
 import typing
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -296,6 +301,16 @@ def sweep(algo: str, env: str, settings: SweepSettings | None = None, *,
     """
     settings = dataclasses.replace(settings or SweepSettings(), **fields)
     job = _prepare(algo, env, settings)
+    lock = lock_folder(job.out, "sweep")
+    try:
+        return _sweep(job, echo)
+    finally:
+        lock.release()
+
+
+def _sweep(job: _Sweep, echo: Callable[[str], None]) -> SweepResult:
+    """The sweep of a checked job, its folder locked: mark, skip and run its trials."""
+    job.state = _load_state(job.out, job.record)
     todo, skipped = _mark_trials(job)
     result = SweepResult(job.out, {t.key: job.statuses[t.key] for t in job.trials},
                          [t.key for t in todo], skipped)
@@ -334,9 +349,7 @@ def _prepare(algo: str, env: str, s: SweepSettings) -> _Sweep:
         "cpus_per_trial": s.cpus_per_trial, "gpus_per_trial": s.gpus_per_trial,
         "max_retries": s.max_retries,
     }
-    job = _Sweep(algo, env, s, out, trials, configs, threads, record)
-    job.state = _load_state(out, record)
-    return job
+    return _Sweep(algo, env, s, out, trials, configs, threads, record)
 
 
 def _mark_trials(job: _Sweep) -> tuple[list[Trial], list[str]]:
@@ -377,9 +390,10 @@ def _run_on_ray(job: _Sweep, todo: list[Trial], echo: Callable[[str], None]) -> 
 
         echo(f"Sweep {job.algo} on {job.env}: {len(todo)} trials, {s.cpus_per_trial:g} CPU(s) "
              f"each, into {job.out}")
-        pending = {submit(t): (t, 0) for t in todo}
-        job.save()
-        _collect(ray, job, pending, submit, echo)
+        with sigterm_as_ctrl_c():
+            pending = {submit(t): (t, 0) for t in todo}
+            job.save()
+            _collect(ray, job, pending, submit, echo)
     except KeyboardInterrupt:
         for entry in job.statuses.values():
             if entry["status"] == "running":
@@ -420,6 +434,52 @@ def _describe(entry: dict[str, Any]) -> str:
     if entry["status"] == "complete":
         return f"complete, final return {entry['final_return']:.1f} ({entry['wall_s']:.0f} s)"
     return f"{entry['status']}: {entry['error']}"
+
+
+def lock_folder(out: Path, what: str) -> Any:
+    """Hold ``out/.lock`` for the whole of a tune or sweep (``what``): a second driver on the same
+    folder is refused in one sentence naming the holder's pid. It is the run folder's lock
+    (:class:`~helmsman.training.runs.RunLock`: ``flock``, released by the OS when its holder
+    dies, kill -9 included); only the sentence names the folder's kind and ``--out``."""
+    from helmsman.training.runs import RunDir, RunLock
+
+    if out.exists() and not out.is_dir():
+        raise HelmsmanError(f"{str(out)!r} is a file, not a {what} folder; choose another --out.")
+    try:
+        return RunLock(RunDir(out)).acquire()
+    except HelmsmanError:
+        try:
+            holder = (out / ".lock").read_text().strip() or "unknown"
+        except OSError:
+            holder = "unknown"
+        raise HelmsmanError(
+            f"{what} folder {str(out)!r} is in use by another helmsman process (pid {holder}); "
+            "wait for it to finish (or stop it), or choose another --out."
+        ) from None
+
+
+@contextmanager
+def sigterm_as_ctrl_c() -> Iterator[None]:
+    """Within the block, SIGTERM does what Ctrl-C does: it calls the SIGINT handler of the moment
+    (Ray Tune's, which ends the experiment and saves its state, or Python's, which raises
+    KeyboardInterrupt). Installed after Ray starts, it replaces the handler Ray's core installs,
+    whose abort leaves the sweep's or tune's record saying "running"."""
+    if threading.current_thread() is not threading.main_thread():
+        yield  # signal handlers can only be set from the main thread
+        return
+
+    def forward(signum: int, frame: Any) -> None:
+        handler = signal.getsignal(signal.SIGINT)
+        if callable(handler):
+            handler(signal.SIGINT, frame)
+        else:
+            raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, forward)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def start_ray(address: str | None, num_cpus: int | None, cpus: float,
@@ -505,5 +565,5 @@ def _jsonable(value: Any) -> Any:
     return json.loads(json.dumps(value, default=str))
 
 
-__all__ = ["Space", "SweepResult", "SweepSettings", "check_env", "plan", "run_trial", "start_ray",
-           "sweep"]
+__all__ = ["Space", "SweepResult", "SweepSettings", "check_env", "lock_folder", "plan",
+           "run_trial", "sigterm_as_ctrl_c", "start_ray", "sweep"]

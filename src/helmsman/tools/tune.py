@@ -38,7 +38,15 @@ from typing import Any, Literal
 from helmsman.errors import HelmsmanError
 from helmsman.tools.parsing import coerce, parse_assignment, parse_value, split_values
 from helmsman.tools.report import format_value, markdown_table
-from helmsman.tools.sweep import RESERVED, Space, check_env, run_trial, start_ray
+from helmsman.tools.sweep import (
+    RESERVED,
+    Space,
+    check_env,
+    lock_folder,
+    run_trial,
+    sigterm_as_ctrl_c,
+    start_ray,
+)
 from helmsman.training.config import _describe as describe_type
 from helmsman.training.threads import free_cores
 
@@ -313,9 +321,11 @@ def _trial(params: dict[str, Any], job: dict[str, Any]) -> None:
     run_dir = Path(job["out"]) / tune.get_context().get_trial_name()
     metric = job["metric"]
     overrides = {**job["base"], **tune_space(job["algo"]).expand(params)}
+    if _replay(load_state(Path(job["out"]))["trials"].get(run_dir.name, {}), metric, report):
+        return
     reporter = TuneReport(metric, report)
     outcome = run_trial(job["algo"], job["env"], job["preset"], overrides, str(run_dir), threads=1,
-                        trust_snapshots=False, callbacks=[reporter])
+                        trust_snapshots=job["trust_snapshots"], callbacks=[reporter])
     if outcome["status"] == "failed":  # the recorder keeps this sentence in tune.json
         raise HelmsmanError(outcome["error"])
     if not reporter.reports:
@@ -329,6 +339,27 @@ def _trial(params: dict[str, Any], job: dict[str, Any]) -> None:
             )
         step, value = logged[metric][-1]
         report({metric: value, "env_step": step})
+
+
+def _replay(
+    recorded: dict[str, Any], metric: str, report: Callable[[dict[str, Any]], None]
+) -> bool:
+    """Report again what ``tune.json`` recorded of this trial; True when the trial has ended.
+
+    Ray Tune saves its state every ten seconds or more, ``tune.json`` at every event: after a
+    kill -9 the state a resumed tune starts from may hold as unfinished (or not know) a trial
+    that had reported, stopped or completed since. Such a trial reports its recorded values
+    again, in their order, so that ASHA's rungs and TPE hold what they held when it ran; one that
+    ended trains no further (a failed one raises its sentence again), so a resumed tune never
+    revives a trial that ASHA had stopped (issue 42). The recorder ignores the repeated reports."""
+    if recorded.get("status") == "failed":
+        raise HelmsmanError(recorded.get("error") or f"no {metric} was reported")
+    for step, value, _ in recorded.get("reports", []):
+        try:
+            report({metric: value, "env_step": step})
+        except SystemExit:  # the scheduler's STOP, as when the trial first reported this value
+            return True
+    return recorded.get("status") in ENDED
 
 
 def _trial_name(trial: Any) -> str:
@@ -350,11 +381,15 @@ class Recorder(_TuneCallback):
 
     def _update(
         self, trial: Any, change: Callable[[dict[str, Any], dict[str, Any]], None]
-    ) -> dict[str, Any]:
+    ) -> dict[str, Any] | None:
+        """Apply ``change`` to the trial's entry and save; an entry already ended stays as it is
+        (a resumed tune replays such a trial, see :func:`_replay`) and gives None."""
         state = load_state(Path(self.out))
         name = _trial_name(trial)
         params = _decode(self.algo, trial.config, self.space)
         entry = state["trials"].setdefault(name, new_entry(name, params))
+        if entry["status"] in ENDED:
+            return None
         change(state, entry)
         save_state(Path(self.out), state)
         return entry
@@ -370,6 +405,8 @@ class Recorder(_TuneCallback):
                 return
             state["reports"] = state.get("reports", 0) + 1
             step, value = int(result["env_step"]), float(result[self.metric])
+            if e["step"] is not None and step <= e["step"]:
+                return  # a report replayed by a resumed trial (see _replay), recorded already
             e["reports"].append([step, value, state["reports"]])
             higher = self.mode == "max"
             better = e["best"] is None or (value > e["best"] if higher else value < e["best"])
@@ -387,7 +424,8 @@ class Recorder(_TuneCallback):
                 e["status"] = "complete" if e["step"] >= self.steps else "stopped"
 
         entry = self._update(trial, change)
-        self._announce(entry)
+        if entry is not None:
+            self._announce(entry)
 
     def on_trial_error(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
         """A trial raised (a helmsman error: its one sentence) or its worker died."""
@@ -397,7 +435,8 @@ class Recorder(_TuneCallback):
         message = lines[-1].strip() if lines else "the trial's worker died"
         message = re.sub(r"^helmsman\.errors\.HelmsmanError: ", "", message)
         entry = self._update(trial, lambda state, e: e.update(status="failed", error=message))
-        self._announce(entry)
+        if entry is not None:
+            self._announce(entry)
 
     def _announce(self, e: dict[str, Any]) -> None:
         entries = load_state(Path(self.out))["trials"].values()
@@ -532,6 +571,9 @@ class TuneSettings:
     """GPUs Ray reserves per trial (0: trials run on the CPU)."""
     force: bool = False
     """Replace a tune with other settings in ``out`` (deletes what that tune wrote there)."""
+    trust_snapshots: bool = False
+    """Trust the pickles in ``out``: resume an interrupted tune from Ray Tune's own state
+    (``out/ray``) and its trials mid-episode from the env snapshots in their ``last.pt``."""
 
 
 def plan_tune(algo: str, env: str, settings: TuneSettings | None = None, **fields: Any) -> TunePlan:
@@ -626,6 +668,17 @@ def tune(algo: str, env: str, settings: TuneSettings | None = None, *,
         raise HelmsmanError(f"concurrent must be at least 1, got {s.concurrent}.")
     plan = plan_tune(algo, env, s)
     out = Path(s.out or f"tunes/{env.replace('/', '-').replace(':', '-')}-{algo}").resolve()
+    if out.exists() and not out.is_dir():
+        raise HelmsmanError(f"{str(out)!r} exists and holds no tune; choose another --out.")
+    lock = lock_folder(out, "tune")
+    try:
+        return _tune(plan, out, s, echo)
+    finally:
+        lock.release()
+
+
+def _tune(plan: TunePlan, out: Path, s: TuneSettings, echo: Callable[[str], None]) -> TuneResult:
+    """The tune of a checked plan, its folder locked: start, resume or show it."""
     state, how = prepare(out, plan.settings, s.force)
     for note in plan.notes:
         echo(f"note: {note}")
@@ -633,10 +686,16 @@ def tune(algo: str, env: str, settings: TuneSettings | None = None, *,
         echo(f"{out} holds this tune, finished; nothing to run again.")
         return _finish(out, plan.spec, state, ran=False, echo=echo)
     if how == "restore":
+        if not s.trust_snapshots:
+            raise HelmsmanError(
+                f"the interrupted tune in {str(out)!r} resumes from Ray Tune's state in "
+                f"{out / RAY_DIR}, pickles that can run code when loaded; pass --trust-snapshots "
+                "if you trust that folder, or --force to start the tune afresh."
+            )
         ended = sum(t["status"] in ENDED for t in state["trials"].values())
         echo(f"Resuming the tune in {out}: {ended} of {s.trials} trials ended.")
     concurrent = s.concurrent or (None if s.address else free_cores())
-    _fit(plan, out, how == "restore", concurrent, s.address, s.gpus_per_trial, echo)
+    _fit(plan, out, how == "restore", concurrent, s, echo)
     state = load_state(out)
     for entry in state["trials"].values():
         if entry["status"] in ("running", "pending"):
@@ -647,10 +706,11 @@ def tune(algo: str, env: str, settings: TuneSettings | None = None, *,
     return _finish(out, plan.spec, state, ran=True, echo=echo, notes=plan.notes)
 
 
-def _fit(plan: TunePlan, out: Path, restore: bool, concurrent: int | None, address: str | None,
-         gpus_per_trial: float, echo: Callable[[str], None]) -> None:
+def _fit(plan: TunePlan, out: Path, restore: bool, concurrent: int | None, s: TuneSettings,
+         echo: Callable[[str], None]) -> None:
     """Run (or restore and go on with) the Ray Tune experiment in ``out/ray``, on a local Ray of
-    ``concurrent`` CPUs unless ``address`` names a cluster."""
+    ``concurrent`` CPUs unless ``s.address`` names a cluster. SIGTERM stops it as Ctrl-C does."""
+    gpus_per_trial = s.gpus_per_trial
     job = {
         "algo": plan.algo,
         "env": plan.env,
@@ -658,6 +718,7 @@ def _fit(plan: TunePlan, out: Path, restore: bool, concurrent: int | None, addre
         "base": plan.base,
         "metric": plan.settings["metric"],
         "out": str(out),
+        "trust_snapshots": s.trust_snapshots,
     }
     # no progress tables: the recorder prints a line per trial
     os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")
@@ -665,7 +726,7 @@ def _fit(plan: TunePlan, out: Path, restore: bool, concurrent: int | None, addre
     os.environ.setdefault("TUNE_DISABLE_AUTO_CALLBACK_LOGGERS", "1")
     # trials keep the driver's working directory
     os.environ.setdefault("RAY_CHDIR_TO_TRIAL_DIR", "0")
-    ray, started = start_ray(address, concurrent, 1.0, gpus_per_trial)
+    ray, started = start_ray(s.address, concurrent, 1.0, gpus_per_trial)
     try:
         import optuna
         from ray import tune as ray_tune
@@ -678,7 +739,8 @@ def _fit(plan: TunePlan, out: Path, restore: bool, concurrent: int | None, addre
             tuner = ray_tune.Tuner.restore(str(out / RAY_DIR), trainable, resume_unfinished=True)
         else:
             tuner = _new_tuner(plan, out, trainable, concurrent, echo)
-        _quiet_fit(tuner)
+        with sigterm_as_ctrl_c():
+            _quiet_fit(tuner)
     finally:
         if started:
             ray.shutdown()
@@ -803,7 +865,8 @@ def prepare(out: Path, settings: dict[str, Any], force: bool) -> tuple[dict[str,
                 "it afresh."
             )
         return state, "restore"
-    if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not force)):
+    held = [p for p in out.iterdir() if p.name != ".lock"] if out.is_dir() else []
+    if out.exists() and (not out.is_dir() or (held and not force)):
         raise HelmsmanError(f"{str(out)!r} exists and holds no tune; choose another --out.")
     out.mkdir(parents=True, exist_ok=True)
     state = {**settings, "finished": False, "best": None, "trials": {}}
