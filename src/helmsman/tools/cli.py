@@ -513,8 +513,8 @@ class TuneArgs:
     preset: str = "auto"
     """Hyperparameter preset of every trial, as in 'helmsman train' ('none': plain defaults)."""
     out: str | None = None
-    """Tune folder (default: tunes/ENV-ALGO); the same command again resumes an interrupted
-    tune and reruns nothing of a finished one."""
+    """Tune folder (default: tunes/ENV-ALGO); the same command again reruns nothing of a finished
+    tune and, with --trust-snapshots, resumes an interrupted one."""
     force: bool = False
     """Replace a tune with other settings in --out (deletes its trial folders, tune.json,
     best.toml, ray/)."""
@@ -560,8 +560,8 @@ def _tune(argv: list[str]) -> int:
     )
     result = tune(args.algo, args.env, settings)
     if not result.finished:
-        print(f"Interrupted; run the same command again to resume the tune in {result.out}.",
-              file=sys.stderr)
+        print(f"Interrupted; run the same command again with --trust-snapshots to resume the tune "
+              f"in {result.out}.", file=sys.stderr)
         return 130
     if result.best is None:
         print(f"error: no trial completed; their errors are in {result.out}/tune.json.",

@@ -12,9 +12,12 @@ step its ``last.pt`` holds: ``helmsman train --resume DIR/trial-0003`` continues
 ``DIR/tune.json`` holds every trial's settings, reports and status, ``DIR/best.toml`` the best
 complete trial's algorithm settings and env (``helmsman train ALGO --config DIR/best.toml``),
 ``DIR/ray`` Ray Tune's own state. The same command again redoes nothing: a finished tune prints
-its table again, an interrupted one resumes (Ray Tune's restore: finished trials are kept,
-unfinished ones continue from their ``last.pt``); other settings in the same folder are refused
-unless ``--force``, which deletes what the earlier tune wrote there.
+its table again, an interrupted one resumes with ``--trust-snapshots`` (Ray Tune's restore, which
+unpickles ``DIR/ray``: finished trials are kept, unfinished ones continue from their ``last.pt``,
+and a trial that ``tune.json`` records as ended trains no further); other settings in the same
+folder are refused unless ``--force``, which deletes what the earlier tune wrote there. One
+driver at a time holds a tune folder (its ``.lock``, as a run folder's); SIGTERM stops a tune as
+Ctrl-C does.
 """
 
 from __future__ import annotations
