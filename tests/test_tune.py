@@ -629,12 +629,13 @@ def test_an_interrupted_tune_is_not_restored_from_ray_state_unless_trusted(
 # -- item 5: SIGTERM does what Ctrl-C does --------------------------------------------------------
 def test_sigterm_calls_the_sigint_handler_of_the_moment():
     before = signal.getsignal(signal.SIGTERM)
-    with pytest.raises(KeyboardInterrupt), sigterm_as_ctrl_c():
-        os.kill(os.getpid(), signal.SIGTERM)
-        time.sleep(5)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)  # Python's own
     seen = []
-    previous = signal.signal(signal.SIGINT, lambda s, f: seen.append(s))
     try:
+        with pytest.raises(KeyboardInterrupt), sigterm_as_ctrl_c():
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(5)
+        signal.signal(signal.SIGINT, lambda s, f: seen.append(s))  # Ray Tune's, say
         with sigterm_as_ctrl_c():
             os.kill(os.getpid(), signal.SIGTERM)
             time.sleep(0.1)
@@ -669,11 +670,12 @@ def test_sigterm_stops_the_driver_saves_honest_statuses_and_says_rerun(command, 
 
 
 # -- item 3: a tune killed with -9 and run again ends as the uninterrupted one ------------------
-@pytest.mark.slow  # three tunes of three trials on a local Ray Tune: 40-90 s on two shared cores
+@pytest.mark.slow  # three tunes of three trials on a local Ray Tune: 1-3 min on two shared cores
 def test_a_tune_killed_mid_way_and_rerun_ends_as_the_uninterrupted_one(tmp_path):
     pytest.importorskip("ray.tune")
     pytest.importorskip("optuna")
-    args = [*DRIVER_TUNE, "--trials", "3", "--concurrent", "1"]
+    # one trial at a time: the order of the reports, and so every ASHA decision, is the same
+    args = [*DRIVER_TUNE, "--trials", "3", "--concurrent", "1", "--steps", "200"]
     whole, cut = tmp_path / "whole", tmp_path / "cut"
     assert main([*args, "--out", str(whole)]) in (0, 1)
     expected = json.loads((whole / "tune.json").read_text())["trials"]
