@@ -406,10 +406,10 @@ class Recorder(_TuneCallback):
         def change(state: dict[str, Any], e: dict[str, Any]) -> None:
             if self.metric not in result or "env_step" not in result:
                 return
-            state["reports"] = state.get("reports", 0) + 1
             step, value = int(result["env_step"]), float(result[self.metric])
             if e["step"] is not None and step <= e["step"]:
                 return  # a report replayed by a resumed trial (see _replay), recorded already
+            state["reports"] = state.get("reports", 0) + 1
             e["reports"].append([step, value, state["reports"]])
             higher = self.mode == "max"
             better = e["best"] is None or (value > e["best"] if higher else value < e["best"])
