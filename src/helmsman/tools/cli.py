@@ -550,8 +550,8 @@ class TuneArgs:
     preset: str = "auto"
     """Hyperparameter preset of every trial, as in 'helmsman train' ('none': plain defaults)."""
     out: str | None = None
-    """Tune folder (default: tunes/ENV-ALGO); the same command again resumes an interrupted
-    tune and reruns nothing of a finished one."""
+    """Tune folder (default: tunes/ENV-ALGO); the same command again reruns nothing of a finished
+    tune and, with --trust-snapshots, resumes an interrupted one."""
     force: bool = False
     """Replace a tune with other settings in --out (deletes its trial folders, tune.json,
     best.toml, ray/)."""
@@ -559,6 +559,10 @@ class TuneArgs:
     """Join this Ray cluster (e.g. auto or ray://head:10001) instead of starting a local Ray."""
     gpus_per_trial: float = 0.0
     """GPUs Ray reserves per trial (0: trials run on the CPU)."""
+    trust_snapshots: bool = False
+    """Trust the pickles in --out: resume an interrupted tune from Ray Tune's own state (OUT/ray)
+    and its trials mid-episode from the env snapshots in their last.pt; without it an interrupted
+    tune is not resumed and no pickle is loaded."""
 
 
 def _tune(argv: list[str]) -> int:
@@ -589,12 +593,12 @@ def _tune(argv: list[str]) -> int:
         concurrent=args.concurrent, grace_period=args.grace_period,
         reduction_factor=args.reduction_factor,
         preset=None if args.preset == "none" else args.preset, out=args.out, address=args.address,
-        gpus_per_trial=args.gpus_per_trial, force=args.force,
+        gpus_per_trial=args.gpus_per_trial, force=args.force, trust_snapshots=args.trust_snapshots,
     )
     result = tune(args.algo, args.env, settings)
     if not result.finished:
-        print(f"Interrupted; run the same command again to resume the tune in {result.out}.",
-              file=sys.stderr)
+        print(f"Interrupted; run the same command again with --trust-snapshots to resume the tune "
+              f"in {result.out}.", file=sys.stderr)
         return 130
     if result.best is None:
         print(f"error: no trial completed; their errors are in {result.out}/tune.json.",
