@@ -405,7 +405,8 @@ def test_a_path_that_cannot_be_written_is_named(runs, tmp_path, monkeypatch, cap
     assert blocker.read_text() == "not a folder"
 
     def unwritable(module, example, path):
-        raise RuntimeError("the exporter could not save") from PermissionError(13, "Permission denied")
+        denied = PermissionError(13, "Permission denied")
+        raise RuntimeError("the exporter could not save") from denied
 
     monkeypatch.setattr(export_module, "export_torchscript", unwritable)
     target = tmp_path / "ro" / "policy.pt"
