@@ -21,6 +21,7 @@ loss on the delayed actor steps.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from functools import partial
 from typing import Any, ClassVar, NamedTuple
@@ -231,12 +232,7 @@ SPEC = AlgorithmSpec(
     make_policy=make_actor,
     presets=PRESETS,
 )
-DDPG = AlgorithmSpec(
-    name="ddpg",
-    summary="DDPG (Lillicrap et al. 2015, arXiv 1509.02971): TD3 with its three changes off",
-    config=DDPGConfig,
-    loop="off-policy",
-    build=build,
-    make_policy=make_actor,
-    presets=PRESETS,
-)
+# DDPG is TD3's spec with DDPG's config: the same build, policy and presets
+DDPG = dataclasses.replace(
+    SPEC, name="ddpg", config=DDPGConfig,
+    summary="DDPG (Lillicrap et al. 2015, arXiv 1509.02971): TD3 with its three changes off")
