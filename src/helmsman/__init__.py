@@ -24,6 +24,7 @@ if TYPE_CHECKING:
         SquashedGaussian,
     )
     from helmsman.training.lifecycle import Callback
+    from helmsman.training.stopping import StopOnNoImprovement, StopOnReturn, StopOnSuccess
 
 __version__ = "0.1.0"
 
@@ -33,6 +34,8 @@ _LAZY = {
     "DiagGaussian": "helmsman.core.distributions",
     "SquashedGaussian": "helmsman.core.distributions",
     "Callback": "helmsman.training.lifecycle",
+    "StopOnReturn": "helmsman.training.stopping", "StopOnSuccess": "helmsman.training.stopping",
+    "StopOnNoImprovement": "helmsman.training.stopping",
 }
 
 
@@ -56,6 +59,9 @@ __all__ = [
     "HelmsmanError",
     "Run",
     "SquashedGaussian",
+    "StopOnNoImprovement",
+    "StopOnReturn",
+    "StopOnSuccess",
     "__version__",
     "distributions",
     "load",

@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -15,6 +15,7 @@ from helmsman.errors import HelmsmanError
 from helmsman.training.checkpoints import load_checkpoint
 from helmsman.training.envs import EnvRef, Trust, check_box_env, factory_path, require_trusted
 from helmsman.training.evaluation import evaluate_policy
+from helmsman.training.history import history_step, resolve_checkpoint
 from helmsman.training.metrics import read_metrics
 from helmsman.training.registry import AlgorithmSpec
 from helmsman.training.runs import RunDir, read_config
@@ -36,6 +37,9 @@ class Run:
     """How to rebuild that env (its id, kwargs, factory or spec)."""
     stopped_by: str | None = None
     """The callback hook that stopped training early, if one did."""
+    stop_reason: str | None = None
+    """Why it stopped early: a stop rule's sentence (``eval/return -140 reached
+    --stop-return -150``), else which hook returned True."""
     trust_env_code: Trust = False
     """Whether the env code its config names may run (:data:`helmsman.training.envs.Trust`):
     ``True`` for a run trained in this process (its env was given by the caller)."""
@@ -139,7 +143,7 @@ def train(algo: str | AlgorithmSpec, env: str | gym.Env | Callable[[], gym.Env] 
                         origin=origin)
     return Run(Path(result.run_dir), spec.name, cfg.env, result.policy, result.step,
                result.interrupted, env=EnvRef.of(cfg), stopped_by=result.stopped_by,
-               trust_env_code=True)
+               stop_reason=result.stop_reason, trust_env_code=True)
 
 
 def env_settings(env: gym.Env | Callable[[], gym.Env]) -> tuple[str, dict[str, str]]:
@@ -172,24 +176,27 @@ def env_settings(env: gym.Env | Callable[[], gym.Env]) -> tuple[str, dict[str, s
                         f"one, not {type(env).__name__}.")
 
 
-def load(path: str | Path, checkpoint: Literal["best", "last"] = "best", *,
-         trust_env_code: Trust = False) -> Run:
+def load(path: str | Path, checkpoint: str = "best", *, trust_env_code: Trust = False) -> Run:
     """Load a run folder (its best checkpoint by default, else the last) or a checkpoint file.
+
+    ``checkpoint`` names one of a run folder's: ``"best"`` (``last`` when it has no
+    ``best.pt``), ``"last"`` or ``"step-K"`` of its history (``--keep-checkpoints``); a name the
+    folder does not hold is refused in one sentence listing those it does.
 
     No env is built and nothing the run names is imported: the checkpoint carries the policy's
     sizes and spaces. ``trust_env_code=True`` lets :meth:`Run.evaluate` import and call the env
     code its config names (a factory, a ``module:``, an env spec's entry point); a string trusts
     only that env id (the ``--env`` given again)."""
     path = Path(path)
-    if checkpoint not in ("best", "last"):
-        raise HelmsmanError(f"unknown checkpoint {checkpoint!r}; choose 'best' or 'last'.")
+    if checkpoint not in ("best", "last") and not path.is_dir():
+        history_step(checkpoint)  # a name that can be no checkpoint: refused before the path
     if not path.exists():
         raise HelmsmanError(f"{str(path)!r} does not exist; pass a run folder (the --run-dir of "
                             "a training run) or a checkpoint file.")
     if path.is_dir():
         run = RunDir(path)
         algo, values = read_config(path)  # a clear error when this is no run folder
-        file = run.best if checkpoint == "best" and run.best.exists() else run.last
+        file = resolve_checkpoint(run, checkpoint)
         ckpt = load_checkpoint(file, algo=algo, env_id=values.get("env"))
     else:
         file = path

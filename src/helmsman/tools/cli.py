@@ -277,6 +277,18 @@ def _resume(argv: list[str]) -> int:
         module, an env spec's entry point): a run folder from elsewhere can name any code."""
         env: str | None = None
         """The run's module:EnvId given again, which trusts that module (and only it)."""
+        keep_checkpoints: Annotated[int | None, tyro.conf.arg(metavar="INT",
+                                                              help_behavior_hint=OWN)] = None
+        """Keep the policy of the newest N steps of a history (0: none)."""
+        stop_return: Annotated[str | None, tyro.conf.arg(metavar="R",
+                                                         help_behavior_hint=OWN)] = None
+        """Stop at the first evaluation whose mean return reaches R ('none': no such rule)."""
+        stop_success: Annotated[str | None, tyro.conf.arg(metavar="S",
+                                                          help_behavior_hint=OWN)] = None
+        """Stop at the first evaluation whose success rate reaches S ('none': no such rule)."""
+        stop_no_improvement: Annotated[int | None, tyro.conf.arg(metavar="STEPS",
+                                                                 help_behavior_hint=OWN)] = None
+        """Stop when the best evaluation is STEPS env steps old (0: no such rule)."""
 
     args = tyro.cli(ResumeArgs, args=argv, prog="helmsman train")
     algo, _ = read_config(args.resume)
@@ -288,9 +300,31 @@ def _resume(argv: list[str]) -> int:
         overrides["steps"] = args.steps
     if args.track is not None:
         overrides["track"] = args.track
+    overrides.update(_run_control(args))
     cfg = spec.config_from_run(args.resume, **overrides)
     require_trusted(EnvRef.of(cfg), str(RunDir(args.resume).config), _trust(args))
     return _run_training(spec, cfg, resume=True, env_snapshot=args.env_snapshot)
+
+
+def _run_control(args: Any) -> dict[str, Any]:
+    """The history and stop-rule settings a resume gives (``none`` drops a threshold rule)."""
+    found: dict[str, Any] = {}
+    for name in ("keep_checkpoints", "stop_no_improvement"):
+        if getattr(args, name) is not None:
+            found[name] = getattr(args, name)
+    for name in ("stop_return", "stop_success"):
+        text = getattr(args, name)
+        if text is None:
+            continue
+        if text.strip().lower() == "none":
+            found[name] = None
+            continue
+        try:
+            found[name] = float(text)
+        except ValueError:
+            flag = "--" + name.replace("_", "-")
+            raise HelmsmanError(f"{flag} takes a number or 'none', not {text!r}.") from None
+    return found
 
 
 def _trust(args: Any) -> bool | str:
@@ -302,6 +336,13 @@ def _trust(args: Any) -> bool | str:
 def _run_training(spec: AlgorithmSpec, cfg: Any, resume: bool, env_snapshot: bool = True,
                   origin: dict[str, Any] | None = None) -> int:
     result = spec.train(cfg, resume=resume, env_snapshot=env_snapshot, origin=origin)
+    if result.stop_reason is not None:  # a stop rule: the run did what it was asked
+        print(
+            f"Stopped at step {result.step:,} of {cfg.steps:,}: {result.stop_reason}; checkpoint "
+            f"written to {result.run_dir}/checkpoints/last.pt.\n"
+            f"Resume with: helmsman train --resume {result.run_dir}"
+        )
+        return 0
     if result.interrupted:
         print(
             f"Stopped at step {result.step:,} of {cfg.steps:,}; checkpoint written to "
@@ -328,8 +369,9 @@ class EvaluateArgs:
     """Episodes to run."""
     seed: int = 0
     """Episode i starts from env.reset(seed=seed + i)."""
-    checkpoint: Literal["best", "last"] = "best"
-    """Which checkpoint of a run folder (best falls back to last when absent)."""
+    checkpoint: str = "best"
+    """Which checkpoint of a run folder: best (falls back to last when absent), last, or step-K
+    of its history (--keep-checkpoints)."""
     stochastic: bool = False
     """Sample actions instead of taking the deterministic mode."""
     json: bool = False
@@ -390,8 +432,9 @@ class ExportArgs:
     out: str | None = None
     """Output file (default: RUN_DIR/export/policy.onnx or .pt); the contract NAME.json goes
     beside it."""
-    checkpoint: Literal["best", "last"] = "best"
-    """Which checkpoint of a run folder (best falls back to last when absent)."""
+    checkpoint: str = "best"
+    """Which checkpoint of a run folder: best (falls back to last when absent), last, or step-K
+    of its history (--keep-checkpoints)."""
     action_filter: str | None = None
     """Put this deployment filter in the graph (lowpass:ALPHA, ratelimit:MAX_DELTA; inputs obs,
     prev_action, episode_start) or 'none' for the bare policy (default: the run's own)."""
@@ -423,8 +466,9 @@ class EnjoyArgs:
     set)."""
     seed: int = 0
     """Episode i starts from env.reset(seed=seed + i)."""
-    checkpoint: Literal["best", "last"] = "best"
-    """Which checkpoint of a run folder (best falls back to last when absent)."""
+    checkpoint: str = "best"
+    """Which checkpoint of a run folder: best (falls back to last when absent), last, or step-K
+    of its history (--keep-checkpoints)."""
     fps: float | None = None
     """Frames per second of the video (default: the env's render_fps, real time for MuJoCo)."""
     action_filter: str | None = None

@@ -13,7 +13,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -79,7 +79,7 @@ def _imageio() -> Any:
 
 
 def enjoy(run_dir: str | Path, episodes: int = 1, video: str | Path | None = None, seed: int = 0,
-          checkpoint: Literal["best", "last"] = "best", fps: float | None = None,
+          checkpoint: str = "best", fps: float | None = None,
           action_filter: str | None = None, trust_env_code: Trust = False) -> EnjoyResult:
     """Run ``episodes`` deterministic episodes (episode ``i`` from ``reset(seed=seed + i)``).
 

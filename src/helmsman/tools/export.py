@@ -353,7 +353,7 @@ def _filter_contract(spec: str) -> dict[str, Any]:
 
 
 def export_policy(run_dir: str | Path, fmt: Format = "onnx", out: str | Path | None = None,
-                  checkpoint: Literal["best", "last"] = "best", batch: int = 256, seed: int = 0,
+                  checkpoint: str = "best", batch: int = 256, seed: int = 0,
                   action_filter: str | None = None) -> ExportResult:
     """Export the deterministic policy of a run folder (or checkpoint file), then check the file.
 

@@ -258,6 +258,8 @@ class Collector:
         done = Transitions(self.obs, reward, terminated, truncated, true_next, ended)
         self.obs = next_obs
         self._count(done)
+        if self.session.step_hooks:  # the callbacks' on_step, when one has it
+            self.session.step_end(done)
         return done
 
     def snapshot(self, keep_envs: bool = True) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -296,3 +298,12 @@ class Collector:
             self.ep_return[i], self.ep_length[i] = 0.0, 0
             if self.noise is not None:
                 self.noise.reset(int(i))
+
+
+def step_stats(done: Transitions) -> dict[str, float]:
+    """The ``on_rollout_end`` stats of one step of the envs (an off-policy loop's collection)."""
+    return {
+        "rollout/transitions": float(len(done.reward)),
+        "rollout/episodes": float(len(done.ended)),
+        "rollout/reward_mean": float(np.mean(done.reward)),
+    }

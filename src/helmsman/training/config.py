@@ -8,6 +8,7 @@ class's :meth:`RunSettings.checks`. So a config that exists is a valid one.
 from __future__ import annotations
 
 import json
+import math
 import types
 import typing
 from collections.abc import Mapping
@@ -79,6 +80,19 @@ class RunSettings(RunFields):
     """Env steps between rows of averaged training metrics."""
     checkpoint_every: int = 50_000
     """Env steps between checkpoints (one is always written at the end and on Ctrl-C)."""
+    keep_checkpoints: int = 0
+    """Keep the policy of the newest N steps of a history as checkpoints/step-NNNNNNNNN.pt, for
+    evaluate/export/enjoy --checkpoint step-K (0: no history; last.pt alone can resume)."""
+    history_every: int = 0
+    """Env steps between the history's checkpoints (0: every checkpoint_every steps)."""
+    stop_return: float | None = None
+    """Stop the run (resumably) at the first evaluation whose mean return reaches this."""
+    stop_success: float | None = None
+    """Stop the run (resumably) at the first evaluation whose success rate reaches this, in (0, 1]
+    (envs that report info['is_success'])."""
+    stop_no_improvement: int = 0
+    """Stop the run (resumably) at an evaluation when the best evaluation return is this many env
+    steps old (0: never)."""
     progress: bool = True
     """Show a live progress bar."""
     tensorboard: bool = True
@@ -99,6 +113,7 @@ class RunSettings(RunFields):
             (self.num_envs >= 1, "num_envs must be at least 1"),
             (min(self.eval_every, self.log_every, self.checkpoint_every, self.eval_episodes) >= 1,
              "eval_every, eval_episodes, log_every and checkpoint_every must be at least 1"),
+            *run_control_checks(self),
             (_valid_track(self.track),
              f"track must be wandb, mlflow or both as wandb,mlflow, not {self.track!r}"),
         ]
@@ -126,6 +141,22 @@ class RunSettings(RunFields):
         for ok, message in self.checks():
             if not ok:
                 raise HelmsmanError(f"invalid {self.label} config: {message}.")
+
+
+def run_control_checks(cfg: RunSettings) -> list[tuple[bool, str]]:
+    """The checks of the checkpoint history and the stop rules."""
+    return [
+        (cfg.keep_checkpoints >= 0,
+         f"keep_checkpoints must be 0 (no history) or more, not {cfg.keep_checkpoints}; give "
+         "--keep-checkpoints N with N >= 0"),
+        (cfg.history_every >= 0, "history_every must be 0 (every checkpoint_every) or more"),
+        (cfg.stop_return is None or math.isfinite(cfg.stop_return),
+         "stop_return must be a finite number"),
+        (cfg.stop_success is None or 0.0 < cfg.stop_success <= 1.0,
+         "stop_success must be a success rate in (0, 1]"),
+        (cfg.stop_no_improvement >= 0,
+         "stop_no_improvement must be 0 (off) or a number of env steps"),
+    ]
 
 
 def _valid_track(text: str) -> bool:

@@ -41,6 +41,7 @@ from helmsman.errors import HelmsmanError
 from helmsman.training.checkpoints import load_checkpoint, save_checkpoint
 from helmsman.training.envs import EnvRef, check_box_env
 from helmsman.training.evaluation import evaluate_policy
+from helmsman.training.history import history, history_path, rotate
 from helmsman.training.metrics import Accumulator, MetricsLogger, eval_metrics, non_finite
 from helmsman.training.runs import (
     EVAL_SEED_OFFSET,
@@ -48,10 +49,13 @@ from helmsman.training.runs import (
     RunLock,
     default_run_dir,
     read_origin,
+    read_stop,
+    record_stop,
     refuse_overwrite,
     remove_orphans,
     write_config,
 )
+from helmsman.training.stopping import RunProgress, StopRule, rules_from_config
 from helmsman.training.threads import ThreadChoice, torch_threads
 from helmsman.training.trackers import Outcome, make_trackers
 
@@ -68,7 +72,24 @@ class Callback(Protocol):
       ``log_every`` steps, ``rollout/*`` per episode, ``eval/*`` per evaluation), the same names
       and values as ``metrics.csv``: the place for custom metrics, trackers and early stopping;
     - ``on_evaluation(step, result)``: each evaluation's full result (returns, smoothness);
-    - ``on_checkpoint(step, path)``: after ``last.pt`` was written.
+      the stop rules (:mod:`helmsman.training.stopping`) are callbacks of this hook;
+    - ``on_checkpoint(step, path)``: after ``last.pt`` was written;
+    - ``on_step(step, transitions)``: after every env step of the ``N`` envs (``step`` counts env
+      steps, ``N`` per call), with its :class:`~helmsman.training.collector.Transitions`:
+      ``reward``, ``terminated``, ``truncated`` (numpy ``[N]``), ``ended`` (indices of the envs
+      whose episode ended), ``obs`` and ``next_obs`` (the true next observations) as the loop holds
+      them (off-policy: raw numpy; on-policy: normalized tensors). The place for a curriculum or
+      a logger of per-step values;
+    - ``on_rollout_end(step, stats)``: after each collection, before the updates learn from it:
+      on-policy, each rollout of ``n_steps * N`` transitions (and the shorter last one);
+      off-policy, each env step of the ``N`` envs, as SB3 calls it with ``train_freq=1``. ``stats``
+      holds floats:
+      ``rollout/transitions``, ``rollout/episodes`` (episodes that ended in it) and
+      ``rollout/reward_mean`` (the rewards the learner sees: scaled under ``--norm-reward``), and
+      on-policy ``rollout/value_mean``, ``rollout/advantage_mean``, ``rollout/return_mean``.
+
+    ``on_step`` and ``on_rollout_end`` cost nothing when no callback has them: the session looks
+    for them once, as it begins.
     """
 
     def on_log(self, step: int, metrics: dict[str, float]) -> bool | None: ...
@@ -76,6 +97,10 @@ class Callback(Protocol):
     def on_evaluation(self, step: int, result: dict[str, Any]) -> bool | None: ...
 
     def on_checkpoint(self, step: int, path: Path) -> bool | None: ...
+
+    def on_step(self, step: int, transitions: Any) -> bool | None: ...
+
+    def on_rollout_end(self, step: int, stats: dict[str, float]) -> bool | None: ...
 
 
 @dataclass
@@ -89,6 +114,8 @@ class TrainResult:
     last_eval: dict[str, Any] | None = field(default=None)
     stopped_by: str | None = None
     """The callback hook that stopped the run early (``"EarlyStop.on_evaluation"``), if one did."""
+    stop_reason: str | None = None
+    """Why a callback stopped the run: a stop rule's sentence, else which hook returned True."""
 
 
 class Session:
@@ -105,7 +132,10 @@ class Session:
         self.run = RunDir(self.cfg.run_dir)
         self.end = cfg.steps if stop_at is None else min(cfg.steps, stop_at)
         self.step, self.episodes, self.best_return, self.recent_return = 0, 0, -math.inf, None
-        self.marks = {"log": 0, "eval": 0, "checkpoint": 0}  # the step each was last done at
+        self.marks = {"log": 0, "eval": 0, "checkpoint": 0, "history": 0}  # each one's last step
+        self.best_step = 0
+        """The step of the best evaluation (``best.pt``): where ``--stop-no-improvement`` counts
+        from."""
         self.acc = Accumulator()
         self.last_eval: dict[str, Any] | None = None
         self.interrupted = False
@@ -117,11 +147,15 @@ class Session:
         self._begun = False
         self._cleared = False
         """Whether a fresh session that failed before its first checkpoint removed its files."""
-        self.callbacks = list(callbacks)
+        self.callbacks = [*callbacks, *rules_from_config(self.cfg)]
+        self.step_hooks: list[tuple[Any, Callable[..., Any]]] = []
+        """The callbacks' ``on_step`` and ``on_rollout_end`` (found as the session begins)."""
+        self.rollout_hooks: list[tuple[Any, Callable[..., Any]]] = []
         self.origin = origin
         """Where the config came from (preset, config file), for ``config.json``."""
         self.stopped_by: str | None = None
         """The callback that stopped the run, if one did."""
+        self.stop_reason: str | None = None
 
     # -- setup ----------------------------------------------------------------------------------
     def __enter__(self) -> Session:
@@ -211,7 +245,8 @@ class Session:
         self.step, self.episodes = loop["step"], loop["episodes"]
         self.best_return, self.recent_return = loop["best_return"], loop["recent_return"]
         # Older off-policy checkpoints kept no marks: each was last done at or before this step.
-        self.marks = dict(loop.get("marks", {k: self.step for k in self.marks}))
+        self.marks = {k: self.step for k in self.marks} | dict(loop.get("marks", {}))
+        self.best_step = int(loop.get("best_step", self.step))  # older checkpoints kept none
         for note in self.cfg.extension_notes(
             int(ckpt["config"].get("steps", self.cfg.steps)), self.step
         ):
@@ -232,6 +267,7 @@ class Session:
     def begin(self) -> None:
         """Start the trackers, write the config (a resume may have extended the steps), open the
         logger and the progress bar, and take over Ctrl-C and SIGTERM."""
+        self._start_rules()  # a rule the env cannot serve is refused before any file is written
         for tracker in self._trackers:  # first: one that cannot start leaves no run files behind
             tracker.start(self.run, self.name, asdict(self.cfg), self.resuming)
             self._stack.push(lambda kind, *_, tracker=tracker: tracker.close(self._outcome(kind)))
@@ -240,6 +276,8 @@ class Session:
         self.run.create()
         if self.origin is None and self.resuming:  # a resume keeps what the run was started from
             self.origin = read_origin(self.run)
+        if self.resuming:
+            self._note_stop()
         write_config(self.run, self.name, self.cfg, self.origin)
         self._logger = MetricsLogger(
             self.run, self.step if self.resuming else None, self.cfg.tensorboard
@@ -252,6 +290,8 @@ class Session:
         self._signals = self._stack.enter_context(StopOnSignal())
         self._t_start, self._step_start = time.perf_counter(), self.step
         self._shown = self._t_start
+        self.step_hooks = self._hooks("on_step")  # looked for once: none, no per-step cost
+        self.rollout_hooks = self._hooks("on_rollout_end")
 
     # -- the loop's calls -----------------------------------------------------------------------
     def running(self) -> bool:
@@ -271,7 +311,10 @@ class Session:
         final = self.step >= self.cfg.steps
         log, evaluate = self._due("log") or final, self._due("eval") or final
         save = self._due("checkpoint") and self.step < self.end
-        if not (log or evaluate or save):
+        history = self._due("history")
+        if history and not self.cfg.keep_checkpoints:  # no files, but the cadence goes on
+            self.marks["history"], history = self.step, False
+        if not (log or evaluate or save or history):
             self.show()
             return
         self._check_parameters()
@@ -286,6 +329,8 @@ class Session:
         if evaluate:
             self.evaluate()
         self.show(now=True)
+        if history:  # before last.pt of the same step: see helmsman.training.history
+            self.save_history()
         if save:
             self.checkpoint(*snapshot())
 
@@ -309,7 +354,7 @@ class Session:
         self.policy.train()
         self._log(eval_metrics(result))
         if result["mean_return"] > self.best_return:
-            self.best_return = result["mean_return"]
+            self.best_return, self.best_step = result["mean_return"], self.step
             self._save(
                 self.run.best,
                 {**self.policy_payload(), "step": self.step, "eval_return": self.best_return},
@@ -335,6 +380,7 @@ class Session:
                     "episodes": self.episodes,
                     "best_return": self.best_return,
                     "recent_return": self.recent_return,
+                    "best_step": self.best_step,
                     "marks": dict(self.marks),
                     **loop,
                 },
@@ -353,13 +399,35 @@ class Session:
 
     def finish(self, snapshot: Snapshot) -> None:
         """The checkpoint at the end of the session (the run's end, ``stop_at`` or a stop
-        request)."""
+        request); a run a callback stopped says why in ``config.json`` (``"stopped"``)."""
         self.checkpoint(*snapshot())
+        if self.stopped_by is not None:
+            record_stop(self.run, {"step": self.step, "by": self.stopped_by,
+                                   "reason": self.stop_reason})
 
     def result(self) -> TrainResult:
         return TrainResult(self.run.path, self.policy.eval(), self.step,
                            self.interrupted or self.step < self.cfg.steps, self.last_eval,
-                           self.stopped_by)
+                           self.stopped_by, self.stop_reason)
+
+    def save_history(self) -> None:
+        """Write this step's policy to the checkpoint history and keep its
+        ``keep_checkpoints`` newest files (:mod:`helmsman.training.history`)."""
+        self.marks["history"] = self.step
+        self._save(history_path(self.run, self.step), {**self.policy_payload(), "step": self.step})
+        rotate(self.run, self.cfg.keep_checkpoints)
+
+    def step_end(self, transitions: Any) -> None:
+        """The callbacks' ``on_step`` (the loop calls it only when :attr:`step_hooks` is not
+        empty)."""
+        for callback, hook in self.step_hooks:
+            self._stop_if(callback, "on_step", hook(self.step, transitions))
+
+    def rollout_end(self, stats: dict[str, float]) -> None:
+        """The callbacks' ``on_rollout_end`` (the loop calls it only when :attr:`rollout_hooks`
+        is not empty)."""
+        for callback, hook in self.rollout_hooks:
+            self._stop_if(callback, "on_rollout_end", hook(self.step, stats))
 
     def policy_payload(self) -> dict[str, Any]:
         """What a checkpoint needs to rebuild the policy without an env: config, sizes, bounds,
@@ -394,8 +462,8 @@ class Session:
         import shutil
 
         shutil.rmtree(self.run.tb, ignore_errors=True)
-        for path in (self.run.config, self.run.metrics, self.run.best):  # trackers' runs stay
-            path.unlink(missing_ok=True)
+        for path in (self.run.config, self.run.metrics, self.run.best, *history(self.run).values()):
+            path.unlink(missing_ok=True)  # trackers' runs stay
         self._cleared = True
         return False
 
@@ -404,10 +472,40 @@ class Session:
         self._hook("on_log", self.step, {k: float(v) for k, v in metrics.items()})
 
     def _hook(self, name: str, *args: Any) -> None:
+        for callback, hook in self._hooks(name):
+            self._stop_if(callback, name, hook(*args))
+
+    def _hooks(self, name: str) -> list[tuple[Any, Callable[..., Any]]]:
+        """``(callback, its hook called name)`` of the callbacks that have one, in order."""
+        found = ((callback, getattr(callback, name, None)) for callback in self.callbacks)
+        return [(callback, hook) for callback, hook in found if hook is not None]
+
+    def _stop_if(self, callback: Any, name: str, answer: Any) -> None:
+        """A hook's answer: ``True`` stops the run (the first one to ask names the stop)."""
+        if answer is True and self.stopped_by is None:
+            self.stopped_by = f"{type(callback).__name__}.{name}"
+            reason = getattr(callback, "reason", None)
+            own = isinstance(reason, str)
+            self.stop_reason = reason if own else f"{self.stopped_by} returned True"
+
+    def _start_rules(self) -> None:
+        """Start the stop rules from the run's state (its step and best evaluation, restored on a
+        resume); each may refuse the env (:meth:`StopRule.start`)."""
+        progress = RunProgress(self.step, self.best_return, self.best_step, self.cfg.env,
+                               self.eval_env)
         for callback in self.callbacks:
-            hook = getattr(callback, name, None)
-            if hook is not None and hook(*args) is True and self.stopped_by is None:
-                self.stopped_by = f"{type(callback).__name__}.{name}"
+            if isinstance(callback, StopRule):
+                callback.start(progress)
+
+    def _note_stop(self) -> None:
+        """On a resume of a run a callback had stopped, say so: its rules are judged afresh."""
+        stopped = read_stop(self.run)
+        if stopped is None:
+            return
+        print(f"note: this run had stopped at step {stopped.get('step', 0):,} because "
+              f"{stopped.get('reason') or stopped.get('by')}; stop rules still on are judged "
+              "again from its next evaluation (give --stop-return none, --stop-success none or "
+              "--stop-no-improvement 0 to drop one).", file=sys.stderr)
 
     def _outcome(self, kind: type[BaseException] | None) -> Outcome:
         if kind is None:
@@ -439,6 +537,7 @@ class Session:
             "log": self.cfg.log_every,
             "eval": self.cfg.eval_every,
             "checkpoint": self.cfg.checkpoint_every,
+            "history": self.cfg.history_every or self.cfg.checkpoint_every,
         }[what]
         return self.step // every > self.marks[what] // every
 

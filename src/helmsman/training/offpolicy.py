@@ -32,7 +32,7 @@ from torch import nn
 from helmsman.core.buffers import Batch, HerReplayBuffer, HerSpec, ReplayBuffer
 from helmsman.core.normalize import ObsNormalizer
 from helmsman.errors import HelmsmanError
-from helmsman.training.collector import Collector, RawObservations
+from helmsman.training.collector import Collector, RawObservations, step_stats
 from helmsman.training.compile import compile_update
 from helmsman.training.config import RunSettings
 from helmsman.training.envs import dict_layout
@@ -281,6 +281,8 @@ def train(cfg: OffPolicyConfig, spec: Any, resume: bool = False, stop_at: int | 
             for i in range(N):
                 buffer.add(step.obs[i], action[i], step.reward[i], step.next_obs[i],
                            step.terminated[i], step.truncated[i])
+            if session.rollout_hooks:  # the callbacks' on_rollout_end, when one has it
+                session.rollout_end(step_stats(step))
 
             # UPDATE: utd_ratio per transition, counted over all envs
             for index in range(updates_due(session.step - N, cfg), updates_due(session.step, cfg)):

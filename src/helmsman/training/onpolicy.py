@@ -290,6 +290,8 @@ def train(
             # ADVANTAGE
             with torch.no_grad():
                 flat = rollout_batch(buffer.rows(), agent.value(envs.obs), algo.targets, cfg)
+            if session.rollout_hooks:  # the callbacks' on_rollout_end, when one has it
+                session.rollout_end(rollout_stats(buffer.rows(), flat))
 
             # UPDATE
             rollout_start = session.step - buffer.pos * N
@@ -400,6 +402,19 @@ def rollout_batch(
     return RolloutBatch(
         *flat, advantages.reshape(-1), returns.reshape(-1), rows["next_obs"].flatten(0, 1)
     )
+
+
+def rollout_stats(rows: dict[str, torch.Tensor], flat: RolloutBatch) -> dict[str, float]:
+    """The ``on_rollout_end`` stats of a rollout: its ``[T, N]`` rows and their flat batch."""
+    ended = torch.maximum(rows["terminated"], rows["truncated"])
+    return {
+        "rollout/transitions": float(flat.obs.shape[0]),
+        "rollout/episodes": float(ended.sum()),
+        "rollout/reward_mean": float(rows["reward"].mean()),
+        "rollout/value_mean": float(flat.value.mean()),
+        "rollout/advantage_mean": float(flat.advantage.mean()),
+        "rollout/return_mean": float(flat.returns.mean()),
+    }
 
 
 ValueLoss = Callable[[ActorCritic, RolloutBatch], tuple[torch.Tensor, dict[str, torch.Tensor]]]

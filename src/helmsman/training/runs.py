@@ -7,6 +7,8 @@ A run folder holds::
     tb/                  TensorBoard event files with the same metric names
     checkpoints/last.pt  everything needed to continue exactly (networks, optimizers, buffer, RNGs)
     checkpoints/best.pt  the policy at its best evaluation
+    checkpoints/step-000200000.pt  the policy at that step: the history of --keep-checkpoints N
+                         (see :mod:`helmsman.training.history`)
     trackers.json        the W&B and MLflow run ids of a run logged with --track
                          (see :mod:`helmsman.training.trackers`)
 """
@@ -56,6 +58,24 @@ def write_config(run: RunDir, algo: str, config: Any, origin: dict[str, Any] | N
     if origin:
         payload["origin"] = origin
     atomic_write(run.config, json.dumps(payload, indent=2))
+
+
+def record_stop(run: RunDir, stopped: dict[str, Any]) -> None:
+    """Add to ``config.json`` why a callback stopped the run (``"stopped"``: its step, the hook,
+    the reason); the next session of the run rewrites the file without it."""
+    payload = json.loads(run.config.read_text())
+    payload["stopped"] = stopped
+    atomic_write(run.config, json.dumps(payload, indent=2))
+
+
+def read_stop(run: RunDir) -> dict[str, Any] | None:
+    """The ``"stopped"`` record of a run's ``config.json``, if a callback stopped its last
+    session."""
+    try:
+        stopped = json.loads(run.config.read_text()).get("stopped")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return stopped if isinstance(stopped, dict) else None
 
 
 def read_origin(run: RunDir) -> dict[str, Any] | None:
