@@ -118,7 +118,9 @@ def train(algo: str | AlgorithmSpec, env: str | gym.Env | Callable[[], gym.Env] 
     snapshot of its ``last.pt``; a resumed run whose config names env code (a factory, a
     ``module:``, an env spec's entry point) needs ``trust_env_code=True``, since a run folder is not
     trusted code. ``callbacks`` hook into the run (:class:`helmsman.Callback`: every
-    metrics row, evaluation and checkpoint; a hook returning True stops the run). Example::
+    metrics row, evaluation and checkpoint, env step and rollout; a hook returning True stops the
+    run; :class:`helmsman.StopOnReturn`, :class:`helmsman.StopOnSuccess` and
+    :class:`helmsman.StopOnNoImprovement` are stop rules judged on evaluations). Example::
 
         run = helmsman.train("sac", "Pendulum-v1", steps=10_000)
         run.act(obs)  # deterministic action

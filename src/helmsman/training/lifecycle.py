@@ -502,10 +502,13 @@ class Session:
         stopped = read_stop(self.run)
         if stopped is None:
             return
-        print(f"note: this run had stopped at step {stopped.get('step', 0):,} because "
-              f"{stopped.get('reason') or stopped.get('by')}; stop rules still on are judged "
-              "again from its next evaluation (give --stop-return none, --stop-success none or "
-              "--stop-no-improvement 0 to drop one).", file=sys.stderr)
+        why = f"this run had stopped at step {stopped.get('step', 0):,} because " + str(
+            stopped.get("reason") or stopped.get("by"))
+        if str(stopped.get("by", "")).startswith("StopOn"):
+            why += ("; stop rules still on are judged again from its next evaluation (give "
+                    "--stop-return none, --stop-success none or --stop-no-improvement 0 to drop "
+                    "one)")
+        print(f"note: {why}.", file=sys.stderr)
 
     def _outcome(self, kind: type[BaseException] | None) -> Outcome:
         if kind is None:
