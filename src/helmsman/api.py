@@ -16,6 +16,7 @@ from helmsman.training.checkpoints import load_checkpoint
 from helmsman.training.envs import EnvRef, Trust, check_box_env, factory_path, require_trusted
 from helmsman.training.evaluation import evaluate_policy
 from helmsman.training.metrics import read_metrics
+from helmsman.training.networks import encoder_path, require_trusted_encoder
 from helmsman.training.registry import AlgorithmSpec
 from helmsman.training.runs import RunDir, read_config
 
@@ -113,7 +114,9 @@ def train(algo: str | AlgorithmSpec, env: str | gym.Env | Callable[[], gym.Env] 
     ``run_dir``; ``env_snapshot=False`` then starts fresh episodes instead of unpickling the env
     snapshot of its ``last.pt``; a resumed run whose config names env code (a factory, a
     ``module:``, an env spec's entry point) needs ``trust_env_code=True``, since a run folder is not
-    trusted code. ``callbacks`` hook into the run (:class:`helmsman.Callback`: every
+    trusted code. ``encoder`` (a class or module-level function called with ``obs_dim``, returning
+    an ``nn.Module`` with an int ``out_dim``) builds every network's observation encoder; the run
+    stores its import path. ``callbacks`` hook into the run (:class:`helmsman.Callback`: every
     metrics row, evaluation and checkpoint; a hook returning True stops the run). Example::
 
         run = helmsman.train("sac", "Pendulum-v1", steps=10_000)
@@ -125,6 +128,8 @@ def train(algo: str | AlgorithmSpec, env: str | gym.Env | Callable[[], gym.Env] 
         overrides.update(found)
     if steps is not None:
         overrides["steps"] = steps
+    if callable(overrides.get("encoder")):
+        overrides["encoder"] = encoder_path(overrides["encoder"])
     overrides.setdefault("progress", False)
     if resume:
         run_dir = overrides.pop("run_dir", None)
@@ -132,6 +137,7 @@ def train(algo: str | AlgorithmSpec, env: str | gym.Env | Callable[[], gym.Env] 
             raise HelmsmanError("resume=True needs the run_dir of the run to continue.")
         cfg = spec.config_from_run(run_dir, **overrides)
         require_trusted(EnvRef.of(cfg), str(RunDir(run_dir).config), trust_env_code)
+        require_trusted_encoder(cfg, str(RunDir(run_dir).config), trust_env_code)
     else:
         cfg = spec.make_config(env, preset, **overrides)
     origin = None if resume else {"preset": spec.preset_name(cfg.env, preset)}
@@ -194,6 +200,7 @@ def load(path: str | Path, checkpoint: Literal["best", "last"] = "best", *,
     else:
         file = path
         ckpt = load_checkpoint(file)
+    require_trusted_encoder(ckpt["config"], str(file), trust_env_code)
     policy = algorithm(ckpt.get("algo", "?")).policy_from_checkpoint(ckpt, file)
     ref = EnvRef.of(ckpt["config"])
     step = ckpt["step"] if "step" in ckpt else ckpt["loop"]["step"]

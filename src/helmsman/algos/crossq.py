@@ -34,11 +34,11 @@ from helmsman.core.buffers import Batch
 from helmsman.core.nets import (
     CriticEnsemble,
     EncoderFactory,
-    NetSpec,
     RenormSettings,
     SquashedGaussianActor,
 )
 from helmsman.training.compile import set_training
+from helmsman.training.networks import network
 from helmsman.training.noise import NoiseBank
 from helmsman.training.offpolicy import OffPolicyAlgorithm
 from helmsman.training.registry import AlgorithmSpec
@@ -52,6 +52,7 @@ class CrossQConfig(MaxEntropyConfig):
 
     label = "CrossQ"
     retired = {"tau": "it has no target networks"}  # older runs stored the unused tau
+    residual_conflict = "do not combine with CrossQ's batch renormalization of every layer"
 
     actor_lr: float = 1e-3
     """Adam learning rate of the actor."""
@@ -111,9 +112,7 @@ def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
                encoder: EncoderFactory | None = None) -> SquashedGaussianActor:
     """SAC's actor with a :class:`~helmsman.core.nets.BatchRenorm` before each linear layer of its
     trunk and its head."""
-    net = NetSpec(
-        cfg.hidden, batch_renorm=renorm_settings(cfg), norm_obs=cfg.norm_obs, encoder=encoder
-    )
+    net = network(cfg, "actor", encoder, batch_renorm=renorm_settings(cfg), norm_obs=cfg.norm_obs)
     return SquashedGaussianActor(obs_dim, action_dim, low, high, net)
 
 
@@ -121,7 +120,7 @@ def make_critic(
     obs_dim: int, action_dim: int, cfg: CrossQConfig, encoder: EncoderFactory | None = None
 ) -> CriticEnsemble:
     """``n_critics`` Q networks of ``critic_hidden`` widths, batch-renormalized."""
-    net = NetSpec(cfg.critic_hidden, batch_renorm=renorm_settings(cfg), encoder=encoder)
+    net = network(cfg, "critic", encoder, batch_renorm=renorm_settings(cfg))
     return CriticEnsemble(obs_dim, action_dim, net, cfg.n_critics)
 
 

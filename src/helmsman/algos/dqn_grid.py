@@ -36,6 +36,7 @@ from helmsman.core.nets import (
 )
 from helmsman.core.optim import Optimizers, make_adam, polyak_
 from helmsman.errors import HelmsmanError
+from helmsman.training.networks import network
 from helmsman.training.noise import NoiseBank
 from helmsman.training.offpolicy import OffPolicyAlgorithm, OffPolicyConfig, tau_check
 from helmsman.training.registry import AlgorithmSpec
@@ -52,6 +53,7 @@ class DQNGridConfig(OffPolicyConfig):
     dqn-grid``."""
 
     label = "DQN-grid"
+    has_actor = False
 
     tau: float = 0.005
     """Polyak step of the target network towards the online one (1 = hard copy)."""
@@ -188,7 +190,7 @@ class GridQPolicy(nn.Module):
 def make_policy(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
                 cfg: DQNGridConfig, encoder: EncoderFactory | None = None) -> GridQPolicy:
     """The Q network over ``hidden`` ReLU layers (what a checkpoint's weights load into)."""
-    net = NetSpec(cfg.hidden, encoder=encoder)
+    net = network(cfg, "critic", encoder)
     return GridQPolicy(obs_dim, action_dim, low, high, net, cfg.bins)
 
 
@@ -248,7 +250,8 @@ def update(agent: DQNAgent, cfg: DQNGridConfig, steps: Steps, batch: Batch, inde
 # -- training -------------------------------------------------------------------------------------
 def build(cfg: DQNGridConfig, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
           device: torch.device) -> OffPolicyAlgorithm:
-    check_grid(cfg.bins, action_dim, cfg.hidden[-1], cfg.batch_size, cfg.max_actions, cfg.env)
+    width = cfg.widths("critic")[-1]
+    check_grid(cfg.bins, action_dim, width, cfg.batch_size, cfg.max_actions, cfg.env)
     agent = DQNAgent(obs_dim, action_dim, low, high, cfg).to(device)
     opt = Optimizers(q=make_adam(agent.policy.parameters(), cfg.lr))
     grid = agent.policy.grid

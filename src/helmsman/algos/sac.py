@@ -43,12 +43,12 @@ from helmsman.core.nets import (
     BetaActor,
     CriticEnsemble,
     EncoderFactory,
-    NetSpec,
     SquashedGaussianActor,
     SquashedGaussianHead,
     gsde_rescaled,
 )
 from helmsman.core.optim import polyak_
+from helmsman.training.networks import network
 from helmsman.training.noise import NoiseBank, gsde_warnings
 from helmsman.training.offpolicy import OffPolicyAlgorithm, tau_check
 from helmsman.training.registry import AlgorithmSpec
@@ -154,7 +154,7 @@ def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
                encoder: EncoderFactory | None = None) -> SquashedGaussianActor | BetaActor:
     """The policy ``cfg.dist`` names over ``hidden`` ReLU layers (what a checkpoint's weights
     load into)."""
-    net = NetSpec(cfg.hidden, norm_obs=cfg.norm_obs, encoder=encoder)
+    net = network(cfg, "actor", encoder, norm_obs=cfg.norm_obs)
     if cfg.dist == "beta":
         return BetaActor(obs_dim, action_dim, low, high, net)
     bounds = (LOG_STD_MIN, LOG_STD_MAX) if cfg.log_std_clamp else (-math.inf, math.inf)
@@ -166,9 +166,8 @@ def make_critic(
     obs_dim: int, action_dim: int, cfg: SACConfig, encoder: EncoderFactory | None = None
 ) -> CriticEnsemble:
     """``n_critics`` Q networks of ``hidden`` widths, DroQ's dropout and LayerNorm where set."""
-    net = NetSpec(
-        cfg.hidden, layer_norm=cfg.critic_layer_norm, dropout=cfg.critic_dropout, encoder=encoder
-    )
+    net = network(cfg, "critic", encoder, layer_norm=cfg.critic_layer_norm,
+                  dropout=cfg.critic_dropout)
     return CriticEnsemble(obs_dim, action_dim, net, cfg.n_critics)
 
 

@@ -31,9 +31,10 @@ import torch
 from torch import nn
 
 from helmsman.core.buffers import Batch
-from helmsman.core.nets import CriticEnsemble, DeterministicActor, EncoderFactory, NetSpec
+from helmsman.core.nets import CriticEnsemble, DeterministicActor, EncoderFactory
 from helmsman.core.optim import Optimizers, make_adam, polyak_
 from helmsman.training.caps import DETERMINISTIC_ACTOR_WEIGHT, CapsSettings
+from helmsman.training.networks import network
 from helmsman.training.noise import NoiseBank, NoiseSettings
 from helmsman.training.offpolicy import OffPolicyAlgorithm, OffPolicyConfig, tau_check
 from helmsman.training.registry import AlgorithmSpec
@@ -115,7 +116,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: TD3Config,
                encoder: EncoderFactory | None = None) -> DeterministicActor:
     """``tanh(mu(s))`` over ``hidden`` ReLU layers (what a checkpoint's weights load into)."""
-    net = NetSpec(cfg.hidden, norm_obs=cfg.norm_obs, encoder=encoder)
+    net = network(cfg, "actor", encoder, norm_obs=cfg.norm_obs)
     return DeterministicActor(obs_dim, action_dim, low, high, net)
 
 
@@ -123,7 +124,7 @@ def make_critic(
     obs_dim: int, action_dim: int, cfg: TD3Config, encoder: EncoderFactory | None = None
 ) -> CriticEnsemble:
     """``n_critics`` Q networks of ``hidden`` widths."""
-    return CriticEnsemble(obs_dim, action_dim, NetSpec(cfg.hidden, encoder=encoder), cfg.n_critics)
+    return CriticEnsemble(obs_dim, action_dim, network(cfg, "critic", encoder), cfg.n_critics)
 
 
 class TD3Agent(nn.Module):

@@ -32,8 +32,9 @@ from helmsman.algos.maxent import (
     log_alpha_parameter,
 )
 from helmsman.core.buffers import Batch
-from helmsman.core.nets import CriticEnsemble, EncoderFactory, NetSpec, SquashedGaussianActor
+from helmsman.core.nets import CriticEnsemble, EncoderFactory, SquashedGaussianActor
 from helmsman.core.optim import polyak_
+from helmsman.training.networks import network
 from helmsman.training.offpolicy import OffPolicyAlgorithm, tau_check
 from helmsman.training.registry import AlgorithmSpec
 from helmsman.training.update import CriticLoss, QObjective, UpdateDefinition
@@ -111,7 +112,7 @@ def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
                encoder: EncoderFactory | None = None) -> SquashedGaussianActor:
     """SAC's squashed Gaussian over ``hidden`` ReLU layers (what a checkpoint's weights load
     into)."""
-    net = NetSpec(cfg.hidden, norm_obs=cfg.norm_obs, encoder=encoder)
+    net = network(cfg, "actor", encoder, norm_obs=cfg.norm_obs)
     return SquashedGaussianActor(obs_dim, action_dim, low, high, net)
 
 
@@ -120,7 +121,7 @@ def make_critic(
 ) -> CriticEnsemble:
     """``n_critics`` distributional critics of ``critic_hidden`` widths, ``n_quantiles`` outputs
     each."""
-    net = NetSpec(cfg.critic_hidden, encoder=encoder)
+    net = network(cfg, "critic", encoder)
     return CriticEnsemble(obs_dim, action_dim, net, cfg.n_critics, cfg.n_quantiles)
 
 

@@ -253,6 +253,36 @@ _FUNCTIONAL: dict[type[nn.Module], Callable[[torch.Tensor], torch.Tensor]] = {
     nn.Tanh: torch.tanh,
 }
 
+ACTIVATIONS: dict[str, type[nn.Module]] = {
+    "relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU, "silu": nn.SiLU, "gelu": nn.GELU,
+}
+"""The hidden layers' nonlinearities by the names ``--activation`` takes."""
+
+RESIDUAL_EXPANSION = 4
+"""Inner width of a residual block, in multiples of its width (SimBa: 4)."""
+
+
+class ResidualBlock(nn.Module):
+    """SimBa's residual block (Lee et al. 2024, arXiv 2410.09754): ``x + MLP(LayerNorm(x))`` with
+    the MLP ``Linear(w, 4w) -> [LayerNorm] -> activation -> Linear(4w, w)``.
+
+    The pre-LayerNorm keeps each block's input at unit scale whatever the depth, and the skip
+    connection leaves a path of identity maps from the input to the head, so stacking blocks (and
+    widening them) does not make the gradients vanish or the early features drift the way a deep
+    plain MLP's do; that is what lets a critic grow. ``layer_norm`` adds a LayerNorm after the
+    inner linear layer, as ``--layer-norm`` does in a plain layer."""
+
+    def __init__(self, width: int, activation: type[nn.Module], layer_norm: bool = False) -> None:
+        super().__init__()
+        inner = RESIDUAL_EXPANSION * width
+        layers: list[nn.Module] = [nn.LayerNorm(width), nn.Linear(width, inner)]
+        layers += [nn.LayerNorm(inner)] if layer_norm else []
+        layers += [activation(), nn.Linear(inner, width)]
+        self.mlp = MLP(*layers)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.mlp(x)
+
 
 @dataclass(frozen=True)
 class NetSpec:
@@ -287,11 +317,19 @@ class NetSpec:
     """The actor holds a running observation normalizer (``obs_norm``) for raw observations."""
     encoder: EncoderFactory | None = None
     """The observation encoder (None: flat vectors as they come)."""
+    residual: bool = False
+    """SimBa's layout (Lee et al. 2024) instead of plain layers: a ``Linear`` to the width, one
+    :class:`ResidualBlock` per entry of ``hidden`` (all of one width: a skip adds a block's input
+    to its output), then a LayerNorm before the head."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden", tuple(int(w) for w in self.hidden))
         if any(w < 1 for w in self.hidden) or not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"NetSpec: widths must be positive and dropout in [0, 1), got {self}")
+        if self.residual and (len(set(self.hidden)) != 1 or self.dropout > 0.0
+                              or self.batch_renorm is not None):
+            raise ValueError(f"NetSpec: residual blocks need one width and neither dropout nor "
+                             f"batch renormalization, got {self}")
 
     def make_encoder(self, obs_dim: int) -> nn.Module | None:
         """The encoder for ``obs_dim`` observations, checked to say its ``out_dim``; None for flat
@@ -308,13 +346,19 @@ class NetSpec:
 
     def body(self, obs_dim: int, out_dim: int | None = None) -> MLP:
         """The encoder, then ``Linear -> [Dropout] -> [LayerNorm] -> activation`` per hidden width
-        (with a BatchRenorm before every Linear), then a ``Linear`` to ``out_dim``; with ``None``
-        it ends on the features (a trunk under heads of its own). Its ``out_dim`` attribute is the
-        width of what it returns."""
+        (with a BatchRenorm before every Linear; with ``residual``, SimBa's blocks instead), then a
+        ``Linear`` to ``out_dim``; with ``None`` it ends on the features (a trunk under heads of
+        its own). Its ``out_dim`` attribute is the width of what it returns."""
         encoder = self.make_encoder(obs_dim)
         last = obs_dim if encoder is None else encoder.out_dim
         layers: list[nn.Module] = []
-        for width in self.hidden:
+        if self.residual:
+            width = self.hidden[0]
+            layers.append(nn.Linear(last, width))
+            layers += [ResidualBlock(width, self.activation, self.layer_norm) for _ in self.hidden]
+            layers.append(nn.LayerNorm(width))
+            last = width
+        for width in () if self.residual else self.hidden:
             layers += [*self._renorm(last), nn.Linear(last, width)]
             layers += [nn.Dropout(self.dropout)] if self.dropout > 0.0 else []
             layers += [nn.LayerNorm(width)] if self.layer_norm else []
@@ -492,6 +536,48 @@ class DeterministicActor(nn.Module):
         return numpy_policy_call(obs, self.action_loc.device, self.deterministic_action)
 
 
+def _stacked_linear(n: int, fan_in: int, fan_out: int) -> tuple[nn.Parameter, nn.Parameter]:
+    """``n`` members' ``[n, fan_in, fan_out]`` weights and ``[n, 1, fan_out]`` biases, each
+    uniform in ``+-1/sqrt(fan_in)`` as an ``nn.Linear``'s."""
+    bound = 1.0 / math.sqrt(fan_in)
+    weight, bias = torch.empty(n, fan_in, fan_out), torch.empty(n, 1, fan_out)
+    return nn.Parameter(weight.uniform_(-bound, bound)), nn.Parameter(bias.uniform_(-bound, bound))
+
+
+Take = Callable[[torch.Tensor], torch.Tensor]
+"""How an ensemble's forward reads a stacked parameter: the first members, detached or not."""
+
+
+def _stacked_norm(x: torch.Tensor, g: torch.Tensor, s: torch.Tensor, take: Take) -> torch.Tensor:
+    """LayerNorm over the features with each member's affine ``[n, 1, F]`` parameters."""
+    return torch.addcmul(take(s), F.layer_norm(x, x.shape[-1:]), take(g))
+
+
+class EnsembleResidualBlock(nn.Module):
+    """:class:`ResidualBlock` for ``n`` ensemble members at once: stacked ``[n, ...]`` parameters,
+    the members' matmuls batched as :class:`CriticEnsemble`'s plain layers are."""
+
+    def __init__(self, n: int, width: int, layer_norm: bool) -> None:
+        super().__init__()
+        inner = RESIDUAL_EXPANSION * width
+        self.norm_weight = nn.Parameter(torch.ones(n, 1, width))
+        self.norm_bias = nn.Parameter(torch.zeros(n, 1, width))
+        self.inner_weight, self.inner_bias = _stacked_linear(n, width, inner)
+        self.outer_weight, self.outer_bias = _stacked_linear(n, inner, width)
+        self.inner_norm = nn.ParameterList(
+            [nn.Parameter(torch.ones(n, 1, inner)), nn.Parameter(torch.zeros(n, 1, inner))]
+            if layer_norm else [])
+
+    def forward(self, x: torch.Tensor, activation: Take, take: Take) -> torch.Tensor:
+        """``x + MLP(LayerNorm(x))`` for ``x: [n, B, w]``."""
+        h = _stacked_norm(x, self.norm_weight, self.norm_bias, take)
+        h = torch.baddbmm(take(self.inner_bias), h, take(self.inner_weight))
+        if self.inner_norm:
+            h = _stacked_norm(h, self.inner_norm[0], self.inner_norm[1], take)
+        h = activation(h)
+        return x + torch.baddbmm(take(self.outer_bias), h, take(self.outer_weight))
+
+
 class CriticEnsemble(nn.Module):
     """``n`` independent Q networks evaluated together: ``forward(obs, action) -> [n, B]``
     (``[n, B, out_dim]`` when ``out_dim > 1``, a distributional critic's quantiles).
@@ -524,16 +610,23 @@ class CriticEnsemble(nn.Module):
         self.dropout = net.dropout
         self.encoder = net.make_encoder(obs_dim)  # None for flat observations: no module
         features = obs_dim if self.encoder is None else self.encoder.out_dim
-        dims = [features + action_dim, *net.hidden, out_dim]
+        # Residual: an embedding linear layer and the head here, SimBa's blocks in `blocks`.
+        hidden = net.hidden[:1] if net.residual else net.hidden
+        dims = [features + action_dim, *hidden, out_dim]
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
         for fan_in, fan_out in zip(dims[:-1], dims[1:], strict=True):
-            bound = 1.0 / math.sqrt(fan_in)
-            weight, bias = torch.empty(n, fan_in, fan_out), torch.empty(n, 1, fan_out)
-            self.weights.append(nn.Parameter(weight.uniform_(-bound, bound)))
-            self.biases.append(nn.Parameter(bias.uniform_(-bound, bound)))
+            weight, bias = _stacked_linear(n, fan_in, fan_out)
+            self.weights.append(weight)
+            self.biases.append(bias)
         # Created after the linear layers (and empty when off): the plain layout is unchanged.
-        normed = net.hidden if net.layer_norm else ()
+        normed = net.hidden if net.layer_norm and not net.residual else ()
+        if net.residual:  # the blocks, then the final LayerNorm's affine parameters
+            w = hidden[0]
+            self.blocks = nn.ModuleList(
+                [EnsembleResidualBlock(n, w, net.layer_norm) for _ in net.hidden])
+            self.final_norm = nn.ParameterList(
+                [nn.Parameter(torch.ones(n, 1, w)), nn.Parameter(torch.zeros(n, 1, w))])
         self.norm_weights = nn.ParameterList([nn.Parameter(torch.ones(n, 1, h)) for h in normed])
         self.norm_biases = nn.ParameterList([nn.Parameter(torch.zeros(n, 1, h)) for h in normed])
         renormed = dims[:-1] if net.batch_renorm is not None else []
@@ -568,6 +661,9 @@ class CriticEnsemble(nn.Module):
         if self.encoder is not None:
             obs = self.encoder(obs).detach() if detach else self.encoder(obs)
         x = torch.cat([obs, action], dim=-1)  # [B, D], the same input for every member
+        if hasattr(self, "blocks"):
+            x = self._residual(x, detach, members)
+            return x.squeeze(-1) if self.out_dim == 1 else x
         last = len(self.weights) - 1
         for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
             if members is not None:
@@ -591,6 +687,20 @@ class CriticEnsemble(nn.Module):
                 x = self.activation(x)
         x = x.float()  # float32 under bf16 autocast: targets and losses are float32
         return x.squeeze(-1) if self.out_dim == 1 else x
+
+
+    def _residual(self, x: torch.Tensor, detach: bool, members: int | None) -> torch.Tensor:
+        """SimBa's critic on ``x: [B, D]``: embedding, blocks, LayerNorm, head (float32)."""
+
+        def take(p: torch.Tensor) -> torch.Tensor:
+            p = p if members is None else p[:members]
+            return p.detach() if detach else p
+
+        x = torch.matmul(x, take(self.weights[0])) + take(self.biases[0])  # [n, B, w]
+        for block in self.blocks:
+            x = block(x, self.activation, take)
+        x = _stacked_norm(x, self.final_norm[0], self.final_norm[1], take)
+        return torch.baddbmm(take(self.biases[1]), x, take(self.weights[1])).float()
 
 
 class GaussianActor(nn.Module):

@@ -255,6 +255,7 @@ OWN = "(default: the run's own)"
 def _resume(argv: list[str]) -> int:
     from helmsman.algos import ALGORITHMS
     from helmsman.training.envs import EnvRef, require_trusted
+    from helmsman.training.networks import require_trusted_encoder
     from helmsman.training.runs import RunDir, read_config
 
     @_joined_docs
@@ -290,6 +291,7 @@ def _resume(argv: list[str]) -> int:
         overrides["track"] = args.track
     cfg = spec.config_from_run(args.resume, **overrides)
     require_trusted(EnvRef.of(cfg), str(RunDir(args.resume).config), _trust(args))
+    require_trusted_encoder(cfg, str(RunDir(args.resume).config), _trust(args))
     return _run_training(spec, cfg, resume=True, env_snapshot=args.env_snapshot)
 
 
@@ -395,6 +397,9 @@ class ExportArgs:
     action_filter: str | None = None
     """Put this deployment filter in the graph (lowpass:ALPHA, ratelimit:MAX_DELTA; inputs obs,
     prev_action, episode_start) or 'none' for the bare policy (default: the run's own)."""
+    trust_env_code: bool = False
+    """Import the observation encoder the run's config names (--encoder): a run folder from
+    elsewhere can name any code."""
 
 
 def _export(argv: list[str]) -> int:
@@ -402,7 +407,7 @@ def _export(argv: list[str]) -> int:
 
     args = tyro.cli(ExportArgs, args=argv, prog="helmsman export")
     result = export_policy(args.run_dir, args.format, args.out, args.checkpoint,
-                           action_filter=args.action_filter)
+                           action_filter=args.action_filter, trust_env_code=args.trust_env_code)
     print(describe(result))
     if not result.ok:
         print(f"error: the exported {args.format} file does not match the Python policy; "

@@ -354,7 +354,7 @@ def _filter_contract(spec: str) -> dict[str, Any]:
 
 def export_policy(run_dir: str | Path, fmt: Format = "onnx", out: str | Path | None = None,
                   checkpoint: Literal["best", "last"] = "best", batch: int = 256, seed: int = 0,
-                  action_filter: str | None = None) -> ExportResult:
+                  action_filter: str | None = None, trust_env_code: bool = False) -> ExportResult:
     """Export the deterministic policy of a run folder (or checkpoint file), then check the file.
 
     Writes ``out`` (default :func:`default_path`) and its JSON sidecar, loads the file back and
@@ -363,6 +363,7 @@ def export_policy(run_dir: str | Path, fmt: Format = "onnx", out: str | Path | N
     ``None``: the run's own ``--action-filter``, if any) puts a deployment filter in the graph
     (:class:`FilteredPolicy`), checked against :class:`~helmsman.core.filters.ActionFilter` on
     ``(obs, prev_action, episode_start)`` rows from :func:`sample_filter_inputs`.
+    ``trust_env_code`` lets it import the observation encoder the run's config names.
     """
     from helmsman.api import load
 
@@ -373,7 +374,7 @@ def export_policy(run_dir: str | Path, fmt: Format = "onnx", out: str | Path | N
     _resolve_filter(action_filter, "")  # a bad spec fails before anything is loaded
     if fmt == "onnx":
         _require_onnx()
-    run = load(run_dir, checkpoint)
+    run = load(run_dir, checkpoint, trust_env_code=trust_env_code)
     spec = _resolve_filter(action_filter, run.env.action_filter if run.env is not None else "")
     graph = _Graph.of(run, spec)
     path = _target(out, run.run_dir, fmt)

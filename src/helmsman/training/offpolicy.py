@@ -34,9 +34,9 @@ from helmsman.core.normalize import ObsNormalizer
 from helmsman.errors import HelmsmanError
 from helmsman.training.collector import Collector, RawObservations
 from helmsman.training.compile import compile_update
-from helmsman.training.config import RunSettings
 from helmsman.training.envs import dict_layout
 from helmsman.training.lifecycle import Session, TrainResult
+from helmsman.training.networks import NetworkSettings
 from helmsman.training.noise import (
     NoiseBank,
     noise_bank,
@@ -46,7 +46,7 @@ from helmsman.training.update import Metrics, UpdateDefinition
 
 
 @dataclass(frozen=True)
-class OffPolicyConfig(RunSettings):
+class OffPolicyConfig(NetworkSettings):
     """Settings every off-policy algorithm shares (each algorithm's config adds its own)."""
 
     learning_starts: int = 5_000
@@ -59,7 +59,8 @@ class OffPolicyConfig(RunSettings):
     """Gradient updates per env transition (update-to-data ratio; fractions too: 0.25 is one update
     every 4 transitions, summed over parallel envs)."""
     hidden: tuple[int, ...] = (256, 256)
-    """Hidden layer widths of the networks."""
+    """Hidden layer widths of the networks (the actor's and the critics' where --actor-hidden and
+    --critic-hidden are not given)."""
     buffer_size: int = 1_000_000
     """Replay capacity in transitions."""
     precision: str = "float32"

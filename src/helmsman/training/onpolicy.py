@@ -36,13 +36,13 @@ from helmsman.core.normalize import RewardScaler
 from helmsman.core.optim import optimizer_step
 from helmsman.core.returns import gae
 from helmsman.training.collector import Collector, NormalizedObservations, Transitions
-from helmsman.training.config import RunSettings
 from helmsman.training.lifecycle import Session, TrainResult
+from helmsman.training.networks import Activation, NetworkSettings, Role, network
 from helmsman.training.noise import GsdeMatrices, gsde_warnings
 
 
 @dataclass(frozen=True)
-class OnPolicyConfig(RunSettings):
+class OnPolicyConfig(NetworkSettings):
     """Settings every on-policy algorithm shares (each algorithm's config adds its own)."""
 
     env: str = "InvertedPendulum-v5"
@@ -57,7 +57,10 @@ class OnPolicyConfig(RunSettings):
     gae_lambda: float = 0.95
     """GAE lambda (1 = Monte-Carlo returns with bootstrap, 0 = one-step TD)."""
     hidden: tuple[int, ...] = (64, 64)
-    """Hidden layer widths (tanh) of the policy and of the value network."""
+    """Hidden layer widths of the policy and of the value network (where --actor-hidden and
+    --critic-hidden are not given)."""
+    activation: Activation = "tanh"
+    """Nonlinearity of the hidden layers: relu, tanh, elu, silu or gelu."""
     dist: Literal["gaussian", "beta"] = "gaussian"
     """Policy distribution: 'gaussian' (clipped to the bounds, or tanh-squashed with --squash) or
     'beta' (Chou et al. 2017: a Beta on the bounds, alpha, beta = 1 + softplus(network) so unimodal;
@@ -137,16 +140,18 @@ class ActorCritic(nn.Module):
                  cfg: OnPolicyConfig, encoder: EncoderFactory | None = None) -> None:
         super().__init__()
         self.actor = make_actor(obs_dim, action_dim, low, high, cfg, encoder)
-        net = network_spec(cfg, encoder)
+        net = network_spec(cfg, encoder, "critic")
         self.critic = net.init_(net.body(obs_dim, 1), last_gain=VALUE_GAIN)
 
     def value(self, obs: torch.Tensor) -> torch.Tensor:
         return self.critic(obs).squeeze(-1)
 
 
-def network_spec(cfg: OnPolicyConfig, encoder: EncoderFactory | None = None) -> NetSpec:
-    """The policy's and the value network's spec: ``hidden`` tanh layers, orthogonal weights."""
-    return ON_POLICY_NET.replace(hidden=cfg.hidden, norm_obs=cfg.norm_obs, encoder=encoder)
+def network_spec(cfg: OnPolicyConfig, encoder: EncoderFactory | None = None,
+                 role: Role = "actor") -> NetSpec:
+    """The policy's or the value network's spec: orthogonal weights, ``hidden`` tanh layers
+    unless the config chooses others (:func:`~helmsman.training.networks.network`)."""
+    return network(cfg, role, encoder, ON_POLICY_NET, norm_obs=cfg.norm_obs)
 
 
 def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,

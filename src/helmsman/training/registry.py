@@ -118,6 +118,10 @@ class AlgorithmSpec:
                 f"{self.config.label} trains on a {self.config.__name__}, not a "
                 f"{type(cfg).__name__}."
             )
+        if not resume:  # a fresh run's encoder is the user's own choice
+            from helmsman.training.networks import trust_encoder
+
+            trust_encoder(getattr(cfg, "encoder", ""))
         if self.loop == "off-policy":
             from helmsman.training.offpolicy import train
         else:
