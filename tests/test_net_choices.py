@@ -237,6 +237,24 @@ def test_bad_flags_exit_non_zero_with_the_sentence(tmp_path, capsys):
         assert not (tmp_path / "x").exists()  # nothing written
 
 
+def test_widths_flags_take_commas_or_spaces(tmp_path):
+    from helmsman.tools.cli import _comma_lists
+
+    argv = ["--actor-hidden", "256,128", "--critic-hidden=64,64,64", "--hidden", "32", "32",
+            "--env-kwargs", "a=1,2"]
+    assert _comma_lists(argv, sac.SACConfig) == [
+        "--actor-hidden", "256", "128", "--critic-hidden", "64", "64", "64", "--hidden", "32",
+        "32", "--env-kwargs", "a=1,2"]
+    run = tmp_path / "r"
+    assert main(["train", "ppo", "--env", "Pendulum-v1", "--steps", "64", "--n-steps", "64",
+                 "--batch-size", "64", "--no-progress", "--no-tensorboard", "--actor-hidden",
+                 "8,8", "--critic-hidden", "12,12,12", "--activation", "elu", "--layer-norm",
+                 "--run-dir", str(run)]) == 0
+    stored = json.loads(RunDir(run).config.read_text())["config"]
+    assert stored["actor_hidden"] == [8, 8] and stored["critic_hidden"] == [12, 12, 12]
+    assert stored["activation"] == "elu" and stored["layer_norm"] is True
+
+
 def test_the_flags_are_in_help(capsys):
     for algo in ("sac", "ppo"):
         with pytest.raises(SystemExit):

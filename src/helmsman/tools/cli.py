@@ -104,7 +104,7 @@ def _train(argv: list[str]) -> int:
         return _resume(argv)
     spec = get(argv[0])
     rest, file_values, origin = _config_file(argv[1:], spec)
-    rest = _renamed_flags(rest, dict(spec.config.renamed))
+    rest = _comma_lists(_renamed_flags(rest, dict(spec.config.renamed)), spec.config)
     for name in spec.config.retired:
         if _flag_value(rest, f"--{name.replace('_', '-')}") is not None:
             spec.make_config(preset=None, **{name: None})  # the one-sentence refusal
@@ -123,6 +123,26 @@ def _train(argv: list[str]) -> int:
     cfg = replace(defaults, **{k: v for k, v in values.items() if k not in ("config", "preset")})
     _check_env_kwargs(cfg.env_kwargs)
     return _run_training(spec, cfg, resume=False, origin=origin)
+
+
+def _comma_lists(argv: list[str], cls: type) -> list[str]:
+    """``argv`` with ``--hidden 256,256`` (or ``--hidden=256,256``) as ``--hidden 256 256``: the
+    integer-list flags (the widths) take commas as well as spaces."""
+    hints = typing.get_type_hints(cls)
+    flags = {"--" + f.name.replace("_", "-") for f in fields(cls)
+             if hints[f.name] == tuple[int, ...]}
+    out: list[str] = []
+    after = False
+    for arg in argv:
+        name, eq, value = arg.partition("=")
+        if name in flags and eq and "," in value:
+            out += [name, *(p for p in value.split(",") if p)]
+        elif after and "," in arg and not arg.startswith("-"):
+            out += [p for p in arg.split(",") if p]
+        else:
+            out.append(arg)
+        after = arg in flags
+    return out
 
 
 def _check_env_kwargs(entries: tuple[str, ...]) -> None:
