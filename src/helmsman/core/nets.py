@@ -1,8 +1,9 @@
 """Networks: the factory every actor and critic is built by (:class:`NetSpec`: an observation
 encoder, a trunk, the head of its class), SAC's squashed-Gaussian actor, TD3's deterministic actor,
 the on-policy Gaussian and Beta actors, a critic ensemble run as one batched matmul (with DroQ's
-dropout and LayerNorm, CrossQ's Batch Renormalization and quantile outputs as options) and
-``BatchRenorm`` itself.
+dropout and LayerNorm, CrossQ's Batch Renormalization and quantile outputs as options),
+``BatchRenorm`` itself, SimBa's residual blocks, and the image encoders (DrQ's and the Nature CNN)
+that take raw ``uint8`` frames.
 
 Actors work in the *normalized* action space ``[-1, 1]^A``: the actor's distribution is a
 :class:`~helmsman.core.distributions.SquashedGaussian` on ``[-1, 1]``, critics and replay buffers
@@ -13,9 +14,11 @@ default target entropy ``-dim(A)``) mean the same thing on every environment, wh
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -915,3 +918,125 @@ class BetaActor(nn.Module):
 OnPolicyActor = GaussianActor | BetaActor
 """What :mod:`helmsman.training.onpolicy` trains: ``dist``, ``sample``, ``log_prob``, ``to_env``,
 ``base_dist``, ``deterministic_action``, ``act`` and an ``obs_norm``."""
+
+
+# -- image encoders -------------------------------------------------------------------------------
+ImageLayout = Literal["hwc", "chw"]
+
+
+def image_layout(space: Any) -> ImageLayout | None:
+    """``"hwc"`` or ``"chw"`` for an image observation space, ``None`` for any other.
+
+    An image is a 3-D ``uint8`` Box on ``[0, 255]`` (what Gymnasium's renderers, its pixel
+    wrappers and the DeepMind Control Suite's pixel envs give). The channels are the axis of the
+    smallest size, as Stable-Baselines3 reads them: ``(84, 84, 3)`` is HWC, ``(9, 84, 84)`` (three
+    stacked RGB frames) CHW; a tie (a cube) reads as CHW."""
+    shape = getattr(space, "shape", None)
+    if getattr(space, "dtype", None) != np.uint8 or shape is None or len(shape) != 3:
+        return None
+    low, high = np.asarray(space.low), np.asarray(space.high)
+    if not (np.all(low == 0) and np.all(high == 255)):
+        return None
+    return "chw" if int(np.argmin(shape)) == 0 else "hwc"
+
+
+class PixelEncoder(nn.Module):
+    """The shared front of the image encoders: raw frames ``[B, *shape]`` (``uint8``, or floats
+    on ``[0, 255]``) scaled to ``[0, 1]`` and put channels-first, then the subclass's ``conv``
+    stack and ``head``. Scaling inside the network means an exported policy takes the camera's
+    ``uint8`` frames as they come; the convolutions see the same numbers in training and on the
+    robot."""
+
+    def __init__(self, shape: Sequence[int], layout: ImageLayout | None = None) -> None:
+        super().__init__()
+        shape = tuple(int(s) for s in shape)
+        if len(shape) != 3 or min(shape) < 1:
+            raise ValueError(f"an image encoder takes a 3-D frame shape (H, W, C or C, H, W), "
+                             f"got {shape}")
+        self.layout: ImageLayout = layout or ("chw" if int(np.argmin(shape)) == 0 else "hwc")
+        self.shape = shape
+        self.channels = shape[0] if self.layout == "chw" else shape[2]
+
+    def scaled(self, obs: torch.Tensor) -> torch.Tensor:
+        """``obs: [B, *shape]`` (or flattened, ``[B, H * W * C]``) as float32 ``[B, C, H, W]`` on
+        ``[0, 1]``."""
+        if obs.ndim == 2:
+            obs = obs.reshape(-1, *self.shape)
+        x = obs.to(torch.float32) / 255.0
+        return x.permute(0, 3, 1, 2) if self.layout == "hwc" else x
+
+    def _flat_size(self, conv: nn.Module) -> int:
+        """Features out of ``conv`` for one frame (a forward of zeros: no random draws)."""
+        with torch.no_grad():
+            frame = torch.zeros(1, *self.shape, dtype=torch.uint8)
+            try:
+                return int(conv(self.scaled(frame)).flatten(1).shape[1])
+            except RuntimeError:  # a kernel larger than what is left of the frame
+                raise ValueError(f"frames of shape {self.shape} are too small for the "
+                                 f"{type(self).__name__} encoder's convolutions") from None
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.head(self.conv(self.scaled(obs)).flatten(1))
+
+
+class DrQEncoder(PixelEncoder):
+    """The convolutional encoder of SAC-AE (Yarats et al. 2019, arXiv 1910.01741) and DrQ
+    (Kostrikov, Yarats and Fergus 2020, arXiv 2004.13649): four 3x3 convolutions of 32 channels
+    (the first of stride 2, the rest 1), each followed by a ReLU, then a linear layer to
+    ``features`` (50), a LayerNorm and a tanh. The bounded, normalized features keep the critic's
+    input on one scale while the encoder learns; ``[B, *shape] -> [B, features]``."""
+
+    def __init__(self, shape: Sequence[int], layout: ImageLayout | None = None,
+                 features: int = 50, channels: int = 32, layers: int = 4) -> None:
+        super().__init__(shape, layout)
+        convs: list[nn.Module] = []
+        last = self.channels
+        for i in range(layers):
+            convs += [nn.Conv2d(last, channels, 3, stride=2 if i == 0 else 1), nn.ReLU()]
+            last = channels
+        self.conv = nn.Sequential(*convs)
+        self.head = nn.Sequential(nn.Linear(self._flat_size(self.conv), features),
+                                  nn.LayerNorm(features), nn.Tanh())
+        self.out_dim = features
+
+
+class NatureCNN(PixelEncoder):
+    """The DQN encoder of Mnih et al. 2015 ("Human-level control through deep reinforcement
+    learning", Nature): 8x8 stride 4 (32), 4x4 stride 2 (64) and 3x3 stride 1 (64) convolutions
+    with ReLUs, then a linear layer to ``features`` (512) and a ReLU; Stable-Baselines3's
+    ``CnnPolicy`` default. ``[B, *shape] -> [B, features]``."""
+
+    def __init__(self, shape: Sequence[int], layout: ImageLayout | None = None,
+                 features: int = 512) -> None:
+        super().__init__(shape, layout)
+        self.conv = nn.Sequential(
+            nn.Conv2d(self.channels, 32, 8, stride=4), nn.ReLU(),
+            nn.Conv2d(32, 64, 4, stride=2), nn.ReLU(),
+            nn.Conv2d(64, 64, 3, stride=1), nn.ReLU(),
+        )
+        self.head = nn.Sequential(nn.Linear(self._flat_size(self.conv), features), nn.ReLU())
+        self.out_dim = features
+
+
+IMAGE_ENCODERS: dict[str, type[PixelEncoder]] = {"drq": DrQEncoder, "nature": NatureCNN}
+"""The image encoders by name (``drq``, the default, and ``nature``)."""
+
+
+def image_encoder(space: Any, kind: str = "drq") -> EncoderFactory:
+    """The :data:`EncoderFactory` of an image observation space: each network it is called for
+    gets its own ``kind`` encoder for the space's frames (the ``obs_dim`` it is called with is the
+    flat size, which the frame shape fixes already)."""
+    layout = image_layout(space)
+    if layout is None:
+        raise ValueError(f"not an image observation space (a 3-D uint8 Box on [0, 255]): {space}")
+    if kind not in IMAGE_ENCODERS:
+        raise ValueError(f"unknown image encoder {kind!r}; choose one of "
+                         f"{', '.join(IMAGE_ENCODERS)}")
+    return functools.partial(_image_encoder, IMAGE_ENCODERS[kind], tuple(space.shape), layout)
+
+
+def _image_encoder(cls: type[PixelEncoder], shape: tuple[int, ...], layout: ImageLayout,
+                   obs_dim: int) -> PixelEncoder:
+    if obs_dim != math.prod(shape):
+        raise ValueError(f"the image encoder of frames {shape} was called for {obs_dim} inputs")
+    return cls(shape, layout)
