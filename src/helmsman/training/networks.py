@@ -38,10 +38,10 @@ class NetworkSettings(RunSettings):
     """Why this algorithm's networks cannot take residual blocks, if they cannot."""
 
     actor_hidden: tuple[int, ...] = ()
-    """Hidden layer widths of the actor: --actor-hidden 256,256 (empty: --hidden)."""
+    """Hidden layer widths of the actor: --actor-hidden 256,256 (default: --hidden)."""
     critic_hidden: tuple[int, ...] = ()
     """Hidden layer widths of the critics (the value network on-policy, the Q network of
-    dqn-grid): --critic-hidden 512,512 (empty: --hidden)."""
+    dqn-grid): --critic-hidden 512,512 (default: --hidden)."""
     activation: Activation = "relu"
     """Nonlinearity of the hidden layers: relu, tanh, elu, silu or gelu."""
     layer_norm: bool = False
@@ -52,7 +52,8 @@ class NetworkSettings(RunSettings):
     a network equal."""
     encoder: str = ""
     """package.module:function building each network's observation encoder from obs_dim (an
-    nn.Module with an int out_dim); helmsman.train(..., encoder=fn) stores fn's path."""
+    nn.Module with an int out_dim); helmsman.train(..., encoder=fn) stores fn's path (default:
+    none, flat observations as they come)."""
 
     def widths(self, role: Role) -> tuple[int, ...]:
         """The hidden widths of the actor or of the critics."""
