@@ -104,7 +104,7 @@ def _train(argv: list[str]) -> int:
         return _resume(argv)
     spec = get(argv[0])
     rest, file_values, origin = _config_file(argv[1:], spec)
-    rest = _renamed_flags(rest, dict(spec.config.renamed))
+    rest = _comma_lists(_renamed_flags(rest, dict(spec.config.renamed)), spec.config)
     for name in spec.config.retired:
         if _flag_value(rest, f"--{name.replace('_', '-')}") is not None:
             spec.make_config(preset=None, **{name: None})  # the one-sentence refusal
@@ -123,6 +123,26 @@ def _train(argv: list[str]) -> int:
     cfg = replace(defaults, **{k: v for k, v in values.items() if k not in ("config", "preset")})
     _check_env_kwargs(cfg.env_kwargs)
     return _run_training(spec, cfg, resume=False, origin=origin)
+
+
+def _comma_lists(argv: list[str], cls: type) -> list[str]:
+    """``argv`` with ``--hidden 256,256`` (or ``--hidden=256,256``) as ``--hidden 256 256``: the
+    integer-list flags (the widths) take commas as well as spaces."""
+    hints = typing.get_type_hints(cls)
+    flags = {"--" + f.name.replace("_", "-") for f in fields(cls)
+             if hints[f.name] == tuple[int, ...]}
+    out: list[str] = []
+    after = False
+    for arg in argv:
+        name, eq, value = arg.partition("=")
+        if name in flags and eq and "," in value:
+            out += [name, *(p for p in value.split(",") if p)]
+        elif after and "," in arg and not arg.startswith("-"):
+            out += [p for p in arg.split(",") if p]
+        else:
+            out.append(arg)
+        after = arg in flags
+    return out
 
 
 def _check_env_kwargs(entries: tuple[str, ...]) -> None:
@@ -255,6 +275,7 @@ OWN = "(default: the run's own)"
 def _resume(argv: list[str]) -> int:
     from helmsman.algos import ALGORITHMS
     from helmsman.training.envs import EnvRef, require_trusted
+    from helmsman.training.networks import require_trusted_encoder
     from helmsman.training.runs import RunDir, read_config
 
     @_joined_docs
@@ -303,6 +324,7 @@ def _resume(argv: list[str]) -> int:
     overrides.update(_run_control(args))
     cfg = spec.config_from_run(args.resume, **overrides)
     require_trusted(EnvRef.of(cfg), str(RunDir(args.resume).config), _trust(args))
+    require_trusted_encoder(cfg, str(RunDir(args.resume).config), _trust(args))
     return _run_training(spec, cfg, resume=True, env_snapshot=args.env_snapshot)
 
 
@@ -438,6 +460,9 @@ class ExportArgs:
     action_filter: str | None = None
     """Put this deployment filter in the graph (lowpass:ALPHA, ratelimit:MAX_DELTA; inputs obs,
     prev_action, episode_start) or 'none' for the bare policy (default: the run's own)."""
+    trust_env_code: bool = False
+    """Import the observation encoder the run's config names (--encoder): a run folder from
+    elsewhere can name any code."""
 
 
 def _export(argv: list[str]) -> int:
@@ -445,7 +470,7 @@ def _export(argv: list[str]) -> int:
 
     args = tyro.cli(ExportArgs, args=argv, prog="helmsman export")
     result = export_policy(args.run_dir, args.format, args.out, args.checkpoint,
-                           action_filter=args.action_filter)
+                           action_filter=args.action_filter, trust_env_code=args.trust_env_code)
     print(describe(result))
     if not result.ok:
         print(f"error: the exported {args.format} file does not match the Python policy; "
