@@ -75,6 +75,10 @@ class RunSettings(RunFields):
     end)."""
     eval_episodes: int = 10
     """Episodes per evaluation."""
+    video_every: int = 0
+    """Record one deterministic evaluation episode to RUN/videos/step-N.mp4 (and the trackers) at
+    the first evaluation at or after every multiple of this many env steps (0: no videos; needs
+    the video extra)."""
     log_every: int = 1_000
     """Env steps between rows of averaged training metrics."""
     checkpoint_every: int = 50_000
@@ -95,6 +99,7 @@ class RunSettings(RunFields):
             (not self.action_filter or _valid_filter(self.action_filter),
              "action_filter must be lowpass:ALPHA with ALPHA in (0, 1] or ratelimit:MAX_DELTA "
              "with MAX_DELTA > 0"),
+            (self.video_every >= 0, "video_every must be 0 (no videos) or more"),
             (self.threads >= 0, "threads must be 0 (torch's default) or more"),
             (self.num_envs >= 1, "num_envs must be at least 1"),
             (min(self.eval_every, self.log_every, self.checkpoint_every, self.eval_episodes) >= 1,

@@ -54,6 +54,7 @@ from helmsman.training.runs import (
 )
 from helmsman.training.threads import ThreadChoice, torch_threads
 from helmsman.training.trackers import Outcome, make_trackers
+from helmsman.training.video import TrainingVideo, video_dir
 
 Snapshot = Callable[[], tuple[dict[str, Any], dict[str, Any]]]
 """``() -> (checkpoint entries, loop entries)``: a loop's own part of a checkpoint."""
@@ -68,7 +69,9 @@ class Callback(Protocol):
       ``log_every`` steps, ``rollout/*`` per episode, ``eval/*`` per evaluation), the same names
       and values as ``metrics.csv``: the place for custom metrics, trackers and early stopping;
     - ``on_evaluation(step, result)``: each evaluation's full result (returns, smoothness);
-    - ``on_checkpoint(step, path)``: after ``last.pt`` was written.
+    - ``on_checkpoint(step, path)``: after ``last.pt`` was written;
+    - ``on_video(step, recording)``: after ``--video-every`` recorded an evaluation episode
+      (:class:`~helmsman.training.video.Recording`: its path, return and frames).
     """
 
     def on_log(self, step: int, metrics: dict[str, float]) -> bool | None: ...
@@ -76,6 +79,8 @@ class Callback(Protocol):
     def on_evaluation(self, step: int, result: dict[str, Any]) -> bool | None: ...
 
     def on_checkpoint(self, step: int, path: Path) -> bool | None: ...
+
+    def on_video(self, step: int, recording: Any) -> bool | None: ...
 
 
 @dataclass
@@ -122,6 +127,7 @@ class Session:
         """Where the config came from (preset, config file), for ``config.json``."""
         self.stopped_by: str | None = None
         """The callback that stopped the run, if one did."""
+        self._video: TrainingVideo | None = None
 
     # -- setup ----------------------------------------------------------------------------------
     def __enter__(self) -> Session:
@@ -185,6 +191,11 @@ class Session:
             "obs_high": torch.as_tensor(space.high.astype(np.float64)),
         }
         self.dims = (obs_dim, action_dim)
+        if self.cfg.video_every:  # refused here, before any file is written, when it cannot work
+            self._video = TrainingVideo(EnvRef.of(self.cfg), self.cfg.video_every,
+                                        self.cfg.seed + EVAL_SEED_OFFSET, video_dir(self.run.path),
+                                        self.cfg.env)
+            self._stack.callback(self._video.close)
         return obs_dim, action_dim, low, high
 
     def on_exit(self, close: Callable[[], Any]) -> None:
@@ -301,11 +312,12 @@ class Session:
     def evaluate(self) -> dict[str, Any]:
         """A deterministic evaluation, logged; ``best.pt`` keeps the policy when it beats the
         best."""
-        self.marks["eval"] = self.step
+        previous, self.marks["eval"] = self.marks["eval"], self.step
         self.policy.eval()
         result = evaluate_policy(
             self.policy, self.eval_env, self.cfg.eval_episodes, self.cfg.seed + EVAL_SEED_OFFSET
         )
+        self._record_video(previous)
         self.policy.train()
         self._log(eval_metrics(result))
         if result["mean_return"] > self.best_return:
@@ -317,6 +329,16 @@ class Session:
         self.last_eval = result
         self._hook("on_evaluation", self.step, result)
         return result
+
+    def _record_video(self, previous: int) -> None:
+        """``--video-every``: record this evaluation's first episode when a multiple of it was
+        passed since the evaluation at ``previous`` (to RUN/videos, TensorBoard and the trackers,
+        which get :meth:`Callback.on_video <Callback>`)."""
+        if self._video is None or not self._video.due(previous, self.step):
+            return
+        recording = self._video.record(self.step, self.policy)
+        self._logger.video(recording)
+        self._hook("on_video", self.step, recording)
 
     def checkpoint(self, entries: dict[str, Any], loop: dict[str, Any]) -> None:
         """Write ``last.pt``: the shared state, the loop's ``entries`` and its ``loop`` counters."""
@@ -394,6 +416,7 @@ class Session:
         import shutil
 
         shutil.rmtree(self.run.tb, ignore_errors=True)
+        shutil.rmtree(video_dir(self.run.path), ignore_errors=True)
         for path in (self.run.config, self.run.metrics, self.run.best):  # trackers' runs stay
             path.unlink(missing_ok=True)
         self._cleared = True

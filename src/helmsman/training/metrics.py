@@ -73,6 +73,20 @@ class MetricsLogger:
                 self._tb.add_scalar(name, value, step, walltime=now)
         self._file.flush()
 
+    def video(self, recording: Any) -> None:
+        """A training video (:class:`~helmsman.training.video.Recording`) in TensorBoard, as
+        ``eval/video``: a small animated GIF in the Images tab, the MP4 itself in ``RUN/videos``."""
+        if self._tb is None:
+            return
+        from tensorboard.compat.proto.summary_pb2 import Summary
+
+        from helmsman.training.video import tensorboard_gif
+
+        gif, height, width = tensorboard_gif(recording.path, recording.fps, recording.frames)
+        image = Summary.Image(height=height, width=width, colorspace=3, encoded_image_string=gif)
+        summary = Summary(value=[Summary.Value(tag="eval/video", image=image)])
+        self._tb._get_file_writer().add_summary(summary, recording.step, time.time())
+
     def close(self) -> None:
         self._file.close()
         if self._tb is not None:

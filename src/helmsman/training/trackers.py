@@ -73,6 +73,14 @@ class Tracker:
         if self._active:
             self._guard("logging", self.log, step, metrics)
 
+    def video(self, recording: Any) -> None:
+        """A training video (:class:`~helmsman.training.video.Recording`); none by default."""
+
+    def on_video(self, step: int, recording: Any) -> None:
+        """A video recorded by ``--video-every``, guarded as :meth:`on_log` is."""
+        if self._active:
+            self._guard("logging a video", self.video, recording)
+
     def close(self, outcome: Outcome) -> None:
         """Record the checkpoint and policy paths and end the tracker's run as ``outcome`` says."""
         if self._active:
@@ -177,6 +185,10 @@ class WandbTracker(Tracker):
     def log(self, step: int, metrics: dict[str, float]) -> None:
         self.run.log({**metrics, "env_step": step})
 
+    def video(self, recording: Any) -> None:
+        clip = self.wandb.Video(str(recording.path), fps=round(recording.fps), format="mp4")
+        self.run.log({"eval/video": clip, "env_step": recording.step})
+
     def end(self, outcome: Outcome) -> None:
         self.run.summary.update(_paths(self.folder))
         if outcome == "finished" and self.folder.best.exists():
@@ -277,6 +289,9 @@ class MlflowTracker(Tracker):
         now = int(time.time() * 1000)
         rows = [self.metric(k, v, now, step) for k, v in metrics.items()]
         self.client.log_batch(self.run_id, metrics=rows)
+
+    def video(self, recording: Any) -> None:
+        self.client.log_artifact(self.run_id, str(recording.path), "videos")
 
     def end(self, outcome: Outcome) -> None:
         for key, path in _paths(self.folder).items():

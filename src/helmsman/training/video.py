@@ -180,23 +180,38 @@ class TrainingVideo:
         self.imageio = require_imageio()  # before any env: refused at the start, in one sentence
         offscreen_gl()
         self.every, self.seed, self.folder, self.env_id = every, seed, folder, env_id
-        self.env = ref.make(render_mode="rgb_array")
-        try:
-            self._check_render()
-        except BaseException:
-            self.env.close()
-            raise
+        self.env = self._open(ref)
         self.fps = env_fps(self.env)
 
-    def _check_render(self) -> None:
-        """Refuse an env that cannot render ``rgb_array`` before the run starts."""
-        with _own_rngs():
-            self.env.reset(seed=self.seed)
-            frame = call_render(self.env, self.env_id)
-        problem = frame_problem(frame, self.env_id)
+    def _open(self, ref: EnvRef) -> gym.Env:
+        """The env made with ``render_mode="rgb_array"``, one frame rendered: refused in one
+        sentence before the run starts when it cannot give frames."""
+        try:
+            env = ref.make(render_mode="rgb_array")
+        except Exception as exc:  # a constructor without render_mode, a checker's assertion
+            raise self._refusal(str(exc).rstrip(".") if isinstance(exc, HelmsmanError)
+                                else f"{type(exc).__name__}: {exc}") from None
+        try:
+            with _own_rngs():
+                env.reset(seed=self.seed)
+                frame = call_render(env, self.env_id)  # a missing renderer: its own sentence
+            problem = frame_problem(frame, self.env_id)
+        except HelmsmanError:
+            env.close()
+            raise
+        except Exception as exc:
+            env.close()
+            raise self._refusal(f"render() raised {type(exc).__name__}: {exc}") from None
         if problem is not None:
-            raise HelmsmanError(f"--video-every needs frames, but {problem}; train without "
-                                "--video-every, or give the env an rgb_array render mode.")
+            env.close()
+            raise self._refusal(problem)
+        return env
+
+    def _refusal(self, why: str) -> HelmsmanError:
+        return HelmsmanError(
+            f"--video-every needs rgb_array frames of {self.env_id}, but {why}; train without "
+            "--video-every, or let the env take render_mode='rgb_array' and return frames."
+        )
 
     def due(self, previous: int, step: int) -> bool:
         """Whether an evaluation at ``step`` is the first at or after a multiple of ``every``
