@@ -51,7 +51,7 @@ class EnvRef:
         return parse_env_kwargs(self.kwargs)
 
     def make(self, render_mode: str | None = None) -> gym.Env:
-        env = self._make(render_mode)
+        env = self.make_raw(render_mode)
         if isinstance(env.observation_space, gym.spaces.Dict):
             env = FlatDictObservation(env)
         if self.action_filter:
@@ -60,7 +60,9 @@ class EnvRef:
             env = ActionFilter(env, self.action_filter)
         return env
 
-    def _make(self, render_mode: str | None) -> gym.Env:
+    def make_raw(self, render_mode: str | None = None) -> gym.Env:
+        """The env as its id, factory or spec makes it, before helmsman's own wrappers (the flat
+        vector of a ``Dict`` observation, the action filter) that :meth:`make` adds."""
         route_mujoco_warnings()
         if "gymnasium_robotics" in sys.modules:  # imported by the user, or by a factory's module
             patch_gymnasium_robotics()
@@ -268,12 +270,9 @@ class FlatDictObservation(gym.ObservationWrapper):
         lows, highs, self.layout, start = [], [], {}, 0
         for key in keys:
             sub = spaces[key]
-            if not isinstance(sub, gym.spaces.Box):
-                raise HelmsmanError(
-                    f"the observation key {key!r} is a {type(sub).__name__}; helmsman reads Dict "
-                    "observations made "
-                    "of Box entries only, so wrap the env to turn it into a Box."
-                )
+            problem = dict_entry_problem(key, sub)
+            if problem is not None:
+                raise HelmsmanError(problem)
             size = int(np.prod(sub.shape))
             self.layout[key] = slice(start, start + size)
             lows.append(np.broadcast_to(sub.low, sub.shape).ravel())
@@ -374,41 +373,67 @@ def check_box_env(env: gym.Env, algo: str) -> tuple[int, int, np.ndarray, np.nda
     """Check that ``env`` suits a continuous-action algorithm; returns ``(obs_dim, A, low, high)``.
 
     The action space must be a ``Box`` with finite bounds, ``high > low`` everywhere; the
-    observation space must be a flat ``Box``.
+    observation space must be a flat ``Box`` (:func:`action_space_problem`,
+    :func:`observation_space_problem`, which ``helmsman check-env`` runs too).
     """
     env_id = env.spec.id if env.spec is not None else type(env.unwrapped).__name__
+    problem = action_space_problem(env.action_space, env_id, algo.upper())
+    if problem is None:
+        problem = observation_space_problem(env.observation_space, env_id)
+    if problem is not None:
+        raise HelmsmanError(problem)
     space = env.action_space
+    low, high = space.low.astype(np.float64).ravel(), space.high.astype(np.float64).ravel()
+    return int(env.observation_space.shape[0]), int(space.shape[0]), low, high
+
+
+def action_space_problem(space: gym.Space, env_id: str, needs: str) -> str | None:
+    """Why ``space`` is no action space for a continuous policy (``needs`` names who needs one,
+    for the message), as one sentence with its fix; ``None`` when it is a flat ``Box`` with finite
+    bounds and ``high > low`` everywhere."""
     if not isinstance(space, gym.spaces.Box):
-        raise HelmsmanError(
-            f"{algo.upper()} needs a continuous Box action space, but {env_id} has {space}; "
+        return (
+            f"{needs} needs a continuous Box action space, but {env_id} has {space}; "
             "pick an environment with continuous actions (Pendulum-v1, HalfCheetah-v5, ...)."
         )
     low, high = space.low.astype(np.float64).ravel(), space.high.astype(np.float64).ravel()
     if len(space.shape) != 1:
-        raise HelmsmanError(
-            f"{env_id}'s action space has shape {space.shape}; helmsman needs a flat vector of "
-            "actions."
-        )
+        return (f"{env_id}'s action space has shape {space.shape}; helmsman needs a flat vector "
+                "of actions.")
     if np.isnan(low).any() or np.isnan(high).any():
-        raise HelmsmanError(
-            f"{env_id}'s action bounds contain NaN ({space}); give the Box finite low and high "
-            "values."
-        )
+        return (f"{env_id}'s action bounds contain NaN ({space}); give the Box finite low and "
+                "high values.")
     if not (np.isfinite(low).all() and np.isfinite(high).all()):
-        raise HelmsmanError(
+        return (
             f"{env_id}'s action bounds are infinite ({space}); a squashed policy needs finite "
             "bounds, "
             "so wrap the env in gymnasium.wrappers.ClipAction or RescaleAction with finite limits."
         )
     if not (high > low).all():
-        raise HelmsmanError(f"{env_id}'s action space has high <= low in some dimension ({space}).")
-    obs_space = env.observation_space
-    if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
-        raise HelmsmanError(
-            f"{env_id}'s observation space is {obs_space}; helmsman needs a flat Box "
+        return f"{env_id}'s action space has high <= low in some dimension ({space})."
+    return None
+
+
+def observation_space_problem(space: gym.Space, env_id: str) -> str | None:
+    """Why helmsman cannot train on observations of ``space`` (after a ``Dict`` was flattened by
+    :class:`FlatDictObservation`), as one sentence with its fix; ``None`` for a flat ``Box``."""
+    if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
+        return (
+            f"{env_id}'s observation space is {space}; helmsman needs a flat Box "
             "(wrap the env in gymnasium.wrappers.FlattenObservation)."
         )
-    return int(obs_space.shape[0]), int(space.shape[0]), low, high
+    return None
+
+
+def dict_entry_problem(key: str, space: gym.Space) -> str | None:
+    """Why the ``Dict`` observation entry ``key`` cannot be flattened, or ``None`` for a Box."""
+    if not isinstance(space, gym.spaces.Box):
+        return (
+            f"the observation key {key!r} is a {type(space).__name__}; helmsman reads Dict "
+            "observations made "
+            "of Box entries only, so wrap the env to turn it into a Box."
+        )
+    return None
 
 
 def check_finite(step: int, obs: np.ndarray, reward: float) -> str | None:
