@@ -11,6 +11,7 @@
     helmsman tune sac --env Pendulum-v1 --trials 20 --steps 10000
     helmsman report runs/ --out reports/runs
     helmsman demo
+    helmsman check-env custom_envs:HelmsmanDrive-v0 --env-kwargs target=2.0 --render
 
 Per-algorithm flags come from the algorithm's config dataclass (their docstrings are the
 ``--help`` text), in three sections: run, logging and the algorithm's own. Defaults are the env's
@@ -46,6 +47,8 @@ commands:
   evaluate RUN_DIR          evaluate a trained policy; 'helmsman evaluate --help'
   export RUN_DIR            export the policy to ONNX or TorchScript; 'helmsman export --help'
   enjoy RUN_DIR             watch the policy: returns per episode, or an MP4 with --video
+  check-env ENV             the checks an env must pass before a long run; \
+'helmsman check-env --help'
   sweep ALGO --env ENV      seeds x a grid of settings as Ray trials; 'helmsman sweep --help'
   tune ALGO --env ENV       search settings with Ray Tune (Optuna TPE, ASHA); \
 'helmsman tune ALGO --help'
@@ -632,6 +635,44 @@ def _report(argv: list[str]) -> int:
     return 0
 
 
+@_joined_docs
+@dataclass(frozen=True)
+class CheckEnvArgs:
+    env: tyro.conf.Positional[
+        Annotated[str, tyro.conf.arg(metavar="ENV", help_behavior_hint="")]] = ""
+    """Gymnasium env id; package.module:EnvId imports the module that registers it (you name it,
+    so it runs, as in train)."""
+    env_kwargs: tuple[str, ...] = ()
+    """Keyword arguments of the env as key=value (values read as Python literals), as in train."""
+    env_factory: str = ""
+    """package.module:function returning the env, called instead of gym.make, as in train."""
+    render: bool = False
+    """Also check that render_mode='rgb_array' gives HxWx3 uint8 frames (for --video-every,
+    enjoy --video; MuJoCo renders with MUJOCO_GL=egl unless set)."""
+    steps: int = 300
+    """Random steps to take (the determinism check replays up to 100 of them)."""
+    seed: int = 0
+    """Seed of the resets and of the random actions."""
+
+
+def _check_env(argv: list[str]) -> int:
+    from helmsman.tools.check_env import check_env, describe
+    from helmsman.training.envs import EnvRef
+
+    args = tyro.cli(CheckEnvArgs, args=argv, prog="helmsman check-env")
+    if not (args.env or args.env_factory):
+        raise HelmsmanError("check-env needs an env: give its id (helmsman check-env "
+                            "Pendulum-v1) or --env-factory package.module:function.")
+    _check_env_kwargs(args.env_kwargs)
+    ref = EnvRef(args.env, args.env_kwargs, args.env_factory)
+    report = check_env(ref, args.steps, args.seed, args.render)
+    print(describe(report))
+    if not report.ok:
+        print(f"error: {len(report.failed)} of {len(report.findings)} checks failed for "
+              f"{report.env_id}; fix what they say before a long run.", file=sys.stderr)
+        return 1
+    return 0
+
 
 def _study(argv: list[str]) -> int:
     from helmsman import studies
@@ -660,7 +701,7 @@ def os_error_message(exc: OSError) -> str:
 
 COMMANDS = {
     "train": _train, "evaluate": _evaluate, "study": _study, "export": _export, "enjoy": _enjoy,
-    "sweep": _sweep, "tune": _tune, "report": _report, "demo": _demo,
+    "sweep": _sweep, "tune": _tune, "report": _report, "demo": _demo, "check-env": _check_env,
 }
 
 
