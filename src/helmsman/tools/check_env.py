@@ -260,7 +260,7 @@ def _error(exc: BaseException) -> str:
 def _shape_of(out: Any) -> str:
     if isinstance(out, tuple):
         return f"a tuple of {len(out)}"
-    return f"a {type(out).__name__}"
+    return f"a value of type {type(out).__name__}"
 
 
 # -- observations ----------------------------------------------------------------------------------

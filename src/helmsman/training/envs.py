@@ -410,7 +410,8 @@ def action_space_problem(space: gym.Space, env_id: str, needs: str) -> str | Non
             "so wrap the env in gymnasium.wrappers.ClipAction or RescaleAction with finite limits."
         )
     if not (high > low).all():
-        return f"{env_id}'s action space has high <= low in some dimension ({space})."
+        return (f"{env_id}'s action space has high <= low in some dimension ({space}); give "
+                "every dimension low < high.")
     return None
 
 
