@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import os
 
+import broken_envs  # noqa: F401 - registers the Broken*-v0 envs
+import custom_envs  # noqa: F401 - registers HelmsmanDrive-v0 and HelmsmanReach-v0
 import pytest
 from conftest import INF_BOUNDS_ID, NAN_OBS_ID, NAN_REWARD_ID
 
-import broken_envs  # noqa: F401 - registers the Broken*-v0 envs
-import custom_envs  # noqa: F401 - registers HelmsmanDrive-v0 and HelmsmanReach-v0
 from helmsman.errors import HelmsmanError
 from helmsman.tools.check_env import check_env, describe
 from helmsman.tools.cli import main
