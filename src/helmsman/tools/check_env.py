@@ -412,9 +412,9 @@ def _goal_rewards(compute: Any, goals: list[tuple[np.ndarray, np.ndarray, float]
 # -- render ----------------------------------------------------------------------------------------
 def _render(ref: EnvRef, label: str, seed: int) -> Finding:
     """``render_mode="rgb_array"`` gives ``[H, W, 3]`` uint8 frames after a reset."""
-    from helmsman.training.video import call_render, frame_problem, offscreen_gl
+    from helmsman.training.video import call_render, frame_problem, offscreen_rendering
 
-    offscreen_gl()
+    offscreen_rendering()
     try:
         env = _make(ref, label, "rgb_array")
     except HelmsmanError as exc:

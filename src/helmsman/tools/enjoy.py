@@ -19,7 +19,7 @@ from helmsman.training.video import (
     INSTALL_VIDEO,
     VideoWriter,
     env_fps,
-    offscreen_gl,
+    offscreen_rendering,
     record_episode,
     render_frame,
     require_imageio,
@@ -61,7 +61,7 @@ def enjoy(run_dir: str | Path, episodes: int = 1, video: str | Path | None = Non
         raise HelmsmanError(f"fps must be positive, got {fps}.")
     imageio = require_imageio() if video is not None else None
     if video is not None:
-        offscreen_gl()  # before any env exists: the backend is chosen by the first renderer
+        offscreen_rendering()  # before any env exists: the backend is chosen by the first renderer
     run = load(run_dir, checkpoint, trust_env_code=trust_env_code)
     run.check_env()
     ref = with_filter(EnvRef.of(run.env or run.env_id), action_filter)

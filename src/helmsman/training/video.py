@@ -6,8 +6,8 @@ episode of ``T`` steps gives ``T + 1`` frames) and are written with imageio, who
 and ``--video-every`` both record through :class:`VideoWriter` and :func:`record_episode`.
 
 MuJoCo renders offscreen through the OpenGL backend named by ``MUJOCO_GL``; EGL is the one that
-works headless (no X display), so :func:`offscreen_gl` makes it the default unless the variable is
-already set (before the first renderer exists, which is when Gymnasium reads it).
+works headless (no X display), so :func:`offscreen_rendering` makes it the default unless the
+variable is already set (before the first renderer exists, which is when Gymnasium reads it).
 
 :class:`TrainingVideo` (``--video-every STEPS``) records one deterministic evaluation episode at
 the first evaluation at or after each multiple of ``STEPS``, on an env of its own built like the
@@ -19,6 +19,7 @@ videos as without and resumes exactly.
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 from dataclasses import dataclass
@@ -45,9 +46,12 @@ class Actor(Protocol):
     def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray: ...
 
 
-def offscreen_gl() -> None:
-    """Let MuJoCo render headless through EGL unless ``MUJOCO_GL`` already names a backend."""
+def offscreen_rendering() -> None:
+    """Render headless, unless the process chose otherwise: MuJoCo through EGL (``MUJOCO_GL``),
+    pygame (the classic-control renderers) with SDL's dummy video driver, which opens no window
+    and needs no display (``SDL_VIDEODRIVER``)."""
     os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
 
 def require_imageio() -> Any:
@@ -60,7 +64,19 @@ def require_imageio() -> Any:
             f"writing a video needs imageio and imageio-ffmpeg ({exc.name} is missing); "
             f"install them with {INSTALL_VIDEO}."
         ) from None
+    writer_log = logging.getLogger("imageio_ffmpeg")
+    if _PADDING_NOTICE not in writer_log.filters:
+        writer_log.addFilter(_PADDING_NOTICE)
     return imageio
+
+
+def _padding_notice(record: logging.LogRecord) -> bool:
+    """False for imageio-ffmpeg's warning that it pads frames to a multiple of 16 pixels, which
+    :class:`VideoWriter` asks for (every video of a 500x500 env would print it)."""
+    return "macro_block_size" not in record.getMessage()
+
+
+_PADDING_NOTICE = _padding_notice
 
 
 def call_render(env: gym.Env, env_id: str) -> Any:
@@ -178,7 +194,7 @@ class TrainingVideo:
 
     def __init__(self, ref: EnvRef, every: int, seed: int, folder: Path, env_id: str) -> None:
         self.imageio = require_imageio()  # before any env: refused at the start, in one sentence
-        offscreen_gl()
+        offscreen_rendering()
         self.every, self.seed, self.folder, self.env_id = every, seed, folder, env_id
         self.env = self._open(ref)
         self.fps = env_fps(self.env)
@@ -284,7 +300,7 @@ __all__ = [
     "call_render",
     "env_fps",
     "frame_problem",
-    "offscreen_gl",
+    "offscreen_rendering",
     "record_episode",
     "render_frame",
     "require_imageio",
