@@ -9,6 +9,7 @@ A run folder holds::
     checkpoints/best.pt  the policy at its best evaluation
     trackers.json        the W&B and MLflow run ids of a run logged with --track
                          (see :mod:`helmsman.training.trackers`)
+    videos/              step-NNNNNNNNN.mp4 of --video-every (see :mod:`helmsman.training.video`)
 """
 
 from __future__ import annotations

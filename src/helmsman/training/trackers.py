@@ -8,7 +8,9 @@ when ``WANDB_MODE`` is unset and no API key is found, and MLflow writes a file s
 ``RUN/mlruns`` unless ``MLFLOW_TRACKING_URI`` is set. The tracker runs' ids are kept in
 ``RUN/trackers.json``, so ``--resume`` goes on logging into the same W&B and MLflow runs. Steps that
 a resume repeats (those after the last checkpoint of a run that crashed) are logged to the trackers
-again, beside the first ones; ``metrics.csv`` keeps only the repeat.
+again, beside the first ones; ``metrics.csv`` keeps only the repeat. The videos of
+``--video-every`` go to each tracker too (:meth:`Tracker.video`): W&B logs them as
+``eval/video``, MLflow keeps them as artifacts under ``videos/``.
 """
 
 from __future__ import annotations
