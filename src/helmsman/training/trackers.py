@@ -8,7 +8,9 @@ when ``WANDB_MODE`` is unset and no API key is found, and MLflow writes a file s
 ``RUN/mlruns`` unless ``MLFLOW_TRACKING_URI`` is set. The tracker runs' ids are kept in
 ``RUN/trackers.json``, so ``--resume`` goes on logging into the same W&B and MLflow runs. Steps that
 a resume repeats (those after the last checkpoint of a run that crashed) are logged to the trackers
-again, beside the first ones; ``metrics.csv`` keeps only the repeat.
+again, beside the first ones; ``metrics.csv`` keeps only the repeat. The videos of
+``--video-every`` go to each tracker too (:meth:`Tracker.video`): W&B logs them as
+``eval/video``, MLflow keeps them as artifacts under ``videos/``.
 """
 
 from __future__ import annotations
@@ -72,6 +74,14 @@ class Tracker:
         as ``metrics.csv`` has every row."""
         if self._active:
             self._guard("logging", self.log, step, metrics)
+
+    def video(self, recording: Any) -> None:
+        """A training video (:class:`~helmsman.training.video.Recording`); none by default."""
+
+    def on_video(self, step: int, recording: Any) -> None:
+        """A video recorded by ``--video-every``, guarded as :meth:`on_log` is."""
+        if self._active:
+            self._guard("logging a video", self.video, recording)
 
     def close(self, outcome: Outcome) -> None:
         """Record the checkpoint and policy paths and end the tracker's run as ``outcome`` says."""
@@ -177,6 +187,10 @@ class WandbTracker(Tracker):
     def log(self, step: int, metrics: dict[str, float]) -> None:
         self.run.log({**metrics, "env_step": step})
 
+    def video(self, recording: Any) -> None:
+        clip = self.wandb.Video(str(recording.path), fps=round(recording.fps), format="mp4")
+        self.run.log({"eval/video": clip, "env_step": recording.step})
+
     def end(self, outcome: Outcome) -> None:
         self.run.summary.update(_paths(self.folder))
         if outcome == "finished" and self.folder.best.exists():
@@ -277,6 +291,9 @@ class MlflowTracker(Tracker):
         now = int(time.time() * 1000)
         rows = [self.metric(k, v, now, step) for k, v in metrics.items()]
         self.client.log_batch(self.run_id, metrics=rows)
+
+    def video(self, recording: Any) -> None:
+        self.client.log_artifact(self.run_id, str(recording.path), "videos")
 
     def end(self, outcome: Outcome) -> None:
         for key, path in _paths(self.folder).items():
