@@ -39,6 +39,7 @@ EXTRA = {
     "ppo": dict(n_epochs=2, norm_obs=True, norm_reward=True),
     "trpo": dict(norm_obs=True),
     "reinforce": {},
+    "a2c": dict(n_steps=16),
 }
 # Cases of the resume test beyond one per algorithm, as "ALGO+VARIANT": CAPS draws its spatial
 # noise from the RNG the checkpoint restores, on SAC's delayed actor steps and PPO's minibatches;
@@ -60,6 +61,8 @@ CUT = {"off-policy": 250, "on-policy": 200}
 
 def config(spec: AlgorithmSpec, run_dir, extra: dict | None = None, **overrides):
     base = OFF_POLICY if spec.loop == "off-policy" else ON_POLICY
+    names = {f.name for f in dataclasses.fields(spec.config)}
+    base = {k: v for k, v in base.items() if k in names}  # A2C has no minibatches
     extra = EXTRA[spec.name] if extra is None else extra
     return spec.make_config(
         "Pendulum-v1", None, run_dir=str(run_dir), **{**base, **extra, **overrides}

@@ -3,7 +3,7 @@
 :data:`ALGORITHMS` is the registry: one :class:`~helmsman.training.registry.AlgorithmSpec` per name.
 """
 
-from helmsman.algos import crossq, dqn_grid, ppo, reinforce, sac, td3, tqc, trpo
+from helmsman.algos import a2c, crossq, dqn_grid, ppo, reinforce, sac, td3, tqc, trpo
 from helmsman.errors import HelmsmanError
 from helmsman.training.registry import AlgorithmSpec
 
@@ -19,6 +19,7 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
         ppo.SPEC,
         trpo.SPEC,
         reinforce.SPEC,
+        a2c.SPEC,
     )
 }
 

@@ -17,8 +17,9 @@ implementation details of PPO"):
   parameters score the same samples; the collection pass and the minibatch pass differ only in
   matmul batch shapes).
 - Optional value clipping, an entropy bonus, global gradient-norm clipping, Adam with ``eps=1e-5``,
-  linear learning-rate annealing, and an optional early stop of the epochs once the approximate KL
-  ``E[(r - 1) - log r]`` (Schulman's k3 estimator) passes ``target_kl``.
+  linear learning-rate annealing (``--lr-schedule``, :mod:`helmsman.core.schedules`; the clip
+  range and the entropy weight have schedules too), and an optional early stop of the epochs once
+  the approximate KL ``E[(r - 1) - log r]`` (Schulman's k3 estimator) passes ``target_kl``.
 - Optional CAPS (:mod:`helmsman.training.caps`) on the policy's mean action, per minibatch; its
   ``caps_sigma`` is in raw observation units also under ``norm_obs``
   (:func:`helmsman.training.caps.caps_sigma`).
@@ -26,13 +27,14 @@ implementation details of PPO"):
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any, ClassVar
+from dataclasses import dataclass, replace
+from typing import Any, ClassVar, Literal
 
 import torch
 
 from helmsman.core.distributions import SquashedGaussian
 from helmsman.core.optim import Optimizers, make_adam, optimizer_step
+from helmsman.core.schedules import factor
 from helmsman.training import onpolicy
 from helmsman.training.caps import ADVANTAGE_ACTOR_WEIGHT, CapsSettings, with_caps
 from helmsman.training.onpolicy import ActorCritic, OnPolicyConfig, RolloutBatch, policy_metrics
@@ -45,23 +47,30 @@ class PPOConfig(CapsSettings, OnPolicyConfig):
 
     label = "PPO"
     renamed = {"learning_rate": "lr"}
+    aliases = {"anneal_lr": ("lr_schedule", {True: "linear", False: "constant"})}
     caps_default: ClassVar[float] = ADVANTAGE_ACTOR_WEIGHT
 
     lr: float = 3e-4
     """Adam learning rate of policy and value network (one optimizer, as in CleanRL; was
     --learning-rate)."""
-    anneal_lr: bool = True
-    """Anneal the learning rate linearly to 0 over the run."""
+    lr_schedule: Literal["constant", "linear", "cosine"] = "linear"
+    """Learning rate over the run: constant, linear (to 0) or cosine (to 0), by env steps done /
+    total steps (--anneal-lr is linear, --no-anneal-lr constant)."""
     n_epochs: int = 10
     """Passes over each rollout."""
     batch_size: int = 64
     """Transitions per minibatch."""
     clip_coef: float = 0.2
     """Clip range eps of the probability ratio."""
+    clip_schedule: Literal["constant", "linear", "cosine"] = "constant"
+    """Clip range over the run, as --lr-schedule (SB3's clip_range schedule; the value clip
+    too)."""
     clip_value: bool = False
     """Clip the value update to +-clip_coef around the old value (PPO2 style)."""
     ent_coef: float = 0.0
     """Weight of the entropy bonus."""
+    ent_coef_schedule: Literal["constant", "linear", "cosine"] = "constant"
+    """Entropy weight over the run, as --lr-schedule."""
     vf_coef: float = 0.5
     """Weight of the value loss, a plain mean squared error (SB3 / RL Zoo convention)."""
     max_grad_norm: float = 0.5
@@ -71,16 +80,18 @@ class PPOConfig(CapsSettings, OnPolicyConfig):
     target_kl: float | None = None
     """Stop the epochs early once the approximate KL exceeds this (unset: never)."""
 
-    def extension_notes(self, old_steps: int, step: int) -> list[str]:
-        if not self.anneal_lr or old_steps == self.steps:
-            return []
-        before, after = self.lr * max(0.0, 1 - step / old_steps), self.lr * (1 - step / self.steps)
-        return [
-            "the learning rate anneals to 0 over the run's total steps, so a new total of "
-            f"{self.steps:,} "
-            f"(was {old_steps:,}) moves it at step {step:,} from {before:.3g} to {after:.3g}; "
-            "a run trained with --no-anneal-lr keeps a constant rate."
-        ]
+    @property
+    def anneal_lr(self) -> bool:
+        """The old spelling of ``lr_schedule == 'linear'`` (runs before schedules stored it)."""
+        return self.lr_schedule == "linear"
+
+    def scheduled(self, remaining: float) -> PPOConfig:
+        """This config with ``clip_coef`` and ``ent_coef`` at their schedules' values with
+        ``remaining`` of the run ahead (itself when both are constant, so nothing moves)."""
+        if self.clip_schedule == self.ent_coef_schedule == "constant":
+            return self
+        return replace(self, clip_coef=self.clip_coef * factor(self.clip_schedule, remaining),
+                       ent_coef=self.ent_coef * factor(self.ent_coef_schedule, remaining))
 
     def checks(self) -> list[tuple[bool, str]]:
         return super().checks() + [
@@ -173,10 +184,11 @@ def make_optimizers(agent: ActorCritic, cfg: PPOConfig) -> Optimizers:
 
 def update(agent: ActorCritic, opt: Optimizers, rollout: RolloutBatch, cfg: PPOConfig,
            progress_remaining: float) -> dict[str, torch.Tensor]:
-    """``n_epochs`` passes of minibatch steps on one rollout; returns the means of their metrics."""
-    lr = cfg.lr * (progress_remaining if cfg.anneal_lr else 1.0)
-    for group in opt["model"].param_groups:
-        group["lr"] = lr
+    """``n_epochs`` passes of minibatch steps on one rollout; returns the means of their metrics.
+    The loop has set the learning rate by ``lr_schedule``; the clip range and the entropy weight
+    follow theirs here (:meth:`PPOConfig.scheduled`)."""
+    lr = opt["model"].param_groups[0]["lr"]
+    cfg = cfg.scheduled(progress_remaining)
     sums: dict[str, torch.Tensor] = {}
     n, epochs = 0, 0
     for _ in range(cfg.n_epochs):

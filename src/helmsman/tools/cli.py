@@ -94,6 +94,18 @@ def _renamed_flags(argv: list[str], renamed: dict[str, str]) -> list[str]:
     return out
 
 
+def _alias_flags(argv: list[str], aliases: dict[str, Any]) -> list[str]:
+    """``argv`` with the flags of old boolean fields now spelled as a value of another
+    (``--anneal-lr`` -> ``--lr-schedule linear``, ``--no-anneal-lr`` -> ``constant``)."""
+    flags = {}
+    for old, (new, values) in aliases.items():
+        for value, prefix in ((True, "--"), (False, "--no-")):
+            if value in values:
+                flag = prefix + old.replace("_", "-")
+                flags[flag] = ["--" + new.replace("_", "-"), values[value]]
+    return [part for arg in argv for part in flags.get(arg, [arg])]
+
+
 def _train(argv: list[str]) -> int:
     from helmsman.algos import get
 
@@ -105,6 +117,7 @@ def _train(argv: list[str]) -> int:
     spec = get(argv[0])
     rest, file_values, origin = _config_file(argv[1:], spec)
     rest = _renamed_flags(rest, dict(spec.config.renamed))
+    rest = _alias_flags(rest, dict(spec.config.aliases))
     for name in spec.config.retired:
         if _flag_value(rest, f"--{name.replace('_', '-')}") is not None:
             spec.make_config(preset=None, **{name: None})  # the one-sentence refusal

@@ -173,6 +173,14 @@ DEFAULT_SPACES: dict[str, dict[str, Dimension]] = {
     "trpo": {"critic_lr": _LR, **_ON_POLICY, "max_kl": Uniform(1e-3, 5e-2, log=True)},
     # REINFORCE bootstraps nothing: gae_lambda does not act on it.
     "reinforce": {"lr": _LR, **{k: v for k, v in _ON_POLICY.items() if k != "gae_lambda"}},
+    # A2C's rollouts are short (RL Zoo searches 8 to 2048 steps per env).
+    "a2c": {
+        "lr": _LR,
+        **_ON_POLICY,
+        "n_steps": Choice((5, 8, 32, 128)),
+        "gae_lambda": Choice((0.9, 0.95, 1.0)),
+        "ent_coef": Uniform(1e-8, 1e-2, log=True),
+    },
 }
 """Each algorithm's default search space (``lr`` sets every learning rate of a config, as in a
 sweep)."""

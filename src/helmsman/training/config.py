@@ -69,6 +69,9 @@ class RunSettings(RunFields):
     retired: ClassVar[Mapping[str, str]] = {}
     """Fields older runs stored that this config no longer has -> why; dropped when such a run is
     read, refused when given."""
+    aliases: ClassVar[Mapping[str, tuple[str, Mapping[Any, Any]]]] = {}
+    """Old fields now spelled as a value of another: old name -> (new field, {old value: new
+    value}), read wherever a renamed field is (PPO's anneal_lr=True is lr_schedule='linear')."""
 
     eval_every: int = 10_000
     """Env steps between deterministic evaluations (and at the end; on-policy: at a rollout's
@@ -126,6 +129,31 @@ class RunSettings(RunFields):
         for ok, message in self.checks():
             if not ok:
                 raise HelmsmanError(f"invalid {self.label} config: {message}.")
+
+
+@dataclass(frozen=True)
+class ScheduleSettings(RunSettings):
+    """:class:`RunSettings` and the learning-rate schedule every algorithm takes (the base of the
+    off-policy and on-policy configs; its field is among each algorithm's own flags)."""
+
+    lr_schedule: Literal["constant", "linear", "cosine"] = "constant"
+    """Learning rates of all the algorithm's optimizers over the run: constant, linear (to 0) or
+    cosine (to 0), by env steps done / total steps, so a resume continues it exactly."""
+
+    def checks(self) -> list[tuple[bool, str]]:
+        return super().checks() + [
+            (self.lr_schedule == "constant" or not getattr(self, "compile", False),
+             "a compiled update takes its learning rate as a constant, so lr_schedule "
+             f"{self.lr_schedule!r} would recompile it at every step; drop --compile or use "
+             "--lr-schedule constant"),
+        ]
+
+    def extension_notes(self, old_steps: int, step: int) -> list[str]:
+        """The parent's notes and what the longer run does to each schedule: it stretches over
+        the new total (:func:`helmsman.core.schedules.extension_notes`)."""
+        from helmsman.core.schedules import extension_notes
+
+        return super().extension_notes(old_steps, step) + extension_notes(self, old_steps, step)
 
 
 def _valid_track(text: str) -> bool:
@@ -252,6 +280,8 @@ def config_values(cls: type[RunSettings], values: Mapping[str, Any], source: str
             raise HelmsmanError(
                 f"{key} does nothing in {cls.label}: {cls.retired[key]}; leave {flag} unset."
             )
+        if key in cls.aliases:
+            key, value = cls.aliases[key][0], cls.aliases[key][1].get(value, value)
         name = cls.renamed.get(key, key)
         if name in out:
             raise HelmsmanError(f"{source} sets {name!r} twice (once as {key!r}); give it once.")

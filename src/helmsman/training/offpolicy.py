@@ -31,10 +31,11 @@ from torch import nn
 
 from helmsman.core.buffers import Batch, HerReplayBuffer, HerSpec, ReplayBuffer
 from helmsman.core.normalize import ObsNormalizer
+from helmsman.core.schedules import LearningRates, remaining
 from helmsman.errors import HelmsmanError
 from helmsman.training.collector import Collector, RawObservations
 from helmsman.training.compile import compile_update
-from helmsman.training.config import RunSettings
+from helmsman.training.config import ScheduleSettings
 from helmsman.training.envs import dict_layout
 from helmsman.training.lifecycle import Session, TrainResult
 from helmsman.training.noise import (
@@ -46,7 +47,7 @@ from helmsman.training.update import Metrics, UpdateDefinition
 
 
 @dataclass(frozen=True)
-class OffPolicyConfig(RunSettings):
+class OffPolicyConfig(ScheduleSettings):
     """Settings every off-policy algorithm shares (each algorithm's config adds its own)."""
 
     learning_starts: int = 5_000
@@ -259,6 +260,7 @@ def train(cfg: OffPolicyConfig, spec: Any, resume: bool = False, stop_at: int | 
         obs_dim, action_dim, low, high = session.open_env()
         algo = spec.build(cfg, obs_dim, action_dim, low, high, device)
         session.attach(algo.agent, algo.optimizers, algo.policy)
+        rates = LearningRates(algo.optimizers, cfg.lr_schedule)  # before a resume loads them
         widths = [w for name in ("hidden", "critic_hidden") for w in getattr(cfg, name, ())]
         precision = resolve_precision(cfg.precision, device, widths)
         update = compiled_update(algo, cfg, device) if cfg.compile else algo.update
@@ -283,6 +285,7 @@ def train(cfg: OffPolicyConfig, spec: Any, resume: bool = False, stop_at: int | 
                            step.terminated[i], step.truncated[i])
 
             # UPDATE: utd_ratio per transition, counted over all envs
+            rates.apply(remaining(session.step - N, cfg.steps))  # the steps before this one's
             for index in range(updates_due(session.step - N, cfg), updates_due(session.step, cfg)):
                 batch = view.batch(buffer.sample(cfg.batch_size))  # raw obs, normalized here
                 with autocast(precision, device):

@@ -35,14 +35,15 @@ from helmsman.core.nets import (
 from helmsman.core.normalize import RewardScaler
 from helmsman.core.optim import optimizer_step
 from helmsman.core.returns import gae
+from helmsman.core.schedules import LearningRates, remaining
 from helmsman.training.collector import Collector, NormalizedObservations, Transitions
-from helmsman.training.config import RunSettings
+from helmsman.training.config import ScheduleSettings
 from helmsman.training.lifecycle import Session, TrainResult
 from helmsman.training.noise import GsdeMatrices, gsde_warnings
 
 
 @dataclass(frozen=True)
-class OnPolicyConfig(RunSettings):
+class OnPolicyConfig(ScheduleSettings):
     """Settings every on-policy algorithm shares (each algorithm's config adds its own)."""
 
     env: str = "InvertedPendulum-v5"
@@ -265,6 +266,7 @@ def train(
         algo = spec.build(cfg, obs_dim, action_dim, low, high, device)
         agent, actor = algo.agent, algo.agent.actor
         session.attach(agent, algo.optimizers, actor)
+        rates = LearningRates(algo.optimizers, cfg.lr_schedule)  # before a resume loads them
         rollout = Rollout.of(agent, cfg, obs_dim, action_dim, device)
         view = NormalizedObservations(actor.obs_norm, device)
         envs = Collector(session, view, state=rollout.state)
@@ -292,8 +294,9 @@ def train(
                 flat = rollout_batch(buffer.rows(), agent.value(envs.obs), algo.targets, cfg)
 
             # UPDATE
-            rollout_start = session.step - buffer.pos * N
-            info = algo.update(agent, algo.optimizers, flat, cfg, 1.0 - rollout_start / cfg.steps)
+            ahead = remaining(session.step - buffer.pos * N, cfg.steps)  # at the rollout's start
+            rates.apply(ahead)
+            info = algo.update(agent, algo.optimizers, flat, cfg, ahead)
             info["train/explained_variance"] = explained_variance(flat.value, flat.returns)
             session.acc.add(info)
             buffer.reset()
