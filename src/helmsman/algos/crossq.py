@@ -30,7 +30,7 @@ from helmsman.algos.maxent import (
     MaxEntropyConfig,
     log_alpha_parameter,
 )
-from helmsman.core.buffers import Batch
+from helmsman.core.buffers import Batch, continuation
 from helmsman.core.nets import (
     CriticEnsemble,
     EncoderFactory,
@@ -159,7 +159,7 @@ def critic_loss(agent: CrossQAgent, batch: Batch, gamma: float, alpha: torch.Ten
     q, next_q = joint_q(agent.critic, batch.obs, batch.action, batch.next_obs, next_action)
     # Truncated transitions bootstrap: only `terminated` zeroes the continuation.
     soft_next_q = next_q.min(0).values - alpha * next_log_prob
-    target = batch.reward + gamma * (1.0 - batch.terminated) * soft_next_q
+    target = batch.reward + continuation(batch, gamma) * soft_next_q
     loss = 0.5 * (q - target).square().mean(1).sum()
     return CriticLoss(loss, q.detach().mean())
 

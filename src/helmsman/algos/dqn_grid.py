@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from helmsman.core.buffers import Batch
+from helmsman.core.buffers import Batch, continuation
 from helmsman.core.nets import (
     EncoderFactory,
     NetSpec,
@@ -223,7 +223,7 @@ def q_loss(agent: DQNAgent, batch: Batch, cfg: DQNGridConfig) -> QLoss:
         chooser = agent.policy(batch.next_obs) if cfg.double_q else next_q_target
         next_q = next_q_target.gather(1, chooser.argmax(1, keepdim=True)).squeeze(1)
         # Truncated transitions bootstrap: only `terminated` zeroes the continuation.
-        target = batch.reward + cfg.gamma * (1.0 - batch.terminated) * next_q
+        target = batch.reward + continuation(batch, cfg.gamma) * next_q
     taken = agent.policy.index_of(batch.action).unsqueeze(1)  # [B, 1]
     q = agent.policy(batch.obs).gather(1, taken).squeeze(1)
     loss = nn.functional.smooth_l1_loss(q, target)

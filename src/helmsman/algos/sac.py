@@ -37,7 +37,7 @@ from helmsman.algos.maxent import (
     MaxEntropyConfig,
     log_alpha_parameter,
 )
-from helmsman.core.buffers import Batch
+from helmsman.core.buffers import Batch, continuation
 from helmsman.core.distributions import LOG_STD_MAX, LOG_STD_MIN
 from helmsman.core.nets import (
     BetaActor,
@@ -203,7 +203,7 @@ def critic_loss(agent: SACAgent, batch: Batch, gamma: float, alpha: torch.Tensor
         next_action, next_log_prob = agent.actor.dist(batch.next_obs).rsample()
         next_q = agent.critic_target(batch.next_obs, next_action).min(0).values  # [B]
         # Truncated transitions bootstrap: only `terminated` zeroes the continuation.
-        target = batch.reward + gamma * (1.0 - batch.terminated) * (next_q - alpha * next_log_prob)
+        target = batch.reward + continuation(batch, gamma) * (next_q - alpha * next_log_prob)
     q = agent.critic(batch.obs, batch.action)  # [n, B]
     loss = 0.5 * (q - target).square().mean(1).sum()
     return CriticLoss(loss, q.detach().mean())

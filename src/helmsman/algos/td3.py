@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from helmsman.core.buffers import Batch
+from helmsman.core.buffers import Batch, continuation
 from helmsman.core.nets import CriticEnsemble, DeterministicActor, EncoderFactory, NetSpec
 from helmsman.core.optim import Optimizers, make_adam, polyak_
 from helmsman.training.caps import DETERMINISTIC_ACTOR_WEIGHT, CapsSettings
@@ -159,7 +159,7 @@ def critic_loss(agent: TD3Agent, batch: Batch, cfg: TD3Config) -> CriticLoss:
         next_action = target_action(agent, batch.next_obs, cfg)
         next_q = agent.critic_target(batch.next_obs, next_action).min(0).values
         # Truncated transitions bootstrap: only `terminated` zeroes the continuation.
-        target = batch.reward + cfg.gamma * (1.0 - batch.terminated) * next_q  # [B]
+        target = batch.reward + continuation(batch, cfg.gamma) * next_q  # [B]
     q = agent.critic(batch.obs, batch.action)  # [n, B]
     loss = (q - target).square().mean(1).sum()
     return CriticLoss(loss, q.detach().mean())

@@ -31,7 +31,7 @@ from helmsman.algos.maxent import (
     MaxEntropyConfig,
     log_alpha_parameter,
 )
-from helmsman.core.buffers import Batch
+from helmsman.core.buffers import Batch, continuation
 from helmsman.core.nets import CriticEnsemble, EncoderFactory, NetSpec, SquashedGaussianActor
 from helmsman.core.optim import polyak_
 from helmsman.training.offpolicy import OffPolicyAlgorithm, tau_check
@@ -178,9 +178,9 @@ def critic_loss(agent: TQCAgent, batch: Batch, cfg: TQCConfig, alpha: torch.Tens
             cfg.top_quantiles_to_drop_per_net * cfg.n_critics,
         )  # [B, K]
         # Truncated transitions bootstrap: only `terminated` zeroes the continuation.
-        continuation = (cfg.gamma * (1.0 - batch.terminated)).unsqueeze(1)
+        bootstrap = continuation(batch, cfg.gamma).unsqueeze(1)  # [B, 1]
         soft_atoms = atoms - alpha * next_log_prob.unsqueeze(1)
-        target = batch.reward.unsqueeze(1) + continuation * soft_atoms
+        target = batch.reward.unsqueeze(1) + bootstrap * soft_atoms
     quantiles = agent.critic(batch.obs, batch.action)  # [n, B, M]
     loss = quantile_huber_loss(quantiles, target)
     return CriticLoss(loss, quantiles.detach().mean())

@@ -31,6 +31,7 @@ from torch import nn
 
 from helmsman.core.buffers import Batch, HerReplayBuffer, HerSpec, ReplayBuffer
 from helmsman.core.normalize import ObsNormalizer
+from helmsman.core.nstep import NStepReplayBuffer
 from helmsman.core.schedules import LearningRates, remaining
 from helmsman.errors import HelmsmanError
 from helmsman.training.collector import Collector, RawObservations
@@ -84,6 +85,9 @@ class OffPolicyConfig(ScheduleSettings):
     her_strategy: str = "future"
     """HER: where relabelled goals come from: future (a later step of the episode), final or
     episode."""
+    n_step: int = 1
+    """Steps of reward in each Bellman target before it bootstraps with gamma^k (1: the one-step
+    target); an episode's end inside them ends the sum, a truncation still bootstraps."""
 
     def checks(self) -> list[tuple[bool, str]]:
         return super().checks() + [
@@ -102,6 +106,10 @@ class OffPolicyConfig(ScheduleSettings):
             ),
             (self.precision in PRECISIONS, f"precision must be one of {', '.join(PRECISIONS)}"),
             (self.her_k >= 0, "her_k must be 0 or more"),
+            (self.n_step >= 1, "n_step must be at least 1 (1 is the one-step target)"),
+            (not (self.her and self.n_step > 1),
+             "her relabels the goal and reward of one transition, not the n rewards of an n-step "
+             "return; drop --her or --n-step"),
             (
                 self.her_strategy in HerReplayBuffer.STRATEGIES,
                 f"her_strategy must be one of {', '.join(HerReplayBuffer.STRATEGIES)}",
@@ -183,8 +191,13 @@ def compiled_update(
 def make_buffer(
     cfg: OffPolicyConfig, env: Any, obs_dim: int, action_dim: int, device: Any
 ) -> ReplayBuffer:
-    """The run's replay buffer: with ``cfg.her``, a :class:`HerReplayBuffer` over the goals of
-    ``env``'s Dict observation (one sentence when the env is not goal-conditioned)."""
+    """The run's replay buffer: with ``cfg.n_step`` > 1 one that samples n-step returns
+    (:class:`~helmsman.core.nstep.NStepReplayBuffer`); with ``cfg.her``, a
+    :class:`HerReplayBuffer` over the goals of ``env``'s Dict observation (one sentence when the
+    env is not goal-conditioned)."""
+    if cfg.n_step > 1:
+        return NStepReplayBuffer(cfg.buffer_size, obs_dim, action_dim, cfg.n_step, cfg.gamma,
+                                 cfg.num_envs, device)
     if not cfg.her:
         return ReplayBuffer(cfg.buffer_size, obs_dim, action_dim, device)
     layout = dict_layout(env)

@@ -1,0 +1,70 @@
+"""n-step returns from a replay buffer: the buffer that builds them as it samples.
+
+The n-step target of a transition ``(s_t, a_t)`` (Sutton & Barto, ch. 7; Rainbow, Hessel et al.
+2018, arXiv 1710.02298; DrQ-v2 and FastTD3 use n = 3) is
+
+    y = sum_{i<k} gamma^i r_{t+i} + gamma^k (1 - terminated_{t+k-1}) Q(s_{t+k})
+
+with ``k <= n`` the steps actually taken: the walk stops early at an episode's end, where a
+termination cuts the bootstrap (its ``terminated`` is 1) and a truncation bootstraps from the true
+final observation (the ``next_obs`` the step returned), exactly as the one-step target does; it
+also stops at the newest transition of its env, whose successors are not collected yet (a
+shorter return, bootstrapped from that transition's ``next_obs``). The buffer stores one-step
+transitions, as :class:`~helmsman.core.buffers.ReplayBuffer` does, and sums at sampling time, so
+nothing is stored twice and the target sees rewards and flags as stored.
+
+Parallel envs are kept apart by position: the off-policy loop adds one transition per env per step,
+env 0 first, so env ``i``'s transitions lie ``num_envs`` apart in the ring (modulo its capacity),
+and a transition's age (additions since it, from the ring position) says which of its successors
+exist. The ring position is what a checkpoint holds already, so a resumed run samples the same
+returns.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from helmsman.core.buffers import Batch, ReplayBuffer
+
+
+class NStepReplayBuffer(ReplayBuffer):
+    """A :class:`ReplayBuffer` whose :meth:`sample` returns ``n``-step returns with their
+    discounts ``gamma^k`` in :attr:`Batch.discount`, for ``num_envs`` envs added in turn."""
+
+    def __init__(self, capacity: int, obs_dim: int, action_dim: int, n: int, gamma: float,
+                 num_envs: int = 1, device: str | torch.device = "cpu") -> None:
+        if n < 1:
+            raise ValueError(f"n must be at least 1, got {n}.")
+        super().__init__(capacity, obs_dim, action_dim, device)
+        self.n, self.gamma, self.num_envs = n, gamma, num_envs
+
+    def sample(self, batch_size: int, generator: torch.Generator | None = None) -> Batch:
+        """``batch_size`` start transitions drawn uniformly with replacement (the draw of the plain
+        buffer), each with its return of up to ``n`` steps of its own env."""
+        if self.size == 0:
+            raise ValueError("cannot sample from an empty replay buffer.")
+        idx = torch.randint(0, self.size, (batch_size,), device=self.device, generator=generator)
+        age = (self.pos - 1 - idx) % self.capacity  # 0: the newest transition
+        ret = torch.zeros(batch_size, dtype=torch.float64, device=self.device)
+        steps = torch.zeros(batch_size, dtype=torch.long, device=self.device)
+        last = idx.clone()
+        alive = torch.ones(batch_size, dtype=torch.bool, device=self.device)
+        for k in range(self.n):
+            if k:  # the k-th successor exists only if it was collected
+                alive &= age >= k * self.num_envs
+            j = (idx + k * self.num_envs) % self.capacity  # [B], env-wise successor
+            ret += torch.where(alive, self.gamma**k * self.reward[j].double(), 0.0)
+            last = torch.where(alive, j, last)
+            steps += alive.long()
+            alive &= (self.terminated[j] + self.truncated[j]) == 0  # the episode goes on
+        discount = torch.pow(torch.full_like(ret, self.gamma), steps.double())
+        return Batch(self.obs[idx], self.action[idx], ret.float(), self.next_obs[last],
+                     self.terminated[last], self.truncated[last], discount.float())
+
+    def cut_episode(self) -> None:
+        """A resume into fresh episodes: each env's newest transition ends its episode as a
+        truncation (it bootstraps from its true next observation, as it did), so no return runs
+        on into the next episode of that env."""
+        newest = min(self.num_envs, self.size)
+        last = (self.pos - 1 - torch.arange(newest, device=self.device)) % self.capacity
+        self.truncated[last] = torch.maximum(self.truncated[last], 1.0 - self.terminated[last])
