@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import typing
 
 import numpy as np
 import pytest
@@ -52,15 +53,16 @@ def test_learning_rates_scale_every_group_from_its_built_rate():
     opts["actor"].param_groups[0]["lr"] = 123.0  # a scheduled value a checkpoint would load
     rates.apply(0.25)
     f = factor("cosine", 0.25)
-    assert [g["lr"] for o in opts.values() for g in o.param_groups] == [1e-3 * f, 3e-4 * f, 5e-4 * f]
-    constant = LearningRates(opts, "constant")
-    constant.apply(0.1)  # constant touches nothing
-    assert [g["lr"] for o in opts.values() for g in o.param_groups] == [1e-3 * f, 3e-4 * f, 5e-4 * f]
+    expected = [1e-3 * f, 3e-4 * f, 5e-4 * f]
+    assert [g["lr"] for o in opts.values() for g in o.param_groups] == expected
+    LearningRates(opts, "constant").apply(0.1)  # constant touches nothing
+    assert [g["lr"] for o in opts.values() for g in o.param_groups] == expected
 
 
 @pytest.mark.parametrize("name", list(ALGORITHMS))
 def test_every_algorithm_takes_an_lr_schedule(name, capsys):
     spec = ALGORITHMS[name]
+    assert typing.get_args(typing.get_type_hints(spec.config)["lr_schedule"]) == SCHEDULES
     default = "linear" if name == "ppo" else "constant"  # PPO anneals, as it always did
     assert spec.make_config("Pendulum-v1").lr_schedule == default
     assert spec.make_config("Pendulum-v1", lr_schedule="cosine").lr_schedule == "cosine"
