@@ -7,7 +7,9 @@ parallel envs, no observation or reward normalization; seeds are interleaved (se
 library, then seed 1, ...), one process, ``--threads`` torch threads. Each evaluation is 10
 deterministic episodes with resets seeded 1,000,000 + i. One difference cannot be removed:
 helmsman's Gaussian lives on the normalized action scale [-1, 1], SB3's on the env's own
-(InvertedPendulum's is [-3, 3]), so log-std 0 is a narrower initial policy in helmsman.
+(InvertedPendulum's is [-3, 3]), so log-std 0 is a wider initial policy in helmsman's units (std
+3 in the env's); ``helmsman-a2c-sb3std`` starts helmsman at SB3's initial std in env units
+(``init_log_std = -log(scale)``), which leaves only the scale of the mean's steps different.
 
     python -m benchmarks.a2c_peer --seeds 0-1 --steps 50000 --out benchmarks/out/a2c_peer.json
 """
@@ -53,13 +55,17 @@ class Args:
     """JSON path."""
 
 
-def run_helmsman(args: Args, seed: int) -> dict:
+def run_helmsman(args: Args, seed: int, sb3_std: bool = False) -> dict:
+    """helmsman A2C at its defaults (SB3's); ``sb3_std``: the initial std SB3's has in env
+    units."""
     run_dir = tempfile.mkdtemp(prefix="helmsman-a2c-")
+    space = make_env(args.env).action_space
+    init_log_std = -float(np.log((space.high - space.low) / 2.0).mean()) if sb3_std else 0.0
     t0 = time.perf_counter()
     run = helmsman.train("a2c", args.env, preset=None, steps=args.steps, seed=seed,
                          run_dir=run_dir, num_envs=args.num_envs, eval_every=args.eval_every,
                          eval_episodes=EVAL_EPISODES, tensorboard=False, progress=False,
-                         device="cpu")
+                         device="cpu", init_log_std=init_log_std)
     wall = time.perf_counter() - t0
     curve = [(s, v) for s, v in run.metrics()["eval/return"]]
     shutil.rmtree(run_dir)
@@ -105,7 +111,11 @@ def run_sb3(args: Args, seed: int) -> dict:
     return {"curve": curve, "wall_s": wall}
 
 
-RUNNERS = {"helmsman-a2c": run_helmsman, "sb3-a2c": run_sb3}
+RUNNERS = {
+    "helmsman-a2c": run_helmsman,
+    "helmsman-a2c-sb3std": lambda args, seed: run_helmsman(args, seed, sb3_std=True),
+    "sb3-a2c": run_sb3,
+}
 
 
 def main() -> None:
@@ -118,7 +128,7 @@ def main() -> None:
                 r = runner(args, seed)
                 r["final"] = r["curve"][-1][1]
                 results[lib][seed] = r
-                print(f"{lib:13s} seed {seed}: final {r['final']:7.1f}  wall {r['wall_s']:.0f}s  "
+                print(f"{lib:19s} seed {seed}: final {r['final']:7.1f}  wall {r['wall_s']:.0f}s  "
                       f"curve {[round(v, 1) for _, v in r['curve']]}", flush=True)
     rows = []
     for lib, runs in results.items():
