@@ -12,7 +12,7 @@ from conftest import SMALL
 
 from helmsman.algos import ALGORITHMS
 from helmsman.core.buffers import Batch, ReplayBuffer, continuation
-from helmsman.core.nstep import NStepReplayBuffer
+from helmsman.core.nstep import NStepBatch, NStepReplayBuffer
 from helmsman.errors import HelmsmanError
 from helmsman.training.checkpoints import load_checkpoint
 from helmsman.training.metrics import read_metrics
@@ -93,7 +93,7 @@ def test_one_step_batches_are_the_plain_buffers():
     b = nstep.sample(64, torch.Generator().manual_seed(3))
     for name in ReplayBuffer.FIELDS:
         assert torch.equal(getattr(a, name), getattr(b, name)), name
-    assert a.discount is None and torch.allclose(b.discount, torch.full((64,), GAMMA))
+    assert not hasattr(a, "discount") and torch.allclose(b.discount, torch.full((64,), GAMMA))
     assert torch.equal(continuation(a, GAMMA), GAMMA * (1.0 - a.terminated))
 
 
@@ -165,8 +165,8 @@ def test_a_target_reads_the_batch_discount():
             return sac.critic_loss(algo.agent, batch, cfg.gamma, alpha)
 
     one = loss(b)
-    same = loss(b._replace(discount=torch.full((4,), cfg.gamma)))
-    two = loss(b._replace(discount=torch.full((4,), cfg.gamma**2)))
+    same = loss(NStepBatch(*b, discount=torch.full((4,), cfg.gamma)))
+    two = loss(NStepBatch(*b, discount=torch.full((4,), cfg.gamma**2)))
     assert torch.equal(same.loss, one.loss) and not torch.equal(two.loss, one.loss)
 
 

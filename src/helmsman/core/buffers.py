@@ -19,14 +19,15 @@ class Batch(NamedTuple):
     next_obs: torch.Tensor  # [B, obs_dim], the true next observation, also at episode ends
     terminated: torch.Tensor  # [B], 1.0 where the MDP ended: no bootstrap
     truncated: torch.Tensor  # [B], 1.0 where a time limit cut the episode: bootstrap anyway
-    discount: torch.Tensor | None = None  # [B], gamma^k of a k-step return (None: one step, gamma)
 
 
 def continuation(batch: Batch, gamma: float) -> torch.Tensor:
     """``[B]``: the weight of the bootstrap ``Q(next_obs)`` in a Bellman target,
-    ``gamma^k (1 - terminated)``: ``gamma`` for a one-step batch, the batch's own ``discount`` for
-    an n-step one (:mod:`helmsman.core.nstep`). A truncation bootstraps; a termination does not."""
-    return (gamma if batch.discount is None else batch.discount) * (1.0 - batch.terminated)
+    ``gamma^k (1 - terminated)``: ``gamma`` for a one-step :class:`Batch`, the ``discount`` field
+    ``[B]`` of an n-step batch (:class:`helmsman.core.nstep.NStepBatch`). A truncation
+    bootstraps; a termination does not."""
+    discount = getattr(batch, "discount", None)
+    return (gamma if discount is None else discount) * (1.0 - batch.terminated)
 
 
 class ReplayBuffer:

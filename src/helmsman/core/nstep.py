@@ -22,14 +22,29 @@ returns.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 
-from helmsman.core.buffers import Batch, ReplayBuffer
+from helmsman.core.buffers import ReplayBuffer
+
+
+class NStepBatch(NamedTuple):
+    """A sampled minibatch of n-step returns: :class:`~helmsman.core.buffers.Batch`'s fields, the
+    sums in ``reward`` and the state ``k`` steps on in ``next_obs``, and their discounts."""
+
+    obs: torch.Tensor  # [B, obs_dim]
+    action: torch.Tensor  # [B, A], normalized to [-1, 1]
+    reward: torch.Tensor  # [B], sum_{i<k} gamma^i r_{t+i}
+    next_obs: torch.Tensor  # [B, obs_dim], the true observation after step t+k-1
+    terminated: torch.Tensor  # [B], 1.0 where the return ended at a termination: no bootstrap
+    truncated: torch.Tensor  # [B], 1.0 where it ended at a truncation: bootstrap anyway
+    discount: torch.Tensor  # [B], gamma^k
 
 
 class NStepReplayBuffer(ReplayBuffer):
     """A :class:`ReplayBuffer` whose :meth:`sample` returns ``n``-step returns with their
-    discounts ``gamma^k`` in :attr:`Batch.discount`, for ``num_envs`` envs added in turn."""
+    discounts ``gamma^k`` (an :class:`NStepBatch`), for ``num_envs`` envs added in turn."""
 
     def __init__(self, capacity: int, obs_dim: int, action_dim: int, n: int, gamma: float,
                  num_envs: int = 1, device: str | torch.device = "cpu") -> None:
@@ -38,7 +53,7 @@ class NStepReplayBuffer(ReplayBuffer):
         super().__init__(capacity, obs_dim, action_dim, device)
         self.n, self.gamma, self.num_envs = n, gamma, num_envs
 
-    def sample(self, batch_size: int, generator: torch.Generator | None = None) -> Batch:
+    def sample(self, batch_size: int, generator: torch.Generator | None = None) -> NStepBatch:
         """``batch_size`` start transitions drawn uniformly with replacement (the draw of the plain
         buffer), each with its return of up to ``n`` steps of its own env."""
         if self.size == 0:
@@ -58,8 +73,8 @@ class NStepReplayBuffer(ReplayBuffer):
             steps += alive.long()
             alive &= (self.terminated[j] + self.truncated[j]) == 0  # the episode goes on
         discount = torch.pow(torch.full_like(ret, self.gamma), steps.double())
-        return Batch(self.obs[idx], self.action[idx], ret.float(), self.next_obs[last],
-                     self.terminated[last], self.truncated[last], discount.float())
+        return NStepBatch(self.obs[idx], self.action[idx], ret.float(), self.next_obs[last],
+                          self.terminated[last], self.truncated[last], discount.float())
 
     def cut_episode(self) -> None:
         """A resume into fresh episodes: each env's newest transition ends its episode as a
