@@ -21,6 +21,15 @@ class Batch(NamedTuple):
     truncated: torch.Tensor  # [B], 1.0 where a time limit cut the episode: bootstrap anyway
 
 
+def continuation(batch: Batch, gamma: float) -> torch.Tensor:
+    """``[B]``: the weight of the bootstrap ``Q(next_obs)`` in a Bellman target,
+    ``gamma^k (1 - terminated)``: ``gamma`` for a one-step :class:`Batch`, the ``discount`` field
+    ``[B]`` of an n-step batch (:class:`helmsman.core.nstep.NStepBatch`). A truncation
+    bootstraps; a termination does not."""
+    discount = getattr(batch, "discount", None)
+    return (gamma if discount is None else discount) * (1.0 - batch.terminated)
+
+
 class ReplayBuffer:
     """A ring buffer of transitions, all fields preallocated at ``capacity``.
 

@@ -31,9 +31,12 @@ from torch import nn
 
 from helmsman.core.buffers import Batch, HerReplayBuffer, HerSpec, ReplayBuffer
 from helmsman.core.normalize import ObsNormalizer
+from helmsman.core.nstep import NStepReplayBuffer
+from helmsman.core.schedules import LearningRates, remaining
 from helmsman.errors import HelmsmanError
 from helmsman.training.collector import Collector, RawObservations, step_stats
 from helmsman.training.compile import compile_update
+from helmsman.training.config import ScheduleSettings
 from helmsman.training.envs import dict_layout
 from helmsman.training.lifecycle import Session, TrainResult
 from helmsman.training.networks import NetworkSettings
@@ -46,7 +49,7 @@ from helmsman.training.update import Metrics, UpdateDefinition
 
 
 @dataclass(frozen=True)
-class OffPolicyConfig(NetworkSettings):
+class OffPolicyConfig(NetworkSettings, ScheduleSettings):
     """Settings every off-policy algorithm shares (each algorithm's config adds its own)."""
 
     learning_starts: int = 5_000
@@ -84,6 +87,9 @@ class OffPolicyConfig(NetworkSettings):
     her_strategy: str = "future"
     """HER: where relabelled goals come from: future (a later step of the episode), final or
     episode."""
+    n_step: int = 1
+    """Steps of reward in each Bellman target before it bootstraps with gamma^k (1: the one-step
+    target); an episode's end inside them ends the sum, a truncation still bootstraps."""
 
     def checks(self) -> list[tuple[bool, str]]:
         return super().checks() + [
@@ -102,6 +108,10 @@ class OffPolicyConfig(NetworkSettings):
             ),
             (self.precision in PRECISIONS, f"precision must be one of {', '.join(PRECISIONS)}"),
             (self.her_k >= 0, "her_k must be 0 or more"),
+            (self.n_step >= 1, "n_step must be at least 1 (1 is the one-step target)"),
+            (not (self.her and self.n_step > 1),
+             "her relabels the goal and reward of one transition, not the n rewards of an n-step "
+             "return; drop --her or --n-step"),
             (
                 self.her_strategy in HerReplayBuffer.STRATEGIES,
                 f"her_strategy must be one of {', '.join(HerReplayBuffer.STRATEGIES)}",
@@ -183,8 +193,13 @@ def compiled_update(
 def make_buffer(
     cfg: OffPolicyConfig, env: Any, obs_dim: int, action_dim: int, device: Any
 ) -> ReplayBuffer:
-    """The run's replay buffer: with ``cfg.her``, a :class:`HerReplayBuffer` over the goals of
-    ``env``'s Dict observation (one sentence when the env is not goal-conditioned)."""
+    """The run's replay buffer: with ``cfg.n_step`` > 1 one that samples n-step returns
+    (:class:`~helmsman.core.nstep.NStepReplayBuffer`); with ``cfg.her``, a
+    :class:`HerReplayBuffer` over the goals of ``env``'s Dict observation (one sentence when the
+    env is not goal-conditioned)."""
+    if cfg.n_step > 1:
+        return NStepReplayBuffer(cfg.buffer_size, obs_dim, action_dim, cfg.n_step, cfg.gamma,
+                                 cfg.num_envs, device)
     if not cfg.her:
         return ReplayBuffer(cfg.buffer_size, obs_dim, action_dim, device)
     layout = dict_layout(env)
@@ -260,6 +275,7 @@ def train(cfg: OffPolicyConfig, spec: Any, resume: bool = False, stop_at: int | 
         obs_dim, action_dim, low, high = session.open_env()
         algo = spec.build(cfg, obs_dim, action_dim, low, high, device)
         session.attach(algo.agent, algo.optimizers, algo.policy)
+        rates = LearningRates(algo.optimizers, cfg.lr_schedule)  # before a resume loads them
         widths = [w for name in ("hidden", "critic_hidden") for w in getattr(cfg, name, ())]
         precision = resolve_precision(cfg.precision, device, widths)
         update = compiled_update(algo, cfg, device) if cfg.compile else algo.update
@@ -286,6 +302,7 @@ def train(cfg: OffPolicyConfig, spec: Any, resume: bool = False, stop_at: int | 
                 session.rollout_end(step_stats(step))
 
             # UPDATE: utd_ratio per transition, counted over all envs
+            rates.apply(remaining(session.step - N, cfg.steps))  # the steps before this one's
             for index in range(updates_due(session.step - N, cfg), updates_due(session.step, cfg)):
                 batch = view.batch(buffer.sample(cfg.batch_size))  # raw obs, normalized here
                 with autocast(precision, device):
