@@ -17,10 +17,10 @@ from helmsman.tools.report import (
     find_runs,
     group_runs,
     iqm,
-    iqm_weights,
     load_run,
     report,
 )
+from helmsman.tools.stats import Bootstrap, aggregate_interval
 from helmsman.training.metrics import MetricsLogger
 from helmsman.training.runs import RunDir, write_config
 
@@ -31,35 +31,24 @@ def test_iqm_of_eight_values_is_the_mean_of_the_middle_four():
     assert iqm(values) == pytest.approx((3 + 5 + 6 + 7) / 4)
 
 
-def test_iqm_weights_edge_values_by_their_share_of_the_middle_half():
-    # n = 10: the 3rd and 8th values hold half of their 0.1 mass inside [0.25, 0.75].
+def test_iqm_drops_whole_runs_as_rliable_does():
+    # n = 10: int(2.5) = 2 runs dropped from each end, the 3rd to 8th kept whole.
     values = [512, 1, 2, 4, 8, 16, 32, 64, 128, 256]
-    by_hand = 0.1 * 4 + 0.2 * (8 + 16 + 32 + 64) + 0.1 * 128
-    assert iqm(values) == pytest.approx(by_hand)  # 37.2; scipy's trim_mean drops whole runs: 42
-    # n = 5: masses 0.2; [0.2, 0.4] and [0.6, 0.8] keep 0.15 of it, [0.4, 0.6] all: 0.3, 0.4, 0.3.
-    assert iqm([100, 3, 1, 10, 2]) == pytest.approx(0.3 * 2 + 0.4 * 3 + 0.3 * 10)
-    # n = 3: 1/6, 2/3, 1/6.
-    assert iqm([30, 0, 3]) == pytest.approx(30 / 6 + 3 * 2 / 3)
+    assert iqm(values) == pytest.approx((4 + 8 + 16 + 32 + 64 + 128) / 6)  # 42
+    # n = 5: one run dropped from each end; n = 3: none (int(0.75) = 0).
+    assert iqm([100, 3, 1, 10, 2]) == pytest.approx((2 + 3 + 10) / 3)
+    assert iqm([30, 0, 3]) == pytest.approx(11.0)
     assert iqm([7.0]) == 7.0
-    for n in range(1, 30):
-        assert iqm_weights(n).sum() == pytest.approx(1.0)
 
 
-def test_iqm_matches_scipy_trim_mean_when_n_divides_by_4_and_works_along_an_axis():
+def test_iqm_matches_scipy_trim_mean_and_works_along_an_axis():
     from scipy.stats import trim_mean
 
     rng = np.random.default_rng(1)
-    x = rng.normal(size=(5, 12))
-    np.testing.assert_allclose(iqm(x, axis=1), trim_mean(x, 0.25, axis=1))
-    np.testing.assert_allclose(iqm(x.T, axis=0), trim_mean(x, 0.25, axis=1))
-
-
-def test_iqm_equals_the_middle_half_of_each_value_repeated_four_times():
-    rng = np.random.default_rng(2)
-    for n in (5, 6, 7, 10, 13):
-        x = rng.normal(size=n)
-        repeated = np.sort(np.repeat(x, 4))  # 4n items: the middle half is exactly items n .. 3n
-        assert iqm(x) == pytest.approx(repeated[n:3 * n].mean())
+    for n in (5, 10, 12, 13):
+        x = rng.normal(size=(5, n))
+        np.testing.assert_allclose(iqm(x, axis=1), trim_mean(x, 0.25, axis=1), rtol=0, atol=0)
+        np.testing.assert_allclose(iqm(x.T, axis=0), trim_mean(x, 0.25, axis=1), rtol=1e-15)
 
 
 # -- bootstrap ------------------------------------------------------------------------------------
@@ -153,13 +142,14 @@ def test_report_numbers_match_a_recomputation_from_metrics_csv(fake_sweep, tmp_p
         assert s["n"] == len(x) == (6 if lr == 1e-3 else 5)
         assert s["mean"] == pytest.approx(x.mean())
         assert s["median"] == pytest.approx(np.median(x))
-        n = len(x)
-        assert s["iqm"] == pytest.approx(np.sort(np.repeat(x, 4))[n:3 * n].mean())
+        cut = len(x) // 4  # whole runs trimmed from each end, as rliable's IQM
+        assert s["iqm"] == pytest.approx(np.sort(x)[cut:len(x) - cut].mean())
         assert s["iqm_ci"][0] <= s["iqm"] <= s["iqm_ci"][1]
         assert s["mean_ci"][0] <= s["mean"] <= s["mean_ci"][1]
         in_order = np.array([r["final"] for r in s["runs"]])  # the report's run order: by seed
         assert sorted(in_order) == sorted(x)
-        assert tuple(s["iqm_ci"]) == bootstrap_ci(in_order, iqm)
+        est = aggregate_interval(in_order[:, None], Bootstrap(10_000, 0))
+        assert s["iqm_ci"] == [est.low[0], est.high[0]]
     assert any("stopped at step 200 of 300" in n for n in result.notes)
     for name in ("learning_curves.png", "report.md", "report.json"):
         assert (tmp_path / "out" / name).stat().st_size > 0

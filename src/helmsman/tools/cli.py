@@ -618,14 +618,35 @@ class ReportArgs:
     """X axis of the learning curves: env steps or wall-clock seconds."""
     metric: str = "eval/return"
     """Metric of the curves and of the table (its last value per run)."""
+    normalize: str | None = None
+    """Reference scores that put envs on one scale, to aggregate methods over envs: each env's
+    random-policy and expert score, inline as ENV=RANDOM:EXPERT pairs joined by commas
+    (Pendulum-v1=-1200:-150) or a .json/.toml file mapping each env to [random, expert]."""
+    reps: int = 10_000
+    """Bootstrap resamples of the confidence intervals (rliable's default is 50000; the
+    probability of improvement and the profiles' bands use at most 2000)."""
+    seed: int = 0
+    """Seed of the bootstrap (NumPy's global generator, which rliable draws from), so a report is
+    reproducible."""
+    confidence: float = 0.95
+    """Coverage of the confidence intervals."""
+    rliable: bool = False
+    """Have rliable itself compute the statistics (pip install 'helmsman[stats]'); without it
+    helmsman's implementation of rliable's estimators draws the same resamples and gives the
+    same numbers, faster."""
 
 
 def _report(argv: list[str]) -> int:
     from helmsman.tools.report import report
+    from helmsman.tools.stats import Bootstrap
 
     args = tyro.cli(ReportArgs, args=argv, prog="helmsman report")
-    result = report(args.paths, args.out, args.x, args.metric)
+    boot = Bootstrap(args.reps, args.seed, args.confidence, args.rliable)
+    result = report(args.paths, args.out, args.x, args.metric, boot=boot,
+                    normalize=args.normalize)
     print(result.table)
+    for heading, body in result.sections:
+        print(f"\n{heading}:\n{body}")
     for note in result.notes:
         print(f"note: {note}", file=sys.stderr)
     print(f"Wrote {', '.join(str(f) for f in result.files)}.")

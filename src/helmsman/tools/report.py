@@ -14,16 +14,27 @@ arXiv 2108.13264):
 - The final return of a run is the last ``eval/return`` in its ``metrics.csv`` (``--metric``
   picks another metric): a run that finished logs it at its last step. A run that stopped
   earlier is kept, at its last evaluation, and named in the report.
-- Per setting: mean, median and IQM of the final returns, and 95% percentile-bootstrap intervals
-  of the IQM and of the mean (10,000 resamples of the runs with replacement, stratified by env,
-  which within one setting is a single stratum; RNG seed 0, so a report is reproducible). Where
-  every run logged ``eval/action_jerk`` at its final evaluation, the table adds its mean: the
-  smoothness of the evaluated actions (mean |a_t - a_{t-1}| on the [-1, 1] scale) at that return.
-- The IQM is the mean of the middle 50% of the empirical distribution, the runs at its edges
-  weighted by the fraction of their 1/n probability mass inside [0.25, 0.75] (with 10 runs the
-  3rd and 8th weigh half as much as the 4th to 7th). For n divisible by 4 this is the 25% trimmed
-  mean; ``rliable``'s ``aggregate_iqm`` (``scipy.stats.trim_mean``) instead drops whole runs,
-  trimming less, so the two differ for other n.
+- Per setting: mean, median and IQM of the final returns, and 95% intervals of the IQM and of
+  the mean, computed as rliable computes them (see :mod:`helmsman.tools.stats`): the IQM is the
+  25% trimmed mean with whole runs dropped (``scipy.stats.trim_mean(x, 0.25)``, rliable's
+  ``aggregate_iqm``: of 10 runs the 3rd to 8th count), the intervals are percentile intervals of
+  rliable's stratified bootstrap (10,000 resamples of the runs with replacement, ``--reps``;
+  seed 0, ``--seed``, so a report is reproducible), drawn by helmsman's implementation of
+  rliable's draws (the same numbers, faster) or, with ``--rliable``, by rliable itself. The
+  median is the runs' median.
+  Where every run logged ``eval/action_jerk`` at its final evaluation, the table adds its mean:
+  the smoothness of the evaluated actions (mean |a_t - a_{t-1}| on the [-1, 1] scale) there.
+- Methods: the settings that share an algorithm and the fields that tell settings apart on each
+  env (one method run on several envs). With reference scores (``--normalize``: each env's
+  random and expert score) each method's normalized scores over its envs get rliable's IQM, mean,
+  median and optimality gap with their intervals. Without them, returns of different envs are
+  not aggregated (their scales differ); the per-setting table is per env.
+- Probability of improvement P(X > Y) between each two methods over the envs both ran (the
+  share of run pairs X wins on each env, ties half, averaged over envs; no normalization
+  needed), with an interval from 2,000 independent resamples of both (fewer with a smaller
+  ``--reps``). ``performance_profiles.png``: rliable's performance profiles, the fraction of
+  runs scoring above each threshold with 95% bands (2,000 resamples): one panel of normalized
+  scores with references, else one panel per env.
 - Learning curves: each run's metric is linearly interpolated (``np.interp``, no extrapolation)
   onto one grid per setting that spans only the x range every run of the setting covers (from the
   latest first point to the earliest last point): the union of the runs' x values there, or 200
@@ -38,7 +49,7 @@ import csv
 import json
 import math
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -46,6 +57,7 @@ from typing import Any, Literal
 import numpy as np
 
 from helmsman.errors import HelmsmanError
+from helmsman.tools.stats import Bootstrap, aggregate_interval
 
 BOOKKEEPING = ("seed", "run_dir", "progress", "threads", "device", "tensorboard", "log_every",
                "checkpoint_every")
@@ -60,20 +72,16 @@ value's evaluation)."""
 
 
 # -- statistics ------------------------------------------------------------------------------------
-def iqm_weights(n: int) -> np.ndarray:
-    """Weights of the sorted values in the IQM: each value's share of [0.25, 0.75], over 0.5."""
-    edges = np.arange(n + 1) / n
-    inside = np.clip(np.minimum(edges[1:], 0.75) - np.maximum(edges[:-1], 0.25), 0.0, None)
-    return inside / 0.5
-
-
 def iqm(values: Any, axis: int = -1) -> Any:
-    """Interquartile mean along ``axis``, the edge values fractionally weighted (see module
-    docstring)."""
-    x = np.moveaxis(np.sort(np.asarray(values, dtype=float), axis=axis), axis, -1)
-    if x.shape[-1] == 0:
+    """Interquartile mean along ``axis``: the 25% trimmed mean, ``int(n / 4)`` whole values
+    dropped from each end, as ``scipy.stats.trim_mean(values, 0.25, axis)`` and rliable's
+    ``aggregate_iqm`` compute it (the same partition, so the same result)."""
+    x = np.moveaxis(np.asarray(values, dtype=float), axis, -1)
+    n = x.shape[-1]
+    if n == 0:
         raise ValueError("the IQM of no values is undefined")
-    return x @ iqm_weights(x.shape[-1])
+    low = int(0.25 * n)
+    return np.mean(np.partition(x, (low, n - low - 1), axis=-1)[..., low:n - low], axis=-1)
 
 
 def bootstrap_ci(values: Any, statistic: Callable[..., Any] = np.mean, *,
@@ -253,17 +261,21 @@ class Setting:
     fields: dict[str, Any]
     config: dict[str, Any]
     runs: list[RunData] = field(default_factory=list)
+    method: str = ""
+    """The label without the env: what this setting shares with its peers on other envs."""
 
-    def summary(self) -> dict[str, Any]:
+    def summary(self, boot: Bootstrap | None = None) -> dict[str, Any]:
+        """The setting's numbers: rliable's IQM and mean of the final values (one env: a
+        ``[runs, 1]`` matrix) with their stratified bootstrap intervals, the runs' median."""
         finals = np.array([r.final for r in self.runs])
         jerks = [r.jerk for r in self.runs]
-        strata = [r.config.get("env") for r in self.runs]
+        est = aggregate_interval(finals[:, None], boot or Bootstrap(TABLE_REPS, SEED))
         return {
             "label": self.label, "fields": self.fields, "n": len(finals),
-            "mean": float(finals.mean()), "median": float(np.median(finals)),
-            "iqm": float(iqm(finals)),
-            "iqm_ci": list(bootstrap_ci(finals, iqm, strata=strata)),
-            "mean_ci": list(bootstrap_ci(finals, np.mean, strata=strata)),
+            "mean": float(est.point[1]), "median": float(np.median(finals)),
+            "iqm": float(est.point[0]),
+            "iqm_ci": [float(est.low[0]), float(est.high[0])],
+            "mean_ci": [float(est.low[1]), float(est.high[1])],
             "action_jerk": None if None in jerks else float(np.mean(jerks)),
             "runs": [{"run_dir": str(r.path), "seed": r.config.get("seed"),
                       "final_step": r.final_step, "final": r.final, "complete": r.complete,
@@ -302,8 +314,11 @@ def group_runs(runs: Sequence[RunData]) -> list[Setting]:
                   + ([str(config.get("env"))] if len(envs) > 1 else []))
         label = " ".join(prefix + [f"{k}={format_value(v)}" for k, v in fields.items()])
         label = label or f"{algo_label(config['algo'])} {config.get('env')}"
+        method = " ".join(([algo_label(config["algo"])] if len(algos) > 1 else [])
+                          + [f"{k}={format_value(v)}" for k, v in fields.items()])
         ordered = sorted(members, key=lambda r: (r.config.get("seed", 0), str(r.path)))
-        settings.append(Setting(label, fields, config, ordered))
+        settings.append(Setting(label, fields, config, ordered,
+                                method or algo_label(config["algo"])))
     return sorted(settings, key=lambda s: s.label)
 
 
@@ -347,20 +362,25 @@ def _num(v: float) -> str:
 # -- the report ------------------------------------------------------------------------------------
 @dataclass
 class Report:
-    """A written report: its table (Markdown), per-setting numbers and files."""
+    """A written report: its per-setting table (Markdown), per-setting numbers, files, notes, and
+    the comparison sections (``(heading, Markdown)``: the aggregate over normalized scores and
+    the probability of improvement, where the runs allow them)."""
 
     table: str
     settings: list[dict[str, Any]]
     files: list[Path]
     notes: list[str]
+    sections: list[tuple[str, str]] = field(default_factory=list)
 
 
-def make_table(summaries: Sequence[dict[str, Any]], metric: str) -> str:
+def make_table(summaries: Sequence[dict[str, Any]], metric: str,
+               confidence: float = CONFIDENCE) -> str:
     """The Markdown table of per-setting final-value statistics, with the mean ``eval/action_jerk``
     at the same evaluation where every setting's runs logged it."""
     jerk = all(s.get("action_jerk") is not None for s in summaries)
+    pct = f"{100 * confidence:g}%"
     lines = [
-        f"| setting | runs | mean {metric} | median | IQM | IQM 95% CI | mean 95% CI |"
+        f"| setting | runs | mean {metric} | median | IQM | IQM {pct} CI | mean {pct} CI |"
         + (f" mean {JERK} |" if jerk else ""),
         "|---|---:|---:|---:|---:|---:|---:|" + ("---:|" if jerk else ""),
     ]
@@ -375,41 +395,115 @@ def make_table(summaries: Sequence[dict[str, Any]], metric: str) -> str:
 
 
 def report(paths: Sequence[str | os.PathLike], out: str | os.PathLike,
-           x: Literal["steps", "wall_time"] = "steps", metric: str = "eval/return") -> Report:
-    """Write ``learning_curves.png``, ``report.md`` and ``report.json`` for the runs under
-    ``paths``."""
+           x: Literal["steps", "wall_time"] = "steps", metric: str = "eval/return", *,
+           boot: Bootstrap | None = None,
+           normalize: str | Mapping[str, tuple[float, float]] | None = None) -> Report:
+    """Write ``learning_curves.png``, ``performance_profiles.png``, ``report.md`` and
+    ``report.json`` for the runs under ``paths``.
+
+    ``boot``: the bootstrap's resamples, seed and coverage (10,000 resamples, seed 0, 95% by
+    default). ``normalize``: each env's ``(random, expert)`` reference scores, or the
+    ``--normalize`` text that :func:`helmsman.tools.stats.parse_references` reads.
+    """
+    from helmsman.tools.stats import backend, parse_references
+
     if x not in ("steps", "wall_time"):
         raise HelmsmanError(f"unknown x axis {x!r}; use steps or wall_time.")
+    boot = boot or Bootstrap(TABLE_REPS, SEED)
+    refs = parse_references(normalize) if isinstance(normalize, str) else normalize
     runs, notes = _load_runs(paths, metric, x)
     settings = group_runs(runs)
-    summaries = [s.summary() for s in settings]
+    if refs is not None:
+        from helmsman.tools.compare import check_references
+
+        check_references(settings, refs)
+    summaries = [s.summary(boot) for s in settings]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-
-    shared = {k: settings[0].config.get(k) for k in ("algo", "env")
-              if len({s.config.get(k) for s in settings}) == 1}
-    parts = (([algo_label(shared["algo"])] if "algo" in shared else [])
-             + ([str(shared["env"])] if "env" in shared else []))
-    title = " on ".join(parts) or "runs"
+    title = _title(settings)
     png = out / "learning_curves.png"
     notes += _plot(settings, png, x, metric, title)
+    compared = _compare(settings, refs, boot, metric, out / "performance_profiles.png")
+    notes += compared.notes
 
-    table = make_table(summaries, metric)
+    table = make_table(summaries, metric, boot.confidence)
     md = [f"# Report: {title}", "", f"Final {metric} per setting (the last value each run logged).",
-          "", table, "", f"![learning curves]({png.name})", "", "## How these are computed", "",
-          _method_text(), ""]
+          "", table, "", f"![learning curves]({png.name})", ""]
+    for heading, body in compared.sections:
+        md += [f"## {heading}", "", body, ""]
+    md += ["## How these are computed", "", _method_text(), ""]
     if notes:
         md += ["## Notes", "", *[f"- {n}" for n in notes], ""]
     (out / "report.md").write_text("\n".join(md))
     payload = {
-        "metric": metric, "x": x, "final": f"last {metric} of each run", "confidence": CONFIDENCE,
-        "bootstrap": {"method": "percentile, stratified by env", "reps": TABLE_REPS, "seed": SEED,
-                      "curve_reps": CURVE_REPS},
-        "iqm": "mean of the middle 50%, edge runs fractionally weighted",
-        "settings": summaries, "notes": notes,
+        "metric": metric, "x": x, "final": f"last {metric} of each run",
+        "confidence": boot.confidence,
+        "bootstrap": {"method": "percentile, stratified by env (rliable's StratifiedBootstrap)",
+                      "reps": boot.reps, "seed": boot.seed, "compare_reps": boot.compare_reps,
+                      "curve_reps": CURVE_REPS, "backend": backend(boot.use_rliable)},
+        "iqm": "25% trimmed mean, whole runs dropped (rliable's aggregate_iqm)",
+        "references": None if refs is None else {k: list(v) for k, v in refs.items()},
+        "settings": summaries, **compared.payload, "notes": notes,
     }
     (out / "report.json").write_text(json.dumps(payload, indent=2))
-    return Report(table, summaries, [png, out / "report.md", out / "report.json"], notes)
+    files = [png, *compared.files, out / "report.md", out / "report.json"]
+    return Report(table, summaries, files, notes, compared.sections)
+
+
+def _title(settings: Sequence[Setting]) -> str:
+    """``SAC on Pendulum-v1``: the algorithm and env every setting shares, else ``runs``."""
+    shared = {k: settings[0].config.get(k) for k in ("algo", "env")
+              if len({s.config.get(k) for s in settings}) == 1}
+    parts = (([algo_label(shared["algo"])] if "algo" in shared else [])
+             + ([str(shared["env"])] if "env" in shared else []))
+    return " on ".join(parts) or "runs"
+
+
+@dataclass
+class _Compared:
+    sections: list[tuple[str, str]] = field(default_factory=list)
+    payload: dict[str, Any] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+    files: list[Path] = field(default_factory=list)
+
+
+def _compare(settings: Sequence[Setting], refs: Mapping[str, tuple[float, float]] | None,
+             boot: Bootstrap, metric: str, png: Path) -> _Compared:
+    """The report's method comparisons (see :mod:`helmsman.tools.compare`): the aggregate over
+    normalized scores, or the sentence why there is none; the probability of improvement
+    between methods; the performance profiles."""
+    from helmsman.tools import compare
+
+    found = compare.methods(settings)
+    done = _Compared()
+    envs = list(dict.fromkeys(str(s.config.get("env")) for s in settings))
+    if refs is not None:
+        rows, notes = compare.aggregate_rows(found, refs, boot)
+        done.notes += notes
+        done.payload["aggregate"] = rows
+        if rows:
+            done.sections.append(("Aggregate over normalized scores", (
+                "Scores normalized by the reference scores, (x - random) / (expert - random); "
+                "rliable's estimators over each method's runs and envs:\n\n"
+                + compare.aggregate_table(rows, boot.confidence))))
+    elif len(envs) > 1:
+        done.notes.append(
+            f"The runs span {len(envs)} envs ({', '.join(envs)}) whose returns have different "
+            "scales, so they are not aggregated; pass --normalize ENV=RANDOM:EXPERT,... (or a "
+            ".json/.toml file of {env: [random, expert]}) to aggregate normalized scores.")
+    rows, notes = compare.improvement_rows(found, boot)
+    done.notes += notes
+    done.payload["probability_of_improvement"] = rows
+    if rows:
+        done.sections.append(("Probability of improvement", (
+            "P(X > Y): the chance that a run of X beats a run of Y on the same env (ties half), "
+            "averaged over the envs both ran:\n\n"
+            + compare.improvement_table(rows, boot.confidence))))
+    panels = compare.profile_panels(found, refs, metric)
+    if panels:
+        done.files.append(compare.plot_profiles(panels, png, boot))
+        done.sections.append(("Performance profiles", f"![performance profiles]({png.name})"))
+    return done
 
 
 def _load_runs(paths: Sequence[str | os.PathLike], metric: str,
@@ -476,4 +570,4 @@ def _method_text() -> str:
 
 
 __all__ = ["BOOKKEEPING", "Report", "bootstrap_ci", "find_runs", "format_value", "group_runs",
-           "iqm", "iqm_weights", "report"]
+           "iqm", "report"]
