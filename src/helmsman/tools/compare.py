@@ -19,16 +19,21 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 
 from helmsman.errors import HelmsmanError
 from helmsman.tools import stats
-from helmsman.tools.report import _num
 
-if TYPE_CHECKING:
-    from helmsman.tools.report import Setting
+
+class Setting(Protocol):
+    """What a comparison reads of a :class:`helmsman.tools.report.Setting`."""
+
+    config: dict[str, Any]
+    runs: list[Any]
+    """The runs, each with a ``final`` value, in seed order."""
+    method: str
 
 
 @dataclass
@@ -47,7 +52,9 @@ class Method:
         return np.array(columns, dtype=float).T
 
     def runs_text(self) -> str:
-        return ", ".join(f"{len(s.runs)} on {env}" for env, s in self.by_env.items())
+        """``6 runs on Pendulum-v1, 4 on Hopper-v5``."""
+        text = ", ".join(f"{len(s.runs)} on {env}" for env, s in self.by_env.items())
+        return text.replace(" on ", " runs on ", 1)
 
 
 def methods(settings: Sequence[Setting]) -> list[Method]:
@@ -80,7 +87,7 @@ def aggregate_rows(found: Sequence[Method], refs: Mapping[str, tuple[float, floa
         envs = list(m.by_env)
         scores = m.scores(envs)
         if scores is None:
-            notes.append(f"{m.label} has {m.runs_text()} runs; rliable's stratified bootstrap "
+            notes.append(f"{m.label} has {m.runs_text()}; rliable's stratified bootstrap "
                          "needs as many on every env, so it is left out of the aggregate.")
             continue
         normalized = np.stack([stats.normalize(scores[:, j], refs[env])
@@ -216,6 +223,11 @@ def _draw(ax: Any, profiles: dict[str, np.ndarray], bands: dict[str, np.ndarray]
     ax.set_ylabel(ylabel)
     ax.set_yticks([0.0, 0.25, 0.5, 0.75, 1.0])
     ax.grid(True, alpha=0.2)
+
+
+def _num(v: float) -> str:
+    """A table cell: one decimal from 10 up, else three significant digits (as the report's)."""
+    return f"{v:,.1f}" if abs(v) >= 10 else f"{v:.3g}"
 
 
 __all__ = ["Method", "aggregate_rows", "improvement_rows", "methods", "plot_profiles",
