@@ -646,7 +646,8 @@ def _report(argv: list[str]) -> int:
                     normalize=args.normalize)
     print(result.table)
     for heading, body in result.sections:
-        print(f"\n{heading}:\n{body}")
+        if "|" in body:  # the tables (a figure's section is in report.md and the files below)
+            print(f"\n{heading}:\n{body}")
     for note in result.notes:
         print(f"note: {note}", file=sys.stderr)
     print(f"Wrote {', '.join(str(f) for f in result.files)}.")

@@ -104,8 +104,9 @@ def aggregate_rows(found: Sequence[Method], refs: Mapping[str, tuple[float, floa
 def aggregate_table(rows: Sequence[dict[str, Any]], confidence: float) -> str:
     """The Markdown table of :func:`aggregate_rows`."""
     pct = f"{100 * confidence:g}%"
+    names = {"iqm": "IQM", "optimality_gap": "optimality gap"}
     head = "| method | envs | runs per env |" + "".join(
-        f" {name.replace('_', ' ')} | {pct} CI |" for name in stats.ESTIMATORS)
+        f" {names.get(name, name)} | {pct} CI |" for name in stats.ESTIMATORS)
     lines = [head, "|---|---|---:|" + "---:|---:|" * len(stats.ESTIMATORS)]
     for r in rows:
         cells = "".join(f" {_num(r[n])} | [{_num(r[n + '_ci'][0])}, {_num(r[n + '_ci'][1])}] |"
