@@ -135,9 +135,11 @@ def test_the_bootstrap_is_reproducible_and_leaves_the_global_generator_alone():
     assert wide.low[0] <= a.low[0] and wide.high[0] >= a.high[0]
 
 
-def test_bootstrap_settings_and_rliable_errors_are_one_sentence(monkeypatch):
+def test_bootstrap_settings_and_rliable_errors_are_one_sentence(monkeypatch, tmp_path, capsys):
     with pytest.raises(HelmsmanError, match="--reps 0 makes no bootstrap"):
         Bootstrap(reps=0)
+    assert main(["report", str(tmp_path), "--out", str(tmp_path / "o"), "--confidence", "95"]) == 1
+    assert "a confidence of 95.0 is not a probability" in capsys.readouterr().err
     with pytest.raises(HelmsmanError, match="strictly between 0 and 1"):
         Bootstrap(confidence=95)
     monkeypatch.setattr(stats, "_RLIABLE", {

@@ -613,7 +613,7 @@ class ReportArgs:
     paths: tyro.conf.Positional[tuple[str, ...]]
     """Run folders or folders holding them (a sweep folder), searched recursively."""
     out: str
-    """Folder for learning_curves.png, report.md and report.json."""
+    """Folder for learning_curves.png, performance_profiles.png, report.md and report.json."""
     x: Literal["steps", "wall_time"] = "steps"
     """X axis of the learning curves: env steps or wall-clock seconds."""
     metric: str = "eval/return"
