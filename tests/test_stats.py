@@ -170,6 +170,9 @@ def test_reference_scores_inline_and_from_files(tmp_path):
     for spec, message in bad.items():
         with pytest.raises(HelmsmanError, match=message):
             stats.parse_references(spec)
+    assert stats.references({"A-v0": [0, 2]}) == {"A-v0": (0.0, 2.0)}
+    with pytest.raises(HelmsmanError, match="reference scores of A-v0 .* must be finite"):
+        stats.references({"A-v0": (1.0, 1.0)})
 
 
 # -- the report -----------------------------------------------------------------------------------

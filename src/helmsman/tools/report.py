@@ -405,12 +405,12 @@ def report(paths: Sequence[str | os.PathLike], out: str | os.PathLike,
     default). ``normalize``: each env's ``(random, expert)`` reference scores, or the
     ``--normalize`` text that :func:`helmsman.tools.stats.parse_references` reads.
     """
-    from helmsman.tools.stats import backend, parse_references
+    from helmsman.tools.stats import backend, references
 
     if x not in ("steps", "wall_time"):
         raise HelmsmanError(f"unknown x axis {x!r}; use steps or wall_time.")
     boot = boot or Bootstrap(TABLE_REPS, SEED)
-    refs = parse_references(normalize) if isinstance(normalize, str) else normalize
+    refs = references(normalize)
     runs, notes = _load_runs(paths, metric, x)
     settings = group_runs(runs)
     if refs is not None:

@@ -320,6 +320,16 @@ def parse_references(spec: str) -> dict[str, tuple[float, float]]:
     return {str(env): _reference(str(env), value) for env, value in table.items()}
 
 
+def references(value: str | Mapping[str, Any] | None) -> dict[str, tuple[float, float]] | None:
+    """Validated reference scores from ``--normalize`` text (:func:`parse_references`) or from a
+    mapping of env to ``(random, expert)``; None stays None."""
+    if value is None:
+        return None
+    if isinstance(value, str):
+        return parse_references(value)
+    return {str(env): _reference(str(env), v) for env, v in value.items()}
+
+
 def _read_reference_file(path: Path) -> dict[str, Any]:
     if not path.is_file():
         raise HelmsmanError(f"--normalize file {str(path)!r} does not exist; pass a .json or .toml "
@@ -364,4 +374,4 @@ def normalize(scores: Any, reference: tuple[float, float]) -> np.ndarray:
 
 __all__ = ["Bootstrap", "ESTIMATORS", "Estimate", "aggregate", "aggregate_interval", "backend",
            "improvement_interval", "normalize", "parse_references", "probability_of_improvement",
-           "profile_interval", "score_distribution", "trim_mean25"]
+           "profile_interval", "references", "score_distribution", "trim_mean25"]
