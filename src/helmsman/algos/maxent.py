@@ -13,13 +13,14 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
-from typing import ClassVar, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import torch
 from torch import nn
 
 from helmsman.core.buffers import Batch
 from helmsman.core.distributions import Beta
+from helmsman.core.nets import BetaActor, SquashedGaussianActor
 from helmsman.core.optim import Optimizers, make_adam
 from helmsman.training.caps import MAX_ENTROPY_ACTOR_WEIGHT, CapsSettings
 from helmsman.training.noise import NoiseBank, NoiseSettings
@@ -94,12 +95,12 @@ class TargetCriticAgent(nn.Module):
 
 def log_alpha_parameter(cfg: MaxEntropyConfig) -> nn.Parameter:
     """``log alpha`` at the initial (or fixed) temperature; trainable only when alpha is learned."""
-    init = cfg.init_alpha if cfg.learns_alpha else cfg.alpha
+    init = cfg.init_alpha if cfg.alpha is None else cfg.alpha  # None: alpha is learned
     return nn.Parameter(torch.tensor(math.log(init)), requires_grad=cfg.learns_alpha)
 
 
 def max_entropy_optimizers(
-    agent: nn.Module, cfg: MaxEntropyConfig, betas: tuple[float, float] = (0.9, 0.999)
+    agent: Any, cfg: MaxEntropyConfig, betas: tuple[float, float] = (0.9, 0.999)
 ) -> Optimizers:
     """Adam for ``agent.actor``, ``agent.critic`` and (when alpha is learned) ``agent.log_alpha``,
     at ``cfg.actor_lr``, ``cfg.critic_lr`` and ``cfg.alpha_lr``."""
@@ -115,7 +116,7 @@ def target_entropy_for(cfg: MaxEntropyConfig, action_dim: int) -> float:
     return -float(action_dim) if cfg.target_entropy is None else cfg.target_entropy
 
 
-def squashed_sample(actor: nn.Module, obs: torch.Tensor, noise: NoiseBank) -> torch.Tensor:
+def squashed_sample(actor: SquashedGaussianActor, obs: torch.Tensor, noise: NoiseBank) -> torch.Tensor:
     """Exploratory actions ``[N, A]`` on ``[-1, 1]`` from a squashed-Gaussian actor at
     ``obs: [N, obs_dim]`` (a row per env): ``tanh(mu + sigma * n_t)`` with ``n_t`` each env's
     exploration draw (white: the ``eps`` of ``sample()``, the same numbers; the update's
@@ -125,7 +126,7 @@ def squashed_sample(actor: nn.Module, obs: torch.Tensor, noise: NoiseBank) -> to
     return dist.squash(mean + std * noise.sample(mean))
 
 
-def deterministic_unit(actor: nn.Module, obs: torch.Tensor) -> torch.Tensor:
+def deterministic_unit(actor: Any, obs: torch.Tensor) -> torch.Tensor:
     """``tanh(mu(obs))``: the squashed-Gaussian actor's deterministic action on ``[-1, 1]``,
     ``[B, obs_dim] -> [B, A]``, with gradient (what CAPS regularizes)."""
     if hasattr(actor, "base_dist"):  # a Beta actor: its mean on [-1, 1]
@@ -133,7 +134,7 @@ def deterministic_unit(actor: nn.Module, obs: torch.Tensor) -> torch.Tensor:
     return torch.tanh(actor(obs)[0])
 
 
-def beta_sample(actor: nn.Module, obs: torch.Tensor, noise: NoiseBank) -> torch.Tensor:
+def beta_sample(actor: BetaActor, obs: torch.Tensor, noise: NoiseBank) -> torch.Tensor:
     """Exploratory actions ``[N, A]`` on ``[-1, 1]`` from a Beta actor at ``obs: [N, obs_dim]``,
     strictly inside the bounds (no log-prob: acting needs none). A Beta draw has no Gaussian
     ``eps`` to color,
@@ -170,7 +171,7 @@ class MaxEntropyStats(NamedTuple):
         return found
 
 
-def actor_objective(actor: nn.Module, obs: torch.Tensor, alpha: torch.Tensor,
+def actor_objective(actor: Any, obs: torch.Tensor, alpha: torch.Tensor,
                     q_value: Callable[[torch.Tensor], torch.Tensor]) -> QObjective:
     """``E[alpha log pi(a|s) - Q(s, a)]`` with ``a`` reparameterized from the squashed-Gaussian
     ``actor`` (or, through the implicit reparameterization gradient, from a Beta actor), as the
@@ -228,9 +229,9 @@ class MaxEntropyUpdate:
     temperature step on the entropy the actor step measured; then ``target_update()`` (a Polyak
     update, say). ``alpha`` is read once, before the critic step, and logged as ``train/alpha``."""
 
-    agent: nn.Module
+    agent: Any  # duck-typed: an actor, a critic and log_alpha
     critic_loss: Callable[[Batch, torch.Tensor], CriticLoss]
-    actor_objective: Callable[[nn.Module, torch.Tensor, torch.Tensor], QObjective]
+    actor_objective: Callable[[Any, torch.Tensor, torch.Tensor], QObjective]
     temperature: Temperature
     target_entropy: float
     learns_alpha: bool
@@ -256,11 +257,11 @@ class MaxEntropyUpdate:
 
 
 def definition(
-    agent: nn.Module,
+    agent: Any,
     cfg: MaxEntropyConfig,
     target_entropy: float,
     critic_loss: Callable[[Batch, torch.Tensor], CriticLoss],
-    actor_objective: Callable[[nn.Module, torch.Tensor, torch.Tensor], QObjective],
+    actor_objective: Callable[[Any, torch.Tensor, torch.Tensor], QObjective],
     target_update: Callable[[], None] | None = None,
     policy: Callable[[torch.Tensor], torch.Tensor] | None = None,
 ) -> UpdateDefinition:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -30,7 +30,7 @@ class ReplayBuffer:
     episode end it is the true final observation, never the first one of the next episode.
     """
 
-    FIELDS = ("obs", "action", "reward", "next_obs", "terminated", "truncated")
+    FIELDS: tuple[str, ...] = ("obs", "action", "reward", "next_obs", "terminated", "truncated")
 
     def __init__(
         self, capacity: int, obs_dim: int, action_dim: int, device: str | torch.device = "cpu"
@@ -39,7 +39,7 @@ class ReplayBuffer:
             raise ValueError(f"capacity must be at least 1, got {capacity}.")
         self.capacity = capacity
         self.device = torch.device(device)
-        f32 = dict(dtype=torch.float32, device=self.device)
+        f32: dict[str, Any] = dict(dtype=torch.float32, device=self.device)
         self.obs = torch.zeros(capacity, obs_dim, **f32)
         self.action = torch.zeros(capacity, action_dim, **f32)
         self.reward = torch.zeros(capacity, **f32)
@@ -152,6 +152,9 @@ class HerReplayBuffer(ReplayBuffer):
 
     FIELDS = ReplayBuffer.FIELDS + ("t", "episode_start", "episode_end")
     STRATEGIES = HER_STRATEGIES
+    t: torch.Tensor  # the three set in __init__'s loop, declared for the type checker
+    episode_start: torch.Tensor
+    episode_end: torch.Tensor
 
     def __init__(self, capacity: int, obs_dim: int, action_dim: int, her: HerSpec,
                  device: str | torch.device = "cpu") -> None:
@@ -263,6 +266,13 @@ class RolloutBuffer:
     """
 
     FIELDS = RolloutRow._fields
+    # the fields __init__'s loop sets, declared for the type checker
+    log_prob: torch.Tensor
+    reward: torch.Tensor
+    value: torch.Tensor
+    terminated: torch.Tensor
+    truncated: torch.Tensor
+    final_value: torch.Tensor
 
     def __init__(self, n_steps: int, num_envs: int, obs_dim: int, action_dim: int,
                  device: str | torch.device = "cpu") -> None:
@@ -272,7 +282,7 @@ class RolloutBuffer:
             )
         self.n_steps, self.num_envs = n_steps, num_envs
         self.device = torch.device(device)
-        f32 = dict(dtype=torch.float32, device=self.device)
+        f32: dict[str, Any] = dict(dtype=torch.float32, device=self.device)
         self.obs = torch.zeros(n_steps, num_envs, obs_dim, **f32)
         self.sample = torch.zeros(n_steps, num_envs, action_dim, **f32)
         for name in self.FIELDS[2:-1]:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Protocol, cast
 
 import numpy as np
 import torch
@@ -41,11 +42,14 @@ class MLP(nn.Sequential):
     arithmetic (benchmarks/RESULTS.md measures it). Other layers are called as modules; the
     ``state_dict`` and indexing are a Sequential's."""
 
+    out_dim: int  # the width of what it returns (set by NetSpec.body)
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         for layer in self:
             kind = type(layer)
             if kind is nn.Linear:
-                x = F.linear(x, layer.weight, layer.bias)
+                linear = cast(nn.Linear, layer)  # `kind is nn.Linear` is no narrowing to mypy
+                x = F.linear(x, linear.weight, linear.bias)
             elif kind is nn.Tanh:
                 x = torch.tanh(x)
             elif kind is nn.ReLU:
@@ -101,7 +105,16 @@ def register_action_bounds(module: nn.Module, low: np.ndarray, high: np.ndarray)
     module.register_buffer("action_high", high_t, persistent=False)
 
 
-def to_bounds(module: nn.Module, action_unit: torch.Tensor) -> torch.Tensor:
+class HasActionBounds(Protocol):
+    """A module given its bounds by :func:`register_action_bounds` (what mypy knows of them)."""
+
+    action_loc: torch.Tensor
+    action_scale: torch.Tensor
+    action_low: torch.Tensor
+    action_high: torch.Tensor
+
+
+def to_bounds(module: HasActionBounds, action_unit: torch.Tensor) -> torch.Tensor:
     """``c + s * a`` for actions ``a`` on ``[-1, 1]``, clamped to the env's float32 bounds: in
     float32 a saturated ``a`` can land one ulp outside asymmetric bounds. Min/max, not clamp with
     tensor bounds, so it exports to ONNX as Min and Max."""
@@ -188,6 +201,10 @@ class BatchRenorm(nn.Module):
     ``state_dict`` carries them. Variances are the biased batch ones, in both modes.
     """
 
+    running_mean: torch.Tensor  # buffers (register_buffer), declared for the type checker
+    running_var: torch.Tensor
+    steps: torch.Tensor
+
     def __init__(
         self, features: int, members: int | None = None, settings: RenormSettings = RenormSettings()
     ) -> None:
@@ -211,7 +228,8 @@ class BatchRenorm(nn.Module):
         """Normalize ``x: [..., B, F]`` over ``B``; ``detach`` detaches the affine parameters."""
         eps = self.settings.eps
         x = x.float()  # statistics in float32 (a bf16-autocast product feeds it bfloat16)
-        weight, bias = self.weight, self.bias
+        weight: torch.Tensor = self.weight
+        bias: torch.Tensor = self.bias
         if detach:
             weight, bias = weight.detach(), bias.detach()
         if not self.training:
@@ -312,7 +330,7 @@ class NetSpec:
         it ends on the features (a trunk under heads of its own). Its ``out_dim`` attribute is the
         width of what it returns."""
         encoder = self.make_encoder(obs_dim)
-        last = obs_dim if encoder is None else encoder.out_dim
+        last = obs_dim if encoder is None else cast(int, encoder.out_dim)
         layers: list[nn.Module] = []
         for width in self.hidden:
             layers += [*self._renorm(last), nn.Linear(last, width)]
@@ -400,6 +418,12 @@ class SquashedGaussianActor(nn.Module):
     trunk, ReLU layers by default; ``head`` shapes the distribution.
     """
 
+    action_loc: torch.Tensor  # register_action_bounds's buffers, for the type checker
+    action_scale: torch.Tensor
+    action_low: torch.Tensor
+    action_high: torch.Tensor
+    obs_norm: nn.Module  # add_obs_norm's
+
     def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
                  net: NetSpec | Sequence[int] = NetSpec(),
                  head: SquashedGaussianHead = SquashedGaussianHead()) -> None:
@@ -465,6 +489,12 @@ class DeterministicActor(nn.Module):
     -> [B, A]``; ``mu`` is the body ``net`` builds (ReLU layers by default) with a linear output
     layer."""
 
+    action_loc: torch.Tensor  # register_action_bounds's buffers, for the type checker
+    action_scale: torch.Tensor
+    action_low: torch.Tensor
+    action_high: torch.Tensor
+    obs_norm: nn.Module  # add_obs_norm's
+
     def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
                  net: NetSpec | Sequence[int] = NetSpec()) -> None:
         super().__init__()
@@ -523,7 +553,7 @@ class CriticEnsemble(nn.Module):
         self.n, self.out_dim = n, out_dim
         self.dropout = net.dropout
         self.encoder = net.make_encoder(obs_dim)  # None for flat observations: no module
-        features = obs_dim if self.encoder is None else self.encoder.out_dim
+        features = obs_dim if self.encoder is None else cast(int, self.encoder.out_dim)
         dims = [features + action_dim, *net.hidden, out_dim]
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
@@ -537,7 +567,8 @@ class CriticEnsemble(nn.Module):
         self.norm_weights = nn.ParameterList([nn.Parameter(torch.ones(n, 1, h)) for h in normed])
         self.norm_biases = nn.ParameterList([nn.Parameter(torch.zeros(n, 1, h)) for h in normed])
         renormed = dims[:-1] if net.batch_renorm is not None else []
-        self.renorms = nn.ModuleList([BatchRenorm(d, n, net.batch_renorm) for d in renormed])
+        settings = cast(RenormSettings, net.batch_renorm)  # read only where it is not None
+        self.renorms = nn.ModuleList([BatchRenorm(d, n, settings) for d in renormed])
         self.activation = _FUNCTIONAL.get(net.activation) or net.activation()
         if net.orthogonal:
             self._orthogonal_()
@@ -611,6 +642,11 @@ class GaussianActor(nn.Module):
     :meth:`act` takes raw observations and a saved ``state_dict`` carries the statistics.
     :meth:`dist` and :meth:`value`-style callers take *normalized* observations.
     """
+
+    action_loc: torch.Tensor  # register_action_bounds's buffers, for the type checker
+    action_scale: torch.Tensor
+    action_low: torch.Tensor
+    action_high: torch.Tensor
 
     def __init__(
         self,
@@ -744,6 +780,11 @@ class BetaActor(nn.Module):
     is the same module built from SAC's spec: a ReLU trunk in PyTorch's default initialization
     (``NetSpec()``, as its squashed-Gaussian actor).
     """
+
+    action_loc: torch.Tensor  # register_action_bounds's buffers, for the type checker
+    action_scale: torch.Tensor
+    action_low: torch.Tensor
+    action_high: torch.Tensor
 
     def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
                  net: NetSpec | Sequence[int] = ON_POLICY_NET) -> None:

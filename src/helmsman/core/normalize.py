@@ -26,6 +26,10 @@ class ObsNormalizer(nn.Module):
     merged batch by batch with the parallel-variance formula (Chan et al.).
     """
 
+    mean: torch.Tensor  # buffers (register_buffer), declared for the type checker
+    var: torch.Tensor
+    count: torch.Tensor
+
     def __init__(self, obs_dim: int, enabled: bool = True, clip: float = 10.0) -> None:
         super().__init__()
         self.enabled, self.clip = enabled, clip

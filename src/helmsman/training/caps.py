@@ -188,7 +188,7 @@ def q_and_slope(
     product, so it nests in the ``torch.func`` gradients of a compiled update."""
     from torch.func import vjp
 
-    q, pullback = vjp(q_value, action)
+    q, pullback = vjp(q_value, action)  # type: ignore[misc]  # a pair without has_aux
     (slope,) = pullback(torch.ones_like(q))
     return q, torch.linalg.vector_norm(slope.detach(), dim=-1).mean()
 

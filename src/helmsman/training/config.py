@@ -8,6 +8,7 @@ class's :meth:`RunSettings.checks`. So a config that exists is a valid one.
 from __future__ import annotations
 
 import json
+import sys
 import types
 import typing
 from collections.abc import Mapping
@@ -272,9 +273,9 @@ def read_config_file(path: str) -> dict[str, Any]:
     text = file.read_text()
     try:
         if file.suffix == ".toml":
-            try:
+            if sys.version_info >= (3, 11):
                 import tomllib
-            except ImportError:  # Python 3.10
+            else:  # Python 3.10
                 import tomli as tomllib
 
             values = tomllib.loads(text)

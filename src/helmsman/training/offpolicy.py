@@ -251,10 +251,10 @@ def updates_due(step: int, cfg: OffPolicyConfig) -> int:
 
 
 def train(cfg: OffPolicyConfig, spec: Any, resume: bool = False, stop_at: int | None = None,
-          **session: Any) -> TrainResult:
-    """Train ``spec``'s algorithm as ``cfg`` says (see :meth:`AlgorithmSpec.train`); ``session``
+          **options: Any) -> TrainResult:
+    """Train ``spec``'s algorithm as ``cfg`` says (see :meth:`AlgorithmSpec.train`); ``options``
     holds :class:`~helmsman.training.lifecycle.Session`'s options."""
-    with Session(cfg, spec.name, resume, stop_at, **session) as session:
+    with Session(cfg, spec.name, resume, stop_at, **options) as session:
         cfg, device, N = session.cfg, session.device, session.cfg.num_envs
         obs_dim, action_dim, low, high = session.open_env()
         algo = spec.build(cfg, obs_dim, action_dim, low, high, device)

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Literal, NamedTuple
+from typing import Any, Literal, NamedTuple, cast
 
 import numpy as np
 import torch
@@ -173,8 +173,8 @@ class RolloutBatch(NamedTuple):
         None  # [B, obs_dim], the next obs (true final at an episode's end), normalized as obs
     )
 
-    def index(self, idx: torch.Tensor) -> RolloutBatch:
-        return RolloutBatch(*(None if x is None else x[idx] for x in self))
+    def index(self, idx: torch.Tensor) -> RolloutBatch:  # type: ignore[override]
+        return RolloutBatch._make(None if x is None else x[idx] for x in self)
 
     def minibatches(self, size: int) -> list[RolloutBatch]:
         """A random partition into minibatches of ``size`` (the last may be smaller)."""
@@ -255,11 +255,11 @@ def builder(
 
 # -- training -------------------------------------------------------------------------------------
 def train(
-    cfg: OnPolicyConfig, spec: Any, resume: bool = False, stop_at: int | None = None, **session: Any
+    cfg: OnPolicyConfig, spec: Any, resume: bool = False, stop_at: int | None = None, **options: Any
 ) -> TrainResult:
     """Train ``spec``'s algorithm as ``cfg`` says (see :meth:`AlgorithmSpec.train`); a session that
     stops mid-rollout checkpoints the partly filled rollout."""
-    with Session(cfg, spec.name, resume, stop_at, **session) as session:
+    with Session(cfg, spec.name, resume, stop_at, **options) as session:
         cfg, device, N = session.cfg, session.device, session.cfg.num_envs
         obs_dim, action_dim, low, high = session.open_env()
         algo = spec.build(cfg, obs_dim, action_dim, low, high, device)
@@ -307,8 +307,10 @@ def explore(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """``(stored sample, log_prob)`` of the policy at ``obs: [N, obs_dim]`` (normalized): drawn from
     it, or with gSDE's noise matrices ``theta: [N, H, A]`` ``mu(s) + z(s) @ theta``."""
-    dist = actor.dist(obs)
-    return actor.sample(dist) if theta is None else actor.gsde_sample(obs, dist, theta)
+    dist: Any = actor.dist(obs)  # the actor's own kind (mypy cannot pair a union's members)
+    if theta is None:
+        return actor.sample(dist)
+    return cast(GaussianActor, actor).gsde_sample(obs, dist, theta)  # gSDE is Gaussian-only
 
 
 @dataclass
@@ -324,7 +326,8 @@ class Rollout:
     @classmethod
     def of(cls, agent: ActorCritic, cfg: OnPolicyConfig, obs_dim: int, action_dim: int,
            device: torch.device) -> Rollout:
-        gsde = GsdeMatrices(cfg.gsde_sample_freq, agent.actor.gsde_matrix) if cfg.gsde else None
+        actor = cast(GaussianActor, agent.actor)  # gSDE is Gaussian-only (config's checks)
+        gsde = GsdeMatrices(cfg.gsde_sample_freq, actor.gsde_matrix) if cfg.gsde else None
         return cls(agent, RolloutBuffer(cfg.n_steps, cfg.num_envs, obs_dim, action_dim, device),
                    RewardScaler(cfg.num_envs, cfg.gamma, cfg.norm_reward), gsde)
 
@@ -397,8 +400,8 @@ def rollout_batch(
     ended = torch.maximum(rows["terminated"], rows["truncated"]).bool()
     advantages, returns = targets(rows, torch.where(ended, rows["final_value"], following), cfg)
     flat = [rows[k].flatten(0, 1) for k in ("obs", "sample", "log_prob", "value")]
-    return RolloutBatch(
-        *flat, advantages.reshape(-1), returns.reshape(-1), rows["next_obs"].flatten(0, 1)
+    return RolloutBatch._make(
+        [*flat, advantages.reshape(-1), returns.reshape(-1), rows["next_obs"].flatten(0, 1)]
     )
 
 

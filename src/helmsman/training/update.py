@@ -22,7 +22,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, cast
 
 import torch
 from torch import nn
@@ -95,9 +95,13 @@ def q_actor_loss(made: QObjective, caps: Caps | None = None, obs: torch.Tensor |
         q, slope = q_and_slope(made.q_value, made.action)
     else:
         q = made.q_value(made.action)
-    loss = -q.mean() if made.log_prob is None else (made.alpha * made.log_prob - q).mean()
+    if made.log_prob is None:
+        loss = -q.mean()
+    else:  # a maximum-entropy objective: its alpha comes with its log_prob
+        loss = (cast(torch.Tensor, made.alpha) * made.log_prob - q).mean()
     if caps is None:
         return ActorLoss(loss, loss.detach(), made.stats)
+    assert obs is not None and next_obs is not None, "CAPS's terms need obs and next_obs"
     terms = caps.terms(obs, next_obs, 1.0 if slope is None else slope)
     return ActorLoss(loss + terms.loss, loss.detach(), made.stats, slope,
                      terms._replace(loss=terms.loss.detach()))
