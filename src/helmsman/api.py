@@ -51,7 +51,7 @@ class Run:
         except RuntimeError:  # torch's shape error: say the size the first layer takes
             from torch import nn
 
-            modules = getattr(self.policy, "modules", list)()
+            modules: Any = getattr(self.policy, "modules", list)()
             first = next((m for m in modules if isinstance(m, nn.Linear)), None)
             if first is not None:
                 self._refuse_shape(obs, int(first.in_features))

@@ -138,6 +138,13 @@ class GridQPolicy(nn.Module):
     dimension varies fastest), so action ``j`` has per-dimension indices ``j``'s base-K digits.
     """
 
+    grid: torch.Tensor  # buffers (register_buffer, register_action_bounds), for the type checker
+    place: torch.Tensor
+    action_loc: torch.Tensor
+    action_scale: torch.Tensor
+    action_low: torch.Tensor
+    action_high: torch.Tensor
+
     def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
                  net: NetSpec | Sequence[int], bins: int) -> None:
         super().__init__()

@@ -84,8 +84,8 @@ class TargetCriticAgent(nn.Module):
     critics differ. The networks are made by the caller, in this order, so their initial draws
     come in that order too."""
 
-    def __init__(self, actor: nn.Module, critic: nn.Module, critic_target: nn.Module,
-                 log_alpha: nn.Parameter) -> None:
+    def __init__(self, actor: Any, critic: nn.Module, critic_target: nn.Module,
+                 log_alpha: nn.Parameter) -> None:  # actor: a SquashedGaussianActor or BetaActor
         super().__init__()
         self.actor, self.critic, self.critic_target = actor, critic, critic_target
         self.critic_target.load_state_dict(self.critic.state_dict())
@@ -116,7 +116,9 @@ def target_entropy_for(cfg: MaxEntropyConfig, action_dim: int) -> float:
     return -float(action_dim) if cfg.target_entropy is None else cfg.target_entropy
 
 
-def squashed_sample(actor: SquashedGaussianActor, obs: torch.Tensor, noise: NoiseBank) -> torch.Tensor:
+def squashed_sample(
+    actor: SquashedGaussianActor, obs: torch.Tensor, noise: NoiseBank
+) -> torch.Tensor:
     """Exploratory actions ``[N, A]`` on ``[-1, 1]`` from a squashed-Gaussian actor at
     ``obs: [N, obs_dim]`` (a row per env): ``tanh(mu + sigma * n_t)`` with ``n_t`` each env's
     exploration draw (white: the ``eps`` of ``sample()``, the same numbers; the update's

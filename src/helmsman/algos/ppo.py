@@ -27,7 +27,7 @@ implementation details of PPO"):
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import Any, ClassVar, cast
 
 import torch
 
@@ -108,7 +108,7 @@ def ppo_loss(
     agent: ActorCritic, mb: RolloutBatch, cfg: PPOConfig
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """``-L_clip + vf_coef * L_V - ent_coef * H`` on one minibatch, with its metrics."""
-    dist = agent.actor.dist(mb.obs)
+    dist: Any = agent.actor.dist(mb.obs)  # the actor's own kind (mypy pairs no union)
     new_log_prob = agent.actor.log_prob(dist, mb.sample)  # [B]
     log_ratio = new_log_prob - mb.log_prob
     ratio = log_ratio.exp()
@@ -151,7 +151,7 @@ def ppo_loss(
         (loss, info),
         lambda o: mean_action(agent, o),
         mb.obs,
-        mb.next_obs,
+        cast(torch.Tensor, mb.next_obs),  # a rollout's batches carry it
         cfg,
         agent.actor.obs_norm,
     )
@@ -162,7 +162,8 @@ def mean_action(agent: ActorCritic, obs: torch.Tensor) -> torch.Tensor:
     ``obs``:
     what CAPS regularizes, as the paper does for a stochastic policy."""
     actor = agent.actor
-    return actor.to_unit(actor.base_dist(actor.dist(obs)).mean)
+    dist: Any = actor.dist(obs)  # the actor's own kind (mypy pairs no union)
+    return actor.to_unit(actor.base_dist(dist).mean)
 
 
 # -- update ---------------------------------------------------------------------------------------

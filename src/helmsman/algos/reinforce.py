@@ -76,7 +76,7 @@ def policy_loss(
     agent: ActorCritic, batch: RolloutBatch, advantage: torch.Tensor
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """``-E[log pi(a|s) (G - b)]``: its gradient is the REINFORCE estimator."""
-    dist = agent.actor.dist(batch.obs)
+    dist: Any = agent.actor.dist(batch.obs)  # the actor's own kind (mypy pairs no union)
     log_prob = agent.actor.log_prob(dist, batch.sample)
     loss = -(log_prob * advantage).mean()
     log_ratio = (log_prob - batch.log_prob).detach()

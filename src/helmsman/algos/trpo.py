@@ -16,7 +16,7 @@ Maximise the surrogate ``L(theta) = E[pi_theta(a|s) / pi_old(a|s) A]`` subject t
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -134,14 +134,15 @@ def line_search(
 # -- losses ---------------------------------------------------------------------------------------
 def surrogate(agent: ActorCritic, batch: RolloutBatch, advantage: torch.Tensor) -> torch.Tensor:
     """``E[exp(log pi(a|s) - log pi_old(a|s)) A]`` (to maximise)."""
-    dist = agent.actor.dist(batch.obs)
+    dist: Any = agent.actor.dist(batch.obs)  # the actor's own kind (mypy pairs no union)
     return ((agent.actor.log_prob(dist, batch.sample) - batch.log_prob).exp() * advantage).mean()
 
 
 def mean_kl(agent: ActorCritic, batch: RolloutBatch, old: DiagGaussian | Beta) -> torch.Tensor:
     """Analytic ``E[KL(pi_old || pi)]``: of the Gaussians (under tanh, too) or of the Betas. ``old``
     is the policy's :meth:`base_dist` on ``batch.obs`` before the step, detached."""
-    new = agent.actor.base_dist(agent.actor.dist(batch.obs))
+    dist: Any = agent.actor.dist(batch.obs)  # the actor's own kind (mypy pairs no union)
+    new: Any = agent.actor.base_dist(dist)
     return old.kl(new).mean()
 
 
@@ -155,7 +156,7 @@ def value_loss(
 
 # -- update ---------------------------------------------------------------------------------------
 @torch.no_grad()
-def assign_(params: list[torch.Tensor], vector: torch.Tensor) -> None:
+def assign_(params: Sequence[torch.Tensor], vector: torch.Tensor) -> None:
     """Copy a flat ``vector`` into ``params`` in place. torch's ``vector_to_parameters`` instead
     makes each parameter a view into the vector, at an offset that leaves it unaligned; MKL's
     products then differ in the last bit from those of the same values in their own (aligned)
@@ -174,7 +175,8 @@ def policy_step(
     if cfg.norm_adv and adv.numel() > 1:
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
     with torch.no_grad():  # its tensors carry no graph: the KL's gradient is the new policy's
-        old = actor.base_dist(actor.dist(batch.obs))
+        dist: Any = actor.dist(batch.obs)  # the actor's own kind (mypy pairs no union)
+        old = actor.base_dist(dist)
 
     loss = surrogate(agent, batch, adv)
     grad = parameters_to_vector(torch.autograd.grad(loss, params))

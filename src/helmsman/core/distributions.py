@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import Literal
+from typing import Any, Literal
 
 import torch
 from torch.autograd import Function
@@ -447,12 +447,12 @@ class _BetaSample(Function):
         return xy[..., 0], xy
 
     @staticmethod
-    def setup_context(ctx, inputs: tuple, output: tuple) -> None:
+    def setup_context(ctx: Any, inputs: tuple, output: tuple) -> None:
         ctx.save_for_backward(output[1], inputs[0])
         ctx.mark_non_differentiable(output[1])
 
     @staticmethod
-    def backward(ctx, grad_x: torch.Tensor, _: torch.Tensor) -> tuple[torch.Tensor, None]:
+    def backward(ctx: Any, grad_x: torch.Tensor, _: torch.Tensor) -> tuple[torch.Tensor, None]:
         xy, concentration = ctx.saved_tensors
         total = concentration.sum(-1, keepdim=True).expand_as(concentration)
         grad = torch._dirichlet_grad(xy, concentration, total)

@@ -11,7 +11,7 @@ used by the wrapper (float64) and by the graph ``helmsman export`` writes (float
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -64,7 +64,7 @@ class ActionFilter(gym.ActionWrapper):
     def __init__(self, env: gym.Env, spec: str) -> None:
         super().__init__(env)
         self.kind, self.value = parse_filter(spec)
-        space = env.action_space
+        space = cast(gym.spaces.Box, env.action_space)  # ActionFilter is for Box spaces
         self._loc = (space.high.astype(np.float64) + space.low.astype(np.float64)) / 2.0
         self._scale = (space.high.astype(np.float64) - space.low.astype(np.float64)) / 2.0
         self._previous: np.ndarray | None = None  # on [-1, 1]
@@ -80,7 +80,7 @@ class ActionFilter(gym.ActionWrapper):
             previous = torch.as_tensor(np.asarray(self._previous, dtype=np.float64))
             unit = filter_step(self.kind, self.value, torch.as_tensor(unit), previous).numpy()
         self._previous = unit
-        space = self.env.action_space
+        space = cast(gym.spaces.Box, self.env.action_space)
         applied = np.clip(self._loc + self._scale * unit, space.low, space.high).astype(space.dtype)
         self.applied_action = applied
         return applied

@@ -12,6 +12,8 @@
 
 from __future__ import annotations
 
+from typing import cast
+
 import numpy as np
 import torch
 from torch import nn
@@ -72,7 +74,8 @@ class ObsNormalizer(nn.Module):
         """numpy views of the statistics (``mean``, ``var``, ``count``) where they live on CPU, else
         None; kept while the buffers stay the same tensors (``load_state_dict`` copies into them,
         ``.to(device)`` replaces them)."""
-        key = (self._buffers["mean"], self._buffers["var"], self._buffers["count"])
+        buffers = cast(dict[str, torch.Tensor], self._buffers)  # all three are set in __init__
+        key = (buffers["mean"], buffers["var"], buffers["count"])
         if key[0].device.type != "cpu":
             return None
         cached = self.__dict__.get("_views")
@@ -83,7 +86,7 @@ class ObsNormalizer(nn.Module):
             or cached[0][2] is not key[2]
         ):
             cached = self.__dict__["_views"] = (key, tuple(t.numpy() for t in key))
-        return cached[1]
+        return cast(tuple[np.ndarray, np.ndarray, np.ndarray], cached[1])
 
     def normalized(self, raw: np.ndarray, device: torch.device) -> torch.Tensor:
         """``forward(raw as float32)`` of raw numpy observations, on ``device`` in torch's own

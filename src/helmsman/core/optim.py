@@ -8,13 +8,23 @@ both steps return that result with its ``loss`` detached, so what follows reads 
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import Any, NamedTuple, TypeVar
+from collections.abc import Callable, Mapping
+from typing import Any, Protocol, TypeVar, cast
 
 import torch
 from torch import nn
 
-Result = TypeVar("Result", bound=NamedTuple)
+
+class _LossResult(Protocol):
+    """What a loss's result is to the type checker: a ``NamedTuple`` with a ``loss`` field."""
+
+    @property
+    def loss(self) -> torch.Tensor: ...
+
+    def _replace(self: Result, *, loss: torch.Tensor) -> Result: ...
+
+
+Result = TypeVar("Result", bound=_LossResult)
 """A loss's typed result: a ``NamedTuple`` of tensors whose first field is the ``loss``."""
 
 
@@ -85,7 +95,7 @@ class Differentiable(nn.Module):
     def forward(self, loss: Callable[..., Result], *args: Any) -> Result:
         return loss(*args)
 
-    def grads(self, params: dict[str, torch.Tensor], loss: Callable[..., Result],
+    def grads(self, params: Mapping[str, torch.Tensor], loss: Callable[..., Result],
               *args: Any) -> tuple[list[torch.Tensor], Result]:
         """Gradients of ``loss(*args).loss`` for ``params`` (names in ``module``), in that
         order, and the loss's result (detached)."""
@@ -105,7 +115,8 @@ class Differentiable(nn.Module):
         # The buffers go in as inputs: a loss may update running statistics in place (batch
         # renormalization), which a grad transform refuses on tensors it only captured.
         detached_params = {k: v.detach() for k, v in params.items()}
-        grads, (_, tensors) = grad_and_value(pure, has_aux=True)(detached_params, self.buffers)
+        grads, (_, tensors) = grad_and_value(pure, has_aux=True)(
+            detached_params, cast(dict[str, torch.Tensor], self.buffers))  # __init__'s dict
         spec, missing = layout[0]
         found = iter(tensors)
         leaves = [None if gap else next(found) for gap in missing]

@@ -18,7 +18,7 @@ import inspect
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
-from typing import Annotated
+from typing import Annotated, Any
 
 import tyro
 
@@ -92,7 +92,7 @@ def main(argv: list[str]) -> int:
     module = study(args.name)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    extra = {}
+    extra: dict[str, Any] = {}
     if args.envs:
         if "envs" not in inspect.signature(module.run).parameters:
             raise HelmsmanError(f"the {args.name} study runs its own envs; drop --envs.")

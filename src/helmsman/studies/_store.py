@@ -61,7 +61,7 @@ class ResultStore:
     def set_aside(self, name: str, aside: str, result: Result | None = None) -> None:
         """Move the result of ``name`` (or ``result``) to ``superseded`` as ``aside``."""
         kept = self.sections["trainings"].pop(name, None)
-        self.sections["superseded"][aside] = kept if result is None else result
+        self.sections["superseded"][aside] = kept if result is None else result  # type: ignore[assignment]
         self.save()
 
     def superseded(self, aside: str) -> Result | None:

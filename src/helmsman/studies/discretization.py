@@ -41,7 +41,7 @@ SUITE = {"InvertedPendulum": 1, "Reacher": 2, "Hopper": 3, "HalfCheetah": 6, "Wa
          "Pusher": 7, "Ant": 8, "Humanoid": 17}
 GRID_BINS = (3, 5, 11)
 MAX_ACTIONS = 65_536
-VARIANTS = [  # (label, algorithm, overrides)
+VARIANTS: list[tuple[str, str, dict[str, Any]]] = [  # (label, algorithm, overrides)
     ("SAC", "sac", {}),
     ("TD3", "td3", {}),
     ("DQN-grid K=3", "dqn-grid", {"bins": 3}),
@@ -61,7 +61,7 @@ def settings(quick: bool) -> dict[str, Any]:
                 eval_every=1_500, log_every=500, buffer_size=100_000, checkpoint_every=15_000)
 
 
-def _lr(algo: str, lr: float) -> dict[str, float]:
+def _lr(algo: str, lr: float) -> dict[str, Any]:
     if algo == "sac":
         return {"actor_lr": lr, "critic_lr": lr, "alpha_lr": lr}
     if algo == "td3":

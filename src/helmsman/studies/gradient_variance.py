@@ -35,6 +35,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -60,7 +61,7 @@ class Quadratic:
     @classmethod
     def random(cls, dim: int, generator: torch.Generator) -> Quadratic:
         """A random SPD ``H = U diag(lambda) U^T`` (``lambda ~ U(0.5, 2)``), ``a* ~ U(-1, 1)``."""
-        kw = dict(dtype=torch.float64, generator=generator)
+        kw: dict[str, Any] = dict(dtype=torch.float64, generator=generator)
         u, _ = torch.linalg.qr(torch.randn(dim, dim, **kw))
         eig = 0.5 + 1.5 * torch.rand(dim, **kw)
         target = 2.0 * torch.rand(dim, **kw) - 1.0

@@ -45,7 +45,7 @@ class StudySACConfig(sac.SACConfig):
     """SAC with a third, study-only Jacobian setting: ``"none"`` drops the tanh term (not a flag of
     ``helmsman train sac``, whose config refuses it)."""
 
-    jacobian: Literal["exact", "epsilon", "none"] = "exact"
+    jacobian: Literal["exact", "epsilon", "none"] = "exact"  # type: ignore[assignment]  # wider
     """How log(1 - tanh(u)^2) is computed: exact, the seed's +1e-6, or left out (this study)."""
 
 
@@ -69,7 +69,7 @@ def probe_policy(
     when an episode ends) until ``n_states`` are collected.
     """
     env = make_env(env_id)
-    obs_list = []
+    obs_list: list[np.ndarray] = []
     try:
         obs, _ = env.reset(seed=seed)
         while len(obs_list) < n_states:

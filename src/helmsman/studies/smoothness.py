@@ -34,7 +34,7 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, cast
 
 import numpy as np
 
@@ -121,7 +121,7 @@ PEER_RECIPES = {"sac": 1, "ppo": 2}
 # Its earlier default, 1, collapsed it to one constant action on Pendulum (which PPO does not solve
 # in this budget) and on HalfCheetah's seed 0: HalfCheetah's PPO grid looks below 1, and the other
 # envs keep the runs at 1 beside the default's.
-CAPS_GRIDS = {
+CAPS_GRIDS: dict[str, dict[str, tuple[float, ...]]] = {
     "Pendulum-v1": {"td3": (0.3, 1.0, 3.0, 10.0), "sac": (0.3, 1.0, 3.0, 10.0), "ppo": (1.0,)},
     "Reacher-v5": {"sac": (1.0,), "ppo": (1.0,)},
     "HalfCheetah-v5": {"sac": (0.1, 0.3, 1.0), "ppo": (0.1, 0.3, 1.0)},
@@ -302,7 +302,8 @@ class Task:
         algorithm's config (so a ``--caps`` default that moves changes them); None for a peer."""
         from helmsman.algos import get
 
-        return None if self.peer else list(get(self.algo).config(**self.overrides).caps_weights())
+        cfg: Any = None if self.peer else get(self.algo).config(**self.overrides)  # a CAPS config
+        return None if cfg is None else list(cfg.caps_weights())
 
     def same_training(self, other: Task) -> bool:
         """Whether ``other`` trains what this does: env, seed, algorithm, the non-CAPS overrides and
@@ -341,7 +342,7 @@ def plan(envs: tuple[str, ...], seeds: list[int]) -> list[Task]:
     grid = [
         t
         for t in grid_tasks(envs, seeds)
-        if t.caps_weights != [get(t.algo).config.caps_default] * 2
+        if t.caps_weights != [cast(Any, get(t.algo).config).caps_default] * 2
     ]
     return tasks + grid
 
@@ -385,7 +386,7 @@ def perform(
     hand it to worker processes and keep the results file its own (:func:`store_result`)."""
     base, t0 = settings(task.algo, task.env, quick), time.perf_counter()
     if task.peer:
-        final = sb3_peer(task.algo, task.env, task.seed, base, quick)
+        final: dict[str, Any] | None = sb3_peer(task.algo, task.env, task.seed, base, quick)
         if final is None:
             return None
         seconds = time.perf_counter() - t0
@@ -419,7 +420,7 @@ def store_result(store: ResultStore, task: Task, result: dict[str, Any]) -> None
     store.put(task.name, result)
 
 
-def finished(run_dir: Path, steps: int) -> dict[str, float] | None:
+def finished(run_dir: Path, steps: int) -> dict[str, float | None] | None:
     """The final ``eval/*`` metrics of a run that reached ``steps``, else None (a study cut short
     resumes by rerunning its command: finished runs are read, cut ones resumed, the others
     trained)."""
@@ -498,7 +499,7 @@ def rehome(
         if task.name not in names and task.name in store:
             home = home_of(task)
             if home is not None:
-                moves.append(move_result(store, task, home, task.caps_weights))
+                moves.append(move_result(store, task, home, cast(list[float], task.caps_weights)))
     return moves
 
 
@@ -646,7 +647,7 @@ def pace(guesses: list[float | None], took: dict[int, float]) -> float:
     their seconds, by task index), 1 where none has. The stored times come from other machines,
     loads and code versions (which can differ severalfold, benchmarks/RESULTS.md), which would keep
     ``--hours`` from starting trainings that fit, or start ones that do not."""
-    ratios = [took[i] / guesses[i] for i in took if guesses[i]]
+    ratios = [took[i] / guess for i in took if (guess := guesses[i])]
     return float(np.median(ratios)) if ratios else 1.0
 
 
@@ -657,7 +658,7 @@ def time_left_line(store: ResultStore, tasks: list[Task], results: list, jobs: i
     (hence "about")."""
     pending = [i for i, r in enumerate(results) if r is None] if pending is None else pending
     guesses = estimates(store, tasks, results)
-    known = [guesses[i] for i in pending if guesses[i] is not None]
+    known = [guess for i in pending if (guess := guesses[i]) is not None]
     unknown = len(pending) - len(known)
     text = f"Training left: {len(pending)} training{'s' * (len(pending) != 1)}"
     if known:
@@ -1082,10 +1083,10 @@ def caps_grid_rows(finals: Finals, grid: dict, env_id: str, algo: str) -> list[l
     """The CAPS grid table's rows of one env and algorithm, a row per weight."""
     from helmsman.algos import get
 
-    default, name = get(algo).config.caps_default, algo.upper()
-    runs = {0.0: finals.get((env_id, name)), default: finals.get((env_id, f"{name} + CAPS"))}
-    runs.update({w: r for (e, a, w), r in grid.items() if (e, a) == (env_id, algo)})
-    runs = {w: rs for w, rs in runs.items() if rs}
+    default, name = cast(Any, get(algo).config).caps_default, algo.upper()
+    found = {0.0: finals.get((env_id, name)), default: finals.get((env_id, f"{name} + CAPS"))}
+    found.update({w: r for (e, a, w), r in grid.items() if (e, a) == (env_id, algo)})
+    runs = {w: rs for w, rs in found.items() if rs}
     plain = runs.get(0.0, {})
     final = {
         w: against_plain(rs, plain, "eval/return", "eval/action_jerk") for w, rs in runs.items()
@@ -1098,7 +1099,7 @@ def caps_grid_rows(finals: Finals, grid: dict, env_id: str, algo: str) -> list[l
         for w, c in late.items()
         if c is not None and c.in_band and c.seeds == len(runs[w])
     }
-    best = min(ok, key=ok.get) if ok else None
+    best = min(ok, key=lambda w: ok[w]) if ok else None
 
     def change(c: Comparison | None, w: float) -> str:
         return f"{c.change:+.1f}%" if c is not None and w else ""

@@ -28,7 +28,7 @@ import textwrap
 import typing
 from dataclasses import asdict, dataclass, fields, is_dataclass, make_dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal, cast
 
 import tyro
 
@@ -193,11 +193,14 @@ def _field_docs(cls: type) -> dict[str, str]:
     """The docstring under each field of a dataclass and its dataclass bases (a subclass's wins),
     each on one line: the ``--help`` text tyro would show for the class itself."""
     docs: dict[str, str] = {}
+    node: Any  # an AnnAssign and its docstring's Expr where _is_field_doc says so
+    after: Any
     for klass in reversed(cls.__mro__):
         if not is_dataclass(klass):
             continue
         try:
-            body = ast.parse(textwrap.dedent(inspect.getsource(klass))).body[0].body
+            tree = ast.parse(textwrap.dedent(inspect.getsource(klass))).body[0]
+            body = cast(ast.ClassDef, tree).body
         except (OSError, TypeError, SyntaxError, IndexError, AttributeError):
             # no source (a frozen app, a class built at run time): tyro shows no help either
             continue
@@ -644,7 +647,7 @@ def os_error_message(exc: OSError) -> str:
     import errno
 
     where = f" on {exc.filename!r}" if exc.filename else ""
-    fixes = {
+    fixes: dict[int | None, str] = {
         errno.EACCES: "check the permissions of that path or choose another folder",
         errno.EPERM: "check the permissions of that path or choose another folder",
         errno.EROFS: "the file system is read-only; choose a folder on a writable one",

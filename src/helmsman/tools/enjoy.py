@@ -103,9 +103,10 @@ def enjoy(run_dir: str | Path, episodes: int = 1, video: str | Path | None = Non
     run.check_env()
     ref = with_filter(EnvRef.of(run.env or run.env_id), action_filter)
     env = ref.make(render_mode="rgb_array" if video is not None else None)
+    recorder: _Video | None = None
     if video is not None:
         fps = float(fps if fps is not None else env.metadata.get("render_fps") or 30)
-    recorder = _Video(imageio, Path(video), fps, env, run.env_id) if video is not None else None
+        recorder = _Video(imageio, Path(video), fps, env, run.env_id)
     returns: list[float] = []
     lengths: list[int] = []
     try:

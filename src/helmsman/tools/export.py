@@ -61,6 +61,10 @@ class DeployedPolicy(nn.Module):
     env's float32 bounds. Any policy offering ``deterministic_action`` fits (squashed and clipped
     Gaussians, and an argmax over an action grid: both exporters handle argmax and gather)."""
 
+    policy: Any  # a module with deterministic_action (declared for the type checker)
+    low: torch.Tensor  # buffers
+    high: torch.Tensor
+
     def __init__(self, policy: nn.Module, low: np.ndarray, high: np.ndarray) -> None:
         super().__init__()
         self.policy = policy
@@ -79,6 +83,9 @@ class FilteredPolicy(nn.Module):
     (:func:`~helmsman.core.filters.filter_step` on the ``[-1, 1]`` scale of the bounds) after
     ``prev_action``, clamped to the bounds; where ``episode_start > 0.5`` it is ``raw_action``
     itself, as an :class:`~helmsman.core.filters.ActionFilter` passes an episode's first action."""
+
+    loc: torch.Tensor  # buffers (register_buffer), declared for the type checker
+    scale: torch.Tensor
 
     def __init__(self, deployed: DeployedPolicy, kind: str, value: float) -> None:
         super().__init__()
@@ -401,7 +408,7 @@ class _Graph:
     on (float32) and the filter ``spec`` (``""``: none)."""
 
     module: nn.Module
-    policy: nn.Module
+    policy: Any  # a module with deterministic_action
     obs_space: gym.spaces.Box
     action_space: gym.spaces.Box
     spec: str
@@ -438,9 +445,9 @@ class _Graph:
         action_space = gym.spaces.Box(box["action_low"], box["action_high"])
         policy = policy.to("cpu").eval()
         low, high = action_space.low.astype(np.float32), action_space.high.astype(np.float32)
-        module: nn.Module = DeployedPolicy(policy, low, high).eval()
-        if spec:
-            module = FilteredPolicy(module, *parse_filter(spec)).eval()
+        deployed = DeployedPolicy(policy, low, high).eval()
+        filtered = FilteredPolicy(deployed, *parse_filter(spec)).eval() if spec else None
+        module: nn.Module = deployed if filtered is None else filtered
         return cls(module, policy, obs_space, action_space, spec)
 
 
@@ -500,7 +507,7 @@ def _write(
         ) from None
 
 
-def _os_error(exc: BaseException) -> OSError | None:
+def _os_error(exc: BaseException | None) -> OSError | None:
     """The ``OSError`` behind an exporter's failure (itself, or what it was raised from)."""
     seen = 0
     while exc is not None and seen < 10:

@@ -41,7 +41,7 @@ import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import numpy as np
 
@@ -264,7 +264,7 @@ class Setting:
             "iqm": float(iqm(finals)),
             "iqm_ci": list(bootstrap_ci(finals, iqm, strata=strata)),
             "mean_ci": list(bootstrap_ci(finals, np.mean, strata=strata)),
-            "action_jerk": None if None in jerks else float(np.mean(jerks)),
+            "action_jerk": None if None in jerks else float(np.mean(cast(list[float], jerks))),
             "runs": [{"run_dir": str(r.path), "seed": r.config.get("seed"),
                       "final_step": r.final_step, "final": r.final, "complete": r.complete,
                       "action_jerk": r.jerk} for r in self.runs],

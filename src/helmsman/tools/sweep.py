@@ -497,7 +497,8 @@ def start_ray(address: str | None, num_cpus: int | None, cpus: float,
         ) from None
     if ray.is_initialized():
         return ray, False
-    quiet = dict(include_dashboard=False, logging_level=logging.ERROR, log_to_driver=False)
+    quiet: dict[str, Any] = dict(include_dashboard=False, logging_level=logging.ERROR,
+                                 log_to_driver=False)
     if address:
         ray.init(address=address, logging_level=logging.ERROR, log_to_driver=False)
         return ray, True

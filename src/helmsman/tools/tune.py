@@ -57,7 +57,7 @@ from helmsman.training.threads import free_cores
 try:
     from ray.tune import Callback as _TuneCallback
 except ImportError:  # pragma: no cover - exercised only without the extra
-    _TuneCallback = object
+    _TuneCallback = object  # type: ignore[misc,assignment]  # the stand-in without Ray
 
 TUNE_FILE, BEST_FILE, RAY_DIR = "tune.json", "best.toml", "ray"
 INSTALL = 'helmsman tune needs Ray Tune and Optuna; install them with pip install -e ".[tune]".'
@@ -703,8 +703,8 @@ def _tune(plan: TunePlan, out: Path, s: TuneSettings, echo: Callable[[str], None
     for entry in state["trials"].values():
         if entry["status"] in ("running", "pending"):
             entry["status"] = "interrupted"
-    ended = [t for t in state["trials"].values() if t["status"] in ENDED]
-    state["finished"] = len(ended) >= s.trials
+    ended_trials = [t for t in state["trials"].values() if t["status"] in ENDED]
+    state["finished"] = len(ended_trials) >= s.trials
     save_state(out, state)
     return _finish(out, plan.spec, state, ran=True, echo=echo, notes=plan.notes)
 

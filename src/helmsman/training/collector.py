@@ -29,7 +29,7 @@ into its replay buffer, the on-policy loop a row of its rollout.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any, NamedTuple, Protocol
+from typing import Any, NamedTuple, Protocol, cast
 
 import gymnasium as gym
 import numpy as np
@@ -224,7 +224,8 @@ class Collector:
         if ckpt is not None and self.noise is not None:
             self.noise.load_state_dict(ckpt.get("noise"))
         blobs = None if ckpt is None else saved_envs(ckpt)
-        if blobs is not None and cfg.vector == "sync" and session.env_snapshot:
+        restore = blobs is not None and cfg.vector == "sync" and session.env_snapshot
+        if ckpt is not None and blobs is not None and restore:
             self.vec = restore_vec_env(EnvRef.of(cfg), blobs)
             session.on_exit(self.vec.close)
             loop = ckpt["loop"]
@@ -247,8 +248,10 @@ class Collector:
         its own dtype: :func:`~helmsman.training.evaluation.clamp_to_space`), check what came back,
         count the env steps and the episodes that ended; the envs are then at the next
         observations."""
-        space = self.vec.single_action_space  # the env's own dtype and bounds
-        raw_next, reward, terminated, truncated, infos = self.vec.step(
+        vec = self.vec
+        assert vec is not None, "Collector.start opens the envs before a step"
+        space = vec.single_action_space  # the env's own dtype and bounds
+        raw_next, reward, terminated, truncated, infos = vec.step(
             clamp_to_space(env_action, space)
         )
         ended = np.flatnonzero(np.logical_or(terminated, truncated))
@@ -264,7 +267,8 @@ class Collector:
         """The loop's state and the envs' for a checkpoint (``keep_envs=False``: without the envs,
         after one broke)."""
         entries, loop = self.state()
-        entries = {**entries, "envs": snapshot_vec_env(self.vec) if keep_envs else None}
+        vec = cast(gym.vector.VectorEnv, self.vec)  # start() opened it
+        entries = {**entries, "envs": snapshot_vec_env(vec) if keep_envs else None}
         if self.noise is not None:
             entries["noise"] = self.noise.state_dict()
         counters = {

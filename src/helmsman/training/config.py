@@ -15,7 +15,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from functools import cache
 from pathlib import Path
-from typing import Any, ClassVar, Literal
+from typing import Any, ClassVar, Literal, cast
 
 from helmsman.errors import HelmsmanError
 
@@ -114,7 +114,7 @@ class RunSettings(RunFields):
         return []
 
     def __post_init__(self) -> None:
-        hints = _hints(type(self))
+        hints = _hints(cast(type, type(self)))  # a class is hashable (mypy: eq=True dataclass)
         for f in fields(self):
             try:
                 value = _coerce(getattr(self, f.name), hints[f.name])

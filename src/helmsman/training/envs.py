@@ -12,7 +12,7 @@ import sys
 import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -261,7 +261,7 @@ class FlatDictObservation(gym.ObservationWrapper):
 
     def __init__(self, env: gym.Env) -> None:
         super().__init__(env)
-        spaces = env.observation_space.spaces
+        spaces = cast(gym.spaces.Dict, env.observation_space).spaces
         keys = [k for k in GOAL_KEYS if k in spaces] + sorted(
             k for k in spaces if k not in GOAL_KEYS
         )
@@ -297,7 +297,7 @@ class FlatDictObservation(gym.ObservationWrapper):
     def compute_reward(
         self, achieved_goal: np.ndarray, desired_goal: np.ndarray, info: Any
     ) -> np.ndarray:
-        return self.env.unwrapped.compute_reward(achieved_goal, desired_goal, info)
+        return cast(Any, self.env.unwrapped).compute_reward(achieved_goal, desired_goal, info)
 
 
 def dict_layout(env: gym.Env) -> FlatDictObservation | None:
@@ -361,7 +361,7 @@ def patch_gymnasium_robotics() -> None:
         return
     import types
 
-    proxy = types.ModuleType("mujoco")
+    proxy: Any = types.ModuleType("mujoco")  # attributes of its own: mypy knows none
     proxy.__getattr__ = lambda name: getattr(mujoco, name)  # PEP 562: everything else is MuJoCo's
     proxy.mjtJoint = types.SimpleNamespace(
         **{k: int(v) for k, v in mujoco.mjtJoint.__members__.items()}
@@ -530,7 +530,7 @@ def snapshot_vec_env(vec: gym.vector.VectorEnv) -> list[bytes] | None:
     if not isinstance(vec, gym.vector.SyncVectorEnv):
         return None
     blobs = [snapshot_env(e) for e in vec.envs]
-    return None if any(b is None for b in blobs) else blobs
+    return None if any(b is None for b in blobs) else cast(list[bytes], blobs)
 
 
 def restore_vec_env(env_id: str | EnvRef, blobs: list[bytes]) -> gym.vector.VectorEnv:

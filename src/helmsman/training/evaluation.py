@@ -7,7 +7,7 @@ actions on the ``[-1, 1]`` scale of the action bounds, so they mean the same on 
 
 from __future__ import annotations
 
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 
 import gymnasium as gym
 import numpy as np
@@ -19,13 +19,15 @@ class Policy(Protocol):
     def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray: ...
 
 
-def clamp_to_space(action: Any, space: gym.spaces.Box) -> np.ndarray:
+def clamp_to_space(action: Any, space: gym.Space[Any]) -> np.ndarray:
     """``action`` (one ``[A]`` or a batch ``[N, A]``) in the env's own dtype, clamped to the env's
     own bounds, as every helmsman path hands actions to an env. Policies compute in float32, so
     their bounds are the float32 roundings of the env's: a float64 Box of ``[-0.3, 0.7]`` has
     float32 bounds one ulp outside it (``-0.30000001192``). Clamping in the env's dtype with its
     own bounds makes every action one the env's ``Box.contains`` accepts; for a float32 Box it
-    changes nothing, since the policies already clamp to those very bounds."""
+    changes nothing, since the policies already clamp to those very bounds. ``space`` is a Box
+    (every env a run opens is checked to have one)."""
+    space = cast(gym.spaces.Box, space)
     return np.clip(np.asarray(action).astype(space.dtype), space.low, space.high)
 
 
@@ -112,7 +114,8 @@ def evaluate_policy(policy: Policy, env: gym.Env, episodes: int, seed: int,
     ``info["is_success"]`` (goal-conditioned envs), ``success_rate`` is the share of episodes
     whose last step succeeded.
     """
-    low, high = env.action_space.low.astype(np.float64), env.action_space.high.astype(np.float64)
+    space = cast(gym.spaces.Box, env.action_space)  # a Box: clamp_to_space says why
+    low, high = space.low.astype(np.float64), space.high.astype(np.float64)
     returns, lengths = [], []
     smooth: dict[str, list[float]] = {
         "action_jerk": [], "sign_flip_rate": [], "high_freq_power": [],

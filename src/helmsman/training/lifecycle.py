@@ -30,7 +30,7 @@ from collections.abc import Callable, Sequence
 from contextlib import ExitStack
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 
 import gymnasium as gym
 import numpy as np
@@ -40,7 +40,7 @@ from torch import nn
 from helmsman.errors import HelmsmanError
 from helmsman.training.checkpoints import load_checkpoint, save_checkpoint
 from helmsman.training.envs import EnvRef, check_box_env
-from helmsman.training.evaluation import evaluate_policy
+from helmsman.training.evaluation import Policy, evaluate_policy
 from helmsman.training.metrics import Accumulator, MetricsLogger, eval_metrics, non_finite
 from helmsman.training.runs import (
     EVAL_SEED_OFFSET,
@@ -104,6 +104,7 @@ class Session:
         """Whether a resume may unpickle the env snapshot of ``last.pt`` (else: fresh episodes)."""
         self.run = RunDir(self.cfg.run_dir)
         self.end = cfg.steps if stop_at is None else min(cfg.steps, stop_at)
+        self.recent_return: float | None  # the last episode's return (None before the first)
         self.step, self.episodes, self.best_return, self.recent_return = 0, 0, -math.inf, None
         self.marks = {"log": 0, "eval": 0, "checkpoint": 0}  # the step each was last done at
         self.acc = Accumulator()
@@ -177,7 +178,7 @@ class Session:
         self.eval_env = EnvRef.of(self.cfg).make()
         self._stack.callback(self.eval_env.close)
         obs_dim, action_dim, low, high = check_box_env(self.eval_env, self.name)
-        space = self.eval_env.observation_space
+        space = cast(gym.spaces.Box, self.eval_env.observation_space)  # check_box_env's
         self.spaces = {
             "action_low": torch.as_tensor(low),
             "action_high": torch.as_tensor(high),
@@ -296,6 +297,7 @@ class Session:
         if now or t - self._shown >= Progress.INTERVAL:
             self._shown = t
             evaluated = None if self.last_eval is None else self.last_eval["mean_return"]
+            assert self._progress is not None, "begin() makes the progress bar"
             self._progress.update(self.step, self._sps(), self.recent_return, evaluated)
 
     def evaluate(self) -> dict[str, Any]:
@@ -304,7 +306,8 @@ class Session:
         self.marks["eval"] = self.step
         self.policy.eval()
         result = evaluate_policy(
-            self.policy, self.eval_env, self.cfg.eval_episodes, self.cfg.seed + EVAL_SEED_OFFSET
+            cast(Policy, self.policy), self.eval_env, self.cfg.eval_episodes,
+            self.cfg.seed + EVAL_SEED_OFFSET
         )
         self.policy.train()
         self._log(eval_metrics(result))
@@ -400,6 +403,7 @@ class Session:
         return False
 
     def _log(self, metrics: dict[str, float]) -> None:
+        assert self._logger is not None, "begin() makes the metrics logger"
         self._logger.log(self.step, metrics)
         self._hook("on_log", self.step, {k: float(v) for k, v in metrics.items()})
 
@@ -586,7 +590,7 @@ def _short(value: float | None) -> str:
 # -- devices and RNGs -------------------------------------------------------------------------
 def rng_state() -> dict:
     """Torch RNG states (CPU and every CUDA device), for a checkpoint."""
-    state = {"torch": torch.get_rng_state()}
+    state: dict[str, Any] = {"torch": torch.get_rng_state()}
     if torch.cuda.is_available() and torch.cuda.is_initialized():
         state["cuda"] = torch.cuda.get_rng_state_all()
     return state

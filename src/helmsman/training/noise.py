@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 
 import numpy as np
 import torch
@@ -357,7 +357,8 @@ class NoiseBank:
     def gsde(self, z: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
         """gSDE's noise of every env, ``z: [N, H]`` (each env's features), ``std: [H, A]``:
         ``[N, A]``."""
-        return torch.stack([p.draw(row, std) for p, row in zip(self.processes, z, strict=True)])
+        processes = cast(list[GsdeNoise], self.processes)  # a gSDE bank's are GsdeNoise
+        return torch.stack([p.draw(row, std) for p, row in zip(processes, z, strict=True)])
 
     def reset(self, index: int | None = None) -> None:
         """Env ``index``'s episode starts (every env's when ``None``)."""

@@ -202,7 +202,8 @@ def policy_metrics(actor: OnPolicyActor, dist: Any) -> dict[str, torch.Tensor]:
 
 
 Targets = Callable[
-    [dict[str, torch.Tensor], torch.Tensor, OnPolicyConfig], tuple[torch.Tensor, torch.Tensor]
+    # the config is the algorithm's own (an OnPolicyConfig subclass)
+    [dict[str, torch.Tensor], torch.Tensor, Any], tuple[torch.Tensor, torch.Tensor]
 ]
 
 

@@ -73,8 +73,8 @@ class AlgorithmSpec:
             )
         source = f"the settings given (see 'helmsman train {self.name} --help')"
         given = config_values(self.config, overrides, source)
-        per_env = self.env_presets.get(name, {}).get(env_family(env), {})
-        values = {**self.presets.get(name, {}), **per_env, **given}
+        per_env = {} if name is None else self.env_presets.get(name, {}).get(env_family(env), {})
+        values = {**({} if name is None else self.presets.get(name, {})), **per_env, **given}
         return self.config(**{**values, "env": env})
 
     def config_from_values(self, values: Mapping[str, Any], source: str = "a checkpoint") -> Any:
@@ -118,6 +118,7 @@ class AlgorithmSpec:
                 f"{self.config.label} trains on a {self.config.__name__}, not a "
                 f"{type(cfg).__name__}."
             )
+        train: Callable[..., Any]  # the loop's own train (each takes its own config class)
         if self.loop == "off-policy":
             from helmsman.training.offpolicy import train
         else:

@@ -52,7 +52,8 @@ class RunDir:
 def write_config(run: RunDir, algo: str, config: Any, origin: dict[str, Any] | None = None) -> None:
     """``config.json``: the algorithm, every setting and, when given, where they came from
     (``origin``: the preset and the config file's path and content)."""
-    payload = {"algo": algo, "config": asdict(config) if is_dataclass(config) else dict(config)}
+    values = asdict(config) if is_dataclass(config) and not isinstance(config, type) else None
+    payload = {"algo": algo, "config": dict(config) if values is None else values}
     if origin:
         payload["origin"] = origin
     atomic_write(run.config, json.dumps(payload, indent=2))

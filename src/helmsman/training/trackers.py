@@ -219,9 +219,8 @@ class MlflowTracker(Tracker):
             self.client = self.client_class(tracking_uri=uri or local)
             stored = _stored(run).get(self.name, {}) if resuming else {}
             same = stored.get("tracking_uri") == uri
-            self.run_id = self._reopen(stored.get("run_id")) if same else None
-            if self.run_id is None:
-                self.run_id = self._create(run, algo)
+            reopened = self._reopen(stored.get("run_id")) if same else None
+            self.run_id: str = self._create(run, algo) if reopened is None else reopened
             self._log_params(algo, config)
         except HelmsmanError:
             raise
@@ -263,7 +262,10 @@ class MlflowTracker(Tracker):
             try:
                 experiment_id = self.client.create_experiment(name)
             except Exception:  # created meanwhile by a parallel trial
-                experiment_id = self.client.get_experiment_by_name(name).experiment_id
+                created = self.client.get_experiment_by_name(name)
+                if created is None:
+                    raise
+                experiment_id = created.experiment_id
         else:
             experiment_id = experiment.experiment_id
         tags = {"helmsman.algo": algo, "helmsman.run_dir": str(run.path.resolve())}
