@@ -1,8 +1,9 @@
 """The README's two commands, read from its Quick start section, for CI to run as they stand.
 
 The section's first ```bash block installs and runs the main job, its second installs and runs
-the tests; each is one line. ``python3 .ci/readme_commands.py main|tests`` prints one of them and
-exits 1 with one sentence when the README no longer has it, so CI cannot run a command the
+the tests; each is one line. ``python3 .ci/readme_commands.py main|tests|train`` prints one of
+them (``train``: the main command's part after its ``&&``, what CI runs with the installed wheel)
+and exits 1 with one sentence when the README no longer has it, so CI cannot run a command the
 README does not show.
 """
 
@@ -13,7 +14,7 @@ import sys
 from pathlib import Path
 
 README = Path(__file__).resolve().parent.parent / "README.md"
-KINDS = ("main", "tests")
+KINDS = ("main", "tests", "train")
 
 
 def commands(text: str) -> dict[str, str]:
@@ -29,13 +30,20 @@ def commands(text: str) -> dict[str, str]:
             "README.md's Quick start needs two ```bash blocks (install and run; install and test)."
         )
     found = {}
-    for kind, block in zip(KINDS, blocks, strict=False):
+    for kind, block in zip(KINDS[:2], blocks, strict=False):
         lines = [line for line in block.splitlines() if line.strip()]
         if len(lines) != 1:
             raise ValueError(
                 f"README.md's Quick start {kind} block must be one command line, not {len(lines)}."
             )
         found[kind] = lines[0].strip()
+    install, _, train = found["main"].partition("&&")
+    if not (install.strip().startswith("pip install") and train.strip()):
+        raise ValueError(
+            "README.md's Quick start main command must be 'pip install ... && <the training>'; "
+            "CI runs the part after '&&' with the built wheel."
+        )
+    found["train"] = train.strip()
     return found
 
 

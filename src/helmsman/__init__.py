@@ -7,6 +7,10 @@ and the tools around runs) and ``studies`` (the seed article's claims, measured)
 The names below are imported on first use (PEP 562): ``import helmsman`` and the ``helmsman``
 command start without torch, so that a Ctrl-C while torch loads is the command's one line, not
 an import's traceback.
+
+``__version__`` is the installed distribution's version (``importlib.metadata``), whose one
+source is ``version`` in ``pyproject.toml``; a checkout imported without being installed reads
+that file instead (docs/releases.md).
 """
 
 from importlib import import_module
@@ -25,7 +29,7 @@ if TYPE_CHECKING:
     )
     from helmsman.training.lifecycle import Callback
 
-__version__ = "0.1.0"
+    __version__: str
 
 _LAZY = {
     "Run": "helmsman.api", "load": "helmsman.api", "train": "helmsman.api",
@@ -36,11 +40,31 @@ _LAZY = {
 }
 
 
+def _version() -> str:
+    """The installed helmsman's version; uninstalled, the checkout's ``pyproject.toml``'s (src
+    layout: two folders up), else ``0+unknown``."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("helmsman")
+    except PackageNotFoundError:
+        import re
+        from pathlib import Path
+
+        pyproject = Path(__file__).resolve().parents[2] / "pyproject.toml"
+        text = pyproject.read_text() if pyproject.is_file() else ""
+        found = re.search(r'^version = "([^"]+)"', text, re.M)
+        return found.group(1) if found else "0+unknown"
+
+
 def __getattr__(name: str) -> Any:
     # ``helmsman.distributions`` was the policy distributions' documented name before the layout
     # by layer (issue 41): helmsman/distributions.py makes it the same module.
     if name == "distributions":
         return import_module("helmsman.core.distributions")
+    if name == "__version__":
+        globals()[name] = found = _version()
+        return found
     if name not in _LAZY:
         raise AttributeError(f"module 'helmsman' has no attribute {name!r}")
     value = getattr(import_module(_LAZY[name]), name)
