@@ -28,8 +28,10 @@ def test_ci_runs_the_readmes_two_commands():
         (ROOT / "README.md").read_text().split("## Quick start", 1)[1].split("\n## ", 1)[0]
     )
     blocks = re.findall(r"```bash\n(.*?)\n```", quick_start, re.S)
-    assert printed == [b.strip() for b in blocks[:2]]  # the Quick start's two commands, in order
-    main_cmd, test_cmd = printed
+    assert printed[:2] == [b.strip() for b in blocks[:2]]  # the Quick start's two, in order
+    main_cmd, test_cmd, wheel_step = printed
+    # then the wheel step: the main command's training, after its install (issue 46)
+    assert wheel_step == "wheel: " + main_cmd.split("&&", 1)[1].strip()
     assert main_cmd.startswith("pip install -e . && helmsman train ")
     assert test_cmd.startswith('pip install -e ".[dev]" && ') and "pytest" in test_cmd
     script = (ROOT / ".ci" / "run").read_text()
@@ -57,3 +59,35 @@ def test_ci_runs_the_readmes_two_commands():
 def test_a_readme_without_its_commands_is_named(text, problem):
     with pytest.raises(ValueError, match=re.escape(problem)):
         readme_commands().commands(text)
+
+
+def test_the_wheel_step_trains_with_the_built_wheel_outside_the_tree():
+    run = (ROOT / ".ci" / "run").read_text()
+    # after the tests pass, .ci/wheel on the scratch copy (the tree as committed)
+    assert run.index('bash -euo pipefail -c "$test_cmd"') < run.index("bash .ci/wheel")
+    assert 'if [ "$rc" -ne 0 ]; then exit "$rc"; fi' in run
+    wheel = (ROOT / ".ci" / "wheel").read_text()
+    code = [line.strip() for line in wheel.splitlines() if not line.lstrip().startswith("#")]
+    assert 'train_cmd=$(python3 "$src/.ci/readme_commands.py" train)' in code  # not restated
+    assert any(c.startswith("python3 -m build --outdir") for c in code)
+    assert any(c.startswith("python3 -m twine check --strict") for c in code)
+    # the one install: the built wheel, into a venv made for it, then the training from outside
+    installs = [c for c in code if "pip install" in c]
+    assert installs == ['"$work/wheel-venv/bin/python" -m pip install --quiet '
+                        '"$work/dist/helmsman-$version-py3-none-any.whl"']
+    assert 'python3 -m venv "$work/wheel-venv"' in code
+    order = [code.index(c) for c in ('python3 -m venv "$work/wheel-venv"', installs[0],
+                                     'cd "$work/outside"  # outside the source tree: only the '
+                                     'installed wheel can be imported',
+                                     'bash -euo pipefail -c "$train_cmd"')]
+    assert order == sorted(order)
+    assert "unset PYTHONPATH PYTHONHOME" in code
+
+
+def test_the_training_command_is_the_main_commands_second_half():
+    module = readme_commands()
+    main = "pip install -e . && helmsman train sac --env Pendulum-v1 --steps 10"
+    text = f"## Quick start\n\n```bash\n{main}\n```\n\n```bash\npytest\n```\n"
+    assert module.commands(text)["train"] == "helmsman train sac --env Pendulum-v1 --steps 10"
+    with pytest.raises(ValueError, match=re.escape("must be 'pip install ... && <the training>'")):
+        module.commands("## Quick start\n\n```bash\nhelmsman train sac\n```\n\n```bash\nx\n```\n")
