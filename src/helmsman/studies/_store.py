@@ -61,7 +61,8 @@ class ResultStore:
     def set_aside(self, name: str, aside: str, result: Result | None = None) -> None:
         """Move the result of ``name`` (or ``result``) to ``superseded`` as ``aside``."""
         kept = self.sections["trainings"].pop(name, None)
-        self.sections["superseded"][aside] = kept if result is None else result  # type: ignore[assignment]
+        moved = kept if result is None else result  # None where neither exists (stored so)
+        self.sections["superseded"][aside] = moved  # type: ignore[assignment]
         self.save()
 
     def superseded(self, aside: str) -> Result | None:
