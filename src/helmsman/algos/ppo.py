@@ -28,7 +28,7 @@ implementation details of PPO"):
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Any, ClassVar, Literal
+from typing import Any, ClassVar, Literal, cast
 
 import torch
 
@@ -119,7 +119,7 @@ def ppo_loss(
     agent: ActorCritic, mb: RolloutBatch, cfg: PPOConfig
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """``-L_clip + vf_coef * L_V - ent_coef * H`` on one minibatch, with its metrics."""
-    dist = agent.actor.dist(mb.obs)
+    dist: Any = agent.actor.dist(mb.obs)  # the actor's own kind (mypy pairs no union)
     new_log_prob = agent.actor.log_prob(dist, mb.sample)  # [B]
     log_ratio = new_log_prob - mb.log_prob
     ratio = log_ratio.exp()
@@ -162,7 +162,7 @@ def ppo_loss(
         (loss, info),
         lambda o: mean_action(agent, o),
         mb.obs,
-        mb.next_obs,
+        cast(torch.Tensor, mb.next_obs),  # a rollout's batches carry it
         cfg,
         agent.actor.obs_norm,
     )
@@ -173,7 +173,8 @@ def mean_action(agent: ActorCritic, obs: torch.Tensor) -> torch.Tensor:
     ``obs``:
     what CAPS regularizes, as the paper does for a stochastic policy."""
     actor = agent.actor
-    return actor.to_unit(actor.base_dist(actor.dist(obs)).mean)
+    dist: Any = actor.dist(obs)  # the actor's own kind (mypy pairs no union)
+    return actor.to_unit(actor.base_dist(dist).mean)
 
 
 # -- update ---------------------------------------------------------------------------------------

@@ -65,9 +65,10 @@ def enjoy(run_dir: str | Path, episodes: int = 1, video: str | Path | None = Non
     run.check_env()
     ref = with_filter(EnvRef.of(run.env or run.env_id), action_filter)
     env = ref.make(render_mode="rgb_array" if video is not None else None)
+    recorder: VideoWriter | None = None
     if video is not None:
         fps = float(fps) if fps is not None else env_fps(env)
-    recorder = None if video is None else VideoWriter(imageio, Path(video), fps, env, run.env_id)
+        recorder = VideoWriter(imageio, Path(video), fps, env, run.env_id)
     returns: list[float] = []
     lengths: list[int] = []
     try:

@@ -52,7 +52,7 @@ import os
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import numpy as np
 
@@ -276,7 +276,7 @@ class Setting:
             "iqm": float(est.point[0]),
             "iqm_ci": [float(est.low[0]), float(est.high[0])],
             "mean_ci": [float(est.low[1]), float(est.high[1])],
-            "action_jerk": None if None in jerks else float(np.mean(jerks)),
+            "action_jerk": None if None in jerks else float(np.mean(cast(list[float], jerks))),
             "runs": [{"run_dir": str(r.path), "seed": r.config.get("seed"),
                       "final_step": r.final_step, "final": r.final, "complete": r.complete,
                       "action_jerk": r.jerk} for r in self.runs],

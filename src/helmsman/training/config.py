@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 import types
 import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from functools import cache
 from pathlib import Path
-from typing import Any, ClassVar, Literal
+from typing import Any, ClassVar, Literal, cast
 
 from helmsman.errors import HelmsmanError
 
@@ -136,7 +137,7 @@ class RunSettings(RunFields):
         return []
 
     def __post_init__(self) -> None:
-        hints = _hints(type(self))
+        hints = _hints(cast(type, type(self)))  # a class is hashable (mypy: eq=True dataclass)
         for f in fields(self):
             try:
                 value = _coerce(getattr(self, f.name), hints[f.name])
@@ -338,9 +339,9 @@ def read_config_file(path: str) -> dict[str, Any]:
     text = file.read_text()
     try:
         if file.suffix == ".toml":
-            try:
+            if sys.version_info >= (3, 11):
                 import tomllib
-            except ImportError:  # Python 3.10
+            else:  # Python 3.10
                 import tomli as tomllib
 
             values = tomllib.loads(text)
