@@ -1,4 +1,4 @@
-"""The documentation pages made at build time: one per algorithm, the CLI reference, the benchmark log.
+"""The pages made at build time: one per algorithm, the CLI reference, the benchmark log.
 
 Nothing here is copied by hand. An algorithm page reads the registry (``helmsman.algos.ALGORITHMS``:
 the spec's summary, its module's docstring, its config's defaults and field docs, its presets) and
@@ -49,7 +49,7 @@ def cell(text: Any) -> str:
     return str(text).replace("|", "\\|").replace("\n", " ")
 
 
-# -- the CLI ----------------------------------------------------------------------------------------
+# -- the CLI ---------------------------------------------------------------------------------------
 def help_text(argv: list[str]) -> str:
     """What ``helmsman ARGV`` prints (``--help``), captured in this process, 100 columns wide."""
     from helmsman.tools.cli import main
@@ -88,7 +88,7 @@ def cli_page() -> str:
     return "\n".join(parts)
 
 
-# -- the algorithms ---------------------------------------------------------------------------------
+# -- the algorithms --------------------------------------------------------------------------------
 def module_doc(spec: Any) -> str:
     """The docstring of the module that defines ``spec``'s config: what the algorithm is, its
     paper and the details that matter, as its author wrote them."""
@@ -176,7 +176,8 @@ def algorithm_page(spec: Any, rows: list[dict[str, Any]]) -> str:
     return "\n".join([
         f"# {spec.name}\n", f"**{spec.summary}.** Loop: {spec.loop}.\n",
         f"Train it: `helmsman train {spec.name} --env ENV`; every flag: "
-        f"`helmsman train {spec.name} --help` ([CLI reference](../cli.md#helmsman-train-{spec.name})).\n",
+        f"`helmsman train {spec.name} --help` "
+        f"([CLI reference](../cli.md#helmsman-train-{spec.name})).\n",
         "## What it is\n", module_doc(spec) + "\n",
         "## Defaults\n", "The algorithm's own flags (the run and logging flags every algorithm "
         "shares are in the [CLI reference](../cli.md)):\n", defaults_table(spec) + "\n",
@@ -208,7 +209,7 @@ def algorithm_pages() -> dict[str, str]:
     return pages
 
 
-# -- the seed's claims ------------------------------------------------------------------------------
+# -- the seed's claims -----------------------------------------------------------------------------
 def claims_table(claim_id: str) -> str:
     """The measurements of one of the seed's claims, one row each (env, seeds, budget): the
     table the concepts page shows where it writes ``<!-- claims: ID -->``."""
@@ -229,7 +230,7 @@ def fill_claims(markdown: str) -> str:
     return re.sub(r"<!-- claims: ([a-z-]+) -->", lambda m: claims_table(m.group(1)), markdown)
 
 
-# -- the benchmark log ------------------------------------------------------------------------------
+# -- the benchmark log -----------------------------------------------------------------------------
 def outside_links_plain(text: str) -> str:
     """Relative links of a file outside the site (to plots, scripts, other folders) as plain
     text: they resolve in the repository, not on the site."""
