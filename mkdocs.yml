@@ -51,6 +51,7 @@ nav:
   - Home: index.md
   - Getting started: getting-started.md
   - Concepts: concepts.md
+  - Commands at a glance: commands.md
   - How-to guides:
       - Your own environment: howto/custom-env.md
       - Goal tasks and HER: howto/her.md

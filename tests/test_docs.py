@@ -19,6 +19,7 @@ import os
 import re
 import subprocess
 import sys
+from math import log10
 from pathlib import Path
 
 import pytest
@@ -46,10 +47,18 @@ def blocks(text: str) -> list[tuple[str, str]]:
     return out
 
 
+def budget(steps: int) -> int:
+    """A small budget for ``steps``, increasing with it (so an extended run stays longer than
+    the run it extends): :data:`STEPS` at 10,000, about 100 more per factor of 10."""
+    return steps if steps <= 100 else max(100, min(steps, round(STEPS + 100 * log10(steps / 1e4))))
+
+
 def small(code: str) -> str:
     """``code`` with its budgets cut: ``--steps N``, ``steps=N``, ``--episodes N``."""
-    code = re.sub(r"--steps[ =][0-9_,]+", f"--steps {STEPS}", code)
-    code = re.sub(r"\bsteps=[0-9_]+", f"steps={STEPS}", code)
+    code = re.sub(r"--steps([ =])([0-9_,]+)",
+                  lambda m: f"--steps{m.group(1)}{budget(int(re.sub('[_,]', '', m.group(2))))}",
+                  code)
+    code = re.sub(r"\bsteps=([0-9_]+)", lambda m: f"steps={budget(int(m.group(1)))}", code)
     return re.sub(r"--episodes[ =][0-9]+", "--episodes 2", code)
 
 
@@ -85,11 +94,14 @@ def shims(tmp_path: Path) -> Path:
     """``helmsman`` and ``python``/``python3`` on PATH: this checkout's CLI and interpreter."""
     bin_dir = tmp_path / "bin"
     bin_dir.mkdir()
-    for name, line in (("helmsman", f'exec "{sys.executable}" -m helmsman.tools.cli "$@"'),
-                       ("python", f'exec "{sys.executable}" "$@"'),
-                       ("python3", f'exec "{sys.executable}" "$@"')):
-        (bin_dir / name).write_text(f"#!/bin/sh\n{line}\n")
-        (bin_dir / name).chmod(0o755)
+    # helmsman as the installed console script is: a script in a bin folder, so that the current
+    # folder is not on sys.path (a page that imports a module of its own must say so)
+    (bin_dir / "helmsman").write_text(f"#!{sys.executable}\nimport sys\n"
+                                      "from helmsman.tools.cli import main\nsys.exit(main())\n")
+    for name in ("python", "python3"):
+        (bin_dir / name).write_text(f'#!/bin/sh\nexec "{sys.executable}" "$@"\n')
+    for path in bin_dir.iterdir():
+        path.chmod(0o755)
     return bin_dir
 
 
@@ -120,6 +132,8 @@ def test_the_convention_is_read_as_documented():
     found = blocks(text)
     assert [lang for lang, _ in found] == ["bash", "python"]
     assert small(found[0][1]).strip() == f"helmsman train sac --steps {STEPS} --episodes 2"
+    assert budget(20_000) > budget(12_000) > budget(10_000) == STEPS > budget(5_000)
+    assert budget(1_000_000) <= 600 and budget(50) == 50
     assert f"steps={STEPS}" in small(found[1][1])
     code, dropped = runnable('pip install -e ".[dev]" && python3 -m pytest -q\npip install x\nls')
     assert code == "ls" and len(dropped) == 3
