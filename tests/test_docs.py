@@ -139,7 +139,11 @@ def test_the_convention_is_read_as_documented():
     assert code == "ls" and len(dropped) == 3
 
 
-@pytest.mark.parametrize("page", pages(), ids=page_id)
+# a page's blocks run in order on one worker; the pages spread over the workers (their own xdist
+# groups: the pages are independent, and the longest few set the module's wall time)
+@pytest.mark.parametrize("page", [
+    pytest.param(page, id=page_id(page), marks=pytest.mark.xdist_group(f"docs-{page_id(page)}"))
+    for page in pages()])
 def test_page_blocks_run(page: Path, tmp_path: Path, shims: Path):
     found = blocks(page.read_text())
     if not found:
@@ -154,7 +158,9 @@ def test_page_blocks_run(page: Path, tmp_path: Path, shims: Path):
 EXAMPLES = sorted((ROOT / "examples").glob("*.py"))
 
 
-@pytest.mark.parametrize("script", EXAMPLES, ids=lambda p: p.name)
+@pytest.mark.parametrize("script", [
+    pytest.param(path, id=path.name, marks=pytest.mark.xdist_group(f"docs-{path.name}"))
+    for path in EXAMPLES])
 def test_example_runs(script: Path, tmp_path: Path, shims: Path):
     proc = subprocess.run([sys.executable, str(script)], cwd=tmp_path, env=environment(shims),
                           capture_output=True, text=True, timeout=300)
