@@ -69,7 +69,7 @@ def a2c_loss(
     agent: ActorCritic, batch: RolloutBatch, cfg: A2CConfig
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """``-E[log pi A] + vf_coef * E[(V - R)^2] - ent_coef * H`` on the whole rollout."""
-    dist = agent.actor.dist(batch.obs)
+    dist: Any = agent.actor.dist(batch.obs)  # the actor's own kind (mypy pairs no union)
     log_prob = agent.actor.log_prob(dist, batch.sample)  # [B]
     adv = batch.advantage
     if cfg.norm_adv and adv.numel() > 1:

@@ -987,6 +987,9 @@ class PixelEncoder(nn.Module):
     ``uint8`` frames as they come; the convolutions see the same numbers in training and on the
     robot."""
 
+    conv: nn.Module
+    head: nn.Module
+
     def __init__(self, shape: Sequence[int], layout: ImageLayout | None = None) -> None:
         super().__init__()
         shape = tuple(int(s) for s in shape)

@@ -53,7 +53,9 @@ class NStepReplayBuffer(ReplayBuffer):
         super().__init__(capacity, obs_dim, action_dim, device)
         self.n, self.gamma, self.num_envs = n, gamma, num_envs
 
-    def sample(self, batch_size: int, generator: torch.Generator | None = None) -> NStepBatch:
+    def sample(  # type: ignore[override]  # a Batch with discounts; continuation() takes both
+        self, batch_size: int, generator: torch.Generator | None = None
+    ) -> NStepBatch:
         """``batch_size`` start transitions drawn uniformly with replacement (the draw of the plain
         buffer), each with its return of up to ``n`` steps of its own env."""
         if self.size == 0:

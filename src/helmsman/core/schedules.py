@@ -62,11 +62,12 @@ class LearningRates:
 
     def __init__(self, optimizers: Mapping[str, torch.optim.Optimizer] | torch.optim.Optimizer,
                  schedule: str) -> None:
-        if hasattr(optimizers, "param_groups"):  # one bare optimizer
-            optimizers = {"model": optimizers}
-        self.optimizers, self.schedule = optimizers, schedule
+        named: Mapping[str, torch.optim.Optimizer] = (
+            {"model": optimizers} if isinstance(optimizers, torch.optim.Optimizer) else optimizers
+        )
+        self.optimizers, self.schedule = named, schedule
         self.base = {name: [float(g["lr"]) for g in opt.param_groups]
-                     for name, opt in optimizers.items()}
+                     for name, opt in named.items()}
 
     def apply(self, remaining: float) -> None:
         """Set each group's rate to its base rate times the factor (``constant``: untouched)."""

@@ -51,6 +51,10 @@ class Method:
             return None
         return np.array(columns, dtype=float).T
 
+    def by_env_scores(self, env: str) -> np.ndarray:
+        """The ``[runs, 1]`` final values on one env (one env always has one number of runs)."""
+        return np.array([[r.final] for r in self.by_env[env].runs], dtype=float)
+
     def runs_text(self) -> str:
         """``6 runs on Pendulum-v1, 4 on Hopper-v5``."""
         text = ", ".join(f"{len(s.runs)} on {env}" for env, s in self.by_env.items())
@@ -171,7 +175,8 @@ def profile_panels(found: Sequence[Method], refs: Mapping[str, tuple[float, floa
         return [Panel("all envs, normalized", "normalized score (tau)", curves)] if curves else []
     envs = list(dict.fromkeys(env for m in found for env in m.by_env))
     return [Panel(env, f"final {metric} (tau)",
-                  {m.label: m.scores([env]) for m in found if env in m.by_env}) for env in envs]
+                  {m.label: m.by_env_scores(env) for m in found if env in m.by_env})
+            for env in envs]
 
 
 def plot_profiles(panels: Sequence[Panel], png: Path, boot: stats.Bootstrap) -> Path:

@@ -269,10 +269,10 @@ class FlatDictObservation(gym.ObservationWrapper):
         )
         lows, highs, self.layout, start = [], [], {}, 0
         for key in keys:
-            sub = spaces[key]
-            problem = dict_entry_problem(key, sub)
+            problem = dict_entry_problem(key, spaces[key])
             if problem is not None:
                 raise HelmsmanError(problem)
+            sub = cast(gym.spaces.Box, spaces[key])  # a Box of numbers, as just checked
             size = int(np.prod(sub.shape))
             self.layout[key] = slice(start, start + size)
             lows.append(np.broadcast_to(sub.low, sub.shape).ravel())
@@ -382,9 +382,10 @@ def check_box_env(env: gym.Env, algo: str) -> tuple[int, int, np.ndarray, np.nda
         problem = observation_space_problem(env.observation_space, env_id)
     if problem is not None:
         raise HelmsmanError(problem)
-    space = env.action_space
+    space = cast(gym.spaces.Box, env.action_space)  # both Boxes, as just checked
+    obs_space = cast(gym.spaces.Box, env.observation_space)
     low, high = space.low.astype(np.float64).ravel(), space.high.astype(np.float64).ravel()
-    return int(env.observation_space.shape[0]), int(space.shape[0]), low, high
+    return int(obs_space.shape[0]), int(space.shape[0]), low, high
 
 
 def action_space_problem(space: gym.Space, env_id: str, needs: str) -> str | None:

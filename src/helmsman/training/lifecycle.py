@@ -384,7 +384,8 @@ class Session:
         which get :meth:`Callback.on_video <Callback>`)."""
         if self._video is None or not self._video.due(previous, self.step):
             return
-        recording = self._video.record(self.step, self.policy)
+        recording = self._video.record(self.step, cast(Any, self.policy))
+        assert self._logger is not None  # open from begin() on
         self._logger.video(recording)
         self._hook("on_video", self.step, recording)
 

@@ -105,8 +105,8 @@ def frame_problem(frame: Any, env_id: str, strict: bool = False) -> str | None:
     if frame is None:
         return (f"{env_id} returned no frame from render(); it does not support "
                 "render_mode='rgb_array'")
-    shape = getattr(frame, "shape", None)
-    if not isinstance(frame, np.ndarray) or len(shape) != 3 or shape[2] != 3:
+    shape = frame.shape if isinstance(frame, np.ndarray) else None
+    if shape is None or len(shape) != 3 or shape[2] != 3:
         what = f"an array of shape {shape}" if isinstance(frame, np.ndarray) else type(frame)
         return (f"{env_id}'s render() returned {what}, not an RGB image of shape (H, W, 3); "
                 "make render_mode='rgb_array' return one")
@@ -282,7 +282,7 @@ def tensorboard_gif(path: Path, fps: float, frames: int) -> tuple[bytes, int, in
     stride = max(1, math.ceil(frames / most_frames))
     reader = imageio.get_reader(str(path))
     try:
-        small = [frame for i, frame in enumerate(reader.iter_data()) if i % stride == 0]
+        small: list[Any] = [f for i, f in enumerate(reader.iter_data()) if i % stride == 0]
     finally:
         reader.close()
     scale = max(1, math.ceil(max(small[0].shape[:2]) / most_pixels))
