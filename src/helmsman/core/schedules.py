@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any, Literal, cast
 
 if TYPE_CHECKING:
     import torch
@@ -62,9 +62,9 @@ class LearningRates:
 
     def __init__(self, optimizers: Mapping[str, torch.optim.Optimizer] | torch.optim.Optimizer,
                  schedule: str) -> None:
-        named: Mapping[str, torch.optim.Optimizer] = (
-            {"model": optimizers} if isinstance(optimizers, torch.optim.Optimizer) else optimizers
-        )
+        named = cast(Mapping[str, "torch.optim.Optimizer"], (
+            {"model": optimizers} if hasattr(optimizers, "param_groups") else optimizers  # bare
+        ))
         self.optimizers, self.schedule = named, schedule
         self.base = {name: [float(g["lr"]) for g in opt.param_groups]
                      for name, opt in named.items()}
