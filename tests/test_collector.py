@@ -29,6 +29,7 @@ class FakeSession:
         self.episodes: list[tuple[int, float, int]] = []
         self.closers: list = []
         self.saved = None
+        self.step_hooks: list = []  # no callback has on_step
 
     def on_exit(self, close) -> None:
         self.closers.append(close)

@@ -143,11 +143,9 @@ def test_the_convention_is_read_as_documented():
 # groups: the pages are independent, and the longest few set the module's wall time)
 @pytest.mark.parametrize("page", [
     pytest.param(page, id=page_id(page), marks=pytest.mark.xdist_group(f"docs-{page_id(page)}"))
-    for page in pages()])
+    for page in pages() if blocks(page.read_text())])  # the pages with a block to run
 def test_page_blocks_run(page: Path, tmp_path: Path, shims: Path):
     found = blocks(page.read_text())
-    if not found:
-        pytest.skip(f"{page_id(page)} has no bash or python block")
     work = tmp_path / "work"
     work.mkdir()
     env = environment(shims)
