@@ -123,12 +123,12 @@ class OffPolicyConfig(NetworkSettings, ScheduleSettings):
         if self.learning_starts >= self.steps:
             found.append(
                 f"learning_starts ({self.learning_starts:,}) >= steps ({self.steps:,}): no update "
-                "will happen."
+                "will happen; lower --learning-starts or raise --steps."
             )
         if self.batch_size > self.buffer_size:
             found.append(
                 f"batch_size ({self.batch_size:,}) > buffer_size ({self.buffer_size:,}): every "
-                "batch repeats transitions."
+                "batch repeats transitions; lower --batch-size or raise --buffer-size."
             )
         return found
 
