@@ -121,6 +121,10 @@ def _train(argv: list[str]) -> int:
     rest, file_values, origin = _config_file(argv[1:], spec)
     rest = _comma_lists(_renamed_flags(rest, dict(spec.config.renamed)), spec.config)
     rest = _alias_flags(rest, dict(spec.config.aliases))
+    if "compile" in {f.name for f in fields(spec.config)}:
+        from helmsman.training.compile_auto import compile_flags
+
+        rest = compile_flags(rest)
     for name in spec.config.retired:
         if _flag_value(rest, f"--{name.replace('_', '-')}") is not None:
             spec.make_config(preset=None, **{name: None})  # the one-sentence refusal

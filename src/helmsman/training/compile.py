@@ -62,6 +62,9 @@ def compile_update(
         )
     import logging
 
+    from helmsman.training.compile_auto import enable_persistent_caches
+
+    enable_persistent_caches()  # a second run of the same shapes compiles from the cache
     # the optimizers' step() opens a profiler range that dynamo drops; it says so once, to no end
     logging.getLogger("torch._dynamo.variables.ctx_manager").addFilter(_quiet_profiler_notice)
     # Where a graph breaks (an eager update's backward), dynamo resumes in frames of shared code

@@ -178,7 +178,7 @@ class ScheduleSettings(RunSettings):
 
     def checks(self) -> list[tuple[bool, str]]:
         return super().checks() + [
-            (self.lr_schedule == "constant" or not getattr(self, "compile", False),
+            (self.lr_schedule == "constant" or getattr(self, "compile", False) is not True,
              "a compiled update takes its learning rate as a constant, so lr_schedule "
              f"{self.lr_schedule!r} would recompile it at every step; drop --compile or use "
              "--lr-schedule constant"),

@@ -23,7 +23,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -31,10 +31,11 @@ from torch import nn
 
 from helmsman.core.buffers import Batch, HerReplayBuffer, HerSpec, ReplayBuffer
 from helmsman.core.normalize import ObsNormalizer
-from helmsman.core.nstep import NStepReplayBuffer
+from helmsman.core.nstep import NStepBatch, NStepReplayBuffer
 from helmsman.core.schedules import LearningRates, remaining
 from helmsman.errors import HelmsmanError
 from helmsman.training.collector import Collector, RawObservations, step_stats
+from helmsman.training import compile_auto as auto
 from helmsman.training.compile import compile_update
 from helmsman.training.config import ScheduleSettings
 from helmsman.training.envs import dict_layout
@@ -70,10 +71,13 @@ class OffPolicyConfig(NetworkSettings, ScheduleSettings):
     """Matrix products of the updates: float32, bf16 (bfloat16 autocast; float32 weights, optimizer
     state, losses, targets and log-probabilities) or auto (bf16 from 512-wide layers on hardware
     with bfloat16 units)."""
-    compile: bool = False
-    """torch.compile each update (inductor; a C++ compiler on CPU; some seconds of compiling at the
-    first updates): the algorithm's one update definition with functional gradient steps, traced
-    as one graph (benchmarks/RESULTS.md, "torch.compile", has the speed-ups)."""
+    compile: bool | Literal["auto"] = "auto"
+    """torch.compile each update (inductor; a C++ compiler on CPU; seconds to a minute of compiling
+    at the first updates, seconds from inductor's cache in the user cache folder): the algorithm's
+    one update definition with functional gradient steps, traced as one graph. auto (the default)
+    compiles when the run's updates left repay this machine's compile cost (decided at each
+    session start, recorded in RUN/compile.json); --compile forces it, --no-compile runs eager
+    (docs/howto/speed-compile.md)."""
     norm_obs: bool = False
     """Normalize observations by their running mean and std (updated from every observation
     collected; the networks see normalized ones; the saved and exported policy normalizes raw
@@ -190,6 +194,66 @@ def compiled_update(
     return compile_update(update, device, getattr(cfg, "policy_delay", 1))
 
 
+def session_update(session: Session, spec: Any, algo: OffPolicyAlgorithm, dims: tuple,
+                   precision: Any, ckpt: dict | None) -> tuple[Callable[[Batch, int], Any], dict]:
+    """The update this session runs and the decision the checkpoint keeps: ``cfg.compile``
+    forced either way, or auto's (:func:`helmsman.training.compile_auto.choose`), decided here
+    once, before any update, from the updates left and this machine's costs."""
+    cfg, device = session.cfg, session.device
+    left = updates_due(cfg.steps, cfg) - updates_due(session.step, cfg)
+    key = auto.record_key(spec.name, cfg, dims[0], dims[1], device)
+    measured: list[float] = []
+
+    def probe() -> auto.Costs:
+        costs = auto.costs_from(probe_eager(spec, cfg, dims, device, precision),
+                                auto.read_record(key))
+        measured.append(costs.eager_s)
+        return costs
+
+    recorded = ckpt.get("compile") if ckpt is not None else None
+    if cfg.compile == "auto" and algo.traceable_update is None:
+        decision = auto.Decision(False, f"eager: {spec.name} has no traceable update", left)
+    else:
+        decision = auto.choose(cfg, left, recorded, probe)
+    if cfg.compile == "auto":
+        auto.note(decision, session.run.path, cfg.steps)
+    if not decision.compile:
+        return algo.update, decision.entry(cfg.steps)
+    update = auto.Recorder(compiled_update(algo, cfg, device), getattr(cfg, "policy_delay", 1),
+                           key, measured[0] if measured else None, device)
+    return update, decision.entry(cfg.steps)
+
+
+def probe_eager(spec: Any, cfg: OffPolicyConfig, dims: tuple, device: torch.device,
+                precision: Any) -> float:
+    """Seconds per eager update, timed on a copy of the algorithm built under a forked RNG from a
+    synthetic batch: the run's networks, optimizers and random streams are not touched."""
+    import time
+
+    obs_dim, action_dim, low, high = dims
+    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+        copy = spec.build(cfg, obs_dim, action_dim, low, high, device)
+        b = cfg.batch_size
+        fields = [torch.randn(b, obs_dim), torch.rand(b, action_dim) * 2 - 1, torch.randn(b),
+                  torch.randn(b, obs_dim), torch.zeros(b), torch.zeros(b)]
+        if cfg.n_step > 1:
+            batch: Any = NStepBatch(*(f.to(device) for f in fields),
+                                    torch.full((b,), cfg.gamma, device=device))
+        else:
+            batch = Batch(*(f.to(device) for f in fields))
+        with autocast(precision, device):
+            for i in range(auto.PROBE_WARMUP):
+                copy.update(batch, i)
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+            start = time.perf_counter()
+            for i in range(auto.PROBE_UPDATES):
+                copy.update(batch, i)
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+    return (time.perf_counter() - start) / auto.PROBE_UPDATES
+
+
 def make_buffer(
     cfg: OffPolicyConfig, env: Any, obs_dim: int, action_dim: int, device: Any
 ) -> ReplayBuffer:
@@ -278,12 +342,12 @@ def train(cfg: OffPolicyConfig, spec: Any, resume: bool = False, stop_at: int | 
         rates = LearningRates(algo.optimizers, cfg.lr_schedule)  # before a resume loads them
         widths = [w for name in ("hidden", "critic_hidden") for w in getattr(cfg, name, ())]
         precision = resolve_precision(cfg.precision, device, widths)
-        update = compiled_update(algo, cfg, device) if cfg.compile else algo.update
         probe = session.eval_env  # the env's goal layout and time limit (HER, noise): the same env
         buffer = make_buffer(cfg, probe, obs_dim, action_dim, device)
         noise = noise_bank(cfg, action_dim, getattr(probe.spec, "max_episode_steps", None))
         view = RawObservations(obs_normalizer(cfg, spec.name, algo.policy), device)
-        envs = Collector(session, view, noise, lambda: ({"buffer": buffer.state_dict()}, {}))
+        envs = Collector(session, view, noise,
+                         lambda: ({"buffer": buffer.state_dict(), "compile": decided}, {}))
         explore = Explorer(algo, view, noise, cfg.learning_starts, low, high)
 
         ckpt = session.restore()
@@ -291,6 +355,8 @@ def train(cfg: OffPolicyConfig, spec: Any, resume: bool = False, stop_at: int | 
             buffer.load_state_dict(ckpt["buffer"])
         envs.start(ckpt, on_fresh=lambda _obs: buffer.cut_episode())  # HER's episodes close
         session.begin()
+        update, decided = session_update(session, spec, algo, (obs_dim, action_dim, low, high),
+                                         precision, ckpt)
         while session.running():
             # COLLECT: a transition per env
             action, env_action = explore(envs.obs, session.step)
