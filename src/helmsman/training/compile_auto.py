@@ -43,8 +43,9 @@ DEFAULT_SPEEDUP = 1.3
 """Eager time / compiled time assumed where this machine has no record."""
 MARGIN = 2.0
 """The saving must exceed the compile cost this many times over (the timings are noisy)."""
-PROBE_WARMUP, PROBE_UPDATES = 2, 5
-"""Eager updates run before timing, and timed, on the probe copy."""
+PROBE_WARMUP, PROBE_UPDATES = 3, 9
+"""Eager updates run before timing, and timed one by one (their median), on the probe copy: the
+first updates of a process pay one-time set-up several times over."""
 RECORD_UPDATES = 20
 """Compiled updates timed after the compiling ones, for the record's time per update."""
 
@@ -110,6 +111,23 @@ def choose(cfg: Any, updates_left: int, recorded: dict | None,
         return Decision(False, f"eager: the update could not be timed ({type(exc).__name__})",
                         updates_left)
     return decide(updates_left, costs)
+
+
+def median_time(update: Callable[[int], Any], device: torch.device) -> float:
+    """The median seconds of :data:`PROBE_UPDATES` calls ``update(i)`` after
+    :data:`PROBE_WARMUP` untimed ones."""
+    for i in range(PROBE_WARMUP):
+        update(i)
+    times = []
+    for i in range(PROBE_UPDATES):
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        start = time.perf_counter()
+        update(PROBE_WARMUP + i)
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        times.append(time.perf_counter() - start)
+    return sorted(times)[len(times) // 2]
 
 
 # -- the per-machine record ------------------------------------------------------------------------
@@ -219,37 +237,35 @@ def costs_from(eager_s: float, record: dict | None) -> Costs:
 
 
 class Recorder:
-    """A compiled update that times its first ``period`` calls (the compiling ones) and the
-    next :data:`RECORD_UPDATES`, then writes them to the record and steps aside."""
+    """A compiled update that times its first ``period + RECORD_UPDATES`` calls, then writes
+    the record and steps aside: the compiled time per update is the median of the last
+    :data:`RECORD_UPDATES` // 2 of them, the compile cost what all of them took beyond that
+    (dynamo may compile again at the second or third call, when the optimizers' state exists)."""
 
     def __init__(self, update: Callable[..., Any], period: int, key: str, eager_s: float | None,
                  device: torch.device) -> None:
         self.update, self.period, self.key, self.eager_s = update, period, key, eager_s
-        self.device, self.calls, self.compile_s, self.steady_s = device, 0, 0.0, 0.0
+        self.device, self.times = device, []
 
     def __call__(self, batch: Any, index: int) -> Any:
-        if self.calls >= self.period + RECORD_UPDATES:
+        if len(self.times) >= self.period + RECORD_UPDATES:
             return self.update(batch, index)
         start = time.perf_counter()
         out = self.update(batch, index)
         if self.device.type == "cuda":  # only while recording
             torch.cuda.synchronize(self.device)
-        took = time.perf_counter() - start
-        self.calls += 1
-        if self.calls <= self.period:
-            self.compile_s += took
-        else:
-            self.steady_s += took
-        if self.calls == self.period + RECORD_UPDATES:
+        self.times.append(time.perf_counter() - start)
+        if len(self.times) == self.period + RECORD_UPDATES:
             self._write()
         return out
 
     def _write(self) -> None:
-        compiled_s = self.steady_s / RECORD_UPDATES
+        tail = sorted(self.times[-(RECORD_UPDATES // 2):])
+        compiled_s = tail[len(tail) // 2]
         eager_s = self.eager_s if self.eager_s is not None else compiled_s * DEFAULT_SPEEDUP
-        write_record(self.key, {"compile_s": max(self.compile_s - eager_s * self.period, 0.0),
-                                "compiled_s": compiled_s, "eager_s": eager_s,
-                                "when": time.strftime("%Y-%m-%d %H:%M:%S")})
+        compile_s = max(sum(self.times) - compiled_s * len(self.times), 0.0)
+        write_record(self.key, {"compile_s": compile_s, "compiled_s": compiled_s,
+                                "eager_s": eager_s, "when": time.strftime("%Y-%m-%d %H:%M:%S")})
 
 
 def note(decision: Decision, run_path: Path, steps: int) -> None:

@@ -34,8 +34,8 @@ from helmsman.core.normalize import ObsNormalizer
 from helmsman.core.nstep import NStepBatch, NStepReplayBuffer
 from helmsman.core.schedules import LearningRates, remaining
 from helmsman.errors import HelmsmanError
-from helmsman.training.collector import Collector, RawObservations, step_stats
 from helmsman.training import compile_auto as auto
+from helmsman.training.collector import Collector, RawObservations, step_stats
 from helmsman.training.compile import compile_update
 from helmsman.training.config import ScheduleSettings
 from helmsman.training.envs import dict_layout
@@ -228,8 +228,6 @@ def probe_eager(spec: Any, cfg: OffPolicyConfig, dims: tuple, device: torch.devi
                 precision: Any) -> float:
     """Seconds per eager update, timed on a copy of the algorithm built under a forked RNG from a
     synthetic batch: the run's networks, optimizers and random streams are not touched."""
-    import time
-
     obs_dim, action_dim, low, high = dims
     with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
         copy = spec.build(cfg, obs_dim, action_dim, low, high, device)
@@ -242,16 +240,7 @@ def probe_eager(spec: Any, cfg: OffPolicyConfig, dims: tuple, device: torch.devi
         else:
             batch = Batch(*(f.to(device) for f in fields))
         with autocast(precision, device):
-            for i in range(auto.PROBE_WARMUP):
-                copy.update(batch, i)
-            if device.type == "cuda":
-                torch.cuda.synchronize(device)
-            start = time.perf_counter()
-            for i in range(auto.PROBE_UPDATES):
-                copy.update(batch, i)
-            if device.type == "cuda":
-                torch.cuda.synchronize(device)
-    return (time.perf_counter() - start) / auto.PROBE_UPDATES
+            return auto.median_time(lambda i: copy.update(batch, i), device)
 
 
 def make_buffer(
