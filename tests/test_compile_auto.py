@@ -187,7 +187,7 @@ def _small(run, **settings):
 def test_auto_runs_a_short_run_eager_and_the_same_as_no_compile(tmp_path):
     SAC.train(_small(tmp_path / "auto"))
     SAC.train(_small(tmp_path / "eager", compile=False))
-    decision = json.loads((tmp_path / "auto" / "compile.json").read_text())
+    decision = json.loads(RunDir(tmp_path / "auto").config.read_text())["compile"]
     assert decision["compile"] is False and "under" in decision["reason"]
     assert load_checkpoint(RunDir(tmp_path / "auto").last)["compile"]["compile"] is False
     assert _metrics(tmp_path / "auto") == _metrics(tmp_path / "eager")
@@ -199,7 +199,7 @@ def test_the_probe_leaves_the_run_as_it_was(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(auto, "DEFAULT_COMPILE_S", 1e9)  # measured, then eager
     SAC.train(_small(tmp_path / "auto"))
     assert "note: compile auto: eager:" in capsys.readouterr().err
-    decision = json.loads((tmp_path / "auto" / "compile.json").read_text())
+    decision = json.loads(RunDir(tmp_path / "auto").config.read_text())["compile"]
     assert decision["costs"]["eager_s"] > 0 and decision["costs"]["source"] == "default"
     SAC.train(_small(tmp_path / "eager", compile=False))
     assert _metrics(tmp_path / "auto") == _metrics(tmp_path / "eager")

@@ -71,7 +71,7 @@ class Decision:
     costs: Costs | None = None
 
     def entry(self, steps: int) -> dict[str, Any]:
-        """What the checkpoint and ``RUN/compile.json`` keep: the decision and the run length
+        """What the checkpoint and ``config.json`` keep: the decision and the run length
         it was made for (a resume to more steps decides again)."""
         out = {"compile": self.compile, "reason": self.reason, "steps": steps,
                "updates_left": self.updates_left}
@@ -268,12 +268,17 @@ class Recorder:
                                 "eager_s": eager_s, "when": time.strftime("%Y-%m-%d %H:%M:%S")})
 
 
-def note(decision: Decision, run_path: Path, steps: int) -> None:
-    """Write the decision to ``RUN/compile.json``, and print it where it weighed costs or chose
-    to compile (a short run's eager needs no line of its own)."""
+def note(decision: Decision, run: Any, steps: int) -> None:
+    """Add the decision to the run's ``config.json`` (``"compile"``, as a stop rule's
+    ``"stopped"``: each session writes its own), and print it where it weighed costs or chose to
+    compile (a short run's eager needs no line of its own)."""
+    from helmsman.training.checkpoints import atomic_write
+
     if decision.costs is not None or decision.compile:
         print(f"note: compile auto: {decision.reason}.", file=sys.stderr)
     try:
-        (run_path / "compile.json").write_text(json.dumps(decision.entry(steps), indent=1))
-    except OSError:
+        payload = json.loads(run.config.read_text())
+        payload["compile"] = decision.entry(steps)
+        atomic_write(run.config, json.dumps(payload, indent=2))
+    except (OSError, ValueError):
         pass

@@ -76,7 +76,7 @@ class OffPolicyConfig(NetworkSettings, ScheduleSettings):
     at the first updates, seconds from inductor's cache in the user cache folder): the algorithm's
     one update definition with functional gradient steps, traced as one graph. auto (the default)
     compiles when the run's updates left repay this machine's compile cost (decided at each
-    session start, recorded in RUN/compile.json); --compile forces it, --no-compile runs eager
+    session start, recorded in config.json); --compile forces it, --no-compile runs eager
     (docs/howto/speed-compile.md)."""
     norm_obs: bool = False
     """Normalize observations by their running mean and std (updated from every observation
@@ -216,7 +216,7 @@ def session_update(session: Session, spec: Any, algo: OffPolicyAlgorithm, dims: 
     else:
         decision = auto.choose(cfg, left, recorded, probe)
     if cfg.compile == "auto":
-        auto.note(decision, session.run.path, cfg.steps)
+        auto.note(decision, session.run, cfg.steps)
     if not decision.compile:
         return algo.update, decision.entry(cfg.steps)
     update = auto.Recorder(compiled_update(algo, cfg, device), getattr(cfg, "policy_delay", 1),
