@@ -15,8 +15,8 @@ switches between eager and compiled rounding in the middle of a session:
   chosen when ``(eager - compiled) * updates_left > compile_cost * MARGIN``.
 
 The compile cost and the compiled time per update come from ``compile-costs.json`` in the user
-cache folder (written after every compile, keyed by torch version, CPU, device, threads,
-algorithm and shapes), else from conservative defaults (:data:`DEFAULT_COMPILE_S`,
+cache folder (written after every compile, keyed by torch version, CPU, device, algorithm
+and shapes), else from conservative defaults (:data:`DEFAULT_COMPILE_S`,
 :data:`DEFAULT_SPEEDUP`). Inductor's FX graph and AOT autograd caches live beside it, so the
 second run of the same shapes compiles from the cache in seconds and its record says so.
 """
@@ -193,14 +193,15 @@ def cpu_model() -> str:
 
 
 def record_key(name: str, cfg: Any, obs_dim: int, action_dim: int, device: torch.device) -> str:
-    """What a compile cost depends on: torch, the CPU (or GPU), the threads, the algorithm and
-    the shapes of its update."""
+    """What a compile cost depends on: torch, the CPU (or GPU), the algorithm and the shapes of
+    its update (not the thread count, which ``--threads 0`` changes with the machine's load;
+    the record's speed-up is a ratio, which the threads move far less)."""
     where = (torch.cuda.get_device_name(device) if device.type == "cuda" else cpu_model())
     shapes = [getattr(cfg, k, None) for k in
               ("hidden", "actor_hidden", "critic_hidden", "batch_size", "precision",
                "policy_delay", "n_critics", "n_step")]
-    return "|".join(map(str, [torch.__version__, where, device.type, torch.get_num_threads(),
-                              name, obs_dim, action_dim, *shapes]))
+    return "|".join(map(str, [torch.__version__, where, device.type, name, obs_dim, action_dim,
+                              *shapes]))
 
 
 def read_record(key: str) -> dict | None:
