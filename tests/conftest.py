@@ -132,6 +132,11 @@ def register_test_envs() -> None:
 register_test_envs()
 
 
+# --compile auto stays eager in the suite (and its CLI subprocesses): long runs cut early must not
+# compile; tests/test_compile_auto.py unsets it
+os.environ.setdefault("HELMSMAN_COMPILE_AUTO", "eager")
+
+
 # -- tiny configs -------------------------------------------------------------------------------
 SMALL = dict(learning_starts=200, eval_every=300, eval_episodes=1, log_every=100, hidden=(32, 32),
              batch_size=64, progress=False, tensorboard=False, seed=0)

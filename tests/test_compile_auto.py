@@ -25,6 +25,7 @@ SAC = ALGORITHMS["sac"]
 def own_cache(tmp_path, monkeypatch):
     """Each test its own helmsman cache folder (no record of this machine's real runs)."""
     monkeypatch.setenv("HELMSMAN_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.delenv("HELMSMAN_COMPILE_AUTO", raising=False)
 
 
 def cfg(**settings):
@@ -52,9 +53,11 @@ def test_forced_flags_decide_without_the_probe():
     assert not auto.choose(cfg(compile=False), 10, {"compile": True, "reason": "x"}, never).compile
 
 
-def test_a_short_run_stays_eager_without_timing_anything():
+def test_a_short_run_stays_eager_without_timing_anything(monkeypatch):
     decision = auto.choose(cfg(), auto.MIN_UPDATES - 1, None, never)
     assert not decision.compile and "under" in decision.reason
+    monkeypatch.setenv("HELMSMAN_COMPILE_AUTO", "eager")  # the suite's own setting
+    assert not auto.choose(cfg(), 10**9, None, never).compile
 
 
 def test_a_long_run_decides_from_the_probe():
@@ -134,17 +137,21 @@ def test_inductor_caches_go_to_the_cache_folder_unless_the_user_set_them(monkeyp
 
     monkeypatch.delenv("TORCHINDUCTOR_CACHE_DIR", raising=False)
     monkeypatch.delenv("TORCHINDUCTOR_FX_GRAPH_CACHE", raising=False)
-    monkeypatch.setattr(inductor, "fx_graph_cache", False)
-    auto.enable_persistent_caches()
-    assert os.environ["TORCHINDUCTOR_CACHE_DIR"] == str(auto.cache_folder() / "inductor")
-    assert inductor.fx_graph_cache is True
+    before = inductor.fx_graph_cache  # set back by hand: monkeypatch's undo deletes the setting
+    try:
+        inductor.fx_graph_cache = False
+        auto.enable_persistent_caches()
+        assert os.environ["TORCHINDUCTOR_CACHE_DIR"] == str(auto.cache_folder() / "inductor")
+        assert inductor.fx_graph_cache is True
 
-    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "mine"))
-    monkeypatch.setenv("TORCHINDUCTOR_FX_GRAPH_CACHE", "0")
-    monkeypatch.setattr(inductor, "fx_graph_cache", False)
-    auto.enable_persistent_caches()
-    assert os.environ["TORCHINDUCTOR_CACHE_DIR"] == str(tmp_path / "mine")
-    assert inductor.fx_graph_cache is False  # the user's choice stands
+        monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "mine"))
+        monkeypatch.setenv("TORCHINDUCTOR_FX_GRAPH_CACHE", "0")
+        inductor.fx_graph_cache = False
+        auto.enable_persistent_caches()
+        assert os.environ["TORCHINDUCTOR_CACHE_DIR"] == str(tmp_path / "mine")
+        assert inductor.fx_graph_cache is False  # the user's choice stands
+    finally:
+        inductor.fx_graph_cache = before
 
 
 # -- the flags and the config --------------------------------------------------------------------

@@ -5,6 +5,8 @@ that decision reads, and inductor's persistent caches in the user cache folder.
 The decision is made once, at the start of a session, before any update runs, so a run never
 switches between eager and compiled rounding in the middle of a session:
 
+* ``HELMSMAN_COMPILE_AUTO=eager`` in the environment makes auto eager (test suites and CI, whose
+  long runs are cut early and must not spend minutes compiling);
 * a run forced either way (``--compile`` / ``--no-compile``) does as told;
 * a resumed run keeps the decision it recorded in its checkpoint (a run that compiled keeps
   compiling; one that ran eager stays eager unless ``--steps`` extended it, which decides again);
@@ -99,6 +101,8 @@ def choose(cfg: Any, updates_left: int, recorded: dict | None,
     if recorded is not None and (recorded["compile"] or recorded.get("steps") == cfg.steps):
         return Decision(bool(recorded["compile"]), f"as recorded ({recorded['reason']})",
                         updates_left)
+    if os.environ.get("HELMSMAN_COMPILE_AUTO") == "eager":
+        return Decision(False, "eager: HELMSMAN_COMPILE_AUTO=eager", updates_left)
     if getattr(cfg, "lr_schedule", "constant") != "constant":
         return Decision(False, "eager: a learning-rate schedule would recompile the update",
                         updates_left)
