@@ -69,6 +69,7 @@ nav:
       - Sweeps on a Ray cluster: howto/sweeps.md
       - Trackers (W&B, MLflow): howto/trackers.md
       - Speed: howto/speed.md
+      - Compile auto and its caches: howto/speed-compile.md
       - Troubleshooting: howto/troubleshooting.md
   - Algorithms: algorithms/index.md
   - CLI reference: cli.md
