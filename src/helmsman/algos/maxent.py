@@ -98,13 +98,20 @@ def log_alpha_parameter(cfg: MaxEntropyConfig) -> nn.Parameter:
     return nn.Parameter(torch.tensor(math.log(init)), requires_grad=cfg.learns_alpha)
 
 
+def own_parameters(actor: nn.Module, critic: nn.Module) -> list[nn.Parameter]:
+    """The actor's parameters less those it shares with the critic (a pixel run's image
+    encoder, which the critic's optimizer alone steps), in their order."""
+    shared = {id(p) for p in critic.parameters()}
+    return [p for p in actor.parameters() if id(p) not in shared]
+
+
 def max_entropy_optimizers(
     agent: nn.Module, cfg: MaxEntropyConfig, betas: tuple[float, float] = (0.9, 0.999)
 ) -> Optimizers:
     """Adam for ``agent.actor``, ``agent.critic`` and (when alpha is learned) ``agent.log_alpha``,
     at ``cfg.actor_lr``, ``cfg.critic_lr`` and ``cfg.alpha_lr``."""
     return Optimizers(
-        actor=make_adam(agent.actor.parameters(), cfg.actor_lr, betas=betas),
+        actor=make_adam(own_parameters(agent.actor, agent.critic), cfg.actor_lr, betas=betas),
         critic=make_adam(agent.critic.parameters(), cfg.critic_lr, betas=betas),
         alpha=make_adam([agent.log_alpha], cfg.alpha_lr, betas=betas) if cfg.learns_alpha else None,
     )

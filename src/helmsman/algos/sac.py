@@ -51,6 +51,7 @@ from helmsman.core.optim import polyak_
 from helmsman.training.networks import network
 from helmsman.training.noise import NoiseBank, gsde_warnings
 from helmsman.training.offpolicy import OffPolicyAlgorithm, tau_check
+from helmsman.training.pixels import actor_encoder, frame_shape, pixel_encoder
 from helmsman.training.registry import AlgorithmSpec
 from helmsman.training.update import CriticLoss, QObjective, UpdateDefinition
 
@@ -61,6 +62,7 @@ class SACConfig(MaxEntropyConfig):
     critics and temperature are :class:`~helmsman.algos.maxent.MaxEntropyConfig`'s)."""
 
     label = "SAC"
+    pixel_networks = True
 
     tau: float = 0.005
     """Polyak step of the target critics towards the online ones (1 = hard copy)."""
@@ -153,7 +155,9 @@ PRESETS["pendulum-droq"] = {
 def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: SACConfig,
                encoder: EncoderFactory | None = None) -> SquashedGaussianActor | BetaActor:
     """The policy ``cfg.dist`` names over ``hidden`` ReLU layers (what a checkpoint's weights
-    load into)."""
+    load into). A pixel run's actor reads the image encoder's features detached
+    (:func:`~helmsman.training.pixels.actor_encoder`)."""
+    encoder = encoder if encoder is not None else actor_encoder(cfg)
     net = network(cfg, "actor", encoder, norm_obs=cfg.norm_obs)
     if cfg.dist == "beta":
         return BetaActor(obs_dim, action_dim, low, high, net)
@@ -165,7 +169,9 @@ def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
 def make_critic(
     obs_dim: int, action_dim: int, cfg: SACConfig, encoder: EncoderFactory | None = None
 ) -> CriticEnsemble:
-    """``n_critics`` Q networks of ``hidden`` widths, DroQ's dropout and LayerNorm where set."""
+    """``n_critics`` Q networks of ``hidden`` widths, DroQ's dropout and LayerNorm where set; a
+    pixel run's read DrQ's image encoder (one, shared by the members)."""
+    encoder = encoder if encoder is not None else pixel_encoder(cfg)
     net = network(cfg, "critic", encoder, layer_norm=cfg.critic_layer_norm,
                   dropout=cfg.critic_dropout)
     return CriticEnsemble(obs_dim, action_dim, net, cfg.n_critics)
@@ -173,10 +179,23 @@ def make_critic(
 
 class SACAgent(maxent.TargetCriticAgent):
     """Actor, critic ensemble, its Polyak-averaged target, and log alpha; ``encoder`` builds
-    each network's observation encoder (None: flat observations)."""
+    each network's observation encoder (None: flat observations).
+
+    From pixels (DrQ, Kostrikov et al. 2020; SAC-AE, Yarats et al. 2019) the critic's image
+    encoder is the actor's too, read detached: only the critic's loss trains it (the actor's
+    optimizer does not hold it). The target critic has its own encoder, Polyak-averaged with the
+    target's other weights at ``tau`` (one tau for both, where DrQ moves the encoder at 0.05 and
+    the critic at 0.01)."""
 
     def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
                  cfg: SACConfig, encoder: EncoderFactory | None = None) -> None:
+        if encoder is None and frame_shape(cfg) is not None:
+            critic = make_critic(obs_dim, action_dim, cfg)
+            actor = make_actor(obs_dim, action_dim, low, high, cfg,
+                               actor_encoder(cfg, critic.encoder))
+            super().__init__(actor, critic, make_critic(obs_dim, action_dim, cfg),
+                             log_alpha_parameter(cfg))
+            return
         super().__init__(make_actor(obs_dim, action_dim, low, high, cfg, encoder),
                          make_critic(obs_dim, action_dim, cfg, encoder),
                          make_critic(obs_dim, action_dim, cfg, encoder), log_alpha_parameter(cfg))

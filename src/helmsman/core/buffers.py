@@ -42,17 +42,20 @@ class ReplayBuffer:
     FIELDS = ("obs", "action", "reward", "next_obs", "terminated", "truncated")
 
     def __init__(
-        self, capacity: int, obs_dim: int, action_dim: int, device: str | torch.device = "cpu"
+        self, capacity: int, obs_dim: int, action_dim: int, device: str | torch.device = "cpu",
+        obs_dtype: torch.dtype = torch.float32,
     ) -> None:
+        """``obs_dtype`` is the observations' storage (``torch.uint8`` for pixel frames: a
+        quarter of float32's bytes, and the encoder scales them itself)."""
         if capacity < 1:
             raise ValueError(f"capacity must be at least 1, got {capacity}.")
         self.capacity = capacity
         self.device = torch.device(device)
         f32 = dict(dtype=torch.float32, device=self.device)
-        self.obs = torch.zeros(capacity, obs_dim, **f32)
+        self.obs = torch.zeros(capacity, obs_dim, dtype=obs_dtype, device=self.device)
         self.action = torch.zeros(capacity, action_dim, **f32)
         self.reward = torch.zeros(capacity, **f32)
-        self.next_obs = torch.zeros(capacity, obs_dim, **f32)
+        self.next_obs = torch.zeros(capacity, obs_dim, dtype=obs_dtype, device=self.device)
         self.terminated = torch.zeros(capacity, **f32)
         self.truncated = torch.zeros(capacity, **f32)
         self.pos = 0  # where the next transition goes
@@ -65,10 +68,10 @@ class ReplayBuffer:
             next_obs: np.ndarray, terminated: bool, truncated: bool) -> None:
         """Store one transition (overwriting the oldest once full)."""
         i = self.pos
-        self.obs[i] = torch.as_tensor(obs, dtype=torch.float32)
+        self.obs[i] = torch.as_tensor(obs, dtype=self.obs.dtype)
         self.action[i] = torch.as_tensor(action, dtype=torch.float32)
         self.reward[i] = float(reward)
-        self.next_obs[i] = torch.as_tensor(next_obs, dtype=torch.float32)
+        self.next_obs[i] = torch.as_tensor(next_obs, dtype=self.next_obs.dtype)
         self.terminated[i] = float(terminated)
         self.truncated[i] = float(truncated)
         self.pos = (i + 1) % self.capacity

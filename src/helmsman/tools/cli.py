@@ -121,6 +121,7 @@ def _train(argv: list[str]) -> int:
     rest, file_values, origin = _config_file(argv[1:], spec)
     rest = _comma_lists(_renamed_flags(rest, dict(spec.config.renamed)), spec.config)
     rest = _alias_flags(rest, dict(spec.config.aliases))
+    rest = _bare_pixels(rest)
     for name in spec.config.retired:
         if _flag_value(rest, f"--{name.replace('_', '-')}") is not None:
             spec.make_config(preset=None, **{name: None})  # the one-sentence refusal
@@ -139,6 +140,17 @@ def _train(argv: list[str]) -> int:
     cfg = replace(defaults, **{k: v for k, v in values.items() if k not in ("config", "preset")})
     _check_env_kwargs(cfg.env_kwargs)
     return _run_training(spec, cfg, resume=False, origin=origin)
+
+
+def _bare_pixels(argv: list[str]) -> list[str]:
+    """``argv`` with a bare ``--pixels`` (no value after it) as ``--pixels on``."""
+    out: list[str] = []
+    for i, arg in enumerate(argv):
+        out.append(arg)
+        nxt = argv[i + 1] if i + 1 < len(argv) else "-"
+        if arg == "--pixels" and nxt.startswith("-"):
+            out.append("on")
+    return out
 
 
 def _comma_lists(argv: list[str], cls: type) -> list[str]:

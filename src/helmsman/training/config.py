@@ -39,6 +39,17 @@ class RunFields:
     action_filter: str = ""
     """lowpass:ALPHA or ratelimit:MAX_DELTA ([-1, 1] scale) between the policy and the env, in
     training, evaluation and enjoy."""
+    pixels: Literal["off", "on", "keep-state"] = "off"
+    """Observe the env's rendered rgb_array frames instead of its state (--pixels alone: on;
+    MuJoCo renders offscreen through EGL); the networks read them through DrQ's encoder."""
+    pixels_size: int = 84
+    """Side of the square frames --pixels resizes the renders to."""
+    frame_stack: int = 1
+    """Observations stacked along the channels (frames) or concatenated (vectors), oldest first
+    (1: none; DrQ: 3)."""
+    action_repeat: int = 1
+    """Env steps per action, rewards summed, stopping at an episode's end; --steps counts actions
+    (DrQ's 100k env steps at repeat 8: --steps 12500)."""
     steps: int = 1_000_000
     """Total environment steps (summed over parallel envs)."""
     seed: int = 0
@@ -119,6 +130,7 @@ class RunSettings(RunFields):
             (self.video_every >= 0, "video_every must be 0 (no videos) or more"),
             (self.threads >= 0, "threads must be 0 (torch's default) or more"),
             (self.num_envs >= 1, "num_envs must be at least 1"),
+            *pixel_checks(self),
             (min(self.eval_every, self.log_every, self.checkpoint_every, self.eval_episodes) >= 1,
              "eval_every, eval_episodes, log_every and checkpoint_every must be at least 1"),
             *run_control_checks(self),
@@ -149,6 +161,29 @@ class RunSettings(RunFields):
         for ok, message in self.checks():
             if not ok:
                 raise HelmsmanError(f"invalid {self.label} config: {message}.")
+
+
+def pixel_checks(cfg: RunSettings) -> list[tuple[bool, str]]:
+    """The checks of the observation wrappers (:mod:`helmsman.training.pixels`)."""
+    pixels = cfg.pixels != "off"
+    return [
+        (cfg.frame_stack >= 1, f"frame_stack must be at least 1 (1: no stacking), not "
+                               f"{cfg.frame_stack}; give --frame-stack 3 to stack three frames"),
+        (cfg.action_repeat >= 1, f"action_repeat must be at least 1 (1: no repeat), not "
+                                 f"{cfg.action_repeat}"),
+        (not pixels or cfg.pixels_size >= 16, f"pixels_size must be at least 16 (the encoder's "
+                                              f"convolutions), not {cfg.pixels_size}"),
+        (cfg.pixels != "keep-state", "--pixels keep-state needs a multi-input encoder that is not "
+                                     "built yet; use --pixels on"),
+        (not pixels or getattr(type(cfg), "pixel_networks", False),
+         f"{cfg.label} has no image networks yet; --pixels trains with sac"),
+        (not (pixels and getattr(cfg, "norm_obs", False)),
+         "--norm-obs normalizes state vectors, and pixel frames are scaled to [0, 1] inside the "
+         "encoder; drop --norm-obs"),
+        (not (pixels and (getattr(cfg, "her", False) or getattr(cfg, "n_step", 1) > 1
+                          or getattr(cfg, "compile", False))),
+         "--pixels does not work with --her, --n-step or --compile yet; drop them"),
+    ]
 
 
 def run_control_checks(cfg: RunSettings) -> list[tuple[bool, str]]:

@@ -34,6 +34,14 @@ class EnvRef:
     spec: str = ""
     action_filter: str = ""
     """A deployment filter (:mod:`helmsman.core.filters`) wrapped around the env, when set."""
+    pixels: str = "off"
+    """``"on"``: observations are the env's rendered frames (:mod:`helmsman.training.pixels`)."""
+    pixels_size: int = 84
+    """The side of a pixel observation's square frames."""
+    frame_stack: int = 1
+    """Observations stacked (1: none)."""
+    action_repeat: int = 1
+    """Env steps per action (1: none)."""
 
     @classmethod
     def of(cls, cfg: Any) -> EnvRef:
@@ -45,15 +53,26 @@ class EnvRef:
             return cls(cfg)
         get = cfg.get if isinstance(cfg, Mapping) else (lambda k, d: getattr(cfg, k, d))
         return cls(get("env", ""), tuple(get("env_kwargs", ())), get("env_factory", ""),
-                   get("env_spec", ""), get("action_filter", ""))
+                   get("env_spec", ""), get("action_filter", ""), get("pixels", "off"),
+                   get("pixels_size", 84), get("frame_stack", 1), get("action_repeat", 1))
 
     def keyword_arguments(self) -> dict[str, Any]:
         return parse_env_kwargs(self.kwargs)
 
     def make(self, render_mode: str | None = None) -> gym.Env:
+        pixels = self.pixels != "off"
+        if pixels:  # frames rendered offscreen, whatever else asked for a render mode
+            from helmsman.training.pixels import offscreen
+
+            offscreen()
+            render_mode = "rgb_array"
         env = self.make_raw(render_mode)
-        if isinstance(env.observation_space, gym.spaces.Dict):
+        if isinstance(env.observation_space, gym.spaces.Dict) and not pixels:
             env = FlatDictObservation(env)
+        if pixels or self.frame_stack != 1 or self.action_repeat != 1:
+            from helmsman.training.pixels import wrap
+
+            env = wrap(env, self)
         if self.action_filter:
             from helmsman.core.filters import ActionFilter
 

@@ -23,7 +23,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -44,6 +44,7 @@ from helmsman.training.noise import (
     NoiseBank,
     noise_bank,
 )
+from helmsman.training.pixels import augment_batch
 from helmsman.training.precision import PRECISIONS, autocast, resolve_precision
 from helmsman.training.update import Metrics, UpdateDefinition
 
@@ -90,6 +91,9 @@ class OffPolicyConfig(NetworkSettings, ScheduleSettings):
     n_step: int = 1
     """Steps of reward in each Bellman target before it bootstraps with gamma^k (1: the one-step
     target); an episode's end inside them ends the sum, a truncation still bootstraps."""
+    augment: Literal["none", "shift"] = "none"
+    """Augment pixel observations in every sampled batch (obs and next_obs, for the critic's and
+    the actor's losses): 'shift' is DrQ's random shift by -4..4 pixels, border replicated."""
 
     def checks(self) -> list[tuple[bool, str]]:
         return super().checks() + [
@@ -109,6 +113,8 @@ class OffPolicyConfig(NetworkSettings, ScheduleSettings):
             (self.precision in PRECISIONS, f"precision must be one of {', '.join(PRECISIONS)}"),
             (self.her_k >= 0, "her_k must be 0 or more"),
             (self.n_step >= 1, "n_step must be at least 1 (1 is the one-step target)"),
+            (self.augment == "none" or self.pixels != "off",
+             "--augment shifts pixel frames; add --pixels or drop --augment"),
             (not (self.her and self.n_step > 1),
              "her relabels the goal and reward of one transition, not the n rewards of an n-step "
              "return; drop --her or --n-step"),
@@ -177,8 +183,12 @@ class OffPolicyAlgorithm:
         random_action: Callable[[], torch.Tensor] | None = None,
     ) -> OffPolicyAlgorithm:
         """The algorithm whose eager and traceable updates are both made from ``definition``."""
+        # A pixel run's actor shares the critic's encoder, which the functional steps (one
+        # module, one optimizer) cannot express; --compile is refused with --pixels.
+        traceable = (definition.update(optimizers, cfg, functional=True)
+                     if cfg.pixels == "off" else None)
         return cls(agent, policy, optimizers, explore, definition.update(optimizers, cfg),
-                   random_action, definition.update(optimizers, cfg, functional=True))
+                   random_action, traceable)
 
 
 def compiled_update(
@@ -200,8 +210,9 @@ def make_buffer(
     if cfg.n_step > 1:
         return NStepReplayBuffer(cfg.buffer_size, obs_dim, action_dim, cfg.n_step, cfg.gamma,
                                  cfg.num_envs, device)
-    if not cfg.her:
-        return ReplayBuffer(cfg.buffer_size, obs_dim, action_dim, device)
+    if not cfg.her:  # pixel frames are stored as the uint8 they come as
+        dtype = torch.float32 if cfg.pixels == "off" else torch.uint8
+        return ReplayBuffer(cfg.buffer_size, obs_dim, action_dim, device, dtype)
     layout = dict_layout(env)
     if layout is None or not layout.is_goal_env:
         raise HelmsmanError(
@@ -305,6 +316,7 @@ def train(cfg: OffPolicyConfig, spec: Any, resume: bool = False, stop_at: int | 
             rates.apply(remaining(session.step - N, cfg.steps))  # the steps before this one's
             for index in range(updates_due(session.step - N, cfg), updates_due(session.step, cfg)):
                 batch = view.batch(buffer.sample(cfg.batch_size))  # raw obs, normalized here
+                batch = augment_batch(batch, cfg)  # --augment shift: DrQ's random shift
                 with autocast(precision, device):
                     session.acc.add(update(batch, index))
 

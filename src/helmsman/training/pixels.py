@@ -1,0 +1,252 @@
+"""Pixel observations from any env that renders: the ``--pixels``, ``--frame-stack`` and
+``--action-repeat`` wrappers, the random-shift augmentation of DrQ, and the image encoder a pixel
+run's networks share.
+
+The wrappers, innermost first, as :meth:`~helmsman.training.envs.EnvRef.make` applies them:
+
+- :class:`ActionRepeat` (``--action-repeat K``): each action is applied ``K`` times, the rewards
+  summed, stopping early at a termination or truncation. A run's ``--steps`` counts agent steps
+  (one action each), not env frames: DrQ's "100k env steps" at repeat 8 is ``--steps 12500``.
+- :class:`PixelObservation` (``--pixels``): the observation is the env's ``rgb_array`` render,
+  resized (area averaging) to ``--pixels-size`` square, a ``uint8`` HWC image. Rendering once per
+  agent step (outside the repeat) costs one frame per action, not ``K``.
+- :class:`FrameStack` (``--frame-stack N``): the last ``N`` observations, oldest first, stacked
+  along the channels (HWC images) or concatenated (vectors); a reset fills the stack with the
+  first observation, as Gymnasium's and SB3's frame stacks do.
+- :class:`FlatPixels`: the stacked image as one flat ``uint8`` vector (H, W, C order), so the
+  replay buffer, the collector, evaluation and export keep their flat-vector contract; the
+  encoder (:class:`~helmsman.core.nets.PixelEncoder`) reshapes it to the frame and scales it to
+  ``[0, 1]`` inside the network, so every entry point takes raw ``uint8`` values.
+"""
+
+from __future__ import annotations
+
+import collections
+import os
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import nn
+
+from helmsman.errors import HelmsmanError
+
+SHIFT_PAD = 4
+"""DrQ's random shift: frames padded by 4 pixels (replicating the border) and cropped back at a
+random offset, i.e. shifted by -4..4 pixels along each axis."""
+
+
+def offscreen() -> None:
+    """Render headless unless the process chose otherwise: MuJoCo through EGL, pygame (classic
+    control) with SDL's dummy video driver (as :func:`helmsman.training.video.offscreen_rendering`
+    does)."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+
+
+class ActionRepeat(gym.Wrapper):
+    """Apply each action ``k`` times, summing the rewards; stop at a termination or truncation
+    (the episode's end is never stepped past). ``info`` is the last step's."""
+
+    def __init__(self, env: gym.Env, k: int) -> None:
+        super().__init__(env)
+        if k < 1:
+            raise HelmsmanError(f"action_repeat must be at least 1 (1: no repeat), got {k}.")
+        self.k = k
+
+    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict]:
+        total = 0.0
+        for _ in range(self.k):
+            obs, reward, terminated, truncated, info = self.env.step(action)
+            total += float(reward)
+            if terminated or truncated:
+                break
+        return obs, total, terminated, truncated, info
+
+
+def render_problem(env: gym.Env, label: str) -> str | None:
+    """Why ``env`` cannot give pixel observations, as one sentence with its fix; ``None`` when it
+    renders ``rgb_array``."""
+    modes = env.metadata.get("render_modes") or ()
+    if "rgb_array" not in modes or env.render_mode != "rgb_array":
+        return (f"--pixels needs an env that renders rgb_array frames, but {label} offers render "
+                f"modes {list(modes)}; drop --pixels or give the env an rgb_array renderer.")
+    return None
+
+
+class PixelObservation(gym.ObservationWrapper):
+    """The env's ``rgb_array`` render as the observation: a ``uint8`` ``(size, size, 3)`` image,
+    resized by area averaging (each output pixel the mean of the input pixels it covers, which
+    keeps thin objects visible where nearest-neighbour sampling would drop them)."""
+
+    def __init__(self, env: gym.Env, size: int) -> None:
+        super().__init__(env)
+        label = env.spec.id if env.spec is not None else type(env.unwrapped).__name__
+        problem = render_problem(env, label)
+        if problem is not None:
+            raise HelmsmanError(problem)
+        self.size, self.label = size, label
+        self.observation_space = gym.spaces.Box(0, 255, (size, size, 3), np.uint8)
+
+    def observation(self, observation: Any) -> np.ndarray:
+        frame = self.env.render()
+        if not isinstance(frame, np.ndarray) or frame.ndim != 3 or frame.shape[2] < 3:
+            raise HelmsmanError(
+                f"--pixels: {self.label}'s render() gave {type(frame).__name__} "
+                f"{getattr(frame, 'shape', '')}, not an (H, W, 3) frame; drop --pixels or fix "
+                "the env's rgb_array renderer."
+            )
+        return resize(frame[:, :, :3], self.size)
+
+    def __getstate__(self) -> dict:
+        """The state to pickle (env snapshots): the classic-control renderers' pygame surface
+        and clock cannot be pickled; they are dropped, and the next render makes them again."""
+        base = self.env.unwrapped
+        for name in ("screen", "clock"):
+            if getattr(base, name, None) is not None and not isinstance(
+                    getattr(base, name), (np.ndarray, int, float, str)):
+                setattr(base, name, None)
+        return self.__dict__
+
+
+def resize(frame: np.ndarray, size: int) -> np.ndarray:
+    """``frame: [H, W, 3]`` ``uint8`` as ``[size, size, 3]`` by area averaging (rounded)."""
+    if frame.shape[0] == size and frame.shape[1] == size:
+        return np.ascontiguousarray(frame, dtype=np.uint8)
+    x = torch.as_tensor(np.ascontiguousarray(frame)).permute(2, 0, 1)[None].to(torch.float32)
+    out = nn.functional.adaptive_avg_pool2d(x, (size, size))[0].permute(1, 2, 0)
+    return out.round().clamp(0, 255).to(torch.uint8).numpy()
+
+
+class FrameStack(gym.Wrapper):
+    """The last ``n`` observations, oldest first: HWC images stacked along the channels
+    (``[H, W, n * C]``), flat vectors concatenated (``[n * D]``). A reset fills the stack with the
+    episode's first observation."""
+
+    def __init__(self, env: gym.Env, n: int) -> None:
+        super().__init__(env)
+        if n < 1:
+            raise HelmsmanError(f"frame_stack must be at least 1 (1: no stacking), got {n}; give "
+                                "--frame-stack 3 to stack three frames.")
+        space = env.observation_space
+        if not isinstance(space, gym.spaces.Box) or len(space.shape) not in (1, 3):
+            raise HelmsmanError(f"--frame-stack stacks Box observations of one or three axes, "
+                                f"not {space}; drop --frame-stack.")
+        self.n, self.frames = n, collections.deque(maxlen=n)
+        tile = (1, 1, n) if len(space.shape) == 3 else (n,)
+        self.observation_space = gym.spaces.Box(np.tile(space.low, tile), np.tile(space.high, tile),
+                                                dtype=space.dtype)
+
+    def _stacked(self) -> np.ndarray:
+        return np.concatenate(list(self.frames), axis=-1)
+
+    def reset(self, **kwargs: Any) -> tuple[np.ndarray, dict]:
+        obs, info = self.env.reset(**kwargs)
+        for _ in range(self.n):
+            self.frames.append(obs)
+        return self._stacked(), info
+
+    def step(self, action: Any) -> tuple[np.ndarray, Any, bool, bool, dict]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.frames.append(obs)
+        return self._stacked(), reward, terminated, truncated, info
+
+
+class FlatPixels(gym.ObservationWrapper):
+    """An image observation as one flat ``uint8`` vector in its own (H, W, C) order: the form
+    helmsman's buffers, collector, evaluation and export take; ``shape`` keeps the frame's."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.shape = tuple(env.observation_space.shape)
+        self.observation_space = gym.spaces.Box(0, 255, (int(np.prod(self.shape)),), np.uint8)
+
+    def observation(self, observation: np.ndarray) -> np.ndarray:
+        return np.asarray(observation, dtype=np.uint8).reshape(-1)
+
+
+def wrap(env: gym.Env, ref: Any) -> gym.Env:
+    """``env`` with the repeat, pixel and stack wrappers that ``ref`` (an
+    :class:`~helmsman.training.envs.EnvRef`) asks for, in the order of this module's docstring."""
+    if ref.action_repeat != 1:
+        env = ActionRepeat(env, ref.action_repeat)
+    if ref.pixels != "off":
+        env = PixelObservation(env, ref.pixels_size)
+    if ref.frame_stack != 1:
+        env = FrameStack(env, ref.frame_stack)
+    if ref.pixels != "off":
+        env = FlatPixels(env)
+    return env
+
+
+# -- the networks' side ------------------------------------------------------------------------
+def frame_shape(cfg: Any) -> tuple[int, int, int] | None:
+    """The HWC shape of a pixel run's stacked frames (``None`` without ``--pixels``)."""
+    if getattr(cfg, "pixels", "off") == "off":
+        return None
+    return (cfg.pixels_size, cfg.pixels_size, 3 * cfg.frame_stack)
+
+
+class DetachedFeatures(nn.Module):
+    """The actor's view of an encoder it shares with the critic: the features, detached. The
+    actor's loss then never reaches the encoder, which the critic's loss alone trains (DrQ,
+    SAC-AE: the actor's gradient through the encoder hurts learning); a policy rebuilt on its own
+    (load, export) holds its encoder here the same way, under the same names."""
+
+    def __init__(self, inner: nn.Module) -> None:
+        super().__init__()
+        self.inner = inner
+        self.out_dim = int(inner.out_dim)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.inner(obs).detach()
+
+
+def pixel_encoder(cfg: Any) -> Any:
+    """The encoder factory of a pixel run's critics (DrQ's encoder on the stacked frames), or
+    ``None`` without ``--pixels``."""
+    shape = frame_shape(cfg)
+    if shape is None:
+        return None
+    from helmsman.core.nets import image_encoder
+
+    return image_encoder(gym.spaces.Box(0, 255, shape, np.uint8))
+
+
+def actor_encoder(cfg: Any, shared: nn.Module | None = None) -> Any:
+    """The encoder factory of a pixel run's actor: the critic's encoder ``shared``, detached
+    (:class:`DetachedFeatures`); a fresh one in the same wrapper where there is no critic (a
+    policy rebuilt from a checkpoint). ``None`` without ``--pixels``."""
+    factory = pixel_encoder(cfg)
+    if factory is None:
+        return None
+    return lambda obs_dim: DetachedFeatures(shared if shared is not None else factory(obs_dim))
+
+
+def random_shift(obs: torch.Tensor, shape: tuple[int, ...],
+                 generator: torch.Generator | None = None) -> torch.Tensor:
+    """DrQ's augmentation of flat HWC frames ``obs: [B, H * W * C]``: each frame shifted by its own
+    random integer offset in ``-4..4`` pixels along each axis, the border replicated into the
+    gap (pad 4 by replication, crop back at a random offset: the same pixels, gathered by clamped
+    indices, so ``uint8`` frames stay ``uint8``). The offsets come from torch's generator
+    (the global one by default, which a checkpoint stores: resume stays exact)."""
+    h, w, _ = shape
+    b = obs.shape[0]
+    frames = obs.reshape(b, *shape)
+    offsets = torch.randint(0, 2 * SHIFT_PAD + 1, (b, 2), generator=generator,
+                            device=obs.device) - SHIFT_PAD
+    rows = (torch.arange(h, device=obs.device) + offsets[:, :1]).clamp(0, h - 1)  # [B, H]
+    cols = (torch.arange(w, device=obs.device) + offsets[:, 1:]).clamp(0, w - 1)  # [B, W]
+    batch = torch.arange(b, device=obs.device)[:, None, None]
+    return frames[batch, rows[:, :, None], cols[:, None, :]].reshape(b, -1)
+
+
+def augment_batch(batch: Any, cfg: Any) -> Any:
+    """``batch`` with :func:`random_shift` applied to ``obs`` and ``next_obs`` (independent
+    offsets) where ``cfg.augment == "shift"``; the batch itself otherwise."""
+    if getattr(cfg, "augment", "none") != "shift":
+        return batch
+    shape = frame_shape(cfg)
+    return batch._replace(obs=random_shift(batch.obs, shape),
+                          next_obs=random_shift(batch.next_obs, shape))
