@@ -100,12 +100,12 @@ class PixelObservation(gym.ObservationWrapper):
         return resize(frame[:, :, :3], self.size)
 
     def __getstate__(self) -> dict:
-        """The state to pickle (env snapshots): the classic-control renderers' pygame surface
-        and clock cannot be pickled; they are dropped, and the next render makes them again."""
+        """The state to pickle (env snapshots): the classic-control renderers' pygame surfaces
+        and clock cannot be pickled; they are dropped (set to ``None``), and the next render
+        makes them again, as it does at an env's first render."""
         base = self.env.unwrapped
-        for name in ("screen", "clock"):
-            if getattr(base, name, None) is not None and not isinstance(
-                    getattr(base, name), (np.ndarray, int, float, str)):
+        for name, value in list(vars(base).items()):
+            if type(value).__module__.split(".")[0] == "pygame":
                 setattr(base, name, None)
         return self.__dict__
 
