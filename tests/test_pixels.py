@@ -219,3 +219,14 @@ def test_the_onnx_export_takes_raw_frames_and_equals_torch(pixel_runs, tmp_path)
         expected = policy.deterministic_action(torch.as_tensor(frames)).numpy()
     assert exported.shape == (64, 1)
     assert np.abs(exported - expected).max() < 1e-5
+
+
+def test_frame_stack_and_action_repeat_work_on_state_vectors_for_on_policy_runs(tmp_path):
+    spec = ALGORITHMS["ppo"]
+    cfg = spec.make_config("Pendulum-v1", None, run_dir=str(tmp_path / "p"), steps=256,
+                           n_steps=128, frame_stack=2, action_repeat=4, eval_episodes=1,
+                           eval_every=256, progress=False, tensorboard=False)
+    spec.train(cfg)
+    run = helmsman.load(tmp_path / "p")
+    assert run.spaces["obs_low"].shape == (6,)  # Pendulum's 3-d state, stacked twice
+    assert run.evaluate(episodes=1)["mean_length"] == 50  # 200 env steps at repeat 4
