@@ -1,6 +1,6 @@
 """Pixel SAC's cost on this machine: seconds per update at batch 256 of 84x84 frames stacked 3
 (9 uint8 channels), with and without DrQ's random shift, and the replay buffer's bytes per
-transition (uint8 frames, obs and next_obs both stored).
+transition (uint8 frames: the stacked obs and next_obs's newest frame).
 
 The update is the one the training loop runs (``sac.build``'s: the critic step through the shared
 DrQ encoder, the actor and temperature steps on its detached features, the Polyak step), fed
@@ -20,7 +20,7 @@ import torch
 import tyro
 
 from helmsman.algos import ALGORITHMS
-from helmsman.core.buffers import ReplayBuffer
+from helmsman.core.buffers import FrameStackReplayBuffer, ReplayBuffer
 from helmsman.training.pixels import augment_batch
 
 
@@ -59,12 +59,12 @@ def seconds_per_update(args: Args, augment: str) -> float:
 
 def main(args: Args) -> None:
     torch.set_num_threads(args.threads)
-    obs_dim = args.size * args.size * 3 * args.frame_stack
-    buffer = ReplayBuffer(1_000, obs_dim, 1, obs_dtype=torch.uint8)
+    shape = (args.size, args.size, 3 * args.frame_stack)
+    buffer = FrameStackReplayBuffer(1_000, shape, 1)  # what a pixel run stores
     per_transition = sum(getattr(buffer, f).element_size() * getattr(buffer, f)[0].numel()
                          for f in ReplayBuffer.FIELDS)
     out = {
-        "frame": [args.size, args.size, 3 * args.frame_stack],
+        "frame": list(shape),
         "batch_size": args.batch_size,
         "threads": args.threads,
         "s_per_update": {aug: seconds_per_update(args, aug) for aug in ("none", "shift")},

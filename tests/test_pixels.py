@@ -13,6 +13,7 @@ from conftest import SMALL
 import helmsman
 from helmsman.algos import ALGORITHMS
 from helmsman.algos import sac as sac_module
+from helmsman.core.buffers import FrameStackReplayBuffer, ReplayBuffer
 from helmsman.errors import HelmsmanError
 from helmsman.tools.cli import _bare_pixels
 from helmsman.training.checkpoints import load_checkpoint
@@ -169,6 +170,27 @@ def test_random_shift_is_a_replicate_padded_crop():
     assert not torch.equal(out, frames)  # some frame moved
 
 
+def test_the_frame_buffer_rebuilds_next_obs_exactly_across_episode_ends():
+    ref = EnvRef("Pendulum-v1", pixels="on", pixels_size=16, frame_stack=3, action_repeat=40)
+    env = ref.make()
+    shape = (16, 16, 9)
+    frames = FrameStackReplayBuffer(64, shape, 1)
+    plain = ReplayBuffer(64, 16 * 16 * 9, 1, obs_dtype=torch.uint8)
+    obs, _ = env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(12):  # episodes of 5 steps (200 / 40): two resets inside
+        action = rng.uniform(-2, 2, 1).astype(np.float32)
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        for buffer in (frames, plain):
+            buffer.add(obs, action / 2, reward, next_obs, terminated, truncated)
+        obs = env.reset()[0] if terminated or truncated else next_obs
+    assert frames.next_obs.shape[1] * 3 == frames.obs.shape[1]
+    a, b = (buf.sample(40, torch.Generator().manual_seed(1)) for buf in (frames, plain))
+    for x, y in zip(a, b, strict=True):
+        assert torch.equal(x, y)
+    env.close()
+
+
 @pytest.fixture(scope="module")
 def pixel_runs(tmp_path_factory):
     base = tmp_path_factory.mktemp("pixels")
@@ -193,6 +215,7 @@ def test_pixel_sac_resumes_bit_exactly(pixel_runs):
         assert torch.equal(value, lb["agent"][key]), key
     buffer = la["buffer"]
     assert buffer["obs"].dtype == torch.uint8 and buffer["obs"].shape == (300, 32 * 32 * 6)
+    assert buffer["next_obs"].shape == (300, 32 * 32 * 3)  # each next_obs as its newest frame
     assert torch.equal(buffer["obs"], lb["buffer"]["obs"])
 
 

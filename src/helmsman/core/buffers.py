@@ -43,10 +43,11 @@ class ReplayBuffer:
 
     def __init__(
         self, capacity: int, obs_dim: int, action_dim: int, device: str | torch.device = "cpu",
-        obs_dtype: torch.dtype = torch.float32,
+        obs_dtype: torch.dtype = torch.float32, next_obs_dim: int | None = None,
     ) -> None:
         """``obs_dtype`` is the observations' storage (``torch.uint8`` for pixel frames: a
-        quarter of float32's bytes, and the encoder scales them itself)."""
+        quarter of float32's bytes, and the encoder scales them itself); ``next_obs_dim`` the
+        width of what is stored for ``next_obs`` (:class:`FrameStackReplayBuffer`: one frame)."""
         if capacity < 1:
             raise ValueError(f"capacity must be at least 1, got {capacity}.")
         self.capacity = capacity
@@ -55,7 +56,8 @@ class ReplayBuffer:
         self.obs = torch.zeros(capacity, obs_dim, dtype=obs_dtype, device=self.device)
         self.action = torch.zeros(capacity, action_dim, **f32)
         self.reward = torch.zeros(capacity, **f32)
-        self.next_obs = torch.zeros(capacity, obs_dim, dtype=obs_dtype, device=self.device)
+        width = obs_dim if next_obs_dim is None else next_obs_dim
+        self.next_obs = torch.zeros(capacity, width, dtype=obs_dtype, device=self.device)
         self.terminated = torch.zeros(capacity, **f32)
         self.truncated = torch.zeros(capacity, **f32)
         self.pos = 0  # where the next transition goes
@@ -105,6 +107,43 @@ class ReplayBuffer:
         self.pos, self.size = int(state["pos"]), int(state["size"])
         for name in self.FIELDS:
             getattr(self, name)[: self.size] = state[name].to(self.device)
+
+
+class FrameStackReplayBuffer(ReplayBuffer):
+    """A replay buffer of stacked ``uint8`` frames that stores each ``next_obs`` as its newest
+    frame alone.
+
+    A frame stack's next observation is its observation shifted by one frame with the new frame
+    last (``next[..., C:] == obs[..., C:]`` shifted: the oldest frame drops out), and a
+    transition's ``next_obs`` is always the true next observation of the same episode (the final
+    one at an episode's end), so ``next_obs`` is rebuilt exactly at sampling from ``obs`` and the
+    stored frame, with no episode bookkeeping. Per transition that is ``n + 1`` frames instead
+    of ``2n`` (``n`` frames stacked, flat HWC ``[H * W * n * C]`` observations). The sampled
+    indices are drawn as :class:`ReplayBuffer` draws them."""
+
+    def __init__(self, capacity: int, shape: tuple[int, int, int], action_dim: int,
+                 device: str | torch.device = "cpu", channels: int = 3) -> None:
+        h, w, stacked = shape
+        super().__init__(capacity, h * w * stacked, action_dim, device, torch.uint8,
+                         next_obs_dim=h * w * channels)
+        self.shape, self.channels = (h, w, stacked), channels
+
+    def add(self, obs: np.ndarray, action: np.ndarray | torch.Tensor, reward: float,
+            next_obs: np.ndarray, terminated: bool, truncated: bool) -> None:
+        newest = np.asarray(next_obs).reshape(self.shape)[..., -self.channels:].reshape(-1)
+        super().add(obs, action, reward, newest, terminated, truncated)
+
+    def sample(self, batch_size: int, generator: torch.Generator | None = None) -> Batch:
+        if self.size == 0:
+            raise ValueError("cannot sample from an empty replay buffer.")
+        idx = torch.randint(0, self.size, (batch_size,), device=self.device, generator=generator)
+        obs = self.obs[idx]
+        h, w, _ = self.shape
+        frames = obs.view(batch_size, *self.shape)[..., self.channels:]
+        newest = self.next_obs[idx].view(batch_size, h, w, self.channels)
+        next_obs = torch.cat([frames, newest], dim=-1).reshape(batch_size, -1)
+        return Batch(obs, self.action[idx], self.reward[idx], next_obs, self.terminated[idx],
+                     self.truncated[idx])
 
 
 HER_STRATEGIES = ("future", "final", "episode")

@@ -29,7 +29,13 @@ import numpy as np
 import torch
 from torch import nn
 
-from helmsman.core.buffers import Batch, HerReplayBuffer, HerSpec, ReplayBuffer
+from helmsman.core.buffers import (
+    Batch,
+    FrameStackReplayBuffer,
+    HerReplayBuffer,
+    HerSpec,
+    ReplayBuffer,
+)
 from helmsman.core.normalize import ObsNormalizer
 from helmsman.core.nstep import NStepReplayBuffer
 from helmsman.core.schedules import LearningRates, remaining
@@ -44,7 +50,7 @@ from helmsman.training.noise import (
     NoiseBank,
     noise_bank,
 )
-from helmsman.training.pixels import augment_batch
+from helmsman.training.pixels import augment_batch, frame_shape
 from helmsman.training.precision import PRECISIONS, autocast, resolve_precision
 from helmsman.training.update import Metrics, UpdateDefinition
 
@@ -210,9 +216,10 @@ def make_buffer(
     if cfg.n_step > 1:
         return NStepReplayBuffer(cfg.buffer_size, obs_dim, action_dim, cfg.n_step, cfg.gamma,
                                  cfg.num_envs, device)
-    if not cfg.her:  # pixel frames are stored as the uint8 they come as
-        dtype = torch.float32 if cfg.pixels == "off" else torch.uint8
-        return ReplayBuffer(cfg.buffer_size, obs_dim, action_dim, device, dtype)
+    if cfg.pixels != "off":  # uint8 frames, each next_obs as its newest frame
+        return FrameStackReplayBuffer(cfg.buffer_size, frame_shape(cfg), action_dim, device)
+    if not cfg.her:
+        return ReplayBuffer(cfg.buffer_size, obs_dim, action_dim, device)
     layout = dict_layout(env)
     if layout is None or not layout.is_goal_env:
         raise HelmsmanError(
