@@ -63,6 +63,7 @@ nav:
       - Schedules and n-step returns: howto/schedules-and-nstep.md
       - Check an environment: howto/check-env.md
       - Networks: howto/networks.md
+      - Pixel observations: howto/pixels.md
       - Videos: howto/video.md
       - Compare runs: howto/compare-runs.md
       - Tune settings: howto/tuning.md
