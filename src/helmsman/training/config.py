@@ -182,7 +182,7 @@ def pixel_checks(cfg: RunSettings) -> list[tuple[bool, str]]:
          "--norm-obs normalizes state vectors, and pixel frames are scaled to [0, 1] inside the "
          "encoder; drop --norm-obs"),
         (not (pixels and (getattr(cfg, "her", False) or getattr(cfg, "n_step", 1) > 1
-                          or getattr(cfg, "compile", False))),
+                          or getattr(cfg, "compile", False) is True)),
          "--pixels does not work with --her, --n-step or --compile yet; drop them"),
     ]
 
