@@ -144,6 +144,7 @@ def test_the_convention_is_read_as_documented():
 @pytest.mark.parametrize("page", [
     pytest.param(page, id=page_id(page), marks=pytest.mark.xdist_group(f"docs-{page_id(page)}"))
     for page in pages() if blocks(page.read_text())])  # the pages with a block to run
+@pytest.mark.slow  # about 50 CLI processes: in CI's slow step (.ci/slow), `-m slow` here
 def test_page_blocks_run(page: Path, tmp_path: Path, shims: Path):
     found = blocks(page.read_text())
     work = tmp_path / "work"
@@ -159,6 +160,7 @@ EXAMPLES = sorted((ROOT / "examples").glob("*.py"))
 @pytest.mark.parametrize("script", [
     pytest.param(path, id=path.name, marks=pytest.mark.xdist_group(f"docs-{path.name}"))
     for path in EXAMPLES])
+@pytest.mark.slow
 def test_example_runs(script: Path, tmp_path: Path, shims: Path):
     proc = subprocess.run([sys.executable, str(script)], cwd=tmp_path, env=environment(shims),
                           capture_output=True, text=True, timeout=300)
