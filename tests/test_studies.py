@@ -534,14 +534,16 @@ def test_a_run_stopped_at_its_deadline_checkpoints_and_resumes_exactly(tmp_path)
     settings = {**_report.sac_settings(quick=True), "log_every": 50}
     whole = _report.train_run(tmp_path / "whole", "sac", "late", "Pendulum-v1", 0, settings)
     cut = _report.train_run(
-        tmp_path, "sac", "late", "Pendulum-v1", 0, settings, deadline=time.time()
+        tmp_path, "sac", "late", "Pendulum-v1", 0, settings,
+        callbacks=_report.deadlines(time.time())
     )
     assert cut.cut and cut.error is None and cut.policy is None
     assert _report.cut_run(
         cut.run_dir, "sac", "Pendulum-v1", 0, settings
     )  # a checkpoint short of its steps
     resumed = _report.train_run(tmp_path, "sac", "late", "Pendulum-v1", 0, settings,
-                                resume_cut=True, deadline=time.time() + 3600)
+                                resume_cut=True,
+                                callbacks=_report.deadlines(time.time() + 3600))
     assert not resumed.cut and resumed.policy is not None
     assert resumed.metrics["eval/return"] == whole.metrics["eval/return"]
 

@@ -60,19 +60,19 @@ class StudyArgs:
     seed: int = 0
     """Base seed of the study."""
     envs: tuple[str, ...] = ()
-    """Envs to run, for the studies that take a choice (smoothness); default: the study's own."""
+    """Envs to run, for the studies that train (all but gradient-variance's synthetic part);
+    default: the study's own, small envs and HalfCheetah-v5 and Hopper-v5."""
+    seeds: int | None = None
+    """Seeds per env, from --seed on, for the claim studies; default: the study's own (3). A
+    second call with more seeds trains only the new ones."""
     jobs: int = 1
-    """Trainings at a time, one torch thread each, for the studies that run them in parallel
-    (smoothness)."""
+    """Trainings at a time, one torch thread each, for the studies that train."""
     report_only: tyro.conf.FlagCreatePairsOff[bool] = False
-    """Train nothing: write the report from the results already stored, for the studies that store
-    each (smoothness: its results.json)."""
+    """Train nothing: write the report from the results already stored (OUT/results.json)."""
     hours: float | None = None
-    """Stop by this many hours from the start, for the studies that store each run (smoothness): a
-    training starts only where its estimated time fits (an SB3 peer, which cannot resume, with a
-    margin; the estimates, from the stored runs, scaled to this machine's pace once one of its
-    trainings finished, a peer's never down), and those in flight then checkpoint and stop (the
-    same command resumes them)."""
+    """Stop by this many hours from the start: no training starts after that (smoothness: none
+    that its estimated time does not fit, an SB3 peer, which cannot resume, with a margin), and
+    those in flight then checkpoint and stop (the same command resumes them)."""
 
 
 def main(argv: list[str]) -> int:
@@ -93,6 +93,12 @@ def main(argv: list[str]) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     extra: dict[str, Any] = {}
+    if args.seeds is not None:
+        if "seeds" not in inspect.signature(module.run).parameters:
+            raise HelmsmanError(f"the {args.name} study sets its own seeds; drop --seeds.")
+        if args.seeds < 1:
+            raise HelmsmanError(f"--seeds must be 1 or more, got {args.seeds}.")
+        extra["seeds"] = args.seeds
     if args.envs:
         if "envs" not in inspect.signature(module.run).parameters:
             raise HelmsmanError(f"the {args.name} study runs its own envs; drop --envs.")

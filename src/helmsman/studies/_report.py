@@ -189,7 +189,7 @@ class RunOutcome:
     """Why the run stopped before its last step (the exception's message), else ``None``."""
     seconds: float
     cut: bool = False
-    """Stopped at :func:`train_run`'s ``deadline``, with a checkpoint to resume from."""
+    """Stopped by :func:`train_run`'s :class:`Deadline`, with a checkpoint to resume from."""
 
     def curve(self, key: str) -> tuple[np.ndarray, np.ndarray]:
         """``(steps, values)`` of one logged metric, empty arrays when it was never logged."""
@@ -215,7 +215,7 @@ class RunOutcome:
 
 
 def train_run(out: Path, algo: Any, label: str, env: str, seed: int, settings: dict[str, Any],
-              resume_cut: bool = False, deadline: float | None = None,
+              resume_cut: bool = False, callbacks: Sequence[Any] = (),
               **overrides: Any) -> RunOutcome:
     """Train ``algo`` through :func:`helmsman.train` into ``out/runs/LABEL-ENV-sSEED``; never
     raises for a run that breaks.
@@ -230,9 +230,10 @@ def train_run(out: Path, algo: Any, label: str, env: str, seed: int, settings: d
     ``resume_cut``, a run of exactly this training that a killed study left short of its steps
     (see :func:`cut_run`) is resumed from its ``last.pt`` instead, which continues it exactly;
     :attr:`RunOutcome.seconds` then adds the time its earlier sessions trained. A folder that
-    another process is training in is refused, not replaced. At ``deadline`` (a ``time.time()``)
-    the run stops as a Ctrl-C would, with a checkpoint, and the outcome says :attr:`RunOutcome.cut`
-    (train it again with ``resume_cut`` to go on). Ctrl-C stops the whole study.
+    another process is training in is refused, not replaced. ``callbacks`` are passed to the
+    training; at the time of a :class:`Deadline` among them the run stops as a Ctrl-C would,
+    with a checkpoint, and the outcome says :attr:`RunOutcome.cut` (train it again with
+    ``resume_cut`` to go on). Ctrl-C stops the whole study.
     """
     from helmsman.training.metrics import read_metrics
     from helmsman.training.runs import RunDir, RunLock
@@ -249,7 +250,7 @@ def train_run(out: Path, algo: Any, label: str, env: str, seed: int, settings: d
         log(f"  {label} {env} seed {seed}: resuming the run a cut left in {run_dir}")
     policy, error, cut_step = None, None, None
     try:
-        run, cut = _train(algo, env, seed, run_dir, values, resumed, deadline)
+        run, cut = _train(algo, env, seed, run_dir, values, resumed, callbacks)
         cut_step = run.step if cut else None
         policy = None if cut else run.policy
     except Exception as exc:  # a broken variant is a finding, not a crash of the study
@@ -272,13 +273,13 @@ def train_run(out: Path, algo: Any, label: str, env: str, seed: int, settings: d
 
 
 def _train(algo: Any, env: str, seed: int, run_dir: Path, values: dict[str, Any], resumed: bool,
-           deadline: float | None) -> tuple[Any, bool]:
+           callbacks: Sequence[Any] = ()) -> tuple[Any, bool]:
     """One :func:`helmsman.train` call of :func:`train_run`: a fresh run, or the resumption of a
-    cut one. Returns the run and whether it stopped at ``deadline`` short of its steps; a Ctrl-C
+    cut one. Returns the run and whether it stopped short of its steps because a
+    :class:`Deadline` of ``callbacks`` stopped it; a Ctrl-C
     raises :class:`KeyboardInterrupt` (it stops the whole study)."""
     import helmsman
 
-    callbacks = [] if deadline is None else [Deadline(deadline)]
     if not resumed:
         run = helmsman.train(algo, env, seed=seed, run_dir=str(run_dir), callbacks=callbacks,
                              **values)
@@ -302,6 +303,11 @@ class Deadline:
 
     def on_log(self, step: int, metrics: dict[str, float]) -> bool:
         return time.time() >= self.deadline
+
+
+def deadlines(deadline: float | None) -> list[Deadline]:
+    """``[Deadline(deadline)]``, or no callback for no deadline."""
+    return [] if deadline is None else [Deadline(deadline)]
 
 
 # What a resumed study run may set besides its stored config: bookkeeping, not the training.

@@ -7,13 +7,17 @@ drives the plant with bang-bang chatter. This study measures both.
 1. The count: ``K^m`` for the MuJoCo suite's action dimensions at ``K = 3, 5, 11``, with the
    memory of the Q head alone (256 hidden units, float32) and whether ``helmsman train dqn-grid``
    accepts the grid (``--max-actions``, default 65,536) or refuses it.
-2. Training: on Pendulum-v1 (1 action) and Reacher-v5 (2 actions, so ``K^2`` joint actions), SAC,
-   TD3 and DQN-grid with ``K = 3`` and ``K = 11`` trained for the same env steps with the same
-   networks, batch, learning rate and warm-up; the final deterministic evaluation return (mean
-   over 10 seeded episodes), and the smoothness of the evaluated actions: mean ``|a_t - a_{t-1}|``
-   on the ``[-1, 1]`` scale (bang-bang is 2), the sign-flip rate about the centre of the range,
-   and the share of spectral power above a quarter of the Nyquist frequency. Action traces of
-   one seeded evaluation episode are plotted side by side.
+2. Training: on Pendulum-v1 (1 action), Reacher-v5 (2 actions, so ``K^2`` joint actions),
+   Hopper-v5 (3) and HalfCheetah-v5 (6: 729 joint actions at ``K = 3``), 3 seeds each: SAC, TD3,
+   DQN-grid with ``K = 3`` and ``K = 11`` (where ``K^m`` is within the limit), and the
+   factorized grid (``--factorized``: one head of ``K`` utilities per action dimension, ``K m``
+   outputs, the joint value their mean, as in decoupled Q-networks) at ``K = 3`` and ``11``,
+   trained for the same env steps with the same networks, batch and warm-up (small envs: one
+   learning rate for all; locomotion: each algorithm's MuJoCo preset at 100k steps); the final
+   deterministic evaluation return, and the smoothness of the evaluated actions: mean
+   ``|a_t - a_{t-1}|`` on the ``[-1, 1]`` scale (bang-bang is 2), the sign-flip rate about the
+   centre of the range, and the share of spectral power above a quarter of the Nyquist
+   frequency. Action traces of one seeded evaluation episode are plotted side by side.
 """
 
 from __future__ import annotations
@@ -23,17 +27,8 @@ from typing import Any
 
 import numpy as np
 
-from helmsman.studies._report import (
-    StudyRun,
-    figure,
-    image,
-    log,
-    markdown_table,
-    mean_std,
-    plot_runs,
-    save_figure,
-    train_run,
-)
+from helmsman.studies import _report, _suite
+from helmsman.studies._report import figure, image, markdown_table, save_figure
 
 NAME = "discretization"
 # Action dimensions of the MuJoCo suite (Gymnasium v5) and the seed's 7-joint arm (Pusher).
@@ -41,13 +36,20 @@ SUITE = {"InvertedPendulum": 1, "Reacher": 2, "Hopper": 3, "HalfCheetah": 6, "Wa
          "Pusher": 7, "Ant": 8, "Humanoid": 17}
 GRID_BINS = (3, 5, 11)
 MAX_ACTIONS = 65_536
-VARIANTS: list[tuple[str, str, dict[str, Any]]] = [  # (label, algorithm, overrides)
+# (label, algorithm, overrides): the continuous policies, the joint grids, the factorized grids.
+VARIANTS: list[tuple[str, str, dict[str, Any]]] = [
     ("SAC", "sac", {}),
     ("TD3", "td3", {}),
     ("DQN-grid K=3", "dqn-grid", {"bins": 3}),
     ("DQN-grid K=11", "dqn-grid", {"bins": 11}),
+    ("DQN-factorized K=3", "dqn-grid", {"bins": 3, "factorized": True}),
+    ("DQN-factorized K=11", "dqn-grid", {"bins": 11, "factorized": True}),
 ]
-ENVS = ("Pendulum-v1", "Reacher-v5")
+SMALL = ("Pendulum-v1", "Reacher-v5")
+ENVS = (*SMALL, *_suite.LOCOMOTION)
+CLAIM = ("Discretizing fails twice: the joint action count K^m explodes with the action "
+         "dimension m (\"K^m actions\"), and a coarse grid drives the plant with bang-bang "
+         "chatter.")
 
 
 def settings(quick: bool) -> dict[str, Any]:
@@ -59,14 +61,6 @@ def settings(quick: bool) -> dict[str, Any]:
                     checkpoint_every=400)
     return dict(common, steps=15_000, learning_starts=1_000, hidden=(256, 256), batch_size=256,
                 eval_every=1_500, log_every=500, buffer_size=100_000, checkpoint_every=15_000)
-
-
-def _lr(algo: str, lr: float) -> dict[str, Any]:
-    if algo == "sac":
-        return {"actor_lr": lr, "critic_lr": lr, "alpha_lr": lr}
-    if algo == "td3":
-        return {"actor_lr": lr, "critic_lr": lr}
-    return {"lr": lr}
 
 
 def count_table() -> str:
@@ -84,101 +78,147 @@ def count_table() -> str:
     return markdown_table(headers, rows)
 
 
-def trace(policy: Any, env_id: str, seed: int) -> np.ndarray:
-    """The deterministic actions ``[T, A]`` (env units) of one evaluation episode seeded
-    ``seed``."""
-    from helmsman.training.envs import make_env
-
-    env = make_env(env_id)
-    obs, _ = env.reset(seed=seed)
-    actions, done = [], False
-    while not done:
-        action = policy.act(obs, deterministic=True)
-        actions.append(np.asarray(action, dtype=np.float64).reshape(-1))
-        obs, _, terminated, truncated, _ = env.step(action)
-        done = terminated or truncated
-    env.close()
-    return np.asarray(actions)
+LR_FIELDS = {"sac": ("actor_lr", "critic_lr", "alpha_lr"), "td3": ("actor_lr", "critic_lr"),
+             "dqn-grid": ("lr",)}
 
 
-def run(out: Path, quick: bool = False, seed: int = 0) -> str:
-    """Train every variant on both envs, write ``out/report.md`` with tables and plots, return the
-    main table."""
-    study = StudyRun(NAME, Path(out), quick, seed)
-    out, base = study.out, settings(quick)
-    lr = 1e-3  # the Pendulum presets' rate for all three algorithms; it serves Reacher too
-    outcomes, traces = [], {}
-    for env_id in ENVS:
+def small_settings(quick: bool) -> dict[str, Any]:
+    """The small envs' budget, one torch thread a run."""
+    return dict(settings(quick), threads=1)
+
+
+def env_settings(env_id: str, algo: str, quick: bool) -> dict[str, Any]:
+    """A training's settings: the small envs' shared budget (learning rates of ``algo`` only), or
+    the locomotion envs' 100k steps over each algorithm's MuJoCo preset."""
+    if env_id in _suite.LOCOMOTION:
+        return _suite.locomotion_settings(quick)
+    # the Pendulum presets' rate for all three algorithms; it serves Reacher too
+    return dict(small_settings(quick), **{k: 1e-3 for k in LR_FIELDS[algo]})
+
+
+def joint_actions(env_id: str, bins: int | None, factorized: bool) -> int | None:
+    """The Q head's outputs of a grid variant on ``env_id`` (None for a continuous policy)."""
+    if bins is None:
+        return None
+    m = action_dim(env_id)
+    return bins * m if factorized else bins**m
+
+
+def action_dim(env_id: str) -> int:
+    return SUITE.get(env_id.split("-v")[0], 1)
+
+
+def tasks(envs: tuple[str, ...], seeds: list[int], quick: bool) -> list[_suite.Task]:
+    """Every (seed, env, variant) training, seed-major; a joint grid over the dqn-grid limit is
+    left out (the count table and the results table show its refusal)."""
+
+    def make(env_id: str, s: int) -> list[_suite.Task]:
+        out = []
         for label, algo, extra in VARIANTS:
-            log(f"{NAME}: {label} on {env_id}")
-            o = train_run(out, algo, label.replace(" ", "").replace("=", ""), env_id, seed,
-                          base, **_lr(algo, lr), **extra)
-            o.label = label
-            outcomes.append(o)
-            if o.policy is not None:
-                traces[(env_id, label)] = trace(o.policy, env_id, 1_000_000 + seed)
-    table = results_table(outcomes)
-    # Learning curves and smoothness over training, one figure per env.
+            n = joint_actions(env_id, extra.get("bins"), extra.get("factorized", False))
+            if n is not None and n > MAX_ACTIONS:
+                continue
+            base = env_settings(env_id, algo, quick)
+            locomotion = env_id in _suite.LOCOMOTION
+            if label == "SAC" and locomotion:
+                out.append(_suite.base_sac(env_id, s, base, True))
+            else:
+                out.append(_suite.Task(env_id, s, label, algo, base, extra,
+                                       probe=_suite.trace_probe))
+        return out
+
+    return _suite.study_tasks(envs, seeds, make)
+
+
+def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (), jobs: int = 1,
+        report_only: bool = False, hours: float | None = None, seeds: int | None = None) -> str:
+    """Train every (seed, env, variant) not yet stored, write ``out/report.md`` with tables and
+    plots from ``out/results.json``, return the main table."""
+    study = _report.StudyRun(NAME, Path(out), quick, seed)
+    envs = tuple(envs) or (("Pendulum-v1",) if quick else ENVS)
+    seed_list = list(range(seed, seed + (seeds or (1 if quick else _suite.SEEDS))))
+    todo = tasks(envs, seed_list, quick)
+    store = _suite.run_tasks(study.out, todo, jobs, hours, report_only)
+    table = results_table(store, todo, envs)
     panels = [("eval/return", "return"), ("eval/action_jerk", "|a_t - a_t-1|"),
               ("eval/high_freq_power", "power share")]
-    figures = [image(plot_runs([o for o in outcomes if o.env == env_id], panels,
-                               out / f"curves-{env_id}.png",
-                               title=f"{env_id}: evaluation during training"), f"{env_id} curves")
-               for env_id in ENVS]
-    trace_png = plot_traces(traces, out / "action-traces.png")
+    figures = [image(_suite.plot_curves(store, groups(todo, env_id), panels,
+                                        study.out / f"curves-{env_id}.png",
+                                        title=f"{env_id}: evaluation during training"),
+                     f"{env_id} curves") for env_id in envs]
+    trace_png = plot_traces(store, todo, envs, seed_list[0], study.out / "action-traces.png")
+    small = small_settings(quick)
     sections = [
+        ("The claim", CLAIM),
         ("The joint action count K^m", count_table()),
-        ("Training at an equal budget", f"{base['steps']:,} env steps per run, seed {seed}, "
-         f"networks {'x'.join(map(str, base['hidden']))}, batch {base['batch_size']}, learning "
-         f"rate {lr:g}, {base['learning_starts']:,} random steps. Smoothness from the final "
-         f"evaluation (mean over its episodes).\n\n{table}\n\n" + "\n".join(figures)),
-        ("Action traces", "One deterministic evaluation episode per policy (reset seed "
-         f"{1_000_000 + seed}).\n\n{image(trace_png, 'action traces')}"),
-        ("Summary per policy", _summary(outcomes)),
+        ("Training at an equal budget", "Small envs: " f"{small['steps']:,} env steps per run, "
+         f"networks {'x'.join(map(str, small['hidden']))}, batch {small['batch_size']}, "
+         f"learning rate 1e-3, {small['learning_starts']:,} random steps. Locomotion envs: "
+         f"{_suite.locomotion_settings(quick)['steps']:,} env steps over each algorithm's MuJoCo "
+         "preset (256x256 networks, batch 256, 10k random steps). Smoothness from the final "
+         "evaluation (mean over its episodes); mean [95% bootstrap interval] over seeds. "
+         + _suite.progress(todo, store) + f"\n\n{table}\n\n" + "\n".join(figures)),
+        ("Action traces", f"The first {_suite.TRACE_STEPS} steps of one deterministic "
+         f"evaluation episode per policy, seed {seed_list[0]}.\n\n"
+         f"{image(trace_png, 'action traces')}"),
     ]
-    study.write("Study: discretized against continuous actions", sections, measured=__doc__ or "")
+    study.write("Study: discretized against continuous actions", sections, measured=__doc__ or "",
+                command=_suite.command(NAME, study, envs, ENVS, seeds))
     return table
 
 
-def results_table(outcomes: list) -> str:
-    """Each run's final evaluation: return, smoothness, its joint action count and wall time."""
+def groups(todo: list[_suite.Task], env_id: str) -> dict[str, list[_suite.Task]]:
+    """The tasks of ``env_id`` by variant label (those it trains)."""
+    found: dict[str, list[_suite.Task]] = {}
+    for t in todo:
+        if t.env == env_id:
+            found.setdefault(t.label, []).append(t)
+    return found
+
+
+def results_table(store: Any, todo: list[_suite.Task], envs: tuple[str, ...]) -> str:
+    """Per env and variant: the Q head's outputs, the final evaluation's return and smoothness
+    (mean [interval] over seeds), the seeds stored, the mean wall time."""
     rows = []
-    for o in outcomes:
-        bins = dict(VARIANTS[[v[0] for v in VARIANTS].index(o.label)][2]).get("bins")
-        m = 1 if o.env.startswith("Pendulum") else 2
-        rows.append([
-            o.env, o.label, "continuous" if bins is None else f"{bins**m:,}",
-            o.last("eval/return"), o.last("eval/action_jerk"), o.last("eval/sign_flip_rate"),
-            o.last("eval/high_freq_power"), round(o.seconds),
-        ])
+    for env_id in envs:
+        mine = groups(todo, env_id)
+        for label, _, extra in VARIANTS:
+            n = joint_actions(env_id, extra.get("bins"), extra.get("factorized", False))
+            count = "continuous" if n is None else f"{n:,}"
+            sel = mine.get(label, [])
+            if not sel:
+                rows.append([env_id, label, count, "refused (over --max-actions)", *[""] * 5])
+                continue
+            secs = _suite.values(store, sel, lambda r: r.get("seconds"))
+            rows.append([
+                env_id, label, count,
+                *(_suite.ci_cell(_suite.values(store, sel, k)) for k in (
+                    "eval/return", "eval/action_jerk", "eval/sign_flip_rate",
+                    "eval/high_freq_power")),
+                f"{sum(t.name in store for t in sel)} of {len(sel)}",
+                round(float(np.mean(secs))) if secs else None,
+            ])
     return markdown_table(
-        ["env", "policy", "actions", "final eval return", "mean |a_t - a_t-1|", "sign-flip rate",
-         "power above Nyquist/4", "wall s"], rows)
+        ["env", "policy", "Q outputs", "final eval return", "mean |a_t - a_t-1|",
+         "sign-flip rate", "power above Nyquist/4", "seeds", "wall s"], rows)
 
 
-def plot_traces(traces: dict[tuple[str, str], np.ndarray], path: Path) -> Path:
-    """Action traces side by side: one row per env, one column per variant."""
-    fig, axes = figure(len(ENVS), len(VARIANTS), panel=(3.2, 2.2))
-    for r, env_id in enumerate(ENVS):
+def plot_traces(store: Any, todo: list[_suite.Task], envs: tuple[str, ...], seed: int,
+                path: Path) -> Path:
+    """Action traces side by side: one row per env, one column per variant (seed ``seed``)."""
+    fig, axes = figure(len(envs), len(VARIANTS), panel=(3.0, 2.0))
+    for r, env_id in enumerate(envs):
         for c, (label, _, _) in enumerate(VARIANTS):
             ax = axes[r, c]
-            actions = traces.get((env_id, label))
-            if actions is not None:
+            task = next((t for t in todo if t.env == env_id and t.label == label
+                         and t.seed == seed), None)
+            result = store.get(task.name) if task else None
+            actions = np.asarray((result or {}).get("probe", {}).get("trace", []), dtype=float)
+            if actions.ndim == 2:
                 for d in range(actions.shape[1]):
-                    ax.plot(actions[:, d], lw=0.9, label=f"a[{d}]")
-            ax.set_title(f"{label}, {env_id}", fontsize=8)
+                    ax.plot(actions[:, d], lw=0.8)
+            ax.set_title(f"{label}, {env_id}", fontsize=7)
             ax.set_xlabel("step")
             ax.grid(True, alpha=0.3)
     axes[0, 0].set_ylabel("action (env units)")
     return save_figure(fig, path)
-
-
-def _summary(outcomes: list) -> str:
-    """Mean over envs of each smoothness measure per policy (one seed per env)."""
-    rows = []
-    for label, _, _ in VARIANTS:
-        mine = [o for o in outcomes if o.label == label]
-        rows.append([label, *(mean_std([o.last(k) for o in mine]) for k in
-                              ("eval/action_jerk", "eval/sign_flip_rate", "eval/high_freq_power"))])
-    return markdown_table(["policy", "mean |a_t - a_t-1| over envs", "sign-flip rate",
-                           "power above Nyquist/4"], rows)

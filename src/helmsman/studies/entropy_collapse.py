@@ -3,7 +3,8 @@
 The seed warns that an unconstrained log-std head lets "early training noise" drive
 ``log sigma -> -inf``: the policy "collapses into a deterministic Dirac delta distribution
 before it has sufficiently explored", and recommends the clamp ``log sigma in [-20, 2]``. This
-study trains SAC on Pendulum-v1 in four variants, over several seeds:
+study trains SAC on Pendulum-v1 (10k steps) and on HalfCheetah-v5 and Hopper-v5 (100k steps,
+SAC's MuJoCo preset) in four variants, 3 seeds each:
 
 - ``clamp`` or ``no-clamp`` (``log_std_clamp=False``: no bound at all on the log-std);
 - with the temperature ``alpha`` learned towards the target entropy ``-dim(A)`` (SAC's
@@ -17,10 +18,14 @@ step it broke at and why.
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
+from typing import Any
 
-from helmsman.studies import _report
+import numpy as np
+
+from helmsman.studies import _report, _suite
 
 NAME = "entropy-collapse"
 SMALL_ALPHA = 0.001
@@ -40,115 +45,145 @@ PANELS = [
 ]
 
 
-def _twin_summary(
-    label: str, sel: list[_report.RunOutcome], outcomes: list[_report.RunOutcome]
-) -> str | None:
+def _twin_summary(store: Any, sel: list[_suite.Task], label: str) -> str | None:
     """For an unclamped variant: per seed, the step its run first departs from the clamped one."""
     if not label.startswith("no-clamp"):
         return None
     twin = label.removeprefix("no-")
     cells = []
-    for o in sel:
-        match = [t for t in outcomes if t.label == twin and t.seed == o.seed]
-        step = first_difference(o, match[0]) if match else None
-        cells.append(
-            "never" if match and step is None else (f"step {step:,}" if step is not None else "?")
-        )
+    for t in sel:
+        mine, theirs = store.get(t.name), store.get(t.name.replace(slug(label), slug(twin), 1))
+        step = first_difference(mine, theirs) if mine and theirs else None
+        cells.append("never" if mine and theirs and step is None
+                     else (f"step {step:,}" if step is not None else "?"))
     return ", ".join(cells)
 
 
-def _broke(o: _report.RunOutcome) -> str | None:
-    """How a run broke: the first non-finite logged step and/or the exception, else ``None``."""
-    step = o.first_non_finite(WATCHED)
-    parts = [f"non-finite metric from step {step:,}"] if step is not None else []
-    if o.error is not None:
-        last = max((s for pairs in o.metrics.values() for s, _ in pairs), default=0)
-        parts.append(f"stopped after step {last:,}: {o.error}")
+def _broke(result: dict) -> str | None:
+    """How a run broke: the first non-finite stored step and/or the exception, else ``None``."""
+    bad = [int(s) for k in WATCHED for s, v in zip(*_suite.curve(result, k), strict=True)
+           if not math.isfinite(v)]
+    parts = [f"non-finite metric from step {min(bad):,}"] if bad else []
+    if "error" in result:
+        last = max((int(s[-1]) for s, _ in result.get("curves", {}).values() if s), default=0)
+        parts.append(f"stopped after step {last:,}: {result['error']}")
     return "; ".join(parts) or None
 
 
-def first_difference(a: _report.RunOutcome, b: _report.RunOutcome) -> int | None:
-    """The first step at which two runs logged different values (timings aside), else ``None``.
+def first_difference(a: dict, b: dict) -> int | None:
+    """The first step at which two stored runs' curves differ (at the 5 significant digits the
+    results file keeps), else ``None``.
 
     Without the clamp the computation is the same, float for float, until a log-std leaves
     ``[-20, 2]``; so an unclamped run that matches its clamped twin never needed the clamp.
-    A value that one run logged and the other did not (it stopped earlier) counts as different.
+    A value that one run stored and the other did not (it stopped earlier) counts as different.
     """
 
-    def rows(o: _report.RunOutcome) -> dict[tuple[str, int], float]:
-        return {
-            (k, s): v
-            for k, pairs in o.metrics.items()
-            if not k.startswith("time/")
-            for s, v in pairs
-        }
+    def rows(r: dict) -> dict[tuple[str, int], Any]:
+        return {(k, s): v for k, (steps, vals) in r.get("curves", {}).items()
+                for s, v in zip(steps, vals, strict=True)}
 
     ra, rb = rows(a), rows(b)
-
-    def same(x: float | None, y: float | None) -> bool:
-        return x is not None and y is not None and (x == y or (math.isnan(x) and math.isnan(y)))
-
-    return min(
-        (
-            step
-            for key, step in ra.keys() | rb.keys()
-            if not same(ra.get((key, step)), rb.get((key, step)))
-        ),
-        default=None,
-    )
+    return min((step for key, step in ra.keys() | rb.keys()
+                if ra.get((key, step)) != rb.get((key, step))), default=None)
 
 
-def run(out: Path, quick: bool = False, seed: int = 0) -> str:
-    """Train every (variant, seed), write ``out/report.md`` and plots, return the table."""
+ENVS = ("Pendulum-v1", *_suite.LOCOMOTION)
+CLAIM = ("An unconstrained log-std head lets \"early training noise\" drive log sigma -> -inf: "
+         "the policy \"collapses into a deterministic Dirac delta distribution before it has "
+         "sufficiently explored\"; hence the clamp log sigma in [-20, 2].")
+
+
+def settings(env_id: str, quick: bool) -> dict[str, Any]:
+    """The small env's shared SAC settings, or the locomotion envs' 100k steps."""
+    if env_id in _suite.LOCOMOTION:
+        return _suite.locomotion_settings(quick)
+    return _report.sac_settings(quick)
+
+
+def tasks(envs: tuple[str, ...], seeds: list[int], quick: bool) -> list[_suite.Task]:
+    """Every (seed, env, variant) training, seed-major; the clamped run with the learned
+    temperature is the claim studies' shared baseline."""
+
+    def make(env_id: str, s: int) -> list[_suite.Task]:
+        base = settings(env_id, quick)
+        return [_suite.base_sac(env_id, s, base, env_id in _suite.LOCOMOTION)
+                if label == "clamp-learned" else _suite.Task(env_id, s, label, "sac", base, extra)
+                for label, extra in VARIANTS.items()]
+
+    return _suite.study_tasks(envs, seeds, make)
+
+
+def variant_tasks(todo: list[_suite.Task], env_id: str, label: str) -> list[_suite.Task]:
+    base = "SAC" if label == "clamp-learned" else label
+    return [t for t in todo if t.env == env_id and t.label == base]
+
+
+def slug(label: str) -> str:
+    return _suite.slug("SAC" if label == "clamp-learned" else label)
+
+
+def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (), jobs: int = 1,
+        report_only: bool = False, hours: float | None = None, seeds: int | None = None) -> str:
+    """Train every (env, variant, seed) not yet stored, write ``out/report.md`` and plots from
+    ``out/results.json``, return the table."""
     study = _report.StudyRun(NAME, Path(out), quick, seed)
-    env_id = "Pendulum-v1"
-    n_seeds = 1 if quick else 3
-    settings = _report.sac_settings(quick)
-    outcomes = [
-        _report.train_run(study.out, "sac", label, env_id, s, settings, **overrides)
-        for label, overrides in VARIANTS.items()
-        for s in range(seed, seed + n_seeds)
-    ]
-    table = final_table(outcomes)
-    curves = _report.plot_runs(
-        outcomes, PANELS, study.out / "curves.png", ncols=2,
-        title=f"SAC on {env_id}: log-std clamp and temperature",
-        dashed=[label for label in VARIANTS if label.startswith("no-clamp")], logy=["train/alpha"],
-    )
-    broken = [f"- {o.label} seed {o.seed}: {_broke(o)}" for o in outcomes if _broke(o)]
+    envs = tuple(envs) or (("Pendulum-v1",) if quick else ENVS)
+    seed_list = list(range(seed, seed + (seeds or (1 if quick else _suite.SEEDS))))
+    todo = tasks(envs, seed_list, quick)
+    store = _suite.run_tasks(study.out, todo, jobs, hours, report_only)
+    table = final_table(store, todo, envs)
+    curves = [_suite.plot_curves(store, {label: variant_tasks(todo, env_id, label)
+                                         for label in VARIANTS}, PANELS,
+                                 study.out / f"curves-{env_id}.png",
+                                 title=f"SAC on {env_id}: log-std clamp and temperature",
+                                 logy=["train/alpha"])
+              for env_id in envs]
+    broken = [f"- {t.name}: {why}" for t in todo
+              if (r := store.get(t.name)) is not None and (why := _broke(r))]
     sections = [
-        ("Final values", table + "\n\nMean \u00b1 std over seeds (NaN/inf values left out, with "
-         "the count of those kept). Log std, entropy, alpha: the last logged training window; "
-         "lowest log std: the lowest window mean over training; return: the last evaluation "
-         "and the best one. The clamp's floor -20 is a standard deviation of 2e-9 on [-1, 1]. "
-         "'differs from clamped': per seed, the first logged step at which the unclamped run's "
-         "metrics differ from those of the clamped run with the same seed and alpha ('never': "
-         "the clamp did not act in that run)."),
-        ("Training curves", _report.image(curves, "training curves")),
+        ("The claim", CLAIM),
+        ("Final values", table + "\n\n" + _suite.progress(todo, store) + " Mean [95% bootstrap "
+         "interval] over seeds (NaN/inf values counted apart). Log std, entropy, alpha: the last "
+         "logged training window; lowest log std: the lowest stored window mean over training; "
+         "return: the last evaluation and the best one. The clamp's floor -20 is a standard "
+         "deviation of 2e-9 on [-1, 1]. 'differs from clamped': per seed, the first stored step "
+         "at which the unclamped run's curves differ from those of the clamped run with the same "
+         "seed and alpha ('never': the clamp did not act in that run)."),
+        ("Training curves", "\n\n".join(_report.image(c, c.stem) for c in curves)),
         ("Runs that broke", "\n".join(broken) or "None."),
-        _report.settings_section(settings, "Pendulum's preset"),
+        ("Settings", "Pendulum: " + json.dumps(settings("Pendulum-v1", quick))
+         + ". Locomotion envs (over SAC's MuJoCo preset): "
+         + json.dumps(settings(_suite.LOCOMOTION[0], quick)) + "."),
     ]
-    study.write("Entropy collapse: the log-std clamp", sections, measured=__doc__ or "")
+    study.write("Entropy collapse: the log-std clamp", sections, measured=__doc__ or "",
+                command=_suite.command(NAME, study, envs, ENVS, seeds))
     return table
 
 
-def final_table(outcomes: list[_report.RunOutcome]) -> str:
-    """The final values per variant, mean +- std over seeds, with the runs that broke and where
-    each unclamped run first differs from its clamped twin."""
+def final_table(store: Any, todo: list[_suite.Task], envs: tuple[str, ...]) -> str:
+    """The final values per env and variant, mean [interval] over seeds, with the runs that broke
+    and where each unclamped run first differs from its clamped twin."""
     rows = []
-    for label in VARIANTS:
-        sel = [o for o in outcomes if o.label == label]
-        log_std = [o.curve("train/log_std_mean")[1] for o in sel]
-        rows.append([
-            label, len(sel),
-            _report.mean_std([o.last("train/log_std_mean") for o in sel]),
-            _report.mean_std([float(v.min()) if len(v) else None for v in log_std]),
-            *(_report.mean_std([o.last(k) for o in sel])
-              for k in ("train/entropy", "train/alpha", "eval/return")),
-            _report.mean_std([o.best("eval/return") for o in sel]),
-            sum(_broke(o) is not None for o in sel),
-            _twin_summary(label, sel, outcomes),
-        ])
-    headers = ["variant", "seeds", "final log std", "lowest log std", "final entropy",
+    for env_id in envs:
+        for label in VARIANTS:
+            sel = variant_tasks(todo, env_id, label)
+            stored = [r for t in sel if (r := store.get(t.name)) is not None]
+
+            def lowest(r: dict) -> float | None:
+                v = _suite.curve(r, "train/log_std_mean")[1]
+                return float(np.nanmin(v)) if len(v) and np.isfinite(v).any() else None
+
+            rows.append([
+                env_id, label, f"{len(stored)} of {len(sel)}",
+                _suite.ci_cell(_suite.values(store, sel, "train/log_std_mean")),
+                _suite.ci_cell(_suite.values(store, sel, lowest)),
+                *(_suite.ci_cell(_suite.values(store, sel, k))
+                  for k in ("train/entropy", "train/alpha", "eval/return")),
+                _suite.ci_cell(_suite.values(store, sel, lambda r: r.get("best_return"))),
+                sum(_broke(r) is not None for r in stored),
+                _twin_summary(store, sel, label),
+            ])
+    headers = ["env", "variant", "seeds", "final log std", "lowest log std", "final entropy",
                "final alpha", "final return", "best return", "broke", "differs from clamped"]
     return _report.markdown_table(headers, rows)

@@ -32,15 +32,16 @@ errors. Score and pathwise estimates share the same draws.
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 
 from helmsman.core.distributions import DiagGaussian
-from helmsman.studies import _report
+from helmsman.studies import _report, _suite
 
 NAME = "gradient-variance"
 ESTIMATORS = ("score", "score-loo", "score-oracle", "pathwise")
@@ -348,17 +349,83 @@ def findings(rows: list[Row]) -> str:
     return "\n".join(lines)
 
 
-def run(out: Path, quick: bool = False, seed: int = 0) -> str:
-    """Measure, write ``out/report.md`` with two PNG plots, and return the variance table."""
+def synthetic_rows(store: Any, seed: int, quick: bool) -> list[Row]:
+    """The synthetic objectives' rows: measured once and stored in the results file (under
+    ``synthetic-...``), read back from it afterwards."""
+    name = f"synthetic-seed{seed}" + ("-quick" if quick else "")
+    stored = store.get(name)
+    if stored is None:
+        dims = (1, 6, 17)  # 17: Humanoid's action dimension
+        batches = (1, 16, 256) if quick else (1, 4, 16, 64, 256)
+        reps = 300 if quick else 10_000
+        rows = measure(FAMILIES, dims, batches, reps, seed)
+        stored = {"reps": reps, "rows": [
+            {**{k: v for k, v in asdict(r).items() if k != "stats"},
+             "stats": {n: asdict(st) for n, st in r.stats.items()}} for r in rows]}
+        store.put(name, stored)
+    return [Row(r["family"], r["dim"], r["batch"], r["grad_norm"],
+                {n: Stats(**st) for n, st in r["stats"].items()}) for r in stored["rows"]]
+
+
+def real_tasks(envs: tuple[str, ...], seeds: list[int], quick: bool) -> list[_suite.Task]:
+    """The shared SAC baseline on each env and seed, with its snapshots early, middle and late."""
+    return _suite.study_tasks(envs, seeds, lambda env_id, s: [
+        _suite.base_sac(env_id, s, _suite.locomotion_settings(quick), True)])
+
+
+def measure_real(store: Any, todo: list[_suite.Task], quick: bool, deadline: float | None,
+                 seed: int) -> list[str]:
+    """Measure every stored baseline's snapshots not yet measured (until ``deadline``), storing
+    each as ``grad-ENV-sSEED-stepK``; returns the names of the measurements stored, in order."""
+    from helmsman.studies.real_gradients import measure_snapshot
+
+    sizes = (dict(batches=(16, 64), reps=20, true_states=256, true_actions=4) if quick
+             else dict(batches=(16, 64, 256, 1024), reps=200))
+    names = []
+    for t in todo:
+        result = store.get(t.name)
+        for step in t.snapshots:
+            name = f"grad-{t.env}-s{t.seed}-step{step}"
+            names.append(name)
+            if name in store or result is None or "error" in result:
+                continue
+            if deadline is not None and time.time() > deadline:
+                continue
+            run_dir = store.out.parent / result["run"]
+            shot = run_dir / "snapshots" / _suite.snapshot_name(step)
+            if not shot.is_file():
+                _report.log(f"  {name}: no snapshot {shot} on this machine; not measured")
+                continue
+            _report.log(f"  {name}: measuring")
+            found = measure_snapshot(run_dir, shot, seed=seed, **sizes)
+            store.put(name, {**found, "env": t.env, "seed": t.seed, "step": step,
+                             "code": _report.code_version(), "cpu": _report.cpu_model()})
+    return names
+
+
+def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (), jobs: int = 1,
+        report_only: bool = False, hours: float | None = None, seeds: int | None = None) -> str:
+    """Measure the synthetic objectives and the snapshots of real SAC training (training the
+    baseline where no study stored it), write ``out/report.md`` with plots from
+    ``out/results.json``, and return the variance tables."""
     study = _report.StudyRun(NAME, Path(out), quick, seed)
     out = study.out
-    dims = (1, 6, 17)  # 17: Humanoid's action dimension
-    batches = (1, 16, 256) if quick else (1, 4, 16, 64, 256)
-    reps = 300 if quick else 10_000
-    rows = measure(FAMILIES, dims, batches, reps, seed)
+    envs = tuple(envs) or (("Pendulum-v1",) if quick else _suite.LOCOMOTION)
+    seed_list = list(range(seed, seed + (seeds or (1 if quick else _suite.SEEDS))))
+    todo = real_tasks(envs, seed_list, quick)
+    store = _suite.run_tasks(out, todo, jobs, hours, report_only)
+    deadline = _suite.deadline_of(hours)
+    rows = synthetic_rows(store, seed, quick)
+    names = [] if report_only else measure_real(store, todo, quick, deadline, seed)
+    from helmsman.studies.real_gradients import table as real_table
+
+    measured = [r for n in (names or [f"grad-{t.env}-s{t.seed}-step{k}" for t in todo
+                                      for k in t.snapshots]) if (r := store.get(n))]
+    real = real_table(measured) if measured else "None measured yet."
     table = variance_table(rows)
     variance_png = plot_variance(rows, out / "variance.png")
     ratio_png = plot_ratio(rows, 16, out / "ratio.png")
+    reps = store.get(f"synthetic-seed{seed}" + ("-quick" if quick else ""))["reps"]
     notes = (
         f"R = {reps:,} repetitions per cell, so a variance is known to a few percent "
         f"(more for the heavy-tailed score estimators) and a ratio of variances to about twice "
@@ -368,7 +435,10 @@ def run(out: Path, quick: bool = False, seed: int = 0) -> str:
         "baseline the ratio depends on an arbitrary offset of the critic (c = 0 here)."
     )
     sections = [
-        ("Findings", findings(rows) + "\n\n" + notes),
+        ("The claim", CLAIM),
+        ("On real training: SAC's actor and critics at snapshots", REAL_NOTE + "\n\n" + real
+         + "\n\n" + _suite.progress(todo, store)),
+        ("Findings on synthetic objectives", findings(rows) + "\n\n" + notes),
         ("Variance (trace of the covariance of one batch's estimate)", table),
         (
             "Plots",
@@ -379,8 +449,21 @@ def run(out: Path, quick: bool = False, seed: int = 0) -> str:
         ("Bias check: |mean - closed form| (its sampling scale sqrt(var / R))", bias_table(rows)),
     ]
     study.write("Gradient variance: score function versus pathwise", sections,
-                measured=__doc__ or "")
-    return table
+                measured=__doc__ or "", command=_suite.command(
+                    NAME, study, envs, ("Pendulum-v1",) if quick else _suite.LOCOMOTION, seeds))
+    return real + "\n\n" + table
+
+
+CLAIM = ("With a differentiable critic, the pathwise (reparameterization) gradient \"slashes "
+         "gradient variance by orders of magnitude\" compared with the score function.")
+REAL_NOTE = (
+    "At snapshots of the shared SAC baseline (early, middle and late in training: 20%, 50% and "
+    "100% of its steps), the gradient with respect to every actor parameter of "
+    "E_s E_a~pi[Q(s, a)] (Q the minimum of the twin critics, states from the run's replay "
+    "buffer at that step) is estimated from batches of B states, one action each, by the score "
+    "function without a baseline, with a baseline, and by the pathwise estimator; the 'true' "
+    "gradient is the pathwise one on many states and actions. Variance: the trace of the "
+    "covariance over repetitions; cosine: between one estimate and the true gradient.")
 
 
 __all__ = [

@@ -4,9 +4,10 @@ The seed warns that scoring SAC's squashed actions with the Gaussian ``log p(u)`
 ``- sum_i log(1 - tanh(u_i)^2)``, "falsely incentivizes the policy to push its pre-squashed
 distribution to extreme magnitudes (u -> +-inf), causing gradients to saturate and training to
 freeze". This study trains SAC (learned temperature, target entropy ``-dim(A)``) with the exact
-term (``jacobian="exact"``) and without it (``jacobian="none"``, a study-only setting that keeps
-``log s`` but drops the tanh term), on Pendulum-v1 and, in full mode, InvertedPendulum-v5, over
-several seeds, and records over training:
+term (``jacobian="exact"``), with the seed's ``log(1 - tanh(u)^2 + 1e-6)`` (``"epsilon"``) and
+without it (``jacobian="none"``, a study-only setting that keeps ``log s`` but drops the tanh
+term), on Pendulum-v1 and InvertedPendulum-v5 (10k steps) and on HalfCheetah-v5 and Hopper-v5
+(100k steps, SAC's MuJoCo preset), 3 seeds each, and records over training:
 
 - ``eval/return``: deterministic evaluation return;
 - ``train/u_abs_mean``: mean ``|u|`` of the pre-tanh samples on replay states;
@@ -25,19 +26,16 @@ reaches ``u`` (near 0 means the actor's gradient is saturated).
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-import torch
 
 from helmsman.algos import sac
-from helmsman.core.distributions import SquashedGaussian
-from helmsman.studies import _report
-from helmsman.training.envs import make_env
+from helmsman.studies import _report, _suite
 
 NAME = "missing-jacobian"
-VARIANTS = ("exact", "none")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,101 +58,112 @@ PANELS = [
 ]
 
 
-def probe_policy(
-    policy: Any, env_id: str, seed: int, n_states: int = 200, n_samples: int = 256
-) -> dict[str, float]:
-    """Exact and as-scored entropy, ``|u|`` and ``da/du`` of a SAC actor on visited states.
-
-    The states are those of the stochastic policy from ``env.reset(seed=seed)`` on (resetting
-    when an episode ends) until ``n_states`` are collected.
-    """
-    env = make_env(env_id)
-    obs_list: list[np.ndarray] = []
-    try:
-        obs, _ = env.reset(seed=seed)
-        while len(obs_list) < n_states:
-            obs_list.append(obs)
-            obs, _, terminated, truncated, _ = env.step(policy.act(obs, deterministic=False))
-            if terminated or truncated:
-                obs, _ = env.reset()
-    finally:
-        env.close()
-    gen = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        obs_t = torch.as_tensor(
-            np.asarray(obs_list), dtype=torch.float32, device=policy.action_loc.device
-        )
-        scored = policy.dist(obs_t)  # the run's own log pi, Jacobian term as it was trained
-        exact = SquashedGaussian(scored.base.mean, scored.base.log_std, -1.0, 1.0, "exact",
-                                 policy.log_std_min, policy.log_std_max)
-        u = scored.base.rsample((n_samples,), gen)  # [n_samples, n_states, A]
-        return {
-            "entropy_exact": float(-exact.log_prob_latent(u).mean()),
-            "entropy_scored": float(-scored.log_prob_latent(u).mean()),
-            "u_abs": float(u.abs().mean()),
-            "dadu": float((1.0 - torch.tanh(u).square()).mean()),
-        }
+ENVS = ("Pendulum-v1", "InvertedPendulum-v5", *_suite.LOCOMOTION)
+LABELS = {"exact": "SAC", "epsilon": "SAC jacobian-epsilon", "none": "SAC jacobian-none"}
+"""Each variant's training label: the exact one is the claim studies' shared baseline."""
+VARIANTS = tuple(LABELS)
+CLAIM = ("Scoring the squashed actions without the change-of-variables term \"falsely "
+         "incentivizes the policy to push its pre-squashed distribution to extreme magnitudes "
+         "(u -> +-inf), causing gradients to saturate and training to freeze.\"")
 
 
-def run(out: Path, quick: bool = False, seed: int = 0) -> str:
-    """Train every (env, variant, seed), write ``out/report.md`` and plots, return the table."""
+def settings(env_id: str, quick: bool) -> dict[str, Any]:
+    """The budget: the small envs' shared SAC settings (:func:`_report.sac_settings`, which
+    override each env's preset so InvertedPendulum does not spend its budget on warm-up), the
+    locomotion envs' 100k steps over SAC's MuJoCo preset."""
+    if env_id in _suite.LOCOMOTION:
+        return _suite.locomotion_settings(quick)
+    return _report.sac_settings(quick)
+
+
+def tasks(envs: tuple[str, ...], seeds: list[int], quick: bool) -> list[_suite.Task]:
+    """Every (seed, env, variant) training, seed-major."""
+
+    def make(env_id: str, s: int) -> list[_suite.Task]:
+        base = settings(env_id, quick)
+        probe = {"probe": _suite.probe_policy}
+        return [
+            _suite.base_sac(env_id, s, base, env_id in _suite.LOCOMOTION),
+            _suite.Task(env_id, s, LABELS["epsilon"], "sac", base, {"jacobian": "epsilon"},
+                        **probe),
+            _suite.Task(env_id, s, LABELS["none"], STUDY_SAC, base, {"jacobian": "none"},
+                        **probe),
+        ]
+
+    return _suite.study_tasks(envs, seeds, make)
+
+
+def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (), jobs: int = 1,
+        report_only: bool = False, hours: float | None = None, seeds: int | None = None) -> str:
+    """Train every (env, variant, seed) not yet stored, write ``out/report.md`` and plots from
+    ``out/results.json``, return the table."""
     study = _report.StudyRun(NAME, Path(out), quick, seed)
-    envs = ("Pendulum-v1",) if quick else ("Pendulum-v1", "InvertedPendulum-v5")
-    n_seeds = {"Pendulum-v1": 1 if quick else 3, "InvertedPendulum-v5": 2}
-    # The settings override each env's preset (so InvertedPendulum's MuJoCo preset does not
-    # spend the whole budget on its 10k random warm-up steps).
-    settings = _report.sac_settings(quick)
-    outcomes: list[_report.RunOutcome] = []
-    probes: dict[tuple[str, str, int], dict[str, float]] = {}  # by (env, variant, seed)
-    for env_id in envs:
-        for variant in VARIANTS:
-            for s in range(seed, seed + n_seeds[env_id]):
-                o = _report.train_run(study.out, STUDY_SAC, variant, env_id, s, settings,
-                                      jacobian=variant)
-                outcomes.append(o)
-                if o.policy is not None:
-                    probes[env_id, variant, s] = probe_policy(o.policy, env_id, 10_000 + s)
-    table = final_table(outcomes, probes, envs)
+    envs = tuple(envs) or (("Pendulum-v1",) if quick else ENVS)
+    seed_list = list(range(seed, seed + (seeds or (1 if quick else _suite.SEEDS))))
+    todo = tasks(envs, seed_list, quick)
+    store = _suite.run_tasks(study.out, todo, jobs, hours, report_only)
+    table = final_table(store, todo, envs)
     figures = [
-        _report.plot_runs([o for o in outcomes if o.env == env_id], PANELS,
-                          study.out / f"curves-{env_id}.png",
-                          title=f"SAC on {env_id}: exact Jacobian vs none", logy=["train/alpha"])
+        _suite.plot_curves(store, {v: [t for t in todo if t.env == env_id and t.label == LABELS[v]]
+                                   for v in VARIANTS}, PANELS,
+                           study.out / f"curves-{env_id}.png",
+                           title=f"SAC on {env_id}: exact Jacobian, the seed's epsilon, none",
+                           logy=["train/alpha"])
         for env_id in envs
     ]
-    failures = [f"- {o.label} {o.env} seed {o.seed}: {o.error}" for o in outcomes if o.error]
+    failures = [f"- {t.name}: {r['error']}" for t in todo
+                if (r := store.get(t.name)) is not None and "error" in r]
     sections = [
-        ("Final values", table + "\n\nMean \u00b1 std over seeds. Return: the last evaluation and "
-         "the best one; |u| and saturation: the last logged training window (replay states); "
-         "entropies and da/du: the final policy probed after training (see above). Entropy in "
-         "nats on the normalized action space [-1, 1]^A, where the target entropy is -A."),
+        ("The claim", CLAIM),
+        ("Final values", table + "\n\n" + _suite.progress(todo, store) + " Mean [95% bootstrap "
+         "interval] over seeds. Return: the last evaluation and the best one; |u| and "
+         "saturation: the last logged training window (replay states); entropies and da/du: the "
+         "final policy probed after training (see above). Entropy in nats on the normalized "
+         "action space [-1, 1]^A, where the target entropy is -A. 'frozen': the seeds whose "
+         "best return came in the first half of training and whose mean da/du is below 0.05."),
         ("Training curves", "\n\n".join(_report.image(f, f.stem) for f in figures)),
         ("Runs that failed", "\n".join(failures) or "None."),
-        _report.settings_section(settings, "each env's own preset"),
+        ("Settings", "Small envs: " + json.dumps(settings("Pendulum-v1", quick))
+         + ". Locomotion envs (over SAC's MuJoCo preset): "
+         + json.dumps(settings(_suite.LOCOMOTION[0], quick)) + "."),
     ]
     study.write("Missing Jacobian: SAC with and without the tanh correction", sections,
-                measured=__doc__ or "")
+                measured=__doc__ or "", command=_suite.command(NAME, study, envs, ENVS, seeds))
     return table
 
 
-def final_table(outcomes: list[_report.RunOutcome], probes: dict[tuple[str, str, int], dict],
-                envs: tuple[str, ...]) -> str:
-    """The final values per env and variant, mean +- std over seeds: returns, the last training
-    window's ``|u|`` and saturation, and the probe of the final policy."""
+def frozen(result: dict) -> bool:
+    """A run that learned nothing after its first half and whose actor's gradient is saturated:
+    its best evaluation in the first half of training and its final policy's mean ``da/du``
+    below 0.05."""
+    steps, returns = _suite.curve(result, "eval/return")
+    dadu = result.get("probe", {}).get("dadu")
+    if not len(steps) or dadu is None:
+        return False
+    best_at = int(steps[int(np.nanargmax(returns))]) if np.isfinite(returns).any() else 0
+    return best_at <= steps[-1] / 2 and float(dadu) < 0.05
+
+
+def final_table(store: Any, todo: list[_suite.Task], envs: tuple[str, ...]) -> str:
+    """The final values per env and variant, mean [interval] over seeds: returns, the last
+    training window's ``|u|`` and saturation, the probe of the final policy, frozen seeds."""
     rows = []
     for env_id in envs:
         for variant in VARIANTS:
-            sel = [o for o in outcomes if o.env == env_id and o.label == variant]
-            probe = [probes.get((o.env, o.label, o.seed), {}) for o in sel]
+            sel = [t for t in todo if t.env == env_id and t.label == LABELS[variant]]
+            stored = [r for t in sel if (r := store.get(t.name)) is not None]
             rows.append([
-                env_id, variant, len(sel),
-                _report.mean_std([o.last("eval/return") for o in sel]),
-                _report.mean_std([o.best("eval/return") for o in sel]),
-                *(_report.mean_std([o.last(k) for o in sel])
+                env_id, variant, f"{len(stored)} of {len(sel)}",
+                _suite.ci_cell(_suite.values(store, sel, "eval/return")),
+                _suite.ci_cell(_suite.values(store, sel, lambda r: r.get("best_return"))),
+                *(_suite.ci_cell(_suite.values(store, sel, k))
                   for k in ("train/u_abs_mean", "train/saturation")),
-                *(_report.mean_std([p.get(k) for p in probe])
+                *(_suite.ci_cell(_suite.values(store, sel, lambda r, k=k: r.get("probe", {})
+                                               .get(k)))
                   for k in ("entropy_scored", "entropy_exact", "dadu")),
-                sum(o.error is not None for o in sel),
+                sum(frozen(r) for r in stored if "error" not in r),
+                sum("error" in r for r in stored),
             ])
     headers = ["env", "jacobian", "seeds", "final return", "best return", "mean |u|", "saturation",
-               "entropy (scored)", "entropy (exact)", "mean da/du", "failed"]
+               "entropy (scored)", "entropy (exact)", "mean da/du", "frozen", "failed"]
     return _report.markdown_table(headers, rows)

@@ -43,6 +43,7 @@ from helmsman.studies._report import (
     code_version,
     command_line,
     cpu_model,
+    deadlines,
     figure,
     image,
     log,
@@ -392,7 +393,7 @@ def perform(
         seconds = time.perf_counter() - t0
     else:
         o = train_run(out, task.algo, slug(task.label), task.env, task.seed, dict(base, threads=1),
-                      resume_cut=True, deadline=deadline, **task.overrides)
+                      resume_cut=True, callbacks=deadlines(deadline), **task.overrides)
         if o.cut:
             return None
         final = {k: o.last(k) for k in METRICS} if o.error is None else {k: None for k in METRICS}

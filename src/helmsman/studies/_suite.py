@@ -1,0 +1,447 @@
+"""The trainings of the claim studies: tasks, one results file per study, trainings shared between
+studies, a resumable queue, and the per-seed statistics their reports print.
+
+A claim study (discretization, missing Jacobian, entropy collapse, gradient variance) is a list of
+:class:`Task`: one training of one variant on one env and seed. :func:`train_tasks` trains those
+not yet stored in ``OUT/results.json`` (``jobs`` at a time, one torch thread each) and stores each
+result as it ends: the final metrics, the training curves (thinned to :data:`CURVE_POINTS` points
+per metric) and where it ran, so the report regenerates from the file alone. A study cut by
+``--hours`` or a kill resumes each cut run from its last checkpoint (exactly, as
+``helmsman train --resume`` does) when the same command runs again.
+
+The same SAC recipe is the baseline of three studies (the exact Jacobian, the clamped log-std with
+a learned temperature, the continuous policy beside the grids) and the source of the gradient
+study's snapshots. A task's :func:`fingerprint` is the full config it trains (bookkeeping aside),
+so a study whose task is already stored with the same fingerprint in a sibling study's results
+file (``OUT/../*/results.json``) copies that result instead of training it again, and says so.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import shutil
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from helmsman.studies._report import code_version, cpu_model, deadlines, log, train_run
+from helmsman.studies._store import FILE, ResultStore
+
+CURVE_POINTS = 40
+"""Points kept per training curve in the results file (evenly spaced over the logged rows)."""
+LOCOMOTION = ("HalfCheetah-v5", "Hopper-v5")
+"""The locomotion envs every claim study runs beside its small envs."""
+SEEDS = 3
+
+
+def locomotion_settings(quick: bool, steps: int = 100_000) -> dict[str, Any]:
+    """The overrides of each algorithm's MuJoCo preset for a locomotion training of the studies:
+    ``steps`` env steps (100k: where SAC learns HalfCheetah to several thousand), an evaluation
+    of 5 episodes and a checkpoint every 5%, curves logged every 1%, one torch thread. Quick mode
+    is a smoke test on tiny networks."""
+    common = dict(progress=False, tensorboard=False, threads=1)
+    if quick:
+        return dict(common, steps=600, learning_starts=200, hidden=(32, 32), batch_size=64,
+                    eval_every=300, eval_episodes=1, log_every=100, buffer_size=600,
+                    checkpoint_every=300)
+    every = steps // 20
+    return dict(common, steps=steps, eval_every=every, eval_episodes=5, log_every=steps // 100,
+                checkpoint_every=every)
+
+
+@dataclass(frozen=True)
+class Task:
+    """One training of a study: ``algo`` (a registered name, or a study's own
+    :class:`~helmsman.training.registry.AlgorithmSpec`) with ``settings`` and then ``overrides``
+    over the env's preset. At each step of ``snapshots`` the run's checkpoint is copied to
+    ``RUN/snapshots/step-K.pt`` (the gradient study measures them); snapshots change nothing in
+    the training, so they are not part of its :func:`fingerprint`."""
+
+    env: str
+    seed: int
+    label: str
+    algo: Any
+    settings: dict[str, Any]
+    overrides: dict[str, Any] = field(default_factory=dict)
+    snapshots: tuple[int, ...] = ()
+    probe: Callable[[Any, str, int], dict[str, Any]] | None = None
+    """``probe(policy, env, seed)``: measurements of the final policy stored beside the result
+    (a module-level function, so that a worker process can take it)."""
+
+    @property
+    def name(self) -> str:
+        """The result's name and the run folder's: ``LABEL-ENV-sSEED``."""
+        return f"{slug(self.label)}-{self.env}-s{self.seed}"
+
+    def spec(self) -> Any:
+        from helmsman.algos import get
+
+        return get(self.algo) if isinstance(self.algo, str) else self.algo
+
+
+def slug(label: str) -> str:
+    """A label as a folder name: letters, digits, ``.``, ``-`` and ``_`` kept, the rest dropped."""
+    return "".join(c for c in label.replace(" ", "-") if c.isalnum() or c in ".-_")
+
+
+# What a training's fingerprint leaves out: where and how it runs, not what it trains.
+BOOKKEEPING = ("run_dir", "threads", "progress", "tensorboard", "device", "compile")
+
+
+def fingerprint(task: Task) -> str:
+    """A short hash of the full config ``task`` trains (its algorithm's name and every field but
+    :data:`BOOKKEEPING`): two tasks with the same fingerprint train the same thing."""
+    spec = task.spec()
+    cfg = spec.make_config(task.env, "auto", seed=task.seed, run_dir="-",
+                           **{**task.settings, **task.overrides})
+    fields = {k: v for k, v in asdict(cfg).items() if k not in BOOKKEEPING}
+    text = json.dumps([spec.name, fields], sort_keys=True, default=str)
+    return hashlib.sha1(text.encode()).hexdigest()[:12]
+
+
+# -- one training ---------------------------------------------------------------------------------
+class Snapshots:
+    """A :class:`helmsman.Callback` that copies the run's ``last.pt`` to ``snapshots/step-K.pt``
+    when the checkpoint of a step in ``steps`` is written."""
+
+    def __init__(self, run_dir: Path, steps: Sequence[int]) -> None:
+        self.folder, self.steps = run_dir / "snapshots", set(steps)
+
+    def on_checkpoint(self, step: int, path: Path) -> None:
+        if step in self.steps:
+            self.folder.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(path, self.folder / snapshot_name(step))
+
+
+def snapshot_name(step: int) -> str:
+    return f"step-{step:09d}.pt"
+
+
+def thin(pairs: Sequence[tuple[int, float]], points: int = CURVE_POINTS) -> list[list[float]]:
+    """``[steps, values]`` of a logged curve, at most ``points`` rows evenly spaced over it (the
+    last kept), values to 5 significant digits (NaN and inf as JSON strings)."""
+    if not pairs:
+        return [[], []]
+    keep = sorted(set(np.linspace(0, len(pairs) - 1, min(points, len(pairs))).round().astype(int)))
+    steps = [int(pairs[i][0]) for i in keep]
+    values: list[Any] = [_short(pairs[i][1]) for i in keep]
+    return [steps, values]
+
+
+def _short(v: float) -> float | str:
+    return float(f"{v:.5g}") if math.isfinite(v) else str(v)
+
+
+def number(v: Any) -> float:
+    """A stored value back as a float (``"nan"``, ``"inf"`` as the floats they name)."""
+    return float(v)
+
+
+def perform(out: Path, task: Task, curves: Sequence[str], deadline: float | None) -> dict | None:
+    """Train ``task`` into ``out/runs/NAME`` and return its result (None when ``deadline`` cut it:
+    it checkpointed and the next call resumes it). A module-level function that stores nothing,
+    so that :func:`train_tasks` can hand it to worker processes."""
+    run_dir = out / "runs" / task.name
+    callbacks = [Snapshots(run_dir, task.snapshots)] if task.snapshots else []
+    o = train_run(out, task.spec(), slug(task.label), task.env, task.seed, task.settings,
+                  resume_cut=True, callbacks=[*callbacks, *deadlines(deadline)], **task.overrides)
+    if o.cut:
+        return None
+    result: dict[str, Any] = {
+        "final": {k: _short(v) for k in curves if (v := o.last(k)) is not None},
+        "best_return": o.best("eval/return"),
+        "curves": {k: thin(o.metrics[k]) for k in curves if k in o.metrics},
+        "run": f"{out.name}/runs/{task.name}",
+        "fingerprint": fingerprint(task),
+        "code": code_version(),
+        "cpu": cpu_model(),
+        "seconds": round(o.seconds, 1),
+    }
+    if o.error is not None:
+        result["error"] = o.error
+    elif task.probe is not None and o.policy is not None:
+        result["probe"] = task.probe(o.policy, task.env, 10_000 + task.seed)
+    return result
+
+
+# -- the queue ------------------------------------------------------------------------------------
+def borrow(store: ResultStore, task: Task) -> bool:
+    """Copy ``task``'s result from a sibling study's results file where one holds it with the same
+    fingerprint (stored with ``borrowed`` naming that study). Returns whether it did."""
+    wanted = fingerprint(task)
+    for sibling in sorted(p for p in store.out.parent.glob(f"*/{FILE}") if p.parent != store.out):
+        try:
+            found = json.loads(sibling.read_text()).get("trainings", {}).get(task.name)
+        except (OSError, ValueError):
+            continue
+        if found and found.get("fingerprint") == wanted and "error" not in found:
+            kept = {k: v for k, v in found.items() if k != "borrowed"}
+            store.put(task.name, {**kept, "borrowed": sibling.parent.name})
+            log(f"  {task.name}: the same training is stored by {sibling.parent.name}; copied")
+            return True
+    return False
+
+
+def train_tasks(store: ResultStore, tasks: Sequence[Task], curves: Sequence[str], jobs: int = 1,
+                deadline: float | None = None) -> list[Task]:
+    """Train every task not yet stored (nor borrowed), ``jobs`` at a time in worker processes (in
+    this one for 1), storing each result as it ends; at ``deadline`` (a ``time.time()``) no new
+    training starts and those in flight checkpoint and stop. Returns the tasks left unfinished."""
+    pending = [t for t in tasks if t.name not in store and not borrow(store, t)]
+    if pending:
+        log(f"{len(pending)} training{'s' * (len(pending) != 1)} to run, {jobs} at a time")
+    left: list[Task] = []
+
+    def open_() -> bool:
+        return deadline is None or time.time() < deadline - 60.0
+
+    def record(task: Task, result: dict | None) -> None:
+        if result is None:
+            left.append(task)
+        else:
+            store.put(task.name, result)
+
+    if jobs <= 1:
+        for task in pending:
+            if not open_():
+                left.append(task)
+                continue
+            record(task, perform(store.out, task, curves, deadline))
+        return left
+    import multiprocessing
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    from helmsman.studies.smoothness import follow_parent
+
+    queue = list(pending)
+    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"),
+                             initializer=follow_parent, initargs=(os.getpid(),)) as pool:
+        running: dict = {}
+        while True:
+            while len(running) < jobs and queue and open_():
+                task = queue.pop(0)
+                running[pool.submit(perform, store.out, task, curves, deadline)] = task
+            if not running:
+                break
+            done, _ = wait(running, return_when=FIRST_COMPLETED)
+            for future in done:
+                record(running.pop(future), future.result())
+    return left + queue
+
+
+def progress(tasks: Sequence[Task], store: ResultStore) -> str:
+    """``N of M trainings stored (K borrowed)``, with the command-line hint when some are left."""
+    have = [t for t in tasks if t.name in store]
+    borrowed = sum("borrowed" in (store.get(t.name) or {}) for t in have)
+    text = f"{len(have)} of {len(tasks)} trainings stored" + (
+        f" ({borrowed} copied from a sibling study)" if borrowed else "")
+    return text + ("." if len(have) == len(tasks) else
+                   "; the rest train when the same command runs again.")
+
+
+# -- statistics over seeds ------------------------------------------------------------------------
+def values(store: ResultStore, tasks: Sequence[Task], key: str | Callable[[dict], Any]) -> list:
+    """The value of ``key`` (a final metric's name, or a function of the stored result) of each
+    task's stored result that has it and did not fail."""
+    out = []
+    for t in tasks:
+        r = store.get(t.name)
+        if r is None or "error" in r:
+            continue
+        v = key(r) if callable(key) else r.get("final", {}).get(key)
+        if v is not None:
+            out.append(number(v))
+    return out
+
+
+def ci_cell(xs: Sequence[float], reps: int = 5_000) -> str:
+    """``mean [low, high]`` of per-seed values: the percentile bootstrap interval of the mean
+    (95%, :mod:`helmsman.tools.stats`' bootstrap); the mean alone for one seed; NaN and inf
+    counted apart; an em dash for none."""
+    from helmsman.tools.report import fmt
+    from helmsman.tools.stats import Bootstrap, aggregate_interval
+
+    good = [x for x in xs if math.isfinite(x)]
+    bad = len(xs) - len(good)
+    note = f" (+{bad} non-finite)" if bad else ""
+    if not good:
+        return "\u2014" + note
+    if len(good) == 1:
+        return f"{fmt(good[0])}{note}"
+    est = aggregate_interval(np.asarray(good, dtype=float)[:, None], Bootstrap(reps=reps))
+    mean, lo, hi = (float(a[1]) for a in (est.point, est.low, est.high))  # index 1: the mean
+    return f"{fmt(mean)} [{fmt(lo)}, {fmt(hi)}]{note}"
+
+
+def curve(result: dict, key: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(steps, values)`` of one stored curve (empty arrays when absent)."""
+    steps, vals = result.get("curves", {}).get(key, [[], []])
+    return np.asarray(steps, dtype=np.int64), np.asarray([number(v) for v in vals], dtype=float)
+
+
+def plot_curves(store: ResultStore, groups: dict[str, Sequence[Task]],
+                panels: Sequence[tuple[str, str]], path: Path, title: str = "",
+                logy: Sequence[str] = ()) -> Path:
+    """Stored training curves: a panel per ``(metric, axis label)``, a colour per group (its
+    seeds' lines thin, their mean bold where the seeds share steps)."""
+    from helmsman.studies._report import figure, save_figure
+
+    ncols = min(3, len(panels))
+    nrows = math.ceil(len(panels) / ncols)
+    fig, axes = figure(nrows, ncols, panel=(3.8, 2.8))
+    for ax, (key, ylabel) in zip(axes.flat, panels, strict=False):
+        for g, (label, tasks) in enumerate(groups.items()):
+            runs = [curve(r, key) for t in tasks if (r := store.get(t.name)) is not None]
+            runs = [(s, v) for s, v in runs if len(s)]
+            for s, v in runs:
+                ax.plot(s, v, color=f"C{g}", lw=0.6, alpha=0.45)
+            if runs and all(np.array_equal(runs[0][0], s) for s, _ in runs):
+                ax.plot(runs[0][0], np.mean([v for _, v in runs], axis=0), color=f"C{g}", lw=1.6,
+                        label=label)
+            elif runs:
+                ax.plot([], [], color=f"C{g}", label=label)
+        if key in logy:
+            ax.set_yscale("log")
+        ax.set_title(key, fontsize=9)
+        ax.set_xlabel("env step")
+        ax.set_ylabel(ylabel)
+        ax.grid(True, alpha=0.3)
+    for ax in list(axes.flat)[len(panels):]:
+        ax.set_visible(False)
+    axes.flat[0].legend(fontsize=7)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    return save_figure(fig, path)
+
+
+CLAIM_CURVES = ("eval/return", "eval/action_jerk", "eval/sign_flip_rate", "eval/high_freq_power",
+                "train/u_abs_mean", "train/saturation", "train/entropy", "train/log_std_mean",
+                "train/alpha", "train/actor_loss", "train/critic_loss")
+"""The curves every claim study stores: the union of what their reports read, so that a training
+one study stored serves the others."""
+SNAPSHOT_SHARES = (0.2, 0.5, 1.0)
+"""Where in a locomotion run the baseline SAC's snapshots are taken (early, middle, late)."""
+
+
+TRACE_STEPS = 150
+"""Steps of the deterministic action trace a probe keeps (the discretization study plots it)."""
+
+
+def trace_probe(policy: Any, env_id: str, seed: int) -> dict[str, Any]:
+    """``{"trace": [T][A]}``: the first :data:`TRACE_STEPS` deterministic actions (env units) of
+    one evaluation episode from ``env.reset(seed=seed)``."""
+    from helmsman.training.envs import make_env
+
+    env = make_env(env_id)
+    actions: list[list[Any]] = []
+    try:
+        obs, _ = env.reset(seed=seed)
+        while len(actions) < TRACE_STEPS:
+            action = np.asarray(policy.act(obs, deterministic=True), dtype=np.float64)
+            actions.append([_short(float(a)) for a in action.reshape(-1)])
+            obs, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                break
+    finally:
+        env.close()
+    return {"trace": actions}
+
+
+def probe_policy(
+    policy: Any, env_id: str, seed: int, n_states: int = 200, n_samples: int = 256
+) -> dict[str, Any]:
+    """Exact and as-scored entropy, ``|u|`` and ``da/du`` of a SAC actor on visited states, and
+    its deterministic action trace (:func:`trace_probe`).
+
+    The states are those of the stochastic policy from ``env.reset(seed=seed)`` on (resetting
+    when an episode ends) until ``n_states`` are collected.
+    """
+    import torch
+
+    from helmsman.core.distributions import SquashedGaussian
+    from helmsman.training.envs import make_env
+
+    env = make_env(env_id)
+    obs_list: list[np.ndarray] = []
+    try:
+        obs, _ = env.reset(seed=seed)
+        while len(obs_list) < n_states:
+            obs_list.append(obs)
+            obs, _, terminated, truncated, _ = env.step(policy.act(obs, deterministic=False))
+            if terminated or truncated:
+                obs, _ = env.reset()
+    finally:
+        env.close()
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        obs_t = torch.as_tensor(
+            np.asarray(obs_list), dtype=torch.float32, device=policy.action_loc.device
+        )
+        scored = policy.dist(obs_t)  # the run's own log pi, Jacobian term as it was trained
+        exact = SquashedGaussian(scored.base.mean, scored.base.log_std, -1.0, 1.0, "exact",
+                                 policy.log_std_min, policy.log_std_max)
+        u = scored.base.rsample((n_samples,), gen)  # [n_samples, n_states, A]
+        found = {
+            "entropy_exact": float(-exact.log_prob_latent(u).mean()),
+            "entropy_scored": float(-scored.log_prob_latent(u).mean()),
+            "u_abs": float(u.abs().mean()),
+            "dadu": float((1.0 - torch.tanh(u).square()).mean()),
+        }
+    return {**{k: _short(v) for k, v in found.items()}, **trace_probe(policy, env_id, seed)}
+
+
+def base_sac(env: str, seed: int, settings: dict[str, Any], locomotion: bool) -> Task:
+    """The claim studies' shared baseline: SAC with the exact Jacobian, the clamped log-std and the
+    learned temperature, labelled ``SAC``, its final policy probed (:func:`probe_policy`); on the
+    locomotion envs with the gradient study's snapshots."""
+    steps = int(settings["steps"])
+    every = int(settings["checkpoint_every"])
+    shots = tuple(max(every, round(f * steps / every) * every) for f in SNAPSHOT_SHARES)
+    shots = tuple(sorted(set(shots))) if locomotion else ()
+    return Task(env, seed, "SAC", "sac", settings, snapshots=shots, probe=probe_policy)
+
+
+def study_tasks(envs: Sequence[str], seeds: Sequence[int],
+                make: Callable[[str, int], list[Task]]) -> list[Task]:
+    """``make(env, seed)`` for every seed, then env: seed 0 of every env is trained first, so a
+    study cut early has an answer on each env."""
+    return [t for s in seeds for env in envs for t in make(env, s)]
+
+
+def run_tasks(out: Path, tasks: Sequence[Task], jobs: int = 1, hours: float | None = None,
+              report_only: bool = False) -> ResultStore:
+    """The study's results file, after training what it lacks (nothing with ``report_only``)."""
+    store = ResultStore(out)
+    if not report_only:
+        left = train_tasks(store, tasks, CLAIM_CURVES, jobs, deadline_of(hours))
+        if left:
+            log(f"{len(left)} training{'s' * (len(left) != 1)} left for the next call (--hours)")
+    return store
+
+
+def command(name: str, study: Any, envs: Sequence[str], default_envs: Sequence[str],
+            seeds: int | None) -> str:
+    """The ``helmsman study`` command that reproduces a claim study's report."""
+    from helmsman.studies._report import command_line
+
+    return (command_line(name, study.out, study.quick, study.seed)
+            + ("" if tuple(envs) == tuple(default_envs) else " --envs " + " ".join(envs))
+            + ("" if seeds is None else f" --seeds {seeds}"))
+
+
+def deadline_of(hours: float | None) -> float | None:
+    """``time.time()`` ``hours`` from now (None for no limit); ``--hours`` must be positive."""
+    from helmsman.errors import HelmsmanError
+
+    if hours is None:
+        return None
+    if not hours > 0:
+        raise HelmsmanError(f"--hours must be more than 0, got {hours:g}.")
+    return time.time() + hours * 3600
