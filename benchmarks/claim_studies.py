@@ -1,4 +1,4 @@
-"""Run the four claim studies on the locomotion envs, seed round by seed round, then their small envs.
+"""Run the four claim studies on the locomotion envs, seed round by seed round, then small envs.
 
     python benchmarks/claim_studies.py --hours 8 [--jobs 2] [--out benchmarks/out]
 

@@ -174,18 +174,13 @@ def test_run_outcome_reports_non_finite_steps():
 
 
 def test_first_difference_between_twin_runs():
-    def outcome(metrics):
-        return _report.RunOutcome("x", "Pendulum-v1", 0, Path("."), metrics, None, None, 0.0)
+    def stored(curves):
+        return {"curves": {k: [[s for s, _ in v], [x for _, x in v]] for k, v in curves.items()}}
 
-    a = outcome({"m": [(1, 1.0), (2, float("nan"))], "time/sps": [(1, 5.0)]})
-    assert (
-        ec.first_difference(
-            a, outcome({"m": [(1, 1.0), (2, float("nan"))], "time/sps": [(1, 6.0)]})
-        )
-        is None
-    )
-    assert ec.first_difference(a, outcome({"m": [(1, 1.0), (2, 2.0)]})) == 2
-    assert ec.first_difference(a, outcome({"m": [(1, 1.0)]})) == 2  # stopped earlier
+    a = stored({"m": [(1, 1.0), (2, "nan")]})
+    assert ec.first_difference(a, stored({"m": [(1, 1.0), (2, "nan")]})) is None
+    assert ec.first_difference(a, stored({"m": [(1, 1.0), (2, 2.0)]})) == 2
+    assert ec.first_difference(a, stored({"m": [(1, 1.0)]})) == 2  # stopped earlier
 
 
 # -- training runs that break -------------------------------------------------------------------
@@ -312,8 +307,16 @@ def test_gradient_variance_quick_run(tmp_path, capsys):
 def test_missing_jacobian_quick_run(tmp_path):
     table = STUDIES["missing-jacobian"].run(tmp_path, quick=True)
     rows = [line for line in table.splitlines() if line.startswith("| Pendulum-v1")]
-    assert len(rows) == 2 and "| exact " in rows[0] and "| none " in rows[1]
+    assert len(rows) == 3 and "| exact " in rows[0] and "| epsilon " in rows[1]
+    assert "| none " in rows[2] and "1 of 1" in rows[2]
     assert (tmp_path / "report.md").exists() and (tmp_path / "curves-Pendulum-v1.png").exists()
+    stored = json.loads((tmp_path / "results.json").read_text())["trainings"]
+    assert set(stored) == {"SAC-Pendulum-v1-s0", "SAC-jacobian-epsilon-Pendulum-v1-s0",
+                           "SAC-jacobian-none-Pendulum-v1-s0"}
+    assert {"dadu", "entropy_exact", "trace"} <= set(stored["SAC-Pendulum-v1-s0"]["probe"])
+    # the report regenerates from the results file alone, training nothing
+    (tmp_path / "report.md").unlink()
+    assert STUDIES["missing-jacobian"].run(tmp_path, quick=True, report_only=True) == table
 
 
 @pytest.mark.slow  # about 10 s: four SAC runs
@@ -321,7 +324,7 @@ def test_entropy_collapse_quick_run(tmp_path):
     table = STUDIES["entropy-collapse"].run(tmp_path, quick=True)
     for label in ec.VARIANTS:
         assert f"| {label} " in table
-    assert (tmp_path / "report.md").exists() and (tmp_path / "curves.png").exists()
+    assert (tmp_path / "report.md").exists() and (tmp_path / "curves-Pendulum-v1.png").exists()
 
 
 @pytest.mark.slow  # about 20 s: eight short runs on two envs
@@ -330,7 +333,7 @@ def test_discretization_quick_run(tmp_path):
 
     table = STUDIES["discretization"].run(tmp_path, quick=True)
     rows = [line for line in table.splitlines() if line.startswith("| ")][1:]  # after the header
-    assert len(rows) == len(dz.ENVS) * len(dz.VARIANTS)
+    assert len(rows) == len(dz.SMALL) * len(dz.VARIANTS)
     assert any("Reacher-v5" in r and "| 121 " in r for r in rows)  # 11 bins on 2 dims: 11^2
     report = (tmp_path / "report.md").read_text()
     # the count table marks the seed's 7-joint arm at 11 bins refused, 3 bins trainable
@@ -505,27 +508,38 @@ def test_smoothness_quick_run(tmp_path, monkeypatch):
     )  # SAC's other runs go by
 
 
-def test_report_only_is_refused_by_a_study_that_stores_no_runs(tmp_path):
-    with pytest.raises(HelmsmanError, match="stores no runs to report on; drop --report-only"):
-        main(["missing-jacobian", "--out", str(tmp_path), "--quick", "--report-only"])
+@pytest.fixture
+def plain_study(monkeypatch):
+    """A study that takes none of the optional flags (its run has only out, quick, seed)."""
+    import types
+
+    from helmsman import studies
+
+    module = types.ModuleType("plain", "A study of nothing.")
+    module.run = lambda out, quick=False, seed=0: "| table |"
+    monkeypatch.setitem(studies.STUDIES, "plain", module)
+    return "plain"
 
 
-@pytest.mark.parametrize(
-    "hours, match",
-    [
-        ("1", "stores no runs to resume after a stop; drop --hours"),
-        ("0", "--hours must be more than 0, got 0"),
-    ],
-)
-def test_hours_are_refused_where_nothing_resumes_and_when_not_positive(tmp_path, hours, match):
-    name = "missing-jacobian" if hours == "1" else "smoothness"
+@pytest.mark.parametrize("flags, match", [
+    (["--report-only"], "stores no runs to report on; drop --report-only"),
+    (["--hours", "1"], "stores no runs to resume after a stop; drop --hours"),
+    (["--envs", "Hopper-v5"], "runs its own envs; drop --envs"),
+    (["--seeds", "2"], "sets its own seeds; drop --seeds"),
+    (["--jobs", "2"], "trains one run at a time; drop --jobs"),
+])
+def test_flags_are_refused_by_a_study_that_does_not_take_them(tmp_path, plain_study, flags,
+                                                               match):
     with pytest.raises(HelmsmanError, match=match):
-        main([name, "--out", str(tmp_path), "--quick", "--hours", hours])
+        main([plain_study, "--out", str(tmp_path), *flags])
+    assert main([plain_study, "--out", str(tmp_path)]) == 0
 
 
-def test_envs_are_refused_by_a_study_that_runs_its_own(tmp_path):
-    with pytest.raises(HelmsmanError, match="runs its own envs; drop --envs"):
-        main(["missing-jacobian", "--out", str(tmp_path), "--quick", "--envs", "Hopper-v5"])
+@pytest.mark.parametrize("flags, match", [(["--hours", "0"], "--hours must be more than 0, got 0"),
+                                          (["--seeds", "0"], "--seeds must be 1 or more, got 0")])
+def test_hours_and_seeds_are_refused_when_not_positive(tmp_path, flags, match):
+    with pytest.raises(HelmsmanError, match=match):
+        main(["missing-jacobian", "--out", str(tmp_path), "--quick", *flags])
 
 
 def test_a_run_stopped_at_its_deadline_checkpoints_and_resumes_exactly(tmp_path):

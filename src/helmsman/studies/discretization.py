@@ -135,7 +135,7 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
     """Train every (seed, env, variant) not yet stored, write ``out/report.md`` with tables and
     plots from ``out/results.json``, return the main table."""
     study = _report.StudyRun(NAME, Path(out), quick, seed)
-    envs = tuple(envs) or (("Pendulum-v1",) if quick else ENVS)
+    envs = tuple(envs) or (SMALL if quick else ENVS)
     seed_list = list(range(seed, seed + (seeds or (1 if quick else _suite.SEEDS))))
     todo = tasks(envs, seed_list, quick)
     store = _suite.run_tasks(study.out, todo, jobs, hours, report_only)
