@@ -24,7 +24,7 @@ import math
 import os
 import shutil
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -286,7 +286,7 @@ def curve(result: dict, key: str) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(steps, dtype=np.int64), np.asarray([number(v) for v in vals], dtype=float)
 
 
-def plot_curves(store: ResultStore, groups: dict[str, Sequence[Task]],
+def plot_curves(store: ResultStore, groups: Mapping[str, Sequence[Task]],
                 panels: Sequence[tuple[str, str]], path: Path, title: str = "",
                 logy: Sequence[str] = ()) -> Path:
     """Stored training curves: a panel per ``(metric, axis label)``, a colour per group (its

@@ -179,7 +179,7 @@ def groups(todo: list[_suite.Task], env_id: str) -> dict[str, list[_suite.Task]]
 def results_table(store: Any, todo: list[_suite.Task], envs: tuple[str, ...]) -> str:
     """Per env and variant: the Q head's outputs, the final evaluation's return and smoothness
     (mean [interval] over seeds), the seeds stored, the mean wall time."""
-    rows = []
+    rows: list[list[Any]] = []
     for env_id in envs:
         mine = groups(todo, env_id)
         for label, _, extra in VARIANTS:
@@ -187,7 +187,8 @@ def results_table(store: Any, todo: list[_suite.Task], envs: tuple[str, ...]) ->
             count = "continuous" if n is None else f"{n:,}"
             sel = mine.get(label, [])
             if not sel:
-                rows.append([env_id, label, count, "refused (over --max-actions)", *[""] * 5])
+                rows.append([env_id, label, count, "refused (over --max-actions)", "", "", "",
+                             "", None])
                 continue
             secs = _suite.values(store, sel, lambda r: r.get("seconds"))
             rows.append([

@@ -425,7 +425,7 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
     table = variance_table(rows)
     variance_png = plot_variance(rows, out / "variance.png")
     ratio_png = plot_ratio(rows, 16, out / "ratio.png")
-    reps = store.get(f"synthetic-seed{seed}" + ("-quick" if quick else ""))["reps"]
+    reps = (store.get(f"synthetic-seed{seed}" + ("-quick" if quick else "")) or {})["reps"]
     notes = (
         f"R = {reps:,} repetitions per cell, so a variance is known to a few percent "
         f"(more for the heavy-tailed score estimators) and a ratio of variances to about twice "

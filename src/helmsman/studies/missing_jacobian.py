@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Literal
 
@@ -81,13 +82,13 @@ def tasks(envs: tuple[str, ...], seeds: list[int], quick: bool) -> list[_suite.T
 
     def make(env_id: str, s: int) -> list[_suite.Task]:
         base = settings(env_id, quick)
-        probe = {"probe": _suite.probe_policy}
+        probe = _suite.probe_policy
         return [
             _suite.base_sac(env_id, s, base, env_id in _suite.LOCOMOTION),
             _suite.Task(env_id, s, LABELS["epsilon"], "sac", base, {"jacobian": "epsilon"},
-                        **probe),
+                        probe=probe),
             _suite.Task(env_id, s, LABELS["none"], STUDY_SAC, base, {"jacobian": "none"},
-                        **probe),
+                        probe=probe),
         ]
 
     return _suite.study_tasks(envs, seeds, make)
@@ -144,6 +145,11 @@ def frozen(result: dict) -> bool:
     return best_at <= steps[-1] / 2 and float(dadu) < 0.05
 
 
+def probed(key: str) -> Callable[[dict], Any]:
+    """The stored probe's value of ``key`` (None where absent)."""
+    return lambda r: r.get("probe", {}).get(key)
+
+
 def final_table(store: Any, todo: list[_suite.Task], envs: tuple[str, ...]) -> str:
     """The final values per env and variant, mean [interval] over seeds: returns, the last
     training window's ``|u|`` and saturation, the probe of the final policy, frozen seeds."""
@@ -158,8 +164,7 @@ def final_table(store: Any, todo: list[_suite.Task], envs: tuple[str, ...]) -> s
                 _suite.ci_cell(_suite.values(store, sel, lambda r: r.get("best_return"))),
                 *(_suite.ci_cell(_suite.values(store, sel, k))
                   for k in ("train/u_abs_mean", "train/saturation")),
-                *(_suite.ci_cell(_suite.values(store, sel, lambda r, k=k: r.get("probe", {})
-                                               .get(k)))
+                *(_suite.ci_cell(_suite.values(store, sel, probed(k)))
                   for k in ("entropy_scored", "entropy_exact", "dadu")),
                 sum(frozen(r) for r in stored if "error" not in r),
                 sum("error" in r for r in stored),
