@@ -214,9 +214,11 @@ def test_pixel_sac_resumes_bit_exactly(pixel_runs):
     for key, value in la["agent"].items():
         assert torch.equal(value, lb["agent"][key]), key
     buffer = la["buffer"]
-    assert buffer["obs"].dtype == torch.uint8 and buffer["obs"].shape == (300, 32 * 32 * 6)
-    assert buffer["next_obs"].shape == (300, 32 * 32 * 3)  # each next_obs as its newest frame
-    assert torch.equal(buffer["obs"], lb["buffer"]["obs"])
+    # each frame once: 300 transitions of 2-frame stacks in episodes of 100 (200 env steps at
+    # action repeat 2): 300 + 3 * 2 frames, not 300 * 3
+    assert buffer["frames"].dtype == torch.uint8 and buffer["frames"].shape == (306, 32 * 32 * 3)
+    assert buffer["numbers"].shape == (300, 3)  # obs's 2 frames and next_obs's newest
+    assert torch.equal(buffer["frames"], lb["buffer"]["frames"])
 
 
 def test_a_pixel_run_loads_and_evaluates_on_rebuilt_pixel_envs(pixel_runs):

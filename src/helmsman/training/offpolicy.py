@@ -31,11 +31,11 @@ from torch import nn
 
 from helmsman.core.buffers import (
     Batch,
-    FrameStackReplayBuffer,
     HerReplayBuffer,
     HerSpec,
     ReplayBuffer,
 )
+from helmsman.core.frames import FrameReplayBuffer
 from helmsman.core.normalize import ObsNormalizer
 from helmsman.core.nstep import NStepBatch, NStepReplayBuffer
 from helmsman.core.schedules import LearningRates, remaining
@@ -269,10 +269,10 @@ def make_buffer(
     if cfg.n_step > 1:
         return NStepReplayBuffer(cfg.buffer_size, obs_dim, action_dim, cfg.n_step, cfg.gamma,
                                  cfg.num_envs, device)
-    if cfg.pixels != "off":  # uint8 frames, each next_obs as its newest frame
+    if cfg.pixels != "off":  # uint8 frames, each stored once
         shape = frame_shape(cfg)
         assert shape is not None
-        return FrameStackReplayBuffer(cfg.buffer_size, shape, action_dim, device)
+        return FrameReplayBuffer(cfg.buffer_size, shape, action_dim, device)
     if not cfg.her:
         return ReplayBuffer(cfg.buffer_size, obs_dim, action_dim, device)
     layout = dict_layout(env)
