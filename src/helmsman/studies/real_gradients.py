@@ -65,10 +65,10 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from torch import nn
 from torch.func import functional_call, vjp, vmap
 
 from helmsman.core.distributions import SquashedGaussian
+from helmsman.core.nets import CriticEnsemble, SquashedGaussianActor
 from helmsman.errors import HelmsmanError
 from helmsman.studies import _report
 
@@ -83,10 +83,10 @@ TRUE_GROUPS = 16  # state groups of the true gradient: its standard error from t
 class Probe:
     """A snapshot's actor and critic as the measurement reads them, and its replay states."""
 
-    actor: nn.Module
-    """The :class:`~helmsman.core.nets.SquashedGaussianActor` (eval mode)."""
-    critic: nn.Module
-    """The online :class:`~helmsman.core.nets.CriticEnsemble` (eval mode)."""
+    actor: SquashedGaussianActor
+    """The policy (eval mode)."""
+    critic: CriticEnsemble
+    """The online critic ensemble (eval mode)."""
     states: torch.Tensor
     """``[N, obs_dim]``: the replay buffer's observations, normalized as the networks read them."""
     params: dict[str, torch.Tensor]
@@ -224,7 +224,7 @@ def estimates(probe: Probe, d: Draws) -> torch.Tensor:
     cot = cotangents(probe, d)
 
     def one(states: torch.Tensor, c: torch.Tensor) -> torch.Tensor:  # [B, obs], [E, B, 2A]
-        _, pull = vjp(lambda p: probe.outputs(p, states), probe.params)
+        pull = vjp(lambda p: probe.outputs(p, states), probe.params)[1]
         return probe.flat_grad(vmap(pull)(c)[0], 1)  # [E, P]
 
     return vmap(one)(d.states, cot)
@@ -286,7 +286,8 @@ def true_gradient(probe: Probe, n_states: int, n_actions: int,
             c += torch.cat(torch.autograd.grad(q.sum(), (mean, log_std)), -1)
         c /= n_actions * states.shape[0]
         params = {k: v.clone().requires_grad_(True) for k, v in probe.params.items()}
-        grads = torch.autograd.grad((probe.outputs(params, states) * c).sum(), list(params.values()))
+        loss = (probe.outputs(params, states) * c).sum()  # its gradient: J^T c over the group
+        grads = torch.autograd.grad(loss, list(params.values()))
         groups.append(torch.cat([g.flatten() for g in grads]).double())
         sizes.append(states.shape[0])
     return TrueGradient(torch.stack(groups), torch.tensor(sizes))
