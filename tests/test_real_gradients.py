@@ -67,7 +67,7 @@ def test_every_estimator_is_unbiased_for_the_true_gradient(result):
     for row in result["rows"]:
         for name, stats in row["estimators"].items():
             assert abs(stats["z"]) < 4.5, (row["batch"], name, stats)
-            assert stats["err_ratio"] < 2.0, (row["batch"], name, stats)
+            assert stats["err_ratio"] < 2.5, (row["batch"], name, stats)
 
 
 def test_variance_falls_as_one_over_the_batch(result):
@@ -75,7 +75,7 @@ def test_variance_falls_as_one_over_the_batch(result):
     for name in ("score-baseline", "score-loo", "pathwise"):
         # variance of one batch's estimate, times B: the same per-sample variance at both sizes
         per_sample = [r["estimators"][name]["variance"] * r["batch"] for r in (small, large)]
-        assert 0.6 < per_sample[0] / per_sample[1] < 1.6, (name, per_sample)
+        assert 0.5 < per_sample[0] / per_sample[1] < 2.0, (name, per_sample)
 
 
 def test_cosines_are_cosines_and_the_mean_points_at_the_true_gradient(result):

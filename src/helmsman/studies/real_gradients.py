@@ -60,7 +60,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -299,22 +299,23 @@ class Accumulator:
     """Running sums of one estimator's deviations from the true gradient (float64), so no
     repetition's estimate is kept."""
 
-    true: torch.Tensor  # [P]
-    direction: torch.Tensor  # [P], unit: from the first half of the true gradient's groups
+    true: torch.Tensor
+    """``[P]``: the true gradient (the shift of the sums: their terms stay small)."""
+    direction: torch.Tensor
+    """``[P]``, unit: from the first half of the true gradient's groups (for ``z``)."""
     reps: int = 0
-    s1: torch.Tensor | None = None
-    s2: torch.Tensor | None = None
+    s1: torch.Tensor = field(init=False)
+    s2: torch.Tensor = field(init=False)
+    cosines: list[float] = field(default_factory=list)
+    projections: list[float] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         self.s1, self.s2 = torch.zeros_like(self.true), torch.zeros_like(self.true)
-        self.cosines: list[float] = []
-        self.projections: list[float] = []
 
     def add(self, est: torch.Tensor) -> None:
         """Fold in estimates ``[r, P]``."""
         g = est.double()
         d = g - self.true
-        assert self.s1 is not None and self.s2 is not None
         self.s1 += d.sum(0)
         self.s2 += (d * d).sum(0)
         cos = (g @ self.true) / (g.norm(dim=1) * self.true.norm()).clamp_min(1e-300)
@@ -324,7 +325,6 @@ class Accumulator:
 
     def summary(self, true: TrueGradient, half: slice) -> dict[str, float]:
         """Variance, cosines and the two unbiasedness checks (see the module docstring)."""
-        assert self.s1 is not None and self.s2 is not None
         r = self.reps
         var = float(((self.s2 - self.s1.square() / r) / (r - 1)).clamp_min(0.0).sum())
         mean = self.true + self.s1 / r
