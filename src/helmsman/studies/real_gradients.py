@@ -393,8 +393,10 @@ def measure_snapshot(run_dir: Path, snapshot: Path, batches: Sequence[int] = (16
     snapshot), ``snapshot`` (its file name), ``params`` (``P``), ``reps, seed, true_states``
     (used), ``true_actions, baseline_actions``, ``true_norm``, ``true_rel_se``
     (``sqrt(tr Cov(true)) / ||true||``), ``log_std_mean`` (of the policy on the true states),
-    ``seconds``, ``true_seconds`` and ``rows``: per batch size ``{batch, estimators: {name:
-    {variance, cos_mean, cos_of_mean, z, err_ratio}}, ratio_score, ratio_baseline, ratio_loo}``.
+    ``seconds`` (wall), ``cpu_seconds`` (this process's CPU time: what a loaded machine does not
+    inflate), ``true_seconds`` (loading and the true gradient, wall) and ``rows``: per batch size
+    ``{batch, estimators: {name: {variance, cos_mean, cos_of_mean, z, err_ratio}}, ratio_score,
+    ratio_baseline, ratio_loo}``.
 
     Each batch size draws from its own generator (``seed`` and ``B``), the true gradient from
     another, so adding a batch size leaves the others' numbers unchanged.
@@ -402,7 +404,7 @@ def measure_snapshot(run_dir: Path, snapshot: Path, batches: Sequence[int] = (16
     sizes = Sizes(tuple(int(b) for b in batches), reps, true_states, true_actions,
                   baseline_actions)
     sizes.check()
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     probe, info = load_probe(Path(run_dir), Path(snapshot))
     true = true_gradient(probe, true_states, true_actions,
                          torch.Generator().manual_seed(seed * 1_000_003))
@@ -418,7 +420,7 @@ def measure_snapshot(run_dir: Path, snapshot: Path, batches: Sequence[int] = (16
             "true_rel_se": math.sqrt(float(true.var_of_mean().sum())) / max(float(t.norm()),
                                                                             1e-300),
             "log_std_mean": float(log_std.mean()), "seconds": time.perf_counter() - start,
-            "true_seconds": true_seconds, "rows": rows}
+            "cpu_seconds": time.process_time() - cpu, "true_seconds": true_seconds, "rows": rows}
 
 
 # -- the report -----------------------------------------------------------------------------------
