@@ -384,9 +384,10 @@ class Sizes:
                                 "least 1 separate action per state.")
 
 
-def measure_snapshot(run_dir: Path, snapshot: Path, batches: Sequence[int] = (16, 64, 256, 1024),
-                     reps: int = 200, seed: int = 0, true_states: int = 8192,
-                     true_actions: int = 64, baseline_actions: int = 16) -> dict[str, Any]:
+def measure_snapshot(run_dir: Path | str, snapshot: Path | str,
+                     batches: Sequence[int] = (16, 64, 256, 1024), reps: int = 200, seed: int = 0,
+                     true_states: int = 8192, true_actions: int = 64,
+                     baseline_actions: int = 16) -> dict[str, Any]:
     """Variance and cosine to the true gradient of the four estimators of :data:`ESTIMATORS` at
     one snapshot of a SAC run, for every batch size: a JSON-able dict, compact (no repetition's
     data). Its keys: ``algo, env, step, buffer_size, obs_dim, action_dim, alpha`` (of the
