@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import copy
 import json
+import math
 import shutil
 from pathlib import Path
 from types import SimpleNamespace
@@ -197,3 +198,20 @@ def test_a_policy_checkpoint_without_a_buffer_is_refused(pendulum, tmp_path):
 def test_sizes_that_cannot_work_are_refused_in_one_sentence(pendulum, sizes, message):
     with pytest.raises(HelmsmanError, match=message):
         rg.measure_snapshot(*pendulum, **sizes)
+
+
+def test_small_chunks_give_the_same_measurement_up_to_its_draws(pendulum, monkeypatch):
+    kw = dict(batches=(4, 16), reps=12, true_states=64, true_actions=16, baseline_actions=4)
+    whole = rg.measure_snapshot(*pendulum, **kw)
+    # a few actions per chunk of the true gradient, a few repetitions per chunk of estimates
+    monkeypatch.setattr(rg, "CHUNK_SAMPLES", 40)
+    monkeypatch.setattr(rg, "GRAD_ELEMENTS", 3 * len(rg.ESTIMATORS) * whole["params"])
+    chunked = rg.measure_snapshot(*pendulum, **kw)
+    assert chunked["true_states"] == whole["true_states"]
+    spread = 4 * max(whole["true_rel_se"], chunked["true_rel_se"]) * whole["true_norm"]
+    assert abs(chunked["true_norm"] - whole["true_norm"]) < spread
+    for a, b in zip(whole["rows"], chunked["rows"], strict=True):
+        for name in rg.ESTIMATORS:
+            assert math.isfinite(b["estimators"][name]["variance"])
+            ratio = b["estimators"][name]["variance"] / a["estimators"][name]["variance"]
+            assert 0.2 < ratio < 5.0, (name, ratio)  # 12 repetitions: the same order only

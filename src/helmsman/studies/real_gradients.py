@@ -59,7 +59,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -190,9 +190,10 @@ def cotangents(probe: Probe, d: Draws) -> torch.Tensor:
     with torch.no_grad():
         mean, log_std = probe.actor(d.states)  # [r, B, A] each
     mean, log_std = mean.requires_grad_(True), log_std.requires_grad_(True)
-    base = probe.dist(mean, log_std).base
+    dist = probe.dist(mean, log_std)
+    base = dist.base
     u = base.mean + base.std * d.eps  # [r, B, A]: the reparameterized draw SAC's loss takes
-    q = probe.q(d.states, torch.tanh(u))  # [r, B]
+    q = probe.q(d.states, dist.squash(u))  # [r, B]
     pathwise = torch.cat(torch.autograd.grad(q.sum(), (mean, log_std)), -1)  # [r, B, 2A]
 
     k = d.eps_base.shape[-2]
@@ -200,7 +201,7 @@ def cotangents(probe: Probe, d: Draws) -> torch.Tensor:
         u_all = torch.cat([u.unsqueeze(-2), base.mean.unsqueeze(-2)
                            + base.std.unsqueeze(-2) * d.eps_base], -2)  # [r, B, K+1, A]
         q_all = torch.cat([q.detach().unsqueeze(-1),
-                           probe.q(d.states.unsqueeze(-2), torch.tanh(u_all[..., 1:, :]))], -1)
+                           probe.q(d.states.unsqueeze(-2), dist.squash(u_all[..., 1:, :]))], -1)
     # grad log pi of every action, u held fixed (the tanh term then has no theta in it)
     m = mean.detach().unsqueeze(-2).expand_as(u_all).clone().requires_grad_(True)
     s = log_std.detach().unsqueeze(-2).expand_as(u_all).clone().requires_grad_(True)
@@ -231,14 +232,14 @@ def estimates(probe: Probe, d: Draws) -> torch.Tensor:
 
 
 def draw_estimates(probe: Probe, batch: int, reps: int, baseline_actions: int,
-                   generator: torch.Generator) -> list[torch.Tensor]:
-    """``reps`` estimates in chunks of ``[r, E, P]``, each chunk's draws made just before it,
-    so that memory stays bounded whatever ``batch`` and ``reps`` are."""
+                   generator: torch.Generator) -> Iterator[torch.Tensor]:
+    """``reps`` estimates, yielded in chunks of ``[r, E, P]``, each chunk drawn just before it
+    is computed, so that memory stays bounded whatever ``batch`` and ``reps`` are."""
     per_rep = batch * (baseline_actions + 1)
     chunk = max(1, min(CHUNK_SAMPLES // per_rep, GRAD_ELEMENTS // (len(ESTIMATORS) * probe.size)))
-    return [estimates(probe, draw(probe, min(chunk, reps - start), batch, baseline_actions,
-                                  generator))
-            for start in range(0, reps, chunk)]
+    for start in range(0, reps, chunk):
+        yield estimates(probe, draw(probe, min(chunk, reps - start), batch, baseline_actions,
+                                    generator))
 
 
 # -- the true gradient ----------------------------------------------------------------------------
@@ -275,14 +276,14 @@ def true_gradient(probe: Probe, n_states: int, n_actions: int,
         with torch.no_grad():
             mean, log_std = probe.actor(states)
         mean, log_std = mean.requires_grad_(True), log_std.requires_grad_(True)
-        base = probe.dist(mean, log_std).base
         c = torch.zeros(states.shape[0], 2 * mean.shape[-1])
         step = max(1, CHUNK_SAMPLES // states.shape[0])
         for start in range(0, n_actions, step):
             m = min(step, n_actions - start)
             eps = torch.randn(states.shape[0], m, mean.shape[-1], generator=generator)
-            u = base.mean.unsqueeze(1) + base.std.unsqueeze(1) * eps  # [n_g, m, A]
-            q = probe.q(states.unsqueeze(1), torch.tanh(u))
+            dist = probe.dist(mean, log_std)  # a graph per chunk: each backward frees its own
+            u = dist.base.mean.unsqueeze(1) + dist.base.std.unsqueeze(1) * eps  # [n_g, m, A]
+            q = probe.q(states.unsqueeze(1), dist.squash(u))
             c += torch.cat(torch.autograd.grad(q.sum(), (mean, log_std)), -1)
         c /= n_actions * states.shape[0]
         params = {k: v.clone().requires_grad_(True) for k, v in probe.params.items()}
