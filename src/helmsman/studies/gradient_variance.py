@@ -13,7 +13,12 @@ study measures it on objectives ``Q(a)`` whose expectation under the policy
   ``E[Q] = sum_i exp(-k^2 sigma_i^2 / 2) sin(k mu_i + phi_i)``. ``k = 1`` is smooth on the
   policy's scale, ``k = 4`` wiggles within it (``k sigma = 2``).
 
-The policy has ``mu ~ U(-0.5, 0.5)^A`` and ``sigma = 0.5`` in every dimension. From a batch
+The same estimators are measured on real training too: at snapshots of SAC on HalfCheetah-v5 and
+Hopper-v5 (early, middle and late), the gradient of ``E_s E_a[Q(s, a)]`` with respect to every
+actor parameter, with SAC's own critics as Q (:mod:`helmsman.studies.real_gradients`).
+
+On the synthetic objectives, the policy has ``mu ~ U(-0.5, 0.5)^A`` and ``sigma = 0.5`` in every
+dimension. From a batch
 of ``B`` actions, four estimators of ``g``:
 
 - ``score``: ``mean_b Q(a_b) grad log pi(a_b)`` (REINFORCE without a baseline);
@@ -379,8 +384,9 @@ def measure_real(store: Any, todo: list[_suite.Task], quick: bool, deadline: flo
     each as ``grad-ENV-sSEED-stepK``; returns the names of the measurements stored, in order."""
     from helmsman.studies.real_gradients import measure_snapshot
 
-    sizes = (dict(batches=(16, 64), reps=20, true_states=256, true_actions=4) if quick
-             else dict(batches=(16, 64, 256, 1024), reps=200))
+    sizes: dict[str, Any] = dict(batches=(16, 64, 256, 1024), reps=200)
+    if quick:
+        sizes = dict(batches=(16, 64), reps=20, true_states=256, true_actions=4)
     names = []
     for t in todo:
         result = store.get(t.name)
@@ -461,9 +467,14 @@ REAL_NOTE = (
     "100% of its steps), the gradient with respect to every actor parameter of "
     "E_s E_a~pi[Q(s, a)] (Q the minimum of the twin critics, states from the run's replay "
     "buffer at that step) is estimated from batches of B states, one action each, by the score "
-    "function without a baseline, with a baseline, and by the pathwise estimator; the 'true' "
-    "gradient is the pathwise one on many states and actions. Variance: the trace of the "
-    "covariance over repetitions; cosine: between one estimate and the true gradient.")
+    "function without a baseline (`score`), with a baseline b(s) from 16 separate action draws "
+    "per state (`score-baseline`), with the leave-one-out baseline over those 17 actions of one "
+    "state (`score-loo`: 17 critic evaluations a state against pathwise's one, so it is not an "
+    "equal budget), and by the pathwise estimator; the 'true' gradient is the pathwise one on "
+    "8,192 states x 64 actions. Variance: the trace of the covariance over 200 repetitions; "
+    "cosine: between one estimate and the true gradient, averaged over repetitions; max |z|: the "
+    "score estimators' mean against the true gradient along its direction, in standard errors "
+    "(unbiased: within about 3).")
 
 
 __all__ = [
