@@ -177,6 +177,9 @@ def test_k_to_the_m_refusal_names_the_count_and_the_cost(tmp_path):
     assert "10^7 = 10,000,000 discrete actions" in message
     assert "9.5 GiB" in message  # 256 * 10^7 float32 weights in the head
     assert "--bins" in message
+    # the factorized alternative is offered with its own output count, K*m = 10 * 7
+    assert "add --factorized (one Q head per dimension: 10x7 = 70 outputs)" in message
+    assert message.count(". ") == 0 and message.endswith(".")  # one sentence
     assert dqn_grid.check_grid(3, 7, 256, 256, 65_536, "Pusher-v5") == 3**7
     # refused before anything is written
     with pytest.raises(HelmsmanError, match="10,000,000"):
@@ -189,7 +192,7 @@ def test_cli_refuses_a_huge_grid_in_one_sentence(tmp_path):
         "train", "dqn-grid", "--env", "Pusher-v5", "--bins", "10", "--steps", "10", cwd=tmp_path
     )
     assert_clean_error(result)
-    assert "10,000,000" in result.stderr
+    assert "10,000,000" in result.stderr and "--factorized" in result.stderr
 
 
 def test_cli_trains_td3_and_evaluates(tmp_path):

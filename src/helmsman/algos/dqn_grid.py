@@ -12,6 +12,23 @@ next action, the Polyak-averaged target network scores it; Huber loss; epsilon-g
 annealed linearly from ``epsilon_start`` to ``epsilon_end`` over ``exploration_fraction`` of the
 run. Transitions are stored with the continuous grid value of the action (the shared replay
 buffer stays continuous); the index is recovered exactly from it.
+
+``--factorized`` replaces the joint head by one head per action dimension, as in decoupled
+Q-networks (DecQN: Seyde et al. 2023, "Solving Continuous Control via Q-learning", arXiv
+2210.12566), so that ``K^m`` outputs become ``K·m``. The network gives per-dimension utilities
+``Q_d(s, k)`` (``[B, m, K]``) and the joint value is their mean over dimensions,
+``Q(s, a) = (1/m) sum_d Q_d(s, a_d)``. That sum decomposes over dimensions, so the greedy joint
+action is the per-dimension argmax (``K·m`` comparisons, not ``K^m``), and the Double-DQN target
+picks each dimension's argmax with the online network and scores it with the target network,
+averaged over dimensions: one scalar TD target per transition, the Huber loss on the mean, the
+rest of the update unchanged. The mean (DecQN's choice) rather than BDQ's per-branch targets
+(Tavakoli et al. 2018, arXiv 1711.08946, where each branch regresses its own ``Q_d(s, a_d)`` on
+the shared target): with one TD error on the mean each utility only has to carry its share of the
+joint value and the dimensions learn their coordination through that one error, while a
+per-branch regression asks every utility to be the whole return on its own; and the mean, unlike
+the sum, keeps ``Q`` on the scale of the return whatever ``m``, so the learning rate and the Huber
+threshold mean the same at every action dimension. Exploration stays random per joint action
+(each dimension an independent uniform bin, which is the uniform joint action).
 """
 
 from __future__ import annotations
@@ -72,6 +89,9 @@ class DQNGridConfig(OffPolicyConfig):
     """Share of the run over which epsilon anneals linearly."""
     double_q: bool = True
     """Double DQN: the online network picks the next action, the target network scores it."""
+    factorized: bool = False
+    """One Q head per action dimension (DecQN): K·m outputs instead of K^m, the joint value is the
+    mean of the per-dimension utilities and the greedy action their per-dimension argmax."""
 
     def checks(self) -> list[tuple[bool, str]]:
         return super().checks() + [
@@ -129,23 +149,90 @@ def check_grid(
         f"of float32 weights, one greedy action evaluates {n:,} Q-values ({_gib(4.0 * n)}, about "
         f"{_duration(argmax_flops / ASSUMED_FLOPS)} at {ASSUMED_FLOPS / 1e9:.0f} GFLOP/s) and one "
         f"batch-{batch_size} update about {_duration(update_flops / ASSUMED_FLOPS)}; lower --bins "
-        f"(the limit is --max-actions {max_actions:,}) or use a continuous policy (sac, td3)."
+        f"(the limit is --max-actions {max_actions:,}), add --factorized (one Q head per "
+        f"dimension: {bins}x{action_dim} = {bins * action_dim:,} outputs) or use a continuous "
+        f"policy (sac, td3)."
     )
 
 
-class GridQPolicy(nn.Module):
+def check_factorized(bins: int, action_dim: int, max_actions: int, env_id: str) -> int:
+    """The factorized head's output count ``K·m``, or a :class:`HelmsmanError` when it exceeds
+    ``max_actions`` (``K^m`` does not apply: no joint action is ever enumerated)."""
+    n = bins * action_dim
+    if n <= max_actions:
+        return n
+    raise HelmsmanError(
+        f"dqn-grid --factorized with {bins} bins on each of {env_id}'s {action_dim} action "
+        f"dimensions has {bins}x{action_dim} = {n:,} Q outputs, more than --max-actions "
+        f"{max_actions:,}; lower --bins or raise --max-actions."
+    )
+
+
+class BinQPolicy(nn.Module):
+    """What the joint and the factorized Q policies share: bins on ``[-1, 1]`` mapped onto the
+    env's bounds, the greedy action from the argmax of the last axis, epsilon-greedy acting.
+
+    A subclass gives ``forward`` (the Q outputs, argmax over the last axis), ``unit_of`` (argmax
+    indices to actions on ``[-1, 1]``) and ``random_units`` (uniform joint actions).
+    """
+
+    action_loc: torch.Tensor  # buffers (register_action_bounds), for the type checker
+    action_scale: torch.Tensor
+    action_low: torch.Tensor
+    action_high: torch.Tensor
+    bins: int
+    action_dim: int
+
+    def index_of(self, action_unit: torch.Tensor) -> torch.Tensor:
+        """The argmax indices of grid actions ``[B, m]`` on ``[-1, 1]``."""
+        raise NotImplementedError
+
+    def unit_of(self, index: torch.Tensor) -> torch.Tensor:
+        """Argmax indices to actions ``[B, m]`` on ``[-1, 1]``."""
+        raise NotImplementedError
+
+    def random_units(self, n: int, device: torch.device) -> torch.Tensor:
+        """``n`` uniform joint actions ``[n, m]`` on ``[-1, 1]``, drawn on ``device``."""
+        raise NotImplementedError
+
+    def random_action(self) -> torch.Tensor:
+        """One uniform joint action ``[m]`` on ``[-1, 1]``, on the CPU (warm-up, exploration)."""
+        raise NotImplementedError
+
+    def to_env(self, action_unit: torch.Tensor) -> torch.Tensor:
+        return to_bounds(self, action_unit)
+
+    def greedy(self, obs: torch.Tensor) -> torch.Tensor:
+        """The argmax grid action on ``[-1, 1]``: ``[B, m]``."""
+        return self.unit_of(self(obs).argmax(-1))
+
+    def deterministic_action(self, obs: torch.Tensor) -> torch.Tensor:
+        """The greedy action in env units: ``[B, obs_dim] -> [B, m]``."""
+        return self.to_env(self.greedy(obs))
+
+    def act(self, obs: np.ndarray, deterministic: bool = True, epsilon: float = 0.05) -> np.ndarray:
+        """Greedy action(s) in env units; ``deterministic=False`` is epsilon-greedy."""
+
+        def action(obs_t: torch.Tensor) -> torch.Tensor:
+            unit = self.greedy(obs_t)
+            if not deterministic:
+                rand = self.random_units(len(unit), unit.device)
+                explore = torch.rand(len(unit), 1, device=unit.device) < epsilon
+                unit = torch.where(explore, rand, unit)
+            return self.to_env(unit)
+
+        return numpy_policy_call(obs, self.action_loc.device, action)
+
+
+class GridQPolicy(BinQPolicy):
     """``Q(obs: [B, obs_dim]) -> [B, K^m]`` and the greedy grid action in env units.
 
     ``grid: [K^m, m]`` lists every joint action on ``[-1, 1]`` in row-major order (the last
     dimension varies fastest), so action ``j`` has per-dimension indices ``j``'s base-K digits.
     """
 
-    grid: torch.Tensor  # buffers (register_buffer, register_action_bounds), for the type checker
+    grid: torch.Tensor  # buffers (register_buffer), for the type checker
     place: torch.Tensor
-    action_loc: torch.Tensor
-    action_scale: torch.Tensor
-    action_low: torch.Tensor
-    action_high: torch.Tensor
 
     def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
                  net: NetSpec | Sequence[int], bins: int) -> None:
@@ -169,36 +256,61 @@ class GridQPolicy(nn.Module):
         digits = digits.clamp(0, self.bins - 1)
         return (digits * self.place).sum(-1)
 
-    def to_env(self, action_unit: torch.Tensor) -> torch.Tensor:
-        return to_bounds(self, action_unit)
+    def unit_of(self, index: torch.Tensor) -> torch.Tensor:
+        return self.grid[index]
 
-    def greedy(self, obs: torch.Tensor) -> torch.Tensor:
-        """The argmax grid action on ``[-1, 1]``: ``[B, m]``."""
-        return self.grid[self(obs).argmax(-1)]
+    def random_units(self, n: int, device: torch.device) -> torch.Tensor:
+        return self.grid[torch.randint(len(self.grid), (n,), device=device)]
 
-    def deterministic_action(self, obs: torch.Tensor) -> torch.Tensor:
-        """The greedy action in env units: ``[B, obs_dim] -> [B, m]``."""
-        return self.to_env(self.greedy(obs))
+    def random_action(self) -> torch.Tensor:
+        return self.grid[torch.randint(len(self.grid), ())].cpu()
 
-    def act(self, obs: np.ndarray, deterministic: bool = True, epsilon: float = 0.05) -> np.ndarray:
-        """Greedy action(s) in env units; ``deterministic=False`` is epsilon-greedy."""
 
-        def action(obs_t: torch.Tensor) -> torch.Tensor:
-            unit = self.greedy(obs_t)
-            if not deterministic:
-                rand = self.grid[torch.randint(len(self.grid), (len(unit),), device=unit.device)]
-                explore = torch.rand(len(unit), 1, device=unit.device) < epsilon
-                unit = torch.where(explore, rand, unit)
-            return self.to_env(unit)
+class FactorizedQPolicy(BinQPolicy):
+    """``Q(obs: [B, obs_dim]) -> [B, m, K]``: per-dimension utilities (DecQN), ``K·m`` outputs.
 
-        return numpy_policy_call(obs, self.action_loc.device, action)
+    The joint value of ``a`` with bin indices ``k_d`` is ``mean_d Q[:, d, k_d]`` (see the module
+    docstring), so the greedy action takes each dimension's argmax and no ``K^m`` grid is built:
+    ``values: [K]`` holds the bins on ``[-1, 1]``, shared by every dimension.
+    """
+
+    values: torch.Tensor  # buffer (register_buffer), for the type checker
+
+    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
+                 net: NetSpec | Sequence[int], bins: int) -> None:
+        super().__init__()
+        self.bins, self.action_dim = bins, action_dim
+        self.q = as_spec(net, NetSpec()).body(obs_dim, bins * action_dim)
+        self.register_buffer("values", torch.linspace(-1.0, 1.0, bins))  # [K]
+        register_action_bounds(self, low, high)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        # dimension d's K utilities are contiguous; float32 under bf16 autocast
+        return self.q(obs).float().unflatten(-1, (self.action_dim, self.bins))  # [B, m, K]
+
+    def index_of(self, action_unit: torch.Tensor) -> torch.Tensor:
+        """The per-dimension bin indices ``[B, m]`` of grid actions ``[B, m]`` on ``[-1, 1]``
+        (rounding to the nearest bin)."""
+        digits = torch.round((action_unit + 1.0) * 0.5 * (self.bins - 1)).long()
+        return digits.clamp(0, self.bins - 1)
+
+    def unit_of(self, index: torch.Tensor) -> torch.Tensor:
+        return self.values[index]
+
+    def random_units(self, n: int, device: torch.device) -> torch.Tensor:
+        return self.values[torch.randint(self.bins, (n, self.action_dim), device=device)]
+
+    def random_action(self) -> torch.Tensor:
+        return self.values[torch.randint(self.bins, (self.action_dim,))].cpu()
 
 
 def make_policy(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
-                cfg: DQNGridConfig, encoder: EncoderFactory | None = None) -> GridQPolicy:
-    """The Q network over ``hidden`` ReLU layers (what a checkpoint's weights load into)."""
+                cfg: DQNGridConfig, encoder: EncoderFactory | None = None) -> BinQPolicy:
+    """The Q network over ``hidden`` ReLU layers (what a checkpoint's weights load into): the
+    joint ``K^m`` head, or one head per dimension with ``factorized``."""
     net = network(cfg, "critic", encoder)
-    return GridQPolicy(obs_dim, action_dim, low, high, net, cfg.bins)
+    kind = FactorizedQPolicy if cfg.factorized else GridQPolicy
+    return kind(obs_dim, action_dim, low, high, net, cfg.bins)
 
 
 class DQNAgent(nn.Module):
@@ -225,16 +337,27 @@ class QLoss(NamedTuple):
         return {"train/q_loss": self.loss, "train/q_mean": self.q_mean}
 
 
+def value_at(q: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """The joint value ``[B]`` of the actions ``index`` picks on the last axis of ``q``.
+
+    Joint head: ``q: [B, K^m]``, ``index: [B]``, the picked entry. Factorized head:
+    ``q: [B, m, K]``, ``index: [B, m]``, the mean over dimensions of the picked utilities (DecQN).
+    """
+    picked = q.gather(-1, index.unsqueeze(-1)).squeeze(-1)  # [B] or [B, m]
+    return picked.mean(-1) if picked.ndim > 1 else picked
+
+
 def q_loss(agent: DQNAgent, batch: Batch, cfg: DQNGridConfig) -> QLoss:
-    """Huber loss between ``Q(s, a)`` and the (Double) DQN target."""
+    """Huber loss between ``Q(s, a)`` and the (Double) DQN target (per dimension when
+    factorized: the online argmax of each dimension, scored by the target net, averaged)."""
     with torch.no_grad():
-        next_q_target = agent.target(batch.next_obs)  # [B, K^m]
+        next_q_target = agent.target(batch.next_obs)  # [B, K^m] or [B, m, K]
         chooser = agent.policy(batch.next_obs) if cfg.double_q else next_q_target
-        next_q = next_q_target.gather(1, chooser.argmax(1, keepdim=True)).squeeze(1)
+        next_q = value_at(next_q_target, chooser.argmax(-1))
         # Truncated transitions bootstrap: only `terminated` zeroes the continuation.
         target = batch.reward + continuation(batch, cfg.gamma) * next_q
-    taken = agent.policy.index_of(batch.action).unsqueeze(1)  # [B, 1]
-    q = agent.policy(batch.obs).gather(1, taken).squeeze(1)
+    taken = agent.policy.index_of(batch.action)  # [B] or [B, m]
+    q = value_at(agent.policy(batch.obs), taken)
     loss = nn.functional.smooth_l1_loss(q, target)
     return QLoss(loss, q.detach().mean())
 
@@ -257,14 +380,14 @@ def update(agent: DQNAgent, cfg: DQNGridConfig, steps: Steps, batch: Batch, inde
 # -- training -------------------------------------------------------------------------------------
 def build(cfg: DQNGridConfig, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
           device: torch.device) -> OffPolicyAlgorithm:
-    width = cfg.widths("critic")[-1]
-    check_grid(cfg.bins, action_dim, width, cfg.batch_size, cfg.max_actions, cfg.env)
+    if cfg.factorized:
+        check_factorized(cfg.bins, action_dim, cfg.max_actions, cfg.env)
+    else:
+        width = cfg.widths("critic")[-1]
+        check_grid(cfg.bins, action_dim, width, cfg.batch_size, cfg.max_actions, cfg.env)
     agent = DQNAgent(obs_dim, action_dim, low, high, cfg).to(device)
     opt = Optimizers(q=make_adam(agent.policy.parameters(), cfg.lr))
-    grid = agent.policy.grid
-
-    def random_action() -> torch.Tensor:
-        return grid[torch.randint(len(grid), ())].cpu()
+    random_action = agent.policy.random_action
 
     # epsilon-greedy: no noise
     def explore(obs: torch.Tensor, step: int, noise: NoiseBank) -> torch.Tensor:
