@@ -195,6 +195,21 @@ def test_factorized_takes_a_grid_the_joint_head_refuses_and_checks_k_times_m(tmp
     assert_clean_error(result, "70 Q outputs")
 
 
+def test_the_discretization_count_table_gives_the_factorized_outputs():
+    from helmsman.studies import discretization as dz
+
+    lines = [line for line in dz.count_table().splitlines() if line.startswith("| ")]
+    assert "K·m (--factorized), K = 3 / 5 / 11" in lines[0]
+    for env, m in dz.SUITE.items():
+        row = next(line for line in lines if line.startswith(f"| {env} "))
+        last = row.strip().strip("|").split("|")[-1].strip()
+        counts = [dqn_grid.check_factorized(k, m, dz.MAX_ACTIONS, env) for k in dz.GRID_BINS]
+        assert last == " / ".join(f"{n:,}" for n in counts)
+    humanoid = next(line for line in lines if line.startswith("| Humanoid"))
+    # every joint grid of Humanoid's 17 dimensions is refused; the factorized heads are small
+    assert humanoid.count("refused") == 3 and "| 51 / 85 / 187 " in humanoid
+
+
 def test_the_flag_is_in_help(capsys):
     with pytest.raises(SystemExit):
         main(["train", "dqn-grid", "--help"])

@@ -53,6 +53,7 @@ VARIANTS = {
     "ou": dict(noise="ou"),
     "beta": dict(dist="beta"),
     "gsde": dict(gsde=True, gsde_sample_freq=8),
+    "factorized": dict(factorized=True),  # dqn-grid's one head per dimension (DecQN)
 }
 # Off-policy sessions are cut between log rows with updates under way (the metric sums are mid-way);
 # on-policy ones mid-rollout (2 envs x 64 steps: the cut at 200 is row 36 of the second rollout).
@@ -103,6 +104,7 @@ def _in_tmp_dir(tmp_path, monkeypatch):
         "sac+beta",
         "ppo+gsde",
         "sac+gsde",
+        "dqn-grid+factorized",
     ],
 )
 def test_train_resume_load_evaluate_export(case, tmp_path, monkeypatch):

@@ -70,7 +70,8 @@ def _lr(algo: str, lr: float) -> dict[str, Any]:
 
 
 def count_table() -> str:
-    """``K^m`` for the suite, the Q head's memory and whether dqn-grid takes the grid."""
+    """``K^m`` for the suite, the Q head's memory and whether dqn-grid takes the grid; and the
+    ``K·m`` outputs of ``dqn-grid --factorized`` (one head per dimension) at the same ``K``."""
     rows = []
     for env, m in SUITE.items():
         row: list[Any] = [env, m]
@@ -79,8 +80,11 @@ def count_table() -> str:
             head = 4 * 256 * n
             verdict = "trains" if n <= MAX_ACTIONS else "refused"
             row.append(f"{n:,} ({head / 2**20:,.1f} MiB, {verdict})")
+        row.append(" / ".join(f"{k * m:,}" for k in GRID_BINS))
         rows.append(row)
-    headers = ["env", "action dims m", *(f"K = {k}: K^m (Q head, dqn-grid)" for k in GRID_BINS)]
+    factorized = "K·m (--factorized), K = " + " / ".join(str(k) for k in GRID_BINS)
+    headers = ["env", "action dims m", *(f"K = {k}: K^m (Q head, dqn-grid)" for k in GRID_BINS),
+               factorized]
     return markdown_table(headers, rows)
 
 
