@@ -80,7 +80,8 @@ def test_the_functional_steps_give_the_eager_update(name):
 
 @pytest.mark.parametrize("name, settings", [
     ("sac", {"caps": True, "policy_delay": 2}), ("sac", {"alpha": 0.2}), ("sac", {"dist": "beta"}),
-    ("td3", {"caps": True}), ("crossq", {"caps": True}), ("tqc", {"caps": True})])
+    ("td3", {"caps": True}), ("crossq", {"caps": True}), ("tqc", {"caps": True}),
+    ("dqn-grid", {"factorized": True})])
 def test_the_functional_steps_give_the_eager_update_with_the_options(name, settings):
     eager, eager_infos = trained(name, "eager", **settings)
     functional, functional_infos = trained(name, "functional", **settings)
