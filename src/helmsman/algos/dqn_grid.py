@@ -301,7 +301,7 @@ class FactorizedQPolicy(BinQPolicy):
         return self.values[torch.randint(self.bins, (n, self.action_dim), device=device)]
 
     def random_action(self) -> torch.Tensor:
-        return self.values[torch.randint(self.bins, (self.action_dim,))].cpu()
+        return self.values.cpu()[torch.randint(self.bins, (self.action_dim,))]
 
 
 def make_policy(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
