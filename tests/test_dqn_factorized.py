@@ -279,10 +279,10 @@ def test_a_reacher_run_loads_evaluates_and_exports(reacher, tmp_path):
         np.testing.assert_array_equal(load_exported(out, fmt)(obs), reference)
 
 
-@pytest.mark.slow  # about 2 min on 2 cores: 15k steps of Pendulum-v1
+@pytest.mark.slow  # a few minutes on 2 cores: 15k steps of Pendulum-v1 (pendulum preset)
 def test_factorized_k11_learns_pendulum(tmp_path):
-    run = helmsman.train("dqn-grid", "Pendulum-v1", bins=11, factorized=True, steps=15_000,
-                         eval_every=5_000, eval_episodes=10, run_dir=str(tmp_path / "r"),
-                         progress=False, tensorboard=False, seed=0)
-    assert run.last_eval is not None
-    assert run.last_eval["mean_return"] > -400
+    helmsman.train("dqn-grid", "Pendulum-v1", bins=11, factorized=True, steps=15_000,
+                   eval_every=5_000, eval_episodes=10, run_dir=str(tmp_path / "r"),
+                   progress=False, tensorboard=False, seed=0)
+    (step, mean_return), *_ = read_metrics(tmp_path / "r")["eval/return"][::-1]
+    assert step == 15_000 and mean_return > -400  # a random policy scores about -1,200
