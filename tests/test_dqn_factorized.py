@@ -223,6 +223,10 @@ def config(run_dir, env: str = "Pendulum-v1", **overrides):
                             **{**SMALL, "steps": 500, "bins": 5, "factorized": True, **overrides})
 
 
+def without_time(metrics: dict) -> dict:
+    return {k: v for k, v in metrics.items() if not k.startswith("time/")}
+
+
 def test_a_cut_and_resumed_run_equals_the_uninterrupted_one(tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     full = SPEC.train(config(a))
@@ -230,9 +234,7 @@ def test_a_cut_and_resumed_run_equals_the_uninterrupted_one(tmp_path):
     assert first.interrupted and first.step == 250
     second = SPEC.train(SPEC.config_from_run(b), resume=True)
     assert second.step == full.step == 500 and not second.interrupted
-    ma, mb = (
-        {k: v for k, v in read_metrics(p).items() if not k.startswith("time/")} for p in (a, b)
-    )
+    ma, mb = (without_time(read_metrics(p)) for p in (a, b))
     assert {"eval/return", "train/q_loss", "train/q_mean"} <= set(ma)
     assert ma == mb
     assert all(np.isfinite(np.asarray(v, dtype=float)).all() for v in ma.values())
@@ -242,6 +244,17 @@ def test_a_cut_and_resumed_run_equals_the_uninterrupted_one(tmp_path):
     assert la["agent"]["policy.q.4.weight"].shape == (5, 32)  # K*m = 5*1 outputs (Pendulum)
     stored = json.loads(RunDir(a).config.read_text())["config"]
     assert stored["factorized"] is True and SPEC.config_from_run(a).factorized is True
+
+    # On one action dimension the mean over dimensions is the joint value and K*m = K^m: the
+    # factorized run is the joint run bit for bit (the same draws, losses and weights).
+    joint = tmp_path / "joint"
+    SPEC.train(config(joint, factorized=False))
+    assert without_time(read_metrics(joint)) == ma
+    lj = load_checkpoint(RunDir(joint).last)["agent"]
+    assert {k for k in lj if ".q." in k} == {k for k in la["agent"] if ".q." in k}
+    for k, v in lj.items():
+        if ".q." in k:
+            assert torch.equal(v, la["agent"][k]), k
 
 
 def test_an_old_config_json_without_the_field_reads_as_the_joint_head(tmp_path):
