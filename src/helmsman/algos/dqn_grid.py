@@ -17,7 +17,7 @@ buffer stays continuous); the index is recovered exactly from it.
 Q-networks (DecQN: Seyde et al. 2023, "Solving Continuous Control via Q-learning", arXiv
 2210.12566), so that ``K^m`` outputs become ``K·m``. The network gives per-dimension utilities
 ``Q_d(s, k)`` (``[B, m, K]``) and the joint value is their mean over dimensions,
-``Q(s, a) = (1/m) sum_d Q_d(s, a_d)``. That sum decomposes over dimensions, so the greedy joint
+``Q(s, a) = (1/m) sum_d Q_d(s, a_d)``. That mean decomposes over dimensions, so the greedy joint
 action is the per-dimension argmax (``K·m`` comparisons, not ``K^m``), and the Double-DQN target
 picks each dimension's argmax with the online network and scores it with the target network,
 averaged over dimensions: one scalar TD target per transition, the Huber loss on the mean, the
@@ -172,8 +172,9 @@ class BinQPolicy(nn.Module):
     """What the joint and the factorized Q policies share: bins on ``[-1, 1]`` mapped onto the
     env's bounds, the greedy action from the argmax of the last axis, epsilon-greedy acting.
 
-    A subclass gives ``forward`` (the Q outputs, argmax over the last axis), ``unit_of`` (argmax
-    indices to actions on ``[-1, 1]``) and ``random_units`` (uniform joint actions).
+    A subclass gives ``forward`` (the Q outputs, argmax over the last axis), ``index_of`` and
+    ``unit_of`` (stored actions to argmax indices and back) and ``random_units`` and
+    ``random_action`` (uniform joint actions, batched on a device or one on the CPU).
     """
 
     action_loc: torch.Tensor  # buffers (register_action_bounds), for the type checker
