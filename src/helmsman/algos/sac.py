@@ -51,7 +51,7 @@ from helmsman.core.optim import polyak_
 from helmsman.training.networks import network
 from helmsman.training.noise import NoiseBank, gsde_warnings
 from helmsman.training.offpolicy import OffPolicyAlgorithm, tau_check
-from helmsman.training.pixels import actor_encoder, frame_shape, pixel_encoder
+from helmsman.training.pixels import actor_encoder, pixel_encoder
 from helmsman.training.registry import AlgorithmSpec
 from helmsman.training.update import CriticLoss, QObjective, UpdateDefinition
 
@@ -185,11 +185,12 @@ class SACAgent(maxent.TargetCriticAgent):
     encoder is the actor's too, read detached: only the critic's loss trains it (the actor's
     optimizer does not hold it). The target critic has its own encoder, Polyak-averaged with the
     target's other weights at ``tau`` (one tau for both, where DrQ moves the encoder at 0.05 and
-    the critic at 0.01)."""
+    the critic at 0.01). A multi-input run (a Dict with image keys, ``--pixels keep-state``)
+    shares its one encoder per key the same way (:mod:`helmsman.training.multi_input`)."""
 
     def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
                  cfg: SACConfig, encoder: EncoderFactory | None = None) -> None:
-        if encoder is None and frame_shape(cfg) is not None:
+        if encoder is None and pixel_encoder(cfg) is not None:
             critic = make_critic(obs_dim, action_dim, cfg)
             actor = make_actor(obs_dim, action_dim, low, high, cfg,
                                actor_encoder(cfg, critic.encoder))

@@ -42,7 +42,9 @@ class RunFields:
     training, evaluation and enjoy."""
     pixels: Literal["off", "on", "keep-state"] = "off"
     """Observe the env's rendered rgb_array frames instead of its state (--pixels alone: on;
-    MuJoCo renders offscreen through EGL); the networks read them through DrQ's encoder."""
+    MuJoCo renders offscreen through EGL); the networks read them through DrQ's encoder.
+    keep-state: the frames and the env's state vector, as the keys pixels and state of a
+    multi-input observation (frame stacks stack the frames alone)."""
     pixels_size: int = 84
     """Side of the square frames --pixels resizes the renders to."""
     frame_stack: int = 1
@@ -51,6 +53,10 @@ class RunFields:
     action_repeat: int = 1
     """Env steps per action, rewards summed, stopping at an episode's end; --steps counts actions
     (DrQ's 100k env steps at repeat 8: --steps 12500)."""
+    obs_layout: tuple[str, ...] = ()
+    """Set by helmsman when a run starts on a Dict observation with image keys (--pixels
+    keep-state too): each key as name:image:HxWxC:hwc:FRAMES or name:vector:D, in the flat
+    vector's order, so that load, export and --resume rebuild its encoders without an env."""
     steps: int = 1_000_000
     """Total environment steps (summed over parallel envs)."""
     seed: int = 0
@@ -174,16 +180,35 @@ def pixel_checks(cfg: RunSettings) -> list[tuple[bool, str]]:
                                  f"{cfg.action_repeat}"),
         (not pixels or cfg.pixels_size >= 16, f"pixels_size must be at least 16 (the encoder's "
                                               f"convolutions), not {cfg.pixels_size}"),
-        (cfg.pixels != "keep-state", "--pixels keep-state needs a multi-input encoder that is not "
-                                     "built yet; use --pixels on"),
         (not pixels or getattr(type(cfg), "pixel_networks", False),
-         f"{cfg.label} has no image networks yet; --pixels trains with sac"),
+         f"{cfg.label} has no image networks yet; --pixels (on or keep-state) trains with sac"),
+        *multi_input_checks(cfg),
         (not (pixels and getattr(cfg, "norm_obs", False)),
          "--norm-obs normalizes state vectors, and pixel frames are scaled to [0, 1] inside the "
          "encoder; drop --norm-obs"),
         (not (pixels and (getattr(cfg, "her", False) or getattr(cfg, "n_step", 1) > 1
                           or getattr(cfg, "compile", False) is True)),
          "--pixels does not work with --her, --n-step or --compile yet; drop them"),
+    ]
+
+
+def multi_input_checks(cfg: RunSettings) -> list[tuple[bool, str]]:
+    """The checks of a run on a Dict observation with image keys (``obs_layout``, recorded when
+    the run opens its env: :mod:`helmsman.training.multi_input`)."""
+    images = any(":image:" in entry for entry in cfg.obs_layout)
+    if not images or cfg.pixels != "off":  # --pixels has its own checks above
+        return []
+    return [
+        (getattr(type(cfg), "pixel_networks", False),
+         f"{cfg.label} has no image networks yet; train this Dict observation with image keys "
+         "with sac, or drop its image keys"),
+        (not getattr(cfg, "norm_obs", False),
+         "--norm-obs normalizes state vectors, and the Dict observation's image keys are scaled "
+         "to [0, 1] inside the encoder; drop --norm-obs"),
+        (not (getattr(cfg, "her", False) or getattr(cfg, "n_step", 1) > 1
+              or getattr(cfg, "compile", False) is True),
+         "a Dict observation with image keys does not work with --her, --n-step or --compile "
+         "yet; drop them"),
     ]
 
 

@@ -68,11 +68,18 @@ class EnvRef:
             render_mode = "rgb_array"
         env = self.make_raw(render_mode)
         if isinstance(env.observation_space, gym.spaces.Dict) and not pixels:
-            env = FlatDictObservation(env)
+            from helmsman.training.multi_input import has_image_keys
+
+            # A Dict with image keys is flattened after its frames are stacked (below); one of
+            # vectors alone here, as always (its frame stack concatenates the flat vectors).
+            if not has_image_keys(env.observation_space):
+                env = FlatDictObservation(env)
         if pixels or self.frame_stack != 1 or self.action_repeat != 1:
             from helmsman.training.pixels import wrap
 
             env = wrap(env, self)
+        if isinstance(env.observation_space, gym.spaces.Dict):  # image keys, --pixels keep-state
+            env = FlatDictObservation(env)
         if self.action_filter:
             from helmsman.core.filters import ActionFilter
 
@@ -447,12 +454,13 @@ def observation_space_problem(space: gym.Space, env_id: str) -> str | None:
 
 
 def dict_entry_problem(key: str, space: gym.Space) -> str | None:
-    """Why the ``Dict`` observation entry ``key`` cannot be flattened, or ``None`` for a Box."""
+    """Why the ``Dict`` observation entry ``key`` cannot be flattened, or ``None`` for a Box (an
+    image or a numeric vector, :mod:`helmsman.training.multi_input`)."""
     if not isinstance(space, gym.spaces.Box):
         return (
             f"the observation key {key!r} is a {type(space).__name__}; helmsman reads Dict "
-            "observations made "
-            "of Box entries only, so wrap the env to turn it into a Box."
+            "observations made of Box entries only (uint8 images and numeric vectors), so wrap "
+            "the env to turn it into a Box."
         )
     return None
 

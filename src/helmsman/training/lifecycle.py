@@ -43,6 +43,7 @@ from helmsman.training.envs import EnvRef, check_box_env
 from helmsman.training.evaluation import Policy, evaluate_policy
 from helmsman.training.history import history, history_path, rotate
 from helmsman.training.metrics import Accumulator, MetricsLogger, eval_metrics, non_finite
+from helmsman.training.multi_input import record_layout
 from helmsman.training.runs import (
     EVAL_SEED_OFFSET,
     RunDir,
@@ -218,6 +219,8 @@ class Session:
         self.eval_env = EnvRef.of(self.cfg).make()
         self._stack.callback(self.eval_env.close)
         obs_dim, action_dim, low, high = check_box_env(self.eval_env, self.name)
+        # A Dict with image keys: its layout, recorded (config.json) for load and export
+        self.cfg = record_layout(self.cfg, self.eval_env)
         space = cast(gym.spaces.Box, self.eval_env.observation_space)  # check_box_env's
         self.spaces = {
             "action_low": torch.as_tensor(low),

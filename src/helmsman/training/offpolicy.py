@@ -36,6 +36,7 @@ from helmsman.core.buffers import (
     HerSpec,
     ReplayBuffer,
 )
+from helmsman.core.multi_input import MultiInputReplayBuffer
 from helmsman.core.normalize import ObsNormalizer
 from helmsman.core.nstep import NStepBatch, NStepReplayBuffer
 from helmsman.core.schedules import LearningRates, remaining
@@ -46,6 +47,7 @@ from helmsman.training.compile import compile_update
 from helmsman.training.config import ScheduleSettings
 from helmsman.training.envs import dict_layout
 from helmsman.training.lifecycle import Session, TrainResult
+from helmsman.training.multi_input import input_layout
 from helmsman.training.networks import NetworkSettings
 from helmsman.training.noise import (
     NoiseBank,
@@ -194,9 +196,10 @@ class OffPolicyAlgorithm:
     ) -> OffPolicyAlgorithm:
         """The algorithm whose eager and traceable updates are both made from ``definition``."""
         # A pixel run's actor shares the critic's encoder, which the functional steps (one
-        # module, one optimizer) cannot express; --compile is refused with --pixels.
-        traceable = (definition.update(optimizers, cfg, functional=True)
-                     if cfg.pixels == "off" else None)
+        # module, one optimizer) cannot express; --compile is refused with --pixels (and with
+        # image keys: a multi-input run shares its encoders the same way).
+        shared = cfg.pixels != "off" or input_layout(cfg) is not None
+        traceable = None if shared else definition.update(optimizers, cfg, functional=True)
         return cls(agent, policy, optimizers, explore, definition.update(optimizers, cfg),
                    random_action, traceable)
 
@@ -269,6 +272,9 @@ def make_buffer(
     if cfg.n_step > 1:
         return NStepReplayBuffer(cfg.buffer_size, obs_dim, action_dim, cfg.n_step, cfg.gamma,
                                  cfg.num_envs, device)
+    layout = input_layout(cfg)
+    if layout is not None:  # image keys as uint8, each stacked one's next_obs as its newest frame
+        return MultiInputReplayBuffer(cfg.buffer_size, layout, action_dim, device)
     if cfg.pixels != "off":  # uint8 frames, each next_obs as its newest frame
         shape = frame_shape(cfg)
         assert shape is not None
@@ -346,6 +352,7 @@ def train(cfg: OffPolicyConfig, spec: Any, resume: bool = False, stop_at: int | 
     with Session(cfg, spec.name, resume, stop_at, **options) as session:
         cfg, device, N = session.cfg, session.device, session.cfg.num_envs
         obs_dim, action_dim, low, high = session.open_env()
+        cfg = session.cfg  # with the env's multi-input layout, where it has one
         algo = spec.build(cfg, obs_dim, action_dim, low, high, device)
         session.attach(algo.agent, algo.optimizers, algo.policy)
         rates = LearningRates(algo.optimizers, cfg.lr_schedule)  # before a resume loads them

@@ -170,21 +170,27 @@ class FlatPixels(gym.ObservationWrapper):
 def wrap(env: gym.Env, ref: Any) -> gym.Env:
     """``env`` with the repeat, pixel and stack wrappers that ``ref`` (an
     :class:`~helmsman.training.envs.EnvRef`) asks for, in the order of this module's docstring."""
+    from helmsman.training.multi_input import DictFrameStack, PixelsAndState
+
     if ref.action_repeat != 1:
         env = ActionRepeat(env, ref.action_repeat)
-    if ref.pixels != "off":
+    if ref.pixels == "on":
         env = PixelObservation(env, ref.pixels_size)
+    elif ref.pixels == "keep-state":  # a Dict, flattened by EnvRef.make as every Dict is
+        env = PixelsAndState(env, ref.pixels_size)
     if ref.frame_stack != 1:
-        env = FrameStack(env, ref.frame_stack)
-    if ref.pixels != "off":
+        dict_obs = isinstance(env.observation_space, gym.spaces.Dict)
+        env = (DictFrameStack if dict_obs else FrameStack)(env, ref.frame_stack)
+    if ref.pixels == "on":
         env = FlatPixels(env)
     return env
 
 
 # -- the networks' side ------------------------------------------------------------------------
 def frame_shape(cfg: Any) -> tuple[int, int, int] | None:
-    """The HWC shape of a pixel run's stacked frames (``None`` without ``--pixels``)."""
-    if getattr(cfg, "pixels", "off") == "off":
+    """The HWC shape of a pixel run's stacked frames (``None`` without ``--pixels``, and for
+    ``--pixels keep-state``, whose frames are a key of a multi-input layout)."""
+    if getattr(cfg, "pixels", "off") != "on":
         return None
     return (cfg.pixels_size, cfg.pixels_size, 3 * cfg.frame_stack)
 
@@ -205,8 +211,14 @@ class DetachedFeatures(nn.Module):
 
 
 def pixel_encoder(cfg: Any) -> Any:
-    """The encoder factory of a pixel run's critics (DrQ's encoder on the stacked frames), or
-    ``None`` without ``--pixels``."""
+    """The encoder factory of a pixel run's critics (DrQ's encoder on the stacked frames; a
+    multi-input run's one encoder per key, :mod:`helmsman.training.multi_input`), or ``None``
+    without ``--pixels`` or image keys."""
+    from helmsman.training.multi_input import encoder_factory
+
+    multi = encoder_factory(cfg)
+    if multi is not None:
+        return multi
     shape = frame_shape(cfg)
     if shape is None:
         return None
@@ -216,9 +228,10 @@ def pixel_encoder(cfg: Any) -> Any:
 
 
 def actor_encoder(cfg: Any, shared: nn.Module | None = None) -> Any:
-    """The encoder factory of a pixel run's actor: the critic's encoder ``shared``, detached
-    (:class:`DetachedFeatures`); a fresh one in the same wrapper where there is no critic (a
-    policy rebuilt from a checkpoint). ``None`` without ``--pixels``."""
+    """The encoder factory of a pixel (or multi-input) run's actor: the critic's encoder
+    ``shared``, detached (:class:`DetachedFeatures`); a fresh one in the same wrapper where there
+    is no critic (a policy rebuilt from a checkpoint). ``None`` without ``--pixels`` or image
+    keys."""
     factory = pixel_encoder(cfg)
     if factory is None:
         return None
@@ -248,6 +261,12 @@ def augment_batch(batch: Any, cfg: Any) -> Any:
     offsets) where ``cfg.augment == "shift"``; the batch itself otherwise."""
     if getattr(cfg, "augment", "none") != "shift":
         return batch
+    from helmsman.training.multi_input import input_layout, shift_images
+
+    layout = input_layout(cfg)
+    if layout is not None:  # each image key shifted, the vector keys as they are
+        return batch._replace(obs=shift_images(batch.obs, layout),
+                              next_obs=shift_images(batch.next_obs, layout))
     shape = frame_shape(cfg)
     assert shape is not None  # --augment shift is refused without --pixels
     return batch._replace(obs=random_shift(batch.obs, shape),
