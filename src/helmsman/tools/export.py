@@ -76,6 +76,48 @@ class DeployedPolicy(nn.Module):
         return torch.minimum(torch.maximum(action, self.low), self.high)
 
 
+class MultiInputPolicy(nn.Module):
+    """``forward(*inputs) -> [B, A]``, one input per key of a multi-input layout in its order
+    (:class:`~helmsman.core.multi_input.InputLayout`: images ``[B, *shape]`` as raw ``uint8``,
+    vectors ``[B, D]`` float32): the keys flattened and concatenated into the flat vector the
+    policy was trained on (``uint8`` values are exact in float32), then :class:`DeployedPolicy`."""
+
+    def __init__(self, deployed: DeployedPolicy, layout: Any) -> None:
+        super().__init__()
+        self.deployed, self.layout = deployed, layout
+
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        flat = [x.reshape(x.shape[0], -1).to(torch.float32) for x in inputs]
+        return self.deployed(torch.cat(flat, dim=1))
+
+
+def policy_layout(policy: nn.Module) -> Any:
+    """The :class:`~helmsman.core.multi_input.InputLayout` of a multi-input policy (the layout of
+    the encoder inside it), ``None`` for a policy of flat observations."""
+    from helmsman.core.multi_input import MultiInputEncoder
+
+    for module in policy.modules():
+        if isinstance(module, MultiInputEncoder):
+            return module.layout
+    return None
+
+
+def sample_key_inputs(layout: Any, space: gym.spaces.Box, policy: nn.Module, n: int,
+                      seed: int = 0) -> tuple[np.ndarray, ...]:
+    """One input per key of ``layout`` to check a multi-input export on: images uniform ``uint8``
+    frames ``[n, *shape]``, vectors drawn by :func:`sample_observations` on their part of the
+    flat ``space`` (float32 ``[n, D]``)."""
+    rng = np.random.default_rng(seed)
+    obs = sample_observations(space, policy, n, seed)
+    out = []
+    for key, part in layout.slices():
+        if key.kind == "image":
+            out.append(rng.integers(0, 256, (n, *key.shape), dtype=np.uint8))
+        else:
+            out.append(np.ascontiguousarray(obs[:, part]))
+    return tuple(out)
+
+
 class FilteredPolicy(nn.Module):
     """``forward(obs: [B, obs_dim], prev_action: [B, A], episode_start: [B, 1])
     -> (action, raw_action)``, both ``[B, A]`` in env units: ``raw_action`` is
@@ -240,6 +282,8 @@ def _names(module: nn.Module) -> tuple[list[str], list[str]]:
     each."""
     if isinstance(module, FilteredPolicy):
         return [INPUT_NAME, PREV_NAME, START_NAME], [OUTPUT_NAME, RAW_NAME]
+    if isinstance(module, MultiInputPolicy):
+        return [key.name for key in module.layout.keys], [OUTPUT_NAME]
     return [INPUT_NAME], [OUTPUT_NAME]
 
 
@@ -256,6 +300,9 @@ def export_onnx(module: nn.Module, example: Example, path: Path) -> None:
     (``example``: its inputs, one tensor or a tuple, all ``[B, ...]``)."""
     inputs, outputs = _names(module)
     batch = torch.export.Dim("batch")
+    dynamic: dict[str, Any] = {name: {0: batch} for name in inputs}
+    if isinstance(module, MultiInputPolicy):  # forward(*inputs): one entry for the lot
+        dynamic = {"inputs": tuple({0: batch} for _ in inputs)}
     with _quiet():
         torch.onnx.export(
             module,
@@ -267,7 +314,7 @@ def export_onnx(module: nn.Module, example: Example, path: Path) -> None:
             dynamo=True,
             external_data=False,
             verbose=False,
-            dynamic_shapes={name: {0: batch} for name in inputs},
+            dynamic_shapes=dynamic,
         )
 
 
@@ -447,6 +494,15 @@ class _Graph:
         policy = policy.to("cpu").eval()
         low, high = action_space.low.astype(np.float32), action_space.high.astype(np.float32)
         deployed = DeployedPolicy(policy, low, high).eval()
+        layout = policy_layout(policy)
+        if layout is not None:  # one input per key (raw uint8 frames)
+            if spec:
+                raise HelmsmanError(
+                    f"the action filter {spec} is not exported into a multi-input policy's graph "
+                    "yet; export with --action-filter none and filter on the robot side."
+                )
+            return cls(MultiInputPolicy(deployed, layout).eval(), policy, obs_space,
+                       action_space, spec)
         filtered = FilteredPolicy(deployed, *parse_filter(spec)).eval() if spec else None
         module: nn.Module = deployed if filtered is None else filtered
         return cls(module, policy, obs_space, action_space, spec)
@@ -472,7 +528,14 @@ def _target(out: str | Path | None, run_dir: Path, fmt: Format) -> Path:
 
 def _check_rows(graph: _Graph, batch: int, seed: int) -> tuple[tuple[np.ndarray, ...], list]:
     """The check's inputs (``obs``; with a filter also ``prev_action, episode_start``) and what
-    each output of the graph should be on them: the Python policy (and ``ActionFilter``)."""
+    each output of the graph should be on them: the Python policy (and ``ActionFilter``); a
+    multi-input graph's inputs are one per key (:func:`sample_key_inputs`)."""
+    if isinstance(graph.module, MultiInputPolicy):
+        keys = sample_key_inputs(graph.module.layout, graph.obs_space, graph.policy, batch, seed)
+        flat = np.concatenate([x.reshape(batch, -1).astype(np.float32) for x in keys], axis=1)
+        with torch.no_grad():
+            reference = graph.policy.deterministic_action(torch.from_numpy(flat)).numpy()
+        return keys, [reference]
     obs = sample_observations(graph.obs_space, graph.policy, batch, seed)
     with torch.no_grad():  # what evaluate acts on
         reference = graph.policy.deterministic_action(torch.from_numpy(obs)).numpy()
@@ -518,11 +581,26 @@ def _os_error(exc: BaseException | None) -> OSError | None:
     return None
 
 
-def _io_specs(spec: str, obs_dim: int, action_dim: int) -> tuple[list[dict], list[dict]]:
+def _key_specs(layout: Any) -> list[dict]:
+    """A multi-input graph's inputs: one per key, images as raw ``uint8`` frames."""
+    out = []
+    for key in layout.keys:
+        if key.kind == "image":
+            out.append({"name": key.name, "shape": ["batch", *key.shape], "dtype": "uint8",
+                        "meaning": f"the observation's {key.name!r} frames ({key.axes.upper()}, "
+                        f"{key.frames} stacked, oldest first), raw uint8 values"})
+        else:
+            out.append(_tensor(key.name, ["batch", key.size],
+                               f"the observation's {key.name!r} vector, flattened, raw"))
+    return out
+
+
+def _io_specs(spec: str, obs_dim: int, action_dim: int,
+              layout: Any = None) -> tuple[list[dict], list[dict]]:
     """The contract's inputs and outputs: names, shapes and meanings."""
     inputs = [
         _tensor(INPUT_NAME, ["batch", obs_dim], "raw observations, as the environment returns them")
-    ]
+    ] if layout is None else _key_specs(layout)
     outputs = [
         _tensor(
             OUTPUT_NAME,
@@ -550,7 +628,8 @@ def _contract(result: ExportResult, graph: _Graph, checkpoint: str) -> dict[str,
     """The sidecar ``NAME.json``: what the file takes and returns, and what its check found."""
     obs_dim, action_dim = int(graph.obs_space.shape[0]), int(graph.action_space.shape[0])
     spec = graph.spec
-    input_specs, output_specs = _io_specs(spec, obs_dim, action_dim)
+    layout = graph.module.layout if isinstance(graph.module, MultiInputPolicy) else None
+    input_specs, output_specs = _io_specs(spec, obs_dim, action_dim, layout)
     norm = getattr(graph.policy, "obs_norm", None)
     against = "ActionFilter on the Python policy's actions" if spec else "the Python policy"
     return {
@@ -611,6 +690,7 @@ __all__ = [
     "DeployedPolicy",
     "ExportResult",
     "FilteredPolicy",
+    "MultiInputPolicy",
     "describe",
     "export_policy",
     "filtered_reference",
