@@ -501,6 +501,7 @@ def snapshot_env(env: gym.Env) -> bytes | None:
             for k, v in vars(base).items()
             if isinstance(v, (np.ndarray, bool, int, float, str))
         }
+        extra.update(_camera_state(base))
     try:
         buf = io.BytesIO()
         pickle.dump((env, extra), buf)
@@ -544,7 +545,45 @@ def restore_env(blob: bytes) -> gym.Env:
             base.model, base.data, extra["mujoco"], mujoco.mjtState.mjSTATE_INTEGRATION
         )
         mujoco.mj_forward(base.model, base.data)
+        _set_camera_state(base, extra)
     return env
+
+
+CAMERA_FIELDS = ("type", "fixedcamid", "trackbodyid", "lookat", "distance", "azimuth", "elevation")
+"""What a MuJoCo viewer's camera is (``mjvCamera``): what a pixel env's frames are seen from."""
+
+
+def _camera_state(base: Any) -> dict[str, Any]:
+    """A MuJoCo env's renderer state that its pickled copy would not get right, for
+    :func:`snapshot_env`: the camera config (Gymnasium's InvertedPendulum-v5 and
+    InvertedDoublePendulum-v5 pickle their constructor arguments out of order, so the copy would
+    take the reset noise scale for it) and each open viewer's camera (its ``lookat`` is set from
+    the state at the viewer's first render, so a copy would look from elsewhere: other frames)."""
+    renderer = getattr(base, "mujoco_renderer", None)
+    config = getattr(renderer, "default_cam_config", None)
+    if not isinstance(config, dict):
+        return {}
+    viewers = getattr(renderer, "_viewers", {})
+    cameras = {
+        mode: {k: np.copy(getattr(v.cam, k)) for k in CAMERA_FIELDS}
+        for mode, v in viewers.items() if mode != "human" and hasattr(v, "cam")
+    }
+    return {"camera": dict(config), "cameras": cameras}
+
+
+def _set_camera_state(base: Any, extra: dict[str, Any]) -> None:
+    """Inverse of :func:`_camera_state` on a restored copy (its viewers opened as they were)."""
+    if "camera" not in extra or not hasattr(base, "mujoco_renderer"):
+        return
+    renderer = base.mujoco_renderer
+    renderer.default_cam_config = extra["camera"]
+    for mode, camera in extra.get("cameras", {}).items():
+        viewer = renderer._get_viewer(render_mode=mode)
+        for key, value in camera.items():
+            if np.ndim(value):
+                getattr(viewer.cam, key)[:] = value
+            else:
+                setattr(viewer.cam, key, value.item())
 
 
 # -- vector envs ----------------------------------------------------------------------------------
