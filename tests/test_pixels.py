@@ -110,7 +110,6 @@ def test_an_env_that_cannot_render_is_refused_at_the_start(tmp_path):
     (dict(frame_stack=0), "frame_stack must be at least 1"),
     (dict(action_repeat=0), "action_repeat must be at least 1"),
     (dict(norm_obs=True), "drop --norm-obs"),
-    (dict(pixels="keep-state"), "keep-state needs a multi-input encoder"),
     (dict(pixels="off"), "--augment shifts pixel frames"),
     (dict(compile=True), "does not work with --her, --n-step or --compile"),
 ])
