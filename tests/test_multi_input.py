@@ -23,8 +23,8 @@ from helmsman.errors import HelmsmanError
 from helmsman.training.checkpoints import load_checkpoint
 from helmsman.training.envs import EnvRef, FlatDictObservation
 from helmsman.training.metrics import read_metrics
-from helmsman.training.multi_input import env_layout, shift_images
-from helmsman.training.pixels import DetachedFeatures
+from helmsman.training.multi_input import env_layout
+from helmsman.training.pixels import DetachedFeatures, shift_images
 from helmsman.training.runs import RunDir
 
 TINY = dict(SMALL, learning_starts=60, batch_size=16, eval_every=100, steps=200, threads=1,

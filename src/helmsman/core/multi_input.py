@@ -24,16 +24,23 @@ import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal, cast
 
 import numpy as np
 import torch
 from torch import nn
 
 from helmsman.core.buffers import Batch, ReplayBuffer
-from helmsman.core.nets import IMAGE_ENCODERS, EncoderFactory, ImageLayout
+from helmsman.core.nets import IMAGE_ENCODERS, EncoderFactory, ImageLayout, image_layout
 
 Kind = Literal["image", "vector"]
+
+
+def has_image_keys(space: Any) -> bool:
+    """Whether ``space`` is a ``Dict`` with at least one image entry."""
+    spaces = getattr(space, "spaces", None)  # a gymnasium.spaces.Dict's entries
+    return isinstance(spaces, dict) and any(image_layout(sub) is not None
+                                            for sub in spaces.values())
 
 
 @dataclass(frozen=True)
@@ -135,9 +142,8 @@ class MultiInputEncoder(nn.Module):
         cls = IMAGE_ENCODERS[image]
         self.images = nn.ModuleList(
             [cls(key.shape, key.axes) for key, _ in self.parts if key.kind == "image"])
-        self.out_dim = sum(
-            int(enc.out_dim) for enc in self.images  # type: ignore[arg-type]
-        ) + sum(key.size for key, _ in self.parts if key.kind == "vector")
+        self.out_dim = sum(cast(int, enc.out_dim) for enc in self.images) + sum(
+            key.size for key, _ in self.parts if key.kind == "vector")
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         features, encoders = [], iter(self.images)

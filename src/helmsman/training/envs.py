@@ -68,7 +68,7 @@ class EnvRef:
             render_mode = "rgb_array"
         env = self.make_raw(render_mode)
         if isinstance(env.observation_space, gym.spaces.Dict) and not pixels:
-            from helmsman.training.multi_input import has_image_keys
+            from helmsman.core.multi_input import has_image_keys
 
             # A Dict with image keys is flattened after its frames are stacked (below); one of
             # vectors alone here, as always (its frame stack concatenates the flat vectors).

@@ -47,13 +47,12 @@ from helmsman.training.compile import compile_update
 from helmsman.training.config import ScheduleSettings
 from helmsman.training.envs import dict_layout
 from helmsman.training.lifecycle import Session, TrainResult
-from helmsman.training.multi_input import input_layout
 from helmsman.training.networks import NetworkSettings
 from helmsman.training.noise import (
     NoiseBank,
     noise_bank,
 )
-from helmsman.training.pixels import augment_batch, frame_shape
+from helmsman.training.pixels import augment_batch, frame_shape, input_layout
 from helmsman.training.precision import PRECISIONS, autocast, resolve_precision
 from helmsman.training.update import Metrics, UpdateDefinition
 
@@ -272,9 +271,9 @@ def make_buffer(
     if cfg.n_step > 1:
         return NStepReplayBuffer(cfg.buffer_size, obs_dim, action_dim, cfg.n_step, cfg.gamma,
                                  cfg.num_envs, device)
-    layout = input_layout(cfg)
-    if layout is not None:  # image keys as uint8, each stacked one's next_obs as its newest frame
-        return MultiInputReplayBuffer(cfg.buffer_size, layout, action_dim, device)
+    inputs = input_layout(cfg)
+    if inputs is not None:  # image keys as uint8, each stacked one's next_obs as its newest frame
+        return MultiInputReplayBuffer(cfg.buffer_size, inputs, action_dim, device)
     if cfg.pixels != "off":  # uint8 frames, each next_obs as its newest frame
         shape = frame_shape(cfg)
         assert shape is not None

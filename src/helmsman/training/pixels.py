@@ -1,6 +1,8 @@
 """Pixel observations from any env that renders: the ``--pixels``, ``--frame-stack`` and
 ``--action-repeat`` wrappers, the random-shift augmentation of DrQ, and the image encoder a pixel
-run's networks share.
+run's networks share; for multi-input runs (a ``Dict`` with image keys, ``--pixels keep-state``)
+the ``Dict`` frame stack, the keep-state observation and the encoders and shifts of their layout
+(:mod:`helmsman.core.multi_input`, :mod:`helmsman.training.multi_input`).
 
 The wrappers, innermost first, as :meth:`~helmsman.training.envs.EnvRef.make` applies them:
 
@@ -13,6 +15,9 @@ The wrappers, innermost first, as :meth:`~helmsman.training.envs.EnvRef.make` ap
 - :class:`FrameStack` (``--frame-stack N``): the last ``N`` observations, oldest first, stacked
   along the channels (HWC images) or concatenated (vectors); a reset fills the stack with the
   first observation, as Gymnasium's and SB3's frame stacks do.
+- :class:`PixelsAndState` (``--pixels keep-state``) instead: ``{"pixels": the frame, "state":
+  the env's own vector}``, whose :class:`DictFrameStack` stacks the frames alone, flattened by
+  :class:`~helmsman.training.envs.FlatDictObservation` as every ``Dict`` observation is.
 - :class:`FlatPixels`: the stacked image as one flat ``uint8`` vector (H, W, C order), so the
   replay buffer, the collector, evaluation and export keep their flat-vector contract; the
   encoder (:class:`~helmsman.core.nets.PixelEncoder`) reshapes it to the frame and scales it to
@@ -30,6 +35,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from helmsman.core.multi_input import InputLayout, multi_input_encoder
+from helmsman.core.nets import EncoderFactory, image_layout
 from helmsman.errors import HelmsmanError
 
 SHIFT_PAD = 4
@@ -167,11 +174,87 @@ class FlatPixels(gym.ObservationWrapper):
         return np.asarray(observation, dtype=np.uint8).reshape(-1)
 
 
+PIXELS_KEY, STATE_KEY = "pixels", "state"
+"""The keys of a ``--pixels keep-state`` observation."""
+
+
+class PixelsAndState(PixelObservation):
+    """``--pixels keep-state``: ``{"pixels": the rendered frame, "state": the env's own
+    observation}``, the state a flat ``Box`` vector as the env gives it. Frame stacks
+    (:class:`DictFrameStack`) stack the frames alone: the state of the envs that render (MuJoCo's
+    positions and velocities) is Markov already, and a stack of it would only widen the input."""
+
+    def __init__(self, env: gym.Env, size: int) -> None:
+        state = env.observation_space
+        if not isinstance(state, gym.spaces.Box) or len(state.shape) != 1:
+            label = env.spec.id if env.spec is not None else type(env.unwrapped).__name__
+            raise HelmsmanError(
+                f"--pixels keep-state keeps the env's state vector beside its frames, but "
+                f"{label}'s observation is {state}, not a flat Box vector; use --pixels on."
+            )
+        super().__init__(env, size)
+        self.observation_space = gym.spaces.Dict(
+            {PIXELS_KEY: self.observation_space, STATE_KEY: state})
+
+    def observation(  # type: ignore[override]  # the frames' array, now a Dict beside the state
+        self, observation: Any
+    ) -> dict[str, np.ndarray]:
+        return {PIXELS_KEY: super().observation(observation),
+                STATE_KEY: np.asarray(observation)}
+
+
+class DictFrameStack(gym.Wrapper):
+    """``--frame-stack N`` on a ``Dict`` observation: each image key the last ``n`` frames, oldest
+    first, stacked along its channels (as :class:`~helmsman.training.pixels.FrameStack` stacks an
+    image); the vector keys as the newest observation gives them. A reset fills each stack with
+    the episode's first frame."""
+
+    def __init__(self, env: gym.Env, n: int) -> None:
+        super().__init__(env)
+        if n < 1:
+            raise HelmsmanError(f"frame_stack must be at least 1 (1: no stacking), got {n}.")
+        spaces = cast(gym.spaces.Dict, env.observation_space).spaces
+        self.n, self.axes = n, {}
+        out = {}
+        for key, sub in spaces.items():
+            layout = image_layout(sub)
+            if layout is None:
+                out[key] = sub
+                continue
+            axis = 0 if layout == "chw" else 2
+            tile = [1, 1, 1]
+            tile[axis] = n
+            self.axes[key] = axis
+            box = cast(gym.spaces.Box, sub)
+            out[key] = gym.spaces.Box(np.tile(box.low, tile), np.tile(box.high, tile),
+                                      dtype=np.uint8)
+        self.observation_space = gym.spaces.Dict(out)
+        self.frames: dict[str, collections.deque[np.ndarray]] = {
+            key: collections.deque(maxlen=n) for key in self.axes}
+
+    def _stacked(self, obs: dict[str, Any]) -> dict[str, Any]:
+        out = dict(obs)
+        for key, axis in self.axes.items():
+            out[key] = np.concatenate(list(self.frames[key]), axis=axis)
+        return out
+
+    def reset(self, **kwargs: Any) -> tuple[dict[str, Any], dict]:
+        obs, info = self.env.reset(**kwargs)
+        for key in self.axes:
+            for _ in range(self.n):
+                self.frames[key].append(obs[key])
+        return self._stacked(obs), info
+
+    def step(self, action: Any) -> tuple[dict[str, Any], Any, bool, bool, dict]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        for key in self.axes:
+            self.frames[key].append(obs[key])
+        return self._stacked(obs), reward, terminated, truncated, info
+
+
 def wrap(env: gym.Env, ref: Any) -> gym.Env:
     """``env`` with the repeat, pixel and stack wrappers that ``ref`` (an
     :class:`~helmsman.training.envs.EnvRef`) asks for, in the order of this module's docstring."""
-    from helmsman.training.multi_input import DictFrameStack, PixelsAndState
-
     if ref.action_repeat != 1:
         env = ActionRepeat(env, ref.action_repeat)
     if ref.pixels == "on":
@@ -214,8 +297,6 @@ def pixel_encoder(cfg: Any) -> Any:
     """The encoder factory of a pixel run's critics (DrQ's encoder on the stacked frames; a
     multi-input run's one encoder per key, :mod:`helmsman.training.multi_input`), or ``None``
     without ``--pixels`` or image keys."""
-    from helmsman.training.multi_input import encoder_factory
-
     multi = encoder_factory(cfg)
     if multi is not None:
         return multi
@@ -261,8 +342,6 @@ def augment_batch(batch: Any, cfg: Any) -> Any:
     offsets) where ``cfg.augment == "shift"``; the batch itself otherwise."""
     if getattr(cfg, "augment", "none") != "shift":
         return batch
-    from helmsman.training.multi_input import input_layout, shift_images
-
     layout = input_layout(cfg)
     if layout is not None:  # each image key shifted, the vector keys as they are
         return batch._replace(obs=shift_images(batch.obs, layout),
@@ -271,3 +350,35 @@ def augment_batch(batch: Any, cfg: Any) -> Any:
     assert shape is not None  # --augment shift is refused without --pixels
     return batch._replace(obs=random_shift(batch.obs, shape),
                           next_obs=random_shift(batch.next_obs, shape))
+
+
+# -- multi-input runs (a Dict with image keys, --pixels keep-state) ----------------------------
+def input_layout(cfg: Any) -> InputLayout | None:
+    """The multi-input layout ``cfg`` records (``None`` without one)."""
+    texts = getattr(cfg, "obs_layout", ())
+    return InputLayout.parse(texts) if texts else None
+
+
+def encoder_factory(cfg: Any) -> EncoderFactory | None:
+    """The multi-input encoder factory of a run with a layout (``None`` without one)."""
+    layout = input_layout(cfg)
+    return None if layout is None else multi_input_encoder(layout)
+
+
+def shift_images(obs: torch.Tensor, layout: InputLayout,
+                 generator: torch.Generator | None = None) -> torch.Tensor:
+    """DrQ's random shift (:func:`random_shift`) of each image key of
+    flat multi-input observations ``obs: [B, layout.size]``, with offsets of its own per key and
+    row; the vector keys as they are."""
+    parts = []
+    for key, part in layout.slices():
+        x = obs[:, part]
+        if key.kind == "image" and key.axes == "chw":  # shifted as HWC frames, then back
+            c, h, w = key.shape
+            hwc = x.reshape(-1, c, h, w).permute(0, 2, 3, 1).reshape(len(x), -1)
+            x = random_shift(hwc, (h, w, c), generator).reshape(-1, h, w, c)
+            x = x.permute(0, 3, 1, 2).reshape(len(obs), -1)
+        elif key.kind == "image":
+            x = random_shift(x, key.shape, generator)
+        parts.append(x)
+    return torch.cat(parts, dim=1)
