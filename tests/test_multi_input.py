@@ -291,6 +291,13 @@ def test_a_keep_state_run_loads_and_evaluates_on_rebuilt_envs(keep_state_runs):
     assert result["episodes"] == 1 and result["mean_length"] >= 1
 
 
+def test_enjoy_plays_a_keep_state_run_on_its_rebuilt_env(keep_state_runs):
+    from helmsman.tools.enjoy import enjoy
+
+    result = enjoy(keep_state_runs[0], episodes=2)
+    assert len(result.returns) == 2 and min(result.lengths) >= 1
+
+
 @pytest.mark.parametrize("fmt", ["onnx", "torchscript"])
 def test_the_export_takes_one_input_per_key_and_equals_torch(keep_state_runs, tmp_path, fmt):
     if fmt == "onnx":
@@ -381,3 +388,14 @@ def test_a_resume_on_an_env_of_another_layout_is_refused(keep_state_runs):
     with pytest.raises(HelmsmanError, match="observation layout .* differs from its env's"):
         record_layout(cfg, env)
     env.close()
+
+
+def test_a_run_resumed_without_a_layout_keeps_its_flat_vector():
+    from helmsman.training.multi_input import record_layout
+
+    env = EnvRef("HelmsmanCamera-v0").make()
+    cfg = sac_config("HelmsmanCamera-v0", "unused")
+    assert cfg.obs_layout == ()
+    assert record_layout(cfg, env, resuming=True) is cfg  # trained before multi-input networks
+    assert record_layout(cfg, env).obs_layout == ("camera:image:3x16x16:chw:1", "joints:vector:2")
+

@@ -220,7 +220,7 @@ class Session:
         self._stack.callback(self.eval_env.close)
         obs_dim, action_dim, low, high = check_box_env(self.eval_env, self.name)
         # A Dict with image keys: its layout, recorded (config.json) for load and export
-        self.cfg = record_layout(self.cfg, self.eval_env)
+        self.cfg = record_layout(self.cfg, self.eval_env, self.resuming)
         space = cast(gym.spaces.Box, self.eval_env.observation_space)  # check_box_env's
         self.spaces = {
             "action_low": torch.as_tensor(low),

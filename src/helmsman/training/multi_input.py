@@ -58,9 +58,11 @@ def _find(env: gym.Env, cls: type) -> Any:
     return None
 
 
-def record_layout(cfg: Any, env: gym.Env) -> Any:
+def record_layout(cfg: Any, env: gym.Env, resuming: bool = False) -> Any:
     """``cfg`` with ``obs_layout`` set to ``env``'s layout (:func:`env_layout`): a fresh run
-    records it; a resumed or loaded one must find the same (one sentence otherwise)."""
+    records it; a resumed one must find the same (one sentence otherwise). A run resumed without
+    a layout (one trained before multi-input networks, on the flat vector) keeps training as it
+    was, on the flat vector."""
     layout = env_layout(env)
     texts = () if layout is None else layout.texts()
     stored = tuple(getattr(cfg, "obs_layout", ()))
@@ -69,6 +71,6 @@ def record_layout(cfg: Any, env: gym.Env) -> Any:
             f"the run's observation layout {list(stored)} differs from its env's "
             f"{list(texts)}; train afresh on this env, or give the env the run was trained on."
         )
-    if stored == texts:
+    if stored == texts or (resuming and not stored):
         return cfg
     return replace(cfg, obs_layout=texts)
