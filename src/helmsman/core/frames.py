@@ -57,33 +57,35 @@ class FrameReplayBuffer(ReplayBuffer):
         self.count = 0  # frames ever stored: the number of the next one
         self.safe = 0  # no frame older than this number is read (it only grows)
         self.chains: list[list[int]] = []  # the frame numbers of each open chain's next_obs
+        self.chain_frames: list[np.ndarray] = []  # and those frames, [n, F] each
 
     # -- adding ----------------------------------------------------------------------------------
-    def _split(self, stack: np.ndarray | torch.Tensor) -> torch.Tensor:
-        """A flat HWC stack as its ``n`` frames, oldest first: ``[n, H * W * C]``."""
+    def _split(self, stack: np.ndarray | torch.Tensor) -> np.ndarray:
+        """A flat HWC stack as its ``n`` frames, oldest first: ``[n, H * W * C]`` (NumPy: a
+        step's few frames are copied and compared faster there than through torch's threads)."""
         h, w, _ = self.shape
-        x = torch.as_tensor(np.asarray(stack, dtype=np.uint8)).reshape(h, w, self.n, self.channels)
-        return x.permute(2, 0, 1, 3).reshape(self.n, self.frame_size)
+        x = np.asarray(stack.cpu() if isinstance(stack, torch.Tensor) else stack, dtype=np.uint8)
+        x = x.reshape(h, w, self.n, self.channels).transpose(2, 0, 1, 3)
+        return np.ascontiguousarray(x).reshape(self.n, self.frame_size)
 
     def _stored(self, numbers: torch.Tensor) -> torch.Tensor:
         return self.frames[numbers % len(self.frames)]
 
-    def _chain_of(self, frames: torch.Tensor) -> int | None:
+    def _chain_of(self, frames: np.ndarray) -> int | None:
         """The open chain whose ``next_obs`` is ``frames`` (its index), else None."""
-        for k, numbers in enumerate(self.chains):
-            if torch.equal(self._stored(torch.tensor(numbers, device=self.device)),
-                           frames.to(self.device)):
+        for k, held in enumerate(self.chain_frames):
+            if np.array_equal(held, frames):
                 return k
         return None
 
-    def _push(self, frames: torch.Tensor) -> list[int]:
+    def _push(self, frames: np.ndarray) -> list[int]:
         """Store ``frames: [k, F]`` as the next numbers; returns them."""
         self._make_room(len(frames))
-        first = self.count
-        for frame in frames:
-            self.frames[self.count % len(self.frames)] = frame.to(self.device)
-            self.count += 1
-        return list(range(first, self.count))
+        numbers = list(range(self.count, self.count + len(frames)))
+        for number, frame in zip(numbers, frames, strict=True):  # a view's copy: no index_put
+            self.frames[number % len(self.frames)].copy_(torch.from_numpy(frame))
+        self.count += len(frames)
+        return numbers
 
     def _oldest_read(self) -> int:
         """The number of the oldest frame a stored transition reads (``count`` when none)."""
@@ -111,7 +113,11 @@ class FrameReplayBuffer(ReplayBuffer):
         """Store one transition: its new frames, then its record (the oldest overwritten)."""
         frames, ahead = self._split(obs), self._split(next_obs)[-1:]
         k = self._chain_of(frames)
-        numbers = self.chains.pop(k) if k is not None else self._push(frames)
+        if k is not None:
+            numbers = self.chains.pop(k)
+            self.chain_frames.pop(k)
+        else:
+            numbers = self._push(frames)
         numbers = numbers + self._push(ahead)
         i = self.pos
         self.numbers[i] = torch.tensor(numbers)
@@ -123,10 +129,11 @@ class FrameReplayBuffer(ReplayBuffer):
         self.size = min(self.size + 1, self.capacity)
         if not (terminated or truncated):
             self.chains.append(numbers[1:])
+            self.chain_frames.append(np.concatenate([frames[1:], ahead]))
 
     def cut_episode(self) -> None:
         """Every running episode ends here: the next transitions start chains of their own."""
-        self.chains = []
+        self.chains, self.chain_frames = [], []
 
     # -- sampling --------------------------------------------------------------------------------
     def _stacks(self, numbers: torch.Tensor) -> torch.Tensor:
@@ -164,6 +171,7 @@ class FrameReplayBuffer(ReplayBuffer):
             return self._load_stacks(state)
         self.pos, self.size, self.count = int(state["pos"]), int(state["size"]), int(state["count"])
         self.chains = [[int(x) for x in c] for c in state["chains"]]
+        self.chain_frames = []  # filled below, once the ring holds the frames
         numbers = state["frame_numbers"].to(self.device)
         self.safe = int(numbers[0]) if len(numbers) else self.count
         if len(numbers) > len(self.frames):
@@ -172,6 +180,8 @@ class FrameReplayBuffer(ReplayBuffer):
         self.frames[numbers % len(self.frames)] = state["frames"].to(self.device)
         for name in self.FIELDS:
             getattr(self, name)[: self.size] = state[name].to(self.device)
+        self.chain_frames = [self._stored(torch.tensor(c, device=self.device)).cpu().numpy()
+                             for c in self.chains]
 
     def _load_stacks(self, state: dict) -> None:
         """Rebuild from a buffer that stored each ``obs`` stack and ``next_obs``'s newest frame:
