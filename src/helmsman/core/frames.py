@@ -20,7 +20,8 @@ What a transition adds:
 So the stacks are rebuilt exactly, whatever the stack's padding at a reset, and an episode of
 ``T`` steps costs ``T + n`` frames: ``1 + n / T`` a transition instead of ``2n``. A frame is
 overwritten only once no stored transition reads it: when the ring would overwrite one still read
-(short episodes add more frames per transition), it grows by a sixteenth first. Sampling draws the
+(episodes shorter than ``16 n`` steps add more frames than the ring's first size holds), it grows
+by a sixteenth first. Sampling draws the
 indices as :class:`~helmsman.core.buffers.ReplayBuffer` draws them, so a run's draws do not depend
 on the buffer's layout.
 """
@@ -52,8 +53,9 @@ class FrameReplayBuffer(ReplayBuffer):
         del self.obs, self.next_obs  # the stacks live in the frame ring
         # [capacity, n + 1]: the numbers of obs's n frames, then of next_obs's newest
         self.numbers = torch.zeros(capacity, self.n + 1, dtype=torch.long, device=self.device)
-        self.frames = torch.zeros(capacity + 4 * self.n, self.frame_size, dtype=torch.uint8,
-                                  device=self.device)
+        # room for episodes of 16 n steps or more (an episode of T steps adds T + n frames)
+        self.frames = torch.zeros(capacity + capacity // 16 + 4 * self.n, self.frame_size,
+                                  dtype=torch.uint8, device=self.device)
         self.count = 0  # frames ever stored: the number of the next one
         self.safe = 0  # no frame older than this number is read (it only grows)
         self.chains: list[list[int]] = []  # the frame numbers of each open chain's next_obs
@@ -103,10 +105,10 @@ class FrameReplayBuffer(ReplayBuffer):
             grown = len(self.frames) + max(k, len(self.frames) // 16)
             numbers = torch.arange(max(oldest, self.count - len(self.frames)), self.count,
                                    device=self.device)
-            kept = self._stored(numbers)
-            self.frames = torch.zeros(grown, self.frame_size, dtype=torch.uint8,
-                                      device=self.device)
-            self.frames[numbers % grown] = kept
+            frames = torch.zeros(grown, self.frame_size, dtype=torch.uint8, device=self.device)
+            for chunk in numbers.split(4096):  # no third copy of the ring at its peak
+                frames[chunk % grown] = self._stored(chunk)
+            self.frames = frames
 
     def add(self, obs: np.ndarray, action: np.ndarray | torch.Tensor, reward: float,
             next_obs: np.ndarray, terminated: bool, truncated: bool) -> None:
