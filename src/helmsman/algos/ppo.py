@@ -37,12 +37,19 @@ from helmsman.core.optim import Optimizers, make_adam, optimizer_step
 from helmsman.core.schedules import factor
 from helmsman.training import onpolicy
 from helmsman.training.caps import ADVANTAGE_ACTOR_WEIGHT, CapsSettings, with_caps
-from helmsman.training.onpolicy import ActorCritic, OnPolicyConfig, RolloutBatch, policy_metrics
+from helmsman.training.onpolicy import (
+    ActorCritic,
+    OnPolicyAlgorithm,
+    OnPolicyConfig,
+    RolloutBatch,
+    policy_metrics,
+)
+from helmsman.training.recurrent import RecurrentRollout, RecurrentSettings, make_agent, make_policy
 from helmsman.training.registry import AlgorithmSpec
 
 
 @dataclass(frozen=True)
-class PPOConfig(CapsSettings, OnPolicyConfig):
+class PPOConfig(RecurrentSettings, CapsSettings, OnPolicyConfig):
     """PPO: every field is a flag of ``helmsman train ppo``."""
 
     label = "PPO"
@@ -119,7 +126,7 @@ def ppo_loss(
     agent: ActorCritic, mb: RolloutBatch, cfg: PPOConfig
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """``-L_clip + vf_coef * L_V - ent_coef * H`` on one minibatch, with its metrics."""
-    dist: Any = agent.actor.dist(mb.obs)  # the actor's own kind (mypy pairs no union)
+    dist: Any = agent.policy_dist(mb)  # the actor's own kind (mypy pairs no union)
     new_log_prob = agent.actor.log_prob(dist, mb.sample)  # [B]
     log_ratio = new_log_prob - mb.log_prob
     ratio = log_ratio.exp()
@@ -130,7 +137,7 @@ def ppo_loss(
         -adv * ratio, -adv * ratio.clamp(1.0 - cfg.clip_coef, 1.0 + cfg.clip_coef)
     ).mean()
 
-    value = agent.value(mb.obs)
+    value = agent.batch_value(mb)
     if cfg.clip_value:
         clipped = mb.value + (value - mb.value).clamp(-cfg.clip_coef, cfg.clip_coef)
         value_loss = torch.maximum(
@@ -210,12 +217,26 @@ def update(agent: ActorCritic, opt: Optimizers, rollout: RolloutBatch, cfg: PPOC
     return metrics
 
 
+def build(cfg: PPOConfig, obs_dim: int, action_dim: int, low: Any, high: Any,
+          device: torch.device) -> OnPolicyAlgorithm:
+    """The on-policy loop's :class:`ActorCritic`, or with ``--recurrent`` the recurrent agent and
+    its rollout (:mod:`helmsman.training.recurrent`)."""
+    if cfg.recurrent == "none":
+        return onpolicy.builder(make_optimizers, update)(cfg, obs_dim, action_dim, low, high,
+                                                         device)
+    # the loop and the loss call the agent's interface (value, policy_dist, batch_value), which
+    # the recurrent agent has for its own rollout and sequences
+    agent = cast(ActorCritic, make_agent(obs_dim, action_dim, low, high, cfg).to(device))
+    return OnPolicyAlgorithm(agent, make_optimizers(agent, cfg), update,
+                             rollout=RecurrentRollout.of)
+
+
 SPEC = AlgorithmSpec(
     name="ppo",
     summary="PPO: clipped surrogate, GAE, parallel envs, observation and reward normalization",
     config=PPOConfig,
     loop="on-policy",
-    build=onpolicy.builder(make_optimizers, update),
-    make_policy=onpolicy.make_actor,
+    build=build,
+    make_policy=make_policy,
     presets=PRESETS,
 )

@@ -51,6 +51,9 @@ class RunFields:
     action_repeat: int = 1
     """Env steps per action, rewards summed, stopping at an episode's end; --steps counts actions
     (DrQ's 100k env steps at repeat 8: --steps 12500)."""
+    obs_mask: tuple[int, ...] = ()
+    """Observation entries to drop, by index into the flat Box observation: --obs-mask 2 hides
+    Pendulum-v1's angular velocity (a partially observed task, for --recurrent); default: none."""
     steps: int = 1_000_000
     """Total environment steps (summed over parallel envs)."""
     seed: int = 0
@@ -178,6 +181,8 @@ def pixel_checks(cfg: RunSettings) -> list[tuple[bool, str]]:
                                      "built yet; use --pixels on"),
         (not pixels or getattr(type(cfg), "pixel_networks", False),
          f"{cfg.label} has no image networks yet; --pixels trains with sac"),
+        (not (pixels and cfg.obs_mask), "--obs-mask drops entries of a state vector, and --pixels "
+                                        "observes frames; drop one of them"),
         (not (pixels and getattr(cfg, "norm_obs", False)),
          "--norm-obs normalizes state vectors, and pixel frames are scaled to [0, 1] inside the "
          "encoder; drop --norm-obs"),
@@ -338,6 +343,11 @@ def default_preset(env_id: str, presets: Mapping[str, Any]) -> str | None:
     return "mujoco" if "mujoco" in entry and "mujoco" in presets else None
 
 
+RECURRENT_FIELDS = frozenset({"recurrent", "recurrent_hidden", "seq_len"})
+"""PPO's recurrent-policy fields (:mod:`helmsman.training.recurrent`), named when another
+algorithm is given one."""
+
+
 def config_values(cls: type[RunSettings], values: Mapping[str, Any], source: str,
                   stored: bool = False) -> dict[str, Any]:
     """``values`` with renamed fields under their new names and unknown ones refused (``source``
@@ -359,6 +369,13 @@ def config_values(cls: type[RunSettings], values: Mapping[str, Any], source: str
             raise HelmsmanError(f"{source} sets {name!r} twice (once as {key!r}); give it once.")
         out[name] = value
     unknown = set(out) - {f.name for f in fields(cls)}
+    recurrent = sorted(unknown & RECURRENT_FIELDS)
+    if recurrent:
+        raise HelmsmanError(
+            f"{', '.join(recurrent)}: {cls.label} has no recurrent policies; they train with ppo "
+            "(helmsman train ppo --recurrent lstm; Python: helmsman.train('ppo', ..., "
+            "recurrent='lstm'))."
+        )
     if unknown:
         raise HelmsmanError(
             f"unknown {cls.label} setting(s) {', '.join(sorted(unknown))} in {source}."

@@ -42,6 +42,8 @@ class EnvRef:
     """Observations stacked (1: none)."""
     action_repeat: int = 1
     """Env steps per action (1: none)."""
+    obs_mask: tuple[int, ...] = ()
+    """Observation entries dropped (:mod:`helmsman.training.masking`; empty: none)."""
 
     @classmethod
     def of(cls, cfg: Any) -> EnvRef:
@@ -54,7 +56,8 @@ class EnvRef:
         get = cfg.get if isinstance(cfg, Mapping) else (lambda k, d: getattr(cfg, k, d))
         return cls(get("env", ""), tuple(get("env_kwargs", ())), get("env_factory", ""),
                    get("env_spec", ""), get("action_filter", ""), get("pixels", "off"),
-                   get("pixels_size", 84), get("frame_stack", 1), get("action_repeat", 1))
+                   get("pixels_size", 84), get("frame_stack", 1), get("action_repeat", 1),
+                   tuple(get("obs_mask", ())))
 
     def keyword_arguments(self) -> dict[str, Any]:
         return parse_env_kwargs(self.kwargs)
@@ -69,6 +72,10 @@ class EnvRef:
         env = self.make_raw(render_mode)
         if isinstance(env.observation_space, gym.spaces.Dict) and not pixels:
             env = FlatDictObservation(env)
+        if self.obs_mask:
+            from helmsman.training.masking import MaskObservation
+
+            env = MaskObservation(env, self.obs_mask)
         if pixels or self.frame_stack != 1 or self.action_repeat != 1:
             from helmsman.training.pixels import wrap
 

@@ -103,6 +103,14 @@ def action_smoothness(
     }
 
 
+def start_episode(policy: Any) -> None:
+    """Tell a policy that carries a state from step to step (a recurrent one: ``reset()``) that
+    an episode starts; a stateless policy has nothing to reset."""
+    reset = getattr(policy, "reset", None)
+    if callable(reset):
+        reset()
+
+
 def evaluate_policy(policy: Policy, env: gym.Env, episodes: int, seed: int,
                     deterministic: bool = True) -> dict[str, Any]:
     """Run ``episodes`` full episodes; episode ``i`` starts from ``env.reset(seed=seed + i)``.
@@ -123,6 +131,7 @@ def evaluate_policy(policy: Policy, env: gym.Env, episodes: int, seed: int,
     successes = []
     for i in range(episodes):
         obs, _ = env.reset(seed=seed + i)
+        start_episode(policy)
         done, ep_return, actions = False, 0.0, []
         while not done:
             action = clamp_to_space(policy.act(obs, deterministic=deterministic), env.action_space)
@@ -156,4 +165,5 @@ __all__ = [
     "clamp_to_space",
     "evaluate_policy",
     "high_freq_power",
+    "start_episode",
 ]

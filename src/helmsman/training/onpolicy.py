@@ -148,6 +148,14 @@ class ActorCritic(nn.Module):
     def value(self, obs: torch.Tensor) -> torch.Tensor:
         return self.critic(obs).squeeze(-1)
 
+    def policy_dist(self, mb: RolloutBatch) -> Any:
+        """The policy at a minibatch's observations (a recurrent agent reads its sequences)."""
+        return self.actor.dist(mb.obs)
+
+    def batch_value(self, mb: RolloutBatch) -> torch.Tensor:
+        """``V [B]`` at a minibatch's observations."""
+        return self.value(mb.obs)
+
 
 def network_spec(cfg: OnPolicyConfig, encoder: EncoderFactory | None = None,
                  role: Role = "actor") -> NetSpec:
@@ -233,12 +241,14 @@ def gae_targets(
 class OnPolicyAlgorithm:
     """What an algorithm's ``build`` hands the loop: the agent, its optimizers, and
     ``update(agent, optimizers, rollout, cfg, progress_remaining) -> metrics`` (0-d tensors);
-    ``targets`` turns a rollout's rows into ``(advantages, returns)``."""
+    ``targets`` turns a rollout's rows into ``(advantages, returns)``; ``rollout`` makes what the
+    loop fills (:meth:`Rollout.of` when None; a recurrent agent's carries its memories' states)."""
 
     agent: ActorCritic
     optimizers: Any
     update: Callable[[ActorCritic, Any, RolloutBatch, Any, float], dict[str, torch.Tensor]]
     targets: Targets = gae_targets
+    rollout: Callable[..., Rollout] | None = None
 
     @property
     def policy(self) -> OnPolicyActor:
@@ -274,7 +284,7 @@ def train(
         agent, actor = algo.agent, algo.agent.actor
         session.attach(agent, algo.optimizers, actor)
         rates = LearningRates(algo.optimizers, cfg.lr_schedule)  # before a resume loads them
-        rollout = Rollout.of(agent, cfg, obs_dim, action_dim, device)
+        rollout = (algo.rollout or Rollout.of)(agent, cfg, obs_dim, action_dim, device)
         view = NormalizedObservations(actor.obs_norm, device)
         envs = Collector(session, view, state=rollout.state)
 
@@ -288,8 +298,7 @@ def train(
             # COLLECT one step of every env
             with torch.no_grad():
                 theta = None if gsde is None else gsde.matrices(N, session.step // N, buffer.pos)
-                sample, log_prob = explore(actor, envs.obs, theta)
-                value = agent.value(envs.obs)
+                sample, log_prob, value = rollout.act(envs.obs, theta)
                 env_action = actor.to_env(sample).cpu().numpy()
             rollout.add(envs.step(env_action), sample, log_prob, value)
             if not (buffer.full or session.step >= cfg.steps):
@@ -298,7 +307,7 @@ def train(
 
             # ADVANTAGE
             with torch.no_grad():
-                flat = rollout_batch(buffer.rows(), agent.value(envs.obs), algo.targets, cfg)
+                flat = rollout.batch(envs.obs, algo.targets, cfg)
             if session.rollout_hooks:  # the callbacks' on_rollout_end, when one has it
                 session.rollout_end(rollout_stats(buffer.rows(), flat))
 
@@ -343,16 +352,32 @@ class Rollout:
         return cls(agent, RolloutBuffer(cfg.n_steps, cfg.num_envs, obs_dim, action_dim, device),
                    RewardScaler(cfg.num_envs, cfg.gamma, cfg.norm_reward), gsde)
 
+    def act(self, obs: torch.Tensor, theta: torch.Tensor | None
+            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(stored sample, log_prob, value)`` ``[N, ...]`` at normalized ``obs`` (no grad):
+        :func:`explore`, then ``V(obs)``."""
+        sample, log_prob = explore(self.agent.actor, obs, theta)
+        return sample, log_prob, self.agent.value(obs)
+
     def add(
         self, step: Transitions, sample: torch.Tensor, log_prob: torch.Tensor, value: torch.Tensor
     ) -> None:
         """The row of ``step``, taken with ``sample``, ``log_prob`` and ``value`` (``[N, ...]``):
-        the rewards scaled, ``V(true final obs)`` where an episode ended (:func:`final_values`)."""
+        the rewards scaled, ``V(true final obs)`` where an episode ended (:meth:`final_values`)."""
         reward = self.scaler.scale(step.reward, np.logical_or(step.terminated, step.truncated))
         self.buffer.add(
             RolloutRow(step.obs, sample, log_prob, reward, value, step.terminated, step.truncated,
-                       final_values(self.agent, step), step.next_obs)
+                       self.final_values(step), step.next_obs)
         )
+
+    def final_values(self, step: Transitions) -> torch.Tensor:
+        """:func:`final_values` of the agent at ``step``."""
+        return final_values(self.agent, step)
+
+    def batch(self, obs: torch.Tensor, targets: Targets, cfg: OnPolicyConfig) -> Any:
+        """The filled rollout for the update, with its advantages and returns
+        (:func:`rollout_batch`; ``obs``: where the envs are now, bootstrapped from)."""
+        return rollout_batch(self.buffer.rows(), self.agent.value(obs), targets, cfg)
 
     def state(self) -> tuple[dict[str, Any], dict[str, Any]]:
         """``(checkpoint entries, loop entries)``: the rollout so far, scaler, gSDE's matrices."""

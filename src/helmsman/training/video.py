@@ -31,7 +31,7 @@ import numpy as np
 
 from helmsman.errors import HelmsmanError
 from helmsman.training.envs import EnvRef
-from helmsman.training.evaluation import clamp_to_space
+from helmsman.training.evaluation import clamp_to_space, start_episode
 
 INSTALL_VIDEO = "pip install -e \".[video]\" (or pip install 'helmsman[video]')"
 """How to install the encoder, for messages."""
@@ -159,6 +159,7 @@ def record_episode(env: gym.Env, policy: Actor, seed: int,
     """One deterministic episode from ``reset(seed=seed)``: ``(return, length)``, every frame to
     ``video`` (one after the reset and one after each step)."""
     obs, _ = env.reset(seed=seed)
+    start_episode(policy)
     if video is not None:
         video.record()
     done, ep_return, length = False, 0.0, 0
