@@ -50,6 +50,9 @@ SUFFIX: dict[str, str] = {"onnx": ".onnx", "torchscript": ".pt"}
 INPUT_NAME, OUTPUT_NAME = "obs", "action"
 # the extra names of a filtered graph
 PREV_NAME, START_NAME, RAW_NAME = "prev_action", "episode_start", "raw_action"
+# the extra names of a recurrent graph (its episode_start is START_NAME too)
+STATE_NAME, NEXT_STATE_NAME = "h", "h_next"
+SEQUENCE_STEPS = 200  # the recurrent check's sequence, an episode start at its middle
 ONNX_OPSET = 20
 TOLERANCE = 1e-5  # max |exported - Python| the check accepts (float32 kernels differ by ~1e-7)
 EXTREME = 1e6  # magnitude of the "very large" observations on unbounded dimensions
@@ -107,6 +110,29 @@ class FilteredPolicy(nn.Module):
         return torch.where(episode_start > 0.5, raw, filtered), raw
 
 
+class RecurrentDeployedPolicy(nn.Module):
+    """``forward(obs: [B, obs_dim], h: [B, S], episode_start: [B, 1]) -> (action, h_next)``: a
+    :class:`~helmsman.core.recurrent.RecurrentPolicy`'s deterministic step, the action clamped to
+    the env's float32 bounds. ``h`` is the memory's state after the step before (zeros, or
+    anything, on an episode's first step, where ``episode_start = 1`` zeroes it first); an LSTM's
+    is ``(h, c)`` concatenated, ``S = 2 * hidden``, a GRU's ``h``, ``S = hidden``. Feed
+    ``h_next`` back as ``h`` on the next step."""
+
+    low: torch.Tensor  # buffers
+    high: torch.Tensor
+
+    def __init__(self, policy: Any, low: np.ndarray, high: np.ndarray) -> None:
+        super().__init__()
+        self.policy = policy
+        self.register_buffer("low", torch.as_tensor(np.asarray(low, dtype=np.float32)))
+        self.register_buffer("high", torch.as_tensor(np.asarray(high, dtype=np.float32)))
+
+    def forward(self, obs: torch.Tensor, h: torch.Tensor,
+                episode_start: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        action, h_next = self.policy.step(obs, h, episode_start.reshape(-1))
+        return torch.minimum(torch.maximum(action, self.low), self.high), h_next
+
+
 @dataclass(frozen=True)
 class ExportResult:
     """Where the files went and what the check after exporting found."""
@@ -122,6 +148,9 @@ class ExportResult:
     in_bounds: bool
     action_filter: str = ""
     """The filter inside the graph (``lowpass:ALPHA``, ``ratelimit:MAX_DELTA``), or ``""``."""
+    recurrent: bool = False
+    """A recurrent policy's graph (inputs ``obs, h, episode_start``; outputs ``action, h_next``),
+    checked over a :data:`SEQUENCE_STEPS`-step sequence."""
 
     @property
     def ok(self) -> bool:
@@ -240,6 +269,8 @@ def _names(module: nn.Module) -> tuple[list[str], list[str]]:
     each."""
     if isinstance(module, FilteredPolicy):
         return [INPUT_NAME, PREV_NAME, START_NAME], [OUTPUT_NAME, RAW_NAME]
+    if isinstance(module, RecurrentDeployedPolicy):
+        return [INPUT_NAME, STATE_NAME, START_NAME], [OUTPUT_NAME, NEXT_STATE_NAME]
     return [INPUT_NAME], [OUTPUT_NAME]
 
 
@@ -385,19 +416,22 @@ def export_policy(run_dir: str | Path, fmt: Format = "onnx", out: str | Path | N
     spec = _resolve_filter(action_filter, run.env.action_filter if run.env is not None else "")
     graph = _Graph.of(run, spec)
     path = _target(out, run.run_dir, fmt)
-    inputs, references = _check_rows(graph, batch, seed)
-    _write(graph.module, inputs, path, fmt, run.algo)
+    if graph.recurrent:
+        max_abs_diff, in_bounds = _export_recurrent(graph, path, fmt, run.algo, batch, seed)
+    else:
+        inputs, references = _check_rows(graph, batch, seed)
+        _write(graph.module, inputs, path, fmt, run.algo)
 
-    # CHECK: the file as the robot side will load it, against the Python policy (and filter).
-    exported = load_exported(path, fmt, all_outputs=True)(*inputs)
-    max_abs_diff = max(
-        float(np.abs(e.astype(np.float64) - r).max())
-        for e, r in zip(exported, references, strict=True)
-    )
-    in_bounds = all(bool(((e >= graph.low) & (e <= graph.high)).all()) for e in exported)
+        # CHECK: the file as the robot side will load it, against the Python policy (and filter).
+        exported = load_exported(path, fmt, all_outputs=True)(*inputs)
+        max_abs_diff = max(
+            float(np.abs(e.astype(np.float64) - r).max())
+            for e, r in zip(exported, references, strict=True)
+        )
+        in_bounds = all(bool(((e >= graph.low) & (e <= graph.high)).all()) for e in exported)
     result = ExportResult(path=path, sidecar=sidecar_path(path), format=fmt, algo=run.algo,
                           env_id=run.env_id, step=run.step, batch=batch, max_abs_diff=max_abs_diff,
-                          in_bounds=in_bounds, action_filter=spec)
+                          in_bounds=in_bounds, action_filter=spec, recurrent=graph.recurrent)
     contract = _contract(result, graph, checkpoint)
     result.sidecar.write_text(json.dumps(contract, indent=2) + "\n")
     return result
@@ -413,6 +447,8 @@ class _Graph:
     obs_space: gym.spaces.Box
     action_space: gym.spaces.Box
     spec: str
+    recurrent: bool = False
+    """A :class:`RecurrentDeployedPolicy` (its state in and out)."""
 
     @property
     def low(self) -> np.ndarray:
@@ -426,7 +462,7 @@ class _Graph:
     def of(cls, run: Any, spec: str) -> _Graph:
         """The graph of a loaded run; the checkpoint carries its spaces, so no env is built."""
         policy = run.policy
-        if not hasattr(policy, "deterministic_action"):
+        if not hasattr(policy, "deterministic_action") and not hasattr(policy, "step"):
             raise HelmsmanError(
                 f"the {run.algo.upper()} policy offers no deterministic_action(obs), "
                 "so it cannot be exported."
@@ -446,6 +482,14 @@ class _Graph:
         action_space = gym.spaces.Box(box["action_low"], box["action_high"])
         policy = policy.to("cpu").eval()
         low, high = action_space.low.astype(np.float32), action_space.high.astype(np.float32)
+        if getattr(policy, "recurrent", False):
+            if spec:
+                raise HelmsmanError(
+                    f"the action filter {spec} cannot go into a recurrent policy's graph yet; "
+                    "export with --action-filter none and filter on the robot side."
+                )
+            recurrent = RecurrentDeployedPolicy(policy, low, high).eval()
+            return cls(recurrent, policy, obs_space, action_space, spec, recurrent=True)
         deployed = DeployedPolicy(policy, low, high).eval()
         filtered = FilteredPolicy(deployed, *parse_filter(spec)).eval() if spec else None
         module: nn.Module = deployed if filtered is None else filtered
@@ -484,6 +528,53 @@ def _check_rows(graph: _Graph, batch: int, seed: int) -> tuple[tuple[np.ndarray,
         graph.spec, graph.action_space, reference, prev_action, episode_start
     )
     return (obs, prev_action, episode_start), [filtered, reference]
+
+
+def recurrent_rows(graph: _Graph, batch: int, seed: int
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The recurrent check's inputs: ``obs [T, batch, obs_dim]`` (:func:`sample_observations`),
+    ``episode_start [T, batch, 1]`` (1 at the first step and, in every row, at the middle step),
+    and the first state ``h [batch, S]`` (zeros), ``T`` = :data:`SEQUENCE_STEPS`."""
+    obs = sample_observations(graph.obs_space, graph.policy, SEQUENCE_STEPS * batch, seed)
+    obs = obs.reshape(SEQUENCE_STEPS, batch, -1)
+    start = np.zeros((SEQUENCE_STEPS, batch, 1), np.float32)
+    start[0] = start[SEQUENCE_STEPS // 2] = 1.0
+    h = np.zeros((batch, graph.policy.memory.state_size), np.float32)
+    return obs, start, h
+
+
+def run_sequence(step: Callable[..., Any], obs: np.ndarray, start: np.ndarray,
+                 h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(actions [T, B, A], states [T, B, S])`` of ``step(obs, h, episode_start) -> (action,
+    h_next)`` over the sequence, each ``h_next`` fed back as the next ``h``."""
+    actions, states = [], []
+    for t in range(obs.shape[0]):
+        action, h = step(obs[t], h, start[t])
+        actions.append(np.asarray(action))
+        states.append(np.asarray(h))
+    return np.stack(actions), np.stack(states)
+
+
+def _export_recurrent(graph: _Graph, path: Path, fmt: Format, algo: str, batch: int,
+                      seed: int) -> tuple[float, bool]:
+    """Export a recurrent graph and check it over a :data:`SEQUENCE_STEPS`-step sequence against
+    the Python policy's ``step``: ``(max |exported - Python| over actions and states, whether
+    every action is inside the bounds)``."""
+    obs, start, h = recurrent_rows(graph, batch, seed)
+    _write(graph.module, (obs[0], h, start[0]), path, fmt, algo)
+
+    @torch.no_grad()
+    def python_step(o: np.ndarray, state: np.ndarray, s: np.ndarray) -> tuple[Any, Any]:
+        action, nxt = graph.module(torch.from_numpy(o), torch.from_numpy(state),
+                                   torch.from_numpy(s))
+        return action.numpy(), nxt.numpy()
+
+    exported = run_sequence(load_exported(path, fmt, all_outputs=True), obs, start, h)
+    reference = run_sequence(python_step, obs, start, h)
+    diff = max(float(np.abs(e.astype(np.float64) - r).max())
+               for e, r in zip(exported, reference, strict=True))
+    actions = exported[0]
+    return diff, bool(((actions >= graph.low) & (actions <= graph.high)).all())
 
 
 def _write(
@@ -546,6 +637,28 @@ def _io_specs(spec: str, obs_dim: int, action_dim: int) -> tuple[list[dict], lis
     return inputs, outputs
 
 
+def _recurrent_io(graph: _Graph, obs_dim: int, action_dim: int) -> tuple[list[dict], list[dict]]:
+    """A recurrent graph's inputs and outputs: names, shapes and meanings."""
+    memory = graph.policy.memory
+    size = memory.state_size
+    layout = (f"the LSTM's (h, c) concatenated: h = [:, :{memory.hidden}], c = "
+              f"[:, {memory.hidden}:]" if memory.kind == "lstm" else "the GRU's h")
+    inputs = [
+        _tensor(INPUT_NAME, ["batch", obs_dim], "raw observations, as the environment returns them"),
+        _tensor(STATE_NAME, ["batch", size], f"the memory's state: the {NEXT_STATE_NAME} output of "
+                f"the step before ({layout}); zeros on an episode's first step"),
+        _tensor(START_NAME, ["batch", 1], "1.0 on an episode's first step (the state is zeroed "
+                "before the step), else 0.0"),
+    ]
+    outputs = [
+        _tensor(OUTPUT_NAME, ["batch", action_dim],
+                "deterministic actions in the environment's units, inside [low, high]"),
+        _tensor(NEXT_STATE_NAME, ["batch", size], f"the memory's state after this step: feed it as "
+                f"{STATE_NAME} on the next step"),
+    ]
+    return inputs, outputs
+
+
 def _contract(result: ExportResult, graph: _Graph, checkpoint: str) -> dict[str, Any]:
     """The sidecar ``NAME.json``: what the file takes and returns, and what its check found."""
     obs_dim, action_dim = int(graph.obs_space.shape[0]), int(graph.action_space.shape[0])
@@ -553,6 +666,10 @@ def _contract(result: ExportResult, graph: _Graph, checkpoint: str) -> dict[str,
     input_specs, output_specs = _io_specs(spec, obs_dim, action_dim)
     norm = getattr(graph.policy, "obs_norm", None)
     against = "ActionFilter on the Python policy's actions" if spec else "the Python policy"
+    if graph.recurrent:
+        input_specs, output_specs = _recurrent_io(graph, obs_dim, action_dim)
+        against = (f"the Python policy's step over {SEQUENCE_STEPS} steps of {result.batch} "
+                   f"sequences, an episode start at step {SEQUENCE_STEPS // 2}, actions and states")
     return {
         "format": result.format,
         "file": result.path.name,
@@ -593,6 +710,13 @@ def describe(result: ExportResult) -> str:
         + f" to {result.path} (contract: {result.sidecar.name})."
     ]
     rows = "observations"
+    if result.recurrent:
+        lines.append(
+            f"Inputs {INPUT_NAME}, {STATE_NAME} (its own {NEXT_STATE_NAME} of the step before; "
+            f"zeros to start) and {START_NAME} (1 on an episode's first step); outputs "
+            f"{OUTPUT_NAME} and {NEXT_STATE_NAME}."
+        )
+        rows = f"sequences of {SEQUENCE_STEPS} steps (an episode start in the middle)"
     if result.action_filter:
         lines.append(
             f"Inputs {INPUT_NAME}, {PREV_NAME} (its own {OUTPUT_NAME} of the step before) and "
@@ -611,6 +735,7 @@ __all__ = [
     "DeployedPolicy",
     "ExportResult",
     "FilteredPolicy",
+    "RecurrentDeployedPolicy",
     "describe",
     "export_policy",
     "filtered_reference",
