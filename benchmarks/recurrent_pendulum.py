@@ -80,9 +80,9 @@ def run_helmsman(variant: str, seed: int, steps: int, threads: int) -> dict[str,
 
 
 def masked_pendulum() -> Any:
-    from helmsman.training.masking import MaskObservation
-
     import gymnasium as gym
+
+    from helmsman.training.masking import MaskObservation
 
     return MaskObservation(gym.make("Pendulum-v1"), (2,))
 
@@ -114,7 +114,8 @@ def run_sb3(seed: int, steps: int, threads: int) -> dict[str, Any]:
             action, state = model.predict(venv.normalize_obs(obs[None]), state=state,
                                           episode_start=start, deterministic=True)
             obs, reward, terminated, truncated, _ = env.step(action[0])
-            total, start, done = total + float(reward), np.zeros(1, dtype=bool), terminated or truncated
+            total, done = total + float(reward), terminated or truncated
+            start = np.zeros(1, dtype=bool)
         returns.append(total)
     return {"final_return": float(np.mean(returns)), "final_std": float(np.std(returns)),
             "curve": []}

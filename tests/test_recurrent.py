@@ -81,7 +81,7 @@ def test_gradient_through_time_learns_what_only_the_first_step_showed():
             o.zero_grad()
             lo.backward()
             o.step()
-    assert float(loss) < 0.1 < 0.5 < float(loss_mlp)
+    assert float(loss.detach()) < 0.1 < 0.5 < float(loss_mlp.detach())
 
 
 # -- the update's sequences ----------------------------------------------------------------------

@@ -143,7 +143,9 @@ class RecurrentPolicy(nn.Module):
         head = self.head
         if isinstance(head, BetaActor):
             dist = head.dist(features)
-            return to_bounds(head, dist.mean) if deterministic else head.to_env(dist.sample_latent())
+            if deterministic:
+                return to_bounds(head, dist.mean)
+            return head.to_env(dist.sample_latent())
         base = head.base_dist(head.dist(features))
         return head.to_env(base.mean if deterministic else base.sample())
 
@@ -313,7 +315,7 @@ def sequence_rollout(rows: dict[str, torch.Tensor], states: Callable[[int], dict
     if n_full:
         parts = [cut_sequences({**rows, **states(k)}, k * seq_len, seq_len)
                  for k in range(n_full)]
-        full = Sequences(seq_len, **{  # type: ignore[arg-type]
+        full = Sequences(seq_len, **{
             f.name: torch.cat([getattr(p, f.name) for p in parts]) for f in fields(Sequences)[1:]
         })
     if rest:

@@ -644,7 +644,8 @@ def _recurrent_io(graph: _Graph, obs_dim: int, action_dim: int) -> tuple[list[di
     layout = (f"the LSTM's (h, c) concatenated: h = [:, :{memory.hidden}], c = "
               f"[:, {memory.hidden}:]" if memory.kind == "lstm" else "the GRU's h")
     inputs = [
-        _tensor(INPUT_NAME, ["batch", obs_dim], "raw observations, as the environment returns them"),
+        _tensor(INPUT_NAME, ["batch", obs_dim],
+                "raw observations, as the environment returns them"),
         _tensor(STATE_NAME, ["batch", size], f"the memory's state: the {NEXT_STATE_NAME} output of "
                 f"the step before ({layout}); zeros on an episode's first step"),
         _tensor(START_NAME, ["batch", 1], "1.0 on an episode's first step (the state is zeroed "

@@ -45,7 +45,7 @@ class MaskObservation(gym.ObservationWrapper):
             )
         self.keep = np.array([i for i in range(dim) if i not in dropped], dtype=np.int64)
         self.observation_space = gym.spaces.Box(
-            space.low[self.keep], space.high[self.keep], dtype=space.dtype  # type: ignore[arg-type]
+            space.low[self.keep], space.high[self.keep], dtype=space.dtype
         )
 
     def observation(self, observation: np.ndarray) -> np.ndarray:

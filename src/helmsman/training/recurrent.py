@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from helmsman.core.recurrent import (
+    CellKind,
     Memory,
     RecurrentActorCritic,
     RecurrentPolicy,
@@ -98,7 +99,8 @@ def make_policy(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray
     hidden = cast(Any, cfg).recurrent_hidden
     head_cfg = replace(cfg, norm_obs=False)  # the normalizer is the RecurrentPolicy's own
     head = make_actor(hidden, action_dim, low, high, head_cfg)
-    return RecurrentPolicy(obs_dim, Memory(kind, obs_dim, hidden), head, cfg.norm_obs)
+    return RecurrentPolicy(obs_dim, Memory(cast(CellKind, kind), obs_dim, hidden), head,
+                           cfg.norm_obs)
 
 
 def make_agent(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
