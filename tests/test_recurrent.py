@@ -164,6 +164,10 @@ def test_evaluate_resets_the_policy_at_every_episode(monkeypatch):
 
     evaluate_policy(policy, env, 3, seed=0)
     assert len(resets) == 3
+    from helmsman.training.video import record_episode  # enjoy's and the videos' episodes
+
+    record_episode(env, policy, seed=0, video=None)
+    assert len(resets) == 4
 
 
 def test_with_recurrent_off_ppo_builds_the_policy_of_before():
@@ -214,6 +218,15 @@ def test_a_recurrent_run_cut_mid_rollout_resumes_bit_exactly(kind, cut, tmp_path
     la, lb = load_checkpoint(RunDir(a).last), load_checkpoint(RunDir(b).last)
     for k, v in la["agent"].items():
         assert torch.equal(v, lb["agent"][k]), k
+
+
+def test_a_recurrent_run_resumes_into_fresh_episodes_with_zeroed_states(tmp_path):
+    run_dir = tmp_path / "run"
+    assert SPEC.train(small(run_dir), stop_at=100).interrupted
+    saved = load_checkpoint(RunDir(run_dir).last)["recurrent"]
+    assert saved["actor_state"].abs().max() > 0 and saved["start"].max() == 0
+    result = SPEC.train(SPEC.config_from_run(run_dir), resume=True, env_snapshot=False)
+    assert result.step == 256 and not result.interrupted
 
 
 def test_a_masked_recurrent_run_loads_evaluates_and_exports_equal_to_torch(tmp_path):

@@ -53,7 +53,7 @@ class RunFields:
     (DrQ's 100k env steps at repeat 8: --steps 12500)."""
     obs_mask: tuple[int, ...] = ()
     """Observation entries to drop, by index into the flat Box observation: --obs-mask 2 hides
-    Pendulum-v1's angular velocity (a partially observed task, for --recurrent); default: none."""
+    Pendulum-v1's angular velocity, a partially observed task for --recurrent (default: none)."""
     steps: int = 1_000_000
     """Total environment steps (summed over parallel envs)."""
     seed: int = 0
