@@ -20,6 +20,9 @@ implementation details of PPO"):
   linear learning-rate annealing (``--lr-schedule``, :mod:`helmsman.core.schedules`; the clip
   range and the entropy weight have schedules too), and an optional early stop of the epochs once
   the approximate KL ``E[(r - 1) - log r]`` (Schulman's k3 estimator) passes ``target_kl``.
+- Optional recurrent policy and value network (``--recurrent lstm|gru``,
+  :mod:`helmsman.training.recurrent`): the loss reads minibatches of whole sequences replayed from
+  the states the rollout stored, through the agent's ``policy_dist`` and ``batch_value``.
 - Optional CAPS (:mod:`helmsman.training.caps`) on the policy's mean action, per minibatch; its
   ``caps_sigma`` is in raw observation units also under ``norm_obs``
   (:func:`helmsman.training.caps.caps_sigma`).

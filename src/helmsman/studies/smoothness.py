@@ -232,7 +232,7 @@ def sb3_ppo(cfg: Any, env_id: str, seed: int) -> tuple[Any, Any]:
 
     from helmsman.training.envs import EnvRef
 
-    env = DummyVecEnv([EnvRef(env_id).make for _ in range(cfg.num_envs)])
+    env: Any = DummyVecEnv([EnvRef(env_id).make for _ in range(cfg.num_envs)])
     if cfg.norm_obs or cfg.norm_reward:
         env = VecNormalize(env, norm_obs=cfg.norm_obs, norm_reward=cfg.norm_reward, gamma=cfg.gamma)
     normalize = env if isinstance(env, VecNormalize) else None
