@@ -64,7 +64,7 @@ nav:
       - Check an environment: howto/check-env.md
       - Networks: howto/networks.md
       - Pixel observations: howto/pixels.md
-      - Recurrent policies: guide/recurrent.md
+      - Recurrent policies: howto/recurrent.md
       - Videos: howto/video.md
       - Compare runs: howto/compare-runs.md
       - Tune settings: howto/tuning.md
