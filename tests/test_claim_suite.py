@@ -97,3 +97,19 @@ def test_the_baseline_snapshots_fall_on_checkpoints(steps, every, shots):
     assert _suite.base_sac("HalfCheetah-v5", 0, settings, True).snapshots == shots
     assert _suite.base_sac("Pendulum-v1", 0, settings, False).snapshots == ()
     assert np.all(np.asarray(shots) % every == 0)
+
+
+def test_a_run_is_frozen_when_its_return_stalls_with_a_saturated_gradient():
+    from helmsman.studies.missing_jacobian import frozen
+
+    steps = list(range(10_000, 100_001, 10_000))
+
+    def run(returns, dadu):
+        return {"curves": {"eval/return": [steps, returns]}, "probe": {"dadu": dadu}}
+
+    stalled = [-600, -300, 100, 600, 1_200, 1_250, 1_270, 1_260, 1_280, 1_275]
+    climbing = [-600, -300, 1_100, 2_600, 3_700, 4_300, 4_900, 5_300, 5_600, 5_400]
+    assert frozen(run(stalled, 0.003))
+    assert not frozen(run(stalled, 0.3))  # the gradient still reaches u
+    assert not frozen(run(climbing, 0.003))  # still learning
+    assert not frozen({"curves": {}, "probe": {"dadu": 0.001}})

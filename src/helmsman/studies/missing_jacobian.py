@@ -121,7 +121,8 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
          "saturation: the last logged training window (replay states); entropies and da/du: the "
          "final policy probed after training (see above). Entropy in nats on the normalized "
          "action space [-1, 1]^A, where the target entropy is -A. 'frozen': the seeds whose "
-         "best return came in the first half of training and whose mean da/du is below 0.05."),
+         "best return over the last 30% of training beats the best before by less than 2% "
+         "while their final mean da/du is below 0.05."),
         ("Training curves", "\n\n".join(_report.image(f, f.stem) for f in figures)),
         ("Runs that failed", "\n".join(failures) or "None."),
         ("Settings", "Small envs: " + json.dumps(settings("Pendulum-v1", quick))
@@ -134,15 +135,16 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
 
 
 def frozen(result: dict) -> bool:
-    """A run that learned nothing after its first half and whose actor's gradient is saturated:
-    its best evaluation in the first half of training and its final policy's mean ``da/du``
-    below 0.05."""
+    """A run whose learning stalled while its actor's gradient is saturated: its best evaluation
+    over the last 30% of training improves on the best before by less than 2% of the latter's
+    magnitude (or not at all), and its final policy's mean ``da/du`` is below 0.05."""
     steps, returns = _suite.curve(result, "eval/return")
     dadu = result.get("probe", {}).get("dadu")
-    if not len(steps) or dadu is None:
+    late = steps > 0.7 * steps[-1] if len(steps) else steps
+    if dadu is None or not late.any() or late.all() or not np.isfinite(returns).all():
         return False
-    best_at = int(steps[int(np.nanargmax(returns))]) if np.isfinite(returns).any() else 0
-    return best_at <= steps[-1] / 2 and float(dadu) < 0.05
+    before, after = float(returns[~late].max()), float(returns[late].max())
+    return after - before < 0.02 * abs(before) and float(dadu) < 0.05
 
 
 def probed(key: str) -> Callable[[dict], Any]:
