@@ -16,7 +16,7 @@ import platform
 import shutil
 import sys
 import time
-from collections.abc import Collection, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -369,42 +369,3 @@ def mean_std(values: Sequence[float | None]) -> str:
         f" \u00b1 {fmt(float(np.std(good)))}" if len(good) > 1 else ""
     )
     return text + (f" ({len(good)} of {len(values)})" if len(good) < len(values) else "")
-
-
-def plot_runs(outcomes: Sequence[RunOutcome], panels: Sequence[tuple[str, str]],
-              path: str | os.PathLike, title: str = "", ncols: int = 3,
-              dashed: Collection[str] = (), logy: Collection[str] = ()) -> Path:
-    """Training curves: one panel per ``(metric, axis label)``, one line per run, a colour per
-    label (seeds of a label share it), a cross where a run stopped early.
-
-    Labels in ``dashed`` are drawn dashed, so a run that retraces another stays visible;
-    metrics in ``logy`` get a log y-axis.
-    """
-    nrows = math.ceil(len(panels) / ncols)
-    fig, axes = figure(nrows, ncols, panel=(3.8, 2.8))
-    labels = list(dict.fromkeys(o.label for o in outcomes))
-    colours = {label: f"C{i}" for i, label in enumerate(labels)}
-    for ax, (key, ylabel) in zip(axes.flat, panels, strict=False):
-        named: set[str] = set()
-        for o in outcomes:
-            steps, values = o.curve(key)
-            if not len(steps):
-                continue
-            ax.plot(steps, values, color=colours[o.label], lw=1.0, alpha=0.8,
-                    ls="--" if o.label in dashed else "-",
-                    label=None if o.label in named else o.label)
-            named.add(o.label)
-            if o.error is not None:
-                ax.plot(steps[-1:], values[-1:], "x", color=colours[o.label], ms=7)
-        if key in logy:
-            ax.set_yscale("log")
-        ax.set_title(key, fontsize=9)
-        ax.set_xlabel("env step")
-        ax.set_ylabel(ylabel)
-        ax.grid(True, alpha=0.3)
-    for ax in list(axes.flat)[len(panels) :]:
-        ax.set_visible(False)
-    axes.flat[0].legend(fontsize=7)
-    if title:
-        fig.suptitle(title, fontsize=10)
-    return save_figure(fig, path)
