@@ -415,12 +415,12 @@ def study_tasks(envs: Sequence[str], seeds: Sequence[int],
     return [t for s in seeds for env in envs for t in make(env, s)]
 
 
-def run_tasks(out: Path, tasks: Sequence[Task], jobs: int = 1, hours: float | None = None,
+def run_tasks(out: Path, tasks: Sequence[Task], jobs: int = 1, deadline: float | None = None,
               report_only: bool = False) -> ResultStore:
     """The study's results file, after training what it lacks (nothing with ``report_only``)."""
     store = ResultStore(out)
     if not report_only:
-        left = train_tasks(store, tasks, CLAIM_CURVES, jobs, deadline_of(hours))
+        left = train_tasks(store, tasks, CLAIM_CURVES, jobs, deadline)
         if left:
             log(f"{len(left)} training{'s' * (len(left) != 1)} left for the next call (--hours)")
     return store

@@ -142,7 +142,7 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
     envs = tuple(envs) or (SMALL if quick else ENVS)
     seed_list = list(range(seed, seed + (seeds or (1 if quick else _suite.SEEDS))))
     todo = tasks(envs, seed_list, quick)
-    store = _suite.run_tasks(study.out, todo, jobs, hours, report_only)
+    store = _suite.run_tasks(study.out, todo, jobs, _suite.deadline_of(hours), report_only)
     table = results_table(store, todo, envs)
     panels = [("eval/return", "return"), ("eval/action_jerk", "|a_t - a_t-1|"),
               ("eval/high_freq_power", "power share")]

@@ -131,7 +131,7 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
     envs = tuple(envs) or (("Pendulum-v1",) if quick else ENVS)
     seed_list = list(range(seed, seed + (seeds or (1 if quick else _suite.SEEDS))))
     todo = tasks(envs, seed_list, quick)
-    store = _suite.run_tasks(study.out, todo, jobs, hours, report_only)
+    store = _suite.run_tasks(study.out, todo, jobs, _suite.deadline_of(hours), report_only)
     table = final_table(store, todo, envs)
     curves = [_suite.plot_curves(store, {label: variant_tasks(todo, env_id, label)
                                          for label in VARIANTS}, PANELS,

@@ -378,21 +378,24 @@ def real_tasks(envs: tuple[str, ...], seeds: list[int], quick: bool) -> list[_su
         _suite.base_sac(env_id, s, _suite.locomotion_settings(quick), True)])
 
 
+def measurement_name(task: _suite.Task, step: int) -> str:
+    """The stored name of the measurement of ``task``'s snapshot at ``step``."""
+    return f"grad-{task.env}-s{task.seed}-step{step}"
+
+
 def measure_real(store: Any, todo: list[_suite.Task], quick: bool, deadline: float | None,
-                 seed: int) -> list[str]:
+                 seed: int) -> None:
     """Measure every stored baseline's snapshots not yet measured (until ``deadline``), storing
-    each as ``grad-ENV-sSEED-stepK``; returns the names of the measurements stored, in order."""
+    each under :func:`measurement_name`."""
     from helmsman.studies.real_gradients import measure_snapshot
 
     sizes: dict[str, Any] = dict(batches=(16, 64, 256, 1024), reps=200)
     if quick:
         sizes = dict(batches=(16, 64), reps=20, true_states=256, true_actions=4)
-    names = []
     for t in todo:
         result = store.get(t.name)
         for step in t.snapshots:
-            name = f"grad-{t.env}-s{t.seed}-step{step}"
-            names.append(name)
+            name = measurement_name(t, step)
             if name in store or result is None or "error" in result:
                 continue
             if deadline is not None and time.time() > deadline:
@@ -406,7 +409,6 @@ def measure_real(store: Any, todo: list[_suite.Task], quick: bool, deadline: flo
             found = measure_snapshot(run_dir, shot, seed=seed, **sizes)
             store.put(name, {**found, "env": t.env, "seed": t.seed, "step": step,
                              "code": _report.code_version(), "cpu": _report.cpu_model()})
-    return names
 
 
 def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (), jobs: int = 1,
@@ -419,14 +421,14 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
     envs = tuple(envs) or (("Pendulum-v1",) if quick else _suite.LOCOMOTION)
     seed_list = list(range(seed, seed + (seeds or (1 if quick else _suite.SEEDS))))
     todo = real_tasks(envs, seed_list, quick)
-    store = _suite.run_tasks(out, todo, jobs, hours, report_only)
-    deadline = _suite.deadline_of(hours)
+    deadline = _suite.deadline_of(hours)  # one budget for the trainings and the measurements
+    store = _suite.run_tasks(out, todo, jobs, deadline, report_only)
     rows = synthetic_rows(store, seed, quick)
-    names = [] if report_only else measure_real(store, todo, quick, deadline, seed)
+    if not report_only:
+        measure_real(store, todo, quick, deadline, seed)
     from helmsman.studies.real_gradients import table as real_table
 
-    measured = [r for n in (names or [f"grad-{t.env}-s{t.seed}-step{k}" for t in todo
-                                      for k in t.snapshots]) if (r := store.get(n))]
+    measured = [r for t in todo for k in t.snapshots if (r := store.get(measurement_name(t, k)))]
     real = real_table(measured) if measured else "None measured yet."
     table = variance_table(rows)
     variance_png = plot_variance(rows, out / "variance.png")
