@@ -29,6 +29,10 @@ def test_a_fingerprint_names_what_is_trained_not_where_or_how():
     same = _suite.Task("Pendulum-v1", 0, "x", "sac", {**base.settings, "threads": 2},
                        snapshots=(300,))
     assert _suite.fingerprint(base) == _suite.fingerprint(same)
+    # precision auto at 256-wide layers is float32: the trainings stored before auto became the
+    # default are the same trainings
+    assert _suite.fingerprint(base) == _suite.fingerprint(task(precision="float32"))
+    assert _suite.fingerprint(base) != _suite.fingerprint(task(precision="bf16"))
     # the missing-Jacobian study's own SAC, at the exact setting, trains what SAC trains
     from helmsman.studies.missing_jacobian import STUDY_SAC
 
@@ -113,3 +117,22 @@ def test_a_run_is_frozen_when_its_return_stalls_with_a_saturated_gradient():
     assert not frozen(run(stalled, 0.3))  # the gradient still reaches u
     assert not frozen(run(climbing, 0.003))  # still learning
     assert not frozen({"curves": {}, "probe": {"dadu": 0.001}})
+
+
+def test_the_stored_trainings_are_still_named_by_their_fingerprints():
+    """A config field added since a training was stored (at its off value) or a default that
+    became ``auto`` must not rename it: a sibling study copies the training by these names."""
+    import json
+    from pathlib import Path
+
+    from helmsman.studies import missing_jacobian
+
+    stored = json.loads((Path(__file__).parents[1] / "benchmarks/studies/missing-jacobian/"
+                         "results.json").read_text())["trainings"]
+    tasks = {t.name: t for t in missing_jacobian.tasks(("HalfCheetah-v5", "Hopper-v5"),
+                                                       [0, 1, 2], False)}
+    checked = [name for name in stored if name in tasks]
+    assert checked
+    for name in checked:
+        assert stored[name]["fingerprint"] in _suite.fingerprints(tasks[name]), name
+    assert _suite.fingerprint(tasks[checked[0]]) in _suite.fingerprints(tasks[checked[0]])

@@ -113,6 +113,24 @@ def test_a_compiled_update_records_its_costs(tmp_path):
     assert auto.read_record("key") == entry  # the table keeps both
 
 
+def test_the_record_pairs_each_compiled_update_with_an_eager_one(tmp_path):
+    """The speed-up is taken side by side (a compiled call, then an eager call of the copy), not
+    from the probe's eager time of before compiling, which a change of load would skew."""
+    eager_calls = []
+
+    def eager_once(index):
+        eager_calls.append(index)
+        return 0.7
+
+    recorder = auto.Recorder(lambda b, i: i, 2, "paired", 0.5, torch.device("cpu"), eager_once)
+    for i in range(auto.RECORD_UPDATES + 10):
+        recorder(None, i)
+    assert eager_calls == list(range(2, 2 + auto.RECORD_UPDATES))  # the same update indices
+    entry = auto.read_record("paired")
+    assert entry is not None and entry["eager_s"] == 0.7 and entry["paired"] is True
+    assert auto.costs_from(0.02, entry).compiled_s < 0.02  # a real speed-up reads as one
+
+
 def test_an_unreadable_record_is_no_record():
     folder = auto.cache_folder()
     folder.mkdir(parents=True)

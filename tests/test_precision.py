@@ -93,3 +93,28 @@ def test_a_bf16_run_trains_and_a_bad_precision_is_one_sentence(tmp_path):
     )
     with pytest.raises(HelmsmanError, match="precision must be one of float32, bf16, auto"):
         ALGORITHMS["td3"].make_config("Pendulum-v1", None, precision="fp16")
+
+
+def test_auto_is_the_default_and_a_resume_keeps_the_precision_the_run_began_with(
+        tmp_path, monkeypatch, capsys):
+    """The CPU a resumed run lands on must not change its arithmetic: the precision auto chose
+    is kept in last.pt and wins over what auto would choose now."""
+    from helmsman.training import offpolicy
+    from helmsman.training.checkpoints import load_checkpoint
+    from helmsman.training.runs import RunDir
+
+    spec = ALGORITHMS["sac"]
+    assert spec.make_config("Pendulum-v1", None).precision == "auto"
+    monkeypatch.setattr(offpolicy, "resolve_precision", lambda p, d, w: "bf16")  # bf16 hardware
+    cfg = spec.make_config("Pendulum-v1", None, run_dir=str(tmp_path / "run"), steps=300, **SMALL)
+    spec.train(cfg)
+    assert "note: precision auto: bfloat16 products" in capsys.readouterr().err
+    assert load_checkpoint(RunDir(tmp_path / "run").last)["precision"] == "bf16"
+    seen = []
+    real = offpolicy.autocast
+    monkeypatch.setattr(offpolicy, "resolve_precision", lambda p, d, w: "float32")  # now not
+    monkeypatch.setattr(offpolicy, "autocast", lambda p, d: seen.append(p) or real(p, d))
+    spec.train(spec.make_config("Pendulum-v1", None, run_dir=str(tmp_path / "run"), steps=400,
+                                **SMALL), resume=True)
+    assert seen and set(seen) == {"bf16"}
+    assert "note: precision auto" not in capsys.readouterr().err  # said once, at the start

@@ -19,6 +19,7 @@ file (``OUT/../*/results.json``) copies that result instead of training it again
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
 import math
 import os
@@ -93,17 +94,52 @@ def slug(label: str) -> str:
 
 # What a training's fingerprint leaves out: where and how it runs, not what it trains.
 BOOKKEEPING = ("run_dir", "threads", "progress", "tensorboard", "device", "compile")
+# Config fields added after trainings were stored, with the value that turns them off. A config
+# holding that value trains what it trained before the field existed, so :func:`fingerprints`
+# also names it with the field left out (tests/test_claim_suite.py checks the stored results).
+LATER_FIELDS: dict[str, Any] = {"obs_layout": [], "obs_mask": []}
+
+
+def config_fields(task: Task) -> dict[str, Any]:
+    """The fields of the config ``task`` trains, but :data:`BOOKKEEPING`; a ``precision`` of
+    ``auto`` as what it resolves to here (float32 below 512-wide layers), so a default that
+    became ``auto`` names the same trainings as the float32 it was."""
+    spec = task.spec()
+    cfg = spec.make_config(task.env, "auto", seed=task.seed, run_dir="-",
+                           **{**task.settings, **task.overrides})
+    fields = {k: v for k, v in asdict(cfg).items() if k not in BOOKKEEPING}
+    if fields.get("precision") == "auto":
+        import torch
+
+        from helmsman.training.precision import resolve_precision
+
+        widths = [w for name in ("hidden", "critic_hidden") for w in fields.get(name) or ()]
+        fields["precision"] = resolve_precision("auto", torch.device("cpu"), widths)
+    return fields
+
+
+def _hash(name: str, fields: Mapping[str, Any]) -> str:
+    text = json.dumps([name, dict(fields)], sort_keys=True, default=str)
+    return hashlib.sha1(text.encode()).hexdigest()[:12]
 
 
 def fingerprint(task: Task) -> str:
     """A short hash of the full config ``task`` trains (its algorithm's name and every field but
     :data:`BOOKKEEPING`): two tasks with the same fingerprint train the same thing."""
-    spec = task.spec()
-    cfg = spec.make_config(task.env, "auto", seed=task.seed, run_dir="-",
-                           **{**task.settings, **task.overrides})
-    fields = {k: v for k, v in asdict(cfg).items() if k not in BOOKKEEPING}
-    text = json.dumps([spec.name, fields], sort_keys=True, default=str)
-    return hashlib.sha1(text.encode()).hexdigest()[:12]
+    return _hash(task.spec().name, config_fields(task))
+
+
+def fingerprints(task: Task) -> set[str]:
+    """:func:`fingerprint` and the names the same training had before the fields of
+    :data:`LATER_FIELDS` that hold their off value were added (each subset of them left out)."""
+    fields, name = config_fields(task), task.spec().name
+    off = [k for k, v in LATER_FIELDS.items() if k in fields and _same(fields[k], v)]
+    return {_hash(name, {k: v for k, v in fields.items() if k not in dropped})
+            for r in range(len(off) + 1) for dropped in itertools.combinations(off, r)}
+
+
+def _same(a: Any, b: Any) -> bool:
+    return json.dumps(a, default=str) == json.dumps(b, default=str)
 
 
 # -- one training ---------------------------------------------------------------------------------
@@ -175,13 +211,13 @@ def perform(out: Path, task: Task, curves: Sequence[str], deadline: float | None
 def borrow(store: ResultStore, task: Task) -> bool:
     """Copy ``task``'s result from a sibling study's results file where one holds it with the same
     fingerprint (stored with ``borrowed`` naming that study). Returns whether it did."""
-    wanted = fingerprint(task)
+    wanted = fingerprints(task)
     for sibling in sorted(p for p in store.out.parent.glob(f"*/{FILE}") if p.parent != store.out):
         try:
             found = json.loads(sibling.read_text()).get("trainings", {}).get(task.name)
         except (OSError, ValueError):
             continue
-        if found and found.get("fingerprint") == wanted and "error" not in found:
+        if found and found.get("fingerprint") in wanted and "error" not in found:
             kept = {k: v for k, v in found.items() if k != "borrowed"}
             store.put(task.name, {**kept, "borrowed": sibling.parent.name})
             log(f"  {task.name}: the same training is stored by {sibling.parent.name}; copied")

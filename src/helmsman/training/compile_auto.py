@@ -16,10 +16,13 @@ switches between eager and compiled rounding in the middle of a session:
   streams are untouched, so the run is the same whichever way it was decided), and compiling is
   chosen when ``(eager - compiled) * updates_left > compile_cost * MARGIN``.
 
-The compile cost and the compiled time per update come from ``compile-costs.json`` in the user
-cache folder (written after every compile, keyed by torch version, CPU, device, algorithm
-and shapes), else from conservative defaults (:data:`DEFAULT_COMPILE_S`,
-:data:`DEFAULT_SPEEDUP`). Inductor's FX graph and AOT autograd caches live beside it, so the
+The compile cost and the compiled speed-up come from ``compile-costs.json`` in the user cache
+folder (written after every compile, keyed by torch version, CPU, device, algorithm and shapes),
+else from conservative defaults (:data:`DEFAULT_COMPILE_S`, :data:`DEFAULT_SPEEDUP`). The
+record's speed-up is measured in pairs: each of its compiled updates is followed by one eager
+update of the probe's copy, so both see the same load (a speed-up taken from an eager time
+measured idle and a compiled one measured beside a neighbour's compile once read 0.3x and kept
+every later run eager). Inductor's FX graph and AOT autograd caches live beside it, so the
 second run of the same shapes compiles from the cache in seconds and its record says so.
 """
 
@@ -49,7 +52,8 @@ PROBE_WARMUP, PROBE_UPDATES = 3, 9
 """Eager updates run before timing, and timed one by one (their median), on the probe copy: the
 first updates of a process pay one-time set-up several times over."""
 RECORD_UPDATES = 20
-"""Compiled updates timed after the compiling ones, for the record's time per update."""
+"""Compiled updates timed after the compiling ones, for the record's time per update; each is
+paired with one eager update of the probe's copy where there is one."""
 
 
 @dataclass(frozen=True)
@@ -122,16 +126,18 @@ def median_time(update: Callable[[int], Any], device: torch.device) -> float:
     :data:`PROBE_WARMUP` untimed ones."""
     for i in range(PROBE_WARMUP):
         update(i)
-    times = []
-    for i in range(PROBE_UPDATES):
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        start = time.perf_counter()
-        update(PROBE_WARMUP + i)
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        times.append(time.perf_counter() - start)
-    return sorted(times)[len(times) // 2]
+    return _median([timed(update, PROBE_WARMUP + i, device) for i in range(PROBE_UPDATES)])
+
+
+def timed(update: Callable[[int], Any], index: int, device: torch.device) -> float:
+    """Seconds of one call ``update(index)``, the device synchronized before and after."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    start = time.perf_counter()
+    update(index)
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    return time.perf_counter() - start
 
 
 # -- the per-machine record ------------------------------------------------------------------------
@@ -245,13 +251,19 @@ class Recorder:
     """A compiled update that times its first ``period + RECORD_UPDATES`` calls, then writes
     the record and steps aside: the compiled time per update is the median of the last
     :data:`RECORD_UPDATES` // 2 of them, the compile cost what all of them took beyond that
-    (dynamo may compile again at the second or third call, when the optimizers' state exists)."""
+    (dynamo may compile again at the second or third call, when the optimizers' state exists).
+
+    ``eager_once(index)`` (seconds of one eager update of a copy that is not the run's, under a
+    forked RNG) is called after each of the last :data:`RECORD_UPDATES` compiled calls, so that the
+    record's eager and compiled medians are taken side by side; without it the eager time is
+    ``eager_s`` (the probe's, measured before compiling) or, with neither, the default speed-up."""
 
     def __init__(self, update: Callable[..., Any], period: int, key: str, eager_s: float | None,
-                 device: torch.device) -> None:
+                 device: torch.device, eager_once: Callable[[int], float] | None = None) -> None:
         self.update, self.period, self.key, self.eager_s = update, period, key, eager_s
-        self.device = device
+        self.device, self.eager_once = device, eager_once
         self.times: list[float] = []
+        self.eager_times: list[float] = []
 
     def __call__(self, batch: Any, index: int) -> Any:
         if len(self.times) >= self.period + RECORD_UPDATES:
@@ -261,17 +273,29 @@ class Recorder:
         if self.device.type == "cuda":  # only while recording
             torch.cuda.synchronize(self.device)
         self.times.append(time.perf_counter() - start)
+        if self.eager_once is not None and len(self.times) > self.period:
+            self.eager_times.append(self.eager_once(index))
         if len(self.times) == self.period + RECORD_UPDATES:
             self._write()
+            self.eager_once = None  # the copy can go
         return out
 
     def _write(self) -> None:
-        tail = sorted(self.times[-(RECORD_UPDATES // 2):])
-        compiled_s = tail[len(tail) // 2]
-        eager_s = self.eager_s if self.eager_s is not None else compiled_s * DEFAULT_SPEEDUP
+        half = RECORD_UPDATES // 2
+        compiled_s = _median(self.times[-half:])
+        if self.eager_times:
+            eager_s = _median(self.eager_times[-half:])
+        else:
+            eager_s = self.eager_s if self.eager_s is not None else compiled_s * DEFAULT_SPEEDUP
         compile_s = max(sum(self.times) - compiled_s * len(self.times), 0.0)
         write_record(self.key, {"compile_s": compile_s, "compiled_s": compiled_s,
-                                "eager_s": eager_s, "when": time.strftime("%Y-%m-%d %H:%M:%S")})
+                                "eager_s": eager_s, "paired": bool(self.eager_times),
+                                "when": time.strftime("%Y-%m-%d %H:%M:%S")})
+
+
+def _median(values: list[float]) -> float:
+    ordered = sorted(values)
+    return ordered[len(ordered) // 2]
 
 
 def note(decision: Decision, run: Any, steps: int) -> None:

@@ -21,6 +21,7 @@ the collector at each episode start and checkpointed with the envs.
 from __future__ import annotations
 
 import math
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -75,10 +76,11 @@ class OffPolicyConfig(NetworkSettings, ScheduleSettings):
     --critic-hidden are not given)."""
     buffer_size: int = 1_000_000
     """Replay capacity in transitions."""
-    precision: str = "float32"
+    precision: str = "auto"
     """Matrix products of the updates: float32, bf16 (bfloat16 autocast; float32 weights, optimizer
     state, losses, targets and log-probabilities) or auto (bf16 from 512-wide layers on hardware
-    with bfloat16 units)."""
+    with bfloat16 units: AMX, AVX512-BF16, Ampere GPUs; float32 otherwise). Decided at the run's
+    start and kept by --resume."""
     compile: bool | Literal["auto"] = "auto"
     """torch.compile each update (inductor; a C++ compiler on CPU; seconds to a minute of compiling
     at the first updates, seconds from inductor's cache in the user cache folder): the algorithm's
@@ -220,11 +222,12 @@ def session_update(session: Session, spec: Any, algo: OffPolicyAlgorithm, dims: 
     cfg, device = session.cfg, session.device
     left = updates_due(cfg.steps, cfg) - updates_due(session.step, cfg)
     key = auto.record_key(spec.name, cfg, dims[0], dims[1], device)
+    probes: list[Callable[[int], Any]] = []
     measured: list[float] = []
 
     def probe() -> auto.Costs:
-        costs = auto.costs_from(probe_eager(spec, cfg, dims, device, precision),
-                                auto.read_record(key))
+        probes.append(eager_probe(spec, cfg, dims, device, precision))
+        costs = auto.costs_from(auto.median_time(probes[0], device), auto.read_record(key))
         measured.append(costs.eager_s)
         return costs
 
@@ -237,17 +240,25 @@ def session_update(session: Session, spec: Any, algo: OffPolicyAlgorithm, dims: 
         auto.note(decision, session.run, cfg.steps)
     if not decision.compile:
         return algo.update, decision.entry(cfg.steps)
+    if not probes and algo.traceable_update is not None:  # forced or resumed: pair the record too
+        try:
+            probes.append(eager_probe(spec, cfg, dims, device, precision))
+        except Exception:  # the record then falls back to the probe's or the default speed-up
+            pass
+    eager_once = (lambda i, p=probes[0]: auto.timed(p, i, device)) if probes else None
     update = auto.Recorder(compiled_update(algo, cfg, device), getattr(cfg, "policy_delay", 1),
-                           key, measured[0] if measured else None, device)
+                           key, measured[0] if measured else None, device, eager_once)
     return update, decision.entry(cfg.steps)
 
 
-def probe_eager(spec: Any, cfg: OffPolicyConfig, dims: tuple, device: torch.device,
-                precision: Any) -> float:
-    """Seconds per eager update, timed on a copy of the algorithm built under a forked RNG from a
-    synthetic batch: the run's networks, optimizers and random streams are not touched."""
+def eager_probe(spec: Any, cfg: OffPolicyConfig, dims: tuple, device: torch.device,
+                precision: Any) -> Callable[[int], Any]:
+    """``update(i)``: one eager update of a copy of the algorithm on a synthetic batch, built and
+    run under a forked RNG, so the run's networks, optimizers and random streams are not
+    touched (what auto times before deciding, and pairs with the compiled record)."""
     obs_dim, action_dim, low, high = dims
-    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+    devices = [device] if device.type == "cuda" else []
+    with torch.random.fork_rng(devices=devices):
         copy = spec.build(cfg, obs_dim, action_dim, low, high, device)
         b = cfg.batch_size
         fields = [torch.randn(b, obs_dim), torch.rand(b, action_dim) * 2 - 1, torch.randn(b),
@@ -257,8 +268,21 @@ def probe_eager(spec: Any, cfg: OffPolicyConfig, dims: tuple, device: torch.devi
             batch: Any = NStepBatch._make([*(f.to(device) for f in fields), discount])
         else:
             batch = Batch(*(f.to(device) for f in fields))
-        with autocast(precision, device):
-            return auto.median_time(lambda i: copy.update(batch, i), device)
+
+    def update(index: int) -> Any:
+        with torch.random.fork_rng(devices=devices), autocast(precision, device):
+            return copy.update(batch, index)
+
+    return update
+
+
+def note_precision(cfg: OffPolicyConfig, precision: str, widths: list[int],
+                   session: Session) -> None:
+    """Say once, at a fresh run's start, when ``--precision auto`` chose bfloat16 products (the
+    one case where the CPU a run lands on changes its arithmetic)."""
+    if cfg.precision == "auto" and precision == "bf16" and not session.resuming:
+        print(f"note: precision auto: bfloat16 products ({max(widths)}-wide layers on hardware "
+              "with bfloat16 units); --precision float32 keeps float32.", file=sys.stderr)
 
 
 def make_buffer(
@@ -362,12 +386,15 @@ def train(cfg: OffPolicyConfig, spec: Any, resume: bool = False, stop_at: int | 
         noise = noise_bank(cfg, action_dim, getattr(probe.spec, "max_episode_steps", None))
         view = RawObservations(obs_normalizer(cfg, spec.name, algo.policy), device)
         envs = Collector(session, view, noise,
-                         lambda: ({"buffer": buffer.state_dict(), "compile": decided}, {}))
+                         lambda: ({"buffer": buffer.state_dict(), "compile": decided,
+                                  "precision": precision}, {}))
         explore = Explorer(algo, view, noise, cfg.learning_starts, low, high)
 
         ckpt = session.restore()
         if ckpt is not None:
             buffer.load_state_dict(ckpt["buffer"])
+            precision = ckpt.get("precision", precision)  # a resume does the run's arithmetic
+        note_precision(cfg, precision, widths, session)
         envs.start(ckpt, on_fresh=lambda _obs: buffer.cut_episode())  # HER's episodes close
         session.begin()
         update, decided = session_update(session, spec, algo, (obs_dim, action_dim, low, high),
