@@ -13,6 +13,7 @@ time a flag beside the default.
     python -m benchmarks.marginal_step --algo sac --reps 3
     python -m benchmarks.marginal_step --algo crossq --reps 3
     python -m benchmarks.marginal_step --algo sac --reps 3 --variants default no-compile
+    python -m benchmarks.marginal_step --algo crossq --reps 3 --variants default float32
 """
 
 from __future__ import annotations
@@ -41,7 +42,8 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "default": {},
     "no-compile": {"compile": False},
     "compile": {"compile": True},
-    "precision-auto": {"precision": "auto"},
+    "float32": {"precision": "float32"},
+    "bf16": {"precision": "bf16"},
 }
 
 
