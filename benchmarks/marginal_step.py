@@ -142,16 +142,21 @@ def main() -> None:
         for name in names:
             runs[name].append(measure(args, name))
             print(f"  [{rep + 1}/{args.reps}] {name}: {runs[name][-1]}", flush=True)
-    peer_ms = median([r["ms"] for r in runs["peer"]]) if args.peer else None
     rows = []
     for name, values in runs.items():
         ms = [r["ms"] for r in values]
-        ratio = f"{peer_ms / median(ms):.2f}x" if peer_ms and name != "peer" else ""
-        rows.append([name, f"{median(ms):.2f}", f"{min(ms):.2f}-{max(ms):.2f}", ratio,
-                     str(values[0].get("compile", "")), str(values[0]["threads"])])
+        # the ratio within each repetition (the peer ran beside it), then their median
+        ratios = ([p["ms"] / r["ms"] for r, p in zip(values, runs["peer"], strict=True)]
+                  if args.peer and name != "peer" else [])
+        ratio = f"{median(ratios):.2f}x ({min(ratios):.2f}-{max(ratios):.2f})" if ratios else ""
+        decision = values[0].get("compile")
+        compiled = "" if decision is None else str(bool(decision.get("compile")))
+        rows.append([name, f"{median(ms):.2f}", f"{min(ms):.2f}-{max(ms):.2f}", ratio, compiled,
+                     str(values[0]["threads"])])
     print(f"\n{args.algo} on {args.env}, ms per env step from {args.start} to {args.stop}; "
           f"{machine()}")
-    print(markdown_table(["run", "median ms", "range", "peer / run", "compile", "threads"], rows))
+    print(markdown_table(["run", "median ms", "range", "peer / run (per repetition)",
+                          "auto compiled", "threads"], rows))
     out = args.out or f"benchmarks/out/marginal-{args.algo}.json"
     write_json(out, {"args": args_record(args), "machine": machine(), "runs": runs,
                      "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())})

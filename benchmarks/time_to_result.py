@@ -1,9 +1,11 @@
 """Time to a result (issue 17): the wall clock from the start of a run until its deterministic
 evaluation first reaches the env's threshold, and its return at fixed wall-clock budgets.
 
-helmsman's fastest recipe (CrossQ, its ``mujoco`` preset with bf16 products and ``--compile``) on
-3 seeds (and the recipe without ``--compile``, measured before it, at the end of the plan), helmsman
-SAC, and Stable-Baselines3 SAC and sb3-contrib CrossQ with the same settings on seed 0, on
+The default command (CrossQ with its ``mujoco`` preset and nothing else: ``--compile auto``,
+``--precision auto``) on 3 seeds beside sb3-contrib CrossQ with the same settings on seed 0; then
+helmsman's forced fastest recipe (bf16 products and ``--compile``) on 3 seeds (and the recipe
+without ``--compile``, measured before it, at the end of the plan), helmsman SAC and
+Stable-Baselines3 SAC on seed 0; on
 HalfCheetah-v5, Hopper-v5, Walker2d-v5 and Ant-v5. Each job runs in resumable chunks of
 ``--eval-every`` env steps (the sample-efficiency harness's runners:
 ``benchmarks.sample_efficiency``) until its wall time (learning and evaluations, one torch thread,
@@ -40,19 +42,24 @@ THRESHOLDS = {
     "Ant-v5": 3_000.0,
 }
 BUDGETS_MIN = (10, 20, 40)
+DEFAULT = ("crossq", "")  # the default command: CrossQ with the env's preset, compile and
+# precision auto (bf16 + compile on bf16 hardware, float32 + compile on AVX2)
 FASTEST = ("crossq", "bf16c")  # helmsman's fastest recipe: (algorithm, sample_efficiency variant)
 EARLIER = ("crossq", "bf16")  # the fastest recipe before --compile, kept in the tables beside it
+RECIPES = (DEFAULT, FASTEST)  # whose 3-seed mean time the report states
 
 
 def plan(seeds: int = 3) -> list[Job]:
-    """Per env: helmsman's fastest recipe beside sb3-contrib CrossQ (seed 0), helmsman SAC beside
-    SB3 SAC (seed 0), then the recipe's other seeds; pairs stay adjacent so two jobs at a time
-    run side by side."""
+    """Per env: the default command beside sb3-contrib CrossQ (seed 0), then its other seeds;
+    then per env helmsman's forced fastest recipe, helmsman SAC beside SB3 SAC (seed 0), and the
+    recipe's other seeds; pairs stay adjacent so two jobs at a time run side by side."""
     jobs = []
+    for env in THRESHOLDS:
+        jobs += [Job("helmsman", DEFAULT[0], env, 0, DEFAULT[1]), Job("sb3", "crossq", env, 0)]
+        jobs += [Job("helmsman", DEFAULT[0], env, s, DEFAULT[1]) for s in range(1, seeds)]
     for env in THRESHOLDS:
         jobs += [
             Job("helmsman", *FASTEST[:1], env, 0, FASTEST[1]),
-            Job("sb3", "crossq", env, 0),
             Job("helmsman", "sac", env, 0),
             Job("sb3", "sac", env, 0),
         ]
@@ -141,22 +148,15 @@ def report(root: Path, jobs: list[Job], out: Path | None, steps: int) -> str:
                 rows,
             )
         )
-        fastest = [
-            first_at(p, threshold)
-            for name, _, p in series
-            if name == label(Job("helmsman", FASTEST[0], env, 0, FASTEST[1]))
-        ]
-        if fastest:
-            reached = [f for f in fastest if f is not None]
-            mean = (
-                f"{np.mean(reached) / 60:.1f} min"
-                if len(reached) == len(fastest)
-                else f"{len(fastest) - len(reached)} seed(s) not yet"
-            )
-            lines.append(
-                f"\nhelmsman {FASTEST[0]}-{FASTEST[1]}, {len(fastest)} seed(s): mean time to the "
-                f"threshold {mean}."
-            )
+        for recipe in RECIPES:
+            name = label(Job("helmsman", recipe[0], env, 0, recipe[1]))
+            times = [first_at(p, threshold) for n, _, p in series if n == name]
+            if not times:
+                continue
+            reached = [t for t in times if t is not None]
+            mean = (f"{np.mean(reached) / 60:.1f} min" if len(reached) == len(times)
+                    else f"{len(times) - len(reached)} seed(s) not yet")
+            lines.append(f"\n{name}, {len(times)} seed(s): mean time to the threshold {mean}.")
         lines.append("")
         if out is not None:
             plot(env, threshold, series, out / f"time_to_result-{env}.png")

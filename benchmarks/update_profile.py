@@ -1,0 +1,98 @@
+"""Where an update's time goes, per kernel (issue 44, item 2): torch.profiler over the update
+as ``--compile`` (or eager) runs it, grouped by operator, beside the matrix products' throughput
+on this CPU in float32 and bfloat16 at the update's widths.
+
+Random transitions of HalfCheetah's shapes (17-d observations, 6-d actions), batch 256, the
+algorithm's HalfCheetah settings at ``--width`` (the critics' width; SAC's and TD3's actor too).
+
+    python -m benchmarks.update_profile --algo sac --width 256
+    python -m benchmarks.update_profile --algo crossq --width 512 --precision bf16
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+import tyro
+
+from benchmarks.common import machine, run_main
+from benchmarks.update_rate import fresh_update
+from helmsman.tools.report import markdown_table
+from helmsman.training.offpolicy import compiled_update
+from helmsman.training.precision import autocast
+
+
+@dataclass(frozen=True)
+class Args:
+    algo: str = "sac"
+    width: int = 256
+    mode: str = "compile"
+    """compile (what --compile and auto's compile run) or eager."""
+    precision: str = "float32"
+    threads: int = 2
+    updates: int = 200
+    """Updates timed; the profile covers 50 more."""
+    rows: int = 12
+
+
+def per_call_us(fn: Callable[[], object], n: int = 500) -> float:
+    for _ in range(20):
+        fn()
+    start = time.perf_counter()
+    for _ in range(n):
+        fn()
+    return (time.perf_counter() - start) / n * 1e6
+
+
+def product_rates(width: int) -> list[list[object]]:
+    """GFLOP/s of a ``width``-square product and of two batched (the critic ensemble's bmm), in
+    float32 and bfloat16, on this machine's threads."""
+    rows: list[list[object]] = []
+    for dtype in (torch.float32, torch.bfloat16):
+        a, b = torch.randn(256, width, dtype=dtype), torch.randn(width, width, dtype=dtype)
+        a2, b2 = torch.randn(2, 512, width, dtype=dtype), torch.randn(2, width, width, dtype=dtype)
+        mm = per_call_us(lambda a=a, b=b: torch.mm(a, b))
+        bmm = per_call_us(lambda a2=a2, b2=b2: torch.bmm(a2, b2))
+        rows.append([str(dtype).replace("torch.", ""), f"256x{width}x{width}",
+                     f"{2 * 256 * width * width / mm / 1e3:.0f}",
+                     f"2x512x{width}x{width}", f"{2 * 2 * 512 * width * width / bmm / 1e3:.0f}"])
+    return rows
+
+
+def main() -> None:
+    args = tyro.cli(Args)
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    built, buffer, cfg = fresh_update(args.algo, args.width)
+    device = torch.device("cpu")
+    update = compiled_update(built, cfg, device) if args.mode == "compile" else built.update
+    batches = [buffer.sample(256) for _ in range(args.updates + 80)]
+    with autocast(args.precision, device):
+        for i in range(20):
+            update(batches[i], i)
+        start = time.perf_counter()
+        for i in range(20, 20 + args.updates):
+            update(batches[i], i)
+        ms = (time.perf_counter() - start) / args.updates * 1e3
+        with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
+            for i in range(20 + args.updates, 70 + args.updates):
+                update(batches[i], i)
+    events = sorted(prof.key_averages(), key=lambda e: -e.self_cpu_time_total)
+    total = sum(e.self_cpu_time_total for e in events)
+    rows = [[e.key[:60], f"{e.self_cpu_time_total / 50 / 1e3:.3f}",
+             f"{100 * e.self_cpu_time_total / total:.1f}", f"{e.count / 50:g}"]
+            for e in events[:args.rows]]
+    print(f"{args.algo}, width {args.width}, {args.mode}, {args.precision}: {ms:.2f} ms per "
+          f"update over {args.updates}; {machine()}\n")
+    print(markdown_table(["operator", "ms per update (self)", "% of profiled", "calls per update"],
+                         rows))
+    print("\nmatrix products on this machine, GFLOP/s\n")
+    print(markdown_table(["dtype", "product", "GFLOP/s", "batched (2 critics)", "GFLOP/s"],
+                         product_rates(args.width)))
+
+
+if __name__ == "__main__":
+    run_main(main)
