@@ -7,6 +7,7 @@ algorithm's HalfCheetah settings at ``--width`` (the critics' width; SAC's and T
 
     python -m benchmarks.update_profile --algo sac --width 256
     python -m benchmarks.update_profile --algo crossq --width 512 --precision bf16
+    python -m benchmarks.update_profile --algo sac --skip-guards       # a knob that did not pay
 """
 
 from __future__ import annotations
@@ -36,6 +37,11 @@ class Args:
     updates: int = 200
     """Updates timed; the profile covers 50 more."""
     rows: int = 12
+    skip_guards: bool = False
+    """After warm-up, ``torch.compiler.set_stance(skip_guard_eval_unsafe=True)`` (dynamo's guard
+    check skipped)."""
+    cpp_wrapper: bool = False
+    """Inductor's C++ wrapper around the compiled kernels."""
 
 
 def per_call_us(fn: Callable[[], object], n: int = 500) -> float:
@@ -62,17 +68,36 @@ def product_rates(width: int) -> list[list[object]]:
     return rows
 
 
+def update_gflop(built, cfg, buffer) -> float:  # noqa: ANN001
+    """GFLOP of one eager update, averaged over a policy-delay cycle (torch's flop counter)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    delay = getattr(cfg, "policy_delay", 1)
+    total = 0
+    for i in range(delay):
+        with FlopCounterMode(display=False) as counter:
+            built.update(buffer.sample(256), i)
+        total += counter.get_total_flops()
+    return total / delay / 1e9
+
+
 def main() -> None:
     args = tyro.cli(Args)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     built, buffer, cfg = fresh_update(args.algo, args.width)
     device = torch.device("cpu")
+    if args.cpp_wrapper:
+        import torch._inductor.config as inductor_config
+
+        inductor_config.cpp_wrapper = True
     update = compiled_update(built, cfg, device) if args.mode == "compile" else built.update
     batches = [buffer.sample(256) for _ in range(args.updates + 80)]
     with autocast(args.precision, device):
         for i in range(20):
             update(batches[i], i)
+        if args.skip_guards:
+            torch.compiler.set_stance("default", skip_guard_eval_unsafe=True)
         start = time.perf_counter()
         for i in range(20, 20 + args.updates):
             update(batches[i], i)
@@ -89,9 +114,16 @@ def main() -> None:
           f"update over {args.updates}; {machine()}\n")
     print(markdown_table(["operator", "ms per update (self)", "% of profiled", "calls per update"],
                          rows))
+    rates = product_rates(args.width)
     print("\nmatrix products on this machine, GFLOP/s\n")
-    print(markdown_table(["dtype", "product", "GFLOP/s", "batched (2 critics)", "GFLOP/s"],
-                         product_rates(args.width)))
+    print(markdown_table(["dtype", "product", "GFLOP/s", "batched (2 critics)", "GFLOP/s"], rates))
+    torch.manual_seed(0)
+    counted, count_buffer, count_cfg = fresh_update(args.algo, args.width)
+    gflop = update_gflop(counted, count_cfg, count_buffer)
+    rate = float(rates[0 if args.precision == "float32" else 1][4])
+    print(f"\n{gflop:.3f} GFLOP per update; at the batched product's {rate:.0f} GFLOP/s the "
+          f"floor is {gflop / rate * 1e3:.2f} ms, and the update took {ms:.2f} ms "
+          f"({ms / (gflop / rate * 1e3):.2f}x the floor)")
 
 
 if __name__ == "__main__":

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+from types import SimpleNamespace
 
 import pytest
 import torch
@@ -89,6 +90,14 @@ def test_a_resume_keeps_the_recorded_decision():
     assert not auto.choose(cfg(), 10**9, eager, never).compile  # same run length: same decision
     # extended by --steps: decides again
     assert auto.choose(cfg(steps=2 * steps), 10**9, eager, fast).compile
+
+
+def test_a_resumed_resume_says_as_recorded_once():
+    first = {"compile": True, "reason": "compiling: 1 s saved", "steps": 10}
+    cfg = SimpleNamespace(compile="auto", steps=10, lr_schedule="constant")
+    again = auto.choose(cfg, 100, first, lambda: pytest.fail("no probe on resume"))
+    third = auto.choose(cfg, 90, again.entry(10), lambda: pytest.fail("no probe on resume"))
+    assert third.compile and third.reason == "as recorded (compiling: 1 s saved)"
 
 
 def test_costs_come_from_the_record_where_there_is_one():

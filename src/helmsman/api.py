@@ -49,8 +49,13 @@ class Run:
         """Action(s) in the environment's units for raw observation(s): ``[obs_dim]`` or a batch
         ``[B, obs_dim]`` (another shape is refused in one sentence that names the expected one)."""
         obs = np.asarray(obs)
-        if self.spaces is not None:  # the checkpoint's bounds: the env's own observation size
-            self._refuse_shape(obs, int(np.asarray(self.spaces["obs_low"]).shape[0]))
+        if self.spaces is not None:  # the checkpoint's bounds: the env's own observation shape
+            from torch import nn
+
+            from helmsman.core.nets import frame_shape
+
+            frame = frame_shape(self.policy) if isinstance(self.policy, nn.Module) else None
+            self._refuse_shape(obs, frame or tuple(np.asarray(self.spaces["obs_low"]).shape))
         try:
             return self.policy.act(obs, deterministic=deterministic)
         except RuntimeError:  # torch's shape error: say the size the first layer takes
@@ -59,15 +64,20 @@ class Run:
             modules: Any = getattr(self.policy, "modules", list)()
             first = next((m for m in modules if isinstance(m, nn.Linear)), None)
             if first is not None:
-                self._refuse_shape(obs, int(first.in_features))
+                self._refuse_shape(obs, (int(first.in_features),))
             raise
 
-    def _refuse_shape(self, obs: np.ndarray, dim: int) -> None:
-        if obs.ndim not in (1, 2) or obs.shape[-1] != dim:
-            raise HelmsmanError(
-                f"Run.act takes an observation of shape ({dim},) or a batch of shape (B, {dim}) "
-                f"for {self.env_id}, got shape {obs.shape}."
-            )
+    def _refuse_shape(self, obs: np.ndarray, shape: tuple[int, ...]) -> None:
+        """One sentence unless ``obs`` is one observation of ``shape``, a batch of them, or
+        either flattened (an image policy takes ``[H, W, C]`` frames or their flat vectors)."""
+        flat = int(np.prod(shape))
+        if obs.shape in (shape, (flat,)) or obs.shape[1:] in (shape, (flat,)):
+            return
+        batch = ", ".join(["B", *map(str, shape)])
+        raise HelmsmanError(
+            f"Run.act takes an observation of shape {shape} or a batch of shape ({batch}) "
+            f"for {self.env_id}, got shape {obs.shape}."
+        )
 
     def evaluate(self, episodes: int = 10, seed: int = 0, deterministic: bool = True, *,
                  trust_env_code: Trust = False) -> dict[str, Any]:

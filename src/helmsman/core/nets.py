@@ -134,14 +134,22 @@ def add_obs_norm(actor: nn.Module, obs_dim: int, enabled: bool) -> None:
 
 @torch.no_grad()
 def numpy_policy_call(
-    obs: np.ndarray, device: torch.device, fn: Callable[[torch.Tensor], torch.Tensor]
+    obs: np.ndarray, device: torch.device, fn: Callable[[torch.Tensor], torch.Tensor],
+    frame: tuple[int, ...] | None = None,
 ) -> np.ndarray:
     """``fn`` on raw observations ``[obs_dim]`` or ``[B, obs_dim]`` as float32 tensors on
-    ``device``; the result comes back as NumPy with the same batch shape (``[A]`` or ``[B, A]``)."""
+    ``device``; the result comes back as NumPy with the same batch shape (``[A]`` or ``[B, A]``).
+    A policy on images (``frame``, its frames' shape) also takes one frame as it comes, ``[H, W,
+    C]``, or a batch of them."""
     obs_t = torch.as_tensor(np.asarray(obs), dtype=torch.float32, device=device)
-    single = obs_t.ndim == 1
+    single = obs_t.ndim == 1 or (frame is not None and tuple(obs_t.shape) == tuple(frame))
     out = fn(obs_t.unsqueeze(0) if single else obs_t).cpu().numpy()
     return out[0] if single else out
+
+
+def frame_shape(module: nn.Module) -> tuple[int, ...] | None:
+    """The frame shape of the first image encoder in ``module``, None without one."""
+    return next((m.shape for m in module.modules() if isinstance(m, PixelEncoder)), None)
 
 
 GSDE_INIT_LOG_STD = -3.0
@@ -527,7 +535,7 @@ class SquashedGaussianActor(nn.Module):
                 return self.deterministic_action(obs_t)
             return self.to_env(self.dist(self.obs_norm(obs_t)).sample()[0])
 
-        return numpy_policy_call(obs, self.action_loc.device, action)
+        return numpy_policy_call(obs, self.action_loc.device, action, frame_shape(self))
 
 
 class DeterministicActor(nn.Module):

@@ -103,8 +103,10 @@ def choose(cfg: Any, updates_left: int, recorded: dict | None,
     if cfg.compile is True or cfg.compile is False:
         return Decision(cfg.compile, "--compile" if cfg.compile else "--no-compile", updates_left)
     if recorded is not None and (recorded["compile"] or recorded.get("steps") == cfg.steps):
-        return Decision(bool(recorded["compile"]), f"as recorded ({recorded['reason']})",
-                        updates_left)
+        reason = str(recorded["reason"])
+        while reason.startswith("as recorded (") and reason.endswith(")"):  # a resumed resume
+            reason = reason[len("as recorded ("):-1]
+        return Decision(bool(recorded["compile"]), f"as recorded ({reason})", updates_left)
     if os.environ.get("HELMSMAN_COMPILE_AUTO") == "eager":
         return Decision(False, "eager: HELMSMAN_COMPILE_AUTO=eager", updates_left)
     if getattr(cfg, "lr_schedule", "constant") != "constant":

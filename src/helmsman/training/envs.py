@@ -254,6 +254,15 @@ def make_env(env_id: str, render_mode: str | None = None, **kwargs: Any) -> gym.
         register_known_providers()
     elif "gymnasium_robotics" in sys.modules:
         patch_gymnasium_robotics()
+    if name not in gym.registry and name.startswith("dm_control/"):
+        import importlib.util
+
+        if importlib.util.find_spec("shimmy") is None or importlib.util.find_spec(
+                "dm_control") is None:
+            raise HelmsmanError(
+                f"environment {name!r} is from the DeepMind Control Suite, which needs Shimmy and "
+                "dm_control: pip install 'helmsman[dmc]'."
+            )
     if name not in gym.registry:
         close = difflib.get_close_matches(name, list(gym.registry), n=3, cutoff=0.6)
         hint = f" Did you mean {', '.join(repr(c) for c in close)}?" if close else ""
@@ -360,9 +369,16 @@ def route_mujoco_warnings() -> None:
 
 def register_known_providers() -> None:
     """Import the installed env packages that register ids on import (Gymnasium-Robotics'
-    ``FetchReach-v4`` and friends), so ``--env FetchReach-v4`` works without ``module:``."""
+    ``FetchReach-v4`` and friends, Shimmy's ``dm_control/...``), so ``--env FetchReach-v4``
+    works without ``module:``."""
     import contextlib
 
+    try:  # the DeepMind Control Suite through Shimmy: dm_control/cartpole-swingup-v0 and friends
+        import shimmy
+
+        gym.register_envs(shimmy)
+    except ImportError:
+        pass
     try:
         # Its import prints a notice about old Adroit envs to stderr, which would end up in
         # front of every message of ours (an unknown env id's included).
@@ -493,7 +509,7 @@ def snapshot_env(env: gym.Env) -> bytes | None:
     environment's own random generator is stored in both cases.
     """
     base = env.unwrapped
-    extra: dict[str, Any] = {"np_random": base.np_random.bit_generator.state}
+    extra: dict[str, Any] = {"np_random": _rng_state(base.np_random)}
     if hasattr(base, "model") and hasattr(base, "data"):
         import mujoco
 
@@ -542,7 +558,7 @@ def restore_env(blob: bytes) -> gym.Env:
         warnings.simplefilter("ignore")  # the copy compiles its MuJoCo model again
         env, extra = _Unpickler(io.BytesIO(blob)).load()
     base = env.unwrapped
-    base.np_random.bit_generator.state = extra["np_random"]
+    _set_rng_state(base.np_random, extra["np_random"])
     if "mujoco" in extra:
         import mujoco
 
@@ -554,6 +570,21 @@ def restore_env(blob: bytes) -> gym.Env:
         mujoco.mj_forward(base.model, base.data)
         _set_camera_state(base, extra)
     return env
+
+
+def _rng_state(rng: Any) -> Any:
+    """An env's random generator's state: a ``Generator``'s bit-generator state, or a legacy
+    ``RandomState``'s (dm_control's envs through Shimmy hold one) as ``("RandomState", state)``."""
+    if isinstance(rng, np.random.RandomState):
+        return ("RandomState", rng.get_state())
+    return rng.bit_generator.state
+
+
+def _set_rng_state(rng: Any, state: Any) -> None:
+    if isinstance(state, tuple) and state and state[0] == "RandomState":
+        rng.set_state(state[1])
+    else:
+        rng.bit_generator.state = state
 
 
 CAMERA_FIELDS = ("type", "fixedcamid", "trackbodyid", "lookat", "distance", "azimuth", "elevation")
