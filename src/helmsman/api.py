@@ -55,7 +55,10 @@ class Run:
             from helmsman.core.nets import frame_shape
 
             frame = frame_shape(self.policy) if isinstance(self.policy, nn.Module) else None
-            self._refuse_shape(obs, frame or tuple(np.asarray(self.spaces["obs_low"]).shape))
+            shape = tuple(np.asarray(self.spaces["obs_low"]).shape)
+            # a pixel policy's frame, flat or not; a multi-input one takes its flat vector
+            self._refuse_shape(obs, frame if frame and int(np.prod(frame)) == int(np.prod(shape))
+                               else shape)
         try:
             return self.policy.act(obs, deterministic=deterministic)
         except RuntimeError:  # torch's shape error: say the size the first layer takes
