@@ -253,6 +253,30 @@ def test_a_cut_study_run_resumes_exactly_where_it_was_cut(tmp_path, monkeypatch,
     )  # finished: nothing to resume
 
 
+def test_a_cut_run_written_before_a_field_or_a_default_changed_still_resumes(tmp_path):
+    """A run cut by an older helmsman, whose config.json lacks a field added since (at its off
+    value) or holds the precision that ``auto`` now resolves to, is the same training: it is
+    resumed, not deleted and trained again."""
+    import json
+
+    import helmsman
+    from helmsman.training.runs import RunDir
+
+    settings = {**_report.sac_settings(quick=True), "checkpoint_every": 300}
+    run_dir = tmp_path / "runs" / "old-Pendulum-v1-s0"
+    helmsman.train("sac", "Pendulum-v1", seed=0, run_dir=str(run_dir),
+                   callbacks=[StopAtCheckpoint()], **settings)
+    config = RunDir(run_dir).config
+    payload = json.loads(config.read_text())
+    del payload["config"]["obs_mask"]  # as written before --obs-mask existed
+    payload["config"]["precision"] = "float32"  # as written before auto was the default
+    config.write_text(json.dumps(payload))
+    assert _report.cut_run(run_dir, "sac", "Pendulum-v1", 0, settings)
+    payload["config"]["precision"] = "bf16"  # another arithmetic is another training
+    config.write_text(json.dumps(payload))
+    assert not _report.cut_run(run_dir, "sac", "Pendulum-v1", 0, settings)
+
+
 def test_a_cut_run_of_other_settings_is_trained_afresh_and_a_busy_one_refused(tmp_path):
     import helmsman
     from helmsman.training.runs import RunDir, RunLock

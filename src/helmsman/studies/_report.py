@@ -312,6 +312,26 @@ def deadlines(deadline: float | None) -> list[Deadline]:
 
 # What a resumed study run may set besides its stored config: bookkeeping, not the training.
 RESUME_SETTINGS = ("threads", "progress", "tensorboard", "device")
+# Config fields added after study runs were trained and stored, with the value that turns them
+# off: a config holding that value trains what it trained before the field existed.
+LATER_FIELDS: dict[str, Any] = {"obs_layout": [], "obs_mask": []}
+
+
+def trained_fields(fields: dict[str, Any]) -> dict[str, Any]:
+    """A config's fields as what they train: :data:`LATER_FIELDS` at their off value left out,
+    and a ``precision`` of ``auto`` as what it resolves to on this CPU (float32 below 512-wide
+    layers), so a run stored before a field or a default changed is still the same training."""
+    out = {k: v for k, v in fields.items()
+           if not (k in LATER_FIELDS and json.dumps(v, default=str)
+                   == json.dumps(LATER_FIELDS[k]))}
+    if out.get("precision") == "auto":
+        import torch
+
+        from helmsman.training.precision import resolve_precision
+
+        widths = [w for name in ("hidden", "critic_hidden") for w in out.get(name) or ()]
+        out["precision"] = resolve_precision("auto", torch.device("cpu"), widths)
+    return out
 
 
 def cut_run(run_dir: Path, algo: Any, env: str, seed: int, values: dict[str, Any]) -> bool:
@@ -339,8 +359,9 @@ def cut_run(run_dir: Path, algo: Any, env: str, seed: int, values: dict[str, Any
         return False
     # where it runs, not what: --out may be given another way
     ignored = {*RESUME_SETTINGS, "run_dir"}
-    same = name == spec.name and {k: v for k, v in stored.items() if k not in ignored} == {
-        k: v for k, v in wanted.items() if k not in ignored}
+    same = name == spec.name and trained_fields(
+        {k: v for k, v in stored.items() if k not in ignored}) == trained_fields(
+        {k: v for k, v in wanted.items() if k not in ignored})
     return same and 0 < step < wanted["steps"]
 
 

@@ -32,7 +32,14 @@ from typing import Any
 
 import numpy as np
 
-from helmsman.studies._report import code_version, cpu_model, deadlines, log, train_run
+from helmsman.studies._report import (
+    code_version,
+    cpu_model,
+    deadlines,
+    log,
+    train_run,
+    trained_fields,
+)
 from helmsman.studies._store import FILE, ResultStore
 
 CURVE_POINTS = 40
@@ -94,27 +101,15 @@ def slug(label: str) -> str:
 
 # What a training's fingerprint leaves out: where and how it runs, not what it trains.
 BOOKKEEPING = ("run_dir", "threads", "progress", "tensorboard", "device", "compile")
-# Config fields added after trainings were stored, with the value that turns them off. A config
-# holding that value trains what it trained before the field existed, so :func:`fingerprints`
-# also names it with the field left out (tests/test_claim_suite.py checks the stored results).
-LATER_FIELDS: dict[str, Any] = {"obs_layout": [], "obs_mask": []}
-
-
 def config_fields(task: Task) -> dict[str, Any]:
-    """The fields of the config ``task`` trains, but :data:`BOOKKEEPING`; a ``precision`` of
-    ``auto`` as what it resolves to here (float32 below 512-wide layers), so a default that
-    became ``auto`` names the same trainings as the float32 it was."""
+    """The fields of the config ``task`` trains, but :data:`BOOKKEEPING`, with a ``precision``
+    of ``auto`` as what it resolves to here (:func:`_report.trained_fields`)."""
     spec = task.spec()
     cfg = spec.make_config(task.env, "auto", seed=task.seed, run_dir="-",
                            **{**task.settings, **task.overrides})
     fields = {k: v for k, v in asdict(cfg).items() if k not in BOOKKEEPING}
-    if fields.get("precision") == "auto":
-        import torch
-
-        from helmsman.training.precision import resolve_precision
-
-        widths = [w for name in ("hidden", "critic_hidden") for w in fields.get(name) or ()]
-        fields["precision"] = resolve_precision("auto", torch.device("cpu"), widths)
+    if "precision" in fields:  # every field kept, only auto resolved
+        fields["precision"] = trained_fields(fields)["precision"]
     return fields
 
 
@@ -131,15 +126,12 @@ def fingerprint(task: Task) -> str:
 
 def fingerprints(task: Task) -> set[str]:
     """:func:`fingerprint` and the names the same training had before the fields of
-    :data:`LATER_FIELDS` that hold their off value were added (each subset of them left out)."""
+    :data:`_report.LATER_FIELDS` that hold their off value were added (each subset of them left
+    out; tests/test_claim_suite.py checks the stored results)."""
     fields, name = config_fields(task), task.spec().name
-    off = [k for k, v in LATER_FIELDS.items() if k in fields and _same(fields[k], v)]
+    off = [k for k in fields if k not in trained_fields(fields)]
     return {_hash(name, {k: v for k, v in fields.items() if k not in dropped})
             for r in range(len(off) + 1) for dropped in itertools.combinations(off, r)}
-
-
-def _same(a: Any, b: Any) -> bool:
-    return json.dumps(a, default=str) == json.dumps(b, default=str)
 
 
 # -- one training ---------------------------------------------------------------------------------
