@@ -24,6 +24,8 @@ from helmsman.training.pixels import (
     ActionRepeat,
     FrameStack,
     PixelObservation,
+    block_crops,
+    gathered_crops,
     random_shift,
 )
 from helmsman.training.runs import RunDir
@@ -167,6 +169,13 @@ def test_random_shift_is_a_replicate_padded_crop():
         crop = padded[i, :, dy:dy + 12, dx:dx + 10].permute(1, 2, 0).reshape(-1)
         assert torch.equal(crop, out[i].double())
     assert not torch.equal(out, frames)  # some frame moved
+
+
+def test_the_cpu_block_crops_equal_the_gpu_gather():
+    frames = torch.randint(0, 256, (40, 11, 13, 6), dtype=torch.uint8)
+    corners = torch.randint(0, 2 * SHIFT_PAD + 1, (40, 2), generator=torch.Generator().manual_seed(0))
+    corners[:4] = torch.tensor([[0, 0], [8, 8], [0, 8], [8, 0]])  # every extreme
+    assert torch.equal(block_crops(frames, corners), gathered_crops(frames, corners))
 
 
 def test_the_frame_buffer_rebuilds_next_obs_exactly_across_episode_ends():

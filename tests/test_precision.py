@@ -105,14 +105,14 @@ def test_auto_is_the_default_and_a_resume_keeps_the_precision_the_run_began_with
 
     spec = ALGORITHMS["sac"]
     assert spec.make_config("Pendulum-v1", None).precision == "auto"
-    monkeypatch.setattr(offpolicy, "resolve_precision", lambda p, d, w: "bf16")  # bf16 hardware
+    monkeypatch.setattr(offpolicy, "resolve_precision", lambda *_: "bf16")  # bf16 hardware
     cfg = spec.make_config("Pendulum-v1", None, run_dir=str(tmp_path / "run"), steps=300, **SMALL)
     spec.train(cfg)
     assert "note: precision auto: bfloat16 products" in capsys.readouterr().err
     assert load_checkpoint(RunDir(tmp_path / "run").last)["precision"] == "bf16"
     seen = []
     real = offpolicy.autocast
-    monkeypatch.setattr(offpolicy, "resolve_precision", lambda p, d, w: "float32")  # now not
+    monkeypatch.setattr(offpolicy, "resolve_precision", lambda *_: "float32")  # now not
     monkeypatch.setattr(offpolicy, "autocast", lambda p, d: seen.append(p) or real(p, d))
     spec.train(spec.make_config("Pendulum-v1", None, run_dir=str(tmp_path / "run"), steps=400,
                                 **SMALL), resume=True)

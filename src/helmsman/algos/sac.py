@@ -150,6 +150,23 @@ PRESETS["pendulum-droq"] = {
     "policy_delay": 10,
 }
 
+# DrQ (Kostrikov, Yarats and Fergus 2020, arXiv 2004.13649) from pixels, as its released config
+# sets it (github.com/denisyarats/drq, config.yaml): 84x84 frames stacked 3, random shift, 1024-wide
+# actor and critics, lr 1e-3, initial temperature 0.1, a batch of 128 (the paper's tables used
+# 512; the config notes 128 works as well), the actor stepped every second update, the target
+# at tau 0.01 (DrQ's critic 0.01 and encoder 0.05 every second update, in one tau here), and
+# 1,000 random agent steps first. The action repeat is the PlaNet benchmark's per task (DMC_DRQ).
+PRESETS["drq"] = dict(pixels="on", pixels_size=84, frame_stack=3, action_repeat=8,
+                      augment="shift", hidden=(1024, 1024), actor_lr=1e-3, critic_lr=1e-3,
+                      alpha_lr=1e-3, init_alpha=0.1, batch_size=128, buffer_size=100_000,
+                      learning_starts=1_000, tau=0.01, policy_delay=2, eval_episodes=10)
+DMC_DRQ: dict[str, dict[str, Any]] = {
+    family: dict(action_repeat=k)
+    for family, k in {"cartpole-swingup": 8, "reacher-easy": 4, "cheetah-run": 4,
+                      "finger-spin": 2, "ball_in_cup-catch": 4, "walker-walk": 2}.items()
+}
+"""The ``drq`` preset's action repeat per DeepMind Control task (PlaNet's benchmark, which DrQ's
+table at 100k env steps follows)."""
 
 # -- the agent ------------------------------------------------------------------------------------
 def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: SACConfig,
@@ -275,4 +292,5 @@ SPEC = AlgorithmSpec(
     build=build,
     make_policy=make_actor,
     presets=PRESETS,
+    env_presets={"drq": DMC_DRQ},
 )

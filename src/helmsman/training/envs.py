@@ -120,7 +120,19 @@ class EnvRef:
                 return env
             if self.spec:
                 return gym.make(gym.envs.registration.EnvSpec.from_json(self.spec), **kwargs)
-        return make_env(self.id, render_mode, **self.keyword_arguments())
+        return make_env(self.id, render_mode, **self.dmc_render(), **self.keyword_arguments())
+
+    def dmc_render(self) -> dict[str, Any]:
+        """A DeepMind Control Suite env's frames for ``--pixels``, rendered at the pixel size from
+        camera 0 (2 for quadruped), as DrQ, PlaNet and Dreamer render them: square frames
+        without a resize, 4-10x cheaper than the suite's 240x320 frames resized (unless
+        ``--env-kwargs`` sets ``render_kwargs``)."""
+        if self.pixels == "off" or not self.id.startswith("dm_control/") \
+                or "render_kwargs" in self.keyword_arguments():
+            return {}
+        camera = 2 if self.id.startswith("dm_control/quadruped") else 0
+        size = self.pixels_size
+        return {"render_kwargs": {"height": size, "width": size, "camera_id": camera}}
 
 
 # -- trust: no code named by a run folder runs unasked ---------------------------------------------

@@ -53,7 +53,8 @@ from helmsman.training.noise import (
     NoiseBank,
     noise_bank,
 )
-from helmsman.training.pixels import augment_batch, frame_shape, input_layout
+from helmsman.training.memory import keep_freed_memory
+from helmsman.training.pixels import augment_batch, frame_shape, has_images, input_layout
 from helmsman.training.precision import PRECISIONS, autocast, resolve_precision
 from helmsman.training.update import Metrics, UpdateDefinition
 
@@ -281,8 +282,9 @@ def note_precision(cfg: OffPolicyConfig, precision: str, widths: list[int],
     """Say once, at a fresh run's start, when ``--precision auto`` chose bfloat16 products (the
     one case where the CPU a run lands on changes its arithmetic)."""
     if cfg.precision == "auto" and precision == "bf16" and not session.resuming:
-        print(f"note: precision auto: bfloat16 products ({max(widths)}-wide layers on hardware "
-              "with bfloat16 units); --precision float32 keeps float32.", file=sys.stderr)
+        why = "image convolutions" if has_images(cfg) else f"{max(widths)}-wide layers"
+        print(f"note: precision auto: bfloat16 products ({why} on hardware with bfloat16 "
+              "units); --precision float32 keeps float32.", file=sys.stderr)
 
 
 def make_buffer(
@@ -380,7 +382,9 @@ def train(cfg: OffPolicyConfig, spec: Any, resume: bool = False, stop_at: int | 
         session.attach(algo.agent, algo.optimizers, algo.policy)
         rates = LearningRates(algo.optimizers, cfg.lr_schedule)  # before a resume loads them
         widths = [w for name in ("hidden", "critic_hidden") for w in getattr(cfg, name, ())]
-        precision = resolve_precision(cfg.precision, device, widths)
+        precision = resolve_precision(cfg.precision, device, widths, has_images(cfg))
+        if has_images(cfg):
+            keep_freed_memory()  # frame batches of tens of MB: reuse their pages
         probe = session.eval_env  # the env's goal layout and time limit (HER, noise): the same env
         buffer = make_buffer(cfg, probe, obs_dim, action_dim, device)
         noise = noise_bank(cfg, action_dim, getattr(probe.spec, "max_episode_steps", None))

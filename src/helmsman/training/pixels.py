@@ -278,6 +278,12 @@ def frame_shape(cfg: Any) -> tuple[int, int, int] | None:
     return (cfg.pixels_size, cfg.pixels_size, 3 * cfg.frame_stack)
 
 
+def has_images(cfg: Any) -> bool:
+    """Whether a run's networks encode images (``--pixels``, or a ``Dict`` with image keys)."""
+    layout = input_layout(cfg)
+    return frame_shape(cfg) is not None or (layout is not None and layout.has_images)
+
+
 class DetachedFeatures(nn.Module):
     """The actor's view of an encoder it shares with the critic: the features, detached. The
     actor's loss then never reaches the encoder, which the critic's loss alone trains (DrQ,
@@ -323,18 +329,44 @@ def random_shift(obs: torch.Tensor, shape: tuple[int, ...],
                  generator: torch.Generator | None = None) -> torch.Tensor:
     """DrQ's augmentation of flat HWC frames ``obs: [B, H * W * C]``: each frame shifted by its own
     random integer offset in ``-4..4`` pixels along each axis, the border replicated into the
-    gap (pad 4 by replication, crop back at a random offset: the same pixels, gathered by clamped
-    indices, so ``uint8`` frames stay ``uint8``). The offsets come from torch's generator
-    (the global one by default, which a checkpoint stores: resume stays exact)."""
-    h, w, _ = shape
+    gap (pad 4 by replication, crop back at a random offset: the same pixels, so ``uint8``
+    frames stay ``uint8``). The offsets come from torch's generator (the global one by default,
+    which a checkpoint stores: resume stays exact).
+
+    On a GPU the crop is one gather by clamped indices; on a CPU the batch is padded once and
+    each frame's crop copied as a block, which gives the same frames 3-4x faster (the gather
+    moves 9 bytes at a time: 26 ms against 7 ms for 256 stacks of 84x84x9 on 2 cores)."""
     b = obs.shape[0]
     frames = obs.reshape(b, *shape)
-    offsets = torch.randint(0, 2 * SHIFT_PAD + 1, (b, 2), generator=generator,
-                            device=obs.device) - SHIFT_PAD
-    rows = (torch.arange(h, device=obs.device) + offsets[:, :1]).clamp(0, h - 1)  # [B, H]
-    cols = (torch.arange(w, device=obs.device) + offsets[:, 1:]).clamp(0, w - 1)  # [B, W]
-    batch = torch.arange(b, device=obs.device)[:, None, None]
-    return frames[batch, rows[:, :, None], cols[:, None, :]].reshape(b, -1)
+    drawn = torch.randint(0, 2 * SHIFT_PAD + 1, (b, 2), generator=generator, device=obs.device)
+    crop = block_crops if obs.device.type == "cpu" else gathered_crops
+    return crop(frames, drawn).reshape(b, -1)
+
+
+def block_crops(frames: torch.Tensor, corners: torch.Tensor) -> torch.Tensor:
+    """``frames: [B, H, W, C]`` padded by :data:`SHIFT_PAD` (the border replicated) and each
+    cropped back to ``H x W`` from its corner ``corners[i] = (row, col)`` in the padded frame,
+    one block copy a frame."""
+    b, h, w, _ = frames.shape
+    pad = SHIFT_PAD
+    rows = torch.cat([frames[:, :1].expand(-1, pad, -1, -1), frames,
+                      frames[:, -1:].expand(-1, pad, -1, -1)], 1)
+    padded = torch.cat([rows[:, :, :1].expand(-1, -1, pad, -1), rows,
+                        rows[:, :, -1:].expand(-1, -1, pad, -1)], 2)
+    out = torch.empty_like(frames)
+    for i, (dy, dx) in enumerate(corners.tolist()):
+        out[i] = padded[i, dy:dy + h, dx:dx + w]
+    return out
+
+
+def gathered_crops(frames: torch.Tensor, corners: torch.Tensor) -> torch.Tensor:
+    """:func:`block_crops`' frames as one gather by clamped indices (one kernel on a GPU)."""
+    b, h, w, _ = frames.shape
+    offsets = corners - SHIFT_PAD
+    rows = (torch.arange(h, device=frames.device) + offsets[:, :1]).clamp(0, h - 1)  # [B, H]
+    cols = (torch.arange(w, device=frames.device) + offsets[:, 1:]).clamp(0, w - 1)  # [B, W]
+    batch = torch.arange(b, device=frames.device)[:, None, None]
+    return frames[batch, rows[:, :, None], cols[:, None, :]]
 
 
 def augment_batch(batch: Any, cfg: Any) -> Any:

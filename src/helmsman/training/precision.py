@@ -31,11 +31,14 @@ def has_bf16_units(device: torch.device) -> bool:
     return "amx_bf16" in flags or "avx512_bf16" in flags
 
 
-def resolve_precision(precision: str, device: torch.device, widths: Sequence[int]) -> str:
-    """``"bf16"`` or ``"float32"``: ``auto`` is bf16 where the widest hidden layer is at least
-    :data:`BF16_MIN_WIDTH` and the device has bfloat16 units."""
+def resolve_precision(precision: str, device: torch.device, widths: Sequence[int],
+                      images: bool = False) -> str:
+    """``"bf16"`` or ``"float32"``: ``auto`` is bf16 on a device with bfloat16 units where the
+    widest hidden layer is at least :data:`BF16_MIN_WIDTH`, or where the networks encode images
+    (their convolutions are most of an update's products: pixel SAC's update ran 3.3x faster in
+    bf16 on an AVX512-BF16 CPU, benchmarks/RESULTS.md "Pixel observations")."""
     if precision == "auto":
-        wide = max(widths, default=0) >= BF16_MIN_WIDTH
+        wide = max(widths, default=0) >= BF16_MIN_WIDTH or images
         return "bf16" if wide and has_bf16_units(device) else "float32"
     return precision
 
