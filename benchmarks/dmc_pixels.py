@@ -111,7 +111,8 @@ def run_helmsman(job: Job, folder: Path, threads: int) -> None:
             shutil.rmtree(run_dir, ignore_errors=True)  # a start killed before its first checkpoint
             cfg = helmsman_config(job, run_dir, threads)
         t0 = time.perf_counter()
-        result = spec.train(cfg, resume=resume, stop_at=(done // job.eval_every + 1) * job.eval_every)
+        stop = (done // job.eval_every + 1) * job.eval_every
+        result = spec.train(cfg, resume=resume, stop_at=stop)
         evals = dict(read_metrics(run_dir).get("eval/return", []))
         wall = time.perf_counter() - t0 if result.step > done else None
         record_chunk(folder, progress, result.step, wall, evals.get(result.step))

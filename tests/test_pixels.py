@@ -173,7 +173,8 @@ def test_random_shift_is_a_replicate_padded_crop():
 
 def test_the_cpu_block_crops_equal_the_gpu_gather():
     frames = torch.randint(0, 256, (40, 11, 13, 6), dtype=torch.uint8)
-    corners = torch.randint(0, 2 * SHIFT_PAD + 1, (40, 2), generator=torch.Generator().manual_seed(0))
+    gen = torch.Generator().manual_seed(0)
+    corners = torch.randint(0, 2 * SHIFT_PAD + 1, (40, 2), generator=gen)
     corners[:4] = torch.tensor([[0, 0], [8, 8], [0, 8], [8, 0]])  # every extreme
     assert torch.equal(block_crops(frames, corners), gathered_crops(frames, corners))
 

@@ -48,12 +48,12 @@ from helmsman.training.compile import compile_update
 from helmsman.training.config import ScheduleSettings
 from helmsman.training.envs import dict_layout
 from helmsman.training.lifecycle import Session, TrainResult
+from helmsman.training.memory import keep_freed_memory
 from helmsman.training.networks import NetworkSettings
 from helmsman.training.noise import (
     NoiseBank,
     noise_bank,
 )
-from helmsman.training.memory import keep_freed_memory
 from helmsman.training.pixels import augment_batch, frame_shape, has_images, input_layout
 from helmsman.training.precision import PRECISIONS, autocast, resolve_precision
 from helmsman.training.update import Metrics, UpdateDefinition
