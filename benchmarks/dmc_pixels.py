@@ -229,7 +229,7 @@ def report(root: Path, jobs: list[Job]) -> str:
 
 @dataclass
 class Args:
-    command: str = "run"
+    command: tyro.conf.Positional[str] = "run"
     """run or report"""
     root: Path = Path("benchmarks/out/dmc-pixels")
     jobs: int = 2
