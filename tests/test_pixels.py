@@ -3,6 +3,9 @@ wrappers, SAC's shared image encoder, DrQ's random shift, uint8 replay, resume a
 
 from __future__ import annotations
 
+import json
+import shutil
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -113,7 +116,7 @@ def test_an_env_that_cannot_render_is_refused_at_the_start(tmp_path):
     (dict(action_repeat=0), "action_repeat must be at least 1"),
     (dict(norm_obs=True), "drop --norm-obs"),
     (dict(pixels="off"), "--augment shifts pixel frames"),
-    (dict(compile=True), "does not work with --her, --n-step or --compile"),
+    (dict(n_step=3), "does not work with --her or --n-step"),
 ])
 def test_bad_pixel_settings_are_refused_in_one_sentence(overrides, message):
     with pytest.raises(HelmsmanError, match=message):
@@ -264,3 +267,40 @@ def test_frame_stack_and_action_repeat_work_on_state_vectors_for_on_policy_runs(
     run = helmsman.load(tmp_path / "p")
     assert run.spaces["obs_low"].shape == (6,)  # Pendulum's 3-d state, stacked twice
     assert run.evaluate(episodes=1)["mean_length"] == 50  # 200 env steps at repeat 4
+
+
+def test_the_nature_cnn_encoder_is_a_stored_choice(tmp_path):
+    from helmsman.core.nets import DrQEncoder, NatureCNN
+
+    cfg = config(tmp_path / "n", image_encoder="nature", pixels_size=36, frame_stack=1, steps=120,
+                 learning_starts=100, eval_every=120)
+    ALGORITHMS["sac"].train(cfg)
+    stored = json.loads(RunDir(tmp_path / "n").config.read_text())["config"]
+    assert stored["image_encoder"] == "nature"
+    run = helmsman.load(tmp_path / "n")
+    assert isinstance(run.policy.trunk.encoder.inner, NatureCNN)
+    assert run.act(np.zeros((36, 36, 3), np.uint8)).shape == (1,)
+    default = ALGORITHMS["sac"].make_config("Pendulum-v1", None, pixels="on")
+    agent = sac_module.SACAgent(84 * 84 * 3, 1, np.array([-2.0]), np.array([2.0]), default)
+    assert isinstance(agent.critic.encoder, DrQEncoder)
+
+
+@pytest.mark.slow  # inductor compiles the convolutions' update (about a minute on 2 cores)
+@pytest.mark.skipif(not shutil.which("g++") and not shutil.which("c++"),
+                    reason="inductor needs a C++ compiler")
+def test_a_compiled_pixel_run_matches_eager_and_resumes_exactly(tmp_path):
+    import torch._inductor.config as inductor_config
+
+    spec = ALGORITHMS["sac"]
+    runs = {}
+    with inductor_config.patch(fallback_random=True):  # eager's random streams
+        for name, compile_, stop in [("eager", False, None), ("a", True, None), ("b", True, 200)]:
+            cfg = config(tmp_path / name, compile=compile_, steps=250, eval_every=250,
+                         precision="float32")
+            spec.train(cfg, stop_at=stop)
+            if stop is not None:
+                spec.train(spec.config_from_run(tmp_path / name), resume=True)
+            runs[name] = load_checkpoint(RunDir(tmp_path / name).last)["agent"]
+    for key, value in runs["a"].items():
+        assert torch.equal(value, runs["b"][key]), key  # compiled, cut and resumed: the same
+        assert torch.allclose(value.float(), runs["eager"][key].float(), atol=1e-4), key

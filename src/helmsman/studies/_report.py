@@ -314,7 +314,7 @@ def deadlines(deadline: float | None) -> list[Deadline]:
 RESUME_SETTINGS = ("threads", "progress", "tensorboard", "device")
 # Config fields added after study runs were trained and stored, with the value that turns them
 # off: a config holding that value trains what it trained before the field existed.
-LATER_FIELDS: dict[str, Any] = {"obs_layout": [], "obs_mask": []}
+LATER_FIELDS: dict[str, Any] = {"obs_layout": [], "obs_mask": [], "image_encoder": "drq"}
 
 
 def trained_fields(fields: dict[str, Any]) -> dict[str, Any]:

@@ -47,6 +47,10 @@ class RunFields:
     multi-input observation (frame stacks stack the frames alone)."""
     pixels_size: int = 84
     """Side of the square frames --pixels resizes the renders to."""
+    image_encoder: Literal["drq", "nature"] = "drq"
+    """Image encoder of --pixels and of a Dict's image keys: drq (DrQ and SAC-AE's four 3x3
+    convolutions to 50 LayerNorm-tanh features) or nature (the DQN Nature CNN to 512 ReLU
+    features, Stable-Baselines3's CnnPolicy default)."""
     frame_stack: int = 1
     """Observations stacked along the channels (frames) or concatenated (vectors), oldest first
     (1: none; DrQ: 3)."""
@@ -191,9 +195,8 @@ def pixel_checks(cfg: RunSettings) -> list[tuple[bool, str]]:
         (not (pixels and getattr(cfg, "norm_obs", False)),
          "--norm-obs normalizes state vectors, and pixel frames are scaled to [0, 1] inside the "
          "encoder; drop --norm-obs"),
-        (not (pixels and (getattr(cfg, "her", False) or getattr(cfg, "n_step", 1) > 1
-                          or getattr(cfg, "compile", False) is True)),
-         "--pixels does not work with --her, --n-step or --compile yet; drop them"),
+        (not (pixels and (getattr(cfg, "her", False) or getattr(cfg, "n_step", 1) > 1)),
+         "--pixels does not work with --her or --n-step yet; drop them"),
     ]
 
 
@@ -210,10 +213,9 @@ def multi_input_checks(cfg: RunSettings) -> list[tuple[bool, str]]:
         (not getattr(cfg, "norm_obs", False),
          "--norm-obs normalizes state vectors, and the Dict observation's image keys are scaled "
          "to [0, 1] inside the encoder; drop --norm-obs"),
-        (not (getattr(cfg, "her", False) or getattr(cfg, "n_step", 1) > 1
-              or getattr(cfg, "compile", False) is True),
-         "a Dict observation with image keys does not work with --her, --n-step or --compile "
-         "yet; drop them"),
+        (not (getattr(cfg, "her", False) or getattr(cfg, "n_step", 1) > 1),
+         "a Dict observation with image keys does not work with --her or --n-step yet; drop "
+         "them"),
     ]
 
 

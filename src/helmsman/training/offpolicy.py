@@ -198,12 +198,13 @@ class OffPolicyAlgorithm:
     ) -> OffPolicyAlgorithm:
         """The algorithm whose eager and traceable updates are both made from ``definition``."""
         # A pixel run's actor shares the critic's encoder, which the functional steps (one
-        # module, one optimizer) cannot express; --compile is refused with --pixels (and with
-        # image keys: a multi-input run shares its encoders the same way).
+        # module, one optimizer) cannot express (nor can a multi-input run's shared encoders):
+        # there --compile compiles the eager update itself, its optimizer steps included
+        # (dynamo breaks the graph around them; the convolutions dominate either way).
+        eager = definition.update(optimizers, cfg)
         shared = cfg.pixels != "off" or input_layout(cfg) is not None
-        traceable = None if shared else definition.update(optimizers, cfg, functional=True)
-        return cls(agent, policy, optimizers, explore, definition.update(optimizers, cfg),
-                   random_action, traceable)
+        traceable = eager if shared else definition.update(optimizers, cfg, functional=True)
+        return cls(agent, policy, optimizers, explore, eager, random_action, traceable)
 
 
 def compiled_update(

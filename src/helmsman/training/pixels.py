@@ -311,7 +311,8 @@ def pixel_encoder(cfg: Any) -> Any:
         return None
     from helmsman.core.nets import image_encoder
 
-    return image_encoder(gym.spaces.Box(0, 255, shape, np.uint8))
+    kind = getattr(cfg, "image_encoder", "drq")
+    return image_encoder(gym.spaces.Box(0, 255, shape, np.uint8), kind)
 
 
 def actor_encoder(cfg: Any, shared: nn.Module | None = None) -> Any:
@@ -394,7 +395,9 @@ def input_layout(cfg: Any) -> InputLayout | None:
 def encoder_factory(cfg: Any) -> EncoderFactory | None:
     """The multi-input encoder factory of a run with a layout (``None`` without one)."""
     layout = input_layout(cfg)
-    return None if layout is None else multi_input_encoder(layout)
+    if layout is None:
+        return None
+    return multi_input_encoder(layout, getattr(cfg, "image_encoder", "drq"))
 
 
 def shift_images(obs: torch.Tensor, layout: InputLayout,
