@@ -66,3 +66,28 @@ def test_a_control_suite_id_without_the_extra_is_one_sentence(monkeypatch):
     with pytest.raises(HelmsmanError, match=r"needs Shimmy and dm_control: pip install "
                                             r"'helmsman\[dmc\]'"):
         envs.make_env("dm_control/walker-walk-v0")
+
+
+@needs_dmc
+def test_pixels_render_square_at_the_pixel_size_from_camera_0():
+    ref = envs.EnvRef(ENV, pixels="on", pixels_size=40)
+    assert ref.dmc_render() == {"render_kwargs": {"height": 40, "width": 40, "camera_id": 0}}
+    env = ref.make()
+    env.reset(seed=0)
+    assert env.unwrapped.render().shape == (40, 40, 3)  # no resize: the suite renders 40x40
+    env.close()
+    assert envs.EnvRef(ENV).dmc_render() == {}  # states: no renderer settings
+    own = envs.EnvRef(ENV, kwargs=("render_kwargs={'height': 64, 'width': 64}",), pixels="on")
+    assert own.dmc_render() == {}  # the user's own render_kwargs win
+    assert envs.EnvRef("dm_control/quadruped-walk-v0", pixels="on").dmc_render()[
+        "render_kwargs"]["camera_id"] == 2
+
+
+def test_the_drq_preset_sets_the_action_repeat_per_task():
+    sac = helmsman.algos.get("sac")
+    for task, repeat in [("cartpole-swingup", 8), ("cheetah-run", 4), ("walker-walk", 2)]:
+        cfg = sac.make_config(f"dm_control/{task}-v0", "drq")
+        assert (cfg.action_repeat, cfg.pixels, cfg.frame_stack, cfg.augment) == (
+            repeat, "on", 3, "shift")
+    given = sac.make_config("dm_control/cartpole-swingup-v0", "drq", action_repeat=2)
+    assert given.action_repeat == 2  # a flag wins over the preset

@@ -61,12 +61,17 @@ def compile_update(
             "kernels with one): install g++, or drop --compile."
         )
     import logging
+    import warnings
 
     from helmsman.training.compile_auto import enable_persistent_caches
 
     enable_persistent_caches()  # a second run of the same shapes compiles from the cache
     # the optimizers' step() opens a profiler range that dynamo drops; it says so once, to no end
     logging.getLogger("torch._dynamo.variables.ctx_manager").addFilter(_quiet_profiler_notice)
+    # tracing an eager update's optimizer steps (pixel runs) touches torch.jit's deprecated
+    # script_method, which warns once per frame compiled: torch's notice to itself, not the user's
+    warnings.filterwarnings("ignore", message=r"`torch\.jit\.script_method` is deprecated",
+                            category=DeprecationWarning)
     # Where a graph breaks (an eager update's backward), dynamo resumes in frames of shared code
     # (torch's own), which every run compiles again: give them room for more runs in one
     # process than the default 8 before they fall back to eager.
