@@ -364,7 +364,7 @@ def test_keep_state_on_an_algorithm_without_image_networks_is_refused():
 
 
 @pytest.mark.parametrize("algo, overrides, message", [
-    ("td3", {}, "TD3 has no image networks yet; train this Dict observation"),
+    ("td3", {}, "TD3 has no image networks yet; train this env.s image observations"),
     ("ppo", {}, "PPO has no image networks yet"),
     ("sac", {"norm_obs": True}, "drop --norm-obs"),
 ])

@@ -65,6 +65,26 @@ class Counter(gym.Env):
 gym.register("HelmsmanPixelCounter-v0", entry_point=Counter)
 
 
+class ImageBox(gym.Env):
+    """A camera env: its observation is a 20x24 RGB uint8 image whose brightness is the step."""
+
+    observation_space = gym.spaces.Box(0, 255, (20, 24, 3), np.uint8)
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return np.zeros((20, 24, 3), np.uint8), {}
+
+    def step(self, action):
+        self.t += 1
+        frame = np.full((20, 24, 3), 10 * self.t, np.uint8)
+        return frame, -float(np.square(action).sum()), False, self.t >= 20, {}
+
+
+gym.register("HelmsmanImageBox-v0", entry_point=ImageBox)
+
+
 def config(run_dir, **overrides):
     return ALGORITHMS["sac"].make_config("Pendulum-v1", None, run_dir=str(run_dir),
                                          **{**SMALL, **PIXELS, **overrides})
@@ -111,11 +131,34 @@ def test_an_env_that_cannot_render_is_refused_at_the_start(tmp_path):
     assert not (tmp_path / "r" / "config.json").exists()
 
 
+def test_an_image_box_env_trains_as_one_image_key(tmp_path):
+    spec = ALGORITHMS["sac"]
+    cfg = spec.make_config("HelmsmanImageBox-v0", None, run_dir=str(tmp_path / "c"),
+                           **{**SMALL, "steps": 120, "learning_starts": 100, "batch_size": 16,
+                              "eval_every": 120, "frame_stack": 2, "augment": "shift"})
+    spec.train(cfg)
+    stored = json.loads(RunDir(tmp_path / "c").config.read_text())["config"]
+    assert stored["obs_layout"] == ["image:image:20x24x6:hwc:2"]
+    run = helmsman.load(tmp_path / "c")
+    frame = np.full((20, 24, 6), 30, np.uint8)
+    assert run.act(frame).shape == (1,) and np.abs(run.act(frame)).max() <= 1.0
+    with pytest.raises(HelmsmanError, match="PPO has no image networks yet"):
+        ALGORITHMS["ppo"].train(ALGORITHMS["ppo"].make_config(
+            "HelmsmanImageBox-v0", None, run_dir=str(tmp_path / "p"), steps=64))
+
+
+def test_augment_on_an_env_without_images_is_refused_before_any_file(tmp_path):
+    cfg = config(tmp_path / "s", pixels="off", frame_stack=1)
+    with pytest.raises(HelmsmanError, match="--augment shifts image observations") as err:
+        ALGORITHMS["sac"].train(cfg)
+    assert str(err.value).count(". ") == 0
+    assert not (tmp_path / "s" / "config.json").exists()
+
+
 @pytest.mark.parametrize("overrides, message", [
     (dict(frame_stack=0), "frame_stack must be at least 1"),
     (dict(action_repeat=0), "action_repeat must be at least 1"),
     (dict(norm_obs=True), "drop --norm-obs"),
-    (dict(pixels="off"), "--augment shifts pixel frames"),
     (dict(n_step=3), "does not work with --her or --n-step"),
 ])
 def test_bad_pixel_settings_are_refused_in_one_sentence(overrides, message):

@@ -208,8 +208,8 @@ def multi_input_checks(cfg: RunSettings) -> list[tuple[bool, str]]:
         return []
     return [
         (getattr(type(cfg), "pixel_networks", False),
-         f"{cfg.label} has no image networks yet; train this Dict observation with image keys "
-         "with sac, or drop its image keys"),
+         f"{cfg.label} has no image networks yet; train this env's image observations (an "
+         "image Box, or a Dict's image keys) with sac, or drop its image keys"),
         (not getattr(cfg, "norm_obs", False),
          "--norm-obs normalizes state vectors, and the Dict observation's image keys are scaled "
          "to [0, 1] inside the encoder; drop --norm-obs"),

@@ -70,6 +70,12 @@ class EnvRef:
             offscreen()
             render_mode = "rgb_array"
         env = self.make_raw(render_mode)
+        from helmsman.core.nets import image_layout
+
+        if not pixels and image_layout(env.observation_space) is not None:
+            from helmsman.training.pixels import ImageAsDict
+
+            env = ImageAsDict(env)  # a camera env: one image key of the multi-input path
         if isinstance(env.observation_space, gym.spaces.Dict) and not pixels:
             from helmsman.core.multi_input import has_image_keys
 

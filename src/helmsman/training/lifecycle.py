@@ -44,6 +44,7 @@ from helmsman.training.evaluation import Policy, evaluate_policy
 from helmsman.training.history import history, history_path, rotate
 from helmsman.training.metrics import Accumulator, MetricsLogger, eval_metrics, non_finite
 from helmsman.training.multi_input import record_layout
+from helmsman.training.pixels import has_images
 from helmsman.training.runs import (
     EVAL_SEED_OFFSET,
     RunDir,
@@ -221,6 +222,9 @@ class Session:
         obs_dim, action_dim, low, high = check_box_env(self.eval_env, self.name)
         # A Dict with image keys: its layout, recorded (config.json) for load and export
         self.cfg = record_layout(self.cfg, self.eval_env, self.resuming)
+        if getattr(self.cfg, "augment", "none") != "none" and not has_images(self.cfg):
+            raise HelmsmanError(f"--augment shifts image observations, and {self.cfg.env} has "
+                                "none; add --pixels or drop --augment.")
         space = cast(gym.spaces.Box, self.eval_env.observation_space)  # check_box_env's
         self.spaces = {
             "action_low": torch.as_tensor(low),

@@ -127,8 +127,6 @@ class OffPolicyConfig(NetworkSettings, ScheduleSettings):
             (self.precision in PRECISIONS, f"precision must be one of {', '.join(PRECISIONS)}"),
             (self.her_k >= 0, "her_k must be 0 or more"),
             (self.n_step >= 1, "n_step must be at least 1 (1 is the one-step target)"),
-            (self.augment == "none" or self.pixels != "off",
-             "--augment shifts pixel frames; add --pixels or drop --augment"),
             (not (self.her and self.n_step > 1),
              "her relabels the goal and reward of one transition, not the n rewards of an n-step "
              "return; drop --her or --n-step"),

@@ -82,6 +82,22 @@ def render_problem(env: gym.Env, label: str) -> str | None:
     return None
 
 
+class ImageAsDict(gym.ObservationWrapper):
+    """An env whose observation is an image ``Box`` (``uint8`` on [0, 255], HWC or CHW: a camera,
+    CarRacing's frames) as a ``Dict`` of that one key, ``image``: the multi-input path then
+    encodes it with the image encoder, stacks its frames and records its layout, as it does for
+    any ``Dict`` with image keys."""
+
+    KEY = "image"
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.observation_space = gym.spaces.Dict({self.KEY: env.observation_space})
+
+    def observation(self, observation: Any) -> dict[str, Any]:
+        return {self.KEY: observation}
+
+
 class PixelObservation(gym.ObservationWrapper):
     """The env's ``rgb_array`` render as the observation: a ``uint8`` ``(size, size, 3)`` image,
     resized by area averaging (each output pixel the mean of the input pixels it covers, which
