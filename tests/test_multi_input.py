@@ -358,13 +358,13 @@ def test_keep_state_on_an_env_without_a_state_vector_is_refused(tmp_path):
 
 
 def test_keep_state_on_an_algorithm_without_image_networks_is_refused():
-    with pytest.raises(HelmsmanError, match="TD3 has no image networks yet") as err:
-        ALGORITHMS["td3"].make_config("InvertedPendulum-v5", None, pixels="keep-state")
+    with pytest.raises(HelmsmanError, match="TQC has no image networks yet") as err:
+        ALGORITHMS["tqc"].make_config("InvertedPendulum-v5", None, pixels="keep-state")
     assert "keep-state" in str(err.value)
 
 
 @pytest.mark.parametrize("algo, overrides, message", [
-    ("td3", {}, "TD3 has no image networks yet; train this env.s image observations"),
+    ("crossq", {}, "CrossQ has no image networks yet; train this env.s image observations"),
     ("ppo", {}, "PPO has no image networks yet"),
     ("sac", {"norm_obs": True}, "drop --norm-obs"),
 ])

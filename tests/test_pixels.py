@@ -168,7 +168,7 @@ def test_bad_pixel_settings_are_refused_in_one_sentence(overrides, message):
 
 def test_pixels_on_an_algorithm_without_image_networks_is_refused():
     with pytest.raises(HelmsmanError, match="has no image networks yet"):
-        ALGORITHMS["td3"].make_config("Pendulum-v1", None, pixels="on")
+        ALGORITHMS["crossq"].make_config("Pendulum-v1", None, pixels="on")
 
 
 def test_a_bare_pixels_flag_means_on():
@@ -292,12 +292,12 @@ def test_the_onnx_export_takes_raw_frames_and_equals_torch(pixel_runs, tmp_path)
 
     out = tmp_path / "policy.onnx"
     export_policy(pixel_runs[0], "onnx", out=out)
-    frames = np.random.default_rng(0).integers(0, 256, (64, 32 * 32 * 6), dtype=np.uint8)
+    frames = np.random.default_rng(0).integers(0, 256, (1_000, 32 * 32 * 6), dtype=np.uint8)
     exported = np.asarray(load_exported(out, "onnx")(frames.astype(np.float32)))
     policy = helmsman.load(pixel_runs[0]).policy
     with torch.no_grad():
         expected = policy.deterministic_action(torch.as_tensor(frames)).numpy()
-    assert exported.shape == (64, 1)
+    assert exported.shape == (1_000, 1)
     assert np.abs(exported - expected).max() < 1e-5
 
 

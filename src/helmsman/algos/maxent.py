@@ -21,7 +21,7 @@ from torch import nn
 from helmsman.core.buffers import Batch
 from helmsman.core.distributions import Beta
 from helmsman.core.nets import BetaActor, SquashedGaussianActor
-from helmsman.core.optim import Optimizers, make_adam
+from helmsman.core.optim import Optimizers, make_adam, own_parameters
 from helmsman.training.caps import MAX_ENTROPY_ACTOR_WEIGHT, CapsSettings
 from helmsman.training.noise import NoiseBank, NoiseSettings
 from helmsman.training.offpolicy import OffPolicyConfig
@@ -97,13 +97,6 @@ def log_alpha_parameter(cfg: MaxEntropyConfig) -> nn.Parameter:
     """``log alpha`` at the initial (or fixed) temperature; trainable only when alpha is learned."""
     init = cfg.init_alpha if cfg.alpha is None else cfg.alpha  # None: alpha is learned
     return nn.Parameter(torch.tensor(math.log(init)), requires_grad=cfg.learns_alpha)
-
-
-def own_parameters(actor: nn.Module, critic: nn.Module) -> list[nn.Parameter]:
-    """The actor's parameters less those it shares with the critic (a pixel run's image
-    encoder, which the critic's optimizer alone steps), in their order."""
-    shared = {id(p) for p in critic.parameters()}
-    return [p for p in actor.parameters() if id(p) not in shared]
 
 
 def max_entropy_optimizers(

@@ -32,11 +32,12 @@ from torch import nn
 
 from helmsman.core.buffers import Batch, continuation
 from helmsman.core.nets import CriticEnsemble, DeterministicActor, EncoderFactory
-from helmsman.core.optim import Optimizers, make_adam, polyak_
+from helmsman.core.optim import Optimizers, make_adam, own_parameters, polyak_
 from helmsman.training.caps import DETERMINISTIC_ACTOR_WEIGHT, CapsSettings
 from helmsman.training.networks import network
 from helmsman.training.noise import NoiseBank, NoiseSettings
 from helmsman.training.offpolicy import OffPolicyAlgorithm, OffPolicyConfig, tau_check
+from helmsman.training.pixels import actor_encoder, pixel_encoder
 from helmsman.training.registry import AlgorithmSpec
 from helmsman.training.update import (
     CriticLoss,
@@ -56,6 +57,7 @@ class TD3Config(CapsSettings, NoiseSettings, OffPolicyConfig):
     caps_relative: ClassVar[bool] = True
 
     label = "TD3"
+    pixel_networks = True
 
     tau: float = 0.005
     """Polyak step of the target networks towards the online ones (1 = hard copy)."""
@@ -115,7 +117,10 @@ PRESETS: dict[str, dict[str, Any]] = {
 # -- the agent ------------------------------------------------------------------------------------
 def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: TD3Config,
                encoder: EncoderFactory | None = None) -> DeterministicActor:
-    """``tanh(mu(s))`` over ``hidden`` ReLU layers (what a checkpoint's weights load into)."""
+    """``tanh(mu(s))`` over ``hidden`` ReLU layers (what a checkpoint's weights load into). A pixel
+    run's actor reads the image encoder's features detached
+    (:func:`~helmsman.training.pixels.actor_encoder`)."""
+    encoder = encoder if encoder is not None else actor_encoder(cfg)
     net = network(cfg, "actor", encoder, norm_obs=cfg.norm_obs)
     return DeterministicActor(obs_dim, action_dim, low, high, net)
 
@@ -123,22 +128,37 @@ def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
 def make_critic(
     obs_dim: int, action_dim: int, cfg: TD3Config, encoder: EncoderFactory | None = None
 ) -> CriticEnsemble:
-    """``n_critics`` Q networks of ``hidden`` widths."""
+    """``n_critics`` Q networks of ``hidden`` widths; a pixel run's read one image encoder."""
+    encoder = encoder if encoder is not None else pixel_encoder(cfg)
     return CriticEnsemble(obs_dim, action_dim, network(cfg, "critic", encoder), cfg.n_critics)
 
 
 class TD3Agent(nn.Module):
     """Actor and critic ensemble with their Polyak-averaged targets; ``encoder`` builds each
-    network's observation encoder (None: flat observations)."""
+    network's observation encoder (None: flat observations).
+
+    From pixels (as DrQ-v2, Yarats et al. 2021, does for DDPG) the critic's image encoder is the
+    actor's too, read detached, and trained by the critic's loss alone; the target actor reads
+    the target critic's encoder the same way, which moves with the target critic's Polyak step
+    (once: the target actor's step skips it)."""
 
     def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
                  cfg: TD3Config, encoder: EncoderFactory | None = None) -> None:
         super().__init__()
-        self.actor = make_actor(obs_dim, action_dim, low, high, cfg, encoder)
-        self.actor_target = make_actor(obs_dim, action_dim, low, high, cfg, encoder)
-        self.critic = make_critic(obs_dim, action_dim, cfg, encoder)
-        self.critic_target = make_critic(obs_dim, action_dim, cfg, encoder)
-        for target, online in ((self.actor_target, self.actor), (self.critic_target, self.critic)):
+        self.shares_encoder = encoder is None and pixel_encoder(cfg) is not None
+        if self.shares_encoder:
+            self.critic = make_critic(obs_dim, action_dim, cfg)
+            self.critic_target = make_critic(obs_dim, action_dim, cfg)
+            self.actor = make_actor(obs_dim, action_dim, low, high, cfg,
+                                    actor_encoder(cfg, self.critic.encoder))
+            self.actor_target = make_actor(obs_dim, action_dim, low, high, cfg,
+                                           actor_encoder(cfg, self.critic_target.encoder))
+        else:
+            self.actor = make_actor(obs_dim, action_dim, low, high, cfg, encoder)
+            self.actor_target = make_actor(obs_dim, action_dim, low, high, cfg, encoder)
+            self.critic = make_critic(obs_dim, action_dim, cfg, encoder)
+            self.critic_target = make_critic(obs_dim, action_dim, cfg, encoder)
+        for target, online in ((self.critic_target, self.critic), (self.actor_target, self.actor)):
             target.load_state_dict(online.state_dict())
             target.requires_grad_(False)
 
@@ -197,7 +217,8 @@ def update(agent: TD3Agent, cfg: TD3Config, steps: Steps, batch: Batch, index: i
     actor = steps.actor(actor_objective, batch, agent, batch.obs)
     # TARGETS (delayed): theta_targ <- theta_targ + tau * (theta - theta_targ)
     polyak_(agent.critic_target, agent.critic, cfg.tau)
-    polyak_(agent.actor_target, agent.actor, cfg.tau)
+    polyak_(agent.actor_target, agent.actor, cfg.tau,
+            shared=agent.critic_target if agent.shares_encoder else None)
     return metrics(critic, actor)
 
 
@@ -213,7 +234,7 @@ def build(cfg: TD3Config, obs_dim: int, action_dim: int, low: np.ndarray, high: 
     """The TD3 (or DDPG) agent, its optimizers and its acting and update steps, for the shared
     loop."""
     agent = TD3Agent(obs_dim, action_dim, low, high, cfg).to(device)
-    opt = Optimizers(actor=make_adam(agent.actor.parameters(), cfg.actor_lr),
+    opt = Optimizers(actor=make_adam(own_parameters(agent.actor, agent.critic), cfg.actor_lr),
                      critic=make_adam(agent.critic.parameters(), cfg.critic_lr))
 
     def explore(obs: torch.Tensor, step: int, noise: NoiseBank) -> torch.Tensor:

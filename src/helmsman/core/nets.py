@@ -573,7 +573,8 @@ class DeterministicActor(nn.Module):
     def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
         """One action (or a batch) in the environment's units. The policy is deterministic: the
         flag is accepted for the common interface, and exploration noise belongs to training."""
-        return numpy_policy_call(obs, self.action_loc.device, self.deterministic_action)
+        return numpy_policy_call(obs, self.action_loc.device, self.deterministic_action,
+                                 frame_shape(self))
 
 
 def _stacked_linear(n: int, fan_in: int, fan_out: int) -> tuple[nn.Parameter, nn.Parameter]:

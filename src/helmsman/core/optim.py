@@ -192,7 +192,23 @@ class GradientStep:
         return result
 
 
-def polyak_(target: nn.Module, online: nn.Module, tau: float) -> None:
-    """``theta_targ <- theta_targ + tau * (theta - theta_targ)`` for every parameter, in place."""
+def polyak_(target: nn.Module, online: nn.Module, tau: float,
+            shared: nn.Module | None = None) -> None:
+    """``theta_targ <- theta_targ + tau * (theta - theta_targ)`` for every parameter, in place;
+    with ``shared``, not for the target's parameters that are ``shared``'s too (a pixel TD3's
+    target actor reads the target critic's encoder, which the critics' own step moves)."""
+    targets, onlines = list(target.parameters()), list(online.parameters())
+    if shared is not None:
+        skip = {id(p) for p in shared.parameters()}
+        kept = [(t, o) for t, o in zip(targets, onlines, strict=True) if id(t) not in skip]
+        targets, onlines = [t for t, _ in kept], [o for _, o in kept]
     with torch.no_grad():
-        torch._foreach_lerp_(list(target.parameters()), list(online.parameters()), tau)
+        torch._foreach_lerp_(targets, onlines, tau)
+
+
+def own_parameters(module: nn.Module, other: nn.Module) -> list[nn.Parameter]:
+    """``module``'s parameters less those it shares with ``other`` (a pixel run's actor less the
+    image encoder it reads from the critic, which the critic's optimizer alone steps), in their
+    order."""
+    shared = {id(p) for p in other.parameters()}
+    return [p for p in module.parameters() if id(p) not in shared]
