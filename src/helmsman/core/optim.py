@@ -197,7 +197,8 @@ def polyak_(target: nn.Module, online: nn.Module, tau: float,
     """``theta_targ <- theta_targ + tau * (theta - theta_targ)`` for every parameter, in place;
     with ``shared``, not for the target's parameters that are ``shared``'s too (a pixel TD3's
     target actor reads the target critic's encoder, which the critics' own step moves)."""
-    targets, onlines = list(target.parameters()), list(online.parameters())
+    targets: list[torch.Tensor] = list(target.parameters())
+    onlines: list[torch.Tensor] = list(online.parameters())
     if shared is not None:
         skip = {id(p) for p in shared.parameters()}
         kept = [(t, o) for t, o in zip(targets, onlines, strict=True) if id(t) not in skip]
