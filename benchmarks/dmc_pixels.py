@@ -33,11 +33,17 @@ import numpy as np
 import tyro
 
 from benchmarks.common import SB3Policy, machine, run_main
-from benchmarks.sample_efficiency import load_progress, record_chunk, save_progress, steps_done
+from benchmarks.sample_efficiency import (
+    load_progress,
+    record_chunk,
+    save_progress,
+    sb3_resume,
+    sb3_save,
+    steps_done,
+)
 from helmsman.algos import get
 from helmsman.algos.sac import DMC_DRQ
 from helmsman.tools.report import markdown_table
-from helmsman.training.checkpoints import atomic_write
 from helmsman.training.config import env_family
 from helmsman.training.envs import EnvRef
 from helmsman.training.evaluation import evaluate_policy
@@ -157,28 +163,13 @@ def run_sb3(job: Job, folder: Path, threads: int) -> None:
     with torch_threads(threads):
         env, eval_env = sb3_env(job), sb3_env(job)
         progress = load_progress(folder)
-        latest = folder / "sb3_latest"
-        if latest.is_file():
-            ckpt = folder / latest.read_text().strip()
-            model = SAC.load(ckpt / "model.zip", env=env, device="cpu")
-            model.load_replay_buffer(ckpt / "buffer.pkl")
-        else:
-            model = sb3_model(job, env)
+        model = sb3_resume(folder, SAC, env) or sb3_model(job, env)
         while model.num_timesteps < job.steps:
             t0 = time.perf_counter()
             model.learn(total_timesteps=job.eval_every, reset_num_timesteps=False)
             r = evaluate_policy(SB3Policy(model), eval_env, 10, job.seed + EVAL_SEED_OFFSET)
             wall = time.perf_counter() - t0
-            step = int(model.num_timesteps)
-            ckpt = folder / f"sb3_step{step}"
-            ckpt.mkdir(exist_ok=True)
-            model.save(ckpt / "model.zip")
-            model.save_replay_buffer(ckpt / "buffer.pkl")
-            atomic_write(latest, ckpt.name)
-            for old in folder.glob("sb3_step*"):
-                if old != ckpt:
-                    shutil.rmtree(old)
-            record_chunk(folder, progress, step, wall, float(r["mean_return"]))
+            record_chunk(folder, progress, sb3_save(folder, model), wall, float(r["mean_return"]))
 
 
 def run_job(job: Job, root: Path, threads: int) -> str:

@@ -23,6 +23,7 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import tyro
@@ -257,6 +258,32 @@ def sb3_latest(folder: Path) -> Path | None:
     return folder / latest.read_text().strip() if latest.is_file() else None
 
 
+def sb3_resume(folder: Path, cls: type, env: Any) -> Any:
+    """The SB3 model (with its replay buffer) of the newest saved chunk in ``folder``; None before
+    the first."""
+    ckpt = sb3_latest(folder)
+    if ckpt is None:
+        return None
+    model = cls.load(ckpt / "model.zip", env=env, device="cpu")  # type: ignore[attr-defined]
+    model.load_replay_buffer(ckpt / "buffer.pkl")
+    return model
+
+
+def sb3_save(folder: Path, model: Any) -> int:
+    """Save ``model`` and its replay buffer as the newest chunk of ``folder`` (the older ones
+    removed once it is written); returns its step."""
+    step = int(model.num_timesteps)
+    ckpt = folder / f"sb3_step{step}"
+    ckpt.mkdir(exist_ok=True)
+    model.save(ckpt / "model.zip")
+    model.save_replay_buffer(ckpt / "buffer.pkl")
+    atomic_write(folder / "sb3_latest", ckpt.name)
+    for old in folder.glob("sb3_step*"):
+        if old != ckpt:
+            shutil.rmtree(old)
+    return step
+
+
 def run_sb3(
     job: Job, folder: Path, steps: int, eval_every: int, wall_budget: float | None = None
 ) -> None:
@@ -272,12 +299,7 @@ def _run_sb3(
 ) -> None:
     env, eval_env = make_env(job.env), make_env(job.env)
     progress = load_progress(folder)
-    latest = folder / "sb3_latest"
-    if (ckpt := sb3_latest(folder)) is not None:
-        model = sb3_class(job.algo).load(ckpt / "model.zip", env=env, device="cpu")
-        model.load_replay_buffer(ckpt / "buffer.pkl")
-    else:
-        model = sb3_model(job, env, steps)
+    model = sb3_resume(folder, sb3_class(job.algo), env) or sb3_model(job, env, steps)
     while model.num_timesteps < steps and not out_of_time(progress, wall_budget):
         t0 = time.perf_counter()
         model.learn(total_timesteps=eval_every, reset_num_timesteps=False)
@@ -285,16 +307,7 @@ def _run_sb3(
             "mean_return"
         ]
         wall = time.perf_counter() - t0
-        step = int(model.num_timesteps)
-        ckpt = folder / f"sb3_step{step}"
-        ckpt.mkdir(exist_ok=True)
-        model.save(ckpt / "model.zip")
-        model.save_replay_buffer(ckpt / "buffer.pkl")
-        atomic_write(latest, ckpt.name)
-        for old in folder.glob("sb3_step*"):
-            if old != ckpt:
-                shutil.rmtree(old)
-        record_chunk(folder, progress, step, wall, float(r))
+        record_chunk(folder, progress, sb3_save(folder, model), wall, float(r))
     progress["done"] = True
     save_progress(folder, progress)
 
