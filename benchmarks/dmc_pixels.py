@@ -215,7 +215,15 @@ def report(root: Path, jobs: list[Job]) -> str:
                          "; ".join(partial) or "-", f"{drq[0]} +- {drq[1]}"])
     table = markdown_table(["task", "library", "runs at 100k", "mean return", "per seed",
                             "cut runs (return at env step)", "DrQ's table"], rows)
-    return f"{machine()}\n\n{table}\n"
+    curves = []
+    for job in jobs:
+        chunks = load_progress(root / job.name)["chunks"]
+        if chunks:
+            points = ", ".join(f"{c['step'] * job.repeat // 1000}k {c['eval_return']:.0f}"
+                               for c in chunks if c["eval_return"] is not None)
+            wall = sum(c["wall_s"] or 0.0 for c in chunks) / 60
+            curves.append(f"- {job.name} ({wall:.0f} min): {points}")
+    return f"{machine()}\n\n{table}\n\nEvaluation return by env step:\n\n" + "\n".join(curves)
 
 
 @dataclass
