@@ -90,6 +90,22 @@ def run_main(main: Callable[[], None]) -> None:
         raise SystemExit(1) from None
 
 
+def end_workers_with_the_driver(pool: Any) -> None:
+    """Have SIGTERM or SIGINT to a benchmark's driver end its process pool's workers too. Killed
+    alone, the driver leaves its spawned workers training; a rerun then starts second copies of
+    the same jobs, writing the same folders (seen once: two SB3 runs of one job for an hour). The
+    workers' jobs are resumable, so a rerun goes on from their last chunks."""
+    import signal
+
+    def stop(signum: int, frame: Any) -> None:
+        for proc in list(getattr(pool, "_processes", {}).values()):
+            proc.terminate()
+        os._exit(128 + signum)  # the pool's own shutdown would wait on the ended workers
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+
+
 # -- timing ----------------------------------------------------------------------------------------
 def sync(device: torch.device | str = "cpu") -> None:
     """Wait for the device's queued work (CUDA kernels run asynchronously); no-op on CPU."""

@@ -32,7 +32,7 @@ import gymnasium as gym
 import numpy as np
 import tyro
 
-from benchmarks.common import SB3Policy, machine, run_main
+from benchmarks.common import SB3Policy, end_workers_with_the_driver, machine, run_main
 from benchmarks.sample_efficiency import (
     load_progress,
     record_chunk,
@@ -247,6 +247,7 @@ def main() -> None:
     threads = max(1, 2 // args.jobs)
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(args.jobs, mp_context=ctx) as pool:
+        end_workers_with_the_driver(pool)
         for line in pool.map(run_job, jobs, [args.root] * len(jobs), [threads] * len(jobs)):
             print(line, flush=True)
 

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 import tyro
 
-from benchmarks.common import SB3Policy, machine, run_main
+from benchmarks.common import SB3Policy, end_workers_with_the_driver, machine, run_main
 from helmsman.algos import get
 from helmsman.tools.report import markdown_table
 from helmsman.training.checkpoints import atomic_write
@@ -504,6 +504,7 @@ def main() -> None:
     # /path/to/main/benchmarks/out/sample_efficiency
     context = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(args.jobs, mp_context=context, max_tasks_per_child=1) as pool:
+        end_workers_with_the_driver(pool)
         for line in pool.map(
             run_job,
             todo,

@@ -31,7 +31,7 @@ import numpy as np
 import tyro
 
 from benchmarks import sample_efficiency
-from benchmarks.common import machine, run_main
+from benchmarks.common import end_workers_with_the_driver, machine, run_main
 from benchmarks.sample_efficiency import Job, load_progress, out_of_time, run_job
 from helmsman.tools.report import markdown_table
 
@@ -234,6 +234,7 @@ def main() -> None:
     context = multiprocessing.get_context("spawn")
     n = len(todo)
     with ProcessPoolExecutor(args.jobs, mp_context=context, max_tasks_per_child=1) as pool:
+        end_workers_with_the_driver(pool)
         for line in pool.map(
             run_job,
             todo,
