@@ -365,7 +365,7 @@ def test_keep_state_on_an_algorithm_without_image_networks_is_refused():
 
 @pytest.mark.parametrize("algo, overrides, message", [
     ("crossq", {}, "CrossQ has no image networks yet; train this env.s image observations"),
-    ("ppo", {}, "PPO has no image networks yet"),
+    ("trpo", {}, "TRPO has no image networks yet"),
     ("sac", {"norm_obs": True}, "drop --norm-obs"),
 ])
 def test_image_keys_with_what_cannot_read_them_are_refused_at_the_start(tmp_path, algo,

@@ -142,8 +142,8 @@ def test_an_image_box_env_trains_as_one_image_key(tmp_path):
     run = helmsman.load(tmp_path / "c")
     frame = np.full((20, 24, 6), 30, np.uint8)
     assert run.act(frame).shape == (1,) and np.abs(run.act(frame)).max() <= 1.0
-    with pytest.raises(HelmsmanError, match="PPO has no image networks yet"):
-        ALGORITHMS["ppo"].train(ALGORITHMS["ppo"].make_config(
+    with pytest.raises(HelmsmanError, match="A2C has no image networks yet"):
+        ALGORITHMS["a2c"].train(ALGORITHMS["a2c"].make_config(
             "HelmsmanImageBox-v0", None, run_dir=str(tmp_path / "p"), steps=64))
 
 

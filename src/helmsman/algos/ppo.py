@@ -56,6 +56,7 @@ class PPOConfig(RecurrentSettings, CapsSettings, OnPolicyConfig):
     """PPO: every field is a flag of ``helmsman train ppo``."""
 
     label = "PPO"
+    pixel_networks = True
     renamed = {"learning_rate": "lr"}
     aliases = {"anneal_lr": ("lr_schedule", {True: "linear", False: "constant"})}
     caps_default: ClassVar[float] = ADVANTAGE_ACTOR_WEIGHT

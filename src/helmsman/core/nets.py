@@ -880,7 +880,7 @@ class GaussianActor(nn.Module):
                 return self.deterministic_action(obs_t)
             return self.to_env(self.base_dist(self.dist(self.obs_norm(obs_t))).sample())
 
-        return numpy_policy_call(obs, self.action_loc.device, action)
+        return numpy_policy_call(obs, self.action_loc.device, action, frame_shape(self))
 
 
 class BetaActor(nn.Module):
@@ -961,7 +961,7 @@ class BetaActor(nn.Module):
                 return self.deterministic_action(obs_t)
             return self.to_env(self.dist(self.obs_norm(obs_t)).sample_latent())
 
-        return numpy_policy_call(obs, self.action_loc.device, action)
+        return numpy_policy_call(obs, self.action_loc.device, action, frame_shape(self))
 
 
 OnPolicyActor = GaussianActor | BetaActor

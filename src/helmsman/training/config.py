@@ -189,7 +189,7 @@ def pixel_checks(cfg: RunSettings) -> list[tuple[bool, str]]:
                                               f"convolutions), not {cfg.pixels_size}"),
         (not pixels or getattr(type(cfg), "pixel_networks", False),
          f"{cfg.label} has no image networks yet; --pixels (on or keep-state) trains with sac, "
-         "td3 or ddpg"),
+         "td3, ddpg or ppo"),
         *multi_input_checks(cfg),
         (not (pixels and cfg.obs_mask), "--obs-mask drops entries of a state vector, and --pixels "
                                         "observes frames; drop one of them"),
@@ -210,7 +210,7 @@ def multi_input_checks(cfg: RunSettings) -> list[tuple[bool, str]]:
     return [
         (getattr(type(cfg), "pixel_networks", False),
          f"{cfg.label} has no image networks yet; train this env's image observations (an "
-         "image Box, or a Dict's image keys) with sac, td3 or ddpg, or drop its image keys"),
+         "image Box, or a Dict's image keys) with sac, td3, ddpg or ppo, or drop its image keys"),
         (not getattr(cfg, "norm_obs", False),
          "--norm-obs normalizes state vectors, and the Dict observation's image keys are scaled "
          "to [0, 1] inside the encoder; drop --norm-obs"),

@@ -39,8 +39,10 @@ from helmsman.core.schedules import LearningRates, remaining
 from helmsman.training.collector import Collector, NormalizedObservations, Transitions
 from helmsman.training.config import ScheduleSettings
 from helmsman.training.lifecycle import Session, TrainResult
+from helmsman.training.memory import keep_freed_memory
 from helmsman.training.networks import Activation, NetworkSettings, Role, network
 from helmsman.training.noise import GsdeMatrices, gsde_warnings
+from helmsman.training.pixels import has_images, pixel_encoder
 
 
 @dataclass(frozen=True)
@@ -142,6 +144,7 @@ class ActorCritic(nn.Module):
                  cfg: OnPolicyConfig, encoder: EncoderFactory | None = None) -> None:
         super().__init__()
         self.actor = make_actor(obs_dim, action_dim, low, high, cfg, encoder)
+        encoder = encoder if encoder is not None else pixel_encoder(cfg)  # images: its own CNN
         net = network_spec(cfg, encoder, "critic")
         self.critic = net.init_(net.body(obs_dim, 1), last_gain=VALUE_GAIN)
 
@@ -167,8 +170,10 @@ def network_spec(cfg: OnPolicyConfig, encoder: EncoderFactory | None = None,
 def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
                cfg: OnPolicyConfig, encoder: EncoderFactory | None = None) -> OnPolicyActor:
     """The policy ``cfg.dist`` names, on ``[-1, 1]^A`` (also what a checkpoint's weights load
-    into)."""
-    net = network_spec(cfg, encoder)
+    into). From images the policy and the value network each have their own image encoder,
+    trained by their own losses (SB3's ``CnnPolicy`` for PPO with its features extractor not
+    shared)."""
+    net = network_spec(cfg, encoder if encoder is not None else pixel_encoder(cfg))
     if cfg.dist == "beta":
         return BetaActor(obs_dim, action_dim, low, high, net)
     head = GaussianHead(cfg.squash, cfg.state_dependent_std, cfg.init_log_std, cfg.gsde)
@@ -280,6 +285,9 @@ def train(
     with Session(cfg, spec.name, resume, stop_at, **options) as session:
         cfg, device, N = session.cfg, session.device, session.cfg.num_envs
         obs_dim, action_dim, low, high = session.open_env()
+        cfg = session.cfg  # with the env's multi-input layout, where it has one
+        if has_images(cfg):
+            keep_freed_memory()  # frame batches of tens of MB: reuse their pages
         algo = spec.build(cfg, obs_dim, action_dim, low, high, device)
         agent, actor = algo.agent, algo.agent.actor
         session.attach(agent, algo.optimizers, actor)

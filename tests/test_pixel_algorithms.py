@@ -1,6 +1,6 @@
-"""TD3 and DDPG from pixels: the critic's image encoder shared with the actor (read detached),
-the target actor reading the target critic's encoder, which moves once per Polyak step; resume
-and export as for SAC."""
+"""TD3, DDPG and PPO from pixels. TD3's critic image encoder is shared with the actor (read
+detached), the target actor reading the target critic's encoder, which moves once per Polyak
+step; PPO's policy and value network have an encoder each. Resume and export as for SAC."""
 
 from __future__ import annotations
 
@@ -95,3 +95,53 @@ def test_ddpg_trains_from_pixels_too(tmp_path):
     ALGORITHMS["ddpg"].train(config(tmp_path / "d", "ddpg", steps=120, eval_every=120))
     run = helmsman.load(tmp_path / "d")
     assert run.act(np.zeros((32, 32, 6), np.uint8)).shape == (1,)
+
+
+@pytest.fixture(scope="module")
+def ppo_runs(tmp_path_factory):
+    base = tmp_path_factory.mktemp("ppo-pixels")
+    spec = ALGORITHMS["ppo"]
+
+    def cfg(d):
+        return spec.make_config("Pendulum-v1", None, run_dir=str(d), pixels="on", pixels_size=32,
+                                frame_stack=2, steps=256, n_steps=128, batch_size=64, n_epochs=2,
+                                hidden=(16, 16), eval_every=256, eval_episodes=1, threads=1,
+                                progress=False, tensorboard=False)
+
+    a, b = base / "a", base / "b"
+    spec.train(cfg(a))
+    spec.train(cfg(b), stop_at=200)  # mid-rollout
+    spec.train(spec.config_from_run(b), resume=True)
+    return a, b
+
+
+def test_pixel_ppo_has_an_encoder_per_network_and_resumes_bit_exactly(ppo_runs):
+    from helmsman.core.nets import DrQEncoder
+
+    a, b = ppo_runs
+    agent = ALGORITHMS["ppo"].build(ALGORITHMS["ppo"].config_from_run(a), OBS_DIM, 1,
+                                    np.array([-2.0]), np.array([2.0]), torch.device("cpu")).agent
+    encoders = [m for m in agent.modules() if isinstance(m, DrQEncoder)]
+    assert len(encoders) == 2 and encoders[0] is not encoders[1]  # the policy's, the value's
+    ma, mb = ({k: v for k, v in read_metrics(p).items() if not k.startswith("time/")}
+              for p in (a, b))
+    assert ma == mb
+    la, lb = load_checkpoint(RunDir(a).last), load_checkpoint(RunDir(b).last)
+    for key, value in la["agent"].items():
+        assert torch.equal(value, lb["agent"][key]), key
+
+
+def test_a_pixel_ppo_policy_exports_and_acts_on_raw_frames(ppo_runs, tmp_path):
+    pytest.importorskip("onnxruntime")
+    from helmsman.tools.export import export_policy, load_exported
+
+    out = tmp_path / "policy.onnx"
+    export_policy(ppo_runs[0], "onnx", out=out)
+    frames = np.random.default_rng(2).integers(0, 256, (1_000, OBS_DIM), dtype=np.uint8)
+    exported = np.asarray(load_exported(out, "onnx")(frames.astype(np.float32)))
+    policy = helmsman.load(ppo_runs[0]).policy
+    with torch.no_grad():
+        expected = policy.deterministic_action(torch.as_tensor(frames)).numpy()
+    assert np.abs(exported - expected).max() < 1e-5
+    run = helmsman.load(ppo_runs[0])
+    assert run.act(frames[0].reshape(32, 32, 6)).shape == (1,)
