@@ -204,8 +204,8 @@ def report(root: Path, jobs: list[Job]) -> str:
                 value = final_return(progress, job.steps)
                 if value is not None:
                     finals.append(value)
-                elif progress["chunks"]:
-                    last = progress["chunks"][-1]
+                elif evaluated := [c for c in progress["chunks"] if c["eval_return"] is not None]:
+                    last = evaluated[-1]
                     partial.append(f"s{job.seed} {last['eval_return']:.0f} at "
                                    f"{last['step'] * job.repeat:,}")
             mean = f"{np.mean(finals):.0f}" if finals else "-"
