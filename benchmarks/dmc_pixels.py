@@ -122,6 +122,8 @@ def run_helmsman(job: Job, folder: Path, threads: int) -> None:
         evals = dict(read_metrics(run_dir).get("eval/return", []))
         wall = time.perf_counter() - t0 if result.step > done else None
         record_chunk(folder, progress, result.step, wall, evals.get(result.step))
+        if result.interrupted:  # SIGTERM or Ctrl-C: checkpointed, stop here
+            return
 
 
 class Frames(gym.ObservationWrapper):
@@ -183,6 +185,8 @@ def run_job(job: Job, root: Path, threads: int) -> str:
     t0 = time.perf_counter()
     (run_helmsman if job.lib == "helmsman" else run_sb3)(job, folder, threads)
     progress = load_progress(folder)
+    if steps_done(progress) < job.steps:  # stopped by a signal: a rerun goes on
+        return f"{job.name}: stopped at step {steps_done(progress)}"
     progress["done"] = True
     save_progress(folder, progress)
     return f"{job.name}: finished ({time.perf_counter() - t0:.0f} s this session)"

@@ -190,6 +190,8 @@ def run_helmsman(
         # unknown.
         wall = time.perf_counter() - t0 if result.step > done else None
         record_chunk(folder, progress, result.step, wall, evals.get(result.step))
+        if result.interrupted:  # SIGTERM or Ctrl-C: checkpointed, stop here
+            return
     progress["done"] = True
     save_progress(folder, progress)
 
