@@ -28,6 +28,34 @@ def config(run_dir, name="td3", **overrides):
                                         **{**SMALL, **PIXELS, **overrides})
 
 
+def assert_the_same_run(a, b) -> None:
+    """Runs ``a`` (uninterrupted) and ``b`` (cut and resumed): the same metrics and weights."""
+    ma, mb = ({k: v for k, v in read_metrics(p).items() if not k.startswith("time/")}
+              for p in (a, b))
+    assert ma == mb
+    la, lb = load_checkpoint(RunDir(a).last), load_checkpoint(RunDir(b).last)
+    for key, value in la["agent"].items():
+        assert torch.equal(value, lb["agent"][key]), key
+
+
+def assert_the_export_takes_raw_frames(run_dir, tmp_path, seed: int) -> None:
+    """The ONNX export of ``run_dir``'s policy equals torch to 1e-5 on 1,000 raw frames, and
+    ``Run.act`` takes one frame as the camera gives it."""
+    pytest.importorskip("onnxruntime")
+    from helmsman.tools.export import export_policy, load_exported
+
+    out = tmp_path / "policy.onnx"
+    export_policy(run_dir, "onnx", out=out)
+    frames = np.random.default_rng(seed).integers(0, 256, (1_000, OBS_DIM), dtype=np.uint8)
+    exported = np.asarray(load_exported(out, "onnx")(frames.astype(np.float32)))
+    run = helmsman.load(run_dir)
+    with torch.no_grad():
+        expected = run.policy.deterministic_action(torch.as_tensor(frames)).numpy()
+    assert exported.shape == (1_000, 1)
+    assert np.abs(exported - expected).max() < 1e-5
+    assert run.act(frames[0].reshape(32, 32, 6)).shape == (1,)
+
+
 def test_the_encoders_are_shared_and_the_target_encoder_moves_once_per_polyak_step():
     cfg = config("unused", hidden=(16, 16), tau=0.5)
     torch.manual_seed(0)
@@ -65,30 +93,11 @@ def td3_runs(tmp_path_factory):
 
 
 def test_pixel_td3_resumes_bit_exactly(td3_runs):
-    a, b = td3_runs
-    ma, mb = ({k: v for k, v in read_metrics(p).items() if not k.startswith("time/")}
-              for p in (a, b))
-    assert ma == mb
-    la, lb = load_checkpoint(RunDir(a).last), load_checkpoint(RunDir(b).last)
-    for key, value in la["agent"].items():
-        assert torch.equal(value, lb["agent"][key]), key
+    assert_the_same_run(*td3_runs)
 
 
 def test_a_pixel_td3_policy_exports_to_onnx_equal_to_torch_on_1000_frames(td3_runs, tmp_path):
-    pytest.importorskip("onnxruntime")
-    from helmsman.tools.export import export_policy, load_exported
-
-    out = tmp_path / "policy.onnx"
-    export_policy(td3_runs[0], "onnx", out=out)
-    frames = np.random.default_rng(1).integers(0, 256, (1_000, OBS_DIM), dtype=np.uint8)
-    exported = np.asarray(load_exported(out, "onnx")(frames.astype(np.float32)))
-    policy = helmsman.load(td3_runs[0]).policy
-    with torch.no_grad():
-        expected = policy.deterministic_action(torch.as_tensor(frames)).numpy()
-    assert exported.shape == (1_000, 1)
-    assert np.abs(exported - expected).max() < 1e-5
-    run = helmsman.load(td3_runs[0])
-    assert run.act(frames[0].reshape(32, 32, 6)).shape == (1,)
+    assert_the_export_takes_raw_frames(td3_runs[0], tmp_path, seed=1)
 
 
 def test_ddpg_trains_from_pixels_too(tmp_path):
@@ -123,25 +132,8 @@ def test_pixel_ppo_has_an_encoder_per_network_and_resumes_bit_exactly(ppo_runs):
                                     np.array([-2.0]), np.array([2.0]), torch.device("cpu")).agent
     encoders = [m for m in agent.modules() if isinstance(m, DrQEncoder)]
     assert len(encoders) == 2 and encoders[0] is not encoders[1]  # the policy's, the value's
-    ma, mb = ({k: v for k, v in read_metrics(p).items() if not k.startswith("time/")}
-              for p in (a, b))
-    assert ma == mb
-    la, lb = load_checkpoint(RunDir(a).last), load_checkpoint(RunDir(b).last)
-    for key, value in la["agent"].items():
-        assert torch.equal(value, lb["agent"][key]), key
+    assert_the_same_run(a, b)
 
 
 def test_a_pixel_ppo_policy_exports_and_acts_on_raw_frames(ppo_runs, tmp_path):
-    pytest.importorskip("onnxruntime")
-    from helmsman.tools.export import export_policy, load_exported
-
-    out = tmp_path / "policy.onnx"
-    export_policy(ppo_runs[0], "onnx", out=out)
-    frames = np.random.default_rng(2).integers(0, 256, (1_000, OBS_DIM), dtype=np.uint8)
-    exported = np.asarray(load_exported(out, "onnx")(frames.astype(np.float32)))
-    policy = helmsman.load(ppo_runs[0]).policy
-    with torch.no_grad():
-        expected = policy.deterministic_action(torch.as_tensor(frames)).numpy()
-    assert np.abs(exported - expected).max() < 1e-5
-    run = helmsman.load(ppo_runs[0])
-    assert run.act(frames[0].reshape(32, 32, 6)).shape == (1,)
+    assert_the_export_takes_raw_frames(ppo_runs[0], tmp_path, seed=2)
