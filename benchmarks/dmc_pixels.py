@@ -122,7 +122,7 @@ def run_helmsman(job: Job, folder: Path, threads: int) -> None:
         evals = dict(read_metrics(run_dir).get("eval/return", []))
         wall = time.perf_counter() - t0 if result.step > done else None
         record_chunk(folder, progress, result.step, wall, evals.get(result.step))
-        if result.interrupted:  # SIGTERM or Ctrl-C: checkpointed, stop here
+        if result.step < min(stop, job.steps):  # SIGTERM or Ctrl-C: checkpointed, stop here
             return
 
 

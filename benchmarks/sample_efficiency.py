@@ -184,13 +184,14 @@ def run_helmsman(
             shutil.rmtree(run_dir, ignore_errors=True)  # a start killed before its first checkpoint
             cfg = helmsman_config(job, steps, eval_every, run_dir)
         t0 = time.perf_counter()
-        result = spec.train(cfg, resume=resume, stop_at=(done // eval_every + 1) * eval_every)
+        stop = min((done // eval_every + 1) * eval_every, steps)
+        result = spec.train(cfg, resume=resume, stop_at=stop)
         evals = dict(read_metrics(run_dir).get("eval/return", []))
         # A checkpoint written just before a kill, with no progress record: its wall time is
         # unknown.
         wall = time.perf_counter() - t0 if result.step > done else None
         record_chunk(folder, progress, result.step, wall, evals.get(result.step))
-        if result.interrupted:  # SIGTERM or Ctrl-C: checkpointed, stop here
+        if result.step < stop:  # SIGTERM or Ctrl-C: checkpointed, stop here
             return
     progress["done"] = True
     save_progress(folder, progress)
