@@ -98,8 +98,15 @@ def end_workers_with_the_driver(pool: Any) -> None:
     import signal
 
     def stop(signum: int, frame: Any) -> None:
-        for proc in list(getattr(pool, "_processes", {}).values()):
-            proc.terminate()
+        workers = list(getattr(pool, "_processes", {}).values())
+        for proc in workers:
+            proc.terminate()  # a helmsman training checkpoints on SIGTERM and returns
+        deadline = time.monotonic() + 180  # time to write a checkpoint with its replay buffer
+        for proc in workers:
+            proc.join(max(0.0, deadline - time.monotonic()))
+        for proc in workers:
+            if proc.is_alive():  # done, or idle: waiting for a job that will not come
+                proc.kill()
         os._exit(128 + signum)  # the pool's own shutdown would wait on the ended workers
 
     signal.signal(signal.SIGTERM, stop)
