@@ -42,6 +42,7 @@ from helmsman.training.checkpoints import load_checkpoint, save_checkpoint
 from helmsman.training.envs import EnvRef, check_box_env
 from helmsman.training.evaluation import Policy, evaluate_policy
 from helmsman.training.history import history, history_path, rotate
+from helmsman.training.memory import keep_freed_memory
 from helmsman.training.metrics import Accumulator, MetricsLogger, eval_metrics, non_finite
 from helmsman.training.multi_input import record_layout
 from helmsman.training.pixels import has_images
@@ -225,6 +226,8 @@ class Session:
         if getattr(self.cfg, "augment", "none") != "none" and not has_images(self.cfg):
             raise HelmsmanError(f"--augment shifts image observations, and {self.cfg.env} has "
                                 "none; add --pixels or drop --augment.")
+        if has_images(self.cfg):
+            keep_freed_memory()  # frame batches of tens of MB: reuse their pages
         space = cast(gym.spaces.Box, self.eval_env.observation_space)  # check_box_env's
         self.spaces = {
             "action_low": torch.as_tensor(low),

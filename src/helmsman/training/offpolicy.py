@@ -48,7 +48,6 @@ from helmsman.training.compile import compile_update
 from helmsman.training.config import ScheduleSettings
 from helmsman.training.envs import dict_layout
 from helmsman.training.lifecycle import Session, TrainResult
-from helmsman.training.memory import keep_freed_memory
 from helmsman.training.networks import NetworkSettings
 from helmsman.training.noise import (
     NoiseBank,
@@ -382,8 +381,6 @@ def train(cfg: OffPolicyConfig, spec: Any, resume: bool = False, stop_at: int | 
         rates = LearningRates(algo.optimizers, cfg.lr_schedule)  # before a resume loads them
         widths = [w for name in ("hidden", "critic_hidden") for w in getattr(cfg, name, ())]
         precision = resolve_precision(cfg.precision, device, widths, has_images(cfg))
-        if has_images(cfg):
-            keep_freed_memory()  # frame batches of tens of MB: reuse their pages
         probe = session.eval_env  # the env's goal layout and time limit (HER, noise): the same env
         buffer = make_buffer(cfg, probe, obs_dim, action_dim, device)
         noise = noise_bank(cfg, action_dim, getattr(probe.spec, "max_episode_steps", None))

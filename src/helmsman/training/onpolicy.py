@@ -39,10 +39,9 @@ from helmsman.core.schedules import LearningRates, remaining
 from helmsman.training.collector import Collector, NormalizedObservations, Transitions
 from helmsman.training.config import ScheduleSettings
 from helmsman.training.lifecycle import Session, TrainResult
-from helmsman.training.memory import keep_freed_memory
 from helmsman.training.networks import Activation, NetworkSettings, Role, network
 from helmsman.training.noise import GsdeMatrices, gsde_warnings
-from helmsman.training.pixels import has_images, pixel_encoder
+from helmsman.training.pixels import pixel_encoder
 
 
 @dataclass(frozen=True)
@@ -286,8 +285,6 @@ def train(
         cfg, device, N = session.cfg, session.device, session.cfg.num_envs
         obs_dim, action_dim, low, high = session.open_env()
         cfg = session.cfg  # with the env's multi-input layout, where it has one
-        if has_images(cfg):
-            keep_freed_memory()  # frame batches of tens of MB: reuse their pages
         algo = spec.build(cfg, obs_dim, action_dim, low, high, device)
         agent, actor = algo.agent, algo.agent.actor
         session.attach(agent, algo.optimizers, actor)
