@@ -358,14 +358,14 @@ def test_keep_state_on_an_env_without_a_state_vector_is_refused(tmp_path):
 
 
 def test_keep_state_on_an_algorithm_without_image_networks_is_refused():
-    with pytest.raises(HelmsmanError, match="TQC has no image networks yet") as err:
-        ALGORITHMS["tqc"].make_config("InvertedPendulum-v5", None, pixels="keep-state")
+    with pytest.raises(HelmsmanError, match="DQN-grid has no image networks") as err:
+        ALGORITHMS["dqn-grid"].make_config("InvertedPendulum-v5", None, pixels="keep-state")
     assert "keep-state" in str(err.value)
 
 
 @pytest.mark.parametrize("algo, overrides, message", [
-    ("crossq", {}, "CrossQ has no image networks yet; train this env.s image observations"),
-    ("trpo", {}, "TRPO has no image networks yet"),
+    ("dqn-grid", {}, "DQN-grid has no image networks; train this env.s image observations"),
+    ("crossq", {"norm_obs": True}, "drop --norm-obs"),
     ("sac", {"norm_obs": True}, "drop --norm-obs"),
 ])
 def test_image_keys_with_what_cannot_read_them_are_refused_at_the_start(tmp_path, algo,

@@ -1,6 +1,7 @@
-"""TD3, DDPG and PPO from pixels. TD3's critic image encoder is shared with the actor (read
-detached), the target actor reading the target critic's encoder, which moves once per Polyak
-step; PPO's policy and value network have an encoder each. Resume and export as for SAC."""
+"""TD3, DDPG, CrossQ, TQC, PPO, TRPO, A2C and REINFORCE from pixels. The off-policy critics'
+image encoder is shared with the actor (read detached); TD3's target actor reads the target
+critic's encoder, which moves once per Polyak step; the on-policy policy and value network have an
+encoder each. Resume and export as for SAC."""
 
 from __future__ import annotations
 
@@ -135,5 +136,79 @@ def test_pixel_ppo_has_an_encoder_per_network_and_resumes_bit_exactly(ppo_runs):
     assert_the_same_run(a, b)
 
 
+def test_a_pixel_rollout_stores_its_frames_as_uint8(tmp_path):
+    spec = ALGORITHMS["ppo"]
+    cfg = spec.make_config("Pendulum-v1", None, run_dir=str(tmp_path / "p"), pixels="on",
+                           pixels_size=32, frame_stack=2, steps=100, n_steps=128, hidden=(16, 16),
+                           threads=1, progress=False, tensorboard=False)
+    spec.train(cfg, stop_at=60)  # checkpointed mid-rollout
+    rollout = load_checkpoint(RunDir(tmp_path / "p").last)["buffer"]
+    assert rollout["pos"] == 60
+    for key in ("obs", "next_obs"):
+        assert rollout[key].dtype == torch.uint8 and rollout[key].shape == (60, 1, OBS_DIM)
+    assert rollout["obs"].float().max() > 0 and rollout["sample"].dtype == torch.float32
+
+
 def test_a_pixel_ppo_policy_exports_and_acts_on_raw_frames(ppo_runs, tmp_path):
     assert_the_export_takes_raw_frames(ppo_runs[0], tmp_path, seed=2)
+
+
+# -- the rest of the algorithms -------------------------------------------------------------------
+OFF_POLICY = {"crossq": dict(critic_hidden=(16, 16)),
+              "tqc": dict(critic_hidden=(16, 16), n_quantiles=5)}
+ON_POLICY = {"a2c": dict(n_steps=16), "trpo": dict(n_steps=64, batch_size=32, cg_iters=3),
+             "reinforce": dict(n_steps=64, batch_size=32)}
+
+
+@pytest.mark.parametrize("name", sorted(OFF_POLICY))
+def test_crossq_and_tqc_share_the_critic_encoder_which_only_the_critic_loss_trains(name):
+    cfg = config("unused", name, hidden=(16, 16), **OFF_POLICY[name])
+    torch.manual_seed(0)
+    algo = ALGORITHMS[name].build(cfg, OBS_DIM, 1, np.array([-2.0]), np.array([2.0]),
+                                  torch.device("cpu"))
+    agent, encoder = algo.agent, algo.agent.critic.encoder
+    assert agent.actor.trunk.encoder.inner is encoder
+    held = {id(p) for g in algo.optimizers["actor"].param_groups for p in g["params"]}
+    assert not held & {id(p) for p in encoder.parameters()}
+    assert held  # the actor's own layers
+    obs = torch.randint(0, 256, (8, OBS_DIM), dtype=torch.uint8)
+    batch = Batch(obs, torch.rand(8, 1) * 2 - 1, torch.randn(8), obs.flip(0), torch.zeros(8),
+                  torch.zeros(8))
+    before = [p.clone() for p in encoder.parameters()]
+    actor_before = [p.clone() for p in own_parameters(agent.actor, agent.critic)]
+    algo.update(batch, 0)
+    assert any(not torch.equal(a, b) for a, b in zip(before, encoder.parameters(), strict=True))
+    assert any(not torch.equal(a, b)
+               for a, b in zip(actor_before, own_parameters(agent.actor, agent.critic),
+                               strict=True))
+    # the actor's objective alone leaves the encoder without a gradient
+    agent.zero_grad(set_to_none=True)
+    module = __import__(f"helmsman.algos.{name}", fromlist=["actor_objective"])
+    objective = module.actor_objective(agent, obs, torch.tensor(0.1))
+    (0.1 * objective.log_prob - objective.q_value(objective.action)).mean().backward()
+    assert all(p.grad is None for p in encoder.parameters())
+
+
+def on_policy_config(run_dir, name):
+    return ALGORITHMS[name].make_config(
+        "Pendulum-v1", None, run_dir=str(run_dir), pixels="on", pixels_size=32, frame_stack=2,
+        steps=128, hidden=(16, 16), eval_every=128, eval_episodes=1, threads=1, progress=False,
+        tensorboard=False, **ON_POLICY[name])
+
+
+@pytest.mark.parametrize("name", sorted(OFF_POLICY) + sorted(ON_POLICY))
+def test_every_other_algorithm_trains_from_pixels_resumes_bit_exactly_and_exports(name,
+                                                                                 tmp_path):
+    spec = ALGORITHMS[name]
+    a, b = tmp_path / "a", tmp_path / "b"
+    if name in OFF_POLICY:
+        make = lambda d: config(d, name, steps=140, eval_every=140, **OFF_POLICY[name])  # noqa: E731
+        cut = 120
+    else:
+        make = lambda d: on_policy_config(d, name)  # noqa: E731
+        cut = 100  # mid-rollout
+    spec.train(make(a))
+    spec.train(make(b), stop_at=cut)
+    spec.train(spec.config_from_run(b), resume=True)
+    assert_the_same_run(a, b)
+    assert_the_export_takes_raw_frames(a, tmp_path, seed=3)

@@ -142,8 +142,8 @@ def test_an_image_box_env_trains_as_one_image_key(tmp_path):
     run = helmsman.load(tmp_path / "c")
     frame = np.full((20, 24, 6), 30, np.uint8)
     assert run.act(frame).shape == (1,) and np.abs(run.act(frame)).max() <= 1.0
-    with pytest.raises(HelmsmanError, match="A2C has no image networks yet"):
-        ALGORITHMS["a2c"].train(ALGORITHMS["a2c"].make_config(
+    with pytest.raises(HelmsmanError, match="DQN-grid has no image networks"):
+        ALGORITHMS["dqn-grid"].train(ALGORITHMS["dqn-grid"].make_config(
             "HelmsmanImageBox-v0", None, run_dir=str(tmp_path / "p"), steps=64))
 
 
@@ -167,8 +167,9 @@ def test_bad_pixel_settings_are_refused_in_one_sentence(overrides, message):
 
 
 def test_pixels_on_an_algorithm_without_image_networks_is_refused():
-    with pytest.raises(HelmsmanError, match="has no image networks yet"):
-        ALGORITHMS["crossq"].make_config("Pendulum-v1", None, pixels="on")
+    with pytest.raises(HelmsmanError, match="DQN-grid has no image networks; --pixels .* every "
+                                            "algorithm but dqn-grid"):
+        ALGORITHMS["dqn-grid"].make_config("Pendulum-v1", None, pixels="on")
 
 
 def test_a_bare_pixels_flag_means_on():

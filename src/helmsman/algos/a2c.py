@@ -34,6 +34,7 @@ class A2CConfig(OnPolicyConfig):
     """A2C: every field is a flag of ``helmsman train a2c`` (defaults: Stable-Baselines3's)."""
 
     label = "A2C"
+    pixel_networks = True
 
     n_steps: int = 5
     """Steps per env per rollout: a rollout holds n_steps * num_envs transitions, one gradient

@@ -41,6 +41,7 @@ from helmsman.training.compile import set_training
 from helmsman.training.networks import network
 from helmsman.training.noise import NoiseBank
 from helmsman.training.offpolicy import OffPolicyAlgorithm
+from helmsman.training.pixels import actor_and_critic, actor_encoder, pixel_encoder
 from helmsman.training.registry import AlgorithmSpec
 from helmsman.training.update import CriticLoss, QObjective, UpdateDefinition
 
@@ -51,6 +52,7 @@ class CrossQConfig(MaxEntropyConfig):
     there is no ``tau``: there are no target networks)."""
 
     label = "CrossQ"
+    pixel_networks = True
     retired = {"tau": "it has no target networks"}  # older runs stored the unused tau
     residual_conflict = "do not combine with CrossQ's batch renormalization of every layer"
 
@@ -112,6 +114,7 @@ def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
                encoder: EncoderFactory | None = None) -> SquashedGaussianActor:
     """SAC's actor with a :class:`~helmsman.core.nets.BatchRenorm` before each linear layer of its
     trunk and its head."""
+    encoder = encoder if encoder is not None else actor_encoder(cfg)
     net = network(cfg, "actor", encoder, batch_renorm=renorm_settings(cfg), norm_obs=cfg.norm_obs)
     return SquashedGaussianActor(obs_dim, action_dim, low, high, net)
 
@@ -120,19 +123,24 @@ def make_critic(
     obs_dim: int, action_dim: int, cfg: CrossQConfig, encoder: EncoderFactory | None = None
 ) -> CriticEnsemble:
     """``n_critics`` Q networks of ``critic_hidden`` widths, batch-renormalized."""
+    encoder = encoder if encoder is not None else pixel_encoder(cfg)
     net = network(cfg, "critic", encoder, batch_renorm=renorm_settings(cfg))
     return CriticEnsemble(obs_dim, action_dim, net, cfg.n_critics)
 
 
 class CrossQAgent(nn.Module):
     """Actor, critic ensemble and log alpha; no target networks. ``encoder`` builds each
-    network's observation encoder (None: flat observations)."""
+    network's observation encoder (None: flat observations). From pixels or image keys the
+    critic's encoder is the actor's too, read detached, as in SAC
+    (:func:`~helmsman.training.pixels.actor_and_critic`); it sees ``[s; s']`` in the critic's one
+    joint forward, and is trained by the ``s`` half's Bellman error."""
 
     def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
                  cfg: CrossQConfig, encoder: EncoderFactory | None = None) -> None:
         super().__init__()
-        self.actor = make_actor(obs_dim, action_dim, low, high, cfg, encoder)
-        self.critic = make_critic(obs_dim, action_dim, cfg, encoder)
+        self.actor, self.critic = actor_and_critic(
+            lambda enc: make_actor(obs_dim, action_dim, low, high, cfg, enc),
+            lambda enc: make_critic(obs_dim, action_dim, cfg, enc), cfg, encoder)
         self.log_alpha = log_alpha_parameter(cfg)
 
 

@@ -28,6 +28,7 @@ class REINFORCEConfig(OnPolicyConfig):
     """REINFORCE with a value baseline: every field is a flag of ``helmsman train reinforce``."""
 
     label = "REINFORCE"
+    pixel_networks = True
     renamed = {"policy_lr": "actor_lr", "value_lr": "critic_lr"}
 
     actor_lr: float = 1e-3

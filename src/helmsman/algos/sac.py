@@ -51,7 +51,7 @@ from helmsman.core.optim import polyak_
 from helmsman.training.networks import network
 from helmsman.training.noise import NoiseBank, gsde_warnings
 from helmsman.training.offpolicy import OffPolicyAlgorithm, tau_check
-from helmsman.training.pixels import actor_encoder, pixel_encoder
+from helmsman.training.pixels import actor_and_critic, actor_encoder, pixel_encoder
 from helmsman.training.registry import AlgorithmSpec
 from helmsman.training.update import CriticLoss, QObjective, UpdateDefinition
 
@@ -207,16 +207,11 @@ class SACAgent(maxent.TargetCriticAgent):
 
     def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
                  cfg: SACConfig, encoder: EncoderFactory | None = None) -> None:
-        if encoder is None and pixel_encoder(cfg) is not None:
-            critic = make_critic(obs_dim, action_dim, cfg)
-            actor = make_actor(obs_dim, action_dim, low, high, cfg,
-                               actor_encoder(cfg, critic.encoder))
-            super().__init__(actor, critic, make_critic(obs_dim, action_dim, cfg),
-                             log_alpha_parameter(cfg))
-            return
-        super().__init__(make_actor(obs_dim, action_dim, low, high, cfg, encoder),
-                         make_critic(obs_dim, action_dim, cfg, encoder),
-                         make_critic(obs_dim, action_dim, cfg, encoder), log_alpha_parameter(cfg))
+        actor, critic = actor_and_critic(
+            lambda enc: make_actor(obs_dim, action_dim, low, high, cfg, enc),
+            lambda enc: make_critic(obs_dim, action_dim, cfg, enc), cfg, encoder)
+        super().__init__(actor, critic, make_critic(obs_dim, action_dim, cfg, encoder),
+                         log_alpha_parameter(cfg))
 
 
 def gsde_sample(actor: SquashedGaussianActor, obs: torch.Tensor, noise: NoiseBank) -> torch.Tensor:

@@ -36,6 +36,7 @@ from helmsman.core.nets import CriticEnsemble, EncoderFactory, SquashedGaussianA
 from helmsman.core.optim import polyak_
 from helmsman.training.networks import network
 from helmsman.training.offpolicy import OffPolicyAlgorithm, tau_check
+from helmsman.training.pixels import actor_and_critic, actor_encoder, pixel_encoder
 from helmsman.training.registry import AlgorithmSpec
 from helmsman.training.update import CriticLoss, QObjective, UpdateDefinition
 
@@ -45,6 +46,7 @@ class TQCConfig(MaxEntropyConfig):
     """TQC: every field is a flag of ``helmsman train tqc`` (``hidden`` is the actor's)."""
 
     label = "TQC"
+    pixel_networks = True
 
     tau: float = 0.005
     """Polyak step of the target critics towards the online ones (1 = hard copy)."""
@@ -112,6 +114,7 @@ def make_actor(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
                encoder: EncoderFactory | None = None) -> SquashedGaussianActor:
     """SAC's squashed Gaussian over ``hidden`` ReLU layers (what a checkpoint's weights load
     into)."""
+    encoder = encoder if encoder is not None else actor_encoder(cfg)
     net = network(cfg, "actor", encoder, norm_obs=cfg.norm_obs)
     return SquashedGaussianActor(obs_dim, action_dim, low, high, net)
 
@@ -121,19 +124,24 @@ def make_critic(
 ) -> CriticEnsemble:
     """``n_critics`` distributional critics of ``critic_hidden`` widths, ``n_quantiles`` outputs
     each."""
+    encoder = encoder if encoder is not None else pixel_encoder(cfg)
     net = network(cfg, "critic", encoder)
     return CriticEnsemble(obs_dim, action_dim, net, cfg.n_critics, cfg.n_quantiles)
 
 
 class TQCAgent(maxent.TargetCriticAgent):
     """Actor, distributional critic ensemble, its Polyak-averaged target, and log alpha;
-    ``encoder`` builds each network's observation encoder (None: flat observations)."""
+    ``encoder`` builds each network's observation encoder (None: flat observations). From pixels
+    or image keys the critic's encoder is the actor's too, read detached, as in SAC
+    (:func:`~helmsman.training.pixels.actor_and_critic`)."""
 
     def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
                  cfg: TQCConfig, encoder: EncoderFactory | None = None) -> None:
-        super().__init__(make_actor(obs_dim, action_dim, low, high, cfg, encoder),
-                         make_critic(obs_dim, action_dim, cfg, encoder),
-                         make_critic(obs_dim, action_dim, cfg, encoder), log_alpha_parameter(cfg))
+        actor, critic = actor_and_critic(
+            lambda enc: make_actor(obs_dim, action_dim, low, high, cfg, enc),
+            lambda enc: make_critic(obs_dim, action_dim, cfg, enc), cfg, encoder)
+        super().__init__(actor, critic, make_critic(obs_dim, action_dim, cfg, encoder),
+                         log_alpha_parameter(cfg))
 
 
 # -- losses ---------------------------------------------------------------------------------------

@@ -21,7 +21,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import torch
-from torch.nn.utils import parameters_to_vector
 
 from helmsman.core.distributions import Beta, DiagGaussian
 from helmsman.core.optim import Optimizers, make_adam
@@ -35,6 +34,7 @@ class TRPOConfig(OnPolicyConfig):
     """TRPO: every field is a flag of ``helmsman train trpo``."""
 
     label = "TRPO"
+    pixel_networks = True
     renamed = {"value_lr": "critic_lr"}
 
     max_kl: float = 0.01
@@ -155,6 +155,13 @@ def value_loss(
 
 
 # -- update ---------------------------------------------------------------------------------------
+def flat(tensors: Sequence[torch.Tensor]) -> torch.Tensor:
+    """``tensors`` as one vector, each in its logical (row-major) order whatever its memory
+    layout: torch's ``parameters_to_vector`` views each, which fails on an image encoder's
+    channels-last convolution weights."""
+    return torch.cat([t.reshape(-1) for t in tensors])
+
+
 @torch.no_grad()
 def assign_(params: Sequence[torch.Tensor], vector: torch.Tensor) -> None:
     """Copy a flat ``vector`` into ``params`` in place. torch's ``vector_to_parameters`` instead
@@ -179,17 +186,17 @@ def policy_step(
         old = actor.base_dist(dist)
 
     loss = surrogate(agent, batch, adv)
-    grad = parameters_to_vector(torch.autograd.grad(loss, params))
+    grad = flat(torch.autograd.grad(loss, params))
 
     def fisher_vector(v: torch.Tensor) -> torch.Tensor:
         kl = mean_kl(agent, batch, old)
-        g_kl = parameters_to_vector(torch.autograd.grad(kl, params, create_graph=True))
-        return parameters_to_vector(torch.autograd.grad(g_kl.dot(v), params)) + cfg.cg_damping * v
+        g_kl = flat(torch.autograd.grad(kl, params, create_graph=True))
+        return flat(torch.autograd.grad(g_kl.dot(v), params)) + cfg.cg_damping * v
 
     direction = conjugate_gradient(fisher_vector, grad, cfg.cg_iters)
     shs = direction.dot(fisher_vector(direction))
     full_step = torch.sqrt(2.0 * cfg.max_kl / shs.clamp_min(1e-12)) * direction
-    old_params = parameters_to_vector(params).detach()
+    old_params = flat(params).detach()
 
     @torch.no_grad()
     def evaluate(candidate: torch.Tensor) -> tuple[float, float]:

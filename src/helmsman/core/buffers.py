@@ -326,7 +326,10 @@ class RolloutBuffer:
     final_value: torch.Tensor
 
     def __init__(self, n_steps: int, num_envs: int, obs_dim: int, action_dim: int,
-                 device: str | torch.device = "cpu") -> None:
+                 device: str | torch.device = "cpu",
+                 obs_dtype: torch.dtype = torch.float32) -> None:
+        """``obs_dtype`` stores ``obs`` and ``next_obs`` (``torch.uint8`` for pixel frames: a
+        quarter of float32's memory, and the same values, which the encoders scale)."""
         if n_steps < 1 or num_envs < 1:
             raise ValueError(
                 f"n_steps and num_envs must be at least 1, got {n_steps} and {num_envs}."
@@ -334,11 +337,11 @@ class RolloutBuffer:
         self.n_steps, self.num_envs = n_steps, num_envs
         self.device = torch.device(device)
         f32: dict[str, Any] = dict(dtype=torch.float32, device=self.device)
-        self.obs = torch.zeros(n_steps, num_envs, obs_dim, **f32)
+        self.obs = torch.zeros(n_steps, num_envs, obs_dim, dtype=obs_dtype, device=self.device)
         self.sample = torch.zeros(n_steps, num_envs, action_dim, **f32)
         for name in self.FIELDS[2:-1]:
             setattr(self, name, torch.zeros(n_steps, num_envs, **f32))
-        self.next_obs = torch.zeros(n_steps, num_envs, obs_dim, **f32)
+        self.next_obs = torch.zeros_like(self.obs)
         self.pos = 0  # rows filled
         on_cpu = self.device.type == "cpu"
         self._views = [getattr(self, name).numpy() for name in self.FIELDS] if on_cpu else None
@@ -360,7 +363,8 @@ class RolloutBuffer:
                 view[t] = x.detach().numpy() if isinstance(x, torch.Tensor) else x
         else:
             for name, x in zip(self.FIELDS, row, strict=True):
-                getattr(self, name)[t] = torch.as_tensor(x, dtype=torch.float32, device=self.device)
+                store = getattr(self, name)
+                store[t] = torch.as_tensor(x, dtype=store.dtype, device=self.device)
         self.pos += 1
 
     def reset(self) -> None:

@@ -120,6 +120,11 @@ class InputLayout:
     def has_images(self) -> bool:
         return any(k.kind == "image" for k in self.keys)
 
+    @property
+    def images_only(self) -> bool:
+        """Whether every key is an image (its flat vector is all ``uint8`` pixels)."""
+        return all(k.kind == "image" for k in self.keys)
+
     def slices(self) -> list[tuple[InputKey, slice]]:
         """Each key with its entries in the flat vector."""
         out, start = [], 0

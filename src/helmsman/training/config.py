@@ -188,8 +188,8 @@ def pixel_checks(cfg: RunSettings) -> list[tuple[bool, str]]:
         (not pixels or cfg.pixels_size >= 16, f"pixels_size must be at least 16 (the encoder's "
                                               f"convolutions), not {cfg.pixels_size}"),
         (not pixels or getattr(type(cfg), "pixel_networks", False),
-         f"{cfg.label} has no image networks yet; --pixels (on or keep-state) trains with sac, "
-         "td3, ddpg or ppo"),
+         f"{cfg.label} has no image networks; --pixels (on or keep-state) trains with every "
+         "algorithm but dqn-grid (sac, td3, ddpg, crossq, tqc, ppo, trpo, a2c, reinforce)"),
         *multi_input_checks(cfg),
         (not (pixels and cfg.obs_mask), "--obs-mask drops entries of a state vector, and --pixels "
                                         "observes frames; drop one of them"),
@@ -209,8 +209,9 @@ def multi_input_checks(cfg: RunSettings) -> list[tuple[bool, str]]:
         return []
     return [
         (getattr(type(cfg), "pixel_networks", False),
-         f"{cfg.label} has no image networks yet; train this env's image observations (an "
-         "image Box, or a Dict's image keys) with sac, td3, ddpg or ppo, or drop its image keys"),
+         f"{cfg.label} has no image networks; train this env's image observations (an image Box, "
+         "or a Dict's image keys) with any other algorithm (sac, td3, crossq, ppo, ...), or drop "
+         "its image keys"),
         (not getattr(cfg, "norm_obs", False),
          "--norm-obs normalizes state vectors, and the Dict observation's image keys are scaled "
          "to [0, 1] inside the encoder; drop --norm-obs"),

@@ -41,7 +41,7 @@ from helmsman.training.config import ScheduleSettings
 from helmsman.training.lifecycle import Session, TrainResult
 from helmsman.training.networks import Activation, NetworkSettings, Role, network
 from helmsman.training.noise import GsdeMatrices, gsde_warnings
-from helmsman.training.pixels import pixel_encoder
+from helmsman.training.pixels import frames_only, pixel_encoder
 
 
 @dataclass(frozen=True)
@@ -354,7 +354,9 @@ class Rollout:
            device: torch.device) -> Rollout:
         actor = cast(GaussianActor, agent.actor)  # gSDE is Gaussian-only (config's checks)
         gsde = GsdeMatrices(cfg.gsde_sample_freq, actor.gsde_matrix) if cfg.gsde else None
-        return cls(agent, RolloutBuffer(cfg.n_steps, cfg.num_envs, obs_dim, action_dim, device),
+        frames = torch.uint8 if frames_only(cfg) else torch.float32  # pixels: a quarter the memory
+        buffer = RolloutBuffer(cfg.n_steps, cfg.num_envs, obs_dim, action_dim, device, frames)
+        return cls(agent, buffer,
                    RewardScaler(cfg.num_envs, cfg.gamma, cfg.norm_reward), gsde)
 
     def act(self, obs: torch.Tensor, theta: torch.Tensor | None

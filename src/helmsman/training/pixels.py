@@ -28,7 +28,8 @@ from __future__ import annotations
 
 import collections
 import os
-from typing import Any, cast
+from collections.abc import Callable
+from typing import Any, TypeVar, cast
 
 import gymnasium as gym
 import numpy as np
@@ -38,6 +39,9 @@ from torch import nn
 from helmsman.core.multi_input import InputLayout, multi_input_encoder
 from helmsman.core.nets import EncoderFactory, image_layout
 from helmsman.errors import HelmsmanError
+
+Actor = TypeVar("Actor")
+Critic = TypeVar("Critic")
 
 SHIFT_PAD = 4
 """DrQ's random shift: frames padded by 4 pixels (replicating the border) and cropped back at a
@@ -300,6 +304,13 @@ def has_images(cfg: Any) -> bool:
     return frame_shape(cfg) is not None or (layout is not None and layout.has_images)
 
 
+def frames_only(cfg: Any) -> bool:
+    """Whether a run's observation is all ``uint8`` pixels (``--pixels on``, or a ``Dict`` of
+    image keys alone, an image ``Box`` among them), which a rollout can store as ``uint8``."""
+    layout = input_layout(cfg)
+    return frame_shape(cfg) is not None or (layout is not None and layout.images_only)
+
+
 class DetachedFeatures(nn.Module):
     """The actor's view of an encoder it shares with the critic: the features, detached. The
     actor's loss then never reaches the encoder, which the critic's loss alone trains (DrQ,
@@ -340,6 +351,20 @@ def actor_encoder(cfg: Any, shared: nn.Module | None = None) -> Any:
     if factory is None:
         return None
     return lambda obs_dim: DetachedFeatures(shared if shared is not None else factory(obs_dim))
+
+
+def actor_and_critic(make_actor: Callable[[Any], Actor], make_critic: Callable[[Any], Critic],
+                     cfg: Any, encoder: EncoderFactory | None = None) -> tuple[Actor, Critic]:
+    """An off-policy run's actor and critic, each made by its ``make_*(encoder)``.
+
+    From pixels or image keys (DrQ, Kostrikov et al. 2020; SAC-AE, Yarats et al. 2019) the critic
+    is made first, with :func:`pixel_encoder`'s encoder, and that encoder is the actor's too, read
+    detached (:func:`actor_encoder`): only the critic's loss trains it. Otherwise the actor is made
+    first, then the critic, each with ``encoder`` (None: flat observations or ``cfg.encoder``)."""
+    if encoder is None and pixel_encoder(cfg) is not None:
+        critic = make_critic(pixel_encoder(cfg))
+        return make_actor(actor_encoder(cfg, cast(Any, critic).encoder)), critic
+    return make_actor(encoder), make_critic(encoder)
 
 
 def random_shift(obs: torch.Tensor, shape: tuple[int, ...],
