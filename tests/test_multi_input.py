@@ -3,6 +3,8 @@ per key, --pixels keep-state, the uint8 multi-input replay, resume, load and exp
 
 from __future__ import annotations
 
+import json
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -327,6 +329,41 @@ def test_the_export_takes_one_input_per_key_and_equals_torch(keep_state_runs, tm
         inputs = ort.InferenceSession(str(out)).get_inputs()
         assert [(i.name, i.type) for i in inputs] == [("pixels", "tensor(uint8)"),
                                                       ("state", "tensor(float)")]
+
+
+@pytest.mark.parametrize("fmt", ["onnx", "torchscript"])
+def test_an_action_filter_goes_into_the_multi_input_graph(keep_state_runs, tmp_path, fmt):
+    if fmt == "onnx":
+        pytest.importorskip("onnxruntime")
+    from helmsman.core.filters import ActionFilter
+    from helmsman.tools.export import export_policy, load_exported
+
+    out = tmp_path / ("policy.onnx" if fmt == "onnx" else "policy.pt")
+    result = export_policy(keep_state_runs[0], fmt, out=out, batch=300,
+                           action_filter="ratelimit:0.01")
+    assert result.ok and result.action_filter == "ratelimit:0.01"
+    contract = json.loads(result.sidecar.read_text())
+    assert [i["name"] for i in contract["inputs"]] == ["pixels", "state", "prev_action",
+                                                       "episode_start"]
+    assert [o["name"] for o in contract["outputs"]] == ["action", "raw_action"]
+    # one episode driven by hand: the graph's filtered actions are ActionFilter's on its raw ones
+    run = helmsman.load(keep_state_runs[0])
+    graph = load_exported(out, fmt, all_outputs=True)
+    rng = np.random.default_rng(4)
+    low, high = run.spaces["action_low"], run.spaces["action_high"]
+    wrapper = ActionFilter(gym.make("InvertedPendulum-v5"), "ratelimit:0.01")
+    wrapper.reset(seed=0)
+    prev, bound = np.zeros((1, 1), np.float32), 0
+    for t in range(20):
+        frames = rng.integers(0, 256, (1, 32, 32, 6), dtype=np.uint8)
+        state = rng.normal(0, 2, (1, 4)).astype(np.float32)
+        action, raw = (np.asarray(x) for x in graph(frames, state, prev,
+                                                    np.full((1, 1), float(t == 0), np.float32)))
+        expected = wrapper.action(np.clip(raw[0], low, high))
+        assert np.abs(action[0] - expected).max() < 1e-5
+        bound += int(np.abs(action - raw).max() > 1e-6)
+        prev = action
+    assert bound > 0  # the limit held the action back on some steps
 
 
 def test_a_dict_env_with_an_image_key_trains_with_sac_and_exports(tmp_path):

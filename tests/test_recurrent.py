@@ -301,10 +301,41 @@ def test_obs_mask_drops_the_entries_and_keeps_the_rest_in_order():
     np.testing.assert_array_equal(env.observation_space.high, full.observation_space.high[:2])
 
 
-def test_an_action_filter_is_refused_in_a_recurrent_export(tmp_path):
-    from helmsman.tools.export import export_policy
+@pytest.mark.parametrize("fmt", ["torchscript", "onnx"])
+def test_an_action_filter_goes_into_the_recurrent_graph(tmp_path, fmt):
+    if fmt == "onnx":
+        pytest.importorskip("onnxruntime")
+    from helmsman.core.filters import ActionFilter
+    from helmsman.tools.export import export_policy, load_exported
 
     SPEC.train(small(tmp_path / "run", steps=64))
-    with pytest.raises(HelmsmanError, match="cannot go into a recurrent policy's graph"):
-        export_policy(tmp_path / "run", "torchscript", action_filter="lowpass:0.5",
-                      checkpoint="last")
+    out = tmp_path / ("policy.onnx" if fmt == "onnx" else "policy.pt")
+    result = export_policy(tmp_path / "run", fmt, out=out, action_filter="lowpass:0.3",
+                           checkpoint="last", batch=8)
+    assert result.ok and result.recurrent and result.action_filter == "lowpass:0.3"
+    contract = json.loads(result.sidecar.read_text())
+    assert [i["name"] for i in contract["inputs"]] == ["obs", "h", "prev_action",
+                                                       "episode_start"]
+    assert [o["name"] for o in contract["outputs"]] == ["action", "h_next", "raw_action"]
+    # drive it by hand over two episodes, against the Python policy's step and ActionFilter
+    run = helmsman.load(tmp_path / "run", "last")
+    policy, graph = run.policy, load_exported(out, fmt, all_outputs=True)
+    wrapper = ActionFilter(gym.make("Pendulum-v1"), "lowpass:0.3")
+    rng = np.random.default_rng(5)
+    size = policy.memory.state_size
+    h, prev = np.zeros((1, size), np.float32), np.zeros((1, 1), np.float32)
+    h_ref, bound = torch.zeros(1, size), 0
+    for t in range(30):
+        start = np.full((1, 1), float(t in (0, 15)), np.float32)
+        obs = rng.normal(0, 1, (1, 3)).astype(np.float32)
+        action, h, raw = (np.asarray(x) for x in graph(obs, h, prev, start))
+        if start[0, 0]:
+            wrapper.reset(seed=t)
+        with torch.no_grad():
+            raw_ref, h_ref = policy.step(torch.from_numpy(obs), h_ref, torch.from_numpy(start[0]))
+        raw_ref = np.clip(raw_ref.numpy(), -2.0, 2.0)
+        assert np.abs(raw - raw_ref).max() < 1e-5 and np.abs(h - h_ref.numpy()).max() < 1e-5
+        assert np.abs(action[0] - wrapper.action(raw_ref[0])).max() < 1e-5
+        bound += int(np.abs(action - raw).max() > 1e-6)
+        prev = action
+    assert bound > 0  # the filter moved the action

@@ -89,6 +89,14 @@ class MultiInputPolicy(nn.Module):
         super().__init__()
         self.deployed, self.layout = deployed, layout
 
+    @property
+    def low(self) -> torch.Tensor:
+        return self.deployed.low
+
+    @property
+    def high(self) -> torch.Tensor:
+        return self.deployed.high
+
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
         flat = [x.reshape(x.shape[0], -1).to(torch.float32) for x in inputs]
         return self.deployed(torch.cat(flat, dim=1))
@@ -123,8 +131,9 @@ def sample_key_inputs(layout: Any, space: gym.spaces.Box, policy: nn.Module, n: 
 
 class FilteredPolicy(nn.Module):
     """``forward(obs: [B, obs_dim], prev_action: [B, A], episode_start: [B, 1])
-    -> (action, raw_action)``, both ``[B, A]`` in env units: ``raw_action`` is
-    :class:`DeployedPolicy`'s, ``action`` that action through the filter ``kind:value``
+    -> (action, raw_action)``, both ``[B, A]`` in env units (a multi-input policy takes one input
+    per key in place of ``obs``): ``raw_action`` is ``deployed``'s (a :class:`DeployedPolicy` or
+    a :class:`MultiInputPolicy`), ``action`` that action through the filter ``kind:value``
     (:func:`~helmsman.core.filters.filter_step` on the ``[-1, 1]`` scale of the bounds) after
     ``prev_action``, clamped to the bounds; where ``episode_start > 0.5`` it is ``raw_action``
     itself, as an :class:`~helmsman.core.filters.ActionFilter` passes an episode's first action."""
@@ -132,7 +141,8 @@ class FilteredPolicy(nn.Module):
     loc: torch.Tensor  # buffers (register_buffer), declared for the type checker
     scale: torch.Tensor
 
-    def __init__(self, deployed: DeployedPolicy, kind: str, value: float) -> None:
+    def __init__(self, deployed: Any, kind: str, value: float) -> None:
+        # deployed: a DeployedPolicy, MultiInputPolicy or RecurrentDeployedPolicy (its low, high)
         super().__init__()
         self.deployed = deployed
         self.kind, self.value = kind, float(value)
@@ -141,15 +151,20 @@ class FilteredPolicy(nn.Module):
         self.register_buffer("loc", ((high + low) / 2.0).float())
         self.register_buffer("scale", ((high - low) / 2.0).float())
 
-    def forward(
-        self, obs: torch.Tensor, prev_action: torch.Tensor, episode_start: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        raw = self.deployed(obs)
+    def forward(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        *obs, prev_action, episode_start = inputs
+        raw = self.deployed(*obs)
+        return self.filtered(raw, prev_action, episode_start), raw
+
+    def filtered(self, raw: torch.Tensor, prev_action: torch.Tensor,
+                 episode_start: torch.Tensor) -> torch.Tensor:
+        """``raw`` through the filter after ``prev_action``; ``raw`` itself at an episode's
+        start."""
         unit = (raw - self.loc) / self.scale
         previous = (prev_action - self.loc) / self.scale
         filtered = self.loc + self.scale * filter_step(self.kind, self.value, unit, previous)
         filtered = torch.minimum(torch.maximum(filtered, self.deployed.low), self.deployed.high)
-        return torch.where(episode_start > 0.5, raw, filtered), raw
+        return torch.where(episode_start > 0.5, raw, filtered)
 
 
 class RecurrentDeployedPolicy(nn.Module):
@@ -173,6 +188,23 @@ class RecurrentDeployedPolicy(nn.Module):
                 episode_start: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         action, h_next = self.policy.step(obs, h, episode_start.reshape(-1))
         return torch.minimum(torch.maximum(action, self.low), self.high), h_next
+
+
+class RecurrentFilteredPolicy(nn.Module):
+    """``forward(obs, h, prev_action, episode_start) -> (action, h_next, raw_action)``: a
+    :class:`RecurrentDeployedPolicy`'s step, its action through the filter ``kind:value`` after
+    ``prev_action`` as :class:`FilteredPolicy` filters it (``raw_action`` itself where
+    ``episode_start > 0.5``). Feed ``h_next`` back as ``h`` and ``action`` as ``prev_action``."""
+
+    def __init__(self, recurrent: RecurrentDeployedPolicy, kind: str, value: float) -> None:
+        super().__init__()
+        self.recurrent = recurrent
+        self.filtering = FilteredPolicy(recurrent, kind, value)
+
+    def forward(self, obs: torch.Tensor, h: torch.Tensor, prev_action: torch.Tensor,
+                episode_start: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        raw, h_next = self.recurrent(obs, h, episode_start)
+        return self.filtering.filtered(raw, prev_action, episode_start), h_next, raw
 
 
 @dataclass(frozen=True)
@@ -307,10 +339,13 @@ def _require_onnx() -> None:
 
 
 def _names(module: nn.Module) -> tuple[list[str], list[str]]:
-    """The graph's input and output names: a :class:`FilteredPolicy`'s three and two, else one
-    each."""
+    """The graph's input and output names: a :class:`FilteredPolicy`'s its policy's and two more
+    of each, a multi-input policy's one input per key, else one each."""
     if isinstance(module, FilteredPolicy):
-        return [INPUT_NAME, PREV_NAME, START_NAME], [OUTPUT_NAME, RAW_NAME]
+        return [*_names(module.deployed)[0], PREV_NAME, START_NAME], [OUTPUT_NAME, RAW_NAME]
+    if isinstance(module, RecurrentFilteredPolicy):
+        return ([INPUT_NAME, STATE_NAME, PREV_NAME, START_NAME],
+                [OUTPUT_NAME, NEXT_STATE_NAME, RAW_NAME])
     if isinstance(module, MultiInputPolicy):
         return [key.name for key in module.layout.keys], [OUTPUT_NAME]
     if isinstance(module, RecurrentDeployedPolicy):
@@ -332,7 +367,7 @@ def export_onnx(module: nn.Module, example: Example, path: Path) -> None:
     inputs, outputs = _names(module)
     batch = torch.export.Dim("batch")
     dynamic: dict[str, Any] = {name: {0: batch} for name in inputs}
-    if isinstance(module, MultiInputPolicy):  # forward(*inputs): one entry for the lot
+    if isinstance(module, (MultiInputPolicy, FilteredPolicy)):  # forward(*inputs): one entry
         dynamic = {"inputs": tuple({0: batch} for _ in inputs)}
     with _quiet():
         torch.onnx.export(
@@ -496,6 +531,9 @@ class _Graph:
     spec: str
     recurrent: bool = False
     """A :class:`RecurrentDeployedPolicy` (its state in and out)."""
+    layout: Any = None
+    """A multi-input policy's :class:`~helmsman.core.multi_input.InputLayout` (one input per
+    key), else ``None``."""
 
     @property
     def low(self) -> np.ndarray:
@@ -530,26 +568,16 @@ class _Graph:
         policy = policy.to("cpu").eval()
         low, high = action_space.low.astype(np.float32), action_space.high.astype(np.float32)
         if getattr(policy, "recurrent", False):
-            if spec:
-                raise HelmsmanError(
-                    f"the action filter {spec} cannot go into a recurrent policy's graph yet; "
-                    "export with --action-filter none and filter on the robot side."
-                )
             recurrent = RecurrentDeployedPolicy(policy, low, high).eval()
-            return cls(recurrent, policy, obs_space, action_space, spec, recurrent=True)
+            stepped: nn.Module = (RecurrentFilteredPolicy(recurrent, *parse_filter(spec)).eval()
+                                  if spec else recurrent)
+            return cls(stepped, policy, obs_space, action_space, spec, recurrent=True)
         deployed = DeployedPolicy(policy, low, high).eval()
         layout = policy_layout(policy)
-        if layout is not None:  # one input per key (raw uint8 frames)
-            if spec:
-                raise HelmsmanError(
-                    f"the action filter {spec} is not exported into a multi-input policy's graph "
-                    "yet; export with --action-filter none and filter on the robot side."
-                )
-            return cls(MultiInputPolicy(deployed, layout).eval(), policy, obs_space,
-                       action_space, spec)
-        filtered = FilteredPolicy(deployed, *parse_filter(spec)).eval() if spec else None
-        module: nn.Module = deployed if filtered is None else filtered
-        return cls(module, policy, obs_space, action_space, spec)
+        # a multi-input policy takes one input per key (raw uint8 frames)
+        inner = deployed if layout is None else MultiInputPolicy(deployed, layout).eval()
+        module = FilteredPolicy(inner, *parse_filter(spec)).eval() if spec else inner
+        return cls(module, policy, obs_space, action_space, spec, layout=layout)
 
 
 def _target(out: str | Path | None, run_dir: Path, fmt: Format) -> Path:
@@ -573,24 +601,23 @@ def _target(out: str | Path | None, run_dir: Path, fmt: Format) -> Path:
 def _check_rows(graph: _Graph, batch: int, seed: int) -> tuple[tuple[np.ndarray, ...], list]:
     """The check's inputs (``obs``; with a filter also ``prev_action, episode_start``) and what
     each output of the graph should be on them: the Python policy (and ``ActionFilter``); a
-    multi-input graph's inputs are one per key (:func:`sample_key_inputs`)."""
-    if isinstance(graph.module, MultiInputPolicy):
-        keys = sample_key_inputs(graph.module.layout, graph.obs_space, graph.policy, batch, seed)
-        flat = np.concatenate([x.reshape(batch, -1).astype(np.float32) for x in keys], axis=1)
-        with torch.no_grad():
-            reference = graph.policy.deterministic_action(torch.from_numpy(flat)).numpy()
-        return keys, [reference]
-    obs = sample_observations(graph.obs_space, graph.policy, batch, seed)
+    multi-input graph's observation is one input per key (:func:`sample_key_inputs`)."""
+    if graph.layout is not None:
+        obs = sample_key_inputs(graph.layout, graph.obs_space, graph.policy, batch, seed)
+        flat = np.concatenate([x.reshape(batch, -1).astype(np.float32) for x in obs], axis=1)
+    else:
+        flat = sample_observations(graph.obs_space, graph.policy, batch, seed)
+        obs = (flat,)
     with torch.no_grad():  # what evaluate acts on
-        reference = graph.policy.deterministic_action(torch.from_numpy(obs)).numpy()
+        reference = graph.policy.deterministic_action(torch.from_numpy(flat)).numpy()
     if not graph.spec:
-        return (obs,), [reference]
+        return obs, [reference]
     clipped = np.clip(reference, graph.low, graph.high)
     prev_action, episode_start = sample_filter_inputs(graph.action_space, clipped, seed)
     filtered = filtered_reference(
         graph.spec, graph.action_space, reference, prev_action, episode_start
     )
-    return (obs, prev_action, episode_start), [filtered, reference]
+    return (*obs, prev_action, episode_start), [filtered, reference]
 
 
 def recurrent_rows(graph: _Graph, batch: int, seed: int
@@ -607,33 +634,60 @@ def recurrent_rows(graph: _Graph, batch: int, seed: int
 
 
 def run_sequence(step: Callable[..., Any], obs: np.ndarray, start: np.ndarray,
-                 h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                 h: np.ndarray, prev: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
     """``(actions [T, B, A], states [T, B, S])`` of ``step(obs, h, episode_start) -> (action,
-    h_next)`` over the sequence, each ``h_next`` fed back as the next ``h``."""
-    actions, states = [], []
+    h_next)`` over the sequence, each ``h_next`` fed back as the next ``h``. With ``prev`` (the
+    first ``prev_action``), of a filtered graph's ``step(obs, h, prev_action, episode_start) ->
+    (action, h_next, raw_action)``, each ``action`` fed back too: ``(actions, states, raws)``."""
+    outputs: list[list[np.ndarray]] = []
     for t in range(obs.shape[0]):
-        action, h = step(obs[t], h, start[t])
-        actions.append(np.asarray(action))
-        states.append(np.asarray(h))
-    return np.stack(actions), np.stack(states)
+        out = step(obs[t], h, start[t]) if prev is None else step(obs[t], h, prev, start[t])
+        out = [np.asarray(x) for x in out]
+        h = out[1]
+        if prev is not None:
+            prev = out[0]
+        outputs.append(out)
+    return tuple(np.stack(column) for column in zip(*outputs, strict=True))
+
+
+def filtered_sequence(spec: str, space: gym.spaces.Box, raw: np.ndarray,
+                      start: np.ndarray) -> np.ndarray:
+    """What :class:`ActionFilter` ``spec`` hands the env over each sequence of ``raw [T, B, A]``
+    actions, reset where ``start [T, B, 1]`` marks an episode's first step: ``[T, B, A]``."""
+    out = np.empty(raw.shape, np.float32)
+    for b in range(raw.shape[1]):
+        wrapper = ActionFilter(_ActionSink(space), spec)
+        for t in range(raw.shape[0]):
+            if t == 0 or start[t, b, 0] > 0.5:
+                wrapper.reset()
+            out[t, b] = wrapper.action(raw[t, b])
+    return out
 
 
 def _export_recurrent(graph: _Graph, path: Path, fmt: Format, algo: str, batch: int,
                       seed: int) -> tuple[float, bool]:
     """Export a recurrent graph and check it over a :data:`SEQUENCE_STEPS`-step sequence against
-    the Python policy's ``step``: ``(max |exported - Python| over actions and states, whether
-    every action is inside the bounds)``."""
+    the Python policy's ``step`` (with a filter, against :class:`ActionFilter` on its actions):
+    ``(max |exported - Python| over actions, states (and raw actions), whether every action is
+    inside the bounds)``."""
     obs, start, h = recurrent_rows(graph, batch, seed)
-    _write(graph.module, (obs[0], h, start[0]), path, fmt, algo)
+    module = graph.module
+    deployed = module.recurrent if isinstance(module, RecurrentFilteredPolicy) else module
+    prev = np.zeros((batch, graph.low.size), np.float32) if graph.spec else None
+    example = (obs[0], h, start[0]) if prev is None else (obs[0], h, prev, start[0])
+    _write(module, example, path, fmt, algo)
 
     @torch.no_grad()
     def python_step(o: np.ndarray, state: np.ndarray, s: np.ndarray) -> tuple[Any, Any]:
-        action, nxt = graph.module(torch.from_numpy(o), torch.from_numpy(state),
-                                   torch.from_numpy(s))
+        action, nxt = deployed(torch.from_numpy(o), torch.from_numpy(state), torch.from_numpy(s))
         return action.numpy(), nxt.numpy()
 
-    exported = run_sequence(load_exported(path, fmt, all_outputs=True), obs, start, h)
+    exported = run_sequence(load_exported(path, fmt, all_outputs=True), obs, start, h, prev)
     reference = run_sequence(python_step, obs, start, h)
+    if prev is not None:  # (filtered, states, raw): ActionFilter on the Python policy's actions
+        raw = reference[0]
+        reference = (filtered_sequence(graph.spec, graph.action_space, raw, start),
+                     reference[1], raw)
     diff = max(float(np.abs(e.astype(np.float64) - r).max())
                for e, r in zip(exported, reference, strict=True))
     actions = exported[0]
@@ -735,6 +789,12 @@ def _recurrent_io(graph: _Graph, obs_dim: int, action_dim: int) -> tuple[list[di
         _tensor(NEXT_STATE_NAME, ["batch", size], f"the memory's state after this step: feed it as "
                 f"{STATE_NAME} on the next step"),
     ]
+    if graph.spec:  # prev_action before episode_start; the raw action last
+        inputs.insert(2, _tensor(PREV_NAME, ["batch", action_dim], f"the {OUTPUT_NAME} output "
+                                 "of the step before, in the environment's units"))
+        outputs[0]["meaning"] += f", after the action filter {graph.spec}"
+        outputs.append(_tensor(RAW_NAME, ["batch", action_dim], "the policy's deterministic "
+                               "actions before the filter, inside [low, high]"))
     return inputs, outputs
 
 
@@ -742,14 +802,14 @@ def _contract(result: ExportResult, graph: _Graph, checkpoint: str) -> dict[str,
     """The sidecar ``NAME.json``: what the file takes and returns, and what its check found."""
     obs_dim, action_dim = int(graph.obs_space.shape[0]), int(graph.action_space.shape[0])
     spec = graph.spec
-    layout = graph.module.layout if isinstance(graph.module, MultiInputPolicy) else None
-    input_specs, output_specs = _io_specs(spec, obs_dim, action_dim, layout)
+    input_specs, output_specs = _io_specs(spec, obs_dim, action_dim, graph.layout)
     norm = getattr(graph.policy, "obs_norm", None)
     against = "ActionFilter on the Python policy's actions" if spec else "the Python policy"
     if graph.recurrent:
         input_specs, output_specs = _recurrent_io(graph, obs_dim, action_dim)
         against = (f"the Python policy's step over {SEQUENCE_STEPS} steps of {result.batch} "
-                   f"sequences, an episode start at step {SEQUENCE_STEPS // 2}, actions and states")
+                   f"sequences, an episode start at step {SEQUENCE_STEPS // 2}, actions and states"
+                   + (" (ActionFilter on its actions)" if spec else ""))
     return {
         "format": result.format,
         "file": result.path.name,
@@ -790,14 +850,23 @@ def describe(result: ExportResult) -> str:
         + f" to {result.path} (contract: {result.sidecar.name})."
     ]
     rows = "observations"
-    if result.recurrent:
+    if result.recurrent and result.action_filter:
+        lines.append(
+            f"Inputs {INPUT_NAME}, {STATE_NAME} (its own {NEXT_STATE_NAME} of the step before; "
+            f"zeros to start), {PREV_NAME} (its own {OUTPUT_NAME} of the step before) and "
+            f"{START_NAME} (1 on an episode's first step, which passes unfiltered); outputs "
+            f"{OUTPUT_NAME} (filtered), {NEXT_STATE_NAME} and {RAW_NAME}."
+        )
+        rows = (f"sequences of {SEQUENCE_STEPS} steps (an episode start in the middle) against "
+                "ActionFilter")
+    elif result.recurrent:
         lines.append(
             f"Inputs {INPUT_NAME}, {STATE_NAME} (its own {NEXT_STATE_NAME} of the step before; "
             f"zeros to start) and {START_NAME} (1 on an episode's first step); outputs "
             f"{OUTPUT_NAME} and {NEXT_STATE_NAME}."
         )
         rows = f"sequences of {SEQUENCE_STEPS} steps (an episode start in the middle)"
-    if result.action_filter:
+    elif result.action_filter:
         lines.append(
             f"Inputs {INPUT_NAME}, {PREV_NAME} (its own {OUTPUT_NAME} of the step before) and "
             f"{START_NAME} (1 on an episode's first step, which passes unfiltered); outputs "
@@ -817,6 +886,7 @@ __all__ = [
     "FilteredPolicy",
     "MultiInputPolicy",
     "RecurrentDeployedPolicy",
+    "RecurrentFilteredPolicy",
     "describe",
     "export_policy",
     "filtered_reference",
