@@ -244,14 +244,50 @@ def test_the_buffer_stores_uint8_frames_and_rebuilds_next_obs_exactly():
         for buffer in (multi, plain):
             buffer.add(obs, action / 3, reward, next_obs, terminated, truncated)
         obs = env.reset()[0] if terminated or truncated else next_obs
-    assert plain.terminated.sum() >= 2  # episode ends inside
-    assert multi.image.dtype == torch.uint8 and multi.image.shape == (64, 16 * 16 * 9)
-    assert multi.next_image.shape == (64, 16 * 16 * 3)  # each next_obs as its newest frame
+    episodes = int(plain.terminated.sum() + plain.truncated.sum())
+    assert episodes >= 2  # episode ends inside
+    ring = multi.rings["pixels"]
+    assert ring.frames.dtype == torch.uint8 and ring.frame_size == 16 * 16 * 3
+    # each frame once: an episode of T steps keeps T + 3 frames (the last one may be open)
+    assert ring.count <= 40 + 3 * (episodes + 1)
     assert multi.obs.shape == (64, 4)
     a, b = (buf.sample(50, torch.Generator().manual_seed(1)) for buf in (multi, plain))
     for x, y in zip(a, b, strict=True):
         assert torch.equal(x, y)
+    # a checkpoint of the buffer loads into a fresh one that samples the same
+    again = MultiInputReplayBuffer(64, layout, 1)
+    again.load_state_dict(multi.state_dict())
+    c = again.sample(50, torch.Generator().manual_seed(2))
+    for x, y in zip(c, plain.sample(50, torch.Generator().manual_seed(2)), strict=True):
+        assert torch.equal(x, y)
     env.close()
+
+
+def test_a_buffer_saved_with_whole_stacks_loads_into_the_frame_rings():
+    """helmsman 0.3 stored each transition's image stacks whole and next_obs's newest frames;
+    a checkpoint of that layout resumes into the frame rings with the same transitions."""
+    layout = InputLayout((InputKey("camera", "image", (6, 4, 4), "chw", 2),
+                          InputKey("joints", "vector", (2,))))
+    rng = np.random.default_rng(3)
+    plain = ReplayBuffer(16, layout.size, 1)
+    frames = [rng.integers(0, 256, 48).astype(np.float32) for _ in range(30)]
+    prev = frames[0]
+    for t in range(1, 30):  # 29 transitions in a buffer of 16: it wrapped
+        obs = np.concatenate([prev, frames[t - 1], [t, -t]]).astype(np.float32)
+        nxt = np.concatenate([frames[t - 1], frames[t], [t + 1, -t - 1]]).astype(np.float32)
+        plain.add(obs, [0.1 * t], float(t), nxt, t % 7 == 0, False)
+        prev = frames[t - 1] if t % 7 else frames[t]  # a new episode repeats its first frame
+    old = {"capacity": 16, "pos": plain.pos, "size": plain.size,
+           "image": plain.obs[:, :96].to(torch.uint8),
+           "next_image": plain.next_obs[:, 48:96].to(torch.uint8),
+           "obs": plain.obs[:, 96:], "next_obs": plain.next_obs[:, 96:],
+           **{k: getattr(plain, k) for k in ("action", "reward", "terminated", "truncated")}}
+    multi = MultiInputReplayBuffer(16, layout, 1)
+    multi.load_state_dict(old)
+    assert (multi.pos, multi.size) == (plain.pos, plain.size)
+    a, b = (buf.sample(40, torch.Generator().manual_seed(0)) for buf in (multi, plain))
+    for x, y in zip(a, b, strict=True):
+        assert torch.equal(x, y)
 
 
 # -- runs: resume, load, evaluate, export ---------------------------------------------------------
@@ -279,10 +315,15 @@ def test_keep_state_sac_resumes_bit_exactly(keep_state_runs):
     for key, value in la["agent"].items():
         assert torch.equal(value, lb["agent"][key]), key
     buffer = la["buffer"]
-    assert buffer["image"].dtype == torch.uint8 and buffer["image"].shape == (160, 32 * 32 * 6)
-    assert buffer["next_image"].shape == (160, 32 * 32 * 3)
-    for key in ("image", "next_image", "obs", "next_obs", "action"):
+    ring = buffer["frames"]["pixels"]
+    # each frame once: 160 transitions of 2-frame stacks keep 160 + 2 frames per episode, not
+    # 160 * 3 (the layout before)
+    episodes = int(buffer["terminated"].sum() + buffer["truncated"].sum()) + 1
+    assert ring["frames"].dtype == torch.uint8 and ring["frames"].shape[1] == 32 * 32 * 3
+    assert ring["frames"].shape[0] == 160 + 2 * episodes
+    for key in ("obs", "next_obs", "action"):
         assert torch.equal(buffer[key], lb["buffer"][key]), key
+    assert torch.equal(ring["frames"], lb["buffer"]["frames"]["pixels"]["frames"])
 
 
 def test_a_keep_state_run_loads_and_evaluates_on_rebuilt_envs(keep_state_runs):
@@ -374,8 +415,8 @@ def test_a_dict_env_with_an_image_key_trains_with_sac_and_exports(tmp_path):
     ALGORITHMS["sac"].train(sac_config("HelmsmanCamera-v0", run_dir, frame_stack=2, steps=120))
     cfg = ALGORITHMS["sac"].config_from_run(run_dir)
     assert cfg.obs_layout == ("camera:image:6x16x16:chw:2", "joints:vector:2")
-    buffer = load_checkpoint(RunDir(run_dir).last)["buffer"]
-    assert buffer["image"].dtype == torch.uint8 and buffer["next_image"].shape == (120, 768)
+    ring = load_checkpoint(RunDir(run_dir).last)["buffer"]["frames"]["camera"]
+    assert ring["frames"].dtype == torch.uint8 and ring["frames"].shape[1] == 3 * 16 * 16
     assert export_policy(run_dir, "onnx", batch=300).ok
 
 

@@ -35,20 +35,25 @@ from helmsman.core.buffers import Batch, ReplayBuffer
 
 
 class FrameReplayBuffer(ReplayBuffer):
-    """Transitions of flat HWC stacks of ``shape = (H, W, n * C)`` uint8 frames, each frame
-    stored once (see the module's docstring)."""
+    """Transitions of flat stacks of ``uint8`` frames, each frame stored once (see the module's
+    docstring): HWC stacks of ``shape = (H, W, n * C)``, or with ``axes="chw"`` CHW stacks of
+    ``shape = (n * C, H, W)`` (the frames one after another along the channels)."""
 
     FIELDS = ("action", "reward", "terminated", "truncated", "numbers")
     numbers: torch.Tensor
 
-    def __init__(self, capacity: int, shape: tuple[int, int, int], action_dim: int,
-                 device: str | torch.device = "cpu", channels: int = 3) -> None:
-        h, w, stacked = shape
+    def __init__(self, capacity: int, shape: tuple[int, ...], action_dim: int,
+                 device: str | torch.device = "cpu", channels: int = 3,
+                 axes: str = "hwc") -> None:
+        if axes not in ("hwc", "chw") or len(shape) != 3:
+            raise ValueError(f"frames are HWC or CHW images, not {axes} of shape {shape}.")
+        h, w, stacked = shape if axes == "hwc" else (shape[1], shape[2], shape[0])
         if stacked % channels:
             raise ValueError(f"a stack of {stacked} channels is not a whole number of "
                              f"{channels}-channel frames.")
         super().__init__(capacity, 0, action_dim, device)
         self.shape, self.channels, self.n = (h, w, stacked), channels, stacked // channels
+        self.axes = axes
         self.frame_size = h * w * channels
         del self.obs, self.next_obs  # the stacks live in the frame ring
         # [capacity, n + 1]: the numbers of obs's n frames, then of next_obs's newest
@@ -63,10 +68,12 @@ class FrameReplayBuffer(ReplayBuffer):
 
     # -- adding ----------------------------------------------------------------------------------
     def _split(self, stack: np.ndarray | torch.Tensor) -> np.ndarray:
-        """A flat HWC stack as its ``n`` frames, oldest first: ``[n, H * W * C]`` (NumPy: a
-        step's few frames are copied and compared faster there than through torch's threads)."""
+        """A flat stack as its ``n`` frames, oldest first: ``[n, H * W * C]`` (NumPy: a step's
+        few frames are copied and compared faster there than through torch's threads)."""
         h, w, _ = self.shape
         x = np.asarray(stack.cpu() if isinstance(stack, torch.Tensor) else stack, dtype=np.uint8)
+        if self.axes == "chw":  # the frames are consecutive already
+            return x.reshape(self.n, self.frame_size)
         x = x.reshape(h, w, self.n, self.channels).transpose(2, 0, 1, 3)
         return np.ascontiguousarray(x).reshape(self.n, self.frame_size)
 
@@ -139,18 +146,26 @@ class FrameReplayBuffer(ReplayBuffer):
 
     # -- sampling --------------------------------------------------------------------------------
     def _stacks(self, numbers: torch.Tensor) -> torch.Tensor:
-        """Flat HWC stacks ``[B, H * W * n * C]`` of the frames numbered ``numbers: [B, n]``."""
+        """Flat stacks ``[B, H * W * n * C]`` of the frames numbered ``numbers: [B, n]``."""
         h, w, _ = self.shape
+        if self.axes == "chw":
+            return self._stored(numbers).reshape(len(numbers), -1)
         frames = self._stored(numbers).view(len(numbers), self.n, h, w, self.channels)
         return frames.permute(0, 2, 3, 1, 4).reshape(len(numbers), -1)
+
+    def stacks_at(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The ``uint8`` stacks ``(obs, next_obs)``, each ``[B, H * W * n * C]``, of the stored
+        transitions ``idx``."""
+        numbers = self.numbers[idx]
+        return self._stacks(numbers[:, :-1]), self._stacks(numbers[:, 1:])
 
     def sample(self, batch_size: int, generator: torch.Generator | None = None) -> Batch:
         if self.size == 0:
             raise ValueError("cannot sample from an empty replay buffer.")
         idx = torch.randint(0, self.size, (batch_size,), device=self.device, generator=generator)
-        numbers = self.numbers[idx]
-        return Batch(self._stacks(numbers[:, :-1]), self.action[idx], self.reward[idx],
-                     self._stacks(numbers[:, 1:]), self.terminated[idx], self.truncated[idx])
+        obs, next_obs = self.stacks_at(idx)
+        return Batch(obs, self.action[idx], self.reward[idx], next_obs, self.terminated[idx],
+                     self.truncated[idx])
 
     # -- checkpoints -----------------------------------------------------------------------------
     def state_dict(self) -> dict:

@@ -190,57 +190,49 @@ def shifted_stack(obs: torch.Tensor, newest: torch.Tensor, key: InputKey) -> tor
 
 
 class MultiInputReplayBuffer(ReplayBuffer):
-    """A replay buffer of flattened multi-input observations that stores the image keys as
-    ``uint8`` (``image``, ``next_image``) and the vector keys as ``float32`` (``obs``,
-    ``next_obs``: the vector keys alone, in the layout's order).
-
-    For an image key of stacked frames only the newest frame of ``next_obs`` is stored, as
-    :class:`~helmsman.core.buffers.FrameStackReplayBuffer` does: a transition's next observation
-    is its observation with the frames shifted by one (the oldest out, the new one in), at an
-    episode's end too (``next_obs`` is the true final one), so it is rebuilt exactly at sampling.
-    Sampling draws the indices as :class:`~helmsman.core.buffers.ReplayBuffer` does and returns
-    the flat ``float32`` vectors the networks read."""
-
-    FIELDS = (*ReplayBuffer.FIELDS, "image", "next_image")
+    """A replay buffer of flattened multi-input observations that stores each image key's frames
+    once, as ``uint8`` (one :class:`~helmsman.core.frames.FrameReplayBuffer` per image key: a
+    transition holds the numbers of its frames, and an episode of ``T`` steps costs ``T + n``
+    frames of a key of ``n`` stacked frames, not ``2 n T``), and the vector keys as ``float32``
+    (``obs``, ``next_obs``: the vector keys alone, in the layout's order). Sampling draws the
+    indices as :class:`~helmsman.core.buffers.ReplayBuffer` does and returns the flat
+    ``float32`` vectors the networks read, both stacks rebuilt exactly."""
 
     def __init__(self, capacity: int, layout: InputLayout, action_dim: int,
                  device: str | torch.device = "cpu") -> None:
+        from helmsman.core.frames import FrameReplayBuffer
+
         self.layout = layout
         self.parts = layout.slices()
         vectors = sum(k.size for k in layout.keys if k.kind == "vector")
         super().__init__(capacity, vectors, action_dim, device)
-        images = sum(k.size for k in layout.keys if k.kind == "image")
-        newest = sum(k.newest_size for k in layout.keys if k.kind == "image")
-        self.image = torch.zeros(capacity, images, dtype=torch.uint8, device=self.device)
-        self.next_image = torch.zeros(capacity, newest, dtype=torch.uint8, device=self.device)
+        # one frame store per image key; their own records (rewards, flags) stay unread
+        self.rings = {
+            key.name: FrameReplayBuffer(capacity, key.shape, 0, device,
+                                        key.shape[key.channel_axis] // key.frames, key.axes)
+            for key in layout.keys if key.kind == "image"
+        }
 
-    def _split(self, obs: np.ndarray, newest: bool) -> tuple[np.ndarray, np.ndarray]:
-        """A flat observation as ``(image entries as uint8, vector entries)``; with ``newest``
-        each image key's newest frame alone."""
+    def _vector(self, obs: np.ndarray) -> np.ndarray:
         flat = np.asarray(obs).reshape(-1)
-        images, vectors = [], []
-        for key, part in self.parts:
-            if key.kind == "vector":
-                vectors.append(flat[part])
-                continue
-            x = flat[part].reshape(key.shape)
-            if newest and key.frames > 1:  # the last channels along the channel axis
-                channels = key.shape[key.channel_axis] // key.frames
-                at = [slice(None)] * len(key.shape)
-                at[key.channel_axis] = slice(-channels, None)
-                x = x[tuple(at)]
-            images.append(np.rint(x.reshape(-1)).astype(np.uint8))
-        empty = np.zeros(0, np.float32)
-        return (np.concatenate(images) if images else empty.astype(np.uint8),
-                np.concatenate(vectors) if vectors else empty)
+        parts = [flat[part] for key, part in self.parts if key.kind == "vector"]
+        return np.concatenate(parts) if parts else np.zeros(0, np.float32)
 
     def add(self, obs: np.ndarray, action: np.ndarray | torch.Tensor, reward: float,
             next_obs: np.ndarray, terminated: bool, truncated: bool) -> None:
-        image, vector = self._split(obs, newest=False)
-        next_image, next_vector = self._split(next_obs, newest=True)
-        self.image[self.pos] = torch.as_tensor(image)
-        self.next_image[self.pos] = torch.as_tensor(next_image)
-        super().add(vector, action, reward, next_vector, terminated, truncated)
+        flat, next_flat = np.asarray(obs).reshape(-1), np.asarray(next_obs).reshape(-1)
+        nothing = np.zeros(0, np.float32)
+        for key, part in self.parts:
+            if key.kind == "image":  # exact: uint8 values are whole numbers in float32
+                self.rings[key.name].pos = self.pos  # its records at the same rows
+                self.rings[key.name].add(np.rint(flat[part]), nothing, reward,
+                                         np.rint(next_flat[part]), terminated, truncated)
+        super().add(self._vector(flat), action, reward, self._vector(next_flat), terminated,
+                    truncated)
+
+    def cut_episode(self) -> None:
+        for ring in self.rings.values():
+            ring.cut_episode()
 
     def sample(self, batch_size: int, generator: torch.Generator | None = None) -> Batch:
         if self.size == 0:
@@ -252,24 +244,79 @@ class MultiInputReplayBuffer(ReplayBuffer):
 
     def _join(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The flat ``float32`` observations and next observations of the rows ``idx``."""
-        image, next_image = self.image[idx], self.next_image[idx]
         vector, next_vector = self.obs[idx], self.next_obs[idx]
-        obs, nxt = [], []
-        at = {"image": 0, "newest": 0, "vector": 0}
+        obs, nxt, at = [], [], 0
         for key, _ in self.parts:
             if key.kind == "vector":
-                i = at["vector"]
-                obs.append(vector[:, i:i + key.size])
-                nxt.append(next_vector[:, i:i + key.size])
-                at["vector"] += key.size
+                obs.append(vector[:, at:at + key.size])
+                nxt.append(next_vector[:, at:at + key.size])
+                at += key.size
                 continue
-            i, j = at["image"], at["newest"]
-            frames = image[:, i:i + key.size]
-            newest = next_image[:, j:j + key.newest_size]
+            frames, next_frames = self.rings[key.name].stacks_at(idx)
             obs.append(frames)
-            nxt.append(shifted_stack(frames.reshape(len(idx), *key.shape), newest, key)
-                       if key.frames > 1 else newest)
-            at["image"] += key.size
-            at["newest"] += key.newest_size
+            nxt.append(next_frames)
         return (torch.cat([x.to(torch.float32) for x in obs], dim=1),
                 torch.cat([x.to(torch.float32) for x in nxt], dim=1))
+
+    # -- checkpoints -----------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        return {**super().state_dict(),
+                "frames": {name: ring.state_dict() for name, ring in self.rings.items()}}
+
+    def load_state_dict(self, state: dict) -> None:
+        if "image" in state:  # helmsman 0.3's layout: each obs's stacks whole, next_obs's newest
+            return self._load_stacks(state)
+        super().load_state_dict(state)
+        for name, ring in self.rings.items():
+            ring.load_state_dict(state["frames"][name])
+        return None
+
+    def _load_stacks(self, state: dict) -> None:
+        """Rebuild from a buffer that stored each transition's image stacks whole (``image``)
+        and ``next_obs``'s newest frames (``next_image``): its transitions added again in the
+        order they were added, each at its old position."""
+        if state["capacity"] != self.capacity:
+            raise ValueError(
+                f"buffer capacity differs: saved {state['capacity']}, this buffer {self.capacity}."
+            )
+        size, pos = int(state["size"]), int(state["pos"])
+        order = list(range(pos, size)) + list(range(pos)) if size == self.capacity else range(size)
+        for chunk in torch.tensor(list(order), dtype=torch.long).split(1024):
+            obs, next_obs = stacked_rows(self.layout, state, chunk)
+            for row, i in enumerate(chunk.tolist()):
+                self.pos = i
+                self.add(obs[row].numpy(), state["action"][i], float(state["reward"][i]),
+                         next_obs[row].numpy(), bool(state["terminated"][i]),
+                         bool(state["truncated"][i]))
+        self.pos, self.size = pos, size
+        return None
+
+
+def stacked_rows(layout: InputLayout, state: dict,
+                 idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The flat ``float32`` ``(obs, next_obs)`` of rows ``idx`` of a buffer state of the earlier
+    layout (``image``: the image keys' stacks; ``next_image``: their newest frames; ``obs``,
+    ``next_obs``: the vector keys), each next stack rebuilt as the shifted stack."""
+    image, next_image = state["image"][idx], state["next_image"][idx]
+    vector, next_vector = state["obs"][idx], state["next_obs"][idx]
+    obs, nxt = [], []
+    at = {"image": 0, "newest": 0, "vector": 0}
+    for key in layout.keys:
+        if key.kind == "vector":
+            i = at["vector"]
+            obs.append(vector[:, i:i + key.size])
+            nxt.append(next_vector[:, i:i + key.size])
+            at["vector"] += key.size
+            continue
+        i, j = at["image"], at["newest"]
+        frames = image[:, i:i + key.size]
+        newest = next_image[:, j:j + key.newest_size]
+        obs.append(frames)
+        nxt.append(shifted_stack(frames.reshape(len(idx), *key.shape), newest, key)
+                   if key.frames > 1 else newest)
+        at["image"] += key.size
+        at["newest"] += key.newest_size
+    return (torch.cat([x.to(torch.float32) for x in obs], dim=1),
+            torch.cat([x.to(torch.float32) for x in nxt], dim=1))
+
+
