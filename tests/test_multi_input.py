@@ -100,7 +100,48 @@ class VectorFlat(VectorDict):
     flat = True
 
 
+class CameraReach(gym.Env):
+    """A goal-conditioned point in the plane seen by a camera: ``{"camera": an HWC uint8 frame
+    with a bright pixel at the point, "achieved_goal", "desired_goal", "observation"}``, a sparse
+    reward from a vectorized ``compute_reward`` (Gymnasium-Robotics' ``GoalEnv`` form)."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, render_mode: str | None = None) -> None:
+        box = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self.observation_space = gym.spaces.Dict({
+            "camera": gym.spaces.Box(0, 255, (16, 16, 3), np.uint8),
+            "achieved_goal": box, "desired_goal": box, "observation": box})
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self.x, self.goal, self.t = np.zeros(2), np.zeros(2), 0
+
+    def compute_reward(self, achieved_goal, desired_goal, info):
+        distance = np.linalg.norm(np.asarray(achieved_goal) - np.asarray(desired_goal), axis=-1)
+        return -(distance > 0.1).astype(np.float32)
+
+    def _obs(self) -> dict:
+        frame = np.zeros((16, 16, 3), np.uint8)
+        i, j = (np.clip(8 + 7 * self.x, 0, 15)).astype(int)
+        frame[i, j] = 255
+        x = self.x.astype(np.float32)
+        return {"camera": frame, "achieved_goal": x.copy(),
+                "desired_goal": self.goal.astype(np.float32), "observation": x}
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.x = self.np_random.uniform(-0.5, 0.5, 2)
+        self.goal, self.t = self.np_random.uniform(-0.8, 0.8, 2), 0
+        return self._obs(), {}
+
+    def step(self, action):
+        self.x = np.clip(self.x + 0.15 * np.clip(np.asarray(action, np.float64), -1, 1), -1, 1)
+        self.t += 1
+        reward = float(self.compute_reward(self.x, self.goal, {}))
+        return self._obs(), reward, False, self.t >= 10, {}
+
+
 gym.register("HelmsmanCamera-v0", entry_point=Camera)
+gym.register("HelmsmanCameraReach-v0", entry_point=CameraReach)
 gym.register("HelmsmanCameraText-v0", entry_point=Camera, kwargs={"text": True})
 gym.register("HelmsmanVectorDict-v0", entry_point=VectorDict, max_episode_steps=25)
 gym.register("HelmsmanVectorFlat-v0", entry_point=VectorFlat, max_episode_steps=25)
@@ -250,7 +291,7 @@ def test_the_buffer_stores_uint8_frames_and_rebuilds_next_obs_exactly():
     assert ring.frames.dtype == torch.uint8 and ring.frame_size == 16 * 16 * 3
     # each frame once: an episode of T steps keeps T + 3 frames (the last one may be open)
     assert ring.count <= 40 + 3 * (episodes + 1)
-    assert multi.obs.shape == (64, 4)
+    assert multi.vectors.obs.shape == (64, 4)
     a, b = (buf.sample(50, torch.Generator().manual_seed(1)) for buf in (multi, plain))
     for x, y in zip(a, b, strict=True):
         assert torch.equal(x, y)
@@ -261,6 +302,65 @@ def test_the_buffer_stores_uint8_frames_and_rebuilds_next_obs_exactly():
     for x, y in zip(c, plain.sample(50, torch.Generator().manual_seed(2)), strict=True):
         assert torch.equal(x, y)
     env.close()
+
+
+def test_her_relabels_the_goal_keys_of_a_multi_input_buffer_as_on_the_flat_vector():
+    from helmsman.core.buffers import HerReplayBuffer, HerSpec
+    from helmsman.training.offpolicy import her_spec
+
+    env = EnvRef("HelmsmanCameraReach-v0", frame_stack=2).make()
+    layout = env_layout(env)
+    assert [k.kind for k in layout.keys].count("image") == 1
+    flat = dict_layout_of(env)
+    cfg = sac_config("HelmsmanCameraReach-v0", "unused", her=True)
+    spec = her_spec(cfg, env, layout)  # the goals among the vector keys alone
+    width = sum(k.size for k in layout.keys if k.kind == "vector")
+    multi = MultiInputReplayBuffer(64, layout, 2, vectors=HerReplayBuffer(64, width, 2, spec))
+    plain = HerReplayBuffer(64, layout.size, 2, HerSpec(
+        flat.layout["achieved_goal"], flat.layout["desired_goal"], flat.compute_reward))
+    obs, _ = env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(45):  # episodes of 10 steps, wrapping nothing
+        action = rng.uniform(-1, 1, 2).astype(np.float32)
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        for buffer in (multi, plain):
+            buffer.add(obs, action, reward, next_obs, terminated, truncated)
+        obs = env.reset()[0] if terminated or truncated else next_obs
+    a, b = (buf.sample(200, torch.Generator().manual_seed(3)) for buf in (multi, plain))
+    for x, y in zip(a, b, strict=True):
+        assert torch.equal(x, y)
+    # relabelled rows exist, and their rewards are the env's for the new goal
+    desired = a.obs[:, flat.layout["desired_goal"]]
+    achieved = a.next_obs[:, flat.layout["achieved_goal"]]
+    stored = plain.sample(200, torch.Generator().manual_seed(3))  # the same draws again
+    assert torch.equal(stored.obs, a.obs)
+    expected = env.unwrapped.compute_reward(achieved.numpy(), desired.numpy(), None)
+    np.testing.assert_array_equal(a.reward.numpy(), expected)
+    assert (a.reward == 0).any()  # some goals were reached in hindsight
+    env.close()
+
+
+def dict_layout_of(env):
+    from helmsman.training.envs import dict_layout
+
+    return dict_layout(env)
+
+
+def test_her_trains_on_a_dict_env_with_a_camera_and_resumes_bit_exactly(tmp_path):
+    spec = ALGORITHMS["sac"]
+    a, b = tmp_path / "a", tmp_path / "b"
+    over = dict(her=True, frame_stack=2, augment="shift", steps=120, learning_starts=60,
+                eval_every=120)
+    spec.train(sac_config("HelmsmanCameraReach-v0", a, **over))
+    spec.train(sac_config("HelmsmanCameraReach-v0", b, **over), stop_at=90)
+    spec.train(spec.config_from_run(b), resume=True)
+    ma, mb = ({k: v for k, v in read_metrics(p).items() if not k.startswith("time/")}
+              for p in (a, b))
+    assert ma == mb
+    la, lb = load_checkpoint(RunDir(a).last), load_checkpoint(RunDir(b).last)
+    for key, value in la["agent"].items():
+        assert torch.equal(value, lb["agent"][key]), key
+    assert la["buffer"]["added"] == 120 and "camera" in la["buffer"]["frames"]
 
 
 def test_a_buffer_saved_with_whole_stacks_loads_into_the_frame_rings():

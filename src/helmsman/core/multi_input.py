@@ -125,6 +125,17 @@ class InputLayout:
         """Whether every key is an image (its flat vector is all ``uint8`` pixels)."""
         return all(k.kind == "image" for k in self.keys)
 
+    def vector_part(self, name: str) -> slice:
+        """The entries of the vector key ``name`` among the vector keys alone (what a
+        :class:`MultiInputReplayBuffer` keeps in ``vectors``)."""
+        start = 0
+        for key in self.keys:
+            if key.kind == "vector":
+                if key.name == name:
+                    return slice(start, start + key.size)
+                start += key.size
+        raise KeyError(f"{name!r} is not a vector key of this layout")
+
     def slices(self) -> list[tuple[InputKey, slice]]:
         """Each key with its entries in the flat vector."""
         out, start = [], 0
@@ -189,29 +200,45 @@ def shifted_stack(obs: torch.Tensor, newest: torch.Tensor, key: InputKey) -> tor
     return torch.cat([kept, newest.reshape(len(obs), *shape)], dim=axis).reshape(len(obs), -1)
 
 
-class MultiInputReplayBuffer(ReplayBuffer):
+class MultiInputReplayBuffer:
     """A replay buffer of flattened multi-input observations that stores each image key's frames
     once, as ``uint8`` (one :class:`~helmsman.core.frames.FrameReplayBuffer` per image key: a
     transition holds the numbers of its frames, and an episode of ``T`` steps costs ``T + n``
     frames of a key of ``n`` stacked frames, not ``2 n T``), and the vector keys as ``float32``
-    (``obs``, ``next_obs``: the vector keys alone, in the layout's order). Sampling draws the
-    indices as :class:`~helmsman.core.buffers.ReplayBuffer` does and returns the flat
-    ``float32`` vectors the networks read, both stacks rebuilt exactly."""
+    in ``vectors``, a replay buffer of the vector keys alone (in the layout's order) with the
+    actions, rewards and flags: a :class:`~helmsman.core.buffers.ReplayBuffer`, or a
+    :class:`~helmsman.core.buffers.HerReplayBuffer` whose goals are vector keys (HER relabels
+    them there; the frames are the transition's own). Sampling draws the rows as ``vectors``
+    does and returns the flat ``float32`` vectors the networks read, both stacks rebuilt
+    exactly."""
 
     def __init__(self, capacity: int, layout: InputLayout, action_dim: int,
-                 device: str | torch.device = "cpu") -> None:
+                 device: str | torch.device = "cpu", vectors: ReplayBuffer | None = None) -> None:
         from helmsman.core.frames import FrameReplayBuffer
 
         self.layout = layout
         self.parts = layout.slices()
-        vectors = sum(k.size for k in layout.keys if k.kind == "vector")
-        super().__init__(capacity, vectors, action_dim, device)
+        self.capacity, self.device = capacity, torch.device(device)
+        width = sum(k.size for k in layout.keys if k.kind == "vector")
+        self.vectors = vectors if vectors is not None else ReplayBuffer(capacity, width,
+                                                                        action_dim, device)
         # one frame store per image key; their own records (rewards, flags) stay unread
         self.rings = {
             key.name: FrameReplayBuffer(capacity, key.shape, 0, device,
                                         key.shape[key.channel_axis] // key.frames, key.axes)
             for key in layout.keys if key.kind == "image"
         }
+
+    @property
+    def size(self) -> int:
+        return self.vectors.size
+
+    @property
+    def pos(self) -> int:
+        return self.vectors.pos
+
+    def __len__(self) -> int:
+        return self.vectors.size
 
     def _vector(self, obs: np.ndarray) -> np.ndarray:
         flat = np.asarray(obs).reshape(-1)
@@ -227,24 +254,23 @@ class MultiInputReplayBuffer(ReplayBuffer):
                 self.rings[key.name].pos = self.pos  # its records at the same rows
                 self.rings[key.name].add(np.rint(flat[part]), nothing, reward,
                                          np.rint(next_flat[part]), terminated, truncated)
-        super().add(self._vector(flat), action, reward, self._vector(next_flat), terminated,
-                    truncated)
+        self.vectors.add(self._vector(flat), action, reward, self._vector(next_flat), terminated,
+                         truncated)
 
     def cut_episode(self) -> None:
+        self.vectors.cut_episode()
         for ring in self.rings.values():
             ring.cut_episode()
 
     def sample(self, batch_size: int, generator: torch.Generator | None = None) -> Batch:
-        if self.size == 0:
-            raise ValueError("cannot sample from an empty replay buffer.")
-        idx = torch.randint(0, self.size, (batch_size,), device=self.device, generator=generator)
-        obs, next_obs = self._join(idx)
-        return Batch(obs, self.action[idx], self.reward[idx], next_obs, self.terminated[idx],
-                     self.truncated[idx])
+        idx, batch = self.vectors.sample_rows(batch_size, generator)
+        obs, next_obs = self._join(idx, batch.obs, batch.next_obs)
+        return batch._replace(obs=obs, next_obs=next_obs)
 
-    def _join(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The flat ``float32`` observations and next observations of the rows ``idx``."""
-        vector, next_vector = self.obs[idx], self.next_obs[idx]
+    def _join(self, idx: torch.Tensor, vector: torch.Tensor,
+              next_vector: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The flat ``float32`` observations and next observations of the rows ``idx``, whose
+        vector keys are ``vector`` and ``next_vector`` (as sampled: HER's relabelled goals)."""
         obs, nxt, at = [], [], 0
         for key, _ in self.parts:
             if key.kind == "vector":
@@ -260,13 +286,13 @@ class MultiInputReplayBuffer(ReplayBuffer):
 
     # -- checkpoints -----------------------------------------------------------------------------
     def state_dict(self) -> dict:
-        return {**super().state_dict(),
+        return {**self.vectors.state_dict(),
                 "frames": {name: ring.state_dict() for name, ring in self.rings.items()}}
 
     def load_state_dict(self, state: dict) -> None:
         if "image" in state:  # helmsman 0.3's layout: each obs's stacks whole, next_obs's newest
             return self._load_stacks(state)
-        super().load_state_dict(state)
+        self.vectors.load_state_dict(state)
         for name, ring in self.rings.items():
             ring.load_state_dict(state["frames"][name])
         return None
@@ -284,11 +310,11 @@ class MultiInputReplayBuffer(ReplayBuffer):
         for chunk in torch.tensor(list(order), dtype=torch.long).split(1024):
             obs, next_obs = stacked_rows(self.layout, state, chunk)
             for row, i in enumerate(chunk.tolist()):
-                self.pos = i
+                self.vectors.pos = i
                 self.add(obs[row].numpy(), state["action"][i], float(state["reward"][i]),
                          next_obs[row].numpy(), bool(state["terminated"][i]),
                          bool(state["truncated"][i]))
-        self.pos, self.size = pos, size
+        self.vectors.pos, self.vectors.size = pos, size
         return None
 
 

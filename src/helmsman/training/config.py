@@ -196,8 +196,12 @@ def pixel_checks(cfg: RunSettings) -> list[tuple[bool, str]]:
         (not (pixels and getattr(cfg, "norm_obs", False)),
          "--norm-obs normalizes state vectors, and pixel frames are scaled to [0, 1] inside the "
          "encoder; drop --norm-obs"),
-        (not (pixels and (getattr(cfg, "her", False) or getattr(cfg, "n_step", 1) > 1)),
-         "--pixels does not work with --her or --n-step yet; drop them"),
+        (not (pixels and getattr(cfg, "her", False)),
+         "--pixels observes rendered frames (and with keep-state the state vector), which hold "
+         "no goal keys for --her; drop one of them (a Dict env with image and goal keys takes "
+         "--her without --pixels)"),
+        (not (pixels and getattr(cfg, "n_step", 1) > 1),
+         "--pixels does not work with --n-step yet; drop one of them"),
     ]
 
 
@@ -215,9 +219,8 @@ def multi_input_checks(cfg: RunSettings) -> list[tuple[bool, str]]:
         (not getattr(cfg, "norm_obs", False),
          "--norm-obs normalizes state vectors, and the Dict observation's image keys are scaled "
          "to [0, 1] inside the encoder; drop --norm-obs"),
-        (not (getattr(cfg, "her", False) or getattr(cfg, "n_step", 1) > 1),
-         "a Dict observation with image keys does not work with --her or --n-step yet; drop "
-         "them"),
+        (getattr(cfg, "n_step", 1) == 1,
+         "a Dict observation with image keys does not work with --n-step yet; drop it"),
     ]
 
 

@@ -287,7 +287,7 @@ def note_precision(cfg: OffPolicyConfig, precision: str, widths: list[int],
 
 def make_buffer(
     cfg: OffPolicyConfig, env: Any, obs_dim: int, action_dim: int, device: Any
-) -> ReplayBuffer:
+) -> ReplayBuffer | MultiInputReplayBuffer:
     """The run's replay buffer: with ``cfg.n_step`` > 1 one that samples n-step returns
     (:class:`~helmsman.core.nstep.NStepReplayBuffer`); with ``cfg.her``, a
     :class:`HerReplayBuffer` over the goals of ``env``'s Dict observation (one sentence when the
@@ -296,14 +296,24 @@ def make_buffer(
         return NStepReplayBuffer(cfg.buffer_size, obs_dim, action_dim, cfg.n_step, cfg.gamma,
                                  cfg.num_envs, device)
     inputs = input_layout(cfg)
-    if inputs is not None:  # image keys as uint8, each stacked one's next_obs as its newest frame
-        return MultiInputReplayBuffer(cfg.buffer_size, inputs, action_dim, device)
+    if inputs is not None:  # each image key's uint8 frames once; HER on the vector keys
+        width = sum(k.size for k in inputs.keys if k.kind == "vector")
+        vectors = (HerReplayBuffer(cfg.buffer_size, width, action_dim,
+                                   her_spec(cfg, env, inputs), device) if cfg.her else None)
+        return MultiInputReplayBuffer(cfg.buffer_size, inputs, action_dim, device, vectors)
     if cfg.pixels != "off":  # uint8 frames, each stored once
         shape = frame_shape(cfg)
         assert shape is not None
         return FrameReplayBuffer(cfg.buffer_size, shape, action_dim, device)
     if not cfg.her:
         return ReplayBuffer(cfg.buffer_size, obs_dim, action_dim, device)
+    return HerReplayBuffer(cfg.buffer_size, obs_dim, action_dim, her_spec(cfg, env), device)
+
+
+def her_spec(cfg: OffPolicyConfig, env: Any, inputs: Any = None) -> HerSpec:
+    """What ``--her`` relabels in ``env``'s flattened Dict observation: its goals' entries (among
+    the vector keys alone for a multi-input layout ``inputs``) and its ``compute_reward``; one
+    sentence when the env is not goal-conditioned."""
     layout = dict_layout(env)
     if layout is None or not layout.is_goal_env:
         raise HelmsmanError(
@@ -311,9 +321,9 @@ def make_buffer(
             f"desired_goal, and compute_reward), but {cfg.env or 'this env'} has "
             f"{env.observation_space}; drop --her or use a goal env."
         )
-    her = HerSpec(layout.layout["achieved_goal"], layout.layout["desired_goal"],
-                  layout.compute_reward, cfg.her_k, cfg.her_strategy)
-    return HerReplayBuffer(cfg.buffer_size, obs_dim, action_dim, her, device)
+    achieved, desired = (layout.layout[k] if inputs is None else inputs.vector_part(k)
+                         for k in ("achieved_goal", "desired_goal"))
+    return HerSpec(achieved, desired, layout.compute_reward, cfg.her_k, cfg.her_strategy)
 
 
 def obs_normalizer(cfg: OffPolicyConfig, name: str, policy: nn.Module) -> ObsNormalizer | None:
