@@ -101,3 +101,41 @@ def test_an_image_encoder_plugs_into_the_factory_and_traces():
         image_encoder(space, "resnet")
     with pytest.raises(ValueError, match="too small for the NatureCNN"):
         NatureCNN((16, 16, 3))
+
+
+@pytest.mark.parametrize("kind", ["drq", "nature"])
+def test_the_smallest_frame_side_named_is_the_encoders_own(kind):
+    from helmsman.core.nets import IMAGE_ENCODERS
+    from helmsman.training.pixels import MIN_FRAME_SIDE
+
+    side = MIN_FRAME_SIDE[kind]
+    assert IMAGE_ENCODERS[kind]((side, side, 3)).out_dim > 0
+    with pytest.raises(ValueError, match="too small"):
+        IMAGE_ENCODERS[kind]((side - 1, side - 1, 3))
+
+
+def test_frames_too_small_for_the_encoder_are_refused_before_any_file(tmp_path):
+    from helmsman.algos import ALGORITHMS
+    from helmsman.errors import HelmsmanError
+
+    spec = ALGORITHMS["sac"]
+    cfg = spec.make_config("Pendulum-v1", None, run_dir=str(tmp_path / "r"), pixels="on",
+                           pixels_size=32, image_encoder="nature", steps=10, progress=False,
+                           tensorboard=False)
+    with pytest.raises(HelmsmanError, match="too small for the nature image encoder, which "
+                                            "needs 36 or more") as err:
+        spec.train(cfg)
+    assert str(err.value).count(". ") == 0
+    assert not (tmp_path / "r" / "config.json").exists()
+
+
+def test_the_size_check_leaves_the_random_draws_alone():
+    from helmsman.algos import ALGORITHMS
+    from helmsman.training.pixels import check_image_sizes
+
+    cfg = ALGORITHMS["sac"].make_config("Pendulum-v1", None, pixels="on", pixels_size=40)
+    torch.manual_seed(0)
+    check_image_sizes(cfg)  # builds an encoder, under a forked RNG
+    after = torch.rand(3)
+    torch.manual_seed(0)
+    assert torch.equal(after, torch.rand(3))

@@ -45,7 +45,7 @@ from helmsman.training.history import history, history_path, rotate
 from helmsman.training.memory import keep_freed_memory
 from helmsman.training.metrics import Accumulator, MetricsLogger, eval_metrics, non_finite
 from helmsman.training.multi_input import record_layout
-from helmsman.training.pixels import has_images
+from helmsman.training.pixels import check_image_sizes, has_images
 from helmsman.training.runs import (
     EVAL_SEED_OFFSET,
     RunDir,
@@ -227,6 +227,7 @@ class Session:
             raise HelmsmanError(f"--augment shifts image observations, and {self.cfg.env} has "
                                 "none; add --pixels or drop --augment.")
         if has_images(self.cfg):
+            check_image_sizes(self.cfg)
             keep_freed_memory()  # frame batches of tens of MB: reuse their pages
         space = cast(gym.spaces.Box, self.eval_env.observation_space)  # check_box_env's
         self.spaces = {

@@ -311,6 +311,37 @@ def frames_only(cfg: Any) -> bool:
     return frame_shape(cfg) is not None or (layout is not None and layout.images_only)
 
 
+MIN_FRAME_SIDE = {"drq": 15, "nature": 36}
+"""The smallest frame side each image encoder's convolutions take."""
+
+
+def check_image_sizes(cfg: Any) -> None:
+    """One sentence when a run's frames (``--pixels``, or a ``Dict``'s image keys) are too small
+    for its image encoder's convolutions. Each encoder is tried once, under a forked RNG, so the
+    run's random draws are those it would make without the check."""
+    layout = input_layout(cfg)
+    shapes = [(k.shape, k.axes) for k in layout.keys if k.kind == "image"] if layout else []
+    shape = frame_shape(cfg)
+    if shape is not None:
+        shapes.append((shape, "hwc"))
+    from helmsman.core.nets import IMAGE_ENCODERS
+
+    kind = getattr(cfg, "image_encoder", "drq")
+    for frames, axes in shapes:
+        with torch.random.fork_rng(devices=[]):
+            try:
+                IMAGE_ENCODERS[kind](frames, axes)
+            except ValueError:
+                side = min(frames[1:] if axes == "chw" else frames[:2])
+                other = "" if kind == "drq" else (
+                    f", or choose --image-encoder drq ({MIN_FRAME_SIDE['drq']} or more)")
+                raise HelmsmanError(
+                    f"frames of {side} pixels (shape {tuple(frames)}) are too small for the "
+                    f"{kind} image encoder, which needs {MIN_FRAME_SIDE.get(kind, '?')} or more; "
+                    f"render larger frames (--pixels-size) or resize the env's images{other}."
+                ) from None
+
+
 class DetachedFeatures(nn.Module):
     """The actor's view of an encoder it shares with the critic: the features, detached. The
     actor's loss then never reaches the encoder, which the critic's loss alone trains (DrQ,
