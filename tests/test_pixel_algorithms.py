@@ -212,3 +212,51 @@ def test_every_other_algorithm_trains_from_pixels_resumes_bit_exactly_and_export
     spec.train(spec.config_from_run(b), resume=True)
     assert_the_same_run(a, b)
     assert_the_export_takes_raw_frames(a, tmp_path, seed=3)
+
+
+@pytest.mark.parametrize("name", ["sac", "tqc", "crossq", "td3"])
+def test_the_actor_objective_encodes_its_frames_once_with_the_same_numbers(name):
+    from helmsman.training.update import q_actor_loss
+
+    extra = OFF_POLICY.get(name, {})
+    cfg = config("unused", name, hidden=(16, 16), **extra)
+    torch.manual_seed(0)
+    algo = ALGORITHMS[name].build(cfg, OBS_DIM, 1, np.array([-2.0]), np.array([2.0]),
+                                  torch.device("cpu"))
+    agent = algo.agent
+    module = __import__(f"helmsman.algos.{name}", fromlist=["actor_objective"])
+    obs = torch.randint(0, 256, (8, OBS_DIM), dtype=torch.uint8)
+    calls = []
+    hook = agent.critic.encoder.register_forward_hook(lambda *_: calls.append(1))
+
+    def loss_and_grads(objective):
+        agent.zero_grad(set_to_none=True)
+        torch.manual_seed(1)  # the same reparameterization noise
+        loss = q_actor_loss(objective()).loss
+        loss.backward()
+        return loss.detach(), [p.grad.clone() for p in agent.actor.parameters()
+                               if p.grad is not None]
+
+    args = (agent, obs) if name == "td3" else (agent, obs, torch.tensor(0.1))
+    once, once_grads = loss_and_grads(lambda: module.actor_objective(*args))
+    assert len(calls) == 1  # the actor and the critic read one pass of the shared encoder
+    hook.remove()
+    # the two passes it replaces: the actor's own (detached) and the critic's (detached)
+    if name == "td3":
+        def twice():
+            action = agent.actor(obs)
+            return module.QObjective(action, lambda a: agent.critic(obs, a, detach=True,
+                                                                    members=1)[0], None)
+    else:
+        def twice():
+            crit = agent.critic
+            reduce = ((lambda q: q.mean(dim=(0, 2))) if name == "tqc"
+                      else (lambda q: q.min(0).values))
+            return module.maxent.actor_objective(
+                agent.actor, obs, torch.tensor(0.1),
+                lambda a: reduce(crit(obs, a, detach=True)))
+    again, again_grads = loss_and_grads(twice)
+    assert torch.equal(once, again)
+    assert len(once_grads) == len(again_grads) > 0
+    for a, b in zip(once_grads, again_grads, strict=True):
+        assert torch.equal(a, b)

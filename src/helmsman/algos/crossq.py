@@ -41,7 +41,7 @@ from helmsman.training.compile import set_training
 from helmsman.training.networks import network
 from helmsman.training.noise import NoiseBank
 from helmsman.training.offpolicy import OffPolicyAlgorithm
-from helmsman.training.pixels import actor_and_critic, actor_encoder, pixel_encoder
+from helmsman.training.pixels import actor_and_critic, actor_encoder, encoded_once, pixel_encoder
 from helmsman.training.registry import AlgorithmSpec
 from helmsman.training.update import CriticLoss, QObjective, UpdateDefinition
 
@@ -176,8 +176,9 @@ def actor_objective(agent: CrossQAgent, obs: torch.Tensor, alpha: torch.Tensor) 
     mode with detached parameters (no gradient, no statistics update on them)."""
     set_training(agent.actor, True)
     set_training(agent.critic, False)
-    q_value = lambda action: agent.critic(obs, action, detach=True).min(0).values  # noqa: E731
-    return maxent.actor_objective(agent.actor, obs, alpha, q_value)
+    seen = encoded_once(agent.actor, agent.critic, obs)  # one pass of a shared encoder
+    q_value = lambda action: agent.critic(seen, action, detach=True).min(0).values  # noqa: E731
+    return maxent.actor_objective(agent.actor, seen, alpha, q_value)
 
 
 def caps_action(agent: CrossQAgent, obs: torch.Tensor) -> torch.Tensor:

@@ -20,7 +20,7 @@ from torch import nn
 
 from helmsman.core.buffers import Batch
 from helmsman.core.distributions import Beta
-from helmsman.core.nets import BetaActor, SquashedGaussianActor
+from helmsman.core.nets import BetaActor, Observations, SquashedGaussianActor
 from helmsman.core.optim import Optimizers, make_adam, own_parameters
 from helmsman.training.caps import MAX_ENTROPY_ACTOR_WEIGHT, CapsSettings
 from helmsman.training.noise import NoiseBank, NoiseSettings
@@ -173,7 +173,7 @@ class MaxEntropyStats(NamedTuple):
         return found
 
 
-def actor_objective(actor: Any, obs: torch.Tensor, alpha: torch.Tensor,
+def actor_objective(actor: Any, obs: Observations, alpha: torch.Tensor,
                     q_value: Callable[[torch.Tensor], torch.Tensor]) -> QObjective:
     """``E[alpha log pi(a|s) - Q(s, a)]`` with ``a`` reparameterized from the squashed-Gaussian
     ``actor`` (or, through the implicit reparameterization gradient, from a Beta actor), as the

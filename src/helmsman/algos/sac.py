@@ -51,7 +51,7 @@ from helmsman.core.optim import polyak_
 from helmsman.training.networks import network
 from helmsman.training.noise import NoiseBank, gsde_warnings
 from helmsman.training.offpolicy import OffPolicyAlgorithm, tau_check
-from helmsman.training.pixels import actor_and_critic, actor_encoder, pixel_encoder
+from helmsman.training.pixels import actor_and_critic, actor_encoder, encoded_once, pixel_encoder
 from helmsman.training.registry import AlgorithmSpec
 from helmsman.training.update import CriticLoss, QObjective, UpdateDefinition
 
@@ -242,8 +242,9 @@ def critic_loss(agent: SACAgent, batch: Batch, gamma: float, alpha: torch.Tensor
 
 def actor_objective(agent: SACAgent, obs: torch.Tensor, alpha: torch.Tensor) -> QObjective:
     """``E[alpha log pi(a|s) - min_i Q_i(s, a)]`` with ``a`` reparameterized."""
-    q_value = lambda action: agent.critic(obs, action, detach=True).min(0).values  # noqa: E731
-    return maxent.actor_objective(agent.actor, obs, alpha, q_value)
+    seen = encoded_once(agent.actor, agent.critic, obs)  # one pass of a shared encoder
+    q_value = lambda action: agent.critic(seen, action, detach=True).min(0).values  # noqa: E731
+    return maxent.actor_objective(agent.actor, seen, alpha, q_value)
 
 
 # -- the update -----------------------------------------------------------------------------------

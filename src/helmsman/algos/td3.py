@@ -37,7 +37,7 @@ from helmsman.training.caps import DETERMINISTIC_ACTOR_WEIGHT, CapsSettings
 from helmsman.training.networks import network
 from helmsman.training.noise import NoiseBank, NoiseSettings
 from helmsman.training.offpolicy import OffPolicyAlgorithm, OffPolicyConfig, tau_check
-from helmsman.training.pixels import actor_encoder, pixel_encoder
+from helmsman.training.pixels import actor_encoder, encoded_once, pixel_encoder
 from helmsman.training.registry import AlgorithmSpec
 from helmsman.training.update import (
     CriticLoss,
@@ -200,10 +200,11 @@ class DeterministicStats(NamedTuple):
 def actor_objective(agent: TD3Agent, obs: torch.Tensor) -> QObjective:
     """``-E[Q_1(s, mu(s))]`` (formed by :func:`helmsman.training.update.q_actor_loss`); the critic's
     parameters are detached, so only the actor gets gradient."""
-    action = agent.actor(obs)
+    seen = encoded_once(agent.actor, agent.critic, obs)  # one pass of a shared encoder
+    action = agent.actor(seen)
     with torch.no_grad():
         stats = DeterministicStats(action.abs().mean(), (action.abs() > 0.98).float().mean())
-    return QObjective(action, lambda a: agent.critic(obs, a, detach=True, members=1)[0], stats)
+    return QObjective(action, lambda a: agent.critic(seen, a, detach=True, members=1)[0], stats)
 
 
 # -- the update -----------------------------------------------------------------------------------

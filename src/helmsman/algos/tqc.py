@@ -36,7 +36,7 @@ from helmsman.core.nets import CriticEnsemble, EncoderFactory, SquashedGaussianA
 from helmsman.core.optim import polyak_
 from helmsman.training.networks import network
 from helmsman.training.offpolicy import OffPolicyAlgorithm, tau_check
-from helmsman.training.pixels import actor_and_critic, actor_encoder, pixel_encoder
+from helmsman.training.pixels import actor_and_critic, actor_encoder, encoded_once, pixel_encoder
 from helmsman.training.registry import AlgorithmSpec
 from helmsman.training.update import CriticLoss, QObjective, UpdateDefinition
 
@@ -198,8 +198,9 @@ def critic_loss(agent: TQCAgent, batch: Batch, cfg: TQCConfig, alpha: torch.Tens
 def actor_objective(agent: TQCAgent, obs: torch.Tensor, alpha: torch.Tensor) -> QObjective:
     """``E[alpha log pi(a|s) - mean_{n,m} Z_nm(s, a)]`` with ``a`` reparameterized."""
     # [n, B, M] -> [B]: the mean over all quantiles of all critics
-    q_value = lambda action: agent.critic(obs, action, detach=True).mean(dim=(0, 2))  # noqa: E731
-    return maxent.actor_objective(agent.actor, obs, alpha, q_value)
+    seen = encoded_once(agent.actor, agent.critic, obs)  # one pass of a shared encoder
+    q_value = lambda action: agent.critic(seen, action, detach=True).mean(dim=(0, 2))  # noqa: E731
+    return maxent.actor_objective(agent.actor, seen, alpha, q_value)
 
 
 # -- the update -----------------------------------------------------------------------------------

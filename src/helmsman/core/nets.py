@@ -18,7 +18,7 @@ import functools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Literal, Protocol, cast
+from typing import Any, Literal, NamedTuple, Protocol, cast
 
 import numpy as np
 import torch
@@ -36,6 +36,19 @@ from helmsman.core.distributions import (
 from helmsman.core.normalize import ObsNormalizer
 
 
+class Encoded(NamedTuple):
+    """Observations already through a network's encoder: its ``features``, which the network's
+    layers after the encoder read as they are. An actor that reads its critic's encoder
+    (detached) and that critic can so share one pass of it on the same observations
+    (:func:`helmsman.training.pixels.encoded_once`)."""
+
+    features: torch.Tensor
+
+
+Observations = torch.Tensor | Encoded
+"""What a network reads: observations ``[B, obs_dim]``, or their :class:`Encoded` features."""
+
+
 class MLP(nn.Sequential):
     """An ``nn.Sequential`` whose forward applies its ``Linear``, ``Tanh`` and ``ReLU`` layers as
     the functions they call (``F.linear``, ``torch.tanh``, ``torch.relu``), so the same kernels give
@@ -46,8 +59,13 @@ class MLP(nn.Sequential):
 
     out_dim: int  # the width of what it returns (set by NetSpec.body)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        for layer in self:
+    def forward(self, x: Observations) -> torch.Tensor:
+        layers = iter(self)
+        if isinstance(x, Encoded):  # the encoder's features, computed already
+            x = x.features
+            if "encoder" in self._modules:
+                next(layers)
+        for layer in layers:
             kind = type(layer)
             if kind is nn.Linear:
                 linear = cast(nn.Linear, layer)  # `kind is nn.Linear` is no narrowing to mypy
@@ -499,14 +517,14 @@ class SquashedGaussianActor(nn.Module):
         net.init_(self.trunk)
         net.init_(self.head, HEAD_GAIN)
 
-    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, obs: Observations) -> tuple[torch.Tensor, torch.Tensor]:
         h = self.trunk(obs)
         if self.gsde:  # the Gaussian of gSDE's noise z @ theta: variance z^2 @ sigma^2 (z detached)
             return self.head(h).float(), gsde_log_std(h, self.log_std)
         mean, log_std = self.head(h).float().chunk(2, dim=-1)  # float32 under bf16 autocast
         return mean, log_std
 
-    def dist(self, obs: torch.Tensor) -> SquashedGaussian:
+    def dist(self, obs: Observations) -> SquashedGaussian:
         """The policy at ``obs`` on the normalized action space ``[-1, 1]``."""
         mean, log_std = self(obs)
         return SquashedGaussian(
@@ -558,7 +576,7 @@ class DeterministicActor(nn.Module):
         register_action_bounds(self, low, high)
         add_obs_norm(self, obs_dim, net.norm_obs)
 
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+    def forward(self, obs: Observations) -> torch.Tensor:
         return torch.tanh(self.net(obs).float())  # float32 under bf16 autocast
 
     def to_env(self, action_unit: torch.Tensor) -> torch.Tensor:
@@ -687,7 +705,7 @@ class CriticEnsemble(nn.Module):
                 nn.init.orthogonal_(member.T, VALUE_GAIN if i == last else math.sqrt(2.0))
             b.zero_()
 
-    def forward(self, obs: torch.Tensor, action: torch.Tensor, detach: bool = False,
+    def forward(self, obs: Observations, action: torch.Tensor, detach: bool = False,
                 members: int | None = None) -> torch.Tensor:
         """Q-values ``[n, B]`` (or ``[n, B, out_dim]``) for ``obs: [B, obs_dim]`` and
         ``action: [B, A]`` (normalized).
@@ -700,7 +718,9 @@ class CriticEnsemble(nn.Module):
         """
         if members is not None and self.renorms:
             raise ValueError("members= is not supported with batch renormalization")
-        if self.encoder is not None:
+        if isinstance(obs, Encoded):  # the encoder's features, computed already
+            obs = obs.features
+        elif self.encoder is not None:
             obs = self.encoder(obs).detach() if detach else self.encoder(obs)
         x = torch.cat([obs, action], dim=-1)  # [B, D], the same input for every member
         if hasattr(self, "blocks"):
@@ -919,7 +939,7 @@ class BetaActor(nn.Module):
         net.init_(self.head, HEAD_GAIN)
         register_action_bounds(self, low, high)
 
-    def dist(self, obs: torch.Tensor) -> Beta:
+    def dist(self, obs: Observations) -> Beta:
         """The policy at normalized ``obs: [B, obs_dim]``, on ``[-1, 1]`` (batch ``[B, A]``)."""
         raw = self.head(self.trunk(obs)).float()  # float32 under bf16 autocast
         raw_alpha, raw_beta = raw.chunk(2, dim=-1)

@@ -37,7 +37,7 @@ import torch
 from torch import nn
 
 from helmsman.core.multi_input import InputLayout, multi_input_encoder
-from helmsman.core.nets import EncoderFactory, image_layout
+from helmsman.core.nets import Encoded, EncoderFactory, Observations, image_layout
 from helmsman.errors import HelmsmanError
 
 Actor = TypeVar("Actor")
@@ -396,6 +396,19 @@ def actor_and_critic(make_actor: Callable[[Any], Actor], make_critic: Callable[[
         critic = make_critic(pixel_encoder(cfg))
         return make_actor(actor_encoder(cfg, cast(Any, critic).encoder)), critic
     return make_actor(encoder), make_critic(encoder)
+
+
+def encoded_once(actor: nn.Module, critic: nn.Module, obs: torch.Tensor) -> Observations:
+    """``obs`` through the critic's encoder once, detached (:class:`~helmsman.core.nets.Encoded`),
+    where the actor reads that very encoder detached (a pixel or multi-input run's shared
+    encoder): the actor's objective then feeds the same features to the actor and to the critic,
+    the numbers they would each compute, in one pass instead of two. ``obs`` itself otherwise."""
+    encoder = getattr(critic, "encoder", None)
+    trunk = getattr(actor, "trunk", None) or getattr(actor, "net", None)
+    mine = getattr(trunk, "encoder", None)
+    if encoder is None or not isinstance(mine, DetachedFeatures) or mine.inner is not encoder:
+        return obs
+    return Encoded(encoder(obs).detach())
 
 
 def random_shift(obs: torch.Tensor, shape: tuple[int, ...],
