@@ -260,3 +260,44 @@ def test_the_actor_objective_encodes_its_frames_once_with_the_same_numbers(name)
     assert len(once_grads) == len(again_grads) > 0
     for a, b in zip(once_grads, again_grads, strict=True):
         assert torch.equal(a, b)
+
+
+def test_n_step_returns_over_frames_equal_the_flat_buffers():
+    from helmsman.core.frames import NStepFrameReplayBuffer
+    from helmsman.core.nstep import NStepReplayBuffer
+
+    shape, n_envs = (8, 8, 6), 2  # 2 stacked RGB frames, two envs added in turn
+    frames = NStepFrameReplayBuffer(40, shape, 1, 3, 0.9, n_envs)
+    flat = NStepReplayBuffer(40, 8 * 8 * 6, 1, 3, 0.9, n_envs)
+    rng = np.random.default_rng(0)
+
+    def frame():
+        return rng.integers(0, 256, (8, 8, 3), dtype=np.uint8)
+
+    stacks = [[frame()] * 2 for _ in range(n_envs)]
+    for t in range(70):  # the ring wraps; episodes of 9 and 13 steps end inside
+        for e in range(n_envs):
+            obs = np.concatenate(stacks[e], -1).reshape(-1)
+            stacks[e] = stacks[e][1:] + [frame()]
+            nxt = np.concatenate(stacks[e], -1).reshape(-1)
+            end = (t + 1) % (9 + 4 * e) == 0
+            action, reward = rng.uniform(-1, 1, 1), float(rng.normal())
+            for buffer in (frames, flat):
+                buffer.add(obs, action, reward, nxt, end and e == 0, end and e == 1)
+            if end:
+                stacks[e] = [frame()] * 2
+    a, b = (buf.sample(300, torch.Generator().manual_seed(4)) for buf in (frames, flat))
+    for x, y in zip(a, b, strict=True):
+        assert torch.equal(x.float(), y.float())
+    assert (a.discount < 0.9 ** 2).any()  # some returns ran three steps
+
+
+def test_pixel_ddpg_with_n_step_returns_resumes_bit_exactly(tmp_path):
+    spec = ALGORITHMS["ddpg"]
+    a, b = tmp_path / "a", tmp_path / "b"
+    make = lambda d: config(d, "ddpg", steps=140, eval_every=140, n_step=3)  # noqa: E731
+    spec.train(make(a))
+    spec.train(make(b), stop_at=120)
+    spec.train(spec.config_from_run(b), resume=True)
+    assert_the_same_run(a, b)
+    assert load_checkpoint(RunDir(a).last)["buffer"]["frames"].dtype == torch.uint8

@@ -32,6 +32,7 @@ import numpy as np
 import torch
 
 from helmsman.core.buffers import Batch, ReplayBuffer
+from helmsman.core.nstep import NStepBatch, end_episodes, returns
 
 
 class FrameReplayBuffer(ReplayBuffer):
@@ -218,4 +219,36 @@ class FrameReplayBuffer(ReplayBuffer):
         return None
 
 
-__all__ = ["FrameReplayBuffer"]
+class NStepFrameReplayBuffer(FrameReplayBuffer):
+    """A :class:`FrameReplayBuffer` whose :meth:`sample` returns ``n``-step returns, as
+    :class:`~helmsman.core.nstep.NStepReplayBuffer` does on flat observations: the start
+    transition's ``obs`` stack, and the ``next_obs`` stack of the transition the return
+    bootstraps from (each rebuilt from the frames stored once), for ``num_envs`` envs added in
+    turn."""
+
+    def __init__(self, capacity: int, shape: tuple[int, ...], action_dim: int, n: int,
+                 gamma: float, num_envs: int = 1, device: str | torch.device = "cpu") -> None:
+        if n < 1:
+            raise ValueError(f"n must be at least 1, got {n}.")
+        super().__init__(capacity, shape, action_dim, device)
+        # self.n is the frames of a stack (FrameReplayBuffer's); the return's steps are n_step
+        self.n_step, self.gamma, self.num_envs = n, gamma, num_envs
+
+    def sample(  # type: ignore[override]  # a Batch with discounts, as NStepReplayBuffer's
+        self, batch_size: int, generator: torch.Generator | None = None
+    ) -> NStepBatch:
+        if self.size == 0:
+            raise ValueError("cannot sample from an empty replay buffer.")
+        idx = torch.randint(0, self.size, (batch_size,), device=self.device, generator=generator)
+        last, ret, discount = returns(self, idx, self.n_step, self.gamma, self.num_envs)
+        numbers = self.numbers
+        return NStepBatch(self._stacks(numbers[idx, :-1]), self.action[idx], ret,
+                          self._stacks(numbers[last, 1:]), self.terminated[last],
+                          self.truncated[last], discount)
+
+    def cut_episode(self) -> None:
+        super().cut_episode()
+        end_episodes(self, self.num_envs)
+
+
+__all__ = ["FrameReplayBuffer", "NStepFrameReplayBuffer"]

@@ -61,27 +61,44 @@ class NStepReplayBuffer(ReplayBuffer):
         if self.size == 0:
             raise ValueError("cannot sample from an empty replay buffer.")
         idx = torch.randint(0, self.size, (batch_size,), device=self.device, generator=generator)
-        age = (self.pos - 1 - idx) % self.capacity  # 0: the newest transition
-        ret = torch.zeros(batch_size, dtype=torch.float64, device=self.device)
-        steps = torch.zeros(batch_size, dtype=torch.long, device=self.device)
-        last = idx.clone()
-        alive = torch.ones(batch_size, dtype=torch.bool, device=self.device)
-        for k in range(self.n):
-            if k:  # the k-th successor exists only if it was collected
-                alive &= age >= k * self.num_envs
-            j = (idx + k * self.num_envs) % self.capacity  # [B], env-wise successor
-            ret += torch.where(alive, self.gamma**k * self.reward[j].double(), 0.0)
-            last = torch.where(alive, j, last)
-            steps += alive.long()
-            alive &= (self.terminated[j] + self.truncated[j]) == 0  # the episode goes on
-        discount = torch.pow(torch.full_like(ret, self.gamma), steps.double())
-        return NStepBatch(self.obs[idx], self.action[idx], ret.float(), self.next_obs[last],
-                          self.terminated[last], self.truncated[last], discount.float())
+        last, ret, discount = returns(self, idx, self.n, self.gamma, self.num_envs)
+        return NStepBatch(self.obs[idx], self.action[idx], ret, self.next_obs[last],
+                          self.terminated[last], self.truncated[last], discount)
 
     def cut_episode(self) -> None:
         """A resume into fresh episodes: each env's newest transition ends its episode as a
         truncation (it bootstraps from its true next observation, as it did), so no return runs
         on into the next episode of that env."""
-        newest = min(self.num_envs, self.size)
-        last = (self.pos - 1 - torch.arange(newest, device=self.device)) % self.capacity
-        self.truncated[last] = torch.maximum(self.truncated[last], 1.0 - self.terminated[last])
+        end_episodes(self, self.num_envs)
+
+
+def returns(buffer: ReplayBuffer, idx: torch.Tensor, n: int, gamma: float, num_envs: int
+            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(last, return, discount)`` of the start transitions ``idx: [B]`` of ``buffer`` (one-step
+    transitions of ``num_envs`` envs added in turn): the row whose ``next_obs`` the return
+    bootstraps from, ``sum_{i<k} gamma^i r_{t+i}`` and ``gamma^k``, ``k <= n`` steps taken (see
+    the module's docstring)."""
+    batch_size, device = len(idx), buffer.device
+    age = (buffer.pos - 1 - idx) % buffer.capacity  # 0: the newest transition
+    ret = torch.zeros(batch_size, dtype=torch.float64, device=device)
+    steps = torch.zeros(batch_size, dtype=torch.long, device=device)
+    last = idx.clone()
+    alive = torch.ones(batch_size, dtype=torch.bool, device=device)
+    for k in range(n):
+        if k:  # the k-th successor exists only if it was collected
+            alive &= age >= k * num_envs
+        j = (idx + k * num_envs) % buffer.capacity  # [B], env-wise successor
+        ret += torch.where(alive, gamma**k * buffer.reward[j].double(), 0.0)
+        last = torch.where(alive, j, last)
+        steps += alive.long()
+        alive &= (buffer.terminated[j] + buffer.truncated[j]) == 0  # the episode goes on
+    discount = torch.pow(torch.full_like(ret, gamma), steps.double())
+    return last, ret.float(), discount.float()
+
+
+def end_episodes(buffer: ReplayBuffer, num_envs: int) -> None:
+    """Each env's newest transition ends its episode as a truncation (a resume into fresh
+    episodes: no return runs on into the next episode of that env)."""
+    newest = min(num_envs, buffer.size)
+    last = (buffer.pos - 1 - torch.arange(newest, device=buffer.device)) % buffer.capacity
+    buffer.truncated[last] = torch.maximum(buffer.truncated[last], 1.0 - buffer.terminated[last])

@@ -200,8 +200,9 @@ def pixel_checks(cfg: RunSettings) -> list[tuple[bool, str]]:
          "--pixels observes rendered frames (and with keep-state the state vector), which hold "
          "no goal keys for --her; drop one of them (a Dict env with image and goal keys takes "
          "--her without --pixels)"),
-        (not (pixels and getattr(cfg, "n_step", 1) > 1),
-         "--pixels does not work with --n-step yet; drop one of them"),
+        (not (cfg.pixels == "keep-state" and getattr(cfg, "n_step", 1) > 1),
+         "--pixels keep-state does not work with --n-step yet (--pixels on does); drop one of "
+         "them"),
     ]
 
 

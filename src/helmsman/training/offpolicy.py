@@ -36,7 +36,7 @@ from helmsman.core.buffers import (
     HerSpec,
     ReplayBuffer,
 )
-from helmsman.core.frames import FrameReplayBuffer
+from helmsman.core.frames import FrameReplayBuffer, NStepFrameReplayBuffer
 from helmsman.core.multi_input import MultiInputReplayBuffer
 from helmsman.core.normalize import ObsNormalizer
 from helmsman.core.nstep import NStepBatch, NStepReplayBuffer
@@ -292,6 +292,10 @@ def make_buffer(
     (:class:`~helmsman.core.nstep.NStepReplayBuffer`); with ``cfg.her``, a
     :class:`HerReplayBuffer` over the goals of ``env``'s Dict observation (one sentence when the
     env is not goal-conditioned)."""
+    shape = frame_shape(cfg)
+    if cfg.n_step > 1 and shape is not None:  # n-step returns over frames stored once
+        return NStepFrameReplayBuffer(cfg.buffer_size, shape, action_dim, cfg.n_step, cfg.gamma,
+                                      cfg.num_envs, device)
     if cfg.n_step > 1:
         return NStepReplayBuffer(cfg.buffer_size, obs_dim, action_dim, cfg.n_step, cfg.gamma,
                                  cfg.num_envs, device)
@@ -301,9 +305,7 @@ def make_buffer(
         vectors = (HerReplayBuffer(cfg.buffer_size, width, action_dim,
                                    her_spec(cfg, env, inputs), device) if cfg.her else None)
         return MultiInputReplayBuffer(cfg.buffer_size, inputs, action_dim, device, vectors)
-    if cfg.pixels != "off":  # uint8 frames, each stored once
-        shape = frame_shape(cfg)
-        assert shape is not None
+    if shape is not None:  # uint8 frames, each stored once
         return FrameReplayBuffer(cfg.buffer_size, shape, action_dim, device)
     if not cfg.her:
         return ReplayBuffer(cfg.buffer_size, obs_dim, action_dim, device)
