@@ -157,6 +157,24 @@ PRELOAD = (
 )
 
 
+def assert_same_run(a: str | os.PathLike, b: str | os.PathLike) -> tuple[dict, dict]:
+    """Runs ``a`` (uninterrupted) and ``b`` (cut and resumed) have the same metrics (times aside)
+    and the same final networks; returns ``a``'s metrics and last checkpoint."""
+    import torch
+
+    from helmsman.training.checkpoints import load_checkpoint
+    from helmsman.training.metrics import read_metrics
+    from helmsman.training.runs import RunDir
+
+    ma, mb = ({k: v for k, v in read_metrics(p).items() if not k.startswith("time/")}
+              for p in (a, b))
+    assert ma == mb
+    la, lb = load_checkpoint(RunDir(a).last), load_checkpoint(RunDir(b).last)
+    for key, value in la["agent"].items():
+        assert torch.equal(value, lb["agent"][key]), key
+    return ma, la
+
+
 def run_cli(
     *args: str, cwd: str | os.PathLike | None = None, test_envs: bool = False, timeout: float = 120
 ) -> subprocess.CompletedProcess:

@@ -9,7 +9,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from conftest import SMALL
+from conftest import SMALL, assert_same_run
 
 import helmsman
 from helmsman.algos import ALGORITHMS
@@ -354,12 +354,7 @@ def test_her_trains_on_a_dict_env_with_a_camera_and_resumes_bit_exactly(tmp_path
     spec.train(sac_config("HelmsmanCameraReach-v0", a, **over))
     spec.train(sac_config("HelmsmanCameraReach-v0", b, **over), stop_at=90)
     spec.train(spec.config_from_run(b), resume=True)
-    ma, mb = ({k: v for k, v in read_metrics(p).items() if not k.startswith("time/")}
-              for p in (a, b))
-    assert ma == mb
-    la, lb = load_checkpoint(RunDir(a).last), load_checkpoint(RunDir(b).last)
-    for key, value in la["agent"].items():
-        assert torch.equal(value, lb["agent"][key]), key
+    _, la = assert_same_run(a, b)
     assert la["buffer"]["added"] == 120 and "camera" in la["buffer"]["frames"]
 
 
@@ -408,12 +403,9 @@ def keep_state_runs(tmp_path_factory):
 
 def test_keep_state_sac_resumes_bit_exactly(keep_state_runs):
     a, b = keep_state_runs
-    ma, mb = ({k: v for k, v in read_metrics(p).items() if not k.startswith("time/")}
-              for p in (a, b))
-    assert ma == mb and len(ma["train/q_mean"]) >= 2  # updates before and after the cut
-    la, lb = load_checkpoint(RunDir(a).last), load_checkpoint(RunDir(b).last)
-    for key, value in la["agent"].items():
-        assert torch.equal(value, lb["agent"][key]), key
+    ma, la = assert_same_run(a, b)
+    assert len(ma["train/q_mean"]) >= 2  # updates before and after the cut
+    lb = load_checkpoint(RunDir(b).last)
     buffer = la["buffer"]
     ring = buffer["frames"]["pixels"]
     # each frame once: 160 transitions of 2-frame stacks keep 160 + 2 frames per episode, not

@@ -8,14 +8,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from conftest import SMALL
+from conftest import SMALL, assert_same_run
 
 import helmsman
 from helmsman.algos import ALGORITHMS
 from helmsman.core.buffers import Batch
 from helmsman.core.optim import own_parameters
 from helmsman.training.checkpoints import load_checkpoint
-from helmsman.training.metrics import read_metrics
 from helmsman.training.runs import RunDir
 
 PIXELS = dict(pixels="on", pixels_size=32, frame_stack=2, action_repeat=2, augment="shift",
@@ -27,16 +26,6 @@ OBS_DIM = 32 * 32 * 6
 def config(run_dir, name="td3", **overrides):
     return ALGORITHMS[name].make_config("Pendulum-v1", None, run_dir=str(run_dir),
                                         **{**SMALL, **PIXELS, **overrides})
-
-
-def assert_the_same_run(a, b) -> None:
-    """Runs ``a`` (uninterrupted) and ``b`` (cut and resumed): the same metrics and weights."""
-    ma, mb = ({k: v for k, v in read_metrics(p).items() if not k.startswith("time/")}
-              for p in (a, b))
-    assert ma == mb
-    la, lb = load_checkpoint(RunDir(a).last), load_checkpoint(RunDir(b).last)
-    for key, value in la["agent"].items():
-        assert torch.equal(value, lb["agent"][key]), key
 
 
 def assert_the_export_takes_raw_frames(run_dir, tmp_path, seed: int) -> None:
@@ -94,7 +83,7 @@ def td3_runs(tmp_path_factory):
 
 
 def test_pixel_td3_resumes_bit_exactly(td3_runs):
-    assert_the_same_run(*td3_runs)
+    assert_same_run(*td3_runs)
 
 
 def test_a_pixel_td3_policy_exports_to_onnx_equal_to_torch_on_1000_frames(td3_runs, tmp_path):
@@ -133,7 +122,7 @@ def test_pixel_ppo_has_an_encoder_per_network_and_resumes_bit_exactly(ppo_runs):
                                     np.array([-2.0]), np.array([2.0]), torch.device("cpu")).agent
     encoders = [m for m in agent.modules() if isinstance(m, DrQEncoder)]
     assert len(encoders) == 2 and encoders[0] is not encoders[1]  # the policy's, the value's
-    assert_the_same_run(a, b)
+    assert_same_run(a, b)
 
 
 def test_a_pixel_rollout_stores_its_frames_as_uint8(tmp_path):
@@ -210,7 +199,7 @@ def test_every_other_algorithm_trains_from_pixels_resumes_bit_exactly_and_export
     spec.train(make(a))
     spec.train(make(b), stop_at=cut)
     spec.train(spec.config_from_run(b), resume=True)
-    assert_the_same_run(a, b)
+    assert_same_run(a, b)
     assert_the_export_takes_raw_frames(a, tmp_path, seed=3)
 
 
@@ -299,5 +288,5 @@ def test_pixel_ddpg_with_n_step_returns_resumes_bit_exactly(tmp_path):
     spec.train(make(a))
     spec.train(make(b), stop_at=120)
     spec.train(spec.config_from_run(b), resume=True)
-    assert_the_same_run(a, b)
+    assert_same_run(a, b)
     assert load_checkpoint(RunDir(a).last)["buffer"]["frames"].dtype == torch.uint8

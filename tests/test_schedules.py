@@ -11,14 +11,13 @@ import typing
 import numpy as np
 import pytest
 import torch
-from conftest import SMALL
+from conftest import SMALL, assert_same_run
 
 from helmsman.algos import ALGORITHMS
 from helmsman.core.optim import Optimizers, make_adam
 from helmsman.core.schedules import SCHEDULES, LearningRates, factor, remaining
 from helmsman.errors import HelmsmanError
 from helmsman.tools.cli import _alias_flags, main
-from helmsman.training.checkpoints import load_checkpoint
 from helmsman.training.metrics import read_metrics
 from helmsman.training.runs import RunDir
 
@@ -118,12 +117,7 @@ def cut_and_resumed_equals_uncut(name, tmp_path, **settings):
     spec.train(config(tmp_path / "a"))
     spec.train(config(tmp_path / "b"), stop_at=250 if spec.loop == "off-policy" else 100)
     spec.train(spec.config_from_run(tmp_path / "b"), resume=True)
-    ma, mb = ({k: v for k, v in read_metrics(p).items() if not k.startswith("time/")}
-              for p in (tmp_path / "a", tmp_path / "b"))
-    assert ma == mb
-    la, lb = (load_checkpoint(RunDir(p).last) for p in (tmp_path / "a", tmp_path / "b"))
-    assert all(torch.equal(v, lb["agent"][k]) for k, v in la["agent"].items())
-    return la
+    return assert_same_run(tmp_path / "a", tmp_path / "b")[1]
 
 
 def test_an_off_policy_schedule_resumes_exactly(tmp_path):

@@ -9,13 +9,10 @@ import sys
 from pathlib import Path
 
 import pytest
-import torch
-from conftest import NO_RENDER_MODE_ID, SMALL, run_cli
+from conftest import NO_RENDER_MODE_ID, SMALL, assert_same_run, run_cli
 
 from helmsman.algos import ALGORITHMS
 from helmsman.errors import HelmsmanError
-from helmsman.training.checkpoints import load_checkpoint
-from helmsman.training.metrics import read_metrics
 from helmsman.training.runs import RunDir
 
 pytest.importorskip("imageio_ffmpeg")
@@ -38,16 +35,6 @@ def config(algo: str, run_dir: Path, env: str = "Pendulum-v1", **overrides):
 
 def videos(run_dir: Path) -> list[str]:
     return sorted(p.name for p in (run_dir / "videos").glob("*.mp4"))
-
-
-def same_run(a: Path, b: Path) -> None:
-    """The same metrics (times aside) and the same final networks."""
-    ma, mb = ({k: v for k, v in read_metrics(p).items() if not k.startswith("time/")}
-              for p in (a, b))
-    assert ma == mb
-    la, lb = load_checkpoint(RunDir(a).last), load_checkpoint(RunDir(b).last)
-    for key, value in la["agent"].items():
-        assert torch.equal(value, lb["agent"][key]), key
 
 
 class Recorded:
@@ -74,8 +61,8 @@ def test_videos_change_nothing_and_a_resume_with_them_is_exact(algo, tmp_path):
     resumed = spec.config_from_run(cut)
     assert resumed.video_every == 300  # stored in config.json, so the resume records on
     spec.train(resumed, resume=True)
-    same_run(plain, straight)  # videos draw from none of the run's random generators
-    same_run(straight, cut)  # and a resume with them is exact
+    assert_same_run(plain, straight)  # videos draw from none of the run's random generators
+    assert_same_run(straight, cut)  # and a resume with them is exact
     assert videos(straight) == videos(cut) == ["step-000000300.mp4", "step-000000600.mp4"]
     assert not (plain / "videos").exists()
 
