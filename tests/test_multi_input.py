@@ -340,6 +340,40 @@ def test_her_relabels_the_goal_keys_of_a_multi_input_buffer_as_on_the_flat_vecto
     env.close()
 
 
+def test_n_step_returns_of_a_multi_input_buffer_equal_the_flat_buffers():
+    from helmsman.core.nstep import NStepReplayBuffer
+
+    env = EnvRef("InvertedPendulum-v5", pixels="keep-state", pixels_size=16, frame_stack=2,
+                 action_repeat=2).make()
+    layout = env_layout(env)
+    width = sum(k.size for k in layout.keys if k.kind == "vector")
+    multi = MultiInputReplayBuffer(48, layout, 1, vectors=NStepReplayBuffer(48, width, 1, 3, 0.9))
+    plain = NStepReplayBuffer(48, layout.size, 1, 3, 0.9)
+    obs, _ = env.reset(seed=1)
+    rng = np.random.default_rng(1)
+    for _ in range(70):  # the ring wraps; InvertedPendulum falls and resets inside
+        action = rng.uniform(-3, 3, 1).astype(np.float32)
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        for buffer in (multi, plain):
+            buffer.add(obs, action / 3, reward, next_obs, terminated, truncated)
+        obs = env.reset()[0] if terminated or truncated else next_obs
+    a, b = (buf.sample(100, torch.Generator().manual_seed(5)) for buf in (multi, plain))
+    for x, y in zip(a, b, strict=True):
+        assert torch.equal(x, y)
+    assert (a.discount < 0.9 ** 2).any() and (a.discount > 0.9 ** 3).any()
+    env.close()
+
+
+def test_keep_state_sac_with_n_step_returns_resumes_bit_exactly(tmp_path):
+    spec = ALGORITHMS["sac"]
+    a, b = tmp_path / "a", tmp_path / "b"
+    over = dict(KEEP, n_step=3, steps=120, learning_starts=60, eval_every=120)
+    spec.train(sac_config("InvertedPendulum-v5", a, **over))
+    spec.train(sac_config("InvertedPendulum-v5", b, **over), stop_at=90)
+    spec.train(spec.config_from_run(b), resume=True)
+    assert_same_run(a, b)
+
+
 def dict_layout_of(env):
     from helmsman.training.envs import dict_layout
 

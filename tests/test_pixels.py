@@ -159,7 +159,6 @@ def test_augment_on_an_env_without_images_is_refused_before_any_file(tmp_path):
     (dict(frame_stack=0), "frame_stack must be at least 1"),
     (dict(action_repeat=0), "action_repeat must be at least 1"),
     (dict(norm_obs=True), "drop --norm-obs"),
-    (dict(n_step=3, pixels="keep-state"), "keep-state does not work with --n-step yet"),
     (dict(her=True), "hold no goal keys for --her"),
 ])
 def test_bad_pixel_settings_are_refused_in_one_sentence(overrides, message):

@@ -81,16 +81,17 @@ class ReplayBuffer:
 
     def sample(self, batch_size: int, generator: torch.Generator | None = None) -> Batch:
         """``batch_size`` transitions drawn uniformly with replacement."""
-        return self.sample_rows(batch_size, generator)[1]
+        return self.sample_rows(batch_size, generator)[2]
 
     def sample_rows(self, batch_size: int, generator: torch.Generator | None = None
-                    ) -> tuple[torch.Tensor, Batch]:
-        """:meth:`sample`'s batch with the rows it drew, ``[batch_size]`` (a multi-input buffer
-        reads its frames at them)."""
+                    ) -> tuple[torch.Tensor, torch.Tensor, Any]:
+        """``(rows, next_rows, batch)``: :meth:`sample`'s batch with the rows whose ``obs`` and
+        whose ``next_obs`` it holds, each ``[batch_size]`` (the same rows here; an n-step
+        return's last row for its ``next_obs``): a multi-input buffer reads its frames there."""
         if self.size == 0:
             raise ValueError("cannot sample from an empty replay buffer.")
         idx = torch.randint(0, self.size, (batch_size,), device=self.device, generator=generator)
-        return idx, Batch(*(getattr(self, name)[idx] for name in ReplayBuffer.FIELDS))
+        return idx, idx, Batch(*(getattr(self, name)[idx] for name in ReplayBuffer.FIELDS))
 
     def cut_episode(self) -> None:
         """The running episode ends here without a last step (a resume that starts fresh
@@ -248,14 +249,14 @@ class HerReplayBuffer(ReplayBuffer):
             self._close(self.added - 1)
 
     def sample_rows(self, batch_size: int, generator: torch.Generator | None = None
-                    ) -> tuple[torch.Tensor, Batch]:
-        idx, batch = super().sample_rows(batch_size, generator)
+                    ) -> tuple[torch.Tensor, torch.Tensor, Any]:
+        idx, _, batch = super().sample_rows(batch_size, generator)
         dev = self.device
         relabel = torch.rand(batch_size, device=dev, generator=generator) < self.k / (self.k + 1)
         u = torch.rand(batch_size, device=dev, generator=generator)
         rows = torch.nonzero(relabel).squeeze(1)
         if len(rows) == 0:
-            return idx, batch
+            return idx, idx, batch
         drawn, (idx, u) = idx, (idx[rows], u[rows])
         end = self.episode_end[idx]
         end = torch.where(end < 0, torch.full_like(end, self.added - 1), end)
@@ -275,7 +276,7 @@ class HerReplayBuffer(ReplayBuffer):
         infos = np.array([{} for _ in range(len(rows))])
         new = self.compute_reward(achieved, goal.cpu().numpy(), infos)
         reward[rows] = torch.as_tensor(np.asarray(new, dtype=np.float32).reshape(-1), device=dev)
-        return drawn, batch
+        return drawn, drawn, batch
 
     def state_dict(self) -> dict:
         return {**super().state_dict(), "added": self.added, "current_start": self.current_start}

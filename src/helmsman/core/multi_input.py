@@ -262,15 +262,16 @@ class MultiInputReplayBuffer:
         for ring in self.rings.values():
             ring.cut_episode()
 
-    def sample(self, batch_size: int, generator: torch.Generator | None = None) -> Batch:
-        idx, batch = self.vectors.sample_rows(batch_size, generator)
-        obs, next_obs = self._join(idx, batch.obs, batch.next_obs)
+    def sample(self, batch_size: int, generator: torch.Generator | None = None) -> Any:
+        idx, next_idx, batch = self.vectors.sample_rows(batch_size, generator)
+        obs, next_obs = self._join(idx, next_idx, batch.obs, batch.next_obs)
         return batch._replace(obs=obs, next_obs=next_obs)
 
-    def _join(self, idx: torch.Tensor, vector: torch.Tensor,
+    def _join(self, idx: torch.Tensor, next_idx: torch.Tensor, vector: torch.Tensor,
               next_vector: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The flat ``float32`` observations and next observations of the rows ``idx``, whose
-        vector keys are ``vector`` and ``next_vector`` (as sampled: HER's relabelled goals)."""
+        """The flat ``float32`` observations of the rows ``idx`` and next observations of the
+        rows ``next_idx`` (the same rows, or an n-step return's last), whose vector keys are
+        ``vector`` and ``next_vector`` (as sampled: HER's relabelled goals)."""
         obs, nxt, at = [], [], 0
         for key, _ in self.parts:
             if key.kind == "vector":
@@ -278,9 +279,9 @@ class MultiInputReplayBuffer:
                 nxt.append(next_vector[:, at:at + key.size])
                 at += key.size
                 continue
-            frames, next_frames = self.rings[key.name].stacks_at(idx)
-            obs.append(frames)
-            nxt.append(next_frames)
+            ring = self.rings[key.name]
+            obs.append(ring.stacks_at(idx)[0])
+            nxt.append(ring.stacks_at(next_idx)[1])
         return (torch.cat([x.to(torch.float32) for x in obs], dim=1),
                 torch.cat([x.to(torch.float32) for x in nxt], dim=1))
 

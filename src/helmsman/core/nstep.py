@@ -58,12 +58,18 @@ class NStepReplayBuffer(ReplayBuffer):
     ) -> NStepBatch:
         """``batch_size`` start transitions drawn uniformly with replacement (the draw of the plain
         buffer), each with its return of up to ``n`` steps of its own env."""
+        return self.sample_rows(batch_size, generator)[2]
+
+    def sample_rows(self, batch_size: int, generator: torch.Generator | None = None
+                    ) -> tuple[torch.Tensor, torch.Tensor, NStepBatch]:
+        """``(start rows, last rows, batch)``: the batch's ``obs`` is the start rows', its
+        ``next_obs`` the last rows' (where each return bootstraps)."""
         if self.size == 0:
             raise ValueError("cannot sample from an empty replay buffer.")
         idx = torch.randint(0, self.size, (batch_size,), device=self.device, generator=generator)
         last, ret, discount = returns(self, idx, self.n, self.gamma, self.num_envs)
-        return NStepBatch(self.obs[idx], self.action[idx], ret, self.next_obs[last],
-                          self.terminated[last], self.truncated[last], discount)
+        return idx, last, NStepBatch(self.obs[idx], self.action[idx], ret, self.next_obs[last],
+                                     self.terminated[last], self.truncated[last], discount)
 
     def cut_episode(self) -> None:
         """A resume into fresh episodes: each env's newest transition ends its episode as a

@@ -200,9 +200,6 @@ def pixel_checks(cfg: RunSettings) -> list[tuple[bool, str]]:
          "--pixels observes rendered frames (and with keep-state the state vector), which hold "
          "no goal keys for --her; drop one of them (a Dict env with image and goal keys takes "
          "--her without --pixels)"),
-        (not (cfg.pixels == "keep-state" and getattr(cfg, "n_step", 1) > 1),
-         "--pixels keep-state does not work with --n-step yet (--pixels on does); drop one of "
-         "them"),
     ]
 
 
@@ -220,8 +217,6 @@ def multi_input_checks(cfg: RunSettings) -> list[tuple[bool, str]]:
         (not getattr(cfg, "norm_obs", False),
          "--norm-obs normalizes state vectors, and the Dict observation's image keys are scaled "
          "to [0, 1] inside the encoder; drop --norm-obs"),
-        (getattr(cfg, "n_step", 1) == 1,
-         "a Dict observation with image keys does not work with --n-step yet; drop it"),
     ]
 
 

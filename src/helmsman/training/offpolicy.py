@@ -291,22 +291,26 @@ def make_buffer(
     """The run's replay buffer: with ``cfg.n_step`` > 1 one that samples n-step returns
     (:class:`~helmsman.core.nstep.NStepReplayBuffer`); with ``cfg.her``, a
     :class:`HerReplayBuffer` over the goals of ``env``'s Dict observation (one sentence when the
-    env is not goal-conditioned)."""
+    env is not goal-conditioned). Frames (``--pixels``, image keys) are stored once, as ``uint8``:
+    a multi-input layout's vector keys go in one of those buffers, its image keys beside them."""
+    inputs = input_layout(cfg)
+    if inputs is not None:  # each image key's uint8 frames once; HER or n-step on the vector keys
+        width = sum(k.size for k in inputs.keys if k.kind == "vector")
+        vectors = (HerReplayBuffer(cfg.buffer_size, width, action_dim,
+                                   her_spec(cfg, env, inputs), device) if cfg.her
+                   else NStepReplayBuffer(cfg.buffer_size, width, action_dim, cfg.n_step,
+                                          cfg.gamma, cfg.num_envs, device) if cfg.n_step > 1
+                   else None)
+        return MultiInputReplayBuffer(cfg.buffer_size, inputs, action_dim, device, vectors)
     shape = frame_shape(cfg)
-    if cfg.n_step > 1 and shape is not None:  # n-step returns over frames stored once
+    if shape is not None and cfg.n_step > 1:  # n-step returns over frames stored once
         return NStepFrameReplayBuffer(cfg.buffer_size, shape, action_dim, cfg.n_step, cfg.gamma,
                                       cfg.num_envs, device)
+    if shape is not None:  # uint8 frames, each stored once
+        return FrameReplayBuffer(cfg.buffer_size, shape, action_dim, device)
     if cfg.n_step > 1:
         return NStepReplayBuffer(cfg.buffer_size, obs_dim, action_dim, cfg.n_step, cfg.gamma,
                                  cfg.num_envs, device)
-    inputs = input_layout(cfg)
-    if inputs is not None:  # each image key's uint8 frames once; HER on the vector keys
-        width = sum(k.size for k in inputs.keys if k.kind == "vector")
-        vectors = (HerReplayBuffer(cfg.buffer_size, width, action_dim,
-                                   her_spec(cfg, env, inputs), device) if cfg.her else None)
-        return MultiInputReplayBuffer(cfg.buffer_size, inputs, action_dim, device, vectors)
-    if shape is not None:  # uint8 frames, each stored once
-        return FrameReplayBuffer(cfg.buffer_size, shape, action_dim, device)
     if not cfg.her:
         return ReplayBuffer(cfg.buffer_size, obs_dim, action_dim, device)
     return HerReplayBuffer(cfg.buffer_size, obs_dim, action_dim, her_spec(cfg, env), device)
