@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from helmsman.core.buffers import Batch, ReplayBuffer
+from helmsman.core.buffers import ReplayBuffer
 from helmsman.core.nets import IMAGE_ENCODERS, EncoderFactory, ImageLayout, image_layout
 
 Kind = Literal["image", "vector"]
