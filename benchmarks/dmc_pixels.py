@@ -11,6 +11,8 @@ again, and a cut job goes on from its last chunk. ``report`` prints the table.
 
     python -m benchmarks.dmc_pixels run --jobs 2 --only '*cartpole*'
     python -m benchmarks.dmc_pixels report
+    python -m benchmarks.dmc_pixels run --jobs 1 --only 'helmsman-cartpole-swingup-s1-b512' \
+        --batch-size 512   # DrQ's paper batch, beside the preset's 128
 
 The SB3 peer has the preset's hyperparameters (lr, batch, buffer, warm-up, tau, gamma, initial
 temperature, 1024-wide layers) and SB3's own image handling: its ``CnnPolicy`` (a Nature CNN per
@@ -68,10 +70,13 @@ class Job:
     lib: str
     env: str
     seed: int
+    batch_size: int | None = None
+    """A batch other than the preset's 128 (DrQ's paper used 512), named in the folder."""
 
     @property
     def name(self) -> str:
-        return f"{self.lib}-{env_family(self.env)}-s{self.seed}"
+        batch = "" if self.batch_size is None else f"-b{self.batch_size}"
+        return f"{self.lib}-{env_family(self.env)}-s{self.seed}{batch}"
 
     @property
     def repeat(self) -> int:
@@ -87,22 +92,23 @@ class Job:
         return EVAL_ENV_STEPS // self.repeat
 
 
-def plan(seeds: int = 3) -> list[Job]:
+def plan(seeds: int = 3, batch_size: int | None = None) -> list[Job]:
     """Per task: helmsman seed 0 beside SB3 seed 0 (they run side by side), then seeds 1-2."""
     jobs = []
     for env in DRQ_TABLE:
-        jobs += [Job("helmsman", env, 0), Job("sb3", env, 0)]
-        jobs += [Job("helmsman", env, s) for s in range(1, seeds)]
+        jobs += [Job("helmsman", env, 0, batch_size), Job("sb3", env, 0, batch_size)]
+        jobs += [Job("helmsman", env, s, batch_size) for s in range(1, seeds)]
     return jobs
 
 
 def helmsman_config(job: Job, run_dir: Path, threads: int) -> Any:
     """The ``drq`` preset with this benchmark's cadence; the buffer holds every transition, as
     DrQ's 100k one does at this budget."""
+    batch = {} if job.batch_size is None else {"batch_size": job.batch_size}
     return get("sac").make_config(
         job.env, "drq", steps=job.steps, seed=job.seed, run_dir=str(run_dir),
         eval_every=job.eval_every, checkpoint_every=job.eval_every, buffer_size=job.steps,
-        tensorboard=False, threads=threads, progress=False)
+        tensorboard=False, threads=threads, progress=False, **batch)
 
 
 def run_helmsman(job: Job, folder: Path, threads: int) -> None:
@@ -151,7 +157,8 @@ def sb3_model(job: Job, env: gym.Env) -> Any:
 
     cfg = get("sac").make_config(job.env, "drq")
     return SAC("CnnPolicy", env, learning_rate=cfg.critic_lr, buffer_size=job.steps,
-               learning_starts=cfg.learning_starts, batch_size=cfg.batch_size, tau=cfg.tau,
+               learning_starts=cfg.learning_starts, batch_size=job.batch_size or cfg.batch_size,
+               tau=cfg.tau,
                gamma=cfg.gamma, train_freq=1, gradient_steps=1, ent_coef=f"auto_{cfg.init_alpha}",
                policy_kwargs=dict(net_arch=list(cfg.hidden)), seed=job.seed, device="cpu",
                verbose=0)
@@ -240,11 +247,14 @@ class Args:
     only: str = "*"
     """fnmatch pattern over job names (helmsman-cartpole-swingup-s0, sb3-...)."""
     seeds: int = 3
+    batch_size: int | None = None
+    """Train at this batch instead of the preset's 128 (``512``: DrQ's paper), in folders of
+    their own (``...-s0-b512``)."""
 
 
 def main() -> None:
     args = tyro.cli(Args)
-    jobs = [j for j in plan(args.seeds) if fnmatch.fnmatch(j.name, args.only)]
+    jobs = [j for j in plan(args.seeds, args.batch_size) if fnmatch.fnmatch(j.name, args.only)]
     if args.command == "report":
         print(report(args.root, jobs))
         return
