@@ -8,7 +8,8 @@ so that a budget cut leaves an answer on every claim: seed 0 of every study on H
 Hopper-v5 first (the shared SAC baseline is trained by the first study and copied by the others),
 then seed 1, then seed 2, then the small envs at 3 seeds. After each command the study's
 ``results.json``, ``report.md`` and plots are copied to ``benchmarks/studies/NAME/``, where they
-are committed. Rerun the same command after a cut: what is stored is not trained again.
+are committed; while a study trains they are copied every minute, so a cut machine loses only
+the trainings in flight. Rerun the same command after a cut: what is stored is not trained again.
 """
 
 from __future__ import annotations
@@ -34,6 +35,22 @@ def publish(out: Path, name: str) -> None:
             shutil.copyfile(path, dst / path.name)
 
 
+def run_publishing(command: list[str], out: Path, name: str, every: float = 60.0) -> None:
+    """Run one study command, copying its results to ``benchmarks/studies`` every ``every``
+    seconds while it trains (each finished training is in its ``results.json`` at once), so that a
+    session cut in the middle of a study still leaves every stored training to commit."""
+    process = subprocess.Popen(command)
+    while True:
+        try:
+            rc = process.wait(timeout=every)
+            break
+        except subprocess.TimeoutExpired:
+            publish(out, name)
+    publish(out, name)
+    if rc != 0:
+        raise subprocess.CalledProcessError(rc, command)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--hours", type=float, required=True, help="stop by then (resumable)")
@@ -55,8 +72,7 @@ def main() -> int:
             if envs:
                 command += ["--envs", *envs]
             print("claim studies:", " ".join(command[2:]), flush=True)
-            subprocess.run(command, check=True)
-            publish(args.out, name)
+            run_publishing(command, args.out, name)
     return 0
 
 
