@@ -9,6 +9,12 @@ sb3-contrib's RecurrentPPO uses for its ``PendulumNoVel-v1``: 4 envs, n_steps 10
 - ``masked``: plain PPO with the velocity dropped (``--obs-mask 2``);
 - ``masked-lstm``: PPO with ``--recurrent lstm`` (64 units, sequences of 16) on the masked task;
 
+SAC's answer to the same task, where helmsman has no recurrent SAC: the ``sac-*`` variants
+(``--variants sac-full,sac-masked,sac-masked-stack3``; SAC's Pendulum preset, ``--sac-steps``
+env steps): the full state, the velocity masked, and the masked observation with its last 3
+frames stacked (``--frame-stack 3``: the history a finite difference needs to recover the
+velocity, the off-policy replacement for a memory);
+
 and optionally ``sb3-lstm``: sb3-contrib's ``RecurrentPPO`` (``MlpLstmPolicy``, an LSTM of 64
 units for the policy and one for the value, 64x64 tanh layers after them, VecNormalize) on the
 same masked env with the same settings. Each run's final policy is evaluated on 20 deterministic
@@ -44,6 +50,11 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "masked": dict(obs_mask=(2,)),
     "masked-lstm": dict(obs_mask=(2,), recurrent="lstm", recurrent_hidden=64, seq_len=16),
 }
+SAC_VARIANTS: dict[str, dict[str, Any]] = {
+    "sac-full": {},
+    "sac-masked": dict(obs_mask=(2,)),
+    "sac-masked-stack3": dict(obs_mask=(2,), frame_stack=3),
+}
 EVAL_EPISODES, EVAL_SEED = 20, 1_000_000
 
 
@@ -52,9 +63,12 @@ class Args:
     seeds: str = "0"
     """Seeds, as 0 or 0-2 or 0,2."""
     steps: int = 100_000
-    """Env steps per run."""
+    """Env steps per PPO run."""
+    sac_steps: int = 20_000
+    """Env steps per SAC run (the sac-* variants)."""
     variants: str = "full,masked,masked-lstm"
-    """Comma-separated runs per seed: full, masked, masked-lstm, sb3-lstm."""
+    """Comma-separated runs per seed: full, masked, masked-lstm, sb3-lstm, sac-full, sac-masked,
+    sac-masked-stack3."""
     threads: int = 1
     """Torch threads per run."""
     out: str = "benchmarks/out/recurrent_pendulum.json"
@@ -69,10 +83,14 @@ def seeds_of(text: str) -> list[int]:
 
 
 def run_helmsman(variant: str, seed: int, steps: int, threads: int) -> dict[str, Any]:
+    if variant in SAC_VARIANTS:  # SAC's Pendulum preset, the variant's observation
+        algo, settings, every = "sac", dict(preset="auto", **SAC_VARIANTS[variant]), 2_000
+    else:
+        algo, settings, every = "ppo", dict(preset="none", **SETTINGS, **VARIANTS[variant]), 10_000
     with tempfile.TemporaryDirectory() as tmp:
-        run = helmsman.train("ppo", "Pendulum-v1", steps, preset="none", seed=seed,
-                             threads=threads, run_dir=f"{tmp}/run", eval_every=10_000,
-                             checkpoint_every=steps, **SETTINGS, **VARIANTS[variant])
+        run = helmsman.train(algo, "Pendulum-v1", steps, seed=seed, threads=threads,
+                             run_dir=f"{tmp}/run", eval_every=every, checkpoint_every=steps,
+                             **settings)
         curve = [(int(s), float(v)) for s, v in run.metrics().get("eval/return", [])]
         result = run.evaluate(EVAL_EPISODES, EVAL_SEED)
     return {"final_return": result["mean_return"], "final_std": result["std_return"],
@@ -128,15 +146,18 @@ def main(args: Args) -> None:
     runners: dict[str, Callable[[int], dict[str, Any]]] = {
         v: (lambda s, v=v: run_helmsman(v, s, args.steps, args.threads)) for v in VARIANTS
     }
+    runners.update({v: (lambda s, v=v: run_helmsman(v, s, args.sac_steps, args.threads))
+                    for v in SAC_VARIANTS})
     runners["sb3-lstm"] = lambda s: run_sb3(s, args.steps, args.threads)
     for seed in seeds_of(args.seeds):
         for variant in args.variants.split(","):
-            key = f"{variant}-s{seed}-{args.steps}"
+            steps = args.sac_steps if variant in SAC_VARIANTS else args.steps
+            key = f"{variant}-s{seed}-{steps}"
             if key in results["runs"]:
                 continue
             start = time.time()
             record = runners[variant](seed)
-            record.update(variant=variant, seed=seed, steps=args.steps,
+            record.update(variant=variant, seed=seed, steps=steps,
                           wall_s=round(time.time() - start, 1))
             results["runs"][key] = record
             out.parent.mkdir(parents=True, exist_ok=True)
