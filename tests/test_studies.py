@@ -326,6 +326,32 @@ def test_gradient_variance_quick_run(tmp_path, capsys):
     report = (out / "report.md").read_text()
     assert "--quick --seed 3" in report and "score/path" in report and "Bias" in report
     assert {"variance.png", "ratio.png"} <= {p.name for p in out.glob("*.png")}
+    # the answer: a verdict per synthetic family and estimator, decided from the measured ratios
+    answer = report.split("## The answer")[1].split("\n## ")[0]
+    rows = [line for line in answer.splitlines() if line.startswith("| synthetic")]
+    assert len(rows) == 2 * len(gv.FAMILIES)
+    assert all(("| holds " in r) != ("| does not hold " in r) for r in rows)
+
+
+def test_an_answer_names_each_part_where_locomotion_differs_and_quotes_why(tmp_path):
+    from helmsman.studies._suite import Part, answer_section
+
+    parts = [Part("Pendulum-v1", "u pushed out", "41", True),
+             Part("HalfCheetah-v5", "u pushed out", "89", True),
+             Part("Pendulum-v1", "training freezes", "no", False),
+             Part("HalfCheetah-v5", "training freezes", "yes", True),
+             Part("Hopper-v5", "training freezes", "-", None)]
+    text = answer_section(parts, tmp_path, "rule")
+    differ = [line for line in text.splitlines() if line.startswith("- ")]
+    assert differ == ["- training freezes: holds on HalfCheetah-v5; does not hold on Pendulum-v1."]
+    assert "| Hopper-v5 " in text and "not measured yet" in text
+    assert "Not written yet" in text
+    (tmp_path / "discussion.md").write_text("The cheetah's longer budget.\n")
+    assert "**Why.** The cheetah's longer budget." in answer_section(parts, tmp_path, "rule")
+    same = [p for p in parts if p.part == "u pushed out"]
+    assert "Nowhere among the parts" in answer_section(same, tmp_path, "rule")
+    small_only = [p for p in parts if p.env == "Pendulum-v1"]
+    assert "no locomotion training" in answer_section(small_only, tmp_path, "rule")
 
 
 def test_missing_jacobian_quick_run(tmp_path):
@@ -338,6 +364,18 @@ def test_missing_jacobian_quick_run(tmp_path):
     assert set(stored) == {"SAC-Pendulum-v1-s0", "SAC-jacobian-epsilon-Pendulum-v1-s0",
                            "SAC-jacobian-none-Pendulum-v1-s0"}
     assert {"dadu", "entropy_exact", "trace"} <= set(stored["SAC-Pendulum-v1-s0"]["probe"])
+    # the answer's verdicts follow the stored numbers by the rule the report states
+    from helmsman.studies import missing_jacobian as mj
+
+    todo = mj.tasks(("Pendulum-v1",), [0], True)
+    parts = {p.part: p for p in mj.answer_parts(ResultStore(tmp_path), todo, ("Pendulum-v1",))}
+    u_none = stored["SAC-jacobian-none-Pendulum-v1-s0"]["final"]["train/u_abs_mean"]
+    u_exact = stored["SAC-Pendulum-v1-s0"]["final"]["train/u_abs_mean"]
+    assert parts["u pushed to extremes"].holds == (u_none >= 3 and u_none >= 3 * u_exact)
+    dadu = stored["SAC-jacobian-none-Pendulum-v1-s0"]["probe"]["dadu"]
+    assert parts["gradients saturate"].holds == (dadu < 0.05)
+    assert parts["training freezes"].holds is not None
+    assert "## The answer" in (tmp_path / "report.md").read_text()
     # the report regenerates from the results file alone, training nothing
     (tmp_path / "report.md").unlink()
     assert STUDIES["missing-jacobian"].run(tmp_path, quick=True, report_only=True) == table
@@ -349,6 +387,10 @@ def test_entropy_collapse_quick_run(tmp_path):
     for label in ec.VARIANTS:
         assert f"| {label} " in table
     assert (tmp_path / "report.md").exists() and (tmp_path / "curves-Pendulum-v1.png").exists()
+    todo = ec.tasks(("Pendulum-v1",), [0], True)
+    parts = ec.answer_parts(ResultStore(tmp_path), todo, ("Pendulum-v1",))
+    assert len(parts) == 4 and all(p.holds is not None for p in parts)
+    assert "## The answer" in (tmp_path / "report.md").read_text()
 
 
 @pytest.mark.slow  # about 20 s: eight short runs on two envs
@@ -366,6 +408,10 @@ def test_discretization_quick_run(tmp_path):
     assert {"action-traces.png", "curves-Pendulum-v1.png", "curves-Reacher-v5.png"} <= {
         p.name for p in tmp_path.glob("*.png")
     }
+    parts = dz.answer_parts(ResultStore(tmp_path), dz.tasks(dz.SMALL, [0], True), dz.SMALL)
+    counts = {p.env: p.holds for p in parts if p.part == "K^m explodes"}
+    assert counts == {"Pendulum-v1": False, "Reacher-v5": False}  # 11 and 121 joint actions
+    assert all(p.holds is not None for p in parts)
 
 
 def test_discretization_counts_match_dqn_grid_refusal():

@@ -308,6 +308,69 @@ def ci_cell(xs: Sequence[float], reps: int = 5_000) -> str:
     return f"{fmt(mean)} [{fmt(lo)}, {fmt(hi)}]{note}"
 
 
+# -- the answer to a claim, part by part and env by env -------------------------------------------
+@dataclass(frozen=True)
+class Part:
+    """One testable part of a study's claim on one env: the figures it rests on and the verdict
+    (``True``: holds, ``False``: does not, ``None``: nothing stored to decide it yet)."""
+
+    env: str
+    part: str
+    measured: str
+    holds: bool | None
+
+
+VERDICTS = {True: "holds", False: "does not hold", None: "not measured yet"}
+DISCUSSION = "discussion.md"
+"""The file in a study's folder, written by whoever read the results, whose text the report quotes
+under the answer as the reason the locomotion answers differ from the small envs'."""
+
+
+def answer_section(parts: Sequence[Part], out: Path, rule: str) -> str:
+    """The report's answer: a table of every (env, part) verdict with its figures, ``rule`` (how
+    the verdicts are decided), then each part whose verdict on a locomotion env differs from the
+    one on the small envs, and the reason from ``out/discussion.md`` where one was written."""
+    from helmsman.tools.report import markdown_table
+
+    rows = [[p.env, p.part, p.measured, VERDICTS[p.holds]] for p in parts]
+    text = markdown_table(["env", "part of the claim", "measured", "answer"], rows)
+    text += "\n\n" + rule
+    differ = differences(parts)
+    text += "\n\n**Where the locomotion answer differs from the small envs'.** " + (
+        ("\n\n" + "\n".join(differ)) if differ else
+        "Nowhere among the parts measured on both." if any(
+            p.holds is not None and p.env in LOCOMOTION for p in parts) else
+        "Not known yet: no locomotion training of this study is stored.")
+    note = out / DISCUSSION
+    if differ:
+        why = note.read_text().strip() if note.is_file() else (
+            f"Not written yet (the study's `{DISCUSSION}`, quoted here, holds it).")
+        text += "\n\n**Why.** " + why
+    return text
+
+
+def differences(parts: Sequence[Part]) -> list[str]:
+    """``- part: holds on the small envs (...), does not hold on HalfCheetah-v5`` for every part
+    whose measured verdict on a locomotion env is not the one (or not every one) it has on the
+    small envs."""
+    lines = []
+    for name in dict.fromkeys(p.part for p in parts):
+        mine = [p for p in parts if p.part == name and p.holds is not None]
+        small = [p for p in mine if p.env not in LOCOMOTION]
+        seen = {p.holds for p in small}
+        for p in mine:
+            if p.env in LOCOMOTION and small and seen != {p.holds}:
+                where = ", ".join(f"{VERDICTS[q.holds]} on {q.env}" for q in small)
+                lines.append(f"- {name}: {VERDICTS[p.holds]} on {p.env}; {where}.")
+    return lines
+
+
+def mean_of(xs: Sequence[float]) -> float | None:
+    """The mean of the finite values (None where there are none)."""
+    good = [x for x in xs if math.isfinite(x)]
+    return float(np.mean(good)) if good else None
+
+
 def curve(result: dict, key: str) -> tuple[np.ndarray, np.ndarray]:
     """``(steps, values)`` of one stored curve (empty arrays when absent)."""
     steps, vals = result.get("curves", {}).get(key, [[], []])

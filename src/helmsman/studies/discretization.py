@@ -162,6 +162,7 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
          "preset (256x256 networks, batch 256, 10k random steps). Smoothness from the final "
          "evaluation (mean over its episodes); mean [95% bootstrap interval] over seeds. "
          + _suite.progress(todo, store) + f"\n\n{table}\n\n" + "\n".join(figures)),
+        ("The answer", _suite.answer_section(answer_parts(store, todo, envs), study.out, RULE)),
         ("Action traces", f"The first {_suite.TRACE_STEPS} steps of one deterministic "
          f"evaluation episode per policy, seed {seed_list[0]}.\n\n"
          f"{image(trace_png, 'action traces')}"),
@@ -169,6 +170,43 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
     study.write("Study: discretized against continuous actions", sections, measured=__doc__ or "",
                 command=_suite.command(NAME, study, envs, ENVS, seeds))
     return table
+
+
+RULE = ("How the verdicts are decided (means over the stored seeds): *K^m explodes* holds where "
+        f"the K = {GRID_BINS[-1]} joint grid is over dqn-grid's {MAX_ACTIONS:,} actions (a count, "
+        "no training); *a coarse grid chatters* where the K = 3 grid's mean |a_t - a_t-1| is at "
+        "least twice SAC's; *the grid loses return* where the K = 3 grid's final return is below "
+        "SAC's. TD3's figure is beside them: chatter is a property of the trained policy, not only "
+        "of a discrete action space.")
+
+
+def answer_parts(store: Any, todo: list[_suite.Task], envs: tuple[str, ...]) -> list[_suite.Part]:
+    """Per env: the count, the K = 3 grid's chatter beside SAC's and TD3's, and its return."""
+    parts = []
+    for env_id in envs:
+        m, mine = action_dim(env_id), groups(todo, env_id)
+        big = GRID_BINS[-1] ** m
+        parts.append(_suite.Part(
+            env_id, "K^m explodes",
+            f"m = {m}: 3^m = {3 ** m:,}, {GRID_BINS[-1]}^m = {big:,}"
+            + (" (refused)" if big > MAX_ACTIONS else " (trains)"), big > MAX_ACTIONS))
+
+        def of(label: str, key: str, mine: dict = mine) -> list[float]:
+            return _suite.values(store, mine.get(label, []), key)
+
+        jerk = {label: of(label, "eval/action_jerk") for label in ("DQN-grid K=3", "SAC", "TD3")}
+        grid, sac = _suite.mean_of(jerk["DQN-grid K=3"]), _suite.mean_of(jerk["SAC"])
+        parts.append(_suite.Part(
+            env_id, "a coarse grid chatters",
+            "mean |a_t - a_t-1| " + ", ".join(f"{_suite.ci_cell(v)} {k}" for k, v in jerk.items()),
+            None if grid is None or sac is None else grid >= 2.0 * sac))
+        ret = {label: of(label, "eval/return") for label in ("DQN-grid K=3", "SAC")}
+        grid_r, sac_r = (_suite.mean_of(v) for v in ret.values())
+        parts.append(_suite.Part(
+            env_id, "the grid loses return",
+            "final return " + ", ".join(f"{_suite.ci_cell(v)} {k}" for k, v in ret.items()),
+            None if grid_r is None or sac_r is None else grid_r < sac_r))
+    return parts
 
 
 def groups(todo: list[_suite.Task], env_id: str) -> dict[str, list[_suite.Task]]:

@@ -150,6 +150,7 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
          "deviation of 2e-9 on [-1, 1]. 'differs from clamped': per seed, the first stored step "
          "at which the unclamped run's curves differ from those of the clamped run with the same "
          "seed and alpha ('never': the clamp did not act in that run)."),
+        ("The answer", _suite.answer_section(answer_parts(store, todo, envs), study.out, RULE)),
         ("Training curves", "\n\n".join(_report.image(c, c.stem) for c in curves)),
         ("Runs that broke", "\n".join(broken) or "None."),
         ("Settings", "Pendulum: " + json.dumps(settings("Pendulum-v1", quick))
@@ -161,6 +162,57 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
     return table
 
 
+def lowest(r: dict) -> float | None:
+    """The lowest stored window mean of a run's log std (None where it has none finite)."""
+    v = _suite.curve(r, "train/log_std_mean")[1]
+    return float(np.nanmin(v)) if len(v) and np.isfinite(v).any() else None
+
+
+def best_return(r: dict) -> float | None:
+    return r.get("best_return")
+
+
+RULE = ("How the verdicts are decided (means over the stored seeds): *collapse without the "
+        "clamp* holds where the unclamped runs' lowest log std falls below -20, the clamp's floor "
+        "(below it the clamp would have acted; above it the clamp cannot have changed the run), "
+        "or where most of them broke; *the clamp acts* where most unclamped runs depart from "
+        "their clamped twins (the same seed and temperature) at some stored step.")
+
+
+def answer_parts(store: Any, todo: list[_suite.Task], envs: tuple[str, ...]) -> list[_suite.Part]:
+    """Per env: whether the unclamped log std collapses (learned and fixed temperature) and
+    whether the clamp changed any run."""
+    parts = []
+    for env_id in envs:
+        for label, temperature in (("no-clamp-learned", "learned alpha"),
+                                   (f"no-clamp-a{SMALL_ALPHA:g}", f"alpha = {SMALL_ALPHA:g}")):
+            sel = variant_tasks(todo, env_id, label)
+            stored = [r for t in sel if (r := store.get(t.name)) is not None]
+            low = _suite.values(store, sel, lowest)
+            broke = sum(_broke(r) is not None for r in stored)
+            mean = _suite.mean_of(low)
+            twin = label.removeprefix("no-")
+            pairs = [(r, store.get(t.name.replace(slug(label), slug(twin), 1))) for t in sel
+                     if (r := store.get(t.name)) is not None]
+            pairs = [(a, b) for a, b in pairs if b is not None]
+            departs = sum(first_difference(a, b) is not None for a, b in pairs)
+            parts.append(_suite.Part(
+                env_id, f"collapse without the clamp ({temperature})",
+                f"lowest log std {_suite.ci_cell(low)}; final entropy "
+                f"{_suite.ci_cell(_suite.values(store, sel, 'train/entropy'))}; "
+                f"{broke} of {len(stored)} broke",
+                None if not stored else (mean is not None and mean < -20.0)
+                or 2 * broke > len(stored)))
+            best = [_suite.ci_cell(_suite.values(store, tasks, best_return))
+                    for tasks in (sel, variant_tasks(todo, env_id, twin))]
+            parts.append(_suite.Part(
+                env_id, f"the clamp acts ({temperature})",
+                f"{departs} of {len(pairs)} unclamped runs depart from their clamped twin; best "
+                f"return {best[0]} unclamped, {best[1]} clamped",
+                None if not pairs else 2 * departs > len(pairs)))
+    return parts
+
+
 def final_table(store: Any, todo: list[_suite.Task], envs: tuple[str, ...]) -> str:
     """The final values per env and variant, mean [interval] over seeds, with the runs that broke
     and where each unclamped run first differs from its clamped twin."""
@@ -169,11 +221,6 @@ def final_table(store: Any, todo: list[_suite.Task], envs: tuple[str, ...]) -> s
         for label in VARIANTS:
             sel = variant_tasks(todo, env_id, label)
             stored = [r for t in sel if (r := store.get(t.name)) is not None]
-
-            def lowest(r: dict) -> float | None:
-                v = _suite.curve(r, "train/log_std_mean")[1]
-                return float(np.nanmin(v)) if len(v) and np.isfinite(v).any() else None
-
             rows.append([
                 env_id, label, f"{len(stored)} of {len(sel)}",
                 _suite.ci_cell(_suite.values(store, sel, "train/log_std_mean")),

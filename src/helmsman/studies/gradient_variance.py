@@ -43,6 +43,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from helmsman.core.distributions import DiagGaussian
@@ -354,6 +355,43 @@ def findings(rows: list[Row]) -> str:
     return "\n".join(lines)
 
 
+ORDERS = 100.0
+"""'Orders of magnitude': a variance ratio of at least two of them."""
+RULE = ("How the verdicts are decided: each part holds where the score estimator's variance is at "
+        f"least {ORDERS:g} times the pathwise one's (two orders of magnitude) in most of the "
+        "settings measured: every (action dimension, batch) on a synthetic objective; every "
+        "(snapshot, seed) at the training batch of 256 on an env (all batches where 256 was not "
+        "measured). 'With a baseline' is the leave-one-out baseline on the synthetic objectives "
+        "and b(s) = the mean of Q(s, a) over K separate draws of the policy on the envs.")
+
+
+def answer_parts(rows: list[Row], measured: list[dict[str, Any]]) -> list[_suite.Part]:
+    """The variance ratio with and without a baseline, per synthetic objective and per env."""
+    def part(where: str, name: str, ratios: list[float]) -> _suite.Part:
+        if not ratios:
+            return _suite.Part(where, name, "\u2014", None)
+        wins = sum(r >= ORDERS for r in ratios)
+        return _suite.Part(
+            where, name, f"score/pathwise variance {_report.fmt(min(ratios))} to "
+            f"{_report.fmt(max(ratios))} (median {_report.fmt(float(np.median(ratios)))}; "
+            f">= {ORDERS:g} in {wins} of {len(ratios)})", 2 * wins > len(ratios))
+
+    parts = []
+    for family in dict.fromkeys(r.family for r in rows):
+        sel = [r for r in rows if r.family == family]
+        where = f"synthetic {family}"
+        for name, est in (("orders of magnitude lower, no baseline", "score"),
+                          ("orders of magnitude lower, with a baseline", "score-loo")):
+            parts.append(part(where, name, [x for r in sel if (x := _ratio(r, est)) is not None]))
+    for env_id in dict.fromkeys(m["env"] for m in measured):
+        cells = [row for m in measured if m["env"] == env_id for row in m["rows"]]
+        at = [row for row in cells if row["batch"] == 256] or cells
+        for name, key in (("orders of magnitude lower, no baseline", "ratio_score"),
+                          ("orders of magnitude lower, with a baseline", "ratio_baseline")):
+            parts.append(part(env_id, name, [float(row[key]) for row in at]))
+    return parts
+
+
 def synthetic_rows(store: Any, seed: int, quick: bool) -> list[Row]:
     """The synthetic objectives' rows: measured once and stored in the results file (under
     ``synthetic-...``), read back from it afterwards."""
@@ -446,6 +484,7 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
         ("The claim", CLAIM),
         ("On real training: SAC's actor and critics at snapshots", REAL_NOTE + "\n\n" + real
          + "\n\n" + _suite.progress(todo, store)),
+        ("The answer", _suite.answer_section(answer_parts(rows, measured), out, RULE)),
         ("Findings on synthetic objectives", findings(rows) + "\n\n" + notes),
         ("Variance (trace of the covariance of one batch's estimate)", table),
         (

@@ -123,6 +123,7 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
          "action space [-1, 1]^A, where the target entropy is -A. 'frozen': the seeds whose "
          "best return over the last 30% of training beats the best before by less than 2% "
          "while their final mean da/du is below 0.05."),
+        ("The answer", _suite.answer_section(answer_parts(store, todo, envs), study.out, RULE)),
         ("Training curves", "\n\n".join(_report.image(f, f.stem) for f in figures)),
         ("Runs that failed", "\n".join(failures) or "None."),
         ("Settings", "Small envs: " + json.dumps(settings("Pendulum-v1", quick))
@@ -174,3 +175,44 @@ def final_table(store: Any, todo: list[_suite.Task], envs: tuple[str, ...]) -> s
     headers = ["env", "jacobian", "seeds", "final return", "best return", "mean |u|", "saturation",
                "entropy (scored)", "entropy (exact)", "mean da/du", "frozen", "failed"]
     return _report.markdown_table(headers, rows)
+
+
+RULE = ("How the verdicts are decided, from the table above (the means over the stored seeds): "
+        "*u pushed to extremes* holds where the mean |u| without the term is at least 3 (where "
+        "tanh is within 0.5% of its bound) and at least 3 times the exact run's; *gradients "
+        "saturate* where the final policy's mean da/du without the term is below 0.05; "
+        "*training freezes* where most of the stored seeds without the term are 'frozen'.")
+
+
+def answer_parts(store: Any, todo: list[_suite.Task], envs: tuple[str, ...]) -> list[_suite.Part]:
+    """The claim's three parts on each env, from the runs without the term beside the exact ones."""
+    parts = []
+    for env_id in envs:
+        sel = {v: [t for t in todo if t.env == env_id and t.label == LABELS[v]] for v in VARIANTS}
+
+        def pair(key: str | Callable[[dict], Any], sel: dict = sel) -> tuple[list, list]:
+            return (_suite.values(store, sel["none"], key),
+                    _suite.values(store, sel["exact"], key))
+
+        u_none, u_exact = pair("train/u_abs_mean")
+        mu_none, mu_exact = _suite.mean_of(u_none), _suite.mean_of(u_exact)
+        parts.append(_suite.Part(
+            env_id, "u pushed to extremes",
+            f"mean |u| {_suite.ci_cell(u_none)} without, {_suite.ci_cell(u_exact)} exact",
+            None if mu_none is None or mu_exact is None
+            else mu_none >= 3.0 and mu_none >= 3.0 * mu_exact))
+        d_none, d_exact = pair(probed("dadu"))
+        md_none = _suite.mean_of(d_none)
+        parts.append(_suite.Part(
+            env_id, "gradients saturate",
+            f"mean da/du {_suite.ci_cell(d_none)} without, {_suite.ci_cell(d_exact)} exact",
+            None if md_none is None else md_none < 0.05))
+        stored = [r for t in sel["none"] if (r := store.get(t.name)) and "error" not in r]
+        k = sum(frozen(r) for r in stored)
+        r_none, r_exact = pair("eval/return")
+        parts.append(_suite.Part(
+            env_id, "training freezes",
+            f"frozen on {k} of {len(stored)} seeds; final return {_suite.ci_cell(r_none)} "
+            f"without, {_suite.ci_cell(r_exact)} exact",
+            None if not stored else 2 * k > len(stored)))
+    return parts
