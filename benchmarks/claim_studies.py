@@ -8,8 +8,10 @@ so that a budget cut leaves an answer on every claim: seed 0 of every study on H
 Hopper-v5 first (the shared SAC baseline is trained by the first study and copied by the others),
 then seed 1, then seed 2, then the small envs at 3 seeds. After each command the study's
 ``results.json``, ``report.md`` and plots are copied to ``benchmarks/studies/NAME/``, where they
-are committed; while a study trains they are copied every minute, so a cut machine loses only
-the trainings in flight. Rerun the same command after a cut: what is stored is not trained again.
+are committed (a ``discussion.md`` written there, the reason the locomotion answers differ,
+goes the other way, into the study's folder, for its report to quote); while a study trains
+they are copied every minute, so a cut machine loses only the trainings in flight. Rerun the
+same command after a cut: what is stored is not trained again.
 """
 
 from __future__ import annotations
@@ -72,6 +74,10 @@ def main() -> int:
             if envs:
                 command += ["--envs", *envs]
             print("claim studies:", " ".join(command[2:]), flush=True)
+            discussion = HERE / "studies" / name / "discussion.md"  # the report quotes it
+            if discussion.is_file():
+                (args.out / name).mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(discussion, args.out / name / "discussion.md")
             run_publishing(command, args.out, name)
     return 0
 
