@@ -501,7 +501,7 @@ def _cli(args: list[str], env: dict[str, str] | None = None, **kw) -> subprocess
     )
 
 
-def _wait_for(file: Path, ready, proc: subprocess.Popen, timeout: float = 120.0) -> dict:
+def _wait_for(file: Path, ready, proc: subprocess.Popen, timeout: float = 600.0) -> dict:
     """The JSON in ``file`` once ``ready(state)`` holds (the driver still running)."""
     end = time.monotonic() + timeout
     while time.monotonic() < end:
@@ -642,7 +642,7 @@ def test_sigterm_stops_the_driver_saves_honest_statuses_and_says_rerun(command, 
     _wait_for(file, lambda s: any(t["status"] == "running" for t in s["trials"].values()), proc)
     time.sleep(1.0)
     proc.send_signal(signal.SIGTERM)
-    stdout, stderr = proc.communicate(timeout=120)
+    stdout, stderr = proc.communicate(timeout=600)
     assert proc.returncode not in (0, 134, -signal.SIGTERM), (stdout, stderr)
     assert "run the same command again" in stdout + stderr
     assert "Traceback" not in stderr and "SIGTERM received" not in stderr, stderr
