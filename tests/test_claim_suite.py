@@ -136,3 +136,44 @@ def test_the_stored_trainings_are_still_named_by_their_fingerprints():
     for name in checked:
         assert stored[name]["fingerprint"] in _suite.fingerprints(tasks[name]), name
     assert _suite.fingerprint(tasks[checked[0]]) in _suite.fingerprints(tasks[checked[0]])
+
+
+def test_a_baseline_measures_its_snapshots_as_it_ends_and_a_stored_one_without_is_redone(tmp_path):
+    """The snapshots live on the machine that trained them: the training measures them in its
+    worker; a result stored without the measurements is measured in place where its snapshots are
+    still here, else trained again (the old one set aside once the new one is stored), and a
+    sibling's result without them is not copied."""
+    base = _suite.base_sac("Pendulum-v1", 0, _suite.locomotion_settings(quick=True), True,
+                           quick=True)
+    assert base.snapshots and base.measure is not None
+    store = ResultStore(tmp_path / "first")
+    assert _suite.train_tasks(store, [base], ["eval/return"]) == []
+    stored = store.get(base.name)
+    assert set(stored["measured"]) == {str(k) for k in base.snapshots}
+    assert all(m["rows"] and m["sizes"] == "quick" for m in stored["measured"].values())
+    # the gradient study reads them from the result: the same numbers, nothing measured again
+    from helmsman.studies import gradient_variance as gv
+
+    gv.measure_real(store, [base], True, None, 0)
+    for k in base.snapshots:
+        assert store.get(gv.measurement_name(base, k))["rows"] == stored["measured"][str(k)]["rows"]
+    # stored without them, the snapshots still here: measured in place, not trained again
+    bare = {k: v for k, v in stored.items() if k != "measured"}
+    store.put(base.name, bare)
+    assert _suite.train_tasks(store, [base], ["eval/return"]) == []
+    again = store.get(base.name)
+    assert again["seconds"] == stored["seconds"]  # the same training
+    assert again["measured"][str(base.snapshots[-1])]["rows"] == \
+        stored["measured"][str(base.snapshots[-1])]["rows"]
+    # a sibling's result without them is not copied
+    lone = ResultStore(tmp_path / "apart" / "lone")
+    ResultStore(tmp_path / "apart" / "sibling").put(base.name, bare)
+    assert not _suite.borrow(lone, base)
+    # with the snapshots gone it trains again, and the old result is set aside
+    store.put(base.name, bare)
+    import shutil
+
+    shutil.rmtree(tmp_path / stored["run"] / "snapshots")
+    assert _suite.train_tasks(store, [base], ["eval/return"]) == []
+    assert "measured" in store.get(base.name)
+    assert store.superseded(f"{base.name}-unmeasured") == bare

@@ -18,6 +18,7 @@ file (``OUT/../*/results.json``) copies that result instead of training it again
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import itertools
 import json
@@ -82,6 +83,11 @@ class Task:
     probe: Callable[[Any, str, int], dict[str, Any]] | None = None
     """``probe(policy, env, seed)``: measurements of the final policy stored beside the result
     (a module-level function, so that a worker process can take it)."""
+    measure: Callable[[Path, Sequence[int]], dict[str, Any]] | None = None
+    """``measure(run_dir, snapshots)``: measurements of the run's snapshots taken in the worker
+    right after the training, stored as the result's ``measured``: the snapshots live on the
+    machine that trained them, so a study that reads them later (the gradient study) may find
+    them gone. A stored result without them is trained again (the earlier one set aside)."""
 
     @property
     def name(self) -> str:
@@ -194,9 +200,18 @@ def perform(out: Path, task: Task, curves: Sequence[str], deadline: float | None
     }
     if o.error is not None:
         result["error"] = o.error
-    elif task.probe is not None and o.policy is not None:
-        result["probe"] = task.probe(o.policy, task.env, 10_000 + task.seed)
+    else:
+        if task.probe is not None and o.policy is not None:
+            result["probe"] = task.probe(o.policy, task.env, 10_000 + task.seed)
+        if task.measure is not None:
+            result["measured"] = task.measure(run_dir, task.snapshots)
     return result
+
+
+def complete(task: Task, result: dict) -> bool:
+    """Whether a stored ``result`` holds all that ``task`` records: its snapshots' measurements
+    where it takes them (a failed training counts as complete: it is a finding)."""
+    return task.measure is None or "measured" in result or "error" in result
 
 
 # -- the queue ------------------------------------------------------------------------------------
@@ -209,7 +224,8 @@ def borrow(store: ResultStore, task: Task) -> bool:
             found = json.loads(sibling.read_text()).get("trainings", {}).get(task.name)
         except (OSError, ValueError):
             continue
-        if found and found.get("fingerprint") in wanted and "error" not in found:
+        if (found and found.get("fingerprint") in wanted and "error" not in found
+                and complete(task, found)):
             kept = {k: v for k, v in found.items() if k != "borrowed"}
             store.put(task.name, {**kept, "borrowed": sibling.parent.name})
             log(f"  {task.name}: the same training is stored by {sibling.parent.name}; copied")
@@ -222,7 +238,18 @@ def train_tasks(store: ResultStore, tasks: Sequence[Task], curves: Sequence[str]
     """Train every task not yet stored (nor borrowed), ``jobs`` at a time in worker processes (in
     this one for 1), storing each result as it ends; at ``deadline`` (a ``time.time()``) no new
     training starts and those in flight checkpoint and stop. Returns the tasks left unfinished."""
-    pending = [t for t in tasks if t.name not in store and not borrow(store, t)]
+    for t in tasks:  # stored before its measurements were taken with it
+        if (found := store.get(t.name)) is None or complete(t, found) or t.measure is None:
+            continue
+        run_dir = store.out.parent / found["run"]
+        if all((run_dir / "snapshots" / snapshot_name(k)).is_file() for k in t.snapshots):
+            store.put(t.name, {**found, "measured": t.measure(run_dir, t.snapshots)})
+            log(f"  {t.name}: its snapshots measured")
+        else:  # kept until the new training replaces it
+            log(f"  {t.name}: stored without its snapshots' measurements, and the snapshots are "
+                "not on this machine; trained again")
+    pending = [t for t in tasks if not ((found := store.get(t.name)) is not None
+                                        and complete(t, found)) and not borrow(store, t)]
     if pending:
         log(f"{len(pending)} training{'s' * (len(pending) != 1)} to run, {jobs} at a time")
     left: list[Task] = []
@@ -233,8 +260,10 @@ def train_tasks(store: ResultStore, tasks: Sequence[Task], curves: Sequence[str]
     def record(task: Task, result: dict | None) -> None:
         if result is None:
             left.append(task)
-        else:
-            store.put(task.name, result)
+            return
+        if task.name in store:  # the incomplete one it replaces
+            store.set_aside(task.name, f"{task.name}-unmeasured")
+        store.put(task.name, result)
 
     if jobs <= 1:
         for task in pending:
@@ -488,15 +517,22 @@ def probe_policy(
     return {**{k: _short(v) for k, v in found.items()}, **trace_probe(policy, env_id, seed)}
 
 
-def base_sac(env: str, seed: int, settings: dict[str, Any], locomotion: bool) -> Task:
+def base_sac(env: str, seed: int, settings: dict[str, Any], locomotion: bool,
+             quick: bool = False) -> Task:
     """The claim studies' shared baseline: SAC with the exact Jacobian, the clamped log-std and the
     learned temperature, labelled ``SAC``, its final policy probed (:func:`probe_policy`); on the
-    locomotion envs with the gradient study's snapshots."""
+    locomotion envs with the gradient study's snapshots, measured in the worker as soon as the
+    training ends (:func:`~helmsman.studies.real_gradients.measure_snapshots`, at the quick
+    sizes for ``quick``), whichever study trains it."""
     steps = int(settings["steps"])
     every = int(settings["checkpoint_every"])
     shots = tuple(max(every, round(f * steps / every) * every) for f in SNAPSHOT_SHARES)
-    shots = tuple(sorted(set(shots))) if locomotion else ()
-    return Task(env, seed, "SAC", "sac", settings, snapshots=shots, probe=probe_policy)
+    if not locomotion:
+        return Task(env, seed, "SAC", "sac", settings, probe=probe_policy)
+    from helmsman.studies.real_gradients import measure_snapshots
+
+    return Task(env, seed, "SAC", "sac", settings, snapshots=tuple(sorted(set(shots))),
+                probe=probe_policy, measure=functools.partial(measure_snapshots, quick=quick))
 
 
 def study_tasks(envs: Sequence[str], seeds: Sequence[int],

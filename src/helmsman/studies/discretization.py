@@ -125,7 +125,7 @@ def tasks(envs: tuple[str, ...], seeds: list[int], quick: bool) -> list[_suite.T
             base = env_settings(env_id, algo, quick)
             locomotion = env_id in _suite.LOCOMOTION
             if label == "SAC" and locomotion:
-                out.append(_suite.base_sac(env_id, s, base, True))
+                out.append(_suite.base_sac(env_id, s, base, True, quick))
             else:
                 out.append(_suite.Task(env_id, s, label, algo, base, extra,
                                        probe=_suite.trace_probe))

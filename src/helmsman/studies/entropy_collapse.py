@@ -107,7 +107,7 @@ def tasks(envs: tuple[str, ...], seeds: list[int], quick: bool) -> list[_suite.T
 
     def make(env_id: str, s: int) -> list[_suite.Task]:
         base = settings(env_id, quick)
-        return [_suite.base_sac(env_id, s, base, env_id in _suite.LOCOMOTION)
+        return [_suite.base_sac(env_id, s, base, env_id in _suite.LOCOMOTION, quick)
                 if label == "clamp-learned" else _suite.Task(env_id, s, label, "sac", base, extra)
                 for label, extra in VARIANTS.items()]
 

@@ -413,7 +413,7 @@ def synthetic_rows(store: Any, seed: int, quick: bool) -> list[Row]:
 def real_tasks(envs: tuple[str, ...], seeds: list[int], quick: bool) -> list[_suite.Task]:
     """The shared SAC baseline on each env and seed, with its snapshots early, middle and late."""
     return _suite.study_tasks(envs, seeds, lambda env_id, s: [
-        _suite.base_sac(env_id, s, _suite.locomotion_settings(quick), True)])
+        _suite.base_sac(env_id, s, _suite.locomotion_settings(quick), True, quick)])
 
 
 def measurement_name(task: _suite.Task, step: int) -> str:
@@ -423,30 +423,39 @@ def measurement_name(task: _suite.Task, step: int) -> str:
 
 def measure_real(store: Any, todo: list[_suite.Task], quick: bool, deadline: float | None,
                  seed: int) -> None:
-    """Measure every stored baseline's snapshots not yet measured (until ``deadline``), storing
-    each under :func:`measurement_name`."""
-    from helmsman.studies.real_gradients import measure_snapshot
+    """Store every stored baseline's snapshot measurements under :func:`measurement_name`: those
+    the training took of itself (``measured``, with the study's draws' seed), else measured here
+    from the snapshot files where they are still on this machine (until ``deadline``)."""
+    from helmsman.studies.real_gradients import (
+        MEASURE_SEED,
+        QUICK_SIZES,
+        SIZES,
+        measure_snapshot,
+    )
 
-    sizes: dict[str, Any] = dict(batches=(16, 64, 256, 1024), reps=200)
-    if quick:
-        sizes = dict(batches=(16, 64), reps=20, true_states=256, true_actions=4)
+    sizes = QUICK_SIZES if quick else SIZES
     for t in todo:
         result = store.get(t.name)
         for step in t.snapshots:
             name = measurement_name(t, step)
             if name in store or result is None or "error" in result:
                 continue
-            if deadline is not None and time.time() > deadline:
-                continue
-            run_dir = store.out.parent / result["run"]
-            shot = run_dir / "snapshots" / _suite.snapshot_name(step)
-            if not shot.is_file():
-                _report.log(f"  {name}: no snapshot {shot} on this machine; not measured")
-                continue
-            _report.log(f"  {name}: measuring")
-            found = measure_snapshot(run_dir, shot, seed=seed, **sizes)
+            taken = (result.get("measured") or {}).get(str(step))
+            if taken is not None and seed == MEASURE_SEED:
+                found = {k: v for k, v in taken.items() if k != "sizes"}
+            else:
+                if deadline is not None and time.time() > deadline:
+                    continue
+                run_dir = store.out.parent / result["run"]
+                shot = run_dir / "snapshots" / _suite.snapshot_name(step)
+                if not shot.is_file():
+                    _report.log(f"  {name}: no snapshot {shot} on this machine; not measured")
+                    continue
+                _report.log(f"  {name}: measuring")
+                found = measure_snapshot(run_dir, shot, seed=seed, **sizes)
             store.put(name, {**found, "env": t.env, "seed": t.seed, "step": step,
-                             "code": _report.code_version(), "cpu": _report.cpu_model()})
+                             "code": result.get("code") if taken else _report.code_version(),
+                             "cpu": result.get("cpu") if taken else _report.cpu_model()})
 
 
 def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (), jobs: int = 1,

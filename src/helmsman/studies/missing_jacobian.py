@@ -84,7 +84,7 @@ def tasks(envs: tuple[str, ...], seeds: list[int], quick: bool) -> list[_suite.T
         base = settings(env_id, quick)
         probe = _suite.probe_policy
         return [
-            _suite.base_sac(env_id, s, base, env_id in _suite.LOCOMOTION),
+            _suite.base_sac(env_id, s, base, env_id in _suite.LOCOMOTION, quick),
             _suite.Task(env_id, s, LABELS["epsilon"], "sac", base, {"jacobian": "epsilon"},
                         probe=probe),
             _suite.Task(env_id, s, LABELS["none"], STUDY_SAC, base, {"jacobian": "none"},

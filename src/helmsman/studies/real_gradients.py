@@ -425,6 +425,28 @@ def measure_snapshot(run_dir: Path | str, snapshot: Path | str,
             "cpu_seconds": time.process_time() - cpu, "true_seconds": true_seconds, "rows": rows}
 
 
+SIZES: dict[str, Any] = dict(batches=(16, 64, 256, 1024), reps=200)
+"""The gradient study's measurement sizes (the rest at :func:`measure_snapshot`'s defaults)."""
+QUICK_SIZES: dict[str, Any] = dict(batches=(16, 64), reps=20, true_states=256, true_actions=4)
+"""The sizes of a ``--quick`` study."""
+MEASURE_SEED = 0
+"""The draws' seed of the measurements a training takes of its own snapshots."""
+
+
+def measure_snapshots(run_dir: Path, snapshots: Sequence[int], quick: bool = False
+                      ) -> dict[str, dict[str, Any]]:
+    """:func:`measure_snapshot` of each of a run's ``snapshots`` steps (``RUN/snapshots/``), by
+    step: what a claim study's training measures of itself right after it ends, while the
+    snapshots (full-agent checkpoints, replay buffer included) are still on the machine."""
+    from helmsman.studies._suite import snapshot_name
+
+    sizes = QUICK_SIZES if quick else SIZES
+    return {str(step): {**measure_snapshot(run_dir, Path(run_dir) / "snapshots"
+                                           / snapshot_name(step), seed=MEASURE_SEED, **sizes),
+                        "sizes": "quick" if quick else "full"}
+            for step in snapshots}
+
+
 # -- the report -----------------------------------------------------------------------------------
 HEADERS = ["env", "step", "B", *(f"var {n}" for n in ESTIMATORS), "score/path",
            "baseline/path", "loo/path", *(f"cos {n}" for n in ESTIMATORS), "cos mean path",
@@ -450,5 +472,6 @@ def table(rows: list[dict[str, Any]]) -> str:
     return _report.markdown_table(HEADERS, body)
 
 
-__all__ = ["ESTIMATORS", "Draws", "Probe", "cotangents", "draw", "estimates", "load_probe",
-           "measure_snapshot", "table", "true_gradient"]
+__all__ = ["ESTIMATORS", "QUICK_SIZES", "SIZES", "Draws", "Probe", "cotangents", "draw",
+           "estimates", "load_probe", "measure_snapshot", "measure_snapshots", "table",
+           "true_gradient"]
