@@ -290,3 +290,39 @@ def test_pixel_ddpg_with_n_step_returns_resumes_bit_exactly(tmp_path):
     spec.train(spec.config_from_run(b), resume=True)
     assert_same_run(a, b)
     assert load_checkpoint(RunDir(a).last)["buffer"]["frames"].dtype == torch.uint8
+
+
+@pytest.mark.parametrize("kind", ["gru", "lstm"])
+def test_recurrent_ppo_from_pixels_remembers_encoded_frames_resumes_and_exports(kind, tmp_path):
+    """--recurrent with --pixels: each memory reads its own image encoder's features (the layers
+    after it read the memory's features, not frames); the run resumes bit-exactly mid-rollout and
+    its export, checked over 200-step sequences of frames, equals torch."""
+    from helmsman.core.nets import DrQEncoder
+    from helmsman.core.recurrent import Memory
+
+    spec = ALGORITHMS["ppo"]
+
+    def cfg(d):
+        return spec.make_config("Pendulum-v1", None, run_dir=str(d), pixels="on", pixels_size=32,
+                                frame_stack=2, recurrent=kind, recurrent_hidden=8, seq_len=8,
+                                steps=128, n_steps=64, batch_size=32, n_epochs=2, hidden=(16,),
+                                eval_every=128, eval_episodes=1, threads=1, progress=False,
+                                tensorboard=False)
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    spec.train(cfg(a))
+    spec.train(cfg(b), stop_at=100)
+    spec.train(spec.config_from_run(b), resume=True)
+    assert_same_run(a, b)
+    agent = spec.build(spec.config_from_run(a), OBS_DIM, 1, np.array([-2.0]), np.array([2.0]),
+                       torch.device("cpu")).agent
+    memories = [m for m in agent.modules() if isinstance(m, Memory)]
+    assert len(memories) == 2 and all(isinstance(m.encoder, DrQEncoder) for m in memories)
+    assert memories[0].encoder is not memories[1].encoder
+    assert sum(isinstance(m, DrQEncoder) for m in agent.modules()) == 2  # none after a memory
+    pytest.importorskip("onnxruntime")
+    from helmsman.tools.export import SEQUENCE_STEPS, export_policy
+
+    result = export_policy(a, "onnx", out=tmp_path / "policy.onnx")
+    assert result.batch * SEQUENCE_STEPS == 1_000 and result.max_abs_diff < 1e-5
+    assert result.in_bounds

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, fields
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import numpy as np
 import torch
@@ -44,13 +44,21 @@ CellKind = Literal["lstm", "gru"]
 class Memory(nn.Module):
     """One LSTM or GRU cell of ``hidden`` units over ``obs_dim`` inputs, its state ``[B, S]``
     (``S`` = :attr:`state_size`: ``2 * hidden`` for the LSTM's ``(h, c)``, ``hidden`` for the
-    GRU's ``h``). PyTorch's own initialization of the cell."""
+    GRU's ``h``). PyTorch's own initialization of the cell.
 
-    def __init__(self, kind: CellKind, obs_dim: int, hidden: int) -> None:
+    ``encoder`` (an image encoder, say, with an ``out_dim``) reads each observation before the
+    cell: from pixels the memory remembers the frames' features, and :meth:`unroll` encodes a
+    whole sequence's frames in one batched pass before stepping the cell through them. Without
+    one the cell reads the observation itself (and the parameters are the plain cell's)."""
+
+    def __init__(self, kind: CellKind, obs_dim: int, hidden: int,
+                 encoder: nn.Module | None = None) -> None:
         super().__init__()
         self.kind, self.hidden = kind, hidden
+        self.encoder = encoder
+        inputs = obs_dim if encoder is None else int(cast(int, encoder.out_dim))
         self.cell: nn.LSTMCell | nn.GRUCell = (
-            nn.LSTMCell(obs_dim, hidden) if kind == "lstm" else nn.GRUCell(obs_dim, hidden)
+            nn.LSTMCell(inputs, hidden) if kind == "lstm" else nn.GRUCell(inputs, hidden)
         )
 
     @property
@@ -74,6 +82,8 @@ class Memory(nn.Module):
         """``(features [L, B, H], state after the last step [B, S])`` over ``x: [L, B, obs_dim]``
         from ``state: [B, S]``; where ``episode_start: [L, B]`` is 1 the state is zeroed before
         the step (a product, so the gradient through time stops there too)."""
+        if self.encoder is not None:  # every step's frames in one pass: [L, B, features]
+            x = self.encoder(x.reshape(-1, x.shape[-1])).reshape(*x.shape[:2], -1)
         out = []
         for t in range(x.shape[0]):
             state = state * (1.0 - episode_start[t]).unsqueeze(-1)

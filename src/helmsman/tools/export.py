@@ -53,6 +53,11 @@ PREV_NAME, START_NAME, RAW_NAME = "prev_action", "episode_start", "raw_action"
 # the extra names of a recurrent graph (its episode_start is START_NAME too)
 STATE_NAME, NEXT_STATE_NAME = "h", "h_next"
 SEQUENCE_STEPS = 200  # the recurrent check's sequence, an episode start at its middle
+FRAME_CHECK_ROWS = 1_000
+"""The recurrent check's observations when they are camera frames (more than
+:data:`LARGE_OBSERVATION` numbers each): ``FRAME_CHECK_ROWS // SEQUENCE_STEPS`` sequences, where
+the default 256 sequences of 84x84 frames would take tens of GB."""
+LARGE_OBSERVATION = 4_096
 ONNX_OPSET = 20
 TOLERANCE = 1e-5  # max |exported - Python| the check accepts (float32 kernels differ by ~1e-7)
 EXTREME = 1e6  # magnitude of the "very large" observations on unbounded dimensions
@@ -499,7 +504,8 @@ def export_policy(run_dir: str | Path, fmt: Format = "onnx", out: str | Path | N
     graph = _Graph.of(run, spec)
     path = _target(out, run.run_dir, fmt)
     if graph.recurrent:
-        max_abs_diff, in_bounds = _export_recurrent(graph, path, fmt, run.algo, batch, seed)
+        max_abs_diff, in_bounds, batch = _export_recurrent(graph, path, fmt, run.algo, batch,
+                                                           seed)
     else:
         inputs, references = _check_rows(graph, batch, seed)
         _write(graph.module, inputs, path, fmt, run.algo)
@@ -665,11 +671,14 @@ def filtered_sequence(spec: str, space: gym.spaces.Box, raw: np.ndarray,
 
 
 def _export_recurrent(graph: _Graph, path: Path, fmt: Format, algo: str, batch: int,
-                      seed: int) -> tuple[float, bool]:
+                      seed: int) -> tuple[float, bool, int]:
     """Export a recurrent graph and check it over a :data:`SEQUENCE_STEPS`-step sequence against
     the Python policy's ``step`` (with a filter, against :class:`ActionFilter` on its actions):
     ``(max |exported - Python| over actions, states (and raw actions), whether every action is
-    inside the bounds)``."""
+    inside the bounds, the sequences checked)``: ``batch`` of them, or for camera frames
+    :data:`FRAME_CHECK_ROWS` frames' worth."""
+    if int(np.prod(graph.obs_space.shape)) > LARGE_OBSERVATION:
+        batch = max(2, min(batch, FRAME_CHECK_ROWS // SEQUENCE_STEPS))
     obs, start, h = recurrent_rows(graph, batch, seed)
     module = graph.module
     deployed = module.recurrent if isinstance(module, RecurrentFilteredPolicy) else module
@@ -691,7 +700,7 @@ def _export_recurrent(graph: _Graph, path: Path, fmt: Format, algo: str, batch: 
     diff = max(float(np.abs(e.astype(np.float64) - r).max())
                for e, r in zip(exported, reference, strict=True))
     actions = exported[0]
-    return diff, bool(((actions >= graph.low) & (actions <= graph.high)).all())
+    return diff, bool(((actions >= graph.low) & (actions <= graph.high)).all()), batch
 
 
 def _write(

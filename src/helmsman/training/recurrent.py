@@ -18,6 +18,7 @@ from typing import Any, Literal, cast
 
 import numpy as np
 import torch
+from torch import nn
 
 from helmsman.core.recurrent import (
     CellKind,
@@ -38,6 +39,7 @@ from helmsman.training.onpolicy import (
     network_spec,
     rollout_batch,
 )
+from helmsman.training.pixels import pixel_encoder
 
 Recurrence = Literal["none", "lstm", "gru"]
 
@@ -98,9 +100,22 @@ def make_policy(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray
         return make_actor(obs_dim, action_dim, low, high, cfg, encoder)
     hidden = cast(Any, cfg).recurrent_hidden
     head_cfg = replace(cfg, norm_obs=False)  # the normalizer is the RecurrentPolicy's own
-    head = make_actor(hidden, action_dim, low, high, head_cfg)
-    return RecurrentPolicy(obs_dim, Memory(cast(CellKind, kind), obs_dim, hidden), head,
-                           cfg.norm_obs)
+    head = make_actor(hidden, action_dim, low, high, on_features(head_cfg))
+    memory = Memory(cast(CellKind, kind), obs_dim, hidden, image_encoder_of(cfg, obs_dim, encoder))
+    return RecurrentPolicy(obs_dim, memory, head, cfg.norm_obs)
+
+
+def on_features(cfg: OnPolicyConfig) -> OnPolicyConfig:
+    """The config of the layers after a memory: they read its features, a flat vector, so no
+    image encoder of their own (a pixel run's is the memory's, :func:`image_encoder_of`)."""
+    return replace(cfg, pixels="off", obs_layout=())
+
+
+def image_encoder_of(cfg: OnPolicyConfig, obs_dim: int, encoder: Any = None) -> nn.Module | None:
+    """The encoder a memory reads observations through: ``encoder``'s, else a pixel run's own
+    image encoder (each memory gets its own, as each on-policy network does), else none."""
+    factory = encoder if encoder is not None else pixel_encoder(cfg)
+    return None if factory is None else factory(obs_dim)
 
 
 def make_agent(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
@@ -109,8 +124,9 @@ def make_agent(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
     memory, its layers the on-policy value spec's."""
     actor = make_policy(obs_dim, action_dim, low, high, cfg)
     kind, hidden = cast(Any, cfg).recurrent, cast(Any, cfg).recurrent_hidden
-    net = network_spec(replace(cfg, norm_obs=False), None, "critic")
-    return RecurrentActorCritic(actor, Memory(kind, obs_dim, hidden), net)
+    net = network_spec(on_features(replace(cfg, norm_obs=False)), None, "critic")
+    memory = Memory(kind, obs_dim, hidden, image_encoder_of(cfg, obs_dim))
+    return RecurrentActorCritic(actor, memory, net)
 
 
 # -- the rollout --------------------------------------------------------------------------------
