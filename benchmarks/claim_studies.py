@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -40,14 +41,23 @@ def publish(out: Path, name: str) -> None:
 def run_publishing(command: list[str], out: Path, name: str, every: float = 60.0) -> None:
     """Run one study command, copying its results to ``benchmarks/studies`` every ``every``
     seconds while it trains (each finished training is in its ``results.json`` at once), so that a
-    session cut in the middle of a study still leaves every stored training to commit."""
+    session cut in the middle of a study still leaves every stored training to commit. A SIGTERM
+    to this script is passed on to the study, which checkpoints its trainings and stops."""
     process = subprocess.Popen(command)
-    while True:
-        try:
-            rc = process.wait(timeout=every)
-            break
-        except subprocess.TimeoutExpired:
-            publish(out, name)
+
+    def stop(signum: int, frame: object) -> None:  # the study checkpoints what is in flight
+        process.terminate()
+
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        while True:
+            try:
+                rc = process.wait(timeout=every)
+                break
+            except subprocess.TimeoutExpired:
+                publish(out, name)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     publish(out, name)
     if rc != 0:
         raise subprocess.CalledProcessError(rc, command)
