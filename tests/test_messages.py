@@ -126,6 +126,22 @@ def test_an_env_kwarg_without_a_value_is_refused_with_the_fix(tmp_path, capsys):
     assert not (tmp_path / "r").exists()
 
 
+@pytest.mark.parametrize("algo, flags, words", [
+    ("sac", ["--recurrent", "lstm"], "--recurrent is a flag of ppo's recurrent policies, which "
+                                     "sac does not have; train them with helmsman train ppo"),
+    ("td3", ["--n-epochs", "3"], "--n-epochs is a flag of ppo, not of td3"),
+    ("ppo", ["--utd-ratio=2"], "--utd-ratio is a flag of"),
+    ("td3", ["--no-gsde"], "--gsde is a flag of"),
+])
+def test_a_flag_of_another_algorithm_is_refused_naming_the_ones_that_take_it(
+        algo, flags, words, tmp_path, capsys):
+    assert main(["train", algo, "--env", "Pendulum-v1", *flags, "--steps", "10",
+                 "--run-dir", str(tmp_path / "r")]) == 1
+    err = capsys.readouterr().err
+    assert words in err and err.count("\n") == 1, err
+    assert not (tmp_path / "r").exists()
+
+
 # -- item 10: env code that fails -----------------------------------------------------------------
 class StepFails(gym.Env):
     """A Pendulum-sized env whose ``step`` raises at its ``at``-th call."""

@@ -569,8 +569,8 @@ def test_keep_state_on_an_algorithm_without_image_networks_is_refused():
 
 @pytest.mark.parametrize("algo, overrides, message", [
     ("dqn-grid", {}, "DQN-grid has no image networks; train this env.s image observations"),
-    ("crossq", {"norm_obs": True}, "drop --norm-obs"),
-    ("sac", {"norm_obs": True}, "drop --norm-obs"),
+    ("crossq", {"norm_obs": True}, "give --no-norm-obs"),
+    ("sac", {"norm_obs": True}, "give --no-norm-obs"),
 ])
 def test_image_keys_with_what_cannot_read_them_are_refused_at_the_start(tmp_path, algo,
                                                                         overrides, message):

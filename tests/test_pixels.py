@@ -158,7 +158,7 @@ def test_augment_on_an_env_without_images_is_refused_before_any_file(tmp_path):
 @pytest.mark.parametrize("overrides, message", [
     (dict(frame_stack=0), "frame_stack must be at least 1"),
     (dict(action_repeat=0), "action_repeat must be at least 1"),
-    (dict(norm_obs=True), "drop --norm-obs"),
+    (dict(norm_obs=True), "give --no-norm-obs"),
     (dict(her=True), "hold no goal keys for --her"),
 ])
 def test_bad_pixel_settings_are_refused_in_one_sentence(overrides, message):

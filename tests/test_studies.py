@@ -121,6 +121,10 @@ def test_markdown_table_aligns_numbers_right():
     assert lines[3] == "| bb   | 12,346 |" and lines[4].endswith("\u2014 |")
     with pytest.raises(ValueError, match="cells"):
         _report.markdown_table(["a", "b"], [[1]])
+    # a pipe inside a cell is escaped, so every row keeps its two cells
+    piped = _report.markdown_table(["mean |u|", "v"], [["|u| 41", 2]]).splitlines()
+    assert all(len(line.replace("\\|", "").split("|")) == 4 for line in piped)
+    assert piped[2].startswith("| \\|u\\| 41")
 
 
 def test_fmt():

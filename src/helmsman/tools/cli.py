@@ -109,6 +109,37 @@ def _alias_flags(argv: list[str], aliases: dict[str, Any]) -> list[str]:
     return [part for arg in argv for part in flags.get(arg, [arg])]
 
 
+def _foreign_flags(argv: list[str], spec: Any) -> None:
+    """One sentence for a flag of another algorithm (``--recurrent`` on sac, ``--n-epochs`` on
+    td3), where tyro would print a box of unrecognized options: it names the algorithms that take
+    it. A misspelt flag is left to tyro, which suggests the nearest ones."""
+    from helmsman.algos import ALGORITHMS
+    from helmsman.training.config import RECURRENT_FIELDS
+
+    def names(config: Any) -> set[str]:
+        return {f.name for f in fields(config)}
+
+    own = names(spec.config)
+    for token in argv:
+        if not token.startswith("--"):
+            continue
+        name = token[2:].split("=", 1)[0].replace("-", "_")
+        name = name.removeprefix("no_") if name.removeprefix("no_") in own | {
+            n for other in ALGORITHMS.values() for n in names(other.config)} else name
+        if name in own or name in ("config", "preset", "help"):
+            continue
+        owners = sorted(a for a, other in ALGORITHMS.items() if name in names(other.config))
+        if not owners:
+            continue
+        flag = "--" + name.replace("_", "-")
+        if name in RECURRENT_FIELDS:
+            raise HelmsmanError(f"{flag} is a flag of ppo's recurrent policies, which {spec.name} "
+                                "does not have; train them with helmsman train ppo --recurrent "
+                                "lstm.")
+        raise HelmsmanError(f"{flag} is a flag of {', '.join(owners)}, not of {spec.name}; "
+                            f"helmsman train {spec.name} --help lists its flags.")
+
+
 def _train(argv: list[str]) -> int:
     from helmsman.algos import get
 
@@ -138,6 +169,7 @@ def _train(argv: list[str]) -> int:
     defaults = spec.make_config(env, preset, **file_values)
     origin["preset"] = spec.preset_name(env, preset)
     train_args, default = _train_flags(spec, defaults, preset)
+    _foreign_flags(rest, spec)
     args = tyro.cli(train_args, args=rest, default=default, prog=f"helmsman train {spec.name}")
     values = {k: v for section in (args.run, args.logging, args.algorithm)
               for k, v in asdict(section).items()}

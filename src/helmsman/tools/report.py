@@ -143,9 +143,11 @@ def markdown_table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str
     """A Markdown pipe table, padded so it also reads in a terminal.
 
     Cells go through :func:`fmt`; a column whose cells are all numbers (or ``None``) is
-    right-aligned.
+    right-aligned. A ``|`` in a header or a cell (``mean |u|``) is escaped, so it does not end
+    the cell.
     """
-    cells = [[fmt(c) for c in row] for row in rows]
+    headers = [str(h).replace("|", "\\|") for h in headers]
+    cells = [[fmt(c).replace("|", "\\|") for c in row] for row in rows]
     for row in cells:
         if len(row) != len(headers):
             raise ValueError(f"a row has {len(row)} cells for {len(headers)} headers: {row}")

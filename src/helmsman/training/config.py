@@ -195,7 +195,7 @@ def pixel_checks(cfg: RunSettings) -> list[tuple[bool, str]]:
                                         "observes frames; drop one of them"),
         (not (pixels and getattr(cfg, "norm_obs", False)),
          "--norm-obs normalizes state vectors, and pixel frames are scaled to [0, 1] inside the "
-         "encoder; drop --norm-obs"),
+         "encoder; give --no-norm-obs (this env's preset may have turned it on)"),
         (not (pixels and getattr(cfg, "her", False)),
          "--pixels observes rendered frames (and with keep-state the state vector), which hold "
          "no goal keys for --her; drop one of them (a Dict env with image and goal keys takes "
@@ -216,7 +216,8 @@ def multi_input_checks(cfg: RunSettings) -> list[tuple[bool, str]]:
          "its image keys"),
         (not getattr(cfg, "norm_obs", False),
          "--norm-obs normalizes state vectors, and the Dict observation's image keys are scaled "
-         "to [0, 1] inside the encoder; drop --norm-obs"),
+         "to [0, 1] inside the encoder; give --no-norm-obs (this env's preset may have turned it "
+         "on)"),
     ]
 
 
