@@ -117,6 +117,11 @@ def test_a_run_is_frozen_when_its_return_stalls_with_a_saturated_gradient():
     assert not frozen(run(stalled, 0.3))  # the gradient still reaches u
     assert not frozen(run(climbing, 0.003))  # still learning
     assert not frozen({"curves": {}, "probe": {"dadu": 0.001}})
+    # stalled at the exact run's return is converged, not frozen; far below it, frozen
+    assert not frozen(run(stalled, 0.003), {"best_return": 1_300.0})
+    assert frozen(run(stalled, 0.003), {"best_return": 5_600.0})
+    assert not frozen(run([-900, -400, -180, -175, -172, -173, -174, -173, -172, -173], 0.03),
+                      {"best_return": -169.0})  # Pendulum without the term, solved
 
 
 def test_the_stored_trainings_are_still_named_by_their_fingerprints():

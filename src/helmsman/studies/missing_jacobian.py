@@ -122,7 +122,9 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
          "final policy probed after training (see above). Entropy in nats on the normalized "
          "action space [-1, 1]^A, where the target entropy is -A. 'frozen': the seeds whose "
          "best return over the last 30% of training beats the best before by less than 2% "
-         "while their final mean da/du is below 0.05."),
+         "while their final mean da/du is below 0.05, short of the exact run of the same seed "
+         "(a best return more than 10% below its best; one that stalled at the exact run's "
+         "return has converged)."),
         ("The answer", _suite.answer_section(answer_parts(store, todo, envs), study.out, RULE)),
         ("Training curves", "\n\n".join(_report.image(f, f.stem) for f in figures)),
         ("Runs that failed", "\n".join(failures) or "None."),
@@ -135,17 +137,30 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
     return table
 
 
-def frozen(result: dict) -> bool:
+def frozen(result: dict, exact: dict | None = None) -> bool:
     """A run whose learning stalled while its actor's gradient is saturated: its best evaluation
     over the last 30% of training improves on the best before by less than 2% of the latter's
-    magnitude (or not at all), and its final policy's mean ``da/du`` is below 0.05."""
+    magnitude (or not at all), and its final policy's mean ``da/du`` is below 0.05. With
+    ``exact`` (the exact-Jacobian run of the same env and seed), it must also have stalled short
+    of it, its best return more than 10% of the exact run's below it: a run that stopped
+    improving because it had solved the task (Pendulum, at the exact run's return) is converged,
+    not frozen."""
     steps, returns = _suite.curve(result, "eval/return")
     dadu = result.get("probe", {}).get("dadu")
     late = steps > 0.7 * steps[-1] if len(steps) else steps
     if dadu is None or not late.any() or late.all() or not np.isfinite(returns).all():
         return False
     before, after = float(returns[~late].max()), float(returns[late].max())
+    if exact is not None and exact.get("best_return") is not None:
+        best, reference = float(np.nanmax(returns)), float(exact["best_return"])
+        if best >= reference - 0.1 * abs(reference):
+            return False
     return after - before < 0.02 * abs(before) and float(dadu) < 0.05
+
+
+def twin(store: Any, task: _suite.Task) -> dict | None:
+    """The stored exact-Jacobian run of ``task``'s env and seed (None where absent)."""
+    return store.get(f"{_suite.slug(LABELS['exact'])}-{task.env}-s{task.seed}")
 
 
 def probed(key: str) -> Callable[[dict], Any]:
@@ -169,7 +184,8 @@ def final_table(store: Any, todo: list[_suite.Task], envs: tuple[str, ...]) -> s
                   for k in ("train/u_abs_mean", "train/saturation")),
                 *(_suite.ci_cell(_suite.values(store, sel, probed(k)))
                   for k in ("entropy_scored", "entropy_exact", "dadu")),
-                sum(frozen(r) for r in stored if "error" not in r),
+                sum(frozen(r, twin(store, t)) for t in sel
+                    if (r := store.get(t.name)) is not None and "error" not in r),
                 sum("error" in r for r in stored),
             ])
     headers = ["env", "jacobian", "seeds", "final return", "best return", "mean |u|", "saturation",
@@ -181,7 +197,8 @@ RULE = ("How the verdicts are decided, from the table above (the means over the 
         "*u pushed to extremes* holds where the mean |u| without the term is at least 3 (where "
         "tanh is within 0.5% of its bound) and at least 3 times the exact run's; *gradients "
         "saturate* where the final policy's mean da/du without the term is below 0.05; "
-        "*training freezes* where most of the stored seeds without the term are 'frozen'.")
+        "*training freezes* where most of the stored seeds without the term are 'frozen' (stalled "
+        "with a saturated gradient, short of the exact run of the same seed).")
 
 
 def answer_parts(store: Any, todo: list[_suite.Task], envs: tuple[str, ...]) -> list[_suite.Part]:
@@ -207,8 +224,9 @@ def answer_parts(store: Any, todo: list[_suite.Task], envs: tuple[str, ...]) -> 
             env_id, "gradients saturate",
             f"mean da/du {_suite.ci_cell(d_none)} without, {_suite.ci_cell(d_exact)} exact",
             None if md_none is None else md_none < 0.05))
-        stored = [r for t in sel["none"] if (r := store.get(t.name)) and "error" not in r]
-        k = sum(frozen(r) for r in stored)
+        stored = [(r, twin(store, t)) for t in sel["none"]
+                  if (r := store.get(t.name)) and "error" not in r]
+        k = sum(frozen(r, exact) for r, exact in stored)
         r_none, r_exact = pair("eval/return")
         parts.append(_suite.Part(
             env_id, "training freezes",
