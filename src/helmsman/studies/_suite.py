@@ -517,20 +517,33 @@ def probe_policy(
     return {**{k: _short(v) for k, v in found.items()}, **trace_probe(policy, env_id, seed)}
 
 
+def measure_snapshots(run_dir: Path, snapshots: Sequence[int], quick: bool = False
+                      ) -> dict[str, dict[str, Any]]:
+    """:func:`~helmsman.studies.real_gradients.measure_snapshot` of each of a run's ``snapshots``
+    steps (``RUN/snapshots/``), by step, at the gradient study's sizes: what the baseline measures
+    of itself right after it ends, while the snapshots (full-agent checkpoints, replay buffer
+    included) are still on the machine."""
+    from helmsman.studies.real_gradients import MEASURE_SEED, QUICK_SIZES, SIZES, measure_snapshot
+
+    sizes = QUICK_SIZES if quick else SIZES
+    return {str(step): {**measure_snapshot(run_dir, Path(run_dir) / "snapshots"
+                                           / snapshot_name(step), seed=MEASURE_SEED, **sizes),
+                        "sizes": "quick" if quick else "full"}
+            for step in snapshots}
+
+
 def base_sac(env: str, seed: int, settings: dict[str, Any], locomotion: bool,
              quick: bool = False) -> Task:
     """The claim studies' shared baseline: SAC with the exact Jacobian, the clamped log-std and the
     learned temperature, labelled ``SAC``, its final policy probed (:func:`probe_policy`); on the
     locomotion envs with the gradient study's snapshots, measured in the worker as soon as the
-    training ends (:func:`~helmsman.studies.real_gradients.measure_snapshots`, at the quick
+    training ends (:func:`measure_snapshots`, at the quick
     sizes for ``quick``), whichever study trains it."""
     steps = int(settings["steps"])
     every = int(settings["checkpoint_every"])
     shots = tuple(max(every, round(f * steps / every) * every) for f in SNAPSHOT_SHARES)
     if not locomotion:
         return Task(env, seed, "SAC", "sac", settings, probe=probe_policy)
-    from helmsman.studies.real_gradients import measure_snapshots
-
     return Task(env, seed, "SAC", "sac", settings, snapshots=tuple(sorted(set(shots))),
                 probe=probe_policy, measure=functools.partial(measure_snapshots, quick=quick))
 

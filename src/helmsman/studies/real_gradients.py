@@ -433,20 +433,6 @@ MEASURE_SEED = 0
 """The draws' seed of the measurements a training takes of its own snapshots."""
 
 
-def measure_snapshots(run_dir: Path, snapshots: Sequence[int], quick: bool = False
-                      ) -> dict[str, dict[str, Any]]:
-    """:func:`measure_snapshot` of each of a run's ``snapshots`` steps (``RUN/snapshots/``), by
-    step: what a claim study's training measures of itself right after it ends, while the
-    snapshots (full-agent checkpoints, replay buffer included) are still on the machine."""
-    from helmsman.studies._suite import snapshot_name
-
-    sizes = QUICK_SIZES if quick else SIZES
-    return {str(step): {**measure_snapshot(run_dir, Path(run_dir) / "snapshots"
-                                           / snapshot_name(step), seed=MEASURE_SEED, **sizes),
-                        "sizes": "quick" if quick else "full"}
-            for step in snapshots}
-
-
 # -- the report -----------------------------------------------------------------------------------
 HEADERS = ["env", "step", "B", *(f"var {n}" for n in ESTIMATORS), "score/path",
            "baseline/path", "loo/path", *(f"cos {n}" for n in ESTIMATORS), "cos mean path",
@@ -473,5 +459,5 @@ def table(rows: list[dict[str, Any]]) -> str:
 
 
 __all__ = ["ESTIMATORS", "QUICK_SIZES", "SIZES", "Draws", "Probe", "cotangents", "draw",
-           "estimates", "load_probe", "measure_snapshot", "measure_snapshots", "table",
+           "estimates", "load_probe", "measure_snapshot", "table",
            "true_gradient"]
