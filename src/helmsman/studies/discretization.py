@@ -172,12 +172,15 @@ def run(out: Path, quick: bool = False, seed: int = 0, envs: tuple[str, ...] = (
     return table
 
 
+RETURN_MARGIN = 0.05
+"""How far below SAC's return the grid's must be to count as a loss (a share of SAC's |return|):
+one seed's evaluation noise is not a loss."""
 RULE = ("How the verdicts are decided (means over the stored seeds): *K^m explodes* holds where "
         f"the K = {GRID_BINS[-1]} joint grid is over dqn-grid's {MAX_ACTIONS:,} actions (a count, "
         "no training); *a coarse grid chatters* where the K = 3 grid's mean |a_t - a_t-1| is at "
         "least twice SAC's; *the grid loses return* where the K = 3 grid's final return is below "
-        "SAC's. TD3's figure is beside them: chatter is a property of the trained policy, not only "
-        "of a discrete action space.")
+        f"SAC's by more than {RETURN_MARGIN:.0%} of its magnitude. TD3's figure is beside them: "
+        "chatter is a property of the trained policy, not only of a discrete action space.")
 
 
 def answer_parts(store: Any, todo: list[_suite.Task], envs: tuple[str, ...]) -> list[_suite.Part]:
@@ -205,7 +208,8 @@ def answer_parts(store: Any, todo: list[_suite.Task], envs: tuple[str, ...]) -> 
         parts.append(_suite.Part(
             env_id, "the grid loses return",
             "final return " + ", ".join(f"{_suite.ci_cell(v)} {k}" for k, v in ret.items()),
-            None if grid_r is None or sac_r is None else grid_r < sac_r))
+            None if grid_r is None or sac_r is None
+            else grid_r < sac_r - RETURN_MARGIN * abs(sac_r)))
     return parts
 
 
