@@ -517,17 +517,19 @@ def probe_policy(
     return {**{k: _short(v) for k, v in found.items()}, **trace_probe(policy, env_id, seed)}
 
 
-def measure_snapshots(run_dir: Path, snapshots: Sequence[int], quick: bool = False
-                      ) -> dict[str, dict[str, Any]]:
+def measure_snapshots(run_dir: Path, snapshots: Sequence[int], quick: bool = False,
+                      seed: int | None = None) -> dict[str, dict[str, Any]]:
     """:func:`~helmsman.studies.real_gradients.measure_snapshot` of each of a run's ``snapshots``
-    steps (``RUN/snapshots/``), by step, at the gradient study's sizes: what the baseline measures
-    of itself right after it ends, while the snapshots (full-agent checkpoints, replay buffer
-    included) are still on the machine."""
+    steps (``RUN/snapshots/``), by step, at the gradient study's sizes, its draws seeded by
+    ``seed`` (:data:`~helmsman.studies.real_gradients.MEASURE_SEED` by default): what the
+    baseline measures of itself right after it ends, while the snapshots (full-agent
+    checkpoints, replay buffer included) are still on the machine."""
     from helmsman.studies.real_gradients import MEASURE_SEED, QUICK_SIZES, SIZES, measure_snapshot
 
     sizes = QUICK_SIZES if quick else SIZES
+    seed = MEASURE_SEED if seed is None else seed
     return {str(step): {**measure_snapshot(run_dir, Path(run_dir) / "snapshots"
-                                           / snapshot_name(step), seed=MEASURE_SEED, **sizes),
+                                           / snapshot_name(step), seed=seed, **sizes),
                         "sizes": "quick" if quick else "full"}
             for step in snapshots}
 

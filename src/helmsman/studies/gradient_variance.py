@@ -426,23 +426,17 @@ def measure_real(store: Any, todo: list[_suite.Task], quick: bool, deadline: flo
     """Store every stored baseline's snapshot measurements under :func:`measurement_name`: those
     the training took of itself (``measured``, with the study's draws' seed), else measured here
     from the snapshot files where they are still on this machine (until ``deadline``)."""
-    from helmsman.studies.real_gradients import (
-        MEASURE_SEED,
-        QUICK_SIZES,
-        SIZES,
-        measure_snapshot,
-    )
+    from helmsman.studies.real_gradients import MEASURE_SEED
 
-    sizes = QUICK_SIZES if quick else SIZES
     for t in todo:
         result = store.get(t.name)
         for step in t.snapshots:
             name = measurement_name(t, step)
             if name in store or result is None or "error" in result:
                 continue
-            taken = (result.get("measured") or {}).get(str(step))
-            if taken is not None and seed == MEASURE_SEED:
-                found = {k: v for k, v in taken.items() if k != "sizes"}
+            taken = (result.get("measured") or {}).get(str(step)) if seed == MEASURE_SEED else None
+            if taken is not None:
+                found = taken
             else:
                 if deadline is not None and time.time() > deadline:
                     continue
@@ -452,7 +446,8 @@ def measure_real(store: Any, todo: list[_suite.Task], quick: bool, deadline: flo
                     _report.log(f"  {name}: no snapshot {shot} on this machine; not measured")
                     continue
                 _report.log(f"  {name}: measuring")
-                found = measure_snapshot(run_dir, shot, seed=seed, **sizes)
+                found = _suite.measure_snapshots(run_dir, [step], quick, seed)[str(step)]
+            found = {k: v for k, v in found.items() if k != "sizes"}
             store.put(name, {**found, "env": t.env, "seed": t.seed, "step": step,
                              "code": result.get("code") if taken else _report.code_version(),
                              "cpu": result.get("cpu") if taken else _report.cpu_model()})

@@ -160,7 +160,7 @@ def frozen(result: dict, exact: dict | None = None) -> bool:
 
 def twin(store: Any, task: _suite.Task) -> dict | None:
     """The stored exact-Jacobian run of ``task``'s env and seed (None where absent)."""
-    return store.get(f"{_suite.slug(LABELS['exact'])}-{task.env}-s{task.seed}")
+    return store.get(dataclasses.replace(task, label=LABELS["exact"]).name)
 
 
 def probed(key: str) -> Callable[[dict], Any]:

@@ -116,27 +116,26 @@ def _foreign_flags(argv: list[str], spec: Any) -> None:
     from helmsman.algos import ALGORITHMS
     from helmsman.training.config import RECURRENT_FIELDS
 
-    def names(config: Any) -> set[str]:
-        return {f.name for f in fields(config)}
-
-    own = names(spec.config)
+    own = {f.name for f in fields(spec.config)}
+    owners: dict[str, list[str]] = {}  # every other algorithm's field, by the algorithms with it
+    for algo, other in ALGORITHMS.items():
+        for f in fields(other.config):
+            if f.name not in own:
+                owners.setdefault(f.name, []).append(algo)
     for token in argv:
         if not token.startswith("--"):
             continue
         name = token[2:].split("=", 1)[0].replace("-", "_")
-        name = name.removeprefix("no_") if name.removeprefix("no_") in own | {
-            n for other in ALGORITHMS.values() for n in names(other.config)} else name
-        if name in own or name in ("config", "preset", "help"):
-            continue
-        owners = sorted(a for a, other in ALGORITHMS.items() if name in names(other.config))
-        if not owners:
+        if name not in owners:  # --no-NAME of a boolean flag
+            name = name.removeprefix("no_")
+        if name not in owners:  # its own flag, or none at all (tyro suggests the nearest)
             continue
         flag = "--" + name.replace("_", "-")
         if name in RECURRENT_FIELDS:
             raise HelmsmanError(f"{flag} is a flag of ppo's recurrent policies, which {spec.name} "
                                 "does not have; train them with helmsman train ppo --recurrent "
                                 "lstm.")
-        raise HelmsmanError(f"{flag} is a flag of {', '.join(owners)}, not of {spec.name}; "
+        raise HelmsmanError(f"{flag} is a flag of {', '.join(owners[name])}, not of {spec.name}; "
                             f"helmsman train {spec.name} --help lists its flags.")
 
 
