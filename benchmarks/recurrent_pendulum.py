@@ -9,11 +9,12 @@ sb3-contrib's RecurrentPPO uses for its ``PendulumNoVel-v1``: 4 envs, n_steps 10
 - ``masked``: plain PPO with the velocity dropped (``--obs-mask 2``);
 - ``masked-lstm``: PPO with ``--recurrent lstm`` (64 units, sequences of 16) on the masked task;
 
-SAC's answer to the same task, where helmsman has no recurrent SAC: the ``sac-*`` variants
-(``--variants sac-full,sac-masked,sac-masked-stack3``; SAC's Pendulum preset, ``--sac-steps``
-env steps): the full state, the velocity masked, and the masked observation with its last 3
+SAC's answers to the same task: the ``sac-*`` variants (``--variants
+sac-full,sac-masked,sac-masked-stack3,sac-masked-gru``; SAC's Pendulum preset, ``--sac-steps``
+env steps): the full state, the velocity masked, the masked observation with its last 3
 frames stacked (``--frame-stack 3``: the history a finite difference needs to recover the
-velocity, the off-policy replacement for a memory);
+velocity), and recurrent SAC on the masked observation (``--recurrent gru`` or ``lstm``: 64
+units, runs of 8 burn-in and 16 trained steps);
 
 and optionally ``sb3-lstm``: sb3-contrib's ``RecurrentPPO`` (``MlpLstmPolicy``, an LSTM of 64
 units for the policy and one for the value, 64x64 tanh layers after them, VecNormalize) on the
@@ -54,6 +55,8 @@ SAC_VARIANTS: dict[str, dict[str, Any]] = {
     "sac-full": {},
     "sac-masked": dict(obs_mask=(2,)),
     "sac-masked-stack3": dict(obs_mask=(2,), frame_stack=3),
+    "sac-masked-gru": dict(obs_mask=(2,), recurrent="gru"),
+    "sac-masked-lstm": dict(obs_mask=(2,), recurrent="lstm"),
 }
 EVAL_EPISODES, EVAL_SEED = 20, 1_000_000
 
@@ -68,7 +71,7 @@ class Args:
     """Env steps per SAC run (the sac-* variants)."""
     variants: str = "full,masked,masked-lstm"
     """Comma-separated runs per seed: full, masked, masked-lstm, sb3-lstm, sac-full, sac-masked,
-    sac-masked-stack3."""
+    sac-masked-stack3, sac-masked-gru, sac-masked-lstm."""
     threads: int = 1
     """Torch threads per run."""
     out: str = "benchmarks/out/recurrent_pendulum.json"

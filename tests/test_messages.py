@@ -127,8 +127,9 @@ def test_an_env_kwarg_without_a_value_is_refused_with_the_fix(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("algo, flags, words", [
-    ("sac", ["--recurrent", "lstm"], "--recurrent is a flag of ppo's recurrent policies, which "
-                                     "sac does not have; train them with helmsman train ppo"),
+    ("td3", ["--recurrent", "lstm"], "--recurrent is a flag of recurrent policies, which td3 "
+                                     "does not have; train them with ppo or sac"),
+    ("ppo", ["--burn-in", "4"], "--burn-in is a flag of sac, not of ppo"),
     ("td3", ["--n-epochs", "3"], "--n-epochs is a flag of ppo, not of td3"),
     ("ppo", ["--utd-ratio=2"], "--utd-ratio is a flag of"),
     ("td3", ["--no-gsde"], "--gsde is a flag of"),

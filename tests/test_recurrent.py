@@ -274,9 +274,10 @@ def test_settings_a_recurrent_run_cannot_take_are_refused_in_one_sentence(over, 
 
 
 def test_recurrent_settings_on_another_algorithm_are_refused():
-    with pytest.raises(HelmsmanError, match="SAC has no recurrent policies; they train with ppo"):
-        helmsman.train("sac", "Pendulum-v1", steps=10, recurrent="lstm")
-    proc = subprocess.run([sys.executable, "-m", "helmsman.tools.cli", "train", "sac", "--env",
+    with pytest.raises(HelmsmanError, match="TD3 has no recurrent policies; they train with ppo "
+                                            "or sac"):
+        helmsman.train("td3", "Pendulum-v1", steps=10, recurrent="lstm")
+    proc = subprocess.run([sys.executable, "-m", "helmsman.tools.cli", "train", "td3", "--env",
                            "Pendulum-v1", "--steps", "10", "--recurrent", "lstm"],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode != 0 and "--recurrent" in proc.stdout + proc.stderr

@@ -26,11 +26,12 @@ that many critic steps; the ``droq`` preset is the paper's recipe.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Literal
 
 import numpy as np
 import torch
+from torch import nn
 
 from helmsman.algos import maxent
 from helmsman.algos.maxent import (
@@ -48,16 +49,19 @@ from helmsman.core.nets import (
     gsde_rescaled,
 )
 from helmsman.core.optim import polyak_
+from helmsman.core.recurrent import Memory, RecurrentPolicy
+from helmsman.core.sequence_replay import Sequence, SequenceBatch
 from helmsman.training.networks import network
 from helmsman.training.noise import NoiseBank, gsde_warnings
 from helmsman.training.offpolicy import OffPolicyAlgorithm, tau_check
 from helmsman.training.pixels import actor_and_critic, actor_encoder, encoded_once, pixel_encoder
+from helmsman.training.recurrent_replay import MemoryCarry, RecurrentReplaySettings
 from helmsman.training.registry import AlgorithmSpec
 from helmsman.training.update import CriticLoss, QObjective, UpdateDefinition
 
 
 @dataclass(frozen=True)
-class SACConfig(MaxEntropyConfig):
+class SACConfig(MaxEntropyConfig, RecurrentReplaySettings):
     """Soft Actor-Critic: every field is a flag of ``helmsman train sac`` (the learning rates,
     critics and temperature are :class:`~helmsman.algos.maxent.MaxEntropyConfig`'s)."""
 
@@ -261,6 +265,8 @@ def definition(agent: SACAgent, cfg: SACConfig, target_entropy: float) -> Update
 def build(cfg: SACConfig, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
           device: torch.device) -> OffPolicyAlgorithm:
     """The SAC agent, its optimizers and its acting and update steps, for the shared loop."""
+    if cfg.recurrent != "none":
+        return build_recurrent(cfg, obs_dim, action_dim, low, high, device)
     agent = SACAgent(obs_dim, action_dim, low, high, cfg).to(device)
     sample = (
         maxent.beta_sample
@@ -278,6 +284,149 @@ def build(cfg: SACConfig, obs_dim: int, action_dim: int, low: np.ndarray, high: 
     return OffPolicyAlgorithm.from_definition(agent, agent.actor, opt, explore, update, cfg)
 
 
+# -- recurrent SAC --------------------------------------------------------------------------------
+# R2D2's replay (Kapturowski et al. 2019) for SAC: one memory reads the observations, the critics
+# and the actor read its features. As a pixel run's encoder, it is the critics' (their loss trains
+# it through time) and the actor reads it detached: Ni et al. (2022, arXiv 2110.05038) found an
+# RNN that both losses pull on unstable, and gave each its own; one memory trained by the critics
+# gives the actor the features that predict return, at one unroll per loss.
+class RecurrentCritic(nn.Module):
+    """The memory (``--recurrent`` cell over the observations) and the critic ensemble over its
+    features; ``forward`` is the ensemble's, at features."""
+
+    def __init__(self, memory: Memory, ensemble: CriticEnsemble) -> None:
+        super().__init__()
+        self.memory, self.ensemble = memory, ensemble
+
+    def forward(self, features: torch.Tensor, action: torch.Tensor,
+                detach: bool = False) -> torch.Tensor:
+        return self.ensemble(features, action, detach=detach)
+
+    def states(self, seq: Sequence, burn_in: int) -> torch.Tensor:
+        """The memory's state after each step past the burn-in, ``[T - burn_in, B, S]``, from the
+        stored state, the burn-in read without a gradient."""
+        state = seq.state
+        if burn_in:
+            with torch.no_grad():
+                state = self.memory.trace(seq.obs[:burn_in], state, seq.start[:burn_in])[-1]
+        return self.memory.trace(seq.obs[burn_in:], state, seq.start[burn_in:])
+
+    def next_features(self, states: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
+        """The features ``[R, H]`` at each step's true next observation ``[R, obs_dim]``, read from
+        the state ``[R, S]`` after that step (the same episode: never zeroed)."""
+        return self.memory.features(self.memory.step(next_obs, states)[1])
+
+
+def make_memory(obs_dim: int, cfg: SACConfig) -> Memory:
+    return Memory(cfg.recurrent, obs_dim, cfg.recurrent_hidden)  # type: ignore[arg-type]
+
+
+def make_recurrent_policy(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
+                          cfg: SACConfig, memory: Memory | None = None,
+                          actor: Any = None) -> RecurrentPolicy:
+    """Recurrent SAC's policy for evaluation and export: the memory, then the squashed-Gaussian
+    actor over its features (what a saved policy's weights load into)."""
+    memory = memory if memory is not None else make_memory(obs_dim, cfg)
+    actor = actor if actor is not None else recurrent_actor(action_dim, low, high, cfg)
+    return RecurrentPolicy(obs_dim, memory, actor, norm_obs=False)
+
+
+def recurrent_actor(action_dim: int, low: np.ndarray, high: np.ndarray,
+                    cfg: SACConfig) -> SquashedGaussianActor | BetaActor:
+    """The actor over the memory's features (``--recurrent-hidden`` wide, not normalized)."""
+    return make_actor(cfg.recurrent_hidden, action_dim, low, high, replace(cfg, norm_obs=False))
+
+
+class RecurrentSACAgent(maxent.TargetCriticAgent):
+    """The actor over the memory's features, the :class:`RecurrentCritic` (memory and ensemble),
+    its Polyak-averaged target (memory included) and log alpha; ``policy`` is the acting
+    :class:`RecurrentPolicy` (the critic's memory and the actor)."""
+
+    critic: RecurrentCritic
+    critic_target: RecurrentCritic
+
+    def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,
+                 cfg: SACConfig) -> None:
+        def critic() -> RecurrentCritic:
+            return RecurrentCritic(make_memory(obs_dim, cfg),
+                                   make_critic(cfg.recurrent_hidden, action_dim, cfg))
+
+        online = critic()
+        actor = recurrent_actor(action_dim, low, high, cfg)
+        super().__init__(actor, online, critic(), log_alpha_parameter(cfg))
+        self.policy = make_recurrent_policy(obs_dim, action_dim, low, high, cfg, online.memory,
+                                            actor)
+
+
+def recurrent_critic_loss(agent: RecurrentSACAgent, batch: SequenceBatch, gamma: float,
+                          alpha: torch.Tensor, burn_in: int) -> CriticLoss:
+    """The soft Bellman error of every step past the burn-in, the memory unrolled through them
+    (its gradient through time), the target's memory beside it; each step's next features read
+    ``next_obs`` from the state that step reached."""
+    seq, rows = batch.obs, slice(burn_in, None)
+    states = agent.critic.states(seq, burn_in)  # [L, B, S]
+    flat = lambda x: x[rows].reshape(-1, *x.shape[2:])  # noqa: E731  [L * B, ...]
+    next_obs, reward = flat(batch.next_obs), flat(batch.reward)
+    with torch.no_grad():
+        target_states = agent.critic_target.states(seq, burn_in).reshape(len(reward), -1)
+        features = agent.critic.next_features(states.detach().reshape(len(reward), -1), next_obs)
+        next_action, next_log_prob = agent.actor.dist(features).rsample()
+        next_q = agent.critic_target(agent.critic_target.next_features(target_states, next_obs),
+                                     next_action).min(0).values
+        discount = gamma * (1.0 - flat(batch.terminated))  # truncations bootstrap
+        target = reward + discount * (next_q - alpha * next_log_prob)
+    q = agent.critic(agent.critic.memory.features(states).reshape(len(reward), -1),
+                     flat(batch.action))
+    loss = 0.5 * (q - target).square().mean(1).sum()
+    return CriticLoss(loss, q.detach().mean())
+
+
+def recurrent_actor_objective(agent: RecurrentSACAgent, seq: Sequence, alpha: torch.Tensor,
+                              burn_in: int) -> QObjective:
+    """SAC's actor objective at every step past the burn-in, at the features of the memory the
+    critic step just moved, read detached."""
+    with torch.no_grad():
+        states = agent.critic.states(seq, burn_in)
+    seen = agent.critic.memory.features(states).reshape(-1, agent.critic.memory.hidden)
+    q_value = lambda action: agent.critic(seen, action, detach=True).min(0).values  # noqa: E731
+    return maxent.actor_objective(agent.actor, seen, alpha, q_value)
+
+
+def build_recurrent(cfg: SACConfig, obs_dim: int, action_dim: int, low: np.ndarray,
+                    high: np.ndarray, device: torch.device) -> OffPolicyAlgorithm:
+    """Recurrent SAC for the shared loop: the explorer acts on the carried memory's features
+    (:class:`~helmsman.training.recurrent_replay.MemoryCarry`), the update replays sequences."""
+    agent = RecurrentSACAgent(obs_dim, action_dim, low, high, cfg).to(device)
+    carry = MemoryCarry(agent.critic.memory, cfg.num_envs, device)
+
+    def explore(features: torch.Tensor, step: int, noise: NoiseBank) -> torch.Tensor:
+        return maxent.squashed_sample(agent.actor, features, noise)
+
+    burn_in = cfg.burn_in
+
+    def critic_loss(batch: Any, alpha: torch.Tensor) -> CriticLoss:  # a SequenceBatch
+        return recurrent_critic_loss(agent, batch, cfg.gamma, alpha, burn_in)
+
+    def actor_objective(agent: Any, seq: Any, alpha: torch.Tensor) -> QObjective:
+        return recurrent_actor_objective(agent, seq, alpha, burn_in)
+
+    update = maxent.definition(
+        agent, cfg, maxent.target_entropy_for(cfg, action_dim), critic_loss, actor_objective,
+        lambda: polyak_(agent.critic_target, agent.critic, cfg.tau))
+    opt = maxent.max_entropy_optimizers(agent, cfg)
+    eager = update.update(opt, cfg)
+    return OffPolicyAlgorithm(agent, agent.policy, opt, explore, eager, carry=carry)
+
+
+def make_policy(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: SACConfig,
+                encoder: EncoderFactory | None = None) -> Any:
+    """SAC's policy as a saved run's weights load into it: :func:`make_actor`'s, or with
+    ``--recurrent`` :func:`make_recurrent_policy`'s."""
+    if cfg.recurrent != "none":
+        return make_recurrent_policy(obs_dim, action_dim, low, high, cfg)
+    return make_actor(obs_dim, action_dim, low, high, cfg, encoder)
+
+
 SPEC = AlgorithmSpec(
     name="sac",
     summary=(
@@ -286,7 +435,7 @@ SPEC = AlgorithmSpec(
     config=SACConfig,
     loop="off-policy",
     build=build,
-    make_policy=make_actor,
+    make_policy=make_policy,
     presets=PRESETS,
     env_presets={"drq": DMC_DRQ},
 )

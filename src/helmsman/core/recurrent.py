@@ -35,7 +35,14 @@ import numpy as np
 import torch
 from torch import nn
 
-from helmsman.core.nets import VALUE_GAIN, BetaActor, NetSpec, numpy_policy_call, to_bounds
+from helmsman.core.nets import (
+    VALUE_GAIN,
+    BetaActor,
+    NetSpec,
+    SquashedGaussianActor,
+    numpy_policy_call,
+    to_bounds,
+)
 from helmsman.core.normalize import ObsNormalizer
 
 CellKind = Literal["lstm", "gru"]
@@ -82,14 +89,26 @@ class Memory(nn.Module):
         """``(features [L, B, H], state after the last step [B, S])`` over ``x: [L, B, obs_dim]``
         from ``state: [B, S]``; where ``episode_start: [L, B]`` is 1 the state is zeroed before
         the step (a product, so the gradient through time stops there too)."""
+        states = self.trace(x, state, episode_start)
+        return self.features(states), states[-1]
+
+    def trace(self, x: torch.Tensor, state: torch.Tensor,
+              episode_start: torch.Tensor) -> torch.Tensor:
+        """The state after every step, ``[L, B, S]``, of :meth:`unroll` (whose features are
+        :meth:`features` of it)."""
         if self.encoder is not None:  # every step's frames in one pass: [L, B, features]
             x = self.encoder(x.reshape(-1, x.shape[-1])).reshape(*x.shape[:2], -1)
         out = []
         for t in range(x.shape[0]):
             state = state * (1.0 - episode_start[t]).unsqueeze(-1)
-            h, state = self.step(x[t], state)
-            out.append(h)
-        return torch.stack(out), state
+            _, state = self.step(x[t], state)
+            out.append(state)
+        return torch.stack(out)
+
+    def features(self, state: torch.Tensor) -> torch.Tensor:
+        """The features ``[..., H]`` a state ``[..., S]`` gives the layers after the memory: the
+        cell's output ``h`` (an LSTM's state is ``(h, c)``, ``h`` first)."""
+        return state[..., : self.hidden]
 
 
 class RecurrentPolicy(nn.Module):
@@ -151,6 +170,10 @@ class RecurrentPolicy(nn.Module):
         """The action in env units at ``features``: as the head's ``deterministic_action`` and
         ``act`` map it (the Gaussian's mean clipped or squashed, the Beta's mean), or a draw."""
         head = self.head
+        if isinstance(head, SquashedGaussianActor):  # recurrent SAC: tanh(mu), or a draw
+            if deterministic:
+                return head.deterministic_action(features)
+            return head.to_env(head.dist(features).sample()[0])
         if isinstance(head, BetaActor):
             dist = head.dist(features)
             if deterministic:

@@ -110,11 +110,11 @@ def _alias_flags(argv: list[str], aliases: dict[str, Any]) -> list[str]:
 
 
 def _foreign_flags(argv: list[str], spec: Any) -> None:
-    """One sentence for a flag of another algorithm (``--recurrent`` on sac, ``--n-epochs`` on
+    """One sentence for a flag of another algorithm (``--recurrent`` on td3, ``--n-epochs`` on
     td3), where tyro would print a box of unrecognized options: it names the algorithms that take
     it. A misspelt flag is left to tyro, which suggests the nearest ones."""
     from helmsman.algos import ALGORITHMS
-    from helmsman.training.config import RECURRENT_FIELDS
+    from helmsman.training.config import RECURRENT_ALGORITHMS, RECURRENT_FIELDS
 
     own = {f.name for f in fields(spec.config)}
     owners: dict[str, list[str]] = {}  # every other algorithm's field, by the algorithms with it
@@ -131,10 +131,10 @@ def _foreign_flags(argv: list[str], spec: Any) -> None:
         if name not in owners:  # its own flag, or none at all (tyro suggests the nearest)
             continue
         flag = "--" + name.replace("_", "-")
-        if name in RECURRENT_FIELDS:
-            raise HelmsmanError(f"{flag} is a flag of ppo's recurrent policies, which {spec.name} "
-                                "does not have; train them with helmsman train ppo --recurrent "
-                                "lstm.")
+        if name in RECURRENT_FIELDS and "recurrent" not in own:
+            raise HelmsmanError(f"{flag} is a flag of recurrent policies, which {spec.name} does "
+                                f"not have; train them with {RECURRENT_ALGORITHMS} (helmsman "
+                                "train sac --recurrent lstm).")
         raise HelmsmanError(f"{flag} is a flag of {', '.join(owners[name])}, not of {spec.name}; "
                             f"helmsman train {spec.name} --help lists its flags.")
 

@@ -372,9 +372,12 @@ def default_preset(env_id: str, presets: Mapping[str, Any]) -> str | None:
     return "mujoco" if "mujoco" in entry and "mujoco" in presets else None
 
 
-RECURRENT_FIELDS = frozenset({"recurrent", "recurrent_hidden", "seq_len"})
-"""PPO's recurrent-policy fields (:mod:`helmsman.training.recurrent`), named when another
-algorithm is given one."""
+RECURRENT_FIELDS = frozenset({"recurrent", "recurrent_hidden", "seq_len", "burn_in"})
+"""The recurrent-policy fields of PPO and SAC (:mod:`helmsman.training.recurrent`,
+:mod:`helmsman.training.recurrent_replay`), named when an algorithm without recurrent policies is
+given one."""
+RECURRENT_ALGORITHMS = "ppo or sac"
+"""The algorithms with recurrent policies, as a message names them."""
 
 
 def config_values(cls: type[RunSettings], values: Mapping[str, Any], source: str,
@@ -399,11 +402,11 @@ def config_values(cls: type[RunSettings], values: Mapping[str, Any], source: str
         out[name] = value
     unknown = set(out) - {f.name for f in fields(cls)}
     recurrent = sorted(unknown & RECURRENT_FIELDS)
-    if recurrent:
+    if recurrent and "recurrent" not in {f.name for f in fields(cls)}:
         raise HelmsmanError(
-            f"{', '.join(recurrent)}: {cls.label} has no recurrent policies; they train with ppo "
-            "(helmsman train ppo --recurrent lstm; Python: helmsman.train('ppo', ..., "
-            "recurrent='lstm'))."
+            f"{', '.join(recurrent)}: {cls.label} has no recurrent policies; they train with "
+            f"{RECURRENT_ALGORITHMS} (helmsman train sac --recurrent lstm; Python: "
+            "helmsman.train('sac', ..., recurrent='lstm'))."
         )
     if unknown:
         raise HelmsmanError(

@@ -41,6 +41,7 @@ from helmsman.core.multi_input import MultiInputReplayBuffer
 from helmsman.core.normalize import ObsNormalizer
 from helmsman.core.nstep import NStepBatch, NStepReplayBuffer
 from helmsman.core.schedules import LearningRates, remaining
+from helmsman.core.sequence_replay import SequenceReplayBuffer
 from helmsman.errors import HelmsmanError
 from helmsman.training import compile_auto as auto
 from helmsman.training.collector import Collector, RawObservations, step_stats
@@ -55,6 +56,7 @@ from helmsman.training.noise import (
 )
 from helmsman.training.pixels import augment_batch, frame_shape, has_images, input_layout
 from helmsman.training.precision import PRECISIONS, autocast, resolve_precision
+from helmsman.training.recurrent_replay import MemoryCarry
 from helmsman.training.update import Metrics, UpdateDefinition
 
 
@@ -181,6 +183,11 @@ class OffPolicyAlgorithm:
     """The same update with functional gradient steps (``torch.func`` gradients, Adam on the
     optimizers' own state: :class:`~helmsman.training.update.FunctionalSteps`), which dynamo traces
     whole; ``--compile`` compiles it instead of ``update`` where an algorithm offers it."""
+    carry: MemoryCarry | None = None
+    """A recurrent policy's memory, carried per env while acting: the loop reads each step's
+    observations through it (``explore`` then gets its features), stores its state with each
+    transition in a :class:`~helmsman.core.sequence_replay.SequenceReplayBuffer` and
+    checkpoints it (:mod:`helmsman.training.recurrent_replay`)."""
 
     @classmethod
     def from_definition(
@@ -286,13 +293,18 @@ def note_precision(cfg: OffPolicyConfig, precision: str, widths: list[int],
 
 
 def make_buffer(
-    cfg: OffPolicyConfig, env: Any, obs_dim: int, action_dim: int, device: Any
+    cfg: Any, env: Any, obs_dim: int, action_dim: int, device: Any,
+    carry: MemoryCarry | None = None,
 ) -> ReplayBuffer | MultiInputReplayBuffer:
-    """The run's replay buffer: with ``cfg.n_step`` > 1 one that samples n-step returns
+    """The run's replay buffer: with a recurrent policy's ``carry`` one of runs of steps with
+    the memory's states; with ``cfg.n_step`` > 1 one that samples n-step returns
     (:class:`~helmsman.core.nstep.NStepReplayBuffer`); with ``cfg.her``, a
     :class:`HerReplayBuffer` over the goals of ``env``'s Dict observation (one sentence when the
     env is not goal-conditioned). Frames (``--pixels``, image keys) are stored once, as ``uint8``:
     a multi-input layout's vector keys go in one of those buffers, its image keys beside them."""
+    if carry is not None:  # runs of steps with the memory's states (recurrent SAC)
+        return SequenceReplayBuffer(cfg.buffer_size, obs_dim, action_dim, carry.state.shape[-1],
+                                    cfg.seq_len, cfg.burn_in, cfg.num_envs, device)
     inputs = input_layout(cfg)
     if inputs is not None:  # each image key's uint8 frames once; HER or n-step on the vector keys
         width = sum(k.size for k in inputs.keys if k.kind == "vector")
@@ -361,19 +373,40 @@ class Explorer:
 
     def __call__(self, obs: np.ndarray, step: int) -> tuple[torch.Tensor, np.ndarray]:
         """``(action: [N, A] on [-1, 1], env action: [N, A])`` at ``obs: [N, obs_dim]`` (raw)."""
+        carry = self.algo.carry
+        seen = None if carry is None else carry.read(self.view.policy_input(obs))  # every step
         if step < self.learning_starts:
             action = torch.stack([self.random_action() for _ in range(len(obs))])
         else:
             with torch.no_grad():
-                action = self.algo.explore(self.view.policy_input(obs), step, self.noise).cpu()
+                x = self.view.policy_input(obs) if seen is None else seen
+                action = self.algo.explore(x, step, self.noise).cpu()
         env_action = self.loc + self.scale * action.numpy().astype(np.float64)
         return action, np.clip(env_action, self.low, self.high)
+
+    def stored(self, i: int) -> dict[str, Any]:
+        """What the buffer keeps with env ``i``'s transition besides it: a recurrent policy's
+        memory state and episode-start flag, nothing otherwise."""
+        return {} if self.algo.carry is None else self.algo.carry.stored(i)
 
     def random_action(self) -> torch.Tensor:
         """``[A]``: the algorithm's random action, else uniform on ``[-1, 1]^A``."""
         if self.algo.random_action is not None:
             return self.algo.random_action()
         return torch.rand(len(self.low)) * 2.0 - 1.0
+
+
+def memory_state(algo: OffPolicyAlgorithm) -> dict[str, Any]:
+    """The checkpoint's entry of a recurrent policy's carried memory (none without one)."""
+    return {} if algo.carry is None else {"memory": algo.carry.state_dict()}
+
+
+def fresh_episodes(buffer: Any, algo: OffPolicyAlgorithm) -> None:
+    """A resume into fresh episodes: the buffer's running episodes end there, and a recurrent
+    policy's memory starts every env from zero."""
+    buffer.cut_episode()
+    if algo.carry is not None:
+        algo.carry.fresh()
 
 
 def updates_due(step: int, cfg: OffPolicyConfig) -> int:
@@ -398,20 +431,22 @@ def train(cfg: OffPolicyConfig, spec: Any, resume: bool = False, stop_at: int | 
         widths = [w for name in ("hidden", "critic_hidden") for w in getattr(cfg, name, ())]
         precision = resolve_precision(cfg.precision, device, widths, has_images(cfg))
         probe = session.eval_env  # the env's goal layout and time limit (HER, noise): the same env
-        buffer = make_buffer(cfg, probe, obs_dim, action_dim, device)
+        buffer = make_buffer(cfg, probe, obs_dim, action_dim, device, algo.carry)
         noise = noise_bank(cfg, action_dim, getattr(probe.spec, "max_episode_steps", None))
         view = RawObservations(obs_normalizer(cfg, spec.name, algo.policy), device)
         envs = Collector(session, view, noise,
                          lambda: ({"buffer": buffer.state_dict(), "compile": decided,
-                                  "precision": precision}, {}))
+                                  "precision": precision, **memory_state(algo)}, {}))
         explore = Explorer(algo, view, noise, cfg.learning_starts, low, high)
 
         ckpt = session.restore()
         if ckpt is not None:
             buffer.load_state_dict(ckpt["buffer"])
             precision = ckpt.get("precision", precision)  # a resume does the run's arithmetic
+            if algo.carry is not None:
+                algo.carry.load_state_dict(ckpt["memory"])
         note_precision(cfg, precision, widths, session)
-        envs.start(ckpt, on_fresh=lambda _obs: buffer.cut_episode())  # HER's episodes close
+        envs.start(ckpt, on_fresh=lambda _obs: fresh_episodes(buffer, algo))  # HER's close
         session.begin()
         update, decided = session_update(session, spec, algo, (obs_dim, action_dim, low, high),
                                          precision, ckpt)
@@ -421,7 +456,9 @@ def train(cfg: OffPolicyConfig, spec: Any, resume: bool = False, stop_at: int | 
             step = envs.step(env_action)
             for i in range(N):
                 buffer.add(step.obs[i], action[i], step.reward[i], step.next_obs[i],
-                           step.terminated[i], step.truncated[i])
+                           step.terminated[i], step.truncated[i], **explore.stored(i))
+            if algo.carry is not None:
+                algo.carry.after(step.ended)
             if session.rollout_hooks:  # the callbacks' on_rollout_end, when one has it
                 session.rollout_end(step_stats(step))
 
