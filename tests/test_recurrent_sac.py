@@ -183,10 +183,12 @@ def test_a_masked_recurrent_sac_run_loads_evaluates_and_exports_equal_to_torch(t
 @pytest.mark.parametrize("over, words", [
     (dict(batch_size=20), "--batch-size must be a multiple of it, not 20"),
     (dict(learning_starts=10), "--learning-starts must be at least 24"),
-    (dict(n_step=3), "--n-step does not work with SAC --recurrent"),
-    (dict(norm_obs=True), "--norm-obs does not work with SAC --recurrent"),
-    (dict(dist="beta"), "--dist beta does not work with SAC --recurrent"),
-    (dict(compile=True), "--compile does not work with SAC --recurrent"),
+    (dict(n_step=3), "SAC --recurrent does not take --n-step yet"),
+    (dict(pixels="on"), "SAC --recurrent does not take --pixels or image keys yet"),
+    (dict(her=True, num_envs=1), "SAC --recurrent does not take --her yet"),
+    (dict(norm_obs=True), "SAC --recurrent does not take --norm-obs yet"),
+    (dict(dist="beta"), "SAC --recurrent does not take --dist beta yet"),
+    (dict(compile=True), "SAC --recurrent does not take --compile yet"),
     (dict(burn_in=-1), "burn_in must be 0 or more"),
 ])
 def test_settings_recurrent_sac_cannot_take_are_refused_in_one_sentence(over, words, tmp_path):

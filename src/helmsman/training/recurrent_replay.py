@@ -58,13 +58,13 @@ def recurrent_replay_checks(cfg: Any) -> list[tuple[bool, str]]:
         return out
     run = (cfg.burn_in + cfg.seq_len) * cfg.num_envs
     unsupported = [
-        (cfg.pixels != "off" or bool(cfg.obs_layout), "--pixels and image keys"),
+        (cfg.pixels != "off" or bool(cfg.obs_layout), "--pixels or image keys"),
         (cfg.her, "--her"), (cfg.n_step > 1, "--n-step"), (cfg.norm_obs, "--norm-obs"),
         (cfg.gsde, "--gsde"), (cfg.dist != "gaussian", "--dist beta"),
         (cfg.caps_weights() != (0.0, 0.0), "CAPS"), (bool(cfg.encoder), "--encoder"),
         (cfg.compile is True, "--compile"),
     ]
-    out += [(not bad, f"{what} does not work with SAC --recurrent yet; drop one of them")
+    out += [(not bad, f"SAC --recurrent does not take {what} yet; drop one of them")
             for bad, what in unsupported]
     return out + [
         (cfg.batch_size % cfg.seq_len == 0,
