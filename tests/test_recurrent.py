@@ -11,6 +11,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from conftest import assert_same_run
 
 import helmsman
 from helmsman.algos import ALGORITHMS, ppo
@@ -19,7 +20,6 @@ from helmsman.errors import HelmsmanError
 from helmsman.training import onpolicy
 from helmsman.training.checkpoints import load_checkpoint
 from helmsman.training.envs import EnvRef
-from helmsman.training.metrics import read_metrics
 from helmsman.training.recurrent import make_policy
 from helmsman.training.runs import RunDir
 
@@ -213,11 +213,7 @@ def test_a_recurrent_run_cut_mid_rollout_resumes_bit_exactly(kind, cut, tmp_path
     assert (stored["recurrent"], stored["seq_len"], stored["obs_mask"]) == (kind, 8, [2])
     assert "recurrent" in load_checkpoint(RunDir(b).last)
     SPEC.train(SPEC.config_from_run(b), resume=True)
-    strip = lambda m: {k: v for k, v in m.items() if not k.startswith("time/")}  # noqa: E731
-    assert strip(read_metrics(a)) == strip(read_metrics(b))
-    la, lb = load_checkpoint(RunDir(a).last), load_checkpoint(RunDir(b).last)
-    for k, v in la["agent"].items():
-        assert torch.equal(v, lb["agent"][k]), k
+    assert_same_run(a, b)
 
 
 def test_a_recurrent_run_resumes_into_fresh_episodes_with_zeroed_states(tmp_path):

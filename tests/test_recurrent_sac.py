@@ -9,6 +9,7 @@ import json
 import numpy as np
 import pytest
 import torch
+from conftest import assert_same_run
 
 import helmsman
 from helmsman.algos import ALGORITHMS
@@ -17,7 +18,6 @@ from helmsman.core.recurrent import Memory, RecurrentPolicy
 from helmsman.core.sequence_replay import SequenceReplayBuffer
 from helmsman.errors import HelmsmanError
 from helmsman.training.checkpoints import load_checkpoint
-from helmsman.training.metrics import read_metrics
 from helmsman.training.runs import RunDir
 
 SPEC = ALGORITHMS["sac"]
@@ -135,11 +135,7 @@ def test_a_recurrent_sac_run_cut_mid_run_resumes_bit_exactly(kind, cut, tmp_path
     assert (stored["recurrent"], stored["seq_len"], stored["burn_in"]) == (kind, 8, 4)
     assert "memory" in load_checkpoint(RunDir(b).last)
     SPEC.train(SPEC.config_from_run(b), resume=True)
-    strip = lambda m: {k: v for k, v in m.items() if not k.startswith("time/")}  # noqa: E731
-    assert strip(read_metrics(a)) == strip(read_metrics(b))
-    la, lb = load_checkpoint(RunDir(a).last), load_checkpoint(RunDir(b).last)
-    for k, v in la["agent"].items():
-        assert torch.equal(v, lb["agent"][k]), k
+    assert_same_run(a, b)
 
 
 def test_a_recurrent_sac_run_resumes_into_fresh_episodes_from_zero(tmp_path):
