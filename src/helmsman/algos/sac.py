@@ -339,8 +339,7 @@ def recurrent_actor(action_dim: int, low: np.ndarray, high: np.ndarray,
 
 class RecurrentSACAgent(maxent.TargetCriticAgent):
     """The actor over the memory's features, the :class:`RecurrentCritic` (memory and ensemble),
-    its Polyak-averaged target (memory included) and log alpha; ``policy`` is the acting
-    :class:`RecurrentPolicy` (the critic's memory and the actor)."""
+    its Polyak-averaged target (memory included) and log alpha."""
 
     critic: RecurrentCritic
     critic_target: RecurrentCritic
@@ -354,8 +353,6 @@ class RecurrentSACAgent(maxent.TargetCriticAgent):
         online = critic()
         actor = recurrent_actor(action_dim, low, high, cfg)
         super().__init__(actor, online, critic(), log_alpha_parameter(cfg))
-        self.policy = make_recurrent_policy(obs_dim, action_dim, low, high, cfg, online.memory,
-                                            actor)
 
 
 def recurrent_critic_loss(agent: RecurrentSACAgent, batch: SequenceBatch, gamma: float,
@@ -398,6 +395,8 @@ def build_recurrent(cfg: SACConfig, obs_dim: int, action_dim: int, low: np.ndarr
     (:class:`~helmsman.training.recurrent_replay.MemoryCarry`), the update replays sequences."""
     agent = RecurrentSACAgent(obs_dim, action_dim, low, high, cfg).to(device)
     carry = MemoryCarry(agent.critic.memory, cfg.num_envs, device)
+    policy = make_recurrent_policy(obs_dim, action_dim, low, high, cfg, agent.critic.memory,
+                                   agent.actor).to(device)  # the critic's memory, the actor
 
     def explore(features: torch.Tensor, step: int, noise: NoiseBank) -> torch.Tensor:
         return maxent.squashed_sample(agent.actor, features, noise)
@@ -415,7 +414,7 @@ def build_recurrent(cfg: SACConfig, obs_dim: int, action_dim: int, low: np.ndarr
         lambda: polyak_(agent.critic_target, agent.critic, cfg.tau))
     opt = maxent.max_entropy_optimizers(agent, cfg)
     eager = update.update(opt, cfg)
-    return OffPolicyAlgorithm(agent, agent.policy, opt, explore, eager, carry=carry)
+    return OffPolicyAlgorithm(agent, policy, opt, explore, eager, carry=carry)
 
 
 def make_policy(obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray, cfg: SACConfig,
