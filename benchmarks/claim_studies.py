@@ -38,14 +38,17 @@ def publish(out: Path, name: str) -> None:
             shutil.copyfile(path, dst / path.name)
 
 
-def run_publishing(command: list[str], out: Path, name: str, every: float = 60.0) -> None:
+def run_publishing(command: list[str], out: Path, name: str, every: float = 60.0) -> bool:
     """Run one study command, copying its results to ``benchmarks/studies`` every ``every``
     seconds while it trains (each finished training is in its ``results.json`` at once), so that a
     session cut in the middle of a study still leaves every stored training to commit. A SIGTERM
-    to this script is passed on to the study, which checkpoints its trainings and stops."""
+    to this script is passed on to the study, which checkpoints its trainings and stops; then
+    this returns False (the rounds stop there), and True when the study ran to its end."""
     process = subprocess.Popen(command)
+    stopped: list[int] = []
 
     def stop(signum: int, frame: object) -> None:  # the study checkpoints what is in flight
+        stopped.append(signum)
         process.terminate()
 
     previous = signal.signal(signal.SIGTERM, stop)
@@ -59,8 +62,13 @@ def run_publishing(command: list[str], out: Path, name: str, every: float = 60.0
     finally:
         signal.signal(signal.SIGTERM, previous)
     publish(out, name)
+    if stopped:
+        print(f"claim studies: stopped by a signal in {name}; its trainings are checkpointed, "
+              "rerun the same command to go on", flush=True)
+        return False
     if rc != 0:
         raise subprocess.CalledProcessError(rc, command)
+    return True
 
 
 def main() -> int:
@@ -88,7 +96,8 @@ def main() -> int:
             if discussion.is_file():
                 (args.out / name).mkdir(parents=True, exist_ok=True)
                 shutil.copyfile(discussion, args.out / name / "discussion.md")
-            run_publishing(command, args.out, name)
+            if not run_publishing(command, args.out, name):
+                return 0
     return 0
 
 
