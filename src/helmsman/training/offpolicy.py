@@ -15,7 +15,9 @@ goal-conditioned envs in the buffer (:func:`make_buffer`,
 buffer and normalizes each sampled batch with the running statistics
 (:class:`~helmsman.training.collector.RawObservations`); the exploration noise (``--noise
 white|pink|ou``, gSDE: :func:`~helmsman.training.noise.noise_bank`) is one process per env, reset by
-the collector at each episode start and checkpointed with the envs.
+the collector at each episode start and checkpointed with the envs; a recurrent policy's memory
+(SAC ``--recurrent``) is carried per env the same way and its state stored with each transition
+(:mod:`helmsman.training.recurrent_replay`).
 """
 
 from __future__ import annotations
