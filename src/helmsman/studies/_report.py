@@ -313,8 +313,12 @@ def deadlines(deadline: float | None) -> list[Deadline]:
 # What a resumed study run may set besides its stored config: bookkeeping, not the training.
 RESUME_SETTINGS = ("threads", "progress", "tensorboard", "device")
 # Config fields added after study runs were trained and stored, with the value that turns them
-# off: a config holding that value trains what it trained before the field existed.
-LATER_FIELDS: dict[str, Any] = {"obs_layout": [], "obs_mask": [], "image_encoder": "drq"}
+# off: a config holding that value trains what it trained before the field existed. SAC's
+# recurrent fields (2026-12-25) are off at recurrent="none", and the other three are inert then;
+# their defaults are the values its stored runs hold.
+LATER_FIELDS: dict[str, Any] = {"obs_layout": [], "obs_mask": [], "image_encoder": "drq",
+                                "recurrent": "none", "recurrent_hidden": 64, "seq_len": 16,
+                                "burn_in": 8}
 
 
 def trained_fields(fields: dict[str, Any]) -> dict[str, Any]:
