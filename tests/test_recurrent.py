@@ -227,7 +227,7 @@ def test_a_recurrent_run_resumes_into_fresh_episodes_with_zeroed_states(tmp_path
 
 def test_a_masked_recurrent_run_loads_evaluates_and_exports_equal_to_torch(tmp_path):
     pytest.importorskip("onnxruntime")
-    from helmsman.tools.export import export_policy, load_exported
+    from helmsman.tools.export import export_policy
 
     run_dir = tmp_path / "run"
     SPEC.train(small(run_dir, obs_mask=(2,), norm_obs=True, steps=200))  # a partial rollout
@@ -236,19 +236,26 @@ def test_a_masked_recurrent_run_loads_evaluates_and_exports_equal_to_torch(tmp_p
     assert run.evaluate(episodes=1)["mean_length"] == 200
     result = export_policy(run_dir, "onnx", tmp_path / "p.onnx", "last")
     assert result.ok and result.recurrent and result.max_abs_diff <= 1e-5
+    assert_exported_steps_as_run(result, run, 16, steps=200)
+
+
+def assert_exported_steps_as_run(result, run, state_size: int, steps: int = 120) -> None:
+    """An exported recurrent policy's contract (inputs ``obs, h, episode_start``, outputs
+    ``action, h_next``, ``h`` of ``state_size``), and the file stepped against ``Run.act`` to
+    1e-5 over ``steps`` observations with an episode start halfway."""
+    from helmsman.tools.export import load_exported
+
     contract = json.loads(result.sidecar.read_text())
     assert [i["name"] for i in contract["inputs"]] == ["obs", "h", "episode_start"]
     assert [o["name"] for o in contract["outputs"]] == ["action", "h_next"]
-    assert contract["inputs"][1]["shape"] == ["batch", 16]  # LSTM: (h, c) of 8 units each
-    # the file against Run.act over 200 steps with an episode start at step 100
+    assert contract["inputs"][1]["shape"] == ["batch", state_size]
     step = load_exported(result.path, "onnx", all_outputs=True)
-    rng = np.random.default_rng(0)
-    obs = rng.uniform(-1, 1, (200, 2)).astype(np.float32)
-    h, worst = np.zeros((1, 16), np.float32), 0.0
-    for t in range(200):
-        if t in (0, 100):
+    obs = np.random.default_rng(0).uniform(-1, 1, (steps, 2)).astype(np.float32)
+    h, worst, starts = np.zeros((1, state_size), np.float32), 0.0, (0, steps // 2)
+    for t in range(steps):
+        if t in starts:
             run.policy.reset()
-        start = np.array([[1.0 if t in (0, 100) else 0.0]], np.float32)
+        start = np.array([[1.0 if t in starts else 0.0]], np.float32)
         action, h = step(obs[t : t + 1], h, start)
         worst = max(worst, float(np.abs(action[0] - run.act(obs[t])).max()))
     assert worst <= 1e-5

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 from conftest import assert_same_run
+from test_recurrent import assert_exported_steps_as_run
 
 import helmsman
 from helmsman.algos import ALGORITHMS
@@ -151,7 +152,7 @@ def test_a_recurrent_sac_run_resumes_into_fresh_episodes_from_zero(tmp_path):
 
 def test_a_masked_recurrent_sac_run_loads_evaluates_and_exports_equal_to_torch(tmp_path):
     pytest.importorskip("onnxruntime")
-    from helmsman.tools.export import export_policy, load_exported
+    from helmsman.tools.export import export_policy
 
     run_dir = tmp_path / "run"
     SPEC.train(small(run_dir, obs_mask=(2,), recurrent="lstm"))
@@ -160,19 +161,7 @@ def test_a_masked_recurrent_sac_run_loads_evaluates_and_exports_equal_to_torch(t
     assert run.evaluate(episodes=1)["mean_length"] == 200
     result = export_policy(run_dir, "onnx", tmp_path / "p.onnx", "last")
     assert result.ok and result.recurrent and result.max_abs_diff <= 1e-5
-    contract = json.loads(result.sidecar.read_text())
-    assert [i["name"] for i in contract["inputs"]] == ["obs", "h", "episode_start"]
-    assert contract["inputs"][1]["shape"] == ["batch", 16]  # LSTM: (h, c) of 8 units each
-    step = load_exported(result.path, "onnx", all_outputs=True)
-    obs = np.random.default_rng(0).uniform(-1, 1, (120, 2)).astype(np.float32)
-    h, worst = np.zeros((1, 16), np.float32), 0.0
-    for t in range(120):
-        if t in (0, 60):
-            run.policy.reset()
-        start = np.array([[1.0 if t in (0, 60) else 0.0]], np.float32)
-        action, h = step(obs[t : t + 1], h, start)
-        worst = max(worst, float(np.abs(action[0] - run.act(obs[t])).max()))
-    assert worst <= 1e-5
+    assert_exported_steps_as_run(result, run, 16)
 
 
 # -- refusals -----------------------------------------------------------------------------------
