@@ -176,8 +176,8 @@ def actor_objective(agent: CrossQAgent, obs: torch.Tensor, alpha: torch.Tensor) 
     mode with detached parameters (no gradient, no statistics update on them)."""
     set_training(agent.actor, True)
     set_training(agent.critic, False)
-    seen = encoded_once(agent.actor, agent.critic, obs)  # one pass of a shared encoder
-    q_value = lambda action: agent.critic(seen, action, detach=True).min(0).values  # noqa: E731
+    seen, seen_q = encoded_once(agent.actor, agent.critic, obs)  # one pass of a shared encoder
+    q_value = lambda action: agent.critic(seen_q, action, detach=True).min(0).values  # noqa: E731
     return maxent.actor_objective(agent.actor, seen, alpha, q_value)
 
 

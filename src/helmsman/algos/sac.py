@@ -159,11 +159,13 @@ PRESETS["pendulum-droq"] = {
 # actor and critics, lr 1e-3, initial temperature 0.1, a batch of 128 (the paper's tables used
 # 512; the config notes 128 works as well), the actor stepped every second update, the target
 # at tau 0.01 (DrQ's critic 0.01 and encoder 0.05 every second update, in one tau here), and
-# 1,000 random agent steps first. The action repeat is the PlaNet benchmark's per task (DMC_DRQ).
+# 1,000 random agent steps first, and the actor's own projection of the shared convolutions
+# (--actor-head own). The action repeat is the PlaNet benchmark's per task (DMC_DRQ).
 PRESETS["drq"] = dict(pixels="on", pixels_size=84, frame_stack=3, action_repeat=8,
                       augment="shift", hidden=(1024, 1024), actor_lr=1e-3, critic_lr=1e-3,
                       alpha_lr=1e-3, init_alpha=0.1, batch_size=128, buffer_size=100_000,
-                      learning_starts=1_000, tau=0.01, policy_delay=2, eval_episodes=10)
+                      learning_starts=1_000, tau=0.01, policy_delay=2, eval_episodes=10,
+                      actor_head="own")
 DMC_DRQ: dict[str, dict[str, Any]] = {
     family: dict(action_repeat=k)
     for family, k in {"cartpole-swingup": 8, "reacher-easy": 4, "cheetah-run": 4,
@@ -246,8 +248,8 @@ def critic_loss(agent: SACAgent, batch: Batch, gamma: float, alpha: torch.Tensor
 
 def actor_objective(agent: SACAgent, obs: torch.Tensor, alpha: torch.Tensor) -> QObjective:
     """``E[alpha log pi(a|s) - min_i Q_i(s, a)]`` with ``a`` reparameterized."""
-    seen = encoded_once(agent.actor, agent.critic, obs)  # one pass of a shared encoder
-    q_value = lambda action: agent.critic(seen, action, detach=True).min(0).values  # noqa: E731
+    seen, seen_q = encoded_once(agent.actor, agent.critic, obs)  # one pass of a shared encoder
+    q_value = lambda action: agent.critic(seen_q, action, detach=True).min(0).values  # noqa: E731
     return maxent.actor_objective(agent.actor, seen, alpha, q_value)
 
 

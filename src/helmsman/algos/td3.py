@@ -200,11 +200,11 @@ class DeterministicStats(NamedTuple):
 def actor_objective(agent: TD3Agent, obs: torch.Tensor) -> QObjective:
     """``-E[Q_1(s, mu(s))]`` (formed by :func:`helmsman.training.update.q_actor_loss`); the critic's
     parameters are detached, so only the actor gets gradient."""
-    seen = encoded_once(agent.actor, agent.critic, obs)  # one pass of a shared encoder
+    seen, seen_q = encoded_once(agent.actor, agent.critic, obs)  # one pass of a shared encoder
     action = agent.actor(seen)
     with torch.no_grad():
         stats = DeterministicStats(action.abs().mean(), (action.abs() > 0.98).float().mean())
-    return QObjective(action, lambda a: agent.critic(seen, a, detach=True, members=1)[0], stats)
+    return QObjective(action, lambda a: agent.critic(seen_q, a, detach=True, members=1)[0], stats)
 
 
 # -- the update -----------------------------------------------------------------------------------

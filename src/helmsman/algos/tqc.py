@@ -198,8 +198,8 @@ def critic_loss(agent: TQCAgent, batch: Batch, cfg: TQCConfig, alpha: torch.Tens
 def actor_objective(agent: TQCAgent, obs: torch.Tensor, alpha: torch.Tensor) -> QObjective:
     """``E[alpha log pi(a|s) - mean_{n,m} Z_nm(s, a)]`` with ``a`` reparameterized."""
     # [n, B, M] -> [B]: the mean over all quantiles of all critics
-    seen = encoded_once(agent.actor, agent.critic, obs)  # one pass of a shared encoder
-    q_value = lambda action: agent.critic(seen, action, detach=True).mean(dim=(0, 2))  # noqa: E731
+    seen, seen_q = encoded_once(agent.actor, agent.critic, obs)  # one pass of a shared encoder
+    q_value = lambda action: agent.critic(seen_q, action, detach=True).mean(dim=(0, 2))  # noqa: E731
     return maxent.actor_objective(agent.actor, seen, alpha, q_value)
 
 

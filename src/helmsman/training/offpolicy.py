@@ -111,6 +111,11 @@ class OffPolicyConfig(NetworkSettings, ScheduleSettings):
     augment: Literal["none", "shift"] = "none"
     """Augment pixel observations in every sampled batch (obs and next_obs, for the critic's and
     the actor's losses): 'shift' is DrQ's random shift by -4..4 pixels, border replicated."""
+    actor_head: Literal["shared", "own"] = "shared"
+    """From pixels, what the actor reads of the critic's image encoder, which the critic's loss
+    alone trains: shared, its features (convolutions and projection) detached; own, its
+    convolutions detached, then the actor's own projection (linear, LayerNorm, tanh) that the
+    actor's loss trains, as DrQ and SAC-AE do (the drq preset)."""
 
     def checks(self) -> list[tuple[bool, str]]:
         return super().checks() + [
@@ -133,6 +138,8 @@ class OffPolicyConfig(NetworkSettings, ScheduleSettings):
             (not (self.her and self.n_step > 1),
              "her relabels the goal and reward of one transition, not the n rewards of an n-step "
              "return; drop --her or --n-step"),
+            (self.actor_head == "shared" or (self.pixels != "off" and not self.obs_layout),
+             "--actor-head own is for --pixels frames (one image encoder); drop it"),
             (
                 self.her_strategy in HerReplayBuffer.STRATEGIES,
                 f"her_strategy must be one of {', '.join(HerReplayBuffer.STRATEGIES)}",

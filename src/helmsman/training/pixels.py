@@ -373,15 +373,53 @@ def pixel_encoder(cfg: Any) -> Any:
     return image_encoder(gym.spaces.Box(0, 255, shape, np.uint8), kind)
 
 
+class OwnHead(nn.Module):
+    """The actor's view of an image encoder it shares with the critic, as DrQ and SAC-AE build it:
+    the encoder's convolutions, detached, then the actor's own projection ``head`` (a fresh copy
+    of the encoder's: linear, LayerNorm, tanh), which the actor's loss trains (``--actor-head
+    own``). Only the critic's loss trains the convolutions."""
+
+    def __init__(self, inner: nn.Module, head: nn.Module) -> None:
+        super().__init__()
+        self.inner, self.head = inner, head
+        self.out_dim = int(cast(int, inner.out_dim))
+
+    def convolved(self, obs: torch.Tensor) -> torch.Tensor:
+        """``[B, flat]``: the shared convolutions' output at ``obs``, with their gradient."""
+        inner = cast(Any, self.inner)
+        return inner.conv(inner.scaled(obs)).flatten(1)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.head(self.convolved(obs).detach())
+
+
+def fresh_head(encoder: nn.Module) -> nn.Module:
+    """A copy of ``encoder.head`` with parameters drawn afresh (an independent initialization)."""
+    import copy
+
+    head = copy.deepcopy(cast(Any, encoder).head)
+    for layer in head.modules():
+        if hasattr(layer, "reset_parameters"):
+            layer.reset_parameters()
+    return head
+
+
 def actor_encoder(cfg: Any, shared: nn.Module | None = None) -> Any:
     """The encoder factory of a pixel (or multi-input) run's actor: the critic's encoder
-    ``shared``, detached (:class:`DetachedFeatures`); a fresh one in the same wrapper where there
-    is no critic (a policy rebuilt from a checkpoint). ``None`` without ``--pixels`` or image
-    keys."""
+    ``shared``, detached (:class:`DetachedFeatures`), or its convolutions detached through the
+    actor's own projection (:class:`OwnHead`, ``--actor-head own``); a fresh encoder in the same
+    wrapper where there is no critic (a policy rebuilt from a checkpoint). ``None`` without
+    ``--pixels`` or image keys."""
     factory = pixel_encoder(cfg)
     if factory is None:
         return None
-    return lambda obs_dim: DetachedFeatures(shared if shared is not None else factory(obs_dim))
+    own = getattr(cfg, "actor_head", "shared") == "own"
+
+    def make(obs_dim: int) -> nn.Module:
+        inner = shared if shared is not None else factory(obs_dim)
+        return OwnHead(inner, fresh_head(inner)) if own else DetachedFeatures(inner)
+
+    return make
 
 
 def actor_and_critic(make_actor: Callable[[Any], Actor], make_critic: Callable[[Any], Critic],
@@ -398,17 +436,28 @@ def actor_and_critic(make_actor: Callable[[Any], Actor], make_critic: Callable[[
     return make_actor(encoder), make_critic(encoder)
 
 
-def encoded_once(actor: nn.Module, critic: nn.Module, obs: torch.Tensor) -> Observations:
-    """``obs`` through the critic's encoder once, detached (:class:`~helmsman.core.nets.Encoded`),
-    where the actor reads that very encoder detached (a pixel or multi-input run's shared
-    encoder): the actor's objective then feeds the same features to the actor and to the critic,
-    the numbers they would each compute, in one pass instead of two. ``obs`` itself otherwise."""
+def encoded_once(actor: nn.Module, critic: nn.Module,
+                 obs: torch.Tensor) -> tuple[Observations, Observations]:
+    """``(the actor's input, the critic's input)`` for an actor objective at ``obs``. Where the
+    actor reads the critic's encoder (a pixel or multi-input run), the encoder runs once,
+    detached, and both read its features (:class:`~helmsman.core.nets.Encoded`): the numbers
+    they would each compute, in one pass instead of two. With the actor's own projection
+    (:class:`OwnHead`) the convolutions run once, the actor's head reads them and the critic's
+    head reads them without gradient (its input does not depend on the actor). ``obs`` for both
+    otherwise."""
     encoder = getattr(critic, "encoder", None)
     trunk = getattr(actor, "trunk", None) or getattr(actor, "net", None)
     mine = getattr(trunk, "encoder", None)
-    if encoder is None or not isinstance(mine, DetachedFeatures) or mine.inner is not encoder:
-        return obs
-    return Encoded(encoder(obs).detach())
+    if encoder is None or not isinstance(mine, DetachedFeatures | OwnHead) or \
+            mine.inner is not encoder:
+        return obs, obs
+    if isinstance(mine, OwnHead):
+        convolved = mine.convolved(obs).detach()
+        with torch.no_grad():
+            critic_view = Encoded(cast(Any, encoder).head(convolved))
+        return Encoded(mine.head(convolved)), critic_view
+    seen = Encoded(encoder(obs).detach())
+    return seen, seen
 
 
 def random_shift(obs: torch.Tensor, shape: tuple[int, ...],
