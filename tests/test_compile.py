@@ -110,6 +110,26 @@ def test_compile_without_a_cpp_compiler_is_one_sentence(monkeypatch):
         compile_update(lambda batch, index: {}, CPU)
 
 
+@pytest.mark.parametrize("inner", [AssertionError(), RuntimeError("bad stride\nmore")])
+def test_a_failed_compile_is_one_sentence_even_without_a_message(monkeypatch, inner):
+    """Inductor's own assertions can fail with no message (seen with max-autotune's templates);
+    the sentence still names the error and the way out."""
+
+    def failing(fn, **kwargs):
+        def run(*args):
+            failed = torch._dynamo.exc.BackendCompilerFailed  # its arguments vary across torch
+            exc = failed.__new__(failed)
+            exc.inner_exception = inner
+            raise exc
+        return run
+
+    monkeypatch.setattr(torch, "compile", failing)
+    call = compile_update(lambda batch, index: {}, CPU)
+    first = str(inner).splitlines()[0] if str(inner) else "no message"
+    with pytest.raises(HelmsmanError, match=f"{type(inner).__name__}: {first}.*--no-compile"):
+        call(None, 0)
+
+
 # three short runs that compile (inductor's cache makes the second and third quick)
 @pytest.mark.slow
 @pytest.mark.skipif(

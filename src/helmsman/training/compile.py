@@ -89,10 +89,11 @@ def compile_update(
             return compiled(batch, index % period)
         except torch._dynamo.exc.BackendCompilerFailed as exc:
             inner = exc.inner_exception
+            said = str(inner).strip()  # inductor's own assertions may carry no message
+            first = said.splitlines()[0][:200] if said else "no message"
             raise HelmsmanError(
-                f"torch.compile could not compile this update "
-                f"({type(inner).__name__}: {str(inner).splitlines()[0][:200]}); "
-                f"drop --compile."
+                f"torch.compile could not compile this update ({type(inner).__name__}: "
+                f"{first}); run with --no-compile."
             ) from exc
 
     return call
