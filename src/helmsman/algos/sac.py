@@ -54,7 +54,13 @@ from helmsman.core.sequence_replay import Sequence, SequenceBatch
 from helmsman.training.networks import network
 from helmsman.training.noise import NoiseBank, gsde_warnings
 from helmsman.training.offpolicy import OffPolicyAlgorithm, tau_check
-from helmsman.training.pixels import actor_and_critic, actor_encoder, encoded_once, pixel_encoder
+from helmsman.training.pixels import (
+    actor_and_critic,
+    actor_encoder,
+    copies,
+    encoded_once,
+    pixel_encoder,
+)
 from helmsman.training.recurrent_replay import MemoryCarry, RecurrentReplaySettings
 from helmsman.training.registry import AlgorithmSpec
 from helmsman.training.update import CriticLoss, QObjective, UpdateDefinition
@@ -94,6 +100,12 @@ class SACConfig(MaxEntropyConfig, RecurrentReplaySettings):
     Gaussian of that noise (std from a [features, A] parameter)."""
     gsde_sample_freq: int = -1
     """gSDE: env steps between fresh noise matrices (-1: one per episode)."""
+    augment_k: int = 1
+    """DrQ's K with --augment shift: the Bellman target averaged over K shifted copies of each
+    next observation (1: one shift)."""
+    augment_m: int = 1
+    """DrQ's M with --augment shift: the critic loss averaged over M shifted copies of each
+    observation against that one target; the actor reads the first copy (1: one shift)."""
 
     def warnings(self) -> list[str]:
         return super().warnings() + gsde_warnings(self)
@@ -122,6 +134,16 @@ class SACConfig(MaxEntropyConfig, RecurrentReplaySettings):
                 self.dist == "gaussian" or self.noise == "white",
                 "colored exploration noise shapes the Gaussian's eps, and dist='beta' draws no "
                 "eps; use noise='white'",
+            ),
+            (min(self.augment_k, self.augment_m) >= 1,
+             "augment_k and augment_m must be at least 1"),
+            (
+                max(self.augment_k, self.augment_m) == 1 or self.augment == "shift",
+                "--augment-k and --augment-m average over shifted copies; add --augment shift",
+            ),
+            (
+                max(self.augment_k, self.augment_m) == 1 or not self.caps,
+                "CAPS does not take DrQ's stacked copies yet; drop --caps or --augment-k/-m",
             ),
         ]
 
@@ -235,14 +257,20 @@ def gsde_sample(actor: SquashedGaussianActor, obs: torch.Tensor, noise: NoiseBan
 
 # -- losses ---------------------------------------------------------------------------------------
 def critic_loss(agent: SACAgent, batch: Batch, gamma: float, alpha: torch.Tensor) -> CriticLoss:
-    """Soft Bellman error summed over the ensemble, ``1/2 sum_i E[(Q_i - y)^2]``."""
+    """Soft Bellman error summed over the ensemble, ``1/2 sum_i E[(Q_i - y)^2]``. A batch with
+    DrQ's augmented copies (:func:`~helmsman.training.pixels.copies`) averages the soft value over
+    its ``K`` next observations and the error over its ``M`` observations."""
+    m, k = copies(batch)
     with torch.no_grad():
         next_action, next_log_prob = agent.actor.dist(batch.next_obs).rsample()
-        next_q = agent.critic_target(batch.next_obs, next_action).min(0).values  # [B]
+        next_q = agent.critic_target(batch.next_obs, next_action).min(0).values  # [K * B]
+        soft = next_q - alpha * next_log_prob
+        soft = soft if k == 1 else soft.reshape(k, -1).mean(0)  # [B]
         # Truncated transitions bootstrap: only `terminated` zeroes the continuation.
-        target = batch.reward + continuation(batch, gamma) * (next_q - alpha * next_log_prob)
-    q = agent.critic(batch.obs, batch.action)  # [n, B]
-    loss = 0.5 * (q - target).square().mean(1).sum()
+        target = batch.reward + continuation(batch, gamma) * soft
+    action = batch.action if m == 1 else batch.action.repeat(m, 1)
+    q = agent.critic(batch.obs, action)  # [n, M * B]
+    loss = 0.5 * (q - (target if m == 1 else target.repeat(m))).square().mean(1).sum()
     return CriticLoss(loss, q.detach().mean())
 
 
@@ -258,9 +286,14 @@ def definition(agent: SACAgent, cfg: SACConfig, target_entropy: float) -> Update
     """SAC's update: the maximum-entropy one (a critic step, then every ``policy_delay`` updates
     an actor and a temperature step), then the Polyak step of the target critics,
     ``theta_targ <- theta_targ + tau * (theta - theta_targ)``."""
+    def actor_step(agent: SACAgent, obs: torch.Tensor, alpha: torch.Tensor) -> QObjective:
+        # with DrQ's M augmented copies stacked, the actor reads the first
+        first = obs if cfg.augment_m == 1 else obs[:len(obs) // cfg.augment_m]
+        return actor_objective(agent, first, alpha)
+
     return maxent.definition(agent, cfg, target_entropy,
                              lambda batch, alpha: critic_loss(agent, batch, cfg.gamma, alpha),
-                             actor_objective,
+                             actor_step,
                              lambda: polyak_(agent.critic_target, agent.critic, cfg.tau))
 
 

@@ -318,7 +318,8 @@ RESUME_SETTINGS = ("threads", "progress", "tensorboard", "device")
 # their defaults are the values its stored runs hold.
 LATER_FIELDS: dict[str, Any] = {"obs_layout": [], "obs_mask": [], "image_encoder": "drq",
                                 "recurrent": "none", "recurrent_hidden": 64, "seq_len": 16,
-                                "burn_in": 8, "actor_head": "shared"}
+                                "burn_in": 8, "actor_head": "shared",
+                                "augment_k": 1, "augment_m": 1}
 
 
 def trained_fields(fields: dict[str, Any]) -> dict[str, Any]:

@@ -506,17 +506,34 @@ def gathered_crops(frames: torch.Tensor, corners: torch.Tensor) -> torch.Tensor:
 
 def augment_batch(batch: Any, cfg: Any) -> Any:
     """``batch`` with :func:`random_shift` applied to ``obs`` and ``next_obs`` (independent
-    offsets) where ``cfg.augment == "shift"``; the batch itself otherwise."""
+    offsets) where ``cfg.augment == "shift"``; the batch itself otherwise. With DrQ's
+    ``augment_m`` or ``augment_k`` above 1 (SAC's ``--augment-m``, ``--augment-k``), ``obs`` holds
+    ``M`` shifted copies of the batch's observations, one after the other (``[M * B, ...]``), and
+    ``next_obs`` ``K`` copies; the other fields keep their ``B`` rows (:func:`copies`)."""
     if getattr(cfg, "augment", "none") != "shift":
         return batch
     layout = input_layout(cfg)
-    if layout is not None:  # each image key shifted, the vector keys as they are
-        return batch._replace(obs=shift_images(batch.obs, layout),
-                              next_obs=shift_images(batch.next_obs, layout))
     shape = frame_shape(cfg)
-    assert shape is not None  # --augment shift is refused without --pixels
-    return batch._replace(obs=random_shift(batch.obs, shape),
-                          next_obs=random_shift(batch.next_obs, shape))
+    if layout is not None:  # each image key shifted, the vector keys as they are
+        def shift(x: torch.Tensor) -> torch.Tensor:
+            return shift_images(x, cast(InputLayout, layout))
+    else:
+        assert shape is not None  # --augment shift is refused without --pixels
+
+        def shift(x: torch.Tensor) -> torch.Tensor:
+            return random_shift(x, cast(tuple[int, ...], shape))
+    m, k = getattr(cfg, "augment_m", 1), getattr(cfg, "augment_k", 1)
+    obs = [shift(batch.obs) for _ in range(m)]  # in this order: K = M = 1 draws as before
+    next_obs = [shift(batch.next_obs) for _ in range(k)]
+    return batch._replace(obs=obs[0] if m == 1 else torch.cat(obs),
+                          next_obs=next_obs[0] if k == 1 else torch.cat(next_obs))
+
+
+def copies(batch: Any) -> tuple[int, int]:
+    """``(M, K)``: the augmented copies of ``obs`` and of ``next_obs`` that
+    :func:`augment_batch` stacked in ``batch`` (``(1, 1)`` for any other batch)."""
+    rows = len(batch.reward)
+    return len(batch.obs) // rows, len(batch.next_obs) // rows
 
 
 # -- multi-input runs (a Dict with image keys, --pixels keep-state) ----------------------------
