@@ -116,3 +116,40 @@ def test_a_run_with_its_own_head_loads_exports_and_resumes(tmp_path):
     with torch.no_grad():
         expected = pa.deterministic_action(torch.as_tensor(frames)).numpy()
     np.testing.assert_allclose(exported, expected, atol=1e-5)
+
+
+@pytest.mark.parametrize("name", ["td3", "crossq", "tqc"])
+def test_every_off_policy_actor_can_own_its_projection(name):
+    """One update of each: the actor's own head moves, the convolutions move by the critic's
+    step alone (the same as with the actor step skipped), and the actor optimizer holds the
+    head and not the convolutions."""
+    from test_pixel_algorithms import config as algo_config
+
+    cfg = algo_config("unused", name, hidden=(16, 16), actor_head="own")
+    if name in ("crossq", "tqc"):
+        cfg = algo_config("unused", name, hidden=(16, 16), critic_hidden=(16, 16),
+                          actor_head="own")
+    obs = torch.randint(0, 256, (8, OBS_DIM), dtype=torch.uint8)
+    batch = sac_module.Batch(obs, torch.rand(8, 1) * 2 - 1, torch.randn(8), obs.flip(0),
+                             torch.zeros(8), torch.zeros(8))
+    after = {}
+    for index in (0, 1):  # index 0 steps the actor; index 1 (a delayed actor) may not
+        torch.manual_seed(0)
+        algo = ALGORITHMS[name].build(cfg, OBS_DIM, 1, np.array([-2.0]), np.array([2.0]),
+                                      torch.device("cpu"))
+        agent = algo.agent
+        trunk = getattr(agent.actor, "trunk", None) or agent.actor.net
+        mine = trunk.encoder
+        assert isinstance(mine, OwnHead) and mine.inner is agent.critic.encoder
+        held = {id(p) for g in algo.optimizers["actor"].param_groups for p in g["params"]}
+        assert {id(p) for p in mine.head.parameters()} <= held
+        assert not held & {id(p) for p in agent.critic.encoder.parameters()}
+        head = [p.clone() for p in mine.head.parameters()]
+        algo.update(batch, index)
+        if index == 0:
+            assert all(not torch.equal(a, b) for a, b in zip(head, mine.head.parameters(),
+                                                              strict=True))
+        after[index] = [p.clone() for p in agent.critic.encoder.conv.parameters()]
+    if name == "td3":  # TD3's delayed actor: the critic step alone at index 1
+        for a, b in zip(after[0], after[1], strict=True):
+            torch.testing.assert_close(a, b, rtol=0, atol=0)
