@@ -13,6 +13,8 @@ again, and a cut job goes on from its last chunk. ``report`` prints the table.
     python -m benchmarks.dmc_pixels report
     python -m benchmarks.dmc_pixels run --jobs 1 --only 'helmsman-cartpole-swingup-s1-b512' \
         --batch-size 512   # DrQ's paper batch, beside the preset's 128
+    python -m benchmarks.dmc_pixels run --jobs 2 --only 'helmsman-cartpole-swingup-s[12]*' \
+        --set augment_k=2 augment_m=2   # other settings of the preset, in folders of their own
 
 The SB3 peer has the preset's hyperparameters (lr, batch, buffer, warm-up, tau, gamma, initial
 temperature, 1024-wide layers) and SB3's own image handling: its ``CnnPolicy`` (a Nature CNN per
@@ -72,11 +74,28 @@ class Job:
     seed: int
     batch_size: int | None = None
     """A batch other than the preset's 128 (DrQ's paper used 512), named in the folder."""
+    extra: tuple[str, ...] = ()
+    """helmsman settings beside the preset's (``KEY=VALUE``, values read as Python literals),
+    named in the folder."""
 
     @property
     def name(self) -> str:
         batch = "" if self.batch_size is None else f"-b{self.batch_size}"
-        return f"{self.lib}-{env_family(self.env)}-s{self.seed}{batch}"
+        extra = "".join(f"-{kv}" for kv in self.extra)
+        return f"{self.lib}-{env_family(self.env)}-s{self.seed}{batch}{extra}"
+
+    def settings(self) -> dict[str, Any]:
+        """``extra`` as config fields."""
+        import ast
+
+        found = {}
+        for kv in self.extra:
+            key, _, value = kv.partition("=")
+            try:
+                found[key] = ast.literal_eval(value)
+            except (ValueError, SyntaxError):
+                found[key] = value
+        return found
 
     @property
     def repeat(self) -> int:
@@ -92,12 +111,15 @@ class Job:
         return EVAL_ENV_STEPS // self.repeat
 
 
-def plan(seeds: int = 3, batch_size: int | None = None) -> list[Job]:
-    """Per task: helmsman seed 0 beside SB3 seed 0 (they run side by side), then seeds 1-2."""
+def plan(seeds: int = 3, batch_size: int | None = None,
+         extra: tuple[str, ...] = ()) -> list[Job]:
+    """Per task: helmsman seed 0 beside SB3 seed 0 (they run side by side), then seeds 1-2; with
+    ``extra`` helmsman settings, helmsman alone (SB3 has no such settings)."""
     jobs = []
     for env in DRQ_TABLE:
-        jobs += [Job("helmsman", env, 0, batch_size), Job("sb3", env, 0, batch_size)]
-        jobs += [Job("helmsman", env, s, batch_size) for s in range(1, seeds)]
+        jobs += [Job("helmsman", env, 0, batch_size, extra)]
+        jobs += [] if extra else [Job("sb3", env, 0, batch_size)]
+        jobs += [Job("helmsman", env, s, batch_size, extra) for s in range(1, seeds)]
     return jobs
 
 
@@ -108,7 +130,7 @@ def helmsman_config(job: Job, run_dir: Path, threads: int) -> Any:
     return get("sac").make_config(
         job.env, "drq", steps=job.steps, seed=job.seed, run_dir=str(run_dir),
         eval_every=job.eval_every, checkpoint_every=job.eval_every, buffer_size=job.steps,
-        tensorboard=False, threads=threads, progress=False, **batch)
+        tensorboard=False, threads=threads, progress=False, **batch, **job.settings())
 
 
 def run_helmsman(job: Job, folder: Path, threads: int) -> None:
@@ -250,11 +272,15 @@ class Args:
     batch_size: int | None = None
     """Train at this batch instead of the preset's 128 (``512``: DrQ's paper), in folders of
     their own (``...-s0-b512``)."""
+    set: tuple[str, ...] = ()
+    """helmsman settings beside the preset's, as KEY=VALUE (``augment_k=2``), in folders of
+    their own (``...-s0-augment_k=2``); SB3 does not run with them."""
 
 
 def main() -> None:
     args = tyro.cli(Args)
-    jobs = [j for j in plan(args.seeds, args.batch_size) if fnmatch.fnmatch(j.name, args.only)]
+    jobs = [j for j in plan(args.seeds, args.batch_size, args.set)
+            if fnmatch.fnmatch(j.name, args.only)]
     if args.command == "report":
         print(report(args.root, jobs))
         return
