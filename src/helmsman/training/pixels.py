@@ -512,16 +512,15 @@ def augment_batch(batch: Any, cfg: Any) -> Any:
     ``next_obs`` ``K`` copies; the other fields keep their ``B`` rows (:func:`copies`)."""
     if getattr(cfg, "augment", "none") != "shift":
         return batch
-    layout = input_layout(cfg)
-    shape = frame_shape(cfg)
+    import functools
+
+    layout, shape = input_layout(cfg), frame_shape(cfg)
+    shift: Callable[[torch.Tensor], torch.Tensor]
     if layout is not None:  # each image key shifted, the vector keys as they are
-        def shift(x: torch.Tensor) -> torch.Tensor:
-            return shift_images(x, cast(InputLayout, layout))
+        shift = functools.partial(shift_images, layout=layout)
     else:
         assert shape is not None  # --augment shift is refused without --pixels
-
-        def shift(x: torch.Tensor) -> torch.Tensor:
-            return random_shift(x, cast(tuple[int, ...], shape))
+        shift = functools.partial(random_shift, shape=shape)
     m, k = getattr(cfg, "augment_m", 1), getattr(cfg, "augment_k", 1)
     obs = [shift(batch.obs) for _ in range(m)]  # in this order: K = M = 1 draws as before
     next_obs = [shift(batch.next_obs) for _ in range(k)]
