@@ -14,6 +14,14 @@ time a flag beside the default.
     python -m benchmarks.marginal_step --algo crossq --reps 3
     python -m benchmarks.marginal_step --algo sac --reps 3 --variants default no-compile
     python -m benchmarks.marginal_step --algo crossq --reps 3 --variants default float32
+    python -m benchmarks.marginal_step --algo sac --reps 3 --isa avx2   # an AVX2-only CPU, emulated
+
+``--isa avx2`` runs both libraries as on a CPU without AVX-512 and bfloat16 units: MKL, oneDNN
+and ATen's kernels limited to AVX2 (``MKL_ENABLE_INSTRUCTIONS``, ``ONEDNN_MAX_CPU_ISA``,
+``ATEN_CPU_CAPABILITY``), inductor's C++ kernels built for 256-bit vectors, and helmsman's
+``--precision auto`` seeing no bfloat16 units. On a Zen 4 EPYC, whose AVX-512 runs on 256-bit
+units, that is close to a Zen 3 EPYC's arithmetic at the same clock; it is an emulation, named
+as one beside every figure it gives.
 """
 
 from __future__ import annotations
@@ -63,6 +71,27 @@ class Args:
     """JSON record (default benchmarks/out/marginal-ALGO.json)."""
     one: str = ""
     """internal: run one measurement (``helmsman:VARIANT`` or ``peer``) and print its JSON."""
+    isa: str = ""
+    """avx2: emulate a CPU with AVX2 only (no AVX-512, no bfloat16 units) for both libraries;
+    empty: this CPU as it is."""
+
+
+ISA_ENV = {"avx2": {"MKL_ENABLE_INSTRUCTIONS": "AVX2", "ONEDNN_MAX_CPU_ISA": "AVX2",
+                    "ATEN_CPU_CAPABILITY": "avx2"}}
+"""What ``--isa`` sets in each measurement's environment (the libraries read it at start)."""
+
+
+def emulate_isa(isa: str) -> None:
+    """In a helmsman measurement: inductor's vectors at ``isa``'s width, and no bfloat16 units
+    for ``--precision auto`` (its environment has limited the libraries already)."""
+    if isa != "avx2":
+        return
+    import torch._inductor.config as inductor_config
+
+    import helmsman.training.precision as precision
+
+    inductor_config.cpp.simdlen = 256
+    precision.has_bf16_units = lambda device: False
 
 
 class Clock:
@@ -81,6 +110,7 @@ class Clock:
 
 
 def helmsman_one(args: Args, variant: str) -> dict[str, Any]:
+    emulate_isa(args.isa)
     spec = get(args.algo)
     clock = Clock(args.start, args.stop)
 
@@ -122,8 +152,9 @@ def measure(args: Args, which: str) -> dict[str, Any]:
     """One measurement in a fresh process (``--one``), its JSON read back."""
     cmd = [sys.executable, "-m", "benchmarks.marginal_step", "--algo", args.algo, "--env",
            args.env, "--start", str(args.start), "--stop", str(args.stop), "--learning-starts",
-           str(args.learning_starts), "--one", which]
-    done = subprocess.run(cmd, capture_output=True, text=True, env=os.environ.copy())
+           str(args.learning_starts), "--one", which] + (["--isa", args.isa] if args.isa else [])
+    env = {**os.environ, **ISA_ENV.get(args.isa, {})}
+    done = subprocess.run(cmd, capture_output=True, text=True, env=env)
     if done.returncode:
         raise SystemExit(f"{which} failed:\n{done.stderr[-3000:]}")
     return json.loads(done.stdout.strip().splitlines()[-1])
@@ -153,12 +184,14 @@ def main() -> None:
         compiled = "" if decision is None else str(bool(decision.get("compile")))
         rows.append([name, f"{median(ms):.2f}", f"{min(ms):.2f}-{max(ms):.2f}", ratio, compiled,
                      str(values[0]["threads"])])
+    emulated = f", emulating an {args.isa.upper()}-only CPU" if args.isa else ""
     print(f"\n{args.algo} on {args.env}, ms per env step from {args.start} to {args.stop}; "
-          f"{machine()}")
+          f"{machine()}{emulated}")
     print(markdown_table(["run", "median ms", "range", "peer / run (per repetition)",
                           "auto compiled", "threads"], rows))
     out = args.out or f"benchmarks/out/marginal-{args.algo}.json"
-    write_json(out, {"args": args_record(args), "machine": machine(), "runs": runs,
+    write_json(out, {"args": args_record(args), "machine": machine(), "isa": args.isa or "native",
+                     "runs": runs,
                      "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())})
 
 
