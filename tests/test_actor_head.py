@@ -38,7 +38,7 @@ def agent_and_batch():
 
 def test_the_drq_preset_gives_the_actor_its_own_projection():
     cfg = ALGORITHMS["sac"].make_config("dm_control/cartpole-swingup-v0", "drq")
-    assert cfg.actor_head == "own"
+    assert cfg.actor_head == "own" and cfg.target_every == 2 and cfg.tau == 0.01
     assert ALGORITHMS["sac"].make_config("Pendulum-v1", None).actor_head == "shared"
 
 

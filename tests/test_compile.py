@@ -86,6 +86,7 @@ def same(a, a_infos, b, b_infos, tol: float, skip: tuple[str, ...] = ()) -> None
         ("sac", {"alpha": 0.2}),
         ("sac", {"gsde": True}),
         ("sac", {"dist": "beta"}),
+        ("sac", {"target_every": 2, "policy_delay": 3}),
         ("tqc", {}),
         ("crossq", {"caps": True}),
         ("td3", {}),
@@ -128,6 +129,29 @@ def test_a_failed_compile_is_one_sentence_even_without_a_message(monkeypatch, in
     first = str(inner).splitlines()[0] if str(inner) else "no message"
     with pytest.raises(HelmsmanError, match=f"{type(inner).__name__}: {first}.*--no-compile"):
         call(None, 0)
+
+
+def test_the_target_moves_every_target_every_updates():
+    """SAC's ``target_every``: the Polyak step at the update indices it divides only; the
+    compiled update sees the index modulo the policy delay's and the interval's lcm."""
+    from helmsman.training.offpolicy import update_period
+
+    spec = ALGORITHMS["sac"]
+    cfg = spec.make_config("Pendulum-v1", None, hidden=(8, 8), batch_size=32, target_every=2,
+                           policy_delay=3)
+    assert update_period(cfg) == 6
+    assert update_period(spec.make_config("Pendulum-v1", None)) == 1
+    torch.manual_seed(0)
+    algo = spec.build(cfg, 3, 1, np.array([-2.0]), np.array([2.0]), CPU)
+    moved = []
+    for i, batch in enumerate(batches(5)):
+        before = [p.clone() for p in algo.agent.critic_target.parameters()]
+        algo.update(batch, i)
+        after = list(algo.agent.critic_target.parameters())
+        moved.append(any(not torch.equal(a, b) for a, b in zip(before, after, strict=True)))
+    assert moved == [True, False, True, False, True]
+    with pytest.raises(HelmsmanError, match="target_every must be at least 1"):
+        spec.train(spec.make_config("Pendulum-v1", None, target_every=0, run_dir="unused"))
 
 
 # three short runs that compile (inductor's cache makes the second and third quick)

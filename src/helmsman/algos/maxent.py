@@ -228,8 +228,9 @@ class MaxEntropyUpdate:
     """The update of SAC, CrossQ and TQC, stated once: a critic step on ``critic_loss(batch,
     alpha)``; then, every ``policy_delay`` updates, an actor step on ``actor_objective(agent,
     obs, alpha)`` (:meth:`Steps.actor` forms its loss) and, where the temperature is learned, a
-    temperature step on the entropy the actor step measured; then ``target_update()`` (a Polyak
-    update, say). ``alpha`` is read once, before the critic step, and logged as ``train/alpha``."""
+    temperature step on the entropy the actor step measured; then, every ``target_every``
+    updates, ``target_update()`` (a Polyak update, say). ``alpha`` is read once, before the
+    critic step, and logged as ``train/alpha``."""
 
     agent: Any  # duck-typed: an actor, a critic and log_alpha
     critic_loss: Callable[[Batch, torch.Tensor], CriticLoss]
@@ -239,6 +240,7 @@ class MaxEntropyUpdate:
     learns_alpha: bool
     policy_delay: int = 1
     target_update: Callable[[], None] | None = None
+    target_every: int = 1
 
     def __call__(self, steps: Steps, batch: Batch, index: int) -> Metrics:
         alpha = self.temperature.log_alpha.detach().exp()
@@ -252,8 +254,8 @@ class MaxEntropyUpdate:
             if self.learns_alpha:
                 temperature = steps("alpha", temperature_loss, self.temperature,
                                     actor.stats.entropy, self.target_entropy)
-        # TARGET
-        if self.target_update is not None:
+        # TARGET (every ``target_every`` updates: SB3's target_update_interval, DrQ's 2)
+        if self.target_update is not None and index % self.target_every == 0:
             self.target_update()
         return metrics(critic, actor, temperature, alpha=alpha)
 
@@ -272,7 +274,8 @@ def definition(
     deterministic action CAPS regularizes (default: :func:`deterministic_unit`)."""
     temperature = Temperature(agent.log_alpha)
     update = MaxEntropyUpdate(agent, critic_loss, actor_objective, temperature, target_entropy,
-                              cfg.learns_alpha, getattr(cfg, "policy_delay", 1), target_update)
+                              cfg.learns_alpha, getattr(cfg, "policy_delay", 1), target_update,
+                              getattr(cfg, "target_every", 1))
     modules = {"critic": agent.critic, "actor": agent.actor, "alpha": temperature}
     if policy is None:
         policy = partial(deterministic_unit, agent.actor)

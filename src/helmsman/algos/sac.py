@@ -76,6 +76,9 @@ class SACConfig(MaxEntropyConfig, RecurrentReplaySettings):
 
     tau: float = 0.005
     """Polyak step of the target critics towards the online ones (1 = hard copy)."""
+    target_every: int = 1
+    """Updates between the target critics' Polyak steps (Stable-Baselines3's
+    target_update_interval; DrQ: 2)."""
 
     dist: Literal["gaussian", "beta"] = "gaussian"
     """Actor distribution: 'gaussian' (tanh-squashed) or 'beta' (Chou et al. 2017: a Beta on the
@@ -113,6 +116,7 @@ class SACConfig(MaxEntropyConfig, RecurrentReplaySettings):
     def checks(self) -> list[tuple[bool, str]]:
         return super().checks() + [
             tau_check(self.tau),
+            (self.target_every >= 1, "target_every must be at least 1"),
             (0.0 <= self.critic_dropout < 1.0, "critic_dropout must lie in [0, 1)"),
             (self.policy_delay >= 1, "policy_delay must be at least 1"),
             (
@@ -180,14 +184,14 @@ PRESETS["pendulum-droq"] = {
 # sets it (github.com/denisyarats/drq, config.yaml): 84x84 frames stacked 3, random shift, 1024-wide
 # actor and critics, lr 1e-3, initial temperature 0.1, a batch of 128 (the paper's tables used
 # 512; the config notes 128 works as well), the actor stepped every second update, the target
-# at tau 0.01 (DrQ's critic 0.01 and encoder 0.05 every second update, in one tau here), and
+# critics (their encoder too) at tau 0.01 every second update, and
 # 1,000 random agent steps first, and the actor's own projection of the shared convolutions
 # (--actor-head own). The action repeat is the PlaNet benchmark's per task (DMC_DRQ).
 PRESETS["drq"] = dict(pixels="on", pixels_size=84, frame_stack=3, action_repeat=8,
                       augment="shift", hidden=(1024, 1024), actor_lr=1e-3, critic_lr=1e-3,
                       alpha_lr=1e-3, init_alpha=0.1, batch_size=128, buffer_size=100_000,
-                      learning_starts=1_000, tau=0.01, policy_delay=2, eval_episodes=10,
-                      actor_head="own")
+                      learning_starts=1_000, tau=0.01, target_every=2, policy_delay=2,
+                      eval_episodes=10, actor_head="own")
 DMC_DRQ: dict[str, dict[str, Any]] = {
     family: dict(action_repeat=k)
     for family, k in {"cartpole-swingup": 8, "reacher-easy": 4, "cheetah-run": 4,
@@ -229,8 +233,8 @@ class SACAgent(maxent.TargetCriticAgent):
     From pixels (DrQ, Kostrikov et al. 2020; SAC-AE, Yarats et al. 2019) the critic's image
     encoder is the actor's too, read detached: only the critic's loss trains it (the actor's
     optimizer does not hold it). The target critic has its own encoder, Polyak-averaged with the
-    target's other weights at ``tau`` (one tau for both, where DrQ moves the encoder at 0.05 and
-    the critic at 0.01). A multi-input run (a Dict with image keys, ``--pixels keep-state``)
+    target's other weights at ``tau`` (one tau for both, as DrQ's released code does; SAC-AE
+    moves the encoder at 0.05). A multi-input run (a Dict with image keys, ``--pixels keep-state``)
     shares its one encoder per key the same way (:mod:`helmsman.training.multi_input`)."""
 
     def __init__(self, obs_dim: int, action_dim: int, low: np.ndarray, high: np.ndarray,

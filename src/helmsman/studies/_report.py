@@ -319,7 +319,7 @@ RESUME_SETTINGS = ("threads", "progress", "tensorboard", "device")
 LATER_FIELDS: dict[str, Any] = {"obs_layout": [], "obs_mask": [], "image_encoder": "drq",
                                 "recurrent": "none", "recurrent_hidden": 64, "seq_len": 16,
                                 "burn_in": 8, "actor_head": "shared",
-                                "augment_k": 1, "augment_m": 1}
+                                "augment_k": 1, "augment_m": 1, "target_every": 1}
 
 
 def trained_fields(fields: dict[str, Any]) -> dict[str, Any]:

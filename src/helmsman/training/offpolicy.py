@@ -220,13 +220,20 @@ class OffPolicyAlgorithm:
         return cls(agent, policy, optimizers, explore, eager, random_action, traceable)
 
 
+def update_period(cfg: OffPolicyConfig) -> int:
+    """Updates after which an update's work repeats: the least common multiple of the policy
+    delay and the target interval (1 without either). The compiled update sees its index modulo
+    this, so it makes one graph per index value below it."""
+    return math.lcm(getattr(cfg, "policy_delay", 1), getattr(cfg, "target_every", 1))
+
+
 def compiled_update(
     algo: OffPolicyAlgorithm, cfg: OffPolicyConfig, device: torch.device
 ) -> Callable[[Batch, int], Any]:
     """What ``--compile`` runs: the algorithm's traceable update where it has one, else its eager
     one, compiled with the update index taken modulo the config's policy delay (1 without one)."""
     update = algo.traceable_update or algo.update
-    return compile_update(update, device, getattr(cfg, "policy_delay", 1))
+    return compile_update(update, device, update_period(cfg))
 
 
 def session_update(session: Session, spec: Any, algo: OffPolicyAlgorithm, dims: tuple,
@@ -261,7 +268,7 @@ def session_update(session: Session, spec: Any, algo: OffPolicyAlgorithm, dims: 
         except Exception:  # the record then falls back to the probe's or the default speed-up
             pass
     eager_once = (lambda i, p=probes[0]: auto.timed(p, i, device)) if probes else None
-    update = auto.Recorder(compiled_update(algo, cfg, device), getattr(cfg, "policy_delay", 1),
+    update = auto.Recorder(compiled_update(algo, cfg, device), update_period(cfg),
                            key, measured[0] if measured else None, device, eager_once)
     return update, decision.entry(cfg.steps)
 
