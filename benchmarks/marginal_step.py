@@ -19,9 +19,11 @@ time a flag beside the default.
 ``--isa avx2`` runs both libraries as on a CPU without AVX-512 and bfloat16 units: MKL, oneDNN
 and ATen's kernels limited to AVX2 (``MKL_ENABLE_INSTRUCTIONS``, ``ONEDNN_MAX_CPU_ISA``,
 ``ATEN_CPU_CAPABILITY``), inductor's C++ kernels built for 256-bit vectors, and helmsman's
-``--precision auto`` seeing no bfloat16 units. On a Zen 4 EPYC, whose AVX-512 runs on 256-bit
-units, that is close to a Zen 3 EPYC's arithmetic at the same clock; it is an emulation, named
-as one beside every figure it gives.
+``--precision auto`` seeing no bfloat16 units. MKL does not take its limit on an AMD CPU (a
+512x512 product ran at the same rate with ``MKL_ENABLE_INSTRUCTIONS=SSE4_2``), so the float32
+products run as they do natively, for both libraries alike; on a Zen 4 EPYC, whose AVX-512 runs
+on 256-bit units, their rate is close to a Zen 3 EPYC's AVX2 at the same clock. It is an
+emulation, named as one beside every figure it gives.
 """
 
 from __future__ import annotations
