@@ -68,6 +68,34 @@ def product_rates(width: int) -> list[list[object]]:
     return rows
 
 
+def adam_alone(built) -> tuple[float, int, float]:  # noqa: ANN001
+    """``(ms, parameters, GB/s)``: the compiled update's Adam steps alone (:class:`AdamStep` of
+    every optimizer on copies of its parameters and state, compiled as one function), and the
+    memory rate of a large out-of-place add on this machine's threads. Adam reads a parameter,
+    its gradient and two moments and writes three of them: 28 bytes a float32 parameter, a
+    floor no product count sees."""
+    from helmsman.core.optim import AdamStep
+
+    steps, grads = [], []
+    for opt in built.optimizers.values():
+        params = [p.detach().clone() for g in opt.param_groups for p in g["params"]]
+        copy = torch.optim.Adam(params, lr=opt.param_groups[0]["lr"])
+        steps.append(AdamStep(copy))
+        grads.append([torch.randn_like(p) * 1e-3 for p in params])
+
+    def all_steps() -> None:
+        for step, g in zip(steps, grads, strict=True):
+            step(g)
+
+    compiled = torch.compile(all_steps, dynamic=False)
+    ms = per_call_us(compiled, 200) / 1e3
+    n = sum(p.numel() for s in steps for p in s.params())
+    a, b = torch.randn(16_000_000), torch.randn(16_000_000)
+    out = torch.empty_like(a)
+    add_us = per_call_us(lambda: torch.add(a, b, out=out), 50)
+    return ms, n, 3 * 4 * a.numel() / add_us / 1e3
+
+
 def update_gflop(built, cfg, buffer) -> float:  # noqa: ANN001
     """GFLOP of one eager update, averaged over a policy-delay cycle (torch's flop counter)."""
     from torch.utils.flop_counter import FlopCounterMode
@@ -124,6 +152,11 @@ def main() -> None:
     print(f"\n{gflop:.3f} GFLOP per update; at the batched product's {rate:.0f} GFLOP/s the "
           f"floor is {gflop / rate * 1e3:.2f} ms, and the update took {ms:.2f} ms "
           f"({ms / (gflop / rate * 1e3):.2f}x the floor)")
+    adam_ms, n, gbps = adam_alone(counted)
+    print(f"Adam steps alone, compiled: {adam_ms:.2f} ms per update for {n:,} parameters "
+          f"({28 * n / 1e6:.1f} MB moved; {28 * n / adam_ms / 1e6:.1f} GB/s against a large "
+          f"add's {gbps:.1f} GB/s): products plus Adam at those rates, "
+          f"{gflop / rate * 1e3 + 28 * n / gbps / 1e6:.2f} ms")
 
 
 if __name__ == "__main__":
