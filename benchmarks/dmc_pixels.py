@@ -49,7 +49,7 @@ from helmsman.algos import get
 from helmsman.algos.sac import DMC_DRQ
 from helmsman.tools.report import markdown_table
 from helmsman.training.config import env_family
-from helmsman.training.envs import EnvRef
+from helmsman.training.envs import EnvRef, parse_env_kwargs
 from helmsman.training.evaluation import evaluate_policy
 from helmsman.training.lifecycle import torch_threads
 from helmsman.training.metrics import read_metrics
@@ -85,17 +85,8 @@ class Job:
         return f"{self.lib}-{env_family(self.env)}-s{self.seed}{batch}{extra}"
 
     def settings(self) -> dict[str, Any]:
-        """``extra`` as config fields."""
-        import ast
-
-        found = {}
-        for kv in self.extra:
-            key, _, value = kv.partition("=")
-            try:
-                found[key] = ast.literal_eval(value)
-            except (ValueError, SyntaxError):
-                found[key] = value
-        return found
+        """``extra`` as config fields (read as ``--env-kwargs`` reads its entries)."""
+        return parse_env_kwargs(self.extra)
 
     @property
     def repeat(self) -> int:

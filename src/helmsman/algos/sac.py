@@ -184,9 +184,9 @@ PRESETS["pendulum-droq"] = {
 # sets it (github.com/denisyarats/drq, config.yaml): 84x84 frames stacked 3, random shift, 1024-wide
 # actor and critics, lr 1e-3, initial temperature 0.1, a batch of 128 (the paper's tables used
 # 512; the config notes 128 works as well), the actor stepped every second update, the target
-# critics (their encoder too) at tau 0.01 every second update, and
-# 1,000 random agent steps first, and the actor's own projection of the shared convolutions
-# (--actor-head own). The action repeat is the PlaNet benchmark's per task (DMC_DRQ).
+# critics (their encoder too) moved at tau 0.01 every second update, the actor's own projection
+# of the shared convolutions (--actor-head own), and 1,000 random agent steps first. The action
+# repeat is the PlaNet benchmark's per task (DMC_DRQ).
 PRESETS["drq"] = dict(pixels="on", pixels_size=84, frame_stack=3, action_repeat=8,
                       augment="shift", hidden=(1024, 1024), actor_lr=1e-3, critic_lr=1e-3,
                       alpha_lr=1e-3, init_alpha=0.1, batch_size=128, buffer_size=100_000,

@@ -1047,8 +1047,12 @@ class PixelEncoder(nn.Module):
                 raise ValueError(f"frames of shape {self.shape} are too small for the "
                                  f"{type(self).__name__} encoder's convolutions") from None
 
+    def convolved(self, obs: torch.Tensor) -> torch.Tensor:
+        """``[B, flat]``: the ``conv`` stack's output at ``obs``, before the ``head``."""
+        return self.conv(self.scaled(obs)).flatten(1)
+
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.head(self.conv(self.scaled(obs)).flatten(1))
+        return self.head(self.convolved(obs))
 
 
 class DrQEncoder(PixelEncoder):

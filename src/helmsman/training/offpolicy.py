@@ -231,7 +231,7 @@ def compiled_update(
     algo: OffPolicyAlgorithm, cfg: OffPolicyConfig, device: torch.device
 ) -> Callable[[Batch, int], Any]:
     """What ``--compile`` runs: the algorithm's traceable update where it has one, else its eager
-    one, compiled with the update index taken modulo the config's policy delay (1 without one)."""
+    one, compiled with the update index taken modulo :func:`update_period`."""
     update = algo.traceable_update or algo.update
     return compile_update(update, device, update_period(cfg))
 

@@ -386,8 +386,7 @@ class OwnHead(nn.Module):
 
     def convolved(self, obs: torch.Tensor) -> torch.Tensor:
         """``[B, flat]``: the shared convolutions' output at ``obs``, with their gradient."""
-        inner = cast(Any, self.inner)
-        return inner.conv(inner.scaled(obs)).flatten(1)
+        return cast(Any, self.inner).convolved(obs)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.head(self.convolved(obs).detach())
